@@ -1,0 +1,45 @@
+# rigcal: the one front door.  `make demo` and `make test` set everything up
+# first (Debian packages, .venv/, the native build) and are idempotent.
+SHELL := /bin/bash
+VENV := .venv
+PYTHON := $(VENV)/bin/python
+export PIP_CONSTRAINT := $(CURDIR)/constraints.txt
+
+NATIVE_SOURCES := CMakeLists.txt pyproject.toml \
+  $(shell find calib targets rig recon \( -name '*.cc' -o -name '*.h' -o -name CMakeLists.txt \) 2>/dev/null)
+SYSTEM_STAMP := $(VENV)/.stamp-system
+VENV_STAMP := $(VENV)/.stamp-venv
+BUILD_STAMP := $(VENV)/.stamp-build
+
+.PHONY: setup test demo bench clean help
+help:
+	@echo "make demo   - set up, then run a complete lab session on a synthetic rig"
+	@echo "make test   - set up, then run the test suite"
+	@echo "make bench  - set up, then time rigcal against mrcal and OpenCV"
+	@echo "make setup  - only install/build (Debian packages, .venv, native core)"
+
+setup: $(BUILD_STAMP)
+
+$(SYSTEM_STAMP): scripts/setup.sh
+	scripts/setup.sh system
+	@mkdir -p $(VENV) && touch $@
+
+$(VENV_STAMP): $(SYSTEM_STAMP) constraints.txt
+	scripts/setup.sh venv
+	@touch $@
+
+$(BUILD_STAMP): $(VENV_STAMP) $(NATIVE_SOURCES)
+	scripts/setup.sh build
+	@touch $@
+
+test: setup
+	$(PYTHON) -m pytest -q
+
+demo: setup
+	scripts/demo.sh
+
+bench: setup
+	$(PYTHON) -m rigcal.bench
+
+clean:
+	rm -rf build $(VENV)

@@ -1,0 +1,4 @@
+pybind11_add_module(_native native/bindings.cc)
+target_include_directories(_native PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/native)
+target_link_libraries(_native PRIVATE Eigen3::Eigen Ceres::ceres)
+install(TARGETS _native LIBRARY DESTINATION rigcal/calib)

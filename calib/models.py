@@ -1,0 +1,161 @@
+"""Camera models: the registry, projection with gradients, unprojection.
+
+The registry lives in C++ (calib/native/models.h, one templated struct per model
+dispatched from one list); this module is its Python face.  Every function
+broadcasts over leading dimensions, like mrcal's.
+
+    >>> import numpy as np, rigcal.calib as calib
+    >>> calib.project(np.array([0.1, -0.2, 2.0]), "pinhole", [800, 800, 320, 240])
+    array([360., 160.])
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import NamedTuple
+
+import numpy as np
+
+from rigcal.calib import _native
+from rigcal.errors import InputError
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelInfo:
+    """What the registry says about one camera model.
+
+    name                   registry name, e.g. "opencv8"
+    description, formula   human-readable; formula in the normalized plane x = X/Z, y = Y/Z
+                           (r2 = x^2 + y^2) unless the model says pixels
+    param_names            tuple of N names; the first four are always fx, fy, cx, cy (px)
+    has_skew               K has a skew term
+    has_distortion_centre  distortion about its own centre (xc, yc), not (cx, cy)
+    distortion_space       "none" | "normalized" | "pixels"
+    mrcal_lensmodel        exact mrcal equivalent ("LENSMODEL_OPENCV8"), "" if none
+    opencv_num_distortion  length of the exact cv2 distortion vector, -1 if none
+    camcal_model_id        CamCal's -m id (manual §4.5), -1 if none
+    """
+
+    name: str
+    description: str
+    formula: str
+    param_names: tuple[str, ...]
+    has_skew: bool
+    has_distortion_centre: bool
+    distortion_space: str
+    mrcal_lensmodel: str
+    opencv_num_distortion: int
+    camcal_model_id: int
+
+    @property
+    def num_params(self) -> int:
+        return len(self.param_names)
+
+
+def _load_registry() -> dict[str, ModelInfo]:
+    registry = {}
+    for raw in _native.model_infos():
+        raw = dict(raw)
+        raw["param_names"] = tuple(raw["param_names"])
+        registry[raw["name"]] = ModelInfo(**raw)
+    return registry
+
+
+_REGISTRY: dict[str, ModelInfo] = _load_registry()
+
+#: Enum of the registered models, generated from the C++ list (values are names).
+Model = enum.Enum("Model", {name.upper(): name for name in _REGISTRY}, type=str)
+
+
+def models() -> tuple[ModelInfo, ...]:
+    """Every registered model, in registry order."""
+    return tuple(_REGISTRY.values())
+
+
+def model_info(model: str | Model) -> ModelInfo:
+    """The ModelInfo of `model` (a name such as "opencv8", or a Model)."""
+    name = model.value if isinstance(model, Model) else model
+    try:
+        return _REGISTRY[name]
+    except (KeyError, TypeError):
+        raise InputError(f"unknown camera model {name!r}; known: {', '.join(_REGISTRY)}",
+                         source="model") from None
+
+
+class Projection(NamedTuple):
+    """Result of project(..., get_gradients=True).
+
+    pixels          (..., 2)
+    dpixels_dpoints (..., 2, 3)
+    dpixels_dparams (..., 2, N)
+    """
+
+    pixels: np.ndarray
+    dpixels_dpoints: np.ndarray
+    dpixels_dparams: np.ndarray
+
+
+def _as_float_array(value, argument: str) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"must be an array of numbers ({exc})", source=argument) from None
+    return array
+
+
+def _broadcast_rows(data: np.ndarray, data_name: str, width: int,
+                    params: np.ndarray, num_params: int, model: str):
+    """Broadcasts data (..., width) with params (..., N); returns flat rows + leading shape."""
+    if data.ndim < 1 or data.shape[-1] != width:
+        raise InputError(f"must have shape (..., {width}), got {data.shape}", source=data_name)
+    if params.ndim < 1 or params.shape[-1] != num_params:
+        raise InputError(f"model {model!r} takes {num_params} parameters, "
+                         f"got shape {params.shape}", source="params")
+    try:
+        leading = np.broadcast_shapes(data.shape[:-1], params.shape[:-1])
+    except ValueError:
+        raise InputError(f"leading dimensions of {data_name} {data.shape[:-1]} and params "
+                         f"{params.shape[:-1]} do not broadcast", source=data_name) from None
+    rows_data = np.broadcast_to(data, leading + (width,)).reshape(-1, width)
+    rows_params = np.broadcast_to(params, leading + (num_params,)).reshape(-1, num_params)
+    return np.ascontiguousarray(rows_data), np.ascontiguousarray(rows_params), leading
+
+
+def project(points, model: str | Model, params, *, get_gradients: bool = False):
+    """Projects camera-frame points to pixels.
+
+    points  (..., 3)  point_in_cam, metres (any unit: only ratios matter)
+    params  (..., N)  model parameters in registry order (model_info(model).param_names)
+    Leading dimensions broadcast.  Returns pixels (..., 2), or with
+    get_gradients=True a Projection(pixels, dpixels_dpoints (..., 2, 3),
+    dpixels_dparams (..., 2, N)), derivatives exact (automatic differentiation).
+    Points that the model cannot image (z <= 0) give NaN.
+    """
+    info = model_info(model)
+    points = _as_float_array(points, "points")
+    params = _as_float_array(params, "params")
+    rows_points, rows_params, leading = _broadcast_rows(
+        points, "points", 3, params, info.num_params, info.name)
+    outputs = _native.project(info.name, rows_points, rows_params, bool(get_gradients))
+    pixels = outputs[0].reshape(leading + (2,))
+    if not get_gradients:
+        return pixels
+    return Projection(pixels, outputs[1].reshape(leading + (2, 3)),
+                      outputs[2].reshape(leading + (2, info.num_params)))
+
+
+def unproject(pixels, model: str | Model, params) -> np.ndarray:
+    """Back-projects pixels to rays in the camera frame.
+
+    pixels  (..., 2)  pixel coordinates, (0, 0) = centre of the top-left pixel
+    params  (..., N)  model parameters
+    Returns (..., 3) rays (x, y, 1) with project(ray) == pixel, found by a
+    damped Newton iteration; NaN rows where the model cannot be inverted there
+    (outside its one-to-one region).  Leading dimensions broadcast.
+    """
+    info = model_info(model)
+    pixels = _as_float_array(pixels, "pixels")
+    params = _as_float_array(params, "params")
+    rows_pixels, rows_params, leading = _broadcast_rows(
+        pixels, "pixels", 2, params, info.num_params, info.name)
+    return _native.unproject(info.name, rows_pixels, rows_params).reshape(leading + (3,))

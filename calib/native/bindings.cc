@@ -1,0 +1,148 @@
+// Python bindings of the camera-model registry: rigcal.calib._native.
+// Shapes are validated in Python (calib/models.py); here arrays arrive
+// flattened and C-contiguous: points (K, 3), params (K, N), pixels (K, 2).
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+
+#include <functional>
+#include <map>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "models.h"
+#include "projection.h"
+
+namespace py = pybind11;
+using Array = py::array_t<double, py::array::c_style | py::array::forcecast>;
+
+namespace rigcal {
+namespace {
+
+const char* DistortionSpaceName(DistortionSpace space) {
+  switch (space) {
+    case DistortionSpace::kNone: return "none";
+    case DistortionSpace::kNormalized: return "normalized";
+    case DistortionSpace::kPixels: return "pixels";
+  }
+  return "unknown";
+}
+
+struct ModelEntry {
+  py::dict info;
+  std::function<py::tuple(const Array&, const Array&, bool)> project;
+  std::function<Array(const Array&, const Array&)> unproject;
+};
+
+void CheckRows(const Array& a, py::ssize_t cols, const char* what) {
+  if (a.ndim() != 2 || a.shape(1) != cols)
+    throw std::invalid_argument(std::string(what) + " must have shape (K, " +
+                                std::to_string(cols) + ")");
+}
+
+template <class Model>
+py::tuple ProjectBatch(const Array& points, const Array& params, bool with_gradients) {
+  constexpr int kN = Model::kNumParams;
+  CheckRows(points, 3, "points");
+  CheckRows(params, kN, "params");
+  if (points.shape(0) != params.shape(0))
+    throw std::invalid_argument("points and params must have the same number of rows");
+  const py::ssize_t count = points.shape(0);
+  Array pixels({count, py::ssize_t{2}});
+  Array dpoint = with_gradients ? Array({count, py::ssize_t{2}, py::ssize_t{3}}) : Array();
+  Array dparams = with_gradients ? Array({count, py::ssize_t{2}, py::ssize_t{kN}}) : Array();
+  const double* p = params.data();
+  const double* x = points.data();
+  double* u = pixels.mutable_data();
+  double* jx = with_gradients ? dpoint.mutable_data() : nullptr;
+  double* jp = with_gradients ? dparams.mutable_data() : nullptr;
+  {
+    py::gil_scoped_release release;
+    for (py::ssize_t k = 0; k < count; ++k)
+      ProjectWithJacobians<Model>(p + kN * k, x + 3 * k, u + 2 * k, jx ? jx + 6 * k : nullptr,
+                                  jp ? jp + 2 * kN * k : nullptr);
+  }
+  if (with_gradients) return py::make_tuple(pixels, dpoint, dparams);
+  return py::make_tuple(pixels);
+}
+
+template <class Model>
+Array UnprojectBatch(const Array& pixels, const Array& params) {
+  constexpr int kN = Model::kNumParams;
+  CheckRows(pixels, 2, "pixels");
+  CheckRows(params, kN, "params");
+  if (pixels.shape(0) != params.shape(0))
+    throw std::invalid_argument("pixels and params must have the same number of rows");
+  const py::ssize_t count = pixels.shape(0);
+  Array points({count, py::ssize_t{3}});
+  const double* p = params.data();
+  const double* u = pixels.data();
+  double* x = points.mutable_data();
+  {
+    py::gil_scoped_release release;
+    for (py::ssize_t k = 0; k < count; ++k) Unproject<Model>(p + kN * k, u + 2 * k, x + 3 * k);
+  }
+  return points;
+}
+
+template <class Model>
+py::dict ModelInfoDict() {
+  py::dict info;
+  info["name"] = Model::kName;
+  info["description"] = Model::kDescription;
+  info["formula"] = Model::kFormula;
+  std::vector<std::string> names(Model::kParamNames.begin(), Model::kParamNames.end());
+  info["param_names"] = names;
+  info["has_skew"] = Model::kCaps.has_skew;
+  info["has_distortion_centre"] = Model::kCaps.has_distortion_centre;
+  info["distortion_space"] = DistortionSpaceName(Model::kCaps.distortion_space);
+  info["mrcal_lensmodel"] = Model::kCaps.mrcal_lensmodel;
+  info["opencv_num_distortion"] = Model::kCaps.opencv_num_distortion;
+  info["camcal_model_id"] = Model::kCaps.camcal_model_id;
+  return info;
+}
+
+// Registry in list order, built once from RIGCAL_CAMERA_MODELS.
+const std::vector<std::pair<std::string, ModelEntry>>& Registry() {
+  static const auto* registry = [] {
+    auto* r = new std::vector<std::pair<std::string, ModelEntry>>();
+    ForEachModel([r](auto model) {
+      using Model = decltype(model);
+      r->emplace_back(Model::kName, ModelEntry{ModelInfoDict<Model>(), &ProjectBatch<Model>,
+                                               &UnprojectBatch<Model>});
+    });
+    return r;
+  }();
+  return *registry;
+}
+
+const ModelEntry& Lookup(const std::string& name) {
+  for (const auto& [entry_name, entry] : Registry())
+    if (entry_name == name) return entry;
+  throw py::key_error("unknown camera model '" + name + "'");
+}
+
+}  // namespace
+}  // namespace rigcal
+
+PYBIND11_MODULE(_native, m) {
+  m.doc() = "rigcal camera-model registry (C++); use rigcal.calib instead";
+  m.def("model_infos", [] {
+    py::list out;
+    for (const auto& [name, entry] : rigcal::Registry()) out.append(entry.info);
+    return out;
+  });
+  m.def(
+      "project",
+      [](const std::string& model, const Array& points, const Array& params, bool gradients) {
+        return rigcal::Lookup(model).project(points, params, gradients);
+      },
+      py::arg("model"), py::arg("points"), py::arg("params"), py::arg("get_gradients"));
+  m.def(
+      "unproject",
+      [](const std::string& model, const Array& pixels, const Array& params) {
+        return rigcal::Lookup(model).unproject(pixels, params);
+      },
+      py::arg("model"), py::arg("pixels"), py::arg("params"));
+}

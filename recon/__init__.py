@@ -1,0 +1,1 @@
+"""rigcal.recon: reconstruction with calibrated or weakly calibrated rigs."""

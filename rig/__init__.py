@@ -1,0 +1,1 @@
+"""rigcal.rig: rig model and the ONE / INITIAL / LM / SLM calibration methods."""

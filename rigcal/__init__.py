@@ -1,0 +1,14 @@
+"""rigcal: camera-rig calibration and reconstruction.
+
+Subpackages (dependencies point one way: targets -> calib -> rig -> recon):
+    rigcal.targets  target specs, detection, rendering, printing
+    rigcal.calib    camera models, projection, geometry primitives, single camera
+    rigcal.rig      rig model and the ONE / INITIAL / LM / SLM methods
+    rigcal.recon    reconstruction with calibrated or weakly calibrated rigs
+"""
+from importlib.metadata import PackageNotFoundError, version as _version
+
+try:
+    __version__ = _version("rigcal")
+except PackageNotFoundError:  # running from a source tree that was never installed
+    __version__ = "0+unknown"

@@ -1,0 +1,1 @@
+"""rigcal.targets: calibration-target specs, detection, rendering and printing."""
