@@ -28,8 +28,9 @@ $(VENV_STAMP): $(SYSTEM_STAMP) constraints.txt
 	scripts/setup.sh venv
 	@touch $@
 
+# flock: several shells (or developers' helpers) may build at once.
 $(BUILD_STAMP): $(VENV_STAMP) $(NATIVE_SOURCES)
-	scripts/setup.sh build
+	flock $(VENV)/.build.lock scripts/setup.sh build
 	@touch $@
 
 test: setup
