@@ -4,6 +4,10 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
+
+from rigcal.calib import poses
+from rigcal.calib.camera import read_rig
 from rigcal.calib.models import model_info, models
 from rigcal.cli import Command
 
@@ -32,7 +36,29 @@ def _run_models(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_inspect_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("rig_file", help="a rigcal-rig JSON file")
+
+
+def _run_inspect(args: argparse.Namespace) -> int:
+    rig = read_rig(args.rig_file)
+    producer = rig.provenance.get("producer", "unknown producer")
+    print(f"{args.rig_file}: {len(rig.cameras)} camera(s), written by {producer}")
+    for camera in rig.cameras:
+        info = model_info(camera.model)
+        w, h = camera.image_size
+        R, t = camera.cam_from_rig
+        angle = np.degrees(poses.rotation_angle(R))
+        print(f"  {camera.name}: {camera.model}, {w}x{h} px, cam_from_rig: "
+              f"{angle:.3f} deg, |t| = {np.linalg.norm(t):.6f} m")
+        values = "  ".join(f"{n}={v:.6g}" for n, v in zip(info.param_names, camera.params))
+        print(f"    {values}")
+    return 0
+
+
 COMMANDS = (
     Command("models", "list the registered camera models, their parameters and formulas",
             "rigcal models opencv8", _add_models_arguments, _run_models),
+    Command("inspect", "check a rig file and print its cameras",
+            "rigcal inspect results/rig.json", _add_inspect_arguments, _run_inspect),
 )

@@ -1,0 +1,265 @@
+"""Cameras and the native rig file (format "rigcal-rig", version 1).
+
+A `Camera` is a registered model with its parameters, its imager size and its
+pose in the rig, `cam_from_rig`.  A `CameraRig` is an ordered set of cameras
+plus provenance (what produced the file).  The file is JSON:
+
+    {
+      "format": "rigcal-rig", "version": 1,
+      "cameras": [
+        {"name": "left", "model": "opencv5", "image_size": [1280, 1024],
+         "params": {"fx": 1200.0, "fy": 1199.5, "cx": 639.5, ..., "k3": 0.0},
+         "cam_from_rig": {"R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [0, 0, 0]}},
+        ...
+      ],
+      "provenance": {"producer": "rigcal 0.1.0", "created": "...", "inputs": {...},
+                     "options": {...}}
+    }
+
+Parameters are stored by name, in the model's order, so a file says what each
+number is; `t` is in metres; R is a rotation matrix (checked orthonormal).  The
+reader rejects a bad file naming the file and the field; the writer is atomic.
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+import rigcal
+from rigcal.calib import poses
+from rigcal.calib.models import model_info, project
+from rigcal.errors import FileFormatError, InputError
+from rigcal.fileio import atomic_write_json
+
+RIG_FORMAT = "rigcal-rig"
+RIG_VERSION = 1
+_ROTATION_TOLERANCE = 1e-6  # max |R^T R - I| accepted in a file (files keep ~1e-15)
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """One camera of a rig.
+
+    name          unique within the rig
+    model         registry name (rigcal.calib.models())
+    params        (N,) model parameters in registry order
+    image_size    (width, height) in pixels
+    cam_from_rig  Pose: x_cam = R @ x_rig + t (t in metres)
+    """
+
+    name: str
+    model: str
+    params: np.ndarray
+    image_size: tuple[int, int]
+    cam_from_rig: poses.Pose = poses.Pose(np.eye(3), np.zeros(3))
+
+    def __post_init__(self):
+        info = model_info(self.model)
+        params = np.asarray(self.params, dtype=np.float64)
+        if params.shape != (info.num_params,) or not np.all(np.isfinite(params)):
+            raise InputError(f"model {self.model!r} needs {info.num_params} finite numbers "
+                             f"({' '.join(info.param_names)}), got shape {params.shape}",
+                             source="params")
+        width, height = (int(v) for v in self.image_size)
+        if width <= 0 or height <= 0:
+            raise InputError(f"must be positive (width, height), got {self.image_size}",
+                             source="image_size")
+        R, t = (np.asarray(v, dtype=np.float64) for v in self.cam_from_rig)
+        if R.shape != (3, 3) or t.shape != (3,) or not np.all(np.isfinite(t)) \
+                or not poses.is_rotation(R, tolerance=_ROTATION_TOLERANCE):
+            raise InputError("must be a rotation matrix R (3, 3) and a translation t (3,)",
+                             source="cam_from_rig")
+        object.__setattr__(self, "params", params)
+        object.__setattr__(self, "image_size", (width, height))
+        object.__setattr__(self, "cam_from_rig", poses.Pose(R, t))
+
+    def project_from_rig(self, points_in_rig) -> np.ndarray:
+        """Points in the rig frame (..., 3) -> pixels (..., 2) of this camera."""
+        points_in_cam = poses.transform(*self.cam_from_rig, points_in_rig)
+        return project(points_in_cam, self.model, self.params)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraRig:
+    """Cameras rigidly mounted together; the rig frame is camera 0's unless stated.
+
+    cameras     tuple of Camera, names unique
+    provenance  what produced this rig: producer, created, inputs (hashes), options
+    """
+
+    cameras: tuple[Camera, ...]
+    provenance: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        cameras = tuple(self.cameras)
+        if not cameras:
+            raise InputError("a rig needs at least one camera", source="cameras")
+        names = [c.name for c in cameras]
+        if len(set(names)) != len(names):
+            raise InputError(f"camera names must be unique, got {names}", source="cameras")
+        object.__setattr__(self, "cameras", cameras)
+
+    def camera(self, name: str) -> Camera:
+        for camera in self.cameras:
+            if camera.name == name:
+                return camera
+        raise InputError(f"no camera named {name!r} in the rig "
+                         f"({', '.join(c.name for c in self.cameras)})", source="camera")
+
+
+# ------------------------------------------------------------------ writing --
+
+def _camera_document(camera: Camera) -> dict:
+    names = model_info(camera.model).param_names
+    return {
+        "name": camera.name,
+        "model": camera.model,
+        "image_size": list(camera.image_size),
+        "params": {n: float(v) for n, v in zip(names, camera.params)},
+        "cam_from_rig": {"R": camera.cam_from_rig.R.tolist(),
+                         "t": camera.cam_from_rig.t.tolist()},
+    }
+
+
+def default_provenance(*, inputs: Mapping[str, str] | None = None,
+                       options: Mapping[str, Any] | None = None) -> dict:
+    """Provenance block: producer and version, UTC time, input hashes, options."""
+    return {
+        "producer": f"rigcal {rigcal.__version__}",
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "inputs": dict(inputs or {}),
+        "options": dict(options or {}),
+    }
+
+
+def write_rig(path: str | os.PathLike, rig: CameraRig) -> None:
+    """Writes `rig` as a rigcal-rig JSON file, atomically (temporary file, then rename)."""
+    provenance = dict(rig.provenance) or default_provenance()
+    document = {"format": RIG_FORMAT, "version": RIG_VERSION,
+                "cameras": [_camera_document(c) for c in rig.cameras],
+                "provenance": provenance}
+    atomic_write_json(path, document)
+
+
+# ------------------------------------------------------------------ reading --
+
+class _Fields:
+    """Typed access to a parsed JSON document that names the file and field on error."""
+
+    def __init__(self, path: Path):
+        self.path = str(path)
+
+    def fail(self, field: str, message: str):
+        raise FileFormatError(message, source=self.path, field=field)
+
+    def get(self, mapping: Any, key: str, field: str, kind: type | tuple[type, ...]):
+        if not isinstance(mapping, dict):
+            self.fail(field.rsplit(".", 1)[0] or field, "must be an object")
+        if key not in mapping:
+            self.fail(field, "is missing")
+        value = mapping[key]
+        if isinstance(value, bool) and kind is not bool or not isinstance(value, kind):
+            self.fail(field, f"must be {_kind_name(kind)}, got {type(value).__name__}")
+        return value
+
+    def numbers(self, value: Any, field: str, shape: tuple[int, ...]) -> np.ndarray:
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            self.fail(field, f"must be numbers of shape {shape}")
+        if array.shape != shape:
+            self.fail(field, f"must have shape {shape}, got {array.shape}")
+        if not np.all(np.isfinite(array)):
+            self.fail(field, "must be finite numbers")
+        return array
+
+
+def _kind_name(kind) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    names = {str: "a string", int: "an integer", float: "a number", list: "a list",
+             dict: "an object", bool: "true/false"}
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+def _read_camera(fields: _Fields, document: Any, field: str) -> Camera:
+    name = fields.get(document, "name", f"{field}.name", str)
+    model = fields.get(document, "model", f"{field}.model", str)
+    try:
+        info = model_info(model)
+    except InputError as exc:
+        fields.fail(f"{field}.model", exc.message)
+    size = fields.numbers(fields.get(document, "image_size", f"{field}.image_size", list),
+                          f"{field}.image_size", (2,))
+    if np.any(size <= 0) or np.any(size != np.round(size)):
+        fields.fail(f"{field}.image_size", f"must be two positive integers, got {size.tolist()}")
+    params = fields.get(document, "params", f"{field}.params", dict)
+    if list(params) != list(info.param_names):
+        fields.fail(f"{field}.params", f"model {model!r} has parameters "
+                    f"{' '.join(info.param_names)} (in that order), got {' '.join(params)}")
+    values = fields.numbers(list(params.values()), f"{field}.params", (info.num_params,))
+    pose = fields.get(document, "cam_from_rig", f"{field}.cam_from_rig", dict)
+    R = fields.numbers(fields.get(pose, "R", f"{field}.cam_from_rig.R", list),
+                       f"{field}.cam_from_rig.R", (3, 3))
+    t = fields.numbers(fields.get(pose, "t", f"{field}.cam_from_rig.t", list),
+                       f"{field}.cam_from_rig.t", (3,))
+    if not poses.is_rotation(R, tolerance=_ROTATION_TOLERANCE):
+        fields.fail(f"{field}.cam_from_rig.R", "is not a rotation matrix (orthonormal, det +1)")
+    return Camera(name, model, values, (int(size[0]), int(size[1])), poses.Pose(R, t))
+
+
+def read_rig(path: str | os.PathLike) -> CameraRig:
+    """Reads a rigcal-rig file.  Raises FileFormatError naming the file and field
+    (or line, for JSON syntax) on any problem, InputError if it cannot be opened."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the rig file: {exc.strerror or exc}",
+                         source=str(path)) from None
+    try:
+        document = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"not valid JSON: {exc.msg} (column {exc.colno})",
+                              source=str(path), line=exc.lineno) from None
+    fields = _Fields(path)
+    if not isinstance(document, dict):
+        fields.fail("format", "the file must hold a JSON object")
+    if document.get("format") != RIG_FORMAT:
+        fields.fail("format", f"must be {RIG_FORMAT!r}, got {document.get('format')!r}")
+    version = fields.get(document, "version", "version", int)
+    if version != RIG_VERSION:
+        fields.fail("version", f"version {version} is not supported (this rigcal reads "
+                    f"{RIG_VERSION})")
+    cameras_doc = fields.get(document, "cameras", "cameras", list)
+    if not cameras_doc:
+        fields.fail("cameras", "must list at least one camera")
+    cameras = [_read_camera(fields, c, f"cameras[{i}]") for i, c in enumerate(cameras_doc)]
+    names = [c.name for c in cameras]
+    if len(set(names)) != len(names):
+        fields.fail("cameras", f"camera names must be unique, got {names}")
+    provenance = document.get("provenance", {})
+    if not isinstance(provenance, dict):
+        fields.fail("provenance", "must be an object")
+    return CameraRig(tuple(cameras), provenance)
+
+
+def cameras_from_sequence(models: Sequence[str], params: Sequence[np.ndarray],
+                          image_sizes: Sequence[tuple[int, int]],
+                          cam_from_rig: Sequence[poses.Pose] | None = None,
+                          names: Sequence[str] | None = None) -> CameraRig:
+    """Convenience: a CameraRig from parallel sequences (names default to cam0, cam1...)."""
+    count = len(models)
+    names = list(names) if names is not None else [f"cam{i}" for i in range(count)]
+    extrinsics = list(cam_from_rig) if cam_from_rig is not None else \
+        [poses.Pose(np.eye(3), np.zeros(3))] * count
+    if not (len(params) == len(image_sizes) == len(names) == len(extrinsics) == count):
+        raise InputError("models, params, image_sizes, cam_from_rig and names must have the "
+                         "same length", source="cameras")
+    return CameraRig(tuple(Camera(n, m, p, s, e) for n, m, p, s, e in
+                           zip(names, models, params, image_sizes, extrinsics)))
