@@ -1,0 +1,151 @@
+"""Camera pose from known intrinsics (PnP), for any registered camera model.
+
+1. Undistort: rigcal.calib.unproject turns pixels into normalized rays (x, y, 1),
+   so the linear step sees an ideal pinhole camera with K = I.
+2. Linear/global start: OpenCV's SQPnP (Terzakis & Lourakis 2020) on the
+   normalized coordinates; it handles planar and non-planar targets alike.
+3. Gauss–Newton (Levenberg-damped) on the reprojection error in pixels, with the
+   model's exact Jacobian from rigcal.calib.project(..., get_gradients=True).
+
+    >>> result = solve_pnp(points_in_target, pixels, model="opencv8", params=params)
+    >>> result.R_cam_from_target, result.t_cam_from_target, result.rms_px
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from rigcal.calib import _validation as check
+from rigcal.calib.models import model_info, project, unproject
+from rigcal.calib.poses import matrix_from_rotvec
+from rigcal.errors import InputError
+
+#: Fewest points: 3 give up to four poses; a fourth point makes the pose unique.
+MIN_POINTS = 4
+
+
+class PnPResult(NamedTuple):
+    """Pose of a target in a camera with known intrinsics.
+
+    R_cam_from_target  (3, 3)  rotation, det +1
+    t_cam_from_target  (3,)    translation, target units
+    rms_px             float   RMS over points of the pixel residual norm (per point)
+    residuals_px       (N, 2)  project(R X + t) - pixels
+    iterations         int     Gauss–Newton iterations taken
+    converged          bool    the last step changed the pose by less than the tolerance
+    """
+
+    R_cam_from_target: np.ndarray
+    t_cam_from_target: np.ndarray
+    rms_px: float
+    residuals_px: np.ndarray
+    iterations: int
+    converged: bool
+
+
+def _check_inputs(points_in_target, pixels, model, params):
+    info = model_info(model)
+    points = check.rows(points_in_target, "points_in_target", 3, min_rows=MIN_POINTS)
+    pixels = check.rows(pixels, "pixels", 2, min_rows=MIN_POINTS)
+    check.same_count(points, "points_in_target", pixels, "pixels")
+    params = check.float_array(params, "params")
+    if params.shape != (info.num_params,):
+        raise InputError(f"model {info.name!r} takes {info.num_params} parameters, got "
+                         f"shape {params.shape}", source="params")
+    check.finite(params, "params")
+    if check.affine_rank(points)[0] < 2:
+        raise InputError("points are collinear: the rotation about their line is "
+                         "undetermined", source="points_in_target")
+    return info, points, pixels, params
+
+
+def _initial_pose(points: np.ndarray, normalized: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SQPnP on normalized image coordinates (K = I, no distortion) -> R (3, 3), t (3,)."""
+    ok, rvec, tvec = cv2.solvePnP(np.ascontiguousarray(points).reshape(-1, 1, 3),
+                                  np.ascontiguousarray(normalized).reshape(-1, 1, 2),
+                                  np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        raise InputError("no pose explains these correspondences", source="pixels")
+    return matrix_from_rotvec(rvec.ravel()), tvec.ravel()
+
+
+def _cross_matrix(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) with [v]x w = v x w."""
+    zero = np.zeros(len(v))
+    x, y, z = v.T
+    return np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
+                     np.stack([-y, x, zero], -1)], -2)
+
+
+def _residuals(R, t, points, pixels, model, params, *, gradients: bool):
+    """Pixel residuals (N, 2) and, if asked, their Jacobian (N, 2, 6) w.r.t. a
+    left perturbation (omega, delta_t): R <- exp(omega) R, t <- t + delta_t."""
+    in_cam = points @ R.T + t
+    if not gradients:
+        return project(in_cam, model, params) - pixels, None
+    projection = project(in_cam, model, params, get_gradients=True)
+    # d(exp(w) R X + t)/dw at w = 0 is -[R X]x; d/dt = I.
+    dpoint = np.concatenate([-_cross_matrix(in_cam - t),
+                             np.broadcast_to(np.eye(3), in_cam.shape + (3,))], axis=-1)
+    return projection.pixels - pixels, projection.dpixels_dpoints @ dpoint
+
+
+def _cost(residuals: np.ndarray) -> float:
+    return float(np.sum(residuals**2)) if np.all(np.isfinite(residuals)) else np.inf
+
+
+def solve_pnp(points_in_target, pixels, *, model: str, params,
+              max_iterations: int = 50, step_tolerance: float = 1e-12) -> PnPResult:
+    """Pose of a known target from its image, for a calibrated camera of any model.
+
+    points_in_target (N, 3) target frame, N >= 4, not collinear
+    pixels           (N, 2) observed pixels
+    model, params    a registered camera model and its (num_params,) parameters
+    max_iterations   Gauss–Newton iterations at most
+    step_tolerance   stop when the step's norm (rad + target units, relative to
+                     |t|) falls below this
+    Returns PnPResult; InputError for bad inputs or pixels the model cannot unproject.
+    """
+    info, points, pixels, params = _check_inputs(points_in_target, pixels, model, params)
+    rays = unproject(pixels, info.name, params)
+    bad = ~np.all(np.isfinite(rays), axis=1)
+    if bad.any():
+        raise InputError(f"model {info.name!r} cannot unproject pixel rows "
+                         f"{np.flatnonzero(bad)[:10].tolist()}", source="pixels")
+    R, t = _initial_pose(points, rays[:, :2])
+    R, t, iterations, converged = _gauss_newton(R, t, points, pixels, info.name, params,
+                                                max_iterations, step_tolerance)
+    residuals = _residuals(R, t, points, pixels, info.name, params, gradients=False)[0]
+    rms = float(np.sqrt(np.mean(np.sum(residuals**2, axis=1))))
+    return PnPResult(R, t, rms, residuals, iterations, converged)
+
+
+def _gauss_newton(R, t, points, pixels, model, params, max_iterations, step_tolerance):
+    """Levenberg-damped Gauss–Newton on the pose; returns R, t, iterations, converged."""
+    damping = 1e-6
+    residuals, jacobian = _residuals(R, t, points, pixels, model, params, gradients=True)
+    cost = _cost(residuals)
+    for iteration in range(1, max_iterations + 1):
+        J = jacobian.reshape(-1, 6)
+        r = residuals.reshape(-1)
+        normal = J.T @ J
+        gradient = J.T @ r
+        while True:
+            step = -np.linalg.solve(normal + damping * np.diag(np.diag(normal)), gradient)
+            R_new, t_new = matrix_from_rotvec(step[:3]) @ R, t + step[3:]
+            new_residuals, new_jacobian = _residuals(R_new, t_new, points, pixels, model,
+                                                     params, gradients=True)
+            new_cost = _cost(new_residuals)
+            if new_cost <= cost or damping > 1e8:
+                break
+            damping *= 10.0
+        if new_cost > cost:  # no damping helps: we are at the minimum to rounding
+            return R, t, iteration, True
+        R, t, residuals, jacobian, cost = R_new, t_new, new_residuals, new_jacobian, new_cost
+        damping = max(damping / 10.0, 1e-9)
+        size = np.linalg.norm(step[:3]) + np.linalg.norm(step[3:]) / max(np.linalg.norm(t), 1e-300)
+        if size < step_tolerance:
+            return R, t, iteration, True
+    return R, t, max_iterations, False
