@@ -12,4 +12,5 @@ find_package(Ceres 2.1 REQUIRED)
 
 # One native module per Python module folder; a higher module may include a
 # lower module's headers (targets -> calib -> rig -> recon), never the reverse.
+add_subdirectory(targets)
 add_subdirectory(calib)
