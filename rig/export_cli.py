@@ -1,0 +1,31 @@
+"""`rigcal export`: a rig file to mrcal, OpenCV, CamCal and Kalibr files."""
+from __future__ import annotations
+
+import argparse
+
+from rigcal.calib.camera import read_rig
+from rigcal.cli import Command
+from rigcal.rig.export import EXPORTERS, export_rig
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("rig_file", help="a rigcal-rig JSON file")
+    parser.add_argument("-o", "--output", required=True, help="folder to write into")
+    parser.add_argument("--tools", default=",".join(EXPORTERS),
+                        help=f"comma-separated subset of {','.join(EXPORTERS)} (default: all)")
+
+
+def _run(args: argparse.Namespace) -> int:
+    rig = read_rig(args.rig_file)
+    tools = [t.strip() for t in args.tools.split(",") if t.strip()]
+    for report in export_rig(rig, args.output, tools=tools):
+        how = "exact" if report.exact else f"fitted, worst difference {report.worst_px:.3g} px"
+        print(f"{report.tool:7s} {report.camera}: {report.model} ({how}) -> {report.path}")
+    return 0
+
+
+COMMANDS = (
+    Command("export", "write a rig as mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr "
+            "camchain", "rigcal export results/rig.json -o results/export", _add_arguments,
+            _run),
+)
