@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 import math
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Iterable
@@ -203,8 +204,12 @@ class TargetSpec(abc.ABC):
 
     def front_normal(self) -> np.ndarray:
         """(3,) unit mean viewing direction (from the target towards a camera)."""
-        n = np.sum([s.front_normal for s in self.surfaces()], axis=0)
+        n = np.sum([s.front_normal for s in surfaces_of(self)], axis=0)
         return n / np.linalg.norm(n)
+
+    def page_down(self) -> np.ndarray:
+        """(3,) unit direction, target frame, that points down the printed page (upright view)."""
+        return np.array([0.0, 1.0, 0.0])
 
     def fields(self) -> dict[str, Any]:
         """The YAML fields (lengths in metres), as load_spec reads them back."""
@@ -213,6 +218,12 @@ class TargetSpec(abc.ABC):
 
 
 SPEC_KINDS: dict[str, type[TargetSpec]] = {}
+
+
+@functools.lru_cache(maxsize=32)
+def surfaces_of(spec: TargetSpec) -> tuple[Surface, ...]:
+    """spec.surfaces(), built once per (frozen, hashable) spec."""
+    return tuple(spec.surfaces())
 
 
 def _register(cls):
@@ -226,13 +237,14 @@ def _disk_albedo(centres_uv: np.ndarray, radii: np.ndarray) -> AlbedoFn:
     """Albedo of non-overlapping black disks on white, by nearest-centre look-up."""
     from scipy.spatial import cKDTree
     tree = cKDTree(centres_uv)
-    k = min(4, len(centres_uv))
+    reach = float(np.max(radii)) * (1 + 1e-12)
+    padded = np.append(radii, -1.0)                     # index len(radii) = no disk in reach
 
     def albedo(uv):
-        flat = uv.reshape(-1, 2)
-        dist, idx = tree.query(flat, k=k)
-        dist, idx = dist.reshape(len(flat), k), idx.reshape(len(flat), k)
-        inside = np.any(dist <= radii[idx], axis=1)
+        # the nearest centre decides: exact for non-overlapping disks whose gaps exceed
+        # the largest radius (checked by the layouts that use it)
+        dist, idx = tree.query(uv.reshape(-1, 2), k=1, distance_upper_bound=reach, workers=2)
+        inside = dist <= padded[idx]
         return np.where(inside, 0.0, 1.0).reshape(uv.shape[:-1])
     return albedo
 
@@ -306,6 +318,9 @@ class AprilGridSpec(TargetSpec):
 
     def points(self) -> np.ndarray:
         return self.corner_positions()
+
+    def page_down(self) -> np.ndarray:
+        return np.array([0.0, -1.0, 0.0])          # Kalibr's y points up the page
 
     def kalibr_point_index(self, point_ids) -> np.ndarray:
         """Kalibr's grid-point index (row-major over 2*tagRows x 2*tagCols) of our point ids."""

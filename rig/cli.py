@@ -1,0 +1,204 @@
+"""`rigcal render`: a whole synthetic session folder with exact ground truth.
+
+Layout of SESSION/ (every file written atomically):
+  session.yaml              format rigcal-session v1: target (spec file name), cameras
+                            (name, model, image_size), image path pattern, positions
+  target.yaml               the target spec (+ setup.ex for CamCal setup targets)
+  images/cam<i>/pos<jjj>.png  grey 8- or 16-bit renders (unless --no-images)
+  truth.json                format rigcal-truth v1: seeds, cameras (model, params,
+                            image_size, cam_from_rig R/t), rig_from_target R/t per
+                            position, per camera and position: point_ids, visible,
+                            pixels (exact image of each feature), and for disks
+                            ellipse_centres (projected-circle conic centre) and
+                            region_centroids (imaged disk's area centroid)
+  observations.json         format rigcal-observations v1: the truth pixels + Gaussian
+                            noise (sigma, noise seed), visible features only
+Truth (cameras, poses) is seeded by --seed; image and pixel noise by --noise-seed.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from rigcal.cli import Command
+from rigcal.errors import InputError
+from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
+from rigcal.targets.spec import CamcalSetupSpec, format_camcal_setup, format_spec
+
+SESSION_FORMAT, TRUTH_FORMAT, OBSERVATIONS_FORMAT = ("rigcal-session", "rigcal-truth",
+                                                     "rigcal-observations")
+FORMAT_VERSION = 1
+IMAGE_PATTERN = "images/cam{camera}/pos{position:03d}.png"
+
+
+def _pose(R, t) -> dict:
+    return {"R": np.asarray(R).tolist(), "t": np.asarray(t).tolist()}
+
+
+def _nan_to_none(array: np.ndarray) -> list:
+    """JSON has no NaN: non-finite values become null."""
+    return [[None if not np.isfinite(v) else float(v) for v in row] for row in array]
+
+
+def truth_document(scene: Scene, *, preset: str, seed: int) -> dict:
+    """The truth.json document of `scene` (see the module docstring)."""
+    ids = scene.spec.point_ids().tolist()
+    views = []
+    for c in range(len(scene.cameras)):
+        for j in range(len(scene.R_rig_from_target)):
+            view = {"camera": c, "position": j, "point_ids": ids,
+                    "visible": scene.visible[c, j].tolist(),
+                    "pixels": _nan_to_none(scene.pixels[c, j])}
+            if scene.ellipse_centres is not None:
+                view["ellipse_centres"] = _nan_to_none(scene.ellipse_centres[c, j])
+                view["region_centroids"] = _nan_to_none(scene.region_centroids[c, j])
+            views.append(view)
+    return {
+        "format": TRUTH_FORMAT, "version": FORMAT_VERSION, "preset": preset, "truth_seed": seed,
+        "units": "metres, pixels ((0,0) = centre of the top-left pixel)",
+        "target": {"kind": scene.spec.kind, "feature_type": scene.spec.feature_type,
+                   "points": scene.spec.points().tolist()},
+        "cameras": [{"name": cam.name, "model": cam.model, "params": cam.params.tolist(),
+                     "image_size": list(cam.image_size),
+                     "cam_from_rig": _pose(cam.R_cam_from_rig, cam.t_cam_from_rig)}
+                    for cam in scene.cameras],
+        "rig_from_target": [_pose(R, t) for R, t in zip(scene.R_rig_from_target,
+                                                        scene.t_rig_from_target)],
+        "views": views,
+    }
+
+
+def observations_document(scene: Scene, *, sigma_px: float, noise_seed: int) -> dict:
+    """Noisy pixel observations of the visible features (a detector stand-in)."""
+    noisy = noisy_pixels(scene, sigma_px=sigma_px, seed=noise_seed)
+    ids = scene.spec.point_ids()
+    views = []
+    for c in range(len(scene.cameras)):
+        for j in range(len(scene.R_rig_from_target)):
+            seen = scene.visible[c, j]
+            views.append({"camera": c, "position": j, "point_ids": ids[seen].tolist(),
+                          "pixels": noisy[c, j][seen].tolist()})
+    return {"format": OBSERVATIONS_FORMAT, "version": FORMAT_VERSION, "sigma_px": sigma_px,
+            "noise_seed": noise_seed, "views": views}
+
+
+def session_document(scene: Scene, *, preset: str, images: bool, bit_depth: int) -> dict:
+    return {"format": SESSION_FORMAT, "version": FORMAT_VERSION, "preset": preset,
+            "target": "target.yaml", "truth": "truth.json", "observations": "observations.json",
+            "cameras": [{"name": cam.name, "model": cam.model, "image_size": list(cam.image_size)}
+                        for cam in scene.cameras],
+            "num_positions": int(len(scene.R_rig_from_target)),
+            "images": IMAGE_PATTERN if images else None, "bit_depth": bit_depth}
+
+
+def write_target(scene: Scene, folder: Path) -> None:
+    spec = scene.spec
+    if isinstance(spec, CamcalSetupSpec):
+        atomic_write_text(folder / "setup.ex", format_camcal_setup(spec))
+        fields = {**spec.fields(), "file": "setup.ex", "units": "mm"}
+        atomic_write_text(folder / "target.yaml", yaml.safe_dump(fields, sort_keys=False))
+    else:
+        atomic_write_text(folder / "target.yaml", format_spec(spec))
+
+
+def write_images(scene: Scene, folder: Path, *, options, noise_seed: int,
+                 progress=None) -> int:
+    """Renders every (camera, position) image; returns how many were written."""
+    import cv2
+    from rigcal.calib import project, unproject
+    from rigcal.targets.render import ray_grids, render
+    count = 0
+    seeds = np.random.SeedSequence([noise_seed, 7]).spawn(len(scene.cameras))
+    for c, cam in enumerate(scene.cameras):
+        def cam_unproject(p, cam=cam):
+            return unproject(p, cam.model, cam.params)
+
+        def cam_project(x, cam=cam):
+            return project(x, cam.model, cam.params)
+        rays = ray_grids(cam_unproject, cam.image_size)
+        position_seeds = seeds[c].spawn(len(scene.R_rig_from_target))
+        for j in range(len(scene.R_rig_from_target)):
+            result = render(scene.spec, scene.cam_from_target(c, j), unproject=cam_unproject,
+                            project=cam_project, rays=rays, image_size=cam.image_size,
+                            options=options, noise_rng=np.random.default_rng(position_seeds[j]))
+            ok, png = cv2.imencode(".png", result.image)
+            if not ok:
+                raise RuntimeError("cv2.imencode failed to encode a PNG")
+            atomic_write_bytes(folder / IMAGE_PATTERN.format(camera=c, position=j), png.tobytes())
+            count += 1
+            if progress:
+                progress(count)
+    return count
+
+
+def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", required=True, choices=sorted(PRESETS),
+                        help="; ".join(f"{p.name}: {p.description}" for p in PRESETS.values()))
+    parser.add_argument("-o", "--output", required=True, type=Path, help="session folder")
+    parser.add_argument("--seed", type=int, default=0, help="truth seed (cameras, positions)")
+    parser.add_argument("--noise-seed", type=int, default=1, help="image / pixel noise seed")
+    parser.add_argument("--positions", type=int, default=None,
+                        help="number of target positions (default: the preset's)")
+    parser.add_argument("--pixel-noise", type=float, default=0.1,
+                        help="sigma (px) of the noise in observations.json (default 0.1)")
+    parser.add_argument("--no-images", action="store_true", help="write truth files only")
+    parser.add_argument("--bit-depth", type=int, choices=(8, 16), default=8)
+    parser.add_argument("--supersample", type=int, default=4,
+                        help="samples per axis in pixels an edge crosses (default 4)")
+    parser.add_argument("--blur", type=float, default=0.6, help="defocus sigma, px")
+    parser.add_argument("--read-noise", type=float, default=0.004,
+                        help="read-noise sigma, full-scale units")
+    parser.add_argument("--shot-noise", type=float, default=0.0004,
+                        help="shot-noise variance per unit signal, full-scale units")
+    parser.add_argument("--vignetting", type=float, default=0.15)
+    parser.add_argument("--gamma", type=float, default=1.0)
+
+
+def _run_render(args: argparse.Namespace) -> int:
+    from rigcal.targets.render import RenderOptions
+    if args.positions is not None and args.positions < 1:
+        raise InputError(f"must be >= 1, got {args.positions}", source="--positions")
+    try:
+        options = RenderOptions(supersample=args.supersample, blur_sigma_px=args.blur,
+                                read_noise=args.read_noise, shot_noise=args.shot_noise,
+                                vignetting=args.vignetting, gamma=args.gamma,
+                                bit_depth=args.bit_depth)
+    except ValueError as exc:
+        raise InputError(str(exc), source="render options") from None
+    scene = preset_scene(args.preset, seed=args.seed, num_positions=args.positions)
+    folder = args.output
+    folder.mkdir(parents=True, exist_ok=True)
+    write_target(scene, folder)
+    atomic_write_json(folder / "truth.json", truth_document(scene, preset=args.preset,
+                                                            seed=args.seed))
+    atomic_write_json(folder / "observations.json",
+                      observations_document(scene, sigma_px=args.pixel_noise,
+                                            noise_seed=args.noise_seed))
+    count = 0
+    if not args.no_images:
+        total = len(scene.cameras) * len(scene.R_rig_from_target)
+
+        def progress(n):
+            print(f"\rrendered {n}/{total} images", end="", file=sys.stderr, flush=True)
+        count = write_images(scene, folder, options=options, noise_seed=args.noise_seed,
+                             progress=progress)
+        print(file=sys.stderr)
+    atomic_write_text(folder / "session.yaml", yaml.safe_dump(
+        session_document(scene, preset=args.preset, images=not args.no_images,
+                         bit_depth=args.bit_depth), sort_keys=False))
+    seen = int(scene.visible.sum())
+    print(f"{folder}: {len(scene.cameras)} cameras x {len(scene.R_rig_from_target)} positions, "
+          f"{seen} visible features, {count} images")
+    return 0
+
+
+COMMANDS = (
+    Command("render", "write a synthetic session: rendered images + exact ground truth",
+            "rigcal render --preset personnaz -o /tmp/session", _add_render_arguments,
+            _run_render),
+)
