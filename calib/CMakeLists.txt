@@ -2,3 +2,9 @@ pybind11_add_module(_native native/bindings.cc)
 target_include_directories(_native PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/native)
 target_link_libraries(_native PRIVATE Eigen3::Eigen Ceres::ceres)
 install(TARGETS _native LIBRARY DESTINATION rigcal/calib)
+
+# Bundle adjuster (Ceres), one translation unit: rigcal.calib._bundle.
+pybind11_add_module(_bundle native/bundle.cc)
+target_include_directories(_bundle PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/native)
+target_link_libraries(_bundle PRIVATE Eigen3::Eigen Ceres::ceres)
+install(TARGETS _bundle LIBRARY DESTINATION rigcal/calib)

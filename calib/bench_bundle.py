@@ -1,0 +1,197 @@
+"""Synthetic rigs for the bundle adjuster, and its benchmark.
+
+    .venv/bin/python -m rigcal.calib.bench_bundle            # C=4, M=200, 140 points, opencv5
+    .venv/bin/python -m rigcal.calib.bench_bundle --cameras 2 --positions 50 --covariance
+
+make_synthetic_rig() builds a seeded scene with known truth: a planar grid target
+seen by C cameras (camera 0 = rig frame, the others along a baseline, slightly
+rotated) at M random positions; observations are the true projections (points
+outside the imager dropped: partial visibility), plus optional Gaussian pixel
+noise and gross outliers; the start is the truth perturbed by a per-parameter
+table.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from typing import Sequence
+
+import numpy as np
+
+from rigcal.calib.bundle import BundleOptions, BundleProblem, Observations, bundle_adjust
+from rigcal.calib.models import model_info, project
+from rigcal.calib.poses import Pose, compose, matrix_from_rotvec, transform
+
+IMAGE_SIZE = (1280, 960)  # width, height (px)
+
+#: True intrinsics per model (px, and the model's own distortion units).
+TRUE_INTRINSICS = {
+    "pinhole": [900.0, 905.0, 640.0, 480.0],
+    "opencv4": [900.0, 905.0, 640.0, 480.0, -0.25, 0.08, 1e-3, -5e-4],
+    "opencv5": [900.0, 905.0, 640.0, 480.0, -0.25, 0.08, 1e-3, -5e-4, -0.01],
+    # K with skew, then k1 (1/px), k2 (1/px^2) about its own centre (xc, yc) in px.
+    "personnaz": [900.0, 905.0, 640.0, 480.0, 0.5, -4e-5, -5e-8, 650.0, 470.0],
+}
+
+# Start = truth + perturbation: (relative, absolute) std per parameter name;
+# names not listed (distortion) get 30 % relative.
+_START_PERTURBATION = {"fx": (0.02, 0.0), "fy": (0.02, 0.0), "cx": (0.0, 5.0),
+                       "cy": (0.0, 5.0), "xc": (0.0, 5.0), "yc": (0.0, 5.0), "s": (0.0, 0.3)}
+_DEFAULT_PERTURBATION = (0.3, 0.0)
+_START_ROTATION_RAD = 0.02  # std of each start pose's rotation error per axis
+_START_TRANSLATION_M = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticRig:
+    """A scene with known truth.
+
+    problem                the problem to solve (perturbed start, observed pixels)
+    intrinsics             C true arrays (N_c,)
+    cam_from_rig           true Pose (C)
+    rig_from_target        true Pose (M)
+    clean_pixels           (K, 2) exact projections
+    injected_outliers      (K,) bool, observations replaced by gross errors
+    """
+
+    problem: BundleProblem
+    intrinsics: list[np.ndarray]
+    cam_from_rig: Pose
+    rig_from_target: Pose
+    clean_pixels: np.ndarray
+    injected_outliers: np.ndarray
+
+
+def grid_target(rows: int, cols: int, spacing_m: float) -> np.ndarray:
+    """(rows*cols, 3) planar grid in the target frame (z = 0), centred, metres."""
+    y, x = np.mgrid[0:rows, 0:cols].astype(float)
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(rows * cols)], -1) * spacing_m
+    return points - points.mean(axis=0) * [1, 1, 0]
+
+
+def _random_rotations(rng: np.random.Generator, count: int, std_rad: float) -> np.ndarray:
+    return matrix_from_rotvec(rng.normal(0.0, std_rad, (count, 3)))
+
+
+def _rig(num_cameras: int, baseline_m: float) -> Pose:
+    """cam_from_rig: camera c at x = c * baseline in the rig frame, yawed a little inwards."""
+    rotvecs = np.zeros((num_cameras, 3))
+    rotvecs[:, 1] = -0.04 * np.arange(num_cameras)
+    rotvecs[:, 0] = 0.01 * np.arange(num_cameras)
+    R = matrix_from_rotvec(rotvecs)
+    centres = np.stack([baseline_m * np.arange(num_cameras), 0.01 * np.arange(num_cameras),
+                        np.zeros(num_cameras)], -1)
+    t = -(R @ centres[..., None])[..., 0]  # x_cam = R (x_rig - centre)
+    return Pose(R, t)
+
+
+def _motion(rng: np.random.Generator, num_positions: int, centre_x_m: float) -> Pose:
+    """rig_from_target: the target 0.7-1.4 m ahead, tilted up to ~30 deg, spread laterally."""
+    R = _random_rotations(rng, num_positions, 0.3) @ matrix_from_rotvec([np.pi, 0.0, 0.0])
+    t = np.stack([centre_x_m + rng.uniform(-0.25, 0.25, num_positions),
+                  rng.uniform(-0.2, 0.2, num_positions),
+                  rng.uniform(0.7, 1.4, num_positions)], -1)
+    return Pose(R, t)
+
+
+def _perturb_intrinsics(rng: np.random.Generator, model: str, truth: np.ndarray) -> np.ndarray:
+    names = model_info(model).param_names
+    scales = [_START_PERTURBATION.get(name, _DEFAULT_PERTURBATION) for name in names]
+    std = np.array([rel * abs(v) + ab for (rel, ab), v in zip(scales, truth)])
+    return truth + rng.normal(0.0, 1.0, truth.size) * std
+
+
+def _perturb_poses(rng: np.random.Generator, poses: Pose, keep_first: bool) -> Pose:
+    count = poses.R.shape[0]
+    R = _random_rotations(rng, count, _START_ROTATION_RAD) @ poses.R
+    t = poses.t + rng.normal(0.0, _START_TRANSLATION_M, (count, 3))
+    if keep_first:
+        R[0], t[0] = poses.R[0], poses.t[0]
+    return Pose(R, t)
+
+
+def _observe(models, intrinsics, cam_from_rig, rig_from_target, points):
+    """All (camera, position, point) whose true projection lies on the imager."""
+    cams, positions, point_ids, pixels = [], [], [], []
+    width, height = IMAGE_SIZE
+    for c, model in enumerate(models):
+        R, t = compose(cam_from_rig.R[c], cam_from_rig.t[c], rig_from_target.R, rig_from_target.t)
+        in_cam = transform(R[:, None], t[:, None], points[None])  # (M, P, 3)
+        uv = project(in_cam, model, intrinsics[c])
+        ok = (np.isfinite(uv).all(-1) & (uv[..., 0] >= 0) & (uv[..., 0] <= width - 1)
+              & (uv[..., 1] >= 0) & (uv[..., 1] <= height - 1))
+        j, i = np.nonzero(ok)
+        cams.append(np.full(j.size, c))
+        positions.append(j)
+        point_ids.append(i)
+        pixels.append(uv[j, i])
+    return (np.concatenate(cams), np.concatenate(positions), np.concatenate(point_ids),
+            np.concatenate(pixels))
+
+
+def make_synthetic_rig(*, models: Sequence[str], num_positions: int, seed: int,
+                       rows: int = 14, cols: int = 10, spacing_m: float = 0.04,
+                       baseline_m: float = 0.12, noise_px: float = 0.0,
+                       outlier_fraction: float = 0.0, outlier_px: float = 25.0,
+                       perturb_motion: bool = True,
+                       intrinsics: Sequence[np.ndarray] | None = None) -> SyntheticRig:
+    """A seeded synthetic rig; see the module docstring.
+
+    models (C,) names; true intrinsics C arrays (N_c,), default TRUE_INTRINSICS[model].
+    """
+    rng = np.random.default_rng(seed)
+    models = list(models)
+    intrinsics = [np.array(TRUE_INTRINSICS[m] if intrinsics is None else intrinsics[c], float)
+                  for c, m in enumerate(models)]
+    cam_from_rig = _rig(len(models), baseline_m)
+    rig_from_target = _motion(rng, num_positions, baseline_m * (len(models) - 1) / 2)
+    points = grid_target(rows, cols, spacing_m)
+    camera, position, point, clean = _observe(models, intrinsics, cam_from_rig,
+                                              rig_from_target, points)
+    pixels = clean + rng.normal(0.0, noise_px, clean.shape) if noise_px > 0 else clean.copy()
+    outliers = rng.random(camera.size) < outlier_fraction
+    directions = rng.normal(size=(int(outliers.sum()), 2))
+    pixels[outliers] += outlier_px * directions / np.linalg.norm(directions, axis=1,
+                                                                 keepdims=True)
+    start = BundleProblem(
+        models=models,
+        intrinsics=[_perturb_intrinsics(rng, m, p) for m, p in zip(models, intrinsics)],
+        cam_from_rig=_perturb_poses(rng, cam_from_rig, keep_first=True),
+        rig_from_target=(_perturb_poses(rng, rig_from_target, keep_first=False)
+                         if perturb_motion else rig_from_target),
+        target_points=points,
+        observations=Observations(camera, position, point, pixels))
+    return SyntheticRig(start, intrinsics, cam_from_rig, rig_from_target, clean, outliers)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cameras", type=int, default=4)
+    parser.add_argument("--positions", type=int, default=200)
+    parser.add_argument("--model", default="opencv5", choices=sorted(TRUE_INTRINSICS))
+    parser.add_argument("--noise-px", type=float, default=0.3)
+    parser.add_argument("--covariance", action="store_true")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args(argv)
+    rig = make_synthetic_rig(models=[args.model] * args.cameras, num_positions=args.positions,
+                             seed=1, noise_px=args.noise_px)
+    options = BundleOptions(compute_covariance=args.covariance, num_threads=args.threads)
+    times = []
+    for _ in range(args.repeat):
+        start = time.perf_counter()
+        result = bundle_adjust(rig.problem, options)
+        times.append(time.perf_counter() - start)
+    print(f"C={args.cameras} M={args.positions} points/position={rig.problem.target_points.shape[0]} "
+          f"model={args.model} observations={rig.problem.observations.camera.size} "
+          f"free parameters={result.num_free_parameters}")
+    print(f"solver={result.linear_solver} iterations={result.iterations} "
+          f"termination={result.termination} rms={result.rms_px:.4f} px "
+          f"covariance={result.covariance_status}")
+    print(f"bundle_adjust seconds: best {min(times):.3f}, median {np.median(times):.3f} "
+          f"over {args.repeat} runs")
+
+
+if __name__ == "__main__":
+    main()

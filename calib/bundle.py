@@ -1,0 +1,574 @@
+"""Bundle adjustment: cameras of a rig observe a known target at several positions.
+
+One engine (Ceres, calib/native/bundle.cc) for every calibration in rigcal:
+single camera (C = 1), and the rig refinements of Personnaz & Sturm 2002 §3.3 /
+§4.1: "LM" (intrinsics and cam_from_rig vary, the motion rig_from_target is
+fixed) and "SLM" (everything jointly, exploiting the block structure of eq. 13
+by Schur elimination of the position blocks).
+
+Model (Personnaz eq. 5): minimise  chi = sum_l w_l ||x_l - x^_l||^2  over the
+free parameters, x^_l = project(intrinsics[c], cam_from_rig[c] * rig_from_target[j] * X_i)
+for observation l = (camera c, position j, target point i).
+
+Parameterization (documented at the solver, bundle.cc): rotations are unit
+quaternions on Ceres' QuaternionManifold (Personnaz §2.1-2.2), translations
+3-vectors; a pose is one 7-parameter block with a 6-dimensional tangent.  At
+this boundary poses are Pose(R (n, 3, 3), t (n, 3)) named a_from_b
+(x_a = R x_b + t).  Uncertainties of a pose are given in its tangent
+(rx, ry, rz, tx, ty, tz): a rotation vector w in radians applied on the left,
+R <- Exp(w) R, and a translation change in metres.
+
+    >>> result = bundle_adjust(problem, BundleOptions(loss="huber", loss_scale_px=1.0))
+    >>> result.rms_px, result.linear_solver, result.outliers.sum()
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from rigcal.calib import _bundle
+from rigcal.calib.models import model_info, project
+from rigcal.calib.poses import Pose, is_rotation, transform
+from rigcal.errors import InputError
+
+#: Robust losses by name (Ceres HuberLoss / CauchyLoss on the squared pixel error).
+LOSSES = ("none", "huber", "cauchy")
+#: Linear solvers one may force; "auto" chooses by problem size (see bundle.cc).
+LINEAR_SOLVERS = ("auto", "DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR", "DENSE_QR",
+                  "DENSE_NORMAL_CHOLESKY", "SPARSE_NORMAL_CHOLESKY")
+_SCHUR_SOLVERS = ("DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR")
+#: Names of a pose's tangent coordinates (rad, rad, rad, m, m, m).
+POSE_TANGENT_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
+_POSE_DOF = 6
+# Rotation matrices at the boundary must be orthonormal to this (max |R^T R - I|).
+_ROTATION_TOLERANCE = 1e-6
+
+
+# ----------------------------------------------------------------- types --
+
+@dataclasses.dataclass(frozen=True)
+class Observations:
+    """K observations of target points.
+
+    camera    (K,) int   camera index c in [0, C)
+    position  (K,) int   target position j in [0, M)
+    point     (K,) int   target point i in [0, P)
+    pixels    (K, 2)     observed pixel (0, 0) = centre of the top-left pixel
+    weights   (K,) > 0   multiplies the squared pixel error (1/sigma^2 up to a
+                         common factor); None = all 1
+    """
+
+    camera: np.ndarray
+    position: np.ndarray
+    point: np.ndarray
+    pixels: np.ndarray
+    weights: np.ndarray | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class BundleProblem:
+    """What is observed and where the solver starts.
+
+    models           (C,) registered model names, one per camera
+    intrinsics       C arrays (N_c,) in the model's parameter order
+    cam_from_rig     Pose(R (C, 3, 3), t (C, 3)), a (R, t) pair, or (C, 4, 4) matrices;
+                     the rig frame is camera `reference_camera`'s frame
+    rig_from_target  Pose(R (M, 3, 3), t (M, 3)), (R, t), or (M, 4, 4): the motion
+    target_points    (P, 3) in the target frame, metres; held fixed
+    observations     Observations of K points
+    """
+
+    models: Sequence[str]
+    intrinsics: Sequence[np.ndarray]
+    cam_from_rig: Pose | tuple | np.ndarray
+    rig_from_target: Pose | tuple | np.ndarray
+    target_points: np.ndarray
+    observations: Observations
+
+
+@dataclasses.dataclass(frozen=True)
+class BundleOptions:
+    """Which blocks vary, the loss, stopping and reporting.
+
+    vary_intrinsics, vary_extrinsics, vary_motion
+        the block choices of Personnaz §4.1: LM = (True, True, False),
+        SLM = (True, True, True); a single camera with known motion = (True, *, False).
+    reference_camera     its cam_from_rig is held fixed (the rig frame); None: none
+                         (only allowed with fixed motion: otherwise the gauge is free)
+    fixed_intrinsics     parameters held fixed: None; a tuple of names for every camera,
+                         e.g. ("cx", "cy"); or per camera (C,) a tuple of names or a
+                         (N_c,) bool mask
+    loss                 "none" | "huber" | "cauchy" (on the weighted pixel error)
+    loss_scale_px        the robust loss's scale, px (> 0)
+    outlier_threshold_px observations whose pixel error exceeds this after a solve are
+                         removed and the problem re-solved, until none is; None: never
+    max_outlier_rounds   at most this many re-solves
+    max_iterations, function_tolerance, gradient_tolerance, parameter_tolerance
+                         Ceres' stopping rules (per solve)
+    linear_solver        "auto" (by size; reported in the result) or one of LINEAR_SOLVERS
+    compute_covariance   compute parameter standard deviations and the covariance
+    num_threads          Ceres threads; None: every CPU
+    """
+
+    vary_intrinsics: bool = True
+    vary_extrinsics: bool = True
+    vary_motion: bool = True
+    reference_camera: int | None = 0
+    fixed_intrinsics: Sequence | None = None
+    loss: str = "none"
+    loss_scale_px: float = 1.0
+    outlier_threshold_px: float | None = None
+    max_outlier_rounds: int = 10
+    max_iterations: int = 100
+    function_tolerance: float = 1e-10
+    gradient_tolerance: float = 1e-12
+    parameter_tolerance: float = 1e-10
+    linear_solver: str = "auto"
+    compute_covariance: bool = False
+    num_threads: int | None = None
+
+
+class ParameterLabel(NamedTuple):
+    """One row of a covariance matrix: block ("intrinsics" | "cam_from_rig"),
+    camera index, and the parameter's name (a model name or POSE_TANGENT_NAMES)."""
+
+    block: str
+    index: int
+    name: str
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterCovariance:
+    """Joint covariance of the free camera parameters (intrinsics, cam_from_rig).
+
+    matrix  (F, F), scaled by the residual variance; pose rows in the tangent
+            (rad, m) of POSE_TANGENT_NAMES
+    labels  (F,) ParameterLabel of each row
+    With free motion it is the marginal over the positions (Schur complement).
+    """
+
+    matrix: np.ndarray
+    labels: tuple[ParameterLabel, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class BundleResult:
+    """The solution and how it was obtained.
+
+    intrinsics          C arrays (N_c,)
+    cam_from_rig        Pose(R (C, 3, 3), t (C, 3))
+    rig_from_target     Pose(R (M, 3, 3), t (M, 3))
+    residuals           (K, 2) x^ - x in px, unweighted, at the solution, for every
+                        observation (outliers included)
+    rms_px              sqrt(mean ||x^ - x||^2) over inliers (per point, like OpenCV;
+                        mrcal's per-coordinate RMS is this / sqrt(2))
+    outliers            (K,) bool, rejected by the outlier loop (never silently)
+    outlier_round       (K,) int, the 0-based round that rejected it, -1 inlier
+    iterations          Ceres iterations over all rounds;  rounds: number of solves
+    termination         Ceres' termination type, e.g. "CONVERGENCE", "NO_CONVERGENCE"
+    converged           termination == "CONVERGENCE"
+    message, report     Ceres' message and brief report of the last solve
+    linear_solver       the linear solver Ceres used, e.g. "DENSE_SCHUR"
+    initial_cost, final_cost   Ceres' 1/2 sum rho(w ||r||^2) of the first / last solve
+    num_free_parameters tangent dimension F_total of all free blocks
+    residual_variance   sigma^2 = sum_inliers w ||r||^2 / (2 K_in - F_total), px^2
+    covariance_status   "ok", "not requested", or why it failed (e.g. rank deficient)
+    intrinsics_std      C arrays (N_c,), NaN where fixed or not computed
+    cam_from_rig_std    (C, 6) tangent std (rad, m), NaN where fixed
+    rig_from_target_std (M, 6)
+    rig_from_target_covariance (M, 6, 6) or None; NaN where fixed
+    covariance          ParameterCovariance or None
+    warnings            tuple of messages (e.g. a position left with too few inliers)
+    """
+
+    intrinsics: list[np.ndarray]
+    cam_from_rig: Pose
+    rig_from_target: Pose
+    residuals: np.ndarray
+    rms_px: float
+    outliers: np.ndarray
+    outlier_round: np.ndarray
+    iterations: int
+    rounds: int
+    termination: str
+    converged: bool
+    message: str
+    report: str
+    linear_solver: str
+    initial_cost: float
+    final_cost: float
+    num_free_parameters: int
+    residual_variance: float
+    covariance_status: str
+    intrinsics_std: list[np.ndarray]
+    cam_from_rig_std: np.ndarray
+    rig_from_target_std: np.ndarray
+    rig_from_target_covariance: np.ndarray | None
+    covariance: ParameterCovariance | None
+    warnings: tuple[str, ...]
+
+
+# ------------------------------------------------------------ validation --
+
+class _Checked(NamedTuple):
+    """Validated inputs, in the native layout."""
+
+    models: list[str]
+    intrinsics: list[np.ndarray]
+    cam_from_rig: Pose
+    rig_from_target: Pose
+    points: np.ndarray
+    camera: np.ndarray
+    position: np.ndarray
+    point: np.ndarray
+    pixels: np.ndarray
+    weights: np.ndarray
+    fixed: list[np.ndarray]  # per camera (N_c,) bool
+
+
+def _float_array(value, argument: str) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"must be an array of numbers ({exc})", source=argument) from None
+    if not np.all(np.isfinite(array)):
+        raise InputError("contains NaN or infinite values", source=argument)
+    return array
+
+
+def _shaped(value, argument: str, shape: tuple) -> np.ndarray:
+    """A finite float array whose shape matches `shape` (None = any length)."""
+    array = _float_array(value, argument)
+    if array.ndim != len(shape) or any(s is not None and s != a
+                                       for s, a in zip(shape, array.shape)):
+        wanted = ", ".join("n" if s is None else str(s) for s in shape)
+        raise InputError(f"must have shape ({wanted}), got {array.shape}", source=argument)
+    return array
+
+
+def _poses(value, argument: str) -> Pose:
+    """Pose / (R, t) / (n, 4, 4) -> Pose(R (n, 3, 3), t (n, 3)), R checked to be rotations."""
+    if isinstance(value, tuple) and len(value) == 2:
+        R = _shaped(value[0], f"{argument}.R", (None, 3, 3))
+        t = _shaped(value[1], f"{argument}.t", (R.shape[0], 3))
+    else:
+        T = _shaped(value, argument, (None, 4, 4))
+        if np.any(np.abs(T[:, 3] - [0, 0, 0, 1]) > 0):
+            raise InputError("4x4 matrices must have a last row (0, 0, 0, 1)", source=argument)
+        R, t = T[:, :3, :3], T[:, :3, 3]
+    if R.shape[0] == 0:
+        raise InputError("needs at least one pose", source=argument)
+    bad = np.flatnonzero(~is_rotation(R, tolerance=_ROTATION_TOLERANCE))
+    if bad.size:
+        raise InputError(f"R[{bad[0]}] is not a rotation (orthonormal within "
+                         f"{_ROTATION_TOLERANCE}, det +1)", source=f"{argument}.R")
+    return Pose(np.ascontiguousarray(R), np.ascontiguousarray(t))
+
+
+def _indices(value, argument: str, count: int, upper: int) -> np.ndarray:
+    array = np.asarray(value)
+    if array.shape != (count,):
+        raise InputError(f"must have shape ({count},), got {array.shape}", source=argument)
+    if not np.issubdtype(array.dtype, np.integer):
+        raise InputError(f"must be integers, got dtype {array.dtype}", source=argument)
+    bad = np.flatnonzero((array < 0) | (array >= upper))
+    if bad.size:
+        raise InputError(f"entry {bad[0]} = {array[bad[0]]} is out of range [0, {upper})",
+                         source=argument)
+    return array.astype(np.int64)
+
+
+def _fixed_masks(spec, models: list[str]) -> list[np.ndarray]:
+    """BundleOptions.fixed_intrinsics -> per camera (N_c,) bool."""
+    infos = [model_info(m) for m in models]
+    if spec is None:
+        return [np.zeros(info.num_params, bool) for info in infos]
+    spec = list(spec)
+    if all(isinstance(s, str) for s in spec):  # names for every camera
+        spec = [spec] * len(models)
+    if len(spec) != len(models):
+        raise InputError(f"needs one entry per camera ({len(models)}), got {len(spec)}",
+                         source="options.fixed_intrinsics")
+    return [_fixed_mask(s, info, f"options.fixed_intrinsics[{c}]")
+            for c, (s, info) in enumerate(zip(spec, infos))]
+
+
+def _fixed_mask(spec, info, argument: str) -> np.ndarray:
+    if spec is None:
+        return np.zeros(info.num_params, bool)
+    items = list(spec) if not isinstance(spec, np.ndarray) else spec
+    if isinstance(items, np.ndarray) or (items and not isinstance(items[0], str)):
+        mask = np.asarray(items)
+        if mask.dtype != bool or mask.shape != (info.num_params,):
+            raise InputError(f"must be parameter names or a ({info.num_params},) bool mask "
+                             f"for model {info.name!r}", source=argument)
+        return mask.copy()
+    unknown = [name for name in items if name not in info.param_names]
+    if unknown:
+        raise InputError(f"unknown parameter(s) {unknown} for model {info.name!r}; "
+                         f"known: {', '.join(info.param_names)}", source=argument)
+    return np.isin(np.array(info.param_names), items)
+
+
+def _check_problem(problem: BundleProblem, options: BundleOptions) -> _Checked:
+    models = list(problem.models)
+    if not models:
+        raise InputError("needs at least one camera", source="models")
+    infos = []
+    for c, name in enumerate(models):
+        try:
+            infos.append(model_info(name))
+        except InputError as exc:
+            raise InputError(exc.message, source=f"models[{c}]") from None
+    if len(problem.intrinsics) != len(models):
+        raise InputError(f"has {len(problem.intrinsics)} entries for {len(models)} cameras",
+                         source="intrinsics")
+    intrinsics = [_shaped(p, f"intrinsics[{c}]", (info.num_params,)).copy()
+                  for c, (p, info) in enumerate(zip(problem.intrinsics, infos))]
+    cam_from_rig = _poses(problem.cam_from_rig, "cam_from_rig")
+    if cam_from_rig.R.shape[0] != len(models):
+        raise InputError(f"has {cam_from_rig.R.shape[0]} poses for {len(models)} cameras",
+                         source="cam_from_rig")
+    rig_from_target = _poses(problem.rig_from_target, "rig_from_target")
+    points = _shaped(problem.target_points, "target_points", (None, 3))
+    obs = problem.observations
+    pixels = _shaped(obs.pixels, "observations.pixels", (None, 2))
+    count = pixels.shape[0]
+    if count == 0:
+        raise InputError("needs at least one observation", source="observations.pixels")
+    camera = _indices(obs.camera, "observations.camera", count, len(models))
+    position = _indices(obs.position, "observations.position", count, rig_from_target.R.shape[0])
+    point = _indices(obs.point, "observations.point", count, points.shape[0])
+    weights = (np.ones(count) if obs.weights is None
+               else _shaped(obs.weights, "observations.weights", (count,)))
+    if np.any(weights <= 0):
+        raise InputError("must be > 0", source="observations.weights")
+    fixed = _fixed_masks(options.fixed_intrinsics, models)
+    return _Checked(models, intrinsics, cam_from_rig, rig_from_target, points,
+                    camera, position, point, np.ascontiguousarray(pixels), weights, fixed)
+
+
+def _check_options(options: BundleOptions, num_cameras: int) -> None:
+    if options.loss not in LOSSES:
+        raise InputError(f"must be one of {LOSSES}, got {options.loss!r}", source="options.loss")
+    if not (np.isfinite(options.loss_scale_px) and options.loss_scale_px > 0):
+        raise InputError("must be a finite number > 0 (px)", source="options.loss_scale_px")
+    threshold = options.outlier_threshold_px
+    if threshold is not None and not (np.isfinite(threshold) and threshold > 0):
+        raise InputError("must be None or a finite number > 0 (px)",
+                         source="options.outlier_threshold_px")
+    for name in ("max_iterations", "max_outlier_rounds"):
+        value = getattr(options, name)
+        if not isinstance(value, (int, np.integer)) or value < (1 if name == "max_iterations"
+                                                                 else 0):
+            raise InputError(f"must be an integer >= 1 (0 for rounds), got {value!r}",
+                             source=f"options.{name}")
+    for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance"):
+        value = getattr(options, name)
+        if not (np.isfinite(value) and value >= 0):
+            raise InputError("must be a finite number >= 0", source=f"options.{name}")
+    if options.linear_solver not in LINEAR_SOLVERS:
+        raise InputError(f"must be one of {LINEAR_SOLVERS}", source="options.linear_solver")
+    if options.linear_solver in _SCHUR_SOLVERS and not options.vary_motion:
+        raise InputError("a Schur solver eliminates the positions, which are fixed here "
+                         "(vary_motion=False)", source="options.linear_solver")
+    reference = options.reference_camera
+    if reference is not None and not (isinstance(reference, (int, np.integer))
+                                      and 0 <= reference < num_cameras):
+        raise InputError(f"must be None or a camera index in [0, {num_cameras})",
+                         source="options.reference_camera")
+    if reference is None and options.vary_motion and options.vary_extrinsics:
+        raise InputError("with free motion and free extrinsics one camera must be held "
+                         "fixed (the rig frame); otherwise the gauge is undetermined",
+                         source="options.reference_camera")
+    if options.num_threads is not None and not (isinstance(options.num_threads, int)
+                                                and options.num_threads >= 1):
+        raise InputError("must be None or an integer >= 1", source="options.num_threads")
+
+
+def _free_counts(checked: _Checked, options: BundleOptions):
+    """Free tangent parameters per camera (C,) and per position (M,)."""
+    per_camera = np.zeros(len(checked.models), int)
+    for c, mask in enumerate(checked.fixed):
+        if options.vary_intrinsics:
+            per_camera[c] += int(np.sum(~mask))
+        if options.vary_extrinsics and c != options.reference_camera:
+            per_camera[c] += _POSE_DOF
+    per_position = np.full(checked.rig_from_target.R.shape[0],
+                           _POSE_DOF if options.vary_motion else 0)
+    return per_camera, per_position
+
+
+def _check_observability(checked: _Checked, options: BundleOptions) -> None:
+    """Refuse a problem with fewer residuals than unknowns (per block and in total)."""
+    per_camera, per_position = _free_counts(checked, options)
+    camera_obs = np.bincount(checked.camera, minlength=per_camera.size)
+    position_obs = np.bincount(checked.position, minlength=per_position.size)
+    for c in np.flatnonzero(2 * camera_obs < per_camera):
+        raise InputError(f"camera {c} has {camera_obs[c]} observations (2 residuals each) "
+                         f"for {per_camera[c]} free parameters", source="observations.camera")
+    for j in np.flatnonzero((2 * position_obs < per_position)):
+        raise InputError(f"position {j} has {position_obs[j]} observations, needs >= 3 "
+                         f"for its 6 free pose parameters", source="observations.position")
+    observed = position_obs > 0
+    total = int(per_camera.sum() + per_position[observed].sum())
+    if 2 * checked.pixels.shape[0] < total:
+        raise InputError(f"{checked.pixels.shape[0]} observations give "
+                         f"{2 * checked.pixels.shape[0]} residuals for {total} free parameters",
+                         source="observations")
+
+
+def _predict(checked: _Checked) -> np.ndarray:
+    """Projected pixels (K, 2) at the given parameters (NaN where not imageable)."""
+    R_pos, t_pos = checked.rig_from_target
+    R_cam, t_cam = checked.cam_from_rig
+    in_rig = transform(R_pos[checked.position], t_pos[checked.position],
+                       checked.points[checked.point])
+    in_cam = transform(R_cam[checked.camera], t_cam[checked.camera], in_rig)
+    pixels = np.full((checked.camera.size, 2), np.nan)
+    for c, name in enumerate(checked.models):
+        rows = checked.camera == c
+        pixels[rows] = project(in_cam[rows], name, checked.intrinsics[c])
+    return pixels
+
+
+def _check_start(checked: _Checked) -> None:
+    """Every observed point must be imageable at the start (Ceres cannot start otherwise)."""
+    bad = np.flatnonzero(~np.all(np.isfinite(_predict(checked)), axis=1))
+    if bad.size:
+        k = bad[0]
+        raise InputError(f"{bad.size} observed points cannot be projected at the start "
+                         f"(e.g. observation {k}: point {checked.point[k]} at position "
+                         f"{checked.position[k]} is behind camera {checked.camera[k]}); "
+                         f"check the initial poses", source="rig_from_target")
+
+
+# ---------------------------------------------------------------- solver --
+
+def _native_options(options: BundleOptions, fixed: list[np.ndarray]) -> "_bundle.SolveOptions":
+    native = _bundle.SolveOptions()
+    native.vary_intrinsics = bool(options.vary_intrinsics)
+    native.vary_extrinsics = bool(options.vary_extrinsics)
+    native.vary_motion = bool(options.vary_motion)
+    native.reference_camera = -1 if options.reference_camera is None else int(
+        options.reference_camera)
+    native.fixed_intrinsics = [np.flatnonzero(mask).tolist() for mask in fixed]
+    native.loss = options.loss
+    native.loss_scale = float(options.loss_scale_px)
+    native.max_iterations = int(options.max_iterations)
+    native.function_tolerance = float(options.function_tolerance)
+    native.gradient_tolerance = float(options.gradient_tolerance)
+    native.parameter_tolerance = float(options.parameter_tolerance)
+    native.outlier_threshold = (np.inf if options.outlier_threshold_px is None
+                                else float(options.outlier_threshold_px))
+    native.max_outlier_rounds = int(options.max_outlier_rounds)
+    native.linear_solver = options.linear_solver
+    native.compute_covariance = bool(options.compute_covariance)
+    native.num_threads = int(options.num_threads or os.cpu_count() or 1)
+    return native
+
+
+def bundle_adjust(problem: BundleProblem, options: BundleOptions | None = None) -> BundleResult:
+    """Refines the problem's parameters (Personnaz eq. 5) and reports how.
+
+    Every input is validated first (InputError naming the argument); Ceres'
+    own failures (e.g. no convergence) are reported in the result, never raised.
+    See BundleProblem, BundleOptions and BundleResult for shapes.
+    """
+    options = BundleOptions() if options is None else options
+    if not isinstance(problem, BundleProblem):
+        raise TypeError(f"problem must be a BundleProblem, got {type(problem).__name__}")
+    if not isinstance(options, BundleOptions):
+        raise TypeError(f"options must be a BundleOptions, got {type(options).__name__}")
+    _check_options(options, len(list(problem.models)))
+    checked = _check_problem(problem, options)
+    _check_observability(checked, options)
+    _check_start(checked)
+    raw = _bundle.solve(
+        checked.models, checked.intrinsics, checked.cam_from_rig.R, checked.cam_from_rig.t,
+        checked.rig_from_target.R, checked.rig_from_target.t, checked.points,
+        checked.camera, checked.position, checked.point, checked.pixels, checked.weights,
+        _native_options(options, checked.fixed))
+    return _result(raw, checked, options)
+
+
+def _result(raw: dict, checked: _Checked, options: BundleOptions) -> BundleResult:
+    outlier_round = np.asarray(raw["outlier_round"], dtype=int)
+    inlier = outlier_round < 0
+    residuals = raw["residuals"]
+    squared = np.sum(residuals ** 2, axis=1)
+    per_camera, per_position = _free_counts(checked, options)
+    used_positions = np.bincount(checked.position[inlier], minlength=per_position.size) > 0
+    num_free = int(per_camera.sum() + per_position[used_positions].sum())
+    dof = 2 * int(inlier.sum()) - num_free
+    variance = float(np.sum(checked.weights[inlier] * squared[inlier]) / dof) if dof > 0 \
+        else float("nan")
+    stds = _standard_deviations(raw, checked, variance)
+    return BundleResult(
+        intrinsics=list(raw["intrinsics"]),
+        cam_from_rig=Pose(raw["cam_from_rig_R"], raw["cam_from_rig_t"]),
+        rig_from_target=Pose(raw["rig_from_target_R"], raw["rig_from_target_t"]),
+        residuals=residuals,
+        rms_px=float(np.sqrt(np.mean(squared[inlier]))) if inlier.any() else float("nan"),
+        outliers=~inlier,
+        outlier_round=outlier_round,
+        iterations=int(raw["iterations"]),
+        rounds=int(raw["rounds"]),
+        termination=raw["termination"],
+        converged=raw["termination"] == "CONVERGENCE",
+        message=raw["message"],
+        report=raw["report"],
+        linear_solver=raw["linear_solver"],
+        initial_cost=float(raw["initial_cost"]),
+        final_cost=float(raw["final_cost"]),
+        num_free_parameters=num_free,
+        residual_variance=variance,
+        covariance_status=raw["covariance_status"],
+        **stds,
+        warnings=_warnings(checked, options, inlier),
+    )
+
+
+def _standard_deviations(raw: dict, checked: _Checked, variance: float) -> dict:
+    """The std/covariance fields of BundleResult (NaN where fixed or not computed)."""
+    intrinsics_std = [np.full(p.size, np.nan) for p in checked.intrinsics]
+    cam_std = np.full((len(checked.models), _POSE_DOF), np.nan)
+    num_positions = checked.rig_from_target.R.shape[0]
+    fields = dict(intrinsics_std=intrinsics_std, cam_from_rig_std=cam_std,
+                  rig_from_target_std=np.full((num_positions, _POSE_DOF), np.nan),
+                  rig_from_target_covariance=None, covariance=None)
+    if raw["covariance_status"] != "ok":
+        return fields
+    matrix = raw["camera_covariance"] * variance
+    labels = []
+    for kind, camera, parameters in raw["covariance_blocks"]:
+        names = (model_info(checked.models[camera]).param_names if kind == "intrinsics"
+                 else POSE_TANGENT_NAMES)
+        labels += [ParameterLabel(kind, camera, names[i]) for i in parameters]
+    std = np.sqrt(np.diag(matrix))
+    row = 0
+    for kind, camera, parameters in raw["covariance_blocks"]:
+        target = intrinsics_std[camera] if kind == "intrinsics" else cam_std[camera]
+        target[list(parameters)] = std[row:row + len(parameters)]
+        row += len(parameters)
+    fields["covariance"] = ParameterCovariance(matrix, tuple(labels))
+    if raw["motion_covariance"] is not None:
+        motion = raw["motion_covariance"] * variance
+        fields["rig_from_target_covariance"] = motion
+        fields["rig_from_target_std"] = np.sqrt(np.diagonal(motion, axis1=1, axis2=2))
+    return fields
+
+
+def _warnings(checked: _Checked, options: BundleOptions, inlier: np.ndarray) -> tuple[str, ...]:
+    """Blocks left under-determined once the outliers were removed."""
+    per_camera, per_position = _free_counts(checked, options)
+    camera_obs = np.bincount(checked.camera[inlier], minlength=per_camera.size)
+    position_obs = np.bincount(checked.position[inlier], minlength=per_position.size)
+    notes = [f"camera {c}: {camera_obs[c]} inlier observations for {per_camera[c]} free "
+             f"parameters" for c in np.flatnonzero(2 * camera_obs < per_camera)]
+    notes += [f"position {j}: {position_obs[j]} inlier observations for 6 free parameters"
+              for j in np.flatnonzero(2 * position_obs < per_position)]
+    return tuple(notes)

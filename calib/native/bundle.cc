@@ -1,0 +1,643 @@
+// Bundle adjustment of "cameras of a rig observe a known target at several
+// positions": rigcal.calib._bundle.  Python (calib/bundle.py) validates every
+// input before it reaches this file, so nothing here can trip a glog CHECK of
+// Ceres (which would abort the interpreter); see "Safety" below.
+//
+// Parameterization (Personnaz & Sturm 2002 §2.1-2.2: rotations by unit
+// quaternions, translations by 3-vectors):
+//   intrinsics[c]        (N_c,) the camera model's parameters (models.h); a
+//                        per-camera mask of fixed entries uses SubsetManifold
+//   cam_from_rig[c]      (7,) = (qw, qx, qy, qz, tx, ty, tz), x_cam = R(q) x_rig + t
+//   rig_from_target[j]   (7,) likewise, x_rig = R(q) x_target + t (position j)
+// Each pose is ONE parameter block on ProductManifold<QuaternionManifold,
+// EuclideanManifold<3>>, so a position is a single Schur e-block (tangent 6).
+// Ceres' QuaternionManifold updates q <- [cos|d|, sin|d| d/|d|] * q: a left
+// perturbation by the rotation vector 2d.  Covariances are returned in the
+// tangent (w, t) with w = 2d (radians), i.e. R <- Exp(w) R, t <- t + dt.
+//
+// Residual: Personnaz eq. (5), chi = sum_l ||x_l - x^_l||^2, one 2-vector per
+// observation, scaled by sqrt(weight).
+//
+// Safety (Ceres CHECKs this usage can reach, and why they cannot fire):
+//   - parameter blocks are preallocated and never reallocated (stable
+//     pointers), each added with its final size; no block appears twice in a
+//     residual (distinct buffers);
+//   - manifolds/constness are set only on blocks that are in the problem;
+//   - RemoveResidualBlock is called once per id (enable_fast_removal);
+//   - the elimination ordering holds exactly the problem's parameter blocks;
+//   - Covariance: only free blocks, no duplicate pairs, and blocks are read
+//     only after Compute() succeeded (a rank-deficient problem returns false,
+//     which is reported as a status).
+#include <ceres/ceres.h>
+#include <ceres/rotation.h>
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <limits>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "models.h"
+
+namespace py = pybind11;
+using Array = py::array_t<double, py::array::c_style | py::array::forcecast>;
+using IndexArray = py::array_t<int64_t, py::array::c_style | py::array::forcecast>;
+
+namespace rigcal {
+namespace {
+
+constexpr int kPoseSize = 7;     // qw qx qy qz tx ty tz
+constexpr int kPoseTangent = 6;  // w (rad, left perturbation), dt
+using PoseBlock = std::array<double, kPoseSize>;
+using PoseManifold = ceres::ProductManifold<ceres::QuaternionManifold, ceres::EuclideanManifold<3>>;
+
+// x_out = R(q) x + t for a pose block (q unit: kept so by the manifold).
+template <typename T>
+void TransformPoint(const T* pose, const T* x, T* x_out) {
+  ceres::UnitQuaternionRotatePoint(pose, x, x_out);
+  for (int i = 0; i < 3; ++i) x_out[i] += pose[4 + i];
+}
+
+// The pixel of a target point: Model::Project(cam_from_rig * rig_from_target * X).
+template <class Model, typename T>
+bool ProjectTargetPoint(const T* intrinsics, const T* cam_from_rig, const T* rig_from_target,
+                        const T* point_in_target, T* pixel) {
+  T point_in_rig[3], point_in_cam[3];
+  TransformPoint(rig_from_target, point_in_target, point_in_rig);
+  TransformPoint(cam_from_rig, point_in_rig, point_in_cam);
+  return Model::Project(intrinsics, point_in_cam, pixel);
+}
+
+// Personnaz eq. (5) for one observation: sqrt(w) (x^ - x), autodiffed
+// (ceres examples/snavely_reprojection_error.h style).
+template <class Model>
+struct ReprojectionError {
+  ReprojectionError(const double* point_in_target, const double* observed, double sqrt_weight)
+      : point_{point_in_target[0], point_in_target[1], point_in_target[2]},
+        observed_{observed[0], observed[1]},
+        sqrt_weight_(sqrt_weight) {}
+
+  template <typename T>
+  bool operator()(const T* intrinsics, const T* cam_from_rig, const T* rig_from_target,
+                  T* residual) const {
+    const T point[3] = {T(point_[0]), T(point_[1]), T(point_[2])};
+    T pixel[2];
+    if (!ProjectTargetPoint<Model>(intrinsics, cam_from_rig, rig_from_target, point, pixel))
+      return false;
+    residual[0] = sqrt_weight_ * (pixel[0] - observed_[0]);
+    residual[1] = sqrt_weight_ * (pixel[1] - observed_[1]);
+    return true;
+  }
+
+  static ceres::CostFunction* Create(const double* point, const double* observed,
+                                     double sqrt_weight) {
+    return new ceres::AutoDiffCostFunction<ReprojectionError, 2, Model::kNumParams, kPoseSize,
+                                           kPoseSize>(
+        new ReprojectionError(point, observed, sqrt_weight));
+  }
+
+ private:
+  double point_[3];
+  double observed_[2];
+  double sqrt_weight_;
+};
+
+// What the solver needs of a model, one row per registered model.
+struct ModelOps {
+  std::string name;
+  int num_params;
+  ceres::CostFunction* (*make_cost)(const double* point, const double* observed, double sqrt_w);
+  bool (*project)(const double* intrinsics, const double* cam_from_rig,
+                  const double* rig_from_target, const double* point, double* pixel);
+};
+
+const std::vector<ModelOps>& ModelTable() {
+  static const auto* table = [] {
+    auto* t = new std::vector<ModelOps>();
+    ForEachModel([t](auto model) {
+      using Model = decltype(model);
+      t->push_back({Model::kName, Model::kNumParams, &ReprojectionError<Model>::Create,
+                    &ProjectTargetPoint<Model, double>});
+    });
+    return t;
+  }();
+  return *table;
+}
+
+const ModelOps& FindModel(const std::string& name) {
+  for (const auto& ops : ModelTable())
+    if (ops.name == name) return ops;
+  throw std::invalid_argument("unknown camera model '" + name + "'");
+}
+
+// ---------------------------------------------------------------- inputs --
+
+// Options, already validated in Python (calib/bundle.py BundleOptions).
+struct SolveOptions {
+  bool vary_intrinsics = true;
+  bool vary_extrinsics = true;
+  bool vary_motion = true;
+  int reference_camera = 0;  // its cam_from_rig is held fixed; -1: none
+  std::vector<std::vector<int>> fixed_intrinsics;  // per camera: indices held fixed
+  std::string loss = "none";                       // none | huber | cauchy
+  double loss_scale = 1.0;                         // px (of the weighted residual)
+  int max_iterations = 100;
+  double function_tolerance = 1e-10;
+  double gradient_tolerance = 1e-12;
+  double parameter_tolerance = 1e-10;
+  double outlier_threshold = std::numeric_limits<double>::infinity();  // px
+  int max_outlier_rounds = 10;
+  std::string linear_solver = "auto";  // or a Ceres name, e.g. "DENSE_SCHUR"
+  bool compute_covariance = false;
+  int num_threads = 1;
+};
+
+struct Observations {
+  std::vector<int64_t> camera, position, point;
+  std::vector<double> pixels;   // (K, 2)
+  std::vector<double> weights;  // (K,)
+  size_t size() const { return camera.size(); }
+};
+
+// All parameter blocks, preallocated: their addresses are Ceres' block ids.
+struct Parameters {
+  std::vector<const ModelOps*> models;
+  std::vector<std::vector<double>> intrinsics;
+  std::vector<PoseBlock> cam_from_rig;
+  std::vector<PoseBlock> rig_from_target;
+  std::vector<double> points;  // (P, 3)
+};
+
+PoseBlock PoseFromMatrix(const double* R, const double* t) {
+  PoseBlock pose;
+  ceres::RotationMatrixToQuaternion(ceres::RowMajorAdapter3x3(R), pose.data());
+  const double norm = std::sqrt(pose[0] * pose[0] + pose[1] * pose[1] + pose[2] * pose[2] +
+                                pose[3] * pose[3]);
+  for (int i = 0; i < 4; ++i) pose[i] /= norm;
+  for (int i = 0; i < 3; ++i) pose[4 + i] = t[i];
+  return pose;
+}
+
+std::vector<PoseBlock> PosesFromArrays(const Array& R, const Array& t) {
+  std::vector<PoseBlock> poses(static_cast<size_t>(t.shape(0)));
+  for (size_t i = 0; i < poses.size(); ++i) poses[i] = PoseFromMatrix(R.data() + 9 * i, t.data() + 3 * i);
+  return poses;
+}
+
+// ---------------------------------------------------------------- output --
+
+struct CovarianceBlock {  // one free block's rows in the camera covariance matrix
+  std::string kind;       // "intrinsics" | "cam_from_rig"
+  int camera;
+  std::vector<int> parameters;  // intrinsics: free parameter indices; pose: 0..5 tangent
+};
+
+struct SolveOutput {
+  std::vector<std::vector<double>> intrinsics;
+  std::vector<PoseBlock> cam_from_rig, rig_from_target;
+  std::vector<double> residuals;   // (K, 2) unweighted x^ - x, px
+  std::vector<int> outlier_round;  // (K,) -1 inlier, else the round that rejected it
+  int iterations = 0;
+  int rounds = 0;
+  std::string termination, message, linear_solver, report;
+  double initial_cost = 0.0, final_cost = 0.0;
+  std::string covariance_status = "not requested";
+  std::vector<CovarianceBlock> covariance_blocks;
+  std::vector<double> camera_covariance;  // (F, F) tangent, unscaled (J^T W J)^-1
+  std::vector<double> motion_covariance;  // (M, 6, 6), NaN where not free
+};
+
+// ---------------------------------------------------------------- solver --
+
+class BundleAdjuster {
+ public:
+  BundleAdjuster(Parameters params, Observations obs, SolveOptions options)
+      : p_(std::move(params)), obs_(std::move(obs)), options_(std::move(options)),
+        problem_(ProblemOptions()) {}
+
+  SolveOutput Run() {
+    SolveOutput out;
+    out.outlier_round.assign(obs_.size(), -1);
+    AddResiduals();
+    ConfigureBlocks();
+    ceres::Solver::Options solver_options = MakeSolverOptions();
+    for (int round = 0;; ++round) {
+      ceres::Solver::Summary summary;
+      ceres::Solve(solver_options, &problem_, &summary);
+      out.iterations += static_cast<int>(summary.iterations.size()) - 1;
+      out.rounds = round + 1;
+      if (round == 0) out.initial_cost = summary.initial_cost;
+      out.final_cost = summary.final_cost;
+      out.termination = ceres::TerminationTypeToString(summary.termination_type);
+      out.message = summary.message;
+      out.linear_solver = ceres::LinearSolverTypeToString(summary.linear_solver_type_used);
+      out.report = summary.BriefReport();
+      if (summary.termination_type == ceres::FAILURE || round >= options_.max_outlier_rounds ||
+          RejectOutliers(round, &out.outlier_round) == 0)
+        break;
+    }
+    if (options_.compute_covariance) ComputeCovariance(&out);
+    ComputeResiduals(&out.residuals);
+    out.intrinsics = p_.intrinsics;
+    out.cam_from_rig = p_.cam_from_rig;
+    out.rig_from_target = p_.rig_from_target;
+    return out;
+  }
+
+ private:
+  static ceres::Problem::Options ProblemOptions() {
+    ceres::Problem::Options o;
+    o.enable_fast_removal = true;  // outlier rounds remove residual blocks
+    return o;
+  }
+
+  ceres::LossFunction* MakeLoss() const {
+    // Ceres' losses act on s = ||r||^2; a = the scale in px.
+    if (options_.loss == "huber") return new ceres::HuberLoss(options_.loss_scale);
+    if (options_.loss == "cauchy") return new ceres::CauchyLoss(options_.loss_scale);
+    return nullptr;
+  }
+
+  void AddResiduals() {
+    // One loss shared by all residuals; the problem deletes it once.  Python
+    // guarantees K >= 1, so it is always owned.
+    ceres::LossFunction* loss = MakeLoss();
+    ids_.assign(obs_.size(), nullptr);
+    for (size_t k = 0; k < obs_.size(); ++k) {
+      const auto c = obs_.camera[k], j = obs_.position[k], i = obs_.point[k];
+      ceres::CostFunction* cost = p_.models[c]->make_cost(
+          &p_.points[3 * i], &obs_.pixels[2 * k], std::sqrt(obs_.weights[k]));
+      ids_[k] = problem_.AddResidualBlock(cost, loss, p_.intrinsics[c].data(),
+                                          p_.cam_from_rig[c].data(),
+                                          p_.rig_from_target[j].data());
+    }
+  }
+
+  bool IntrinsicsFree(size_t c) const {
+    return options_.vary_intrinsics &&
+           options_.fixed_intrinsics[c].size() < p_.intrinsics[c].size();
+  }
+  bool ExtrinsicsFree(size_t c) const {
+    return options_.vary_extrinsics && static_cast<int>(c) != options_.reference_camera;
+  }
+
+  // Manifolds and constness (the LM / SLM block choices of Personnaz §4.1).
+  void ConfigureBlocks() {
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      double* intrinsics = p_.intrinsics[c].data();
+      if (problem_.HasParameterBlock(intrinsics)) {
+        const auto& fixed = options_.fixed_intrinsics[c];
+        if (!IntrinsicsFree(c))
+          problem_.SetParameterBlockConstant(intrinsics);
+        else if (!fixed.empty())
+          problem_.SetManifold(intrinsics, new ceres::SubsetManifold(
+                                               static_cast<int>(p_.intrinsics[c].size()), fixed));
+      }
+      double* pose = p_.cam_from_rig[c].data();
+      if (problem_.HasParameterBlock(pose)) {
+        problem_.SetManifold(pose, new PoseManifold());
+        if (!ExtrinsicsFree(c)) problem_.SetParameterBlockConstant(pose);
+      }
+    }
+    for (auto& position : p_.rig_from_target) {
+      if (!problem_.HasParameterBlock(position.data())) continue;
+      problem_.SetManifold(position.data(), new PoseManifold());
+      if (!options_.vary_motion) problem_.SetParameterBlockConstant(position.data());
+    }
+  }
+
+  int FreeCameraTangentSize() const {
+    int size = 0;
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      if (IntrinsicsFree(c))
+        size += static_cast<int>(p_.intrinsics[c].size() - options_.fixed_intrinsics[c].size());
+      if (ExtrinsicsFree(c)) size += kPoseTangent;
+    }
+    return size;
+  }
+
+  // Linear solver by problem size: with free motion, the positions are
+  // eliminated first (Personnaz eq. 13's block structure, Schur complement on
+  // the camera blocks); a dense Schur complement up to a few hundred camera
+  // parameters, sparse beyond, iterative for very large rigs.
+  ceres::LinearSolverType ChooseLinearSolver() const {
+    const int camera_size = FreeCameraTangentSize();
+    const bool sparse = ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE) ||
+                        ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::EIGEN_SPARSE);
+    if (options_.vary_motion && camera_size > 0) {
+      if (camera_size <= 500 || !sparse) return ceres::DENSE_SCHUR;
+      return camera_size <= 20000 ? ceres::SPARSE_SCHUR : ceres::ITERATIVE_SCHUR;
+    }
+    if (options_.vary_motion) return sparse ? ceres::SPARSE_NORMAL_CHOLESKY : ceres::DENSE_QR;
+    // Motion fixed ("LM"): few, dense camera columns over many rows.
+    return camera_size <= 500 || !sparse ? ceres::DENSE_NORMAL_CHOLESKY
+                                         : ceres::SPARSE_NORMAL_CHOLESKY;
+  }
+
+  ceres::Solver::Options MakeSolverOptions() {
+    ceres::Solver::Options o;
+    o.max_num_iterations = options_.max_iterations;
+    o.function_tolerance = options_.function_tolerance;
+    o.gradient_tolerance = options_.gradient_tolerance;
+    o.parameter_tolerance = options_.parameter_tolerance;
+    o.num_threads = options_.num_threads;
+    o.logging_type = ceres::SILENT;
+    o.minimizer_progress_to_stdout = false;
+    if (options_.linear_solver == "auto")
+      o.linear_solver_type = ChooseLinearSolver();
+    else  // the name was checked by Solve() before the GIL was released
+      ceres::StringToLinearSolverType(options_.linear_solver, &o.linear_solver_type);
+    if (o.linear_solver_type == ceres::ITERATIVE_SCHUR) o.preconditioner_type = ceres::SCHUR_JACOBI;
+    if (IsSchurType(o.linear_solver_type)) o.linear_solver_ordering = PositionsFirstOrdering();
+    return o;
+  }
+
+  // Group 0 (eliminated first): the positions; group 1: the cameras.  Every
+  // block of the problem, constant or not, must be in the ordering.
+  std::shared_ptr<ceres::ParameterBlockOrdering> PositionsFirstOrdering() {
+    auto ordering = std::make_shared<ceres::ParameterBlockOrdering>();
+    for (auto& position : p_.rig_from_target)
+      if (problem_.HasParameterBlock(position.data()))
+        ordering->AddElementToGroup(position.data(), 0);
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      if (problem_.HasParameterBlock(p_.intrinsics[c].data()))
+        ordering->AddElementToGroup(p_.intrinsics[c].data(), 1);
+      if (problem_.HasParameterBlock(p_.cam_from_rig[c].data()))
+        ordering->AddElementToGroup(p_.cam_from_rig[c].data(), 1);
+    }
+    return ordering;
+  }
+
+  double PixelError(size_t k, double* residual) const {
+    const auto c = obs_.camera[k], j = obs_.position[k], i = obs_.point[k];
+    double pixel[2];
+    if (!p_.models[c]->project(p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
+                               p_.rig_from_target[j].data(), &p_.points[3 * i], pixel))
+      pixel[0] = pixel[1] = std::numeric_limits<double>::quiet_NaN();
+    residual[0] = pixel[0] - obs_.pixels[2 * k];
+    residual[1] = pixel[1] - obs_.pixels[2 * k + 1];
+    return std::hypot(residual[0], residual[1]);
+  }
+
+  void ComputeResiduals(std::vector<double>* residuals) const {
+    residuals->resize(2 * obs_.size());
+    for (size_t k = 0; k < obs_.size(); ++k) PixelError(k, residuals->data() + 2 * k);
+  }
+
+  // Removes the observations whose pixel error exceeds the threshold (NaN,
+  // i.e. no longer imageable, counts as exceeding).  Returns how many.
+  int RejectOutliers(int round, std::vector<int>* outlier_round) {
+    if (!std::isfinite(options_.outlier_threshold)) return 0;
+    int rejected = 0;
+    for (size_t k = 0; k < obs_.size(); ++k) {
+      if ((*outlier_round)[k] >= 0) continue;
+      double residual[2];
+      const double error = PixelError(k, residual);
+      if (error <= options_.outlier_threshold) continue;
+      problem_.RemoveResidualBlock(ids_[k]);
+      (*outlier_round)[k] = round;
+      ++rejected;
+    }
+    return rejected;
+  }
+
+  // (J^T W J)^-1 of the free blocks in the tangent space (Ceres SPARSE_QR,
+  // which detects rank deficiency and then returns false instead of a matrix).
+  void ComputeCovariance(SolveOutput* out) {
+    std::vector<const double*> camera_blocks;
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      if (IntrinsicsFree(c) && problem_.HasParameterBlock(p_.intrinsics[c].data())) {
+        camera_blocks.push_back(p_.intrinsics[c].data());
+        out->covariance_blocks.push_back({"intrinsics", static_cast<int>(c), FreeIndices(c)});
+      }
+      if (ExtrinsicsFree(c) && problem_.HasParameterBlock(p_.cam_from_rig[c].data())) {
+        camera_blocks.push_back(p_.cam_from_rig[c].data());
+        out->covariance_blocks.push_back({"cam_from_rig", static_cast<int>(c), {0, 1, 2, 3, 4, 5}});
+      }
+    }
+    std::vector<const double*> motion_blocks;
+    if (options_.vary_motion)
+      for (const auto& position : p_.rig_from_target)
+        if (problem_.HasParameterBlock(position.data())) motion_blocks.push_back(position.data());
+
+    std::vector<std::pair<const double*, const double*>> pairs;
+    for (size_t a = 0; a < camera_blocks.size(); ++a)
+      for (size_t b = a; b < camera_blocks.size(); ++b)
+        pairs.emplace_back(camera_blocks[a], camera_blocks[b]);
+    for (const double* block : motion_blocks) pairs.emplace_back(block, block);
+
+    ceres::Covariance::Options covariance_options;
+    covariance_options.num_threads = options_.num_threads;
+    ceres::Covariance covariance(covariance_options);
+    if (pairs.empty()) {
+      out->covariance_status = "no free parameters";
+      return;
+    }
+    if (!covariance.Compute(pairs, &problem_)) {
+      out->covariance_status =
+          "failed: the Jacobian is rank deficient (some free parameters are not determined "
+          "by the observations)";
+      out->covariance_blocks.clear();
+      return;
+    }
+    out->covariance_status = "ok";
+    ExtractCameraCovariance(covariance, camera_blocks, out);
+    ExtractMotionCovariance(covariance, out);
+  }
+
+  std::vector<int> FreeIndices(size_t c) const {
+    std::vector<int> free;
+    const auto& fixed = options_.fixed_intrinsics[c];
+    for (int i = 0; i < static_cast<int>(p_.intrinsics[c].size()); ++i)
+      if (std::find(fixed.begin(), fixed.end(), i) == fixed.end()) free.push_back(i);
+    return free;
+  }
+
+  // Pose tangent (d, dt) -> (w = 2 d, dt): the Jacobian diag(2,2,2,1,1,1).
+  static std::vector<double> TangentScale(const CovarianceBlock& block) {
+    std::vector<double> scale(block.parameters.size(), 1.0);
+    if (block.kind == "cam_from_rig") std::fill(scale.begin(), scale.begin() + 3, 2.0);
+    return scale;
+  }
+
+  void ExtractCameraCovariance(const ceres::Covariance& covariance,
+                               const std::vector<const double*>& blocks, SolveOutput* out) {
+    std::vector<int> offsets{0};
+    for (const auto& block : out->covariance_blocks)
+      offsets.push_back(offsets.back() + static_cast<int>(block.parameters.size()));
+    const int size = offsets.back();
+    out->camera_covariance.assign(static_cast<size_t>(size) * size, 0.0);
+    for (size_t a = 0; a < blocks.size(); ++a) {
+      const auto scale_a = TangentScale(out->covariance_blocks[a]);
+      for (size_t b = a; b < blocks.size(); ++b) {
+        const auto scale_b = TangentScale(out->covariance_blocks[b]);
+        const int rows = static_cast<int>(scale_a.size()), cols = static_cast<int>(scale_b.size());
+        std::vector<double> buffer(static_cast<size_t>(rows) * cols);
+        covariance.GetCovarianceBlockInTangentSpace(blocks[a], blocks[b], buffer.data());
+        for (int r = 0; r < rows; ++r)
+          for (int s = 0; s < cols; ++s) {
+            const double value = buffer[r * cols + s] * scale_a[r] * scale_b[s];
+            out->camera_covariance[(offsets[a] + r) * size + offsets[b] + s] = value;
+            out->camera_covariance[(offsets[b] + s) * size + offsets[a] + r] = value;
+          }
+      }
+    }
+  }
+
+  void ExtractMotionCovariance(const ceres::Covariance& covariance, SolveOutput* out) {
+    const size_t count = p_.rig_from_target.size();
+    constexpr int kBlock = kPoseTangent * kPoseTangent;
+    out->motion_covariance.assign(count * kBlock, std::numeric_limits<double>::quiet_NaN());
+    if (!options_.vary_motion) return;
+    const double scale[kPoseTangent] = {2, 2, 2, 1, 1, 1};
+    for (size_t j = 0; j < count; ++j) {
+      const double* block = p_.rig_from_target[j].data();
+      if (!problem_.HasParameterBlock(block)) continue;
+      double buffer[kBlock];
+      covariance.GetCovarianceBlockInTangentSpace(block, block, buffer);
+      for (int r = 0; r < kPoseTangent; ++r)
+        for (int s = 0; s < kPoseTangent; ++s)
+          out->motion_covariance[j * kBlock + r * kPoseTangent + s] =
+              buffer[r * kPoseTangent + s] * scale[r] * scale[s];
+    }
+  }
+
+  Parameters p_;
+  Observations obs_;
+  SolveOptions options_;
+  ceres::Problem problem_;
+  std::vector<ceres::ResidualBlockId> ids_;
+};
+
+// ------------------------------------------------------------- bindings --
+
+template <typename T>
+std::vector<T> ToVector(const py::array_t<T, py::array::c_style | py::array::forcecast>& a) {
+  return std::vector<T>(a.data(), a.data() + a.size());
+}
+
+Array PosesRotations(const std::vector<PoseBlock>& poses) {
+  Array R({static_cast<py::ssize_t>(poses.size()), py::ssize_t{3}, py::ssize_t{3}});
+  for (size_t i = 0; i < poses.size(); ++i)
+    ceres::QuaternionToRotation(poses[i].data(), R.mutable_data() + 9 * i);  // row major
+  return R;
+}
+
+Array PosesTranslations(const std::vector<PoseBlock>& poses) {
+  Array t({static_cast<py::ssize_t>(poses.size()), py::ssize_t{3}});
+  for (size_t i = 0; i < poses.size(); ++i)
+    std::copy(poses[i].begin() + 4, poses[i].end(), t.mutable_data() + 3 * i);
+  return t;
+}
+
+Array ToArray(const std::vector<double>& values, std::vector<py::ssize_t> shape) {
+  Array a(shape);
+  std::copy(values.begin(), values.end(), a.mutable_data());
+  return a;
+}
+
+py::dict OutputToPython(const SolveOutput& out, py::ssize_t num_obs, py::ssize_t num_positions) {
+  py::dict d;  // private to calib/bundle.py, which builds the typed BundleResult
+  py::list intrinsics;
+  for (const auto& v : out.intrinsics) intrinsics.append(ToArray(v, {static_cast<py::ssize_t>(v.size())}));
+  d["intrinsics"] = intrinsics;
+  d["cam_from_rig_R"] = PosesRotations(out.cam_from_rig);
+  d["cam_from_rig_t"] = PosesTranslations(out.cam_from_rig);
+  d["rig_from_target_R"] = PosesRotations(out.rig_from_target);
+  d["rig_from_target_t"] = PosesTranslations(out.rig_from_target);
+  d["residuals"] = ToArray(out.residuals, {num_obs, 2});
+  d["outlier_round"] = py::array_t<int>(static_cast<py::ssize_t>(out.outlier_round.size()),
+                                        out.outlier_round.data());
+  d["iterations"] = out.iterations;
+  d["rounds"] = out.rounds;
+  d["termination"] = out.termination;
+  d["message"] = out.message;
+  d["linear_solver"] = out.linear_solver;
+  d["report"] = out.report;
+  d["initial_cost"] = out.initial_cost;
+  d["final_cost"] = out.final_cost;
+  d["covariance_status"] = out.covariance_status;
+  py::list blocks;
+  for (const auto& b : out.covariance_blocks) blocks.append(py::make_tuple(b.kind, b.camera, b.parameters));
+  d["covariance_blocks"] = blocks;
+  const auto size = static_cast<py::ssize_t>(std::lround(std::sqrt(out.camera_covariance.size())));
+  d["camera_covariance"] = ToArray(out.camera_covariance, {size, size});
+  d["motion_covariance"] = out.motion_covariance.empty()
+                               ? py::object(py::none())
+                               : py::object(ToArray(out.motion_covariance, {num_positions, 6, 6}));
+  return d;
+}
+
+py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>& intrinsics,
+               const Array& cam_R, const Array& cam_t, const Array& pos_R, const Array& pos_t,
+               const Array& points, const IndexArray& obs_camera, const IndexArray& obs_position,
+               const IndexArray& obs_point, const Array& pixels, const Array& weights,
+               const SolveOptions& options) {
+  Parameters params;
+  for (size_t c = 0; c < models.size(); ++c) {
+    params.models.push_back(&FindModel(models[c]));
+    params.intrinsics.push_back(ToVector(intrinsics[c]));
+    if (static_cast<int>(params.intrinsics.back().size()) != params.models.back()->num_params)
+      throw std::invalid_argument("intrinsics[" + std::to_string(c) + "] has the wrong length");
+  }
+  params.cam_from_rig = PosesFromArrays(cam_R, cam_t);
+  params.rig_from_target = PosesFromArrays(pos_R, pos_t);
+  params.points = ToVector(points);
+  Observations obs{ToVector(obs_camera), ToVector(obs_position), ToVector(obs_point),
+                   ToVector(pixels), ToVector(weights)};
+  if (options.fixed_intrinsics.size() != models.size())
+    throw std::invalid_argument("fixed_intrinsics needs one entry per camera");
+  ceres::LinearSolverType solver_type;
+  if (options.linear_solver != "auto" &&
+      !ceres::StringToLinearSolverType(options.linear_solver, &solver_type))
+    throw std::invalid_argument("unknown linear solver '" + options.linear_solver + "'");
+  const auto num_obs = static_cast<py::ssize_t>(obs.size());
+  const auto num_positions = static_cast<py::ssize_t>(params.rig_from_target.size());
+  SolveOutput out;
+  {
+    py::gil_scoped_release release;  // everything below touches no Python object
+    BundleAdjuster adjuster(std::move(params), std::move(obs), options);
+    out = adjuster.Run();
+  }
+  return OutputToPython(out, num_obs, num_positions);
+}
+
+}  // namespace
+}  // namespace rigcal
+
+PYBIND11_MODULE(_bundle, m) {
+  using rigcal::SolveOptions;
+  m.doc() = "rigcal bundle adjuster (Ceres); use rigcal.calib.bundle instead";
+  py::class_<SolveOptions>(m, "SolveOptions")
+      .def(py::init<>())
+      .def_readwrite("vary_intrinsics", &SolveOptions::vary_intrinsics)
+      .def_readwrite("vary_extrinsics", &SolveOptions::vary_extrinsics)
+      .def_readwrite("vary_motion", &SolveOptions::vary_motion)
+      .def_readwrite("reference_camera", &SolveOptions::reference_camera)
+      .def_readwrite("fixed_intrinsics", &SolveOptions::fixed_intrinsics)
+      .def_readwrite("loss", &SolveOptions::loss)
+      .def_readwrite("loss_scale", &SolveOptions::loss_scale)
+      .def_readwrite("max_iterations", &SolveOptions::max_iterations)
+      .def_readwrite("function_tolerance", &SolveOptions::function_tolerance)
+      .def_readwrite("gradient_tolerance", &SolveOptions::gradient_tolerance)
+      .def_readwrite("parameter_tolerance", &SolveOptions::parameter_tolerance)
+      .def_readwrite("outlier_threshold", &SolveOptions::outlier_threshold)
+      .def_readwrite("max_outlier_rounds", &SolveOptions::max_outlier_rounds)
+      .def_readwrite("linear_solver", &SolveOptions::linear_solver)
+      .def_readwrite("compute_covariance", &SolveOptions::compute_covariance)
+      .def_readwrite("num_threads", &SolveOptions::num_threads);
+  m.def("solve", &rigcal::Solve, py::arg("models"), py::arg("intrinsics"), py::arg("cam_R"),
+        py::arg("cam_t"), py::arg("pos_R"), py::arg("pos_t"), py::arg("points"),
+        py::arg("obs_camera"), py::arg("obs_position"), py::arg("obs_point"), py::arg("pixels"),
+        py::arg("weights"), py::arg("options"));
+  m.def("sparse_available", [] {
+    return ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE) ||
+           ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::EIGEN_SPARSE);
+  });
+}

@@ -1,0 +1,386 @@
+"""Bundle adjuster (calib/bundle.py, calib/native/bundle.cc) on synthetic truth."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rigcal.calib import project, unproject
+from rigcal.calib.bench_bundle import IMAGE_SIZE, make_synthetic_rig
+from rigcal.calib.bundle import (BundleOptions, BundleProblem, Observations, bundle_adjust)
+from rigcal.calib.poses import matrix_from_pose, rotvec_from_matrix
+from rigcal.errors import InputError
+
+# Exact data: the solution is limited only by Ceres' stopping tolerances and
+# round-off; these bounds are ~100x above what is reached (measured 1e-7 px,
+# 1e-10 m / rad), and far below any error a wrong model or pose would leave.
+EXACT_PROJECTION_PX = 1e-5      # max projection difference over the imager
+EXACT_POSE_M = 1e-8             # translation error, metres
+EXACT_POSE_RAD = 1e-8           # rotation error, radians
+EXACT_RMS_PX = 1e-6             # final reprojection RMS
+# Exactly-held blocks only go through R -> quaternion -> R (a few ulp).
+HELD_FIXED = 1e-14
+
+SLM = BundleOptions()
+LM = BundleOptions(vary_motion=False)
+
+
+def imager_grid(step_px: float = 40.0) -> np.ndarray:
+    """(G, 2) pixels covering the imager."""
+    width, height = IMAGE_SIZE
+    u, v = np.meshgrid(np.arange(0, width, step_px), np.arange(0, height, step_px))
+    return np.stack([u.ravel(), v.ravel()], -1)
+
+
+def projection_difference_px(model: str, estimate, truth, pixels=None) -> float:
+    """Max over `pixels` (G, 2) (default: the whole imager) of
+    |project_estimate(ray) - pixel| for the true rays."""
+    pixels = imager_grid() if pixels is None else pixels
+    rays = unproject(pixels, model, truth)
+    return float(np.nanmax(np.linalg.norm(project(rays, model, estimate) - pixels, axis=1)))
+
+
+def rotation_errors_rad(R_estimate, R_truth) -> np.ndarray:
+    """(n, 3) left-perturbation rotation vectors w with R_est = Exp(w) R_true."""
+    return rotvec_from_matrix(R_estimate @ np.swapaxes(R_truth, -1, -2))
+
+
+def assert_recovers_truth(result, rig):
+    assert result.converged, result.report
+    assert result.rms_px < EXACT_RMS_PX
+    for c, model in enumerate(rig.problem.models):
+        assert projection_difference_px(model, result.intrinsics[c],
+                                        rig.intrinsics[c]) < EXACT_PROJECTION_PX
+    for estimate, truth in ((result.cam_from_rig, rig.cam_from_rig),
+                            (result.rig_from_target, rig.rig_from_target)):
+        assert np.abs(estimate.t - truth.t).max() < EXACT_POSE_M
+        assert np.abs(rotation_errors_rad(estimate.R, truth.R)).max() < EXACT_POSE_RAD
+
+
+# ----------------------------------------------------------- exact data --
+
+@pytest.mark.parametrize("model", ["opencv5", "personnaz"])
+def test_single_camera_recovers_truth(model):
+    rig = make_synthetic_rig(models=[model], num_positions=12, seed=11)
+    result = bundle_adjust(rig.problem, SLM)
+    assert_recovers_truth(result, rig)
+    assert result.linear_solver == "DENSE_SCHUR"  # positions eliminated first
+    assert not result.outliers.any()
+
+
+@pytest.mark.parametrize("models", [["opencv5", "opencv5"],
+                                    ["opencv5", "personnaz", "opencv4", "pinhole"]])
+def test_rig_recovers_truth_jointly(models):
+    rig = make_synthetic_rig(models=models, num_positions=10, seed=12)
+    result = bundle_adjust(rig.problem, SLM)
+    assert_recovers_truth(result, rig)
+    # The reference camera is the rig frame: held at identity.
+    np.testing.assert_allclose(result.cam_from_rig.R[0], np.eye(3), atol=HELD_FIXED)
+    np.testing.assert_allclose(result.cam_from_rig.t[0], 0.0, atol=HELD_FIXED)
+
+
+def test_motion_fixed_lm_recovers_rig_and_keeps_motion():
+    rig = make_synthetic_rig(models=["opencv5"] * 3, num_positions=8, seed=13,
+                             perturb_motion=False)
+    result = bundle_adjust(rig.problem, LM)
+    assert_recovers_truth(result, rig)
+    assert "SCHUR" not in result.linear_solver
+    np.testing.assert_allclose(result.rig_from_target.R, rig.rig_from_target.R, atol=HELD_FIXED)
+    np.testing.assert_allclose(result.rig_from_target.t, rig.rig_from_target.t, atol=HELD_FIXED)
+
+
+def test_lm_then_slm_on_perturbed_motion():
+    """Personnaz §4.1: LM with a wrong motion cannot reach the truth; SLM then does."""
+    rig = make_synthetic_rig(models=["opencv5"] * 2, num_positions=8, seed=14)
+    lm = bundle_adjust(rig.problem, LM)
+    assert lm.rms_px > 0.1  # the motion error (~1 cm, 0.02 rad) shows in the pixels
+    slm = bundle_adjust(dataclasses.replace(rig.problem, intrinsics=lm.intrinsics,
+                                            cam_from_rig=lm.cam_from_rig), SLM)
+    assert_recovers_truth(slm, rig)
+
+
+def test_fixed_blocks_and_masks_are_held():
+    rig = make_synthetic_rig(models=["opencv5", "personnaz"], num_positions=8, seed=15)
+    start = rig.problem
+    held = bundle_adjust(start, BundleOptions(vary_intrinsics=False))
+    for c in range(2):
+        np.testing.assert_array_equal(held.intrinsics[c], start.intrinsics[c])
+    masked = bundle_adjust(start, BundleOptions(fixed_intrinsics=[("cx", "cy"), ("xc", "yc")]))
+    np.testing.assert_array_equal(masked.intrinsics[0][2:4], start.intrinsics[0][2:4])
+    np.testing.assert_array_equal(masked.intrinsics[1][7:9], start.intrinsics[1][7:9])
+    assert np.all(masked.intrinsics[0][[0, 1, 4]] != start.intrinsics[0][[0, 1, 4]])
+    assert np.isnan(masked.intrinsics_std[0][2]) or not masked.covariance  # not estimated
+    no_extrinsics = bundle_adjust(start, BundleOptions(vary_extrinsics=False))
+    np.testing.assert_allclose(no_extrinsics.cam_from_rig.t, start.cam_from_rig.t,
+                               atol=HELD_FIXED)
+
+
+@pytest.mark.parametrize("solver", ["SPARSE_SCHUR", "ITERATIVE_SCHUR"])
+def test_forced_linear_solvers_agree(solver):
+    rig = make_synthetic_rig(models=["opencv5"] * 2, num_positions=8, seed=16)
+    result = bundle_adjust(rig.problem, BundleOptions(linear_solver=solver,
+                                                      max_iterations=200))
+    assert result.linear_solver == solver
+    assert_recovers_truth(result, rig)
+
+
+# ------------------------------------------------------- noise, covariance --
+
+NOISE_PX = 0.5
+SEEDS = tuple(range(21, 29))
+# mean of z^2 for z ~ N(0, 1) is 1; over ~400 (correlated within a seed) values its
+# spread is ~0.15-0.3.  A std wrong by 2x gives 4 or 0.25: outside.
+Z2_BOUNDS = (0.5, 2.0)
+Z_MAX = 5.0  # no single normalized error beyond 5 sigma
+
+
+def normalized_errors(seed: int):
+    """(z of intrinsics and cam_from_rig translations, z of all rotations) for one seed."""
+    rig = make_synthetic_rig(models=["opencv5", "personnaz"], num_positions=10, seed=seed,
+                             rows=9, cols=7, spacing_m=0.06, noise_px=NOISE_PX)
+    result = bundle_adjust(rig.problem, BundleOptions(compute_covariance=True))
+    assert result.covariance_status == "ok"
+    z = [(result.intrinsics[c] - rig.intrinsics[c]) / result.intrinsics_std[c]
+         for c in range(2)]
+    z.append((result.cam_from_rig.t[1] - rig.cam_from_rig.t[1]) / result.cam_from_rig_std[1, 3:])
+    z.append((result.rig_from_target.t - rig.rig_from_target.t).ravel()
+             / result.rig_from_target_std[:, 3:].ravel())
+    z_rotation = [
+        rotation_errors_rad(result.cam_from_rig.R[1:], rig.cam_from_rig.R[1:]).ravel()
+        / result.cam_from_rig_std[1:, :3].ravel(),
+        rotation_errors_rad(result.rig_from_target.R, rig.rig_from_target.R).ravel()
+        / result.rig_from_target_std[:, :3].ravel()]
+    return np.concatenate(z), np.concatenate(z_rotation), result
+
+
+def test_normalized_errors_are_standard_normal():
+    zs, zr = [], []
+    for seed in SEEDS:
+        z, z_rotation, result = normalized_errors(seed)
+        # the residual variance estimates the true per-coordinate noise
+        assert 0.8 * NOISE_PX ** 2 < result.residual_variance < 1.2 * NOISE_PX ** 2
+        zs.append(z)
+        zr.append(z_rotation)
+    zs, zr = np.concatenate(zs), np.concatenate(zr)
+    for values in (zs, zr):
+        assert Z2_BOUNDS[0] < np.mean(values ** 2) < Z2_BOUNDS[1], np.mean(values ** 2)
+        assert np.abs(values).max() < Z_MAX
+
+
+def test_covariance_labels_and_symmetry():
+    rig = make_synthetic_rig(models=["opencv5", "opencv5"], num_positions=6, seed=25,
+                             noise_px=NOISE_PX)
+    result = bundle_adjust(rig.problem, BundleOptions(compute_covariance=True,
+                                                      fixed_intrinsics=("cx", "cy")))
+    cov = result.covariance
+    assert cov.matrix.shape == (len(cov.labels),) * 2 == (2 * 7 + 6,) * 2
+    np.testing.assert_allclose(cov.matrix, cov.matrix.T, rtol=0, atol=0)
+    assert np.all(np.linalg.eigvalsh(cov.matrix) > 0)
+    assert [label.name for label in cov.labels[:7]] == ["fx", "fy", "k1", "k2", "p1", "p2",
+                                                        "k3"]
+    assert cov.labels[-1] == ("cam_from_rig", 1, "tz")
+    assert np.all(np.isnan(result.intrinsics_std[0][2:4]))
+    assert np.all(np.isnan(result.cam_from_rig_std[0]))  # the reference camera
+    assert result.rig_from_target_covariance.shape == (6, 6, 6)
+
+
+def test_uniform_weights_change_nothing():
+    """Scaling every weight scales chi and the residual variance, not the solution or std."""
+    rig = make_synthetic_rig(models=["opencv5"], num_positions=6, seed=26, noise_px=NOISE_PX)
+    options = BundleOptions(compute_covariance=True)
+    plain = bundle_adjust(rig.problem, options)
+    obs = dataclasses.replace(rig.problem.observations,
+                              weights=np.full(rig.problem.observations.camera.size, 4.0))
+    weighted = bundle_adjust(dataclasses.replace(rig.problem, observations=obs), options)
+    np.testing.assert_allclose(weighted.intrinsics[0], plain.intrinsics[0], rtol=1e-9)
+    np.testing.assert_allclose(weighted.intrinsics_std[0], plain.intrinsics_std[0], rtol=1e-6)
+    np.testing.assert_allclose(weighted.residual_variance, 4 * plain.residual_variance,
+                               rtol=1e-9)
+
+
+def test_rank_deficient_covariance_is_a_status_not_a_crash():
+    """Personnaz with k1 = k2 = 0 held fixed: the distortion centre has no effect
+    (d pixel / d xc = 1 - L = 0), so the Jacobian has zero columns."""
+    truth = [900.0, 905.0, 640.0, 480.0, 0.5, 0.0, 0.0, 650.0, 470.0]
+    rig = make_synthetic_rig(models=["personnaz"], num_positions=6, seed=27,
+                             intrinsics=[truth])
+    start = list(rig.problem.intrinsics)
+    start[0] = np.where(np.isin(np.arange(9), [5, 6]), 0.0, start[0])
+    problem = dataclasses.replace(rig.problem, intrinsics=start)
+    result = bundle_adjust(problem, BundleOptions(compute_covariance=True,
+                                                  fixed_intrinsics=("k1", "k2")))
+    assert result.covariance_status.startswith("failed")
+    assert result.covariance is None and np.all(np.isnan(result.intrinsics_std[0]))
+    assert result.rms_px < EXACT_RMS_PX  # the solve itself is fine
+
+
+# -------------------------------------------------------------- outliers --
+
+OUTLIER_NOISE_PX = 0.2
+OUTLIER_THRESHOLD_PX = 3.0  # 15 sigma of the noise; the injected errors are 25 px
+# RMS of (predicted - true) pixels over the data: the noise averaged over
+# ~3000 observations for ~70 parameters leaves ~0.03 px; a fit pulled by the
+# 25 px outliers is off by several tenths.
+PREDICTION_RMS_PX = 0.1
+# Once the outliers are gone, every inlier error is < 1 px (5 sigma), where
+# Huber is exactly quadratic: the result is the least-squares fit of the inliers,
+# up to where each solve stopped (function_tolerance): a small fraction of a std.
+SAME_FIT_STD = 0.01
+
+
+def prediction_rms_px(result, rig) -> float:
+    predicted = result.residuals + rig.problem.observations.pixels
+    return float(np.sqrt(np.mean(np.sum((predicted - rig.clean_pixels) ** 2, axis=1))))
+
+
+def test_robust_loss_rejects_and_reports_injected_outliers():
+    rig = make_synthetic_rig(models=["opencv5", "opencv5"], num_positions=8, seed=31,
+                             noise_px=OUTLIER_NOISE_PX, outlier_fraction=0.03)
+    assert rig.injected_outliers.sum() > 20
+    result = bundle_adjust(rig.problem, BundleOptions(
+        loss="huber", loss_scale_px=1.0, outlier_threshold_px=OUTLIER_THRESHOLD_PX))
+    np.testing.assert_array_equal(result.outliers, rig.injected_outliers)
+    assert np.all(result.outlier_round[result.outliers] >= 0)
+    assert result.rounds >= 2 and result.warnings == ()
+    assert result.rms_px < 2 * OUTLIER_NOISE_PX
+    assert prediction_rms_px(result, rig) < PREDICTION_RMS_PX
+
+    keep = ~rig.injected_outliers
+    obs = rig.problem.observations
+    inliers_only = dataclasses.replace(rig.problem, observations=Observations(
+        obs.camera[keep], obs.position[keep], obs.point[keep], obs.pixels[keep]))
+    reference = bundle_adjust(inliers_only, BundleOptions(compute_covariance=True))
+    for c in range(2):
+        difference = np.abs(result.intrinsics[c] - reference.intrinsics[c])
+        assert np.all(difference < SAME_FIT_STD * reference.intrinsics_std[c])
+
+
+def test_without_threshold_nothing_is_rejected():
+    rig = make_synthetic_rig(models=["opencv5"], num_positions=8, seed=32,
+                             noise_px=OUTLIER_NOISE_PX, outlier_fraction=0.03)
+    plain = bundle_adjust(rig.problem)
+    assert prediction_rms_px(plain, rig) > 2 * PREDICTION_RMS_PX  # the outliers do harm
+    result = bundle_adjust(rig.problem, BundleOptions(loss="cauchy", loss_scale_px=1.0))
+    assert not result.outliers.any() and result.rounds == 1
+    assert prediction_rms_px(result, rig) < PREDICTION_RMS_PX
+
+
+# ------------------------------------------------------------ bad inputs --
+
+@pytest.fixture(scope="module")
+def small_problem() -> BundleProblem:
+    return make_synthetic_rig(models=["opencv5", "opencv5"], num_positions=4, seed=41,
+                              rows=6, cols=5).problem
+
+
+def _replace_obs(problem, **changes):
+    return dataclasses.replace(problem, observations=dataclasses.replace(problem.observations,
+                                                                         **changes))
+
+
+def _set(array, index, value):
+    array = np.array(array, copy=True)
+    array[index] = value
+    return array
+
+
+def _bad_rotation(pose, index, R):
+    return (_set(pose.R, index, R), pose.t)
+
+
+BAD_PROBLEMS = {
+    "nan pixel": (lambda p: _replace_obs(p, pixels=_set(p.observations.pixels, (3, 0), np.nan)),
+                  "observations.pixels"),
+    "camera out of range": (lambda p: _replace_obs(p, camera=_set(p.observations.camera, 0, 2)),
+                            "observations.camera"),
+    "position out of range": (lambda p: _replace_obs(
+        p, position=_set(p.observations.position, 0, 4)), "observations.position"),
+    "negative point index": (lambda p: _replace_obs(p, point=_set(p.observations.point, 5, -1)),
+                             "observations.point"),
+    "float indices": (lambda p: _replace_obs(p, camera=p.observations.camera.astype(float)),
+                      "observations.camera"),
+    "indices wrong length": (lambda p: _replace_obs(p, point=p.observations.point[:-1]),
+                             "observations.point"),
+    "zero weight": (lambda p: _replace_obs(
+        p, weights=_set(np.ones(p.observations.camera.size), 0, 0.0)), "observations.weights"),
+    "wrong params length": (lambda p: dataclasses.replace(
+        p, intrinsics=[p.intrinsics[0][:8], p.intrinsics[1]]), "intrinsics[0]"),
+    "nan intrinsics": (lambda p: dataclasses.replace(
+        p, intrinsics=[p.intrinsics[0], _set(p.intrinsics[1], 0, np.nan)]), "intrinsics[1]"),
+    "missing intrinsics": (lambda p: dataclasses.replace(p, intrinsics=p.intrinsics[:1]),
+                           "intrinsics"),
+    "unknown model": (lambda p: dataclasses.replace(p, models=["opencv5", "fisheye9"]),
+                      "models[1]"),
+    "non-rotation R": (lambda p: dataclasses.replace(
+        p, rig_from_target=_bad_rotation(p.rig_from_target, 2, 1.01 * np.eye(3))),
+        "rig_from_target.R"),
+    "reflection R": (lambda p: dataclasses.replace(
+        p, cam_from_rig=_bad_rotation(p.cam_from_rig, 1, np.diag([1.0, 1.0, -1.0]))),
+        "cam_from_rig.R"),
+    "4x4 bad last row": (lambda p: dataclasses.replace(
+        p, rig_from_target=_set(matrix_from_pose(*p.rig_from_target), (0, 3, 0), 1.0)),
+        "rig_from_target"),
+    "pose count": (lambda p: dataclasses.replace(
+        p, cam_from_rig=(p.cam_from_rig.R[:1], p.cam_from_rig.t[:1])), "cam_from_rig"),
+    "target points shape": (lambda p: dataclasses.replace(p, target_points=p.target_points[:, :2]),
+                            "target_points"),
+    "too few observations of a position": (lambda p: _replace_obs(
+        p, **{f: getattr(p.observations, f)[(p.observations.position != 3)
+                                             | (np.arange(p.observations.camera.size) < 50)]
+              for f in ("camera", "position", "point", "pixels")}), "observations.position"),
+    "point behind the camera": (lambda p: dataclasses.replace(
+        p, rig_from_target=(p.rig_from_target.R,
+                            _set(p.rig_from_target.t, (1, 2), -1.0))), "rig_from_target"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_PROBLEMS))
+def test_bad_problems_raise_input_error_naming_the_argument(small_problem, case):
+    make_bad, argument = BAD_PROBLEMS[case]
+    bad = make_bad(small_problem)
+    with pytest.raises(InputError) as error:
+        bundle_adjust(bad)
+    assert error.value.source == argument, str(error.value)
+
+
+BAD_OPTIONS = {
+    "unknown loss": (dict(loss="l1"), "options.loss"),
+    "zero loss scale": (dict(loss="huber", loss_scale_px=0.0), "options.loss_scale_px"),
+    "negative threshold": (dict(outlier_threshold_px=-1.0), "options.outlier_threshold_px"),
+    "zero iterations": (dict(max_iterations=0), "options.max_iterations"),
+    "nan tolerance": (dict(function_tolerance=np.nan), "options.function_tolerance"),
+    "unknown solver": (dict(linear_solver="CHOLMOD"), "options.linear_solver"),
+    "schur with fixed motion": (dict(linear_solver="DENSE_SCHUR", vary_motion=False),
+                                "options.linear_solver"),
+    "free gauge": (dict(reference_camera=None), "options.reference_camera"),
+    "reference out of range": (dict(reference_camera=2), "options.reference_camera"),
+    "unknown fixed parameter": (dict(fixed_intrinsics=("cx", "k9")),
+                                "options.fixed_intrinsics[0]"),
+    "wrong mask length": (dict(fixed_intrinsics=[np.zeros(4, bool), None]),
+                          "options.fixed_intrinsics[0]"),
+    "fixed per camera count": (dict(fixed_intrinsics=[("cx",)] * 3),
+                               "options.fixed_intrinsics"),
+    "zero threads": (dict(num_threads=0), "options.num_threads"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_OPTIONS))
+def test_bad_options_raise_input_error_naming_the_option(small_problem, case):
+    changes, argument = BAD_OPTIONS[case]
+    with pytest.raises(InputError) as error:
+        bundle_adjust(small_problem, BundleOptions(**changes))
+    assert error.value.source == argument, str(error.value)
+
+
+def test_wrong_types_raise_type_error(small_problem):
+    with pytest.raises(TypeError):
+        bundle_adjust("problem.yaml")
+    with pytest.raises(TypeError):
+        bundle_adjust(small_problem, {"loss": "huber"})
+
+
+def test_no_convergence_is_reported_not_raised(small_problem):
+    result = bundle_adjust(small_problem, BundleOptions(max_iterations=1))
+    assert result.termination == "NO_CONVERGENCE" and not result.converged
+    assert result.iterations == 1
