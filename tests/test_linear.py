@@ -224,3 +224,48 @@ def test_decompose_projection_bad_inputs(P, error):
     with pytest.raises(error) as info:
         linear.decompose_projection(P)
     assert info.value.source == "P"
+
+
+@pytest.mark.realdata
+def test_vgg_house_dlt_and_toscani_match_the_published_cameras(shared_data):
+    """Real data (VGG Model House, 10 views, 102-460 points each): the linear
+    estimates reproject within 2 % of the published (bundle-adjusted) cameras'
+    RMS (measured: at most 0.4 % worse), and the published P decomposes exactly."""
+    from vgg_house_data import load_house
+    house = load_house(shared_data)
+    for view in range(10):
+        seen = np.all(np.isfinite(house.observations[view]), axis=1)
+        points, pixels = house.points[seen], house.observations[view][seen]
+        published = linear.reprojection_rms(house.P[view], points, pixels)
+        for method in (linear.dlt, linear.toscani):
+            result = method(points, pixels, zero_skew=False)
+            assert result.rms_px < 1.02 * published, (view, method.__name__)
+        K, R, t = linear.decompose_projection(house.P[view])
+        again = K @ np.column_stack([R, t])
+        scale = house.P[view][2, 3] / again[2, 3]
+        assert relative_error(scale * again, house.P[view]) < EXACT_RELATIVE
+
+
+def test_agrees_with_opencv(scene, rng):
+    """Cross-checks: cv2.decomposeProjectionMatrix on P (closed form: agrees to
+    rounding); cv2.findHomography (plain least squares) on a plane: agrees to 1e-6
+    relative, and ours fits the exact data better (measured: 1.7e-13 px vs OpenCV's
+    6e-6 px worst residual, OpenCV's solver stopping early)."""
+    import cv2
+    points, R, t = scene
+    P = 3.0 * K_SKEW @ np.column_stack([R, t])
+    K_cv, R_cv, centre_h = cv2.decomposeProjectionMatrix(P)[:3]
+    K, R_ours, t_ours = linear.decompose_projection(P)
+    assert relative_error(K, K_cv / K_cv[2, 2]) < EXACT_RELATIVE
+    assert np.abs(R_ours - R_cv).max() < EXACT_ROTATION
+    centre = centre_h[:3, 0] / centre_h[3, 0]
+    assert np.abs(-R_ours.T @ t_ours - centre).max() < EXACT_TRANSLATION_M
+    planes, pixels = plane_views(rng, K_SKEW, 1)
+    H_cv = cv2.findHomography(planes[0], pixels[0], 0)[0]
+    H = linear.homography(planes[0], pixels[0])
+    assert relative_error(H / H[2, 2], H_cv) < 1e-6
+
+    def worst_px(homography):
+        image = np.column_stack([planes[0], np.ones(len(planes[0]))]) @ homography.T
+        return np.abs(image[:, :2] / image[:, 2:] - pixels[0]).max()
+    assert worst_px(H) < 1e-9 and worst_px(H) <= worst_px(H_cv)

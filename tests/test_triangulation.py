@@ -206,3 +206,47 @@ def test_bad_inputs(call, argument):
     with pytest.raises(InputError) as info:
         call()
     assert info.value.source == argument
+
+
+@pytest.mark.realdata
+def test_vgg_house_reproduces_published_points(shared_data):
+    """Real data (VGG Model House, 672 points in 2-10 views, scene ~6 units):
+    linear DLT lands within 0.01 units (median; measured 2.2e-3) of the published
+    points; Gauss–Newton in pixels, which those bundle-adjusted points minimize,
+    within 1e-4 (measured 3.2e-5) and never raises a point's reprojection error."""
+    from vgg_house_data import load_house
+    from rigcal.calib import linear
+    house = load_house(shared_data)
+    linear_result = tri.triangulate_linear(house.observations, house.P)
+    assert np.all(linear_result.ok)
+    assert np.median(np.linalg.norm(linear_result.points - house.points, axis=1)) < 1e-2
+    cameras = [linear.decompose_projection(P) for P in house.P]
+    params = [[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], c.K[0, 1]] for c in cameras]
+    refined = tri.triangulate_views(house.observations, models=["pinhole_skew"] * 10,
+                                    params=params,
+                                    R_cam_from_world=np.stack([c.R for c in cameras]),
+                                    t_cam_from_world=np.stack([c.t for c in cameras]))
+    assert np.all(refined.ok)
+    assert np.median(np.linalg.norm(refined.points - house.points, axis=1)) < 1e-4
+    assert np.all(refined.reprojection_error <= linear_result.reprojection_error + 1e-9)
+
+
+@pytest.mark.realdata
+def test_vgg_house_unmirrored_frame_is_reported_behind(shared_data):
+    """The published (left-handed) frame: every point is flagged, none raises."""
+    from vgg_house_data import load_house
+    house = load_house(shared_data)
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0])
+    result = tri.triangulate_linear(house.observations, house.P @ mirror)
+    assert np.all(result.status == Status.BEHIND_CAMERA)
+
+
+def test_linear_agrees_with_opencv(rng):
+    """cv2.triangulatePoints (two-view DLT) on exact data: the same points."""
+    import cv2
+    X = points(rng, 50)
+    x0, x1 = pinhole(P0, X), pinhole(P1, X)
+    homogeneous = cv2.triangulatePoints(P0, P1, x0.T.copy(), x1.T.copy())
+    theirs = (homogeneous[:3] / homogeneous[3]).T
+    ours = tri.triangulate_linear(np.stack([x0, x1]), np.stack([P0, P1])).points
+    assert np.abs(ours - theirs).max() < EXACT_M
