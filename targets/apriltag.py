@@ -1,0 +1,455 @@
+"""AprilTag and AprilGrid detection: libapriltag 3.3 + sub-pixel edge refinement.
+
+Pipeline of `detect_tags`:
+  1. libapriltag (rigcal.targets._apriltag, GIL released) finds and decodes quads, on one or
+     more preprocessed copies of the image (`DetectionPass`).  Kalibr's AprilGrid prints a
+     small black square at each gap crossing whose corners touch the four tags' corners; the
+     touching blacks merge into one connected component and libapriltag's quad fit then fails.
+     A grey-level dilation (bright regions grow by a pixel or two) cuts those contacts; the
+     2-bit black border and the bit cells survive it.  Passes are merged by tag id.
+  2. Corner refinement on the *original* image (`refine_corners_by_edges`): each tag side is
+     sampled along its normal, the sub-pixel position where the profile rises through the
+     mid-level between the black border and the white surround is found on every profile, a line is fitted
+     (total least squares, one robust re-weighting), and the corners are the intersections of
+     adjacent side lines.  A step edge blurred by a symmetric PSF crosses its mid-level at the
+     true edge, so the estimate has no blur bias, unlike a corner detector on an L-junction,
+     whose blurred corner is rounded towards the inside (measured in tests/test_apriltag.py).
+  3. `assemble_aprilgrid`: tag ids -> point ids 4*tag_id + k and 3-D corners.
+
+Pixels: (0, 0) is the centre of the top-left pixel (libapriltag's half-pixel offset is removed
+in the native module).  Corner order k = 0..3 is libapriltag's: bottom-left, bottom-right,
+top-right, top-left of the upright printed tag, which is Kalibr's AprilGrid corner order.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Sequence
+
+import cv2
+import numpy as np
+
+from rigcal.targets import _apriltag
+
+DETECTOR_VERSION = "1"
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectionPass:
+    """One preprocessed copy of the image that libapriltag searches.
+
+    upsample     integer zoom (cubic) before the search; >1 helps small tags
+    dilate_px    side of the square grey-dilation kernel, in pixels of the zoomed image
+                 (0 = none); cuts corner contacts between neighbouring black regions
+    decimate     libapriltag's quad_decimate for this pass (on the zoomed image)
+    """
+
+    upsample: int = 1
+    dilate_px: int = 0
+    decimate: float = 2.0
+
+
+PLAIN_TAG_PASSES = (DetectionPass(upsample=1, dilate_px=0, decimate=2.0),)
+# Chosen on ../shared/data/aprilgrid-images (see README section "AprilGrid detection").
+APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=1.0),
+                    DetectionPass(upsample=2, dilate_px=4, decimate=2.0))
+
+REFINEMENTS = ("edges", "cornersubpix", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class AprilTagOptions:
+    """Detector options (libapriltag's, plus rigcal's passes and refinement).
+
+    family             libapriltag family name, e.g. "tag36h11"
+    black_border_bits  width of the printed black border in bit cells (Kalibr AprilGrid: 2)
+    passes             preprocessed copies searched; detections merged by id
+    quad_sigma, refine_edges, decode_sharpening, nthreads, max_hamming: libapriltag's options
+    refine             "edges" (line fits, default), "cornersubpix" (cv2) or "none"
+    min_decision_margin  detections with a lower libapriltag decision margin are dropped
+    """
+
+    family: str = "tag36h11"
+    black_border_bits: int = 1
+    passes: tuple[DetectionPass, ...] = PLAIN_TAG_PASSES
+    quad_sigma: float = 0.0
+    refine_edges: bool = True
+    decode_sharpening: float = 0.25
+    nthreads: int = 1
+    max_hamming: int = 1
+    refine: str = "edges"
+    min_decision_margin: float = 10.0
+
+    def as_json(self) -> dict:
+        """JSON-ready form (for the detection file's detector.options)."""
+        return {**dataclasses.asdict(self), "passes": [dataclasses.asdict(p) for p in self.passes]}
+
+
+class TagDetections(NamedTuple):
+    """Tags found in one image (N tags).
+
+    ids              (N,) int
+    corners          (N, 4, 2) pixels, corner order bottom-left, bottom-right, top-right, top-left
+    hamming          (N,) bits corrected
+    decision_margin  (N,) libapriltag's decode margin
+    refined          (N,) bool: the sub-pixel refinement succeeded (else libapriltag's corners)
+    """
+
+    ids: np.ndarray
+    corners: np.ndarray
+    hamming: np.ndarray
+    decision_margin: np.ndarray
+    refined: np.ndarray
+
+
+def _empty_detections() -> TagDetections:
+    return TagDetections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, int), np.zeros(0),
+                         np.zeros(0, bool))
+
+
+def as_grey_u8(image: np.ndarray, *, name: str = "image") -> np.ndarray:
+    """(H, W) or (H, W, 3|4) uint8/uint16/float image -> (H, W) uint8.
+
+    16-bit images keep their top 8 bits; colour is converted with OpenCV's BGR weights.
+    """
+    image = np.asarray(image)
+    if image.ndim == 3 and image.shape[2] in (3, 4):
+        code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        image = cv2.cvtColor(image, code)
+    if image.ndim != 2 or min(image.shape) < 8:
+        raise ValueError(f"{name} must be an (H, W) or (H, W, 3) image of at least 8x8 pixels, "
+                         f"got shape {image.shape}")
+    if image.dtype == np.uint8:
+        return np.ascontiguousarray(image)
+    if image.dtype == np.uint16:
+        return (image >> 8).astype(np.uint8)
+    if np.issubdtype(image.dtype, np.floating):
+        if not np.all(np.isfinite(image)):
+            raise ValueError(f"{name} has NaN or infinite pixels")
+        return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    raise TypeError(f"{name} must be uint8, uint16 or float, got {image.dtype}")
+
+
+def _validate_options(options: AprilTagOptions) -> None:
+    if not isinstance(options, AprilTagOptions):
+        raise TypeError(f"options must be AprilTagOptions, got {type(options).__name__}")
+    if options.family not in _apriltag.stock_families():
+        raise ValueError(f"options.family: unknown tag family {options.family!r}; known: "
+                         f"{', '.join(_apriltag.stock_families())}")
+    if options.refine not in REFINEMENTS:
+        raise ValueError(f"options.refine must be one of {REFINEMENTS}, got {options.refine!r}")
+    if not options.passes:
+        raise ValueError("options.passes must not be empty")
+    for p in options.passes:
+        if p.upsample < 1 or p.dilate_px < 0 or p.decimate < 1:
+            raise ValueError(f"options.passes: bad pass {p} (upsample >= 1, dilate_px >= 0, "
+                             "decimate >= 1)")
+
+
+def _native_detector(options: AprilTagOptions, decimate: float) -> "_apriltag.Detector":
+    native = _apriltag.DetectorOptions()
+    native.quad_decimate = decimate
+    native.quad_sigma = options.quad_sigma
+    native.refine_edges = options.refine_edges
+    native.decode_sharpening = options.decode_sharpening
+    native.nthreads = options.nthreads
+    native.max_hamming = options.max_hamming
+    return _apriltag.Detector(options.family, options.black_border_bits, native)
+
+
+def _preprocess(image: np.ndarray, p: DetectionPass) -> np.ndarray:
+    if p.upsample > 1:
+        image = cv2.resize(image, None, fx=p.upsample, fy=p.upsample,
+                           interpolation=cv2.INTER_CUBIC)
+    if p.dilate_px > 0:
+        image = cv2.dilate(image, np.ones((p.dilate_px, p.dilate_px), np.uint8))
+    return image
+
+
+def _to_original_pixels(points: np.ndarray, p: DetectionPass) -> np.ndarray:
+    """Pass-image pixels -> original pixels (undo the dilation's shift, then the zoom)."""
+    # An even kernel's anchor (k // 2) is half a pixel off its centre: output(x) = D(x - 0.5).
+    shift = 0.5 if p.dilate_px % 2 == 0 and p.dilate_px > 0 else 0.0
+    # cv2.resize maps zoomed pixel centres x_z to (x_z + 0.5) / u - 0.5.
+    return (points - shift + 0.5) / p.upsample - 0.5
+
+
+def _run_pass(grey: np.ndarray, p: DetectionPass, options: AprilTagOptions) -> TagDetections:
+    ids, hamming, margin, corners, _, _ = _native_detector(options, p.decimate).detect(
+        _preprocess(grey, p))
+    keep = margin >= options.min_decision_margin
+    return TagDetections(ids[keep].astype(int), _to_original_pixels(corners[keep], p),
+                         hamming[keep].astype(int), margin[keep].astype(float),
+                         np.zeros(int(keep.sum()), bool))
+
+
+def _concatenate(parts: Sequence[TagDetections]) -> TagDetections:
+    if not parts:
+        return _empty_detections()
+    return TagDetections(*(np.concatenate([getattr(d, f) for d in parts])
+                           for f in TagDetections._fields))
+
+
+def _select(d: TagDetections, index: np.ndarray) -> TagDetections:
+    return TagDetections(*(getattr(d, f)[index] for f in TagDetections._fields))
+
+
+def merge_by_id(d: TagDetections) -> TagDetections:
+    """One detection per id: the best decision margin among those at the same place.
+
+    An id seen at two places (farther apart than half the tag's side) is dropped entirely:
+    it is a false or duplicated decode, and a calibration must not get it.
+    """
+    keep = []
+    for tag_id in np.unique(d.ids):
+        rows = np.flatnonzero(d.ids == tag_id)
+        centres = d.corners[rows].mean(axis=1)
+        side = np.linalg.norm(d.corners[rows, 1] - d.corners[rows, 0], axis=-1).min()
+        spread = np.linalg.norm(centres - centres[0], axis=-1).max()
+        if spread <= 0.5 * side:
+            keep.append(rows[np.argmax(d.decision_margin[rows])])
+    order = np.array(keep, int)
+    return _select(d, order)
+
+
+# ---------------------------------------------------------------- sub-pixel refinement
+
+class _EdgeGeometry(NamedTuple):
+    inner_px: np.ndarray   # (N,) profile reach inside the black border
+    outer_px: np.ndarray   # (N,) profile reach into the white surround
+
+
+EDGE_T_RANGE = (0.12, 0.88)   # fraction of each side sampled: corners' neighbourhoods excluded
+PROFILE_STEP_PX = 0.25
+MAX_PROFILE_REACH_PX = 8.0
+MIN_PROFILE_REACH_PX = 1.5
+
+
+def _edge_geometry(corners: np.ndarray, *, black_border_bits: int, cells_across: int,
+                   initial_error_px: float) -> _EdgeGeometry:
+    side = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=-1).mean(axis=1)
+    cell = side / cells_across
+    # Stay inside the black border (else the data bits pull the edge) and inside the white
+    # ring (one cell in a plain tag), allowing for the initial corners' error.
+    inner = np.clip(0.5 * black_border_bits * cell, MIN_PROFILE_REACH_PX, MAX_PROFILE_REACH_PX)
+    outer = np.clip(0.8 * cell, MIN_PROFILE_REACH_PX, MAX_PROFILE_REACH_PX)
+    return _EdgeGeometry(inner + initial_error_px, outer + initial_error_px)
+
+
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of image (H, W) at pixel coordinates x, y (any same shape); NaN outside."""
+    h, w = image.shape
+    inside = (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+    xc, yc = np.clip(x, 0, w - 1.001), np.clip(y, 0, h - 1.001)
+    x0, y0 = np.floor(xc).astype(int), np.floor(yc).astype(int)
+    fx, fy = xc - x0, yc - y0
+    top = image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx
+    bottom = image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
+    return np.where(inside, top * (1 - fy) + bottom * fy, np.nan)
+
+
+def _sample_profiles(image: np.ndarray, starts: np.ndarray, ends: np.ndarray,
+                     inner: np.ndarray, outer: np.ndarray, n_along: int):
+    """Profiles across each side.
+
+    starts, ends (S, 2): side end points; inner, outer (S,): reach (pixels).
+    Returns base (S, A, 2) points on the side, normal (S, 2) outward unit normals,
+    offsets (S, P) along the normal, values (S, A, P) bilinear samples.
+    """
+    t = np.linspace(*EDGE_T_RANGE, n_along)
+    direction = ends - starts
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    normal = np.stack([direction[:, 1], -direction[:, 0]], axis=-1)
+    n_steps = int(np.ceil((inner.max() + outer.max()) / PROFILE_STEP_PX)) + 1
+    u = np.linspace(0.0, 1.0, n_steps)
+    offsets = -inner[:, None] + u[None, :] * (inner + outer)[:, None]          # (S, P)
+    base = starts[:, None, :] + t[None, :, None] * (ends - starts)[:, None, :]  # (S, A, 2)
+    pts = base[:, :, None, :] + offsets[:, None, :, None] * normal[:, None, None, :]
+    values = _bilinear(image, pts[..., 0], pts[..., 1])
+    return base, normal, offsets, values
+
+
+def _mid_level_crossings(offsets: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Sub-pixel offset (S, A) where each profile rises through its side's mid-level.
+
+    offsets (S, P), values (S, A, P).  Black and white levels are per side: the medians over
+    its profiles of each profile's minimum and maximum.  A minimum is indifferent to white data
+    bits reached inside the border, a maximum to the black squares of a grid's gap crossings,
+    and noise shifts both outward alike, leaving the mid-level in place.  The crossing used is
+    the steepest one; NaN where a profile leaves the image or never rises through the level.
+    """
+    black = np.nanmedian(np.nanmin(values, axis=2), axis=1)
+    white = np.nanmedian(np.nanmax(values, axis=2), axis=1)
+    mid = 0.5 * (black + white)
+    v = values - mid[:, None, None]
+    rising = (v[:, :, :-1] < 0) & (v[:, :, 1:] >= 0)
+    slope = np.where(rising, v[:, :, 1:] - v[:, :, :-1], -np.inf)
+    k = np.argmax(slope, axis=2)
+    ok = np.isfinite(np.take_along_axis(slope, k[..., None], 2)[..., 0])
+    ok &= (white > black)[:, None]
+    v0 = np.take_along_axis(v, k[..., None], 2)[..., 0]
+    v1 = np.take_along_axis(v, (k + 1)[..., None], 2)[..., 0]
+    frac = np.where(ok, -v0 / np.where(ok, v1 - v0, 1.0), np.nan)
+    step = (offsets[:, 1] - offsets[:, 0])[:, None]
+    return np.where(ok, offsets[:, :1] + (k + frac) * step, np.nan)
+
+
+def _fit_lines(points: np.ndarray, *, min_points: int = 4) -> np.ndarray:
+    """Homogeneous lines (S, 3) fitted by total least squares to points (S, A, 2) (NaN = absent).
+
+    One robust pass: points farther than 3 MAD-sigmas (and 0.1 px) from the first fit are
+    dropped.  Lines with fewer than min_points valid points are NaN.
+    """
+    lines = np.full((points.shape[0], 3), np.nan)
+    for s, pts in enumerate(points):
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        for _ in range(2):
+            if len(pts) < min_points:
+                break
+            centre = pts.mean(axis=0)
+            _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
+            n = vt[1]
+            lines[s] = [n[0], n[1], -n @ centre]
+            r = np.abs((pts - centre) @ n)
+            sigma = 1.4826 * np.median(r)
+            pts = pts[r <= max(3.0 * sigma, 0.1)]
+    return lines
+
+
+def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, *, black_border_bits: int,
+                            cells_across: int, initial_error_px: float = 1.5,
+                            iterations: int = 2, max_shift_px: float = 3.0):
+    """Sub-pixel tag corners from line fits to the four sides' edges.
+
+    image (H, W) grey; corners (N, 4, 2) initial corners (any consistent winding; the black
+    square's outer corners).  cells_across: bit cells across the black square (8 for tag36h11,
+    10 with a 2-bit border).  Returns (refined (N, 4, 2), ok (N,) bool); where not ok
+    (too few edge points, or a corner moved more than max_shift_px) the input corners are kept.
+    """
+    corners = np.asarray(corners, float)
+    n_tags = corners.shape[0]
+    if n_tags == 0:
+        return corners.copy(), np.zeros(0, bool)
+    grey = np.asarray(image, np.float32)
+    # Outward normals need a known winding: make every quad clockwise on screen (y down).
+    area = 0.5 * np.sum(corners[:, :, 0] * np.roll(corners[:, :, 1], -1, 1)
+                        - np.roll(corners[:, :, 0], -1, 1) * corners[:, :, 1], axis=1)
+    flip = area < 0
+    current = np.where(flip[:, None, None], corners[:, ::-1], corners)
+    reach_error = initial_error_px
+    for _ in range(iterations):
+        geometry = _edge_geometry(current, black_border_bits=black_border_bits,
+                                  cells_across=cells_across, initial_error_px=reach_error)
+        starts = current.reshape(-1, 2)
+        ends = np.roll(current, -1, axis=1).reshape(-1, 2)
+        side = np.linalg.norm(ends - starts, axis=-1).max()
+        n_along = int(np.clip(side / 1.5, 6, 60))
+        base, normal, offsets, values = _sample_profiles(
+            grey, starts, ends, np.repeat(geometry.inner_px, 4), np.repeat(geometry.outer_px, 4),
+            n_along)
+        crossing = _mid_level_crossings(offsets, values)
+        edge_points = base + crossing[..., None] * normal[:, None, :]
+        lines = _fit_lines(edge_points).reshape(n_tags, 4, 3)
+        # Corner k is where side k-1 (ending at k) meets side k (starting at k).
+        homogeneous = np.cross(np.roll(lines, 1, axis=1), lines)
+        current_new = homogeneous[..., :2] / homogeneous[..., 2:3]
+        valid = np.all(np.isfinite(current_new), axis=(1, 2))
+        current = np.where(valid[:, None, None], current_new, current)
+        reach_error = 0.5   # later iterations start from refined corners
+    refined = np.where(flip[:, None, None], current[:, ::-1], current)
+    shift = np.linalg.norm(refined - corners, axis=-1).max(axis=1)
+    ok = valid & (shift <= max_shift_px)
+    return np.where(ok[:, None, None], refined, corners), ok
+
+
+def refine_corners_by_cornersubpix(image: np.ndarray, corners: np.ndarray, *,
+                                   cells_across: int, black_border_bits: int,
+                                   max_shift_px: float = 3.0):
+    """cv2.cornerSubPix with a window of ~0.8 border width (the comparison method).
+
+    Same arguments and result as refine_corners_by_edges.
+    """
+    corners = np.asarray(corners, float)
+    if corners.shape[0] == 0:
+        return corners.copy(), np.zeros(0, bool)
+    side = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=-1).mean(axis=1)
+    out = corners.copy()
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    grey = np.asarray(image, np.uint8)
+    for i, quad in enumerate(corners):
+        half = int(np.clip(round(0.8 * black_border_bits * side[i] / cells_across), 2, 10))
+        pts = quad.astype(np.float32).reshape(-1, 1, 2).copy()
+        cv2.cornerSubPix(grey, pts, (half, half), (-1, -1), criteria)
+        out[i] = pts.reshape(4, 2)
+    shift = np.linalg.norm(out - corners, axis=-1).max(axis=1)
+    ok = shift <= max_shift_px
+    return np.where(ok[:, None, None], out, corners), ok
+
+
+def _refine(grey: np.ndarray, d: TagDetections, options: AprilTagOptions) -> TagDetections:
+    if options.refine == "none" or len(d.ids) == 0:
+        return d
+    cells = _apriltag.tag_image(options.family, options.black_border_bits, 0).shape[0] - 2
+    refiner = {"edges": refine_corners_by_edges,
+               "cornersubpix": refine_corners_by_cornersubpix}[options.refine]
+    corners, ok = refiner(grey, d.corners, black_border_bits=options.black_border_bits,
+                          cells_across=cells)
+    return d._replace(corners=corners, refined=ok)
+
+
+def detect_tags(image: np.ndarray, *, options: AprilTagOptions = AprilTagOptions()
+                ) -> TagDetections:
+    """AprilTags in one image.
+
+    image (H, W) or (H, W, 3) uint8/uint16.  Returns TagDetections sorted by id, one per id.
+    """
+    _validate_options(options)
+    grey = as_grey_u8(image)
+    found = _concatenate([_run_pass(grey, p, options) for p in options.passes])
+    merged = merge_by_id(found)
+    return _refine(grey, merged, options)
+
+
+# ---------------------------------------------------------------- AprilGrid assembly
+
+class GridPoints(NamedTuple):
+    """Target points seen in one image (M points).
+
+    ids        (M,) point ids, 4 * tag_id + corner
+    pixels     (M, 2)
+    points     (M, 3) target-frame coordinates (metres)
+    """
+
+    ids: np.ndarray
+    pixels: np.ndarray
+    points: np.ndarray
+
+
+def assemble_aprilgrid(tags: TagDetections, tag_corners: np.ndarray) -> GridPoints:
+    """Tag detections -> grid points, for a grid whose tag t has 3-D corners tag_corners[t].
+
+    tag_corners (T, 4, 3): corner k of tag t in the target frame, k in libapriltag/Kalibr order.
+    Tags with ids >= T (not on this grid) are ignored, so partial and mixed views work.
+    """
+    tag_corners = np.asarray(tag_corners, float)
+    if tag_corners.ndim != 3 or tag_corners.shape[1:] != (4, 3):
+        raise ValueError(f"tag_corners must have shape (T, 4, 3), got {tag_corners.shape}")
+    on_grid = tags.ids < tag_corners.shape[0]
+    ids = tags.ids[on_grid]
+    point_ids = (4 * ids[:, None] + np.arange(4)[None, :]).reshape(-1)
+    return GridPoints(point_ids, tags.corners[on_grid].reshape(-1, 2),
+                      tag_corners[ids].reshape(-1, 3))
+
+
+def kalibr_aprilgrid_corners(*, rows: int, cols: int, tag_size: float,
+                             tag_spacing: float) -> np.ndarray:
+    """(rows*cols, 4, 3) corners of Kalibr's AprilGrid (metres, z = 0).
+
+    Kalibr's convention: tag id = row * cols + col, row 0 at the bottom; tag id 0's corner 0
+    (bottom-left) is the origin, x to the right, y up; gap = tag_spacing * tag_size.
+    A private stand-in for rigcal.targets.spec's AprilGrid until the two are reconciled.
+    """
+    pitch = tag_size * (1.0 + tag_spacing)
+    row, col = np.divmod(np.arange(rows * cols), cols)
+    origin = np.stack([col * pitch, row * pitch, np.zeros_like(col, float)], axis=-1)
+    unit = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float) * tag_size
+    return origin[:, None, :] + unit[None, :, :]
