@@ -254,8 +254,11 @@ def _real_roots(coefficients: np.ndarray) -> np.ndarray:
     n, size = coefficients.shape
     roots = np.full((n, size - 1), np.nan)
     scale = np.abs(coefficients).max(axis=1, keepdims=True)
+    # A negligible leading coefficient only carries a huge root, which the
+    # t -> infinity candidate of _best_parameter stands for: drop it.
     significant = np.abs(coefficients) > 1e-13 * np.where(scale > 0, scale, 1.0)
-    degree = np.where(significant.any(axis=1), size - 1 - np.argmax(significant[:, ::-1], axis=1), 0)
+    highest = size - 1 - np.argmax(significant[:, ::-1], axis=1)
+    degree = np.where(significant.any(axis=1), highest, 0)
     for d in range(1, size):
         rows = np.flatnonzero(degree == d)
         if rows.size == 0:
@@ -332,8 +335,9 @@ def _best_parameter(roots, a, b, c, d, f0, f1) -> np.ndarray:
     """The root (n,) of least cost s(t) (HZ eq. 12.5), or inf when t -> infinity wins."""
     with np.errstate(divide="ignore", invalid="ignore"):
         t = roots
-        lines = (a[:, None] * t + b[:, None])**2 + (f1**2)[:, None] * (c[:, None] * t + d[:, None])**2
-        cost = t**2 / (1 + (f0**2)[:, None] * t**2) + (c[:, None] * t + d[:, None])**2 / lines
+        a_, b_, c_, d_ = a[:, None], b[:, None], c[:, None], d[:, None]
+        lines = (a_ * t + b_)**2 + (f1**2)[:, None] * (c_ * t + d_)**2
+        cost = t**2 / (1 + (f0**2)[:, None] * t**2) + (c_ * t + d_)**2 / lines
         cost = np.where(np.isfinite(cost), cost, np.inf)
         cost_infinity = 1.0 / f0**2 + c**2 / (a**2 + f1**2 * c**2)
         cost_infinity = np.where(np.isfinite(cost_infinity), cost_infinity, np.inf)
@@ -357,9 +361,9 @@ def hartley_sturm_correction(observations0, observations1, F):
     Returns (corrected0, corrected1), each (..., 2): the pair satisfying the
     epipolar constraint exactly that minimizes the sum of squared image distances
     |x0 - corrected0|^2 + |x1 - corrected1|^2 (global minimum over the real roots
-    of the degree-6 polynomial, and t -> infinity).  Points at an epipole come
-    back unchanged in that image only when the geometry allows; use
-    triangulate_two_view for statuses.
+    of the degree-6 polynomial, and t -> infinity).  An observation exactly at
+    its epipole has no defined epipolar line; triangulate_two_view reports such
+    points as PARALLEL_RAYS.
     """
     x0 = _observations(observations0, "observations0", allow_nan=False)
     x1 = _observations(observations1, "observations1", allow_nan=False)

@@ -250,3 +250,12 @@ def test_linear_agrees_with_opencv(rng):
     theirs = (homogeneous[:3] / homogeneous[3]).T
     ours = tri.triangulate_linear(np.stack([x0, x1]), np.stack([P0, P1])).points
     assert np.abs(ours - theirs).max() < EXACT_M
+
+
+def test_point_on_the_baseline_is_parallel():
+    """A point on the baseline images at both epipoles: depth undetermined."""
+    centre1 = -R1.T @ T1
+    X = np.array([2.5 * centre1, [0.0, 0.0, 4.0]])  # on the baseline, beyond camera 1
+    result = tri.triangulate_two_view(pinhole(P0, X), pinhole(P1, X), P0, P1)
+    assert result.status.tolist() == [Status.PARALLEL_RAYS, Status.OK]
+    assert np.isnan(result.points[0]).all()
