@@ -165,6 +165,63 @@ def make_synthetic_rig(*, models: Sequence[str], num_positions: int, seed: int,
     return SyntheticRig(start, intrinsics, cam_from_rig, rig_from_target, clean, outliers)
 
 
+@dataclasses.dataclass(frozen=True)
+class PeerSolution:
+    """A peer's solution of a SyntheticRig problem, in rigcal's conventions.
+
+    intrinsics C arrays (N_c,); cam_from_rig Pose (C); rig_from_target Pose (M); seconds
+    """
+
+    intrinsics: list[np.ndarray]
+    cam_from_rig: Pose
+    rig_from_target: Pose
+    seconds: float
+
+
+def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
+                     spacing_m: float = 0.04) -> PeerSolution:
+    """mrcal.optimize on the same observations and start (plain least squares:
+    no regularization, no outlier rejection).  Every camera must have an exact
+    mrcal lens model; camera 0 must be the reference (identity), as in rigcal's
+    synthetic rigs.  rows/cols/spacing_m: those given to make_synthetic_rig.
+    """
+    import mrcal  # Debian's python3-mrcal; only the benchmark and its test need it
+
+    from rigcal.calib.poses import rotvec_from_matrix
+    problem = rig.problem
+    lensmodels = {model_info(m).mrcal_lensmodel for m in problem.models}
+    if len(lensmodels) != 1 or "" in lensmodels:
+        raise ValueError("solve_with_mrcal needs one mrcal-compatible model for all cameras")
+    obs = problem.observations
+    # mrcal's board: point (row, col) at (col, row) * spacing; rigcal's grid is centred.
+    centre = grid_target(rows, cols, spacing_m)[0] * -1.0
+    rig_from_board_t = problem.rig_from_target.t - (problem.rig_from_target.R @ centre)
+    pairs = np.unique(np.stack([obs.position, obs.camera], -1), axis=0)  # mrcal: frame-major
+    board = np.zeros((len(pairs), rows, cols, 3))
+    board[..., 2] = -1.0  # missing corners are "outliers" to mrcal
+    slot = {tuple(pair): n for n, pair in enumerate(pairs)}
+    for k in range(obs.camera.size):
+        n = slot[(obs.position[k], obs.camera[k])]
+        board[n, obs.point[k] // cols, obs.point[k] % cols] = (*obs.pixels[k], 1.0)
+    intrinsics = np.array(problem.intrinsics, float)
+    extrinsics = np.concatenate([rotvec_from_matrix(problem.cam_from_rig.R[1:]),
+                                 problem.cam_from_rig.t[1:]], -1)
+    frames = np.concatenate([rotvec_from_matrix(problem.rig_from_target.R), rig_from_board_t], -1)
+    indices = np.stack([pairs[:, 0], pairs[:, 1], pairs[:, 1] - 1], -1).astype(np.int32)
+    start = time.perf_counter()
+    mrcal.optimize(intrinsics, extrinsics, frames, None, board, indices, None, None,
+                   lensmodels.pop(), imagersizes=np.array([IMAGE_SIZE] * len(problem.models), np.int32),
+                   calibration_object_spacing=spacing_m, do_optimize_calobject_warp=False,
+                   do_apply_regularization=False,
+                   do_apply_outlier_rejection=False)
+    seconds = time.perf_counter() - start
+    R_frames = matrix_from_rotvec(frames[:, :3])
+    cam_R = np.concatenate([np.eye(3)[None], matrix_from_rotvec(extrinsics[:, :3])])
+    cam_t = np.concatenate([np.zeros((1, 3)), extrinsics[:, 3:]])
+    return PeerSolution(list(intrinsics), Pose(cam_R, cam_t),
+                        Pose(R_frames, frames[:, 3:] + R_frames @ centre), seconds)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cameras", type=int, default=4)
@@ -174,6 +231,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--covariance", action="store_true")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--mrcal", action="store_true",
+                        help="also time mrcal.optimize on the same data and start")
     args = parser.parse_args(argv)
     rig = make_synthetic_rig(models=[args.model] * args.cameras, num_positions=args.positions,
                              seed=1, noise_px=args.noise_px)
@@ -191,6 +250,11 @@ def main(argv: Sequence[str] | None = None) -> None:
           f"covariance={result.covariance_status}")
     print(f"bundle_adjust seconds: best {min(times):.3f}, median {np.median(times):.3f} "
           f"over {args.repeat} runs")
+    if args.mrcal:
+        peer = min((solve_with_mrcal(rig) for _ in range(args.repeat)), key=lambda p: p.seconds)
+        difference = max(np.abs(a - b).max() for a, b in zip(peer.intrinsics, result.intrinsics))
+        print(f"mrcal.optimize seconds: best {peer.seconds:.3f}; rigcal/mrcal time ratio "
+              f"{min(times) / peer.seconds:.2f}; max |intrinsics difference| {difference:.2e}")
 
 
 if __name__ == "__main__":

@@ -170,7 +170,7 @@ class BundleResult:
     iterations          Ceres iterations over all rounds;  rounds: number of solves
     termination         Ceres' termination type, e.g. "CONVERGENCE", "NO_CONVERGENCE"
     converged           termination == "CONVERGENCE"
-    message, report     Ceres' message and brief report of the last solve
+    message, report     Ceres' message and full report (timings, solver) of the last solve
     linear_solver       the linear solver Ceres used, e.g. "DENSE_SCHUR"
     initial_cost, final_cost   Ceres' 1/2 sum rho(w ||r||^2) of the first / last solve
     num_free_parameters tangent dimension F_total of all free blocks

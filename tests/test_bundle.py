@@ -384,3 +384,24 @@ def test_no_convergence_is_reported_not_raised(small_problem):
     result = bundle_adjust(small_problem, BundleOptions(max_iterations=1))
     assert result.termination == "NO_CONVERGENCE" and not result.converged
     assert result.iterations == 1
+
+
+# ------------------------------------------------------------------ peer --
+
+# Both solve the same least-squares problem from the same start; each stops at
+# its own tolerances, a tiny fraction of the parameters' standard deviations.
+MRCAL_AGREEMENT_STD = 0.01
+
+
+def test_agrees_with_mrcal_on_the_same_problem():
+    pytest.importorskip("mrcal")
+    from rigcal.calib.bench_bundle import solve_with_mrcal
+    rig = make_synthetic_rig(models=["opencv5"] * 2, num_positions=10, seed=51,
+                             noise_px=NOISE_PX)
+    ours = bundle_adjust(rig.problem, BundleOptions(compute_covariance=True))
+    peer = solve_with_mrcal(rig)
+    for c in range(2):
+        difference = np.abs(ours.intrinsics[c] - peer.intrinsics[c])
+        assert np.all(difference < MRCAL_AGREEMENT_STD * ours.intrinsics_std[c])
+    difference = np.abs(ours.cam_from_rig.t[1] - peer.cam_from_rig.t[1])
+    assert np.all(difference < MRCAL_AGREEMENT_STD * ours.cam_from_rig_std[1, 3:])

@@ -230,14 +230,16 @@ class BundleAdjuster {
     for (int round = 0;; ++round) {
       ceres::Solver::Summary summary;
       ceres::Solve(solver_options, &problem_, &summary);
-      out.iterations += static_cast<int>(summary.iterations.size()) - 1;
+      // summary.iterations holds iteration 0 (the start) too; empty when
+      // nothing is free.
+      out.iterations += std::max(0, static_cast<int>(summary.iterations.size()) - 1);
       out.rounds = round + 1;
       if (round == 0) out.initial_cost = summary.initial_cost;
       out.final_cost = summary.final_cost;
       out.termination = ceres::TerminationTypeToString(summary.termination_type);
       out.message = summary.message;
       out.linear_solver = ceres::LinearSolverTypeToString(summary.linear_solver_type_used);
-      out.report = summary.BriefReport();
+      out.report = summary.FullReport();
       if (summary.termination_type == ceres::FAILURE || round >= options_.max_outlier_rounds ||
           RejectOutliers(round, &out.outlier_round) == 0)
         break;
