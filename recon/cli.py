@@ -1,0 +1,179 @@
+"""`rigcal reconstruct`: sparse or dense reconstruction with a calibrated rig."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rigcal.calib.camera import CameraRig
+from rigcal.cli import Command
+from rigcal.errors import InputError
+from rigcal.fileio import atomic_write_bytes
+from rigcal.recon.dense import SgbmParameters, reconstruct_dense
+from rigcal.recon.matching import MatchOptions, match_features
+from rigcal.recon.ply import write_ply
+from rigcal.recon.rectify import RectifyOptions, rectify
+from rigcal.recon.rig_input import load_rig
+from rigcal.recon.triangulate import PointEstimates, select_cameras, triangulate
+from rigcal.recon.vnl import read_matches, write_matches, write_points
+
+EXAMPLE = ("rigcal reconstruct results/rig.json --pairs left/0001.png right/0001.png "
+           "--mode dense -o recon/")
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("rig", nargs="+", metavar="RIG",
+                        help="a rigcal-rig file, a BoofCV stereo.yaml, or mrcal .cameramodel "
+                             "files (one per camera)")
+    parser.add_argument("--pairs", nargs="+", metavar="IMAGE", default=[],
+                        help="images LEFT RIGHT [LEFT RIGHT ...] of the two --cameras")
+    parser.add_argument("-o", "--output", required=True, help="output folder")
+    parser.add_argument("--mode", choices=("sparse", "dense"), default="sparse")
+    parser.add_argument("--points", metavar="MATCHES.vnl",
+                        help="sparse: matched pixels '# camera point x y' (any number of "
+                             "cameras); without it features are matched in each pair")
+    parser.add_argument("--cameras", nargs=2, metavar=("LEFT", "RIGHT"), default=["0", "1"],
+                        help="rig cameras (names or indices) of the pairs (default: 0 1)")
+    parser.add_argument("--pixel-sigma", type=float, default=0.5,
+                        help="pixel noise (px) for the point covariance (default 0.5)")
+    parser.add_argument("--max-reprojection-px", type=float, default=None,
+                        help="flag points whose RMS reprojection error exceeds this")
+    parser.add_argument("--detector", choices=("sift", "orb"), default="sift")
+    parser.add_argument("--ratio", type=float, default=0.75, help="Lowe's ratio (0.75)")
+    parser.add_argument("--max-epipolar-px", type=float, default=2.0,
+                        help="epipolar (Sampson) gate for matches, px (2)")
+    parser.add_argument("--fit", choices=("all", "valid"), default="all",
+                        help="rectified size: keep all source pixels, or only valid ones")
+    parser.add_argument("--num-disparities", type=int, default=128, help="SGBM, multiple of 16")
+    parser.add_argument("--min-disparity", type=int, default=0)
+    parser.add_argument("--block-size", type=int, default=5, help="SGBM block size, odd")
+    parser.add_argument("--ascii", action="store_true", help="write ASCII PLY (default binary)")
+
+
+def _progress(message: str) -> None:
+    print(f"rigcal reconstruct: {message}", file=sys.stderr, flush=True)
+
+
+def _camera_indices(rig: CameraRig, keys) -> list[int]:
+    """Names or indices (as strings) -> rig indices; a name wins over an index."""
+    names = {c.name for c in rig.cameras}
+    return select_cameras(rig, [k if k in names or not str(k).isdigit() else int(k)
+                                for k in keys])
+
+
+def _read_image(path: str) -> np.ndarray:
+    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError("cannot read the image (missing, or not an image OpenCV reads)",
+                         source=path)
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    if image.dtype != np.uint8:
+        raise InputError(f"needs an 8-bit image, got {image.dtype}", source=path)
+    return image
+
+
+def _pairs(paths: list[str]) -> list[tuple[str, str, str]]:
+    """(name, left, right) per pair; names are the left images' stems, made unique."""
+    if len(paths) % 2:
+        raise InputError(f"needs LEFT RIGHT image pairs, got {len(paths)} paths",
+                         source="--pairs")
+    pairs, seen = [], set()
+    for i in range(0, len(paths), 2):
+        name = Path(paths[i]).stem
+        if name in seen:
+            name = f"{name}-{i // 2}"
+        seen.add(name)
+        pairs.append((name, paths[i], paths[i + 1]))
+    return pairs
+
+
+def _write_sparse(output: Path, labels, estimates: PointEstimates, ascii_ply: bool) -> None:
+    write_points(output / "points.vnl", labels, estimates)
+    ok = estimates.ok
+    write_ply(output / "points.ply", estimates.points[ok], binary=not ascii_ply)
+    counts = np.bincount(estimates.status, minlength=6)
+    _progress(f"{ok.sum()} of {len(labels)} points ok "
+              f"(status counts {counts.tolist()}); wrote {output / 'points.vnl'}")
+
+
+def _sparse_from_table(rig: CameraRig, args, output: Path) -> None:
+    table = read_matches(args.points)
+    indices = _camera_indices(rig, table.cameras)
+    estimates = triangulate(rig, table.pixels, cameras=indices, pixel_sigma_px=args.pixel_sigma,
+                            max_reprojection_px=args.max_reprojection_px)
+    _write_sparse(output, list(table.points), estimates, args.ascii)
+
+
+def _sparse_from_features(rig: CameraRig, args, output: Path, indices) -> None:
+    options = MatchOptions(detector=args.detector, ratio=args.ratio,
+                           max_epipolar_px=args.max_epipolar_px)
+    labels, pixels = [], []
+    for number, (name, left, right) in enumerate(_pairs(args.pairs), start=1):
+        images = [_read_image(left), _read_image(right)]
+        matches = match_features(rig, *images, cameras=tuple(indices), options=options)
+        _progress(f"pair {number} {name}: {len(matches.pixels0)} matches "
+                  f"({matches.num_candidates} before the epipolar check)")
+        labels += [f"{name}:{i}" for i in range(len(matches.pixels0))]
+        pixels.append(np.stack([matches.pixels0, matches.pixels1]))
+    pixels = np.concatenate(pixels, axis=1)
+    names = [rig.cameras[i].name for i in indices]
+    write_matches(output / "matches.vnl", names, labels, pixels)
+    estimates = triangulate(rig, pixels, cameras=indices, pixel_sigma_px=args.pixel_sigma,
+                            max_reprojection_px=args.max_reprojection_px)
+    _write_sparse(output, labels, estimates, args.ascii)
+
+
+def _write_image(path: Path, image: np.ndarray) -> None:
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise InputError("OpenCV could not encode the image", source=str(path))
+    atomic_write_bytes(path, encoded.tobytes())
+
+
+def _dense(rig: CameraRig, args, output: Path, indices) -> None:
+    parameters = SgbmParameters(min_disparity=args.min_disparity,
+                                num_disparities=args.num_disparities,
+                                block_size=args.block_size)
+    rectification = rectify(rig, cameras=tuple(indices), options=RectifyOptions(fit=args.fit))
+    for number, (name, left, right) in enumerate(_pairs(args.pairs), start=1):
+        _progress(f"pair {number} {name}: rectifying and matching (SGBM)")
+        result = reconstruct_dense(rig, _read_image(left), _read_image(right),
+                                   rectification=rectification, parameters=parameters)
+        folder = output / name
+        for k, image in enumerate(result.rectified):
+            _write_image(folder / f"rectified{k}.png", image)
+        # 16-bit PNG of 16 x disparity (SGBM's fixed point); 0 = no disparity.
+        fixed = np.where(np.isfinite(result.disparity), result.disparity * 16, 0)
+        _write_image(folder / "disparity.png", np.clip(fixed, 0, 65535).astype(np.uint16))
+        cloud = result.cloud
+        write_ply(folder / "cloud.ply", cloud.points, colours=cloud.colours,
+                  binary=not args.ascii)
+        _progress(f"pair {number} {name}: {len(cloud.points)} points -> {folder / 'cloud.ply'}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    rig = load_rig(args.rig)
+    if len(rig.cameras) < 2:
+        raise InputError(f"the rig has {len(rig.cameras)} camera: reconstruction needs two "
+                         "or more", source=" ".join(args.rig))
+    output = Path(args.output)
+    indices = _camera_indices(rig, args.cameras)
+    if args.mode == "sparse" and args.points:
+        _sparse_from_table(rig, args, output)
+    elif not args.pairs:
+        raise InputError("give image --pairs (or --points for sparse mode)", source="--pairs")
+    elif args.mode == "sparse":
+        _sparse_from_features(rig, args, output, indices)
+    else:
+        _dense(rig, args, output, indices)
+    return 0
+
+
+COMMANDS = (
+    Command("reconstruct", "triangulate matched points or compute dense clouds with a "
+            "calibrated rig", EXAMPLE, _add_arguments, _run),
+)

@@ -1,0 +1,138 @@
+"""Feature matches between two images of a calibrated pair, when the user gives none.
+
+Detector (OpenCV SIFT or ORB) -> two nearest neighbours per descriptor ->
+Lowe's ratio test (Lowe 2004, §7.1: keep a match whose best distance is below
+`ratio` × the second best) -> epipolar check with the rig's known geometry:
+both pixels are unprojected by their own models to undistorted pinhole
+coordinates, where the pair's fundamental matrix F = K1^-T [t]x R K0^-1 holds
+exactly, and the Sampson distance (HZ eq. 11.9, px) must stay below a threshold.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from rigcal.calib import poses
+from rigcal.calib.camera import Camera, CameraRig
+from rigcal.calib.models import unproject
+from rigcal.errors import InputError
+from rigcal.recon.rectify import check_image
+from rigcal.recon.triangulate import select_cameras
+
+
+@dataclasses.dataclass(frozen=True)
+class _Detector:
+    create: Callable[[int], cv2.Feature2D]
+    norm: int
+
+
+_DETECTORS = {
+    "sift": _Detector(lambda count: cv2.SIFT_create(nfeatures=count), cv2.NORM_L2),
+    "orb": _Detector(lambda count: cv2.ORB_create(nfeatures=count), cv2.NORM_HAMMING),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchOptions:
+    """detector "sift" | "orb"; max_features per image; ratio (Lowe's test);
+    max_epipolar_px: Sampson distance gate in undistorted pixels."""
+
+    detector: str = "sift"
+    max_features: int = 4000
+    ratio: float = 0.75
+    max_epipolar_px: float = 2.0
+
+    def __post_init__(self):
+        if self.detector not in _DETECTORS:
+            raise InputError(f"must be one of {', '.join(_DETECTORS)}, got {self.detector!r}",
+                             source="detector")
+        if not 0 < self.ratio <= 1:
+            raise InputError(f"must be in (0, 1], got {self.ratio!r}", source="ratio")
+        if not self.max_epipolar_px > 0:
+            raise InputError(f"must be positive, got {self.max_epipolar_px!r}",
+                             source="max_epipolar_px")
+        if not (isinstance(self.max_features, int) and self.max_features > 0):
+            raise InputError(f"must be a positive integer, got {self.max_features!r}",
+                             source="max_features")
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureMatches:
+    """Matched pixels (original images, rigcal convention).
+
+    pixels0, pixels1   (M, 2)
+    epipolar_px        (M,) Sampson distance (undistorted px) of each kept match
+    num_candidates     matches that passed the ratio test, before the epipolar check
+    """
+
+    pixels0: np.ndarray
+    pixels1: np.ndarray
+    epipolar_px: np.ndarray
+    num_candidates: int
+
+
+def _grey8(image: np.ndarray, argument: str) -> np.ndarray:
+    if image.dtype != np.uint8:
+        raise InputError(f"feature detection needs 8-bit images, got {image.dtype}",
+                         source=argument)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
+def ratio_matches(image0, image1, options: MatchOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (K, 2), (K, 2) of descriptor matches passing Lowe's ratio test."""
+    detector = _DETECTORS[options.detector]
+    extractor = detector.create(options.max_features)
+    keypoints, descriptors = zip(*(extractor.detectAndCompute(image, None)
+                                   for image in (image0, image1)))
+    if any(d is None or len(d) < 2 for d in descriptors):
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pairs = cv2.BFMatcher(detector.norm).knnMatch(descriptors[0], descriptors[1], k=2)
+    kept = [p[0] for p in pairs if len(p) == 2 and p[0].distance < options.ratio * p[1].distance]
+    pixels0 = np.array([keypoints[0][m.queryIdx].pt for m in kept]).reshape(-1, 2)
+    pixels1 = np.array([keypoints[1][m.trainIdx].pt for m in kept]).reshape(-1, 2)
+    return pixels0, pixels1
+
+
+def _pinhole(camera: Camera) -> np.ndarray:
+    fx, fy, cx, cy = camera.params[:4]
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def undistorted_pixels(camera: Camera, pixels: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) -> homogeneous undistorted pinhole pixels K (x, y, 1) (N, 3)."""
+    return unproject(pixels, camera.model, camera.params) @ _pinhole(camera).T
+
+
+def sampson_distance(rig: CameraRig, cameras: tuple[int, int], pixels0, pixels1) -> np.ndarray:
+    """(N,) Sampson distance (HZ eq. 11.9) in undistorted px of matches (N, 2), (N, 2)
+    under the rig's geometry; NaN where a pixel cannot be unprojected."""
+    first, second = (rig.cameras[i] for i in cameras)
+    R, t = poses.compose(*second.cam_from_rig, *poses.invert(*first.cam_from_rig))
+    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    F = np.linalg.inv(_pinhole(second)).T @ skew @ R @ np.linalg.inv(_pinhole(first))
+    x0 = undistorted_pixels(first, np.asarray(pixels0, float))
+    x1 = undistorted_pixels(second, np.asarray(pixels1, float))
+    Fx0, Ftx1 = x0 @ F.T, x1 @ F
+    numerator = np.sum(x1 * Fx0, axis=1)**2
+    denominator = Fx0[:, 0]**2 + Fx0[:, 1]**2 + Ftx1[:, 0]**2 + Ftx1[:, 1]**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(numerator / denominator)
+
+
+def match_features(rig: CameraRig, image0, image1, *,
+                   cameras: tuple[int | str, int | str] = (0, 1),
+                   options: MatchOptions = MatchOptions()) -> FeatureMatches:
+    """Matches between images (H, W[, 3], uint8) of rig cameras `cameras`, checked
+    by the ratio test and the rig's epipolar geometry."""
+    indices = select_cameras(rig, cameras)
+    if len(indices) != 2:
+        raise InputError(f"needs exactly two cameras, got {len(indices)}", source="cameras")
+    images = [_grey8(check_image(image, rig.cameras[i], name), name)
+              for image, i, name in zip((image0, image1), indices, ("image0", "image1"))]
+    pixels0, pixels1 = ratio_matches(*images, options)
+    distance = sampson_distance(rig, (indices[0], indices[1]), pixels0, pixels1)
+    keep = distance <= options.max_epipolar_px
+    return FeatureMatches(pixels0[keep], pixels1[keep], distance[keep], len(pixels0))

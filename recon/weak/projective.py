@@ -1,0 +1,217 @@
+"""Projective reconstruction with a weakly calibrated rig, and the matches file.
+
+At every rig position the matched points are reconstructed in the rig's fixed
+projective basis (seed 001 §2): the projective cameras P0, P1 of
+fundamental.projective_cameras never change, so two positions' reconstructions
+differ by a collineation H12 (seed 001 eq. 1), which devernay.py exploits.
+
+Each match is first corrected to satisfy the epipolar constraint exactly with
+the optimal (Hartley-Sturm) correction — a projectively invariant criterion —
+then intersected linearly, so the reconstruction does not depend on the basis.
+
+Matches file (vnl, whitespace separated, '#' comments):
+
+    # position camera point x y
+    0 0 17 312.25 208.5      # position 0, camera 0 of the rig, point id 17
+    0 1 17 280.10 209.0
+
+The same point id names the same physical point across positions.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from rigcal.calib import _validation as check
+from rigcal.calib.triangulation import hartley_sturm_correction
+from rigcal.errors import FileFormatError, InputError
+
+MATCHES_HEADER = "# position camera point x y"
+_COLUMNS = ("position", "camera", "point", "x", "y")
+
+
+class Matches(NamedTuple):
+    """Matched image points of a stereo rig at several positions (rows of the file).
+
+    position  (M,) int rig position
+    camera    (M,) int 0 or 1
+    point     (M,) int point id (same id: same physical point)
+    xy        (M, 2) pixels
+    """
+
+    position: np.ndarray
+    camera: np.ndarray
+    point: np.ndarray
+    xy: np.ndarray
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Sorted distinct positions (n,)."""
+        return np.unique(self.position)
+
+    def stereo(self, position: int) -> "StereoMatches":
+        """Points seen by both cameras at `position`, sorted by id."""
+        rows = self.position == position
+        ids0 = dict(zip(self.point[rows & (self.camera == 0)],
+                        self.xy[rows & (self.camera == 0)]))
+        ids1 = dict(zip(self.point[rows & (self.camera == 1)],
+                        self.xy[rows & (self.camera == 1)]))
+        common = np.array(sorted(set(ids0) & set(ids1)), dtype=int)
+        if len(common) == 0:
+            return StereoMatches(common, np.zeros((0, 2)), np.zeros((0, 2)))
+        return StereoMatches(common, np.array([ids0[i] for i in common]),
+                             np.array([ids1[i] for i in common]))
+
+
+class StereoMatches(NamedTuple):
+    """point (N,) ids; x0, x1 (N, 2) pixels in cameras 0 and 1."""
+
+    point: np.ndarray
+    x0: np.ndarray
+    x1: np.ndarray
+
+
+def _vnl_rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """(column names, [(line number, fields)]) of a vnl file."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror})", source=str(path)) from None
+    columns, rows = None, []
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if stripped.startswith("#"):
+            if columns is None and not stripped.startswith("##"):
+                columns = stripped[1:].split()
+            continue
+        fields = stripped.split("#")[0].split()
+        if fields:
+            if columns is None:
+                raise FileFormatError(f"data before the header line '{MATCHES_HEADER}'",
+                                      source=str(path), line=number)
+            rows.append((number, fields))
+    if columns is None:
+        raise FileFormatError(f"no header line; expected '{MATCHES_HEADER}'", source=str(path))
+    return columns, rows
+
+
+def read_matches(path: str | os.PathLike) -> Matches:
+    """Reads a matches vnl file (module doc).  Errors name the file, line and field."""
+    path = Path(path)
+    columns, rows = _vnl_rows(path)
+    missing = [c for c in _COLUMNS if c not in columns]
+    if missing:
+        raise FileFormatError(f"header lacks column(s) {', '.join(missing)}; expected "
+                              f"'{MATCHES_HEADER}'", source=str(path), line=None)
+    index = [columns.index(c) for c in _COLUMNS]
+    values = []
+    for number, fields in rows:
+        if len(fields) != len(columns):
+            raise FileFormatError(f"has {len(fields)} fields, the header names {len(columns)}",
+                                  source=str(path), line=number)
+        values.append(_row(fields, index, path, number))
+    if not values:
+        raise FileFormatError("no matches", source=str(path))
+    table = np.array(values, dtype=float)
+    _check_unique(table, path)
+    integer = table[:, :3].astype(int)
+    return Matches(integer[:, 0], integer[:, 1], integer[:, 2], table[:, 3:5])
+
+
+def _row(fields: list[str], index: list[int], path: Path, number: int) -> list[float]:
+    row = []
+    for name, k in zip(_COLUMNS, index):
+        try:
+            value = float(fields[k]) if name in ("x", "y") else int(fields[k])
+        except ValueError:
+            raise FileFormatError(f"'{fields[k]}' is not a number", source=str(path),
+                                  line=number, field=name) from None
+        if name in ("x", "y") and not np.isfinite(value):
+            raise FileFormatError("must be finite", source=str(path), line=number, field=name)
+        if name == "camera" and value not in (0, 1):
+            raise FileFormatError(f"must be 0 or 1 (a stereo rig), got {value}",
+                                  source=str(path), line=number, field=name)
+        if name in ("position", "point") and value < 0:
+            raise FileFormatError("must be >= 0", source=str(path), line=number, field=name)
+        row.append(value)
+    return row
+
+
+def _check_unique(table: np.ndarray, path: Path) -> None:
+    keys = table[:, :3]
+    _, first, counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        duplicate = keys[first[np.argmax(counts > 1)]].astype(int)
+        raise FileFormatError(f"point {duplicate[2]} appears twice for camera {duplicate[1]} "
+                              f"at position {duplicate[0]}", source=str(path))
+
+
+def format_matches(matches: Matches) -> str:
+    """Matches -> vnl text (module doc)."""
+    lines = [MATCHES_HEADER] + [
+        f"{p} {c} {i} {x:.6f} {y:.6f}"
+        for p, c, i, (x, y) in zip(matches.position, matches.camera, matches.point, matches.xy)]
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------ reconstruction --
+
+class ProjectiveReconstruction(NamedTuple):
+    """Points in the rig's projective basis at one position.
+
+    points         (N, 4) homogeneous, unit norm, sign with the last coordinate >= 0
+    corrected0/1   (N, 2) the optimally corrected pixels (exact epipolar matches)
+    correction_px  (N,) sqrt(|x0 - c0|^2 + |x1 - c1|^2), the Hartley-Sturm cost (px)
+    """
+
+    points: np.ndarray
+    corrected0: np.ndarray
+    corrected1: np.ndarray
+    correction_px: np.ndarray
+
+
+def fundamental_of(P0: np.ndarray, P1: np.ndarray) -> np.ndarray:
+    """F (3, 3), x1^T F x0 = 0, of projective cameras P0, P1 (3, 4) (HZ §9.2.2)."""
+    centre0 = np.linalg.svd(P0)[2][-1]
+    e1 = P1 @ centre0
+    cross = np.array([[0, -e1[2], e1[1]], [e1[2], 0, -e1[0]], [-e1[1], e1[0], 0]])
+    F = cross @ P1 @ np.linalg.pinv(P0)
+    return F / np.linalg.norm(F)
+
+
+def triangulate_homogeneous(P0: np.ndarray, P1: np.ndarray, x0: np.ndarray,
+                            x1: np.ndarray) -> np.ndarray:
+    """Linear (DLT) intersection, HZ §12.2: x0, x1 (N, 2) -> unit points (N, 4)."""
+    rows = np.stack([x0[:, 0:1] * P0[2] - P0[0], x0[:, 1:2] * P0[2] - P0[1],
+                     x1[:, 0:1] * P1[2] - P1[0], x1[:, 1:2] * P1[2] - P1[1]], axis=1)
+    X = np.linalg.svd(rows)[2][:, -1, :]
+    return X * np.where(X[:, 3:] < 0, -1.0, 1.0)
+
+
+def projective_reconstruction(x0, x1, P0, P1) -> ProjectiveReconstruction:
+    """Reconstruct matches (x0, x1 (N, 2) pixels) in the basis of P0, P1 (3, 4).
+
+    Optimal correction (Hartley-Sturm, via calib.triangulation) with the F of
+    the pair, then linear intersection of the corrected, exactly epipolar, rays.
+    Returns ProjectiveReconstruction.
+    """
+    x0 = check.rows(x0, "x0", 2)
+    x1 = check.rows(x1, "x1", 2)
+    check.same_count(x0, "x0", x1, "x1")
+    P0 = check.shaped(P0, "P0", (3, 4))
+    P1 = check.shaped(P1, "P1", (3, 4))
+    c0, c1 = hartley_sturm_correction(x0, x1, fundamental_of(P0, P1))
+    if not (np.all(np.isfinite(c0)) and np.all(np.isfinite(c1))):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(np.hstack([c0, c1])), axis=1))[0])
+        raise InputError(f"match {bad} lies at an epipole: no epipolar line", source="x0")
+    cost = np.sqrt(np.sum((x0 - c0)**2, axis=1) + np.sum((x1 - c1)**2, axis=1))
+    return ProjectiveReconstruction(triangulate_homogeneous(P0, P1, c0, c1), c0, c1, cost)
+
+
+def project_homogeneous(P: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of homogeneous points (N, 4) through P (3, 4)."""
+    h = points @ P.T
+    return h[:, :2] / h[:, 2:]
