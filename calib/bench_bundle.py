@@ -222,6 +222,22 @@ def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
                         Pose(R_frames, frames[:, 3:] + R_frames @ centre), seconds)
 
 
+def covariance_monte_carlo(rig: SyntheticRig, *, draws: int, noise_px: float,
+                           seed: int = 0) -> np.ndarray:
+    """Empirical / predicted std of camera 0's intrinsics over `draws` fresh noise draws
+    on the same scene (the prediction: the covariance of the first draw).  Returns (N_0,)."""
+    rng = np.random.default_rng(seed)
+    estimates, predicted = [], None
+    for draw in range(draws):
+        noisy = rig.clean_pixels + rng.normal(0.0, noise_px, rig.clean_pixels.shape)
+        problem = dataclasses.replace(
+            rig.problem, observations=dataclasses.replace(rig.problem.observations, pixels=noisy))
+        result = bundle_adjust(problem, BundleOptions(compute_covariance=draw == 0))
+        predicted = result.intrinsics_std[0] if draw == 0 else predicted
+        estimates.append(result.intrinsics[0])
+    return np.std(estimates, axis=0, ddof=1) / predicted
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cameras", type=int, default=4)
@@ -233,9 +249,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--mrcal", action="store_true",
                         help="also time mrcal.optimize on the same data and start")
+    parser.add_argument("--monte-carlo", type=int, default=0, metavar="DRAWS",
+                        help="only check the predicted intrinsics std against DRAWS noise draws")
     args = parser.parse_args(argv)
     rig = make_synthetic_rig(models=[args.model] * args.cameras, num_positions=args.positions,
                              seed=1, noise_px=args.noise_px)
+    if args.monte_carlo:
+        ratio = covariance_monte_carlo(rig, draws=args.monte_carlo, noise_px=args.noise_px)
+        names = model_info(args.model).param_names
+        print("empirical / predicted std of camera 0's intrinsics over "
+              f"{args.monte_carlo} draws:")
+        print("  " + "  ".join(f"{n}={r:.2f}" for n, r in zip(names, ratio)))
+        return
     options = BundleOptions(compute_covariance=args.covariance, num_threads=args.threads)
     times = []
     for _ in range(args.repeat):

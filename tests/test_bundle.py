@@ -405,3 +405,16 @@ def test_agrees_with_mrcal_on_the_same_problem():
         assert np.all(difference < MRCAL_AGREEMENT_STD * ours.intrinsics_std[c])
     difference = np.abs(ours.cam_from_rig.t[1] - peer.cam_from_rig.t[1])
     assert np.all(difference < MRCAL_AGREEMENT_STD * ours.cam_from_rig_std[1, 3:])
+
+
+@pytest.mark.parametrize("threshold_px, status", [(0.05, "failed"),
+                                                   (0.001, "no free parameter is observed")])
+def test_rejecting_almost_everything_is_reported_not_a_crash(threshold_px, status):
+    """A threshold far below the noise empties blocks: Ceres must neither abort
+    nor report a covariance of unobserved parameters."""
+    rig = make_synthetic_rig(models=["opencv5"] * 2, num_positions=6, seed=3, noise_px=0.3)
+    result = bundle_adjust(rig.problem, BundleOptions(outlier_threshold_px=threshold_px,
+                                                      compute_covariance=True))
+    assert result.covariance_status.startswith(status)
+    assert result.outliers.mean() > 0.9
+    assert result.warnings and all("inlier observations" in w for w in result.warnings)

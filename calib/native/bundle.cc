@@ -409,24 +409,36 @@ class BundleAdjuster {
     return rejected;
   }
 
+  // A free block whose observations were all rejected has zero Jacobian
+  // columns; it is held constant for the covariance (its std stays NaN) so
+  // that the others can still be computed.
+  bool StillObserved(double* block) {
+    if (!problem_.HasParameterBlock(block)) return false;
+    std::vector<ceres::ResidualBlockId> residuals;
+    problem_.GetResidualBlocksForParameterBlock(block, &residuals);
+    if (!residuals.empty()) return true;
+    problem_.SetParameterBlockConstant(block);
+    return false;
+  }
+
   // (J^T W J)^-1 of the free blocks in the tangent space (Ceres SPARSE_QR,
   // which detects rank deficiency and then returns false instead of a matrix).
   void ComputeCovariance(SolveOutput* out) {
     std::vector<const double*> camera_blocks;
     for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
-      if (IntrinsicsFree(c) && problem_.HasParameterBlock(p_.intrinsics[c].data())) {
+      if (IntrinsicsFree(c) && StillObserved(p_.intrinsics[c].data())) {
         camera_blocks.push_back(p_.intrinsics[c].data());
         out->covariance_blocks.push_back({"intrinsics", static_cast<int>(c), FreeIndices(c)});
       }
-      if (ExtrinsicsFree(c) && problem_.HasParameterBlock(p_.cam_from_rig[c].data())) {
+      if (ExtrinsicsFree(c) && StillObserved(p_.cam_from_rig[c].data())) {
         camera_blocks.push_back(p_.cam_from_rig[c].data());
         out->covariance_blocks.push_back({"cam_from_rig", static_cast<int>(c), {0, 1, 2, 3, 4, 5}});
       }
     }
     std::vector<const double*> motion_blocks;
     if (options_.vary_motion)
-      for (const auto& position : p_.rig_from_target)
-        if (problem_.HasParameterBlock(position.data())) motion_blocks.push_back(position.data());
+      for (auto& position : p_.rig_from_target)
+        if (StillObserved(position.data())) motion_blocks.push_back(position.data());
 
     std::vector<std::pair<const double*, const double*>> pairs;
     for (size_t a = 0; a < camera_blocks.size(); ++a)
@@ -438,7 +450,7 @@ class BundleAdjuster {
     covariance_options.num_threads = options_.num_threads;
     ceres::Covariance covariance(covariance_options);
     if (pairs.empty()) {
-      out->covariance_status = "no free parameters";
+      out->covariance_status = "no free parameter is observed";
       return;
     }
     if (!covariance.Compute(pairs, &problem_)) {
@@ -450,7 +462,7 @@ class BundleAdjuster {
     }
     out->covariance_status = "ok";
     ExtractCameraCovariance(covariance, camera_blocks, out);
-    ExtractMotionCovariance(covariance, out);
+    ExtractMotionCovariance(covariance, motion_blocks, out);
   }
 
   std::vector<int> FreeIndices(size_t c) const {
@@ -492,7 +504,9 @@ class BundleAdjuster {
     }
   }
 
-  void ExtractMotionCovariance(const ceres::Covariance& covariance, SolveOutput* out) {
+  void ExtractMotionCovariance(const ceres::Covariance& covariance,
+                               const std::vector<const double*>& motion_blocks,
+                               SolveOutput* out) {
     const size_t count = p_.rig_from_target.size();
     constexpr int kBlock = kPoseTangent * kPoseTangent;
     out->motion_covariance.assign(count * kBlock, std::numeric_limits<double>::quiet_NaN());
@@ -500,7 +514,8 @@ class BundleAdjuster {
     const double scale[kPoseTangent] = {2, 2, 2, 1, 1, 1};
     for (size_t j = 0; j < count; ++j) {
       const double* block = p_.rig_from_target[j].data();
-      if (!problem_.HasParameterBlock(block)) continue;
+      if (std::find(motion_blocks.begin(), motion_blocks.end(), block) == motion_blocks.end())
+        continue;
       double buffer[kBlock];
       covariance.GetCovarianceBlockInTangentSpace(block, block, buffer);
       for (int r = 0; r < kPoseTangent; ++r)
