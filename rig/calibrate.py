@@ -1,0 +1,487 @@
+"""Rig calibration: Personnaz & Sturm 2002 §3–4.1 — ONE, INITIAL, LM, SLM — for any
+number of cameras, with partial visibility.
+
+- ONE (§4.1): every camera calibrated from a single target position, the relative
+  poses taken from that position alone.
+- INITIAL (§3.2): per-view calibration of every camera at every position (§3.2.1);
+  intrinsics and distortion = means of the per-view estimates; extrinsics = mean
+  translation and the Pennec mean rotation (eq. 9) of the per-position relative
+  poses; the motion by triangulating the points seen by several cameras
+  (Hartley–Sturm for a pair) and registering them to the target (3-D absolute
+  orientation, §3.2.2).
+- LM (§3.3, first minimization): chi of eq. (5) over the rig parameters, the motion
+  fixed at INITIAL's.
+- SLM (§3.3): chi over the rig and the motion jointly; the block structure of
+  eq. (13) is exploited by Ceres' Schur elimination of the motion blocks
+  (calib.bundle).
+
+Beyond the paper: C > 2 cameras are initialised over the co-visibility graph (a
+maximum spanning tree from the reference camera, relative poses chained along it);
+planar targets, for which per-view intrinsics are ill-posed, use a documented
+multi-view initialisation (Zhang over the camera's views, then a single-camera
+bundle: the "means" are then of one estimate) and ONE is refused; robust loss,
+outlier rejection and covariances come from calib.bundle.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+
+from rigcal.calib import poses
+from rigcal.calib.absolute_orientation import absolute_orientation
+from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, Observations,
+                                 bundle_adjust)
+from rigcal.calib.camera import Camera, CameraRig, default_provenance
+from rigcal.calib.linear import dlt, zhang
+from rigcal.calib.models import model_info, project
+from rigcal.calib.pnp import solve_pnp
+from rigcal.calib.triangulation import triangulate_pair, triangulate_views
+from rigcal.errors import InputError
+from rigcal.rig.mean_rotation import mean_rotation
+from rigcal.rig.observations import RigObservations
+
+METHODS = ("ONE", "INITIAL", "LM", "SLM")
+# A 3-D target view needs this many points for DLT + distortion (DLT alone needs 6).
+MIN_POINTS_3D_VIEW = 12
+# Zhang needs 3 views of a plane for a K with skew, 2 without.
+MIN_PLANAR_VIEWS = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class RigOptions:
+    """How to calibrate.
+
+    method               "ONE" | "INITIAL" | "LM" | "SLM"
+    one_position         the position ONE uses (index into the observations)
+    reference_camera     its frame is the rig frame
+    loss, loss_scale_px, outlier_threshold_px   robust fitting (calib.bundle)
+    fixed_intrinsics     parameter names held fixed for every camera, e.g. ("s",)
+    compute_covariance   standard deviations of every rig parameter (LM, SLM)
+    """
+
+    method: str = "SLM"
+    one_position: int = 0
+    reference_camera: int = 0
+    loss: str = "none"
+    loss_scale_px: float = 1.0
+    outlier_threshold_px: float | None = None
+    fixed_intrinsics: Sequence[str] | None = None
+    compute_covariance: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewCalibration:
+    """Camera `camera` calibrated alone at position `position` (§3.2.1).
+
+    params (N,), R_cam_from_target (3, 3), t_cam_from_target (3,), rms_px (per point)
+    """
+
+    camera: int
+    position: int
+    params: np.ndarray
+    R_cam_from_target: np.ndarray
+    t_cam_from_target: np.ndarray
+    rms_px: float
+
+
+@dataclasses.dataclass(frozen=True)
+class RigCalibration:
+    """A calibrated rig and how well it explains the observations.
+
+    method            the method that produced it
+    rig               CameraRig: intrinsics and cam_from_rig of every camera
+    rig_from_target   Pose(R (M, 3, 3), t (M, 3)): the motion, one pose per position
+    residuals         (C, M, P, 2) projection − observation, px; NaN where not seen
+    rms_px            RMS over seen points of |residual| (per point, like OpenCV)
+    camera_rms_px     (C,) the same per camera
+    intrinsics_std    C arrays (N_c,), NaN where not estimated (ONE, INITIAL, fixed)
+    cam_from_rig_std  (C, 6) tangent std (rad, rad, rad, m, m, m), NaN where not estimated
+    num_observations  number of observed points the residuals are over
+    views             per-view calibrations used by ONE / INITIAL
+    bundle            the BundleResult of LM / SLM, else None
+    warnings          tuple of messages for the user
+    """
+
+    method: str
+    rig: CameraRig
+    rig_from_target: poses.Pose
+    residuals: np.ndarray
+    rms_px: float
+    camera_rms_px: np.ndarray
+    num_observations: int
+    intrinsics_std: list[np.ndarray]
+    cam_from_rig_std: np.ndarray
+    views: tuple[ViewCalibration, ...]
+    bundle: BundleResult | None
+    warnings: tuple[str, ...]
+
+
+# ------------------------------------------------------------ per view --
+
+def params_from_linear(K: np.ndarray, model: str) -> np.ndarray:
+    """A model's parameters from a linear K (3, 3): fx, fy, cx, cy, skew and the
+    distortion centre from K; every distortion coefficient 0."""
+    from_K = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "s": K[0, 1],
+              "xc": K[0, 2], "yc": K[1, 2]}
+    return np.array([from_K.get(name, 0.0) for name in model_info(model).param_names])
+
+
+def _single_camera_bundle(model: str, params: np.ndarray, R: np.ndarray, t: np.ndarray,
+                          points: np.ndarray, pixels: np.ndarray,
+                          fixed: Sequence[str] | None) -> BundleResult:
+    """One camera, V views: intrinsics and the V poses refined (pixels (V, P, 2), NaN unseen)."""
+    view, point = np.nonzero(np.isfinite(pixels[..., 0]))
+    observations = Observations(np.zeros_like(view), view, point, pixels[view, point])
+    problem = BundleProblem([model], [params], poses.Pose(np.eye(3)[None], np.zeros((1, 3))),
+                            poses.Pose(R, t), points, observations)
+    return bundle_adjust(problem, BundleOptions(vary_extrinsics=False,
+                                                fixed_intrinsics=fixed))
+
+
+def calibrate_view(points: np.ndarray, pixels: np.ndarray, *, model: str,
+                   image_size: tuple[int, int],
+                   fixed: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                np.ndarray, float]:
+    """Per-view calibration from one image of a 3-D target (Personnaz §3.2.1, CamCal §3 e–f).
+
+    points (P, 3), pixels (P, 2) NaN where unseen.  Normalized DLT, K R t by RQ
+    (zero skew when the model has none), then every parameter refined with
+    distortion (Ceres).  A small target seen by a long lens makes this cost
+    multi-modal: the DLT's principal point, biased by the unmodelled distortion,
+    can start the refinement in a wrong basin (measured on the personnaz preset:
+    RMS 0.35–0.45 px instead of 0.13 px in 7 of 28 views).  So a second start —
+    DLT focal lengths, principal point and distortion centre at the image centre,
+    pose by PnP — is refined too, and the lower cost wins.
+    Returns (params (N,), R (3, 3), t (3,), rms_px).
+    """
+    seen = np.isfinite(pixels[:, 0])
+    if seen.sum() < MIN_POINTS_3D_VIEW:
+        raise InputError(f"a view has {seen.sum()} points; per-view calibration needs "
+                         f"{MIN_POINTS_3D_VIEW}", source="pixels")
+    info = model_info(model)
+    linear = dlt(points[seen], pixels[seen], zero_skew=not info.has_skew)
+    starts = [(params_from_linear(linear.K, model), linear.R_cam_from_target,
+               linear.t_cam_from_target)]
+    centred = linear.K.copy()
+    centred[:2, 2] = (np.asarray(image_size, dtype=np.float64) - 1) / 2
+    centred[0, 1] = 0.0
+    centre_start = params_from_linear(centred, model)
+    pnp = solve_pnp(points[seen], pixels[seen], model=model, params=centre_start)
+    starts.append((centre_start, pnp.R_cam_from_target, pnp.t_cam_from_target))
+    results = [_single_camera_bundle(model, params, R[None], t[None], points, pixels[None], fixed)
+               for params, R, t in starts]
+    best = min(results, key=lambda r: r.rms_px)
+    return best.intrinsics[0], best.rig_from_target.R[0], best.rig_from_target.t[0], best.rms_px
+
+
+def _plane_frame(points: np.ndarray) -> poses.Pose:
+    """target_from_plane for coplanar points (P, 3): the plane's own frame has z = 0."""
+    centre = points.mean(axis=0)
+    _, _, Vt = np.linalg.svd(points - centre)
+    R = Vt.T if np.linalg.det(Vt) > 0 else Vt.T @ np.diag([1.0, 1.0, -1.0])
+    return poses.Pose(R, centre)
+
+
+def calibrate_camera_planar(points: np.ndarray, pixels: np.ndarray, *, model: str,
+                            fixed: Sequence[str] | None = None):
+    """One camera from V >= 3 views of a planar target: Zhang over all views, then a
+    single-camera bundle (the documented multi-view initialisation).
+
+    points (P, 3) coplanar, pixels (V, P, 2) NaN unseen.
+    Returns (params (N,), R (V, 3, 3), t (V, 3), per-view rms (V,)).
+    """
+    info = model_info(model)
+    plane = _plane_frame(points)
+    in_plane = poses.transform(*poses.invert(*plane), points)
+    seen = np.isfinite(pixels[..., 0])
+    linear = zhang([in_plane[s] for s in seen], [p[s] for p, s in zip(pixels, seen)],
+                   zero_skew=not info.has_skew)
+    # cam_from_target = cam_from_plane ∘ plane_from_target
+    R, t = poses.compose(linear.R_cam_from_target, linear.t_cam_from_target,
+                         *poses.invert(*plane))
+    result = _single_camera_bundle(model, params_from_linear(linear.K, model), R, t, points,
+                                   pixels, fixed)
+    residuals = _residuals_one_camera(result, model, points, pixels)
+    per_view = np.sqrt(np.nanmean(np.sum(residuals ** 2, axis=-1), axis=1))
+    return result.intrinsics[0], result.rig_from_target.R, result.rig_from_target.t, per_view
+
+
+def _residuals_one_camera(result: BundleResult, model: str, points, pixels) -> np.ndarray:
+    """(V, P, 2) residuals of a single-camera bundle over its V views."""
+    in_cam = poses.transform(result.rig_from_target.R[:, None], result.rig_from_target.t[:, None],
+                             points[None])
+    return project(in_cam, model, result.intrinsics[0]) - pixels
+
+
+# --------------------------------------------------------- initialisation --
+
+def _spans_3d(points: np.ndarray) -> bool:
+    """True when points (N, 3) are not coplanar (relative tolerance 1e-6)."""
+    singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return bool(singular[2] > 1e-6 * singular[0])
+
+
+def _per_view_calibrations(data: RigObservations, fixed) -> tuple[list[ViewCalibration],
+                                                                  list[str]]:
+    """Every usable view of a 3-D target calibrated alone; views that see too few
+    points, or only one plane of it, cannot be and are reported."""
+    views, skipped = [], []
+    for c, j in zip(*np.nonzero(data.seen.any(axis=2))):
+        seen = data.seen[c, j]
+        if seen.sum() < MIN_POINTS_3D_VIEW or not _spans_3d(data.target_points[seen]):
+            skipped.append(f"{data.camera_names[c]}/{data.position_names[j]}")
+            continue
+        params, R, t, rms = calibrate_view(data.target_points, data.pixels[c, j],
+                                           model=data.models[c], image_size=data.image_sizes[c],
+                                           fixed=fixed)
+        views.append(ViewCalibration(int(c), int(j), params, R, t, rms))
+    warnings = [f"{len(skipped)} view(s) see too few points or a single plane of the target "
+                f"and are not calibrated alone (they still count in LM/SLM): "
+                f"{', '.join(skipped)}"] if skipped else []
+    return views, warnings
+
+
+def _planar_views(data: RigObservations, fixed) -> tuple[list[np.ndarray], list[ViewCalibration]]:
+    """Per camera: Zhang + single-camera bundle over its views (planar target)."""
+    intrinsics, views = [], []
+    for c in range(data.num_cameras):
+        positions = np.flatnonzero(data.usable_views[c])
+        if len(positions) < MIN_PLANAR_VIEWS:
+            raise InputError(f"camera {data.camera_names[c]!r} sees the planar target at "
+                             f"{len(positions)} position(s); a planar target needs "
+                             f"{MIN_PLANAR_VIEWS} (intrinsics are ill-posed from fewer)",
+                             source="observations")
+        params, R, t, rms = calibrate_camera_planar(data.target_points, data.pixels[c, positions],
+                                                    model=data.models[c], fixed=fixed)
+        intrinsics.append(params)
+        views += [ViewCalibration(c, int(j), params, R[k], t[k], float(rms[k]))
+                  for k, j in enumerate(positions)]
+    return intrinsics, views
+
+
+def _mean_intrinsics(data: RigObservations, views: list[ViewCalibration]) -> list[np.ndarray]:
+    """§3.2.1: K (and distortion) of each camera = means over its per-view estimates."""
+    means = []
+    for c in range(data.num_cameras):
+        own = [v.params for v in views if v.camera == c]
+        if not own:
+            raise InputError(f"camera {data.camera_names[c]!r} has no view with "
+                             f"{MIN_POINTS_3D_VIEW}+ points: it cannot be calibrated",
+                             source="observations")
+        means.append(np.mean(own, axis=0))
+    return means
+
+
+def _covisibility_tree(data: RigObservations, views: list[ViewCalibration],
+                       reference: int) -> list[tuple[int, int]]:
+    """Maximum spanning tree of the co-visibility graph from `reference` (Prim):
+    edge weight = number of positions two cameras were both calibrated at.
+    Returns (parent, child) edges in an order where parents come first."""
+    calibrated = np.zeros((data.num_cameras, data.num_positions), bool)
+    for v in views:
+        calibrated[v.camera, v.position] = True
+    shared = calibrated.astype(int) @ calibrated.T.astype(int)
+    in_tree, edges = {reference}, []
+    while len(in_tree) < data.num_cameras:
+        candidates = [(shared[a, b], a, b) for a in in_tree for b in range(data.num_cameras)
+                      if b not in in_tree and shared[a, b] > 0]
+        if not candidates:
+            lonely = [data.camera_names[b] for b in range(data.num_cameras) if b not in in_tree]
+            raise InputError(f"camera(s) {', '.join(lonely)} share no target position with "
+                             f"the other cameras: their pose in the rig is undetermined",
+                             source="observations")
+        _, parent, child = max(candidates)
+        in_tree.add(child)
+        edges.append((parent, child))
+    return edges
+
+
+def _relative_pose(views: list[ViewCalibration], parent: int, child: int) -> poses.Pose:
+    """child_from_parent from the positions both were calibrated at (§3.2.1):
+    Q_j = R'_j R_j^T, s_j = t'_j − Q_j t_j; t = mean of s_j, R = Pennec mean (eq. 9)."""
+    by_position = {(v.camera, v.position): v for v in views}
+    Q, s = [], []
+    for (camera, position), pv in by_position.items():
+        cv = by_position.get((child, position))
+        if camera != parent or cv is None:
+            continue
+        Qj = cv.R_cam_from_target @ pv.R_cam_from_target.T
+        Q.append(Qj)
+        s.append(cv.t_cam_from_target - Qj @ pv.t_cam_from_target)
+    return poses.Pose(mean_rotation(np.array(Q)).R, np.mean(s, axis=0))
+
+
+def _initial_extrinsics(data, views, reference) -> list[poses.Pose]:
+    """cam_from_rig of every camera, chained along the co-visibility tree."""
+    cam_from_rig: list[poses.Pose | None] = [None] * data.num_cameras
+    cam_from_rig[reference] = poses.Pose(np.eye(3), np.zeros(3))
+    for parent, child in _covisibility_tree(data, views, reference):
+        child_from_parent = _relative_pose(views, parent, child)
+        cam_from_rig[child] = poses.compose(*child_from_parent, *cam_from_rig[parent])
+    return cam_from_rig
+
+
+def _points_in_rig(data, j, cameras, intrinsics, cam_from_rig) -> np.ndarray:
+    """(P, 3) points of position j triangulated by the cameras seeing them; NaN elsewhere.
+    A pair uses Hartley–Sturm (Personnaz §3.2.2 [2]); more cameras the N-view method."""
+    pixels = data.pixels[cameras, j]
+    if len(cameras) == 2:
+        a, b = cameras
+        both = np.all(np.isfinite(pixels[..., 0]), axis=0)
+        b_from_a = poses.compose(*cam_from_rig[b], *poses.invert(*cam_from_rig[a]))
+        points = np.full((len(data.target_points), 3), np.nan)
+        if both.sum() >= 3:
+            result = triangulate_pair(pixels[0, both], pixels[1, both], model0=data.models[a],
+                                      params0=intrinsics[a], model1=data.models[b],
+                                      params1=intrinsics[b], R_cam1_from_cam0=b_from_a.R,
+                                      t_cam1_from_cam0=b_from_a.t)
+            in_a = np.where(result.ok[:, None], result.points, np.nan)
+            points[both] = poses.transform(*poses.invert(*cam_from_rig[a]), in_a)
+        return points
+    result = triangulate_views(pixels, models=[data.models[c] for c in cameras],
+                               params=[intrinsics[c] for c in cameras],
+                               R_cam_from_world=np.array([cam_from_rig[c].R for c in cameras]),
+                               t_cam_from_world=np.array([cam_from_rig[c].t for c in cameras]))
+    return np.where(result.ok[:, None], result.points, np.nan)
+
+
+def _initial_motion(data, intrinsics, cam_from_rig) -> poses.Pose:
+    """rig_from_target per position (§3.2.2): triangulation + absolute orientation;
+    a position seen by one camera only: PnP with that camera's intrinsics."""
+    R_all, t_all = [], []
+    for j in range(data.num_positions):
+        cameras = list(np.flatnonzero(data.usable_views[:, j]))
+        if not cameras:
+            raise InputError(f"position {data.position_names[j]!r} is seen by no camera",
+                             source="observations")
+        pose = None
+        if len(cameras) >= 2:
+            points = _points_in_rig(data, j, cameras, intrinsics, cam_from_rig)
+            good = np.all(np.isfinite(points), axis=1)
+            if good.sum() >= 4:
+                fit = absolute_orientation(points[good], data.target_points[good])
+                pose = poses.Pose(fit.R_a_from_b, fit.t_a_from_b)
+        if pose is None:
+            c = max(cameras, key=lambda k: data.seen[k, j].sum())
+            seen = data.seen[c, j]
+            pnp = solve_pnp(data.target_points[seen], data.pixels[c, j, seen],
+                            model=data.models[c], params=intrinsics[c])
+            pose = poses.compose(*poses.invert(*cam_from_rig[c]), pnp.R_cam_from_target,
+                                 pnp.t_cam_from_target)
+        R_all.append(pose.R)
+        t_all.append(pose.t)
+    return poses.Pose(np.array(R_all), np.array(t_all))
+
+
+# ----------------------------------------------------------------- results --
+
+def rig_residuals(data: RigObservations, rig: CameraRig,
+                  rig_from_target: poses.Pose) -> np.ndarray:
+    """(C, M, P, 2) projection − observation, px; NaN where not seen."""
+    points_in_rig = poses.transform(rig_from_target.R[:, None], rig_from_target.t[:, None],
+                                    data.target_points[None])  # (M, P, 3)
+    predicted = np.stack([camera.project_from_rig(points_in_rig) for camera in rig.cameras])
+    return predicted - data.pixels
+
+
+def _rms(residuals: np.ndarray) -> float:
+    squared = np.sum(residuals ** 2, axis=-1)
+    return float(np.sqrt(np.nanmean(squared)))
+
+
+def _build_rig(data: RigObservations, intrinsics, cam_from_rig, options: RigOptions,
+               extra: dict) -> CameraRig:
+    cameras = tuple(Camera(data.camera_names[c], data.models[c], intrinsics[c],
+                           data.image_sizes[c], poses.Pose(*cam_from_rig[c]))
+                    for c in range(data.num_cameras))
+    return CameraRig(cameras, default_provenance(
+        options={**dataclasses.asdict(options), **extra}))
+
+
+def _result(method, data, intrinsics, cam_from_rig, motion, options, views, bundle,
+            warnings=()) -> RigCalibration:
+    rig = _build_rig(data, intrinsics, cam_from_rig, options,
+                     {"positions": list(data.position_names)})
+    residuals = rig_residuals(data, rig, motion)
+    nan_std = [np.full(model_info(m).num_params, np.nan) for m in data.models]
+    intrinsics_std = bundle.intrinsics_std if bundle is not None else nan_std
+    extrinsics_std = bundle.cam_from_rig_std if bundle is not None else \
+        np.full((data.num_cameras, 6), np.nan)
+    return RigCalibration(method, rig, motion, residuals, _rms(residuals),
+                          np.array([_rms(residuals[c]) for c in range(data.num_cameras)]),
+                          int(data.seen.sum()), list(intrinsics_std), np.asarray(extrinsics_std), tuple(views),
+                          bundle, tuple(warnings) + (bundle.warnings if bundle else ()))
+
+
+# ----------------------------------------------------------------- methods --
+
+def initial(data: RigObservations, options: RigOptions = RigOptions()) -> RigCalibration:
+    """INITIAL (§3.2): means of per-view calibrations, Pennec mean rotation, motion by
+    triangulation + absolute orientation."""
+    _check_reference(data, options)
+    fixed = options.fixed_intrinsics
+    warnings: list[str] = []
+    if data.planar:
+        intrinsics, views = _planar_views(data, fixed)
+    else:
+        views, warnings = _per_view_calibrations(data, fixed)
+        intrinsics = _mean_intrinsics(data, views)
+    cam_from_rig = _initial_extrinsics(data, views, options.reference_camera)
+    motion = _initial_motion(data, intrinsics, cam_from_rig)
+    return _result("INITIAL", data, intrinsics, cam_from_rig, motion, options, views, None,
+                   warnings)
+
+
+def one(data: RigObservations, options: RigOptions = RigOptions()) -> RigCalibration:
+    """ONE (§4.1): the standard calibration from a single position (options.one_position)."""
+    if data.planar:
+        raise InputError("ONE calibrates each camera from a single view, which a planar "
+                         "target cannot determine (Zhang needs 3 views); use INITIAL, LM or "
+                         "SLM", source="method")
+    if not 0 <= options.one_position < data.num_positions:
+        raise InputError(f"must be in [0, {data.num_positions}), got {options.one_position}",
+                         source="one_position")
+    single = data.subset([options.one_position])
+    result = initial(single, options)
+    return dataclasses.replace(result, method="ONE")
+
+
+def refine(data: RigObservations, start: RigCalibration, *, vary_motion: bool,
+           options: RigOptions = RigOptions()) -> RigCalibration:
+    """LM (vary_motion=False) or SLM (True) from `start` (§3.3), minimizing eq. (5)."""
+    problem = BundleProblem(
+        list(data.models), [c.params for c in start.rig.cameras],
+        poses.Pose(np.array([c.cam_from_rig.R for c in start.rig.cameras]),
+                   np.array([c.cam_from_rig.t for c in start.rig.cameras])),
+        start.rig_from_target, data.target_points, data.as_bundle_observations())
+    bundle = bundle_adjust(problem, BundleOptions(
+        vary_motion=vary_motion, reference_camera=options.reference_camera,
+        fixed_intrinsics=options.fixed_intrinsics, loss=options.loss,
+        loss_scale_px=options.loss_scale_px, outlier_threshold_px=options.outlier_threshold_px,
+        compute_covariance=options.compute_covariance))
+    warnings = () if bundle.converged else (f"the solver stopped without converging "
+                                            f"({bundle.termination}: {bundle.message})",)
+    cam_from_rig = [poses.Pose(R, t) for R, t in zip(*bundle.cam_from_rig)]
+    return _result("SLM" if vary_motion else "LM", data, bundle.intrinsics, cam_from_rig,
+                   bundle.rig_from_target, options, start.views, bundle, warnings)
+
+
+def _check_reference(data: RigObservations, options: RigOptions) -> None:
+    if not 0 <= options.reference_camera < data.num_cameras:
+        raise InputError(f"must be in [0, {data.num_cameras}), got {options.reference_camera}",
+                         source="reference_camera")
+
+
+def calibrate_rig(data: RigObservations, options: RigOptions = RigOptions()) -> RigCalibration:
+    """Calibrates the rig with options.method ("ONE" | "INITIAL" | "LM" | "SLM")."""
+    if options.method not in METHODS:
+        raise InputError(f"must be one of {', '.join(METHODS)}, got {options.method!r}",
+                         source="method")
+    if options.method == "ONE":
+        return one(data, options)
+    start = initial(data, options)
+    if options.method == "INITIAL":
+        return start
+    return refine(data, start, vary_motion=options.method == "SLM", options=options)

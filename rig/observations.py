@@ -1,0 +1,124 @@
+"""What a rig calibration consumes: which camera saw which target point where.
+
+`RigObservations` is dense: pixels (C, M, P, 2) with NaN where camera c did not
+see point i at position j — partial targets and positions a camera misses are
+just NaN.  Constructors convert every input format at the boundary.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+
+from rigcal.calib.bundle import Observations
+from rigcal.calib.models import model_info
+from rigcal.errors import InputError
+
+# A view (camera c at position j) with fewer points than this is ignored: a
+# pose needs 3, and per-view calibration far more (see rig.calibrate).
+MIN_POINTS_PER_VIEW = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class RigObservations:
+    """Detections of one target by a rig of C cameras at M positions.
+
+    target_points  (P, 3) target frame, metres
+    pixels         (C, M, P, 2) observed pixels; NaN = not seen
+    models         (C,) model name each camera is calibrated with
+    image_sizes    (C,) (width, height) px
+    camera_names   (C,) names
+    position_names (M,) names (e.g. the image stems), for reports
+    """
+
+    target_points: np.ndarray
+    pixels: np.ndarray
+    models: tuple[str, ...]
+    image_sizes: tuple[tuple[int, int], ...]
+    camera_names: tuple[str, ...]
+    position_names: tuple[str, ...]
+
+    def __post_init__(self):
+        points = np.asarray(self.target_points, dtype=np.float64)
+        pixels = np.asarray(self.pixels, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+            raise InputError(f"must be finite (P, 3), got {points.shape}", source="target_points")
+        if pixels.ndim != 4 or pixels.shape[2:] != (points.shape[0], 2):
+            raise InputError(f"must have shape (C, M, {points.shape[0]}, 2), got {pixels.shape}",
+                             source="pixels")
+        cameras, positions = pixels.shape[:2]
+        for name, value, count in (("models", self.models, cameras),
+                                   ("image_sizes", self.image_sizes, cameras),
+                                   ("camera_names", self.camera_names, cameras),
+                                   ("position_names", self.position_names, positions)):
+            if len(value) != count:
+                raise InputError(f"needs {count} entries, got {len(value)}", source=name)
+        for model in self.models:
+            model_info(model)
+        pixels = pixels.copy()
+        pixels[~np.all(np.isfinite(pixels), axis=-1)] = np.nan  # one NaN -> both NaN
+        object.__setattr__(self, "target_points", points)
+        object.__setattr__(self, "pixels", pixels)
+        object.__setattr__(self, "models", tuple(self.models))
+        object.__setattr__(self, "image_sizes", tuple(tuple(int(v) for v in s)
+                                                     for s in self.image_sizes))
+        object.__setattr__(self, "camera_names", tuple(self.camera_names))
+        object.__setattr__(self, "position_names", tuple(self.position_names))
+
+    @property
+    def num_cameras(self) -> int:
+        return self.pixels.shape[0]
+
+    @property
+    def num_positions(self) -> int:
+        return self.pixels.shape[1]
+
+    @property
+    def seen(self) -> np.ndarray:
+        """(C, M, P) bool."""
+        return np.isfinite(self.pixels[..., 0])
+
+    @property
+    def usable_views(self) -> np.ndarray:
+        """(C, M) bool: the view has at least MIN_POINTS_PER_VIEW points."""
+        return self.seen.sum(axis=2) >= MIN_POINTS_PER_VIEW
+
+    @property
+    def planar(self) -> bool:
+        """True when the target points are coplanar (relative tolerance 1e-9)."""
+        centred = self.target_points - self.target_points.mean(axis=0)
+        singular = np.linalg.svd(centred, compute_uv=False)
+        return bool(singular[2] <= 1e-9 * singular[0])
+
+    def subset(self, positions: Sequence[int]) -> "RigObservations":
+        """The same rig with only the given positions (in that order)."""
+        positions = list(positions)
+        bad = [j for j in positions if not 0 <= j < self.num_positions]
+        if bad or not positions:
+            raise InputError(f"positions must be a non-empty list in [0, {self.num_positions}), "
+                             f"got {positions}", source="positions")
+        return dataclasses.replace(self, pixels=self.pixels[:, positions],
+                                   position_names=tuple(self.position_names[j]
+                                                        for j in positions))
+
+    def as_bundle_observations(self, *, weights=None) -> Observations:
+        """Flattened for calib.bundle: every seen (camera, position, point)."""
+        camera, position, point = np.nonzero(self.seen)
+        return Observations(camera, position, point, self.pixels[camera, position, point],
+                            weights)
+
+
+def from_arrays(target_points, pixels, *, models: Sequence[str],
+                image_sizes: Sequence[tuple[int, int]],
+                camera_names: Sequence[str] | None = None,
+                position_names: Sequence[str] | None = None) -> RigObservations:
+    """RigObservations with default names cam<i> and pos<jjj>."""
+    pixels = np.asarray(pixels, dtype=np.float64)
+    if pixels.ndim != 4:
+        raise InputError(f"must have shape (C, M, P, 2), got {pixels.shape}", source="pixels")
+    cameras, positions = pixels.shape[:2]
+    return RigObservations(
+        target_points, pixels, tuple(models), tuple(image_sizes),
+        tuple(camera_names or (f"cam{c}" for c in range(cameras))),
+        tuple(position_names or (f"pos{j:03d}" for j in range(positions))))

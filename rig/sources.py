@@ -1,0 +1,159 @@
+"""Readers that turn inputs into RigObservations, converting at the boundary.
+
+- a session folder written by `rigcal render` (observations.json: noisy truth),
+- one folder of rigcal-detections files per camera (`rigcal detect`), positions
+  matched across cameras by the image name's stem (e.g. pos003.png -> "pos003"),
+- mrcal's corners.vnl with mrcal-calibrate-cameras' object options.
+"""
+from __future__ import annotations
+
+import fnmatch
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import yaml
+
+from rigcal.errors import FileFormatError, InputError
+from rigcal.rig.observations import RigObservations
+from rigcal.targets.detections import read_detections
+from rigcal.targets.spec import load_spec, resolve_spec
+
+
+def _read_json(path: Path, expected_format: str) -> dict:
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"not valid JSON: {exc.msg}", source=str(path),
+                              line=exc.lineno) from None
+    if not isinstance(document, dict) or document.get("format") != expected_format:
+        raise FileFormatError(f"must be a {expected_format!r} file", source=str(path),
+                              field="format")
+    return document
+
+
+def _models_for(count: int, models: Sequence[str] | None, defaults: Sequence[str]) -> list[str]:
+    if not models:
+        return list(defaults)
+    if len(models) == 1:
+        return list(models) * count
+    if len(models) != count:
+        raise InputError(f"give one model for all cameras or one per camera ({count}), got "
+                         f"{len(models)}", source="--models")
+    return list(models)
+
+
+def from_session(folder: str | Path, *, models: Sequence[str] | None = None) -> RigObservations:
+    """A `rigcal render` session: its target spec, cameras and observations.json."""
+    folder = Path(folder)
+    try:
+        session = yaml.safe_load((folder / "session.yaml").read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"not a session folder (no session.yaml: {exc.strerror})",
+                         source=str(folder)) from None
+    spec = load_spec(folder / session["target"])
+    document = _read_json(folder / session.get("observations", "observations.json"),
+                          "rigcal-observations")
+    cameras = session["cameras"]
+    num_positions = int(session["num_positions"])
+    ids = spec.point_ids()
+    index_of = {int(i): k for k, i in enumerate(ids)}
+    pixels = np.full((len(cameras), num_positions, len(ids), 2), np.nan)
+    for view in document["views"]:
+        rows = [index_of[int(i)] for i in view["point_ids"]]
+        pixels[view["camera"], view["position"], rows] = np.asarray(view["pixels"]).reshape(-1, 2)
+    return RigObservations(spec.points(), pixels,
+                           tuple(_models_for(len(cameras), models,
+                                             [c["model"] for c in cameras])),
+                           tuple(tuple(c["image_size"]) for c in cameras),
+                           tuple(c["name"] for c in cameras),
+                           tuple(f"pos{j:03d}" for j in range(num_positions)))
+
+
+def _stem(image: str) -> str:
+    return Path(image).name.split(".")[0]
+
+
+def from_detections(folders: Sequence[str | Path], *, target: str | Path,
+                    models: Sequence[str]) -> RigObservations:
+    """One folder of rigcal-detections files per camera; positions matched by image stem."""
+    spec = resolve_spec(target)
+    ids = spec.point_ids()
+    index_of = {int(i): k for k, i in enumerate(ids)}
+    per_camera, sizes = [], []
+    for folder in folders:
+        files = sorted(Path(folder).glob("*.json"))
+        if not files:
+            raise InputError("holds no detection files (*.json)", source=str(folder))
+        detections = {_stem(d.image): d for d in map(read_detections, files)}
+        per_camera.append(detections)
+        sizes.append(next(iter(detections.values())).image_size)
+    stems = sorted(set().union(*per_camera))
+    pixels = np.full((len(folders), len(stems), len(ids), 2), np.nan)
+    for c, detections in enumerate(per_camera):
+        for j, stem in enumerate(stems):
+            if stem in detections:
+                points = detections[stem].points
+                rows = [index_of[int(i)] for i in points.ids if int(i) in index_of]
+                keep = [int(i) in index_of for i in points.ids]
+                pixels[c, j, rows] = points.pixels[keep]
+    return RigObservations(spec.points(), pixels,
+                           tuple(_models_for(len(folders), models, ["opencv5"] * len(folders))),
+                           tuple(tuple(s) for s in sizes),
+                           tuple(Path(f).name for f in folders), tuple(stems))
+
+
+def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float,
+                       width_n: int, height_n: int, image_size: tuple[int, int],
+                       models: Sequence[str]) -> RigObservations:
+    """mrcal's corners.vnl (`# filename x y level`, width_n*height_n rows per image, or
+    one row with x = '-' for an image without the board; level '-' or < 0 = missing),
+    with mrcal-calibrate-cameras' object options.  One glob per camera selects its
+    images; positions are matched by the order of the sorted file names.  The board
+    frame is mrcal's: point (i, j) at (i * spacing, j * spacing, 0), i along the width."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
+    per_image: dict[str, list[tuple[float, float]]] = {}
+    for number, line in enumerate(lines, 1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if len(fields) not in (3, 4):
+            raise FileFormatError("expected 'filename x y [level]'", source=str(path),
+                                  line=number)
+        rows = per_image.setdefault(fields[0], [])
+        missing = fields[1] == "-" or (len(fields) == 4 and (fields[3] == "-" or
+                                                             float(fields[3]) < 0))
+        try:
+            rows.append((np.nan, np.nan) if missing else (float(fields[1]), float(fields[2])))
+        except ValueError:
+            raise FileFormatError(f"not numbers: {fields[1]} {fields[2]}", source=str(path),
+                                  line=number) from None
+    count = width_n * height_n
+    cameras = [sorted(name for name in per_image if fnmatch.fnmatch(name, g)) for g in globs]
+    for glob, names in zip(globs, cameras):
+        if not names:
+            raise InputError(f"matches no image of {path}", source=f"glob {glob!r}")
+    positions = max(len(n) for n in cameras)
+    pixels = np.full((len(globs), positions, count, 2), np.nan)
+    for c, names in enumerate(cameras):
+        for j, name in enumerate(names):
+            rows = per_image[name]
+            if len(rows) == count:
+                pixels[c, j] = rows
+            elif len(rows) != 1:
+                raise FileFormatError(f"image {name} has {len(rows)} rows; the board has "
+                                      f"{count} ({width_n}x{height_n})", source=str(path))
+    i, j = np.meshgrid(np.arange(width_n), np.arange(height_n))
+    points = np.stack([i.ravel() * spacing, j.ravel() * spacing, np.zeros(count)], axis=1)
+    return RigObservations(points, pixels, tuple(_models_for(len(globs), models,
+                                                             ["opencv5"] * len(globs))),
+                           tuple([tuple(image_size)] * len(globs)),
+                           tuple(f"cam{c}" for c in range(len(globs))),
+                           tuple(f"pos{j:03d}" for j in range(positions)))
