@@ -8,9 +8,13 @@
 //   intrinsics[c]        (N_c,) the camera model's parameters (models.h); a
 //                        per-camera mask of fixed entries uses SubsetManifold
 //   cam_from_rig[c]      (7,) = (qw, qx, qy, qz, tx, ty, tz), x_cam = R(q) x_rig + t
-//   rig_from_target[j]   (7,) likewise, x_rig = R(q) x_target + t (position j)
+//                        (Personnaz eq. 3, X' = R X + t)
+//   rig_from_target[j]   (7,) likewise, x_rig = R(q) x_target + t (position j; eq. 4)
 // Each pose is ONE parameter block on ProductManifold<QuaternionManifold,
-// EuclideanManifold<3>>, so a position is a single Schur e-block (tangent 6).
+// EuclideanManifold<3>>, so a position is the single block b_j = (q_j, t_j) of
+// eq. 10 and one Schur e-block (tangent 6); the camera blocks form a.  Eq. 12
+// (position j's measurements do not depend on b_k, k != j) is what makes J
+// block-arrowhead (eq. 13) and the positions eliminable first.
 // Ceres' QuaternionManifold updates q <- [cos|d|, sin|d| d/|d|] * q: a left
 // perturbation by the rotation vector 2d.  Covariances are returned in the
 // tangent (w, t) with w = 2d (radians), i.e. R <- Exp(w) R, t <- t + dt.
