@@ -18,8 +18,12 @@ this boundary poses are Pose(R (n, 3, 3), t (n, 3)) named a_from_b
 (rx, ry, rz, tx, ty, tz): a rotation vector w in radians applied on the left,
 R <- Exp(w) R, and a translation change in metres.
 
-    >>> result = bundle_adjust(problem, BundleOptions(loss="huber", loss_scale_px=1.0))
-    >>> result.rms_px, result.linear_solver, result.outliers.sum()
+Example (problem: a BundleProblem; see calib/bench_bundle.py make_synthetic_rig):
+
+    result = bundle_adjust(problem, BundleOptions(loss="huber", loss_scale_px=1.0,
+                                                  outlier_threshold_px=3.0,
+                                                  compute_covariance=True))
+    result.rms_px, result.linear_solver, result.outliers.sum(), result.intrinsics_std
 """
 from __future__ import annotations
 
@@ -165,6 +169,7 @@ class BundleResult:
                         observation (outliers included)
     rms_px              sqrt(mean ||x^ - x||^2) over inliers (per point, like OpenCV;
                         mrcal's per-coordinate RMS is this / sqrt(2))
+    rms_px_per_camera   (C,) the same per camera (NaN for a camera without inliers)
     outliers            (K,) bool, rejected by the outlier loop (never silently)
     outlier_round       (K,) int, the 0-based round that rejected it, -1 inlier
     iterations          Ceres iterations over all rounds;  rounds: number of solves
@@ -189,6 +194,7 @@ class BundleResult:
     rig_from_target: Pose
     residuals: np.ndarray
     rms_px: float
+    rms_px_per_camera: np.ndarray
     outliers: np.ndarray
     outlier_round: np.ndarray
     iterations: int
@@ -513,6 +519,7 @@ def _result(raw: dict, checked: _Checked, options: BundleOptions) -> BundleResul
         rig_from_target=Pose(raw["rig_from_target_R"], raw["rig_from_target_t"]),
         residuals=residuals,
         rms_px=float(np.sqrt(np.mean(squared[inlier]))) if inlier.any() else float("nan"),
+        rms_px_per_camera=_rms_per_camera(squared, checked.camera, inlier, len(checked.models)),
         outliers=~inlier,
         outlier_round=outlier_round,
         iterations=int(raw["iterations"]),
@@ -530,6 +537,15 @@ def _result(raw: dict, checked: _Checked, options: BundleOptions) -> BundleResul
         **stds,
         warnings=_warnings(checked, options, inlier),
     )
+
+
+def _rms_per_camera(squared: np.ndarray, camera: np.ndarray, inlier: np.ndarray,
+                    num_cameras: int) -> np.ndarray:
+    """(C,) sqrt(mean ||r||^2) over each camera's inliers; squared (K,), camera (K,)."""
+    total = np.bincount(camera[inlier], weights=squared[inlier], minlength=num_cameras)
+    count = np.bincount(camera[inlier], minlength=num_cameras)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(total / count)
 
 
 def _standard_deviations(raw: dict, checked: _Checked, variance: float) -> dict:

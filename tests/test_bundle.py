@@ -244,6 +244,7 @@ def test_robust_loss_rejects_and_reports_injected_outliers():
     assert np.all(result.outlier_round[result.outliers] >= 0)
     assert result.rounds >= 2 and result.warnings == ()
     assert result.rms_px < 2 * OUTLIER_NOISE_PX
+    assert np.all(result.rms_px_per_camera < 2 * OUTLIER_NOISE_PX)
     assert prediction_rms_px(result, rig) < PREDICTION_RMS_PX
 
     keep = ~rig.injected_outliers
