@@ -1,0 +1,695 @@
+"""From projective to Euclidean reconstruction with a moving weakly calibrated rig
+(Devernay & Faugeras 1995, seed 001).
+
+Two projective reconstructions of the same rigid scene, made with the rig's fixed
+projective cameras from two positions, differ by a collineation
+H12 ~ L^-1 D12 L (seed 001 eq. 1, 9): L (4, 4) takes the projective basis to a
+Euclidean frame, D12 is the rig's rigid displacement.  This module provides
+
+- `collineation_linear` / `collineation`: H12 from matched projective points
+  (linear 4x4 DLT, LMedS over 5-point subsamples with the image residual of
+  seed 000 eq. 4-5, then non-linear refinement of the image distance);
+- `eigen_structure`: Proposition 1 (eigenvalues alpha, alpha, alpha e^{+-i theta},
+  alpha = det^(1/4)), which also gives the rotation angle theta;
+- `decompose_displacement_lower`: a collineation H ~ D L (D a displacement, L
+  lower triangular) by either method of §3 (QL, eq. 2-4; constraints, eq. 5-8);
+- `decompose_collineation`: Theorem 3 (eq. 11-17) with Lemma 2, H12 = L^-1 D12 L
+  for a given value of the free parameter (the choice of the absolute conic);
+- `upgrade`: with n >= 2 positions, L (8 unknowns: lower triangular, L[3,3] = 1,
+  L[0,0] = +-1 fixing the scale and the handedness, §4) and the n - 1 displacements
+  (6 each) by least squares of the image distance of §5; with one displacement
+  (or when asked) the free parameter is fixed by zero skew (§4, ref. [8]).
+  Degenerate motions are refused (DegenerateMotionError) naming the motion to add.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+import scipy.sparse
+
+from rigcal.calib import _validation as check
+from rigcal.calib import poses
+from rigcal.calib.linear import decompose_projection
+from rigcal.errors import InputError
+from rigcal.recon.weak.fundamental import draw_bucketed, subsample_count
+from rigcal.recon.weak.projective import (StereoMatches, project_homogeneous,
+                                          projective_reconstruction)
+
+#: A collineation is fixed by 5 points in general position (15 degrees of freedom, 3 each).
+MIN_POINTS = 5
+#: Parameters of L (seed 001 §5: "8 unknowns for the matrix L").
+NUM_L_PARAMS = 8
+#: Parameters of a displacement: angle-axis + translation.
+NUM_D_PARAMS = 6
+#: Relative singular value of the column-scaled Jacobian under which a direction is
+#: taken as unobserved.  An exact symmetry of the problem (the absolute-conic family
+#: with parallel axes) gives ~1e-8 (finite-difference level); determined problems
+#: at 1 px noise stay above 1e-4 in our synthetic sweeps (bench_weak).
+_UNOBSERVED = 1e-6
+#: Inliers of LMedS: squared residual below (2.5 robust sigmas)^2.
+_LMEDS_INLIER_SIGMAS = 2.5
+
+
+class DegenerateMotionError(InputError):
+    """The rig's motions do not determine the Euclidean upgrade; the message names
+    the motion that is missing."""
+
+
+# ------------------------------------------------------------ collineation --
+
+class Collineation(NamedTuple):
+    """X2 ~ H X1 between two projective reconstructions.
+
+    H        (4, 4) unit Frobenius norm
+    inliers  (N,) bool, the matches used
+    rms_px   RMS over inliers (and both cameras) of the image distance (px per point)
+    """
+
+    H: np.ndarray
+    inliers: np.ndarray
+    rms_px: float
+
+
+def _whitening(X: np.ndarray) -> np.ndarray:
+    """T (4, 4) with X T^T of unit singular values (conditioning of the 4x4 DLT)."""
+    _, s, Vt = np.linalg.svd(X, full_matrices=False)
+    return (Vt.T / s).T * math.sqrt(len(X))
+
+
+def _collineation_dlt(X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
+    T1, T2 = _whitening(X1), _whitening(X2)
+    Y1, Y2 = X1 @ T1.T, X2 @ T2.T
+    rows = []
+    for a in range(4):            # the 2x2 minors of [Y2, H Y1] vanish
+        for b in range(a + 1, 4):
+            row = np.zeros((len(Y1), 4, 4))
+            row[:, b] = Y2[:, a:a + 1] * Y1
+            row[:, a] = -Y2[:, b:b + 1] * Y1
+            rows.append(row.reshape(-1, 16))
+    H = np.linalg.svd(np.vstack(rows))[2][-1].reshape(4, 4)
+    H = np.linalg.solve(T2, H @ T1)
+    return H / np.linalg.norm(H)
+
+
+def collineation_linear(X1, X2) -> np.ndarray:
+    """Linear (DLT) collineation X2 ~ H X1 from homogeneous points X1, X2 (N, 4), N >= 5.
+
+    Returns H (4, 4), unit norm.
+    """
+    X1 = check.rows(X1, "X1", 4, min_rows=MIN_POINTS)
+    X2 = check.rows(X2, "X2", 4, min_rows=MIN_POINTS)
+    check.same_count(X1, "X1", X2, "X2")
+    return _collineation_dlt(X1, X2)
+
+
+def _image_residuals(H: np.ndarray, X1: np.ndarray, cameras: np.ndarray,
+                     pixels2: np.ndarray) -> np.ndarray:
+    """(2, N, 2) image distance of H X1 to the observed pixels2 (2, N, 2) at position 2."""
+    Y = X1 @ H.T
+    return np.stack([project_homogeneous(P, Y) for P in cameras]) - pixels2
+
+
+def _squared_image_error(H, X1, cameras, pixels2) -> np.ndarray:
+    """Seed 000 eq. 4: r_i = sum over cameras of the image distance; returns r_i^2."""
+    residuals = _image_residuals(H, X1, cameras, pixels2)
+    r = np.sum(np.linalg.norm(residuals, axis=2), axis=0)
+    return np.where(np.isfinite(r), r, np.inf)**2
+
+
+def refine_collineation(H, X1, cameras, pixels2) -> np.ndarray:
+    """Levenberg-Marquardt on the 16 entries of H (the scale gauge is left to LM's
+    damping) minimizing the image distance at position 2.  Returns H (4, 4) unit norm."""
+    def residuals(h):
+        return _image_residuals(h.reshape(4, 4), X1, cameras, pixels2).ravel()
+    solution = scipy.optimize.least_squares(residuals, (H / np.linalg.norm(H)).ravel(),
+                                            method="lm")
+    H = solution.x.reshape(4, 4)
+    return H / np.linalg.norm(H)
+
+
+def collineation(X1, X2, pixels2, cameras, *, robust: bool = True,
+                 outlier_fraction: float = 0.3, confidence: float = 0.99,
+                 max_subsamples: int = 2000, seed: int = 0) -> Collineation:
+    """Robust collineation between two projective reconstructions of the same points.
+
+    X1, X2    (N, 4) the points reconstructed at positions 1 and 2, N >= 5
+    pixels2   (2, N, 2) their pixels at position 2 (cameras 0 and 1)
+    cameras   (2, 3, 4) the rig's projective cameras P0, P1
+    robust    LMedS over 5-point subsamples (seed 000 §2.4.1, eq. 5-6), buckets in
+              image 0; else all points are trusted
+    Then the linear estimate on the inliers is refined (image distance, px).
+    Returns Collineation.
+    """
+    X1 = check.rows(X1, "X1", 4, min_rows=MIN_POINTS)
+    X2 = check.rows(X2, "X2", 4, min_rows=MIN_POINTS)
+    check.same_count(X1, "X1", X2, "X2")
+    pixels2 = check.shaped(pixels2, "pixels2", (2, len(X1), 2))
+    cameras = check.shaped(cameras, "cameras", (2, 3, 4))
+    inliers = np.ones(len(X1), bool)
+    if robust and len(X1) > MIN_POINTS:
+        inliers = _lmeds_inliers(X1, X2, pixels2, cameras, outlier_fraction, confidence,
+                                 max_subsamples, seed)
+    H = _collineation_dlt(X1[inliers], X2[inliers])
+    H = refine_collineation(H, X1[inliers], cameras, pixels2[:, inliers])
+    rms = math.sqrt(np.mean(np.sum(_image_residuals(H, X1[inliers], cameras,
+                                                    pixels2[:, inliers])**2, axis=2)))
+    return Collineation(H, inliers, rms)
+
+
+def _lmeds_inliers(X1, X2, pixels2, cameras, outlier_fraction, confidence, max_subsamples,
+                   seed) -> np.ndarray:
+    from rigcal.recon.weak.fundamental import bucket_indices
+    rng = np.random.default_rng(seed)
+    groups = bucket_indices(pixels2[0], buckets=4)
+    count = min(max_subsamples, subsample_count(sample_size=MIN_POINTS,
+                                                outlier_fraction=outlier_fraction,
+                                                confidence=confidence))
+    best_median, best = math.inf, None
+    for _ in range(count):
+        sample = draw_bucketed(groups, MIN_POINTS, rng)
+        H = _collineation_dlt(X1[sample], X2[sample])
+        squared = _squared_image_error(H, X1, cameras, pixels2)
+        median = float(np.median(squared))
+        if median < best_median:
+            best_median, best = median, squared
+    sigma = 1.4826 * (1 + 5 / max(len(X1) - MIN_POINTS, 1)) * math.sqrt(best_median)
+    inliers = best <= (_LMEDS_INLIER_SIGMAS * max(sigma, 1e-12))**2
+    if np.sum(inliers) < MIN_POINTS:
+        raise InputError(f"only {int(np.sum(inliers))} of {len(X1)} matched points agree "
+                         "with one collineation (need 5)", source="X1")
+    return inliers
+
+
+# ---------------------------------------------------- Proposition 1 --
+
+class EigenStructure(NamedTuple):
+    """Proposition 1 for a collineation H12 between two reconstructions.
+
+    normalized   (4, 4) H12 / det(H12)^(1/4), sign making its real eigenvalues ~ +1
+    eigenvalues  (4,) complex eigenvalues of `normalized`, the two nearest 1 first
+    angle_rad    theta, the rotation angle of D12 (from e^{+-i theta})
+    deviation    largest distance of an eigenvalue from the expected
+                 {1, 1, e^{i theta}, e^{-i theta}} (0 for a conjugate of a displacement)
+    """
+
+    normalized: np.ndarray
+    eigenvalues: np.ndarray
+    angle_rad: float
+    deviation: float
+
+
+def eigen_structure(H12) -> EigenStructure:
+    """Proposition 1 (seed 001 §4): eigenvalues of H12 / det^(1/4).  H12 (4, 4)."""
+    H = check.shaped(H12, "H12", (4, 4))
+    det = np.linalg.det(H)
+    if not det > 0:
+        raise InputError(f"det H12 = {det:.3g} <= 0: not conjugate to a displacement "
+                         "(Proposition 1 needs det > 0)", source="H12")
+    H = H / det**0.25
+    if np.trace(H) < 0:          # H and -H are the same collineation
+        H = -H
+    values = np.linalg.eigvals(H)
+    order = np.argsort(np.abs(values - 1.0))
+    values = values[order]
+    pair = values[2:]
+    angle = float(np.mean(np.abs(np.angle(pair))))
+    expected = np.array([1, 1, np.exp(1j * angle), np.exp(-1j * angle)])
+    candidates = [np.abs(values - expected), np.abs(values - expected[[0, 1, 3, 2]])]
+    deviation = float(min(np.max(c) for c in candidates))
+    return EigenStructure(H, values, angle, deviation)
+
+
+# ------------------------------------------------------------ §3 ------
+
+def ql(A) -> tuple[np.ndarray, np.ndarray]:
+    """QL decomposition A = Q L (Q orthogonal, L lower triangular, diag(L) > 0).
+
+    A (n, n) invertible.  From the QR of the row- and column-reversed matrix.
+    """
+    A = np.asarray(A, dtype=float)
+    J = np.eye(len(A))[::-1]
+    Q, R = np.linalg.qr(J @ A @ J)
+    Q, L = J @ Q @ J, J @ R @ J
+    signs = np.sign(np.diag(L))
+    signs[signs == 0] = 1.0
+    return Q * signs, signs[:, None] * L
+
+
+class DisplacementLower(NamedTuple):
+    """H = scale * [R t; 0 1] L, L lower triangular, L[3,3] = 1, L[1,1], L[2,2] > 0.
+
+    R (3, 3) rotation, t (3,), L (4, 4), scale float (= h44)
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    L: np.ndarray
+    scale: float
+
+
+def _by_ql(H: np.ndarray) -> DisplacementLower:
+    """§3.1, eq. 2-4: t from the last column, A = top-left - t l^T, then QL of A."""
+    h44 = H[3, 3]
+    Hn = H / h44
+    t, l = Hn[:3, 3], Hn[3, :3]
+    Q, L3 = ql(Hn[:3, :3] - np.outer(t, l))
+    if np.linalg.det(Q) < 0:         # a plane symmetry: move the sign to L's first element
+        Q[:, 0] *= -1
+        L3[0, :] *= -1
+    L = np.eye(4)
+    L[:3, :3], L[3, :3] = L3, l
+    return DisplacementLower(Q, t, L, float(h44))
+
+
+def _by_constraints(H: np.ndarray) -> DisplacementLower:
+    """§3.2, eq. 5-8: the displacement D such that D^-1 H keeps the origin, the z
+    axis, and puts the y axis into the yz plane with d > 0 (eq. 8; the sign of b is
+    also fixed positive, and f = h42 is left as H gives it: a displacement does not
+    change H's last row)."""
+    h44 = H[3, 3]
+    Hn = H / h44
+    origin = Hn[:3, 3]                                   # image of the origin (eq. 5)
+    z_dir = Hn[:3, 2] - origin * Hn[3, 2]                # eq. 6
+    y_dir = Hn[:3, 1] - origin * Hn[3, 1]                # eq. 7
+    r3 = z_dir / np.linalg.norm(z_dir)
+    r2 = y_dir - (y_dir @ r3) * r3
+    r2 /= np.linalg.norm(r2)
+    R_inverse = np.array([np.cross(r2, r3), r2, r3])     # rows: D^-1's rotation
+    D_inverse = poses.matrix_from_pose(R_inverse, -R_inverse @ origin)
+    L = D_inverse @ Hn
+    L[np.triu_indices(4, 1)] = 0.0                       # exact zeros of eq. 8
+    return DisplacementLower(R_inverse.T, origin, L, float(h44))
+
+
+#: The two representatives of SL(4)/E(3) of seed 001 §3.
+DECOMPOSITIONS = {"ql": _by_ql, "constraints": _by_constraints}
+
+
+def decompose_displacement_lower(H, *, method: str = "ql") -> DisplacementLower:
+    """A collineation H (4, 4), h44 != 0, as scale * D L (seed 001 §3).
+
+    method "ql" (§3.1) or "constraints" (§3.2); both give the same unique result.
+    Returns DisplacementLower.
+    """
+    H = check.shaped(H, "H", (4, 4))
+    if method not in DECOMPOSITIONS:
+        raise InputError(f"unknown method {method!r}; known: {', '.join(DECOMPOSITIONS)}",
+                         source="method")
+    if abs(H[3, 3]) < 1e-12 * np.linalg.norm(H) or abs(np.linalg.det(H)) < 1e-300:
+        raise InputError("needs h44 != 0 and det H != 0 (the projective origin must be a "
+                         "finite point)", source="H")
+    return DECOMPOSITIONS[method](H)
+
+
+class CollineationDecomposition(NamedTuple):
+    """Theorem 3: H12 / det^(1/4) = L^-1 [R t; 0 1] L (seed 001 eq. 17).
+
+    L                  (4, 4) lower triangular, L[0,0] = 1, L[3,3] = 1
+    R, t               (3, 3), (3,) the displacement D12 in L's Euclidean frame
+    plane_at_infinity  (4,) (l, 1): the eigenvector of H12^T for eigenvalue 1 (eq. 11)
+    """
+
+    L: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    plane_at_infinity: np.ndarray
+
+
+def plane_at_infinity(normalized: Sequence[np.ndarray]) -> np.ndarray:
+    """(l, 1) (4,): the plane fixed by every normalized H_k^T, least squares (eq. 11).
+
+    normalized: sequence of (4, 4) collineations with eigenvalue 1 (EigenStructure).
+    """
+    stacked = np.vstack([H.T - np.eye(4) for H in normalized])
+    plane = np.linalg.svd(stacked)[2][-1]
+    if abs(plane[3]) < 1e-9 * np.linalg.norm(plane):
+        raise InputError("the plane at infinity passes through the projective origin: "
+                         "choose another projective basis", source="H12")
+    return plane / plane[3]
+
+
+def decompose_collineation(H12, *, ratio: float = 1.0, plane=None) -> CollineationDecomposition:
+    """Theorem 3 with Lemma 2 (seed 001 eq. 11-17) for one collineation H12 (4, 4).
+
+    ratio   the free parameter of the solution manifold (the absolute conic): the
+            relative scale of the rotation plane's basis against the axis in Lemma 2
+            (any positive value gives an exact decomposition)
+    plane   optional (4,) plane at infinity (l, 1) to use instead of H12's own
+    Returns CollineationDecomposition.
+    """
+    structure = eigen_structure(H12)
+    if structure.angle_rad < 1e-6:
+        raise DegenerateMotionError("the displacement is a pure translation: its rotation "
+                                    "angle is 0; add a rotation", source="H12")
+    H = structure.normalized
+    pi = plane_at_infinity([H]) if plane is None else np.asarray(plane, float) / plane[3]
+    M = np.eye(4)
+    M[3, :3] = pi[:3]
+    G = M @ H @ np.linalg.inv(M)                          # eq. 11: [A b; 0 1]
+    G /= G[3, 3]
+    A, b = G[:3, :3], G[:3, 3]
+    values, vectors = np.linalg.eig(A)
+    axis_index = int(np.argmin(np.abs(values - 1.0)))
+    complex_index = int(np.argmax(values.imag))
+    axis = np.real(vectors[:, axis_index])
+    plane_vector = vectors[:, complex_index] / np.linalg.norm(vectors[:, complex_index])
+    c, s = values[complex_index].real, values[complex_index].imag
+    norm = math.hypot(c, s)
+    c, s = c / norm, s / norm
+    # Lemma 2: A = P D P^-1, D quasi-diagonal; then P^-1 = Q' L (QL).
+    P = np.column_stack([axis / np.linalg.norm(axis), ratio * plane_vector.real,
+                         ratio * plane_vector.imag])
+    D = np.array([[1.0, 0, 0], [0, c, s], [0, -s, c]])
+    Q_prime, L3 = ql(np.linalg.inv(P))
+    R = Q_prime.T @ D @ Q_prime                           # eq. 14
+    L3 = L3 / L3[0, 0]                                    # the scale of Euclidean space
+    t = L3 @ b                                            # eq. 15
+    L = np.eye(4)
+    L[:3, :3], L[3, :3] = L3, pi[:3]
+    return CollineationDecomposition(L, poses.nearest_rotation(R), t, pi)
+
+
+# ------------------------------------------------------------ §5 -------
+
+@dataclasses.dataclass(frozen=True)
+class EuclideanUpgrade:
+    """The Euclidean rig and scene recovered from a weakly calibrated rig.
+
+    L               (4, 4) Euclidean-from-projective collineation of seed 001 eq. 9:
+                    lower triangular, L[0,0] = +-1 (scale, handedness), L[3,3] = 1
+    K               (2, 3, 3) intrinsics of cameras 0 and 1 (K[2,2] = 1, skew kept)
+    cam1_from_cam0  Pose, extrinsics (units of the scale, below)
+    displacements   (n-1, 4, 4) D_{k,k+1} in camera 0's frame: X_{k+1} = D X_k
+    point_ids       (M,) ids of the points in `points`
+    points          (M, 3) points in camera 0's frame at the first position
+    scale           "baseline" (|t| of cam1_from_cam0 = 1) or "length" (the known length)
+    rms_px          RMS image distance of §5 over all pairs (px per point per camera)
+    angles_deg      (n-1,) rotation angle of each displacement (Proposition 1)
+    zero_skew       whether the zero-skew constraint was used
+    cameras         (2, 3, 4) the Euclidean cameras K [R | t] in camera 0's frame
+    """
+
+    L: np.ndarray
+    K: np.ndarray
+    cam1_from_cam0: poses.Pose
+    displacements: np.ndarray
+    point_ids: np.ndarray
+    points: np.ndarray
+    scale: str
+    rms_px: float
+    angles_deg: np.ndarray
+    zero_skew: bool
+    cameras: np.ndarray
+
+
+class _Pair(NamedTuple):
+    """Successive positions k -> k+1: their common points."""
+
+    X: np.ndarray          # (m, 4) projective points at position k
+    pixels: np.ndarray     # (2, m, 2) their observed pixels at position k+1
+
+
+def _lower_from_params(params: np.ndarray, sign: float) -> np.ndarray:
+    L = np.eye(4)
+    L[0, 0] = sign
+    L[1, 0], L[1, 1] = params[0], params[1]
+    L[2, 0], L[2, 1], L[2, 2] = params[2], params[3], params[4]
+    L[3, 0], L[3, 1], L[3, 2] = params[5], params[6], params[7]
+    return L
+
+
+def _params_from_lower(L: np.ndarray) -> np.ndarray:
+    return np.array([L[1, 0], L[1, 1], L[2, 0], L[2, 1], L[2, 2], L[3, 0], L[3, 1], L[3, 2]])
+
+
+def _displacement(params: np.ndarray) -> np.ndarray:
+    return poses.matrix_from_pose(poses.matrix_from_rotvec(params[:3]), params[3:])
+
+
+def _intrinsics(cameras: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """K (2, 3, 3) of the Euclidean cameras P_c L^-1."""
+    L_inverse = np.linalg.inv(L)
+    Ks = []
+    for P in cameras:
+        upper = scipy.linalg.rq((P @ L_inverse)[:, :3])[0]
+        upper = upper * np.sign(np.diag(upper))
+        Ks.append(upper / upper[2, 2])
+    return np.stack(Ks)
+
+
+def _skews(cameras: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """Skew of each Euclidean camera relative to its vertical focal length (2,)."""
+    K = _intrinsics(cameras, L)
+    return K[:, 0, 1] / K[:, 1, 1]
+
+
+def _residuals(params, sign, pairs, cameras, skew_weight) -> np.ndarray:
+    L = _lower_from_params(params[:NUM_L_PARAMS], sign)
+    L_inverse = np.linalg.inv(L)
+    blocks = []
+    for k, pair in enumerate(pairs):
+        start = NUM_L_PARAMS + NUM_D_PARAMS * k
+        H = L_inverse @ _displacement(params[start:start + NUM_D_PARAMS]) @ L
+        blocks.append(_image_residuals(H, pair.X, cameras, pair.pixels).ravel())
+    if skew_weight > 0:
+        blocks.append(skew_weight * _skews(cameras, L))
+    return np.concatenate(blocks)
+
+
+def _sparsity(pairs: Sequence[_Pair], with_skew: bool) -> scipy.sparse.csr_matrix:
+    """Each pair's residuals depend on L and its own displacement only (§5)."""
+    rows = sum(4 * len(p.X) for p in pairs) + (2 if with_skew else 0)
+    structure = scipy.sparse.lil_matrix((rows, NUM_L_PARAMS + NUM_D_PARAMS * len(pairs)),
+                                        dtype=int)
+    row = 0
+    for k, pair in enumerate(pairs):
+        count = 4 * len(pair.X)
+        start = NUM_L_PARAMS + NUM_D_PARAMS * k
+        structure[row:row + count, :NUM_L_PARAMS] = 1
+        structure[row:row + count, start:start + NUM_D_PARAMS] = 1
+        row += count
+    if with_skew:
+        structure[row:, :NUM_L_PARAMS] = 1
+    return structure.tocsr()
+
+
+def _unobserved(jacobian) -> float:
+    """Smallest relative singular value of the column-normalized Jacobian."""
+    J = jacobian.toarray() if scipy.sparse.issparse(jacobian) else np.asarray(jacobian)
+    J = J / np.maximum(np.linalg.norm(J, axis=0), 1e-300)
+    s = np.linalg.svd(J, compute_uv=False)
+    return float(s[-1] / s[0])
+
+
+def _zero_skew_ratio(H: np.ndarray, cameras: np.ndarray, plane: np.ndarray) -> float:
+    """The free parameter of Theorem 3 at which both cameras have zero skew (§4)."""
+    def cost(log_ratio):
+        L = decompose_collineation(H, ratio=math.exp(log_ratio), plane=plane).L
+        return float(np.sum(_skews(cameras, L)**2))
+    grid = np.linspace(-9, 9, 181)
+    values = [cost(g) for g in grid]
+    best = int(np.argmin(values))
+    low, high = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
+    return math.exp(scipy.optimize.minimize_scalar(cost, bounds=(low, high),
+                                                   method="bounded").x)
+
+
+def _handed(L: np.ndarray, displacements: list[np.ndarray], cameras: np.ndarray,
+            X: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """L (and the displacements) of the handedness that puts the points in front of
+    camera 0 (§3.1: the sign of L's first element is free)."""
+    K, R, t = decompose_projection(cameras[0] @ np.linalg.inv(L))
+    Xe = X @ L.T
+    depth = (Xe[:, :3] / Xe[:, 3:]) @ R[2] + t[2]
+    if np.median(depth) > 0:
+        return L, displacements
+    S = np.diag([-1.0, 1, 1, 1])
+    return S @ L, [S @ D @ S for D in displacements]
+
+
+def _rigid_part(H: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """The displacement nearest to L H L^-1 (H normalized by Proposition 1)."""
+    M = L @ H @ np.linalg.inv(L)
+    M /= M[3, 3]
+    return poses.matrix_from_pose(poses.nearest_rotation(M[:3, :3]), M[:3, 3])
+
+
+def _pairs(reconstructions, stereo: Sequence[StereoMatches]):
+    pairs, common_ids = [], []
+    for k in range(len(stereo) - 1):
+        common, a, b = np.intersect1d(stereo[k].point, stereo[k + 1].point,
+                                      return_indices=True)
+        if len(common) < MIN_POINTS:
+            raise InputError(f"positions {k} and {k + 1} share {len(common)} points "
+                             f"seen by both cameras; a collineation needs {MIN_POINTS}",
+                             source="matches")
+        pixels = np.stack([stereo[k + 1].x0[b], stereo[k + 1].x1[b]])
+        pairs.append((reconstructions[k].points[a], reconstructions[k + 1].points[b],
+                      pixels))
+        common_ids.append(common)
+    return pairs
+
+
+def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None = None,
+            robust: bool = True, min_rotation_deg: float = 2.0,
+            max_eigen_deviation: float = 0.25, length: tuple[int, int, float] | None = None,
+            seed: int = 0) -> EuclideanUpgrade:
+    """Euclidean reconstruction from a weakly calibrated rig at n >= 2 positions (§4-5).
+
+    stereo     n StereoMatches, one per position (point ids shared across positions)
+    cameras    (2, 3, 4) the rig's projective cameras (fundamental.projective_cameras)
+    zero_skew  None: assume zero skew only with a single displacement (Theorem 3's
+               free parameter); True: always (also resolves parallel rotation axes);
+               False: never (one displacement is then refused)
+    robust     LMedS for each collineation (outlier matches between positions)
+    min_rotation_deg      a displacement rotating less is a pure translation
+    max_eigen_deviation   Proposition 1 tolerance on the normalized eigenvalues
+    length     (point id p, point id q, metres): scale from one known length;
+               default: the baseline is 1
+    Raises DegenerateMotionError for pure translations and parallel rotation axes.
+    Returns EuclideanUpgrade.
+    """
+    cameras = check.shaped(cameras, "cameras", (2, 3, 4))
+    if len(stereo) < 2:
+        raise DegenerateMotionError(f"got {len(stereo)} rig position(s); the upgrade needs "
+                                    "a second position, rotated", source="stereo")
+    reconstructions = [projective_reconstruction(s.x0, s.x1, *cameras) for s in stereo]
+    data = _pairs(reconstructions, stereo)
+    collineations = [collineation(X1, X2, pixels, cameras, robust=robust, seed=seed)
+                     for X1, X2, pixels in data]
+    structures = [eigen_structure(c.H) for c in collineations]
+    _check_structures(structures, min_rotation_deg, max_eigen_deviation)
+    angles = np.degrees([s.angle_rad for s in structures])
+    use_skew = (len(data) == 1) if zero_skew is None else bool(zero_skew)
+    if len(data) == 1 and not use_skew:
+        raise DegenerateMotionError(
+            "one displacement leaves one parameter free (the absolute conic, Theorem 3): "
+            "add a third position rotated about another axis, or assume zero skew",
+            source="stereo")
+    pairs = [_Pair(X1[c.inliers], pixels[:, c.inliers])
+             for (X1, _, pixels), c in zip(data, collineations)]
+    L, displacements = _initial(structures, cameras, pairs, min_rotation_deg)
+    solution = _solve(L, displacements, pairs, cameras, use_skew)
+    return _result(solution, stereo, reconstructions, cameras, angles, use_skew, length)
+
+
+def _check_structures(structures, min_rotation_deg, max_eigen_deviation) -> None:
+    for k, s in enumerate(structures):
+        if s.deviation > max_eigen_deviation:
+            raise InputError(
+                f"the collineation between positions {k} and {k + 1} is not conjugate to a "
+                f"displacement (Proposition 1: eigenvalue deviation {s.deviation:.3g} > "
+                f"{max_eigen_deviation}): the scene moved non-rigidly, matches are wrong, "
+                "or F is wrong", source="stereo")
+    angles = np.degrees([s.angle_rad for s in structures])
+    if np.all(angles < min_rotation_deg):
+        raise DegenerateMotionError(
+            f"every displacement is a pure translation (largest rotation {angles.max():.2f} "
+            f"deg < {min_rotation_deg} deg): the Euclidean upgrade needs a rotation of the "
+            "rig; add a position rotated about an axis", source="stereo")
+
+
+def _initial(structures, cameras, pairs, min_rotation_deg):
+    """L from Theorem 3 on the most rotated displacement, zero skew for its free
+    parameter, the plane at infinity from all rotating displacements; each
+    displacement then as the rigid part of L H L^-1."""
+    rotating = [s.normalized for s in structures if np.degrees(s.angle_rad) >= min_rotation_deg]
+    plane = plane_at_infinity(rotating)
+    best = max(structures, key=lambda s: s.angle_rad).normalized
+    ratio = _zero_skew_ratio(best, cameras, plane)
+    L = decompose_collineation(best, ratio=ratio, plane=plane).L
+    displacements = [_rigid_part(s.normalized, L) for s in structures]
+    return _handed(L, displacements, cameras, pairs[0].X)
+
+
+class _Solution(NamedTuple):
+    L: np.ndarray
+    displacements: list[np.ndarray]
+    rms_px: float
+
+
+def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
+    """§5: least squares over L (8) and the displacements (6 each), image distance."""
+    sign = float(np.sign(L[0, 0]))
+    L = L / abs(L[0, 0])
+    start = np.concatenate([_params_from_lower(L)] + [
+        np.concatenate([poses.rotvec_from_matrix(D[:3, :3]), D[:3, 3]])
+        for D in displacements])
+    # Skew residual in pixels per unit focal: weight so that 1e-3 skew costs ~1 px.
+    skew_weight = 1e3 if use_skew else 0.0
+    solution = scipy.optimize.least_squares(
+        _residuals, start, args=(sign, pairs, cameras, skew_weight),
+        jac_sparsity=_sparsity(pairs, use_skew), method="trf", x_scale="jac")
+    _check_observed(solution, sign, pairs, cameras, use_skew)
+    params = solution.x
+    image = _residuals(params, sign, pairs, cameras, 0.0)
+    L = _lower_from_params(params[:NUM_L_PARAMS], sign)
+    displacements = [_displacement(params[NUM_L_PARAMS + NUM_D_PARAMS * k:
+                                          NUM_L_PARAMS + NUM_D_PARAMS * (k + 1)])
+                     for k in range(len(pairs))]
+    rms = math.sqrt(np.mean(image.reshape(-1, 2)**2) * 2)
+    return _Solution(L, displacements, rms)
+
+
+def _check_observed(solution, sign, pairs, cameras, use_skew) -> None:
+    if _unobserved(solution.jac) >= _UNOBSERVED:
+        return
+    # The image distance is flat along one direction: the absolute conic is free.
+    hint = ("" if use_skew else ", or assume zero skew (zero_skew=True, --zero-skew)")
+    raise DegenerateMotionError(
+        "all rotations of the rig are about parallel axes: the absolute conic (one "
+        "parameter, Theorem 3) is undetermined; add a position rotated about a "
+        f"non-parallel axis{hint}", source="stereo")
+
+
+def _result(solution, stereo, reconstructions, cameras, angles, use_skew, length):
+    L = solution.L
+    K0, R0, t0 = decompose_projection(cameras[0] @ np.linalg.inv(L))
+    cam0_from_e = poses.matrix_from_pose(R0, t0)
+    e_from_cam0 = np.linalg.inv(cam0_from_e)
+    displacements = np.stack([cam0_from_e @ D @ e_from_cam0 for D in solution.displacements])
+    ids, points = _points_at_first_position(stereo, reconstructions, L, cam0_from_e,
+                                            displacements)
+    P1_cam0 = cameras[1] @ np.linalg.inv(L) @ e_from_cam0
+    K1, R1, t1 = decompose_projection(P1_cam0)
+    factor, scale_kind = 1.0 / np.linalg.norm(t1), "baseline"
+    if length is not None:
+        factor, scale_kind = _length_factor(ids, points, length), "length"
+    points = points * factor
+    displacements[:, :3, 3] *= factor
+    t1 = t1 * factor
+    K = np.stack([K0, K1])
+    euclidean = np.stack([K0 @ np.eye(3, 4), K1 @ np.column_stack([R1, t1])])
+    return EuclideanUpgrade(L, K, poses.Pose(R1, t1), displacements, ids, points,
+                            scale_kind, solution.rms_px, angles, use_skew, euclidean)
+
+
+def _points_at_first_position(stereo, reconstructions, L, cam0_from_e, displacements):
+    """Every point, from the first position that sees it, carried back to position 0."""
+    to_first = np.eye(4)
+    seen: dict[int, np.ndarray] = {}
+    for k, (s, r) in enumerate(zip(stereo, reconstructions)):
+        if k > 0:
+            to_first = to_first @ np.linalg.inv(displacements[k - 1])
+        X = (r.points @ L.T) @ cam0_from_e.T @ to_first.T
+        for point_id, x in zip(s.point, X):
+            seen.setdefault(int(point_id), x[:3] / x[3])
+    ids = np.array(sorted(seen), dtype=int)
+    return ids, np.array([seen[i] for i in ids]).reshape(-1, 3)
+
+
+def _length_factor(ids: np.ndarray, points: np.ndarray, length) -> float:
+    p, q, metres = length
+    lookup = {int(i): k for k, i in enumerate(ids)}
+    for point_id in (p, q):
+        if int(point_id) not in lookup:
+            raise InputError(f"point {point_id} is not reconstructed", source="length")
+    if not metres > 0 or int(p) == int(q):
+        raise InputError("needs two different points and a positive length", source="length")
+    distance = np.linalg.norm(points[lookup[int(p)]] - points[lookup[int(q)]])
+    return float(metres) / distance
