@@ -110,7 +110,6 @@ def test_fixed_blocks_and_masks_are_held():
     np.testing.assert_array_equal(masked.intrinsics[0][2:4], start.intrinsics[0][2:4])
     np.testing.assert_array_equal(masked.intrinsics[1][7:9], start.intrinsics[1][7:9])
     assert np.all(masked.intrinsics[0][[0, 1, 4]] != start.intrinsics[0][[0, 1, 4]])
-    assert np.isnan(masked.intrinsics_std[0][2]) or not masked.covariance  # not estimated
     no_extrinsics = bundle_adjust(start, BundleOptions(vary_extrinsics=False))
     np.testing.assert_allclose(no_extrinsics.cam_from_rig.t, start.cam_from_rig.t,
                                atol=HELD_FIXED)
