@@ -151,7 +151,9 @@ class ParameterCovariance:
     matrix  (F, F), scaled by the residual variance; pose rows in the tangent
             (rad, m) of POSE_TANGENT_NAMES
     labels  (F,) ParameterLabel of each row
-    With free motion it is the marginal over the positions (Schur complement).
+    With free motion it is the marginal over the positions (those blocks of the
+    full inverse); with the motion fixed (LM) it is conditional on the given motion,
+    hence smaller than the truth when that motion is itself uncertain.
     """
 
     matrix: np.ndarray
