@@ -15,9 +15,10 @@ IMAGE_SIZE = (320, 240)
 PLANE_DEPTH_M = 1.5
 # SGBM on a well-textured plane: robust disparity noise ~0.1-0.2 px (bench table
 # "dense"); at f ~ 200 px, B = 0.12 m, Z = 1.5 m that is ~10-20 mm of depth.  The
-# median depth must be within 1 % (bias), the robust spread within 3 %.
-MEDIAN_RELATIVE_TOLERANCE = 0.01
-SPREAD_RELATIVE_TOLERANCE = 0.03
+# median depth must be within 0.5 % (measured 0.08 %), the robust spread within
+# 2 % (measured 0.9 %).
+MEDIAN_RELATIVE_TOLERANCE = 0.005
+SPREAD_RELATIVE_TOLERANCE = 0.02
 MIN_VALID_FRACTION = 0.6  # a fronto plane fills the view; borders and SGBM holes aside
 
 
