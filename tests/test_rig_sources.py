@@ -1,0 +1,113 @@
+"""Inputs of rig calibration: mrcal corners.vnl, detection folders, sessions."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rigcal import calib
+from rigcal.calib import poses
+from rigcal.errors import FileFormatError, InputError
+from rigcal.rig import sources
+from rigcal.rig.calibrate import RigOptions, calibrate_rig
+
+WIDTH_N, HEIGHT_N, SPACING = 10, 7, 0.03
+SIZE = (1280, 1024)
+PARAMS = [np.array([1100, 1105, 640, 512, -0.2, 0.05, 1e-4, -2e-4, 0.0]),
+          np.array([1090, 1092, 630, 500, -0.18, 0.04, -1e-4, 1e-4, 0.0])]
+RIGHT_FROM_LEFT = poses.Pose(poses.matrix_from_rotvec([0.0, -0.1, 0.0]), np.array([-0.3, 0, 0]))
+
+
+def board_points():
+    i, j = np.meshgrid(np.arange(WIDTH_N), np.arange(HEIGHT_N))
+    return np.stack([i.ravel() * SPACING, j.ravel() * SPACING, np.zeros(i.size)], axis=1)
+
+
+def write_corners(path, rng, positions=12, sigma_px=0.2):
+    """A corners.vnl as mrcal-calibrate-cameras reads it, with one image lacking the
+    board and one point missing; returns the pixels written (C, M, P, 2)."""
+    points = board_points()
+    lines = ["# filename x y level"]
+    truth = np.full((2, positions, len(points), 2), np.nan)
+    for j in range(positions):
+        R = poses.matrix_from_rotvec(rng.normal(scale=0.3, size=3))
+        t = np.array([-0.12, -0.09, 0.7]) + rng.normal(scale=0.05, size=3)
+        for c, cam in enumerate([poses.Pose(np.eye(3), np.zeros(3)), RIGHT_FROM_LEFT]):
+            name = f"{'left' if c == 0 else 'right'}-{j:03d}.png"
+            if (c, j) == (1, 5):
+                lines.append(f"{name} - -")
+                continue
+            in_cam = poses.transform(*poses.compose(*cam, R, t), points)
+            pixels = calib.project(in_cam, "opencv5", PARAMS[c]) + \
+                rng.normal(scale=sigma_px, size=(len(points), 2))
+            for k, (x, y) in enumerate(pixels):
+                if (c, j, k) == (0, 3, 7):
+                    lines.append(f"{name} {x!r} {y!r} -")
+                    continue
+                truth[c, j, k] = (x, y)
+                lines.append(f"{name} {x!r} {y!r} 0")
+    path.write_text("\n".join(lines) + "\n")
+    return truth
+
+
+def read(path):
+    return sources.from_mrcal_corners(path, globs=["left*", "right*"], spacing=SPACING,
+                                      width_n=WIDTH_N, height_n=HEIGHT_N, image_size=SIZE,
+                                      models=["opencv5"])
+
+
+def test_corners_vnl_reads_exactly_and_calibrates(tmp_path, rng):
+    path = tmp_path / "corners.vnl"
+    truth = write_corners(path, rng)
+    data = read(path)
+    assert data.pixels.shape == truth.shape
+    assert np.array_equal(np.isnan(data.pixels), np.isnan(truth))
+    assert np.array_equal(data.pixels[~np.isnan(truth)], truth[~np.isnan(truth)])
+    result = calibrate_rig(data, RigOptions(method="SLM"))
+    right = result.rig.cameras[1]
+    assert np.linalg.norm(right.cam_from_rig.t - RIGHT_FROM_LEFT.t) < 2e-3  # m, 0.2 px noise
+    assert abs(right.params[0] - PARAMS[1][0]) < 5.0  # px
+
+
+def test_corners_vnl_bad_inputs(tmp_path, rng):
+    path = tmp_path / "corners.vnl"
+    write_corners(path, rng, positions=4)
+    with pytest.raises(InputError, match="matches no image"):
+        sources.from_mrcal_corners(path, globs=["left*", "center*"], spacing=SPACING,
+                                   width_n=WIDTH_N, height_n=HEIGHT_N, image_size=SIZE,
+                                   models=["opencv5"])
+    with pytest.raises(FileFormatError, match="rows"):
+        sources.from_mrcal_corners(path, globs=["left*"], spacing=SPACING, width_n=WIDTH_N + 1,
+                                   height_n=HEIGHT_N, image_size=SIZE, models=["opencv5"])
+    broken = tmp_path / "broken.vnl"
+    broken.write_text("# filename x y level\nleft-000.png 1.0 abc 0\n")
+    with pytest.raises(FileFormatError) as info:
+        read(broken)
+    assert info.value.line == 2
+    with pytest.raises(InputError, match="one per camera"):
+        sources.from_mrcal_corners(path, globs=["left*", "right*"], spacing=SPACING,
+                                   width_n=WIDTH_N, height_n=HEIGHT_N, image_size=SIZE,
+                                   models=["opencv5", "opencv5", "opencv4"])
+
+
+def test_session_reader_rejects_a_folder_without_session(tmp_path):
+    with pytest.raises(InputError, match="session.yaml"):
+        sources.from_session(tmp_path)
+
+
+def test_robust_rig_calibration_rejects_and_reports_outliers(tmp_path, rng):
+    path = tmp_path / "corners.vnl"
+    write_corners(path, rng)
+    data = read(path)
+    pixels = data.pixels.copy()
+    pixels[0, 2, 10] += [25.0, -30.0]   # two gross errors
+    pixels[1, 7, 33] += [-40.0, 12.0]
+    corrupted = sources.RigObservations(data.target_points, pixels, data.models,
+                                        data.image_sizes, data.camera_names, data.position_names)
+    result = calibrate_rig(corrupted, RigOptions(method="SLM", loss="huber", loss_scale_px=1.0,
+                                                 outlier_threshold_px=3.0))
+    outliers = result.bundle.outliers
+    assert outliers.sum() == 2
+    # Inlier RMS back at the noise level (0.2 px per coordinate -> ~0.28 px per point).
+    assert result.bundle.rms_px < 0.35
