@@ -110,7 +110,8 @@ class SparseRow:
 
 
 def sparse_accuracy(*, distances=(1.0, 2.0, 4.0, 8.0, 16.0), points: int = 200,
-                    trials: int = 20, pixel_sigma_px: float = 0.3, seed: int = 9) -> list[SparseRow]:
+                    trials: int = 20, pixel_sigma_px: float = 0.3,
+                    seed: int = 9) -> list[SparseRow]:
     """Monte Carlo of triangulated depth vs the covariance's prediction, without and
     with rig uncertainty (the rig drawn per trial from rig_covariance_example)."""
     rng = np.random.default_rng(seed)
@@ -236,7 +237,7 @@ def boofcv_epipolar(data: Path = DATA, *, scenes=BOOFCV_SCENES,
     rig = read_boofcv_stereo(data / "boofcv-stereo-calibration" / "Bumblebee2_Chess" /
                              "stereo.yaml")
     rectification = rectify(rig)
-    rows = []
+    rows, pooled = [], []
     for scene in scenes:
         images = [cv2.imread(str(data / "boofcv-stereo-scenes" / f"{scene}_{side}.jpg"))
                   for side in ("left", "right")]
@@ -245,9 +246,17 @@ def boofcv_epipolar(data: Path = DATA, *, scenes=BOOFCV_SCENES,
               - rectify_pixels(rectification, rig, 1, matches.pixels1)[:, 1])
         cloud = (len(reconstruct_dense(rig, *images, rectification=rectification).cloud.points)
                  if dense else 0)
-        rows.append(EpipolarRow(scene, len(dy), float(np.median(np.abs(dy))),
-                                float(np.sqrt(np.mean(dy**2))), float(np.mean(dy)), cloud))
+        rows.append(_epipolar_row(scene, dy, cloud))
+        pooled.append(dy)
+    if len(scenes) > 1:
+        rows.append(_epipolar_row("all (pooled)", np.concatenate(pooled),
+                                  sum(r.cloud_points for r in rows)))
     return rows
+
+
+def _epipolar_row(scene: str, dy: np.ndarray, cloud_points: int) -> EpipolarRow:
+    return EpipolarRow(scene, len(dy), float(np.median(np.abs(dy))),
+                       float(np.sqrt(np.mean(dy**2))), float(np.mean(dy)), cloud_points)
 
 
 # ------------------------------------------------------------------ tables

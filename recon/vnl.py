@@ -117,8 +117,8 @@ def write_matches(path: str | os.PathLike, cameras: Sequence[str], points: Seque
         for v, camera in enumerate(cameras):
             for n, point in enumerate(points):
                 if np.all(np.isfinite(pixels[v, n])):
-                    handle.write(f"{camera} {point} {pixels[v, n, 0]:.4f} "
-                                 f"{pixels[v, n, 1]:.4f}\n")
+                    handle.write(f"{camera} {point} {pixels[v, n, 0]:.6f} "
+                                 f"{pixels[v, n, 1]:.6f}\n")
 
 
 def write_points(path: str | os.PathLike, points: Sequence[str],

@@ -8,7 +8,7 @@ import pytest
 
 from rigcal.calib import poses
 from rigcal.calib.bundle import ParameterCovariance, ParameterLabel
-from rigcal.calib.camera import Camera, CameraRig
+from rigcal.calib.camera import CameraRig
 from rigcal.calib.models import project
 from rigcal.calib.triangulation import TriangulationStatus
 from rigcal.errors import InputError

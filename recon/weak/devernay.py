@@ -538,7 +538,7 @@ def _pairs(reconstructions, stereo: Sequence[StereoMatches]):
 def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None = None,
             robust: bool = True, min_rotation_deg: float = 2.0,
             max_eigen_deviation: float = 0.25, length: tuple[int, int, float] | None = None,
-            seed: int = 0) -> EuclideanUpgrade:
+            bundle: bool = True, seed: int = 0) -> EuclideanUpgrade:
     """Euclidean reconstruction from a weakly calibrated rig at n >= 2 positions (§4-5).
 
     stereo     n StereoMatches, one per position (point ids shared across positions)
@@ -551,6 +551,10 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
     max_eigen_deviation   Proposition 1 tolerance on the normalized eigenvalues
     length     (point id p, point id q, metres): scale from one known length;
                default: the baseline is 1
+    bundle     after §5's least squares (which transfers the noisy reconstruction of
+               position k to position k+1), refine by maximum likelihood: L, the
+               displacements and the points, over every observed pixel (beyond the
+               paper; the same unknowns plus the points)
     Raises DegenerateMotionError for pure translations and parallel rotation axes.
     Returns EuclideanUpgrade.
     """
@@ -575,6 +579,10 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
              for (X1, _, pixels), c in zip(data, collineations)]
     L, displacements = _initial(structures, cameras, pairs, min_rotation_deg)
     solution = _solve(L, displacements, pairs, cameras, use_skew)
+    if bundle:
+        solution = _bundle(solution, stereo, reconstructions, cameras, use_skew)
+    else:
+        _check_observed(_unobserved(solution.jacobian), use_skew)
     return _result(solution, stereo, reconstructions, cameras, angles, use_skew, length)
 
 
@@ -609,8 +617,10 @@ def _initial(structures, cameras, pairs, min_rotation_deg):
 
 class _Solution(NamedTuple):
     L: np.ndarray
-    displacements: list[np.ndarray]
+    displacements: list[np.ndarray]     # D_{k,k+1}, L's Euclidean frame
     rms_px: float
+    jacobian: object
+    points: dict | None = None          # id -> (3,) at position 0, L's frame (bundle)
 
 
 def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
@@ -625,7 +635,6 @@ def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
     solution = scipy.optimize.least_squares(
         _residuals, start, args=(sign, pairs, cameras, skew_weight),
         jac_sparsity=_sparsity(pairs, use_skew), method="trf", x_scale="jac")
-    _check_observed(solution, sign, pairs, cameras, use_skew)
     params = solution.x
     image = _residuals(params, sign, pairs, cameras, 0.0)
     L = _lower_from_params(params[:NUM_L_PARAMS], sign)
@@ -633,11 +642,11 @@ def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
                                           NUM_L_PARAMS + NUM_D_PARAMS * (k + 1)])
                      for k in range(len(pairs))]
     rms = math.sqrt(np.mean(image.reshape(-1, 2)**2) * 2)
-    return _Solution(L, displacements, rms)
+    return _Solution(L, displacements, rms, solution.jac)
 
 
-def _check_observed(solution, sign, pairs, cameras, use_skew) -> None:
-    if _unobserved(solution.jac) >= _UNOBSERVED:
+def _check_observed(unobserved: float, use_skew: bool) -> None:
+    if unobserved >= _UNOBSERVED:
         return
     # The image distance is flat along one direction: the absolute conic is free.
     hint = ("" if use_skew else ", or assume zero skew (zero_skew=True, --zero-skew)")
@@ -653,8 +662,12 @@ def _result(solution, stereo, reconstructions, cameras, angles, use_skew, length
     cam0_from_e = poses.matrix_from_pose(R0, t0)
     e_from_cam0 = np.linalg.inv(cam0_from_e)
     displacements = np.stack([cam0_from_e @ D @ e_from_cam0 for D in solution.displacements])
-    ids, points = _points_at_first_position(stereo, reconstructions, L, cam0_from_e,
-                                            displacements)
+    if solution.points is None:
+        ids, points = _points_at_first_position(stereo, reconstructions, L, cam0_from_e,
+                                                displacements)
+    else:
+        ids = np.array(sorted(solution.points), dtype=int)
+        points = poses.transform(R0, t0, np.array([solution.points[i] for i in ids]))
     P1_cam0 = cameras[1] @ np.linalg.inv(L) @ e_from_cam0
     K1, R1, t1 = decompose_projection(P1_cam0)
     factor, scale_kind = 1.0 / np.linalg.norm(t1), "baseline"
@@ -693,3 +706,95 @@ def _length_factor(ids: np.ndarray, points: np.ndarray, length) -> float:
         raise InputError("needs two different points and a positive length", source="length")
     distance = np.linalg.norm(points[lookup[int(p)]] - points[lookup[int(q)]])
     return float(metres) / distance
+
+
+# ------------------------------------------------- maximum likelihood --
+
+class _Observations(NamedTuple):
+    """Every stereo observation: position (m,), point index (m,), pixels (2, m, 2)."""
+
+    position: np.ndarray
+    point: np.ndarray
+    pixels: np.ndarray
+
+
+def _observations(stereo, ids: np.ndarray) -> _Observations:
+    index = {int(i): k for k, i in enumerate(ids)}
+    positions, points, pixels = [], [], []
+    for k, s in enumerate(stereo):
+        positions.append(np.full(len(s.point), k))
+        points.append(np.array([index[int(i)] for i in s.point], dtype=int))
+        pixels.append(np.stack([s.x0, s.x1]))
+    return _Observations(np.concatenate(positions), np.concatenate(points),
+                         np.concatenate(pixels, axis=1))
+
+
+def _bundle_unpack(params, sign, n, M):
+    L = _lower_from_params(params[:NUM_L_PARAMS], sign)
+    motions = [np.eye(4)] + [
+        _displacement(params[NUM_L_PARAMS + NUM_D_PARAMS * k:
+                             NUM_L_PARAMS + NUM_D_PARAMS * (k + 1)]) for k in range(n - 1)]
+    points = params[NUM_L_PARAMS + NUM_D_PARAMS * (n - 1):].reshape(M, 3)
+    return L, motions, points
+
+
+def _bundle_residuals(params, sign, n, M, observations, cameras, skew_weight):
+    L, motions, points = _bundle_unpack(params, sign, n, M)
+    L_inverse = np.linalg.inv(L)
+    # Projective cameras of each position acting on Euclidean points at position 0:
+    # P_c L^-1 D_0k (seed 001 eq. 1 read from the Euclidean side).
+    per_position = np.stack([[P @ L_inverse @ D for P in cameras] for D in motions])
+    X = np.hstack([points[observations.point], np.ones((len(observations.point), 1))])
+    P = per_position[observations.position]                    # (m, 2, 3, 4)
+    h = np.einsum("mcij,mj->cmi", P, X)
+    residuals = (h[..., :2] / h[..., 2:] - observations.pixels).ravel()
+    if skew_weight > 0:
+        residuals = np.concatenate([residuals, skew_weight * _skews(cameras, L)])
+    return residuals
+
+
+def _bundle_sparsity(n, M, observations, with_skew) -> scipy.sparse.csr_matrix:
+    m = len(observations.point)
+    columns = NUM_L_PARAMS + NUM_D_PARAMS * (n - 1) + 3 * M
+    structure = scipy.sparse.lil_matrix((4 * m + (2 if with_skew else 0), columns), dtype=int)
+    for camera in range(2):
+        for coordinate in range(2):
+            rows = (camera * m + np.arange(m)) * 2 + coordinate
+            structure[rows, :NUM_L_PARAMS] = 1
+            for k in range(1, n):
+                at_k = rows[observations.position == k]
+                start = NUM_L_PARAMS + NUM_D_PARAMS * (k - 1)
+                structure[at_k, start:start + NUM_D_PARAMS] = 1
+            point_start = NUM_L_PARAMS + NUM_D_PARAMS * (n - 1) + 3 * observations.point
+            for axis in range(3):
+                structure[rows, point_start + axis] = 1
+    if with_skew:
+        structure[4 * m:, :NUM_L_PARAMS] = 1
+    return structure.tocsr()
+
+
+def _bundle(solution: _Solution, stereo, reconstructions, cameras, use_skew) -> _Solution:
+    """Maximum likelihood over L, D_0k and the points (see upgrade's `bundle`)."""
+    n = len(stereo)
+    sign = float(np.sign(solution.L[0, 0]))
+    L = solution.L
+    ids, first = _points_at_first_position(stereo, reconstructions, L, np.eye(4),
+                                           np.stack(solution.displacements))
+    motions = [np.eye(4)]
+    for D in solution.displacements:
+        motions.append(D @ motions[-1])
+    start = np.concatenate([_params_from_lower(L)] + [
+        np.concatenate([poses.rotvec_from_matrix(D[:3, :3]), D[:3, 3]])
+        for D in motions[1:]] + [first.ravel()])
+    observations = _observations(stereo, ids)
+    skew_weight = 1e3 if use_skew else 0.0
+    result = scipy.optimize.least_squares(
+        _bundle_residuals, start, args=(sign, n, len(ids), observations, cameras, skew_weight),
+        jac_sparsity=_bundle_sparsity(n, len(ids), observations, use_skew),
+        method="trf", x_scale="jac")
+    _check_observed(_unobserved(result.jac), use_skew)
+    L, motions, points = _bundle_unpack(result.x, sign, n, len(ids))
+    image = _bundle_residuals(result.x, sign, n, len(ids), observations, cameras, 0.0)
+    successive = [motions[k + 1] @ np.linalg.inv(motions[k]) for k in range(n - 1)]
+    rms = math.sqrt(np.mean(image.reshape(-1, 2)**2) * 2)
+    return _Solution(L, successive, rms, result.jac, dict(zip(ids.tolist(), points)))
