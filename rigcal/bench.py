@@ -63,7 +63,7 @@ def bench_projection(*, points: int = 1_000_000, seed: int = 1) -> str:
     return (f"### Projection, {points:,} points (min of 5 runs)\n\n" + "\n".join(rows) + "\n")
 
 
-from rigcal.targets.bench_disks import bench_disks  # noqa: E402
+from rigcal.rig.bench_disks import bench_disks  # noqa: E402
 
 BENCHMARKS: dict[str, Callable[[], str]] = {
     "projection": bench_projection,

@@ -6,7 +6,7 @@ Pipeline of `detect_disks(image, spec)`:
   c) one ellipse per closed chain (targets.ellipse): Fitzgibbon's direct fit, Gauss–Newton
      on the Sampson distances, then — by default — Ouellet's dual-conic fit on the image
      gradients of the chain's blur zone (`DiskOptions.fit`: "dual" or "edges"; the choice
-     is measured by targets.bench_disks). Chains that are no ellipse (fit rms), too small,
+     is measured by rig.bench_disks). Chains that are no ellipse (fit rms), too small,
      or closer than `-l` pixels to another ellipse are dropped;
   d) matching to the spec: a lattice is grown from the most regular disk (four neighbours
      in two opposite pairs), neighbour by neighbour with a linear prediction; the

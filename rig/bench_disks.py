@@ -13,7 +13,7 @@ the disks and closed to the dot), whose points are matched to the nearest true c
 Errors are |measured - true| in pixels; bias = |mean error vector|; ms = wall time per
 image (min of 3 runs).
 
-The benchmark is the only place that uses calib/ from targets/ (for the camera only).
+The benchmark lives in rig/ because it builds cameras with calib/ (targets/ imports none of it).
 """
 from __future__ import annotations
 
