@@ -71,11 +71,16 @@ def test_reader_rejects_unreadable_and_non_json(tmp_path):
         det.read_detections(tmp_path / "x.json")
 
 
-def test_registry_has_tags_and_chessboards_and_names_missing_kinds():
+def test_registry_has_tags_chessboards_disks_and_names_missing_kinds():
     assert det.detector_for(resolve_spec("aprilgrid_6x6")).name == "apriltag"
     assert det.detector_for(resolve_spec("chessboard_9x6")).kind == "chessboard"
-    with pytest.raises(InputError, match="no detector for target kind 'diskgrid'"):
-        det.detector_for(resolve_spec("diskgrid_7x6"))
+    assert det.detector_for(resolve_spec("diskgrid_7x6")).name == "rigcal-disks"
+
+    class PointsOnlySetup:  # CamCal type-0 setups have points, nothing to detect
+        kind = "camcal_setup"
+
+    with pytest.raises(InputError, match="no detector for target kind 'camcal_setup'"):
+        det.detector_for(PointsOnlySetup())
 
 
 def chessboard_image(path):
