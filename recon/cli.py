@@ -13,12 +13,13 @@ from rigcal.cli import Command
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
-from rigcal.recon.matching import MatchOptions, match_features
+from rigcal.recon.matching import MatchOptions, match_detections, match_features
 from rigcal.recon.ply import write_ply
 from rigcal.recon.rectify import RectifyOptions, rectify
 from rigcal.recon.rig_input import load_rig
 from rigcal.recon.triangulate import PointEstimates, select_cameras, triangulate
 from rigcal.recon.vnl import read_matches, write_matches, write_points
+from rigcal.targets.detections import read_detections
 
 EXAMPLE = ("rigcal reconstruct results/rig.json --pairs left/0001.png right/0001.png "
            "--mode dense -o recon/")
@@ -35,6 +36,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", metavar="MATCHES.vnl",
                         help="sparse: matched pixels '# camera point x y' (any number of "
                              "cameras); without it features are matched in each pair")
+    parser.add_argument("--detections", nargs="+", metavar="JSON", default=[],
+                        help="sparse: target detection files LEFT RIGHT [LEFT RIGHT ...] "
+                             "(rigcal detect); points are matched by target point id")
     parser.add_argument("--cameras", nargs=2, metavar=("LEFT", "RIGHT"), default=["0", "1"],
                         help="rig cameras (names or indices) of the pairs (default: 0 1)")
     parser.add_argument("--pixel-sigma", type=float, default=0.5,
@@ -76,11 +80,10 @@ def _read_image(path: str) -> np.ndarray:
     return image
 
 
-def _pairs(paths: list[str]) -> list[tuple[str, str, str]]:
-    """(name, left, right) per pair; names are the left images' stems, made unique."""
+def _pairs(paths: list[str], option: str = "--pairs") -> list[tuple[str, str, str]]:
+    """(name, left, right) per pair; names are the left files' stems, made unique."""
     if len(paths) % 2:
-        raise InputError(f"needs LEFT RIGHT image pairs, got {len(paths)} paths",
-                         source="--pairs")
+        raise InputError(f"needs LEFT RIGHT pairs, got {len(paths)} paths", source=option)
     pairs, seen = [], set()
     for i in range(0, len(paths), 2):
         name = Path(paths[i]).stem
@@ -127,6 +130,20 @@ def _sparse_from_features(rig: CameraRig, args, output: Path, indices) -> None:
     _write_sparse(output, labels, estimates, args.ascii)
 
 
+def _sparse_from_detections(rig: CameraRig, args, output: Path, indices) -> None:
+    labels, pixels = [], []
+    for name, left, right in _pairs(args.detections, "--detections"):
+        matches = match_detections(rig, read_detections(left), read_detections(right),
+                                   cameras=tuple(indices), sources=(left, right))
+        _progress(f"{name}: {len(matches.ids)} target points seen by both cameras")
+        labels += [f"{name}:{i}" for i in matches.ids]
+        pixels.append(np.stack([matches.pixels0, matches.pixels1]))
+    pixels = np.concatenate(pixels, axis=1)
+    estimates = triangulate(rig, pixels, cameras=indices, pixel_sigma_px=args.pixel_sigma,
+                            max_reprojection_px=args.max_reprojection_px)
+    _write_sparse(output, labels, estimates, args.ascii)
+
+
 def _write_image(path: Path, image: np.ndarray) -> None:
     ok, encoded = cv2.imencode(".png", image)
     if not ok:
@@ -164,8 +181,11 @@ def _run(args: argparse.Namespace) -> int:
     indices = _camera_indices(rig, args.cameras)
     if args.mode == "sparse" and args.points:
         _sparse_from_table(rig, args, output)
+    elif args.mode == "sparse" and args.detections:
+        _sparse_from_detections(rig, args, output, indices)
     elif not args.pairs:
-        raise InputError("give image --pairs (or --points for sparse mode)", source="--pairs")
+        raise InputError("give image --pairs (or, in sparse mode, --points or --detections)",
+                         source="--pairs")
     elif args.mode == "sparse":
         _sparse_from_features(rig, args, output, indices)
     else:

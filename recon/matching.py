@@ -136,3 +136,42 @@ def match_features(rig: CameraRig, image0, image1, *,
     distance = sampson_distance(rig, (indices[0], indices[1]), pixels0, pixels1)
     keep = distance <= options.max_epipolar_px
     return FeatureMatches(pixels0[keep], pixels1[keep], distance[keep], len(pixels0))
+
+
+# ------------------------------------------------------------------ target features
+
+@dataclasses.dataclass(frozen=True)
+class TargetMatches:
+    """Target features seen in both images of a pair, matched by the spec's point id.
+
+    ids                (M,) point ids
+    pixels0, pixels1   (M, 2)
+    """
+
+    ids: np.ndarray
+    pixels0: np.ndarray
+    pixels1: np.ndarray
+
+
+def match_detections(rig: CameraRig, detections0, detections1, *,
+                     cameras: tuple[int | str, int | str] = (0, 1),
+                     sources: tuple[str, str] = ("detections0", "detections1")) -> TargetMatches:
+    """Pairs the points of two rigcal.targets.detections.Detections (one per camera)
+    by point id; refuses detections of different targets or of another image size."""
+    indices = select_cameras(rig, cameras)
+    if len(indices) != 2:
+        raise InputError(f"needs exactly two cameras, got {len(indices)}", source="cameras")
+    for detections, index, source in zip((detections0, detections1), indices, sources):
+        camera = rig.cameras[index]
+        if tuple(detections.image_size) != tuple(camera.image_size):
+            raise InputError(f"image {detections.image} is {detections.image_size[0]}x"
+                             f"{detections.image_size[1]} px but camera {camera.name!r} is "
+                             f"{camera.image_size[0]}x{camera.image_size[1]} px (image size "
+                             "mismatch)", source=source)
+    if detections0.target.fields_sha256 != detections1.target.fields_sha256:
+        raise InputError(f"target {detections1.target.name!r} differs from "
+                         f"{detections0.target.name!r}: ids would not correspond",
+                         source=sources[1])
+    ids, first, second = np.intersect1d(detections0.points.ids, detections1.points.ids,
+                                        return_indices=True)
+    return TargetMatches(ids, detections0.points.pixels[first], detections1.points.pixels[second])

@@ -191,11 +191,11 @@ def remap_tables(camera: Camera, R_rect_from_cam: np.ndarray, K: np.ndarray,
 def rectify(rig: CameraRig, *, cameras: tuple[int | str, int | str] = (0, 1),
             options: RectifyOptions = RectifyOptions()) -> StereoRectification:
     """Rectification of rig cameras `cameras` (left first), with its remap tables."""
+    if isinstance(rig, CameraRig) and len(rig.cameras) < 2:
+        raise InputError("the rig has one camera: stereo needs two", source="rig")
     indices = select_cameras(rig, cameras)
     if len(indices) != 2:
         raise InputError(f"needs exactly two cameras, got {len(indices)}", source="cameras")
-    if len(rig.cameras) < 2:
-        raise InputError("the rig has one camera: stereo needs two", source="rig")
     pair = [rig.cameras[i] for i in indices]
     cam1_from_cam0 = poses.compose(*pair[1].cam_from_rig, *poses.invert(*pair[0].cam_from_rig))
     rotations = common_rotation(cam1_from_cam0)

@@ -14,11 +14,14 @@ from rigcal.calib.camera import CameraRig, write_rig
 from rigcal.errors import FileFormatError, InputError
 from rigcal.recon import bench_recon, synthetic_scene
 from rigcal.recon.boofcv import read_boofcv_stereo
+from rigcal.recon.matching import match_detections
 from rigcal.recon.ply import read_ply
 from rigcal.recon.rig_input import load_rig, rig_from_cameramodels
 from rigcal.recon.triangulate import PointStatus, triangulate
 from rigcal.recon.vnl import read_matches, write_matches, write_points
 from rigcal.rig.export import write_mrcal
+from rigcal.targets.detections import (DetectorInfo, Detections, PointSet, TargetInfo,
+                                       write_detections)
 
 # Values written with 6 decimals (px and m) round-trip to half a unit; the pixel
 # rounding moves a 2.5 m point by ~1e-7 m, under half a written unit.
@@ -240,6 +243,41 @@ def test_cli_dense(run, session):
     # The plane is at z = 1.5 m in the rig frame (the left camera's).
     assert np.median(points[:, 2]) == pytest.approx(1.5, rel=0.01)
     assert cv2.imread(str(folder / "disparity.png"), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+
+
+def _detections(camera, ids, pixels, *, target="chessboard_9x6", size=None):
+    return Detections(f"{camera.name}.png", "0" * 64, size or camera.image_size,
+                      TargetInfo(target, "chessboard", target[0] * 64),
+                      DetectorInfo("test", "1", {}),
+                      PointSet(np.asarray(ids), np.asarray(pixels, float)))
+
+
+def test_cli_sparse_from_target_detections(run, session, rig):
+    """Points seen by both cameras are matched by target point id (3 of 4 here)."""
+    truth = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.2], [0.0, 0.1, 1.4], [0.1, 0.1, 1.6]])
+    pixels = [c.project_from_rig(truth) for c in rig.cameras]
+    write_detections(session / "l.json", _detections(rig.cameras[0], [0, 1, 2, 3], pixels[0]))
+    write_detections(session / "r.json", _detections(rig.cameras[1], [3, 1, 0],
+                                                     pixels[1][[3, 1, 0]]))
+    result = run(session / "rig.json", "--detections", session / "l.json", session / "r.json",
+                 "-o", session / "out")
+    assert result.returncode == 0, result.stderr
+    rows = [line.split() for line in (session / "out" / "points.vnl").read_text()
+            .splitlines()[2:]]
+    assert [r[0] for r in rows] == ["l:0", "l:1", "l:3"]
+    assert np.allclose([[float(v) for v in r[1:4]] for r in rows], truth[[0, 1, 3]],
+                       atol=VNL_METRE_TOLERANCE)
+
+
+@pytest.mark.parametrize("case", ["size", "target"])
+def test_match_detections_refuses_mismatches(rig, case):
+    left = _detections(rig.cameras[0], [0], [[1.0, 2.0]])
+    right = _detections(rig.cameras[1], [0], [[1.0, 2.0]],
+                        **({"size": (640, 480)} if case == "size" else {"target": "april"}))
+    with pytest.raises(InputError, match="image size mismatch" if case == "size" else
+                       "differs") as info:
+        match_detections(rig, left, right)
+    assert info.value.source == "detections1"
 
 
 CLI_ERRORS = [

@@ -126,8 +126,11 @@ def test_maps_equal_rendering_the_rectified_pinhole_camera(rng):
 
 def test_rig_with_one_camera_is_refused():
     rig = CameraRig(_stereo("pinhole").cameras[:1])
+    with pytest.raises(InputError, match="one camera") as info:
+        rectify(rig)
+    assert info.value.source == "rig"
     with pytest.raises(InputError) as info:
-        rectify(rig, cameras=(0, 0))
+        rectify(_stereo("pinhole"), cameras=(0, 0))
     assert info.value.source == "cameras"
 
 

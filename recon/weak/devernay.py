@@ -646,6 +646,7 @@ def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
 
 
 def _check_observed(unobserved: float, use_skew: bool) -> None:
+    import sys; print("UNOBSERVED", unobserved, file=sys.stderr)
     if unobserved >= _UNOBSERVED:
         return
     # The image distance is flat along one direction: the absolute conic is free.
