@@ -21,8 +21,10 @@ from rigcal.recon.triangulate import PointEstimates, select_cameras, triangulate
 from rigcal.recon.vnl import read_matches, write_matches, write_points
 from rigcal.targets.detections import read_detections
 
-EXAMPLE = ("rigcal reconstruct results/rig.json --pairs left/0001.png right/0001.png "
-           "--mode dense -o recon/")
+# Runs as is from the project root when ../shared/data is present.
+EXAMPLE = ("rigcal reconstruct ../shared/data/boofcv-stereo-calibration/Bumblebee2_Chess/"
+           "stereo.yaml --pairs ../shared/data/boofcv-stereo-scenes/chair01_left.jpg "
+           "../shared/data/boofcv-stereo-scenes/chair01_right.jpg --mode dense -o out/chair")
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
