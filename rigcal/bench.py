@@ -64,10 +64,12 @@ def bench_projection(*, points: int = 1_000_000, seed: int = 1) -> str:
 
 
 from rigcal.rig.bench_disks import bench_disks  # noqa: E402
+from rigcal.rig.bench_rig import bench_rig  # noqa: E402
 
 BENCHMARKS: dict[str, Callable[[], str]] = {
     "projection": bench_projection,
     "disks": bench_disks,
+    "rig": bench_rig,
 }
 
 
