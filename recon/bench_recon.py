@@ -9,7 +9,8 @@ sparse  triangulated depth error vs distance against the predicted standard
 dense   SGBM on rendered fronto-parallel planes: depth bias and robust spread vs
         distance, against Z^2 sigma_d / (f B) with one sigma_d fitted over all.
 box     SGBM on a rendered box in front of a backdrop: share of pixels within 1 %.
-boofcv  Bumblebee2 scenes rectified with BoofCV's calibration: vertical disparity
+boofcv  Bumblebee2 scenes rectified with BoofCV's calibration (and, for comparison,
+        OpenCV's stereoCalibrate of the same chessboard pairs): vertical disparity
         of matched SIFT features (epipolar lines horizontal?) and dense cloud size.
 """
 from __future__ import annotations
@@ -30,7 +31,7 @@ from rigcal.recon import synthetic_scene
 from rigcal.recon.boofcv import read_boofcv_stereo
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
 from rigcal.recon.matching import match_features
-from rigcal.recon.rectify import rectify, rectify_pixels
+from rigcal.recon.rectify import rectify, rectify_pixels, remap_pair
 from rigcal.recon.triangulate import triangulate
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"  # ../shared/data
@@ -220,43 +221,130 @@ def box_accuracy(*, image_size=(640, 480), seed: int = 6) -> BoxResult:
 @dataclasses.dataclass(frozen=True)
 class EpipolarRow:
     """One real pair: matches, vertical disparity |y0 - y1| of matched features in
-    the rectified images (px): median, RMS, mean (signed), and dense cloud size."""
+    the rectified images (px): median, RMS, mean (signed); the same median after
+    NCC refinement of each match (feature localization noise removed) and how many
+    matches it refined; and the dense cloud size."""
 
     scene: str
     matches: int
     median_abs_dy_px: float
     rms_dy_px: float
     mean_dy_px: float
+    refined_matches: int
+    refined_median_abs_dy_px: float
+    refined_mean_dy_px: float
     cloud_points: int
 
 
-def boofcv_epipolar(data: Path = DATA, *, scenes=BOOFCV_SCENES,
-                    dense: bool = True) -> list[EpipolarRow]:
-    """Bumblebee2 scenes with BoofCV's stereo.yaml: rectified epipolar error on SIFT
-    matches (ratio test + a 2 px epipolar gate, computed before rectification)."""
-    rig = read_boofcv_stereo(data / "boofcv-stereo-calibration" / "Bumblebee2_Chess" /
-                             "stereo.yaml")
+#: NCC refinement: template half-size, search radius (px), and the lowest peak
+#: correlation accepted (below it the patch is too ambiguous to measure dy).
+_NCC_HALF, _NCC_SEARCH, _NCC_MIN_PEAK = 7, 3, 0.9
+
+
+def _parabola_peak(scores: np.ndarray) -> float:
+    """Sub-pixel offset in (-0.5, 0.5) of the maximum of 3 samples (centre highest)."""
+    left, centre, right = scores
+    denominator = left - 2 * centre + right
+    return 0.0 if denominator >= 0 else 0.5 * (left - right) / denominator
+
+
+def ncc_vertical_disparity(rectified0: np.ndarray, rectified1: np.ndarray, points0: np.ndarray,
+                           points1: np.ndarray) -> np.ndarray:
+    """dy (M,) = y0 - y1 of rectified matches re-measured by normalized cross-correlation
+    of a (2h+1)^2 patch of image 0 over a +-3 px window of image 1 around the match, with
+    parabolic sub-pixel peaks; NaN where the patch leaves an image or the peak is weak."""
+    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) if im.ndim == 3 else im
+            for im in (rectified0, rectified1)]
+    h, r = _NCC_HALF, _NCC_SEARCH
+    out = np.full(len(points0), np.nan)
+    for k, ((x0, y0), (x1, y1)) in enumerate(zip(np.round(points0).astype(int),
+                                                 np.round(points1).astype(int))):
+        if min(x0 - h, y0 - h, x1 - h - r, y1 - h - r) < 0 or \
+                max(x0 + h, x1 + h + r) >= grey[0].shape[1] or \
+                max(y0 + h, y1 + h + r) >= grey[0].shape[0]:
+            continue
+        template = grey[0][y0 - h:y0 + h + 1, x0 - h:x0 + h + 1]
+        window = grey[1][y1 - h - r:y1 + h + r + 1, x1 - h - r:x1 + h + r + 1]
+        scores = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
+        row, column = np.unravel_index(np.argmax(scores), scores.shape)
+        if scores[row, column] < _NCC_MIN_PEAK or not (0 < row < 2 * r) or \
+                not (0 < column < 2 * r):
+            continue
+        found_y = y1 - r + row + _parabola_peak(scores[row - 1:row + 2, column])
+        out[k] = y0 - found_y
+    return out
+
+
+def opencv_bumblebee_rig(data: Path = DATA) -> CameraRig:
+    """A peer's calibration of the same Bumblebee2 from the same 11 chessboard pairs
+    (6x4 inner corners, 30 mm): cv2.calibrateCamera per camera then cv2.stereoCalibrate,
+    k1 k2 only (BoofCV's model), as an opencv4 CameraRig."""
+    folder = data / "boofcv-stereo-calibration" / "Bumblebee2_Chess"
+    board = np.zeros((24, 3), np.float32)
+    board[:, :2] = np.mgrid[0:6, 0:4].T.reshape(-1, 2) * 0.030
+    objects, corners = [], ([], [])
+    for index in range(1, 12):
+        found = [cv2.findChessboardCornersSB(
+            cv2.imread(str(folder / f"{side}{index:02d}.jpg"), cv2.IMREAD_GRAYSCALE), (6, 4))
+            for side in ("left", "right")]
+        if all(ok for ok, _ in found):
+            objects.append(board)
+            for side, (_, points) in enumerate(found):
+                corners[side].append(points)
+    flags = cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
+    size = (640, 480)
+    mono = [cv2.calibrateCamera(objects, c, size, None, None, flags=flags)[1:3] for c in corners]
+    _, K0, d0, K1, d1, R, T, _, _ = cv2.stereoCalibrate(
+        objects, *corners, *mono[0], *mono[1], size,
+        flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS)
+
+    def camera(name, K, d, pose):
+        return Camera(name, "opencv4", np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2],
+                                             d.ravel()[:4]], size, pose)
+    return CameraRig((camera("left", K0, d0, poses.Pose(np.eye(3), np.zeros(3))),
+                      camera("right", K1, d1, poses.Pose(R, T.ravel()))))
+
+
+def boofcv_rig(data: Path = DATA) -> CameraRig:
+    """BoofCV's own solution, stereo.yaml of Bumblebee2_Chess."""
+    return read_boofcv_stereo(data / "boofcv-stereo-calibration" / "Bumblebee2_Chess" /
+                              "stereo.yaml")
+
+
+def boofcv_epipolar(data: Path = DATA, *, scenes=BOOFCV_SCENES, dense: bool = True,
+                    rig: CameraRig | None = None) -> list[EpipolarRow]:
+    """Bumblebee2 scenes rectified with `rig` (default BoofCV's stereo.yaml): epipolar
+    error on SIFT matches (ratio test + a 2 px epipolar gate, computed before
+    rectification)."""
+    rig = boofcv_rig(data) if rig is None else rig
     rectification = rectify(rig)
     rows, pooled = [], []
     for scene in scenes:
         images = [cv2.imread(str(data / "boofcv-stereo-scenes" / f"{scene}_{side}.jpg"))
                   for side in ("left", "right")]
         matches = match_features(rig, *images)
-        dy = (rectify_pixels(rectification, rig, 0, matches.pixels0)[:, 1]
-              - rectify_pixels(rectification, rig, 1, matches.pixels1)[:, 1])
+        points = [rectify_pixels(rectification, rig, k, p)
+                  for k, p in enumerate((matches.pixels0, matches.pixels1))]
+        dy = points[0][:, 1] - points[1][:, 1]
+        rectified = remap_pair(rectification, rig, *images)
+        refined = ncc_vertical_disparity(*rectified, *points)
         cloud = (len(reconstruct_dense(rig, *images, rectification=rectification).cloud.points)
                  if dense else 0)
-        rows.append(_epipolar_row(scene, dy, cloud))
-        pooled.append(dy)
+        rows.append(_epipolar_row(scene, dy, refined, cloud))
+        pooled.append((dy, refined))
     if len(scenes) > 1:
-        rows.append(_epipolar_row("all (pooled)", np.concatenate(pooled),
+        rows.append(_epipolar_row("all (pooled)", *(np.concatenate(p) for p in zip(*pooled)),
                                   sum(r.cloud_points for r in rows)))
     return rows
 
 
-def _epipolar_row(scene: str, dy: np.ndarray, cloud_points: int) -> EpipolarRow:
+def _epipolar_row(scene: str, dy: np.ndarray, refined: np.ndarray,
+                  cloud_points: int) -> EpipolarRow:
+    kept = refined[np.isfinite(refined)]
     return EpipolarRow(scene, len(dy), float(np.median(np.abs(dy))),
-                       float(np.sqrt(np.mean(dy**2))), float(np.mean(dy)), cloud_points)
+                       float(np.sqrt(np.mean(dy**2))), float(np.mean(dy)), len(kept),
+                       float(np.median(np.abs(kept))) if len(kept) else np.nan,
+                       float(np.mean(kept)) if len(kept) else np.nan, cloud_points)
 
 
 # ------------------------------------------------------------------ tables
@@ -294,11 +382,21 @@ def _box_table() -> str:
 def _boofcv_table() -> str:
     if not (DATA / "boofcv-stereo-scenes").is_dir():
         return f"(skipped: {DATA} absent)"
-    lines = ["| scene | matches | median abs dy px | RMS dy px | mean dy px | cloud points |",
-             "|---|---|---|---|---|---|"]
-    for row in boofcv_epipolar():
+    return "\n\n".join(f"calibration: {name}\n\n{_epipolar_table(make(DATA))}"
+                       for name, make in (("BoofCV stereo.yaml", boofcv_rig),
+                                          ("OpenCV stereoCalibrate of the same 11 pairs",
+                                           opencv_bumblebee_rig)))
+
+
+def _epipolar_table(rig: CameraRig) -> str:
+    lines = ["| scene | matches | median abs dy px | RMS dy px | mean dy px | NCC-refined | "
+             "refined median abs dy px | refined mean dy px | cloud points |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for row in boofcv_epipolar(rig=rig):
         lines.append(f"| {row.scene} | {row.matches} | {row.median_abs_dy_px:.3f} | "
-                     f"{row.rms_dy_px:.3f} | {row.mean_dy_px:+.3f} | {row.cloud_points} |")
+                     f"{row.rms_dy_px:.3f} | {row.mean_dy_px:+.3f} | {row.refined_matches} | "
+                     f"{row.refined_median_abs_dy_px:.3f} | {row.refined_mean_dy_px:+.3f} | "
+                     f"{row.cloud_points} |")
     return "\n".join(lines)
 
 

@@ -16,7 +16,9 @@ MAX_MEDIAN_ABS_DY_PX = 0.5
 # it is +0.07..+0.48 px depending on the scene (dy grows ~0.0015 px per px of
 # height and falls ~0.0007 per px of width: a small vertical-scale / roll error
 # of that calibration, not of the rectification, which is exact on synthetic
-# rigs to 1e-6 px).  The budget is the 0.5 px.
+# rigs to 1e-6 px; OpenCV's stereoCalibrate of the same chessboard pairs gives
+# |mean dy| <= 0.14 px, `python -m rigcal.recon.bench_recon boofcv`).  The budget
+# is the 0.5 px.
 MAX_ABS_MEAN_DY_PX = 0.5
 MIN_MATCHES = 100
 # Dense clouds: SGBM finds disparities for most of a 640x480 view's pixels.
