@@ -1,0 +1,637 @@
+"""`rigcal report`: one static HTML page about a rig calibration and its evaluation.
+
+Contents: a plain-words verdict; Personnaz & Sturm's figures 3–4 (δ and σ vs the
+number of positions, per method) and tables; for the final calibration (SLM from
+the K calibration positions, with covariance) per-camera residual maps and
+histograms, per-position RMS with the worst flagged, coverage of each imager, the
+rig in 3-D, the parameters with standard deviations and a projection-uncertainty
+map per camera.  The folder holds index.html, figures/*.png, evaluation.json /
+.md and calibration.json; it references nothing outside itself (no scripts, no
+fonts, no network) and is written to a temporary sibling, then swapped in.
+
+Projection uncertainty: for a fixed direction in the camera frame (the ray the
+final calibration unprojects each pixel to), the pixel's covariance J Σ Jᵀ, where
+Σ is the SLM covariance of the camera's intrinsics (scaled by the residual
+variance, marginal over the target motion) and J = ∂pixel/∂intrinsics from
+rigcal.calib.project(get_gradients=True).  The map shows √λmax of that 2×2
+matrix (px).  It leaves out the uncertainty of the camera's pose in the rig and of
+the observation itself, and assumes the noise model of the bundle (independent,
+isotropic pixels): it is the lens's contribution only.
+"""
+from __future__ import annotations
+
+import dataclasses
+import html
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from rigcal.calib import poses
+from rigcal.calib.camera import Camera
+from rigcal.calib.models import model_info, project, unproject
+from rigcal.errors import InputError
+from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from rigcal.rig import report_figures as figures
+from rigcal.rig.calibrate import RigCalibration, RigOptions, calibrate_rig
+from rigcal.rig.calibrate_cli import calibration_document
+from rigcal.rig.evaluate import (Evaluation, evaluation_document, markdown_tables)
+from rigcal.rig.observations import RigObservations
+
+#: Coverage grid over each imager (rows, columns); the 4 corner cells are "the corners".
+COVERAGE_GRID = (5, 5)
+#: A position whose RMS exceeds this multiple of the median position RMS is flagged.
+WORST_POSITION_RATIO = 1.5
+#: A camera whose RMS exceeds this multiple of the others' median is called out.
+CAMERA_RMS_RATIO = 1.5
+#: "Did not shrink": the last k's value is above this share of the first k's.
+SHRINK_RATIO = 0.9
+#: Corner / centre projection-uncertainty ratio above which corners are called weak.
+CORNER_UNCERTAINTY_RATIO = 2.0
+#: Held-out / calibration reprojection ratio above which over-fitting is suspected.
+HELD_OUT_RATIO = 1.5
+UNCERTAINTY_GRID = (18, 24)  # rows, columns of the uncertainty map's samples
+FINAL_METHODS = ("SLM", "LM", "INITIAL")  # the report's calibration: first that succeeds
+
+
+@dataclasses.dataclass(frozen=True)
+class Figure:
+    """One PNG of the report: file name (figures/<name>.png), section, caption, bytes."""
+
+    name: str
+    section: str
+    caption: str
+    png: bytes
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    """A table of the report: header (n,), rows of n strings; `flagged` rows are red."""
+
+    section: str
+    title: str
+    header: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]
+    flagged: tuple[int, ...] = ()
+    note: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraFacts:
+    """What the checks know about one camera of the final calibration.
+
+    coverage (rows, cols) bool occupied cells; corner_cells_seen of 4
+    uncertainty_px (rows, cols) projection std over the imager, NaN without covariance
+    grid_x (cols,), grid_y (rows,) where it was sampled
+    """
+
+    camera: Camera
+    rms_px: float
+    coverage: np.ndarray
+    uncertainty_px: np.ndarray
+    grid_x: np.ndarray
+    grid_y: np.ndarray
+
+    @property
+    def corner_cells_seen(self) -> int:
+        c = self.coverage
+        return int(c[0, 0]) + int(c[0, -1]) + int(c[-1, 0]) + int(c[-1, -1])
+
+
+@dataclasses.dataclass(frozen=True)
+class Report:
+    """Everything the page shows (html is the rendered index.html)."""
+
+    title: str
+    source: str
+    evaluation: Evaluation
+    final: RigCalibration | None
+    final_positions: tuple[int, ...]
+    cameras: tuple[CameraFacts, ...]
+    position_rms_px: np.ndarray
+    flagged_positions: tuple[int, ...]
+    verdict: tuple[str, ...]
+    figures: tuple[Figure, ...]
+    tables: tuple[Table, ...]
+    html: str
+
+
+# ----------------------------------------------------------------- analysis --
+
+def coverage_cells(pixels: np.ndarray, image_size: tuple[int, int],
+                   grid: tuple[int, int] = COVERAGE_GRID) -> np.ndarray:
+    """(rows, cols) bool: which cells of the imager hold an observed point (pixels (..., 2))."""
+    width, height = image_size
+    p = pixels[np.all(np.isfinite(pixels), axis=-1)]
+    rows, cols = grid
+    occupied = np.zeros(grid, bool)
+    col = np.clip(((p[:, 0] + 0.5) * cols / width).astype(int), 0, cols - 1)
+    row = np.clip(((p[:, 1] + 0.5) * rows / height).astype(int), 0, rows - 1)
+    occupied[row, col] = True
+    return occupied
+
+
+def intrinsics_covariance(calibration: RigCalibration, camera: int) -> np.ndarray | None:
+    """(N, N) covariance of camera `camera`'s intrinsics in model order (0 where fixed),
+    or None when the calibration has no covariance."""
+    bundle = calibration.bundle
+    if bundle is None or bundle.covariance is None:
+        return None
+    names = model_info(calibration.rig.cameras[camera].model).param_names
+    rows = [(i, names.index(label.name)) for i, label in enumerate(bundle.covariance.labels)
+            if label.block == "intrinsics" and label.index == camera]
+    covariance = np.zeros((len(names), len(names)))
+    source, target = (np.array(v, int) for v in zip(*rows)) if rows else (np.zeros(0, int),) * 2
+    covariance[np.ix_(target, target)] = bundle.covariance.matrix[np.ix_(source, source)]
+    return covariance
+
+
+def projection_uncertainty(camera: Camera, covariance: np.ndarray,
+                           grid: tuple[int, int] = UNCERTAINTY_GRID):
+    """(grid_x (cols,), grid_y (rows,), std (rows, cols) px): √λmax of J Σ Jᵀ at pixel
+    centres over the imager, J = ∂pixel/∂intrinsics at the pixel's own ray (module doc)."""
+    width, height = camera.image_size
+    rows, cols = grid
+    grid_x = np.linspace(0, width - 1, cols)
+    grid_y = np.linspace(0, height - 1, rows)
+    pixels = np.stack(np.meshgrid(grid_x, grid_y), axis=-1)
+    rays = unproject(pixels, camera.model, camera.params)
+    J = project(rays, camera.model, camera.params, get_gradients=True).dpixels_dparams
+    pixel_covariance = J @ covariance @ np.swapaxes(J, -1, -2)
+    std = np.sqrt(np.clip(np.linalg.eigvalsh(pixel_covariance)[..., -1], 0, None))
+    return grid_x, grid_y, std
+
+
+def position_rms(residuals: np.ndarray) -> np.ndarray:
+    """(C, M) RMS of |residual| per camera and position (residuals (C, M, P, 2)); NaN unseen."""
+    squared = np.sum(residuals ** 2, axis=-1)
+    with np.errstate(invalid="ignore"):
+        count = np.isfinite(squared).sum(axis=-1)
+        total = np.nansum(squared, axis=-1)
+        return np.where(count > 0, np.sqrt(total / np.maximum(count, 1)), np.nan)
+
+
+def flag_worst_positions(rms: np.ndarray, ratio: float = WORST_POSITION_RATIO) -> np.ndarray:
+    """(M,) bool: positions whose worst-camera RMS exceeds `ratio` × the median of those."""
+    worst = np.nanmax(rms, axis=0)
+    return worst > ratio * np.nanmedian(worst)
+
+
+# ----------------------------------------------------------------- verdict --
+
+@dataclasses.dataclass(frozen=True)
+class _Facts:
+    evaluation: Evaluation
+    final: RigCalibration | None
+    cameras: tuple[CameraFacts, ...]
+    flagged: tuple[str, ...]
+
+
+def _accuracy_series(evaluation: Evaluation, method: str, field: str) -> list[tuple[int, float]]:
+    return [(r.num_positions, getattr(r.accuracy, field)) for r in evaluation.rows
+            if r.method == method and r.accuracy is not None
+            and np.isfinite(getattr(r.accuracy, field))]
+
+
+def _summary(f: _Facts) -> list[str]:
+    k = max(f.evaluation.ks)
+    parts = []
+    for method in f.evaluation.methods:
+        row = f.evaluation.row(method, k)
+        if row is not None and row.accuracy is not None:
+            where = "" if row.num_positions == k else f" ({row.num_positions} position)"
+            parts.append(f"{method}{where} δ = {row.accuracy.delta_m * 1e3:.3f} mm")
+    return [f"With {k} calibration position(s), the held-out target is reconstructed to "
+            + "; ".join(parts) + "."] if parts else []
+
+
+def _ranking(f: _Facts) -> list[str]:
+    k = max(f.evaluation.ks)
+    rows = [f.evaluation.row(m, k) for m in f.evaluation.methods]
+    rows = [r for r in rows if r is not None and r.accuracy is not None]
+    if len(rows) < 2:
+        return []
+    best = min(rows, key=lambda r: r.accuracy.delta_m)
+    worst = max(rows, key=lambda r: r.accuracy.delta_m)
+    gain = 1 - best.accuracy.delta_m / worst.accuracy.delta_m
+    return [f"{best.method} is the most accurate, {gain:.0%} below {worst.method}."]
+
+
+def _shrinks(field: str, words: str) -> Callable[[_Facts], list[str]]:
+    """A rule: the quantity at the largest k is not below SHRINK_RATIO × its first value."""
+    def rule(f: _Facts) -> list[str]:
+        stuck = []
+        for method in ("INITIAL", "LM", "SLM"):
+            series = _accuracy_series(f.evaluation, method, field)
+            if len(series) >= 3 and series[-1][1] > SHRINK_RATIO * series[0][1]:
+                stuck.append(f"{method} {series[0][1] * 1e3:.4f} → {series[-1][1] * 1e3:.4f} mm")
+        if not stuck:
+            return []
+        return [f"{words} did not shrink with more positions ({'; '.join(stuck)}, k = 1 → "
+                f"{max(f.evaluation.ks)}): the held-out pixel noise, not the calibration, may "
+                f"dominate the held-out error."]
+    return rule
+
+
+def _camera_rms(f: _Facts) -> list[str]:
+    if len(f.cameras) < 2:
+        return []
+    rms = np.array([c.rms_px for c in f.cameras])
+    messages = []
+    for i, facts in enumerate(f.cameras):
+        others = np.median(np.delete(rms, i))
+        if others > 0 and rms[i] > CAMERA_RMS_RATIO * others:
+            messages.append(f"Camera {facts.camera.name} RMS ({rms[i]:.3f} px) is "
+                            f"{rms[i] / others:.1f}× the others': check its detections and "
+                            f"its lens model.")
+    return messages
+
+
+def _coverage(f: _Facts) -> list[str]:
+    messages = []
+    for c in f.cameras:
+        if c.corner_cells_seen < 3:
+            messages.append(f"Coverage of the image corners is poor for {c.camera.name} "
+                            f"({c.corner_cells_seen} of 4 corner cells hold a point): "
+                            f"distortion there is extrapolated; add positions near the "
+                            f"corners.")
+        elif c.coverage.mean() < 0.5:
+            messages.append(f"{c.camera.name} sees the target in only "
+                            f"{c.coverage.mean():.0%} of its image cells.")
+    return messages
+
+
+def _uncertainty(f: _Facts) -> list[str]:
+    messages = []
+    for c in f.cameras:
+        std = c.uncertainty_px
+        if not np.all(np.isfinite(std)):
+            continue
+        centre = std[std.shape[0] // 2, std.shape[1] // 2]
+        corners = max(std[0, 0], std[0, -1], std[-1, 0], std[-1, -1])
+        if centre > 0 and corners > CORNER_UNCERTAINTY_RATIO * centre:
+            messages.append(f"{c.camera.name}: projection uncertainty in the corners "
+                            f"({corners:.3f} px) is {corners / centre:.1f}× the centre's.")
+    return messages
+
+
+def _worst_positions(f: _Facts) -> list[str]:
+    if not f.flagged:
+        return []
+    return [f"Position(s) {', '.join(f.flagged)} have an RMS above {WORST_POSITION_RATIO}× "
+            f"the median: look at their detections."]
+
+
+def _held_out_reprojection(f: _Facts) -> list[str]:
+    k = max(f.evaluation.ks)
+    row = f.evaluation.row("SLM", k)
+    if row is None or row.accuracy is None or not row.reprojection_ave_px > 0:
+        return []
+    ratio = row.accuracy.reprojection_ave_px / row.reprojection_ave_px
+    if ratio > HELD_OUT_RATIO:
+        return [f"SLM's reprojection error on held-out positions is {ratio:.1f}× that on "
+                f"its calibration positions: the model may be over-fitted or the "
+                f"held-out positions lie where the calibration saw nothing."]
+    return []
+
+
+def _failures(f: _Facts) -> list[str]:
+    failed = {}
+    for r in f.evaluation.rows:
+        if not r.ok:
+            failed.setdefault(r.method, []).append(r.num_positions)
+    return [f"{m} could not calibrate from {', '.join(map(str, ks))} position(s): "
+            f"{next(r.error for r in f.evaluation.rows if r.method == m and not r.ok)}"
+            for m, ks in failed.items()]
+
+
+def _solver(f: _Facts) -> list[str]:
+    return [f"Final calibration: {w}" for w in (f.final.warnings if f.final else ())] or \
+        ([] if f.final else ["No method could calibrate the rig from the calibration "
+                             "positions."])
+
+
+#: The checks, in the order their findings are listed.
+VERDICT_RULES: tuple[Callable[[_Facts], list[str]], ...] = (
+    _summary, _ranking, _shrinks("delta_m", "δ"), _shrinks("sigma_m", "σ"), _camera_rms,
+    _coverage, _uncertainty, _worst_positions, _held_out_reprojection, _failures, _solver)
+
+
+def verdict(facts: _Facts) -> tuple[str, ...]:
+    findings = [message for rule in VERDICT_RULES for message in rule(facts)]
+    if len(findings) <= 2:
+        findings.append("No problem found by the checks (coverage, per-camera RMS, worst "
+                        "positions, uncertainty, held-out error).")
+    return tuple(findings)
+
+
+# ------------------------------------------------------------------ tables --
+
+def _fmt(value, digits: int) -> str:
+    return "–" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def evaluation_tables(evaluation: Evaluation) -> tuple[Table, ...]:
+    """The paper's two tables (δ, σ in mm; reprojection ave., std. in px) vs k."""
+    ks = evaluation.ks
+    specs = (("Reconstruction accuracy on held-out positions (mm)", ("δ", "σ"),
+              lambda r: (r.accuracy.delta_m * 1e3 if r.accuracy else None,
+                         r.accuracy.sigma_m * 1e3 if r.accuracy else None), (3, 4)),
+             ("Reprojection error on calibration positions (px)", ("ave.", "std."),
+              lambda r: (r.reprojection_ave_px, r.reprojection_std_px), (3, 3)))
+    tables = []
+    for title, names, values, digits in specs:
+        header = ("method",) + tuple(f"{k}: {n}" for k in ks for n in names)
+        rows = []
+        for method in evaluation.methods:
+            cells = [method]
+            for k in ks:
+                row = evaluation.row(method, k)
+                shown = row if row is not None and row.num_positions == k else None
+                pair = values(shown) if shown else (None, None)
+                cells += [_fmt(v, d) for v, d in zip(pair, digits)]
+            rows.append(tuple(cells))
+        tables.append(Table("evaluation", title, header, tuple(rows),
+                            note="columns: number of calibration positions k; ONE always "
+                                 "uses one position."))
+    return tuple(tables)
+
+
+def parameter_table(calibration: RigCalibration) -> Table:
+    """Every camera's intrinsics and pose in the rig, value ± std."""
+    rows = []
+    for camera, std, pose_std in zip(calibration.rig.cameras, calibration.intrinsics_std,
+                                     calibration.cam_from_rig_std):
+        for name, value, s in zip(model_info(camera.model).param_names, camera.params, std):
+            rows.append((camera.name, name, f"{value:.6g}", _fmt(s, 3)))
+        rotvec = poses.rotvec_from_matrix(camera.cam_from_rig.R)
+        for i, axis in enumerate("xyz"):
+            rows.append((camera.name, f"r{axis} (deg)", f"{np.degrees(rotvec[i]):.5f}",
+                         _fmt(np.degrees(pose_std[i]), 5)))
+        for i, axis in enumerate("xyz"):
+            rows.append((camera.name, f"t{axis} (m)", f"{camera.cam_from_rig.t[i]:.6f}",
+                         _fmt(pose_std[3 + i], 6)))
+    return Table("parameters", f"Parameters of the {calibration.method} calibration",
+                 ("camera", "parameter", "value", "std"), tuple(rows),
+                 note="std from the bundle's covariance (residual variance × (JᵀJ)⁻¹, "
+                      "marginal over the motion); – where not estimated. cam_from_rig "
+                      "rotation as a rotation vector.")
+
+
+def position_table(names: Sequence[str], camera_names: Sequence[str], rms: np.ndarray,
+                   flagged: np.ndarray) -> Table:
+    rows = tuple((name,) + tuple(_fmt(v, 3) for v in rms[:, j]) + ("worst" if flagged[j]
+                                                                   else "",)
+                 for j, name in enumerate(names))
+    return Table("positions", "RMS per calibration position (px)",
+                 ("position",) + tuple(camera_names) + ("flag",), rows,
+                 tuple(int(j) for j in np.flatnonzero(flagged)),
+                 note=f"flagged: worst-camera RMS above {WORST_POSITION_RATIO}× the median.")
+
+
+# ------------------------------------------------------------------- build --
+
+def final_calibration(data: RigObservations, positions: Sequence[int]):
+    """(calibration or None, warnings) of the first method in FINAL_METHODS that succeeds
+    on `positions`, with covariance."""
+    subset = data.subset(positions)
+    notes = []
+    for method in FINAL_METHODS:
+        try:
+            return calibrate_rig(subset, RigOptions(method=method,
+                                                    compute_covariance=True)), notes
+        except InputError as exc:
+            notes.append(f"{method} failed: {exc}")
+    return None, notes
+
+
+def _camera_facts(calibration: RigCalibration, subset: RigObservations) -> tuple[CameraFacts, ...]:
+    facts = []
+    for c, camera in enumerate(calibration.rig.cameras):
+        covariance = intrinsics_covariance(calibration, c)
+        if covariance is not None:
+            grid_x, grid_y, std = projection_uncertainty(camera, covariance)
+        else:
+            grid_x, grid_y = (np.linspace(0, s - 1, n) for s, n in
+                              zip(camera.image_size, UNCERTAINTY_GRID[::-1]))
+            std = np.full(UNCERTAINTY_GRID, np.nan)
+        facts.append(CameraFacts(camera, float(calibration.camera_rms_px[c]),
+                                 coverage_cells(subset.pixels[c], camera.image_size),
+                                 std, grid_x, grid_y))
+    return tuple(facts)
+
+
+def _figures(evaluation, calibration, subset, cameras, rms, flagged, held_out_points):
+    out = [Figure("accuracy", "evaluation", "Reconstruction accuracy δ (eq. 19) on the "
+                  "held-out positions vs the number of calibration positions (paper, fig. 3).",
+                  figures.accuracy_vs_positions(evaluation, field="delta_m", ylabel="δ (mm)",
+                                                title="accuracy δ")),
+           Figure("accuracy_std", "evaluation", "Its standard deviation σ (eq. 20, the std "
+                  "of the mean) vs the number of positions (paper, fig. 4).",
+                  figures.accuracy_vs_positions(evaluation, field="sigma_m", ylabel="σ (mm)",
+                                                title="standard deviation σ of δ"))]
+    if calibration is None:
+        return tuple(out)
+    names = [c.name for c in calibration.rig.cameras]
+    for c, facts in enumerate(cameras):
+        camera = facts.camera
+        out.append(Figure(f"residuals_{c}", "residuals", f"{camera.name}: residual vectors "
+                          "(projection − observation) over the image, magnified.",
+                          figures.residual_map(camera, subset.pixels[c],
+                                               calibration.residuals[c])))
+    out.append(Figure("histograms", "residuals", "Residual components per camera.",
+                      figures.residual_histogram(names, calibration.residuals)))
+    out.append(Figure("positions", "positions", "RMS per calibration position; the worst "
+                      "are red.", figures.position_rms(names, subset.position_names, rms,
+                                                       flagged)))
+    for c, facts in enumerate(cameras):
+        out.append(Figure(f"coverage_{c}", "coverage", f"{facts.camera.name}: every "
+                          "observed point of the calibration positions; red cells saw none.",
+                          figures.coverage(facts.camera, subset.pixels[c], facts.coverage)))
+    out.append(Figure("rig", "rig", "The calibrated rig and the target at each calibration "
+                      "position (held-out positions grey, as reconstructed).",
+                      figures.rig_geometry(calibration.rig, calibration.rig_from_target,
+                                           subset.target_points, held_out=held_out_points)))
+    for c, facts in enumerate(cameras):
+        if np.all(np.isfinite(facts.uncertainty_px)):
+            out.append(Figure(f"uncertainty_{c}", "uncertainty", f"{facts.camera.name}: "
+                              "projection std from the intrinsics' covariance (see the note).",
+                              figures.uncertainty_map(facts.camera, facts.grid_x,
+                                                      facts.grid_y, facts.uncertainty_px)))
+    return tuple(out)
+
+
+def _held_out_points(calibration: RigCalibration, data: RigObservations, held_out):
+    from rigcal.rig.evaluate import triangulate_in_rig
+    sets = [triangulate_in_rig(calibration.rig, data.pixels[:, j]) for j in held_out]
+    return [p[np.all(np.isfinite(p), axis=1)] for p in sets]
+
+
+def build_report(data: RigObservations, evaluation: Evaluation, *,
+                 source: str = "") -> Report:
+    """Calibrates the final rig (covariance on), runs the checks and draws every figure."""
+    positions = evaluation.split.calibration[:max(evaluation.ks)]
+    calibration, notes = final_calibration(data, positions)
+    subset = data.subset(positions)
+    if calibration is not None:
+        cameras = _camera_facts(calibration, subset)
+        rms = position_rms(calibration.residuals)
+        flagged = flag_worst_positions(rms)
+        held_out_points = _held_out_points(calibration, data, evaluation.split.held_out)
+    else:
+        cameras, rms, flagged, held_out_points = (), np.zeros((0, len(positions))), \
+            np.zeros(len(positions), bool), []
+    flagged_names = tuple(subset.position_names[j] for j in np.flatnonzero(flagged))
+    findings = verdict(_Facts(evaluation, calibration, cameras, flagged_names)) + tuple(notes)
+    tables = evaluation_tables(evaluation)
+    if calibration is not None:
+        tables += (position_table(subset.position_names, data.camera_names, rms, flagged),
+                   parameter_table(calibration))
+    figs = _figures(evaluation, calibration, subset, cameras, rms, flagged, held_out_points)
+    report = Report("rigcal report", source, evaluation, calibration, tuple(positions),
+                    cameras, rms, flagged_names, findings, figs, tables, "")
+    return dataclasses.replace(report, html=render_html(report))
+
+
+# -------------------------------------------------------------------- HTML --
+
+STYLE = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,"DejaVu Sans",sans-serif;
+ margin:0;background:#f4f5f7;color:#1d2330;line-height:1.45}
+header{background:#1d2330;color:#fff;padding:18px 32px}
+header h1{margin:0;font-size:22px} header p{margin:4px 0 0;color:#b8c0cc;font-size:13px}
+main{max-width:1180px;margin:0 auto;padding:16px 24px 48px}
+section{background:#fff;border-radius:8px;box-shadow:0 1px 3px rgba(0,0,0,.08);
+ margin:18px 0;padding:14px 22px}
+h2{font-size:17px;margin:6px 0 10px;border-bottom:1px solid #e3e6ea;padding-bottom:6px}
+h3{font-size:14px;margin:14px 0 6px}
+.verdict li{margin:4px 0}
+.figs{display:flex;flex-wrap:wrap;gap:14px}
+figure{margin:0;flex:1 1 420px;max-width:560px}
+figure img{width:100%;height:auto;border:1px solid #e3e6ea;border-radius:4px}
+figcaption{font-size:12px;color:#5a6372;margin-top:4px}
+table{border-collapse:collapse;font-size:12.5px;margin:6px 0;font-variant-numeric:tabular-nums}
+th,td{border-bottom:1px solid #e3e6ea;padding:3px 8px;text-align:right}
+th{background:#f0f2f5;font-weight:600} td:first-child,th:first-child{text-align:left}
+tr.flag td{color:#c8372d;font-weight:600}
+.note{font-size:12px;color:#5a6372}
+.scroll{overflow-x:auto}
+"""
+
+SECTIONS = (("evaluation", "Held-out evaluation (Personnaz & Sturm §4.2)"),
+            ("residuals", "Residuals of the final calibration"),
+            ("positions", "Per-position RMS"),
+            ("coverage", "Target coverage of each image"),
+            ("rig", "Rig geometry"),
+            ("parameters", "Parameters"),
+            ("uncertainty", "Projection uncertainty"))
+
+UNCERTAINTY_NOTE = ("Pixel std of projecting a fixed direction in the camera frame, from the "
+                    "covariance of the camera's intrinsics only (SLM, marginal over the "
+                    "target motion, scaled by the residual variance): √λmax of J Σ Jᵀ with "
+                    "J = ∂pixel/∂intrinsics. It leaves out the camera's pose in the rig and "
+                    "the observation's own noise.")
+
+# A tiny inline check (no network): marks each image loaded / broken in the DOM, so a
+# headless browser's --dump-dom shows whether every figure decoded.
+IMAGE_CHECK = """<script>
+window.addEventListener('load', function () {
+  var images = document.images, bad = 0;
+  for (var i = 0; i < images.length; i++) {
+    var ok = images[i].complete && images[i].naturalWidth > 0;
+    images[i].setAttribute('data-loaded', ok ? 'yes' : 'no');
+    if (!ok) bad++;
+  }
+  document.body.setAttribute('data-images', images.length + ' images, ' + bad + ' broken');
+});
+</script>"""
+
+
+def _table_html(table: Table) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in table.header)
+    flag = ' class="flag"'
+    body = "".join(
+        f"<tr{flag if i in table.flagged else ''}>"
+        + "".join(f"<td>{html.escape(v)}</td>" for v in row) + "</tr>"
+        for i, row in enumerate(table.rows))
+    note = f'<p class="note">{html.escape(table.note)}</p>' if table.note else ""
+    return (f'<h3>{html.escape(table.title)}</h3><div class="scroll"><table '
+            f'data-table="{html.escape(table.section)}"><thead><tr>{head}</tr></thead>'
+            f"<tbody>{body}</tbody></table></div>{note}")
+
+
+def _figure_html(figure: Figure) -> str:
+    return (f'<figure><img src="figures/{figure.name}.png" alt="{html.escape(figure.caption)}">'
+            f"<figcaption>{html.escape(figure.caption)}</figcaption></figure>")
+
+
+def render_html(report: Report) -> str:
+    """index.html: inline CSS, relative figure paths, one small inline image check."""
+    evaluation = report.evaluation
+    names = evaluation.position_names
+    parts = [f'<section><h2>Verdict</h2><ul class="verdict">'
+             + "".join(f"<li>{html.escape(v)}</li>" for v in report.verdict) + "</ul></section>"]
+    for key, title in SECTIONS:
+        tables = [t for t in report.tables if t.section == key]
+        figs = [f for f in report.figures if f.section == key]
+        if not tables and not figs:
+            continue
+        body = ""
+        if figs:
+            body += '<div class="figs">' + "".join(map(_figure_html, figs)) + "</div>"
+        body += "".join(map(_table_html, tables))
+        if key == "uncertainty":
+            body += f'<p class="note">{html.escape(UNCERTAINTY_NOTE)}</p>'
+        parts.append(f'<section id="{key}"><h2>{html.escape(title)}</h2>{body}</section>')
+    split = evaluation.split
+    method = report.final.method if report.final else "none"
+    subtitle = (f"{html.escape(report.source)} · cameras {', '.join(evaluation.camera_names)} · "
+                f"calibration positions {', '.join(names[j] for j in split.calibration)} · "
+                f"held out {', '.join(names[j] for j in split.held_out)} (seed {split.seed}) · "
+                f"final calibration: {method} from {len(report.final_positions)} positions")
+    return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{html.escape(report.title)}</title>"
+            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
+            f"<style>{STYLE}</style></head><body><header><h1>Rig calibration report</h1>"
+            f"<p>{subtitle}</p></header><main>{''.join(parts)}</main>{IMAGE_CHECK}"
+            "</body></html>\n")
+
+
+# ------------------------------------------------------------------- write --
+
+def _write_folder(report: Report, folder: Path) -> None:
+    for figure in report.figures:
+        atomic_write_bytes(folder / "figures" / f"{figure.name}.png", figure.png)
+    atomic_write_json(folder / "evaluation.json",
+                      evaluation_document(report.evaluation, source=report.source))
+    atomic_write_text(folder / "evaluation.md", markdown_tables(report.evaluation))
+    if report.final is not None:
+        atomic_write_json(folder / "calibration.json", calibration_document(report.final))
+    atomic_write_text(folder / "index.html", report.html)
+
+
+def write_report(report: Report, folder: str | os.PathLike) -> Path:
+    """Writes the report folder: built beside it, then swapped in by renames, so an
+    interrupted run leaves the previous report whole.  Returns index.html's path."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError("exists and is not a folder", source=str(folder))
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        _write_folder(report, staging)
+        os.chmod(staging, 0o755)  # mkdtemp's 0700 would hide the report from others
+        old = None
+        if folder.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=folder.parent))
+            os.rename(folder, old / "report")
+        os.rename(staging, folder)
+        if old is not None:
+            shutil.rmtree(old)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return folder / "index.html"

@@ -1,0 +1,163 @@
+"""rigcal report: the checks behind the verdict, the figures and the folder it writes."""
+from __future__ import annotations
+
+import json
+import re
+import numpy as np
+import pytest
+
+from rigcal.calib.camera import Camera
+from rigcal.cli import main
+from rigcal.errors import InputError
+from rigcal.rig import synthetic
+from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
+from rigcal.rig.observations import from_arrays
+from rigcal.rig.report import (CameraFacts, _Facts, build_report, coverage_cells,
+                               flag_worst_positions, intrinsics_covariance, position_rms,
+                               projection_uncertainty, verdict, write_report)
+
+SIGMA_PX = 0.25  # per coordinate, as the paper's 0.3 px reprojection error suggests
+PINHOLE = Camera("cam", "pinhole", [1000.0, 1000.0, 319.5, 239.5], (640, 480))
+
+
+def small_case(num_positions=5, held_out=(3, 4), max_positions=3):
+    scene = synthetic.preset_scene("personnaz", seed=1, num_positions=num_positions)
+    pixels = synthetic.noisy_pixels(scene, sigma_px=SIGMA_PX, seed=2)
+    data = from_arrays(scene.spec.points(), np.where(scene.visible[..., None], pixels, np.nan),
+                       models=[c.model for c in scene.cameras],
+                       image_sizes=[c.image_size for c in scene.cameras])
+    split = split_positions(num_positions, held_out=held_out, seed=0)
+    return data, evaluate(data, split, EvaluationOptions(max_positions=max_positions))
+
+
+@pytest.fixture(scope="module")
+def report():
+    data, evaluation = small_case()
+    return build_report(data, evaluation, source="synthetic personnaz")
+
+
+# ---------------------------------------------------------------- checks --
+
+def test_coverage_cells_and_corners():
+    centre = np.array([[319.5, 239.5]])
+    corners = np.array([[0.0, 0.0], [639.0, 0.0], [0.0, 479.0], [639.0, 479.0], [np.nan, 1.0]])
+    assert coverage_cells(centre, (640, 480)).sum() == 1
+    facts = CameraFacts(PINHOLE, 0.3, coverage_cells(corners, (640, 480)), np.zeros((2, 2)),
+                        np.zeros(2), np.zeros(2))
+    assert facts.corner_cells_seen == 4 and facts.coverage.sum() == 4
+
+
+def test_projection_uncertainty_of_the_principal_point_is_its_std_everywhere():
+    # ∂u/∂cx = 1, ∂v/∂cx = 0 for a pinhole: Var(cx) = 4 px² gives 2 px at every pixel.
+    covariance = np.zeros((4, 4))
+    covariance[2, 2] = 4.0
+    _, _, std = projection_uncertainty(PINHOLE, covariance)
+    np.testing.assert_allclose(std, 2.0, atol=1e-9)  # px, exact up to rounding
+
+
+def test_projection_uncertainty_of_the_focal_length_grows_off_centre():
+    # ∂u/∂fx = x/z = (u − cx)/fx: std = σ_fx |u − cx| / fx, 0 at the centre column.
+    covariance = np.zeros((4, 4))
+    covariance[0, 0] = 25.0
+    grid_x, _, std = projection_uncertainty(PINHOLE, covariance)
+    np.testing.assert_allclose(std[0], 5.0 * np.abs(grid_x - 319.5) / 1000.0, atol=1e-9)
+
+
+def test_intrinsics_covariance_matches_the_reported_std(report):
+    for c in range(2):
+        covariance = intrinsics_covariance(report.final, c)
+        np.testing.assert_allclose(np.sqrt(np.diag(covariance)), report.final.intrinsics_std[c],
+                                   rtol=1e-12)
+
+
+def test_worst_positions_are_flagged():
+    rms = np.array([[0.3, 0.31, 0.9, 0.29], [0.32, 0.3, 0.3, 0.3]])
+    assert flag_worst_positions(rms).tolist() == [False, False, True, False]
+    residuals = np.zeros((1, 1, 3, 2))
+    residuals[0, 0, :, 0] = [3.0, 4.0, np.nan]
+    np.testing.assert_allclose(position_rms(residuals), [[np.sqrt(12.5)]])
+
+
+def test_verdict_calls_out_a_camera_with_a_much_larger_rms(report):
+    cams = tuple(CameraFacts(PINHOLE.__class__(f"c{i}", "pinhole", PINHOLE.params, (640, 480)),
+                             rms, np.ones((5, 5), bool), np.ones((3, 3)), np.zeros(3),
+                             np.zeros(3)) for i, rms in enumerate((0.3, 0.3, 0.95)))
+    findings = verdict(_Facts(report.evaluation, report.final, cams, ()))
+    assert any("Camera c2 RMS" in f and "3.2×" in f for f in findings)
+    assert not any("Camera c0" in f for f in findings)
+
+
+def test_verdict_calls_out_poor_corner_coverage(report):
+    middle = np.zeros((5, 5), bool)
+    middle[1:4, 1:4] = True
+    cams = (CameraFacts(PINHOLE, 0.3, middle, np.ones((3, 3)), np.zeros(3), np.zeros(3)),)
+    findings = verdict(_Facts(report.evaluation, report.final, cams, ()))
+    assert any("coverage of the image corners is poor" in f.lower() for f in findings)
+
+
+# ------------------------------------------------------------ the folder --
+
+def test_report_folder_is_complete_and_local(report, tmp_path):
+    index = write_report(report, tmp_path / "report")
+    page = index.read_text()
+    sources = re.findall(r'<img src="([^"]+)"', page)
+    assert len(sources) == len(report.figures) >= 11  # 2 + 2·(residual, coverage, uncertainty) + 3
+    for source in sources:
+        png = (index.parent / source).read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not re.search(r"(src|href)=\"(https?:)?//", page)  # nothing fetched from elsewhere
+    document = json.loads((index.parent / "evaluation.json").read_text())
+    for row in document["rows"]:
+        if row["delta_m"] is not None:
+            assert f"<td>{row['delta_m'] * 1e3:.3f}</td>" in page
+            assert f"<td>{row['reprojection_ave_px']:.3f}</td>" in page
+    assert json.loads((index.parent / "calibration.json").read_text())["method"] == "SLM"
+
+
+def test_rewriting_replaces_the_folder_and_leaves_no_staging(report, tmp_path):
+    folder = tmp_path / "report"
+    write_report(report, folder)
+    (folder / "stale.txt").write_text("from an older report")
+    write_report(report, folder)
+    assert not (folder / "stale.txt").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["report"]
+
+
+def test_report_onto_a_file_is_refused(report, tmp_path):
+    target = tmp_path / "report"
+    target.write_text("not a folder")
+    with pytest.raises(InputError) as info:
+        write_report(report, target)
+    assert info.value.source == str(target)
+    assert target.read_text() == "not a folder"
+
+
+def test_report_of_a_planar_target_still_renders(tmp_path):
+    # ONE is refused and INITIAL needs 3 views: the report says so instead of failing.
+    scene = synthetic.make_scene(synthetic.resolve_spec("chessboard_9x6"),
+                                 synthetic.personnaz_cameras(np.random.default_rng(0))[0],
+                                 num_positions=6, min_visible_cameras=2,
+                                 placement=synthetic.PlacementOptions(distance=(2.0, 2.5),
+                                                                      lateral=0.1,
+                                                                      tilt_deg=(10, 35),
+                                                                      aim=(0.2, 0, 1)))
+    pixels = synthetic.noisy_pixels(scene, sigma_px=0.1, seed=3)
+    data = from_arrays(scene.spec.points(), np.where(scene.visible[..., None], pixels, np.nan),
+                       models=["pinhole"] * 2, image_sizes=[c.image_size for c in scene.cameras])
+    evaluation = evaluate(data, split_positions(6, held_out=[5], seed=0),
+                          EvaluationOptions(max_positions=4))
+    report = build_report(data, evaluation)
+    assert any("ONE could not calibrate" in v for v in report.verdict)
+    assert (write_report(report, tmp_path / "r")).exists()
+
+
+def test_report_command(tmp_path):
+    session = tmp_path / "session"
+    assert main(["render", "--preset", "personnaz", "--positions", "4", "--no-images",
+                 "-o", str(session)]) == 0
+    assert main(["report", str(session), "--held-out", "3", "--max-positions", "2",
+                 "-o", str(tmp_path / "report")]) == 0
+    assert (tmp_path / "report" / "index.html").exists()
+    with pytest.raises(SystemExit) as info:  # argparse: -o is required
+        main(["report", str(session), "--max-positions", "2"])
+    assert info.value.code == 2
