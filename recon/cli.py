@@ -16,7 +16,7 @@ from rigcal.recon.dense import SgbmParameters, reconstruct_dense
 from rigcal.recon.matching import MatchOptions, match_detections, match_features
 from rigcal.recon.ply import write_ply
 from rigcal.recon.rectify import RectifyOptions, rectify
-from rigcal.recon.rig_input import load_rig
+from rigcal.recon.rig_input import load_rig, rig_covariance_from_calibration
 from rigcal.recon.triangulate import PointEstimates, select_cameras, triangulate
 from rigcal.recon.vnl import read_matches, write_matches, write_points
 from rigcal.targets.detections import read_detections
@@ -43,6 +43,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(rigcal detect); points are matched by target point id")
     parser.add_argument("--cameras", nargs=2, metavar=("LEFT", "RIGHT"), default=["0", "1"],
                         help="rig cameras (names or indices) of the pairs (default: 0 1)")
+    parser.add_argument("--calibration", metavar="JSON",
+                        help="sparse: rigcal-calibration summary of the rig (rigcal rig); its "
+                             "parameter standard deviations are added to the point covariance")
     parser.add_argument("--pixel-sigma", type=float, default=0.5,
                         help="pixel noise (px) for the point covariance (default 0.5)")
     parser.add_argument("--max-reprojection-px", type=float, default=None,
@@ -105,11 +108,17 @@ def _write_sparse(output: Path, labels, estimates: PointEstimates, ascii_ply: bo
               f"(status counts {counts.tolist()}); wrote {output / 'points.vnl'}")
 
 
+def _triangulate(rig: CameraRig, args, pixels, indices) -> PointEstimates:
+    covariance = (rig_covariance_from_calibration(args.calibration, rig)
+                  if args.calibration else None)
+    return triangulate(rig, pixels, cameras=indices, pixel_sigma_px=args.pixel_sigma,
+                       max_reprojection_px=args.max_reprojection_px, rig_covariance=covariance)
+
+
 def _sparse_from_table(rig: CameraRig, args, output: Path) -> None:
     table = read_matches(args.points)
     indices = _camera_indices(rig, table.cameras)
-    estimates = triangulate(rig, table.pixels, cameras=indices, pixel_sigma_px=args.pixel_sigma,
-                            max_reprojection_px=args.max_reprojection_px)
+    estimates = _triangulate(rig, args, table.pixels, indices)
     _write_sparse(output, list(table.points), estimates, args.ascii)
 
 
@@ -127,8 +136,7 @@ def _sparse_from_features(rig: CameraRig, args, output: Path, indices) -> None:
     pixels = np.concatenate(pixels, axis=1)
     names = [rig.cameras[i].name for i in indices]
     write_matches(output / "matches.vnl", names, labels, pixels)
-    estimates = triangulate(rig, pixels, cameras=indices, pixel_sigma_px=args.pixel_sigma,
-                            max_reprojection_px=args.max_reprojection_px)
+    estimates = _triangulate(rig, args, pixels, indices)
     _write_sparse(output, labels, estimates, args.ascii)
 
 
@@ -141,8 +149,7 @@ def _sparse_from_detections(rig: CameraRig, args, output: Path, indices) -> None
         labels += [f"{name}:{i}" for i in matches.ids]
         pixels.append(np.stack([matches.pixels0, matches.pixels1]))
     pixels = np.concatenate(pixels, axis=1)
-    estimates = triangulate(rig, pixels, cameras=indices, pixel_sigma_px=args.pixel_sigma,
-                            max_reprojection_px=args.max_reprojection_px)
+    estimates = _triangulate(rig, args, pixels, indices)
     _write_sparse(output, labels, estimates, args.ascii)
 
 

@@ -3,6 +3,7 @@ rigcal-rig file, mrcal .cameramodel files (one per camera), or BoofCV's
 stereo.yaml.  The rig frame of the result is the first camera's."""
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Sequence
@@ -10,9 +11,10 @@ from typing import Sequence
 import numpy as np
 
 from rigcal.calib import poses
+from rigcal.calib.bundle import POSE_TANGENT_NAMES, ParameterCovariance, ParameterLabel
 from rigcal.calib.camera import Camera, CameraRig, default_provenance, read_rig
-from rigcal.calib.models import models
-from rigcal.errors import InputError
+from rigcal.calib.models import model_info, models
+from rigcal.errors import FileFormatError, InputError
 from rigcal.recon.boofcv import read_boofcv_stereo
 
 #: mrcal lens model -> rigcal model with the same formula and parameter order.
@@ -63,3 +65,59 @@ def load_rig(paths: Sequence[str | os.PathLike]) -> CameraRig:
     if paths[0].endswith((".yaml", ".yml")):
         return read_boofcv_stereo(paths[0])
     return read_rig(paths[0])
+
+
+def rig_covariance_from_calibration(path: str | os.PathLike,
+                                    rig: CameraRig) -> ParameterCovariance:
+    """The rig's parameter uncertainty from a rigcal-calibration summary (`rigcal rig`
+    writes params_std and cam_from_rig_std per camera) as a diagonal
+    ParameterCovariance in calib.bundle's labels and tangent convention.  The summary
+    keeps standard deviations only, so correlations between parameters are lost."""
+    path = str(path)
+    try:
+        document = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read: {getattr(exc, 'strerror', None) or exc}",
+                         source=path) from None
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"not valid JSON: {exc.msg}", source=path,
+                              line=exc.lineno) from None
+    if not isinstance(document, dict) or document.get("format") != "rigcal-calibration":
+        raise FileFormatError("must be a rigcal-calibration file (written by rigcal rig)",
+                              source=path, field="format")
+    cameras = document.get("cameras")
+    if not isinstance(cameras, list) or len(cameras) != len(rig.cameras):
+        raise FileFormatError(f"must list the rig's {len(rig.cameras)} cameras",
+                              source=path, field="cameras")
+    labels, variances = [], []
+    for index, (entry, camera) in enumerate(zip(cameras, rig.cameras)):
+        field = f"cameras[{index}]"
+        if not isinstance(entry, dict) or entry.get("name") != camera.name:
+            raise FileFormatError(f"must describe camera {camera.name!r}", source=path,
+                                  field=f"{field}.name")
+        blocks = (("intrinsics", model_info(camera.model).param_names,
+                   _std_values(entry, "params_std", path, field, dict)),
+                  ("cam_from_rig", POSE_TANGENT_NAMES,
+                   _std_values(entry, "cam_from_rig_std", path, field, list)))
+        for block, names, values in blocks:
+            for name, value in zip(names, values):
+                if value is not None:
+                    labels.append(ParameterLabel(block, index, name))
+                    variances.append(float(value)**2)
+    return ParameterCovariance(np.diag(variances).reshape(len(labels), len(labels)),
+                               tuple(labels))
+
+
+def _std_values(entry: dict, key: str, path: str, field: str, kind: type) -> list:
+    """Standard deviations (None = fixed) of one block, in the block's order."""
+    value = entry.get(key)
+    if not isinstance(value, kind):
+        raise FileFormatError(f"must be {'an object' if kind is dict else 'a list'}",
+                              source=path, field=f"{field}.{key}")
+    values = list(value.values()) if kind is dict else value
+    for v in values:
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                              or not np.isfinite(v) or v < 0):
+            raise FileFormatError(f"must hold non-negative numbers or null, got {v!r}",
+                                  source=path, field=f"{field}.{key}")
+    return values

@@ -2,6 +2,7 @@
 pairs, and `rigcal reconstruct` end to end (exit codes, messages, outputs)."""
 from __future__ import annotations
 
+import json
 from typing import NamedTuple
 
 import cv2
@@ -11,12 +12,14 @@ import pytest
 from rigcal import cli
 from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig, write_rig
+from rigcal.calib.models import model_info
 from rigcal.errors import FileFormatError, InputError
 from rigcal.recon import bench_recon, synthetic_scene
 from rigcal.recon.boofcv import read_boofcv_stereo
 from rigcal.recon.matching import match_detections
 from rigcal.recon.ply import read_ply
-from rigcal.recon.rig_input import load_rig, rig_from_cameramodels
+from rigcal.recon.rig_input import (load_rig, rig_covariance_from_calibration,
+                                    rig_from_cameramodels)
 from rigcal.recon.triangulate import PointStatus, triangulate
 from rigcal.recon.vnl import read_matches, write_matches, write_points
 from rigcal.rig.export import write_mrcal
@@ -313,3 +316,76 @@ def test_cli_errors_exit_2_with_a_message(run, session, rig, case, setup, messag
     assert result.returncode == 2
     assert message in result.stderr
     assert "Traceback" not in result.stderr
+
+
+# ------------------------------------------------------------------ rig uncertainty
+
+def _calibration_document(rig: CameraRig) -> dict:
+    """What `rigcal rig` writes (rigcal-calibration v1), reduced to what recon reads."""
+    cameras = []
+    for index, camera in enumerate(rig.cameras):
+        names = model_info(camera.model).param_names
+        cameras.append({"name": camera.name,
+                        "params_std": {n: (0.3 if n in ("fx", "fy", "cx", "cy") else None)
+                                       for n in names},
+                        "cam_from_rig_std": ([None] * 6 if index == 0 else
+                                             [1e-4, 1e-4, 1e-4, 2e-4, 2e-4, 2e-4])})
+    return {"format": "rigcal-calibration", "version": 1, "cameras": cameras}
+
+
+def test_calibration_summary_gives_the_rig_covariance(tmp_path, rig):
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(_calibration_document(rig)))
+    covariance = rig_covariance_from_calibration(path, rig)
+    assert len(covariance.labels) == 4 + 4 + 6
+    assert covariance.labels[-1] == ("cam_from_rig", 1, "tz")
+    assert covariance.matrix[-1, -1] == pytest.approx(4e-8)
+    # The same covariance as bench_recon's example: identical point covariance.
+    truth = np.array([[0.1, 0.0, 2.0]])
+    pixels = np.stack([c.project_from_rig(truth) for c in rig.cameras])
+    ours = triangulate(rig, pixels, rig_covariance=covariance).covariance
+    example = triangulate(rig, pixels,
+                          rig_covariance=bench_recon.rig_covariance_example(rig)).covariance
+    assert np.allclose(ours, example, rtol=1e-12)
+
+
+def test_cli_calibration_widens_the_standard_deviations(run, session, rig):
+    (session / "calibration.json").write_text(json.dumps(_calibration_document(rig)))
+    sigma = []
+    for extra in ([], ["--calibration", session / "calibration.json"]):
+        assert run(session / "rig.json", "--points", session / "matches.vnl", *extra,
+                   "-o", session / "out").returncode == 0
+        row = (session / "out" / "points.vnl").read_text().splitlines()[2].split()
+        sigma.append(float(row[6]))
+    # 0.3 px intrinsics and 0.1 mrad / 0.2 mm extrinsics against 0.5 px pixel noise:
+    # the depth std grows by ~17 % for this point (measured); without the term, 0 %.
+    assert sigma[1] > 1.1 * sigma[0]
+
+
+BAD_CALIBRATIONS = [
+    ("not json", "{", None),
+    ("wrong format", {"format": "rigcal-rig"}, "format"),
+    ("camera count", {"format": "rigcal-calibration", "cameras": []}, "cameras"),
+    ("camera name", "rename", "cameras[0].name"),
+    ("negative std", "negative", "cameras[1].params_std"),
+    ("pose std not a list", "pose", "cameras[0].cam_from_rig_std"),
+]
+
+
+@pytest.mark.parametrize("case, content, field", BAD_CALIBRATIONS,
+                         ids=[c[0] for c in BAD_CALIBRATIONS])
+def test_bad_calibration_summaries(tmp_path, rig, case, content, field):
+    document = _calibration_document(rig)
+    if content == "rename":
+        document["cameras"][0]["name"] = "other"
+    elif content == "negative":
+        document["cameras"][1]["params_std"]["fx"] = -1.0
+    elif content == "pose":
+        document["cameras"][0]["cam_from_rig_std"] = 0.1
+    else:
+        document = content
+    path = tmp_path / "calibration.json"
+    path.write_text(document if isinstance(document, str) else json.dumps(document))
+    with pytest.raises(FileFormatError) as info:
+        rig_covariance_from_calibration(path, rig)
+    assert info.value.field == field and info.value.source == str(path)

@@ -1,0 +1,597 @@
+"""N-view projective structure from point tracks (Faugeras et al. 1995, seed 000 §2).
+
+Steps, each a function below:
+
+1. `pair_cameras`: the fundamental matrix of every consecutive pair of views,
+   robustly (recon.weak.fundamental, seed 000 §2.2), and its canonical camera
+   pair; tracks rejected by the epipolar geometry are never drawn into a basis.
+2. `plan_blocks`: consecutive blocks of views sharing enough complete tracks,
+   consecutive blocks sharing >= 2 views (§2.4.2).
+3. `lmeds_block`: LMedS (§2.4.1, eq. 5) over m random 5-track subsamples drawn
+   from different image buckets, m from eq. 6 (`draw_count`).  For a
+   subsample, every consecutive pair gives its two cameras in the projective
+   basis E1..E5 of the five points (eq. 3): the pair's canonical cameras carry
+   F and both epipoles; the collineation taking E1..E5 to the five points
+   intersected with them makes P_j E_i ~ m_ij (the 20 point equations of
+   eq. 3, exact when the five matches satisfy F exactly, and the 2 epipole
+   equations, always).  View j keeps the camera of pair (j-1, j) ("only one of
+   the possible projection matrices is kept").  Each track is intersected
+   linearly and scored by r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
+4. `glue_blocks`: the 5 basis points of a block intersected with the cameras
+   already placed in the overlap give the collineation between the two bases
+   (§2.4.2); the block's cameras are carried over by it.
+5. Refinement of the inliers only (§2.5; outliers are marked, never used):
+   `bundle_adjust` (§2.5.2, projective bundle adjustment, over-parameterized
+   as the paper's: 12 entries per camera, 4 per point, sparse LM-type trust
+   region with an analytic Jacobian) or `epipolar_adjust` (§2.5.1, the
+   distances of points to the epipolar lines of their correspondents over
+   all pairs of views, varying the cameras only).
+
+All of it runs in per-view Hartley-normalized image coordinates (conditioning);
+distances are converted back to pixels, and results are in pixels.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import NamedTuple
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse
+
+from rigcal.calib import _validation as check
+from rigcal.calib.triangulation import fundamental_from_projections
+from rigcal.errors import InputError
+from rigcal.recon.stratified import geometry as geo
+from rigcal.recon.weak.fundamental import (bucket_indices, canonical_cameras, draw_bucketed,
+                                           robust_fundamental, subsample_count,
+                                           symmetric_epipolar_distance)
+
+#: Points of a projective basis (seed 000 eq. 3).
+BASIS_SIZE = 5
+#: A fundamental matrix needs 8 matches.
+MIN_PAIR_TRACKS = 8
+#: Rousseeuw's consistency factor: median |r| of N(0, 1) is 1/1.4826.
+_MAD_TO_SIGMA = 1.4826
+#: Weight of the unit-norm gauge residuals of the over-parameterized adjustments
+#: (camera and point scales are free; the residual is 0 at the solution, it only
+#: keeps the normal equations from drifting along the scale directions).
+_GAUGE_WEIGHT = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ProjectiveOptions:
+    """Options of `projective_structure`.
+
+    outlier_fraction   eps of eq. 6: probability that a 2-view match is an outlier
+    confidence         P of eq. 6: probability that one subsample is clean
+    max_draws          cap on the m of eq. 6 (the report gives both)
+    buckets            the first view of a block is cut into buckets x buckets cells
+    min_block_tracks   complete tracks a block needs (>= 5; more for a good basis)
+    inlier_sigmas      inlier if r_i <= inlier_sigmas * robust sigma (Rousseeuw)
+    refinement         "bundle" (§2.5.2), "epipolar" (§2.5.1) or "none"
+    max_iterations     cap on the refinement's iterations
+    rejection_rounds   after refinement, tracks with an RMS reprojection error above
+                       inlier_sigmas x 1.4826 x the median track RMS are marked
+                       outliers and the refinement rerun, at most this many times
+    pair_outlier_fraction  eps for the pairwise robust F (recon.weak.fundamental)
+    seed               the sampler's seed (reproducible results)
+    """
+
+    outlier_fraction: float = 0.15
+    confidence: float = 0.99
+    max_draws: int = 2000
+    buckets: int = 4
+    min_block_tracks: int = 12
+    inlier_sigmas: float = 2.5
+    refinement: str = "bundle"
+    max_iterations: int = 100
+    rejection_rounds: int = 3
+    pair_outlier_fraction: float = 0.3
+    seed: int = 0
+
+
+class BlockEstimate(NamedTuple):
+    """One block's LMedS result.
+
+    views        (B,) its views, consecutive
+    basis        (5,) the tracks of the winning projective basis
+    draws_eq6    m of eq. 6 for B views
+    draws        subsamples evaluated (min(m, max_draws))
+    degenerate   subsamples skipped (four of the five points coplanar)
+    median_r2    the winning median of r_i^2 (eq. 5), px^2
+    inliers      (N,) bool, tracks this block judged inliers
+    evaluated    (N,) bool, tracks seen in >= 2 of its views
+    seconds      wall-clock time of the LMedS loop (for the throughput benchmark)
+    """
+
+    views: np.ndarray
+    basis: np.ndarray
+    draws_eq6: int
+    draws: int
+    degenerate: int
+    median_r2: float
+    inliers: np.ndarray
+    evaluated: np.ndarray
+    seconds: float
+
+
+class Refinement(NamedTuple):
+    """method, iterations, rms_before_px, rms_after_px (reprojection over inliers)."""
+
+    method: str
+    iterations: int
+    rms_before_px: float
+    rms_after_px: float
+
+
+class ProjectiveStructure(NamedTuple):
+    """Cameras and points up to one collineation of space.
+
+    P              (V, 3, 4) pixel cameras, unit Frobenius norm
+    points         (N, 4) homogeneous points, unit norm; NaN rows for outliers and
+                   tracks seen fewer than twice
+    inliers        (N,) bool, tracks used by the refinement
+    track_rms_px   (N,) RMS reprojection error per track over its views (px; also
+                   for outliers, intersected with the final cameras, for inspection)
+    blocks         tuple of BlockEstimate
+    refinement     Refinement
+    """
+
+    P: np.ndarray
+    points: np.ndarray
+    inliers: np.ndarray
+    track_rms_px: np.ndarray
+    blocks: tuple
+    refinement: Refinement
+
+
+def draw_count(*, views: int, outlier_fraction: float, confidence: float,
+               sample_size: int = BASIS_SIZE) -> int:
+    """Seed 000 eq. 6: m with 1 - (1 - (1 - eps)^((N-1) p))^m >= P for N views.
+    (eps 0.15, P 0.99, p 5, N 10 gives the paper's m = 6907.)"""
+    if views < 2:
+        raise InputError(f"needs >= 2 views, got {views}", source="views")
+    return subsample_count(sample_size=(views - 1) * sample_size,
+                           outlier_fraction=outlier_fraction, confidence=confidence)
+
+
+# ------------------------------------------------------------------ input
+
+def _checked_pixels(pixels) -> np.ndarray:
+    x = check.float_array(pixels, "pixels")
+    if x.ndim != 3 or x.shape[2] != 2:
+        raise InputError(f"must have shape (V, N, 2), got {x.shape}", source="pixels")
+    if x.shape[0] < 2:
+        raise InputError(f"needs >= 2 views, got {x.shape[0]}", source="pixels")
+    if np.any(np.isinf(x)):
+        raise InputError("contains infinite values (NaN means 'not observed')",
+                         source="pixels")
+    if np.any(np.isnan(x[..., 0]) != np.isnan(x[..., 1])):
+        raise InputError("has a NaN x with a finite y (or the reverse)", source="pixels")
+    return x
+
+
+def _checked_options(options: ProjectiveOptions) -> ProjectiveOptions:
+    if not 0.0 <= options.outlier_fraction < 1.0:
+        raise InputError(f"must be in [0, 1), got {options.outlier_fraction}",
+                         source="outlier_fraction")
+    if not 0.0 < options.confidence < 1.0:
+        raise InputError(f"must be in (0, 1), got {options.confidence}", source="confidence")
+    if options.max_draws < 1:
+        raise InputError(f"must be >= 1, got {options.max_draws}", source="max_draws")
+    if options.min_block_tracks < BASIS_SIZE:
+        raise InputError(f"must be >= {BASIS_SIZE}, got {options.min_block_tracks}",
+                         source="min_block_tracks")
+    if options.refinement not in REFINEMENTS:
+        raise InputError(f"unknown refinement {options.refinement!r}; known: "
+                         f"{', '.join(REFINEMENTS)}", source="refinement")
+    return options
+
+
+# ------------------------------------------------------------------ step 1
+
+class PairCameras(NamedTuple):
+    """cameras (V-1, 2, 3, 4): canonical pair of each consecutive F, normalized
+    coordinates; epipolar_inliers (N,) bool, False for a track rejected by some F."""
+
+    cameras: np.ndarray
+    epipolar_inliers: np.ndarray
+
+
+def pair_cameras(pixels: np.ndarray, norm: geo.Normalization, *, outlier_fraction: float,
+                 confidence: float, seed: int = 0) -> PairCameras:
+    """Robust F (LMedS) of every consecutive pair (pixels (V, N, 2)) -> PairCameras."""
+    seen = np.all(np.isfinite(pixels), axis=-1)
+    cameras, epipolar_inliers = [], np.ones(pixels.shape[1], bool)
+    for j in range(pixels.shape[0] - 1):
+        common = np.flatnonzero(seen[j] & seen[j + 1])
+        if len(common) < MIN_PAIR_TRACKS:
+            raise InputError(f"views {j} and {j + 1} share {len(common)} tracks; the "
+                             f"fundamental matrix needs {MIN_PAIR_TRACKS}", source="pixels")
+        estimate = robust_fundamental(pixels[j, common], pixels[j + 1, common], seed=seed,
+                                      outlier_fraction=outlier_fraction, confidence=confidence)
+        epipolar_inliers[common[~estimate.inliers]] = False
+        F = np.linalg.inv(norm.matrices[j + 1]).T @ estimate.F @ np.linalg.inv(norm.matrices[j])
+        cameras.append(np.stack(canonical_cameras(F / np.linalg.norm(F))))
+    return PairCameras(np.array(cameras), epipolar_inliers)
+
+
+# ------------------------------------------------------------------ step 2
+
+def plan_blocks(complete: np.ndarray, *, min_tracks: int) -> list[np.ndarray]:
+    """Consecutive blocks of views, each with >= min_tracks tracks seen in all its
+    views, consecutive blocks sharing two views (§2.4.2).
+
+    complete (V, N) bool: track usable in a basis in view v.  Returns [views (B,)].
+    """
+    views = complete.shape[0]
+
+    def shared(first: int, last: int) -> int:
+        return int(np.sum(np.all(complete[first:last + 1], axis=0)))
+
+    blocks, first = [], 0
+    while True:
+        if shared(first, first + 1) < min_tracks:
+            raise InputError(f"views {first}..{first + 1} share {shared(first, first + 1)} "
+                             f"complete tracks; a block needs {min_tracks}", source="pixels")
+        last = first + 1
+        while last + 1 < views and shared(first, last + 1) >= min_tracks:
+            last += 1
+        blocks.append(np.arange(first, last + 1))
+        if last == views - 1:
+            return blocks
+        if last - first < 2 or shared(last - 1, last + 1) < min_tracks:
+            raise InputError(f"no block of >= 3 views with {min_tracks} common tracks "
+                             f"overlaps view {last} and view {last + 1} by two views: the "
+                             f"blocks cannot be glued (§2.4.2)", source="pixels")
+        first = last - 1
+
+
+# ------------------------------------------------------------------ step 3
+
+def cameras_in_basis(pair: np.ndarray, xn: np.ndarray, basis: np.ndarray) -> np.ndarray | None:
+    """Eq. 3 for one block: pair (B-1, 2, 3, 4) canonical cameras of its consecutive
+    pairs, xn (B, N, 2) normalized points, basis (5,) tracks -> P (B, 3, 4) in the
+    basis E1..E5 of those tracks; None for a degenerate basis."""
+    P = np.empty((len(xn), 3, 4))
+    for k, cameras in enumerate(pair):
+        points = geo.intersect_rays(cameras, xn[k:k + 2, basis])
+        T = geo.basis_collineation(points)
+        if T is None:
+            return None
+        in_basis = cameras @ T
+        if k == 0:
+            P[0] = in_basis[0]
+        P[k + 1] = in_basis[1]
+    return P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+
+
+def track_residuals(P: np.ndarray, xn: np.ndarray, scales: np.ndarray,
+                    tracks: np.ndarray, *, fast: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 4: r_i = sum_j d(m_ij, P_j M_i) (px) for `tracks`, with M_i the linear
+    intersection; P (B, 3, 4), xn (B, N, 2), scales (B,).  -> (r (T,), points (T, 4))."""
+    points = geo.intersect_rays(P, xn[:, tracks], fast=fast)
+    d = geo.distances(P, points, xn[:, tracks]) / scales[:, None]
+    return np.nansum(d, axis=0), points
+
+
+def _robust_inliers(r: np.ndarray, median_r2: float, sigmas: float) -> np.ndarray:
+    # Rousseeuw & Leroy's robust scale with its small-sample correction.
+    sigma = _MAD_TO_SIGMA * (1 + 5 / max(len(r) - BASIS_SIZE, 1)) * math.sqrt(median_r2)
+    return r <= sigmas * max(sigma, 1e-12)
+
+
+def lmeds_block(pair: np.ndarray, xn: np.ndarray, scales: np.ndarray, pixels_first: np.ndarray,
+                candidates: np.ndarray, options: ProjectiveOptions,
+                rng: np.random.Generator) -> tuple[BlockEstimate, np.ndarray]:
+    """LMedS over 5-track subsamples for one block (§2.4.1).
+
+    pair (B-1, 2, 3, 4), xn (B, N, 2) normalized points of the block's views,
+    scales (B,), pixels_first (N, 2) pixels in its first view (for bucketing),
+    candidates (C,) tracks complete in the block and epipolar inliers.
+    Returns (BlockEstimate with views unset, P (B, 3, 4) normalized coordinates).
+    """
+    evaluated = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0) >= 2
+    tracks = np.flatnonzero(evaluated)
+    groups = [candidates[g] for g in bucket_indices(pixels_first[candidates],
+                                                    buckets=options.buckets)]
+    eq6 = draw_count(views=len(xn), outlier_fraction=options.outlier_fraction,
+                     confidence=options.confidence)
+    draws = min(eq6, options.max_draws)
+    best = (math.inf, None, None)
+    degenerate = 0
+    start = time.perf_counter()
+    for _ in range(draws):
+        basis = draw_bucketed(groups, BASIS_SIZE, rng)
+        P = cameras_in_basis(pair, xn, basis)
+        if P is None:
+            degenerate += 1
+            continue
+        r, _ = track_residuals(P, xn, scales, tracks, fast=True)
+        median = float(np.median(r**2))
+        if median < best[0]:
+            best = (median, basis, P)
+    seconds = time.perf_counter() - start
+    median, basis, P = best
+    if P is None:
+        raise InputError("every drawn basis was degenerate (the tracks lie on a plane?)",
+                         source="pixels")
+    r, _ = track_residuals(P, xn, scales, tracks)
+    inliers = np.zeros(xn.shape[1], bool)
+    inliers[tracks] = _robust_inliers(r, median, options.inlier_sigmas)
+    return BlockEstimate(np.zeros(0, int), basis, eq6, draws, degenerate, median, inliers,
+                         evaluated, seconds), P
+
+
+# ------------------------------------------------------------------ step 4
+
+def glue_block(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray, views: np.ndarray,
+               basis: np.ndarray, P_block: np.ndarray) -> None:
+    """Carries a block's cameras into the global basis (§2.4.2), in place.
+
+    P_global (V, 3, 4), placed (V,) bool (cameras already in the global basis),
+    xn (V, N, 2), views (B,) and P_block (B, 3, 4) the block, basis (5,) its tracks.
+    The block's basis points intersected with the placed overlap cameras are
+    H E_i, so P_global = P_block H^-1.
+    """
+    overlap = views[placed[views]]
+    points = geo.intersect_rays(P_global[overlap], xn[overlap][:, basis])
+    H = geo.basis_collineation(points)
+    if H is None:
+        raise InputError(f"the basis of block {views[0]}..{views[-1]} is degenerate in the "
+                         f"overlap views {overlap.tolist()}", source="pixels")
+    inverse = np.linalg.inv(H)
+    for k, view in enumerate(views):
+        if not placed[view]:
+            camera = P_block[k] @ inverse
+            P_global[view] = camera / np.linalg.norm(camera)
+            placed[view] = True
+
+
+# ------------------------------------------------------------------ step 5
+
+class _Observations(NamedTuple):
+    view: np.ndarray    # (M,)
+    track: np.ndarray   # (M,) index into the refined points
+    xn: np.ndarray      # (M, 2)
+    scale: np.ndarray   # (M,)
+
+
+def _observations(xn: np.ndarray, scales: np.ndarray, tracks: np.ndarray) -> _Observations:
+    seen = np.all(np.isfinite(xn[:, tracks]), axis=-1)
+    view, track = np.nonzero(seen)
+    return _Observations(view, track, xn[view, tracks[track]], scales[view])
+
+
+def _reprojection(P: np.ndarray, X: np.ndarray, obs: _Observations):
+    """Residuals (M, 2) px, the homogeneous images h (M, 3)."""
+    h = np.einsum("mij,mj->mi", P[obs.view], X[obs.track])
+    return (h[:, :2] / h[:, 2:] - obs.xn) / obs.scale[:, None], h
+
+
+def _bundle_jacobian(P, X, obs: _Observations, h) -> scipy.sparse.csr_matrix:
+    """d residuals / d (P (V*12), X (T*4)), sparse; rows as _bundle_residuals."""
+    m, views, points = len(obs.view), len(P), len(X)
+    w = h[:, 2]
+    # d(h0/h2, h1/h2)/dh (M, 2, 3), divided by the pixel scale.
+    D = np.zeros((m, 2, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1 / w
+    D[:, :, 2] = -h[:, :2] / w[:, None]**2
+    D /= obs.scale[:, None, None]
+    dP = np.einsum("mrk,mj->mrkj", D, X[obs.track]).reshape(m, 2, 12)   # dh_k/dP_kj = X_j
+    dX = np.einsum("mrk,mkj->mrj", D, P[obs.view])                      # (M, 2, 4)
+    rows = np.arange(2 * m).reshape(m, 2)
+    p_cols = obs.view[:, None] * 12 + np.arange(12)
+    x_cols = views * 12 + obs.track[:, None] * 4 + np.arange(4)
+    data = [dP.ravel(), dX.ravel()]
+    row_index = [np.repeat(rows.ravel(), 12), np.repeat(rows.ravel(), 4)]
+    col_index = [np.repeat(p_cols, 2, axis=0).ravel(), np.repeat(x_cols, 2, axis=0).ravel()]
+    # Gauge rows: w (|P_v|^2 - 1), w (|X_i|^2 - 1).
+    gauge_row = 2 * m + np.arange(views + points)
+    data += [2 * _GAUGE_WEIGHT * P.reshape(views, 12).ravel(),
+             2 * _GAUGE_WEIGHT * X.ravel()]
+    row_index += [np.repeat(gauge_row[:views], 12), np.repeat(gauge_row[views:], 4)]
+    col_index += [np.arange(views * 12), views * 12 + np.arange(points * 4)]
+    return scipy.sparse.csr_matrix(
+        (np.concatenate(data), (np.concatenate(row_index), np.concatenate(col_index))),
+        shape=(2 * m + views + points, views * 12 + points * 4))
+
+
+def bundle_adjust(P: np.ndarray, X: np.ndarray, obs: _Observations, *,
+                  max_iterations: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Projective bundle adjustment (§2.5.2): P (V, 3, 4), X (T, 4) -> refined
+    (P, X, iterations), minimizing the pixel reprojection error of `obs`."""
+    views, points = len(P), len(X)
+
+    def unpack(params):
+        return params[:views * 12].reshape(views, 3, 4), params[views * 12:].reshape(points, 4)
+
+    def residuals(params):
+        P_, X_ = unpack(params)
+        r, _ = _reprojection(P_, X_, obs)
+        gauge = _GAUGE_WEIGHT * np.concatenate([np.sum(P_.reshape(views, 12)**2, axis=1) - 1,
+                                                np.sum(X_**2, axis=1) - 1])
+        return np.concatenate([r.ravel(), gauge])
+
+    def jacobian(params):
+        P_, X_ = unpack(params)
+        _, h = _reprojection(P_, X_, obs)
+        return _bundle_jacobian(P_, X_, obs, h)
+
+    start = np.concatenate([geo.unit_rows(P.reshape(views, 12)).ravel(),
+                            geo.unit_rows(X).ravel()])
+    solution = scipy.optimize.least_squares(residuals, start, jac=jacobian, method="trf",
+                                            x_scale="jac", tr_solver="lsmr",
+                                            max_nfev=max_iterations)
+    P_out, X_out = unpack(solution.x)
+    return P_out, X_out, int(solution.nfev)
+
+
+def _pairs_with_tracks(seen: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
+    views = len(seen)
+    pairs = []
+    for a in range(views):
+        for b in range(a + 1, views):
+            common = np.flatnonzero(seen[a] & seen[b])
+            if len(common) >= MIN_PAIR_TRACKS:
+                pairs.append((a, b, common))
+    return pairs
+
+
+def epipolar_adjust(P: np.ndarray, xn: np.ndarray, scales: np.ndarray, *,
+                    max_iterations: int) -> tuple[np.ndarray, int]:
+    """Epipolar line adjustment (§2.5.1): the cameras P (V, 3, 4) minimizing the
+    distances (px) of every point to the epipolar line of its correspondent, over
+    all pairs of views sharing >= 8 tracks of xn (V, T, 2).  -> (P, evaluations)."""
+    views = len(P)
+    pairs = _pairs_with_tracks(np.all(np.isfinite(xn), axis=-1))
+
+    def residuals(params):
+        cameras = params.reshape(views, 3, 4)
+        parts = [_GAUGE_WEIGHT * (np.sum(params.reshape(views, 12)**2, axis=1) - 1)]
+        for a, b, common in pairs:
+            F = fundamental_from_projections(cameras[a], cameras[b])
+            d = symmetric_epipolar_distance(F, xn[a, common], xn[b, common])
+            parts.append((d / scales[[b, a]]).ravel())
+        return np.concatenate(parts)
+
+    sparsity = [np.kron(np.eye(views), np.ones((1, 12)))]
+    for a, b, common in pairs:
+        block = np.zeros((2 * len(common), views * 12))
+        block[:, a * 12:(a + 1) * 12] = block[:, b * 12:(b + 1) * 12] = 1
+        sparsity.append(block)
+    solution = scipy.optimize.least_squares(
+        residuals, geo.unit_rows(P.reshape(views, 12)).ravel(), method="trf", x_scale="jac",
+        jac_sparsity=scipy.sparse.csr_matrix(np.vstack(sparsity)), max_nfev=max_iterations)
+    return solution.x.reshape(views, 3, 4), int(solution.nfev)
+
+
+def _rms(P: np.ndarray, X: np.ndarray, obs: _Observations) -> float:
+    r, _ = _reprojection(P, X, obs)
+    return float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
+
+
+def _refine_bundle(P, xn, scales, tracks, options):
+    obs = _observations(xn, scales, tracks)
+    X = geo.intersect_rays(P, xn[:, tracks])
+    before = _rms(P, X, obs)
+    P, X, iterations = bundle_adjust(P, X, obs, max_iterations=options.max_iterations)
+    return P, X, Refinement("bundle", iterations, before, _rms(P, X, obs))
+
+
+def _refine_epipolar(P, xn, scales, tracks, options):
+    obs = _observations(xn, scales, tracks)
+    before = _rms(P, geo.intersect_rays(P, xn[:, tracks]), obs)
+    P, iterations = epipolar_adjust(P, xn[:, tracks], scales,
+                                    max_iterations=options.max_iterations)
+    X = geo.intersect_rays(P, xn[:, tracks])
+    return P, X, Refinement("epipolar", iterations, before, _rms(P, X, obs))
+
+
+def _refine_none(P, xn, scales, tracks, options):
+    obs = _observations(xn, scales, tracks)
+    X = geo.intersect_rays(P, xn[:, tracks])
+    rms = _rms(P, X, obs)
+    return P, X, Refinement("none", 0, rms, rms)
+
+
+#: §2.5's refinements: name -> (P, xn, scales, tracks, options) -> (P, X, Refinement).
+REFINEMENTS = {"bundle": _refine_bundle, "epipolar": _refine_epipolar, "none": _refine_none}
+
+
+# ------------------------------------------------------------------ driver
+
+def _glued_cameras(pixels, xn, norm, options, rng):
+    pair = pair_cameras(pixels, norm, outlier_fraction=options.pair_outlier_fraction,
+                        confidence=options.confidence, seed=options.seed)
+    seen = np.all(np.isfinite(pixels), axis=-1)
+    usable = seen & pair.epipolar_inliers
+    blocks = plan_blocks(usable, min_tracks=options.min_block_tracks)
+    P = np.full((len(pixels), 3, 4), np.nan)
+    placed = np.zeros(len(pixels), bool)
+    estimates = []
+    for views in blocks:
+        candidates = np.flatnonzero(np.all(usable[views], axis=0))
+        estimate, P_block = lmeds_block(pair.cameras[views[:-1]], xn[views], norm.scales[views],
+                                        pixels[views[0]], candidates, options, rng)
+        estimates.append(estimate._replace(views=views))
+        if not placed.any():
+            P[views], placed[views] = P_block, True
+        else:
+            glue_block(P, placed, xn, views, estimate.basis, P_block)
+    return P, estimates
+
+
+def _classify(P, xn, scales, estimates, options) -> np.ndarray:
+    """Tracks judged outliers by a block stay outliers; the others (with >= 2 views)
+    are judged again with the glued cameras by the same LMedS rule."""
+    views_seen = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0)
+    rejected = np.zeros(xn.shape[1], bool)
+    for estimate in estimates:
+        rejected |= estimate.evaluated & ~estimate.inliers
+    tracks = np.flatnonzero(views_seen >= 2)
+    r, _ = track_residuals(P, xn, scales, tracks)
+    inliers = np.zeros(xn.shape[1], bool)
+    inliers[tracks] = _robust_inliers(r, float(np.median(r**2)), options.inlier_sigmas)
+    return inliers & ~rejected
+
+
+def _track_rms(P, xn, scales) -> tuple[np.ndarray, np.ndarray]:
+    points = geo.intersect_rays(P, xn)
+    d = geo.distances(P, points, xn) / scales[:, None]
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(np.nanmean(d**2, axis=0)), points
+
+
+def _refine_with_rejection(P, xn, scales, inliers, options):
+    """Refinement, then marking tracks whose RMS exceeds the robust threshold
+    (ProjectiveOptions.rejection_rounds) and refining again without them."""
+    inliers = inliers.copy()
+    refine = REFINEMENTS[options.refinement]
+    first_rms = None
+    for _ in range(options.rejection_rounds + 1):
+        P, X, refinement = refine(P, xn, scales, np.flatnonzero(inliers), options)
+        P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+        first_rms = refinement.rms_before_px if first_rms is None else first_rms
+        track_rms, _ = _track_rms(P, xn, scales)
+        threshold = options.inlier_sigmas * _MAD_TO_SIGMA * np.median(track_rms[inliers])
+        rejected = inliers & (track_rms > threshold)
+        if not rejected.any():
+            break
+        inliers &= ~rejected
+        if inliers.sum() < options.min_block_tracks:
+            raise InputError(f"only {inliers.sum()} tracks survive outlier rejection",
+                             source="pixels")
+    else:
+        P, X, refinement = refine(P, xn, scales, np.flatnonzero(inliers), options)
+        P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+    return P, X, inliers, refinement._replace(rms_before_px=first_rms)
+
+
+def projective_structure(pixels, *, options: ProjectiveOptions = ProjectiveOptions()
+                         ) -> ProjectiveStructure:
+    """Seed 000 §2 from point tracks.
+
+    pixels  (V, N, 2) track i's pixel in view v, NaN where not observed; V >= 2,
+            consecutive views sharing >= 8 tracks, blocks >= options.min_block_tracks
+    Returns ProjectiveStructure (outliers marked, not used by the refinement).
+    """
+    pixels = _checked_pixels(pixels)
+    options = _checked_options(options)
+    norm = geo.normalization(pixels)
+    xn = norm.apply(pixels)
+    rng = np.random.default_rng(options.seed)
+    P, estimates = _glued_cameras(pixels, xn, norm, options, rng)
+    inliers = _classify(P, xn, norm.scales, estimates, options)
+    P, X, inliers, refinement = _refine_with_rejection(P, xn, norm.scales, inliers, options)
+    track_rms, _ = _track_rms(P, xn, norm.scales)
+    tracks = np.flatnonzero(inliers)
+    points = np.full((pixels.shape[1], 4), np.nan)
+    points[tracks] = geo.unit_rows(X)
+    P_pixels = norm.to_pixels(P)
+    # Homogeneous points are unchanged by the per-view image normalization.
+    return ProjectiveStructure(P_pixels / np.linalg.norm(P_pixels, axis=(1, 2), keepdims=True),
+                               points, inliers, track_rms, tuple(estimates), refinement)

@@ -1,0 +1,180 @@
+"""Synthetic urban scenes with truth for the stratified pipeline (seed 000 §4's setting).
+
+Two box "buildings", the second turned about the vertical, give five line
+directions (two horizontal per building and the vertical) and six orthogonal
+pairs.  Pinhole cameras with different, unknown focal lengths circle the
+scene.  Truth and noise are generated separately from one seed: tracks of the
+box corners and of points on the facades with Gaussian pixel noise and gross
+outliers, and image segments of the box edges (a random sub-segment of each
+edge's image, endpoints with Gaussian noise).
+
+World frame: z up, metres.  Pixels: rigcal convention.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+from rigcal.calib.poses import matrix_from_rotvec
+
+#: Image size (width, height) of the synthetic cameras, px.
+IMAGE_SIZE = (1024, 768)
+#: The six edges of a box through each corner axis (corner pairs), by direction 0, 1, 2.
+_EDGES = {0: [(0, 1), (2, 3), (4, 5), (6, 7)], 1: [(0, 2), (1, 3), (4, 6), (5, 7)],
+          2: [(0, 4), (1, 5), (2, 6), (3, 7)]}
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneOptions:
+    """views, facade points per building, pixel noise (px), outlier track fraction,
+    line endpoint noise (px), visibility "all" or "two-groups" (building A in the
+    first views, B in the last, overlapping by `overlap` views), seed."""
+
+    views: int = 6
+    facade_points: int = 60
+    pixel_sigma: float = 0.5
+    outlier_fraction: float = 0.1
+    line_sigma: float = 0.3
+    visibility: str = "all"
+    overlap: int = 3
+    seed: int = 0
+
+
+class LineSet(NamedTuple):
+    """Image segments: view (L,), line (L,) 3-D line index, segments (L, 4) x0 y0 x1 y1."""
+
+    view: np.ndarray
+    line: np.ndarray
+    segments: np.ndarray
+
+
+class UrbanScene(NamedTuple):
+    """A synthetic scene and its observations.
+
+    points           (N, 3) true points (m)
+    pixels           (V, N, 2) observed tracks, NaN = not seen
+    outlier_tracks   (N,) bool, tracks with a gross error
+    P                (V, 3, 4) true pixel cameras K [R | t]
+    lines            LineSet of the observed segments
+    line_points      (K, 2, 3) true endpoints of each 3-D line
+    line_direction   (K,) direction index of each line (parallel lines share it)
+    directions       (D, 3) unit true directions
+    orthogonal       (Q, 2) pairs of orthogonal direction indices
+    """
+
+    points: np.ndarray
+    pixels: np.ndarray
+    outlier_tracks: np.ndarray
+    P: np.ndarray
+    lines: LineSet
+    line_points: np.ndarray
+    line_direction: np.ndarray
+    directions: np.ndarray
+    orthogonal: np.ndarray
+
+
+def _box(origin, size, yaw) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (8, 3) (index bits: x, y, z) and axes (3, 3) rows of a box turned by yaw."""
+    R = matrix_from_rotvec(np.array([0, 0, yaw]))
+    bits = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], float)
+    return origin + (bits * size) @ R.T, R.T
+
+
+def _facade_points(corners: np.ndarray, count: int, rng) -> np.ndarray:
+    """Points on the four walls and the roof of a box (corners (8, 3))."""
+    o, ex, ey, ez = corners[0], corners[1] - corners[0], corners[2] - corners[0], \
+        corners[4] - corners[0]
+    faces = [(o, ex, ez), (o + ey, ex, ez), (o, ey, ez), (o + ex, ey, ez), (o + ez, ex, ey)]
+    chosen = rng.integers(len(faces), size=count)
+    u, v = rng.uniform(0.05, 0.95, (2, count))
+    return np.array([faces[f][0] + a * faces[f][1] + b * faces[f][2]
+                     for f, a, b in zip(chosen, u, v)])
+
+
+def _cameras(views: int, centre: np.ndarray, rng) -> np.ndarray:
+    """Pinhole cameras (V, 3, 4) on an arc, looking at `centre`, focal 800-1300 px."""
+    P = []
+    for angle in np.linspace(-0.9, 0.5, views):
+        position = centre + np.array([22 * np.sin(angle), -22 * np.cos(angle),
+                                      rng.uniform(1.0, 6.0)])
+        forward = centre - position
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, [0, 0, 1.0])
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        R = np.stack([right, down, forward])                      # cam_from_world
+        f = rng.uniform(800, 1300)
+        K = np.array([[f, 0, IMAGE_SIZE[0] / 2 + rng.normal(0, 10)],
+                      [0, f * rng.uniform(0.98, 1.02), IMAGE_SIZE[1] / 2 + rng.normal(0, 10)],
+                      [0, 0, 1]])
+        P.append(K @ np.hstack([R, (-R @ position)[:, None]]))
+    return np.array(P)
+
+
+def _project(P: np.ndarray, points: np.ndarray) -> np.ndarray:
+    h = np.einsum("vij,nj->vni", P, np.hstack([points, np.ones((len(points), 1))]))
+    return h[..., :2] / h[..., 2:]
+
+
+def _visibility(options: SceneOptions, building: np.ndarray) -> np.ndarray:
+    """(V, N) bool: everything, or building 0 in the first views and 1 in the last."""
+    V = options.views
+    if options.visibility == "all":
+        return np.ones((V, len(building)), bool)
+    split = (V + options.overlap) // 2
+    first = np.arange(V)[:, None] < split
+    last = np.arange(V)[:, None] >= split - options.overlap
+    return np.where(building[None] == 0, first, last)
+
+
+def _segments(P, line_points, visible_lines, options, rng) -> LineSet:
+    views, lines, segments = [], [], []
+    for v in range(len(P)):
+        for k in np.flatnonzero(visible_lines[v]):
+            a, b = np.sort(rng.uniform(0.05, 0.95, 2))
+            if b - a < 0.3:
+                a, b = 0.1, 0.9
+            ends = line_points[k, 0] + np.array([[a], [b]]) * (line_points[k, 1] -
+                                                               line_points[k, 0])
+            image = _project(P[v:v + 1], ends)[0] + rng.normal(0, options.line_sigma, (2, 2))
+            views.append(v)
+            lines.append(k)
+            segments.append(image.ravel())
+    return LineSet(np.array(views), np.array(lines), np.array(segments))
+
+
+def urban_scene(options: SceneOptions = SceneOptions()) -> UrbanScene:
+    """Two box buildings seen by options.views cameras (module doc)."""
+    rng = np.random.default_rng(options.seed)
+    yaw = np.deg2rad(30.0)
+    corners_a, axes_a = _box(np.array([-6.0, 0.0, 0.0]), np.array([5.0, 4.0, 6.0]), 0.0)
+    corners_b, axes_b = _box(np.array([2.0, 1.0, 0.0]), np.array([4.0, 3.0, 4.0]), yaw)
+    points = np.vstack([corners_a, _facade_points(corners_a, options.facade_points, rng),
+                        corners_b, _facade_points(corners_b, options.facade_points, rng)])
+    building = np.repeat([0, 1], 8 + options.facade_points)
+    P = _cameras(options.views, np.array([0.0, 2.0, 2.5]), rng)
+    clean = _project(P, points)
+    pixels = clean + rng.normal(0, options.pixel_sigma, clean.shape)
+    pixels[~_visibility(options, building)] = np.nan
+    outliers = rng.random(len(points)) < options.outlier_fraction
+    for i in np.flatnonzero(outliers):
+        seen = np.flatnonzero(np.isfinite(pixels[:, i, 0]))
+        view = rng.choice(seen)
+        pixels[view, i] += rng.uniform(8, 40) * np.array([np.cos(a := rng.uniform(0, 6.3)),
+                                                          np.sin(a)])
+    line_points, line_direction, line_building = [], [], []
+    for b, (corners, first_direction) in enumerate([(corners_a, 0), (corners_b, 3)]):
+        for axis, edges in _EDGES.items():
+            for i, j in edges:
+                line_points.append([corners[i], corners[j]])
+                line_direction.append(2 if axis == 2 else first_direction + axis)
+                line_building.append(b)
+    line_points = np.array(line_points)
+    visible_lines = _visibility(options, np.array(line_building))
+    directions = np.array([axes_a[0], axes_a[1], [0, 0, 1.0], axes_b[0], axes_b[1]])
+    orthogonal = np.array([[0, 1], [0, 2], [1, 2], [3, 4], [3, 2], [4, 2]])
+    return UrbanScene(points, pixels, outliers, P,
+                      _segments(P, line_points, visible_lines, options, rng), line_points,
+                      np.array(line_direction), directions, orthogonal)
