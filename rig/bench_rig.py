@@ -15,12 +15,14 @@ tool solves the same observations of the M calibration positions:
 - rigcal:  INITIAL (Personnaz §3.2, multi-view Zhang for the planar target) then
            SLM (§3.3, Ceres with Schur elimination); solve = SLM's `refine` alone,
            pipeline = INITIAL + SLM.
-- mrcal:   its own seeder `mrcal.seed_stereographic` (what mrcal-calibrate-cameras
-           calls; the user's focal guess is FOCAL_GUESS_PX), the stereographic core
-           copied into opencv5 with zero distortion, a core + poses pre-solve, then
-           the full `mrcal.optimize`; plain least squares (no regularization, no
-           outlier rejection, flat board), as rigcal's SLM.  solve = the full
-           optimize alone, pipeline = seed + both solves.
+- mrcal:   the sequence of mrcal-calibrate-cameras 2.2 with --skip-regularization
+           --skip-outlier-rejection --skip-calobject-warp-solve (see solve_mrcal;
+           its seeder `mrcal.seed_stereographic` needs the user's focal guess,
+           FOCAL_GUESS_PX); the final solve is plain least squares (no
+           regularization, no outlier rejection, flat board), the same problem as
+           rigcal's SLM.  solve = the first `mrcal.optimize` of the full opencv5
+           model (the final plain solve only polishes it), pipeline = seed + every
+           solve.
 - OpenCV:  `cv2.calibrateCamera` per camera (its own initialisation, default
            flags = k1 k2 p1 p2 k3 = opencv5), then `cv2.stereoCalibrate` of every
            camera against camera 0 with CALIB_FIX_INTRINSIC; solve = pipeline.
@@ -48,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import subprocess
@@ -274,42 +277,66 @@ def _mrcal_boards(scene: RigScene):
     return np.stack([frame, camera], -1).astype(np.int32), boards, with_nan
 
 
-def _mrcal_optimize(mrcal, intrinsics, extrinsics, frames, boards, indices,
-                    *, distortions: bool) -> dict:
-    """mrcal.optimize in place, plain least squares (see the module docstring)."""
+def _mrcal_optimize(mrcal, intrinsics, extrinsics, frames, boards, indices, lensmodel: str,
+                    *, core: bool, distortions: bool, regularization: bool) -> dict:
+    """mrcal.optimize in place; never outlier rejection nor board warp (plain least
+    squares unless `regularization`)."""
     return mrcal.optimize(intrinsics, extrinsics, frames, None, boards, indices, None, None,
-                          "LENSMODEL_OPENCV5",
+                          lensmodel,
                           imagersizes=np.array([IMAGE_SIZE] * len(intrinsics), np.int32),
                           calibration_object_spacing=SPACING_M,
+                          do_optimize_intrinsics_core=core,
                           do_optimize_intrinsics_distortions=distortions,
-                          do_optimize_calobject_warp=False, do_apply_regularization=False,
+                          do_optimize_calobject_warp=False,
+                          do_apply_regularization=regularization,
                           do_apply_outlier_rejection=False)
 
 
 def solve_mrcal(scene: RigScene) -> Solution:
-    """mrcal's seeder, a core-only pre-solve, then the full mrcal.optimize."""
+    """The solve sequence of mrcal-calibrate-cameras 2.2 (its solve_initial and final
+    solves) with --skip-regularization --skip-outlier-rejection
+    --skip-calobject-warp-solve, on the benchmark's observations:
+    seed_stereographic; geometry-only and geometry + core solves with the
+    stereographic model; intrinsics expanded to opencv5 (distortion +-1e-6 at
+    random, as the driver does); a regularized solve of everything, repeated (the
+    driver's --skip-regularization path); then the final plain least-squares solve.
+    `solve_s` is the first solve of the full opencv5 model: like rigcal's SLM from
+    INITIAL it starts from a distortion-free estimate and does the real work (the
+    final plain solve only polishes the regularized optimum; it is in pipeline_s)."""
     import mrcal  # Debian's python3-mrcal
 
     indices_frame_camera, boards, boards_nan = _mrcal_boards(scene)
     cameras = scene.num_cameras
+    camera = indices_frame_camera[:, 1]
+    indices = np.stack([indices_frame_camera[:, 0], camera, camera - 1], -1).astype(np.int32)
     start_s = time.perf_counter()
     core, extrinsics, frames = mrcal.seed_stereographic(
         imagersizes=np.array([IMAGE_SIZE] * cameras), focal_estimate=FOCAL_GUESS_PX,
         indices_frame_camera=indices_frame_camera, observations=boards_nan,
         object_spacing=SPACING_M)
-    intrinsics = np.concatenate([core, np.zeros((cameras, 5))], axis=1)
-    extrinsics, frames = np.ascontiguousarray(extrinsics), np.ascontiguousarray(frames)
-    camera = indices_frame_camera[:, 1]
-    indices = np.stack([indices_frame_camera[:, 0], camera, camera - 1], -1).astype(np.int32)
-    _mrcal_optimize(mrcal, intrinsics, extrinsics, frames, boards, indices, distortions=False)
-    solve_start_s = time.perf_counter()
-    stats = _mrcal_optimize(mrcal, intrinsics, extrinsics, frames, boards, indices,
-                            distortions=True)
+    core, extrinsics, frames = (np.ascontiguousarray(a, dtype=np.float64)
+                                for a in (core, extrinsics, frames))
+    solve = functools.partial(_mrcal_optimize, mrcal, extrinsics=extrinsics, frames=frames,
+                              boards=boards, indices=indices)
+    solve(core, lensmodel="LENSMODEL_STEREOGRAPHIC", core=False, distortions=False,
+          regularization=False)
+    solve(core, lensmodel="LENSMODEL_STEREOGRAPHIC", core=True, distortions=False,
+          regularization=False)
+    expansion = np.random.default_rng(0).uniform(-1e-6, 1e-6, (cameras, 5))
+    intrinsics = np.ascontiguousarray(np.concatenate([core, expansion], axis=1))
+    full_start_s = time.perf_counter()
+    solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
+          regularization=True)
+    full_s = time.perf_counter() - full_start_s
+    solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
+          regularization=True)
+    stats = solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
+                  regularization=False)
     end_s = time.perf_counter()
     R = np.concatenate([np.eye(3)[None], poses.matrix_from_rotvec(extrinsics[:, :3])])
     t = np.concatenate([np.zeros((1, 3)), extrinsics[:, 3:]])
-    return Solution(intrinsics, R, t, _mrcal_rms_per_point(stats["x"], boards),
-                    end_s - solve_start_s, end_s - start_s)
+    return Solution(intrinsics, R, t, _mrcal_rms_per_point(stats["x"], boards), full_s,
+                    end_s - start_s)
 
 
 def _mrcal_rms_per_point(x: np.ndarray, boards: np.ndarray) -> float:
