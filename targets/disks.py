@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable, NamedTuple, Sequence
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -204,7 +205,13 @@ def find_ellipses(image: np.ndarray, *, options: DiskOptions = DiskOptions()) ->
     if not fitted:
         return Ellipses(np.zeros((0, 5)), np.zeros((0, 2, 2)), np.zeros(0))
     params = np.array([f.params for _, f in fitted])
-    keep = _edge_gaps(params, similar_size_only=True) >= options.edges.min_distance
+    # CamCal's -l refuses ellipses whose edges are closer than 7 px; a steep view (the far
+    # face of CamCal's object at 60-70 degrees, a 60-degree planar grid) has whole faces
+    # with 4-7 px gaps, and their centres stay good (~0.02 px rms, rig.bench_disks) once
+    # the gradient zone is confined to half the gap below. So the floor is the smaller of
+    # -l and the blur zone -b: closer than that, the two blurred edges merge.
+    floor = min(options.edges.min_distance, options.edges.blur_size)
+    keep = _edge_gaps(params, similar_size_only=True) >= floor
     # the gradient zone never reaches halfway to a neighbour (the dot included)
     zones = np.minimum(options.edges.blur_size, 0.5 * _edge_gaps(params))
     refit = [FITTERS[options.fit](c, f, grads, zone)
@@ -227,41 +234,84 @@ class Lattice(NamedTuple):
 
 
 def _opposite_pairs(vectors: np.ndarray) -> list[tuple[int, int, float]]:
-    """Pairs (a, b, residual) of neighbour vectors (4, 2) that point opposite ways."""
+    """Pairs (a, b, residual) of neighbour vectors (K, 2) that point opposite ways, shortest
+    first (residual = |a + b| / mean length)."""
+    lengths = np.linalg.norm(vectors, axis=1)
     pairs = []
     for a in range(len(vectors)):
         for b in range(a + 1, len(vectors)):
-            scale = 0.5 * (np.linalg.norm(vectors[a]) + np.linalg.norm(vectors[b]))
+            scale = 0.5 * (lengths[a] + lengths[b])
             residual = np.linalg.norm(vectors[a] + vectors[b]) / scale
             if residual < 0.25:
                 pairs.append((a, b, residual))
-    return pairs
+    return sorted(pairs, key=lambda p: lengths[p[0]] + lengths[p[1]])
 
 
-def _seed_basis(centres: np.ndarray, sizes: np.ndarray, free: np.ndarray):
+def _basis_of(vectors: np.ndarray, shape: np.ndarray | None = None):
+    """(score, u, v) of a lattice basis among neighbour vectors (K, 2), or None.
+
+    Candidates are two non-parallel opposite pairs. Under foreshortening the four
+    nearest neighbours can be +-u and +-2u, and a diagonal u + v can be shorter than v,
+    so "the two shortest" is not enough: with the seed's ellipse shape (2, 2) (a disk's
+    ellipse is the local affine image of a circle, ellipse_shapes), the grid's true steps
+    are the pair that the shape maps back to orthogonal steps of equal length (square
+    grids: one spacing for rows and columns). Without it, the two shortest pairs."""
+    pairs = _opposite_pairs(vectors)
+    if shape is not None and pairs:        # the shortest whitened step: squares, not diagonals
+        shortest = min(vectors[a] @ shape @ vectors[a] for a, _, _ in pairs)
+    best = None
+    for p, (a, _, r1) in enumerate(pairs):
+        for c, _, r2 in pairs[p + 1:]:
+            u, v = vectors[a], vectors[c]
+            sine = abs(u[0] * v[1] - u[1] * v[0]) / (np.linalg.norm(u) * np.linalg.norm(v))
+            if sine <= 0.3:
+                continue
+            if shape is None:
+                return r1 + r2 + (1 - sine), u, v
+            uu, vv, uv = u @ shape @ u, v @ shape @ v, u @ shape @ v
+            score = (r1 + r2 + abs(uv) / np.sqrt(uu * vv) + 0.5 * abs(np.log(uu / vv))
+                     + 0.5 * np.log(np.sqrt(uu * vv) / shortest))
+            if best is None or score < best[0]:
+                best = (score, u, v)
+    return best
+
+
+def ellipse_shapes(params: np.ndarray) -> np.ndarray:
+    """(K, 2, 2) shapes of ellipses (K, 5): their conic's quadratic part scaled to det 1
+    (the identity for a circle). Disks next to each other on one plane have nearly the
+    same shape; across CamCal's fold the shape jumps (one face seen steeper)."""
+    M = ellipse_lib.conic_from_params(params)[:, :2, :2]
+    return M / np.sqrt(np.linalg.det(M))[:, None, None]
+
+
+_SHAPE_TOLERANCE = 0.3     # |S_i - S_j|_F; a 2:1 ellipse is 0.8 from a circle
+
+
+def _similar(k, i, sizes, shapes) -> bool:
+    """True if disk k may be disk i's lattice neighbour: size within a factor e^0.5 and
+    (when shapes (K, 2, 2) are given) a similar shape."""
+    if abs(np.log(sizes[k] / sizes[i])) >= 0.5:
+        return False
+    return shapes is None or np.linalg.norm(shapes[k] - shapes[i]) < _SHAPE_TOLERANCE
+
+
+def _seed_basis(centres: np.ndarray, sizes: np.ndarray, free: np.ndarray, shapes=None):
     """(seed index, u (2,), v (2,)) of the most regular free disk, or None."""
     candidates = np.nonzero(free)[0]
     if len(candidates) < 5:
         return None
-    tree = cKDTree(centres[candidates])
-    _, near = tree.query(centres[candidates], k=5)
+    k = min(9, len(candidates))
+    _, near = cKDTree(centres[candidates]).query(centres[candidates], k=k)
     best = None
     for row, i in enumerate(candidates):
         neighbours = candidates[near[row, 1:]]
-        if np.any(np.abs(np.log(sizes[neighbours] / sizes[i])) > 0.5):
+        similar = np.array([_similar(k, i, sizes, shapes) for k in neighbours])
+        if similar.sum() < 4:
             continue
-        vectors = centres[neighbours] - centres[i]
-        pairs = _opposite_pairs(vectors)
-        for p in range(len(pairs)):
-            for q in range(p + 1, len(pairs)):
-                (a, b, r1), (c, d, r2) = pairs[p], pairs[q]
-                if len({a, b, c, d}) < 4:
-                    continue
-                u, v = vectors[a], vectors[c]
-                sine = abs(u[0] * v[1] - u[1] * v[0]) / (np.linalg.norm(u) * np.linalg.norm(v))
-                score = r1 + r2 + (1 - sine)
-                if sine > 0.3 and (best is None or score < best[0]):
-                    best = (score, i, u, v)
+        found = _basis_of(centres[neighbours[similar]] - centres[i],
+                          None if shapes is None else shapes[i])
+        if found is not None and (best is None or found[0] < best[0]):
+            best = (found[0], i, found[1], found[2])
     if best is None:
         return None
     _, seed, u, v = best
@@ -273,8 +323,30 @@ def _seed_basis(centres: np.ndarray, sizes: np.ndarray, free: np.ndarray):
 _STEPS = ((1, 0), (-1, 0), (0, 1), (0, -1))
 
 
-def _grow(centres, sizes, free, seed, u, v, tolerance) -> Lattice:
-    """Breadth-first growth of a lattice from `seed`, predicting each neighbour linearly."""
+def _predicted_step(at, centres, node, di, dj, basis):
+    """Image step (2,) from lattice node (i, j) to (i+di, j+dj): the quadratic (else linear)
+    extrapolation of the disks behind it, else the same step taken by a side neighbour,
+    else the seed's basis vector (perspective makes steps change along the lattice)."""
+    i, j = node
+    behind = at.get((i - di, j - dj))
+    if behind is not None:
+        step = centres[at[node]] - centres[behind]
+        further = at.get((i - 2 * di, j - 2 * dj))
+        if further is not None:          # steps shrink or grow steadily under perspective,
+            previous = centres[behind] - centres[further]
+            # but not across CamCal's fold, where extrapolating a jump would skip disks
+            if np.linalg.norm(step - previous) < 0.1 * np.linalg.norm(step):
+                step = 2 * step - previous
+        return step
+    for si, sj in ((dj, di), (-dj, -di)):
+        side, ahead = at.get((i + si, j + sj)), at.get((i + si + di, j + sj + dj))
+        if side is not None and ahead is not None:
+            return centres[ahead] - centres[side]
+    return basis[(abs(di), abs(dj))] * (di + dj)
+
+
+def _grow(centres, sizes, shapes, free, seed, u, v, tolerance) -> Lattice:
+    """Breadth-first growth of a lattice from `seed`, predicting each neighbour."""
     tree = cKDTree(centres)
     at = {(0, 0): seed}
     taken = {seed}
@@ -287,16 +359,11 @@ def _grow(centres, sizes, free, seed, u, v, tolerance) -> Lattice:
             node = (i + di, j + dj)
             if node in at:
                 continue
-            behind = at.get((i - di, j - dj))
-            if behind is not None:
-                step = here - centres[behind]
-            else:
-                step = basis[(abs(di), abs(dj))] * (di + dj)
+            step = _predicted_step(at, centres, (i, j), di, dj, basis)
             predicted = here + step
             radius = tolerance * np.linalg.norm(step)
             hits = [k for k in tree.query_ball_point(predicted, radius)
-                    if free[k] and k not in taken
-                    and abs(np.log(sizes[k] / sizes[at[(i, j)]])) < 0.5]
+                    if free[k] and k not in taken and _similar(k, at[(i, j)], sizes, shapes)]
             if not hits:
                 continue
             k = min(hits, key=lambda k: np.linalg.norm(centres[k] - predicted))
@@ -309,20 +376,76 @@ def _grow(centres, sizes, free, seed, u, v, tolerance) -> Lattice:
 
 def find_lattices(centres: np.ndarray, sizes: np.ndarray, *, max_lattices: int,
                   eligible: np.ndarray | None = None, tolerance: float = 0.3,
-                  min_disks: int = 6) -> list[Lattice]:
+                  min_disks: int = 6, shapes: np.ndarray | None = None) -> list[Lattice]:
     """Up to max_lattices disjoint lattices among disks at centres (K, 2) of sizes (K,)
-    (only `eligible` (K,) bool ones; the orientation dots are not)."""
+    (only `eligible` (K,) bool ones; the orientation dots are not); shapes (K, 2, 2)
+    (ellipse_shapes), when given, keep a lattice from running across a fold."""
     free = np.ones(len(centres), bool) if eligible is None else np.array(eligible, bool)
     lattices = []
     while len(lattices) < max_lattices:
-        seeded = _seed_basis(centres, sizes, free)
+        seeded = _seed_basis(centres, sizes, free, shapes)
         if seeded is None:
             break
-        lattice = _grow(centres, sizes, free, *seeded, tolerance)
+        lattice = _grow(centres, sizes, shapes, free, *seeded, tolerance)
         free[lattice.index] = False
         if len(lattice.index) >= min_disks:
             lattices.append(lattice)
     return lattices
+
+
+def _step_ratios(lattice: Lattice, centres, axis: int) -> np.ndarray:
+    """(n - 1,) median over the lattice's lines of |step b| / mean |neighbouring steps|
+    for each boundary b between coordinates b and b + 1 along `axis` (NaN if unknown)."""
+    at = {tuple(c): k for c, k in zip(lattice.coords, lattice.index)}
+    n = int(lattice.coords[:, axis].max())
+    unit = np.eye(2, dtype=int)[axis]
+
+    def length(node, b):
+        a, c = at.get(tuple(node + b * unit)), at.get(tuple(node + (b + 1) * unit))
+        return np.nan if a is None or c is None else np.linalg.norm(centres[c] - centres[a])
+
+    ratios = np.full(n, np.nan)
+    starts = {tuple(np.where(unit, 0, c)) for c in lattice.coords}
+    for b in range(n):
+        per_line = []
+        for start in map(np.array, starts):
+            here = length(start, b)
+            around = np.nanmean([length(start, b - 1) if b > 0 else np.nan,
+                                 length(start, b + 1) if b + 1 < n else np.nan]) \
+                if n > 1 else np.nan
+            per_line.append(here / around)
+        if np.any(np.isfinite(per_line)):
+            ratios[b] = np.nanmedian(per_line)
+    return ratios
+
+
+def cut_at_fold(lattice: Lattice, centres: np.ndarray, *, jump: float) -> list[Lattice]:
+    """A lattice (L) split in two where it runs across CamCal's fold, else [lattice].
+
+    Across the fold one step spans two margins: `jump` = 2 margin / spacing times a
+    regular step (4/3 for CamCal's object), while perspective changes neighbouring steps
+    by a few per cent only. The boundary whose step ratio is farthest from 1 is cut when
+    it is more than halfway (in log) to the jump."""
+    threshold = 0.5 * abs(np.log(jump))
+    if threshold < 0.05:                 # margin ~ spacing / 2: no jump to see
+        return [lattice]
+    best = None
+    for axis in (0, 1):
+        if lattice.coords[:, axis].max() < 1:
+            continue
+        with np.errstate(invalid="ignore"):
+            ratios = _step_ratios(lattice, centres, axis)
+        strength = np.abs(np.log(ratios))
+        if np.any(np.isfinite(strength)):
+            b = int(np.nanargmax(strength))
+            if strength[b] > threshold and (best is None or strength[b] > best[0]):
+                best = (strength[b], axis, b)
+    if best is None:
+        return [lattice]
+    _, axis, b = best
+    low = lattice.coords[:, axis] <= b
+    return [Lattice(lattice.index[part], lattice.coords[part] - lattice.coords[part].min(axis=0))
+            for part in (low, ~low)]
 
 
 # ----------------------------------------------------------------------------- faces and ids
@@ -336,6 +459,7 @@ class Face:
     rows: int
     first_id: int
     has_marker: bool
+    fold_cells: float = 0.0       # CamCal's right face: fold to column 0, in grid steps
 
 
 def _diskgrid_faces(spec) -> tuple[Face, ...]:
@@ -344,8 +468,9 @@ def _diskgrid_faces(spec) -> tuple[Face, ...]:
 
 def _camcal_faces(spec) -> tuple[Face, ...]:
     n = spec.cols * spec.rows
-    return (Face(spec.cols, spec.rows, 0, spec.orientationMarker),
-            Face(spec.cols, spec.rows, n, False))
+    fold = spec.margin / spec.spacing               # both faces: margin from the fold
+    return (Face(spec.cols, spec.rows, 0, spec.orientationMarker, fold),
+            Face(spec.cols, spec.rows, n, False, fold))
 
 
 FACE_LAYOUTS: dict[str, Callable[[TargetSpec], tuple[Face, ...]]] = {
@@ -358,20 +483,45 @@ _ROTATIONS = (np.array([[1, 0], [0, 1]]), np.array([[0, -1], [1, 0]]),
               np.array([[-1, 0], [0, -1]]), np.array([[0, 1], [-1, 0]]))
 
 
+def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
+    """Least-squares homography (3, 3) mapping points src (N, 2) to dst (N, 2), N >= 4,
+    or None when they are degenerate (e.g. all on one line)."""
+    if len(src) < 4 or np.linalg.matrix_rank(src - src.mean(axis=0), tol=1e-6) < 2:
+        return None
+    H, _ = cv2.findHomography(src.astype(np.float64), dst.astype(np.float64), 0)
+    return H
+
+
+def _apply(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """points (N, 2) mapped by the homography H (3, 3)."""
+    mapped = np.column_stack([points, np.ones(len(points))]) @ H.T
+    return mapped[:, :2] / mapped[:, 2:]
+
+
 def _marker_cell(lattice: Lattice, centres, sizes, marker_candidates) -> np.ndarray | None:
-    """Lattice coords (2,) of the lower corner of the cell holding the dot, or None."""
-    at = {tuple(c): k for c, k in zip(lattice.coords, lattice.index)}
-    for (i, j), k in at.items():
-        corners = [at.get((i + a, j + b)) for a, b in ((1, 0), (0, 1), (1, 1))]
-        if any(c is None for c in corners):
+    """Lattice coords (2,) of the lower corner of the cell holding the dot, or None.
+
+    The dot is the disk whose position, mapped into lattice coordinates by a homography of
+    its nearest lattice disks, is a cell centre (a homography maps the cell's centre to
+    the intersection of its diagonals: exact under perspective, unlike the mean of the
+    four corners), and whose size is about half theirs. The cell's corner disks need
+    not all be seen (a view cut through the first column keeps its dot)."""
+    if len(marker_candidates) == 0 or len(lattice.index) < 4:
+        return None
+    image_points = centres[lattice.index]
+    tree = cKDTree(image_points)
+    for m in marker_candidates:
+        _, near = tree.query(centres[m], k=min(9, len(lattice.index)))
+        H = _homography(image_points[near], lattice.coords[near].astype(float))
+        if H is None:
             continue
-        quad = centres[[k, *corners]]
-        middle = quad.mean(axis=0)
-        cell = np.linalg.norm(quad[3] - quad[0])
-        for m in marker_candidates:
-            if np.linalg.norm(centres[m] - middle) < 0.15 * cell \
-                    and 0.3 < sizes[m] / np.mean(sizes[[k, *corners]]) < 0.7:
-                return np.array([i, j])
+        q = _apply(H, centres[m][None])[0]
+        cell = np.floor(q)
+        ratio = sizes[m] / np.median(sizes[lattice.index[near[:4]]])
+        if np.all(np.abs(q - cell - 0.5) < 0.15) and 0.3 < ratio < 0.7 \
+                and np.all(cell >= lattice.coords.min(axis=0) - 1) \
+                and np.all(cell <= lattice.coords.max(axis=0)):
+            return cell.astype(int)
     return None
 
 
@@ -443,46 +593,77 @@ def _assign_face(lattice, face: Face, centres, sizes, markers, messages, name, *
     return face.first_id + grid[:, 1] * face.cols + grid[:, 0], lattice, None
 
 
-def _row_direction(lattice, ids, face: Face, centres) -> np.ndarray:
-    """Mean image vector (2,) from one row to the next (row = (id - first) // cols)."""
-    rows = (ids - face.first_id) // face.cols
-    cols = (ids - face.first_id) % face.cols
-    lookup = {(c, r): k for c, r, k in zip(cols, rows, lattice.index)}
-    steps = [centres[lookup[(c, r + 1)]] - centres[k] for (c, r), k in lookup.items()
-             if (c, r + 1) in lookup]
-    return np.mean(steps, axis=0)
+def _fold_images(left_ids, left_lattice, left_face: Face, centres) -> np.ndarray | None:
+    """(rows, 2) images of the fold points of the left face's rows, or None.
 
-
-def _assign_right_face(lattice, face: Face, left_ids, left_lattice, left_face, centres, messages):
-    """Ids of CamCal's right face: rows run as on the left face, column 0 by the fold."""
-    placements = _fitting(_placements(lattice.coords, face, None), face, None)
-    if not placements:
-        messages.append(f"right face: {len(lattice.index)} disks do not fill the {face.cols}x"
-                        f"{face.rows} grid (it must be fully in view)")
+    In the target, left row r (z = 0, y = y_r) and right row r (x = W, y = y_r) meet on
+    the fold at (W, y_r, 0), which is left grid column cols - 1 + fold_cells: a
+    homography of the left face's disks carries it into the image."""
+    grid = np.column_stack([(left_ids - left_face.first_id) % left_face.cols,
+                            (left_ids - left_face.first_id) // left_face.cols]).astype(float)
+    H = _homography(grid, centres[left_lattice.index])
+    if H is None:
         return None
-    left_rows = _row_direction(left_lattice, left_ids, left_face, centres)
-    left_last_col = centres[left_lattice.index[(left_ids % left_face.cols) == left_face.cols - 1]]
-    fold = left_last_col.mean(axis=0)
-    best, best_score = None, np.inf
-    for grid in placements:
-        ids = face.first_id + grid[:, 1] * face.cols + grid[:, 0]
-        if _row_direction(lattice, ids, face, centres) @ left_rows <= 0:
+    fold_col = left_face.cols - 1 + left_face.fold_cells
+    rows = np.arange(left_face.rows, dtype=float)
+    return _apply(H, np.column_stack([np.full(len(rows), fold_col), rows]))
+
+
+_GRID_SLACK = 0.3      # fold points must land this close (grid steps) to where they belong
+
+
+def _right_grid(lattice: Lattice, face: Face, fold: np.ndarray, centres):
+    """(col, row) grid coords (L, 2) of a right-face lattice, or None: of the four
+    rotations of its coordinates, the one in which the left rows' fold points (rows, 2)
+    line up as its column -fold_cells, rows 0, 1, ... (via a homography of the lattice)."""
+    best, best_misfit = None, np.inf
+    for R in _ROTATIONS:
+        coords = (lattice.coords @ R.T).astype(float)
+        H = _homography(centres[lattice.index], coords)
+        if H is None:
+            return None
+        q = _apply(H, fold)                               # fold points in lattice coords
+        col0 = q[:, 0].mean() + face.fold_cells           # lattice coord of column 0
+        row0 = np.mean(q[:, 1] - np.arange(len(q)))       # lattice coord of row 0
+        misfit = max(np.abs(q[:, 0] - q[:, 0].mean()).max(),
+                     np.abs(q[:, 1] - np.arange(len(q)) - row0).max(),
+                     abs(col0 - round(col0)), abs(row0 - round(row0)))
+        if misfit < best_misfit:
+            best_misfit = misfit
+            best = np.rint(coords - [col0, row0]).astype(int)
+    return best if best_misfit < _GRID_SLACK else None
+
+
+def _assign_right_face(lattices, face: Face, left_ids, left_lattice, left_face, centres,
+                       messages):
+    """(index, ids) of CamCal's right face, or None: rows continue the left face's rows
+    across the fold, column 0 is the one next to the fold (spec numbering); any part of
+    the face whose place is fixed this way gets ids."""
+    fold = _fold_images(left_ids, left_lattice, left_face, centres)
+    if fold is None:
+        messages.append("right face: the left face is too small to place the fold")
+        return None
+    for lattice in lattices:
+        grid = _right_grid(lattice, face, fold, centres)
+        if grid is None:
             continue
-        first = centres[lattice.index[grid[:, 0] == 0]].mean(axis=0)
-        last = centres[lattice.index[grid[:, 0] == face.cols - 1]].mean(axis=0)
-        score = np.linalg.norm(first - fold) - np.linalg.norm(last - fold)
-        if score < best_score:
-            best, best_score = ids, score
-    if best is None or best_score >= 0:
-        messages.append("right face: its orientation relative to the left face is unclear")
-        return None
-    return best
+        inside = np.all((grid >= 0) & (grid < [face.cols, face.rows]), axis=1)
+        if inside.all():
+            return lattice.index, face.first_id + grid[:, 1] * face.cols + grid[:, 0]
+    messages.append(f"right face: no lattice of {', '.join(str(len(l.index)) for l in lattices)}"
+                    " disks lines up with the left face's rows at the fold")
+    return None
 
 
-def _split_markers(sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(disk mask, marker-candidate indices): dots are about half the median disk's size."""
-    median = np.median(sizes)
-    small = sizes < 0.75 * median
+def _split_markers(centres: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(disk mask, marker-candidate indices): a dot is about half the size of its nearest
+    neighbours (compared locally: a steep view's far disks are much smaller than its near
+    ones, so a global median would call them dots)."""
+    if len(sizes) < 5:
+        return np.ones(len(sizes), bool), np.zeros(0, int)
+    _, near = cKDTree(centres).query(centres, k=5)
+    local = np.median(sizes[near[:, 1:]], axis=1)
+    small = sizes < 0.7 * local
     return ~small, np.nonzero(small)[0]
 
 
@@ -498,9 +679,13 @@ def match_to_spec(ellipses: Ellipses, spec: TargetSpec, *,
     sizes = np.sqrt(ellipses.params[:, 2] * ellipses.params[:, 3])
     chosen: list[tuple[np.ndarray, np.ndarray]] = []
     if len(ellipses) >= 5:
-        disks, markers = _split_markers(sizes)
+        disks, markers = _split_markers(centres, sizes)
         lattices = find_lattices(centres, sizes, eligible=disks, max_lattices=len(faces) + 2,
+                                 shapes=ellipse_shapes(ellipses.params),
                                  tolerance=options.match_tolerance)
+        if len(faces) > 1:
+            lattices = [part for lattice in lattices
+                        for part in cut_at_fold(lattice, centres, jump=2 * faces[1].fold_cells)]
         chosen = _assign_lattices(lattices, faces, centres, sizes, markers, messages)
     else:
         messages.append(f"only {len(ellipses)} ellipses found: no grid")
@@ -542,10 +727,10 @@ def _assign_lattices(lattices, faces, centres, sizes, markers, messages):
         if not others:
             messages.append("right face not found")
         else:
-            right = _assign_right_face(others[0], faces[1], ids, left, first_face, centres,
+            right = _assign_right_face(others, faces[1], ids, left, first_face, centres,
                                        messages)
             if right is not None:
-                chosen.append((others[0].index, right))
+                chosen.append(right)
     return chosen
 
 
