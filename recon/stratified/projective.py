@@ -72,10 +72,14 @@ class ProjectiveOptions:
     min_block_tracks   complete tracks a block needs (>= 5; more for a good basis)
     inlier_sigmas      inlier if r_i <= inlier_sigmas * robust sigma (Rousseeuw)
     refinement         "bundle" (§2.5.2), "epipolar" (§2.5.1) or "none"
+    glue               "cameras" (default: the overlap cameras fix the collineation) or
+                       "basis" (§2.4.2 literally: the next block's basis points
+                       intersected with the overlap cameras), see GLUES
     max_iterations     cap on the refinement's iterations
     rejection_rounds   after refinement, tracks with an RMS reprojection error above
                        inlier_sigmas x 1.4826 x the median track RMS are marked
-                       outliers and the refinement rerun, at most this many times
+                       outliers (those below it inliers) and the refinement rerun,
+                       at most this many times
     pair_outlier_fraction  eps for the pairwise robust F (recon.weak.fundamental)
     seed               the sampler's seed (reproducible results)
     """
@@ -87,7 +91,8 @@ class ProjectiveOptions:
     min_block_tracks: int = 12
     inlier_sigmas: float = 2.5
     refinement: str = "bundle"
-    max_iterations: int = 100
+    glue: str = "cameras"
+    max_iterations: int = 200
     rejection_rounds: int = 3
     pair_outlier_fraction: float = 0.3
     seed: int = 0
@@ -103,7 +108,7 @@ class BlockEstimate(NamedTuple):
     degenerate   subsamples skipped (four of the five points coplanar)
     median_r2    the winning median of r_i^2 (eq. 5), px^2
     inliers      (N,) bool, tracks this block judged inliers
-    evaluated    (N,) bool, tracks seen in >= 2 of its views
+    evaluated    (N,) bool, tracks seen in all its views (scored by eq. 4)
     seconds      wall-clock time of the LMedS loop (for the throughput benchmark)
     """
 
@@ -185,6 +190,9 @@ def _checked_options(options: ProjectiveOptions) -> ProjectiveOptions:
     if options.min_block_tracks < BASIS_SIZE:
         raise InputError(f"must be >= {BASIS_SIZE}, got {options.min_block_tracks}",
                          source="min_block_tracks")
+    if options.glue not in GLUES:
+        raise InputError(f"unknown glue {options.glue!r}; known: {', '.join(GLUES)}",
+                         source="glue")
     if options.refinement not in REFINEMENTS:
         raise InputError(f"unknown refinement {options.refinement!r}; known: "
                          f"{', '.join(REFINEMENTS)}", source="refinement")
@@ -294,7 +302,9 @@ def lmeds_block(pair: np.ndarray, xn: np.ndarray, scales: np.ndarray, pixels_fir
     candidates (C,) tracks complete in the block and epipolar inliers.
     Returns (BlockEstimate with views unset, P (B, 3, 4) normalized coordinates).
     """
-    evaluated = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0) >= 2
+    # Eq. 4 sums over the N views: only tracks seen in all the block's views are
+    # comparable (shorter tracks are judged after gluing, in _classify).
+    evaluated = np.all(np.isfinite(xn[..., 0]), axis=0)
     tracks = np.flatnonzero(evaluated)
     groups = [candidates[g] for g in bucket_indices(pixels_first[candidates],
                                                     buckets=options.buckets)]
@@ -349,6 +359,36 @@ def glue_block(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray, views: 
             camera = P_block[k] @ inverse
             P_global[view] = camera / np.linalg.norm(camera)
             placed[view] = True
+
+
+def glue_by_cameras(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
+                    views: np.ndarray, basis: np.ndarray, P_block: np.ndarray) -> None:
+    """Like glue_block, but G = H^-1 from the overlap cameras themselves: each
+    overlap view gives P_block_j G ~ P_global_j, 12 linear equations once the
+    unknown scale is projected out; >= 2 views with distinct centres fix G.
+    Better conditioned than the basis points intersected from two close views."""
+    overlap = np.flatnonzero(placed[views])
+    rows = []
+    for k in overlap:
+        target = P_global[views[k]].ravel() / np.linalg.norm(P_global[views[k]])
+        # vec(P_block G) = (P_block (x) I4) vec(G), row-major vec.
+        linear = np.kron(P_block[k] / np.linalg.norm(P_block[k]), np.eye(4))
+        rows.append(linear - np.outer(target, target @ linear))
+    G, ratio = geo.null_vector(np.vstack(rows))
+    if ratio > 0.5:
+        raise InputError(f"the overlap views {views[overlap].tolist()} do not fix the "
+                         f"collineation between the bases of two blocks", source="pixels")
+    G = G.reshape(4, 4)
+    for k, view in enumerate(views):
+        if not placed[view]:
+            camera = P_block[k] @ G
+            P_global[view] = camera / np.linalg.norm(camera)
+            placed[view] = True
+
+
+#: How consecutive blocks are glued (§2.4.2): name -> function(P_global, placed, xn,
+#: views, basis, P_block), in place.
+GLUES = {"basis": glue_block, "cameras": glue_by_cameras}
 
 
 # ------------------------------------------------------------------ step 5
@@ -521,19 +561,21 @@ def _glued_cameras(pixels, xn, norm, options, rng):
         if not placed.any():
             P[views], placed[views] = P_block, True
         else:
-            glue_block(P, placed, xn, views, estimate.basis, P_block)
+            GLUES[options.glue](P, placed, xn, views, estimate.basis, P_block)
     return P, estimates
 
 
 def _classify(P, xn, scales, estimates, options) -> np.ndarray:
-    """Tracks judged outliers by a block stay outliers; the others (with >= 2 views)
-    are judged again with the glued cameras by the same LMedS rule."""
+    """Tracks judged outliers by a block stay outliers; all tracks with >= 2 views
+    are judged again with the glued cameras by the same LMedS rule, on the mean
+    distance per view r_i / n_i (tracks of different lengths are then comparable)."""
     views_seen = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0)
     rejected = np.zeros(xn.shape[1], bool)
     for estimate in estimates:
         rejected |= estimate.evaluated & ~estimate.inliers
     tracks = np.flatnonzero(views_seen >= 2)
     r, _ = track_residuals(P, xn, scales, tracks)
+    r = r / views_seen[tracks]
     inliers = np.zeros(xn.shape[1], bool)
     inliers[tracks] = _robust_inliers(r, float(np.median(r**2)), options.inlier_sigmas)
     return inliers & ~rejected
@@ -547,9 +589,11 @@ def _track_rms(P, xn, scales) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _refine_with_rejection(P, xn, scales, inliers, options):
-    """Refinement, then marking tracks whose RMS exceeds the robust threshold
-    (ProjectiveOptions.rejection_rounds) and refining again without them."""
+    """Refinement, then re-judging every track by its RMS against the robust
+    threshold (ProjectiveOptions.rejection_rounds) and refining again with the new
+    inliers, until the set is stable."""
     inliers = inliers.copy()
+    seen_twice = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0) >= 2
     refine = REFINEMENTS[options.refinement]
     first_rms = None
     for _ in range(options.rejection_rounds + 1):
@@ -558,10 +602,11 @@ def _refine_with_rejection(P, xn, scales, inliers, options):
         first_rms = refinement.rms_before_px if first_rms is None else first_rms
         track_rms, _ = _track_rms(P, xn, scales)
         threshold = options.inlier_sigmas * _MAD_TO_SIGMA * np.median(track_rms[inliers])
-        rejected = inliers & (track_rms > threshold)
-        if not rejected.any():
+        # Rejects, and re-admits tracks the noisy LMedS cameras misjudged.
+        judged = seen_twice & (track_rms <= threshold)
+        if np.array_equal(judged, inliers):
             break
-        inliers &= ~rejected
+        inliers = judged
         if inliers.sum() < options.min_block_tracks:
             raise InputError(f"only {inliers.sum()} tracks survive outlier rejection",
                              source="pixels")

@@ -1,8 +1,10 @@
 """Synthetic urban scenes with truth for the stratified pipeline (seed 000 §4's setting).
 
-Two box "buildings", the second turned about the vertical, give five line
-directions (two horizontal per building and the vertical) and six orthogonal
-pairs.  Pinhole cameras with different, unknown focal lengths circle the
+Two box "buildings", the second turned about the vertical, the first with a
+right-angled gable roof, give seven line directions (two horizontal per
+building, the vertical, two roof slopes at 45 degrees) and nine orthogonal
+pairs; the roof slopes are what fixes the vertical scale (with only horizontal
+and vertical lines it is undetermined, and the Euclidean upgrade refuses).  Pinhole cameras with different, unknown focal lengths circle the
 scene.  Truth and noise are generated separately from one seed: tracks of the
 box corners and of points on the facades with Gaussian pixel noise and gross
 outliers, and image segments of the box edges (a random sub-segment of each
@@ -93,6 +95,28 @@ def _facade_points(corners: np.ndarray, count: int, rng) -> np.ndarray:
                      for f, a, b in zip(chosen, u, v)])
 
 
+def _gable(corners: np.ndarray) -> tuple[np.ndarray, list]:
+    """Ridge points (2, 3) of a 45-degree gable roof on a box's top (ridge along its
+    x edge) and its five roof lines as (point, point, direction index)."""
+    o, ex, ey, ez = corners[0], corners[1] - corners[0], corners[2] - corners[0], \
+        corners[4] - corners[0]
+    half = 0.5 * np.linalg.norm(ey) * ez / np.linalg.norm(ez)
+    ridge = np.array([o + ez + 0.5 * ey + half, o + ex + ez + 0.5 * ey + half])
+    top = corners[4:]
+    lines = [(ridge[0], ridge[1], 0)]
+    for r, (front, back) in zip(ridge, [(top[0], top[2]), (top[1], top[3])]):
+        lines += [(front, r, 5), (r, back, 6)]
+    return ridge, lines
+
+
+def _roof_points(corners, ridge, count, rng) -> np.ndarray:
+    top = corners[4:]
+    u, v = rng.uniform(0.05, 0.95, (2, count))
+    side = rng.integers(2, size=count)
+    start = np.where(side[:, None] == 0, top[0], top[2])
+    return start + u[:, None] * (top[1] - top[0]) + v[:, None] * (ridge[0] - start)
+
+
 def _cameras(views: int, centre: np.ndarray, rng) -> np.ndarray:
     """Pinhole cameras (V, 3, 4) on an arc, looking at `centre`, focal 800-1300 px."""
     P = []
@@ -151,9 +175,13 @@ def urban_scene(options: SceneOptions = SceneOptions()) -> UrbanScene:
     yaw = np.deg2rad(30.0)
     corners_a, axes_a = _box(np.array([-6.0, 0.0, 0.0]), np.array([5.0, 4.0, 6.0]), 0.0)
     corners_b, axes_b = _box(np.array([2.0, 1.0, 0.0]), np.array([4.0, 3.0, 4.0]), yaw)
-    points = np.vstack([corners_a, _facade_points(corners_a, options.facade_points, rng),
-                        corners_b, _facade_points(corners_b, options.facade_points, rng)])
-    building = np.repeat([0, 1], 8 + options.facade_points)
+    ridge, roof_lines = _gable(corners_a)
+    roof = _roof_points(corners_a, ridge, options.facade_points // 3, rng)
+    points_a = np.vstack([corners_a, ridge, roof,
+                          _facade_points(corners_a, options.facade_points, rng)])
+    points = np.vstack([points_a, corners_b,
+                        _facade_points(corners_b, options.facade_points, rng)])
+    building = np.repeat([0, 1], [len(points_a), 8 + options.facade_points])
     P = _cameras(options.views, np.array([0.0, 2.0, 2.5]), rng)
     clean = _project(P, points)
     pixels = clean + rng.normal(0, options.pixel_sigma, clean.shape)
@@ -171,10 +199,17 @@ def urban_scene(options: SceneOptions = SceneOptions()) -> UrbanScene:
                 line_points.append([corners[i], corners[j]])
                 line_direction.append(2 if axis == 2 else first_direction + axis)
                 line_building.append(b)
+    for start, end, direction in roof_lines:
+        line_points.append([start, end])
+        line_direction.append(direction)
+        line_building.append(0)
     line_points = np.array(line_points)
     visible_lines = _visibility(options, np.array(line_building))
-    directions = np.array([axes_a[0], axes_a[1], [0, 0, 1.0], axes_b[0], axes_b[1]])
-    orthogonal = np.array([[0, 1], [0, 2], [1, 2], [3, 4], [3, 2], [4, 2]])
+    slopes = np.array([[0, 1, 1], [0, 1, -1]]) / np.sqrt(2)
+    directions = np.vstack([axes_a[0], axes_a[1], [0, 0, 1.0], axes_b[0], axes_b[1],
+                            slopes @ axes_a])
+    orthogonal = np.array([[0, 1], [0, 2], [1, 2], [3, 4], [3, 2], [4, 2], [5, 6], [5, 0],
+                           [6, 0]])
     return UrbanScene(points, pixels, outliers, P,
                       _segments(P, line_points, visible_lines, options, rng), line_points,
                       np.array(line_direction), directions, orthogonal)
