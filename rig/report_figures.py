@@ -28,7 +28,7 @@ FLAG_COLOR, OK_COLOR = "#c8372d", "#4c78a8"
 
 def _png(fig) -> bytes:
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI, bbox_inches="tight")
+    fig.savefig(buffer, format="png", dpi=DPI)  # one draw: layout is constrained
     plt.close(fig)
     return buffer.getvalue()
 
@@ -46,7 +46,7 @@ def accuracy_vs_positions(evaluation: Evaluation, *, field: str, ylabel: str,
                           title: str) -> bytes:
     """Personnaz & Sturm's figures 3 and 4: δ or σ (mm) vs number of positions, one curve
     per method; ONE (one position always) as a dashed horizontal line."""
-    fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    fig, ax = plt.subplots(layout="constrained", figsize=(6.0, 3.8))
     for method in evaluation.methods:
         rows = [r for r in evaluation.rows if r.method == method and r.accuracy is not None]
         values = [getattr(r.accuracy, field) * 1e3 for r in rows]
@@ -77,7 +77,7 @@ def residual_map(camera: Camera, pixels: np.ndarray, residuals: np.ndarray, *,
     norms = np.linalg.norm(r, axis=-1)
     reference = float(np.percentile(norms, 95)) if norms.size else 1.0
     scale = scale or (0.04 * camera.image_size[0] / max(reference, 1e-12))
-    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    fig, ax = plt.subplots(layout="constrained", figsize=(5.2, 4.2))
     arrows = ax.quiver(p[:, 0], p[:, 1], r[:, 0] * scale, r[:, 1] * scale, norms,
                        cmap="viridis", angles="xy", scale_units="xy", scale=1.0, width=0.003)
     fig.colorbar(arrows, ax=ax, shrink=0.8, label="|residual| (px)")
@@ -88,8 +88,8 @@ def residual_map(camera: Camera, pixels: np.ndarray, residuals: np.ndarray, *,
 
 def residual_histogram(camera_names: Sequence[str], residuals: np.ndarray) -> bytes:
     """Histograms of the x and y residual components per camera (residuals (C, ..., 2))."""
-    fig, axes = plt.subplots(1, len(camera_names), figsize=(3.4 * len(camera_names), 2.8),
-                             squeeze=False, sharey=True)
+    fig, axes = plt.subplots(1, len(camera_names), layout="constrained", squeeze=False,
+                             figsize=(3.4 * len(camera_names), 2.8), sharey=True)
     for ax, name, r in zip(axes[0], camera_names, residuals):
         r = r[np.all(np.isfinite(r), axis=-1)]
         limit = max(float(np.percentile(np.abs(r), 99.5)) if r.size else 1.0, 1e-6)
@@ -108,7 +108,8 @@ def position_rms(camera_names: Sequence[str], position_names: Sequence[str],
                  rms: np.ndarray, flagged: np.ndarray) -> bytes:
     """Bars of the RMS (px) per calibration position (rms (C, M)); flagged (M,) in red."""
     cameras, positions = rms.shape
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.45 * positions * cameras + 2), 3.2))
+    fig, ax = plt.subplots(layout="constrained",
+                           figsize=(max(5.0, 0.45 * positions * cameras + 2), 3.2))
     width = 0.8 / cameras
     for c in range(cameras):
         colors = [FLAG_COLOR if f else OK_COLOR for f in flagged]
@@ -127,7 +128,7 @@ def coverage(camera: Camera, pixels: np.ndarray, occupied: np.ndarray) -> bytes:
     cells used by the coverage check (occupied (rows, cols) bool; empty cells shaded)."""
     width, height = camera.image_size
     rows, cols = occupied.shape
-    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    fig, ax = plt.subplots(layout="constrained", figsize=(5.2, 4.2))
     for i in range(rows):
         for j in range(cols):
             if not occupied[i, j]:
@@ -161,7 +162,7 @@ def rig_geometry(rig: CameraRig, rig_from_target: poses.Pose, target_points: np.
                  *, held_out: Sequence[np.ndarray] = ()) -> bytes:
     """The rig in 3-D: camera frusta, and the target at every calibration position
     (held_out: extra (P, 3) point sets in the rig frame, drawn grey)."""
-    fig = plt.figure(figsize=(6.4, 5.0))
+    fig = plt.figure(layout="constrained", figsize=(6.4, 5.0))
     ax = fig.add_subplot(projection="3d")
     targets = poses.transform(rig_from_target.R[:, None], rig_from_target.t[:, None],
                               target_points[None])
@@ -196,7 +197,7 @@ def uncertainty_map(camera: Camera, grid_x: np.ndarray, grid_y: np.ndarray,
                     std_px: np.ndarray) -> bytes:
     """Contours of the projection std (px) over the imager (std_px (rows, cols) at the
     grid_x (cols,), grid_y (rows,) pixel centres)."""
-    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    fig, ax = plt.subplots(layout="constrained", figsize=(5.2, 4.2))
     filled = ax.contourf(grid_x, grid_y, std_px, levels=12, cmap="magma_r")
     lines = ax.contour(grid_x, grid_y, std_px, levels=6, colors="k", linewidths=0.5)
     ax.clabel(lines, fontsize=7, fmt="%.3f")

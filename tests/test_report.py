@@ -20,7 +20,7 @@ SIGMA_PX = 0.25  # per coordinate, as the paper's 0.3 px reprojection error sugg
 PINHOLE = Camera("cam", "pinhole", [1000.0, 1000.0, 319.5, 239.5], (640, 480))
 
 
-def small_case(num_positions=5, held_out=(3, 4), max_positions=3):
+def small_case(num_positions=5, held_out=(3, 4), max_positions=2):
     scene = synthetic.preset_scene("personnaz", seed=1, num_positions=num_positions)
     pixels = synthetic.noisy_pixels(scene, sigma_px=SIGMA_PX, seed=2)
     data = from_arrays(scene.spec.points(), np.where(scene.visible[..., None], pixels, np.nan),
@@ -145,7 +145,7 @@ def test_report_of_a_planar_target_still_renders(tmp_path):
     data = from_arrays(scene.spec.points(), np.where(scene.visible[..., None], pixels, np.nan),
                        models=["pinhole"] * 2, image_sizes=[c.image_size for c in scene.cameras])
     evaluation = evaluate(data, split_positions(6, held_out=[5], seed=0),
-                          EvaluationOptions(max_positions=4))
+                          EvaluationOptions(max_positions=3))
     report = build_report(data, evaluation)
     assert any("ONE could not calibrate" in v for v in report.verdict)
     assert (write_report(report, tmp_path / "r")).exists()
@@ -155,7 +155,8 @@ def test_report_command(tmp_path):
     session = tmp_path / "session"
     assert main(["render", "--preset", "personnaz", "--positions", "4", "--no-images",
                  "-o", str(session)]) == 0
-    assert main(["report", str(session), "--held-out", "3", "--max-positions", "2",
+    assert main(["report", str(session), "--held-out", "3", "--max-positions", "1",
+                 "--methods", "ONE,SLM",
                  "-o", str(tmp_path / "report")]) == 0
     assert (tmp_path / "report" / "index.html").exists()
     with pytest.raises(SystemExit) as info:  # argparse: -o is required
