@@ -32,7 +32,9 @@ tool solves the same observations of the M calibration positions:
 Each (tool, case) runs in its own subprocess, so that its peak memory is its own:
 the peak resident set size during the pipeline minus the resident size before it
 (Linux /proc/self/clear_refs + VmHWM), MB.  Times are the minimum over up to
-`repeats` runs (repeats stop once RUN_BUDGET_S is spent).
+`repeats` runs (repeats stop once RUN_BUDGET_S is spent), wall-clock and CPU
+(time.process_time: every thread of the process — Ceres uses every core, mrcal
+one — the figure to trust when the machine is shared).
 
 Accuracy, each against the scene's truth, the same code for every tool:
 - RMS: each tool's own final reprojection RMS, per point, over the calibration
@@ -56,7 +58,7 @@ import math
 import subprocess
 import sys
 import time
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -223,6 +225,26 @@ def make_scene(*, cameras: int, positions: int, seed: int) -> RigScene:
 
 # --------------------------------------------------------------- solutions --
 
+class Seconds(NamedTuple):
+    """A duration: wall-clock and CPU (process_time: every thread of this process)."""
+
+    wall: float
+    cpu: float
+
+
+def _clock() -> Seconds:
+    return Seconds(time.perf_counter(), time.process_time())
+
+
+def _since(start: Seconds) -> Seconds:
+    now = _clock()
+    return Seconds(now.wall - start.wall, now.cpu - start.cpu)
+
+
+def _plus(a: Seconds, b: Seconds) -> Seconds:
+    return Seconds(a.wall + b.wall, a.cpu + b.cpu)
+
+
 @dataclasses.dataclass(frozen=True)
 class Solution:
     """One tool's calibration of a RigScene, in rigcal's conventions.
@@ -230,15 +252,15 @@ class Solution:
     intrinsics      (C, 9) opencv5
     R_cam_from_rig  (C, 3, 3), t_cam_from_rig (C, 3): camera 0 = rig frame
     rms_px          the tool's final reprojection RMS, per point
-    solve_s         the solver alone; pipeline_s: from observations to calibration
+    solve           Seconds of the solver alone; pipeline: from observations to calibration
     """
 
     intrinsics: np.ndarray
     R_cam_from_rig: np.ndarray
     t_cam_from_rig: np.ndarray
     rms_px: float
-    solve_s: float
-    pipeline_s: float
+    solve: Seconds
+    pipeline: Seconds
 
 
 def solve_rigcal(scene: RigScene) -> Solution:
@@ -247,17 +269,17 @@ def solve_rigcal(scene: RigScene) -> Solution:
 
     data = scene.calibration_data()
     options = RigOptions(method="SLM", compute_covariance=False)
-    start_s = time.perf_counter()
+    start_time = _clock()
     start = initial(data, options)
-    initial_s = time.perf_counter() - start_s
-    start_s = time.perf_counter()
+    initial_time = _since(start_time)
+    start_time = _clock()
     result = refine(data, start, vary_motion=True, options=options)
-    solve_s = time.perf_counter() - start_s
+    solve_time = _since(start_time)
     cameras = result.rig.cameras
     return Solution(np.array([c.params for c in cameras]),
                     np.array([c.cam_from_rig.R for c in cameras]),
                     np.array([c.cam_from_rig.t for c in cameras]),
-                    result.rms_px, solve_s, initial_s + solve_s)
+                    result.rms_px, solve_time, _plus(initial_time, solve_time))
 
 
 def _mrcal_boards(scene: RigScene):
@@ -300,16 +322,16 @@ def solve_mrcal(scene: RigScene) -> Solution:
     stereographic model; intrinsics expanded to opencv5 (distortion +-1e-6 at
     random, as the driver does); a regularized solve of everything, repeated (the
     driver's --skip-regularization path); then the final plain least-squares solve.
-    `solve_s` is the first solve of the full opencv5 model: like rigcal's SLM from
+    `solve` is the first solve of the full opencv5 model: like rigcal's SLM from
     INITIAL it starts from a distortion-free estimate and does the real work (the
-    final plain solve only polishes the regularized optimum; it is in pipeline_s)."""
+    final plain solve only polishes the regularized optimum; it is in the pipeline)."""
     import mrcal  # Debian's python3-mrcal
 
     indices_frame_camera, boards, boards_nan = _mrcal_boards(scene)
     cameras = scene.num_cameras
     camera = indices_frame_camera[:, 1]
     indices = np.stack([indices_frame_camera[:, 0], camera, camera - 1], -1).astype(np.int32)
-    start_s = time.perf_counter()
+    start_time = _clock()
     core, extrinsics, frames = mrcal.seed_stereographic(
         imagersizes=np.array([IMAGE_SIZE] * cameras), focal_estimate=FOCAL_GUESS_PX,
         indices_frame_camera=indices_frame_camera, observations=boards_nan,
@@ -324,19 +346,19 @@ def solve_mrcal(scene: RigScene) -> Solution:
           regularization=False)
     expansion = np.random.default_rng(0).uniform(-1e-6, 1e-6, (cameras, 5))
     intrinsics = np.ascontiguousarray(np.concatenate([core, expansion], axis=1))
-    full_start_s = time.perf_counter()
+    full_start = _clock()
     solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
           regularization=True)
-    full_s = time.perf_counter() - full_start_s
+    full_time = _since(full_start)
     solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
           regularization=True)
     stats = solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
                   regularization=False)
-    end_s = time.perf_counter()
+    pipeline_time = _since(start_time)
     R = np.concatenate([np.eye(3)[None], poses.matrix_from_rotvec(extrinsics[:, :3])])
     t = np.concatenate([np.zeros((1, 3)), extrinsics[:, 3:]])
-    return Solution(intrinsics, R, t, _mrcal_rms_per_point(stats["x"], boards), full_s,
-                    end_s - start_s)
+    return Solution(intrinsics, R, t, _mrcal_rms_per_point(stats["x"], boards), full_time,
+                    pipeline_time)
 
 
 def _mrcal_rms_per_point(x: np.ndarray, boards: np.ndarray) -> float:
@@ -386,7 +408,7 @@ def solve_opencv(scene: RigScene) -> Solution:
     intrinsics = np.zeros((cameras, 9))
     R, t = np.tile(np.eye(3), (cameras, 1, 1)), np.zeros((cameras, 3))
     squared, counts, K, distortion = 0.0, 0, [], []
-    start_s = time.perf_counter()
+    start_time = _clock()
     for c in range(cameras):
         views = list(_opencv_views(scene, c).values())
         rms, K_c, d_c, _, _ = cv2.calibrateCamera([v[0] for v in views], [v[1] for v in views],
@@ -402,7 +424,7 @@ def solve_opencv(scene: RigScene) -> Solution:
             objects, image0, image_c, K[0], distortion[0], K[c], distortion[c], IMAGE_SIZE,
             flags=cv2.CALIB_FIX_INTRINSIC)
         R[c], t[c] = R_c, t_c.ravel()  # x_c = R x_0 + t: cam_from_rig
-    seconds = time.perf_counter() - start_s
+    seconds = _since(start_time)
     return Solution(intrinsics, R, t, math.sqrt(squared / counts), seconds, seconds)
 
 
@@ -484,7 +506,8 @@ def accuracy(scene: RigScene, solution: Solution) -> Accuracy:
 
 @dataclasses.dataclass(frozen=True)
 class CaseResult:
-    """One tool on one case.  Times in seconds, memory in MB; NaN when skipped.
+    """One tool on one case.  Times in seconds (wall; *_cpu_s: CPU of every thread),
+    memory in MB; NaN when skipped.
 
     peak_memory_mb  peak resident size during the pipeline minus the size before it
     skipped         why the tool did not run, "" when it did
@@ -496,6 +519,8 @@ class CaseResult:
     observations: int
     solve_s: float
     pipeline_s: float
+    solve_cpu_s: float
+    pipeline_cpu_s: float
     peak_memory_mb: float
     rms_px: float
     intrinsics_px: float
@@ -540,24 +565,27 @@ def run_case(tool: str, *, cameras: int, positions: int, seed: int = 1,
     peak_known = _reset_peak_memory()
     solution = SOLVERS[tool](scene)
     peak_mb = _rss_mb("VmHWM") - before_mb if peak_known else float("nan")
-    solve_s, pipeline_s, spent_s = solution.solve_s, solution.pipeline_s, solution.pipeline_s
+    solve, pipeline, spent_s = [solution.solve], [solution.pipeline], solution.pipeline.wall
     for _ in range(repeats - 1):
         if spent_s > RUN_BUDGET_S:
             break
         again = SOLVERS[tool](scene)
-        solve_s, pipeline_s = min(solve_s, again.solve_s), min(pipeline_s, again.pipeline_s)
-        spent_s += again.pipeline_s
+        solve.append(again.solve)
+        pipeline.append(again.pipeline)
+        spent_s += again.pipeline.wall
     errors = accuracy(scene, solution)
     observations = int(np.isfinite(scene.pixels[:, scene.calibration, :, 0]).sum())
-    return CaseResult(tool, cameras, positions, observations, solve_s, pipeline_s, peak_mb,
-                      solution.rms_px, **dataclasses.asdict(errors))
+    return CaseResult(tool, cameras, positions, observations, min(t.wall for t in solve),
+                      min(t.wall for t in pipeline), min(t.cpu for t in solve),
+                      min(t.cpu for t in pipeline), peak_mb, solution.rms_px,
+                      **dataclasses.asdict(errors))
 
 
 def skipped_case(tool: str, *, cameras: int, positions: int, reason: str) -> CaseResult:
     """A CaseResult for a tool that was not run."""
     nan = float("nan")
     return CaseResult(tool, cameras, positions, 0, nan, nan, nan, nan, nan, nan, nan, nan,
-                      skipped=reason)
+                      nan, nan, skipped=reason)
 
 
 def run_case_isolated(tool: str, *, cameras: int, positions: int, seed: int = 1,
@@ -598,7 +626,8 @@ def _ratio(peer: float, ours: float) -> str:
 def timing_table(results: Sequence[CaseResult]) -> str:
     """Markdown: solve and pipeline times, ratios peer / rigcal, peak memory."""
     rows = ["| C | M | obs | tool | solve s | pipeline s | solve ratio | pipeline ratio | "
-            "peak MB | note |", "|---|---|---|---|---|---|---|---|---|---|"]
+            "solve CPU s | pipeline CPU s | CPU solve ratio | CPU pipeline ratio | peak MB | "
+            "note |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for case in _cases(results):
         ours = next(r for r in case if r.tool == "rigcal")
         for r in case:
@@ -606,6 +635,9 @@ def timing_table(results: Sequence[CaseResult]) -> str:
                         f"{_number(r.solve_s, 3)} | {_number(r.pipeline_s, 3)} | "
                         f"{_ratio(r.solve_s, ours.solve_s)} | "
                         f"{_ratio(r.pipeline_s, ours.pipeline_s)} | "
+                        f"{_number(r.solve_cpu_s, 3)} | {_number(r.pipeline_cpu_s, 3)} | "
+                        f"{_ratio(r.solve_cpu_s, ours.solve_cpu_s)} | "
+                        f"{_ratio(r.pipeline_cpu_s, ours.pipeline_cpu_s)} | "
                         f"{_number(r.peak_memory_mb, 0)} | {r.skipped} |")
     return "\n".join(rows)
 
@@ -628,8 +660,8 @@ def accuracy_table(results: Sequence[CaseResult]) -> str:
 def growth_table(results: Sequence[CaseResult]) -> str:
     """Markdown: rigcal's time ~ M^a at each C, and ~ C^b at each M."""
     ours = [r for r in results if r.tool == "rigcal"]
-    rows = ["| fixed | varied | sizes | solve exponent | pipeline exponent |",
-            "|---|---|---|---|---|"]
+    rows = ["| fixed | varied | sizes | solve exponent | pipeline exponent | "
+            "solve CPU exponent | pipeline CPU exponent |", "|---|---|---|---|---|---|---|"]
     for fixed, varied, key in (("C", "M", lambda r: (r.cameras, r.positions)),
                                ("M", "C", lambda r: (r.positions, r.cameras))):
         for value in sorted({key(r)[0] for r in ours}):
@@ -637,9 +669,10 @@ def growth_table(results: Sequence[CaseResult]) -> str:
             if len(group) < 2:
                 continue
             sizes = [key(r)[1] for r in group]
+            exponents = [growth_exponent(sizes, [getattr(r, name) for r in group])
+                         for name in ("solve_s", "pipeline_s", "solve_cpu_s", "pipeline_cpu_s")]
             rows.append(f"| {fixed}={value} | {varied} | {', '.join(map(str, sizes))} | "
-                        f"{_number(growth_exponent(sizes, [r.solve_s for r in group]), 2)} | "
-                        f"{_number(growth_exponent(sizes, [r.pipeline_s for r in group]), 2)} |")
+                        + " | ".join(_number(e, 2) for e in exponents) + " |")
     return "\n".join(rows)
 
 

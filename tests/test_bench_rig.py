@@ -16,6 +16,7 @@ from rigcal.calib.models import project
 from rigcal.errors import InputError
 from rigcal.rig import bench_rig
 
+NO_TIME = bench_rig.Seconds(0.0, 0.0)
 TINY = dict(cameras=2, positions=4, seed=3)  # 4 calibration + 3 held-out positions
 
 
@@ -72,7 +73,7 @@ def test_every_tool_runs_and_is_accurate(results):
         # RMS per point of a good fit: ~ sqrt(2) * noise, a little less (fitted dofs).
         assert 0.8 * math.sqrt(2) * bench_rig.NOISE_PX < r.rms_px < 1.1 * math.sqrt(2) * \
             bench_rig.NOISE_PX, tool
-        assert r.pipeline_s >= r.solve_s > 0, tool
+        assert r.pipeline_s >= r.solve_s > 0 and r.pipeline_cpu_s >= r.solve_cpu_s > 0, tool
 
 
 def test_rigcal_and_mrcal_reach_the_same_optimum(results):
@@ -87,7 +88,7 @@ def test_rigcal_and_mrcal_reach_the_same_optimum(results):
 
 def _true_solution(scene) -> bench_rig.Solution:
     return bench_rig.Solution(scene.intrinsics, scene.R_cam_from_rig, scene.t_cam_from_rig,
-                              float("nan"), 0.0, 0.0)
+                              float("nan"), NO_TIME, NO_TIME)
 
 
 def test_the_truth_scores_zero_except_the_held_out_noise(scene):
@@ -109,7 +110,7 @@ def test_held_out_uses_most_held_out_points(scene):
 def test_a_wrong_baseline_shows_in_every_error(scene):
     wrong = _true_solution(scene)
     wrong = bench_rig.Solution(wrong.intrinsics, wrong.R_cam_from_rig,
-                               wrong.t_cam_from_rig * 1.05, float("nan"), 0.0, 0.0)
+                               wrong.t_cam_from_rig * 1.05, float("nan"), NO_TIME, NO_TIME)
     truth, errors = (bench_rig.accuracy(scene, s) for s in (_true_solution(scene), wrong))
     assert errors.translation_mm == pytest.approx(0.05 * 1e3 * np.linalg.norm(
         scene.t_cam_from_rig[1]), rel=1e-9)
@@ -124,8 +125,8 @@ def test_growth_exponent_recovers_a_power_law():
 
 
 def _fake(tool, C, M, seconds, delta, skipped=""):
-    return bench_rig.CaseResult(tool, C, M, 100, seconds, 2 * seconds, 10.0, 0.42, 1.0, 0.1,
-                                0.05, delta, skipped)
+    return bench_rig.CaseResult(tool, C, M, 100, seconds, 2 * seconds, 3 * seconds,
+                                6 * seconds, 10.0, 0.42, 1.0, 0.1, 0.05, delta, skipped)
 
 
 def test_report_ratios_growth_and_skips():
@@ -133,10 +134,11 @@ def test_report_ratios_growth_and_skips():
                bench_rig.skipped_case("opencv", cameras=2, positions=10, reason="skipped: M"),
                _fake("rigcal", 2, 40, 4.0, 3.0), _fake("mrcal", 2, 40, 8.0, 3.0)]
     text = bench_rig.report(results)
-    assert "| 2 | 10 | 100 | mrcal | 4.000 | 8.000 | 4.00 | 4.00 | 10 |  |" in text
+    assert ("| 2 | 10 | 100 | mrcal | 4.000 | 8.000 | 4.00 | 4.00 | 12.000 | 24.000 | 4.00 | "
+            "4.00 | 10 |  |") in text
     assert "| 2 | 10 | mrcal | 0.420 | 1.000 | 0.100 | 0.050 | 3.3000 | 1.10 |" in text
     assert "skipped: M" in text
-    assert "| C=2 | M | 10, 40 | 1.00 | 1.00 |" in text  # 4x the time for 4x M
+    assert "| C=2 | M | 10, 40 | 1.00 | 1.00 | 1.00 | 1.00 |" in text  # 4x the time for 4x M
 
 
 BAD_INPUTS = [
