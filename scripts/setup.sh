@@ -16,6 +16,7 @@ APT_PACKAGES=(
   python3-numpy python3-scipy python3-matplotlib python3-pytest python3-yaml
   python3-opencv python3-mrcal libmrcal-dev python3-apriltag libapriltag-dev
   libceres-dev libeigen3-dev pybind11-dev python3-pybind11
+  python3-distributed shellcheck  # rigcal session --scheduler; tests/test_scripts.py
   chromium  # headless browser for tests/test_report_browser.py
 )
 PY=/usr/bin/python3

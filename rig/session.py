@@ -1,0 +1,893 @@
+"""A lab calibration session: one folder, resumable stages, content-hash manifests.
+
+Session folder layout (`rigcal session init` writes session.yaml and target.yaml;
+`rigcal render` writes the same layout for a synthetic session)::
+
+  SESSION/
+    session.yaml            format rigcal-session v1: target (spec file), cameras
+                            (name, model, image_size), and where the images are:
+                            image_folders (one per camera, relative to SESSION or
+                            absolute) or the render's pattern images/cam{camera}/...;
+                            optional observations (observations.json: a detector
+                            stand-in written by rigcal render)
+    target.yaml             the target spec (rigcal-target v1; see targets/spec.py)
+    images/<camera>/<position>.<ext>   one image per camera and target position; a
+                            position is named by the image's stem, so
+                            images/cam0/pos007.png and images/cam1/pos007.png are one
+                            synchronized position
+    detections/<camera>/<stem>.<sha8>.json   rigcal-detections v1, one per image
+    results/perview/views.json   every camera calibrated alone at every position
+    results/<METHOD>/rig.json, calibration-<METHOD>.json   INITIAL, LM, SLM
+    results/evaluation.json, evaluation.md   held-out accuracy (Personnaz §4.2)
+    report/index.html       the HTML report (rig.report)
+    export/                 mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr
+    manifests/<stage>.json  rigcal-stage v1: the stage's inputs' SHA-256, its
+                            options, the rigcal version and its outputs' SHA-256
+
+Stages run in this order: detect → perview → INITIAL → LM → SLM → evaluate →
+report → export.  A stage is up to date when its manifest exists and its inputs'
+hashes, options and the rigcal version are those recorded and its outputs are
+intact (their hashes too); otherwise it reruns.  Every output is written
+atomically and the manifest last, so an interrupted run (SIGINT, SIGTERM, kill -9)
+leaves each stage either finished or to be redone; detection keeps every image it
+finished (its per-image cache is by content hash).  One run at a time holds
+SESSION/.lock.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import hashlib
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Callable, Iterator, NamedTuple, Sequence
+
+import numpy as np
+import yaml
+
+import rigcal
+from rigcal.errors import FileFormatError, InputError
+from rigcal.fileio import atomic_write_json, atomic_write_text
+from rigcal.rig.distributed import Execution, run_tasks
+from rigcal.rig.observations import RigObservations
+
+SESSION_FORMAT, MANIFEST_FORMAT, VIEWS_FORMAT = "rigcal-session", "rigcal-stage", "rigcal-views"
+FORMAT_VERSION = 1
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+SOURCES = ("auto", "detections", "observations")
+
+
+# ------------------------------------------------------------------ config --
+
+@dataclasses.dataclass(frozen=True)
+class SessionCamera:
+    """One camera of the session: name, model, image_size (w, h) px, image_folder."""
+
+    name: str
+    model: str
+    image_size: tuple[int, int]
+    image_folder: Path | None
+
+
+@dataclasses.dataclass(frozen=True)
+class SessionConfig:
+    """session.yaml, resolved against the session folder.
+
+    folder        the session folder
+    target_file   the target spec file
+    cameras       (C,) SessionCamera
+    observations  observations.json of a synthetic session, else None
+    """
+
+    folder: Path
+    target_file: Path
+    cameras: tuple[SessionCamera, ...]
+    observations: Path | None
+
+    @property
+    def has_images(self) -> bool:
+        return any(c.image_folder is not None for c in self.cameras)
+
+
+def _field(document: dict, name: str, source: Path, kind: type):
+    value = document.get(name)
+    if not isinstance(value, kind):
+        raise FileFormatError(f"missing or not a {kind.__name__}", source=str(source), field=name)
+    return value
+
+
+def _image_folders(document: dict, folder: Path, count: int, source: Path) -> list[Path | None]:
+    """Per camera: image_folders[c], else the parent of the render's images pattern."""
+    if "image_folders" in document:
+        folders = _field(document, "image_folders", source, list)
+        if len(folders) != count:
+            raise FileFormatError(f"has {len(folders)} entries for {count} cameras",
+                                  source=str(source), field="image_folders")
+        return [folder / f for f in folders]
+    pattern = document.get("images")
+    if not pattern:
+        return [None] * count
+    return [(folder / pattern.format(camera=c, position=0)).parent for c in range(count)]
+
+
+def read_session(folder: str | Path) -> SessionConfig:
+    """SessionConfig of `folder`/session.yaml (errors name the file and field)."""
+    folder = Path(folder)
+    source = folder / "session.yaml"
+    try:
+        document = yaml.safe_load(source.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"not a session folder (cannot read session.yaml: {exc.strerror}); "
+                         f"create one with `rigcal session init`", source=str(folder)) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise FileFormatError(f"not valid YAML: {getattr(exc, 'problem', exc)}",
+                              source=str(source),
+                              line=None if mark is None else mark.line + 1) from None
+    if not isinstance(document, dict) or document.get("format") != SESSION_FORMAT:
+        raise FileFormatError(f"must be a {SESSION_FORMAT!r} file", source=str(source),
+                              field="format")
+    entries = _field(document, "cameras", source, list)
+    if not entries:
+        raise FileFormatError("names no camera", source=str(source), field="cameras")
+    folders = _image_folders(document, folder, len(entries), source)
+    cameras = []
+    for c, (entry, image_folder) in enumerate(zip(entries, folders)):
+        where = f"cameras[{c}]"
+        if not isinstance(entry, dict):
+            raise FileFormatError("must be a mapping", source=str(source), field=where)
+        size = entry.get("image_size")
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0
+                                                                 for v in size)):
+            raise FileFormatError(f"must be [width, height] in px, got {size!r}",
+                                  source=str(source), field=f"{where}.image_size")
+        for key in ("name", "model"):
+            if not isinstance(entry.get(key), str):
+                raise FileFormatError("missing or not a string", source=str(source),
+                                      field=f"{where}.{key}")
+        cameras.append(SessionCamera(entry["name"], entry["model"], (size[0], size[1]),
+                                     image_folder))
+    observations = document.get("observations")
+    return SessionConfig(folder, folder / _field(document, "target", source, str),
+                         tuple(cameras), folder / observations if observations else None)
+
+
+def _first_image_size(folder: Path) -> tuple[int, int]:
+    import cv2
+    for path in _images_in(folder):
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if image is not None:
+            return image.shape[1], image.shape[0]
+    raise InputError("holds no image OpenCV can read", source=str(folder))
+
+
+def _images_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def init_session(folder: str | Path, *, images: str | Path, target: str,
+                 models: Sequence[str]) -> SessionConfig:
+    """Writes `folder`/session.yaml and target.yaml for a folder of images.
+
+    images  a folder with one subfolder of images per camera (sorted by name)
+    target  a target spec file or built-in name (copied to target.yaml, in metres)
+    models  one model for every camera, or one per camera
+    """
+    from rigcal.calib.models import model_info
+    from rigcal.targets.spec import format_spec, resolve_spec
+    folder, images = Path(folder), Path(images)
+    if not images.is_dir():
+        raise InputError("is not a folder of camera folders", source=str(images))
+    camera_folders = sorted(p for p in images.iterdir() if p.is_dir() and _images_in(p))
+    if not camera_folders:
+        raise InputError("has no subfolder with images (one per camera)", source=str(images))
+    models = list(models) * len(camera_folders) if len(models) == 1 else list(models)
+    if len(models) != len(camera_folders):
+        raise InputError(f"give one model or one per camera ({len(camera_folders)}: "
+                         f"{', '.join(p.name for p in camera_folders)})", source="--models")
+    for model in models:
+        model_info(model)
+    spec = resolve_spec(target)
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(folder / "target.yaml", format_spec(spec))
+    relative = [_relative_or_absolute(p, folder) for p in camera_folders]
+    document = {"format": SESSION_FORMAT, "version": FORMAT_VERSION, "target": "target.yaml",
+                "cameras": [{"name": p.name, "model": m, "image_size": list(_first_image_size(p))}
+                            for p, m in zip(camera_folders, models)],
+                "image_folders": relative}
+    atomic_write_text(folder / "session.yaml", yaml.safe_dump(document, sort_keys=False))
+    return read_session(folder)
+
+
+def _relative_or_absolute(path: Path, base: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(base.resolve()))
+    except ValueError:
+        return str(path.resolve())
+
+
+# --------------------------------------------------------------- manifests --
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _hashes(paths: Sequence[Path], base: Path) -> dict[str, str]:
+    """{path relative to base (or absolute): sha256} of the existing files."""
+    return {_relative_or_absolute(p, base): sha256_of(p) for p in sorted(set(paths))
+            if p.is_file()}
+
+
+class StageState(NamedTuple):
+    """name; state "done" | "to run" | "skipped"; why (a sentence)."""
+
+    name: str
+    state: str
+    why: str
+
+
+def _manifest_path(config: SessionConfig, stage: str) -> Path:
+    return config.folder / "manifests" / f"{stage}.json"
+
+
+def _read_manifest(path: Path) -> dict | None:
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    ok = isinstance(document, dict) and document.get("format") == MANIFEST_FORMAT
+    return document if ok else None
+
+
+def _staleness(manifest: dict | None, inputs: dict, options: dict, base: Path) -> str | None:
+    """Why a stage must rerun, or None when it is up to date."""
+    if manifest is None:
+        return "never finished"
+    if manifest.get("rigcal_version") != rigcal.__version__:
+        return f"made by rigcal {manifest.get('rigcal_version')}, this is {rigcal.__version__}"
+    if manifest.get("options") != options:
+        return "its options changed"
+    if manifest.get("inputs") != inputs:
+        changed = sorted(set(inputs.items()) ^ set(manifest.get("inputs", {}).items()))
+        return f"input {changed[0][0]} changed" + (f" (+{len(changed) - 1} more)"
+                                                   if len(changed) > 1 else "")
+    for name, digest in manifest.get("outputs", {}).items():
+        path = Path(name) if Path(name).is_absolute() else base / name
+        if not path.is_file() or sha256_of(path) != digest:
+            return f"output {name} is missing or was modified"
+    return None
+
+
+# ------------------------------------------------------------------- stages --
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """Options of `rigcal session run`.
+
+    source             "auto" (detections when the session has images, else
+                       observations.json) | "detections" | "observations"
+    execution          where detection and per-view tasks run (jobs / Dask)
+    held_out_fraction, max_positions, split_seed   the evaluation (rig.evaluate)
+    progress           progress bars on stderr
+    stop_after         run up to this stage only (None: all)
+    """
+
+    source: str = "auto"
+    execution: Execution = Execution()
+    held_out_fraction: float = 0.4
+    max_positions: int = 3
+    split_seed: int = 0
+    progress: bool = True
+    stop_after: str | None = None
+
+    def __post_init__(self):
+        if self.source not in SOURCES:
+            raise InputError(f"must be one of {', '.join(SOURCES)}, got {self.source!r}",
+                             source="--source")
+        if self.stop_after is not None and self.stop_after not in STAGE_NAMES:
+            raise InputError(f"must be one of {', '.join(STAGE_NAMES)}, got "
+                             f"{self.stop_after!r}", source="--until")
+
+
+class Context:
+    """One run over a session: its config and options, and what the stages share."""
+
+    def __init__(self, config: SessionConfig, options: RunOptions,
+                 say: Callable[[str], None]):
+        self.config, self.options, self.say = config, options, say
+        self._data: RigObservations | None = None
+        self._initial = None
+        self.evaluation = None
+
+    @property
+    def source(self) -> str:
+        if self.options.source != "auto":
+            return self.options.source
+        return "detections" if self.config.has_images else "observations"
+
+    @property
+    def models(self) -> tuple[str, ...]:
+        return tuple(c.model for c in self.config.cameras)
+
+    def progress(self, label: str) -> Callable[[int, int], None]:
+        return ProgressBar(label) if self.options.progress else (lambda done, total: None)
+
+    def data(self) -> RigObservations:
+        """The observations the calibration stages use (loaded once per run)."""
+        if self._data is None:
+            self._data = _load_observations(self)
+        return self._data
+
+    def initial(self):
+        if self._initial is None:
+            from rigcal.rig.calibrate import RigOptions
+            self._initial = initial_from_views(self.data(), read_views(self),
+                                               RigOptions(method="INITIAL"))
+        return self._initial
+
+
+class ProgressBar:
+    """progress(done, total) → a bar on stderr (redrawn on a terminal, else at the end)."""
+
+    WIDTH = 30
+
+    def __init__(self, label: str, stream=None):
+        self.label, self.stream = label, stream or sys.stderr
+
+    def __call__(self, done: int, total: int) -> None:
+        tty = self.stream.isatty()
+        if not tty and done != total:
+            return
+        filled = self.WIDTH * done // max(total, 1)
+        self.stream.write(f"{chr(13) if tty else ''}  {self.label} [{'#' * filled}"
+                          f"{'.' * (self.WIDTH - filled)}] {done}/{total}")
+        if done == total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def detection_folder(config: SessionConfig, camera: SessionCamera) -> Path:
+    return config.folder / "detections" / camera.name
+
+
+def _camera_images(config: SessionConfig) -> tuple[dict[str, list[Path]], list[str]]:
+    """({camera name: images}, messages about camera folders that are missing/empty)."""
+    images, problems = {}, []
+    for camera in config.cameras:
+        folder = camera.image_folder
+        if folder is None or not folder.is_dir():
+            problems.append(f"camera {camera.name!r}: no image folder {folder}")
+            continue
+        found = _images_in(folder)
+        if not found:
+            problems.append(f"camera {camera.name!r}: no images in {folder}")
+            continue
+        images[camera.name] = found
+    return images, problems
+
+
+def _detection_files(config: SessionConfig) -> list[Path]:
+    return sorted(p for camera in config.cameras
+                  for p in detection_folder(config, camera).glob("*.json"))
+
+
+def _source_inputs(ctx: Context) -> list[Path]:
+    if ctx.source == "observations":
+        return [p for p in (ctx.config.observations,) if p is not None] + [ctx.config.target_file]
+    return _detection_files(ctx.config) + [ctx.config.target_file]
+
+
+def _load_observations(ctx: Context) -> RigObservations:
+    from rigcal.rig import sources
+    config = ctx.config
+    if ctx.source == "observations":
+        if config.observations is None or not config.observations.is_file():
+            raise InputError("the session has no observations file (only rigcal render writes "
+                             "one); use --source detections", source=str(config.folder))
+        return sources.from_session(config.folder, models=list(ctx.models))
+    folders = [detection_folder(config, c) for c in config.cameras]
+    missing = [str(f) for f in folders if not any(f.glob("*.json"))]
+    if missing:
+        raise InputError(f"no detections for camera folder(s) {', '.join(missing)}: run the "
+                         f"detect stage first", source=str(config.folder))
+    return sources.from_detections(folders, target=config.target_file, models=list(ctx.models))
+
+
+# ---- detect
+
+class DetectTask(NamedTuple):
+    """One image to detect: image path, the target spec."""
+
+    image: Path
+    spec: object
+
+
+class DetectOutcome(NamedTuple):
+    """What a worker found: image size (w, h) and points, or why it could not."""
+
+    image: Path
+    image_size: tuple[int, int] | None
+    points: object | None
+    problem: str | None
+
+
+def detect_task(task: DetectTask) -> DetectOutcome:
+    """Runs on a worker: reads one image and detects the target in it."""
+    import cv2
+    from rigcal.targets import detections as det
+    image = cv2.imread(str(task.image), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        return DetectOutcome(task.image, None, None, "not an image OpenCV can read")
+    points = det.detector_for(task.spec).detect(image, task.spec)
+    return DetectOutcome(task.image, (image.shape[1], image.shape[0]), points, None)
+
+
+def _detect_one_camera(ctx: Context, camera: SessionCamera, images: list[Path], spec
+                       ) -> tuple[list[Path], list[str], int]:
+    """Detects the camera's new images (cached ones by hash); returns (files, problems,
+    number of images with points).  Stale detection files of replaced images go."""
+    from rigcal.targets import detections as det
+    entry = det.detector_for(spec)
+    info = det.DetectorInfo(entry.name, entry.version, entry.options(spec))
+    target = det.target_info(spec)
+    out = detection_folder(ctx.config, camera)
+    wanted, todo = {}, []
+    for image in images:
+        sha = det.sha256_of_file(image)
+        path = out / f"{image.stem}.{sha[:8]}.json"
+        wanted[path] = sha
+        if not _cached_detection(path, sha, target, info):
+            todo.append(DetectTask(image, spec))
+    outcomes = run_tasks(detect_task, todo, execution=ctx.options.execution,
+                         progress=ctx.progress(f"detect {camera.name}"))
+    problems = []
+    for outcome in outcomes:
+        sha = det.sha256_of_file(outcome.image)
+        if outcome.problem:
+            problems.append(f"{outcome.image}: {outcome.problem} (skipped; the other images "
+                            f"are used)")
+            wanted.pop(out / f"{outcome.image.stem}.{sha[:8]}.json", None)
+            continue
+        det.write_detections(out / f"{outcome.image.stem}.{sha[:8]}.json",
+                             det.Detections(str(outcome.image), sha, outcome.image_size,
+                                            target, info, outcome.points))
+    for stale in set(out.glob("*.json")) - set(wanted):
+        stale.unlink()
+    found = sum(len(det.read_detections(p).points) > 0 for p in wanted)
+    return sorted(wanted), problems, found
+
+
+def _cached_detection(path: Path, sha: str, target, info) -> bool:
+    from rigcal.targets import detections as det
+    if not path.is_file():
+        return False
+    try:
+        old = det.read_detections(path)
+    except InputError:
+        return False
+    return old.image_sha256 == sha and old.target == target and old.detector == info
+
+
+def _detect_inputs(ctx: Context) -> list[Path]:
+    images, _ = _camera_images(ctx.config)
+    return [p for found in images.values() for p in found] + [ctx.config.target_file]
+
+
+def _detect_options(ctx: Context) -> dict:
+    return {"cameras": [c.name for c in ctx.config.cameras]}
+
+
+def _run_detect(ctx: Context) -> list[Path]:
+    from rigcal.targets.spec import load_spec
+    spec = load_spec(ctx.config.target_file)
+    images, problems = _camera_images(ctx.config)
+    outputs, empty = [], []
+    for camera in ctx.config.cameras:
+        if camera.name not in images:
+            continue
+        files, bad, found = _detect_one_camera(ctx, camera, images[camera.name], spec)
+        outputs += files
+        problems += bad
+        if found == 0:
+            empty.append(camera.name)
+    for problem in problems:
+        ctx.say(f"warning: {problem}")
+    if empty:
+        raise InputError(f"no image of camera(s) {', '.join(empty)} shows the target "
+                         f"{spec.kind!r} of this spec: wrong target spec?",
+                         source=str(ctx.config.target_file))
+    missing = [p for p in problems if ": no image" in p]
+    if missing:
+        raise InputError("; ".join(missing) + " (detections of the other cameras are kept)",
+                         source=str(ctx.config.folder / "session.yaml"))
+    return outputs
+
+
+# ---- per view
+
+class ViewTask(NamedTuple):
+    """One per-view calibration task: camera c at positions (one position for a 3-D
+    target; all of the camera's usable positions for a planar one, Zhang needing
+    several).  points (P, 3), pixels (V, P, 2)."""
+
+    camera: int
+    positions: tuple[int, ...]
+    points: np.ndarray
+    pixels: np.ndarray
+    model: str
+    image_size: tuple[int, int]
+    planar: bool
+
+
+def view_task(task: ViewTask) -> list:
+    """Runs on a worker: the ViewCalibration(s) of one task (rig.calibrate's functions)."""
+    from rigcal.rig.calibrate import ViewCalibration, calibrate_camera_planar, calibrate_view
+    if task.planar:
+        params, R, t, rms = calibrate_camera_planar(task.points, task.pixels, model=task.model)
+        return [ViewCalibration(task.camera, j, params, R[k], t[k], float(rms[k]))
+                for k, j in enumerate(task.positions)]
+    params, R, t, rms = calibrate_view(task.points, task.pixels[0], model=task.model,
+                                       image_size=task.image_size)
+    return [ViewCalibration(task.camera, task.positions[0], params, R, t, rms)]
+
+
+def view_tasks(data: RigObservations) -> tuple[list[ViewTask], list[str]]:
+    """The per-view tasks in rig.calibrate's order, and the views that cannot be
+    calibrated alone (too few points, one plane only), by name, for the warning."""
+    from rigcal.rig import calibrate as cal
+    tasks, skipped = [], []
+    if data.planar:
+        for c in range(data.num_cameras):
+            positions = tuple(int(j) for j in np.flatnonzero(data.usable_views[c]))
+            if len(positions) < cal.MIN_PLANAR_VIEWS:
+                raise InputError(f"camera {data.camera_names[c]!r} sees the planar target at "
+                                 f"{len(positions)} position(s); a planar target needs "
+                                 f"{cal.MIN_PLANAR_VIEWS}", source="observations")
+            tasks.append(ViewTask(c, positions, data.target_points,
+                                  data.pixels[c, list(positions)], data.models[c],
+                                  data.image_sizes[c], True))
+        return tasks, skipped
+    for c, j in zip(*np.nonzero(data.seen.any(axis=2))):
+        seen = data.seen[c, j]
+        if seen.sum() < cal.MIN_POINTS_3D_VIEW or not cal._spans_3d(data.target_points[seen]):
+            skipped.append(f"{data.camera_names[c]}/{data.position_names[j]}")
+            continue
+        tasks.append(ViewTask(int(c), (int(j),), data.target_points, data.pixels[c, j][None],
+                              data.models[c], data.image_sizes[c], False))
+    return tasks, skipped
+
+
+def _views_path(config: SessionConfig) -> Path:
+    return config.folder / "results" / "perview" / "views.json"
+
+
+def _run_perview(ctx: Context) -> list[Path]:
+    data = ctx.data()
+    ctx.say(f"calibrating from {ctx.source}: {data.num_cameras} cameras, "
+            f"{data.num_positions} positions, {int(data.seen.sum())} observations")
+    tasks, skipped = view_tasks(data)
+    results = run_tasks(view_task, tasks, execution=ctx.options.execution,
+                        progress=ctx.progress("per-view calibration"))
+    views = [v for result in results for v in result]
+    warnings = [f"{len(skipped)} view(s) see too few points or a single plane of the target "
+                f"and are not calibrated alone (they still count in LM/SLM): "
+                f"{', '.join(skipped)}"] if skipped else []
+    for warning in warnings:
+        ctx.say(f"warning: {warning}")
+    path = _views_path(ctx.config)
+    atomic_write_json(path, views_document(data, views, warnings))
+    return [path]
+
+
+def views_document(data: RigObservations, views: Sequence, warnings: Sequence[str]) -> dict:
+    """results/perview/views.json (floats written exactly: JSON uses repr)."""
+    return {"format": VIEWS_FORMAT, "version": FORMAT_VERSION, "warnings": list(warnings),
+            "views": [{"camera": data.camera_names[v.camera],
+                       "position": data.position_names[v.position],
+                       "params": np.asarray(v.params).tolist(),
+                       "R_cam_from_target": np.asarray(v.R_cam_from_target).tolist(),
+                       "t_cam_from_target": np.asarray(v.t_cam_from_target).tolist(),
+                       "rms_px": float(v.rms_px)} for v in views]}
+
+
+class PerViewResults(NamedTuple):
+    """views.json read back: ViewCalibration list and the warnings."""
+
+    views: list
+    warnings: tuple[str, ...]
+
+
+def read_views(ctx: Context) -> PerViewResults:
+    from rigcal.rig.calibrate import ViewCalibration
+    path, data = _views_path(ctx.config), ctx.data()
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+        cameras = {n: c for c, n in enumerate(data.camera_names)}
+        positions = {n: j for j, n in enumerate(data.position_names)}
+        views = [ViewCalibration(cameras[v["camera"]], positions[v["position"]],
+                                 np.array(v["params"]), np.array(v["R_cam_from_target"]),
+                                 np.array(v["t_cam_from_target"]), float(v["rms_px"]))
+                 for v in document["views"]]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise FileFormatError(f"cannot read per-view results ({exc}); rerun the session",
+                              source=str(path)) from None
+    return PerViewResults(views, tuple(document.get("warnings", ())))
+
+
+def initial_from_views(data: RigObservations, per_view: PerViewResults, options):
+    """INITIAL (Personnaz §3.2) from per-view calibrations already made: what
+    rig.calibrate.initial computes after its per-view step (means §3.2.1, Pennec mean
+    rotation eq. 9, motion by triangulation + absolute orientation §3.2.2).
+    tests/test_session.py checks it equals rig.calibrate.initial on the same data."""
+    from rigcal.rig import calibrate as cal
+    views = per_view.views
+    if data.planar:
+        intrinsics = [next(v.params for v in views if v.camera == c)
+                      for c in range(data.num_cameras)]
+    else:
+        intrinsics = cal._mean_intrinsics(data, views)
+    cam_from_rig = cal._initial_extrinsics(data, views, options.reference_camera)
+    motion = cal._initial_motion(data, intrinsics, cam_from_rig)
+    return cal._result("INITIAL", data, intrinsics, cam_from_rig, motion, options, views,
+                       None, per_view.warnings)
+
+
+# ---- INITIAL, LM, SLM
+
+def _method_folder(config: SessionConfig, method: str) -> Path:
+    return config.folder / "results" / method
+
+
+def _write_calibration(ctx: Context, result) -> list[Path]:
+    from rigcal.calib.camera import write_rig
+    from rigcal.rig.calibrate_cli import calibration_document
+    folder = _method_folder(ctx.config, result.method)
+    write_rig(folder / "rig.json", result.rig)
+    atomic_write_json(folder / f"calibration-{result.method}.json", calibration_document(result))
+    ctx.say(f"{result.method}: RMS {result.rms_px:.4f} px over {result.num_observations} "
+            f"observations")
+    return [folder / "rig.json", folder / f"calibration-{result.method}.json"]
+
+
+def _run_initial(ctx: Context) -> list[Path]:
+    return _write_calibration(ctx, ctx.initial())
+
+
+def _refiner(vary_motion: bool) -> Callable[[Context], list[Path]]:
+    def run(ctx: Context) -> list[Path]:
+        from rigcal.rig.calibrate import RigOptions, refine
+        method = "SLM" if vary_motion else "LM"
+        result = refine(ctx.data(), ctx.initial(), vary_motion=vary_motion,
+                        options=RigOptions(method=method))
+        return _write_calibration(ctx, result)
+    return run
+
+
+def _calibration_inputs(ctx: Context) -> list[Path]:
+    return _source_inputs(ctx) + [_views_path(ctx.config)]
+
+
+def _calibration_options(ctx: Context) -> dict:
+    return {"source": ctx.source, "models": list(ctx.models)}
+
+
+# ---- evaluate, report, export
+
+def _evaluation_options(ctx: Context) -> dict:
+    o = ctx.options
+    return {**_calibration_options(ctx), "held_out_fraction": o.held_out_fraction,
+            "max_positions": o.max_positions, "seed": o.split_seed}
+
+
+def _evaluation(ctx: Context):
+    """rig.evaluate's protocol on the session's observations (once per run)."""
+    if ctx.evaluation is None:
+        from rigcal.rig.calibrate import RigOptions
+        from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
+        data, o = ctx.data(), ctx.options
+        split = split_positions(data.num_positions, held_out_fraction=o.held_out_fraction,
+                                seed=o.split_seed)
+        options = EvaluationOptions(max_positions=o.max_positions,
+                                    rig_options=RigOptions(compute_covariance=False))
+        ctx.evaluation = evaluate(data, split, options,
+                                  progress=lambda m: ctx.say(f"evaluating, {m}"))
+    return ctx.evaluation
+
+
+def _run_evaluate(ctx: Context) -> list[Path]:
+    from rigcal.rig.evaluate import evaluation_document, markdown_tables
+    evaluation = _evaluation(ctx)
+    out = ctx.config.folder / "results" / "evaluation.json"
+    atomic_write_json(out, evaluation_document(evaluation, source=str(ctx.config.folder)))
+    atomic_write_text(out.with_suffix(".md"), markdown_tables(evaluation))
+    return [out, out.with_suffix(".md")]
+
+
+def _report_folder(config: SessionConfig) -> Path:
+    return config.folder / "report"
+
+
+def _run_report(ctx: Context) -> list[Path]:
+    from rigcal.rig.report import build_report, write_report
+    report = build_report(ctx.data(), _evaluation(ctx), source=str(ctx.config.folder))
+    folder = _report_folder(ctx.config)
+    write_report(report, folder)
+    ctx.say(f"report: {folder / 'index.html'}")
+    return sorted(p for p in folder.rglob("*") if p.is_file())
+
+
+def _export_folder(config: SessionConfig) -> Path:
+    return config.folder / "export"
+
+
+def _run_export(ctx: Context) -> list[Path]:
+    from rigcal.calib.camera import read_rig
+    from rigcal.rig.export import export_rig
+    rig = read_rig(_method_folder(ctx.config, "SLM") / "rig.json")
+    reports = export_rig(rig, _export_folder(ctx.config))
+    ctx.say(f"exported {len(reports)} camera file(s) to {_export_folder(ctx.config)}")
+    return sorted(p for p in _export_folder(ctx.config).rglob("*") if p.is_file()
+                  and not p.name.startswith("."))
+
+
+def _needs_images(ctx: Context) -> str | None:
+    if ctx.config.has_images:
+        return None
+    return "the session has no images (calibrating from its observations file)"
+
+
+def _needs_module(module: str, what: str) -> Callable[[Context], str | None]:
+    def skip(ctx: Context) -> str | None:
+        import importlib.util
+        if importlib.util.find_spec(module) is None:
+            return f"{module} ({what}) is not available in this rigcal yet"
+        return None
+    return skip
+
+
+def _never(ctx: Context) -> str | None:
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One step of the session: its input files, its options, what it does (returns
+    its output files, written atomically) and, when it does not apply, why (skip)."""
+
+    name: str
+    summary: str
+    inputs: Callable[[Context], list[Path]]
+    options: Callable[[Context], dict]
+    run: Callable[[Context], list[Path]]
+    skip: Callable[[Context], str | None] = _never
+
+
+STAGES: tuple[Stage, ...] = (
+    Stage("detect", "target points in every image (cached per image by content hash)",
+          _detect_inputs, _detect_options, _run_detect, _needs_images),
+    Stage("perview", "every camera calibrated alone at every position (Personnaz §3.2.1)",
+          lambda ctx: _source_inputs(ctx), _calibration_options, _run_perview),
+    Stage("INITIAL", "means, Pennec mean rotation, motion by triangulation (§3.2)",
+          _calibration_inputs, _calibration_options, _run_initial),
+    Stage("LM", "rig refined, motion fixed (§3.3)", _calibration_inputs,
+          _calibration_options, _refiner(False)),
+    Stage("SLM", "rig and motion refined jointly, sparse (§3.3)", _calibration_inputs,
+          _calibration_options, _refiner(True)),
+    Stage("evaluate", "held-out reconstruction accuracy of ONE/INITIAL/LM/SLM (§4.2)",
+          lambda ctx: _source_inputs(ctx), _evaluation_options, _run_evaluate,
+          _needs_module("rigcal.rig.evaluate", "issue 7")),
+    Stage("report", "HTML report", lambda ctx: _source_inputs(ctx), _evaluation_options,
+          _run_report, _needs_module("rigcal.rig.report", "issue 7")),
+    Stage("export", "mrcal, OpenCV, CamCal, Kalibr files of the SLM rig",
+          lambda ctx: [_method_folder(ctx.config, "SLM") / "rig.json"],
+          lambda ctx: {}, _run_export),
+)
+STAGE_NAMES = tuple(s.name for s in STAGES)
+
+
+# --------------------------------------------------------------------- run --
+
+class StageOutcome(NamedTuple):
+    """name; state "ran" | "up to date" | "skipped"; detail."""
+
+    name: str
+    state: str
+    detail: str
+
+
+def stage_status(ctx: Context, stage: Stage) -> StageState:
+    """Whether `stage` is up to date, without running anything."""
+    base = ctx.config.folder
+    skip = stage.skip(ctx)
+    if skip:
+        return StageState(stage.name, "skipped", skip)
+    try:
+        inputs = _hashes(stage.inputs(ctx), base)
+    except InputError as exc:
+        return StageState(stage.name, "to run", str(exc))
+    why = _staleness(_read_manifest(_manifest_path(ctx.config, stage.name)), inputs,
+                     stage.options(ctx), base)
+    return StageState(stage.name, "to run" if why else "done", why or "up to date")
+
+
+def _run_stage(ctx: Context, stage: Stage) -> StageOutcome:
+    base = ctx.config.folder
+    state = stage_status(ctx, stage)
+    if state.state == "done":
+        ctx.say(f"== {stage.name}: up to date")
+        return StageOutcome(stage.name, "up to date", "inputs unchanged")
+    if state.state == "skipped":
+        ctx.say(f"== {stage.name}: skipped: {state.why}")
+        return StageOutcome(stage.name, "skipped", state.why)
+    ctx.say(f"== {stage.name}: {stage.summary} ({state.why})")
+    outputs = stage.run(ctx)
+    # Inputs hashed again after the run: detection writes the inputs of later stages,
+    # and what the manifest vouches for must be what the stage actually read.
+    manifest = {"format": MANIFEST_FORMAT, "version": FORMAT_VERSION, "stage": stage.name,
+                "rigcal_version": rigcal.__version__, "options": stage.options(ctx),
+                "inputs": _hashes(stage.inputs(ctx), base), "outputs": _hashes(outputs, base)}
+    atomic_write_json(_manifest_path(ctx.config, stage.name), manifest)
+    return StageOutcome(stage.name, "ran", f"{len(outputs)} output file(s)")
+
+
+@contextlib.contextmanager
+def _session_lock(folder: Path) -> Iterator[None]:
+    with open(folder / ".lock", "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError("another `rigcal session run` is using this session",
+                             source=str(folder)) from None
+        yield
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (kill) unwinds like SIGINT, so temporary files are removed."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _remove_temporaries(folder: Path) -> None:
+    """Temporary files left by a process killed with SIGKILL (atomic_writer's names)."""
+    for sub in ("detections", "results", "report", "export", "manifests"):
+        for path in (folder / sub).rglob(".*.tmp"):
+            path.unlink(missing_ok=True)
+
+
+def run_session(folder: str | Path, options: RunOptions = RunOptions(), *,
+                say: Callable[[str], None] = print) -> list[StageOutcome]:
+    """Runs every stage that is not up to date, in order (see the module docstring).
+    A stage's InputError stops the run; finished stages and outputs are kept."""
+    config = read_session(folder)
+    ctx = Context(config, options, say)
+    outcomes = []
+    with _session_lock(config.folder), _sigterm_as_interrupt():
+        _remove_temporaries(config.folder)
+        for stage in STAGES:
+            outcomes.append(_run_stage(ctx, stage))
+            if stage.name == options.stop_after:
+                break
+    return outcomes
+
+
+def session_status(folder: str | Path, options: RunOptions = RunOptions()) -> list[StageState]:
+    """Each stage's state: "done" or "to run" (and why)."""
+    ctx = Context(read_session(folder), options, lambda message: None)
+    return [stage_status(ctx, stage) for stage in STAGES]
