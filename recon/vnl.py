@@ -5,7 +5,8 @@ Input, matched pixels, one observation per row (pixels, rigcal convention):
     # camera point x y
     left  p0 312.25 240.5
     right p0 280.75 240.1
-`camera` is a rig camera's name or index; `point` any label without spaces.
+`camera` is a rig camera's name or index; `point` any label without spaces;
+x or y `-` (vnlog's missing value) means the camera does not see the point.
 
 Output, one 3-D point per row (rig frame, metres; standard deviations, metres):
     # point X Y Z sx sy sz status
@@ -89,6 +90,8 @@ def read_matches(path: str | os.PathLike) -> MatchTable:
     points: dict[str, int] = {}
     observations: dict[tuple[int, int], tuple[float, float]] = {}
     for number, (camera, point, x, y) in rows:
+        if "-" in (x, y):  # vnlog's missing value: this camera does not see the point
+            continue
         try:
             pixel = (float(x), float(y))
         except ValueError:

@@ -64,7 +64,7 @@ def test_matches_round_trip(tmp_path, rng):
 
 def test_hand_written_table_with_comments_and_column_order(tmp_path):
     (tmp_path / "m.vnl").write_text("#!/usr/bin/env vnl-filter\n# point x y camera\n"
-                                    "## a comment\nA 10 20 1\nA 11.5 20 0\n\nB 1 2 0\n")
+                                    "## a comment\nA 10 20 1\nA 11.5 20 0\n\nB 1 2 0\nB - - 1\n")
     table = read_matches(tmp_path / "m.vnl")
     assert table.cameras == ("1", "0") and table.points == ("A", "B")
     assert np.array_equal(table.pixels[1, 0], [11.5, 20]) and np.isnan(table.pixels[0, 1, 0])
