@@ -199,7 +199,10 @@ def _edge_gaps(params: np.ndarray, *, similar_size_only: bool = False) -> np.nda
 def find_ellipses(image: np.ndarray, *, options: DiskOptions = DiskOptions()) -> Ellipses:
     """All ellipses of closed edge chains in image (H, W) or (H, W, 3) (CamCal §3 a–c)."""
     grey = edge_lib.as_grey_float(image)
-    grads = edge_lib.gradients(grey, sigma=options.edges.sigma)
+    return _ellipses_of(edge_lib.gradients(grey, sigma=options.edges.sigma), options)
+
+
+def _ellipses_of(grads: edge_lib.Gradients, options: DiskOptions) -> Ellipses:
     chains = edge_lib.closed_chains(grads, edge_lib.edge_map(grads, options.edges), options.edges)
     fitted = [(c, f) for c, f in ((c, _fit_chain(c, options)) for c in chains) if f is not None]
     if not fitted:
@@ -541,17 +544,21 @@ def _placements(coords: np.ndarray, face: Face, marker: np.ndarray | None):
 
 
 def _fitting(placements, face: Face, marker) -> list[np.ndarray]:
-    """The grids of placements that fit the face entirely (a face without its dot must be
-    whole)."""
+    """The grids of placements that fit the face entirely. Without the dot, the lattice
+    must span the whole face (every row and every column seen): only then is its place in
+    the grid fixed; disks missing inside it (glare, a broken edge chain) just get no id."""
     full = [grid for grid, inside in placements if inside.all()]
-    return full if marker is not None else [g for g in full if len(g) == face.cols * face.rows]
+    if marker is not None:
+        return full
+    return [g for g in full if np.array_equal(g.max(axis=0) + 1, [face.cols, face.rows])]
 
 
 def _top_left_first(placements, lattice: Lattice, centres) -> np.ndarray:
     """Of several placements, the one whose disk (0, 0) is nearest the image's top-left."""
     def corner_score(grid):
-        k = lattice.index[np.all(grid == 0, axis=1)][0]
-        return centres[k].sum()
+        # where disk (0, 0) is (or would be, if it is missing): a homography of the others
+        H = _homography(grid.astype(float), centres[lattice.index])
+        return _apply(H, np.zeros((1, 2)))[0].sum()
     return min(placements, key=corner_score)
 
 
@@ -580,7 +587,8 @@ def _assign_face(lattice, face: Face, centres, sizes, markers, messages, name, *
     if not fitting:
         messages.append(f"{name}: {len(lattice.index)} disks do not fit the {face.cols}x"
                         f"{face.rows} grid" + ("" if marker is not None else
-                                              " (a grid without a dot must be fully in view)"))
+                                              " (without a dot, every row and column of "
+                                              "the grid must be in view)"))
         return None
     if len(fitting) > 1:
         if marker is not None:
@@ -747,7 +755,114 @@ def detect_disks(image: np.ndarray, spec: TargetSpec, *,
     if spec.kind not in FACE_LAYOUTS:
         raise InputError(f"the disk detector serves {', '.join(FACE_LAYOUTS)} targets, not "
                          f"{spec.kind!r}", field="spec")
-    return match_to_spec(find_ellipses(image, options=options), spec, options=options)
+    grey = edge_lib.as_grey_float(image)
+    grads = edge_lib.gradients(grey, sigma=options.edges.sigma)
+    found = match_to_spec(_ellipses_of(grads, options), spec, options=options)
+    return complete_faces(found, grads, FACE_LAYOUTS[spec.kind](spec), options=options)
+
+
+# ----------------------------------------------------------------------------- completion
+
+# A disk looked for again must be this close to where its neighbours put it (grid steps).
+_COMPLETION_SLACK = 0.25
+# Local hysteresis thresholds, as fractions of the window's strongest gradient (CamCal's
+# -s/-S ratio of 1/2 kept): glare or shade can leave a disk's whole edge below -S 40.
+_LOCAL_HIGH, _LOCAL_LOW = 0.5, 0.25
+
+
+def _grid_of(ids: np.ndarray, face: Face) -> np.ndarray:
+    return np.column_stack([(ids - face.first_id) % face.cols,
+                            (ids - face.first_id) // face.cols]).astype(float)
+
+
+def _local_prediction(grid_known, image_known, cell):
+    """(image position (2,), image step (float)) of grid cell (2,) from the 8 nearest
+    known disks (a local homography: lens distortion bends the grid), or None."""
+    k = min(8, len(grid_known))
+    near = np.argsort(np.linalg.norm(grid_known - cell, axis=1))[:k]
+    if np.linalg.norm(grid_known[near[0]] - cell) > 1.5:
+        return None
+    H = _homography(grid_known[near], image_known[near])
+    if H is None:
+        return None
+    p, px, py = _apply(H, np.array([cell, cell + [1, 0], cell + [0, 1]]))
+    return p, min(np.linalg.norm(px - p), np.linalg.norm(py - p))
+
+
+def _find_one(grads, position, step, reference, options: DiskOptions):
+    """Ellipse params (5,) and covariance (2, 2) of the disk near position (2,) found with
+    local hysteresis thresholds, or None. reference (5,): a neighbour's ellipse (its
+    size and shape must match)."""
+    h, w = grads.magnitude.shape
+    half = int(np.ceil(0.75 * step))
+    x, y = int(round(position[0])), int(round(position[1]))
+    if not (0 <= x < w and 0 <= y < h):
+        return None
+    # clipped to the image: a disk cut by the border gives no closed chain
+    window = (slice(max(y - half, 0), min(y + half + 1, h)),
+              slice(max(x - half, 0), min(x + half + 1, w)))
+    peak = float(grads.magnitude[window].max())
+    if peak < 1.0:
+        return None
+    local = dataclasses.replace(options.edges, low_threshold=_LOCAL_LOW * peak,
+                                high_threshold=_LOCAL_HIGH * peak)
+    edges = np.zeros(grads.magnitude.shape, np.uint8)
+    sub = edge_lib.Gradients(grads.gx[window], grads.gy[window], grads.magnitude[window])
+    edges[window] = edge_lib.edge_map(sub, local)
+    size = np.sqrt(reference[2] * reference[3])
+    for chain in edge_lib.closed_chains(grads, edges, local):
+        fit = _fit_chain(chain, options)
+        if fit is None or np.linalg.norm(fit.params[:2] - position) > _COMPLETION_SLACK * step:
+            continue
+        if abs(np.log(np.sqrt(fit.params[2] * fit.params[3]) / size)) > 0.4 or \
+                np.linalg.norm(np.diff(ellipse_shapes(np.array([fit.params, reference])),
+                                       axis=0)) > _SHAPE_TOLERANCE:
+            continue
+        zone = min(options.edges.blur_size, 0.25 * step)
+        fit = FITTERS[options.fit](chain, fit, grads, zone)
+        return fit.params, fit.covariance[:2, :2]
+    return None
+
+
+def complete_faces(found: DiskDetection, grads: edge_lib.Gradients, faces: Sequence[Face], *,
+                   options: DiskOptions = DiskOptions(), rounds: int = 4) -> DiskDetection:
+    """found plus the disks of its faces that the first pass missed, looked for again where
+    their identified neighbours put them, with hysteresis thresholds set by the local
+    contrast (CamCal's fixed -s/-S miss edges dimmed by glare or shade). Only cells of a
+    face that already has ids are searched, so a found disk's id is never in doubt; up to
+    `rounds` passes."""
+    ids, centres = list(found.ids), list(found.centres)
+    ellipses, covariances = list(found.ellipses), list(found.covariances)
+    for face in faces:
+        on_face = (found.ids >= face.first_id) & (found.ids < face.first_id + face.cols * face.rows)
+        if on_face.sum() < 6:
+            continue
+        grid_known = _grid_of(found.ids[on_face], face)
+        image_known = found.centres[on_face]
+        known = set(found.ids[on_face])
+        for missing in range(face.first_id, face.first_id + face.cols * face.rows):
+            if missing in known:
+                continue
+            cell = _grid_of(np.array([missing]), face)[0]
+            predicted = _local_prediction(grid_known, image_known, cell)
+            if predicted is None:
+                continue
+            nearest = np.argmin(np.linalg.norm(grid_known - cell, axis=1))
+            result = _find_one(grads, *predicted, found.ellipses[on_face][nearest], options)
+            if result is not None:
+                ids.append(missing)
+                centres.append(result[0][:2])
+                ellipses.append(result[0])
+                covariances.append(result[1])
+    if len(ids) == len(found.ids):
+        return found
+    order = np.argsort(ids)
+    grown = found._replace(ids=np.array(ids)[order], centres=np.array(centres)[order],
+                           ellipses=np.array(ellipses)[order],
+                           covariances=np.array(covariances)[order])
+    # each pass predicts from the disks found so far: a missing block is filled from its rim
+    return complete_faces(grown, grads, faces, options=options, rounds=rounds - 1) \
+        if rounds > 1 else grown
 
 
 # ----------------------------------------------------------------------------- perspective bias

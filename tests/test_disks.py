@@ -156,6 +156,33 @@ def test_camcal_two_planes():
     assert centre_errors(found, truth).max() < CENTRE_MAX_TOL_PX
 
 
+# Steep faces (60-65 degrees) image disks of 3-6 px minor axis: centres to ~0.1 px; a
+# wrong id would be a whole pitch (>= 10 px) off, so 0.3 px checks ids and placement.
+STEEP_MAX_TOL_PX = 0.3
+
+
+@pytest.mark.parametrize("rotvec", [(1.05, 0.0, 0.3), (0.0, 1.05, 0.5)],
+                         ids=["60 deg about x", "60 deg about y"])
+def test_detects_a_60_degree_view(rotvec):
+    image, truth = rendered(GRID, rotvec, 0.45)
+    found = disks.detect_disks(image, GRID)
+    assert len(found.ids) >= 41, found.messages      # measured 42 and 41 (one at the border)
+    errors = centre_errors(found, truth)
+    assert np.sqrt(np.mean(errors ** 2)) < CENTRE_RMS_TOL_PX
+    assert errors.max() < CENTRE_MAX_TOL_PX
+
+
+@pytest.mark.parametrize("rotvec", [(0.0, 0.5, 0.0), (0.0, -0.5, 0.1)],
+                         ids=["right face steep", "left face steep"])
+def test_camcal_two_planes_both_faces_when_one_is_steep(rotvec):
+    """A non-coplanar view: both faces with the spec's ids, one seen at ~60-70 degrees."""
+    spec = resolve_spec("camcal_planes_7x6")
+    image, truth = rendered(spec, rotvec, 1.3)
+    found = disks.detect_disks(image, spec)
+    assert list(found.ids) == list(range(84)), found.messages
+    assert centre_errors(found, truth).max() < STEEP_MAX_TOL_PX
+
+
 def test_blank_image_gives_nothing_and_says_so():
     found = disks.detect_disks(np.full((120, 160), 128, np.uint8), GRID)
     assert len(found.ids) == 0 and found.messages
@@ -280,39 +307,53 @@ def test_bad_inputs(label, call, error, words):
 
 # ----------------------------------------------------------------------------- real data
 
-@pytest.mark.xfail(strict=True, reason="known gap: on these JPEGs 2-26 of the 80 disks give no "
-                   "closed chain (e.g. the glare-lit bottom row of image00000), and a grid "
-                   "without a dot must be whole, so every view is refused (no false ids)")
-def test_real_regular_circle_grids(shared_data):
-    """BoofCV's 10x8 regular circle grid (no dot): all 80 disks of every fully visible view,
-    ids forming the grid (each id's neighbours where the grid says)."""
-    folder = shared_data / "boofcv-mono-calibration" / "Sony_DSC-HX5V_CircleRegular"
-    spec = DiskGridSpec(cols=10, rows=8, spacing=0.025, radius=0.0075, margin=0.0075,
-                        orientationMarker=False)
-    found_any = 0
-    for path in sorted(folder.glob("image*.jpg")):
-        found = disks.detect_disks(cv2.imread(str(path)), spec)
-        if len(found.ids) == 0:
-            continue
-        found_any += 1
-        assert len(found.ids) == 80, (path.name, found.messages)
-        grid = found.centres.reshape(8, 10, 2)
-        # rows and columns are straight-ish and regularly spaced: second differences small
-        # compared with the pitch (a wrong id would make a jump of a whole pitch)
-        pitch = np.median(np.linalg.norm(np.diff(grid, axis=1), axis=-1))
-        assert np.abs(np.diff(grid, 2, axis=1)).max() < 0.3 * pitch, path.name
-        assert np.abs(np.diff(grid, 2, axis=0)).max() < 0.3 * pitch, path.name
-    assert found_any >= 4
+BOOFCV_REGULAR = DiskGridSpec(cols=10, rows=8, spacing=0.025, radius=0.0075, margin=0.0075,
+                              orientationMarker=False)
+# A wrong id puts a disk a whole pitch (26-54 px here) from where a homography of the grid
+# puts it; the lens's distortion alone leaves <= 1.4 px (measured), so 0.1 pitch separates.
+HOMOGRAPHY_RESIDUAL_TOL_PITCH = 0.1
 
 
-def test_real_circle_grids_never_get_false_ids(shared_data):
-    """Whatever the detector says on BoofCV's real circle grids, it never gives ids that
-    break the grid: either nothing (with a message) or a whole, regular 10x8 grid."""
+def test_real_regular_circle_grids_every_disk_right_ids(shared_data):
+    """BoofCV's 10x8 regular circle grid (no dot, glare and shade on the JPEGs): every disk
+    of every view, ids forming the grid, disk 0 at the image's top-left corner of it."""
     folder = shared_data / "boofcv-mono-calibration" / "Sony_DSC-HX5V_CircleRegular"
-    spec = DiskGridSpec(cols=10, rows=8, spacing=0.025, radius=0.0075, margin=0.0075,
-                        orientationMarker=False)
-    for path in sorted(folder.glob("image*.jpg")):
-        found = disks.detect_disks(cv2.imread(str(path)), spec)
-        assert len(found.ids) in (0, 80), path.name
-        assert len(found.ids) or found.messages, path.name
-        assert found.num_ellipses >= 50, path.name        # most disks are seen as ellipses
+    paths = sorted(folder.glob("image*.jpg"))
+    assert len(paths) == 6
+    for path in paths:
+        found = disks.detect_disks(cv2.imread(str(path)), BOOFCV_REGULAR)
+        # 80 measured on all six (the local-contrast pass finds the disks dimmed by glare)
+        assert list(found.ids) == list(range(80)), (path.name, found.messages)
+        grid = np.column_stack([found.ids % 10, found.ids // 10]).astype(float)
+        H, _ = cv2.findHomography(grid, found.centres, 0)
+        predicted = cv2.perspectiveTransform(grid[None], H)[0]
+        pitch = np.median(np.linalg.norm(np.diff(found.centres.reshape(8, 10, 2), axis=1), axis=-1))
+        residual = np.linalg.norm(predicted - found.centres, axis=1).max()
+        assert residual < HOMOGRAPHY_RESIDUAL_TOL_PITCH * pitch, path.name
+        first = predicted[0]
+        corners = predicted[[9, 70, 79]]
+        assert np.all(first.sum() < corners.sum(axis=1)), path.name
+
+
+def test_partial_grid_without_dot_spanning_the_grid_keeps_true_ids():
+    """No dot, several disks lost (painted over): the lattice still spans every row and
+    column, so its place is fixed; the lost disks are refound or simply have no id."""
+    spec = DiskGridSpec(orientationMarker=False)
+    image, truth = rendered(spec, (0.3, 0.0, 0.1), 0.5)
+    image = image.copy()
+    lost = [9, 10, 23, 31]
+    paper = int(np.percentile(image, 90))          # most of the image is the board
+    for k in lost:                      # paint the disk the paper's colour
+        x, y = truth.centres[k]
+        cv2.circle(image, (int(round(x)), int(round(y))), 24, paper, -1)
+    found = disks.detect_disks(image, spec)
+    assert set(found.ids) == set(range(42)) - set(lost), found.messages
+    assert centre_errors(found, truth).max() < CENTRE_MAX_TOL_PX
+
+
+def test_partial_grid_without_dot_missing_a_row_is_refused():
+    spec = DiskGridSpec(orientationMarker=False)
+    image, _ = rendered(spec, (0.0, 0.0, 0.0), 0.35, shift=(0.0, -0.07))
+    found = disks.detect_disks(image, spec)
+    assert len(found.ids) == 0
+    assert any("every row and column" in m for m in found.messages)
