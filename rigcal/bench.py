@@ -11,6 +11,7 @@ runs one.
 from __future__ import annotations
 
 import argparse
+import importlib
 import time
 from typing import Callable
 
@@ -63,14 +64,19 @@ def bench_projection(*, points: int = 1_000_000, seed: int = 1) -> str:
     return (f"### Projection, {points:,} points (min of 5 runs)\n\n" + "\n".join(rows) + "\n")
 
 
-from rigcal.rig.bench_disks import bench_disks  # noqa: E402
-from rigcal.rig.bench_rig import bench_rig  # noqa: E402
-
-BENCHMARKS: dict[str, Callable[[], str]] = {
-    "projection": bench_projection,
-    "disks": bench_disks,
-    "rig": bench_rig,
+#: name -> "module:function" returning a markdown string; imported only when run.
+BENCHMARKS: dict[str, str] = {
+    "projection": "rigcal.bench:bench_projection",
+    "disks": "rigcal.rig.bench_disks:bench_disks",
+    "rig": "rigcal.rig.bench_rig:bench_rig",
+    "recon": "rigcal.recon.bench_recon:bench_recon",
 }
+
+
+def benchmark(name: str) -> Callable[[], str]:
+    """The function registered under `name`."""
+    module, function = BENCHMARKS[name].split(":")
+    return getattr(importlib.import_module(module), function)
 
 
 def main(argv=None) -> int:
@@ -83,7 +89,7 @@ def main(argv=None) -> int:
     if unknown:
         parser.error(f"unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(BENCHMARKS)}")
     for name in args.names or list(BENCHMARKS):
-        print(BENCHMARKS[name]())
+        print(benchmark(name)(), flush=True)
     return 0
 
 
