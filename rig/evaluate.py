@@ -34,6 +34,7 @@ import numpy as np
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.camera import CameraRig
+from rigcal.calib.models import unproject
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import METHODS, RigCalibration, RigOptions, initial, one, refine
@@ -152,6 +153,10 @@ def triangulate_in_rig(rig: CameraRig, pixels) -> np.ndarray:
         raise InputError(f"must have shape ({len(cameras)}, P, 2), got {pixels.shape}",
                          source="pixels")
     points = np.full((pixels.shape[1], 3), np.nan)
+    # a pixel its model cannot unproject (outside the model's valid field) is unseen
+    rays = np.stack([unproject(pixels[c], camera.model, camera.params)
+                     for c, camera in enumerate(cameras)])
+    pixels = np.where(np.all(np.isfinite(rays), axis=-1, keepdims=True), pixels, np.nan)
     if len(cameras) == 2:
         both = np.all(np.isfinite(pixels), axis=(0, 2))
         if not both.any():

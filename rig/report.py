@@ -227,12 +227,12 @@ def _shrinks(field: str, words: str) -> Callable[[_Facts], list[str]]:
         for method in ("INITIAL", "LM", "SLM"):
             series = _accuracy_series(f.evaluation, method, field)
             if len(series) >= 3 and series[-1][1] > SHRINK_RATIO * series[0][1]:
-                stuck.append(f"{method} {series[0][1] * 1e3:.4f} → {series[-1][1] * 1e3:.4f} mm")
+                stuck.append(f"{method} {series[0][1] * 1e3:.4f} mm at k = {series[0][0]}, "
+                             f"{series[-1][1] * 1e3:.4f} mm at k = {series[-1][0]}")
         if not stuck:
             return []
-        return [f"{words} did not shrink with more positions ({'; '.join(stuck)}, k = 1 → "
-                f"{max(f.evaluation.ks)}): the held-out pixel noise, not the calibration, may "
-                f"dominate the held-out error."]
+        return [f"{words} did not shrink with more positions ({'; '.join(stuck)}): the "
+                f"held-out pixel noise, not the calibration, may dominate the held-out error."]
     return rule
 
 
@@ -268,10 +268,11 @@ def _uncertainty(f: _Facts) -> list[str]:
     messages = []
     for c in f.cameras:
         std = c.uncertainty_px
-        if not np.all(np.isfinite(std)):
-            continue
         centre = std[std.shape[0] // 2, std.shape[1] // 2]
-        corners = max(std[0, 0], std[0, -1], std[-1, 0], std[-1, -1])
+        corners = np.array([std[0, 0], std[0, -1], std[-1, 0], std[-1, -1]])
+        if not np.isfinite(centre) or not np.any(np.isfinite(corners)):
+            continue
+        corners = float(np.nanmax(corners))
         if centre > 0 and corners > CORNER_UNCERTAINTY_RATIO * centre:
             messages.append(f"{c.camera.name}: projection uncertainty in the corners "
                             f"({corners:.3f} px) is {corners / centre:.1f}× the centre's.")
@@ -456,7 +457,7 @@ def _figures(evaluation, calibration, subset, cameras, rms, flagged, held_out_po
                       figures.rig_geometry(calibration.rig, calibration.rig_from_target,
                                            subset.target_points, held_out=held_out_points)))
     for c, facts in enumerate(cameras):
-        if np.all(np.isfinite(facts.uncertainty_px)):
+        if np.any(np.isfinite(facts.uncertainty_px)):  # NaN where a pixel cannot unproject
             out.append(Figure(f"uncertainty_{c}", "uncertainty", f"{facts.camera.name}: "
                               "projection std from the intrinsics' covariance (see the note).",
                               figures.uncertainty_map(facts.camera, facts.grid_x,

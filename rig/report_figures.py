@@ -148,12 +148,14 @@ def coverage(camera: Camera, pixels: np.ndarray, occupied: np.ndarray) -> bytes:
 
 
 def _frustum(camera: Camera, depth: float) -> np.ndarray:
-    """(5, 3) camera centre and the 4 image corners at `depth`, in the rig frame."""
-    from rigcal.calib.models import unproject
+    """(5, 3) camera centre and the 4 image corners at `depth`, in the rig frame.  Drawn
+    with the pinhole part (fx, fy, cx, cy: every model's first four parameters), which
+    stays finite where a distortion model cannot unproject the corners."""
     width, height = camera.image_size
+    fx, fy, cx, cy = camera.params[:4]
     corners = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5],
                         [-0.5, height - 0.5]])
-    rays = unproject(corners, camera.model, camera.params)
+    rays = np.column_stack([(corners[:, 0] - cx) / fx, (corners[:, 1] - cy) / fy, np.ones(4)])
     in_cam = np.vstack([np.zeros(3), rays * depth])
     return poses.transform(*poses.invert(*camera.cam_from_rig), in_cam)
 
@@ -198,6 +200,7 @@ def uncertainty_map(camera: Camera, grid_x: np.ndarray, grid_y: np.ndarray,
     """Contours of the projection std (px) over the imager (std_px (rows, cols) at the
     grid_x (cols,), grid_y (rows,) pixel centres)."""
     fig, ax = plt.subplots(layout="constrained", figsize=(5.2, 4.2))
+    std_px = np.ma.masked_invalid(std_px)  # blank where the model cannot unproject
     filled = ax.contourf(grid_x, grid_y, std_px, levels=12, cmap="magma_r")
     lines = ax.contour(grid_x, grid_y, std_px, levels=6, colors="k", linewidths=0.5)
     ax.clabel(lines, fontsize=7, fmt="%.3f")

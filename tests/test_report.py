@@ -162,3 +162,48 @@ def test_report_command(tmp_path):
     with pytest.raises(SystemExit) as info:  # argparse: -o is required
         main(["report", str(session), "--max-positions", "2"])
     assert info.value.code == 2
+
+
+# ------------------------------------------------------------ real data --
+
+def euroc_observations(folder):
+    """EuRoC cam_april: 30 synchronized AprilGrid detections per camera (Kalibr csv:
+    pixel kp_x kp_y, board point p_x p_y p_z in metres); point = 4 tag_id + corner."""
+    per_camera, points = [], {}
+    for camera in ("cam0", "cam1"):
+        frames = {}
+        for path in sorted((folder / "cam_april" / camera).glob("*.csv")):
+            rows = np.loadtxt(path, delimiter=",", comments="#", ndmin=2)
+            frames[path.stem] = rows
+            for row in rows:
+                points[int(row[10]) * 4 + int(row[11])] = row[7:10]
+        per_camera.append(frames)
+    stems = sorted(set(per_camera[0]) & set(per_camera[1]))
+    ids = sorted(points)
+    index = {i: k for k, i in enumerate(ids)}
+    pixels = np.full((2, len(stems), len(ids), 2), np.nan)
+    for c, frames in enumerate(per_camera):
+        for j, stem in enumerate(stems):
+            rows = frames[stem]
+            pixels[c, j, [index[int(t) * 4 + int(k)] for t, k in rows[:, 10:12]]] = rows[:, 5:7]
+    return from_arrays(np.array([points[i] for i in ids]), pixels, models=["opencv4"] * 2,
+                       image_sizes=[(752, 480)] * 2, camera_names=["cam0", "cam1"],
+                       position_names=[s[-12:] for s in stems])
+
+
+def test_report_runs_end_to_end_on_real_euroc_stereo(shared_data, tmp_path):
+    folder = shared_data / "euroc-cam-april-aprilgrid"
+    if not folder.is_dir():
+        pytest.skip("euroc-cam-april-aprilgrid not present")
+    data = euroc_observations(folder)
+    assert data.num_positions == 30 and data.planar
+    evaluation = evaluate(data, split_positions(data.num_positions, held_out_fraction=0.3,
+                                                seed=1),
+                          EvaluationOptions(max_positions=5, methods=("INITIAL", "SLM")))
+    # EuRoC's 30 frames span 1.5 s of a slow motion: nearly one pose, so Zhang is
+    # degenerate for small k. The protocol must record that, and still evaluate the rest.
+    assert all(r.ok or r.error for r in evaluation.rows)
+    slm = evaluation.row("SLM", 3)
+    assert slm.ok and np.isfinite(slm.accuracy.delta_m) and slm.accuracy.num_points > 500
+    index = write_report(build_report(data, evaluation, source=str(folder)), tmp_path / "r")
+    assert index.exists() and len(list((index.parent / "figures").glob("*.png"))) >= 11
