@@ -115,6 +115,11 @@ class BundleOptions:
     linear_solver        "auto" (by size; reported in the result) or one of LINEAR_SOLVERS
     compute_covariance   compute parameter standard deviations and the covariance
     num_threads          Ceres threads; None: every CPU
+    group_views          one Ceres residual block per view (camera, position) holding all
+                         its observations (fast); False: one block per observation.  With a
+                         robust loss every observation is its own block regardless (the loss
+                         acts on each point's squared error).  Same least-squares problem
+                         either way.
     """
 
     vary_intrinsics: bool = True
@@ -133,6 +138,7 @@ class BundleOptions:
     linear_solver: str = "auto"
     compute_covariance: bool = False
     num_threads: int | None = None
+    group_views: bool = True
 
 
 class ParameterLabel(NamedTuple):
@@ -476,6 +482,7 @@ def _native_options(options: BundleOptions, fixed: list[np.ndarray]) -> "_bundle
     native.linear_solver = options.linear_solver
     native.compute_covariance = bool(options.compute_covariance)
     native.num_threads = int(options.num_threads or os.cpu_count() or 1)
+    native.group_views = bool(options.group_views)
     return native
 
 

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rigcal.calib import project, unproject
+from rigcal.calib import _bundle, model_info, models, project, unproject
 from rigcal.calib.bench_bundle import IMAGE_SIZE, make_synthetic_rig
 from rigcal.calib.bundle import (BundleOptions, BundleProblem, Observations, bundle_adjust)
 from rigcal.calib.poses import matrix_from_pose, rotvec_from_matrix
@@ -418,3 +418,103 @@ def test_rejecting_almost_everything_is_reported_not_a_crash(threshold_px, statu
     assert result.covariance_status.startswith(status)
     assert result.outliers.mean() > 0.9
     assert result.warnings and all("inlier observations" in w for w in result.warnings)
+
+
+# ------------------------------------------------- residual blocks, Jacobians --
+
+def residual_blocks(result) -> int:
+    """The number of Ceres residual blocks, from its full report."""
+    line = next(line for line in result.report.splitlines()
+                if line.startswith("Residual blocks"))
+    return int(line.split()[2])
+
+
+# Both groupings are the same least-squares problem (the same normal equations
+# in another row order), so from the same start Ceres takes the same steps and
+# the solutions agree to round-off: measured ~1e-12 relative / px / m.  (Pushed
+# to tolerances ~0 both instead wander along the flattest direction to ~1e-7:
+# that floor is the problem's conditioning, not a difference between them.)
+SAME_SOLUTION_REL = 1e-9
+SAME_SOLUTION_PX = 1e-9
+SAME_SOLUTION_POSE = 1e-9  # m and rad
+
+
+def test_view_blocks_and_observation_blocks_give_the_same_solution():
+    rig = make_synthetic_rig(models=["opencv5", "personnaz"], num_positions=6, seed=61,
+                             rows=9, cols=7, noise_px=NOISE_PX)
+    views = bundle_adjust(rig.problem, BundleOptions())
+    points = bundle_adjust(rig.problem, BundleOptions(group_views=False))
+    obs = rig.problem.observations
+    assert residual_blocks(points) == obs.camera.size
+    assert residual_blocks(views) == np.unique(np.stack([obs.camera, obs.position]), axis=1).shape[1]
+    assert views.converged and points.converged and views.iterations == points.iterations
+    for a, b in zip(views.intrinsics, points.intrinsics):
+        np.testing.assert_allclose(a, b, rtol=SAME_SOLUTION_REL, atol=0)
+    np.testing.assert_allclose(views.residuals, points.residuals, rtol=0, atol=SAME_SOLUTION_PX)
+    for a, b in ((views.cam_from_rig, points.cam_from_rig),
+                 (views.rig_from_target, points.rig_from_target)):
+        assert np.abs(a.t - b.t).max() < SAME_SOLUTION_POSE
+        assert np.abs(rotation_errors_rad(a.R, b.R)).max() < SAME_SOLUTION_POSE
+    np.testing.assert_allclose(views.final_cost, points.final_cost, rtol=SAME_SOLUTION_REL)
+
+
+def test_robust_loss_uses_one_block_per_observation():
+    rig = make_synthetic_rig(models=["opencv5"], num_positions=3, seed=62, rows=5, cols=4)
+    result = bundle_adjust(rig.problem, BundleOptions(loss="huber"))
+    assert residual_blocks(result) == rig.problem.observations.camera.size
+
+
+def _unit_quaternion(rng, angle_rad):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return np.r_[np.cos(angle_rad / 2), np.sin(angle_rad / 2) * axis]
+
+
+def _model_intrinsics(name: str) -> np.ndarray:
+    """Intrinsics with every distortion term active, small enough to stay monotonic."""
+    info = model_info(name)
+    values = np.array([900.0, 905.0, 640.0, 480.0] + [0.0] * (info.num_params - 4))
+    extras = {"s": 0.5, "k1": -4e-5 if name == "personnaz" else -0.2,
+              "k2": -5e-8 if name == "personnaz" else 0.05, "xc": 650.0, "yc": 470.0}
+    for i, param in enumerate(info.param_names[4:], start=4):
+        values[i] = extras.get(param, 0.01 * (-1) ** i)
+    return values
+
+
+# Analytic and autodiff Jacobians are the same derivatives in a different
+# order of floating-point operations: measured <= 2e-14 of each block's largest
+# entry over the registry; a wrong term is O(1).
+JACOBIAN_REL = 1e-11
+
+
+@pytest.mark.parametrize("model", [info.name for info in models()])
+def test_analytic_view_jacobians_match_autodiff(model):
+    rng = np.random.default_rng(63)
+    count = 7
+    cam_pose = np.r_[_unit_quaternion(rng, 0.1), 0.1, -0.02, 0.01]
+    pos_pose = np.r_[_unit_quaternion(rng, 0.3), 0.05, 0.02, 1.2]
+    points = np.c_[rng.uniform(-0.3, 0.3, (count, 2)), np.zeros(count)]
+    pixels = rng.uniform(0, 1000, (count, 2))
+    sqrt_weights = rng.uniform(0.5, 2.0, count)
+    args = (model, _model_intrinsics(model), cam_pose, pos_pose, points, pixels, sqrt_weights)
+    ok, residuals, jacobians = _bundle.evaluate_view(*args, False)
+    ok_ref, residuals_ref, jacobians_ref = _bundle.evaluate_view(*args, True)
+    assert ok and ok_ref
+    np.testing.assert_allclose(residuals, residuals_ref, rtol=0,
+                               atol=JACOBIAN_REL * np.abs(residuals_ref).max())
+    for block, (J, J_ref) in enumerate(zip(jacobians, jacobians_ref)):
+        assert np.abs(J_ref).max() > 0, block
+        np.testing.assert_allclose(J, J_ref, rtol=0, atol=JACOBIAN_REL * np.abs(J_ref).max(),
+                                   err_msg=f"block {block}")
+
+
+def test_ceres_warnings_do_not_reach_stderr(capfd):
+    """A rank-deficient covariance is a status in the result, not glog noise."""
+    truth = [900.0, 905.0, 640.0, 480.0, 0.5, 0.0, 0.0, 650.0, 470.0]
+    rig = make_synthetic_rig(models=["personnaz"], num_positions=4, seed=64,
+                             intrinsics=[truth], rows=6, cols=5)
+    start = [np.where(np.isin(np.arange(9), [5, 6]), 0.0, rig.problem.intrinsics[0])]
+    result = bundle_adjust(dataclasses.replace(rig.problem, intrinsics=start),
+                           BundleOptions(compute_covariance=True, fixed_intrinsics=("k1", "k2")))
+    assert result.covariance_status.startswith("failed")
+    assert capfd.readouterr().err == ""

@@ -19,8 +19,19 @@
 // perturbation by the rotation vector 2d.  Covariances are returned in the
 // tangent (w, t) with w = 2d (radians), i.e. R <- Exp(w) R, t <- t + dt.
 //
-// Residual: Personnaz eq. (5), chi = sum_l ||x_l - x^_l||^2, one 2-vector per
-// observation, scaled by sqrt(weight).
+// Residual: Personnaz eq. (5), chi = sum_l ||x_l - x^_l||^2, a 2-vector per
+// observation scaled by sqrt(weight).  Residual blocks (ViewReprojectionCost):
+// one per VIEW (camera c, position j) holding all its observations, 2 P_view
+// residuals over the blocks (intrinsics[c], cam_from_rig[c],
+// rig_from_target[j]); this cuts Ceres' per-block work (evaluation calls,
+// manifold Jacobian products, Schur bookkeeping) by the points per view.  A
+// robust loss acts on a block's whole squared norm, so with a loss (and when
+// asked, group_views = false) each observation is its own block instead.
+// Jacobians are analytic (the chain rule below), not autodiff over the whole
+// chain: the poses' rotation matrices are formed once per block, only
+// d pixel / d (x_cam, intrinsics) goes through a ceres::Jet (the model's
+// templated Project), and d x_cam / d (q, t) is written out.  The autodiff
+// functor (ReprojectionError) is kept as the reference the tests compare to.
 //
 // Safety (Ceres CHECKs this usage can reach, and why they cannot fire):
 //   - parameter blocks are preallocated and never reallocated (stable
@@ -34,6 +45,7 @@
 //     which is reported as a status).
 #include <ceres/ceres.h>
 #include <ceres/rotation.h>
+#include <glog/logging.h>
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
@@ -112,11 +124,167 @@ struct ReprojectionError {
   double sqrt_weight_;
 };
 
+// ------------------------------------------------- analytic view residual --
+
+// R(q) of a unit quaternion (w, x, y, z), row major: the same polynomial as
+// ceres::UnitQuaternionRotatePoint, R x = x + 2 w (v × x) + 2 v × (v × x).
+void RotationFromUnitQuaternion(const double* q, double* R) {
+  const double w = q[0], a = q[1], b = q[2], c = q[3];
+  R[0] = 1 - 2 * (b * b + c * c), R[1] = 2 * (a * b - w * c), R[2] = 2 * (a * c + w * b);
+  R[3] = 2 * (a * b + w * c), R[4] = 1 - 2 * (a * a + c * c), R[5] = 2 * (b * c - w * a);
+  R[6] = 2 * (a * c - w * b), R[7] = 2 * (b * c + w * a), R[8] = 1 - 2 * (a * a + b * b);
+}
+
+// y = R x + t.
+inline void Transform(const double* R, const double* t, const double* x, double* y) {
+  for (int r = 0; r < 3; ++r) y[r] = R[3 * r] * x[0] + R[3 * r + 1] * x[1] + R[3 * r + 2] * x[2] + t[r];
+}
+
+// D = d (R(q) x) / dq (3x4, row major) for the polynomial above, as a function
+// on all of R^4 (Ceres' QuaternionManifold then multiplies by its
+// PlusJacobian): with v = (q1, q2, q3),
+//   d/dw = 2 v × x,   d/dv = -2 w [x]× + 2 ((v·x) I + v x^T - 2 x v^T).
+void RotatedPointQuaternionJacobian(const double* q, const double* x, double* D) {
+  const double w = q[0], v[3] = {q[1], q[2], q[3]};
+  const double vx = v[0] * x[0] + v[1] * x[1] + v[2] * x[2];
+  const double cross[3] = {v[1] * x[2] - v[2] * x[1], v[2] * x[0] - v[0] * x[2],
+                           v[0] * x[1] - v[1] * x[0]};
+  const double skew_x[3][3] = {{0, -x[2], x[1]}, {x[2], 0, -x[0]}, {-x[1], x[0], 0}};
+  for (int r = 0; r < 3; ++r) {
+    D[4 * r] = 2 * cross[r];
+    for (int s = 0; s < 3; ++s)
+      D[4 * r + 1 + s] = -2 * w * skew_x[r][s] +
+                         2 * ((r == s ? vx : 0.0) + v[r] * x[s] - 2 * x[r] * v[s]);
+  }
+}
+
+// One pose block's Jacobian rows for one observation: out (2x7 at row
+// stride 7) = [A D, A] with A (2x3) = d residual / d (the pose's output point),
+// D (3x4) = d (R(q) x) / dq.
+void PoseJacobianRows(const double* A, const double* D, double* out) {
+  for (int r = 0; r < 2; ++r) {
+    for (int s = 0; s < 4; ++s)
+      out[kPoseSize * r + s] =
+          A[3 * r] * D[s] + A[3 * r + 1] * D[4 + s] + A[3 * r + 2] * D[8 + s];
+    for (int s = 0; s < 3; ++s) out[kPoseSize * r + 4 + s] = A[3 * r + s];
+  }
+}
+
+// Personnaz eq. (5) for the observations of one view (camera c, position j),
+// residuals (2 P,) = sqrt(w_k) (x^_k - x_k), with analytic Jacobians:
+//   x_rig = R_j X + t_j,  x_cam = R_c x_rig + t_c,  x^ = Model::Project(K, x_cam),
+//   d r / d K       = sqrt(w) d x^ / d K                       (Jet over x_cam, K)
+//   d r / d (q_c, t_c) = A [D(q_c, x_rig), I],     A = sqrt(w) d x^ / d x_cam
+//   d r / d (q_j, t_j) = A R_c [D(q_j, X), I].
+template <class Model>
+class ViewReprojectionCost final : public ceres::CostFunction {
+ public:
+  static constexpr int kN = Model::kNumParams;
+  using Jet = ceres::Jet<double, 3 + kN>;  // derivatives wrt x_cam (3), intrinsics (N)
+
+  // points (P, 3) in the target frame, observed (P, 2) px, sqrt_weights (P,).
+  ViewReprojectionCost(std::vector<double> points, std::vector<double> observed,
+                       std::vector<double> sqrt_weights)
+      : points_(std::move(points)), observed_(std::move(observed)),
+        sqrt_weights_(std::move(sqrt_weights)) {
+    set_num_residuals(2 * static_cast<int>(sqrt_weights_.size()));
+    *mutable_parameter_block_sizes() = {kN, kPoseSize, kPoseSize};
+  }
+
+  bool Evaluate(double const* const* parameters, double* residuals,
+                double** jacobians) const override {
+    const double* intrinsics = parameters[0];
+    const double* cam = parameters[1];
+    const double* pos = parameters[2];
+    double R_cam[9], R_pos[9];
+    RotationFromUnitQuaternion(cam, R_cam);
+    RotationFromUnitQuaternion(pos, R_pos);
+    const bool any_jacobian =
+        jacobians != nullptr && (jacobians[0] || jacobians[1] || jacobians[2]);
+    for (size_t k = 0; k < sqrt_weights_.size(); ++k) {
+      const double* X = &points_[3 * k];
+      double x_rig[3], x_cam[3];
+      Transform(R_pos, pos + 4, X, x_rig);
+      Transform(R_cam, cam + 4, x_rig, x_cam);
+      const bool ok = any_jacobian
+                          ? PointWithJacobians(k, intrinsics, cam, pos, R_cam, X, x_rig, x_cam,
+                                               residuals, jacobians)
+                          : PointResidual(k, intrinsics, x_cam, residuals);
+      if (!ok) return false;  // not imageable: Ceres rejects the step
+    }
+    return true;
+  }
+
+ private:
+  bool PointResidual(size_t k, const double* intrinsics, const double* x_cam,
+                     double* residuals) const {
+    double pixel[2];
+    if (!Model::Project(intrinsics, x_cam, pixel)) return false;
+    for (int r = 0; r < 2; ++r)
+      residuals[2 * k + r] = sqrt_weights_[k] * (pixel[r] - observed_[2 * k + r]);
+    return true;
+  }
+
+  bool PointWithJacobians(size_t k, const double* intrinsics, const double* cam,
+                          const double* pos, const double* R_cam, const double* X,
+                          const double* x_rig, const double* x_cam, double* residuals,
+                          double** jacobians) const {
+    Jet K[kN], point[3], pixel[2];
+    for (int i = 0; i < kN; ++i) K[i] = Jet(intrinsics[i], 3 + i);
+    for (int i = 0; i < 3; ++i) point[i] = Jet(x_cam[i], i);
+    if (!Model::Project(K, point, pixel)) return false;
+    const double s = sqrt_weights_[k];
+    double A[6];  // sqrt(w) d x^ / d x_cam, 2x3
+    for (int r = 0; r < 2; ++r) {
+      residuals[2 * k + r] = s * (pixel[r].a - observed_[2 * k + r]);
+      for (int i = 0; i < 3; ++i) A[3 * r + i] = s * pixel[r].v[i];
+    }
+    if (jacobians[0])
+      for (int r = 0; r < 2; ++r)
+        for (int i = 0; i < kN; ++i) jacobians[0][(2 * k + r) * kN + i] = s * pixel[r].v[3 + i];
+    double D[12];
+    if (jacobians[1]) {
+      RotatedPointQuaternionJacobian(cam, x_rig, D);
+      PoseJacobianRows(A, D, jacobians[1] + 2 * k * kPoseSize);
+    }
+    if (jacobians[2]) {
+      double AR[6];  // A R_cam
+      for (int r = 0; r < 2; ++r)
+        for (int i = 0; i < 3; ++i)
+          AR[3 * r + i] = A[3 * r] * R_cam[i] + A[3 * r + 1] * R_cam[3 + i] +
+                          A[3 * r + 2] * R_cam[6 + i];
+      RotatedPointQuaternionJacobian(pos, X, D);
+      PoseJacobianRows(AR, D, jacobians[2] + 2 * k * kPoseSize);
+    }
+    return true;
+  }
+
+  std::vector<double> points_, observed_, sqrt_weights_;
+};
+
+// The observations of one residual block, in the view cost's layout.
+struct BlockData {
+  std::vector<double> points, observed, sqrt_weights;
+};
+
+template <class Model>
+ceres::CostFunction* MakeViewCost(BlockData data) {
+  return new ViewReprojectionCost<Model>(std::move(data.points), std::move(data.observed),
+                                         std::move(data.sqrt_weights));
+}
+
+template <class Model>
+ceres::CostFunction* MakeAutoDiffCost(BlockData data) {  // one observation; the reference
+  return ReprojectionError<Model>::Create(data.points.data(), data.observed.data(),
+                                          data.sqrt_weights[0]);
+}
+
 // What the solver needs of a model, one row per registered model.
 struct ModelOps {
   std::string name;
   int num_params;
-  ceres::CostFunction* (*make_cost)(const double* point, const double* observed, double sqrt_w);
+  ceres::CostFunction* (*make_view_cost)(BlockData data);
+  ceres::CostFunction* (*make_autodiff_cost)(BlockData data);
   bool (*project)(const double* intrinsics, const double* cam_from_rig,
                   const double* rig_from_target, const double* point, double* pixel);
 };
@@ -126,8 +294,8 @@ const std::vector<ModelOps>& ModelTable() {
     auto* t = new std::vector<ModelOps>();
     ForEachModel([t](auto model) {
       using Model = decltype(model);
-      t->push_back({Model::kName, Model::kNumParams, &ReprojectionError<Model>::Create,
-                    &ProjectTargetPoint<Model, double>});
+      t->push_back({Model::kName, Model::kNumParams, &MakeViewCost<Model>,
+                    &MakeAutoDiffCost<Model>, &ProjectTargetPoint<Model, double>});
     });
     return t;
   }();
@@ -160,6 +328,7 @@ struct SolveOptions {
   std::string linear_solver = "auto";  // or a Ceres name, e.g. "DENSE_SCHUR"
   bool compute_covariance = false;
   int num_threads = 1;
+  bool group_views = true;  // one residual block per view (without a robust loss)
 };
 
 struct Observations {
@@ -219,6 +388,14 @@ struct SolveOutput {
 
 // ---------------------------------------------------------------- solver --
 
+// The observations (indices k) of one residual block and its Ceres id
+// (nullptr once every observation was rejected).
+struct ResidualGroup {
+  int64_t camera, position;
+  std::vector<size_t> observations;
+  ceres::ResidualBlockId id;
+};
+
 class BundleAdjuster {
  public:
   BundleAdjuster(Parameters params, Observations obs, SolveOptions options)
@@ -270,19 +447,48 @@ class BundleAdjuster {
     return nullptr;
   }
 
-  void AddResiduals() {
-    // One loss shared by all residuals; the problem deletes it once.  Python
-    // guarantees K >= 1, so it is always owned.
-    ceres::LossFunction* loss = MakeLoss();
-    ids_.assign(obs_.size(), nullptr);
+  // The observations of each residual block: per view (camera, position) in
+  // order of first appearance, or one per observation (with a robust loss,
+  // which must act per point, or when asked).
+  void GroupObservations() {
+    const bool per_view = options_.group_views && options_.loss == "none";
+    std::vector<std::vector<int64_t>> slot(p_.intrinsics.size(),
+                                           std::vector<int64_t>(p_.rig_from_target.size(), -1));
     for (size_t k = 0; k < obs_.size(); ++k) {
-      const auto c = obs_.camera[k], j = obs_.position[k], i = obs_.point[k];
-      ceres::CostFunction* cost = p_.models[c]->make_cost(
-          &p_.points[3 * i], &obs_.pixels[2 * k], std::sqrt(obs_.weights[k]));
-      ids_[k] = problem_.AddResidualBlock(cost, loss, p_.intrinsics[c].data(),
-                                          p_.cam_from_rig[c].data(),
-                                          p_.rig_from_target[j].data());
+      int64_t& g = slot[obs_.camera[k]][obs_.position[k]];
+      if (!per_view || g < 0) {
+        g = static_cast<int64_t>(groups_.size());
+        groups_.push_back({obs_.camera[k], obs_.position[k], {}, nullptr});
+      }
+      groups_[g].observations.push_back(k);
     }
+  }
+
+  void AddResiduals() {
+    // One loss shared by all residuals; the problem reference-counts and
+    // deletes it once its last block is gone.
+    loss_ = MakeLoss();
+    rejected_.assign(obs_.size(), false);
+    GroupObservations();
+    for (auto& group : groups_) group.id = AddGroup(group);
+  }
+
+  // Adds the group's not-rejected observations as one residual block;
+  // nullptr when none is left.
+  ceres::ResidualBlockId AddGroup(const ResidualGroup& group) {
+    BlockData data;
+    for (size_t k : group.observations) {
+      if (rejected_[k]) continue;
+      const double* X = &p_.points[3 * obs_.point[k]];
+      data.points.insert(data.points.end(), X, X + 3);
+      data.observed.insert(data.observed.end(), &obs_.pixels[2 * k], &obs_.pixels[2 * k + 2]);
+      data.sqrt_weights.push_back(std::sqrt(obs_.weights[k]));
+    }
+    if (data.sqrt_weights.empty()) return nullptr;
+    const auto c = group.camera;
+    return problem_.AddResidualBlock(p_.models[c]->make_view_cost(std::move(data)), loss_,
+                                     p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
+                                     p_.rig_from_target[group.position].data());
   }
 
   bool IntrinsicsFree(size_t c) const {
@@ -397,18 +603,28 @@ class BundleAdjuster {
   }
 
   // Removes the observations whose pixel error exceeds the threshold (NaN,
-  // i.e. no longer imageable, counts as exceeding).  Returns how many.
+  // i.e. no longer imageable, counts as exceeding): a group that lost some is
+  // rebuilt from the rest (the new block is added before the old is removed,
+  // so that the shared loss's reference count never drops to zero while in
+  // use).  Returns how many were removed.
   int RejectOutliers(int round, std::vector<int>* outlier_round) {
     if (!std::isfinite(options_.outlier_threshold)) return 0;
     int rejected = 0;
-    for (size_t k = 0; k < obs_.size(); ++k) {
-      if ((*outlier_round)[k] >= 0) continue;
-      double residual[2];
-      const double error = PixelError(k, residual);
-      if (error <= options_.outlier_threshold) continue;
-      problem_.RemoveResidualBlock(ids_[k]);
-      (*outlier_round)[k] = round;
-      ++rejected;
+    for (auto& group : groups_) {
+      bool changed = false;
+      for (size_t k : group.observations) {
+        if (rejected_[k]) continue;
+        double residual[2];
+        if (PixelError(k, residual) <= options_.outlier_threshold) continue;
+        rejected_[k] = true;
+        (*outlier_round)[k] = round;
+        changed = true;
+        ++rejected;
+      }
+      if (!changed) continue;
+      ceres::ResidualBlockId old_id = group.id;
+      group.id = AddGroup(group);
+      problem_.RemoveResidualBlock(old_id);
     }
     return rejected;
   }
@@ -533,7 +749,9 @@ class BundleAdjuster {
   Observations obs_;
   SolveOptions options_;
   ceres::Problem problem_;
-  std::vector<ceres::ResidualBlockId> ids_;
+  std::vector<ResidualGroup> groups_;
+  std::vector<bool> rejected_;             // (K,) removed by the outlier loop
+  ceres::LossFunction* loss_ = nullptr;    // owned by problem_
 };
 
 // ------------------------------------------------------------- bindings --
@@ -629,10 +847,54 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
   return OutputToPython(out, num_obs, num_positions);
 }
 
+// Test hook (tests/test_bundle.py): residuals (2P,) and Jacobians [(2P, N),
+// (2P, 7), (2P, 7)] wrt (intrinsics, cam_from_rig, rig_from_target) of the
+// observations of one view, poses as 7-vectors (qw, qx, qy, qz, t), from the
+// analytic view block or from the per-observation autodiff reference.
+py::tuple EvaluateView(const std::string& model, const Array& intrinsics, const Array& cam_pose,
+                       const Array& pos_pose, const Array& points, const Array& pixels,
+                       const Array& sqrt_weights, bool autodiff) {
+  const ModelOps& ops = FindModel(model);
+  const auto count = static_cast<size_t>(sqrt_weights.size());
+  if (intrinsics.size() != ops.num_params || cam_pose.size() != kPoseSize ||
+      pos_pose.size() != kPoseSize || static_cast<size_t>(points.size()) != 3 * count ||
+      static_cast<size_t>(pixels.size()) != 2 * count || count == 0)
+    throw std::invalid_argument("evaluate_view: inconsistent sizes");
+  const int n = ops.num_params;
+  const auto rows = static_cast<py::ssize_t>(2 * count);
+  Array residuals(rows), J0({rows, py::ssize_t{n}}), J1({rows, py::ssize_t{kPoseSize}}),
+      J2({rows, py::ssize_t{kPoseSize}});
+  const double* parameters[3] = {intrinsics.data(), cam_pose.data(), pos_pose.data()};
+  bool ok = true;
+  auto evaluate = [&](BlockData data, size_t first) {
+    std::unique_ptr<ceres::CostFunction> cost(autodiff ? ops.make_autodiff_cost(std::move(data))
+                                                       : ops.make_view_cost(std::move(data)));
+    double* jacobians[3] = {J0.mutable_data() + 2 * first * n,
+                            J1.mutable_data() + 2 * first * kPoseSize,
+                            J2.mutable_data() + 2 * first * kPoseSize};
+    ok = cost->Evaluate(parameters, residuals.mutable_data() + 2 * first, jacobians) && ok;
+  };
+  auto block = [&](size_t k, size_t size) {
+    return BlockData{std::vector<double>(points.data() + 3 * k, points.data() + 3 * (k + size)),
+                     std::vector<double>(pixels.data() + 2 * k, pixels.data() + 2 * (k + size)),
+                     std::vector<double>(sqrt_weights.data() + k,
+                                         sqrt_weights.data() + k + size)};
+  };
+  if (autodiff)
+    for (size_t k = 0; k < count; ++k) evaluate(block(k, 1), k);
+  else
+    evaluate(block(0, count), 0);
+  return py::make_tuple(ok, residuals, py::make_tuple(J0, J1, J2));
+}
+
 }  // namespace
 }  // namespace rigcal
 
 PYBIND11_MODULE(_bundle, m) {
+  // Ceres logs through glog: its WARNINGs (e.g. a rank-deficient covariance,
+  // a linear solver falling back) are facts the result reports itself
+  // (covariance_status, warnings), so only errors reach stderr.
+  FLAGS_minloglevel = google::GLOG_ERROR;
   using rigcal::SolveOptions;
   m.doc() = "rigcal bundle adjuster (Ceres); use rigcal.calib.bundle instead";
   py::class_<SolveOptions>(m, "SolveOptions")
@@ -652,11 +914,15 @@ PYBIND11_MODULE(_bundle, m) {
       .def_readwrite("max_outlier_rounds", &SolveOptions::max_outlier_rounds)
       .def_readwrite("linear_solver", &SolveOptions::linear_solver)
       .def_readwrite("compute_covariance", &SolveOptions::compute_covariance)
-      .def_readwrite("num_threads", &SolveOptions::num_threads);
+      .def_readwrite("num_threads", &SolveOptions::num_threads)
+      .def_readwrite("group_views", &SolveOptions::group_views);
   m.def("solve", &rigcal::Solve, py::arg("models"), py::arg("intrinsics"), py::arg("cam_R"),
         py::arg("cam_t"), py::arg("pos_R"), py::arg("pos_t"), py::arg("points"),
         py::arg("obs_camera"), py::arg("obs_position"), py::arg("obs_point"), py::arg("pixels"),
         py::arg("weights"), py::arg("options"));
+  m.def("evaluate_view", &rigcal::EvaluateView, py::arg("model"), py::arg("intrinsics"),
+        py::arg("cam_pose"), py::arg("pos_pose"), py::arg("points"), py::arg("pixels"),
+        py::arg("sqrt_weights"), py::arg("autodiff"));
   m.def("sparse_available", [] {
     return ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE) ||
            ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::EIGEN_SPARSE);

@@ -363,20 +363,33 @@ struct Personnaz {
 // Like mrcal and cv2.projectPoints, points with z <= 0 are refused here.
 template <int kNumDistortion>
 struct OpenCvDistortion {
+  // Which optional groups the model has (mrcal's order): k3, the rational
+  // denominator k4..k6, the thin prism s1..s4.  Absent groups are skipped at
+  // compile time rather than evaluated on zeros: the result is bit-identical
+  // (the skipped terms are exact zeros and a division by exactly 1), only
+  // cheaper, which matters inside the bundle adjuster's Jacobians.
+  static constexpr bool kHasK3 = kNumDistortion >= 5;
+  static constexpr bool kHasRational = kNumDistortion >= 8;
+  static constexpr bool kHasThinPrism = kNumDistortion >= 12;
+
   template <typename T>
   void operator()(const T* d, const T& x, const T& y, T* xd, T* yd) const {
-    auto coef = [d](int i) { return i < kNumDistortion ? d[i] : T(0.0); };
     const T r2 = x * x + y * y;
     const T r4 = r2 * r2;
-    const T r6 = r4 * r2;
-    const T numerator = T(1.0) + coef(0) * r2 + coef(1) * r4 + coef(4) * r6;
-    const T denominator = T(1.0) + coef(5) * r2 + coef(6) * r4 + coef(7) * r6;
-    const T radial = numerator / denominator;
-    const T p1 = coef(2), p2 = coef(3);
-    *xd = x * radial + T(2.0) * p1 * x * y + p2 * (r2 + T(2.0) * x * x) + coef(8) * r2 +
-          coef(9) * r4;
-    *yd = y * radial + p1 * (r2 + T(2.0) * y * y) + T(2.0) * p2 * x * y + coef(10) * r2 +
-          coef(11) * r4;
+    T radial = T(1.0) + d[0] * r2 + d[1] * r4;
+    if constexpr (kHasK3) radial += d[4] * (r4 * r2);
+    if constexpr (kHasRational) {
+      const T r6 = r4 * r2;
+      radial /= T(1.0) + d[5] * r2 + d[6] * r4 + d[7] * r6;
+    }
+    const T p1 = d[2], p2 = d[3];
+    *xd = x * radial + T(2.0) * p1 * x * y + p2 * (r2 + T(2.0) * x * x);
+    *yd = y * radial + p1 * (r2 + T(2.0) * y * y) + T(2.0) * p2 * x * y;
+    if constexpr (kHasThinPrism) {
+      // same association as one expression: ((xd + s1 r2) + s2 r4)
+      *xd = *xd + d[8] * r2 + d[9] * r4;
+      *yd = *yd + d[10] * r2 + d[11] * r4;
+    }
   }
 };
 
