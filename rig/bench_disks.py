@@ -5,13 +5,13 @@
 Renders (targets.render) a 9x7 disk grid (40 mm pitch, 12 mm radius, orientation dot)
 through a 1280x1024 pinhole camera (f = 1400 px) at tilts 0..60 degrees, blur sigma
 0.5/1.0/1.5 px and noise 1/2/3 % of full scale; ground truth = the exact images of the
-disk centres. Rows: rigcal with the dual-conic fit and with the edge-point fit, both with
+disk centres. Rows: rigcal with the dual-conic fit and with the edge-point fit, each with
 the perspective bias removed (targets.disks.perspective_bias at the true camera and pose,
-as a converged calibration would), rigcal without the correction, and
+as a converged calibration would) and without the correction, and
 cv2.findCirclesGrid (symmetric grid, SimpleBlobDetector with its area window opened to
 the disks and closed to the dot), whose points are matched to the nearest true centre.
 Errors are |measured - true| in pixels; bias = |mean error vector|; ms = wall time per
-image (min of 3 runs).
+image (min of 2 runs; the raw and the bias-removed rows of a fit share one detection).
 
 The benchmark lives in rig/ because it builds cameras with calib/ (targets/ imports none of it).
 """
@@ -60,7 +60,7 @@ def _scenes(seed: int):
     return scenes
 
 
-def _timed(function, repeats: int = 3):
+def _timed(function, repeats: int = 2):
     best, result = np.inf, None
     for _ in range(repeats):
         start = time.perf_counter()
@@ -69,14 +69,15 @@ def _timed(function, repeats: int = 3):
     return result, best
 
 
-def _rigcal(fit: str, corrected: bool):
+def _rigcal(fit: str):
+    """One detection per image gives both rows of a fit: bias removed and raw."""
     from rigcal.targets import disks
 
     def run(image, truth, spec):
         found, seconds = _timed(lambda: disks.detect_disks(image, spec,
                                                            options=disks.DiskOptions(fit=fit)))
-        centres = found.centres - truth.bias[found.ids] if corrected else found.centres
-        return centres - truth.centres[found.ids], seconds
+        raw = found.centres - truth.centres[found.ids]
+        return {"bias removed": raw - truth.bias[found.ids], "no bias removal": raw}, seconds
     return run
 
 
@@ -94,12 +95,27 @@ def _opencv(image, truth, spec):
     return points - truth.centres[nearest], seconds
 
 
+def _single(method):
+    def run(image, truth, spec):
+        errors, seconds = method(image, truth, spec)
+        return {"": errors}, seconds
+    return run
+
+
 METHODS = {
-    "rigcal dual-conic, bias removed": _rigcal("dual", True),
-    "rigcal edge fit, bias removed": _rigcal("edges", True),
-    "rigcal dual-conic, no bias removal": _rigcal("dual", False),
-    "cv2.findCirclesGrid": _opencv,
+    "rigcal dual-conic": _rigcal("dual"),
+    "rigcal edge fit": _rigcal("edges"),
+    "cv2.findCirclesGrid": _single(_opencv),
 }
+
+
+def _row(tilt, name, e, total, ms) -> str:
+    if len(e) == 0:
+        return f"| {tilt} | {name} | 0/{total} | – | – | – | {ms:.0f} |"
+    norms = np.linalg.norm(e, axis=1)
+    return (f"| {tilt} | {name} | {len(e)}/{total} | {np.sqrt(np.mean(norms ** 2)):.4f}"
+            f" | {np.percentile(norms, 95):.4f} | {np.linalg.norm(e.mean(axis=0)):.4f}"
+            f" | {ms:.0f} |")
 
 
 def bench_disks(*, seed: int = 4) -> str:
@@ -109,21 +125,17 @@ def bench_disks(*, seed: int = 4) -> str:
             "|---|---|---|---|---|---|---|"]
     for tilt in TILTS_DEG:
         group = [s for s in scenes if s[0] == tilt]
+        total = sum(len(s[2].centres) for s in group)
         for name, method in METHODS.items():
-            errors, times = [], []
+            errors, times = {}, []
             for _, image, truth, spec in group:
-                e, seconds = method(image, truth, spec)
-                errors.append(e)
+                variants, seconds = method(image, truth, spec)
+                for variant, e in variants.items():
+                    errors.setdefault(variant, []).append(e)
                 times.append(seconds)
-            e = np.concatenate(errors)
-            total = sum(len(s[2].centres) for s in group)
-            if len(e) == 0:
-                rows.append(f"| {tilt} | {name} | 0/{total} | – | – | – | {1e3 * np.mean(times):.0f} |")
-                continue
-            norms = np.linalg.norm(e, axis=1)
-            rows.append(f"| {tilt} | {name} | {len(e)}/{total} | {np.sqrt(np.mean(norms ** 2)):.4f}"
-                        f" | {np.percentile(norms, 95):.4f} | {np.linalg.norm(e.mean(axis=0)):.4f}"
-                        f" | {1e3 * np.mean(times):.0f} |")
+            for variant, e in errors.items():
+                label = f"{name}, {variant}" if variant else name
+                rows.append(_row(tilt, label, np.concatenate(e), total, 1e3 * np.mean(times)))
     return (f"### Disk centres, {SIZE[0]}x{SIZE[1]} renders, 9x7 grid, blur "
             f"{'/'.join(map(str, BLURS_PX))} px, noise {'/'.join(f'{100 * n:.0f}' for n in NOISES)} %"
             f" (3 images per tilt, seed {seed})\n\n" + "\n".join(rows) + "\n")
