@@ -367,7 +367,8 @@ def parameter_table(calibration: RigCalibration) -> Table:
     for camera, std, pose_std in zip(calibration.rig.cameras, calibration.intrinsics_std,
                                      calibration.cam_from_rig_std):
         for name, value, s in zip(model_info(camera.model).param_names, camera.params, std):
-            rows.append((camera.name, name, f"{value:.6g}", _fmt(s, 3)))
+            rows.append((camera.name, name, f"{value:.6g}",
+                         "–" if not np.isfinite(s) else f"{s:.3g}"))
         rotvec = poses.rotvec_from_matrix(camera.cam_from_rig.R)
         for i, axis in enumerate("xyz"):
             rows.append((camera.name, f"r{axis} (deg)", f"{np.degrees(rotvec[i]):.5f}",
