@@ -438,9 +438,9 @@ def _detect_one_camera(ctx: Context, camera: SessionCamera, images: list[Path], 
     info = det.DetectorInfo(entry.name, entry.version, entry.options(spec))
     target = det.target_info(spec)
     out = detection_folder(ctx.config, camera)
-    wanted, todo = {}, []
+    wanted, todo, sha_of = {}, [], {}
     for image in images:
-        sha = det.sha256_of_file(image)
+        sha = sha_of[image] = det.sha256_of_file(image)
         path = out / f"{image.stem}.{sha[:8]}.json"
         wanted[path] = sha
         if not _cached_detection(path, sha, target, info):
@@ -449,7 +449,7 @@ def _detect_one_camera(ctx: Context, camera: SessionCamera, images: list[Path], 
                          progress=ctx.progress(f"detect {camera.name}"))
     problems = []
     for outcome in outcomes:
-        sha = det.sha256_of_file(outcome.image)
+        sha = sha_of[outcome.image]
         if outcome.problem:
             problems.append(f"{outcome.image}: {outcome.problem} (skipped; the other images "
                             f"are used)")
@@ -487,26 +487,25 @@ def _detect_options(ctx: Context) -> dict:
 def _run_detect(ctx: Context) -> list[Path]:
     from rigcal.targets.spec import load_spec
     spec = load_spec(ctx.config.target_file)
-    images, problems = _camera_images(ctx.config)
-    outputs, empty = [], []
+    images, missing_folders = _camera_images(ctx.config)
+    outputs, unreadable, empty = [], [], []
     for camera in ctx.config.cameras:
         if camera.name not in images:
             continue
         files, bad, found = _detect_one_camera(ctx, camera, images[camera.name], spec)
         outputs += files
-        problems += bad
+        unreadable += bad
         if found == 0:
             empty.append(camera.name)
-    for problem in problems:
+    for problem in unreadable:
         ctx.say(f"warning: {problem}")
     if empty:
         raise InputError(f"no image of camera(s) {', '.join(empty)} shows the target "
                          f"{spec.kind!r} of this spec: wrong target spec?",
                          source=str(ctx.config.target_file))
-    missing = [p for p in problems if ": no image" in p]
-    if missing:
-        raise InputError("; ".join(missing) + " (detections of the other cameras are kept)",
-                         source=str(ctx.config.folder / "session.yaml"))
+    if missing_folders:
+        raise InputError("; ".join(missing_folders) + " (detections of the other cameras "
+                         "are kept)", source=str(ctx.config.folder / "session.yaml"))
     return outputs
 
 
