@@ -59,6 +59,10 @@ class RigOptions:
     loss, loss_scale_px, outlier_threshold_px   robust fitting (calib.bundle)
     fixed_intrinsics     parameter names held fixed for every camera, e.g. ("s",)
     compute_covariance   standard deviations of every rig parameter (LM, SLM)
+    disk_bias_rounds     for disk targets (observations with circles): LM/SLM re-solve this
+                         many times after subtracting each disk's perspective/distortion bias
+                         (ellipse centre − image of the centre) predicted by the current rig
+                         and motion; 0 = never
     """
 
     method: str = "SLM"
@@ -69,6 +73,7 @@ class RigOptions:
     outlier_threshold_px: float | None = None
     fixed_intrinsics: Sequence[str] | None = None
     compute_covariance: bool = True
+    disk_bias_rounds: int = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -415,6 +420,29 @@ def _result(method, data, intrinsics, cam_from_rig, motion, options, views, bund
                           bundle, tuple(warnings) + (bundle.warnings if bundle else ()))
 
 
+# ------------------------------------------------------------- disk bias --
+
+def disk_bias(data: RigObservations, rig: CameraRig, rig_from_target: poses.Pose) -> np.ndarray:
+    """(C, M, P, 2) ellipse centre − image of the disk centre, predicted by `rig` and the
+    motion for every seen disk (exact projected-circle conic for undistorted models, the
+    ellipse fitted to the projected boundary otherwise; targets.disks.perspective_bias);
+    NaN where unseen."""
+    from rigcal.targets.disks import perspective_bias  # disks only
+
+    bias = np.full(data.pixels.shape, np.nan)
+    for c, j in zip(*np.nonzero(data.seen.any(axis=2))):
+        camera = rig.cameras[c]
+        R, t = poses.compose(*camera.cam_from_rig, rig_from_target.R[j], rig_from_target.t[j])
+        bias[c, j] = perspective_bias(
+            lambda points, camera=camera: project(points, camera.model, camera.params),
+            R, t, data.circles, samples=32).bias
+    return np.where(data.seen[..., None], bias, np.nan)
+
+
+def _debiased(data: RigObservations, bias: np.ndarray) -> RigObservations:
+    return dataclasses.replace(data, pixels=data.pixels - bias)
+
+
 # ----------------------------------------------------------------- methods --
 
 def initial(data: RigObservations, options: RigOptions = RigOptions()) -> RigCalibration:
@@ -484,4 +512,11 @@ def calibrate_rig(data: RigObservations, options: RigOptions = RigOptions()) -> 
     start = initial(data, options)
     if options.method == "INITIAL":
         return start
-    return refine(data, start, vary_motion=options.method == "SLM", options=options)
+    vary_motion = options.method == "SLM"
+    result = refine(data, start, vary_motion=vary_motion, options=options)
+    if data.circles is None:
+        return result
+    for _ in range(options.disk_bias_rounds):
+        corrected = _debiased(data, disk_bias(data, result.rig, result.rig_from_target))
+        result = refine(corrected, result, vary_motion=vary_motion, options=options)
+    return result

@@ -14,6 +14,7 @@ import numpy as np
 from rigcal.calib.bundle import Observations
 from rigcal.calib.models import model_info
 from rigcal.errors import InputError
+from rigcal.targets.spec import Circles
 
 # A view (camera c at position j) with fewer points than this is ignored: a
 # pose needs 3, and per-view calibration far more (see rig.calibrate).
@@ -30,6 +31,9 @@ class RigObservations:
     image_sizes    (C,) (width, height) px
     camera_names   (C,) names
     position_names (M,) names (e.g. the image stems), for reports
+    circles        the disks behind the points (targets.spec.Circles, same order), when the
+                   points are centres of imaged disks: their ellipse centres are biased, and
+                   LM/SLM can remove the bias (rig.calibrate); None for corner targets
     """
 
     target_points: np.ndarray
@@ -38,6 +42,7 @@ class RigObservations:
     image_sizes: tuple[tuple[int, int], ...]
     camera_names: tuple[str, ...]
     position_names: tuple[str, ...]
+    circles: Circles | None = None
 
     def __post_init__(self):
         points = np.asarray(self.target_points, dtype=np.float64)
@@ -56,6 +61,9 @@ class RigObservations:
                 raise InputError(f"needs {count} entries, got {len(value)}", source=name)
         for model in self.models:
             model_info(model)
+        if self.circles is not None and len(self.circles.centres) != len(points):
+            raise InputError(f"needs one disk per target point ({len(points)}), got "
+                             f"{len(self.circles.centres)}", source="circles")
         pixels = pixels.copy()
         pixels[~np.all(np.isfinite(pixels), axis=-1)] = np.nan  # one NaN -> both NaN
         object.__setattr__(self, "target_points", points)
@@ -112,7 +120,8 @@ class RigObservations:
 def from_arrays(target_points, pixels, *, models: Sequence[str],
                 image_sizes: Sequence[tuple[int, int]],
                 camera_names: Sequence[str] | None = None,
-                position_names: Sequence[str] | None = None) -> RigObservations:
+                position_names: Sequence[str] | None = None,
+                circles: Circles | None = None) -> RigObservations:
     """RigObservations with default names cam<i> and pos<jjj>."""
     pixels = np.asarray(pixels, dtype=np.float64)
     if pixels.ndim != 4:
@@ -121,4 +130,4 @@ def from_arrays(target_points, pixels, *, models: Sequence[str],
     return RigObservations(
         target_points, pixels, tuple(models), tuple(image_sizes),
         tuple(camera_names or (f"cam{c}" for c in range(cameras))),
-        tuple(position_names or (f"pos{j:03d}" for j in range(positions))))
+        tuple(position_names or (f"pos{j:03d}" for j in range(positions))), circles)

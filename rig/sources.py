@@ -70,6 +70,8 @@ def from_session(folder: str | Path, *, models: Sequence[str] | None = None) -> 
                                              [c["model"] for c in cameras])),
                            tuple(tuple(c["image_size"]) for c in cameras),
                            tuple(c["name"] for c in cameras),
+                           # observations.json holds images of the disk centres, not
+                           # ellipse centres: there is no bias to remove (circles=None).
                            tuple(f"pos{j:03d}" for j in range(num_positions)))
 
 
@@ -103,7 +105,7 @@ def from_detections(folders: Sequence[str | Path], *, target: str | Path,
     return RigObservations(spec.points(), pixels,
                            tuple(_models_for(len(folders), models, ["opencv5"] * len(folders))),
                            tuple(tuple(s) for s in sizes),
-                           tuple(Path(f).name for f in folders), tuple(stems))
+                           tuple(Path(f).name for f in folders), tuple(stems), spec.circles())
 
 
 def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float,

@@ -913,15 +913,37 @@ def perspective_bias(project: ProjectFn, R: np.ndarray, t: np.ndarray, circles: 
     boundary = np.asarray(project(boundary_cam), float)
     if centres.shape != (len(circles.centres), 2) or boundary.shape != boundary_cam.shape[:-1] + (2,):
         raise InputError("project must map (..., 3) points to (..., 2) pixels", field="project")
-    ellipses = np.array([_exact_ellipse(b) for b in boundary])
+    ellipses = _boundary_ellipses(boundary)
     return ProjectedDisks(centres, ellipses[:, :2], ellipses[:, :2] - centres, ellipses)
 
 
-def _exact_ellipse(points: np.ndarray) -> np.ndarray:
-    if not np.all(np.isfinite(points)):
-        return np.full(5, np.nan)
-    return ellipse_lib.refine_geometric(points, ellipse_lib.fit_direct(points),
-                                        iterations=10).params
+def _boundary_ellipses(boundary: np.ndarray) -> np.ndarray:
+    """(N, 5) ellipses through projected boundaries (N, S, 2), all disks at once.
+
+    Least-squares conic of each boundary (batched SVD on Hartley-normalized points):
+    exact when the boundary is a conic (any undistorted model); with distortion the
+    boundary departs from a conic only at second order over one disk, far below the
+    detector's noise.  Rows with a non-finite point, or no ellipse, are NaN.
+    """
+    ellipses = np.full((len(boundary), 5), np.nan)
+    finite = np.all(np.isfinite(boundary), axis=(1, 2))
+    if not finite.any():
+        return ellipses
+    points = boundary[finite]
+    centre = points.mean(axis=1, keepdims=True)
+    scale = np.sqrt(2) / np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=-1), axis=1))
+    x, y = np.moveaxis((points - centre) * scale[:, None, None], -1, 0)
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)  # (N, S, 6)
+    A, B, C, D, E, F = np.moveaxis(np.linalg.svd(design)[2][:, -1], -1, 0)
+    normalized = np.stack([np.stack([A, B / 2, D / 2], -1), np.stack([B / 2, C, E / 2], -1),
+                           np.stack([D / 2, E / 2, F], -1)], -2)
+    T = np.zeros((len(points), 3, 3))
+    T[:, 0, 0] = T[:, 1, 1] = scale
+    T[:, :2, 2] = -scale[:, None] * centre[:, 0]
+    T[:, 2, 2] = 1.0
+    conics = np.swapaxes(T, 1, 2) @ normalized @ T
+    ellipses[finite] = [ellipse_lib.params_from_conic(conic) for conic in conics]
+    return ellipses
 
 
 def corrected_centres(measured: np.ndarray, bias: np.ndarray) -> np.ndarray:

@@ -160,3 +160,25 @@ def test_rig_command_writes_rig_calibration_and_mrcal_models(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "rigcal", "rig", "-o", str(tmp_path / "x")],
                          capture_output=True, text=True, check=False)
     assert bad.returncode == 2 and "SESSION" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_slm_removes_the_disk_centre_bias(personnaz_scene):
+    # Observations are the centres of the imaged ellipses (what a disk detector measures),
+    # biased by up to ~0.15 px from the images of the disk centres, plus 0.01 px noise.
+    scene = personnaz_scene
+    rng = np.random.default_rng(3)
+    measured = scene.ellipse_centres + 0.01 * rng.standard_normal(scene.ellipse_centres.shape)
+    measured = np.where(scene.visible[..., None], measured, np.nan)
+    data = from_arrays(scene.spec.points(), measured, models=[c.model for c in scene.cameras],
+                       image_sizes=[c.image_size for c in scene.cameras],
+                       circles=scene.spec.circles())
+    biased = calibrate_rig(data, RigOptions(method="SLM", disk_bias_rounds=0,
+                                            compute_covariance=False))
+    corrected = calibrate_rig(data, RigOptions(method="SLM", disk_bias_rounds=2,
+                                               compute_covariance=False))
+    # Uncorrected, the bias (not the noise) dominates the residual; corrected, the RMS is
+    # the noise's (0.01 px per coordinate -> 0.014 px per point) and the baseline error
+    # falls several-fold (measured 3.3 mm -> 0.4 mm).
+    assert biased.rms_px > 1.5 * corrected.rms_px
+    assert corrected.rms_px == pytest.approx(0.01 * np.sqrt(2), rel=0.15)
+    assert extrinsic_errors(corrected, scene)[0] < 0.3 * extrinsic_errors(biased, scene)[0]
