@@ -57,6 +57,7 @@
 #include <memory>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "models.h"
@@ -170,17 +171,67 @@ void PoseJacobianRows(const double* A, const double* D, double* out) {
   }
 }
 
+// pixel = Model::Project(K, x_cam) with d pixel / d x_cam (2x3) and
+// d pixel / d K (2xN), row major.  Generic models: one Jet over (x_cam, K).
+// Models "pinhole after a normalized-plane distortion" (CamCal §2.4, OpenCV):
+// the Jet runs through the distortion only, over (x, y, distortion
+// coefficients), and the rest is written out:
+//   x = X/Z, y = Y/Z,  u = fx xd + cx,  v = fy yd + cy,
+//   d(x, y)/d x_cam = [[1/Z, 0, -x/Z], [0, 1/Z, -y/Z]],
+//   d(u, v)/d(fx, fy, cx, cy) = [[xd, 0, 1, 0], [0, yd, 0, 1]].
+// For opencv5 that is a Jet of 7 instead of 12 derivatives and no Jet division
+// in the perspective division.
+template <class Model>
+bool ProjectWithDerivatives(const double* K, const double* x_cam, double* pixel,
+                            double* dpixel_dx, double* dpixel_dK) {
+  constexpr int kN = Model::kNumParams;
+  if constexpr (std::is_base_of_v<detail::NormalizedDistortionModel<Model>, Model>) {
+    constexpr int kD = kN - 4;
+    using Jet = ceres::Jet<double, 2 + kD>;
+    if (!(x_cam[2] > 0.0)) return false;
+    const double x = x_cam[0] / x_cam[2], y = x_cam[1] / x_cam[2], inv_z = 1.0 / x_cam[2];
+    Jet d[kD], xd, yd;
+    for (int i = 0; i < kD; ++i) d[i] = Jet(K[4 + i], 2 + i);
+    Model::Distort(d, Jet(x, 0), Jet(y, 1), &xd, &yd);
+    pixel[0] = K[0] * xd.a + K[2];
+    pixel[1] = K[1] * yd.a + K[3];
+    const double fx = K[0], fy = K[1];
+    const double du_dxy[2] = {fx * xd.v[0] * inv_z, fx * xd.v[1] * inv_z};
+    const double dv_dxy[2] = {fy * yd.v[0] * inv_z, fy * yd.v[1] * inv_z};
+    dpixel_dx[0] = du_dxy[0], dpixel_dx[1] = du_dxy[1];
+    dpixel_dx[2] = -(du_dxy[0] * x + du_dxy[1] * y);
+    dpixel_dx[3] = dv_dxy[0], dpixel_dx[4] = dv_dxy[1];
+    dpixel_dx[5] = -(dv_dxy[0] * x + dv_dxy[1] * y);
+    double* du = dpixel_dK;
+    double* dv = dpixel_dK + kN;
+    du[0] = xd.a, du[1] = 0.0, du[2] = 1.0, du[3] = 0.0;
+    dv[0] = 0.0, dv[1] = yd.a, dv[2] = 0.0, dv[3] = 1.0;
+    for (int i = 0; i < kD; ++i) du[4 + i] = fx * xd.v[2 + i], dv[4 + i] = fy * yd.v[2 + i];
+  } else {
+    using Jet = ceres::Jet<double, 3 + kN>;  // derivatives wrt x_cam (3), intrinsics (N)
+    Jet params[kN], point[3], projected[2];
+    for (int i = 0; i < kN; ++i) params[i] = Jet(K[i], 3 + i);
+    for (int i = 0; i < 3; ++i) point[i] = Jet(x_cam[i], i);
+    if (!Model::Project(params, point, projected)) return false;
+    for (int r = 0; r < 2; ++r) {
+      pixel[r] = projected[r].a;
+      for (int i = 0; i < 3; ++i) dpixel_dx[3 * r + i] = projected[r].v[i];
+      for (int i = 0; i < kN; ++i) dpixel_dK[kN * r + i] = projected[r].v[3 + i];
+    }
+  }
+  return true;
+}
+
 // Personnaz eq. (5) for the observations of one view (camera c, position j),
 // residuals (2 P,) = sqrt(w_k) (x^_k - x_k), with analytic Jacobians:
 //   x_rig = R_j X + t_j,  x_cam = R_c x_rig + t_c,  x^ = Model::Project(K, x_cam),
-//   d r / d K       = sqrt(w) d x^ / d K                       (Jet over x_cam, K)
+//   d r / d K       = sqrt(w) d x^ / d K         (ProjectWithDerivatives)
 //   d r / d (q_c, t_c) = A [D(q_c, x_rig), I],     A = sqrt(w) d x^ / d x_cam
 //   d r / d (q_j, t_j) = A R_c [D(q_j, X), I].
 template <class Model>
 class ViewReprojectionCost final : public ceres::CostFunction {
  public:
   static constexpr int kN = Model::kNumParams;
-  using Jet = ceres::Jet<double, 3 + kN>;  // derivatives wrt x_cam (3), intrinsics (N)
 
   // points (P, 3) in the target frame, observed (P, 2) px, sqrt_weights (P,).
   ViewReprojectionCost(std::vector<double> points, std::vector<double> observed,
@@ -229,19 +280,17 @@ class ViewReprojectionCost final : public ceres::CostFunction {
                           const double* pos, const double* R_cam, const double* X,
                           const double* x_rig, const double* x_cam, double* residuals,
                           double** jacobians) const {
-    Jet K[kN], point[3], pixel[2];
-    for (int i = 0; i < kN; ++i) K[i] = Jet(intrinsics[i], 3 + i);
-    for (int i = 0; i < 3; ++i) point[i] = Jet(x_cam[i], i);
-    if (!Model::Project(K, point, pixel)) return false;
+    double pixel[2], dpixel_dx[6], dpixel_dK[2 * kN];
+    if (!ProjectWithDerivatives<Model>(intrinsics, x_cam, pixel, dpixel_dx, dpixel_dK))
+      return false;
     const double s = sqrt_weights_[k];
     double A[6];  // sqrt(w) d x^ / d x_cam, 2x3
-    for (int r = 0; r < 2; ++r) {
-      residuals[2 * k + r] = s * (pixel[r].a - observed_[2 * k + r]);
-      for (int i = 0; i < 3; ++i) A[3 * r + i] = s * pixel[r].v[i];
+    for (int i = 0; i < 6; ++i) A[i] = s * dpixel_dx[i];
+    for (int r = 0; r < 2; ++r) residuals[2 * k + r] = s * (pixel[r] - observed_[2 * k + r]);
+    if (jacobians[0]) {
+      double* rows = jacobians[0] + 2 * k * kN;
+      for (int i = 0; i < 2 * kN; ++i) rows[i] = s * dpixel_dK[i];
     }
-    if (jacobians[0])
-      for (int r = 0; r < 2; ++r)
-        for (int i = 0; i < kN; ++i) jacobians[0][(2 * k + r) * kN + i] = s * pixel[r].v[3 + i];
     double D[12];
     if (jacobians[1]) {
       RotatedPointQuaternionJacobian(cam, x_rig, D);

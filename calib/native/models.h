@@ -14,7 +14,9 @@
 //   kNumParams, kParamNames                parameter vector layout
 //   kCaps                                  capability table (see ModelCaps)
 //   template <T> bool Project(const T* params, const T* point, T* pixel)
-// Project is templated so that ceres::Jet gives exact derivatives.
+// Project is templated so that ceres::Jet gives exact derivatives.  Models of
+// the form "pinhole after a normalized-plane distortion" derive from
+// detail::NormalizedDistortionModel and provide Distort instead.
 #pragma once
 
 #include <array>
@@ -69,6 +71,21 @@ inline bool ProjectNormalizedDistortion(const T* p, const T* point, T* pixel,
   return true;
 }
 
+// Base of the models "pinhole after a distortion of the normalized plane"
+// (CamCal §2.4, OpenCV): Derived::Distort(d, x, y, &xd, &yd) with d the
+// coefficients after fx, fy, cx, cy.  Exposing Distort lets the bundle
+// adjuster differentiate only the distortion (calib/native/bundle.cc).
+template <class Derived>
+struct NormalizedDistortionModel {
+  template <typename T>
+  static bool Project(const T* p, const T* point, T* pixel) {
+    return ProjectNormalizedDistortion(p, point, pixel, [](const T* d, const T& x, const T& y,
+                                                           T* xd, T* yd) {
+      Derived::Distort(d, x, y, xd, yd);
+    });
+  }
+};
+
 }  // namespace detail
 
 // ----------------------------------------------------------------- pinhole --
@@ -113,7 +130,7 @@ struct PinholeSkew {
 // conic projection and before sampling" (manual §2.4); r² = x² + y².
 // The parameter letters follow the manual (alpha, beta, gamma, delta, epsilon).
 
-struct CamcalRadial {  // model #7
+struct CamcalRadial : detail::NormalizedDistortionModel<CamcalRadial> {  // model #7
   static constexpr const char* kName = "camcal7";
   static constexpr const char* kDescription = "CamCal #7 radial distortion";
   static constexpr const char* kFormula = "xd = x + a*x*r2,  yd = y + a*y*r2";
@@ -122,17 +139,14 @@ struct CamcalRadial {  // model #7
                                                                    "alpha"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 7};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          const T r2 = x * x + y * y;
-          *xd = x + d[0] * x * r2;
-          *yd = y + d[0] * y * r2;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    const T r2 = x * x + y * y;
+    *xd = x + d[0] * x * r2;
+    *yd = y + d[0] * y * r2;
   }
 };
 
-struct CamcalRadialGap {  // model #8
+struct CamcalRadialGap : detail::NormalizedDistortionModel<CamcalRadialGap> {  // model #8
   static constexpr const char* kName = "camcal8";
   static constexpr const char* kDescription =
       "CamCal #8 radial distortion with a gap between image and distortion centres";
@@ -142,17 +156,14 @@ struct CamcalRadialGap {  // model #8
       "fx", "fy", "cx", "cy", "alpha", "beta", "gamma"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 8};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          const T r2 = x * x + y * y;
-          *xd = x + d[0] * x * r2 + d[1] * x;
-          *yd = y + d[0] * y * r2 + d[2] * y;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    const T r2 = x * x + y * y;
+    *xd = x + d[0] * x * r2 + d[1] * x;
+    *yd = y + d[0] * y * r2 + d[2] * y;
   }
 };
 
-struct CamcalSpecialRadial {  // model #9
+struct CamcalSpecialRadial : detail::NormalizedDistortionModel<CamcalSpecialRadial> {  // model #9
   static constexpr const char* kName = "camcal9";
   static constexpr const char* kDescription = "CamCal #9 special radial distortion";
   static constexpr const char* kFormula = "xd = x + a*x*r2,  yd = y + b*y*r2";
@@ -161,13 +172,10 @@ struct CamcalSpecialRadial {  // model #9
                                                                    "alpha", "beta"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 9};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          const T r2 = x * x + y * y;
-          *xd = x + d[0] * x * r2;
-          *yd = y + d[1] * y * r2;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    const T r2 = x * x + y * y;
+    *xd = x + d[0] * x * r2;
+    *yd = y + d[1] * y * r2;
   }
 };
 
@@ -178,7 +186,7 @@ inline void CamcalDecentering(const T& a, const T& b, const T& x, const T& y, T*
   *dy = b * (x * x + T(3.0) * y * y) + T(2.0) * a * x * y;
 }
 
-struct CamcalDecenter {  // model #10
+struct CamcalDecenter : detail::NormalizedDistortionModel<CamcalDecenter> {  // model #10
   static constexpr const char* kName = "camcal10";
   static constexpr const char* kDescription = "CamCal #10 decentering distortion";
   static constexpr const char* kFormula =
@@ -188,18 +196,15 @@ struct CamcalDecenter {  // model #10
                                                                    "alpha", "beta"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 10};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          T dx, dy;
-          CamcalDecentering(d[0], d[1], x, y, &dx, &dy);
-          *xd = x + dx;
-          *yd = y + dy;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    T dx, dy;
+    CamcalDecentering(d[0], d[1], x, y, &dx, &dy);
+    *xd = x + dx;
+    *yd = y + dy;
   }
 };
 
-struct CamcalThinPrism {  // model #11
+struct CamcalThinPrism : detail::NormalizedDistortionModel<CamcalThinPrism> {  // model #11
   static constexpr const char* kName = "camcal11";
   static constexpr const char* kDescription = "CamCal #11 thin prism distortion";
   static constexpr const char* kFormula = "xd = x + a*r2,  yd = y + a*r2";
@@ -208,17 +213,14 @@ struct CamcalThinPrism {  // model #11
                                                                    "alpha"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 11};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          const T r2 = x * x + y * y;
-          *xd = x + d[0] * r2;
-          *yd = y + d[0] * r2;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    const T r2 = x * x + y * y;
+    *xd = x + d[0] * r2;
+    *yd = y + d[0] * r2;
   }
 };
 
-struct CamcalSecondOrder {  // model #12
+struct CamcalSecondOrder : detail::NormalizedDistortionModel<CamcalSecondOrder> {  // model #12
   static constexpr const char* kName = "camcal12";
   static constexpr const char* kDescription = "CamCal #12 second-order distortion";
   static constexpr const char* kFormula = "xd = x + a*x^2 + b*y^2,  yd = y + g*x^2 + d*y^2";
@@ -227,16 +229,13 @@ struct CamcalSecondOrder {  // model #12
       "fx", "fy", "cx", "cy", "alpha", "beta", "gamma", "delta"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 12};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          *xd = x + d[0] * x * x + d[1] * y * y;
-          *yd = y + d[2] * x * x + d[3] * y * y;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    *xd = x + d[0] * x * x + d[1] * y * y;
+    *yd = y + d[2] * x * x + d[3] * y * y;
   }
 };
 
-struct CamcalSecondOrderRadial {  // model #13
+struct CamcalSecondOrderRadial : detail::NormalizedDistortionModel<CamcalSecondOrderRadial> {  // model #13
   static constexpr const char* kName = "camcal13";
   static constexpr const char* kDescription = "CamCal #13 second-order + radial distortion";
   static constexpr const char* kFormula =
@@ -246,17 +245,14 @@ struct CamcalSecondOrderRadial {  // model #13
       "fx", "fy", "cx", "cy", "alpha", "beta", "gamma", "delta", "epsilon"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 13};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          const T r2 = x * x + y * y;
-          *xd = x + d[0] * x * x + d[1] * y * y + d[4] * x * r2;
-          *yd = y + d[2] * x * x + d[3] * y * y + d[4] * y * r2;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    const T r2 = x * x + y * y;
+    *xd = x + d[0] * x * x + d[1] * y * y + d[4] * x * r2;
+    *yd = y + d[2] * x * x + d[3] * y * y + d[4] * y * r2;
   }
 };
 
-struct CamcalDecenterThinPrism {  // model #14
+struct CamcalDecenterThinPrism : detail::NormalizedDistortionModel<CamcalDecenterThinPrism> {  // model #14
   static constexpr const char* kName = "camcal14";
   static constexpr const char* kDescription = "CamCal #14 decentering + thin prism distortion";
   static constexpr const char* kFormula =
@@ -266,19 +262,16 @@ struct CamcalDecenterThinPrism {  // model #14
       "fx", "fy", "cx", "cy", "alpha", "beta", "gamma"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 14};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          const T r2 = x * x + y * y;
-          T dx, dy;
-          CamcalDecentering(d[0], d[1], x, y, &dx, &dy);
-          *xd = x + dx + d[2] * r2;
-          *yd = y + dy + d[2] * r2;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    const T r2 = x * x + y * y;
+    T dx, dy;
+    CamcalDecentering(d[0], d[1], x, y, &dx, &dy);
+    *xd = x + dx + d[2] * r2;
+    *yd = y + dy + d[2] * r2;
   }
 };
 
-struct CamcalDecenterRadial {  // model #15
+struct CamcalDecenterRadial : detail::NormalizedDistortionModel<CamcalDecenterRadial> {  // model #15
   static constexpr const char* kName = "camcal15";
   static constexpr const char* kDescription = "CamCal #15 decentering + radial distortion";
   static constexpr const char* kFormula =
@@ -288,19 +281,16 @@ struct CamcalDecenterRadial {  // model #15
       "fx", "fy", "cx", "cy", "alpha", "beta", "gamma"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 15};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          const T r2 = x * x + y * y;
-          T dx, dy;
-          CamcalDecentering(d[0], d[1], x, y, &dx, &dy);
-          *xd = x + dx + d[2] * x * r2;
-          *yd = y + dy + d[2] * y * r2;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    const T r2 = x * x + y * y;
+    T dx, dy;
+    CamcalDecentering(d[0], d[1], x, y, &dx, &dy);
+    *xd = x + dx + d[2] * x * r2;
+    *yd = y + dy + d[2] * y * r2;
   }
 };
 
-struct CamcalThinPrismRadial {  // model #16
+struct CamcalThinPrismRadial : detail::NormalizedDistortionModel<CamcalThinPrismRadial> {  // model #16
   static constexpr const char* kName = "camcal16";
   static constexpr const char* kDescription = "CamCal #16 thin prism + radial distortion";
   static constexpr const char* kFormula = "xd = x + a*r2 + b*x*r2,  yd = y + a*r2 + b*y*r2";
@@ -309,13 +299,10 @@ struct CamcalThinPrismRadial {  // model #16
                                                                    "alpha", "beta"};
   static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, "", -1, 16};
   template <typename T>
-  static bool Project(const T* p, const T* point, T* pixel) {
-    return detail::ProjectNormalizedDistortion(
-        p, point, pixel, [](const T* d, const T& x, const T& y, T* xd, T* yd) {
-          const T r2 = x * x + y * y;
-          *xd = x + d[0] * r2 + d[1] * x * r2;
-          *yd = y + d[0] * r2 + d[1] * y * r2;
-        });
+  static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {
+    const T r2 = x * x + y * y;
+    *xd = x + d[0] * r2 + d[1] * x * r2;
+    *yd = y + d[0] * r2 + d[1] * y * r2;
   }
 };
 
@@ -394,7 +381,7 @@ struct OpenCvDistortion {
 };
 
 #define RIGCAL_OPENCV_MODEL(STRUCT, N, NAME, MRCAL, ...)                                    \
-  struct STRUCT {                                                                           \
+  struct STRUCT : detail::NormalizedDistortionModel<STRUCT> {                               \
     static constexpr const char* kName = NAME;                                              \
     static constexpr const char* kDescription =                                             \
         "OpenCV " #N "-coefficient distortion, mrcal parameter order";                      \
@@ -408,8 +395,8 @@ struct OpenCvDistortion {
     static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, MRCAL, N,  \
                                      -1};                                                   \
     template <typename T>                                                                   \
-    static bool Project(const T* p, const T* point, T* pixel) {                             \
-      return detail::ProjectNormalizedDistortion(p, point, pixel, OpenCvDistortion<N>{});   \
+    static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {                 \
+      OpenCvDistortion<N>{}(d, x, y, xd, yd);                                               \
     }                                                                                       \
   };
 
