@@ -18,6 +18,8 @@ CANONICAL_BASIS = np.array([[0, 0, 0, 1], [0, 0, 1, 0], [0, 1, 0, 0], [1, 0, 0, 
                             [1, 1, 1, 1]], dtype=float)
 #: Below this |lambda_min| / |lambda_max| four of five points are (nearly) coplanar.
 _GENERAL_POSITION_RATIO = 1e-6
+#: Above this condition number the first four points are taken as coplanar.
+_MAX_BASIS_CONDITION = 1e10
 
 
 def homogeneous(points: np.ndarray) -> np.ndarray:
@@ -32,6 +34,8 @@ def basis_matrix(points: np.ndarray) -> np.ndarray | None:
     Columns are lambda_k points_k with points_5 = sum lambda_k points_k.
     """
     columns = points[:4].T
+    if np.linalg.cond(columns / np.linalg.norm(columns, axis=0)) > _MAX_BASIS_CONDITION:
+        return None
     try:
         lambdas = np.linalg.solve(columns, points[4])
     except np.linalg.LinAlgError:
@@ -158,3 +162,27 @@ def null_vector(rows: np.ndarray) -> tuple[np.ndarray, float]:
     if len(singular) < rows.shape[1]:
         return Vt[-1], 1.0
     return Vt[-1], float(singular[-1] / max(singular[-2], 1e-300))
+
+
+#: Index pairs (a, b) of the 2x2 minors Y_a (H X)_b - Y_b (H X)_a of Y ~ H X.
+_MINORS = [(a, b) for a in range(4) for b in range(a + 1, 4)]
+
+
+def collineation_dlt(source: np.ndarray, target: np.ndarray, *,
+                     max_ratio: float = 0.5) -> np.ndarray | None:
+    """H (4, 4) with target_k ~ H source_k in least squares (linear, 6 minors per
+    point), source and target (K, 4) homogeneous, K >= 5.  None when undetermined
+    (null-vector ratio above max_ratio)."""
+    if len(source) < 5:
+        return None
+    X, Y = unit_rows(source), unit_rows(target)
+    rows = []
+    for a, b in _MINORS:
+        row = np.zeros((len(X), 4, 4))
+        row[:, b, :] = Y[:, a:a + 1] * X
+        row[:, a, :] = -Y[:, b:b + 1] * X
+        rows.append(row.reshape(len(X), 16))
+    h, ratio = null_vector(np.vstack(rows))
+    if ratio > max_ratio:
+        return None
+    return h.reshape(4, 4)

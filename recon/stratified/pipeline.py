@@ -190,6 +190,10 @@ def stratify(pixels, constraints: SceneConstraints, *,
     euclidean = _homogeneous_points(projective, H_e)
     if c.length is not None:
         first, second, metres = c.length
+        for track in (first, second):
+            if not 0 <= int(track) < len(projective.inliers) or not projective.inliers[track]:
+                raise InputError(f"track {track} of the known length is not reconstructed "
+                                 f"(an outlier, or seen in < 2 views)", source="length")
         scale = upgrade.scale_from_length(euclidean, int(first), int(second), float(metres))
         H_e = np.diag([scale, scale, scale, 1.0]) @ H_e
         euclidean = euclidean * scale

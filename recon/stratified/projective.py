@@ -72,9 +72,10 @@ class ProjectiveOptions:
     min_block_tracks   complete tracks a block needs (>= 5; more for a good basis)
     inlier_sigmas      inlier if r_i <= inlier_sigmas * robust sigma (Rousseeuw)
     refinement         "bundle" (§2.5.2), "epipolar" (§2.5.1) or "none"
-    glue               "cameras" (default: the overlap cameras fix the collineation) or
-                       "basis" (§2.4.2 literally: the next block's basis points
-                       intersected with the overlap cameras), see GLUES
+    glue               "points" (default: all complete tracks of the block, 4x4 DLT),
+                       "cameras" (the overlap cameras fix the collineation) or "basis"
+                       (§2.4.2 literally: the block's basis points intersected with the
+                       overlap cameras), see GLUES
     max_iterations     cap on the refinement's iterations
     rejection_rounds   after refinement, tracks with an RMS reprojection error above
                        inlier_sigmas x 1.4826 x the median track RMS are marked
@@ -91,7 +92,7 @@ class ProjectiveOptions:
     min_block_tracks: int = 12
     inlier_sigmas: float = 2.5
     refinement: str = "bundle"
-    glue: str = "cameras"
+    glue: str = "points"
     max_iterations: int = 200
     rejection_rounds: int = 3
     pair_outlier_fraction: float = 0.3
@@ -386,9 +387,32 @@ def glue_by_cameras(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
             placed[view] = True
 
 
+def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
+                   views: np.ndarray, basis: np.ndarray, P_block: np.ndarray) -> None:
+    """Like glue_block, with every track complete in the block instead of its five
+    basis points: each is intersected in the block's frame (all block views) and in
+    the global frame (all placed views that see it), and H follows from the point
+    pairs by a linear 4x4 DLT.  Many points average the noise of a short overlap
+    baseline that makes the 5-point (basis) and the 2-camera (cameras) glues fragile."""
+    complete = np.all(np.isfinite(xn[views, :, 0]), axis=0)
+    tracks = np.flatnonzero(complete)
+    block_points = geo.intersect_rays(P_block, xn[views][:, tracks])
+    placed_views = np.flatnonzero(placed)
+    global_points = geo.intersect_rays(P_global[placed_views], xn[placed_views][:, tracks])
+    H = geo.collineation_dlt(block_points, global_points)
+    if H is None:
+        raise InputError(f"the tracks of block {views[0]}..{views[-1]} do not fix its "
+                         f"collineation to the previous blocks", source="pixels")
+    for k, view in enumerate(views):
+        if not placed[view]:
+            camera = P_block[k] @ np.linalg.inv(H)
+            P_global[view] = camera / np.linalg.norm(camera)
+            placed[view] = True
+
+
 #: How consecutive blocks are glued (§2.4.2): name -> function(P_global, placed, xn,
 #: views, basis, P_block), in place.
-GLUES = {"basis": glue_block, "cameras": glue_by_cameras}
+GLUES = {"points": glue_by_points, "basis": glue_block, "cameras": glue_by_cameras}
 
 
 # ------------------------------------------------------------------ step 5

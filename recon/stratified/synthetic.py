@@ -213,3 +213,35 @@ def urban_scene(options: SceneOptions = SceneOptions()) -> UrbanScene:
     return UrbanScene(points, pixels, outliers, P,
                       _segments(P, line_points, visible_lines, options, rng), line_points,
                       np.array(line_direction), directions, orthogonal)
+
+
+#: Labels of the synthetic directions (A: first building, B: second, roof slopes).
+DIRECTION_LABELS = ("A-x", "A-y", "vertical", "B-x", "B-y", "roof-up", "roof-down")
+
+
+def write_inputs(scene: UrbanScene, folder) -> dict:
+    """The scene's observations as the vnl tables of `rigcal stratify` in `folder`:
+    tracks.vnl, segments.vnl, directions.vnl, orthogonal.vnl.  Returns {name: path}."""
+    from pathlib import Path
+
+    from rigcal.fileio import atomic_write_text
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tracks = ["# view point x y"] + [
+        f"{v} p{i} {scene.pixels[v, i, 0]:.4f} {scene.pixels[v, i, 1]:.4f}"
+        for v in range(len(scene.pixels)) for i in range(scene.pixels.shape[1])
+        if np.isfinite(scene.pixels[v, i, 0])]
+    segments = ["# view line x0 y0 x1 y1"] + [
+        f"{v} L{k} " + " ".join(f"{c:.4f}" for c in s)
+        for v, k, s in zip(*scene.lines)]
+    directions = ["# line direction"] + [f"L{k} {DIRECTION_LABELS[d]}"
+                                         for k, d in enumerate(scene.line_direction)]
+    orthogonal = ["# direction_a direction_b"] + [
+        f"{DIRECTION_LABELS[a]} {DIRECTION_LABELS[b]}" for a, b in scene.orthogonal]
+    paths = {}
+    for name, rows in (("tracks", tracks), ("segments", segments), ("directions", directions),
+                       ("orthogonal", orthogonal)):
+        paths[name] = folder / f"{name}.vnl"
+        atomic_write_text(paths[name], "\n".join(rows) + "\n")
+    return paths

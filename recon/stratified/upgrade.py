@@ -40,6 +40,10 @@ _UNDETERMINED_RATIO = 0.2
 MIN_AXES_SINGULAR = 1e-2
 #: Largest condition number of the Jacobian of E accepted at the solution.
 MAX_ORTHOGONALITY_CONDITION = 1e6
+#: Largest beta/alpha or gamma/alpha accepted: the fifth point S is chosen with
+#: balanced affine coordinates, so true ratios are O(1); a fit running beyond this
+#: is the degenerate "squash an axis" minimum of E that undetermined pairs allow.
+MAX_AXIS_SCALE_RATIO = 100.0
 #: Unknowns of E with alpha = 1 (beta, gamma, lambda, mu, nu).
 EUCLIDEAN_UNKNOWNS = 5
 #: Anchors a 4x4 collineation needs (15 unknowns, 3 equations per point).
@@ -205,6 +209,19 @@ def affine_collineation(axes: np.ndarray, origin: np.ndarray, fifth: np.ndarray,
     return H
 
 
+def affine_change(parameters: AffineParameters) -> np.ndarray:
+    """A (4, 4) affine, taking the frame of affine_collineation with the default
+    parameters to the frame with `parameters`: e1 -> [1,0,0], e2 -> [λ,1,0], e3 ->
+    [μ,ν,1] (directions, up to scale d_k) and [1,1,1] -> [α,β,γ].  In closed form,
+    so that no LM step can fail on a degenerate basis."""
+    p = parameters
+    U = np.array([[1.0, p.lam, p.mu], [0.0, 1.0, p.nu], [0.0, 0.0, 1.0]])
+    d = np.linalg.solve(U, [p.alpha, p.beta, p.gamma])
+    A = np.eye(4)
+    A[:3, :3] = U * d
+    return A
+
+
 class OrthogonalityFit(NamedTuple):
     """Result of euclidean_from_orthogonality.
 
@@ -251,10 +268,11 @@ def euclidean_from_orthogonality(axes, origin, fifth, infinity, pairs, *,
     if np.any(pairs[:, 0] == pairs[:, 1]):
         raise InputError("a direction cannot be orthogonal to itself", source="orthogonal")
     alpha = start.alpha
+    base = affine_collineation(axes, origin, fifth)
 
     def collineation(q):
-        return affine_collineation(axes, origin, fifth, AffineParameters(
-            alpha, alpha * math.exp(q[0]), alpha * math.exp(q[1]), q[2], q[3], q[4]))
+        return affine_change(AffineParameters(alpha, alpha * math.exp(q[0]),
+                                              alpha * math.exp(q[1]), q[2], q[3], q[4])) @ base
 
     def residuals(q):
         return _pair_cosines(collineation(q), infinity, pairs)
@@ -270,6 +288,13 @@ def euclidean_from_orthogonality(axes, origin, fifth, infinity, pairs, *,
                          f"(Jacobian condition {condition:.1e}): give pairs involving more "
                          f"directions, or not all parallel to one plane", source="orthogonal")
     q = solution.x
+    if np.max(np.abs(q[:2])) > math.log(MAX_AXIS_SCALE_RATIO):
+        raise InputError(f"the orthogonal pairs do not fix the relative axis scales (the fit "
+                         f"runs off to beta/alpha = {math.exp(q[0]):.3g}, gamma/alpha = "
+                         f"{math.exp(q[1]):.3g}, a degenerate frame): pairs of a coordinate "
+                         f"axis with a direction in the plane of the two others carry no "
+                         f"scale; give pairs like two orthogonal roof slopes, or anchors",
+                         source="orthogonal")
     parameters = AffineParameters(alpha, alpha * math.exp(q[0]), alpha * math.exp(q[1]),
                                   q[2], q[3], q[4])
     return OrthogonalityFit(parameters, collineation(q), _angles(residuals(q)), initial,
@@ -381,10 +406,13 @@ def line_endpoints(P: np.ndarray, lines: ImageLines, spans: np.ndarray) -> np.nd
         for index in chosen:
             camera = P[lines.view[index]]
             image_a, image_b = camera @ a, camera @ b
+            image_line = np.cross(image_a, image_b)
+            image_line = image_line / np.linalg.norm(image_line[:2])
             for x in lines.segments[index].reshape(2, 2):
-                # cross(x, image_a + s image_b) = 0, least squares in s.
-                xh = np.append(x, 1.0)
-                ca, cb = np.cross(xh, image_a), np.cross(xh, image_b)
+                # The endpoint's foot on the line's image, then cross(foot, a + s b) = 0
+                # (consistent, so the algebraic solution is the exact one).
+                foot = np.append(x - (image_line[:2] @ x + image_line[2]) * image_line[:2], 1.0)
+                ca, cb = np.cross(foot, image_a), np.cross(foot, image_b)
                 params.append(-float(ca @ cb) / float(cb @ cb))
         points = to_inhomogeneous(np.array([a + min(params) * b, a + max(params) * b]))
         ends[k] = points

@@ -1,0 +1,167 @@
+"""`rigcal stratify`: projective -> affine -> Euclidean reconstruction from point
+tracks and line segments (Faugeras et al. 1995), inputs as vnl tables (io.py)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from rigcal.cli import Command
+from rigcal.errors import InputError
+from rigcal.recon.ply import write_ply
+from rigcal.recon.stratified import io, upgrade
+from rigcal.recon.stratified.pipeline import (INFINITY_METHODS, SceneConstraints,
+                                              StratifiedReconstruction, stratify)
+from rigcal.recon.stratified.projective import REFINEMENTS, ProjectiveOptions
+
+EXAMPLE = ("rigcal stratify tracks.vnl --segments segments.vnl --directions directions.vnl "
+           "--orthogonal orthogonal.vnl --length p3 p7 4.5 -o out/")
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("tracks", metavar="TRACKS.vnl", help="point tracks '# view point x y'")
+    parser.add_argument("--segments", required=True, metavar="VNL",
+                        help="line segments '# view line x0 y0 x1 y1'")
+    parser.add_argument("--directions", required=True, metavar="VNL",
+                        help="'# line direction': lines of one direction are parallel")
+    parser.add_argument("--orthogonal", metavar="VNL",
+                        help="'# direction_a direction_b' pairs of orthogonal directions "
+                             "(>= 5 pairs; or give --anchors)")
+    parser.add_argument("--anchors", metavar="VNL",
+                        help="'# point X Y Z' known coordinates (m) of >= 5 tracks")
+    parser.add_argument("--length", nargs=3, metavar=("P", "Q", "METRES"),
+                        help="the distance between tracks P and Q, fixing the scale")
+    parser.add_argument("--axes", nargs=3, metavar=("DX", "DY", "DZ"),
+                        help="directions of the X, Y, Z axes (default: an orthogonal triple)")
+    parser.add_argument("--origin", metavar="P", help="track used as the origin C (§3.1.3)")
+    parser.add_argument("--fifth", metavar="P", help="track used as the fifth point S")
+    parser.add_argument("--infinity", choices=tuple(INFINITY_METHODS), default="joint",
+                        help="points at infinity: all views jointly (§3.1.1, default) or "
+                             "per-image vanishing points (the Remark)")
+    parser.add_argument("--refinement", choices=tuple(REFINEMENTS), default="bundle",
+                        help="§2.5: projective bundle adjustment (default) or epipolar "
+                             "line adjustment")
+    parser.add_argument("--max-draws", type=int, default=ProjectiveOptions.max_draws,
+                        help="cap on the LMedS subsamples of eq. 6 (default %(default)s)")
+    parser.add_argument("--outlier-fraction", type=float,
+                        default=ProjectiveOptions.outlier_fraction,
+                        help="eps of eq. 6 (default %(default)s)")
+    parser.add_argument("--min-block-tracks", type=int,
+                        default=ProjectiveOptions.min_block_tracks,
+                        help="complete tracks per block of views (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="sampler seed")
+    parser.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
+
+
+def _track(labels: tuple, label: str | None, argument: str) -> int | None:
+    if label is None:
+        return None
+    if label not in labels:
+        raise InputError(f"track {label!r} is not in the tracks file", source=argument)
+    return labels.index(label)
+
+
+def _direction(labels: tuple, label: str, argument: str) -> int:
+    if label not in labels:
+        raise InputError(f"direction {label!r} is not in the directions file", source=argument)
+    return labels.index(label)
+
+
+def _constraints(args, tracks: io.Tracks, line_input: io.LineInput) -> SceneConstraints:
+    anchors = (np.zeros(0, int), np.zeros((0, 3)))
+    if args.anchors:
+        anchors = io.read_anchors(args.anchors, tracks.labels)
+    length = None
+    if args.length:
+        p, q, metres = args.length
+        try:
+            metres = float(metres)
+        except ValueError:
+            raise InputError(f"METRES must be a number, got {metres!r}", source="--length") \
+                from None
+        length = (_track(tracks.labels, p, "--length"), _track(tracks.labels, q, "--length"),
+                  metres)
+    axes = None
+    if args.axes:
+        axes = tuple(_direction(line_input.direction_labels, d, "--axes") for d in args.axes)
+    return SceneConstraints(line_input.lines, line_input.line_direction,
+                            line_input.orthogonal, axes=axes,
+                            origin=_track(tracks.labels, args.origin, "--origin"),
+                            fifth=_track(tracks.labels, args.fifth, "--fifth"),
+                            anchor_tracks=anchors[0], anchor_xyz=anchors[1], length=length,
+                            infinity_method=args.infinity)
+
+
+def write_outputs(folder: Path, result: StratifiedReconstruction, labels: tuple,
+                  lines: upgrade.ImageLines, line_count: int) -> None:
+    """Every output file of `rigcal stratify` into `folder` (atomically, each)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    projective = upgrade.to_inhomogeneous(np.nan_to_num(result.projective.points))
+    projective[~result.projective.inliers] = np.nan
+    io.write_points(folder / "projective-points.vnl", labels, projective,
+                    comment="projective frame (homogeneous points divided by W); outliers omitted")
+    io.write_points(folder / "affine-points.vnl", labels, result.affine_points,
+                    comment="affine frame: origin C, axes VX VY VZ, S = (1, 1, 1)")
+    unit = "metres" if result.scale != 1.0 else "unknown global scale"
+    io.write_points(folder / "euclidean-points.vnl", labels, result.euclidean_points,
+                    comment=f"Euclidean frame ({unit}), {result.euclidean_method}")
+    io.write_cameras(folder / "cameras.vnl", result.euclidean_cameras,
+                     comment=f"Euclidean 3x4 pixel cameras ({unit}), det M > 0")
+    io.write_cameras(folder / "projective-cameras.vnl", result.projective.P,
+                     comment="projective 3x4 pixel cameras")
+    io.write_cameras(folder / "affine-cameras.vnl", result.affine_cameras,
+                     comment="affine 3x4 pixel cameras")
+    finite = result.euclidean_points[np.all(np.isfinite(result.euclidean_points), axis=1)]
+    write_ply(folder / "euclidean-points.ply", finite,
+              comment=f"rigcal stratify, Euclidean frame ({unit})")
+    for stratum, cameras, points in (("affine", result.affine_cameras, result.affine_points),
+                                     ("euclidean", result.euclidean_cameras,
+                                      result.euclidean_points)):
+        spans = upgrade.space_lines(cameras, lines, line_count)
+        segments = upgrade.line_endpoints(cameras, lines, spans.spans)
+        if stratum == "euclidean":
+            io.write_obj(folder / "euclidean.obj", points, segments)
+        io.write_views(folder / f"{stratum}-views.png", points, segments,
+                       title=f"{stratum} reconstruction")
+
+
+def _summary(result: StratifiedReconstruction) -> str:
+    p = result.projective
+    lines = [f"views {p.P.shape[0]}, tracks {len(p.inliers)}, inliers {int(p.inliers.sum())}, "
+             f"outliers {int((~p.inliers).sum())}"]
+    for block in p.blocks:
+        lines.append(f"block views {block.views[0]}..{block.views[-1]}: eq. 6 draws "
+                     f"{block.draws_eq6}, drawn {block.draws} ({block.degenerate} degenerate), "
+                     f"median r^2 {block.median_r2:.3g} px^2")
+    r = p.refinement
+    lines.append(f"{r.method} refinement: RMS reprojection {r.rms_before_px:.3f} -> "
+                 f"{r.rms_after_px:.3f} px")
+    if result.orthogonality is not None:
+        fit = result.orthogonality
+        lines.append(f"orthogonality: worst pair {np.max(np.abs(90 - fit.initial_deg)):.2f} deg "
+                     f"-> {np.max(np.abs(90 - fit.angles_deg)):.3f} deg off 90 "
+                     f"(condition {fit.condition:.3g})")
+    lines.append(f"scale factor {result.scale:.6g}")
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    tracks = io.read_tracks(args.tracks)
+    line_input = io.read_lines(args.segments, args.directions, args.orthogonal)
+    constraints = _constraints(args, tracks, line_input)
+    options = ProjectiveOptions(max_draws=args.max_draws, outlier_fraction=args.outlier_fraction,
+                                min_block_tracks=args.min_block_tracks,
+                                refinement=args.refinement, seed=args.seed)
+    result = stratify(tracks.pixels, constraints, options=options)
+    write_outputs(Path(args.output), result, tracks.labels, line_input.lines,
+                  len(line_input.line_labels))
+    print(_summary(result))
+    print(f"rigcal stratify: wrote {args.output}", file=sys.stderr)
+    return 0
+
+
+COMMANDS = (Command("stratify", "projective -> affine -> Euclidean reconstruction from tracks "
+                    "and parallel/orthogonal lines (Faugeras 1995)", EXAMPLE, _add_arguments,
+                    _run),)

@@ -1,0 +1,89 @@
+"""Inputs of the stratified pipeline from the VGG Model House geometry
+(../shared/data/vgg-model-house-geometry: corners, line segments, their n-view
+matches, and VGG's reference 3-D points and lines).
+
+The parallel and orthogonal relations a user would state are read off VGG's
+reference 3-D lines (directions within PARALLEL_DEG are one direction, pairs of
+directions within ORTHOGONAL_DEG of 90 degrees are orthogonal): the
+reconstruction itself never sees the reference coordinates.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from rigcal.errors import InputError
+from rigcal.recon.stratified.upgrade import ImageLines
+
+VIEWS = 10
+#: Reference lines within this angle are taken as parallel (deg).
+PARALLEL_DEG = 10.0
+#: Direction pairs within this angle of 90 degrees are taken as orthogonal (deg).
+ORTHOGONAL_DEG = 6.0
+
+
+class HouseInputs(NamedTuple):
+    """pixels (10, N, 2) tracks; lines ImageLines; line_direction (K,); orthogonal (Q, 2);
+    reference_points (N, 3) VGG's points; reference_P (10, 3, 4); direction_count."""
+
+    pixels: np.ndarray
+    lines: ImageLines
+    line_direction: np.ndarray
+    orthogonal: np.ndarray
+    reference_points: np.ndarray
+    reference_P: np.ndarray
+
+
+def _index_table(path: Path) -> np.ndarray:
+    rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+    return np.array([[-1 if entry == "*" else int(entry) for entry in row[:VIEWS]]
+                     for row in rows])
+
+
+def _directions(segments3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy clustering of 3-D line directions -> (line_direction (K,), orthogonal (Q, 2))."""
+    d = segments3d[:, 3:] - segments3d[:, :3]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    labels = -np.ones(len(d), int)
+    centres = []
+    for k in range(len(d)):
+        for c, centre in enumerate(centres):
+            if abs(d[k] @ centre) > np.cos(np.radians(PARALLEL_DEG)):
+                labels[k] = c
+                break
+        else:
+            labels[k] = len(centres)
+            centres.append(d[k])
+    centres = np.array([np.linalg.svd(d[labels == c], full_matrices=False)[2][0]
+                        for c in range(len(centres))])
+    pairs = [(a, b) for a in range(len(centres)) for b in range(a + 1, len(centres))
+             if abs(centres[a] @ centres[b]) < np.sin(np.radians(ORTHOGONAL_DEG))]
+    return labels, np.array(pairs, dtype=int).reshape(-1, 2)
+
+
+def load_house(shared_data: Path) -> HouseInputs:
+    """Reads the folder (raises InputError if it is missing)."""
+    root = Path(shared_data) / "vgg-model-house-geometry"
+    if not root.is_dir():
+        raise InputError("not found", source=str(root))
+    corners = _index_table(root / "2D/house.nview-corners")
+    pixels = np.full((VIEWS, len(corners), 2), np.nan)
+    line_index = _index_table(root / "2D/house.nview-lines")
+    views, lines, segments = [], [], []
+    for view in range(VIEWS):
+        xy = np.loadtxt(root / f"2D/house.{view:03d}.corners")
+        seen = corners[:, view] >= 0
+        pixels[view, seen] = xy[corners[seen, view]]
+        image_lines = np.loadtxt(root / f"2D/house.{view:03d}.lines")[:, :4]
+        for k in np.flatnonzero(line_index[:, view] >= 0):
+            views.append(view)
+            lines.append(k)
+            segments.append(image_lines[line_index[k, view]])
+    line_direction, orthogonal = _directions(np.loadtxt(root / "3D/house.l3d"))
+    reference_P = np.stack([np.loadtxt(root / f"3D/house.{v:03d}.P") for v in range(VIEWS)])
+    return HouseInputs(pixels, ImageLines(np.array(views), np.array(lines),
+                                          np.array(segments)),
+                       line_direction, orthogonal, np.loadtxt(root / "3D/house.p3d"),
+                       reference_P)
