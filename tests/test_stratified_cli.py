@@ -1,0 +1,83 @@
+"""`rigcal stratify` end to end on vnl files, its outputs, and bad input files."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rigcal.cli import EXIT_BAD_INPUT, main
+from rigcal.recon.ply import read_ply
+from rigcal.recon.stratified import io, synthetic
+
+#: The known length is reproduced to rounding of the 9-digit vnl output (m).
+LENGTH_TOLERANCE_M = 1e-6
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    scene = synthetic.urban_scene(synthetic.SceneOptions(views=5, facade_points=30, seed=4))
+    folder = tmp_path_factory.mktemp("stratify")
+    return scene, synthetic.write_inputs(scene, folder), folder
+
+
+def _args(paths, output, *extra):
+    return ["stratify", str(paths["tracks"]), "--segments", str(paths["segments"]),
+            "--directions", str(paths["directions"]), "--orthogonal", str(paths["orthogonal"]),
+            "--max-draws", "60", "-o", str(output), *extra]
+
+
+def test_stratify_writes_every_stratum(inputs, capsys):
+    scene, paths, folder = inputs
+    first, second = np.flatnonzero(~scene.outlier_tracks)[:2]
+    metres = float(np.linalg.norm(scene.points[first] - scene.points[second]))
+    out = folder / "out"
+    code = main(_args(paths, out, "--length", f"p{first}", f"p{second}", f"{metres:.9f}"))
+    assert code == 0
+    report = capsys.readouterr().out
+    assert "eq. 6 draws 117" in report and "bundle refinement" in report
+    for name in ("projective", "affine", "euclidean"):
+        rows = io.read_table(out / f"{name}-points.vnl", io.ANCHOR_COLUMNS)
+        assert len(rows) > 50
+    points = {row[0]: np.array(row[1:], float)
+              for _, row in io.read_table(out / "euclidean-points.vnl", io.ANCHOR_COLUMNS)}
+    assert np.linalg.norm(points[f"p{first}"] - points[f"p{second}"]) == pytest.approx(
+        metres, abs=LENGTH_TOLERANCE_M)
+    cameras = io.read_cameras(out / "cameras.vnl")
+    assert cameras.shape == (5, 3, 4) and np.all(np.linalg.det(cameras[:, :, :3]) > 0)
+    cloud, _ = read_ply(out / "euclidean-points.ply")
+    assert len(cloud) == len(points)
+    obj = (out / "euclidean.obj").read_text()
+    assert obj.count("\nl ") > 20
+    for name in ("affine-views.png", "euclidean-views.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _write(folder, name, text):
+    path = folder / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("which, text, message", [
+    ("tracks", "0 p0 1 2\n", "data before the header"),
+    ("tracks", "# view point x\n0 p0 1\n", "header lacks y"),
+    ("tracks", "# view point x y\n0 p0 1 two\n", ":2: field 'y': 'two' is not a number"),
+    ("tracks", "# view point x y\n-1 p0 1 2\n", "field 'view': must be >= 0"),
+    ("tracks", "# view point x y\n0 p0 1 2\n0 p0 3 4\n", "appears twice"),
+    ("directions", "# line direction\nnope A-x\n", "line 'nope' has no segment"),
+    ("directions", "# line direction\nL0 A-x\n", "no direction for line"),
+    ("orthogonal", "# direction_a direction_b\nA-x up\n", "unknown direction 'up'"),
+])
+def test_bad_files_exit_2_naming_file_and_line(inputs, tmp_path, capsys, which, text, message):
+    _, paths, _ = inputs
+    paths = dict(paths, **{which: _write(tmp_path, f"{which}.vnl", text)})
+    assert main(_args(paths, tmp_path / "out")) == EXIT_BAD_INPUT
+    error = capsys.readouterr().err
+    assert message in error and str(paths[which]) in error
+
+
+def test_unknown_length_track_is_refused(inputs, tmp_path, capsys):
+    _, paths, _ = inputs
+    assert main(_args(paths, tmp_path / "out", "--length", "p0", "nowhere", "2")) == \
+        EXIT_BAD_INPUT
+    assert "--length: track 'nowhere'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
