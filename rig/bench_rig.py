@@ -631,7 +631,8 @@ def timing_table(results: Sequence[CaseResult]) -> str:
     for case in _cases(results):
         ours = next(r for r in case if r.tool == "rigcal")
         for r in case:
-            rows.append(f"| {r.cameras} | {r.positions} | {ours.observations} | {r.tool} | "
+            rows.append(f"| {r.cameras} | {r.positions} | "
+                        f"{max(x.observations for x in case)} | {r.tool} | "
                         f"{_number(r.solve_s, 3)} | {_number(r.pipeline_s, 3)} | "
                         f"{_ratio(r.solve_s, ours.solve_s)} | "
                         f"{_ratio(r.pipeline_s, ours.pipeline_s)} | "
