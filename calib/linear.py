@@ -101,7 +101,8 @@ def _homogeneous(points: np.ndarray) -> np.ndarray:
 
 def _null_vector(A: np.ndarray) -> np.ndarray:
     """Unit vector minimizing |A v| (the last right singular vector).  A (m, n) -> (n,)."""
-    return np.linalg.svd(A)[2][-1]
+    # Thin SVD when A is tall (a full U of (m, m) costs O(m²)); a wide A needs the full Vt.
+    return np.linalg.svd(A, full_matrices=A.shape[0] < A.shape[1])[2][-1]
 
 
 def reprojection_rms(P: np.ndarray, points: np.ndarray, pixels: np.ndarray) -> float:

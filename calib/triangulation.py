@@ -175,7 +175,7 @@ def _linear_homogeneous(P: np.ndarray, x: np.ndarray) -> np.ndarray:
     rows = rows / np.linalg.norm(rows, axis=-1, keepdims=True)
     rows = rows * np.concatenate([observed, observed], axis=0)[..., None]
     A = np.moveaxis(rows, 0, -2)                                 # (..., 2V, 4)
-    return np.linalg.svd(A)[2][..., -1, :]
+    return np.linalg.svd(A, full_matrices=False)[2][..., -1, :]
 
 
 def _finish(P, x, points_h, min_parallax_rad) -> Triangulation:

@@ -330,7 +330,9 @@ def _initial_extrinsics(data, views, reference) -> list[poses.Pose]:
 
 def _points_in_rig(data, j, cameras, intrinsics, cam_from_rig) -> np.ndarray:
     """(P, 3) points of position j triangulated by the cameras seeing them; NaN elsewhere.
-    A pair uses Hartley–Sturm (Personnaz §3.2.2 [2]); more cameras the N-view method."""
+    A pair uses Hartley–Sturm (Personnaz §3.2.2 [2]); more cameras the N-view method.
+    One Gauss–Newton step on the true pixel error is enough for an initialiser (SLM
+    refines the motion anyway); the default ten cost 9 s of a 15 s INITIAL at C=4, M=200."""
     pixels = data.pixels[cameras, j]
     if len(cameras) == 2:
         a, b = cameras
@@ -341,14 +343,15 @@ def _points_in_rig(data, j, cameras, intrinsics, cam_from_rig) -> np.ndarray:
             result = triangulate_pair(pixels[0, both], pixels[1, both], model0=data.models[a],
                                       params0=intrinsics[a], model1=data.models[b],
                                       params1=intrinsics[b], R_cam1_from_cam0=b_from_a.R,
-                                      t_cam1_from_cam0=b_from_a.t)
+                                      t_cam1_from_cam0=b_from_a.t, refine_iterations=1)
             in_a = np.where(result.ok[:, None], result.points, np.nan)
             points[both] = poses.transform(*poses.invert(*cam_from_rig[a]), in_a)
         return points
     result = triangulate_views(pixels, models=[data.models[c] for c in cameras],
                                params=[intrinsics[c] for c in cameras],
                                R_cam_from_world=np.array([cam_from_rig[c].R for c in cameras]),
-                               t_cam_from_world=np.array([cam_from_rig[c].t for c in cameras]))
+                               t_cam_from_world=np.array([cam_from_rig[c].t for c in cameras]),
+                               refine_iterations=1)
     return np.where(result.ok[:, None], result.points, np.nan)
 
 
