@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import time
 from typing import Callable
 
@@ -82,14 +83,20 @@ def benchmark(name: str) -> Callable[[], str]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m rigcal.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true",
+                        help="small cases only, for benchmarks that offer them (e.g. rig)")
     parser.add_argument("names", nargs="*", metavar="NAME",
                         help=f"benchmarks to run (default: all of {', '.join(BENCHMARKS)})")
     args = parser.parse_args(argv)
+    parser_quick = args.quick
     unknown = [n for n in args.names if n not in BENCHMARKS]
     if unknown:
         parser.error(f"unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(BENCHMARKS)}")
     for name in args.names or list(BENCHMARKS):
-        print(benchmark(name)(), flush=True)
+        function = benchmark(name)
+        quick = {"quick": True} if parser_quick and "quick" in inspect.signature(
+            function).parameters else {}
+        print(function(**quick), flush=True)
     return 0
 
 
