@@ -228,24 +228,39 @@ def _spans_3d(points: np.ndarray) -> bool:
     return bool(singular[2] > 1e-6 * singular[0])
 
 
-def _per_view_calibrations(data: RigObservations, fixed) -> tuple[list[ViewCalibration],
-                                                                  list[str]]:
-    """Every usable view of a 3-D target calibrated alone; views that see too few
-    points, or only one plane of it, cannot be and are reported."""
-    views, skipped = [], []
+def views_calibrated_alone(data: RigObservations) -> tuple[list[tuple[int, int]], list[str]]:
+    """For a 3-D target: the (camera, position) of every view that per-view calibration
+    can use, and the names ("cam/pos") of the seen views it cannot (too few points, or
+    a single plane of the target)."""
+    usable, skipped = [], []
     for c, j in zip(*np.nonzero(data.seen.any(axis=2))):
         seen = data.seen[c, j]
         if seen.sum() < MIN_POINTS_3D_VIEW or not _spans_3d(data.target_points[seen]):
             skipped.append(f"{data.camera_names[c]}/{data.position_names[j]}")
-            continue
+        else:
+            usable.append((int(c), int(j)))
+    return usable, skipped
+
+
+def skipped_views_warning(skipped: Sequence[str]) -> list[str]:
+    """The warning listing views that were not calibrated alone (empty when none)."""
+    if not skipped:
+        return []
+    return [f"{len(skipped)} view(s) see too few points or a single plane of the target "
+            f"and are not calibrated alone (they still count in LM/SLM): {', '.join(skipped)}"]
+
+
+def _per_view_calibrations(data: RigObservations, fixed) -> tuple[list[ViewCalibration],
+                                                                  list[str]]:
+    """Every usable view of a 3-D target calibrated alone, and the warnings."""
+    usable, skipped = views_calibrated_alone(data)
+    views = []
+    for c, j in usable:
         params, R, t, rms = calibrate_view(data.target_points, data.pixels[c, j],
                                            model=data.models[c], image_size=data.image_sizes[c],
                                            fixed=fixed)
-        views.append(ViewCalibration(int(c), int(j), params, R, t, rms))
-    warnings = [f"{len(skipped)} view(s) see too few points or a single plane of the target "
-                f"and are not calibrated alone (they still count in LM/SLM): "
-                f"{', '.join(skipped)}"] if skipped else []
-    return views, warnings
+        views.append(ViewCalibration(c, j, params, R, t, rms))
+    return views, skipped_views_warning(skipped)
 
 
 def _planar_views(data: RigObservations, fixed) -> tuple[list[np.ndarray], list[ViewCalibration]]:
@@ -452,13 +467,23 @@ def initial(data: RigObservations, options: RigOptions = RigOptions()) -> RigCal
     """INITIAL (§3.2): means of per-view calibrations, Pennec mean rotation, motion by
     triangulation + absolute orientation."""
     _check_reference(data, options)
-    fixed = options.fixed_intrinsics
     warnings: list[str] = []
     if data.planar:
-        intrinsics, views = _planar_views(data, fixed)
+        _, views = _planar_views(data, options.fixed_intrinsics)
     else:
-        views, warnings = _per_view_calibrations(data, fixed)
-        intrinsics = _mean_intrinsics(data, views)
+        views, warnings = _per_view_calibrations(data, options.fixed_intrinsics)
+    return initial_from_views(data, views, options, warnings=warnings)
+
+
+def initial_from_views(data: RigObservations, views: Sequence[ViewCalibration],
+                       options: RigOptions = RigOptions(), *,
+                       warnings: Sequence[str] = ()) -> RigCalibration:
+    """INITIAL from per-view calibrations already made (e.g. in parallel by a lab
+    session): intrinsics as means (§3.2.1; for a planar target every view of a camera
+    carries its one multi-view estimate), extrinsics over the co-visibility tree, motion."""
+    _check_reference(data, options)
+    views = list(views)
+    intrinsics = _mean_intrinsics(data, views)
     cam_from_rig = _initial_extrinsics(data, views, options.reference_camera)
     motion = _initial_motion(data, intrinsics, cam_from_rig)
     return _result("INITIAL", data, intrinsics, cam_from_rig, motion, options, views, None,

@@ -553,13 +553,9 @@ def view_tasks(data: RigObservations) -> tuple[list[ViewTask], list[str]]:
                                   data.pixels[c, list(positions)], data.models[c],
                                   data.image_sizes[c], True))
         return tasks, skipped
-    for c, j in zip(*np.nonzero(data.seen.any(axis=2))):
-        seen = data.seen[c, j]
-        if seen.sum() < cal.MIN_POINTS_3D_VIEW or not cal._spans_3d(data.target_points[seen]):
-            skipped.append(f"{data.camera_names[c]}/{data.position_names[j]}")
-            continue
-        tasks.append(ViewTask(int(c), (int(j),), data.target_points, data.pixels[c, j][None],
-                              data.models[c], data.image_sizes[c], False))
+    usable, skipped = cal.views_calibrated_alone(data)
+    tasks = [ViewTask(c, (j,), data.target_points, data.pixels[c, j][None], data.models[c],
+                      data.image_sizes[c], False) for c, j in usable]
     return tasks, skipped
 
 
@@ -575,9 +571,8 @@ def _run_perview(ctx: Context) -> list[Path]:
     results = run_tasks(view_task, tasks, execution=ctx.options.execution,
                         progress=ctx.progress("per-view calibration"))
     views = [v for result in results for v in result]
-    warnings = [f"{len(skipped)} view(s) see too few points or a single plane of the target "
-                f"and are not calibrated alone (they still count in LM/SLM): "
-                f"{', '.join(skipped)}"] if skipped else []
+    from rigcal.rig.calibrate import skipped_views_warning
+    warnings = skipped_views_warning(skipped)
     for warning in warnings:
         ctx.say(f"warning: {warning}")
     path = _views_path(ctx.config)
@@ -626,16 +621,7 @@ def initial_from_views(data: RigObservations, per_view: PerViewResults, options)
     rotation eq. 9, motion by triangulation + absolute orientation §3.2.2).
     tests/test_session.py checks it equals rig.calibrate.initial on the same data."""
     from rigcal.rig import calibrate as cal
-    views = per_view.views
-    if data.planar:
-        intrinsics = [next(v.params for v in views if v.camera == c)
-                      for c in range(data.num_cameras)]
-    else:
-        intrinsics = cal._mean_intrinsics(data, views)
-    cam_from_rig = cal._initial_extrinsics(data, views, options.reference_camera)
-    motion = cal._initial_motion(data, intrinsics, cam_from_rig)
-    return cal._result("INITIAL", data, intrinsics, cam_from_rig, motion, options, views,
-                       None, per_view.warnings)
+    return cal.initial_from_views(data, per_view.views, options, warnings=per_view.warnings)
 
 
 # ---- INITIAL, LM, SLM
