@@ -22,8 +22,8 @@ Steps, each a function below:
    (§2.4.2); the block's cameras are carried over by it.
 5. Refinement of the inliers only (§2.5; outliers are marked, never used):
    `bundle_adjust` (§2.5.2, projective bundle adjustment, over-parameterized
-   as the paper's: 12 entries per camera, 4 per point, sparse LM-type trust
-   region with an analytic Jacobian) or `epipolar_adjust` (§2.5.1, the
+   as the paper's: 12 entries per camera, 4 per point, Levenberg-Marquardt with
+   an analytic Jacobian and the Schur complement on the points) or `epipolar_adjust` (§2.5.1, the
    distances of points to the epipolar lines of their correspondents over
    all pairs of views, varying the cameras only).
 
@@ -53,6 +53,8 @@ from rigcal.recon.weak.fundamental import (bucket_indices, canonical_cameras, dr
 BASIS_SIZE = 5
 #: A fundamental matrix needs 8 matches.
 MIN_PAIR_TRACKS = 8
+#: The bundle adjustment stops when a step lowers the cost by less than this fraction.
+_BUNDLE_RELATIVE_DECREASE = 1e-7
 #: Rousseeuw's consistency factor: median |r| of N(0, 1) is 1/1.4826.
 _MAD_TO_SIGMA = 1.4826
 #: Weight of the unit-norm gauge residuals of the over-parameterized adjustments
@@ -340,16 +342,16 @@ def lmeds_block(pair: np.ndarray, xn: np.ndarray, scales: np.ndarray, pixels_fir
 # ------------------------------------------------------------------ step 4
 
 def glue_block(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray, views: np.ndarray,
-               basis: np.ndarray, P_block: np.ndarray) -> None:
+               block: BlockEstimate, P_block: np.ndarray) -> None:
     """Carries a block's cameras into the global basis (§2.4.2), in place.
 
     P_global (V, 3, 4), placed (V,) bool (cameras already in the global basis),
-    xn (V, N, 2), views (B,) and P_block (B, 3, 4) the block, basis (5,) its tracks.
+    xn (V, N, 2), views (B,) and P_block (B, 3, 4) the block, block its LMedS result.
     The block's basis points intersected with the placed overlap cameras are
     H E_i, so P_global = P_block H^-1.
     """
     overlap = views[placed[views]]
-    points = geo.intersect_rays(P_global[overlap], xn[overlap][:, basis])
+    points = geo.intersect_rays(P_global[overlap], xn[overlap][:, block.basis])
     H = geo.basis_collineation(points)
     if H is None:
         raise InputError(f"the basis of block {views[0]}..{views[-1]} is degenerate in the "
@@ -363,7 +365,7 @@ def glue_block(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray, views: 
 
 
 def glue_by_cameras(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
-                    views: np.ndarray, basis: np.ndarray, P_block: np.ndarray) -> None:
+                    views: np.ndarray, block: BlockEstimate, P_block: np.ndarray) -> None:
     """Like glue_block, but G = H^-1 from the overlap cameras themselves: each
     overlap view gives P_block_j G ~ P_global_j, 12 linear equations once the
     unknown scale is projected out; >= 2 views with distinct centres fix G.
@@ -388,18 +390,17 @@ def glue_by_cameras(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
 
 
 def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
-                   views: np.ndarray, basis: np.ndarray, P_block: np.ndarray) -> None:
-    """Like glue_block, with every track complete in the block instead of its five
-    basis points: each is intersected in the block's frame (all block views) and in
+                   views: np.ndarray, block: BlockEstimate, P_block: np.ndarray) -> None:
+    """Like glue_block, with every inlier track complete in the block instead of its
+    five basis points: each is intersected in the block's frame (all block views) and in
     the global frame (all placed views that see it), and H follows from the point
     pairs by a linear 4x4 DLT.  Many points average the noise of a short overlap
     baseline that makes the 5-point (basis) and the 2-camera (cameras) glues fragile."""
-    complete = np.all(np.isfinite(xn[views, :, 0]), axis=0)
-    tracks = np.flatnonzero(complete)
+    tracks = np.flatnonzero(block.evaluated & block.inliers)
     block_points = geo.intersect_rays(P_block, xn[views][:, tracks])
     placed_views = np.flatnonzero(placed)
     global_points = geo.intersect_rays(P_global[placed_views], xn[placed_views][:, tracks])
-    H = geo.collineation_dlt(block_points, global_points)
+    H = geo.collineation_dlt(block_points, global_points, max_ratio=0.9)
     if H is None:
         raise InputError(f"the tracks of block {views[0]}..{views[-1]} do not fix its "
                          f"collineation to the previous blocks", source="pixels")
@@ -411,7 +412,7 @@ def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
 
 
 #: How consecutive blocks are glued (§2.4.2): name -> function(P_global, placed, xn,
-#: views, basis, P_block), in place.
+#: views, BlockEstimate, P_block), in place.
 GLUES = {"points": glue_by_points, "basis": glue_block, "cameras": glue_by_cameras}
 
 
@@ -436,62 +437,113 @@ def _reprojection(P: np.ndarray, X: np.ndarray, obs: _Observations):
     return (h[:, :2] / h[:, 2:] - obs.xn) / obs.scale[:, None], h
 
 
-def _bundle_jacobian(P, X, obs: _Observations, h) -> scipy.sparse.csr_matrix:
-    """d residuals / d (P (V*12), X (T*4)), sparse; rows as _bundle_residuals."""
-    m, views, points = len(obs.view), len(P), len(X)
+def _bundle_blocks(P: np.ndarray, X: np.ndarray, obs: _Observations):
+    """Residuals r (M, 2) px and their Jacobian blocks d r / d P_v (M, 2, 12)
+    (row-major P) and d r / d X_i (M, 2, 4)."""
+    r, h = _reprojection(P, X, obs)
     w = h[:, 2]
     # d(h0/h2, h1/h2)/dh (M, 2, 3), divided by the pixel scale.
-    D = np.zeros((m, 2, 3))
+    D = np.zeros((len(w), 2, 3))
     D[:, 0, 0] = D[:, 1, 1] = 1 / w
     D[:, :, 2] = -h[:, :2] / w[:, None]**2
     D /= obs.scale[:, None, None]
-    dP = np.einsum("mrk,mj->mrkj", D, X[obs.track]).reshape(m, 2, 12)   # dh_k/dP_kj = X_j
-    dX = np.einsum("mrk,mkj->mrj", D, P[obs.view])                      # (M, 2, 4)
-    rows = np.arange(2 * m).reshape(m, 2)
-    p_cols = obs.view[:, None] * 12 + np.arange(12)
-    x_cols = views * 12 + obs.track[:, None] * 4 + np.arange(4)
-    data = [dP.ravel(), dX.ravel()]
-    row_index = [np.repeat(rows.ravel(), 12), np.repeat(rows.ravel(), 4)]
-    col_index = [np.repeat(p_cols, 2, axis=0).ravel(), np.repeat(x_cols, 2, axis=0).ravel()]
-    # Gauge rows: w (|P_v|^2 - 1), w (|X_i|^2 - 1).
-    gauge_row = 2 * m + np.arange(views + points)
-    data += [2 * _GAUGE_WEIGHT * P.reshape(views, 12).ravel(),
-             2 * _GAUGE_WEIGHT * X.ravel()]
-    row_index += [np.repeat(gauge_row[:views], 12), np.repeat(gauge_row[views:], 4)]
-    col_index += [np.arange(views * 12), views * 12 + np.arange(points * 4)]
-    return scipy.sparse.csr_matrix(
-        (np.concatenate(data), (np.concatenate(row_index), np.concatenate(col_index))),
-        shape=(2 * m + views + points, views * 12 + points * 4))
+    dP = np.einsum("mrk,mj->mrkj", D, X[obs.track]).reshape(len(w), 2, 12)
+    dX = np.einsum("mrk,mkj->mrj", D, P[obs.view])
+    return r, dP, dX
+
+
+def _shared_point_pairs(obs: _Observations) -> tuple[np.ndarray, np.ndarray]:
+    """All ordered pairs (m1, m2) of observations of one point (for the Schur complement)."""
+    order = np.argsort(obs.track, kind="stable")
+    bounds = np.flatnonzero(np.diff(obs.track[order])) + 1
+    first, second = [], []
+    for group in np.split(order, bounds):
+        first.append(np.repeat(group, len(group)))
+        second.append(np.tile(group, len(group)))
+    return np.concatenate(first), np.concatenate(second)
+
+
+def _summing(index: np.ndarray, size: int) -> scipy.sparse.csr_matrix:
+    """S (size, len(index)) with (S @ values)[k] = sum of values[index == k] (much
+    faster than np.add.at)."""
+    return scipy.sparse.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))),
+                                   shape=(size, len(index)))
+
+
+class _Structure(NamedTuple):
+    """The fixed sparsity of a bundle problem: sums by view, by point, by view pair."""
+
+    by_view: scipy.sparse.csr_matrix
+    by_point: scipy.sparse.csr_matrix
+    by_pair: scipy.sparse.csr_matrix
+    pairs: tuple
+
+
+def _structure(obs: _Observations, views: int, points: int) -> _Structure:
+    m1, m2 = _shared_point_pairs(obs)
+    return _Structure(_summing(obs.view, views), _summing(obs.track, points),
+                      _summing(obs.view[m1] * views + obs.view[m2], views * views), (m1, m2))
+
+
+def _schur_step(P, X, obs, structure: _Structure, damping):
+    """One damped Gauss-Newton step (LM, Levenberg damping: the gauge directions
+    have no curvature) by the Schur complement on the 4x4 point blocks (Triggs et
+    al. 2000 §6.1): (U - W V^-1 W^T) dc = -gc + W V^-1 gp, dp = V^-1 (-gp - W^T dc)."""
+    views, points = len(P), len(X)
+    r, Jc, Jp = _bundle_blocks(P, X, obs)
+    U = (structure.by_view @ (Jc.transpose(0, 2, 1) @ Jc).reshape(-1, 144)).reshape(
+        views, 12, 12)
+    V = (structure.by_point @ (Jp.transpose(0, 2, 1) @ Jp).reshape(-1, 16)).reshape(
+        points, 4, 4)
+    gc = structure.by_view @ (Jc.transpose(0, 2, 1) @ r[..., None])[..., 0]
+    gp = structure.by_point @ (Jp.transpose(0, 2, 1) @ r[..., None])[..., 0]
+    W = Jc.transpose(0, 2, 1) @ Jp                                     # (M, 12, 4)
+    V_inverse = np.linalg.inv(V + damping * np.eye(4))
+    Y = W @ V_inverse[obs.track]                                       # W V^-1
+    m1, m2 = structure.pairs
+    S = -(structure.by_pair @ (Y[m1] @ W[m2].transpose(0, 2, 1)).reshape(-1, 144))
+    S = S.reshape(views, views, 12, 12)
+    S[np.arange(views), np.arange(views)] += U + damping * np.eye(12)
+    b = -gc + structure.by_view @ (Y @ gp[obs.track][..., None])[..., 0]
+    S = S.transpose(0, 2, 1, 3).reshape(12 * views, 12 * views)
+    dc = np.linalg.solve(S, b.ravel()).reshape(views, 12)
+    rhs = -gp - structure.by_point @ (dc[obs.view][:, None, :] @ W)[:, 0]
+    dp = (V_inverse @ rhs[..., None])[..., 0]
+    return dc.reshape(views, 3, 4), dp
 
 
 def bundle_adjust(P: np.ndarray, X: np.ndarray, obs: _Observations, *,
                   max_iterations: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Projective bundle adjustment (§2.5.2): P (V, 3, 4), X (T, 4) -> refined
-    (P, X, iterations), minimizing the pixel reprojection error of `obs`."""
-    views, points = len(P), len(X)
-
-    def unpack(params):
-        return params[:views * 12].reshape(views, 3, 4), params[views * 12:].reshape(points, 4)
-
-    def residuals(params):
-        P_, X_ = unpack(params)
-        r, _ = _reprojection(P_, X_, obs)
-        gauge = _GAUGE_WEIGHT * np.concatenate([np.sum(P_.reshape(views, 12)**2, axis=1) - 1,
-                                                np.sum(X_**2, axis=1) - 1])
-        return np.concatenate([r.ravel(), gauge])
-
-    def jacobian(params):
-        P_, X_ = unpack(params)
-        _, h = _reprojection(P_, X_, obs)
-        return _bundle_jacobian(P_, X_, obs, h)
-
-    start = np.concatenate([geo.unit_rows(P.reshape(views, 12)).ravel(),
-                            geo.unit_rows(X).ravel()])
-    solution = scipy.optimize.least_squares(residuals, start, jac=jacobian, method="trf",
-                                            x_scale="jac", tr_solver="lsmr",
-                                            max_nfev=max_iterations)
-    P_out, X_out = unpack(solution.x)
-    return P_out, X_out, int(solution.nfev)
+    (P, X, iterations), minimizing the pixel reprojection error of `obs` by
+    Levenberg-Marquardt with the Schur complement over the points.  Over-
+    parameterized as the paper's (12 + 4 per camera and point; "the minimization
+    converges because of the nice properties of LM"): the scale of every P and X
+    is reset to 1 after each step, which leaves the residuals unchanged."""
+    P, X = geo.unit_rows(P.reshape(len(P), 12)).reshape(P.shape), geo.unit_rows(X)
+    structure = _structure(obs, len(P), len(X))
+    r, Jc, Jp = _bundle_blocks(P, X, obs)
+    # Start at 1e-4 of the mean curvature (the diagonal of J^T J).
+    damping = 1e-4 * (np.sum(Jc**2) + np.sum(Jp**2)) / (12 * len(P) + 4 * len(X))
+    cost = float(np.sum(r**2))
+    iterations = 0
+    while iterations < max_iterations:
+        iterations += 1
+        dc, dp = _schur_step(P, X, obs, structure, damping)
+        P_new = geo.unit_rows((P + dc).reshape(len(P), 12)).reshape(P.shape)
+        X_new = geo.unit_rows(X + dp)
+        new_cost = float(np.sum(_reprojection(P_new, X_new, obs)[0]**2))
+        if new_cost < cost:
+            converged = cost - new_cost < _BUNDLE_RELATIVE_DECREASE * cost
+            P, X, cost = P_new, X_new, new_cost
+            damping /= 3.0
+            if converged:
+                break
+        else:
+            damping *= 4.0
+            if damping > 1e12:
+                break
+    return P, X, iterations
 
 
 def _pairs_with_tracks(seen: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
@@ -585,7 +637,7 @@ def _glued_cameras(pixels, xn, norm, options, rng):
         if not placed.any():
             P[views], placed[views] = P_block, True
         else:
-            GLUES[options.glue](P, placed, xn, views, estimate.basis, P_block)
+            GLUES[options.glue](P, placed, xn, views, estimate, P_block)
     return P, estimates
 
 
