@@ -2,6 +2,13 @@
 
     .venv/bin/python -m rigcal.calib.bench_bundle            # C=4, M=200, 140 points, opencv5
     .venv/bin/python -m rigcal.calib.bench_bundle --cameras 2 --positions 50 --covariance
+    .venv/bin/python -m rigcal.calib.bench_bundle --mrcal --timings \
+        --baseline-native /tmp/old/_bundle.cpython-311-x86_64-linux-gnu.so   # A/B in one run
+
+--baseline-native times another build of rigcal.calib._bundle (e.g. an older
+commit's calib/native/bundle.cc, compiled as in build/…/build.ninja) on the same
+problem in the same process, so that before/after ratios share the machine load;
+options the old build does not know are left at its defaults.
 
 make_synthetic_rig() builds a seeded scene with known truth: a planar grid target
 seen by C cameras (camera 0 = rig frame, the others along a baseline, slightly
@@ -13,8 +20,12 @@ table.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import importlib.machinery
+import importlib.util
 import time
+from unittest import mock
 from typing import Sequence
 
 import numpy as np
@@ -238,6 +249,66 @@ def covariance_monte_carlo(rig: SyntheticRig, *, draws: int, noise_px: float,
     return np.std(estimates, axis=0, ddof=1) / predicted
 
 
+class _TolerantOptions:
+    """SolveOptions of another build: attributes it lacks are dropped (left at its default)."""
+
+    def __init__(self, native):
+        object.__setattr__(self, "native", native)
+
+    def __setattr__(self, name, value):
+        if hasattr(self.native, name):
+            setattr(self.native, name, value)
+
+
+class _OtherNative:
+    """Another build of rigcal.calib._bundle behind the interface calib/bundle.py uses."""
+
+    def __init__(self, path: str):
+        loader = importlib.machinery.ExtensionFileLoader("rigcal.calib._bundle", path)
+        spec = importlib.util.spec_from_file_location("rigcal.calib._bundle", path, loader=loader)
+        self.module = importlib.util.module_from_spec(spec)
+        loader.exec_module(self.module)
+
+    def SolveOptions(self):  # noqa: N802 (the native name)
+        return _TolerantOptions(self.module.SolveOptions())
+
+    def solve(self, *args):
+        return self.module.solve(*args[:-1], args[-1].native)
+
+
+@contextlib.contextmanager
+def native_build(path: str | None):
+    """Within: bundle_adjust runs on the _bundle build at `path` (None: the installed one)."""
+    if path is None:
+        yield
+        return
+    from rigcal.calib import bundle
+    with mock.patch.object(bundle, "_bundle", _OtherNative(path)):
+        yield
+
+
+_TIMING_LINES = ("Residual only evaluation", "Jacobian & residual evaluation",
+                 "Linear solver  ", "Total")
+
+
+def ceres_timings(result) -> str:
+    """Ceres' time split of the last solve, one line: 'name seconds (calls), ...'."""
+    rows = [" ".join(line.split()) for line in result.report.splitlines()
+            if line.strip().startswith(_TIMING_LINES) and "SCHUR" not in line
+            and "CHOLESKY" not in line and "_QR" not in line]
+    return "; ".join(rows)
+
+
+def time_bundle_adjust(rig: SyntheticRig, options: BundleOptions, repeat: int):
+    """(best seconds, median seconds, last result) over `repeat` solves."""
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        result = bundle_adjust(rig.problem, options)
+        times.append(time.perf_counter() - start)
+    return min(times), float(np.median(times)), result
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cameras", type=int, default=4)
@@ -249,6 +320,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--mrcal", action="store_true",
                         help="also time mrcal.optimize on the same data and start")
+    parser.add_argument("--per-observation", action="store_true",
+                        help="one residual block per observation (BundleOptions.group_views=False)")
+    parser.add_argument("--timings", action="store_true", help="print Ceres' time split")
+    parser.add_argument("--baseline-native", metavar="SO", default=None,
+                        help="also time this other build of rigcal.calib._bundle (A/B)")
     parser.add_argument("--monte-carlo", type=int, default=0, metavar="DRAWS",
                         help="only check the predicted intrinsics std against DRAWS noise draws")
     args = parser.parse_args(argv)
@@ -261,26 +337,32 @@ def main(argv: Sequence[str] | None = None) -> None:
               f"{args.monte_carlo} draws:")
         print("  " + "  ".join(f"{n}={r:.2f}" for n, r in zip(names, ratio)))
         return
-    options = BundleOptions(compute_covariance=args.covariance, num_threads=args.threads)
-    times = []
-    for _ in range(args.repeat):
-        start = time.perf_counter()
-        result = bundle_adjust(rig.problem, options)
-        times.append(time.perf_counter() - start)
+    options = BundleOptions(compute_covariance=args.covariance, num_threads=args.threads,
+                            group_views=not args.per_observation)
+    best, median, result = time_bundle_adjust(rig, options, args.repeat)
     print(f"C={args.cameras} M={args.positions} points/position={rig.problem.target_points.shape[0]} "
           f"model={args.model} observations={rig.problem.observations.camera.size} "
           f"free parameters={result.num_free_parameters}")
     print(f"solver={result.linear_solver} iterations={result.iterations} "
           f"termination={result.termination} rms={result.rms_px:.4f} px "
           f"covariance={result.covariance_status}")
-    print(f"bundle_adjust seconds: best {min(times):.3f}, median {np.median(times):.3f} "
-          f"over {args.repeat} runs")
+    print(f"bundle_adjust seconds: best {best:.3f}, median {median:.3f} over {args.repeat} runs")
+    if args.timings:
+        print(f"  Ceres: {ceres_timings(result)}")
+    if args.baseline_native:
+        with native_build(args.baseline_native):
+            base_best, base_median, base = time_bundle_adjust(rig, options, args.repeat)
+        print(f"baseline build seconds: best {base_best:.3f}, median {base_median:.3f}; "
+              f"iterations={base.iterations}; this/baseline time ratio {best / base_best:.2f}")
+        if args.timings:
+            print(f"  Ceres: {ceres_timings(base)}")
     if args.mrcal:
         peer = min((solve_with_mrcal(rig) for _ in range(args.repeat)), key=lambda p: p.seconds)
         difference = max(np.abs(a - b).max() for a, b in zip(peer.intrinsics, result.intrinsics))
         print(f"mrcal.optimize seconds: best {peer.seconds:.3f}; rigcal/mrcal time ratio "
-              f"{min(times) / peer.seconds:.2f}; max |intrinsics difference| {difference:.2e}")
-
+              f"{best / peer.seconds:.2f}; max |intrinsics difference| {difference:.2e}")
+        if args.baseline_native:
+            print(f"baseline/mrcal time ratio {base_best / peer.seconds:.2f}")
 
 if __name__ == "__main__":
     main()

@@ -18,6 +18,16 @@ this boundary poses are Pose(R (n, 3, 3), t (n, 3)) named a_from_b
 (rx, ry, rz, tx, ty, tz): a rotation vector w in radians applied on the left,
 R <- Exp(w) R, and a translation change in metres.
 
+Residual blocks (for speed; the least-squares problem is the same): one Ceres
+block per view (camera c, position j) holding all its observations, with
+analytic Jacobians: the two poses' rotation matrices once per block, the chain
+x_cam = R_c (R_j X + t_j) + t_c written out including d(R(q) x)/dq in the
+quaternion's 4 ambient coordinates (Ceres' QuaternionManifold then maps them to
+the tangent), and a ceres::Jet only through the camera model (for models of the
+form "pinhole after a normalized-plane distortion", only through the
+distortion).  A robust loss acts on a block's squared norm, so with a loss each
+observation is its own block (BundleOptions.group_views).
+
 Example (problem: a BundleProblem; see calib/bench_bundle.py make_synthetic_rig):
 
     result = bundle_adjust(problem, BundleOptions(loss="huber", loss_scale_px=1.0,
@@ -120,6 +130,11 @@ class BundleOptions:
                          robust loss every observation is its own block regardless (the loss
                          acts on each point's squared error).  Same least-squares problem
                          either way.
+    initial_trust_region Ceres' initial trust-region radius (Levenberg-Marquardt's 1/mu_0,
+                         Jacobi-scaled units; > 0).  Large = start near Gauss-Newton steps,
+                         which suits a start from INITIAL; LM shrinks it on a failed step.
+                         Ceres' default 1e4 took 7 instead of 5 iterations on the benchmark rig
+                         (bench_bundle, C=4, M=200) to the same minimum.
     """
 
     vary_intrinsics: bool = True
@@ -139,6 +154,7 @@ class BundleOptions:
     compute_covariance: bool = False
     num_threads: int | None = None
     group_views: bool = True
+    initial_trust_region: float = 1e6
 
 
 class ParameterLabel(NamedTuple):
@@ -384,6 +400,9 @@ def _check_options(options: BundleOptions, num_cameras: int) -> None:
         value = getattr(options, name)
         if not (np.isfinite(value) and value >= 0):
             raise InputError("must be a finite number >= 0", source=f"options.{name}")
+    radius = options.initial_trust_region
+    if not (isinstance(radius, (int, float, np.floating)) and np.isfinite(radius) and radius > 0):
+        raise InputError("must be a finite number > 0", source="options.initial_trust_region")
     if options.linear_solver not in LINEAR_SOLVERS:
         raise InputError(f"must be one of {LINEAR_SOLVERS}", source="options.linear_solver")
     if options.linear_solver in _SCHUR_SOLVERS and not options.vary_motion:
@@ -483,6 +502,7 @@ def _native_options(options: BundleOptions, fixed: list[np.ndarray]) -> "_bundle
     native.compute_covariance = bool(options.compute_covariance)
     native.num_threads = int(options.num_threads or os.cpu_count() or 1)
     native.group_views = bool(options.group_views)
+    native.initial_trust_region_radius = float(options.initial_trust_region)
     return native
 
 

@@ -362,6 +362,8 @@ BAD_OPTIONS = {
     "fixed per camera count": (dict(fixed_intrinsics=[("cx",)] * 3),
                                "options.fixed_intrinsics"),
     "zero threads": (dict(num_threads=0), "options.num_threads"),
+    "zero trust region": (dict(initial_trust_region=0.0), "options.initial_trust_region"),
+    "nan trust region": (dict(initial_trust_region=np.nan), "options.initial_trust_region"),
 }
 
 

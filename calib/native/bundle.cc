@@ -378,6 +378,7 @@ struct SolveOptions {
   bool compute_covariance = false;
   int num_threads = 1;
   bool group_views = true;  // one residual block per view (without a robust loss)
+  double initial_trust_region_radius = 1e6;
 };
 
 struct Observations {
@@ -608,6 +609,7 @@ class BundleAdjuster {
     o.gradient_tolerance = options_.gradient_tolerance;
     o.parameter_tolerance = options_.parameter_tolerance;
     o.num_threads = options_.num_threads;
+    o.initial_trust_region_radius = options_.initial_trust_region_radius;
     o.logging_type = ceres::SILENT;
     o.minimizer_progress_to_stdout = false;
     if (options_.linear_solver == "auto")
@@ -964,7 +966,8 @@ PYBIND11_MODULE(_bundle, m) {
       .def_readwrite("linear_solver", &SolveOptions::linear_solver)
       .def_readwrite("compute_covariance", &SolveOptions::compute_covariance)
       .def_readwrite("num_threads", &SolveOptions::num_threads)
-      .def_readwrite("group_views", &SolveOptions::group_views);
+      .def_readwrite("group_views", &SolveOptions::group_views)
+      .def_readwrite("initial_trust_region_radius", &SolveOptions::initial_trust_region_radius);
   m.def("solve", &rigcal::Solve, py::arg("models"), py::arg("intrinsics"), py::arg("cam_R"),
         py::arg("cam_t"), py::arg("pos_R"), py::arg("pos_t"), py::arg("points"),
         py::arg("obs_camera"), py::arg("obs_position"), py::arg("obs_point"), py::arg("pixels"),
