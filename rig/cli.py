@@ -18,8 +18,11 @@ Truth (cameras, poses) is seeded by --seed; image and pixel noise by --noise-see
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import os
 import sys
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import yaml
@@ -106,31 +109,60 @@ def write_target(scene: Scene, folder: Path) -> None:
         atomic_write_text(folder / "target.yaml", format_spec(spec))
 
 
-def write_images(scene: Scene, folder: Path, *, options, noise_seed: int,
-                 progress=None) -> int:
-    """Renders every (camera, position) image; returns how many were written."""
+#: Positions rendered per task: each task computes its camera's ray grids once.
+_POSITIONS_PER_TASK = 4
+
+
+def _render_task(scene: Scene, folder: Path, options, camera: int, positions: Sequence[int],
+                 seeds: Sequence[np.random.SeedSequence]) -> int:
+    """Renders camera `camera` at `positions` (one noise seed each); returns the count.
+    Module-level so that a process pool can run it."""
     import cv2
     from rigcal.calib import project, unproject
     from rigcal.targets.render import ray_grids, render
-    count = 0
-    seeds = np.random.SeedSequence([noise_seed, 7]).spawn(len(scene.cameras))
-    for c, cam in enumerate(scene.cameras):
-        def cam_unproject(p, cam=cam):
-            return unproject(p, cam.model, cam.params)
+    cam = scene.cameras[camera]
 
-        def cam_project(x, cam=cam):
-            return project(x, cam.model, cam.params)
-        rays = ray_grids(cam_unproject, cam.image_size)
-        position_seeds = seeds[c].spawn(len(scene.R_rig_from_target))
-        for j in range(len(scene.R_rig_from_target)):
-            result = render(scene.spec, scene.cam_from_target(c, j), unproject=cam_unproject,
-                            project=cam_project, rays=rays, image_size=cam.image_size,
-                            options=options, noise_rng=np.random.default_rng(position_seeds[j]))
-            ok, png = cv2.imencode(".png", result.image)
-            if not ok:
-                raise RuntimeError("cv2.imencode failed to encode a PNG")
-            atomic_write_bytes(folder / IMAGE_PATTERN.format(camera=c, position=j), png.tobytes())
-            count += 1
+    def cam_unproject(p):
+        return unproject(p, cam.model, cam.params)
+
+    def cam_project(x):
+        return project(x, cam.model, cam.params)
+    rays = ray_grids(cam_unproject, cam.image_size)
+    for j, seed in zip(positions, seeds):
+        result = render(scene.spec, scene.cam_from_target(camera, j), unproject=cam_unproject,
+                        project=cam_project, rays=rays, image_size=cam.image_size,
+                        options=options, noise_rng=np.random.default_rng(seed))
+        ok, png = cv2.imencode(".png", result.image)
+        if not ok:
+            raise RuntimeError("cv2.imencode failed to encode a PNG")
+        atomic_write_bytes(folder / IMAGE_PATTERN.format(camera=camera, position=j), png.tobytes())
+    return len(positions)
+
+
+def write_images(scene: Scene, folder: Path, *, options, noise_seed: int, jobs: int = 1,
+                 progress=None) -> int:
+    """Renders every (camera, position) image with `jobs` processes; returns how many
+    were written.  Noise seeds depend only on (noise_seed, camera, position), so the
+    images are the same whatever `jobs` is."""
+    num_positions = len(scene.R_rig_from_target)
+    seeds = [s.spawn(num_positions)
+             for s in np.random.SeedSequence([noise_seed, 7]).spawn(len(scene.cameras))]
+    tasks = [(c, list(range(j, min(j + _POSITIONS_PER_TASK, num_positions))))
+             for c in range(len(scene.cameras))
+             for j in range(0, num_positions, _POSITIONS_PER_TASK)]
+    count = 0
+    if jobs <= 1:
+        for c, positions in tasks:
+            count += _render_task(scene, folder, options, c, positions,
+                                  [seeds[c][j] for j in positions])
+            if progress:
+                progress(count)
+        return count
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(_render_task, scene, folder, options, c, positions,
+                               [seeds[c][j] for j in positions]) for c, positions in tasks]
+        for future in concurrent.futures.as_completed(futures):
+            count += future.result()
             if progress:
                 progress(count)
     return count
@@ -157,6 +189,8 @@ def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="shot-noise variance per unit signal, full-scale units")
     parser.add_argument("--vignetting", type=float, default=0.15)
     parser.add_argument("--gamma", type=float, default=1.0)
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="render with this many processes (default: every CPU)")
 
 
 def _run_render(args: argparse.Namespace) -> int:
@@ -185,8 +219,10 @@ def _run_render(args: argparse.Namespace) -> int:
 
         def progress(n):
             print(f"\rrendered {n}/{total} images", end="", file=sys.stderr, flush=True)
+        if args.jobs < 1:
+            raise InputError(f"must be >= 1, got {args.jobs}", source="--jobs")
         count = write_images(scene, folder, options=options, noise_seed=args.noise_seed,
-                             progress=progress)
+                             jobs=args.jobs, progress=progress)
         print(file=sys.stderr)
     atomic_write_text(folder / "session.yaml", yaml.safe_dump(
         session_document(scene, preset=args.preset, images=not args.no_images,
