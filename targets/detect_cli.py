@@ -72,8 +72,18 @@ def _debug_overlay(image: np.ndarray, points: det.PointSet) -> bytes:
     return encoded.tobytes()
 
 
+def _write_camcal_pt(out: Path, spec, points: det.PointSet) -> str:
+    """Writes out's `.pt` twin (targets/camcal_pt.py) when every target point was found."""
+    from rigcal.targets.camcal_pt import SUFFIX, write_camcal_pt
+    num_points = len(spec.point_ids())
+    if len(points) != num_points:
+        return f"; no {SUFFIX} file ({len(points)} of {num_points} points)"
+    write_camcal_pt(out.with_suffix(SUFFIX), points.ids, points.pixels, num_points=num_points)
+    return ""
+
+
 def detect_one(image_path: Path, spec, out_dir: Path, *, debug_images: bool,
-               force: bool) -> ImageOutcome:
+               force: bool, camcal_pt: bool = False) -> ImageOutcome:
     entry = det.detector_for(spec)
     info = det.DetectorInfo(entry.name, entry.version, entry.options(spec))
     target = det.target_info(spec)
@@ -83,8 +93,9 @@ def detect_one(image_path: Path, spec, out_dir: Path, *, debug_images: bool,
         return ImageOutcome(image_path, "unreadable", 0, f"cannot read: {exc.strerror}")
     out = output_path(out_dir, image_path, sha)
     if not force and _cached(out, sha, target, info):
-        return ImageOutcome(image_path, "cached", len(det.read_detections(out).points),
-                            "up to date")
+        points = det.read_detections(out).points
+        pt_note = _write_camcal_pt(out, spec, points) if camcal_pt else ""
+        return ImageOutcome(image_path, "cached", len(points), f"up to date{pt_note}")
     image = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
     if image is None:
         return ImageOutcome(image_path, "unreadable", 0, "not an image OpenCV can read")
@@ -93,10 +104,11 @@ def detect_one(image_path: Path, spec, out_dir: Path, *, debug_images: bool,
     det.write_detections(out, det.Detections(str(image_path), sha, (w, h), target, info, points))
     if debug_images:
         atomic_write_bytes(out.with_suffix(".debug.png"), _debug_overlay(image, points))
+    pt_note = _write_camcal_pt(out, spec, points) if camcal_pt else ""
     if len(points) == 0:
         return ImageOutcome(image_path, "empty", 0,
                             f"no {spec.kind} points found (wrong target, or not in view?)")
-    return ImageOutcome(image_path, "found", len(points), f"{len(points)} points")
+    return ImageOutcome(image_path, "found", len(points), f"{len(points)} points{pt_note}")
 
 
 def _progress(done: int, total: int, name: str) -> None:
@@ -119,6 +131,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--debug-images", action="store_true",
                         help="also write <image>.debug.png overlays of what was found")
     parser.add_argument("--force", action="store_true", help="ignore cached results")
+    parser.add_argument("--camcal-pt", action="store_true",
+                        help="also write CamCal's 2-D points file (<detection file>.pt, "
+                             "targets/camcal_pt.py) for images where every point was found")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -131,7 +146,8 @@ def _run(args: argparse.Namespace) -> int:
     outcomes: list[ImageOutcome] = []
     with concurrent.futures.ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = [pool.submit(detect_one, image, spec, args.output,
-                               debug_images=args.debug_images, force=args.force)
+                               debug_images=args.debug_images, force=args.force,
+                               camcal_pt=args.camcal_pt)
                    for image in images]
         for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
             outcome = future.result()
