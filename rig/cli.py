@@ -197,6 +197,8 @@ def _run_render(args: argparse.Namespace) -> int:
     from rigcal.targets.render import RenderOptions
     if args.positions is not None and args.positions < 1:
         raise InputError(f"must be >= 1, got {args.positions}", source="--positions")
+    if args.jobs < 1:
+        raise InputError(f"must be >= 1, got {args.jobs}", source="--jobs")
     try:
         options = RenderOptions(supersample=args.supersample, blur_sigma_px=args.blur,
                                 read_noise=args.read_noise, shot_noise=args.shot_noise,
@@ -219,8 +221,6 @@ def _run_render(args: argparse.Namespace) -> int:
 
         def progress(n):
             print(f"\rrendered {n}/{total} images", end="", file=sys.stderr, flush=True)
-        if args.jobs < 1:
-            raise InputError(f"must be >= 1, got {args.jobs}", source="--jobs")
         count = write_images(scene, folder, options=options, noise_seed=args.noise_seed,
                              jobs=args.jobs, progress=progress)
         print(file=sys.stderr)

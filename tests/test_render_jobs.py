@@ -19,3 +19,4 @@ def test_bad_jobs_is_bad_input(tmp_path, capsys):
     assert main(["render", "--preset", "personnaz", "--positions", "1", "--jobs", "0",
                  "-o", str(tmp_path)]) == 2
     assert "--jobs" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # refused before writing anything
