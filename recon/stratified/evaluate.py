@@ -26,7 +26,11 @@ class Accuracy(NamedTuple):
     outliers: int
 
 
-def _line_angles(directions, line_direction, observed, orthogonal):
+def line_angles(directions, line_direction, observed, orthogonal
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Unit line directions (K, 3), their direction labels (K,), observed (K,) bool and
+    orthogonal direction pairs (Q, 2) -> (|angle - 90| deg over pairs of lines of
+    orthogonal directions, angles deg between lines of one direction)."""
     unit = directions
     ortho, parallel = [], []
     K = len(unit)
@@ -50,7 +54,7 @@ def accuracy(result: StratifiedReconstruction, lines: upgrade.ImageLines,
     (N, 3) reference coordinates, NaN rows where unknown)."""
     spans = upgrade.space_lines(result.euclidean_cameras, lines, len(line_direction))
     directions = upgrade.line_directions(np.nan_to_num(spans.spans))
-    ortho, parallel = _line_angles(directions, line_direction, spans.observed,
+    ortho, parallel = line_angles(directions, line_direction, spans.observed,
                                    np.asarray(orthogonal).reshape(-1, 2))
     usable = np.all(np.isfinite(result.euclidean_points), axis=1) & \
         np.all(np.isfinite(true_points), axis=1)

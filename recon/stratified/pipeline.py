@@ -33,7 +33,8 @@ class SceneConstraints:
                     orthogonal triple of `orthogonal` if there is one, else the first three
     origin, fifth   track indices of C and S (§3.1.3), or None for automatic choices
     anchor_tracks   (A,) tracks with known coordinates anchor_xyz (A, 3) (m), or empty;
-                    >= 5 make the Euclidean frame from the anchors instead
+                    >= 5 inliers among them make the Euclidean frame from the anchors
+                    instead (anchors marked outliers are dropped)
     length          (track, track, metres) fixing the global scale, or None
     infinity_method "joint" (§3.1.1) or "vanishing-points" (the Remark)
     """
@@ -147,9 +148,14 @@ def _homogeneous_points(projective: ProjectiveStructure, H: np.ndarray) -> np.nd
 
 def _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity, pairs):
     if len(c.anchor_tracks) >= upgrade.MIN_ANCHORS:
-        if not np.all(projective.inliers[c.anchor_tracks]):
-            raise InputError("an anchor track was marked an outlier", source="anchors")
-        H = upgrade.euclidean_from_anchors(projective.points[c.anchor_tracks], c.anchor_xyz)
+        # Outlier anchors are dropped (never used); enough must remain.
+        usable = projective.inliers[c.anchor_tracks]
+        if usable.sum() < upgrade.MIN_ANCHORS:
+            raise InputError(f"{int((~usable).sum())} of the {len(usable)} anchor tracks are "
+                             f"outliers; {upgrade.MIN_ANCHORS} inliers are needed",
+                             source="anchors")
+        H = upgrade.euclidean_from_anchors(projective.points[c.anchor_tracks[usable]],
+                                           c.anchor_xyz[usable])
         return H, None, "anchors"
     fit = upgrade.euclidean_from_orthogonality(axes_V, origin_X, fifth_X, infinity, pairs)
     return fit.H, fit, "orthogonality"

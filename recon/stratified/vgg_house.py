@@ -6,6 +6,11 @@ The parallel and orthogonal relations a user would state are read off VGG's
 reference 3-D lines (directions within PARALLEL_DEG are one direction, pairs of
 directions within ORTHOGONAL_DEG of 90 degrees are orthogonal): the
 reconstruction itself never sees the reference coordinates.
+
+VGG's world frame is left-handed relative to its cameras (det M < 0 with the
+points at positive depth; tests/vgg_house_data.py found it too), and a
+Euclidean reconstruction with oriented cameras is right-handed, so the loader
+mirrors z of the reference points, lines and cameras (images unchanged).
 """
 from __future__ import annotations
 
@@ -18,6 +23,8 @@ from rigcal.errors import InputError
 from rigcal.recon.stratified.upgrade import ImageLines
 
 VIEWS = 10
+#: z mirror making VGG's frame right-handed (module doc).
+MIRROR_Z = np.diag([1.0, 1.0, -1.0])
 #: Reference lines within this angle are taken as parallel (deg).
 PARALLEL_DEG = 10.0
 #: Direction pairs within this angle of 90 degrees are taken as orthogonal (deg).
@@ -81,9 +88,11 @@ def load_house(shared_data: Path) -> HouseInputs:
             views.append(view)
             lines.append(k)
             segments.append(image_lines[line_index[k, view]])
-    line_direction, orthogonal = _directions(np.loadtxt(root / "3D/house.l3d"))
+    segments3d = np.loadtxt(root / "3D/house.l3d") @ np.kron(np.eye(2), MIRROR_Z)
+    line_direction, orthogonal = _directions(segments3d)
     reference_P = np.stack([np.loadtxt(root / f"3D/house.{v:03d}.P") for v in range(VIEWS)])
+    reference_P = reference_P @ np.diag([1.0, 1.0, -1.0, 1.0])
     return HouseInputs(pixels, ImageLines(np.array(views), np.array(lines),
                                           np.array(segments)),
-                       line_direction, orthogonal, np.loadtxt(root / "3D/house.p3d"),
-                       reference_P)
+                       line_direction, orthogonal,
+                       np.loadtxt(root / "3D/house.p3d") @ MIRROR_Z, reference_P)
