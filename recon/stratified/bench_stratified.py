@@ -1,0 +1,124 @@
+"""Accuracy and LMedS throughput of the stratified pipeline (seed 000), as markdown.
+
+    .venv/bin/python -m rigcal.recon.stratified.bench_stratified          # all
+    .venv/bin/python -m rigcal.recon.stratified.bench_stratified synthetic
+
+Synthetic: urban scenes (synthetic.py) with truth; for each infinity method,
+angles between reconstructed lines of orthogonal directions (|angle - 90|) and
+of one direction, the 3-D RMS after similarity alignment (relative to the scene
+radius), the reprojection RMS before/after the projective bundle adjustment,
+outliers found vs injected, and the LMedS throughput (5-point bases scored per
+second).  VGG Model House (../shared/data): the same on real corners and
+segments, the Euclidean frame from anchors (its orthogonal pairs do not fix the
+axis scales, see test_stratified_real), against VGG's reference points; its own
+reference lines' angles for comparison.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade, vgg_house
+from rigcal.recon.stratified import projective as pj
+
+SHARED_DATA = Path(__file__).resolve().parent.parent.parent.parent / "shared" / "data"
+
+
+def _row(name, accuracy, result, seconds, extra="") -> str:
+    r = result.projective.refinement
+    bases = sum(b.draws for b in result.projective.blocks)
+    lmeds_seconds = sum(b.seconds for b in result.projective.blocks)
+    return (f"| {name} | {np.median(accuracy.orthogonal_error_deg):.2f} / "
+            f"{np.max(accuracy.orthogonal_error_deg):.2f} | "
+            f"{np.median(accuracy.parallel_error_deg):.2f} / "
+            f"{np.max(accuracy.parallel_error_deg):.2f} | "
+            f"{100 * accuracy.point_rms_relative:.2f} | {r.rms_before_px:.2f} -> "
+            f"{r.rms_after_px:.3f} | {extra} | "
+            f"{' + '.join(str(b.draws_eq6) for b in result.projective.blocks)} | "
+            f"{bases / max(lmeds_seconds, 1e-9):.0f} | {seconds:.1f} |")
+
+
+_HEADER = ("| case | orthogonal err deg (median / max) | parallel deg (median / max) | "
+           "3-D RMS % radius | reprojection px (before -> after BA) | outliers | "
+           "eq. 6 draws per block | LMedS bases/s | total s |\n"
+           "|---|---|---|---|---|---|---|---|---|")
+
+
+def bench_synthetic(*, seeds: int = 3, views: int = 8, max_draws: int = 500) -> str:
+    """Urban scenes, 0.5 px point noise, 0.3 px segment noise, 10 % outlier tracks."""
+    rows = [_HEADER]
+    options = pj.ProjectiveOptions(max_draws=max_draws)
+    for seed in range(seeds):
+        scene = synthetic.urban_scene(synthetic.SceneOptions(views=views, seed=seed))
+        lines = upgrade.ImageLines(*scene.lines)
+        for method in pipeline.INFINITY_METHODS:
+            start = time.perf_counter()
+            result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
+                lines, scene.line_direction, scene.orthogonal, infinity_method=method),
+                options=options)
+            seconds = time.perf_counter() - start
+            accuracy = evaluate.accuracy(result, lines, scene.line_direction, scene.orthogonal,
+                                         scene.points)
+            found = ~result.projective.inliers
+            extra = (f"{int(np.sum(found & scene.outlier_tracks))}/"
+                     f"{int(scene.outlier_tracks.sum())} found, "
+                     f"{int(np.sum(found & ~scene.outlier_tracks))} clean lost")
+            rows.append(_row(f"seed {seed}, {method}", accuracy, result, seconds, extra))
+    return (f"### Stratified reconstruction, synthetic urban scenes ({views} views, "
+            f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n")
+
+
+def bench_house(*, max_draws: int = 500) -> str:
+    """VGG Model House, all 10 views, Euclidean frame from 13 anchors."""
+    if not (SHARED_DATA / "vgg-model-house-geometry").is_dir():
+        return "### VGG Model House\n\n(skipped: ../shared/data absent)\n"
+    house = vgg_house.load_house(SHARED_DATA)
+    keep = np.sum(np.isfinite(house.pixels[..., 0]), axis=0) >= 2
+    reference = house.reference_points[keep]
+    anchors = np.arange(0, len(reference), len(reference) // 12)
+    start = time.perf_counter()
+    result = pipeline.stratify(house.pixels[:, keep], pipeline.SceneConstraints(
+        house.lines, house.line_direction, house.orthogonal, anchor_tracks=anchors,
+        anchor_xyz=reference[anchors]),
+        options=pj.ProjectiveOptions(max_draws=max_draws, min_block_tracks=30))
+    seconds = time.perf_counter() - start
+    accuracy = evaluate.accuracy(result, house.lines, house.line_direction, house.orthogonal,
+                                 reference)
+    segments = np.loadtxt(SHARED_DATA / "vgg-model-house-geometry/3D/house.l3d")
+    directions = segments[:, 3:] - segments[:, :3]
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    ortho, parallel = evaluate.line_angles(directions, house.line_direction,
+                                           np.ones(len(directions), bool), house.orthogonal)
+    outliers = f"{int((~result.projective.inliers).sum())} of {int(keep.sum())} tracks"
+    rows = [_HEADER, _row("VGG house, anchors", accuracy, result, seconds, outliers),
+            f"| VGG's reference lines | {np.median(ortho):.2f} / {np.max(ortho):.2f} | "
+            f"{np.median(parallel):.2f} / {np.max(parallel):.2f} | 0 | - | - | - | - | - |"]
+    blocks = ", ".join(f"{b.views[0]}..{b.views[-1]}" for b in result.projective.blocks)
+    return (f"### Stratified reconstruction, VGG Model House (10 views, blocks {blocks}, "
+            f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n")
+
+
+BENCHMARKS = {"synthetic": bench_synthetic, "house": bench_house}
+
+
+def bench_stratified() -> str:
+    """Every table (for rigcal.bench)."""
+    return "\n".join(function() for function in BENCHMARKS.values())
+
+
+def main(argv=None) -> int:
+    names = (argv if argv is not None else sys.argv[1:]) or list(BENCHMARKS)
+    for name in names:
+        if name not in BENCHMARKS:
+            print(f"unknown benchmark {name!r}; known: {', '.join(BENCHMARKS)}",
+                  file=sys.stderr)
+            return 2
+        print(BENCHMARKS[name]())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
