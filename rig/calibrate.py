@@ -34,19 +34,19 @@ from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, Observations,
                                  bundle_adjust)
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
-from rigcal.calib.linear import dlt, zhang
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
+# The single-camera parts live in calib.single (calib must not import rig); re-exported
+# here so that rig's public names keep working.
+from rigcal.calib.single import (MIN_PLANAR_VIEWS, MIN_POINTS_3D_VIEW,  # noqa: F401
+                                 calibrate_camera_planar, calibrate_view, params_from_linear)
+from rigcal.calib.single import spans_3d as _spans_3d
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
 from rigcal.rig.mean_rotation import mean_rotation
 from rigcal.rig.observations import RigObservations
 
 METHODS = ("ONE", "INITIAL", "LM", "SLM")
-# A 3-D target view needs this many points for DLT + distortion (DLT alone needs 6).
-MIN_POINTS_3D_VIEW = 12
-# Zhang needs 3 views of a plane for a K with skew, 2 without.
-MIN_PLANAR_VIEWS = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,108 +125,7 @@ class RigCalibration:
 
 # ------------------------------------------------------------ per view --
 
-def params_from_linear(K: np.ndarray, model: str) -> np.ndarray:
-    """A model's parameters from a linear K (3, 3): fx, fy, cx, cy, skew and the
-    distortion centre from K; every distortion coefficient 0."""
-    from_K = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "s": K[0, 1],
-              "xc": K[0, 2], "yc": K[1, 2]}
-    return np.array([from_K.get(name, 0.0) for name in model_info(model).param_names])
-
-
-def _single_camera_bundle(model: str, params: np.ndarray, R: np.ndarray, t: np.ndarray,
-                          points: np.ndarray, pixels: np.ndarray,
-                          fixed: Sequence[str] | None) -> BundleResult:
-    """One camera, V views: intrinsics and the V poses refined (pixels (V, P, 2), NaN unseen)."""
-    view, point = np.nonzero(np.isfinite(pixels[..., 0]))
-    observations = Observations(np.zeros_like(view), view, point, pixels[view, point])
-    problem = BundleProblem([model], [params], poses.Pose(np.eye(3)[None], np.zeros((1, 3))),
-                            poses.Pose(R, t), points, observations)
-    return bundle_adjust(problem, BundleOptions(vary_extrinsics=False,
-                                                fixed_intrinsics=fixed))
-
-
-def calibrate_view(points: np.ndarray, pixels: np.ndarray, *, model: str,
-                   image_size: tuple[int, int],
-                   fixed: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray,
-                                                                np.ndarray, float]:
-    """Per-view calibration from one image of a 3-D target (Personnaz §3.2.1, CamCal §3 e–f).
-
-    points (P, 3), pixels (P, 2) NaN where unseen.  Normalized DLT, K R t by RQ
-    (zero skew when the model has none), then every parameter refined with
-    distortion (Ceres).  A small target seen by a long lens makes this cost
-    multi-modal: the DLT's principal point, biased by the unmodelled distortion,
-    can start the refinement in a wrong basin (measured on the personnaz preset:
-    RMS 0.35–0.45 px instead of 0.13 px in 7 of 28 views).  So a second start —
-    DLT focal lengths, principal point and distortion centre at the image centre,
-    pose by PnP — is refined too, and the lower cost wins.
-    Returns (params (N,), R (3, 3), t (3,), rms_px).
-    """
-    seen = np.isfinite(pixels[:, 0])
-    if seen.sum() < MIN_POINTS_3D_VIEW:
-        raise InputError(f"a view has {seen.sum()} points; per-view calibration needs "
-                         f"{MIN_POINTS_3D_VIEW}", source="pixels")
-    info = model_info(model)
-    linear = dlt(points[seen], pixels[seen], zero_skew=not info.has_skew)
-    starts = [(params_from_linear(linear.K, model), linear.R_cam_from_target,
-               linear.t_cam_from_target)]
-    centred = linear.K.copy()
-    centred[:2, 2] = (np.asarray(image_size, dtype=np.float64) - 1) / 2
-    centred[0, 1] = 0.0
-    centre_start = params_from_linear(centred, model)
-    pnp = solve_pnp(points[seen], pixels[seen], model=model, params=centre_start)
-    starts.append((centre_start, pnp.R_cam_from_target, pnp.t_cam_from_target))
-    results = [_single_camera_bundle(model, params, R[None], t[None], points, pixels[None], fixed)
-               for params, R, t in starts]
-    best = min(results, key=lambda r: r.rms_px)
-    return best.intrinsics[0], best.rig_from_target.R[0], best.rig_from_target.t[0], best.rms_px
-
-
-def _plane_frame(points: np.ndarray) -> poses.Pose:
-    """target_from_plane for coplanar points (P, 3): the plane's own frame has z = 0."""
-    centre = points.mean(axis=0)
-    _, _, Vt = np.linalg.svd(points - centre)
-    R = Vt.T if np.linalg.det(Vt) > 0 else Vt.T @ np.diag([1.0, 1.0, -1.0])
-    return poses.Pose(R, centre)
-
-
-def calibrate_camera_planar(points: np.ndarray, pixels: np.ndarray, *, model: str,
-                            fixed: Sequence[str] | None = None):
-    """One camera from V >= 3 views of a planar target: Zhang over all views, then a
-    single-camera bundle (the documented multi-view initialisation).
-
-    points (P, 3) coplanar, pixels (V, P, 2) NaN unseen.
-    Returns (params (N,), R (V, 3, 3), t (V, 3), per-view rms (V,)).
-    """
-    info = model_info(model)
-    plane = _plane_frame(points)
-    in_plane = poses.transform(*poses.invert(*plane), points)
-    seen = np.isfinite(pixels[..., 0])
-    linear = zhang([in_plane[s] for s in seen], [p[s] for p, s in zip(pixels, seen)],
-                   zero_skew=not info.has_skew)
-    # cam_from_target = cam_from_plane ∘ plane_from_target
-    R, t = poses.compose(linear.R_cam_from_target, linear.t_cam_from_target,
-                         *poses.invert(*plane))
-    result = _single_camera_bundle(model, params_from_linear(linear.K, model), R, t, points,
-                                   pixels, fixed)
-    residuals = _residuals_one_camera(result, model, points, pixels)
-    per_view = np.sqrt(np.nanmean(np.sum(residuals ** 2, axis=-1), axis=1))
-    return result.intrinsics[0], result.rig_from_target.R, result.rig_from_target.t, per_view
-
-
-def _residuals_one_camera(result: BundleResult, model: str, points, pixels) -> np.ndarray:
-    """(V, P, 2) residuals of a single-camera bundle over its V views."""
-    in_cam = poses.transform(result.rig_from_target.R[:, None], result.rig_from_target.t[:, None],
-                             points[None])
-    return project(in_cam, model, result.intrinsics[0]) - pixels
-
-
 # --------------------------------------------------------- initialisation --
-
-def _spans_3d(points: np.ndarray) -> bool:
-    """True when points (N, 3) are not coplanar (relative tolerance 1e-6)."""
-    singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    return bool(singular[2] > 1e-6 * singular[0])
-
 
 def views_calibrated_alone(data: RigObservations) -> tuple[list[tuple[int, int]], list[str]]:
     """For a 3-D target: the (camera, position) of every view that per-view calibration
