@@ -51,6 +51,12 @@ NUM_D_PARAMS = 6
 #: with parallel axes) gives ~1e-8 (finite-difference level); determined problems
 #: at 1 px noise stay above 1e-4 in our synthetic sweeps (bench_weak).
 _UNOBSERVED = 1e-6
+#: The zero-skew rows fix the weakest direction when their relative derivative along it
+#: exceeds this (a direction they do not see gives ~0).
+_CONSTRAINT_FIXES = 1e-3
+#: Iteration caps: §5's transfer cost only initializes the bundle, which converges
+#: in ~10 iterations from it on our synthetic rigs.
+_INITIAL_EVALUATIONS, _BUNDLE_EVALUATIONS = 30, 100
 #: Inliers of LMedS: squared residual below (2.5 robust sigmas)^2.
 _LMEDS_INLIER_SIGMAS = 2.5
 
@@ -354,8 +360,13 @@ def decompose_collineation(H12, *, ratio: float = 1.0, plane=None) -> Collineati
     G /= G[3, 3]
     A, b = G[:3, :3], G[:3, 3]
     values, vectors = np.linalg.eig(A)
-    axis_index = int(np.argmin(np.abs(values - 1.0)))
     complex_index = int(np.argmax(values.imag))
+    distance = np.abs(values.imag) + np.abs(values - 1.0)
+    axis_index = int(np.argmin(np.where(np.arange(3) == complex_index, np.inf, distance)))
+    if not values[complex_index].imag > 1e-9:
+        raise DegenerateMotionError("the affine part of the displacement has no complex "
+                                    "eigenvalues: no rotation (or a wrong plane at infinity)",
+                                    source="H12")
     axis = np.real(vectors[:, axis_index])
     plane_vector = vectors[:, complex_index] / np.linalg.norm(vectors[:, complex_index])
     c, s = values[complex_index].real, values[complex_index].imag
@@ -412,6 +423,7 @@ class _Pair(NamedTuple):
 
     X: np.ndarray          # (m, 4) projective points at position k
     pixels: np.ndarray     # (2, m, 2) their observed pixels at position k+1
+    X2: np.ndarray         # (m, 4) the same points reconstructed at position k+1
 
 
 def _lower_from_params(params: np.ndarray, sign: float) -> np.ndarray:
@@ -478,12 +490,66 @@ def _sparsity(pairs: Sequence[_Pair], with_skew: bool) -> scipy.sparse.csr_matri
     return structure.tocsr()
 
 
-def _unobserved(jacobian) -> float:
-    """Smallest relative singular value of the column-normalized Jacobian."""
-    J = jacobian.toarray() if scipy.sparse.issparse(jacobian) else np.asarray(jacobian)
-    J = J / np.maximum(np.linalg.norm(J, axis=0), 1e-300)
-    s = np.linalg.svd(J, compute_uv=False)
-    return float(s[-1] / s[0])
+def _column_groups(structure: scipy.sparse.csr_matrix) -> list[np.ndarray]:
+    """Columns that share no row, greedily: perturbed together in finite differences."""
+    columns = structure.tocsc()
+    groups: list[tuple[list[int], np.ndarray]] = []
+    for column in range(columns.shape[1]):
+        rows = columns.indices[columns.indptr[column]:columns.indptr[column + 1]]
+        for members, used in groups:
+            if not used[rows].any():
+                members.append(column)
+                used[rows] = True
+                break
+        else:
+            used = np.zeros(columns.shape[0], bool)
+            used[rows] = True
+            groups.append(([column], used))
+    return [np.array(members) for members, _ in groups]
+
+
+def _least_squares(function, start: np.ndarray, structure: scipy.sparse.csr_matrix, *,
+                   max_evaluations: int):
+    """scipy's trust-region least squares with a dense Jacobian by grouped central
+    differences over the known sparsity (few groups: L, displacements, point axes)."""
+    groups = _column_groups(structure)
+    mask = structure.toarray().astype(bool)
+
+    def jacobian(x):
+        J = np.zeros(mask.shape)
+        for members in groups:
+            step = 1e-6 * np.maximum(np.abs(x[members]), 1.0)
+            delta = np.zeros_like(x)
+            delta[members] = step
+            difference = function(x + delta) - function(x - delta)
+            for column, h in zip(members, step):
+                rows = mask[:, column]
+                J[rows, column] = difference[rows] / (2 * h)
+        return J
+
+    return scipy.optimize.least_squares(function, start, jac=jacobian, method="trf",
+                                        x_scale="jac", tr_solver="exact",
+                                        max_nfev=max_evaluations)
+
+
+def _unobserved(jacobian, *, constraint_rows: int = 0) -> float:
+    """How well the image residuals determine the unknowns: the smallest relative
+    singular value of the column-normalized image Jacobian, or, when the last
+    `constraint_rows` rows (zero skew) fix its weakest direction, 1.
+
+    jacobian (rows, unknowns), dense or sparse.
+    """
+    J = jacobian.toarray() if scipy.sparse.issparse(jacobian) else np.array(jacobian)
+    image, constraint = J[:len(J) - constraint_rows], J[len(J) - constraint_rows:]
+    norms = np.maximum(np.linalg.norm(image, axis=0), 1e-300)
+    _, s, Vt = np.linalg.svd(image / norms, full_matrices=False)
+    ratio = float(s[-1] / s[0])
+    if ratio < _UNOBSERVED and constraint_rows:
+        weakest = Vt[-1] / norms                    # back to the unknowns' units
+        fixed = np.linalg.norm(constraint @ weakest) / (
+            np.linalg.norm(constraint) * np.linalg.norm(weakest))
+        return 1.0 if fixed > _CONSTRAINT_FIXES else ratio
+    return ratio
 
 
 def _zero_skew_ratio(H: np.ndarray, cameras: np.ndarray, plane: np.ndarray) -> float:
@@ -491,7 +557,7 @@ def _zero_skew_ratio(H: np.ndarray, cameras: np.ndarray, plane: np.ndarray) -> f
     def cost(log_ratio):
         L = decompose_collineation(H, ratio=math.exp(log_ratio), plane=plane).L
         return float(np.sum(_skews(cameras, L)**2))
-    grid = np.linspace(-9, 9, 181)
+    grid = np.linspace(-9, 9, 73)
     values = [cost(g) for g in grid]
     best = int(np.argmin(values))
     low, high = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
@@ -575,14 +641,15 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
             "one displacement leaves one parameter free (the absolute conic, Theorem 3): "
             "add a third position rotated about another axis, or assume zero skew",
             source="stereo")
-    pairs = [_Pair(X1[c.inliers], pixels[:, c.inliers])
-             for (X1, _, pixels), c in zip(data, collineations)]
+    pairs = [_Pair(X1[c.inliers], pixels[:, c.inliers], X2[c.inliers])
+             for (X1, X2, pixels), c in zip(data, collineations)]
     L, displacements = _initial(structures, cameras, pairs, min_rotation_deg)
     solution = _solve(L, displacements, pairs, cameras, use_skew)
     if bundle:
         solution = _bundle(solution, stereo, reconstructions, cameras, use_skew)
     else:
-        _check_observed(_unobserved(solution.jacobian), use_skew)
+        _check_observed(_unobserved(solution.jacobian, constraint_rows=2 if use_skew else 0),
+                        use_skew)
     return _result(solution, stereo, reconstructions, cameras, angles, use_skew, length)
 
 
@@ -603,16 +670,55 @@ def _check_structures(structures, min_rotation_deg, max_eigen_deviation) -> None
 
 
 def _initial(structures, cameras, pairs, min_rotation_deg):
-    """L from Theorem 3 on the most rotated displacement, zero skew for its free
-    parameter, the plane at infinity from all rotating displacements; each
-    displacement then as the rigid part of L H L^-1."""
+    """Candidate L from Theorem 3 on each rotating displacement (its own plane at
+    infinity, zero skew for the free parameter); each displacement given L by
+    absolute orientation of the Euclidean points (calib.absolute_orientation);
+    the candidate of least §5 image distance wins."""
+    best, best_cost = None, math.inf
     rotating = [s.normalized for s in structures if np.degrees(s.angle_rad) >= min_rotation_deg]
-    plane = plane_at_infinity(rotating)
-    best = max(structures, key=lambda s: s.angle_rad).normalized
-    ratio = _zero_skew_ratio(best, cameras, plane)
-    L = decompose_collineation(best, ratio=ratio, plane=plane).L
-    displacements = [_rigid_part(s.normalized, L) for s in structures]
-    return _handed(L, displacements, cameras, pairs[0].X)
+    most_rotated = max(structures, key=lambda s: s.angle_rad).normalized
+    # Each rotating displacement with its own plane at infinity, and the most
+    # rotated one with the plane shared by all (least squares, eq. 11).
+    candidates = [(H, [H]) for H in rotating] + [(most_rotated, rotating)]
+    for H, planes_from in candidates:
+        try:
+            plane = plane_at_infinity(planes_from)
+            ratio = _zero_skew_ratio(H, cameras, plane)
+            L = decompose_collineation(H, ratio=ratio, plane=plane).L
+        except (DegenerateMotionError, np.linalg.LinAlgError):
+            continue
+        displacements = [_aligned_displacement(L, pair.X, X2) for pair, X2 in
+                         zip(pairs, _transferred_targets(pairs))]
+        L, displacements = _handed(L, displacements, cameras, pairs[0].X)
+        cost = _transfer_cost(L, displacements, pairs, cameras)
+        if cost < best_cost:
+            best, best_cost = (L, displacements), cost
+    if best is None:
+        raise DegenerateMotionError("no displacement could be decomposed (Theorem 3): "
+                                    "add a position rotated about another axis",
+                                    source="stereo")
+    return best
+
+
+def _transferred_targets(pairs):
+    return [pair.X2 for pair in pairs]
+
+
+def _aligned_displacement(L: np.ndarray, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
+    """Rigid D with L X2 ~ D L X1 (Umeyama, no scale) for projective points (m, 4)."""
+    from rigcal.calib.absolute_orientation import absolute_orientation
+    Y1, Y2 = X1 @ L.T, X2 @ L.T
+    fit = absolute_orientation(Y2[:, :3] / Y2[:, 3:], Y1[:, :3] / Y1[:, 3:])
+    return poses.matrix_from_pose(fit.R_a_from_b, fit.t_a_from_b)
+
+
+def _transfer_cost(L, displacements, pairs, cameras) -> float:
+    sign = float(np.sign(L[0, 0]))
+    L = L / abs(L[0, 0])
+    params = np.concatenate([_params_from_lower(L)] + [
+        np.concatenate([poses.rotvec_from_matrix(D[:3, :3]), D[:3, 3]]) for D in displacements])
+    residuals = _residuals(params, sign, pairs, cameras, 0.0)
+    return float(np.median(np.where(np.isfinite(residuals), np.abs(residuals), np.inf)))
 
 
 class _Solution(NamedTuple):
@@ -632,9 +738,9 @@ def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
         for D in displacements])
     # Skew residual in pixels per unit focal: weight so that 1e-3 skew costs ~1 px.
     skew_weight = 1e3 if use_skew else 0.0
-    solution = scipy.optimize.least_squares(
-        _residuals, start, args=(sign, pairs, cameras, skew_weight),
-        jac_sparsity=_sparsity(pairs, use_skew), method="trf", x_scale="jac")
+    solution = _least_squares(
+        lambda p: _residuals(p, sign, pairs, cameras, skew_weight), start,
+        _sparsity(pairs, use_skew), max_evaluations=_INITIAL_EVALUATIONS)
     params = solution.x
     image = _residuals(params, sign, pairs, cameras, 0.0)
     L = _lower_from_params(params[:NUM_L_PARAMS], sign)
@@ -646,8 +752,9 @@ def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
 
 
 def _check_observed(unobserved: float, use_skew: bool) -> None:
-    import sys; print("UNOBSERVED", unobserved, file=sys.stderr)
-    if unobserved >= _UNOBSERVED:
+    """Refuses an image distance flat along a direction (the absolute conic), unless
+    the zero-skew constraint was asked for to fix it."""
+    if unobserved >= _UNOBSERVED or use_skew:
         return
     # The image distance is flat along one direction: the absolute conic is free.
     hint = ("" if use_skew else ", or assume zero skew (zero_skew=True, --zero-skew)")
@@ -789,11 +896,11 @@ def _bundle(solution: _Solution, stereo, reconstructions, cameras, use_skew) -> 
         for D in motions[1:]] + [first.ravel()])
     observations = _observations(stereo, ids)
     skew_weight = 1e3 if use_skew else 0.0
-    result = scipy.optimize.least_squares(
-        _bundle_residuals, start, args=(sign, n, len(ids), observations, cameras, skew_weight),
-        jac_sparsity=_bundle_sparsity(n, len(ids), observations, use_skew),
-        method="trf", x_scale="jac")
-    _check_observed(_unobserved(result.jac), use_skew)
+    result = _least_squares(
+        lambda p: _bundle_residuals(p, sign, n, len(ids), observations, cameras, skew_weight),
+        start, _bundle_sparsity(n, len(ids), observations, use_skew),
+        max_evaluations=_BUNDLE_EVALUATIONS)
+    _check_observed(_unobserved(result.jac, constraint_rows=2 if use_skew else 0), use_skew)
     L, motions, points = _bundle_unpack(result.x, sign, n, len(ids))
     image = _bundle_residuals(result.x, sign, n, len(ids), observations, cameras, 0.0)
     successive = [motions[k + 1] @ np.linalg.inv(motions[k]) for k in range(n - 1)]
