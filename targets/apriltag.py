@@ -240,10 +240,12 @@ def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     h, w = image.shape
     inside = (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
     xc, yc = np.clip(x, 0, w - 1.001), np.clip(y, 0, h - 1.001)
-    x0, y0 = np.floor(xc).astype(int), np.floor(yc).astype(int)
+    x0, y0 = xc.astype(np.int32), yc.astype(np.int32)   # floor: both are >= 0
     fx, fy = xc - x0, yc - y0
-    top = image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx
-    bottom = image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
+    flat = image.ravel()
+    index = y0 * w + x0
+    top = flat[index] * (1 - fx) + flat[index + 1] * fx
+    bottom = flat[index + w] * (1 - fx) + flat[index + w + 1] * fx
     return np.where(inside, top * (1 - fy) + bottom * fy, np.nan)
 
 
@@ -297,21 +299,29 @@ def _fit_lines(points: np.ndarray, *, min_points: int = 4) -> np.ndarray:
     """Homogeneous lines (S, 3) fitted by total least squares to points (S, A, 2) (NaN = absent).
 
     One robust pass: points farther than 3 MAD-sigmas (and 0.1 px) from the first fit are
-    dropped.  Lines with fewer than min_points valid points are NaN.
+    dropped and the line refitted.  Lines with fewer than min_points valid points are NaN (a
+    refit with too few points keeps the first fit).  All sides at once: the normal is the
+    minor axis of each side's 2x2 scatter matrix, in closed form.
     """
+    valid = np.all(np.isfinite(points), axis=2)
     lines = np.full((points.shape[0], 3), np.nan)
-    for s, pts in enumerate(points):
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        for _ in range(2):
-            if len(pts) < min_points:
-                break
-            centre = pts.mean(axis=0)
-            _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
-            n = vt[1]
-            lines[s] = [n[0], n[1], -n @ centre]
-            r = np.abs((pts - centre) @ n)
-            sigma = 1.4826 * np.median(r)
-            pts = pts[r <= max(3.0 * sigma, 0.1)]
+    for _ in range(2):
+        count = valid.sum(axis=1)
+        enough = count >= min_points
+        filled = np.where(valid[..., None], points, 0.0)
+        centre = filled.sum(axis=1) / np.maximum(count, 1)[:, None]
+        d = np.where(valid[..., None], points - centre[:, None, :], 0.0)
+        sxx, syy = np.sum(d[..., 0] ** 2, axis=1), np.sum(d[..., 1] ** 2, axis=1)
+        sxy = np.sum(d[..., 0] * d[..., 1], axis=1)
+        theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)       # the major axis' direction
+        normal = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
+        fitted = np.column_stack([normal, -np.sum(normal * centre, axis=1)])
+        lines[enough] = fitted[enough]
+        r = np.abs(np.sum(d * normal[:, None, :], axis=2))
+        kept = np.where(valid, r, np.nan)
+        kept[~valid.any(axis=1)] = 0.0   # no points left: no spread (and no All-NaN warning)
+        sigma = 1.4826 * np.nanmedian(kept, axis=1)
+        valid &= r <= np.maximum(3.0 * np.nan_to_num(sigma), 0.1)[:, None]
     return lines
 
 
@@ -453,3 +463,180 @@ def kalibr_aprilgrid_corners(*, rows: int, cols: int, tag_size: float,
     origin = np.stack([col * pitch, row * pitch, np.zeros_like(col, float)], axis=-1)
     unit = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float) * tag_size
     return origin[:, None, :] + unit[None, :, :]
+
+
+# ---------------------------------------------------------------- AprilGrid completion
+
+@dataclasses.dataclass(frozen=True)
+class GridCompletionOptions:
+    """Finding the grid's tags that libapriltag missed, from the ones it decoded.
+
+    Kalibr's corner squares touch the tags' corners; under blur and tilt their black regions
+    merge with the tag borders and libapriltag fits no quad there, although the tag is in full
+    view.  Each missing tag next to a decoded one is predicted by a homography fitted to the
+    nearest decoded tags (local, so lens distortion matters little), its corners are refined by
+    the edge fits, and it is kept only if the image inside agrees with that tag's own code.
+
+    neighbours            decoded tags whose corners fit the local homography
+    reach_pitches         a tag is predicted only within this board distance (in pitches) of
+                          a decoded or already completed tag (grown round by round)
+    min_side_px           predicted tags smaller than this are not tried
+    min_code_correlation  Pearson correlation of the sampled data cells with the tag's code;
+                          tag36h11 codes differ in >= 11 of 36 bits in every rotation, so
+                          another code correlates <= 1 - 2*11/36 = 0.39, and random texture
+                          ~0 +- 0.17: 0.6 accepts the right code only
+    max_rounds            growth rounds
+    """
+
+    neighbours: int = 4
+    reach_pitches: float = 1.6
+    min_side_px: float = 6.0
+    min_code_correlation: float = 0.6
+    max_rounds: int = 12
+
+
+# Unit square (u right, v down on the printed tag) at libapriltag's corner order
+# bottom-left, bottom-right, top-right, top-left.
+_UNIT_SQUARE_CORNERS = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+
+
+def _board_plane(tag_corners: np.ndarray) -> np.ndarray | None:
+    """(T, 4, 2) in-plane board coordinates of a planar grid at z = const, else None."""
+    z = tag_corners[..., 2]
+    if np.ptp(z) > 1e-9 * max(1.0, np.abs(tag_corners).max()):
+        return None
+    return tag_corners[..., :2]
+
+
+def _predict_corners(board: np.ndarray, known: np.ndarray, known_corners: np.ndarray,
+                     targets: np.ndarray, neighbours: int) -> np.ndarray:
+    """Image corners (len(targets), 4, 2) of tags `targets` from homographies fitted to the
+    `neighbours` known tags nearest each (board (T, 4, 2); known ids (K,), corners (K, 4, 2))."""
+    centres = board.mean(axis=1)
+    out = np.full((len(targets), 4, 2), np.nan)
+    for i, tag in enumerate(targets):
+        distance = np.linalg.norm(centres[known] - centres[tag], axis=1)
+        nearest = np.argsort(distance)[:neighbours]
+        src = board[known[nearest]].reshape(-1, 2)
+        dst = known_corners[nearest].reshape(-1, 2)
+        H, _ = cv2.findHomography(src, dst, 0)
+        if H is None:
+            continue
+        out[i] = cv2.perspectiveTransform(board[tag][None].astype(np.float64), H)[0]
+    return out
+
+
+def code_correlation(grey: np.ndarray, corners: np.ndarray, patterns: np.ndarray,
+                     *, black_border_bits: int) -> np.ndarray:
+    """Pearson correlation (N,) of the image at the data cells' centres with the expected code.
+
+    grey (H, W) float; corners (N, 4, 2) the black squares' corners (libapriltag order);
+    patterns (N, C, C) expected cells (0 black, 1 white; row 0 at the tag's top).  NaN where a
+    cell centre falls outside the image or the samples or the code are constant.
+    """
+    cells = patterns.shape[1]
+    b = black_border_bits
+    r, c = np.mgrid[b:cells - b, b:cells - b]
+    uv = np.stack([(c + 0.5) / cells, (r + 0.5) / cells], axis=-1).reshape(-1, 1, 2)
+    out = np.full(len(corners), np.nan)
+    for i, quad in enumerate(corners):
+        H = cv2.getPerspectiveTransform(_UNIT_SQUARE_CORNERS, quad.astype(np.float32))
+        xy = cv2.perspectiveTransform(uv.astype(np.float64), H).reshape(-1, 2)
+        samples = _bilinear(grey, xy[:, 0], xy[:, 1])
+        code = patterns[i, b:cells - b, b:cells - b].reshape(-1)
+        if np.all(np.isfinite(samples)) and samples.std() > 0 and code.std() > 0:
+            out[i] = np.corrcoef(samples, code)[0, 1]
+    return out
+
+
+def _tag_patterns(options: AprilTagOptions, ids: np.ndarray) -> np.ndarray:
+    """(N, C, C) expected cells of tags `ids`: 0 black, 1 white, without the white ring."""
+    if len(ids) == 0:
+        return np.zeros((0, 1, 1))
+    return np.stack([_apriltag.tag_image(options.family, options.black_border_bits, int(t))
+                     [1:-1, 1:-1] for t in ids]) / 255.0
+
+
+def _inside(corners: np.ndarray, shape, margin: float) -> np.ndarray:
+    h, w = shape
+    x, y = corners[..., 0], corners[..., 1]
+    return np.all((x >= margin) & (y >= margin) & (x <= w - 1 - margin) & (y <= h - 1 - margin)
+                  & np.isfinite(x) & np.isfinite(y), axis=1)
+
+
+def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
+                      options: AprilTagOptions, completion: GridCompletionOptions
+                      ) -> TagDetections:
+    """Tags added next to `found` (their TagDetections; hamming -1, margin NaN, predicted)."""
+    pitch = np.linalg.norm(board[:, 1] - board[:, 0], axis=1).mean()
+    centres = board.mean(axis=1)
+    missing = np.setdiff1d(np.arange(len(board)), found.ids)
+    if len(missing) == 0 or len(found.ids) == 0:
+        return _empty_detections()
+    gap = np.linalg.norm(centres[missing][:, None] - centres[found.ids][None], axis=2).min(1)
+    spacing = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    np.fill_diagonal(spacing, np.inf)
+    pitch = spacing.min() if len(board) > 1 else pitch
+    candidates = missing[gap <= completion.reach_pitches * pitch]
+    predicted = _predict_corners(board, found.ids, found.corners, candidates,
+                                 completion.neighbours)
+    side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).min(axis=1)
+    usable = _inside(predicted, grey.shape, MAX_PROFILE_REACH_PX) & (side >= completion.min_side_px)
+    candidates, predicted = candidates[usable], predicted[usable]
+    cells = _apriltag.tag_image(options.family, options.black_border_bits, 0).shape[0] - 2
+    refined, ok = refine_corners_by_edges(grey, predicted, black_border_bits=options.black_border_bits,
+                                          cells_across=cells, initial_error_px=2.0)
+    correlation = code_correlation(grey.astype(np.float32), refined,
+                                   _tag_patterns(options, candidates),
+                                   black_border_bits=options.black_border_bits)
+    keep = ok & (correlation >= completion.min_code_correlation)
+    n = int(keep.sum())
+    return TagDetections(candidates[keep], refined[keep], np.full(n, -1), correlation[keep] * 100,
+                         np.ones(n, bool))
+
+
+def complete_aprilgrid(image: np.ndarray, found: TagDetections, tag_corners: np.ndarray, *,
+                       options: AprilTagOptions = AprilTagOptions(),
+                       completion: GridCompletionOptions = GridCompletionOptions()
+                       ) -> TagDetections:
+    """found plus the grid's tags predicted from it (see GridCompletionOptions), sorted by id.
+
+    image (H, W[, 3]); found: detect_tags' result; tag_corners (T, 4, 3) the grid's tag corners
+    (planar; a non-planar target is returned unchanged).  Added tags have hamming -1 and
+    decision_margin = 100 * their code correlation.
+    """
+    tag_corners = np.asarray(tag_corners, float)
+    if tag_corners.ndim != 3 or tag_corners.shape[1:] != (4, 3):
+        raise ValueError(f"tag_corners must have shape (T, 4, 3), got {tag_corners.shape}")
+    board = _board_plane(tag_corners)
+    # A tag whose refinement failed keeps libapriltag's corners, which are pixels off where a
+    # corner square merged into its quad: leave it out, and let the prediction find it again.
+    trusted = found.refined | (options.refine == "none")
+    on_grid = _select(found, np.flatnonzero((found.ids < len(tag_corners)) & trusted))
+    if board is None or len(on_grid.ids) == 0:
+        return found
+    grey = as_grey_u8(image)
+    current = on_grid
+    for _ in range(completion.max_rounds):
+        added = _completion_round(grey, current, board, options, completion)
+        if len(added.ids) == 0:
+            break
+        current = _concatenate([current, added])
+    off_grid = _select(found, np.flatnonzero(found.ids >= len(tag_corners)))
+    merged = _concatenate([current, off_grid])
+    return _select(merged, np.argsort(merged.ids, kind="stable"))
+
+
+def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
+                     options: AprilTagOptions = AprilTagOptions(black_border_bits=2,
+                                                                passes=APRILGRID_PASSES),
+                     completion: GridCompletionOptions | None = GridCompletionOptions()
+                     ) -> TagDetections:
+    """Tags of one AprilGrid: detect_tags, then complete_aprilgrid (None: no completion).
+
+    image (H, W[, 3]); tag_corners (T, 4, 3) tag t's corners in the target frame.
+    """
+    found = detect_tags(image, options=options)
+    if completion is None:
+        return found
+    return complete_aprilgrid(image, found, tag_corners, options=options, completion=completion)
