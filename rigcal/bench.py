@@ -69,6 +69,7 @@ def bench_projection(*, points: int = 1_000_000, seed: int = 1) -> str:
 BENCHMARKS: dict[str, str] = {
     "projection": "rigcal.bench:bench_projection",
     "disks": "rigcal.rig.bench_disks:bench_disks",
+    "tags": "rigcal.rig.bench_tags:bench_tags",
     "rig": "rigcal.rig.bench_rig:bench_rig",
     "recon": "rigcal.recon.bench_recon:bench_recon",
 }

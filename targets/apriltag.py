@@ -583,6 +583,8 @@ def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
     side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).min(axis=1)
     usable = _inside(predicted, grey.shape, MAX_PROFILE_REACH_PX) & (side >= completion.min_side_px)
     candidates, predicted = candidates[usable], predicted[usable]
+    if len(candidates) == 0:
+        return _empty_detections()
     cells = _apriltag.tag_image(options.family, options.black_border_bits, 0).shape[0] - 2
     refined, ok = refine_corners_by_edges(grey, predicted, black_border_bits=options.black_border_bits,
                                           cells_across=cells, initial_error_px=2.0)
