@@ -30,7 +30,7 @@ import numpy as np
 
 from rigcal.targets import _apriltag
 
-DETECTOR_VERSION = "1"
+DETECTOR_VERSION = "2"  # 2: grid completion (cached detections are redone)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -133,9 +133,11 @@ def _aprilgrid_options(spec):
 
 
 def _detect_aprilgrid(image, spec) -> PointSet:
-    from rigcal.targets.apriltag import assemble_aprilgrid, detect_tags
-    tags = detect_tags(image, options=_aprilgrid_options(spec))
-    grid = assemble_aprilgrid(tags, spec.corner_positions().reshape(-1, 4, 3))
+    from rigcal.targets.apriltag import assemble_aprilgrid, detect_aprilgrid
+    tag_corners = spec.corner_positions().reshape(-1, 4, 3)
+    # libapriltag, then the grid completed from decoded neighbours (targets/apriltag.py).
+    tags = detect_aprilgrid(image, tag_corners, options=_aprilgrid_options(spec))
+    grid = assemble_aprilgrid(tags, tag_corners)
     refined = np.repeat(tags.refined[tags.ids < spec.num_tags], 4)
     return PointSet(grid.ids, grid.pixels, refined=refined)
 
