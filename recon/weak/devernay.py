@@ -556,6 +556,8 @@ def _zero_skew_ratio(H: np.ndarray, cameras: np.ndarray, plane: np.ndarray) -> f
     """The free parameter of Theorem 3 at which both cameras have zero skew (§4)."""
     def cost(log_ratio):
         L = decompose_collineation(H, ratio=math.exp(log_ratio), plane=plane).L
+        if not np.all(np.isfinite(L)):
+            return math.inf          # an extreme ratio: P of Lemma 2 numerically singular
         return float(np.sum(_skews(cameras, L)**2))
     grid = np.linspace(-9, 9, 73)
     values = [cost(g) for g in grid]

@@ -1,0 +1,66 @@
+"""Accuracy of the Devernay upgrade on synthetic rigs, side by side with the same
+points triangulated by the fully calibrated (true) rig.
+
+    .venv/bin/python -m rigcal.recon.weak.bench_weak
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from rigcal.calib import poses
+from rigcal.calib.absolute_orientation import absolute_orientation
+from rigcal.calib.triangulation import triangulate_two_view
+from rigcal.recon.weak import devernay, fundamental
+from rigcal.recon.weak.projective import StereoMatches
+from rigcal.recon.weak.synthetic import make_scene
+
+
+def _relative_shape_error(truth: np.ndarray, points: np.ndarray) -> float:
+    fit = absolute_orientation(truth, points, with_scale=True)
+    return fit.rms / np.sqrt(np.mean(np.sum((truth - truth.mean(0))**2, axis=1)))
+
+
+def _one(noise_px: float, positions: int, seed: int):
+    scene = make_scene(positions=positions, points=40, noise_px=noise_px, seed=seed)
+    x0, x1 = scene.pixels[:, 0].reshape(-1, 2), scene.pixels[:, 1].reshape(-1, 2)
+    F = fundamental.estimate_fundamental(x0, x1, method="lmeds").F
+    basis = fundamental.virtual_basis(F, scene.image_size, scene.image_size)
+    cameras = np.stack(fundamental.projective_cameras(F, basis, image_size0=scene.image_size,
+                                                      image_size1=scene.image_size))
+    ids = np.arange(len(scene.points))
+    stereo = [StereoMatches(ids, scene.pixels[k, 0], scene.pixels[k, 1])
+              for k in range(positions)]
+    result = devernay.upgrade(stereo, cameras)
+    calibrated = triangulate_two_view(scene.pixels[0, 0], scene.pixels[0, 1],
+                                      scene.projection(0), scene.projection(1)).points
+    focal = np.abs(result.K[:, [0, 1], [0, 1]] / scene.K[:, [0, 1], [0, 1]] - 1).max()
+    centre = np.abs(result.K[:, :2, 2] - scene.K[:, :2, 2]).max()
+    rotation = np.degrees(poses.rotation_angle(result.cam1_from_cam0.R.T
+                                               @ scene.cam1_from_cam0.R))
+    return (_relative_shape_error(scene.points, result.points),
+            _relative_shape_error(scene.points, calibrated), focal, centre, rotation,
+            result.rms_px)
+
+
+def bench_weak(*, noises=(0.1, 0.5, 1.0), position_counts=(3, 5), seeds=(0, 1, 2)) -> str:
+    """Markdown table: median over seeds of each error (a failed run counts as inf)."""
+    rows = ["| noise px | positions | shape err upgrade % | shape err calibrated rig % | "
+            "focal err % | centre err px | extrinsic rot err deg | image RMS px |",
+            "|---|---|---|---|---|---|---|---|"]
+    for noise in noises:
+        for n in position_counts:
+            values = []
+            for seed in seeds:
+                try:
+                    values.append(_one(noise, n, seed))
+                except devernay.DegenerateMotionError:
+                    values.append((np.inf,) * 6)
+            m = np.median(np.array(values), axis=0)
+            rows.append(f"| {noise} | {n} | {100 * m[0]:.2f} | {100 * m[1]:.2f} | "
+                        f"{100 * m[2]:.2f} | {m[3]:.2f} | {m[4]:.3f} | {m[5]:.3f} |")
+    return ("### Devernay upgrade vs calibrated rig, 40 points, median of "
+            f"{len(seeds)} seeds\n\n" + "\n".join(rows) + "\n")
+
+
+if __name__ == "__main__":
+    print(bench_weak())
