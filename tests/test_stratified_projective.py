@@ -90,11 +90,14 @@ def test_outliers_are_marked_and_the_rest_refined(scene, structure):
     assert _aligned_relative_error(structure, scene.points) < MAX_RELATIVE_3D
 
 
-def test_blocks_are_glued(rng):
+@pytest.mark.parametrize("glue", sorted(pj.GLUES))
+def test_blocks_are_glued(glue):
     # Building A in views 0-3, B in 1-5: no 12 tracks span all six views.
     scene = synthetic.urban_scene(synthetic.SceneOptions(
         views=6, facade_points=30, visibility="two-groups", overlap=3, seed=5))
-    result = pj.projective_structure(scene.pixels, options=FAST)
+    options = pj.ProjectiveOptions(max_draws=80, max_iterations=80, rejection_rounds=2,
+                                   glue=glue)
+    result = pj.projective_structure(scene.pixels, options=options)
     assert [b.views.tolist() for b in result.blocks] == [[0, 1, 2, 3], [2, 3, 4, 5]]
     assert result.refinement.rms_after_px < MAX_REFINED_RMS_PX
     assert _aligned_relative_error(result, scene.points) < MAX_RELATIVE_3D
