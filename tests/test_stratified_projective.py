@@ -70,7 +70,7 @@ def test_cameras_in_basis_satisfy_eq3_exactly_without_noise(rng):
     basis = np.array([0, 7, 20, 40, 90])
     P = pj.cameras_in_basis(pair.cameras, xn, basis)
     # Eq. 3: P_j E_i ~ m_ij; and every other track reprojects exactly (noise-free F).
-    images = geo.project(P, geo.CANONICAL_BASIS) 
+    images = geo.project(P, geo.CANONICAL_BASIS)
     assert np.max(np.abs(images - xn[:, basis]) / norm.scales[:, None, None]) < 1e-6
     r, _ = pj.track_residuals(P, xn, norm.scales, np.arange(xn.shape[1]))
     assert np.max(r) < 1e-5                                   # px, summed over 3 views

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.errors import InputError
 from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade
 from rigcal.recon.stratified import projective as pj
@@ -85,7 +86,7 @@ def test_orthogonality_recovers_euclidean_structure_without_noise(distorted, cle
     assert np.max(np.abs(fit.angles_deg - 90)) < EXACT_DEG
     assert np.max(np.abs(fit.initial_deg - 90)) > 10          # the affine frame was skewed
     X = upgrade.to_inhomogeneous((fit.H @ distorted.points.T).T)
-    alignment = evaluate.absolute_orientation(clean_scene.points, X, with_scale=True)
+    alignment = absolute_orientation(clean_scene.points, X, with_scale=True)
     assert alignment.rms < EXACT_RELATIVE * np.ptp(clean_scene.points)
 
 
@@ -131,7 +132,7 @@ def test_stratify_end_to_end_with_scale():
     known = np.linalg.norm(result.euclidean_points[clean[0]] - result.euclidean_points[clean[1]])
     assert known == pytest.approx(metres, rel=1e-9)
     # Metric: the scaled reconstruction matches the truth without a scale in the fit.
-    rigid = evaluate.absolute_orientation(scene.points[result.projective.inliers],
+    rigid = absolute_orientation(scene.points[result.projective.inliers],
                                           result.euclidean_points[result.projective.inliers])
     assert rigid.rms < 0.05 * np.ptp(scene.points)
     # Cameras are oriented: every inlier in front of every camera that sees it.

@@ -4,8 +4,8 @@ Two box "buildings", the second turned about the vertical, the first with a
 right-angled gable roof, give seven line directions (two horizontal per
 building, the vertical, two roof slopes at 45 degrees) and nine orthogonal
 pairs; the roof slopes are what fixes the vertical scale (with only horizontal
-and vertical lines it is undetermined, and the Euclidean upgrade refuses).  Pinhole cameras with different, unknown focal lengths circle the
-scene.  Truth and noise are generated separately from one seed: tracks of the
+and vertical lines it is undetermined, and the Euclidean upgrade refuses).
+Pinhole cameras with different, unknown focal lengths circle the scene.  Truth and noise are generated separately from one seed: tracks of the
 box corners and of points on the facades with Gaussian pixel noise and gross
 outliers, and image segments of the box edges (a random sub-segment of each
 edge's image, endpoints with Gaussian noise).
