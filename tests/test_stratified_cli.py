@@ -81,3 +81,28 @@ def test_unknown_length_track_is_refused(inputs, tmp_path, capsys):
         EXIT_BAD_INPUT
     assert "--length: track 'nowhere'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+#: Anchors are exact truth; the other points carry 0.5 px noise: ~1-3 cm at 22 m.
+ANCHORED_TOLERANCE_M = 0.1
+
+
+def test_anchors_give_a_metric_frame_without_orthogonal_pairs(inputs, tmp_path, capsys):
+    scene, paths, _ = inputs
+    clean = np.flatnonzero(~scene.outlier_tracks)[::10][:7]
+    anchors = _write(tmp_path, "anchors.vnl", "# point X Y Z\n" + "".join(
+        f"p{i} {x!r} {y!r} {z!r}\n" for i, (x, y, z) in zip(clean, scene.points[clean])))
+    args = ["stratify", str(paths["tracks"]), "--segments", str(paths["segments"]),
+            "--directions", str(paths["directions"]), "--anchors", str(anchors),
+            "--max-draws", "60", "-o", str(tmp_path / "out")]
+    assert main(args) == 0
+    rows = io.read_table(tmp_path / "out" / "euclidean-points.vnl", io.ANCHOR_COLUMNS)
+    points = {label: np.array(xyz, float) for _, (label, *xyz) in rows}
+    errors = [np.linalg.norm(points[f"p{i}"] - scene.points[i]) for i in range(30)
+              if f"p{i}" in points]
+    assert np.median(errors) < ANCHORED_TOLERANCE_M
+    assert "metres" in (tmp_path / "out" / "cameras.vnl").read_text()
+    # Without pairs or anchors the Euclidean step is refused, naming both remedies.
+    args = [a for a in args if a not in ("--anchors", str(anchors))]
+    assert main(args) == EXIT_BAD_INPUT
+    assert "anchor" in capsys.readouterr().err

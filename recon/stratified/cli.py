@@ -104,7 +104,8 @@ def write_outputs(folder: Path, result: StratifiedReconstruction, labels: tuple,
                     comment="projective frame (homogeneous points divided by W); outliers omitted")
     io.write_points(folder / "affine-points.vnl", labels, result.affine_points,
                     comment="affine frame: origin C, axes VX VY VZ, S = (1, 1, 1)")
-    unit = "metres" if result.scale != 1.0 else "unknown global scale"
+    metric = result.scale != 1.0 or result.euclidean_method == "anchors"
+    unit = "metres" if metric else "unknown global scale"
     io.write_points(folder / "euclidean-points.vnl", labels, result.euclidean_points,
                     comment=f"Euclidean frame ({unit}), {result.euclidean_method}")
     io.write_cameras(folder / "cameras.vnl", result.euclidean_cameras,

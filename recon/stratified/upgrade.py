@@ -263,8 +263,8 @@ def euclidean_from_orthogonality(axes, origin, fifth, infinity, pairs, *,
     pairs = np.asarray(pairs, dtype=int)
     if pairs.ndim != 2 or pairs.shape[1] != 2 or len(pairs) < EUCLIDEAN_UNKNOWNS:
         raise InputError(f"needs >= {EUCLIDEAN_UNKNOWNS} pairs of orthogonal directions "
-                         f"(β, γ, λ, μ, ν), got {len(pairs) if pairs.ndim == 2 else 0}",
-                         source="orthogonal")
+                         f"(β, γ, λ, μ, ν), got {len(pairs) if pairs.ndim == 2 else 0}; or "
+                         f"give >= {MIN_ANCHORS} anchor points", source="orthogonal")
     if np.any(pairs[:, 0] == pairs[:, 1]):
         raise InputError("a direction cannot be orthogonal to itself", source="orthogonal")
     alpha = start.alpha
