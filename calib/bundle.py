@@ -25,8 +25,12 @@ x_cam = R_c (R_j X + t_j) + t_c written out including d(R(q) x)/dq in the
 quaternion's 4 ambient coordinates (Ceres' QuaternionManifold then maps them to
 the tangent), and a ceres::Jet only through the camera model (for models of the
 form "pinhole after a normalized-plane distortion", only through the
-distortion).  A robust loss acts on a block's squared norm, so with a loss each
-observation is its own block (BundleOptions.group_views).
+distortion).  A view of more than (N + 15) / 2 points is then handed to Ceres
+compressed: R of the Householder QR of [J r] (N + 15 rows instead of 2 P), which
+has the same J^T J, J^T r and ||r||^2, hence the same LM steps, Schur complement
+and covariance ("square-root" bundle adjustment, per view).  A robust loss acts
+on a block's squared norm, so with a loss each observation is its own block
+(BundleOptions.group_views).
 
 Example (problem: a BundleProblem; see calib/bench_bundle.py make_synthetic_rig):
 

@@ -520,3 +520,34 @@ def test_ceres_warnings_do_not_reach_stderr(capfd):
                            BundleOptions(compute_covariance=True, fixed_intrinsics=("k1", "k2")))
     assert result.covariance_status.startswith("failed")
     assert capfd.readouterr().err == ""
+
+
+# A view of many points is handed to Ceres as R of the QR of [J r] (bundle.cc
+# CompressedViewCost): N + 15 rows with the same J^T J, J^T r and ||r||^2.
+# Householder QR is backward stable: measured ~1e-15 of the largest entry.
+NORMAL_EQUATIONS_REL = 1e-11
+
+
+@pytest.mark.parametrize("model", [info.name for info in models()])
+def test_compressed_view_block_keeps_the_normal_equations(model):
+    rng = np.random.default_rng(65)
+    count = 40  # 80 rows > N + 15: compressed
+    cam_pose = np.r_[_unit_quaternion(rng, 0.1), 0.1, -0.02, 0.01]
+    pos_pose = np.r_[_unit_quaternion(rng, 0.3), 0.05, 0.02, 1.2]
+    points = np.c_[rng.uniform(-0.3, 0.3, (count, 2)), np.zeros(count)]
+    pixels = rng.uniform(0, 1000, (count, 2))
+    args = (model, _model_intrinsics(model), cam_pose, pos_pose, points, pixels,
+            rng.uniform(0.5, 2.0, count))
+    ok, r, jacobians = _bundle.evaluate_view(*args, False)
+    ok_ref, r_ref, jacobians_ref = _bundle.evaluate_view(*args, True)
+    assert ok and ok_ref
+    J, J_ref = np.hstack(jacobians), np.hstack(jacobians_ref)
+    assert J.shape[0] == model_info(model).num_params + 15 < J_ref.shape[0]
+    information = J_ref.T @ J_ref
+    np.testing.assert_allclose(J.T @ J, information, rtol=0,
+                               atol=NORMAL_EQUATIONS_REL * np.abs(information).max())
+    gradient = J_ref.T @ r_ref
+    np.testing.assert_allclose(J.T @ r, gradient, rtol=0,
+                               atol=NORMAL_EQUATIONS_REL * np.abs(J_ref).max() * np.abs(r_ref).max()
+                               * len(r_ref))
+    np.testing.assert_allclose(r @ r, r_ref @ r_ref, rtol=NORMAL_EQUATIONS_REL)

@@ -27,6 +27,8 @@
 // manifold Jacobian products, Schur bookkeeping) by the points per view.  A
 // robust loss acts on a block's whole squared norm, so with a loss (and when
 // asked, group_views = false) each observation is its own block instead.
+// A view block of many points is compressed to N + 15 rows with the same
+// normal equations (CompressedViewCost).
 // Jacobians are analytic (the chain rule below), not autodiff over the whole
 // chain: the poses' rotation matrices are formed once per block, only
 // d pixel / d (x_cam, intrinsics) goes through a ceres::Jet (the model's
@@ -43,6 +45,7 @@
 //   - Covariance: only free blocks, no duplicate pairs, and blocks are read
 //     only after Compute() succeeded (a rank-deficient problem returns false,
 //     which is reported as a status).
+#include <Eigen/Dense>
 #include <ceres/ceres.h>
 #include <ceres/rotation.h>
 #include <glog/logging.h>
@@ -316,10 +319,85 @@ struct BlockData {
   std::vector<double> points, observed, sqrt_weights;
 };
 
+// A view block compressed to a square root of its Gauss-Newton information:
+// with A = [J r] (2P x (C+1), C = N + 14 ambient columns), any R with
+// R^T R = A^T A gives residuals r~ = R[:, C] and Jacobians J~ = R[:, :C] with
+//   J~^T J~ = J^T J,   J~^T r~ = J^T r,   ||r~||^2 = ||r||^2,
+// i.e. the same cost, gradient, Gauss-Newton / LM normal equations, Schur
+// complement and covariance as the uncompressed block, in C + 1 rows instead
+// of 2P (~24 instead of 280): Ceres' per-row work (Jacobian checks, manifold
+// products, Schur elimination) shrinks accordingly.  (The idea of
+// "square-root" bundle adjustment, Demmel et al. CVPR 2021, applied per view.)
+// R from a Householder QR of A (rank-deficient A is fine: a single view does
+// not fix all its columns).  A residual-only evaluation returns (0, ..., ||r||).
+template <class Model>
+class CompressedViewCost final : public ceres::CostFunction {
+ public:
+  static constexpr int kN = Model::kNumParams;
+  static constexpr int kCols = kN + 2 * kPoseSize;  // J's ambient columns
+  using Square = Eigen::Matrix<double, kCols + 1, kCols + 1>;
+  using RowMajorSquare = Eigen::Matrix<double, kCols + 1, kCols + 1, Eigen::RowMajor>;
+
+  explicit CompressedViewCost(std::unique_ptr<ViewReprojectionCost<Model>> view)
+      : view_(std::move(view)) {
+    set_num_residuals(kCols + 1);
+    *mutable_parameter_block_sizes() = {kN, kPoseSize, kPoseSize};
+  }
+
+  bool Evaluate(double const* const* parameters, double* residuals,
+                double** jacobians) const override {
+    const int rows = view_->num_residuals();
+    Eigen::Matrix<double, Eigen::Dynamic, kCols + 1, Eigen::RowMajor> A(rows, kCols + 1);
+    std::vector<double> r(rows), J0(rows * kN), J1(rows * kPoseSize), J2(rows * kPoseSize);
+    const bool any_jacobian =
+        jacobians != nullptr && (jacobians[0] || jacobians[1] || jacobians[2]);
+    double* view_jacobians[3] = {J0.data(), J1.data(), J2.data()};
+    if (!view_->Evaluate(parameters, r.data(), any_jacobian ? view_jacobians : nullptr))
+      return false;
+    if (!any_jacobian) {
+      std::fill(residuals, residuals + kCols, 0.0);
+      residuals[kCols] = Eigen::Map<const Eigen::VectorXd>(r.data(), rows).norm();
+      return true;
+    }
+    for (int i = 0; i < rows; ++i) {
+      std::copy_n(&J0[i * kN], kN, &A(i, 0));
+      std::copy_n(&J1[i * kPoseSize], kPoseSize, &A(i, kN));
+      std::copy_n(&J2[i * kPoseSize], kPoseSize, &A(i, kN + kPoseSize));
+      A(i, kCols) = r[i];
+    }
+    const RowMajorSquare R = SquareRootFactor(A);  // rows are copied out below
+    for (int i = 0; i <= kCols; ++i) {
+      residuals[i] = R(i, kCols);
+      if (jacobians[0]) std::copy_n(&R(i, 0), kN, jacobians[0] + i * kN);
+      if (jacobians[1]) std::copy_n(&R(i, kN), kPoseSize, jacobians[1] + i * kPoseSize);
+      if (jacobians[2])
+        std::copy_n(&R(i, kN + kPoseSize), kPoseSize, jacobians[2] + i * kPoseSize);
+    }
+    return true;
+  }
+
+ private:
+  // R of the Householder QR of A (A = Q R): backward stable, unlike a
+  // factorization of A^T A, whose squared condition number leaves errors in
+  // J~^T r~ that do not cancel at the minimum (measured: rejected steps).
+  template <class Matrix>
+  static RowMajorSquare SquareRootFactor(const Matrix& A) {
+    const Eigen::HouseholderQR<Eigen::Matrix<double, Eigen::Dynamic, kCols + 1>> qr(A);
+    RowMajorSquare R = qr.matrixQR().template topRows<kCols + 1>();
+    R.template triangularView<Eigen::StrictlyLower>().setZero();
+    return R;
+  }
+
+  std::unique_ptr<ViewReprojectionCost<Model>> view_;
+};
+
 template <class Model>
 ceres::CostFunction* MakeViewCost(BlockData data) {
-  return new ViewReprojectionCost<Model>(std::move(data.points), std::move(data.observed),
-                                         std::move(data.sqrt_weights));
+  auto view = std::make_unique<ViewReprojectionCost<Model>>(
+      std::move(data.points), std::move(data.observed), std::move(data.sqrt_weights));
+  // Compress only where it shortens the block.
+  if (view->num_residuals() <= CompressedViewCost<Model>::kCols + 1) return view.release();
+  return new CompressedViewCost<Model>(std::move(view));
 }
 
 template <class Model>
@@ -898,10 +976,11 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
   return OutputToPython(out, num_obs, num_positions);
 }
 
-// Test hook (tests/test_bundle.py): residuals (2P,) and Jacobians [(2P, N),
-// (2P, 7), (2P, 7)] wrt (intrinsics, cam_from_rig, rig_from_target) of the
-// observations of one view, poses as 7-vectors (qw, qx, qy, qz, t), from the
-// analytic view block or from the per-observation autodiff reference.
+// Test hook (tests/test_bundle.py): residuals (R,) and Jacobians [(R, N),
+// (R, 7), (R, 7)] wrt (intrinsics, cam_from_rig, rig_from_target) of the
+// observations of one view, poses as 7-vectors (qw, qx, qy, qz, t): from the
+// view block the solver uses (R = 2P, or N + 15 rows when compressed), or from
+// the per-observation autodiff reference (R = 2P).
 py::tuple EvaluateView(const std::string& model, const Array& intrinsics, const Array& cam_pose,
                        const Array& pos_pose, const Array& points, const Array& pixels,
                        const Array& sqrt_weights, bool autodiff) {
@@ -911,30 +990,31 @@ py::tuple EvaluateView(const std::string& model, const Array& intrinsics, const 
       pos_pose.size() != kPoseSize || static_cast<size_t>(points.size()) != 3 * count ||
       static_cast<size_t>(pixels.size()) != 2 * count || count == 0)
     throw std::invalid_argument("evaluate_view: inconsistent sizes");
-  const int n = ops.num_params;
-  const auto rows = static_cast<py::ssize_t>(2 * count);
-  Array residuals(rows), J0({rows, py::ssize_t{n}}), J1({rows, py::ssize_t{kPoseSize}}),
-      J2({rows, py::ssize_t{kPoseSize}});
-  const double* parameters[3] = {intrinsics.data(), cam_pose.data(), pos_pose.data()};
-  bool ok = true;
-  auto evaluate = [&](BlockData data, size_t first) {
-    std::unique_ptr<ceres::CostFunction> cost(autodiff ? ops.make_autodiff_cost(std::move(data))
-                                                       : ops.make_view_cost(std::move(data)));
-    double* jacobians[3] = {J0.mutable_data() + 2 * first * n,
-                            J1.mutable_data() + 2 * first * kPoseSize,
-                            J2.mutable_data() + 2 * first * kPoseSize};
-    ok = cost->Evaluate(parameters, residuals.mutable_data() + 2 * first, jacobians) && ok;
-  };
   auto block = [&](size_t k, size_t size) {
     return BlockData{std::vector<double>(points.data() + 3 * k, points.data() + 3 * (k + size)),
                      std::vector<double>(pixels.data() + 2 * k, pixels.data() + 2 * (k + size)),
                      std::vector<double>(sqrt_weights.data() + k,
                                          sqrt_weights.data() + k + size)};
   };
+  std::vector<std::unique_ptr<ceres::CostFunction>> costs;
   if (autodiff)
-    for (size_t k = 0; k < count; ++k) evaluate(block(k, 1), k);
+    for (size_t k = 0; k < count; ++k) costs.emplace_back(ops.make_autodiff_cost(block(k, 1)));
   else
-    evaluate(block(0, count), 0);
+    costs.emplace_back(ops.make_view_cost(block(0, count)));
+  py::ssize_t rows = 0;
+  for (const auto& cost : costs) rows += cost->num_residuals();
+  const int n = ops.num_params;
+  Array residuals(rows), J0({rows, py::ssize_t{n}}), J1({rows, py::ssize_t{kPoseSize}}),
+      J2({rows, py::ssize_t{kPoseSize}});
+  const double* parameters[3] = {intrinsics.data(), cam_pose.data(), pos_pose.data()};
+  bool ok = true;
+  py::ssize_t first = 0;
+  for (const auto& cost : costs) {
+    double* jacobians[3] = {J0.mutable_data() + first * n, J1.mutable_data() + first * kPoseSize,
+                            J2.mutable_data() + first * kPoseSize};
+    ok = cost->Evaluate(parameters, residuals.mutable_data() + first, jacobians) && ok;
+    first += cost->num_residuals();
+  }
   return py::make_tuple(ok, residuals, py::make_tuple(J0, J1, J2));
 }
 
