@@ -427,7 +427,7 @@ def _solve_object(model, start_params, R, t, points, observed, view, point, fixe
         solution = scipy.optimize.least_squares(
             residuals, x, jac_sparsity=_object_sparsity(packing, v), method="trf",
             x_scale="jac", loss="linear" if options.loss == "none" else options.loss,
-            f_scale=options.loss_scale, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+            f_scale=options.loss_scale, xtol=1e-10, ftol=1e-8, gtol=1e-10, max_nfev=500)
         x = solution.x
         if not np.all(np.isfinite(solution.fun)):
             raise InputError("object-space refinement left some rays undefined (pixels the "

@@ -169,20 +169,24 @@ def test_fronto_parallel_planar_view_is_refused(rng):
 
 # ------------------------------------------------------------------- covariance --
 
-def test_covariance_is_statistically_consistent():
-    """Normalized parameter errors (estimate − truth) / reported std over 60 seeds: their mean
-    square must be 1 ± 0.2 (the issue's criterion; with 60 x 5 correlated samples the
-    sampling std of that mean is ~0.1)."""
+@pytest.mark.parametrize("error_space, seeds", [("pixel", 60), ("object", 50)])
+def test_covariance_is_statistically_consistent(error_space, seeds):
+    """Normalized parameter errors (estimate − truth) / reported std over >= 50 seeds: their
+    mean square must be 1 ± 0.2 (the issue's criterion; with 50 x 5 correlated samples the
+    sampling std of that mean is ~0.1).  Pixel noise is Gaussian, so the object-space error
+    (CamCal's mm error) is Gaussian to first order too, with a per-point scale (depth / f):
+    unweighted least squares stays unbiased and its sandwich-free covariance is close."""
     model, noise_px = "camcal7", 0.3
     squared = []
-    for seed in range(60):
+    for seed in range(seeds):
         rng = np.random.default_rng(1000 + seed)
         points, pixels, _, _ = synthetic_view(model, noise_px=noise_px, rng=rng)
-        result = calibrate_single(points, pixels, model=model, image_size=IMAGE_SIZE)
+        result = calibrate_single(points, pixels, model=model, image_size=IMAGE_SIZE,
+                                  options=SingleOptions(error_space=error_space))
         squared.append(((result.params - TRUTH[model]) / result.params_std) ** 2)
     mean_square = float(np.mean(squared))
+    print(f"{error_space}: mean squared normalized error {mean_square:.3f} over {seeds} seeds")
     assert 0.8 < mean_square < 1.2, mean_square
-    print(f"mean squared normalized error {mean_square:.3f} over 60 seeds")
 
 
 # ------------------------------------------------------------------- bad inputs --
@@ -251,3 +255,77 @@ def test_bad_options(field, value):
 def test_bad_camcal_mode():
     with pytest.raises(InputError, match="0..16"):
         SingleOptions.from_camcal(17)
+
+
+# ------------------------------------------------------------------- real data --
+
+BOOFCV_SONY_CHESS = {"fx": 701.0116882676376, "fy": 698.6537946928421,
+                     "cx": 308.4551818095542, "cy": 246.84300560315452,
+                     "k1": -0.25559248570886445, "k2": 0.09997127476560613}
+# The reference is BoofCV's own solve of the same images (no ground truth): the same model
+# (2 radial terms) on other corner detections agrees to ~0.5 % in focal length; 1 % and
+# 5 px in the principal point are a few of the reported standard deviations.
+REAL_FOCAL_RTOL = 0.01
+REAL_CENTRE_TOL_PX = 5.0
+REAL_RMS_TOL_PX = 0.3  # sub-pixel corners of a 640x480 JPEG chessboard
+
+
+def _sony(shared_data, subset: str) -> list:
+    import cv2
+    folder = shared_data / "boofcv-mono-calibration" / subset
+    return [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted(folder.glob("*.jpg"))]
+
+
+def _radial2(result) -> dict:
+    return dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), result.params[:6]))
+
+
+def test_real_boofcv_chessboard_against_reference(shared_data):
+    from rigcal.targets.chessboard import detect_chessboard
+    images = _sony(shared_data, "Sony_DSC-HX5V_Chess")
+    corners = [detect_chessboard(image, cols=6, rows=4) for image in images]
+    pixels = np.array([c.pixels for c in corners if len(c.ids)])
+    assert len(pixels) >= 10
+    i, j = np.meshgrid(np.arange(6), np.arange(4))
+    points = np.stack([i.ravel() * 0.03, j.ravel() * 0.03, np.zeros(24)], 1)
+    # BoofCV's model: pinhole + 2 radial terms = opencv4 with p1 = p2 = 0
+    result = calibrate_single(points, pixels, model="opencv4", image_size=(640, 480),
+                              options=SingleOptions(fixed=("p1", "p2")))
+    found = _radial2(result)
+    print({k: round(float(v), 4) for k, v in found.items()}, "RMS", round(result.rms_px, 4))
+    assert result.rms_px < REAL_RMS_TOL_PX
+    for name in ("fx", "fy"):
+        assert found[name] == pytest.approx(BOOFCV_SONY_CHESS[name], rel=REAL_FOCAL_RTOL)
+    for name in ("cx", "cy"):
+        assert abs(found[name] - BOOFCV_SONY_CHESS[name]) < REAL_CENTRE_TOL_PX
+
+
+BOOFCV_SONY_CIRCLE_ASYM = {"fx": 702.3105920586398, "fy": 703.3375263167515,
+                           "cx": 314.85220222425215, "cy": 247.40680116242027}
+
+
+def test_real_boofcv_asymmetric_circle_grid_against_reference(shared_data):
+    """BoofCV's asymmetric circle grid set (5 columns of 4 disks, alternately offset; its own
+    intrinsic.yaml as reference).  OpenCV's blob finder gives 20 centres in 4 of the 9
+    images; centres of disks (not ellipse fits, so the perspective bias stays): 2 % in
+    focal length, 10 px in the principal point (4 views)."""
+    import cv2
+    grids = []
+    for image in _sony(shared_data, "Sony_DSC-HX5V_CircleAsym"):
+        found, centres = cv2.findCirclesGrid(image, (4, 5), flags=cv2.CALIB_CB_ASYMMETRIC_GRID)
+        if found:
+            grids.append(centres.reshape(-1, 2).astype(float))
+    assert len(grids) >= 4
+    # OpenCV's asymmetric layout: point (j, i) at ((2 j + i mod 2) s, i s); the scale s does
+    # not change the intrinsics
+    i, j = np.divmod(np.arange(20), 4)
+    points = np.stack([(2 * j + i % 2) * 0.03, i * 0.03, np.zeros(20)], 1)
+    result = calibrate_single(points, np.array(grids), model="opencv4", image_size=(640, 480),
+                              options=SingleOptions(fixed=("p1", "p2")))
+    found = _radial2(result)
+    print({k: round(float(v), 4) for k, v in found.items()}, "RMS", round(result.rms_px, 4))
+    assert result.rms_px < 0.5
+    for name in ("fx", "fy"):
+        assert found[name] == pytest.approx(BOOFCV_SONY_CIRCLE_ASYM[name], rel=0.02)
+    for name in ("cx", "cy"):
+        assert abs(found[name] - BOOFCV_SONY_CIRCLE_ASYM[name]) < 10.0

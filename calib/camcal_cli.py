@@ -1,0 +1,342 @@
+"""`rigcal camcal` (CamCal-compatible single-image calibration) and `rigcal calibrate`
+(one camera from a folder of views).
+
+`rigcal camcal` keeps CamCal's options and defaults (manual §4.2–4.5): -i image (raw 8-bit
+of -x by -y pixels, or PNG/JPEG/PGM/TIFF/BMP), -g set-up (a CamCal set-up file, or a rigcal
+target spec), -p 2-D points file, -e edge image, -r camera file, -m 0..16, and the detector's
+-b -l -c -s -S.  CamCal never recomputes a .pt or .cam "already present on the disk"; rigcal
+recomputes when the inputs changed: each file it writes has a sidecar `<file>.rigcal.json`
+with the SHA-256 of its inputs and the options.  A .pt without a sidecar is the user's own
+("use your own 2D points file", §4.3) and is used as given.  -e is accepted for
+compatibility only: rigcal's detector works on its own sub-pixel edges and neither reads nor
+writes an edge image.
+
+Outputs (atomic): `<image>.cam`, rigcal's CamCal camera layout (rig.export.camcal_cam_text:
+origin at the top-left pixel's corner, T in mm), and `<image>.cam.tos`, the linear
+Faugeras–Toscani perspective matrix M (3 x 4, CamCal §2.3: (su, sv, s) = M (x, y, z, 1)) in
+CamCal's conventions (pixel origin at the corner of the top-left pixel, target in mm),
+scaled so that |m3| = 1 and det(M[:, :3]) > 0: one comment line, then three lines of four
+numbers.
+
+Note: the .cam layout, the mrcal writer and mrcal's corners.vnl reader live in rig/
+(rig.export, rig.sources); they are imported inside the commands only.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from rigcal.calib.camera import CameraRig, default_provenance, write_rig
+from rigcal.calib.models import models
+from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
+                                 SingleOptions, calibrate_single)
+from rigcal.cli import Command
+from rigcal.errors import InputError
+from rigcal.fileio import atomic_write_json, atomic_write_text
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".pnm", ".tif", ".tiff", ".bmp")
+SIDECAR_SUFFIX = ".rigcal.json"
+CAMCAL_MINUS_RIGCAL_PX = 0.5  # CamCal's pixel origin is the top-left pixel's corner
+MM_PER_M = 1000.0
+
+
+# ------------------------------------------------------------------------ inputs --
+
+def read_grey_image(path: Path, *, width: int, height: int) -> np.ndarray:
+    """(height, width) uint8: a raw 8-bit file of width*height bytes (CamCal §4.2), or any
+    image format OpenCV reads (by suffix), converted to grey."""
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        import cv2
+        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise InputError("cannot read the image", source=str(path))
+        return image
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read the image: {exc.strerror}", source=str(path)) from None
+    if len(data) != width * height:
+        raise InputError(f"a raw image of -x {width} by -y {height} has {width * height} "
+                         f"bytes, the file has {len(data)}", source=str(path))
+    return np.frombuffer(data, np.uint8).reshape(height, width)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _setup_target(path: str):
+    """(points (P, 3), circles or None, spec for detection or None) from a CamCal set-up file
+    or a rigcal target spec (YAML or built-in name).  A set-up file whose points are those of
+    a built-in disk target is detected with that spec."""
+    from rigcal.targets.spec import builtin_specs, read_camcal_setup, resolve_spec
+    if path in builtin_specs() or Path(path).suffix.lower() in (".yaml", ".yml"):
+        spec = resolve_spec(path)
+        return spec.points(), spec.circles(), spec
+    if not Path(path).is_file():
+        raise InputError("no such CamCal set-up file", source=path)
+    setup = read_camcal_setup(path)
+    from rigcal.targets.spec import Circles
+    circles = (None if setup.setup_type == 0 else
+               Circles(setup.points, setup.axis_u, setup.axis_v))
+    for name in builtin_specs():
+        spec = resolve_spec(name)
+        if spec.circles() is not None and spec.points().shape == setup.points.shape \
+                and np.allclose(spec.points(), setup.points, atol=1e-6):
+            return setup.points, circles, spec
+    return setup.points, circles, None
+
+
+def _sidecar_matches(path: Path, inputs: dict) -> bool:
+    sidecar = Path(str(path) + SIDECAR_SUFFIX)
+    if not (path.is_file() and sidecar.is_file()):
+        return False
+    try:
+        return json.loads(sidecar.read_text()) == inputs
+    except (OSError, ValueError):
+        return False
+
+
+def _write_sidecar(path: Path, inputs: dict) -> None:
+    atomic_write_json(Path(str(path) + SIDECAR_SUFFIX), inputs)
+
+
+def _detector_options(args) -> dict:
+    return {"blur_size": args.b, "min_distance": args.l, "closure_gap": args.c,
+            "low_threshold": args.s, "high_threshold": args.S}
+
+
+def _points_file(args, image_path: Path, setup_sha: str, num_points: int, spec) -> np.ndarray:
+    """The 2-D points (P, 2) in rigcal pixels: from -p when up to date or the user's own,
+    else detected in the image and written to -p."""
+    from rigcal.targets.camcal_pt import read_camcal_pt, write_camcal_pt
+    points_path = Path(args.p or f"{args.i}.pt")
+    sidecar = Path(str(points_path) + SIDECAR_SUFFIX)
+    if points_path.is_file() and not sidecar.is_file():
+        print(f"{points_path}: using your own 2-D points file (no rigcal sidecar)")
+        return read_camcal_pt(points_path)
+    inputs = {"image_sha256": _sha256(image_path) if image_path.is_file() else None,
+              "setup_sha256": setup_sha, "detector": _detector_options(args)}
+    if _sidecar_matches(points_path, inputs):
+        print(f"{points_path}: up to date")
+        return read_camcal_pt(points_path)
+    if spec is None:
+        raise InputError("detection needs a disk target the detector knows (a rigcal spec, "
+                         "or a set-up file of a built-in disk target); give your own points "
+                         "with -p", source=args.g)
+    from rigcal.targets.disks import DiskOptions, detect_disks
+    from rigcal.targets.edges import EdgeOptions
+    image = read_grey_image(image_path, width=args.x, height=args.y)
+    options = DiskOptions(edges=EdgeOptions(blur_size=args.b, min_distance=args.l,
+                                            closure_gap=args.c, low_threshold=args.s,
+                                            high_threshold=args.S))
+    found = detect_disks(image, spec, options=options)
+    write_camcal_pt(points_path, found.ids, found.centres, num_points=num_points)
+    _write_sidecar(points_path, inputs)
+    print(f"{points_path}: {len(found.ids)} points detected")
+    return read_camcal_pt(points_path)
+
+
+# ------------------------------------------------------------------------ outputs --
+
+def camcal_tos_text(P: np.ndarray) -> str:
+    """The .cam.tos text of a rigcal projection matrix P (3, 4) (pixels from metres, pixel
+    origin at the top-left pixel's centre) in CamCal's conventions (see the module doc)."""
+    to_corner = np.array([[1.0, 0.0, CAMCAL_MINUS_RIGCAL_PX], [0.0, 1.0, CAMCAL_MINUS_RIGCAL_PX],
+                          [0.0, 0.0, 1.0]])
+    from_mm = np.diag([1 / MM_PER_M] * 3 + [1.0])
+    M = to_corner @ P @ from_mm
+    M = M * np.sign(np.linalg.det(M[:, :3])) / np.linalg.norm(M[2, :3])
+    rows = [" ".join(repr(float(v)) for v in row) for row in M]
+    return ("# CamCal Toscani perspective matrix M (3x4), written by rigcal: (su, sv, s) = "
+            "M (x, y, z, 1); origin at the corner of the top-left pixel; x, y, z in mm; |m3| = 1\n"
+            + "\n".join(rows) + "\n")
+
+
+def _summary(result: SingleCalibration) -> str:
+    lines = [f"model {result.model}: RMS {result.rms_px:.4f} px"
+             + (f", object-space RMS {1000 * result.rms_object_m:.4f} mm"
+                if np.isfinite(result.rms_object_m) else "")]
+    from rigcal.calib.models import model_info
+    for name, value, std in zip(model_info(result.model).param_names, result.params,
+                                result.params_std):
+        lines.append(f"  {name:8s} {value: .6g}  +- {std:.3g}")
+    lines += [f"warning: {w}" for w in result.warnings]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ rigcal camcal --
+
+def _add_camcal_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-i", default="example", help="image file: raw 8-bit (-x by -y) or "
+                        "PNG/JPEG/PGM/TIFF/BMP (default: example)")
+    parser.add_argument("-x", type=int, default=640, help="raw image width (default 640)")
+    parser.add_argument("-y", type=int, default=512, help="raw image height (default 512)")
+    parser.add_argument("-e", default=None, help="edge image file: accepted for CamCal "
+                        "compatibility, unused (rigcal's detector keeps its own edges)")
+    parser.add_argument("-p", default=None, help="2-D points file (default <image>.pt)")
+    parser.add_argument("-g", default="setup.ex", help="CamCal set-up file or rigcal target "
+                        "spec (default setup.ex)")
+    parser.add_argument("-r", default=None, help="camera file (default <image>.cam)")
+    parser.add_argument("-m", type=int, default=DEFAULT_CAMCAL_MODE, choices=sorted(CAMCAL_MODES),
+                        metavar="0..16", help="CamCal camera model id (default 7)")
+    parser.add_argument("-b", type=float, default=3.0, help="edge blur size, px (default 3)")
+    parser.add_argument("-l", type=float, default=7.0, help="shortest distance between two "
+                        "ellipses' edges, px (default 7)")
+    parser.add_argument("-c", type=float, default=4.0, help="largest gap of a closed chain, px "
+                        "(default 4)")
+    parser.add_argument("-s", type=float, default=20.0, help="hysteresis low threshold "
+                        "(default 20)")
+    parser.add_argument("-S", type=float, default=40.0, help="hysteresis high threshold "
+                        "(default 40)")
+
+
+def _run_camcal(args: argparse.Namespace) -> int:
+    image_path = Path(args.i)
+    camera_path = Path(args.r or f"{args.i}.cam")
+    setup_sha = _sha256(Path(args.g)) if Path(args.g).is_file() else args.g
+    points, circles, spec = _setup_target(args.g)
+    pixels = _points_file(args, image_path, setup_sha, len(points), spec)
+    if pixels.shape != points.shape[:1] + (2,):
+        raise InputError(f"has {len(pixels)} points, the set-up {len(points)}",
+                         source=str(args.p or f"{args.i}.pt"))
+    points_path = Path(args.p or f"{args.i}.pt")
+    inputs = {"points_sha256": _sha256(points_path), "setup_sha256": setup_sha, "m": args.m,
+              "size": [args.x, args.y]}
+    tos_path = Path(str(camera_path) + ".tos")
+    if _sidecar_matches(camera_path, inputs) and tos_path.is_file():
+        print(f"{camera_path}: up to date")
+        return 0
+    model, options = SingleOptions.from_camcal(args.m)
+    if options.correspondence == "ellipse" and circles is None:
+        print("warning: a type-0 (points) set-up has no circles: ellipse-to-point models "
+              "use point-to-point correspondences")
+        options = SingleOptions(error_space=options.error_space, fixed_centre=options.fixed_centre)
+    size = _image_size(image_path, args)
+    result = calibrate_single(points, pixels, model=model, image_size=size, circles=circles,
+                              options=options)
+    from rigcal.rig.export import camcal_cam_text
+    atomic_write_text(camera_path, camcal_cam_text(result.camera(view=0), model=model,
+                                                   params=result.params))
+    atomic_write_text(tos_path, camcal_tos_text(result.linear.P))
+    _write_sidecar(camera_path, inputs)
+    print(_summary(result))
+    print(f"wrote {camera_path} and {tos_path}")
+    return 0
+
+
+def _image_size(image_path: Path, args) -> tuple[int, int]:
+    if image_path.suffix.lower() in IMAGE_SUFFIXES and image_path.is_file():
+        height, width = read_grey_image(image_path, width=args.x, height=args.y).shape
+        return width, height
+    return args.x, args.y
+
+
+# --------------------------------------------------------------- rigcal calibrate --
+
+def _views_from_detections(folder: Path, target: str):
+    """(points (P, 3), pixels (V, P, 2), image_size, names) from rigcal detection files."""
+    from rigcal.targets.detections import read_detections
+    from rigcal.targets.spec import resolve_spec
+    spec = resolve_spec(target)
+    index_of = {int(i): k for k, i in enumerate(spec.point_ids())}
+    files = sorted(folder.glob("*.json"))
+    if not files:
+        raise InputError("holds no detection files (*.json)", source=str(folder))
+    detections = [read_detections(f) for f in files]
+    sizes = {tuple(d.image_size) for d in detections}
+    if len(sizes) != 1:
+        raise InputError(f"detections of one camera must share one image size, got {sorted(sizes)}",
+                         source=str(folder))
+    pixels = np.full((len(files), len(index_of), 2), np.nan)
+    for j, d in enumerate(detections):
+        keep = [int(i) in index_of for i in d.points.ids]
+        rows = [index_of[int(i)] for i in d.points.ids if int(i) in index_of]
+        pixels[j, rows] = d.points.pixels[keep]
+    return spec.points(), pixels, sizes.pop(), [f.stem for f in files]
+
+
+def _views_from_corners(args):
+    from rigcal.rig.sources import from_mrcal_corners
+    data = from_mrcal_corners(args.corners, globs=[args.glob], spacing=args.object_spacing,
+                              width_n=args.object_width_n, height_n=args.object_height_n,
+                              image_size=tuple(args.imagersize), models=[args.model])
+    return data.target_points, data.pixels[0], tuple(args.imagersize), list(data.position_names)
+
+
+def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("folder", nargs="?", help="folder of rigcal detection files (*.json) "
+                        "of one camera")
+    parser.add_argument("--target", help="target spec of the detections (file or built-in)")
+    parser.add_argument("--corners", help="mrcal corners.vnl instead of detection files")
+    parser.add_argument("--glob", default="*", help="images of corners.vnl to use (default *)")
+    parser.add_argument("--object-spacing", type=float, help="board spacing, m (mrcal option)")
+    parser.add_argument("--object-width-n", type=int, default=10, help="corners along the "
+                        "board's width (mrcal option, default 10)")
+    parser.add_argument("--object-height-n", type=int, default=None, help="corners along the "
+                        "height (default: the width)")
+    parser.add_argument("--imagersize", type=int, nargs=2, metavar=("W", "H"),
+                        help="image size for corners.vnl")
+    parser.add_argument("--model", default="opencv5", choices=[m.name for m in models()],
+                        help="camera model (default opencv5)")
+    parser.add_argument("--error", choices=("pixel", "object"), default="pixel",
+                        help="error space (default pixel)")
+    parser.add_argument("--fixed-centre", action="store_true", help="hold cx, cy at the "
+                        "image centre")
+    parser.add_argument("--outlier-threshold", type=float, default=None,
+                        help="reject observations beyond this error (px, or m for --error "
+                        "object) and re-solve")
+    parser.add_argument("--out", default=".", help="output folder (default .)")
+    parser.add_argument("--name", default="camera", help="camera name (default camera)")
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    if args.corners:
+        missing = [o for o, v in (("--object-spacing", args.object_spacing),
+                                  ("--imagersize", args.imagersize)) if v is None]
+        if missing:
+            raise InputError(f"corners.vnl needs {' and '.join(missing)}", source="--corners")
+        if args.object_height_n is None:
+            args.object_height_n = args.object_width_n
+        points, pixels, size, names = _views_from_corners(args)
+    else:
+        if not args.folder or not args.target:
+            raise InputError("give a folder of detection files and --target, or --corners",
+                             source="arguments")
+        points, pixels, size, names = _views_from_detections(Path(args.folder), args.target)
+    seen = np.isfinite(pixels[..., 0]).sum(axis=1)
+    usable = seen >= 12
+    if not usable.all():
+        print(f"{int((~usable).sum())} view(s) with fewer than 12 points skipped: "
+              + ", ".join(n for n, u in zip(names, usable) if not u))
+    options = SingleOptions(error_space=args.error, fixed_centre=args.fixed_centre,
+                            outlier_threshold=args.outlier_threshold)
+    result = calibrate_single(points, pixels[usable], model=args.model, image_size=size,
+                              options=options)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rig = CameraRig((result.camera(name=args.name),),
+                    default_provenance(options={"model": args.model, "error": args.error,
+                                                "fixed_centre": args.fixed_centre,
+                                                "views": int(usable.sum())}))
+    write_rig(out / f"{args.name}.json", rig)
+    from rigcal.rig.export import write_mrcal
+    reports = write_mrcal(rig, out, prefix=f"{args.name}-")
+    print(_summary(result))
+    print(f"wrote {out / (args.name + '.json')} and {reports[0].path}")
+    return 0
+
+
+COMMANDS = (
+    Command("camcal", "CamCal-compatible calibration of one image of a 3-D disk target "
+            "(-m 0..16), writing <image>.cam and <image>.cam.tos",
+            "rigcal camcal -i example.png -g setup.ex -m 7", _add_camcal_arguments, _run_camcal),
+    Command("calibrate", "calibrate one camera from a folder of views (rigcal detections or "
+            "mrcal corners.vnl); writes the native file and a mrcal .cameramodel",
+            "rigcal calibrate detections/cam0 --target chessboard_9x6 --model opencv5 --out out",
+            _add_calibrate_arguments, _run_calibrate),
+)
