@@ -268,6 +268,56 @@ def _views_from_corners(args):
     return data.target_points, data.pixels[0], tuple(args.imagersize), list(data.position_names)
 
 
+def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, spacing: float,
+                            width_n: int, height_n: int):
+    """A mrcal.cameramodel carrying `optimization_inputs` equivalent to rigcal's solve of a
+    mrcal board (pixels (V, height_n * width_n, 2), NaN missing), so that mrcal's
+    uncertainty tools (mrcal.projection_uncertainty, mrcal-show-projection-uncertainty)
+    accept it: the solution is rigcal's, the problem is stated in mrcal's terms (board
+    poses = frames_rt_toref, camera 0 at the reference, plain least squares: no
+    regularization, outlier rejection or board warp)."""
+    import mrcal
+    from rigcal.calib import poses
+    from rigcal.calib.models import model_info
+    views = len(result.R_cam_from_target)
+    observed = pixels.reshape(views, height_n, width_n, 2)
+    kept = np.isfinite(observed[..., :1]) & ~result.outliers.reshape(views, height_n, width_n, 1)
+    weight = np.where(kept, 1.0, -1.0)  # mrcal: weight < 0 = missing or outlier
+    indices = np.c_[np.arange(views), np.zeros(views, int), -np.ones(views, int)]
+    inputs = dict(
+        intrinsics=np.array([result.params], float), extrinsics_rt_fromref=np.zeros((0, 6)),
+        frames_rt_toref=np.hstack([poses.rotvec_from_matrix(result.R_cam_from_target),
+                                   result.t_cam_from_target]),
+        points=None, observations_board=np.concatenate([np.nan_to_num(observed), weight], -1),
+        indices_frame_camintrinsics_camextrinsics=indices.astype(np.int32),
+        observations_point=None, indices_point_camintrinsics_camextrinsics=None,
+        lensmodel=model_info(result.model).mrcal_lensmodel,
+        imagersizes=np.array([result.image_size], np.int32),
+        calibration_object_spacing=spacing, calobject_warp=None,
+        do_optimize_intrinsics_core=True, do_optimize_intrinsics_distortions=True,
+        do_optimize_extrinsics=True, do_optimize_frames=True, do_optimize_calobject_warp=False,
+        do_apply_regularization=False, do_apply_outlier_rejection=False)
+    return mrcal.cameramodel(optimization_inputs=inputs, icam_intrinsics=0)
+
+
+def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, pixels, args, out: Path) -> Path:
+    """The .cameramodel: with optimization_inputs for a corners.vnl board and a model mrcal
+    has, else through rig.export.write_mrcal (which fits other models)."""
+    from rigcal.calib.models import model_info
+    if args.corners and model_info(result.model).mrcal_lensmodel:
+        from rigcal.fileio import atomic_path
+        path = out / f"{args.name}-0.cameramodel"
+        model = mrcal_model_with_inputs(result, pixels, spacing=args.object_spacing,
+                                        width_n=args.object_width_n,
+                                        height_n=args.object_height_n)
+        with atomic_path(path) as tmp:
+            model.write(str(tmp), note=f"rigcal calibrate: camera '{args.name}' "
+                        f"({result.model}), RMS {result.rms_px:.4f} px per point")
+        return path
+    from rigcal.rig.export import write_mrcal
+    return write_mrcal(rig, out, prefix=f"{args.name}-")[0].path
+
+
 def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("folder", nargs="?", help="folder of rigcal detection files (*.json) "
                         "of one camera")
@@ -324,10 +374,9 @@ def _run_calibrate(args: argparse.Namespace) -> int:
                                                 "fixed_centre": args.fixed_centre,
                                                 "views": int(usable.sum())}))
     write_rig(out / f"{args.name}.json", rig)
-    from rigcal.rig.export import write_mrcal
-    reports = write_mrcal(rig, out, prefix=f"{args.name}-")
+    mrcal_path = _write_mrcal_model(result, rig, pixels[usable], args, out)
     print(_summary(result))
-    print(f"wrote {out / (args.name + '.json')} and {reports[0].path}")
+    print(f"wrote {out / (args.name + '.json')} and {mrcal_path}")
     return 0
 
 

@@ -205,6 +205,16 @@ def test_calibrate_mrcal_corners_vnl(tmp_path, rng):
                "--imagersize", "640", "480", "--out", str(tmp_path)) == 0
     camera = read_rig(tmp_path / "camera.json").cameras[0]
     np.testing.assert_allclose(camera.params[:4], OPENCV5[:4], atol=CHESS_TOL_PX)
+    # the .cameramodel carries mrcal optimization_inputs: mrcal's uncertainty tools take it
+    import mrcal
+    model = mrcal.cameramodel(str(tmp_path / "camera-0.cameramodel"))
+    np.testing.assert_allclose(model.intrinsics()[1], camera.params)
+    inputs = model.optimization_inputs()
+    assert inputs["observations_board"].shape == (6, 6, 9, 3)
+    centre = mrcal.unproject(np.array([320.0, 240.0]), *model.intrinsics())
+    stdev = mrcal.projection_uncertainty(0.5 * centre, model, what="rms-stdev")
+    # 6 views of 54 corners at 0.2 px: the centre projects to ~0.1 px (one sigma)
+    assert 0.0 < stdev < 0.5
 
 
 def test_calibrate_needs_its_inputs(capsys):
