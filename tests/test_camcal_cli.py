@@ -255,5 +255,6 @@ def test_real_figueroa_corners_against_mrcal_solution(shared_data, tmp_path):
                "--out", str(tmp_path)) == 0
     params = read_rig(tmp_path / "camera.json").cameras[0].params
     reference = np.asarray(data["intrinsics"], float)
+    print("rigcal fx fy cx cy", params[:4].round(2), "mrcal", reference[:4].round(2))
     np.testing.assert_allclose(params[:2], reference[:2], rtol=0.005)
     np.testing.assert_allclose(params[2:4], reference[2:4], atol=0.01 * width)
