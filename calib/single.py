@@ -30,7 +30,7 @@ principal point at the image centre, no distortion).
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import scipy.optimize
@@ -54,6 +54,8 @@ MIN_PLANAR_VIEWS = 3
 # One view of a plane: below this tilt (plane normal vs optical axis) the focal length of the
 # reduced model is unobservable (its std grows as 1/tilt); refuse rather than guess.
 MIN_PLANAR_TILT_DEG = 10.0
+# The object-space outlier loop re-solves at most this many times (as calib.bundle's default).
+MAX_OUTLIER_ROUNDS = 10
 # Relative coplanarity tolerance (smallest / largest singular value of the centred points).
 _COPLANAR_TOLERANCE = 1e-6
 
@@ -250,11 +252,13 @@ def plane_frame(points: np.ndarray) -> poses.Pose:
     return poses.Pose(R, centre)
 
 
-class _Start:
+class _Start(NamedTuple):
     """Initial intrinsics (N,), poses R (V, 3, 3), t (V, 3) and the linear result."""
 
-    def __init__(self, params, R, t, linear):
-        self.params, self.R, self.t, self.linear = params, R, t, linear
+    params: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    linear: LinearCalibration | None
 
 
 def _start_3d(points, pixels, model, image_size, fixed_centre) -> _Start:
@@ -297,14 +301,18 @@ def _start_planar(points, pixels, model, image_size, fixed_centre) -> _Start:
 
 # ------------------------------------------------------------------ pixel-error solve --
 
-class _Solved:
+class _Solved(NamedTuple):
     """One solve: params (N,), R (V, 3, 3), t (V, 3), std (N,), covariance (N, N) | None,
     outliers (K,) over the observations, rms_object_m, warnings."""
 
-    def __init__(self, params, R, t, std, covariance, outliers, rms_object_m, warnings):
-        self.params, self.R, self.t = params, R, t
-        self.std, self.covariance, self.outliers = std, covariance, outliers
-        self.rms_object_m, self.warnings = rms_object_m, tuple(warnings)
+    params: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    std: np.ndarray
+    covariance: np.ndarray | None
+    outliers: np.ndarray
+    rms_object_m: float
+    warnings: tuple[str, ...]
 
 
 def _intrinsics_covariance(result: BundleResult, names: Sequence[str]) -> np.ndarray | None:
@@ -334,7 +342,8 @@ def _solve_pixel(model, start_params, R, t, points, observed, view, point, fixed
     if not result.converged:
         warnings.append(f"the refinement did not converge ({result.termination})")
     return _Solved(result.intrinsics[0], result.rig_from_target.R, result.rig_from_target.t,
-                   result.intrinsics_std[0], covariance, result.outliers, np.nan, warnings)
+                   result.intrinsics_std[0], covariance, result.outliers, np.nan,
+                   tuple(warnings))
 
 
 # ----------------------------------------------------------------- object-space solve --
@@ -417,7 +426,7 @@ def _solve_object(model, start_params, R, t, points, observed, view, point, fixe
     inlier = np.ones(len(view), bool)
     warnings: list[str] = []
     x = packing.pack(start_params, R, t)
-    for _round in range(11):
+    for _round in range(1 + MAX_OUTLIER_ROUNDS):
         v, p, o = view[inlier], point[inlier], observed[inlier]
 
         def residuals(x_, v=v, p=p, o=o):
@@ -456,7 +465,7 @@ def _solve_object(model, start_params, R, t, points, observed, view, point, fixe
     std[fixed_mask] = np.nan
     if solution.status <= 0:
         warnings.append(f"the object-space refinement stopped early: {solution.message}")
-    return _Solved(params, R_, t_, std, covariance, ~inlier, rms, warnings)
+    return _Solved(params, R_, t_, std, covariance, ~inlier, rms, tuple(warnings))
 
 
 # ------------------------------------------------------------------------ calibration --
