@@ -239,7 +239,8 @@ def _image_size(image_path: Path, args) -> tuple[int, int]:
 # --------------------------------------------------------------- rigcal calibrate --
 
 def _views_from_detections(folder: Path, target: str):
-    """(points (P, 3), pixels (V, P, 2), image_size, names) from rigcal detection files."""
+    """(points (P, 3), pixels (V, P, 2), image_size, names, circles or None) from rigcal
+    detection files."""
     from rigcal.targets.detections import read_detections
     from rigcal.targets.spec import resolve_spec
     spec = resolve_spec(target)
@@ -257,7 +258,7 @@ def _views_from_detections(folder: Path, target: str):
         keep = [int(i) in index_of for i in d.points.ids]
         rows = [index_of[int(i)] for i in d.points.ids if int(i) in index_of]
         pixels[j, rows] = d.points.pixels[keep]
-    return spec.points(), pixels, sizes.pop(), [f.stem for f in files]
+    return spec.points(), pixels, sizes.pop(), [f.stem for f in files], spec.circles()
 
 
 def _views_from_corners(args):
@@ -265,7 +266,8 @@ def _views_from_corners(args):
     data = from_mrcal_corners(args.corners, globs=[args.glob], spacing=args.object_spacing,
                               width_n=args.object_width_n, height_n=args.object_height_n,
                               image_size=tuple(args.imagersize), models=[args.model])
-    return data.target_points, data.pixels[0], tuple(args.imagersize), list(data.position_names)
+    return (data.target_points, data.pixels[0], tuple(args.imagersize),
+            list(data.position_names), None)
 
 
 def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, spacing: float,
@@ -335,6 +337,9 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="camera model (default opencv5)")
     parser.add_argument("--error", choices=("pixel", "object"), default="pixel",
                         help="error space (default pixel)")
+    parser.add_argument("--correspondence", choices=("point", "ellipse"), default="point",
+                        help="ellipse: disk detections are ellipse centres; remove their "
+                        "perspective/distortion bias (disk targets; default point)")
     parser.add_argument("--fixed-centre", action="store_true", help="hold cx, cy at the "
                         "image centre")
     parser.add_argument("--outlier-threshold", type=float, default=None,
@@ -352,26 +357,32 @@ def _run_calibrate(args: argparse.Namespace) -> int:
             raise InputError(f"corners.vnl needs {' and '.join(missing)}", source="--corners")
         if args.object_height_n is None:
             args.object_height_n = args.object_width_n
-        points, pixels, size, names = _views_from_corners(args)
+        points, pixels, size, names, circles = _views_from_corners(args)
     else:
         if not args.folder or not args.target:
             raise InputError("give a folder of detection files and --target, or --corners",
                              source="arguments")
-        points, pixels, size, names = _views_from_detections(Path(args.folder), args.target)
+        points, pixels, size, names, circles = _views_from_detections(Path(args.folder),
+                                                                      args.target)
+    if args.correspondence == "ellipse" and circles is None:
+        raise InputError("ellipse correspondences need a disk target (its circles)",
+                         source="--correspondence")
     seen = np.isfinite(pixels[..., 0]).sum(axis=1)
     usable = seen >= 12
     if not usable.all():
         print(f"{int((~usable).sum())} view(s) with fewer than 12 points skipped: "
               + ", ".join(n for n, u in zip(names, usable) if not u))
-    options = SingleOptions(error_space=args.error, fixed_centre=args.fixed_centre,
+    options = SingleOptions(error_space=args.error, correspondence=args.correspondence,
+                            fixed_centre=args.fixed_centre,
                             outlier_threshold=args.outlier_threshold)
     result = calibrate_single(points, pixels[usable], model=args.model, image_size=size,
-                              options=options)
+                              circles=circles, options=options)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rig = CameraRig((result.camera(name=args.name),),
                     default_provenance(options={"model": args.model, "error": args.error,
                                                 "fixed_centre": args.fixed_centre,
+                                                "correspondence": args.correspondence,
                                                 "views": int(usable.sum())}))
     write_rig(out / f"{args.name}.json", rig)
     mrcal_path = _write_mrcal_model(result, rig, pixels[usable], args, out)

@@ -258,3 +258,40 @@ def test_real_figueroa_corners_against_mrcal_solution(shared_data, tmp_path):
     print("rigcal fx fy cx cy", params[:4].round(2), "mrcal", reference[:4].round(2))
     np.testing.assert_allclose(params[:2], reference[:2], rtol=0.005)
     np.testing.assert_allclose(params[2:4], reference[2:4], atol=0.01 * width)
+
+
+def test_calibrate_disk_detections_with_ellipse_correspondences(tmp_path):
+    """Disk-grid detections are ellipse centres: --correspondence ellipse removes their
+    perspective bias (exact conics of a pinhole camera), point leaves it in K."""
+    from rigcal.targets.disks import perspective_bias
+    spec = resolve_spec("diskgrid_7x6")
+    truth = np.array([600.0, 600.0, 319.5, 239.5])
+    for k in range(5):
+        R = matrix_from_rotvec(np.array([0.6 * np.cos(k), 0.6 * np.sin(k), 0.1]))
+        R = R @ canonical_rotation(spec)
+        t = np.array([0.0, 0.0, 0.7]) - R @ spec.points().mean(axis=0)
+        disks = perspective_bias(lambda x: calib.project(x, "pinhole", truth), R, t,
+                                 spec.circles())
+        write_detections(tmp_path / "det" / f"v{k}.json", Detections(
+            f"v{k}.png", "0" * 64, (640, 480), target_info(spec), DetectorInfo("synthetic", "1", {}),
+            PointSet(spec.point_ids(), disks.ellipse_centres)))
+    errors = {}
+    for correspondence in ("point", "ellipse"):
+        out = tmp_path / correspondence
+        assert run("calibrate", str(tmp_path / "det"), "--target", "diskgrid_7x6", "--model",
+                   "pinhole", "--correspondence", correspondence, "--out", str(out)) == 0
+        errors[correspondence] = np.abs(read_rig(out / "camera.json").cameras[0].params
+                                        - truth).max()
+    # exact conics: the bias-free solve is exact to the solver's tolerance (1e-3 px)
+    assert errors["ellipse"] < 1e-3 < errors["point"]
+
+
+def test_calibrate_ellipse_needs_a_disk_target(tmp_path, rng, capsys):
+    points, views = chessboard_views(3, rng)
+    for k, pixels in enumerate(views):
+        write_detections(tmp_path / f"view{k}.json", Detections(
+            f"view{k}.png", "0" * 64, (640, 480), target_info(CHESS),
+            DetectorInfo("synthetic", "1", {}), PointSet(CHESS.point_ids(), pixels)))
+    assert run("calibrate", str(tmp_path), "--target", "chessboard_9x6",
+               "--correspondence", "ellipse") == cli.EXIT_BAD_INPUT
+    assert "disk target" in capsys.readouterr().err
