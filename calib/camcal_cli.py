@@ -7,9 +7,9 @@ target spec), -p 2-D points file, -e edge image, -r camera file, -m 0..16, and t
 -b -l -c -s -S.  CamCal never recomputes a .pt or .cam "already present on the disk"; rigcal
 recomputes when the inputs changed: each file it writes has a sidecar `<file>.rigcal.json`
 with the SHA-256 of its inputs and the options.  A .pt without a sidecar is the user's own
-("use your own 2D points file", §4.3) and is used as given.  -e is accepted for
-compatibility only: rigcal's detector works on its own sub-pixel edges and neither reads nor
-writes an edge image.
+("use your own 2D points file", §4.3) and is used as given.  -e names the edge image
+written when the image is detected (raw 8-bit, 255 on edge pixels, CamCal's `<image>.edg`);
+rigcal never reads one (its detector needs the gradients, not a binary edge map).
 
 Outputs (atomic): `<image>.cam`, rigcal's CamCal camera layout (rig.export.camcal_cam_text:
 origin at the top-left pixel's corner, T in mm), and `<image>.cam.tos`, the linear
@@ -36,7 +36,7 @@ from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibr
                                  SingleOptions, calibrate_single)
 from rigcal.cli import Command
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_json, atomic_write_text
+from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".pnm", ".tif", ".tiff", ".bmp")
 SIDECAR_SUFFIX = ".rigcal.json"
@@ -135,6 +135,7 @@ def _points_file(args, image_path: Path, setup_sha: str, num_points: int, spec) 
                                             closure_gap=args.c, low_threshold=args.s,
                                             high_threshold=args.S))
     found = detect_disks(image, spec, options=options)
+    _write_edge_image(Path(args.e or f"{args.i}.edg"), image, options.edges)
     write_camcal_pt(points_path, found.ids, found.centres, num_points=num_points)
     _write_sidecar(points_path, inputs)
     print(f"{points_path}: {len(found.ids)} points detected")
@@ -142,6 +143,12 @@ def _points_file(args, image_path: Path, setup_sha: str, num_points: int, spec) 
 
 
 # ------------------------------------------------------------------------ outputs --
+
+def _write_edge_image(path: Path, image: np.ndarray, options) -> None:
+    """CamCal's edge image (§4.2): raw 8-bit, the image's size, 255 on edge pixels."""
+    from rigcal.targets import edges
+    grads = edges.gradients(edges.as_grey_float(image), sigma=options.sigma)
+    atomic_write_bytes(path, np.asarray(edges.edge_map(grads, options), np.uint8).tobytes())
 
 def camcal_tos_text(P: np.ndarray) -> str:
     """The .cam.tos text of a rigcal projection matrix P (3, 4) (pixels from metres, pixel
@@ -176,8 +183,9 @@ def _add_camcal_arguments(parser: argparse.ArgumentParser) -> None:
                         "PNG/JPEG/PGM/TIFF/BMP (default: example)")
     parser.add_argument("-x", type=int, default=640, help="raw image width (default 640)")
     parser.add_argument("-y", type=int, default=512, help="raw image height (default 512)")
-    parser.add_argument("-e", default=None, help="edge image file: accepted for CamCal "
-                        "compatibility, unused (rigcal's detector keeps its own edges)")
+    parser.add_argument("-e", default=None, help="edge image written when detecting: raw "
+                        "8-bit, 255 = edge (default <image>.edg; never read: the detector "
+                        "needs its own gradients)")
     parser.add_argument("-p", default=None, help="2-D points file (default <image>.pt)")
     parser.add_argument("-g", default="setup.ex", help="CamCal set-up file or rigcal target "
                         "spec (default setup.ex)")

@@ -79,6 +79,8 @@ def test_camcal_default_model_on_a_rendered_image(scene, capsys, monkeypatch):
     assert tos.shape == (3, 4)
     assert np.linalg.norm(tos[2, :3]) == pytest.approx(1.0, abs=1e-12)
     assert "84 points detected" in capsys.readouterr().out
+    edges = np.fromfile(scene / "view.png.edg", np.uint8)  # CamCal's raw edge image
+    assert edges.size == SIZE[0] * SIZE[1] and set(np.unique(edges)) == {0, 255}
 
 
 def test_camcal_recomputes_only_when_inputs_change(scene, capsys, monkeypatch):
