@@ -73,6 +73,8 @@ BENCHMARKS: dict[str, str] = {
     "tags": "rigcal.rig.bench_tags:bench_tags",
     "rig": "rigcal.rig.bench_rig:bench_rig",
     "recon": "rigcal.recon.bench_recon:bench_recon",
+    "weak": "rigcal.recon.weak.bench_weak:bench_weak",
+    "stratified": "rigcal.recon.stratified.bench_stratified:bench_stratified",
 }
 
 

@@ -21,7 +21,7 @@ from rigcal.errors import InputError
 COMMAND_MODULES = ("rigcal.targets.cli", "rigcal.targets.detect_cli", "rigcal.calib.cli",
                    "rigcal.calib.camcal_cli", "rigcal.rig.cli", "rigcal.rig.calibrate_cli",
                    "rigcal.rig.export_cli", "rigcal.rig.evaluate_cli", "rigcal.rig.session_cli",
-                   "rigcal.recon.cli", "rigcal.recon.stratified.cli")
+                   "rigcal.recon.cli", "rigcal.recon.weak.cli", "rigcal.recon.stratified.cli")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
