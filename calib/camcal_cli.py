@@ -11,15 +11,15 @@ with the SHA-256 of its inputs and the options.  A .pt without a sidecar is the 
 written when the image is detected (raw 8-bit, 255 on edge pixels, CamCal's `<image>.edg`);
 rigcal never reads one (its detector needs the gradients, not a binary edge map).
 
-Outputs (atomic): `<image>.cam`, rigcal's CamCal camera layout (rig.export.camcal_cam_text:
+Outputs (atomic): `<image>.cam`, rigcal's CamCal camera layout (calib.export.camcal_cam_text:
 origin at the top-left pixel's corner, T in mm), and `<image>.cam.tos`, the linear
 Faugeras–Toscani perspective matrix M (3 x 4, CamCal §2.3: (su, sv, s) = M (x, y, z, 1)) in
 CamCal's conventions (pixel origin at the corner of the top-left pixel, target in mm),
 scaled so that |m3| = 1 and det(M[:, :3]) > 0: one comment line, then three lines of four
 numbers.
 
-Note: the .cam layout, the mrcal writer and mrcal's corners.vnl reader live in rig/
-(rig.export, rig.sources); they are imported inside the commands only.
+The .cam layout and the mrcal writer are calib.export's, mrcal's corners.vnl reader
+calib.corners'.
 """
 from __future__ import annotations
 
@@ -227,7 +227,7 @@ def _run_camcal(args: argparse.Namespace) -> int:
     size = _image_size(image_path, args)
     result = calibrate_single(points, pixels, model=model, image_size=size, circles=circles,
                               options=options)
-    from rigcal.rig.export import camcal_cam_text
+    from rigcal.calib.export import camcal_cam_text
     atomic_write_text(camera_path, camcal_cam_text(result.camera(view=0), model=model,
                                                    params=result.params))
     atomic_write_text(tos_path, camcal_tos_text(result.linear.P))
@@ -270,12 +270,13 @@ def _views_from_detections(folder: Path, target: str):
 
 
 def _views_from_corners(args):
-    from rigcal.rig.sources import from_mrcal_corners
-    data = from_mrcal_corners(args.corners, globs=[args.glob], spacing=args.object_spacing,
-                              width_n=args.object_width_n, height_n=args.object_height_n,
-                              image_size=tuple(args.imagersize), models=[args.model])
-    return (data.target_points, data.pixels[0], tuple(args.imagersize),
-            list(data.position_names), None)
+    from rigcal.calib.corners import board_points, read_mrcal_corners
+    corners = read_mrcal_corners(args.corners, globs=[args.glob], width_n=args.object_width_n,
+                                 height_n=args.object_height_n)
+    points = board_points(spacing=args.object_spacing, width_n=args.object_width_n,
+                          height_n=args.object_height_n)
+    return (points, corners.pixels[0], tuple(args.imagersize),
+            [f"pos{j:03d}" for j in range(corners.pixels.shape[1])], None)
 
 
 def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, spacing: float,
@@ -312,7 +313,7 @@ def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, sp
 
 def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, pixels, args, out: Path) -> Path:
     """The .cameramodel: with optimization_inputs for a corners.vnl board and a model mrcal
-    has, else through rig.export.write_mrcal (which fits other models)."""
+    has, else through calib.export.write_mrcal (which fits other models)."""
     from rigcal.calib.models import model_info
     if args.corners and model_info(result.model).mrcal_lensmodel:
         from rigcal.fileio import atomic_path
@@ -324,7 +325,7 @@ def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, pixels, args, 
             model.write(str(tmp), note=f"rigcal calibrate: camera '{args.name}' "
                         f"({result.model}), RMS {result.rms_px:.4f} px per point")
         return path
-    from rigcal.rig.export import write_mrcal
+    from rigcal.calib.export import write_mrcal
     return write_mrcal(rig, out, prefix=f"{args.name}-")[0].path
 
 

@@ -40,8 +40,10 @@ import dataclasses
 import fcntl
 import hashlib
 import json
+import os
 import signal
 import sys
+import time
 from pathlib import Path
 from typing import Callable, Iterator, NamedTuple, Sequence
 
@@ -819,7 +821,20 @@ def _run_stage(ctx: Context, stage: Stage) -> StageOutcome:
                 "rigcal_version": rigcal.__version__, "options": stage.options(ctx),
                 "inputs": _hashes(stage.inputs(ctx), base), "outputs": _hashes(outputs, base)}
     atomic_write_json(_manifest_path(ctx.config, stage.name), manifest)
+    _pause_for_tests(stage.name)
     return StageOutcome(stage.name, "ran", f"{len(outputs)} output file(s)")
+
+
+#: Test hook: `RIGCAL_SESSION_PAUSE_AFTER=<stage>` makes a run wait after that stage's
+#: manifest is written, so tests can interrupt it at a known point (a fast stage would
+#: otherwise race the signal).  Never set in normal use.
+PAUSE_AFTER_ENV = "RIGCAL_SESSION_PAUSE_AFTER"
+_PAUSE_S = 60.0
+
+
+def _pause_for_tests(stage: str) -> None:
+    if os.environ.get(PAUSE_AFTER_ENV) == stage:
+        time.sleep(_PAUSE_S)
 
 
 @contextlib.contextmanager

@@ -3,11 +3,10 @@
 - a session folder written by `rigcal render` (observations.json: noisy truth),
 - one folder of rigcal-detections files per camera (`rigcal detect`), positions
   matched across cameras by the image name's stem (e.g. pos003.png -> "pos003"),
-- mrcal's corners.vnl with mrcal-calibrate-cameras' object options.
+- mrcal's corners.vnl with mrcal-calibrate-cameras' object options (rigcal.calib.corners).
 """
 from __future__ import annotations
 
-import fnmatch
 import json
 from pathlib import Path
 from typing import Sequence
@@ -15,6 +14,7 @@ from typing import Sequence
 import numpy as np
 import yaml
 
+from rigcal.calib.corners import board_points, read_mrcal_corners
 from rigcal.errors import FileFormatError, InputError
 from rigcal.rig.observations import RigObservations
 from rigcal.targets.detections import read_detections
@@ -111,51 +111,12 @@ def from_detections(folders: Sequence[str | Path], *, target: str | Path,
 def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float,
                        width_n: int, height_n: int, image_size: tuple[int, int],
                        models: Sequence[str]) -> RigObservations:
-    """mrcal's corners.vnl (`# filename x y level`, width_n*height_n rows per image, or
-    one row with x = '-' for an image without the board; level '-' or < 0 = missing),
-    with mrcal-calibrate-cameras' object options.  One glob per camera selects its
-    images; positions are matched by the order of the sorted file names.  The board
-    frame is mrcal's: point (i, j) at (i * spacing, j * spacing, 0), i along the width."""
-    path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
-    per_image: dict[str, list[tuple[float, float]]] = {}
-    for number, line in enumerate(lines, 1):
-        fields = line.split()
-        if not fields or fields[0].startswith("#"):
-            continue
-        if len(fields) not in (3, 4):
-            raise FileFormatError("expected 'filename x y [level]'", source=str(path),
-                                  line=number)
-        rows = per_image.setdefault(fields[0], [])
-        missing = fields[1] == "-" or (len(fields) == 4 and (fields[3] == "-" or
-                                                             float(fields[3]) < 0))
-        try:
-            rows.append((np.nan, np.nan) if missing else (float(fields[1]), float(fields[2])))
-        except ValueError:
-            raise FileFormatError(f"not numbers: {fields[1]} {fields[2]}", source=str(path),
-                                  line=number) from None
-    count = width_n * height_n
-    cameras = [sorted(name for name in per_image if fnmatch.fnmatch(name, g)) for g in globs]
-    for glob, names in zip(globs, cameras):
-        if not names:
-            raise InputError(f"matches no image of {path}", source=f"glob {glob!r}")
-    positions = max(len(n) for n in cameras)
-    pixels = np.full((len(globs), positions, count, 2), np.nan)
-    for c, names in enumerate(cameras):
-        for j, name in enumerate(names):
-            rows = per_image[name]
-            if len(rows) == count:
-                pixels[c, j] = rows
-            elif len(rows) != 1:
-                raise FileFormatError(f"image {name} has {len(rows)} rows; the board has "
-                                      f"{count} ({width_n}x{height_n})", source=str(path))
-    i, j = np.meshgrid(np.arange(width_n), np.arange(height_n))
-    points = np.stack([i.ravel() * spacing, j.ravel() * spacing, np.zeros(count)], axis=1)
-    return RigObservations(points, pixels, tuple(_models_for(len(globs), models,
-                                                             ["opencv5"] * len(globs))),
+    """mrcal's corners.vnl (rigcal.calib.corners) with mrcal-calibrate-cameras' object
+    options; one glob per camera, positions matched by the order of the sorted names."""
+    corners = read_mrcal_corners(path, globs=globs, width_n=width_n, height_n=height_n)
+    points = board_points(spacing=spacing, width_n=width_n, height_n=height_n)
+    return RigObservations(points, corners.pixels,
+                           tuple(_models_for(len(globs), models, ["opencv5"] * len(globs))),
                            tuple([tuple(image_size)] * len(globs)),
                            tuple(f"cam{c}" for c in range(len(globs))),
-                           tuple(f"pos{j:03d}" for j in range(positions)))
+                           tuple(f"pos{j:03d}" for j in range(corners.pixels.shape[1])))

@@ -12,7 +12,7 @@ from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig
 from rigcal.calib.convert import fit_model, imager_grid, projection_difference
 from rigcal.errors import InputError
-from rigcal.rig import export
+from rigcal.calib import export
 
 SIZE = (1280, 1024)
 OPENCV5 = np.array([1200, 1195, 641, 509, -0.21, 0.06, 2e-4, -3e-4, -0.004])
