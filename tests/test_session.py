@@ -29,8 +29,10 @@ RIGCAL = Path(sys.executable).with_name("rigcal")
 QUIET = session.RunOptions(progress=False, max_positions=2)
 TO_SLM = session.RunOptions(progress=False, max_positions=2, stop_after="SLM")
 #: LM/SLM agree between runs to this relative tolerance, not bit for bit: Ceres
-#: evaluates the Jacobian on several threads, which changes the order of sums.
-CERES_RTOL = 1e-9
+#: evaluates the Jacobian on several threads, which changes the order of sums, and a
+#: 2-position problem's flattest direction amplifies that to ~3e-7 (seen under load).
+#: A wrongly resumed stage would differ by far more (its start or data would change).
+CERES_RTOL = 1e-5
 #: Seconds a killed run is given to reach the stage it is killed in; a bound for a
 #: stuck subprocess, not a timing assertion.
 SUBPROCESS_LIMIT_S = 120
