@@ -24,7 +24,9 @@ outlier rejection and covariances come from calib.bundle.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import os
 from typing import Sequence
 
 import numpy as np
@@ -163,20 +165,26 @@ def _per_view_calibrations(data: RigObservations, fixed) -> tuple[list[ViewCalib
 
 
 def _planar_views(data: RigObservations, fixed) -> tuple[list[np.ndarray], list[ViewCalibration]]:
-    """Per camera: Zhang + single-camera bundle over its views (planar target)."""
-    intrinsics, views = [], []
-    for c in range(data.num_cameras):
-        positions = np.flatnonzero(data.usable_views[c])
-        if len(positions) < MIN_PLANAR_VIEWS:
+    """Per camera: Zhang + single-camera bundle over its views (planar target).  The
+    cameras are independent: they run in threads (the bundle and LAPACK release the GIL)."""
+    positions = [np.flatnonzero(data.usable_views[c]) for c in range(data.num_cameras)]
+    for c, seen in enumerate(positions):
+        if len(seen) < MIN_PLANAR_VIEWS:
             raise InputError(f"camera {data.camera_names[c]!r} sees the planar target at "
-                             f"{len(positions)} position(s); a planar target needs "
+                             f"{len(seen)} position(s); a planar target needs "
                              f"{MIN_PLANAR_VIEWS} (intrinsics are ill-posed from fewer)",
                              source="observations")
-        params, R, t, rms = calibrate_camera_planar(data.target_points, data.pixels[c, positions],
-                                                    model=data.models[c], fixed=fixed)
+
+    def one_camera(c: int):
+        return calibrate_camera_planar(data.target_points, data.pixels[c, positions[c]],
+                                       model=data.models[c], fixed=fixed)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        results = list(pool.map(one_camera, range(data.num_cameras)))
+    intrinsics, views = [], []
+    for c, (params, R, t, rms) in enumerate(results):
         intrinsics.append(params)
         views += [ViewCalibration(c, int(j), params, R[k], t[k], float(rms[k]))
-                  for k, j in enumerate(positions)]
+                  for k, j in enumerate(positions[c])]
     return intrinsics, views
 
 
@@ -245,8 +253,8 @@ def _initial_extrinsics(data, views, reference) -> list[poses.Pose]:
 def _points_in_rig(data, j, cameras, intrinsics, cam_from_rig) -> np.ndarray:
     """(P, 3) points of position j triangulated by the cameras seeing them; NaN elsewhere.
     A pair uses Hartley–Sturm (Personnaz §3.2.2 [2]); more cameras the N-view method.
-    One Gauss–Newton step on the true pixel error is enough for an initialiser (SLM
-    refines the motion anyway); the default ten cost 9 s of a 15 s INITIAL at C=4, M=200."""
+    No Gauss–Newton refinement on top: this is an initialiser and SLM refines the motion
+    (the default ten steps cost 9 s of a 15 s INITIAL at C=4, M=200)."""
     pixels = data.pixels[cameras, j]
     if len(cameras) == 2:
         a, b = cameras
@@ -257,7 +265,7 @@ def _points_in_rig(data, j, cameras, intrinsics, cam_from_rig) -> np.ndarray:
             result = triangulate_pair(pixels[0, both], pixels[1, both], model0=data.models[a],
                                       params0=intrinsics[a], model1=data.models[b],
                                       params1=intrinsics[b], R_cam1_from_cam0=b_from_a.R,
-                                      t_cam1_from_cam0=b_from_a.t, refine_iterations=1)
+                                      t_cam1_from_cam0=b_from_a.t, refine_iterations=0)
             in_a = np.where(result.ok[:, None], result.points, np.nan)
             points[both] = poses.transform(*poses.invert(*cam_from_rig[a]), in_a)
         return points
@@ -265,7 +273,7 @@ def _points_in_rig(data, j, cameras, intrinsics, cam_from_rig) -> np.ndarray:
                                params=[intrinsics[c] for c in cameras],
                                R_cam_from_world=np.array([cam_from_rig[c].R for c in cameras]),
                                t_cam_from_world=np.array([cam_from_rig[c].t for c in cameras]),
-                               refine_iterations=1)
+                               refine_iterations=0)
     return np.where(result.ok[:, None], result.points, np.nan)
 
 
