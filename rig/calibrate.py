@@ -33,8 +33,7 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
-from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, Observations,
-                                 bundle_adjust)
+from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
@@ -124,8 +123,6 @@ class RigCalibration:
     bundle: BundleResult | None
     warnings: tuple[str, ...]
 
-
-# ------------------------------------------------------------ per view --
 
 # --------------------------------------------------------- initialisation --
 

@@ -574,7 +574,7 @@ def render_html(report: Report) -> str:
     """index.html: inline CSS, relative figure paths, one small inline image check."""
     evaluation = report.evaluation
     names = evaluation.position_names
-    parts = [f'<section><h2>Verdict</h2><ul class="verdict">'
+    parts = ['<section><h2>Verdict</h2><ul class="verdict">'
              + "".join(f"<li>{html.escape(v)}</li>" for v in report.verdict) + "</ul></section>"]
     for key, title in SECTIONS:
         tables = [t for t in report.tables if t.section == key]

@@ -26,7 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
-from rigcal.calib import model_info, project, unproject
+from rigcal.calib import model_info, project
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.errors import InputError
 from rigcal.targets.spec import Circles, TargetSpec, resolve_spec, surfaces_of

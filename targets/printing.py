@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_bytes, atomic_write_text
+from rigcal.fileio import atomic_write_bytes
 from rigcal.targets.spec import Surface, TargetSpec, surfaces_of
 
 MM_PER_M = 1000.0

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import base64
 import io
-import json
 import shutil
 from pathlib import Path
 
@@ -18,8 +17,6 @@ from rigcal.calib.camcal_cli import camcal_tos_text, read_grey_image
 from rigcal.calib.camera import read_rig
 from rigcal.calib.linear import toscani
 from rigcal.calib.poses import matrix_from_rotvec
-from rigcal.calib.single import MIN_POINTS_3D_VIEW
-from rigcal.errors import InputError
 from rigcal.rig.synthetic import canonical_rotation
 from rigcal.targets import render
 from rigcal.targets.camcal_pt import write_camcal_pt

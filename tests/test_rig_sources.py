@@ -1,7 +1,6 @@
 """Inputs of rig calibration: mrcal corners.vnl, detection folders, sessions."""
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import pytest

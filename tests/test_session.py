@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from rigcal.calib.camera import read_rig
 from rigcal.errors import FileFormatError, InputError
