@@ -247,59 +247,77 @@ def _initial_extrinsics(data, views, reference) -> list[poses.Pose]:
     return cam_from_rig
 
 
-def _points_in_rig(data, j, cameras, intrinsics, cam_from_rig) -> np.ndarray:
-    """(P, 3) points of position j triangulated by the cameras seeing them; NaN elsewhere.
+def _points_in_rig(data, positions, cameras, intrinsics, cam_from_rig) -> np.ndarray:
+    """(n, P, 3) points of the n `positions` triangulated by `cameras` (the cameras that
+    see each of those positions); NaN where fewer than two of them see a point.
     A pair uses Hartley–Sturm (Personnaz §3.2.2 [2]); more cameras the N-view method.
-    No Gauss–Newton refinement on top: this is an initialiser and SLM refines the motion
-    (the default ten steps cost 9 s of a 15 s INITIAL at C=4, M=200)."""
-    pixels = data.pixels[cameras, j]
+    All positions seen by the same cameras go in one vectorized call.  No Gauss–Newton
+    refinement on top: this is an initialiser and SLM refines the motion (the default
+    ten steps cost 9 s of a 15 s INITIAL at C=4, M=200)."""
+    pixels = data.pixels[np.ix_(cameras, positions)]             # (V, n, P, 2)
+    shape = pixels.shape[1:3]
+    flat = pixels.reshape(len(cameras), -1, 2)
+    points = np.full((flat.shape[1], 3), np.nan)
     if len(cameras) == 2:
         a, b = cameras
-        both = np.all(np.isfinite(pixels[..., 0]), axis=0)
+        both = np.all(np.isfinite(flat[..., 0]), axis=0)
         b_from_a = poses.compose(*cam_from_rig[b], *poses.invert(*cam_from_rig[a]))
-        points = np.full((len(data.target_points), 3), np.nan)
         if both.sum() >= 3:
-            result = triangulate_pair(pixels[0, both], pixels[1, both], model0=data.models[a],
+            result = triangulate_pair(flat[0, both], flat[1, both], model0=data.models[a],
                                       params0=intrinsics[a], model1=data.models[b],
                                       params1=intrinsics[b], R_cam1_from_cam0=b_from_a.R,
                                       t_cam1_from_cam0=b_from_a.t, refine_iterations=0)
             in_a = np.where(result.ok[:, None], result.points, np.nan)
             points[both] = poses.transform(*poses.invert(*cam_from_rig[a]), in_a)
-        return points
-    result = triangulate_views(pixels, models=[data.models[c] for c in cameras],
+        return points.reshape(shape + (3,))
+    result = triangulate_views(flat, models=[data.models[c] for c in cameras],
                                params=[intrinsics[c] for c in cameras],
                                R_cam_from_world=np.array([cam_from_rig[c].R for c in cameras]),
                                t_cam_from_world=np.array([cam_from_rig[c].t for c in cameras]),
                                refine_iterations=0)
-    return np.where(result.ok[:, None], result.points, np.nan)
+    points = np.where(result.ok[:, None], result.points, np.nan)
+    return points.reshape(shape + (3,))
+
+
+def _registered_pose(points_in_rig: np.ndarray, target_points: np.ndarray) -> poses.Pose | None:
+    """rig_from_target by absolute orientation of triangulated points (P, 3), NaN rows
+    ignored; None when fewer than 4 points were triangulated."""
+    good = np.all(np.isfinite(points_in_rig), axis=1)
+    if good.sum() < 4:
+        return None
+    fit = absolute_orientation(points_in_rig[good], target_points[good])
+    return poses.Pose(fit.R_a_from_b, fit.t_a_from_b)
+
+
+def _pnp_pose(data, j, cameras, intrinsics, cam_from_rig) -> poses.Pose:
+    """rig_from_target of position j from the camera that sees most of it (PnP)."""
+    c = max(cameras, key=lambda k: data.seen[k, j].sum())
+    seen = data.seen[c, j]
+    pnp = solve_pnp(data.target_points[seen], data.pixels[c, j, seen], model=data.models[c],
+                    params=intrinsics[c])
+    return poses.compose(*poses.invert(*cam_from_rig[c]), pnp.R_cam_from_target,
+                         pnp.t_cam_from_target)
 
 
 def _initial_motion(data, intrinsics, cam_from_rig) -> poses.Pose:
     """rig_from_target per position (§3.2.2): triangulation + absolute orientation;
-    a position seen by one camera only: PnP with that camera's intrinsics."""
-    R_all, t_all = [], []
+    a position seen by one camera only (or triangulated at < 4 points): PnP."""
+    by_cameras: dict[tuple[int, ...], list[int]] = {}
     for j in range(data.num_positions):
-        cameras = list(np.flatnonzero(data.usable_views[:, j]))
+        cameras = tuple(int(c) for c in np.flatnonzero(data.usable_views[:, j]))
         if not cameras:
             raise InputError(f"position {data.position_names[j]!r} is seen by no camera",
                              source="observations")
-        pose = None
-        if len(cameras) >= 2:
-            points = _points_in_rig(data, j, cameras, intrinsics, cam_from_rig)
-            good = np.all(np.isfinite(points), axis=1)
-            if good.sum() >= 4:
-                fit = absolute_orientation(points[good], data.target_points[good])
-                pose = poses.Pose(fit.R_a_from_b, fit.t_a_from_b)
-        if pose is None:
-            c = max(cameras, key=lambda k: data.seen[k, j].sum())
-            seen = data.seen[c, j]
-            pnp = solve_pnp(data.target_points[seen], data.pixels[c, j, seen],
-                            model=data.models[c], params=intrinsics[c])
-            pose = poses.compose(*poses.invert(*cam_from_rig[c]), pnp.R_cam_from_target,
-                                 pnp.t_cam_from_target)
-        R_all.append(pose.R)
-        t_all.append(pose.t)
-    return poses.Pose(np.array(R_all), np.array(t_all))
+        by_cameras.setdefault(cameras, []).append(j)
+    motion: dict[int, poses.Pose] = {}
+    for cameras, positions in by_cameras.items():
+        points = (_points_in_rig(data, positions, list(cameras), intrinsics, cam_from_rig)
+                  if len(cameras) >= 2 else [None] * len(positions))
+        for j, points_j in zip(positions, points):
+            pose = None if points_j is None else _registered_pose(points_j, data.target_points)
+            motion[j] = pose or _pnp_pose(data, j, cameras, intrinsics, cam_from_rig)
+    return poses.Pose(np.array([motion[j].R for j in range(data.num_positions)]),
+                      np.array([motion[j].t for j in range(data.num_positions)]))
 
 
 # ----------------------------------------------------------------- results --
