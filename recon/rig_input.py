@@ -3,7 +3,6 @@ rigcal-rig file, mrcal .cameramodel files (one per camera), or BoofCV's
 stereo.yaml.  The rig frame of the result is the first camera's."""
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Sequence
@@ -15,6 +14,7 @@ from rigcal.calib.bundle import POSE_TANGENT_NAMES, ParameterCovariance, Paramet
 from rigcal.calib.camera import Camera, CameraRig, default_provenance, read_rig
 from rigcal.calib.models import model_info, models
 from rigcal.errors import FileFormatError, InputError
+from rigcal.fileio import read_json
 from rigcal.recon.boofcv import read_boofcv_stereo
 
 #: mrcal lens model -> rigcal model with the same formula and parameter order.
@@ -74,14 +74,7 @@ def rig_covariance_from_calibration(path: str | os.PathLike,
     ParameterCovariance in calib.bundle's labels and tangent convention.  The summary
     keeps standard deviations only, so correlations between parameters are lost."""
     path = str(path)
-    try:
-        document = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {getattr(exc, 'strerror', None) or exc}",
-                         source=path) from None
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not valid JSON: {exc.msg}", source=path,
-                              line=exc.lineno) from None
+    document = read_json(path)
     if not isinstance(document, dict) or document.get("format") != "rigcal-calibration":
         raise FileFormatError("must be a rigcal-calibration file (written by rigcal rig)",
                               source=path, field="format")

@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import functools
 import math
-import time
 
 import cv2
 import numpy as np
+
+from rigcal.bench import timed
 
 SIZE = (1280, 1024)
 TILTS_DEG = (0, 30, 45, 60)
@@ -60,21 +61,12 @@ def _scenes(seed: int):
     return scenes
 
 
-def _timed(function, repeats: int = 2):
-    best, result = np.inf, None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        best = min(best, time.perf_counter() - start)
-    return result, best
-
-
 def _rigcal(fit: str):
     """One detection per image gives both rows of a fit: bias removed and raw."""
     from rigcal.targets import disks
 
     def run(image, truth, spec):
-        found, seconds = _timed(lambda: disks.detect_disks(image, spec,
+        found, seconds = timed(lambda: disks.detect_disks(image, spec,
                                                            options=disks.DiskOptions(fit=fit)))
         raw = found.centres - truth.centres[found.ids]
         return {"bias removed": raw - truth.bias[found.ids], "no bias removal": raw}, seconds
@@ -86,7 +78,7 @@ def _opencv(image, truth, spec):
     params = cv2.SimpleBlobDetector_Params()
     params.minArea, params.maxArea = 0.5 * areas.min(), 2.0 * areas.max()   # dots are 1/4
     detector = cv2.SimpleBlobDetector_create(params)
-    (ok, points), seconds = _timed(lambda: cv2.findCirclesGrid(
+    (ok, points), seconds = timed(lambda: cv2.findCirclesGrid(
         image, (spec.cols, spec.rows), flags=cv2.CALIB_CB_SYMMETRIC_GRID, blobDetector=detector))
     if not ok:
         return np.zeros((0, 2)), seconds

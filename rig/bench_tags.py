@@ -26,10 +26,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import time
 
 import cv2
 import numpy as np
+
+from rigcal.bench import timed
 
 SIZE = (752, 480)
 FOCAL_PX = 460.0
@@ -99,27 +100,18 @@ def _as_u8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(image * scale), 0, 255).astype(np.uint8)
 
 
-def _timed(function, repeats: int = 2):
-    best, result = np.inf, None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        best = min(best, time.perf_counter() - start)
-    return result, best
-
-
 def _rigcal(scene: Scene) -> MethodResult:
     from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
     options = AprilTagOptions(black_border_bits=scene.border_bits, passes=APRILGRID_PASSES)
     tag_corners = scene.spec.corner_positions().reshape(-1, 4, 3)
-    found, seconds = _timed(lambda: detect_aprilgrid(scene.image, tag_corners, options=options))
+    found, seconds = timed(lambda: detect_aprilgrid(scene.image, tag_corners, options=options))
     return MethodResult(found.ids, found.corners, seconds)
 
 
 def _raw_libapriltag(scene: Scene) -> MethodResult:
     from rigcal.targets import _apriltag
     detector = _apriltag.Detector("tag36h11", scene.border_bits, _apriltag.DetectorOptions())
-    (ids, _, _, corners, _, _), seconds = _timed(lambda: detector.detect(scene.image))
+    (ids, _, _, corners, _, _), seconds = timed(lambda: detector.detect(scene.image))
     return MethodResult(ids.astype(int), corners, seconds)
 
 
@@ -128,7 +120,7 @@ def _aruco(scene: Scene) -> MethodResult:
     params = cv2.aruco.DetectorParameters_create()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
     params.markerBorderBits = scene.border_bits
-    (corners, ids, _), seconds = _timed(
+    (corners, ids, _), seconds = timed(
         lambda: cv2.aruco.detectMarkers(scene.image, dictionary, parameters=params))
     if ids is None:
         return MethodResult(np.zeros(0, int), np.zeros((0, 4, 2)), seconds)

@@ -7,7 +7,6 @@
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Sequence
 
@@ -16,19 +15,14 @@ import yaml
 
 from rigcal.calib.corners import board_points, read_mrcal_corners
 from rigcal.errors import FileFormatError, InputError
+from rigcal.fileio import read_json
 from rigcal.rig.observations import RigObservations
 from rigcal.targets.detections import read_detections
 from rigcal.targets.spec import load_spec, resolve_spec
 
 
 def _read_json(path: Path, expected_format: str) -> dict:
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not valid JSON: {exc.msg}", source=str(path),
-                              line=exc.lineno) from None
+    document = read_json(path)
     if not isinstance(document, dict) or document.get("format") != expected_format:
         raise FileFormatError(f"must be a {expected_format!r} file", source=str(path),
                               field="format")

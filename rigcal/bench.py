@@ -19,6 +19,16 @@ from typing import Callable
 import numpy as np
 
 
+def timed(function: Callable[[], object], *, repeats: int = 2) -> tuple[object, float]:
+    """(the last result of `function()`, minimum wall-clock seconds over `repeats` runs)."""
+    best, result = float("inf"), None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = function()
+        best = min(best, time.perf_counter() - start)
+    return result, best
+
+
 def best_time(function: Callable[[], object], *, repeats: int = 5) -> float:
     """Minimum wall-clock seconds of `function()` over `repeats` runs (after one warm-up)."""
     function()

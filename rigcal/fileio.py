@@ -12,6 +12,8 @@ import tempfile
 from pathlib import Path
 from typing import IO, Iterator
 
+from rigcal.errors import FileFormatError, InputError
+
 
 def _default_file_mode() -> int:
     """0o666 less the process umask: what open() would give a new file (mkstemp gives 0o600)."""
@@ -80,3 +82,19 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     with _replacing(target, target.suffix) as (fd, tmp):
         os.close(fd)
         yield tmp
+
+
+def read_json(path: str | os.PathLike) -> object:
+    """The parsed JSON of `path`.  InputError naming the file when it cannot be read,
+    FileFormatError naming the file and line when it is not JSON."""
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read: {getattr(exc, 'strerror', None) or exc}",
+                         source=source) from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"not valid JSON: {exc.msg}", source=source,
+                              line=exc.lineno) from None

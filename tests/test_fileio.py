@@ -49,3 +49,17 @@ def test_bad_mode_is_refused(tmp_path):
     with pytest.raises(ValueError, match="mode"):
         with fileio.atomic_writer(tmp_path / "x", "a"):
             pass
+
+
+def test_read_json_names_the_file_and_line(tmp_path):
+    from rigcal.errors import FileFormatError, InputError
+
+    path = tmp_path / "bad.json"
+    path.write_text('{\n  "a": 1,,\n}\n')
+    with pytest.raises(FileFormatError) as info:
+        fileio.read_json(path)
+    assert info.value.source == str(path) and info.value.line == 2
+    with pytest.raises(InputError, match="cannot read"):
+        fileio.read_json(tmp_path / "absent.json")
+    path.write_text('{"a": [1, 2]}')
+    assert fileio.read_json(path) == {"a": [1, 2]}
