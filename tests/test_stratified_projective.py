@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from rigcal.errors import InputError
+from rigcal.recon.stratified import eq3
 from rigcal.recon.stratified import geometry as geo
 from rigcal.recon.stratified import projective as pj
 from rigcal.recon.stratified import synthetic, upgrade
@@ -61,19 +62,71 @@ def test_collineation_refuses_four_coplanar_points(rng):
     assert geo.basis_collineation(points) is None
 
 
-def test_cameras_in_basis_satisfy_eq3_exactly_without_noise(rng):
-    scene = synthetic.urban_scene(synthetic.SceneOptions(views=3, pixel_sigma=0.0,
+@pytest.fixture(scope="module")
+def noise_free():
+    scene = synthetic.urban_scene(synthetic.SceneOptions(views=4, pixel_sigma=0.0,
                                                          outlier_fraction=0.0, seed=1))
     norm = geo.normalization(scene.pixels)
-    xn = norm.apply(scene.pixels)
     pair = pj.pair_cameras(scene.pixels, norm, outlier_fraction=0.1, confidence=0.99)
-    basis = np.array([0, 7, 20, 40, 90])
-    P = pj.cameras_in_basis(pair.cameras, xn, basis)
+    return norm, norm.apply(scene.pixels), pair
+
+
+#: A basis of tracks of both buildings (not four on one facade).
+BASIS = np.array([0, 7, 20, 40, 90])
+
+
+@pytest.mark.parametrize("route", sorted(pj.BASIS_CAMERAS))
+def test_basis_cameras_satisfy_eq3_exactly_without_noise(noise_free, route):
+    norm, xn, pair = noise_free
+    P = pj.BASIS_CAMERAS[route](pair, xn, BASIS)
     # Eq. 3: P_j E_i ~ m_ij; and every other track reprojects exactly (noise-free F).
     images = geo.project(P, geo.CANONICAL_BASIS)
-    assert np.max(np.abs(images - xn[:, basis]) / norm.scales[:, None, None]) < 1e-6
+    assert np.max(np.abs(images - xn[:, BASIS]) / norm.scales[:, None, None]) < 1e-6
     r, _ = pj.track_residuals(P, xn, norm.scales, np.arange(xn.shape[1]))
-    assert np.max(r) < 1e-5                                   # px, summed over 3 views
+    assert np.max(r) < 1e-5                                   # px, summed over 4 views
+
+
+def test_eq3_and_pair_cameras_agree_without_noise(noise_free):
+    _, xn, pair = noise_free
+    direct = pj.cameras_from_eq3(pair, xn, BASIS)
+    mapped = pj.cameras_from_pair_cameras(pair, xn, BASIS)
+    sign = np.sign(np.sum(direct * mapped, axis=(1, 2)))[:, None, None]
+    # Both unit-norm, so 1e-9 is rounding of the 1e-16 relative computation.
+    assert np.max(np.abs(direct - sign * mapped)) < 1e-9
+
+
+def test_eq3_epipoles_are_the_images_of_the_centres(noise_free):
+    _, xn, pair = noise_free
+    P = pj.cameras_from_eq3(pair, xn, BASIS)
+    for k, F in enumerate(pair.F):
+        e_k, e_next = eq3.epipoles(F)
+        centre_next = np.linalg.svd(P[k + 1])[2][-1]
+        centre_k = np.linalg.svd(P[k])[2][-1]
+        # |sin| between the homogeneous image of the centre and the epipole.
+        for image, epipole in ((P[k] @ centre_next, e_k), (P[k + 1] @ centre_k, e_next)):
+            assert np.linalg.norm(np.cross(geo.unit_rows(image), epipole)) < 1e-8
+
+
+def test_eq3_refuses_collinear_image_basis(noise_free):
+    _, xn, pair = noise_free
+    xn = xn.copy()
+    # Three of the four first basis points on one image line in view 2.
+    xn[2, BASIS[2]] = 0.5 * (xn[2, BASIS[1]] + xn[2, BASIS[3]])
+    assert pj.cameras_from_eq3(pair, xn, BASIS) is None
+
+
+def test_family_camera_maps_the_basis(rng):
+    m = np.concatenate([rng.normal(size=(5, 2)), np.ones((5, 1))], axis=1)
+    T, u = eq3.image_basis(m)
+    P = eq3.family_camera(T, u, 0.37)
+    images = (P @ geo.CANONICAL_BASIS.T).T
+    assert np.allclose(images[:, :2] / images[:, 2:], m[:, :2], atol=1e-12)
+
+
+def test_unknown_basis_cameras_is_refused():
+    with pytest.raises(InputError, match="basis_cameras"):
+        pj.projective_structure(np.zeros((2, 10, 2)),
+                                options=pj.ProjectiveOptions(basis_cameras="nope"))
 
 
 def test_outliers_are_marked_and_the_rest_refined(scene, structure):

@@ -101,7 +101,51 @@ def bench_house(*, max_draws: int = 500) -> str:
             f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n")
 
 
-BENCHMARKS = {"synthetic": bench_synthetic, "house": bench_house}
+def _route_run(scene, lines, route: str, max_draws: int):
+    options = pj.ProjectiveOptions(max_draws=max_draws, basis_cameras=route)
+    start, cpu = time.perf_counter(), time.process_time()
+    result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
+        lines, scene.line_direction, scene.orthogonal), options=options)
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    return result, seconds, cpu
+
+
+def bench_eq3(*, seeds: int = 3, views: int = 8, max_draws: int = 500,
+              noises: tuple = (0.5, 1.0)) -> str:
+    """Eq. 3 as written vs the former pair-cameras route, same scenes and draws
+    (interleaved): LMedS median r^2, reprojection after BA, 3-D error, throughput."""
+    rows = ["| noise px | seed | route | LMedS median r^2 px^2 (per block) | "
+            "reprojection px (before -> after BA) | 3-D RMS % radius | orthogonal deg "
+            "(median) | outliers lost/found | LMedS bases/s | wall s | CPU s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for noise in noises:
+        for seed in range(seeds):
+            scene = synthetic.urban_scene(synthetic.SceneOptions(views=views, seed=seed,
+                                                                 pixel_sigma=noise))
+            lines = upgrade.ImageLines(*scene.lines)
+            for route in pj.BASIS_CAMERAS:
+                result, seconds, cpu = _route_run(scene, lines, route, max_draws)
+                a = evaluate.accuracy(result, lines, scene.line_direction, scene.orthogonal,
+                                      scene.points)
+                blocks = result.projective.blocks
+                r = result.projective.refinement
+                found = ~result.projective.inliers
+                rate = sum(b.draws for b in blocks) / max(sum(b.seconds for b in blocks), 1e-9)
+                rows.append(
+                    f"| {noise} | {seed} | {route} | "
+                    f"{' / '.join(f'{b.median_r2:.2f}' for b in blocks)} | "
+                    f"{r.rms_before_px:.2f} -> {r.rms_after_px:.3f} | "
+                    f"{100 * a.point_rms_relative:.2f} | "
+                    f"{np.median(a.orthogonal_error_deg):.2f} | "
+                    f"{int(np.sum(found & ~scene.outlier_tracks))}/"
+                    f"{int(np.sum(found & scene.outlier_tracks))} of "
+                    f"{int(scene.outlier_tracks.sum())} | {rate:.0f} | {seconds:.1f} | "
+                    f"{cpu:.1f} |")
+    return (f"### Eq. 3 as written vs the pair-cameras route ({views} views, {max_draws} "
+            f"LMedS draws, 10 % outlier tracks)\n\n" + "\n".join(rows) + "\n")
+
+
+BENCHMARKS = {"synthetic": bench_synthetic, "house": bench_house, "eq3": bench_eq3}
 
 
 def bench_stratified() -> str:

@@ -9,14 +9,14 @@ Steps, each a function below:
    consecutive blocks sharing >= 2 views (§2.4.2).
 3. `lmeds_block`: LMedS (§2.4.1, eq. 5) over m random 5-track subsamples drawn
    from different image buckets, m from eq. 6 (`draw_count`).  For a
-   subsample, every consecutive pair gives its two cameras in the projective
-   basis E1..E5 of the five points (eq. 3): the pair's canonical cameras carry
-   F and both epipoles; the collineation taking E1..E5 to the five points
-   intersected with them makes P_j E_i ~ m_ij (the 20 point equations of
-   eq. 3, exact when the five matches satisfy F exactly, and the 2 epipole
-   equations, always).  View j keeps the camera of pair (j-1, j) ("only one of
-   the possible projection matrices is kept").  Each track is intersected
-   linearly and scored by r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
+   subsample, each view's camera in the projective basis E1..E5 of the five
+   points comes from eq. 3 as written (eq3.py: P_j E_i ~ m_ij exactly, the
+   parameter left free by those equations fixed by the epipole of the view's
+   centre in its pair's other view).  View j keeps the camera of pair (j-1, j)
+   ("only one of the possible projection matrices is kept").  The former route
+   (each pair's F-cameras mapped onto the five points intersected with them) is
+   kept as `basis_cameras="pair-cameras"` for the comparison of the benchmark.
+   Each track is intersected linearly and scored by r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
 4. `glue_blocks`: the 5 basis points of a block intersected with the cameras
    already placed in the overlap give the collineation between the two bases
    (§2.4.2); the block's cameras are carried over by it.
@@ -44,6 +44,7 @@ import scipy.sparse
 from rigcal.calib import _validation as check
 from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.errors import InputError
+from rigcal.recon.stratified import eq3
 from rigcal.recon.stratified import geometry as geo
 from rigcal.recon.weak.fundamental import (bucket_indices, canonical_cameras, draw_bucketed,
                                            robust_fundamental, subsample_count,
@@ -84,6 +85,8 @@ class ProjectiveOptions:
                        outliers (those below it inliers) and the refinement rerun,
                        at most this many times
     pair_outlier_fraction  eps for the pairwise robust F (recon.weak.fundamental)
+    basis_cameras      "eq3" (default: eq. 3 as written, eq3.py) or "pair-cameras" (the
+                       pairs' F-cameras mapped onto the five points), see BASIS_CAMERAS
     seed               the sampler's seed (reproducible results)
     """
 
@@ -98,6 +101,7 @@ class ProjectiveOptions:
     max_iterations: int = 200
     rejection_rounds: int = 3
     pair_outlier_fraction: float = 0.3
+    basis_cameras: str = "eq3"
     seed: int = 0
 
 
@@ -196,6 +200,9 @@ def _checked_options(options: ProjectiveOptions) -> ProjectiveOptions:
     if options.glue not in GLUES:
         raise InputError(f"unknown glue {options.glue!r}; known: {', '.join(GLUES)}",
                          source="glue")
+    if options.basis_cameras not in BASIS_CAMERAS:
+        raise InputError(f"unknown basis_cameras {options.basis_cameras!r}; known: "
+                         f"{', '.join(BASIS_CAMERAS)}", source="basis_cameras")
     if options.refinement not in REFINEMENTS:
         raise InputError(f"unknown refinement {options.refinement!r}; known: "
                          f"{', '.join(REFINEMENTS)}", source="refinement")
@@ -205,9 +212,11 @@ def _checked_options(options: ProjectiveOptions) -> ProjectiveOptions:
 # ------------------------------------------------------------------ step 1
 
 class PairCameras(NamedTuple):
-    """cameras (V-1, 2, 3, 4): canonical pair of each consecutive F, normalized
-    coordinates; epipolar_inliers (N,) bool, False for a track rejected by some F."""
+    """F (V-1, 3, 3): each consecutive pair's fundamental matrix, xn[v+1]^T F[v] xn[v] = 0,
+    unit norm, normalized coordinates; cameras (V-1, 2, 3, 4): its canonical pair;
+    epipolar_inliers (N,) bool, False for a track rejected by some F."""
 
+    F: np.ndarray
     cameras: np.ndarray
     epipolar_inliers: np.ndarray
 
@@ -216,7 +225,7 @@ def pair_cameras(pixels: np.ndarray, norm: geo.Normalization, *, outlier_fractio
                  confidence: float, seed: int = 0) -> PairCameras:
     """Robust F (LMedS) of every consecutive pair (pixels (V, N, 2)) -> PairCameras."""
     seen = np.all(np.isfinite(pixels), axis=-1)
-    cameras, epipolar_inliers = [], np.ones(pixels.shape[1], bool)
+    fundamentals, cameras, epipolar_inliers = [], [], np.ones(pixels.shape[1], bool)
     for j in range(pixels.shape[0] - 1):
         common = np.flatnonzero(seen[j] & seen[j + 1])
         if len(common) < MIN_PAIR_TRACKS:
@@ -226,8 +235,9 @@ def pair_cameras(pixels: np.ndarray, norm: geo.Normalization, *, outlier_fractio
                                       outlier_fraction=outlier_fraction, confidence=confidence)
         epipolar_inliers[common[~estimate.inliers]] = False
         F = np.linalg.inv(norm.matrices[j + 1]).T @ estimate.F @ np.linalg.inv(norm.matrices[j])
-        cameras.append(np.stack(canonical_cameras(F / np.linalg.norm(F))))
-    return PairCameras(np.array(cameras), epipolar_inliers)
+        fundamentals.append(F / np.linalg.norm(F))
+        cameras.append(np.stack(canonical_cameras(fundamentals[-1])))
+    return PairCameras(np.array(fundamentals), np.array(cameras), epipolar_inliers)
 
 
 # ------------------------------------------------------------------ step 2
@@ -263,12 +273,17 @@ def plan_blocks(complete: np.ndarray, *, min_tracks: int) -> list[np.ndarray]:
 
 # ------------------------------------------------------------------ step 3
 
-def cameras_in_basis(pair: np.ndarray, xn: np.ndarray, basis: np.ndarray) -> np.ndarray | None:
-    """Eq. 3 for one block: pair (B-1, 2, 3, 4) canonical cameras of its consecutive
-    pairs, xn (B, N, 2) normalized points, basis (5,) tracks -> P (B, 3, 4) in the
-    basis E1..E5 of those tracks; None for a degenerate basis."""
+def cameras_from_pair_cameras(pair: PairCameras, xn: np.ndarray,
+                              basis: np.ndarray) -> np.ndarray | None:
+    """The former route to eq. 3, kept for comparison (`basis_cameras="pair-cameras"`):
+    each pair's canonical F-cameras, re-expressed in the basis by the collineation
+    taking E1..E5 to the five points intersected with them (exact for the epipoles,
+    for the points only when the five matches satisfy F exactly).
+
+    pair: PairCameras of the block's B-1 consecutive pairs; xn (B, N, 2) normalized
+    points; basis (5,) tracks.  -> P (B, 3, 4) in the basis E1..E5; None if degenerate."""
     P = np.empty((len(xn), 3, 4))
-    for k, cameras in enumerate(pair):
+    for k, cameras in enumerate(pair.cameras):
         points = geo.intersect_rays(cameras, xn[k:k + 2, basis])
         T = geo.basis_collineation(points)
         if T is None:
@@ -278,6 +293,17 @@ def cameras_in_basis(pair: np.ndarray, xn: np.ndarray, basis: np.ndarray) -> np.
             P[0] = in_basis[0]
         P[k + 1] = in_basis[1]
     return P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+
+
+def cameras_from_eq3(pair: PairCameras, xn: np.ndarray, basis: np.ndarray) -> np.ndarray | None:
+    """Eq. 3 as written (§2.4): each view's P from the five points' images and the
+    epipoles in their projective basis (eq3.block_cameras; same arguments and result
+    as cameras_from_pair_cameras)."""
+    return eq3.block_cameras(pair.F, xn, basis)
+
+
+#: How a 5-track basis gives a block's cameras: name -> (PairCameras, xn, basis) -> P | None.
+BASIS_CAMERAS = {"eq3": cameras_from_eq3, "pair-cameras": cameras_from_pair_cameras}
 
 
 def track_residuals(P: np.ndarray, xn: np.ndarray, scales: np.ndarray,
@@ -295,12 +321,12 @@ def _robust_inliers(r: np.ndarray, median_r2: float, sigmas: float) -> np.ndarra
     return r <= sigmas * max(sigma, 1e-12)
 
 
-def lmeds_block(pair: np.ndarray, xn: np.ndarray, scales: np.ndarray, pixels_first: np.ndarray,
+def lmeds_block(pair: PairCameras, xn: np.ndarray, scales: np.ndarray, pixels_first: np.ndarray,
                 candidates: np.ndarray, options: ProjectiveOptions,
                 rng: np.random.Generator) -> tuple[BlockEstimate, np.ndarray]:
     """LMedS over 5-track subsamples for one block (§2.4.1).
 
-    pair (B-1, 2, 3, 4), xn (B, N, 2) normalized points of the block's views,
+    pair PairCameras of its B-1 consecutive pairs, xn (B, N, 2) normalized points of the block's views,
     scales (B,), pixels_first (N, 2) pixels in its first view (for bucketing),
     candidates (C,) tracks complete in the block and epipolar inliers.
     Returns (BlockEstimate with views unset, P (B, 3, 4) normalized coordinates).
@@ -314,12 +340,13 @@ def lmeds_block(pair: np.ndarray, xn: np.ndarray, scales: np.ndarray, pixels_fir
     eq6 = draw_count(views=len(xn), outlier_fraction=options.outlier_fraction,
                      confidence=options.confidence)
     draws = min(eq6, options.max_draws)
+    to_cameras = BASIS_CAMERAS[options.basis_cameras]
     best = (math.inf, None, None)
     degenerate = 0
     start = time.perf_counter()
     for _ in range(draws):
         basis = draw_bucketed(groups, BASIS_SIZE, rng)
-        P = cameras_in_basis(pair, xn, basis)
+        P = to_cameras(pair, xn, basis)
         if P is None:
             degenerate += 1
             continue
@@ -631,7 +658,9 @@ def _glued_cameras(pixels, xn, norm, options, rng):
     estimates = []
     for views in blocks:
         candidates = np.flatnonzero(np.all(usable[views], axis=0))
-        estimate, P_block = lmeds_block(pair.cameras[views[:-1]], xn[views], norm.scales[views],
+        block_pairs = PairCameras(pair.F[views[:-1]], pair.cameras[views[:-1]],
+                                  pair.epipolar_inliers)
+        estimate, P_block = lmeds_block(block_pairs, xn[views], norm.scales[views],
                                         pixels[views[0]], candidates, options, rng)
         estimates.append(estimate._replace(views=views))
         if not placed.any():
