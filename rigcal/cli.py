@@ -1,7 +1,11 @@
 """The `rigcal` command: one program, one subcommand per job.
 
-Subcommands are registered by the modules: each module listed in
-COMMAND_MODULES has a `cli.py` defining `COMMANDS`, a sequence of `Command`.
+Subcommands are registered by the modules: each module named in COMMAND_INDEX
+has a `cli.py` (or `*_cli.py`) defining `COMMANDS`, a sequence of `Command`.
+COMMAND_INDEX repeats each command's name and summary so that `rigcal --help`
+imports no command module and `rigcal NAME ...` imports only NAME's module (the
+modules pull in numpy, cv2, scipy: seconds of start-up); tests/test_cli.py
+checks the index against every module's COMMANDS, so the two cannot drift.
 Exit codes: 0 ok, 2 bad input (the message names the argument or file),
 1 internal error (a bug: the traceback is printed for the report).
 """
@@ -12,16 +16,10 @@ import dataclasses
 import importlib
 import sys
 import traceback
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import rigcal
 from rigcal.errors import InputError
-
-# Lowest module first, so `rigcal --help` lists commands in data-flow order.
-COMMAND_MODULES = ("rigcal.targets.cli", "rigcal.targets.detect_cli", "rigcal.calib.cli",
-                   "rigcal.calib.camcal_cli", "rigcal.rig.cli", "rigcal.rig.calibrate_cli",
-                   "rigcal.rig.export_cli", "rigcal.rig.evaluate_cli", "rigcal.rig.session_cli",
-                   "rigcal.recon.cli", "rigcal.recon.weak.cli", "rigcal.recon.stratified.cli")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -44,6 +42,54 @@ class Command:
     run: Callable[[argparse.Namespace], int]
 
 
+class IndexEntry(NamedTuple):
+    """Where a subcommand lives: its name and summary (for `rigcal --help`) and the module
+    whose COMMANDS defines it (imported only when the subcommand is used)."""
+
+    name: str
+    summary: str
+    module: str
+
+    def load(self) -> Command:
+        """The Command itself, from its module's COMMANDS."""
+        commands = importlib.import_module(self.module).COMMANDS
+        return next(c for c in commands if c.name == self.name)
+
+
+# Lowest module first, so `rigcal --help` lists commands in data-flow order.
+COMMAND_INDEX: tuple[IndexEntry, ...] = tuple(IndexEntry(*row) for row in (
+    ("target", "print a target 1:1 (SVG/PDF) or show a target spec", "rigcal.targets.cli"),
+    ("detect", "detect target points in images; one detection file per image (cached)",
+     "rigcal.targets.detect_cli"),
+    ("models", "list the registered camera models, their parameters and formulas",
+     "rigcal.calib.cli"),
+    ("inspect", "check a rig file and print its cameras", "rigcal.calib.cli"),
+    ("camcal", "CamCal-compatible calibration of one image of a 3-D disk target (-m 0..16), "
+     "writing <image>.cam and <image>.cam.tos", "rigcal.calib.camcal_cli"),
+    ("calibrate", "calibrate one camera from a folder of views (rigcal detections or mrcal "
+     "corners.vnl); writes the native file and a mrcal .cameramodel", "rigcal.calib.camcal_cli"),
+    ("render", "write a synthetic session: rendered images + exact ground truth",
+     "rigcal.rig.cli"),
+    ("rig", "calibrate a rig (ONE / INITIAL / LM / SLM of Personnaz & Sturm)",
+     "rigcal.rig.calibrate_cli"),
+    ("export", "write a rig as mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr camchain",
+     "rigcal.rig.export_cli"),
+    ("evaluate", "held-out reconstruction accuracy of ONE / INITIAL / LM / SLM "
+     "(Personnaz & Sturm §4.2)", "rigcal.rig.evaluate_cli"),
+    ("report", "static HTML report of a rig calibration and its evaluation",
+     "rigcal.rig.evaluate_cli"),
+    ("session", "a resumable lab session: init | status | run | capture",
+     "rigcal.rig.session_cli"),
+    ("reconstruct", "triangulate matched points or compute dense clouds with a calibrated rig",
+     "rigcal.recon.cli"),
+    ("weak-calibrate", "weak calibration of a stereo rig: robust F and the projective camera "
+     "pair", "rigcal.recon.weak.cli"),
+    ("upgrade", "Euclidean reconstruction from a weakly calibrated rig moved rigidly "
+     "(Devernay & Faugeras)", "rigcal.recon.weak.cli"),
+    ("stratify", "projective -> affine -> Euclidean reconstruction from tracks and "
+     "parallel/orthogonal lines (Faugeras 1995)", "rigcal.recon.stratified.cli"),
+))
+
 class _Parser(argparse.ArgumentParser):
     """argparse with rigcal's exit code for bad arguments (2, as argparse's own)."""
 
@@ -53,40 +99,47 @@ class _Parser(argparse.ArgumentParser):
 
 
 def registered_commands() -> list[Command]:
-    """Every module's commands, in COMMAND_MODULES order."""
-    commands: list[Command] = []
-    for module_name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            continue  # a module with no commands yet
-        commands.extend(module.COMMANDS)
-    return commands
+    """Every indexed command, loaded (imports every command module: slow; for tests)."""
+    return [entry.load() for entry in COMMAND_INDEX]
 
 
-def build_parser(commands: Sequence[Command]) -> argparse.ArgumentParser:
-    lines = "\n".join(f"  {c.example}" for c in commands)
+def _chosen_name(argv: Sequence[str], names: set[str]) -> str | None:
+    """The subcommand named in argv: its first non-option word, if it is a known name."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in names else None
+
+
+def build_parser(index: Sequence[IndexEntry],
+                 loaded: dict[str, Command]) -> argparse.ArgumentParser:
+    """The parser of every indexed command; only the commands in `loaded` (name -> Command)
+    get their arguments, the others are listed with their summary."""
     parser = _Parser(
         prog="rigcal",
         description="Calibrate camera rigs from images of a target; reconstruct with them.",
-        epilog=f"examples:\n{lines}\n\nrun 'rigcal COMMAND --help' for a command's options.",
+        epilog="run 'rigcal COMMAND --help' for a command's options and a real example, e.g.\n"
+               "  rigcal render --help",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"rigcal {rigcal.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for command in commands:
-        child = sub.add_parser(command.name, help=command.summary, description=command.summary,
-                               epilog=f"example:\n  {command.example}",
+    for entry in index:
+        command = loaded.get(entry.name)
+        epilog = f"example:\n  {command.example}" if command else None
+        child = sub.add_parser(entry.name, help=entry.summary, description=entry.summary,
+                               epilog=epilog,
                                formatter_class=argparse.RawDescriptionHelpFormatter)
-        command.add_arguments(child)
-        child.set_defaults(_run=command.run)
+        if command:
+            command.add_arguments(child)
+            child.set_defaults(_run=command.run)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs the command line; returns the exit code (never raises for user errors)."""
-    parser = build_parser(registered_commands())
+    argv = sys.argv[1:] if argv is None else list(argv)
+    by_name = {entry.name: entry for entry in COMMAND_INDEX}
+    chosen = _chosen_name(argv, set(by_name))
+    loaded = {chosen: by_name[chosen].load()} if chosen else {}
+    parser = build_parser(COMMAND_INDEX, loaded)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help(sys.stderr)

@@ -1,8 +1,10 @@
 """The `rigcal` command line: registration, help, version, exit codes."""
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -29,9 +31,17 @@ def test_help_lists_every_registered_subcommand_with_an_example():
     for command in commands:
         assert command.name in result.stdout
         assert command.example.startswith("rigcal " + command.name)
-        sub = run(command.name, "--help")
-        assert sub.returncode == 0, sub.stderr
-        assert command.example in sub.stdout
+
+
+
+@pytest.mark.parametrize("name", [entry.name for entry in cli.COMMAND_INDEX])
+def test_every_subcommand_help_ends_with_its_example(name, capsys):
+    # In-process: one subprocess per command would re-import numpy/cv2 each time.
+    command = next(c for c in cli.registered_commands() if c.name == name)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([name, "--help"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.rstrip().endswith(command.example)
 
 
 def test_no_command_is_bad_input():
@@ -51,12 +61,63 @@ def test_bad_input_exits_2_without_traceback_naming_the_argument(args, names):
     assert names in result.stderr
 
 
-def test_internal_error_exits_1_with_traceback(monkeypatch, capsys):
-    def explode(_args):
-        raise RuntimeError("boom")
+def _explode(_args):
+    raise RuntimeError("boom")
 
-    commands = [cli.Command("explode", "raises", "rigcal explode", lambda p: None, explode)]
-    monkeypatch.setattr(cli, "registered_commands", lambda: commands)
+
+# A command module for the index tests below: this test module itself.
+COMMANDS = (cli.Command("explode", "raises", "rigcal explode", lambda p: None, _explode),)
+
+
+def test_internal_error_exits_1_with_traceback(monkeypatch, capsys):
+    monkeypatch.setattr(cli, "COMMAND_INDEX", (cli.IndexEntry("explode", "raises", __name__),))
     assert cli.main(["explode"]) == cli.EXIT_INTERNAL
     err = capsys.readouterr().err
     assert "Traceback" in err and "internal error" in err
+
+
+def test_index_matches_every_module_commands():
+    """COMMAND_INDEX lists exactly the modules' commands, with the same summaries."""
+    modules = dict.fromkeys(entry.module for entry in cli.COMMAND_INDEX)
+    defined = [(c.name, c.summary, m) for m in modules
+               for c in importlib.import_module(m).COMMANDS]
+    assert sorted(defined) == sorted(tuple(entry) for entry in cli.COMMAND_INDEX)
+    names = [entry.name for entry in cli.COMMAND_INDEX]
+    assert len(names) == len(set(names)), "a command name is indexed twice"
+
+
+def test_every_command_module_is_indexed():
+    """A new `*cli.py` with COMMANDS cannot be forgotten in COMMAND_INDEX."""
+    root = Path(cli.__file__).resolve().parents[1]
+    indexed = {entry.module for entry in cli.COMMAND_INDEX}
+    for folder in ("targets", "calib", "rig", "recon"):
+        for path in sorted((root / folder).rglob("*cli.py")):
+            if "COMMANDS" not in path.read_text():
+                continue
+            module = ".".join(("rigcal",) + path.relative_to(root).with_suffix("").parts)
+            assert module in indexed, f"{path} defines COMMANDS but is not in COMMAND_INDEX"
+
+
+def test_help_imports_no_command_module():
+    """`rigcal --help` and `rigcal models --help` import only what they need."""
+    probe = ("import sys, contextlib, io\n"
+             "from rigcal import cli\n"
+             "for argv in (['--help'], ['models', '--help']):\n"
+             "    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
+             "        cli.main(argv)\n"
+             "    print(sorted({e.module for e in cli.COMMAND_INDEX if e.module in sys.modules}),\n"
+             "          'cv2' in sys.modules)\n")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                            check=True)
+    after_help, after_models = result.stdout.splitlines()
+    assert after_help == "[] False"
+    assert after_models.startswith("['rigcal.calib.cli'] ")
+
+
+@pytest.mark.parametrize("argv, chosen", [
+    ([], None), (["--help"], None), (["--version"], None), (["models"], "models"),
+    (["-h", "rig", "--help"], "rig"), (["no-such-command"], None),
+])
+def test_chosen_command_is_the_first_word(argv, chosen):
+    names = {entry.name for entry in cli.COMMAND_INDEX}
+    assert cli._chosen_name(argv, names) == chosen
