@@ -36,6 +36,7 @@ rigcal.calib.project with the model and params.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Callable, NamedTuple, Sequence
 
 import cv2
@@ -117,51 +118,111 @@ class DiskDetection(NamedTuple):
 
 # ----------------------------------------------------------------------------- ellipse fitting
 
-def _ring_pixels(params: np.ndarray, half_width: float, shape: tuple[int, int]):
-    """Integer pixels (P, 2) within `half_width` (Sampson distance) of the ellipse (5,)."""
-    cx, cy, a = params[0], params[1], params[2]
-    reach = a + half_width + 1
-    x0, x1 = int(max(np.floor(cx - reach), 0)), int(min(np.ceil(cx + reach), shape[1] - 1))
-    y0, y1 = int(max(np.floor(cy - reach), 0)), int(min(np.ceil(cy + reach), shape[0] - 1))
-    xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
-    pixels = np.column_stack([xs.ravel(), ys.ravel()])
-    near = np.abs(ellipse_lib.sampson_distances(pixels.astype(float), params)) <= half_width
-    return pixels[near]
+def _row_spans(M: np.ndarray, centres: np.ndarray, scale: np.ndarray, shape):
+    """Per image row, the pixels inside the ellipses d^T M d <= scale^2 (d = p - centre),
+    M (K, 2, 2), centres (K, 2), scale (K,): (ellipse (R,), y (R,), x_first (R,), x_last (R,))
+    int, one entry per (ellipse, row) that the ellipse crosses, clipped to the image;
+    rows with x_first > x_last are empty."""
+    h, w = shape
+    A, B, C = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    det = A * C - B * B
+    half_height = scale * np.sqrt(A / det)
+    y0 = np.clip(np.ceil(centres[:, 1] - half_height), 0, h).astype(int)
+    y1 = np.clip(np.floor(centres[:, 1] + half_height), -1, h - 1).astype(int)
+    rows = np.maximum(y1 - y0 + 1, 0)
+    k = np.repeat(np.arange(len(M)), rows)
+    y = y0[k] + np.arange(rows.sum()) - np.repeat(np.cumsum(rows) - rows, rows)
+    dy = y - centres[k, 1]
+    root = np.sqrt(np.maximum(A[k] * scale[k] ** 2 - det[k] * dy * dy, 0)) / A[k]
+    mid = centres[k, 0] - B[k] * dy / A[k]
+    first = np.clip(np.ceil(mid - root), 0, w).astype(int)
+    last = np.clip(np.floor(mid + root), -1, w - 1).astype(int)
+    return k, y, first, last, mid, root
 
 
-def _fit_edges(chain: edge_lib.Chain, initial: ellipse_lib.EllipseFit, grads, half_width):
-    return initial
+def _ring_pixel_sets(params: np.ndarray, half_widths: np.ndarray, shape: tuple[int, int]):
+    """Integer pixels within half_widths (K,) (Sampson distance) of ellipses (K, 5), all at
+    once: (pixels (N, 2) int, counts (K,)), ellipse k's pixels consecutive.
+
+    Candidates come row by row from two concentric ellipses that contain the zone: with
+    f = d^T M d - 1 and |M d| <= lambda / b at d = lambda d0 (d0 on the ellipse), Sampson
+    distance <= hw implies lambda in [-t + sqrt(t^2 + 1), t + sqrt(t^2 + 1)], t = hw / b
+    (one pixel more each way for safety); the Sampson test then picks the zone exactly."""
+    M = ellipse_lib.conic_from_params(params)[:, :2, :2]
+    t = (half_widths + 1) / params[:, 3]
+    outer, inner = t + np.sqrt(t * t + 1), np.maximum(np.sqrt(t * t + 1) - t, 0)
+    k, y, first, last, _, _ = _row_spans(M, params[:, :2], outer, shape)
+    # the inner ellipse's span on the same rows is left out
+    A, B, C = M[k, 0, 0], M[k, 0, 1], M[k, 1, 1]
+    dy = y - params[k, 1]
+    hole = np.sqrt(np.maximum(A * inner[k] ** 2 - (A * C - B * B) * dy * dy, 0)) / A
+    mid = params[k, 0] - B * dy / A
+    cut_first = np.maximum(np.floor(mid - hole).astype(int) + 1, first)
+    cut_last = np.minimum(np.ceil(mid + hole).astype(int) - 1, last)
+    has_hole = (hole > 0) & (cut_first <= cut_last)
+    # spans: [first, last] without [cut_first, cut_last]: a left and a right part
+    starts = np.concatenate([first, np.where(has_hole, cut_last + 1, last + 1)])
+    ends = np.concatenate([np.where(has_hole, cut_first - 1, last), last])
+    owners, rows = np.concatenate([k, k]), np.concatenate([y, y])
+    lengths = np.maximum(ends - starts + 1, 0)
+    order = np.argsort(owners, kind="stable")
+    starts, owners, rows, lengths = starts[order], owners[order], rows[order], lengths[order]
+    seg = np.repeat(np.arange(len(lengths)), lengths)
+    xs = starts[seg] + np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    ys, ks = rows[seg], owners[seg]
+    # Sampson distance f / |grad f| = f / (2 |M d|) (targets.ellipse._sampson, without its
+    # per-pixel trigonometry)
+    dx, dy = xs - params[ks, 0], ys - params[ks, 1]
+    A, B, C = M[ks, 0, 0], M[ks, 0, 1], M[ks, 1, 1]
+    mx, my = A * dx + B * dy, B * dx + C * dy
+    f = dx * mx + dy * my - 1
+    near = np.abs(f) <= 2 * half_widths[ks] * np.sqrt(mx * mx + my * my)
+    return np.column_stack([xs[near], ys[near]]), np.bincount(ks[near], minlength=len(params))
 
 
-def _fit_dual(chain: edge_lib.Chain, initial: ellipse_lib.EllipseFit, grads, half_width):
-    """Dual-conic fit on the gradients of the blur zone (CamCal's `-b`) around the edge
-    (the zone is centred on the edge fit, within ~0.02 px of the truth: symmetric enough)."""
-    pixels = _ring_pixels(initial.params, half_width, grads.magnitude.shape)
-    if len(pixels) < 12:
-        return initial
+def _fit_edges(params: np.ndarray, grads, half_widths) -> np.ndarray:
+    return params
+
+
+def _fit_dual(params: np.ndarray, grads, half_widths) -> np.ndarray:
+    """Dual-conic fits (K, 5) on the gradients of the blur zones (CamCal's `-b`, half widths
+    (K,)) around the edge fits params (K, 5) (each zone is centred on its edge fit, within
+    ~0.02 px of the truth: symmetric enough). An edge fit is kept where its zone has fewer
+    than 12 pixels or its gradients disagree with its edges (centre moved > 1 px)."""
+    pixels, counts = _ring_pixel_sets(params, half_widths, grads.magnitude.shape)
     g = np.column_stack([grads.gx[pixels[:, 1], pixels[:, 0]],
                          grads.gy[pixels[:, 1], pixels[:, 0]]])
-    fit = ellipse_lib.fit_dual(pixels.astype(float), g, initial=initial.params)
-    if not np.all(np.isfinite(fit.params)) or \
-            np.linalg.norm(fit.params[:2] - initial.params[:2]) > 1.0:
-        return initial                                 # the gradients disagree with the edges
-    # the edge fit's covariance: the dual fit's residuals are not noise (fit_dual)
-    return ellipse_lib.EllipseFit(fit.params, initial.covariance, initial.rms, fit.count)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    dual, _ = ellipse_lib.fit_dual_batch(pixels.astype(float), g, starts, initial=params)
+    good = (counts >= 12) & np.all(np.isfinite(dual), axis=1)
+    good[good] = np.linalg.norm(dual[good, :2] - params[good, :2], axis=1) <= 1.0
+    return np.where(good[:, None], dual, params)
 
 
+# each returns refined params (K, 5) from the edge fits (K, 5), the gradients and zones (K,)
 FITTERS = {"edges": _fit_edges, "dual": _fit_dual}
 
 
-def _fit_chain(chain: edge_lib.Chain, options: DiskOptions):
-    """Edge-point EllipseFit of one chain, or None if it is no ellipse."""
-    direct = ellipse_lib.fit_direct(chain.points)
-    if not np.all(np.isfinite(direct)):
-        return None
-    fit = ellipse_lib.refine_geometric(chain.points, direct, iterations=4)
-    if not (np.all(np.isfinite(fit.params)) and fit.rms <= options.max_fit_rms
-            and fit.params[3] >= options.min_semi_minor):
-        return None
-    return fit
+def _select_runs(starts: np.ndarray, keep: np.ndarray):
+    """(row mask (N,), starts (k+1,)) of the runs of a segmented array that `keep` (K,) keeps."""
+    counts = np.diff(starts)
+    return np.repeat(keep, counts), np.concatenate([[0], np.cumsum(counts[keep])]).astype(int)
+
+
+def _fit_chain_set(chains: edge_lib.ChainSet, options: DiskOptions):
+    """(index (k,) of the chains that are ellipses, their edge-point EllipseFits): the
+    direct fit, 4 Gauss–Newton steps on the Sampson distances, and the rms / size tests."""
+    if len(chains) == 0:
+        return np.zeros(0, int), None
+    direct = ellipse_lib.fit_direct_batch(chains.points, chains.starts)
+    finite = np.nonzero(np.all(np.isfinite(direct), axis=1))[0]
+    rows, starts = _select_runs(chains.starts, np.isin(np.arange(len(chains)), finite))
+    fits = ellipse_lib.refine_geometric_batch(chains.points[rows], starts, direct[finite],
+                                              iterations=4)
+    ok = (np.all(np.isfinite(fits.params), axis=1) & (fits.rms <= options.max_fit_rms)
+          & (fits.params[:, 3] >= options.min_semi_minor))
+    return finite[ok], ellipse_lib.EllipseFits(fits.params[ok], fits.covariances[ok],
+                                               fits.rms[ok], fits.counts[ok])
 
 
 def _radius_towards(params: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -203,11 +264,12 @@ def find_ellipses(image: np.ndarray, *, options: DiskOptions = DiskOptions()) ->
 
 
 def _ellipses_of(grads: edge_lib.Gradients, options: DiskOptions) -> Ellipses:
-    chains = edge_lib.closed_chains(grads, edge_lib.edge_map(grads, options.edges), options.edges)
-    fitted = [(c, f) for c, f in ((c, _fit_chain(c, options)) for c in chains) if f is not None]
-    if not fitted:
+    chains = edge_lib.closed_chain_set(grads, edge_lib.edge_map(grads, options.edges),
+                                       options.edges)
+    _, fits = _fit_chain_set(chains, options)
+    if fits is None or len(fits.params) == 0:
         return Ellipses(np.zeros((0, 5)), np.zeros((0, 2, 2)), np.zeros(0))
-    params = np.array([f.params for _, f in fitted])
+    params = fits.params
     # CamCal's -l refuses ellipses whose edges are closer than 7 px; a steep view (the far
     # face of CamCal's object at 60-70 degrees, a 60-degree planar grid) has whole faces
     # with 4-7 px gaps, and their centres stay good (~0.02 px rms, rig.bench_disks) once
@@ -217,13 +279,11 @@ def _ellipses_of(grads: edge_lib.Gradients, options: DiskOptions) -> Ellipses:
     keep = _edge_gaps(params, similar_size_only=True) >= floor
     # the gradient zone never reaches halfway to a neighbour (the dot included)
     zones = np.minimum(options.edges.blur_size, 0.5 * _edge_gaps(params))
-    refit = [FITTERS[options.fit](c, f, grads, zone)
-             for (c, f), zone, k in zip(fitted, zones, keep) if k]
-    if not refit:
+    if not keep.any():
         return Ellipses(np.zeros((0, 5)), np.zeros((0, 2, 2)), np.zeros(0))
-    return Ellipses(np.array([f.params for f in refit]),
-                    np.array([f.covariance[:2, :2] for f in refit]),
-                    np.array([f.rms for f in refit]))
+    refit = FITTERS[options.fit](params[keep], grads, zones[keep])
+    # the edge fit's covariance: the dual fit's residuals are not noise (fit_dual)
+    return Ellipses(refit, fits.covariances[keep][:, :2, :2], fits.rms[keep])
 
 
 # ----------------------------------------------------------------------------- lattices
@@ -239,14 +299,12 @@ class Lattice(NamedTuple):
 def _opposite_pairs(vectors: np.ndarray) -> list[tuple[int, int, float]]:
     """Pairs (a, b, residual) of neighbour vectors (K, 2) that point opposite ways, shortest
     first (residual = |a + b| / mean length)."""
-    lengths = np.linalg.norm(vectors, axis=1)
-    pairs = []
-    for a in range(len(vectors)):
-        for b in range(a + 1, len(vectors)):
-            scale = 0.5 * (lengths[a] + lengths[b])
-            residual = np.linalg.norm(vectors[a] + vectors[b]) / scale
-            if residual < 0.25:
-                pairs.append((a, b, residual))
+    lengths = np.hypot(vectors[:, 0], vectors[:, 1])
+    a, b = np.triu_indices(len(vectors), 1)
+    sums = vectors[a] + vectors[b]
+    residual = np.hypot(sums[:, 0], sums[:, 1]) / (0.5 * (lengths[a] + lengths[b]))
+    pairs = [(int(i), int(j), float(r)) for i, j, r in
+             zip(a[residual < 0.25], b[residual < 0.25], residual[residual < 0.25])]
     return sorted(pairs, key=lambda p: lengths[p[0]] + lengths[p[1]])
 
 
@@ -266,7 +324,7 @@ def _basis_of(vectors: np.ndarray, shape: np.ndarray | None = None):
     for p, (a, _, r1) in enumerate(pairs):
         for c, _, r2 in pairs[p + 1:]:
             u, v = vectors[a], vectors[c]
-            sine = abs(u[0] * v[1] - u[1] * v[0]) / (np.linalg.norm(u) * np.linalg.norm(v))
+            sine = abs(u[0] * v[1] - u[1] * v[0]) / (math.hypot(*u) * math.hypot(*v))
             if sine <= 0.3:
                 continue
             if shape is None:
@@ -293,9 +351,12 @@ _SHAPE_TOLERANCE = 0.3     # |S_i - S_j|_F; a 2:1 ellipse is 0.8 from a circle
 def _similar(k, i, sizes, shapes) -> bool:
     """True if disk k may be disk i's lattice neighbour: size within a factor e^0.5 and
     (when shapes (K, 2, 2) are given) a similar shape."""
-    if abs(np.log(sizes[k] / sizes[i])) >= 0.5:
+    if abs(math.log(sizes[k] / sizes[i])) >= 0.5:
         return False
-    return shapes is None or np.linalg.norm(shapes[k] - shapes[i]) < _SHAPE_TOLERANCE
+    if shapes is None:
+        return True
+    d = shapes[k] - shapes[i]
+    return math.sqrt(d[0, 0] ** 2 + 2 * d[0, 1] ** 2 + d[1, 1] ** 2) < _SHAPE_TOLERANCE
 
 
 def _seed_basis(centres: np.ndarray, sizes: np.ndarray, free: np.ndarray, shapes=None):
@@ -806,21 +867,24 @@ def _find_one(grads, position, step, reference, options: DiskOptions):
         return None
     local = dataclasses.replace(options.edges, low_threshold=_LOCAL_LOW * peak,
                                 high_threshold=_LOCAL_HIGH * peak)
-    edges = np.zeros(grads.magnitude.shape, np.uint8)
     sub = edge_lib.Gradients(grads.gx[window], grads.gy[window], grads.magnitude[window])
-    edges[window] = edge_lib.edge_map(sub, local)
+    chains = edge_lib.closed_chain_set(sub, edge_lib.edge_map(sub, local), local)
+    _, fits = _fit_chain_set(chains, options)
+    if fits is None:
+        return None
     size = np.sqrt(reference[2] * reference[3])
-    for chain in edge_lib.closed_chains(grads, edges, local):
-        fit = _fit_chain(chain, options)
-        if fit is None or np.linalg.norm(fit.params[:2] - position) > _COMPLETION_SLACK * step:
+    offset = np.array([window[1].start, window[0].start], float)
+    for params, covariance in zip(fits.params, fits.covariances):
+        params = np.concatenate([params[:2] + offset, params[2:]])     # window -> image
+        if np.linalg.norm(params[:2] - position) > _COMPLETION_SLACK * step:
             continue
-        if abs(np.log(np.sqrt(fit.params[2] * fit.params[3]) / size)) > 0.4 or \
-                np.linalg.norm(np.diff(ellipse_shapes(np.array([fit.params, reference])),
+        if abs(np.log(np.sqrt(params[2] * params[3]) / size)) > 0.4 or \
+                np.linalg.norm(np.diff(ellipse_shapes(np.array([params, reference])),
                                        axis=0)) > _SHAPE_TOLERANCE:
             continue
         zone = min(options.edges.blur_size, 0.25 * step)
-        fit = FITTERS[options.fit](chain, fit, grads, zone)
-        return fit.params, fit.covariance[:2, :2]
+        refined = FITTERS[options.fit](params[None], grads, np.array([zone]))[0]
+        return refined, covariance[:2, :2]
     return None
 
 

@@ -136,8 +136,8 @@ def edge_map(grads: Gradients, options: EdgeOptions) -> np.ndarray:
 def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """image (H, W) sampled at float positions x, y (P,) (clamped to the image)."""
     h, w = image.shape
-    x = np.clip(x, 0, w - 1.001)
-    y = np.clip(y, 0, h - 1.001)
+    x = np.minimum(np.maximum(x, 0), w - 1.001)     # np.clip is slower (numpy 1.24)
+    y = np.minimum(np.maximum(y, 0), h - 1.001)
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = x - x0, y - y0
     return ((1 - fy) * ((1 - fx) * image[y0, x0] + fx * image[y0, x0 + 1])
@@ -157,7 +157,7 @@ def subpixel_edges(grads: Gradients, pixels: np.ndarray):
     curvature = m_minus - 2 * m0 + m_plus
     with np.errstate(divide="ignore", invalid="ignore"):
         offset = np.where(curvature < 0, 0.5 * (m_minus - m_plus) / curvature, 0.0)
-    offset = np.clip(offset, -0.5, 0.5)
+    offset = np.minimum(np.maximum(offset, -0.5), 0.5)
     points = np.column_stack([x + offset * nx, y + offset * ny])
     return points, np.column_stack([nx, ny]), m0
 
@@ -172,22 +172,67 @@ def _is_closed(points: np.ndarray, closure_gap: float) -> bool:
     return bool(jumps.max() <= closure_gap)
 
 
-def closed_chains(grads: Gradients, edges: np.ndarray, options: EdgeOptions) -> list[Chain]:
-    """The closed chains (CamCal step b) of an edge map (H, W) uint8."""
+@dataclasses.dataclass(frozen=True)
+class ChainSet:
+    """K closed chains stored one after the other (the batched form of [Chain]): chain k
+    owns rows starts[k]:starts[k+1] of points (N, 2), pixels (N, 2) int, normals (N, 2)
+    and strength (N,) (as in Chain); starts (K+1,) int."""
+
+    points: np.ndarray
+    pixels: np.ndarray
+    normals: np.ndarray
+    strength: np.ndarray
+    starts: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.starts) - 1
+
+    def chains(self) -> list[Chain]:
+        return [Chain(self.points[a:b], self.pixels[a:b], self.normals[a:b], self.strength[a:b])
+                for a, b in zip(self.starts[:-1], self.starts[1:])]
+
+
+def _closed_runs(points: np.ndarray, counts: np.ndarray, closure_gap: float) -> np.ndarray:
+    """(K,) bool: _is_closed of every run of points (N, 2) (consecutive runs of counts (K,)
+    >= 2 rows), all at once: each run ordered by angle about its centroid, wrapped."""
+    K = len(counts)
+    seg = np.repeat(np.arange(K), counts)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    centroid = np.add.reduceat(points, starts, axis=0) / counts[:, None]
+    centred = points - centroid[seg]
+    ring = points[np.lexsort((np.arctan2(centred[:, 1], centred[:, 0]), seg))]
+    following = np.arange(1, len(ring) + 1)
+    last = starts + counts - 1
+    following[last] = starts                        # each run closes on its first point
+    jumps = np.linalg.norm(ring[following] - ring, axis=1)
+    return np.maximum.reduceat(jumps, starts) <= closure_gap
+
+
+def closed_chain_set(grads: Gradients, edges: np.ndarray, options: EdgeOptions) -> ChainSet:
+    """The closed chains (CamCal step b) of an edge map (H, W) uint8, as one ChainSet: the
+    8-connected components of at least min_chain_length pixels whose sub-pixel points go
+    all the way round (_is_closed), in label order."""
     count, labels, stats, _ = cv2.connectedComponentsWithStats(edges, connectivity=8)
-    keep = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= options.min_chain_length)[0] + 1
-    if len(keep) == 0:
-        return []
+    long_enough = np.zeros(count, bool)
+    long_enough[1:] = stats[1:, cv2.CC_STAT_AREA] >= options.min_chain_length
     ys, xs = np.nonzero(edges)
     lab = labels[ys, xs]
+    keep = long_enough[lab]
+    xs, ys, lab = xs[keep], ys[keep], lab[keep]
     order = np.argsort(lab, kind="stable")
-    xs, ys, lab = xs[order], ys[order], lab[order]
-    starts = np.searchsorted(lab, keep)
-    ends = np.searchsorted(lab, keep, side="right")
-    chains = []
-    for start, end in zip(starts, ends):
-        pixels = np.column_stack([xs[start:end], ys[start:end]])
-        points, normals, strength = subpixel_edges(grads, pixels)
-        if _is_closed(points, options.closure_gap):
-            chains.append(Chain(points, pixels, normals, strength))
-    return chains
+    pixels = np.column_stack([xs[order], ys[order]])
+    lab = lab[order]
+    kept_labels, counts = np.unique(lab, return_counts=True)
+    if len(kept_labels) == 0:
+        return ChainSet(np.zeros((0, 2)), np.zeros((0, 2), int), np.zeros((0, 2)), np.zeros(0),
+                        np.zeros(1, int))
+    points, normals, strength = subpixel_edges(grads, pixels)
+    closed = _closed_runs(points, counts, options.closure_gap)
+    rows = np.repeat(closed, counts)
+    starts = np.concatenate([[0], np.cumsum(counts[closed])]).astype(int)
+    return ChainSet(points[rows], pixels[rows], normals[rows], strength[rows], starts)
+
+
+def closed_chains(grads: Gradients, edges: np.ndarray, options: EdgeOptions) -> list[Chain]:
+    """The closed chains (CamCal step b) of an edge map (H, W) uint8."""
+    return closed_chain_set(grads, edges, options).chains()
