@@ -106,3 +106,33 @@ def test_anchors_give_a_metric_frame_without_orthogonal_pairs(inputs, tmp_path, 
     args = [a for a in args if a not in ("--anchors", str(anchors))]
     assert main(args) == EXIT_BAD_INPUT
     assert "anchor" in capsys.readouterr().err
+
+
+def test_covariance_outputs_with_anchors(inputs, tmp_path):
+    scene, paths, _ = inputs
+    clean = np.flatnonzero(~scene.outlier_tracks)[::10][:7]
+    anchors = _write(tmp_path, "anchors.vnl", "# point X Y Z\n" + "".join(
+        f"p{i} {x!r} {y!r} {z!r}\n" for i, (x, y, z) in zip(clean, scene.points[clean])))
+    out = tmp_path / "out"
+    assert main(["stratify", str(paths["tracks"]), "--segments", str(paths["segments"]),
+                 "--directions", str(paths["directions"]), "--anchors", str(anchors),
+                 "--max-draws", "60", "--covariance", "-o", str(out)]) == 0
+    rows = io.read_table(out / "euclidean-covariance.vnl", io.COVARIANCE_COLUMNS)
+    assert len(rows) == len(io.read_table(out / "euclidean-points.vnl", io.ANCHOR_COLUMNS))
+    upper = np.array([row[1:] for _, row in rows], float)
+    covariance = np.zeros((len(upper), 3, 3))
+    covariance[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]] = upper
+    covariance = covariance + np.triu(covariance, 1).transpose(0, 2, 1)
+    assert np.all(np.linalg.eigvalsh(covariance) > 0)
+    document = __import__("json").loads((out / "uncertainty.json").read_text())
+    assert document["format"] == "rigcal-stratify-uncertainty"
+    assert len(document["fundamental"]) == 4 and len(document["centre_covariance"]) == 5
+    # The estimated noise is the synthetic 0.5 px (inliers), within 20 %.
+    assert abs(document["sigma_px"] / 0.5 - 1) < 0.2
+
+
+def test_covariance_without_anchors_is_refused(inputs, tmp_path, capsys):
+    _, paths, _ = inputs
+    assert main(_args(paths, tmp_path / "out", "--covariance")) == EXIT_BAD_INPUT
+    assert "--covariance: needs --anchors" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

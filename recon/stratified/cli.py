@@ -12,8 +12,11 @@ from rigcal.cli import Command
 from rigcal.errors import InputError
 from rigcal.recon.ply import write_ply
 from rigcal.recon.stratified import io, upgrade
+from rigcal.fileio import atomic_write_json
 from rigcal.recon.stratified.pipeline import (INFINITY_METHODS, SceneConstraints,
-                                              StratifiedReconstruction, stratify)
+                                              StratifiedReconstruction, euclidean_uncertainty,
+                                              stratify)
+from rigcal.recon.stratified.uncertainty import Uncertainty
 from rigcal.recon.stratified.projective import REFINEMENTS, ProjectiveOptions
 
 EXAMPLE = ("rigcal stratify tracks.vnl --segments segments.vnl --directions directions.vnl "
@@ -51,6 +54,12 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-block-tracks", type=int,
                         default=ProjectiveOptions.min_block_tracks,
                         help="complete tracks per block of views (default %(default)s)")
+    parser.add_argument("--covariance", action="store_true",
+                        help="also write euclidean-covariance.vnl (3x3 per point) and "
+                             "uncertainty.json (F of consecutive views, camera centres): "
+                             "first-order, seed 000 §2.3; needs --anchors")
+    parser.add_argument("--sigma-px", type=float,
+                        help="image noise for --covariance (default: from the residuals)")
     parser.add_argument("--seed", type=int, default=0, help="sampler seed")
     parser.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
 
@@ -128,6 +137,20 @@ def write_outputs(folder: Path, result: StratifiedReconstruction, labels: tuple,
                        title=f"{stratum} reconstruction")
 
 
+def write_uncertainty(folder: Path, result: Uncertainty, labels: tuple) -> None:
+    """euclidean-covariance.vnl and uncertainty.json into `folder` (atomically)."""
+    io.write_covariances(folder / "euclidean-covariance.vnl", labels, result.points,
+                         comment=f"first-order covariance (m^2), image noise "
+                                 f"{result.sigma_px:.4g} px (seed 000 §2.3)")
+    atomic_write_json(folder / "uncertainty.json", {
+        "format": "rigcal-stratify-uncertainty", "version": 1,
+        "sigma_px": result.sigma_px,
+        "fundamental": [{"views": [v, v + 1], "F": F.tolist(), "covariance_F": C.tolist()}
+                        for v, (F, C) in enumerate(zip(result.fundamental,
+                                                       result.F_covariance))],
+        "centre_covariance": result.centres.tolist()})
+
+
 def _summary(result: StratifiedReconstruction) -> str:
     p = result.projective
     lines = [f"views {p.P.shape[0]}, tracks {len(p.inliers)}, inliers {int(p.inliers.sum())}, "
@@ -149,6 +172,10 @@ def _summary(result: StratifiedReconstruction) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.covariance and not args.anchors:
+        raise InputError("needs --anchors: only the anchors route's Euclidean frame is "
+                         "propagated (the orthogonality route's depends on the line "
+                         "segments' noise)", source="--covariance")
     tracks = io.read_tracks(args.tracks)
     line_input = io.read_lines(args.segments, args.directions, args.orthogonal)
     constraints = _constraints(args, tracks, line_input)
@@ -158,6 +185,9 @@ def _run(args: argparse.Namespace) -> int:
     result = stratify(tracks.pixels, constraints, options=options)
     write_outputs(Path(args.output), result, tracks.labels, line_input.lines,
                   len(line_input.line_labels))
+    if args.covariance:
+        write_uncertainty(Path(args.output), euclidean_uncertainty(
+            tracks.pixels, result, constraints, sigma_px=args.sigma_px), tracks.labels)
     print(_summary(result))
     print(f"rigcal stratify: wrote {args.output}", file=sys.stderr)
     return 0

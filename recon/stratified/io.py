@@ -181,6 +181,23 @@ def write_points(path, labels: Sequence[str], points: np.ndarray, *, comment: st
                 handle.write(f"{label} {xyz[0]:.9g} {xyz[1]:.9g} {xyz[2]:.9g}\n")
 
 
+COVARIANCE_COLUMNS = ("point", "cXX", "cXY", "cXZ", "cYY", "cYZ", "cZZ")
+
+
+def write_covariances(path, labels: Sequence[str], covariances: np.ndarray, *,
+                      comment: str) -> None:
+    """`# point cXX cXY cXZ cYY cYZ cZZ`: the upper triangle of each point's 3x3
+    covariance (covariances (N, 3, 3); rows for finite ones only), atomically."""
+    upper = np.triu_indices(3)
+    with atomic_writer(path) as handle:
+        handle.write("# " + " ".join(COVARIANCE_COLUMNS) + "\n")
+        handle.write(f"## {comment}\n")
+        for label, covariance in zip(labels, covariances):
+            if np.all(np.isfinite(covariance)):
+                handle.write(f"{label} " + " ".join(f"{v:.9g}" for v in covariance[upper])
+                             + "\n")
+
+
 def write_cameras(path, P: np.ndarray, *, comment: str) -> None:
     """`# view p11 ... p34` one 3x4 matrix per view (row-major), atomically."""
     with atomic_writer(path) as handle:

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from rigcal.errors import InputError
-from rigcal.recon.stratified import upgrade
+from rigcal.recon.stratified import uncertainty, upgrade
 from rigcal.recon.stratified.projective import (ProjectiveOptions, ProjectiveStructure,
                                                 projective_structure)
 from rigcal.recon.stratified.upgrade import ImageLines, OrthogonalityFit
@@ -209,3 +209,27 @@ def stratify(pixels, constraints: SceneConstraints, *,
         projective, infinity, ratio, plane, origin, fifth, H_affine, H_e,
         _homogeneous_points(projective, H_affine), euclidean, cameras_a, cameras_e, fit,
         method, scale)
+
+
+def euclidean_uncertainty(pixels, result: StratifiedReconstruction,
+                          constraints: SceneConstraints, *,
+                          sigma_px: float | None = None) -> uncertainty.Uncertainty:
+    """First-order covariances (seed 000 §2.3, uncertainty.py) of a result of `stratify`
+    with the anchors route: the frame's H is the anchor DLT of the estimate, times the
+    mirror and scale `stratify` chose (those taken as exact).  pixels (V, N, 2) as given
+    to stratify; sigma_px None: estimated from the bundle residuals."""
+    if result.euclidean_method != "anchors":
+        raise InputError("the covariance needs the anchors route (>= 5 anchor tracks): the "
+                         "orthogonality route's frame depends on the line segments, whose "
+                         "noise is not propagated", source="anchors")
+    usable = result.projective.inliers[constraints.anchor_tracks]
+    selected = constraints.anchor_tracks[usable]
+    xyz = constraints.anchor_xyz[usable]
+    H_dlt = upgrade.euclidean_from_anchors(result.projective.points[selected], xyz)
+    fixed = result.H_euclidean @ np.linalg.inv(H_dlt)
+    anchors_only = uncertainty.anchor_frame(xyz)
+
+    def frame(cameras, points):
+        return fixed @ anchors_only(cameras, points)
+
+    return uncertainty.propagate(pixels, result.projective, frame, selected, sigma_px=sigma_px)
