@@ -105,7 +105,8 @@ def _as_float_array(value, argument: str) -> np.ndarray:
 
 def _broadcast_rows(data: np.ndarray, data_name: str, width: int,
                     params: np.ndarray, num_params: int, model: str):
-    """Broadcasts data (..., width) with params (..., N); returns flat rows + leading shape."""
+    """Broadcasts data (..., width) with params (..., N); returns rows of data (K, width),
+    rows of params (K, N), or (1, N) when params is one vector, and the leading shape."""
     if data.ndim < 1 or data.shape[-1] != width:
         raise InputError(f"must have shape (..., {width}), got {data.shape}", source=data_name)
     if params.ndim < 1 or params.shape[-1] != num_params:
@@ -117,7 +118,10 @@ def _broadcast_rows(data: np.ndarray, data_name: str, width: int,
         raise InputError(f"leading dimensions of {data_name} {data.shape[:-1]} and params "
                          f"{params.shape[:-1]} do not broadcast", source=data_name) from None
     rows_data = np.broadcast_to(data, leading + (width,)).reshape(-1, width)
-    rows_params = np.broadcast_to(params, leading + (num_params,)).reshape(-1, num_params)
+    if params.size == num_params:  # one vector for every row: the native code shares it
+        rows_params = params.reshape(1, num_params)
+    else:
+        rows_params = np.broadcast_to(params, leading + (num_params,)).reshape(-1, num_params)
     return np.ascontiguousarray(rows_data), np.ascontiguousarray(rows_params), leading
 
 
@@ -128,7 +132,8 @@ def project(points, model: str | Model, params, *, get_gradients: bool = False):
     params  (..., N)  model parameters in registry order (model_info(model).param_names)
     Leading dimensions broadcast.  Returns pixels (..., 2), or with
     get_gradients=True a Projection(pixels, dpixels_dpoints (..., 2, 3),
-    dpixels_dparams (..., 2, N)), derivatives exact (automatic differentiation).
+    dpixels_dparams (..., 2, N)), derivatives exact (written out through the normalized
+    plane for the OpenCV models, automatic differentiation for the others).
     Points that the model cannot image (z <= 0) give NaN.
     """
     info = model_info(model)

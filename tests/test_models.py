@@ -122,6 +122,7 @@ def test_points_behind_the_camera_are_nan_not_garbage(model, rng):
                            get_gradients=True)
     assert np.all(np.isnan(result.pixels))
     assert np.all(np.isnan(result.dpixels_dparams))
+    assert np.all(np.isnan(result.dpixels_dpoints))
 
 
 # -------------------------------------------------------------------- peers --
@@ -227,6 +228,27 @@ def test_project_and_unproject_broadcast_leading_dimensions(rng):
     assert rays.shape == (5, 4, 3, 3)
     gradients = calib.project(points, "opencv8", params[:, None, :], get_gradients=True)
     assert gradients.dpixels_dparams.shape == (5, 4, 3, 2, 12)
+
+
+# The gradient path evaluates the same formulas as the plain one (a Jet's value part
+# may round a division differently: 1e-12 px is ~1e3 ulp of a 1e3 px pixel).
+SAME_PIXELS_PX = 1e-12
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_one_shared_parameter_vector_equals_one_per_row(model, rng):
+    """A single (N,) vector is passed to the native code once, not copied per row:
+    the results must be those of the same vector repeated (K, N)."""
+    params = typical_params(model, rng)
+    points = points_in_view(rng, 40)
+    shared = calib.project(points, model, params, get_gradients=True)
+    per_row = calib.project(points, model, np.tile(params, (40, 1)), get_gradients=True)
+    for ours, theirs in zip(shared, per_row):
+        assert np.array_equal(ours, theirs)
+    assert np.array_equal(calib.unproject(shared.pixels, model, params),
+                          calib.unproject(shared.pixels, model, np.tile(params, (40, 1))))
+    plain = calib.project(points, model, params)
+    assert np.max(np.abs(plain - shared.pixels)) < SAME_PIXELS_PX
 
 
 def test_unproject_fails_cleanly_outside_the_one_to_one_region():

@@ -1,6 +1,7 @@
 // Python bindings of the camera-model registry: rigcal.calib._native.
 // Shapes are validated in Python (calib/models.py); here arrays arrive
-// flattened and C-contiguous: points (K, 3), params (K, N), pixels (K, 2).
+// flattened and C-contiguous: points (K, 3), pixels (K, 2), params (K, N) or
+// (1, N), one parameter vector shared by every row (not copied K times).
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
@@ -41,14 +42,22 @@ void CheckRows(const Array& a, py::ssize_t cols, const char* what) {
                                 std::to_string(cols) + ")");
 }
 
+// Distance between consecutive rows of params (K, N), or 0 for (1, N): one vector for all rows.
+py::ssize_t ParamsStride(const Array& params, py::ssize_t rows, const char* data_name) {
+  if (params.shape(0) == 1) return 0;
+  if (params.shape(0) != rows)
+    throw std::invalid_argument(std::string(data_name) +
+                                " and params must have the same number of rows (or params one)");
+  return params.shape(1);
+}
+
 template <class Model>
 py::tuple ProjectBatch(const Array& points, const Array& params, bool with_gradients) {
   constexpr int kN = Model::kNumParams;
   CheckRows(points, 3, "points");
   CheckRows(params, kN, "params");
-  if (points.shape(0) != params.shape(0))
-    throw std::invalid_argument("points and params must have the same number of rows");
   const py::ssize_t count = points.shape(0);
+  const py::ssize_t params_stride = ParamsStride(params, count, "points");
   Array pixels({count, py::ssize_t{2}});
   Array dpoint = with_gradients ? Array({count, py::ssize_t{2}, py::ssize_t{3}}) : Array();
   Array dparams = with_gradients ? Array({count, py::ssize_t{2}, py::ssize_t{kN}}) : Array();
@@ -60,8 +69,8 @@ py::tuple ProjectBatch(const Array& points, const Array& params, bool with_gradi
   {
     py::gil_scoped_release release;
     for (py::ssize_t k = 0; k < count; ++k)
-      ProjectWithJacobians<Model>(p + kN * k, x + 3 * k, u + 2 * k, jx ? jx + 6 * k : nullptr,
-                                  jp ? jp + 2 * kN * k : nullptr);
+      ProjectWithJacobians<Model>(p + params_stride * k, x + 3 * k, u + 2 * k,
+                                  jx ? jx + 6 * k : nullptr, jp ? jp + 2 * kN * k : nullptr);
   }
   if (with_gradients) return py::make_tuple(pixels, dpoint, dparams);
   return py::make_tuple(pixels);
@@ -72,16 +81,16 @@ Array UnprojectBatch(const Array& pixels, const Array& params) {
   constexpr int kN = Model::kNumParams;
   CheckRows(pixels, 2, "pixels");
   CheckRows(params, kN, "params");
-  if (pixels.shape(0) != params.shape(0))
-    throw std::invalid_argument("pixels and params must have the same number of rows");
   const py::ssize_t count = pixels.shape(0);
+  const py::ssize_t params_stride = ParamsStride(params, count, "pixels");
   Array points({count, py::ssize_t{3}});
   const double* p = params.data();
   const double* u = pixels.data();
   double* x = points.mutable_data();
   {
     py::gil_scoped_release release;
-    for (py::ssize_t k = 0; k < count; ++k) Unproject<Model>(p + kN * k, u + 2 * k, x + 3 * k);
+    for (py::ssize_t k = 0; k < count; ++k)
+      Unproject<Model>(p + params_stride * k, u + 2 * k, x + 3 * k);
   }
   return points;
 }

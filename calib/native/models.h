@@ -16,7 +16,9 @@
 //   template <T> bool Project(const T* params, const T* point, T* pixel)
 // Project is templated so that ceres::Jet gives exact derivatives.  Models of
 // the form "pinhole after a normalized-plane distortion" derive from
-// detail::NormalizedDistortionModel and provide Distort instead.
+// detail::NormalizedDistortionModel and provide Distort instead, and may add
+// DistortionJacobians (analytic derivatives of Distort; projection.h uses a
+// Jet over x, y and the coefficients when a model has none).
 #pragma once
 
 #include <array>
@@ -378,6 +380,49 @@ struct OpenCvDistortion {
       *yd = *yd + d[10] * r2 + d[11] * r4;
     }
   }
+
+  // The derivatives of (xd, yd) above, written out (projection with gradients needs
+  // them for every point; a Jet over x, y and 12 coefficients costs ~3x more):
+  //   dxy    (2x2, row major)  d(xd, yd)/d(x, y)
+  //   dcoeff (2xN, row major)  d(xd, yd)/d(k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4]]])
+  // With num = 1 + k1 r2 + k2 r4 + k3 r6, den = 1 + k4 r2 + k5 r4 + k6 r6:
+  //   d radial/d r2 = (num' - radial den') / den,  d r2/d(x, y) = (2x, 2y),
+  //   d xd/d k_i = x r^(2i)/den (numerator), -x radial r^(2i)/den (denominator).
+  void Jacobians(const double* d, double x, double y, double* dxy, double* dcoeff) const {
+    const double r2 = x * x + y * y, r4 = r2 * r2, r6 = r4 * r2;
+    double num = 1.0 + d[0] * r2 + d[1] * r4, dnum = d[0] + 2.0 * d[1] * r2;
+    if constexpr (kHasK3) num += d[4] * r6, dnum += 3.0 * d[4] * r4;
+    double den = 1.0, dden = 0.0;
+    if constexpr (kHasRational) {
+      den += d[5] * r2 + d[6] * r4 + d[7] * r6;
+      dden = d[5] + 2.0 * d[6] * r2 + 3.0 * d[7] * r4;
+    }
+    const double radial = num / den, dradial = (dnum - radial * dden) / den;
+    const double p1 = d[2], p2 = d[3];
+    double gx = x * dradial, gy = y * dradial;  // d(xd, yd)/d r2 from radial + thin prism
+    if constexpr (kHasThinPrism) gx += d[8] + 2.0 * d[9] * r2, gy += d[10] + 2.0 * d[11] * r2;
+    dxy[0] = radial + 2.0 * x * gx + 2.0 * p1 * y + 6.0 * p2 * x;
+    dxy[1] = 2.0 * y * gx + 2.0 * p1 * x + 2.0 * p2 * y;
+    dxy[2] = 2.0 * x * gy + 2.0 * p1 * x + 2.0 * p2 * y;
+    dxy[3] = radial + 2.0 * y * gy + 6.0 * p1 * y + 2.0 * p2 * x;
+    double* du = dcoeff;
+    double* dv = dcoeff + kNumDistortion;
+    const double xd_num = x / den, yd_num = y / den;
+    du[0] = xd_num * r2, dv[0] = yd_num * r2;
+    du[1] = xd_num * r4, dv[1] = yd_num * r4;
+    du[2] = 2.0 * x * y, dv[2] = r2 + 2.0 * y * y;
+    du[3] = r2 + 2.0 * x * x, dv[3] = 2.0 * x * y;
+    if constexpr (kHasK3) du[4] = xd_num * r6, dv[4] = yd_num * r6;
+    if constexpr (kHasRational) {
+      const double powers[3] = {r2, r4, r6};
+      for (int i = 0; i < 3; ++i)
+        du[5 + i] = -xd_num * radial * powers[i], dv[5 + i] = -yd_num * radial * powers[i];
+    }
+    if constexpr (kHasThinPrism) {
+      du[8] = r2, du[9] = r4, du[10] = 0.0, du[11] = 0.0;
+      dv[8] = 0.0, dv[9] = 0.0, dv[10] = r2, dv[11] = r4;
+    }
+  }
 };
 
 #define RIGCAL_OPENCV_MODEL(STRUCT, N, NAME, MRCAL, ...)                                    \
@@ -397,6 +442,11 @@ struct OpenCvDistortion {
     template <typename T>                                                                   \
     static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {                 \
       OpenCvDistortion<N>{}(d, x, y, xd, yd);                                               \
+    }                                                                                       \
+    /* analytic d(xd, yd)/d(x, y) (2x2) and /d(coefficients) (2xN), see projection.h */   \
+    static void DistortionJacobians(const double* d, double x, double y, double* dxy,      \
+                                    double* dcoeff) {                                       \
+      OpenCvDistortion<N>{}.Jacobians(d, x, y, dxy, dcoeff);                                \
     }                                                                                       \
   };
 
