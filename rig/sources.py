@@ -1,12 +1,16 @@
-"""Readers that turn inputs into RigObservations, converting at the boundary.
+r"""Readers that turn inputs into RigObservations, converting at the boundary.
 
 - a session folder written by `rigcal render` (observations.json: noisy truth),
 - one folder of rigcal-detections files per camera (`rigcal detect`), positions
   matched across cameras by the image name's stem (e.g. pos003.png -> "pos003"),
+  or by a position key: a regular expression whose first group names the position
+  (e.g. `(\d+)\.png$` pairs left01.png with right01.png as "01"),
 - mrcal's corners.vnl with mrcal-calibrate-cameras' object options (rigcal.calib.corners).
 """
 from __future__ import annotations
 
+import argparse
+import re
 from pathlib import Path
 from typing import Sequence
 
@@ -73,33 +77,83 @@ def _stem(image: str) -> str:
     return Path(image).name.split(".")[0]
 
 
+def position_key_function(position_key: str | None):
+    """The function image name -> position name: the stem when position_key is None,
+    else the first group of the regular expression position_key, searched in the image's
+    file name (no directory).  Raises InputError for an invalid or group-less regex."""
+    if position_key is None:
+        return _stem
+    try:
+        pattern = re.compile(position_key)
+    except re.error as exc:
+        raise InputError(f"is not a regular expression ({exc})",
+                         source="--position-key") from None
+    if pattern.groups < 1:
+        raise InputError(f"{position_key!r} has no group: its first group (...) must name "
+                         "the position, e.g. '(\\d+)\\.png$'", source="--position-key")
+
+    def key(image: str) -> str | None:
+        match = pattern.search(Path(image).name)
+        return None if match is None else match.group(1)
+
+    return key
+
+
+def add_position_key_argument(parser: argparse.ArgumentParser) -> None:
+    """Adds --position-key REGEX (for from_detections' position_key) to a command's parser."""
+    parser.add_argument(
+        "--position-key", metavar="REGEX", default=None,
+        help="(--detections) pair the cameras' images by the first group of REGEX searched "
+             "in each image's file name, e.g. '(\\d+)\\.png$' pairs left01.png with "
+             "right01.png (default: the file name's stem)")
+
+
+def _detections_by_position(folder: Path, key) -> dict:
+    """Position name -> Detections of one camera's folder; every image must have a key,
+    and a different one."""
+    files = sorted(folder.glob("*.json"))
+    if not files:
+        raise InputError("holds no detection files (*.json)", source=str(folder))
+    by_position: dict = {}
+    for path in files:
+        detections = read_detections(path)
+        position = key(detections.image)
+        if position is None:
+            raise InputError(f"image {Path(detections.image).name!r} does not match the "
+                             "position key (--position-key)", source=str(path))
+        if position in by_position:
+            raise InputError(f"image {Path(detections.image).name!r} has position "
+                             f"{position!r}, as {Path(by_position[position].image).name!r} "
+                             "does: the position key must tell a camera's images apart",
+                             source=str(path))
+        by_position[position] = detections
+    return by_position
+
+
 def from_detections(folders: Sequence[str | Path], *, target: str | Path,
-                    models: Sequence[str]) -> RigObservations:
-    """One folder of rigcal-detections files per camera; positions matched by image stem."""
+                    models: Sequence[str], position_key: str | None = None) -> RigObservations:
+    """One folder of rigcal-detections files per camera; positions matched across cameras
+    by image stem, or by position_key (see position_key_function)."""
     spec = resolve_spec(target)
     ids = spec.point_ids()
     index_of = {int(i): k for k, i in enumerate(ids)}
-    per_camera, sizes = [], []
-    for folder in folders:
-        files = sorted(Path(folder).glob("*.json"))
-        if not files:
-            raise InputError("holds no detection files (*.json)", source=str(folder))
-        detections = {_stem(d.image): d for d in map(read_detections, files)}
-        per_camera.append(detections)
-        sizes.append(next(iter(detections.values())).image_size)
-    stems = sorted(set().union(*per_camera))
-    pixels = np.full((len(folders), len(stems), len(ids), 2), np.nan)
+    key = position_key_function(position_key)
+    per_camera = [_detections_by_position(Path(folder), key) for folder in folders]
+    sizes = [next(iter(detections.values())).image_size for detections in per_camera]
+    positions = sorted(set().union(*per_camera))
+    pixels = np.full((len(folders), len(positions), len(ids), 2), np.nan)
     for c, detections in enumerate(per_camera):
-        for j, stem in enumerate(stems):
-            if stem in detections:
-                points = detections[stem].points
+        for j, position in enumerate(positions):
+            if position in detections:
+                points = detections[position].points
                 rows = [index_of[int(i)] for i in points.ids if int(i) in index_of]
                 keep = [int(i) in index_of for i in points.ids]
                 pixels[c, j, rows] = points.pixels[keep]
     return RigObservations(spec.points(), pixels,
                            tuple(_models_for(len(folders), models, ["opencv5"] * len(folders))),
                            tuple(tuple(s) for s in sizes),
-                           tuple(Path(f).name for f in folders), tuple(stems), spec.circles())
+                           tuple(Path(f).name for f in folders), tuple(positions),
+                           spec.circles())
 
 
 def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float,

@@ -1,6 +1,8 @@
 """Inputs of rig calibration: mrcal corners.vnl, detection folders, sessions."""
 from __future__ import annotations
 
+import argparse
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +12,9 @@ from rigcal.calib import poses
 from rigcal.errors import FileFormatError, InputError
 from rigcal.rig import sources
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
+from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, target_info,
+                                       write_detections)
+from rigcal.targets.spec import resolve_spec
 
 WIDTH_N, HEIGHT_N, SPACING = 10, 7, 0.03
 SIZE = (1280, 1024)
@@ -110,3 +115,71 @@ def test_robust_rig_calibration_rejects_and_reports_outliers(tmp_path, rng):
     assert outliers.sum() == 2
     # Inlier RMS back at the noise level (0.2 px per coordinate -> ~0.28 px per point).
     assert result.bundle.rms_px < 0.35
+
+
+# ------------------------------------------------ detection folders, position keys --
+
+def write_detection_folders(tmp_path, names_per_camera):
+    """One folder per camera of synthetic chessboard_9x6 detections (exact pixels of a
+    fronto-parallel board, shifted per camera and per image), named as given; returns
+    the folders and the pixels written {(camera, image name): (P, 2)}."""
+    spec = resolve_spec("chessboard_9x6")
+    written, folders = {}, []
+    for c, names in enumerate(names_per_camera):
+        folder = tmp_path / f"cam{c}"
+        folder.mkdir()
+        for k, name in enumerate(names):
+            pixels = 100.0 + 1000.0 * spec.points()[:, :2] + [7.0 * c, 3.0 * k]
+            written[c, name] = pixels
+            write_detections(folder / f"{Path(name).stem}.json", Detections(
+                name, "0" * 64, SIZE, target_info(spec), DetectorInfo("synthetic", "1", {}),
+                PointSet(spec.point_ids(), pixels)))
+        folders.append(folder)
+    return folders, written
+
+
+def test_detection_folders_pair_by_stem_by_default(tmp_path):
+    folders, written = write_detection_folders(
+        tmp_path, [["pos01.png", "pos02.png"], ["pos02.png", "pos01.png", "pos03.png"]])
+    data = sources.from_detections(folders, target="chessboard_9x6", models=["opencv5"])
+    assert data.position_names == ("pos01", "pos02", "pos03")
+    assert np.array_equal(data.pixels[1, 0], written[1, "pos01.png"])
+    assert np.all(np.isnan(data.pixels[0, 2]))  # camera 0 did not see pos03
+
+
+def test_position_key_pairs_left01_with_right01(tmp_path):
+    folders, written = write_detection_folders(
+        tmp_path, [["left01.png", "left02.png"], ["right02.png", "right01.png"]])
+    # By stem nothing pairs: four positions, each seen by one camera.
+    by_stem = sources.from_detections(folders, target="chessboard_9x6", models=["opencv5"])
+    assert len(by_stem.position_names) == 4
+    data = sources.from_detections(folders, target="chessboard_9x6", models=["opencv5"],
+                                   position_key=r"(\d+)\.png$")
+    assert data.position_names == ("01", "02")
+    for c, side in enumerate(("left", "right")):
+        for j, position in enumerate(("01", "02")):
+            assert np.array_equal(data.pixels[c, j], written[c, f"{side}{position}.png"])
+
+
+@pytest.mark.parametrize("names, key, message, source", [
+    ([["left01.png"], ["right01.png", "right-extra.png"]], r"(\d+)\.png$",
+     "'right-extra.png' does not match the position key", "cam1/right-extra.json"),
+    ([["left01.png"], ["right01.png"]], r"\d+", "has no group", "--position-key"),
+    ([["left01.png"], ["right01.png"]], r"(\d+", "not a regular expression", "--position-key"),
+    ([["a1.png", "b1.png"], ["right01.png"]], r"(\d)\.png$",
+     "must tell a camera's images apart", "cam0/b1.json"),
+])
+def test_position_key_bad_inputs_name_the_file_or_option(tmp_path, names, key, message,
+                                                         source):
+    folders, _ = write_detection_folders(tmp_path, names)
+    with pytest.raises(InputError, match=message) as info:
+        sources.from_detections(folders, target="chessboard_9x6", models=["opencv5"],
+                                position_key=key)
+    assert info.value.source == (source if source.startswith("--") else str(tmp_path / source))
+
+
+def test_position_key_option_reaches_the_parser():
+    parser = argparse.ArgumentParser()
+    sources.add_position_key_argument(parser)
+    assert parser.parse_args(["--position-key", r"(\d+)"]).position_key == r"(\d+)"
+    assert parser.parse_args([]).position_key is None
