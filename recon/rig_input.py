@@ -69,10 +69,11 @@ def load_rig(paths: Sequence[str | os.PathLike]) -> CameraRig:
 
 def rig_covariance_from_calibration(path: str | os.PathLike,
                                     rig: CameraRig) -> ParameterCovariance:
-    """The rig's parameter uncertainty from a rigcal-calibration summary (`rigcal rig`
-    writes params_std and cam_from_rig_std per camera) as a diagonal
-    ParameterCovariance in calib.bundle's labels and tangent convention.  The summary
-    keeps standard deviations only, so correlations between parameters are lost."""
+    """The rig's parameter uncertainty from a rigcal-calibration summary, as a
+    ParameterCovariance in calib.bundle's labels and tangent convention: the full
+    joint matrix of its `covariance` field when present (`rigcal rig` writes it with
+    LM/SLM), otherwise a diagonal from params_std and cam_from_rig_std per camera
+    (older files: the correlations between parameters are then lost)."""
     path = str(path)
     document = read_json(path)
     if not isinstance(document, dict) or document.get("format") != "rigcal-calibration":
@@ -97,6 +98,8 @@ def rig_covariance_from_calibration(path: str | os.PathLike,
                 if value is not None:
                     labels.append(ParameterLabel(block, index, name))
                     variances.append(float(value)**2)
+    if document.get("covariance") is not None:  # after the per-camera checks above
+        return _full_covariance(document["covariance"], rig, path)
     return ParameterCovariance(np.diag(variances).reshape(len(labels), len(labels)),
                                tuple(labels))
 
@@ -114,3 +117,62 @@ def _std_values(entry: dict, key: str, path: str, field: str, kind: type) -> lis
             raise FileFormatError(f"must hold non-negative numbers or null, got {v!r}",
                                   source=path, field=f"{field}.{key}")
     return values
+
+
+def _full_covariance(value, rig: CameraRig, path: str) -> ParameterCovariance:
+    """The `covariance` field {parameters: [{block, camera, name}] (F,), matrix (F, F)}
+    checked against the rig (labels, shape, symmetry, non-negative diagonal)."""
+    if not isinstance(value, dict):
+        raise FileFormatError("must be an object {parameters, matrix}", source=path,
+                              field="covariance")
+    labels = _covariance_labels(value.get("parameters"), rig, path)
+    try:
+        matrix = np.asarray(value.get("matrix"), dtype=float)
+    except (TypeError, ValueError):
+        raise FileFormatError("must be a square matrix of numbers", source=path,
+                              field="covariance.matrix") from None
+    size = len(labels)
+    if matrix.shape != (size, size) or not np.all(np.isfinite(matrix)):
+        raise FileFormatError(f"must be a finite {size}x{size} matrix (one row per "
+                              f"parameter), got shape {matrix.shape}", source=path,
+                              field="covariance.matrix")
+    scale = max(float(np.max(np.abs(matrix))), np.finfo(float).tiny) if size else 1.0
+    # JSON round-trips doubles exactly; 1e-9 relative allows other writers' rounding.
+    if np.max(np.abs(matrix - matrix.T), initial=0.0) > 1e-9 * scale or np.any(np.diag(matrix) < 0):
+        raise FileFormatError("must be symmetric with a non-negative diagonal", source=path,
+                              field="covariance.matrix")
+    return ParameterCovariance(matrix, tuple(labels))
+
+
+_BLOCK_NAMES = {"intrinsics": lambda camera: model_info(camera.model).param_names,
+                "cam_from_rig": lambda camera: POSE_TANGENT_NAMES}
+
+
+def _covariance_labels(value, rig: CameraRig, path: str) -> list[ParameterLabel]:
+    """ParameterLabel per row from [{block, camera, name}], each checked against the rig."""
+    if not isinstance(value, list):
+        raise FileFormatError("must be a list of {block, camera, name}", source=path,
+                              field="covariance.parameters")
+    labels = []
+    for row, entry in enumerate(value):
+        field = f"covariance.parameters[{row}]"
+        if not isinstance(entry, dict):
+            raise FileFormatError("must be an object {block, camera, name}", source=path,
+                                  field=field)
+        block, camera, name = entry.get("block"), entry.get("camera"), entry.get("name")
+        if block not in _BLOCK_NAMES:
+            raise FileFormatError(f"block must be one of {', '.join(_BLOCK_NAMES)}, got "
+                                  f"{block!r}", source=path, field=f"{field}.block")
+        if isinstance(camera, bool) or not isinstance(camera, int) or not \
+                0 <= camera < len(rig.cameras):
+            raise FileFormatError(f"camera must be an index in [0, {len(rig.cameras)}), got "
+                                  f"{camera!r}", source=path, field=f"{field}.camera")
+        if name not in _BLOCK_NAMES[block](rig.cameras[camera]):
+            raise FileFormatError(f"{name!r} is not a {block} parameter of camera "
+                                  f"{rig.cameras[camera].name!r}", source=path,
+                                  field=f"{field}.name")
+        labels.append(ParameterLabel(block, camera, name))
+    if len(set(labels)) != len(labels):
+        raise FileFormatError("lists a parameter twice", source=path,
+                              field="covariance.parameters")
+    return labels

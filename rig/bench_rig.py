@@ -65,7 +65,7 @@ import numpy as np
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.convert import projection_difference
-from rigcal.calib.models import project
+from rigcal.calib.models import model_info, project
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations, from_arrays
@@ -192,16 +192,20 @@ def _observe(intrinsics, cam_from_mount: poses.Pose, mount_from_target: poses.Po
     return np.where(inside[..., None], pixels, np.nan)
 
 
-def make_scene(*, cameras: int, positions: int, seed: int) -> RigScene:
+def make_scene(*, cameras: int, positions: int, seed: int,
+               noise_seed: int | None = None) -> RigScene:
     """A seeded RigScene of `cameras` cameras, `positions` calibration positions and
     held_out_count(positions) held-out ones; every position is seen by two cameras
-    or more (drawn again otherwise).  Truth and noise come from separate generators."""
+    or more (drawn again otherwise).  Truth and noise come from separate generators
+    (the noise's seed is seed + 10000 unless `noise_seed` is given: the same rig with
+    other noise)."""
     if not isinstance(cameras, (int, np.integer)) or cameras < 2:
         raise InputError(f"a rig needs at least 2 cameras, got {cameras!r}", source="cameras")
     if not isinstance(positions, (int, np.integer)) or positions < 3:
         raise InputError(f"a planar target needs at least 3 positions, got {positions!r}",
                          source="positions")
-    truth_rng, noise_rng = np.random.default_rng(seed), np.random.default_rng(seed + 10_000)
+    truth_rng = np.random.default_rng(seed)
+    noise_rng = np.random.default_rng(seed + 10_000 if noise_seed is None else noise_seed)
     intrinsics, cam_from_mount = _true_rig(truth_rng, cameras)
     points = board_points()
     middle_x = BASELINE_M * (cameras - 1) / 2
@@ -502,6 +506,83 @@ def accuracy(scene: RigScene, solution: Solution) -> Accuracy:
                     1e3 * float(np.mean(held_out_distances(scene, solution))))
 
 
+# -------------------------------------------------- covariance consistency --
+
+class CovarianceConsistency(NamedTuple):
+    """SLM's reported covariance against its actual errors over noise seeds (one rig).
+
+    nees            (S,) normalized estimation error squared e^T Σ^-1 e per seed, e the
+                    error of every free camera parameter (intrinsics, cam_from_rig tangent)
+    dof             F, the number of those parameters: E[nees] = F if Σ is right
+    z_squared       (F,) mean over seeds of (e_i / σ_i)^2 per parameter (1 if right)
+    labels          (F,) "cam<c>.<name>" of each parameter
+    """
+
+    nees: np.ndarray
+    dof: int
+    z_squared: np.ndarray
+    labels: tuple[str, ...]
+
+    @property
+    def mean_nees_per_dof(self) -> float:
+        return float(np.mean(self.nees) / self.dof)
+
+
+def parameter_errors(scene: RigScene, bundle) -> np.ndarray:
+    """(F,) estimate - truth of the bundle's covariance rows (bundle.covariance.labels):
+    intrinsics by difference, cam_from_rig in its tangent (w = log(R_est R_true^T), rad,
+    the left perturbation of calib.bundle; t_est - t_true, m)."""
+    names = {"rx": 0, "ry": 1, "rz": 2, "tx": 3, "ty": 4, "tz": 5}
+    errors = []
+    for label in bundle.covariance.labels:
+        c = label.index
+        if label.block == "intrinsics":
+            k = model_info(MODEL).param_names.index(label.name)
+            errors.append(bundle.intrinsics[c][k] - scene.intrinsics[c, k])
+            continue
+        R = bundle.cam_from_rig.R[c] @ scene.R_cam_from_rig[c].T
+        tangent = np.concatenate([poses.rotvec_from_matrix(R),
+                                  bundle.cam_from_rig.t[c] - scene.t_cam_from_rig[c]])
+        errors.append(tangent[names[label.name]])
+    return np.asarray(errors)
+
+
+def covariance_consistency(*, cameras: int, positions: int, seeds: int,
+                           truth_seed: int = 1) -> CovarianceConsistency:
+    """INITIAL + SLM with covariance on the rig of make_scene(truth_seed) under `seeds`
+    independent noise draws (noise seeds 0 .. seeds-1): NEES and per-parameter z^2."""
+    from rigcal.rig.calibrate import RigOptions, initial, refine
+
+    if not isinstance(seeds, (int, np.integer)) or seeds < 2:
+        raise InputError(f"needs at least 2 seeds, got {seeds!r}", source="seeds")
+    options = RigOptions(method="SLM", compute_covariance=True)
+    nees, z_squared, labels = [], [], None
+    for noise_seed in range(seeds):
+        scene = make_scene(cameras=cameras, positions=positions, seed=truth_seed,
+                           noise_seed=noise_seed)
+        data = scene.calibration_data()
+        bundle = refine(data, initial(data, options), vary_motion=True, options=options).bundle
+        if bundle.covariance is None:
+            raise InputError(f"noise seed {noise_seed}: no covariance "
+                             f"({bundle.covariance_status})", source="scene")
+        error, matrix = parameter_errors(scene, bundle), bundle.covariance.matrix
+        nees.append(float(error @ np.linalg.solve(matrix, error)))
+        z_squared.append(error ** 2 / np.diag(matrix))
+        labels = tuple(f"cam{label.index}.{label.name}" for label in bundle.covariance.labels)
+    return CovarianceConsistency(np.array(nees), len(labels), np.mean(z_squared, axis=0), labels)
+
+
+def consistency_report(result: CovarianceConsistency, *, cameras: int, positions: int) -> str:
+    """Markdown: NEES over seeds and the worst per-parameter z^2."""
+    worst = np.argsort(result.z_squared)[::-1][:3]
+    low, high = np.percentile(result.nees, [5, 95])
+    return (f"C={cameras}, M={positions}, {len(result.nees)} noise seeds, F={result.dof} "
+            f"camera parameters: mean NEES / F = {result.mean_nees_per_dof:.3f} "
+            f"(1 if the covariance is right; 5-95 % of NEES {low:.1f}-{high:.1f}); "
+            "largest mean z^2: " + ", ".join(f"{result.labels[k]} {result.z_squared[k]:.2f}"
+                                             for k in worst) + "\n")
+
+
 # ------------------------------------------------------------------- cases --
 
 @dataclasses.dataclass(frozen=True)
@@ -741,10 +822,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="skip OpenCV for larger M (default %(default)s)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--consistency", type=int, metavar="SEEDS",
+                        help="instead: SLM's covariance vs its errors over SEEDS noise draws "
+                        "of one rig (--cameras, --positions; default 2 x 10)")
     parser.add_argument("--worker", choices=sorted(SOLVERS), help=argparse.SUPPRESS)
     parser.add_argument("--cameras", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--positions", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.consistency:
+        cameras, positions = args.cameras or 2, args.positions or 10
+        print(consistency_report(covariance_consistency(
+            cameras=cameras, positions=positions, seeds=args.consistency,
+            truth_seed=args.seed), cameras=cameras, positions=positions), end="")
+        return 0
     if args.worker:  # one (tool, case), its CaseResult as JSON on the last line
         result = run_case(args.worker, cameras=args.cameras, positions=args.positions,
                           seed=args.seed, repeats=args.repeats)

@@ -42,8 +42,22 @@ def calibration_document(result: RigCalibration) -> dict:
             "iterations": bundle.iterations, "termination": bundle.termination,
             "linear_solver": bundle.linear_solver, "outliers": int(bundle.outliers.sum()),
             "covariance": bundle.covariance_status},
+        "covariance": covariance_document(result),
         "warnings": list(result.warnings),
     }
+
+
+def covariance_document(result: RigCalibration) -> dict | None:
+    """The joint covariance of the free rig parameters (intrinsics and cam_from_rig of
+    every camera; the motion marginalized out), None when not computed.  `parameters`
+    labels the rows (F,) in calib.bundle's order; `matrix` (F, F) is in the units of
+    cam_from_rig_std_units for pose rows and the model's units for intrinsics."""
+    covariance = None if result.bundle is None else result.bundle.covariance
+    if covariance is None:
+        return None
+    return {"parameters": [{"block": label.block, "camera": int(label.index),
+                            "name": label.name} for label in covariance.labels],
+            "matrix": covariance.matrix.tolist()}
 
 
 def _load(args: argparse.Namespace):

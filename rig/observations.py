@@ -7,6 +7,7 @@ just NaN.  Constructors convert every input format at the boundary.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Sequence
 
 import numpy as np
@@ -67,7 +68,7 @@ class RigObservations:
         pixels = pixels.copy()
         pixels[~np.all(np.isfinite(pixels), axis=-1)] = np.nan  # one NaN -> both NaN
         object.__setattr__(self, "target_points", points)
-        object.__setattr__(self, "pixels", pixels)
+        object.__setattr__(self, "pixels", _read_only(pixels))  # seen is cached from it
         object.__setattr__(self, "models", tuple(self.models))
         object.__setattr__(self, "image_sizes", tuple(tuple(int(v) for v in s)
                                                      for s in self.image_sizes))
@@ -82,15 +83,17 @@ class RigObservations:
     def num_positions(self) -> int:
         return self.pixels.shape[1]
 
-    @property
+    # seen and usable_views are computed once (read-only): INITIAL asks for them per
+    # position, which recomputed over all (C, M, P) was O(M^2) (12 s at C=8, M=1000).
+    @functools.cached_property
     def seen(self) -> np.ndarray:
-        """(C, M, P) bool."""
-        return np.isfinite(self.pixels[..., 0])
+        """(C, M, P) bool, read-only."""
+        return _read_only(np.isfinite(self.pixels[..., 0]))
 
-    @property
+    @functools.cached_property
     def usable_views(self) -> np.ndarray:
-        """(C, M) bool: the view has at least MIN_POINTS_PER_VIEW points."""
-        return self.seen.sum(axis=2) >= MIN_POINTS_PER_VIEW
+        """(C, M) bool, read-only: the view has at least MIN_POINTS_PER_VIEW points."""
+        return _read_only(self.seen.sum(axis=2) >= MIN_POINTS_PER_VIEW)
 
     @property
     def planar(self) -> bool:
@@ -115,6 +118,11 @@ class RigObservations:
         camera, position, point = np.nonzero(self.seen)
         return Observations(camera, position, point, self.pixels[camera, position, point],
                             weights)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
 
 
 def from_arrays(target_points, pixels, *, models: Sequence[str],

@@ -335,8 +335,7 @@ class CompressedViewCost final : public ceres::CostFunction {
  public:
   static constexpr int kN = Model::kNumParams;
   static constexpr int kCols = kN + 2 * kPoseSize;  // J's ambient columns
-  using Square = Eigen::Matrix<double, kCols + 1, kCols + 1>;
-  using RowMajorSquare = Eigen::Matrix<double, kCols + 1, kCols + 1, Eigen::RowMajor>;
+  using RowMajorMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 
   explicit CompressedViewCost(std::unique_ptr<ViewReprojectionCost<Model>> view)
       : view_(std::move(view)) {
@@ -347,7 +346,7 @@ class CompressedViewCost final : public ceres::CostFunction {
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
     const int rows = view_->num_residuals();
-    Eigen::Matrix<double, Eigen::Dynamic, kCols + 1, Eigen::RowMajor> A(rows, kCols + 1);
+    RowMajorMatrix A;  // [J r] of the requested blocks, filled row by row
     std::vector<double> r(rows), J0(rows * kN), J1(rows * kPoseSize), J2(rows * kPoseSize);
     const bool any_jacobian =
         jacobians != nullptr && (jacobians[0] || jacobians[1] || jacobians[2]);
@@ -359,19 +358,34 @@ class CompressedViewCost final : public ceres::CostFunction {
       residuals[kCols] = Eigen::Map<const Eigen::VectorXd>(r.data(), rows).norm();
       return true;
     }
-    for (int i = 0; i < rows; ++i) {
-      std::copy_n(&J0[i * kN], kN, &A(i, 0));
-      std::copy_n(&J1[i * kPoseSize], kPoseSize, &A(i, kN));
-      std::copy_n(&J2[i * kPoseSize], kPoseSize, &A(i, kN + kPoseSize));
-      A(i, kCols) = r[i];
+    // Only the blocks Ceres asks for enter the QR (a constant camera pose — the
+    // reference camera, or a single-camera bundle — drops 7 of its kCols columns;
+    // the QR costs ~2 rows x columns^2): R^T R is A^T A restricted to them.
+    const int sizes[3] = {kN, kPoseSize, kPoseSize};
+    const double* blocks[3] = {J0.data(), J1.data(), J2.data()};
+    int offsets[3], cols = 0;
+    for (int b = 0; b < 3; ++b) {
+      offsets[b] = cols;
+      if (jacobians[b]) cols += sizes[b];
     }
-    const RowMajorSquare R = SquareRootFactor(A);  // rows are copied out below
-    for (int i = 0; i <= kCols; ++i) {
-      residuals[i] = R(i, kCols);
-      if (jacobians[0]) std::copy_n(&R(i, 0), kN, jacobians[0] + i * kN);
-      if (jacobians[1]) std::copy_n(&R(i, kN), kPoseSize, jacobians[1] + i * kPoseSize);
-      if (jacobians[2])
-        std::copy_n(&R(i, kN + kPoseSize), kPoseSize, jacobians[2] + i * kPoseSize);
+    A.resize(rows, cols + 1);
+    for (int i = 0; i < rows; ++i) {
+      for (int b = 0; b < 3; ++b)
+        if (jacobians[b]) std::copy_n(blocks[b] + i * sizes[b], sizes[b], &A(i, offsets[b]));
+      A(i, cols) = r[i];
+    }
+    const Eigen::MatrixXd R = SquareRootFactor(A);  // (cols + 1) x (cols + 1)
+    for (int i = 0; i <= kCols; ++i) {  // rows past cols + 1 are zero
+      const bool inside = i <= cols;
+      residuals[i] = inside ? R(i, cols) : 0.0;
+      for (int b = 0; b < 3; ++b) {
+        if (!jacobians[b]) continue;
+        double* row = jacobians[b] + i * sizes[b];
+        if (inside)
+          for (int k = 0; k < sizes[b]; ++k) row[k] = R(i, offsets[b] + k);
+        else
+          std::fill(row, row + sizes[b], 0.0);
+      }
     }
     return true;
   }
@@ -380,11 +394,10 @@ class CompressedViewCost final : public ceres::CostFunction {
   // R of the Householder QR of A (A = Q R): backward stable, unlike a
   // factorization of A^T A, whose squared condition number leaves errors in
   // J~^T r~ that do not cancel at the minimum (measured: rejected steps).
-  template <class Matrix>
-  static RowMajorSquare SquareRootFactor(const Matrix& A) {
-    const Eigen::HouseholderQR<Eigen::Matrix<double, Eigen::Dynamic, kCols + 1>> qr(A);
-    RowMajorSquare R = qr.matrixQR().template topRows<kCols + 1>();
-    R.template triangularView<Eigen::StrictlyLower>().setZero();
+  static Eigen::MatrixXd SquareRootFactor(const RowMajorMatrix& A) {
+    const Eigen::HouseholderQR<Eigen::MatrixXd> qr(A);
+    Eigen::MatrixXd R = qr.matrixQR().topRows(A.cols());
+    R.triangularView<Eigen::StrictlyLower>().setZero();
     return R;
   }
 
