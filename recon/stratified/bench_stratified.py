@@ -145,7 +145,44 @@ def bench_eq3(*, seeds: int = 3, views: int = 8, max_draws: int = 500,
             f"LMedS draws, 10 % outlier tracks)\n\n" + "\n".join(rows) + "\n")
 
 
-BENCHMARKS = {"synthetic": bench_synthetic, "house": bench_house, "eq3": bench_eq3}
+def bench_fountain(*, scale: float = 0.25, max_draws: int = 300) -> str:
+    """Strecha fountain-P11: SIFT tracks at `scale`, projective structure + bundle
+    adjustment, Euclidean upgrade from the known K, camera centres and rotations
+    against the ground truth after a similarity alignment."""
+    from rigcal.recon.stratified import fountain
+    if not (SHARED_DATA / fountain.FOLDER).is_dir():
+        return "### Strecha fountain-P11\n\n(skipped: ../shared/data absent)\n"
+    truth = fountain.load_ground_truth(SHARED_DATA)
+    start, cpu = time.perf_counter(), time.process_time()
+    pixels = fountain.fountain_tracks(SHARED_DATA, fountain.TrackOptions(scale=scale))
+    tracks_s = time.perf_counter() - start
+    structure = pj.projective_structure(pixels, options=pj.ProjectiveOptions(
+        max_draws=max_draws, min_block_tracks=30, max_iterations=60))
+    known_K = fountain.upgrade_with_known_K(structure.P, truth.K)
+    seen = np.isfinite(pixels[..., 0]) & structure.inliers[None]
+    H = fountain.oriented(known_K.H, structure.P, np.nan_to_num(structure.points), seen)
+    errors = fountain.camera_errors(
+        fountain.poses(structure.P @ np.linalg.inv(H), truth.K), truth)
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    rms = float(np.sqrt(np.mean(errors.centre_error_m**2)))
+    blocks = ", ".join(f"{b.views[0]}..{b.views[-1]}" for b in structure.blocks)
+    r = structure.refinement
+    return (f"### Strecha fountain-P11 (11 views, SIFT at {scale}x, blocks {blocks})\n\n"
+            "| tracks (>= 2 views) | inliers | reprojection px (before -> after BA) | "
+            "known-K residual (linear -> refined) | centre RMS / max m | % of extent | "
+            "rotation error deg (median / max) | tracks s | total wall s | CPU s |\n"
+            "|---|---|---|---|---|---|---|---|---|---|\n"
+            f"| {pixels.shape[1]} | {int(structure.inliers.sum())} | "
+            f"{r.rms_before_px:.2f} -> {r.rms_after_px:.3f} | {known_K.rms_linear:.3f} -> "
+            f"{known_K.rms_refined:.3f} | {rms:.3f} / {np.max(errors.centre_error_m):.3f} | "
+            f"{100 * rms / errors.extent_m:.1f} (extent {errors.extent_m:.2f} m) | "
+            f"{np.median(errors.rotation_error_deg):.2f} / "
+            f"{np.max(errors.rotation_error_deg):.2f} | {tracks_s:.1f} | {seconds:.1f} | "
+            f"{cpu:.1f} |\n")
+
+
+BENCHMARKS = {"synthetic": bench_synthetic, "house": bench_house, "eq3": bench_eq3,
+              "fountain": bench_fountain}
 
 
 def bench_stratified() -> str:
