@@ -4,10 +4,13 @@ Pipeline of `detect_disks(image, spec)`:
   a) sub-pixel Canny–Deriche edges, b) closed chains (targets.edges, CamCal's options
      `-b -l -c -s -S` with its defaults, manual §4.5);
   c) one ellipse per closed chain (targets.ellipse): Fitzgibbon's direct fit, Gauss–Newton
-     on the Sampson distances, then — by default — Ouellet's dual-conic fit on the image
-     gradients of the chain's blur zone (`DiskOptions.fit`: "dual" or "edges"; the choice
-     is measured by rig.bench_disks). Chains that are no ellipse (fit rms), too small,
-     or closer than `-l` pixels to another ellipse are dropped;
+     on the Sampson distances, then — by default — a least-squares fit of a blurred
+     ellipse (step edge through a Gaussian) to the unsmoothed grey levels of the chain's
+     blur zone (`DiskOptions.fit`: "intensity", "dual" for Ouellet's dual conic on the
+     gradients, or "edges"; rig.bench_disks measures them). Chains that are no ellipse
+     (fit rms), too small, or closer than `-l` pixels to another ellipse are dropped.
+     All chains of an image are fitted at once (batched numpy, the intensity fit in C++,
+     rigcal.targets._edges);
   d) matching to the spec: a lattice is grown from the most regular disk (four neighbours
      in two opposite pairs), neighbour by neighbour with a linear prediction; the
      orientation dot (a disk of half radius in the cell between disks 0, 1, cols, cols+1)
@@ -48,7 +51,7 @@ from rigcal.targets import edges as edge_lib
 from rigcal.targets import ellipse as ellipse_lib
 from rigcal.targets.spec import Circles, TargetSpec
 
-DETECTOR_VERSION = "1"
+DETECTOR_VERSION = "2"     # 2: intensity-model fit by default
 ProjectFn = Callable[[np.ndarray], np.ndarray]
 
 
@@ -59,7 +62,9 @@ class DiskOptions:
     """Disk detector options.
 
     edges           CamCal's edge/chain options (targets.edges.EdgeOptions)
-    fit             "dual" (gradient dual conic, default) or "edges" (edge points only)
+    fit             "intensity" (blurred-ellipse model fitted to the grey levels, default),
+                    "dual" (gradient dual conic) or "edges" (edge points only); each
+                    refines the edge-point fit, and rig.bench_disks measures all three
     max_fit_rms     chains whose edge points are farther (rms, pixels) from their ellipse
                     are no ellipse
     min_semi_minor  smallest semi-minor axis kept, pixels
@@ -67,7 +72,7 @@ class DiskOptions:
     """
 
     edges: edge_lib.EdgeOptions = edge_lib.EdgeOptions()
-    fit: str = "dual"
+    fit: str = "intensity"
     max_fit_rms: float = 0.5
     min_semi_minor: float = 2.5
     match_tolerance: float = 0.3
@@ -118,68 +123,6 @@ class DiskDetection(NamedTuple):
 
 # ----------------------------------------------------------------------------- ellipse fitting
 
-def _row_spans(M: np.ndarray, centres: np.ndarray, scale: np.ndarray, shape):
-    """Per image row, the pixels inside the ellipses d^T M d <= scale^2 (d = p - centre),
-    M (K, 2, 2), centres (K, 2), scale (K,): (ellipse (R,), y (R,), x_first (R,), x_last (R,))
-    int, one entry per (ellipse, row) that the ellipse crosses, clipped to the image;
-    rows with x_first > x_last are empty."""
-    h, w = shape
-    A, B, C = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
-    det = A * C - B * B
-    half_height = scale * np.sqrt(A / det)
-    y0 = np.clip(np.ceil(centres[:, 1] - half_height), 0, h).astype(int)
-    y1 = np.clip(np.floor(centres[:, 1] + half_height), -1, h - 1).astype(int)
-    rows = np.maximum(y1 - y0 + 1, 0)
-    k = np.repeat(np.arange(len(M)), rows)
-    y = y0[k] + np.arange(rows.sum()) - np.repeat(np.cumsum(rows) - rows, rows)
-    dy = y - centres[k, 1]
-    root = np.sqrt(np.maximum(A[k] * scale[k] ** 2 - det[k] * dy * dy, 0)) / A[k]
-    mid = centres[k, 0] - B[k] * dy / A[k]
-    first = np.clip(np.ceil(mid - root), 0, w).astype(int)
-    last = np.clip(np.floor(mid + root), -1, w - 1).astype(int)
-    return k, y, first, last, mid, root
-
-
-def _ring_pixel_sets(params: np.ndarray, half_widths: np.ndarray, shape: tuple[int, int]):
-    """Integer pixels within half_widths (K,) (Sampson distance) of ellipses (K, 5), all at
-    once: (pixels (N, 2) int, counts (K,)), ellipse k's pixels consecutive.
-
-    Candidates come row by row from two concentric ellipses that contain the zone: with
-    f = d^T M d - 1 and |M d| <= lambda / b at d = lambda d0 (d0 on the ellipse), Sampson
-    distance <= hw implies lambda in [-t + sqrt(t^2 + 1), t + sqrt(t^2 + 1)], t = hw / b
-    (one pixel more each way for safety); the Sampson test then picks the zone exactly."""
-    M = ellipse_lib.conic_from_params(params)[:, :2, :2]
-    t = (half_widths + 1) / params[:, 3]
-    outer, inner = t + np.sqrt(t * t + 1), np.maximum(np.sqrt(t * t + 1) - t, 0)
-    k, y, first, last, _, _ = _row_spans(M, params[:, :2], outer, shape)
-    # the inner ellipse's span on the same rows is left out
-    A, B, C = M[k, 0, 0], M[k, 0, 1], M[k, 1, 1]
-    dy = y - params[k, 1]
-    hole = np.sqrt(np.maximum(A * inner[k] ** 2 - (A * C - B * B) * dy * dy, 0)) / A
-    mid = params[k, 0] - B * dy / A
-    cut_first = np.maximum(np.floor(mid - hole).astype(int) + 1, first)
-    cut_last = np.minimum(np.ceil(mid + hole).astype(int) - 1, last)
-    has_hole = (hole > 0) & (cut_first <= cut_last)
-    # spans: [first, last] without [cut_first, cut_last]: a left and a right part
-    starts = np.concatenate([first, np.where(has_hole, cut_last + 1, last + 1)])
-    ends = np.concatenate([np.where(has_hole, cut_first - 1, last), last])
-    owners, rows = np.concatenate([k, k]), np.concatenate([y, y])
-    lengths = np.maximum(ends - starts + 1, 0)
-    order = np.argsort(owners, kind="stable")
-    starts, owners, rows, lengths = starts[order], owners[order], rows[order], lengths[order]
-    seg = np.repeat(np.arange(len(lengths)), lengths)
-    xs = starts[seg] + np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    ys, ks = rows[seg], owners[seg]
-    # Sampson distance f / |grad f| = f / (2 |M d|) (targets.ellipse._sampson, without its
-    # per-pixel trigonometry)
-    dx, dy = xs - params[ks, 0], ys - params[ks, 1]
-    A, B, C = M[ks, 0, 0], M[ks, 0, 1], M[ks, 1, 1]
-    mx, my = A * dx + B * dy, B * dx + C * dy
-    f = dx * mx + dy * my - 1
-    near = np.abs(f) <= 2 * half_widths[ks] * np.sqrt(mx * mx + my * my)
-    return np.column_stack([xs[near], ys[near]]), np.bincount(ks[near], minlength=len(params))
-
-
 def _fit_edges(params: np.ndarray, grads, half_widths) -> np.ndarray:
     return params
 
@@ -189,7 +132,7 @@ def _fit_dual(params: np.ndarray, grads, half_widths) -> np.ndarray:
     (K,)) around the edge fits params (K, 5) (each zone is centred on its edge fit, within
     ~0.02 px of the truth: symmetric enough). An edge fit is kept where its zone has fewer
     than 12 pixels or its gradients disagree with its edges (centre moved > 1 px)."""
-    pixels, counts = _ring_pixel_sets(params, half_widths, grads.magnitude.shape)
+    pixels, counts = ellipse_lib.ring_pixels(params, half_widths, grads.magnitude.shape)
     g = np.column_stack([grads.gx[pixels[:, 1], pixels[:, 0]],
                          grads.gy[pixels[:, 1], pixels[:, 0]]])
     starts = np.concatenate([[0], np.cumsum(counts)])
@@ -199,8 +142,39 @@ def _fit_dual(params: np.ndarray, grads, half_widths) -> np.ndarray:
     return np.where(good[:, None], dual, params)
 
 
-# each returns refined params (K, 5) from the edge fits (K, 5), the gradients and zones (K,)
-FITTERS = {"edges": _fit_edges, "dual": _fit_dual}
+# where the intensity fit starts its edge blur (it estimates it: 0.5-1.5 px renders and
+# real lenses converge from here in 2 steps)
+_START_BLUR_PX = 1.0
+
+
+def _fit_intensity(params: np.ndarray, grads, half_widths) -> np.ndarray:
+    """Blurred-ellipse fits (K, 5) to the unsmoothed grey levels of zones (half widths (K,))
+    around the edge fits params (K, 5) (targets.ellipse.fit_intensity_image); an edge fit
+    is kept where a fit fails or moves its centre > 1 px."""
+    if grads.grey is None:
+        raise InputError("the intensity fit needs the image the gradients came from",
+                         field="grads")
+    fits, counts = ellipse_lib.fit_intensity_image(grads.grey, params, half_widths,
+                                                   sigma=_START_BLUR_PX)
+    good = (counts >= 12) & np.all(np.isfinite(fits.params), axis=1)
+    good[good] = np.linalg.norm(fits.params[good, :2] - params[good, :2], axis=1) <= 1.0
+    return np.where(good[:, None], fits.params, params)
+
+
+class Fitter(NamedTuple):
+    """A centre refinement: refine(edge fits (K, 5), gradients, zone half widths (K,)) ->
+    params (K, 5); zone_factor: its zone's half width in units of CamCal's `-b` (always
+    capped at half the gap to the next ellipse)."""
+
+    refine: Callable
+    zone_factor: float
+
+
+# The intensity fit's zone reaches 2 -b: the flat grey levels either side of the edge
+# separate the shading gain from a shift of the ellipse (with 1 -b, rig.bench_disks'
+# 60-degree RMS is 0.019 px, with 2 -b 0.015 px; 3 -b gains < 0.001 px for 2x the pixels).
+FITTERS = {"edges": Fitter(_fit_edges, 1.0), "dual": Fitter(_fit_dual, 1.0),
+           "intensity": Fitter(_fit_intensity, 2.0)}
 
 
 def _select_runs(starts: np.ndarray, keep: np.ndarray):
@@ -277,11 +251,12 @@ def _ellipses_of(grads: edge_lib.Gradients, options: DiskOptions) -> Ellipses:
     # -l and the blur zone -b: closer than that, the two blurred edges merge.
     floor = min(options.edges.min_distance, options.edges.blur_size)
     keep = _edge_gaps(params, similar_size_only=True) >= floor
-    # the gradient zone never reaches halfway to a neighbour (the dot included)
-    zones = np.minimum(options.edges.blur_size, 0.5 * _edge_gaps(params))
+    # the fit's zone never reaches halfway to a neighbour (the dot included)
+    fitter = FITTERS[options.fit]
+    zones = np.minimum(fitter.zone_factor * options.edges.blur_size, 0.5 * _edge_gaps(params))
     if not keep.any():
         return Ellipses(np.zeros((0, 5)), np.zeros((0, 2, 2)), np.zeros(0))
-    refit = FITTERS[options.fit](params[keep], grads, zones[keep])
+    refit = fitter.refine(params[keep], grads, zones[keep])
     # the edge fit's covariance: the dual fit's residuals are not noise (fit_dual)
     return Ellipses(refit, fits.covariances[keep][:, :2, :2], fits.rms[keep])
 
@@ -867,7 +842,8 @@ def _find_one(grads, position, step, reference, options: DiskOptions):
         return None
     local = dataclasses.replace(options.edges, low_threshold=_LOCAL_LOW * peak,
                                 high_threshold=_LOCAL_HIGH * peak)
-    sub = edge_lib.Gradients(grads.gx[window], grads.gy[window], grads.magnitude[window])
+    sub = edge_lib.Gradients(grads.gx[window], grads.gy[window], grads.magnitude[window],
+                             None if grads.grey is None else grads.grey[window])
     chains = edge_lib.closed_chain_set(sub, edge_lib.edge_map(sub, local), local)
     _, fits = _fit_chain_set(chains, options)
     if fits is None:
@@ -882,8 +858,9 @@ def _find_one(grads, position, step, reference, options: DiskOptions):
                 np.linalg.norm(np.diff(ellipse_shapes(np.array([params, reference])),
                                        axis=0)) > _SHAPE_TOLERANCE:
             continue
-        zone = min(options.edges.blur_size, 0.25 * step)
-        refined = FITTERS[options.fit](params[None], grads, np.array([zone]))[0]
+        fitter = FITTERS[options.fit]
+        zone = min(fitter.zone_factor * options.edges.blur_size, 0.25 * step)
+        refined = fitter.refine(params[None], grads, np.array([zone]))[0]
         return refined, covariance[:2, :2]
     return None
 

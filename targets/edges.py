@@ -73,11 +73,13 @@ class EdgeOptions:
 
 @dataclasses.dataclass(frozen=True)
 class Gradients:
-    """Smoothed-image derivatives: gx, gy, magnitude (H, W) float32, grey levels / pixel."""
+    """Smoothed-image derivatives: gx, gy, magnitude (H, W) float32, grey levels / pixel;
+    grey (H, W) float32 the unsmoothed image they came from (None if not kept)."""
 
     gx: np.ndarray
     gy: np.ndarray
     magnitude: np.ndarray
+    grey: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,14 +123,15 @@ def gradients(grey: np.ndarray, *, sigma: float) -> Gradients:
     # Scharr-free central differences: (f(x+1) - f(x-1)) / 2, unbiased at the pixel centre.
     gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
     gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
-    return Gradients(gx, gy, cv2.magnitude(gx, gy))
+    return Gradients(gx, gy, cv2.magnitude(gx, gy), grey)
 
 
 def edge_map(grads: Gradients, options: EdgeOptions) -> np.ndarray:
     """(H, W) uint8 255 on edges: non-maximum suppression + hysteresis (cv2.Canny on our
     own gradients, so the smoothing and the thresholds are CamCal's)."""
-    dx = np.clip(grads.gx * _CANNY_SCALE, -32767, 32767).astype(np.int16)
-    dy = np.clip(grads.gy * _CANNY_SCALE, -32767, 32767).astype(np.int16)
+    # scaled, rounded and saturated to int16 in one pass (np.clip is 3x slower)
+    dx = cv2.addWeighted(grads.gx, _CANNY_SCALE, grads.gx, 0.0, 0.0, dtype=cv2.CV_16S)
+    dy = cv2.addWeighted(grads.gy, _CANNY_SCALE, grads.gy, 0.0, 0.0, dtype=cv2.CV_16S)
     return cv2.Canny(dx, dy, options.low_threshold * _CANNY_SCALE,
                      options.high_threshold * _CANNY_SCALE, L2gradient=True)
 
@@ -215,7 +218,10 @@ def closed_chain_set(grads: Gradients, edges: np.ndarray, options: EdgeOptions) 
     count, labels, stats, _ = cv2.connectedComponentsWithStats(edges, connectivity=8)
     long_enough = np.zeros(count, bool)
     long_enough[1:] = stats[1:, cv2.CC_STAT_AREA] >= options.min_chain_length
-    ys, xs = np.nonzero(edges)
+    found = cv2.findNonZero(edges)                 # row-major, as np.nonzero, ~10x faster
+    if found is None:
+        found = np.zeros((0, 1, 2), np.int32)
+    xs, ys = found[:, 0, 0], found[:, 0, 1]
     lab = labels[ys, xs]
     keep = long_enough[lab]
     xs, ys, lab = xs[keep], ys[keep], lab[keep]

@@ -28,6 +28,11 @@ import numpy as np
 
 from rigcal.errors import InputError
 
+try:
+    from rigcal.targets import _edges as _native   # C++ kernels (targets/native/edges)
+except ImportError:                                 # not built: the numpy forms serve
+    _native = None
+
 
 class EllipseFit(NamedTuple):
     """A fitted ellipse: params (5,) as in the module docstring, covariance (5, 5) of the
@@ -134,12 +139,16 @@ def sampson_distances(points: np.ndarray, params: np.ndarray) -> np.ndarray:
     return _sampson(points, params, jacobian=False)[0]
 
 
-def _sampson(points: np.ndarray, params: np.ndarray, *, jacobian: bool):
+def _sampson(points: np.ndarray, params: np.ndarray, *, jacobian: bool,
+             seg: np.ndarray | None = None):
     """(r (P,), dr/dparams (P, 5) or None): r = f / |grad f|, f = (u/a)^2 + (v/b)^2 - 1 in
     the ellipse frame (u, v) = R(-theta) (p - c); derivatives analytic. params (5,) or one
-    ellipse per point (P, 5)."""
-    cx, cy, a, b, theta = np.moveaxis(np.asarray(params, float), -1, 0)
-    c, s = np.cos(theta), np.sin(theta)
+    ellipse per point (P, 5), or per set (K, 5) with seg (P,) the set of each point."""
+    params = np.asarray(params, float)
+    c, s = np.cos(params[..., 4]), np.sin(params[..., 4])
+    if seg is not None:
+        params, c, s = params[seg], c[seg], s[seg]
+    cx, cy, a, b, theta = np.moveaxis(params, -1, 0)
     dx, dy = points[:, 0] - cx, points[:, 1] - cy
     u, v = c * dx + s * dy, -s * dx + c * dy
     f = (u / a) ** 2 + (v / b) ** 2 - 1
@@ -287,6 +296,45 @@ def segment_sums(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return out
 
 
+class _Padding(NamedTuple):
+    """Where each row of a segmented array goes in a (K, longest, ...) zero-padded array."""
+
+    seg: np.ndarray
+    position: np.ndarray
+    shape: tuple[int, int]
+
+
+def _padding(counts: np.ndarray) -> _Padding:
+    seg = _segment_ids(counts)
+    position = np.arange(len(seg)) - np.repeat(np.cumsum(counts) - counts, counts)
+    return _Padding(seg, position, (len(counts), int(counts.max()) if len(counts) else 0))
+
+
+def segment_normal_equations(D: np.ndarray, r: np.ndarray | None, padding: _Padding,
+                             weights: np.ndarray | None = None):
+    """(sum w D D^T (K, m, m), sum w D r (K, m) or None) over every segment of rows D (N, m),
+    r (N,), weights (N,) (default 1): one batched matrix product on zero-padded copies (far
+    cheaper than summing N outer products with reduceat), unless one long segment (a
+    target's border) would make the padding far larger than the data."""
+    m = D.shape[1]
+    if padding.shape[0] * padding.shape[1] > 3 * len(D):
+        counts = np.bincount(padding.seg, minlength=padding.shape[0])
+        w = D if weights is None else D * weights[:, None]
+        normal = segment_sums(w[:, :, None] * D[:, None, :], counts)
+        return normal, (segment_sums(w * r[:, None], counts) if r is not None else None)
+    right = np.zeros(padding.shape + (m + (r is not None),))
+    right[padding.seg, padding.position, :m] = D
+    if r is not None:
+        right[padding.seg, padding.position, m] = r
+    if weights is None:
+        left = right[..., :m]
+    else:
+        left = np.zeros(padding.shape + (m,))
+        left[padding.seg, padding.position] = D * weights[:, None]
+    gram = np.swapaxes(left, 1, 2) @ right
+    return gram[..., :m], (gram[..., m] if r is not None else None)
+
+
 def _segment_ids(counts: np.ndarray) -> np.ndarray:
     return np.repeat(np.arange(len(counts)), counts)
 
@@ -352,7 +400,7 @@ def fit_direct_batch(points: np.ndarray, starts: np.ndarray) -> np.ndarray:
     centres, scales = _normalisers(points, counts)
     x, y = ((points - centres[_segment_ids(counts)]) * scales[_segment_ids(counts)][:, None]).T
     D = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)])
-    S = segment_sums(D[:, :, None] * D[:, None, :], counts)           # (K, 6, 6)
+    S = segment_normal_equations(D, None, _padding(counts))[0]        # (K, 6, 6)
     S1, S2, S3 = S[:, :3, :3], S[:, :3, 3:], S[:, 3:, 3:]
     T = np.full((K, 3, 3), np.nan)
     for column in range(3):                          # T = -S3^-1 S2^T, column by column
@@ -400,9 +448,8 @@ def refine_geometric_batch(points: np.ndarray, starts: np.ndarray, initial: np.n
             break
         rows = active[seg]
         r, J = _sampson(points[rows], params[seg[rows]], jacobian=True)
-        Jw = J * w[rows, None]
-        normal = segment_sums(Jw[:, :, None] * J[:, None, :], counts[active])
-        step, ok = batched_solve(normal, -segment_sums(Jw * r[:, None], counts[active]))
+        normal, gradient = segment_normal_equations(J, r, _padding(counts[active]), w[rows])
+        step, ok = batched_solve(normal, -gradient)
         index = np.nonzero(active)[0]
         params[index[ok]] += step[ok]
         done = ~ok | (np.max(np.abs(np.where(ok[:, None], step, 0)[:, :4]), axis=1) < 1e-7)
@@ -426,7 +473,7 @@ def _finish_batch(params, points, counts, w) -> EllipseFits:
         mean_w = segment_sums(wr, c) / c
         dof = np.maximum(c - 5, 1)
         variance = segment_sums(wr * r ** 2, c) / dof / mean_w
-        normal = segment_sums((J * wr[:, None])[:, :, None] * J[:, None, :], c)
+        normal = segment_normal_equations(J, None, _padding(c), wr)[0]
         covariances[finite] = variance[:, None, None] * batched_inverse(
             normal / mean_w[:, None, None])
         rms[finite] = np.sqrt(segment_sums(r ** 2, c) / c)
@@ -459,9 +506,8 @@ def fit_dual_batch(pixels: np.ndarray, gradients: np.ndarray, starts: np.ndarray
     X = np.column_stack([a * a, a * b, b * b, a * c, b * c])
     mean_weight = segment_sums(weight, counts) / np.maximum(counts, 1)
     sw2 = weight / np.where(mean_weight[seg] > 0, mean_weight[seg], 1)
-    Xw = X * sw2[:, None]
-    normal = segment_sums(Xw[:, :, None] * X[:, None, :], counts)
-    theta, solved = batched_solve(normal, -segment_sums(Xw * (c * c)[:, None], counts))
+    normal, rhs = segment_normal_equations(X, c * c, _padding(counts), sw2)
+    theta, solved = batched_solve(normal, -rhs)
     solved &= counts >= 6
     theta[~solved] = 0
     A, B, C, D, E = theta.T
@@ -482,3 +528,203 @@ def fit_dual_batch(pixels: np.ndarray, gradients: np.ndarray, starts: np.ndarray
     covariances = cov_theta[:, 3:5, 3:5] / 4 / scales[:, None, None] ** 2
     covariances[~good] = np.nan
     return params, covariances
+
+
+def _row_spans(M: np.ndarray, centres: np.ndarray, scale: np.ndarray, shape):
+    """Per image row, the pixels inside the ellipses d^T M d <= scale^2 (d = p - centre),
+    M (K, 2, 2), centres (K, 2), scale (K,): (ellipse (R,), y (R,), x_first (R,), x_last (R,))
+    int, one entry per (ellipse, row) that the ellipse crosses, clipped to the image;
+    rows with x_first > x_last are empty."""
+    h, w = shape
+    A, B, C = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    det = A * C - B * B
+    half_height = scale * np.sqrt(A / det)
+    y0 = np.clip(np.ceil(centres[:, 1] - half_height), 0, h).astype(int)
+    y1 = np.clip(np.floor(centres[:, 1] + half_height), -1, h - 1).astype(int)
+    rows = np.maximum(y1 - y0 + 1, 0)
+    k = np.repeat(np.arange(len(M)), rows)
+    y = y0[k] + np.arange(rows.sum()) - np.repeat(np.cumsum(rows) - rows, rows)
+    dy = y - centres[k, 1]
+    root = np.sqrt(np.maximum(A[k] * scale[k] ** 2 - det[k] * dy * dy, 0)) / A[k]
+    mid = centres[k, 0] - B[k] * dy / A[k]
+    first = np.clip(np.ceil(mid - root), 0, w).astype(int)
+    last = np.clip(np.floor(mid + root), -1, w - 1).astype(int)
+    return k, y, first, last, mid, root
+
+
+def ring_pixels(params: np.ndarray, half_widths: np.ndarray, shape: tuple[int, int]):
+    """Integer pixels of an image of shape (H, W) within half_widths (K,) (Sampson distance)
+    of ellipses (K, 5), all at once: (pixels (N, 2) int, counts (K,)), ellipse k's pixels
+    consecutive and row-major.
+
+    Candidates come row by row from two concentric ellipses that contain the zone: with
+    f = d^T M d - 1 and |M d| <= lambda / b at d = lambda d0 (d0 on the ellipse), Sampson
+    distance <= hw implies lambda in [-t + sqrt(t^2 + 1), t + sqrt(t^2 + 1)], t = hw / b
+    (one pixel more each way for safety); the Sampson test then picks the zone exactly."""
+    M = conic_from_params(params)[:, :2, :2]
+    t = (half_widths + 1) / params[:, 3]
+    outer, inner = t + np.sqrt(t * t + 1), np.maximum(np.sqrt(t * t + 1) - t, 0)
+    k, y, first, last, _, _ = _row_spans(M, params[:, :2], outer, shape)
+    # the inner ellipse's span on the same rows is left out
+    A, B, C = M[k, 0, 0], M[k, 0, 1], M[k, 1, 1]
+    dy = y - params[k, 1]
+    hole = np.sqrt(np.maximum(A * inner[k] ** 2 - (A * C - B * B) * dy * dy, 0)) / A
+    mid = params[k, 0] - B * dy / A
+    cut_first = np.maximum(np.floor(mid - hole).astype(int) + 1, first)
+    cut_last = np.minimum(np.ceil(mid + hole).astype(int) - 1, last)
+    has_hole = (hole > 0) & (cut_first <= cut_last)
+    # spans: [first, last] without [cut_first, cut_last]: a left and a right part
+    starts = np.concatenate([first, np.where(has_hole, cut_last + 1, last + 1)])
+    ends = np.concatenate([np.where(has_hole, cut_first - 1, last), last])
+    owners, rows = np.concatenate([k, k]), np.concatenate([y, y])
+    lengths = np.maximum(ends - starts + 1, 0)
+    order = np.argsort(owners, kind="stable")
+    starts, owners, rows, lengths = starts[order], owners[order], rows[order], lengths[order]
+    seg = np.repeat(np.arange(len(lengths)), lengths)
+    xs = starts[seg] + np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    ys, ks = rows[seg], owners[seg]
+    # Sampson distance f / |grad f| = f / (2 |M d|) (_sampson, without its per-pixel
+    # trigonometry)
+    dx, dy = xs - params[ks, 0], ys - params[ks, 1]
+    A, B, C = M[ks, 0, 0], M[ks, 0, 1], M[ks, 1, 1]
+    mx, my = A * dx + B * dy, B * dx + C * dy
+    f = dx * mx + dy * my - 1
+    near = np.abs(f) <= 2 * half_widths[ks] * np.sqrt(mx * mx + my * my)
+    return np.column_stack([xs[near], ys[near]]), np.bincount(ks[near], minlength=len(params))
+
+
+class IntensityFits(NamedTuple):
+    """K ellipses fitted to the grey levels around them (fit_intensity_batch): params
+    (K, 5); sigma (K,) edge blur, px; levels (K, 2) grey level inside and outside (before
+    shading); rms (K,) grey-level residual at the start of the last step; NaN rows where
+    a fit failed."""
+
+    params: np.ndarray
+    sigma: np.ndarray
+    levels: np.ndarray
+    rms: np.ndarray
+
+
+def _normal_cdf(x: np.ndarray) -> np.ndarray:
+    from scipy.special import ndtr
+    return ndtr(x)
+
+
+def fit_intensity_batch(pixels: np.ndarray, values: np.ndarray, starts: np.ndarray, *,
+                        initial: np.ndarray, sigma: float, iterations: int = 2,
+                        native: bool = True) -> IntensityFits:
+    """Least-squares fit of a blurred ellipse to the grey levels of K pixel sets at once.
+
+    Model of pixel p of set k: I(p) = (1 + g . (p - c0) / a0) (in + (out - in) Phi(s(p) /
+    sigma)), s = signed Sampson distance to ellipse k (positive outside), Phi the standard
+    normal CDF: a step edge seen through a Gaussian blur, under a shading gain that is
+    linear across the disk (vignetting, uneven light: without it a gain ramp of a few %
+    moves the centre by ~0.03 px), c0 and a0 the starting centre and major axis.
+    10 unknowns per set (ellipse, sigma, in, out, g) by Gauss–Newton. With independent pixel noise this is the maximum-likelihood edge
+    fit (the dual-conic fit works on smoothed gradients, whose noise is correlated and
+    weighted far from optimally); the model is centrally symmetric, so like fit_dual its
+    centre carries no bias of its own for a centrally symmetric image.
+
+    pixels (N, 2), values (N,) grey levels, starts (K+1,), initial (K, 5) params, sigma
+    the starting blur (px), iterations Gauss–Newton steps (from an edge fit within a few
+    hundredths of a pixel, 2 converge: more change rig.bench_disks' RMS by < 1e-4 px).
+    native: the C++ loop (rigcal.targets._edges, same formulas, ~15x faster) when it is
+    built; False forces this numpy form. A set whose fit fails (fewer than 12 pixels,
+    singular, sigma <= 0) gets NaN rows.
+    """
+    pixels, counts = _check_segments(pixels, starts, 0)
+    values = np.asarray(values, float)
+    if values.shape != (len(pixels),):
+        raise InputError(f"must have shape ({len(pixels)},), got {values.shape}", field="values")
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise InputError(f"must be a positive number of pixels, got {sigma!r}", field="sigma")
+    if native and _native is not None:
+        return _native_intensity_fits(pixels, values, np.asarray(starts), initial, sigma,
+                                      iterations)
+    K = len(counts)
+    padding = _padding(counts)
+    seg = padding.seg
+    params = np.array(initial, float).reshape(K, 5)
+    s = _sampson(pixels, params, jacobian=False, seg=seg)[0]
+    # starting levels: the means of the pixels well inside and well outside the edge
+    inside, outside = s < -0.5 * sigma, s > 0.5 * sigma
+    levels = np.column_stack([
+        segment_sums(values * inside, counts) / np.maximum(segment_sums(inside * 1.0, counts), 1),
+        segment_sums(values * outside, counts) / np.maximum(segment_sums(outside * 1.0, counts), 1)])
+    # shading: gain 1 + g . (p - c0) / a0 about the starting centre and major axis
+    shading_xy = (pixels - params[seg, :2]) / params[seg, 2:3]
+    shading = np.zeros((K, 2))
+    blur = np.full(K, float(sigma))
+    ok = counts >= 12
+    residual = np.zeros(len(pixels))
+    for iteration in range(iterations):
+        s, J = _sampson(pixels, params, jacobian=True, seg=seg)
+        z = s / blur[seg]
+        cdf = _normal_cdf(z)
+        contrast = levels[:, 1] - levels[:, 0]
+        gain = 1 + np.einsum("ni,ni->n", shading[seg], shading_xy)
+        radiance = levels[seg, 0] + contrast[seg] * cdf
+        residual = gain * radiance - values
+        # Gauss–Newton from the edge fit (within ~0.02 px: no damping needed); the
+        # derivatives of I in (ellipse, sigma, in, out, shading)
+        slope = gain * contrast[seg] * np.exp(-0.5 * z * z) / (np.sqrt(2 * np.pi) * blur[seg])
+        D = np.column_stack([slope[:, None] * J, -slope * z, gain * (1 - cdf), gain * cdf,
+                             radiance[:, None] * shading_xy])                 # (N, 10)
+        normal, gradient = segment_normal_equations(D, residual, padding)
+        step, solved = batched_solve(normal, -gradient)
+        ok &= solved
+        step[~ok] = 0
+        params += step[:, :5]
+        blur += step[:, 5]
+        levels += step[:, 6:8]
+        shading += step[:, 8:]
+        ok &= blur > 0
+        blur[~ok] = sigma
+    rms = np.sqrt(segment_sums(residual ** 2, counts) / np.maximum(counts, 1))
+    params = _canonical_batch(params)
+    for array in (params, levels):
+        array[~ok] = np.nan
+    blur[~ok] = np.nan
+    rms[~ok] = np.nan
+    return IntensityFits(params, blur, levels, rms)
+
+
+def _native_intensity_fits(pixels, values, starts, initial, sigma, iterations) -> IntensityFits:
+    return _native_result(*_native.fit_intensity(
+        pixels, values, starts.astype(np.int64), np.asarray(initial, float).reshape(-1, 5),
+        float(sigma), int(iterations)))
+
+
+def _native_result(params, blur, levels, rms, ok) -> IntensityFits:
+    ok = ok & np.all(np.isfinite(params), axis=1)
+    params[ok] = _canonical_batch(params[ok])
+    params[~ok], levels[~ok] = np.nan, np.nan
+    blur[~ok], rms[~ok] = np.nan, np.nan
+    return IntensityFits(params, blur, levels, rms)
+
+
+def fit_intensity_image(grey: np.ndarray, initial: np.ndarray, half_widths: np.ndarray, *,
+                        sigma: float, iterations: int = 2, native: bool = True):
+    """fit_intensity_batch on the ring_pixels of every ellipse of an image: grey (H, W)
+    float, initial (K, 5), half_widths (K,) of the zones (Sampson distance, px). Returns
+    (IntensityFits, counts (K,) pixels per zone). The C++ form scans each zone itself."""
+    grey = np.asarray(grey)
+    if grey.ndim != 2:
+        raise InputError(f"must be an (H, W) image, got shape {grey.shape}", field="grey")
+    initial = np.asarray(initial, float).reshape(-1, 5)
+    half_widths = np.asarray(half_widths, float).reshape(-1)
+    if len(half_widths) != len(initial):
+        raise InputError(f"must have one zone per ellipse ({len(initial)}), got "
+                         f"{len(half_widths)}", field="half_widths")
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise InputError(f"must be a positive number of pixels, got {sigma!r}", field="sigma")
+    if native and _native is not None:
+        params, blur, levels, rms, ok, counts = _native.fit_intensity_image(
+            grey.astype(np.float32, copy=False), initial, half_widths, float(sigma),
+            int(iterations))
+        return _native_result(params, blur, levels, rms, ok), counts
+    pixels, counts = ring_pixels(initial, half_widths, grey.shape)
+    fits = fit_intensity_batch(pixels.astype(float), grey[pixels[:, 1], pixels[:, 0]],
+                               np.concatenate([[0], np.cumsum(counts)]), initial=initial,
+                               sigma=sigma, iterations=iterations, native=False)
+    return fits, counts
