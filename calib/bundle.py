@@ -97,6 +97,10 @@ class BundleProblem:
     rig_from_target  Pose(R (M, 3, 3), t (M, 3)), (R, t), or (M, 4, 4): the motion
     target_points    (P, 3) in the target frame, metres; held fixed
     observations     Observations of K points
+    target_warp_basis  (P, 3, 2) or None: with it the target's shape is estimated too,
+                     point i at X_i + B_i k with k = target_warp (2,) free (e.g.
+                     target_warp_basis(points): a board deflection); None: rigid target
+    target_warp      (2,) start of k (None: zeros)
     """
 
     models: Sequence[str]
@@ -105,6 +109,8 @@ class BundleProblem:
     rig_from_target: Pose | tuple | np.ndarray
     target_points: np.ndarray
     observations: Observations
+    target_warp_basis: np.ndarray | None = None
+    target_warp: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,8 +219,12 @@ class BundleResult:
     cam_from_rig_std    (C, 6) tangent std (rad, m), NaN where fixed
     rig_from_target_std (M, 6)
     rig_from_target_covariance (M, 6, 6) or None; NaN where fixed
-    covariance          ParameterCovariance or None
+    covariance          ParameterCovariance or None (camera parameters; the warp's rows
+                        are in target_warp_covariance, the marginal of the same inverse)
     warnings            tuple of messages (e.g. a position left with too few inliers)
+    target_warp         (2,) the estimated warp k (BundleProblem.target_warp_basis), or None
+    target_warp_std     (2,) its std, NaN when not computed; None without a warp
+    target_warp_covariance  (2, 2) or None
     """
 
     intrinsics: list[np.ndarray]
@@ -243,6 +253,46 @@ class BundleResult:
     rig_from_target_covariance: np.ndarray | None
     covariance: ParameterCovariance | None
     warnings: tuple[str, ...]
+    target_warp: np.ndarray | None = None
+    target_warp_std: np.ndarray | None = None
+    target_warp_covariance: np.ndarray | None = None
+
+
+#: Names of the warp parameters of target_warp_basis.
+TARGET_WARP_NAMES = ("kx", "ky")
+
+
+def target_warp_basis(points: np.ndarray) -> np.ndarray:
+    """(P, 3, 2) the basis of a planar target's two-parameter deflection (mrcal's
+    calobject_warp idea): point i moves along the plane's normal n by
+    kx (1 - u_i^2) + ky (1 - v_i^2), with (u, v) the in-plane coordinates scaled to
+    [-1, 1] over the target's extent, so k is the deflection at the centre (m) and the
+    edges stay put.  The plane axes are the target frame's x, y, n = +z when the points
+    have a constant z (every target spec here), else the principal axes of the points.
+
+    points (P, 3) coplanar, metres."""
+    points = _shaped(points, "points", (None, 3))
+    centred = points - points.mean(axis=0)
+    _, singular, axes = np.linalg.svd(centred, full_matrices=False)
+    if points.shape[0] < 4 or singular[2] > 1e-9 * singular[0] or singular[1] <= 0:
+        raise InputError("a target warp needs a planar target of 4+ points spanning a "
+                         "plane", source="target_points")
+    if np.ptp(points[:, 2]) <= 1e-12 * max(1.0, np.abs(points).max()):
+        axes = np.eye(3)
+    elif axes[2, 2] < 0:
+        axes = -axes
+    in_plane = centred @ axes[:2].T  # (P, 2)
+    low, high = in_plane.min(axis=0), in_plane.max(axis=0)
+    scaled = 2.0 * (in_plane - low) / (high - low) - 1.0
+    return axes[2][None, :, None] * (1.0 - scaled ** 2)[:, None, :]
+
+
+def warped_points(points: np.ndarray, basis: np.ndarray | None,
+                  warp: np.ndarray | None) -> np.ndarray:
+    """(P, 3) X_i + B_i k, or points when basis is None."""
+    if basis is None:
+        return points
+    return points + basis @ np.asarray(warp, float)
 
 
 # ------------------------------------------------------------ validation --
@@ -261,6 +311,8 @@ class _Checked(NamedTuple):
     pixels: np.ndarray
     weights: np.ndarray
     fixed: list[np.ndarray]  # per camera (N_c,) bool
+    warp_basis: np.ndarray | None  # (P, 3, 2)
+    warp: np.ndarray               # (2,), zeros without a basis
 
 
 def _float_array(value, argument: str) -> np.ndarray:
@@ -381,8 +433,17 @@ def _check_problem(problem: BundleProblem, options: BundleOptions) -> _Checked:
     if np.any(weights <= 0):
         raise InputError("must be > 0", source="observations.weights")
     fixed = _fixed_masks(options.fixed_intrinsics, models)
+    basis, warp = None, np.zeros(len(TARGET_WARP_NAMES))
+    if problem.target_warp_basis is not None:
+        basis = np.ascontiguousarray(_shaped(problem.target_warp_basis, "target_warp_basis",
+                                             (points.shape[0], 3, len(TARGET_WARP_NAMES))))
+        if problem.target_warp is not None:
+            warp = _shaped(problem.target_warp, "target_warp", (len(TARGET_WARP_NAMES),))
+    elif problem.target_warp is not None:
+        raise InputError("needs target_warp_basis (what the warp moves)", source="target_warp")
     return _Checked(models, intrinsics, cam_from_rig, rig_from_target, points,
-                    camera, position, point, np.ascontiguousarray(pixels), weights, fixed)
+                    camera, position, point, np.ascontiguousarray(pixels), weights, fixed,
+                    basis, warp)
 
 
 def _check_options(options: BundleOptions, num_cameras: int) -> None:
@@ -451,19 +512,25 @@ def _check_observability(checked: _Checked, options: BundleOptions) -> None:
         raise InputError(f"position {j} has {position_obs[j]} observations, needs >= 3 "
                          f"for its 6 free pose parameters", source="observations.position")
     observed = position_obs > 0
-    total = int(per_camera.sum() + per_position[observed].sum())
+    total = int(per_camera.sum() + per_position[observed].sum()) + _warp_count(checked)
     if 2 * checked.pixels.shape[0] < total:
         raise InputError(f"{checked.pixels.shape[0]} observations give "
                          f"{2 * checked.pixels.shape[0]} residuals for {total} free parameters",
                          source="observations")
 
 
+def _warp_count(checked: _Checked) -> int:
+    """Free warp parameters: 2 with a basis, else 0."""
+    return 0 if checked.warp_basis is None else len(TARGET_WARP_NAMES)
+
+
 def _predict(checked: _Checked) -> np.ndarray:
     """Projected pixels (K, 2) at the given parameters (NaN where not imageable)."""
     R_pos, t_pos = checked.rig_from_target
     R_cam, t_cam = checked.cam_from_rig
+    points = warped_points(checked.points, checked.warp_basis, checked.warp)
     in_rig = transform(R_pos[checked.position], t_pos[checked.position],
-                       checked.points[checked.point])
+                       points[checked.point])
     in_cam = transform(R_cam[checked.camera], t_cam[checked.camera], in_rig)
     pixels = np.full((checked.camera.size, 2), np.nan)
     for c, name in enumerate(checked.models):
@@ -530,6 +597,7 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions | None = None) 
         checked.models, checked.intrinsics, checked.cam_from_rig.R, checked.cam_from_rig.t,
         checked.rig_from_target.R, checked.rig_from_target.t, checked.points,
         checked.camera, checked.position, checked.point, checked.pixels, checked.weights,
+        checked.warp, np.zeros(0) if checked.warp_basis is None else checked.warp_basis,
         _native_options(options, checked.fixed))
     return _result(raw, checked, options)
 
@@ -541,11 +609,12 @@ def _result(raw: dict, checked: _Checked, options: BundleOptions) -> BundleResul
     squared = np.sum(residuals ** 2, axis=1)
     per_camera, per_position = _free_counts(checked, options)
     used_positions = np.bincount(checked.position[inlier], minlength=per_position.size) > 0
-    num_free = int(per_camera.sum() + per_position[used_positions].sum())
+    num_free = int(per_camera.sum() + per_position[used_positions].sum()) + _warp_count(checked)
     dof = 2 * int(inlier.sum()) - num_free
     variance = float(np.sum(checked.weights[inlier] * squared[inlier]) / dof) if dof > 0 \
         else float("nan")
     stds = _standard_deviations(raw, checked, variance)
+    warp = None if checked.warp_basis is None else np.asarray(raw["target_warp"])
     return BundleResult(
         intrinsics=list(raw["intrinsics"]),
         cam_from_rig=Pose(raw["cam_from_rig_R"], raw["cam_from_rig_t"]),
@@ -569,6 +638,7 @@ def _result(raw: dict, checked: _Checked, options: BundleOptions) -> BundleResul
         covariance_status=raw["covariance_status"],
         **stds,
         warnings=_warnings(checked, options, inlier),
+        target_warp=warp,
     )
 
 
@@ -586,24 +656,32 @@ def _standard_deviations(raw: dict, checked: _Checked, variance: float) -> dict:
     intrinsics_std = [np.full(p.size, np.nan) for p in checked.intrinsics]
     cam_std = np.full((len(checked.models), _POSE_DOF), np.nan)
     num_positions = checked.rig_from_target.R.shape[0]
+    warped = checked.warp_basis is not None
     fields = dict(intrinsics_std=intrinsics_std, cam_from_rig_std=cam_std,
                   rig_from_target_std=np.full((num_positions, _POSE_DOF), np.nan),
-                  rig_from_target_covariance=None, covariance=None)
+                  rig_from_target_covariance=None, covariance=None,
+                  target_warp_std=np.full(len(TARGET_WARP_NAMES), np.nan) if warped else None,
+                  target_warp_covariance=None)
     if raw["covariance_status"] != "ok":
         return fields
     matrix = raw["camera_covariance"] * variance
-    labels = []
+    labels, warp_rows, row = [], [], 0
     for kind, camera, parameters in raw["covariance_blocks"]:
-        names = (model_info(checked.models[camera]).param_names if kind == "intrinsics"
-                 else POSE_TANGENT_NAMES)
-        labels += [ParameterLabel(kind, camera, names[i]) for i in parameters]
-    std = np.sqrt(np.diag(matrix))
-    row = 0
-    for kind, camera, parameters in raw["covariance_blocks"]:
-        target = intrinsics_std[camera] if kind == "intrinsics" else cam_std[camera]
-        target[list(parameters)] = std[row:row + len(parameters)]
+        if kind == "target_warp":
+            warp_rows = list(range(row, row + len(parameters)))
+        else:
+            names = (model_info(checked.models[camera]).param_names if kind == "intrinsics"
+                     else POSE_TANGENT_NAMES)
+            labels += [ParameterLabel(kind, camera, names[i]) for i in parameters]
+            target = intrinsics_std[camera] if kind == "intrinsics" else cam_std[camera]
+            target[list(parameters)] = np.sqrt(np.diag(matrix))[row:row + len(parameters)]
         row += len(parameters)
-    fields["covariance"] = ParameterCovariance(matrix, tuple(labels))
+    camera_rows = [r for r in range(matrix.shape[0]) if r not in warp_rows]
+    if warp_rows:  # the marginals of the joint covariance: sub-matrices
+        fields["target_warp_covariance"] = matrix[np.ix_(warp_rows, warp_rows)]
+        fields["target_warp_std"] = np.sqrt(np.diag(fields["target_warp_covariance"]))
+    fields["covariance"] = ParameterCovariance(matrix[np.ix_(camera_rows, camera_rows)],
+                                               tuple(labels))
     if raw["motion_covariance"] is not None:
         motion = raw["motion_covariance"] * variance
         fields["rig_from_target_covariance"] = motion

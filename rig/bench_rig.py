@@ -64,6 +64,7 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
+from rigcal.calib.bundle import target_warp_basis, warped_points
 from rigcal.calib.convert import projection_difference
 from rigcal.calib.models import model_info, project
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
@@ -107,6 +108,9 @@ class RigScene:
     pixels            (C, M + H, P, 2) noisy observations, NaN where unseen
     calibration       (M,) position indices the tools calibrate from
     held_out          (H,) position indices only the evaluation sees
+    target_warp       (2,) the true board deflection (kx, ky, m; calib.bundle's
+                      target_warp_basis): target_points are the warped truth, the
+                      tools are given the flat board_points()
     """
 
     intrinsics: np.ndarray
@@ -118,14 +122,16 @@ class RigScene:
     pixels: np.ndarray
     calibration: np.ndarray
     held_out: np.ndarray
+    target_warp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(2))
 
     @property
     def num_cameras(self) -> int:
         return self.pixels.shape[0]
 
     def calibration_data(self) -> RigObservations:
-        """The observations of the calibration positions, for rigcal."""
-        return from_arrays(self.target_points, self.pixels[:, self.calibration],
+        """The observations of the calibration positions, for rigcal (the nominal,
+        flat board: what a user knows of a warped one)."""
+        return from_arrays(board_points(), self.pixels[:, self.calibration],
                            models=[MODEL] * self.num_cameras,
                            image_sizes=[IMAGE_SIZE] * self.num_cameras)
 
@@ -193,12 +199,14 @@ def _observe(intrinsics, cam_from_mount: poses.Pose, mount_from_target: poses.Po
 
 
 def make_scene(*, cameras: int, positions: int, seed: int,
-               noise_seed: int | None = None) -> RigScene:
+               noise_seed: int | None = None,
+               target_warp: Sequence[float] = (0.0, 0.0)) -> RigScene:
     """A seeded RigScene of `cameras` cameras, `positions` calibration positions and
     held_out_count(positions) held-out ones; every position is seen by two cameras
     or more (drawn again otherwise).  Truth and noise come from separate generators
     (the noise's seed is seed + 10000 unless `noise_seed` is given: the same rig with
-    other noise)."""
+    other noise).  target_warp (kx, ky), m: the board is really deflected by that much
+    at its centre (mrcal-like warp), the tools still get the flat board."""
     if not isinstance(cameras, (int, np.integer)) or cameras < 2:
         raise InputError(f"a rig needs at least 2 cameras, got {cameras!r}", source="cameras")
     if not isinstance(positions, (int, np.integer)) or positions < 3:
@@ -207,7 +215,11 @@ def make_scene(*, cameras: int, positions: int, seed: int,
     truth_rng = np.random.default_rng(seed)
     noise_rng = np.random.default_rng(seed + 10_000 if noise_seed is None else noise_seed)
     intrinsics, cam_from_mount = _true_rig(truth_rng, cameras)
-    points = board_points()
+    warp = np.asarray(target_warp, dtype=float)
+    if warp.shape != (2,) or not np.all(np.isfinite(warp)):
+        raise InputError(f"must be two finite numbers (kx, ky), got {target_warp!r}",
+                         source="target_warp")
+    points = warped_points(board_points(), target_warp_basis(board_points()), warp)
     middle_x = BASELINE_M * (cameras - 1) / 2
     total, views, motion = positions + held_out_count(positions), [], []
     while len(views) < total:
@@ -224,7 +236,7 @@ def make_scene(*, cameras: int, positions: int, seed: int,
     rig_from_target = poses.compose(*cam0_from_mount, np.array([m.R for m in motion]),
                                     np.array([m.t for m in motion]))
     return RigScene(intrinsics, R, t, points, *rig_from_target, pixels, np.arange(positions),
-                    np.arange(positions, total))
+                    np.arange(positions, total), warp)
 
 
 # --------------------------------------------------------------- solutions --
@@ -382,7 +394,7 @@ def _opencv_views(scene: RigScene, c: int):
     for j in scene.calibration:
         seen = np.flatnonzero(np.isfinite(scene.pixels[c, j, :, 0]))
         if seen.size:
-            views[int(j)] = (scene.target_points[seen].astype(np.float32),
+            views[int(j)] = (board_points()[seen].astype(np.float32),
                              scene.pixels[c, j, seen].astype(np.float32), seen)
     return views
 
@@ -395,7 +407,7 @@ def _opencv_pair(scene: RigScene, c: int):
         both = np.flatnonzero(np.isfinite(scene.pixels[0, j, :, 0])
                               & np.isfinite(scene.pixels[c, j, :, 0]))
         if both.size >= MIN_VIEW_POINTS:
-            objects.append(scene.target_points[both].astype(np.float32))
+            objects.append(board_points()[both].astype(np.float32))
             image0.append(scene.pixels[0, j, both].astype(np.float32))
             image_c.append(scene.pixels[c, j, both].astype(np.float32))
     if len(objects) < 1:

@@ -33,7 +33,8 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
-from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
+from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, bundle_adjust,
+                                 target_warp_basis, warped_points)
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
@@ -64,6 +65,14 @@ class RigOptions:
                          many times after subtracting each disk's perspective/distortion bias
                          (ellipse centre − image of the centre) predicted by the current rig
                          and motion; 0 = never
+    estimate_target_shape  LM/SLM also estimate the planar target's deflection (two
+                         parameters, calib.bundle.target_warp_basis: kx, ky in metres at
+                         its centre), reported with their std; for boards that are not flat
+    initial_max_views    planar targets: INITIAL's per-camera Zhang + bundle uses at most
+                         about this many views of each camera (initial_subset: the
+                         positions seen by most cameras first), None = all.  INITIAL only
+                         seeds SLM, which uses every view: the same optimum, and INITIAL's
+                         cost stops growing with M (C=4, M=200: 40 of 200 views)
     """
 
     method: str = "SLM"
@@ -75,6 +84,8 @@ class RigOptions:
     fixed_intrinsics: Sequence[str] | None = None
     compute_covariance: bool = True
     disk_bias_rounds: int = 2
+    estimate_target_shape: bool = False
+    initial_max_views: int | None = 40
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,6 +119,9 @@ class RigCalibration:
     views             per-view calibrations used by ONE / INITIAL
     bundle            the BundleResult of LM / SLM, else None
     warnings          tuple of messages for the user
+    target_warp       (2,) the target's estimated deflection (kx, ky, m;
+                      RigOptions.estimate_target_shape), None when not estimated
+    target_warp_std   (2,) its std (NaN when not computed), or None
     """
 
     method: str
@@ -122,6 +136,8 @@ class RigCalibration:
     views: tuple[ViewCalibration, ...]
     bundle: BundleResult | None
     warnings: tuple[str, ...]
+    target_warp: np.ndarray | None = None
+    target_warp_std: np.ndarray | None = None
 
 
 # --------------------------------------------------------- initialisation --
@@ -161,10 +177,35 @@ def _per_view_calibrations(data: RigObservations, fixed) -> tuple[list[ViewCalib
     return views, skipped_views_warning(skipped)
 
 
-def _planar_views(data: RigObservations, fixed) -> tuple[list[np.ndarray], list[ViewCalibration]]:
-    """Per camera: Zhang + single-camera bundle over its views (planar target).  The
-    cameras are independent: they run in threads (the bundle and LAPACK release the GIL)."""
-    positions = [np.flatnonzero(data.usable_views[c]) for c in range(data.num_cameras)]
+def initial_subset(usable_views: np.ndarray, max_views: int | None) -> np.ndarray:
+    """(M,) bool: the positions INITIAL calibrates each camera from (planar target).
+    Positions seen by more cameras come first (they also give the relative poses);
+    one is taken while a camera that sees it has fewer than max_views taken, so every
+    camera gets min(its views, max_views) or a few more.  usable_views (C, M) bool."""
+    cameras, positions = usable_views.shape
+    if max_views is None or usable_views.sum(axis=1).max() <= max_views:
+        return usable_views.any(axis=0)
+    taken, counts = np.zeros(positions, bool), np.zeros(cameras, int)
+    # stable: ties keep position order, so the choice is deterministic
+    for j in np.argsort(-usable_views.sum(axis=0), kind="stable"):
+        seen = usable_views[:, j]
+        if np.any(counts[seen] < max_views):
+            taken[j] = True
+            counts += seen
+    return taken
+
+
+def _planar_views(data: RigObservations, fixed,
+                  max_views: int | None = None) -> tuple[list[np.ndarray], list[ViewCalibration]]:
+    """Per camera: Zhang + single-camera bundle over its views (planar target) of the
+    initial_subset positions.  The cameras are independent: they run in threads (the
+    bundle and LAPACK release the GIL)."""
+    if max_views is not None and (not isinstance(max_views, (int, np.integer))
+                                  or max_views < MIN_PLANAR_VIEWS):
+        raise InputError(f"must be None or an integer >= {MIN_PLANAR_VIEWS}, got "
+                         f"{max_views!r}", source="initial_max_views")
+    subset = initial_subset(data.usable_views, max_views)
+    positions = [np.flatnonzero(data.usable_views[c] & subset) for c in range(data.num_cameras)]
     for c, seen in enumerate(positions):
         if len(seen) < MIN_PLANAR_VIEWS:
             raise InputError(f"camera {data.camera_names[c]!r} sees the planar target at "
@@ -349,6 +390,10 @@ def _result(method, data, intrinsics, cam_from_rig, motion, options, views, bund
             warnings=()) -> RigCalibration:
     rig = _build_rig(data, intrinsics, cam_from_rig, options,
                      {"positions": list(data.position_names)})
+    warp = None if bundle is None else bundle.target_warp
+    if warp is not None:  # residuals against the target as estimated
+        data = dataclasses.replace(data, target_points=warped_points(
+            data.target_points, target_warp_basis(data.target_points), warp))
     residuals = rig_residuals(data, rig, motion)
     nan_std = [np.full(model_info(m).num_params, np.nan) for m in data.models]
     intrinsics_std = bundle.intrinsics_std if bundle is not None else nan_std
@@ -356,8 +401,10 @@ def _result(method, data, intrinsics, cam_from_rig, motion, options, views, bund
         np.full((data.num_cameras, 6), np.nan)
     return RigCalibration(method, rig, motion, residuals, _rms(residuals),
                           np.array([_rms(residuals[c]) for c in range(data.num_cameras)]),
-                          int(data.seen.sum()), list(intrinsics_std), np.asarray(extrinsics_std), tuple(views),
-                          bundle, tuple(warnings) + (bundle.warnings if bundle else ()))
+                          int(data.seen.sum()), list(intrinsics_std), np.asarray(extrinsics_std),
+                          tuple(views), bundle,
+                          tuple(warnings) + (bundle.warnings if bundle else ()), warp,
+                          None if warp is None else bundle.target_warp_std)
 
 
 # ------------------------------------------------------------- disk bias --
@@ -391,7 +438,7 @@ def initial(data: RigObservations, options: RigOptions = RigOptions()) -> RigCal
     _check_reference(data, options)
     warnings: list[str] = []
     if data.planar:
-        _, views = _planar_views(data, options.fixed_intrinsics)
+        _, views = _planar_views(data, options.fixed_intrinsics, options.initial_max_views)
     else:
         views, warnings = _per_view_calibrations(data, options.fixed_intrinsics)
     return initial_from_views(data, views, options, warnings=warnings)
@@ -429,11 +476,14 @@ def one(data: RigObservations, options: RigOptions = RigOptions()) -> RigCalibra
 def refine(data: RigObservations, start: RigCalibration, *, vary_motion: bool,
            options: RigOptions = RigOptions()) -> RigCalibration:
     """LM (vary_motion=False) or SLM (True) from `start` (§3.3), minimizing eq. (5)."""
+    basis = target_warp_basis(data.target_points) if options.estimate_target_shape else None
     problem = BundleProblem(
         list(data.models), [c.params for c in start.rig.cameras],
         poses.Pose(np.array([c.cam_from_rig.R for c in start.rig.cameras]),
                    np.array([c.cam_from_rig.t for c in start.rig.cameras])),
-        start.rig_from_target, data.target_points, data.as_bundle_observations())
+        start.rig_from_target, data.target_points, data.as_bundle_observations(),
+        target_warp_basis=basis,
+        target_warp=None if basis is None else start.target_warp)
     bundle = bundle_adjust(problem, BundleOptions(
         vary_motion=vary_motion, reference_camera=options.reference_camera,
         fixed_intrinsics=options.fixed_intrinsics, loss=options.loss,
@@ -457,6 +507,9 @@ def calibrate_rig(data: RigObservations, options: RigOptions = RigOptions()) -> 
     if options.method not in METHODS:
         raise InputError(f"must be one of {', '.join(METHODS)}, got {options.method!r}",
                          source="method")
+    if options.estimate_target_shape and options.method not in ("LM", "SLM"):
+        raise InputError(f"the target's shape is estimated by LM or SLM, not {options.method}",
+                         source="estimate_target_shape")
     if options.method == "ONE":
         return one(data, options)
     start = initial(data, options)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rigcal.calib.bundle import TARGET_WARP_NAMES
 from rigcal.calib.camera import write_rig
 from rigcal.calib.models import model_info
 from rigcal.cli import Command
@@ -43,8 +44,20 @@ def calibration_document(result: RigCalibration) -> dict:
             "linear_solver": bundle.linear_solver, "outliers": int(bundle.outliers.sum()),
             "covariance": bundle.covariance_status},
         "covariance": covariance_document(result),
+        "target_warp": target_warp_document(result),
         "warnings": list(result.warnings),
     }
+
+
+def target_warp_document(result: RigCalibration) -> dict | None:
+    """The target's estimated deflection (--estimate-target-shape), None when not estimated."""
+    if result.target_warp is None:
+        return None
+    std = result.target_warp_std
+    return {"names": list(TARGET_WARP_NAMES), "values": [float(v) for v in result.target_warp],
+            "std": [None if not np.isfinite(v) else float(v) for v in std],
+            "units": "m: deflection at the target's centre along its normal "
+                     "(calib.bundle.target_warp_basis)"}
 
 
 def covariance_document(result: RigCalibration) -> dict | None:
@@ -106,6 +119,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss-scale", type=float, default=1.0, help="robust loss scale, px")
     parser.add_argument("--outlier-threshold", type=float, default=None,
                         help="reject observations whose error exceeds this (px) and re-solve")
+    parser.add_argument("--estimate-target-shape", action="store_true",
+                        help="LM/SLM: also estimate the planar target's deflection (2 "
+                        "parameters, metres at its centre) for boards that are not flat")
     parser.add_argument("-o", "--output", required=True, help="folder for the results")
 
 
@@ -115,7 +131,8 @@ def _run(args: argparse.Namespace) -> int:
           f"{int(data.seen.sum())} observations; method {args.method}", file=sys.stderr)
     options = RigOptions(method=args.method, one_position=args.one_position, loss=args.loss,
                          loss_scale_px=args.loss_scale,
-                         outlier_threshold_px=args.outlier_threshold)
+                         outlier_threshold_px=args.outlier_threshold,
+                         estimate_target_shape=args.estimate_target_shape)
     result = calibrate_rig(data, options)
     out = Path(args.output)
     write_rig(out / "rig.json", result.rig)
@@ -125,6 +142,10 @@ def _run(args: argparse.Namespace) -> int:
           f"{result.num_observations} observations")
     for camera, rms in zip(result.rig.cameras, result.camera_rms_px):
         print(f"  {camera.name}: {camera.model}, RMS {rms:.4f} px")
+    if result.target_warp is not None:
+        print("  target deflection: " + ", ".join(
+            f"{name} {1e3 * v:.3f} ± {1e3 * s:.3f} mm"
+            for name, v, s in zip(TARGET_WARP_NAMES, result.target_warp, result.target_warp_std)))
     for warning in result.warnings:
         print(f"  warning: {warning}")
     print(f"wrote {out / 'rig.json'}, {out / f'calibration-{result.method}.json'}, "

@@ -73,6 +73,7 @@ namespace rigcal {
 namespace {
 
 constexpr int kPoseSize = 7;     // qw qx qy qz tx ty tz
+constexpr int kWarpSize = 2;     // the target's warp parameters (e.g. kx, ky)
 constexpr int kPoseTangent = 6;  // w (rad, left perturbation), dt
 using PoseBlock = std::array<double, kPoseSize>;
 using PoseManifold = ceres::ProductManifold<ceres::QuaternionManifold, ceres::EuclideanManifold<3>>;
@@ -236,14 +237,20 @@ class ViewReprojectionCost final : public ceres::CostFunction {
  public:
   static constexpr int kN = Model::kNumParams;
 
-  // points (P, 3) in the target frame, observed (P, 2) px, sqrt_weights (P,).
+  // points (P, 3) in the target frame, observed (P, 2) px, sqrt_weights (P,);
+  // warp_basis (P, 3, kWarpSize) or empty: with it a 4th parameter block, the
+  // target's warp k (kWarpSize,), moves each point to X + B k (the target's own
+  // shape estimated, e.g. mrcal's two-parameter board deflection).
   ViewReprojectionCost(std::vector<double> points, std::vector<double> observed,
-                       std::vector<double> sqrt_weights)
+                       std::vector<double> sqrt_weights, std::vector<double> warp_basis = {})
       : points_(std::move(points)), observed_(std::move(observed)),
-        sqrt_weights_(std::move(sqrt_weights)) {
+        sqrt_weights_(std::move(sqrt_weights)), warp_basis_(std::move(warp_basis)) {
     set_num_residuals(2 * static_cast<int>(sqrt_weights_.size()));
     *mutable_parameter_block_sizes() = {kN, kPoseSize, kPoseSize};
+    if (warped()) mutable_parameter_block_sizes()->push_back(kWarpSize);
   }
+
+  bool warped() const { return !warp_basis_.empty(); }
 
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
@@ -253,20 +260,31 @@ class ViewReprojectionCost final : public ceres::CostFunction {
     double R_cam[9], R_pos[9];
     RotationFromUnitQuaternion(cam, R_cam);
     RotationFromUnitQuaternion(pos, R_pos);
-    const bool any_jacobian =
-        jacobians != nullptr && (jacobians[0] || jacobians[1] || jacobians[2]);
+    const bool any_jacobian = jacobians != nullptr &&
+                              (jacobians[0] || jacobians[1] || jacobians[2] ||
+                               (warped() && jacobians[3]));
     for (size_t k = 0; k < sqrt_weights_.size(); ++k) {
-      const double* X = &points_[3 * k];
-      double x_rig[3], x_cam[3];
+      double X[3], x_rig[3], x_cam[3];
+      WarpedPoint(k, warped() ? parameters[3] : nullptr, X);
       Transform(R_pos, pos + 4, X, x_rig);
       Transform(R_cam, cam + 4, x_rig, x_cam);
       const bool ok = any_jacobian
-                          ? PointWithJacobians(k, intrinsics, cam, pos, R_cam, X, x_rig, x_cam,
-                                               residuals, jacobians)
+                          ? PointWithJacobians(k, intrinsics, cam, pos, R_cam, R_pos, X, x_rig,
+                                               x_cam, residuals, jacobians)
                           : PointResidual(k, intrinsics, x_cam, residuals);
       if (!ok) return false;  // not imageable: Ceres rejects the step
     }
     return true;
+  }
+
+  // X_k + B_k warp (warp nullptr: X_k).
+  void WarpedPoint(size_t k, const double* warp, double* X) const {
+    for (int r = 0; r < 3; ++r) {
+      X[r] = points_[3 * k + r];
+      if (warp)
+        for (int w = 0; w < kWarpSize; ++w)
+          X[r] += warp_basis_[(3 * k + r) * kWarpSize + w] * warp[w];
+    }
   }
 
  private:
@@ -280,9 +298,9 @@ class ViewReprojectionCost final : public ceres::CostFunction {
   }
 
   bool PointWithJacobians(size_t k, const double* intrinsics, const double* cam,
-                          const double* pos, const double* R_cam, const double* X,
-                          const double* x_rig, const double* x_cam, double* residuals,
-                          double** jacobians) const {
+                          const double* pos, const double* R_cam, const double* R_pos,
+                          const double* X, const double* x_rig, const double* x_cam,
+                          double* residuals, double** jacobians) const {
     double pixel[2], dpixel_dx[6], dpixel_dK[2 * kN];
     if (!ProjectWithDerivatives<Model>(intrinsics, x_cam, pixel, dpixel_dx, dpixel_dK))
       return false;
@@ -299,24 +317,40 @@ class ViewReprojectionCost final : public ceres::CostFunction {
       RotatedPointQuaternionJacobian(cam, x_rig, D);
       PoseJacobianRows(A, D, jacobians[1] + 2 * k * kPoseSize);
     }
+    const bool warp_jacobian = warped() && jacobians[3];
+    if (!jacobians[2] && !warp_jacobian) return true;
+    double AR[6];  // A R_cam
+    for (int r = 0; r < 2; ++r)
+      for (int i = 0; i < 3; ++i)
+        AR[3 * r + i] = A[3 * r] * R_cam[i] + A[3 * r + 1] * R_cam[3 + i] +
+                        A[3 * r + 2] * R_cam[6 + i];
     if (jacobians[2]) {
-      double AR[6];  // A R_cam
-      for (int r = 0; r < 2; ++r)
-        for (int i = 0; i < 3; ++i)
-          AR[3 * r + i] = A[3 * r] * R_cam[i] + A[3 * r + 1] * R_cam[3 + i] +
-                          A[3 * r + 2] * R_cam[6 + i];
       RotatedPointQuaternionJacobian(pos, X, D);
       PoseJacobianRows(AR, D, jacobians[2] + 2 * k * kPoseSize);
+    }
+    if (warp_jacobian) {  // d r / d warp = A R_cam R_pos B_k (2 x kWarpSize)
+      double ARR[6];
+      for (int r = 0; r < 2; ++r)
+        for (int i = 0; i < 3; ++i)
+          ARR[3 * r + i] = AR[3 * r] * R_pos[i] + AR[3 * r + 1] * R_pos[3 + i] +
+                           AR[3 * r + 2] * R_pos[6 + i];
+      const double* B = &warp_basis_[3 * k * kWarpSize];
+      for (int r = 0; r < 2; ++r)
+        for (int w = 0; w < kWarpSize; ++w)
+          jacobians[3][(2 * k + r) * kWarpSize + w] =
+              ARR[3 * r] * B[w] + ARR[3 * r + 1] * B[kWarpSize + w] +
+              ARR[3 * r + 2] * B[2 * kWarpSize + w];
     }
     return true;
   }
 
-  std::vector<double> points_, observed_, sqrt_weights_;
+  std::vector<double> points_, observed_, sqrt_weights_, warp_basis_;
 };
 
-// The observations of one residual block, in the view cost's layout.
+// The observations of one residual block, in the view cost's layout
+// (warp_basis empty unless the target's warp is estimated).
 struct BlockData {
-  std::vector<double> points, observed, sqrt_weights;
+  std::vector<double> points, observed, sqrt_weights, warp_basis;
 };
 
 // A view block compressed to a square root of its Gauss-Newton information:
@@ -334,51 +368,60 @@ template <class Model>
 class CompressedViewCost final : public ceres::CostFunction {
  public:
   static constexpr int kN = Model::kNumParams;
-  static constexpr int kCols = kN + 2 * kPoseSize;  // J's ambient columns
+  static constexpr int kCols = kN + 2 * kPoseSize + kWarpSize;  // most ambient columns
   using RowMajorMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 
   explicit CompressedViewCost(std::unique_ptr<ViewReprojectionCost<Model>> view)
       : view_(std::move(view)) {
-    set_num_residuals(kCols + 1);
-    *mutable_parameter_block_sizes() = {kN, kPoseSize, kPoseSize};
+    *mutable_parameter_block_sizes() = view_->parameter_block_sizes();
+    set_num_residuals(Columns() + 1);
   }
+
+  // J's ambient columns: kCols without the warp block when it is absent.
+  int Columns() const { return view_->warped() ? kCols : kCols - kWarpSize; }
 
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
     const int rows = view_->num_residuals();
+    const int num_blocks = view_->warped() ? 4 : 3, columns = Columns();
     RowMajorMatrix A;  // [J r] of the requested blocks, filled row by row
-    std::vector<double> r(rows), J0(rows * kN), J1(rows * kPoseSize), J2(rows * kPoseSize);
-    const bool any_jacobian =
-        jacobians != nullptr && (jacobians[0] || jacobians[1] || jacobians[2]);
-    double* view_jacobians[3] = {J0.data(), J1.data(), J2.data()};
+    std::vector<double> r(rows), J0(rows * kN), J1(rows * kPoseSize), J2(rows * kPoseSize),
+        J3(rows * kWarpSize);
+    bool any_jacobian = false;
+    for (int b = 0; jacobians != nullptr && b < num_blocks; ++b)
+      any_jacobian = any_jacobian || jacobians[b] != nullptr;
+    double* view_jacobians[4] = {
+        jacobians && jacobians[0] ? J0.data() : nullptr, jacobians && jacobians[1] ? J1.data() : nullptr,
+        jacobians && jacobians[2] ? J2.data() : nullptr,
+        num_blocks == 4 && jacobians && jacobians[3] ? J3.data() : nullptr};
     if (!view_->Evaluate(parameters, r.data(), any_jacobian ? view_jacobians : nullptr))
       return false;
     if (!any_jacobian) {
-      std::fill(residuals, residuals + kCols, 0.0);
-      residuals[kCols] = Eigen::Map<const Eigen::VectorXd>(r.data(), rows).norm();
+      std::fill(residuals, residuals + columns, 0.0);
+      residuals[columns] = Eigen::Map<const Eigen::VectorXd>(r.data(), rows).norm();
       return true;
     }
     // Only the blocks Ceres asks for enter the QR (a constant camera pose — the
     // reference camera, or a single-camera bundle — drops 7 of its kCols columns;
     // the QR costs ~2 rows x columns^2): R^T R is A^T A restricted to them.
-    const int sizes[3] = {kN, kPoseSize, kPoseSize};
-    const double* blocks[3] = {J0.data(), J1.data(), J2.data()};
-    int offsets[3], cols = 0;
-    for (int b = 0; b < 3; ++b) {
+    const int sizes[4] = {kN, kPoseSize, kPoseSize, kWarpSize};
+    const double* blocks[4] = {J0.data(), J1.data(), J2.data(), J3.data()};
+    int offsets[4], cols = 0;
+    for (int b = 0; b < num_blocks; ++b) {
       offsets[b] = cols;
       if (jacobians[b]) cols += sizes[b];
     }
     A.resize(rows, cols + 1);
     for (int i = 0; i < rows; ++i) {
-      for (int b = 0; b < 3; ++b)
+      for (int b = 0; b < num_blocks; ++b)
         if (jacobians[b]) std::copy_n(blocks[b] + i * sizes[b], sizes[b], &A(i, offsets[b]));
       A(i, cols) = r[i];
     }
     const Eigen::MatrixXd R = SquareRootFactor(A);  // (cols + 1) x (cols + 1)
-    for (int i = 0; i <= kCols; ++i) {  // rows past cols + 1 are zero
+    for (int i = 0; i <= columns; ++i) {  // rows past cols + 1 are zero
       const bool inside = i <= cols;
       residuals[i] = inside ? R(i, cols) : 0.0;
-      for (int b = 0; b < 3; ++b) {
+      for (int b = 0; b < num_blocks; ++b) {
         if (!jacobians[b]) continue;
         double* row = jacobians[b] + i * sizes[b];
         if (inside)
@@ -407,7 +450,8 @@ class CompressedViewCost final : public ceres::CostFunction {
 template <class Model>
 ceres::CostFunction* MakeViewCost(BlockData data) {
   auto view = std::make_unique<ViewReprojectionCost<Model>>(
-      std::move(data.points), std::move(data.observed), std::move(data.sqrt_weights));
+      std::move(data.points), std::move(data.observed), std::move(data.sqrt_weights),
+      std::move(data.warp_basis));
   // Compress only where it shortens the block.
   if (view->num_residuals() <= CompressedViewCost<Model>::kCols + 1) return view.release();
   return new CompressedViewCost<Model>(std::move(view));
@@ -486,6 +530,10 @@ struct Parameters {
   std::vector<PoseBlock> cam_from_rig;
   std::vector<PoseBlock> rig_from_target;
   std::vector<double> points;  // (P, 3)
+  // The target's warp (kWarpSize,) and its basis (P, 3, kWarpSize): point i is
+  // X_i + B_i warp.  warp_basis empty: the target is rigid as given.
+  std::vector<double> warp, warp_basis;
+  bool warped() const { return !warp_basis.empty(); }
 };
 
 PoseBlock PoseFromMatrix(const double* R, const double* t) {
@@ -507,7 +555,7 @@ std::vector<PoseBlock> PosesFromArrays(const Array& R, const Array& t) {
 // ---------------------------------------------------------------- output --
 
 struct CovarianceBlock {  // one free block's rows in the camera covariance matrix
-  std::string kind;       // "intrinsics" | "cam_from_rig"
+  std::string kind;       // "intrinsics" | "cam_from_rig" | "target_warp" (camera -1)
   int camera;
   std::vector<int> parameters;  // intrinsics: free parameter indices; pose: 0..5 tangent
 };
@@ -515,6 +563,7 @@ struct CovarianceBlock {  // one free block's rows in the camera covariance matr
 struct SolveOutput {
   std::vector<std::vector<double>> intrinsics;
   std::vector<PoseBlock> cam_from_rig, rig_from_target;
+  std::vector<double> warp;        // (kWarpSize,) or empty
   std::vector<double> residuals;   // (K, 2) unweighted x^ - x, px
   std::vector<int> outlier_round;  // (K,) -1 inlier, else the round that rejected it
   int iterations = 0;
@@ -571,6 +620,7 @@ class BundleAdjuster {
     out.intrinsics = p_.intrinsics;
     out.cam_from_rig = p_.cam_from_rig;
     out.rig_from_target = p_.rig_from_target;
+    out.warp = p_.warp;
     return out;
   }
 
@@ -622,14 +672,20 @@ class BundleAdjuster {
       if (rejected_[k]) continue;
       const double* X = &p_.points[3 * obs_.point[k]];
       data.points.insert(data.points.end(), X, X + 3);
+      if (p_.warped()) {
+        const double* B = &p_.warp_basis[3 * kWarpSize * obs_.point[k]];
+        data.warp_basis.insert(data.warp_basis.end(), B, B + 3 * kWarpSize);
+      }
       data.observed.insert(data.observed.end(), &obs_.pixels[2 * k], &obs_.pixels[2 * k + 2]);
       data.sqrt_weights.push_back(std::sqrt(obs_.weights[k]));
     }
     if (data.sqrt_weights.empty()) return nullptr;
     const auto c = group.camera;
+    std::vector<double*> blocks = {p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
+                                   p_.rig_from_target[group.position].data()};
+    if (p_.warped()) blocks.push_back(p_.warp.data());
     return problem_.AddResidualBlock(p_.models[c]->make_view_cost(std::move(data)), loss_,
-                                     p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
-                                     p_.rig_from_target[group.position].data());
+                                     blocks);
   }
 
   bool IntrinsicsFree(size_t c) const {
@@ -672,7 +728,7 @@ class BundleAdjuster {
         size += static_cast<int>(p_.intrinsics[c].size() - options_.fixed_intrinsics[c].size());
       if (ExtrinsicsFree(c)) size += kPoseTangent;
     }
-    return size;
+    return size + (p_.warped() ? kWarpSize : 0);
   }
 
   // Linear solver by problem size: with free motion, the positions are
@@ -725,14 +781,21 @@ class BundleAdjuster {
       if (problem_.HasParameterBlock(p_.cam_from_rig[c].data()))
         ordering->AddElementToGroup(p_.cam_from_rig[c].data(), 1);
     }
+    if (p_.warped() && problem_.HasParameterBlock(p_.warp.data()))
+      ordering->AddElementToGroup(p_.warp.data(), 1);  // shared by every view, like a camera
     return ordering;
   }
 
   double PixelError(size_t k, double* residual) const {
     const auto c = obs_.camera[k], j = obs_.position[k], i = obs_.point[k];
-    double pixel[2];
+    double pixel[2], X[3];  // the target point as currently estimated (warped)
+    for (int r = 0; r < 3; ++r) {
+      X[r] = p_.points[3 * i + r];
+      for (int w = 0; p_.warped() && w < kWarpSize; ++w)
+        X[r] += p_.warp_basis[(3 * i + r) * kWarpSize + w] * p_.warp[w];
+    }
     if (!p_.models[c]->project(p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
-                               p_.rig_from_target[j].data(), &p_.points[3 * i], pixel))
+                               p_.rig_from_target[j].data(), X, pixel))
       pixel[0] = pixel[1] = std::numeric_limits<double>::quiet_NaN();
     residual[0] = pixel[0] - obs_.pixels[2 * k];
     residual[1] = pixel[1] - obs_.pixels[2 * k + 1];
@@ -796,6 +859,10 @@ class BundleAdjuster {
         camera_blocks.push_back(p_.cam_from_rig[c].data());
         out->covariance_blocks.push_back({"cam_from_rig", static_cast<int>(c), {0, 1, 2, 3, 4, 5}});
       }
+    }
+    if (p_.warped() && StillObserved(p_.warp.data())) {
+      camera_blocks.push_back(p_.warp.data());
+      out->covariance_blocks.push_back({"target_warp", -1, {0, 1}});
     }
     std::vector<const double*> motion_blocks;
     if (options_.vary_motion)
@@ -932,6 +999,7 @@ py::dict OutputToPython(const SolveOutput& out, py::ssize_t num_obs, py::ssize_t
   d["cam_from_rig_t"] = PosesTranslations(out.cam_from_rig);
   d["rig_from_target_R"] = PosesRotations(out.rig_from_target);
   d["rig_from_target_t"] = PosesTranslations(out.rig_from_target);
+  d["target_warp"] = ToArray(out.warp, {static_cast<py::ssize_t>(out.warp.size())});
   d["residuals"] = ToArray(out.residuals, {num_obs, 2});
   d["outlier_round"] = py::array_t<int>(static_cast<py::ssize_t>(out.outlier_round.size()),
                                         out.outlier_round.data());
@@ -959,7 +1027,7 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
                const Array& cam_R, const Array& cam_t, const Array& pos_R, const Array& pos_t,
                const Array& points, const IndexArray& obs_camera, const IndexArray& obs_position,
                const IndexArray& obs_point, const Array& pixels, const Array& weights,
-               const SolveOptions& options) {
+               const Array& warp, const Array& warp_basis, const SolveOptions& options) {
   Parameters params;
   for (size_t c = 0; c < models.size(); ++c) {
     params.models.push_back(&FindModel(models[c]));
@@ -970,6 +1038,12 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
   params.cam_from_rig = PosesFromArrays(cam_R, cam_t);
   params.rig_from_target = PosesFromArrays(pos_R, pos_t);
   params.points = ToVector(points);
+  if (warp_basis.size() > 0) {  // shapes checked in Python: (kWarpSize,), (P, 3, kWarpSize)
+    if (warp.size() != kWarpSize || warp_basis.size() != points.size() * kWarpSize)
+      throw std::invalid_argument("target warp: inconsistent sizes");
+    params.warp = ToVector(warp);
+    params.warp_basis = ToVector(warp_basis);
+  }
   Observations obs{ToVector(obs_camera), ToVector(obs_position), ToVector(obs_point),
                    ToVector(pixels), ToVector(weights)};
   if (options.fixed_intrinsics.size() != models.size())
@@ -1064,7 +1138,7 @@ PYBIND11_MODULE(_bundle, m) {
   m.def("solve", &rigcal::Solve, py::arg("models"), py::arg("intrinsics"), py::arg("cam_R"),
         py::arg("cam_t"), py::arg("pos_R"), py::arg("pos_t"), py::arg("points"),
         py::arg("obs_camera"), py::arg("obs_position"), py::arg("obs_point"), py::arg("pixels"),
-        py::arg("weights"), py::arg("options"));
+        py::arg("weights"), py::arg("warp"), py::arg("warp_basis"), py::arg("options"));
   m.def("evaluate_view", &rigcal::EvaluateView, py::arg("model"), py::arg("intrinsics"),
         py::arg("cam_pose"), py::arg("pos_pose"), py::arg("points"), py::arg("pixels"),
         py::arg("sqrt_weights"), py::arg("autodiff"));
