@@ -215,7 +215,10 @@ def make_scene(*, cameras: int, positions: int, seed: int,
     truth_rng = np.random.default_rng(seed)
     noise_rng = np.random.default_rng(seed + 10_000 if noise_seed is None else noise_seed)
     intrinsics, cam_from_mount = _true_rig(truth_rng, cameras)
-    warp = np.asarray(target_warp, dtype=float)
+    try:
+        warp = np.asarray(target_warp, dtype=float)
+    except (TypeError, ValueError):
+        warp = np.full(1, np.nan)
     if warp.shape != (2,) or not np.all(np.isfinite(warp)):
         raise InputError(f"must be two finite numbers (kx, ky), got {target_warp!r}",
                          source="target_warp")

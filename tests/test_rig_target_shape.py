@@ -191,3 +191,10 @@ def test_real_figueroa_board_warp_against_mrcal(shared_data):
     assert result.bundle.rms_px < 0.85  # flat: 1.13 px
     reference = np.asarray(document["intrinsics"], float)
     np.testing.assert_allclose(result.rig.cameras[0].params[:2], reference[:2], rtol=1e-3)
+
+
+@pytest.mark.parametrize("warp", [(1e-3,), (np.nan, 0.0), "flat"])
+def test_scene_refuses_a_bad_warp(warp):
+    with pytest.raises(InputError) as info:
+        bench_rig.make_scene(cameras=2, positions=4, seed=1, target_warp=warp)
+    assert info.value.source == "target_warp"
