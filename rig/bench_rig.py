@@ -710,6 +710,32 @@ def growth_exponent(sizes: Sequence[float], seconds: Sequence[float]) -> float:
     return float(np.polyfit(np.log(x[keep]), np.log(y[keep]), 1)[0])
 
 
+def joint_growth_exponents(cameras: Sequence[float], positions: Sequence[float],
+                           seconds: Sequence[float]) -> tuple[float, float]:
+    """(a, b) of time ~ M^a C^b fitted by least squares in log space over every case
+    (NaN when the cases do not vary both M and C)."""
+    C, M, y = (np.asarray(v, float) for v in (cameras, positions, seconds))
+    keep = np.isfinite(y) & (y > 0)
+    if np.unique(M[keep]).size < 2 or np.unique(C[keep]).size < 2:
+        return float("nan"), float("nan")
+    design = np.stack([np.log(M[keep]), np.log(C[keep]), np.ones(keep.sum())], -1)
+    (a, b, _), *_ = np.linalg.lstsq(design, np.log(y[keep]), rcond=None)
+    return float(a), float(b)
+
+
+def joint_growth_table(results: Sequence[CaseResult]) -> str:
+    """Markdown: each tool's time ~ M^a C^b over all its cases."""
+    rows = ["| tool | measure | a (M) | b (C) |", "|---|---|---|---|"]
+    for tool in SOLVERS:
+        mine = [r for r in results if r.tool == tool and not r.skipped]
+        for name in ("solve_s", "pipeline_s", "solve_cpu_s", "pipeline_cpu_s"):
+            a, b = joint_growth_exponents([r.cameras for r in mine], [r.positions for r in mine],
+                                          [getattr(r, name) for r in mine])
+            if np.isfinite(a):
+                rows.append(f"| {tool} | {name} | {a:.2f} | {b:.2f} |")
+    return "\n".join(rows)
+
+
 def _number(value: float, digits: int) -> str:
     return "—" if not np.isfinite(value) else f"{value:.{digits}f}"
 
@@ -810,7 +836,9 @@ def report(results: Sequence[CaseResult]) -> str:
             "peer / rigcal (> 1: rigcal faster or, for δ, more accurate).\n\n"
             + timing_table(results) + "\n\n" + accuracy_table(results) + "\n\n"
             "rigcal's time growth (time ~ size^exponent, least squares in log-log):\n\n"
-            + growth_table(results) + "\n")
+            + growth_table(results) + "\n\n"
+            "Joint fit over all cases (time ~ M^a C^b, least squares in log-log):\n\n"
+            + joint_growth_table(results) + "\n")
 
 
 def bench_rig(*, quick: bool = False, scaling: bool = False,

@@ -124,6 +124,15 @@ def test_growth_exponent_recovers_a_power_law():
     assert math.isnan(bench_rig.growth_exponent([10, 50], [1.0, float("nan")]))
 
 
+def test_joint_growth_exponents_recover_a_power_law_in_m_and_c():
+    cameras, positions = np.array([2, 2, 4, 4, 8]), np.array([10, 200, 10, 200, 1000])
+    seconds = 1e-3 * positions ** 0.9 * cameras ** 1.4
+    a, b = bench_rig.joint_growth_exponents(cameras, positions, seconds)
+    assert (a, b) == (pytest.approx(0.9), pytest.approx(1.4))
+    assert all(math.isnan(v) for v in bench_rig.joint_growth_exponents([2, 2], [10, 50],
+                                                                       [1.0, 2.0]))
+
+
 def _fake(tool, C, M, seconds, delta, skipped=""):
     return bench_rig.CaseResult(tool, C, M, 100, seconds, 2 * seconds, 3 * seconds,
                                 6 * seconds, 10.0, 0.42, 1.0, 0.1, 0.05, delta, skipped)
