@@ -1,17 +1,25 @@
 """Benchmark of the disk detector against cv2.findCirclesGrid on rendered disk grids.
 
-    .venv/bin/python -m rigcal.bench disks
+    .venv/bin/python -m rigcal.bench disks [--quick]
 
 Renders (targets.render) a 9x7 disk grid (40 mm pitch, 12 mm radius, orientation dot)
 through a 1280x1024 pinhole camera (f = 1400 px) at tilts 0..60 degrees, blur sigma
 0.5/1.0/1.5 px and noise 1/2/3 % of full scale; ground truth = the exact images of the
-disk centres. Rows: rigcal with the dual-conic fit and with the edge-point fit, each with
-the perspective bias removed (targets.disks.perspective_bias at the true camera and pose,
-as a converged calibration would) and without the correction, and
-cv2.findCirclesGrid (symmetric grid, SimpleBlobDetector with its area window opened to
-the disks and closed to the dot), whose points are matched to the nearest true centre.
-Errors are |measured - true| in pixels; bias = |mean error vector|; ms = wall time per
-image (min of 2 runs; the raw and the bias-removed rows of a fit share one detection).
+disk centres. Rows per tilt: rigcal's default fit (intensity), its dual-conic and
+edge-point fits, each with the perspective bias removed (targets.disks.perspective_bias
+at the true camera and pose, as a converged calibration would) and the default also
+without it; cv2.findCirclesGrid (symmetric grid, SimpleBlobDetector with its area window
+opened to the disks and closed to the dot; its points matched to the nearest true
+centre) raw, as a user gets it, and with rigcal's bias correction applied to it.
+Errors are |measured - true| in pixels; bias = |mean error vector|.
+
+Timing: per image, rigcal (default options) and cv2.findCirclesGrid are run alternately
+`repeats` times and each keeps its best wall-clock and best CPU (time.process_time) time;
+the table gives the mean over the images of a tilt, and the machine's load average
+(shared machines make wall-clock pessimistic; compare the ratios, measured in one run).
+The other fits are timed once (their ms are indicative only).
+The summary states issue 4's targets at 60 degrees: RMS <= 0.02 px, |bias| <= 0.005 px
+(bias removed), >= 3x lower RMS than cv2.findCirclesGrid, and no slower than it.
 
 The benchmark lives in rig/ because it builds cameras with calib/ (targets/ imports none of it).
 """
@@ -19,11 +27,13 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import time
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
-from rigcal.bench import timed
 
 SIZE = (1280, 1024)
 TILTS_DEG = (0, 30, 45, 60)
@@ -31,8 +41,9 @@ BLURS_PX = (0.5, 1.0, 1.5)
 NOISES = (0.01, 0.02, 0.03)
 
 
-def _scenes(seed: int):
-    """[(tilt, image, truth ProjectedDisks, spec)] rendered with known geometry."""
+def _scenes(seed: int, tilts=TILTS_DEG):
+    """[(tilt, image, truth ProjectedDisks, spec)] rendered with known geometry, for the
+    tilts asked (each tilt's scenes are the same whichever others are asked)."""
     from rigcal import calib
     from rigcal.calib.poses import matrix_from_rotvec
     from rigcal.targets import disks, render
@@ -52,6 +63,8 @@ def _scenes(seed: int):
                 np.array([0.0, 0.0, rng.uniform(-0.3, 0.3)]))
             t = np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.55]) \
                 - R @ spec.points().mean(axis=0)
+            if tilt not in tilts:            # the poses are drawn all the same: same scenes
+                continue
             options = render.RenderOptions(blur_sigma_px=blur, read_noise=noise)
             image = render.render(spec, (R, t), unproject=unproject, image_size=SIZE,
                                   project=project, rays=rays, options=options,
@@ -61,76 +74,172 @@ def _scenes(seed: int):
     return scenes
 
 
-def _rigcal(fit: str):
-    """One detection per image gives both rows of a fit: bias removed and raw."""
-    from rigcal.targets import disks
+class Timing(NamedTuple):
+    """Best wall-clock and CPU seconds of one detector on one image."""
 
-    def run(image, truth, spec):
-        found, seconds = timed(lambda: disks.detect_disks(image, spec,
-                                                           options=disks.DiskOptions(fit=fit)))
-        raw = found.centres - truth.centres[found.ids]
-        return {"bias removed": raw - truth.bias[found.ids], "no bias removal": raw}, seconds
-    return run
+    wall: float
+    cpu: float
 
 
-def _opencv(image, truth, spec):
+def _best_times(function, repeats: int):
+    """(last result, Timing) of `function()`, the best of `repeats` runs."""
+    wall = cpu = float("inf")
+    result = None
+    for _ in range(repeats):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        result = function()
+        wall = min(wall, time.perf_counter() - start)
+        cpu = min(cpu, time.process_time() - start_cpu)
+    return result, Timing(wall, cpu)
+
+
+def _rigcal_errors(found, truth) -> dict[str, np.ndarray]:
+    raw = found.centres - truth.centres[found.ids]
+    return {"bias removed": raw - truth.bias[found.ids], "no bias removal": raw}
+
+
+def _opencv_detect(image, truth, spec):
+    """cv2.findCirclesGrid's points (P, 2), or None."""
     areas = math.pi * truth.ellipses[:, 2] * truth.ellipses[:, 3]
     params = cv2.SimpleBlobDetector_Params()
     params.minArea, params.maxArea = 0.5 * areas.min(), 2.0 * areas.max()   # dots are 1/4
     detector = cv2.SimpleBlobDetector_create(params)
-    (ok, points), seconds = timed(lambda: cv2.findCirclesGrid(
-        image, (spec.cols, spec.rows), flags=cv2.CALIB_CB_SYMMETRIC_GRID, blobDetector=detector))
-    if not ok:
-        return np.zeros((0, 2)), seconds
-    points = points.reshape(-1, 2)
+    ok, points = cv2.findCirclesGrid(image, (spec.cols, spec.rows),
+                                     flags=cv2.CALIB_CB_SYMMETRIC_GRID, blobDetector=detector)
+    return points.reshape(-1, 2) if ok else None
+
+
+def _opencv_errors(points, truth) -> dict[str, np.ndarray]:
+    if points is None:
+        return {"": np.zeros((0, 2)), "rigcal's bias correction applied": np.zeros((0, 2))}
     nearest = np.argmin(np.linalg.norm(points[:, None] - truth.centres[None], axis=2), axis=1)
-    return points - truth.centres[nearest], seconds
+    raw = points - truth.centres[nearest]
+    return {"": raw, "rigcal's bias correction applied": raw - truth.bias[nearest]}
 
 
-def _single(method):
-    def run(image, truth, spec):
-        errors, seconds = method(image, truth, spec)
-        return {"": errors}, seconds
-    return run
+DEFAULT = "rigcal"
+PEER = "cv2.findCirclesGrid"
+OTHER_FITS = ("dual", "edges")
 
 
-METHODS = {
-    "rigcal dual-conic": _rigcal("dual"),
-    "rigcal edge fit": _rigcal("edges"),
-    "cv2.findCirclesGrid": _single(_opencv),
-}
+class Stats(NamedTuple):
+    found: int
+    total: int
+    rms: float
+    p95: float
+    bias: float
 
 
-def _row(tilt, name, e, total, ms) -> str:
-    if len(e) == 0:
-        return f"| {tilt} | {name} | 0/{total} | – | – | – | {ms:.0f} |"
-    norms = np.linalg.norm(e, axis=1)
-    return (f"| {tilt} | {name} | {len(e)}/{total} | {np.sqrt(np.mean(norms ** 2)):.4f}"
-            f" | {np.percentile(norms, 95):.4f} | {np.linalg.norm(e.mean(axis=0)):.4f}"
-            f" | {ms:.0f} |")
+def _stats(errors: np.ndarray, total: int) -> Stats:
+    if len(errors) == 0:
+        return Stats(0, total, math.nan, math.nan, math.nan)
+    norms = np.linalg.norm(errors, axis=1)
+    return Stats(len(errors), total, float(np.sqrt(np.mean(norms ** 2))),
+                 float(np.percentile(norms, 95)), float(np.linalg.norm(errors.mean(axis=0))))
 
 
-def bench_disks(*, seed: int = 4) -> str:
-    """Markdown table: per tilt and method, detection rate, centre error RMS / p95, bias, ms."""
-    scenes = _scenes(seed)
-    rows = ["| tilt (deg) | method | detected | RMS (px) | p95 (px) | |bias| (px) | ms / image |",
-            "|---|---|---|---|---|---|---|"]
-    for tilt in TILTS_DEG:
+def _row(tilt, name, st: Stats, timing: Timing | None) -> str:
+    ms = "– | –" if timing is None else f"{1e3 * timing.wall:.0f} | {1e3 * timing.cpu:.0f}"
+    if st.found == 0:
+        return f"| {tilt} | {name} | 0/{st.total} | – | – | – | {ms} |"
+    return (f"| {tilt} | {name} | {st.found}/{st.total} | {st.rms:.4f} | {st.p95:.4f} | "
+            f"{st.bias:.4f} | {ms} |")
+
+
+def _measure_tilt(group, repeats: int):
+    """{row name: (errors (E, 2), Timing or None)} for the scenes of one tilt."""
+    from rigcal.targets import disks
+    errors: dict[str, list] = {}
+    times: dict[str, list] = {DEFAULT: [], PEER: []}
+    for _, image, truth, spec in group:
+        found, t_ours = _best_times(lambda: disks.detect_disks(image, spec), 1)
+        points, t_peer = _best_times(lambda: _opencv_detect(image, truth, spec), 1)
+        for _ in range(repeats - 1):                 # interleaved: the same load for both
+            t_ours = Timing(*np.minimum(t_ours, _best_times(
+                lambda: disks.detect_disks(image, spec), 1)[1]))
+            t_peer = Timing(*np.minimum(t_peer, _best_times(
+                lambda: _opencv_detect(image, truth, spec), 1)[1]))
+        times[DEFAULT].append(t_ours)
+        times[PEER].append(t_peer)
+        for variant, e in _rigcal_errors(found, truth).items():
+            errors.setdefault(f"{DEFAULT} ({disks.DiskOptions().fit}), {variant}", []).append(e)
+        for fit in OTHER_FITS:
+            other, t = _best_times(lambda: disks.detect_disks(
+                image, spec, options=disks.DiskOptions(fit=fit)), 1)
+            name = f"{DEFAULT} ({fit}), bias removed"
+            errors.setdefault(name, []).append(_rigcal_errors(other, truth)["bias removed"])
+            times.setdefault(name, []).append(t)
+        for variant, e in _opencv_errors(points, truth).items():
+            errors.setdefault(f"{PEER}, {variant}" if variant else PEER, []).append(e)
+    timing_of = {f"{DEFAULT} ({disks.DiskOptions().fit}), bias removed": times[DEFAULT],
+                 PEER: times[PEER]}
+    timing_of.update({k: v for k, v in times.items() if k not in (DEFAULT, PEER)})
+    return {name: (np.concatenate(e), Timing(*np.mean(timing_of[name], axis=0))
+                   if name in timing_of else None) for name, e in errors.items()}
+
+
+def _load() -> str:
+    try:
+        return " / ".join(f"{x:.1f}" for x in os.getloadavg())
+    except OSError:
+        return "unknown"
+
+
+def bench_disks(*, seed: int = 4, quick: bool = False, repeats: int = 3) -> str:
+    """Markdown table: per tilt and method, detection rate, centre error RMS / p95, bias,
+    ms per image (wall, CPU); then the ratios to cv2.findCirclesGrid and issue 4's targets.
+    quick: tilts 0 and 60 only, 2 repeats."""
+    tilts = (0, 60) if quick else TILTS_DEG
+    scenes = _scenes(seed, tilts)
+    load_before = _load()
+    header = ["| tilt (deg) | method | detected | RMS (px) | p95 (px) | |bias| (px) | "
+              "wall ms / image | CPU ms / image |", "|---|---|---|---|---|---|---|---|"]
+    rows, ratios, results = list(header), [], {}
+    for tilt in tilts:
         group = [s for s in scenes if s[0] == tilt]
         total = sum(len(s[2].centres) for s in group)
-        for name, method in METHODS.items():
-            errors, times = {}, []
-            for _, image, truth, spec in group:
-                variants, seconds = method(image, truth, spec)
-                for variant, e in variants.items():
-                    errors.setdefault(variant, []).append(e)
-                times.append(seconds)
-            for variant, e in errors.items():
-                label = f"{name}, {variant}" if variant else name
-                rows.append(_row(tilt, label, np.concatenate(e), total, 1e3 * np.mean(times)))
+        measured = _measure_tilt(group, 2 if quick else repeats)
+        results[tilt] = {name: (_stats(e, total), t) for name, (e, t) in measured.items()}
+        for name, (st, t) in results[tilt].items():
+            rows.append(_row(tilt, name, st, t))
+        ours_name = next(n for n in results[tilt] if n.startswith(DEFAULT) and
+                         n.endswith("bias removed") and "(dual)" not in n and "(edges)" not in n)
+        ours, t_ours = results[tilt][ours_name]
+        peer, t_peer = results[tilt][PEER]
+        ratios.append(f"| {tilt} | {peer.rms / ours.rms:.1f} | {t_peer.wall / t_ours.wall:.2f} | "
+                      f"{t_peer.cpu / t_ours.cpu:.2f} |")
+    summary = _targets(results[max(tilts)], max(tilts))
     return (f"### Disk centres, {SIZE[0]}x{SIZE[1]} renders, 9x7 grid, blur "
             f"{'/'.join(map(str, BLURS_PX))} px, noise {'/'.join(f'{100 * n:.0f}' for n in NOISES)} %"
-            f" (3 images per tilt, seed {seed})\n\n" + "\n".join(rows) + "\n")
+            f" (3 images per tilt, seed {seed}; load average {load_before} before, "
+            f"{_load()} after)\n\n" + "\n".join(rows) + "\n\n"
+            "| tilt (deg) | RMS cv2 / rigcal | wall time cv2 / rigcal | CPU time cv2 / rigcal |\n"
+            "|---|---|---|---|\n" + "\n".join(ratios) + "\n\n" + summary)
+
+
+# issue 4's targets for disk centres (bias removed), at the steepest tilt
+TARGET_RMS_PX = 0.02
+TARGET_BIAS_PX = 0.005
+TARGET_RMS_RATIO = 3.0
+
+
+def _targets(results, tilt) -> str:
+    ours_name = next(n for n in results if n.startswith(DEFAULT) and n.endswith("bias removed")
+                     and "(dual)" not in n and "(edges)" not in n)
+    (ours, t_ours), (peer, t_peer) = results[ours_name], results[PEER]
+    checks = [
+        (f"RMS <= {TARGET_RMS_PX} px", ours.rms <= TARGET_RMS_PX, f"{ours.rms:.4f} px"),
+        (f"|bias| <= {TARGET_BIAS_PX} px", ours.bias <= TARGET_BIAS_PX, f"{ours.bias:.4f} px"),
+        (f">= {TARGET_RMS_RATIO:.0f}x lower RMS than cv2", peer.rms >= TARGET_RMS_RATIO * ours.rms,
+         f"{peer.rms / ours.rms:.1f}x"),
+        ("no slower than cv2 (wall)", t_ours.wall <= t_peer.wall,
+         f"{1e3 * t_ours.wall:.0f} vs {1e3 * t_peer.wall:.0f} ms"),
+        ("no slower than cv2 (CPU)", t_ours.cpu <= t_peer.cpu,
+         f"{1e3 * t_ours.cpu:.0f} vs {1e3 * t_peer.cpu:.0f} ms"),
+    ]
+    lines = [f"Issue 4's targets at {tilt} degrees ({ours_name}):"]
+    lines += [f"- {label}: {'met' if ok else 'NOT met'} ({value})" for label, ok, value in checks]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

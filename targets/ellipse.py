@@ -574,12 +574,11 @@ def ring_pixels(params: np.ndarray, half_widths: np.ndarray, shape: tuple[int, i
     cut_last = np.minimum(np.ceil(mid + hole).astype(int) - 1, last)
     has_hole = (hole > 0) & (cut_first <= cut_last)
     # spans: [first, last] without [cut_first, cut_last]: a left and a right part
-    starts = np.concatenate([first, np.where(has_hole, cut_last + 1, last + 1)])
-    ends = np.concatenate([np.where(has_hole, cut_first - 1, last), last])
-    owners, rows = np.concatenate([k, k]), np.concatenate([y, y])
+    # (k, y) come sorted by ellipse then row: interleaving the parts keeps it row-major
+    starts = np.column_stack([first, np.where(has_hole, cut_last + 1, last + 1)]).ravel()
+    ends = np.column_stack([np.where(has_hole, cut_first - 1, last), last]).ravel()
+    owners, rows = np.repeat(k, 2), np.repeat(y, 2)
     lengths = np.maximum(ends - starts + 1, 0)
-    order = np.argsort(owners, kind="stable")
-    starts, owners, rows, lengths = starts[order], owners[order], rows[order], lengths[order]
     seg = np.repeat(np.arange(len(lengths)), lengths)
     xs = starts[seg] + np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     ys, ks = rows[seg], owners[seg]
@@ -605,9 +604,14 @@ class IntensityFits(NamedTuple):
     rms: np.ndarray
 
 
-def _normal_cdf(x: np.ndarray) -> np.ndarray:
-    from scipy.special import ndtr
-    return ndtr(x)
+def _normal_cdf(z: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Standard normal CDF at z from its density phi(z): Zelen & Severo's polynomial
+    (Abramowitz & Stegun 26.2.17, |error| < 7.5e-8), as the C++ kernel computes it (it
+    reuses the exp the Jacobian needs)."""
+    t = 1 / (1 + 0.2316419 * np.abs(z))
+    tail = phi * t * (0.319381530 + t * (-0.356563782 + t * (1.781477937
+                      + t * (-1.821255978 + t * 1.330274429))))
+    return np.where(z >= 0, 1 - tail, tail)
 
 
 def fit_intensity_batch(pixels: np.ndarray, values: np.ndarray, starts: np.ndarray, *,
@@ -660,14 +664,15 @@ def fit_intensity_batch(pixels: np.ndarray, values: np.ndarray, starts: np.ndarr
     for iteration in range(iterations):
         s, J = _sampson(pixels, params, jacobian=True, seg=seg)
         z = s / blur[seg]
-        cdf = _normal_cdf(z)
+        phi = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+        cdf = _normal_cdf(z, phi)
         contrast = levels[:, 1] - levels[:, 0]
         gain = 1 + np.einsum("ni,ni->n", shading[seg], shading_xy)
         radiance = levels[seg, 0] + contrast[seg] * cdf
         residual = gain * radiance - values
         # Gauss–Newton from the edge fit (within ~0.02 px: no damping needed); the
         # derivatives of I in (ellipse, sigma, in, out, shading)
-        slope = gain * contrast[seg] * np.exp(-0.5 * z * z) / (np.sqrt(2 * np.pi) * blur[seg])
+        slope = gain * contrast[seg] * phi / blur[seg]
         D = np.column_stack([slope[:, None] * J, -slope * z, gain * (1 - cdf), gain * cdf,
                              radiance[:, None] * shading_xy])                 # (N, 10)
         normal, gradient = segment_normal_equations(D, residual, padding)

@@ -115,7 +115,7 @@ def test_bias_removal_matters_when_tilted():
     assert np.sqrt(np.mean(raw ** 2)) > 5 * np.sqrt(np.mean(centre_errors(found, truth) ** 2))
 
 
-@pytest.mark.parametrize("fit", ["edges", "dual"])
+@pytest.mark.parametrize("fit", ["edges", "dual", "intensity"])
 def test_both_fitters_are_accurate(fit):
     image, truth = rendered(GRID, (0.8, 0.0, 0.3), 0.5)
     found = disks.detect_disks(image, GRID, options=disks.DiskOptions(fit=fit))

@@ -2,5 +2,5 @@
 # with Eigen; header-only dependencies, so the build stays light.
 pybind11_add_module(_edges intensity_fit.cc)
 target_link_libraries(_edges PRIVATE Eigen3::Eigen)
-target_compile_options(_edges PRIVATE -O2)
+target_compile_options(_edges PRIVATE -O3)
 install(TARGETS _edges LIBRARY DESTINATION rigcal/targets)

@@ -24,6 +24,7 @@ namespace py = pybind11;
 
 namespace {
 
+constexpr double kInvSqrt2Pi = 0.3989422804014327;
 constexpr int kUnknowns = 10;   // ellipse (5), sigma, in, out, shading gain (2)
 using Vector = Eigen::Matrix<double, kUnknowns, 1>;
 using Matrix = Eigen::Matrix<double, kUnknowns, kUnknowns>;
@@ -35,29 +36,32 @@ struct Sampson {
 
 // Per-ellipse constants of the Sampson distance (computed once per ellipse and step).
 struct Frame {
-  double cx, cy, c, s, a, b, ia2, ib2, ia4, ib4;
+  double cx, cy, c, s, ia, ib, ia2, ib2, ia4, ib4;
   explicit Frame(const double* e)
-      : cx(e[0]), cy(e[1]), c(std::cos(e[4])), s(std::sin(e[4])), a(e[2]), b(e[3]),
-        ia2(1 / (e[2] * e[2])), ib2(1 / (e[3] * e[3])), ia4(ia2 * ia2), ib4(ib2 * ib2) {}
+      : cx(e[0]), cy(e[1]), c(std::cos(e[4])), s(std::sin(e[4])), ia(1 / e[2]), ib(1 / e[3]),
+        ia2(ia * ia), ib2(ib * ib), ia4(ia2 * ia2), ib4(ib2 * ib2) {}
 };
 
 // targets.ellipse._sampson for one point: r = f / |grad f|, f = (u/a)^2 + (v/b)^2 - 1,
-// (u, v) = R(-theta) (p - c); the Jacobian only when asked.
+// (u, v) = R(-theta) (p - c); the Jacobian only when asked (no divisions per point but
+// one: this loop is the detector's hot spot).
 inline Sampson SampsonOf(double x, double y, const Frame& e, bool jacobian) {
   const double dx = x - e.cx, dy = y - e.cy;
   const double u = e.c * dx + e.s * dy, v = -e.s * dx + e.c * dy;
-  const double f = u * u * e.ia2 + v * v * e.ib2 - 1.0;
-  const double root_h = std::max(std::sqrt(u * u * e.ia4 + v * v * e.ib4), 1e-12);
-  const double ig = 0.5 / root_h;
+  const double uu = u * u, vv = v * v;
+  const double f = uu * e.ia2 + vv * e.ib2 - 1.0;
+  const double root_h = std::max(std::sqrt(uu * e.ia4 + vv * e.ib4), 1e-12);
+  const double inv_root_h = 1 / root_h;
+  const double ig = 0.5 * inv_root_h;
   Sampson out;
   out.r = f * ig;
   if (!jacobian) return out;
   const double r = out.r;
   const double f_u = 2 * u * e.ia2, f_v = 2 * v * e.ib2;
-  const double f_a = -2 * u * u * e.ia2 / e.a, f_b = -2 * v * v * e.ib2 / e.b;
-  const double g_u = 2 * u * e.ia4 / root_h, g_v = 2 * v * e.ib4 / root_h;
-  const double g_a = -4 * u * u * e.ia4 / (e.a * root_h);
-  const double g_b = -4 * v * v * e.ib4 / (e.b * root_h);
+  const double f_a = -2 * uu * e.ia2 * e.ia, f_b = -2 * vv * e.ib2 * e.ib;
+  const double g_u = 2 * u * e.ia4 * inv_root_h, g_v = 2 * v * e.ib4 * inv_root_h;
+  const double g_a = -4 * uu * e.ia4 * e.ia * inv_root_h;
+  const double g_b = -4 * vv * e.ib4 * e.ib * inv_root_h;
   const double r_u = (f_u - r * g_u) * ig, r_v = (f_v - r * g_v) * ig;
   out.J[0] = -e.c * r_u + e.s * r_v;
   out.J[1] = -e.s * r_u - e.c * r_v;
@@ -67,7 +71,15 @@ inline Sampson SampsonOf(double x, double y, const Frame& e, bool jacobian) {
   return out;
 }
 
-inline double NormalCdf(double z) { return 0.5 * std::erfc(-z / std::sqrt(2.0)); }
+// Standard normal CDF from the density phi(z) it shares with the Jacobian (one exp per
+// pixel instead of exp + erfc): Zelen & Severo's polynomial (Abramowitz & Stegun 26.2.17),
+// |error| < 7.5e-8; targets.ellipse._normal_cdf is the same formula.
+inline double NormalCdf(double z, double phi) {
+  const double t = 1 / (1 + 0.2316419 * std::abs(z));
+  const double tail = phi * t * (0.319381530 + t * (-0.356563782 + t * (1.781477937 +
+                      t * (-1.821255978 + t * 1.330274429))));
+  return z >= 0 ? 1 - tail : tail;
+}
 
 struct Fit {
   double params[5];
@@ -103,18 +115,19 @@ Fit FitOne(const double* xy, const double* values, long n, const double* initial
     Matrix normal = Matrix::Zero();
     Vector gradient = Vector::Zero();
     cost = 0;
-    const double inv_sqrt_2pi_sigma = 1 / (std::sqrt(2 * M_PI) * fit.sigma);
+    const double inv_sigma = 1 / fit.sigma;
     for (long p = 0; p < n; ++p) {
       const double x = xy[2 * p], y = xy[2 * p + 1];
       const Sampson d = SampsonOf(x, y, frame, true);
-      const double z = d.r / fit.sigma;
-      const double cdf = NormalCdf(z);
-      const double sx = (x - x0) * inv_a0, sy = (y - y0) * inv_a0;
+      const double z = d.r * inv_sigma;
+      const double phi = std::exp(-0.5 * z * z) * kInvSqrt2Pi;
+      const double cdf = NormalCdf(z, phi);
+      const double sx = (x - x0) * inv_a0, sy = (y - y0) * inv_a0;  // shading coordinates
       const double gain = 1 + fit.gx * sx + fit.gy * sy;
       const double radiance = fit.in + contrast * cdf;
       const double residual = gain * radiance - values[p];
       cost += residual * residual;
-      const double slope = gain * contrast * std::exp(-0.5 * z * z) * inv_sqrt_2pi_sigma;
+      const double slope = gain * contrast * phi * inv_sigma;
       double D[kUnknowns];
       for (int i = 0; i < 5; ++i) D[i] = slope * d.J[i];
       D[5] = -slope * z;
