@@ -334,6 +334,16 @@ def _similar(k, i, sizes, shapes) -> bool:
     return math.sqrt(d[0, 0] ** 2 + 2 * d[0, 1] ** 2 + d[1, 1] ** 2) < _SHAPE_TOLERANCE
 
 
+def _similar_table(disks_: np.ndarray, neighbours: np.ndarray, sizes, shapes) -> np.ndarray:
+    """_similar of every disk (D,) with each of its neighbours (D, n), at once: (D, n) bool."""
+    ok = np.abs(np.log(sizes[neighbours] / sizes[disks_, None])) < 0.5
+    if shapes is not None:
+        d = shapes[neighbours] - shapes[disks_, None]
+        ok &= np.sqrt(d[..., 0, 0] ** 2 + 2 * d[..., 0, 1] ** 2 + d[..., 1, 1] ** 2) \
+            < _SHAPE_TOLERANCE
+    return ok
+
+
 def _seed_basis(centres: np.ndarray, sizes: np.ndarray, free: np.ndarray, shapes=None):
     """(seed index, u (2,), v (2,)) of the most regular free disk, or None."""
     candidates = np.nonzero(free)[0]
@@ -342,9 +352,10 @@ def _seed_basis(centres: np.ndarray, sizes: np.ndarray, free: np.ndarray, shapes
     k = min(9, len(candidates))
     _, near = cKDTree(centres[candidates]).query(centres[candidates], k=k)
     best = None
+    neighbour_table = candidates[near[:, 1:]]
+    similar_table = _similar_table(candidates, neighbour_table, sizes, shapes)
     for row, i in enumerate(candidates):
-        neighbours = candidates[near[row, 1:]]
-        similar = np.array([_similar(k, i, sizes, shapes) for k in neighbours])
+        neighbours, similar = neighbour_table[row], similar_table[row]
         if similar.sum() < 4:
             continue
         found = _basis_of(centres[neighbours[similar]] - centres[i],

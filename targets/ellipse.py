@@ -446,9 +446,13 @@ def refine_geometric_batch(points: np.ndarray, starts: np.ndarray, initial: np.n
     for _ in range(iterations):
         if not active.any():
             break
-        rows = active[seg]
-        r, J = _sampson(points[rows], params[seg[rows]], jacobian=True)
-        normal, gradient = segment_normal_equations(J, r, _padding(counts[active]), w[rows])
+        if active.all():
+            r, J = _sampson(points, params, jacobian=True, seg=seg)
+            normal, gradient = segment_normal_equations(J, r, _padding(counts), w)
+        else:
+            rows = active[seg]
+            r, J = _sampson(points[rows], params[seg[rows]], jacobian=True)
+            normal, gradient = segment_normal_equations(J, r, _padding(counts[active]), w[rows])
         step, ok = batched_solve(normal, -gradient)
         index = np.nonzero(active)[0]
         params[index[ok]] += step[ok]
@@ -468,7 +472,8 @@ def _finish_batch(params, points, counts, w) -> EllipseFits:
         seg = _segment_ids(counts)
         rows = finite[seg]
         c = counts[finite]
-        r, J = _sampson(points[rows], params[seg[rows]], jacobian=True)
+        r, J = _sampson(points[rows], params[finite], jacobian=True,
+                        seg=_segment_ids(c))
         wr = w[rows]
         mean_w = segment_sums(wr, c) / c
         dof = np.maximum(c - 5, 1)
