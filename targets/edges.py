@@ -9,7 +9,8 @@ a) Canny–Deriche-style edges: the image is smoothed (Gaussian, standing in for
 b) Chains: 8-connected runs of edge pixels. CamCal keeps only closed chains (`-c`): a
    chain is closed when walking around it (by angle about its centroid, which orders the
    points of a convex curve such as an ellipse) never jumps by more than `closure_gap`
-   pixels.
+   pixels. closed_chain_set does every chain of an image in one pass (a ChainSet: the
+   chains' rows one after the other), closed_chains gives them one by one.
 
 Pixel convention: (0, 0) is the centre of the top-left pixel, x right, y down.
 Gradient magnitudes are in grey levels per pixel of an 8-bit image (16-bit images are

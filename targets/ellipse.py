@@ -16,9 +16,17 @@ Fits
                     the edge zone gives the line through it orthogonal to its gradient
                     (a tangent of the level curve), and the dual conic C* with
                     l^T C* l = 0 is solved linearly; centre = (C*13, C*23) / C*33.
-Both fits are exactly centred for a centrally symmetric input (any ellipse seen through
+  fit_intensity_*   least squares of the grey levels themselves: a step edge along the
+                    ellipse through a Gaussian blur, under a linear shading gain
+                    (10 unknowns, Gauss–Newton from the edge fit). With independent pixel
+                    noise it is the maximum-likelihood fit, and the least noisy of the
+                    three (rig.bench_disks); the C++ kernel rigcal.targets._edges runs it.
+All fits are exactly centred for a centrally symmetric input (any ellipse seen through
 a blur that is the same everywhere), which is why their centres carry no bias of their
 own; the perspective bias is a separate matter (targets.disks.perspective_bias).
+
+Batched forms (*_batch, ring_pixels) fit every chain of an image at once: K point sets
+stored one after the other, set k owning rows starts[k]:starts[k+1].
 """
 from __future__ import annotations
 
