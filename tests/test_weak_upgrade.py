@@ -175,3 +175,83 @@ def test_bad_inputs(call, error, message):
     cameras, stereo = _weak_rig(scene)
     with pytest.raises(error, match=message):
         call(cameras, stereo)
+
+
+def _random_lower(rng) -> np.ndarray:
+    """A lower-triangular L of seed 001 eq. 9 (positive diagonal, L[0,0] = L[3,3] = 1)."""
+    L = np.eye(4)
+    L[1, 0], L[2, 0], L[2, 1] = rng.normal(scale=0.2, size=3)
+    L[1, 1], L[2, 2] = rng.uniform(0.5, 2.0, size=2)
+    L[3, :3] = rng.normal(scale=0.5, size=3)
+    return L
+
+
+def _conjugated(L, rotvecs) -> list[np.ndarray]:
+    """Normalized collineations L^-1 D L of displacements about the given axes."""
+    Hs = []
+    for k, rotvec in enumerate(rotvecs):
+        D = poses.matrix_from_pose(poses.matrix_from_rotvec(rotvec), [0.1 * k, 0.2, -0.1])
+        Hs.append(dv.eigen_structure(np.linalg.inv(L) @ D @ L).normalized)
+    return Hs
+
+
+def test_absolute_conic_recovers_lower_triangular_L():
+    """Exact collineations of two non-parallel rotations fix L (to round-off)."""
+    L = _random_lower(np.random.default_rng(21))
+    Hs = _conjugated(L, [[0.3, 0.1, 0.0], [0.0, -0.2, 0.25]])
+    recovered = dv.absolute_conic_lower(Hs, np.append(L[3, :3], 1.0))
+    assert np.allclose(recovered, L, atol=1e-9)
+
+
+def test_absolute_conic_needs_non_parallel_axes():
+    L = _random_lower(np.random.default_rng(22))
+    Hs = _conjugated(L, [[0.0, 0.3, 0.0], [0.0, -0.2, 0.0]])
+    assert dv.absolute_conic_lower(Hs, np.append(L[3, :3], 1.0)) is None
+
+
+#: bench_weak seed 10 (0.5 px, 4 positions, 40 points) converged to a wrong rig
+#: (shape error 49 %, focal lengths ~0) from the single Theorem 3 start; from the
+#: several starts it is right (0.7 % / 1 % observed; bounds as NOISY_*).
+def test_former_wrong_solution_is_right():
+    scene = make_scene(positions=4, points=40, noise_px=0.5, seed=10)
+    cameras, stereo = _weak_rig(scene)
+    result = dv.upgrade(stereo, cameras)
+    assert _shape_error(scene, result) < NOISY_SHAPE
+    focal = result.K[:, [0, 1], [0, 1]] / scene.K[:, [0, 1], [0, 1]]
+    assert np.max(np.abs(focal - 1)) < NOISY_FOCAL
+    assert result.checks.failures == ()
+    assert 0.7 < result.checks.residual_ratio < dv._MAX_RESIDUAL_RATIO
+
+
+GOOD_K = np.array([[800.0, 0.0, 320], [0, 790, 240], [0, 0, 1]])
+IMPLAUSIBLE_INTRINSICS = [
+    (np.stack([GOOD_K, GOOD_K]), False, []),
+    (np.stack([GOOD_K, GOOD_K * [[1, 0, 1], [1, 1, 1], [1, 1, 1]] + [[0, 200, 0], [0] * 3,
+                                                                      [0] * 3]]),
+     False, ["skew/fy"]),
+    (np.stack([GOOD_K, GOOD_K]) * [[[1, 1, 1], [1, 4, 1], [1, 1, 1]]], False, ["aspect"]),
+    (np.stack([GOOD_K * [[0.01, 1, 1], [1, 0.01, 1], [1, 1, 1]], GOOD_K]), False,
+     ["focal length"]),
+    # With the zero-skew constraint the skew is not a check (it is imposed).
+    (np.stack([GOOD_K, GOOD_K + [[0, 200, 0], [0] * 3, [0] * 3]]), True, []),
+]
+
+
+@pytest.mark.parametrize("K, use_skew, expected", IMPLAUSIBLE_INTRINSICS)
+def test_intrinsic_plausibility(K, use_skew, expected):
+    failures = dv._intrinsic_failures(K, 640.0, use_skew)
+    assert len(failures) == len(expected)
+    for failure, start in zip(failures, expected):
+        assert failure.startswith(start)
+
+
+def test_implausible_result_is_refused(monkeypatch):
+    """A rig failing a check raises ImplausibleUpgradeError naming it; with
+    refuse_implausible=False it is returned with the failure."""
+    scene = make_scene(positions=3, points=20, noise_px=0.0, seed=12)
+    cameras, stereo = _weak_rig(scene)
+    monkeypatch.setattr(dv, "_MAX_ASPECT", 1.0001)     # every real camera fails now
+    with pytest.raises(dv.ImplausibleUpgradeError, match="aspect fy/fx"):
+        dv.upgrade(stereo, cameras, bundle=False)
+    result = dv.upgrade(stereo, cameras, bundle=False, refuse_implausible=False)
+    assert any(f.startswith("aspect") for f in result.checks.failures)

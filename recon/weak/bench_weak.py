@@ -1,7 +1,8 @@
 """Accuracy of the Devernay upgrade on synthetic rigs, side by side with the same
 points triangulated by the fully calibrated (true) rig.
 
-    .venv/bin/python -m rigcal.recon.weak.bench_weak
+    .venv/bin/python -m rigcal.recon.weak.bench_weak              # accuracy table
+    .venv/bin/python -m rigcal.recon.weak.bench_weak --failures   # wrong-solution rate
 """
 from __future__ import annotations
 
@@ -20,7 +21,13 @@ def _relative_shape_error(truth: np.ndarray, points: np.ndarray) -> float:
     return fit.rms / np.sqrt(np.mean(np.sum((truth - truth.mean(0))**2, axis=1)))
 
 
-def _one(noise_px: float, positions: int, seed: int):
+#: A run is "wrong" when its shape error or focal error exceeds these: the right
+#: solutions at 0.5 px, 4 positions stay below 1.6 % and 5 % over seeds 0-49; the
+#: wrong ones are above 7 % and 17 %.
+WRONG_SHAPE, WRONG_FOCAL = 0.03, 0.10
+
+
+def _one(noise_px: float, positions: int, seed: int, **options):
     scene = make_scene(positions=positions, points=40, noise_px=noise_px, seed=seed)
     x0, x1 = scene.pixels[:, 0].reshape(-1, 2), scene.pixels[:, 1].reshape(-1, 2)
     F = fundamental.estimate_fundamental(x0, x1, method="lmeds").F
@@ -30,7 +37,7 @@ def _one(noise_px: float, positions: int, seed: int):
     ids = np.arange(len(scene.points))
     stereo = [StereoMatches(ids, scene.pixels[k, 0], scene.pixels[k, 1])
               for k in range(positions)]
-    result = devernay.upgrade(stereo, cameras)
+    result = devernay.upgrade(stereo, cameras, **options)
     calibrated = triangulate_two_view(scene.pixels[0, 0], scene.pixels[0, 1],
                                       scene.projection(0), scene.projection(1)).points
     focal = np.abs(result.K[:, [0, 1], [0, 1]] / scene.K[:, [0, 1], [0, 1]] - 1).max()
@@ -62,5 +69,31 @@ def bench_weak(*, noises=(0.1, 0.5, 1.0), position_counts=(3, 5), seeds=(0, 1, 2
             f"{len(seeds)} seeds\n\n" + "\n".join(rows) + "\n")
 
 
+def failure_rate(*, noise_px: float = 0.5, positions: int = 4, seeds=range(50),
+                 **options) -> str:
+    """Markdown: how often the upgrade returns a wrong rig (WRONG_SHAPE/WRONG_FOCAL),
+    refuses a general motion (degenerate or implausible) or is right, over seeds."""
+    outcomes = {"right": [], "wrong (returned)": [], "refused: implausible": [],
+                "refused: degenerate": []}
+    for seed in seeds:
+        try:
+            shape, _, focal, *_ = _one(noise_px, positions, seed, **options)
+        except devernay.ImplausibleUpgradeError:
+            outcomes["refused: implausible"].append(seed)
+            continue
+        except devernay.DegenerateMotionError:
+            outcomes["refused: degenerate"].append(seed)
+            continue
+        wrong = shape > WRONG_SHAPE or focal > WRONG_FOCAL
+        outcomes["wrong (returned)" if wrong else "right"].append(seed)
+    rows = ["| outcome | runs | seeds |", "|---|---|---|"] + [
+        f"| {name} | {len(found)} | {' '.join(map(str, found)) if name != 'right' else ''} |"
+        for name, found in outcomes.items()]
+    return (f"### Devernay upgrade outcomes, {noise_px} px, {positions} positions, 40 points, "
+            f"{len(list(seeds))} seeds (general motions: every refusal is a failure)\n\n"
+            + "\n".join(rows) + "\n")
+
+
 if __name__ == "__main__":
-    print(bench_weak())
+    import sys
+    print(failure_rate() if "--failures" in sys.argv[1:] else bench_weak())

@@ -101,6 +101,9 @@ def _add_upgrade(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zero-skew", action="store_true",
                         help="assume zero skew (needed with a single displacement or "
                              "parallel rotation axes)")
+    parser.add_argument("--no-check", action="store_true",
+                        help="write the result even when it fails the sanity checks "
+                             "(residuals against the noise, points in front, plausible K)")
 
 
 def _run_upgrade(args: argparse.Namespace) -> int:
@@ -115,7 +118,9 @@ def _run_upgrade(args: argparse.Namespace) -> int:
                              source="--length") from None
     stereo = [matches.stereo(p) for p in matches.positions]
     result = devernay.upgrade(stereo, cameras, zero_skew=True if args.zero_skew else None,
-                              length=length)
+                              length=length, refuse_implausible=not args.no_check)
+    for failure in result.checks.failures:
+        print(f"warning: implausible result kept (--no-check): {failure}")
     folder = Path(args.output)
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["# point X Y Z"] + [f"{i} {x:.9g} {y:.9g} {z:.9g}"

@@ -48,22 +48,49 @@ NUM_L_PARAMS = 8
 NUM_D_PARAMS = 6
 #: Relative singular value of the column-scaled Jacobian under which a direction is
 #: taken as unobserved.  An exact symmetry of the problem (the absolute-conic family
-#: with parallel axes) gives ~1e-8 (finite-difference level); determined problems
-#: at 1 px noise stay above 1e-4 in our synthetic sweeps (bench_weak).
-_UNOBSERVED = 1e-6
+#: with parallel axes) gives ~1e-8 without noise and 3e-6-4e-6 at 0.3 px (the
+#: noise lets the free motions leave the parallel-axes family slightly); determined
+#: problems stay above 1.6e-4 (tests' seeds at 0.3 px, bench_weak at 1 px).
+_UNOBSERVED = 3e-5
 #: The zero-skew rows fix the weakest direction when their relative derivative along it
 #: exceeds this (a direction they do not see gives ~0).
 _CONSTRAINT_FIXES = 1e-3
 #: Iteration caps: §5's transfer cost only initializes the bundle, which converges
 #: in ~10 iterations from it on our synthetic rigs.
 _INITIAL_EVALUATIONS, _BUNDLE_EVALUATIONS = 30, 100
+#: Starts of §5 solved (of least transfer distance): the right one is among the
+#: best 4 on every seed of bench_weak.failure_rate at 0.5 px.
+_SOLVED_STARTS = 4
 #: Inliers of LMedS: squared residual below (2.5 robust sigmas)^2.
 _LMEDS_INLIER_SIGMAS = 2.5
+
+
+#: Plausibility of the upgraded rig (UpgradeChecks); beyond these it is refused.
+#: Residual ratio: the noise implied by the final image distance against the noise
+#: implied by the projective reconstructions' epipolar corrections (1 for a right
+#: solution; the wrong solutions of bench_weak give 3-10).
+_MAX_RESIDUAL_RATIO = 1.5
+#: Points in front of both cameras at every position (a few outliers allowed).
+_MIN_FRONT_FRACTION = 0.95
+#: |skew| / fy of a real camera: ~0 (a wrong solution reached 0.14).
+_MAX_SKEW = 0.05
+#: fy / fx of a real camera (wrong solutions reached 2.75).
+_MAX_ASPECT = 3.0
+#: Smallest focal length, as a fraction of the extent of the observed pixels: less
+#: would be a pinhole of more than ~170 degrees field of view.
+_MIN_FOCAL_FRACTION = 0.05
+#: Medians of chi-square with 1 and 2 degrees of freedom (robust noise estimates).
+_CHI2_MEDIAN_1, _CHI2_MEDIAN_2 = 0.454936, 2 * math.log(2)
 
 
 class DegenerateMotionError(InputError):
     """The rig's motions do not determine the Euclidean upgrade; the message names
     the motion that is missing."""
+
+
+class ImplausibleUpgradeError(InputError):
+    """The upgrade converged to a rig that fails a sanity check (UpgradeChecks): the
+    message names the checks; `upgrade(..., refuse_implausible=False)` returns it anyway."""
 
 
 # ------------------------------------------------------------ collineation --
@@ -377,6 +404,8 @@ def decompose_collineation(H12, *, ratio: float = 1.0, plane=None) -> Collineati
                          ratio * plane_vector.imag])
     D = np.array([[1.0, 0, 0], [0, c, s], [0, -s, c]])
     Q_prime, L3 = ql(np.linalg.inv(P))
+    if not abs(L3[0, 0]) > 1e-12 * np.abs(L3).max():
+        raise np.linalg.LinAlgError("Lemma 2's basis is singular at this ratio")
     R = Q_prime.T @ D @ Q_prime                           # eq. 14
     L3 = L3 / L3[0, 0]                                    # the scale of Euclidean space
     t = L3 @ b                                            # eq. 15
@@ -403,6 +432,7 @@ class EuclideanUpgrade:
     angles_deg      (n-1,) rotation angle of each displacement (Proposition 1)
     zero_skew       whether the zero-skew constraint was used
     cameras         (2, 3, 4) the Euclidean cameras K [R | t] in camera 0's frame
+    checks          UpgradeChecks, the sanity checks of the result
     """
 
     L: np.ndarray
@@ -416,6 +446,28 @@ class EuclideanUpgrade:
     angles_deg: np.ndarray
     zero_skew: bool
     cameras: np.ndarray
+    checks: "UpgradeChecks"
+
+
+class UpgradeChecks(NamedTuple):
+    """Sanity checks of an upgraded rig (bounds: the module's _MAX_*/_MIN_* constants).
+
+    residual_ratio   robust noise estimate of the final image distance over that of
+                     the projective reconstructions (~1 when right; NaN without the
+                     bundle, whose §5 transfer distance is not comparable)
+    front_fraction   fraction of the observed points in front of both cameras
+    skew             (2,) |skew| / fy of cameras 0 and 1
+    aspect           (2,) fy / fx
+    focal_fraction   (2,) min(fx, fy) over the extent of the observed pixels
+    failures         messages of the failed checks (empty: plausible)
+    """
+
+    residual_ratio: float
+    front_fraction: float
+    skew: np.ndarray
+    aspect: np.ndarray
+    focal_fraction: np.ndarray
+    failures: tuple[str, ...]
 
 
 class _Pair(NamedTuple):
@@ -555,7 +607,10 @@ def _unobserved(jacobian, *, constraint_rows: int = 0) -> float:
 def _zero_skew_ratio(H: np.ndarray, cameras: np.ndarray, plane: np.ndarray) -> float:
     """The free parameter of Theorem 3 at which both cameras have zero skew (§4)."""
     def cost(log_ratio):
-        L = decompose_collineation(H, ratio=math.exp(log_ratio), plane=plane).L
+        try:
+            L = decompose_collineation(H, ratio=math.exp(log_ratio), plane=plane).L
+        except np.linalg.LinAlgError:
+            return math.inf
         if not np.all(np.isfinite(L)):
             return math.inf          # an extreme ratio: P of Lemma 2 numerically singular
         return float(np.sum(_skews(cameras, L)**2))
@@ -606,7 +661,8 @@ def _pairs(reconstructions, stereo: Sequence[StereoMatches]):
 def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None = None,
             robust: bool = True, min_rotation_deg: float = 2.0,
             max_eigen_deviation: float = 0.25, length: tuple[int, int, float] | None = None,
-            bundle: bool = True, seed: int = 0) -> EuclideanUpgrade:
+            bundle: bool = True, refuse_implausible: bool = True,
+            seed: int = 0) -> EuclideanUpgrade:
     """Euclidean reconstruction from a weakly calibrated rig at n >= 2 positions (§4-5).
 
     stereo     n StereoMatches, one per position (point ids shared across positions)
@@ -623,6 +679,11 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
                position k to position k+1), refine by maximum likelihood: L, the
                displacements and the points, over every observed pixel (beyond the
                paper; the same unknowns plus the points)
+    refuse_implausible  refuse (ImplausibleUpgradeError) a result failing
+               UpgradeChecks; with False it is returned, its `checks.failures` saying what failed
+    Several starts of §5 are solved (Theorem 3 on each displacement, the absolute
+    conic of all of them, each with its own and the shared plane at infinity) and the
+    one of least §5 image distance is kept.
     Raises DegenerateMotionError for pure translations and parallel rotation axes.
     Returns EuclideanUpgrade.
     """
@@ -645,14 +706,20 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
             source="stereo")
     pairs = [_Pair(X1[c.inliers], pixels[:, c.inliers], X2[c.inliers])
              for (X1, X2, pixels), c in zip(data, collineations)]
-    L, displacements = _initial(structures, cameras, pairs, min_rotation_deg)
-    solution = _solve(L, displacements, pairs, cameras, use_skew)
+    solution = _best_solution(_starts(structures, cameras, pairs, min_rotation_deg),
+                              pairs, cameras, use_skew)
     if bundle:
         solution = _bundle(solution, stereo, reconstructions, cameras, use_skew)
     else:
         _check_observed(_unobserved(solution.jacobian, constraint_rows=2 if use_skew else 0),
                         use_skew)
-    return _result(solution, stereo, reconstructions, cameras, angles, use_skew, length)
+    result = _result(solution, stereo, reconstructions, cameras, angles, use_skew, length)
+    if refuse_implausible and result.checks.failures:
+        raise ImplausibleUpgradeError(
+            "the upgrade converged to an implausible rig (" + "; ".join(result.checks.failures)
+            + "): check the matches across positions, add positions rotated about other "
+            "axes, or pass refuse_implausible=False (--no-check) to keep it", source="stereo")
+    return result
 
 
 def _check_structures(structures, min_rotation_deg, max_eigen_deviation) -> None:
@@ -671,35 +738,113 @@ def _check_structures(structures, min_rotation_deg, max_eigen_deviation) -> None
             "rig; add a position rotated about an axis", source="stereo")
 
 
-def _initial(structures, cameras, pairs, min_rotation_deg):
-    """Candidate L from Theorem 3 on each rotating displacement (its own plane at
-    infinity, zero skew for the free parameter); each displacement given L by
-    absolute orientation of the Euclidean points (calib.absolute_orientation);
-    the candidate of least §5 image distance wins."""
-    best, best_cost = None, math.inf
+class _Start(NamedTuple):
+    """A start of §5's least squares: L (4, 4), the displacements D_{k,k+1} (4, 4)
+    in L's frame, its median transfer distance (px) and how it was made."""
+
+    L: np.ndarray
+    displacements: list[np.ndarray]
+    transfer_px: float
+    origin: str
+
+
+def _candidate_lowers(structures, cameras, min_rotation_deg):
+    """(origin, L (4, 4)) candidates for L.
+
+    Theorem 3 on each rotating displacement, with its own plane at infinity and with
+    the plane shared by all (eq. 11, least squares), its free parameter at zero skew;
+    and, with two or more rotating displacements, the absolute conic fixed by all of
+    them at once (`absolute_conic_lower`) on each plane.  The plane of one noisy
+    collineation is badly conditioned (its eigenvalue 1 is double), so no single
+    candidate is reliable at 0.5 px: seed 10 of bench_weak starts 6x above the true
+    transfer cost from the most rotated displacement alone."""
     rotating = [s.normalized for s in structures if np.degrees(s.angle_rad) >= min_rotation_deg]
-    most_rotated = max(structures, key=lambda s: s.angle_rad).normalized
-    # Each rotating displacement with its own plane at infinity, and the most
-    # rotated one with the plane shared by all (least squares, eq. 11).
-    candidates = [(H, [H]) for H in rotating] + [(most_rotated, rotating)]
-    for H, planes_from in candidates:
+    planes = [(f"own plane of displacement {k}", [H]) for k, H in enumerate(rotating)]
+    if len(rotating) > 1:
+        planes.append(("shared plane", rotating))
+    for plane_name, planes_from in planes:
         try:
             plane = plane_at_infinity(planes_from)
-            ratio = _zero_skew_ratio(H, cameras, plane)
-            L = decompose_collineation(H, ratio=ratio, plane=plane).L
+        except InputError:
+            continue
+        for k, H in enumerate(rotating):
+            if len(planes_from) == 1 and planes_from[0] is not H:
+                continue
+            yield f"Theorem 3 on displacement {k}, {plane_name}", lambda H=H, plane=plane: (
+                decompose_collineation(H, ratio=_zero_skew_ratio(H, cameras, plane),
+                                       plane=plane).L)
+        if len(rotating) > 1:
+            yield f"absolute conic, {plane_name}", lambda plane=plane: absolute_conic_lower(
+                rotating, plane)
+
+
+def _starts(structures, cameras, pairs, min_rotation_deg) -> list[_Start]:
+    """Every candidate L with its displacements by absolute orientation of the
+    Euclidean points (calib.absolute_orientation) and the handedness that puts the
+    points in front of camera 0; sorted by transfer distance."""
+    starts = []
+    for origin, make in _candidate_lowers(structures, cameras, min_rotation_deg):
+        try:
+            L = make()
         except (DegenerateMotionError, np.linalg.LinAlgError):
             continue
-        displacements = [_aligned_displacement(L, pair.X, X2) for pair, X2 in
-                         zip(pairs, _transferred_targets(pairs))]
+        if L is None or not np.all(np.isfinite(L)):
+            continue
+        displacements = [_aligned_displacement(L, pair.X, pair.X2) for pair in pairs]
         L, displacements = _handed(L, displacements, cameras, pairs[0].X)
         cost = _transfer_cost(L, displacements, pairs, cameras)
-        if cost < best_cost:
-            best, best_cost = (L, displacements), cost
-    if best is None:
+        if np.isfinite(cost):
+            starts.append(_Start(L, displacements, cost, origin))
+    if not starts:
         raise DegenerateMotionError("no displacement could be decomposed (Theorem 3): "
                                     "add a position rotated about another axis",
                                     source="stereo")
-    return best
+    return sorted(starts, key=lambda start: start.transfer_px)
+
+
+def absolute_conic_lower(normalized: Sequence[np.ndarray], plane) -> np.ndarray | None:
+    """L (4, 4) from the absolute conic shared by several displacements, linearly.
+
+    normalized  (4, 4) collineations H_k (Proposition 1 scale), >= 2 rotating about
+                non-parallel axes
+    plane       (4,) plane at infinity (l, 1)
+    With M = [I 0; l^T 1], M H_k M^-1 = [A_k b_k; 0 1] and A_k = C^-1 R_k C, so
+    A_k W A_k^T = W for W = C^-1 C^-T (the dual of the absolute conic's image in
+    the projective frame; seed 001 §4: Theorem 3's free parameter is this conic).
+    One rotation leaves a pencil of W; two non-parallel ones fix it (up to scale).
+    C is then the lower-triangular factor with W^-1 = C^T C (L's top-left block,
+    the form of eq. 9).  Returns None when W is not positive definite (noise, or a
+    wrong plane) or is not fixed (parallel axes).
+    """
+    plane = np.asarray(plane, float) / plane[3]
+    M = np.eye(4)
+    M[3, :3] = plane[:3]
+    upper = [(a, b) for a in range(3) for b in range(a, 3)]
+    basis = []
+    for a, b in upper:
+        E = np.zeros((3, 3))
+        E[a, b] = E[b, a] = 1.0
+        basis.append(E)
+    rows = []
+    for H in normalized:
+        G = M @ H @ np.linalg.inv(M)
+        A = G[:3, :3] / G[3, 3]
+        A = A / np.cbrt(np.linalg.det(A))
+        # Each symmetric basis element's image under W -> A W A^T - W, upper part.
+        rows.append(np.stack([(A @ E @ A.T - E)[tuple(zip(*upper))] for E in basis], axis=1))
+    _, s, Vt = np.linalg.svd(np.vstack(rows))
+    if s[-2] < 1e-6 * s[0]:
+        return None
+    W = sum(w * E for w, E in zip(Vt[-1], basis))
+    W = W * np.sign(np.trace(W))
+    if np.linalg.eigvalsh(W).min() <= 0:
+        return None
+    # W^-1 = C^T C with C lower triangular: the Cholesky of the reversed matrix.
+    J = np.eye(3)[::-1]
+    C = (J @ np.linalg.cholesky(J @ np.linalg.inv(W) @ J) @ J).T
+    L = np.eye(4)
+    L[:3, :3], L[3, :3] = C / C[0, 0], plane[:3]
+    return L
 
 
 def _transferred_targets(pairs):
@@ -729,6 +874,7 @@ class _Solution(NamedTuple):
     rms_px: float
     jacobian: object
     points: dict | None = None          # id -> (3,) at position 0, L's frame (bundle)
+    residual_ratio: float = math.nan    # see UpgradeChecks (bundle only)
 
 
 def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
@@ -751,6 +897,42 @@ def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
                      for k in range(len(pairs))]
     rms = math.sqrt(np.mean(image.reshape(-1, 2)**2) * 2)
     return _Solution(L, displacements, rms, solution.jac)
+
+
+def _best_solution(starts: Sequence[_Start], pairs, cameras, use_skew) -> _Solution:
+    """§5 from the `_SOLVED_STARTS` starts of least transfer distance; the solution of
+    least §5 image distance wins (a single start converged to a wrong rig on about
+    1 seed in 5 at 0.5 px, see bench_weak.failure_rate)."""
+    solutions = [_solve(start.L, start.displacements, pairs, cameras, use_skew)
+                 for start in starts[:_SOLVED_STARTS]]
+    extent = _pixel_extent([pair.pixels.reshape(-1, 2) for pair in pairs])
+
+    def implausibility(solution):
+        K = _intrinsics(cameras, solution.L)
+        failures = _intrinsic_failures(K, extent, use_skew)
+        front = _front_fraction_projective(cameras, solution.L, pairs)
+        return len(failures) + (front < _MIN_FRONT_FRACTION)
+    # A plausible rig first (a wrong branch of a degenerate family may have a lower
+    # §5 cost, the bundle's observability check then sees the family), then §5 cost.
+    return min(solutions, key=lambda solution: (implausibility(solution), solution.rms_px))
+
+
+def _pixel_extent(pixels: Sequence[np.ndarray]) -> float:
+    """Largest extent (px) of the observed pixels, sequence of (m, 2)."""
+    stacked = np.vstack(pixels)
+    return float(np.max(np.ptp(stacked, axis=0))) if len(stacked) else 1.0
+
+
+def _front_fraction_projective(cameras, L, pairs) -> float:
+    """Fraction of the pairs' points (both positions) in front of both Euclidean
+    cameras P_c L^-1 (each scaled so that det of its 3x3 block > 0)."""
+    L_inverse = np.linalg.inv(L)
+    euclidean = [P @ L_inverse for P in cameras]
+    euclidean = [P * np.sign(np.linalg.det(P[:, :3])) for P in euclidean]
+    X = np.vstack([np.vstack([pair.X, pair.X2]) for pair in pairs]) @ L.T
+    X = X * np.sign(X[:, 3:])
+    depths = np.stack([X @ P[2] for P in euclidean])
+    return float(np.mean(np.all(depths > 0, axis=0)))
 
 
 def _check_observed(unobserved: float, use_skew: bool) -> None:
@@ -788,8 +970,59 @@ def _result(solution, stereo, reconstructions, cameras, angles, use_skew, length
     t1 = t1 * factor
     K = np.stack([K0, K1])
     euclidean = np.stack([K0 @ np.eye(3, 4), K1 @ np.column_stack([R1, t1])])
+    checks = _sanity(K, euclidean, displacements, ids, points, stereo,
+                     solution.residual_ratio, use_skew)
     return EuclideanUpgrade(L, K, poses.Pose(R1, t1), displacements, ids, points,
-                            scale_kind, solution.rms_px, angles, use_skew, euclidean)
+                            scale_kind, solution.rms_px, angles, use_skew, euclidean, checks)
+
+
+def _front_fraction(euclidean, displacements, ids, points, stereo) -> float:
+    """Fraction of the observed (position, point) pairs in front of both cameras."""
+    lookup = {int(i): k for k, i in enumerate(ids)}
+    motion, front, total = np.eye(4), 0, 0
+    for k, s in enumerate(stereo):
+        if k > 0:
+            motion = displacements[k - 1] @ motion
+        X = points[[lookup[int(i)] for i in s.point]] @ motion[:3, :3].T + motion[:3, 3]
+        depths = np.stack([X @ P[2, :3] + P[2, 3] for P in euclidean])
+        front += int(np.sum(np.all(depths > 0, axis=0)))
+        total += len(X)
+    return front / max(total, 1)
+
+
+def _sanity(K, euclidean, displacements, ids, points, stereo, residual_ratio,
+            use_skew) -> UpgradeChecks:
+    """UpgradeChecks of a result (K (2, 3, 3), euclidean (2, 3, 4) cameras)."""
+    extent = _pixel_extent([np.vstack([s.x0, s.x1]) for s in stereo])
+    skew = np.abs(K[:, 0, 1] / K[:, 1, 1])
+    aspect = K[:, 1, 1] / K[:, 0, 0]
+    focal = np.minimum(K[:, 0, 0], K[:, 1, 1]) / max(extent, 1e-9)
+    front = _front_fraction(euclidean, displacements, ids, points, stereo)
+    failures = []
+    if residual_ratio > _MAX_RESIDUAL_RATIO:
+        failures.append(f"image residuals {residual_ratio:.2f}x the noise of the projective "
+                        f"reconstructions (> {_MAX_RESIDUAL_RATIO})")
+    if front < _MIN_FRONT_FRACTION:
+        failures.append(f"only {100 * front:.0f} % of the points in front of both cameras")
+    failures += _intrinsic_failures(K, extent, use_skew)
+    return UpgradeChecks(float(residual_ratio), front, skew, aspect, focal, tuple(failures))
+
+
+def _intrinsic_failures(K: np.ndarray, extent: float, use_skew: bool) -> list[str]:
+    """Messages for implausible intrinsics K (2, 3, 3); extent: the pixels' (px)."""
+    skew = np.abs(K[:, 0, 1] / K[:, 1, 1])
+    aspect = K[:, 1, 1] / K[:, 0, 0]
+    focal = np.minimum(K[:, 0, 0], K[:, 1, 1]) / max(extent, 1e-9)
+    failures = []
+    if not use_skew and np.max(skew) > _MAX_SKEW:
+        failures.append(f"skew/fy {np.max(skew):.3f} > {_MAX_SKEW}")
+    if np.any(aspect > _MAX_ASPECT) or np.any(aspect < 1 / _MAX_ASPECT):
+        failures.append(f"aspect fy/fx {', '.join(f'{a:.3g}' for a in aspect)} beyond "
+                        f"1/{_MAX_ASPECT:g}..{_MAX_ASPECT:g}")
+    if np.any(focal < _MIN_FOCAL_FRACTION):
+        failures.append(f"focal length {np.min(focal) * extent:.3g} px, under "
+                        f"{_MIN_FOCAL_FRACTION:g} of the pixels' extent")
+    return failures
 
 
 def _points_at_first_position(stereo, reconstructions, L, cam0_from_e, displacements):
@@ -907,4 +1140,23 @@ def _bundle(solution: _Solution, stereo, reconstructions, cameras, use_skew) -> 
     image = _bundle_residuals(result.x, sign, n, len(ids), observations, cameras, 0.0)
     successive = [motions[k + 1] @ np.linalg.inv(motions[k]) for k in range(n - 1)]
     rms = math.sqrt(np.mean(image.reshape(-1, 2)**2) * 2)
-    return _Solution(L, successive, rms, result.jac, dict(zip(ids.tolist(), points)))
+    ratio = _residual_ratio(image, reconstructions, len(ids), n)
+    return _Solution(L, successive, rms, result.jac, dict(zip(ids.tolist(), points)), ratio)
+
+
+def _residual_ratio(image: np.ndarray, reconstructions, num_points: int, n: int) -> float:
+    """Robust noise of the bundle's residuals over that of the projective
+    reconstructions (UpgradeChecks.residual_ratio).
+
+    Each match's optimal epipolar correction is sigma^2 chi2(1); each bundle
+    point-camera distance is sigma^2 (dof / measurements) chi2(2).  Medians keep
+    outlier matches from deciding.  image: the bundle's residuals (4 m,).
+    """
+    squared = np.sum(image.reshape(-1, 2)**2, axis=1)
+    measurements = 2 * len(squared)
+    dof = measurements - 3 * num_points - NUM_L_PARAMS - NUM_D_PARAMS * (n - 1)
+    corrections = np.concatenate([r.correction_px**2 for r in reconstructions])
+    sigma_projective = math.sqrt(np.median(corrections) / _CHI2_MEDIAN_1)
+    sigma_bundle = math.sqrt(np.median(squared) / _CHI2_MEDIAN_2
+                             / max(dof / measurements, 1e-9))
+    return sigma_bundle / max(sigma_projective, 1e-6)
