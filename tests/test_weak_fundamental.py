@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rigcal.calib import poses
 from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.errors import FileFormatError, InputError
 from rigcal.recon.weak import fundamental as fm
@@ -67,21 +68,73 @@ def test_lmeds_rejects_outliers(scene):
     assert np.sqrt(np.mean(fm.sampson_distance(estimate.F, t0, t1)**2)) < NOISY_TRUE_MATCH_PX
 
 
-@pytest.mark.xfail(strict=False, reason="open: Monte Carlo spread of F is ~6x the "
-                   "predicted first-order covariance; under investigation")
+def _verging_rig_matches(rng) -> tuple[np.ndarray, np.ndarray]:
+    """Exact matches (60, 2) of a rig verging by 15 deg, camera 1 0.6 m behind and
+    0.4 m right of camera 0: epipole ~850 px from the image centre, well determined."""
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    points = np.array([0, 0, 2.5]) + rng.uniform(-0.6, 0.6, (60, 3))
+    R = poses.matrix_from_rotvec(np.radians([0, -15, 0]))
+    t = -R @ np.array([0.4, 0.05, 0.6])
+    h0, h1 = points @ K.T, (points @ R.T + t) @ K.T
+    return h0[:, :2] / h0[:, 2:], h1[:, :2] / h1[:, 2:]
+
+
+def _tangent_nees(dF: np.ndarray, covariance: np.ndarray) -> float:
+    """dF^T C^+ dF on C's 7-dimensional range (C (9, 9) of rank 7)."""
+    values, vectors = np.linalg.eigh(covariance)
+    return float(np.sum((vectors[:, -7:].T @ dF)**2 / values[-7:]))
+
+
+#: Monte Carlo of F's covariance: 60 noise draws at 0.5 px.  The normalized error
+#: dF^T C^-1 dF of a consistent first-order covariance is chi2(7): mean 7, and the
+#: mean of 60 draws has a standard deviation of sqrt(14 / 60) = 0.48, so [5, 9] is
+#: about 4 sigma (7.1 observed).  A covariance 2x too small or too large gives 14 or
+#: 3.5.  The scatter along the 3 main predicted directions: variance ratio in
+#: [0.5, 2] (each estimated from 60 draws: relative sigma 0.18; 0.87-1.23 observed).
+COVARIANCE_DRAWS, NEES_RANGE, DIRECTION_RATIO = 60, (5.0, 9.0), (0.5, 2.0)
+
+
 def test_covariance_predicts_scatter():
-    """Monte Carlo over noise draws: the spread of F (projected on its tangent) is
-    within a factor 1.5 of the predicted one (8 draws)."""
-    truth_scene = make_scene(positions=2, points=40, noise_px=1.0, seed=5, noise_seed=100)
-    x0, x1 = _pooled(truth_scene, truth_scene.pixels)
-    predicted = fm.estimate_fundamental(x0, x1, method="linear")
-    samples = []
-    for k in range(8):
-        s = make_scene(positions=2, points=40, noise_px=1.0, seed=5, noise_seed=200 + k)
-        F = fm.estimate_fundamental(*_pooled(s, s.pixels), method="linear").F
-        samples.append(F.ravel() * np.sign(F.ravel() @ predicted.F.ravel()))
-    observed = np.sum(np.var(samples, axis=0))
-    assert 1 / 1.5 < observed / np.trace(predicted.covariance) < 1.5
+    """Predicted first-order covariance of F vs its Monte Carlo scatter, on a rig whose
+    epipoles are well determined (the linear regime the covariance describes)."""
+    exact0, exact1 = _verging_rig_matches(np.random.default_rng(0))
+    truth = fm.eight_point(exact0, exact1)
+    nees, errors, covariances = [], [], []
+    for draw in range(COVARIANCE_DRAWS):
+        noise = np.random.default_rng(100 + draw)
+        estimate = fm.estimate_fundamental(exact0 + noise.normal(scale=0.5, size=exact0.shape),
+                                           exact1 + noise.normal(scale=0.5, size=exact1.shape),
+                                           method="linear")
+        dF = (estimate.F * np.sign(estimate.F.ravel() @ truth.ravel()) - truth).ravel()
+        nees.append(_tangent_nees(dF, estimate.covariance))
+        errors.append(dF)
+        covariances.append(estimate.covariance)
+    assert NEES_RANGE[0] < np.mean(nees) < NEES_RANGE[1]
+    values, vectors = np.linalg.eigh(np.mean(covariances, axis=0))
+    ratios = np.var(np.array(errors) @ vectors[:, -3:], axis=0) / values[-3:]
+    assert np.all((DIRECTION_RATIO[0] < ratios) & (ratios < DIRECTION_RATIO[1])), ratios
+
+
+#: Two starts of the refinement reach the same minimum: F to 1e-3 (unit norm; the
+#: valley along the far epipole is so flat that 2e-4 apart the cost differs by
+#: 1e-9 of itself) and the cost to 1e-7 of its value.  Before the refinement worked in Hartley-normalized
+#: coordinates, the default nearly parallel rig (epipoles ~1.6e4 px away, Jacobian
+#: condition ~4e6) stopped 0.17 apart in F, which made the Monte Carlo spread of F
+#: several times its predicted covariance (issue 10).
+SAME_MINIMUM_F, SAME_MINIMUM_COST = 1e-3, 1e-7
+
+
+def test_refinement_converges_from_any_start():
+    scene = make_scene(positions=2, points=40, noise_px=0.1, seed=5, noise_seed=200)
+    x0, x1 = _pooled(scene, scene.pixels)
+    exact = fm.refine_fundamental(fm.eight_point(*_pooled(scene, scene.pixels_true)),
+                                  *_pooled(scene, scene.pixels_true)).F
+    from_truth = fm.refine_fundamental(exact, x0, x1)
+    from_linear = fm.estimate_fundamental(x0, x1, method="linear")
+    aligned = from_truth.F * np.sign(np.sum(from_truth.F * from_linear.F))
+    assert np.linalg.norm(aligned - from_linear.F) < SAME_MINIMUM_F
+    costs = [np.sum(fm.sampson_distance(e.F, x0, x1)**2) for e in (from_truth, from_linear)]
+    assert abs(costs[0] - costs[1]) < SAME_MINIMUM_COST * costs[1], costs
 
 
 @pytest.mark.parametrize("kind", ["virtual", "real", "canonical"])

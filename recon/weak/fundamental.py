@@ -308,8 +308,21 @@ def refine_fundamental(F, x0, x1, *, distance: str = "sampson") -> FundamentalEs
 
     F (3, 3) initial rank-2 estimate; x0, x1 (N, 2) inlier matches, N >= 8;
     distance "sampson" (one residual per match) or "symmetric" (two).
-    The covariance assumes independent isotropic pixel noise of the estimated
-    sigma_px; it is (J^T J)^-1 sigma^2 in the parameters, propagated to F.
+
+    The rank-2 parameterization acts on F in Hartley-normalized coordinates
+    (F = T1^T F_n T0, HZ §4.4.4), the residuals stay in pixels.  In raw pixels the
+    Jacobian's condition number reaches ~4e6 for a nearly parallel rig (epipoles
+    ~1e4 px away): LM then stopped on its step tolerance along the flat valley of
+    the epipole, a different point for each start, and the Monte Carlo spread of F
+    was ~6x the predicted covariance (issue 10).
+
+    The covariance assumes independent isotropic pixel noise: sigma^2 (J^T J)^-1 in
+    the parameters, sigma^2 = sum r^2 / (N r - 7) (r residuals per match; the
+    symmetric distance counts each error twice, so divided by r), propagated to
+    F.ravel() through F(p) / |F(p)|, which removes the scale gauge (F's own
+    direction carries no variance).  First order: valid while the spread is small
+    against the curvature of F's manifold, i.e. while the epipoles are well
+    determined (test_weak_fundamental::test_covariance_predicts_scatter).
     Returns FundamentalEstimate (inliers all True, method "linear").
     """
     x0, x1 = _matches(x0, x1)
@@ -318,18 +331,23 @@ def refine_fundamental(F, x0, x1, *, distance: str = "sampson") -> FundamentalEs
         raise InputError(f"unknown distance {distance!r}; known: {', '.join(DISTANCES)}",
                          source="distance")
     residuals_of = DISTANCES[distance]
-    parameterization, start = RankTwoParameterization.at(F)
+    T0, T1 = normalizing_transform(x0), normalizing_transform(x1)
+    F_n = np.linalg.solve(T1.T, F) @ np.linalg.inv(T0)
+    parameterization, start = RankTwoParameterization.at(F_n / np.linalg.norm(F_n))
+
+    def pixel_matrix(params):
+        return T1.T @ parameterization.matrix(params) @ T0
 
     def residuals(params):
-        return residuals_of(parameterization.matrix(params), x0, x1).ravel()
+        return residuals_of(pixel_matrix(params), x0, x1).ravel()
 
-    solution = scipy.optimize.least_squares(residuals, start, method="lm", x_scale="jac")
+    solution = scipy.optimize.least_squares(residuals, start, method="lm", x_scale="jac",
+                                            ftol=1e-12, xtol=1e-12, gtol=1e-12)
     params = solution.x
-    F_opt = parameterization.matrix(params)
+    F_opt = pixel_matrix(params)
     final = residuals(params)
     per_match = final.reshape(len(x0), -1)
     dof = max(final.size - NUM_PARAMS, 1)
-    # The symmetric distance counts each match's error twice: halve for the noise.
     sigma = math.sqrt(np.sum(final**2) / dof / per_match.shape[1])
     J = _numeric_jacobian(residuals, params)
     params_covariance = sigma**2 * np.linalg.pinv(J.T @ J)
@@ -337,7 +355,7 @@ def refine_fundamental(F, x0, x1, *, distance: str = "sampson") -> FundamentalEs
     sign = np.sign(np.sum(F_out * F_opt))
 
     def normalized(p):
-        F_p = parameterization.matrix(p)
+        F_p = pixel_matrix(p)
         return (sign * F_p / np.linalg.norm(F_p)).ravel()
 
     G = _numeric_jacobian(normalized, params)
