@@ -168,14 +168,25 @@ def null_vector(rows: np.ndarray) -> tuple[np.ndarray, float]:
 _MINORS = [(a, b) for a in range(4) for b in range(a + 1, 4)]
 
 
+def whitening(points: np.ndarray) -> np.ndarray:
+    """W (4, 4) making the unit rows of points (K, 4) orthonormal columns (X W^T = U
+    of the SVD X = U S V^T, W = S^-1 V^T): the 4-D analogue of Hartley's
+    normalization, for conditioning a DLT in an arbitrary projective frame."""
+    _, singular, Vt = np.linalg.svd(unit_rows(points), full_matrices=False)
+    return np.diag(1.0 / np.maximum(singular, 1e-300 + 1e-12 * singular[0])) @ Vt
+
+
 def collineation_dlt(source: np.ndarray, target: np.ndarray, *,
                      max_ratio: float = 0.5) -> np.ndarray | None:
     """H (4, 4) with target_k ~ H source_k in least squares (linear, 6 minors per
-    point), source and target (K, 4) homogeneous, K >= 5.  None when undetermined
+    point), source and target (K, 4) homogeneous, K >= 5.  Both sets are whitened
+    first (`whitening`: the algebraic error of a DLT depends on the frame, and the
+    projective frames of LMedS bases are badly scaled).  None when undetermined
     (null-vector ratio above max_ratio)."""
     if len(source) < 5:
         return None
-    X, Y = unit_rows(source), unit_rows(target)
+    W_source, W_target = whitening(source), whitening(target)
+    X, Y = unit_rows(source @ W_source.T), unit_rows(target @ W_target.T)
     rows = []
     for a, b in _MINORS:
         row = np.zeros((len(X), 4, 4))
@@ -185,4 +196,5 @@ def collineation_dlt(source: np.ndarray, target: np.ndarray, *,
     h, ratio = null_vector(np.vstack(rows))
     if ratio > max_ratio:
         return None
-    return h.reshape(4, 4)
+    H = np.linalg.solve(W_target, h.reshape(4, 4) @ W_source)
+    return H / np.linalg.norm(H)

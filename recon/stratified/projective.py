@@ -10,16 +10,24 @@ Steps, each a function below:
 3. `lmeds_block`: LMedS (§2.4.1, eq. 5) over m random 5-track subsamples drawn
    from different image buckets, m from eq. 6 (`draw_count`).  For a
    subsample, each view's camera in the projective basis E1..E5 of the five
-   points comes from eq. 3 as written (eq3.py: P_j E_i ~ m_ij exactly, the
-   parameter left free by those equations fixed by the epipole of the view's
-   centre in its pair's other view).  View j keeps the camera of pair (j-1, j)
-   ("only one of the possible projection matrices is kept").  The former route
-   (each pair's F-cameras mapped onto the five points intersected with them) is
-   kept as `basis_cameras="pair-cameras"` for the comparison of the benchmark.
-   Each track is intersected linearly and scored by r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
-4. `glue_blocks`: the 5 basis points of a block intersected with the cameras
-   already placed in the overlap give the collineation between the two bases
-   (§2.4.2); the block's cameras are carried over by it.
+   points comes from one of BASIS_CAMERAS: "eq3" is eq. 3 as written (eq3.py:
+   P_j E_i ~ m_ij exactly, the parameter those equations leave free fixed by the
+   epipole of the view's centre in its pair's other view); "pair-cameras" (the
+   default) takes each pair's canonical F-cameras and maps E1..E5 onto the five
+   points intersected with them (exact for the epipoles; for the points only
+   when the five matches satisfy F).  Both agree without noise; with noise the
+   F-cameras, which rest on all of a pair's matches, start better: LMedS median
+   r^2 4-9x lower on synthetic scenes (same result after the bundle
+   adjustment), and on fountain-P11 the block 2..6 whose eq. 3 start no bundle
+   adjustment recovered (bench_stratified eq3 / fountain).  View j keeps the
+   camera of pair (j-1, j) ("only one of the possible projection matrices is
+   kept").  Each track is intersected linearly and scored by
+   r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
+4. Gluing (GLUES): with several blocks, each block is first bundle-adjusted on
+   its own tracks (`refine_block`); then its tracks intersected with the cameras
+   already placed give the collineation between the two bases (§2.4.2; by
+   default all its inlier tracks and a whitened 4x4 DLT, or its 5 basis points,
+   or the overlap cameras); the block's cameras are carried over by it.
 5. Refinement of the inliers only (§2.5; outliers are marked, never used):
    `bundle_adjust` (§2.5.2, projective bundle adjustment, over-parameterized
    as the paper's: 12 entries per camera, 4 per point, Levenberg-Marquardt with
@@ -85,8 +93,10 @@ class ProjectiveOptions:
                        outliers (those below it inliers) and the refinement rerun,
                        at most this many times
     pair_outlier_fraction  eps for the pairwise robust F (recon.weak.fundamental)
-    basis_cameras      "eq3" (default: eq. 3 as written, eq3.py) or "pair-cameras" (the
-                       pairs' F-cameras mapped onto the five points), see BASIS_CAMERAS
+    basis_cameras      "pair-cameras" (default: the pairs' F-cameras mapped onto the five
+                       points) or "eq3" (eq. 3 as written, eq3.py), see BASIS_CAMERAS
+    refine_blocks      bundle-adjust each block before gluing it (when there are >= 2
+                       blocks; `refine_block`)
     seed               the sampler's seed (reproducible results)
     """
 
@@ -101,7 +111,8 @@ class ProjectiveOptions:
     max_iterations: int = 200
     rejection_rounds: int = 3
     pair_outlier_fraction: float = 0.3
-    basis_cameras: str = "eq3"
+    basis_cameras: str = "pair-cameras"
+    refine_blocks: bool = True
     seed: int = 0
 
 
@@ -275,7 +286,7 @@ def plan_blocks(complete: np.ndarray, *, min_tracks: int) -> list[np.ndarray]:
 
 def cameras_from_pair_cameras(pair: PairCameras, xn: np.ndarray,
                               basis: np.ndarray) -> np.ndarray | None:
-    """The former route to eq. 3, kept for comparison (`basis_cameras="pair-cameras"`):
+    """The default route to eq. 3's cameras (module doc, step 3 says why):
     each pair's canonical F-cameras, re-expressed in the basis by the collineation
     taking E1..E5 to the five points intersected with them (exact for the epipoles,
     for the points only when the five matches satisfy F exactly).
@@ -647,6 +658,28 @@ REFINEMENTS = {"bundle": _refine_bundle, "epipolar": _refine_epipolar, "none": _
 
 # ------------------------------------------------------------------ driver
 
+def refine_block(P: np.ndarray, xn: np.ndarray, scales: np.ndarray, rejected: np.ndarray,
+                 options: ProjectiveOptions) -> np.ndarray:
+    """Bundle adjustment of one block before it is glued: P (B, 3, 4) its LMedS
+    cameras, xn (B, N, 2), scales (B,), rejected (N,) its LMedS outliers.  Every track
+    seen >= 2 times in the block is judged by _classify's rule (mean distance per view
+    against the robust threshold); the inliers refine the cameras.  The LMedS cameras
+    rest on the few tracks seen in all the block's views and on five noisy basis
+    points; gluing them unrefined left fountain-P11's bundle adjustment in a wrong
+    minimum (bench_stratified fountain)."""
+    views_seen = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0)
+    tracks = np.flatnonzero((views_seen >= 2) & ~rejected)
+    r, _ = track_residuals(P, xn, scales, tracks)
+    r = r / views_seen[tracks]
+    tracks = tracks[_robust_inliers(r, float(np.median(r**2)), options.inlier_sigmas)]
+    if len(tracks) < options.min_block_tracks:
+        return P
+    obs = _observations(xn, scales, tracks)
+    refined, _, _ = bundle_adjust(P, geo.intersect_rays(P, xn[:, tracks]), obs,
+                                  max_iterations=options.max_iterations)
+    return refined / np.linalg.norm(refined, axis=(1, 2), keepdims=True)
+
+
 def _glued_cameras(pixels, xn, norm, options, rng):
     pair = pair_cameras(pixels, norm, outlier_fraction=options.pair_outlier_fraction,
                         confidence=options.confidence, seed=options.seed)
@@ -662,6 +695,9 @@ def _glued_cameras(pixels, xn, norm, options, rng):
                                   pair.epipolar_inliers)
         estimate, P_block = lmeds_block(block_pairs, xn[views], norm.scales[views],
                                         pixels[views[0]], candidates, options, rng)
+        if options.refine_blocks and len(blocks) > 1:
+            P_block = refine_block(P_block, xn[views], norm.scales[views],
+                                   estimate.evaluated & ~estimate.inliers, options)
         estimates.append(estimate._replace(views=views))
         if not placed.any():
             P[views], placed[views] = P_block, True
