@@ -2,6 +2,8 @@
 known-K Euclidean upgrade (fountain.py)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -42,17 +44,32 @@ def test_known_K_upgrade_needs_three_views():
         fo.upgrade_with_known_K(np.zeros((2, 3, 4)), np.eye(3))
 
 
-def test_tracks_agree_with_the_ground_truth(shared_data):
-    truth = fo.load_ground_truth(shared_data)
-    options = fo.TrackOptions(scale=0.25, max_features=1500)
-    paths = fo.image_paths(shared_data)[:4]
-    features = [fo.detect(path, options) for path in paths]
+#: The last four views (one block): tracks and truth, shared by the real-data tests.
+SUBSET = slice(7, 11)
+
+
+#: ../shared/data, as conftest's shared_data (a module fixture cannot use that one).
+SHARED_DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="module")
+def subset():
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real data not present at {SHARED_DATA}")
+    truth = fo.load_ground_truth(SHARED_DATA)
+    options = fo.TrackOptions(scale=0.25, max_features=2000)
+    features = [fo.detect(path, options) for path in fo.image_paths(SHARED_DATA)[SUBSET]]
     matches = [fo.pair_matches(features[j], features[j + 1], options) for j in range(3)]
-    pixels = fo.chain_tracks(features, matches)
+    return fo.GroundTruth(truth.K, truth.R_world_from_cam[SUBSET], truth.centres[SUBSET]), \
+        fo.chain_tracks(features, matches)
+
+
+def test_tracks_agree_with_the_ground_truth(subset):
+    truth, pixels = subset
     seen = np.isfinite(pixels[..., 0])
     assert pixels.shape[0] == 4 and np.all(seen.sum(axis=1) > 100)
     assert np.sum(seen.sum(axis=0) >= 3) > 50           # chained beyond one pair
-    P = _truth_cameras(truth)[:4]
+    P = _truth_cameras(truth)
     d = geo.distances(P, geo.intersect_rays(P, pixels), pixels)
     assert np.all(np.nanmedian(d, axis=1) < MAX_TRACK_MEDIAN_PX)
 
@@ -65,3 +82,23 @@ def test_chain_tracks_drops_ambiguous_tracks():
     pixels = fo.chain_tracks(features, matches)
     counts = np.sum(np.isfinite(pixels[..., 0]), axis=0)
     assert sorted(counts.tolist()) == [3]
+
+
+#: Views 7..10 (one block, no gluing) at 0.25 scale: the measured centre errors are
+#: ~3 mm and rotations ~0.1 deg (bench_stratified fountain: all 11 views); 5 cm and
+#: 0.5 deg fail a wrong plane at infinity (metres, tens of degrees) with a margin.
+MAX_SUBSET_CENTRE_M = 0.05
+MAX_SUBSET_ROTATION_DEG = 0.5
+
+
+def test_projective_reconstruction_upgraded_with_known_K(subset):
+    from rigcal.recon.stratified import projective as pj
+    truth, pixels = subset
+    structure = pj.projective_structure(pixels, options=pj.ProjectiveOptions(
+        max_draws=100, min_block_tracks=30, max_iterations=60))
+    known_K = fo.upgrade_with_known_K(structure.P, truth.K)
+    seen = np.isfinite(pixels[..., 0]) & structure.inliers[None]
+    H = fo.oriented(known_K.H, structure.P, np.nan_to_num(structure.points), seen)
+    errors = fo.camera_errors(fo.poses(structure.P @ np.linalg.inv(H), truth.K), truth)
+    assert np.max(errors.centre_error_m) < MAX_SUBSET_CENTRE_M
+    assert np.max(errors.rotation_error_deg) < MAX_SUBSET_ROTATION_DEG
