@@ -140,6 +140,9 @@ class BundleOptions:
                          robust loss every observation is its own block regardless (the loss
                          acts on each point's squared error).  Same least-squares problem
                          either way.
+    compress_views       hand a view block of many points to Ceres as the R factor of the
+                         QR of its [J r] (N + 15 rows; same normal equations); False: its
+                         2 P rows as they are
     initial_trust_region Ceres' initial trust-region radius (Levenberg-Marquardt's 1/mu_0,
                          Jacobi-scaled units; > 0).  Large = start near Gauss-Newton steps,
                          which suits a start from INITIAL; LM shrinks it on a failed step.
@@ -165,6 +168,7 @@ class BundleOptions:
     num_threads: int | None = None
     group_views: bool = True
     initial_trust_region: float = 1e6
+    compress_views: bool = True
 
 
 class ParameterLabel(NamedTuple):
@@ -573,6 +577,7 @@ def _native_options(options: BundleOptions, fixed: list[np.ndarray]) -> "_bundle
     native.compute_covariance = bool(options.compute_covariance)
     native.num_threads = int(options.num_threads or os.cpu_count() or 1)
     native.group_views = bool(options.group_views)
+    native.compress_views = bool(options.compress_views)
     native.initial_trust_region_radius = float(options.initial_trust_region)
     return native
 

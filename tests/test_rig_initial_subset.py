@@ -1,4 +1,4 @@
-"""INITIAL's speed-ups: per-camera initialisation from a subset of the views (planar
+"""Speed-ups of INITIAL and SLM: per-camera initialisation from a subset of the views (planar
 targets), cached visibility; SLM still reaches the same optimum."""
 from __future__ import annotations
 
@@ -71,3 +71,22 @@ def test_visibility_is_cached_and_read_only():
     for array in (data.seen, data.usable_views, data.pixels):
         with pytest.raises(ValueError):
             array[0, 0] = 0
+
+
+def test_uncompressed_view_blocks_reach_the_same_optimum():
+    # compress_views only changes how a view's rows reach Ceres (R of the QR of [J r]
+    # instead of J itself, same normal equations): the same steps and minimum.
+    from rigcal.calib.bundle import BundleOptions, BundleProblem, bundle_adjust
+
+    data = bench_rig.make_scene(cameras=2, positions=8, seed=9).calibration_data()
+    start = initial(data, RigOptions())
+    problem = BundleProblem(
+        list(data.models), [c.params for c in start.rig.cameras],
+        (np.array([c.cam_from_rig.R for c in start.rig.cameras]),
+         np.array([c.cam_from_rig.t for c in start.rig.cameras])),
+        tuple(start.rig_from_target), data.target_points, data.as_bundle_observations())
+    compressed, plain = (bundle_adjust(problem, BundleOptions(compress_views=flag))
+                         for flag in (True, False))
+    assert compressed.rms_px == pytest.approx(plain.rms_px, rel=1e-9)
+    for a, b in zip(compressed.intrinsics, plain.intrinsics):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)

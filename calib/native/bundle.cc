@@ -351,6 +351,7 @@ class ViewReprojectionCost final : public ceres::CostFunction {
 // (warp_basis empty unless the target's warp is estimated).
 struct BlockData {
   std::vector<double> points, observed, sqrt_weights, warp_basis;
+  bool compress = true;  // CompressedViewCost where it shortens the block
 };
 
 // A view block compressed to a square root of its Gauss-Newton information:
@@ -453,7 +454,8 @@ ceres::CostFunction* MakeViewCost(BlockData data) {
       std::move(data.points), std::move(data.observed), std::move(data.sqrt_weights),
       std::move(data.warp_basis));
   // Compress only where it shortens the block.
-  if (view->num_residuals() <= CompressedViewCost<Model>::kCols + 1) return view.release();
+  if (!data.compress || view->num_residuals() <= CompressedViewCost<Model>::kCols + 1)
+    return view.release();
   return new CompressedViewCost<Model>(std::move(view));
 }
 
@@ -513,6 +515,7 @@ struct SolveOptions {
   bool compute_covariance = false;
   int num_threads = 1;
   bool group_views = true;  // one residual block per view (without a robust loss)
+  bool compress_views = true;  // a view block as the R of its QR (CompressedViewCost)
   double initial_trust_region_radius = 1e6;
 };
 
@@ -680,6 +683,7 @@ class BundleAdjuster {
       data.sqrt_weights.push_back(std::sqrt(obs_.weights[k]));
     }
     if (data.sqrt_weights.empty()) return nullptr;
+    data.compress = options_.compress_views;
     const auto c = group.camera;
     std::vector<double*> blocks = {p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
                                    p_.rig_from_target[group.position].data()};
@@ -1134,6 +1138,7 @@ PYBIND11_MODULE(_bundle, m) {
       .def_readwrite("compute_covariance", &SolveOptions::compute_covariance)
       .def_readwrite("num_threads", &SolveOptions::num_threads)
       .def_readwrite("group_views", &SolveOptions::group_views)
+      .def_readwrite("compress_views", &SolveOptions::compress_views)
       .def_readwrite("initial_trust_region_radius", &SolveOptions::initial_trust_region_radius);
   m.def("solve", &rigcal::Solve, py::arg("models"), py::arg("intrinsics"), py::arg("cam_R"),
         py::arg("cam_t"), py::arg("pos_R"), py::arg("pos_t"), py::arg("points"),
