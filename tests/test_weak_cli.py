@@ -47,3 +47,28 @@ def test_bad_weak_file(tmp_path):
     path.write_text('{"format": "something"}')
     with pytest.raises(InputError, match="w.json: field 'format'"):
         cli.read_weak_rig(path)
+
+
+def test_upgrade_in_disparity_space(tmp_path):
+    """--space disparity on a rectified rig: no weak rig file, (x, y, d, 1) positions."""
+    scene = make_scene(positions=3, points=30, noise_px=0.1, seed=1, rectified=True)
+    matches = tmp_path / "m.vnl"
+    matches.write_text(matches_text(scene))
+    metres = float(np.linalg.norm(scene.points[0] - scene.points[5]))
+    out = tmp_path / "out"
+    assert _run("upgrade", [str(matches), "--space", "disparity", "--image-size", "640",
+                            "480", "-o", str(out), "--length", "0", "5", str(metres)]) == 0
+    table = np.loadtxt(out / "points.vnl")
+    assert np.max(np.abs(table[:, 1:] - scene.points)) < POINTS_M
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--space", "disparity"], "--image-size"),
+    ([], "--weak"),
+])
+def test_upgrade_missing_options(tmp_path, argv, message):
+    scene = make_scene(positions=2, points=10, seed=1, rectified=True)
+    matches = tmp_path / "m.vnl"
+    matches.write_text(matches_text(scene))
+    with pytest.raises(InputError, match=message):
+        _run("upgrade", [str(matches), "-o", str(tmp_path / "out")] + argv)

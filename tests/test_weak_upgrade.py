@@ -255,3 +255,39 @@ def test_implausible_result_is_refused(monkeypatch):
         dv.upgrade(stereo, cameras, bundle=False)
     result = dv.upgrade(stereo, cameras, bundle=False, refuse_implausible=False)
     assert any(f.startswith("aspect") for f in result.checks.failures)
+
+
+def _rectified_stereo(scene):
+    ids = np.arange(len(scene.points))
+    return [StereoMatches(ids, scene.pixels[k, 0], scene.pixels[k, 1])
+            for k in range(len(scene.pixels))]
+
+
+def test_disparity_space_exact_recovers_truth():
+    """A rectified rig's matches as (x, y, d, 1) (seed 001 §5): exact data, exact rig."""
+    scene = make_scene(positions=3, points=25, noise_px=0.0, seed=2, rectified=True)
+    result = dv.upgrade(_rectified_stereo(scene), None, space="disparity")
+    assert np.max(np.abs(result.K - scene.K)) < EXACT_K_PX
+    assert _shape_error(scene, result) < EXACT_SHAPE
+    assert np.allclose(result.cam1_from_cam0.t / np.linalg.norm(result.cam1_from_cam0.t),
+                       [-1, 0, 0], atol=1e-9)
+
+
+def test_disparity_space_with_noise():
+    """0.5 px: as accurate as the image-space upgrade (bounds NOISY_*; 0.7 % shape and
+    1.3 % focal seen on seeds 0-1, 4 positions)."""
+    scene = make_scene(positions=4, points=40, noise_px=0.5, seed=0, rectified=True)
+    result = dv.upgrade(_rectified_stereo(scene), None, space="disparity")
+    assert _shape_error(scene, result) < NOISY_SHAPE
+    focal = result.K[:, [0, 1], [0, 1]] / scene.K[:, [0, 1], [0, 1]]
+    assert np.max(np.abs(focal - 1)) < NOISY_FOCAL
+
+
+def test_disparity_origin_round_trip():
+    from rigcal.recon.weak import projective as pr
+    origin = np.array([300.0, 240.0, 55.0])
+    assert np.allclose(pr.disparity_origin(pr.disparity_cameras(origin)), origin)
+    with pytest.raises(InputError, match="origin"):
+        pr.disparity_cameras([1.0, 2.0, 0.0])
+    with pytest.raises(InputError, match="space"):
+        dv.upgrade([], None, space="voxel")

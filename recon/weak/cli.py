@@ -94,7 +94,15 @@ def read_weak_rig(path) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
 
 def _add_upgrade(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("matches", help="vnl table '# position camera point x y'")
-    parser.add_argument("--weak", required=True, help="weak rig file (rigcal weak-calibrate)")
+    parser.add_argument("--weak", help="weak rig file (rigcal weak-calibrate); not used "
+                        "with --space disparity")
+    parser.add_argument("--space", default="image", choices=list(devernay.SPACES),
+                        help="image: any weakly calibrated pair; disparity: a rectified "
+                             "pair (matches on equal rows), reconstructed as (x, y, d, 1) "
+                             "with §5's distance in disparity space")
+    parser.add_argument("--image-size", nargs=2, type=int, metavar=("W", "H"),
+                        help="imager size (px) for the camera files; default: the weak "
+                             "rig file's")
     parser.add_argument("-o", "--output", required=True, help="output folder")
     parser.add_argument("--length", nargs=3, metavar=("P", "Q", "METRES"),
                         help="known distance between points P and Q (sets the scale)")
@@ -108,7 +116,15 @@ def _add_upgrade(parser: argparse.ArgumentParser) -> None:
 
 def _run_upgrade(args: argparse.Namespace) -> int:
     matches = read_matches(args.matches)
-    _, cameras, size = read_weak_rig(args.weak)
+    cameras, size = None, tuple(args.image_size) if args.image_size else None
+    if args.space == "image":
+        if not args.weak:
+            raise InputError("needs the weak rig file (rigcal weak-calibrate) in image "
+                             "space", source="--weak")
+        _, cameras, weak_size = read_weak_rig(args.weak)
+        size = size or weak_size
+    if size is None:
+        raise InputError("needs the image size with --space disparity", source="--image-size")
     length = None
     if args.length:
         try:
@@ -118,7 +134,8 @@ def _run_upgrade(args: argparse.Namespace) -> int:
                              source="--length") from None
     stereo = [matches.stereo(p) for p in matches.positions]
     result = devernay.upgrade(stereo, cameras, zero_skew=True if args.zero_skew else None,
-                              length=length, refuse_implausible=not args.no_check)
+                              length=length, refuse_implausible=not args.no_check,
+                              space=args.space)
     for failure in result.checks.failures:
         print(f"warning: implausible result kept (--no-check): {failure}")
     folder = Path(args.output)

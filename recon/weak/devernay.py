@@ -37,7 +37,9 @@ from rigcal.calib import poses
 from rigcal.calib.linear import decompose_projection
 from rigcal.errors import InputError
 from rigcal.recon.weak.fundamental import draw_bucketed, subsample_count
-from rigcal.recon.weak.projective import (StereoMatches, project_homogeneous,
+from rigcal.recon.weak.projective import (StereoMatches, disparity_cameras,
+                                          disparity_coordinates, disparity_origin,
+                                          disparity_reconstruction, project_homogeneous,
                                           projective_reconstruction)
 
 #: A collineation is fixed by 5 points in general position (15 degrees of freedom, 3 each).
@@ -476,6 +478,39 @@ class _Pair(NamedTuple):
     X: np.ndarray          # (m, 4) projective points at position k
     pixels: np.ndarray     # (2, m, 2) their observed pixels at position k+1
     X2: np.ndarray         # (m, 4) the same points reconstructed at position k+1
+    space: str = "image"   # key of SPACES: where §5 measures the transfer distance
+
+
+def _image_transfer(H, pair, cameras) -> np.ndarray:
+    """§5 in image space: H X_k projected by both cameras vs the pixels at k+1 (4 m,)."""
+    return _image_residuals(H, pair.X, cameras, pair.pixels).ravel()
+
+
+def _disparity_transfer(H, pair, cameras) -> np.ndarray:
+    """§5 in disparity space (seed 001 §5, "the minimization is done in image and
+    disparity space"): (x, y, d) of H X_k vs those of X_{k+1} (3 m,)."""
+    return (disparity_coordinates(pair.X @ H.T) - disparity_coordinates(pair.X2)).ravel()
+
+
+class _Space(NamedTuple):
+    """A reconstruction space: its reconstruction of one position's matches, its
+    §5 transfer residuals and how many residuals / distances each point gives."""
+
+    reconstruct: object         # (x0, x1, cameras) -> ProjectiveReconstruction
+    transfer: object            # (H, _Pair, cameras) -> residuals
+    residuals_per_point: int
+    distances_per_point: int    # the unit of rms_px: point-camera (2) or point (1)
+
+
+#: Where the positions are reconstructed and §5 measures: "image" (any weakly
+#: calibrated pair, the cameras of fundamental.projective_cameras) or "disparity"
+#: (a rectified pair, (x, y, d, 1) - origin with projective.disparity_cameras).
+SPACES: dict[str, _Space] = {
+    "image": _Space(lambda x0, x1, cameras: projective_reconstruction(x0, x1, *cameras),
+                    _image_transfer, 4, 2),
+    "disparity": _Space(lambda x0, x1, cameras: disparity_reconstruction(
+        x0, x1, origin=disparity_origin(cameras)), _disparity_transfer, 3, 1),
+}
 
 
 def _lower_from_params(params: np.ndarray, sign: float) -> np.ndarray:
@@ -519,7 +554,7 @@ def _residuals(params, sign, pairs, cameras, skew_weight) -> np.ndarray:
     for k, pair in enumerate(pairs):
         start = NUM_L_PARAMS + NUM_D_PARAMS * k
         H = L_inverse @ _displacement(params[start:start + NUM_D_PARAMS]) @ L
-        blocks.append(_image_residuals(H, pair.X, cameras, pair.pixels).ravel())
+        blocks.append(SPACES[pair.space].transfer(H, pair, cameras))
     if skew_weight > 0:
         blocks.append(skew_weight * _skews(cameras, L))
     return np.concatenate(blocks)
@@ -527,12 +562,13 @@ def _residuals(params, sign, pairs, cameras, skew_weight) -> np.ndarray:
 
 def _sparsity(pairs: Sequence[_Pair], with_skew: bool) -> scipy.sparse.csr_matrix:
     """Each pair's residuals depend on L and its own displacement only (§5)."""
-    rows = sum(4 * len(p.X) for p in pairs) + (2 if with_skew else 0)
+    rows = sum(SPACES[p.space].residuals_per_point * len(p.X) for p in pairs) + (
+        2 if with_skew else 0)
     structure = scipy.sparse.lil_matrix((rows, NUM_L_PARAMS + NUM_D_PARAMS * len(pairs)),
                                         dtype=int)
     row = 0
     for k, pair in enumerate(pairs):
-        count = 4 * len(pair.X)
+        count = SPACES[pair.space].residuals_per_point * len(pair.X)
         start = NUM_L_PARAMS + NUM_D_PARAMS * k
         structure[row:row + count, :NUM_L_PARAMS] = 1
         structure[row:row + count, start:start + NUM_D_PARAMS] = 1
@@ -661,12 +697,14 @@ def _pairs(reconstructions, stereo: Sequence[StereoMatches]):
 def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None = None,
             robust: bool = True, min_rotation_deg: float = 2.0,
             max_eigen_deviation: float = 0.25, length: tuple[int, int, float] | None = None,
-            bundle: bool = True, refuse_implausible: bool = True,
+            bundle: bool = True, refuse_implausible: bool = True, space: str = "image",
             seed: int = 0) -> EuclideanUpgrade:
     """Euclidean reconstruction from a weakly calibrated rig at n >= 2 positions (§4-5).
 
     stereo     n StereoMatches, one per position (point ids shared across positions)
-    cameras    (2, 3, 4) the rig's projective cameras (fundamental.projective_cameras)
+    cameras    (2, 3, 4) the rig's projective cameras (fundamental.projective_cameras);
+               None with space="disparity": projective.disparity_cameras about the
+               mean (x, y, d) of all matches
     zero_skew  None: assume zero skew only with a single displacement (Theorem 3's
                free parameter); True: always (also resolves parallel rotation axes);
                False: never (one displacement is then refused)
@@ -679,6 +717,9 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
                position k to position k+1), refine by maximum likelihood: L, the
                displacements and the points, over every observed pixel (beyond the
                paper; the same unknowns plus the points)
+    space      key of SPACES: "image", or "disparity" for a rectified pair (matches
+               on equal rows; each position reconstructed as (x, y, d, 1), §5's
+               distance in (x, y, d); the bundle stays in the rectified images)
     refuse_implausible  refuse (ImplausibleUpgradeError) a result failing
                UpgradeChecks; with False it is returned, its `checks.failures` saying what failed
     Several starts of §5 are solved (Theorem 3 on each displacement, the absolute
@@ -687,11 +728,16 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
     Raises DegenerateMotionError for pure translations and parallel rotation axes.
     Returns EuclideanUpgrade.
     """
+    if space not in SPACES:
+        raise InputError(f"unknown space {space!r}; known: {', '.join(SPACES)}",
+                         source="space")
+    if space == "disparity" and cameras is None:
+        cameras = disparity_cameras(_mean_disparity_point(stereo))
     cameras = check.shaped(cameras, "cameras", (2, 3, 4))
     if len(stereo) < 2:
         raise DegenerateMotionError(f"got {len(stereo)} rig position(s); the upgrade needs "
                                     "a second position, rotated", source="stereo")
-    reconstructions = [projective_reconstruction(s.x0, s.x1, *cameras) for s in stereo]
+    reconstructions = [SPACES[space].reconstruct(s.x0, s.x1, cameras) for s in stereo]
     data = _pairs(reconstructions, stereo)
     collineations = [collineation(X1, X2, pixels, cameras, robust=robust, seed=seed)
                      for X1, X2, pixels in data]
@@ -704,7 +750,7 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
             "one displacement leaves one parameter free (the absolute conic, Theorem 3): "
             "add a third position rotated about another axis, or assume zero skew",
             source="stereo")
-    pairs = [_Pair(X1[c.inliers], pixels[:, c.inliers], X2[c.inliers])
+    pairs = [_Pair(X1[c.inliers], pixels[:, c.inliers], X2[c.inliers], space)
              for (X1, X2, pixels), c in zip(data, collineations)]
     solution = _best_solution(_starts(structures, cameras, pairs, min_rotation_deg),
                               pairs, cameras, use_skew)
@@ -720,6 +766,14 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
             + "): check the matches across positions, add positions rotated about other "
             "axes, or pass refuse_implausible=False (--no-check) to keep it", source="stereo")
     return result
+
+
+def _mean_disparity_point(stereo: Sequence[StereoMatches]) -> np.ndarray:
+    """Mean (x0, y, x0 - x1) (3,) of every rectified match (the disparity origin)."""
+    x0 = np.vstack([s.x0 for s in stereo])
+    x1 = np.vstack([s.x1 for s in stereo])
+    return np.array([x0[:, 0].mean(), 0.5 * (x0[:, 1] + x1[:, 1]).mean(),
+                     (x0[:, 0] - x1[:, 0]).mean()])
 
 
 def _check_structures(structures, min_rotation_deg, max_eigen_deviation) -> None:
@@ -890,12 +944,13 @@ def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
         lambda p: _residuals(p, sign, pairs, cameras, skew_weight), start,
         _sparsity(pairs, use_skew), max_evaluations=_INITIAL_EVALUATIONS)
     params = solution.x
-    image = _residuals(params, sign, pairs, cameras, 0.0)
+    transfer = _residuals(params, sign, pairs, cameras, 0.0)
     L = _lower_from_params(params[:NUM_L_PARAMS], sign)
     displacements = [_displacement(params[NUM_L_PARAMS + NUM_D_PARAMS * k:
                                           NUM_L_PARAMS + NUM_D_PARAMS * (k + 1)])
                      for k in range(len(pairs))]
-    rms = math.sqrt(np.mean(image.reshape(-1, 2)**2) * 2)
+    distances = sum(SPACES[p.space].distances_per_point * len(p.X) for p in pairs)
+    rms = math.sqrt(np.sum(transfer**2) / distances)
     return _Solution(L, displacements, rms, solution.jac)
 
 

@@ -19,6 +19,7 @@ The same point id names the same physical point across positions.
 """
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import NamedTuple
@@ -215,3 +216,62 @@ def project_homogeneous(P: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) of homogeneous points (N, 4) through P (3, 4)."""
     h = points @ P.T
     return h[:, :2] / h[:, 2:]
+
+
+# ------------------------------------------------------ disparity space --
+
+#: The projective cameras of disparity space (seed 001 §5: a rectified pair's
+#: disparity map is a projective reconstruction (x, y, d, 1)): P0 (x, y, d, 1) =
+#: (x, y) and P1 (x, y, d, 1) = (x - d, y), x0 - x1 = d on a rectified pair.
+DISPARITY_CAMERAS = np.array([[[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]],
+                              [[1.0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]]])
+
+
+def disparity_cameras(origin) -> np.ndarray:
+    """(2, 3, 4) DISPARITY_CAMERAS for coordinates (x, y, d) - origin (3,).
+
+    The plane at infinity of disparity space is d = 0, through (0, 0, 0, 1): the
+    upgrade's L (seed 001 eq. 9, last row (l, 1)) needs it off the origin, so the
+    coordinates are taken relative to an origin of non-zero disparity (e.g. the
+    mean (x, y, d) of the matches).
+    """
+    origin = check.shaped(origin, "origin", (3,))
+    if not abs(origin[2]) > 0:
+        raise InputError("the origin's disparity must be non-zero (d = 0 is the plane at "
+                         "infinity)", source="origin")
+    shift = np.eye(4)
+    shift[:3, 3] = origin
+    return DISPARITY_CAMERAS @ shift
+
+
+def disparity_origin(cameras: np.ndarray) -> np.ndarray:
+    """The origin (3,) of disparity_cameras(origin) = cameras (2, 3, 4)."""
+    return np.array([cameras[0][0, 3], cameras[0][1, 3], cameras[0][0, 3] - cameras[1][0, 3]])
+
+
+def disparity_reconstruction(x0, x1, *, origin=(0.0, 0.0, 1.0)) -> ProjectiveReconstruction:
+    """Matches of a rectified pair (x0, x1 (N, 2), equal rows) in disparity space.
+
+    Points (x0, y, x0 - x1) - origin, 1, with y the mean of the two rows: the
+    optimal correction onto the rectified epipolar constraint y0 = y1 (each row
+    moves half the difference, so correction_px = |y0 - y1| / sqrt(2)).  Returned
+    unit norm with the last coordinate > 0, as projective_reconstruction's; their
+    cameras are disparity_cameras(origin).  Returns ProjectiveReconstruction.
+    """
+    x0 = check.rows(x0, "x0", 2)
+    x1 = check.rows(x1, "x1", 2)
+    check.same_count(x0, "x0", x1, "x1")
+    origin = check.shaped(origin, "origin", (3,))
+    y = 0.5 * (x0[:, 1] + x1[:, 1])
+    points = np.column_stack([np.column_stack([x0[:, 0], y, x0[:, 0] - x1[:, 0]]) - origin,
+                              np.ones(len(x0))])
+    corrected0 = np.column_stack([x0[:, 0], y])
+    corrected1 = np.column_stack([x1[:, 0], y])
+    cost = np.abs(x0[:, 1] - x1[:, 1]) / math.sqrt(2)
+    return ProjectiveReconstruction(points / np.linalg.norm(points, axis=1, keepdims=True),
+                                    corrected0, corrected1, cost)
+
+
+def disparity_coordinates(points: np.ndarray) -> np.ndarray:
+    """(x, y, d) - origin (N, 3) of homogeneous disparity-space points (N, 4)."""
+    return points[:, :3] / points[:, 3:]

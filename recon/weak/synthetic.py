@@ -109,8 +109,8 @@ def _project(P: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def make_scene(*, positions: int = 3, points: int = 60, noise_px: float = 0.0,
-               motion: str = "general", skew: float = 0.0, seed: int = 0,
-               noise_seed: int | None = None) -> WeakRigScene:
+               motion: str = "general", skew: float = 0.0, rectified: bool = False,
+               seed: int = 0, noise_seed: int | None = None) -> WeakRigScene:
     """A seeded synthetic rig and cloud (module doc).
 
     positions  n >= 2 rig positions (n - 1 displacements)
@@ -118,6 +118,8 @@ def make_scene(*, positions: int = 3, points: int = 60, noise_px: float = 0.0,
     noise_px   Gaussian pixel noise per coordinate (px)
     motion     key of MOTIONS
     skew       skew of both true cameras (px); 0 for pinhole cameras
+    rectified  a rectified pair instead: camera 0's K for both, camera 1 0.2 m to
+               the right, no rotation (matches on equal rows, x0 - x1 = disparity)
     seed       the scene's seed; noise_seed (default seed + 1) the noise's
     Returns WeakRigScene.
     """
@@ -128,6 +130,9 @@ def make_scene(*, positions: int = 3, points: int = 60, noise_px: float = 0.0,
         raise InputError("needs positions >= 2 and points >= 8", source="positions")
     rng = np.random.default_rng(seed)
     K, extrinsics = default_intrinsics(skew=skew), default_extrinsics()
+    if rectified:
+        K = np.stack([K[0], K[0]])
+        extrinsics = poses.Pose(np.eye(3), np.array([-0.2, 0.0, 0.0]))
     centre = np.array([0.1, 0.0, 2.5])
     D = np.stack([np.eye(4)] + [MOTIONS[motion](rng, centre) for _ in range(positions - 1)])
     projections = [K[0] @ np.eye(3, 4),
