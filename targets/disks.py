@@ -24,7 +24,9 @@ the whole grid and its ids follow the image: disk 0 is the corner nearest the im
 top-left.
 
 Per point the detector gives: id, centre (the fitted ellipse's centre), the ellipse
-(5 parameters, targets.ellipse) and the 2x2 centre covariance (px^2).
+(5 parameters, targets.ellipse) and the 2x2 centre covariance (px^2): the intensity
+fit's s^2 (D^T D)^-1 (it predicts the centres' scatter under independent pixel noise to
+a few %), or the edge-point fit's for the other fits.
 
 Perspective/distortion bias: the centre of the imaged ellipse is not the image of the
 disk centre. `perspective_bias(project, R, t, circles)` projects every exact circle
@@ -123,15 +125,16 @@ class DiskDetection(NamedTuple):
 
 # ----------------------------------------------------------------------------- ellipse fitting
 
-def _fit_edges(params: np.ndarray, grads, half_widths) -> np.ndarray:
-    return params
+def _fit_edges(params: np.ndarray, covariances: np.ndarray, grads, half_widths):
+    return params, covariances
 
 
-def _fit_dual(params: np.ndarray, grads, half_widths) -> np.ndarray:
+def _fit_dual(params: np.ndarray, covariances: np.ndarray, grads, half_widths):
     """Dual-conic fits (K, 5) on the gradients of the blur zones (CamCal's `-b`, half widths
     (K,)) around the edge fits params (K, 5) (each zone is centred on its edge fit, within
     ~0.02 px of the truth: symmetric enough). An edge fit is kept where its zone has fewer
-    than 12 pixels or its gradients disagree with its edges (centre moved > 1 px)."""
+    than 12 pixels or its gradients disagree with its edges (centre moved > 1 px). The
+    covariances (K, 2, 2) stay the edge fit's: the dual fit's residuals are not noise."""
     pixels, counts = ellipse_lib.ring_pixels(params, half_widths, grads.magnitude.shape)
     g = np.column_stack([grads.gx[pixels[:, 1], pixels[:, 0]],
                          grads.gy[pixels[:, 1], pixels[:, 0]]])
@@ -139,7 +142,7 @@ def _fit_dual(params: np.ndarray, grads, half_widths) -> np.ndarray:
     dual, _ = ellipse_lib.fit_dual_batch(pixels.astype(float), g, starts, initial=params)
     good = (counts >= 12) & np.all(np.isfinite(dual), axis=1)
     good[good] = np.linalg.norm(dual[good, :2] - params[good, :2], axis=1) <= 1.0
-    return np.where(good[:, None], dual, params)
+    return np.where(good[:, None], dual, params), covariances
 
 
 # where the intensity fit starts its edge blur (it estimates it: 0.5-1.5 px renders and
@@ -147,10 +150,11 @@ def _fit_dual(params: np.ndarray, grads, half_widths) -> np.ndarray:
 _START_BLUR_PX = 1.0
 
 
-def _fit_intensity(params: np.ndarray, grads, half_widths) -> np.ndarray:
-    """Blurred-ellipse fits (K, 5) to the unsmoothed grey levels of zones (half widths (K,))
-    around the edge fits params (K, 5) (targets.ellipse.fit_intensity_image); an edge fit
-    is kept where a fit fails or moves its centre > 1 px."""
+def _fit_intensity(params: np.ndarray, covariances: np.ndarray, grads, half_widths):
+    """Blurred-ellipse fits (K, 5) and their centre covariances (K, 2, 2) from the
+    unsmoothed grey levels of zones (half widths (K,)) around the edge fits params (K, 5)
+    (targets.ellipse.fit_intensity_image); an edge fit (and its covariance) is kept where
+    a fit fails or moves its centre > 1 px."""
     if grads.grey is None:
         raise InputError("the intensity fit needs the image the gradients came from",
                          field="grads")
@@ -158,12 +162,15 @@ def _fit_intensity(params: np.ndarray, grads, half_widths) -> np.ndarray:
                                                    sigma=_START_BLUR_PX)
     good = (counts >= 12) & np.all(np.isfinite(fits.params), axis=1)
     good[good] = np.linalg.norm(fits.params[good, :2] - params[good, :2], axis=1) <= 1.0
-    return np.where(good[:, None], fits.params, params)
+    good &= np.all(np.isfinite(fits.covariances), axis=(1, 2))
+    return (np.where(good[:, None], fits.params, params),
+            np.where(good[:, None, None], fits.covariances, covariances))
 
 
 class Fitter(NamedTuple):
-    """A centre refinement: refine(edge fits (K, 5), gradients, zone half widths (K,)) ->
-    params (K, 5); zone_factor: its zone's half width in units of CamCal's `-b` (always
+    """A centre refinement: refine(edge fits (K, 5), their centre covariances (K, 2, 2),
+    gradients, zone half widths (K,)) -> (params (K, 5), centre covariances (K, 2, 2));
+    zone_factor: its zone's half width in units of CamCal's `-b` (always
     capped at half the gap to the next ellipse)."""
 
     refine: Callable
@@ -256,9 +263,9 @@ def _ellipses_of(grads: edge_lib.Gradients, options: DiskOptions) -> Ellipses:
     zones = np.minimum(fitter.zone_factor * options.edges.blur_size, 0.5 * _edge_gaps(params))
     if not keep.any():
         return Ellipses(np.zeros((0, 5)), np.zeros((0, 2, 2)), np.zeros(0))
-    refit = fitter.refine(params[keep], grads, zones[keep])
-    # the edge fit's covariance: the dual fit's residuals are not noise (fit_dual)
-    return Ellipses(refit, fits.covariances[keep][:, :2, :2], fits.rms[keep])
+    refit, covariances = fitter.refine(params[keep], fits.covariances[keep][:, :2, :2], grads,
+                                       zones[keep])
+    return Ellipses(refit, covariances, fits.rms[keep])
 
 
 # ----------------------------------------------------------------------------- lattices
@@ -871,8 +878,9 @@ def _find_one(grads, position, step, reference, options: DiskOptions):
             continue
         fitter = FITTERS[options.fit]
         zone = min(fitter.zone_factor * options.edges.blur_size, 0.25 * step)
-        refined = fitter.refine(params[None], grads, np.array([zone]))[0]
-        return refined, covariance[:2, :2]
+        refined, refined_covariance = fitter.refine(params[None], covariance[None, :2, :2],
+                                                    grads, np.array([zone]))
+        return refined[0], refined_covariance[0]
     return None
 
 

@@ -608,13 +608,15 @@ def ring_pixels(params: np.ndarray, half_widths: np.ndarray, shape: tuple[int, i
 class IntensityFits(NamedTuple):
     """K ellipses fitted to the grey levels around them (fit_intensity_batch): params
     (K, 5); sigma (K,) edge blur, px; levels (K, 2) grey level inside and outside (before
-    shading); rms (K,) grey-level residual at the start of the last step; NaN rows where
-    a fit failed."""
+    shading); rms (K,) grey-level residual at the start of the last step; covariances
+    (K, 2, 2) of the centres, px^2 (s^2 (D^T D)^-1 of the last step: exact for independent
+    pixel noise); NaN rows where a fit failed."""
 
     params: np.ndarray
     sigma: np.ndarray
     levels: np.ndarray
     rms: np.ndarray
+    covariances: np.ndarray
 
 
 def _normal_cdf(z: np.ndarray, phi: np.ndarray) -> np.ndarray:
@@ -674,6 +676,7 @@ def fit_intensity_batch(pixels: np.ndarray, values: np.ndarray, starts: np.ndarr
     blur = np.full(K, float(sigma))
     ok = counts >= 12
     residual = np.zeros(len(pixels))
+    covariances = np.full((K, 2, 2), np.nan)
     for iteration in range(iterations):
         s, J = _sampson(pixels, params, jacobian=True, seg=seg)
         z = s / blur[seg]
@@ -689,6 +692,9 @@ def fit_intensity_batch(pixels: np.ndarray, values: np.ndarray, starts: np.ndarr
         D = np.column_stack([slope[:, None] * J, -slope * z, gain * (1 - cdf), gain * cdf,
                              radiance[:, None] * shading_xy])                 # (N, 10)
         normal, gradient = segment_normal_equations(D, residual, padding)
+        variance = segment_sums(residual ** 2, counts) / np.maximum(counts - 10, 1)
+        covariances = variance[:, None, None] * batched_inverse(
+            np.where(ok[:, None, None], normal, np.eye(10)))[:, :2, :2]
         step, solved = batched_solve(normal, -gradient)
         ok &= solved
         step[~ok] = 0
@@ -700,11 +706,11 @@ def fit_intensity_batch(pixels: np.ndarray, values: np.ndarray, starts: np.ndarr
         blur[~ok] = sigma
     rms = np.sqrt(segment_sums(residual ** 2, counts) / np.maximum(counts, 1))
     params = _canonical_batch(params)
-    for array in (params, levels):
+    for array in (params, levels, covariances):
         array[~ok] = np.nan
     blur[~ok] = np.nan
     rms[~ok] = np.nan
-    return IntensityFits(params, blur, levels, rms)
+    return IntensityFits(params, blur, levels, rms, covariances)
 
 
 def _native_intensity_fits(pixels, values, starts, initial, sigma, iterations) -> IntensityFits:
@@ -713,12 +719,12 @@ def _native_intensity_fits(pixels, values, starts, initial, sigma, iterations) -
         float(sigma), int(iterations)))
 
 
-def _native_result(params, blur, levels, rms, ok) -> IntensityFits:
+def _native_result(params, blur, levels, rms, ok, covariances) -> IntensityFits:
     ok = ok & np.all(np.isfinite(params), axis=1)
     params[ok] = _canonical_batch(params[ok])
-    params[~ok], levels[~ok] = np.nan, np.nan
+    params[~ok], levels[~ok], covariances[~ok] = np.nan, np.nan, np.nan
     blur[~ok], rms[~ok] = np.nan, np.nan
-    return IntensityFits(params, blur, levels, rms)
+    return IntensityFits(params, blur, levels, rms, covariances)
 
 
 def fit_intensity_image(grey: np.ndarray, initial: np.ndarray, half_widths: np.ndarray, *,
@@ -737,10 +743,10 @@ def fit_intensity_image(grey: np.ndarray, initial: np.ndarray, half_widths: np.n
     if not (np.isfinite(sigma) and sigma > 0):
         raise InputError(f"must be a positive number of pixels, got {sigma!r}", field="sigma")
     if native and _native is not None:
-        params, blur, levels, rms, ok, counts = _native.fit_intensity_image(
+        *fits, counts = _native.fit_intensity_image(
             grey.astype(np.float32, copy=False), initial, half_widths, float(sigma),
             int(iterations))
-        return _native_result(params, blur, levels, rms, ok), counts
+        return _native_result(*fits), counts
     pixels, counts = ring_pixels(initial, half_widths, grey.shape)
     fits = fit_intensity_batch(pixels.astype(float), grey[pixels[:, 1], pixels[:, 0]],
                                np.concatenate([[0], np.cumsum(counts)]), initial=initial,

@@ -201,9 +201,9 @@ def test_covariance_is_the_right_size():
     centres = np.array([r.centres for r in runs])
     empirical = np.sqrt(np.mean(np.var(centres, axis=0, ddof=1)))
     predicted = np.sqrt(np.mean([np.trace(r.covariances, axis1=1, axis2=2) / 2 for r in runs]))
-    # 6 runs x 42 disks: the empirical sigma is good to ~5 %; the prediction ignores the
-    # correlation of neighbouring edge points, so only the order of magnitude is claimed
-    assert 0.4 < predicted / empirical < 2.5
+    # 6 runs x 42 disks: the empirical sigma is good to ~5 %; the intensity fit's covariance
+    # (independent pixel noise, exact here) measured 1.03 of it, so 0.8..1.25 (4 sigma)
+    assert 0.8 < predicted / empirical < 1.25
 
 
 # ----------------------------------------------------------------------------- bias

@@ -176,8 +176,8 @@ def test_intensity_fit_is_less_noisy_than_the_dual_conic(rng):
         grey = clean + rng.normal(0, 0.03 * 255, clean.shape).astype(np.float32)
         grads = edges.gradients(grey, sigma=1.0)
         for fit in errors:
-            refined = disks.FITTERS[fit].refine(START[None], grads, np.array([6.0 if fit ==
-                                                                              "intensity" else 3.0]))
+            zone = np.array([6.0 if fit == "intensity" else 3.0])
+            refined, _ = disks.FITTERS[fit].refine(START[None], np.eye(2)[None], grads, zone)
             errors[fit].append(np.linalg.norm(refined[0, :2] - TRUE[:2]))
     rms = {fit: float(np.sqrt(np.mean(np.square(e)))) for fit, e in errors.items()}
     # measured 0.81 of the dual conic's scatter on these draws (the benchmark: 0.7 at 60
@@ -192,8 +192,9 @@ def test_a_failed_intensity_fit_is_nan_and_the_edge_fit_is_kept():
     assert np.all(np.isnan(fits.params))
     grads = edges.gradients(grey, sigma=1.0)
     start = np.array([[30.0, 30.0, 10.0, 8.0, 0.0]])
-    assert np.array_equal(disks.FITTERS["intensity"].refine(start, grads, np.array([3.0])),
-                          start)
+    refined, covariance = disks.FITTERS["intensity"].refine(start, np.eye(2)[None], grads,
+                                                            np.array([3.0]))
+    assert np.array_equal(refined, start) and np.array_equal(covariance, np.eye(2)[None])
 
 
 BAD_INPUTS = [
@@ -213,7 +214,7 @@ BAD_INPUTS = [
     ("grey not 2-D", lambda: ellipse.fit_intensity_image(
         np.zeros((20, 20, 3)), START[None], np.array([3.0]), sigma=1.0), InputError, "grey"),
     ("gradients without image", lambda: disks.FITTERS["intensity"].refine(
-        START[None], edges.Gradients(*(np.zeros((20, 20), np.float32),) * 3),
+        START[None], np.eye(2)[None], edges.Gradients(*(np.zeros((20, 20), np.float32),) * 3),
         np.array([3.0])), InputError, "grads"),
 ]
 
@@ -222,3 +223,17 @@ BAD_INPUTS = [
 def test_bad_inputs(label, call, error, words):
     with pytest.raises(error, match=words):
         call()
+
+
+def test_intensity_fit_covariance_predicts_its_scatter(rng):
+    """Independent pixel noise: s^2 (D^T D)^-1 is the centre's covariance. 40 draws give
+    the empirical sigma to ~8 % (per coordinate, 80 samples), so 0.75..1.33 is ~3.5 sigma."""
+    clean = blurred_disk_image(TRUE, blur=1.0)
+    centres, predicted = [], []
+    for _ in range(40):
+        grey = clean + rng.normal(0, 6.0, clean.shape).astype(np.float32)
+        fits, _ = ellipse.fit_intensity_image(grey, START[None], np.array([6.0]), sigma=1.0)
+        centres.append(fits.params[0, :2])
+        predicted.append(np.trace(fits.covariances[0]) / 2)
+    empirical = np.sqrt(np.mean(np.var(np.array(centres), axis=0, ddof=1)))
+    assert 0.75 < np.sqrt(np.mean(predicted)) / empirical < 1.33

@@ -14,6 +14,7 @@
 #include <Eigen/Dense>
 
 #include <cmath>
+#include <limits>
 #include <stdexcept>
 #include <string>
 #include <tuple>
@@ -84,6 +85,7 @@ inline double NormalCdf(double z, double phi) {
 struct Fit {
   double params[5];
   double sigma, in, out, gx = 0, gy = 0, rms;
+  double centre_covariance[4] = {NAN, NAN, NAN, NAN};   // (cx, cy) block, px^2, row-major
   bool ok;
 };
 
@@ -144,6 +146,9 @@ Fit FitOne(const double* xy, const double* values, long n, const double* initial
     normal = normal.selfadjointView<Eigen::Lower>();
     Eigen::FullPivLU<Matrix> lu(normal);
     if (!lu.isInvertible()) { fit.ok = false; break; }
+    // s^2 (D^T D)^-1 at the last step: independent pixel noise, so the ML covariance
+    const Matrix covariance = lu.inverse() * (cost / std::max(n - kUnknowns, 1L));
+    for (int i = 0; i < 4; ++i) fit.centre_covariance[i] = covariance(i / 2, i % 2);
     const Vector step = -lu.solve(gradient);
     if (!step.allFinite()) { fit.ok = false; break; }
     for (int i = 0; i < 5; ++i) fit.params[i] += step[i];
@@ -220,10 +225,10 @@ py::tuple FitIntensity(py::array_t<double, py::array::c_style | py::array::force
   for (long i = 0; i < k; ++i)
     if (st[i + 1] < st[i]) throw std::invalid_argument("starts: must not decrease");
   if (!(sigma > 0)) throw std::invalid_argument("sigma: must be > 0");
-  py::array_t<double> params({k, 5L}), blur({k}), levels({k, 2L}), rms({k});
+  py::array_t<double> params({k, 5L}), blur({k}), levels({k, 2L}), rms({k}), cov({k, 2L, 2L});
   py::array_t<bool> ok({k});
   double *P = params.mutable_data(), *B = blur.mutable_data(), *L = levels.mutable_data(),
-         *R = rms.mutable_data();
+         *R = rms.mutable_data(), *V = cov.mutable_data();
   bool* O = ok.mutable_data();
   {
     py::gil_scoped_release release;
@@ -235,10 +240,11 @@ py::tuple FitIntensity(py::array_t<double, py::array::c_style | py::array::force
       L[2 * i] = fit.in;
       L[2 * i + 1] = fit.out;
       R[i] = fit.rms;
+      for (int j = 0; j < 4; ++j) V[4 * i + j] = fit.centre_covariance[j];
       O[i] = fit.ok;
     }
   }
-  return py::make_tuple(params, blur, levels, rms, ok);
+  return py::make_tuple(params, blur, levels, rms, ok, cov);
 }
 
 py::tuple FitIntensityImage(py::array_t<float, py::array::c_style | py::array::forcecast> grey,
@@ -252,11 +258,11 @@ py::tuple FitIntensityImage(py::array_t<float, py::array::c_style | py::array::f
   const double* hw = Data(zones, {k}, "half_widths");
   if (!(sigma > 0)) throw std::invalid_argument("sigma: must be > 0");
   const float* g = grey.data();
-  py::array_t<double> params({k, 5L}), blur({k}), levels({k, 2L}), rms({k});
+  py::array_t<double> params({k, 5L}), blur({k}), levels({k, 2L}), rms({k}), cov({k, 2L, 2L});
   py::array_t<bool> ok({k});
   py::array_t<long> counts({k});
   double *P = params.mutable_data(), *B = blur.mutable_data(), *L = levels.mutable_data(),
-         *R = rms.mutable_data();
+         *R = rms.mutable_data(), *V = cov.mutable_data();
   bool* O = ok.mutable_data();
   long* C = counts.mutable_data();
   {
@@ -271,11 +277,12 @@ py::tuple FitIntensityImage(py::array_t<float, py::array::c_style | py::array::f
       L[2 * i] = fit.in;
       L[2 * i + 1] = fit.out;
       R[i] = fit.rms;
+      for (int j = 0; j < 4; ++j) V[4 * i + j] = fit.centre_covariance[j];
       O[i] = fit.ok;
       C[i] = n;
     }
   }
-  return py::make_tuple(params, blur, levels, rms, ok, counts);
+  return py::make_tuple(params, blur, levels, rms, ok, cov, counts);
 }
 
 }  // namespace
@@ -286,7 +293,8 @@ PYBIND11_MODULE(_edges, m) {
         py::arg("initial"), py::arg("sigma"), py::arg("iterations"),
         "Blurred-ellipse Gauss-Newton fits of K pixel sets: pixels (N, 2), values (N,), "
         "starts (K+1,), initial (K, 5); returns (params (K, 5), sigma (K,), levels (K, 2), "
-        "rms (K,), ok (K,) bool), unconverted params (the caller canonicalises).");
+        "rms (K,), ok (K,) bool, centre covariances (K, 2, 2)), unconverted params (the caller "
+        "canonicalises).");
   m.def("fit_intensity_image", &FitIntensityImage, py::arg("grey"), py::arg("initial"),
         py::arg("half_widths"), py::arg("sigma"), py::arg("iterations"),
         "fit_intensity on the ring pixels of each ellipse: grey (H, W) float32, initial "
