@@ -18,7 +18,11 @@ a 1-bit border.  Ground truth = the exact images of the tag corners.  Rows:
 detected = correct tags / fully visible tags (a tag counts as correct when its id is on the grid
 and its corners lie within 3 px of the truth; others are counted as wrong).  Errors are
 |measured - true| corner distances in pixels over correct tags; bias = |mean error vector|;
-ms = wall time per image (min of 2 runs).
+"on common tags" compares rigcal's RMS with cv2.aruco's on the tags both found.  Times per
+image: the methods run interleaved on each image, REPEATS times, best wall-clock and best CPU
+(time.process_time) kept; "× raw" = rigcal's wall time / raw libapriltag's, measured in the
+same run.  Renders use 16x16 samples per pixel at edges (RenderOptions.supersample), so the
+truth is exact to ~0.01 px (4x4 samples quantise an axis-aligned edge to 1/4 px).
 The benchmark lives in rig/ because it builds cameras with calib/ (targets/ imports none of it).
 """
 from __future__ import annotations
@@ -26,11 +30,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 
 import cv2
 import numpy as np
 
-from rigcal.bench import timed
 
 SIZE = (752, 480)
 FOCAL_PX = 460.0
@@ -41,6 +45,12 @@ NOISES = (0.01, 0.02, 0.03)
 BORDERS = (2, 1)
 FACING_CAMERA = np.diag([1.0, -1.0, -1.0])
 CORRECT_WITHIN_PX = 3.0   # a detection farther than this from its id's truth is a wrong one
+SUPERSAMPLE = 16
+REPEATS = 3
+# issue 4's targets
+TARGET_RMS_PX = 0.05
+TARGET_DETECTED = 0.99
+TARGET_TIME_RATIO = 1.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +67,19 @@ class Scene:
 class MethodResult:
     ids: np.ndarray        # (N,)
     corners: np.ndarray    # (N, 4, 2)
-    seconds: float
+    seconds: float         # best wall-clock
+    cpu_seconds: float = float("nan")   # best CPU (process) time
+
+
+def _timed_cpu(function):
+    """(result, best wall seconds, best CPU seconds) over REPEATS runs."""
+    wall, cpu, result = float("inf"), float("inf"), None
+    for _ in range(REPEATS):
+        w0, c0 = time.perf_counter(), time.process_time()
+        result = function()
+        wall = min(wall, time.perf_counter() - w0)
+        cpu = min(cpu, time.process_time() - c0)
+    return result, wall, cpu
 
 
 def _scenes(seed: int, tilts=TILTS_DEG) -> list[Scene]:
@@ -82,7 +104,8 @@ def _scenes(seed: int, tilts=TILTS_DEG) -> list[Scene]:
                 R = matrix_from_rotvec(axis * math.radians(tilt)) @ matrix_from_rotvec(
                     np.array([0.0, 0.0, rng.uniform(-0.5, 0.5)])) @ FACING_CAMERA
                 t = np.array([0.0, 0.0, DISTANCE_M]) - R @ corners.mean(axis=0)
-                options = render.RenderOptions(blur_sigma_px=blur, read_noise=noise)
+                options = render.RenderOptions(blur_sigma_px=blur, read_noise=noise,
+                                               supersample=SUPERSAMPLE)
                 image = render.render(spec, (R, t), unproject=unproject, image_size=SIZE,
                                       project=project, rays=rays, options=options,
                                       noise_rng=np.random.default_rng(
@@ -104,15 +127,16 @@ def _rigcal(scene: Scene) -> MethodResult:
     from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
     options = AprilTagOptions(black_border_bits=scene.border_bits, passes=APRILGRID_PASSES)
     tag_corners = scene.spec.corner_positions().reshape(-1, 4, 3)
-    found, seconds = timed(lambda: detect_aprilgrid(scene.image, tag_corners, options=options))
-    return MethodResult(found.ids, found.corners, seconds)
+    found, seconds, cpu = _timed_cpu(lambda: detect_aprilgrid(scene.image, tag_corners,
+                                                               options=options))
+    return MethodResult(found.ids, found.corners, seconds, cpu)
 
 
 def _raw_libapriltag(scene: Scene) -> MethodResult:
     from rigcal.targets import _apriltag
     detector = _apriltag.Detector("tag36h11", scene.border_bits, _apriltag.DetectorOptions())
-    (ids, _, _, corners, _, _), seconds = timed(lambda: detector.detect(scene.image))
-    return MethodResult(ids.astype(int), corners, seconds)
+    (ids, _, _, corners, _, _), seconds, cpu = _timed_cpu(lambda: detector.detect(scene.image))
+    return MethodResult(ids.astype(int), corners, seconds, cpu)
 
 
 def _aruco(scene: Scene) -> MethodResult:
@@ -120,14 +144,14 @@ def _aruco(scene: Scene) -> MethodResult:
     params = cv2.aruco.DetectorParameters_create()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
     params.markerBorderBits = scene.border_bits
-    (corners, ids, _), seconds = timed(
+    (corners, ids, _), seconds, cpu = _timed_cpu(
         lambda: cv2.aruco.detectMarkers(scene.image, dictionary, parameters=params))
     if ids is None:
-        return MethodResult(np.zeros(0, int), np.zeros((0, 4, 2)), seconds)
+        return MethodResult(np.zeros(0, int), np.zeros((0, 4, 2)), seconds, cpu)
     # OpenCV 4.6's DICT_APRILTAG_36h11 returns the upright tag's bottom-right, bottom-left,
     # top-left, top-right (measured on these renders): reorder to libapriltag's BL, BR, TR, TL.
     quads = np.array(corners, float).reshape(-1, 4, 2)[:, [1, 0, 3, 2]]
-    return MethodResult(ids.reshape(-1).astype(int), quads, seconds)
+    return MethodResult(ids.reshape(-1).astype(int), quads, seconds, cpu)
 
 
 METHODS = {"rigcal": _rigcal, "raw libapriltag": _raw_libapriltag,
@@ -135,51 +159,113 @@ METHODS = {"rigcal": _rigcal, "raw libapriltag": _raw_libapriltag,
 
 
 def _score(scene: Scene, result: MethodResult):
-    """(errors (M*4, 2) of correct visible tags, correct count, wrong count)."""
+    """(errors {tag: (4, 2)} of correct visible tags, wrong count)."""
     on_grid = (result.ids >= 0) & (result.ids < len(scene.truth))
-    errors, correct, wrong = [], 0, int((~on_grid).sum())
+    errors, wrong = {}, int((~on_grid).sum())
     for tag, quad in zip(result.ids[on_grid], result.corners[on_grid]):
         e = quad - scene.truth[tag]
         if np.linalg.norm(e, axis=1).max() > CORRECT_WITHIN_PX:
             wrong += 1
         elif scene.visible[tag]:
-            correct += 1
-            errors.append(e)
-    return (np.concatenate(errors) if errors else np.zeros((0, 2))), correct, wrong
+            errors[int(tag)] = e
+    return errors, wrong
 
 
-def _row(label: str, e: np.ndarray, correct: int, total: int, wrong: int, ms: float) -> str:
-    stats = "– | – | –"
-    if len(e):
-        norms = np.linalg.norm(e, axis=1)
-        stats = (f"{np.sqrt(np.mean(norms ** 2)):.4f} | {np.percentile(norms, 95):.4f} | "
-                 f"{np.linalg.norm(e.mean(axis=0)):.4f}")
-    return f"| {label} | {correct}/{total} ({100 * correct / total:.1f} %) | {wrong} | {stats} | {ms:.1f} |"
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=-1)))) if len(e) else float("nan")
+
+
+@dataclasses.dataclass
+class _Tally:
+    """One method's totals over a group of scenes."""
+
+    errors: list = dataclasses.field(default_factory=list)   # (4, 2) per correct tag
+    correct: int = 0
+    wrong: int = 0
+    wall: list = dataclasses.field(default_factory=list)
+    cpu: list = dataclasses.field(default_factory=list)
+
+
+def _stats(e: np.ndarray) -> str:
+    if not len(e):
+        return "– | – | –"
+    norms = np.linalg.norm(e, axis=1)
+    return (f"{np.sqrt(np.mean(norms ** 2)):.4f} | {np.percentile(norms, 95):.4f} | "
+            f"{np.linalg.norm(e.mean(axis=0)):.4f}")
+
+
+def _group_rows(group: list[Scene]) -> tuple[list[str], dict]:
+    """Table rows of one (border, tilt) group and rigcal's figures for the verdict."""
+    total = sum(int(s.visible.sum()) for s in group)
+    tallies = {name: _Tally() for name in METHODS}
+    common_rigcal, common_aruco = [], []
+    for scene in group:
+        per_method = {}
+        for name, method in METHODS.items():   # interleaved on the same image
+            result = method(scene)
+            errors, wrong = _score(scene, result)
+            per_method[name] = errors
+            t = tallies[name]
+            t.errors += list(errors.values())
+            t.correct += len(errors)
+            t.wrong += wrong
+            t.wall.append(result.seconds)
+            t.cpu.append(result.cpu_seconds)
+        both = set(per_method["rigcal"]) & set(per_method["cv2.aruco APRILTAG"])
+        common_rigcal += [per_method["rigcal"][k] for k in both]
+        common_aruco += [per_method["cv2.aruco APRILTAG"][k] for k in both]
+    raw_ms = 1e3 * np.mean(tallies["raw libapriltag"].wall)
+    rows = []
+    for name, t in tallies.items():
+        e = np.concatenate(t.errors) if t.errors else np.zeros((0, 2))
+        ms, cpu_ms = 1e3 * np.mean(t.wall), 1e3 * np.mean(t.cpu)
+        rows.append(f"| {name} | {t.correct}/{total} ({100 * t.correct / total:.1f} %) | "
+                    f"{t.wrong} | {_stats(e)} | {ms:.1f} | {cpu_ms:.1f} | {ms / raw_ms:.2f} |")
+    rigcal = tallies["rigcal"]
+    e = np.concatenate(rigcal.errors) if rigcal.errors else np.zeros((0, 2))
+    verdict = dict(rate=rigcal.correct / total, rms=_rms(e), wrong=rigcal.wrong,
+                   ratio=np.mean(rigcal.wall) / np.mean(tallies["raw libapriltag"].wall),
+                   common=(len(common_rigcal), _rms(np.array(common_rigcal)),
+                           _rms(np.array(common_aruco))))
+    return rows, verdict
+
+
+def _verdict_line(border: int, tilt: int, v: dict) -> str:
+    n, ours, aruco = v["common"]
+    checks = [f"detected {100 * v['rate']:.1f} % "
+              f"({'met' if v['rate'] >= TARGET_DETECTED else 'NOT met'})",
+              f"RMS {v['rms']:.4f} px ({'met' if v['rms'] <= TARGET_RMS_PX else 'NOT met'})",
+              f"time {v['ratio']:.2f}x raw ({'met' if v['ratio'] <= TARGET_TIME_RATIO else 'NOT met'})",
+              f"wrong ids {v['wrong']}"]
+    if n:
+        checks.append(f"on {n} tags both found: rigcal {ours:.4f} vs cv2.aruco {aruco:.4f} px "
+                      f"({'met' if ours <= aruco else 'NOT met'})")
+    return f"- border {border}, tilt {tilt}: " + "; ".join(checks)
 
 
 def bench_tags(*, seed: int = 4, quick: bool = False) -> str:
-    """Markdown table: per border, tilt and method, detection rate, corner RMS / p95, bias, ms."""
+    """Markdown table: per border, tilt and method, detection rate, corner RMS / p95, bias,
+    wall and CPU ms per image and the time ratio to raw libapriltag; then issue 4's targets."""
+    import os
     scenes = _scenes(seed, tilts=(0, 60) if quick else TILTS_DEG)
     rows = ["| border bits | tilt (deg) | method | detected | wrong | RMS (px) | p95 (px) | "
-            "|bias| (px) | ms / image |", "|---|---|---|---|---|---|---|---|---|"]
+            "|bias| (px) | wall ms / image | CPU ms / image | × raw |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    verdicts = []
     for border in BORDERS:
         for tilt in sorted({s.tilt_deg for s in scenes}):
             group = [s for s in scenes if s.tilt_deg == tilt and s.border_bits == border]
-            total = sum(int(s.visible.sum()) for s in group)
-            for name, method in METHODS.items():
-                errors, correct, wrong, times = [], 0, 0, []
-                for scene in group:
-                    result = method(scene)
-                    e, c, w = _score(scene, result)
-                    errors.append(e)
-                    correct, wrong = correct + c, wrong + w
-                    times.append(result.seconds)
-                rows.append(_row(f"{border} | {tilt} | {name}", np.concatenate(errors), correct,
-                                 total, wrong, 1e3 * np.mean(times)))
+            group_rows, verdict = _group_rows(group)
+            rows += [f"| {border} | {tilt} " + r for r in group_rows]
+            verdicts.append(_verdict_line(border, tilt, verdict))
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     return (f"### AprilGrid corners, {SIZE[0]}x{SIZE[1]} renders, 6x6 tag36h11 grid with corner "
             f"squares, blur {'/'.join(map(str, BLURS_PX))} px, noise "
             f"{'/'.join(f'{100 * n:.0f}' for n in NOISES)} % (3 images per tilt and border, "
-            f"seed {seed})\n\n" + "\n".join(rows) + "\n")
+            f"seed {seed}; load average {load})\n\n" + "\n".join(rows)
+            + "\n\nissue 4's targets (rigcal): RMS <= 0.05 px, >= 99 % found, <= 1.5x raw "
+              "libapriltag, no worse than cv2.aruco on common tags\n\n"
+            + "\n".join(verdicts) + "\n")
 
 
 if __name__ == "__main__":

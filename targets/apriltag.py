@@ -23,6 +23,7 @@ top-right, top-left of the upright printed tag, which is Kalibr's AprilGrid corn
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple, Sequence
 
 import cv2
@@ -30,7 +31,8 @@ import numpy as np
 
 from rigcal.targets import _apriltag
 
-DETECTOR_VERSION = "2"  # 2: grid completion (cached detections are redone)
+# 2: grid completion; 3: blurred-step edge fits, staged passes (cached detections are redone)
+DETECTOR_VERSION = "3"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,17 +43,25 @@ class DetectionPass:
     dilate_px    side of the square grey-dilation kernel, in pixels of the zoomed image
                  (0 = none); cuts corner contacts between neighbouring black regions
     decimate     libapriltag's quad_decimate for this pass (on the zoomed image)
+    only_if_missing  in detect_aprilgrid, run only when the other passes and the grid
+                 completion leave tags missing that should be in view (detect_tags, which
+                 knows no grid, always runs it)
     """
 
     upsample: int = 1
     dilate_px: int = 0
     decimate: float = 2.0
+    only_if_missing: bool = False
 
 
 PLAIN_TAG_PASSES = (DetectionPass(upsample=1, dilate_px=0, decimate=2.0),)
-# Chosen on ../shared/data/aprilgrid-images (see README section "AprilGrid detection").
-APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=1.0),
-                    DetectionPass(upsample=2, dilate_px=4, decimate=2.0))
+# Chosen on ../shared/data/aprilgrid-images and the renders of rig/bench_tags.py: one
+# decimated pass (libapriltag's cost) finds enough seeds for the grid completion in most
+# views; the full-resolution and zoomed passes run only where tags are still missing (e.g.
+# top.png, top_right.png).
+APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=2.0),
+                    DetectionPass(upsample=1, dilate_px=2, decimate=1.0, only_if_missing=True),
+                    DetectionPass(upsample=2, dilate_px=4, decimate=2.0, only_if_missing=True))
 
 REFINEMENTS = ("edges", "cornersubpix", "none")
 
@@ -213,28 +223,6 @@ def merge_by_id(d: TagDetections) -> TagDetections:
 
 # ---------------------------------------------------------------- sub-pixel refinement
 
-class _EdgeGeometry(NamedTuple):
-    inner_px: np.ndarray   # (N,) profile reach inside the black border
-    outer_px: np.ndarray   # (N,) profile reach into the white surround
-
-
-EDGE_T_RANGE = (0.12, 0.88)   # fraction of each side sampled: corners' neighbourhoods excluded
-PROFILE_STEP_PX = 0.25
-MAX_PROFILE_REACH_PX = 8.0
-MIN_PROFILE_REACH_PX = 1.5
-
-
-def _edge_geometry(corners: np.ndarray, *, black_border_bits: int, cells_across: int,
-                   initial_error_px: float) -> _EdgeGeometry:
-    side = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=-1).mean(axis=1)
-    cell = side / cells_across
-    # Stay inside the black border (else the data bits pull the edge) and inside the white
-    # ring (one cell in a plain tag), allowing for the initial corners' error.
-    inner = np.clip(0.5 * black_border_bits * cell, MIN_PROFILE_REACH_PX, MAX_PROFILE_REACH_PX)
-    outer = np.clip(0.8 * cell, MIN_PROFILE_REACH_PX, MAX_PROFILE_REACH_PX)
-    return _EdgeGeometry(inner + initial_error_px, outer + initial_error_px)
-
-
 def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bilinear samples of image (H, W) at pixel coordinates x, y (any same shape); NaN outside."""
     h, w = image.shape
@@ -249,126 +237,114 @@ def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.where(inside, top * (1 - fy) + bottom * fy, np.nan)
 
 
-def _sample_profiles(image: np.ndarray, starts: np.ndarray, ends: np.ndarray,
-                     inner: np.ndarray, outer: np.ndarray, n_along: int):
-    """Profiles across each side.
+@dataclasses.dataclass(frozen=True)
+class EdgeBand:
+    """Which pixels each side's blurred-step fit uses, in bit cells of the tag.
 
-    starts, ends (S, 2): side end points; inner, outer (S,): reach (pixels).
-    Returns base (S, A, 2) points on the side, normal (S, 2) outward unit normals,
-    offsets (S, P) along the normal, values (S, A, P) bilinear samples.
+    inner_border_fraction  reach inside the black square, as a fraction of the black border's
+                           width (the data bits beyond it are not part of the step model)
+    outer_cells            reach into the white surround (a plain tag's white ring is 1 cell,
+                           printed with more paper around it; an AprilGrid's gap is 0.3 x 10
+                           = 3 cells): 1.2 cells reach the white level under 1.5 px blur on
+                           12 px tags (35 instead of 32 of 36 tags at 60 deg in
+                           tests/test_apriltag.py)
+    end_fraction           length left out at each end of a side: the neighbouring side's
+                           blur and Kalibr's corner squares, which touch the tag's corners
+    min_reach_px, max_reach_px  clamps of both reaches (pixels)
     """
-    t = np.linspace(*EDGE_T_RANGE, n_along)
-    direction = ends - starts
-    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
-    normal = np.stack([direction[:, 1], -direction[:, 0]], axis=-1)
-    n_steps = int(np.ceil((inner.max() + outer.max()) / PROFILE_STEP_PX)) + 1
-    u = np.linspace(0.0, 1.0, n_steps)
-    offsets = -inner[:, None] + u[None, :] * (inner + outer)[:, None]          # (S, P)
-    base = starts[:, None, :] + t[None, :, None] * (ends - starts)[:, None, :]  # (S, A, 2)
-    pts = base[:, :, None, :] + offsets[:, None, :, None] * normal[:, None, None, :]
-    values = _bilinear(image, pts[..., 0], pts[..., 1])
-    return base, normal, offsets, values
+
+    inner_border_fraction: float = 0.5
+    outer_cells: float = 1.2
+    end_fraction: float = 0.12
+    min_reach_px: float = 1.0
+    max_reach_px: float = 10.0
 
 
-def _mid_level_crossings(offsets: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Sub-pixel offset (S, A) where each profile rises through its side's mid-level.
+EDGE_BAND = EdgeBand()
+MAX_PROFILE_REACH_PX = EDGE_BAND.max_reach_px   # completion keeps predicted tags this far inside
 
-    offsets (S, P), values (S, A, P).  Black and white levels are per side: the medians over
-    its profiles of each profile's minimum and maximum.  A minimum is indifferent to white data
-    bits reached inside the border, a maximum to the black squares of a grid's gap crossings,
-    and noise shifts both outward alike, leaving the mid-level in place.  The crossing used is
-    the steepest one; NaN where a profile leaves the image or never rises through the level.
+
+def _clockwise(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(quads made clockwise on screen (y down), flipped (N,) bool) of corners (N, 4, 2)."""
+    area = 0.5 * np.sum(corners[:, :, 0] * np.roll(corners[:, :, 1], -1, 1)
+                        - np.roll(corners[:, :, 0], -1, 1) * corners[:, :, 1], axis=1)
+    flip = area < 0
+    return np.where(flip[:, None, None], corners[:, ::-1], corners), flip
+
+
+def _side_bands(quads: np.ndarray, *, black_border_bits: int, cells_across: int,
+                band: EdgeBand) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(inner, outer, end_margin), each (N, 4) pixels, of side k = corner k -> k+1 of quads
+    (N, 4, 2).  A side's cell size across it is its two neighbouring sides' mean length over
+    cells_across: under a steep tilt the cells are much thinner one way than the other."""
+    side = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=-1)
+    cell_across = 0.5 * (np.roll(side, 1, axis=1) + np.roll(side, -1, axis=1)) / cells_across
+    clamp = functools.partial(np.clip, a_min=band.min_reach_px, a_max=band.max_reach_px)
+    inner = clamp(band.inner_border_fraction * black_border_bits * cell_across)
+    outer = clamp(band.outer_cells * cell_across)
+    return inner, outer, np.maximum(band.end_fraction * side, 1.0)
+
+
+class EdgeRefinement(NamedTuple):
+    """Per-tag result of refine_corners_by_edges (N tags).
+
+    corners   (N, 4, 2) refined corners (the input corners where not ok)
+    ok        (N,) bool: every side's fit succeeded and no corner moved > max_shift_px
+    sigma     (N, 4) fitted blur of side k beyond the pixel footprint (px)
+    contrast  (N, 4) white - black of side k (grey levels)
+    rms       (N, 4) robustly weighted residual RMS of side k (grey levels)
     """
-    black = np.nanmedian(np.nanmin(values, axis=2), axis=1)
-    white = np.nanmedian(np.nanmax(values, axis=2), axis=1)
-    mid = 0.5 * (black + white)
-    v = values - mid[:, None, None]
-    rising = (v[:, :, :-1] < 0) & (v[:, :, 1:] >= 0)
-    slope = np.where(rising, v[:, :, 1:] - v[:, :, :-1], -np.inf)
-    k = np.argmax(slope, axis=2)
-    ok = np.isfinite(np.take_along_axis(slope, k[..., None], 2)[..., 0])
-    ok &= (white > black)[:, None]
-    v0 = np.take_along_axis(v, k[..., None], 2)[..., 0]
-    v1 = np.take_along_axis(v, (k + 1)[..., None], 2)[..., 0]
-    frac = np.where(ok, -v0 / np.where(ok, v1 - v0, 1.0), np.nan)
-    step = (offsets[:, 1] - offsets[:, 0])[:, None]
-    return np.where(ok, offsets[:, :1] + (k + frac) * step, np.nan)
+
+    corners: np.ndarray
+    ok: np.ndarray
+    sigma: np.ndarray
+    contrast: np.ndarray
+    rms: np.ndarray
 
 
-def _fit_lines(points: np.ndarray, *, min_points: int = 4) -> np.ndarray:
-    """Homogeneous lines (S, 3) fitted by total least squares to points (S, A, 2) (NaN = absent).
+def refine_tag_edges(image: np.ndarray, corners: np.ndarray, *, black_border_bits: int,
+                     cells_across: int, initial_error_px: float = 1.5, iterations: int = 2,
+                     max_shift_px: float = 5.0, band: EdgeBand = EDGE_BAND) -> EdgeRefinement:
+    """Sub-pixel tag corners from blurred-step fits to the pixels along the four sides.
 
-    One robust pass: points farther than 3 MAD-sigmas (and 0.1 px) from the first fit are
-    dropped and the line refitted.  Lines with fewer than min_points valid points are NaN (a
-    refit with too few points keeps the first fit).  All sides at once: the normal is the
-    minor axis of each side's 2x2 scatter matrix, in closed form.
+    image (H, W) grey; corners (N, 4, 2) initial corners of the black squares (any consistent
+    winding).  cells_across: bit cells across the black square (8 for tag36h11, 10 with a
+    2-bit border).  Each side's pixels are fitted (native, GIL released) with a straight
+    step between black and white levels, blurred by a Gaussian and integrated over the square
+    pixel (targets/native/apriltag_refine.cc): no interpolation, hence no sub-pixel phase
+    bias, and the maximum-likelihood line under Gaussian noise (Huber-weighted against
+    stray structure).  Corners are the intersections of adjacent sides' lines; the first of
+    `iterations` widens the band by initial_error_px.
     """
-    valid = np.all(np.isfinite(points), axis=2)
-    lines = np.full((points.shape[0], 3), np.nan)
-    for _ in range(2):
-        count = valid.sum(axis=1)
-        enough = count >= min_points
-        filled = np.where(valid[..., None], points, 0.0)
-        centre = filled.sum(axis=1) / np.maximum(count, 1)[:, None]
-        d = np.where(valid[..., None], points - centre[:, None, :], 0.0)
-        sxx, syy = np.sum(d[..., 0] ** 2, axis=1), np.sum(d[..., 1] ** 2, axis=1)
-        sxy = np.sum(d[..., 0] * d[..., 1], axis=1)
-        theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)       # the major axis' direction
-        normal = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
-        fitted = np.column_stack([normal, -np.sum(normal * centre, axis=1)])
-        lines[enough] = fitted[enough]
-        r = np.abs(np.sum(d * normal[:, None, :], axis=2))
-        kept = np.where(valid, r, np.nan)
-        kept[~valid.any(axis=1)] = 0.0   # no points left: no spread (and no All-NaN warning)
-        sigma = 1.4826 * np.nanmedian(kept, axis=1)
-        valid &= r <= np.maximum(3.0 * np.nan_to_num(sigma), 0.1)[:, None]
-    return lines
+    corners = np.asarray(corners, float)
+    if corners.ndim != 3 or corners.shape[1:] != (4, 2):
+        raise ValueError(f"corners must have shape (N, 4, 2), got {corners.shape}")
+    n = corners.shape[0]
+    if n == 0:
+        return EdgeRefinement(corners.copy(), np.zeros(0, bool), *(np.zeros((0, 4)),) * 3)
+    quads, flip = _clockwise(corners)
+    inner, outer, ends = _side_bands(quads, black_border_bits=black_border_bits,
+                                     cells_across=cells_across, band=band)
+    refined, ok, sigma, contrast, rms = _apriltag.refine_quads_by_edge_model(
+        as_grey_u8(image), quads, inner, outer, ends, float(initial_error_px), int(iterations))
+    # Back to the caller's winding: corner k of a flipped quad was corner 3 - k, and side k
+    # of the clockwise quad is side 2 - k (mod 4) of the caller's.
+    refined = np.where(flip[:, None, None], refined[:, ::-1], refined)
+    unflip = np.array([2, 1, 0, 3])
+    per_side = [np.where(flip[:, None], v[:, unflip], v) for v in (sigma, contrast, rms)]
+    shift = np.linalg.norm(refined - corners, axis=-1).max(axis=1)
+    ok = ok & np.all(np.isfinite(refined), axis=(1, 2)) & (shift <= max_shift_px)
+    return EdgeRefinement(np.where(ok[:, None, None], refined, corners), ok, *per_side)
 
 
 def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, *, black_border_bits: int,
                             cells_across: int, initial_error_px: float = 1.5,
-                            iterations: int = 2, max_shift_px: float = 3.0):
-    """Sub-pixel tag corners from line fits to the four sides' edges.
-
-    image (H, W) grey; corners (N, 4, 2) initial corners (any consistent winding; the black
-    square's outer corners).  cells_across: bit cells across the black square (8 for tag36h11,
-    10 with a 2-bit border).  Returns (refined (N, 4, 2), ok (N,) bool); where not ok
-    (too few edge points, or a corner moved more than max_shift_px) the input corners are kept.
-    """
-    corners = np.asarray(corners, float)
-    n_tags = corners.shape[0]
-    if n_tags == 0:
-        return corners.copy(), np.zeros(0, bool)
-    grey = np.asarray(image, np.float32)
-    # Outward normals need a known winding: make every quad clockwise on screen (y down).
-    area = 0.5 * np.sum(corners[:, :, 0] * np.roll(corners[:, :, 1], -1, 1)
-                        - np.roll(corners[:, :, 0], -1, 1) * corners[:, :, 1], axis=1)
-    flip = area < 0
-    current = np.where(flip[:, None, None], corners[:, ::-1], corners)
-    reach_error = initial_error_px
-    for _ in range(iterations):
-        geometry = _edge_geometry(current, black_border_bits=black_border_bits,
-                                  cells_across=cells_across, initial_error_px=reach_error)
-        starts = current.reshape(-1, 2)
-        ends = np.roll(current, -1, axis=1).reshape(-1, 2)
-        side = np.linalg.norm(ends - starts, axis=-1).max()
-        n_along = int(np.clip(side / 1.5, 6, 60))
-        base, normal, offsets, values = _sample_profiles(
-            grey, starts, ends, np.repeat(geometry.inner_px, 4), np.repeat(geometry.outer_px, 4),
-            n_along)
-        crossing = _mid_level_crossings(offsets, values)
-        edge_points = base + crossing[..., None] * normal[:, None, :]
-        lines = _fit_lines(edge_points).reshape(n_tags, 4, 3)
-        # Corner k is where side k-1 (ending at k) meets side k (starting at k).
-        homogeneous = np.cross(np.roll(lines, 1, axis=1), lines)
-        current_new = homogeneous[..., :2] / homogeneous[..., 2:3]
-        valid = np.all(np.isfinite(current_new), axis=(1, 2))
-        current = np.where(valid[:, None, None], current_new, current)
-        reach_error = 0.5   # later iterations start from refined corners
-    refined = np.where(flip[:, None, None], current[:, ::-1], current)
-    shift = np.linalg.norm(refined - corners, axis=-1).max(axis=1)
-    ok = valid & (shift <= max_shift_px)
-    return np.where(ok[:, None, None], refined, corners), ok
+                            iterations: int = 2, max_shift_px: float = 5.0):
+    """refine_tag_edges' (corners (N, 4, 2), ok (N,)) only (the refiners' common signature)."""
+    result = refine_tag_edges(image, corners, black_border_bits=black_border_bits,
+                              cells_across=cells_across, initial_error_px=initial_error_px,
+                              iterations=iterations, max_shift_px=max_shift_px)
+    return result.corners, result.ok
 
 
 def refine_corners_by_cornersubpix(image: np.ndarray, corners: np.ndarray, *,
@@ -414,9 +390,16 @@ def detect_tags(image: np.ndarray, *, options: AprilTagOptions = AprilTagOptions
     """
     _validate_options(options)
     grey = as_grey_u8(image)
-    found = _concatenate([_run_pass(grey, p, options) for p in options.passes])
-    merged = merge_by_id(found)
-    return _refine(grey, merged, options)
+    return _detect_with_passes(grey, options.passes, options)
+
+
+def _detect_with_passes(grey: np.ndarray, passes: Sequence[DetectionPass],
+                        options: AprilTagOptions, earlier: TagDetections | None = None
+                        ) -> TagDetections:
+    """Unrefined detections of `passes` (plus `earlier` raw ones), merged by id, refined."""
+    found = _concatenate([_run_pass(grey, p, options) for p in passes]
+                         + ([earlier] if earlier is not None else []))
+    return _refine(grey, merge_by_id(found), options)
 
 
 # ---------------------------------------------------------------- AprilGrid assembly
@@ -629,16 +612,58 @@ def complete_aprilgrid(image: np.ndarray, found: TagDetections, tag_corners: np.
     return _select(merged, np.argsort(merged.ids, kind="stable"))
 
 
+MIN_IN_VIEW_SIDE_PX = 6.0   # a predicted tag smaller than this is not counted as missing
+
+
+def tags_missing_in_view(found: TagDetections, tag_corners: np.ndarray, shape
+                         ) -> np.ndarray:
+    """Grid tags (ids (M,)) not in `found` whose image, predicted by one homography fitted
+    to the found tags' corners, lies fully inside an image of `shape` (H, W).
+
+    Used to decide whether further detection passes are worth their cost; lens distortion
+    only makes the prediction coarse.  A non-planar grid or fewer than two found tags give
+    every missing id (nothing can be predicted).
+    """
+    board = _board_plane(np.asarray(tag_corners, float))
+    on_grid = _select(found, np.flatnonzero(found.ids < len(tag_corners)))
+    missing = np.setdiff1d(np.arange(len(tag_corners)), on_grid.ids)
+    if board is None or len(on_grid.ids) < 2 or len(missing) == 0:
+        return missing
+    H, _ = cv2.findHomography(board[on_grid.ids].reshape(-1, 2),
+                              on_grid.corners.reshape(-1, 2), cv2.RANSAC, 3.0)
+    if H is None:
+        return missing
+    predicted = cv2.perspectiveTransform(board[missing].reshape(1, -1, 2), H).reshape(-1, 4, 2)
+    side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).min(axis=1)
+    return missing[_inside(predicted, shape, 1.0) & (side >= MIN_IN_VIEW_SIDE_PX)]
+
+
 def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
                      options: AprilTagOptions = AprilTagOptions(black_border_bits=2,
                                                                 passes=APRILGRID_PASSES),
                      completion: GridCompletionOptions | None = GridCompletionOptions()
                      ) -> TagDetections:
-    """Tags of one AprilGrid: detect_tags, then complete_aprilgrid (None: no completion).
+    """Tags of one AprilGrid: libapriltag passes, edge refinement, complete_aprilgrid (None:
+    no completion); the passes marked only_if_missing run, and the grid is completed again,
+    only when tags_missing_in_view finds grid tags still missing.
 
     image (H, W[, 3]); tag_corners (T, 4, 3) tag t's corners in the target frame.
     """
-    found = detect_tags(image, options=options)
-    if completion is None:
-        return found
-    return complete_aprilgrid(image, found, tag_corners, options=options, completion=completion)
+    _validate_options(options)
+    grey = as_grey_u8(image)
+    first = [p for p in options.passes if not p.only_if_missing]
+    later = [p for p in options.passes if p.only_if_missing]
+    if not first:
+        first, later = later, []
+
+    def completed(tags: TagDetections) -> TagDetections:
+        if completion is None:
+            return tags
+        return complete_aprilgrid(grey, tags, tag_corners, options=options,
+                                  completion=completion)
+
+    found = _detect_with_passes(grey, first, options)
+    result = completed(found)
+    if later and len(tags_missing_in_view(result, tag_corners, grey.shape)):
+        result = completed(_detect_with_passes(grey, later, options, earlier=found))
+    return result

@@ -149,14 +149,17 @@ def test_native_corners_use_rigcal_pixel_convention(rng):
 # libapriltag alone finds 36/31/17/6 of the 36 tags here (blurred gap-crossing squares merge
 # with the tags' corners); the grid completion finds the rest (35 of 36 at 60 deg: one tag's
 # predicted quad is too small / unreadable).  RMS tolerances (px): issue 4's 0.05 px, except at
-# 60 deg with 1.5 px blur (tags ~12 px tall, 1.2 px bit cells across the tilt), which measures
-# 0.19 px: a known shortfall of the edge refinement there, not a pass of the target.
+# 60 deg with 1.5 px blur (tags ~12 px tall, 1.2 px bit cells across the tilt, blur wider than
+# the black border's half-width), which measures 0.24 px with the blurred-step fits (0.19 px
+# with the former mid-level crossings; max 1.08 px): a known shortfall there, not a pass of
+# the target.  Measured RMS at 0/30/45 deg: 0.015/0.041/0.042 px (was 0.05 or worse).
 # Max tolerances: ~5x the RMS measured in each case (a single corner's error).
-RENDER_CASES = [(0, 5, 0.5, 0.01, 36, 0.05, 0.25), (30, 20, 1.0, 0.02, 36, 0.05, 0.25),
-                (45, -30, 1.0, 0.02, 36, 0.06, 0.3), (60, 10, 1.5, 0.03, 35, 0.25, 1.0)]
+RENDER_CASES = [(0, 5, 0.5, 0.01, 36, 0.03, 0.15), (30, 20, 1.0, 0.02, 36, 0.05, 0.25),
+                (45, -30, 1.0, 0.02, 36, 0.05, 0.25), (60, 10, 1.5, 0.03, 35, 0.25, 1.2)]
 # Largest single-corner error allowed where the RMS is ~0.04 px (px): ~5 sigma.
 CORNER_MAX_TOLERANCE_PX = 0.25
-LIBAPRILTAG_ALONE_MAX_FOUND = {0: 36, 30: 33, 45: 20, 60: 8}   # what completion improves on
+# What completion improves on: libapriltag with all three AprilGrid passes (measured).
+LIBAPRILTAG_ALONE_MAX_FOUND = {0: 36, 30: 34, 45: 22, 60: 8}
 
 
 def _corner_errors(found, truth):
@@ -169,7 +172,7 @@ def test_aprilgrid_detection_rate_and_corner_accuracy(rng, tilt, yaw, blur, nois
                                                       rms_tolerance_px, max_tolerance_px):
     image, truth = grid_render(rng, tilt_deg=tilt, yaw_deg=yaw, blur_px=blur, noise=noise)
     alone = detect_tags(image, options=APRILGRID)
-    found = complete_aprilgrid(image, alone, kalibr_aprilgrid_corners(**GRID), options=APRILGRID)
+    found = detect_aprilgrid(image, kalibr_aprilgrid_corners(**GRID), options=APRILGRID)
     assert len(alone.ids) <= LIBAPRILTAG_ALONE_MAX_FOUND[tilt]
     assert set(found.ids.tolist()) <= set(range(36))
     assert len(np.unique(found.ids)) == len(found.ids) >= min_found

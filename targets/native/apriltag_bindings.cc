@@ -135,12 +135,16 @@ py::array_t<T> ToArray(const std::vector<T>& values, std::vector<py::ssize_t> sh
 }
 
 }  // namespace
+
+void BindRefinement(py::module_& m);  // apriltag_refine.cc
+
 }  // namespace rigcal
 
 PYBIND11_MODULE(_apriltag, m) {
   using namespace rigcal;
   m.doc() = "libapriltag 3.3 bound for rigcal (pixel centres at integer coordinates)";
   m.attr("LIBAPRILTAG_VERSION") = "3.3";
+  BindRefinement(m);
   m.def("stock_families", &TagFamily::StockNames, "names of libapriltag's stock families");
   m.def(
       "tag_image",

@@ -1,0 +1,425 @@
+// Sub-pixel AprilTag corners: a blurred-step model fitted to the pixels along each side.
+//
+// Why a model fit and not a mid-level crossing of interpolated profiles: a bilinear
+// profile across a sharp (box-filtered) edge crosses the mid-level up to ~0.1 px off the
+// edge, depending on the edge's sub-pixel phase; on an axis-aligned side every profile has
+// the same phase, so the error does not average out along the side (measured: 0.10 px RMS
+// at tilt 0, roll 0, no blur, no noise).  Here every pixel centre p in a band along the
+// side is a sample of
+//     v(p) = b + (w - b) * Phi(d(p) / s),     d(p) = n . (p - c) - rho
+// (n the outward unit normal at angle phi, c the side's midpoint, Phi the normal CDF): a
+// straight step between black b and white w blurred by a Gaussian of width s (a pixel's box
+// footprint adds ~1/12 px^2 to s^2).  (phi, rho, b, w, s) are fitted by Levenberg-Marquardt
+// on the raw pixel values: the maximum-likelihood line under Gaussian noise, with no
+// interpolation and no phase bias.  The corners are the intersections of adjacent sides'
+// lines; the band is re-selected around the fitted lines and the fit repeated.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace py = pybind11;
+
+namespace rigcal {
+namespace {
+
+constexpr int kParams = 5;  // phi, rho, black, white, sigma
+constexpr double kMinSigmaPx = 0.1;   // blur beyond the pixel footprint
+// A blur wider than the band cannot be told from the band's other structure (a fit
+// that slides onto the neighbouring bits or the board's edge): the side is refused.
+constexpr double kMaxSigmaBandFraction = 1.0;
+constexpr double kMinMaxSigmaPx = 2.0;
+constexpr int kMaxLmIterations = 15;
+constexpr double kConvergedPx = 1e-3;   // line change (px at the side's ends), far below noise
+constexpr int kMinBandPixels = 12;
+
+struct Sample {
+  double x, y, value;
+};
+
+struct Image {
+  const uint8_t* data;
+  int width, height;
+  py::ssize_t stride;
+  double at(int x, int y) const { return data[y * stride + x]; }
+};
+
+struct EdgeFit {
+  double phi = 0, rho = 0, black = 0, white = 0, sigma = 1;
+  double cx = 0, cy = 0;  // reference point of rho
+  double rms = 0;         // residual RMS (grey levels)
+  bool ok = false;
+};
+
+struct BandGeometry {
+  double inner, outer;   // reach inside the black square / into the white surround (px)
+  double end_margin;     // length left out at each end of a side (px)
+};
+
+// Pixels whose centre lies in the band [-inner, outer] across side a->b, away from its ends.
+std::vector<Sample> BandSamples(const Image& im, const double a[2], const double b[2],
+                                const BandGeometry& band) {
+  std::vector<Sample> out;
+  const double dx = b[0] - a[0], dy = b[1] - a[1];
+  const double length = std::hypot(dx, dy);
+  if (!(length > 2 * band.end_margin + 1.0)) return out;
+  const double ux = dx / length, uy = dy / length;
+  const double nx = uy, ny = -ux;  // outward for a clockwise-on-screen quad (y down)
+  double xmin = 1e300, xmax = -1e300, ymin = 1e300, ymax = -1e300;
+  for (double t : {band.end_margin, length - band.end_margin})
+    for (double d : {-band.inner, band.outer}) {
+      const double x = a[0] + t * ux + d * nx, y = a[1] + t * uy + d * ny;
+      xmin = std::min(xmin, x), xmax = std::max(xmax, x);
+      ymin = std::min(ymin, y), ymax = std::max(ymax, y);
+    }
+  const int x0 = std::max(0, static_cast<int>(std::floor(xmin)));
+  const int x1 = std::min(im.width - 1, static_cast<int>(std::ceil(xmax)));
+  const int y0 = std::max(0, static_cast<int>(std::floor(ymin)));
+  const int y1 = std::min(im.height - 1, static_cast<int>(std::ceil(ymax)));
+  for (int y = y0; y <= y1; ++y)
+    for (int x = x0; x <= x1; ++x) {
+      const double px = x - a[0], py = y - a[1];
+      const double t = px * ux + py * uy, d = px * nx + py * ny;
+      if (t >= band.end_margin && t <= length - band.end_margin && d >= -band.inner &&
+          d <= band.outer)
+        out.push_back({static_cast<double>(x), static_cast<double>(y), im.at(x, y)});
+    }
+  return out;
+}
+
+double NormalPdf(double z) { return 0.3989422804014327 * std::exp(-0.5 * z * z); }
+// Normal CDF from its pdf: Abramowitz & Stegun 26.2.17 (|error| < 7.5e-8, i.e. < 2e-5 grey
+// levels at full contrast), so that one exp gives both Phi and phi.
+double NormalCdfFromPdf(double z, double pdf) {
+  const double t = 1.0 / (1.0 + 0.2316419 * std::abs(z));
+  const double poly =
+      t * (0.319381530 + t * (-0.356563782 + t * (1.781477937 + t * (-1.821255978 +
+                                                                     t * 1.330274429))));
+  const double tail = pdf * poly;
+  return z >= 0 ? 1.0 - tail : tail;
+}
+double NormalCdf(double z) { return NormalCdfFromPdf(z, NormalPdf(z)); }
+double NormalPdfCdf(double z, double* cdf) {
+  const double pdf = NormalPdf(z);
+  *cdf = NormalCdfFromPdf(z, pdf);
+  return pdf;
+}
+// (G(z) = z Phi + phi and H(z) = ((z^2 + 1) Phi + z phi) / 2 are Phi's first and second
+// antiderivatives, used in PixelFraction.)
+
+// Fraction of white seen by a unit square pixel whose centre is at signed distance d from a
+// straight step edge blurred by a Gaussian sigma; n = (nx, ny) the edge's unit normal.
+// The pixel's box, projected on the normal, is the convolution of two boxes of widths |nx|
+// and |ny|, so the fraction is the Gaussian-blurred step convolved with both boxes, in
+// closed form through the antiderivatives above (F(x) = s^2 H(x / s)):
+//   E(d) = [F(d + p) - F(d + q) - F(d - q) + F(d - p)] / (|nx| |ny|),
+//   p = (|nx| + |ny|) / 2, q = (|nx| - |ny|) / 2.
+// Returns E and its derivatives dE/dd and dE/dsigma.  Below a 0.05 width the narrower box
+// is dropped (its variance, < 2e-4 px^2, is negligible) to avoid the cancellation.
+struct PixelStep {
+  double value, d_dist, d_sigma;
+};
+PixelStep PixelFraction(double d, double sigma, double nx, double ny) {
+  double a = std::abs(nx), c = std::abs(ny);
+  if (a < c) std::swap(a, c);
+  // Beyond 7 sigmas past the footprint the fraction is 0 or 1 to 1e-12: skip the erfc's.
+  const double reach = 0.5 * (a + c) + 7.0 * sigma;
+  if (d >= reach) return {1.0, 0.0, 0.0};
+  if (d <= -reach) return {0.0, 0.0, 0.0};
+  if (c < 0.05) {  // one box of width a: [G-ish(d + a/2) - (d - a/2)] / a with F1 = s G(x/s)
+    const double h = 0.5 * a;
+    const double zp = (d + h) / sigma, zm = (d - h) / sigma;
+    double cp, cm;
+    const double pp = NormalPdfCdf(zp, &cp), pm = NormalPdfCdf(zm, &cm);
+    const double value = sigma * ((zp * cp + pp) - (zm * cm + pm)) / a;
+    const double d_dist = (cp - cm) / a;
+    // d/ds [s G(x/s)] = G(x/s) - (x/s) Phi(x/s) = phi(x/s)
+    const double d_sigma = (pp - pm) / a;
+    return {value, d_dist, d_sigma};
+  }
+  const double p = 0.5 * (a + c), q = 0.5 * (a - c);
+  const double xs[4] = {d + p, d + q, d - q, d - p};
+  const double sign[4] = {1, -1, -1, 1};
+  double value = 0, d_dist = 0, d_sigma = 0;
+  for (int i = 0; i < 4; ++i) {
+    const double z = xs[i] / sigma;
+    double cdf;
+    const double pdf = NormalPdfCdf(z, &cdf);
+    const double G = z * cdf + pdf, H = 0.5 * ((z * z + 1) * cdf + z * pdf);
+    value += sign[i] * sigma * sigma * H;
+    d_dist += sign[i] * sigma * G;
+    d_sigma += sign[i] * (2 * sigma * H - xs[i] * G);
+  }
+  const double area = a * c;
+  return {value / area, d_dist / area, d_sigma / area};
+}
+
+// Weighted residuals (model - value) and, if J is given, their Jacobian rows (n x 5).
+double Cost(const std::vector<Sample>& s, const std::vector<double>& weight,
+            const double p[kParams], double cx, double cy,
+            std::vector<std::array<double, kParams>>* J, std::vector<double>* r) {
+  const double c = std::cos(p[0]), sn = std::sin(p[0]);
+  double cost = 0;
+  for (size_t i = 0; i < s.size(); ++i) {
+    const double px = s[i].x - cx, py = s[i].y - cy;
+    const double d = c * px + sn * py - p[1];
+    const PixelStep e = PixelFraction(d, p[4], c, sn);
+    const double contrast = p[3] - p[2];
+    const double res = p[2] + contrast * e.value - s[i].value;
+    const double sw = std::sqrt(weight[i]);
+    cost += weight[i] * res * res;
+    if (J) {
+      const double g = contrast * e.d_dist;  // d model / d d
+      (*J)[i] = {sw * g * (-sn * px + c * py), -sw * g, sw * (1.0 - e.value), sw * e.value,
+                 sw * contrast * e.d_sigma};
+      (*r)[i] = sw * res;
+    }
+  }
+  return cost;
+}
+
+// Solves the 5x5 system A x = g by Cholesky; false if A is not positive definite.
+bool SolveSpd(std::array<double, kParams * kParams> A, std::array<double, kParams> g,
+              std::array<double, kParams>* x) {
+  const int n = kParams;
+  for (int j = 0; j < n; ++j) {
+    double diag = A[j * n + j];
+    for (int k = 0; k < j; ++k) diag -= A[j * n + k] * A[j * n + k];
+    if (!(diag > 0)) return false;
+    A[j * n + j] = std::sqrt(diag);
+    for (int i = j + 1; i < n; ++i) {
+      double v = A[i * n + j];
+      for (int k = 0; k < j; ++k) v -= A[i * n + k] * A[j * n + k];
+      A[i * n + j] = v / A[j * n + j];
+    }
+  }
+  for (int i = 0; i < n; ++i) {
+    for (int k = 0; k < i; ++k) g[i] -= A[i * n + k] * g[k];
+    g[i] /= A[i * n + i];
+  }
+  for (int i = n - 1; i >= 0; --i) {
+    for (int k = i + 1; k < n; ++k) g[i] -= A[k * n + i] * g[k];
+    g[i] /= A[i * n + i];
+  }
+  *x = g;
+  return true;
+}
+
+// Levenberg-Marquardt fit of the blurred step to the samples, from the line a->b.
+// Huber weights (k = kHuberSigmas robust sigmas) of the residuals at p.
+constexpr double kHuberSigmas = 2.0;
+std::vector<double> HuberWeights(const std::vector<Sample>& s, const double p[kParams],
+                                 double cx, double cy) {
+  std::vector<double> ones(s.size(), 1.0), r(s.size());
+  std::vector<std::array<double, kParams>> J(s.size());
+  Cost(s, ones, p, cx, cy, &J, &r);
+  std::vector<double> absr(s.size());
+  for (size_t i = 0; i < s.size(); ++i) absr[i] = std::abs(r[i]);
+  std::nth_element(absr.begin(), absr.begin() + absr.size() / 2, absr.end());
+  const double k = kHuberSigmas * std::max(1.4826 * absr[absr.size() / 2], 0.5);
+  for (size_t i = 0; i < s.size(); ++i) ones[i] = std::abs(r[i]) <= k ? 1.0 : k / std::abs(r[i]);
+  return ones;
+}
+
+// Levenberg-Marquardt on the weighted residuals, from p (updated); returns the cost.
+double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
+                double p[kParams], double cx, double cy, double length, double max_sigma);
+
+// robust: a second, Huber-weighted fit from the first (used in the last iteration only).
+// previous: this side's fit in the previous iteration (its levels and blur start this one).
+EdgeFit FitEdge(const std::vector<Sample>& s, const double a[2], const double b[2],
+               double max_sigma, bool robust, const EdgeFit& previous) {
+  EdgeFit fit;
+  if (static_cast<int>(s.size()) < kMinBandPixels) return fit;
+  fit.cx = 0.5 * (a[0] + b[0]);
+  fit.cy = 0.5 * (a[1] + b[1]);
+  const double dx = b[0] - a[0], dy = b[1] - a[1], length = std::hypot(dx, dy);
+  std::vector<double> values(s.size());
+  for (size_t i = 0; i < s.size(); ++i) values[i] = s[i].value;
+  std::sort(values.begin(), values.end());
+  double p[kParams] = {std::atan2(-dx / length, dy / length), 0.0,
+                       values[values.size() / 10], values[values.size() * 9 / 10], 1.0};
+  if (previous.ok) p[2] = previous.black, p[3] = previous.white, p[4] = std::min(previous.sigma, max_sigma);
+  std::vector<double> weight(s.size(), 1.0);
+  double cost = Minimize(s, weight, p, fit.cx, fit.cy, length, max_sigma);
+  if (robust) {
+    weight = HuberWeights(s, p, fit.cx, fit.cy);
+    cost = Minimize(s, weight, p, fit.cx, fit.cy, length, max_sigma);
+  }
+  fit.phi = p[0], fit.rho = p[1], fit.black = p[2], fit.white = p[3], fit.sigma = p[4];
+  double wsum = 0;
+  for (double w : weight) wsum += w;
+  fit.rms = std::sqrt(cost / wsum);
+  fit.ok = std::isfinite(cost) && fit.white > fit.black && fit.sigma < 0.999 * max_sigma;
+  return fit;
+}
+
+double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
+                double p[kParams], double cx, double cy, double length, double max_sigma) {
+  std::vector<std::array<double, kParams>> J(s.size()), trial_J(s.size());
+  std::vector<double> r(s.size()), trial_r(s.size());
+  double lambda = 1e-3;
+  double cost = Cost(s, weight, p, cx, cy, &J, &r);
+  for (int it = 0; it < kMaxLmIterations; ++it) {
+    std::array<double, kParams * kParams> A{};
+    std::array<double, kParams> g{};
+    for (size_t i = 0; i < s.size(); ++i)
+      for (int j = 0; j < kParams; ++j) {
+        g[j] -= J[i][j] * r[i];
+        for (int k = 0; k <= j; ++k) A[j * kParams + k] += J[i][j] * J[i][k];
+      }
+    for (int j = 0; j < kParams; ++j)
+      for (int k = j + 1; k < kParams; ++k) A[j * kParams + k] = A[k * kParams + j];
+    bool improved = false;
+    for (int attempt = 0; attempt < 6 && !improved; ++attempt) {
+      auto damped = A;
+      for (int j = 0; j < kParams; ++j) damped[j * kParams + j] *= 1.0 + lambda;
+      std::array<double, kParams> step;
+      if (!SolveSpd(damped, g, &step)) {
+        lambda *= 10;
+        continue;
+      }
+      // The line moves by < kConvergedPx at the side's ends: converged, no more evaluations.
+      if (std::abs(step[1]) + 0.5 * std::abs(step[0]) * length < kConvergedPx) return cost;
+      double trial[kParams];
+      for (int j = 0; j < kParams; ++j) trial[j] = p[j] + step[j];
+      trial[4] = std::clamp(trial[4], kMinSigmaPx, max_sigma);
+      const double trial_cost = Cost(s, weight, trial, cx, cy, &trial_J, &trial_r);
+      if (trial_cost < cost) {
+        std::copy(trial, trial + kParams, p);
+        J.swap(trial_J);
+        r.swap(trial_r);
+        cost = trial_cost;
+        lambda = std::max(lambda * 0.3, 1e-7);
+        improved = true;
+      } else {
+        lambda *= 10;
+      }
+    }
+    if (!improved) break;
+  }
+  return cost;
+}
+
+// Homogeneous line (a, b, c), a x + b y + c = 0, of a fit.
+std::array<double, 3> Line(const EdgeFit& f) {
+  const double c = std::cos(f.phi), s = std::sin(f.phi);
+  return {c, s, -(c * f.cx + s * f.cy + f.rho)};
+}
+
+struct TagRefinement {
+  double corners[4][2];
+  double sigma[4], contrast[4], rms[4];
+  bool ok;
+};
+
+// Refines one clockwise-on-screen quad (corners[k] -> corners[k+1] is side k).
+// first[k] / later[k]: side k's band in the first / later iterations.
+TagRefinement RefineTag(const Image& im, const double in[4][2], const BandGeometry first[4],
+                        const BandGeometry later[4], int iterations) {
+  TagRefinement out{};
+  for (int k = 0; k < 4; ++k) out.corners[k][0] = in[k][0], out.corners[k][1] = in[k][1];
+  out.ok = false;
+  std::array<EdgeFit, 4> previous{};
+  for (int iter = 0; iter < iterations; ++iter) {
+    std::array<std::array<double, 3>, 4> lines;
+    std::array<EdgeFit, 4> fits;
+    for (int k = 0; k < 4; ++k) {
+      const double* a = out.corners[k];
+      const double* b = out.corners[(k + 1) % 4];
+      const BandGeometry& band = iter == 0 ? first[k] : later[k];
+      const double max_sigma =
+          std::max(kMinMaxSigmaPx, kMaxSigmaBandFraction * (band.inner + band.outer));
+      const EdgeFit fit = FitEdge(BandSamples(im, a, b, band), a, b, max_sigma,
+                                  iter == iterations - 1, previous[k]);
+      fits[k] = fit;
+      if (!fit.ok) return out;
+      lines[k] = Line(fit);
+      out.sigma[k] = fit.sigma, out.contrast[k] = fit.white - fit.black, out.rms[k] = fit.rms;
+    }
+    double next[4][2];
+    for (int k = 0; k < 4; ++k) {  // corner k = side k-1 x side k
+      const auto& l1 = lines[(k + 3) % 4];
+      const auto& l2 = lines[k];
+      const double w = l1[0] * l2[1] - l1[1] * l2[0];
+      if (!(std::abs(w) > 1e-9)) return out;
+      next[k][0] = (l1[1] * l2[2] - l1[2] * l2[1]) / w;
+      next[k][1] = (l1[2] * l2[0] - l1[0] * l2[2]) / w;
+    }
+    for (int k = 0; k < 4; ++k) out.corners[k][0] = next[k][0], out.corners[k][1] = next[k][1];
+    previous = fits;
+  }
+  out.ok = true;
+  return out;
+}
+
+}  // namespace
+
+void BindRefinement(py::module_& m) {
+  m.def(
+      "refine_quads_by_edge_model",
+      [](const py::array_t<uint8_t, py::array::c_style | py::array::forcecast>& image,
+         const py::array_t<double, py::array::c_style | py::array::forcecast>& corners,
+         const py::array_t<double, py::array::c_style | py::array::forcecast>& inner,
+         const py::array_t<double, py::array::c_style | py::array::forcecast>& outer,
+         const py::array_t<double, py::array::c_style | py::array::forcecast>& end_margin,
+         double initial_error_px, int iterations) {
+        if (image.ndim() != 2) throw std::invalid_argument("image must be (H, W) uint8");
+        if (corners.ndim() != 3 || corners.shape(1) != 4 || corners.shape(2) != 2)
+          throw std::invalid_argument("corners must have shape (N, 4, 2)");
+        const py::ssize_t n = corners.shape(0);
+        for (const auto* a : {&inner, &outer, &end_margin})
+          if (a->ndim() != 2 || a->shape(0) != n || a->shape(1) != 4)
+            throw std::invalid_argument("inner, outer and end_margin must have shape (N, 4)");
+        if (iterations < 1) throw std::invalid_argument("iterations must be >= 1");
+        if (!(initial_error_px >= 0)) throw std::invalid_argument("initial_error_px must be >= 0");
+        const Image im{image.data(), static_cast<int>(image.shape(1)),
+                       static_cast<int>(image.shape(0)), image.strides(0)};
+        py::array_t<double> out_corners({n, py::ssize_t{4}, py::ssize_t{2}});
+        py::array_t<double> sigma({n, py::ssize_t{4}}), contrast({n, py::ssize_t{4}}),
+            rms({n, py::ssize_t{4}});
+        py::array_t<bool> ok(n);
+        const double* c = corners.data();
+        const double *in = inner.data(), *ou = outer.data(), *em = end_margin.data();
+        double* oc = out_corners.mutable_data();
+        double *os = sigma.mutable_data(), *ot = contrast.mutable_data(),
+               *orr = rms.mutable_data();
+        bool* ook = ok.mutable_data();
+        {
+          py::gil_scoped_release release;
+          for (py::ssize_t i = 0; i < n; ++i) {
+            double quad[4][2];
+            for (int k = 0; k < 4; ++k)
+              quad[k][0] = c[i * 8 + 2 * k], quad[k][1] = c[i * 8 + 2 * k + 1];
+            BandGeometry first[4], later[4];
+            for (int k = 0; k < 4; ++k) {
+              const py::ssize_t j = i * 4 + k;
+              first[k] = {in[j] + initial_error_px, ou[j] + initial_error_px,
+                          em[j] + initial_error_px};
+              later[k] = {in[j], ou[j], em[j]};
+            }
+            const TagRefinement t = RefineTag(im, quad, first, later, iterations);
+            for (int k = 0; k < 4; ++k) {
+              oc[i * 8 + 2 * k] = t.corners[k][0], oc[i * 8 + 2 * k + 1] = t.corners[k][1];
+              os[i * 4 + k] = t.sigma[k], ot[i * 4 + k] = t.contrast[k], orr[i * 4 + k] = t.rms[k];
+            }
+            ook[i] = t.ok;
+          }
+        }
+        return py::make_tuple(out_corners, ok, sigma, contrast, rms);
+      },
+      py::arg("image"), py::arg("corners"), py::arg("inner"), py::arg("outer"),
+      py::arg("end_margin"), py::arg("initial_error_px"), py::arg("iterations"),
+      "Blurred-step line fits along each side of clockwise-on-screen quads.\n"
+      "image (H, W) uint8; corners (N, 4, 2); inner, outer, end_margin (N, 4): side k's band\n"
+      "(side k runs from corner k to k+1) reach inside, outside and left out at each side's ends (px); the first iteration widens all three\n"
+      "by initial_error_px.  Returns (corners (N, 4, 2), ok (N,), sigma (N, 4) px,\n"
+      "contrast (N, 4) grey levels, rms (N, 4) residual grey levels); releases the GIL.");
+}
+
+}  // namespace rigcal
