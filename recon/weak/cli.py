@@ -28,6 +28,16 @@ _BASES = {
 }
 
 
+def _load_matches(path):
+    """projective.Matches of a vnl table, or of an image folder (cam0/, cam1/ paired by
+    name: SIFT matches and tracks, recon.weak.images)."""
+    if Path(path).is_dir():
+        from rigcal.recon.weak import images
+        pairs, _ = images.read_image_pairs(path)
+        return images.match_positions(pairs)
+    return read_matches(path)
+
+
 def _pooled(matches):
     """All stereo matches of every position (the rig's F is fixed): (x0, x1) (N, 2)."""
     pairs = [matches.stereo(p) for p in matches.positions]
@@ -35,7 +45,8 @@ def _pooled(matches):
 
 
 def _add_weak_calibrate(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("matches", help="vnl table '# position camera point x y'")
+    parser.add_argument("matches", help="vnl table '# position camera point x y', or a "
+                        "folder of images cam0/NAME.png, cam1/NAME.png (one pair per position)")
     parser.add_argument("-o", "--output", required=True, help="weak rig file to write (JSON)")
     parser.add_argument("--image-size", nargs=2, type=int, required=True,
                         metavar=("W", "H"), help="imager size of both cameras (px)")
@@ -47,7 +58,7 @@ def _add_weak_calibrate(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_weak_calibrate(args: argparse.Namespace) -> int:
-    matches = read_matches(args.matches)
+    matches = _load_matches(args.matches)
     x0, x1 = _pooled(matches)
     options = {} if args.method == "linear" else {"threshold_px": args.threshold}
     estimate = fundamental.estimate_fundamental(x0, x1, method=args.method, **options)
@@ -93,7 +104,8 @@ def read_weak_rig(path) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
 
 
 def _add_upgrade(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("matches", help="vnl table '# position camera point x y'")
+    parser.add_argument("matches", help="vnl table '# position camera point x y', or a "
+                        "folder of images cam0/NAME.png, cam1/NAME.png (one pair per position)")
     parser.add_argument("--weak", help="weak rig file (rigcal weak-calibrate); not used "
                         "with --space disparity")
     parser.add_argument("--space", default="image", choices=list(devernay.SPACES),
@@ -115,7 +127,7 @@ def _add_upgrade(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_upgrade(args: argparse.Namespace) -> int:
-    matches = read_matches(args.matches)
+    matches = _load_matches(args.matches)
     cameras, size = None, tuple(args.image_size) if args.image_size else None
     if args.space == "image":
         if not args.weak:
