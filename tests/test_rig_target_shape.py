@@ -149,12 +149,26 @@ def test_bundle_validates_the_warp_inputs():
         assert info.value.source == source
 
 
-def test_cli_option(tmp_path, warped_scene):
-    # rigcal rig on mrcal corners of the warped scene would need a vnl writer; the
-    # option's plumbing is checked through --help and the argument parser instead.
-    done = subprocess.run([sys.executable, "-m", "rigcal", "rig", "--help"],
-                          capture_output=True, text=True, check=False)
-    assert done.returncode == 0 and "--estimate-target-shape" in done.stdout
+def test_cli_estimates_the_target_shape(tmp_path, warped_scene):
+    """rigcal rig --estimate-target-shape on the warped scene written as mrcal corners.vnl
+    (every position seen by both cameras is a pair of images; "-" = missing corner)."""
+    pixels = warped_scene.pixels[:, warped_scene.calibration]
+    lines = ["# filename x y level"]
+    for c in range(pixels.shape[0]):
+        for j in range(pixels.shape[1]):
+            lines += [f"cam{c}-{j:03d}.png " + ("- - -" if np.isnan(x) else f"{x} {y} 0")
+                      for x, y in pixels[c, j]]
+    (tmp_path / "corners.vnl").write_text("\n".join(lines) + "\n")
+    done = subprocess.run(
+        [sys.executable, "-m", "rigcal", "rig", "--corners", str(tmp_path / "corners.vnl"),
+         "--glob", "cam0-*", "--glob", "cam1-*", "--object-spacing", str(bench_rig.SPACING_M),
+         "--object-width-n", str(bench_rig.COLS), "--object-height-n", str(bench_rig.ROWS),
+         "--imagersize", *map(str, bench_rig.IMAGE_SIZE), "--estimate-target-shape",
+         "-o", str(tmp_path / "out")], capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr
+    assert "target deflection: kx" in done.stdout
+    warp = json.loads((tmp_path / "out" / "calibration-SLM.json").read_text())["target_warp"]
+    assert np.all(np.abs(np.array(warp["values"]) - TRUE_WARP) < 4 * np.array(warp["std"]))
 
 
 def test_real_figueroa_board_warp_against_mrcal(shared_data):
