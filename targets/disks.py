@@ -145,8 +145,8 @@ def _fit_dual(params: np.ndarray, covariances: np.ndarray, grads, half_widths):
     return np.where(good[:, None], dual, params), covariances
 
 
-# where the intensity fit starts its edge blur (it estimates it: 0.5-1.5 px renders and
-# real lenses converge from here in 2 steps)
+# where the intensity fit starts its edge blur, px (it estimates it: the benchmark's
+# 0.5-1.5 px blurred renders converge from here in 2 steps)
 _START_BLUR_PX = 1.0
 
 
