@@ -13,7 +13,8 @@ a 1-bit border.  Ground truth = the exact images of the tag corners.  Rows:
   raw libapriltag         one pass, libapriltag's own edge refinement (decimate 2, no
                           dilation), with the family's border widened to the print's
   cv2.aruco APRILTAG      cv2.aruco.detectMarkers, DICT_APRILTAG_36h11,
-                          CORNER_REFINE_APRILTAG, markerBorderBits = the print's border
+                          CORNER_REFINE_APRILTAG, markerBorderBits = the print's border;
+                          its corners shifted by -0.5 px to rigcal's pixel convention
 
 detected = correct tags / fully visible tags (a tag counts as correct when its id is on the grid
 and its corners lie within 3 px of the truth; others are counted as wrong).  Errors are
@@ -150,7 +151,9 @@ def _aruco(scene: Scene) -> MethodResult:
         return MethodResult(np.zeros(0, int), np.zeros((0, 4, 2)), seconds, cpu)
     # OpenCV 4.6's DICT_APRILTAG_36h11 returns the upright tag's bottom-right, bottom-left,
     # top-left, top-right (measured on these renders): reorder to libapriltag's BL, BR, TR, TL.
-    quads = np.array(corners, float).reshape(-1, 4, 2)[:, [1, 0, 3, 2]]
+    # Its CORNER_REFINE_APRILTAG corners put pixel (0, 0)'s centre at (0.5, 0.5), libapriltag's
+    # convention (mean error (+0.47, +0.47) px on these renders before the shift): convert.
+    quads = np.array(corners, float).reshape(-1, 4, 2)[:, [1, 0, 3, 2]] - 0.5
     return MethodResult(ids.reshape(-1).astype(int), quads, seconds, cpu)
 
 
