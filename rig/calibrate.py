@@ -34,7 +34,7 @@ import numpy as np
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, bundle_adjust,
-                                 target_warp_basis, warped_points)
+                                 target_warp_basis)
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
@@ -372,6 +372,13 @@ def rig_residuals(data: RigObservations, rig: CameraRig,
     return predicted - data.pixels
 
 
+def _scattered(data: RigObservations, values: np.ndarray) -> np.ndarray:
+    """(C, M, P, 2) from per-observation values (K, 2) in as_bundle_observations' order."""
+    out = np.full(data.pixels.shape, np.nan)
+    out[np.nonzero(data.seen)] = values
+    return out
+
+
 def _rms(residuals: np.ndarray) -> float:
     squared = np.sum(residuals ** 2, axis=-1)
     return float(np.sqrt(np.nanmean(squared)))
@@ -391,10 +398,11 @@ def _result(method, data, intrinsics, cam_from_rig, motion, options, views, bund
     rig = _build_rig(data, intrinsics, cam_from_rig, options,
                      {"positions": list(data.position_names)})
     warp = None if bundle is None else bundle.target_warp
-    if warp is not None:  # residuals against the target as estimated
-        data = dataclasses.replace(data, target_points=warped_points(
-            data.target_points, target_warp_basis(data.target_points), warp))
-    residuals = rig_residuals(data, rig, motion)
+    # LM/SLM: the solver's own residuals at its solution (target shape included),
+    # scattered to (C, M, P, 2), rather than projecting every point again (~10 % of
+    # the solve at C=4, M=200).
+    residuals = rig_residuals(data, rig, motion) if bundle is None else \
+        _scattered(data, bundle.residuals)
     nan_std = [np.full(model_info(m).num_params, np.nan) for m in data.models]
     intrinsics_std = bundle.intrinsics_std if bundle is not None else nan_std
     extrinsics_std = bundle.cam_from_rig_std if bundle is not None else \

@@ -1,6 +1,7 @@
 """Estimating the target's own shape (a deflected, non-flat board) in LM/SLM."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -12,7 +13,7 @@ from rigcal.calib.bundle import (BundleProblem, bundle_adjust, target_warp_basis
                                  warped_points)
 from rigcal.errors import InputError
 from rigcal.rig import bench_rig
-from rigcal.rig.calibrate import RigOptions, calibrate_rig
+from rigcal.rig.calibrate import RigOptions, calibrate_rig, rig_residuals
 from rigcal.rig.calibrate_cli import calibration_document
 
 #: The true deflection at the board's centre (m): mrcal reports warps of a few mm on
@@ -88,13 +89,17 @@ def test_shape_estimation_beats_the_flat_board(warped_scene, flat_and_shaped):
 
 def test_residuals_and_outliers_use_the_estimated_shape(warped_scene, flat_and_shaped):
     _, shaped = flat_and_shaped
-    # The solver's residuals (bundle.cc) and rig.calibrate's (Python, warped points)
-    # are computed independently: equal only if both use the estimated shape.
-    assert shaped.bundle.rms_px == pytest.approx(shaped.rms_px, rel=1e-9)
+    # The solver's residuals (bundle.cc) against an independent projection in Python of
+    # the warped points: equal only if the solver uses the estimated shape (the flat
+    # board's would differ by up to ~2 px at the centre).
+    data = warped_scene.calibration_data()
+    warped = dataclasses.replace(data, target_points=warped_points(
+        data.target_points, target_warp_basis(data.target_points), shaped.target_warp))
+    expected = rig_residuals(warped, shaped.rig, shaped.rig_from_target)
+    np.testing.assert_allclose(shaped.residuals, expected, atol=1e-6)  # px
     # Outlier rejection judges the same residuals: at 5 sigma (2.1 px per point) almost
     # nothing of pure 0.3 px Gaussian noise is rejected (the flat model's 2 mm error
     # would push hundreds of edge points over it).
-    data = warped_scene.calibration_data()
     robust = calibrate_rig(data, RigOptions(method="SLM", estimate_target_shape=True,
                                             outlier_threshold_px=5 * bench_rig.NOISE_PX))
     assert robust.bundle.outliers.sum() < 1e-3 * robust.num_observations
