@@ -157,7 +157,8 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300) -> str:
     pixels = fountain.fountain_tracks(SHARED_DATA, fountain.TrackOptions(scale=scale))
     tracks_s = time.perf_counter() - start
     structure = pj.projective_structure(pixels, options=pj.ProjectiveOptions(
-        max_draws=max_draws, min_block_tracks=30, max_iterations=100))
+        max_draws=max_draws, min_block_tracks=30, max_iterations=100, refine_blocks=True,
+        glue="whitened-points"))
     known_K = fountain.upgrade_with_known_K(structure.P, truth.K)
     seen = np.isfinite(pixels[..., 0]) & structure.inliers[None]
     H = fountain.oriented(known_K.H, structure.P, np.nan_to_num(structure.points), seen)

@@ -177,15 +177,16 @@ def whitening(points: np.ndarray) -> np.ndarray:
 
 
 def collineation_dlt(source: np.ndarray, target: np.ndarray, *,
-                     max_ratio: float = 0.5) -> np.ndarray | None:
+                     max_ratio: float = 0.5, whiten: bool = False) -> np.ndarray | None:
     """H (4, 4) with target_k ~ H source_k in least squares (linear, 6 minors per
-    point), source and target (K, 4) homogeneous, K >= 5.  Both sets are whitened
-    first (`whitening`: the algebraic error of a DLT depends on the frame, and the
-    projective frames of LMedS bases are badly scaled).  None when undetermined
-    (null-vector ratio above max_ratio)."""
+    point), source and target (K, 4) homogeneous, K >= 5.  whiten: both sets are
+    whitened first (`whitening`: the algebraic error of a DLT depends on the frame,
+    and the projective frames of LMedS bases are badly scaled).  None when
+    undetermined (null-vector ratio above max_ratio)."""
     if len(source) < 5:
         return None
-    W_source, W_target = whitening(source), whitening(target)
+    W_source, W_target = (whitening(source), whitening(target)) if whiten else \
+        (np.eye(4), np.eye(4))
     X, Y = unit_rows(source @ W_source.T), unit_rows(target @ W_target.T)
     rows = []
     for a, b in _MINORS:

@@ -23,10 +23,10 @@ Steps, each a function below:
    camera of pair (j-1, j) ("only one of the possible projection matrices is
    kept").  Each track is intersected linearly and scored by
    r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
-4. Gluing (GLUES): with several blocks, each block is first bundle-adjusted on
-   its own tracks (`refine_block`); then its tracks intersected with the cameras
-   already placed give the collineation between the two bases (§2.4.2; by
-   default all its inlier tracks and a whitened 4x4 DLT, or its 5 basis points,
+4. Gluing (GLUES): optionally each block is first bundle-adjusted on its own
+   tracks (`refine_block`); then its tracks intersected with the cameras already
+   placed give the collineation between the two bases (§2.4.2; by default all
+   its inlier tracks and a 4x4 DLT, optionally whitened, or its 5 basis points,
    or the overlap cameras); the block's cameras are carried over by it.
 5. Refinement of the inliers only (§2.5; outliers are marked, never used):
    `bundle_adjust` (§2.5.2, projective bundle adjustment, over-parameterized
@@ -96,7 +96,8 @@ class ProjectiveOptions:
     basis_cameras      "pair-cameras" (default: the pairs' F-cameras mapped onto the five
                        points) or "eq3" (eq. 3 as written, eq3.py), see BASIS_CAMERAS
     refine_blocks      bundle-adjust each block before gluing it (when there are >= 2
-                       blocks; `refine_block`)
+                       blocks; `refine_block`); fountain-P11 needs it, the VGG house
+                       does better without (bench_stratified), hence off by default
     seed               the sampler's seed (reproducible results)
     """
 
@@ -112,7 +113,7 @@ class ProjectiveOptions:
     rejection_rounds: int = 3
     pair_outlier_fraction: float = 0.3
     basis_cameras: str = "pair-cameras"
-    refine_blocks: bool = True
+    refine_blocks: bool = False
     seed: int = 0
 
 
@@ -428,7 +429,8 @@ def glue_by_cameras(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
 
 
 def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
-                   views: np.ndarray, block: BlockEstimate, P_block: np.ndarray) -> None:
+                   views: np.ndarray, block: BlockEstimate, P_block: np.ndarray, *,
+                   whiten: bool = False) -> None:
     """Like glue_block, with every inlier track complete in the block instead of its
     five basis points: each is intersected in the block's frame (all block views) and in
     the global frame (all placed views that see it), and H follows from the point
@@ -438,7 +440,7 @@ def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
     block_points = geo.intersect_rays(P_block, xn[views][:, tracks])
     placed_views = np.flatnonzero(placed)
     global_points = geo.intersect_rays(P_global[placed_views], xn[placed_views][:, tracks])
-    H = geo.collineation_dlt(block_points, global_points, max_ratio=0.9)
+    H = geo.collineation_dlt(block_points, global_points, max_ratio=0.9, whiten=whiten)
     if H is None:
         raise InputError(f"the tracks of block {views[0]}..{views[-1]} do not fix its "
                          f"collineation to the previous blocks", source="pixels")
@@ -451,7 +453,15 @@ def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
 
 #: How consecutive blocks are glued (§2.4.2): name -> function(P_global, placed, xn,
 #: views, BlockEstimate, P_block), in place.
-GLUES = {"points": glue_by_points, "basis": glue_block, "cameras": glue_by_cameras}
+def glue_by_whitened_points(P_global, placed, xn, views, block, P_block) -> None:
+    """glue_by_points with both point sets whitened (geometry.whitening) before the DLT:
+    fountain-P11's blocks glue with it (bench_stratified fountain); the VGG house's do
+    better without, hence not the default."""
+    glue_by_points(P_global, placed, xn, views, block, P_block, whiten=True)
+
+
+GLUES = {"points": glue_by_points, "basis": glue_block, "cameras": glue_by_cameras,
+         "whitened-points": glue_by_whitened_points}
 
 
 # ------------------------------------------------------------------ step 5
