@@ -23,11 +23,11 @@ Steps, each a function below:
    camera of pair (j-1, j) ("only one of the possible projection matrices is
    kept").  Each track is intersected linearly and scored by
    r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
-4. Gluing (GLUES): optionally each block is first bundle-adjusted on its own
-   tracks (`refine_block`); then its tracks intersected with the cameras already
+4. Gluing (GLUES): each block is first bundle-adjusted on its own tracks
+   (`refine_block`, ProjectiveOptions.refine_blocks); then its tracks intersected with the cameras already
    placed give the collineation between the two bases (§2.4.2; by default all
-   its inlier tracks and a 4x4 DLT, optionally whitened, or its 5 basis points,
-   or the overlap cameras); the block's cameras are carried over by it.
+   its inlier tracks and a whitened 4x4 DLT, or its 5 basis points, or the
+   overlap cameras); the block's cameras are carried over by it.
 5. Refinement of the inliers only (§2.5; outliers are marked, never used):
    `bundle_adjust` (§2.5.2, projective bundle adjustment, over-parameterized
    as the paper's: 12 entries per camera, 4 per point, Levenberg-Marquardt with
@@ -83,7 +83,8 @@ class ProjectiveOptions:
     min_block_tracks   complete tracks a block needs (>= 5; more for a good basis)
     inlier_sigmas      inlier if r_i <= inlier_sigmas * robust sigma (Rousseeuw)
     refinement         "bundle" (§2.5.2), "epipolar" (§2.5.1) or "none"
-    glue               "points" (default: all complete tracks of the block, 4x4 DLT),
+    glue               "whitened-points" (default: all complete tracks of the block,
+                       both sets whitened, 4x4 DLT), "points" (the same unwhitened),
                        "cameras" (the overlap cameras fix the collineation) or "basis"
                        (§2.4.2 literally: the block's basis points intersected with the
                        overlap cameras), see GLUES
@@ -96,8 +97,8 @@ class ProjectiveOptions:
     basis_cameras      "pair-cameras" (default: the pairs' F-cameras mapped onto the five
                        points) or "eq3" (eq. 3 as written, eq3.py), see BASIS_CAMERAS
     refine_blocks      bundle-adjust each block before gluing it (when there are >= 2
-                       blocks; `refine_block`); fountain-P11 needs it, the VGG house
-                       does better without (bench_stratified), hence off by default
+                       blocks; `refine_block`): fountain-P11 and the VGG house bench
+                       (500 draws) need it
     seed               the sampler's seed (reproducible results)
     """
 
@@ -108,12 +109,12 @@ class ProjectiveOptions:
     min_block_tracks: int = 12
     inlier_sigmas: float = 2.5
     refinement: str = "bundle"
-    glue: str = "points"
+    glue: str = "whitened-points"
     max_iterations: int = 200
     rejection_rounds: int = 3
     pair_outlier_fraction: float = 0.3
     basis_cameras: str = "pair-cameras"
-    refine_blocks: bool = False
+    refine_blocks: bool = True
     seed: int = 0
 
 
@@ -454,9 +455,8 @@ def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
 #: How consecutive blocks are glued (§2.4.2): name -> function(P_global, placed, xn,
 #: views, BlockEstimate, P_block), in place.
 def glue_by_whitened_points(P_global, placed, xn, views, block, P_block) -> None:
-    """glue_by_points with both point sets whitened (geometry.whitening) before the DLT:
-    fountain-P11's blocks glue with it (bench_stratified fountain); the VGG house's do
-    better without, hence not the default."""
+    """glue_by_points with both point sets whitened (geometry.whitening) before the DLT
+    (the default; fountain-P11's blocks glue with it, bench_stratified fountain)."""
     glue_by_points(P_global, placed, xn, views, block, P_block, whiten=True)
 
 
