@@ -63,6 +63,8 @@ _INITIAL_EVALUATIONS, _BUNDLE_EVALUATIONS = 30, 100
 #: Starts of §5 solved (of least transfer distance): the right one is among the
 #: best 4 on every seed of bench_weak.failure_rate at 0.5 px.
 _SOLVED_STARTS = 4
+#: Bundles run from the best ranked §5 solutions (see _best_bundle).
+_BUNDLED_STARTS = 2
 #: Inliers of LMedS: squared residual below (2.5 robust sigmas)^2.
 _LMEDS_INLIER_SIGMAS = 2.5
 
@@ -752,10 +754,12 @@ def upgrade(stereo: Sequence[StereoMatches], cameras, *, zero_skew: bool | None 
             source="stereo")
     pairs = [_Pair(X1[c.inliers], pixels[:, c.inliers], X2[c.inliers], space)
              for (X1, X2, pixels), c in zip(data, collineations)]
-    solution = _best_solution(_starts(structures, cameras, pairs, min_rotation_deg),
-                              pairs, cameras, use_skew)
+    solutions = _ranked_solutions(_starts(structures, cameras, pairs, min_rotation_deg),
+                                  pairs, cameras, use_skew)
+    solution = solutions[0]
     if bundle:
-        solution = _bundle(solution, stereo, reconstructions, cameras, use_skew)
+        solution = _best_bundle(solutions[:_BUNDLED_STARTS], stereo, reconstructions,
+                                cameras, use_skew)
     else:
         _check_observed(_unobserved(solution.jacobian, constraint_rows=2 if use_skew else 0),
                         use_skew)
@@ -954,10 +958,25 @@ def _solve(L, displacements, pairs, cameras, use_skew) -> _Solution:
     return _Solution(L, displacements, rms, solution.jac)
 
 
-def _best_solution(starts: Sequence[_Start], pairs, cameras, use_skew) -> _Solution:
-    """§5 from the `_SOLVED_STARTS` starts of least transfer distance; the solution of
-    least §5 image distance wins (a single start converged to a wrong rig on about
-    1 seed in 5 at 0.5 px, see bench_weak.failure_rate)."""
+def _best_bundle(solutions: Sequence[_Solution], stereo, reconstructions, cameras,
+                 use_skew) -> _Solution:
+    """The bundle from each of the best §5 solutions; the least image distance wins
+    (bench_weak seed 43: the best §5 solution's bundle stopped in a local minimum,
+    focal lengths 12 % off at 0.67 px, the second's reached the right rig).  The
+    first's observability check decides degeneracy."""
+    bundled = [_bundle(solutions[0], stereo, reconstructions, cameras, use_skew)]
+    for solution in solutions[1:]:
+        try:
+            bundled.append(_bundle(solution, stereo, reconstructions, cameras, use_skew))
+        except DegenerateMotionError:
+            continue
+    return min(bundled, key=lambda solution: solution.rms_px)
+
+
+def _ranked_solutions(starts: Sequence[_Start], pairs, cameras, use_skew) -> list[_Solution]:
+    """§5 from the `_SOLVED_STARTS` starts of least transfer distance, ranked: the
+    plausible ones first, then by §5 image distance (a single start converged to a
+    wrong rig on about 1 seed in 6 at 0.5 px, see bench_weak.failure_rate)."""
     solutions = [_solve(start.L, start.displacements, pairs, cameras, use_skew)
                  for start in starts[:_SOLVED_STARTS]]
     extent = _pixel_extent([pair.pixels.reshape(-1, 2) for pair in pairs])
@@ -969,7 +988,7 @@ def _best_solution(starts: Sequence[_Start], pairs, cameras, use_skew) -> _Solut
         return len(failures) + (front < _MIN_FRONT_FRACTION)
     # A plausible rig first (a wrong branch of a degenerate family may have a lower
     # §5 cost, the bundle's observability check then sees the family), then §5 cost.
-    return min(solutions, key=lambda solution: (implausibility(solution), solution.rms_px))
+    return sorted(solutions, key=lambda solution: (implausibility(solution), solution.rms_px))
 
 
 def _pixel_extent(pixels: Sequence[np.ndarray]) -> float:
