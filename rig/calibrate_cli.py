@@ -80,7 +80,8 @@ def _load(args: argparse.Namespace):
     if args.detections:
         if not args.target:
             raise InputError("--detections needs --target SPEC", source="--target")
-        return sources.from_detections(args.detections, target=args.target, models=models)
+        return sources.from_detections(args.detections, target=args.target, models=models,
+                                       position_key=args.position_key)
     if args.corners:
         needed = {"--glob": args.glob, "--object-spacing": args.object_spacing,
                   "--object-width-n": args.object_width_n,
@@ -102,6 +103,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detections", nargs="+", metavar="DIR",
                         help="one folder of rigcal-detections files per camera")
     parser.add_argument("--target", help="target spec (name or YAML) for --detections")
+    sources.add_position_key_argument(parser)
     parser.add_argument("--corners", help="mrcal corners.vnl")
     parser.add_argument("--glob", action="append", help="(--corners) one image glob per camera")
     parser.add_argument("--object-spacing", type=float, help="(--corners) board spacing, m")

@@ -43,7 +43,8 @@ def load_observations(args: argparse.Namespace) -> RigObservations:
     if args.detections:
         if not args.target:
             raise InputError("--detections needs --target SPEC", source="--target")
-        return sources.from_detections(args.detections, target=args.target, models=models)
+        return sources.from_detections(args.detections, target=args.target, models=models,
+                                       position_key=args.position_key)
     raise InputError("give a SESSION folder or --detections DIR...", source="input")
 
 
@@ -52,8 +53,9 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", nargs="?", help="a session folder (rigcal render)")
     parser.add_argument("--detections", nargs="+", metavar="DIR",
                         help="one folder of rigcal-detections files per camera; positions "
-                        "are matched by image stem")
+                        "are matched by image stem (or --position-key)")
     parser.add_argument("--target", help="target spec (name or YAML) for --detections")
+    sources.add_position_key_argument(parser)
     parser.add_argument("--models", help="camera model for all cameras or one per camera, "
                         "comma-separated (default: the session's, else opencv5)")
     held = parser.add_mutually_exclusive_group()

@@ -106,7 +106,7 @@ def detect_one(image_path: Path, spec, out_dir: Path, *, debug_images: bool,
         atomic_write_bytes(out.with_suffix(".debug.png"), _debug_overlay(image, points))
     pt_note = _write_camcal_pt(out, spec, points) if camcal_pt else ""
     if len(points) == 0:
-        return ImageOutcome(image_path, "empty", 0,
+        return ImageOutcome(image_path, "empty", 0, points.problem or
                             f"no {spec.kind} points found (wrong target, or not in view?)")
     return ImageOutcome(image_path, "found", len(points), f"{len(points)} points{pt_note}")
 

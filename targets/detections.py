@@ -47,6 +47,7 @@ class PointSet:
     refined      (M,) bool or None
     ellipses     (M, 5) [cx, cy, a, b, angle] or None
     covariances  (M, 2, 2) px^2 or None
+    problem      why a detector refused what it found ("" otherwise); not written to files
     """
 
     ids: np.ndarray
@@ -54,6 +55,7 @@ class PointSet:
     refined: np.ndarray | None = None
     ellipses: np.ndarray | None = None
     covariances: np.ndarray | None = None
+    problem: str = ""
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -145,7 +147,7 @@ def _detect_aprilgrid(image, spec) -> PointSet:
 def _detect_chessboard(image, spec) -> PointSet:
     from rigcal.targets.chessboard import detect_chessboard
     found = detect_chessboard(image, cols=spec.cols, rows=spec.rows)
-    return PointSet(found.ids, found.pixels)
+    return PointSet(found.ids, found.pixels, problem=found.problem)
 
 
 def _register_builtin_detectors() -> None:

@@ -99,7 +99,8 @@ def test_every_command_module_is_indexed():
 
 
 def test_help_imports_no_command_module():
-    """`rigcal --help` and `rigcal models --help` import only what they need."""
+    """`rigcal --help` and `rigcal models --help` import only what they need (no cv2:
+    rigcal.calib loads its names on first use)."""
     probe = ("import sys, contextlib, io\n"
              "from rigcal import cli\n"
              "for argv in (['--help'], ['models', '--help']):\n"
@@ -111,7 +112,7 @@ def test_help_imports_no_command_module():
                             check=True)
     after_help, after_models = result.stdout.splitlines()
     assert after_help == "[] False"
-    assert after_models.startswith("['rigcal.calib.cli'] ")
+    assert after_models == "['rigcal.calib.cli'] False"
 
 
 @pytest.mark.parametrize("argv, chosen", [

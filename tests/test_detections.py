@@ -122,3 +122,17 @@ def test_detect_command_fails_only_when_nothing_usable(tmp_path, capsys):
                  "-o", str(tmp_path / "out")]) == 2
     assert main(["detect", str(tmp_path / "blank.png"), "--target", "diskgrid_7x6",
                  "-o", str(tmp_path / "out")]) == 2
+
+
+def test_detect_command_says_why_a_chessboard_was_refused(tmp_path, capsys):
+    """A 5x4 spec on a 9x6 board: the chessboard detector's refusal ("wrong target") is the
+    image's message, not the generic "no points found"."""
+    chessboard_image(tmp_path / "board.png")
+    spec = tmp_path / "small.yaml"
+    spec.write_text("format: rigcal-target\nversion: 1\nkind: chessboard\nname: small\n"
+                    "cols: 5\nrows: 4\nsquareSize: 0.03\nmargin: 0.03\n")
+    code = main(["detect", str(tmp_path / "board.png"), "--target", str(spec),
+                 "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and "board.png: empty" in err
+    assert "wrong target" in err and "no chessboard points found" not in err

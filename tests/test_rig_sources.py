@@ -183,3 +183,15 @@ def test_position_key_option_reaches_the_parser():
     sources.add_position_key_argument(parser)
     assert parser.parse_args(["--position-key", r"(\d+)"]).position_key == r"(\d+)"
     assert parser.parse_args([]).position_key is None
+
+
+@pytest.mark.parametrize("command", ["rig", "evaluate"])
+def test_position_key_reaches_the_commands(tmp_path, capsys, command):
+    """`rigcal rig|evaluate --position-key` is forwarded to from_detections: a file the key
+    does not match is a user error (exit 2) naming that file."""
+    from rigcal.cli import main
+    folders, _ = write_detection_folders(tmp_path, [["left01.png"], ["right-x.png"]])
+    argv = [command, "--detections", *map(str, folders), "--target", "chessboard_9x6",
+            "--position-key", r"(\d+)\.png$", "-o", str(tmp_path / "out")]
+    assert main(argv) == 2
+    assert "right-x.png' does not match the position key" in capsys.readouterr().err
