@@ -434,8 +434,8 @@ class ChessboardSpec(TargetSpec):
     kind: ClassVar[str] = "chessboard"
     feature_type: ClassVar[str] = "corner"
     FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("cols", _positive_int(2), 9, aliases=("targetCols",)),
-        Field("rows", _positive_int(2), 6, aliases=("targetRows",)),
+        Field("cols", _positive_int(3), 9, aliases=("targetCols",)),
+        Field("rows", _positive_int(3), 6, aliases=("targetRows",)),
         Field("squareSize", _positive_float, 0.03, aliases=("rowSpacingMeters",), is_length=True),
         Field("margin", _non_negative_float, 0.03, is_length=True),
         Field("name", _text, "chessboard"))

@@ -142,7 +142,7 @@ BAD_SPECS = [
     ("kind: aprilgrid\ntagCols: 30\ntagRows: 30\n", InputError, "tagCols", 2),
     ("kind: diskgrid\nspacing: 0.02\nradius: 0.012\n", InputError, "radius", 3),
     ("kind: diskgrid\nmargin: 0.001\n", InputError, "margin", 2),
-    ("kind: chessboard\ncols: 1\n", InputError, "cols", 2),
+    ("kind: chessboard\ncols: 2\n", InputError, "cols", 2),  # findChessboardCornersSB needs >= 3
     ("kind: chessboard\nsquareSize: .nan\n", InputError, "squareSize", 2),
     ("kind: chessboard\nsquare: 0.03\n", InputError, "square", 2),
     ("kind: hexgrid\n", InputError, "kind", 1),
