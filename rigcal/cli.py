@@ -116,8 +116,10 @@ def build_parser(index: Sequence[IndexEntry],
     parser = _Parser(
         prog="rigcal",
         description="Calibrate camera rigs from images of a target; reconstruct with them.",
-        epilog="run 'rigcal COMMAND --help' for a command's options and a real example, e.g.\n"
-               "  rigcal render --help",
+        epilog="example (a synthetic session, then its rig calibration):\n"
+               "  rigcal render --preset personnaz -o /tmp/session\n"
+               "  rigcal rig /tmp/session --method SLM -o /tmp/session/results\n"
+               "run 'rigcal COMMAND --help' for a command's options and its example",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"rigcal {rigcal.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)

@@ -122,3 +122,14 @@ def test_help_imports_no_command_module():
 def test_chosen_command_is_the_first_word(argv, chosen):
     names = {entry.name for entry in cli.COMMAND_INDEX}
     assert cli._chosen_name(argv, names) == chosen
+
+
+def test_top_level_help_example_is_the_commands_own(capsys):
+    """The example under `rigcal --help` is made of the commands' own examples (which the
+    per-command tests run), so it cannot drift from what the commands accept."""
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    lines = [line.strip() for line in capsys.readouterr().out.splitlines()]
+    shown = [line for line in lines if line.startswith("rigcal ")]
+    examples = {command.example for command in cli.registered_commands()}
+    assert len(shown) >= 2 and set(shown) <= examples
