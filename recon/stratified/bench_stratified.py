@@ -71,8 +71,12 @@ def bench_synthetic(*, seeds: int = 3, views: int = 8, max_draws: int = 500) -> 
             f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n")
 
 
-def bench_house(*, max_draws: int = 500) -> str:
-    """VGG Model House, all 10 views, Euclidean frame from 13 anchors."""
+def bench_house(*, max_draws: int = 2000) -> str:
+    """VGG Model House, all 10 views, Euclidean frame from 13 anchors.
+
+    max_draws caps eq. 6's draw count; the default leaves it uncapped (602 draws for the
+    first block).  A cap of 500 is a different, unlucky run: 1.39 % 3-D error and 4.4 deg
+    median orthogonality error instead of ~1.0 % and ~1.9 deg."""
     if not (SHARED_DATA / "vgg-model-house-geometry").is_dir():
         return "### VGG Model House\n\n(skipped: ../shared/data absent)\n"
     house = vgg_house.load_house(SHARED_DATA)
