@@ -50,7 +50,7 @@ def _one(noise_px: float, positions: int, seed: int, **options):
 
 
 def bench_weak(*, noises=(0.1, 0.5, 1.0), position_counts=(3, 5), seeds=(0, 1, 2)) -> str:
-    """Markdown table: median over seeds of each error (a failed run counts as inf)."""
+    """Markdown table: median over seeds of each error (a refused run counts as inf)."""
     rows = ["| noise px | positions | shape err upgrade % | shape err calibrated rig % | "
             "focal err % | centre err px | extrinsic rot err deg | image RMS px |",
             "|---|---|---|---|---|---|---|---|"]
@@ -60,8 +60,8 @@ def bench_weak(*, noises=(0.1, 0.5, 1.0), position_counts=(3, 5), seeds=(0, 1, 2
             for seed in seeds:
                 try:
                     values.append(_one(noise, n, seed))
-                except devernay.DegenerateMotionError:
-                    values.append((np.inf,) * 6)
+                except (devernay.DegenerateMotionError, devernay.ImplausibleUpgradeError):
+                    values.append((np.inf,) * 6)      # refused: counted as a failure
             m = np.median(np.array(values), axis=0)
             rows.append(f"| {noise} | {n} | {100 * m[0]:.2f} | {100 * m[1]:.2f} | "
                         f"{100 * m[2]:.2f} | {m[3]:.2f} | {m[4]:.3f} | {m[5]:.3f} |")
