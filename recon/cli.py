@@ -45,7 +45,8 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rig cameras (names or indices) of the pairs (default: 0 1)")
     parser.add_argument("--calibration", metavar="JSON",
                         help="sparse: rigcal-calibration summary of the rig (rigcal rig); its "
-                             "parameter standard deviations are added to the point covariance")
+                             "parameter covariance (the full matrix; the standard deviations "
+                             "in older files) is added to the point covariance")
     parser.add_argument("--pixel-sigma", type=float, default=0.5,
                         help="pixel noise (px) for the point covariance (default 0.5)")
     parser.add_argument("--max-reprojection-px", type=float, default=None,

@@ -78,6 +78,7 @@ def bench_projection(*, points: int = 1_000_000, seed: int = 1) -> str:
 #: name -> "module:function" returning a markdown string; imported only when run.
 BENCHMARKS: dict[str, str] = {
     "projection": "rigcal.bench:bench_projection",
+    "cli": "rigcal.bench_cli:bench_cli_startup",
     "single": "rigcal.calib.bench_single:bench_single",
     "disks": "rigcal.rig.bench_disks:bench_disks",
     "tags": "rigcal.rig.bench_tags:bench_tags",
