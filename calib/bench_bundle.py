@@ -22,11 +22,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import importlib.machinery
 import importlib.util
+import os
 import time
 from unittest import mock
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -180,13 +182,15 @@ def make_synthetic_rig(*, models: Sequence[str], num_positions: int, seed: int,
 class PeerSolution:
     """A peer's solution of a SyntheticRig problem, in rigcal's conventions.
 
-    intrinsics C arrays (N_c,); cam_from_rig Pose (C); rig_from_target Pose (M); seconds
+    intrinsics C arrays (N_c,); cam_from_rig Pose (C); rig_from_target Pose (M);
+    seconds (wall-clock) and cpu_seconds (process CPU time) of the optimization call
     """
 
     intrinsics: list[np.ndarray]
     cam_from_rig: Pose
     rig_from_target: Pose
     seconds: float
+    cpu_seconds: float = float("nan")
 
 
 def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
@@ -219,18 +223,18 @@ def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
                                  problem.cam_from_rig.t[1:]], -1)
     frames = np.concatenate([rotvec_from_matrix(problem.rig_from_target.R), rig_from_board_t], -1)
     indices = np.stack([pairs[:, 0], pairs[:, 1], pairs[:, 1] - 1], -1).astype(np.int32)
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     mrcal.optimize(intrinsics, extrinsics, frames, None, board, indices, None, None,
                    lensmodels.pop(), imagersizes=np.array([IMAGE_SIZE] * len(problem.models), np.int32),
                    calibration_object_spacing=spacing_m, do_optimize_calobject_warp=False,
                    do_apply_regularization=False,
                    do_apply_outlier_rejection=False)
-    seconds = time.perf_counter() - start
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
     R_frames = matrix_from_rotvec(frames[:, :3])
     cam_R = np.concatenate([np.eye(3)[None], matrix_from_rotvec(extrinsics[:, :3])])
     cam_t = np.concatenate([np.zeros((1, 3)), extrinsics[:, 3:]])
     return PeerSolution(list(intrinsics), Pose(cam_R, cam_t),
-                        Pose(R_frames, frames[:, 3:] + R_frames @ centre), seconds)
+                        Pose(R_frames, frames[:, 3:] + R_frames @ centre), seconds, cpu_seconds)
 
 
 def covariance_monte_carlo(rig: SyntheticRig, *, draws: int, noise_px: float,
@@ -276,6 +280,11 @@ class _OtherNative:
         return self.module.solve(*args[:-1], args[-1].native)
 
 
+@functools.lru_cache(maxsize=None)
+def _other_native(path: str) -> _OtherNative:
+    return _OtherNative(path)  # loaded once: interleaved runs switch builds many times
+
+
 @contextlib.contextmanager
 def native_build(path: str | None):
     """Within: bundle_adjust runs on the _bundle build at `path` (None: the installed one)."""
@@ -283,7 +292,7 @@ def native_build(path: str | None):
         yield
         return
     from rigcal.calib import bundle
-    with mock.patch.object(bundle, "_bundle", _OtherNative(path)):
+    with mock.patch.object(bundle, "_bundle", _other_native(path)):
         yield
 
 
@@ -299,14 +308,58 @@ def ceres_timings(result) -> str:
     return "; ".join(rows)
 
 
-def time_bundle_adjust(rig: SyntheticRig, options: BundleOptions, repeat: int):
-    """(best seconds, median seconds, last result) over `repeat` solves."""
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
+class Timing(NamedTuple):
+    """Best (minimum) wall-clock and CPU seconds over repeats, and the last result."""
+
+    wall: float
+    cpu: float
+    result: object
+
+
+def _timed_solve(rig: SyntheticRig, options: BundleOptions, build: str | None):
+    """(wall seconds, CPU seconds, result) of one bundle_adjust on `build` (None: installed)."""
+    with native_build(build):
+        start, start_cpu = time.perf_counter(), time.process_time()
         result = bundle_adjust(rig.problem, options)
-        times.append(time.perf_counter() - start)
-    return min(times), float(np.median(times)), result
+        return time.perf_counter() - start, time.process_time() - start_cpu, result
+
+
+def time_interleaved(rig: SyntheticRig, options: BundleOptions, repeat: int, *,
+                     baseline: str | None = None, with_mrcal: bool = False) -> dict[str, Timing]:
+    """Best wall/CPU seconds of rigcal ("rigcal"), the baseline build ("baseline", when
+    given) and mrcal.optimize ("mrcal", when asked), run in turn within each of `repeat`
+    rounds so that all three see the same machine load."""
+    runs = {"rigcal": lambda: _timed_solve(rig, options, None)}
+    if baseline:
+        runs["baseline"] = lambda: _timed_solve(rig, options, baseline)
+    if with_mrcal:
+        def run_mrcal():
+            peer = solve_with_mrcal(rig)
+            return peer.seconds, peer.cpu_seconds, peer
+        runs["mrcal"] = run_mrcal
+    samples: dict[str, list] = {name: [] for name in runs}
+    for _ in range(repeat):
+        for name, run in runs.items():
+            samples[name].append(run())
+    return {name: Timing(min(s[0] for s in rows), min(s[1] for s in rows), rows[-1][2])
+            for name, rows in samples.items()}
+
+
+def max_solution_difference(a, b) -> float:
+    """Largest |difference| of the intrinsics and the camera/position translations (m)
+    of two solutions (BundleResult or PeerSolution) of the same problem."""
+    parts = [np.abs(np.asarray(x) - np.asarray(y)).max() for x, y in zip(a.intrinsics, b.intrinsics)]
+    for pose in ("cam_from_rig", "rig_from_target"):
+        parts.append(np.abs(getattr(a, pose).t - getattr(b, pose).t).max())
+        parts.append(np.abs(getattr(a, pose).R - getattr(b, pose).R).max())
+    return float(max(parts))
+
+
+def _print_timing(label: str, timing: Timing, reference: Timing | None) -> None:
+    ratio = "" if reference is None else (
+        f"; {label}/rigcal time: wall {timing.wall / reference.wall:.2f}x, "
+        f"CPU {timing.cpu / reference.cpu:.2f}x")
+    print(f"{label} seconds: best wall {timing.wall:.3f}, best CPU {timing.cpu:.3f}{ratio}")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -339,30 +392,37 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     options = BundleOptions(compute_covariance=args.covariance, num_threads=args.threads,
                             group_views=not args.per_observation)
-    best, median, result = time_bundle_adjust(rig, options, args.repeat)
+    timings = time_interleaved(rig, options, args.repeat, baseline=args.baseline_native,
+                               with_mrcal=args.mrcal)
+    ours = timings["rigcal"]
+    result = ours.result
     print(f"C={args.cameras} M={args.positions} points/position={rig.problem.target_points.shape[0]} "
           f"model={args.model} observations={rig.problem.observations.camera.size} "
           f"free parameters={result.num_free_parameters}")
     print(f"solver={result.linear_solver} iterations={result.iterations} "
           f"termination={result.termination} rms={result.rms_px:.4f} px "
           f"covariance={result.covariance_status}")
-    print(f"bundle_adjust seconds: best {best:.3f}, median {median:.3f} over {args.repeat} runs")
+    print(f"interleaved over {args.repeat} rounds; load average {os.getloadavg()[0]:.2f}")
+    _print_timing("rigcal", ours, None)
     if args.timings:
         print(f"  Ceres: {ceres_timings(result)}")
-    if args.baseline_native:
-        with native_build(args.baseline_native):
-            base_best, base_median, base = time_bundle_adjust(rig, options, args.repeat)
-        print(f"baseline build seconds: best {base_best:.3f}, median {base_median:.3f}; "
-              f"iterations={base.iterations}; this/baseline time ratio {best / base_best:.2f}")
+    if "baseline" in timings:
+        base = timings["baseline"]
+        _print_timing("baseline", base, ours)
+        print(f"  baseline iterations={base.result.iterations}; max |solution difference| "
+              f"{max_solution_difference(result, base.result):.2e}")
         if args.timings:
-            print(f"  Ceres: {ceres_timings(base)}")
-    if args.mrcal:
-        peer = min((solve_with_mrcal(rig) for _ in range(args.repeat)), key=lambda p: p.seconds)
-        difference = max(np.abs(a - b).max() for a, b in zip(peer.intrinsics, result.intrinsics))
-        print(f"mrcal.optimize seconds: best {peer.seconds:.3f}; rigcal/mrcal time ratio "
-              f"{best / peer.seconds:.2f}; max |intrinsics difference| {difference:.2e}")
-        if args.baseline_native:
-            print(f"baseline/mrcal time ratio {base_best / peer.seconds:.2f}")
+            print(f"  Ceres: {ceres_timings(base.result)}")
+    if "mrcal" in timings:
+        peer = timings["mrcal"]
+        _print_timing("mrcal", peer, ours)
+        difference = max(np.abs(a - b).max() for a, b in zip(peer.result.intrinsics, result.intrinsics))
+        print(f"  max |intrinsics difference| rigcal vs mrcal {difference:.2e}")
+        if "baseline" in timings:
+            base = timings["baseline"]
+            print(f"  mrcal/baseline time: wall {peer.wall / base.wall:.2f}x, "
+                  f"CPU {peer.cpu / base.cpu:.2f}x")
+
 
 if __name__ == "__main__":
     main()

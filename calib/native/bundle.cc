@@ -30,9 +30,13 @@
 // A view block of many points is compressed to N + 15 rows with the same
 // normal equations (CompressedViewCost).
 // Jacobians are analytic (the chain rule below), not autodiff over the whole
-// chain: the poses' rotation matrices are formed once per block, only
-// d pixel / d (x_cam, intrinsics) goes through a ceres::Jet (the model's
-// templated Project), and d x_cam / d (q, t) is written out.  The autodiff
+// chain: the poses' rotation matrices are formed once per block,
+// d x_cam / d (q, t) is written out, and d pixel / d (x_cam, intrinsics) is
+// projection.h's ProjectWithJacobians, the same compile-time dispatch as
+// rigcal.calib.project with gradients: models "pinhole after a normalized-plane
+// distortion" by the chain rule through the normalized plane with the model's
+// analytic DistortionJacobians (OpenCV) or a Jet over (x, y, coefficients)
+// (CamCal), any other model by a Jet over (x_cam, intrinsics).  The autodiff
 // functor (ReprojectionError) is kept as the reference the tests compare to.
 //
 // Safety (Ceres CHECKs this usage can reach, and why they cannot fire):
@@ -64,6 +68,7 @@
 #include <vector>
 
 #include "models.h"
+#include "projection.h"
 
 namespace py = pybind11;
 using Array = py::array_t<double, py::array::c_style | py::array::forcecast>;
@@ -175,61 +180,10 @@ void PoseJacobianRows(const double* A, const double* D, double* out) {
   }
 }
 
-// pixel = Model::Project(K, x_cam) with d pixel / d x_cam (2x3) and
-// d pixel / d K (2xN), row major.  Generic models: one Jet over (x_cam, K).
-// Models "pinhole after a normalized-plane distortion" (CamCal §2.4, OpenCV):
-// the Jet runs through the distortion only, over (x, y, distortion
-// coefficients), and the rest is written out:
-//   x = X/Z, y = Y/Z,  u = fx xd + cx,  v = fy yd + cy,
-//   d(x, y)/d x_cam = [[1/Z, 0, -x/Z], [0, 1/Z, -y/Z]],
-//   d(u, v)/d(fx, fy, cx, cy) = [[xd, 0, 1, 0], [0, yd, 0, 1]].
-// For opencv5 that is a Jet of 7 instead of 12 derivatives and no Jet division
-// in the perspective division.
-template <class Model>
-bool ProjectWithDerivatives(const double* K, const double* x_cam, double* pixel,
-                            double* dpixel_dx, double* dpixel_dK) {
-  constexpr int kN = Model::kNumParams;
-  if constexpr (std::is_base_of_v<detail::NormalizedDistortionModel<Model>, Model>) {
-    constexpr int kD = kN - 4;
-    using Jet = ceres::Jet<double, 2 + kD>;
-    if (!(x_cam[2] > 0.0)) return false;
-    const double x = x_cam[0] / x_cam[2], y = x_cam[1] / x_cam[2], inv_z = 1.0 / x_cam[2];
-    Jet d[kD], xd, yd;
-    for (int i = 0; i < kD; ++i) d[i] = Jet(K[4 + i], 2 + i);
-    Model::Distort(d, Jet(x, 0), Jet(y, 1), &xd, &yd);
-    pixel[0] = K[0] * xd.a + K[2];
-    pixel[1] = K[1] * yd.a + K[3];
-    const double fx = K[0], fy = K[1];
-    const double du_dxy[2] = {fx * xd.v[0] * inv_z, fx * xd.v[1] * inv_z};
-    const double dv_dxy[2] = {fy * yd.v[0] * inv_z, fy * yd.v[1] * inv_z};
-    dpixel_dx[0] = du_dxy[0], dpixel_dx[1] = du_dxy[1];
-    dpixel_dx[2] = -(du_dxy[0] * x + du_dxy[1] * y);
-    dpixel_dx[3] = dv_dxy[0], dpixel_dx[4] = dv_dxy[1];
-    dpixel_dx[5] = -(dv_dxy[0] * x + dv_dxy[1] * y);
-    double* du = dpixel_dK;
-    double* dv = dpixel_dK + kN;
-    du[0] = xd.a, du[1] = 0.0, du[2] = 1.0, du[3] = 0.0;
-    dv[0] = 0.0, dv[1] = yd.a, dv[2] = 0.0, dv[3] = 1.0;
-    for (int i = 0; i < kD; ++i) du[4 + i] = fx * xd.v[2 + i], dv[4 + i] = fy * yd.v[2 + i];
-  } else {
-    using Jet = ceres::Jet<double, 3 + kN>;  // derivatives wrt x_cam (3), intrinsics (N)
-    Jet params[kN], point[3], projected[2];
-    for (int i = 0; i < kN; ++i) params[i] = Jet(K[i], 3 + i);
-    for (int i = 0; i < 3; ++i) point[i] = Jet(x_cam[i], i);
-    if (!Model::Project(params, point, projected)) return false;
-    for (int r = 0; r < 2; ++r) {
-      pixel[r] = projected[r].a;
-      for (int i = 0; i < 3; ++i) dpixel_dx[3 * r + i] = projected[r].v[i];
-      for (int i = 0; i < kN; ++i) dpixel_dK[kN * r + i] = projected[r].v[3 + i];
-    }
-  }
-  return true;
-}
-
 // Personnaz eq. (5) for the observations of one view (camera c, position j),
 // residuals (2 P,) = sqrt(w_k) (x^_k - x_k), with analytic Jacobians:
 //   x_rig = R_j X + t_j,  x_cam = R_c x_rig + t_c,  x^ = Model::Project(K, x_cam),
-//   d r / d K       = sqrt(w) d x^ / d K         (ProjectWithDerivatives)
+//   d r / d K       = sqrt(w) d x^ / d K         (ProjectWithJacobians, projection.h)
 //   d r / d (q_c, t_c) = A [D(q_c, x_rig), I],     A = sqrt(w) d x^ / d x_cam
 //   d r / d (q_j, t_j) = A R_c [D(q_j, X), I].
 template <class Model>
@@ -302,7 +256,7 @@ class ViewReprojectionCost final : public ceres::CostFunction {
                           const double* X, const double* x_rig, const double* x_cam,
                           double* residuals, double** jacobians) const {
     double pixel[2], dpixel_dx[6], dpixel_dK[2 * kN];
-    if (!ProjectWithDerivatives<Model>(intrinsics, x_cam, pixel, dpixel_dx, dpixel_dK))
+    if (!ProjectWithJacobians<Model>(intrinsics, x_cam, pixel, dpixel_dx, dpixel_dK))
       return false;
     const double s = sqrt_weights_[k];
     double A[6];  // sqrt(w) d x^ / d x_cam, 2x3
@@ -385,64 +339,79 @@ class CompressedViewCost final : public ceres::CostFunction {
                 double** jacobians) const override {
     const int rows = view_->num_residuals();
     const int num_blocks = view_->warped() ? 4 : 3, columns = Columns();
-    RowMajorMatrix A;  // [J r] of the requested blocks, filled row by row
-    std::vector<double> r(rows), J0(rows * kN), J1(rows * kPoseSize), J2(rows * kPoseSize),
-        J3(rows * kWarpSize);
+    const int sizes[4] = {kN, kPoseSize, kPoseSize, kWarpSize};
+    Scratch& scratch = ThreadScratch();
+    scratch.r.resize(rows);
     bool any_jacobian = false;
-    for (int b = 0; jacobians != nullptr && b < num_blocks; ++b)
-      any_jacobian = any_jacobian || jacobians[b] != nullptr;
-    double* view_jacobians[4] = {
-        jacobians && jacobians[0] ? J0.data() : nullptr, jacobians && jacobians[1] ? J1.data() : nullptr,
-        jacobians && jacobians[2] ? J2.data() : nullptr,
-        num_blocks == 4 && jacobians && jacobians[3] ? J3.data() : nullptr};
-    if (!view_->Evaluate(parameters, r.data(), any_jacobian ? view_jacobians : nullptr))
+    double* view_jacobians[4] = {nullptr, nullptr, nullptr, nullptr};
+    for (int b = 0; jacobians != nullptr && b < num_blocks; ++b) {
+      if (!jacobians[b]) continue;
+      any_jacobian = true;
+      scratch.J[b].resize(static_cast<size_t>(rows) * sizes[b]);
+      view_jacobians[b] = scratch.J[b].data();
+    }
+    if (!view_->Evaluate(parameters, scratch.r.data(), any_jacobian ? view_jacobians : nullptr))
       return false;
     if (!any_jacobian) {
       std::fill(residuals, residuals + columns, 0.0);
-      residuals[columns] = Eigen::Map<const Eigen::VectorXd>(r.data(), rows).norm();
+      residuals[columns] = Eigen::Map<const Eigen::VectorXd>(scratch.r.data(), rows).norm();
       return true;
     }
     // Only the blocks Ceres asks for enter the QR (a constant camera pose — the
     // reference camera, or a single-camera bundle — drops 7 of its kCols columns;
     // the QR costs ~2 rows x columns^2): R^T R is A^T A restricted to them.
-    const int sizes[4] = {kN, kPoseSize, kPoseSize, kWarpSize};
-    const double* blocks[4] = {J0.data(), J1.data(), J2.data(), J3.data()};
     int offsets[4], cols = 0;
     for (int b = 0; b < num_blocks; ++b) {
       offsets[b] = cols;
       if (jacobians[b]) cols += sizes[b];
     }
-    A.resize(rows, cols + 1);
-    for (int i = 0; i < rows; ++i) {
-      for (int b = 0; b < num_blocks; ++b)
-        if (jacobians[b]) std::copy_n(blocks[b] + i * sizes[b], sizes[b], &A(i, offsets[b]));
-      A(i, cols) = r[i];
+    // A = [J r] (rows x (cols + 1)), column major as the QR works on columns.
+    scratch.A.resize(static_cast<size_t>(rows) * (cols + 1));
+    Eigen::Map<ColMajorMatrix> A(scratch.A.data(), rows, cols + 1);
+    for (int b = 0; b < num_blocks; ++b) {
+      if (!jacobians[b]) continue;
+      const Eigen::Map<const RowMajorMatrix> J(scratch.J[b].data(), rows, sizes[b]);
+      A.middleCols(offsets[b], sizes[b]) = J;
     }
-    const Eigen::MatrixXd R = SquareRootFactor(A);  // (cols + 1) x (cols + 1)
+    A.col(cols) = Eigen::Map<const Eigen::VectorXd>(scratch.r.data(), rows);
+    SquareRootFactorInPlace(A);  // A's upper (cols + 1) x (cols + 1) triangle is R
     for (int i = 0; i <= columns; ++i) {  // rows past cols + 1 are zero
       const bool inside = i <= cols;
-      residuals[i] = inside ? R(i, cols) : 0.0;
+      residuals[i] = inside ? A(i, cols) : 0.0;
       for (int b = 0; b < num_blocks; ++b) {
         if (!jacobians[b]) continue;
         double* row = jacobians[b] + i * sizes[b];
-        if (inside)
-          for (int k = 0; k < sizes[b]; ++k) row[k] = R(i, offsets[b] + k);
-        else
-          std::fill(row, row + sizes[b], 0.0);
+        for (int k = 0; k < sizes[b]; ++k) {
+          const int column = offsets[b] + k;
+          row[k] = inside && column >= i ? A(i, column) : 0.0;  // R is upper triangular
+        }
       }
     }
     return true;
   }
 
  private:
-  // R of the Householder QR of A (A = Q R): backward stable, unlike a
+  using ColMajorMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
+
+  // Per-thread buffers reused across evaluations (Ceres evaluates residual
+  // blocks from num_threads threads; views differ in size, and a std::vector
+  // keeps its capacity): once warm, an evaluation allocates only the QR's two
+  // column-sized vectors instead of six row-sized buffers and two matrices.
+  struct Scratch {
+    std::vector<double> r, J[4], A;
+  };
+  static Scratch& ThreadScratch() {
+    thread_local Scratch scratch;
+    return scratch;
+  }
+
+  // R of the Householder QR of A (A = Q R), computed in A's own storage
+  // (Eigen's in-place decomposition through Ref): backward stable, unlike a
   // factorization of A^T A, whose squared condition number leaves errors in
   // J~^T r~ that do not cancel at the minimum (measured: rejected steps).
-  static Eigen::MatrixXd SquareRootFactor(const RowMajorMatrix& A) {
-    const Eigen::HouseholderQR<Eigen::MatrixXd> qr(A);
-    Eigen::MatrixXd R = qr.matrixQR().topRows(A.cols());
-    R.triangularView<Eigen::StrictlyLower>().setZero();
-    return R;
+  // Below the diagonal A then holds the Householder vectors, not zeros.
+  static void SquareRootFactorInPlace(Eigen::Map<ColMajorMatrix>& A) {
+    const Eigen::HouseholderQR<Eigen::Ref<ColMajorMatrix>> qr(A);
   }
 
   std::unique_ptr<ViewReprojectionCost<Model>> view_;
