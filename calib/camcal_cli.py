@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rigcal.calib.bundle import TARGET_WARP_NAMES
 from rigcal.calib.camera import CameraRig, default_provenance, write_rig
 from rigcal.calib.models import models
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
@@ -172,8 +173,23 @@ def _summary(result: SingleCalibration) -> str:
     for name, value, std in zip(model_info(result.model).param_names, result.params,
                                 result.params_std):
         lines.append(f"  {name:8s} {value: .6g}  +- {std:.3g}")
+    if result.target_warp is not None:
+        lines.append("  target deflection: " + ", ".join(
+            f"{name} {1e3 * v:.3f} +- {1e3 * s:.3f} mm"
+            for name, v, s in zip(TARGET_WARP_NAMES, result.target_warp, result.target_warp_std)))
     lines += [f"warning: {w}" for w in result.warnings]
     return "\n".join(lines)
+
+
+def target_warp_document(result: SingleCalibration) -> dict | None:
+    """The target's estimated deflection (--estimate-target-shape) for the camera file's
+    provenance (the intrinsics hold for that target shape); None when not estimated."""
+    if result.target_warp is None:
+        return None
+    return {"names": list(TARGET_WARP_NAMES), "values": [float(v) for v in result.target_warp],
+            "std": [float(v) if np.isfinite(v) else None for v in result.target_warp_std],
+            "units": "m: deflection at the target's centre along its normal "
+                     "(calib.bundle.target_warp_basis)"}
 
 
 # ------------------------------------------------------------------ rigcal camcal --
@@ -286,7 +302,9 @@ def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, sp
     uncertainty tools (mrcal.projection_uncertainty, mrcal-show-projection-uncertainty)
     accept it: the solution is rigcal's, the problem is stated in mrcal's terms (board
     poses = frames_rt_toref, camera 0 at the reference, plain least squares: no
-    regularization, outlier rejection or board warp)."""
+    regularization or outlier rejection).  With result.target_warp the board's warp is
+    mrcal's calobject_warp (the same definition on mrcal's board: deflection at the
+    centre along +z, edges fixed) and optimized; without, the board is flat."""
     import mrcal
     from rigcal.calib import poses
     from rigcal.calib.models import model_info
@@ -304,9 +322,11 @@ def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, sp
         observations_point=None, indices_point_camintrinsics_camextrinsics=None,
         lensmodel=model_info(result.model).mrcal_lensmodel,
         imagersizes=np.array([result.image_size], np.int32),
-        calibration_object_spacing=spacing, calobject_warp=None,
+        calibration_object_spacing=spacing,
+        calobject_warp=None if result.target_warp is None else np.array(result.target_warp),
         do_optimize_intrinsics_core=True, do_optimize_intrinsics_distortions=True,
-        do_optimize_extrinsics=True, do_optimize_frames=True, do_optimize_calobject_warp=False,
+        do_optimize_extrinsics=True, do_optimize_frames=True,
+        do_optimize_calobject_warp=result.target_warp is not None,
         do_apply_regularization=False, do_apply_outlier_rejection=False)
     return mrcal.cameramodel(optimization_inputs=inputs, icam_intrinsics=0)
 
@@ -354,6 +374,9 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--outlier-threshold", type=float, default=None,
                         help="reject observations beyond this error (px, or m for --error "
                         "object) and re-solve")
+    parser.add_argument("--estimate-target-shape", action="store_true",
+                        help="also estimate the planar target's deflection (kx, ky at its "
+                        "centre, m; mrcal's calobject_warp), reported with its std")
     parser.add_argument("--out", default=".", help="output folder (default .)")
     parser.add_argument("--name", default="camera", help="camera name (default camera)")
 
@@ -383,16 +406,19 @@ def _run_calibrate(args: argparse.Namespace) -> int:
               + ", ".join(n for n, u in zip(names, usable) if not u))
     options = SingleOptions(error_space=args.error, correspondence=args.correspondence,
                             fixed_centre=args.fixed_centre,
-                            outlier_threshold=args.outlier_threshold)
+                            outlier_threshold=args.outlier_threshold,
+                            estimate_target_shape=args.estimate_target_shape)
     result = calibrate_single(points, pixels[usable], model=args.model, image_size=size,
                               circles=circles, options=options)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rig = CameraRig((result.camera(name=args.name),),
-                    default_provenance(options={"model": args.model, "error": args.error,
-                                                "fixed_centre": args.fixed_centre,
-                                                "correspondence": args.correspondence,
-                                                "views": int(usable.sum())}))
+    provenance = default_provenance(options={
+        "model": args.model, "error": args.error, "fixed_centre": args.fixed_centre,
+        "correspondence": args.correspondence, "views": int(usable.sum()),
+        "estimate_target_shape": args.estimate_target_shape})
+    if result.target_warp is not None:
+        provenance["target_warp"] = target_warp_document(result)
+    rig = CameraRig((result.camera(name=args.name),), provenance)
     write_rig(out / f"{args.name}.json", rig)
     mrcal_path = _write_mrcal_model(result, rig, pixels[usable], args, out)
     print(_summary(result))

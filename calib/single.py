@@ -38,7 +38,7 @@ import scipy.sparse
 
 from rigcal.calib import poses
 from rigcal.calib.bundle import (LOSSES, BundleOptions, BundleProblem, BundleResult,
-                                 Observations, bundle_adjust)
+                                 Observations, bundle_adjust, target_warp_basis, warped_points)
 from rigcal.calib.camera import Camera
 from rigcal.calib.linear import LinearCalibration, dlt, homography, toscani, zhang
 from rigcal.calib.models import model_info, project, unproject
@@ -104,6 +104,9 @@ class SingleOptions:
                          re-solve, until none does; None: never
     compute_covariance   parameter covariance and standard deviations
     ellipse_rounds       bias-removal rounds for "ellipse" (each a full re-solve)
+    estimate_target_shape  also estimate a planar target's deflection (calib.bundle.
+                         target_warp_basis: kx, ky at the centre along the normal, m),
+                         as mrcal's calobject_warp; error space "pixel" only
     """
 
     error_space: str = "pixel"
@@ -115,6 +118,7 @@ class SingleOptions:
     outlier_threshold: float | None = None
     compute_covariance: bool = True
     ellipse_rounds: int = 3
+    estimate_target_shape: bool = False
 
     def __post_init__(self):
         if self.error_space not in ERROR_SPACES:
@@ -133,6 +137,12 @@ class SingleOptions:
                              source="options.outlier_threshold")
         if not (isinstance(self.ellipse_rounds, int) and self.ellipse_rounds >= 1):
             raise InputError("must be an integer >= 1", source="options.ellipse_rounds")
+        if not isinstance(self.estimate_target_shape, bool):
+            raise InputError("must be True or False", source="options.estimate_target_shape")
+        if self.estimate_target_shape and self.error_space != "pixel":
+            raise InputError("the target's shape is estimated in the pixel error space only "
+                             f"(got error_space {self.error_space!r})",
+                             source="options.estimate_target_shape")
 
     @classmethod
     def from_camcal(cls, mode: int, **overrides) -> tuple[str, "SingleOptions"]:
@@ -160,6 +170,10 @@ class SingleCalibration:
     linear: the linear start (Toscani for 3-D targets), None otherwise
     options: the SingleOptions used; reduced: a documented reduced model (one planar view)
     warnings: messages for the user
+    target_warp (2,) the target's estimated deflection kx, ky (m; calib.bundle.
+    target_warp_basis), None unless options.estimate_target_shape; target_warp_std (2,)
+    its std (NaN when the covariance is not computed), None likewise.  residuals_px are
+    those of the warped target.
     """
 
     model: str
@@ -178,6 +192,8 @@ class SingleCalibration:
     options: SingleOptions
     reduced: bool
     warnings: tuple[str, ...]
+    target_warp: np.ndarray | None = None
+    target_warp_std: np.ndarray | None = None
 
     def camera(self, *, name: str = "camera", view: int | None = None) -> Camera:
         """The calibrated camera; with `view`, cam_from_rig = that view's cam_from_target
@@ -303,7 +319,8 @@ def _start_planar(points, pixels, model, image_size, fixed_centre) -> _Start:
 
 class _Solved(NamedTuple):
     """One solve: params (N,), R (V, 3, 3), t (V, 3), std (N,), covariance (N, N) | None,
-    outliers (K,) over the observations, rms_object_m, warnings."""
+    outliers (K,) over the observations, rms_object_m, warnings; target_warp (2,) and
+    target_warp_std (2,) when the target's shape is estimated, else None."""
 
     params: np.ndarray
     R: np.ndarray
@@ -313,6 +330,16 @@ class _Solved(NamedTuple):
     outliers: np.ndarray
     rms_object_m: float
     warnings: tuple[str, ...]
+    target_warp: np.ndarray | None = None
+    target_warp_std: np.ndarray | None = None
+
+
+class _TargetShape(NamedTuple):
+    """The target's warp to estimate: basis (P, 3, 2) (calib.bundle.target_warp_basis)
+    and the start warp (2,)."""
+
+    basis: np.ndarray
+    warp: np.ndarray
 
 
 def _intrinsics_covariance(result: BundleResult, names: Sequence[str]) -> np.ndarray | None:
@@ -327,10 +354,12 @@ def _intrinsics_covariance(result: BundleResult, names: Sequence[str]) -> np.nda
 
 
 def _solve_pixel(model, start_params, R, t, points, observed, view, point, fixed, options,
-                 ) -> _Solved:
+                 shape: _TargetShape | None = None) -> _Solved:
     problem = BundleProblem([model], [start_params], poses.Pose(np.eye(3)[None], np.zeros((1, 3))),
                             poses.Pose(R, t), points,
-                            Observations(np.zeros_like(view), view, point, observed))
+                            Observations(np.zeros_like(view), view, point, observed),
+                            target_warp_basis=None if shape is None else shape.basis,
+                            target_warp=None if shape is None else shape.warp)
     result = bundle_adjust(problem, BundleOptions(
         vary_extrinsics=False, fixed_intrinsics=list(fixed) or None, loss=options.loss,
         loss_scale_px=options.loss_scale, outlier_threshold_px=options.outlier_threshold,
@@ -343,7 +372,7 @@ def _solve_pixel(model, start_params, R, t, points, observed, view, point, fixed
         warnings.append(f"the refinement did not converge ({result.termination})")
     return _Solved(result.intrinsics[0], result.rig_from_target.R, result.rig_from_target.t,
                    result.intrinsics_std[0], covariance, result.outliers, np.nan,
-                   tuple(warnings))
+                   tuple(warnings), result.target_warp, result.target_warp_std)
 
 
 # ----------------------------------------------------------------- object-space solve --
@@ -421,7 +450,8 @@ def _covariance_from_jacobian(jacobian, residuals, packing: _Packing, num_inlier
 
 
 def _solve_object(model, start_params, R, t, points, observed, view, point, fixed_mask,
-                  options: SingleOptions) -> _Solved:
+                  options: SingleOptions, shape: None = None) -> _Solved:
+    # shape: always None (SingleOptions refuses estimate_target_shape in object space)
     packing = _Packing(start_params, ~fixed_mask, len(R))
     inlier = np.ones(len(view), bool)
     warnings: list[str] = []
@@ -502,6 +532,8 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     model: a registered model; image_size (width, height);
     circles: targets.spec.Circles of the P disks (needed for correspondence "ellipse").
     A 3-D target may be seen once; a planar one needs >= 2 views (3 with skew).
+    options.estimate_target_shape: the target (planar) is X_i + B_i k with k its
+    deflection (calib.bundle.target_warp_basis), estimated with the camera.
     Returns SingleCalibration; InputError for bad or insufficient input.
     """
     info = model_info(model)
@@ -520,6 +552,7 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     fixed = _fixed_mask(model, options)
     start_of = _start_3d if spans_3d(points[seen.any(axis=0)]) else _start_planar
     start = start_of(points, pixels, model, image_size, options.fixed_centre)
+    shape = _target_shape(points, options)
     view, point = np.nonzero(seen)
     measured = pixels[view, point]
     solve = _solve_pixel if options.error_space == "pixel" else _solve_object
@@ -532,15 +565,29 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
         fixed_arg = ([n for n, f in zip(info.param_names, fixed) if f]
                      if solve is _solve_pixel else fixed)
         solved = solve(model, params, R, t, points, measured - bias, view, point, fixed_arg,
-                       options)
+                       options, shape)
         params, R, t = solved.params, solved.R, solved.t
+        if shape is not None:  # the next ellipse round starts from this warp
+            shape = shape._replace(warp=solved.target_warp)
     return _result(model, image_size, points, pixels, measured - bias, view, point, solved,
-                   start.linear, options)
+                   start.linear, options, None if shape is None else shape.basis)
+
+
+def _target_shape(points: np.ndarray, options: SingleOptions) -> _TargetShape | None:
+    """The warp to estimate (options.estimate_target_shape), from a flat start; None without."""
+    if not options.estimate_target_shape:
+        return None
+    if spans_3d(points):
+        raise InputError("the target's shape (a deflection of a plane) needs a planar "
+                         "target; these points are 3-D", source="options.estimate_target_shape")
+    basis = target_warp_basis(points)
+    return _TargetShape(basis, np.zeros(basis.shape[-1]))
 
 
 def _result(model, image_size, points, pixels, observed, view, point, solved: _Solved, linear,
-            options) -> SingleCalibration:
+            options, warp_basis: np.ndarray | None = None) -> SingleCalibration:
     residuals = np.full(pixels.shape, np.nan)
+    points = warped_points(points, warp_basis, solved.target_warp)
     in_cam = np.einsum("kij,kj->ki", solved.R[view], points[point]) + solved.t[view]
     residuals[view, point] = project(in_cam, model, solved.params) - observed
     outliers = np.zeros(pixels.shape[:2], bool)
@@ -549,7 +596,8 @@ def _result(model, image_size, points, pixels, observed, view, point, solved: _S
     return SingleCalibration(
         model, solved.params, image_size, solved.R, solved.t, solved.std, solved.covariance,
         float(np.sqrt(np.nanmean(squared))), np.sqrt(np.nanmean(squared, axis=1)), residuals,
-        solved.rms_object_m, outliers, linear, options, False, solved.warnings)
+        solved.rms_object_m, outliers, linear, options, False, solved.warnings,
+        solved.target_warp, solved.target_warp_std)
 
 
 # --------------------------------------------------------------------- per view --
