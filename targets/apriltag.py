@@ -31,8 +31,9 @@ import numpy as np
 
 from rigcal.targets import _apriltag
 
-# 2: grid completion; 3: blurred-step edge fits, staged passes (cached detections are redone)
-DETECTOR_VERSION = "3"
+# 2: grid completion; 3: blurred-step edge fits, staged passes; 4: Gaussian pixel model
+# above 0.5 px blur, coarse first-iteration stop (cached detections are redone)
+DETECTOR_VERSION = "4"
 
 
 @dataclasses.dataclass(frozen=True)

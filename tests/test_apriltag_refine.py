@@ -90,7 +90,7 @@ def test_sharp_edges_have_no_phase_bias(rng, angle, centre):
 
 # Blurred edges: the fitted sigma is the optical blur (the pixel footprint is modelled apart);
 # tolerance 0.1 px (the 16x16 supersampled pixel and 8-bit quantisation), corners 0.01 px.
-@pytest.mark.parametrize("blur", [0.7, 1.5, 2.5])
+@pytest.mark.parametrize("blur", [0.4, 0.55, 0.7, 1.5, 2.5])   # both sides of the box/Gaussian switch (0.5)
 def test_blur_is_recovered_and_corners_stay_unbiased(rng, blur):
     quad = tag_quad(side=44.0, angle_deg=7.0, centre=(47.6, 48.3))
     image = square_image(quad, blur_px=blur, noise=0.0, rng=rng)

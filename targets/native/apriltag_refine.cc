@@ -35,7 +35,13 @@ constexpr double kMinSigmaPx = 0.1;   // blur beyond the pixel footprint
 constexpr double kMaxSigmaBandFraction = 1.0;
 constexpr double kMinMaxSigmaPx = 2.0;
 constexpr int kMaxLmIterations = 15;
-constexpr double kConvergedPx = 1e-3;   // line change (px at the side's ends), far below noise
+// LM stops when the line moves by less than this at the side's ends (px): far below the
+// noise in the final fit; coarse in the fits whose line only places the next band (the
+// first iteration).  (The unweighted fit that gives the Huber weights must converge: weights
+// from a coarse line moved sharp near-axis-aligned corners by 0.016 px in
+// tests/test_apriltag_refine.py.)
+constexpr double kConvergedPx = 1e-3;
+constexpr double kCoarseConvergedPx = 0.02;
 constexpr int kMinBandPixels = 12;
 
 struct Sample {
@@ -124,7 +130,26 @@ double NormalPdfCdf(double z, double* cdf) {
 struct PixelStep {
   double value, d_dist, d_sigma;
 };
+// Once the blur dominates the pixel's box footprint, the box (variance (nx^2 + ny^2) / 12 =
+// 1/12 px^2 across any edge) is folded into one Gaussian of variance sigma^2 + 1/12: one exp
+// instead of four.  Both models are even in d, so their mismatch (at most 2.1e-3 of the
+// contrast at sigma = 0.5, 4e-4 at 0.8, 4e-5 at 1.5, over all edge angles) shifts no edge
+// to first order; measured in
+// tests/test_apriltag_refine.py (test_blur_is_recovered_and_corners_stay_unbiased, 0.4..2.5 px).
+constexpr double kGaussianModelMinSigmaPx = 0.5;
+constexpr double kBoxVariancePx2 = 1.0 / 12.0;
+PixelStep GaussianPixelFraction(double d, double sigma) {
+  const double s2 = sigma * sigma + kBoxVariancePx2, s = std::sqrt(s2);
+  const double z = d / s;
+  if (z >= 8.0) return {1.0, 0.0, 0.0};
+  if (z <= -8.0) return {0.0, 0.0, 0.0};
+  double cdf;
+  const double pdf = NormalPdfCdf(z, &cdf);
+  // dz/dsigma = -z sigma / s^2
+  return {cdf, pdf / s, -pdf * z * sigma / s2};
+}
 PixelStep PixelFraction(double d, double sigma, double nx, double ny) {
+  if (sigma >= kGaussianModelMinSigmaPx) return GaussianPixelFraction(d, sigma);
   double a = std::abs(nx), c = std::abs(ny);
   if (a < c) std::swap(a, c);
   // Beyond 7 sigmas past the footprint the fraction is 0 or 1 to 1e-12: skip the erfc's.
@@ -228,12 +253,14 @@ std::vector<double> HuberWeights(const std::vector<Sample>& s, const double p[kP
 
 // Levenberg-Marquardt on the weighted residuals, from p (updated); returns the cost.
 double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
-                double p[kParams], double cx, double cy, double length, double max_sigma);
+                double p[kParams], double cx, double cy, double length, double max_sigma,
+                double converged_px);
 
 // robust: a second, Huber-weighted fit from the first (used in the last iteration only).
 // previous: this side's fit in the previous iteration (its levels and blur start this one).
+// converged_px: LM's stopping step (kConvergedPx or kCoarseConvergedPx).
 EdgeFit FitEdge(const std::vector<Sample>& s, const double a[2], const double b[2],
-               double max_sigma, bool robust, const EdgeFit& previous) {
+               double max_sigma, bool robust, double converged_px, const EdgeFit& previous) {
   EdgeFit fit;
   if (static_cast<int>(s.size()) < kMinBandPixels) return fit;
   fit.cx = 0.5 * (a[0] + b[0]);
@@ -246,10 +273,10 @@ EdgeFit FitEdge(const std::vector<Sample>& s, const double a[2], const double b[
                        values[values.size() / 10], values[values.size() * 9 / 10], 1.0};
   if (previous.ok) p[2] = previous.black, p[3] = previous.white, p[4] = std::min(previous.sigma, max_sigma);
   std::vector<double> weight(s.size(), 1.0);
-  double cost = Minimize(s, weight, p, fit.cx, fit.cy, length, max_sigma);
+  double cost = Minimize(s, weight, p, fit.cx, fit.cy, length, max_sigma, converged_px);
   if (robust) {
     weight = HuberWeights(s, p, fit.cx, fit.cy);
-    cost = Minimize(s, weight, p, fit.cx, fit.cy, length, max_sigma);
+    cost = Minimize(s, weight, p, fit.cx, fit.cy, length, max_sigma, converged_px);
   }
   fit.phi = p[0], fit.rho = p[1], fit.black = p[2], fit.white = p[3], fit.sigma = p[4];
   double wsum = 0;
@@ -260,7 +287,8 @@ EdgeFit FitEdge(const std::vector<Sample>& s, const double a[2], const double b[
 }
 
 double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
-                double p[kParams], double cx, double cy, double length, double max_sigma) {
+                double p[kParams], double cx, double cy, double length, double max_sigma,
+                double converged_px) {
   std::vector<std::array<double, kParams>> J(s.size()), trial_J(s.size());
   std::vector<double> r(s.size()), trial_r(s.size());
   double lambda = 1e-3;
@@ -284,8 +312,8 @@ double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
         lambda *= 10;
         continue;
       }
-      // The line moves by < kConvergedPx at the side's ends: converged, no more evaluations.
-      if (std::abs(step[1]) + 0.5 * std::abs(step[0]) * length < kConvergedPx) return cost;
+      // The line moves by < converged_px at the side's ends: converged, no more evaluations.
+      if (std::abs(step[1]) + 0.5 * std::abs(step[0]) * length < converged_px) return cost;
       double trial[kParams];
       for (int j = 0; j < kParams; ++j) trial[j] = p[j] + step[j];
       trial[4] = std::clamp(trial[4], kMinSigmaPx, max_sigma);
@@ -335,8 +363,12 @@ TagRefinement RefineTag(const Image& im, const double in[4][2], const BandGeomet
       const BandGeometry& band = iter == 0 ? first[k] : later[k];
       const double max_sigma =
           std::max(kMinMaxSigmaPx, kMaxSigmaBandFraction * (band.inner + band.outer));
-      const EdgeFit fit = FitEdge(BandSamples(im, a, b, band), a, b, max_sigma,
-                                  iter == iterations - 1, previous[k]);
+      // Only the last iteration's lines are returned: the earlier ones, which only place the
+      // next band, stop coarsely.  (Fitting them to every other pixel lost 0.006 px RMS at
+      // 60 deg in rig/bench_tags.py: the next band's placement matters there.)
+      const bool last = iter == iterations - 1;
+      const EdgeFit fit = FitEdge(BandSamples(im, a, b, band), a, b, max_sigma, last,
+                                  last ? kConvergedPx : kCoarseConvergedPx, previous[k]);
       fits[k] = fit;
       if (!fit.ok) return out;
       lines[k] = Line(fit);
