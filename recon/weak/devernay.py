@@ -52,7 +52,10 @@ NUM_D_PARAMS = 6
 #: taken as unobserved.  An exact symmetry of the problem (the absolute-conic family
 #: with parallel axes) gives ~1e-8 without noise and 3e-6-4e-6 at 0.3 px (the
 #: noise lets the free motions leave the parallel-axes family slightly); determined
-#: problems stay above 1.6e-4 (tests' seeds at 0.3 px, bench_weak at 1 px).
+#: problems give 1.6e-4 at 0.3 px and above 3e-5 on every 0.5 px, 4-position seed
+#: 0-49 of bench_weak.failure_rate; bench_weak's 1 px, 5-position seeds 0-1 give
+#: 2.8e-5 and 1.1e-5 and are refused here: with 7e-6 they were returned wrong (focal
+#: 78 % off) or refused as implausible, so refusing them is the honest answer.
 _UNOBSERVED = 3e-5
 #: The zero-skew rows fix the weakest direction when their relative derivative along it
 #: exceeds this (a direction they do not see gives ~0).
