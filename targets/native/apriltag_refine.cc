@@ -133,23 +133,12 @@ struct PixelStep {
 // Once the blur dominates the pixel's box footprint, the box (variance (nx^2 + ny^2) / 12 =
 // 1/12 px^2 across any edge) is folded into one Gaussian of variance sigma^2 + 1/12: one exp
 // instead of four.  Both models are even in d, so their mismatch (at most 2.1e-3 of the
-// contrast at sigma = 0.5, 4e-4 at 0.8, 4e-5 at 1.5, over all edge angles) shifts no edge
-// to first order; measured in
-// tests/test_apriltag_refine.py (test_blur_is_recovered_and_corners_stay_unbiased, 0.4..2.5 px).
+// contrast at sigma = 0.5, 4e-4 at 0.8, 4e-5 at 1.5 over all edge angles, by numerical
+// integration over the pixel) shifts no edge to first order.  Corners and blur on both sides
+// of the switch: test_blur_is_recovered_and_corners_stay_unbiased (0.4..2.5 px).
 constexpr double kGaussianModelMinSigmaPx = 0.5;
 constexpr double kBoxVariancePx2 = 1.0 / 12.0;
-PixelStep GaussianPixelFraction(double d, double sigma) {
-  const double s2 = sigma * sigma + kBoxVariancePx2, s = std::sqrt(s2);
-  const double z = d / s;
-  if (z >= 8.0) return {1.0, 0.0, 0.0};
-  if (z <= -8.0) return {0.0, 0.0, 0.0};
-  double cdf;
-  const double pdf = NormalPdfCdf(z, &cdf);
-  // dz/dsigma = -z sigma / s^2
-  return {cdf, pdf / s, -pdf * z * sigma / s2};
-}
 PixelStep PixelFraction(double d, double sigma, double nx, double ny) {
-  if (sigma >= kGaussianModelMinSigmaPx) return GaussianPixelFraction(d, sigma);
   double a = std::abs(nx), c = std::abs(ny);
   if (a < c) std::swap(a, c);
   // Beyond 7 sigmas past the footprint the fraction is 0 or 1 to 1e-12: skip the erfc's.
@@ -184,25 +173,61 @@ PixelStep PixelFraction(double d, double sigma, double nx, double ny) {
   return {value / area, d_dist / area, d_sigma / area};
 }
 
-// Weighted residuals (model - value) and, if J is given, their Jacobian rows (n x 5).
+// Gauss-Newton normal equations J^T J (lower triangle filled by Cost) and -J^T r.
+struct NormalEquations {
+  std::array<double, kParams * kParams> A{};
+  std::array<double, kParams> g{};
+};
+
+// One pixel's model value and its derivatives, for the fixed (sigma, normal) of one
+// evaluation: the Gaussian form's width is computed once per evaluation, not per pixel.
+struct StepModel {
+  double sigma, nx, ny;
+  bool gaussian;
+  double s_eff, d_sigma_scale;  // gaussian: sqrt(sigma^2 + 1/12), sigma / s_eff^2
+  StepModel(double sigma_, double nx_, double ny_)
+      : sigma(sigma_), nx(nx_), ny(ny_), gaussian(sigma_ >= kGaussianModelMinSigmaPx) {
+    s_eff = std::sqrt(sigma * sigma + kBoxVariancePx2);
+    d_sigma_scale = sigma / (s_eff * s_eff);
+  }
+  PixelStep operator()(double d) const {
+    if (!gaussian) return PixelFraction(d, sigma, nx, ny);
+    const double z = d / s_eff;
+    if (z >= 8.0) return {1.0, 0.0, 0.0};
+    if (z <= -8.0) return {0.0, 0.0, 0.0};
+    double cdf;
+    const double pdf = NormalPdfCdf(z, &cdf);
+    return {cdf, pdf / s_eff, -pdf * z * d_sigma_scale};  // dz/dsigma = -z sigma / s_eff^2
+  }
+};
+
+// Weighted cost sum w (model - value)^2 at p; with `normal`, also its normal equations;
+// with `residuals`, the unweighted residuals.
 double Cost(const std::vector<Sample>& s, const std::vector<double>& weight,
-            const double p[kParams], double cx, double cy,
-            std::vector<std::array<double, kParams>>* J, std::vector<double>* r) {
+            const double p[kParams], double cx, double cy, NormalEquations* normal,
+            std::vector<double>* residuals = nullptr) {
   const double c = std::cos(p[0]), sn = std::sin(p[0]);
+  const StepModel model(p[4], c, sn);
+  const double contrast = p[3] - p[2];
   double cost = 0;
+  if (normal) *normal = NormalEquations{};
   for (size_t i = 0; i < s.size(); ++i) {
     const double px = s[i].x - cx, py = s[i].y - cy;
     const double d = c * px + sn * py - p[1];
-    const PixelStep e = PixelFraction(d, p[4], c, sn);
-    const double contrast = p[3] - p[2];
+    const PixelStep e = model(d);
     const double res = p[2] + contrast * e.value - s[i].value;
-    const double sw = std::sqrt(weight[i]);
-    cost += weight[i] * res * res;
-    if (J) {
+    const double w = weight[i];
+    cost += w * res * res;
+    if (residuals) (*residuals)[i] = res;
+    if (normal) {
       const double g = contrast * e.d_dist;  // d model / d d
-      (*J)[i] = {sw * g * (-sn * px + c * py), -sw * g, sw * (1.0 - e.value), sw * e.value,
-                 sw * contrast * e.d_sigma};
-      (*r)[i] = sw * res;
+      const double J[kParams] = {g * (-sn * px + c * py), -g, 1.0 - e.value, e.value,
+                                 contrast * e.d_sigma};
+      for (int j = 0; j < kParams; ++j) {
+        const double wj = w * J[j];
+        normal->g[j] -= wj * res;
+        for (int k = 0; k <= j; ++k) normal->A[j * kParams + k] += wj * J[k];
+      }
     }
   }
   return cost;
@@ -241,8 +266,7 @@ constexpr double kHuberSigmas = 2.0;
 std::vector<double> HuberWeights(const std::vector<Sample>& s, const double p[kParams],
                                  double cx, double cy) {
   std::vector<double> ones(s.size(), 1.0), r(s.size());
-  std::vector<std::array<double, kParams>> J(s.size());
-  Cost(s, ones, p, cx, cy, &J, &r);
+  Cost(s, ones, p, cx, cy, nullptr, &r);
   std::vector<double> absr(s.size());
   for (size_t i = 0; i < s.size(); ++i) absr[i] = std::abs(r[i]);
   std::nth_element(absr.begin(), absr.begin() + absr.size() / 2, absr.end());
@@ -289,18 +313,12 @@ EdgeFit FitEdge(const std::vector<Sample>& s, const double a[2], const double b[
 double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
                 double p[kParams], double cx, double cy, double length, double max_sigma,
                 double converged_px) {
-  std::vector<std::array<double, kParams>> J(s.size()), trial_J(s.size());
-  std::vector<double> r(s.size()), trial_r(s.size());
+  NormalEquations normal, trial_normal;
   double lambda = 1e-3;
-  double cost = Cost(s, weight, p, cx, cy, &J, &r);
+  double cost = Cost(s, weight, p, cx, cy, &normal);
   for (int it = 0; it < kMaxLmIterations; ++it) {
-    std::array<double, kParams * kParams> A{};
-    std::array<double, kParams> g{};
-    for (size_t i = 0; i < s.size(); ++i)
-      for (int j = 0; j < kParams; ++j) {
-        g[j] -= J[i][j] * r[i];
-        for (int k = 0; k <= j; ++k) A[j * kParams + k] += J[i][j] * J[i][k];
-      }
+    auto& A = normal.A;
+    const auto& g = normal.g;
     for (int j = 0; j < kParams; ++j)
       for (int k = j + 1; k < kParams; ++k) A[j * kParams + k] = A[k * kParams + j];
     bool improved = false;
@@ -317,11 +335,10 @@ double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
       double trial[kParams];
       for (int j = 0; j < kParams; ++j) trial[j] = p[j] + step[j];
       trial[4] = std::clamp(trial[4], kMinSigmaPx, max_sigma);
-      const double trial_cost = Cost(s, weight, trial, cx, cy, &trial_J, &trial_r);
+      const double trial_cost = Cost(s, weight, trial, cx, cy, &trial_normal);
       if (trial_cost < cost) {
         std::copy(trial, trial + kParams, p);
-        J.swap(trial_J);
-        r.swap(trial_r);
+        normal = trial_normal;
         cost = trial_cost;
         lambda = std::max(lambda * 0.3, 1e-7);
         improved = true;
