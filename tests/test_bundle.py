@@ -492,7 +492,7 @@ JACOBIAN_REL = 1e-11
 @pytest.mark.parametrize("model", [info.name for info in models()])
 def test_analytic_view_jacobians_match_autodiff(model):
     rng = np.random.default_rng(63)
-    count = 7
+    count = 5  # 10 rows <= N + 7: the uncompressed view block
     cam_pose = np.r_[_unit_quaternion(rng, 0.1), 0.1, -0.02, 0.01]
     pos_pose = np.r_[_unit_quaternion(rng, 0.3), 0.05, 0.02, 1.2]
     points = np.c_[rng.uniform(-0.3, 0.3, (count, 2)), np.zeros(count)]
@@ -523,15 +523,32 @@ def test_ceres_warnings_do_not_reach_stderr(capfd):
 
 
 # A view of many points is handed to Ceres as R of the QR of [J r] (bundle.cc
-# CompressedViewCost): N + 15 rows with the same J^T J, J^T r and ||r||^2.
-# Householder QR is backward stable: measured ~1e-15 of the largest entry.
+# CompressedViewCost) in the poses' tangent spaces: N + 7 rows (N + 9 with a warp)
+# with the same J^T J, J^T r and ||r||^2 as the per-observation blocks, once the
+# ambient Jacobians are multiplied by the manifolds' PlusJacobian (that product is
+# all Ceres uses).  Householder QR is backward stable: measured ~1e-15 of the
+# largest entry.
 NORMAL_EQUATIONS_REL = 1e-11
+
+
+def _quaternion_plus_jacobian(q: np.ndarray) -> np.ndarray:
+    """(4, 3) Ceres' QuaternionManifold PlusJacobian at q: columns [0, e_i] * q."""
+    w, x, y, z = q
+    return np.array([[-x, -y, -z], [w, z, -y], [-z, w, x], [y, -x, w]])
+
+
+def _pose_plus_jacobian(pose: np.ndarray) -> np.ndarray:
+    """(7, 6) blockdiag(quaternion PlusJacobian, I3) of a (qw, qx, qy, qz, t) block."""
+    P = np.zeros((7, 6))
+    P[:4, :3] = _quaternion_plus_jacobian(pose[:4])
+    P[4:, 3:] = np.eye(3)
+    return P
 
 
 @pytest.mark.parametrize("model", [info.name for info in models()])
 def test_compressed_view_block_keeps_the_normal_equations(model):
     rng = np.random.default_rng(65)
-    count = 40  # 80 rows > N + 15: compressed
+    count = 40  # 80 rows > N + 9: compressed
     cam_pose = np.r_[_unit_quaternion(rng, 0.1), 0.1, -0.02, 0.01]
     pos_pose = np.r_[_unit_quaternion(rng, 0.3), 0.05, 0.02, 1.2]
     points = np.c_[rng.uniform(-0.3, 0.3, (count, 2)), np.zeros(count)]
@@ -541,8 +558,13 @@ def test_compressed_view_block_keeps_the_normal_equations(model):
     ok, r, jacobians = _bundle.evaluate_view(*args, False)
     ok_ref, r_ref, jacobians_ref = _bundle.evaluate_view(*args, True)
     assert ok and ok_ref
-    J, J_ref = np.hstack(jacobians), np.hstack(jacobians_ref)
-    assert J.shape[0] == model_info(model).num_params + 15 < J_ref.shape[0]
+    n = model_info(model).num_params
+    plus = np.zeros((n + 14, n + 12))  # ambient -> tangent, as Ceres applies it
+    plus[:n, :n] = np.eye(n)
+    plus[n:n + 7, n:n + 6] = _pose_plus_jacobian(cam_pose)
+    plus[n + 7:, n + 6:] = _pose_plus_jacobian(pos_pose)
+    J, J_ref = np.hstack(jacobians) @ plus, np.hstack(jacobians_ref) @ plus
+    assert J.shape[0] == n + 7 < J_ref.shape[0]
     information = J_ref.T @ J_ref
     np.testing.assert_allclose(J.T @ J, information, rtol=0,
                                atol=NORMAL_EQUATIONS_REL * np.abs(information).max())
@@ -551,3 +573,34 @@ def test_compressed_view_block_keeps_the_normal_equations(model):
                                atol=NORMAL_EQUATIONS_REL * np.abs(J_ref).max() * np.abs(r_ref).max()
                                * len(r_ref))
     np.testing.assert_allclose(r @ r, r_ref @ r_ref, rtol=NORMAL_EQUATIONS_REL)
+
+
+# The compressed block forms its own tangent-space rows (camera pose from the
+# target pose's columns, the warp's columns); the uncompressed view block is the
+# independent reference: the same minimum, to round-off (measured ~1e-13).
+COMPRESSED_SOLUTION_ABS = 1e-9  # px for intrinsics, m for translations and the warp
+
+
+@pytest.mark.parametrize("vary_motion", [True, False])
+def test_compressed_and_plain_view_blocks_reach_the_same_minimum(vary_motion):
+    from rigcal.calib.bundle import target_warp_basis
+    rig = make_synthetic_rig(models=["opencv5", "opencv4"], num_positions=6, seed=66,
+                             noise_px=0.3, perturb_motion=vary_motion)
+    # the board is flat; the warp starts 2 mm off, so its Jacobian has work to do
+    problem = dataclasses.replace(rig.problem,
+                                  target_warp_basis=target_warp_basis(rig.problem.target_points),
+                                  target_warp=np.array([2e-3, -1.5e-3]))
+    results = [bundle_adjust(problem, BundleOptions(compress_views=compress,
+                                                    vary_motion=vary_motion))
+               for compress in (True, False)]
+    compressed, plain = results
+    assert compressed.converged and plain.converged
+    assert np.abs(plain.target_warp).max() < 0.2e-3  # back to flat (0.3 px noise)
+    for a, b in zip(compressed.intrinsics, plain.intrinsics):
+        np.testing.assert_allclose(a, b, rtol=0, atol=COMPRESSED_SOLUTION_ABS)
+    np.testing.assert_allclose(compressed.cam_from_rig.t, plain.cam_from_rig.t, rtol=0,
+                               atol=COMPRESSED_SOLUTION_ABS)
+    np.testing.assert_allclose(compressed.rig_from_target.t, plain.rig_from_target.t, rtol=0,
+                               atol=COMPRESSED_SOLUTION_ABS)
+    np.testing.assert_allclose(compressed.target_warp, plain.target_warp, rtol=0,
+                               atol=COMPRESSED_SOLUTION_ABS)

@@ -205,6 +205,10 @@ class ViewReprojectionCost final : public ceres::CostFunction {
   }
 
   bool warped() const { return !warp_basis_.empty(); }
+  // The block's data (CompressedViewCost forms its own Jacobian rows from them).
+  double sqrt_weight(size_t k) const { return sqrt_weights_[k]; }
+  const double* observed(size_t k) const { return &observed_[2 * k]; }
+  const double* warp_basis(size_t k) const { return &warp_basis_[3 * k * kWarpSize]; }
 
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
@@ -309,21 +313,36 @@ struct BlockData {
 };
 
 // A view block compressed to a square root of its Gauss-Newton information:
-// with A = [J r] (2P x (C+1), C = N + 14 ambient columns), any R with
-// R^T R = A^T A gives residuals r~ = R[:, C] and Jacobians J~ = R[:, :C] with
+// with A = [J r] (2P x (C+1)), any R with R^T R = A^T A gives residuals
+// r~ = R[:, C] and Jacobians J~ = R[:, :C] with
 //   J~^T J~ = J^T J,   J~^T r~ = J^T r,   ||r~||^2 = ||r||^2,
 // i.e. the same cost, gradient, Gauss-Newton / LM normal equations, Schur
 // complement and covariance as the uncompressed block, in C + 1 rows instead
-// of 2P (~24 instead of 280): Ceres' per-row work (Jacobian checks, manifold
+// of 2P (~16 instead of 280): Ceres' per-row work (Jacobian checks, manifold
 // products, Schur elimination) shrinks accordingly.  (The idea of
 // "square-root" bundle adjustment, Demmel et al. CVPR 2021, applied per view.)
 // R from a Householder QR of A (rank-deficient A is fine: a single view does
 // not fix all its columns).  A residual-only evaluation returns (0, ..., ||r||).
+//
+// One view cannot tell the camera's pose from the target's: only x_cam =
+// R_c (R_j X + t_j) + t_c enters.  In the tangent spaces (d, dt) of Ceres'
+// QuaternionManifold x ProductManifold (q <- [cos|d|, sin|d| d/|d|] q, a left
+// rotation by 2d), with z = R_j X and A~ = d r / d x_rig = A R_c:
+//   d r / d (d_j, t_j) = A~ [-2 [z]x, I]                    =: J_j
+//   d r / d (d_c, t_c) = A [-2 [R_c x_rig]x, I] = J_j T,
+//   T = [[R_c^T, 0], [-2 [t_j]x R_c^T, R_c^T]]   (6x6, from [R y]x = R [y]x R^T)
+// so the QR runs on [J_K J_j J_warp r] (N + 6 + 2 + 1 columns instead of the
+// N + 14 + 2 + 1 ambient ones: ~2x fewer flops, 8 fewer rows) and the camera's
+// rows are R_j T.  Ceres wants ambient Jacobians G (its local Jacobian is
+// G P with P = blockdiag(P_q, I3) the manifold's PlusJacobian): a tangent row g
+// is returned as (g_d P_q^T / |q|^2, g_t), exact since P_q^T P_q = |q|^2 I (the
+// columns of P_q are e_i q).  The ambient values are therefore not those of
+// the autodiff reference, only their products with P (tests/test_bundle.py).
 template <class Model>
 class CompressedViewCost final : public ceres::CostFunction {
  public:
   static constexpr int kN = Model::kNumParams;
-  static constexpr int kCols = kN + 2 * kPoseSize + kWarpSize;  // most ambient columns
+  static constexpr int kCols = kN + kPoseTangent + kWarpSize;  // most QR columns
   using RowMajorMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 
   explicit CompressedViewCost(std::unique_ptr<ViewReprojectionCost<Model>> view)
@@ -332,77 +351,167 @@ class CompressedViewCost final : public ceres::CostFunction {
     set_num_residuals(Columns() + 1);
   }
 
-  // J's ambient columns: kCols without the warp block when it is absent.
+  // Back to the uncompressed block (when compressing would not shorten it).
+  std::unique_ptr<ViewReprojectionCost<Model>> ReleaseView() { return std::move(view_); }
+
+  // The QR's columns when every block varies: kCols without the warp when absent.
   int Columns() const { return view_->warped() ? kCols : kCols - kWarpSize; }
 
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
-    const int rows = view_->num_residuals();
-    const int num_blocks = view_->warped() ? 4 : 3, columns = Columns();
-    const int sizes[4] = {kN, kPoseSize, kPoseSize, kWarpSize};
+    const int rows = view_->num_residuals(), columns = Columns();
+    const bool warped = view_->warped();
     Scratch& scratch = ThreadScratch();
-    scratch.r.resize(rows);
-    bool any_jacobian = false;
-    double* view_jacobians[4] = {nullptr, nullptr, nullptr, nullptr};
-    for (int b = 0; jacobians != nullptr && b < num_blocks; ++b) {
-      if (!jacobians[b]) continue;
-      any_jacobian = true;
-      scratch.J[b].resize(static_cast<size_t>(rows) * sizes[b]);
-      view_jacobians[b] = scratch.J[b].data();
-    }
-    if (!view_->Evaluate(parameters, scratch.r.data(), any_jacobian ? view_jacobians : nullptr))
-      return false;
-    if (!any_jacobian) {
+    const Wanted wanted{jacobians && jacobians[0], jacobians && (jacobians[1] || jacobians[2]),
+                        warped && jacobians && jacobians[3]};
+    if (!wanted.intrinsics && !wanted.pose && !wanted.warp) {
+      scratch.r.resize(rows);
+      if (!view_->Evaluate(parameters, scratch.r.data(), nullptr)) return false;
       std::fill(residuals, residuals + columns, 0.0);
       residuals[columns] = Eigen::Map<const Eigen::VectorXd>(scratch.r.data(), rows).norm();
       return true;
     }
-    // Only the blocks Ceres asks for enter the QR (a constant camera pose — the
-    // reference camera, or a single-camera bundle — drops 7 of its kCols columns;
-    // the QR costs ~2 rows x columns^2): R^T R is A^T A restricted to them.
-    int offsets[4], cols = 0;
-    for (int b = 0; b < num_blocks; ++b) {
-      offsets[b] = cols;
-      if (jacobians[b]) cols += sizes[b];
-    }
-    // A = [J r] (rows x (cols + 1)), column major as the QR works on columns.
-    scratch.A.resize(static_cast<size_t>(rows) * (cols + 1));
-    Eigen::Map<ColMajorMatrix> A(scratch.A.data(), rows, cols + 1);
-    for (int b = 0; b < num_blocks; ++b) {
-      if (!jacobians[b]) continue;
-      const Eigen::Map<const RowMajorMatrix> J(scratch.J[b].data(), rows, sizes[b]);
-      A.middleCols(offsets[b], sizes[b]) = J;
-    }
-    A.col(cols) = Eigen::Map<const Eigen::VectorXd>(scratch.r.data(), rows);
+    // Only the blocks Ceres asks for enter the QR (the QR costs ~2 rows x cols^2):
+    // R^T R is A^T A restricted to them.
+    const Layout layout = wanted.ColumnLayout();
+    scratch.A.resize(static_cast<size_t>(rows) * (layout.cols + 1));
+    Eigen::Map<ColMajorMatrix> A(scratch.A.data(), rows, layout.cols + 1);
+    if (!FillRows(parameters, wanted, layout, A)) return false;  // not imageable
     SquareRootFactorInPlace(A);  // A's upper (cols + 1) x (cols + 1) triangle is R
-    for (int i = 0; i <= columns; ++i) {  // rows past cols + 1 are zero
-      const bool inside = i <= cols;
-      residuals[i] = inside ? A(i, cols) : 0.0;
-      for (int b = 0; b < num_blocks; ++b) {
-        if (!jacobians[b]) continue;
-        double* row = jacobians[b] + i * sizes[b];
-        for (int k = 0; k < sizes[b]; ++k) {
-          const int column = offsets[b] + k;
-          row[k] = inside && column >= i ? A(i, column) : 0.0;  // R is upper triangular
-        }
-      }
-    }
+    WriteCompressed(parameters, jacobians, wanted, layout, A, residuals);
     return true;
   }
 
  private:
   using ColMajorMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic>;
 
+  struct Layout {  // first QR column of each block; cols = the residual's column
+    int pose, warp, cols;
+  };
+  struct Wanted {  // which Jacobians Ceres asked for (pose: either pose block)
+    bool intrinsics, pose, warp;
+    Layout ColumnLayout() const {
+      const int pose_column = intrinsics ? kN : 0;
+      const int warp_column = pose_column + (pose ? kPoseTangent : 0);
+      return {pose_column, warp_column, warp_column + (warp ? kWarpSize : 0)};
+    }
+  };
+
   // Per-thread buffers reused across evaluations (Ceres evaluates residual
   // blocks from num_threads threads; views differ in size, and a std::vector
   // keeps its capacity): once warm, an evaluation allocates only the QR's two
-  // column-sized vectors instead of six row-sized buffers and two matrices.
+  // column-sized vectors.
   struct Scratch {
-    std::vector<double> r, J[4], A;
+    std::vector<double> r, A;
   };
   static Scratch& ThreadScratch() {
     thread_local Scratch scratch;
     return scratch;
+  }
+
+  // A = [J_K J_j J_warp r] (rows x (cols + 1)), the tangent Jacobian of the
+  // header comment, two rows per point.  False when a point is not imageable.
+  bool FillRows(double const* const* parameters, const Wanted& wanted, const Layout& layout,
+                Eigen::Map<ColMajorMatrix>& A) const {
+    const double* intrinsics = parameters[0];
+    const double* cam = parameters[1];
+    const double* pos = parameters[2];
+    double R_cam[9], R_pos[9];
+    RotationFromUnitQuaternion(cam, R_cam);
+    RotationFromUnitQuaternion(pos, R_pos);
+    const double* warp = view_->warped() ? parameters[3] : nullptr;
+    const size_t count = static_cast<size_t>(view_->num_residuals() / 2);
+    for (size_t k = 0; k < count; ++k) {
+      double X[3], z[3], x_rig[3], x_cam[3];
+      view_->WarpedPoint(k, warp, X);
+      const double zero[3] = {0.0, 0.0, 0.0};
+      Transform(R_pos, zero, X, z);
+      for (int i = 0; i < 3; ++i) x_rig[i] = z[i] + pos[4 + i];
+      Transform(R_cam, cam + 4, x_rig, x_cam);
+      double pixel[2], dpixel_dx[6], dpixel_dK[2 * kN];
+      if (!ProjectWithJacobians<Model>(intrinsics, x_cam, pixel, dpixel_dx, dpixel_dK))
+        return false;
+      const double s = view_->sqrt_weight(k);
+      const double* observed = view_->observed(k);
+      for (int r = 0; r < 2; ++r) {
+        const int row = static_cast<int>(2 * k) + r;
+        A(row, layout.cols) = s * (pixel[r] - observed[r]);
+        if (wanted.intrinsics)
+          for (int i = 0; i < kN; ++i) A(row, i) = s * dpixel_dK[kN * r + i];
+        if (!wanted.pose && !wanted.warp) continue;
+        double a[3];  // row r of A~ = sqrt(w) d pixel / d x_cam R_c
+        for (int i = 0; i < 3; ++i)
+          a[i] = s * (dpixel_dx[3 * r] * R_cam[i] + dpixel_dx[3 * r + 1] * R_cam[3 + i] +
+                      dpixel_dx[3 * r + 2] * R_cam[6 + i]);
+        if (wanted.pose) {  // a^T (-2 [z]x) = 2 (z x a), then a
+          A(row, layout.pose) = 2 * (z[1] * a[2] - z[2] * a[1]);
+          A(row, layout.pose + 1) = 2 * (z[2] * a[0] - z[0] * a[2]);
+          A(row, layout.pose + 2) = 2 * (z[0] * a[1] - z[1] * a[0]);
+          for (int i = 0; i < 3; ++i) A(row, layout.pose + 3 + i) = a[i];
+        }
+        if (wanted.warp) {  // a^T R_j B_k
+          const double* B = view_->warp_basis(k);
+          for (int w = 0; w < kWarpSize; ++w) {
+            double sum = 0.0;
+            for (int i = 0; i < 3; ++i)
+              sum += a[i] * (R_pos[3 * i] * B[w] + R_pos[3 * i + 1] * B[kWarpSize + w] +
+                             R_pos[3 * i + 2] * B[2 * kWarpSize + w]);
+            A(row, layout.warp + w) = sum;
+          }
+        }
+      }
+    }
+    return true;
+  }
+
+  // The residuals and ambient Jacobians from R (A's upper triangle); rows past
+  // cols + 1 are zero.
+  void WriteCompressed(double const* const* parameters, double** jacobians, const Wanted& wanted,
+                       const Layout& layout, const Eigen::Map<ColMajorMatrix>& A,
+                       double* residuals) const {
+    const double* cam = parameters[1];
+    const double* pos = parameters[2];
+    double R_cam[9], P_cam[12], P_pos[12];
+    RotationFromUnitQuaternion(cam, R_cam);
+    if (jacobians[1]) ceres::QuaternionManifold().PlusJacobian(cam, P_cam);
+    if (jacobians[2]) ceres::QuaternionManifold().PlusJacobian(pos, P_pos);
+    auto R = [&](int i, int c) { return i <= layout.cols && c >= i ? A(i, c) : 0.0; };
+    for (int i = 0; i <= Columns(); ++i) {
+      residuals[i] = R(i, layout.cols);
+      if (wanted.intrinsics)
+        for (int k = 0; k < kN; ++k) jacobians[0][i * kN + k] = R(i, k);
+      if (wanted.warp)
+        for (int w = 0; w < kWarpSize; ++w)
+          jacobians[3][i * kWarpSize + w] = R(i, layout.warp + w);
+      if (!wanted.pose) continue;
+      double g_pos[kPoseTangent];
+      for (int k = 0; k < kPoseTangent; ++k) g_pos[k] = R(i, layout.pose + k);
+      if (jacobians[2]) AmbientPoseRow(g_pos, pos, P_pos, jacobians[2] + i * kPoseSize);
+      if (jacobians[1]) {
+        // g_cam = g_pos T: ((g_d + 2 t_j x g_t) R_c^T, g_t R_c^T)
+        const double* g_t = g_pos + 3;
+        const double* t_j = pos + 4;
+        const double v[3] = {g_pos[0] + 2 * (t_j[1] * g_t[2] - t_j[2] * g_t[1]),
+                             g_pos[1] + 2 * (t_j[2] * g_t[0] - t_j[0] * g_t[2]),
+                             g_pos[2] + 2 * (t_j[0] * g_t[1] - t_j[1] * g_t[0])};
+        double g_cam[kPoseTangent];
+        for (int r = 0; r < 3; ++r) {
+          g_cam[r] = R_cam[3 * r] * v[0] + R_cam[3 * r + 1] * v[1] + R_cam[3 * r + 2] * v[2];
+          g_cam[3 + r] =
+              R_cam[3 * r] * g_t[0] + R_cam[3 * r + 1] * g_t[1] + R_cam[3 * r + 2] * g_t[2];
+        }
+        AmbientPoseRow(g_cam, cam, P_cam, jacobians[1] + i * kPoseSize);
+      }
+    }
+  }
+
+  // A tangent row g (d, dt) as an ambient (q, t) row whose product with the
+  // PlusJacobian blockdiag(P_q, I3) is g: (g_d P_q^T / |q|^2, g_t).
+  static void AmbientPoseRow(const double* g, const double* q, const double* P_q, double* out) {
+    const double norm2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+    for (int a = 0; a < 4; ++a)
+      out[a] = (g[0] * P_q[3 * a] + g[1] * P_q[3 * a + 1] + g[2] * P_q[3 * a + 2]) / norm2;
+    for (int i = 0; i < 3; ++i) out[4 + i] = g[3 + i];
   }
 
   // R of the Householder QR of A (A = Q R), computed in A's own storage
@@ -423,9 +532,11 @@ ceres::CostFunction* MakeViewCost(BlockData data) {
       std::move(data.points), std::move(data.observed), std::move(data.sqrt_weights),
       std::move(data.warp_basis));
   // Compress only where it shortens the block.
-  if (!data.compress || view->num_residuals() <= CompressedViewCost<Model>::kCols + 1)
-    return view.release();
-  return new CompressedViewCost<Model>(std::move(view));
+  if (!data.compress) return view.release();
+  const int view_rows = view->num_residuals();
+  auto compressed = std::make_unique<CompressedViewCost<Model>>(std::move(view));
+  if (compressed->num_residuals() < view_rows) return compressed.release();
+  return compressed->ReleaseView().release();
 }
 
 template <class Model>
