@@ -32,7 +32,7 @@ import numpy as np
 from rigcal.targets import _apriltag
 
 # 2: grid completion; 3: blurred-step edge fits, staged passes; 4: Gaussian pixel model
-# above 0.5 px blur, coarse first-iteration stop (cached detections are redone)
+# above 0.5 px blur, coarse first-iteration stop, one blur per tag (cached detections are redone)
 DETECTOR_VERSION = "4"
 
 
@@ -305,7 +305,8 @@ class EdgeRefinement(NamedTuple):
 
 def refine_tag_edges(image: np.ndarray, corners: np.ndarray, *, black_border_bits: int,
                      cells_across: int, initial_error_px: float = 1.5, iterations: int = 2,
-                     max_shift_px: float = 5.0, band: EdgeBand = EDGE_BAND) -> EdgeRefinement:
+                     max_shift_px: float = 5.0, band: EdgeBand = EDGE_BAND,
+                     shared_blur: bool = True) -> EdgeRefinement:
     """Sub-pixel tag corners from blurred-step fits to the pixels along the four sides.
 
     image (H, W) grey; corners (N, 4, 2) initial corners of the black squares (any consistent
@@ -315,7 +316,9 @@ def refine_tag_edges(image: np.ndarray, corners: np.ndarray, *, black_border_bit
     pixel (targets/native/apriltag_refine.cc): no interpolation, hence no sub-pixel phase
     bias, and the maximum-likelihood line under Gaussian noise (Huber-weighted against
     stray structure).  Corners are the intersections of adjacent sides' lines; the first of
-    `iterations` widens the band by initial_error_px.
+    `iterations` widens the band by initial_error_px.  shared_blur: the last iteration fits
+    the four sides jointly with one blur (the optics'), each with its own line and levels;
+    False fits every side alone (sigma (N, 4) then differs per side).
     """
     corners = np.asarray(corners, float)
     if corners.ndim != 3 or corners.shape[1:] != (4, 2):
@@ -327,7 +330,8 @@ def refine_tag_edges(image: np.ndarray, corners: np.ndarray, *, black_border_bit
     inner, outer, ends = _side_bands(quads, black_border_bits=black_border_bits,
                                      cells_across=cells_across, band=band)
     refined, ok, sigma, contrast, rms = _apriltag.refine_quads_by_edge_model(
-        as_grey_u8(image), quads, inner, outer, ends, float(initial_error_px), int(iterations))
+        as_grey_u8(image), quads, inner, outer, ends, float(initial_error_px), int(iterations),
+        joint=bool(shared_blur))
     # Back to the caller's winding: corner k of a flipped quad was corner 3 - k, and side k
     # of the clockwise quad is side 2 - k (mod 4) of the caller's.
     refined = np.where(flip[:, None, None], refined[:, ::-1], refined)

@@ -201,3 +201,35 @@ def test_without_two_found_tags_every_tag_counts_as_missing():
     H = np.array([[1000.0, 0, 10], [0, -1000.0, 650], [0, 0, 1]])
     one = _grid_tags([7], H)
     assert len(tags_missing_in_view(one, GRID_CORNERS, (700, 900))) == 35
+
+
+# One blur for a tag's four sides: on a foreshortened tag (44 x 13 px, 2-bit border of ~1.3 px
+# cells, so the long sides' bands reach only ~1.3 px inside under 1.5 px blur) the short,
+# well-sampled sides fix the blur that the long sides cannot separate from their levels.
+# Measured over 12 seeded quads with 2 % noise: corner RMS 0.149 px shared vs 0.188 px per
+# side; required: shared below 0.9 x per side, and the one blur within 0.1 px of the truth.
+SHARED_BLUR_GAIN = 0.9
+THIN_BLUR_PX = 1.5
+
+
+def test_shared_blur_helps_foreshortened_tags():
+    rng = np.random.default_rng(7)
+    errors = {True: [], False: []}
+    for _ in range(12):
+        centre = rng.uniform(46, 50, 2)
+        a = np.radians(rng.uniform(-30, 30))
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        quad = np.array([[-22, -7], [22, -6], [21, 7], [-21, 6]], float) @ R.T + centre
+        image = square_image(quad, blur_px=THIN_BLUR_PX, noise=0.02, rng=rng)
+        start = quad + rng.uniform(-1, 1, quad.shape)
+        for shared in (True, False):
+            result = refine_tag_edges(image, start[None], black_border_bits=2, cells_across=10,
+                                      shared_blur=shared)
+            assert result.ok.all()
+            errors[shared].append(result.corners[0] - quad)
+            if shared:
+                assert np.ptp(result.sigma) == 0.0   # one blur for the four sides
+                assert abs(result.sigma[0, 0] - THIN_BLUR_PX) < 0.1
+    rms = {k: np.sqrt(np.mean(np.sum(np.concatenate(v) ** 2, axis=-1)))
+           for k, v in errors.items()}
+    assert rms[True] < SHARED_BLUR_GAIN * rms[False], rms

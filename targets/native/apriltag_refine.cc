@@ -233,10 +233,9 @@ double Cost(const std::vector<Sample>& s, const std::vector<double>& weight,
   return cost;
 }
 
-// Solves the 5x5 system A x = g by Cholesky; false if A is not positive definite.
-bool SolveSpd(std::array<double, kParams * kParams> A, std::array<double, kParams> g,
-              std::array<double, kParams>* x) {
-  const int n = kParams;
+// Solves the n x n system A x = g by Cholesky; false if A is not positive definite.
+template <int n>
+bool SolveSpd(std::array<double, n * n> A, std::array<double, n> g, std::array<double, n>* x) {
   for (int j = 0; j < n; ++j) {
     double diag = A[j * n + j];
     for (int k = 0; k < j; ++k) diag -= A[j * n + k] * A[j * n + k];
@@ -326,7 +325,7 @@ double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
       auto damped = A;
       for (int j = 0; j < kParams; ++j) damped[j * kParams + j] *= 1.0 + lambda;
       std::array<double, kParams> step;
-      if (!SolveSpd(damped, g, &step)) {
+      if (!SolveSpd<kParams>(damped, g, &step)) {
         lambda *= 10;
         continue;
       }
@@ -351,6 +350,139 @@ double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
   return cost;
 }
 
+// ---- joint fit of a tag's four sides with a shared blur
+//
+// On steep views the bands across the foreshortened sides are only ~2 px deep on each side
+// of the edge while the blur is 1-1.5 px: the blur cannot be told apart from the levels
+// there, and the data bits a band's depth inside bias both.  The optical blur is the same
+// on all four sides of a tag, so it is fitted once per tag (the well-sampled sides determine
+// it): parameters (phi_k, rho_k, black_k, white_k) k = 0..3, then sigma.  (Sharing black and
+// white too was measured on rig/bench_tags.py's renders: better at 0 deg, 0.134 -> 0.142 px
+// worse at 60 deg with 2-bit borders; the levels also vary with shading, so they stay per
+// side.)
+constexpr int kJointParams = 17;
+constexpr int kSigmaIndex = 16;
+int BlackIndex(int k) { return 4 * k + 2; }
+int WhiteIndex(int k) { return 4 * k + 3; }
+
+struct SideData {
+  std::vector<Sample> samples;
+  std::vector<double> weight;
+  double cx, cy, length;
+};
+
+struct JointNormalEquations {
+  std::array<double, kJointParams * kJointParams> A{};
+  std::array<double, kJointParams> g{};
+};
+
+double JointCost(const std::array<SideData, 4>& sides, const double p[kJointParams],
+                 JointNormalEquations* normal) {
+  const double sigma = p[kSigmaIndex];
+  double cost = 0;
+  if (normal) *normal = JointNormalEquations{};
+  for (int k = 0; k < 4; ++k) {
+    const SideData& side = sides[k];
+    const double c = std::cos(p[4 * k]), sn = std::sin(p[4 * k]);
+    const StepModel model(sigma, c, sn);
+    const double black = p[BlackIndex(k)], contrast = p[WhiteIndex(k)] - black;
+    const int index[5] = {4 * k, 4 * k + 1, BlackIndex(k), WhiteIndex(k), kSigmaIndex};
+    for (size_t i = 0; i < side.samples.size(); ++i) {
+      const Sample& q = side.samples[i];
+      const double px = q.x - side.cx, py = q.y - side.cy;
+      const PixelStep e = model(c * px + sn * py - p[4 * k + 1]);
+      const double res = black + contrast * e.value - q.value;
+      const double w = side.weight[i];
+      cost += w * res * res;
+      if (!normal) continue;
+      const double g = contrast * e.d_dist;
+      const double J[5] = {g * (-sn * px + c * py), -g, 1.0 - e.value, e.value,
+                           contrast * e.d_sigma};
+      for (int j = 0; j < 5; ++j) {
+        const double wj = w * J[j];
+        normal->g[index[j]] -= wj * res;
+        for (int m = 0; m <= j; ++m) normal->A[index[j] * kJointParams + index[m]] += wj * J[m];
+      }
+    }
+  }
+  return cost;
+}
+
+// Levenberg-Marquardt on the joint parameters p (updated); returns the cost.
+double JointMinimize(const std::array<SideData, 4>& sides, double p[kJointParams],
+                     double max_sigma) {
+  constexpr int n = kJointParams;
+  JointNormalEquations normal, trial_normal;
+  double lambda = 1e-3;
+  double cost = JointCost(sides, p, &normal);
+  for (int it = 0; it < kMaxLmIterations; ++it) {
+    auto& A = normal.A;
+    for (int j = 0; j < n; ++j)  // JointCost fills the lower triangle only
+      for (int m = j + 1; m < n; ++m) A[j * n + m] = A[m * n + j];
+    bool improved = false;
+    for (int attempt = 0; attempt < 6 && !improved; ++attempt) {
+      auto damped = A;
+      for (int j = 0; j < n; ++j) damped[j * n + j] *= 1.0 + lambda;
+      std::array<double, n> step;
+      if (!SolveSpd<n>(damped, normal.g, &step)) {
+        lambda *= 10;
+        continue;
+      }
+      double moved = 0;
+      for (int k = 0; k < 4; ++k)
+        moved = std::max(moved, std::abs(step[4 * k + 1]) +
+                                    0.5 * std::abs(step[4 * k]) * sides[k].length);
+      if (moved < kConvergedPx) return cost;
+      double trial[n];
+      for (int j = 0; j < n; ++j) trial[j] = p[j] + step[j];
+      trial[kSigmaIndex] = std::clamp(trial[kSigmaIndex], kMinSigmaPx, max_sigma);
+      const double trial_cost = JointCost(sides, trial, &trial_normal);
+      if (trial_cost < cost) {
+        std::copy(trial, trial + n, p);
+        normal = trial_normal;
+        cost = trial_cost;
+        lambda = std::max(lambda * 0.3, 1e-7);
+        improved = true;
+      } else {
+        lambda *= 10;
+      }
+    }
+    if (!improved) break;
+  }
+  return cost;
+}
+
+// The four sides' per-side fits `fits` (unweighted, converged) refitted jointly, with the
+// Huber weights of the per-side residuals.  Returns false (fits unchanged) if it fails.
+bool JointRefit(std::array<SideData, 4>& sides, std::array<EdgeFit, 4>* fits,
+                double max_sigma) {
+  double p[kJointParams];
+  double sigma = 0, total = 0;
+  for (int k = 0; k < 4; ++k) {
+    const EdgeFit& f = (*fits)[k];
+    double fp[kParams] = {f.phi, f.rho, f.black, f.white, f.sigma};
+    sides[k].weight = HuberWeights(sides[k].samples, fp, sides[k].cx, sides[k].cy);
+    p[4 * k] = f.phi, p[4 * k + 1] = f.rho, p[BlackIndex(k)] = f.black, p[WhiteIndex(k)] = f.white;
+    const double n = static_cast<double>(sides[k].samples.size());
+    sigma += n * f.sigma, total += n;
+  }
+  p[kSigmaIndex] = std::min(sigma / total, max_sigma);
+  const double cost = JointMinimize(sides, p, max_sigma);
+  bool ok = std::isfinite(cost) && p[kSigmaIndex] < 0.999 * max_sigma;
+  for (int k = 0; k < 4; ++k) ok = ok && p[WhiteIndex(k)] > p[BlackIndex(k)];
+  if (!ok) return false;
+  for (int k = 0; k < 4; ++k) {
+    EdgeFit& f = (*fits)[k];
+    f.phi = p[4 * k], f.rho = p[4 * k + 1];
+    f.black = p[BlackIndex(k)], f.white = p[WhiteIndex(k)], f.sigma = p[kSigmaIndex];
+    double fp[kParams] = {f.phi, f.rho, f.black, f.white, f.sigma};
+    double wsum = 0;
+    for (double w : sides[k].weight) wsum += w;
+    f.rms = std::sqrt(Cost(sides[k].samples, sides[k].weight, fp, f.cx, f.cy, nullptr) / wsum);
+  }
+  return true;
+}
+
 // Homogeneous line (a, b, c), a x + b y + c = 0, of a fit.
 std::array<double, 3> Line(const EdgeFit& f) {
   const double c = std::cos(f.phi), s = std::sin(f.phi);
@@ -365,8 +497,9 @@ struct TagRefinement {
 
 // Refines one clockwise-on-screen quad (corners[k] -> corners[k+1] is side k).
 // first[k] / later[k]: side k's band in the first / later iterations.
+// joint: the last iteration fits the four sides with a shared blur (JointRefit).
 TagRefinement RefineTag(const Image& im, const double in[4][2], const BandGeometry first[4],
-                        const BandGeometry later[4], int iterations) {
+                        const BandGeometry later[4], int iterations, bool joint) {
   TagRefinement out{};
   for (int k = 0; k < 4; ++k) out.corners[k][0] = in[k][0], out.corners[k][1] = in[k][1];
   out.ok = false;
@@ -374,6 +507,9 @@ TagRefinement RefineTag(const Image& im, const double in[4][2], const BandGeomet
   for (int iter = 0; iter < iterations; ++iter) {
     std::array<std::array<double, 3>, 4> lines;
     std::array<EdgeFit, 4> fits;
+    std::array<SideData, 4> sides;
+    double joint_max_sigma = 1e300;
+    const bool last = iter == iterations - 1;
     for (int k = 0; k < 4; ++k) {
       const double* a = out.corners[k];
       const double* b = out.corners[(k + 1) % 4];
@@ -383,13 +519,22 @@ TagRefinement RefineTag(const Image& im, const double in[4][2], const BandGeomet
       // Only the last iteration's lines are returned: the earlier ones, which only place the
       // next band, stop coarsely.  (Fitting them to every other pixel lost 0.006 px RMS at
       // 60 deg in rig/bench_tags.py: the next band's placement matters there.)
-      const bool last = iter == iterations - 1;
-      const EdgeFit fit = FitEdge(BandSamples(im, a, b, band), a, b, max_sigma, last,
+      // The last iteration's per-side fits start the joint fit (JointRefit), which weights
+      // their residuals robustly.
+      sides[k].samples = BandSamples(im, a, b, band);
+      const EdgeFit fit = FitEdge(sides[k].samples, a, b, max_sigma, last && !joint,
                                   last ? kConvergedPx : kCoarseConvergedPx, previous[k]);
       fits[k] = fit;
       if (!fit.ok) return out;
-      lines[k] = Line(fit);
-      out.sigma[k] = fit.sigma, out.contrast[k] = fit.white - fit.black, out.rms[k] = fit.rms;
+      sides[k].cx = fit.cx, sides[k].cy = fit.cy;
+      sides[k].length = std::hypot(b[0] - a[0], b[1] - a[1]);
+      joint_max_sigma = std::min(joint_max_sigma, max_sigma);
+    }
+    if (last && joint && !JointRefit(sides, &fits, joint_max_sigma)) return out;
+    for (int k = 0; k < 4; ++k) {
+      lines[k] = Line(fits[k]);
+      out.sigma[k] = fits[k].sigma, out.contrast[k] = fits[k].white - fits[k].black;
+      out.rms[k] = fits[k].rms;
     }
     double next[4][2];
     for (int k = 0; k < 4; ++k) {  // corner k = side k-1 x side k
@@ -417,7 +562,7 @@ void BindRefinement(py::module_& m) {
          const py::array_t<double, py::array::c_style | py::array::forcecast>& inner,
          const py::array_t<double, py::array::c_style | py::array::forcecast>& outer,
          const py::array_t<double, py::array::c_style | py::array::forcecast>& end_margin,
-         double initial_error_px, int iterations) {
+         double initial_error_px, int iterations, bool joint) {
         if (image.ndim() != 2) throw std::invalid_argument("image must be (H, W) uint8");
         if (corners.ndim() != 3 || corners.shape(1) != 4 || corners.shape(2) != 2)
           throw std::invalid_argument("corners must have shape (N, 4, 2)");
@@ -452,7 +597,7 @@ void BindRefinement(py::module_& m) {
                           em[j] + initial_error_px};
               later[k] = {in[j], ou[j], em[j]};
             }
-            const TagRefinement t = RefineTag(im, quad, first, later, iterations);
+            const TagRefinement t = RefineTag(im, quad, first, later, iterations, joint);
             for (int k = 0; k < 4; ++k) {
               oc[i * 8 + 2 * k] = t.corners[k][0], oc[i * 8 + 2 * k + 1] = t.corners[k][1];
               os[i * 4 + k] = t.sigma[k], ot[i * 4 + k] = t.contrast[k], orr[i * 4 + k] = t.rms[k];
@@ -464,10 +609,12 @@ void BindRefinement(py::module_& m) {
       },
       py::arg("image"), py::arg("corners"), py::arg("inner"), py::arg("outer"),
       py::arg("end_margin"), py::arg("initial_error_px"), py::arg("iterations"),
+      py::kw_only(), py::arg("joint") = true,
       "Blurred-step line fits along each side of clockwise-on-screen quads.\n"
       "image (H, W) uint8; corners (N, 4, 2); inner, outer, end_margin (N, 4): side k's band\n"
       "(side k runs from corner k to k+1) reach inside, outside and left out at each side's ends (px); the first iteration widens all three\n"
-      "by initial_error_px.  Returns (corners (N, 4, 2), ok (N,), sigma (N, 4) px,\n"
+      "by initial_error_px; joint: the last iteration fits one blur for all four sides.\n"
+      "Returns (corners (N, 4, 2), ok (N,), sigma (N, 4) px,\n"
       "contrast (N, 4) grey levels, rms (N, 4) residual grey levels); releases the GIL.");
 }
 
