@@ -526,14 +526,20 @@ def code_correlation(grey: np.ndarray, corners: np.ndarray, patterns: np.ndarray
     b = black_border_bits
     r, c = np.mgrid[b:cells - b, b:cells - b]
     uv = np.stack([(c + 0.5) / cells, (r + 0.5) / cells], axis=-1).reshape(-1, 1, 2)
+    if len(corners) == 0:
+        return np.zeros(0)
+    # One homography per tag, then all tags' cell centres sampled and correlated at once.
+    xy = np.stack([cv2.perspectiveTransform(uv, cv2.getPerspectiveTransform(
+        _UNIT_SQUARE_CORNERS, quad.astype(np.float32)).astype(np.float64)).reshape(-1, 2)
+        for quad in corners])                                      # (N, M, 2)
+    samples = _bilinear(grey, xy[..., 0], xy[..., 1])              # (N, M)
+    code = patterns[:, b:cells - b, b:cells - b].reshape(len(corners), -1).astype(float)
+    s0 = samples - samples.mean(axis=1, keepdims=True)
+    c0 = code - code.mean(axis=1, keepdims=True)
+    norm = np.sqrt(np.sum(s0 ** 2, axis=1) * np.sum(c0 ** 2, axis=1))
+    valid = np.all(np.isfinite(samples), axis=1) & (norm > 0)
     out = np.full(len(corners), np.nan)
-    for i, quad in enumerate(corners):
-        H = cv2.getPerspectiveTransform(_UNIT_SQUARE_CORNERS, quad.astype(np.float32))
-        xy = cv2.perspectiveTransform(uv.astype(np.float64), H).reshape(-1, 2)
-        samples = _bilinear(grey, xy[:, 0], xy[:, 1])
-        code = patterns[i, b:cells - b, b:cells - b].reshape(-1)
-        if np.all(np.isfinite(samples)) and samples.std() > 0 and code.std() > 0:
-            out[i] = np.corrcoef(samples, code)[0, 1]
+    out[valid] = np.sum(s0[valid] * c0[valid], axis=1) / norm[valid]
     return out
 
 
