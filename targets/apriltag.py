@@ -7,13 +7,14 @@ Pipeline of `detect_tags`:
      touching blacks merge into one connected component and libapriltag's quad fit then fails.
      A grey-level dilation (bright regions grow by a pixel or two) cuts those contacts; the
      2-bit black border and the bit cells survive it.  Passes are merged by tag id.
-  2. Corner refinement on the *original* image (`refine_corners_by_edges`): each tag side is
-     sampled along its normal, the sub-pixel position where the profile rises through the
-     mid-level between the black border and the white surround is found on every profile, a line is fitted
-     (total least squares, one robust re-weighting), and the corners are the intersections of
-     adjacent side lines.  A step edge blurred by a symmetric PSF crosses its mid-level at the
-     true edge, so the estimate has no blur bias, unlike a corner detector on an L-junction,
-     whose blurred corner is rounded towards the inside (measured in tests/test_apriltag.py).
+  2. Corner refinement on the *original* image (`refine_tag_edges`, native): the pixels in a
+     band along each side are fitted with a straight step between black and white, blurred
+     by a Gaussian and integrated over the square pixel (Levenberg-Marquardt on the raw grey
+     levels, Huber-weighted; no interpolation, hence no sub-pixel phase bias); the last
+     iteration fits the four sides jointly with one blur.  Corners are the intersections of
+     adjacent sides' lines.  A blurred step's fitted line is the true edge, so the estimate
+     has no blur bias, unlike a corner detector on an L-junction, whose blurred corner is
+     rounded towards the inside (measured in tests/test_apriltag.py).
   3. `assemble_aprilgrid`: tag ids -> point ids 4*tag_id + k and 3-D corners.
 
 Pixels: (0, 0) is the centre of the top-left pixel (libapriltag's half-pixel offset is removed
