@@ -23,11 +23,14 @@ block per view (camera c, position j) holding all its observations, with
 analytic Jacobians: the two poses' rotation matrices once per block, the chain
 x_cam = R_c (R_j X + t_j) + t_c written out including d(R(q) x)/dq in the
 quaternion's 4 ambient coordinates (Ceres' QuaternionManifold then maps them to
-the tangent), and a ceres::Jet only through the camera model (for models of the
-form "pinhole after a normalized-plane distortion", only through the
-distortion).  A view of more than (N + 15) / 2 points is then handed to Ceres
-compressed: R of the Householder QR of [J r] (N + 15 rows instead of 2 P), which
-has the same J^T J, J^T r and ||r||^2, hence the same LM steps, Schur complement
+the tangent), and d pixel / d (x_cam, intrinsics) from calib/native/projection.h
+(analytic OpenCV distortion Jacobians; a ceres::Jet through the CamCal
+distortions, or through the whole model for the others).  A view of more than
+(N + 7) / 2 points is then handed to Ceres compressed: R of the Householder QR
+of [J r] in the poses' tangent spaces (one view sees only the composed pose, so
+the camera pose's columns are a fixed 6 x 6 map of the target pose's: N + 7
+rows instead of 2 P, N + 9 with a target warp), which has the same J^T J,
+J^T r and ||r||^2, hence the same LM steps, Schur complement
 and covariance ("square-root" bundle adjustment, per view).  A robust loss acts
 on a block's squared norm, so with a loss each observation is its own block
 (BundleOptions.group_views).
@@ -141,7 +144,7 @@ class BundleOptions:
                          acts on each point's squared error).  Same least-squares problem
                          either way.
     compress_views       hand a view block of many points to Ceres as the R factor of the
-                         QR of its [J r] (N + 15 rows; same normal equations); False: its
+                         QR of its [J r] (N + 7 rows; same normal equations); False: its
                          2 P rows as they are
     initial_trust_region Ceres' initial trust-region radius (Levenberg-Marquardt's 1/mu_0,
                          Jacobi-scaled units; > 0).  Large = start near Gauss-Newton steps,

@@ -27,8 +27,8 @@
 // manifold Jacobian products, Schur bookkeeping) by the points per view.  A
 // robust loss acts on a block's whole squared norm, so with a loss (and when
 // asked, group_views = false) each observation is its own block instead.
-// A view block of many points is compressed to N + 15 rows with the same
-// normal equations (CompressedViewCost).
+// A view block of many points is compressed to N + 7 rows (N + 9 with a
+// target warp) with the same normal equations (CompressedViewCost).
 // Jacobians are analytic (the chain rule below), not autodiff over the whole
 // chain: the poses' rotation matrices are formed once per block,
 // d x_cam / d (q, t) is written out, and d pixel / d (x_cam, intrinsics) is
@@ -1150,7 +1150,8 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
 // Test hook (tests/test_bundle.py): residuals (R,) and Jacobians [(R, N),
 // (R, 7), (R, 7)] wrt (intrinsics, cam_from_rig, rig_from_target) of the
 // observations of one view, poses as 7-vectors (qw, qx, qy, qz, t): from the
-// view block the solver uses (R = 2P, or N + 15 rows when compressed), or from
+// view block the solver uses (R = 2P, or N + 7 rows when compressed: tangent-space
+// rows, equal to the reference only after the PlusJacobian), or from
 // the per-observation autodiff reference (R = 2P).
 py::tuple EvaluateView(const std::string& model, const Array& intrinsics, const Array& cam_pose,
                        const Array& pos_pose, const Array& points, const Array& pixels,
