@@ -269,6 +269,23 @@ class BundleResult:
 TARGET_WARP_NAMES = ("kx", "ky")
 
 
+def target_warp_document(warp: np.ndarray | None, std: np.ndarray | None) -> dict | None:
+    """The estimated deflection (2,) and its std (2,) (m) as written to rig and camera files
+    (NaN std -> null); None when the shape was not estimated."""
+    if warp is None:
+        return None
+    return {"names": list(TARGET_WARP_NAMES), "values": [float(v) for v in warp],
+            "std": [float(v) if np.isfinite(v) else None for v in std],
+            "units": "m: deflection at the target's centre along its normal "
+                     "(calib.bundle.target_warp_basis)"}
+
+
+def target_warp_summary(warp: np.ndarray, std: np.ndarray) -> str:
+    """One line for the command's summary, in mm: "kx 1.000 ± 0.040 mm, ky ..."."""
+    return ", ".join(f"{name} {1e3 * v:.3f} ± {1e3 * s:.3f} mm"
+                     for name, v, s in zip(TARGET_WARP_NAMES, warp, std))
+
+
 def target_warp_basis(points: np.ndarray) -> np.ndarray:
     """(P, 3, 2) the basis of a planar target's two-parameter deflection (mrcal's
     calobject_warp idea): point i moves along the plane's normal n by

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigcal.calib.bundle import TARGET_WARP_NAMES
+from rigcal.calib.bundle import target_warp_document, target_warp_summary
 from rigcal.calib.camera import CameraRig, default_provenance, write_rig
 from rigcal.calib.models import models
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
@@ -174,22 +174,10 @@ def _summary(result: SingleCalibration) -> str:
                                 result.params_std):
         lines.append(f"  {name:8s} {value: .6g}  +- {std:.3g}")
     if result.target_warp is not None:
-        lines.append("  target deflection: " + ", ".join(
-            f"{name} {1e3 * v:.3f} +- {1e3 * s:.3f} mm"
-            for name, v, s in zip(TARGET_WARP_NAMES, result.target_warp, result.target_warp_std)))
+        lines.append("  target deflection: "
+                     + target_warp_summary(result.target_warp, result.target_warp_std))
     lines += [f"warning: {w}" for w in result.warnings]
     return "\n".join(lines)
-
-
-def target_warp_document(result: SingleCalibration) -> dict | None:
-    """The target's estimated deflection (--estimate-target-shape) for the camera file's
-    provenance (the intrinsics hold for that target shape); None when not estimated."""
-    if result.target_warp is None:
-        return None
-    return {"names": list(TARGET_WARP_NAMES), "values": [float(v) for v in result.target_warp],
-            "std": [float(v) if np.isfinite(v) else None for v in result.target_warp_std],
-            "units": "m: deflection at the target's centre along its normal "
-                     "(calib.bundle.target_warp_basis)"}
 
 
 # ------------------------------------------------------------------ rigcal camcal --
@@ -417,7 +405,8 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         "correspondence": args.correspondence, "views": int(usable.sum()),
         "estimate_target_shape": args.estimate_target_shape})
     if result.target_warp is not None:
-        provenance["target_warp"] = target_warp_document(result)
+        provenance["target_warp"] = target_warp_document(result.target_warp,
+                                                            result.target_warp_std)
     rig = CameraRig((result.camera(name=args.name),), provenance)
     write_rig(out / f"{args.name}.json", rig)
     mrcal_path = _write_mrcal_model(result, rig, pixels[usable], args, out)

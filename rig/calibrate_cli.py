@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigcal.calib.bundle import TARGET_WARP_NAMES
+from rigcal.calib.bundle import target_warp_document, target_warp_summary
 from rigcal.calib.camera import write_rig
 from rigcal.calib.models import model_info
 from rigcal.cli import Command
@@ -44,20 +44,9 @@ def calibration_document(result: RigCalibration) -> dict:
             "linear_solver": bundle.linear_solver, "outliers": int(bundle.outliers.sum()),
             "covariance": bundle.covariance_status},
         "covariance": covariance_document(result),
-        "target_warp": target_warp_document(result),
+        "target_warp": target_warp_document(result.target_warp, result.target_warp_std),
         "warnings": list(result.warnings),
     }
-
-
-def target_warp_document(result: RigCalibration) -> dict | None:
-    """The target's estimated deflection (--estimate-target-shape), None when not estimated."""
-    if result.target_warp is None:
-        return None
-    std = result.target_warp_std
-    return {"names": list(TARGET_WARP_NAMES), "values": [float(v) for v in result.target_warp],
-            "std": [None if not np.isfinite(v) else float(v) for v in std],
-            "units": "m: deflection at the target's centre along its normal "
-                     "(calib.bundle.target_warp_basis)"}
 
 
 def covariance_document(result: RigCalibration) -> dict | None:
@@ -145,9 +134,8 @@ def _run(args: argparse.Namespace) -> int:
     for camera, rms in zip(result.rig.cameras, result.camera_rms_px):
         print(f"  {camera.name}: {camera.model}, RMS {rms:.4f} px")
     if result.target_warp is not None:
-        print("  target deflection: " + ", ".join(
-            f"{name} {1e3 * v:.3f} ± {1e3 * s:.3f} mm"
-            for name, v, s in zip(TARGET_WARP_NAMES, result.target_warp, result.target_warp_std)))
+        print("  target deflection: "
+              + target_warp_summary(result.target_warp, result.target_warp_std))
     for warning in result.warnings:
         print(f"  warning: {warning}")
     print(f"wrote {out / 'rig.json'}, {out / f'calibration-{result.method}.json'}, "
