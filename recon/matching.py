@@ -81,19 +81,41 @@ def _grey8(image: np.ndarray, argument: str) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
 
 
+@dataclasses.dataclass(frozen=True)
+class Features:
+    """Keypoints of one image: pixels (N, 2) (rigcal convention), descriptors (N, D)
+    (None when the image has none)."""
+
+    pixels: np.ndarray
+    descriptors: np.ndarray | None
+
+
+def detect_features(image, options: MatchOptions) -> Features:
+    """Keypoints and descriptors of one image (detect once, match against many)."""
+    extractor = _DETECTORS[options.detector].create(options.max_features)
+    keypoints, descriptors = extractor.detectAndCompute(image, None)
+    pixels = np.array([k.pt for k in keypoints], float).reshape(-1, 2)
+    return Features(pixels, descriptors)
+
+
+def ratio_match_indices(features0: Features, features1: Features,
+                        options: MatchOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoint indices (K,), (K,) into features0/features1 of the descriptor matches
+    passing Lowe's ratio test (so that tracks can chain keypoints, not coordinates)."""
+    if any(f.descriptors is None or len(f.descriptors) < 2 for f in (features0, features1)):
+        return np.zeros(0, int), np.zeros(0, int)
+    pairs = cv2.BFMatcher(_DETECTORS[options.detector].norm).knnMatch(
+        features0.descriptors, features1.descriptors, k=2)
+    kept = [p[0] for p in pairs if len(p) == 2 and p[0].distance < options.ratio * p[1].distance]
+    return (np.array([m.queryIdx for m in kept], int),
+            np.array([m.trainIdx for m in kept], int))
+
+
 def ratio_matches(image0, image1, options: MatchOptions) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (K, 2), (K, 2) of descriptor matches passing Lowe's ratio test."""
-    detector = _DETECTORS[options.detector]
-    extractor = detector.create(options.max_features)
-    keypoints, descriptors = zip(*(extractor.detectAndCompute(image, None)
-                                   for image in (image0, image1)))
-    if any(d is None or len(d) < 2 for d in descriptors):
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    pairs = cv2.BFMatcher(detector.norm).knnMatch(descriptors[0], descriptors[1], k=2)
-    kept = [p[0] for p in pairs if len(p) == 2 and p[0].distance < options.ratio * p[1].distance]
-    pixels0 = np.array([keypoints[0][m.queryIdx].pt for m in kept]).reshape(-1, 2)
-    pixels1 = np.array([keypoints[1][m.trainIdx].pt for m in kept]).reshape(-1, 2)
-    return pixels0, pixels1
+    features0, features1 = (detect_features(image, options) for image in (image0, image1))
+    index0, index1 = ratio_match_indices(features0, features1, options)
+    return features0.pixels[index0], features1.pixels[index1]
 
 
 def _pinhole(camera: Camera) -> np.ndarray:

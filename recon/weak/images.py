@@ -1,16 +1,15 @@
 """Matches of a weakly calibrated rig from its images: the vnl table of
 projective.Matches (`# position camera point x y`) without writing it by hand.
 
-At every position the two images are matched with recon.matching (SIFT, Lowe's
-ratio test) and gated by the epipolar geometry of the rig, which is fixed: one
-robust F (fundamental.robust_fundamental, LMedS, seed 000 §2.4.1) from the
-ratio-test matches of all positions pooled, and a Sampson distance gate.  Tracks
-across positions come from matching the left images of successive positions (the
-scene moves rigidly, so these matches are gated by their own robust F) and
-chaining them through the left keypoints.  recon.matching.ratio_matches returns
-pixels, not keypoint indices; a keypoint is found again by its exact coordinates
-(SIFT is deterministic on the same image), and coordinates shared by several
-keypoints are dropped as ambiguous.
+Every image's SIFT keypoints are detected once (recon.matching.detect_features) and
+matched by keypoint index (recon.matching.ratio_match_indices, Lowe's ratio test).
+At every position the two images are matched and gated by the epipolar geometry of
+the rig, which is fixed: one robust F (fundamental.robust_fundamental, LMedS, seed
+000 §2.4.1) from the ratio-test matches of all positions pooled, and a Sampson
+distance gate.  Tracks across positions come from matching the left image of every
+position with the first position's and with the previous position's (the scene
+moves rigidly, so each of these is gated by its own robust F) and chaining the left
+keypoints (union-find); a track seen twice at one position keeps neither there.
 
 Image folder: `cam0/` and `cam1/` with one image per position, paired by file
 name (as a lab session: `cam0/pos007.png` and `cam1/pos007.png`); positions are
@@ -26,21 +25,14 @@ import cv2
 import numpy as np
 
 from rigcal.errors import InputError
-from rigcal.recon.matching import MatchOptions, ratio_matches
+from rigcal.recon.matching import MatchOptions, detect_features, ratio_match_indices
 from rigcal.recon.weak.fundamental import robust_fundamental, sampson_distance
 from rigcal.recon.weak.projective import Matches
 
 #: Image suffixes read from a folder.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".pgm", ".ppm", ".bmp")
-#: Keypoint coordinates are compared after rounding to this many decimals (px):
-#: the same keypoint gives bit-identical coordinates, distinct ones differ more.
-_KEY_DECIMALS = 4
 #: A robust F needs more than its 8-match minimum to be trusted for gating.
 _MIN_GATE_MATCHES = 15
-
-
-def _keys(pixels: np.ndarray) -> list[tuple[float, float]]:
-    return [tuple(row) for row in np.round(pixels, _KEY_DECIMALS)]
 
 
 def _gated(pixels0: np.ndarray, pixels1: np.ndarray, max_epipolar_px: float, seed: int,
@@ -54,84 +46,108 @@ def _gated(pixels0: np.ndarray, pixels1: np.ndarray, max_epipolar_px: float, see
     return np.abs(sampson_distance(F, pixels0, pixels1)) < max_epipolar_px
 
 
-def _unique_rows(pixels: np.ndarray) -> np.ndarray:
-    """(K,) bool: rows whose rounded coordinates occur once (unambiguous keypoints)."""
-    keys = _keys(pixels)
-    counts: dict = {}
-    for key in keys:
-        counts[key] = counts.get(key, 0) + 1
-    return np.array([counts[key] == 1 for key in keys], bool)
+def _once(indices: np.ndarray) -> np.ndarray:
+    """(K,) bool: entries occurring once (a keypoint matched twice is ambiguous)."""
+    _, inverse, counts = np.unique(indices, return_inverse=True, return_counts=True)
+    return counts[inverse] == 1
+
+
+class _Tracks:
+    """Union-find over left keypoints (position, keypoint index)."""
+
+    def __init__(self):
+        self.parent: dict = {}
+
+    def root(self, node):
+        while self.parent.setdefault(node, node) != node:
+            self.parent[node] = self.parent[self.parent[node]]
+            node = self.parent[node]
+        return node
+
+    def join(self, a, b) -> None:
+        self.parent[self.root(b)] = self.root(a)
+
+
+def _stereo_matches(left, right, options, seed) -> list[dict]:
+    """Per position: {left keypoint index: right pixel (2,)} of the gated matches."""
+    indices = [ratio_match_indices(l, r, options) for l, r in zip(left, right)]
+    for k, (i0, _) in enumerate(indices):
+        if len(i0) < _MIN_GATE_MATCHES:
+            raise InputError(f"only {len(i0)} left-right matches at position {k} (need "
+                             f"{_MIN_GATE_MATCHES})", source="images")
+    pooled0 = np.vstack([l.pixels[i0] for l, (i0, _) in zip(left, indices)])
+    pooled1 = np.vstack([r.pixels[i1] for r, (_, i1) in zip(right, indices)])
+    inside = _gated(pooled0, pooled1, options.max_epipolar_px, seed, "between the cameras")
+    bounds = np.cumsum([0] + [len(i0) for i0, _ in indices])
+    right_of = []
+    for k, (i0, i1) in enumerate(indices):
+        keep = inside[bounds[k]:bounds[k + 1]] & _once(i1)
+        right_of.append(dict(zip(i0[keep].tolist(), right[k].pixels[i1[keep]])))
+    return right_of
+
+
+def _link_positions(left, right_of, tracks: _Tracks, a: int, b: int, options, seed) -> None:
+    """Chain the gated left-left matches of positions a and b that both have stereo."""
+    ia, ib = ratio_match_indices(left[a], left[b], options)
+    if len(ia) < _MIN_GATE_MATCHES:
+        raise InputError(f"only {len(ia)} matches between the left images of positions "
+                         f"{a} and {b} (need {_MIN_GATE_MATCHES}): the motion is too "
+                         "large for feature matching", source="images")
+    keep = _gated(left[a].pixels[ia], left[b].pixels[ib], options.max_epipolar_px, seed,
+                  f"between positions {a} and {b}") & _once(ib)
+    for key_a, key_b in zip(ia[keep].tolist(), ib[keep].tolist()):
+        if key_a in right_of[a] and key_b in right_of[b]:
+            tracks.join((a, key_a), (b, key_b))
 
 
 def match_positions(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *,
-                    options: MatchOptions = MatchOptions(), seed: int = 0) -> Matches:
+                    options: MatchOptions = MatchOptions(), min_positions: int = 1,
+                    seed: int = 0) -> Matches:
     """Matches (projective.Matches) of a stereo rig's images at n >= 2 positions.
 
     pairs    n (left, right) images (H, W) or (H, W, 3) uint8, position order
     options  recon.matching.MatchOptions: detector, features, ratio and the
              epipolar gate max_epipolar_px (Sampson distance, px)
-    A point id is a track of left keypoints chained across successive positions;
-    every row of the result is seen by both cameras at its position.
-    Raises InputError when a pair or two successive positions match too little.
+    A point id is a track of left keypoints chained across positions (each position
+    matched with the first and the previous one); every row of the result is seen
+    by both cameras at its position.  min_positions: keep only the tracks seen at
+    that many positions (2 for the upgrade: a point seen once constrains F, not L).
+    Raises InputError when a pair or two linked positions match too little.
     """
     if len(pairs) < 2:
         raise InputError(f"got {len(pairs)} image pair(s); the upgrade needs >= 2 positions",
                          source="images")
-    stereo = [ratio_matches(left, right, options) for left, right in pairs]
-    for k, (p0, _) in enumerate(stereo):
-        if len(p0) < _MIN_GATE_MATCHES:
-            raise InputError(f"only {len(p0)} left-right matches at position {k} (need "
-                             f"{_MIN_GATE_MATCHES})", source="images")
-    pooled0 = np.vstack([p0 for p0, _ in stereo])
-    pooled1 = np.vstack([p1 for _, p1 in stereo])
-    inside = _gated(pooled0, pooled1, options.max_epipolar_px, seed, "between the cameras")
-    bounds = np.cumsum([0] + [len(p0) for p0, _ in stereo])
-    # Left keypoint (position, key) -> right pixel, for the unambiguous gated matches.
-    right_of: list[dict] = []
-    for k, (p0, p1) in enumerate(stereo):
-        keep = inside[bounds[k]:bounds[k + 1]] & _unique_rows(p0)
-        right_of.append(dict(zip(_keys(p0[keep]), p1[keep])))
-    parent: dict = {}
-
-    def root(node):
-        while parent.setdefault(node, node) != node:
-            parent[node] = parent[parent[node]]
-            node = parent[node]
-        return node
-
-    for k in range(len(pairs) - 1):
-        a, b = ratio_matches(pairs[k][0], pairs[k + 1][0], options)
-        if len(a) < _MIN_GATE_MATCHES:
-            raise InputError(f"only {len(a)} matches between the left images of positions "
-                             f"{k} and {k + 1} (need {_MIN_GATE_MATCHES}): the motion is too "
-                             "large for feature matching", source="images")
-        keep = _gated(a, b, options.max_epipolar_px, seed,
-                      f"between positions {k} and {k + 1}") & _unique_rows(a) & _unique_rows(b)
-        for key_a, key_b in zip(_keys(a[keep]), _keys(b[keep])):
-            if key_a in right_of[k] and key_b in right_of[k + 1]:
-                parent[root((k + 1, key_b))] = root((k, key_a))
-    return _tracks_to_matches(pairs, right_of, root)
+    left = [detect_features(l, options) for l, _ in pairs]
+    right = [detect_features(r, options) for _, r in pairs]
+    right_of = _stereo_matches(left, right, options, seed)
+    tracks = _Tracks()
+    for b in range(1, len(pairs)):
+        for a in sorted({0, b - 1}):
+            _link_positions(left, right_of, tracks, a, b, options, seed)
+    return _tracks_to_matches(left, right_of, tracks, min_positions)
 
 
-def _tracks_to_matches(pairs, right_of, root) -> Matches:
+def _tracks_to_matches(left, right_of, tracks: _Tracks, min_positions: int) -> Matches:
     """Rows of every stereo match, point id = its track's index; a track seen twice at
     one position (a chaining conflict) keeps neither observation there."""
     ids: dict = {}
     rows = []
-    for k in range(len(pairs)):
-        for key, right in right_of[k].items():
-            track = ids.setdefault(root((k, key)), len(ids))
-            rows.append((k, track, np.array(key), right))
+    for k, matches in enumerate(right_of):
+        for key, right in matches.items():
+            track = ids.setdefault(tracks.root((k, key)), len(ids))
+            rows.append((k, track, left[k].pixels[key], right))
     seen: dict = {}
     for k, track, _, _ in rows:
         seen[(k, track)] = seen.get((k, track), 0) + 1
     rows = [r for r in rows if seen[(r[0], r[1])] == 1]
+    positions_of = np.bincount([r[1] for r in rows], minlength=len(ids)) if rows else []
+    rows = [r for r in rows if positions_of[r[1]] >= min_positions]
     if not rows:
         raise InputError("no match survived the epipolar gates", source="images")
     position = np.repeat([r[0] for r in rows], 2)
     camera = np.tile([0, 1], len(rows))
     point = np.repeat([r[1] for r in rows], 2)
-    xy = np.vstack([np.vstack([left, right]) for _, _, left, right in rows])
+    xy = np.vstack([np.vstack([l, r]) for _, _, l, r in rows])
     return Matches(position, camera, point, xy)
 
 
