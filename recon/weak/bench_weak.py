@@ -3,8 +3,11 @@ points triangulated by the fully calibrated (true) rig.
 
     .venv/bin/python -m rigcal.recon.weak.bench_weak              # accuracy table
     .venv/bin/python -m rigcal.recon.weak.bench_weak --failures   # wrong-solution rate
+    .venv/bin/python -m rigcal.recon.weak.bench_weak --images     # from rendered images
 """
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -94,6 +97,75 @@ def failure_rate(*, noise_px: float = 0.5, positions: int = 4, seeds=range(50),
             + "\n".join(rows) + "\n")
 
 
+class ImageUpgrade(NamedTuple):
+    """`rigcal upgrade FOLDER` against the rendered truth: focal_error (relative, worst
+    of fx, fy of both cameras), shape_error (similarity-aligned RMS over the best
+    KEPT_FRACTION of the points / their RMS radius), points (compared), seconds (CPU)."""
+
+    focal_error: float
+    shape_error: float
+    points: int
+    seconds: float
+
+
+#: A tracked point on a cube edge gets the wrong face's truth (nearest pixel): the
+#: shape error is measured on the best 90 %, after a first alignment of all of them.
+KEPT_FRACTION = 0.9
+
+
+def _run_command(name: str, argv: list) -> None:
+    import argparse
+    from rigcal.recon.weak import cli
+    command = next(c for c in cli.COMMANDS if c.name == name)
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    command.run(parser.parse_args([str(a) for a in argv]))
+
+
+def upgrade_folder(folder, truth_map: np.ndarray, out) -> ImageUpgrade:
+    """weak-calibrate + upgrade of an image folder (recon.weak.rendered), vs truth_map
+    (H, W, 3) of camera 0 at position 0."""
+    import time
+    from pathlib import Path
+    import mrcal
+    from rigcal.recon.weak import images, rendered
+    out = Path(out)
+    start = time.process_time()
+    size = [str(v) for v in rendered.IMAGE_SIZE]
+    _run_command("weak-calibrate", [folder, "-o", out / "weak.json", "--image-size", *size])
+    _run_command("upgrade", [folder, "--weak", out / "weak.json", "-o", out])
+    seconds = time.process_time() - start
+    focal = np.array([mrcal.cameramodel(str(out / f"camera-{c}.cameramodel")).intrinsics()[1][:2]
+                      for c in (0, 1)])
+    focal_error = float(np.max(np.abs(focal / np.array(rendered.INTRINSICS[:2]) - 1)))
+    table = np.loadtxt(out / "points.vnl", ndmin=2)
+    first = images.match_positions(images.read_image_pairs(folder)[0],
+                                   min_positions=2).stereo(0)
+    _, a, b = np.intersect1d(table[:, 0].astype(int), first.point, return_indices=True)
+    ij = np.round(first.x0[b]).astype(int)
+    truth, points = truth_map[ij[:, 1], ij[:, 0]], table[a, 1:]
+    fit = absolute_orientation(truth, points, with_scale=True)
+    kept = np.argsort(np.linalg.norm(fit.residuals, axis=1))[:int(KEPT_FRACTION * len(a))]
+    return ImageUpgrade(focal_error, _relative_shape_error(truth[kept], points[kept]),
+                        len(a), seconds)
+
+
+def bench_images() -> str:
+    """Markdown row: the upgrade from rendered images (3 positions, 10 deg)."""
+    import tempfile
+    from rigcal.recon.weak import rendered
+    with tempfile.TemporaryDirectory() as tmp:
+        truth = rendered.write_rig_images(tmp)
+        r = upgrade_folder(tmp, truth, tmp)
+    return ("### Devernay upgrade from rendered images (3 positions, 10 deg, 400x300)\n\n"
+            "| points | focal err % | shape err % | CPU s |\n|---|---|---|---|\n"
+            f"| {r.points} | {100 * r.focal_error:.2f} | {100 * r.shape_error:.2f} | "
+            f"{r.seconds:.1f} |\n")
+
+
 if __name__ == "__main__":
     import sys
-    print(failure_rate() if "--failures" in sys.argv[1:] else bench_weak())
+    if "--images" in sys.argv[1:]:
+        print(bench_images())
+    else:
+        print(failure_rate() if "--failures" in sys.argv[1:] else bench_weak())

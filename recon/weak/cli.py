@@ -28,13 +28,14 @@ _BASES = {
 }
 
 
-def _load_matches(path):
+def _load_matches(path, *, min_positions: int = 1):
     """projective.Matches of a vnl table, or of an image folder (cam0/, cam1/ paired by
-    name: SIFT matches and tracks, recon.weak.images)."""
+    name: SIFT matches and tracks, recon.weak.images; only tracks seen at
+    min_positions positions)."""
     if Path(path).is_dir():
         from rigcal.recon.weak import images
         pairs, _ = images.read_image_pairs(path)
-        return images.match_positions(pairs)
+        return images.match_positions(pairs, min_positions=min_positions)
     return read_matches(path)
 
 
@@ -127,7 +128,8 @@ def _add_upgrade(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_upgrade(args: argparse.Namespace) -> int:
-    matches = _load_matches(args.matches)
+    # A point seen at one position constrains F only (weak-calibrate), not the upgrade.
+    matches = _load_matches(args.matches, min_positions=2)
     cameras, size = None, tuple(args.image_size) if args.image_size else None
     if args.space == "image":
         if not args.weak:
