@@ -85,6 +85,7 @@ BENCHMARKS: dict[str, str] = {
     "rig": "rigcal.rig.bench_rig:bench_rig",
     "recon": "rigcal.recon.bench_recon:bench_recon",
     "weak": "rigcal.recon.weak.bench_weak:bench_weak",
+    "weak-images": "rigcal.recon.weak.bench_weak:bench_images",
     "stratified": "rigcal.recon.stratified.bench_stratified:bench_stratified",
 }
 
