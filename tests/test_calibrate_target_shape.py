@@ -137,25 +137,16 @@ def test_cli_reports_the_warp_and_mrcal_agrees(scene, tmp_path, capsys):
     assert rms_mrcal == pytest.approx(calibration.rms_px, rel=1e-6)
 
 
-def test_real_figueroa_board_warp_against_mrcal(shared_data, tmp_path, capsys):
+def test_real_figueroa_board_warp_against_mrcal(figueroa, tmp_path, capsys):
     """mrcal's Figueroa corners (186 views of a 10x10 chessboard, opencv8) through
     `rigcal calibrate --corners --estimate-target-shape`: the single-camera warp against
     mrcal's own calobject_warp (-1.040, 0.525) mm from the same observations."""
-    import ast
-    import base64
-    import io
-    path = (shared_data / "mrcal-figueroa-overpass" / "figueroa-overpass-looking-S"
-            / "opencv8-0.cameramodel")
-    text = path.read_text()
-    document = ast.literal_eval(text[text.index("{"):])
-    with np.load(io.BytesIO(base64.b85decode(document["optimization_inputs"])),
-                 allow_pickle=False) as npz:
-        observations, mrcal_warp = npz["observations_board"], npz["calobject_warp"]
-        spacing = float(npz["calibration_object_spacing"])
+    observations, mrcal_warp = figueroa.observations, figueroa.calobject_warp
+    spacing = figueroa.spacing
     pixels = observations[..., :2].reshape(len(observations), -1, 2).copy()
     pixels[observations[..., 2].reshape(len(observations), -1) <= 0] = np.nan
     _corners_vnl(tmp_path / "corners.vnl", pixels)
-    width, height = (int(v) for v in document["imagersize"])
+    width, height = figueroa.imagersize
     assert cli.main(["calibrate", "--corners", str(tmp_path / "corners.vnl"),
                      "--object-spacing", str(spacing), "--object-width-n", "10",
                      "--model", "opencv8", "--imagersize", str(width), str(height),

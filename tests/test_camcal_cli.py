@@ -3,7 +3,6 @@
 outputs; synthetic and real (mrcal's Figueroa corners) folders of views."""
 from __future__ import annotations
 
-import base64
 import io
 import shutil
 from pathlib import Path
@@ -225,35 +224,22 @@ def test_calibrate_needs_its_inputs(capsys):
 
 # ------------------------------------------------------------------ real data --
 
-def _figueroa_optimization_inputs(shared_data: Path) -> dict:
-    path = shared_data / "mrcal-figueroa-overpass" / "figueroa-overpass-looking-S"
-    text = (path / "opencv8-0.cameramodel").read_text()
-    import ast
-    document = ast.literal_eval(text[text.index("{"):])
-    blob = base64.b85decode(document["optimization_inputs"])
-    with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
-        return {"observations": npz["observations_board"], "intrinsics": document["intrinsics"],
-                "imagersize": document["imagersize"],
-                "spacing": float(npz["calibration_object_spacing"])}
-
-
-def test_real_figueroa_corners_against_mrcal_solution(shared_data, tmp_path):
+def test_real_figueroa_corners_against_mrcal_solution(figueroa, tmp_path):
     """mrcal's own corner observations (186 views of a 10x10 board), re-solved as opencv8
     through corners.vnl.  mrcal's solution also estimates the board's warp, which rigcal does
     not: the focal lengths agree to 0.5 %, the principal point to 1 % of the image width."""
-    data = _figueroa_optimization_inputs(shared_data)
-    observations = data["observations"]
+    observations = figueroa.observations
     lines = ["# filename x y level"]
     for k, view in enumerate(observations.reshape(len(observations), -1, 3)):
         lines += [f"v{k:03d}.jpg {x} {y} {0 if w > 0 else '-'}" for x, y, w in view]
     (tmp_path / "corners.vnl").write_text("\n".join(lines) + "\n")
-    width, height = (int(v) for v in data["imagersize"])
+    width, height = figueroa.imagersize
     assert run("calibrate", "--corners", str(tmp_path / "corners.vnl"), "--object-spacing",
-               str(data["spacing"]), "--object-width-n", "10", "--model", "opencv8",
+               str(figueroa.spacing), "--object-width-n", "10", "--model", "opencv8",
                "--imagersize", str(width), str(height), "--outlier-threshold", "3",
                "--out", str(tmp_path)) == 0
     params = read_rig(tmp_path / "camera.json").cameras[0].params
-    reference = np.asarray(data["intrinsics"], float)
+    reference = figueroa.intrinsics
     print("rigcal fx fy cx cy", params[:4].round(2), "mrcal", reference[:4].round(2))
     np.testing.assert_allclose(params[:2], reference[:2], rtol=0.005)
     np.testing.assert_allclose(params[2:4], reference[2:4], atol=0.01 * width)

@@ -176,39 +176,28 @@ def test_cli_estimates_the_target_shape(tmp_path, warped_scene):
     assert np.all(np.abs(np.array(warp["values"]) - TRUE_WARP) < 4 * np.array(warp["std"]))
 
 
-def test_real_figueroa_board_warp_against_mrcal(shared_data):
+def test_real_figueroa_board_warp_against_mrcal(figueroa):
     """mrcal's Figueroa corners (186 views of a 10x10 chessboard, opencv8; see
     test_camcal_cli): rigcal's estimated deflection against mrcal's own calobject_warp
     (-1.040, 0.525) mm from the same observations.  Measured: (-1.043, 0.531) mm, and the
     inlier RMS falls from 1.13 px (flat board) to 0.78 px per point, 3 px rejection."""
-    import ast
-    import base64
-    import io
-
     from rigcal.rig.observations import from_arrays
 
-    path = (shared_data / "mrcal-figueroa-overpass" / "figueroa-overpass-looking-S"
-            / "opencv8-0.cameramodel")
-    text = path.read_text()
-    document = ast.literal_eval(text[text.index("{"):])
-    with np.load(io.BytesIO(base64.b85decode(document["optimization_inputs"])),
-                 allow_pickle=False) as npz:
-        observations, warp = npz["observations_board"], npz["calobject_warp"]
-        spacing = float(npz["calibration_object_spacing"])
+    observations, warp, spacing = figueroa.observations, figueroa.calobject_warp, figueroa.spacing
     n = observations.shape[1]
     i, j = np.mgrid[0:n, 0:n].astype(float)
     board = np.stack([j.ravel(), i.ravel(), np.zeros(n * n)], -1) * spacing  # mrcal's board
     pixels = observations[..., :2].reshape(1, len(observations), -1, 2).copy()
     pixels[observations[..., 2].reshape(1, len(observations), -1) <= 0] = np.nan
     data = from_arrays(board, pixels, models=["opencv8"],
-                       image_sizes=[tuple(int(v) for v in document["imagersize"])])
+                       image_sizes=[figueroa.imagersize])
     result = calibrate_rig(data, RigOptions(method="SLM", estimate_target_shape=True,
                                             outlier_threshold_px=3.0))
     # The same definition as mrcal's (deflection at the centre along the board's
     # normal, edges fixed): 0.03 mm is ~3 % of the warp, a few of rigcal's sigma.
     np.testing.assert_allclose(result.target_warp, warp, atol=3e-5)
     assert result.bundle.rms_px < 0.85  # flat: 1.13 px
-    reference = np.asarray(document["intrinsics"], float)
+    reference = figueroa.intrinsics
     np.testing.assert_allclose(result.rig.cameras[0].params[:2], reference[:2], rtol=1e-3)
 
 
