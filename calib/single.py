@@ -294,6 +294,23 @@ def _start_3d(points, pixels, model, image_size, fixed_centre) -> _Start:
     return _Start(params, np.array(R), np.array(t), linear)
 
 
+def _zhang_in_target_frame(points: np.ndarray, pixels: np.ndarray, *, zero_skew: bool):
+    """Zhang over all views of a planar target given in any frame: solved in the plane's
+    own frame (z = 0), the poses carried back to the target's.
+
+    points (P, 3) coplanar, pixels (V, P, 2) NaN unseen.
+    Returns (ZhangCalibration, R_cam_from_target (V, 3, 3), t_cam_from_target (V, 3))."""
+    plane = plane_frame(points)
+    in_plane = poses.transform(*poses.invert(*plane), points)
+    seen = np.isfinite(pixels[..., 0])
+    linear = zhang([in_plane[s] for s in seen], [p[s] for p, s in zip(pixels, seen)],
+                   zero_skew=zero_skew)
+    # cam_from_target = cam_from_plane ∘ plane_from_target
+    R, t = poses.compose(linear.R_cam_from_target, linear.t_cam_from_target,
+                         *poses.invert(*plane))
+    return linear, R, t
+
+
 def _start_planar(points, pixels, model, image_size, fixed_centre) -> _Start:
     """Zhang over every view (zero skew unless the model has skew)."""
     info = model_info(model)
@@ -302,13 +319,7 @@ def _start_planar(points, pixels, model, image_size, fixed_centre) -> _Start:
         raise InputError(f"{len(pixels)} view(s) of a planar target cannot determine K "
                          f"(model {model!r} needs {min_views}); for one view use "
                          "calibrate_view_planar (a documented reduced model)", source="pixels")
-    plane = plane_frame(points)
-    in_plane = poses.transform(*poses.invert(*plane), points)
-    seen = np.isfinite(pixels[..., 0])
-    linear = zhang([in_plane[s] for s in seen], [p[s] for p, s in zip(pixels, seen)],
-                   zero_skew=not info.has_skew)
-    R, t = poses.compose(linear.R_cam_from_target, linear.t_cam_from_target,
-                         *poses.invert(*plane))
+    linear, R, t = _zhang_in_target_frame(points, pixels, zero_skew=not info.has_skew)
     params = params_from_linear(linear.K, model)
     if fixed_centre:
         params[2:4] = image_centre(image_size)
@@ -659,14 +670,7 @@ def calibrate_camera_planar(points: np.ndarray, pixels: np.ndarray, *, model: st
     Returns (params (N,), R (V, 3, 3), t (V, 3), per-view rms (V,)).
     """
     info = model_info(model)
-    plane = plane_frame(points)
-    in_plane = poses.transform(*poses.invert(*plane), points)
-    seen = np.isfinite(pixels[..., 0])
-    linear = zhang([in_plane[s] for s in seen], [p[s] for p, s in zip(pixels, seen)],
-                   zero_skew=not info.has_skew)
-    # cam_from_target = cam_from_plane ∘ plane_from_target
-    R, t = poses.compose(linear.R_cam_from_target, linear.t_cam_from_target,
-                         *poses.invert(*plane))
+    linear, R, t = _zhang_in_target_frame(points, pixels, zero_skew=not info.has_skew)
     result = single_camera_bundle(model, params_from_linear(linear.K, model), R, t, points,
                                   pixels, fixed)
     in_cam = poses.transform(result.rig_from_target.R[:, None], result.rig_from_target.t[:, None],

@@ -8,9 +8,8 @@ from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.errors import InputError
 from rigcal.recon.weak import devernay as dv
-from rigcal.recon.weak import fundamental as fm
 from rigcal.recon.weak.projective import StereoMatches, projective_reconstruction
-from rigcal.recon.weak.synthetic import make_scene
+from rigcal.recon.weak.synthetic import make_scene, weak_rig
 
 #: Exact data: intrinsics to 1e-4 px, shape to 1e-6 of the cloud size (round-off
 #: through SVDs, eigen-decompositions and a least-squares solve).
@@ -20,16 +19,11 @@ EXACT_K_PX, EXACT_SHAPE = 1e-4, 1e-6
 NOISY_SHAPE, NOISY_FOCAL = 0.02, 0.03
 
 
-def _weak_rig(scene):
-    x0, x1 = scene.pixels[:, 0].reshape(-1, 2), scene.pixels[:, 1].reshape(-1, 2)
-    F = fm.estimate_fundamental(x0, x1, method="linear").F
-    basis = fm.virtual_basis(F, scene.image_size, scene.image_size)
-    cameras = np.stack(fm.projective_cameras(F, basis, image_size0=scene.image_size,
-                                             image_size1=scene.image_size))
-    ids = np.arange(len(scene.points))
-    stereo = [StereoMatches(ids, scene.pixels[k, 0], scene.pixels[k, 1])
-              for k in range(len(scene.pixels))]
-    return cameras, stereo
+def _assert_close_to_truth(scene, result) -> None:
+    """Shape (relative, after similarity alignment) and focal lengths within NOISY_*."""
+    assert _shape_error(scene, result) < NOISY_SHAPE
+    focal = result.K[:, [0, 1], [0, 1]] / scene.K[:, [0, 1], [0, 1]]
+    assert np.max(np.abs(focal - 1)) < NOISY_FOCAL
 
 
 def _shape_error(scene, result) -> float:
@@ -41,7 +35,7 @@ def _shape_error(scene, result) -> float:
 @pytest.mark.parametrize("positions", [2, 3])
 def test_exact_data_recovers_truth(positions):
     scene = make_scene(positions=positions, points=30, noise_px=0.0, seed=8)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     result = dv.upgrade(stereo, cameras)
     assert np.max(np.abs(result.K - scene.K)) < EXACT_K_PX
     assert _shape_error(scene, result) < EXACT_SHAPE
@@ -55,18 +49,16 @@ def test_noise_behaves():
     # Seed 1; on seeds 4 and 9 the solver ends in a wrong local minimum (rms ~1.8 px:
     # see the report, an open problem of the initialization).
     scene = make_scene(positions=4, points=40, noise_px=0.5, seed=1)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     result = dv.upgrade(stereo, cameras)
-    assert _shape_error(scene, result) < NOISY_SHAPE
-    focal = result.K[:, [0, 1], [0, 1]] / scene.K[:, [0, 1], [0, 1]]
-    assert np.max(np.abs(focal - 1)) < NOISY_FOCAL
+    _assert_close_to_truth(scene, result)
     # The ML image residual is at the noise level (0.5 px per coordinate).
     assert 0.3 < result.rms_px / np.sqrt(2) < 0.7
 
 
 def test_known_length_sets_scale():
     scene = make_scene(positions=3, points=30, noise_px=0.0, seed=8)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     metres = float(np.linalg.norm(scene.points[3] - scene.points[7]))
     result = dv.upgrade(stereo, cameras, length=(3, 7, metres))
     assert result.scale == "length"
@@ -76,7 +68,7 @@ def test_known_length_sets_scale():
 
 def test_displacements_match_truth():
     scene = make_scene(positions=3, points=30, noise_px=0.0, seed=8)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     result = dv.upgrade(stereo, cameras, length=(0, 1, float(np.linalg.norm(
         scene.points[0] - scene.points[1]))))
     for k in range(2):
@@ -91,7 +83,7 @@ def _collineation_of(scene, cameras, k):
 
 def test_proposition_1_and_theorem_3():
     scene = make_scene(positions=2, points=30, noise_px=0.0, seed=8)
-    cameras, _ = _weak_rig(scene)
+    cameras, _ = weak_rig(scene)
     H = _collineation_of(scene, cameras, 0)
     structure = dv.eigen_structure(H)
     true_angle = poses.rotation_angle(scene.displacement(0)[:3, :3])
@@ -132,21 +124,21 @@ def test_ql():
 ])
 def test_degenerate_motions_refused(motion, positions, message):
     scene = make_scene(positions=positions, points=30, noise_px=0.3, seed=10, motion=motion)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     with pytest.raises(dv.DegenerateMotionError, match=message):
         dv.upgrade(stereo, cameras)
 
 
 def test_one_displacement_without_zero_skew_is_refused():
     scene = make_scene(positions=2, points=30, noise_px=0.0, seed=8)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     with pytest.raises(dv.DegenerateMotionError, match="absolute conic"):
         dv.upgrade(stereo, cameras, zero_skew=False)
 
 
 def test_non_rigid_scene_fails_proposition_1():
     scene = make_scene(positions=2, points=30, noise_px=0.0, seed=8)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     stretched = StereoMatches(stereo[1].point, stereo[1].x0 * [1.3, 1.0],
                               stereo[1].x1 * [1.3, 1.0])
     with pytest.raises(InputError, match="Proposition 1|not conjugate"):
@@ -172,7 +164,7 @@ BAD = [
 @pytest.mark.parametrize("call, error, message", BAD)
 def test_bad_inputs(call, error, message):
     scene = make_scene(positions=3, points=12, noise_px=0.0, seed=8)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     with pytest.raises(error, match=message):
         call(cameras, stereo)
 
@@ -214,11 +206,9 @@ def test_absolute_conic_needs_non_parallel_axes():
 #: several starts it is right (0.7 % / 1 % observed; bounds as NOISY_*).
 def test_former_wrong_solution_is_right():
     scene = make_scene(positions=4, points=40, noise_px=0.5, seed=10)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     result = dv.upgrade(stereo, cameras)
-    assert _shape_error(scene, result) < NOISY_SHAPE
-    focal = result.K[:, [0, 1], [0, 1]] / scene.K[:, [0, 1], [0, 1]]
-    assert np.max(np.abs(focal - 1)) < NOISY_FOCAL
+    _assert_close_to_truth(scene, result)
     assert result.checks.failures == ()
     assert 0.7 < result.checks.residual_ratio < dv._MAX_RESIDUAL_RATIO
 
@@ -249,7 +239,7 @@ def test_implausible_result_is_refused(monkeypatch):
     """A rig failing a check raises ImplausibleUpgradeError naming it; with
     refuse_implausible=False it is returned with the failure."""
     scene = make_scene(positions=3, points=20, noise_px=0.0, seed=12)
-    cameras, stereo = _weak_rig(scene)
+    cameras, stereo = weak_rig(scene)
     monkeypatch.setattr(dv, "_MAX_ASPECT", 1.0001)     # every real camera fails now
     with pytest.raises(dv.ImplausibleUpgradeError, match="aspect fy/fx"):
         dv.upgrade(stereo, cameras, bundle=False)
@@ -278,9 +268,7 @@ def test_disparity_space_with_noise():
     1.3 % focal seen on seeds 0-1, 4 positions)."""
     scene = make_scene(positions=4, points=40, noise_px=0.5, seed=0, rectified=True)
     result = dv.upgrade(_rectified_stereo(scene), None, space="disparity")
-    assert _shape_error(scene, result) < NOISY_SHAPE
-    focal = result.K[:, [0, 1], [0, 1]] / scene.K[:, [0, 1], [0, 1]]
-    assert np.max(np.abs(focal - 1)) < NOISY_FOCAL
+    _assert_close_to_truth(scene, result)
 
 
 def test_disparity_origin_round_trip():

@@ -14,9 +14,8 @@ import numpy as np
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.triangulation import triangulate_two_view
-from rigcal.recon.weak import devernay, fundamental
-from rigcal.recon.weak.projective import StereoMatches
-from rigcal.recon.weak.synthetic import make_scene
+from rigcal.recon.weak import devernay
+from rigcal.recon.weak.synthetic import make_scene, weak_rig
 
 
 def _relative_shape_error(truth: np.ndarray, points: np.ndarray) -> float:
@@ -32,14 +31,7 @@ WRONG_SHAPE, WRONG_FOCAL = 0.03, 0.10
 
 def _one(noise_px: float, positions: int, seed: int, **options):
     scene = make_scene(positions=positions, points=40, noise_px=noise_px, seed=seed)
-    x0, x1 = scene.pixels[:, 0].reshape(-1, 2), scene.pixels[:, 1].reshape(-1, 2)
-    F = fundamental.estimate_fundamental(x0, x1, method="lmeds").F
-    basis = fundamental.virtual_basis(F, scene.image_size, scene.image_size)
-    cameras = np.stack(fundamental.projective_cameras(F, basis, image_size0=scene.image_size,
-                                                      image_size1=scene.image_size))
-    ids = np.arange(len(scene.points))
-    stereo = [StereoMatches(ids, scene.pixels[k, 0], scene.pixels[k, 1])
-              for k in range(positions)]
+    cameras, stereo = weak_rig(scene, method="lmeds")
     result = devernay.upgrade(stereo, cameras, **options)
     calibrated = triangulate_two_view(scene.pixels[0, 0], scene.pixels[0, 1],
                                       scene.projection(0), scene.projection(1)).points

@@ -167,3 +167,21 @@ def matches_text(scene: WeakRigScene) -> str:
                 x, y = scene.pixels[k, c, i]
                 lines.append(f"{k} {c} {i} {x:.6f} {y:.6f}")
     return "\n".join(lines) + "\n"
+
+
+def weak_rig(scene: WeakRigScene, *, method: str = "linear"):
+    """The weak calibration the upgrade starts from, estimated from the scene's own pixels:
+    F of all positions' matches (`method` of fundamental.estimate_fundamental), the
+    projective camera pair in a virtual basis, and one StereoMatches per position.
+    Returns (cameras (2, 3, 4), [StereoMatches] (positions,))."""
+    from rigcal.recon.weak import fundamental
+    from rigcal.recon.weak.projective import StereoMatches
+    x0, x1 = scene.pixels[:, 0].reshape(-1, 2), scene.pixels[:, 1].reshape(-1, 2)
+    F = fundamental.estimate_fundamental(x0, x1, method=method).F
+    basis = fundamental.virtual_basis(F, scene.image_size, scene.image_size)
+    cameras = np.stack(fundamental.projective_cameras(F, basis, image_size0=scene.image_size,
+                                                      image_size1=scene.image_size))
+    ids = np.arange(len(scene.points))
+    stereo = [StereoMatches(ids, scene.pixels[k, 0], scene.pixels[k, 1])
+              for k in range(len(scene.pixels))]
+    return cameras, stereo
