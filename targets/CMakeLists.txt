@@ -1,11 +1,11 @@
 # rigcal.targets._apriltag: libapriltag 3.3 bound with pybind11, every native/*.cc
-# (bindings, families, refinement kernels).  Debian's apriltag.pc has no Cflags,
+# (bindings, families, refinement kernels; the template fit uses Eigen).  Debian's apriltag.pc has no Cflags,
 # so use the CMake package; image_u8/zarray live in apriltag-utils.
 find_package(apriltag REQUIRED CONFIG)
 file(GLOB APRILTAG_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/native/*.cc)
 pybind11_add_module(_apriltag ${APRILTAG_SOURCES})
 target_include_directories(_apriltag PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/native)
-target_link_libraries(_apriltag PRIVATE apriltag::apriltag apriltag::apriltag-utils)
+target_link_libraries(_apriltag PRIVATE apriltag::apriltag apriltag::apriltag-utils Eigen3::Eigen)
 install(TARGETS _apriltag LIBRARY DESTINATION rigcal/targets)
 
 # rigcal.targets._edges (disk/ellipse kernels) has its own folder and CMake file.

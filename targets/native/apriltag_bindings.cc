@@ -136,7 +136,8 @@ py::array_t<T> ToArray(const std::vector<T>& values, std::vector<py::ssize_t> sh
 
 }  // namespace
 
-void BindRefinement(py::module_& m);  // apriltag_refine.cc
+void BindRefinement(py::module_& m);   // apriltag_refine.cc
+void BindTemplateFit(py::module_& m);  // tag_template_fit.cc
 
 }  // namespace rigcal
 
@@ -145,6 +146,7 @@ PYBIND11_MODULE(_apriltag, m) {
   m.doc() = "libapriltag 3.3 bound for rigcal (pixel centres at integer coordinates)";
   m.attr("LIBAPRILTAG_VERSION") = "3.3";
   BindRefinement(m);
+  BindTemplateFit(m);
   m.def("stock_families", &TagFamily::StockNames, "names of libapriltag's stock families");
   m.def(
       "tag_image",

@@ -1,0 +1,550 @@
+// Whole-tag template fit: AprilTag corners from every pixel of the tag and its surround.
+//
+// Why: the per-side step fits (apriltag_refine.cc) see a straight edge between two levels.
+// Under steep tilt and blur the black border is only 2-3 px wide and the data bits beside it
+// lie inside the blur, so the step model is wrong there (0.20 px corner RMS on noiseless
+// 60-degree renders with 1.5 px blur); and the bits' own edges, which carry most of a tag's
+// geometric information, are not used at all.  Here the tag's code is known (its id was
+// decoded, or is predicted by the grid), so the whole printed pattern is the model:
+//
+//   I(q) = b + (w - b) * P(q) + g . q'        (q' = (q - q0) / S, normalized pixel position)
+//   P    = T_t * C                            (discrete Gaussian of variance t, separable)
+//   C(q) = coverage of pixel q by the white part of the pattern warped by the homography H
+//
+// C is the pixel's box-integrated pattern: the pixel's footprint, mapped into tag cells by
+// the local affine part of H^-1, is replaced along each tag axis by the box of equal variance
+// (width |grad u|), and the two axes' overlaps with the cells are multiplied.  That is exact
+// along every edge; near a cell corner the error is even under point reflection through the
+// corner, so it shifts no corner to first order.  Blurring the box-integrated image on the
+// pixel grid is the renderer's and a camera's order (optics, then the pixel), and aliasing is
+// below 1e-3 of the contrast for blur sigma >= 0.5 px.  The discrete Gaussian T_t(n) =
+// e^-t I_n(t) (Lindeberg) obeys dT/dt = (T(n+1) - 2 T(n) + T(n-1)) / 2 exactly, so dP/dt is
+// half the discrete Laplacian of P, and t >= 0 is allowed down to no blur.
+//
+// Parameters (13): 8 for H (a left-composed update (I + sum theta_k G_k) in normalized image
+// coordinates: 2 translations, 4 affine, 2 projective generators, so d q / d theta is a
+// polynomial in q' and the Jacobian is -(w - b) S grad P . dq/dtheta), b, w, t, g (2).
+// Levenberg-Marquardt on the raw grey levels (no interpolation of the image), Huber-weighted
+// after the first iterations.  The corners are H applied to the black square's corners.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+
+#include <Eigen/Dense>
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <stdexcept>
+#include <vector>
+
+namespace py = pybind11;
+
+namespace rigcal {
+namespace {
+
+constexpr int kGeom = 8;
+constexpr int kParams = 13;
+enum : int { kBlack = 8, kWhite = 9, kVariance = 10, kGradX = 11, kGradY = 12 };
+using Mat3 = Eigen::Matrix3d;
+using Vec = Eigen::Matrix<double, kParams, 1>;
+using Mat = Eigen::Matrix<double, kParams, kParams>;
+
+constexpr int kMaxSpan = 8;            // cell intervals one pixel footprint may overlap
+constexpr double kMaxVariance = 16.0;  // blur sigma <= 4 px
+constexpr double kKernelSigmas = 4.0;  // discrete Gaussian truncated at 4 sigma
+constexpr int kRobustAfter = 2;        // unweighted iterations before the Huber weights
+constexpr double kHuberSigmas = 3.0;
+constexpr int kMaxPatchPixels = 250000;  // refuse absurdly large tags (a wrong quad)
+
+struct Grey {
+  const uint8_t* data;
+  int width, height;
+  py::ssize_t stride;
+  double at(int x, int y) const { return data[y * stride + x]; }
+};
+
+// The printed pattern around one tag, piecewise constant on a tensor grid of cell intervals.
+struct Pattern {
+  const double* bounds;  // nb ascending boundaries in tag cells (same on both axes)
+  int nb;
+  const float* values;   // (nb + 1)^2 albedos in [0, 1], [v interval][u interval]
+  double lo, hi;         // pixels whose tag coordinates lie in [lo, hi]^2 are fitted
+};
+
+// Fractions of the box [c - w/2, c + w/2] in each cell interval; returns the first interval
+// index (*first), or -1 if it spans more than kMaxSpan intervals.
+int Footprint(const Pattern& pat, double c, double w, double frac[kMaxSpan], int* first) {
+  const double lo = c - 0.5 * w, hi = c + 0.5 * w;
+  const double* end = pat.bounds + pat.nb;
+  int i = static_cast<int>(std::upper_bound(pat.bounds, end, lo) - pat.bounds);
+  *first = i;
+  double prev = lo;
+  int n = 0;
+  while (true) {
+    if (n == kMaxSpan) return -1;
+    const double next = i < pat.nb ? std::min(pat.bounds[i], hi) : hi;
+    frac[n++] = (next - prev) / w;
+    if (next >= hi) break;
+    prev = next;
+    ++i;
+  }
+  return n;
+}
+
+// Discrete Gaussian e^-t I_n(t), n = 0..radius, normalized over -radius..radius.
+std::vector<double> DiscreteGaussian(double t, int radius) {
+  std::vector<double> k(radius + 1);
+  if (t < 1e-12) {
+    std::fill(k.begin(), k.end(), 0.0);
+    k[0] = 1.0;
+    return k;
+  }
+  double sum = 0;
+  for (int n = 0; n <= radius; ++n) {
+    k[n] = std::exp(-t) * std::cyl_bessel_i(static_cast<double>(n), t);
+    sum += n == 0 ? k[n] : 2 * k[n];
+  }
+  for (double& v : k) v /= sum;
+  return k;
+}
+
+// Per-pixel quantities of the blurred pattern at the fitted pixels.
+struct Primitives {
+  std::vector<float> P, Px, Py, Lap;
+};
+
+struct Pixels {
+  std::vector<int> x, y;
+  std::vector<float> value;
+  int x0, x1, y0, y1;  // bounding box (inclusive)
+};
+
+struct Frame {  // normalized image coordinates q' = (q - centre) / scale
+  double cx, cy, scale;
+};
+
+// P, its central differences and its discrete Laplacian at `pixels` for homography H
+// (tag cells -> pixels) and blur variance t.  False if a footprint spans too many cells.
+bool Evaluate(const Pattern& pat, const Mat3& H, double t, const Pixels& pixels,
+              Primitives* out) {
+  const int radius = static_cast<int>(std::ceil(kKernelSigmas * std::sqrt(t))) + 1;
+  const int pad = radius + 1;
+  const int cx0 = pixels.x0 - pad, cy0 = pixels.y0 - pad;
+  const int cw = pixels.x1 - pixels.x0 + 1 + 2 * pad, ch = pixels.y1 - pixels.y0 + 1 + 2 * pad;
+  const Mat3 G = H.inverse();
+  // Coverage C on the padded box.
+  std::vector<float> C(static_cast<size_t>(cw) * ch);
+  double fu[kMaxSpan], fv[kMaxSpan];
+  const int stride = pat.nb + 1;
+  for (int r = 0; r < ch; ++r) {
+    const double y = cy0 + r;
+    for (int c = 0; c < cw; ++c) {
+      const double x = cx0 + c;
+      const double a = G(0, 0) * x + G(0, 1) * y + G(0, 2);
+      const double b = G(1, 0) * x + G(1, 1) * y + G(1, 2);
+      const double h = G(2, 0) * x + G(2, 1) * y + G(2, 2);
+      const double u = a / h, v = b / h;
+      // |grad u| and |grad v| (glibc's hypot is ~10x slower than this and needs no guard here)
+      const double ux = G(0, 0) - u * G(2, 0), uy = G(0, 1) - u * G(2, 1);
+      const double vx = G(1, 0) - v * G(2, 0), vy = G(1, 1) - v * G(2, 1);
+      const double wu = std::sqrt(ux * ux + uy * uy) / std::abs(h);
+      const double wv = std::sqrt(vx * vx + vy * vy) / std::abs(h);
+      int iu, iv;
+      const int nu = Footprint(pat, u, wu, fu, &iu);
+      const int nv = Footprint(pat, v, wv, fv, &iv);
+      if (nu < 0 || nv < 0) return false;
+      double cover = 0;
+      for (int j = 0; j < nv; ++j) {
+        const float* row = pat.values + (iv + j) * stride + iu;
+        double s = 0;
+        for (int i = 0; i < nu; ++i) s += fu[i] * row[i];
+        cover += fv[j] * s;
+      }
+      C[static_cast<size_t>(r) * cw + c] = static_cast<float>(cover);
+    }
+  }
+  // Separable blur: horizontal into the columns that the fitted pixels +-1 need, then vertical.
+  const std::vector<double> k = DiscreteGaussian(t, radius);
+  const int mw = cw - 2 * radius, mh = ch - 2 * radius;  // M covers the box padded by 1
+  std::vector<float> tmp(static_cast<size_t>(ch) * mw), M(static_cast<size_t>(mh) * mw);
+  for (int r = 0; r < ch; ++r) {
+    const float* src = &C[static_cast<size_t>(r) * cw + radius];
+    float* dst = &tmp[static_cast<size_t>(r) * mw];
+    for (int c = 0; c < mw; ++c) {
+      double s = k[0] * src[c];
+      for (int n = 1; n <= radius; ++n) s += k[n] * (src[c - n] + src[c + n]);
+      dst[c] = static_cast<float>(s);
+    }
+  }
+  for (int r = 0; r < mh; ++r)
+    for (int c = 0; c < mw; ++c) {
+      const float* src = &tmp[static_cast<size_t>(r + radius) * mw + c];
+      double s = k[0] * src[0];
+      for (int n = 1; n <= radius; ++n) s += k[n] * (src[-n * mw] + src[n * mw]);
+      M[static_cast<size_t>(r) * mw + c] = static_cast<float>(s);
+    }
+  const size_t n = pixels.x.size();
+  out->P.resize(n), out->Px.resize(n), out->Py.resize(n), out->Lap.resize(n);
+  const int mx0 = pixels.x0 - 1, my0 = pixels.y0 - 1;
+  for (size_t i = 0; i < n; ++i) {
+    const float* m = &M[static_cast<size_t>(pixels.y[i] - my0) * mw + (pixels.x[i] - mx0)];
+    const float l = m[-1], rr = m[1], up = m[-mw], dn = m[mw];
+    out->P[i] = m[0];
+    out->Px[i] = 0.5f * (rr - l);
+    out->Py[i] = 0.5f * (dn - up);
+    out->Lap[i] = l + rr + up + dn - 4 * m[0];
+  }
+  return true;
+}
+
+struct Levels {
+  double black, white, variance, gx, gy;
+};
+
+// Residual and Jacobian row of pixel i (model - image).
+inline double Row(const Primitives& p, const Pixels& px, const Frame& f, const Levels& lv,
+                  size_t i, double J[kParams]) {
+  const double xs = (px.x[i] - f.cx) / f.scale, ys = (px.y[i] - f.cy) / f.scale;
+  const double kappa = lv.white - lv.black;
+  const double P = p.P[i];
+  const double gx = -kappa * f.scale * p.Px[i], gy = -kappa * f.scale * p.Py[i];
+  const double radial = gx * xs + gy * ys;
+  J[0] = gx, J[1] = gy;
+  J[2] = gx * xs, J[3] = gx * ys, J[4] = gy * xs, J[5] = gy * ys;
+  J[6] = radial * xs, J[7] = radial * ys;
+  J[kBlack] = 1.0 - P;
+  J[kWhite] = P;
+  J[kVariance] = 0.5 * kappa * p.Lap[i];
+  J[kGradX] = xs, J[kGradY] = ys;
+  return lv.black + kappa * P + lv.gx * xs + lv.gy * ys - px.value[i];
+}
+
+double WeightedCost(const Primitives& p, const Pixels& px, const Frame& f, const Levels& lv,
+                    const std::vector<double>& weight, Mat* A, Vec* g) {
+  // The lower triangle packed row by row, so the inner loop runs over contiguous memory.
+  constexpr int kPacked = kParams * (kParams + 1) / 2;
+  double packed[kPacked] = {}, grad[kParams] = {};
+  double cost = 0, J[kParams];
+  for (size_t i = 0; i < px.x.size(); ++i) {
+    const double r = Row(p, px, f, lv, i, J);
+    const double w = weight[i];
+    cost += w * r * r;
+    if (!A) continue;
+    double* row = packed;
+    for (int a = 0; a < kParams; ++a) {
+      const double wa = w * J[a];
+      grad[a] += wa * r;
+      for (int b = 0; b <= a; ++b) row[b] += wa * J[b];
+      row += a + 1;
+    }
+  }
+  if (A) {
+    const double* row = packed;
+    for (int a = 0; a < kParams; ++a) {
+      for (int b = 0; b <= a; ++b) (*A)(a, b) = (*A)(b, a) = row[b];
+      (*g)(a) = grad[a];
+      row += a + 1;
+    }
+  }
+  return cost;
+}
+
+// Levels b, w, g by linear least squares with P fixed (the start, and after a refresh).
+void FitLevels(const Primitives& p, const Pixels& px, const Frame& f, Levels* lv) {
+  Eigen::Matrix4d A = Eigen::Matrix4d::Zero();
+  Eigen::Vector4d y = Eigen::Vector4d::Zero();
+  for (size_t i = 0; i < px.x.size(); ++i) {
+    const Eigen::Vector4d a(1.0 - p.P[i], p.P[i], (px.x[i] - f.cx) / f.scale,
+                            (px.y[i] - f.cy) / f.scale);
+    A += a * a.transpose();
+    y += a * px.value[i];
+  }
+  const Eigen::Vector4d s = A.ldlt().solve(y);
+  if (s.allFinite()) lv->black = s(0), lv->white = s(1), lv->gx = s(2), lv->gy = s(3);
+}
+
+Mat3 Normalizer(const Frame& f) {
+  Mat3 N;
+  N << 1 / f.scale, 0, -f.cx / f.scale, 0, 1 / f.scale, -f.cy / f.scale, 0, 0, 1;
+  return N;
+}
+
+Mat3 GeometricUpdate(const double* theta) {
+  Mat3 U;
+  U << 1 + theta[2], theta[3], theta[0], theta[4], 1 + theta[5], theta[1], -theta[6],
+      -theta[7], 1;
+  return U;
+}
+
+std::array<Eigen::Vector2d, 4> Corners(const Mat3& H, const double tag[4][2]) {
+  std::array<Eigen::Vector2d, 4> out;
+  for (int k = 0; k < 4; ++k) {
+    const Eigen::Vector3d p = H * Eigen::Vector3d(tag[k][0], tag[k][1], 1.0);
+    out[k] = p.head<2>() / p(2);
+  }
+  return out;
+}
+
+double MaxShift(const std::array<Eigen::Vector2d, 4>& a, const std::array<Eigen::Vector2d, 4>& b) {
+  double m = 0;
+  for (int k = 0; k < 4; ++k) m = std::max(m, (a[k] - b[k]).norm());
+  return m;
+}
+
+// Homography mapping the 4 tag points to the 4 pixels (DLT, h33 = 1).
+bool HomographyFrom4(const double tag[4][2], const double img[4][2], Mat3* H) {
+  Eigen::Matrix<double, 8, 8> A;
+  Eigen::Matrix<double, 8, 1> b;
+  for (int k = 0; k < 4; ++k) {
+    const double u = tag[k][0], v = tag[k][1], x = img[k][0], y = img[k][1];
+    A.row(2 * k) << u, v, 1, 0, 0, 0, -u * x, -v * x;
+    A.row(2 * k + 1) << 0, 0, 0, u, v, 1, -u * y, -v * y;
+    b(2 * k) = x, b(2 * k + 1) = y;
+  }
+  const Eigen::Matrix<double, 8, 1> h = A.fullPivLu().solve(b);
+  if (!h.allFinite()) return false;
+  *H << h(0), h(1), h(2), h(3), h(4), h(5), h(6), h(7), 1.0;
+  return true;
+}
+
+// The image pixels whose tag coordinates under H lie in [lo, hi]^2 (inside the image).
+bool SelectPixels(const Grey& im, const Pattern& pat, const Mat3& H, Pixels* px) {
+  const double box[4][2] = {{pat.lo, pat.lo}, {pat.hi, pat.lo}, {pat.hi, pat.hi}, {pat.lo, pat.hi}};
+  double xmin = 1e300, xmax = -1e300, ymin = 1e300, ymax = -1e300;
+  for (const auto& c : box) {
+    const Eigen::Vector3d p = H * Eigen::Vector3d(c[0], c[1], 1.0);
+    if (!(p(2) > 0)) return false;  // the region crosses the horizon: not a tag
+    xmin = std::min(xmin, p(0) / p(2)), xmax = std::max(xmax, p(0) / p(2));
+    ymin = std::min(ymin, p(1) / p(2)), ymax = std::max(ymax, p(1) / p(2));
+  }
+  const int x0 = std::max(0, static_cast<int>(std::floor(xmin)));
+  const int x1 = std::min(im.width - 1, static_cast<int>(std::ceil(xmax)));
+  const int y0 = std::max(0, static_cast<int>(std::floor(ymin)));
+  const int y1 = std::min(im.height - 1, static_cast<int>(std::ceil(ymax)));
+  if (x1 < x0 || y1 < y0) return false;
+  if (static_cast<double>(x1 - x0 + 1) * (y1 - y0 + 1) > kMaxPatchPixels) return false;
+  const Mat3 G = H.inverse();
+  px->x.clear(), px->y.clear(), px->value.clear();
+  px->x0 = x1, px->x1 = x0, px->y0 = y1, px->y1 = y0;
+  for (int y = y0; y <= y1; ++y)
+    for (int x = x0; x <= x1; ++x) {
+      const Eigen::Vector3d t = G * Eigen::Vector3d(x, y, 1.0);
+      const double u = t(0) / t(2), v = t(1) / t(2);
+      if (u < pat.lo || u > pat.hi || v < pat.lo || v > pat.hi) continue;
+      px->x.push_back(x), px->y.push_back(y), px->value.push_back(static_cast<float>(im.at(x, y)));
+      px->x0 = std::min(px->x0, x), px->x1 = std::max(px->x1, x);
+      px->y0 = std::min(px->y0, y), px->y1 = std::max(px->y1, y);
+    }
+  return px->x.size() >= kParams * 4;
+}
+
+std::vector<double> HuberWeights(const Primitives& p, const Pixels& px, const Frame& f,
+                                 const Levels& lv) {
+  const size_t n = px.x.size();
+  std::vector<double> r(n), absr(n), w(n);
+  double J[kParams];
+  for (size_t i = 0; i < n; ++i) r[i] = Row(p, px, f, lv, i, J), absr[i] = std::abs(r[i]);
+  std::nth_element(absr.begin(), absr.begin() + n / 2, absr.end());
+  const double k = kHuberSigmas * std::max(1.4826 * absr[n / 2], 0.5);
+  for (size_t i = 0; i < n; ++i) w[i] = std::abs(r[i]) <= k ? 1.0 : k / std::abs(r[i]);
+  return w;
+}
+
+struct FitOptions {
+  double initial_variance;
+  int max_iterations;
+  double converged_px;
+};
+
+struct FitResult {
+  std::array<Eigen::Vector2d, 4> corners;
+  Eigen::Matrix<double, 8, 8> covariance = Eigen::Matrix<double, 8, 8>::Constant(NAN);
+  double sigma = NAN, contrast = NAN, rms = NAN, explained = NAN;
+  int iterations = 0;
+  bool ok = false;
+};
+
+// d corners / d theta at theta = 0 (8 x 8), for the covariance of the corners.
+Eigen::Matrix<double, 8, 8> CornerJacobian(const std::array<Eigen::Vector2d, 4>& corners,
+                                           const Frame& f) {
+  Eigen::Matrix<double, 8, 8> T;
+  for (int k = 0; k < 4; ++k) {
+    const double xs = (corners[k](0) - f.cx) / f.scale, ys = (corners[k](1) - f.cy) / f.scale;
+    const double dx[8] = {1, 0, xs, ys, 0, 0, xs * xs, xs * ys};
+    const double dy[8] = {0, 1, 0, 0, xs, ys, xs * ys, ys * ys};
+    for (int j = 0; j < 8; ++j) T(2 * k, j) = f.scale * dx[j], T(2 * k + 1, j) = f.scale * dy[j];
+  }
+  return T;
+}
+
+FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
+                 const double start[4][2], const FitOptions& opt) {
+  FitResult res;
+  Mat3 H;
+  for (int k = 0; k < 4; ++k) res.corners[k] = Eigen::Vector2d(start[k][0], start[k][1]);
+  if (!HomographyFrom4(tag, start, &H)) return res;
+  Pixels px;
+  if (!SelectPixels(im, pat, H, &px)) return res;
+  const Frame f{0.5 * (px.x0 + px.x1), 0.5 * (px.y0 + px.y1),
+                std::max(1.0, 0.5 * std::max(px.x1 - px.x0, px.y1 - px.y0))};
+  const Mat3 N = Normalizer(f), Ninv = N.inverse();
+  Levels lv{0, 1, opt.initial_variance, 0, 0};
+  Primitives prim, trial_prim;
+  if (!Evaluate(pat, H, lv.variance, px, &prim)) return res;
+  FitLevels(prim, px, f, &lv);
+  std::vector<double> weight(px.x.size(), 1.0);
+  double lambda = 1e-3;
+  Mat A;
+  Vec g;
+  double cost = WeightedCost(prim, px, f, lv, weight, &A, &g);
+  bool converged = false;
+  int it = 0;
+  for (; it < opt.max_iterations && !converged; ++it) {
+    if (it == kRobustAfter) {
+      weight = HuberWeights(prim, px, f, lv);
+      cost = WeightedCost(prim, px, f, lv, weight, &A, &g);
+    }
+    bool improved = false;
+    for (int attempt = 0; attempt < 8 && !improved; ++attempt) {
+      Mat damped = A;
+      damped.diagonal() *= 1.0 + lambda;
+      const Vec step = -damped.ldlt().solve(g);
+      if (!step.allFinite()) {
+        lambda *= 10;
+        continue;
+      }
+      const Mat3 Ht = Ninv * GeometricUpdate(step.data()) * N * H;
+      // A step that moves no corner by converged_px is not worth an evaluation: done.
+      if (MaxShift(Corners(H, tag), Corners(Ht, tag)) < opt.converged_px) {
+        converged = true;
+        break;
+      }
+      Levels lt{lv.black + step(kBlack), lv.white + step(kWhite),
+                std::clamp(lv.variance + step(kVariance), 0.0, kMaxVariance),
+                lv.gx + step(kGradX), lv.gy + step(kGradY)};
+      if (!Evaluate(pat, Ht, lt.variance, px, &trial_prim)) {
+        lambda *= 10;
+        continue;
+      }
+      Mat At;
+      Vec gt;
+      const double trial_cost = WeightedCost(trial_prim, px, f, lt, weight, &At, &gt);
+      if (trial_cost < cost) {
+        const auto before = Corners(H, tag);
+        H = Ht / Ht(2, 2), lv = lt, cost = trial_cost, A = At, g = gt;
+        std::swap(prim, trial_prim);
+        lambda = std::max(lambda * 0.3, 1e-9);
+        improved = true;
+        converged = MaxShift(before, Corners(H, tag)) < opt.converged_px;
+      } else {
+        lambda *= 10;
+      }
+    }
+    if (!improved) break;  // converged, or no descent: at the minimum to numerical precision
+  }
+  res.iterations = it;
+  res.corners = Corners(H, tag);
+  // Covariance of the corners: s^2 (J^T W J)^-1 restricted to the geometry, mapped to corners.
+  double wsum = 0;
+  for (double w : weight) wsum += w;
+  const double dof = std::max(1.0, static_cast<double>(px.x.size()) - kParams);
+  const double s2 = cost / dof;
+  const Mat cov = s2 * A.ldlt().solve(Mat::Identity());
+  const auto T = CornerJacobian(res.corners, f);
+  res.covariance = T * cov.topLeftCorner<8, 8>() * T.transpose();
+  res.sigma = std::sqrt(lv.variance);
+  res.contrast = lv.white - lv.black;
+  res.rms = std::sqrt(cost / wsum);
+  double mean = 0, ss = 0;
+  for (float v : px.value) mean += v;
+  mean /= px.value.size();
+  for (float v : px.value) ss += (v - mean) * (v - mean);
+  res.explained = 1.0 - cost / std::max(ss, 1e-12);
+  res.ok = std::isfinite(cost) && res.contrast > 0 && lv.variance < kMaxVariance &&
+           res.covariance.allFinite();
+  return res;
+}
+
+}  // namespace
+
+void BindTemplateFit(py::module_& m) {
+  m.def(
+      "fit_tag_templates",
+      [](const py::array_t<uint8_t, py::array::c_style | py::array::forcecast>& image,
+         const py::array_t<double, py::array::c_style | py::array::forcecast>& corners,
+         const py::array_t<double, py::array::c_style | py::array::forcecast>& tag_corners,
+         const py::array_t<double, py::array::c_style | py::array::forcecast>& bounds,
+         const py::array_t<float, py::array::c_style | py::array::forcecast>& values,
+         const py::array_t<double, py::array::c_style | py::array::forcecast>& region,
+         double initial_sigma, int max_iterations, double converged_px) {
+        if (image.ndim() != 2) throw std::invalid_argument("image must be (H, W) uint8");
+        if (corners.ndim() != 3 || corners.shape(1) != 4 || corners.shape(2) != 2)
+          throw std::invalid_argument("corners must have shape (N, 4, 2)");
+        const py::ssize_t n = corners.shape(0);
+        if (tag_corners.ndim() != 2 || tag_corners.shape(0) != 4 || tag_corners.shape(1) != 2)
+          throw std::invalid_argument("tag_corners must have shape (4, 2)");
+        if (bounds.ndim() != 1 || bounds.shape(0) < 1)
+          throw std::invalid_argument("bounds must have shape (B,), B >= 1");
+        const py::ssize_t nb = bounds.shape(0);
+        for (py::ssize_t i = 1; i < nb; ++i)
+          if (!(bounds.at(i) > bounds.at(i - 1)))
+            throw std::invalid_argument("bounds must be strictly increasing");
+        if (values.ndim() != 3 || values.shape(0) != n || values.shape(1) != nb + 1 ||
+            values.shape(2) != nb + 1)
+          throw std::invalid_argument("values must have shape (N, B + 1, B + 1)");
+        if (region.ndim() != 2 || region.shape(0) != n || region.shape(1) != 2)
+          throw std::invalid_argument("region must have shape (N, 2)");
+        if (!(initial_sigma >= 0 && initial_sigma <= 4))
+          throw std::invalid_argument("initial_sigma must be in [0, 4] px");
+        if (max_iterations < 1) throw std::invalid_argument("max_iterations must be >= 1");
+        const Grey im{image.data(), static_cast<int>(image.shape(1)),
+                      static_cast<int>(image.shape(0)), image.strides(0)};
+        double tag[4][2];
+        for (int k = 0; k < 4; ++k) tag[k][0] = tag_corners.at(k, 0), tag[k][1] = tag_corners.at(k, 1);
+        py::array_t<double> out_corners({n, py::ssize_t{4}, py::ssize_t{2}});
+        py::array_t<double> covariance({n, py::ssize_t{8}, py::ssize_t{8}});
+        py::array_t<double> sigma(n), contrast(n), rms(n), explained(n);
+        py::array_t<int> iterations(n);
+        py::array_t<bool> ok(n);
+        const double* c = corners.data();
+        const double* reg = region.data();
+        const float* val = values.data();
+        auto oc = out_corners.mutable_unchecked<3>();
+        auto ov = covariance.mutable_unchecked<3>();
+        auto os = sigma.mutable_unchecked<1>(), ot = contrast.mutable_unchecked<1>();
+        auto orr = rms.mutable_unchecked<1>(), oe = explained.mutable_unchecked<1>();
+        auto oi = iterations.mutable_unchecked<1>();
+        auto ook = ok.mutable_unchecked<1>();
+        const FitOptions opt{initial_sigma * initial_sigma, max_iterations, converged_px};
+        {
+          py::gil_scoped_release release;
+          for (py::ssize_t i = 0; i < n; ++i) {
+            double start[4][2];
+            for (int k = 0; k < 4; ++k)
+              start[k][0] = c[i * 8 + 2 * k], start[k][1] = c[i * 8 + 2 * k + 1];
+            const Pattern pat{bounds.data(), static_cast<int>(nb),
+                              val + i * (nb + 1) * (nb + 1), reg[2 * i], reg[2 * i + 1]};
+            const FitResult r = FitTag(im, pat, tag, start, opt);
+            for (int k = 0; k < 4; ++k) oc(i, k, 0) = r.corners[k](0), oc(i, k, 1) = r.corners[k](1);
+            for (int a = 0; a < 8; ++a)
+              for (int b = 0; b < 8; ++b) ov(i, a, b) = r.covariance(a, b);
+            os(i) = r.sigma, ot(i) = r.contrast, orr(i) = r.rms, oe(i) = r.explained;
+            oi(i) = r.iterations, ook(i) = r.ok;
+          }
+        }
+        return py::make_tuple(out_corners, ok, sigma, contrast, rms, explained, covariance,
+                              iterations);
+      },
+      py::arg("image"), py::arg("corners"), py::arg("tag_corners"), py::arg("bounds"),
+      py::arg("values"), py::arg("region"), py::kw_only(), py::arg("initial_sigma") = 1.0,
+      py::arg("max_iterations") = 10, py::arg("converged_px") = 1e-3,
+      "Whole-tag template fits (homography, levels, shading gradient, blur) on raw grey levels.\n"
+      "image (H, W) uint8; corners (N, 4, 2) start corners; tag_corners (4, 2) the same corners\n"
+      "in tag cells; bounds (B,) cell-interval boundaries (tag cells, both axes); values\n"
+      "(N, B + 1, B + 1) float32 albedo per interval pair [v][u] (0 black, 1 white); region\n"
+      "(N, 2) [lo, hi]: pixels whose tag coordinates lie in [lo, hi]^2 are fitted.\n"
+      "Returns (corners (N, 4, 2), ok (N,), sigma (N,) px, contrast (N,), rms (N,) grey levels,\n"
+      "explained (N,) fraction of the grey-level variance, covariance (N, 8, 8) of the corners'\n"
+      "coordinates (px^2), iterations (N,)); releases the GIL.");
+}
+
+}  // namespace rigcal
