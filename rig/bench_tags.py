@@ -32,6 +32,7 @@ import dataclasses
 import functools
 import math
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -271,5 +272,103 @@ def bench_tags(*, seed: int = 4, quick: bool = False) -> str:
             + "\n".join(verdicts) + "\n")
 
 
+# ---------------------------------------------------------------- real EuRoC frames
+
+DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"   # ../shared/data
+EUROC = DATA / "euroc-cam-april-aprilgrid"
+# EuRoC's published cam0/cam1 calibration (reference/imu_april_config.yaml): pinhole fx, fy,
+# cx, cy and radtan k1, k2, p1, p2 (OpenCV's first four coefficients).
+EUROC_CAMERAS = {
+    "cam0": ((458.654, 457.296, 367.215, 248.375),
+             (-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05)),
+    "cam1": ((457.587, 456.134, 379.999, 255.238),
+             (-0.28368365, 0.07451284, -0.00010473, -3.555e-05)),
+}
+
+
+def _euroc_frames() -> list[tuple[Path, str]]:
+    """(image, camera) of the EuRoC cam_april frames in ../shared/data."""
+    frames = [(EUROC / "aprilgrid" / "aprilgrid.png", "cam0")]
+    for path in sorted((EUROC / "stereo_pair").glob("cam*.png")):
+        frames.append((path, path.name[:4]))
+    return [(p, cam) for p, cam in frames if p.is_file()]
+
+
+def _homography_residual(ids: np.ndarray, corners: np.ndarray, camera: str,
+                         tag_corners: np.ndarray) -> float:
+    """RMS (px) of a homography fitted to the corners (ids (N,), corners (N, 4, 2)) after
+    undistortion with EuRoC's calibration: a planar board's undistorted corners lie on one
+    homography, so what is left is detector error plus that calibration's own error."""
+    (fx, fy, cx, cy), dist = EUROC_CAMERAS[camera]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    pixels = cv2.undistortPoints(corners.reshape(-1, 1, 2).astype(np.float64), K,
+                                 np.array(dist), P=K).reshape(-1, 2)
+    board = tag_corners[ids][..., :2].reshape(-1, 2)
+    H, _ = cv2.findHomography(board, pixels, 0)
+    fitted = cv2.perspectiveTransform(board.reshape(1, -1, 2), H).reshape(-1, 2)
+    return _rms(fitted - pixels)
+
+
+def _rows_of(ids: np.ndarray, corners: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """(len(wanted), 4, 2) corners of the first detection of each wanted id."""
+    return np.stack([corners[np.flatnonzero(ids == t)[0]] for t in wanted])
+
+
+def _real_methods() -> dict:
+    from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
+
+    def rigcal(refine):
+        options = AprilTagOptions(black_border_bits=2, passes=APRILGRID_PASSES, refine=refine)
+
+        def run(image, tag_corners):
+            found = detect_aprilgrid(image, tag_corners, options=options)
+            return found.ids, found.corners
+        return run
+
+    def from_scene(method):
+        def run(image, tag_corners):
+            from rigcal.targets.spec import AprilGridSpec
+            r = method(Scene(0, 2, image, np.zeros((len(tag_corners), 4, 2)),
+                             np.zeros(len(tag_corners), bool), AprilGridSpec()))
+            return r.ids, r.corners
+        return run
+
+    return {"rigcal (template fit)": rigcal("template"), "rigcal (edge fits)": rigcal("edges"),
+            "raw libapriltag": from_scene(_raw_libapriltag),
+            "cv2.aruco APRILTAG": from_scene(_aruco)}
+
+
+def bench_tags_real() -> str:
+    """Markdown table: on the real EuRoC AprilGrid frames, per method, the tags found and the
+    homography residual of the undistorted corners, on the tags it shares with rigcal."""
+    frames = _euroc_frames()
+    if not frames:
+        return "### AprilGrid corners on real EuRoC frames\n\n(skipped: ../shared/data absent)\n"
+    from rigcal.targets.spec import AprilGridSpec
+    tag_corners = AprilGridSpec().corner_positions().reshape(-1, 4, 3)
+    methods = _real_methods()
+    rows = ["| frame | method | tags found | homography residual (px) | rigcal on the same tags (px) |",
+            "|---|---|---|---|---|"]
+    for path, camera in frames:
+        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        found = {name: method(image, tag_corners) for name, method in methods.items()}
+        ours_ids, ours = found["rigcal (template fit)"]
+        for name, (ids, corners) in found.items():
+            on_grid = (ids >= 0) & (ids < len(tag_corners))
+            common = np.intersect1d(ids[on_grid], ours_ids)
+            if len(common) < 4:
+                rows.append(f"| {path.name} | {name} | {on_grid.sum()} | – | – |")
+                continue
+            theirs, mine = _rows_of(ids, corners, common), _rows_of(ours_ids, ours, common)
+            rows.append(f"| {path.name} | {name} | {on_grid.sum()} | "
+                        f"{_homography_residual(common, theirs, camera, tag_corners):.4f} | "
+                        f"{_homography_residual(common, mine, camera, tag_corners):.4f} |")
+    return ("### AprilGrid corners on real EuRoC frames (cam_april, 752x480; residual of one "
+            "homography to the corners undistorted with EuRoC's published calibration)\n\n"
+            + "\n".join(rows) + "\n\nThe residual includes the published calibration's own "
+            "error, so it is a floor for every method; lower is better.\n")
+
+
 if __name__ == "__main__":
     print(bench_tags())
+    print(bench_tags_real())

@@ -82,6 +82,7 @@ BENCHMARKS: dict[str, str] = {
     "single": "rigcal.calib.bench_single:bench_single",
     "disks": "rigcal.rig.bench_disks:bench_disks",
     "tags": "rigcal.rig.bench_tags:bench_tags",
+    "tags-real": "rigcal.rig.bench_tags:bench_tags_real",
     "rig": "rigcal.rig.bench_rig:bench_rig",
     "recon": "rigcal.recon.bench_recon:bench_recon",
     "weak": "rigcal.recon.weak.bench_weak:bench_weak",

@@ -65,7 +65,7 @@ APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=2.0),
                     DetectionPass(upsample=1, dilate_px=2, decimate=1.0, only_if_missing=True),
                     DetectionPass(upsample=2, dilate_px=4, decimate=2.0, only_if_missing=True))
 
-REFINEMENTS = ("edges", "cornersubpix", "none")
+REFINEMENTS = ("template", "edges", "cornersubpix", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +76,8 @@ class AprilTagOptions:
     black_border_bits  width of the printed black border in bit cells (Kalibr AprilGrid: 2)
     passes             preprocessed copies searched; detections merged by id
     quad_sigma, refine_edges, decode_sharpening, nthreads, max_hamming: libapriltag's options
-    refine             "edges" (line fits, default), "cornersubpix" (cv2) or "none"
+    refine             "template" (whole-tag fit of the known code, default), "edges" (per-side
+                       line fits), "cornersubpix" (cv2) or "none"
     min_decision_margin  detections with a lower libapriltag decision margin are dropped
     """
 
@@ -88,7 +89,7 @@ class AprilTagOptions:
     decode_sharpening: float = 0.25
     nthreads: int = 1
     max_hamming: int = 1
-    refine: str = "edges"
+    refine: str = "template"
     min_decision_margin: float = 10.0
 
     def as_json(self) -> dict:
@@ -104,6 +105,7 @@ class TagDetections(NamedTuple):
     hamming          (N,) bits corrected
     decision_margin  (N,) libapriltag's decode margin
     refined          (N,) bool: the sub-pixel refinement succeeded (else libapriltag's corners)
+    covariance       (N, 4, 2, 2) px^2 of each corner (the template fit's), NaN where unknown
     """
 
     ids: np.ndarray
@@ -111,11 +113,16 @@ class TagDetections(NamedTuple):
     hamming: np.ndarray
     decision_margin: np.ndarray
     refined: np.ndarray
+    covariance: np.ndarray
+
+
+def _unknown_covariance(n: int) -> np.ndarray:
+    return np.full((n, 4, 2, 2), np.nan)
 
 
 def _empty_detections() -> TagDetections:
     return TagDetections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, int), np.zeros(0),
-                         np.zeros(0, bool))
+                         np.zeros(0, bool), _unknown_covariance(0))
 
 
 def as_grey_u8(image: np.ndarray, *, name: str = "image") -> np.ndarray:
@@ -189,9 +196,10 @@ def _run_pass(grey: np.ndarray, p: DetectionPass, options: AprilTagOptions) -> T
     ids, hamming, margin, corners, _, _ = _native_detector(options, p.decimate).detect(
         _preprocess(grey, p))
     keep = margin >= options.min_decision_margin
+    n = int(keep.sum())
     return TagDetections(ids[keep].astype(int), _to_original_pixels(corners[keep], p),
                          hamming[keep].astype(int), margin[keep].astype(float),
-                         np.zeros(int(keep.sum()), bool))
+                         np.zeros(n, bool), _unknown_covariance(n))
 
 
 def _concatenate(parts: Sequence[TagDetections]) -> TagDetections:
@@ -211,16 +219,17 @@ def merge_by_id(d: TagDetections) -> TagDetections:
     An id seen at two places (farther apart than half the tag's side) is dropped entirely:
     it is a false or duplicated decode, and a calibration must not get it.
     """
-    keep = []
-    for tag_id in np.unique(d.ids):
+    unique, counts = np.unique(d.ids, return_counts=True)
+    keep = list(np.flatnonzero(np.isin(d.ids, unique[counts == 1])))   # the usual case
+    for tag_id in unique[counts > 1]:
         rows = np.flatnonzero(d.ids == tag_id)
         centres = d.corners[rows].mean(axis=1)
         side = np.linalg.norm(d.corners[rows, 1] - d.corners[rows, 0], axis=-1).min()
         spread = np.linalg.norm(centres - centres[0], axis=-1).max()
         if spread <= 0.5 * side:
             keep.append(rows[np.argmax(d.decision_margin[rows])])
-    order = np.array(keep, int)
-    return _select(d, order)
+    keep = np.array(keep, int)
+    return _select(d, keep[np.argsort(d.ids[keep], kind="stable")])   # sorted by id
 
 
 # ---------------------------------------------------------------- sub-pixel refinement
@@ -377,9 +386,203 @@ def refine_corners_by_cornersubpix(image: np.ndarray, corners: np.ndarray, *,
     return np.where(ok[:, None, None], out, corners), ok
 
 
-def _refine(grey: np.ndarray, d: TagDetections, options: AprilTagOptions) -> TagDetections:
+# ---------------------------------------------------------------- whole-tag template fit
+
+class TagLayout(NamedTuple):
+    """The printed pattern around each tag, the model of refine_tags_by_template.
+
+    bounds   (B,) cell-interval boundaries in tag cells, the same on both axes (the black
+             square is [0, C]^2; u right and v down on the upright printed tag)
+    values   (T, B + 1, B + 1) float32 albedo (0 black .. 1 white) of interval pair [v][u]
+             around tag id t; the first and last intervals run to infinity
+    margin   cells of surround fitted beyond the black square on each side
+    cells    C, bit cells across the black square
+    """
+
+    bounds: np.ndarray
+    values: np.ndarray
+    margin: float
+    cells: int
+
+
+# A plain tag's print: its white ring (1 cell) is part of the design, beyond it nothing is known.
+PLAIN_TAG_MARGIN_CELLS = 1.0
+# An AprilGrid's tags: half the gap (the other half belongs to the neighbour's fit), at most 2
+# cells (the blur's reach; more surround adds pixels but no information).
+GRID_MARGIN_GAP_FRACTION = 0.5
+GRID_MAX_MARGIN_CELLS = 2.0
+
+
+@functools.lru_cache(maxsize=8)
+def _all_codes(family: str, black_border_bits: int) -> np.ndarray:
+    """(codes, C, C) float32 cells of every tag of the family (1 white), row 0 at the top."""
+    n = _apriltag.num_codes(family)
+    return np.stack([_apriltag.tag_image(family, black_border_bits, t)[1:-1, 1:-1]
+                     for t in range(n)]).astype(np.float32) / 255.0
+
+
+def plain_tag_layout(family: str, black_border_bits: int) -> TagLayout:
+    """Every code of the family alone on white paper (values indexed by tag id)."""
+    codes = _all_codes(family, black_border_bits)
+    cells = codes.shape[1]
+    values = np.pad(codes, ((0, 0), (1, 1), (1, 1)), constant_values=1.0)
+    return TagLayout(np.arange(cells + 1.0), values, PLAIN_TAG_MARGIN_CELLS, cells)
+
+
+def aprilgrid_layout(tag_corners: np.ndarray, *, family: str, black_border_bits: int,
+                     corner_squares: bool = True) -> TagLayout | None:
+    """The grid around each of its tags (values indexed by tag id), None if not planar.
+
+    tag_corners (T, 4, 3) as for detect_aprilgrid.  Each tag's surround is painted from the
+    grid itself: the gap, Kalibr's corner squares (squares of the gap's side at every tag
+    corner, if corner_squares) and the neighbours' black borders.
+    """
+    tag_corners = np.asarray(tag_corners, float)
+    return _aprilgrid_layout(tag_corners.tobytes(), tag_corners.shape, family,
+                             black_border_bits, bool(corner_squares))
+
+
+@functools.lru_cache(maxsize=8)
+def _aprilgrid_layout(key: bytes, shape, family: str, black_border_bits: int,
+                      corner_squares: bool) -> TagLayout | None:
+    board = _board_plane(np.frombuffer(key).reshape(shape))
+    if board is None:
+        return None
+    codes = _all_codes(family, black_border_bits)[:len(board)]
+    cells = codes.shape[1]
+    # Tag t's frame: top-left corner (libapriltag corner 3), one cell along u and along v.
+    origin = board[:, 3]
+    axes = np.stack([board[:, 2] - board[:, 3], board[:, 0] - board[:, 3]], axis=-1) / cells
+    cell = np.linalg.norm(axes[:, :, 0], axis=1).mean()
+    gap = _gap_cells(board, cells, cell)
+    b = black_border_bits
+    bounds = (np.concatenate([[-gap - b, -gap], np.arange(cells + 1.0), [cells + gap, cells + gap + b]])
+              if np.isfinite(gap) else np.arange(cells + 1.0))
+    mids = np.concatenate([[bounds[0] - 0.5], 0.5 * (bounds[1:] + bounds[:-1]), [bounds[-1] + 0.5]])
+    u, v = np.meshgrid(mids, mids)                                    # [v][u]
+    samples = origin[:, None, None] + u[None, ..., None] * axes[:, None, None, :, 0] \
+        + v[None, ..., None] * axes[:, None, None, :, 1]                # (T, I, I, 2) board
+    values = _paint_grid(samples.reshape(-1, 2), origin, axes, codes, gap, corner_squares)
+    margin = min(GRID_MARGIN_GAP_FRACTION * gap, GRID_MAX_MARGIN_CELLS) if np.isfinite(gap) \
+        else PLAIN_TAG_MARGIN_CELLS
+    return TagLayout(bounds, values.reshape(len(board), len(mids), len(mids)).astype(np.float32),
+                     float(margin), cells)
+
+
+def _gap_cells(board: np.ndarray, cells: int, cell: float) -> float:
+    """The white gap between neighbouring tags, in cells (inf for a single tag)."""
+    if len(board) < 2:
+        return np.inf
+    centres = board.mean(axis=1)
+    spacing = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    np.fill_diagonal(spacing, np.inf)
+    gap = spacing.min() / cell - cells
+    return gap if gap > 0 else np.inf
+
+
+def _paint_grid(points: np.ndarray, origin: np.ndarray, axes: np.ndarray, codes: np.ndarray,
+                gap: float, corner_squares: bool) -> np.ndarray:
+    """Albedo (P,) of the grid at board points (P, 2): tag cells, corner squares, white."""
+    cells = codes.shape[1]
+    local = np.einsum("tij,ptj->pti", np.linalg.inv(axes), points[:, None] - origin[None])
+    u, v = local[..., 0], local[..., 1]                               # (P, T) tag cells
+    inside = (u >= 0) & (u < cells) & (v >= 0) & (v < cells)
+    which = np.argmax(inside, axis=1)
+    rows = np.arange(len(points))
+    iu = np.clip(np.floor(u[rows, which]).astype(int), 0, cells - 1)
+    iv = np.clip(np.floor(v[rows, which]).astype(int), 0, cells - 1)
+    in_tag = inside.any(axis=1)
+    value = np.where(in_tag, codes[which, iv, iu], 1.0)
+    if corner_squares and np.isfinite(gap):
+        beside_u = ((u >= -gap) & (u < 0)) | ((u >= cells) & (u < cells + gap))
+        beside_v = ((v >= -gap) & (v < 0)) | ((v >= cells) & (v < cells + gap))
+        value = np.where((beside_u & beside_v).any(axis=1) & ~in_tag, 0.0, value)
+    return value
+
+
+class TemplateRefinement(NamedTuple):
+    """Per-tag result of refine_tags_by_template (N tags).
+
+    corners     (N, 4, 2) refined corners (the input corners where not ok)
+    ok          (N,) bool: the fit converged, explains the image and moved no corner too far
+    sigma       (N,) fitted blur, px (the Gaussian's beyond the pixel's box)
+    contrast    (N,) white - black, grey levels
+    rms         (N,) robustly weighted residual RMS, grey levels
+    explained   (N,) fraction of the fitted pixels' grey-level variance the model explains
+    covariance  (N, 4, 2, 2) px^2 of each corner (residual variance x (J^T W J)^-1)
+    """
+
+    corners: np.ndarray
+    ok: np.ndarray
+    sigma: np.ndarray
+    contrast: np.ndarray
+    rms: np.ndarray
+    explained: np.ndarray
+    covariance: np.ndarray
+
+
+# A gross-failure check, not the code check (that is code_correlation's): on the renders of
+# rig/bench_tags.py (blur up to 1.5 px, noise up to 3 %) a tag's own code explains >= 0.97 of
+# its pixels' grey-level variance and another code 0.5-0.92 (the black border explains much);
+# a fit that slid off the tag or diverged explains less than 0.6.  Low contrast and strong
+# noise lower the right code's figure too, so the threshold stays far below 0.97.
+MIN_EXPLAINED_VARIANCE = 0.6
+
+
+def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndarray,
+                            layout: TagLayout, *, initial_sigma_px: float = 1.0,
+                            max_iterations: int = 10, max_shift_px: float = 5.0,
+                            min_explained: float = MIN_EXPLAINED_VARIANCE) -> TemplateRefinement:
+    """Sub-pixel tag corners from a fit of each tag's whole printed pattern to its pixels.
+
+    image (H, W) grey; corners (N, 4, 2) initial corners (libapriltag order); ids (N,) the tags'
+    ids in layout.  The model (targets/native/tag_template_fit.cc): the layout's pattern warped
+    by a homography, integrated over each pixel, blurred by a Gaussian, between a black and a
+    white level with a linear shading gradient; fitted by Levenberg-Marquardt on the raw grey
+    levels of every pixel of the tag and `layout.margin` cells of its surround.
+    """
+    corners = np.asarray(corners, float)
+    if corners.ndim != 3 or corners.shape[1:] != (4, 2):
+        raise ValueError(f"corners must have shape (N, 4, 2), got {corners.shape}")
+    ids = np.asarray(ids, int)
+    if ids.shape != (len(corners),) or (len(ids) and (ids.min() < 0 or ids.max() >= len(layout.values))):
+        raise ValueError(f"ids must be (N,) = ({len(corners)},) tag ids below {len(layout.values)}")
+    n = len(corners)
+    region = np.tile([-layout.margin, layout.cells + layout.margin], (n, 1))
+    fitted, ok, sigma, contrast, rms, explained, covariance, _ = _apriltag.fit_tag_templates(
+        as_grey_u8(image), corners, _UNIT_SQUARE_CORNERS * layout.cells, layout.bounds,
+        layout.values[ids], region, initial_sigma=float(initial_sigma_px),
+        max_iterations=int(max_iterations))
+    shift = np.linalg.norm(fitted - corners, axis=-1).max(axis=1) if n else np.zeros(0)
+    ok = ok & np.all(np.isfinite(fitted), axis=(1, 2)) & (shift <= max_shift_px) \
+        & (explained >= min_explained)
+    blocks = covariance.reshape(n, 4, 2, 4, 2)[:, np.arange(4), :, np.arange(4), :]  # (4, N, 2, 2)
+    blocks = np.moveaxis(blocks, 0, 1)
+    return TemplateRefinement(np.where(ok[:, None, None], fitted, corners), ok, sigma, contrast,
+                              rms, explained, np.where(ok[:, None, None, None], blocks, np.nan))
+
+
+def _refine_by_template(grey: np.ndarray, d: TagDetections, options: AprilTagOptions,
+                        layout: TagLayout | None, **fit) -> TagDetections:
+    """d with template-refined corners; tags off `layout` (or all, if None) as plain tags."""
+    plain = plain_tag_layout(options.family, options.black_border_bits)
+    on_layout = d.ids < len(layout.values) if layout is not None else np.zeros(len(d.ids), bool)
+    corners, refined = d.corners.copy(), np.zeros(len(d.ids), bool)
+    covariance = _unknown_covariance(len(d.ids))
+    for rows, lay in ((np.flatnonzero(on_layout), layout), (np.flatnonzero(~on_layout), plain)):
+        if len(rows) == 0:
+            continue
+        r = refine_tags_by_template(grey, d.corners[rows], d.ids[rows], lay, **fit)
+        corners[rows], refined[rows], covariance[rows] = r.corners, r.ok, r.covariance
+    return d._replace(corners=corners, refined=refined, covariance=covariance)
+
+
+def _refine(grey: np.ndarray, d: TagDetections, options: AprilTagOptions,
+            layout: TagLayout | None = None) -> TagDetections:
     if options.refine == "none" or len(d.ids) == 0:
         return d
+    if options.refine == "template":
+        return _refine_by_template(grey, d, options, layout)
     cells = _apriltag.tag_image(options.family, options.black_border_bits, 0).shape[0] - 2
     refiner = {"edges": refine_corners_by_edges,
                "cornersubpix": refine_corners_by_cornersubpix}[options.refine]
@@ -400,12 +603,13 @@ def detect_tags(image: np.ndarray, *, options: AprilTagOptions = AprilTagOptions
 
 
 def _detect_with_passes(grey: np.ndarray, passes: Sequence[DetectionPass],
-                        options: AprilTagOptions, earlier: TagDetections | None = None
-                        ) -> TagDetections:
-    """Unrefined detections of `passes` (plus `earlier` raw ones), merged by id, refined."""
+                        options: AprilTagOptions, earlier: TagDetections | None = None,
+                        layout: TagLayout | None = None) -> TagDetections:
+    """Unrefined detections of `passes` (plus `earlier` raw ones), merged by id, refined
+    (the template fit uses `layout` for the ids it has, plain tags for the others)."""
     found = _concatenate([_run_pass(grey, p, options) for p in passes]
                          + ([earlier] if earlier is not None else []))
-    return _refine(grey, merge_by_id(found), options)
+    return _refine(grey, merge_by_id(found), options, layout)
 
 
 # ---------------------------------------------------------------- AprilGrid assembly
@@ -559,9 +763,32 @@ def _inside(corners: np.ndarray, shape, margin: float) -> np.ndarray:
                   & np.isfinite(x) & np.isfinite(y), axis=1)
 
 
+# Predicted corners are up to ~2 px off: the template fit starts wider (its blur shrinks as
+# the fit locks on), the edge fits with wider bands.
+PREDICTED_START_SIGMA_PX = 1.5
+PREDICTED_START_ERROR_PX = 2.0
+
+
+def _refine_predicted(grey: np.ndarray, predicted: np.ndarray, ids: np.ndarray,
+                      options: AprilTagOptions, layout: TagLayout | None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(corners (N, 4, 2), ok (N,), covariance (N, 4, 2, 2)) of grid tags predicted at
+    `predicted` (N, 4, 2): the template fit of their own code, or the edge fits."""
+    if options.refine == "template" and layout is not None:
+        r = refine_tags_by_template(grey, predicted, ids, layout,
+                                    initial_sigma_px=PREDICTED_START_SIGMA_PX)
+        return r.corners, r.ok, r.covariance
+    cells = _apriltag.tag_image(options.family, options.black_border_bits, 0).shape[0] - 2
+    refined, ok = refine_corners_by_edges(grey, predicted,
+                                          black_border_bits=options.black_border_bits,
+                                          cells_across=cells,
+                                          initial_error_px=PREDICTED_START_ERROR_PX)
+    return refined, ok, _unknown_covariance(len(ids))
+
+
 def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
-                      options: AprilTagOptions, completion: GridCompletionOptions
-                      ) -> TagDetections:
+                      options: AprilTagOptions, completion: GridCompletionOptions,
+                      layout: TagLayout | None) -> TagDetections:
     """Tags added next to `found` (their TagDetections; hamming -1, margin NaN, predicted)."""
     pitch = np.linalg.norm(board[:, 1] - board[:, 0], axis=1).mean()
     centres = board.mean(axis=1)
@@ -580,27 +807,26 @@ def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
     candidates, predicted = candidates[usable], predicted[usable]
     if len(candidates) == 0:
         return _empty_detections()
-    cells = _apriltag.tag_image(options.family, options.black_border_bits, 0).shape[0] - 2
-    refined, ok = refine_corners_by_edges(grey, predicted, black_border_bits=options.black_border_bits,
-                                          cells_across=cells, initial_error_px=2.0)
+    refined, ok, covariance = _refine_predicted(grey, predicted, candidates, options, layout)
     correlation = code_correlation(grey.astype(np.float32), refined,
                                    _tag_patterns(options, candidates),
                                    black_border_bits=options.black_border_bits)
     keep = ok & (correlation >= completion.min_code_correlation)
     n = int(keep.sum())
     return TagDetections(candidates[keep], refined[keep], np.full(n, -1), correlation[keep] * 100,
-                         np.ones(n, bool))
+                         np.ones(n, bool), covariance[keep])
 
 
 def complete_aprilgrid(image: np.ndarray, found: TagDetections, tag_corners: np.ndarray, *,
                        options: AprilTagOptions = AprilTagOptions(),
-                       completion: GridCompletionOptions = GridCompletionOptions()
-                       ) -> TagDetections:
+                       completion: GridCompletionOptions = GridCompletionOptions(),
+                       corner_squares: bool = True) -> TagDetections:
     """found plus the grid's tags predicted from it (see GridCompletionOptions), sorted by id.
 
     image (H, W[, 3]); found: detect_tags' result; tag_corners (T, 4, 3) the grid's tag corners
-    (planar; a non-planar target is returned unchanged).  Added tags have hamming -1 and
-    decision_margin = 100 * their code correlation.
+    (planar; a non-planar target is returned unchanged); corner_squares: the print has
+    Kalibr's corner squares (the template fit's model of the surround).  Added tags have
+    hamming -1 and decision_margin = 100 * their code correlation.
     """
     tag_corners = np.asarray(tag_corners, float)
     if tag_corners.ndim != 3 or tag_corners.shape[1:] != (4, 3):
@@ -613,9 +839,12 @@ def complete_aprilgrid(image: np.ndarray, found: TagDetections, tag_corners: np.
     if board is None or len(on_grid.ids) == 0:
         return found
     grey = as_grey_u8(image)
+    layout = aprilgrid_layout(tag_corners, family=options.family,
+                              black_border_bits=options.black_border_bits,
+                              corner_squares=corner_squares)
     current = on_grid
     for _ in range(completion.max_rounds):
-        added = _completion_round(grey, current, board, options, completion)
+        added = _completion_round(grey, current, board, options, completion, layout)
         if len(added.ids) == 0:
             break
         current = _concatenate([current, added])
@@ -653,11 +882,13 @@ def tags_missing_in_view(found: TagDetections, tag_corners: np.ndarray, shape
 def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
                      options: AprilTagOptions = AprilTagOptions(black_border_bits=2,
                                                                 passes=APRILGRID_PASSES),
-                     completion: GridCompletionOptions | None = GridCompletionOptions()
-                     ) -> TagDetections:
-    """Tags of one AprilGrid: libapriltag passes, edge refinement, complete_aprilgrid (None:
-    no completion); the passes marked only_if_missing run, and the grid is completed again,
-    only when tags_missing_in_view finds grid tags still missing.
+                     completion: GridCompletionOptions | None = GridCompletionOptions(),
+                     corner_squares: bool = True) -> TagDetections:
+    """Tags of one AprilGrid: libapriltag passes, sub-pixel refinement (options.refine; the
+    template fit models the grid around each tag, with Kalibr's corner squares if
+    corner_squares), complete_aprilgrid (None: no completion); the passes marked
+    only_if_missing run, and the grid is completed again, only when tags_missing_in_view finds
+    grid tags still missing.
 
     image (H, W[, 3]); tag_corners (T, 4, 3) tag t's corners in the target frame.
     """
@@ -668,14 +899,19 @@ def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
     if not first:
         first, later = later, []
 
+    layout = aprilgrid_layout(tag_corners, family=options.family,
+                              black_border_bits=options.black_border_bits,
+                              corner_squares=corner_squares)
+
     def completed(tags: TagDetections) -> TagDetections:
         if completion is None:
             return tags
         return complete_aprilgrid(grey, tags, tag_corners, options=options,
-                                  completion=completion)
+                                  completion=completion, corner_squares=corner_squares)
 
-    found = _detect_with_passes(grey, first, options)
+    found = _detect_with_passes(grey, first, options, layout=layout)
     result = completed(found)
     if later and len(tags_missing_in_view(result, tag_corners, grey.shape)):
-        result = completed(_detect_with_passes(grey, later, options, earlier=found))
+        result = completed(_detect_with_passes(grey, later, options, earlier=found,
+                                               layout=layout))
     return result
