@@ -33,8 +33,9 @@ import numpy as np
 from rigcal.targets import _apriltag
 
 # 2: grid completion; 3: blurred-step edge fits, staged passes; 4: Gaussian pixel model
-# above 0.5 px blur, coarse first-iteration stop, one blur per tag (cached detections are redone)
-DETECTOR_VERSION = "4"
+# above 0.5 px blur, coarse first-iteration stop, one blur per tag; 5: whole-tag template fit,
+# corner covariances (cached detections are redone)
+DETECTOR_VERSION = "5"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -138,10 +138,15 @@ def _detect_aprilgrid(image, spec) -> PointSet:
     from rigcal.targets.apriltag import assemble_aprilgrid, detect_aprilgrid
     tag_corners = spec.corner_positions().reshape(-1, 4, 3)
     # libapriltag, then the grid completed from decoded neighbours (targets/apriltag.py).
-    tags = detect_aprilgrid(image, tag_corners, options=_aprilgrid_options(spec))
+    tags = detect_aprilgrid(image, tag_corners, options=_aprilgrid_options(spec),
+                            corner_squares=spec.cornerSquares)
     grid = assemble_aprilgrid(tags, tag_corners)
-    refined = np.repeat(tags.refined[tags.ids < spec.num_tags], 4)
-    return PointSet(grid.ids, grid.pixels, refined=refined)
+    on_grid = tags.ids < spec.num_tags
+    refined = np.repeat(tags.refined[on_grid], 4)
+    covariance = tags.covariance[on_grid].reshape(-1, 2, 2)   # same order as grid's points
+    known = np.all(np.isfinite(covariance), axis=(1, 2))
+    return PointSet(grid.ids, grid.pixels, refined=refined,
+                    covariances=covariance if known.all() and len(known) else None)
 
 
 def _detect_chessboard(image, spec) -> PointSet:
