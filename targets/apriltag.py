@@ -46,9 +46,9 @@ class DetectionPass:
     dilate_px    side of the square grey-dilation kernel, in pixels of the zoomed image
                  (0 = none); cuts corner contacts between neighbouring black regions
     decimate     libapriltag's quad_decimate for this pass (on the zoomed image)
-    only_if_missing  in detect_aprilgrid, run only when the other passes and the grid
-                 completion leave tags missing that should be in view (detect_tags, which
-                 knows no grid, always runs it)
+    only_if_missing  in detect_aprilgrid, run (in order, one at a time) only while the
+                 earlier passes and the grid completion leave tags missing that should be in
+                 view (detect_tags, which knows no grid, always runs it)
     """
 
     upsample: int = 1
@@ -60,9 +60,14 @@ class DetectionPass:
 PLAIN_TAG_PASSES = (DetectionPass(upsample=1, dilate_px=0, decimate=2.0),)
 # Chosen on ../shared/data/aprilgrid-images and the renders of rig/bench_tags.py: one
 # decimated pass (libapriltag's cost) finds enough seeds for the grid completion in most
-# views; the full-resolution and zoomed passes run only where tags are still missing (e.g.
-# top.png, top_right.png).
+# views (one decoded tag is enough to predict its neighbours); the others run one at a time,
+# cheapest first, only while tags are still missing.  A 3 px dilation or none at all finds
+# seeds where the 2 px one erodes thin, steeply foreshortened 1-bit borders (a 60-degree,
+# 1.5 px-blur render: 0 tags decoded with 2 px, 1 with 3 px or none, 35 of 36 after the
+# completion); the full-resolution and zoomed passes help small tags (top.png, top_right.png).
 APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=2.0),
+                    DetectionPass(upsample=1, dilate_px=3, decimate=2.0, only_if_missing=True),
+                    DetectionPass(upsample=1, dilate_px=0, decimate=2.0, only_if_missing=True),
                     DetectionPass(upsample=1, dilate_px=2, decimate=1.0, only_if_missing=True),
                     DetectionPass(upsample=2, dilate_px=4, decimate=2.0, only_if_missing=True))
 
@@ -501,6 +506,11 @@ def _paint_grid(points: np.ndarray, origin: np.ndarray, axes: np.ndarray, codes:
     return value
 
 
+# The fitted tag's data cells correlate at least this much with its code (see
+# GridCompletionOptions.min_code_correlation for why 0.6 separates tag36h11's codes).
+MIN_CODE_CORRELATION = 0.6
+
+
 class TemplateRefinement(NamedTuple):
     """Per-tag result of refine_tags_by_template (N tags).
 
@@ -575,7 +585,13 @@ def _refine_by_template(grey: np.ndarray, d: TagDetections, options: AprilTagOpt
             continue
         r = refine_tags_by_template(grey, d.corners[rows], d.ids[rows], lay, **fit)
         corners[rows], refined[rows], covariance[rows] = r.corners, r.ok, r.covariance
-    return d._replace(corners=corners, refined=refined, covariance=covariance)
+    # libapriltag's rare false decodes (1-bit borders, max_hamming 1) fit a pattern that is not
+    # there: the fitted tag's cells must show its code, as for the completion's predictions.
+    verified = code_correlation(grey.astype(np.float32), corners, _tag_patterns(options, d.ids),
+                                black_border_bits=options.black_border_bits)
+    refined &= verified >= MIN_CODE_CORRELATION
+    return d._replace(corners=corners, refined=refined,
+                      covariance=np.where(refined[:, None, None, None], covariance, np.nan))
 
 
 def _refine(grey: np.ndarray, d: TagDetections, options: AprilTagOptions,
@@ -604,12 +620,11 @@ def detect_tags(image: np.ndarray, *, options: AprilTagOptions = AprilTagOptions
 
 
 def _detect_with_passes(grey: np.ndarray, passes: Sequence[DetectionPass],
-                        options: AprilTagOptions, earlier: TagDetections | None = None,
-                        layout: TagLayout | None = None) -> TagDetections:
-    """Unrefined detections of `passes` (plus `earlier` raw ones), merged by id, refined
-    (the template fit uses `layout` for the ids it has, plain tags for the others)."""
-    found = _concatenate([_run_pass(grey, p, options) for p in passes]
-                         + ([earlier] if earlier is not None else []))
+                        options: AprilTagOptions, layout: TagLayout | None = None
+                        ) -> TagDetections:
+    """Detections of `passes`, merged by id, refined (the template fit uses `layout` for the
+    ids it has, plain tags for the others)."""
+    found = _concatenate([_run_pass(grey, p, options) for p in passes])
     return _refine(grey, merge_by_id(found), options, layout)
 
 
@@ -685,7 +700,7 @@ class GridCompletionOptions:
     neighbours: int = 4
     reach_pitches: float = 1.6
     min_side_px: float = 6.0
-    min_code_correlation: float = 0.6
+    min_code_correlation: float = 0.6   # MIN_CODE_CORRELATION
     max_rounds: int = 12
 
 
@@ -888,8 +903,8 @@ def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
     """Tags of one AprilGrid: libapriltag passes, sub-pixel refinement (options.refine; the
     template fit models the grid around each tag, with Kalibr's corner squares if
     corner_squares), complete_aprilgrid (None: no completion); the passes marked
-    only_if_missing run, and the grid is completed again, only when tags_missing_in_view finds
-    grid tags still missing.
+    only_if_missing run one at a time, each followed by the completion, while
+    tags_missing_in_view finds grid tags still missing (their new ids only are added).
 
     image (H, W[, 3]); tag_corners (T, 4, 3) tag t's corners in the target frame.
     """
@@ -910,9 +925,12 @@ def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
         return complete_aprilgrid(grey, tags, tag_corners, options=options,
                                   completion=completion, corner_squares=corner_squares)
 
-    found = _detect_with_passes(grey, first, options, layout=layout)
-    result = completed(found)
-    if later and len(tags_missing_in_view(result, tag_corners, grey.shape)):
-        result = completed(_detect_with_passes(grey, later, options, earlier=found,
-                                               layout=layout))
-    return result
+    result = completed(_detect_with_passes(grey, first, options, layout=layout))
+    for p in later:
+        if not len(tags_missing_in_view(result, tag_corners, grey.shape)):
+            break
+        raw = merge_by_id(_run_pass(grey, p, options))
+        new = _select(raw, np.flatnonzero(~np.isin(raw.ids, result.ids)))   # found ones stay
+        if len(new.ids):
+            result = completed(_concatenate([result, _refine(grey, new, options, layout)]))
+    return _select(result, np.argsort(result.ids, kind="stable"))

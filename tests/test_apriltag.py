@@ -146,20 +146,18 @@ def test_native_corners_use_rigcal_pixel_convention(rng):
 
 # ----------------------------------------------------------------------------- accuracy
 # Renders: tilt up to 60 deg, blur 0.5-1.5 px, noise 1-3 % (issue 4's bench conditions).
-# libapriltag alone finds 36/31/17/6 of the 36 tags here (blurred gap-crossing squares merge
-# with the tags' corners); the grid completion finds the rest (35 of 36 at 60 deg: one tag's
-# predicted quad is too small / unreadable).  RMS tolerances (px): issue 4's 0.05 px, except at
-# 60 deg with 1.5 px blur (tags ~12 px tall, 1.2 px bit cells across the tilt, blur wider than
-# the black border's half-width), which measures 0.24 px with the blurred-step fits (0.19 px
-# with the former mid-level crossings; max 1.08 px): a known shortfall there, not a pass of
-# the target.  Measured RMS at 0/30/45 deg: 0.015/0.041/0.042 px (was 0.05 or worse).
-# Max tolerances: ~5x the RMS measured in each case (a single corner's error).
-RENDER_CASES = [(0, 5, 0.5, 0.01, 36, 0.03, 0.15), (30, 20, 1.0, 0.02, 36, 0.05, 0.25),
-                (45, -30, 1.0, 0.02, 36, 0.05, 0.25), (60, 10, 1.5, 0.03, 35, 0.25, 1.2)]
+# libapriltag alone (all five AprilGrid passes) finds 36/34/22/9 of the 36 tags here (blurred
+# gap-crossing squares merge with the tags' corners); the grid completion finds the rest (35
+# of 36 at 60 deg: one tag's predicted quad is too small / unreadable).  Corners come from the
+# whole-tag template fit.  Measured RMS at 0/30/45/60 deg: 0.008/0.023/0.023/0.052 px (the
+# per-side edge fits gave 0.015/0.041/0.042/0.24 px); tolerances ~1.6x that, max tolerances
+# ~3x the measured max (a single corner's error).
+RENDER_CASES = [(0, 5, 0.5, 0.01, 36, 0.015, 0.06), (30, 20, 1.0, 0.02, 36, 0.04, 0.2),
+                (45, -30, 1.0, 0.02, 36, 0.04, 0.25), (60, 10, 1.5, 0.03, 35, 0.08, 0.5)]
 # Largest single-corner error allowed where the RMS is ~0.04 px (px): ~5 sigma.
 CORNER_MAX_TOLERANCE_PX = 0.25
-# What completion improves on: libapriltag with all three AprilGrid passes (measured).
-LIBAPRILTAG_ALONE_MAX_FOUND = {0: 36, 30: 34, 45: 22, 60: 8}
+# What completion improves on: libapriltag with all five AprilGrid passes (measured).
+LIBAPRILTAG_ALONE_MAX_FOUND = {0: 36, 30: 34, 45: 22, 60: 9}
 
 
 def _corner_errors(found, truth):
