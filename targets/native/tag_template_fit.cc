@@ -33,6 +33,7 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <limits>
 #include <stdexcept>
 #include <vector>
 
@@ -62,10 +63,59 @@ struct Grey {
   double at(int x, int y) const { return data[y * stride + x]; }
 };
 
+// upper_bound over the cell-interval boundaries in O(1): a table on a grid finer than the
+// smallest gap holds the answer at each grid node, and at most one boundary lies between a
+// node and the query.  (A binary search per footprint edge was a third of the coverage pass.)
+class IntervalIndex {
+ public:
+  IntervalIndex(const double* bounds, int nb) : bounds_(bounds), nb_(nb) {
+    const double inf = std::numeric_limits<double>::infinity();
+    sentinel_.assign(1, -inf);
+    sentinel_.insert(sentinel_.end(), bounds, bounds + nb);
+    sentinel_.push_back(inf);
+    if (nb < 2) return;  // no table: binary search
+    const double span = bounds[nb - 1] - bounds[0];
+    double gap = span;
+    for (int i = 1; i < nb; ++i) gap = std::min(gap, bounds[i] - bounds[i - 1]);
+    if (span / gap > kMaxTable) return;
+    inv_step_ = 2.0 / gap;
+    const int size = static_cast<int>(span * inv_step_) + 2;
+    table_.resize(size);
+    for (int k = 0; k < size; ++k)
+      table_[k] = static_cast<int>(
+          std::upper_bound(bounds, bounds + nb, bounds[0] + k / inv_step_) - bounds);
+    last_node_ = size - 1;
+  }
+  // The index of the first boundary > x (0 .. nb): x lies in interval i, [bound i-1, bound i).
+  int UpperBound(double x) const {
+    const double node = (x - bounds_[0]) * inv_step_;
+    if (!(node >= 0)) return 0;
+    if (!(node < last_node_))
+      return static_cast<int>(std::upper_bound(bounds_, bounds_ + nb_, x) - bounds_);
+    int i = table_[static_cast<int>(node)];
+    if (i < nb_ && bounds_[i] <= x) ++i;
+    return i;
+  }
+  // Whether the box of squared width w2 centred at x stays in x's interval i.
+  bool Holds(double x, double w2, int i) const {
+    const double below = x - sentinel_[i], above = sentinel_[i + 1] - x;
+    return 4 * below * below > w2 && 4 * above * above > w2;
+  }
+
+ private:
+  static constexpr double kMaxTable = 4096;
+  const double* bounds_;
+  int nb_;
+  double inv_step_ = 0, last_node_ = 0;  // last_node_ 0: always binary search
+  std::vector<int> table_;
+  std::vector<double> sentinel_;  // -inf, bounds, +inf
+};
+
 // The printed pattern around one tag, piecewise constant on a tensor grid of cell intervals.
 struct Pattern {
   const double* bounds;  // nb ascending boundaries in tag cells (same on both axes)
   int nb;
+  const IntervalIndex* index;  // over bounds
   const float* values;   // (nb + 1)^2 albedos in [0, 1], [v interval][u interval]
   double lo, hi;         // pixels whose tag coordinates lie in [lo, hi]^2 are fitted
 };
@@ -74,8 +124,7 @@ struct Pattern {
 // index (*first), or -1 if it spans more than kMaxSpan intervals.
 int Footprint(const Pattern& pat, double c, double w, double frac[kMaxSpan], int* first) {
   const double lo = c - 0.5 * w, hi = c + 0.5 * w;
-  const double* end = pat.bounds + pat.nb;
-  int i = static_cast<int>(std::upper_bound(pat.bounds, end, lo) - pat.bounds);
+  int i = pat.index->UpperBound(lo);
   *first = i;
   double prev = lo;
   int n = 0;
@@ -91,20 +140,19 @@ int Footprint(const Pattern& pat, double c, double w, double frac[kMaxSpan], int
 }
 
 // Discrete Gaussian e^-t I_n(t), n = 0..radius, normalized over -radius..radius.
-std::vector<double> DiscreteGaussian(double t, int radius) {
-  std::vector<double> k(radius + 1);
+std::vector<float> DiscreteGaussian(double t, int radius) {
+  std::vector<double> k(radius + 1, 0.0);
   if (t < 1e-12) {
-    std::fill(k.begin(), k.end(), 0.0);
     k[0] = 1.0;
-    return k;
+  } else {
+    double sum = 0;
+    for (int n = 0; n <= radius; ++n) {
+      k[n] = std::exp(-t) * std::cyl_bessel_i(static_cast<double>(n), t);
+      sum += n == 0 ? k[n] : 2 * k[n];
+    }
+    for (double& v : k) v /= sum;
   }
-  double sum = 0;
-  for (int n = 0; n <= radius; ++n) {
-    k[n] = std::exp(-t) * std::cyl_bessel_i(static_cast<double>(n), t);
-    sum += n == 0 ? k[n] : 2 * k[n];
-  }
-  for (double& v : k) v /= sum;
-  return k;
+  return std::vector<float>(k.begin(), k.end());
 }
 
 // Per-pixel quantities of the blurred pattern at the fitted pixels.
@@ -112,82 +160,136 @@ struct Primitives {
   std::vector<float> P, Px, Py, Lap;
 };
 
+struct RowRange {  // columns [begin, end] of one image row; empty if begin > end
+  int begin = std::numeric_limits<int>::max(), end = std::numeric_limits<int>::min();
+  bool empty() const { return begin > end; }
+  void Add(const RowRange& o) {
+    if (!o.empty()) begin = std::min(begin, o.begin), end = std::max(end, o.end);
+  }
+};
+
 struct Pixels {
   std::vector<int> x, y;
+  std::vector<float> xs, ys;    // normalized coordinates q' (see Frame)
   std::vector<float> value;
-  int x0, x1, y0, y1;  // bounding box (inclusive)
+  std::vector<RowRange> rows;   // the fitted columns of rows y0..y1
+  int x0, x1, y0, y1;           // bounding box (inclusive)
 };
 
 struct Frame {  // normalized image coordinates q' = (q - centre) / scale
   double cx, cy, scale;
 };
 
-// P, its central differences and its discrete Laplacian at `pixels` for homography H
-// (tag cells -> pixels) and blur variance t.  False if a footprint spans too many cells.
-bool Evaluate(const Pattern& pat, const Mat3& H, double t, const Pixels& pixels,
-              Primitives* out) {
-  const int radius = static_cast<int>(std::ceil(kKernelSigmas * std::sqrt(t))) + 1;
-  const int pad = radius + 1;
-  const int cx0 = pixels.x0 - pad, cy0 = pixels.y0 - pad;
-  const int cw = pixels.x1 - pixels.x0 + 1 + 2 * pad, ch = pixels.y1 - pixels.y0 + 1 + 2 * pad;
-  const Mat3 G = H.inverse();
-  // Coverage C on the padded box.
-  std::vector<float> C(static_cast<size_t>(cw) * ch);
+// Buffers reused across evaluations and tags (allocation and zeroing showed in the profile).
+struct Workspace {
+  std::vector<float> cover, rows, blurred;           // C, C blurred along x, then along y
+  Eigen::Matrix<float, Eigen::Dynamic, kParams> jacobian;  // rows scaled by sqrt(weight)
+  Eigen::VectorXf scaled_residual;
+};
+
+// Rows [k - reach, k + reach] of `in` united, widened by `widen` columns; row k of the result
+// is row k - reach of `in`.
+std::vector<RowRange> Dilate(const std::vector<RowRange>& in, int reach, int widen) {
+  const int n = static_cast<int>(in.size());
+  std::vector<RowRange> out(n + 2 * reach);
+  for (int k = 0; k < n + 2 * reach; ++k) {
+    for (int j = std::max(0, k - 2 * reach); j <= std::min(n - 1, k); ++j) out[k].Add(in[j]);
+    if (!out[k].empty()) out[k].begin -= widen, out[k].end += widen;
+  }
+  return out;
+}
+
+// Coverage C (see the header) of the pixels x0..x1 of row y into out[0 .. x1 - x0]; false if
+// a footprint spans more than kMaxSpan intervals.
+bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float* out) {
+  // The homogeneous tag coordinates (a, b, h) = G (x, y, 1) are affine along the row.
+  double a = G(0, 0) * x0 + G(0, 1) * y + G(0, 2);
+  double b = G(1, 0) * x0 + G(1, 1) * y + G(1, 2);
+  double h = G(2, 0) * x0 + G(2, 1) * y + G(2, 2);
   double fu[kMaxSpan], fv[kMaxSpan];
   const int stride = pat.nb + 1;
-  for (int r = 0; r < ch; ++r) {
-    const double y = cy0 + r;
-    for (int c = 0; c < cw; ++c) {
-      const double x = cx0 + c;
-      const double a = G(0, 0) * x + G(0, 1) * y + G(0, 2);
-      const double b = G(1, 0) * x + G(1, 1) * y + G(1, 2);
-      const double h = G(2, 0) * x + G(2, 1) * y + G(2, 2);
-      const double u = a / h, v = b / h;
-      // |grad u| and |grad v| (glibc's hypot is ~10x slower than this and needs no guard here)
-      const double ux = G(0, 0) - u * G(2, 0), uy = G(0, 1) - u * G(2, 1);
-      const double vx = G(1, 0) - v * G(2, 0), vy = G(1, 1) - v * G(2, 1);
-      const double wu = std::sqrt(ux * ux + uy * uy) / std::abs(h);
-      const double wv = std::sqrt(vx * vx + vy * vy) / std::abs(h);
-      int iu, iv;
-      const int nu = Footprint(pat, u, wu, fu, &iu);
-      const int nv = Footprint(pat, v, wv, fv, &iv);
-      if (nu < 0 || nv < 0) return false;
-      double cover = 0;
-      for (int j = 0; j < nv; ++j) {
-        const float* row = pat.values + (iv + j) * stride + iu;
-        double s = 0;
-        for (int i = 0; i < nu; ++i) s += fu[i] * row[i];
-        cover += fv[j] * s;
-      }
-      C[static_cast<size_t>(r) * cw + c] = static_cast<float>(cover);
+  for (int x = x0; x <= x1; ++x, a += G(0, 0), b += G(1, 0), h += G(2, 0)) {
+    const double inv = 1.0 / h, u = a * inv, v = b * inv;
+    // Squared footprint widths |grad u|^2 and |grad v|^2.
+    const double ux = G(0, 0) - u * G(2, 0), uy = G(0, 1) - u * G(2, 1);
+    const double vx = G(1, 0) - v * G(2, 0), vy = G(1, 1) - v * G(2, 1);
+    const double wu2 = (ux * ux + uy * uy) * (inv * inv), wv2 = (vx * vx + vy * vy) * (inv * inv);
+    // Most footprints lie inside one cell on both axes: the cell's albedo, no square roots.
+    const int cu = pat.index->UpperBound(u), cv = pat.index->UpperBound(v);
+    if (pat.index->Holds(u, wu2, cu) && pat.index->Holds(v, wv2, cv)) {
+      out[x - x0] = pat.values[cv * stride + cu];
+      continue;
     }
+    const double wu = std::sqrt(wu2), wv = std::sqrt(wv2);
+    int iu, iv;
+    const int nu = Footprint(pat, u, wu, fu, &iu);
+    const int nv = Footprint(pat, v, wv, fv, &iv);
+    if (nu < 0 || nv < 0) return false;
+    double cover = 0;
+    for (int j = 0; j < nv; ++j) {
+      const float* row = pat.values + (iv + j) * stride + iu;
+      double s = 0;
+      for (int i = 0; i < nu; ++i) s += fu[i] * row[i];
+      cover += fv[j] * s;
+    }
+    out[x - x0] = static_cast<float>(cover);
   }
-  // Separable blur: horizontal into the columns that the fitted pixels +-1 need, then vertical.
-  const std::vector<double> k = DiscreteGaussian(t, radius);
-  const int mw = cw - 2 * radius, mh = ch - 2 * radius;  // M covers the box padded by 1
-  std::vector<float> tmp(static_cast<size_t>(ch) * mw), M(static_cast<size_t>(mh) * mw);
-  for (int r = 0; r < ch; ++r) {
-    const float* src = &C[static_cast<size_t>(r) * cw + radius];
-    float* dst = &tmp[static_cast<size_t>(r) * mw];
-    for (int c = 0; c < mw; ++c) {
-      double s = k[0] * src[c];
-      for (int n = 1; n <= radius; ++n) s += k[n] * (src[c - n] + src[c + n]);
-      dst[c] = static_cast<float>(s);
-    }
+  return true;
+}
+
+// One pass of the separable blur: dst[c] = sum_j k[|j|] src[c + j * tap], c = 0 .. n - 1.
+// The loop over c is innermost so that it vectorizes.
+void Convolve(const float* src, std::ptrdiff_t tap, int n, const std::vector<float>& k,
+              float* dst) {
+  for (int c = 0; c < n; ++c) dst[c] = k[0] * src[c];
+  for (size_t j = 1; j < k.size(); ++j) {
+    const float* lo = src - static_cast<std::ptrdiff_t>(j) * tap;
+    const float* hi = src + static_cast<std::ptrdiff_t>(j) * tap;
+    const float kj = k[j];
+    for (int c = 0; c < n; ++c) dst[c] += kj * (lo[c] + hi[c]);
   }
-  for (int r = 0; r < mh; ++r)
-    for (int c = 0; c < mw; ++c) {
-      const float* src = &tmp[static_cast<size_t>(r + radius) * mw + c];
-      double s = k[0] * src[0];
-      for (int n = 1; n <= radius; ++n) s += k[n] * (src[-n * mw] + src[n * mw]);
-      M[static_cast<size_t>(r) * mw + c] = static_cast<float>(s);
-    }
+}
+
+// P, its central differences and its discrete Laplacian at `pixels` for homography H
+// (tag cells -> pixels) and blur variance t.  False if a footprint spans too many cells.
+bool Evaluate(const Pattern& pat, const Mat3& H, double t, const Pixels& pixels, Workspace* ws,
+              Primitives* out) {
+  const int radius = static_cast<int>(std::ceil(kKernelSigmas * std::sqrt(t))) + 1;
+  // C, its x-blur and its blur share the layout of the fitted box padded by the kernel radius
+  // and the differences' 1 px.  Only what the fitted pixels reach is computed: a tag at 45
+  // degrees fills half of its box.
+  const int pad = radius + 1;
+  const int bx = pixels.x0 - pad, by = pixels.y0 - pad;
+  const int bw = pixels.x1 - pixels.x0 + 1 + 2 * pad, bh = pixels.y1 - pixels.y0 + 1 + 2 * pad;
+  const std::vector<RowRange> blurred_rows = Dilate(pixels.rows, 1, 1);  // box rows 1 ..
+  const std::vector<RowRange> x_blurred_rows = Dilate(blurred_rows, radius, 0);  // box rows 0 ..
+  const size_t size = static_cast<size_t>(bw) * bh;
+  ws->cover.resize(size), ws->rows.resize(size), ws->blurred.resize(size);
+  auto at = [&](std::vector<float>& image, int x, int r) {
+    return &image[static_cast<size_t>(r) * bw + (x - bx)];
+  };
+  const Mat3 G = H.inverse();
+  const std::vector<float> k = DiscreteGaussian(t, radius);
+  for (int r = 0; r < bh; ++r) {
+    const RowRange& cols = x_blurred_rows[r];
+    if (cols.empty()) continue;
+    if (!CoverageRow(pat, G, by + r, cols.begin - radius, cols.end + radius,
+                     at(ws->cover, cols.begin - radius, r)))
+      return false;
+    Convolve(at(ws->cover, cols.begin, r), 1, cols.end - cols.begin + 1, k,
+             at(ws->rows, cols.begin, r));
+  }
+  for (int m = 0; m < static_cast<int>(blurred_rows.size()); ++m) {
+    const RowRange& cols = blurred_rows[m];
+    if (cols.empty()) continue;
+    Convolve(at(ws->rows, cols.begin, m + radius), bw, cols.end - cols.begin + 1, k,
+             at(ws->blurred, cols.begin, m + radius));
+  }
   const size_t n = pixels.x.size();
   out->P.resize(n), out->Px.resize(n), out->Py.resize(n), out->Lap.resize(n);
-  const int mx0 = pixels.x0 - 1, my0 = pixels.y0 - 1;
   for (size_t i = 0; i < n; ++i) {
-    const float* m = &M[static_cast<size_t>(pixels.y[i] - my0) * mw + (pixels.x[i] - mx0)];
-    const float l = m[-1], rr = m[1], up = m[-mw], dn = m[mw];
+    const float* m = at(ws->blurred, pixels.x[i], pixels.y[i] - by);
+    const float l = m[-1], rr = m[1], up = m[-bw], dn = m[bw];
     out->P[i] = m[0];
     out->Px[i] = 0.5f * (rr - l);
     out->Py[i] = 0.5f * (dn - up);
@@ -200,61 +302,64 @@ struct Levels {
   double black, white, variance, gx, gy;
 };
 
-// Residual and Jacobian row of pixel i (model - image).
-inline double Row(const Primitives& p, const Pixels& px, const Frame& f, const Levels& lv,
-                  size_t i, double J[kParams]) {
-  const double xs = (px.x[i] - f.cx) / f.scale, ys = (px.y[i] - f.cy) / f.scale;
+// Residuals model - image at the fitted pixels (in double: their sum of squares decides the
+// LM steps).
+void Residuals(const Primitives& p, const Pixels& px, const Levels& lv, std::vector<double>* r) {
   const double kappa = lv.white - lv.black;
-  const double P = p.P[i];
-  const double gx = -kappa * f.scale * p.Px[i], gy = -kappa * f.scale * p.Py[i];
-  const double radial = gx * xs + gy * ys;
-  J[0] = gx, J[1] = gy;
-  J[2] = gx * xs, J[3] = gx * ys, J[4] = gy * xs, J[5] = gy * ys;
-  J[6] = radial * xs, J[7] = radial * ys;
-  J[kBlack] = 1.0 - P;
-  J[kWhite] = P;
-  J[kVariance] = 0.5 * kappa * p.Lap[i];
-  J[kGradX] = xs, J[kGradY] = ys;
-  return lv.black + kappa * P + lv.gx * xs + lv.gy * ys - px.value[i];
+  r->resize(px.x.size());
+  for (size_t i = 0; i < px.x.size(); ++i)
+    (*r)[i] = lv.black + kappa * p.P[i] + lv.gx * px.xs[i] + lv.gy * px.ys[i] - px.value[i];
 }
 
-double WeightedCost(const Primitives& p, const Pixels& px, const Frame& f, const Levels& lv,
-                    const std::vector<double>& weight, Mat* A, Vec* g) {
-  // The lower triangle packed row by row, so the inner loop runs over contiguous memory.
-  constexpr int kPacked = kParams * (kParams + 1) / 2;
-  double packed[kPacked] = {}, grad[kParams] = {};
-  double cost = 0, J[kParams];
-  for (size_t i = 0; i < px.x.size(); ++i) {
-    const double r = Row(p, px, f, lv, i, J);
-    const double w = weight[i];
-    cost += w * r * r;
-    if (!A) continue;
-    double* row = packed;
-    for (int a = 0; a < kParams; ++a) {
-      const double wa = w * J[a];
-      grad[a] += wa * r;
-      for (int b = 0; b <= a; ++b) row[b] += wa * J[b];
-      row += a + 1;
-    }
-  }
-  if (A) {
-    const double* row = packed;
-    for (int a = 0; a < kParams; ++a) {
-      for (int b = 0; b <= a; ++b) (*A)(a, b) = (*A)(b, a) = row[b];
-      (*g)(a) = grad[a];
-      row += a + 1;
-    }
-  }
+double WeightedCost(const std::vector<double>& residual, const std::vector<double>& weight) {
+  double cost = 0;
+  for (size_t i = 0; i < residual.size(); ++i) cost += weight[i] * residual[i] * residual[i];
   return cost;
 }
 
+// J^T W J (A) and J^T W r (g).  The Jacobian's 13 columns are formed as float arrays scaled
+// by sqrt(w), and the products are Eigen's vectorized SYRK and GEMV in float: the
+// per-pixel 13 x 13 loop in double was the largest cost of a fit, and float sums over a few
+// thousand pixels are accurate to ~1e-6, far below the noise's effect on the solution.
+void NormalEquations(const Primitives& p, const Pixels& px, const Frame& f, const Levels& lv,
+                     const std::vector<double>& residual, const Eigen::ArrayXf& sqrt_weight,
+                     Workspace* ws, Mat* A, Vec* g) {
+  using Column = Eigen::Map<const Eigen::ArrayXf>;
+  const Eigen::Index n = static_cast<Eigen::Index>(px.x.size());
+  const Column P(p.P.data(), n), Px(p.Px.data(), n), Py(p.Py.data(), n), Lap(p.Lap.data(), n);
+  const Column xs(px.xs.data(), n), ys(px.ys.data(), n);
+  const Eigen::ArrayXf& sw = sqrt_weight;
+  const float kappa = static_cast<float>(lv.white - lv.black);
+  const float s = -kappa * static_cast<float>(f.scale);  // d model / d q' = -(w - b) S grad P
+  auto& J = ws->jacobian;
+  J.resize(n, kParams);
+  J.col(0).array() = s * Px * sw;  // gx
+  J.col(1).array() = s * Py * sw;  // gy
+  J.col(2).array() = J.col(0).array() * xs;
+  J.col(3).array() = J.col(0).array() * ys;
+  J.col(4).array() = J.col(1).array() * xs;
+  J.col(5).array() = J.col(1).array() * ys;
+  J.col(6).array() = (J.col(2).array() + J.col(5).array()) * xs;  // radial gx xs + gy ys
+  J.col(7).array() = (J.col(2).array() + J.col(5).array()) * ys;
+  J.col(kBlack).array() = (1.0f - P) * sw;
+  J.col(kWhite).array() = P * sw;
+  J.col(kVariance).array() = (0.5f * kappa) * Lap * sw;
+  J.col(kGradX).array() = xs * sw;
+  J.col(kGradY).array() = ys * sw;
+  ws->scaled_residual = Eigen::Map<const Eigen::ArrayXd>(residual.data(), n).cast<float>() * sw;
+  Eigen::Matrix<float, kParams, kParams> lower = Eigen::Matrix<float, kParams, kParams>::Zero();
+  lower.selfadjointView<Eigen::Lower>().rankUpdate(J.transpose());
+  const Eigen::Matrix<float, kParams, kParams> full = lower.selfadjointView<Eigen::Lower>();
+  *A = full.cast<double>();
+  *g = (J.transpose() * ws->scaled_residual).cast<double>();
+}
+
 // Levels b, w, g by linear least squares with P fixed (the start, and after a refresh).
-void FitLevels(const Primitives& p, const Pixels& px, const Frame& f, Levels* lv) {
+void FitLevels(const Primitives& p, const Pixels& px, Levels* lv) {
   Eigen::Matrix4d A = Eigen::Matrix4d::Zero();
   Eigen::Vector4d y = Eigen::Vector4d::Zero();
   for (size_t i = 0; i < px.x.size(); ++i) {
-    const Eigen::Vector4d a(1.0 - p.P[i], p.P[i], (px.x[i] - f.cx) / f.scale,
-                            (px.y[i] - f.cy) / f.scale);
+    const Eigen::Vector4d a(1.0 - p.P[i], p.P[i], px.xs[i], px.ys[i]);
     A += a * a.transpose();
     y += a * px.value[i];
   }
@@ -334,19 +439,31 @@ bool SelectPixels(const Grey& im, const Pattern& pat, const Mat3& H, Pixels* px)
       px->x0 = std::min(px->x0, x), px->x1 = std::max(px->x1, x);
       px->y0 = std::min(px->y0, y), px->y1 = std::max(px->y1, y);
     }
-  return px->x.size() >= kParams * 4;
+  if (px->x.size() < kParams * 4) return false;
+  px->rows.assign(px->y1 - px->y0 + 1, RowRange{});
+  for (size_t i = 0; i < px->x.size(); ++i) px->rows[px->y[i] - px->y0].Add({px->x[i], px->x[i]});
+  return true;
 }
 
-std::vector<double> HuberWeights(const Primitives& p, const Pixels& px, const Frame& f,
-                                 const Levels& lv) {
-  const size_t n = px.x.size();
-  std::vector<double> r(n), absr(n), w(n);
-  double J[kParams];
-  for (size_t i = 0; i < n; ++i) r[i] = Row(p, px, f, lv, i, J), absr[i] = std::abs(r[i]);
+void Normalize(const Frame& f, Pixels* px) {
+  px->xs.resize(px->x.size()), px->ys.resize(px->x.size());
+  for (size_t i = 0; i < px->x.size(); ++i)
+    px->xs[i] = static_cast<float>((px->x[i] - f.cx) / f.scale),
+    px->ys[i] = static_cast<float>((px->y[i] - f.cy) / f.scale);
+}
+
+std::vector<double> HuberWeights(const std::vector<double>& r) {
+  const size_t n = r.size();
+  std::vector<double> absr(n), w(n);
+  for (size_t i = 0; i < n; ++i) absr[i] = std::abs(r[i]);
   std::nth_element(absr.begin(), absr.begin() + n / 2, absr.end());
   const double k = kHuberSigmas * std::max(1.4826 * absr[n / 2], 0.5);
   for (size_t i = 0; i < n; ++i) w[i] = std::abs(r[i]) <= k ? 1.0 : k / std::abs(r[i]);
   return w;
+}
+
+Eigen::ArrayXf SquareRoots(const std::vector<double>& weight) {
+  return Eigen::Map<const Eigen::ArrayXd>(weight.data(), weight.size()).sqrt().cast<float>();
 }
 
 struct FitOptions {
@@ -377,7 +494,7 @@ Eigen::Matrix<double, 8, 8> CornerJacobian(const std::array<Eigen::Vector2d, 4>&
 }
 
 FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
-                 const double start[4][2], const FitOptions& opt) {
+                 const double start[4][2], const FitOptions& opt, Workspace* ws) {
   FitResult res;
   Mat3 H;
   for (int k = 0; k < 4; ++k) res.corners[k] = Eigen::Vector2d(start[k][0], start[k][1]);
@@ -386,22 +503,28 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   if (!SelectPixels(im, pat, H, &px)) return res;
   const Frame f{0.5 * (px.x0 + px.x1), 0.5 * (px.y0 + px.y1),
                 std::max(1.0, 0.5 * std::max(px.x1 - px.x0, px.y1 - px.y0))};
+  Normalize(f, &px);
   const Mat3 N = Normalizer(f), Ninv = N.inverse();
   Levels lv{0, 1, opt.initial_variance, 0, 0};
   Primitives prim, trial_prim;
-  if (!Evaluate(pat, H, lv.variance, px, &prim)) return res;
-  FitLevels(prim, px, f, &lv);
-  std::vector<double> weight(px.x.size(), 1.0);
+  if (!Evaluate(pat, H, lv.variance, px, ws, &prim)) return res;
+  FitLevels(prim, px, &lv);
+  std::vector<double> weight(px.x.size(), 1.0), residual, trial_residual;
+  Eigen::ArrayXf sqrt_weight = Eigen::ArrayXf::Ones(px.x.size());
   double lambda = 1e-3;
   Mat A;
   Vec g;
-  double cost = WeightedCost(prim, px, f, lv, weight, &A, &g);
+  Residuals(prim, px, lv, &residual);
+  double cost = WeightedCost(residual, weight);
+  NormalEquations(prim, px, f, lv, residual, sqrt_weight, ws, &A, &g);
   bool converged = false;
   int it = 0;
   for (; it < opt.max_iterations && !converged; ++it) {
     if (it == kRobustAfter) {
-      weight = HuberWeights(prim, px, f, lv);
-      cost = WeightedCost(prim, px, f, lv, weight, &A, &g);
+      weight = HuberWeights(residual);
+      sqrt_weight = SquareRoots(weight);
+      cost = WeightedCost(residual, weight);
+      NormalEquations(prim, px, f, lv, residual, sqrt_weight, ws, &A, &g);
     }
     bool improved = false;
     for (int attempt = 0; attempt < 8 && !improved; ++attempt) {
@@ -421,17 +544,18 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
       Levels lt{lv.black + step(kBlack), lv.white + step(kWhite),
                 std::clamp(lv.variance + step(kVariance), 0.0, kMaxVariance),
                 lv.gx + step(kGradX), lv.gy + step(kGradY)};
-      if (!Evaluate(pat, Ht, lt.variance, px, &trial_prim)) {
+      if (!Evaluate(pat, Ht, lt.variance, px, ws, &trial_prim)) {
         lambda *= 10;
         continue;
       }
-      Mat At;
-      Vec gt;
-      const double trial_cost = WeightedCost(trial_prim, px, f, lt, weight, &At, &gt);
+      Residuals(trial_prim, px, lt, &trial_residual);
+      const double trial_cost = WeightedCost(trial_residual, weight);
       if (trial_cost < cost) {
         const auto before = Corners(H, tag);
-        H = Ht / Ht(2, 2), lv = lt, cost = trial_cost, A = At, g = gt;
-        std::swap(prim, trial_prim);
+        H = Ht / Ht(2, 2), lv = lt, cost = trial_cost;
+        std::swap(prim, trial_prim), std::swap(residual, trial_residual);
+        // The accepted point's linearization is the next iteration's (and the covariance's).
+        NormalEquations(prim, px, f, lv, residual, sqrt_weight, ws, &A, &g);
         lambda = std::max(lambda * 0.3, 1e-9);
         improved = true;
         converged = MaxShift(before, Corners(H, tag)) < opt.converged_px;
@@ -517,13 +641,15 @@ void BindTemplateFit(py::module_& m) {
         const FitOptions opt{initial_sigma * initial_sigma, max_iterations, converged_px};
         {
           py::gil_scoped_release release;
+          const IntervalIndex index(bounds.data(), static_cast<int>(nb));
+          Workspace ws;
           for (py::ssize_t i = 0; i < n; ++i) {
             double start[4][2];
             for (int k = 0; k < 4; ++k)
               start[k][0] = c[i * 8 + 2 * k], start[k][1] = c[i * 8 + 2 * k + 1];
-            const Pattern pat{bounds.data(), static_cast<int>(nb),
+            const Pattern pat{bounds.data(), static_cast<int>(nb), &index,
                               val + i * (nb + 1) * (nb + 1), reg[2 * i], reg[2 * i + 1]};
-            const FitResult r = FitTag(im, pat, tag, start, opt);
+            const FitResult r = FitTag(im, pat, tag, start, opt, &ws);
             for (int k = 0; k < 4; ++k) oc(i, k, 0) = r.corners[k](0), oc(i, k, 1) = r.corners[k](1);
             for (int a = 0; a < 8; ++a)
               for (int b = 0; b < 8; ++b) ov(i, a, b) = r.covariance(a, b);
