@@ -63,68 +63,56 @@ struct Grey {
   double at(int x, int y) const { return data[y * stride + x]; }
 };
 
-// upper_bound over the cell-interval boundaries in O(1): a table on a grid finer than the
-// smallest gap holds the answer at each grid node, and at most one boundary lies between a
-// node and the query.  (A binary search per footprint edge was a third of the coverage pass.)
-class IntervalIndex {
+// The cell intervals of one axis: interval i is [bound i-1, bound i) (i = 0 .. nb, the outer
+// two unbounded).  Along a row of pixels the interval changes every few pixels, so each pixel
+// finds its interval from its neighbour's with two well-predicted comparisons; a binary
+// search per footprint edge was a large part of the coverage pass.
+class CellIntervals {
  public:
-  IntervalIndex(const double* bounds, int nb) : bounds_(bounds), nb_(nb) {
+  CellIntervals(const double* bounds, int nb) : nb_(nb) {
     const double inf = std::numeric_limits<double>::infinity();
-    sentinel_.assign(1, -inf);
-    sentinel_.insert(sentinel_.end(), bounds, bounds + nb);
-    sentinel_.push_back(inf);
-    if (nb < 2) return;  // no table: binary search
-    const double span = bounds[nb - 1] - bounds[0];
-    double gap = span;
-    for (int i = 1; i < nb; ++i) gap = std::min(gap, bounds[i] - bounds[i - 1]);
-    if (span / gap > kMaxTable) return;
-    inv_step_ = 2.0 / gap;
-    const int size = static_cast<int>(span * inv_step_) + 2;
-    table_.resize(size);
-    for (int k = 0; k < size; ++k)
-      table_[k] = static_cast<int>(
-          std::upper_bound(bounds, bounds + nb, bounds[0] + k / inv_step_) - bounds);
-    last_node_ = size - 1;
+    edges_.assign(1, -inf);
+    edges_.insert(edges_.end(), bounds, bounds + nb);
+    edges_.push_back(inf);
   }
-  // The index of the first boundary > x (0 .. nb): x lies in interval i, [bound i-1, bound i).
-  int UpperBound(double x) const {
-    const double node = (x - bounds_[0]) * inv_step_;
-    if (!(node >= 0)) return 0;
-    if (!(node < last_node_))
-      return static_cast<int>(std::upper_bound(bounds_, bounds_ + nb_, x) - bounds_);
-    int i = table_[static_cast<int>(node)];
-    if (i < nb_ && bounds_[i] <= x) ++i;
-    return i;
+  // The interval of x by binary search (the first boundary > x).
+  int Find(double x) const {
+    return static_cast<int>(std::upper_bound(edges_.begin() + 1, edges_.end() - 1, x) -
+                            (edges_.begin() + 1));
   }
-  // Whether the box of squared width w2 centred at x stays in x's interval i.
+  // The interval of x, starting from the interval *i of a nearby point.
+  void Track(double x, int* i) const {
+    while (*i < nb_ && x >= edges_[*i + 1]) ++*i;
+    while (*i > 0 && x < edges_[*i]) --*i;
+  }
+  // Whether the box of squared width w2 centred at x stays in x's interval i (no sqrt).
   bool Holds(double x, double w2, int i) const {
-    const double below = x - sentinel_[i], above = sentinel_[i + 1] - x;
+    const double below = x - edges_[i], above = edges_[i + 1] - x;
     return 4 * below * below > w2 && 4 * above * above > w2;
   }
 
  private:
-  static constexpr double kMaxTable = 4096;
-  const double* bounds_;
   int nb_;
-  double inv_step_ = 0, last_node_ = 0;  // last_node_ 0: always binary search
-  std::vector<int> table_;
-  std::vector<double> sentinel_;  // -inf, bounds, +inf
+  std::vector<double> edges_;  // -inf, bounds, +inf
 };
 
 // The printed pattern around one tag, piecewise constant on a tensor grid of cell intervals.
 struct Pattern {
   const double* bounds;  // nb ascending boundaries in tag cells (same on both axes)
   int nb;
-  const IntervalIndex* index;  // over bounds
+  const CellIntervals* intervals;  // over bounds
   const float* values;   // (nb + 1)^2 albedos in [0, 1], [v interval][u interval]
   double lo, hi;         // pixels whose tag coordinates lie in [lo, hi]^2 are fitted
 };
 
 // Fractions of the box [c - w/2, c + w/2] in each cell interval; returns the first interval
-// index (*first), or -1 if it spans more than kMaxSpan intervals.
-int Footprint(const Pattern& pat, double c, double w, double frac[kMaxSpan], int* first) {
+// index (*first, found from the interval `near` of a nearby point), or -1 if it spans more
+// than kMaxSpan intervals.
+int Footprint(const Pattern& pat, double c, double w, int near, double frac[kMaxSpan],
+              int* first) {
   const double lo = c - 0.5 * w, hi = c + 0.5 * w;
-  int i = pat.index->UpperBound(lo);
+  int i = near;
+  pat.intervals->Track(lo, &i);
   *first = i;
   double prev = lo;
   int n = 0;
@@ -180,7 +168,7 @@ struct Frame {  // normalized image coordinates q' = (q - centre) / scale
   double cx, cy, scale;
 };
 
-// Buffers reused across evaluations and tags (allocation and zeroing showed in the profile).
+// Buffers reused across evaluations and tags (no allocation and zeroing per evaluation).
 struct Workspace {
   std::vector<float> cover, rows, blurred;           // C, C blurred along x, then along y
   Eigen::Matrix<float, Eigen::Dynamic, kParams> jacobian;  // rows scaled by sqrt(weight)
@@ -208,6 +196,7 @@ bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float
   double h = G(2, 0) * x0 + G(2, 1) * y + G(2, 2);
   double fu[kMaxSpan], fv[kMaxSpan];
   const int stride = pat.nb + 1;
+  int cu = pat.intervals->Find(a / h), cv = pat.intervals->Find(b / h);
   for (int x = x0; x <= x1; ++x, a += G(0, 0), b += G(1, 0), h += G(2, 0)) {
     const double inv = 1.0 / h, u = a * inv, v = b * inv;
     // Squared footprint widths |grad u|^2 and |grad v|^2.
@@ -215,15 +204,15 @@ bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float
     const double vx = G(1, 0) - v * G(2, 0), vy = G(1, 1) - v * G(2, 1);
     const double wu2 = (ux * ux + uy * uy) * (inv * inv), wv2 = (vx * vx + vy * vy) * (inv * inv);
     // Most footprints lie inside one cell on both axes: the cell's albedo, no square roots.
-    const int cu = pat.index->UpperBound(u), cv = pat.index->UpperBound(v);
-    if (pat.index->Holds(u, wu2, cu) && pat.index->Holds(v, wv2, cv)) {
+    pat.intervals->Track(u, &cu), pat.intervals->Track(v, &cv);
+    if (pat.intervals->Holds(u, wu2, cu) && pat.intervals->Holds(v, wv2, cv)) {
       out[x - x0] = pat.values[cv * stride + cu];
       continue;
     }
     const double wu = std::sqrt(wu2), wv = std::sqrt(wv2);
     int iu, iv;
-    const int nu = Footprint(pat, u, wu, fu, &iu);
-    const int nv = Footprint(pat, v, wv, fv, &iv);
+    const int nu = Footprint(pat, u, wu, cu, fu, &iu);
+    const int nv = Footprint(pat, v, wv, cv, fv, &iv);
     if (nu < 0 || nv < 0) return false;
     double cover = 0;
     for (int j = 0; j < nv; ++j) {
@@ -520,12 +509,6 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   bool converged = false;
   int it = 0;
   for (; it < opt.max_iterations && !converged; ++it) {
-    if (it == kRobustAfter) {
-      weight = HuberWeights(residual);
-      sqrt_weight = SquareRoots(weight);
-      cost = WeightedCost(residual, weight);
-      NormalEquations(prim, px, f, lv, residual, sqrt_weight, ws, &A, &g);
-    }
     bool improved = false;
     for (int attempt = 0; attempt < 8 && !improved; ++attempt) {
       Mat damped = A;
@@ -554,11 +537,18 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
         const auto before = Corners(H, tag);
         H = Ht / Ht(2, 2), lv = lt, cost = trial_cost;
         std::swap(prim, trial_prim), std::swap(residual, trial_residual);
-        // The accepted point's linearization is the next iteration's (and the covariance's).
-        NormalEquations(prim, px, f, lv, residual, sqrt_weight, ws, &A, &g);
         lambda = std::max(lambda * 0.3, 1e-9);
         improved = true;
         converged = MaxShift(before, Corners(H, tag)) < opt.converged_px;
+        if (!converged && it + 1 == kRobustAfter && it + 1 < opt.max_iterations) {
+          // Iteration kRobustAfter starts Huber-weighted: switch now, before linearizing
+          // (saves forming the normal equations twice at this point).
+          weight = HuberWeights(residual);
+          sqrt_weight = SquareRoots(weight);
+          cost = WeightedCost(residual, weight);
+        }
+        // The accepted point's linearization is the next iteration's (and the covariance's).
+        NormalEquations(prim, px, f, lv, residual, sqrt_weight, ws, &A, &g);
       } else {
         lambda *= 10;
       }
@@ -641,13 +631,13 @@ void BindTemplateFit(py::module_& m) {
         const FitOptions opt{initial_sigma * initial_sigma, max_iterations, converged_px};
         {
           py::gil_scoped_release release;
-          const IntervalIndex index(bounds.data(), static_cast<int>(nb));
+          const CellIntervals intervals(bounds.data(), static_cast<int>(nb));
           Workspace ws;
           for (py::ssize_t i = 0; i < n; ++i) {
             double start[4][2];
             for (int k = 0; k < 4; ++k)
               start[k][0] = c[i * 8 + 2 * k], start[k][1] = c[i * 8 + 2 * k + 1];
-            const Pattern pat{bounds.data(), static_cast<int>(nb), &index,
+            const Pattern pat{bounds.data(), static_cast<int>(nb), &intervals,
                               val + i * (nb + 1) * (nb + 1), reg[2 * i], reg[2 * i + 1]};
             const FitResult r = FitTag(im, pat, tag, start, opt, &ws);
             for (int k = 0; k < 4; ++k) oc(i, k, 0) = r.corners[k](0), oc(i, k, 1) = r.corners[k](1);
