@@ -170,7 +170,10 @@ def _validate_options(options: AprilTagOptions) -> None:
                              "decimate >= 1)")
 
 
+@functools.lru_cache(maxsize=16)
 def _native_detector(options: AprilTagOptions, decimate: float) -> "_apriltag.Detector":
+    """libapriltag's detector for these options (cached: building the family's decode table
+    costs ~0.4 ms, a fifth of a small image's detection)."""
     native = _apriltag.DetectorOptions()
     native.quad_decimate = decimate
     native.quad_sigma = options.quad_sigma
@@ -587,7 +590,7 @@ def _refine_by_template(grey: np.ndarray, d: TagDetections, options: AprilTagOpt
         corners[rows], refined[rows], covariance[rows] = r.corners, r.ok, r.covariance
     # libapriltag's rare false decodes (1-bit borders, max_hamming 1) fit a pattern that is not
     # there: the fitted tag's cells must show its code, as for the completion's predictions.
-    verified = code_correlation(grey.astype(np.float32), corners, _tag_patterns(options, d.ids),
+    verified = code_correlation(grey, corners, _tag_patterns(options, d.ids),
                                 black_border_bits=options.black_border_bits)
     refined &= verified >= MIN_CODE_CORRELATION
     return d._replace(corners=corners, refined=refined,
@@ -717,42 +720,89 @@ def _board_plane(tag_corners: np.ndarray) -> np.ndarray | None:
     return tag_corners[..., :2]
 
 
+def fit_homographies(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) least-squares homographies (DLT, Hartley-normalized) mapping src (N, P, 2) to
+    dst (N, P, 2), P >= 4, all N at once; NaN where the points are degenerate."""
+    def normalizer(points):
+        centre = points.mean(axis=1)
+        scale = np.sqrt(2) / np.maximum(np.linalg.norm(points - centre[:, None], axis=2)
+                                        .mean(axis=1), 1e-12)
+        T = np.zeros((len(points), 3, 3))
+        T[:, 0, 0] = T[:, 1, 1] = scale
+        T[:, :2, 2] = -scale[:, None] * centre
+        T[:, 2, 2] = 1
+        return T
+    Ts, Td = normalizer(src), normalizer(dst)
+    a, b = _apply_homographies(Ts, src), _apply_homographies(Td, dst)
+    x, y = a[..., 0], a[..., 1]
+    u, v = b[..., 0], b[..., 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    rows = np.concatenate([
+        np.stack([x, y, one, zero, zero, zero, -u * x, -u * y, -u], axis=-1),
+        np.stack([zero, zero, zero, x, y, one, -v * x, -v * y, -v], axis=-1)], axis=1)
+    _, singular, vt = np.linalg.svd(rows)
+    H = np.linalg.inv(Td) @ vt[:, -1].reshape(-1, 3, 3) @ Ts
+    degenerate = singular[:, 7] <= 1e-9 * singular[:, 0]
+    H[degenerate] = np.nan
+    return H / H[:, 2:, 2:]
+
+
+def unit_square_homographies(corners: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) homographies mapping the unit square's corners (u right, v down; in
+    libapriltag's order (0, 1), (1, 1), (1, 0), (0, 0)) to corners (N, 4, 2).
+
+    Heckbert's closed form (Fundamentals of Texture Mapping, 1989, sec. 2.2.3): no solve.
+    """
+    p00, p10, p11, p01 = corners[:, 3], corners[:, 2], corners[:, 1], corners[:, 0]
+    total = p00 - p10 + p11 - p01
+    d1, d2 = p10 - p11, p01 - p11
+    det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    g = (total[:, 0] * d2[:, 1] - total[:, 1] * d2[:, 0]) / det
+    h = (d1[:, 0] * total[:, 1] - d1[:, 1] * total[:, 0]) / det
+    H = np.empty((len(corners), 3, 3))
+    H[:, :2, 0] = p10 - p00 + g[:, None] * p10
+    H[:, :2, 1] = p01 - p00 + h[:, None] * p01
+    H[:, :2, 2] = p00
+    H[:, 2] = np.stack([g, h, np.ones_like(g)], axis=-1)
+    return H
+
+
+def _apply_homographies(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """points (N, P, 2) mapped by H (N, 3, 3)."""
+    mapped = points @ H[:, :2, :2].transpose(0, 2, 1) + H[:, None, :2, 2]
+    w = points @ H[:, 2, :2][:, :, None] + H[:, None, 2:, 2]
+    return mapped / w
+
+
 def _predict_corners(board: np.ndarray, known: np.ndarray, known_corners: np.ndarray,
                      targets: np.ndarray, neighbours: int) -> np.ndarray:
     """Image corners (len(targets), 4, 2) of tags `targets` from homographies fitted to the
     `neighbours` known tags nearest each (board (T, 4, 2); known ids (K,), corners (K, 4, 2))."""
     centres = board.mean(axis=1)
-    out = np.full((len(targets), 4, 2), np.nan)
-    for i, tag in enumerate(targets):
-        distance = np.linalg.norm(centres[known] - centres[tag], axis=1)
-        nearest = np.argsort(distance)[:neighbours]
-        src = board[known[nearest]].reshape(-1, 2)
-        dst = known_corners[nearest].reshape(-1, 2)
-        H, _ = cv2.findHomography(src, dst, 0)
-        if H is None:
-            continue
-        out[i] = cv2.perspectiveTransform(board[tag][None].astype(np.float64), H)[0]
-    return out
+    distance = np.linalg.norm(centres[targets][:, None] - centres[known][None], axis=2)
+    nearest = np.argsort(distance, axis=1)[:, :neighbours]             # (N, k) into known
+    src = board[known[nearest]].reshape(len(targets), -1, 2)
+    dst = known_corners[nearest].reshape(len(targets), -1, 2)
+    return _apply_homographies(fit_homographies(src, dst), board[targets])
 
 
 def code_correlation(grey: np.ndarray, corners: np.ndarray, patterns: np.ndarray,
                      *, black_border_bits: int) -> np.ndarray:
     """Pearson correlation (N,) of the image at the data cells' centres with the expected code.
 
-    grey (H, W) float; corners (N, 4, 2) the black squares' corners (libapriltag order);
+    grey (H, W) grey levels; corners (N, 4, 2) the black squares' corners (libapriltag order);
     patterns (N, C, C) expected cells (0 black, 1 white; row 0 at the tag's top).  NaN where a
     cell centre falls outside the image or the samples or the code are constant.
     """
     cells = patterns.shape[1]
     b = black_border_bits
     r, c = np.mgrid[b:cells - b, b:cells - b]
-    uv = np.stack([(c + 0.5) / cells, (r + 0.5) / cells], axis=-1).reshape(-1, 1, 2)
+    uv = np.stack([(c + 0.5) / cells, (r + 0.5) / cells], axis=-1).reshape(-1, 2)
     if len(corners) == 0:
         return np.zeros(0)
-    # One homography per tag, then all tags' cell centres sampled and correlated at once.
-    xy = np.stack([cv2.perspectiveTransform(uv, cv2.getPerspectiveTransform(
-        _UNIT_SQUARE_CORNERS, quad.astype(np.float32)).astype(np.float64)).reshape(-1, 2)
-        for quad in corners])                                      # (N, M, 2)
+    # All tags' homographies, cell centres, samples and correlations at once.
+    H = unit_square_homographies(np.asarray(corners, float))
+    xy = _apply_homographies(H, np.broadcast_to(uv, (len(corners),) + uv.shape))  # (N, M, 2)
     samples = _bilinear(grey, xy[..., 0], xy[..., 1])              # (N, M)
     code = patterns[:, b:cells - b, b:cells - b].reshape(len(corners), -1).astype(float)
     s0 = samples - samples.mean(axis=1, keepdims=True)
@@ -766,10 +816,8 @@ def code_correlation(grey: np.ndarray, corners: np.ndarray, patterns: np.ndarray
 
 def _tag_patterns(options: AprilTagOptions, ids: np.ndarray) -> np.ndarray:
     """(N, C, C) expected cells of tags `ids`: 0 black, 1 white, without the white ring."""
-    if len(ids) == 0:
-        return np.zeros((0, 1, 1))
-    return np.stack([_apriltag.tag_image(options.family, options.black_border_bits, int(t))
-                     [1:-1, 1:-1] for t in ids]) / 255.0
+    codes = _all_codes(options.family, options.black_border_bits)
+    return codes[np.asarray(ids, int)]
 
 
 def _inside(corners: np.ndarray, shape, margin: float) -> np.ndarray:
@@ -824,7 +872,7 @@ def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
     if len(candidates) == 0:
         return _empty_detections()
     refined, ok, covariance = _refine_predicted(grey, predicted, candidates, options, layout)
-    correlation = code_correlation(grey.astype(np.float32), refined,
+    correlation = code_correlation(grey, refined,
                                    _tag_patterns(options, candidates),
                                    black_border_bits=options.black_border_bits)
     keep = ok & (correlation >= completion.min_code_correlation)
