@@ -12,10 +12,13 @@
 //   C(q) = coverage of pixel q by the white part of the pattern warped by the homography H
 //
 // C is the pixel's box-integrated pattern: the pixel's footprint, mapped into tag cells by
-// the local affine part of H^-1, is replaced along each tag axis by the box of equal variance
-// (width |grad u|), and the two axes' overlaps with the cells are multiplied.  That is exact
-// along every edge; near a cell corner the error is even under point reflection through the
-// corner, so it shifts no corner to first order.  Blurring the box-integrated image on the
+// the local affine part of H^-1, projects on each tag axis to the exact distribution of u over
+// the pixel (u_x X + u_y Y, X and Y uniform on [-1/2, 1/2]: a trapezoid, the convolution of
+// boxes of widths |u_x| and |u_y|), and the two axes' overlaps with the cells are multiplied.
+// That is exact along every edge; near a cell corner the product errs, evenly under point
+// reflection through the corner.  (A box of equal variance instead of the trapezoid, the first
+// version, is even about every edge too, but left 0.045 px corner errors on a noiseless
+// 60-degree tag under strong perspective: tests/test_tag_template.py; the trapezoid 0.007.)  Blurring the box-integrated image on the
 // pixel grid is the renderer's and a camera's order (optics, then the pixel), and aliasing is
 // below 1e-3 of the contrast for blur sigma >= 0.5 px.  The discrete Gaussian T_t(n) =
 // e^-t I_n(t) (Lindeberg) obeys dT/dt = (T(n+1) - 2 T(n) + T(n-1)) / 2 exactly, so dP/dt is
@@ -105,23 +108,51 @@ struct Pattern {
   double lo, hi;         // pixels whose tag coordinates lie in [lo, hi]^2 are fitted
 };
 
-// Fractions of the box [c - w/2, c + w/2] in each cell interval; returns the first interval
-// index (*first, found from the interval `near` of a nearby point), or -1 if it spans more
-// than kMaxSpan intervals.
-int Footprint(const Pattern& pat, double c, double w, int near, double frac[kMaxSpan],
+// The distribution of c + p X + q Y (X, Y uniform on [-1/2, 1/2]): the pixel's footprint on
+// one tag axis, p = |du/dx| and q = |du/dy|.  Its density is a trapezoid: rising over the
+// narrower box's width, flat, falling.
+class Trapezoid {
+ public:
+  Trapezoid(double c, double p, double q)
+      : c_(c), wide_(std::max(p, q)), narrow_(std::min(p, q)) {
+    if (narrow_ < 1e-6 * wide_) narrow_ = 0;  // a box: its one edge would divide by ~0
+    half_ = 0.5 * (wide_ + narrow_);
+    flat_ = 0.5 * (wide_ - narrow_);
+  }
+  double lo() const { return c_ - half_; }
+  double hi() const { return c_ + half_; }
+  double Cdf(double x) const {
+    const double z = x - c_;
+    if (z <= -half_) return 0.0;
+    if (z >= half_) return 1.0;
+    if (z < -flat_) return (z + half_) * (z + half_) / (2 * wide_ * narrow_);
+    if (z > flat_) return 1.0 - (half_ - z) * (half_ - z) / (2 * wide_ * narrow_);
+    return (z + half_ - 0.5 * narrow_) / wide_;
+  }
+
+ private:
+  double c_, wide_, narrow_, half_, flat_;
+};
+
+// Fractions of the footprint in each cell interval; returns the first interval index
+// (*first, found from the interval `near` of a nearby point), or -1 if it spans more than
+// kMaxSpan intervals.
+int Footprint(const Pattern& pat, const Trapezoid& foot, int near, double frac[kMaxSpan],
               int* first) {
-  const double lo = c - 0.5 * w, hi = c + 0.5 * w;
   int i = near;
-  pat.intervals->Track(lo, &i);
+  pat.intervals->Track(foot.lo(), &i);
   *first = i;
-  double prev = lo;
+  double prev = 0;
   int n = 0;
   while (true) {
     if (n == kMaxSpan) return -1;
-    const double next = i < pat.nb ? std::min(pat.bounds[i], hi) : hi;
-    frac[n++] = (next - prev) / w;
-    if (next >= hi) break;
-    prev = next;
+    if (i >= pat.nb || pat.bounds[i] >= foot.hi()) {
+      frac[n++] = 1.0 - prev;
+      break;
+    }
+    const double cdf = foot.Cdf(pat.bounds[i]);
+    frac[n++] = cdf - prev;
+    prev = cdf;
     ++i;
   }
   return n;
@@ -199,20 +230,20 @@ bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float
   int cu = pat.intervals->Find(a / h), cv = pat.intervals->Find(b / h);
   for (int x = x0; x <= x1; ++x, a += G(0, 0), b += G(1, 0), h += G(2, 0)) {
     const double inv = 1.0 / h, u = a * inv, v = b * inv;
-    // Squared footprint widths |grad u|^2 and |grad v|^2.
-    const double ux = G(0, 0) - u * G(2, 0), uy = G(0, 1) - u * G(2, 1);
-    const double vx = G(1, 0) - v * G(2, 0), vy = G(1, 1) - v * G(2, 1);
-    const double wu2 = (ux * ux + uy * uy) * (inv * inv), wv2 = (vx * vx + vy * vy) * (inv * inv);
-    // Most footprints lie inside one cell on both axes: the cell's albedo, no square roots.
+    // The footprint's extent along u is |du/dx| + |du/dy| (likewise v).
+    const double ax = std::abs(inv), ux = std::abs(G(0, 0) - u * G(2, 0)) * ax,
+                 uy = std::abs(G(0, 1) - u * G(2, 1)) * ax;
+    const double vx = std::abs(G(1, 0) - v * G(2, 0)) * ax, vy = std::abs(G(1, 1) - v * G(2, 1)) * ax;
+    const double wu = ux + uy, wv = vx + vy;
+    // Most footprints lie inside one cell on both axes: the cell's albedo.
     pat.intervals->Track(u, &cu), pat.intervals->Track(v, &cv);
-    if (pat.intervals->Holds(u, wu2, cu) && pat.intervals->Holds(v, wv2, cv)) {
+    if (pat.intervals->Holds(u, wu * wu, cu) && pat.intervals->Holds(v, wv * wv, cv)) {
       out[x - x0] = pat.values[cv * stride + cu];
       continue;
     }
-    const double wu = std::sqrt(wu2), wv = std::sqrt(wv2);
     int iu, iv;
-    const int nu = Footprint(pat, u, wu, cu, fu, &iu);
-    const int nv = Footprint(pat, v, wv, cv, fv, &iv);
+    const int nu = Footprint(pat, Trapezoid(u, ux, uy), cu, fu, &iu);
+    const int nv = Footprint(pat, Trapezoid(v, vx, vy), cv, fv, &iv);
     if (nu < 0 || nv < 0) return false;
     double cover = 0;
     for (int j = 0; j < nv; ++j) {
