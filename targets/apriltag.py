@@ -535,6 +535,10 @@ class TemplateRefinement(NamedTuple):
     covariance: np.ndarray
 
 
+# The fitted surround reaches this many blur sigmas (at least 1 px) plus a pixel beyond the
+# black square, at least MIN_MARGIN_CELLS and at most the layout's margin.
+EDGE_REACH_SIGMAS = 3.0
+MIN_MARGIN_CELLS = 0.5
 # A gross-failure check, not the code check (that is code_correlation's): on the renders of
 # rig/bench_tags.py (blur up to 1.5 px, noise up to 3 %) a tag's own code explains >= 0.97 of
 # its pixels' grey-level variance and another code 0.5-0.92 (the black border explains much);
@@ -562,7 +566,12 @@ def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndar
     if ids.shape != (len(corners),) or (len(ids) and (ids.min() < 0 or ids.max() >= len(layout.values))):
         raise ValueError(f"ids must be (N,) = ({len(corners)},) tag ids below {len(layout.values)}")
     n = len(corners)
-    region = np.tile([-layout.margin, layout.cells + layout.margin], (n, 1))
+    # Surround beyond the blurred edge's reach adds pixels, not information.
+    cell_px = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=-1).min(axis=1) \
+        / layout.cells if n else np.zeros(0)
+    margin = np.clip((EDGE_REACH_SIGMAS * max(initial_sigma_px, 1.0) + 1.0) / np.maximum(cell_px, 1e-6),
+                     MIN_MARGIN_CELLS, layout.margin)
+    region = np.stack([-margin, layout.cells + margin], axis=-1)
     fitted, ok, sigma, contrast, rms, explained, covariance, _ = _apriltag.fit_tag_templates(
         as_grey_u8(image), corners, _UNIT_SQUARE_CORNERS * layout.cells, layout.bounds,
         layout.values[ids], region, initial_sigma=float(initial_sigma_px),
