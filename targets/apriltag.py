@@ -1,21 +1,27 @@
-"""AprilTag and AprilGrid detection: libapriltag 3.3 + sub-pixel edge refinement.
+"""AprilTag and AprilGrid detection: libapriltag 3.3 + whole-tag sub-pixel refinement.
 
-Pipeline of `detect_tags`:
+Pipeline of `detect_tags` (and `detect_aprilgrid`, which adds step 4):
   1. libapriltag (rigcal.targets._apriltag, GIL released) finds and decodes quads, on one or
      more preprocessed copies of the image (`DetectionPass`).  Kalibr's AprilGrid prints a
      small black square at each gap crossing whose corners touch the four tags' corners; the
      touching blacks merge into one connected component and libapriltag's quad fit then fails.
      A grey-level dilation (bright regions grow by a pixel or two) cuts those contacts; the
      2-bit black border and the bit cells survive it.  Passes are merged by tag id.
-  2. Corner refinement on the *original* image (`refine_tag_edges`, native): the pixels in a
-     band along each side are fitted with a straight step between black and white, blurred
-     by a Gaussian and integrated over the square pixel (Levenberg-Marquardt on the raw grey
-     levels, Huber-weighted; no interpolation, hence no sub-pixel phase bias); the last
-     iteration fits the four sides jointly with one blur.  Corners are the intersections of
-     adjacent sides' lines.  A blurred step's fitted line is the true edge, so the estimate
-     has no blur bias, unlike a corner detector on an L-junction, whose blurred corner is
-     rounded towards the inside (measured in tests/test_apriltag.py).
+  2. Corner refinement on the *original* image, by default `refine_tags_by_template` (native,
+     GIL released): the tag's whole printed pattern (its decoded or predicted code, the black
+     border and, on an AprilGrid, the gap, Kalibr's corner squares and the neighbours'
+     borders) warped by a homography, integrated over each pixel, blurred by a Gaussian,
+     between fitted black and white levels with a shading gradient, is fitted to the raw grey
+     levels of every pixel of the tag and its surround (Levenberg-Marquardt, Huber-weighted).
+     The corners are the homography's images of the black square's corners, with a 2x2
+     covariance each.  Every bit edge informs the corners, and the data bits beside the border
+     are part of the model rather than a bias.  The fitted tag must show its own code
+     (`code_correlation`), which drops libapriltag's rare false decodes.  The per-side
+     blurred-step fits (`refine_tag_edges`) remain as refine="edges".
   3. `assemble_aprilgrid`: tag ids -> point ids 4*tag_id + k and 3-D corners.
+  4. `complete_aprilgrid`: grid tags libapriltag missed, predicted from decoded neighbours,
+     fitted the same way and kept only if they show their code; further libapriltag passes
+     run one at a time while tags that should be in view are still missing.
 
 Pixels: (0, 0) is the centre of the top-left pixel (libapriltag's half-pixel offset is removed
 in the native module).  Corner order k = 0..3 is libapriltag's: bottom-left, bottom-right,
