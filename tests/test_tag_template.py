@@ -1,7 +1,8 @@
 """Whole-tag template fits of AprilTag corners (targets/native/tag_template_fit.cc via
 targets.apriltag.refine_tags_by_template): corners and blur recovered on supersampled renders
 of a tag under perspective, the covariance predicts the scatter, a wrong code fits worse, the
-AprilGrid layout is the printed grid, bad inputs."""
+AprilGrid layout is the printed grid, bad inputs; on a real EuRoC frame the corners lie on one
+homography (after undistortion) better than the per-side edge fits' do."""
 from __future__ import annotations
 
 import cv2
@@ -176,3 +177,27 @@ def test_a_featureless_image_is_not_ok():
     assert not result.ok[0]
     np.testing.assert_array_equal(result.corners, QUAD)
     assert np.all(np.isnan(result.covariance))
+
+
+# Real EuRoC frame (../shared/data): the homography residual of all corners after undistortion
+# with EuRoC's published calibration (rigcal.bench tags-real) is 0.153 px with the template fit
+# and 0.192 px with the per-side edge fits; that calibration's own error is a floor under both.
+EUROC_TEMPLATE_MAX_RESIDUAL_PX = 0.17
+EUROC_IMPROVEMENT_OVER_EDGES = 0.9   # template residual < 0.9 x the edge fits' (measured 0.80)
+
+
+def test_real_euroc_frame_fits_one_homography_better_than_edge_fits(shared_data):
+    from rigcal.rig import bench_tags
+    from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
+    image = cv2.imread(str(shared_data / "euroc-cam-april-aprilgrid" / "aprilgrid" /
+                           "aprilgrid.png"), cv2.IMREAD_GRAYSCALE)
+    tag_corners = AprilGridSpec().corner_positions().reshape(-1, 4, 3)
+    residual = {}
+    for refine in ("template", "edges"):
+        found = detect_aprilgrid(image, tag_corners, options=AprilTagOptions(
+            black_border_bits=2, passes=APRILGRID_PASSES, refine=refine))
+        assert len(found.ids) == 36 and found.refined.all()
+        residual[refine] = bench_tags._homography_residual(found.ids, found.corners, "cam0",
+                                                           tag_corners)
+    assert residual["template"] < EUROC_TEMPLATE_MAX_RESIDUAL_PX
+    assert residual["template"] < EUROC_IMPROVEMENT_OVER_EDGES * residual["edges"]
