@@ -528,7 +528,8 @@ class TemplateRefinement(NamedTuple):
     sigma       (N,) fitted blur, px (the Gaussian's beyond the pixel's box)
     contrast    (N,) white - black, grey levels
     rms         (N,) robustly weighted residual RMS, grey levels
-    explained   (N,) fraction of the fitted pixels' grey-level variance the model explains
+    explained   (N,) 1 - (robustly weighted residual sum of squares) / (the fitted pixels'
+                grey-level sum of squares about their mean)
     covariance  (N, 4, 2, 2) px^2 of each corner (residual variance x (J^T W J)^-1)
     """
 

@@ -45,7 +45,7 @@ namespace py = pybind11;
 namespace rigcal {
 namespace {
 
-constexpr int kGeom = 8;
+constexpr int kGeom = 8;  // the homography's parameters come first
 constexpr int kParams = 13;
 enum : int { kBlack = 8, kWhite = 9, kVariance = 10, kGradX = 11, kGradY = 12 };
 using Mat3 = Eigen::Matrix3d;
@@ -598,7 +598,7 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   const double s2 = cost / dof;
   const Mat cov = s2 * A.ldlt().solve(Mat::Identity());
   const auto T = CornerJacobian(res.corners, f);
-  res.covariance = T * cov.topLeftCorner<8, 8>() * T.transpose();
+  res.covariance = T * cov.topLeftCorner<kGeom, kGeom>() * T.transpose();
   res.sigma = std::sqrt(lv.variance);
   res.contrast = lv.white - lv.black;
   res.rms = std::sqrt(cost / wsum);
