@@ -272,6 +272,40 @@ def bench_tags(*, seed: int = 4, quick: bool = False) -> str:
             + "\n".join(verdicts) + "\n")
 
 
+# ---------------------------------------------------------------- where rigcal's time goes
+
+def bench_tags_breakdown(*, seed: int = 4) -> str:
+    """Markdown table: rigcal's CPU time per image split into the template fits, the
+    libapriltag passes and the rest (Python), measured with cProfile (whose own overhead falls
+    on the Python share) over the renders of bench_tags."""
+    import cProfile
+    import pstats
+    from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
+    rows = ["| border bits | images | total ms / image | template fits ms | libapriltag ms | "
+            "Python ms | raw libapriltag ms |", "|---|---|---|---|---|---|---|"]
+    for border in BORDERS:
+        scenes = [s for s in _scenes(seed) if s.border_bits == border]
+        options = AprilTagOptions(black_border_bits=border, passes=APRILGRID_PASSES)
+        tag_corners = scenes[0].spec.corner_positions().reshape(-1, 4, 3)
+        detect_aprilgrid(scenes[0].image, tag_corners, options=options)   # caches built
+        profile = cProfile.Profile()
+        profile.enable()
+        for scene in scenes:
+            detect_aprilgrid(scene.image, tag_corners, options=options)
+        profile.disable()
+        stats = pstats.Stats(profile).stats   # {(file, line, name): (cc, nc, tottime, cumtime, _)}
+        total = sum(v[3] for k, v in stats.items() if k[2] == "detect_aprilgrid")
+        fits = sum(v[2] for k, v in stats.items() if "fit_tag_templates" in k[2])
+        passes = sum(v[2] for k, v in stats.items() if k[2].endswith("_apriltag.detect>"))
+        raw = np.mean([_raw_libapriltag(scene).cpu_seconds for scene in scenes])
+        n = len(scenes)
+        rows.append(f"| {border} | {n} | {1e3 * total / n:.1f} | {1e3 * fits / n:.1f} | "
+                    f"{1e3 * passes / n:.1f} | {1e3 * (total - fits - passes) / n:.1f} | "
+                    f"{1e3 * raw:.1f} |")
+    return ("### Where rigcal's AprilGrid time goes (CPU, under cProfile)\n\n" + "\n".join(rows)
+            + "\n")
+
+
 # ---------------------------------------------------------------- real EuRoC frames
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"   # ../shared/data
@@ -371,4 +405,5 @@ def bench_tags_real() -> str:
 
 if __name__ == "__main__":
     print(bench_tags())
+    print(bench_tags_breakdown())
     print(bench_tags_real())

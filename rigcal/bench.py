@@ -83,6 +83,7 @@ BENCHMARKS: dict[str, str] = {
     "disks": "rigcal.rig.bench_disks:bench_disks",
     "tags": "rigcal.rig.bench_tags:bench_tags",
     "tags-real": "rigcal.rig.bench_tags:bench_tags_real",
+    "tags-time": "rigcal.rig.bench_tags:bench_tags_breakdown",
     "rig": "rigcal.rig.bench_rig:bench_rig",
     "recon": "rigcal.recon.bench_recon:bench_recon",
     "weak": "rigcal.recon.weak.bench_weak:bench_weak",

@@ -100,13 +100,17 @@ def test_covariance_predicts_the_scatter(rng):
     H = homography(tilt_deg=45.0)
     truth = tag_corners_px(H)
     clean = render(H, blur_px=1.0, noise=0.0, rng=rng).astype(float)
-    nees = []
+    nees, errors, predicted = [], [], []
     for _ in range(40):
         image = np.clip(np.rint(clean + rng.normal(0, 0.03 * 255, clean.shape)), 0, 255)
         r = fit(image.astype(np.uint8), truth, start_error_px=0.5, rng=rng)
         assert r.ok[0]
         e = r.corners[0] - truth
         nees += [e[k] @ np.linalg.solve(r.covariance[0, k], e[k]) for k in range(4)]
+        errors.append(e)
+        predicted.append(np.sqrt(np.diagonal(r.covariance[0], axis1=1, axis2=2)))
+    print(f"mean NEES/2 {np.mean(nees) / 2:.2f}; corner scatter {np.std(errors, axis=0).mean():.4f} "
+          f"px, predicted {np.mean(predicted):.4f} px")
     # 160 corners (correlated in groups of 4 by the shared homography): mean NEES 2 +- ~0.4;
     # a covariance mis-scaled by 1.5x in variance would give 1.3 or 3.
     assert 1.5 < np.mean(nees) < 2.7, np.mean(nees)
