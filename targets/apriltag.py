@@ -546,11 +546,11 @@ class TemplateRefinement(NamedTuple):
 # black square, at least MIN_MARGIN_CELLS and at most the layout's margin.
 EDGE_REACH_SIGMAS = 3.0
 MIN_MARGIN_CELLS = 0.5
-# A gross-failure check, not the code check (that is code_correlation's): on the renders of
-# rig/bench_tags.py (blur up to 1.5 px, noise up to 3 %) a tag's own code explains >= 0.97 of
-# its pixels' grey-level variance and another code 0.5-0.92 (the black border explains much);
-# a fit that slid off the tag or diverged explains less than 0.6.  Low contrast and strong
-# noise lower the right code's figure too, so the threshold stays far below 0.97.
+# A gross-failure check, not the code check (that is code_correlation's): a tag's own code
+# explains 0.999 of a clean render's grey-level variance and another code 0.42
+# (tests/test_tag_template.py -k wrong_code -s), more with a 2-bit border, which alone explains
+# much; a fit that slid off the tag or diverged explains little.  Low contrast and strong noise
+# lower the right code's figure too, so the threshold stays far below 1.
 MIN_EXPLAINED_VARIANCE = 0.6
 
 

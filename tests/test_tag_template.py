@@ -69,8 +69,8 @@ def fit(image, truth, *, start_error_px, rng, tag_id=TAG_ID, layout=LAYOUT):
 
 
 # Noiseless renders: the model's approximations (the per-axis footprint product at cell
-# corners, blur on the pixel grid) leave a worst corner of 0.006-0.010 px at 0 deg and
-# 0.013-0.020 px at 60 deg under this strong perspective (0.037-0.066 px with the former
+# corners, blur on the pixel grid) leave a worst corner of 0.008-0.009 px at 0 deg and
+# 0.017-0.019 px at 60 deg under this strong perspective (0.04-0.066 px with the former
 # equal-variance box footprint); the per-side edge fits left 0.2 px RMS on 60-degree
 # AprilGrid renders with 1.5 px blur.
 NOISELESS_CORNER_TOLERANCE_PX = 0.03
@@ -90,6 +90,8 @@ def test_corners_and_blur_are_recovered_without_noise(tilt_deg, blur_px, rng):
     result = fit(image, truth, start_error_px=1.0, rng=rng)
     assert result.ok[0]
     error = np.linalg.norm(result.corners[0] - truth, axis=1)
+    print(f"tilt {tilt_deg} blur {blur_px}: worst corner {error.max():.4f} px, "
+          f"fitted blur {result.sigma[0]:.3f} px")
     assert error.max() < NOISELESS_CORNER_TOLERANCE_PX, error
     assert abs(result.sigma[0] - blur_px) < BLUR_TOLERANCE_PX
     assert result.explained[0] > 0.99
@@ -122,6 +124,7 @@ def test_a_wrong_code_explains_less(rng):
     image = render(H, blur_px=1.0, noise=0.01, rng=rng)
     right = fit(image, truth, start_error_px=0.5, rng=np.random.default_rng(1))
     wrong = fit(image, truth, start_error_px=0.5, rng=np.random.default_rng(1), tag_id=TAG_ID + 1)
+    print(f"explained: own code {right.explained[0]:.3f}, another {wrong.explained[0]:.3f}")
     assert right.explained[0] > 0.99
     assert wrong.explained[0] < right.explained[0] - 0.1
 
