@@ -68,9 +68,10 @@ PLAIN_TAG_PASSES = (DetectionPass(upsample=1, dilate_px=0, decimate=2.0),)
 # decimated pass (libapriltag's cost) finds enough seeds for the grid completion in most
 # views (one decoded tag is enough to predict its neighbours); the others run one at a time,
 # cheapest first, only while tags are still missing.  A 3 px dilation or none at all finds
-# seeds where the 2 px one erodes thin, steeply foreshortened 1-bit borders (a 60-degree,
-# 1.5 px-blur render: 0 tags decoded with 2 px, 1 with 3 px or none, 35 of 36 after the
-# completion); the full-resolution and zoomed passes help small tags (top.png, top_right.png).
+# seeds where the 2 px one erodes thin, steeply foreshortened 1-bit borders (with them every
+# tag of rig/bench_tags.py's 1-bit renders is found, 432 of 432; without, one 60-degree,
+# 1.5 px-blur render had no seed and 395 were found); the full-resolution and zoomed passes
+# help small tags (top.png, top_right.png).
 APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=2.0),
                     DetectionPass(upsample=1, dilate_px=3, decimate=2.0, only_if_missing=True),
                     DetectionPass(upsample=1, dilate_px=0, decimate=2.0, only_if_missing=True),

@@ -2,8 +2,8 @@
 //
 // Why: the per-side step fits (apriltag_refine.cc) see a straight edge between two levels.
 // Under steep tilt and blur the black border is only 2-3 px wide and the data bits beside it
-// lie inside the blur, so the step model is wrong there (0.20 px corner RMS on noiseless
-// 60-degree renders with 1.5 px blur); and the bits' own edges, which carry most of a tag's
+// lie inside the blur, so the step model is wrong there (0.24 px corner RMS on the 60-degree,
+// 1.5 px-blur render of tests/test_apriltag.py); and the bits' own edges, which carry most of a tag's
 // geometric information, are not used at all.  Here the tag's code is known (its id was
 // decoded, or is predicted by the grid), so the whole printed pattern is the model:
 //
@@ -17,8 +17,8 @@
 // boxes of widths |u_x| and |u_y|), and the two axes' overlaps with the cells are multiplied.
 // That is exact along every edge; near a cell corner the product errs, evenly under point
 // reflection through the corner.  (A box of equal variance instead of the trapezoid, the first
-// version, is even about every edge too, but left 0.045 px corner errors on a noiseless
-// 60-degree tag under strong perspective: tests/test_tag_template.py; the trapezoid 0.007.)  Blurring the box-integrated image on the
+// version, is even about every edge too, but left a worst corner of 0.04-0.066 px on the
+// noiseless 60-degree tags of tests/test_tag_template.py; the trapezoid leaves 0.017-0.019.)  Blurring the box-integrated image on the
 // pixel grid is the renderer's and a camera's order (optics, then the pixel), and aliasing is
 // below 1e-3 of the contrast for blur sigma >= 0.5 px.  The discrete Gaussian T_t(n) =
 // e^-t I_n(t) (Lindeberg) obeys dT/dt = (T(n+1) - 2 T(n) + T(n-1)) / 2 exactly, so dP/dt is
@@ -56,7 +56,7 @@ constexpr int kMaxSpan = 8;            // cell intervals one pixel footprint may
 constexpr double kMaxVariance = 16.0;  // blur sigma <= 4 px
 // The discrete Gaussian is truncated at 3 sigma (0.27 % of its mass, renormalized: an even
 // change of the kernel's shape, which moves no corner; against 4 sigma the same corners to
-// 1e-3 px on rig/bench_tags.py's renders, and ~5 % less time).
+// 1e-3 px on rig/bench_tags.py's renders, and a little less time).
 constexpr double kKernelSigmas = 3.0;
 constexpr int kRobustAfter = 2;        // unweighted iterations before the Huber weights
 constexpr double kHuberSigmas = 3.0;
