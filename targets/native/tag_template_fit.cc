@@ -2,9 +2,9 @@
 //
 // Why: the per-side step fits (apriltag_refine.cc) see a straight edge between two levels.
 // Under steep tilt and blur the black border is only 2-3 px wide and the data bits beside it
-// lie inside the blur, so the step model is wrong there (0.24 px corner RMS on the 60-degree,
-// 1.5 px-blur render of tests/test_apriltag.py); and the bits' own edges, which carry most of a tag's
-// geometric information, are not used at all.  Here the tag's code is known (its id was
+// lie inside the blur, so the step model is wrong there (0.24 px corner RMS on the
+// 60-degree, 1.5 px-blur render of tests/test_apriltag.py); and the bits' own edges, which
+// carry most of a tag's geometric information, are not used at all.  Here the tag's code is known (its id was
 // decoded, or is predicted by the grid), so the whole printed pattern is the model:
 //
 //   I(q) = b + (w - b) * P(q) + g . q'        (q' = (q - q0) / S, normalized pixel position)
