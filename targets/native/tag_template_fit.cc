@@ -4,8 +4,9 @@
 // Under steep tilt and blur the black border is only 2-3 px wide and the data bits beside it
 // lie inside the blur, so the step model is wrong there (0.24 px corner RMS on the
 // 60-degree, 1.5 px-blur render of tests/test_apriltag.py); and the bits' own edges, which
-// carry most of a tag's geometric information, are not used at all.  Here the tag's code is known (its id was
-// decoded, or is predicted by the grid), so the whole printed pattern is the model:
+// carry most of a tag's geometric information, are not used at all.  Here the tag's code is
+// known (its id was decoded, or is predicted by the grid), so the whole printed pattern is
+// the model:
 //
 //   I(q) = b + (w - b) * P(q) + g . q'        (q' = (q - q0) / S, normalized pixel position)
 //   P    = T_t * C                            (discrete Gaussian of variance t, separable)
@@ -16,13 +17,15 @@
 // the pixel (u_x X + u_y Y, X and Y uniform on [-1/2, 1/2]: a trapezoid, the convolution of
 // boxes of widths |u_x| and |u_y|), and the two axes' overlaps with the cells are multiplied.
 // That is exact along every edge; near a cell corner the product errs, evenly under point
-// reflection through the corner.  (A box of equal variance instead of the trapezoid, the first
-// version, is even about every edge too, but left a worst corner of 0.04-0.066 px on the
-// noiseless 60-degree tags of tests/test_tag_template.py; the trapezoid leaves 0.017-0.019.)  Blurring the box-integrated image on the
-// pixel grid is the renderer's and a camera's order (optics, then the pixel), and aliasing is
-// below 1e-3 of the contrast for blur sigma >= 0.5 px.  The discrete Gaussian T_t(n) =
-// e^-t I_n(t) (Lindeberg) obeys dT/dt = (T(n+1) - 2 T(n) + T(n-1)) / 2 exactly, so dP/dt is
-// half the discrete Laplacian of P, and t >= 0 is allowed down to no blur.
+// reflection through the corner.  (A box of equal variance instead of the trapezoid, the
+// first version, is even about every edge too, but left a worst corner of 0.04-0.066 px on
+// the noiseless 60-degree tags of tests/test_tag_template.py; the trapezoid leaves
+// 0.017-0.019.)  Blurring the box-integrated image on the pixel grid is the renderer's and a
+// camera's order (optics, then the pixel); the aliasing of that sampled blur is damped by
+// exp(-2 pi^2 sigma^2) (7e-3 at sigma = 0.5 px, 3e-9 at 1 px) on top of the box's own
+// roll-off.  The discrete Gaussian T_t(n) = e^-t I_n(t) (Lindeberg) obeys
+// dT/dt = (T(n+1) - 2 T(n) + T(n-1)) / 2 exactly, so dP/dt is half the discrete Laplacian of
+// P, and t >= 0 is allowed down to no blur.
 //
 // Parameters (13): 8 for H (a left-composed update (I + sum theta_k G_k) in normalized image
 // coordinates: 2 translations, 4 affine, 2 projective generators, so d q / d theta is a
