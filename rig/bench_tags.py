@@ -1,6 +1,8 @@
 """Benchmark of the AprilGrid detector against raw libapriltag and cv2.aruco on renders.
 
-    .venv/bin/python -m rigcal.bench tags
+    .venv/bin/python -m rigcal.bench tags        # renders: rate, corner errors, time
+    .venv/bin/python -m rigcal.bench tags-time   # where rigcal's time goes (cProfile)
+    .venv/bin/python -m rigcal.bench tags-real   # real EuRoC frames: homography residual
 
 Renders (targets.render) Kalibr's 6x6 AprilGrid (tag36h11, 88 mm tags, spacing 0.3, corner
 squares) through a 752x480 pinhole camera (f = 460 px, EuRoC-like; tags ~25-40 px) at tilts
