@@ -361,9 +361,10 @@ def _real_methods() -> dict:
             return found.ids, found.corners
         return run
 
+    from rigcal.targets.spec import AprilGridSpec
+
     def from_scene(method):
         def run(image, tag_corners):
-            from rigcal.targets.spec import AprilGridSpec
             r = method(Scene(0, 2, image, np.zeros((len(tag_corners), 4, 2)),
                              np.zeros(len(tag_corners), bool), AprilGridSpec()))
             return r.ids, r.corners

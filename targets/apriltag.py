@@ -485,14 +485,20 @@ def _aprilgrid_layout(key: bytes, shape, family: str, black_border_bits: int,
                      float(margin), cells)
 
 
-def _gap_cells(board: np.ndarray, cells: int, cell: float) -> float:
-    """The white gap between neighbouring tags, in cells (inf for a single tag)."""
+def _grid_pitch(board: np.ndarray) -> float:
+    """Distance between neighbouring tags' centres on the board (T, 4, 2); a tag's side if
+    the grid has one tag."""
     if len(board) < 2:
-        return np.inf
+        return float(np.linalg.norm(board[:, 1] - board[:, 0], axis=1).mean())
     centres = board.mean(axis=1)
     spacing = np.linalg.norm(centres[:, None] - centres[None], axis=2)
     np.fill_diagonal(spacing, np.inf)
-    gap = spacing.min() / cell - cells
+    return float(spacing.min())
+
+
+def _gap_cells(board: np.ndarray, cells: int, cell: float) -> float:
+    """The white gap between neighbouring tags, in cells (inf for a single tag)."""
+    gap = _grid_pitch(board) / cell - cells
     return gap if gap > 0 else np.inf
 
 
@@ -720,7 +726,7 @@ class GridCompletionOptions:
     neighbours: int = 4
     reach_pitches: float = 1.6
     min_side_px: float = 6.0
-    min_code_correlation: float = 0.6   # MIN_CODE_CORRELATION
+    min_code_correlation: float = MIN_CODE_CORRELATION
     max_rounds: int = 12
 
 
@@ -871,16 +877,12 @@ def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
                       options: AprilTagOptions, completion: GridCompletionOptions,
                       layout: TagLayout | None) -> TagDetections:
     """Tags added next to `found` (their TagDetections; hamming -1, margin NaN, predicted)."""
-    pitch = np.linalg.norm(board[:, 1] - board[:, 0], axis=1).mean()
     centres = board.mean(axis=1)
     missing = np.setdiff1d(np.arange(len(board)), found.ids)
     if len(missing) == 0 or len(found.ids) == 0:
         return _empty_detections()
     gap = np.linalg.norm(centres[missing][:, None] - centres[found.ids][None], axis=2).min(1)
-    spacing = np.linalg.norm(centres[:, None] - centres[None], axis=2)
-    np.fill_diagonal(spacing, np.inf)
-    pitch = spacing.min() if len(board) > 1 else pitch
-    candidates = missing[gap <= completion.reach_pitches * pitch]
+    candidates = missing[gap <= completion.reach_pitches * _grid_pitch(board)]
     predicted = _predict_corners(board, found.ids, found.corners, candidates,
                                  completion.neighbours)
     side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).min(axis=1)

@@ -79,6 +79,11 @@ NOISELESS_CORNER_TOLERANCE_PX = 0.03
 # px^2), so the fitted sigma is 0.04-0.10 px above the optics' (measured 0.6 -> 0.69-0.70,
 # 1.5 -> 1.54-1.56); the corners are unaffected (the difference is even about every edge).
 BLUR_TOLERANCE_PX = 0.15
+# A clean render's own code explains ~0.999 of its grey-level variance (8-bit quantisation and
+# 1 % noise are the rest); another tag36h11 code differs in >= 11 of 36 data bits and
+# explained 0.42 in test_a_wrong_code_explains_less: a 0.1 margin is far inside that gap.
+RIGHT_CODE_MIN_EXPLAINED = 0.99
+WRONG_CODE_MIN_SHORTFALL = 0.1
 
 
 @pytest.mark.parametrize("tilt_deg", [0.0, 60.0])
@@ -94,7 +99,7 @@ def test_corners_and_blur_are_recovered_without_noise(tilt_deg, blur_px, rng):
           f"fitted blur {result.sigma[0]:.3f} px")
     assert error.max() < NOISELESS_CORNER_TOLERANCE_PX, error
     assert abs(result.sigma[0] - blur_px) < BLUR_TOLERANCE_PX
-    assert result.explained[0] > 0.99
+    assert result.explained[0] > RIGHT_CODE_MIN_EXPLAINED
 
 
 def test_covariance_predicts_the_scatter(rng):
@@ -125,8 +130,8 @@ def test_a_wrong_code_explains_less(rng):
     right = fit(image, truth, start_error_px=0.5, rng=np.random.default_rng(1))
     wrong = fit(image, truth, start_error_px=0.5, rng=np.random.default_rng(1), tag_id=TAG_ID + 1)
     print(f"explained: own code {right.explained[0]:.3f}, another {wrong.explained[0]:.3f}")
-    assert right.explained[0] > 0.99
-    assert wrong.explained[0] < right.explained[0] - 0.1
+    assert right.explained[0] > RIGHT_CODE_MIN_EXPLAINED
+    assert wrong.explained[0] < right.explained[0] - WRONG_CODE_MIN_SHORTFALL
 
 
 def test_aprilgrid_layout_is_the_printed_grid():
