@@ -208,12 +208,37 @@ def _to_original_pixels(points: np.ndarray, p: DetectionPass) -> np.ndarray:
     return (points - shift + 0.5) / p.upsample - 0.5
 
 
+def _undo_erosion(quads: np.ndarray, p: DetectionPass) -> np.ndarray:
+    """(N, 4, 2) black quads found on a pass's dilated image, each side moved back out.
+
+    The grey dilation by a centred k x k square brightens each black edge's profile by the
+    window's half-width, (k - 1) / 2 px: libapriltag's quads are that much too small on every
+    side (0.75 px median corner error with k = 2, 1.5 px with k = 3, on rig/bench_tags.py's
+    renders; 0.13 and 0.18 px after this).  The template fit then starts close.
+    """
+    reach = 0.5 * (p.dilate_px - 1)
+    if reach <= 0 or not len(quads):
+        return quads
+    edge = np.roll(quads, -1, axis=1) - quads                             # side k: corner k -> k+1
+    normal = np.stack([edge[..., 1], -edge[..., 0]], axis=-1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    outward = np.sign(np.sum((quads - quads.mean(axis=1, keepdims=True)) * normal, axis=-1))
+    normal *= outward[..., None]
+    offset = np.sum(quads * normal, axis=-1) + reach                      # side k: n . x = offset
+    # Corner k is where sides k - 1 and k meet.
+    lines = np.stack([np.roll(normal, 1, axis=1), normal], axis=-2)      # (N, 4, 2, 2)
+    rhs = np.stack([np.roll(offset, 1, axis=1), offset], axis=-1)       # (N, 4, 2)
+    grown = np.linalg.solve(lines, rhs[..., None])[..., 0]
+    return np.where(np.isfinite(grown), grown, quads)
+
+
 def _run_pass(grey: np.ndarray, p: DetectionPass, options: AprilTagOptions) -> TagDetections:
     ids, hamming, margin, corners, _, _ = _native_detector(options, p.decimate).detect(
         _preprocess(grey, p))
     keep = margin >= options.min_decision_margin
     n = int(keep.sum())
-    return TagDetections(ids[keep].astype(int), _to_original_pixels(corners[keep], p),
+    return TagDetections(ids[keep].astype(int),
+                         _to_original_pixels(_undo_erosion(corners[keep], p), p),
                          hamming[keep].astype(int), margin[keep].astype(float),
                          np.zeros(n, bool), _unknown_covariance(n))
 

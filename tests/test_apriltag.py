@@ -228,10 +228,14 @@ def test_edge_refinement_beats_cornersubpix_on_blurred_l_corners(rng):
     kwargs = dict(black_border_bits=2, cells_across=10)
     edges, ok_e = refine_corners_by_edges(image, raw.corners, **kwargs)
     subpix, ok_s = refine_corners_by_cornersubpix(image, raw.corners, **kwargs)
-    rms = {name: float(np.sqrt(np.mean(np.sum((c - truth[raw.ids]) ** 2, -1))))
+    # Every tag whose libapriltag quad starts within 3 px refines (one quad here has a corner
+    # square merged into it, 5 px off: refused by the 5 px shift bound); the methods are
+    # compared on the refined tags.
+    seed_error = np.linalg.norm(raw.corners - truth[raw.ids], axis=-1).max(axis=1)
+    assert ok_e[seed_error < 3.0].all() and ok_e.sum() >= len(ok_e) - 1
+    rms = {name: float(np.sqrt(np.mean(np.sum((c - truth[raw.ids])[ok_e] ** 2, -1))))
            for name, c in (("edges", edges), ("cornersubpix", subpix), ("raw", raw.corners))}
     print("corner RMS px:", rms)
-    assert ok_e.all()
     assert rms["edges"] < rms["cornersubpix"]
     assert rms["edges"] < rms["raw"]
 
