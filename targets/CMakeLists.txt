@@ -6,6 +6,16 @@ file(GLOB APRILTAG_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/native/
 pybind11_add_module(_apriltag ${APRILTAG_SOURCES})
 target_include_directories(_apriltag PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/native)
 target_link_libraries(_apriltag PRIVATE apriltag::apriltag apriltag::apriltag-utils Eigen3::Eigen)
+# The template fit's normal equations are Eigen float products: built for this machine's vector
+# units (the editable install compiles where it runs) they take a third fewer instructions
+# (AVX2 + FMA against SSE2, callgrind on rig/bench_tags.py's seeds).  RIGCAL_NATIVE_ARCH=OFF
+# builds a portable module.
+option(RIGCAL_NATIVE_ARCH "compile the AprilTag kernels with -march=native" ON)
+include(CheckCXXCompilerFlag)
+check_cxx_compiler_flag(-march=native RIGCAL_HAS_MARCH_NATIVE)
+if(RIGCAL_NATIVE_ARCH AND RIGCAL_HAS_MARCH_NATIVE)
+  target_compile_options(_apriltag PRIVATE -march=native)
+endif()
 install(TARGETS _apriltag LIBRARY DESTINATION rigcal/targets)
 
 # rigcal.targets._edges (disk/ellipse kernels) has its own folder and CMake file.

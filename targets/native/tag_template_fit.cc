@@ -72,10 +72,8 @@ struct Grey {
   double at(int x, int y) const { return data[y * stride + x]; }
 };
 
-// The cell intervals of one axis: interval i is [bound i-1, bound i) (i = 0 .. nb, the outer
-// two unbounded).  Along a row of pixels the interval changes every few pixels, so each pixel
-// finds its interval from its neighbour's with two well-predicted comparisons; a binary
-// search per footprint edge was a large part of the coverage pass.
+// The cell intervals of one axis: interval i is [edge i, edge i + 1) with edges -inf, the
+// nb boundaries, +inf (i = 0 .. nb).
 class CellIntervals {
  public:
   CellIntervals(const double* bounds, int nb) : nb_(nb) {
@@ -84,20 +82,12 @@ class CellIntervals {
     edges_.insert(edges_.end(), bounds, bounds + nb);
     edges_.push_back(inf);
   }
+  int count() const { return nb_ + 1; }
+  const double* edges() const { return edges_.data(); }
   // The interval of x by binary search (the first boundary > x).
   int Find(double x) const {
     return static_cast<int>(std::upper_bound(edges_.begin() + 1, edges_.end() - 1, x) -
                             (edges_.begin() + 1));
-  }
-  // The interval of x, starting from the interval *i of a nearby point.
-  void Track(double x, int* i) const {
-    while (*i < nb_ && x >= edges_[*i + 1]) ++*i;
-    while (*i > 0 && x < edges_[*i]) --*i;
-  }
-  // Whether the box of squared width w2 centred at x stays in x's interval i (no sqrt).
-  bool Holds(double x, double w2, int i) const {
-    const double below = x - edges_[i], above = edges_[i + 1] - x;
-    return 4 * below * below > w2 && 4 * above * above > w2;
   }
 
  private:
@@ -105,12 +95,30 @@ class CellIntervals {
   std::vector<double> edges_;  // -inf, bounds, +inf
 };
 
+// The interval [lo, hi) of a point moving along a row of pixels.  The interval changes every
+// few pixels, so each pixel finds its interval from its neighbour's with two well-predicted
+// comparisons on values held in registers (a binary search per pixel, and then per-call
+// lookups of the edges, were a large part of the coverage pass).
+struct AxisCell {
+  const double* edges;
+  int last;  // the last interval (unbounded above)
+  int i;
+  double lo, hi;
+  AxisCell(const CellIntervals& cells, double x)
+      : edges(cells.edges()), last(cells.count() - 1), i(cells.Find(x)), lo(edges[i]),
+        hi(edges[i + 1]) {}
+  void Follow(double x) {  // i stays in [0, last] even for x = +-inf
+    while (x >= hi && i < last) lo = hi, hi = edges[++i + 1];
+    while (x < lo && i > 0) hi = lo, lo = edges[--i];
+  }
+  // Whether [x - half, x + half] lies inside the interval (x inside it).
+  bool Holds(double x, double half) const { return x - half > lo && x + half < hi; }
+};
+
 // The printed pattern around one tag, piecewise constant on a tensor grid of cell intervals.
 struct Pattern {
-  const double* bounds;  // nb ascending boundaries in tag cells (same on both axes)
-  int nb;
-  const CellIntervals* intervals;  // over bounds
-  const float* values;   // (nb + 1)^2 albedos in [0, 1], [v interval][u interval]
+  const CellIntervals* intervals;  // the same on both axes, in tag cells
+  const float* values;   // count()^2 albedos in [0, 1], [v interval][u interval]
   double lo, hi;         // pixels whose tag coordinates lie in [lo, hi]^2 are fitted
 };
 
@@ -140,28 +148,28 @@ class Trapezoid {
   double c_, wide_, narrow_, half_, flat_;
 };
 
-// Fractions of the footprint in each cell interval; returns the first interval index
-// (*first, found from the interval `near` of a nearby point), or -1 if it spans more than
-// kMaxSpan intervals.
-int Footprint(const Pattern& pat, const Trapezoid& foot, int near, double frac[kMaxSpan],
-              int* first) {
-  int i = near;
-  pat.intervals->Track(foot.lo(), &i);
+// Fractions of the footprint in each cell interval, from interval *first on (the centre's
+// interval is `centre`); returns their count, or -1 if more than kMaxSpan.
+int Footprint(const AxisCell& centre, const Trapezoid& foot, double frac[kMaxSpan], int* first) {
+  const double* edges = centre.edges;
+  int i = centre.i;
+  const double lo = foot.lo(), hi = foot.hi();
+  while (edges[i] > lo) --i;  // edges[0] = -inf ends the walk
   *first = i;
   double prev = 0;
   int n = 0;
   while (true) {
     if (n == kMaxSpan) return -1;
-    if (i >= pat.nb || pat.bounds[i] >= foot.hi()) {
+    const double upper = edges[i + 1];  // +inf for the last interval
+    if (i == centre.last || upper >= hi) {
       frac[n++] = 1.0 - prev;
-      break;
+      return n;
     }
-    const double cdf = foot.Cdf(pat.bounds[i]);
+    const double cdf = foot.Cdf(upper);
     frac[n++] = cdf - prev;
     prev = cdf;
     ++i;
   }
-  return n;
 }
 
 // Discrete Gaussian e^-t I_n(t), n = 0..radius, normalized over -radius..radius.
@@ -231,25 +239,28 @@ bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float
   double a = G(0, 0) * x0 + G(0, 1) * y + G(0, 2);
   double b = G(1, 0) * x0 + G(1, 1) * y + G(1, 2);
   double h = G(2, 0) * x0 + G(2, 1) * y + G(2, 2);
+  const double g00 = G(0, 0), g01 = G(0, 1), g10 = G(1, 0), g11 = G(1, 1), g20 = G(2, 0),
+               g21 = G(2, 1);
   double fu[kMaxSpan], fv[kMaxSpan];
-  const int stride = pat.nb + 1;
-  int cu = pat.intervals->Find(a / h), cv = pat.intervals->Find(b / h);
-  for (int x = x0; x <= x1; ++x, a += G(0, 0), b += G(1, 0), h += G(2, 0)) {
+  const int stride = pat.intervals->count();
+  AxisCell cu(*pat.intervals, a / h), cv(*pat.intervals, b / h);
+  for (int x = x0; x <= x1; ++x, a += g00, b += g10, h += g20) {
     const double inv = 1.0 / h, u = a * inv, v = b * inv;
     // The footprint's extent along u is |du/dx| + |du/dy| (likewise v).
-    const double ax = std::abs(inv), ux = std::abs(G(0, 0) - u * G(2, 0)) * ax,
-                 uy = std::abs(G(0, 1) - u * G(2, 1)) * ax;
-    const double vx = std::abs(G(1, 0) - v * G(2, 0)) * ax, vy = std::abs(G(1, 1) - v * G(2, 1)) * ax;
-    const double wu = ux + uy, wv = vx + vy;
+    const double ax = std::abs(inv), ux = std::abs(g00 - u * g20) * ax,
+                 uy = std::abs(g01 - u * g21) * ax;
+    const double vx = std::abs(g10 - v * g20) * ax, vy = std::abs(g11 - v * g21) * ax;
+    cu.Follow(u), cv.Follow(v);
+    const bool inside_u = cu.Holds(u, 0.5 * (ux + uy)), inside_v = cv.Holds(v, 0.5 * (vx + vy));
     // Most footprints lie inside one cell on both axes: the cell's albedo.
-    pat.intervals->Track(u, &cu), pat.intervals->Track(v, &cv);
-    if (pat.intervals->Holds(u, wu * wu, cu) && pat.intervals->Holds(v, wv * wv, cv)) {
-      out[x - x0] = pat.values[cv * stride + cu];
+    if (inside_u && inside_v) {
+      out[x - x0] = pat.values[cv.i * stride + cu.i];
       continue;
     }
-    int iu, iv;
-    const int nu = Footprint(pat, Trapezoid(u, ux, uy), cu, fu, &iu);
-    const int nv = Footprint(pat, Trapezoid(v, vx, vy), cv, fv, &iv);
+    int iu = cu.i, iv = cv.i, nu = 1, nv = 1;
+    fu[0] = fv[0] = 1.0;
+    if (!inside_u) nu = Footprint(cu, Trapezoid(u, ux, uy), fu, &iu);
+    if (!inside_v) nv = Footprint(cv, Trapezoid(v, vx, vy), fv, &iv);
     if (nu < 0 || nv < 0) return false;
     double cover = 0;
     for (int j = 0; j < nv; ++j) {
@@ -674,8 +685,8 @@ void BindTemplateFit(py::module_& m) {
             double start[4][2];
             for (int k = 0; k < 4; ++k)
               start[k][0] = c[i * 8 + 2 * k], start[k][1] = c[i * 8 + 2 * k + 1];
-            const Pattern pat{bounds.data(), static_cast<int>(nb), &intervals,
-                              val + i * (nb + 1) * (nb + 1), reg[2 * i], reg[2 * i + 1]};
+            const Pattern pat{&intervals, val + i * (nb + 1) * (nb + 1), reg[2 * i],
+                              reg[2 * i + 1]};
             const FitResult r = FitTag(im, pat, tag, start, opt, &ws);
             for (int k = 0; k < 4; ++k) oc(i, k, 0) = r.corners[k](0), oc(i, k, 1) = r.corners[k](1);
             for (int a = 0; a < 8; ++a)
