@@ -61,7 +61,7 @@ constexpr double kMaxVariance = 16.0;  // blur sigma <= 4 px
 // change of the kernel's shape, which moves no corner; against 4 sigma the same corners to
 // 1e-3 px on rig/bench_tags.py's renders, and a little less time).
 constexpr double kKernelSigmas = 3.0;
-constexpr int kRobustAfter = 2;        // unweighted iterations before the Huber weights
+constexpr int kRobustAfter = 1;        // unweighted iterations before the Huber weights
 constexpr double kHuberSigmas = 3.0;
 constexpr int kMaxPatchPixels = 250000;  // refuse absurdly large tags (a wrong quad)
 
@@ -700,7 +700,7 @@ void BindTemplateFit(py::module_& m) {
       },
       py::arg("image"), py::arg("corners"), py::arg("tag_corners"), py::arg("bounds"),
       py::arg("values"), py::arg("region"), py::kw_only(), py::arg("initial_sigma") = 1.0,
-      py::arg("max_iterations") = 10, py::arg("converged_px") = 1e-3,
+      py::arg("max_iterations") = 10, py::arg("converged_px") = 3e-3,
       "Whole-tag template fits (homography, levels, shading gradient, blur) on raw grey levels.\n"
       "image (H, W) uint8; corners (N, 4, 2) start corners; tag_corners (4, 2) the same corners\n"
       "in tag cells; bounds (B,) cell-interval boundaries (tag cells, both axes); values\n"
