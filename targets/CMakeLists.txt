@@ -5,7 +5,9 @@ find_package(apriltag REQUIRED CONFIG)
 file(GLOB APRILTAG_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/native/*.cc)
 pybind11_add_module(_apriltag ${APRILTAG_SOURCES})
 target_include_directories(_apriltag PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/native)
-target_link_libraries(_apriltag PRIVATE apriltag::apriltag apriltag::apriltag-utils Eigen3::Eigen)
+find_package(Threads REQUIRED)
+target_link_libraries(_apriltag PRIVATE apriltag::apriltag apriltag::apriltag-utils Eigen3::Eigen
+                      Threads::Threads)
 # The template fit's normal equations are Eigen float products: built for this machine's vector
 # units (the editable install compiles where it runs) they take a third fewer instructions
 # (AVX2 + FMA against SSE2, callgrind on rig/bench_tags.py's seeds).  RIGCAL_NATIVE_ARCH=OFF

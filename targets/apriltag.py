@@ -89,6 +89,7 @@ class AprilTagOptions:
     black_border_bits  width of the printed black border in bit cells (Kalibr AprilGrid: 2)
     passes             preprocessed copies searched; detections merged by id
     quad_sigma, refine_edges, decode_sharpening, nthreads, max_hamming: libapriltag's options
+                       (nthreads also runs the template fits in parallel)
     refine             "template" (whole-tag fit of the known code, default), "edges" (per-side
                        line fits), "cornersubpix" (cv2) or "none"
     min_decision_margin  detections with a lower libapriltag decision margin are dropped
@@ -589,14 +590,16 @@ MIN_EXPLAINED_VARIANCE = 0.6
 def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndarray,
                             layout: TagLayout, *, initial_sigma_px: float = 1.0,
                             max_iterations: int = 10, max_shift_px: float = 5.0,
-                            min_explained: float = MIN_EXPLAINED_VARIANCE) -> TemplateRefinement:
+                            min_explained: float = MIN_EXPLAINED_VARIANCE,
+                            threads: int = 1) -> TemplateRefinement:
     """Sub-pixel tag corners from a fit of each tag's whole printed pattern to its pixels.
 
     image (H, W) grey; corners (N, 4, 2) initial corners (libapriltag order); ids (N,) the tags'
     ids in layout.  The model (targets/native/tag_template_fit.cc): the layout's pattern warped
     by a homography, integrated over each pixel, blurred by a Gaussian, between a black and a
     white level with a linear shading gradient; fitted by Levenberg-Marquardt on the raw grey
-    levels of every pixel of the tag and `layout.margin` cells of its surround.
+    levels of every pixel of the tag and `layout.margin` cells of its surround.  threads: tags
+    fitted in parallel (native threads, GIL released).
     """
     corners = np.asarray(corners, float)
     if corners.ndim != 3 or corners.shape[1:] != (4, 2):
@@ -614,7 +617,7 @@ def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndar
     fitted, ok, sigma, contrast, rms, explained, covariance, _ = _apriltag.fit_tag_templates(
         as_grey_u8(image), corners, _UNIT_SQUARE_CORNERS * layout.cells, layout.bounds,
         layout.values[ids], region, initial_sigma=float(initial_sigma_px),
-        max_iterations=int(max_iterations))
+        max_iterations=int(max_iterations), threads=int(threads))
     shift = np.linalg.norm(fitted - corners, axis=-1).max(axis=1) if n else np.zeros(0)
     ok = ok & np.all(np.isfinite(fitted), axis=(1, 2)) & (shift <= max_shift_px) \
         & (explained >= min_explained)
@@ -634,7 +637,8 @@ def _refine_by_template(grey: np.ndarray, d: TagDetections, options: AprilTagOpt
     for rows, lay in ((np.flatnonzero(on_layout), layout), (np.flatnonzero(~on_layout), plain)):
         if len(rows) == 0:
             continue
-        r = refine_tags_by_template(grey, d.corners[rows], d.ids[rows], lay, **fit)
+        r = refine_tags_by_template(grey, d.corners[rows], d.ids[rows], lay,
+                                    threads=options.nthreads, **fit)
         corners[rows], refined[rows], covariance[rows] = r.corners, r.ok, r.covariance
     # libapriltag's rare false decodes (1-bit borders, max_hamming 1) fit a pattern that is not
     # there: the fitted tag's cells must show its code, as for the completion's predictions.
@@ -888,7 +892,8 @@ def _refine_predicted(grey: np.ndarray, predicted: np.ndarray, ids: np.ndarray,
     `predicted` (N, 4, 2): the template fit of their own code, or the edge fits."""
     if options.refine == "template" and layout is not None:
         r = refine_tags_by_template(grey, predicted, ids, layout,
-                                    initial_sigma_px=PREDICTED_START_SIGMA_PX)
+                                    initial_sigma_px=PREDICTED_START_SIGMA_PX,
+                                    threads=options.nthreads)
         return r.corners, r.ok, r.covariance
     cells = _apriltag.tag_image(options.family, options.black_border_bits, 0).shape[0] - 2
     refined, ok = refine_corners_by_edges(grey, predicted,

@@ -176,12 +176,28 @@ QUAD = np.array([[[5.0, 30], [30, 30], [30, 5], [5, 5]]])
     (dict(ids=np.array([0, 1])), ValueError, "ids must be"),
     (dict(ids=np.array([10 ** 6])), ValueError, "ids must be"),
     (dict(image=np.zeros((40, 40, 5))), ValueError, "image"),
+    (dict(threads=0), ValueError, "threads must be >= 1"),
 ])
 def test_bad_inputs_are_refused(args, error, match):
     call = dict(image=IMAGE, corners=QUAD, ids=np.array([0]), layout=LAYOUT) | args
     with pytest.raises(error, match=match):
         refine_tags_by_template(call.pop("image"), call.pop("corners"), call.pop("ids"),
-                                call.pop("layout"))
+                                call.pop("layout"), **call)
+
+
+def test_threads_give_the_same_fits(rng):
+    """Tags fitted on several native threads: each tag's fit is the single-threaded one."""
+    H = homography(tilt_deg=60.0)
+    image = render(H, blur_px=1.0, noise=0.02, rng=rng)
+    # Five fits of the same tag from different starts: five independent tasks in one call.
+    starts = tag_corners_px(H) + rng.uniform(-1, 1, (5, 4, 2))
+    ids = np.full(5, TAG_ID)
+    one = refine_tags_by_template(image, starts, ids, LAYOUT, threads=1)
+    for threads in (2, 3, 8):
+        many = refine_tags_by_template(image, starts, ids, LAYOUT, threads=threads)
+        np.testing.assert_array_equal(many.corners, one.corners)
+        np.testing.assert_array_equal(many.ok, one.ok)
+    assert one.ok.all()
 
 
 def test_a_featureless_image_is_not_ok():

@@ -38,9 +38,13 @@
 #include <Eigen/Dense>
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cmath>
+#include <exception>
 #include <limits>
+#include <mutex>
 #include <stdexcept>
+#include <thread>
 #include <vector>
 
 namespace py = pybind11;
@@ -626,6 +630,32 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   return res;
 }
 
+// fit(i, workspace) for i = 0 .. n - 1 on up to `threads` threads (this one included), each
+// with its own Workspace; the first exception is rethrown here, after every thread joined
+// (one escaping a std::thread would terminate the interpreter).
+template <typename Fit>
+void ForEachInParallel(py::ssize_t n, int threads, const Fit& fit) {
+  std::atomic<py::ssize_t> next{0};
+  std::exception_ptr error;
+  std::mutex error_mutex;
+  auto work = [&] {
+    Workspace ws;
+    try {
+      for (py::ssize_t i = next++; i < n; i = next++) fit(i, &ws);
+    } catch (...) {
+      const std::lock_guard<std::mutex> lock(error_mutex);
+      if (!error) error = std::current_exception();
+      next = n;  // the others stop at their next tag
+    }
+  };
+  const int helpers = static_cast<int>(std::min<py::ssize_t>(threads, n)) - 1;
+  std::vector<std::thread> pool;
+  for (int t = 0; t < helpers; ++t) pool.emplace_back(work);
+  work();
+  for (std::thread& t : pool) t.join();
+  if (error) std::rethrow_exception(error);
+}
+
 }  // namespace
 
 void BindTemplateFit(py::module_& m) {
@@ -637,7 +667,7 @@ void BindTemplateFit(py::module_& m) {
          const py::array_t<double, py::array::c_style | py::array::forcecast>& bounds,
          const py::array_t<float, py::array::c_style | py::array::forcecast>& values,
          const py::array_t<double, py::array::c_style | py::array::forcecast>& region,
-         double initial_sigma, int max_iterations, double converged_px) {
+         double initial_sigma, int max_iterations, double converged_px, int threads) {
         if (image.ndim() != 2) throw std::invalid_argument("image must be (H, W) uint8");
         if (corners.ndim() != 3 || corners.shape(1) != 4 || corners.shape(2) != 2)
           throw std::invalid_argument("corners must have shape (N, 4, 2)");
@@ -658,6 +688,7 @@ void BindTemplateFit(py::module_& m) {
         if (!(initial_sigma >= 0 && initial_sigma <= 4))
           throw std::invalid_argument("initial_sigma must be in [0, 4] px");
         if (max_iterations < 1) throw std::invalid_argument("max_iterations must be >= 1");
+        if (threads < 1) throw std::invalid_argument("threads must be >= 1");
         const Grey im{image.data(), static_cast<int>(image.shape(1)),
                       static_cast<int>(image.shape(0)), image.strides(0)};
         double tag[4][2];
@@ -677,30 +708,30 @@ void BindTemplateFit(py::module_& m) {
         auto oi = iterations.mutable_unchecked<1>();
         auto ook = ok.mutable_unchecked<1>();
         const FitOptions opt{initial_sigma * initial_sigma, max_iterations, converged_px};
+        const CellIntervals intervals(bounds.data(), static_cast<int>(nb));
+        auto fit_one = [&](py::ssize_t i, Workspace* ws) {
+          double start[4][2];
+          for (int k = 0; k < 4; ++k)
+            start[k][0] = c[i * 8 + 2 * k], start[k][1] = c[i * 8 + 2 * k + 1];
+          const Pattern pat{&intervals, val + i * (nb + 1) * (nb + 1), reg[2 * i],
+                            reg[2 * i + 1]};
+          const FitResult r = FitTag(im, pat, tag, start, opt, ws);
+          for (int k = 0; k < 4; ++k) oc(i, k, 0) = r.corners[k](0), oc(i, k, 1) = r.corners[k](1);
+          for (int a = 0; a < 8; ++a)
+            for (int b = 0; b < 8; ++b) ov(i, a, b) = r.covariance(a, b);
+          os(i) = r.sigma, ot(i) = r.contrast, orr(i) = r.rms, oe(i) = r.explained;
+          oi(i) = r.iterations, ook(i) = r.ok;
+        };
         {
           py::gil_scoped_release release;
-          const CellIntervals intervals(bounds.data(), static_cast<int>(nb));
-          Workspace ws;
-          for (py::ssize_t i = 0; i < n; ++i) {
-            double start[4][2];
-            for (int k = 0; k < 4; ++k)
-              start[k][0] = c[i * 8 + 2 * k], start[k][1] = c[i * 8 + 2 * k + 1];
-            const Pattern pat{&intervals, val + i * (nb + 1) * (nb + 1), reg[2 * i],
-                              reg[2 * i + 1]};
-            const FitResult r = FitTag(im, pat, tag, start, opt, &ws);
-            for (int k = 0; k < 4; ++k) oc(i, k, 0) = r.corners[k](0), oc(i, k, 1) = r.corners[k](1);
-            for (int a = 0; a < 8; ++a)
-              for (int b = 0; b < 8; ++b) ov(i, a, b) = r.covariance(a, b);
-            os(i) = r.sigma, ot(i) = r.contrast, orr(i) = r.rms, oe(i) = r.explained;
-            oi(i) = r.iterations, ook(i) = r.ok;
-          }
+          ForEachInParallel(n, threads, fit_one);
         }
         return py::make_tuple(out_corners, ok, sigma, contrast, rms, explained, covariance,
                               iterations);
       },
       py::arg("image"), py::arg("corners"), py::arg("tag_corners"), py::arg("bounds"),
       py::arg("values"), py::arg("region"), py::kw_only(), py::arg("initial_sigma") = 1.0,
-      py::arg("max_iterations") = 10, py::arg("converged_px") = 3e-3,
+      py::arg("max_iterations") = 10, py::arg("converged_px") = 3e-3, py::arg("threads") = 1,
       "Whole-tag template fits (homography, levels, shading gradient, blur) on raw grey levels.\n"
       "image (H, W) uint8; corners (N, 4, 2) start corners; tag_corners (4, 2) the same corners\n"
       "in tag cells; bounds (B,) cell-interval boundaries (tag cells, both axes); values\n"
@@ -708,7 +739,7 @@ void BindTemplateFit(py::module_& m) {
       "(N, 2) [lo, hi]: pixels whose tag coordinates lie in [lo, hi]^2 are fitted.\n"
       "Returns (corners (N, 4, 2), ok (N,), sigma (N,) px, contrast (N,), rms (N,) grey levels,\n"
       "explained (N,) fraction of the grey-level variance, covariance (N, 8, 8) of the corners'\n"
-      "coordinates (px^2), iterations (N,)); releases the GIL.");
+      "coordinates (px^2), iterations (N,)); releases the GIL; threads fit tags in parallel.");
 }
 
 }  // namespace rigcal
