@@ -397,13 +397,19 @@ void NormalEquations(const Primitives& p, const Pixels& px, const Frame& f, cons
 
 // Levels b, w, g by linear least squares with P fixed (the start, and after a refresh).
 void FitLevels(const Primitives& p, const Pixels& px, Levels* lv) {
-  Eigen::Matrix4d A = Eigen::Matrix4d::Zero();
-  Eigen::Vector4d y = Eigen::Vector4d::Zero();
-  for (size_t i = 0; i < px.x.size(); ++i) {
-    const Eigen::Vector4d a(1.0 - p.P[i], p.P[i], px.xs[i], px.ys[i]);
-    A += a * a.transpose();
-    y += a * px.value[i];
-  }
+  // The design's columns are (1 - P, P, xs, ys): its normal equations from float sums (one
+  // pass, vectorizable; a per-pixel 4 x 4 outer product in double cost 5 % of a fit).
+  using Column = Eigen::Map<const Eigen::ArrayXf>;
+  const Eigen::Index n = static_cast<Eigen::Index>(px.x.size());
+  const Column P(p.P.data(), n), xs(px.xs.data(), n), ys(px.ys.data(), n), v(px.value.data(), n);
+  const Eigen::ArrayXf Q = 1.0f - P;
+  Eigen::Matrix4d A;
+  A << (Q * Q).sum(), (Q * P).sum(), (Q * xs).sum(), (Q * ys).sum(),  //
+      0, (P * P).sum(), (P * xs).sum(), (P * ys).sum(),                //
+      0, 0, (xs * xs).sum(), (xs * ys).sum(),                          //
+      0, 0, 0, (ys * ys).sum();
+  A = A.selfadjointView<Eigen::Upper>();
+  const Eigen::Vector4d y((Q * v).sum(), (P * v).sum(), (xs * v).sum(), (ys * v).sum());
   const Eigen::Vector4d s = A.ldlt().solve(y);
   if (s.allFinite()) lv->black = s(0), lv->white = s(1), lv->gx = s(2), lv->gy = s(3);
 }
@@ -471,15 +477,19 @@ bool SelectPixels(const Grey& im, const Pattern& pat, const Mat3& H, Pixels* px)
   const Mat3 G = H.inverse();
   px->x.clear(), px->y.clear(), px->value.clear();
   px->x0 = x1, px->x1 = x0, px->y0 = y1, px->y1 = y0;
-  for (int y = y0; y <= y1; ++y)
-    for (int x = x0; x <= x1; ++x) {
-      const Eigen::Vector3d t = G * Eigen::Vector3d(x, y, 1.0);
-      const double u = t(0) / t(2), v = t(1) / t(2);
+  for (int y = y0; y <= y1; ++y) {
+    // (a, b, h) = G (x, y, 1) is affine along the row.
+    double a = G(0, 0) * x0 + G(0, 1) * y + G(0, 2);
+    double b = G(1, 0) * x0 + G(1, 1) * y + G(1, 2);
+    double h = G(2, 0) * x0 + G(2, 1) * y + G(2, 2);
+    for (int x = x0; x <= x1; ++x, a += G(0, 0), b += G(1, 0), h += G(2, 0)) {
+      const double u = a / h, v = b / h;
       if (u < pat.lo || u > pat.hi || v < pat.lo || v > pat.hi) continue;
       px->x.push_back(x), px->y.push_back(y), px->value.push_back(static_cast<float>(im.at(x, y)));
       px->x0 = std::min(px->x0, x), px->x1 = std::max(px->x1, x);
       px->y0 = std::min(px->y0, y), px->y1 = std::max(px->y1, y);
     }
+  }
   if (px->x.size() < kParams * 4) return false;
   px->rows.assign(px->y1 - px->y0 + 1, RowRange{});
   for (size_t i = 0; i < px->x.size(); ++i) px->rows[px->y[i] - px->y0].Add({px->x[i], px->x[i]});
