@@ -10,22 +10,26 @@ squares) through a 752x480 pinhole camera (f = 460 px, EuRoC-like; tags ~25-40 p
 pair and tilt; a random tilt axis and roll), once with Kalibr's 2-bit tag border and once with
 a 1-bit border.  Ground truth = the exact images of the tag corners.  Rows:
 
-  rigcal                  targets.apriltag.detect_aprilgrid (default AprilGrid passes, edge
-                          refinement, grid completion)
+  rigcal                  targets.apriltag.detect_aprilgrid (default AprilGrid passes,
+                          template fit, grid completion), one thread
   raw libapriltag         one pass, libapriltag's own edge refinement (decimate 2, no
                           dilation), with the family's border widened to the print's
   cv2.aruco APRILTAG      cv2.aruco.detectMarkers, DICT_APRILTAG_36h11,
                           CORNER_REFINE_APRILTAG, markerBorderBits = the print's border;
                           its corners shifted by -0.5 px to rigcal's pixel convention
+  rigcal, 2 threads       the same with AprilTagOptions.nthreads = 2 (libapriltag's threads
+                          and the template fits')
+  raw libapriltag, 2 threads  libapriltag's nthreads = 2
 
 detected = correct tags / fully visible tags (a tag counts as correct when its id is on the grid
 and its corners lie within 3 px of the truth; others are counted as wrong).  Errors are
 |measured - true| corner distances in pixels over correct tags; bias = |mean error vector|;
 "on common tags" compares rigcal's RMS with cv2.aruco's on the tags both found.  Times per
 image: the methods run interleaved on each image, REPEATS times, best wall-clock and best CPU
-(time.process_time) kept; "× raw" = rigcal's wall time / raw libapriltag's, measured in the
-same run.  Renders use 16x16 samples per pixel at edges (RenderOptions.supersample), so the
-truth is exact to ~0.01 px (4x4 samples quantise an axis-aligned edge to 1/4 px).
+(time.process_time) kept; "× raw" = a row's wall time / raw libapriltag's on as many threads,
+measured in the same run.  Renders use 16x16 samples per pixel at edges
+(RenderOptions.supersample), so the truth is exact to ~0.01 px (4x4 samples quantise an
+axis-aligned edge to 1/4 px).
 The benchmark lives in rig/ because it builds cameras with calib/ (targets/ imports none of it).
 """
 from __future__ import annotations
@@ -127,18 +131,21 @@ def _as_u8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(image * scale), 0, 255).astype(np.uint8)
 
 
-def _rigcal(scene: Scene) -> MethodResult:
+def _rigcal(scene: Scene, threads: int = 1) -> MethodResult:
     from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
-    options = AprilTagOptions(black_border_bits=scene.border_bits, passes=APRILGRID_PASSES)
+    options = AprilTagOptions(black_border_bits=scene.border_bits, passes=APRILGRID_PASSES,
+                              nthreads=threads)
     tag_corners = scene.spec.corner_positions().reshape(-1, 4, 3)
     found, seconds, cpu = _timed_cpu(lambda: detect_aprilgrid(scene.image, tag_corners,
                                                                options=options))
     return MethodResult(found.ids, found.corners, seconds, cpu)
 
 
-def _raw_libapriltag(scene: Scene) -> MethodResult:
+def _raw_libapriltag(scene: Scene, threads: int = 1) -> MethodResult:
     from rigcal.targets import _apriltag
-    detector = _apriltag.Detector("tag36h11", scene.border_bits, _apriltag.DetectorOptions())
+    native = _apriltag.DetectorOptions()
+    native.nthreads = threads
+    detector = _apriltag.Detector("tag36h11", scene.border_bits, native)
     (ids, _, _, corners, _, _), seconds, cpu = _timed_cpu(lambda: detector.detect(scene.image))
     return MethodResult(ids.astype(int), corners, seconds, cpu)
 
@@ -160,8 +167,15 @@ def _aruco(scene: Scene) -> MethodResult:
     return MethodResult(ids.reshape(-1).astype(int), quads, seconds, cpu)
 
 
+THREADS = 2   # the second rigcal and raw rows: both on this many threads
 METHODS = {"rigcal": _rigcal, "raw libapriltag": _raw_libapriltag,
-           "cv2.aruco APRILTAG": _aruco}
+           "cv2.aruco APRILTAG": _aruco,
+           f"rigcal, {THREADS} threads": functools.partial(_rigcal, threads=THREADS),
+           f"raw libapriltag, {THREADS} threads": functools.partial(_raw_libapriltag,
+                                                                    threads=THREADS)}
+# "× raw" compares each row with raw libapriltag on the same number of threads.
+BASELINE = {name: f"raw libapriltag, {THREADS} threads" if "threads" in name
+            else "raw libapriltag" for name in METHODS}
 
 
 def _score(scene: Scene, result: MethodResult):
@@ -220,17 +234,19 @@ def _group_rows(group: list[Scene]) -> tuple[list[str], dict]:
         both = set(per_method["rigcal"]) & set(per_method["cv2.aruco APRILTAG"])
         common_rigcal += [per_method["rigcal"][k] for k in both]
         common_aruco += [per_method["cv2.aruco APRILTAG"][k] for k in both]
-    raw_ms = 1e3 * np.mean(tallies["raw libapriltag"].wall)
     rows = []
     for name, t in tallies.items():
         e = np.concatenate(t.errors) if t.errors else np.zeros((0, 2))
         ms, cpu_ms = 1e3 * np.mean(t.wall), 1e3 * np.mean(t.cpu)
+        raw_ms = 1e3 * np.mean(tallies[BASELINE[name]].wall)
         rows.append(f"| {name} | {t.correct}/{total} ({100 * t.correct / total:.1f} %) | "
                     f"{t.wrong} | {_stats(e)} | {ms:.1f} | {cpu_ms:.1f} | {ms / raw_ms:.2f} |")
-    rigcal = tallies["rigcal"]
+    rigcal, threaded = tallies["rigcal"], f"rigcal, {THREADS} threads"
     e = np.concatenate(rigcal.errors) if rigcal.errors else np.zeros((0, 2))
     verdict = dict(rate=rigcal.correct / total, rms=_rms(e), wrong=rigcal.wrong,
                    ratio=np.mean(rigcal.wall) / np.mean(tallies["raw libapriltag"].wall),
+                   threaded_ratio=np.mean(tallies[threaded].wall)
+                   / np.mean(tallies[BASELINE[threaded]].wall),
                    common=(len(common_rigcal), _rms(np.array(common_rigcal)),
                            _rms(np.array(common_aruco))))
     return rows, verdict
@@ -241,7 +257,8 @@ def _verdict_line(border: int, tilt: int, v: dict) -> str:
     checks = [f"detected {100 * v['rate']:.1f} % "
               f"({'met' if v['rate'] >= TARGET_DETECTED else 'NOT met'})",
               f"RMS {v['rms']:.4f} px ({'met' if v['rms'] <= TARGET_RMS_PX else 'NOT met'})",
-              f"time {v['ratio']:.2f}x raw ({'met' if v['ratio'] <= TARGET_TIME_RATIO else 'NOT met'})",
+              f"time {v['ratio']:.2f}x raw ({'met' if v['ratio'] <= TARGET_TIME_RATIO else 'NOT met'}; "
+              f"{v['threaded_ratio']:.2f}x on {THREADS} threads each)",
               f"wrong ids {v['wrong']}"]
     if n:
         checks.append(f"on {n} tags both found: rigcal {ours:.4f} vs cv2.aruco {aruco:.4f} px "
