@@ -40,8 +40,9 @@ from rigcal.targets import _apriltag
 
 # 2: grid completion; 3: blurred-step edge fits, staged passes; 4: Gaussian pixel model
 # above 0.5 px blur, coarse first-iteration stop, one blur per tag; 5: whole-tag template fit,
-# corner covariances (cached detections are redone)
-DETECTOR_VERSION = "5"
+# corner covariances (cached detections are redone); 6: seeds undo the pass's dilation, Huber
+# weights from the second iteration, 3e-3 px stop
+DETECTOR_VERSION = "6"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,8 +215,9 @@ def _undo_erosion(quads: np.ndarray, p: DetectionPass) -> np.ndarray:
 
     The grey dilation by a centred k x k square brightens each black edge's profile by the
     window's half-width, (k - 1) / 2 px: libapriltag's quads are that much too small on every
-    side (0.75 px median corner error with k = 2, 1.5 px with k = 3, on rig/bench_tags.py's
-    renders; 0.13 and 0.18 px after this).  The template fit then starts close.
+    side (median corner error 0.78 px with k = 2 and 1.6 px with k = 3 on the 30-degree render
+    of tests/test_apriltag.py -k seeds_undo -s; 0.10 and 0.23 px after this).  The template fit
+    then starts close and needs fewer iterations.
     """
     reach = 0.5 * (p.dilate_px - 1)
     if reach <= 0 or not len(quads):

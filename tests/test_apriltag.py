@@ -10,8 +10,9 @@ from rigcal.targets import _apriltag
 from rigcal.targets.apriltag import (APRILGRID_PASSES, AprilTagOptions, DetectionPass,
                                      GridCompletionOptions, assemble_aprilgrid, code_correlation,
                                      complete_aprilgrid, detect_aprilgrid, detect_tags,
-                                     kalibr_aprilgrid_corners, refine_corners_by_cornersubpix,
-                                     refine_corners_by_edges)
+                                     kalibr_aprilgrid_corners, merge_by_id,
+                                     refine_corners_by_cornersubpix, refine_corners_by_edges)
+from rigcal.targets.apriltag import _run_pass, _to_original_pixels
 
 BLACK, WHITE = 30.0, 220.0
 SUPERSAMPLE = 4   # samples per pixel side: box-filtered like a sensor's pixel area
@@ -116,6 +117,22 @@ def test_widened_border_family_decodes_what_stock_family_cannot(rng):
     stock = detect_tags(image, options=AprilTagOptions(black_border_bits=1, passes=plain))
     assert len(two_bit.ids) > 0
     assert len(stock.ids) == 0
+
+
+@pytest.mark.parametrize("dilate_px", [2, 3])
+def test_seeds_undo_the_dilation(rng, dilate_px):
+    """A pass's k x k grey dilation shrinks every black quad by (k - 1) / 2 px per side;
+    _run_pass moves the sides back out, so the template fit starts close."""
+    image, truth = grid_render(rng, tilt_deg=30, yaw_deg=15, blur_px=1.0, noise=0.02)
+    p = DetectionPass(upsample=1, dilate_px=dilate_px, decimate=2.0)
+    seeds = merge_by_id(_run_pass(image, p, APRILGRID))
+    native = _apriltag.Detector("tag36h11", 2, _apriltag.DetectorOptions()).detect(
+        cv2.dilate(image, np.ones((dilate_px, dilate_px), np.uint8)))
+    ids, shrunk = native[0].astype(int), _to_original_pixels(native[3], p)
+    error = {name: np.median(np.linalg.norm(c - truth[i], axis=-1))
+             for name, i, c in (("seeds", seeds.ids, seeds.corners), ("shrunk", ids, shrunk))}
+    print(f"dilation {dilate_px} px: median corner error {error}")
+    assert error["seeds"] < 0.35 < 0.5 * dilate_px - 0.1 < error["shrunk"]   # 0.10/0.23, 0.78/1.6
 
 
 def test_tag_image_has_the_requested_border():
