@@ -61,9 +61,9 @@ using Mat = Eigen::Matrix<double, kParams, kParams>;
 
 constexpr int kMaxSpan = 8;            // cell intervals one pixel footprint may overlap
 constexpr double kMaxVariance = 16.0;  // blur sigma <= 4 px
-// The discrete Gaussian is truncated at 3 sigma (0.27 % of its mass, renormalized: an even
-// change of the kernel's shape, which moves no corner; against 4 sigma the same corners to
-// 1e-3 px on rig/bench_tags.py's renders, and a little less time).
+// The discrete Gaussian is truncated at ceil(3 sigma) px (0.27 % of its mass, renormalized: an
+// even change of the kernel's shape, which moves no corner).  Each tap more widens the padded
+// box the coverage is computed on by a pixel on every side.
 constexpr double kKernelSigmas = 3.0;
 constexpr int kRobustAfter = 1;        // unweighted iterations before the Huber weights
 constexpr double kHuberSigmas = 3.0;
@@ -295,7 +295,7 @@ void Convolve(const float* src, std::ptrdiff_t tap, int n, const std::vector<flo
 // (tag cells -> pixels) and blur variance t.  False if a footprint spans too many cells.
 bool Evaluate(const Pattern& pat, const Mat3& H, double t, const Pixels& pixels, Workspace* ws,
               Primitives* out) {
-  const int radius = static_cast<int>(std::ceil(kKernelSigmas * std::sqrt(t))) + 1;
+  const int radius = std::max(1, static_cast<int>(std::ceil(kKernelSigmas * std::sqrt(t))));
   // C, its x-blur and its blur share the layout of the fitted box padded by the kernel radius
   // and the differences' 1 px.  Only what the fitted pixels reach is computed: a tag at 45
   // degrees fills half of its box.
@@ -634,7 +634,8 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   for (float v : px.value) mean += v;
   mean /= px.value.size();
   for (float v : px.value) ss += (v - mean) * (v - mean);
-  res.explained = 1.0 - cost / std::max(ss, 1e-12);
+  // A featureless patch (no grey-level variance) has nothing to explain: 0, not 1 - 0/0.
+  res.explained = ss > 1e-9 * px.value.size() ? 1.0 - cost / ss : 0.0;
   res.ok = std::isfinite(cost) && res.contrast > 0 && lv.variance < kMaxVariance &&
            res.covariance.allFinite();
   return res;
