@@ -69,10 +69,11 @@ def fit(image, truth, *, start_error_px, rng, tag_id=TAG_ID, layout=LAYOUT):
 
 
 # Noiseless renders: the model's approximations (the per-axis footprint product at cell
-# corners, blur on the pixel grid) leave a worst corner of 0.008-0.009 px at 0 deg and
-# 0.017-0.019 px at 60 deg under this strong perspective (0.04-0.066 px with the former
-# equal-variance box footprint); the per-side edge fits left 0.2 px RMS on 60-degree
-# AprilGrid renders with 1.5 px blur.
+# corners, blur on the pixel grid) leave a worst corner of 0.008-0.016 px at 0 deg and
+# 0.016-0.023 px at 60 deg under this strong perspective (0.04-0.066 px with the former
+# equal-variance box footprint; 0.009-0.019 px with the Huber weights from the third iteration
+# instead of the second); the per-side edge fits left 0.2 px RMS on 60-degree AprilGrid
+# renders with 1.5 px blur.
 NOISELESS_CORNER_TOLERANCE_PX = 0.03
 # The model blurs the box-integrated pattern with a discrete Gaussian on the pixel grid; the
 # optics blur continuously.  The two differ by a fraction of the pixel's own variance (1/12

@@ -20,7 +20,7 @@
 // reflection through the corner.  (A box of equal variance instead of the trapezoid, the
 // first version, is even about every edge too, but left a worst corner of 0.04-0.066 px on
 // the noiseless 60-degree tags of tests/test_tag_template.py; the trapezoid leaves
-// 0.017-0.019.)  Blurring the box-integrated image on the pixel grid is the renderer's and a
+// 0.016-0.023.)  Blurring the box-integrated image on the pixel grid is the renderer's and a
 // camera's order (optics, then the pixel); the aliasing of that sampled blur is damped by
 // exp(-2 pi^2 sigma^2) (7e-3 at sigma = 0.5 px, 3e-9 at 1 px) on top of the box's own
 // roll-off.  The discrete Gaussian T_t(n) = e^-t I_n(t) (Lindeberg) obeys
