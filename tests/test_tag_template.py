@@ -212,7 +212,7 @@ def test_a_featureless_image_is_not_ok():
 # with EuRoC's published calibration (rigcal.bench tags-real) is 0.153 px with the template fit
 # and 0.193 px with the per-side edge fits; that calibration's own error is a floor under both.
 EUROC_TEMPLATE_MAX_RESIDUAL_PX = 0.17
-EUROC_IMPROVEMENT_OVER_EDGES = 0.9   # template residual < 0.9 x the edge fits' (measured 0.80)
+EUROC_IMPROVEMENT_OVER_EDGES = 0.9   # template residual < 0.9 x the edge fits' (measured 0.79)
 
 
 def test_real_euroc_frame_fits_one_homography_better_than_edge_fits(shared_data):
