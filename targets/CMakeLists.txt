@@ -9,9 +9,8 @@ find_package(Threads REQUIRED)
 target_link_libraries(_apriltag PRIVATE apriltag::apriltag apriltag::apriltag-utils Eigen3::Eigen
                       Threads::Threads)
 # The template fit's normal equations are Eigen float products: built for this machine's vector
-# units (the editable install compiles where it runs) they take a third fewer instructions
-# (AVX2 + FMA against SSE2, callgrind on rig/bench_tags.py's seeds).  RIGCAL_NATIVE_ARCH=OFF
-# builds a portable module.
+# units (the editable install compiles where it runs) they use its widest vectors and FMA
+# instead of SSE2.  RIGCAL_NATIVE_ARCH=OFF builds a portable module.
 option(RIGCAL_NATIVE_ARCH "compile the AprilTag kernels with -march=native" ON)
 include(CheckCXXCompilerFlag)
 check_cxx_compiler_flag(-march=native RIGCAL_HAS_MARCH_NATIVE)

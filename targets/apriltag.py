@@ -213,9 +213,8 @@ def _to_original_pixels(points: np.ndarray, p: DetectionPass) -> np.ndarray:
 def _undo_erosion(quads: np.ndarray, p: DetectionPass) -> np.ndarray:
     """(N, 4, 2) black quads found on a pass's dilated image, each side moved back out.
 
-    The grey dilation by a centred k x k square brightens each black edge's profile by the
-    window's half-width, (k - 1) / 2 px: libapriltag's quads are that much too small on every
-    side (median corner error 0.78 px with k = 2 and 1.6 px with k = 3 on the 30-degree render
+    The grey dilation by a centred k x k square moves each black edge inward by the window's
+    half-width, (k - 1) / 2 px: libapriltag's quads are that much too small on every side (median corner error 0.78 px with k = 2 and 1.6 px with k = 3 on the 30-degree render
     of tests/test_apriltag.py -k seeds_undo -s; 0.10 and 0.23 px after this).  The template fit
     then starts close and needs fewer iterations.
     """
@@ -228,11 +227,15 @@ def _undo_erosion(quads: np.ndarray, p: DetectionPass) -> np.ndarray:
     outward = np.sign(np.sum((quads - quads.mean(axis=1, keepdims=True)) * normal, axis=-1))
     normal *= outward[..., None]
     offset = np.sum(quads * normal, axis=-1) + reach                      # side k: n . x = offset
-    # Corner k is where sides k - 1 and k meet.
-    lines = np.stack([np.roll(normal, 1, axis=1), normal], axis=-2)      # (N, 4, 2, 2)
-    rhs = np.stack([np.roll(offset, 1, axis=1), offset], axis=-1)       # (N, 4, 2)
-    grown = np.linalg.solve(lines, rhs[..., None])[..., 0]
-    return np.where(np.isfinite(grown), grown, quads)
+    # Corner k is where sides k - 1 and k meet (Cramer's rule; a corner between parallel sides,
+    # which no convex quad has, stays where it was).
+    (a, b), (c, d) = np.moveaxis(np.roll(normal, 1, axis=1), -1, 0), np.moveaxis(normal, -1, 0)
+    e, f = np.roll(offset, 1, axis=1), offset
+    det = a * d - b * c
+    safe = np.abs(det) > 1e-9
+    det = np.where(safe, det, 1.0)
+    grown = np.stack([(e * d - b * f) / det, (a * f - e * c) / det], axis=-1)
+    return np.where(safe[..., None], grown, quads)
 
 
 def _run_pass(grey: np.ndarray, p: DetectionPass, options: AprilTagOptions) -> TagDetections:

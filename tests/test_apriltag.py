@@ -12,7 +12,7 @@ from rigcal.targets.apriltag import (APRILGRID_PASSES, AprilTagOptions, Detectio
                                      complete_aprilgrid, detect_aprilgrid, detect_tags,
                                      kalibr_aprilgrid_corners, merge_by_id,
                                      refine_corners_by_cornersubpix, refine_corners_by_edges)
-from rigcal.targets.apriltag import _run_pass, _to_original_pixels
+from rigcal.targets.apriltag import _run_pass, _to_original_pixels, _undo_erosion
 
 BLACK, WHITE = 30.0, 220.0
 SUPERSAMPLE = 4   # samples per pixel side: box-filtered like a sensor's pixel area
@@ -135,6 +135,15 @@ def test_seeds_undo_the_dilation(rng, dilate_px):
     # measured: seeds 0.10 / 0.23 px, shrunk 0.78 / 1.6 px (k = 2 / 3)
     assert error["seeds"] < 0.35
     assert error["shrunk"] > max(0.5 * (dilate_px - 1), 3 * error["seeds"])
+
+
+def test_undo_erosion_moves_every_side_out_and_keeps_degenerate_quads():
+    square = np.array([[[0.0, 10], [10, 10], [10, 0], [0, 0]]])
+    grown = _undo_erosion(square, DetectionPass(dilate_px=3))    # reach (3 - 1) / 2 = 1 px
+    np.testing.assert_allclose(grown, [[[-1, 11], [11, 11], [11, -1], [-1, -1]]], atol=1e-12)
+    np.testing.assert_array_equal(_undo_erosion(square, DetectionPass(dilate_px=1)), square)
+    collinear = np.array([[[0.0, 0], [1, 0], [2, 0], [3, 0]]])
+    np.testing.assert_array_equal(_undo_erosion(collinear, DetectionPass(dilate_px=2)), collinear)
 
 
 def test_tag_image_has_the_requested_border():
