@@ -68,6 +68,7 @@ constexpr double kKernelSigmas = 3.0;
 constexpr int kRobustAfter = 1;        // unweighted iterations before the Huber weights
 constexpr double kHuberSigmas = 3.0;
 constexpr int kMaxPatchPixels = 250000;  // refuse absurdly large tags (a wrong quad)
+constexpr Eigen::Index kBlock = 256;  // pixels per block of the normal equations (14 kB)
 
 struct Grey {
   const uint8_t* data;
@@ -176,6 +177,30 @@ int Footprint(const AxisCell& centre, const Trapezoid& foot, double frac[kMaxSpa
   }
 }
 
+// Footprint for the common case of a footprint over at most two intervals (one crossed edge):
+// one CDF, no walk; the same fractions as Footprint, which handles the rest.
+inline int FootprintFew(const AxisCell& centre, const Trapezoid& foot, double frac[kMaxSpan],
+                        int* first) {
+  const double* edges = centre.edges;
+  const int i = centre.i;
+  const double lo = foot.lo(), hi = foot.hi();
+  if (centre.lo > lo) {  // crosses the lower edge: intervals i - 1 and i (edges[0] = -inf)
+    if (edges[i - 1] <= lo && centre.hi >= hi && centre.lo < hi) {
+      const double cdf = foot.Cdf(centre.lo);
+      frac[0] = cdf, frac[1] = 1.0 - cdf, *first = i - 1;
+      return 2;
+    }
+  } else if (i == centre.last || centre.hi >= hi) {  // inside interval i
+    frac[0] = 1.0, *first = i;
+    return 1;
+  } else if (i + 1 == centre.last || edges[i + 2] >= hi) {  // crosses the upper edge only
+    const double cdf = foot.Cdf(centre.hi);
+    frac[0] = cdf, frac[1] = 1.0 - cdf, *first = i;
+    return 2;
+  }
+  return Footprint(centre, foot, frac, first);
+}
+
 // Discrete Gaussian e^-t I_n(t), n = 0..radius, normalized over -radius..radius.
 std::vector<float> DiscreteGaussian(double t, int radius) {
   std::vector<double> k(radius + 1, 0.0);
@@ -220,8 +245,8 @@ struct Frame {  // normalized image coordinates q' = (q - centre) / scale
 // Buffers reused across evaluations and tags (no allocation and zeroing per evaluation).
 struct Workspace {
   std::vector<float> cover, rows, blurred;           // C, C blurred along x, then along y
-  Eigen::Matrix<float, Eigen::Dynamic, kParams> jacobian;  // rows scaled by sqrt(weight)
-  Eigen::VectorXf scaled_residual;
+  // A block of rows of the Jacobian and residual, scaled by sqrt(weight) (NormalEquations).
+  Eigen::Matrix<float, kBlock, kParams + 1> jacobian_block;
 };
 
 // Rows [k - reach, k + reach] of `in` united, widened by `widen` columns; row k of the result
@@ -254,8 +279,11 @@ bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float
     const double ax = std::abs(inv), ux = std::abs(g00 - u * g20) * ax,
                  uy = std::abs(g01 - u * g21) * ax;
     const double vx = std::abs(g10 - v * g20) * ax, vy = std::abs(g11 - v * g21) * ax;
-    cu.Follow(u), cv.Follow(v);
-    const bool inside_u = cu.Holds(u, 0.5 * (ux + uy)), inside_v = cv.Holds(v, 0.5 * (vx + vy));
+    // A footprint inside the previous pixel's interval needs no tracking (its centre is there).
+    const double half_u = 0.5 * (ux + uy), half_v = 0.5 * (vx + vy);
+    bool inside_u = cu.Holds(u, half_u), inside_v = cv.Holds(v, half_v);
+    if (!inside_u) cu.Follow(u), inside_u = cu.Holds(u, half_u);
+    if (!inside_v) cv.Follow(v), inside_v = cv.Holds(v, half_v);
     // Most footprints lie inside one cell on both axes: the cell's albedo.
     if (inside_u && inside_v) {
       out[x - x0] = pat.values[cv.i * stride + cu.i];
@@ -263,15 +291,27 @@ bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float
     }
     int iu = cu.i, iv = cv.i, nu = 1, nv = 1;
     fu[0] = fv[0] = 1.0;
-    if (!inside_u) nu = Footprint(cu, Trapezoid(u, ux, uy), fu, &iu);
-    if (!inside_v) nv = Footprint(cv, Trapezoid(v, vx, vy), fv, &iv);
+    if (!inside_u) nu = FootprintFew(cu, Trapezoid(u, ux, uy), fu, &iu);
+    if (!inside_v) nv = FootprintFew(cv, Trapezoid(v, vx, vy), fv, &iv);
     if (nu < 0 || nv < 0) return false;
-    double cover = 0;
-    for (int j = 0; j < nv; ++j) {
-      const float* row = pat.values + (iv + j) * stride + iu;
+    // Mostly one crossed edge per axis (nu, nv <= 2): sums without loops (a one-interval
+    // axis has fraction 1).
+    const float* row = pat.values + iv * stride + iu;
+    auto row_sum = [&](const float* r) {
+      if (nu == 1) return static_cast<double>(r[0]);
+      if (nu == 2) return fu[0] * r[0] + fu[1] * r[1];
       double s = 0;
-      for (int i = 0; i < nu; ++i) s += fu[i] * row[i];
-      cover += fv[j] * s;
+      for (int i = 0; i < nu; ++i) s += fu[i] * r[i];
+      return s;
+    };
+    double cover;
+    if (nv == 1) {
+      cover = row_sum(row);
+    } else if (nv == 2) {
+      cover = fv[0] * row_sum(row) + fv[1] * row_sum(row + stride);
+    } else {
+      cover = 0;
+      for (int j = 0; j < nv; ++j) cover += fv[j] * row_sum(row + j * stride);
     }
     out[x - x0] = static_cast<float>(cover);
   }
@@ -358,41 +398,48 @@ double WeightedCost(const std::vector<double>& residual, const std::vector<doubl
   return cost;
 }
 
-// J^T W J (A) and J^T W r (g).  The Jacobian's 13 columns are formed as float arrays scaled
-// by sqrt(w), and the products are Eigen's vectorized SYRK and GEMV in float: the
-// per-pixel 13 x 13 loop in double was the largest cost of a fit, and float sums over a few
-// thousand pixels are accurate to ~1e-6, far below the noise's effect on the solution.
+// J^T W J (A) and J^T W r (g).  The Jacobian's 13 columns and the residual are formed as
+// float arrays scaled by sqrt(w), a block of rows at a time small enough for L1, and the sums
+// are dot products of those columns (Eigen's SYRK on the whole n x 13 Jacobian spent about as
+// long packing its thin columns as multiplying them).  Float sums over a few hundred pixels,
+// accumulated in double, are far more accurate than the noise's effect on the solution.
 void NormalEquations(const Primitives& p, const Pixels& px, const Frame& f, const Levels& lv,
                      const std::vector<double>& residual, const Eigen::ArrayXf& sqrt_weight,
                      Workspace* ws, Mat* A, Vec* g) {
-  using Column = Eigen::Map<const Eigen::ArrayXf>;
+  constexpr int kResidual = kParams;    // the block's last column
   const Eigen::Index n = static_cast<Eigen::Index>(px.x.size());
-  const Column P(p.P.data(), n), Px(p.Px.data(), n), Py(p.Py.data(), n), Lap(p.Lap.data(), n);
-  const Column xs(px.xs.data(), n), ys(px.ys.data(), n);
-  const Eigen::ArrayXf& sw = sqrt_weight;
   const float kappa = static_cast<float>(lv.white - lv.black);
   const float s = -kappa * static_cast<float>(f.scale);  // d model / d q' = -(w - b) S grad P
-  auto& J = ws->jacobian;
-  J.resize(n, kParams);
-  J.col(0).array() = s * Px * sw;  // gx
-  J.col(1).array() = s * Py * sw;  // gy
-  J.col(2).array() = J.col(0).array() * xs;
-  J.col(3).array() = J.col(0).array() * ys;
-  J.col(4).array() = J.col(1).array() * xs;
-  J.col(5).array() = J.col(1).array() * ys;
-  J.col(6).array() = (J.col(2).array() + J.col(5).array()) * xs;  // radial gx xs + gy ys
-  J.col(7).array() = (J.col(2).array() + J.col(5).array()) * ys;
-  J.col(kBlack).array() = (1.0f - P) * sw;
-  J.col(kWhite).array() = P * sw;
-  J.col(kVariance).array() = (0.5f * kappa) * Lap * sw;
-  J.col(kGradX).array() = xs * sw;
-  J.col(kGradY).array() = ys * sw;
-  ws->scaled_residual = Eigen::Map<const Eigen::ArrayXd>(residual.data(), n).cast<float>() * sw;
-  Eigen::Matrix<float, kParams, kParams> lower = Eigen::Matrix<float, kParams, kParams>::Zero();
-  lower.selfadjointView<Eigen::Lower>().rankUpdate(J.transpose());
-  const Eigen::Matrix<float, kParams, kParams> full = lower.selfadjointView<Eigen::Lower>();
-  *A = full.cast<double>();
-  *g = (J.transpose() * ws->scaled_residual).cast<double>();
+  auto& J = ws->jacobian_block;
+  A->setZero(), g->setZero();
+  for (Eigen::Index r0 = 0; r0 < n; r0 += kBlock) {
+    const Eigen::Index len = std::min(kBlock, n - r0);
+    using Column = Eigen::Map<const Eigen::ArrayXf>;
+    const Column P(p.P.data() + r0, len), Px(p.Px.data() + r0, len), Py(p.Py.data() + r0, len),
+        Lap(p.Lap.data() + r0, len), xs(px.xs.data() + r0, len), ys(px.ys.data() + r0, len),
+        sw(sqrt_weight.data() + r0, len);
+    auto col = [&](int c) { return J.col(c).head(len).array(); };
+    col(0) = s * Px * sw;  // gx
+    col(1) = s * Py * sw;  // gy
+    col(2) = col(0) * xs;
+    col(3) = col(0) * ys;
+    col(4) = col(1) * xs;
+    col(5) = col(1) * ys;
+    col(6) = (col(2) + col(5)) * xs;  // radial gx xs + gy ys
+    col(7) = (col(2) + col(5)) * ys;
+    col(kBlack) = (1.0f - P) * sw;
+    col(kWhite) = P * sw;
+    col(kVariance) = (0.5f * kappa) * Lap * sw;
+    col(kGradX) = xs * sw;
+    col(kGradY) = ys * sw;
+    col(kResidual) = Eigen::Map<const Eigen::ArrayXd>(residual.data() + r0, len).cast<float>() * sw;
+    for (int a = 0; a < kParams; ++a) {
+      const auto ca = J.col(a).head(len);
+      for (int b = 0; b <= a; ++b) (*A)(a, b) += ca.dot(J.col(b).head(len));
+      (*g)(a) += ca.dot(J.col(kResidual).head(len));
+    }
+  }
+  *A = A->selfadjointView<Eigen::Lower>();
 }
 
 // Levels b, w, g by linear least squares with P fixed (the start, and after a refresh).
