@@ -261,6 +261,31 @@ std::vector<RowRange> Dilate(const std::vector<RowRange>& in, int reach, int wid
   return out;
 }
 
+struct RowBounds {
+  double u, v;  // no footprint of the row has a larger half extent on u (v); inf if unknown
+};
+
+// Bounds on the footprints' half extents 0.5 (|du/dx| + |du/dy|) (likewise v) over the pixels
+// x0..x1 of row y.  du/dx = (g00 - u g20) / h: along the row h is affine and u monotone (h
+// keeps its sign), so |g00 - u g20| is largest and |h| smallest at an end.  Inflated well
+// beyond rounding, so that a footprint inside a cell with the bound is inside it exactly.
+RowBounds HalfExtentBounds(const Mat3& G, int y, int x0, int x1) {
+  const double inf = std::numeric_limits<double>::infinity();
+  auto at = [&](int row, int x) { return G(row, 0) * x + G(row, 1) * y + G(row, 2); };
+  const double a0 = at(0, x0), a1 = at(0, x1), b0 = at(1, x0), b1 = at(1, x1);
+  const double h0 = at(2, x0), h1 = at(2, x1);
+  if (!(h0 * h1 > 0)) return {inf, inf};
+  const double inv = 1.0 / std::min(std::abs(h0), std::abs(h1));
+  // w0, w1: the coordinate at the row's ends; gx, gy: its row of G.
+  auto bound = [&](double w0, double w1, double gx, double gy) {
+    const double ex = std::max(std::abs(gx - w0 * G(2, 0)), std::abs(gx - w1 * G(2, 0)));
+    const double ey = std::max(std::abs(gy - w0 * G(2, 1)), std::abs(gy - w1 * G(2, 1)));
+    const double half = 0.5 * (ex + ey) * inv;
+    return std::isfinite(half) ? half * (1 + 1e-6) + 1e-9 : inf;
+  };
+  return {bound(a0 / h0, a1 / h1, G(0, 0), G(0, 1)), bound(b0 / h0, b1 / h1, G(1, 0), G(1, 1))};
+}
+
 // Coverage C (see the header) of the pixels x0..x1 of row y into out[0 .. x1 - x0]; false if
 // a footprint spans more than kMaxSpan intervals.
 bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float* out) {
@@ -273,8 +298,14 @@ bool CoverageRow(const Pattern& pat, const Mat3& G, int y, int x0, int x1, float
   double fu[kMaxSpan], fv[kMaxSpan];
   const int stride = pat.intervals->count();
   AxisCell cu(*pat.intervals, a / h), cv(*pat.intervals, b / h);
+  const RowBounds bound = HalfExtentBounds(G, y, x0, x1);
   for (int x = x0; x <= x1; ++x, a += g00, b += g10, h += g20) {
     const double inv = 1.0 / h, u = a * inv, v = b * inv;
+    // Inside one cell even with the row's largest footprint: the exact extents are not needed.
+    if (cu.Holds(u, bound.u) && cv.Holds(v, bound.v)) {
+      out[x - x0] = pat.values[cv.i * stride + cu.i];
+      continue;
+    }
     // The footprint's extent along u is |du/dx| + |du/dy| (likewise v).
     const double ax = std::abs(inv), ux = std::abs(g00 - u * g20) * ax,
                  uy = std::abs(g01 - u * g21) * ax;
