@@ -581,12 +581,39 @@ void Normalize(const Frame& f, Pixels* px) {
     px->ys[i] = static_cast<float>((px->y[i] - f.cy) / f.scale);
 }
 
+// The (n / 2)-th smallest |r| (what nth_element places there).  Selection within the window
+// of values between two quantiles of an even sample: most values are only compared and
+// counted, not partitioned; the whole set is partitioned only if the window misses.
+double MiddleAbs(const std::vector<double>& r) {
+  const size_t n = r.size(), m = n / 2;
+  std::vector<double> a(n);
+  constexpr size_t kSample = 255, kHalfWindow = 24;  // +-3 standard errors of the sample's median
+  if (n >= 4 * kSample) {
+    std::array<double, kSample> sample;
+    for (size_t k = 0; k < kSample; ++k) sample[k] = std::abs(r[k * n / kSample]);
+    std::sort(sample.begin(), sample.end());
+    const double lo = sample[kSample / 2 - kHalfWindow], hi = sample[kSample / 2 + kHalfWindow];
+    size_t below = 0, kept = 0;
+    for (size_t i = 0; i < n; ++i) {  // branch-free: keep the window's values in a[0 .. kept)
+      const double x = std::abs(r[i]);
+      a[kept] = x;
+      below += x < lo;
+      kept += (x >= lo) & (x <= hi);
+    }
+    if (below <= m && m < below + kept) {
+      std::nth_element(a.begin(), a.begin() + (m - below), a.begin() + kept);
+      return a[m - below];
+    }
+  }
+  for (size_t i = 0; i < n; ++i) a[i] = std::abs(r[i]);
+  std::nth_element(a.begin(), a.begin() + m, a.end());
+  return a[m];
+}
+
 std::vector<double> HuberWeights(const std::vector<double>& r) {
   const size_t n = r.size();
-  std::vector<double> absr(n), w(n);
-  for (size_t i = 0; i < n; ++i) absr[i] = std::abs(r[i]);
-  std::nth_element(absr.begin(), absr.begin() + n / 2, absr.end());
-  const double k = kHuberSigmas * std::max(1.4826 * absr[n / 2], 0.5);
+  std::vector<double> w(n);
+  const double k = kHuberSigmas * std::max(1.4826 * MiddleAbs(r), 0.5);
   for (size_t i = 0; i < n; ++i) w[i] = std::abs(r[i]) <= k ? 1.0 : k / std::abs(r[i]);
   return w;
 }
