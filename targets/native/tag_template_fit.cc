@@ -554,6 +554,8 @@ bool SelectPixels(const Grey& im, const Pattern& pat, const Mat3& H, Pixels* px)
   if (static_cast<double>(x1 - x0 + 1) * (y1 - y0 + 1) > kMaxPatchPixels) return false;
   const Mat3 G = H.inverse();
   px->x.clear(), px->y.clear(), px->value.clear();
+  const size_t area = static_cast<size_t>(x1 - x0 + 1) * (y1 - y0 + 1);
+  px->x.reserve(area), px->y.reserve(area), px->value.reserve(area);  // no regrowth in the scan
   px->x0 = x1, px->x1 = x0, px->y0 = y1, px->y1 = y0;
   for (int y = y0; y <= y1; ++y) {
     // (a, b, h) = G (x, y, 1) is affine along the row.
