@@ -476,7 +476,7 @@ void NormalEquations(const Primitives& p, const Pixels& px, const Frame& f, cons
 // Levels b, w, g by linear least squares with P fixed (the start, and after a refresh).
 void FitLevels(const Primitives& p, const Pixels& px, Levels* lv) {
   // The design's columns are (1 - P, P, xs, ys): its normal equations from float sums (one
-  // pass, vectorizable; a per-pixel 4 x 4 outer product in double cost 5 % of a fit).
+  // pass, vectorizable; a per-pixel 4 x 4 outer product in double showed in the profile).
   using Column = Eigen::Map<const Eigen::ArrayXf>;
   const Eigen::Index n = static_cast<Eigen::Index>(px.x.size());
   const Column P(p.P.data(), n), xs(px.xs.data(), n), ys(px.ys.data(), n), v(px.value.data(), n);
