@@ -168,14 +168,13 @@ def _aruco(scene: Scene) -> MethodResult:
 
 
 THREADS = 2   # the second rigcal and raw rows: both on this many threads
-METHODS = {"rigcal": _rigcal, "raw libapriltag": _raw_libapriltag,
-           "cv2.aruco APRILTAG": _aruco,
-           f"rigcal, {THREADS} threads": functools.partial(_rigcal, threads=THREADS),
-           f"raw libapriltag, {THREADS} threads": functools.partial(_raw_libapriltag,
-                                                                    threads=THREADS)}
-# "× raw" compares each row with raw libapriltag on the same number of threads.
-BASELINE = {name: f"raw libapriltag, {THREADS} threads" if "threads" in name
-            else "raw libapriltag" for name in METHODS}
+RAW, RAW_THREADED = "raw libapriltag", f"raw libapriltag, {THREADS} threads"
+# name: (method, the raw libapriltag row its "× raw" divides by: the same number of threads)
+METHODS = {"rigcal": (_rigcal, RAW), RAW: (_raw_libapriltag, RAW),
+           "cv2.aruco APRILTAG": (_aruco, RAW),
+           f"rigcal, {THREADS} threads": (functools.partial(_rigcal, threads=THREADS),
+                                          RAW_THREADED),
+           RAW_THREADED: (functools.partial(_raw_libapriltag, threads=THREADS), RAW_THREADED)}
 
 
 def _score(scene: Scene, result: MethodResult):
@@ -221,7 +220,7 @@ def _group_rows(group: list[Scene]) -> tuple[list[str], dict]:
     common_rigcal, common_aruco = [], []
     for scene in group:
         per_method = {}
-        for name, method in METHODS.items():   # interleaved on the same image
+        for name, (method, _) in METHODS.items():   # interleaved on the same image
             result = method(scene)
             errors, wrong = _score(scene, result)
             per_method[name] = errors
@@ -238,15 +237,15 @@ def _group_rows(group: list[Scene]) -> tuple[list[str], dict]:
     for name, t in tallies.items():
         e = np.concatenate(t.errors) if t.errors else np.zeros((0, 2))
         ms, cpu_ms = 1e3 * np.mean(t.wall), 1e3 * np.mean(t.cpu)
-        raw_ms = 1e3 * np.mean(tallies[BASELINE[name]].wall)
+        raw_ms = 1e3 * np.mean(tallies[METHODS[name][1]].wall)
         rows.append(f"| {name} | {t.correct}/{total} ({100 * t.correct / total:.1f} %) | "
                     f"{t.wrong} | {_stats(e)} | {ms:.1f} | {cpu_ms:.1f} | {ms / raw_ms:.2f} |")
     rigcal, threaded = tallies["rigcal"], f"rigcal, {THREADS} threads"
     e = np.concatenate(rigcal.errors) if rigcal.errors else np.zeros((0, 2))
     verdict = dict(rate=rigcal.correct / total, rms=_rms(e), wrong=rigcal.wrong,
-                   ratio=np.mean(rigcal.wall) / np.mean(tallies["raw libapriltag"].wall),
+                   ratio=np.mean(rigcal.wall) / np.mean(tallies[RAW].wall),
                    threaded_ratio=np.mean(tallies[threaded].wall)
-                   / np.mean(tallies[BASELINE[threaded]].wall),
+                   / np.mean(tallies[RAW_THREADED].wall),
                    common=(len(common_rigcal), _rms(np.array(common_rigcal)),
                            _rms(np.array(common_aruco))))
     return rows, verdict

@@ -235,6 +235,8 @@ struct Pixels {
   std::vector<float> xs, ys;    // normalized coordinates q' (see Frame)
   std::vector<float> value;
   std::vector<RowRange> rows;   // the fitted columns of rows y0..y1
+  std::vector<RowRange> reach;  // rows y0 - 1 .. y1 + 1: the fitted pixels and the neighbours
+                                // their central differences read
   int x0, x1, y0, y1;           // bounding box (inclusive)
 };
 
@@ -373,7 +375,7 @@ bool Evaluate(const Pattern& pat, const Mat3& H, double t, const Pixels& pixels,
   const int pad = radius + 1;
   const int bx = pixels.x0 - pad, by = pixels.y0 - pad;
   const int bw = pixels.x1 - pixels.x0 + 1 + 2 * pad, bh = pixels.y1 - pixels.y0 + 1 + 2 * pad;
-  const std::vector<RowRange> blurred_rows = Dilate(pixels.rows, 1, 1);  // box rows 1 ..
+  const std::vector<RowRange>& blurred_rows = pixels.reach;  // box rows 1 ..
   const std::vector<RowRange> x_blurred_rows = Dilate(blurred_rows, radius, 0);  // box rows 0 ..
   const size_t size = static_cast<size_t>(bw) * bh;
   ws->cover.resize(size), ws->rows.resize(size), ws->blurred.resize(size);
@@ -573,6 +575,7 @@ bool SelectPixels(const Grey& im, const Pattern& pat, const Mat3& H, Pixels* px)
   if (px->x.size() < kParams * 4) return false;
   px->rows.assign(px->y1 - px->y0 + 1, RowRange{});
   for (size_t i = 0; i < px->x.size(); ++i) px->rows[px->y[i] - px->y0].Add({px->x[i], px->x[i]});
+  px->reach = Dilate(px->rows, 1, 1);  // the same for every evaluation of the fit
   return true;
 }
 
