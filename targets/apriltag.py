@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import NamedTuple, Sequence
 
 import cv2
@@ -742,13 +743,19 @@ class GridCompletionOptions:
 
     Kalibr's corner squares touch the tags' corners; under blur and tilt their black regions
     merge with the tag borders and libapriltag fits no quad there, although the tag is in full
-    view.  Each missing tag next to a decoded one is predicted by a homography fitted to the
-    nearest decoded tags (local, so lens distortion matters little), its corners are refined by
-    the edge fits, and it is kept only if the image inside agrees with that tag's own code.
+    view.  Each missing tag is predicted by a homography fitted to the nearest decoded tags
+    (local, so lens distortion matters little), its corners are refined (the template fit, or
+    the edge fits), and it is kept only if the image inside agrees with that tag's own code.
+    A round predicts every missing tag within reach; the next retries those that failed, from
+    the nearest tags found by then.
 
     neighbours            decoded tags whose corners fit the local homography
     reach_pitches         a tag is predicted only within this board distance (in pitches) of
-                          a decoded or already completed tag (grown round by round)
+                          a decoded or already completed tag.  Unbounded by default: on the
+                          renders of rig/bench_tags.py the predictions of far tags start as
+                          close as those of neighbours (the same tags found, the same RMS)
+                          and 1-2 rounds replace up to 5 with 1.6 pitches; the real
+                          aprilgrid-images frames keep their counts
     min_side_px           predicted tags smaller than this are not tried
     min_code_correlation  Pearson correlation of the sampled data cells with the tag's code;
                           tag36h11 codes differ in >= 11 of 36 bits in every rotation, so
@@ -758,7 +765,7 @@ class GridCompletionOptions:
     """
 
     neighbours: int = 4
-    reach_pitches: float = 1.6
+    reach_pitches: float = math.inf
     min_side_px: float = 6.0
     min_code_correlation: float = MIN_CODE_CORRELATION
     max_rounds: int = 12
@@ -890,6 +897,19 @@ PREDICTED_START_SIGMA_PX = 1.5
 PREDICTED_START_ERROR_PX = 2.0
 
 
+# A predicted tag must lie this far inside the image (px).  The edge fits sample profiles up to
+# MAX_PROFILE_REACH_PX beyond a side; the template fit uses whatever part of its surround is in
+# the image, so a tag in view (IN_VIEW_MARGIN_PX, as tags_missing_in_view counts it) is tried:
+# a tag 4 px from the image's bottom edge on a 30-degree render of rig/bench_tags.py was left
+# to a second libapriltag pass with the edge fits' margin.
+IN_VIEW_MARGIN_PX = 1.0
+
+
+def _prediction_margin_px(options: AprilTagOptions, layout: TagLayout | None) -> float:
+    template = options.refine == "template" and layout is not None
+    return IN_VIEW_MARGIN_PX if template else MAX_PROFILE_REACH_PX
+
+
 def _refine_predicted(grey: np.ndarray, predicted: np.ndarray, ids: np.ndarray,
                       options: AprilTagOptions, layout: TagLayout | None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -921,7 +941,8 @@ def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
     predicted = _predict_corners(board, found.ids, found.corners, candidates,
                                  completion.neighbours)
     side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).min(axis=1)
-    usable = _inside(predicted, grey.shape, MAX_PROFILE_REACH_PX) & (side >= completion.min_side_px)
+    usable = _inside(predicted, grey.shape, _prediction_margin_px(options, layout)) \
+        & (side >= completion.min_side_px)
     candidates, predicted = candidates[usable], predicted[usable]
     if len(candidates) == 0:
         return _empty_detections()
@@ -994,7 +1015,7 @@ def tags_missing_in_view(found: TagDetections, tag_corners: np.ndarray, shape
         return missing
     predicted = cv2.perspectiveTransform(board[missing].reshape(1, -1, 2), H).reshape(-1, 4, 2)
     side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).min(axis=1)
-    return missing[_inside(predicted, shape, 1.0) & (side >= MIN_IN_VIEW_SIDE_PX)]
+    return missing[_inside(predicted, shape, IN_VIEW_MARGIN_PX) & (side >= MIN_IN_VIEW_SIDE_PX)]
 
 
 def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
