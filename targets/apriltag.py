@@ -42,8 +42,9 @@ from rigcal.targets import _apriltag
 # 2: grid completion; 3: blurred-step edge fits, staged passes; 4: Gaussian pixel model
 # above 0.5 px blur, coarse first-iteration stop, one blur per tag; 5: whole-tag template fit,
 # corner covariances (cached detections are redone); 6: seeds undo the pass's dilation, Huber
-# weights from the second iteration, 3e-3 px stop
-DETECTOR_VERSION = "6"
+# weights from the second iteration, 3e-3 px stop; 7: first pass decimated by 3, the completion
+# predicts every missing tag at once, decoded tags' fits may move half a side
+DETECTOR_VERSION = "7"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,13 +69,15 @@ class DetectionPass:
 PLAIN_TAG_PASSES = (DetectionPass(upsample=1, dilate_px=0, decimate=2.0),)
 # Chosen on ../shared/data/aprilgrid-images and the renders of rig/bench_tags.py: one
 # decimated pass (libapriltag's cost) finds enough seeds for the grid completion in most
-# views (one decoded tag is enough to predict its neighbours); the others run one at a time,
+# views (one decoded tag is enough to predict its neighbours).  Decimated by 3 it costs 3.6
+# instead of 6.1 ms on the 752x480 renders and finds 500 instead of 561 seeds, the same tags in
+# the end on the renders and the real frames.  The others run one at a time,
 # cheapest first, only while tags are still missing.  A 3 px dilation or none at all finds
 # seeds where the 2 px one erodes thin, steeply foreshortened 1-bit borders (with them every
 # tag of rig/bench_tags.py's 1-bit renders is found, 432 of 432; without, one 60-degree,
 # 1.5 px-blur render had no seed and 395 were found); the full-resolution and zoomed passes
 # help small tags (top.png, top_right.png).
-APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=2.0),
+APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=3.0),
                     DetectionPass(upsample=1, dilate_px=3, decimate=2.0, only_if_missing=True),
                     DetectionPass(upsample=1, dilate_px=0, decimate=2.0, only_if_missing=True),
                     DetectionPass(upsample=1, dilate_px=2, decimate=1.0, only_if_missing=True),
@@ -564,6 +567,7 @@ class TemplateRefinement(NamedTuple):
 
     corners     (N, 4, 2) refined corners (the input corners where not ok)
     ok          (N,) bool: the fit converged, explains the image and moved no corner too far
+                (max_shift_px, or max_shift_sides of the start's shortest side)
     sigma       (N,) fitted blur, px (the Gaussian's beyond the pixel's box)
     contrast    (N,) white - black, grey levels
     rms         (N,) robustly weighted residual RMS, grey levels
@@ -591,11 +595,21 @@ MIN_MARGIN_CELLS = 0.5
 # much; a fit that slid off the tag or diverged explains little.  Low contrast and strong noise
 # lower the right code's figure too, so the threshold stays far below 1.
 MIN_EXPLAINED_VARIANCE = 0.6
+# A decoded tag's corners may move max_shift_px or this fraction of the quad's shortest side,
+# whichever is larger: a libapriltag quad merged with one of Kalibr's corner squares (0.3 of a
+# tag's side across) starts that far off, and its fit converges (explained 0.99 on the
+# 60-degree, 1-bit renders of rig/bench_tags.py, where two such 6.5 and 8 px shifts on 50 px
+# tags were the only seeds and cost two more libapriltag passes when rejected).  The tag's id
+# was decoded there, so the fit cannot slide onto another tag's place and keep its code.
+# Predicted tags keep max_shift_px: a wrong layout predicts a tag off its place, and a fit
+# sliding there would hide the wrong layout (test_completion_without_seeds...).
+SEED_MAX_SHIFT_SIDES = 0.5
 
 
 def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndarray,
                             layout: TagLayout, *, initial_sigma_px: float = 1.0,
                             max_iterations: int = 10, max_shift_px: float = 5.0,
+                            max_shift_sides: float = 0.0,
                             min_explained: float = MIN_EXPLAINED_VARIANCE,
                             threads: int = 1) -> TemplateRefinement:
     """Sub-pixel tag corners from a fit of each tag's whole printed pattern to its pixels.
@@ -615,8 +629,9 @@ def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndar
         raise ValueError(f"ids must be (N,) = ({len(corners)},) tag ids below {len(layout.values)}")
     n = len(corners)
     # Surround beyond the blurred edge's reach adds pixels, not information.
-    cell_px = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=-1).min(axis=1) \
-        / layout.cells if n else np.zeros(0)
+    side_px = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=-1).min(axis=1) \
+        if n else np.zeros(0)
+    cell_px = side_px / layout.cells
     margin = np.clip((EDGE_REACH_SIGMAS * max(initial_sigma_px, 1.0) + 1.0) / np.maximum(cell_px, 1e-6),
                      MIN_MARGIN_CELLS, layout.margin)
     region = np.stack([-margin, layout.cells + margin], axis=-1)
@@ -625,7 +640,8 @@ def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndar
         layout.values[ids], region, initial_sigma=float(initial_sigma_px),
         max_iterations=int(max_iterations), threads=int(threads))
     shift = np.linalg.norm(fitted - corners, axis=-1).max(axis=1) if n else np.zeros(0)
-    ok = ok & np.all(np.isfinite(fitted), axis=(1, 2)) & (shift <= max_shift_px) \
+    ok = ok & np.all(np.isfinite(fitted), axis=(1, 2)) \
+        & (shift <= np.maximum(max_shift_px, max_shift_sides * side_px)) \
         & (explained >= min_explained)
     blocks = covariance.reshape(n, 4, 2, 4, 2)[:, np.arange(4), :, np.arange(4), :]  # (4, N, 2, 2)
     blocks = np.moveaxis(blocks, 0, 1)
@@ -644,6 +660,7 @@ def _refine_by_template(grey: np.ndarray, d: TagDetections, options: AprilTagOpt
         if len(rows) == 0:
             continue
         r = refine_tags_by_template(grey, d.corners[rows], d.ids[rows], lay,
+                                    max_shift_sides=SEED_MAX_SHIFT_SIDES,
                                     threads=options.nthreads, **fit)
         corners[rows], refined[rows], covariance[rows] = r.corners, r.ok, r.covariance
     # libapriltag's rare false decodes (1-bit borders, max_hamming 1) fit a pattern that is not

@@ -174,7 +174,7 @@ def test_native_corners_use_rigcal_pixel_convention(rng):
 
 # ----------------------------------------------------------------------------- accuracy
 # Renders: tilt up to 60 deg, blur 0.5-1.5 px, noise 1-3 % (issue 4's bench conditions).
-# libapriltag alone (all five AprilGrid passes) finds 36/34/22/9 of the 36 tags here (blurred
+# libapriltag alone (all five AprilGrid passes) finds 36/33/23/10 of the 36 tags here (blurred
 # gap-crossing squares merge with the tags' corners); the grid completion finds the rest (35
 # of 36 at 60 deg: one tag's predicted quad is too small / unreadable).  Corners come from the
 # whole-tag template fit.  Measured RMS at 0/30/45/60 deg: 0.008/0.023/0.023/0.052 px (the
@@ -185,7 +185,7 @@ RENDER_CASES = [(0, 5, 0.5, 0.01, 36, 0.015, 0.06), (30, 20, 1.0, 0.02, 36, 0.04
 # Largest single-corner error allowed where the RMS is ~0.04 px (px): ~5 sigma.
 CORNER_MAX_TOLERANCE_PX = 0.25
 # What completion improves on: libapriltag with all five AprilGrid passes (measured).
-LIBAPRILTAG_ALONE_MAX_FOUND = {0: 36, 30: 34, 45: 22, 60: 9}
+LIBAPRILTAG_ALONE_MAX_FOUND = {0: 36, 30: 33, 45: 23, 60: 10}
 
 
 def _corner_errors(found, truth):
