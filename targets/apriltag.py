@@ -821,7 +821,7 @@ def fit_homographies(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     rows = np.concatenate([
         np.stack([x, y, one, zero, zero, zero, -u * x, -u * y, -u], axis=-1),
         np.stack([zero, zero, zero, x, y, one, -v * x, -v * y, -v], axis=-1)], axis=1)
-    _, singular, vt = np.linalg.svd(rows)
+    _, singular, vt = np.linalg.svd(rows, full_matrices=False)   # (N, 9) and (N, 9, 9)
     H = np.linalg.inv(Td) @ vt[:, -1].reshape(-1, 3, 3) @ Ts
     degenerate = singular[:, 7] <= 1e-9 * singular[:, 0]
     H[degenerate] = np.nan
