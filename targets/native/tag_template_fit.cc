@@ -235,6 +235,7 @@ struct Pixels {
   std::vector<float> xs, ys;    // normalized coordinates q' (see Frame)
   std::vector<float> value;
   std::vector<RowRange> rows;   // the fitted columns of rows y0..y1
+  bool runs;                    // each row's fitted pixels are all the columns of its range
   std::vector<RowRange> reach;  // rows y0 - 1 .. y1 + 1: the fitted pixels and the neighbours
                                 // their central differences read
   int x0, x1, y0, y1;           // bounding box (inclusive)
@@ -364,6 +365,19 @@ void Convolve(const float* src, std::ptrdiff_t tap, int n, const std::vector<flo
   }
 }
 
+// P = m[c], its central differences and its discrete Laplacian at c = 0 .. n - 1 of an image
+// row (row stride `stride`).
+void Differences(const float* __restrict m, std::ptrdiff_t stride, int n, float* __restrict P,
+                 float* __restrict Px, float* __restrict Py, float* __restrict Lap) {
+  for (int c = 0; c < n; ++c) {
+    const float l = m[c - 1], rr = m[c + 1], up = m[c - stride], dn = m[c + stride];
+    P[c] = m[c];
+    Px[c] = 0.5f * (rr - l);
+    Py[c] = 0.5f * (dn - up);
+    Lap[c] = l + rr + up + dn - 4 * m[c];
+  }
+}
+
 // P, its central differences and its discrete Laplacian at `pixels` for homography H
 // (tag cells -> pixels) and blur variance t.  False if a footprint spans too many cells.
 bool Evaluate(const Pattern& pat, const Mat3& H, double t, const Pixels& pixels, Workspace* ws,
@@ -401,13 +415,20 @@ bool Evaluate(const Pattern& pat, const Mat3& H, double t, const Pixels& pixels,
   }
   const size_t n = pixels.x.size();
   out->P.resize(n), out->Px.resize(n), out->Py.resize(n), out->Lap.resize(n);
-  for (size_t i = 0; i < n; ++i) {
-    const float* m = at(ws->blurred, pixels.x[i], pixels.y[i] - by);
-    const float l = m[-1], rr = m[1], up = m[-bw], dn = m[bw];
-    out->P[i] = m[0];
-    out->Px[i] = 0.5f * (rr - l);
-    out->Py[i] = 0.5f * (dn - up);
-    out->Lap[i] = l + rr + up + dn - 4 * m[0];
+  auto gather = [&](size_t i, int x, int r, int count) {
+    Differences(at(ws->blurred, x, r), bw, count, &out->P[i], &out->Px[i], &out->Py[i],
+                &out->Lap[i]);
+  };
+  if (pixels.runs) {  // a row's pixels at once (vectorized)
+    size_t i = 0;
+    for (size_t k = 0; k < pixels.rows.size(); ++k) {
+      const RowRange& cols = pixels.rows[k];
+      if (cols.empty()) continue;
+      gather(i, cols.begin, static_cast<int>(k) + pad, cols.end - cols.begin + 1);
+      i += cols.end - cols.begin + 1;
+    }
+  } else {
+    for (size_t i = 0; i < n; ++i) gather(i, pixels.x[i], pixels.y[i] - by, 1);
   }
   return true;
 }
@@ -538,6 +559,84 @@ bool HomographyFrom4(const double tag[4][2], const double img[4][2], Mat3* H) {
   return true;
 }
 
+// A pixel of row y enters the selection: its column, row and grey level.
+void AddPixel(const Grey& im, int x, int y, Pixels* px) {
+  px->x.push_back(x), px->y.push_back(y), px->value.push_back(static_cast<float>(im.at(x, y)));
+}
+
+// The selection's own test on columns from..to of row y: u = a / h, v = b / h with (a, b, h)
+// = G (x, y, 1) accumulated along the row from column x0 (the test that defines the
+// selection; SelectRow decides most columns without it).  The row's start is rounded as the
+// compiler contracted G(r, 0) * x0 + G(r, 1) * y + G(r, 2) in the per-pixel scan this
+// replaced, so that pixel centres on the region's boundary are decided as before.
+void ScanRow(const Grey& im, const Pattern& pat, const Mat3& G, int y, int x0, int from, int to,
+             Pixels* px) {
+  auto start = [&](int r) { return std::fma(G(r, 1), y, G(r, 0) * x0) + G(r, 2); };
+  double a = start(0), b = start(1), h = start(2);
+  for (int x = x0; x <= to; ++x, a += G(0, 0), b += G(1, 0), h += G(2, 0)) {
+    if (x < from) continue;
+    const double u = a / h, v = b / h;
+    if (u < pat.lo || u > pat.hi || v < pat.lo || v > pat.hi) continue;
+    AddPixel(im, x, y, px);
+  }
+}
+
+struct Columns {  // [first, last]; empty if first > last
+  int first, last;
+  void Intersect(const Columns& o) {
+    first = std::max(first, o.first), last = std::min(last, o.last);
+  }
+};
+
+// The columns x of [x0, x1] with slope * x + offset > margin.
+Columns Where(double slope, double offset, double margin, int x0, int x1) {
+  const double edge = (margin - offset) / slope;  // x > edge (slope > 0) or x < edge (< 0)
+  if (slope > 0) {
+    if (!(edge < x1)) return {x1 + 1, x1};
+    return {edge < x0 ? x0 : static_cast<int>(std::floor(edge)) + 1, x1};
+  }
+  if (slope < 0) {
+    if (!(edge > x0)) return {x0, x0 - 1};
+    return {x0, edge > x1 ? x1 : static_cast<int>(std::ceil(edge)) - 1};
+  }
+  return offset > margin ? Columns{x0, x1} : Columns{x0, x0 - 1};
+}
+
+// The selected pixels of row y, columns x0..x1, in column order.  Where h > 0, u in [lo, hi]
+// is a - lo h >= 0 and hi h - a >= 0 (likewise v): four affine functions of x, so the
+// selection is an interval of columns (the row's chord of the region's convex image) found
+// without a division per pixel.  The scan's rounding (of (a, b, h) accumulated over the row
+// and of the quotients) is below 1e-10 of the terms' magnitude S; columns where a function is
+// within E = 1e-9 S of 0 (a pixel centre on the region's boundary, as on axis-aligned renders)
+// are decided by the scan's own test, so the selection is exactly the scan's.
+void SelectRow(const Grey& im, const Pattern& pat, const Mat3& G, int y, int x0, int x1,
+               Pixels* px) {
+  const double xm = std::max(std::abs(x0), std::abs(x1));
+  auto terms = [&](int r) {
+    return std::abs(G(r, 0)) * xm + std::abs(G(r, 1) * y) + std::abs(G(r, 2));
+  };
+  const double extent = std::max(std::abs(pat.lo), std::abs(pat.hi));
+  const double S = terms(0) + terms(1) + 2 * extent * terms(2);
+  const double E = 1e-9 * S;
+  auto at = [&](int r, int x) { return G(r, 0) * x + G(r, 1) * y + G(r, 2); };
+  if (!(std::isfinite(S) && pat.lo < pat.hi && at(2, x0) > E && at(2, x1) > E))
+    return ScanRow(im, pat, G, y, x0, x0, x1, px);  // h may be <= 0: the scan decides
+  // f = c * (G row r - bound * G row 2) . (x, y, 1) >= 0 for the four bounds.
+  const struct { int r; double bound, c; } sides[4] = {
+      {0, pat.lo, 1}, {0, pat.hi, -1}, {1, pat.lo, 1}, {1, pat.hi, -1}};
+  Columns surely{x0, x1}, maybe{x0, x1};
+  for (const auto& s : sides) {
+    const double slope = s.c * (G(s.r, 0) - s.bound * G(2, 0));
+    const double offset = s.c * (G(s.r, 1) * y + G(s.r, 2) - s.bound * (G(2, 1) * y + G(2, 2)));
+    surely.Intersect(Where(slope, offset, E, x0, x1));
+    maybe.Intersect(Where(slope, offset, -E, x0, x1));
+  }
+  if (maybe.first > maybe.last) return;
+  if (surely.first != maybe.first || surely.last != maybe.last)
+    return ScanRow(im, pat, G, y, x0, maybe.first, maybe.last, px);
+  for (int x = surely.first; x <= surely.last; ++x) AddPixel(im, x, y, px);
+}
+
 // The image pixels whose tag coordinates under H lie in [lo, hi]^2 (inside the image).
 bool SelectPixels(const Grey& im, const Pattern& pat, const Mat3& H, Pixels* px) {
   const double box[4][2] = {{pat.lo, pat.lo}, {pat.hi, pat.lo}, {pat.hi, pat.hi}, {pat.lo, pat.hi}};
@@ -559,22 +658,21 @@ bool SelectPixels(const Grey& im, const Pattern& pat, const Mat3& H, Pixels* px)
   const size_t area = static_cast<size_t>(x1 - x0 + 1) * (y1 - y0 + 1);
   px->x.reserve(area), px->y.reserve(area), px->value.reserve(area);  // no regrowth in the scan
   px->x0 = x1, px->x1 = x0, px->y0 = y1, px->y1 = y0;
+  px->rows.clear();
+  px->runs = true;
   for (int y = y0; y <= y1; ++y) {
-    // (a, b, h) = G (x, y, 1) is affine along the row.
-    double a = G(0, 0) * x0 + G(0, 1) * y + G(0, 2);
-    double b = G(1, 0) * x0 + G(1, 1) * y + G(1, 2);
-    double h = G(2, 0) * x0 + G(2, 1) * y + G(2, 2);
-    for (int x = x0; x <= x1; ++x, a += G(0, 0), b += G(1, 0), h += G(2, 0)) {
-      const double u = a / h, v = b / h;
-      if (u < pat.lo || u > pat.hi || v < pat.lo || v > pat.hi) continue;
-      px->x.push_back(x), px->y.push_back(y), px->value.push_back(static_cast<float>(im.at(x, y)));
-      px->x0 = std::min(px->x0, x), px->x1 = std::max(px->x1, x);
-      px->y0 = std::min(px->y0, y), px->y1 = std::max(px->y1, y);
-    }
+    const size_t before = px->x.size();
+    SelectRow(im, pat, G, y, x0, x1, px);
+    if (px->x.size() == before) continue;
+    px->runs &= static_cast<int>(px->x.size() - before) == px->x.back() - px->x[before] + 1;
+    if (px->rows.empty()) px->y0 = y;
+    px->rows.resize(y - px->y0 + 1);  // a row between selected ones (none in a convex region)
+                                      // stays empty
+    px->rows.back() = {px->x[before], px->x.back()};
+    px->x0 = std::min(px->x0, px->x[before]), px->x1 = std::max(px->x1, px->x.back());
+    px->y1 = y;
   }
   if (px->x.size() < kParams * 4) return false;
-  px->rows.assign(px->y1 - px->y0 + 1, RowRange{});
-  for (size_t i = 0; i < px->x.size(); ++i) px->rows[px->y[i] - px->y0].Add({px->x[i], px->x[i]});
   px->reach = Dilate(px->rows, 1, 1);  // the same for every evaluation of the fit
   return true;
 }
