@@ -40,6 +40,7 @@
 #include <array>
 #include <atomic>
 #include <cmath>
+#include <cstdint>
 #include <exception>
 #include <limits>
 #include <mutex>
@@ -438,17 +439,23 @@ struct Levels {
 };
 
 // Residuals model - image at the fitted pixels (in double: their sum of squares decides the
-// LM steps).
-void Residuals(const Primitives& p, const Pixels& px, const Levels& lv, std::vector<double>* r) {
+// LM steps); returns their weighted sum of squares (in the same pass: the sum's chain of
+// additions, not the residuals, bounds its time).  Rounded as the separate passes this
+// replaced were compiled (the same bits): the model's fused multiply-adds spelled out, the
+// cost's products rounded before the sum (no contraction here).
+__attribute__((optimize("fp-contract=off")))
+double Residuals(const Primitives& p, const Pixels& px, const Levels& lv,
+                 const std::vector<double>& weight, std::vector<double>* r) {
   const double kappa = lv.white - lv.black;
   r->resize(px.x.size());
-  for (size_t i = 0; i < px.x.size(); ++i)
-    (*r)[i] = lv.black + kappa * p.P[i] + lv.gx * px.xs[i] + lv.gy * px.ys[i] - px.value[i];
-}
-
-double WeightedCost(const std::vector<double>& residual, const std::vector<double>& weight) {
   double cost = 0;
-  for (size_t i = 0; i < residual.size(); ++i) cost += weight[i] * residual[i] * residual[i];
+  for (size_t i = 0; i < px.x.size(); ++i) {
+    const double model =
+        std::fma(lv.gy, px.ys[i], std::fma(lv.gx, px.xs[i], std::fma(kappa, p.P[i], lv.black)));
+    const double ri = model - px.value[i];
+    (*r)[i] = ri;
+    cost += weight[i] * ri * ri;
+  }
   return cost;
 }
 
@@ -559,9 +566,12 @@ bool HomographyFrom4(const double tag[4][2], const double img[4][2], Mat3* H) {
   return true;
 }
 
-// A pixel of row y enters the selection: its column, row and grey level.
-void AddPixel(const Grey& im, int x, int y, Pixels* px) {
-  px->x.push_back(x), px->y.push_back(y), px->value.push_back(static_cast<float>(im.at(x, y)));
+// Columns first..last of row y enter the selection: their columns, row and grey levels.
+void AddPixels(const Grey& im, int first, int last, int y, Pixels* px) {
+  const size_t n = px->x.size(), count = last - first + 1;
+  px->x.resize(n + count), px->y.resize(n + count, y), px->value.resize(n + count);
+  const uint8_t* row = im.data + y * im.stride;
+  for (size_t k = 0; k < count; ++k) px->x[n + k] = first + k, px->value[n + k] = row[first + k];
 }
 
 // The selection's own test on columns from..to of row y: u = a / h, v = b / h with (a, b, h)
@@ -577,7 +587,7 @@ void ScanRow(const Grey& im, const Pattern& pat, const Mat3& G, int y, int x0, i
     if (x < from) continue;
     const double u = a / h, v = b / h;
     if (u < pat.lo || u > pat.hi || v < pat.lo || v > pat.hi) continue;
-    AddPixel(im, x, y, px);
+    AddPixels(im, x, x, y, px);
   }
 }
 
@@ -634,7 +644,7 @@ void SelectRow(const Grey& im, const Pattern& pat, const Mat3& G, int y, int x0,
   if (maybe.first > maybe.last) return;
   if (surely.first != maybe.first || surely.last != maybe.last)
     return ScanRow(im, pat, G, y, x0, maybe.first, maybe.last, px);
-  for (int x = surely.first; x <= surely.last; ++x) AddPixel(im, x, y, px);
+  AddPixels(im, surely.first, surely.last, y, px);
 }
 
 // The image pixels whose tag coordinates under H lie in [lo, hi]^2 (inside the image).
@@ -694,8 +704,12 @@ double MiddleAbs(const std::vector<double>& r) {
   if (n >= 4 * kSample) {
     std::array<double, kSample> sample;
     for (size_t k = 0; k < kSample; ++k) sample[k] = std::abs(r[k * n / kSample]);
-    std::sort(sample.begin(), sample.end());
-    const double lo = sample[kSample / 2 - kHalfWindow], hi = sample[kSample / 2 + kHalfWindow];
+    // The window's ends: two order statistics of the sample (selected, not sorted).
+    const auto lo_at = sample.begin() + (kSample / 2 - kHalfWindow);
+    const auto hi_at = sample.begin() + (kSample / 2 + kHalfWindow);
+    std::nth_element(sample.begin(), lo_at, sample.end());
+    std::nth_element(lo_at + 1, hi_at, sample.end());
+    const double lo = *lo_at, hi = *hi_at;
     size_t below = 0, kept = 0;
     for (size_t i = 0; i < n; ++i) {  // branch-free: keep the window's values in a[0 .. kept)
       const double x = std::abs(r[i]);
@@ -713,16 +727,43 @@ double MiddleAbs(const std::vector<double>& r) {
   return a[m];
 }
 
-std::vector<double> HuberWeights(const std::vector<double>& r) {
-  const size_t n = r.size();
-  std::vector<double> w(n);
+// The fitted pixels' weights: 1 (least squares) until Huber's replace them.
+struct Weights {
+  std::vector<double> w;
+  Eigen::ArrayXf root;  // sqrt(w) (the normal equations' scaling)
+  double sum;
+  explicit Weights(size_t n)
+      : w(n, 1.0), root(Eigen::ArrayXf::Ones(n)), sum(static_cast<double>(n)) {}
+};
+
+// Huber weights for the residuals r, with their roots and sum; returns the weighted sum of
+// squares (one pass for all; rounded as Residuals).
+__attribute__((optimize("fp-contract=off")))
+double SetHuberWeights(const std::vector<double>& r, Weights* wt) {
   const double k = kHuberSigmas * std::max(1.4826 * MiddleAbs(r), 0.5);
-  for (size_t i = 0; i < n; ++i) w[i] = std::abs(r[i]) <= k ? 1.0 : k / std::abs(r[i]);
-  return w;
+  double sum = 0, cost = 0;
+  for (size_t i = 0; i < r.size(); ++i) {
+    const double w = std::abs(r[i]) <= k ? 1.0 : k / std::abs(r[i]);
+    wt->w[i] = w;
+    wt->root[i] = static_cast<float>(std::sqrt(w));
+    sum += w;
+    cost += w * r[i] * r[i];
+  }
+  wt->sum = sum;
+  return cost;
 }
 
-Eigen::ArrayXf SquareRoots(const std::vector<double>& weight) {
-  return Eigen::Map<const Eigen::ArrayXd>(weight.data(), weight.size()).sqrt().cast<float>();
+// The grey levels' sum of squared deviations from their mean (the squares rounded before the
+// sum, as before).  The levels are integers, so their sum is exact in any order: summed as
+// integers (vectorized).
+__attribute__((optimize("fp-contract=off")))
+double GreyScatter(const std::vector<float>& value) {
+  int64_t total = 0;
+  for (float v : value) total += static_cast<int64_t>(v);
+  const double mean = static_cast<double>(total) / value.size();
+  double ss = 0;
+  for (float v : value) ss += (v - mean) * (v - mean);
+  return ss;
 }
 
 struct FitOptions {
@@ -768,14 +809,13 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   Primitives prim, trial_prim;
   if (!Evaluate(pat, H, lv.variance, px, ws, &prim)) return res;
   FitLevels(prim, px, &lv);
-  std::vector<double> weight(px.x.size(), 1.0), residual, trial_residual;
-  Eigen::ArrayXf sqrt_weight = Eigen::ArrayXf::Ones(px.x.size());
+  Weights weight(px.x.size());
+  std::vector<double> residual, trial_residual;
   double lambda = 1e-3;
   Mat A;
   Vec g;
-  Residuals(prim, px, lv, &residual);
-  double cost = WeightedCost(residual, weight);
-  NormalEquations(prim, px, f, lv, residual, sqrt_weight, ws, &A, &g);
+  double cost = Residuals(prim, px, lv, weight.w, &residual);
+  NormalEquations(prim, px, f, lv, residual, weight.root, ws, &A, &g);
   bool converged = false;
   int it = 0;
   for (; it < opt.max_iterations && !converged; ++it) {
@@ -801,8 +841,7 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
         lambda *= 10;
         continue;
       }
-      Residuals(trial_prim, px, lt, &trial_residual);
-      const double trial_cost = WeightedCost(trial_residual, weight);
+      const double trial_cost = Residuals(trial_prim, px, lt, weight.w, &trial_residual);
       if (trial_cost < cost) {
         const auto before = Corners(H, tag);
         H = Ht / Ht(2, 2), lv = lt, cost = trial_cost;
@@ -813,12 +852,10 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
         if (!converged && it + 1 == kRobustAfter && it + 1 < opt.max_iterations) {
           // Iteration kRobustAfter starts Huber-weighted: switch now, before linearizing
           // (saves forming the normal equations twice at this point).
-          weight = HuberWeights(residual);
-          sqrt_weight = SquareRoots(weight);
-          cost = WeightedCost(residual, weight);
+          cost = SetHuberWeights(residual, &weight);
         }
         // The accepted point's linearization is the next iteration's (and the covariance's).
-        NormalEquations(prim, px, f, lv, residual, sqrt_weight, ws, &A, &g);
+        NormalEquations(prim, px, f, lv, residual, weight.root, ws, &A, &g);
       } else {
         lambda *= 10;
       }
@@ -828,8 +865,6 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   res.iterations = it;
   res.corners = Corners(H, tag);
   // Covariance of the corners: s^2 (J^T W J)^-1 restricted to the geometry, mapped to corners.
-  double wsum = 0;
-  for (double w : weight) wsum += w;
   const double dof = std::max(1.0, static_cast<double>(px.x.size()) - kParams);
   const double s2 = cost / dof;
   const Mat cov = s2 * A.ldlt().solve(Mat::Identity());
@@ -837,11 +872,8 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   res.covariance = T * cov.topLeftCorner<kGeom, kGeom>() * T.transpose();
   res.sigma = std::sqrt(lv.variance);
   res.contrast = lv.white - lv.black;
-  res.rms = std::sqrt(cost / wsum);
-  double mean = 0, ss = 0;
-  for (float v : px.value) mean += v;
-  mean /= px.value.size();
-  for (float v : px.value) ss += (v - mean) * (v - mean);
+  res.rms = std::sqrt(cost / weight.sum);
+  const double ss = GreyScatter(px.value);
   // A featureless patch (no grey-level variance) has nothing to explain: 0, not 1 - 0/0.
   res.explained = ss > 1e-9 * px.value.size() ? 1.0 - cost / ss : 0.0;
   res.ok = std::isfinite(cost) && res.contrast > 0 && lv.variance < kMaxVariance &&
