@@ -86,8 +86,12 @@ def test_orthogonality_recovers_euclidean_structure_without_noise(distorted, cle
     assert np.max(np.abs(fit.angles_deg - 90)) < EXACT_DEG
     assert np.max(np.abs(fit.initial_deg - 90)) > 10          # the affine frame was skewed
     X = upgrade.to_inhomogeneous((fit.H @ distorted.points.T).T)
-    alignment = absolute_orientation(clean_scene.points, X, with_scale=True)
-    assert alignment.rms < EXACT_RELATIVE * np.ptp(clean_scene.points)
+    # The criterion cannot tell the scene from its mirror image (upgrade.oriented picks the one in
+    # front of the cameras in the pipeline); which comes out here follows the signs LAPACK's SVD
+    # gives the points at infinity, so the structure is compared up to a reflection too.
+    rms = min(absolute_orientation(clean_scene.points, X * mirror, with_scale=True).rms
+              for mirror in ([1.0, 1.0, 1.0], [1.0, 1.0, -1.0]))
+    assert rms < EXACT_RELATIVE * np.ptp(clean_scene.points)
 
 
 def test_anchors_recover_the_frame_without_noise(distorted, clean_scene):
