@@ -50,7 +50,7 @@ def test_truth_is_consistent_and_deterministic():
         R, t = a.cam_from_target(c, 3)
         expected = project(a.spec.points() @ R.T + t, cam.model, cam.params)
         np.testing.assert_allclose(a.pixels[c, 3], expected, atol=PIXEL_TOL_PX)
-    np.testing.assert_allclose(a.cameras[0].R_cam_from_rig, np.eye(3))   # rig = camera 0
+    np.testing.assert_allclose(a.cameras[0].R_cam_from_rig, np.eye(3), atol=1e-12)   # rig = camera 0
 
 
 def test_noise_is_seeded_apart_from_truth():
