@@ -439,24 +439,30 @@ struct Levels {
 };
 
 // Residuals model - image at the fitted pixels (in double: their sum of squares decides the
-// LM steps); returns their weighted sum of squares (in the same pass: the sum's chain of
-// additions, not the residuals, bounds its time).  Rounded as the separate passes this
-// replaced were compiled (the same bits): the model's fused multiply-adds spelled out, the
-// cost's products rounded before the sum (no contraction here).
+// LM steps); returns their weighted sum of squares, formed in the same pass as eight
+// interleaved partial sums (one chain of additions bounded the pass's time; the sum differs
+// from a single chain's by rounding, ~1e-15 relative).  The model's fused multiply-adds are
+// spelled out as the compiler contracted the pass this replaced (the same residuals).
 __attribute__((optimize("fp-contract=off")))
 double Residuals(const Primitives& p, const Pixels& px, const Levels& lv,
                  const std::vector<double>& weight, std::vector<double>* r) {
+  constexpr size_t kParts = 8;
   const double kappa = lv.white - lv.black;
-  r->resize(px.x.size());
-  double cost = 0;
-  for (size_t i = 0; i < px.x.size(); ++i) {
+  const size_t n = px.x.size();
+  r->resize(n);
+  auto term = [&](size_t i) {
     const double model =
         std::fma(lv.gy, px.ys[i], std::fma(lv.gx, px.xs[i], std::fma(kappa, p.P[i], lv.black)));
     const double ri = model - px.value[i];
     (*r)[i] = ri;
-    cost += weight[i] * ri * ri;
-  }
-  return cost;
+    return weight[i] * ri * ri;
+  };
+  double part[kParts] = {};
+  size_t i = 0;
+  for (; i + kParts <= n; i += kParts)
+    for (size_t k = 0; k < kParts; ++k) part[k] += term(i + k);
+  for (; i < n; ++i) part[0] += term(i);
+  return ((part[0] + part[1]) + (part[2] + part[3])) + ((part[4] + part[5]) + (part[6] + part[7]));
 }
 
 // J^T W J (A) and J^T W r (g).  The Jacobian's 13 columns and the residual are formed as
