@@ -604,6 +604,13 @@ MIN_EXPLAINED_VARIANCE = 0.6
 # Predicted tags keep max_shift_px: a wrong layout predicts a tag off its place, and a fit
 # sliding there would hide the wrong layout (test_completion_without_seeds...).
 SEED_MAX_SHIFT_SIDES = 0.5
+# From the first Huber-weighted iteration on, a Levenberg-Marquardt step moving no corner more
+# than this (px) is taken without the evaluation that would check it, and ends the fit: close
+# to the minimum the Gauss-Newton model is accurate, and the check costs a whole iteration.  On
+# the 873 fits of rig/bench_tags.py's renders: 2.3 instead of 3.5 evaluations per fit, 0.73x
+# the time; corners within 0.0022 px RMS (0.014 px at most) of fits run to 1e-5 px, where
+# checking every step leaves 0.0010 (0.003); the corner standard deviations within 0.91-1.02x.
+UNCHECKED_STEP_PX = 0.05
 
 
 def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndarray,
@@ -611,6 +618,7 @@ def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndar
                             max_iterations: int = 10, max_shift_px: float = 5.0,
                             max_shift_sides: float = 0.0,
                             min_explained: float = MIN_EXPLAINED_VARIANCE,
+                            unchecked_step_px: float = UNCHECKED_STEP_PX,
                             threads: int = 1) -> TemplateRefinement:
     """Sub-pixel tag corners from a fit of each tag's whole printed pattern to its pixels.
 
@@ -618,8 +626,10 @@ def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndar
     ids in layout.  The model (targets/native/tag_template_fit.cc): the layout's pattern warped
     by a homography, integrated over each pixel, blurred by a Gaussian, between a black and a
     white level with a linear shading gradient; fitted by Levenberg-Marquardt on the raw grey
-    levels of every pixel of the tag and `layout.margin` cells of its surround.  threads: tags
-    fitted in parallel (native threads, GIL released).
+    levels of every pixel of the tag and `layout.margin` cells of its surround.  A corner may
+    move max_shift_px, or max_shift_sides of the start's shortest side if that is more;
+    unchecked_step_px: see UNCHECKED_STEP_PX (0 checks every step).  threads: tags fitted in
+    parallel (native threads, GIL released).
     """
     corners = np.asarray(corners, float)
     if corners.ndim != 3 or corners.shape[1:] != (4, 2):
@@ -638,7 +648,8 @@ def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndar
     fitted, ok, sigma, contrast, rms, explained, covariance, _ = _apriltag.fit_tag_templates(
         as_grey_u8(image), corners, _UNIT_SQUARE_CORNERS * layout.cells, layout.bounds,
         layout.values[ids], region, initial_sigma=float(initial_sigma_px),
-        max_iterations=int(max_iterations), threads=int(threads))
+        max_iterations=int(max_iterations), unchecked_step_px=float(unchecked_step_px),
+        threads=int(threads))
     shift = np.linalg.norm(fitted - corners, axis=-1).max(axis=1) if n else np.zeros(0)
     ok = ok & np.all(np.isfinite(fitted), axis=(1, 2)) \
         & (shift <= np.maximum(max_shift_px, max_shift_sides * side_px)) \

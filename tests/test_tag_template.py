@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rigcal.targets.apriltag import (_UNIT_SQUARE_CORNERS, aprilgrid_layout, plain_tag_layout,
-                                     refine_tags_by_template)
+                                     UNCHECKED_STEP_PX, refine_tags_by_template)
 from rigcal.targets.spec import AprilGridSpec
 
 SUPERSAMPLE = 12   # samples per pixel side; blur applied at that resolution (optics first)
@@ -199,6 +199,27 @@ def test_threads_give_the_same_fits(rng):
         np.testing.assert_array_equal(many.corners, one.corners)
         np.testing.assert_array_equal(many.ok, one.ok)
     assert one.ok.all()
+
+
+def test_the_unchecked_final_step_stays_close_to_checking_every_step(rng):
+    """The final step taken without its evaluation (UNCHECKED_STEP_PX) moves the corners
+    by a small fraction of their noise, and the covariance hardly at all."""
+    H = homography(tilt_deg=45.0)
+    truth = tag_corners_px(H)
+    image = render(H, blur_px=1.0, noise=0.02, rng=rng)
+    starts = truth + rng.uniform(-0.5, 0.5, (20, 4, 2))
+    ids = np.full(len(starts), TAG_ID)
+    checked = refine_tags_by_template(image, starts, ids, LAYOUT, unchecked_step_px=0.0)
+    taken = refine_tags_by_template(image, starts, ids, LAYOUT)
+    assert checked.ok.all() and taken.ok.all()
+    moved = np.linalg.norm(taken.corners - checked.corners, axis=-1)
+    sd_ratio = np.sqrt(np.diagonal(taken.covariance, axis1=-2, axis2=-1)
+                       / np.diagonal(checked.covariance, axis1=-2, axis2=-1))
+    noise_sd = np.sqrt(np.diagonal(checked.covariance, axis1=-2, axis2=-1)).mean()
+    print(f"unchecked step: corners moved {moved.max():.4f} px at most (noise sd {noise_sd:.4f}"
+          f" px), corner sd ratio {sd_ratio.min():.3f}-{sd_ratio.max():.3f}")
+    assert moved.max() < UNCHECKED_STEP_PX / 2
+    assert 0.8 < sd_ratio.min() and sd_ratio.max() < 1.25
 
 
 def test_a_featureless_image_is_not_ok():

@@ -776,6 +776,7 @@ struct FitOptions {
   double initial_variance;
   int max_iterations;
   double converged_px;
+  double unchecked_px;  // a robust step moving no corner this far is taken unevaluated
 };
 
 struct FitResult {
@@ -835,14 +836,25 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
         continue;
       }
       const Mat3 Ht = Ninv * GeometricUpdate(step.data()) * N * H;
+      const double shift = MaxShift(Corners(H, tag), Corners(Ht, tag));
       // A step that moves no corner by converged_px is not worth an evaluation: done.
-      if (MaxShift(Corners(H, tag), Corners(Ht, tag)) < opt.converged_px) {
+      if (shift < opt.converged_px) {
         converged = true;
         break;
       }
       Levels lt{lv.black + step(kBlack), lv.white + step(kWhite),
                 std::clamp(lv.variance + step(kVariance), 0.0, kMaxVariance),
                 lv.gx + step(kGradX), lv.gy + step(kGradY)};
+      if (it >= kRobustAfter && shift < opt.unchecked_px) {
+        // Close to the minimum of the robust cost the Gauss-Newton model is accurate: the
+        // step is taken without the evaluation that would check it (which costs as much as
+        // an iteration), and the fit ends there.  Its cost is the model's; A, the last
+        // point's linearization, serves the covariance.
+        cost = std::max(0.0, cost + 2 * g.dot(step) + step.dot(A * step));
+        H = Ht / Ht(2, 2), lv = lt;
+        converged = improved = true;
+        break;
+      }
       if (!Evaluate(pat, Ht, lt.variance, px, ws, &trial_prim)) {
         lambda *= 10;
         continue;
@@ -924,7 +936,8 @@ void BindTemplateFit(py::module_& m) {
          const py::array_t<double, py::array::c_style | py::array::forcecast>& bounds,
          const py::array_t<float, py::array::c_style | py::array::forcecast>& values,
          const py::array_t<double, py::array::c_style | py::array::forcecast>& region,
-         double initial_sigma, int max_iterations, double converged_px, int threads) {
+         double initial_sigma, int max_iterations, double converged_px,
+         double unchecked_step_px, int threads) {
         if (image.ndim() != 2) throw std::invalid_argument("image must be (H, W) uint8");
         if (corners.ndim() != 3 || corners.shape(1) != 4 || corners.shape(2) != 2)
           throw std::invalid_argument("corners must have shape (N, 4, 2)");
@@ -945,6 +958,8 @@ void BindTemplateFit(py::module_& m) {
         if (!(initial_sigma >= 0 && initial_sigma <= 4))
           throw std::invalid_argument("initial_sigma must be in [0, 4] px");
         if (max_iterations < 1) throw std::invalid_argument("max_iterations must be >= 1");
+        if (!(unchecked_step_px >= 0))
+          throw std::invalid_argument("unchecked_step_px must be >= 0");
         if (threads < 1) throw std::invalid_argument("threads must be >= 1");
         const Grey im{image.data(), static_cast<int>(image.shape(1)),
                       static_cast<int>(image.shape(0)), image.strides(0)};
@@ -964,7 +979,8 @@ void BindTemplateFit(py::module_& m) {
         auto orr = rms.mutable_unchecked<1>(), oe = explained.mutable_unchecked<1>();
         auto oi = iterations.mutable_unchecked<1>();
         auto ook = ok.mutable_unchecked<1>();
-        const FitOptions opt{initial_sigma * initial_sigma, max_iterations, converged_px};
+        const FitOptions opt{initial_sigma * initial_sigma, max_iterations, converged_px,
+                             unchecked_step_px};
         const CellIntervals intervals(bounds.data(), static_cast<int>(nb));
         auto fit_one = [&](py::ssize_t i, Workspace* ws) {
           double start[4][2];
@@ -988,7 +1004,8 @@ void BindTemplateFit(py::module_& m) {
       },
       py::arg("image"), py::arg("corners"), py::arg("tag_corners"), py::arg("bounds"),
       py::arg("values"), py::arg("region"), py::kw_only(), py::arg("initial_sigma") = 1.0,
-      py::arg("max_iterations") = 10, py::arg("converged_px") = 3e-3, py::arg("threads") = 1,
+      py::arg("max_iterations") = 10, py::arg("converged_px") = 3e-3,
+      py::arg("unchecked_step_px") = 0.0, py::arg("threads") = 1,
       "Whole-tag template fits (homography, levels, shading gradient, blur) on raw grey levels.\n"
       "image (H, W) uint8; corners (N, 4, 2) start corners; tag_corners (4, 2) the same corners\n"
       "in tag cells; bounds (B,) cell-interval boundaries (tag cells, both axes); values\n"
@@ -996,7 +1013,10 @@ void BindTemplateFit(py::module_& m) {
       "(N, 2) [lo, hi]: pixels whose tag coordinates lie in [lo, hi]^2 are fitted.\n"
       "Returns (corners (N, 4, 2), ok (N,), sigma (N,) px, contrast (N,), rms (N,) grey levels,\n"
       "explained (N,) fraction of the grey-level variance, covariance (N, 8, 8) of the corners'\n"
-      "coordinates (px^2), iterations (N,)); releases the GIL; threads fit tags in parallel.");
+      "coordinates (px^2), iterations (N,)); releases the GIL; threads fit tags in parallel.\n"
+      "converged_px: a step moving no corner this far ends the fit untaken; unchecked_step_px:\n"
+      "from the first Huber-weighted iteration on, a step moving no corner this far is taken\n"
+      "without evaluating it and ends the fit (0: every step is checked).");
 }
 
 }  // namespace rigcal
