@@ -472,12 +472,16 @@ def _all_codes(family: str, black_border_bits: int) -> np.ndarray:
                      for t in range(n)]).astype(np.float32) / 255.0
 
 
+@functools.lru_cache(maxsize=8)
 def plain_tag_layout(family: str, black_border_bits: int) -> TagLayout:
-    """Every code of the family alone on white paper (values indexed by tag id)."""
+    """Every code of the family alone on white paper (values indexed by tag id; cached, padding
+    tag36h11's 587 codes costs 0.3 ms)."""
     codes = _all_codes(family, black_border_bits)
     cells = codes.shape[1]
     values = np.pad(codes, ((0, 0), (1, 1), (1, 1)), constant_values=1.0)
-    return TagLayout(np.arange(cells + 1.0), values, PLAIN_TAG_MARGIN_CELLS, cells)
+    bounds = np.arange(cells + 1.0)
+    values.setflags(write=False), bounds.setflags(write=False)     # shared by the cache
+    return TagLayout(bounds, values, PLAIN_TAG_MARGIN_CELLS, cells)
 
 
 def aprilgrid_layout(tag_corners: np.ndarray, *, family: str, black_border_bits: int,
@@ -878,6 +882,22 @@ def _predict_corners(board: np.ndarray, known: np.ndarray, known_corners: np.nda
     return _apply_homographies(fit_homographies(src, dst), board[targets])
 
 
+@functools.lru_cache(maxsize=8)
+def _data_cell_centres(cells: int, border: int) -> np.ndarray:
+    """(M, 3) homogeneous unit-square coordinates (u right, v down) of the centres of the data
+    cells of a tag `cells` across with a `border`-cell black border, row by row."""
+    r, c = np.mgrid[border:cells - border, border:cells - border]
+    return np.stack([(c.ravel() + 0.5) / cells, (r.ravel() + 0.5) / cells, np.ones(r.size)],
+                    axis=-1)
+
+
+def _ids_not_in(count: int, ids: np.ndarray) -> np.ndarray:
+    """Sorted ids in [0, count) absent from ids (np.setdiff1d without its sort)."""
+    absent = np.ones(count, bool)
+    absent[ids[(ids >= 0) & (ids < count)]] = False
+    return np.flatnonzero(absent)
+
+
 def code_correlation(grey: np.ndarray, corners: np.ndarray, patterns: np.ndarray,
                      *, black_border_bits: int) -> np.ndarray:
     """Pearson correlation (N,) of the image at the data cells' centres with the expected code.
@@ -888,14 +908,12 @@ def code_correlation(grey: np.ndarray, corners: np.ndarray, patterns: np.ndarray
     """
     cells = patterns.shape[1]
     b = black_border_bits
-    r, c = np.mgrid[b:cells - b, b:cells - b]
-    uv = np.stack([(c + 0.5) / cells, (r + 0.5) / cells], axis=-1).reshape(-1, 2)
     if len(corners) == 0:
         return np.zeros(0)
     # All tags' homographies, cell centres, samples and correlations at once.
-    H = unit_square_homographies(np.asarray(corners, float))
-    xy = _apply_homographies(H, np.broadcast_to(uv, (len(corners),) + uv.shape))  # (N, M, 2)
-    samples = _bilinear(grey, xy[..., 0], xy[..., 1])              # (N, M)
+    mapped = unit_square_homographies(np.asarray(corners, float)) \
+        @ _data_cell_centres(cells, b).T                               # (N, 3, M)
+    samples = _bilinear(grey, mapped[:, 0] / mapped[:, 2], mapped[:, 1] / mapped[:, 2])  # (N, M)
     code = patterns[:, b:cells - b, b:cells - b].reshape(len(corners), -1).astype(float)
     s0 = samples - samples.mean(axis=1, keepdims=True)
     c0 = code - code.mean(axis=1, keepdims=True)
@@ -961,7 +979,7 @@ def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
                       layout: TagLayout | None) -> TagDetections:
     """Tags added next to `found` (their TagDetections; hamming -1, margin NaN, predicted)."""
     centres = board.mean(axis=1)
-    missing = np.setdiff1d(np.arange(len(board)), found.ids)
+    missing = _ids_not_in(len(board), found.ids)
     if len(missing) == 0 or len(found.ids) == 0:
         return _empty_detections()
     gap = np.linalg.norm(centres[missing][:, None] - centres[found.ids][None], axis=2).min(1)
@@ -1034,7 +1052,7 @@ def tags_missing_in_view(found: TagDetections, tag_corners: np.ndarray, shape
     """
     board = _board_plane(np.asarray(tag_corners, float))
     on_grid = _select(found, np.flatnonzero(found.ids < len(tag_corners)))
-    missing = np.setdiff1d(np.arange(len(tag_corners)), on_grid.ids)
+    missing = _ids_not_in(len(tag_corners), on_grid.ids)
     if board is None or len(on_grid.ids) < 2 or len(missing) == 0:
         return missing
     H, _ = cv2.findHomography(board[on_grid.ids].reshape(-1, 2),
