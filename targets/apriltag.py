@@ -125,6 +125,8 @@ class TagDetections(NamedTuple):
     decision_margin  (N,) libapriltag's decode margin
     refined          (N,) bool: the sub-pixel refinement succeeded (else libapriltag's corners)
     covariance       (N, 4, 2, 2) px^2 of each corner (the template fit's), NaN where unknown
+    blur_sigma       (N,) px, the template fit's blur (the Gaussian's beyond the pixel's box),
+                     NaN where unknown
     """
 
     ids: np.ndarray
@@ -133,6 +135,7 @@ class TagDetections(NamedTuple):
     decision_margin: np.ndarray
     refined: np.ndarray
     covariance: np.ndarray
+    blur_sigma: np.ndarray
 
 
 def _unknown_covariance(n: int) -> np.ndarray:
@@ -141,7 +144,7 @@ def _unknown_covariance(n: int) -> np.ndarray:
 
 def _empty_detections() -> TagDetections:
     return TagDetections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, int), np.zeros(0),
-                         np.zeros(0, bool), _unknown_covariance(0))
+                         np.zeros(0, bool), _unknown_covariance(0), np.zeros(0))
 
 
 def as_grey_u8(image: np.ndarray, *, name: str = "image") -> np.ndarray:
@@ -250,7 +253,7 @@ def _run_pass(grey: np.ndarray, p: DetectionPass, options: AprilTagOptions) -> T
     return TagDetections(ids[keep].astype(int),
                          _to_original_pixels(_undo_erosion(corners[keep], p), p),
                          hamming[keep].astype(int), margin[keep].astype(float),
-                         np.zeros(n, bool), _unknown_covariance(n))
+                         np.zeros(n, bool), _unknown_covariance(n), np.full(n, np.nan))
 
 
 def _concatenate(parts: Sequence[TagDetections]) -> TagDetections:
@@ -670,21 +673,23 @@ def _refine_by_template(grey: np.ndarray, d: TagDetections, options: AprilTagOpt
     plain = plain_tag_layout(options.family, options.black_border_bits)
     on_layout = d.ids < len(layout.values) if layout is not None else np.zeros(len(d.ids), bool)
     corners, refined = d.corners.copy(), np.zeros(len(d.ids), bool)
-    covariance = _unknown_covariance(len(d.ids))
+    covariance, sigma = _unknown_covariance(len(d.ids)), np.full(len(d.ids), np.nan)
     for rows, lay in ((np.flatnonzero(on_layout), layout), (np.flatnonzero(~on_layout), plain)):
         if len(rows) == 0:
             continue
         r = refine_tags_by_template(grey, d.corners[rows], d.ids[rows], lay,
                                     max_shift_sides=SEED_MAX_SHIFT_SIDES,
                                     threads=options.nthreads, **fit)
-        corners[rows], refined[rows], covariance[rows] = r.corners, r.ok, r.covariance
+        corners[rows], refined[rows], covariance[rows], sigma[rows] = \
+            r.corners, r.ok, r.covariance, r.sigma
     # libapriltag's rare false decodes (1-bit borders, max_hamming 1) fit a pattern that is not
     # there: the fitted tag's cells must show its code, as for the completion's predictions.
     verified = code_correlation(grey, corners, _tag_patterns(options, d.ids),
                                 black_border_bits=options.black_border_bits)
     refined &= verified >= MIN_CODE_CORRELATION
     return d._replace(corners=corners, refined=refined,
-                      covariance=np.where(refined[:, None, None, None], covariance, np.nan))
+                      covariance=np.where(refined[:, None, None, None], covariance, np.nan),
+                      blur_sigma=np.where(refined, sigma, np.nan))
 
 
 def _refine(grey: np.ndarray, d: TagDetections, options: AprilTagOptions,
@@ -876,10 +881,13 @@ def _predict_corners(board: np.ndarray, known: np.ndarray, known_corners: np.nda
     `neighbours` known tags nearest each (board (T, 4, 2); known ids (K,), corners (K, 4, 2))."""
     centres = board.mean(axis=1)
     distance = np.linalg.norm(centres[targets][:, None] - centres[known][None], axis=2)
-    nearest = np.argsort(distance, axis=1)[:, :neighbours]             # (N, k) into known
-    src = board[known[nearest]].reshape(len(targets), -1, 2)
-    dst = known_corners[nearest].reshape(len(targets), -1, 2)
-    return _apply_homographies(fit_homographies(src, dst), board[targets])
+    nearest = np.sort(np.argsort(distance, axis=1)[:, :neighbours], axis=1)  # (N, k) into known
+    # Targets with the same nearest tags share their homography: from a few decoded tags, most
+    # of the grid is predicted from a handful of sets.
+    sets, which = np.unique(nearest, axis=0, return_inverse=True)
+    src = board[known[sets]].reshape(len(sets), -1, 2)
+    dst = known_corners[sets].reshape(len(sets), -1, 2)
+    return _apply_homographies(fit_homographies(src, dst)[which.ravel()], board[targets])
 
 
 @functools.lru_cache(maxsize=8)
@@ -937,10 +945,23 @@ def _inside(corners: np.ndarray, shape, margin: float) -> np.ndarray:
                   & np.isfinite(x) & np.isfinite(y), axis=1)
 
 
-# Predicted corners are up to ~2 px off: the template fit starts wider (its blur shrinks as
-# the fit locks on), the edge fits with wider bands.
+# Predicted corners are up to ~2 px off: the edge fits start with wider bands, the template fit
+# from the image's blur as the fits of its decoded tags found it (their median, within
+# [PREDICTED_MIN_START_SIGMA_PX, PREDICTED_START_SIGMA_PX]), else from the widest.  On the
+# renders of rig/bench_tags.py the image's blur instead of 1.5 px leaves the same 863 tags and
+# RMS and takes 1.96 instead of 2.17 iterations per fit (0.97x the detection time, 0.94x on the
+# 60-degree 2-bit renders); the real frames keep their counts.
 PREDICTED_START_SIGMA_PX = 1.5
+PREDICTED_MIN_START_SIGMA_PX = 0.5
 PREDICTED_START_ERROR_PX = 2.0
+
+
+def _prediction_start_sigma(found: TagDetections) -> float:
+    """The template fit's starting blur (px) for tags predicted from `found`."""
+    known = found.blur_sigma[found.refined & np.isfinite(found.blur_sigma)]
+    if not len(known):
+        return PREDICTED_START_SIGMA_PX
+    return float(np.clip(np.median(known), PREDICTED_MIN_START_SIGMA_PX, PREDICTED_START_SIGMA_PX))
 
 
 # A predicted tag must lie this far inside the image (px).  The edge fits sample profiles up to
@@ -957,21 +978,21 @@ def _prediction_margin_px(options: AprilTagOptions, layout: TagLayout | None) ->
 
 
 def _refine_predicted(grey: np.ndarray, predicted: np.ndarray, ids: np.ndarray,
-                      options: AprilTagOptions, layout: TagLayout | None
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(corners (N, 4, 2), ok (N,), covariance (N, 4, 2, 2)) of grid tags predicted at
-    `predicted` (N, 4, 2): the template fit of their own code, or the edge fits."""
+                      options: AprilTagOptions, layout: TagLayout | None, start_sigma_px: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(corners (N, 4, 2), ok (N,), covariance (N, 4, 2, 2), blur sigma (N,)) of grid tags
+    predicted at `predicted` (N, 4, 2): the template fit of their own code (starting from a
+    blur of start_sigma_px), or the edge fits."""
     if options.refine == "template" and layout is not None:
-        r = refine_tags_by_template(grey, predicted, ids, layout,
-                                    initial_sigma_px=PREDICTED_START_SIGMA_PX,
+        r = refine_tags_by_template(grey, predicted, ids, layout, initial_sigma_px=start_sigma_px,
                                     threads=options.nthreads)
-        return r.corners, r.ok, r.covariance
+        return r.corners, r.ok, r.covariance, r.sigma
     cells = _apriltag.tag_image(options.family, options.black_border_bits, 0).shape[0] - 2
     refined, ok = refine_corners_by_edges(grey, predicted,
                                           black_border_bits=options.black_border_bits,
                                           cells_across=cells,
                                           initial_error_px=PREDICTED_START_ERROR_PX)
-    return refined, ok, _unknown_covariance(len(ids))
+    return refined, ok, _unknown_covariance(len(ids)), np.full(len(ids), np.nan)
 
 
 def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
@@ -992,14 +1013,15 @@ def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
     candidates, predicted = candidates[usable], predicted[usable]
     if len(candidates) == 0:
         return _empty_detections()
-    refined, ok, covariance = _refine_predicted(grey, predicted, candidates, options, layout)
+    refined, ok, covariance, sigma = _refine_predicted(grey, predicted, candidates, options,
+                                                       layout, _prediction_start_sigma(found))
     correlation = code_correlation(grey, refined,
                                    _tag_patterns(options, candidates),
                                    black_border_bits=options.black_border_bits)
     keep = ok & (correlation >= completion.min_code_correlation)
     n = int(keep.sum())
     return TagDetections(candidates[keep], refined[keep], np.full(n, -1), correlation[keep] * 100,
-                         np.ones(n, bool), covariance[keep])
+                         np.ones(n, bool), covariance[keep], sigma[keep])
 
 
 def complete_aprilgrid(image: np.ndarray, found: TagDetections, tag_corners: np.ndarray, *,

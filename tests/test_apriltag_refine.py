@@ -174,7 +174,7 @@ def _grid_tags(ids, H):
     corners = cv2.perspectiveTransform(board, H).reshape(-1, 4, 2)
     n = len(ids)
     return TagDetections(np.asarray(ids), corners, np.zeros(n, int), np.full(n, 50.0),
-                         np.ones(n, bool), np.full((n, 4, 2, 2), np.nan))
+                         np.ones(n, bool), np.full((n, 4, 2, 2), np.nan), np.full(n, np.nan))
 
 
 def test_missing_tags_are_those_predicted_in_view():
