@@ -43,7 +43,8 @@ from rigcal.targets import _apriltag
 # above 0.5 px blur, coarse first-iteration stop, one blur per tag; 5: whole-tag template fit,
 # corner covariances (cached detections are redone); 6: seeds undo the pass's dilation, Huber
 # weights from the second iteration, 3e-3 px stop; 7: first pass decimated by 3, the completion
-# predicts every missing tag at once, decoded tags' fits may move half a side
+# predicts every missing tag at once from the image's blur, decoded tags' fits may move half a
+# side, a small final step is taken unchecked
 DETECTOR_VERSION = "7"
 
 
