@@ -657,12 +657,8 @@ def single_camera_bundle(model: str, params: np.ndarray, R: np.ndarray, t: np.nd
     observations = Observations(np.zeros_like(view), view, point, pixels[view, point])
     problem = BundleProblem([model], [params], poses.Pose(np.eye(3)[None], np.zeros((1, 3))),
                             poses.Pose(R, t), points, observations)
-    # One thread: one camera's problem is small, and Ceres's threads sum the cost and gradient
-    # in an order that depends on scheduling, so a resumed session's per-view results would
-    # differ from an uninterrupted one's in the last bits (tests/test_session.py -k
-    # killed_and_rerun failed so under the full suite's load).
-    return bundle_adjust(problem, BundleOptions(vary_extrinsics=False, fixed_intrinsics=fixed,
-                                                num_threads=1))
+    return bundle_adjust(problem, BundleOptions(vary_extrinsics=False,
+                                                fixed_intrinsics=fixed))
 
 
 def calibrate_camera_planar(points: np.ndarray, pixels: np.ndarray, *, model: str,
