@@ -6,6 +6,7 @@ detection (rendered disk-target images) and per-view calibration.
 """
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -38,10 +39,19 @@ def rendered(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def cluster():
     distributed_module = pytest.importorskip("distributed")
-    with distributed_module.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                         host="127.0.0.1", dashboard_address=None,
-                                         silence_logs=40) as local:
-        yield local.scheduler_address
+    # distributed's nanny sets OMP/MKL/OPENBLAS_NUM_THREADS=1 and MALLOC_TRIM_THRESHOLD_ in this
+    # process's environment for the workers it spawns, and leaves them there: later tests'
+    # subprocesses then ran BLAS on one thread while this process uses every core, and their
+    # results differed in the last bits (test_session's killed-and-rerun, in the full suite).
+    saved = dict(os.environ)
+    try:
+        with distributed_module.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                             host="127.0.0.1", dashboard_address=None,
+                                             silence_logs=40) as local:
+            yield local.scheduler_address
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 def _view_tasks(folder: Path):
