@@ -70,9 +70,10 @@ class DetectionPass:
 PLAIN_TAG_PASSES = (DetectionPass(upsample=1, dilate_px=0, decimate=2.0),)
 # Chosen on ../shared/data/aprilgrid-images and the renders of rig/bench_tags.py: one
 # decimated pass (libapriltag's cost) finds enough seeds for the grid completion in most
-# views (one decoded tag is enough to predict its neighbours).  Decimated by 3 it costs 3.6
-# instead of 6.1 ms on the 752x480 renders and finds 500 instead of 561 seeds, the same tags in
-# the end on the renders and the real frames.  The others run one at a time,
+# views (one decoded tag is enough to predict its neighbours).  Decimated by 3 it costs about
+# 0.6x the time of decimating by 2 on the 752x480 renders and finds about a tenth fewer seeds,
+# but the same tags in the end, on the renders (rigcal.bench tags) and the real frames
+# (tests/test_apriltag.py -k real).  The others run one at a time,
 # cheapest first, only while tags are still missing.  A 3 px dilation or none at all finds
 # seeds where the 2 px one erodes thin, steeply foreshortened 1-bit borders (with them every
 # tag of rig/bench_tags.py's 1-bit renders is found, 432 of 432; without, one 60-degree,
@@ -478,8 +479,8 @@ def _all_codes(family: str, black_border_bits: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def plain_tag_layout(family: str, black_border_bits: int) -> TagLayout:
-    """Every code of the family alone on white paper (values indexed by tag id; cached, padding
-    tag36h11's 587 codes costs 0.3 ms)."""
+    """Every code of the family alone on white paper (values indexed by tag id; cached:
+    padding tag36h11's 587 codes took a noticeable share of a small image's detection)."""
     codes = _all_codes(family, black_border_bits)
     cells = codes.shape[1]
     values = np.pad(codes, ((0, 0), (1, 1), (1, 1)), constant_values=1.0)
@@ -605,19 +606,20 @@ MIN_MARGIN_CELLS = 0.5
 MIN_EXPLAINED_VARIANCE = 0.6
 # A decoded tag's corners may move max_shift_px or this fraction of the quad's shortest side,
 # whichever is larger: a libapriltag quad merged with one of Kalibr's corner squares (0.3 of a
-# tag's side across) starts that far off, and its fit converges (explained 0.99 on the
-# 60-degree, 1-bit renders of rig/bench_tags.py, where two such 6.5 and 8 px shifts on 50 px
-# tags were the only seeds and cost two more libapriltag passes when rejected).  The tag's id
-# was decoded there, so the fit cannot slide onto another tag's place and keep its code.
-# Predicted tags keep max_shift_px: a wrong layout predicts a tag off its place, and a fit
-# sliding there would hide the wrong layout (test_completion_without_seeds...).
+# tag's side across) starts that far off, and its fit converges (on one 60-degree, 1-bit
+# render of rig/bench_tags.py two such seeds were the only ones, and rejecting them cost two
+# more libapriltag passes).  The tag's id was decoded there, so the fit cannot slide onto
+# another tag's place and keep its code.  Predicted tags keep max_shift_px: a wrong layout
+# predicts a tag off its place, and a fit sliding there would hide the wrong layout
+# (test_completion_without_seeds_or_on_a_blank_image_adds_nothing).
 SEED_MAX_SHIFT_SIDES = 0.5
 # From the first Huber-weighted iteration on, a Levenberg-Marquardt step moving no corner more
 # than this (px) is taken without the evaluation that would check it, and ends the fit: close
-# to the minimum the Gauss-Newton model is accurate, and the check costs a whole iteration.  On
-# the 873 fits of rig/bench_tags.py's renders: 2.3 instead of 3.5 evaluations per fit, 0.73x
-# the time; corners within 0.0022 px RMS (0.014 px at most) of fits run to 1e-5 px, where
-# checking every step leaves 0.0010 (0.003); the corner standard deviations within 0.91-1.02x.
+# to the minimum the Gauss-Newton model is accurate, and the check costs a whole iteration (most
+# fits end one evaluation sooner).  Against checking every step the corners move by a small
+# fraction of their noise and the covariance hardly at all (tests/test_tag_template.py -k
+# unchecked -s: 0.006 px at most, noise 0.017 px), and the renders' RMS of rigcal.bench tags
+# is unchanged.
 UNCHECKED_STEP_PX = 0.05
 
 
@@ -790,10 +792,10 @@ class GridCompletionOptions:
     neighbours            decoded tags whose corners fit the local homography
     reach_pitches         a tag is predicted only within this board distance (in pitches) of
                           a decoded or already completed tag.  Unbounded by default: on the
-                          renders of rig/bench_tags.py the predictions of far tags start as
-                          close as those of neighbours (the same tags found, the same RMS)
-                          and 1-2 rounds replace up to 5 with 1.6 pitches; the real
-                          aprilgrid-images frames keep their counts
+                          renders of rigcal.bench tags the far tags' predictions converge as
+                          the neighbours' do (the same tags found, the same RMS) and one or two
+                          rounds replace up to five with 1.6 pitches; the real aprilgrid-images
+                          frames keep their counts
     min_side_px           predicted tags smaller than this are not tried
     min_code_correlation  Pearson correlation of the sampled data cells with the tag's code;
                           tag36h11 codes differ in >= 11 of 36 bits in every rotation, so
@@ -948,10 +950,9 @@ def _inside(corners: np.ndarray, shape, margin: float) -> np.ndarray:
 
 # Predicted corners are up to ~2 px off: the edge fits start with wider bands, the template fit
 # from the image's blur as the fits of its decoded tags found it (their median, within
-# [PREDICTED_MIN_START_SIGMA_PX, PREDICTED_START_SIGMA_PX]), else from the widest.  On the
-# renders of rig/bench_tags.py the image's blur instead of 1.5 px leaves the same 863 tags and
-# RMS and takes 1.96 instead of 2.17 iterations per fit (0.97x the detection time, 0.94x on the
-# 60-degree 2-bit renders); the real frames keep their counts.
+# [PREDICTED_MIN_START_SIGMA_PX, PREDICTED_START_SIGMA_PX]), else from the widest.  Starting
+# from the image's blur rather than 1.5 px saves iterations where the blur is small and finds
+# the same tags with the same RMS on the renders of rigcal.bench tags and the real frames.
 PREDICTED_START_SIGMA_PX = 1.5
 PREDICTED_MIN_START_SIGMA_PX = 0.5
 PREDICTED_START_ERROR_PX = 2.0
@@ -967,9 +968,9 @@ def _prediction_start_sigma(found: TagDetections) -> float:
 
 # A predicted tag must lie this far inside the image (px).  The edge fits sample profiles up to
 # MAX_PROFILE_REACH_PX beyond a side; the template fit uses whatever part of its surround is in
-# the image, so a tag in view (IN_VIEW_MARGIN_PX, as tags_missing_in_view counts it) is tried:
-# a tag 4 px from the image's bottom edge on a 30-degree render of rig/bench_tags.py was left
-# to a second libapriltag pass with the edge fits' margin.
+# the image, so a tag in view (IN_VIEW_MARGIN_PX, as tags_missing_in_view counts it) is tried
+# (with the edge fits' margin, a tag a few px from the image's edge on a 30-degree render of
+# rig/bench_tags.py was left to a second libapriltag pass).
 IN_VIEW_MARGIN_PX = 1.0
 
 
@@ -999,7 +1000,8 @@ def _refine_predicted(grey: np.ndarray, predicted: np.ndarray, ids: np.ndarray,
 def _completion_round(grey: np.ndarray, found: TagDetections, board: np.ndarray,
                       options: AprilTagOptions, completion: GridCompletionOptions,
                       layout: TagLayout | None) -> TagDetections:
-    """Tags added next to `found` (their TagDetections; hamming -1, margin NaN, predicted)."""
+    """Tags added next to `found` (their TagDetections; hamming -1, decision_margin 100 x the
+    code correlation)."""
     centres = board.mean(axis=1)
     missing = _ids_not_in(len(board), found.ids)
     if len(missing) == 0 or len(found.ids) == 0:

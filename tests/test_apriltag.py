@@ -177,7 +177,7 @@ def test_native_corners_use_rigcal_pixel_convention(rng):
 # libapriltag alone (all five AprilGrid passes) finds 36/33/23/10 of the 36 tags here (blurred
 # gap-crossing squares merge with the tags' corners); the grid completion finds the rest (35
 # of 36 at 60 deg: one tag's predicted quad is too small / unreadable).  Corners come from the
-# whole-tag template fit.  Measured RMS at 0/30/45/60 deg: 0.008/0.023/0.023/0.052 px (the
+# whole-tag template fit.  Measured RMS at 0/30/45/60 deg: 0.009/0.023/0.021/0.051 px (the
 # per-side edge fits gave 0.015/0.041/0.042/0.24 px); tolerances ~1.6x that, max tolerances
 # ~3x the measured max (a single corner's error).
 RENDER_CASES = [(0, 5, 0.5, 0.01, 36, 0.015, 0.06), (30, 20, 1.0, 0.02, 36, 0.04, 0.2),
