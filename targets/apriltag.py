@@ -70,11 +70,10 @@ class DetectionPass:
 PLAIN_TAG_PASSES = (DetectionPass(upsample=1, dilate_px=0, decimate=2.0),)
 # Chosen on ../shared/data/aprilgrid-images and the renders of rig/bench_tags.py: one
 # decimated pass (libapriltag's cost) finds enough seeds for the grid completion in most
-# views (one decoded tag is enough to predict its neighbours).  Decimated by 3 it costs about
-# 0.6x the time of decimating by 2 on the 752x480 renders and finds about a tenth fewer seeds,
-# but the same tags in the end, on the renders (rigcal.bench tags) and the real frames
-# (tests/test_apriltag.py -k real).  The others run one at a time,
-# cheapest first, only while tags are still missing.  A 3 px dilation or none at all finds
+# views (one decoded tag is enough to predict its neighbours).  Decimated by 3 it is cheaper
+# than decimated by 2 and finds fewer seeds, but the same tags in the end, on the renders
+# (rigcal.bench tags) and the real frames (tests/test_apriltag.py -k real).  The others run one
+# at a time, cheapest first, only while tags are still missing.  A 3 px dilation or none at all finds
 # seeds where the 2 px one erodes thin, steeply foreshortened 1-bit borders (with them every
 # tag of rig/bench_tags.py's 1-bit renders is found, 432 of 432; without, one 60-degree,
 # 1.5 px-blur render had no seed and 395 were found); the full-resolution and zoomed passes
@@ -974,9 +973,13 @@ def _prediction_start_sigma(found: TagDetections) -> float:
 IN_VIEW_MARGIN_PX = 1.0
 
 
+def _predictions_fit_templates(options: AprilTagOptions, layout: TagLayout | None) -> bool:
+    """Predicted grid tags are refined by the template fit (else by the edge fits)."""
+    return options.refine == "template" and layout is not None
+
+
 def _prediction_margin_px(options: AprilTagOptions, layout: TagLayout | None) -> float:
-    template = options.refine == "template" and layout is not None
-    return IN_VIEW_MARGIN_PX if template else MAX_PROFILE_REACH_PX
+    return IN_VIEW_MARGIN_PX if _predictions_fit_templates(options, layout) else MAX_PROFILE_REACH_PX
 
 
 def _refine_predicted(grey: np.ndarray, predicted: np.ndarray, ids: np.ndarray,
@@ -985,7 +988,7 @@ def _refine_predicted(grey: np.ndarray, predicted: np.ndarray, ids: np.ndarray,
     """(corners (N, 4, 2), ok (N,), covariance (N, 4, 2, 2), blur sigma (N,)) of grid tags
     predicted at `predicted` (N, 4, 2): the template fit of their own code (starting from a
     blur of start_sigma_px), or the edge fits."""
-    if options.refine == "template" and layout is not None:
+    if _predictions_fit_templates(options, layout):
         r = refine_tags_by_template(grey, predicted, ids, layout, initial_sigma_px=start_sigma_px,
                                     threads=options.nthreads)
         return r.corners, r.ok, r.covariance, r.sigma
