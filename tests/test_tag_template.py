@@ -218,6 +218,7 @@ def test_the_unchecked_final_step_stays_close_to_checking_every_step(rng):
     noise_sd = np.sqrt(np.diagonal(checked.covariance, axis1=-2, axis2=-1)).mean()
     print(f"unchecked step: corners moved {moved.max():.4f} px at most (noise sd {noise_sd:.4f}"
           f" px), corner sd ratio {sd_ratio.min():.3f}-{sd_ratio.max():.3f}")
+    assert moved.max() > 0                         # the unchecked step was taken at all
     assert moved.max() < UNCHECKED_STEP_PX / 2
     assert 0.8 < sd_ratio.min() and sd_ratio.max() < 1.25
 
