@@ -84,17 +84,57 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp
 
 
-def read_json(path: str | os.PathLike) -> object:
-    """The parsed JSON of `path`.  InputError naming the file when it cannot be read,
-    FileFormatError naming the file and line when it is not JSON."""
+def read_text(path: str | os.PathLike, *, what: str = "file") -> str:
+    """The UTF-8 text of `path`.  InputError naming the file when it cannot be opened
+    (`what` says what it should be, e.g. "rig file"), FileFormatError naming the file and
+    the line of the first byte that is not UTF-8."""
     source = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {getattr(exc, 'strerror', None) or exc}",
-                         source=source) from None
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read the {what}: {exc.strerror or exc}", source=source) from None
     try:
-        return json.loads(text)
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise FileFormatError(f"is not UTF-8 text (byte 0x{data[exc.start]:02x}): not a {what}",
+                              source=source, line=line) from None
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def parse_json(text: str, *, source: str) -> object:
+    """The parsed JSON `text`; FileFormatError naming `source` and the line for bad syntax
+    (NaN, Infinity and -Infinity are refused: they are not JSON)."""
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not valid JSON: {exc.msg}", source=source,
+        raise FileFormatError(f"not valid JSON: {exc.msg} (column {exc.colno})", source=source,
                               line=exc.lineno) from None
+    except (ValueError, RecursionError) as exc:
+        raise FileFormatError(f"not valid JSON: {exc}", source=source) from None
+
+
+def read_json(path: str | os.PathLike, *, what: str = "JSON file") -> object:
+    """The parsed JSON of `path` (see read_text and parse_json for the errors)."""
+    return parse_json(read_text(path, what=what), source=str(path))
+
+
+def parse_yaml(text: str, *, source: str) -> object:
+    """The parsed YAML `text` (safe loader); FileFormatError naming `source` and the line."""
+    import yaml
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise FileFormatError(f"not valid YAML: {getattr(exc, 'problem', None) or exc}",
+                              source=source, line=None if mark is None else mark.line + 1) from None
+    except RecursionError:
+        raise FileFormatError("not valid YAML: nested too deeply", source=source) from None
+
+
+def read_yaml(path: str | os.PathLike, *, what: str = "YAML file") -> object:
+    """The parsed YAML of `path` (see read_text and parse_yaml for the errors)."""
+    return parse_yaml(read_text(path, what=what), source=str(path))
