@@ -9,7 +9,10 @@ NATIVE_SOURCES := CMakeLists.txt pyproject.toml \
   $(shell find calib targets rig recon \( -name '*.cc' -o -name '*.h' -o -name CMakeLists.txt \) 2>/dev/null)
 SYSTEM_STAMP := $(VENV)/.stamp-system
 VENV_STAMP := $(VENV)/.stamp-venv
-BUILD_STAMP := $(VENV)/.stamp-build
+# The native build's instruction set: the portable baseline unless RIGCAL_NATIVE_ARCH=ON;
+# one stamp per choice, so switching it rebuilds.
+export RIGCAL_NATIVE_ARCH ?= OFF
+BUILD_STAMP := $(VENV)/.stamp-build-$(RIGCAL_NATIVE_ARCH)
 
 .PHONY: setup test demo bench clean help
 help:
@@ -31,10 +34,11 @@ $(VENV_STAMP): $(SYSTEM_STAMP) constraints.txt
 # flock: several shells (or developers' helpers) may build at once.
 $(BUILD_STAMP): $(VENV_STAMP) $(NATIVE_SOURCES)
 	flock $(VENV)/.build.lock scripts/setup.sh build
+	@rm -f $(VENV)/.stamp-build*
 	@touch $@
 
 test: setup
-	$(PYTHON) -m pytest -q
+	$(PYTHON) -m pytest -q --durations=10
 
 demo: setup
 	scripts/demo.sh

@@ -17,6 +17,7 @@ APT_PACKAGES=(
   python3-opencv python3-mrcal libmrcal-dev python3-apriltag libapriltag-dev
   libceres-dev libeigen3-dev pybind11-dev python3-pybind11
   python3-distributed shellcheck  # rigcal session --scheduler; tests/test_scripts.py
+  python3-hypothesis  # tests/test_fuzz_*.py: property tests over mutated input files
   chromium  # headless browser for tests/test_report_browser.py
 )
 PY=/usr/bin/python3
@@ -58,10 +59,14 @@ PYEOF
 }
 
 setup_build() {
-  say "building the native core (editable install)"
+  # Portable x86-64 baseline unless RIGCAL_NATIVE_ARCH=ON (passed every time: CMake's cache
+  # would otherwise keep an earlier build's choice).
+  local native_arch=${RIGCAL_NATIVE_ARCH:-OFF}
+  say "building the native core (editable install, RIGCAL_NATIVE_ARCH=$native_arch)"
   CMAKE_BUILD_PARALLEL_LEVEL="${CMAKE_BUILD_PARALLEL_LEVEL:-2}" \
     "$VENV/bin/python" -m pip install -q --no-build-isolation --no-deps \
-    --config-settings=editable.mode=redirect -e .
+    --config-settings=editable.mode=redirect \
+    --config-settings=cmake.define.RIGCAL_NATIVE_ARCH="$native_arch" -e .
 }
 
 steps=("$@")

@@ -8,10 +8,10 @@ target_include_directories(_apriltag PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/native)
 find_package(Threads REQUIRED)
 target_link_libraries(_apriltag PRIVATE apriltag::apriltag apriltag::apriltag-utils Eigen3::Eigen
                       Threads::Threads)
-# The template fit's normal equations are Eigen float products: built for this machine's vector
-# units (the editable install compiles where it runs) they use its widest vectors and FMA
-# instead of SSE2.  RIGCAL_NATIVE_ARCH=OFF builds a portable module.
-option(RIGCAL_NATIVE_ARCH "compile the AprilTag kernels with -march=native" ON)
+# Portable by default: the x86-64 baseline (SSE2), so a build gives the same numbers on every
+# CPU (-march=native changes Eigen's vector widths, hence its summation order). For this
+# machine's widest vectors and FMA: CMAKE_ARGS=-DRIGCAL_NATIVE_ARCH=ON make setup.
+option(RIGCAL_NATIVE_ARCH "compile the AprilTag kernels with -march=native" OFF)
 include(CheckCXXCompilerFlag)
 check_cxx_compiler_flag(-march=native RIGCAL_HAS_MARCH_NATIVE)
 if(RIGCAL_NATIVE_ARCH AND RIGCAL_HAS_MARCH_NATIVE)
