@@ -117,15 +117,20 @@ def test_covariance_predicts_scatter():
 
 #: Two starts of the refinement reach the same minimum: F to 1e-3 (unit norm; the
 #: valley along the far epipole is so flat that 2e-4 apart the cost differs by
-#: 1e-9 of itself) and the cost to 1e-7 of its value.  Before the refinement worked in Hartley-normalized
-#: coordinates, the default nearly parallel rig (epipoles ~1.6e4 px away, Jacobian
-#: condition ~4e6) stopped 0.17 apart in F, which made the Monte Carlo spread of F
-#: several times its predicted covariance (issue 10).
-SAME_MINIMUM_F, SAME_MINIMUM_COST = 1e-3, 1e-7
+#: 1e-9 of itself), and costs (px^2) that no statistic can tell apart: they differ by less
+#: than 1e-3 of one noise variance, against the cost's own sampling spread of
+#: sqrt(2 * (80 - 7)) ~ 12 variances for the 80 pooled matches.  Where in that flat valley
+#: the solver stops depends on the BLAS kernel's rounding (~1e-5 variances apart between
+#: OpenBLAS kernels), so no tighter bound is a property of the problem.  Before the
+#: refinement worked in Hartley-normalized coordinates, the default nearly parallel rig
+#: (epipoles ~1.6e4 px away, Jacobian condition ~4e6) stopped 0.17 apart in F, which made the
+#: Monte Carlo spread of F several times its predicted covariance (issue 10).
+SAME_MINIMUM_F, SAME_MINIMUM_CHI2 = 1e-3, 1e-3
 
 
 def test_refinement_converges_from_any_start():
-    scene = make_scene(positions=2, points=40, noise_px=0.1, seed=5, noise_seed=200)
+    noise_px = 0.1
+    scene = make_scene(positions=2, points=40, noise_px=noise_px, seed=5, noise_seed=200)
     x0, x1 = _pooled(scene, scene.pixels)
     exact = fm.refine_fundamental(fm.eight_point(*_pooled(scene, scene.pixels_true)),
                                   *_pooled(scene, scene.pixels_true)).F
@@ -134,7 +139,7 @@ def test_refinement_converges_from_any_start():
     aligned = from_truth.F * np.sign(np.sum(from_truth.F * from_linear.F))
     assert np.linalg.norm(aligned - from_linear.F) < SAME_MINIMUM_F
     costs = [np.sum(fm.sampson_distance(e.F, x0, x1)**2) for e in (from_truth, from_linear)]
-    assert abs(costs[0] - costs[1]) < SAME_MINIMUM_COST * costs[1], costs
+    assert abs(costs[0] - costs[1]) < SAME_MINIMUM_CHI2 * noise_px**2, costs
 
 
 @pytest.mark.parametrize("kind", ["virtual", "real", "canonical"])
