@@ -35,7 +35,7 @@ from rigcal.calib.camera import CameraRig, default_provenance, write_rig
 from rigcal.calib.models import models
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
                                  SingleOptions, calibrate_single)
-from rigcal.cli import Command
+from rigcal.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 
@@ -49,13 +49,12 @@ MM_PER_M = 1000.0
 
 def read_grey_image(path: Path, *, width: int, height: int) -> np.ndarray:
     """(height, width) uint8: a raw 8-bit file of width*height bytes (CamCal §4.2), or any
-    image format OpenCV reads (by suffix), converted to grey."""
+    image format OpenCV reads (by suffix), converted to grey by targets.images.read_image.
+    InputError naming the file (or -x/-y for a raw image's impossible size)."""
+    from rigcal.targets.images import MIN_IMAGE_SIDE, check_image_size, read_image
     if path.suffix.lower() in IMAGE_SUFFIXES:
-        import cv2
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise InputError("cannot read the image", source=str(path))
-        return image
+        return read_image(path, grey=True)
+    check_image_size(width, height, source="-x/-y", minimum=MIN_IMAGE_SIDE)
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -422,5 +421,5 @@ COMMANDS = (
     Command("calibrate", "calibrate one camera from a folder of views (rigcal detections or "
             "mrcal corners.vnl); writes the native file and a mrcal .cameramodel",
             "rigcal calibrate detections/cam0 --target chessboard_9x6 --model opencv5 --out out",
-            _add_calibrate_arguments, _run_calibrate),
+            _add_calibrate_arguments, _run_calibrate, outputs=(Output("out", "--out"),)),
 )

@@ -10,10 +10,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rigcal.cli import Command
+from rigcal.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
 from rigcal.targets import detections as det
+from rigcal.targets.images import read_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 EXIT_NOTHING_FOUND = 2
@@ -96,9 +97,10 @@ def detect_one(image_path: Path, spec, out_dir: Path, *, debug_images: bool,
         points = det.read_detections(out).points
         pt_note = _write_camcal_pt(out, spec, points) if camcal_pt else ""
         return ImageOutcome(image_path, "cached", len(points), f"up to date{pt_note}")
-    image = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        return ImageOutcome(image_path, "unreadable", 0, "not an image OpenCV can read")
+    try:
+        image = read_image(image_path, grey=False)
+    except InputError as exc:   # one bad image does not stop the others
+        return ImageOutcome(image_path, "unreadable", 0, exc.message)
     points = entry.detect(image, spec)
     h, w = image.shape[:2]
     det.write_detections(out, det.Detections(str(image_path), sha, (w, h), target, info, points))
@@ -168,5 +170,5 @@ def _run(args: argparse.Namespace) -> int:
 COMMANDS = (
     Command("detect", "detect target points in images; one detection file per image (cached)",
             "rigcal detect images/cam0 --target aprilgrid_6x6 -o session/detections --jobs 2",
-            _add_arguments, _run),
+            _add_arguments, _run, outputs=(Output("output", "-o/--output"),)),
 )
