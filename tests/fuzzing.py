@@ -77,25 +77,28 @@ def _parent(tree: Any, path: Path_) -> Any:
     return tree
 
 
+def _copy(tree: Any) -> Any:
+    return json.loads(json.dumps(tree))   # a deep copy that keeps only JSON types
+
+
 @st.composite
-def tree_fault(draw, tree: Any) -> Any:
+def tree_fault(draw, tree: Any, paths: list[Path_] | None = None) -> Any:
     """A deep copy of `tree` with one structural fault: a value replaced by a poison value,
-    a key deleted, an unknown key added, a list element repeated or removed."""
-    tree = json.loads(json.dumps(tree))   # deep copy that keeps only JSON types
-    path = draw(st.sampled_from(tree_paths(tree)))
+    a key deleted, an unknown key added, a list element repeated or removed.  `paths`:
+    tree_paths(tree), when the caller has it already."""
+    path = draw(st.sampled_from(paths if paths is not None else tree_paths(tree)))
     if not path:
         return draw(st.sampled_from(POISON_VALUES))
+    tree = _copy(tree)
     parent, key = _parent(tree, path), path[-1]
     kind = draw(st.sampled_from(("replace", "replace", "replace", "delete", "extra",
                                  "repeat")))
-    if kind == "replace":
-        parent[key] = draw(st.sampled_from(POISON_VALUES))
-    elif kind == "delete":
+    if kind == "delete":
         del parent[key]
     elif kind == "extra" and isinstance(parent, dict):
         parent["unexpected_field"] = draw(st.sampled_from(POISON_VALUES))
     elif kind == "repeat" and isinstance(parent, list):
-        parent.insert(key, json.loads(json.dumps(parent[key])))
+        parent.insert(key, _copy(parent[key]))
     else:
         parent[key] = draw(st.sampled_from(POISON_VALUES))
     return tree
@@ -111,14 +114,20 @@ def _dump_yaml(tree: Any) -> bytes:
 
 def structured(parse: Callable[[bytes], Any], dump: Callable[[Any], bytes]):
     """Strategy factory: data -> mutants of `data` made by 1-3 tree faults, each mutant
-    serialized with `dump`."""
+    serialized with `dump` (`data` is parsed once, not per example)."""
 
-    @st.composite
-    def mutants(draw, data: bytes) -> bytes:
-        tree = parse(data)
-        for _ in range(draw(st.integers(1, 3))):
-            tree = draw(tree_fault(tree))
-        return dump(tree)
+    def mutants(data: bytes) -> st.SearchStrategy[bytes]:
+        original = parse(data)
+        paths = tree_paths(original)
+
+        @st.composite
+        def draw_mutant(draw) -> bytes:
+            tree = draw(tree_fault(original, paths))
+            for _ in range(draw(st.integers(0, 2))):
+                tree = draw(tree_fault(tree))
+            return dump(tree)
+
+        return draw_mutant()
 
     return mutants
 

@@ -160,14 +160,16 @@ def corpus() -> Corpus:
                  ["rig", session, "--method", "INITIAL", "-o", results]):
         assert main([str(a) for a in argv]) == 0, argv
     _write_detections(session, root / "detections")
-    _write_corners(root / "corners.vnl")
-    _write_matches(session, root / "matches.vnl")
-    kalibr = root / "aprilgrid.yaml"
+    for folder in ("corners", "matches", "kalibr", "image"):
+        (root / folder).mkdir()
+    _write_corners(root / "corners" / "corners.vnl")
+    _write_matches(session, root / "matches" / "matches.vnl")
+    kalibr = root / "kalibr" / "aprilgrid.yaml"
     kalibr.write_text("target_type: 'aprilgrid'\ntagCols: 6\ntagRows: 6\ntagSize: 0.088\n"
                       "tagSpacing: 0.3\n")
-    _write_chessboard_png(root / "board.png")
-    yield Corpus(root, session, results, root / "detections", root / "corners.vnl",
-                 root / "matches.vnl", kalibr, root / "board.png")
+    _write_chessboard_png(root / "image" / "board.png")
+    yield Corpus(root, session, results, root / "detections", root / "corners" / "corners.vnl",
+                 root / "matches" / "matches.vnl", kalibr, root / "image" / "board.png")
     shutil.rmtree(root, ignore_errors=True)
 
 
@@ -233,7 +235,7 @@ FORMATS = [
     Format("calibration", lambda c: c.results / "calibration-INITIAL.json", json_faults,
            _reader_calibration,
            lambda path, work, out: ["reconstruct", work / "results" / "rig.json", "--points",
-                                    work / "matches.vnl", "--calibration", path, "-o", out]),
+                                    work / "matches" / "matches.vnl", "--calibration", path, "-o", out]),
     Format("detections", lambda c: c.detections / "cam0" / "pos001.json", json_faults,
            _reader_detections,
            lambda path, work, out: ["rig", "--detections", work / "detections" / "cam0",
@@ -261,12 +263,14 @@ FORMATS = [
 BY_NAME = {f.name: f for f in FORMATS}
 
 
-def _mutant_file(corpus: Corpus, fmt: Format, data: bytes, work: Path) -> Path:
-    """A copy of the corpus in `work` with fmt's file replaced by `data`; its path."""
-    if work.exists():
-        shutil.rmtree(work)
-    shutil.copytree(corpus.root, work, symlinks=True)
-    path = work / fmt.valid(corpus).relative_to(corpus.root)
+def _mutant_file(corpus: Corpus, fmt: Format, data: bytes, work: Path, *,
+                 whole: bool) -> Path:
+    """fmt's file replaced by `data` in a copy in `work` of the whole corpus (`whole`, for
+    a command) or of the file's folder only (for its reader); the mutant's path."""
+    valid = fmt.valid(corpus)
+    source = corpus.root if whole else valid.parent
+    shutil.copytree(source, work, symlinks=True)
+    path = work / valid.relative_to(source)
     path.write_bytes(data)
     return path
 
@@ -293,7 +297,7 @@ def test_reader_refuses_damage_with_input_error(corpus, name):
     @given(data=mutants_of(valid.read_bytes(), fmt.mutants))
     def check(data):
         with tempfile.TemporaryDirectory() as tmp:
-            path = _mutant_file(corpus, fmt, data, Path(tmp) / "work")
+            path = _mutant_file(corpus, fmt, data, Path(tmp) / "work", whole=False)
             with _no_hang(name):
                 try:
                     fmt.read(path, corpus)
@@ -313,7 +317,7 @@ def test_command_exits_0_or_2_naming_the_file(corpus, name, capsys):
     def check(data):
         with tempfile.TemporaryDirectory() as tmp:
             work, out = Path(tmp) / "work", Path(tmp) / "out"
-            path = _mutant_file(corpus, fmt, data, work)
+            path = _mutant_file(corpus, fmt, data, work, whole=True)
             argv = fmt.command(path, work, out)
             with _no_hang(name):
                 code, err = _run(argv, capsys)
