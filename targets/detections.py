@@ -31,11 +31,14 @@ from typing import Any, Callable
 import numpy as np
 
 from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import atomic_write_json
+from rigcal.fileio import atomic_write_json, parse_json, read_text
+from rigcal.targets.images import check_image_size
 
 FORMAT_NAME = "rigcal-detections"
 FORMAT_VERSION = 1
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
+#: Point ids are spec point ids (int32 in the native code): 0 <= id < 2**31.
+MAX_POINT_ID = 2 ** 31
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,47 +230,106 @@ class _Reader:
             self.fail("missing", field)
         value = obj[key]
         if kind is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
-                    value):
-                self.fail(f"must be a finite number, got {value!r}", field)
-            return float(value)
+            number = _finite_number(value)
+            if number is None:
+                self.fail(f"must be a finite number, got {_shown(value)}", field)
+            return number
         if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
-            self.fail(f"must be an integer, got {value!r}", field)
+            self.fail(f"must be an integer, got {_shown(value)}", field)
         if kind is not int and not isinstance(value, kind):
             self.fail(f"must be {kind.__name__}, got {type(value).__name__}", field)
         return value
 
+    def numbers(self, value: Any, shape: tuple[int, ...], field: str) -> np.ndarray:
+        """`value`, nested JSON lists of finite numbers of `shape`, as a float array
+        (checked element by element: numpy would take true as 1 and refuse ragged rows
+        with a ValueError)."""
+        def valid(v, dims) -> bool:
+            if not dims:
+                return _finite_number(v) is not None
+            return isinstance(v, list) and len(v) == dims[0] and all(valid(x, dims[1:])
+                                                                     for x in v)
+        if not valid(value, shape):
+            self.fail(f"must be finite numbers of shape {shape}, got {_shown(value)}", field)
+        return np.array(value, float)
+
+
+def _finite_number(value: Any) -> float | None:
+    """`value` as a float if it is a finite JSON number (not a bool), else None."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:       # a JSON integer beyond the float range
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _shown(value: Any, limit: int = 60) -> str:
+    """repr(value), cut to `limit` characters (a damaged file may hold a huge value)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _read_covariance(r: _Reader, value: Any, field: str) -> np.ndarray:
+    """A 2x2 point covariance (px^2): symmetric positive semi-definite."""
+    c = r.numbers(value, (2, 2), field)
+    scale = max(abs(c).max(), 1e-300)
+    if abs(c[0, 1] - c[1, 0]) > 1e-9 * scale:
+        r.fail(f"must be symmetric, got {c.tolist()}", field)
+    if c[0, 0] < 0 or c[1, 1] < 0 or c[0, 0] * c[1, 1] - c[0, 1] ** 2 < -1e-12 * scale ** 2:
+        r.fail(f"must be positive semi-definite, got {c.tolist()}", field)
+    return c
+
+
+def _read_ellipse(r: _Reader, value: Any, field: str) -> np.ndarray:
+    """[cx, cy, a, b, angle_rad] with semi-axes a, b > 0."""
+    e = r.numbers(value, (5,), field)
+    if not (e[2] > 0 and e[3] > 0):
+        r.fail(f"semi-axes a, b must be > 0, got {e.tolist()}", field)
+    return e
+
+
+def _read_point(r: _Reader, p: Any, where: str) -> tuple[int, list[float], dict[str, Any]]:
+    """(id, [x, y], the optional fields present) of points[i]."""
+    if not isinstance(p, dict):
+        r.fail("must be an object", where)
+    point_id = r.get(p, "id", int, where)
+    if not 0 <= point_id < MAX_POINT_ID:
+        r.fail(f"must be in 0..{MAX_POINT_ID - 1}, got {_shown(point_id)}", f"{where}.id")
+    optional: dict[str, Any] = {}
+    if "refined" in p:
+        optional["refined"] = r.get(p, "refined", bool, where)
+    if "ellipse" in p:
+        optional["ellipse"] = _read_ellipse(r, p["ellipse"], f"{where}.ellipse")
+    if "covariance" in p:
+        optional["covariance"] = _read_covariance(r, p["covariance"], f"{where}.covariance")
+    return point_id, [r.get(p, "x", float, where), r.get(p, "y", float, where)], optional
+
 
 def _read_points(r: _Reader, raw: list) -> PointSet:
-    ids, pixels, refined, ellipses, covariances = [], [], [], [], []
+    ids, pixels, optional = [], [], []
     for i, p in enumerate(raw):
-        where = f"points[{i}]"
-        if not isinstance(p, dict):
-            r.fail("must be an object", where)
-        ids.append(r.get(p, "id", int, where))
-        pixels.append([r.get(p, "x", float, where), r.get(p, "y", float, where)])
-        refined.append(p.get("refined"))
-        ellipses.append(p.get("ellipse"))
-        covariances.append(p.get("covariance"))
+        point_id, pixel, extra = _read_point(r, p, f"points[{i}]")
+        ids.append(point_id)
+        pixels.append(pixel)
+        optional.append(extra)
     if len(set(ids)) != len(ids):
         r.fail("duplicate point ids", "points")
 
-    def optional(values, shape, name):
-        if all(v is None for v in values):
+    def column(name: str, empty_shape: tuple[int, ...], dtype):
+        """The optional field `name` of every point (M, ...), None when no point has it."""
+        given = [name in extra for extra in optional]
+        if not any(given):
             return None
-        if any(v is None for v in values):
-            r.fail(f"'{name}' given for some points only", "points")
-        try:
-            array = np.asarray(values, float if name != "refined" else bool)
-        except (TypeError, ValueError):
-            r.fail(f"'{name}' has a bad value", "points")
-        if array.shape[1:] != shape:
-            r.fail(f"'{name}' must have shape {shape} per point", "points")
-        return array
+        if not all(given):
+            r.fail(f"'{name}' given for some points only (missing at points[{given.index(False)}])",
+                   "points")
+        return np.array([extra[name] for extra in optional], dtype).reshape((-1,) + empty_shape)
 
     return PointSet(np.asarray(ids, int).reshape(-1), np.asarray(pixels, float).reshape(-1, 2),
-                    optional(refined, (), "refined"), optional(ellipses, (5,), "ellipse"),
-                    optional(covariances, (2, 2), "covariance"))
+                    column("refined", (), bool), column("ellipse", (5,), float),
+                    column("covariance", (2, 2), float))
 
 
 def parse_detections(document: Any, *, source: str = "<detections>") -> Detections:
@@ -287,13 +349,20 @@ def parse_detections(document: Any, *, source: str = "<detections>") -> Detectio
     size = r.get(document, "image_size", list)
     if len(size) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0
                              for v in size):
-        r.fail(f"must be [width, height], positive integers, got {size!r}", "image_size")
+        r.fail(f"must be [width, height], positive integers, got {_shown(size)}", "image_size")
+    try:
+        check_image_size(*size, source=source)
+    except InputError as exc:
+        r.fail(exc.message, "image_size")
     target = r.get(document, "target", dict)
     detector = r.get(document, "detector", dict)
     points = _read_points(r, r.get(document, "points", list))
     w, h = size
-    if len(points) and not np.all((points.pixels > -1) & (points.pixels < [w, h])):
-        r.fail("a point lies outside the image", "points")
+    outside = ~np.all((points.pixels > -1) & (points.pixels < [w, h]), axis=1)
+    if outside.any():
+        i = int(np.argmax(outside))
+        r.fail(f"a point lies outside the {w}x{h} image (points[{i}] at "
+               f"{points.pixels[i].tolist()})", "points")
     return Detections(
         image, sha, (w, h),
         TargetInfo(r.get(target, "name", str, "target"), r.get(target, "kind", str, "target"),
@@ -305,14 +374,8 @@ def parse_detections(document: Any, *, source: str = "<detections>") -> Detectio
 
 
 def read_detections(path: str | Path) -> Detections:
-    """Reads one detection file; FileFormatError naming the file (and line or field)."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FileFormatError(f"cannot read detection file: {exc}", source=str(path)) from None
-    try:
-        document = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not valid JSON: {exc.msg}", source=str(path),
-                              line=exc.lineno) from None
-    return parse_detections(document, source=str(path))
+    """Reads one detection file; InputError naming the file when it cannot be read,
+    FileFormatError naming the file and the line (JSON syntax, not UTF-8) or the field."""
+    source = str(path)
+    document = parse_json(read_text(path, what="detection file"), source=source)
+    return parse_detections(document, source=source)

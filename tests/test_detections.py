@@ -46,7 +46,7 @@ BAD_FILES = [
     ("format", "other", "format"), ("version", 2, "version"), ("version", KeyError, "version"),
     ("image_sha256", "xyz", "image_sha256"), ("image_size", [64], "image_size"),
     ("image_size", [64, 0], "image_size"), ("points.0.x", "1", "points[0].x"),
-    ("points.0.y", float("nan"), "points[0].y"), ("points.1.id", 0, "points"),
+    ("points.0.y", None, "points[0].y"), ("points.1.id", 0, "points"),
     ("points.0.id", 1.5, "points[0].id"), ("points.0.x", 500.0, "points"),
     ("detector.name", KeyError, "detector.name"), ("target", [], "target"),
 ]
@@ -64,7 +64,7 @@ def test_reader_rejects_bad_files_naming_file_and_field(tmp_path, field, value, 
 
 
 def test_reader_rejects_unreadable_and_non_json(tmp_path):
-    with pytest.raises(FileFormatError, match="cannot read"):
+    with pytest.raises(InputError, match="cannot read"):
         det.read_detections(tmp_path / "missing.json")
     (tmp_path / "x.json").write_text("{\n  nope")
     with pytest.raises(FileFormatError, match=r"x.json:2: not valid JSON"):
