@@ -56,6 +56,7 @@ def test_wrong_size_finds_nothing():
 # OpenCV's stereo sample, left camera (13 images, all showing the full 9x6 board; the right
 # images are left out to keep the suite fast - right09.jpg is the one SB misses there).
 @pytest.mark.realdata
+@pytest.mark.slow
 def test_real_opencv_stereo_left_images(shared_data):
     images = sorted((shared_data / "opencv-stereo-chessboard").glob("left*.jpg"))
     found = [detect_chessboard(cv2.imread(str(p)), cols=9, rows=6) for p in images]

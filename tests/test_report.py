@@ -191,6 +191,7 @@ def euroc_observations(folder):
                        position_names=[s[-12:] for s in stems])
 
 
+@pytest.mark.slow
 def test_report_runs_end_to_end_on_real_euroc_stereo(shared_data, tmp_path):
     folder = shared_data / "euroc-cam-april-aprilgrid"
     if not folder.is_dir():

@@ -61,6 +61,7 @@ def dom(written_report) -> str:
     return run.stdout
 
 
+@pytest.mark.slow
 def test_every_figure_loads(written_report, dom):
     _, index = written_report
     images = re.findall(r"<img [^>]*>", dom)

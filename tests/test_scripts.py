@@ -86,6 +86,7 @@ def demo_session(tmp_path_factory) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_the_demo_session_runs_every_stage_and_reports(demo_session):
     for path in ("detections/cam0", "detections/cam1", "results/perview/views.json",
                  "results/SLM/rig.json", "results/evaluation.json", "export"):
@@ -100,6 +101,7 @@ def test_a_rerun_of_the_lab_session_redoes_nothing(demo_session):
     assert "0 stage(s) ran" in result.stdout
 
 
+@pytest.mark.slow
 def test_calibrate_rig_from_camera_folders(demo_session, tmp_path):
     # The session's detection files hit rigcal detect's content-hash cache: no re-detection.
     shutil.copytree(demo_session / "detections", tmp_path / "detections")

@@ -170,6 +170,7 @@ def test_fronto_parallel_planar_view_is_refused(rng):
 # ------------------------------------------------------------------- covariance --
 
 @pytest.mark.parametrize("error_space, seeds", [("pixel", 60), ("object", 50)])
+@pytest.mark.slow
 def test_covariance_is_statistically_consistent(error_space, seeds):
     """Normalized parameter errors (estimate − truth) / reported std over >= 50 seeds: their
     mean square must be 1 ± 0.2 (the issue's criterion; with 50 x 5 correlated samples the
@@ -280,6 +281,7 @@ def _radial2(result) -> dict:
     return dict(zip(("fx", "fy", "cx", "cy", "k1", "k2"), result.params[:6]))
 
 
+@pytest.mark.slow
 def test_real_boofcv_chessboard_against_reference(shared_data):
     from rigcal.targets.chessboard import detect_chessboard
     images = _sony(shared_data, "Sony_DSC-HX5V_Chess")

@@ -53,6 +53,7 @@ def result(house):
     return pipeline.stratify(house.pixels, constraints, options=OPTIONS)
 
 
+@pytest.mark.slow
 def test_projective_bundle_reaches_the_papers_reprojection(result):
     assert result.projective.refinement.rms_after_px < MAX_RMS_PX
     assert result.projective.inliers.mean() > 0.8

@@ -68,6 +68,7 @@ def _scatter(samples: np.ndarray) -> np.ndarray:
     return np.einsum("t...i,t...j->...ij", d, d) / (len(samples) - 1)
 
 
+@pytest.mark.slow
 def test_point_covariance_matches_monte_carlo(experiment):
     truth, predicted, trials = experiment
     points = np.array([t[2] for t in trials])                    # (T, N, 3)

@@ -105,6 +105,7 @@ def test_unreachable_visibility_is_reported():
         sy.make_scene(sy.resolve_spec("diskgrid_7x6"), [camera], num_positions=2, max_attempts=2)
 
 
+@pytest.mark.slow
 def test_render_command_writes_a_session(tmp_path):
     folder = tmp_path / "s"
     assert main(["render", "--preset", "personnaz", "-o", str(folder), "--positions", "2",

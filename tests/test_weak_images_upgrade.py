@@ -25,6 +25,7 @@ def folder(tmp_path_factory):
     return root, rendered.write_rig_images(root)
 
 
+@pytest.mark.slow
 def test_upgrade_from_images_recovers_k_and_shape(folder, tmp_path):
     root, truth_map = folder
     result = bench_weak.upgrade_folder(root, truth_map, tmp_path / "out")

@@ -122,6 +122,7 @@ def test_ql():
     ("translation", 3, "pure translation"),
     ("parallel_axes", 3, "parallel axes"),
 ])
+@pytest.mark.slow
 def test_degenerate_motions_refused(motion, positions, message):
     scene = make_scene(positions=positions, points=30, noise_px=0.3, seed=10, motion=motion)
     cameras, stereo = weak_rig(scene)
@@ -204,6 +205,7 @@ def test_absolute_conic_needs_non_parallel_axes():
 #: bench_weak seed 10 (0.5 px, 4 positions, 40 points) converged to a wrong rig
 #: (shape error 49 %, focal lengths ~0) from the single Theorem 3 start; from the
 #: several starts it is right (0.7 % / 1 % observed; bounds as NOISY_*).
+@pytest.mark.slow
 def test_former_wrong_solution_is_right():
     scene = make_scene(positions=4, points=40, noise_px=0.5, seed=10)
     cameras, stereo = weak_rig(scene)
