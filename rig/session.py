@@ -39,7 +39,7 @@ import contextlib
 import dataclasses
 import fcntl
 import hashlib
-import json
+import math
 import os
 import signal
 import sys
@@ -52,17 +52,27 @@ import yaml
 
 import rigcal
 from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import atomic_write_json, atomic_write_text
+from rigcal.fileio import atomic_write_json, atomic_write_text, read_json, read_yaml
 from rigcal.rig.distributed import Execution, run_tasks
 from rigcal.rig.observations import RigObservations
 
 SESSION_FORMAT, MANIFEST_FORMAT, VIEWS_FORMAT = "rigcal-session", "rigcal-stage", "rigcal-views"
+OBSERVATIONS_FORMAT = "rigcal-observations"
 FORMAT_VERSION = 1
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 SOURCES = ("auto", "detections", "observations")
 
 
 # ------------------------------------------------------------------ config --
+
+#: Most target positions a session may have (num_positions; `rigcal render --positions`):
+#: the observations are a dense (C, M, P, 2) array, and more is a typo.
+MAX_POSITIONS = 100_000
+
+#: Largest image side (px) a session camera may declare: a larger one is a typo, and the
+#: detectors and the renderer would allocate images of that size.
+MAX_IMAGE_SIDE_PX = 1 << 16
+
 
 @dataclasses.dataclass(frozen=True)
 class SessionCamera:
@@ -78,83 +88,228 @@ class SessionCamera:
 class SessionConfig:
     """session.yaml, resolved against the session folder.
 
-    folder        the session folder
-    target_file   the target spec file
-    cameras       (C,) SessionCamera
-    observations  observations.json of a synthetic session, else None
+    folder         the session folder
+    target_file    the target spec file
+    cameras        (C,) SessionCamera
+    observations   observations.json of a synthetic session, else None
+    num_positions  M, the target positions observations.json's views index (given with
+                   observations), else None
     """
 
     folder: Path
     target_file: Path
     cameras: tuple[SessionCamera, ...]
     observations: Path | None
+    num_positions: int | None = None
 
     @property
     def has_images(self) -> bool:
         return any(c.image_folder is not None for c in self.cameras)
 
 
-def _field(document: dict, name: str, source: Path, kind: type):
-    value = document.get(name)
-    if not isinstance(value, kind):
-        raise FileFormatError(f"missing or not a {kind.__name__}", source=str(source), field=name)
-    return value
+class _Fields:
+    """Typed access to a parsed session file (session.yaml, observations.json, views.json,
+    a manifest): every error is a FileFormatError naming the file and the field."""
+
+    def __init__(self, source: Path):
+        self.source = str(source)
+
+    def fail(self, field: str, message: str):
+        raise FileFormatError(message, source=self.source, field=field)
+
+    def get(self, mapping: dict, key: str, field: str, kind: type | tuple[type, ...],
+            default=...):
+        """mapping[key], which must be of `kind` (bool is not an int); `default` when it
+        is absent and a default is given."""
+        if key not in mapping:
+            if default is not ...:
+                return default
+            self.fail(field, "is missing")
+        value = mapping[key]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if (isinstance(value, bool) and bool not in kinds) or not isinstance(value, kinds):
+            names = " or ".join(_KIND_NAMES.get(k, k.__name__) for k in kinds)
+            self.fail(field, f"must be {names}, got {value!r}"[:200])
+        return value
+
+    def mapping(self, value, field: str) -> dict:
+        if not isinstance(value, dict):
+            self.fail(field, f"must be a mapping, got {type(value).__name__}")
+        return value
+
+    def header(self, document, expected_format: str) -> dict:
+        """The top-level mapping of a `expected_format` file of FORMAT_VERSION: format
+        first, then version (a file of another version is refused, not half-understood)."""
+        if not isinstance(document, dict) or document.get("format") != expected_format:
+            self.fail("format", f"must be a {expected_format!r} file")
+        version = self.get(document, "version", "version", int)
+        if version != FORMAT_VERSION:
+            self.fail("version", f"unsupported version {version} (this rigcal reads version "
+                      f"{FORMAT_VERSION})")
+        return document
+
+    def index(self, mapping: dict, key: str, field: str, count: int, what: str) -> int:
+        """An integer in [0, count): the index of one of `count` `what`s."""
+        value = self.get(mapping, key, field, int)
+        if not 0 <= value < count:
+            self.fail(field, f"{what} {value} does not exist (there are {count}: 0..{count - 1})")
+        return value
+
+    def numbers(self, value, field: str, shape: tuple[int, ...]) -> np.ndarray:
+        """`value` as a finite float array of exactly `shape`."""
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            self.fail(field, f"must be numbers of shape {shape}")
+        if array.shape != shape:
+            self.fail(field, f"must have shape {shape}, got {array.shape}")
+        if not np.all(np.isfinite(array)):
+            self.fail(field, "must be finite numbers")
+        return array
 
 
-def _image_folders(document: dict, folder: Path, count: int, source: Path) -> list[Path | None]:
-    """Per camera: image_folders[c], else the parent of the render's images pattern."""
+_KIND_NAMES = {str: "a string", int: "an integer", float: "a number", list: "a list",
+               dict: "a mapping", bool: "true/false", type(None): "null"}
+
+
+def _image_folders(fields: _Fields, document: dict, folder: Path,
+                   count: int) -> list[Path | None]:
+    """Per camera: image_folders[c], else the parent of the render's images pattern
+    (`images`, e.g. images/cam{camera}/pos{position:03d}.png), else None."""
     if "image_folders" in document:
-        folders = _field(document, "image_folders", source, list)
+        folders = fields.get(document, "image_folders", "image_folders", list)
         if len(folders) != count:
-            raise FileFormatError(f"has {len(folders)} entries for {count} cameras",
-                                  source=str(source), field="image_folders")
+            fields.fail("image_folders", f"has {len(folders)} entries for {count} cameras")
+        for c, name in enumerate(folders):
+            if not isinstance(name, str) or not name:
+                fields.fail(f"image_folders[{c}]", f"must be a folder name, got {name!r}")
         return [folder / f for f in folders]
-    pattern = document.get("images")
+    pattern = fields.get(document, "images", "images", (str, type(None)), None)
     if not pattern:
         return [None] * count
-    return [(folder / pattern.format(camera=c, position=0)).parent for c in range(count)]
+    try:
+        return [(folder / pattern.format(camera=c, position=0)).parent for c in range(count)]
+    except (KeyError, IndexError, ValueError) as exc:
+        fields.fail("images", f"must be a path pattern with {{camera}} and {{position}}, "
+                    f"got {pattern!r} ({exc})")
+
+
+def _read_camera(fields: _Fields, entry, where: str, image_folder: Path | None
+                 ) -> SessionCamera:
+    """cameras[c] of session.yaml: name (a folder name: detections/<name>/), model (a
+    registered model), image_size [w, h] px."""
+    from rigcal.calib.models import model_info
+    entry = fields.mapping(entry, where)
+    name = fields.get(entry, "name", f"{where}.name", str)
+    if not name or "/" in name or "\\" in name or name in (".", ".."):
+        fields.fail(f"{where}.name", f"must be a file name (detections/<name>/), got {name!r}")
+    model = fields.get(entry, "model", f"{where}.model", str)
+    try:
+        model_info(model)
+    except InputError as exc:
+        fields.fail(f"{where}.model", exc.message)
+    size = fields.get(entry, "image_size", f"{where}.image_size", list)
+    if not (len(size) == 2 and all(isinstance(v, int) and not isinstance(v, bool)
+                                   and 0 < v <= MAX_IMAGE_SIDE_PX for v in size)):
+        fields.fail(f"{where}.image_size", f"must be [width, height] in px (integers in "
+                    f"1..{MAX_IMAGE_SIDE_PX}), got {size!r}")
+    return SessionCamera(name, model, (size[0], size[1]), image_folder)
+
+
+def _read_cameras(fields: _Fields, document: dict, folder: Path) -> tuple[SessionCamera, ...]:
+    entries = fields.get(document, "cameras", "cameras", list)
+    if not entries:
+        fields.fail("cameras", "names no camera")
+    folders = _image_folders(fields, document, folder, len(entries))
+    cameras = tuple(_read_camera(fields, entry, f"cameras[{c}]", image_folder)
+                    for c, (entry, image_folder) in enumerate(zip(entries, folders)))
+    names = [c.name for c in cameras]
+    for c, name in enumerate(names):
+        if name in names[:c]:
+            fields.fail(f"cameras[{c}].name", f"{name!r} is also cameras[{names.index(name)}]"
+                        "'s name: camera names must differ")
+    return cameras
 
 
 def read_session(folder: str | Path) -> SessionConfig:
-    """SessionConfig of `folder`/session.yaml (errors name the file and field)."""
+    """SessionConfig of `folder`/session.yaml (errors name the file and field).
+
+    A session of another format version is refused; `observations` (a file name in the
+    folder) comes with `num_positions` >= 1, the positions its views index."""
     folder = Path(folder)
     source = folder / "session.yaml"
-    try:
-        document = yaml.safe_load(source.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(f"not a session folder (cannot read session.yaml: {exc.strerror}); "
-                         f"create one with `rigcal session init`", source=str(folder)) from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise FileFormatError(f"not valid YAML: {getattr(exc, 'problem', exc)}",
-                              source=str(source),
-                              line=None if mark is None else mark.line + 1) from None
-    if not isinstance(document, dict) or document.get("format") != SESSION_FORMAT:
-        raise FileFormatError(f"must be a {SESSION_FORMAT!r} file", source=str(source),
-                              field="format")
-    entries = _field(document, "cameras", source, list)
-    if not entries:
-        raise FileFormatError("names no camera", source=str(source), field="cameras")
-    folders = _image_folders(document, folder, len(entries), source)
-    cameras = []
-    for c, (entry, image_folder) in enumerate(zip(entries, folders)):
-        where = f"cameras[{c}]"
-        if not isinstance(entry, dict):
-            raise FileFormatError("must be a mapping", source=str(source), field=where)
-        size = entry.get("image_size")
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0
-                                                                 for v in size)):
-            raise FileFormatError(f"must be [width, height] in px, got {size!r}",
-                                  source=str(source), field=f"{where}.image_size")
-        for key in ("name", "model"):
-            if not isinstance(entry.get(key), str):
-                raise FileFormatError("missing or not a string", source=str(source),
-                                      field=f"{where}.{key}")
-        cameras.append(SessionCamera(entry["name"], entry["model"], (size[0], size[1]),
-                                     image_folder))
-    observations = document.get("observations")
-    return SessionConfig(folder, folder / _field(document, "target", source, str),
-                         tuple(cameras), folder / observations if observations else None)
+    if not source.is_file():
+        raise InputError("not a session folder (it has no session.yaml); create one with "
+                         "`rigcal session init`", source=str(folder))
+    fields = _Fields(source)
+    document = fields.header(read_yaml(source, what="session file"), SESSION_FORMAT)
+    target = fields.get(document, "target", "target", str)
+    cameras = _read_cameras(fields, document, folder)
+    observations = fields.get(document, "observations", "observations", (str, type(None)),
+                              None)
+    num_positions = fields.get(document, "num_positions", "num_positions",
+                               (int, type(None)), None)
+    if num_positions is not None and not 1 <= num_positions <= MAX_POSITIONS:
+        fields.fail("num_positions", f"must be in 1..{MAX_POSITIONS}, got {num_positions}")
+    if observations and num_positions is None:
+        fields.fail("num_positions", "is missing: it says how many target positions the "
+                    "views of `observations` index")
+    return SessionConfig(folder, folder / target, cameras,
+                         folder / observations if observations else None, num_positions)
+
+
+def read_observations(config: SessionConfig, point_ids: np.ndarray) -> np.ndarray:
+    """The pixels (C, M, P, 2) of config.observations (rigcal-observations v1, written by
+    `rigcal render`), NaN where a camera did not see a point; C cameras and M =
+    num_positions of session.yaml, P = len(point_ids), the target's ids in points() order.
+
+    Each view names a camera and a position in range, at most once, and lists point ids
+    the target has (each once) with one finite [x, y] per id; anything else is a
+    FileFormatError naming the file and the view's field."""
+    path = config.observations
+    if path is None or not path.is_file():
+        raise InputError("the session has no observations file (only rigcal render writes "
+                         "one); use --source detections", source=str(config.folder))
+    fields = _Fields(path)
+    document = fields.header(read_json(path, what="observations file"), OBSERVATIONS_FORMAT)
+    index_of = {int(i): k for k, i in enumerate(point_ids)}
+    num_cameras, num_positions = len(config.cameras), config.num_positions
+    pixels = np.full((num_cameras, num_positions, len(index_of), 2), np.nan)
+    first_view: dict[tuple[int, int], int] = {}
+    for k, view in enumerate(fields.get(document, "views", "views", list)):
+        where = f"views[{k}]"
+        view = fields.mapping(view, where)
+        camera = fields.index(view, "camera", f"{where}.camera", num_cameras, "camera")
+        position = fields.index(view, "position", f"{where}.position", num_positions,
+                                "position")
+        if (camera, position) in first_view:
+            fields.fail(where, f"camera {camera} at position {position} is also "
+                        f"views[{first_view[camera, position]}]: one view per pair")
+        first_view[camera, position] = k
+        rows = _view_rows(fields, view, where, index_of)
+        pixels[camera, position, rows] = fields.numbers(
+            fields.get(view, "pixels", f"{where}.pixels", list), f"{where}.pixels",
+            (len(rows), 2))
+    return pixels
+
+
+def _view_rows(fields: _Fields, view: dict, where: str, index_of: dict[int, int]) -> list[int]:
+    """The target rows (points() order) of a view's point_ids; each id must be one of the
+    target's, and listed once."""
+    ids = fields.get(view, "point_ids", f"{where}.point_ids", list)
+    rows = []
+    for n, point_id in enumerate(ids):
+        field = f"{where}.point_ids[{n}]"
+        if isinstance(point_id, bool) or not isinstance(point_id, int):
+            fields.fail(field, f"must be an integer point id, got {point_id!r}"[:200])
+        if point_id not in index_of:
+            fields.fail(field, f"point id {point_id} is not a point of the session's target "
+                        f"({len(index_of)} points)")
+        rows.append(index_of[point_id])
+    if len(set(rows)) != len(rows):
+        repeated = next(i for n, i in enumerate(ids) if i in ids[:n])
+        fields.fail(f"{where}.point_ids", f"lists point id {repeated} twice")
+    return rows
 
 
 def _first_image_size(folder: Path) -> tuple[int, int]:
@@ -240,12 +395,20 @@ def _manifest_path(config: SessionConfig, stage: str) -> Path:
 
 
 def _read_manifest(path: Path) -> dict | None:
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
+    """The rigcal-stage manifest at `path` (inputs and outputs {file: sha256}, options a
+    mapping, rigcal_version a string), None when there is none; FileFormatError naming
+    the file and field when it is not such a file."""
+    if not path.is_file():
         return None
-    ok = isinstance(document, dict) and document.get("format") == MANIFEST_FORMAT
-    return document if ok else None
+    fields = _Fields(path)
+    document = fields.header(read_json(path, what="stage manifest"), MANIFEST_FORMAT)
+    fields.get(document, "rigcal_version", "rigcal_version", str)
+    fields.get(document, "options", "options", dict)
+    for key in ("inputs", "outputs"):
+        for name, digest in fields.get(document, key, key, dict).items():
+            if not isinstance(digest, str):
+                fields.fail(f"{key}.{name}", f"must be a SHA-256 string, got {digest!r}"[:200])
+    return document
 
 
 def _staleness(manifest: dict | None, inputs: dict, options: dict, base: Path) -> str | None:
@@ -393,7 +556,7 @@ def _load_observations(ctx: Context) -> RigObservations:
         if config.observations is None or not config.observations.is_file():
             raise InputError("the session has no observations file (only rigcal render writes "
                              "one); use --source detections", source=str(config.folder))
-        return sources.from_session(config.folder, models=list(ctx.models))
+        return sources.from_session_config(config, models=list(ctx.models))
     folders = [detection_folder(config, c) for c in config.cameras]
     missing = [str(f) for f in folders if not any(f.glob("*.json"))]
     if missing:
@@ -601,20 +764,50 @@ class PerViewResults(NamedTuple):
 
 
 def read_views(ctx: Context) -> PerViewResults:
-    from rigcal.rig.calibrate import ViewCalibration
+    """results/perview/views.json (rigcal-views v1) of this session's observations; a
+    view names a camera and a position of them, params of the camera's model and a
+    finite pose (FileFormatError naming the file and field otherwise)."""
     path, data = _views_path(ctx.config), ctx.data()
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-        cameras = {n: c for c, n in enumerate(data.camera_names)}
-        positions = {n: j for j, n in enumerate(data.position_names)}
-        views = [ViewCalibration(cameras[v["camera"]], positions[v["position"]],
-                                 np.array(v["params"]), np.array(v["R_cam_from_target"]),
-                                 np.array(v["t_cam_from_target"]), float(v["rms_px"]))
-                 for v in document["views"]]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise FileFormatError(f"cannot read per-view results ({exc}); rerun the session",
-                              source=str(path)) from None
-    return PerViewResults(views, tuple(document.get("warnings", ())))
+    fields = _Fields(path)
+    document = fields.header(read_json(path, what="per-view results file"), VIEWS_FORMAT)
+    cameras = {n: c for c, n in enumerate(data.camera_names)}
+    positions = {n: j for j, n in enumerate(data.position_names)}
+    views = [_read_view(fields, view, f"views[{k}]", data, cameras, positions)
+             for k, view in enumerate(fields.get(document, "views", "views", list))]
+    warnings = fields.get(document, "warnings", "warnings", list, [])
+    if not all(isinstance(w, str) for w in warnings):
+        fields.fail("warnings", "must be a list of strings")
+    return PerViewResults(views, tuple(warnings))
+
+
+def _read_view(fields: _Fields, view, where: str, data: RigObservations,
+               cameras: dict[str, int], positions: dict[str, int]):
+    """One ViewCalibration of views.json: camera and position by name, params (N,) of the
+    camera's model, R (3, 3) a rotation, t (3,), rms_px >= 0."""
+    from rigcal.calib.models import model_info
+    from rigcal.calib.poses import is_rotation
+    from rigcal.rig.calibrate import ViewCalibration
+    view = fields.mapping(view, where)
+    indices = []
+    for key, by_name in (("camera", cameras), ("position", positions)):
+        name = fields.get(view, key, f"{where}.{key}", str)
+        if name not in by_name:
+            fields.fail(f"{where}.{key}", f"{name!r} is not a {key} of the session's "
+                        "observations; rerun the session")
+        indices.append(by_name[name])
+    camera, position = indices
+    params = fields.numbers(fields.get(view, "params", f"{where}.params", list),
+                            f"{where}.params", (model_info(data.models[camera]).num_params,))
+    R = fields.numbers(fields.get(view, "R_cam_from_target", f"{where}.R_cam_from_target",
+                                  list), f"{where}.R_cam_from_target", (3, 3))
+    if not is_rotation(R, tolerance=1e-6):
+        fields.fail(f"{where}.R_cam_from_target", "is not a rotation matrix")
+    t = fields.numbers(fields.get(view, "t_cam_from_target", f"{where}.t_cam_from_target",
+                                  list), f"{where}.t_cam_from_target", (3,))
+    rms = fields.get(view, "rms_px", f"{where}.rms_px", (int, float))
+    if not (math.isfinite(rms) and rms >= 0):
+        fields.fail(f"{where}.rms_px", f"must be a finite number >= 0, got {rms!r}")
+    return ViewCalibration(camera, position, params, R, t, float(rms))
 
 
 def initial_from_views(data: RigObservations, per_view: PerViewResults, options):
@@ -799,8 +992,12 @@ def stage_status(ctx: Context, stage: Stage) -> StageState:
         inputs = _hashes(stage.inputs(ctx), base)
     except InputError as exc:
         return StageState(stage.name, "to run", str(exc))
-    why = _staleness(_read_manifest(_manifest_path(ctx.config, stage.name)), inputs,
-                     stage.options(ctx), base)
+    try:
+        manifest = _read_manifest(_manifest_path(ctx.config, stage.name))
+    except InputError as exc:
+        # A manifest only vouches for finished work: a damaged one means redo the stage.
+        return StageState(stage.name, "to run", f"its manifest is unreadable ({exc})")
+    why = _staleness(manifest, inputs, stage.options(ctx), base)
     return StageState(stage.name, "to run" if why else "done", why or "up to date")
 
 

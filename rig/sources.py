@@ -15,22 +15,13 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import yaml
 
 from rigcal.calib.corners import board_points, read_mrcal_corners
-from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import read_json
+from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations
+from rigcal.rig.session import SessionConfig, read_observations, read_session
 from rigcal.targets.detections import read_detections
 from rigcal.targets.spec import load_spec, resolve_spec
-
-
-def _read_json(path: Path, expected_format: str) -> dict:
-    document = read_json(path)
-    if not isinstance(document, dict) or document.get("format") != expected_format:
-        raise FileFormatError(f"must be a {expected_format!r} file", source=str(path),
-                              field="format")
-    return document
 
 
 def _models_for(count: int, models: Sequence[str] | None, defaults: Sequence[str]) -> list[str]:
@@ -46,31 +37,26 @@ def _models_for(count: int, models: Sequence[str] | None, defaults: Sequence[str
 
 def from_session(folder: str | Path, *, models: Sequence[str] | None = None) -> RigObservations:
     """A `rigcal render` session: its target spec, cameras and observations.json."""
-    folder = Path(folder)
-    try:
-        session = yaml.safe_load((folder / "session.yaml").read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(f"not a session folder (no session.yaml: {exc.strerror})",
-                         source=str(folder)) from None
-    spec = load_spec(folder / session["target"])
-    document = _read_json(folder / session.get("observations", "observations.json"),
-                          "rigcal-observations")
-    cameras = session["cameras"]
-    num_positions = int(session["num_positions"])
-    ids = spec.point_ids()
-    index_of = {int(i): k for k, i in enumerate(ids)}
-    pixels = np.full((len(cameras), num_positions, len(ids), 2), np.nan)
-    for view in document["views"]:
-        rows = [index_of[int(i)] for i in view["point_ids"]]
-        pixels[view["camera"], view["position"], rows] = np.asarray(view["pixels"]).reshape(-1, 2)
+    return from_session_config(read_session(folder), models=models)
+
+
+def from_session_config(config: SessionConfig, *,
+                        models: Sequence[str] | None = None) -> RigObservations:
+    """The observations of a session already read (rig.session.read_session): its target
+    spec and observations.json (rig.session.read_observations checks every view)."""
+    if config.observations is None:
+        raise InputError("the session has no observations file (only `rigcal render` writes "
+                         "one); a session of images is calibrated by `rigcal session run`",
+                         source=str(config.folder / "session.yaml"))
+    spec = load_spec(config.target_file)
+    pixels = read_observations(config, spec.point_ids())
+    cameras = config.cameras
     return RigObservations(spec.points(), pixels,
-                           tuple(_models_for(len(cameras), models,
-                                             [c["model"] for c in cameras])),
-                           tuple(tuple(c["image_size"]) for c in cameras),
-                           tuple(c["name"] for c in cameras),
+                           tuple(_models_for(len(cameras), models, [c.model for c in cameras])),
+                           tuple(c.image_size for c in cameras), tuple(c.name for c in cameras),
                            # observations.json holds images of the disk centres, not
                            # ellipse centres: there is no bias to remove (circles=None).
-                           tuple(f"pos{j:03d}" for j in range(num_positions)))
+                           tuple(f"pos{j:03d}" for j in range(config.num_positions)))
 
 
 def _stem(image: str) -> str:

@@ -174,6 +174,7 @@ def _run_and_kill(folder: Path, *, after_manifest: str, sig: int) -> int:
 @pytest.mark.parametrize("sig, after", [(signal.SIGKILL, "perview"),
                                         (signal.SIGINT, "INITIAL"),
                                         (signal.SIGTERM, "LM")])
+@pytest.mark.slow
 def test_killed_and_rerun_gives_the_uninterrupted_result(observations_session,
                                                          finished_session, tmp_path, sig,
                                                          after):
@@ -223,6 +224,7 @@ def test_a_second_concurrent_run_is_refused(finished_session, tmp_path):
 
 # ---------------------------------------------------- sessions with images --
 
+@pytest.mark.slow
 def test_a_corrupt_image_is_reported_and_every_valid_view_is_used(image_session, tmp_path):
     folder = _copy(image_session, tmp_path)
     (folder / "images/cam1/pos001.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
@@ -282,19 +284,22 @@ def _session_yaml(folder: Path, text: str) -> Path:
 
 
 GOOD_CAMERA = "cameras: [{name: cam0, model: pinhole, image_size: [640, 480]}]\n"
+HEADER = "format: rigcal-session\nversion: 1\n"
 BAD_SESSIONS = [
     (None, InputError, "not a session folder"),
     ("cameras: [unclosed\n", FileFormatError, r"session.yaml:\d+: not valid YAML"),
     ("format: something-else\n", FileFormatError, "field 'format'"),
-    ("format: rigcal-session\ntarget: t.yaml\ncameras: []\n", FileFormatError,
-     "field 'cameras'"),
-    ("format: rigcal-session\ntarget: t.yaml\ncameras: [{name: c, model: pinhole}]\n",
+    ("format: rigcal-session\ntarget: t.yaml\n" + GOOD_CAMERA, FileFormatError,
+     "field 'version'"),
+    ("format: rigcal-session\nversion: 42\ntarget: t.yaml\n" + GOOD_CAMERA, FileFormatError,
+     "field 'version': unsupported version 42"),
+    (HEADER + "target: t.yaml\ncameras: []\n", FileFormatError, "field 'cameras'"),
+    (HEADER + "target: t.yaml\ncameras: [{name: c, model: pinhole}]\n",
      FileFormatError, r"field 'cameras\[0\].image_size'"),
-    ("format: rigcal-session\ntarget: t.yaml\n"
-     "cameras: [{name: c, image_size: [640, 480]}]\n", FileFormatError,
-     r"field 'cameras\[0\].model'"),
-    ("format: rigcal-session\n" + GOOD_CAMERA, FileFormatError, "field 'target'"),
-    ("format: rigcal-session\ntarget: t.yaml\nimage_folders: [a, b]\n" + GOOD_CAMERA,
+    (HEADER + "target: t.yaml\ncameras: [{name: c, image_size: [640, 480]}]\n",
+     FileFormatError, r"field 'cameras\[0\].model'"),
+    (HEADER + GOOD_CAMERA, FileFormatError, "field 'target'"),
+    (HEADER + "target: t.yaml\nimage_folders: [a, b]\n" + GOOD_CAMERA,
      FileFormatError, "field 'image_folders'"),
 ]
 
