@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -33,13 +32,16 @@ import numpy as np
 
 import rigcal
 from rigcal.calib import poses
-from rigcal.calib.models import model_info, project
+from rigcal.calib.models import model_info, param_problems, project
 from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import atomic_write_json
+from rigcal.fileio import atomic_write_json, parse_json, read_text
+from rigcal.targets.images import check_image_size
 
 RIG_FORMAT = "rigcal-rig"
 RIG_VERSION = 1
 _ROTATION_TOLERANCE = 1e-6  # max |R^T R - I| accepted in a file (files keep ~1e-15)
+#: Largest |t| component (m) of a camera in its rig: 1000 km is no rig, a damaged file.
+MAX_TRANSLATION_M = 1e6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,8 +72,13 @@ class Camera:
         if width <= 0 or height <= 0:
             raise InputError(f"must be positive (width, height), got {self.image_size}",
                              source="image_size")
+        check_image_size(width, height, source="image_size")
+        problems = param_problems(self.model, params, (width, height))
+        if problems:
+            name, problem = problems[0]
+            raise InputError(f"camera {self.name!r}: {problem}", source="params", field=name)
         R, t = (np.asarray(v, dtype=np.float64) for v in self.cam_from_rig)
-        if R.shape != (3, 3) or t.shape != (3,) or not np.all(np.isfinite(t)) \
+        if R.shape != (3, 3) or t.shape != (3,) or not np.all(np.abs(t) <= MAX_TRANSLATION_M) \
                 or not poses.is_rotation(R, tolerance=_ROTATION_TOLERANCE):
             raise InputError("must be a rotation matrix R (3, 3) and a translation t (3,)",
                              source="cam_from_rig")
@@ -169,15 +176,24 @@ class _Fields:
         return value
 
     def numbers(self, value: Any, field: str, shape: tuple[int, ...]) -> np.ndarray:
+        if not _only_numbers(value):      # numpy would read true as 1
+            self.fail(field, f"must be numbers of shape {shape}")
         try:
             array = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):   # ragged lists, huge JSON integers
             self.fail(field, f"must be numbers of shape {shape}")
         if array.shape != shape:
             self.fail(field, f"must have shape {shape}, got {array.shape}")
         if not np.all(np.isfinite(array)):
             self.fail(field, "must be finite numbers")
         return array
+
+
+def _only_numbers(value: Any) -> bool:
+    """True when `value` is a JSON number or nested lists of them (no bools, strings...)."""
+    if isinstance(value, list):
+        return all(_only_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _kind_name(kind) -> str:
@@ -198,16 +214,27 @@ def _read_camera(fields: _Fields, document: Any, field: str) -> Camera:
                           f"{field}.image_size", (2,))
     if np.any(size <= 0) or np.any(size != np.round(size)):
         fields.fail(f"{field}.image_size", f"must be two positive integers, got {size.tolist()}")
+    try:
+        check_image_size(*(int(v) for v in size), source=fields.path)
+    except InputError as exc:
+        fields.fail(f"{field}.image_size", exc.message)
     params = fields.get(document, "params", f"{field}.params", dict)
     if list(params) != list(info.param_names):
         fields.fail(f"{field}.params", f"model {model!r} has parameters "
                     f"{' '.join(info.param_names)} (in that order), got {' '.join(params)}")
     values = fields.numbers(list(params.values()), f"{field}.params", (info.num_params,))
+    problems = param_problems(model, values, tuple(size))
+    if problems:
+        param, problem = problems[0]
+        fields.fail(f"{field}.params.{param}", problem)
     pose = fields.get(document, "cam_from_rig", f"{field}.cam_from_rig", dict)
     R = fields.numbers(fields.get(pose, "R", f"{field}.cam_from_rig.R", list),
                        f"{field}.cam_from_rig.R", (3, 3))
     t = fields.numbers(fields.get(pose, "t", f"{field}.cam_from_rig.t", list),
                        f"{field}.cam_from_rig.t", (3,))
+    if np.any(np.abs(t) > MAX_TRANSLATION_M):
+        fields.fail(f"{field}.cam_from_rig.t", f"must be within {MAX_TRANSLATION_M:g} m, got "
+                    f"{t.tolist()}")
     if not poses.is_rotation(R, tolerance=_ROTATION_TOLERANCE):
         fields.fail(f"{field}.cam_from_rig.R", "is not a rotation matrix (orthonormal, det +1)")
     return Camera(name, model, values, (int(size[0]), int(size[1])), poses.Pose(R, t))
@@ -217,16 +244,7 @@ def read_rig(path: str | os.PathLike) -> CameraRig:
     """Reads a rigcal-rig file.  Raises FileFormatError naming the file and field
     (or line, for JSON syntax) on any problem, InputError if it cannot be opened."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the rig file: {exc.strerror or exc}",
-                         source=str(path)) from None
-    try:
-        document = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not valid JSON: {exc.msg} (column {exc.colno})",
-                              source=str(path), line=exc.lineno) from None
+    document = parse_json(read_text(path, what="rig file"), source=str(path))
     fields = _Fields(path)
     if not isinstance(document, dict):
         fields.fail("format", "the file must hold a JSON object")

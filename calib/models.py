@@ -51,6 +51,73 @@ class ModelInfo:
     def num_params(self) -> int:
         return len(self.param_names)
 
+    @property
+    def param_groups(self) -> tuple["ParamGroup", ...]:
+        """The parameters by kind, from the registry's layout: fx, fy (FOCAL), cx, cy and
+        the distortion centre xc, yc when the model has one (CENTRE), the skew s when it
+        has one (SKEW), every other parameter (DISTORTION)."""
+        names = self.param_names
+        centre = names[2:4] + (("xc", "yc") if self.has_distortion_centre else ())
+        skew = ("s",) if self.has_skew else ()
+        grouped = set(names[:2] + centre + skew)
+        groups = (ParamGroup(FOCAL, names[:2]), ParamGroup(CENTRE, centre),
+                  ParamGroup(SKEW, skew),
+                  ParamGroup(DISTORTION, tuple(n for n in names if n not in grouped)))
+        return tuple(g for g in groups if g.names)
+
+
+FOCAL, CENTRE, SKEW, DISTORTION = "focal length", "centre", "skew", "distortion"
+#: A focal length beyond this many image widths (a 0.06 degree field of view) is a
+#: damaged file, not a lens.
+MAX_FOCAL_PER_SIDE = 1000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamGroup:
+    """Parameters of one kind (FOCAL, CENTRE, SKEW or DISTORTION) of a model, by name."""
+
+    kind: str
+    names: tuple[str, ...]
+
+
+def param_problems(model: str | Model, params, image_size=None) -> list[tuple[str, str]]:
+    """(parameter name, what is wrong) for every parameter outside its group's valid range;
+    [] for a usable camera.
+
+    params (N,) in registry order; image_size (width, height) px or None (then only the
+    checks that need no image: finite numbers, positive focal lengths).  Focal lengths
+    must be > 0 (and at most MAX_FOCAL_PER_SIDE image sides), a centre (principal point,
+    distortion centre) within one image size of the image, every parameter finite.
+    """
+    info = model_info(model)
+    values = dict(zip(info.param_names, np.asarray(params, dtype=np.float64).reshape(-1)))
+    side = None if image_size is None else float(max(image_size))
+    problems = []
+    for group in info.param_groups:
+        for axis, name in enumerate(group.names):
+            problem = _group_problem(group.kind, values[name], axis % 2, image_size, side)
+            if problem:
+                problems.append((name, problem))
+    return problems
+
+
+def _group_problem(kind: str, value: float, axis: int, image_size, side) -> str:
+    """What is wrong with `value`, a parameter of group `kind` (axis 0: x, 1: y), or ""."""
+    if not np.isfinite(value):
+        return f"must be a finite number, got {value}"
+    if kind == FOCAL:
+        if not value > 0:
+            return f"a focal length must be > 0 px, got {value:g}"
+        if side is not None and value > MAX_FOCAL_PER_SIDE * side:
+            return (f"a focal length of {value:g} px is over {MAX_FOCAL_PER_SIDE:g} times the "
+                    f"image size ({side:g} px)")
+    if kind == CENTRE and image_size is not None:
+        extent = float(image_size[axis])
+        if not -extent <= value <= 2 * extent:
+            return (f"{value:g} px is more than an image size ({extent:g} px) outside the "
+                    "image")
+    return ""
+
 
 def _load_registry() -> dict[str, ModelInfo]:
     registry = {}

@@ -16,7 +16,6 @@ import os
 import struct
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from rigcal.errors import InputError
@@ -55,6 +54,7 @@ def read_image(path: str | os.PathLike, *, grey: bool = True) -> np.ndarray:
     InputError naming the file when it cannot be read, is no image OpenCV decodes, its size
     is outside check_image_size's limits, or its pixels are not 8- or 16-bit unsigned.
     """
+    import cv2  # here, not at the top: rig-file readers use the size limits without cv2
     source = str(path)
     try:
         data = Path(path).read_bytes()
@@ -84,7 +84,7 @@ def _supported_pixels(image: np.ndarray, source: str) -> np.ndarray:
         depth = _DEPTH_NAMES.get(image.dtype, str(image.dtype))
         raise InputError(f"has {depth} pixels: rigcal reads 8- and 16-bit images", source=source)
     if image.ndim == 3 and image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+        return np.ascontiguousarray(image[..., :3])      # BGRA -> BGR
     if image.ndim == 3 and image.shape[2] == 2:    # grey + alpha
         return np.ascontiguousarray(image[..., 0])
     if image.ndim == 3 and image.shape[2] == 1:

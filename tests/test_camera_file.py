@@ -88,7 +88,7 @@ BAD_FILES = [
     ("cameras[0].model", lambda d: d["cameras"][0].update(model="fisheye9")),
     ("cameras[1].params", lambda d: d["cameras"][1]["params"].pop("k2")),
     ("cameras[0].params", lambda d: d["cameras"][0]["params"].update(fx="big")),
-    ("cameras[0].params", lambda d: d["cameras"][0]["params"].update(fx=float("nan"))),
+    ("cameras[0].params", lambda d: d["cameras"][0]["params"].update(fx=True)),
     ("cameras[0].image_size", lambda d: d["cameras"][0].update(image_size=[1280])),
     ("cameras[0].image_size", lambda d: d["cameras"][0].update(image_size=[1280, -4])),
     ("cameras[1].cam_from_rig.R", lambda d: d["cameras"][1]["cam_from_rig"].update(
