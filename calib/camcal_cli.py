@@ -251,25 +251,19 @@ def _image_size(image_path: Path, args) -> tuple[int, int]:
 
 def _views_from_detections(folder: Path, target: str):
     """(points (P, 3), pixels (V, P, 2), image_size, names, circles or None) from rigcal
-    detection files."""
+    detection files, each detected with `target` (calib.detection_views)."""
+    from rigcal.calib.detection_views import common_image_size, detection_pixels
     from rigcal.targets.detections import read_detections
     from rigcal.targets.spec import resolve_spec
     spec = resolve_spec(target)
-    index_of = {int(i): k for k, i in enumerate(spec.point_ids())}
     files = sorted(folder.glob("*.json"))
     if not files:
         raise InputError("holds no detection files (*.json)", source=str(folder))
     detections = [read_detections(f) for f in files]
-    sizes = {tuple(d.image_size) for d in detections}
-    if len(sizes) != 1:
-        raise InputError(f"detections of one camera must share one image size, got {sorted(sizes)}",
-                         source=str(folder))
-    pixels = np.full((len(files), len(index_of), 2), np.nan)
-    for j, d in enumerate(detections):
-        keep = [int(i) in index_of for i in d.points.ids]
-        rows = [index_of[int(i)] for i in d.points.ids if int(i) in index_of]
-        pixels[j, rows] = d.points.pixels[keep]
-    return spec.points(), pixels, sizes.pop(), [f.stem for f in files], spec.circles()
+    size = common_image_size(detections, source=str(folder))
+    pixels = detection_pixels(detections, spec, sources=[str(f) for f in files],
+                              given=f"--target {target!r}")
+    return spec.points(), pixels, size, [f.stem for f in files], spec.circles()
 
 
 def _views_from_corners(args):

@@ -17,10 +17,11 @@ from typing import Sequence
 import numpy as np
 
 from rigcal.calib.corners import board_points, read_mrcal_corners
+from rigcal.calib.detection_views import common_image_size, detection_pixels
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.session import SessionConfig, read_observations, read_session
-from rigcal.targets.detections import read_detections
+from rigcal.targets.detections import Detections, read_detections
 from rigcal.targets.spec import load_spec, resolve_spec
 
 
@@ -94,9 +95,9 @@ def add_position_key_argument(parser: argparse.ArgumentParser) -> None:
              "right01.png (default: the file name's stem)")
 
 
-def _detections_by_position(folder: Path, key) -> dict:
-    """Position name -> Detections of one camera's folder; every image must have a key,
-    and a different one."""
+def _detections_by_position(folder: Path, key) -> dict[str, tuple[Path, Detections]]:
+    """Position name -> (file, Detections) of one camera's folder; every image must have a
+    key, and a different one."""
     files = sorted(folder.glob("*.json"))
     if not files:
         raise InputError("holds no detection files (*.json)", source=str(folder))
@@ -109,37 +110,35 @@ def _detections_by_position(folder: Path, key) -> dict:
                              "position key (--position-key)", source=str(path))
         if position in by_position:
             raise InputError(f"image {Path(detections.image).name!r} has position "
-                             f"{position!r}, as {Path(by_position[position].image).name!r} "
+                             f"{position!r}, as {Path(by_position[position][1].image).name!r} "
                              "does: the position key must tell a camera's images apart",
                              source=str(path))
-        by_position[position] = detections
+        by_position[position] = (path, detections)
     return by_position
 
 
 def from_detections(folders: Sequence[str | Path], *, target: str | Path,
                     models: Sequence[str], position_key: str | None = None) -> RigObservations:
     """One folder of rigcal-detections files per camera; positions matched across cameras
-    by image stem, or by position_key (see position_key_function)."""
+    by image stem, or by position_key (see position_key_function).  Every file must have
+    been detected with `target` (calib.detection_views)."""
     spec = resolve_spec(target)
-    ids = spec.point_ids()
-    index_of = {int(i): k for k, i in enumerate(ids)}
     key = position_key_function(position_key)
     per_camera = [_detections_by_position(Path(folder), key) for folder in folders]
-    sizes = [next(iter(detections.values())).image_size for detections in per_camera]
+    sizes = [common_image_size([d for _, d in found.values()], source=str(folder))
+             for folder, found in zip(folders, per_camera)]
     positions = sorted(set().union(*per_camera))
-    pixels = np.full((len(folders), len(positions), len(ids), 2), np.nan)
-    for c, detections in enumerate(per_camera):
-        for j, position in enumerate(positions):
-            if position in detections:
-                points = detections[position].points
-                rows = [index_of[int(i)] for i in points.ids if int(i) in index_of]
-                keep = [int(i) in index_of for i in points.ids]
-                pixels[c, j, rows] = points.pixels[keep]
+    pixels = np.full((len(folders), len(positions), len(spec.point_ids()), 2), np.nan)
+    for c, found in enumerate(per_camera):
+        seen = [j for j, position in enumerate(positions) if position in found]
+        files = [found[positions[j]] for j in seen]
+        pixels[c, seen] = detection_pixels([d for _, d in files], spec,
+                                           sources=[str(path) for path, _ in files],
+                                           given=f"the target spec {str(target)!r}")
     return RigObservations(spec.points(), pixels,
                            tuple(_models_for(len(folders), models, ["opencv5"] * len(folders))),
-                           tuple(tuple(s) for s in sizes),
-                           tuple(Path(f).name for f in folders), tuple(positions),
-                           spec.circles())
+                           tuple(sizes), tuple(Path(f).name for f in folders),
+                           tuple(positions), spec.circles())
 
 
 def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float,
