@@ -206,7 +206,23 @@ def _add_camcal_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default 40)")
 
 
+def _check_camcal_outputs(args: argparse.Namespace) -> None:
+    """The files `rigcal camcal` may write, checked before any work (rigcal.fileio): the
+    camera file, its .tos and sidecar; the points file, its sidecar and the edge image
+    unless the points file is the user's own (no sidecar: never rewritten)."""
+    from rigcal.fileio import check_output_file
+    camera = str(args.r or f"{args.i}.cam")
+    outputs = [("-r", camera), ("-r", camera + ".tos"), ("-r", camera + SIDECAR_SUFFIX)]
+    points = str(args.p or f"{args.i}.pt")
+    if not (Path(points).is_file() and not Path(points + SIDECAR_SUFFIX).is_file()):
+        outputs += [("-p", points), ("-p", points + SIDECAR_SUFFIX),
+                    ("-e", str(args.e or f"{args.i}.edg"))]
+    for argument, path in outputs:
+        check_output_file(path, argument=argument)
+
+
 def _run_camcal(args: argparse.Namespace) -> int:
+    _check_camcal_outputs(args)
     image_path = Path(args.i)
     camera_path = Path(args.r or f"{args.i}.cam")
     setup_sha = _sha256(Path(args.g)) if Path(args.g).is_file() else args.g

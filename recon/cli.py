@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from rigcal.calib.camera import CameraRig
-from rigcal.cli import Command
+from rigcal.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
@@ -205,5 +205,6 @@ def _run(args: argparse.Namespace) -> int:
 
 COMMANDS = (
     Command("reconstruct", "triangulate matched points or compute dense clouds with a "
-            "calibrated rig", EXAMPLE, _add_arguments, _run),
+            "calibrated rig", EXAMPLE, _add_arguments, _run,
+            outputs=(Output("output", "-o/--output"),)),
 )

@@ -10,7 +10,7 @@ import numpy as np
 from rigcal.calib.bundle import target_warp_document, target_warp_summary
 from rigcal.calib.camera import write_rig
 from rigcal.calib.models import model_info
-from rigcal.cli import Command
+from rigcal.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_json
 from rigcal.rig import sources
@@ -146,5 +146,5 @@ def _run(args: argparse.Namespace) -> int:
 COMMANDS = (
     Command("rig", "calibrate a rig (ONE / INITIAL / LM / SLM of Personnaz & Sturm)",
             "rigcal rig /tmp/session --method SLM -o /tmp/session/results", _add_arguments,
-            _run),
+            _run, outputs=(Output("output", "-o/--output"),)),
 )

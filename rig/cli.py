@@ -27,7 +27,7 @@ from typing import Sequence
 import numpy as np
 import yaml
 
-from rigcal.cli import Command
+from rigcal.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
@@ -171,7 +171,8 @@ def write_images(scene: Scene, folder: Path, *, options, noise_seed: int, jobs: 
 def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", required=True, choices=sorted(PRESETS),
                         help="; ".join(f"{p.name}: {p.description}" for p in PRESETS.values()))
-    parser.add_argument("-o", "--output", required=True, type=Path, help="session folder")
+    parser.add_argument("-o", "--output", required=True, type=path_argument,
+                        help="session folder")
     parser.add_argument("--seed", type=int, default=0, help="truth seed (cameras, positions)")
     parser.add_argument("--noise-seed", type=int, default=1, help="image / pixel noise seed")
     parser.add_argument("--positions", type=int, default=None,
@@ -236,5 +237,5 @@ def _run_render(args: argparse.Namespace) -> int:
 COMMANDS = (
     Command("render", "write a synthetic session: rendered images + exact ground truth",
             "rigcal render --preset personnaz -o /tmp/session", _add_render_arguments,
-            _run_render),
+            _run_render, outputs=(Output("output", "-o/--output"),)),
 )

@@ -3,9 +3,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-from rigcal.cli import Command
+from rigcal.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_json, atomic_write_text
 from rigcal.rig import sources
@@ -94,12 +93,18 @@ def _source(args: argparse.Namespace) -> str:
 
 def _evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     add_input_arguments(parser)
-    parser.add_argument("-o", "--output", type=Path,
+    parser.add_argument("-o", "--output", type=path_argument,
                         help="evaluation JSON (rigcal-evaluation v1); the markdown tables go "
                         "next to it as .md (default: print the tables only)")
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
+    if args.output:  # its .md twin is an output too (rigcal.cli checks --output itself)
+        from rigcal.fileio import check_output_file
+        if args.output.suffix == ".md":
+            raise InputError("must not end in .md: the markdown tables go to OUTPUT.md",
+                             source=f"-o/--output {args.output}")
+        check_output_file(args.output.with_suffix(".md"), argument="-o/--output (.md)")
     _, evaluation = run_evaluation(args)
     tables = markdown_tables(evaluation)
     if args.output:
@@ -112,7 +117,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 
 def _report_arguments(parser: argparse.ArgumentParser) -> None:
     add_input_arguments(parser)
-    parser.add_argument("-o", "--output", type=Path, required=True,
+    parser.add_argument("-o", "--output", type=path_argument, required=True,
                         help="report folder (index.html, figures, evaluation.json); "
                         "replaced atomically")
 
@@ -132,7 +137,9 @@ COMMANDS = (
     Command("evaluate", "held-out reconstruction accuracy of ONE / INITIAL / LM / SLM "
             "(Personnaz & Sturm §4.2)",
             "rigcal evaluate /tmp/session --held-out-fraction 0.5 -o /tmp/session/evaluation.json",
-            _evaluate_arguments, _run_evaluate),
+            _evaluate_arguments, _run_evaluate,
+            outputs=(Output("output", "-o/--output", "file"),)),
     Command("report", "static HTML report of a rig calibration and its evaluation",
-            "rigcal report /tmp/session -o /tmp/session/report", _report_arguments, _run_report),
+            "rigcal report /tmp/session -o /tmp/session/report", _report_arguments, _run_report,
+            outputs=(Output("output", "-o/--output"),)),
 )

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 
 from rigcal.calib.camera import read_rig
-from rigcal.cli import Command
+from rigcal.cli import Command, Output
 from rigcal.rig.export import EXPORTERS, export_rig
 
 
@@ -27,5 +27,5 @@ def _run(args: argparse.Namespace) -> int:
 COMMANDS = (
     Command("export", "write a rig as mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr "
             "camchain", "rigcal export results/rig.json -o results/export", _add_arguments,
-            _run),
+            _run, outputs=(Output("output", "-o/--output"),)),
 )

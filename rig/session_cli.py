@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from rigcal.cli import Command
+from rigcal.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
 from rigcal.rig import session as ses
@@ -18,7 +18,8 @@ EXIT_NO_CAMERA = 3
 
 
 def _add_init(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("session", type=Path, help="session folder to create or update")
+    parser.add_argument("session", type=path_argument,
+                        help="session folder to create or update")
     parser.add_argument("--images", type=Path, required=True,
                         help="folder with one subfolder of images per camera")
     parser.add_argument("--target", required=True,
@@ -28,7 +29,7 @@ def _add_init(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_run_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("session", type=Path, help="session folder (session.yaml)")
+    parser.add_argument("session", type=path_argument, help="session folder (session.yaml)")
     parser.add_argument("--source", choices=ses.SOURCES, default="auto",
                         help="what the calibration uses: detections from the images, or a "
                         "synthetic session's observations.json (default auto: detections "
@@ -52,7 +53,8 @@ def _add_run(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_capture(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("session", type=Path, help="session folder; frames go to images/cam<i>")
+    parser.add_argument("session", type=path_argument,
+                        help="session folder; frames go to images/cam<i>")
     parser.add_argument("--devices", default="0,1",
                         help="OpenCV VideoCapture indices, one per camera (default 0,1)")
     parser.add_argument("--frames", type=int, required=True,
@@ -178,5 +180,6 @@ def _dispatch(args: argparse.Namespace) -> int:
 
 COMMANDS = (
     Command("session", "a resumable lab session: init | status | run | capture",
-            "rigcal session run /tmp/session --jobs 2", _add_arguments, _dispatch),
+            "rigcal session run /tmp/session --jobs 2", _add_arguments, _dispatch,
+            outputs=(Output("session", "SESSION", actions=("init", "run", "capture")),)),
 )

@@ -8,20 +8,48 @@ modules pull in numpy, cv2, scipy: seconds of start-up); tests/test_cli.py
 checks the index against every module's COMMANDS, so the two cannot drift.
 Exit codes: 0 ok, 2 bad input (the message names the argument or file),
 1 internal error (a bug: the traceback is printed for the report).
+A command's output paths (Command.outputs) are checked before it runs, and an output
+folder it was given is created for it and removed again if it fails (any exit code
+but 0): a failed command leaves no partial output.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib
 import sys
 import traceback
-from typing import Callable, NamedTuple, Sequence
+from pathlib import Path
+from typing import Callable, Iterator, NamedTuple, Sequence
 
 import rigcal
 from rigcal.errors import InputError
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Output:
+    """An output path argument of a command, checked before the command runs.
+
+    dest      the attribute of the parsed arguments (None, an option not given: skipped)
+    argument  how messages name it, e.g. "-o/--output"
+    kind      "file": created or replaced (atomically) by the command;
+              "folder": written into; created before the command runs if absent, and
+              then removed again if the command fails
+    actions   for a command with actions (`target print`, `session init`): the actions
+              that write it (None: every action)
+    """
+
+    dest: str
+    argument: str
+    kind: str = "folder"
+    actions: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        if self.kind not in ("file", "folder"):
+            raise ValueError(f"Output.kind must be 'file' or 'folder', got {self.kind!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +61,7 @@ class Command:
     example       a real command line, shown in `rigcal NAME --help`
     add_arguments fills the subcommand's argparse parser
     run           does the job from the parsed arguments; returns an exit code
+    outputs       the output path arguments (rigcal.fileio checks them before `run`)
     """
 
     name: str
@@ -40,6 +69,15 @@ class Command:
     example: str
     add_arguments: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
+    outputs: tuple[Output, ...] = ()
+
+
+def path_argument(text: str) -> Path:
+    """argparse `type` of a path argument: Path(text), refusing "" (Path("") would
+    silently be the current folder)."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    return Path(text)
 
 
 class IndexEntry(NamedTuple):
@@ -131,8 +169,53 @@ def build_parser(index: Sequence[IndexEntry],
                                formatter_class=argparse.RawDescriptionHelpFormatter)
         if command:
             command.add_arguments(child)
-            child.set_defaults(_run=command.run)
+            child.set_defaults(_run=command.run, _outputs=command.outputs)
     return parser
+
+
+class _Failed(Exception):
+    """A command returned a non-zero exit code: raised through output_folder so that it
+    removes the folders it created."""
+
+    def __init__(self, code: int):
+        super().__init__(code)
+        self.code = code
+
+
+def _given_outputs(outputs: Sequence[Output], args: argparse.Namespace) -> list[tuple[Output, str]]:
+    """(output, path) of each of `outputs` that this invocation writes."""
+    action = getattr(args, "action", None)
+    chosen = [(o, getattr(args, o.dest)) for o in outputs
+              if o.actions is None or action in o.actions]
+    return [(o, value) for o, value in chosen if value is not None]
+
+
+@contextlib.contextmanager
+def _prepared_outputs(args: argparse.Namespace) -> Iterator[None]:
+    """Checks every output path of the command before it runs (InputError naming the
+    argument), then holds its output folders (rigcal.fileio.output_folder) while it runs."""
+    from rigcal import fileio
+    given = _given_outputs(getattr(args, "_outputs", ()), args)
+    for output, path in given:  # all checked before any folder is created
+        check = fileio.check_output_file if output.kind == "file" else fileio.check_output_folder
+        check(path, argument=output.argument)
+    with contextlib.ExitStack() as stack:
+        for output, path in given:
+            if output.kind == "folder":
+                stack.enter_context(fileio.output_folder(path, argument=output.argument))
+        yield
+
+
+def _run_command(args: argparse.Namespace) -> int:
+    """The command's exit code; its output folders are removed if it is not 0."""
+    try:
+        with _prepared_outputs(args):
+            code = int(args._run(args) or EXIT_OK)
+            if code != EXIT_OK:
+                raise _Failed(code)
+    except _Failed as failed:
+        return failed.code
+    return code
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -147,7 +230,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        return int(args._run(args) or EXIT_OK)
+        return _run_command(args)
     except InputError as exc:
         print(f"rigcal {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

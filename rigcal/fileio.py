@@ -1,13 +1,20 @@
-"""Atomic file output: write to a temporary file beside the target, then rename.
+"""File input and output.
 
-An interrupted run therefore leaves either the previous file or the new one,
-never a half-written file.
+Output is atomic: write to a temporary file beside the target, then rename.  An
+interrupted run therefore leaves either the previous file or the new one, never a
+half-written file; an OSError while writing (disk full, permissions) becomes an
+InputError naming the file.  Output paths given on the command line are checked
+before any work (check_output_file, check_output_folder), and a new output folder
+is removed again when the command fails (output_folder).
+
+Input: UTF-8 text, JSON and YAML readers whose errors name the file and line.
 """
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import IO, Iterator
@@ -15,31 +22,97 @@ from typing import IO, Iterator
 from rigcal.errors import FileFormatError, InputError
 
 
-def _default_file_mode() -> int:
-    """0o666 less the process umask: what open() would give a new file (mkstemp gives 0o600)."""
+def _process_umask() -> int:
+    """The process umask (os.umask can only read it by setting it)."""
     umask = os.umask(0)
     os.umask(umask)
-    return 0o666 & ~umask
+    return umask
 
 
-_FILE_MODE = _default_file_mode()
+_UMASK = _process_umask()
+#: 0o666 less the umask: what open() would give a new file (mkstemp gives 0o600).
+_FILE_MODE = 0o666 & ~_UMASK
+
+
+#: Bytes of the target's name kept in a temporary's name: the temporary must fit in
+#: NAME_MAX (255) even when the target's own name nearly fills it.
+_TEMPORARY_NAME_BYTES = 64
+#: A longer "suffix" is no file-format suffix: the temporary goes without it.
+_TEMPORARY_SUFFIX_BYTES = 32
+
+
+def _shortened(name: str, size: int) -> str:
+    """`name` cut to at most `size` bytes in the file system's encoding."""
+    return os.fsdecode(os.fsencode(name)[:size])
+
+
+def _temporary_affixes(target: Path, suffix: str) -> tuple[str, str]:
+    """(prefix, suffix) of a temporary beside `target`: ".<start of its stem>." and
+    `suffix` unless it is too long to be a format suffix."""
+    keep = suffix if len(os.fsencode(suffix)) <= _TEMPORARY_SUFFIX_BYTES else ""
+    return f".{_shortened(target.stem, _TEMPORARY_NAME_BYTES)}.", keep
+
+
+def _missing_top(folder: Path) -> Path | None:
+    """The outermost of `folder` and its ancestors that does not exist (what
+    folder.mkdir(parents=True) creates first), or None when `folder` exists."""
+    folder = Path(os.path.abspath(folder))
+    if os.path.lexists(folder):
+        return None
+    top = folder
+    for ancestor in folder.parents:
+        if os.path.lexists(ancestor):
+            break
+        top = ancestor
+    return top
+
+
+def _remove_empty_folders(folder: Path, top: Path | None) -> None:
+    """Removes `folder` and its ancestors up to `top` (folders one write created) while
+    they are empty: another writer may have put its file in them meanwhile."""
+    if top is None:
+        return
+    folder = Path(os.path.abspath(folder))
+    for candidate in (folder, *folder.parents):
+        try:
+            os.rmdir(candidate)
+        except OSError:
+            return
+        if candidate == top:
+            return
+
+
+def _write_error(exc: OSError, target: Path) -> InputError:
+    """The InputError of an OSError met while writing `target`."""
+    return InputError(f"cannot write the file: {exc.strerror or exc}", source=str(target))
 
 
 @contextlib.contextmanager
 def _replacing(target: Path, suffix: str) -> Iterator[tuple[int, Path]]:
     """Yields (fd, temporary path) beside `target`; on success fsyncs it, gives it the
-    usual permissions and renames it onto `target`; on an exception removes it."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=suffix, dir=target.parent)
+    usual permissions and renames it onto `target`; on an exception removes it (and
+    the folders it created for it, if still empty).  An OSError, in the body or here,
+    becomes an InputError naming `target`: the previous file is intact."""
+    created = _missing_top(target.parent)
+    prefix, suffix = _temporary_affixes(target, suffix)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=target.parent)
+    except OSError as exc:
+        _remove_empty_folders(target.parent, created)
+        raise _write_error(exc, target) from exc
     try:
         yield fd, Path(tmp_name)
         with open(tmp_name, "rb+") as handle:
             os.fsync(handle.fileno())
         os.chmod(tmp_name, _FILE_MODE)
         os.replace(tmp_name, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
             os.unlink(tmp_name)
+        _remove_empty_folders(target.parent, created)
+        if isinstance(exc, OSError):
+            raise _write_error(exc, target) from exc
         raise
 
 
@@ -82,6 +155,149 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     with _replacing(target, target.suffix) as (fd, tmp):
         os.close(fd)
         yield tmp
+
+
+@contextlib.contextmanager
+def replaced_folder(path: str | os.PathLike) -> Iterator[Path]:
+    """Yields an empty staging folder beside `path` to fill; on success it takes the
+    place of `path` by renames (a previous folder there is removed only then), on an
+    exception it is removed and `path` is untouched.  OSErrors become InputErrors
+    naming `path`."""
+    folder = Path(path)
+    created = _missing_top(folder.parent)
+    prefix, _ = _temporary_affixes(folder, "")
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=prefix, dir=folder.parent))
+    except OSError as exc:
+        _remove_empty_folders(folder.parent, created)
+        raise _write_error(exc, folder) from exc
+    try:
+        yield staging
+        os.chmod(staging, 0o777 & ~_UMASK)  # mkdtemp's 0700 would hide it from others
+        old = None
+        if folder.exists():
+            old = Path(tempfile.mkdtemp(prefix=f"{prefix}old.", dir=folder.parent))
+            os.rename(folder, old / "previous")
+        os.rename(staging, folder)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        _remove_empty_folders(folder.parent, created)
+        if isinstance(exc, OSError):
+            raise _write_error(exc, folder) from exc
+        raise
+
+
+# ------------------------------------------------------------ output paths --
+
+#: Kernel interfaces, not places for files: writing there fails oddly or changes the
+#: system (root may write /proc/sys).
+_SYSTEM_ROOTS = ("/proc", "/sys", "/dev")
+#: NAME_MAX and PATH_MAX of Linux's file systems, when pathconf cannot tell.
+_NAME_MAX, _PATH_MAX = 255, 4096
+
+
+def _limits(folder: Path) -> tuple[int, int]:
+    """(NAME_MAX, PATH_MAX) of the file system holding `folder`, in bytes."""
+    try:
+        return os.pathconf(folder, "PC_NAME_MAX"), os.pathconf(folder, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        return _NAME_MAX, _PATH_MAX
+
+
+def _nearest_existing(path: Path) -> Path:
+    """`path` (absolute) or its nearest ancestor that exists."""
+    return next(p for p in (path, *path.parents) if os.path.lexists(p))
+
+
+def _check_location(path: Path, *, holder: Path, source: str) -> None:
+    """The checks of every output path (absolute): not under /proc, /sys or /dev, names
+    within the file system's NAME_MAX and PATH_MAX, and the nearest existing folder at
+    or above `holder`, the folder the files will be written in, is a writable folder."""
+    existing = _nearest_existing(holder)
+    real = os.path.realpath(existing)
+    for root in _SYSTEM_ROOTS:
+        if real == root or real.startswith(root + "/"):
+            raise InputError(f"is under {root}, a kernel interface, not a place for output "
+                             "files", source=source)
+    name_max, path_max = _limits(existing)
+    if len(os.fsencode(path)) >= path_max:
+        raise InputError(f"is {len(os.fsencode(path))} bytes long (absolute); this file "
+                         f"system allows {path_max - 1}", source=source)
+    for part in path.parts:
+        if len(os.fsencode(part)) > name_max:
+            raise InputError(f"has a name of {len(os.fsencode(part))} bytes "
+                             f"({_shortened(part, 24)}...); this file system allows "
+                             f"{name_max}", source=source)
+    if not os.path.isdir(existing):
+        what = "is a broken symbolic link" if os.path.islink(existing) else "is not a folder"
+        raise InputError(f"cannot be created: {existing} {what}", source=source)
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"cannot be written: the folder {existing} is not writable",
+                         source=source)
+
+
+def _absolute(path: str | os.PathLike, source: str) -> Path:
+    """`path` made absolute (not resolved: symbolic links stay what the user named)."""
+    text = os.fspath(path)
+    if not text:
+        raise InputError("is empty", source=source)
+    if "\0" in str(text):
+        raise InputError("contains a NUL character", source=source)
+    return Path(os.path.abspath(text))
+
+
+def check_output_file(path: str | os.PathLike, *, argument: str) -> Path:
+    """`path` (as given), checked as a file to create or replace: not a folder or a
+    device, and see _check_location.  InputError naming `argument` and `path`."""
+    source = f"{argument} {os.fspath(path)}"
+    absolute = _absolute(path, source)
+    if os.fspath(path).endswith(os.sep) or os.path.isdir(absolute):
+        raise InputError("is a folder; give a file name", source=source)
+    if os.path.exists(absolute) and not os.path.isfile(absolute):
+        raise InputError("exists and is not a regular file", source=source)
+    if os.path.islink(absolute) and not os.path.exists(absolute):
+        raise InputError("is a broken symbolic link", source=source)
+    _check_location(absolute, holder=absolute.parent, source=source)
+    return Path(path)
+
+
+def check_output_folder(path: str | os.PathLike, *, argument: str) -> Path:
+    """`path` (as given), checked as a folder to write into (created if absent): not a
+    file, writable itself if it exists, and see _check_location.  InputError naming
+    `argument` and `path`."""
+    source = f"{argument} {os.fspath(path)}"
+    absolute = _absolute(path, source)
+    if os.path.lexists(absolute) and not os.path.isdir(absolute):
+        what = ("is a broken symbolic link" if not os.path.exists(absolute)
+                else "exists and is not a folder")
+        raise InputError(what, source=source)
+    _check_location(absolute, holder=absolute, source=source)
+    return Path(path)
+
+
+@contextlib.contextmanager
+def output_folder(path: str | os.PathLike, *, argument: str) -> Iterator[Path]:
+    """Checks `path` (check_output_folder), creates it if absent and yields it.  If it
+    was created here and the body raises an Exception, it is removed again (with what
+    the body wrote into it): a failed command leaves no partial output folder.  A
+    KeyboardInterrupt keeps it: the finished files are whole and a rerun uses them.
+    An existing folder is never removed."""
+    folder = check_output_folder(path, argument=argument)
+    created = _missing_top(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the folder: {exc.strerror or exc}",
+                         source=f"{argument} {os.fspath(path)}") from exc
+    try:
+        yield folder
+    except Exception:
+        if created is not None:
+            shutil.rmtree(created, ignore_errors=True)
+        raise
 
 
 def read_text(path: str | os.PathLike, *, what: str = "file") -> str:

@@ -5,7 +5,7 @@ import argparse
 
 import numpy as np
 
-from rigcal.cli import Command
+from rigcal.cli import Command, Output
 from rigcal.targets.spec import builtin_specs, resolve_spec, spec_source
 
 
@@ -44,5 +44,5 @@ def _run_target(args: argparse.Namespace) -> int:
 COMMANDS = (
     Command("target", "print a target 1:1 (SVG/PDF) or show a target spec",
             "rigcal target print aprilgrid_6x6 -o aprilgrid.pdf", _add_target_arguments,
-            _run_target),
+            _run_target, outputs=(Output("output", "-o/--output", "file", actions=("print",)),)),
 )

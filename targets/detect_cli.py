@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rigcal.cli import Command, Output
+from rigcal.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
 from rigcal.targets import detections as det
@@ -127,7 +127,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="image files and/or folders of images")
     parser.add_argument("--target", required=True,
                         help="target spec YAML, or a built-in spec name (e.g. aprilgrid_6x6)")
-    parser.add_argument("-o", "--output", required=True, type=Path,
+    parser.add_argument("-o", "--output", required=True, type=path_argument,
                         help="folder for the detection files (one JSON per image)")
     parser.add_argument("--jobs", type=int, default=1, help="images processed in parallel")
     parser.add_argument("--debug-images", action="store_true",

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigcal.cli import Command
+from rigcal.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.recon.ply import write_ply
 from rigcal.recon.stratified import io, upgrade
@@ -195,4 +195,4 @@ def _run(args: argparse.Namespace) -> int:
 
 COMMANDS = (Command("stratify", "projective -> affine -> Euclidean reconstruction from tracks "
                     "and parallel/orthogonal lines (Faugeras 1995)", EXAMPLE, _add_arguments,
-                    _run),)
+                    _run, outputs=(Output("output", "-o/--output"),)),)

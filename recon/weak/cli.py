@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
-from rigcal.cli import Command
+from rigcal.cli import Command, Output
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_json, atomic_write_text
 from rigcal.recon.weak import devernay, fundamental
@@ -176,9 +176,10 @@ COMMANDS = (
     Command("weak-calibrate", "weak calibration of a stereo rig: robust F and the "
             "projective camera pair",
             "rigcal weak-calibrate matches.vnl --image-size 640 480 -o weak.json",
-            _add_weak_calibrate, _run_weak_calibrate),
+            _add_weak_calibrate, _run_weak_calibrate,
+            outputs=(Output("output", "-o/--output", "file"),)),
     Command("upgrade", "Euclidean reconstruction from a weakly calibrated rig moved "
             "rigidly (Devernay & Faugeras)",
             "rigcal upgrade matches.vnl --weak weak.json -o out --length 3 7 0.25",
-            _add_upgrade, _run_upgrade),
+            _add_upgrade, _run_upgrade, outputs=(Output("output", "-o/--output"),)),
 )
