@@ -23,8 +23,6 @@ from __future__ import annotations
 import dataclasses
 import html
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -34,7 +32,8 @@ from rigcal.calib import poses
 from rigcal.calib.camera import Camera
 from rigcal.calib.models import model_info, project, unproject
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from rigcal.fileio import (atomic_write_bytes, atomic_write_json, atomic_write_text,
+                           replaced_folder)
 from rigcal.rig import report_figures as figures
 from rigcal.rig.calibrate import RigCalibration, RigOptions, calibrate_rig
 from rigcal.rig.calibrate_cli import calibration_document
@@ -621,19 +620,6 @@ def write_report(report: Report, folder: str | os.PathLike) -> Path:
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise InputError("exists and is not a folder", source=str(folder))
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-    try:
+    with replaced_folder(folder) as staging:
         _write_folder(report, staging)
-        os.chmod(staging, 0o755)  # mkdtemp's 0700 would hide the report from others
-        old = None
-        if folder.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=folder.parent))
-            os.rename(folder, old / "report")
-        os.rename(staging, folder)
-        if old is not None:
-            shutil.rmtree(old)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return folder / "index.html"

@@ -12,6 +12,7 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera
+from rigcal.fileio import atomic_write_bytes
 from rigcal.recon import synthetic_scene as ss
 
 IMAGE_SIZE, INTRINSICS = (400, 300), (420.0, 415.0, 200.0, 150.0)
@@ -59,8 +60,10 @@ def write_rig_images(folder: str | os.PathLike, *, angle_deg: float = 10.0) -> n
             camera = Camera("c", "pinhole", list(INTRINSICS), IMAGE_SIZE,
                             poses.Pose(R_c, t_c))
             render = ss.render(camera, patches, supersample=1)
-            (folder / f"cam{c}").mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(folder / f"cam{c}" / f"pos{k:03d}.png"), render.image)
+            ok, png = cv2.imencode(".png", render.image)
+            if not ok:
+                raise RuntimeError("cv2.imencode failed to encode a PNG")
+            atomic_write_bytes(folder / f"cam{c}" / f"pos{k:03d}.png", png.tobytes())
             if k == 0 and c == 0:
                 truth = render.points
     return truth
