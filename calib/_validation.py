@@ -76,3 +76,30 @@ def affine_rank(points: np.ndarray) -> tuple[int, np.ndarray]:
         return 0, np.zeros_like(singular)
     relative = singular / singular[0]
     return int(np.sum(relative > 1e-9)), relative
+
+
+#: Largest coordinate magnitude accepted for target points and pixels (m or px): the linear
+#: solvers square them (1e12 squared is still far from overflow), and no scene is that big.
+MAX_COORDINATE = 1e12
+
+_SPAN_WORDS = {0: "all coincide", 1: "are collinear", 2: "are coplanar"}
+
+
+def bounded(array: np.ndarray, argument: str, limit: float = MAX_COORDINATE) -> np.ndarray:
+    """`array` unchanged; InputError naming `argument` if any |entry| exceeds `limit`."""
+    if array.size and not np.abs(array).max() <= limit:
+        raise InputError(f"has a coordinate of magnitude {np.abs(array).max():.3g}, beyond "
+                         f"{limit:g}: not a real scene", source=argument)
+    return array
+
+
+def spanning(points: np.ndarray, argument: str, rank: int, *, what: str, purpose: str,
+             field: str | None = None) -> np.ndarray:
+    """`points` (N, d) unchanged; InputError before any solver runs when their affine hull
+    has a dimension below `rank` (all equal: 0, on a line: 1, on a plane: 2), e.g. "the 20
+    target points are collinear: a planar target needs points spanning a plane"."""
+    found, _ = affine_rank(points)
+    if found < rank:
+        raise InputError(f"the {len(points)} {what} {_SPAN_WORDS[found]}: {purpose}",
+                         source=argument, field=field)
+    return points

@@ -81,6 +81,9 @@ def normalizing_transform(points: np.ndarray) -> np.ndarray:
     dim = points.shape[1]
     centroid = points.mean(axis=0)
     mean_distance = np.linalg.norm(points - centroid, axis=1).mean()
+    if not (np.isfinite(mean_distance) and mean_distance > 0):   # else T is singular
+        raise InputError(f"the {len(points)} points all coincide: no normalizing transform",
+                         source="points")
     scale = np.sqrt(dim) / mean_distance
     T = np.eye(dim + 1)
     T[:dim, :dim] *= scale
@@ -113,15 +116,18 @@ def reprojection_rms(P: np.ndarray, points: np.ndarray, pixels: np.ndarray) -> f
 
 
 def _check_correspondences(points_in_target, pixels, *, min_points: int):
-    points = check.rows(points_in_target, "points_in_target", 3, min_rows=min_points)
-    pixels = check.rows(pixels, "pixels", 2, min_rows=min_points)
+    """Finite, bounded (N, 3) target points spanning space and (N, 2) pixels spanning the
+    image plane, N >= min_points: what DLT and Toscani need to give a finite camera."""
+    points = check.bounded(check.rows(points_in_target, "points_in_target", 3,
+                                      min_rows=min_points), "points_in_target")
+    pixels = check.bounded(check.rows(pixels, "pixels", 2, min_rows=min_points), "pixels")
     check.same_count(points, "points_in_target", pixels, "pixels")
-    rank, relative = check.affine_rank(points)
-    if rank < 3:
-        raise InputError(
-            f"points are coplanar (relative singular values {np.round(relative, 12)}); "
-            "a projection matrix needs a non-coplanar target: use zhang() for a plane",
-            source="points_in_target")
+    check.spanning(points, "points_in_target", 3, what="target points",
+                   purpose="a projection matrix needs a non-coplanar target: use zhang() for "
+                           "a plane")
+    check.spanning(pixels, "pixels", 2, what="pixels",
+                   purpose="a projection matrix needs pixels spanning an area of the image "
+                           "(wrong detections?)")
     return points, pixels
 
 
@@ -252,12 +258,12 @@ def _plane_points(value, argument: str) -> np.ndarray:
     """Target points on the plane z = 0, given as (N, 2) or (N, 3) -> (N, 2)."""
     array = check.float_array(value, argument)
     if array.ndim == 2 and array.shape[1] == 3:
-        check.finite(array, argument)
+        check.bounded(check.finite(array, argument), argument)
         extent = max(np.abs(array[:, :2]).max(), 1e-300)
         if np.abs(array[:, 2]).max() > 1e-9 * extent:
             raise InputError("planar target points must have z = 0", source=argument)
         array = array[:, :2]
-    return check.rows(array, argument, 2, min_rows=MIN_POINTS_PLANE)
+    return check.bounded(check.rows(array, argument, 2, min_rows=MIN_POINTS_PLANE), argument)
 
 
 def homography(points_on_plane, pixels) -> np.ndarray:
@@ -267,11 +273,9 @@ def homography(points_on_plane, pixels) -> np.ndarray:
     collinear.  Returns H (3, 3) with unit Frobenius norm.
     """
     plane = _plane_points(points_on_plane, "points_on_plane")
-    pixels = check.rows(pixels, "pixels", 2, min_rows=MIN_POINTS_PLANE)
+    pixels = check.bounded(check.rows(pixels, "pixels", 2, min_rows=MIN_POINTS_PLANE), "pixels")
     check.same_count(plane, "points_on_plane", pixels, "pixels")
-    if check.affine_rank(plane)[0] < 2:
-        raise InputError("points are collinear: a homography needs 4 points in general "
-                         "position", source="points_on_plane")
+    _check_plane_view(plane, pixels)
     T_plane, T_image = normalizing_transform(plane), normalizing_transform(pixels)
     X = _homogeneous(_apply(T_plane, plane))
     uv = _apply(T_image, pixels)
@@ -280,6 +284,18 @@ def homography(points_on_plane, pixels) -> np.ndarray:
                    np.hstack([zeros, X, -uv[:, 1:] * X])])
     H = np.linalg.solve(T_image, _null_vector(A).reshape(3, 3)) @ T_plane
     return H / np.linalg.norm(H)
+
+
+def _check_plane_view(plane: np.ndarray, pixels: np.ndarray,
+                      plane_argument: str = "points_on_plane") -> None:
+    """InputError unless the plane points (N, 2) and their pixels (N, 2) both span an area
+    (a homography maps an area to an area; collinear pixels: the plane seen edge-on)."""
+    check.spanning(plane, plane_argument, 2, what="target points",
+                   purpose="a homography needs 4 points in general position (a planar "
+                           "target needs points spanning a plane)")
+    check.spanning(pixels, "pixels", 2, what="pixels",
+                   purpose="a homography needs pixels spanning an area of the image (the "
+                           "plane seen edge-on, or wrong detections?)")
 
 
 def _zhang_v(H: np.ndarray, i: int, j: int) -> np.ndarray:
@@ -333,6 +349,7 @@ def _check_views(points_in_target, pixels, min_views: int):
             plane = _plane_points(plane, "points_in_target")
             image = check.rows(image, "pixels", 2, min_rows=MIN_POINTS_PLANE)
             check.same_count(plane, "points_in_target", image, "pixels")
+            _check_plane_view(plane, image, "points_in_target")
         except InputError as exc:
             raise InputError(exc.message, source=exc.source, field=f"[{j}]") from None
         views.append((plane, image))

@@ -47,28 +47,47 @@ class PnPResult(NamedTuple):
 
 def _check_inputs(points_in_target, pixels, model, params):
     info = model_info(model)
-    points = check.rows(points_in_target, "points_in_target", 3, min_rows=MIN_POINTS)
-    pixels = check.rows(pixels, "pixels", 2, min_rows=MIN_POINTS)
+    points = check.bounded(check.rows(points_in_target, "points_in_target", 3,
+                                      min_rows=MIN_POINTS), "points_in_target")
+    pixels = check.bounded(check.rows(pixels, "pixels", 2, min_rows=MIN_POINTS), "pixels")
     check.same_count(points, "points_in_target", pixels, "pixels")
     params = check.float_array(params, "params")
     if params.shape != (info.num_params,):
         raise InputError(f"model {info.name!r} takes {info.num_params} parameters, got "
                          f"shape {params.shape}", source="params")
     check.finite(params, "params")
-    if check.affine_rank(points)[0] < 2:
-        raise InputError("points are collinear: the rotation about their line is "
-                         "undetermined", source="points_in_target")
+    check.spanning(points, "points_in_target", 2, what="target points",
+                   purpose="a pose needs target points spanning a plane (about a line, "
+                           "the rotation is undetermined)")
+    check.spanning(pixels, "pixels", 2, what="pixels",
+                   purpose="a pose needs pixels spanning an area of the image (the target "
+                           "seen edge-on, or wrong detections?)")
     return info, points, pixels, params
 
 
 def _initial_pose(points: np.ndarray, normalized: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """SQPnP on normalized image coordinates (K = I, no distortion) -> R (3, 3), t (3,)."""
-    ok, rvec, tvec = cv2.solvePnP(np.ascontiguousarray(points).reshape(-1, 1, 3),
-                                  np.ascontiguousarray(normalized).reshape(-1, 1, 2),
-                                  np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+    """SQPnP on normalized image coordinates (K = I, no distortion) -> R (3, 3), t (3,).
+
+    SQPnP's rank tests are absolute (OpenCV asserts on a target 0.1 mm across), so it
+    solves for the target centred and scaled to unit RMS radius, X' = (X - c) / s: the
+    rays are the same, and R X' + t' = (R X + s t' - R c) / s gives t = s t' - R c.
+    An assertion left (pixels spanning too little of the field of view) is an InputError.
+    """
+    centre = points.mean(axis=0)
+    scale = float(np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=1))))
+    try:
+        ok, rvec, tvec = cv2.solvePnP(
+            np.ascontiguousarray((points - centre) / scale).reshape(-1, 1, 3),
+            np.ascontiguousarray(normalized).reshape(-1, 1, 2), np.eye(3), None,
+            flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error as exc:
+        raise InputError(f"no pose from these correspondences (OpenCV SQPnP: "
+                         f"{getattr(exc, 'err', exc)}): the pixels span too little of the "
+                         "field of view", source="pixels") from None
     if not ok:
         raise InputError("no pose explains these correspondences", source="pixels")
-    return matrix_from_rotvec(rvec.ravel()), tvec.ravel()
+    R = matrix_from_rotvec(rvec.ravel())
+    return R, scale * tvec.ravel() - R @ centre
 
 
 def _cross_matrix(v: np.ndarray) -> np.ndarray:
@@ -133,7 +152,10 @@ def _gauss_newton(R, t, points, pixels, model, params, max_iterations, step_tole
         normal = J.T @ J
         gradient = J.T @ r
         while True:
-            step = -np.linalg.solve(normal + damping * np.diag(np.diag(normal)), gradient)
+            try:
+                step = -np.linalg.solve(normal + damping * np.diag(np.diag(normal)), gradient)
+            except np.linalg.LinAlgError:   # a pose direction no residual sees: stop here
+                return R, t, iteration, False
             R_new, t_new = matrix_from_rotvec(step[:3]) @ R, t + step[3:]
             new_residuals, new_jacobian = _residuals(R_new, t_new, points, pixels, model,
                                                      params, gradients=True)

@@ -36,6 +36,7 @@ import numpy as np
 import scipy.optimize
 import scipy.sparse
 
+from rigcal.calib import _validation as check
 from rigcal.calib import poses
 from rigcal.calib.bundle import (LOSSES, BundleOptions, BundleProblem, BundleResult,
                                  Observations, bundle_adjust, target_warp_basis, warped_points)
@@ -206,17 +207,17 @@ class SingleCalibration:
 # ----------------------------------------------------------------------- validation --
 
 def _check_points(points) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
+    points = check.float_array(points, "points")
     if points.ndim != 2 or points.shape[1] != 3:
         raise InputError(f"must have shape (P, 3), got {points.shape}", source="points")
     if not np.all(np.isfinite(points)):
         raise InputError("contains NaN or infinite values", source="points")
-    return points
+    return check.bounded(points, "points")
 
 
 def _check_pixels(pixels, num_points: int) -> np.ndarray:
     """(P, 2) or (V, P, 2) -> (V, P, 2); NaN marks unseen, infinities are refused."""
-    pixels = np.asarray(pixels, dtype=np.float64)
+    pixels = check.float_array(pixels, "pixels")
     if pixels.ndim == 2:
         pixels = pixels[None]
     if pixels.ndim != 3 or pixels.shape[1:] != (num_points, 2):
@@ -225,6 +226,7 @@ def _check_pixels(pixels, num_points: int) -> np.ndarray:
     if np.any(np.isinf(pixels)) or np.any(np.isnan(pixels[..., 0]) != np.isnan(pixels[..., 1])):
         raise InputError("must be finite, or NaN in both coordinates for an unseen point",
                          source="pixels")
+    check.bounded(pixels[np.isfinite(pixels)], "pixels")
     return pixels
 
 
@@ -237,6 +239,21 @@ def _check_image_size(image_size) -> tuple[int, int]:
     if width <= 0 or height <= 0:
         raise InputError(f"must be positive, got {image_size!r}", source="image_size")
     return width, height
+
+
+def _check_view_geometry(points: np.ndarray, pixels: np.ndarray) -> None:
+    """InputError, before any solver runs, when the target points seen (P, 3) do not span
+    a plane, or a view's pixels (V, P, 2), NaN unseen, do not span an area: a degenerate
+    target (all points on a line, a zero-size board) or view (all pixels equal)."""
+    seen = np.isfinite(pixels[..., 0])
+    check.spanning(points[seen.any(axis=0)], "points", 2, what="target points",
+                   purpose="a planar target needs points spanning a plane")
+    for view, mask in enumerate(seen):
+        check.spanning(points[mask], "points", 2, what=f"target points seen in view {view}",
+                       purpose="a view needs target points spanning a plane")
+        check.spanning(pixels[view, mask], "pixels", 2, what=f"pixels of view {view}",
+                       purpose="a view needs pixels spanning an area of the image (the "
+                               "target seen edge-on, or wrong detections?)")
 
 
 def spans_3d(points: np.ndarray) -> bool:
@@ -560,6 +577,7 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     if options.correspondence == "ellipse" and circles is None:
         raise InputError("correspondence 'ellipse' needs the target's circles",
                          source="circles")
+    _check_view_geometry(points, pixels)
     fixed = _fixed_mask(model, options)
     start_of = _start_3d if spans_3d(points[seen.any(axis=0)]) else _start_planar
     start = start_of(points, pixels, model, image_size, options.fixed_centre)
@@ -629,11 +647,18 @@ def calibrate_view(points: np.ndarray, pixels: np.ndarray, *, model: str,
     pose by PnP — is refined too, and the lower cost wins.
     Returns (params (N,), R (3, 3), t (3,), rms_px).
     """
+    info = model_info(model)
+    points = _check_points(points)
+    pixels = _check_pixels(pixels, len(points))
+    if len(pixels) != 1:
+        raise InputError(f"must be one view (P, 2), got {len(pixels)}", source="pixels")
+    pixels = pixels[0]
+    image_size = _check_image_size(image_size)
     seen = np.isfinite(pixels[:, 0])
     if seen.sum() < MIN_POINTS_3D_VIEW:
         raise InputError(f"a view has {seen.sum()} points; per-view calibration needs "
                          f"{MIN_POINTS_3D_VIEW}", source="pixels")
-    info = model_info(model)
+    _check_view_geometry(points, pixels[None])
     linear = dlt(points[seen], pixels[seen], zero_skew=not info.has_skew)
     starts = [(params_from_linear(linear.K, model), linear.R_cam_from_target,
                linear.t_cam_from_target)]
