@@ -283,12 +283,18 @@ def _views_from_detections(folder: Path, target: str):
 
 
 def _views_from_corners(args):
-    from rigcal.calib.corners import board_points, read_mrcal_corners
+    """(points, pixels (V, P, 2), image_size, names, None) of corners.vnl's images matching
+    --glob; the --object-* and --imagersize options are checked before the file is read."""
+    from rigcal.calib.corners import (board_points, check_board, check_imager_size,
+                                      read_mrcal_corners)
+    check_board(spacing=args.object_spacing, width_n=args.object_width_n,
+                height_n=args.object_height_n)
+    size = check_imager_size(args.imagersize)
     corners = read_mrcal_corners(args.corners, globs=[args.glob], width_n=args.object_width_n,
                                  height_n=args.object_height_n)
     points = board_points(spacing=args.object_spacing, width_n=args.object_width_n,
                           height_n=args.object_height_n)
-    return (points, corners.pixels[0], tuple(args.imagersize),
+    return (points, corners.pixels[0], size,
             [f"pos{j:03d}" for j in range(corners.pixels.shape[1])], None)
 
 
@@ -378,7 +384,17 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="camera", help="camera name (default camera)")
 
 
+def _check_calibrate_outputs(args: argparse.Namespace) -> None:
+    """--name makes the output files' names: one file name, and both files writable in
+    --out (rigcal.cli checks --out itself)."""
+    from rigcal.fileio import check_file_name, check_output_file
+    check_file_name(args.name, argument="--name")
+    for name in (f"{args.name}.json", f"{args.name}-0.cameramodel"):
+        check_output_file(Path(args.out) / name, argument="--name")
+
+
 def _run_calibrate(args: argparse.Namespace) -> int:
+    _check_calibrate_outputs(args)
     if args.corners:
         missing = [o for o, v in (("--object-spacing", args.object_spacing),
                                   ("--imagersize", args.imagersize)) if v is None]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -62,27 +63,45 @@ def covariance_document(result: RigCalibration) -> dict | None:
             "matrix": covariance.matrix.tolist()}
 
 
+def _check_options(args: argparse.Namespace) -> None:
+    """The options every method reads, checked before any input is: one input (a session,
+    --detections or --corners) and finite positive robust-loss scales."""
+    given = [name for name, value in (("SESSION", args.session),
+                                      ("--detections", args.detections),
+                                      ("--corners", args.corners)) if value]
+    if len(given) > 1:
+        raise InputError(f"give one input, not {' and '.join(given)}", source=given[1])
+    if not (math.isfinite(args.loss_scale) and args.loss_scale > 0):
+        raise InputError(f"must be a finite number > 0 (px), got {args.loss_scale}",
+                         source="--loss-scale")
+    threshold = args.outlier_threshold
+    if threshold is not None and not (math.isfinite(threshold) and threshold > 0):
+        raise InputError(f"must be a finite number > 0 (px), got {threshold}",
+                         source="--outlier-threshold")
+
+
 def _load(args: argparse.Namespace):
-    models = [m for m in (args.models or "").split(",") if m]
+    models = sources.parse_models(args.models)
     if args.session:
-        return sources.from_session(args.session, models=models or None)
+        return sources.from_session(args.session, models=models)
     if args.detections:
         if not args.target:
             raise InputError("--detections needs --target SPEC", source="--target")
-        return sources.from_detections(args.detections, target=args.target, models=models,
-                                       position_key=args.position_key)
+        return sources.from_detections(args.detections, target=args.target,
+                                       models=models or (), position_key=args.position_key)
     if args.corners:
         needed = {"--glob": args.glob, "--object-spacing": args.object_spacing,
                   "--object-width-n": args.object_width_n,
                   "--object-height-n": args.object_height_n, "--imagersize": args.imagersize}
-        missing = [k for k, v in needed.items() if not v]
+        missing = [k for k, v in needed.items() if v is None]
         if missing:
             raise InputError(f"--corners needs {', '.join(missing)}", source=missing[0])
         return sources.from_mrcal_corners(args.corners, globs=args.glob,
                                           spacing=args.object_spacing,
                                           width_n=args.object_width_n,
                                           height_n=args.object_height_n,
-                                          image_size=tuple(args.imagersize), models=models)
+                                          image_size=tuple(args.imagersize),
+                                          models=models or ())
     raise InputError("give a SESSION folder, --detections DIR... or --corners FILE",
                      source="input")
 
@@ -117,6 +136,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    _check_options(args)
     data = _load(args)
     print(f"rigcal rig: {data.num_cameras} cameras, {data.num_positions} positions, "
           f"{int(data.seen.sum())} observations; method {args.method}", file=sys.stderr)

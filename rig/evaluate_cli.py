@@ -34,16 +34,16 @@ def _method_list(text: str) -> tuple[str, ...]:
 
 def load_observations(args: argparse.Namespace) -> RigObservations:
     """A session folder, or one detections folder per camera (+ --target)."""
-    models = [m for m in (args.models or "").split(",") if m]
+    models = sources.parse_models(args.models)
     if args.session and args.detections:
         raise InputError("give a SESSION folder or --detections, not both", source="input")
     if args.session:
-        return sources.from_session(args.session, models=models or None)
+        return sources.from_session(args.session, models=models)
     if args.detections:
         if not args.target:
             raise InputError("--detections needs --target SPEC", source="--target")
-        return sources.from_detections(args.detections, target=args.target, models=models,
-                                       position_key=args.position_key)
+        return sources.from_detections(args.detections, target=args.target,
+                                       models=models or (), position_key=args.position_key)
     raise InputError("give a SESSION folder or --detections DIR...", source="input")
 
 
@@ -70,14 +70,28 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated methods (default all four)")
 
 
+def _check_split_options(args: argparse.Namespace) -> None:
+    """The split's options that need no observations, named as on the command line (the
+    held-out indices are checked against the positions by split_positions)."""
+    if args.seed < 0:
+        raise InputError(f"must be >= 0, got {args.seed}", source="--seed")
+    if args.held_out is None and not 0 < args.held_out_fraction < 1:
+        raise InputError(f"must be in (0, 1), got {args.held_out_fraction}",
+                         source="--held-out-fraction")
+    if args.max_positions < 1:
+        raise InputError(f"must be >= 1, got {args.max_positions}", source="--max-positions")
+
+
 def run_evaluation(args: argparse.Namespace):
-    """(observations, evaluation) as the arguments say; progress on stderr."""
-    data = load_observations(args)
+    """(observations, evaluation) as the arguments say; progress on stderr.  The options
+    are checked before the observations are read."""
+    _check_split_options(args)
     held_out = _index_list(args.held_out, "--held-out") if args.held_out else None
+    methods = _method_list(args.methods)
+    data = load_observations(args)
     split = split_positions(data.num_positions, held_out=held_out,
                             held_out_fraction=args.held_out_fraction, seed=args.seed)
-    options = EvaluationOptions(max_positions=args.max_positions,
-                                methods=_method_list(args.methods),
+    options = EvaluationOptions(max_positions=args.max_positions, methods=methods,
                                 rig_options=RigOptions(compute_covariance=False))
     print(f"rigcal {args.command}: {data.num_cameras} cameras, {data.num_positions} positions "
           f"({len(split.calibration)} calibration, {len(split.held_out)} held out)",

@@ -16,8 +16,10 @@ from typing import Sequence
 
 import numpy as np
 
-from rigcal.calib.corners import board_points, read_mrcal_corners
+from rigcal.calib.corners import (board_points, check_board, check_imager_size,
+                                  read_mrcal_corners)
 from rigcal.calib.detection_views import common_image_size, detection_pixels
+from rigcal.calib.models import model_info
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.session import SessionConfig, read_observations, read_session
@@ -34,6 +36,23 @@ def _models_for(count: int, models: Sequence[str] | None, defaults: Sequence[str
         raise InputError(f"give one model for all cameras or one per camera ({count}), got "
                          f"{len(models)}", source="--models")
     return list(models)
+
+
+def parse_models(text: str | None) -> list[str] | None:
+    """--models "m" or "m0,m1,...": registered model names (InputError naming --models
+    otherwise), None when the option is not given."""
+    if text is None:
+        return None
+    names = [name.strip() for name in text.split(",")]
+    if not all(names):
+        raise InputError(f"must be model names separated by commas, got {text!r}",
+                         source="--models")
+    for name in names:
+        try:
+            model_info(name)
+        except InputError as exc:
+            raise InputError(exc.message, source="--models") from None
+    return names
 
 
 def from_session(folder: str | Path, *, models: Sequence[str] | None = None) -> RigObservations:
@@ -145,11 +164,14 @@ def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float
                        width_n: int, height_n: int, image_size: tuple[int, int],
                        models: Sequence[str]) -> RigObservations:
     """mrcal's corners.vnl (rigcal.calib.corners) with mrcal-calibrate-cameras' object
-    options; one glob per camera, positions matched by the order of the sorted names."""
+    options (checked before the file is read); one glob per camera, positions matched by
+    the order of the sorted names."""
+    check_board(spacing=spacing, width_n=width_n, height_n=height_n)
+    size = check_imager_size(image_size)
     corners = read_mrcal_corners(path, globs=globs, width_n=width_n, height_n=height_n)
     points = board_points(spacing=spacing, width_n=width_n, height_n=height_n)
     return RigObservations(points, corners.pixels,
                            tuple(_models_for(len(globs), models, ["opencv5"] * len(globs))),
-                           tuple([tuple(image_size)] * len(globs)),
+                           tuple([size] * len(globs)),
                            tuple(f"cam{c}" for c in range(len(globs))),
                            tuple(f"pos{j:03d}" for j in range(corners.pixels.shape[1])))
