@@ -30,12 +30,12 @@ import yaml
 from rigcal.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from rigcal.rig.session import (FORMAT_VERSION, MAX_POSITIONS, OBSERVATIONS_FORMAT,
+                               SESSION_FORMAT)
 from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
 from rigcal.targets.spec import CamcalSetupSpec, format_camcal_setup, format_spec
 
-SESSION_FORMAT, TRUTH_FORMAT, OBSERVATIONS_FORMAT = ("rigcal-session", "rigcal-truth",
-                                                     "rigcal-observations")
-FORMAT_VERSION = 1
+TRUTH_FORMAT = "rigcal-truth"
 IMAGE_PATTERN = "images/cam{camera}/pos{position:03d}.png"
 
 
@@ -194,13 +194,42 @@ def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render with this many processes (default: every CPU)")
 
 
+#: The numeric options of `rigcal render`: (argument, attribute, lowest, highest or None),
+#: both bounds included, checked before anything is written.  The bounds keep each option
+#: meaningful (vignetting is the gain lost at the corners, gamma an exponent, noise levels in
+#: full-scale units) and the work finite (a blur of sigma s px is a kernel of ~6 s px).
+RENDER_RANGES = (
+    ("--seed", "seed", 0, None),
+    ("--noise-seed", "noise_seed", 0, None),
+    ("--positions", "positions", 1, MAX_POSITIONS),
+    ("--pixel-noise", "pixel_noise", 0.0, 100.0),
+    ("--supersample", "supersample", 1, 64),
+    ("--blur", "blur", 0.0, 50.0),
+    ("--read-noise", "read_noise", 0.0, 1.0),
+    ("--shot-noise", "shot_noise", 0.0, 1.0),
+    ("--vignetting", "vignetting", 0.0, 1.0),
+    ("--gamma", "gamma", 0.1, 10.0),
+    ("--jobs", "jobs", 1, 1024),
+)
+
+
+def check_render_options(args: argparse.Namespace) -> None:
+    """InputError naming the first option of RENDER_RANGES out of its range (NaN is out of
+    every range); --positions may be absent (the preset's count)."""
+    for argument, attribute, lowest, highest in RENDER_RANGES:
+        value = getattr(args, attribute)
+        if value is None and attribute == "positions":
+            continue
+        if highest is None and not value >= lowest:
+            raise InputError(f"must be >= {lowest}, got {value}", source=argument)
+        if highest is not None and not lowest <= value <= highest:
+            raise InputError(f"must be in [{lowest}, {highest}], got {value}", source=argument)
+
+
 def _run_render(args: argparse.Namespace) -> int:
     from rigcal.targets.render import RenderOptions
-    if args.positions is not None and args.positions < 1:
-        raise InputError(f"must be >= 1, got {args.positions}", source="--positions")
-    if args.jobs < 1:
-        raise InputError(f"must be >= 1, got {args.jobs}", source="--jobs")
-    try:
+    check_render_options(args)
+    try:  # RenderOptions' own checks, in case they are stricter than RENDER_RANGES
         options = RenderOptions(supersample=args.supersample, blur_sigma_px=args.blur,
                                 read_noise=args.read_noise, shot_noise=args.shot_noise,
                                 vignetting=args.vignetting, gamma=args.gamma,
@@ -208,14 +237,19 @@ def _run_render(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise InputError(str(exc), source="render options") from None
     scene = preset_scene(args.preset, seed=args.seed, num_positions=args.positions)
+    # Every document is made before the first file is written, and session.yaml is written
+    # last: a render that fails or is interrupted leaves no session a command would read.
+    truth = truth_document(scene, preset=args.preset, seed=args.seed)
+    observations = observations_document(scene, sigma_px=args.pixel_noise,
+                                         noise_seed=args.noise_seed)
+    session = yaml.safe_dump(session_document(scene, preset=args.preset,
+                                              images=not args.no_images,
+                                              bit_depth=args.bit_depth), sort_keys=False)
     folder = args.output
     folder.mkdir(parents=True, exist_ok=True)
     write_target(scene, folder)
-    atomic_write_json(folder / "truth.json", truth_document(scene, preset=args.preset,
-                                                            seed=args.seed))
-    atomic_write_json(folder / "observations.json",
-                      observations_document(scene, sigma_px=args.pixel_noise,
-                                            noise_seed=args.noise_seed))
+    atomic_write_json(folder / "truth.json", truth)
+    atomic_write_json(folder / "observations.json", observations)
     count = 0
     if not args.no_images:
         total = len(scene.cameras) * len(scene.R_rig_from_target)
@@ -225,9 +259,7 @@ def _run_render(args: argparse.Namespace) -> int:
         count = write_images(scene, folder, options=options, noise_seed=args.noise_seed,
                              jobs=args.jobs, progress=progress)
         print(file=sys.stderr)
-    atomic_write_text(folder / "session.yaml", yaml.safe_dump(
-        session_document(scene, preset=args.preset, images=not args.no_images,
-                         bit_depth=args.bit_depth), sort_keys=False))
+    atomic_write_text(folder / "session.yaml", session)
     seen = int(scene.visible.sum())
     print(f"{folder}: {len(scene.cameras)} cameras x {len(scene.R_rig_from_target)} positions, "
           f"{seen} visible features, {count} images")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Sequence
 
 import numpy as np
@@ -46,8 +47,8 @@ class RigObservations:
     circles: Circles | None = None
 
     def __post_init__(self):
-        points = np.asarray(self.target_points, dtype=np.float64)
-        pixels = np.asarray(self.pixels, dtype=np.float64)
+        points = _float_array(self.target_points, "target_points")
+        pixels = _float_array(self.pixels, "pixels")
         if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
             raise InputError(f"must be finite (P, 3), got {points.shape}", source="target_points")
         if pixels.ndim != 4 or pixels.shape[2:] != (points.shape[0], 2):
@@ -70,8 +71,8 @@ class RigObservations:
         object.__setattr__(self, "target_points", points)
         object.__setattr__(self, "pixels", _read_only(pixels))  # seen is cached from it
         object.__setattr__(self, "models", tuple(self.models))
-        object.__setattr__(self, "image_sizes", tuple(tuple(int(v) for v in s)
-                                                     for s in self.image_sizes))
+        object.__setattr__(self, "image_sizes", tuple(_image_size(s, c)
+                                                     for c, s in enumerate(self.image_sizes)))
         object.__setattr__(self, "camera_names", tuple(self.camera_names))
         object.__setattr__(self, "position_names", tuple(self.position_names))
 
@@ -118,6 +119,25 @@ class RigObservations:
         camera, position, point = np.nonzero(self.seen)
         return Observations(camera, position, point, self.pixels[camera, position, point],
                             weights)
+
+
+def _float_array(value, argument: str) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"must be an array of numbers ({exc})", source=argument) from None
+
+
+def _image_size(size, camera: int) -> tuple[int, int]:
+    """(width, height) of camera `camera`: two whole numbers > 0 (768 or 768.0, not 76.8,
+    NaN or "768")."""
+    values = list(size) if isinstance(size, (tuple, list, np.ndarray)) else []
+    if len(values) != 2 or not all(
+            isinstance(v, (int, float, np.number)) and not isinstance(v, bool)
+            and math.isfinite(v) and v > 0 and v == int(v) for v in values):
+        raise InputError(f"must be (width, height), two whole numbers of pixels > 0, got "
+                         f"{size!r}", source=f"image_sizes[{camera}]")
+    return int(values[0]), int(values[1])
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:

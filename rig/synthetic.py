@@ -292,8 +292,10 @@ def _observe(spec, circles, camera: CameraTruth, R_rig_from_target, t_rig_from_t
 
 def noisy_pixels(scene: Scene, *, sigma_px: float, seed: int) -> np.ndarray:
     """(C, M, N, 2) feature pixels + isotropic Gaussian noise (sigma_px), own generator."""
-    if not sigma_px >= 0:
-        raise InputError(f"sigma_px must be >= 0, got {sigma_px!r}", source="sigma_px")
+    if not (isinstance(sigma_px, (int, float, np.number)) and np.isfinite(sigma_px)
+            and sigma_px >= 0):
+        raise InputError(f"must be a finite number >= 0, got {sigma_px!r}", source="sigma_px")
+    _check_seed(seed, "seed")
     rng = np.random.default_rng(seed)
     return scene.pixels + sigma_px * rng.standard_normal(scene.pixels.shape)
 
@@ -385,6 +387,7 @@ def preset_scene(name: str, *, seed: int = 0, num_positions: int | None = None) 
     """The scene of preset `name` ("personnaz" | "rig8"), deterministic for `seed`."""
     if name not in PRESETS:
         raise InputError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}", source="preset")
+    _check_seed(seed, "seed")
     preset = PRESETS[name]
     positions = preset.num_positions if num_positions is None else num_positions
     spec = resolve_spec(preset.target)
@@ -400,6 +403,12 @@ def preset_scene(name: str, *, seed: int = 0, num_positions: int | None = None) 
                                  tilt_deg=(0, 45), roll_deg=(-180, 180), aim=tuple(aim))
     return make_scene(spec, cameras, num_positions=positions, placement=placement,
                       seed=_position_seed(seed), min_visible_cameras=2)
+
+
+def _check_seed(seed, argument: str) -> None:
+    """numpy's generators take integer seeds >= 0 only (ValueError otherwise)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"must be an integer >= 0, got {seed!r}", source=argument)
 
 
 def _position_seed(seed: int) -> int:
