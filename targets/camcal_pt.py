@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import atomic_write_text
+from rigcal.fileio import atomic_write_text, read_text
+from rigcal.targets.images import MAX_IMAGE_SIDE
 
 CAMCAL_MINUS_RIGCAL_PX = 0.5
 SUFFIX = ".pt"
@@ -32,7 +33,8 @@ def parse_camcal_pt(text: str, *, source: str = "<pt>") -> np.ndarray:
     """Text of a `.pt` file -> (N, 2) pixels in rigcal's convention, row i = point id i.
 
     Raises FileFormatError naming `source` and the line for a line that is not two finite
-    numbers, and for a file without points.
+    numbers within MAX_IMAGE_SIDE px of the origin (no image rigcal reads is larger), and
+    for a file without points.
     """
     rows = []
     for number, line in enumerate(text.splitlines(), 1):
@@ -46,11 +48,14 @@ def parse_camcal_pt(text: str, *, source: str = "<pt>") -> np.ndarray:
         try:
             x, y = float(fields[0]), float(fields[1])
         except ValueError:
-            raise FileFormatError(f"not a number in {stripped!r}", source=source,
+            raise FileFormatError(f"not a number in {stripped[:60]!r}", source=source,
                                   line=number) from None
         if not (math.isfinite(x) and math.isfinite(y)):
-            raise FileFormatError(f"coordinates must be finite, got {stripped!r}", source=source,
-                                  line=number)
+            raise FileFormatError(f"coordinates must be finite, got {stripped[:60]!r}",
+                                  source=source, line=number)
+        if max(abs(x), abs(y)) > MAX_IMAGE_SIDE:
+            raise FileFormatError(f"coordinates beyond {MAX_IMAGE_SIDE} px are in no image, got "
+                                  f"{stripped[:60]!r}", source=source, line=number)
         rows.append((x, y))
     if not rows:
         raise FileFormatError("no points in CamCal .pt file", source=source)
@@ -59,11 +64,7 @@ def parse_camcal_pt(text: str, *, source: str = "<pt>") -> np.ndarray:
 
 def read_camcal_pt(path: str | Path) -> np.ndarray:
     """Reads a CamCal `.pt` file -> (N, 2) rigcal pixels, row i = point id i."""
-    try:
-        text = Path(path).read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FileFormatError(f"cannot read CamCal .pt file: {exc}", source=str(path)) from None
-    return parse_camcal_pt(text, source=str(path))
+    return parse_camcal_pt(read_text(path, what="CamCal .pt file"), source=str(path))
 
 
 def format_camcal_pt(ids: np.ndarray, pixels: np.ndarray, *, num_points: int) -> str:

@@ -56,6 +56,7 @@ import numpy as np
 import yaml
 
 from rigcal.errors import FileFormatError, InputError
+from rigcal.fileio import parse_yaml, read_text
 
 FORMAT_NAME = "rigcal-target"
 FORMAT_VERSION = 1
@@ -128,53 +129,107 @@ class Surface:
 
 @dataclasses.dataclass(frozen=True)
 class Field:
-    """One YAML field of a spec kind: its name, aliases (Kalibr's names), parser, default."""
+    """One YAML field of a spec kind: its name, aliases (Kalibr's names), parser, default.
+
+    kalibr: Kalibr's own target file must give it (its parser requires it), so a Kalibr
+    file without it is refused rather than read with rigcal's default.
+    """
 
     name: str
     parse: Callable[[Any, str], Any]
     default: Any = None          # REQUIRED: the field must be given
     aliases: tuple[str, ...] = ()
     is_length: bool = False
+    kalibr: bool = False
 
 
-def _positive_int(minimum: int = 1):
+#: Most features along one side of a grid target (a 1000 x 1000 grid is already 10^6 points).
+MAX_GRID_SIDE = 1000
+#: Lengths (metres, after `units`) outside this range are a unit mix-up or a damaged file,
+#: not a target: 1 um marks, 1 km boards; also the bound on CamCal setup coordinates.
+MIN_LENGTH_M, MAX_LENGTH_M = 1e-6, 1e3
+
+
+def _shown(value: Any, limit: int = 60) -> str:
+    """repr(value), cut to `limit` characters (a damaged file may hold a huge value)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _number(value) -> float | None:
+    """`value` as a finite float if it is a YAML number (not a bool), else None."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:       # an integer beyond the float range
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _not_a_number(value) -> str:
+    """'got <value>' for a value that should be a number, with YAML 1.1's trap spelled out:
+    1e-3 (an exponent without a sign) and quoted numbers are text."""
+    hint = ""
+    if isinstance(value, str):
+        try:
+            float(value)
+            hint = (" (text, not a number: YAML reads quoted numbers and exponents without a "
+                    "sign, like 1e-3, as text; write 0.001 or 1.0e-3)")
+        except ValueError:
+            pass
+    return f"got {_shown(value)}{hint}"
+
+
+def _positive_int(minimum: int = 1, maximum: int = MAX_GRID_SIDE):
     def parse(value, name):
-        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            raise InputError(f"must be an integer >= {minimum}, got {value!r}", field=name)
+        if isinstance(value, bool) or not isinstance(value, int) or not \
+                minimum <= value <= maximum:
+            raise InputError(f"must be an integer in {minimum}..{maximum}, "
+                             f"{_not_a_number(value)}", field=name)
         return value
     return parse
 
 
 def _positive_float(value, name):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-            or value <= 0:
-        raise InputError(f"must be a positive finite number, got {value!r}", field=name)
-    return float(value)
+    number = _number(value)
+    if number is None or number <= 0:
+        raise InputError(f"must be a positive finite number, {_not_a_number(value)}",
+                         field=name)
+    return number
 
 
 def _non_negative_float(value, name):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-            or value < 0:
-        raise InputError(f"must be a finite number >= 0, got {value!r}", field=name)
-    return float(value)
+    number = _number(value)
+    if number is None or number < 0:
+        raise InputError(f"must be a finite number >= 0, {_not_a_number(value)}", field=name)
+    return number
 
 
 def _boolean(value, name):
     if not isinstance(value, bool):
-        raise InputError(f"must be true or false, got {value!r}", field=name)
+        raise InputError(f"must be true or false, got {_shown(value)}", field=name)
     return value
 
 
 def _family(value, name):
-    if str(value).lower() not in ("36h11", "t36h11", "tag36h11"):
-        raise InputError(f"only the tag36h11 family is supported, got {value!r}", field=name)
+    if not isinstance(value, str) or value.lower() not in ("36h11", "t36h11", "tag36h11"):
+        raise InputError(f"only the tag36h11 family is supported, got {_shown(value)}",
+                         field=name)
     return "36h11"
 
 
 def _text(value, name):
     if not isinstance(value, str) or not value:
-        raise InputError(f"must be a non-empty string, got {value!r}", field=name)
+        raise InputError(f"must be a non-empty string, got {_shown(value)}", field=name)
     return value
+
+
+def _check_length(metres: float, name: str) -> None:
+    """InputError unless a length (m) is 0 (margins) or within MIN_LENGTH_M..MAX_LENGTH_M."""
+    if metres != 0 and not MIN_LENGTH_M <= metres <= MAX_LENGTH_M:
+        raise InputError(f"{metres:g} m is not a target's size (between {MIN_LENGTH_M:g} and "
+                         f"{MAX_LENGTH_M:g} m; check `units`)", field=name)
 
 
 # ----------------------------------------------------------------------------- base
@@ -276,9 +331,10 @@ class AprilGridSpec(TargetSpec):
     kind: ClassVar[str] = "aprilgrid"
     feature_type: ClassVar[str] = "corner"
     FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("tagCols", _positive_int(), 6), Field("tagRows", _positive_int(), 6),
-        Field("tagSize", _positive_float, 0.088, is_length=True),
-        Field("tagSpacing", _positive_float, 0.3),
+        Field("tagCols", _positive_int(), 6, kalibr=True),
+        Field("tagRows", _positive_int(), 6, kalibr=True),
+        Field("tagSize", _positive_float, 0.088, is_length=True, kalibr=True),
+        Field("tagSpacing", _positive_float, 0.3, kalibr=True),
         Field("family", _family, "36h11", aliases=("tagFamily",)),
         Field("borderBits", _positive_int(), 2),
         Field("cornerSquares", _boolean, True),
@@ -434,9 +490,10 @@ class ChessboardSpec(TargetSpec):
     kind: ClassVar[str] = "chessboard"
     feature_type: ClassVar[str] = "corner"
     FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("cols", _positive_int(3), 9, aliases=("targetCols",)),
-        Field("rows", _positive_int(3), 6, aliases=("targetRows",)),
-        Field("squareSize", _positive_float, 0.03, aliases=("rowSpacingMeters",), is_length=True),
+        Field("cols", _positive_int(3), 9, aliases=("targetCols",), kalibr=True),
+        Field("rows", _positive_int(3), 6, aliases=("targetRows",), kalibr=True),
+        Field("squareSize", _positive_float, 0.03, aliases=("rowSpacingMeters",), is_length=True,
+              kalibr=True),
         Field("margin", _non_negative_float, 0.03, is_length=True),
         Field("name", _text, "chessboard"))
 
@@ -630,12 +687,41 @@ def _numbers(line: str, count: int, source: str, line_no: int, what: str) -> lis
     try:
         values = [float(p) for p in parts]
     except ValueError:
-        raise FileFormatError(f"{what}: expected {count} numbers, got {line.strip()!r}",
+        raise FileFormatError(f"{what}: expected {count} numbers, got {_shown(line.strip())}",
                               source=source, line=line_no) from None
     if len(values) != count or not all(math.isfinite(v) for v in values):
-        raise FileFormatError(f"{what}: expected {count} finite numbers, got {line.strip()!r}",
-                              source=source, line=line_no)
+        raise FileFormatError(f"{what}: expected {count} finite numbers, got "
+                              f"{_shown(line.strip())}", source=source, line=line_no)
     return values
+
+
+def _setup_header(header: str, source: str, line_no: int) -> tuple[int, int, int, int]:
+    """(type, grid cols, grid rows, number of grids) of a setup file's first line."""
+    values = _numbers(header, 4, source, line_no, "header <type> <cols> <rows> <grids>")
+    if values[0] not in (0, 1) or any(v != int(v) or not 0 <= v <= MAX_GRID_SIDE
+                                      for v in values):
+        raise FileFormatError(f"header: type must be 0 or 1 and the sizes integers in "
+                              f"0..{MAX_GRID_SIDE}, got {_shown(header.strip())}", source=source,
+                              line=line_no)
+    setup_type, cols, rows, grids = (int(v) for v in values)
+    return setup_type, cols, rows, grids
+
+
+def _check_features(data: np.ndarray, feature_lines: list[int], source: str) -> None:
+    """Feature vectors (K, V, 3) in metres: within MAX_LENGTH_M of the origin, no two
+    features at the same place (a copied record would be matched twice)."""
+    far = np.abs(data).max(axis=(1, 2)) > MAX_LENGTH_M
+    if far.any():
+        k = int(np.argmax(far))
+        raise FileFormatError(f"feature {k + 1}: a coordinate beyond {MAX_LENGTH_M:g} m (check "
+                              "the units)", source=source, line=feature_lines[k])
+    _, first, counts = np.unique(data[:, 0], axis=0, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        k = int(np.sort(first[counts > 1])[0])
+        again = int(np.flatnonzero(np.all(data[:, 0] == data[k, 0], axis=1))[1])
+        raise FileFormatError(f"feature {again + 1} is at the same place as feature {k + 1} "
+                              f"(line {feature_lines[k]})", source=source,
+                              line=feature_lines[again])
 
 
 def parse_camcal_setup(text: str, *, source: str = "<setup>", unit: float = 1e-3) -> CamcalSetup:
@@ -645,16 +731,14 @@ def parse_camcal_setup(text: str, *, source: str = "<setup>", unit: float = 1e-3
     a label line `<circle #i>` / `<point #i>` (any single token, e.g. its index) followed
     by one line of 3 numbers (type 0: the point) or three (type 1: centre, first axis,
     second axis; the axes are read as semi-axis vectors). Blank lines are ignored.
+    FileFormatError naming `source` and the line for anything else, for coordinates beyond
+    MAX_LENGTH_M and for two features at the same place.
     """
     lines = [(i + 1, raw) for i, raw in enumerate(text.splitlines()) if raw.strip()]
     if not lines:
         raise FileFormatError("empty CamCal setup file", source=source)
     line_no, header = lines[0]
-    values = _numbers(header, 4, source, line_no, "header <type> <cols> <rows> <grids>")
-    setup_type, cols, rows, grids = (int(v) for v in values)
-    if setup_type not in (0, 1) or any(v != int(v) for v in values):
-        raise FileFormatError(f"header: type must be 0 or 1 and sizes integers, got "
-                              f"{header.strip()!r}", source=source, line=line_no)
+    setup_type, cols, rows, grids = _setup_header(header, source, line_no)
     vectors_per_feature = 1 if setup_type == 0 else 3
     record = 1 + vectors_per_feature
     body = lines[1:]
@@ -670,6 +754,7 @@ def parse_camcal_setup(text: str, *, source: str = "<setup>", unit: float = 1e-3
     if cols * rows * grids not in (0, len(data)):
         raise FileFormatError(f"header announces {cols}x{rows}x{grids} features, the file has "
                               f"{len(data)}", source=source, line=line_no)
+    _check_features(data, [body[k + 1][0] for k in range(0, len(body), record)], source)
     if setup_type == 0:
         return CamcalSetup(0, cols, rows, grids, data[:, 0], None, None)
     degenerate = np.linalg.norm(np.cross(data[:, 1], data[:, 2]), axis=-1) <= 0
@@ -681,13 +766,10 @@ def parse_camcal_setup(text: str, *, source: str = "<setup>", unit: float = 1e-3
 
 
 def read_camcal_setup(path: str | Path, *, unit: float = 1e-3) -> CamcalSetup:
-    """Reads a CamCal setup file (mm by default) into metres."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FileFormatError(f"cannot read CamCal setup file: {exc}", source=str(path)) from None
-    return parse_camcal_setup(text, source=str(path), unit=unit)
+    """Reads a CamCal setup file (mm by default) into metres (rigcal.fileio.read_text:
+    InputError naming the file when it cannot be read or is not UTF-8)."""
+    return parse_camcal_setup(read_text(path, what="CamCal setup file"), source=str(path),
+                              unit=unit)
 
 
 def format_camcal_setup(spec: TargetSpec, *, unit: float = 1e-3) -> str:
@@ -802,20 +884,81 @@ def _ellipse_albedo(centres: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray)
 
 # ----------------------------------------------------------------------------- YAML I/O
 
-def _key_lines(text: str) -> dict[str, int]:
-    """Top-level YAML key -> 1-based line, for error messages."""
+def _key_lines(text: str) -> tuple[dict[str, int], list[tuple[str, int]]]:
+    """Top-level YAML key -> 1-based line, for error messages, and the keys given twice
+    with the line of the repeat (the YAML loader silently keeps the last)."""
     try:
         node = yaml.compose(text)
-    except yaml.YAMLError:
-        return {}
+    except (yaml.YAMLError, RecursionError):
+        return {}, []
     if not isinstance(node, yaml.MappingNode):
-        return {}
-    return {k.value: k.start_mark.line + 1 for k, _ in node.value if hasattr(k, "value")}
+        return {}, []
+    lines: dict[str, int] = {}
+    repeated = []
+    for key, _ in node.value:
+        if not isinstance(key, yaml.ScalarNode):
+            continue
+        if key.value in lines:
+            repeated.append((key.value, key.start_mark.line + 1))
+        lines.setdefault(key.value, key.start_mark.line + 1)
+    return lines, repeated
+
+
+def _spec_kind(document: dict, fail) -> tuple[str, type[TargetSpec]]:
+    """(the key that names the kind, the spec class): rigcal's `kind`, or Kalibr's
+    `target_type` (its "checkerboard" is our chessboard)."""
+    kind_key = "kind" if "kind" in document else "target_type"
+    if kind_key not in document:
+        fail("missing: a target spec names its kind ('kind', or Kalibr's 'target_type'; "
+             f"known: {', '.join(SPEC_KINDS)})", kind_key)
+    kind = document[kind_key]
+    if kind == "checkerboard":
+        kind = "chessboard"            # Kalibr's name
+    if not isinstance(kind, str) or kind not in SPEC_KINDS:
+        fail(f"unknown target kind {_shown(kind)}; known: {', '.join(SPEC_KINDS)}", kind_key)
+    return kind_key, SPEC_KINDS[kind]
+
+
+def _check_header(document: dict, fail) -> None:
+    """rigcal's optional `format` and `version` fields."""
+    if "format" in document and document["format"] != FORMAT_NAME:
+        fail(f"must be {FORMAT_NAME!r}, got {_shown(document['format'])}", "format")
+    version = document.get("version", FORMAT_VERSION)
+    if isinstance(version, bool) or version != FORMAT_VERSION:
+        fail(f"unsupported version {_shown(version)} (this rigcal reads {FORMAT_VERSION})",
+             "version")
+
+
+def _field_values(document: dict, cls, units: str, *, kalibr: bool, fail) -> dict[str, Any]:
+    """The parsed values of cls.FIELDS given in `document` (lengths in metres); Kalibr's
+    required fields must be there in a Kalibr file."""
+    values: dict[str, Any] = {}
+    for f in cls.FIELDS:
+        key = next((k for k in (f.name, *f.aliases) if k in document), None)
+        if key is None:
+            if f.default == REQUIRED or (kalibr and f.kalibr):
+                names = " or ".join(repr(k) for k in (f.name, *f.aliases))
+                fail(f"required field is missing (kind {cls.kind}; {names})", f.name)
+            continue
+        try:
+            value = f.parse(document[key], key)
+            if f.is_length:
+                value *= UNITS[units]
+                _check_length(value, key)
+        except InputError as exc:
+            fail(exc.message, key)
+        values[f.name] = value
+    return values
 
 
 def spec_from_fields(document: dict, *, source: str = "<spec>", base_dir: str | Path = ".",
                      lines: dict[str, int] | None = None) -> TargetSpec:
-    """Builds a spec from a YAML mapping; errors name `source`, the line and the field."""
+    """Builds a spec from a YAML mapping; errors name `source`, the line and the field.
+
+    rigcal's own specs (with `kind`) may hold only the kind's fields; Kalibr's files (with
+    `target_type`) may carry fields rigcal does not use, which are ignored, but must give
+    the fields Kalibr requires.
+    """
     lines = lines or {}
 
     def fail(message, key):
@@ -823,37 +966,23 @@ def spec_from_fields(document: dict, *, source: str = "<spec>", base_dir: str | 
 
     if not isinstance(document, dict):
         raise InputError("a target spec must be a YAML mapping", source=source)
-    kind_key = "kind" if "kind" in document else "target_type"
-    kind = document.get(kind_key)
-    if kind == "checkerboard":
-        kind = "chessboard"            # Kalibr's name
-    if kind not in SPEC_KINDS:
-        fail(f"unknown target kind {kind!r}; known: {', '.join(SPEC_KINDS)}", kind_key)
-    if "version" in document and document["version"] != FORMAT_VERSION:
-        fail(f"unsupported version {document['version']!r} (this rigcal reads "
-             f"{FORMAT_VERSION})", "version")
-    cls = SPEC_KINDS[kind]
+    odd_keys = [k for k in document if not isinstance(k, str)]
+    if odd_keys:
+        raise InputError(f"field names must be strings, got {_shown(odd_keys[0])}",
+                         source=source)
+    kind_key, cls = _spec_kind(document, fail)
+    kalibr = kind_key == "target_type" and "format" not in document
+    _check_header(document, fail)
     units = document.get("units", "mm" if cls is CamcalSetupSpec else "m")
-    if units not in UNITS:
-        fail(f"units must be one of {', '.join(UNITS)}, got {units!r}", "units")
+    if not isinstance(units, str) or units not in UNITS:
+        fail(f"units must be one of {', '.join(UNITS)}, got {_shown(units)}", "units")
+    values = _field_values(document, cls, units, kalibr=kalibr, fail=fail)
     known = {"format", "version", "kind", "target_type", "units", "colSpacingMeters"}
-    values: dict[str, Any] = {}
-    for f in cls.FIELDS:
-        key = next((k for k in (f.name, *f.aliases) if k in document), None)
-        known.update((f.name, *f.aliases))
-        if key is None:
-            if f.default == REQUIRED:
-                fail(f"required field is missing (kind {kind})", f.name)
-            continue
-        try:
-            value = f.parse(document[key], key)
-        except InputError as exc:
-            fail(exc.message, key)
-        values[f.name] = value * UNITS[units] if f.is_length else value
-    unknown = sorted(set(document) - known)
-    if unknown:
-        fail(f"unknown field for kind {kind} (known: "
-             f"{', '.join(f.name for f in cls.FIELDS)})", unknown[0])
+    known.update(k for f in cls.FIELDS for k in (f.name, *f.aliases))
+    unknown = sorted(set(document) - known, key=lambda k: (lines.get(k, 0), k))
+    if unknown and not kalibr:
+        fail(f"unknown field{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} for kind "
+             f"{cls.kind} (known: {', '.join(f.name for f in cls.FIELDS)})", unknown[0])
     if "colSpacingMeters" in document and document["colSpacingMeters"] != document.get(
             "rowSpacingMeters", document["colSpacingMeters"]):
         fail("rectangular squares are not supported: colSpacingMeters must equal "
@@ -875,20 +1004,18 @@ def spec_from_fields(document: dict, *, source: str = "<spec>", base_dir: str | 
 
 
 def load_spec(path: str | Path) -> TargetSpec:
-    """Reads a target spec YAML (ours or Kalibr's aprilgrid/checkerboard yaml)."""
+    """Reads a target spec YAML (ours or Kalibr's aprilgrid/checkerboard yaml).
+    InputError naming the file, the line and the field (rigcal.fileio's readers for
+    UTF-8 and YAML syntax; a key given twice is refused too)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FileFormatError(f"cannot read target spec: {exc}", source=str(path)) from None
-    try:
-        document = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise FileFormatError(f"not valid YAML: {getattr(exc, 'problem', exc)}", source=str(path),
-                              line=mark.line + 1 if mark else None) from None
-    return spec_from_fields(document, source=str(path), base_dir=path.parent,
-                            lines=_key_lines(text))
+    text = read_text(path, what="target spec")
+    document = parse_yaml(text, source=str(path))
+    lines, repeated = _key_lines(text)
+    if repeated:
+        key, line = repeated[0]
+        raise FileFormatError("given twice (YAML keeps only the last)", source=str(path),
+                              line=line, field=key)
+    return spec_from_fields(document, source=str(path), base_dir=path.parent, lines=lines)
 
 
 def format_spec(spec: TargetSpec) -> str:

@@ -52,7 +52,7 @@ def test_reader_errors_without_a_line(tmp_path):
     (tmp_path / "empty.pt").write_text("# nothing\n")
     with pytest.raises(FileFormatError, match="no points"):
         read_camcal_pt(tmp_path / "empty.pt")
-    with pytest.raises(FileFormatError, match="cannot read"):
+    with pytest.raises(InputError, match="cannot read"):
         read_camcal_pt(tmp_path / "missing.pt")
 
 

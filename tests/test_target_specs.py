@@ -181,7 +181,7 @@ def test_bad_camcal_setup_files(text, message):
 
 
 def test_unreadable_and_unknown_spec(tmp_path):
-    with pytest.raises(FileFormatError):
+    with pytest.raises(InputError, match="cannot read"):
         S.load_spec(tmp_path / "nothing.yaml")
     (tmp_path / "broken.yaml").write_text("kind: [unclosed\n")
     with pytest.raises(FileFormatError) as info:
