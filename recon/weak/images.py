@@ -21,13 +21,13 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-import cv2
 import numpy as np
 
 from rigcal.errors import InputError
 from rigcal.recon.matching import MatchOptions, detect_features, ratio_match_indices
 from rigcal.recon.weak.fundamental import robust_fundamental, sampson_distance
 from rigcal.recon.weak.projective import Matches
+from rigcal.targets.images import read_image
 
 #: Image suffixes read from a folder.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".pgm", ".ppm", ".bmp")
@@ -169,9 +169,5 @@ def read_image_pairs(folder: str | os.PathLike) -> tuple[list[tuple[np.ndarray, 
                          source=str(folder))
     pairs = []
     for name in names:
-        images = [cv2.imread(str(lists[c][name]), cv2.IMREAD_GRAYSCALE) for c in (0, 1)]
-        for c, image in enumerate(images):
-            if image is None:
-                raise InputError("cannot read the image", source=str(lists[c][name]))
-        pairs.append((images[0], images[1]))
+        pairs.append(tuple(read_image(lists[c][name], grey=True) for c in (0, 1)))
     return pairs, names
