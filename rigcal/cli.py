@@ -190,15 +190,34 @@ def _given_outputs(outputs: Sequence[Output], args: argparse.Namespace) -> list[
     return [(o, value) for o, value in chosen if value is not None]
 
 
+def _path_values(args: argparse.Namespace, skip: set[str]) -> list:
+    """Every str or Path value of the parsed arguments but those of `skip` (the inputs,
+    among others, for the is-it-an-input check)."""
+    values = []
+    for name, value in vars(args).items():
+        if name.startswith("_") or name in skip:
+            continue
+        for item in value if isinstance(value, (list, tuple)) else [value]:
+            if isinstance(item, (str, Path)) and item:
+                values.append(item)
+    return values
+
+
 @contextlib.contextmanager
 def _prepared_outputs(args: argparse.Namespace) -> Iterator[None]:
     """Checks every output path of the command before it runs (InputError naming the
-    argument), then holds its output folders (rigcal.fileio.output_folder) while it runs."""
+    argument; an output file must not be one of its input files), then holds its output
+    folders (rigcal.fileio.output_folder) while it runs."""
     from rigcal import fileio
-    given = _given_outputs(getattr(args, "_outputs", ()), args)
+    outputs = getattr(args, "_outputs", ())
+    given = _given_outputs(outputs, args)
+    inputs = _path_values(args, {o.dest for o in outputs})
     for output, path in given:  # all checked before any folder is created
-        check = fileio.check_output_file if output.kind == "file" else fileio.check_output_folder
-        check(path, argument=output.argument)
+        if output.kind == "file":
+            fileio.check_output_file(path, argument=output.argument)
+            fileio.check_not_an_input(path, inputs, argument=output.argument)
+        else:
+            fileio.check_output_folder(path, argument=output.argument)
     with contextlib.ExitStack() as stack:
         for output, path in given:
             if output.kind == "folder":

@@ -278,6 +278,31 @@ def check_output_folder(path: str | os.PathLike, *, argument: str) -> Path:
     return Path(path)
 
 
+def check_file_name(name: str, *, argument: str) -> str:
+    """`name`, checked as one file name that an output's name is made from (e.g. a camera
+    name): not empty, no "/" or NUL, not "." or "..".  InputError naming `argument`."""
+    if not name or name in (".", "..") or "/" in name or "\0" in name:
+        raise InputError(f"{name!r} cannot be part of a file name (give a name without "
+                         "'/', not '.' or '..')", source=argument)
+    return name
+
+
+def check_not_an_input(path: str | os.PathLike, inputs, *, argument: str) -> None:
+    """InputError naming `argument` when the output file `path` is one of the files
+    `inputs` (paths; any that do not exist are ignored): writing it would replace an
+    input of the same run."""
+    if not os.path.isfile(path):
+        return
+    for candidate in inputs:
+        try:
+            same = os.path.isfile(candidate) and os.path.samefile(candidate, path)
+        except (OSError, ValueError):  # not a path after all
+            same = False
+        if same:
+            raise InputError(f"is also an input ({os.fspath(candidate)}); give another "
+                             "output file", source=f"{argument} {os.fspath(path)}")
+
+
 @contextlib.contextmanager
 def output_folder(path: str | os.PathLike, *, argument: str) -> Iterator[Path]:
     """Checks `path` (check_output_folder), creates it if absent and yields it.  If it

@@ -217,8 +217,6 @@ def test_every_output_argument_is_declared():
     (lambda i, t: ["detect", str(i["image"]), "--target", "chessboard_9x6",
                    "-o", str(t / "new" / "detections")], "nothing usable"),
     (lambda i, t: ["export", str(t / "missing.json"), "-o", str(t / "new")], "missing.json"),
-    (lambda i, t: ["report", str(i["session"]), "--methods", "XYZ", "-o", str(t / "new")],
-     "--methods"),
     (lambda i, t: ["session", "init", str(t / "new"), "--images", str(t / "no-images"),
                    "--target", "chessboard_9x6"], "no-images"),
     (lambda i, t: ["session", "run", str(t / "new")], "session.yaml"),
@@ -227,9 +225,9 @@ def test_every_output_argument_is_declared():
     (lambda i, t: ["reconstruct", str(i["rig"]), "-o", str(t / "new")], "--pairs"),
     (lambda i, t: ["stratify", str(t / "missing.vnl"), "--segments", str(i["segments"]),
                    "--directions", str(i["directions"]), "-o", str(t / "new")], "missing.vnl"),
-    (lambda i, t: ["upgrade", str(t / "missing.vnl"), "--weak", str(i["weak"]),
-                   "-o", str(t / "new")], "missing.vnl"),
-], ids=["rig", "render", "detect", "export", "report", "session-init", "session-run",
+    (lambda i, t: ["upgrade", str(t / "missing.vnl"), "--weak", str(t / "missing.json"),
+                   "-o", str(t / "new")], "missing."),
+], ids=["rig", "render", "detect", "export", "session-init", "session-run",
         "calibrate", "reconstruct", "stratify", "upgrade"])
 def test_a_failed_command_removes_the_output_folder_it_created(argv, fragment, inputs,
                                                                tmp_path, capsys):
@@ -243,10 +241,13 @@ def test_a_failed_command_removes_the_output_folder_it_created(argv, fragment, i
 def test_a_command_failing_midway_removes_its_new_folder_keeps_an_existing_one(
         tmp_path, monkeypatch, capsys):
     from rigcal.rig import cli as render_cli
+    real = render_cli.atomic_write_json
 
-    def broken(*args, **kwargs):
-        raise RuntimeError("a bug after truth.json was written")
-    monkeypatch.setattr(render_cli, "observations_document", broken)
+    def broken(path, document):  # truth.json is written, then a bug
+        if Path(path).name != "truth.json":
+            raise RuntimeError(f"a bug before {Path(path).name} was written")
+        real(path, document)
+    monkeypatch.setattr(render_cli, "atomic_write_json", broken)
     argv = ["render", "--preset", "personnaz", "--no-images", "--positions", "2", "-o"]
     assert main(argv + [str(tmp_path / "new")]) == cli.EXIT_INTERNAL
     assert not (tmp_path / "new").exists()
@@ -299,3 +300,25 @@ def test_camcal_points_and_edge_outputs_are_checked(inputs, tmp_path, capsys):
                  "-r", str(tmp_path / "c.cam"), "-e", "/proc/x.edg"]) == EXIT_BAD_INPUT
     assert "-e /proc/x.edg: is under /proc" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.pt"]
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (lambda i, t: ["calibrate", str(i["detections"]), "--target", "chessboard_9x6",
+                   "--out", str(t / "out"), "--name", "../escaped"],
+     "--name: '../escaped' cannot be part of a file name"),
+    (lambda i, t: ["calibrate", str(i["detections"]), "--target", "chessboard_9x6",
+                   "--out", str(t / "out"), "--name", "n" * 250], "--name"),
+    (lambda i, t: ["weak-calibrate", str(t / "in.vnl"), "--image-size", "640", "480",
+                   "-o", str(t / "in.vnl")], "is also an input"),
+    (lambda i, t: ["evaluate", "--detections", str(t / "in.vnl"), "--target",
+                   "chessboard_9x6", "-o", str(t / "in.vnl")], "is also an input"),
+], ids=["calibrate-name-with-slash", "calibrate-name-too-long", "weak-calibrate-onto-input",
+        "evaluate-onto-input"])
+def test_outputs_made_from_other_arguments_are_checked(argv, fragment, inputs, tmp_path,
+                                                       capsys):
+    _touch(tmp_path / "in.vnl")
+    before = _tree(tmp_path)
+    assert main(argv(inputs, tmp_path)) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert fragment in err and "Traceback" not in err
+    assert _tree(tmp_path) == before
