@@ -229,7 +229,10 @@ def _run_command(args: argparse.Namespace) -> int:
     """The command's exit code; its output folders are removed if it is not 0."""
     try:
         with _prepared_outputs(args):
-            code = int(args._run(args) or EXIT_OK)
+            try:
+                code = int(args._run(args) or EXIT_OK)
+            except BrokenPipeError:  # stdout's reader left (`| head`): not a failure
+                code = EXIT_OK
             if code != EXIT_OK:
                 raise _Failed(code)
     except _Failed as failed:

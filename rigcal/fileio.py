@@ -120,7 +120,8 @@ def _replacing(target: Path, suffix: str) -> Iterator[tuple[int, Path]]:
 def atomic_writer(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     """Context manager yielding a file object that replaces `path` on success.
 
-    On an exception the temporary file is removed and `path` is untouched.
+    On an exception the temporary file is removed and `path` is untouched; an OSError
+    (disk full, no permission) is raised as an InputError naming `path`.
     """
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_writer: mode must be 'w' or 'wb', got {mode!r}")
@@ -150,7 +151,7 @@ def atomic_write_json(path: str | os.PathLike, document: object) -> None:
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yields a temporary path beside `path` (same suffix) for a library that writes by
     file name (cv2.FileStorage, mrcal); renames it onto `path` on success, removes it
-    on an exception."""
+    on an exception (an OSError becomes an InputError naming `path`)."""
     target = Path(path)
     with _replacing(target, target.suffix) as (fd, tmp):
         os.close(fd)
@@ -193,8 +194,10 @@ def replaced_folder(path: str | os.PathLike) -> Iterator[Path]:
 # ------------------------------------------------------------ output paths --
 
 #: Kernel interfaces, not places for files: writing there fails oddly or changes the
-#: system (root may write /proc/sys).
+#: system (root may write /proc/sys, or replace /dev/null by a file).  /dev/shm is
+#: shared memory, a file system like /tmp.
 _SYSTEM_ROOTS = ("/proc", "/sys", "/dev")
+_SYSTEM_EXCEPTIONS = ("/dev/shm",)
 #: NAME_MAX and PATH_MAX of Linux's file systems, when pathconf cannot tell.
 _NAME_MAX, _PATH_MAX = 255, 4096
 
@@ -212,6 +215,11 @@ def _nearest_existing(path: Path) -> Path:
     return next(p for p in (path, *path.parents) if os.path.lexists(p))
 
 
+def _is_within(path: str, folder: str) -> bool:
+    """Whether `path` is `folder` or inside it (both absolute and resolved)."""
+    return path == folder or path.startswith(folder + "/")
+
+
 def _check_location(path: Path, *, holder: Path, source: str) -> None:
     """The checks of every output path (absolute): not under /proc, /sys or /dev, names
     within the file system's NAME_MAX and PATH_MAX, and the nearest existing folder at
@@ -219,7 +227,7 @@ def _check_location(path: Path, *, holder: Path, source: str) -> None:
     existing = _nearest_existing(holder)
     real = os.path.realpath(existing)
     for root in _SYSTEM_ROOTS:
-        if real == root or real.startswith(root + "/"):
+        if _is_within(real, root) and not any(_is_within(real, e) for e in _SYSTEM_EXCEPTIONS):
             raise InputError(f"is under {root}, a kernel interface, not a place for output "
                              "files", source=source)
     name_max, path_max = _limits(existing)

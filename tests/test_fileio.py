@@ -129,3 +129,5 @@ def test_good_output_paths_pass_the_checks(tmp_path):
         tmp_path / "new" / "x.json"
     assert fileio.check_output_folder(tmp_path, argument="-o") == tmp_path
     assert fileio.check_file_name("camera-0", argument="--name") == "camera-0"
+    if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK):  # memory, not a device
+        assert fileio.check_output_folder("/dev/shm/rigcal-out", argument="-o")
