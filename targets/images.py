@@ -63,18 +63,31 @@ def read_image(path: str | os.PathLike, *, grey: bool = True) -> np.ndarray:
     claimed = header_size(data)
     if claimed is not None:   # before decoding: the decoder would allocate what it claims
         check_image_size(*claimed, source=source, minimum=MIN_IMAGE_SIDE)
-    flags = cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_UNCHANGED
-    try:
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
-    except cv2.error as exc:
-        reason = getattr(exc, "err", "") or str(exc).strip() or "decoder error"
-        raise InputError(f"cannot decode the image ({reason})", source=source) from None
+    image = _decode(cv2, data, cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_UNCHANGED, source)
+    if image is None and grey:
+        # The grey decoder gives up on some pixel types (32-bit TIFFs): decoded as stored,
+        # _supported_pixels names the type.
+        stored = _decode(cv2, data, cv2.IMREAD_UNCHANGED, source)
+        if stored is not None:
+            _supported_pixels(stored, source)
     if image is None:
         raise InputError("not an image OpenCV can read (unknown format, or damaged)",
                          source=source)
     height, width = image.shape[:2]
     check_image_size(width, height, source=source, minimum=MIN_IMAGE_SIDE)
     return _supported_pixels(image, source)
+
+
+def _decode(cv2, data: bytes, flags: int, source: str) -> np.ndarray | None:
+    """cv2.imdecode of the file's bytes (None when OpenCV cannot); its cv2.error (e.g. its
+    own size limit) as an InputError naming the file."""
+    if not data:
+        return None
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as exc:
+        reason = getattr(exc, "err", "") or str(exc).strip() or "decoder error"
+        raise InputError(f"cannot decode the image ({reason})", source=source) from None
 
 
 def _supported_pixels(image: np.ndarray, source: str) -> np.ndarray:
