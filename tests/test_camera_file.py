@@ -62,7 +62,7 @@ def test_writer_is_atomic_and_keeps_the_old_file_on_failure(tmp_path, rig, monke
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "fsync", crash)
-    with pytest.raises(OSError):
+    with pytest.raises(InputError, match="disk full"):  # fileio names the file
         camfile.write_rig(path, rig)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["rig.json"]  # no temporary left
