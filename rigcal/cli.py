@@ -191,8 +191,8 @@ def _given_outputs(outputs: Sequence[Output], args: argparse.Namespace) -> list[
 
 
 def _path_values(args: argparse.Namespace, skip: set[str]) -> list:
-    """Every str or Path value of the parsed arguments but those of `skip` (the inputs,
-    among others, for the is-it-an-input check)."""
+    """Every str or Path value of the parsed arguments except `skip`'s: the candidate
+    input files (check_not_an_input ignores values that name no file)."""
     values = []
     for name, value in vars(args).items():
         if name.startswith("_") or name in skip:
