@@ -14,15 +14,14 @@ Output, one 3-D point per row (rig frame, metres; standard deviations, metres):
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from rigcal.errors import FileFormatError, InputError
+from rigcal.errors import InputError
 from rigcal.fileio import atomic_writer
+from rigcal.recon.table import MISSING, Row, Table, read_table
 from rigcal.recon.triangulate import PointEstimates, PointStatus
 
 MATCHES_COLUMNS = ("camera", "point", "x", "y")
@@ -33,83 +32,54 @@ POINTS_COLUMNS = ("point", "X", "Y", "Z", "sx", "sy", "sz", "status")
 class MatchTable:
     """Matched pixels read from a vnl table.
 
-    cameras  (V,) camera keys as written (names or indices), first-seen order
-    points   (N,) point labels, first-seen order
-    pixels   (V, N, 2) pixels; NaN where a camera does not observe the point
+    cameras      (V,) camera keys as written (names or indices), first-seen order
+    points       (N,) point labels, first-seen order
+    pixels       (V, N, 2) pixels; NaN where a camera does not observe the point
+    source       the file read ("" when not read from a file)
+    camera_lines (V,) the line of each camera's first row (for messages; () if unknown)
     """
 
     cameras: tuple[str, ...]
     points: tuple[str, ...]
     pixels: np.ndarray
-
-
-def _header(line: str, path: str, number: int, expected: Sequence[str]) -> list[int]:
-    names = line.lstrip("#").split()
-    missing = [c for c in expected if c not in names]
-    if missing:
-        raise FileFormatError(f"the header must name the columns {' '.join(expected)}; "
-                              f"missing {' '.join(missing)}", source=path, line=number)
-    return [names.index(c) for c in expected]
-
-
-def _rows(path: str) -> tuple[list[int], list[tuple[int, list[str]]]]:
-    try:
-        lines = Path(path).read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the table: {getattr(exc, 'strerror', None) or exc}",
-                         source=path) from None
-    columns, rows = None, []
-    for number, line in enumerate(lines, start=1):
-        stripped = line.strip()
-        if not stripped or (stripped.startswith("#!") and columns is None):
-            continue
-        if stripped.startswith("#"):
-            if columns is None and not stripped.startswith("##"):
-                columns = (number, _header(stripped, path, number, MATCHES_COLUMNS),
-                           len(stripped.lstrip("#").split()))
-            continue
-        if columns is None:
-            raise FileFormatError("data before the '# camera point x y' header",
-                                  source=path, line=number)
-        fields = stripped.split()
-        if len(fields) != columns[2]:
-            raise FileFormatError(f"has {len(fields)} fields, the header {columns[2]}",
-                                  source=path, line=number)
-        rows.append((number, [fields[i] for i in columns[1]]))
-    if columns is None:
-        raise FileFormatError("no '# camera point x y' header", source=path)
-    return columns[1], rows
+    source: str = ""
+    camera_lines: tuple[int, ...] = ()
 
 
 def read_matches(path: str | os.PathLike) -> MatchTable:
-    """Reads a `# camera point x y` table (see the module docstring).  Raises
-    FileFormatError naming the file and line on a bad row or duplicate observation."""
-    path = str(path)
-    _, rows = _rows(path)
+    """Reads a `# camera point x y` table (see the module docstring; recon.table reads
+    it).  Raises FileFormatError naming the file, line and column on a bad row, a
+    duplicate observation or x and y not both given or both missing."""
+    table = read_table(path, MATCHES_COLUMNS, what="matches")
+    keys = [(table.text(row, "camera"), table.text(row, "point")) for row in table]
+    table.check_unique(keys, ("camera", "point"))
     cameras: dict[str, int] = {}
+    first_lines: list[int] = []
     points: dict[str, int] = {}
     observations: dict[tuple[int, int], tuple[float, float]] = {}
-    for number, (camera, point, x, y) in rows:
-        if "-" in (x, y):  # vnlog's missing value: this camera does not see the point
+    for row, (camera, point) in zip(table, keys):
+        if not _observed(table, row):
             continue
-        try:
-            pixel = (float(x), float(y))
-        except ValueError:
-            raise FileFormatError(f"x and y must be numbers, got {x!r} {y!r}",
-                                  source=path, line=number) from None
-        if not all(math.isfinite(v) for v in pixel):
-            raise FileFormatError("x and y must be finite", source=path, line=number)
-        key = (cameras.setdefault(camera, len(cameras)), points.setdefault(point, len(points)))
-        if key in observations:
-            raise FileFormatError(f"point {point!r} is given twice for camera {camera!r}",
-                                  source=path, line=number)
-        observations[key] = pixel
+        if camera not in cameras:
+            cameras[camera] = len(cameras)
+            first_lines.append(row.line)
+        observations[cameras[camera], points.setdefault(point, len(points))] = (
+            table.number(row, "x"), table.number(row, "y"))
     if not observations:
-        raise FileFormatError("the table has no rows", source=path)
+        table.fail("every row is '-' (not observed): no matches")
     pixels = np.full((len(cameras), len(points), 2), np.nan)
     for (v, n), pixel in observations.items():
         pixels[v, n] = pixel
-    return MatchTable(tuple(cameras), tuple(points), pixels)
+    return MatchTable(tuple(cameras), tuple(points), pixels, table.source, tuple(first_lines))
+
+
+def _observed(table: Table, row: Row) -> bool:
+    """False for a row with x and y '-' (vnlog's missing value: not seen)."""
+    missing = [table.text(row, c) == MISSING for c in ("x", "y")]
+    if any(missing) and not all(missing):
+        table.fail("x and y must both be numbers or both '-' (not observed)", line=row.line,
+                   column="y" if missing[1] else "x")
+    return not missing[0]
 
 
 def write_matches(path: str | os.PathLike, cameras: Sequence[str], points: Sequence[str],

@@ -59,7 +59,7 @@ def _write(folder, name, text):
 
 @pytest.mark.parametrize("which, text, message", [
     ("tracks", "0 p0 1 2\n", "data before the header"),
-    ("tracks", "# view point x\n0 p0 1\n", "header lacks y"),
+    ("tracks", "# view point x\n0 p0 1\n", "header lacks column(s) y"),
     ("tracks", "# view point x y\n0 p0 1 two\n", ":2: field 'y': 'two' is not a number"),
     ("tracks", "# view point x y\n-1 p0 1 2\n", "field 'view': must be >= 0"),
     ("tracks", "# view point x y\n0 p0 1 2\n0 p0 3 4\n", "appears twice"),

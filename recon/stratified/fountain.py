@@ -31,6 +31,7 @@ import scipy.optimize
 
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.errors import InputError
+from rigcal.recon.table import read_numbers
 from rigcal.recon.weak.fundamental import robust_fundamental
 
 FOLDER = "strecha-fountain-P11"
@@ -60,10 +61,7 @@ def load_ground_truth(data: Path) -> GroundTruth:
     files = sorted((Path(data) / FOLDER / "gt_dense_cameras").glob("*.camera"))
     K, R, C = [], [], []
     for path in files:
-        numbers = np.array(path.read_text().split(), dtype=float)
-        if len(numbers) != _CAMERA_NUMBERS:
-            raise InputError(f"expected {_CAMERA_NUMBERS} numbers, got {len(numbers)}",
-                             source=str(path))
+        numbers = np.array(read_numbers(path, _CAMERA_NUMBERS, what="Strecha .camera file"))
         K.append(numbers[:9].reshape(3, 3))
         R.append(numbers[12:21].reshape(3, 3))
         C.append(numbers[21:24])

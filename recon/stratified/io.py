@@ -1,7 +1,8 @@
 """Files of `rigcal stratify`: vnl tables a user can write by hand, and outputs.
 
 Inputs (vnl: a `# name name ...` header line, whitespace-separated rows, `#`
-comments; labels are any words without spaces):
+comments; labels are any words without spaces; read by recon.table.read_table,
+re-exported here):
 
     tracks      # view point x y            pixels of point `point` in view `view` (int)
     segments    # view line x0 y0 x1 y1     an image segment of space line `line`
@@ -14,16 +15,14 @@ OBJ points and line segments, PNG top and side views.
 """
 from __future__ import annotations
 
-import math
-import os
-from pathlib import Path
+import itertools
 from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_writer
 from rigcal.recon.stratified.upgrade import ImageLines
+from rigcal.recon.table import MAX_INTEGER, Table, read_table
 
 TRACK_COLUMNS = ("view", "point", "x", "y")
 SEGMENT_COLUMNS = ("view", "line", "x0", "y0", "x1", "y1")
@@ -31,59 +30,6 @@ DIRECTION_COLUMNS = ("line", "direction")
 ORTHOGONAL_COLUMNS = ("direction_a", "direction_b")
 ANCHOR_COLUMNS = ("point", "X", "Y", "Z")
 CAMERA_COLUMNS = ("view",) + tuple(f"p{r}{c}" for r in range(1, 4) for c in range(1, 5))
-
-
-def read_table(path: str | os.PathLike, columns: Sequence[str]) -> list[tuple[int, list[str]]]:
-    """Rows [(line number, fields in `columns` order)] of a vnl table; errors name the
-    file and line."""
-    path = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read ({getattr(exc, 'strerror', None) or exc})",
-                         source=path) from None
-    header, width, rows = None, 0, []
-    expected = "# " + " ".join(columns)
-    for number, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped.startswith("#"):
-            if header is None and not stripped.startswith(("##", "#!")):
-                names = stripped[1:].split()
-                missing = [c for c in columns if c not in names]
-                if missing:
-                    raise FileFormatError(f"header lacks {' '.join(missing)}; expected "
-                                          f"'{expected}'", source=path, line=number)
-                header, width = [names.index(c) for c in columns], len(names)
-            continue
-        stripped = stripped.split("#", 1)[0].strip()
-        if not stripped:
-            continue
-        if header is None:
-            raise FileFormatError(f"data before the header '{expected}'", source=path,
-                                  line=number)
-        fields = stripped.split()
-        if len(fields) != width:
-            raise FileFormatError(f"has {len(fields)} fields, the header {width}",
-                                  source=path, line=number)
-        rows.append((number, [fields[k] for k in header]))
-    if header is None:
-        raise FileFormatError(f"no header; expected '{expected}'", source=path)
-    if not rows:
-        raise FileFormatError("has no rows", source=path)
-    return rows
-
-
-def _number(text: str, path, number: int, field: str, kind=float):
-    try:
-        value = kind(text)
-    except ValueError:
-        raise FileFormatError(f"'{text}' is not {'an integer' if kind is int else 'a number'}",
-                              source=str(path), line=number, field=field) from None
-    if kind is float and not math.isfinite(value):
-        raise FileFormatError("must be finite", source=str(path), line=number, field=field)
-    if kind is int and value < 0:
-        raise FileFormatError("must be >= 0", source=str(path), line=number, field=field)
-    return value
 
 
 class Tracks(NamedTuple):
@@ -94,21 +40,29 @@ class Tracks(NamedTuple):
 
 
 def read_tracks(path) -> Tracks:
-    """`# view point x y` -> Tracks (views 0..max(view))."""
-    rows = read_table(path, TRACK_COLUMNS)
-    labels: dict[str, int] = {}
-    entries = {}
-    for number, (view, point, x, y) in rows:
-        key = (_number(view, path, number, "view", int), labels.setdefault(point, len(labels)))
-        if key in entries:
-            raise FileFormatError(f"point {point!r} appears twice in view {key[0]}",
-                                  source=str(path), line=number)
-        entries[key] = (_number(x, path, number, "x"), _number(y, path, number, "y"))
-    views = max(v for v, _ in entries) + 1
-    pixels = np.full((views, len(labels), 2), np.nan)
-    for (v, n), xy in entries.items():
-        pixels[v, n] = xy
-    return Tracks(pixels, tuple(labels))
+    """`# view point x y` -> Tracks (views 0..V-1, each with a row)."""
+    table = read_table(path, TRACK_COLUMNS, what="tracks")
+    views = [table.integer(row, "view") for row in table]
+    labels = [table.text(row, "point") for row in table]
+    table.check_unique(list(zip(views, labels)), ("view", "point"))
+    _check_views(table, views)
+    index = {label: k for k, label in enumerate(dict.fromkeys(labels))}  # first seen
+    pixels = np.full((max(views) + 1, len(index), 2), np.nan)
+    for row, view, label in zip(table, views, labels):
+        pixels[view, index[label]] = (table.number(row, "x"), table.number(row, "y"))
+    return Tracks(pixels, tuple(index))
+
+
+def _check_views(table: Table, views: list[int]) -> None:
+    """Refuses views that are not 0..V-1 each with a row (a gap is a typo, and V sizes
+    the arrays)."""
+    present, last = set(views), max(views)
+    if len(present) == last + 1:
+        return
+    # The first gaps are below len(present) + 5: no loop up to a huge view number.
+    empty = list(itertools.islice((v for v in range(last) if v not in present), 5))
+    table.fail(f"view {last} leaves view(s) {', '.join(map(str, empty))} without rows: "
+               "views must be 0..V-1", line=table.rows[views.index(last)].line, column="view")
 
 
 class LineInput(NamedTuple):
@@ -125,49 +79,79 @@ class LineInput(NamedTuple):
     orthogonal: np.ndarray
 
 
-def read_lines(segments_path, directions_path, orthogonal_path=None) -> LineInput:
-    """The three line tables -> LineInput; every line needs a direction."""
-    line_index: dict[str, int] = {}
-    views, lines, segments = [], [], []
-    for number, (view, line, *ends) in read_table(segments_path, SEGMENT_COLUMNS):
-        views.append(_number(view, segments_path, number, "view", int))
-        lines.append(line_index.setdefault(line, len(line_index)))
-        segments.append([_number(e, segments_path, number, name)
-                         for e, name in zip(ends, SEGMENT_COLUMNS[2:])])
+def read_lines(segments_path, directions_path, orthogonal_path=None, *,
+               views: int | None = None) -> LineInput:
+    """The three line tables -> LineInput; every line needs a direction.  views: the
+    tracks' view count V (segments must then be in views 0..V-1)."""
+    lines, line_index = _read_segments(segments_path, views)
+    table = read_table(directions_path, DIRECTION_COLUMNS, what="directions")
+    table.check_unique([table.text(row, "line") for row in table], ("line",))
     direction_index: dict[str, int] = {}
     assigned = {}
-    for number, (line, direction) in read_table(directions_path, DIRECTION_COLUMNS):
+    for row in table:
+        line, direction = row.fields
         if line not in line_index:
-            raise FileFormatError(f"line {line!r} has no segment", source=str(directions_path),
-                                  line=number, field="line")
+            table.fail(f"line {line!r} has no segment", line=row.line, column="line")
         assigned[line_index[line]] = direction_index.setdefault(direction, len(direction_index))
     missing = [name for name, k in line_index.items() if k not in assigned]
     if missing:
-        raise FileFormatError(f"no direction for line(s) {', '.join(missing[:5])}",
-                              source=str(directions_path))
-    pairs = []
-    if orthogonal_path is not None:
-        for number, (a, b) in read_table(orthogonal_path, ORTHOGONAL_COLUMNS):
-            for name, value in (("direction_a", a), ("direction_b", b)):
-                if value not in direction_index:
-                    raise FileFormatError(f"unknown direction {value!r}",
-                                          source=str(orthogonal_path), line=number, field=name)
-            pairs.append((direction_index[a], direction_index[b]))
-    return LineInput(ImageLines(np.array(views), np.array(lines), np.array(segments, float)),
-                     tuple(line_index), np.array([assigned[k] for k in range(len(line_index))]),
+        table.fail(f"no direction for line(s) {', '.join(missing[:5])}")
+    pairs = [] if orthogonal_path is None else _read_orthogonal(orthogonal_path,
+                                                               direction_index)
+    return LineInput(lines, tuple(line_index),
+                     np.array([assigned[k] for k in range(len(line_index))]),
                      tuple(direction_index), np.array(pairs, dtype=int).reshape(-1, 2))
+
+
+def _read_segments(path, views: int | None) -> tuple[ImageLines, dict[str, int]]:
+    """`# view line x0 y0 x1 y1` -> (ImageLines, {line label: index}, first-seen order)."""
+    table = read_table(path, SEGMENT_COLUMNS, what="segments")
+    maximum = MAX_INTEGER if views is None else views - 1
+    meaning = "" if views is None else f"the tracks have views 0..{views - 1}"
+    view = [table.integer(row, "view", maximum=maximum, meaning=meaning) for row in table]
+    labels = [table.text(row, "line") for row in table]
+    table.check_unique(list(zip(view, labels)), ("view", "line"))
+    line_index = {label: k for k, label in enumerate(dict.fromkeys(labels))}
+    segments = np.array([[table.number(row, c) for c in SEGMENT_COLUMNS[2:]] for row in table])
+    for row, (x0, y0, x1, y1) in zip(table, segments):
+        if x0 == x1 and y0 == y1:  # no direction: the line through it is undefined
+            table.fail("the segment has zero length (x0 y0 = x1 y1)", line=row.line,
+                       column="x1")
+    return ImageLines(np.array(view), np.array([line_index[k] for k in labels]),
+                      segments), line_index
+
+
+def _read_orthogonal(path, direction_index: dict[str, int]) -> list[tuple[int, int]]:
+    """`# direction_a direction_b` -> direction index pairs (each unordered pair once)."""
+    table = read_table(path, ORTHOGONAL_COLUMNS, what="orthogonal pairs")
+    pairs = []
+    for row in table:
+        for column, value in zip(ORTHOGONAL_COLUMNS, row.fields):
+            if value not in direction_index:
+                table.fail(f"unknown direction {value!r} (the directions file names "
+                           f"{', '.join(list(direction_index)[:8])})", line=row.line,
+                           column=column)
+        a, b = (direction_index[value] for value in row.fields)
+        if a == b:
+            table.fail(f"direction {row.fields[0]!r} cannot be orthogonal to itself",
+                       line=row.line, column="direction_b")
+        pairs.append((a, b))
+    table.check_unique([tuple(sorted(row.fields)) for row in table], ORTHOGONAL_COLUMNS)
+    return pairs
 
 
 def read_anchors(path, labels: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """`# point X Y Z` -> (track indices (A,), coordinates (A, 3)); labels: track labels."""
     index = {label: k for k, label in enumerate(labels)}
+    table = read_table(path, ANCHOR_COLUMNS, what="anchors")
+    table.check_unique([table.text(row, "point") for row in table], ("point",))
     tracks, xyz = [], []
-    for number, (point, *values) in read_table(path, ANCHOR_COLUMNS):
+    for row in table:
+        point = table.text(row, "point")
         if point not in index:
-            raise FileFormatError(f"point {point!r} is not in the tracks", source=str(path),
-                                  line=number, field="point")
+            table.fail(f"point {point!r} is not in the tracks", line=row.line, column="point")
         tracks.append(index[point])
-        xyz.append([_number(v, path, number, name) for v, name in zip(values, "XYZ")])
+        xyz.append([table.number(row, c) for c in "XYZ"])
     return np.array(tracks, dtype=int), np.array(xyz, dtype=float)
 
 
@@ -209,14 +193,14 @@ def write_cameras(path, P: np.ndarray, *, comment: str) -> None:
 
 def read_cameras(path) -> np.ndarray:
     """`# view p11 ... p34` -> P (V, 3, 4), views 0..V-1 in any order."""
-    rows = read_table(path, CAMERA_COLUMNS)
-    cameras = {}
-    for number, (view, *values) in rows:
-        cameras[_number(view, path, number, "view", int)] = [
-            _number(v, path, number, name) for v, name in zip(values, CAMERA_COLUMNS[1:])]
-    if sorted(cameras) != list(range(len(cameras))):
-        raise FileFormatError("views must be 0..V-1", source=str(path))
-    return np.array([cameras[v] for v in range(len(cameras))]).reshape(-1, 3, 4)
+    table = read_table(path, CAMERA_COLUMNS, what="cameras")
+    views = [table.integer(row, "view") for row in table]
+    table.check_unique(views, ("view",))
+    _check_views(table, views)
+    P = np.zeros((len(views), 12))
+    for row, view in zip(table, views):
+        P[view] = [table.number(row, c) for c in CAMERA_COLUMNS[1:]]
+    return P.reshape(-1, 3, 4)
 
 
 def write_obj(path, points: np.ndarray, segments: np.ndarray) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 
 from rigcal.errors import InputError
 from rigcal.recon.stratified.upgrade import ImageLines
+from rigcal.recon.table import Table, read_table
 
 VIEWS = 10
 #: z mirror making VGG's frame right-handed (module doc).
@@ -43,10 +44,31 @@ class HouseInputs(NamedTuple):
     reference_P: np.ndarray
 
 
-def _index_table(path: Path) -> np.ndarray:
-    rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
-    return np.array([[-1 if entry == "*" else int(entry) for entry in row[:VIEWS]]
-                     for row in rows])
+def _index_table(path: Path) -> Table:
+    """VGG's n-view matches (house.nview-*): one row per feature, its index in each of
+    the 10 views' files or '*' (not seen)."""
+    return read_table(path, [f"view {v}" for v in range(VIEWS)], header=False,
+                      what="n-view matches")
+
+
+def _indices(table: Table, sizes: list[int]) -> np.ndarray:
+    """(R, 10) indices of an n-view table (-1: not seen), each within its view's file
+    (sizes (10,) rows per view)."""
+    return np.array([[-1 if table.text(row, column) == "*" else
+                      table.integer(row, column, maximum=size - 1,
+                                    meaning=f"view {v}'s file has {size} rows")
+                      for v, (column, size) in enumerate(zip(table.columns, sizes))]
+                     for row in table])
+
+
+def _numbers(path: Path, columns: int, *, rows: int | None = None) -> np.ndarray:
+    """(R, columns) finite numbers of a headerless VGG table (exactly `rows` rows if
+    given)."""
+    table = read_table(path, [f"column {c + 1}" for c in range(columns)], header=False,
+                       what="numbers")
+    if rows is not None and len(table) != rows:
+        table.fail(f"has {len(table)} rows, expected {rows}")
+    return np.array([[table.number(row, c) for c in table.columns] for row in table])
 
 
 def _directions(segments3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -75,24 +97,26 @@ def load_house(shared_data: Path) -> HouseInputs:
     root = Path(shared_data) / "vgg-model-house-geometry"
     if not root.is_dir():
         raise InputError("not found", source=str(root))
-    corners = _index_table(root / "2D/house.nview-corners")
+    corner_xy = [_numbers(root / f"2D/house.{v:03d}.corners", 2) for v in range(VIEWS)]
+    image_lines = [_numbers(root / f"2D/house.{v:03d}.lines", 6)[:, :4] for v in range(VIEWS)]
+    corners = _indices(_index_table(root / "2D/house.nview-corners"), list(map(len, corner_xy)))
+    line_index = _indices(_index_table(root / "2D/house.nview-lines"),
+                          list(map(len, image_lines)))
     pixels = np.full((VIEWS, len(corners), 2), np.nan)
-    line_index = _index_table(root / "2D/house.nview-lines")
     views, lines, segments = [], [], []
     for view in range(VIEWS):
-        xy = np.loadtxt(root / f"2D/house.{view:03d}.corners")
         seen = corners[:, view] >= 0
-        pixels[view, seen] = xy[corners[seen, view]]
-        image_lines = np.loadtxt(root / f"2D/house.{view:03d}.lines")[:, :4]
+        pixels[view, seen] = corner_xy[view][corners[seen, view]]
         for k in np.flatnonzero(line_index[:, view] >= 0):
             views.append(view)
             lines.append(k)
-            segments.append(image_lines[line_index[k, view]])
-    segments3d = np.loadtxt(root / "3D/house.l3d") @ np.kron(np.eye(2), MIRROR_Z)
+            segments.append(image_lines[view][line_index[k, view]])
+    segments3d = _numbers(root / "3D/house.l3d", 6) @ np.kron(np.eye(2), MIRROR_Z)
     line_direction, orthogonal = _directions(segments3d)
-    reference_P = np.stack([np.loadtxt(root / f"3D/house.{v:03d}.P") for v in range(VIEWS)])
+    reference_P = np.stack([_numbers(root / f"3D/house.{v:03d}.P", 4, rows=3)
+                            for v in range(VIEWS)])
     reference_P = reference_P @ np.diag([1.0, 1.0, -1.0, 1.0])
     return HouseInputs(pixels, ImageLines(np.array(views), np.array(lines),
                                           np.array(segments)),
                        line_direction, orthogonal,
-                       np.loadtxt(root / "3D/house.p3d") @ MIRROR_Z, reference_P)
+                       _numbers(root / "3D/house.p3d", 3) @ MIRROR_Z, reference_P)

@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from rigcal.calib import _validation as check
 from rigcal.calib.triangulation import hartley_sturm_correction
-from rigcal.errors import FileFormatError, InputError
+from rigcal.errors import InputError
+from rigcal.recon.table import Row, Table, read_table
 
 MATCHES_HEADER = "# position camera point x y"
 _COLUMNS = ("position", "camera", "point", "x", "y")
@@ -75,79 +75,22 @@ class StereoMatches(NamedTuple):
     x1: np.ndarray
 
 
-def _vnl_rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
-    """(column names, [(line number, fields)]) of a vnl file."""
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InputError(f"cannot read ({exc.strerror})", source=str(path)) from None
-    columns, rows = None, []
-    for number, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped.startswith("#"):
-            if columns is None and not stripped.startswith("##"):
-                columns = stripped[1:].split()
-            continue
-        fields = stripped.split("#")[0].split()
-        if fields:
-            if columns is None:
-                raise FileFormatError(f"data before the header line '{MATCHES_HEADER}'",
-                                      source=str(path), line=number)
-            rows.append((number, fields))
-    if columns is None:
-        raise FileFormatError(f"no header line; expected '{MATCHES_HEADER}'", source=str(path))
-    return columns, rows
-
-
 def read_matches(path: str | os.PathLike) -> Matches:
-    """Reads a matches vnl file (module doc).  Errors name the file, line and field."""
-    path = Path(path)
-    columns, rows = _vnl_rows(path)
-    missing = [c for c in _COLUMNS if c not in columns]
-    if missing:
-        raise FileFormatError(f"header lacks column(s) {', '.join(missing)}; expected "
-                              f"'{MATCHES_HEADER}'", source=str(path), line=None)
-    index = [columns.index(c) for c in _COLUMNS]
-    values = []
-    for number, fields in rows:
-        if len(fields) != len(columns):
-            raise FileFormatError(f"has {len(fields)} fields, the header names {len(columns)}",
-                                  source=str(path), line=number)
-        values.append(_row(fields, index, path, number))
-    if not values:
-        raise FileFormatError("no matches", source=str(path))
-    table = np.array(values, dtype=float)
-    _check_unique(table, path)
-    integer = table[:, :3].astype(int)
-    return Matches(integer[:, 0], integer[:, 1], integer[:, 2], table[:, 3:5])
+    """Reads a matches vnl file (module doc; recon.table reads it).  Errors name the
+    file, line and column."""
+    table = read_table(path, _COLUMNS, what="matches")
+    keys = [_key(table, row) for row in table]
+    table.check_unique(keys, _COLUMNS[:3])
+    xy = [(table.number(row, "x"), table.number(row, "y")) for row in table]
+    integer = np.array(keys, dtype=int).reshape(-1, 3)
+    return Matches(integer[:, 0], integer[:, 1], integer[:, 2], np.array(xy, dtype=float))
 
 
-def _row(fields: list[str], index: list[int], path: Path, number: int) -> list[float]:
-    row = []
-    for name, k in zip(_COLUMNS, index):
-        try:
-            value = float(fields[k]) if name in ("x", "y") else int(fields[k])
-        except ValueError:
-            raise FileFormatError(f"'{fields[k]}' is not a number", source=str(path),
-                                  line=number, field=name) from None
-        if name in ("x", "y") and not np.isfinite(value):
-            raise FileFormatError("must be finite", source=str(path), line=number, field=name)
-        if name == "camera" and value not in (0, 1):
-            raise FileFormatError(f"must be 0 or 1 (a stereo rig), got {value}",
-                                  source=str(path), line=number, field=name)
-        if name in ("position", "point") and value < 0:
-            raise FileFormatError("must be >= 0", source=str(path), line=number, field=name)
-        row.append(value)
-    return row
-
-
-def _check_unique(table: np.ndarray, path: Path) -> None:
-    keys = table[:, :3]
-    _, first, counts = np.unique(keys, axis=0, return_index=True, return_counts=True)
-    if np.any(counts > 1):
-        duplicate = keys[first[np.argmax(counts > 1)]].astype(int)
-        raise FileFormatError(f"point {duplicate[2]} appears twice for camera {duplicate[1]} "
-                              f"at position {duplicate[0]}", source=str(path))
+def _key(table: Table, row: Row) -> tuple[int, int, int]:
+    """(position, camera, point) of a row of the matches table."""
+    return (table.integer(row, "position"),
+            table.integer(row, "camera", maximum=1, meaning="a stereo rig: camera 0 or 1"),
+            table.integer(row, "point"))
 
 
 def format_matches(matches: Matches) -> str:
