@@ -10,15 +10,15 @@ import numpy as np
 
 from rigcal.calib.camera import CameraRig
 from rigcal.cli import Command, Output
-from rigcal.errors import InputError
+from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_bytes
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
 from rigcal.recon.matching import MatchOptions, match_detections, match_features
 from rigcal.recon.ply import write_ply
 from rigcal.recon.rectify import RectifyOptions, rectify
 from rigcal.recon.rig_input import load_rig, rig_covariance_from_calibration
-from rigcal.recon.triangulate import PointEstimates, select_cameras, triangulate
-from rigcal.recon.vnl import read_matches, write_matches, write_points
+from rigcal.recon.triangulate import PointEstimates, triangulate
+from rigcal.recon.vnl import MatchTable, read_matches, write_matches, write_points
 from rigcal.targets.detections import read_detections
 
 # Runs as is from the project root when ../shared/data is present.
@@ -67,11 +67,54 @@ def _progress(message: str) -> None:
     print(f"rigcal reconstruct: {message}", file=sys.stderr, flush=True)
 
 
-def _camera_indices(rig: CameraRig, keys) -> list[int]:
-    """Names or indices (as strings) -> rig indices; a name wins over an index."""
-    names = {c.name for c in rig.cameras}
-    return select_cameras(rig, [k if k in names or not str(k).isdigit() else int(k)
-                                for k in keys])
+def _camera_index(rig: CameraRig, key: str) -> int | None:
+    """The rig index of a camera name or index as written (a name wins over an index);
+    None when the rig has no such camera."""
+    names = [c.name for c in rig.cameras]
+    if key in names:
+        return names.index(key)
+    if key.isascii() and key.isdigit() and int(key) < len(names):
+        return int(key)
+    return None
+
+
+def _rig_cameras(rig: CameraRig) -> str:
+    """'0 left, 1 right': the rig's cameras for messages."""
+    return ", ".join(f"{i} {c.name}" for i, c in enumerate(rig.cameras))
+
+
+def _argument_cameras(rig: CameraRig, keys) -> list[int]:
+    """Rig indices of the --cameras LEFT RIGHT pair."""
+    indices = [_camera_index(rig, key) for key in keys]
+    for key, index in zip(keys, indices):
+        if index is None:
+            raise InputError(f"no camera named {key!r} in the rig (its cameras: "
+                             f"{_rig_cameras(rig)})", source="--cameras")
+    if len(set(indices)) != len(indices):
+        raise InputError(f"names camera {rig.cameras[indices[0]].name!r} twice",
+                         source="--cameras")
+    return indices
+
+
+def _table_cameras(rig: CameraRig, table: MatchTable) -> list[int]:
+    """Rig indices of a matches table's cameras; an unknown or repeated camera is named
+    with the line of its first row."""
+    indices: dict[int, str] = {}
+    for key, line in zip(table.cameras, table.camera_lines):
+        index = _camera_index(rig, key)
+        if index is None:
+            raise FileFormatError(f"no camera named {key!r} in the rig (its cameras: "
+                                  f"{_rig_cameras(rig)})", source=table.source, line=line,
+                                  field="camera")
+        if index in indices:
+            raise FileFormatError(f"camera {key!r} is camera {indices[index]!r} again "
+                                  f"(rig camera {index} {rig.cameras[index].name})",
+                                  source=table.source, line=line, field="camera")
+        indices[index] = key
+    if len(indices) < 2:
+        raise FileFormatError(f"observes points with camera {table.cameras[0]!r} only: "
+                              "triangulation needs two or more cameras", source=table.source)
+    return list(indices)
 
 
 def _read_image(path: str) -> np.ndarray:
@@ -118,7 +161,7 @@ def _triangulate(rig: CameraRig, args, pixels, indices) -> PointEstimates:
 
 def _sparse_from_table(rig: CameraRig, args, output: Path) -> None:
     table = read_matches(args.points)
-    indices = _camera_indices(rig, table.cameras)
+    indices = _table_cameras(rig, table)
     estimates = _triangulate(rig, args, table.pixels, indices)
     _write_sparse(output, list(table.points), estimates, args.ascii)
 
@@ -188,7 +231,7 @@ def _run(args: argparse.Namespace) -> int:
         raise InputError(f"the rig has {len(rig.cameras)} camera: reconstruction needs two "
                          "or more", source=" ".join(args.rig))
     output = Path(args.output)
-    indices = _camera_indices(rig, args.cameras)
+    indices = _argument_cameras(rig, args.cameras)
     if args.mode == "sparse" and args.points:
         _sparse_from_table(rig, args, output)
     elif args.mode == "sparse" and args.detections:
