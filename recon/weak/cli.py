@@ -7,7 +7,7 @@ camera pair P0, P1 in that basis, the noise estimate and F's covariance.
 from __future__ import annotations
 
 import argparse
-import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +15,11 @@ import numpy as np
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.cli import Command, Output
 from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import atomic_write_json, atomic_write_text
-from rigcal.recon.weak import devernay, fundamental
+from rigcal.fileio import atomic_write_json, atomic_write_text, read_json
+from rigcal.recon.table import MAX_MAGNITUDE
+from rigcal.recon.weak import devernay, fundamental, projective
 from rigcal.recon.weak.projective import read_matches
+from rigcal.targets.images import check_image_size
 
 WEAK_FORMAT, WEAK_VERSION = "rigcal-weak-rig", 1
 
@@ -59,11 +61,18 @@ def _add_weak_calibrate(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_weak_calibrate(args: argparse.Namespace) -> int:
+    size = _image_size(args.image_size, "--image-size")
+    if not 0 < args.threshold < math.inf:
+        raise InputError(f"must be a positive number of pixels, got {args.threshold}",
+                         source="--threshold")
     matches = _load_matches(args.matches)
     x0, x1 = _pooled(matches)
+    reason = fundamental.degeneracy(x0, x1)
+    if reason is not None:  # before the solver: it would fail on these, naming no file
+        raise InputError(f"{reason} (matches seen by both cameras at one position): they "
+                         "do not determine the epipolar geometry", source=str(args.matches))
     options = {} if args.method == "linear" else {"threshold_px": args.threshold}
     estimate = fundamental.estimate_fundamental(x0, x1, method=args.method, **options)
-    size = tuple(args.image_size)
     basis = _BASES[args.basis](estimate.F, x0[estimate.inliers], x1[estimate.inliers],
                                size, size)
     P0, P1 = fundamental.projective_cameras(estimate.F, basis, image_size0=size,
@@ -86,22 +95,76 @@ def _run_weak_calibrate(args: argparse.Namespace) -> int:
 
 
 def read_weak_rig(path) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
-    """(F (3, 3), cameras (2, 3, 4), image_size) of a weak rig file."""
-    try:
-        document = json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise InputError(f"cannot read ({exc.strerror})", source=str(path)) from None
-    except json.JSONDecodeError as exc:
-        raise FileFormatError(f"not JSON ({exc.msg})", source=str(path), line=exc.lineno)
+    """(F (3, 3), cameras (2, 3, 4), image_size of camera 0) of a weak rig file, checked:
+    format and version, F finite of rank 2, the image sizes, P0 and P1 finite of rank 3
+    and consistent with F.  FileFormatError names the file and the field."""
+    source = str(path)
+    document = read_json(path, what="weak rig file (rigcal weak-calibrate)")
     if not isinstance(document, dict) or document.get("format") != WEAK_FORMAT:
-        raise FileFormatError(f"not a {WEAK_FORMAT} file", source=str(path), field="format")
-    try:
-        F = np.array(document["F"], dtype=float).reshape(3, 3)
-        cameras = np.array(document["P"], dtype=float).reshape(2, 3, 4)
-        size = tuple(int(v) for v in document["image_size"][0])
-    except (KeyError, ValueError, TypeError) as exc:
-        raise FileFormatError(f"missing or malformed field ({exc})", source=str(path)) from None
-    return F, cameras, size
+        raise FileFormatError(f"not a {WEAK_FORMAT} file (written by rigcal weak-calibrate)",
+                              source=source, field="format")
+    version = document.get("version")
+    if version != WEAK_VERSION or isinstance(version, bool):
+        raise FileFormatError(f"version {version!r} is not supported (this rigcal reads "
+                              f"version {WEAK_VERSION})", source=source, field="version")
+    F = _matrix(document, "F", (3, 3), source)
+    singular = np.linalg.svd(F, compute_uv=False)
+    if not singular[1] > _RANK_TOLERANCE * singular[0] or \
+            singular[2] > _RANK_TOLERANCE * singular[0]:
+        raise FileFormatError(f"must have rank 2 (singular values {singular[0]:.3g}, "
+                              f"{singular[1]:.3g}, {singular[2]:.3g})", source=source,
+                              field="F")
+    sizes = document.get("image_size")
+    if not isinstance(sizes, list) or len(sizes) != 2:
+        raise FileFormatError("must be [[W, H], [W, H]], one per camera", source=source,
+                              field="image_size")
+    size = [_image_size(value, source, f"image_size[{c}]") for c, value in enumerate(sizes)]
+    cameras = _matrix(document, "P", (2, 3, 4), source)
+    for c, P in enumerate(cameras):
+        singular = np.linalg.svd(P, compute_uv=False)
+        if not singular[2] > _RANK_TOLERANCE * singular[0]:
+            raise FileFormatError("must have rank 3 (a projective camera)", source=source,
+                                  field=f"P[{c}]")
+    implied = projective.fundamental_of(*cameras)
+    unit = F / np.linalg.norm(F)
+    if min(np.linalg.norm(implied - unit), np.linalg.norm(implied + unit)) > _AGREEMENT:
+        raise FileFormatError("P[0] and P[1] do not have the epipolar geometry F (was the "
+                              "file edited?)", source=source, field="P")
+    return F, cameras, size[0]
+
+
+#: A singular value below this fraction of the largest is zero (F's third, P's ...);
+#: the writer's F and P are exact to ~1e-15.
+_RANK_TOLERANCE = 1e-9
+#: |F(P0, P1) - F| (unit norms, up to sign) of a consistent weak rig file.
+_AGREEMENT = 1e-6
+
+
+def _matrix(document: dict, key: str, shape: tuple[int, ...], source: str) -> np.ndarray:
+    """document[key], nested lists of `shape` of JSON numbers (not true/false) each
+    finite with |value| <= MAX_MAGNITUDE, as an array; FileFormatError naming the field."""
+    items = [document.get(key)]
+    for size in shape:
+        if not all(isinstance(v, list) and len(v) == size for v in items):
+            raise FileFormatError(f"must be {'x'.join(map(str, shape))} nested lists of "
+                                  "numbers", source=source, field=key)
+        items = [x for v in items for x in v]
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and
+               abs(v) <= MAX_MAGNITUDE for v in items):  # 1e400 parses as inf
+        raise FileFormatError(f"must hold finite numbers (|value| <= {MAX_MAGNITUDE:g})",
+                              source=source, field=key)
+    return np.array(items, dtype=float).reshape(shape)
+
+
+def _image_size(value, source: str, field: str | None = None) -> tuple[int, int]:
+    """A (W, H) imager size, two positive integers (targets.images.check_image_size's
+    limits), from the command line or a file; InputError naming source and field."""
+    if not isinstance(value, (list, tuple)) or len(value) != 2 or any(
+            isinstance(v, bool) or not isinstance(v, int) for v in value):
+        raise InputError(f"must be W H, two positive integers, got {value!r}", source=source,
+                         field=field)
+    check_image_size(*value, source=source, field=field)
+    return int(value[0]), int(value[1])
 
 
 def _add_upgrade(parser: argparse.ArgumentParser) -> None:
@@ -127,29 +190,53 @@ def _add_upgrade(parser: argparse.ArgumentParser) -> None:
                              "(residuals against the noise, points in front, plausible K)")
 
 
+def _length(values) -> tuple[int, int, float] | None:
+    """--length P Q METRES: two different point ids and a positive finite length."""
+    if not values:
+        return None
+    try:
+        p, q, metres = int(values[0]), int(values[1]), float(values[2])
+    except ValueError:
+        raise InputError(f"needs two point ids and a length in metres, got "
+                         f"{' '.join(values)}", source="--length") from None
+    if p == q or min(p, q) < 0 or not 0 < metres < math.inf:
+        raise InputError(f"needs two different point ids >= 0 and a positive length, got "
+                         f"{' '.join(values)}", source="--length")
+    return p, q, metres
+
+
+def _upgraded(stereo, cameras, args: argparse.Namespace, length) -> devernay.EuclideanUpgrade:
+    """devernay.upgrade; its errors name its arguments (stereo, H12, X1...), which on the
+    command line all come from the matches (length: from --length)."""
+    try:
+        return devernay.upgrade(stereo, cameras, zero_skew=True if args.zero_skew else None,
+                                length=length, refuse_implausible=not args.no_check,
+                                space=args.space)
+    except InputError as exc:
+        where = "--length" if exc.source == "length" else str(args.matches)
+        raise type(exc)(exc.message, source=where) from None
+
+
 def _run_upgrade(args: argparse.Namespace) -> int:
-    # A point seen at one position constrains F only (weak-calibrate), not the upgrade.
-    matches = _load_matches(args.matches, min_positions=2)
-    cameras, size = None, tuple(args.image_size) if args.image_size else None
+    size = _image_size(args.image_size, "--image-size") if args.image_size else None
+    length = _length(args.length)
+    if args.space == "image" and not args.weak:
+        raise InputError("needs the weak rig file (rigcal weak-calibrate) in image space",
+                         source="--weak")
+    if args.space == "disparity" and size is None:
+        raise InputError("needs the image size with --space disparity", source="--image-size")
+    cameras = None
     if args.space == "image":
-        if not args.weak:
-            raise InputError("needs the weak rig file (rigcal weak-calibrate) in image "
-                             "space", source="--weak")
         _, cameras, weak_size = read_weak_rig(args.weak)
         size = size or weak_size
-    if size is None:
-        raise InputError("needs the image size with --space disparity", source="--image-size")
-    length = None
-    if args.length:
-        try:
-            length = (int(args.length[0]), int(args.length[1]), float(args.length[2]))
-        except ValueError:
-            raise InputError("needs two point ids and a length in metres",
-                             source="--length") from None
+    # A point seen at one position constrains F only (weak-calibrate), not the upgrade.
+    matches = _load_matches(args.matches, min_positions=2)
+    for point in length[:2] if length else ():
+        if point not in matches.point:
+            raise InputError(f"point {point} is not in the matches {args.matches}",
+                             source="--length")
     stereo = [matches.stereo(p) for p in matches.positions]
-    result = devernay.upgrade(stereo, cameras, zero_skew=True if args.zero_skew else None,
-                              length=length, refuse_implausible=not args.no_check,
-                              space=args.space)
+    result = _upgraded(stereo, cameras, args, length)
     for failure in result.checks.failures:
         print(f"warning: implausible result kept (--no-check): {failure}")
     folder = Path(args.output)

@@ -83,7 +83,34 @@ def _matches(x0, x1, *, min_rows: int = MIN_MATCHES) -> tuple[np.ndarray, np.nda
     x0 = check.rows(x0, "x0", 2, min_rows=min_rows)
     x1 = check.rows(x1, "x1", 2, min_rows=min_rows)
     check.same_count(x0, "x0", x1, "x1")
+    reason = degeneracy(x0, x1, needed=min_rows)
+    if reason is not None:
+        raise InputError(reason, source="x0")
     return x0, x1
+
+
+#: Points whose RMS distance from their centroid is below this (px) are one point.
+_COINCIDENT_PX = 1e-6
+#: Points whose spread across their principal direction is below this fraction of the
+#: spread along it lie on one line.
+_COLLINEAR_RATIO = 1e-6
+
+
+def degeneracy(x0, x1, *, needed: int = MIN_MATCHES) -> str | None:
+    """Why the matches x0, x1 (N, 2) (finite) cannot determine an epipolar geometry, or
+    None: fewer than `needed` distinct matches, or the points of one image all at one
+    point or on one line (the 8-point system is then rank deficient: any F "fits")."""
+    x0, x1 = np.asarray(x0, dtype=float), np.asarray(x1, dtype=float)
+    distinct = len(np.unique(np.hstack([x0, x1]), axis=0))
+    if distinct < needed:
+        return f"only {distinct} distinct matches of {len(x0)} (need {needed})"
+    for image, x in (("first", x0), ("second", x1)):
+        spread = np.linalg.svd(x - x.mean(axis=0), compute_uv=False) / math.sqrt(len(x))
+        if spread[0] < _COINCIDENT_PX:
+            return f"all points of the {image} image (x{image == 'second':d}) coincide"
+        if spread[1] < _COLLINEAR_RATIO * spread[0]:
+            return f"all points of the {image} image (x{image == 'second':d}) lie on one line"
+    return None
 
 
 def epipoles(F) -> tuple[np.ndarray, np.ndarray]:
@@ -250,11 +277,16 @@ def robust_fundamental(x0, x1, *, method: str = "lmeds", threshold_px: float = 1
     best_score, best_squared = math.inf, None
     for _ in range(count):
         sample = draw_bucketed(groups, MIN_MATCHES, rng)
+        if degeneracy(x0[sample], x1[sample]) is not None:
+            continue  # repeated or collinear points: no F (and no normalization)
         F = _eight_point_unchecked(x0[sample], x1[sample])
         squared = _sampson_squared(F, x0, x1)
         score = robust.score(squared, threshold_px)
         if score < best_score:
             best_score, best_squared = score, squared
+    if best_squared is None:
+        raise InputError(f"every one of {count} samples of {MIN_MATCHES} matches was "
+                         "degenerate (repeated or collinear points)", source="x0")
     inliers = robust.inliers(best_squared, threshold_px, NUM_PARAMS)
     if np.sum(inliers) < MIN_MATCHES:
         raise InputError(f"only {int(np.sum(inliers))} of {len(x0)} matches agree with any "
