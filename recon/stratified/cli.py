@@ -3,8 +3,11 @@ tracks and line segments (Faugeras et al. 1995), inputs as vnl tables (io.py).""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import math
 import sys
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -82,6 +85,10 @@ def _constraints(args, tracks: io.Tracks, line_input: io.LineInput) -> SceneCons
     anchors = (np.zeros(0, int), np.zeros((0, 3)))
     if args.anchors:
         anchors = io.read_anchors(args.anchors, tracks.labels)
+        if len(anchors[0]) < upgrade.MIN_ANCHORS:  # fewer would be ignored silently
+            raise InputError(f"has {len(anchors[0])} anchors; the anchors route needs >= "
+                             f"{upgrade.MIN_ANCHORS} (or leave out --anchors)",
+                             source=args.anchors)
     length = None
     if args.length:
         p, q, metres = args.length
@@ -90,6 +97,9 @@ def _constraints(args, tracks: io.Tracks, line_input: io.LineInput) -> SceneCons
         except ValueError:
             raise InputError(f"METRES must be a number, got {metres!r}", source="--length") \
                 from None
+        if not 0 < metres < math.inf:
+            raise InputError(f"METRES must be a positive length, got {metres}",
+                             source="--length")
         length = (_track(tracks.labels, p, "--length"), _track(tracks.labels, q, "--length"),
                   metres)
     axes = None
@@ -171,23 +181,66 @@ def _summary(result: StratifiedReconstruction) -> str:
     return "\n".join(lines)
 
 
-def _run(args: argparse.Namespace) -> int:
+def _check_options(args: argparse.Namespace) -> None:
+    """The options the pipeline does not check itself, before any file is read."""
     if args.covariance and not args.anchors:
         raise InputError("needs --anchors: only the anchors route's Euclidean frame is "
                          "propagated (the orthogonality route's depends on the line "
                          "segments' noise)", source="--covariance")
+    if args.sigma_px is not None and not 0 < args.sigma_px < math.inf:
+        raise InputError(f"must be a positive number of pixels, got {args.sigma_px}",
+                         source="--sigma-px")
+    if args.seed < 0:
+        raise InputError(f"must be >= 0, got {args.seed}", source="--seed")
+
+
+def _argument_names(args: argparse.Namespace) -> dict[str, str]:
+    """What the command line calls each argument of the pipeline that its errors name
+    (pixels, anchors, max_draws...): a file or an option."""
+    tracks, segments = str(args.tracks), str(args.segments)
+    return {"pixels": tracks, "x0": tracks, "x1": tracks, "views": tracks,
+            "segments": segments, "lines": segments, "lines.segments": segments,
+            "lines.view": segments, "lines.line": segments,
+            "line_direction": str(args.directions), "directions": str(args.directions),
+            "orthogonal": str(args.orthogonal or "--orthogonal"),
+            "anchors": str(args.anchors or "--anchors"), "length": "--length",
+            "axes": "--axes", "origin": "--origin", "fifth": "--fifth",
+            "max_draws": "--max-draws", "outlier_fraction": "--outlier-fraction",
+            "min_block_tracks": "--min-block-tracks", "refinement": "--refinement",
+            "infinity_method": "--infinity", "sigma_px": "--sigma-px"}
+
+
+@contextlib.contextmanager
+def _named_for_the_command_line(args: argparse.Namespace) -> Iterator[None]:
+    """Re-raises the pipeline's InputErrors naming the file or option of the argument
+    they name."""
+    try:
+        yield
+    except InputError as exc:
+        name = _argument_names(args).get(exc.source)
+        if name is None:
+            raise
+        raise type(exc)(exc.message, source=name, line=exc.line, field=exc.field) from None
+
+
+def _run(args: argparse.Namespace) -> int:
+    _check_options(args)
     tracks = io.read_tracks(args.tracks)
-    line_input = io.read_lines(args.segments, args.directions, args.orthogonal)
+    line_input = io.read_lines(args.segments, args.directions, args.orthogonal,
+                               views=tracks.pixels.shape[0])
     constraints = _constraints(args, tracks, line_input)
-    options = ProjectiveOptions(max_draws=args.max_draws, outlier_fraction=args.outlier_fraction,
-                                min_block_tracks=args.min_block_tracks,
-                                refinement=args.refinement, seed=args.seed)
-    result = stratify(tracks.pixels, constraints, options=options)
+    with _named_for_the_command_line(args):
+        options = ProjectiveOptions(max_draws=args.max_draws,
+                                    outlier_fraction=args.outlier_fraction,
+                                    min_block_tracks=args.min_block_tracks,
+                                    refinement=args.refinement, seed=args.seed)
+        result = stratify(tracks.pixels, constraints, options=options)
+        covariance = euclidean_uncertainty(tracks.pixels, result, constraints,
+                                           sigma_px=args.sigma_px) if args.covariance else None
     write_outputs(Path(args.output), result, tracks.labels, line_input.lines,
                   len(line_input.line_labels))
-    if args.covariance:
-        write_uncertainty(Path(args.output), euclidean_uncertainty(
-            tracks.pixels, result, constraints, sigma_px=args.sigma_px), tracks.labels)
+    if covariance is not None:
+        write_uncertainty(Path(args.output), covariance, tracks.labels)
     print(_summary(result))
     print(f"rigcal stratify: wrote {args.output}", file=sys.stderr)
     return 0

@@ -54,9 +54,9 @@ from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.errors import InputError
 from rigcal.recon.stratified import eq3
 from rigcal.recon.stratified import geometry as geo
-from rigcal.recon.weak.fundamental import (bucket_indices, canonical_cameras, draw_bucketed,
-                                           robust_fundamental, subsample_count,
-                                           symmetric_epipolar_distance)
+from rigcal.recon.weak.fundamental import (bucket_indices, canonical_cameras, degeneracy,
+                                           draw_bucketed, robust_fundamental,
+                                           subsample_count, symmetric_epipolar_distance)
 
 #: Points of a projective basis (seed 000 eq. 3).
 BASIS_SIZE = 5
@@ -244,6 +244,9 @@ def pair_cameras(pixels: np.ndarray, norm: geo.Normalization, *, outlier_fractio
         if len(common) < MIN_PAIR_TRACKS:
             raise InputError(f"views {j} and {j + 1} share {len(common)} tracks; the "
                              f"fundamental matrix needs {MIN_PAIR_TRACKS}", source="pixels")
+        reason = degeneracy(pixels[j, common], pixels[j + 1, common])
+        if reason is not None:
+            raise InputError(f"views {j} and {j + 1}: {reason}", source="pixels")
         estimate = robust_fundamental(pixels[j, common], pixels[j + 1, common], seed=seed,
                                       outlier_fraction=outlier_fraction, confidence=confidence)
         epipolar_inliers[common[~estimate.inliers]] = False

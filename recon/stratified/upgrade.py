@@ -48,6 +48,9 @@ MAX_AXIS_SCALE_RATIO = 100.0
 EUCLIDEAN_UNKNOWNS = 5
 #: Anchors a 4x4 collineation needs (15 unknowns, 3 equations per point).
 MIN_ANCHORS = 5
+#: Anchors whose extent across their flattest direction is below this fraction of
+#: their extent along the widest are coplanar.
+_COPLANAR_RATIO = 1e-6
 
 
 class ImageLines(NamedTuple):
@@ -314,6 +317,13 @@ def euclidean_from_anchors(points: np.ndarray, anchors: np.ndarray) -> np.ndarra
     spread = np.mean(np.linalg.norm(anchors - centre, axis=1))
     if not spread > 0:
         raise InputError("the anchor points coincide", source="anchors")
+    extent = np.linalg.svd(anchors - centre, compute_uv=False)
+    if extent[2] < _COPLANAR_RATIO * extent[0]:
+        # Points of one plane fix a collineation on that plane only: the DLT's null
+        # space is then several-dimensional and its "solution" arbitrary.
+        raise InputError("the anchor points are not in general position: they lie on one "
+                         "plane (or line), and a 3-D frame needs anchors off every single "
+                         "plane", source="anchors")
     T = np.diag([math.sqrt(3) / spread] * 3 + [1.0])
     T[:3, 3] = -centre * math.sqrt(3) / spread
     Y = geo.homogeneous(anchors) @ T.T
