@@ -1,7 +1,8 @@
 """mrcal's corners.vnl, as mrcal-calibrate-cameras reads it.
 
-`# filename x y level`: width_n*height_n rows per image, or one row with x = '-' for an
-image without the board; level '-' or < 0 marks a missing corner.  The board frame is
+`# filename x y level`: width_n*height_n rows per image, or one row with x = y = '-' for
+an image without the board; level '-' or < 0 marks a missing corner.  Anything else must be
+a finite number (nan, inf: an error naming the line).  The board frame is
 mrcal's: point (i, j) at (i * spacing, j * spacing, 0), i along the width, points in
 row-major order (index j * width_n + i).
 """
