@@ -134,6 +134,12 @@ def solve_pnp(points_in_target, pixels, *, model: str, params,
         raise InputError(f"model {info.name!r} cannot unproject pixel rows "
                          f"{np.flatnonzero(bad)[:10].tolist()}", source="pixels")
     R, t = _initial_pose(points, rays[:, :2])
+    unseen = ~np.all(np.isfinite(_residuals(R, t, points, pixels, info.name, params,
+                                            gradients=False)[0]), axis=1)
+    if unseen.any():   # Gauss–Newton needs every residual; no pose fits these pixels
+        raise InputError(f"the best pose puts {unseen.sum()} of the {len(points)} target "
+                         "points behind the camera: the pixels do not match the target "
+                         "points (wrong ids or detections?)", source="pixels")
     R, t, iterations, converged = _gauss_newton(R, t, points, pixels, info.name, params,
                                                 max_iterations, step_tolerance)
     residuals = _residuals(R, t, points, pixels, info.name, params, gradients=False)[0]
@@ -160,10 +166,10 @@ def _gauss_newton(R, t, points, pixels, model, params, max_iterations, step_tole
             new_residuals, new_jacobian = _residuals(R_new, t_new, points, pixels, model,
                                                      params, gradients=True)
             new_cost = _cost(new_residuals)
-            if new_cost <= cost or damping > 1e8:
+            if np.isfinite(new_cost) and new_cost <= cost or damping > 1e8:
                 break
             damping *= 10.0
-        if new_cost > cost:  # no damping helps: we are at the minimum to rounding
+        if not new_cost <= cost:  # no damping helps: at the minimum to rounding (or NaN)
             return R, t, iteration, True
         R, t, residuals, jacobian, cost = R_new, t_new, new_residuals, new_jacobian, new_cost
         damping = max(damping / 10.0, 1e-9)

@@ -484,6 +484,10 @@ def _solve_object(model, start_params, R, t, points, observed, view, point, fixe
     inlier = np.ones(len(view), bool)
     warnings: list[str] = []
     x = packing.pack(start_params, R, t)
+    start = object_space_residuals(start_params, R, t, points, observed, view, point, model)
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(start))):   # least_squares refuses
+        raise InputError("the linear start leaves some rays or poses undefined: the pixels "
+                         "do not fit a camera (wrong ids or detections?)", source="pixels")
     for _round in range(1 + MAX_OUTLIER_ROUNDS):
         v, p, o = view[inlier], point[inlier], observed[inlier]
 

@@ -160,6 +160,8 @@ def _views(points, count):
 
 EQUAL = np.full((20, 2), 100.0)
 COLLINEAR_PIXELS = np.column_stack([np.linspace(0, 300, 20), np.full(20, 50.0)])
+#: Pixels unrelated to the target (wrong ids): well spread, but no camera sees them so.
+RANDOM_PIXELS = np.random.default_rng(0).uniform(0, 640, (2, 20, 2))
 
 BAD_SOLVER_INPUTS = [
     # (id, call, expected fragment of the InputError)
@@ -189,6 +191,11 @@ BAD_SOLVER_INPUTS = [
                                                    params=K), "are collinear"),
     ("pnp-huge-coordinates", lambda: pnp.solve_pnp(CUBE * 1e200, EQUAL, model="pinhole",
                                                    params=K), "not a real scene"),
+    ("pnp-pixels-of-no-pose", lambda: pnp.solve_pnp(CUBE, RANDOM_PIXELS[0], model="pinhole",
+                                                    params=K), "behind the camera"),
+    ("object-space-pixels-of-no-camera", lambda: single.calibrate_single(
+        CUBE, RANDOM_PIXELS, model="opencv5", image_size=(640, 480),
+        options=single.SingleOptions(error_space="object")), "pixels"),
     ("view-collinear-target", lambda: single.calibrate_view(
         LINE, _pixels(CUBE), model="pinhole", image_size=(640, 480)),
      "the 20 target points are collinear: a planar target needs points spanning a plane"),
