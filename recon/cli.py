@@ -12,6 +12,7 @@ from rigcal.calib.camera import CameraRig
 from rigcal.cli import Command, Output
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_bytes
+from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
 from rigcal.recon.matching import MatchOptions, match_detections, match_features
 from rigcal.recon.ply import write_ply
@@ -225,24 +226,45 @@ def _dense(rig: CameraRig, args, output: Path, indices) -> None:
         _progress(f"pair {number} {name}: {len(cloud.points)} points -> {folder / 'cloud.ply'}")
 
 
+#: The options of the library arguments whose errors name them.
+_OPTIONS = {"pixel_sigma_px": "--pixel-sigma", "max_reprojection_px": "--max-reprojection-px",
+            "detector": "--detector", "ratio": "--ratio", "max_epipolar_px": "--max-epipolar-px",
+            "fit": "--fit", "num_disparities": "--num-disparities",
+            "min_disparity": "--min-disparity", "block_size": "--block-size"}
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    """One source of points: --points, --detections or --pairs (dense: --pairs only)."""
+    given = [option for option, value in (("--points", args.points),
+                                          ("--detections", args.detections),
+                                          ("--pairs", args.pairs)) if value]
+    if len(given) > 1:
+        raise InputError(f"give one of --points, --detections and --pairs, not "
+                         f"{' and '.join(given)}", source=given[1])
+    if args.mode == "dense" and given and given[0] != "--pairs":
+        raise InputError("--mode dense computes clouds from image --pairs", source=given[0])
+    if not given:
+        raise InputError("give image --pairs (or, in sparse mode, --points or --detections)",
+                         source="--pairs")
+
+
 def _run(args: argparse.Namespace) -> int:
+    _check_inputs(args)
     rig = load_rig(args.rig)
     if len(rig.cameras) < 2:
         raise InputError(f"the rig has {len(rig.cameras)} camera: reconstruction needs two "
                          "or more", source=" ".join(args.rig))
     output = Path(args.output)
     indices = _argument_cameras(rig, args.cameras)
-    if args.mode == "sparse" and args.points:
-        _sparse_from_table(rig, args, output)
-    elif args.mode == "sparse" and args.detections:
-        _sparse_from_detections(rig, args, output, indices)
-    elif not args.pairs:
-        raise InputError("give image --pairs (or, in sparse mode, --points or --detections)",
-                         source="--pairs")
-    elif args.mode == "sparse":
-        _sparse_from_features(rig, args, output, indices)
-    else:
-        _dense(rig, args, output, indices)
+    with renamed_sources(_OPTIONS):
+        if args.points:
+            _sparse_from_table(rig, args, output)
+        elif args.detections:
+            _sparse_from_detections(rig, args, output, indices)
+        elif args.mode == "sparse":
+            _sparse_from_features(rig, args, output, indices)
+        else:
+            _dense(rig, args, output, indices)
     return 0
 
 

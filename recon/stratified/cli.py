@@ -3,16 +3,15 @@ tracks and line segments (Faugeras et al. 1995), inputs as vnl tables (io.py).""
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import sys
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from rigcal.cli import Command, Output
 from rigcal.errors import InputError
+from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.ply import write_ply
 from rigcal.recon.stratified import io, upgrade
 from rigcal.fileio import atomic_write_json
@@ -210,26 +209,13 @@ def _argument_names(args: argparse.Namespace) -> dict[str, str]:
             "infinity_method": "--infinity", "sigma_px": "--sigma-px"}
 
 
-@contextlib.contextmanager
-def _named_for_the_command_line(args: argparse.Namespace) -> Iterator[None]:
-    """Re-raises the pipeline's InputErrors naming the file or option of the argument
-    they name."""
-    try:
-        yield
-    except InputError as exc:
-        name = _argument_names(args).get(exc.source)
-        if name is None:
-            raise
-        raise type(exc)(exc.message, source=name, line=exc.line, field=exc.field) from None
-
-
 def _run(args: argparse.Namespace) -> int:
     _check_options(args)
     tracks = io.read_tracks(args.tracks)
     line_input = io.read_lines(args.segments, args.directions, args.orthogonal,
                                views=tracks.pixels.shape[0])
     constraints = _constraints(args, tracks, line_input)
-    with _named_for_the_command_line(args):
+    with renamed_sources(_argument_names(args)):
         options = ProjectiveOptions(max_draws=args.max_draws,
                                     outlier_fraction=args.outlier_fraction,
                                     min_block_tracks=args.min_block_tracks,

@@ -16,6 +16,7 @@ from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.cli import Command, Output
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_json, atomic_write_text, read_json
+from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.table import MAX_MAGNITUDE
 from rigcal.recon.weak import devernay, fundamental, projective
 from rigcal.recon.weak.projective import read_matches
@@ -30,13 +31,19 @@ _BASES = {
 }
 
 
-def _load_matches(path, *, min_positions: int = 1):
+def _load_matches(path, *, min_positions: int = 1, image_size=None,
+                  size_source: str = "--image-size"):
     """projective.Matches of a vnl table, or of an image folder (cam0/, cam1/ paired by
     name: SIFT matches and tracks, recon.weak.images; only tracks seen at
-    min_positions positions)."""
+    min_positions positions, and images of `image_size` (W, H), from `size_source`,
+    when given)."""
     if Path(path).is_dir():
         from rigcal.recon.weak import images
-        pairs, _ = images.read_image_pairs(path)
+        pairs, names = images.read_image_pairs(path)
+        height, width = pairs[0][0].shape[:2]
+        if image_size is not None and tuple(image_size) != (width, height):
+            raise InputError(f"is {image_size[0]}x{image_size[1]}, the images of {path} "
+                             f"{width}x{height} (cam0/{names[0]})", source=size_source)
         return images.match_positions(pairs, min_positions=min_positions)
     return read_matches(path)
 
@@ -65,7 +72,7 @@ def _run_weak_calibrate(args: argparse.Namespace) -> int:
     if not 0 < args.threshold < math.inf:
         raise InputError(f"must be a positive number of pixels, got {args.threshold}",
                          source="--threshold")
-    matches = _load_matches(args.matches)
+    matches = _load_matches(args.matches, image_size=size)
     x0, x1 = _pooled(matches)
     reason = fundamental.degeneracy(x0, x1)
     if reason is not None:  # before the solver: it would fail on these, naming no file
@@ -208,13 +215,10 @@ def _length(values) -> tuple[int, int, float] | None:
 def _upgraded(stereo, cameras, args: argparse.Namespace, length) -> devernay.EuclideanUpgrade:
     """devernay.upgrade; its errors name its arguments (stereo, H12, X1...), which on the
     command line all come from the matches (length: from --length)."""
-    try:
+    with renamed_sources({"length": "--length"}, default=str(args.matches)):
         return devernay.upgrade(stereo, cameras, zero_skew=True if args.zero_skew else None,
                                 length=length, refuse_implausible=not args.no_check,
                                 space=args.space)
-    except InputError as exc:
-        where = "--length" if exc.source == "length" else str(args.matches)
-        raise type(exc)(exc.message, source=where) from None
 
 
 def _run_upgrade(args: argparse.Namespace) -> int:
@@ -230,7 +234,9 @@ def _run_upgrade(args: argparse.Namespace) -> int:
         _, cameras, weak_size = read_weak_rig(args.weak)
         size = size or weak_size
     # A point seen at one position constrains F only (weak-calibrate), not the upgrade.
-    matches = _load_matches(args.matches, min_positions=2)
+    matches = _load_matches(args.matches, min_positions=2, image_size=size,
+                            size_source="--image-size" if args.image_size else
+                            f"{args.weak}: field 'image_size'")
     for point in length[:2] if length else ():
         if point not in matches.point:
             raise InputError(f"point {point} is not in the matches {args.matches}",
