@@ -3,6 +3,7 @@ rigcal-rig file, mrcal .cameramodel files (one per camera), or BoofCV's
 stereo.yaml.  The rig frame of the result is the first camera's."""
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 from typing import Sequence
@@ -14,8 +15,9 @@ from rigcal.calib.bundle import POSE_TANGENT_NAMES, ParameterCovariance, Paramet
 from rigcal.calib.camera import Camera, CameraRig, default_provenance, read_rig
 from rigcal.calib.models import model_info, models
 from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import read_json
+from rigcal.fileio import read_json, read_text
 from rigcal.recon.boofcv import read_boofcv_stereo
+from rigcal.recon.table import MAX_MAGNITUDE
 
 #: mrcal lens model -> rigcal model with the same formula and parameter order.
 MODEL_BY_MRCAL_LENSMODEL = {m.mrcal_lensmodel: m.name for m in models() if m.mrcal_lensmodel}
@@ -24,18 +26,31 @@ MODEL_BY_MRCAL_LENSMODEL = {m.mrcal_lensmodel: m.name for m in models() if m.mrc
 def _cameramodel_camera(path: str) -> tuple[Camera, poses.Pose]:
     import mrcal
 
+    # Decoded here (fileio) so that a bad byte is named by its line, not mrcal's offset.
+    text = read_text(path, what="mrcal .cameramodel")
     try:
-        model = mrcal.cameramodel(path)
+        model = mrcal.cameramodel(io.StringIO(text))
     except Exception as exc:  # noqa: BLE001 - mrcal raises many types for a bad file
         raise InputError(f"not a readable mrcal .cameramodel: {exc}", source=path) from None
     lensmodel, params = model.intrinsics()
     if lensmodel not in MODEL_BY_MRCAL_LENSMODEL:
         raise InputError(f"lens model {lensmodel} has no rigcal equivalent (supported: "
                          f"{', '.join(MODEL_BY_MRCAL_LENSMODEL)})", source=path)
+    for k, value in enumerate(params):
+        if not abs(value) <= MAX_MAGNITUDE:
+            raise FileFormatError(f"must be finite with |value| <= {MAX_MAGNITUDE:g}, got "
+                                  f"{value}", source=path, field=f"intrinsics[{k}]")
     Rt = model.extrinsics_Rt_fromref()
-    camera = Camera(Path(path).stem, MODEL_BY_MRCAL_LENSMODEL[lensmodel], np.asarray(params),
-                    tuple(int(v) for v in model.imagersize()))
-    return camera, poses.Pose(Rt[:3], Rt[3])
+    try:
+        camera = Camera(Path(path).stem, MODEL_BY_MRCAL_LENSMODEL[lensmodel],
+                        np.asarray(params), tuple(int(v) for v in model.imagersize()),
+                        poses.Pose(Rt[:3], Rt[3]))
+    except InputError as exc:  # the model's own checks, naming the file's field
+        names = model_info(MODEL_BY_MRCAL_LENSMODEL[lensmodel]).param_names
+        field = {"params": f"intrinsics[{names.index(exc.field)}]" if exc.field in names
+                 else "intrinsics", "image_size": "imagersize"}.get(exc.source, "extrinsics")
+        raise FileFormatError(exc.message, source=path, field=field) from None
+    return camera, camera.cam_from_rig
 
 
 def rig_from_cameramodels(paths: Sequence[str | os.PathLike]) -> CameraRig:
@@ -46,10 +61,16 @@ def rig_from_cameramodels(paths: Sequence[str | os.PathLike]) -> CameraRig:
     if len(set(names)) != len(names):  # same stem in two folders
         names = [f"{name}-{i}" for i, name in enumerate(names)]
     ref_from_cam0 = poses.invert(*loaded[0][1])
-    cameras = tuple(Camera(name, c.model, c.params, c.image_size,
-                           poses.compose(*cam_from_ref, *ref_from_cam0))
-                    for name, (c, cam_from_ref) in zip(names, loaded))
-    return CameraRig(cameras, default_provenance(inputs={"mrcal": [str(p) for p in paths]}))
+    cameras = []
+    for path, name, (c, cam_from_ref) in zip(paths, names, loaded):
+        try:
+            cameras.append(Camera(name, c.model, c.params, c.image_size,
+                                  poses.compose(*cam_from_ref, *ref_from_cam0)))
+        except InputError as exc:  # e.g. too far from the first camera
+            raise FileFormatError(f"relative to {paths[0]}: {exc.message}", source=str(path),
+                                  field="extrinsics") from None
+    return CameraRig(tuple(cameras),
+                     default_provenance(inputs={"mrcal": [str(p) for p in paths]}))
 
 
 def load_rig(paths: Sequence[str | os.PathLike]) -> CameraRig:

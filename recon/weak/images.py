@@ -13,7 +13,7 @@ keypoints (union-find); a track seen twice at one position keeps neither there.
 
 Image folder: `cam0/` and `cam1/` with one image per position, paired by file
 name (as a lab session: `cam0/pos007.png` and `cam1/pos007.png`); positions are
-the sorted common names.
+the sorted names (every image needs its partner; one camera's images one size).
 """
 from __future__ import annotations
 
@@ -151,23 +151,48 @@ def _tracks_to_matches(left, right_of, tracks: _Tracks, min_positions: int) -> M
     return Matches(position, camera, point, xy)
 
 
+def _images_by_name(folder: Path, camera: str) -> dict[str, Path]:
+    """{name (stem): path} of the images in folder/camera; one image per name."""
+    sub = folder / camera
+    if not sub.is_dir():
+        raise InputError(f"needs sub-folders cam0/ and cam1/ (missing {camera}/)",
+                         source=str(folder))
+    try:
+        paths = sorted(p for p in sub.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    except OSError as exc:
+        raise InputError(f"cannot list the folder: {exc.strerror or exc}",
+                         source=str(sub)) from None
+    found: dict[str, Path] = {}
+    for path in paths:
+        if path.stem in found:
+            raise InputError(f"two images of position {path.stem!r} ({found[path.stem].name} "
+                             f"and {path.name})", source=str(sub))
+        found[path.stem] = path
+    return found
+
+
 def read_image_pairs(folder: str | os.PathLike) -> tuple[list[tuple[np.ndarray, np.ndarray]],
                                                         list[str]]:
-    """Image pairs of a folder with cam0/ and cam1/ (module doc) and their names."""
+    """Image pairs of a folder with cam0/ and cam1/ (module doc) and their names.  Every
+    image needs its partner, and each camera's images share one size."""
     folder = Path(folder)
-    lists = []
-    for camera in ("cam0", "cam1"):
-        sub = folder / camera
-        if not sub.is_dir():
-            raise InputError(f"needs sub-folders cam0/ and cam1/ (missing {camera}/)",
-                             source=str(folder))
-        lists.append({p.stem: p for p in sub.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES})
-    names = sorted(set(lists[0]) & set(lists[1]))
+    lists = [_images_by_name(folder, camera) for camera in ("cam0", "cam1")]
+    for c in (0, 1):
+        alone = sorted(set(lists[c]) - set(lists[1 - c]))
+        if alone:
+            raise InputError(f"has no partner in cam{1 - c}/ (cam0/NAME pairs with "
+                             "cam1/NAME, one pair per position)", source=str(lists[c][alone[0]]))
+    names = sorted(lists[0])
     if len(names) < 2:
-        raise InputError(f"{len(names)} image name(s) common to cam0/ and cam1/; need >= 2 "
+        raise InputError(f"{len(names)} image pair(s) in cam0/ and cam1/; need >= 2 "
                          "positions (cam0/pos000.png pairs with cam1/pos000.png)",
                          source=str(folder))
-    pairs = []
-    for name in names:
-        pairs.append(tuple(read_image(lists[c][name], grey=True) for c in (0, 1)))
+    pairs = [tuple(read_image(lists[c][name], grey=True) for c in (0, 1)) for name in names]
+    for c in (0, 1):
+        first = pairs[0][c].shape
+        for name, pair in zip(names, pairs):
+            if pair[c].shape != first:
+                raise InputError(f"is {pair[c].shape[1]}x{pair[c].shape[0]} px, "
+                                 f"{lists[c][names[0]].name} {first[1]}x{first[0]}: one "
+                                 "camera's images have one size", source=str(lists[c][name]))
     return pairs, names
