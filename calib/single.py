@@ -765,6 +765,11 @@ def calibrate_view_planar(points, pixels, *, image_size) -> SingleCalibration:
     solution = scipy.optimize.least_squares(residuals, x0, x_scale="jac", method="lm",
                                             xtol=1e-14, ftol=1e-14)
     x = solution.x
+    if not (np.all(np.isfinite(solution.fun)) and np.all(np.isfinite(solution.jac))):
+        # LM walked the plane behind the camera (or overflowed): these pixels are no view
+        raise InputError("the refinement of f and the pose diverged: the pixels do not fit "
+                         "an image of the planar target (wrong ids or detections?)",
+                         source="pixels")
     dof = solution.fun.size - x.size
     sigma2 = float(solution.fun @ solution.fun) / max(dof, 1)
     covariance_x = sigma2 * np.linalg.pinv(solution.jac.T @ solution.jac)
