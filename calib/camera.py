@@ -235,7 +235,9 @@ def _read_camera(fields: _Fields, document: Any, field: str) -> Camera:
     if np.any(np.abs(t) > MAX_TRANSLATION_M):
         fields.fail(f"{field}.cam_from_rig.t", f"must be within {MAX_TRANSLATION_M:g} m, got "
                     f"{t.tolist()}")
-    if not poses.is_rotation(R, tolerance=_ROTATION_TOLERANCE):
+    # |entries| <= 1 first: R^T R of a damaged file's 1e300 would overflow
+    if np.abs(R).max() > 1 + _ROTATION_TOLERANCE or \
+            not poses.is_rotation(R, tolerance=_ROTATION_TOLERANCE):
         fields.fail(f"{field}.cam_from_rig.R", "is not a rotation matrix (orthonormal, det +1)")
     return Camera(name, model, values, (int(size[0]), int(size[1])), poses.Pose(R, t))
 
