@@ -25,9 +25,10 @@ outlier rejection and covariances come from calib.bundle.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import os
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -170,11 +171,22 @@ def _per_view_calibrations(data: RigObservations, fixed) -> tuple[list[ViewCalib
     usable, skipped = views_calibrated_alone(data)
     views = []
     for c, j in usable:
-        params, R, t, rms = calibrate_view(data.target_points, data.pixels[c, j],
-                                           model=data.models[c], image_size=data.image_sizes[c],
-                                           fixed=fixed)
+        with naming_the_view(data, c, j):
+            params, R, t, rms = calibrate_view(data.target_points, data.pixels[c, j],
+                                               model=data.models[c],
+                                               image_size=data.image_sizes[c], fixed=fixed)
         views.append(ViewCalibration(c, j, params, R, t, rms))
     return views, skipped_views_warning(skipped)
+
+
+@contextlib.contextmanager
+def naming_the_view(data: RigObservations, camera: int, position: int) -> Iterator[None]:
+    """Re-raises an InputError about one view's pixels with the view and its file named:
+    the user must learn which image or detection file is wrong."""
+    try:
+        yield
+    except InputError as exc:
+        raise InputError(f"{data.view_name(camera, position)}: {exc}") from None
 
 
 def initial_subset(usable_views: np.ndarray, max_views: int | None) -> np.ndarray:
@@ -334,8 +346,9 @@ def _pnp_pose(data, j, cameras, intrinsics, cam_from_rig) -> poses.Pose:
     """rig_from_target of position j from the camera that sees most of it (PnP)."""
     c = max(cameras, key=lambda k: data.seen[k, j].sum())
     seen = data.seen[c, j]
-    pnp = solve_pnp(data.target_points[seen], data.pixels[c, j, seen], model=data.models[c],
-                    params=intrinsics[c])
+    with naming_the_view(data, c, j):
+        pnp = solve_pnp(data.target_points[seen], data.pixels[c, j, seen],
+                        model=data.models[c], params=intrinsics[c])
     return poses.compose(*poses.invert(*cam_from_rig[c]), pnp.R_cam_from_target,
                          pnp.t_cam_from_target)
 

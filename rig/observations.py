@@ -36,6 +36,8 @@ class RigObservations:
     circles        the disks behind the points (targets.spec.Circles, same order), when the
                    points are centres of imaged disks: their ellipse centres are biased, and
                    LM/SLM can remove the bias (rig.calibrate); None for corner targets
+    view_sources   (C, M) the file each view was read from ("" unknown), so an error in one
+                   view names its file; () when no view's file is known
     """
 
     target_points: np.ndarray
@@ -45,6 +47,7 @@ class RigObservations:
     camera_names: tuple[str, ...]
     position_names: tuple[str, ...]
     circles: Circles | None = None
+    view_sources: tuple[tuple[str, ...], ...] = ()
 
     def __post_init__(self):
         points = _float_array(self.target_points, "target_points")
@@ -63,6 +66,9 @@ class RigObservations:
                 raise InputError(f"needs {count} entries, got {len(value)}", source=name)
         for model in self.models:
             model_info(model)
+        if self.view_sources and (len(self.view_sources) != cameras or any(
+                len(row) != positions for row in self.view_sources)):
+            raise InputError(f"must be ({cameras}, {positions}) file names", source="view_sources")
         if self.circles is not None and len(self.circles.centres) != len(points):
             raise InputError(f"needs one disk per target point ({len(points)}), got "
                              f"{len(self.circles.centres)}", source="circles")
@@ -112,7 +118,16 @@ class RigObservations:
                              f"got {positions}", source="positions")
         return dataclasses.replace(self, pixels=self.pixels[:, positions],
                                    position_names=tuple(self.position_names[j]
-                                                        for j in positions))
+                                                        for j in positions),
+                                   view_sources=tuple(tuple(row[j] for j in positions)
+                                                      for row in self.view_sources))
+
+    def view_name(self, camera: int, position: int) -> str:
+        """'camera 'cam0' at position 'pos001' (its file)', for messages about one view."""
+        name = (f"camera {self.camera_names[camera]!r} at position "
+                f"{self.position_names[position]!r}")
+        source = self.view_sources[camera][position] if self.view_sources else ""
+        return f"{name} ({source})" if source else name
 
     def as_bundle_observations(self, *, weights=None) -> Observations:
         """Flattened for calib.bundle: every seen (camera, position, point)."""

@@ -76,7 +76,9 @@ def from_session_config(config: SessionConfig, *,
                            tuple(c.image_size for c in cameras), tuple(c.name for c in cameras),
                            # observations.json holds images of the disk centres, not
                            # ellipse centres: there is no bias to remove (circles=None).
-                           tuple(f"pos{j:03d}" for j in range(config.num_positions)))
+                           tuple(f"pos{j:03d}" for j in range(config.num_positions)),
+                           view_sources=((str(config.observations),) * config.num_positions,)
+                           * len(cameras))
 
 
 def _stem(image: str) -> str:
@@ -148,16 +150,20 @@ def from_detections(folders: Sequence[str | Path], *, target: str | Path,
              for folder, found in zip(folders, per_camera)]
     positions = sorted(set().union(*per_camera))
     pixels = np.full((len(folders), len(positions), len(spec.point_ids()), 2), np.nan)
+    sources = [["" for _ in positions] for _ in folders]
     for c, found in enumerate(per_camera):
         seen = [j for j, position in enumerate(positions) if position in found]
         files = [found[positions[j]] for j in seen]
+        for j, (path, _) in zip(seen, files):
+            sources[c][j] = str(path)
         pixels[c, seen] = detection_pixels([d for _, d in files], spec,
                                            sources=[str(path) for path, _ in files],
                                            given=f"the target spec {str(target)!r}")
     return RigObservations(spec.points(), pixels,
                            tuple(_models_for(len(folders), models, ["opencv5"] * len(folders))),
                            tuple(sizes), tuple(Path(f).name for f in folders),
-                           tuple(positions), spec.circles())
+                           tuple(positions), spec.circles(),
+                           view_sources=tuple(tuple(row) for row in sources))
 
 
 def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float,
@@ -174,4 +180,8 @@ def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float
                            tuple(_models_for(len(globs), models, ["opencv5"] * len(globs))),
                            tuple([size] * len(globs)),
                            tuple(f"cam{c}" for c in range(len(globs))),
-                           tuple(f"pos{j:03d}" for j in range(corners.pixels.shape[1])))
+                           tuple(f"pos{j:03d}" for j in range(corners.pixels.shape[1])),
+                           view_sources=tuple(
+                               tuple(f"{path}, image {names[j]}" if j < len(names) else ""
+                                     for j in range(corners.pixels.shape[1]))
+                               for names in corners.image_names))

@@ -372,10 +372,11 @@ def read_json(path: str | os.PathLike, *, what: str = "JSON file") -> object:
 
 
 def parse_yaml(text: str, *, source: str) -> object:
-    """The parsed YAML `text` (safe loader); FileFormatError naming `source` and the line."""
+    """The parsed YAML `text` (safe loader, libyaml's when PyYAML has it: 5-10x faster);
+    FileFormatError naming `source` and the line."""
     import yaml
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         raise FileFormatError(f"not valid YAML: {getattr(exc, 'problem', None) or exc}",
