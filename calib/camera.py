@@ -73,7 +73,9 @@ class Camera:
             raise InputError(f"must be positive (width, height), got {self.image_size}",
                              source="image_size")
         check_image_size(width, height, source="image_size")
-        problems = param_problems(self.model, params, (width, height))
+        # Only what makes a camera unusable (non-finite, focal <= 0): a solver's result
+        # may be implausible, which its caller judges; read_rig also refuses damaged files.
+        problems = param_problems(self.model, params)
         if problems:
             name, problem = problems[0]
             raise InputError(f"camera {self.name!r}: {problem}", source="params", field=name)

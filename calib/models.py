@@ -53,11 +53,12 @@ class ModelInfo:
 
     @property
     def param_groups(self) -> tuple["ParamGroup", ...]:
-        """The parameters by kind, from the registry's layout: fx, fy (FOCAL), cx, cy and
-        the distortion centre xc, yc when the model has one (CENTRE), the skew s when it
-        has one (SKEW), every other parameter (DISTORTION)."""
+        """The parameters by kind, from the registry's layout: fx, fy (FOCAL), the principal
+        point cx, cy (CENTRE), the skew s when the model has one (SKEW), every other
+        parameter (DISTORTION, the distortion centre xc, yc included: with weak distortion
+        it is barely determined and may lie far outside the image)."""
         names = self.param_names
-        centre = names[2:4] + (("xc", "yc") if self.has_distortion_centre else ())
+        centre = names[2:4]
         skew = ("s",) if self.has_skew else ()
         grouped = set(names[:2] + centre + skew)
         groups = (ParamGroup(FOCAL, names[:2]), ParamGroup(CENTRE, centre),

@@ -363,7 +363,15 @@ def parse_json(text: str, *, source: str) -> object:
         raise FileFormatError(f"not valid JSON: {exc.msg} (column {exc.colno})", source=source,
                               line=exc.lineno) from None
     except (ValueError, RecursionError) as exc:
-        raise FileFormatError(f"not valid JSON: {exc}", source=source) from None
+        raise FileFormatError(f"not valid JSON: {exc}", source=source,
+                              line=_constant_line(text)) from None
+
+
+def _constant_line(text: str) -> int | None:
+    """The line of the first bare NaN/Infinity in `text` (what parse_json refuses), if any."""
+    import re
+    match = re.search(r"(?<![\w\"])-?(NaN|Infinity)(?![\w\"])", text)
+    return None if match is None else text.count("\n", 0, match.start()) + 1
 
 
 def read_json(path: str | os.PathLike, *, what: str = "JSON file") -> object:
