@@ -64,8 +64,8 @@ def _no_hang(what: str):
 # ----------------------------------------------------------------------------- the corpus
 
 class Corpus(NamedTuple):
-    """Valid inputs: a rendered session (no images), its INITIAL calibration, detection
-    folders, a mrcal corners.vnl, a matches table, Kalibr's aprilgrid.yaml, a PNG."""
+    """Valid inputs: a rendered session (2 positions, no images), its INITIAL calibration,
+    detection folders, a mrcal corners.vnl, a matches table, Kalibr's aprilgrid.yaml, a PNG."""
 
     root: Path
     session: Path          # session.yaml, target.yaml, observations.json
@@ -155,7 +155,7 @@ def _run(argv: list[str], capsys) -> tuple[int, str]:
 def corpus() -> Corpus:
     root = Path(tempfile.mkdtemp(prefix="rigcal-fuzz-"))
     session, results = root / "session", root / "results"
-    for argv in (["render", "--preset", "personnaz", "--no-images", "--positions", "4",
+    for argv in (["render", "--preset", "personnaz", "--no-images", "--positions", "2",
                   "-o", session],
                  ["rig", session, "--method", "INITIAL", "-o", results]):
         assert main([str(a) for a in argv]) == 0, argv
