@@ -313,11 +313,13 @@ def _view_rows(fields: _Fields, view: dict, where: str, index_of: dict[int, int]
 
 
 def _first_image_size(folder: Path) -> tuple[int, int]:
-    import cv2
+    from rigcal.targets.images import read_image
     for path in _images_in(folder):
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if image is not None:
-            return image.shape[1], image.shape[0]
+        try:
+            image = read_image(path, grey=False)
+        except InputError:
+            continue
+        return image.shape[1], image.shape[0]
     raise InputError("holds no image OpenCV can read", source=str(folder))
 
 
@@ -585,11 +587,12 @@ class DetectOutcome(NamedTuple):
 
 def detect_task(task: DetectTask) -> DetectOutcome:
     """Runs on a worker: reads one image and detects the target in it."""
-    import cv2
     from rigcal.targets import detections as det
-    image = cv2.imread(str(task.image), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        return DetectOutcome(task.image, None, None, "not an image OpenCV can read")
+    from rigcal.targets.images import read_image
+    try:
+        image = read_image(task.image, grey=False)
+    except InputError as exc:   # one bad image does not stop the others
+        return DetectOutcome(task.image, None, None, exc.message)
     points = det.detector_for(task.spec).detect(image, task.spec)
     return DetectOutcome(task.image, (image.shape[1], image.shape[0]), points, None)
 
