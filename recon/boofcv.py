@@ -39,8 +39,8 @@ def _finite(value, path: str, field: str) -> float:
     """A YAML number (not true/false), finite with |value| <= MAX_MAGNITUDE."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or \
             not abs(value) <= MAX_MAGNITUDE:
-        raise FileFormatError(f"must be a finite number, got {value!r}", source=path,
-                              field=field)
+        raise FileFormatError(f"must be a finite number (|value| <= {MAX_MAGNITUDE:g}), got "
+                              f"{value!r}", source=path, field=field)
     return float(value)
 
 

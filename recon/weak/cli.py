@@ -76,8 +76,9 @@ def _run_weak_calibrate(args: argparse.Namespace) -> int:
     x0, x1 = _pooled(matches)
     reason = fundamental.degeneracy(x0, x1)
     if reason is not None:  # before the solver: it would fail on these, naming no file
-        raise InputError(f"{reason} (matches seen by both cameras at one position): they "
-                         "do not determine the epipolar geometry", source=str(args.matches))
+        raise InputError("the stereo matches (points seen by both cameras at one position) "
+                         f"do not determine the epipolar geometry: {reason}",
+                         source=str(args.matches))
     options = {} if args.method == "linear" else {"threshold_px": args.threshold}
     estimate = fundamental.estimate_fundamental(x0, x1, method=args.method, **options)
     basis = _BASES[args.basis](estimate.F, x0[estimate.inliers], x1[estimate.inliers],
@@ -150,7 +151,9 @@ _AGREEMENT = 1e-6
 def _matrix(document: dict, key: str, shape: tuple[int, ...], source: str) -> np.ndarray:
     """document[key], nested lists of `shape` of JSON numbers (not true/false) each
     finite with |value| <= MAX_MAGNITUDE, as an array; FileFormatError naming the field."""
-    items = [document.get(key)]
+    if key not in document:
+        raise FileFormatError("is missing", source=source, field=key)
+    items = [document[key]]
     for size in shape:
         if not all(isinstance(v, list) and len(v) == size for v in items):
             raise FileFormatError(f"must be {'x'.join(map(str, shape))} nested lists of "

@@ -98,13 +98,17 @@ _COLLINEAR_RATIO = 1e-6
 
 def degeneracy(x0, x1, *, needed: int = MIN_MATCHES) -> str | None:
     """Why the matches x0, x1 (N, 2) (finite) cannot determine an epipolar geometry, or
-    None: fewer than `needed` distinct matches, or the points of one image all at one
-    point or on one line (the 8-point system is then rank deficient: any F "fits")."""
+    None: fewer than `needed` matches or distinct points in an image, or the points of
+    one image all at one point or on one line (the 8-point system is then rank
+    deficient: any F "fits")."""
     x0, x1 = np.asarray(x0, dtype=float), np.asarray(x1, dtype=float)
-    distinct = len(np.unique(np.hstack([x0, x1]), axis=0))
-    if distinct < needed:
-        return f"only {distinct} distinct matches of {len(x0)} (need {needed})"
+    if len(x0) < needed:
+        return f"only {len(x0)} matches (need {needed})"
     for image, x in (("first", x0), ("second", x1)):
+        distinct = len(np.unique(x, axis=0))
+        if distinct < needed:
+            return (f"only {distinct} distinct points in the {image} image "
+                    f"(x{image == 'second':d}) of {len(x)} matches (need {needed})")
         spread = np.linalg.svd(x - x.mean(axis=0), compute_uv=False) / math.sqrt(len(x))
         if spread[0] < _COINCIDENT_PX:
             return f"all points of the {image} image (x{image == 'second':d}) coincide"
