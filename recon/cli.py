@@ -21,6 +21,7 @@ from rigcal.recon.rig_input import load_rig, rig_covariance_from_calibration
 from rigcal.recon.triangulate import PointEstimates, triangulate
 from rigcal.recon.vnl import MatchTable, read_matches, write_matches, write_points
 from rigcal.targets.detections import read_detections
+from rigcal.targets.images import read_image
 
 # Runs as is from the project root when ../shared/data is present.
 EXAMPLE = ("rigcal reconstruct ../shared/data/boofcv-stereo-calibration/Bumblebee2_Chess/"
@@ -119,12 +120,9 @@ def _table_cameras(rig: CameraRig, table: MatchTable) -> list[int]:
 
 
 def _read_image(path: str) -> np.ndarray:
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise InputError("cannot read the image (missing, or not an image OpenCV reads)",
-                         source=path)
-    if image.ndim == 3 and image.shape[2] == 4:
-        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    """(H, W) or (H, W, 3) BGR uint8 pixels of an image file (targets.images.read_image:
+    a missing, damaged or oversized file names itself)."""
+    image = read_image(path, grey=False)
     if image.dtype != np.uint8:
         raise InputError(f"needs an 8-bit image, got {image.dtype}", source=path)
     return image
@@ -173,7 +171,8 @@ def _sparse_from_features(rig: CameraRig, args, output: Path, indices) -> None:
     labels, pixels = [], []
     for number, (name, left, right) in enumerate(_pairs(args.pairs), start=1):
         images = [_read_image(left), _read_image(right)]
-        matches = match_features(rig, *images, cameras=tuple(indices), options=options)
+        with renamed_sources({"image0": left, "image1": right}):
+            matches = match_features(rig, *images, cameras=tuple(indices), options=options)
         _progress(f"pair {number} {name}: {len(matches.pixels0)} matches "
                   f"({matches.num_candidates} before the epipolar check)")
         labels += [f"{name}:{i}" for i in range(len(matches.pixels0))]
@@ -212,8 +211,10 @@ def _dense(rig: CameraRig, args, output: Path, indices) -> None:
     rectification = rectify(rig, cameras=tuple(indices), options=RectifyOptions(fit=args.fit))
     for number, (name, left, right) in enumerate(_pairs(args.pairs), start=1):
         _progress(f"pair {number} {name}: rectifying and matching (SGBM)")
-        result = reconstruct_dense(rig, _read_image(left), _read_image(right),
-                                   rectification=rectification, parameters=parameters)
+        images = [_read_image(left), _read_image(right)]
+        with renamed_sources({"image0": left, "image1": right}):
+            result = reconstruct_dense(rig, *images, rectification=rectification,
+                                       parameters=parameters)
         folder = output / name
         for k, image in enumerate(result.rectified):
             _write_image(folder / f"rectified{k}.png", image)

@@ -170,15 +170,22 @@ RECONSTRUCT_OPTIONS = [
      ["--points", "--mode dense"]),
     ("block size even", ["--mode", "dense", "--pairs", "a.png", "a.png", "--block-size", "4"],
      ["--block-size", "odd"]),
+    ("image of another size", ["--mode", "dense", "--pairs", "small.png", "b.png"],
+     ["small.png", "120x100", "camera 'left'"]),
+    ("16-bit image", ["--pairs", "a.png", "deep.png"], ["deep.png", "8-bit"]),
+    ("missing image", ["--pairs", "a.png", "absent.png"], ["absent.png", "cannot read"]),
 ]
 
 
 @pytest.mark.parametrize("options, fragments", [c[1:] for c in RECONSTRUCT_OPTIONS],
                          ids=[c[0] for c in RECONSTRUCT_OPTIONS])
 def test_bad_reconstruct_options(calibrated, tmp_path, capsys, options, fragments):
-    image = np.random.default_rng(0).integers(0, 255, (240, 320), dtype=np.uint8)
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (240, 320), dtype=np.uint8)
     for name in ("a.png", "b.png"):
         cv2.imwrite(str(tmp_path / name), image)
+    cv2.imwrite(str(tmp_path / "small.png"), image[:100, :120])
+    cv2.imwrite(str(tmp_path / "deep.png"), image.astype(np.uint16) * 256)
     options = [str(tmp_path / o) if o.endswith(".png") else
                str(calibrated["matches"]) if o == "MATCHES" else o for o in options]
     err = run(capsys, "reconstruct", calibrated["rig"], *options, "-o", tmp_path / "out")
@@ -358,6 +365,15 @@ def test_bad_upgrade_options(weak, tmp_path, capsys, options, fragments):
     err = run(capsys, "upgrade", weak["matches"], "--weak", weak["weak"], *options,
               "-o", tmp_path / "out")
     assert_names(err, *fragments)
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_position_without_stereo_matches_is_named(weak, tmp_path, capsys):
+    rows = weak["matches"].read_text().splitlines()
+    matches = tmp_path / "m.vnl"
+    matches.write_text("\n".join(r for r in rows if not r.startswith("1 1 ")) + "\n")
+    err = run(capsys, "upgrade", matches, "--weak", weak["weak"], "-o", tmp_path / "out")
+    assert_names(err, str(matches), "position 1 has no point seen by both cameras")
     assert not (tmp_path / "out").exists()
 
 

@@ -33,6 +33,7 @@ from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.errors import InputError
 from rigcal.recon.table import read_numbers
 from rigcal.recon.weak.fundamental import robust_fundamental
+from rigcal.targets.images import read_image
 
 FOLDER = "strecha-fountain-P11"
 #: Strecha's .camera file: K (9), distortion (3), R (9), t (3), width, height.
@@ -92,9 +93,7 @@ class Features(NamedTuple):
 def detect(path: Path, options: TrackOptions) -> Features:
     """SIFT on the image downscaled by options.scale; pixel centres mapped back
     ((x + 0.5) / scale - 0.5, rigcal's pixel convention)."""
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        raise InputError("cannot be read as an image", source=str(path))
+    image = read_image(path, grey=True)
     small = cv2.resize(image, None, fx=options.scale, fy=options.scale,
                        interpolation=cv2.INTER_AREA)
     keypoints, descriptors = cv2.SIFT_create(nfeatures=options.max_features).detectAndCompute(

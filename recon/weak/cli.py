@@ -245,6 +245,10 @@ def _run_upgrade(args: argparse.Namespace) -> int:
             raise InputError(f"point {point} is not in the matches {args.matches}",
                              source="--length")
     stereo = [matches.stereo(p) for p in matches.positions]
+    for position, pair in zip(matches.positions, stereo):
+        if len(pair.point) == 0:
+            raise InputError(f"position {position} has no point seen by both cameras",
+                             source=str(args.matches))
     result = _upgraded(stereo, cameras, args, length)
     for failure in result.checks.failures:
         print(f"warning: implausible result kept (--no-check): {failure}")
