@@ -134,9 +134,9 @@ def _std_values(entry: dict, key: str, path: str, field: str, kind: type) -> lis
     values = list(value.values()) if kind is dict else value
     for v in values:
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
-                              or not np.isfinite(v) or v < 0):
-            raise FileFormatError(f"must hold non-negative numbers or null, got {v!r}",
-                                  source=path, field=f"{field}.{key}")
+                              or not 0 <= v <= MAX_MAGNITUDE):
+            raise FileFormatError(f"must hold numbers in [0, {MAX_MAGNITUDE:g}] or null, got "
+                                  f"{v!r}", source=path, field=f"{field}.{key}")
     return values
 
 
@@ -149,14 +149,15 @@ def _full_covariance(value, rig: CameraRig, path: str) -> ParameterCovariance:
     labels = _covariance_labels(value.get("parameters"), rig, path)
     try:
         matrix = np.asarray(value.get("matrix"), dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond 1e308
         raise FileFormatError("must be a square matrix of numbers", source=path,
                               field="covariance.matrix") from None
     size = len(labels)
-    if matrix.shape != (size, size) or not np.all(np.isfinite(matrix)):
+    # Variances of standard deviations up to MAX_MAGNITUDE: products stay finite.
+    if matrix.shape != (size, size) or not np.all(np.abs(matrix) <= MAX_MAGNITUDE**2):
         raise FileFormatError(f"must be a finite {size}x{size} matrix (one row per "
-                              f"parameter), got shape {matrix.shape}", source=path,
-                              field="covariance.matrix")
+                              f"parameter, |entries| <= {MAX_MAGNITUDE**2:g}), got shape "
+                              f"{matrix.shape}", source=path, field="covariance.matrix")
     scale = max(float(np.max(np.abs(matrix))), np.finfo(float).tiny) if size else 1.0
     # JSON round-trips doubles exactly; 1e-9 relative allows other writers' rounding.
     if np.max(np.abs(matrix - matrix.T), initial=0.0) > 1e-9 * scale or np.any(np.diag(matrix) < 0):

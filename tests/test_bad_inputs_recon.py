@@ -17,6 +17,7 @@ import pytest
 import yaml
 
 from rigcal.calib.camera import write_rig
+from rigcal.calib.models import model_info
 from rigcal.cli import EXIT_BAD_INPUT, main
 from rigcal.errors import FileFormatError, InputError
 from rigcal.recon import bench_recon
@@ -190,6 +191,45 @@ def test_bad_reconstruct_options(calibrated, tmp_path, capsys, options, fragment
                str(calibrated["matches"]) if o == "MATCHES" else o for o in options]
     err = run(capsys, "reconstruct", calibrated["rig"], *options, "-o", tmp_path / "out")
     assert_names(err, *fragments)
+    assert not (tmp_path / "out").exists()
+
+
+def _calibration(change: Callable[[dict], None]) -> dict:
+    """A rigcal-calibration summary (what reconstruct --calibration reads) of the
+    calibrated rig, changed."""
+    rig = bench_recon.synthetic_rig(image_size=(320, 240))
+    cameras = [{"name": camera.name,
+                "params_std": {n: 0.3 for n in model_info(camera.model).param_names},
+                "cam_from_rig_std": [1e-4] * 6} for camera in rig.cameras]
+    document = {"format": "rigcal-calibration", "version": 1, "cameras": cameras}
+    change(document)
+    return document
+
+
+def _std(value) -> Callable[[dict], None]:
+    return lambda document: document["cameras"][1]["params_std"].__setitem__("fx", value)
+
+
+CALIBRATIONS = [
+    ("huge std", _std(1e300), ["field 'cameras[1].params_std'"]),
+    ("std true", _std(True), ["field 'cameras[1].params_std'"]),
+    ("huge integer covariance", lambda d: d.__setitem__("covariance", {
+        "parameters": [{"block": "intrinsics", "camera": 0, "name": "fx"}],
+        "matrix": [[10**400]]}), ["field 'covariance.matrix'"]),
+    ("covariance of another camera", lambda d: d.__setitem__("covariance", {
+        "parameters": [{"block": "intrinsics", "camera": 2, "name": "fx"}],
+        "matrix": [[1.0]]}), ["field 'covariance.parameters[0].camera'"]),
+]
+
+
+@pytest.mark.parametrize("change, fragments", [c[1:] for c in CALIBRATIONS],
+                         ids=[c[0] for c in CALIBRATIONS])
+def test_bad_calibration_summaries(calibrated, tmp_path, capsys, change, fragments):
+    summary = tmp_path / "calibration.json"
+    summary.write_text(json.dumps(_calibration(change)))
+    err = run(capsys, "reconstruct", calibrated["rig"], "--points", calibrated["matches"],
+              "--calibration", summary, "-o", tmp_path / "out")
+    assert_names(err, str(summary), *fragments)
     assert not (tmp_path / "out").exists()
 
 
