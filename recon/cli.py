@@ -177,6 +177,8 @@ def _sparse_from_features(rig: CameraRig, args, output: Path, indices) -> None:
                   f"({matches.num_candidates} before the epipolar check)")
         labels += [f"{name}:{i}" for i in range(len(matches.pixels0))]
         pixels.append(np.stack([matches.pixels0, matches.pixels1]))
+    if not labels:
+        raise InputError("no feature matches in any pair", source="--pairs")
     pixels = np.concatenate(pixels, axis=1)
     names = [rig.cameras[i].name for i in indices]
     write_matches(output / "matches.vnl", names, labels, pixels)
@@ -192,6 +194,9 @@ def _sparse_from_detections(rig: CameraRig, args, output: Path, indices) -> None
         _progress(f"{name}: {len(matches.ids)} target points seen by both cameras")
         labels += [f"{name}:{i}" for i in matches.ids]
         pixels.append(np.stack([matches.pixels0, matches.pixels1]))
+    if not labels:  # nothing to triangulate: an empty points.vnl would look like a result
+        raise InputError("no target point is seen by both cameras in any pair",
+                         source="--detections")
     pixels = np.concatenate(pixels, axis=1)
     estimates = _triangulate(rig, args, pixels, indices)
     _write_sparse(output, labels, estimates, args.ascii)

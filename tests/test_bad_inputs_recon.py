@@ -28,6 +28,8 @@ from rigcal.recon.vnl import write_matches
 from rigcal.recon.weak import fundamental
 from rigcal.recon.weak.synthetic import make_scene, matches_text
 from rigcal.rig.export import write_mrcal
+from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, TargetInfo,
+                                       write_detections)
 
 
 def run(capsys, *argv) -> str:
@@ -191,6 +193,23 @@ def test_bad_reconstruct_options(calibrated, tmp_path, capsys, options, fragment
                str(calibrated["matches"]) if o == "MATCHES" else o for o in options]
     err = run(capsys, "reconstruct", calibrated["rig"], *options, "-o", tmp_path / "out")
     assert_names(err, *fragments)
+    assert not (tmp_path / "out").exists()
+
+
+def test_detections_without_common_points_are_refused(calibrated, tmp_path, capsys):
+    rig = bench_recon.synthetic_rig(image_size=(320, 240))
+    pixels = [c.project_from_rig(np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.2]]))
+              for c in rig.cameras]
+    paths = []
+    for camera, ids, xy in zip(rig.cameras, ([0, 1], [5, 6]), pixels):
+        paths.append(tmp_path / f"{camera.name}.json")
+        write_detections(paths[-1], Detections(
+            f"{camera.name}.png", "0" * 64, camera.image_size,
+            TargetInfo("chessboard_9x6", "chessboard", "c" * 64), DetectorInfo("test", "1", {}),
+            PointSet(np.asarray(ids), xy)))
+    err = run(capsys, "reconstruct", calibrated["rig"], "--detections", *paths,
+              "-o", tmp_path / "out")
+    assert_names(err, "--detections", "no target point is seen by both cameras")
     assert not (tmp_path / "out").exists()
 
 
