@@ -89,8 +89,9 @@ def _ply_header(data: bytes, source: str) -> tuple[bool, int, bool, int]:
     except UnicodeDecodeError as exc:
         raise FileFormatError("the PLY header is not ASCII", source=source,
                               line=data.count(b"\n", 0, exc.start) + 1) from None
-    entries = [(number, line.split()) for number, line in enumerate(lines, start=1)
-               if line.split() and line.split()[0] not in ("ply", "comment", "obj_info")]
+    entries = [(number, line.split()) for number, line in enumerate(lines, start=1)]
+    entries = [(number, words) for number, words in entries
+               if words and words[0] not in ("ply", "comment", "obj_info")]
     formats = {" ".join(words[1:]): number for number, words in entries
                if words[0] == "format"}
     elements = [(number, words) for number, words in entries if words[0] == "element"]
@@ -100,7 +101,7 @@ def _ply_header(data: bytes, source: str) -> tuple[bool, int, bool, int]:
                               "reads binary_little_endian or ascii 1.0)", source=source,
                               line=next(iter(formats.values()), None))
     if len(elements) != 1 or len(elements[0][1]) != 3 or elements[0][1][1] != "vertex" \
-            or not elements[0][1][2].isdigit():
+            or not (elements[0][1][2].isascii() and elements[0][1][2].isdigit()):
         raise FileFormatError("needs one 'element vertex COUNT' (read_ply reads the point "
                               "clouds write_ply writes)", source=source,
                               line=elements[0][0] if elements else None)

@@ -73,12 +73,9 @@ class Table:
         """The raw field of `column` in `row`."""
         return row.fields[self.columns.index(column)]
 
-    def number(self, row: Row, column: str, *, missing: bool = False,
-               limit: float = MAX_MAGNITUDE) -> float:
-        """The field as a finite float with |value| <= limit; NaN for '-' when `missing`."""
+    def number(self, row: Row, column: str, *, limit: float = MAX_MAGNITUDE) -> float:
+        """The field as a finite float with |value| <= limit."""
         text = self.text(row, column)
-        if missing and text == MISSING:
-            return math.nan
         try:
             value = float(text)
         except ValueError:
@@ -91,13 +88,10 @@ class Table:
         return value
 
     def integer(self, row: Row, column: str, *, minimum: int = 0,
-                maximum: int = MAX_INTEGER, missing: int | None = None,
-                meaning: str = "") -> int:
-        """The field as an integer in [minimum, maximum]; `missing` for '-' when given.
-        `meaning` (e.g. "a stereo rig: camera 0 or 1") explains the range in messages."""
+                maximum: int = MAX_INTEGER, meaning: str = "") -> int:
+        """The field as an integer in [minimum, maximum].  `meaning` (e.g. "a stereo
+        rig: camera 0 or 1") explains the range in messages."""
         text = self.text(row, column)
-        if missing is not None and text == MISSING:
-            return missing
         try:
             value = int(text)
         except ValueError:
