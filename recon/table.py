@@ -8,8 +8,8 @@
 
 Columns may come in any order and the header may name more columns than a reader
 needs.  Files without a header (VGG's geometry files, Strecha's .camera) are read
-with header=False: the columns are then positional (read_table) or the file is a
-flat list of numbers (read_numbers).
+with header=False: the columns are then positional (read_table, read_array for a
+table of numbers only) or the file is a flat list of numbers (read_numbers).
 
 Every error is a FileFormatError naming the file, the 1-based line (lines are
 counted at '\\n', as editors count them) and the column: the file is not UTF-8, a
@@ -23,6 +23,8 @@ import dataclasses
 import math
 import os
 from typing import Hashable, Iterator, NamedTuple, NoReturn, Sequence
+
+import numpy as np
 
 from rigcal.errors import FileFormatError
 from rigcal.fileio import read_text
@@ -176,6 +178,18 @@ def parse_table(text: str, columns: Sequence[str], *, source: str, what: str = "
     if not rows:
         shell.fail(f"has no rows: no {what}")
     return dataclasses.replace(shell, rows=tuple(rows))
+
+
+def read_array(path: str | os.PathLike, columns: Sequence[str], *, what: str = "rows",
+               header: bool = True, rows: int | None = None,
+               limit: float = MAX_MAGNITUDE) -> np.ndarray:
+    """(R, C) floats of a table whose every field is a number (read_table, then
+    Table.number); exactly `rows` rows when given."""
+    table = read_table(path, columns, what=what, header=header)
+    if rows is not None and len(table) != rows:
+        table.fail(f"has {len(table)} rows, expected {rows}")
+    return np.array([[table.number(row, c, limit=limit) for c in table.columns]
+                     for row in table]).reshape(len(table), len(table.columns))
 
 
 def read_numbers(path: str | os.PathLike, count: int, *, what: str = "numbers",

@@ -23,6 +23,7 @@ import numpy as np
 
 from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade, vgg_house
 from rigcal.recon.stratified import projective as pj
+from rigcal.recon.table import read_array
 
 SHARED_DATA = Path(__file__).resolve().parent.parent.parent.parent / "shared" / "data"
 
@@ -91,7 +92,8 @@ def bench_house(*, max_draws: int = 2000) -> str:
     seconds = time.perf_counter() - start
     accuracy = evaluate.accuracy(result, house.lines, house.line_direction, house.orthogonal,
                                  reference)
-    segments = np.loadtxt(SHARED_DATA / "vgg-model-house-geometry/3D/house.l3d")
+    segments = read_array(SHARED_DATA / "vgg-model-house-geometry/3D/house.l3d",
+                          ["X0", "Y0", "Z0", "X1", "Y1", "Z1"], header=False, what="3-D lines")
     directions = segments[:, 3:] - segments[:, :3]
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     ortho, parallel = evaluate.line_angles(directions, house.line_direction,

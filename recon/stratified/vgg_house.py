@@ -21,7 +21,7 @@ import numpy as np
 
 from rigcal.errors import InputError
 from rigcal.recon.stratified.upgrade import ImageLines
-from rigcal.recon.table import Table, read_table
+from rigcal.recon.table import Table, read_array, read_table
 
 VIEWS = 10
 #: z mirror making VGG's frame right-handed (module doc).
@@ -64,11 +64,8 @@ def _indices(table: Table, sizes: list[int]) -> np.ndarray:
 def _numbers(path: Path, columns: int, *, rows: int | None = None) -> np.ndarray:
     """(R, columns) finite numbers of a headerless VGG table (exactly `rows` rows if
     given)."""
-    table = read_table(path, [f"column {c + 1}" for c in range(columns)], header=False,
-                       what="numbers")
-    if rows is not None and len(table) != rows:
-        table.fail(f"has {len(table)} rows, expected {rows}")
-    return np.array([[table.number(row, c) for c in table.columns] for row in table])
+    return read_array(path, [f"column {c + 1}" for c in range(columns)], header=False,
+                      rows=rows, what="numbers")
 
 
 def _directions(segments3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

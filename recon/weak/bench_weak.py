@@ -14,6 +14,7 @@ import numpy as np
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.triangulation import triangulate_two_view
+from rigcal.recon.table import read_array
 from rigcal.recon.weak import devernay
 from rigcal.recon.weak.synthetic import make_scene, weak_rig
 
@@ -130,7 +131,7 @@ def upgrade_folder(folder, truth_map: np.ndarray, out) -> ImageUpgrade:
     focal = np.array([mrcal.cameramodel(str(out / f"camera-{c}.cameramodel")).intrinsics()[1][:2]
                       for c in (0, 1)])
     focal_error = float(np.max(np.abs(focal / np.array(rendered.INTRINSICS[:2]) - 1)))
-    table = np.loadtxt(out / "points.vnl", ndmin=2)
+    table = read_array(out / "points.vnl", ["point", "X", "Y", "Z"], what="points")
     first = images.match_positions(images.read_image_pairs(folder)[0],
                                    min_positions=2).stereo(0)
     _, a, b = np.intersect1d(table[:, 0].astype(int), first.point, return_indices=True)
