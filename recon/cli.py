@@ -16,7 +16,7 @@ from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
 from rigcal.recon.matching import MatchOptions, match_detections, match_features
 from rigcal.recon.ply import write_ply
-from rigcal.recon.rectify import RectifyOptions, rectify
+from rigcal.recon.rectify import RectifyOptions, check_image, rectify
 from rigcal.recon.rig_input import load_rig, rig_covariance_from_calibration
 from rigcal.recon.triangulate import PointEstimates, triangulate
 from rigcal.recon.vnl import MatchTable, read_matches, write_matches, write_points
@@ -214,7 +214,13 @@ def _dense(rig: CameraRig, args, output: Path, indices) -> None:
                                 num_disparities=args.num_disparities,
                                 block_size=args.block_size)
     rectification = rectify(rig, cameras=tuple(indices), options=RectifyOptions(fit=args.fit))
-    for number, (name, left, right) in enumerate(_pairs(args.pairs), start=1):
+    pairs = _pairs(args.pairs)
+    # Every image checked before the first pair's folder is written: a bad last image
+    # must not leave the earlier pairs' outputs behind as if the run had worked.
+    for _, *paths in pairs:
+        for path, index in zip(paths, indices):
+            check_image(_read_image(path), rig.cameras[index], path)
+    for number, (name, left, right) in enumerate(pairs, start=1):
         _progress(f"pair {number} {name}: rectifying and matching (SGBM)")
         images = [_read_image(left), _read_image(right)]
         with renamed_sources({"image0": left, "image1": right}):

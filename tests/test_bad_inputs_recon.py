@@ -196,6 +196,20 @@ def test_bad_reconstruct_options(calibrated, tmp_path, capsys, options, fragment
     assert not (tmp_path / "out").exists()
 
 
+def test_a_bad_last_pair_leaves_no_dense_output(calibrated, tmp_path, capsys):
+    """Every image is checked before the first pair's outputs are written (the output
+    folder exists already, so it is not removed on failure)."""
+    image = np.random.default_rng(0).integers(0, 255, (240, 320), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "good.png"), image)
+    cv2.imwrite(str(tmp_path / "small.png"), image[:100, :120])
+    (tmp_path / "out").mkdir()
+    err = run(capsys, "reconstruct", calibrated["rig"], "--mode", "dense", "--pairs",
+              tmp_path / "good.png", tmp_path / "good.png", tmp_path / "good.png",
+              tmp_path / "small.png", "-o", tmp_path / "out")
+    assert_names(err, str(tmp_path / "small.png"), "120x100")
+    assert list((tmp_path / "out").iterdir()) == []
+
+
 def test_detections_without_common_points_are_refused(calibrated, tmp_path, capsys):
     rig = bench_recon.synthetic_rig(image_size=(320, 240))
     pixels = [c.project_from_rig(np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.2]]))
