@@ -386,11 +386,20 @@ def parse_yaml(text: str, *, source: str) -> object:
     try:
         return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
         raise FileFormatError(f"not valid YAML: {getattr(exc, 'problem', None) or exc}",
-                              source=source, line=None if mark is None else mark.line + 1) from None
+                              source=source, line=_yaml_error_line(exc, text)) from None
     except RecursionError:
         raise FileFormatError("not valid YAML: nested too deeply", source=source) from None
+
+
+def _yaml_error_line(exc, text: str) -> int | None:
+    """1-based line of a YAML error: its mark, or (a ReaderError: a character YAML does not
+    allow, e.g. NUL) its character position."""
+    mark = getattr(exc, "problem_mark", None)
+    if mark is not None:
+        return mark.line + 1
+    position = getattr(exc, "position", None)
+    return None if position is None else text.count("\n", 0, position) + 1
 
 
 def read_yaml(path: str | os.PathLike, *, what: str = "YAML file") -> object:
