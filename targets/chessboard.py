@@ -22,7 +22,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from rigcal.targets.apriltag import as_grey_u8
+from rigcal.targets.apriltag_passes import as_grey_u8
 
 DETECTOR_VERSION = "1"
 

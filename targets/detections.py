@@ -130,15 +130,16 @@ def detector_for(spec) -> DetectorEntry:
 
 
 def _aprilgrid_options(spec):
-    from rigcal.targets.apriltag import APRILGRID_PASSES, PLAIN_TAG_PASSES, AprilTagOptions
+    from rigcal.targets.apriltag_passes import APRILGRID_PASSES, PLAIN_TAG_PASSES, AprilTagOptions
     family = spec.family if spec.family.startswith("tag") else f"tag{spec.family}"
-    # The dilation passes cut the contacts of Kalibr's corner squares (targets/apriltag.py).
+    # The dilation passes cut the contacts of Kalibr's corner squares (targets/apriltag_passes.py).
     passes = APRILGRID_PASSES if spec.cornerSquares else PLAIN_TAG_PASSES
     return AprilTagOptions(family=family, black_border_bits=spec.borderBits, passes=passes)
 
 
 def _detect_aprilgrid(image, spec) -> PointSet:
-    from rigcal.targets.apriltag import assemble_aprilgrid, detect_aprilgrid
+    from rigcal.targets.aprilgrid_layout import assemble_aprilgrid
+    from rigcal.targets.apriltag import detect_aprilgrid
     tag_corners = spec.corner_positions().reshape(-1, 4, 3)
     # libapriltag, then the grid completed from decoded neighbours (targets/apriltag.py).
     tags = detect_aprilgrid(image, tag_corners, options=_aprilgrid_options(spec),

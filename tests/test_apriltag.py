@@ -7,12 +7,14 @@ import numpy as np
 import pytest
 
 from rigcal.targets import _apriltag
-from rigcal.targets.apriltag import (APRILGRID_PASSES, AprilTagOptions, DetectionPass,
-                                     GridCompletionOptions, assemble_aprilgrid, code_correlation,
-                                     complete_aprilgrid, detect_aprilgrid, detect_tags,
-                                     kalibr_aprilgrid_corners, merge_by_id,
-                                     refine_corners_by_cornersubpix, refine_corners_by_edges)
-from rigcal.targets.apriltag import _run_pass, _to_original_pixels, _undo_erosion
+from rigcal.targets.aprilgrid_completion import GridCompletionOptions, complete_aprilgrid
+from rigcal.targets.aprilgrid_layout import assemble_aprilgrid, kalibr_aprilgrid_corners
+from rigcal.targets.apriltag import detect_aprilgrid, detect_tags
+from rigcal.targets.apriltag_passes import (APRILGRID_PASSES, AprilTagOptions, DetectionPass,
+                                            merge_by_id, run_pass)
+from rigcal.targets.apriltag_passes import _to_original_pixels, _undo_erosion
+from rigcal.targets.apriltag_refine import (code_correlation, refine_corners_by_cornersubpix,
+                                            refine_corners_by_edges)
 
 BLACK, WHITE = 30.0, 220.0
 SUPERSAMPLE = 4   # samples per pixel side: box-filtered like a sensor's pixel area
@@ -122,10 +124,10 @@ def test_widened_border_family_decodes_what_stock_family_cannot(rng):
 @pytest.mark.parametrize("dilate_px", [2, 3])
 def test_seeds_undo_the_dilation(rng, dilate_px):
     """A pass's k x k grey dilation shrinks every black quad by (k - 1) / 2 px per side;
-    _run_pass moves the sides back out, so the template fit starts close."""
+    run_pass moves the sides back out, so the template fit starts close."""
     image, truth = grid_render(rng, tilt_deg=30, yaw_deg=15, blur_px=1.0, noise=0.02)
     p = DetectionPass(upsample=1, dilate_px=dilate_px, decimate=2.0)
-    seeds = merge_by_id(_run_pass(image, p, APRILGRID))
+    seeds = merge_by_id(run_pass(image, p, APRILGRID))
     native = _apriltag.Detector("tag36h11", 2, _apriltag.DetectorOptions()).detect(
         cv2.dilate(image, np.ones((dilate_px, dilate_px), np.uint8)))
     ids, shrunk = native[0].astype(int), _to_original_pixels(native[3], p)

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from rigcal.targets import _apriltag
-from rigcal.targets.apriltag import (TagDetections, kalibr_aprilgrid_corners, refine_tag_edges,
-                                     tags_missing_in_view)
+from rigcal.targets.aprilgrid_completion import tags_missing_in_view
+from rigcal.targets.aprilgrid_layout import kalibr_aprilgrid_corners
+from rigcal.targets.apriltag_passes import TagDetections
+from rigcal.targets.apriltag_refine import refine_tag_edges
 
 SUPERSAMPLE = 16   # samples per pixel side: edge positions exact to ~1/32 px per row, and
 #                    averaged over the many rows of a side

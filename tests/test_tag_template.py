@@ -1,5 +1,5 @@
 """Whole-tag template fits of AprilTag corners (targets/native/tag_template_fit.cc via
-targets.apriltag.refine_tags_by_template): corners and blur recovered on supersampled renders
+targets.apriltag_refine.refine_tags_by_template): corners and blur recovered on supersampled renders
 of a tag under perspective, the covariance predicts the scatter, a wrong code fits worse, the
 AprilGrid layout is the printed grid, bad inputs; on a real EuRoC frame the corners lie on one
 homography (after undistortion) better than the per-side edge fits' do."""
@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from rigcal.targets.apriltag import (_UNIT_SQUARE_CORNERS, aprilgrid_layout, plain_tag_layout,
-                                     UNCHECKED_STEP_PX, refine_tags_by_template)
+from rigcal.targets.aprilgrid_layout import aprilgrid_layout
+from rigcal.targets.apriltag_refine import (_UNIT_SQUARE_CORNERS, UNCHECKED_STEP_PX,
+                                            plain_tag_layout, refine_tags_by_template)
 from rigcal.targets.spec import AprilGridSpec
 
 SUPERSAMPLE = 12   # samples per pixel side; blur applied at that resolution (optics first)
@@ -231,15 +232,16 @@ def test_a_featureless_image_is_not_ok():
 
 
 # Real EuRoC frame (../shared/data): the homography residual of all corners after undistortion
-# with EuRoC's published calibration (rigcal.bench tags-real) is 0.153 px with the template fit
+# with EuRoC's published calibration (python -m bench tags-real) is 0.153 px with the template fit
 # and 0.193 px with the per-side edge fits; that calibration's own error is a floor under both.
 EUROC_TEMPLATE_MAX_RESIDUAL_PX = 0.17
 EUROC_IMPROVEMENT_OVER_EDGES = 0.9   # template residual < 0.9 x the edge fits' (measured 0.79)
 
 
 def test_real_euroc_frame_fits_one_homography_better_than_edge_fits(shared_data):
-    from rigcal.rig import bench_tags
-    from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
+    from bench import tags as bench_tags
+    from rigcal.targets.apriltag import detect_aprilgrid
+    from rigcal.targets.apriltag_passes import APRILGRID_PASSES, AprilTagOptions
     image = cv2.imread(str(shared_data / "euroc-cam-april-aprilgrid" / "aprilgrid" /
                            "aprilgrid.png"), cv2.IMREAD_GRAYSCALE)
     tag_corners = AprilGridSpec().corner_positions().reshape(-1, 4, 3)
