@@ -2,8 +2,10 @@
 
 1. Undistort: rigcal.calib.unproject turns pixels into normalized rays (x, y, 1),
    so the linear step sees an ideal pinhole camera with K = I.
-2. Linear/global start: OpenCV's SQPnP (Terzakis & Lourakis 2020) on the
-   normalized coordinates; it handles planar and non-planar targets alike.
+2. Global start (calib/native/pnp.h): the rotation minimizing the algebraic
+   object-space error on the normalized coordinates, found by Newton descents on SO(3)
+   from the nearest rotations of the cost matrix's eigenvectors (SQPnP's idea,
+   Terzakis & Lourakis 2020); it handles planar and non-planar targets alike.
 3. Gauss–Newton (Levenberg-damped) on the reprojection error in pixels, with the
    model's exact Jacobian from rigcal.calib.project(..., get_gradients=True).
 
@@ -14,9 +16,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import cv2
 import numpy as np
 
+from rigcal.calib import _native
 from rigcal.calib import _validation as check
 from rigcal.calib.models import model_info, project, unproject
 from rigcal.calib.poses import matrix_from_rotvec
@@ -66,28 +68,21 @@ def _check_inputs(points_in_target, pixels, model, params):
 
 
 def _initial_pose(points: np.ndarray, normalized: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """SQPnP on normalized image coordinates (K = I, no distortion) -> R (3, 3), t (3,).
+    """Global start on normalized image coordinates (K = I, no distortion) -> R (3, 3), t (3,).
 
-    SQPnP's rank tests are absolute (OpenCV asserts on a target 0.1 mm across), so it
-    solves for the target centred and scaled to unit RMS radius, X' = (X - c) / s: the
-    rays are the same, and R X' + t' = (R X + s t' - R c) / s gives t = s t' - R c.
-    An assertion left (pixels spanning too little of the field of view) is an InputError.
+    Solved for the target centred and scaled to unit RMS radius, X' = (X - c) / s, so
+    that the native search's tolerances are relative: the rays are the same, and
+    R X' + t' = (R X + s t' - R c) / s gives t = s t' - R c.  InputError when no pose
+    puts most of the points in front of the camera.
     """
     centre = points.mean(axis=0)
     scale = float(np.sqrt(np.mean(np.sum((points - centre) ** 2, axis=1))))
-    try:
-        ok, rvec, tvec = cv2.solvePnP(
-            np.ascontiguousarray((points - centre) / scale).reshape(-1, 1, 3),
-            np.ascontiguousarray(normalized).reshape(-1, 1, 2), np.eye(3), None,
-            flags=cv2.SOLVEPNP_SQPNP)
-    except cv2.error as exc:
-        raise InputError(f"no pose from these correspondences (OpenCV SQPnP: "
-                         f"{getattr(exc, 'err', exc)}): the pixels span too little of the "
-                         "field of view", source="pixels") from None
-    if not ok:
+    start = _native.pnp_start(np.ascontiguousarray((points - centre) / scale),
+                              np.ascontiguousarray(normalized))
+    if start is None:
         raise InputError("no pose explains these correspondences", source="pixels")
-    R = matrix_from_rotvec(rvec.ravel())
-    return R, scale * tvec.ravel() - R @ centre
+    R, t = start
+    return R, scale * t - R @ centre
 
 
 def _cross_matrix(v: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "models.h"
+#include "pnp.h"
 #include "projection.h"
 
 namespace py = pybind11;
@@ -154,4 +155,25 @@ PYBIND11_MODULE(_native, m) {
         return rigcal::Lookup(model).unproject(pixels, params);
       },
       py::arg("model"), py::arg("pixels"), py::arg("params"));
+  m.def(
+      "pnp_start",
+      [](const Array& points, const Array& normalized) -> py::object {
+        rigcal::CheckRows(points, 3, "points");
+        rigcal::CheckRows(normalized, 2, "normalized");
+        if (points.shape(0) != normalized.shape(0))
+          throw std::invalid_argument("points and normalized must have the same number of rows");
+        Array R({py::ssize_t{3}, py::ssize_t{3}});
+        Array t({py::ssize_t{3}});
+        bool ok;
+        {
+          py::gil_scoped_release release;
+          ok = rigcal::pnp::GlobalStart(points.data(), normalized.data(), points.shape(0),
+                                        R.mutable_data(), t.mutable_data());
+        }
+        if (!ok) return py::none();
+        return py::make_tuple(R, t);
+      },
+      py::arg("points"), py::arg("normalized"),
+      "Start pose (R (3, 3), t (3,)) of points (N, 3) seen at normalized image points "
+      "(N, 2), or None (calib/native/pnp.h)");
 }
