@@ -44,7 +44,7 @@ demo: setup
 	scripts/demo.sh
 
 bench: setup
-	$(PYTHON) -m rigcal.bench
+	$(PYTHON) -m bench
 
 clean:
 	rm -rf build $(VENV)

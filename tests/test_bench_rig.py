@@ -1,4 +1,4 @@
-"""Smoke tests of the rig benchmark's machinery (rig/bench_rig.py) on tiny cases.
+"""Smoke tests of the rig benchmark's machinery (bench/rig.py) on tiny cases.
 
 No timing is asserted: only that the scene holds its truth, that the three tools
 run and are scored by the same code, that rigcal and mrcal reach the same least-
@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
+from bench import rig as bench_rig
 from rigcal.calib import poses
 from rigcal.calib.models import project
 from rigcal.errors import InputError
-from rigcal.rig import bench_rig
 
 NO_TIME = bench_rig.Seconds(0.0, 0.0)
 TINY = dict(cameras=2, positions=4, seed=3)  # 4 calibration + 3 held-out positions

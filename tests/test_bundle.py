@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rigcal.calib import _bundle, model_info, models, project, unproject
-from rigcal.calib.bench_bundle import IMAGE_SIZE, make_synthetic_rig
+from bench.bundle import IMAGE_SIZE, make_synthetic_rig
 from rigcal.calib.bundle import (BundleOptions, BundleProblem, Observations, bundle_adjust)
 from rigcal.calib.poses import matrix_from_pose, rotvec_from_matrix
 from rigcal.errors import InputError
@@ -397,7 +397,7 @@ MRCAL_AGREEMENT_STD = 0.01
 
 def test_agrees_with_mrcal_on_the_same_problem():
     pytest.importorskip("mrcal")
-    from rigcal.calib.bench_bundle import solve_with_mrcal
+    from bench.bundle import solve_with_mrcal
     rig = make_synthetic_rig(models=["opencv5"] * 2, num_positions=10, seed=51,
                              noise_px=NOISE_PX)
     ours = bundle_adjust(rig.problem, BundleOptions(compute_covariance=True))

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bench import recon as bench_recon
 from rigcal.errors import InputError
-from rigcal.recon import bench_recon, synthetic_scene
+from rigcal.recon import synthetic_scene
 from rigcal.recon.dense import (SgbmParameters, depth_from_disparity, depth_sigma, disparity,
                                 point_cloud, reconstruct_dense)
 from rigcal.recon.ply import read_ply, write_ply

@@ -7,10 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from bench import recon as bench_recon
 from rigcal.calib import poses
 from rigcal.calib.models import unproject
 from rigcal.errors import InputError
-from rigcal.recon import bench_recon, synthetic_scene
+from rigcal.recon import synthetic_scene
 from rigcal.recon.matching import MatchOptions, match_features, sampson_distance
 from rigcal.recon.triangulate import triangulate
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigcal.recon import bench_recon
+from bench import recon as bench_recon
 from rigcal.recon.boofcv import read_boofcv_stereo
 
 # Issue 9: rectified epipolar lines horizontal to <= 0.5 px, measured on matched
@@ -17,7 +17,7 @@ MAX_MEDIAN_ABS_DY_PX = 0.5
 # height and falls ~0.0007 per px of width: a small vertical-scale / roll error
 # of that calibration, not of the rectification, which is exact on synthetic
 # rigs to 1e-6 px; OpenCV's stereoCalibrate of the same chessboard pairs gives
-# |mean dy| <= 0.14 px, `python -m rigcal.recon.bench_recon boofcv`).  The budget
+# |mean dy| <= 0.14 px, `python -m bench.recon boofcv`).  The budget
 # is the issue's 0.5 px.
 MAX_ABS_MEAN_DY_PX = 0.5
 MIN_MATCHES = 100

@@ -7,11 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
+from bench import recon as bench_recon
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig
 from rigcal.calib.models import model_info, models
 from rigcal.errors import InputError
-from rigcal.recon import bench_recon, synthetic_scene
+from rigcal.recon import synthetic_scene
 from rigcal.recon.rectify import (RectifyOptions, common_rotation, rectify, rectify_pixels,
                                   remap_pair)
 

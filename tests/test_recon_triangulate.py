@@ -6,13 +6,13 @@ import dataclasses
 import numpy as np
 import pytest
 
+from bench import recon as bench_recon
 from rigcal.calib import poses
 from rigcal.calib.bundle import ParameterCovariance, ParameterLabel
 from rigcal.calib.camera import CameraRig
 from rigcal.calib.models import project
 from rigcal.calib.triangulation import TriangulationStatus
 from rigcal.errors import InputError
-from rigcal.recon import bench_recon
 from rigcal.recon.triangulate import PointStatus, point_covariance, triangulate
 
 # Noise-free triangulation of exact projections recovers the point to this (m):

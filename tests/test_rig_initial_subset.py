@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bench import rig as bench_rig
 from rigcal.errors import InputError
-from rigcal.rig import bench_rig
 from rigcal.rig.calibrate import RigOptions, initial, initial_subset, refine
 
 

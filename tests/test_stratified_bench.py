@@ -1,7 +1,7 @@
 """The stratified benchmark's tables build (tiny settings; the numbers are `make bench`'s)."""
 from __future__ import annotations
 
-from rigcal.recon.stratified import bench_stratified
+from bench import stratified as bench_stratified
 
 
 def test_synthetic_table_has_a_row_per_seed_and_method():

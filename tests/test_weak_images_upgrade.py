@@ -7,12 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigcal.recon.weak import bench_weak, rendered
+from bench import weak as bench_weak
+from rigcal.recon.weak import rendered
 
 #: Focal error of the upgraded K: 5.3 % seen (SIFT noise ~0.6 px on the collineations of
 #: ~60 tracks per position pair, 1 px renders); 8 % leaves room for that noise and is
 #: far below a wrong solution (> 17 %, bench_weak) or §5 without the bundle (16 % seen);
-#: `python -m rigcal.recon.weak.bench_weak --images` prints it.
+#: `python -m bench.weak --images` prints it.
 MAX_FOCAL_ERROR = 0.08
 #: Shape error after similarity alignment (best 90 % of the points: a tracked point on a
 #: cube edge gets the wrong face's truth), relative to the scene's RMS radius (~0.4 m).

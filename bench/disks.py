@@ -1,6 +1,6 @@
 """Benchmark of the disk detector against cv2.findCirclesGrid on rendered disk grids.
 
-    .venv/bin/python -m rigcal.bench disks [--quick]
+    .venv/bin/python -m bench disks [--quick]
 
 Renders (targets.render) a 9x7 disk grid (40 mm pitch, 12 mm radius, orientation dot)
 through a 1280x1024 pinhole camera (f = 1400 px) at tilts 0..60 degrees, blur sigma
@@ -20,22 +20,21 @@ the table gives the mean over the images of a tilt, and the machine's load avera
 The other fits are timed once (their ms are indicative only).
 The summary states issue 4's targets at 60 degrees: RMS <= 0.02 px, |bias| <= 0.005 px
 (bias removed), >= 3x lower RMS than cv2.findCirclesGrid, and no slower than it.
-
-The benchmark lives in rig/ because it builds cameras with calib/ (targets/ imports none of it).
 """
 from __future__ import annotations
 
-import functools
 import math
-import os
-import time
 from typing import NamedTuple
 
 import cv2
 import numpy as np
 
+from bench.renders import pinhole_camera, tilted
+from bench.timing import Seconds, best_of, load_average
+
 
 SIZE = (1280, 1024)
+FOCAL_PX = 1400.0
 TILTS_DEG = (0, 30, 45, 60)
 BLURS_PX = (0.5, 1.0, 1.5)
 NOISES = (0.01, 0.02, 0.03)
@@ -44,23 +43,15 @@ NOISES = (0.01, 0.02, 0.03)
 def _scenes(seed: int, tilts=TILTS_DEG):
     """[(tilt, image, truth ProjectedDisks, spec)] rendered with known geometry, for the
     tilts asked (each tilt's scenes are the same whichever others are asked)."""
-    from rigcal import calib
-    from rigcal.calib.poses import matrix_from_rotvec
     from rigcal.targets import disks, render
     from rigcal.targets.spec import DiskGridSpec
     spec = DiskGridSpec(cols=9, rows=7, spacing=0.04, radius=0.012, margin=0.03)
-    params = np.array([1400.0, 1400.0, (SIZE[0] - 1) / 2, (SIZE[1] - 1) / 2])
-    project = functools.partial(calib.project, model="pinhole", params=params)
-    unproject = functools.partial(calib.unproject, model="pinhole", params=params)
-    rays = render.ray_grids(unproject, SIZE)
+    project, unproject, rays = pinhole_camera(FOCAL_PX, SIZE)
     rng = np.random.default_rng(seed)
     scenes = []
     for tilt in TILTS_DEG:
         for blur, noise in zip(BLURS_PX, NOISES):
-            axis_angle = rng.uniform(0, 2 * np.pi)
-            axis = np.array([math.cos(axis_angle), math.sin(axis_angle), 0.0])
-            R = matrix_from_rotvec(axis * math.radians(tilt)) @ matrix_from_rotvec(
-                np.array([0.0, 0.0, rng.uniform(-0.3, 0.3)]))
+            R = tilted(rng, tilt, max_roll_rad=0.3)
             t = np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.55]) \
                 - R @ spec.points().mean(axis=0)
             if tilt not in tilts:            # the poses are drawn all the same: same scenes
@@ -72,25 +63,6 @@ def _scenes(seed: int, tilts=TILTS_DEG):
             scenes.append((tilt, image, disks.perspective_bias(project, R, t, spec.circles()),
                            spec))
     return scenes
-
-
-class Timing(NamedTuple):
-    """Best wall-clock and CPU seconds of one detector on one image."""
-
-    wall: float
-    cpu: float
-
-
-def _best_times(function, repeats: int):
-    """(last result, Timing) of `function()`, the best of `repeats` runs."""
-    wall = cpu = float("inf")
-    result = None
-    for _ in range(repeats):
-        start, start_cpu = time.perf_counter(), time.process_time()
-        result = function()
-        wall = min(wall, time.perf_counter() - start)
-        cpu = min(cpu, time.process_time() - start_cpu)
-    return result, Timing(wall, cpu)
 
 
 def _rigcal_errors(found, truth) -> dict[str, np.ndarray]:
@@ -138,7 +110,7 @@ def _stats(errors: np.ndarray, total: int) -> Stats:
                  float(np.percentile(norms, 95)), float(np.linalg.norm(errors.mean(axis=0))))
 
 
-def _row(tilt, name, st: Stats, timing: Timing | None) -> str:
+def _row(tilt, name, st: Stats, timing: Seconds | None) -> str:
     ms = "– | –" if timing is None else f"{1e3 * timing.wall:.0f} | {1e3 * timing.cpu:.0f}"
     if st.found == 0:
         return f"| {tilt} | {name} | 0/{st.total} | – | – | – | {ms} |"
@@ -147,25 +119,25 @@ def _row(tilt, name, st: Stats, timing: Timing | None) -> str:
 
 
 def _measure_tilt(group, repeats: int):
-    """{row name: (errors (E, 2), Timing or None)} for the scenes of one tilt."""
+    """{row name: (errors (E, 2), Seconds or None)} for the scenes of one tilt."""
     from rigcal.targets import disks
     errors: dict[str, list] = {}
     times: dict[str, list] = {DEFAULT: [], PEER: []}
     for _, image, truth, spec in group:
-        found, t_ours = _best_times(lambda: disks.detect_disks(image, spec), 1)
-        points, t_peer = _best_times(lambda: _opencv_detect(image, truth, spec), 1)
+        found, t_ours = best_of(lambda: disks.detect_disks(image, spec), repeats=1)
+        points, t_peer = best_of(lambda: _opencv_detect(image, truth, spec), repeats=1)
         for _ in range(repeats - 1):                 # interleaved: the same load for both
-            t_ours = Timing(*np.minimum(t_ours, _best_times(
-                lambda: disks.detect_disks(image, spec), 1)[1]))
-            t_peer = Timing(*np.minimum(t_peer, _best_times(
-                lambda: _opencv_detect(image, truth, spec), 1)[1]))
+            t_ours = Seconds(*np.minimum(t_ours, best_of(
+                lambda: disks.detect_disks(image, spec), repeats=1)[1]))
+            t_peer = Seconds(*np.minimum(t_peer, best_of(
+                lambda: _opencv_detect(image, truth, spec), repeats=1)[1]))
         times[DEFAULT].append(t_ours)
         times[PEER].append(t_peer)
         for variant, e in _rigcal_errors(found, truth).items():
             errors.setdefault(f"{DEFAULT} ({disks.DiskOptions().fit}), {variant}", []).append(e)
         for fit in OTHER_FITS:
-            other, t = _best_times(lambda: disks.detect_disks(
-                image, spec, options=disks.DiskOptions(fit=fit)), 1)
+            other, t = best_of(lambda: disks.detect_disks(
+                image, spec, options=disks.DiskOptions(fit=fit)), repeats=1)
             name = f"{DEFAULT} ({fit}), bias removed"
             errors.setdefault(name, []).append(_rigcal_errors(other, truth)["bias removed"])
             times.setdefault(name, []).append(t)
@@ -174,15 +146,8 @@ def _measure_tilt(group, repeats: int):
     timing_of = {f"{DEFAULT} ({disks.DiskOptions().fit}), bias removed": times[DEFAULT],
                  PEER: times[PEER]}
     timing_of.update({k: v for k, v in times.items() if k not in (DEFAULT, PEER)})
-    return {name: (np.concatenate(e), Timing(*np.mean(timing_of[name], axis=0))
+    return {name: (np.concatenate(e), Seconds(*np.mean(timing_of[name], axis=0))
                    if name in timing_of else None) for name, e in errors.items()}
-
-
-def _load() -> str:
-    try:
-        return " / ".join(f"{x:.1f}" for x in os.getloadavg())
-    except OSError:
-        return "unknown"
 
 
 def bench_disks(*, seed: int = 4, quick: bool = False, repeats: int = 3) -> str:
@@ -191,7 +156,7 @@ def bench_disks(*, seed: int = 4, quick: bool = False, repeats: int = 3) -> str:
     quick: tilts 0 and 60 only, 2 repeats."""
     tilts = (0, 60) if quick else TILTS_DEG
     scenes = _scenes(seed, tilts)
-    load_before = _load()
+    load_before = load_average()
     header = ["| tilt (deg) | method | detected | RMS (px) | p95 (px) | |bias| (px) | "
               "wall ms / image | CPU ms / image |", "|---|---|---|---|---|---|---|---|"]
     rows, ratios, results = list(header), [], {}
@@ -212,7 +177,7 @@ def bench_disks(*, seed: int = 4, quick: bool = False, repeats: int = 3) -> str:
     return (f"### Disk centres, {SIZE[0]}x{SIZE[1]} renders, 9x7 grid, blur "
             f"{'/'.join(map(str, BLURS_PX))} px, noise {'/'.join(f'{100 * n:.0f}' for n in NOISES)} %"
             f" (3 images per tilt, seed {seed}; load average {load_before} before, "
-            f"{_load()} after)\n\n" + "\n".join(rows) + "\n\n"
+            f"{load_average()} after)\n\n" + "\n".join(rows) + "\n\n"
             "| tilt (deg) | RMS cv2 / rigcal | wall time cv2 / rigcal | CPU time cv2 / rigcal |\n"
             "|---|---|---|---|\n" + "\n".join(ratios) + "\n\n" + summary)
 

@@ -11,7 +11,7 @@ Per seed: a 640x480 opencv5 camera, a 10x7 board (30 mm), `views` calibration vi
                    corners, then RMS of the reprojection against the noise-free corners, px
 - time             the calibration call alone, min of 3 runs, ms
 
-    .venv/bin/python -m rigcal.bench single
+    .venv/bin/python -m bench single
 """
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ import dataclasses
 
 import numpy as np
 
+from bench.timing import best_time
 from rigcal.calib import poses
 from rigcal.calib.models import project, unproject
 from rigcal.calib.pnp import solve_pnp
@@ -141,7 +142,6 @@ def held_out_rms(scene: Scene, params: np.ndarray) -> float:
 def bench_single(*, quick: bool = False, seeds: int = 5, views: int = 12, held_out: int = 8,
                  noise_px: float = 0.3) -> str:
     """Markdown table: rigcal vs OpenCV vs mrcal on the same single-camera data."""
-    from rigcal.bench import best_time
     seeds = 2 if quick else seeds
     totals = {name: np.zeros(4) for name in SOLVERS}
     for seed in range(seeds):

@@ -1,6 +1,6 @@
 """Reproduces Personnaz & Sturm §4.3 on the synthetic personnaz preset.
 
-    .venv/bin/python -m rigcal.rig.reproduce_personnaz --seeds 5
+    .venv/bin/python -m bench.personnaz --seeds 5
 
 Per seed: a personnaz scene of 14 positions (their geometry: two cameras 1 ± 0.1 m
 apart, the CamCal two-plane target at 2.5 ± 0.5 m), Gaussian pixel noise of

@@ -1,7 +1,7 @@
 """Accuracy of recon/ against ground truth, and on real BoofCV stereo scenes.
 
-    .venv/bin/python -m rigcal.recon.bench_recon            # every table
-    .venv/bin/python -m rigcal.recon.bench_recon sparse     # one: sparse|dense|box|boofcv
+    .venv/bin/python -m bench.recon            # every table
+    .venv/bin/python -m bench.recon sparse     # one: sparse|dense|box|boofcv
 
 sparse  triangulated depth error vs distance against the predicted standard
         deviation (covariance from pixel noise, and from pixel noise + rig
@@ -23,6 +23,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from bench import SHARED_DATA
 from rigcal.calib import poses
 from rigcal.calib.bundle import POSE_TANGENT_NAMES, ParameterCovariance, ParameterLabel
 from rigcal.calib.camera import Camera, CameraRig
@@ -34,7 +35,6 @@ from rigcal.recon.matching import match_features
 from rigcal.recon.rectify import rectify, rectify_pixels, remap_pair
 from rigcal.recon.triangulate import triangulate
 
-DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"  # ../shared/data
 BOOFCV_SCENES = ("chair01", "chair02", "garden01", "garden02", "lantern01", "stones01",
                  "sundial01", "wall01")
 
@@ -275,7 +275,7 @@ def ncc_vertical_disparity(rectified0: np.ndarray, rectified1: np.ndarray, point
     return out
 
 
-def opencv_bumblebee_rig(data: Path = DATA) -> CameraRig:
+def opencv_bumblebee_rig(data: Path = SHARED_DATA) -> CameraRig:
     """A peer's calibration of the same Bumblebee2 from the same 11 chessboard pairs
     (6x4 inner corners, 30 mm): cv2.calibrateCamera per camera then cv2.stereoCalibrate,
     k1 k2 only (BoofCV's model), as an opencv4 CameraRig."""
@@ -305,13 +305,13 @@ def opencv_bumblebee_rig(data: Path = DATA) -> CameraRig:
                       camera("right", K1, d1, poses.Pose(R, T.ravel()))))
 
 
-def boofcv_rig(data: Path = DATA) -> CameraRig:
+def boofcv_rig(data: Path = SHARED_DATA) -> CameraRig:
     """BoofCV's own solution, stereo.yaml of Bumblebee2_Chess."""
     return read_boofcv_stereo(data / "boofcv-stereo-calibration" / "Bumblebee2_Chess" /
                               "stereo.yaml")
 
 
-def boofcv_epipolar(data: Path = DATA, *, scenes=BOOFCV_SCENES, dense: bool = True,
+def boofcv_epipolar(data: Path = SHARED_DATA, *, scenes=BOOFCV_SCENES, dense: bool = True,
                     rig: CameraRig | None = None) -> list[EpipolarRow]:
     """Bumblebee2 scenes rectified with `rig` (default BoofCV's stereo.yaml): epipolar
     error on SIFT matches (ratio test + a 2 px epipolar gate, computed before
@@ -380,9 +380,9 @@ def _box_table() -> str:
 
 
 def _boofcv_table() -> str:
-    if not (DATA / "boofcv-stereo-scenes").is_dir():
-        return f"(skipped: {DATA} absent)"
-    return "\n\n".join(f"calibration: {name}\n\n{_epipolar_table(make(DATA))}"
+    if not (SHARED_DATA / "boofcv-stereo-scenes").is_dir():
+        return f"(skipped: {SHARED_DATA} absent)"
+    return "\n\n".join(f"calibration: {name}\n\n{_epipolar_table(make(SHARED_DATA))}"
                        for name, make in (("BoofCV stereo.yaml", boofcv_rig),
                                           ("OpenCV stereoCalibrate of the same 11 pairs",
                                            opencv_bumblebee_rig)))

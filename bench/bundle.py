@@ -1,8 +1,8 @@
 """Synthetic rigs for the bundle adjuster, and its benchmark.
 
-    .venv/bin/python -m rigcal.calib.bench_bundle            # C=4, M=200, 140 points, opencv5
-    .venv/bin/python -m rigcal.calib.bench_bundle --cameras 2 --positions 50 --covariance
-    .venv/bin/python -m rigcal.calib.bench_bundle --mrcal --timings \
+    .venv/bin/python -m bench.bundle            # C=4, M=200, 140 points, opencv5
+    .venv/bin/python -m bench.bundle --cameras 2 --positions 50 --covariance
+    .venv/bin/python -m bench.bundle --mrcal --timings \
         --baseline-native /tmp/old/_bundle.cpython-311-x86_64-linux-gnu.so   # A/B in one run
 
 --baseline-native times another build of rigcal.calib._bundle (e.g. an older
@@ -26,12 +26,12 @@ import functools
 import importlib.machinery
 import importlib.util
 import os
-import time
 from unittest import mock
 from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from bench.timing import clock, since
 from rigcal.calib.bundle import BundleOptions, BundleProblem, Observations, bundle_adjust
 from rigcal.calib.models import model_info, project
 from rigcal.calib.poses import Pose, compose, matrix_from_rotvec, transform
@@ -223,13 +223,13 @@ def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
                                  problem.cam_from_rig.t[1:]], -1)
     frames = np.concatenate([rotvec_from_matrix(problem.rig_from_target.R), rig_from_board_t], -1)
     indices = np.stack([pairs[:, 0], pairs[:, 1], pairs[:, 1] - 1], -1).astype(np.int32)
-    start, start_cpu = time.perf_counter(), time.process_time()
+    start = clock()
     mrcal.optimize(intrinsics, extrinsics, frames, None, board, indices, None, None,
                    lensmodels.pop(), imagersizes=np.array([IMAGE_SIZE] * len(problem.models), np.int32),
                    calibration_object_spacing=spacing_m, do_optimize_calobject_warp=False,
                    do_apply_regularization=False,
                    do_apply_outlier_rejection=False)
-    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
+    seconds, cpu_seconds = since(start)
     R_frames = matrix_from_rotvec(frames[:, :3])
     cam_R = np.concatenate([np.eye(3)[None], matrix_from_rotvec(extrinsics[:, :3])])
     cam_t = np.concatenate([np.zeros((1, 3)), extrinsics[:, 3:]])
@@ -319,9 +319,9 @@ class Timing(NamedTuple):
 def _timed_solve(rig: SyntheticRig, options: BundleOptions, build: str | None):
     """(wall seconds, CPU seconds, result) of one bundle_adjust on `build` (None: installed)."""
     with native_build(build):
-        start, start_cpu = time.perf_counter(), time.process_time()
+        start = clock()
         result = bundle_adjust(rig.problem, options)
-        return time.perf_counter() - start, time.process_time() - start_cpu, result
+        return (*since(start), result)
 
 
 def time_interleaved(rig: SyntheticRig, options: BundleOptions, repeat: int, *,

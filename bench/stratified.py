@@ -1,9 +1,9 @@
 """Accuracy and LMedS throughput of the stratified pipeline (seed 000), as markdown.
 
-    .venv/bin/python -m rigcal.recon.stratified.bench_stratified          # all
-    .venv/bin/python -m rigcal.recon.stratified.bench_stratified synthetic
+    .venv/bin/python -m bench.stratified          # all
+    .venv/bin/python -m bench.stratified synthetic
 
-Synthetic: urban scenes (synthetic.py) with truth; for each infinity method,
+Synthetic: urban scenes (recon/stratified/synthetic.py) with truth; for each infinity method,
 angles between reconstructed lines of orthogonal directions (|angle - 90|) and
 of one direction, the 3-D RMS after similarity alignment (relative to the scene
 radius), the reprojection RMS before/after the projective bundle adjustment,
@@ -16,17 +16,14 @@ reference lines' angles for comparison.
 from __future__ import annotations
 
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 
+from bench import SHARED_DATA
+from bench.timing import clock, since
 from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade, vgg_house
 from rigcal.recon.stratified import projective as pj
 from rigcal.recon.table import read_array
-
-SHARED_DATA = Path(__file__).resolve().parent.parent.parent.parent / "shared" / "data"
-
 
 def _row(name, accuracy, result, seconds, extra="") -> str:
     r = result.projective.refinement
@@ -56,11 +53,11 @@ def bench_synthetic(*, seeds: int = 3, views: int = 8, max_draws: int = 500) -> 
         scene = synthetic.urban_scene(synthetic.SceneOptions(views=views, seed=seed))
         lines = upgrade.ImageLines(*scene.lines)
         for method in pipeline.INFINITY_METHODS:
-            start = time.perf_counter()
+            start = clock()
             result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
                 lines, scene.line_direction, scene.orthogonal, infinity_method=method),
                 options=options)
-            seconds = time.perf_counter() - start
+            seconds = since(start).wall
             accuracy = evaluate.accuracy(result, lines, scene.line_direction, scene.orthogonal,
                                          scene.points)
             found = ~result.projective.inliers
@@ -84,12 +81,12 @@ def bench_house(*, max_draws: int = 2000) -> str:
     keep = np.sum(np.isfinite(house.pixels[..., 0]), axis=0) >= 2
     reference = house.reference_points[keep]
     anchors = np.arange(0, len(reference), len(reference) // 12)
-    start = time.perf_counter()
+    start = clock()
     result = pipeline.stratify(house.pixels[:, keep], pipeline.SceneConstraints(
         house.lines, house.line_direction, house.orthogonal, anchor_tracks=anchors,
         anchor_xyz=reference[anchors]),
         options=pj.ProjectiveOptions(max_draws=max_draws, min_block_tracks=30))
-    seconds = time.perf_counter() - start
+    seconds = since(start).wall
     accuracy = evaluate.accuracy(result, house.lines, house.line_direction, house.orthogonal,
                                  reference)
     segments = read_array(SHARED_DATA / "vgg-model-house-geometry/3D/house.l3d",
@@ -109,11 +106,10 @@ def bench_house(*, max_draws: int = 2000) -> str:
 
 def _route_run(scene, lines, route: str, max_draws: int):
     options = pj.ProjectiveOptions(max_draws=max_draws, basis_cameras=route)
-    start, cpu = time.perf_counter(), time.process_time()
+    start = clock()
     result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
         lines, scene.line_direction, scene.orthogonal), options=options)
-    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
-    return result, seconds, cpu
+    return (result, *since(start))
 
 
 def bench_eq3(*, seeds: int = 3, views: int = 8, max_draws: int = 500,
@@ -159,9 +155,9 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300) -> str:
     if not (SHARED_DATA / fountain.FOLDER).is_dir():
         return "### Strecha fountain-P11\n\n(skipped: ../shared/data absent)\n"
     truth = fountain.load_ground_truth(SHARED_DATA)
-    start, cpu = time.perf_counter(), time.process_time()
+    start = clock()
     pixels = fountain.fountain_tracks(SHARED_DATA, fountain.TrackOptions(scale=scale))
-    tracks_s = time.perf_counter() - start
+    tracks_s = since(start).wall
     structure = pj.projective_structure(pixels, options=pj.ProjectiveOptions(
         max_draws=max_draws, min_block_tracks=30, max_iterations=100, refine_blocks=True,
         glue="whitened-points"))
@@ -170,7 +166,7 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300) -> str:
     H = fountain.oriented(known_K.H, structure.P, np.nan_to_num(structure.points), seen)
     errors = fountain.camera_errors(
         fountain.poses(structure.P @ np.linalg.inv(H), truth.K), truth)
-    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+    seconds, cpu = since(start)
     rms = float(np.sqrt(np.mean(errors.centre_error_m**2)))
     blocks = ", ".join(f"{b.views[0]}..{b.views[-1]}" for b in structure.blocks)
     r = structure.refinement
@@ -193,7 +189,7 @@ BENCHMARKS = {"synthetic": bench_synthetic, "house": bench_house, "eq3": bench_e
 
 
 def bench_stratified() -> str:
-    """Every table (for rigcal.bench)."""
+    """Every table (for python -m bench)."""
     return "\n".join(function() for function in BENCHMARKS.values())
 
 

@@ -1,9 +1,9 @@
 """Issue 6 benchmark: rigcal's rig calibration (INITIAL + SLM) vs mrcal vs OpenCV.
 
-    .venv/bin/python -m rigcal.bench rig                   # the full table set
-    .venv/bin/python -m rigcal.rig.bench_rig --quick       # a small subset (~1 min)
-    .venv/bin/python -m rigcal.rig.bench_rig --scaling     # adds C=8, M=1000 (minutes)
-    .venv/bin/python -m rigcal.rig.bench_rig --opencv-max-positions 1000   # OpenCV everywhere
+    .venv/bin/python -m bench rig                    # the full table set
+    .venv/bin/python -m bench.rig --quick            # a small subset (~1 min)
+    .venv/bin/python -m bench.rig --scaling          # adds C=8, M=1000 (minutes)
+    .venv/bin/python -m bench.rig --opencv-max-positions 1000   # OpenCV everywhere
 
 One seeded synthetic scene per case (C cameras x M calibration positions, plus
 held-out positions: a quarter of M, at least 3, i.e. 20 % of all positions):
@@ -57,11 +57,12 @@ import json
 import math
 import subprocess
 import sys
-import time
+from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from bench.timing import Seconds, clock, plus, since
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.bundle import target_warp_basis, warped_points
@@ -71,6 +72,7 @@ from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations, from_arrays
 
+REPO = Path(__file__).resolve().parents[1]  # the repository root
 IMAGE_SIZE = (1280, 1024)  # width, height, px
 MODEL = "opencv5"
 ROWS, COLS, SPACING_M = 14, 10, 0.04  # the target: 14 rows x 10 columns, 40 mm apart
@@ -244,26 +246,6 @@ def make_scene(*, cameras: int, positions: int, seed: int,
 
 # --------------------------------------------------------------- solutions --
 
-class Seconds(NamedTuple):
-    """A duration: wall-clock and CPU (process_time: every thread of this process)."""
-
-    wall: float
-    cpu: float
-
-
-def _clock() -> Seconds:
-    return Seconds(time.perf_counter(), time.process_time())
-
-
-def _since(start: Seconds) -> Seconds:
-    now = _clock()
-    return Seconds(now.wall - start.wall, now.cpu - start.cpu)
-
-
-def _plus(a: Seconds, b: Seconds) -> Seconds:
-    return Seconds(a.wall + b.wall, a.cpu + b.cpu)
-
-
 @dataclasses.dataclass(frozen=True)
 class Solution:
     """One tool's calibration of a RigScene, in rigcal's conventions.
@@ -288,17 +270,17 @@ def solve_rigcal(scene: RigScene) -> Solution:
 
     data = scene.calibration_data()
     options = RigOptions(method="SLM", compute_covariance=False)
-    start_time = _clock()
+    start_time = clock()
     start = initial(data, options)
-    initial_time = _since(start_time)
-    start_time = _clock()
+    initial_time = since(start_time)
+    start_time = clock()
     result = refine(data, start, vary_motion=True, options=options)
-    solve_time = _since(start_time)
+    solve_time = since(start_time)
     cameras = result.rig.cameras
     return Solution(np.array([c.params for c in cameras]),
                     np.array([c.cam_from_rig.R for c in cameras]),
                     np.array([c.cam_from_rig.t for c in cameras]),
-                    result.rms_px, solve_time, _plus(initial_time, solve_time))
+                    result.rms_px, solve_time, plus(initial_time, solve_time))
 
 
 def _mrcal_boards(scene: RigScene):
@@ -350,7 +332,7 @@ def solve_mrcal(scene: RigScene) -> Solution:
     cameras = scene.num_cameras
     camera = indices_frame_camera[:, 1]
     indices = np.stack([indices_frame_camera[:, 0], camera, camera - 1], -1).astype(np.int32)
-    start_time = _clock()
+    start_time = clock()
     core, extrinsics, frames = mrcal.seed_stereographic(
         imagersizes=np.array([IMAGE_SIZE] * cameras), focal_estimate=FOCAL_GUESS_PX,
         indices_frame_camera=indices_frame_camera, observations=boards_nan,
@@ -365,15 +347,15 @@ def solve_mrcal(scene: RigScene) -> Solution:
           regularization=False)
     expansion = np.random.default_rng(0).uniform(-1e-6, 1e-6, (cameras, 5))
     intrinsics = np.ascontiguousarray(np.concatenate([core, expansion], axis=1))
-    full_start = _clock()
+    full_start = clock()
     solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
           regularization=True)
-    full_time = _since(full_start)
+    full_time = since(full_start)
     solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
           regularization=True)
     stats = solve(intrinsics, lensmodel="LENSMODEL_OPENCV5", core=True, distortions=True,
                   regularization=False)
-    pipeline_time = _since(start_time)
+    pipeline_time = since(start_time)
     R = np.concatenate([np.eye(3)[None], poses.matrix_from_rotvec(extrinsics[:, :3])])
     t = np.concatenate([np.zeros((1, 3)), extrinsics[:, 3:]])
     return Solution(intrinsics, R, t, _mrcal_rms_per_point(stats["x"], boards), full_time,
@@ -427,7 +409,7 @@ def solve_opencv(scene: RigScene) -> Solution:
     intrinsics = np.zeros((cameras, 9))
     R, t = np.tile(np.eye(3), (cameras, 1, 1)), np.zeros((cameras, 3))
     squared, counts, K, distortion = 0.0, 0, [], []
-    start_time = _clock()
+    start_time = clock()
     for c in range(cameras):
         views = list(_opencv_views(scene, c).values())
         rms, K_c, d_c, _, _ = cv2.calibrateCamera([v[0] for v in views], [v[1] for v in views],
@@ -443,7 +425,7 @@ def solve_opencv(scene: RigScene) -> Solution:
             objects, image0, image_c, K[0], distortion[0], K[c], distortion[c], IMAGE_SIZE,
             flags=cv2.CALIB_FIX_INTRINSIC)
         R[c], t[c] = R_c, t_c.ravel()  # x_c = R x_0 + t: cam_from_rig
-    seconds = _since(start_time)
+    seconds = since(start_time)
     return Solution(intrinsics, R, t, math.sqrt(squared / counts), seconds, seconds)
 
 
@@ -687,10 +669,11 @@ def skipped_case(tool: str, *, cameras: int, positions: int, reason: str) -> Cas
 def run_case_isolated(tool: str, *, cameras: int, positions: int, seed: int = 1,
                       repeats: int = 3) -> CaseResult:
     """run_case in a fresh interpreter (its memory alone); a failure becomes `skipped`."""
-    command = [sys.executable, "-m", "rigcal.rig.bench_rig", "--worker", tool,
+    command = [sys.executable, "-m", "bench.rig", "--worker", tool,
                "--cameras", str(cameras), "--positions", str(positions), "--seed", str(seed),
                "--repeats", str(repeats)]
-    done = subprocess.run(command, capture_output=True, text=True, check=False)
+    # From the repository root, where `bench` is importable whatever this process's cwd.
+    done = subprocess.run(command, capture_output=True, text=True, check=False, cwd=REPO)
     if done.returncode != 0:
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
         return skipped_case(tool, cameras=cameras, positions=positions,
@@ -855,7 +838,7 @@ def bench_rig(*, quick: bool = False, scaling: bool = False,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m rigcal.rig.bench_rig",
+    parser = argparse.ArgumentParser(prog="python -m bench.rig",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="only C, M in "
                         f"{', '.join(f'{c}x{m}' for c, m in QUICK_CASES)}")

@@ -1,8 +1,8 @@
 """Benchmark of the AprilGrid detector against raw libapriltag and cv2.aruco on renders.
 
-    .venv/bin/python -m rigcal.bench tags        # renders: rate, corner errors, time
-    .venv/bin/python -m rigcal.bench tags-time   # where rigcal's time goes (cProfile)
-    .venv/bin/python -m rigcal.bench tags-real   # real EuRoC frames: homography residual
+    .venv/bin/python -m bench tags        # renders: rate, corner errors, time
+    .venv/bin/python -m bench tags-time   # where rigcal's time goes (cProfile)
+    .venv/bin/python -m bench tags-real   # real EuRoC frames: homography residual
 
 Renders (targets.render) Kalibr's 6x6 AprilGrid (tag36h11, 88 mm tags, spacing 0.3, corner
 squares) through a 752x480 pinhole camera (f = 460 px, EuRoC-like; tags ~25-40 px) at tilts
@@ -30,18 +30,19 @@ image: the methods run interleaved on each image, REPEATS times, best wall-clock
 measured in the same run.  Renders use 16x16 samples per pixel at edges
 (RenderOptions.supersample), so the truth is exact to ~0.01 px (4x4 samples quantise an
 axis-aligned edge to 1/4 px).
-The benchmark lives in rig/ because it builds cameras with calib/ (targets/ imports none of it).
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
-import math
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from bench import SHARED_DATA
+from bench.renders import pinhole_camera, tilted
+from bench.timing import best_of, load_average
 
 
 SIZE = (752, 480)
@@ -79,26 +80,10 @@ class MethodResult:
     cpu_seconds: float = float("nan")   # best CPU (process) time
 
 
-def _timed_cpu(function):
-    """(result, best wall seconds, best CPU seconds) over REPEATS runs."""
-    wall, cpu, result = float("inf"), float("inf"), None
-    for _ in range(REPEATS):
-        w0, c0 = time.perf_counter(), time.process_time()
-        result = function()
-        wall = min(wall, time.perf_counter() - w0)
-        cpu = min(cpu, time.process_time() - c0)
-    return result, wall, cpu
-
-
 def _scenes(seed: int, tilts=TILTS_DEG) -> list[Scene]:
-    from rigcal import calib
-    from rigcal.calib.poses import matrix_from_rotvec
     from rigcal.targets import render
     from rigcal.targets.spec import AprilGridSpec
-    params = np.array([FOCAL_PX, FOCAL_PX, (SIZE[0] - 1) / 2, (SIZE[1] - 1) / 2])
-    project = functools.partial(calib.project, model="pinhole", params=params)
-    unproject = functools.partial(calib.unproject, model="pinhole", params=params)
-    rays = render.ray_grids(unproject, SIZE)
+    project, unproject, rays = pinhole_camera(FOCAL_PX, SIZE)
     rng = np.random.default_rng(seed)
     scenes = []
     for border in BORDERS:
@@ -106,11 +91,8 @@ def _scenes(seed: int, tilts=TILTS_DEG) -> list[Scene]:
         corners = spec.corner_positions()
         for tilt in tilts:
             for blur, noise in zip(BLURS_PX, NOISES):
-                axis_angle = rng.uniform(0, 2 * np.pi)
-                axis = np.array([math.cos(axis_angle), math.sin(axis_angle), 0.0])
                 # Board y up -> camera y down, the printed side facing the camera.
-                R = matrix_from_rotvec(axis * math.radians(tilt)) @ matrix_from_rotvec(
-                    np.array([0.0, 0.0, rng.uniform(-0.5, 0.5)])) @ FACING_CAMERA
+                R = tilted(rng, tilt, max_roll_rad=0.5) @ FACING_CAMERA
                 t = np.array([0.0, 0.0, DISTANCE_M]) - R @ corners.mean(axis=0)
                 options = render.RenderOptions(blur_sigma_px=blur, read_noise=noise,
                                                supersample=SUPERSAMPLE)
@@ -136,9 +118,9 @@ def _rigcal(scene: Scene, threads: int = 1) -> MethodResult:
     options = AprilTagOptions(black_border_bits=scene.border_bits, passes=APRILGRID_PASSES,
                               nthreads=threads)
     tag_corners = scene.spec.corner_positions().reshape(-1, 4, 3)
-    found, seconds, cpu = _timed_cpu(lambda: detect_aprilgrid(scene.image, tag_corners,
-                                                               options=options))
-    return MethodResult(found.ids, found.corners, seconds, cpu)
+    found, best = best_of(lambda: detect_aprilgrid(scene.image, tag_corners, options=options),
+                          repeats=REPEATS)
+    return MethodResult(found.ids, found.corners, *best)
 
 
 def _raw_libapriltag(scene: Scene, threads: int = 1) -> MethodResult:
@@ -146,8 +128,9 @@ def _raw_libapriltag(scene: Scene, threads: int = 1) -> MethodResult:
     native = _apriltag.DetectorOptions()
     native.nthreads = threads
     detector = _apriltag.Detector("tag36h11", scene.border_bits, native)
-    (ids, _, _, corners, _, _), seconds, cpu = _timed_cpu(lambda: detector.detect(scene.image))
-    return MethodResult(ids.astype(int), corners, seconds, cpu)
+    (ids, _, _, corners, _, _), best = best_of(lambda: detector.detect(scene.image),
+                                               repeats=REPEATS)
+    return MethodResult(ids.astype(int), corners, *best)
 
 
 def _aruco(scene: Scene) -> MethodResult:
@@ -155,16 +138,17 @@ def _aruco(scene: Scene) -> MethodResult:
     params = cv2.aruco.DetectorParameters_create()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
     params.markerBorderBits = scene.border_bits
-    (corners, ids, _), seconds, cpu = _timed_cpu(
-        lambda: cv2.aruco.detectMarkers(scene.image, dictionary, parameters=params))
+    (corners, ids, _), best = best_of(
+        lambda: cv2.aruco.detectMarkers(scene.image, dictionary, parameters=params),
+        repeats=REPEATS)
     if ids is None:
-        return MethodResult(np.zeros(0, int), np.zeros((0, 4, 2)), seconds, cpu)
+        return MethodResult(np.zeros(0, int), np.zeros((0, 4, 2)), *best)
     # OpenCV 4.6's DICT_APRILTAG_36h11 returns the upright tag's bottom-right, bottom-left,
     # top-left, top-right (measured on these renders): reorder to libapriltag's BL, BR, TR, TL.
     # Its CORNER_REFINE_APRILTAG corners put pixel (0, 0)'s centre at (0.5, 0.5), libapriltag's
     # convention (mean error (+0.47, +0.47) px on these renders before the shift): convert.
     quads = np.array(corners, float).reshape(-1, 4, 2)[:, [1, 0, 3, 2]] - 0.5
-    return MethodResult(ids.reshape(-1).astype(int), quads, seconds, cpu)
+    return MethodResult(ids.reshape(-1).astype(int), quads, *best)
 
 
 THREADS = 2   # the second rigcal and raw rows: both on this many threads
@@ -268,7 +252,6 @@ def _verdict_line(border: int, tilt: int, v: dict) -> str:
 def bench_tags(*, seed: int = 4, quick: bool = False) -> str:
     """Markdown table: per border, tilt and method, detection rate, corner RMS / p95, bias,
     wall and CPU ms per image and the time ratio to raw libapriltag; then issue 4's targets."""
-    import os
     scenes = _scenes(seed, tilts=(0, 60) if quick else TILTS_DEG)
     rows = ["| border bits | tilt (deg) | method | detected | wrong | RMS (px) | p95 (px) | "
             "|bias| (px) | wall ms / image | CPU ms / image | × raw |",
@@ -280,7 +263,7 @@ def bench_tags(*, seed: int = 4, quick: bool = False) -> str:
             group_rows, verdict = _group_rows(group)
             rows += [f"| {border} | {tilt} " + r for r in group_rows]
             verdicts.append(_verdict_line(border, tilt, verdict))
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    load = load_average()
     return (f"### AprilGrid corners, {SIZE[0]}x{SIZE[1]} renders, 6x6 tag36h11 grid with corner "
             f"squares, blur {'/'.join(map(str, BLURS_PX))} px, noise "
             f"{'/'.join(f'{100 * n:.0f}' for n in NOISES)} % (3 images per tilt and border, "
@@ -326,8 +309,7 @@ def bench_tags_breakdown(*, seed: int = 4) -> str:
 
 # ---------------------------------------------------------------- real EuRoC frames
 
-DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"   # ../shared/data
-EUROC = DATA / "euroc-cam-april-aprilgrid"
+EUROC = SHARED_DATA / "euroc-cam-april-aprilgrid"
 # EuRoC's published cam0/cam1 calibration (reference/imu_april_config.yaml): pinhole fx, fy,
 # cx, cy and radtan k1, k2, p1, p2 (OpenCV's first four coefficients).
 EUROC_CAMERAS = {

@@ -1,9 +1,9 @@
 """Accuracy of the Devernay upgrade on synthetic rigs, side by side with the same
 points triangulated by the fully calibrated (true) rig.
 
-    .venv/bin/python -m rigcal.recon.weak.bench_weak              # accuracy table
-    .venv/bin/python -m rigcal.recon.weak.bench_weak --failures   # wrong-solution rate
-    .venv/bin/python -m rigcal.recon.weak.bench_weak --images     # from rendered images
+    .venv/bin/python -m bench.weak              # accuracy table
+    .venv/bin/python -m bench.weak --failures   # wrong-solution rate
+    .venv/bin/python -m bench.weak --images     # from rendered images
 """
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from bench.timing import clock, since
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.triangulation import triangulate_two_view
@@ -108,7 +109,7 @@ KEPT_FRACTION = 0.9
 
 def _run_command(name: str, argv: list) -> None:
     import argparse
-    from rigcal.recon.weak import cli
+    from rigcal.app.commands import weak as cli
     command = next(c for c in cli.COMMANDS if c.name == name)
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)
@@ -118,16 +119,15 @@ def _run_command(name: str, argv: list) -> None:
 def upgrade_folder(folder, truth_map: np.ndarray, out) -> ImageUpgrade:
     """weak-calibrate + upgrade of an image folder (recon.weak.rendered), vs truth_map
     (H, W, 3) of camera 0 at position 0."""
-    import time
     from pathlib import Path
     import mrcal
     from rigcal.recon.weak import images, rendered
     out = Path(out)
-    start = time.process_time()
+    start = clock()
     size = [str(v) for v in rendered.IMAGE_SIZE]
     _run_command("weak-calibrate", [folder, "-o", out / "weak.json", "--image-size", *size])
     _run_command("upgrade", [folder, "--weak", out / "weak.json", "-o", out])
-    seconds = time.process_time() - start
+    seconds = since(start).cpu
     focal = np.array([mrcal.cameramodel(str(out / f"camera-{c}.cameramodel")).intrinsics()[1][:2]
                       for c in (0, 1)])
     focal_error = float(np.max(np.abs(focal / np.array(rendered.INTRINSICS[:2]) - 1)))

@@ -1,6 +1,6 @@
 """Start-up time of the `rigcal` command: lazy command index vs importing every module.
 
-    .venv/bin/python -m rigcal.bench_cli
+    .venv/bin/python -m bench.cli
 
 "eager" replays the start-up before the lazy index (every command module imported,
 then the parser built); "lazy" is `python -m rigcal ...` as shipped.  Both run in
@@ -14,7 +14,7 @@ import subprocess
 import sys
 import time
 
-EAGER = ("import sys; from rigcal import cli; cli.registered_commands(); "
+EAGER = ("import sys; from rigcal.app import cli; cli.registered_commands(); "
          "sys.exit(cli.main(sys.argv[1:]))")
 CASES = (("--help",), ("render", "--help"), ("models", "--help"))
 
