@@ -96,36 +96,36 @@ class IndexEntry(NamedTuple):
 
 # Lowest module first, so `rigcal --help` lists commands in data-flow order.
 COMMAND_INDEX: tuple[IndexEntry, ...] = tuple(IndexEntry(*row) for row in (
-    ("target", "print a target 1:1 (SVG/PDF) or show a target spec", "rigcal.targets.cli"),
+    ("target", "print a target 1:1 (SVG/PDF) or show a target spec", "rigcal.app.commands.target"),
     ("detect", "detect target points in images; one detection file per image (cached)",
-     "rigcal.targets.detect_cli"),
+     "rigcal.app.commands.detect"),
     ("models", "list the registered camera models, their parameters and formulas",
-     "rigcal.calib.cli"),
-    ("inspect", "check a rig file and print its cameras", "rigcal.calib.cli"),
+     "rigcal.app.commands.models"),
+    ("inspect", "check a rig file and print its cameras", "rigcal.app.commands.models"),
     ("camcal", "CamCal-compatible calibration of one image of a 3-D disk target (-m 0..16), "
-     "writing <image>.cam and <image>.cam.tos", "rigcal.calib.camcal_cli"),
+     "writing <image>.cam and <image>.cam.tos", "rigcal.app.commands.camcal"),
     ("calibrate", "calibrate one camera from a folder of views (rigcal detections or mrcal "
-     "corners.vnl); writes the native file and a mrcal .cameramodel", "rigcal.calib.camcal_cli"),
+     "corners.vnl); writes the native file and a mrcal .cameramodel", "rigcal.app.commands.camcal"),
     ("render", "write a synthetic session: rendered images + exact ground truth",
-     "rigcal.rig.cli"),
+     "rigcal.app.commands.render"),
     ("rig", "calibrate a rig (ONE / INITIAL / LM / SLM of Personnaz & Sturm)",
-     "rigcal.rig.calibrate_cli"),
+     "rigcal.app.commands.rig"),
     ("export", "write a rig as mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr camchain",
-     "rigcal.rig.export_cli"),
+     "rigcal.app.commands.export"),
     ("evaluate", "held-out reconstruction accuracy of ONE / INITIAL / LM / SLM "
-     "(Personnaz & Sturm §4.2)", "rigcal.rig.evaluate_cli"),
+     "(Personnaz & Sturm §4.2)", "rigcal.app.commands.evaluate"),
     ("report", "static HTML report of a rig calibration and its evaluation",
-     "rigcal.rig.evaluate_cli"),
+     "rigcal.app.commands.evaluate"),
     ("session", "a resumable lab session: init | status | run | capture",
-     "rigcal.rig.session_cli"),
+     "rigcal.app.commands.session"),
     ("reconstruct", "triangulate matched points or compute dense clouds with a calibrated rig",
-     "rigcal.recon.cli"),
+     "rigcal.app.commands.reconstruct"),
     ("weak-calibrate", "weak calibration of a stereo rig: robust F and the projective camera "
-     "pair", "rigcal.recon.weak.cli"),
+     "pair", "rigcal.app.commands.weak"),
     ("upgrade", "Euclidean reconstruction from a weakly calibrated rig moved rigidly "
-     "(Devernay & Faugeras)", "rigcal.recon.weak.cli"),
+     "(Devernay & Faugeras)", "rigcal.app.commands.weak"),
     ("stratify", "projective -> affine -> Euclidean reconstruction from tracks and "
-     "parallel/orthogonal lines (Faugeras 1995)", "rigcal.recon.stratified.cli"),
+     "parallel/orthogonal lines (Faugeras 1995)", "rigcal.app.commands.stratify"),
 ))
 
 class _Parser(argparse.ArgumentParser):

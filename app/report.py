@@ -34,9 +34,9 @@ from rigcal.calib.models import model_info, project, unproject
 from rigcal.errors import InputError
 from rigcal.fileio import (atomic_write_bytes, atomic_write_json, atomic_write_text,
                            replaced_folder)
-from rigcal.rig import report_figures as figures
+from rigcal.app import report_figures as figures
 from rigcal.rig.calibrate import RigCalibration, RigOptions, calibrate_rig
-from rigcal.rig.calibrate_cli import calibration_document
+from rigcal.app.commands.rig import calibration_document
 from rigcal.rig.evaluate import (Evaluation, evaluation_document, markdown_tables)
 from rigcal.rig.observations import RigObservations
 

@@ -19,7 +19,7 @@ Session folder layout (`rigcal session init` writes session.yaml and target.yaml
     results/perview/views.json   every camera calibrated alone at every position
     results/<METHOD>/rig.json, calibration-<METHOD>.json   INITIAL, LM, SLM
     results/evaluation.json, evaluation.md   held-out accuracy (Personnaz §4.2)
-    report/index.html       the HTML report (rig.report)
+    report/index.html       the HTML report (rigcal.app.report)
     export/                 mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr
     manifests/<stage>.json  rigcal-stage v1: the stage's inputs' SHA-256, its
                             options, the rigcal version and its outputs' SHA-256
@@ -53,8 +53,10 @@ import yaml
 import rigcal
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_json, atomic_write_text, read_json, read_yaml
-from rigcal.rig.distributed import Execution, run_tasks
+from rigcal.app.distributed import Execution, run_tasks
+from rigcal.rig import sources
 from rigcal.rig.observations import RigObservations
+from rigcal.targets.spec import load_spec
 
 SESSION_FORMAT, MANIFEST_FORMAT, VIEWS_FORMAT = "rigcal-session", "rigcal-stage", "rigcal-views"
 OBSERVATIONS_FORMAT = "rigcal-observations"
@@ -312,6 +314,33 @@ def _view_rows(fields: _Fields, view: dict, where: str, index_of: dict[int, int]
     return rows
 
 
+def from_session(folder: str | Path, *, models: Sequence[str] | None = None) -> RigObservations:
+    """A `rigcal render` session: its target spec, cameras and observations.json."""
+    return from_session_config(read_session(folder), models=models)
+
+
+def from_session_config(config: SessionConfig, *,
+                        models: Sequence[str] | None = None) -> RigObservations:
+    """The observations of a session already read (read_session): its target
+    spec and observations.json (read_observations checks every view)."""
+    if config.observations is None:
+        raise InputError("the session has no observations file (only `rigcal render` writes "
+                         "one); a session of images is calibrated by `rigcal session run`",
+                         source=str(config.folder / "session.yaml"))
+    spec = load_spec(config.target_file)
+    pixels = read_observations(config, spec.point_ids())
+    cameras = config.cameras
+    return RigObservations(spec.points(), pixels,
+                           tuple(sources.camera_models(len(cameras), models,
+                                                     [c.model for c in cameras])),
+                           tuple(c.image_size for c in cameras), tuple(c.name for c in cameras),
+                           # observations.json holds images of the disk centres, not
+                           # ellipse centres: there is no bias to remove (circles=None).
+                           tuple(f"pos{j:03d}" for j in range(config.num_positions)),
+                           view_sources=((str(config.observations),) * config.num_positions,)
+                           * len(cameras))
+
+
 def _first_image_size(folder: Path) -> tuple[int, int]:
     from rigcal.targets.images import read_image
     for path in _images_in(folder):
@@ -552,13 +581,12 @@ def _source_inputs(ctx: Context) -> list[Path]:
 
 
 def _load_observations(ctx: Context) -> RigObservations:
-    from rigcal.rig import sources
     config = ctx.config
     if ctx.source == "observations":
         if config.observations is None or not config.observations.is_file():
             raise InputError("the session has no observations file (only rigcal render writes "
                              "one); use --source detections", source=str(config.folder))
-        return sources.from_session_config(config, models=list(ctx.models))
+        return from_session_config(config, models=list(ctx.models))
     folders = [detection_folder(config, c) for c in config.cameras]
     missing = [str(f) for f in folders if not any(f.glob("*.json"))]
     if missing:
@@ -830,7 +858,7 @@ def _method_folder(config: SessionConfig, method: str) -> Path:
 
 def _write_calibration(ctx: Context, result) -> list[Path]:
     from rigcal.calib.camera import write_rig
-    from rigcal.rig.calibrate_cli import calibration_document
+    from rigcal.app.commands.rig import calibration_document
     folder = _method_folder(ctx.config, result.method)
     write_rig(folder / "rig.json", result.rig)
     atomic_write_json(folder / f"calibration-{result.method}.json", calibration_document(result))
@@ -898,7 +926,7 @@ def _report_folder(config: SessionConfig) -> Path:
 
 
 def _run_report(ctx: Context) -> list[Path]:
-    from rigcal.rig.report import build_report, write_report
+    from rigcal.app.report import build_report, write_report
     report = build_report(ctx.data(), _evaluation(ctx), source=str(ctx.config.folder))
     folder = _report_folder(ctx.config)
     write_report(report, folder)
@@ -967,7 +995,7 @@ STAGES: tuple[Stage, ...] = (
           lambda ctx: _source_inputs(ctx), _evaluation_options, _run_evaluate,
           _needs_module("rigcal.rig.evaluate", "issue 7")),
     Stage("report", "HTML report", lambda ctx: _source_inputs(ctx), _evaluation_options,
-          _run_report, _needs_module("rigcal.rig.report", "issue 7")),
+          _run_report, _needs_module("rigcal.app.report", "issue 7")),
     Stage("export", "mrcal, OpenCV, CamCal, Kalibr files of the SLM rig",
           lambda ctx: [_method_folder(ctx.config, "SLM") / "rig.json"],
           lambda ctx: {}, _run_export),

@@ -1,6 +1,5 @@
 r"""Readers that turn inputs into RigObservations, converting at the boundary.
 
-- a session folder written by `rigcal render` (observations.json: noisy truth),
 - one folder of rigcal-detections files per camera (`rigcal detect`), positions
   matched across cameras by the image name's stem (e.g. pos003.png -> "pos003"),
   or by a position key: a regular expression whose first group names the position
@@ -22,12 +21,13 @@ from rigcal.calib.detection_views import common_image_size, detection_pixels
 from rigcal.calib.models import model_info
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations
-from rigcal.rig.session import SessionConfig, read_observations, read_session
 from rigcal.targets.detections import Detections, read_detections
-from rigcal.targets.spec import load_spec, resolve_spec
+from rigcal.targets.spec import resolve_spec
 
 
-def _models_for(count: int, models: Sequence[str] | None, defaults: Sequence[str]) -> list[str]:
+def camera_models(count: int, models: Sequence[str] | None, defaults: Sequence[str]) -> list[str]:
+    """The model of each of `count` cameras: `defaults` when `models` is empty, one model
+    for all, or one per camera (InputError naming --models otherwise)."""
     if not models:
         return list(defaults)
     if len(models) == 1:
@@ -53,32 +53,6 @@ def parse_models(text: str | None) -> list[str] | None:
         except InputError as exc:
             raise InputError(exc.message, source="--models") from None
     return names
-
-
-def from_session(folder: str | Path, *, models: Sequence[str] | None = None) -> RigObservations:
-    """A `rigcal render` session: its target spec, cameras and observations.json."""
-    return from_session_config(read_session(folder), models=models)
-
-
-def from_session_config(config: SessionConfig, *,
-                        models: Sequence[str] | None = None) -> RigObservations:
-    """The observations of a session already read (rig.session.read_session): its target
-    spec and observations.json (rig.session.read_observations checks every view)."""
-    if config.observations is None:
-        raise InputError("the session has no observations file (only `rigcal render` writes "
-                         "one); a session of images is calibrated by `rigcal session run`",
-                         source=str(config.folder / "session.yaml"))
-    spec = load_spec(config.target_file)
-    pixels = read_observations(config, spec.point_ids())
-    cameras = config.cameras
-    return RigObservations(spec.points(), pixels,
-                           tuple(_models_for(len(cameras), models, [c.model for c in cameras])),
-                           tuple(c.image_size for c in cameras), tuple(c.name for c in cameras),
-                           # observations.json holds images of the disk centres, not
-                           # ellipse centres: there is no bias to remove (circles=None).
-                           tuple(f"pos{j:03d}" for j in range(config.num_positions)),
-                           view_sources=((str(config.observations),) * config.num_positions,)
-                           * len(cameras))
 
 
 def _stem(image: str) -> str:
@@ -160,7 +134,7 @@ def from_detections(folders: Sequence[str | Path], *, target: str | Path,
                                            sources=[str(path) for path, _ in files],
                                            given=f"the target spec {str(target)!r}")
     return RigObservations(spec.points(), pixels,
-                           tuple(_models_for(len(folders), models, ["opencv5"] * len(folders))),
+                           tuple(camera_models(len(folders), models, ["opencv5"] * len(folders))),
                            tuple(sizes), tuple(Path(f).name for f in folders),
                            tuple(positions), spec.circles(),
                            view_sources=tuple(tuple(row) for row in sources))
@@ -177,7 +151,7 @@ def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float
     corners = read_mrcal_corners(path, globs=globs, width_n=width_n, height_n=height_n)
     points = board_points(spacing=spacing, width_n=width_n, height_n=height_n)
     return RigObservations(points, corners.pixels,
-                           tuple(_models_for(len(globs), models, ["opencv5"] * len(globs))),
+                           tuple(camera_models(len(globs), models, ["opencv5"] * len(globs))),
                            tuple([size] * len(globs)),
                            tuple(f"cam{c}" for c in range(len(globs))),
                            tuple(f"pos{j:03d}" for j in range(corners.pixels.shape[1])),

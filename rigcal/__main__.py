@@ -1,4 +1,4 @@
 """`python -m rigcal` is the `rigcal` command."""
-from rigcal.cli import main
+from rigcal.app.cli import main
 
 raise SystemExit(main())

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from rigcal.calib import linear, pnp, single
-from rigcal.calib.camcal_cli import read_grey_image
+from rigcal.app.commands.camcal import read_grey_image
 from rigcal.calib.camera import Camera, CameraRig, read_rig, write_rig
 from rigcal.calib.models import model_info, models, param_problems, project
 from rigcal.calib.poses import Pose
-from rigcal.cli import main
+from rigcal.app.cli import main
 from rigcal.errors import FileFormatError, InputError
 
 # ----------------------------------------------------------------------------- rig files

@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from rigcal.cli import EXIT_BAD_INPUT, main
+from rigcal.app.cli import EXIT_BAD_INPUT, main
 from rigcal.errors import FileFormatError, InputError
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, TargetInfo,
                                        target_info, write_detections)
@@ -189,7 +189,7 @@ def test_every_session_command_refuses_an_unknown_version(rendered, tmp_path, ca
 
 
 def test_a_damaged_manifest_reruns_its_stage(rendered, tmp_path):
-    from rigcal.rig import session
+    from rigcal.app import session
     folder = copy_session(rendered, tmp_path)
     (folder / "manifests").mkdir()
     (folder / "manifests" / "perview.json").write_bytes(b'{"format": "rigcal-stage", "\xff')
@@ -217,7 +217,7 @@ BAD_VIEWS = [
 @pytest.mark.parametrize("change, field", [row[1:] for row in BAD_VIEWS],
                          ids=[row[0] for row in BAD_VIEWS])
 def test_bad_per_view_results(rendered, tmp_path, change, field):
-    from rigcal.rig import session
+    from rigcal.app import session
     folder = copy_session(rendered, tmp_path)
     from rigcal.calib.models import model_info
     params = [1.0] * model_info("personnaz").num_params  # the rendered session's model

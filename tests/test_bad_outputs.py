@@ -12,10 +12,11 @@ import cv2
 import numpy as np
 import pytest
 
-from rigcal import cli, fileio
+from rigcal import fileio
+from rigcal.app import cli
 from rigcal.calib.camera import Camera, CameraRig, write_rig
 from rigcal.calib.poses import Pose
-from rigcal.cli import EXIT_BAD_INPUT, main
+from rigcal.app.cli import EXIT_BAD_INPUT, main
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +190,7 @@ def test_output_is_checked_before_any_input_is_read(tmp_path, capsys):
 
 def test_every_output_argument_is_declared():
     """Each command's -o/--output/--out (and session's SESSION) is in its Command.outputs,
-    and every declared output is an argument of the command: rigcal.cli checks exactly
+    and every declared output is an argument of the command: rigcal.app.cli checks exactly
     those.  camcal's derived outputs (-r, -p, -e) are checked by its run function."""
     commands = {c.name: c for c in cli.registered_commands()}
     parser = cli.build_parser(cli.COMMAND_INDEX, commands)
@@ -242,7 +243,7 @@ def test_a_failed_command_removes_the_output_folder_it_created(argv, fragment, i
 
 def test_a_command_failing_midway_removes_its_new_folder_keeps_an_existing_one(
         tmp_path, monkeypatch, capsys):
-    from rigcal.rig import cli as render_cli
+    from rigcal.app.commands import render as render_cli
     real = render_cli.atomic_write_json
 
     def broken(path, document):  # truth.json is written, then a bug

@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from rigcal import calib, cli
+from rigcal import calib
+from rigcal.app import cli
 from rigcal.calib.bundle import target_warp_basis, warped_points
 from rigcal.calib.corners import board_points
 from rigcal.calib.poses import matrix_from_rotvec

@@ -11,8 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from rigcal import calib, cli
-from rigcal.calib.camcal_cli import camcal_tos_text, read_grey_image
+from rigcal import calib
+from rigcal.app import cli
+from rigcal.app.commands.camcal import camcal_tos_text, read_grey_image
 from rigcal.calib.camera import read_rig
 from rigcal.calib.linear import toscani
 from rigcal.calib.poses import matrix_from_rotvec

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rigcal.cli import main
+from rigcal.app.cli import main
 from rigcal.errors import FileFormatError, InputError
 from rigcal.targets import detections as det
 from rigcal.targets.camcal_pt import (format_camcal_pt, parse_camcal_pt, read_camcal_pt,

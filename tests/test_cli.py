@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import rigcal
-from rigcal import cli
+from rigcal.app import cli
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
@@ -87,22 +88,24 @@ def test_index_matches_every_module_commands():
 
 
 def test_every_command_module_is_indexed():
-    """A new `*cli.py` with COMMANDS cannot be forgotten in COMMAND_INDEX."""
+    """A new command module (a module defining COMMANDS) cannot be forgotten in
+    COMMAND_INDEX, and commands live in the app layer only."""
     root = Path(cli.__file__).resolve().parents[1]
     indexed = {entry.module for entry in cli.COMMAND_INDEX}
-    for folder in ("targets", "calib", "rig", "recon"):
-        for path in sorted((root / folder).rglob("*cli.py")):
-            if "COMMANDS" not in path.read_text():
+    for folder in ("targets", "calib", "rig", "recon", "app"):
+        for path in sorted((root / folder).rglob("*.py")):
+            if not re.search(r"^COMMANDS\b", path.read_text(), re.MULTILINE):
                 continue
             module = ".".join(("rigcal",) + path.relative_to(root).with_suffix("").parts)
             assert module in indexed, f"{path} defines COMMANDS but is not in COMMAND_INDEX"
+    assert all(module.startswith("rigcal.app.commands.") for module in indexed)
 
 
 def test_help_imports_no_command_module():
     """`rigcal --help` and `rigcal models --help` import only what they need (no cv2:
     rigcal.calib loads its names on first use)."""
     probe = ("import sys, contextlib, io\n"
-             "from rigcal import cli\n"
+             "from rigcal.app import cli\n"
              "for argv in (['--help'], ['models', '--help']):\n"
              "    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
              "        cli.main(argv)\n"
@@ -112,7 +115,7 @@ def test_help_imports_no_command_module():
                             check=True)
     after_help, after_models = result.stdout.splitlines()
     assert after_help == "[] False"
-    assert after_models == "['rigcal.calib.cli'] False"
+    assert after_models == "['rigcal.app.commands.models'] False"
 
 
 @pytest.mark.parametrize("argv, chosen", [

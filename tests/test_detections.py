@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rigcal.cli import main
+from rigcal.app.cli import main
 from rigcal.errors import FileFormatError, InputError
 from rigcal.targets import detections as det
 from rigcal.targets.spec import resolve_spec

@@ -1,4 +1,4 @@
-"""rig.distributed: inline, process-pool and Dask runs give identical, ordered results.
+"""rigcal.app.distributed: inline, process-pool and Dask runs give identical, ordered results.
 
 The Dask runs use a distributed.LocalCluster bound to 127.0.0.1 only (worker
 processes, like a real cluster's), for both task kinds a session distributes:
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from rigcal.errors import InputError
-from rigcal.rig import distributed, session
-from rigcal.rig.distributed import Execution, run_tasks
-from rigcal.rig.sources import from_session
+from rigcal.app import distributed, session
+from rigcal.app.distributed import Execution, run_tasks
+from rigcal.app.session import from_session
 from rigcal.targets.spec import load_spec
 
 RIGCAL = Path(sys.executable).with_name("rigcal")

@@ -11,7 +11,7 @@ import pytest
 
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig
-from rigcal.cli import main
+from rigcal.app.cli import main
 from rigcal.errors import InputError
 from rigcal.rig import synthetic
 from rigcal.rig.evaluate import (EVALUATION_FORMAT, EvaluationOptions, delta_sigma, evaluate,

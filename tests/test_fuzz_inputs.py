@@ -26,7 +26,7 @@ import pytest
 from hypothesis import HealthCheck, given, seed, settings
 
 from fuzzing import byte_faults, json_faults, mutants_of, table_faults, yaml_faults
-from rigcal.cli import main
+from rigcal.app.cli import main
 from rigcal.errors import InputError
 
 FUZZ_EXAMPLES = int(os.environ.get("RIGCAL_FUZZ_EXAMPLES", "1000"))
@@ -204,8 +204,8 @@ def _reader_detections(path, corpus):
 
 
 def _reader_session(path, corpus):
-    from rigcal.rig.session import read_session
-    from rigcal.rig.sources import from_session
+    from rigcal.app.session import read_session
+    from rigcal.app.session import from_session
     read_session(path.parent)
     return from_session(path.parent)
 

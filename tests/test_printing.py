@@ -6,7 +6,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from rigcal.cli import main
+from rigcal.app.cli import main
 from rigcal.errors import InputError
 from rigcal.targets import printing
 from rigcal.targets.spec import resolve_spec

@@ -4,7 +4,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from rigcal import calib, cli
+from rigcal import calib
+from rigcal.app import cli
 
 REPO_README = Path(__file__).resolve().parents[1] / "README.md"
 

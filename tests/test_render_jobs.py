@@ -1,7 +1,7 @@
 """`rigcal render --jobs`: parallel rendering gives the very same images."""
 from __future__ import annotations
 
-from rigcal.cli import main
+from rigcal.app.cli import main
 
 
 def test_parallel_render_is_byte_identical(tmp_path):

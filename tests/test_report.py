@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from rigcal.calib.camera import Camera
-from rigcal.cli import main
+from rigcal.app.cli import main
 from rigcal.errors import InputError
 from rigcal.rig import synthetic
 from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
 from rigcal.rig.observations import from_arrays
-from rigcal.rig.report import (CameraFacts, _Facts, build_report, coverage_cells,
+from rigcal.app.report import (CameraFacts, _Facts, build_report, coverage_cells,
                                flag_worst_positions, intrinsics_covariance, position_rms,
                                projection_uncertainty, verdict, write_report)
 

@@ -10,6 +10,7 @@ import pytest
 from rigcal import calib
 from rigcal.calib import poses
 from rigcal.errors import FileFormatError, InputError
+from rigcal.app import session
 from rigcal.rig import sources
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, target_info,
@@ -97,7 +98,7 @@ def test_corners_vnl_bad_inputs(tmp_path, rng):
 
 def test_session_reader_rejects_a_folder_without_session(tmp_path):
     with pytest.raises(InputError, match="session.yaml"):
-        sources.from_session(tmp_path)
+        session.from_session(tmp_path)
 
 
 def test_robust_rig_calibration_rejects_and_reports_outliers(tmp_path, rng):
@@ -189,7 +190,7 @@ def test_position_key_option_reaches_the_parser():
 def test_position_key_reaches_the_commands(tmp_path, capsys, command):
     """`rigcal rig|evaluate --position-key` is forwarded to from_detections: a file the key
     does not match is a user error (exit 2) naming that file."""
-    from rigcal.cli import main
+    from rigcal.app.cli import main
     folders, _ = write_detection_folders(tmp_path, [["left01.png"], ["right-x.png"]])
     argv = [command, "--detections", *map(str, folders), "--target", "chessboard_9x6",
             "--position-key", r"(\d+)\.png$", "-o", str(tmp_path / "out")]

@@ -9,12 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from bench import rig as bench_rig
 from rigcal.calib.bundle import (BundleProblem, bundle_adjust, target_warp_basis,
                                  warped_points)
 from rigcal.errors import InputError
+from rigcal.rig import bench_rig
 from rigcal.rig.calibrate import RigOptions, calibrate_rig, rig_residuals
-from rigcal.rig.calibrate_cli import calibration_document
+from rigcal.app.commands.rig import calibration_document
 
 #: The true deflection at the board's centre (m): mrcal reports warps of a few mm on
 #: real boards (its Figueroa data set: ~1-2 mm).

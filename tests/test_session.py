@@ -1,4 +1,4 @@
-"""rig.session: the resumable lab session (stages, manifests, interruption, bad sessions).
+"""rigcal.app.session: the resumable lab session (stages, manifests, interruption, bad sessions).
 
 Small sessions keep this fast: 4 positions without images (observations.json, the
 render's noisy truth) where detection is not the point; one 3-position rendered
@@ -20,9 +20,10 @@ import pytest
 
 from rigcal.calib.camera import read_rig
 from rigcal.errors import FileFormatError, InputError
-from rigcal.rig import calibrate, session
+from rigcal.app import session
+from rigcal.app.session import from_session
+from rigcal.rig import calibrate
 from rigcal.rig.calibrate import RigOptions
-from rigcal.rig.sources import from_session
 
 RIGCAL = Path(sys.executable).with_name("rigcal")
 QUIET = session.RunOptions(progress=False, max_positions=2)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigcal.cli import EXIT_BAD_INPUT, main
+from rigcal.app.cli import EXIT_BAD_INPUT, main
 from rigcal.recon.ply import read_ply
 from rigcal.recon.stratified import io, synthetic
 

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from rigcal.calib import project
-from rigcal.cli import main
+from rigcal.app.cli import main
 from rigcal.errors import InputError
 from rigcal.rig import synthetic as sy
 

@@ -109,7 +109,7 @@ def test_weak_calibrate_reads_an_image_folder(tmp_path, rendered):
     import argparse
     import cv2
     import json
-    from rigcal.recon.weak import cli
+    from rigcal.app.commands import weak as cli
     pairs, _ = rendered
     for camera in (0, 1):
         (tmp_path / f"cam{camera}").mkdir()

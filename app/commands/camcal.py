@@ -35,7 +35,7 @@ from rigcal.calib.camera import CameraRig, default_provenance, write_rig
 from rigcal.calib.models import models
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
                                  SingleOptions, calibrate_single)
-from rigcal.cli import Command, Output
+from rigcal.app.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 
@@ -386,7 +386,7 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _check_calibrate_outputs(args: argparse.Namespace) -> None:
     """--name makes the output files' names: one file name, and both files writable in
-    --out (rigcal.cli checks --out itself)."""
+    --out (rigcal.app.cli checks --out itself)."""
     from rigcal.fileio import check_file_name, check_output_file
     check_file_name(args.name, argument="--name")
     for name in (f"{args.name}.json", f"{args.name}-0.cameramodel"):

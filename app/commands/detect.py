@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rigcal.cli import Command, Output, path_argument
+from rigcal.app.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
 from rigcal.targets import detections as det

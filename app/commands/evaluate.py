@@ -4,9 +4,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rigcal.cli import Command, Output, path_argument
+from rigcal.app.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_json, atomic_write_text
+from rigcal.app import session
 from rigcal.rig import sources
 from rigcal.rig.calibrate import METHODS, RigOptions
 from rigcal.rig.evaluate import (DEFAULT_HELD_OUT_FRACTION, DEFAULT_MAX_POSITIONS,
@@ -38,7 +39,7 @@ def load_observations(args: argparse.Namespace) -> RigObservations:
     if args.session and args.detections:
         raise InputError("give a SESSION folder or --detections, not both", source="input")
     if args.session:
-        return sources.from_session(args.session, models=models)
+        return session.from_session(args.session, models=models)
     if args.detections:
         if not args.target:
             raise InputError("--detections needs --target SPEC", source="--target")
@@ -113,7 +114,7 @@ def _evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-    if args.output:  # its .md twin is an output too (rigcal.cli checks --output itself)
+    if args.output:  # its .md twin is an output too (rigcal.app.cli checks --output itself)
         from rigcal.fileio import check_output_file
         if args.output.suffix == ".md":
             raise InputError("must not end in .md: the markdown tables go to OUTPUT.md",
@@ -137,7 +138,7 @@ def _report_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from rigcal.rig.report import build_report, write_report  # matplotlib only when needed
+    from rigcal.app.report import build_report, write_report  # matplotlib only when needed
     data, evaluation = run_evaluation(args)
     report = build_report(data, evaluation, source=_source(args))
     write_report(report, args.output)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 
 from rigcal.calib.camera import read_rig
-from rigcal.cli import Command, Output
+from rigcal.app.cli import Command, Output
 from rigcal.rig.export import EXPORTERS, export_rig
 
 

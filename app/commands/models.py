@@ -9,7 +9,7 @@ import numpy as np
 from rigcal.calib import poses
 from rigcal.calib.camera import read_rig
 from rigcal.calib.models import model_info, models
-from rigcal.cli import Command
+from rigcal.app.cli import Command
 
 
 def _add_models_arguments(parser: argparse.ArgumentParser) -> None:

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from rigcal.calib.camera import CameraRig
-from rigcal.cli import Command, Output
+from rigcal.app.cli import Command, Output
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_bytes
 from rigcal.recon.arguments import renamed_sources

@@ -27,10 +27,10 @@ from typing import Sequence
 import numpy as np
 import yaml
 
-from rigcal.cli import Command, Output, path_argument
+from rigcal.app.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
-from rigcal.rig.session import (FORMAT_VERSION, MAX_POSITIONS, OBSERVATIONS_FORMAT,
+from rigcal.app.session import (FORMAT_VERSION, MAX_POSITIONS, OBSERVATIONS_FORMAT,
                                SESSION_FORMAT)
 from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
 from rigcal.targets.spec import CamcalSetupSpec, format_camcal_setup, format_spec

@@ -11,9 +11,10 @@ import numpy as np
 from rigcal.calib.bundle import target_warp_document, target_warp_summary
 from rigcal.calib.camera import write_rig
 from rigcal.calib.models import model_info
-from rigcal.cli import Command, Output
+from rigcal.app.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_json
+from rigcal.app import session
 from rigcal.rig import sources
 from rigcal.rig.calibrate import METHODS, RigCalibration, RigOptions, calibrate_rig
 from rigcal.rig.export import write_mrcal
@@ -83,7 +84,7 @@ def _check_options(args: argparse.Namespace) -> None:
 def _load(args: argparse.Namespace):
     models = sources.parse_models(args.models)
     if args.session:
-        return sources.from_session(args.session, models=models)
+        return session.from_session(args.session, models=models)
     if args.detections:
         if not args.target:
             raise InputError("--detections needs --target SPEC", source="--target")

@@ -1,4 +1,4 @@
-"""`rigcal session init|status|run|capture`: a resumable lab session (rig/session.py)."""
+"""`rigcal session init|status|run|capture`: a resumable lab session (app/session.py)."""
 from __future__ import annotations
 
 import argparse
@@ -6,11 +6,11 @@ import sys
 import time
 from pathlib import Path
 
-from rigcal.cli import Command, Output, path_argument
+from rigcal.app.cli import Command, Output, path_argument
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
-from rigcal.rig import session as ses
-from rigcal.rig.distributed import Execution
+from rigcal.app import session as ses
+from rigcal.app.distributed import Execution
 
 #: `rigcal session capture` found no camera: not an error of the input, a fact of the
 #: machine; scripts test for it and skip capture.

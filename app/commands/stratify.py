@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigcal.cli import Command, Output
+from rigcal.app.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.ply import write_ply

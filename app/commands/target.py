@@ -5,7 +5,7 @@ import argparse
 
 import numpy as np
 
-from rigcal.cli import Command, Output
+from rigcal.app.cli import Command, Output
 from rigcal.targets.spec import builtin_specs, resolve_spec, spec_source
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
-from rigcal.cli import Command, Output
+from rigcal.app.cli import Command, Output
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_json, atomic_write_text, read_json
 from rigcal.recon.arguments import renamed_sources
