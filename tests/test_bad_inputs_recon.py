@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 import yaml
 
+from bench import recon as bench_recon
 from rigcal.calib.camera import write_rig
 from rigcal.calib.models import model_info
 from rigcal.app.cli import EXIT_BAD_INPUT, main
 from rigcal.errors import FileFormatError, InputError
-from rigcal.recon import bench_recon
 from rigcal.recon.ply import read_ply, write_ply
 from rigcal.recon.stratified import fountain, synthetic as stratified_synthetic
 from rigcal.recon.table import read_table

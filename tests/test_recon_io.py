@@ -9,12 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
+from bench import recon as bench_recon
 from rigcal.app import cli
 from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig, write_rig
 from rigcal.calib.models import model_info
 from rigcal.errors import FileFormatError, InputError
-from rigcal.recon import bench_recon, synthetic_scene
+from rigcal.recon import synthetic_scene
 from rigcal.recon.boofcv import read_boofcv_stereo
 from rigcal.recon.matching import match_detections
 from rigcal.recon.ply import read_ply

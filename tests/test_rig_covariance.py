@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
+from bench import rig as bench_rig
 from rigcal.errors import FileFormatError, InputError
 from rigcal.recon.rig_input import rig_covariance_from_calibration
-from rigcal.rig import bench_rig
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.app.commands.rig import calibration_document
 

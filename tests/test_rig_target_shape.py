@@ -9,10 +9,10 @@ import sys
 import numpy as np
 import pytest
 
+from bench import rig as bench_rig
 from rigcal.calib.bundle import (BundleProblem, bundle_adjust, target_warp_basis,
                                  warped_points)
 from rigcal.errors import InputError
-from rigcal.rig import bench_rig
 from rigcal.rig.calibrate import RigOptions, calibrate_rig, rig_residuals
 from rigcal.app.commands.rig import calibration_document
 
