@@ -16,6 +16,7 @@ from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.app.cli import Command, Output
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_json, atomic_write_text, read_json
+from rigcal.recon import robust
 from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.table import MAX_MAGNITUDE
 from rigcal.recon.weak import devernay, fundamental, projective
@@ -61,7 +62,7 @@ def _add_weak_calibrate(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", nargs=2, type=int, required=True,
                         metavar=("W", "H"), help="imager size of both cameras (px)")
     parser.add_argument("--method", default="lmeds",
-                        choices=["linear", *fundamental.ROBUST_METHODS])
+                        choices=["linear", *robust.METHODS])
     parser.add_argument("--threshold", type=float, default=1.0,
                         help="RANSAC inlier distance (px)")
     parser.add_argument("--basis", default="virtual", choices=list(_BASES))

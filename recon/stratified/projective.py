@@ -41,8 +41,6 @@ distances are converted back to pixels, and results are in pixels.
 from __future__ import annotations
 
 import dataclasses
-import math
-import time
 from typing import NamedTuple
 
 import numpy as np
@@ -52,11 +50,11 @@ import scipy.sparse
 from rigcal.calib import _validation as check
 from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.errors import InputError
+from rigcal.recon import robust
 from rigcal.recon.stratified import eq3
 from rigcal.recon.stratified import geometry as geo
-from rigcal.recon.weak.fundamental import (bucket_indices, canonical_cameras, degeneracy,
-                                           draw_bucketed, robust_fundamental,
-                                           subsample_count, symmetric_epipolar_distance)
+from rigcal.recon.weak.fundamental import (canonical_cameras, degeneracy, robust_fundamental,
+                                           symmetric_epipolar_distance)
 
 #: Points of a projective basis (seed 000 eq. 3).
 BASIS_SIZE = 5
@@ -64,8 +62,6 @@ BASIS_SIZE = 5
 MIN_PAIR_TRACKS = 8
 #: The bundle adjustment stops when a step lowers the cost by less than this fraction.
 _BUNDLE_RELATIVE_DECREASE = 1e-7
-#: Rousseeuw's consistency factor: median |r| of N(0, 1) is 1/1.4826.
-_MAD_TO_SIGMA = 1.4826
 #: Weight of the unit-norm gauge residuals of the over-parameterized adjustments
 #: (camera and point scales are free; the residual is 0 at the solution, it only
 #: keeps the normal equations from drifting along the scale directions).
@@ -179,8 +175,8 @@ def draw_count(*, views: int, outlier_fraction: float, confidence: float,
     (eps 0.15, P 0.99, p 5, N 10 gives the paper's m = 6907.)"""
     if views < 2:
         raise InputError(f"needs >= 2 views, got {views}", source="views")
-    return subsample_count(sample_size=(views - 1) * sample_size,
-                           outlier_fraction=outlier_fraction, confidence=confidence)
+    return robust.subsample_count(sample_size=(views - 1) * sample_size,
+                                  outlier_fraction=outlier_fraction, confidence=confidence)
 
 
 # ------------------------------------------------------------------ input
@@ -332,15 +328,35 @@ def track_residuals(P: np.ndarray, xn: np.ndarray, scales: np.ndarray,
 
 
 def _robust_inliers(r: np.ndarray, median_r2: float, sigmas: float) -> np.ndarray:
-    # Rousseeuw & Leroy's robust scale with its small-sample correction.
-    sigma = _MAD_TO_SIGMA * (1 + 5 / max(len(r) - BASIS_SIZE, 1)) * math.sqrt(median_r2)
-    return r <= sigmas * max(sigma, 1e-12)
+    """(T,) bool: residuals r (T,) >= 0 within LMedS's robust bound for median r^2."""
+    return r <= robust.lmeds_inlier_bound(median_r2, count=len(r), num_params=BASIS_SIZE,
+                                          sigmas=sigmas)
+
+
+class _BasisModel:
+    """A block's cameras from a 5-track basis as a robust.Estimator: eq. 4's
+    squared r_i over the tracks seen in all its views (the models are (basis, P))."""
+
+    sample_size = BASIS_SIZE
+
+    def __init__(self, pair: PairCameras, xn: np.ndarray, scales: np.ndarray,
+                 tracks: np.ndarray, to_cameras):
+        self.pair, self.xn, self.scales, self.tracks = pair, xn, scales, tracks
+        self.to_cameras = to_cameras
+
+    def fit(self, basis: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        P = self.to_cameras(self.pair, self.xn, basis)
+        return [] if P is None else [(basis, P)]
+
+    def squared_errors(self, model) -> np.ndarray:
+        r, _ = track_residuals(model[1], self.xn, self.scales, self.tracks, fast=True)
+        return r**2
 
 
 def lmeds_block(pair: PairCameras, xn: np.ndarray, scales: np.ndarray, pixels_first: np.ndarray,
                 candidates: np.ndarray, options: ProjectiveOptions,
                 rng: np.random.Generator) -> tuple[BlockEstimate, np.ndarray]:
-    """LMedS over 5-track subsamples for one block (§2.4.1).
+    """LMedS over 5-track subsamples for one block (§2.4.1, recon.robust.search).
 
     pair PairCameras of its B-1 consecutive pairs, xn (B, N, 2) normalized points of the block's views,
     scales (B,), pixels_first (N, 2) pixels in its first view (for bucketing),
@@ -351,35 +367,21 @@ def lmeds_block(pair: PairCameras, xn: np.ndarray, scales: np.ndarray, pixels_fi
     # comparable (shorter tracks are judged after gluing, in _classify).
     evaluated = np.all(np.isfinite(xn[..., 0]), axis=0)
     tracks = np.flatnonzero(evaluated)
-    groups = [candidates[g] for g in bucket_indices(pixels_first[candidates],
-                                                    buckets=options.buckets)]
+    groups = [candidates[g] for g in robust.bucket_indices(pixels_first[candidates],
+                                                           buckets=options.buckets)]
     eq6 = draw_count(views=len(xn), outlier_fraction=options.outlier_fraction,
                      confidence=options.confidence)
-    draws = min(eq6, options.max_draws)
-    to_cameras = BASIS_CAMERAS[options.basis_cameras]
-    best = (math.inf, None, None)
-    degenerate = 0
-    start = time.perf_counter()
-    for _ in range(draws):
-        basis = draw_bucketed(groups, BASIS_SIZE, rng)
-        P = to_cameras(pair, xn, basis)
-        if P is None:
-            degenerate += 1
-            continue
-        r, _ = track_residuals(P, xn, scales, tracks, fast=True)
-        median = float(np.median(r**2))
-        if median < best[0]:
-            best = (median, basis, P)
-    seconds = time.perf_counter() - start
-    median, basis, P = best
-    if P is None:
+    model = _BasisModel(pair, xn, scales, tracks, BASIS_CAMERAS[options.basis_cameras])
+    found = robust.search(model, groups, draws=min(eq6, options.max_draws), rng=rng)
+    if found.best is None:
         raise InputError("every drawn basis was degenerate (the tracks lie on a plane?)",
                          source="pixels")
+    basis, P = found.best.model
     r, _ = track_residuals(P, xn, scales, tracks)
     inliers = np.zeros(xn.shape[1], bool)
-    inliers[tracks] = _robust_inliers(r, median, options.inlier_sigmas)
-    return BlockEstimate(np.zeros(0, int), basis, eq6, draws, degenerate, median, inliers,
-                         evaluated, seconds), P
+    inliers[tracks] = _robust_inliers(r, found.best.score, options.inlier_sigmas)
+    return BlockEstimate(np.zeros(0, int), basis, eq6, found.draws, found.degenerate,
+                         found.best.score, inliers, evaluated, found.seconds), P
 
 
 # ------------------------------------------------------------------ step 4
@@ -755,7 +757,7 @@ def _refine_with_rejection(P, xn, scales, inliers, options):
         P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
         first_rms = refinement.rms_before_px if first_rms is None else first_rms
         track_rms, _ = _track_rms(P, xn, scales)
-        threshold = options.inlier_sigmas * _MAD_TO_SIGMA * np.median(track_rms[inliers])
+        threshold = options.inlier_sigmas * robust.MAD_TO_SIGMA * np.median(track_rms[inliers])
         # Rejects, and re-admits tracks the noisy LMedS cameras misjudged.
         judged = seen_twice & (track_rms <= threshold)
         if np.array_equal(judged, inliers):

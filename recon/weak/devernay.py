@@ -36,7 +36,7 @@ from rigcal.calib import _validation as check
 from rigcal.calib import poses
 from rigcal.calib.linear import decompose_projection
 from rigcal.errors import InputError
-from rigcal.recon.weak.fundamental import draw_bucketed, subsample_count
+from rigcal.recon import robust
 from rigcal.recon.weak.projective import (StereoMatches, disparity_cameras,
                                           disparity_coordinates, disparity_origin,
                                           disparity_reconstruction, project_homogeneous,
@@ -68,8 +68,6 @@ _INITIAL_EVALUATIONS, _BUNDLE_EVALUATIONS = 30, 100
 _SOLVED_STARTS = 4
 #: Bundles run from the best ranked §5 solutions (see _best_bundle).
 _BUNDLED_STARTS = 2
-#: Inliers of LMedS: squared residual below (2.5 robust sigmas)^2.
-_LMEDS_INLIER_SIGMAS = 2.5
 
 
 #: Plausibility of the upgraded rig (UpgradeChecks); beyond these it is refused.
@@ -201,24 +199,33 @@ def collineation(X1, X2, pixels2, cameras, *, robust: bool = True,
     return Collineation(H, inliers, rms)
 
 
+class _CollineationModel:
+    """H from 5 point pairs as a robust.Estimator: squared image error (seed 000
+    eq. 4, px^2) at position 2."""
+
+    sample_size = MIN_POINTS
+
+    def __init__(self, X1, X2, pixels2, cameras):
+        self.X1, self.X2, self.pixels2, self.cameras = X1, X2, pixels2, cameras
+
+    def fit(self, sample: np.ndarray) -> list[np.ndarray]:
+        return [_collineation_dlt(self.X1[sample], self.X2[sample])]
+
+    def squared_errors(self, H: np.ndarray) -> np.ndarray:
+        return _squared_image_error(H, self.X1, self.cameras, self.pixels2)
+
+
 def _lmeds_inliers(X1, X2, pixels2, cameras, outlier_fraction, confidence, max_subsamples,
                    seed) -> np.ndarray:
-    from rigcal.recon.weak.fundamental import bucket_indices
-    rng = np.random.default_rng(seed)
-    groups = bucket_indices(pixels2[0], buckets=4)
-    count = min(max_subsamples, subsample_count(sample_size=MIN_POINTS,
-                                                outlier_fraction=outlier_fraction,
-                                                confidence=confidence))
-    best_median, best = math.inf, None
-    for _ in range(count):
-        sample = draw_bucketed(groups, MIN_POINTS, rng)
-        H = _collineation_dlt(X1[sample], X2[sample])
-        squared = _squared_image_error(H, X1, cameras, pixels2)
-        median = float(np.median(squared))
-        if median < best_median:
-            best_median, best = median, squared
-    sigma = 1.4826 * (1 + 5 / max(len(X1) - MIN_POINTS, 1)) * math.sqrt(best_median)
-    inliers = best <= (_LMEDS_INLIER_SIGMAS * max(sigma, 1e-12))**2
+    count = min(max_subsamples, robust.subsample_count(sample_size=MIN_POINTS,
+                                                       outlier_fraction=outlier_fraction,
+                                                       confidence=confidence))
+    found = robust.search(_CollineationModel(X1, X2, pixels2, cameras),
+                          robust.bucket_indices(pixels2[0], buckets=4), draws=count,
+                          rng=np.random.default_rng(seed))
+    inliers = np.zeros(len(X1), bool)
+    if found.best is not None:
+        inliers = robust.lmeds_inliers(found.best.squared, num_params=MIN_POINTS)
     if np.sum(inliers) < MIN_POINTS:
         raise InputError(f"only {int(np.sum(inliers))} of {len(X1)} matched points agree "
                          "with one collineation (need 5)", source="X1")

@@ -8,10 +8,10 @@ Pipeline (Devernay & Faugeras 1995 §2 rely on it through their ref. [1],
 Deriche-Zhang-Luong-Faugeras 1994; Faugeras et al. 1995 §2.2-2.4.1, seed 000):
 
 1. `eight_point`: Hartley-normalized linear estimate, rank 2 forced by SVD.
-2. `robust_fundamental`: Monte-Carlo subsamples of 8 matches drawn from
-   different image buckets (seed 000 §2.4.1, "bucketing"), the number of
-   subsamples from seed 000 eq. 6, scored by least median of squares (eq. 5) or
-   by a RANSAC inlier count; outliers are then rejected.
+2. `robust_fundamental`: recon.robust's search over subsamples of 8 matches
+   drawn from different image buckets (seed 000 §2.4.1, "bucketing"), the number
+   of subsamples from seed 000 eq. 6, scored by least median of squares (eq. 5)
+   or by a RANSAC inlier count; outliers are then rejected.
 3. `refine_fundamental`: non-linear least squares on the inliers over a minimal
    rank-2 parameterization F = U diag(1, s, 0) V^T (U, V rotations updated by
    angle-axis increments: 3 + 3 + 1 = 7 parameters, no singularity), minimizing
@@ -24,7 +24,6 @@ Deriche-Zhang-Luong-Faugeras 1994; Faugeras et al. 1995 §2.2-2.4.1, seed 000):
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Callable, NamedTuple
 
@@ -35,15 +34,12 @@ from rigcal.calib import _validation as check
 from rigcal.calib.linear import normalizing_transform
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.errors import InputError
+from rigcal.recon import robust
 
 #: The linear estimate needs 8 matches (F has 8 homogeneous unknowns).
 MIN_MATCHES = 8
 #: 7 degrees of freedom of a rank-2 F up to scale.
 NUM_PARAMS = 7
-#: Rousseeuw's consistency factor: median |r| of N(0, 1) is 1/1.4826.
-_MAD_TO_SIGMA = 1.4826
-#: Inliers of LMedS: |r| < 2.5 robust sigmas (Rousseeuw & Leroy; Zhang 1998 §4).
-_LMEDS_INLIER_SIGMAS = 2.5
 
 
 class FundamentalEstimate(NamedTuple):
@@ -180,69 +176,21 @@ def eight_point(x0, x1) -> np.ndarray:
 
 # --------------------------------------------------------------- robust --
 
-@dataclasses.dataclass(frozen=True)
-class RobustMethod:
-    """How a robust estimator scores a hypothesis and then picks its inliers.
+class _FundamentalModel:
+    """F from 8 matches as a robust.Estimator: squared Sampson distances (px^2)."""
 
-    score(squared residuals (N,), threshold_px) -> float, lower is better
-    inliers(best squared residuals (N,), threshold_px, num_params) -> (N,) bool
-    """
+    sample_size = MIN_MATCHES
 
-    score: Callable[[np.ndarray, float], float]
-    inliers: Callable[[np.ndarray, float, int], np.ndarray]
+    def __init__(self, x0: np.ndarray, x1: np.ndarray):
+        self.x0, self.x1 = x0, x1
 
+    def fit(self, sample: np.ndarray) -> list[np.ndarray]:
+        if degeneracy(self.x0[sample], self.x1[sample]) is not None:
+            return []  # repeated or collinear points: no F (and no normalization)
+        return [_eight_point_unchecked(self.x0[sample], self.x1[sample])]
 
-def _lmeds_inliers(squared: np.ndarray, threshold_px: float, num_params: int) -> np.ndarray:
-    # Rousseeuw's robust standard deviation with its small-sample correction.
-    n = len(squared)
-    sigma = _MAD_TO_SIGMA * (1 + 5 / max(n - num_params, 1)) * math.sqrt(np.median(squared))
-    return squared <= (_LMEDS_INLIER_SIGMAS * max(sigma, 1e-12))**2
-
-
-def _ransac_score(squared: np.ndarray, threshold_px: float) -> float:
-    inside = squared < threshold_px**2
-    # Most inliers first; among ties, the smaller inlier residual (MSAC-like tie-break).
-    return -float(np.sum(inside)) + float(np.sum(squared[inside])) / (
-        threshold_px**2 * (len(squared) + 1))
-
-
-#: The robust estimators (seed 000 §2.4.1 for LMedS, eq. 5).
-ROBUST_METHODS: dict[str, RobustMethod] = {
-    "lmeds": RobustMethod(score=lambda squared, _: float(np.median(squared)),
-                          inliers=_lmeds_inliers),
-    "ransac": RobustMethod(score=_ransac_score,
-                           inliers=lambda squared, threshold, _: squared < threshold**2),
-}
-
-
-def subsample_count(*, sample_size: int, outlier_fraction: float, confidence: float) -> int:
-    """Seed 000 eq. 6 with N = 2 images: m such that P = 1 - (1 - (1-eps)^p)^m."""
-    good = (1.0 - outlier_fraction)**sample_size
-    if good >= 1.0:
-        return 1
-    return max(1, math.ceil(math.log(1.0 - confidence) / math.log(1.0 - good)))
-
-
-def bucket_indices(points: np.ndarray, *, buckets: int) -> list[np.ndarray]:
-    """Indices of points (N, 2) in each non-empty cell of a buckets x buckets grid
-    over their bounding box (seed 000 §2.4.1)."""
-    low, high = points.min(axis=0), points.max(axis=0)
-    cell = np.floor((points - low) / np.maximum(high - low, 1e-12) * buckets)
-    cell = np.clip(cell, 0, buckets - 1).astype(int)
-    keys = cell[:, 1] * buckets + cell[:, 0]
-    return [np.flatnonzero(keys == key) for key in np.unique(keys)]
-
-
-def draw_bucketed(groups: list[np.ndarray], sample_size: int,
-                  rng: np.random.Generator) -> np.ndarray:
-    """`sample_size` indices from as many different buckets, each bucket chosen with
-    probability proportional to its population (Zhang et al. 1995 §3.4); plain
-    uniform draws when there are too few non-empty buckets."""
-    if len(groups) < sample_size:
-        return rng.choice(np.concatenate(groups), sample_size, replace=False)
-    sizes = np.array([len(g) for g in groups], dtype=float)
-    chosen = rng.choice(len(groups), sample_size, replace=False, p=sizes / sizes.sum())
-    return np.array([rng.choice(groups[c]) for c in chosen])
+    def squared_errors(self, F: np.ndarray) -> np.ndarray:
+        return _sampson_squared(F, self.x0, self.x1)
 
 
 def robust_fundamental(x0, x1, *, method: str = "lmeds", threshold_px: float = 1.0,
@@ -263,8 +211,8 @@ def robust_fundamental(x0, x1, *, method: str = "lmeds", threshold_px: float = 1
     Returns FundamentalEstimate (method = `method`).
     """
     x0, x1 = _matches(x0, x1)
-    if method not in ROBUST_METHODS:
-        raise InputError(f"unknown method {method!r}; known: {', '.join(ROBUST_METHODS)}",
+    if method not in robust.METHODS:
+        raise InputError(f"unknown method {method!r}; known: {', '.join(robust.METHODS)}",
                          source="method")
     if not 0.0 <= outlier_fraction < 1.0:
         raise InputError(f"must be in [0, 1), got {outlier_fraction}", source="outlier_fraction")
@@ -272,26 +220,18 @@ def robust_fundamental(x0, x1, *, method: str = "lmeds", threshold_px: float = 1
         raise InputError(f"must be in (0, 1), got {confidence}", source="confidence")
     if not threshold_px > 0:
         raise InputError(f"must be positive, got {threshold_px}", source="threshold_px")
-    robust = ROBUST_METHODS[method]
-    rng = np.random.default_rng(seed)
-    groups = bucket_indices(x0, buckets=buckets)
-    count = min(max_subsamples, subsample_count(sample_size=MIN_MATCHES,
-                                                outlier_fraction=outlier_fraction,
-                                                confidence=confidence))
-    best_score, best_squared = math.inf, None
-    for _ in range(count):
-        sample = draw_bucketed(groups, MIN_MATCHES, rng)
-        if degeneracy(x0[sample], x1[sample]) is not None:
-            continue  # repeated or collinear points: no F (and no normalization)
-        F = _eight_point_unchecked(x0[sample], x1[sample])
-        squared = _sampson_squared(F, x0, x1)
-        score = robust.score(squared, threshold_px)
-        if score < best_score:
-            best_score, best_squared = score, squared
-    if best_squared is None:
+    method_of = robust.METHODS[method]
+    count = min(max_subsamples, robust.subsample_count(sample_size=MIN_MATCHES,
+                                                       outlier_fraction=outlier_fraction,
+                                                       confidence=confidence))
+    found = robust.search(_FundamentalModel(x0, x1), robust.bucket_indices(x0, buckets=buckets),
+                          draws=count, rng=np.random.default_rng(seed),
+                          score=lambda squared: method_of.score(squared, threshold_px))
+    if found.best is None:
         raise InputError(f"every one of {count} samples of {MIN_MATCHES} matches was "
                          "degenerate (repeated or collinear points)", source="x0")
-    inliers = robust.inliers(best_squared, threshold_px, NUM_PARAMS)
+    best_squared = found.best.squared
+    inliers = method_of.inliers(best_squared, threshold_px, NUM_PARAMS)
     if np.sum(inliers) < MIN_MATCHES:
         raise InputError(f"only {int(np.sum(inliers))} of {len(x0)} matches agree with any "
                          f"epipolar geometry (need {MIN_MATCHES}): too many outliers",
@@ -299,7 +239,7 @@ def robust_fundamental(x0, x1, *, method: str = "lmeds", threshold_px: float = 1
     F = _eight_point_unchecked(x0[inliers], x1[inliers])
     # One more pass: the refined F may admit inliers the sampled one missed.
     refined = refine_fundamental(F, x0[inliers], x1[inliers], distance=distance)
-    inliers = robust.inliers(_sampson_squared(refined.F, x0, x1), threshold_px, NUM_PARAMS)
+    inliers = method_of.inliers(_sampson_squared(refined.F, x0, x1), threshold_px, NUM_PARAMS)
     if np.sum(inliers) < MIN_MATCHES:
         inliers = best_squared <= np.sort(best_squared)[MIN_MATCHES - 1]
     refined = refine_fundamental(refined.F, x0[inliers], x1[inliers], distance=distance)
@@ -403,7 +343,7 @@ def refine_fundamental(F, x0, x1, *, distance: str = "sampson") -> FundamentalEs
 
 def estimate_fundamental(x0, x1, *, method: str = "lmeds", **options) -> FundamentalEstimate:
     """Weak calibration from matches: `method` "linear" (all matches trusted: 8-point +
-    refinement) or one of ROBUST_METHODS (options as robust_fundamental).
+    refinement) or one of robust.METHODS (options as robust_fundamental).
 
     x0, x1 (N, 2).  Returns FundamentalEstimate.
     """
@@ -509,10 +449,10 @@ def real_basis(F, x0, x1, *, tries: int = 300, seed: int = 0) -> ProjectiveBasis
     x0, x1 = _matches(x0, x1, min_rows=5)
     P0, P1 = canonical_cameras(F)
     rng = np.random.default_rng(seed)
-    groups = bucket_indices(x0, buckets=4)
+    groups = robust.bucket_indices(x0, buckets=4)
     best, best_condition = None, math.inf
     for _ in range(tries):
-        sample = draw_bucketed(groups, 5, rng)
+        sample = robust.draw_bucketed(groups, 5, rng)
         condition = _basis_condition(P0, P1, x0[sample], x1[sample])
         if condition < best_condition:
             best, best_condition = sample, condition
