@@ -56,7 +56,7 @@ from rigcal.fileio import atomic_write_json, atomic_write_text, read_json, read_
 from rigcal.app.distributed import Execution, run_tasks
 from rigcal.rig import sources
 from rigcal.rig.observations import RigObservations
-from rigcal.targets.spec import load_spec
+from rigcal.targets.specs.loader import load_spec
 
 SESSION_FORMAT, MANIFEST_FORMAT, VIEWS_FORMAT = "rigcal-session", "rigcal-stage", "rigcal-views"
 OBSERVATIONS_FORMAT = "rigcal-observations"
@@ -365,7 +365,7 @@ def init_session(folder: str | Path, *, images: str | Path, target: str,
     models  one model for every camera, or one per camera
     """
     from rigcal.calib.models import model_info
-    from rigcal.targets.spec import format_spec, resolve_spec
+    from rigcal.targets.specs.loader import format_spec, resolve_spec
     folder, images = Path(folder), Path(images)
     if not images.is_dir():
         raise InputError("is not a folder of camera folders", source=str(images))
@@ -681,7 +681,7 @@ def _detect_options(ctx: Context) -> dict:
 
 
 def _run_detect(ctx: Context) -> list[Path]:
-    from rigcal.targets.spec import load_spec
+    from rigcal.targets.specs.loader import load_spec
     spec = load_spec(ctx.config.target_file)
     images, missing_folders = _camera_images(ctx.config)
     outputs, unreadable, empty = [], [], []

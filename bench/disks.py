@@ -44,7 +44,7 @@ def _scenes(seed: int, tilts=TILTS_DEG):
     """[(tilt, image, truth ProjectedDisks, spec)] rendered with known geometry, for the
     tilts asked (each tilt's scenes are the same whichever others are asked)."""
     from rigcal.targets import disks, render
-    from rigcal.targets.spec import DiskGridSpec
+    from rigcal.targets.specs.disk_grids import DiskGridSpec
     spec = DiskGridSpec(cols=9, rows=7, spacing=0.04, radius=0.012, margin=0.03)
     project, unproject, rays = pinhole_camera(FOCAL_PX, SIZE)
     rng = np.random.default_rng(seed)

@@ -82,7 +82,7 @@ class MethodResult:
 
 def _scenes(seed: int, tilts=TILTS_DEG) -> list[Scene]:
     from rigcal.targets import render
-    from rigcal.targets.spec import AprilGridSpec
+    from rigcal.targets.specs.aprilgrid import AprilGridSpec
     project, unproject, rays = pinhole_camera(FOCAL_PX, SIZE)
     rng = np.random.default_rng(seed)
     scenes = []
@@ -359,7 +359,7 @@ def _real_methods() -> dict:
             return found.ids, found.corners
         return run
 
-    from rigcal.targets.spec import AprilGridSpec
+    from rigcal.targets.specs.aprilgrid import AprilGridSpec
 
     def from_scene(method):
         def run(image, tag_corners):
@@ -379,7 +379,7 @@ def bench_tags_real() -> str:
     frames = _euroc_frames()
     if not frames:
         return "### AprilGrid corners on real EuRoC frames\n\n(skipped: ../shared/data absent)\n"
-    from rigcal.targets.spec import AprilGridSpec
+    from rigcal.targets.specs.aprilgrid import AprilGridSpec
     tag_corners = AprilGridSpec().corner_positions().reshape(-1, 4, 3)
     methods = _real_methods()
     rows = ["| frame | method | tags found | homography residual (px) | rigcal on the same tags (px) |",

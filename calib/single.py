@@ -545,7 +545,7 @@ def _fixed_mask(model: str, options: SingleOptions) -> np.ndarray:
 def _disk_bias(model, params, R, t, circles, view, point) -> np.ndarray:
     """(K, 2) ellipse centre − image of the disk centre for every observation."""
     from rigcal.targets.disks import perspective_bias
-    from rigcal.targets.spec import Circles
+    from rigcal.targets.specs.base import Circles
     bias = np.zeros((len(view), 2))
     for v in np.unique(view):
         rows = np.flatnonzero(view == v)
@@ -562,7 +562,7 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
 
     points (P, 3) target frame, metres; pixels (V, P, 2) or (P, 2), NaN where unseen;
     model: a registered model; image_size (width, height);
-    circles: targets.spec.Circles of the P disks (needed for correspondence "ellipse").
+    circles: targets.specs.base.Circles of the P disks (needed for correspondence "ellipse").
     A 3-D target may be seen once; a planar one needs >= 2 views (3 with skew).
     options.estimate_target_shape: the target (planar) is X_i + B_i k with k its
     deflection (calib.bundle.target_warp_basis), estimated with the camera.

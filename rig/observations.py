@@ -16,7 +16,7 @@ import numpy as np
 from rigcal.calib.bundle import Observations
 from rigcal.calib.models import model_info
 from rigcal.errors import InputError
-from rigcal.targets.spec import Circles
+from rigcal.targets.specs.base import Circles
 
 # A view (camera c at position j) with fewer points than this is ignored: a
 # pose needs 3, and per-view calibration far more (see rig.calibrate).

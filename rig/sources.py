@@ -22,7 +22,7 @@ from rigcal.calib.models import model_info
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations
 from rigcal.targets.detections import Detections, read_detections
-from rigcal.targets.spec import resolve_spec
+from rigcal.targets.specs.loader import resolve_spec
 
 
 def camera_models(count: int, models: Sequence[str] | None, defaults: Sequence[str]) -> list[str]:

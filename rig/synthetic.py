@@ -29,7 +29,8 @@ import numpy as np
 from rigcal.calib import model_info, project
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.errors import InputError
-from rigcal.targets.spec import Circles, TargetSpec, resolve_spec, surfaces_of
+from rigcal.targets.specs.base import Circles, TargetSpec, surfaces_of
+from rigcal.targets.specs.loader import resolve_spec
 
 BOUNDARY_SAMPLES = 256
 

@@ -51,7 +51,7 @@ from scipy.spatial import cKDTree
 from rigcal.errors import InputError
 from rigcal.targets import edges as edge_lib
 from rigcal.targets import ellipse as ellipse_lib
-from rigcal.targets.spec import Circles, TargetSpec
+from rigcal.targets.specs.base import Circles, TargetSpec
 
 DETECTOR_VERSION = "2"     # 2: intensity-model fit by default
 ProjectFn = Callable[[np.ndarray], np.ndarray]
@@ -955,14 +955,14 @@ def perspective_bias(project: ProjectFn, R: np.ndarray, t: np.ndarray, circles: 
 
     project  points (..., 3) in the camera frame -> pixels (..., 2) (any lens model)
     R, t     cam_from_target (3, 3), (3,)
-    circles  the disks (targets.spec.Circles, target frame, metres)
+    circles  the disks (targets.specs.base.Circles, target frame, metres)
     samples  boundary points per disk (the fit is exact for a pinhole camera, where the
              imaged circle is an exact conic; with distortion it is the ellipse the
              detector's fit would find)
     """
     R, t = _check_pose(R, t)
     if not isinstance(circles, Circles):
-        raise TypeError(f"circles must be a targets.spec.Circles, got {type(circles).__name__}")
+        raise TypeError(f"circles must be a targets.specs.base.Circles, got {type(circles).__name__}")
     if not (isinstance(samples, int) and samples >= 16):
         raise InputError(f"must be an int >= 16, got {samples!r}", field="samples")
     centres_cam = circles.centres @ R.T + t

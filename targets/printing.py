@@ -15,7 +15,7 @@ import numpy as np
 
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
-from rigcal.targets.spec import Surface, TargetSpec, surfaces_of
+from rigcal.targets.specs.base import Surface, TargetSpec, surfaces_of
 
 MM_PER_M = 1000.0
 GAP_MM = 10.0          # between surfaces on one page

@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from rigcal.targets.spec import Surface, TargetSpec, surfaces_of
+from rigcal.targets.specs.base import Surface, TargetSpec, surfaces_of
 
 RayFn = Callable[[np.ndarray], np.ndarray]
 ProjectFn = Callable[[np.ndarray], np.ndarray]

@@ -17,7 +17,7 @@ from rigcal.app.cli import EXIT_BAD_INPUT, main
 from rigcal.errors import FileFormatError, InputError
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, TargetInfo,
                                        target_info, write_detections)
-from rigcal.targets.spec import resolve_spec
+from rigcal.targets.specs.loader import resolve_spec
 
 
 def run(capsys, *argv) -> str:

@@ -18,7 +18,7 @@ from rigcal.errors import FileFormatError, InputError
 from rigcal.targets import detections as det
 from rigcal.targets.camcal_pt import read_camcal_pt
 from rigcal.targets.images import read_image
-from rigcal.targets.spec import format_spec, load_spec, resolve_spec
+from rigcal.targets.specs.loader import format_spec, load_spec, resolve_spec
 
 
 def run(argv, capsys) -> tuple[int, str]:

@@ -22,7 +22,8 @@ from rigcal.targets import render
 from rigcal.targets.camcal_pt import write_camcal_pt
 from rigcal.targets.detections import (DetectorInfo, Detections, PointSet, target_info,
                                        write_detections)
-from rigcal.targets.spec import format_camcal_setup, resolve_spec
+from rigcal.targets.specs.camcal_setup import format_camcal_setup
+from rigcal.targets.specs.loader import resolve_spec
 
 SIZE = (640, 512)  # CamCal's default -x -y
 MODEL, TRUTH = "camcal7", np.array([700.0, 705.0, 322.0, 251.0, -0.15])

@@ -11,7 +11,7 @@ from rigcal import calib
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.targets import chessboard, render
 from rigcal.targets.chessboard import detect_chessboard
-from rigcal.targets.spec import resolve_spec
+from rigcal.targets.specs.loader import resolve_spec
 
 SQUARE_PX = 40
 # SB's accuracy mode on a sharp render with exact corners at pixel boundaries: ~0.05 px.

@@ -10,7 +10,7 @@ import pytest
 from rigcal.app.cli import main
 from rigcal.errors import FileFormatError, InputError
 from rigcal.targets import detections as det
-from rigcal.targets.spec import resolve_spec
+from rigcal.targets.specs.loader import resolve_spec
 
 
 def sample(points=None) -> det.Detections:

@@ -13,7 +13,8 @@ from rigcal import calib
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.errors import InputError
 from rigcal.targets import disks, edges, ellipse, render
-from rigcal.targets.spec import DiskGridSpec, resolve_spec
+from rigcal.targets.specs.disk_grids import DiskGridSpec
+from rigcal.targets.specs.loader import resolve_spec
 from rig.synthetic import canonical_rotation, conic_centre, disk_image_conic
 
 # Detected centres (bias removed) vs the true images of the disk centres, on 640x480

@@ -18,7 +18,7 @@ from rigcal.errors import InputError
 from rigcal.app import distributed, session
 from rigcal.app.distributed import Execution, run_tasks
 from rigcal.app.session import from_session
-from rigcal.targets.spec import load_spec
+from rigcal.targets.specs.loader import load_spec
 
 RIGCAL = Path(sys.executable).with_name("rigcal")
 

@@ -18,7 +18,7 @@ from rigcal.rig.evaluate import (EVALUATION_FORMAT, EvaluationOptions, delta_sig
                                  evaluation_document, held_out_accuracy, markdown_tables,
                                  split_positions, triangulate_in_rig)
 from rigcal.rig.observations import from_arrays
-from rigcal.targets.spec import resolve_spec
+from rigcal.targets.specs.loader import resolve_spec
 
 SIGMA_PX = 0.25          # per coordinate; SLM then reprojects to ~0.3 px like the paper's
 NOISE_SEED = 11

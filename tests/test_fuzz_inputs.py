@@ -82,7 +82,7 @@ def _write_detections(session: Path, out: Path) -> None:
     import json
 
     from rigcal.targets import detections as det
-    from rigcal.targets.spec import load_spec
+    from rigcal.targets.specs.loader import load_spec
     spec = load_spec(session / "target.yaml")
     document = json.loads((session / "observations.json").read_text())
     for view in document["views"]:
@@ -211,7 +211,7 @@ def _reader_session(path, corpus):
 
 
 def _reader_spec(path, corpus):
-    from rigcal.targets.spec import load_spec
+    from rigcal.targets.specs.loader import load_spec
     return load_spec(path)
 
 

@@ -9,7 +9,7 @@ import pytest
 from rigcal.app.cli import main
 from rigcal.errors import InputError
 from rigcal.targets import printing
-from rigcal.targets.spec import resolve_spec
+from rigcal.targets.specs.loader import resolve_spec
 
 PRINT_TOL_MM = 1e-3    # SVG numbers are written with 4 decimals (0.1 um)
 NS = "{http://www.w3.org/2000/svg}"

@@ -8,7 +8,9 @@ from rigcal.calib import project, unproject
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.rig.synthetic import CameraTruth, disk_image_centres, homography_matrix
 from rigcal.targets import render as R
-from rigcal.targets.spec import Circles, DiskGridSpec, Surface, _disk_albedo, resolve_spec
+from rigcal.targets.specs.base import Circles, Surface, disk_albedo
+from rigcal.targets.specs.disk_grids import DiskGridSpec
+from rigcal.targets.specs.loader import resolve_spec
 
 CENTROID_TOL_PX = 0.005     # the issue's bound for an independent intensity centroid
 PINHOLE = [2000.0, 2000.0, 159.3, 161.7]     # fx fy cx cy: centre off the pixel grid
@@ -19,7 +21,7 @@ def _one_disk(radius: float) -> tuple[Surface, Circles]:
     """A white 1 m board with one black disk at its middle (target frame: z = 0 plane)."""
     surface = Surface(np.array([-0.5, -0.5, 0.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]),
                       (1.0, 1.0), np.array([0, 0, -1.0]),
-                      _disk_albedo(np.array([[0.5, 0.5]]), np.array([radius])),
+                      disk_albedo(np.array([[0.5, 0.5]]), np.array([radius])),
                       np.array([[0.5, 0.5, radius]]), np.zeros((0, 4)))
     circle = Circles(np.zeros((1, 3)), np.array([[radius, 0, 0]]), np.array([[0, radius, 0]]))
     return surface, circle

@@ -15,7 +15,7 @@ from rigcal.rig import sources
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, target_info,
                                        write_detections)
-from rigcal.targets.spec import resolve_spec
+from rigcal.targets.specs.loader import resolve_spec
 
 WIDTH_N, HEIGHT_N, SPACING = 10, 7, 0.03
 SIZE = (1280, 1024)

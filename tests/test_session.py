@@ -252,7 +252,7 @@ def test_a_missing_camera_folder_names_it_and_keeps_the_other_detections(image_s
 
 def test_a_wrong_target_spec_is_a_clear_error(image_session, tmp_path):
     folder = _copy(image_session, tmp_path)
-    from rigcal.targets.spec import format_spec, resolve_spec
+    from rigcal.targets.specs.loader import format_spec, resolve_spec
     # An AprilGrid spec for images of disks: nothing decodes.
     (folder / "target.yaml").write_text(format_spec(resolve_spec("aprilgrid_6x6")))
     with pytest.raises(InputError, match="wrong target spec"):

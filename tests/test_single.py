@@ -11,7 +11,7 @@ from rigcal.calib.single import (CAMCAL_MODES, SingleOptions, calibrate_single,
                                  calibrate_view_planar, image_centre)
 from rigcal.errors import InputError
 from rigcal.targets.disks import perspective_bias
-from rigcal.targets.spec import Circles
+from rigcal.targets.specs.base import Circles
 
 IMAGE_SIZE = (640, 512)
 TRUTH = {"pinhole": np.array([800.0, 810.0, 320.0, 250.0]),

@@ -118,7 +118,7 @@ def test_render_command_writes_a_session(tmp_path):
     import cv2
     image = cv2.imread(str(folder / "images/cam1/pos001.png"), cv2.IMREAD_UNCHANGED)
     assert image.shape == (576, 768) and image.dtype == np.uint8
-    from rigcal.targets.spec import load_spec
+    from rigcal.targets.specs.loader import load_spec
     assert load_spec(folder / "target.yaml").kind == "camcal_planes"
     first = (folder / "images/cam0/pos000.png").read_bytes()
     assert main(["render", "--preset", "personnaz", "-o", str(tmp_path / "t"), "--positions",

@@ -12,7 +12,7 @@ import pytest
 from rigcal.targets.aprilgrid_layout import aprilgrid_layout
 from rigcal.targets.apriltag_refine import (_UNIT_SQUARE_CORNERS, UNCHECKED_STEP_PX,
                                             plain_tag_layout, refine_tags_by_template)
-from rigcal.targets.spec import AprilGridSpec
+from rigcal.targets.specs.aprilgrid import AprilGridSpec
 
 SUPERSAMPLE = 12   # samples per pixel side; blur applied at that resolution (optics first)
 BLACK, WHITE = 35.0, 215.0

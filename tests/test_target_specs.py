@@ -5,25 +5,27 @@ import numpy as np
 import pytest
 
 from rigcal.errors import FileFormatError, InputError
-from rigcal.targets import spec as S
 from rigcal.targets import tag36h11
+from rigcal.targets.specs.camcal_setup import (format_camcal_setup, parse_camcal_setup,
+                                               read_camcal_setup)
+from rigcal.targets.specs.loader import builtin_specs, format_spec, load_spec, resolve_spec
 
 GEOMETRY_TOL_M = 1e-12   # spec positions are exact sums of a few doubles
 
 
 def test_every_builtin_spec_loads_and_round_trips(tmp_path):
-    assert set(S.builtin_specs()) >= {"aprilgrid_6x6", "camcal_planes_7x6", "diskgrid_7x6",
+    assert set(builtin_specs()) >= {"aprilgrid_6x6", "camcal_planes_7x6", "diskgrid_7x6",
                                       "chessboard_9x6"}
-    for name, path in S.builtin_specs().items():
-        spec = S.load_spec(path)
+    for name, path in builtin_specs().items():
+        spec = load_spec(path)
         again = tmp_path / f"{name}.yaml"
-        again.write_text(S.format_spec(spec))
-        assert S.load_spec(again) == spec
+        again.write_text(format_spec(spec))
+        assert load_spec(again) == spec
         assert spec.points().shape == (len(spec.point_ids()), 3)
 
 
 def test_aprilgrid_follows_kalibr():
-    grid = S.resolve_spec("aprilgrid_6x6")
+    grid = resolve_spec("aprilgrid_6x6")
     corners = grid.corner_positions()
     assert corners.shape == (144, 3)
     pitch = 0.088 * 1.3
@@ -45,11 +47,11 @@ def test_kalibr_yaml_loads_unchanged(tmp_path):
     path = tmp_path / "aprilgrid.yaml"
     path.write_text("target_type: 'aprilgrid'\ntagCols: 6\ntagRows: 6\ntagSize: 0.088\n"
                     "tagSpacing: 0.3\n")
-    assert S.load_spec(path) == S.resolve_spec("aprilgrid_6x6").__class__(name="aprilgrid")
+    assert load_spec(path) == resolve_spec("aprilgrid_6x6").__class__(name="aprilgrid")
     chess = tmp_path / "checkerboard.yaml"
     chess.write_text("target_type: 'checkerboard'\ntargetCols: 6\ntargetRows: 7\n"
                      "rowSpacingMeters: 0.06\ncolSpacingMeters: 0.06\n")
-    board = S.load_spec(chess)
+    board = load_spec(chess)
     assert (board.cols, board.rows, board.squareSize) == (6, 7, 0.06)
 
 
@@ -73,8 +75,8 @@ def test_tag36h11_codebook_is_distinct():
 
 def test_albedo_agrees_with_printed_shapes(rng):
     """The renderer's albedo and the printer's vector shapes describe the same marks."""
-    for name in S.builtin_specs():
-        for surface in S.resolve_spec(name).surfaces():
+    for name in builtin_specs():
+        for surface in resolve_spec(name).surfaces():
             uv = rng.uniform([0, 0], surface.size, size=(20000, 2))
             black = np.zeros(len(uv), bool)
             for u, v, r in surface.circles:
@@ -87,7 +89,7 @@ def test_albedo_agrees_with_printed_shapes(rng):
 
 
 def test_chessboard_corners_sit_where_four_squares_meet():
-    board = S.resolve_spec("chessboard_9x6")
+    board = resolve_spec("chessboard_9x6")
     surface = board.surfaces()[0]
     low = surface.origin[:2]
     eps = 1e-4
@@ -99,7 +101,7 @@ def test_chessboard_corners_sit_where_four_squares_meet():
 
 
 def test_camcal_planes_geometry():
-    target = S.resolve_spec("camcal_planes_7x6")
+    target = resolve_spec("camcal_planes_7x6")
     points = target.points()
     assert points.shape == (84, 3)
     np.testing.assert_allclose(points[0], [0.04, 0.04, 0.0], atol=GEOMETRY_TOL_M)  # mm -> m
@@ -112,15 +114,15 @@ def test_camcal_planes_geometry():
 
 
 def test_camcal_setup_file_round_trip(tmp_path):
-    target = S.resolve_spec("camcal_planes_7x6")
+    target = resolve_spec("camcal_planes_7x6")
     setup = tmp_path / "setup.ex"
-    setup.write_text(S.format_camcal_setup(target))
-    parsed = S.read_camcal_setup(setup)
+    setup.write_text(format_camcal_setup(target))
+    parsed = read_camcal_setup(setup)
     assert (parsed.setup_type, parsed.grid_cols, parsed.grid_rows, parsed.num_grids) == (1, 7, 6, 2)
     np.testing.assert_allclose(parsed.points, target.points(), atol=1e-9)   # 1e-6 mm printed
     yaml_path = tmp_path / "target.yaml"
     yaml_path.write_text("kind: camcal_setup\nfile: setup.ex\n")
-    from_file = S.load_spec(yaml_path)
+    from_file = load_spec(yaml_path)
     np.testing.assert_allclose(from_file.points(), target.points(), atol=1e-9)
     assert len(from_file.surfaces()) == 2
 
@@ -128,7 +130,7 @@ def test_camcal_setup_file_round_trip(tmp_path):
 def test_camcal_type0_points(tmp_path):
     setup = tmp_path / "points.ex"
     setup.write_text("0 2 1 1\n1\n0 0 0\n2\n10 0 0\n")
-    parsed = S.read_camcal_setup(setup)
+    parsed = read_camcal_setup(setup)
     np.testing.assert_allclose(parsed.points, [[0, 0, 0], [0.01, 0, 0]])
     assert parsed.axis_u is None
 
@@ -160,7 +162,7 @@ def test_bad_specs_are_rejected_naming_the_field(tmp_path, text, error, field, l
     path = tmp_path / "bad.yaml"
     path.write_text(text)
     with pytest.raises(error) as info:
-        S.load_spec(path)
+        load_spec(path)
     assert info.value.field == field
     assert info.value.line == line
     assert str(path) in str(info.value)
@@ -176,16 +178,16 @@ BAD_SETUPS = [
 @pytest.mark.parametrize("text, message", BAD_SETUPS)
 def test_bad_camcal_setup_files(text, message):
     with pytest.raises(FileFormatError, match=message) as info:
-        S.parse_camcal_setup(text, source="setup.ex")
+        parse_camcal_setup(text, source="setup.ex")
     assert "setup.ex" in str(info.value)
 
 
 def test_unreadable_and_unknown_spec(tmp_path):
     with pytest.raises(InputError, match="cannot read"):
-        S.load_spec(tmp_path / "nothing.yaml")
+        load_spec(tmp_path / "nothing.yaml")
     (tmp_path / "broken.yaml").write_text("kind: [unclosed\n")
     with pytest.raises(FileFormatError) as info:
-        S.load_spec(tmp_path / "broken.yaml")
+        load_spec(tmp_path / "broken.yaml")
     assert info.value.line is not None
     with pytest.raises(InputError, match="built-in"):
-        S.resolve_spec("no_such_target")
+        resolve_spec("no_such_target")

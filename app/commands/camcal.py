@@ -73,14 +73,15 @@ def _setup_target(path: str):
     """(points (P, 3), circles or None, spec for detection or None) from a CamCal set-up file
     or a rigcal target spec (YAML or built-in name).  A set-up file whose points are those of
     a built-in disk target is detected with that spec."""
-    from rigcal.targets.spec import builtin_specs, read_camcal_setup, resolve_spec
+    from rigcal.targets.specs.camcal_setup import read_camcal_setup
+    from rigcal.targets.specs.loader import builtin_specs, resolve_spec
     if path in builtin_specs() or Path(path).suffix.lower() in (".yaml", ".yml"):
         spec = resolve_spec(path)
         return spec.points(), spec.circles(), spec
     if not Path(path).is_file():
         raise InputError("no such CamCal set-up file", source=path)
     setup = read_camcal_setup(path)
-    from rigcal.targets.spec import Circles
+    from rigcal.targets.specs.base import Circles
     circles = (None if setup.setup_type == 0 else
                Circles(setup.points, setup.axis_u, setup.axis_v))
     for name in builtin_specs():
@@ -270,7 +271,7 @@ def _views_from_detections(folder: Path, target: str):
     detection files, each detected with `target` (calib.detection_views)."""
     from rigcal.calib.detection_views import common_image_size, detection_pixels
     from rigcal.targets.detections import read_detections
-    from rigcal.targets.spec import resolve_spec
+    from rigcal.targets.specs.loader import resolve_spec
     spec = resolve_spec(target)
     files = sorted(folder.glob("*.json"))
     if not files:

@@ -139,7 +139,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rigcal.targets.spec import resolve_spec
+    from rigcal.targets.specs.loader import resolve_spec
     if args.jobs < 1:
         raise InputError("must be >= 1", source="--jobs")
     spec = resolve_spec(args.target)

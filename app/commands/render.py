@@ -33,7 +33,8 @@ from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_te
 from rigcal.app.session import (FORMAT_VERSION, MAX_POSITIONS, OBSERVATIONS_FORMAT,
                                SESSION_FORMAT)
 from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
-from rigcal.targets.spec import CamcalSetupSpec, format_camcal_setup, format_spec
+from rigcal.targets.specs.camcal_setup import CamcalSetupSpec, format_camcal_setup
+from rigcal.targets.specs.loader import format_spec
 
 TRUTH_FORMAT = "rigcal-truth"
 IMAGE_PATTERN = "images/cam{camera}/pos{position:03d}.png"

@@ -6,7 +6,7 @@ import argparse
 import numpy as np
 
 from rigcal.app.cli import Command, Output
-from rigcal.targets.spec import builtin_specs, resolve_spec, spec_source
+from rigcal.targets.specs.loader import builtin_specs, resolve_spec, spec_source
 
 
 def _add_target_arguments(parser: argparse.ArgumentParser) -> None:
