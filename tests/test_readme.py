@@ -1,33 +1,29 @@
-"""The README stays true to the code: every registered model and subcommand is documented."""
+"""The README is the short front door: set-up, a quick start per job, exit codes and a link
+to every docs page. The reference lives in docs/ (tests/test_docs.py checks the pages and
+runs the README's commands)."""
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
-from rigcal import calib
-from rigcal.app import cli
-
-REPO_README = Path(__file__).resolve().parents[1] / "README.md"
-
-
-def model_table_rows() -> dict[str, str]:
-    rows = {}
-    for line in REPO_README.read_text().splitlines():
-        match = re.match(r"\| `([a-z0-9_]+)` \| (.*)", line)
-        if match:
-            rows[match.group(1)] = match.group(2)
-    return rows
+REPO = Path(__file__).resolve().parents[1]
+README = REPO / "README.md"
+#: The front door stays short: the reference belongs in docs/.
+MAX_LINES = 300
 
 
-def test_every_model_has_a_row_with_its_parameters():
-    rows = model_table_rows()
-    for info in calib.models():
-        assert info.name in rows, f"README model table lacks {info.name}"
-        for name in info.param_names[4:]:
-            assert name in rows[info.name], f"README row of {info.name} lacks {name}"
+def test_readme_is_short():
+    lines = README.read_text().splitlines()
+    assert len(lines) <= MAX_LINES, f"README.md has {len(lines)} lines; move reference to docs/"
 
 
-def test_every_subcommand_is_in_the_readme():
-    text = REPO_README.read_text()
-    for command in cli.registered_commands():
-        assert f"  {command.name} " in text or f"rigcal {command.name}" in text, command.name
+def test_readme_links_every_docs_page():
+    text = README.read_text()
+    for page in sorted((REPO / "docs").glob("*.md")):
+        assert f"(docs/{page.name})" in text, f"README.md does not link docs/{page.name}"
+
+
+def test_readme_has_the_set_up_commands():
+    text = README.read_text()
+    for needed in ("make demo", "make test", "make bench", "RIGCAL_NATIVE_ARCH=ON make setup",
+                   "## Exit codes"):
+        assert needed in text, f"README.md lacks {needed!r}"
