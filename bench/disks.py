@@ -6,7 +6,7 @@ Renders (targets.render) a 9x7 disk grid (40 mm pitch, 12 mm radius, orientation
 through a 1280x1024 pinhole camera (f = 1400 px) at tilts 0..60 degrees, blur sigma
 0.5/1.0/1.5 px and noise 1/2/3 % of full scale; ground truth = the exact images of the
 disk centres. Rows per tilt: rigcal's default fit (intensity), its dual-conic and
-edge-point fits, each with the perspective bias removed (targets.disks.perspective_bias
+edge-point fits, each with the perspective bias removed (targets.disk_bias.perspective_bias
 at the true camera and pose, as a converged calibration would) and the default also
 without it; cv2.findCirclesGrid (symmetric grid, SimpleBlobDetector with its area window
 opened to the disks and closed to the dot; its points matched to the nearest true
@@ -43,7 +43,7 @@ NOISES = (0.01, 0.02, 0.03)
 def _scenes(seed: int, tilts=TILTS_DEG):
     """[(tilt, image, truth ProjectedDisks, spec)] rendered with known geometry, for the
     tilts asked (each tilt's scenes are the same whichever others are asked)."""
-    from rigcal.targets import disks, render
+    from rigcal.targets import disk_bias, render
     from rigcal.targets.specs.disk_grids import DiskGridSpec
     spec = DiskGridSpec(cols=9, rows=7, spacing=0.04, radius=0.012, margin=0.03)
     project, unproject, rays = pinhole_camera(FOCAL_PX, SIZE)
@@ -60,7 +60,7 @@ def _scenes(seed: int, tilts=TILTS_DEG):
             image = render.render(spec, (R, t), unproject=unproject, image_size=SIZE,
                                   project=project, rays=rays, options=options,
                                   noise_rng=np.random.default_rng([seed, tilt, int(blur * 10)])).image
-            scenes.append((tilt, image, disks.perspective_bias(project, R, t, spec.circles()),
+            scenes.append((tilt, image, disk_bias.perspective_bias(project, R, t, spec.circles()),
                            spec))
     return scenes
 
@@ -120,7 +120,7 @@ def _row(tilt, name, st: Stats, timing: Seconds | None) -> str:
 
 def _measure_tilt(group, repeats: int):
     """{row name: (errors (E, 2), Seconds or None)} for the scenes of one tilt."""
-    from rigcal.targets import disks
+    from rigcal.targets import disk_ellipses, disks
     errors: dict[str, list] = {}
     times: dict[str, list] = {DEFAULT: [], PEER: []}
     for _, image, truth, spec in group:
@@ -134,16 +134,17 @@ def _measure_tilt(group, repeats: int):
         times[DEFAULT].append(t_ours)
         times[PEER].append(t_peer)
         for variant, e in _rigcal_errors(found, truth).items():
-            errors.setdefault(f"{DEFAULT} ({disks.DiskOptions().fit}), {variant}", []).append(e)
+            errors.setdefault(f"{DEFAULT} ({disk_ellipses.DiskOptions().fit}), {variant}",
+                              []).append(e)
         for fit in OTHER_FITS:
             other, t = best_of(lambda: disks.detect_disks(
-                image, spec, options=disks.DiskOptions(fit=fit)), repeats=1)
+                image, spec, options=disk_ellipses.DiskOptions(fit=fit)), repeats=1)
             name = f"{DEFAULT} ({fit}), bias removed"
             errors.setdefault(name, []).append(_rigcal_errors(other, truth)["bias removed"])
             times.setdefault(name, []).append(t)
         for variant, e in _opencv_errors(points, truth).items():
             errors.setdefault(f"{PEER}, {variant}" if variant else PEER, []).append(e)
-    timing_of = {f"{DEFAULT} ({disks.DiskOptions().fit}), bias removed": times[DEFAULT],
+    timing_of = {f"{DEFAULT} ({disk_ellipses.DiskOptions().fit}), bias removed": times[DEFAULT],
                  PEER: times[PEER]}
     timing_of.update({k: v for k, v in times.items() if k not in (DEFAULT, PEER)})
     return {name: (np.concatenate(e), Seconds(*np.mean(timing_of[name], axis=0))

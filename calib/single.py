@@ -14,7 +14,7 @@ Choices, which together cover CamCal's `-m 0…16` (manual §4.5; the table CAMC
 - correspondence "point": the observation is the image of the point;
                 "ellipse": the observation is the centre of the ellipse fitted to an imaged
                 disk, which is *not* the image of the disk's centre under perspective and
-                distortion.  The exact conic of every projected circle (targets.disks.
+                distortion.  The exact conic of every projected circle (targets.disk_bias.
                 perspective_bias) predicts that bias with the current camera and pose; it is
                 subtracted from the measurements and the problem re-solved, a few rounds
                 (the bias varies slowly with the parameters, so this converges in 2–3).
@@ -544,7 +544,7 @@ def _fixed_mask(model: str, options: SingleOptions) -> np.ndarray:
 
 def _disk_bias(model, params, R, t, circles, view, point) -> np.ndarray:
     """(K, 2) ellipse centre − image of the disk centre for every observation."""
-    from rigcal.targets.disks import perspective_bias
+    from rigcal.targets.disk_bias import perspective_bias
     from rigcal.targets.specs.base import Circles
     bias = np.zeros((len(view), 2))
     for v in np.unique(view):

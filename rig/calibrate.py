@@ -435,7 +435,7 @@ def disk_bias(data: RigObservations, rig: CameraRig, rig_from_target: poses.Pose
     motion for every seen disk (exact projected-circle conic for undistorted models, the
     ellipse fitted to the projected boundary otherwise; targets.disks.perspective_bias);
     NaN where unseen."""
-    from rigcal.targets.disks import perspective_bias  # disks only
+    from rigcal.targets.disk_bias import perspective_bias  # disks only
 
     bias = np.full(data.pixels.shape, np.nan)
     for c, j in zip(*np.nonzero(data.seen.any(axis=2))):

@@ -250,7 +250,7 @@ def test_real_figueroa_corners_against_mrcal_solution(figueroa, tmp_path):
 def test_calibrate_disk_detections_with_ellipse_correspondences(tmp_path):
     """Disk-grid detections are ellipse centres: --correspondence ellipse removes their
     perspective bias (exact conics of a pinhole camera), point leaves it in K."""
-    from rigcal.targets.disks import perspective_bias
+    from rigcal.targets.disk_bias import perspective_bias
     spec = resolve_spec("diskgrid_7x6")
     truth = np.array([600.0, 600.0, 319.5, 239.5])
     for k in range(5):

@@ -12,7 +12,7 @@ import pytest
 from rigcal import calib
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.errors import InputError
-from rigcal.targets import disks, edges, ellipse, render
+from rigcal.targets import disk_bias, disk_ellipses, disks, edges, ellipse, render
 from rigcal.targets.specs.disk_grids import DiskGridSpec
 from rigcal.targets.specs.loader import resolve_spec
 from rig.synthetic import canonical_rotation, conic_centre, disk_image_conic
@@ -50,11 +50,11 @@ def rendered(spec, rotvec, distance, shift=(0.0, 0.0), blur=1.0, noise=0.01, see
     options = render.RenderOptions(blur_sigma_px=blur, read_noise=noise)
     image = render.render(spec, (R, t), unproject=unproject, image_size=SIZE, project=project,
                           options=options, noise_rng=np.random.default_rng(seed)).image
-    return image, disks.perspective_bias(project, R, t, spec.circles())
+    return image, disk_bias.perspective_bias(project, R, t, spec.circles())
 
 
 def centre_errors(found, truth):
-    corrected = disks.corrected_centres(found.centres, truth.bias[found.ids])
+    corrected = disk_bias.corrected_centres(found.centres, truth.bias[found.ids])
     return np.linalg.norm(corrected - truth.centres[found.ids], axis=1)
 
 
@@ -82,7 +82,7 @@ def test_conic_round_trip_and_direct_fit_exact(rng):
 def test_sampson_jacobian_matches_central_differences(rng):
     params = np.array([10.0, 20.0, 15.0, 7.0, 0.7])
     points = rng.uniform(-5, 35, (50, 2))
-    _, J = ellipse._sampson(points, params, jacobian=True)
+    _, J = ellipse.sampson_residuals(points, params, jacobian=True)
     h = 1e-6
     numeric = np.column_stack([(ellipse.sampson_distances(points, params + h * e)
                                 - ellipse.sampson_distances(points, params - h * e)) / (2 * h)
@@ -119,7 +119,7 @@ def test_bias_removal_matters_when_tilted():
 @pytest.mark.parametrize("fit", ["edges", "dual", "intensity"])
 def test_both_fitters_are_accurate(fit):
     image, truth = rendered(GRID, (0.8, 0.0, 0.3), 0.5)
-    found = disks.detect_disks(image, GRID, options=disks.DiskOptions(fit=fit))
+    found = disks.detect_disks(image, GRID, options=disk_ellipses.DiskOptions(fit=fit))
     assert len(found.ids) == 42
     assert np.sqrt(np.mean(centre_errors(found, truth) ** 2)) < CENTRE_RMS_TOL_PX
 
@@ -214,7 +214,7 @@ def test_bias_matches_exact_conic_centre():
     K = np.array([[params[0], 0, params[2]], [0, params[1], params[3]], [0, 0, 1]])
     R, t = pose(GRID, (0.9, 0.3, 0.2), 0.4)
     circles = GRID.circles()
-    result = disks.perspective_bias(project, R, t, circles)
+    result = disk_bias.perspective_bias(project, R, t, circles)
     exact = conic_centre(disk_image_conic(K, circles.centres @ R.T + t, circles.axis_u @ R.T,
                                           circles.axis_v @ R.T))
     assert np.abs(result.ellipse_centres - exact).max() < EXACT_BIAS_TOL_PX
@@ -224,7 +224,7 @@ def _bias_of(radius, tilt_deg):
     spec = DiskGridSpec(radius=radius)
     _, project, _ = pinhole()
     R, t = pose(spec, (math.radians(tilt_deg), 0.0, 0.0), 0.5)
-    return np.linalg.norm(disks.perspective_bias(project, R, t, spec.circles()).bias, axis=1)
+    return np.linalg.norm(disk_bias.perspective_bias(project, R, t, spec.circles()).bias, axis=1)
 
 
 def test_bias_grows_with_tilt_and_with_disk_size_as_theory_says():
@@ -248,7 +248,7 @@ def test_distortion_is_handled_through_the_project_callable():
     params = np.array([700.0, 700.0, 319.5, 239.5, -0.3, 0.1, 0.0, 0.0, 0.0])
     project = functools.partial(calib.project, model="opencv5", params=params)
     R, t = pose(GRID, (0.6, 0.0, 0.0), 0.5, shift=(0.1, 0.05))
-    result = disks.perspective_bias(project, R, t, GRID.circles())
+    result = disk_bias.perspective_bias(project, R, t, GRID.circles())
     assert np.all(np.isfinite(result.bias)) and np.abs(result.bias).max() > 0.01
 
 
@@ -276,22 +276,22 @@ BAD_INPUTS = [
                                                  resolve_spec("chessboard_9x6")),
      InputError, "chessboard"),
     ("1-D image", lambda: disks.detect_disks(np.zeros(50, np.uint8), GRID), InputError, "image"),
-    ("NaN image", lambda: disks.find_ellipses(np.full((50, 50), np.nan)), InputError, "NaN"),
-    ("unknown fit", lambda: disks.DiskOptions(fit="moments"), InputError, "fit"),
+    ("NaN image", lambda: disk_ellipses.find_ellipses(np.full((50, 50), np.nan)), InputError, "NaN"),
+    ("unknown fit", lambda: disk_ellipses.DiskOptions(fit="moments"), InputError, "fit"),
     ("low > high", lambda: edges.EdgeOptions(low_threshold=50, high_threshold=40),
      InputError, "low"),
     ("negative blur", lambda: edges.EdgeOptions(blur_size=-1), InputError, "blur_size"),
-    ("R not a rotation", lambda: disks.perspective_bias(PROJECT, 2 * R_OK, T_OK, GRID.circles()),
+    ("R not a rotation", lambda: disk_bias.perspective_bias(PROJECT, 2 * R_OK, T_OK, GRID.circles()),
      InputError, "R"),
-    ("t wrong shape", lambda: disks.perspective_bias(PROJECT, R_OK, T_OK[:2], GRID.circles()),
+    ("t wrong shape", lambda: disk_bias.perspective_bias(PROJECT, R_OK, T_OK[:2], GRID.circles()),
      InputError, "t"),
-    ("disks behind", lambda: disks.perspective_bias(PROJECT, R_OK, -T_OK, GRID.circles()),
+    ("disks behind", lambda: disk_bias.perspective_bias(PROJECT, R_OK, -T_OK, GRID.circles()),
      InputError, "front"),
-    ("circles not Circles", lambda: disks.perspective_bias(PROJECT, R_OK, T_OK, np.zeros((3, 3))),
+    ("circles not Circles", lambda: disk_bias.perspective_bias(PROJECT, R_OK, T_OK, np.zeros((3, 3))),
      TypeError, "Circles"),
-    ("few samples", lambda: disks.perspective_bias(PROJECT, R_OK, T_OK, GRID.circles(),
+    ("few samples", lambda: disk_bias.perspective_bias(PROJECT, R_OK, T_OK, GRID.circles(),
                                                    samples=4), InputError, "samples"),
-    ("shape mismatch", lambda: disks.corrected_centres(np.zeros((3, 2)), np.zeros((2, 2))),
+    ("shape mismatch", lambda: disk_bias.corrected_centres(np.zeros((3, 2)), np.zeros((2, 2))),
      InputError, "measured"),
     ("too few points", lambda: ellipse.fit_direct(np.zeros((3, 2))), InputError, "points"),
     ("gradients shape", lambda: ellipse.fit_dual(np.zeros((8, 2)), np.zeros((7, 2)),

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rigcal.errors import InputError
-from rigcal.targets import disks, edges, ellipse
+from rigcal.targets import disk_ellipses, edges, ellipse, ellipse_batch, ellipse_intensity
 
 # Batched vs one-set fits: the same arithmetic in another order (sums, LAPACK batch):
 # round-off of doubles on ~100 px coordinates.
@@ -53,8 +53,8 @@ def point_sets(rng):
 
 def test_batched_direct_and_geometric_fits_equal_the_one_set_fits(point_sets):
     sets, points, starts = point_sets
-    direct = ellipse.fit_direct_batch(points, starts)
-    refined = ellipse.refine_geometric_batch(points, starts, direct, iterations=4)
+    direct = ellipse_batch.fit_direct_batch(points, starts)
+    refined = ellipse_batch.refine_geometric_batch(points, starts, direct, iterations=4)
     for k, one in enumerate(sets):
         assert np.allclose(direct[k], ellipse.fit_direct(one), atol=SAME_FIT_TOL)
         fit = ellipse.refine_geometric(one, ellipse.fit_direct(one), iterations=4)
@@ -68,20 +68,20 @@ def test_batched_direct_fit_flags_a_set_with_no_ellipse(point_sets):
     line = np.column_stack([np.arange(8.0), np.zeros(8)])        # collinear: no ellipse
     points = np.concatenate([sets[0], line, sets[1]])
     starts = np.cumsum([0, len(sets[0]), len(line), len(sets[1])])
-    direct = ellipse.fit_direct_batch(points, starts)
+    direct = ellipse_batch.fit_direct_batch(points, starts)
     assert np.all(np.isfinite(direct[[0, 2]])) and np.all(np.isnan(direct[1]))
 
 
 def test_batched_dual_fit_equals_the_one_set_fit(rng):
     params = random_ellipses(rng, 6)
-    pixels, counts = ellipse.ring_pixels(params, np.full(6, 3.0), (480, 640))
+    pixels, counts = ellipse_intensity.ring_pixels(params, np.full(6, 3.0), (480, 640))
     # gradients of a smooth ring profile: along the conic's gradient, with noise
     seg = np.repeat(np.arange(6), counts)
     M = ellipse.conic_from_params(params)[:, :2, :2]
     d = pixels - params[seg, :2]
     g = np.einsum("nij,nj->ni", M[seg], d) + 1e-3 * rng.standard_normal(d.shape)
     starts = np.concatenate([[0], np.cumsum(counts)])
-    batch, _ = ellipse.fit_dual_batch(pixels.astype(float), g, starts, initial=params)
+    batch, _ = ellipse_batch.fit_dual_batch(pixels.astype(float), g, starts, initial=params)
     for k in range(6):
         rows = slice(starts[k], starts[k + 1])
         one = ellipse.fit_dual(pixels[rows].astype(float), g[rows], initial=params[k])
@@ -92,7 +92,7 @@ def test_ring_pixels_are_the_zone_of_a_brute_force_scan(rng):
     params = random_ellipses(rng, 30)
     params[:, 3] = np.maximum(params[:, 3], 2.5)                # the detector's minimum b
     half_widths = rng.uniform(0.5, 6.0, 30)
-    pixels, counts = ellipse.ring_pixels(params, half_widths, (480, 640))
+    pixels, counts = ellipse_intensity.ring_pixels(params, half_widths, (480, 640))
     starts = np.concatenate([[0], np.cumsum(counts)])
     xs, ys = np.meshgrid(np.arange(640), np.arange(480))
     every = np.column_stack([xs.ravel(), ys.ravel()]).astype(float)
@@ -147,7 +147,7 @@ START = TRUE + np.array([0.03, -0.02, 0.1, -0.1, 0.01])         # an edge fit's 
 @pytest.mark.parametrize("ramp", [(0.0, 0.0), (0.08, -0.05)], ids=["even light", "shaded"])
 def test_intensity_fit_finds_the_centre_under_shading(ramp):
     grey = blurred_disk_image(TRUE, ramp=ramp)
-    fits, counts = ellipse.fit_intensity_image(grey, START[None], np.array([6.0]), sigma=1.0)
+    fits, counts = ellipse_intensity.fit_intensity_image(grey, START[None], np.array([6.0]), sigma=1.0)
     assert counts[0] > 500
     assert np.linalg.norm(fits.params[0, :2] - TRUE[:2]) < NOISE_FREE_CENTRE_TOL_PX
     assert fits.sigma[0] == pytest.approx(np.hypot(1.2, 1 / math.sqrt(12)), rel=0.1)
@@ -155,12 +155,12 @@ def test_intensity_fit_finds_the_centre_under_shading(ramp):
 
 
 def test_native_intensity_fit_equals_the_numpy_reference(rng):
-    assert ellipse._native is not None, "rigcal.targets._edges is not built (make setup)"
+    assert ellipse_intensity._native is not None, "rigcal.targets._edges is not built (make setup)"
     grey = blurred_disk_image(TRUE, ramp=(0.05, 0.02)) + rng.normal(0, 4, (160, 160))
     starts = np.vstack([START, START + [0.2, 0.1, -0.3, 0.2, -0.02]])
     zones = np.array([6.0, 3.0])
-    native, native_counts = ellipse.fit_intensity_image(grey, starts, zones, sigma=1.0)
-    numpy_, numpy_counts = ellipse.fit_intensity_image(grey, starts, zones, sigma=1.0,
+    native, native_counts = ellipse_intensity.fit_intensity_image(grey, starts, zones, sigma=1.0)
+    numpy_, numpy_counts = ellipse_intensity.fit_intensity_image(grey, starts, zones, sigma=1.0,
                                                        native=False)
     assert np.array_equal(native_counts, numpy_counts)
     for a, b in zip(native, numpy_):
@@ -177,7 +177,7 @@ def test_intensity_fit_is_less_noisy_than_the_dual_conic(rng):
         grads = edges.gradients(grey, sigma=1.0)
         for fit in errors:
             zone = np.array([6.0 if fit == "intensity" else 3.0])
-            refined, _ = disks.FITTERS[fit].refine(START[None], np.eye(2)[None], grads, zone)
+            refined, _ = disk_ellipses.FITTERS[fit].refine(START[None], np.eye(2)[None], grads, zone)
             errors[fit].append(np.linalg.norm(refined[0, :2] - TRUE[:2]))
     rms = {fit: float(np.sqrt(np.mean(np.square(e)))) for fit, e in errors.items()}
     # measured 0.81 of the dual conic's scatter on these draws (the benchmark: 0.7 at 60
@@ -187,33 +187,33 @@ def test_intensity_fit_is_less_noisy_than_the_dual_conic(rng):
 
 def test_a_failed_intensity_fit_is_nan_and_the_edge_fit_is_kept():
     grey = np.full((60, 60), 128, np.float32)                     # flat: no edge at all
-    fits, _ = ellipse.fit_intensity_image(grey, np.array([[30.0, 30.0, 10.0, 8.0, 0.0]]),
+    fits, _ = ellipse_intensity.fit_intensity_image(grey, np.array([[30.0, 30.0, 10.0, 8.0, 0.0]]),
                                           np.array([3.0]), sigma=1.0)
     assert np.all(np.isnan(fits.params))
     grads = edges.gradients(grey, sigma=1.0)
     start = np.array([[30.0, 30.0, 10.0, 8.0, 0.0]])
-    refined, covariance = disks.FITTERS["intensity"].refine(start, np.eye(2)[None], grads,
+    refined, covariance = disk_ellipses.FITTERS["intensity"].refine(start, np.eye(2)[None], grads,
                                                             np.array([3.0]))
     assert np.array_equal(refined, start) and np.array_equal(covariance, np.eye(2)[None])
 
 
 BAD_INPUTS = [
-    ("starts not from 0", lambda: ellipse.fit_direct_batch(np.zeros((12, 2)), np.array([1, 12])),
+    ("starts not from 0", lambda: ellipse_batch.fit_direct_batch(np.zeros((12, 2)), np.array([1, 12])),
      InputError, "starts"),
-    ("run too short", lambda: ellipse.fit_direct_batch(np.zeros((12, 2)),
+    ("run too short", lambda: ellipse_batch.fit_direct_batch(np.zeros((12, 2)),
                                                        np.array([0, 3, 12])), InputError,
      "starts"),
-    ("values shape", lambda: ellipse.fit_intensity_batch(
+    ("values shape", lambda: ellipse_intensity.fit_intensity_batch(
         np.zeros((12, 2)), np.zeros(11), np.array([0, 12]), initial=START[None], sigma=1.0),
      InputError, "values"),
-    ("sigma not positive", lambda: ellipse.fit_intensity_image(
+    ("sigma not positive", lambda: ellipse_intensity.fit_intensity_image(
         np.zeros((20, 20)), START[None], np.array([3.0]), sigma=0.0), InputError, "sigma"),
-    ("zones per ellipse", lambda: ellipse.fit_intensity_image(
+    ("zones per ellipse", lambda: ellipse_intensity.fit_intensity_image(
         np.zeros((20, 20)), START[None], np.array([3.0, 3.0]), sigma=1.0), InputError,
      "half_widths"),
-    ("grey not 2-D", lambda: ellipse.fit_intensity_image(
+    ("grey not 2-D", lambda: ellipse_intensity.fit_intensity_image(
         np.zeros((20, 20, 3)), START[None], np.array([3.0]), sigma=1.0), InputError, "grey"),
-    ("gradients without image", lambda: disks.FITTERS["intensity"].refine(
+    ("gradients without image", lambda: disk_ellipses.FITTERS["intensity"].refine(
         START[None], np.eye(2)[None], edges.Gradients(*(np.zeros((20, 20), np.float32),) * 3),
         np.array([3.0])), InputError, "grads"),
 ]
@@ -232,7 +232,7 @@ def test_intensity_fit_covariance_predicts_its_scatter(rng):
     centres, predicted = [], []
     for _ in range(40):
         grey = clean + rng.normal(0, 6.0, clean.shape).astype(np.float32)
-        fits, _ = ellipse.fit_intensity_image(grey, START[None], np.array([6.0]), sigma=1.0)
+        fits, _ = ellipse_intensity.fit_intensity_image(grey, START[None], np.array([6.0]), sigma=1.0)
         centres.append(fits.params[0, :2])
         predicted.append(np.trace(fits.covariances[0]) / 2)
     empirical = np.sqrt(np.mean(np.var(np.array(centres), axis=0, ddof=1)))

@@ -10,7 +10,7 @@ from rigcal.calib import model_info, models, project
 from rigcal.calib.single import (CAMCAL_MODES, SingleOptions, calibrate_single,
                                  calibrate_view_planar, image_centre)
 from rigcal.errors import InputError
-from rigcal.targets.disks import perspective_bias
+from rigcal.targets.disk_bias import perspective_bias
 from rigcal.targets.specs.base import Circles
 
 IMAGE_SIZE = (640, 512)

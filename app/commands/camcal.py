@@ -129,7 +129,8 @@ def _points_file(args, image_path: Path, setup_sha: str, num_points: int, spec) 
         raise InputError("detection needs a disk target the detector knows (a rigcal spec, "
                          "or a set-up file of a built-in disk target); give your own points "
                          "with -p", source=args.g)
-    from rigcal.targets.disks import DiskOptions, detect_disks
+    from rigcal.targets.disk_ellipses import DiskOptions
+    from rigcal.targets.disks import detect_disks
     from rigcal.targets.edges import EdgeOptions
     image = read_grey_image(image_path, width=args.x, height=args.y)
     options = DiskOptions(edges=EdgeOptions(blur_size=args.b, min_distance=args.l,
