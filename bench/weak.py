@@ -16,7 +16,7 @@ from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.triangulation import triangulate_two_view
 from rigcal.recon.table import read_array
-from rigcal.recon.weak import devernay
+from rigcal.recon.weak.devernay import upgrade as devernay
 from rigcal.recon.weak.synthetic import make_scene, weak_rig
 
 

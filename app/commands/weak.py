@@ -19,7 +19,8 @@ from rigcal.fileio import atomic_write_json, atomic_write_text, read_json
 from rigcal.recon import robust
 from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.table import MAX_MAGNITUDE
-from rigcal.recon.weak import devernay, fundamental, projective
+from rigcal.recon.weak import fundamental, projective
+from rigcal.recon.weak.devernay import upgrade as devernay
 from rigcal.recon.weak.projective import read_matches
 from rigcal.targets.images import check_image_size
 

@@ -3,7 +3,7 @@
 At every rig position the matched points are reconstructed in the rig's fixed
 projective basis (seed 001 §2): the projective cameras P0, P1 of
 fundamental.projective_cameras never change, so two positions' reconstructions
-differ by a collineation H12 (seed 001 eq. 1), which devernay.py exploits.
+differ by a collineation H12 (seed 001 eq. 1), which the devernay package exploits.
 
 Each match is first corrected to satisfy the epipolar constraint exactly with
 the optimal (Hartley-Sturm) correction — a projectively invariant criterion —
