@@ -9,6 +9,7 @@ from rigcal.recon.stratified import eq3
 from rigcal.recon.stratified import geometry as geo
 from rigcal.recon.stratified import projective as pj
 from rigcal.recon.stratified import synthetic, upgrade
+from rigcal.recon.stratified.glue import GLUES
 
 #: Synthetic pixel noise (px); the refined RMS must approach it (sqrt(2) sigma per
 #: point less the fitted degrees of freedom: ~0.6 px), 0.8 px allows the 2-3 views
@@ -143,7 +144,7 @@ def test_outliers_are_marked_and_the_rest_refined(scene, structure):
     assert _aligned_relative_error(structure, scene.points) < MAX_RELATIVE_3D
 
 
-@pytest.mark.parametrize("glue", sorted(pj.GLUES))
+@pytest.mark.parametrize("glue", sorted(GLUES))
 def test_blocks_are_glued(glue):
     # Building A in views 0-3, B in 1-5: no 12 tracks span all six views.
     scene = synthetic.urban_scene(synthetic.SceneOptions(

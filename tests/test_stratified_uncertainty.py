@@ -8,6 +8,7 @@ from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.errors import InputError
 from rigcal.recon.stratified import geometry as geo
 from rigcal.recon.stratified import projective as pj
+from rigcal.recon.stratified import refinement
 from rigcal.recon.stratified import synthetic, uncertainty, upgrade
 
 #: Image noise (px per coordinate), inside the paper's 0.1-1 px.
@@ -39,8 +40,8 @@ def experiment():
 
     def estimate(pixels):
         """The pipeline's last steps: bundle adjustment in that frame, anchor DLT."""
-        obs = pj._observations(norm.apply(pixels), norm.scales, np.arange(tracks))
-        P, X, _ = pj.bundle_adjust(start_P.reshape(views, 3, 4), start_X, obs,
+        obs = refinement.observations(norm.apply(pixels), norm.scales, np.arange(tracks))
+        P, X, _ = refinement.bundle_adjust(start_P.reshape(views, 3, 4), start_X, obs,
                                    max_iterations=50)
         H = frame(P, X[anchors])
         P_pixels = np.linalg.inv(norm.matrices) @ P
@@ -56,7 +57,7 @@ def experiment():
     P, X, _, _, _ = estimate(noisy_sample := noisy())
     structure = pj.ProjectiveStructure(P / np.linalg.norm(P, axis=(1, 2), keepdims=True), X,
                                        np.ones(tracks, bool), np.zeros(tracks), (),
-                                       pj.Refinement("bundle", 0, 0.0, 0.0))
+                                       refinement.Refinement("bundle", 0, 0.0, 0.0))
     predicted = uncertainty.propagate(noisy_sample, structure, frame, anchors,
                                       sigma_px=SIGMA_PX)
     trials = [estimate(noisy()) for _ in range(TRIALS)]
@@ -107,7 +108,7 @@ def test_outlier_rows_are_nan_and_selected_must_be_inliers(experiment):
     assert np.all(np.isfinite(predicted.points))
     structure = pj.ProjectiveStructure(np.zeros((2, 3, 4)), np.zeros((3, 4)),
                                        np.array([True, False, True]), np.zeros(3), (),
-                                       pj.Refinement("bundle", 0, 0.0, 0.0))
+                                       refinement.Refinement("bundle", 0, 0.0, 0.0))
     with pytest.raises(InputError, match="inlier"):
         uncertainty.propagate(np.zeros((2, 3, 2)), structure,
                               uncertainty.anchor_frame(np.zeros((1, 3))), np.array([1]))

@@ -19,7 +19,8 @@ from rigcal.recon.stratified.pipeline import (INFINITY_METHODS, SceneConstraints
                                               StratifiedReconstruction, euclidean_uncertainty,
                                               stratify)
 from rigcal.recon.stratified.uncertainty import Uncertainty
-from rigcal.recon.stratified.projective import REFINEMENTS, ProjectiveOptions
+from rigcal.recon.stratified.projective import ProjectiveOptions
+from rigcal.recon.stratified.refinement import REFINEMENTS
 
 EXAMPLE = ("rigcal stratify tracks.vnl --segments segments.vnl --directions directions.vnl "
            "--orthogonal orthogonal.vnl --length p3 p7 4.5 -o out/")

@@ -1,8 +1,9 @@
 """rigcal.recon.stratified: stratified reconstruction (Faugeras et al. 1995, seed 000).
 
     projective   §2: N-view projective structure (5-point bases, LMedS with
-                 bucketing and eq. 6 draws, blocks glued, projective bundle
-                 adjustment or epipolar line adjustment, outliers marked)
+                 bucketing and eq. 6 draws, blocks glued, refined, outliers marked)
+    glue         §2.4.2: the collineation between the bases of consecutive blocks
+    refinement   §2.5: projective bundle adjustment or epipolar line adjustment
     upgrade      §3: points at infinity (joint and per-image), plane at infinity,
                  H_a, Euclidean upgrade from orthogonal lines or anchors, scale
     pipeline     stratify(): everything, end to end

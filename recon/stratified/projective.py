@@ -23,17 +23,15 @@ Steps, each a function below:
    camera of pair (j-1, j) ("only one of the possible projection matrices is
    kept").  Each track is intersected linearly and scored by
    r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
-4. Gluing (GLUES): each block is first bundle-adjusted on its own tracks
-   (`refine_block`, ProjectiveOptions.refine_blocks); then its tracks intersected with the cameras already
-   placed give the collineation between the two bases (§2.4.2; by default all
-   its inlier tracks and a whitened 4x4 DLT, or its 5 basis points, or the
-   overlap cameras); the block's cameras are carried over by it.
-5. Refinement of the inliers only (§2.5; outliers are marked, never used):
-   `bundle_adjust` (§2.5.2, projective bundle adjustment, over-parameterized
-   as the paper's: 12 entries per camera, 4 per point, Levenberg-Marquardt with
-   an analytic Jacobian and the Schur complement on the points) or `epipolar_adjust` (§2.5.1, the
-   distances of points to the epipolar lines of their correspondents over
-   all pairs of views, varying the cameras only).
+4. Gluing (glue.py, GLUES): each block is first bundle-adjusted on its own
+   tracks (`refine_block`, ProjectiveOptions.refine_blocks); then its tracks
+   intersected with the cameras already placed give the collineation between the
+   two bases (§2.4.2; by default all its inlier tracks and a whitened 4x4 DLT, or
+   its 5 basis points, or the overlap cameras); the block's cameras are carried
+   over by it.
+5. Refinement of the inliers only (refinement.py, REFINEMENTS; §2.5: outliers are
+   marked, never used): the projective bundle adjustment (§2.5.2) or the epipolar
+   line adjustment (§2.5.1), then outlier rejection and refinement again.
 
 All of it runs in per-view Hartley-normalized image coordinates (conditioning);
 distances are converted back to pixels, and results are in pixels.
@@ -44,28 +42,21 @@ import dataclasses
 from typing import NamedTuple
 
 import numpy as np
-import scipy.optimize
-import scipy.sparse
 
 from rigcal.calib import _validation as check
-from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.errors import InputError
 from rigcal.recon import robust
 from rigcal.recon.stratified import eq3
 from rigcal.recon.stratified import geometry as geo
-from rigcal.recon.weak.fundamental import (canonical_cameras, degeneracy, robust_fundamental,
-                                           symmetric_epipolar_distance)
+from rigcal.recon.stratified.glue import GLUES
+from rigcal.recon.stratified.refinement import (REFINEMENTS, Refinement, bundle_adjust,
+                                                observations)
+from rigcal.recon.weak.fundamental import canonical_cameras, degeneracy, robust_fundamental
 
 #: Points of a projective basis (seed 000 eq. 3).
 BASIS_SIZE = 5
 #: A fundamental matrix needs 8 matches.
 MIN_PAIR_TRACKS = 8
-#: The bundle adjustment stops when a step lowers the cost by less than this fraction.
-_BUNDLE_RELATIVE_DECREASE = 1e-7
-#: Weight of the unit-norm gauge residuals of the over-parameterized adjustments
-#: (camera and point scales are free; the residual is 0 at the solution, it only
-#: keeps the normal equations from drifting along the scale directions).
-_GAUGE_WEIGHT = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,15 +128,6 @@ class BlockEstimate(NamedTuple):
     inliers: np.ndarray
     evaluated: np.ndarray
     seconds: float
-
-
-class Refinement(NamedTuple):
-    """method, iterations, rms_before_px, rms_after_px (reprojection over inliers)."""
-
-    method: str
-    iterations: int
-    rms_before_px: float
-    rms_after_px: float
 
 
 class ProjectiveStructure(NamedTuple):
@@ -384,293 +366,6 @@ def lmeds_block(pair: PairCameras, xn: np.ndarray, scales: np.ndarray, pixels_fi
                          found.best.score, inliers, evaluated, found.seconds), P
 
 
-# ------------------------------------------------------------------ step 4
-
-def glue_block(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray, views: np.ndarray,
-               block: BlockEstimate, P_block: np.ndarray) -> None:
-    """Carries a block's cameras into the global basis (§2.4.2), in place.
-
-    P_global (V, 3, 4), placed (V,) bool (cameras already in the global basis),
-    xn (V, N, 2), views (B,) and P_block (B, 3, 4) the block, block its LMedS result.
-    The block's basis points intersected with the placed overlap cameras are
-    H E_i, so P_global = P_block H^-1.
-    """
-    overlap = views[placed[views]]
-    points = geo.intersect_rays(P_global[overlap], xn[overlap][:, block.basis])
-    H = geo.basis_collineation(points)
-    if H is None:
-        raise InputError(f"the basis of block {views[0]}..{views[-1]} is degenerate in the "
-                         f"overlap views {overlap.tolist()}", source="pixels")
-    inverse = np.linalg.inv(H)
-    for k, view in enumerate(views):
-        if not placed[view]:
-            camera = P_block[k] @ inverse
-            P_global[view] = camera / np.linalg.norm(camera)
-            placed[view] = True
-
-
-def glue_by_cameras(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
-                    views: np.ndarray, block: BlockEstimate, P_block: np.ndarray) -> None:
-    """Like glue_block, but G = H^-1 from the overlap cameras themselves: each
-    overlap view gives P_block_j G ~ P_global_j, 12 linear equations once the
-    unknown scale is projected out; >= 2 views with distinct centres fix G.
-    Better conditioned than the basis points intersected from two close views."""
-    overlap = np.flatnonzero(placed[views])
-    rows = []
-    for k in overlap:
-        target = P_global[views[k]].ravel() / np.linalg.norm(P_global[views[k]])
-        # vec(P_block G) = (P_block (x) I4) vec(G), row-major vec.
-        linear = np.kron(P_block[k] / np.linalg.norm(P_block[k]), np.eye(4))
-        rows.append(linear - np.outer(target, target @ linear))
-    G, ratio = geo.null_vector(np.vstack(rows))
-    if ratio > 0.5:
-        raise InputError(f"the overlap views {views[overlap].tolist()} do not fix the "
-                         f"collineation between the bases of two blocks", source="pixels")
-    G = G.reshape(4, 4)
-    for k, view in enumerate(views):
-        if not placed[view]:
-            camera = P_block[k] @ G
-            P_global[view] = camera / np.linalg.norm(camera)
-            placed[view] = True
-
-
-def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
-                   views: np.ndarray, block: BlockEstimate, P_block: np.ndarray, *,
-                   whiten: bool = False) -> None:
-    """Like glue_block, with every inlier track complete in the block instead of its
-    five basis points: each is intersected in the block's frame (all block views) and in
-    the global frame (all placed views that see it), and H follows from the point
-    pairs by a linear 4x4 DLT.  Many points average the noise of a short overlap
-    baseline that makes the 5-point (basis) and the 2-camera (cameras) glues fragile."""
-    tracks = np.flatnonzero(block.evaluated & block.inliers)
-    block_points = geo.intersect_rays(P_block, xn[views][:, tracks])
-    placed_views = np.flatnonzero(placed)
-    global_points = geo.intersect_rays(P_global[placed_views], xn[placed_views][:, tracks])
-    H = geo.collineation_dlt(block_points, global_points, max_ratio=0.9, whiten=whiten)
-    if H is None:
-        raise InputError(f"the tracks of block {views[0]}..{views[-1]} do not fix its "
-                         f"collineation to the previous blocks", source="pixels")
-    for k, view in enumerate(views):
-        if not placed[view]:
-            camera = P_block[k] @ np.linalg.inv(H)
-            P_global[view] = camera / np.linalg.norm(camera)
-            placed[view] = True
-
-
-#: How consecutive blocks are glued (§2.4.2): name -> function(P_global, placed, xn,
-#: views, BlockEstimate, P_block), in place.
-def glue_by_whitened_points(P_global, placed, xn, views, block, P_block) -> None:
-    """glue_by_points with both point sets whitened (geometry.whitening) before the DLT
-    (the default; fountain-P11's blocks glue with it, bench_stratified fountain)."""
-    glue_by_points(P_global, placed, xn, views, block, P_block, whiten=True)
-
-
-GLUES = {"points": glue_by_points, "basis": glue_block, "cameras": glue_by_cameras,
-         "whitened-points": glue_by_whitened_points}
-
-
-# ------------------------------------------------------------------ step 5
-
-class _Observations(NamedTuple):
-    view: np.ndarray    # (M,)
-    track: np.ndarray   # (M,) index into the refined points
-    xn: np.ndarray      # (M, 2)
-    scale: np.ndarray   # (M,)
-
-
-def _observations(xn: np.ndarray, scales: np.ndarray, tracks: np.ndarray) -> _Observations:
-    seen = np.all(np.isfinite(xn[:, tracks]), axis=-1)
-    view, track = np.nonzero(seen)
-    return _Observations(view, track, xn[view, tracks[track]], scales[view])
-
-
-def _reprojection(P: np.ndarray, X: np.ndarray, obs: _Observations):
-    """Residuals (M, 2) px, the homogeneous images h (M, 3)."""
-    h = np.einsum("mij,mj->mi", P[obs.view], X[obs.track])
-    return (h[:, :2] / h[:, 2:] - obs.xn) / obs.scale[:, None], h
-
-
-def _bundle_blocks(P: np.ndarray, X: np.ndarray, obs: _Observations):
-    """Residuals r (M, 2) px and their Jacobian blocks d r / d P_v (M, 2, 12)
-    (row-major P) and d r / d X_i (M, 2, 4)."""
-    r, h = _reprojection(P, X, obs)
-    w = h[:, 2]
-    # d(h0/h2, h1/h2)/dh (M, 2, 3), divided by the pixel scale.
-    D = np.zeros((len(w), 2, 3))
-    D[:, 0, 0] = D[:, 1, 1] = 1 / w
-    D[:, :, 2] = -h[:, :2] / w[:, None]**2
-    D /= obs.scale[:, None, None]
-    dP = np.einsum("mrk,mj->mrkj", D, X[obs.track]).reshape(len(w), 2, 12)
-    dX = np.einsum("mrk,mkj->mrj", D, P[obs.view])
-    return r, dP, dX
-
-
-def _shared_point_pairs(obs: _Observations) -> tuple[np.ndarray, np.ndarray]:
-    """All ordered pairs (m1, m2) of observations of one point (for the Schur complement)."""
-    order = np.argsort(obs.track, kind="stable")
-    bounds = np.flatnonzero(np.diff(obs.track[order])) + 1
-    first, second = [], []
-    for group in np.split(order, bounds):
-        first.append(np.repeat(group, len(group)))
-        second.append(np.tile(group, len(group)))
-    return np.concatenate(first), np.concatenate(second)
-
-
-def _summing(index: np.ndarray, size: int) -> scipy.sparse.csr_matrix:
-    """S (size, len(index)) with (S @ values)[k] = sum of values[index == k] (much
-    faster than np.add.at)."""
-    return scipy.sparse.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))),
-                                   shape=(size, len(index)))
-
-
-class _Structure(NamedTuple):
-    """The fixed sparsity of a bundle problem: sums by view, by point, by view pair."""
-
-    by_view: scipy.sparse.csr_matrix
-    by_point: scipy.sparse.csr_matrix
-    by_pair: scipy.sparse.csr_matrix
-    pairs: tuple
-
-
-def _structure(obs: _Observations, views: int, points: int) -> _Structure:
-    m1, m2 = _shared_point_pairs(obs)
-    return _Structure(_summing(obs.view, views), _summing(obs.track, points),
-                      _summing(obs.view[m1] * views + obs.view[m2], views * views), (m1, m2))
-
-
-def _schur_step(P, X, obs, structure: _Structure, damping):
-    """One damped Gauss-Newton step (LM, Levenberg damping: the gauge directions
-    have no curvature) by the Schur complement on the 4x4 point blocks (Triggs et
-    al. 2000 §6.1): (U - W V^-1 W^T) dc = -gc + W V^-1 gp, dp = V^-1 (-gp - W^T dc)."""
-    views, points = len(P), len(X)
-    r, Jc, Jp = _bundle_blocks(P, X, obs)
-    U = (structure.by_view @ (Jc.transpose(0, 2, 1) @ Jc).reshape(-1, 144)).reshape(
-        views, 12, 12)
-    V = (structure.by_point @ (Jp.transpose(0, 2, 1) @ Jp).reshape(-1, 16)).reshape(
-        points, 4, 4)
-    gc = structure.by_view @ (Jc.transpose(0, 2, 1) @ r[..., None])[..., 0]
-    gp = structure.by_point @ (Jp.transpose(0, 2, 1) @ r[..., None])[..., 0]
-    W = Jc.transpose(0, 2, 1) @ Jp                                     # (M, 12, 4)
-    V_inverse = np.linalg.inv(V + damping * np.eye(4))
-    Y = W @ V_inverse[obs.track]                                       # W V^-1
-    m1, m2 = structure.pairs
-    S = -(structure.by_pair @ (Y[m1] @ W[m2].transpose(0, 2, 1)).reshape(-1, 144))
-    S = S.reshape(views, views, 12, 12)
-    S[np.arange(views), np.arange(views)] += U + damping * np.eye(12)
-    b = -gc + structure.by_view @ (Y @ gp[obs.track][..., None])[..., 0]
-    S = S.transpose(0, 2, 1, 3).reshape(12 * views, 12 * views)
-    dc = np.linalg.solve(S, b.ravel()).reshape(views, 12)
-    rhs = -gp - structure.by_point @ (dc[obs.view][:, None, :] @ W)[:, 0]
-    dp = (V_inverse @ rhs[..., None])[..., 0]
-    return dc.reshape(views, 3, 4), dp
-
-
-def bundle_adjust(P: np.ndarray, X: np.ndarray, obs: _Observations, *,
-                  max_iterations: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """Projective bundle adjustment (§2.5.2): P (V, 3, 4), X (T, 4) -> refined
-    (P, X, iterations), minimizing the pixel reprojection error of `obs` by
-    Levenberg-Marquardt with the Schur complement over the points.  Over-
-    parameterized as the paper's (12 + 4 per camera and point; "the minimization
-    converges because of the nice properties of LM"): the scale of every P and X
-    is reset to 1 after each step, which leaves the residuals unchanged."""
-    P, X = geo.unit_rows(P.reshape(len(P), 12)).reshape(P.shape), geo.unit_rows(X)
-    structure = _structure(obs, len(P), len(X))
-    r, Jc, Jp = _bundle_blocks(P, X, obs)
-    # Start at 1e-4 of the mean curvature (the diagonal of J^T J).
-    damping = 1e-4 * (np.sum(Jc**2) + np.sum(Jp**2)) / (12 * len(P) + 4 * len(X))
-    cost = float(np.sum(r**2))
-    iterations = 0
-    while iterations < max_iterations:
-        iterations += 1
-        dc, dp = _schur_step(P, X, obs, structure, damping)
-        P_new = geo.unit_rows((P + dc).reshape(len(P), 12)).reshape(P.shape)
-        X_new = geo.unit_rows(X + dp)
-        new_cost = float(np.sum(_reprojection(P_new, X_new, obs)[0]**2))
-        if new_cost < cost:
-            converged = cost - new_cost < _BUNDLE_RELATIVE_DECREASE * cost
-            P, X, cost = P_new, X_new, new_cost
-            damping /= 3.0
-            if converged:
-                break
-        else:
-            damping *= 4.0
-            if damping > 1e12:
-                break
-    return P, X, iterations
-
-
-def _pairs_with_tracks(seen: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
-    views = len(seen)
-    pairs = []
-    for a in range(views):
-        for b in range(a + 1, views):
-            common = np.flatnonzero(seen[a] & seen[b])
-            if len(common) >= MIN_PAIR_TRACKS:
-                pairs.append((a, b, common))
-    return pairs
-
-
-def epipolar_adjust(P: np.ndarray, xn: np.ndarray, scales: np.ndarray, *,
-                    max_iterations: int) -> tuple[np.ndarray, int]:
-    """Epipolar line adjustment (§2.5.1): the cameras P (V, 3, 4) minimizing the
-    distances (px) of every point to the epipolar line of its correspondent, over
-    all pairs of views sharing >= 8 tracks of xn (V, T, 2).  -> (P, evaluations)."""
-    views = len(P)
-    pairs = _pairs_with_tracks(np.all(np.isfinite(xn), axis=-1))
-
-    def residuals(params):
-        cameras = params.reshape(views, 3, 4)
-        parts = [_GAUGE_WEIGHT * (np.sum(params.reshape(views, 12)**2, axis=1) - 1)]
-        for a, b, common in pairs:
-            F = fundamental_from_projections(cameras[a], cameras[b])
-            d = symmetric_epipolar_distance(F, xn[a, common], xn[b, common])
-            parts.append((d / scales[[b, a]]).ravel())
-        return np.concatenate(parts)
-
-    sparsity = [np.kron(np.eye(views), np.ones((1, 12)))]
-    for a, b, common in pairs:
-        block = np.zeros((2 * len(common), views * 12))
-        block[:, a * 12:(a + 1) * 12] = block[:, b * 12:(b + 1) * 12] = 1
-        sparsity.append(block)
-    solution = scipy.optimize.least_squares(
-        residuals, geo.unit_rows(P.reshape(views, 12)).ravel(), method="trf", x_scale="jac",
-        jac_sparsity=scipy.sparse.csr_matrix(np.vstack(sparsity)), max_nfev=max_iterations)
-    return solution.x.reshape(views, 3, 4), int(solution.nfev)
-
-
-def _rms(P: np.ndarray, X: np.ndarray, obs: _Observations) -> float:
-    r, _ = _reprojection(P, X, obs)
-    return float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
-
-
-def _refine_bundle(P, xn, scales, tracks, options):
-    obs = _observations(xn, scales, tracks)
-    X = geo.intersect_rays(P, xn[:, tracks])
-    before = _rms(P, X, obs)
-    P, X, iterations = bundle_adjust(P, X, obs, max_iterations=options.max_iterations)
-    return P, X, Refinement("bundle", iterations, before, _rms(P, X, obs))
-
-
-def _refine_epipolar(P, xn, scales, tracks, options):
-    obs = _observations(xn, scales, tracks)
-    before = _rms(P, geo.intersect_rays(P, xn[:, tracks]), obs)
-    P, iterations = epipolar_adjust(P, xn[:, tracks], scales,
-                                    max_iterations=options.max_iterations)
-    X = geo.intersect_rays(P, xn[:, tracks])
-    return P, X, Refinement("epipolar", iterations, before, _rms(P, X, obs))
-
-
-def _refine_none(P, xn, scales, tracks, options):
-    obs = _observations(xn, scales, tracks)
-    X = geo.intersect_rays(P, xn[:, tracks])
-    rms = _rms(P, X, obs)
-    return P, X, Refinement("none", 0, rms, rms)
-
-
-#: §2.5's refinements: name -> (P, xn, scales, tracks, options) -> (P, X, Refinement).
-REFINEMENTS = {"bundle": _refine_bundle, "epipolar": _refine_epipolar, "none": _refine_none}
-
-
 # ------------------------------------------------------------------ driver
 
 def refine_block(P: np.ndarray, xn: np.ndarray, scales: np.ndarray, rejected: np.ndarray,
@@ -689,7 +384,7 @@ def refine_block(P: np.ndarray, xn: np.ndarray, scales: np.ndarray, rejected: np
     tracks = tracks[_robust_inliers(r, float(np.median(r**2)), options.inlier_sigmas)]
     if len(tracks) < options.min_block_tracks:
         return P
-    obs = _observations(xn, scales, tracks)
+    obs = observations(xn, scales, tracks)
     refined, _, _ = bundle_adjust(P, geo.intersect_rays(P, xn[:, tracks]), obs,
                                   max_iterations=options.max_iterations)
     return refined / np.linalg.norm(refined, axis=(1, 2), keepdims=True)
@@ -753,7 +448,8 @@ def _refine_with_rejection(P, xn, scales, inliers, options):
     refine = REFINEMENTS[options.refinement]
     first_rms = None
     for _ in range(options.rejection_rounds + 1):
-        P, X, refinement = refine(P, xn, scales, np.flatnonzero(inliers), options)
+        P, X, refinement = refine(P, xn, scales, np.flatnonzero(inliers),
+                                  options.max_iterations)
         P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
         first_rms = refinement.rms_before_px if first_rms is None else first_rms
         track_rms, _ = _track_rms(P, xn, scales)
@@ -767,7 +463,8 @@ def _refine_with_rejection(P, xn, scales, inliers, options):
             raise InputError(f"only {inliers.sum()} tracks survive outlier rejection",
                              source="pixels")
     else:
-        P, X, refinement = refine(P, xn, scales, np.flatnonzero(inliers), options)
+        P, X, refinement = refine(P, xn, scales, np.flatnonzero(inliers),
+                                  options.max_iterations)
         P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
     return P, X, inliers, refinement._replace(rms_before_px=first_rms)
 

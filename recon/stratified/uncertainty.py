@@ -37,6 +37,7 @@ from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.errors import InputError
 from rigcal.recon.stratified import geometry as geo
 from rigcal.recon.stratified import projective as pj
+from rigcal.recon.stratified import refinement
 from rigcal.recon.stratified import upgrade
 
 #: Central-difference step on the unit-norm camera and point vectors.
@@ -84,7 +85,7 @@ def reduced_covariance(P: np.ndarray, X: np.ndarray, obs) -> _Reduced:
     """Schur-complement form of (J^T J)^+ (module doc) for normalized cameras P (V, 3, 4),
     points X (T, 4) and their observations (projective._Observations)."""
     views, points = len(P), len(X)
-    _, Jc, Jp = pj._bundle_blocks(P, X, obs)
+    _, Jc, Jp = refinement.bundle_blocks(P, X, obs)
     U = np.zeros((views, 12, 12))
     np.add.at(U, obs.view, Jc.transpose(0, 2, 1) @ Jc)
     V = np.zeros((points, 4, 4))
@@ -234,7 +235,7 @@ def _conditioned(cameras: np.ndarray, X: np.ndarray, frame: FrameFunction, local
 
 def bundle_sigma(P: np.ndarray, X: np.ndarray, obs) -> float:
     """sigma (px) from the bundle residuals: RSS / (2M - (11V + 3T - 15))."""
-    r, _ = pj._reprojection(P, X, obs)
+    r, _ = refinement.reprojection(P, X, obs)
     dof = r.size - (11 * len(P) + 3 * len(X) - _PROJECTIVE_GAUGE)
     if dof <= 0:
         raise InputError(f"{r.size} residuals do not exceed the {r.size - dof} unknowns; "
@@ -273,7 +274,7 @@ def propagate(pixels, structure: pj.ProjectiveStructure, frame: FrameFunction,
     tracks = np.flatnonzero(structure.inliers)
     position = np.full(len(structure.inliers), -1)
     position[tracks] = np.arange(len(tracks))
-    obs = pj._observations(xn, norm.scales, tracks)
+    obs = refinement.observations(xn, norm.scales, tracks)
     cameras = geo.unit_rows(norm.to_normalized(structure.P).reshape(len(structure.P), 12)
                             ).reshape(structure.P.shape)
     X = geo.unit_rows(structure.points[tracks])
