@@ -161,9 +161,12 @@ def _run_and_kill(folder: Path, *, after_manifest: str, sig: int) -> int:
     """Starts `rigcal session run` and sends `sig` once manifests/<after>.json exists."""
     # The run pauses after `after_manifest` (a test hook), so the signal lands there.
     environment = {**os.environ, session.PAUSE_AFTER_ENV: after_manifest}
+    # SIGINT as the default in the child: a shell without job control starts background
+    # commands with SIGINT ignored, and Python keeps an ignored SIGINT ignored.
     process = subprocess.Popen([str(RIGCAL), "session", "run", str(folder), "--no-progress",
                                 "--max-positions", "2", "--until", "SLM"], stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL, env=environment)
+                               stderr=subprocess.DEVNULL, env=environment,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     manifest = folder / "manifests" / f"{after_manifest}.json"
     deadline = time.monotonic() + SUBPROCESS_LIMIT_S
     while not manifest.exists() and process.poll() is None and time.monotonic() < deadline:
