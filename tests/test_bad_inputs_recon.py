@@ -18,6 +18,7 @@ import yaml
 
 from bench import recon as bench_recon
 from rigcal.calib.camera import write_rig
+from rigcal.calib.export import write_mrcal
 from rigcal.calib.models import model_info
 from rigcal.app.cli import EXIT_BAD_INPUT, main
 from rigcal.errors import FileFormatError, InputError
@@ -27,7 +28,6 @@ from rigcal.recon.table import read_table
 from rigcal.recon.vnl import write_matches
 from rigcal.recon.weak import fundamental
 from rigcal.recon.weak.synthetic import make_scene, matches_text
-from rigcal.rig.export import write_mrcal
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, TargetInfo,
                                        write_detections)
 

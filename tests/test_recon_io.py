@@ -13,6 +13,7 @@ from bench import recon as bench_recon
 from rigcal.app import cli
 from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig, write_rig
+from rigcal.calib.export import write_mrcal
 from rigcal.calib.models import model_info
 from rigcal.errors import FileFormatError, InputError
 from rigcal.recon import synthetic_scene
@@ -23,7 +24,6 @@ from rigcal.recon.rig_input import (load_rig, rig_covariance_from_calibration,
                                     rig_from_cameramodels)
 from rigcal.recon.triangulate import PointStatus, triangulate
 from rigcal.recon.vnl import read_matches, write_matches, write_points
-from rigcal.rig.export import write_mrcal
 from rigcal.targets.detections import (DetectorInfo, Detections, PointSet, TargetInfo,
                                        write_detections)
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
+from rigcal.calib.export import write_mrcal
 from rigcal.app.cli import Command, Output
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import atomic_write_json, atomic_write_text, read_json
@@ -263,7 +264,6 @@ def _run_upgrade(args: argparse.Namespace) -> int:
         Camera(f"camera-{c}", "pinhole", result.K[c][[0, 1, 0, 1], [0, 1, 2, 2]], size,
                pose) for c, pose in enumerate([(np.eye(3), np.zeros(3)),
                                                result.cam1_from_cam0])))
-    from rigcal.rig.export import write_mrcal
     write_mrcal(rig, folder)
     units = "metres" if result.scale == "length" else "baselines"
     print(f"Euclidean upgrade from {len(stereo)} positions, rotations "
