@@ -65,9 +65,9 @@ import numpy as np
 from bench.timing import Seconds, clock, plus, since
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
-from rigcal.calib.bundle import target_warp_basis, warped_points
 from rigcal.calib.convert import projection_difference
 from rigcal.calib.models import model_info, project
+from rigcal.calib.target_warp import target_warp_basis, warped_points
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations, from_arrays

@@ -35,7 +35,7 @@ and covariance ("square-root" bundle adjustment, per view).  A robust loss acts
 on a block's squared norm, so with a loss each observation is its own block
 (BundleOptions.group_views).
 
-Example (problem: a BundleProblem; see calib/bench_bundle.py make_synthetic_rig):
+Example (problem: a BundleProblem; see bench/bundle.py make_synthetic_rig):
 
     result = bundle_adjust(problem, BundleOptions(loss="huber", loss_scale_px=1.0,
                                                   outlier_threshold_px=3.0,
@@ -51,8 +51,11 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from rigcal.calib import _bundle
-from rigcal.calib.models import model_info, project
-from rigcal.calib.poses import Pose, is_rotation, transform
+from rigcal.calib.bundle_checks import (POSE_DOF, CheckedProblem, check_observability,
+                                        check_problem, check_start, free_counts, warp_count)
+from rigcal.calib.models import model_info
+from rigcal.calib.poses import Pose
+from rigcal.calib.target_warp import TARGET_WARP_NAMES
 from rigcal.errors import InputError
 
 #: Robust losses by name (Ceres HuberLoss / CauchyLoss on the squared pixel error).
@@ -63,9 +66,6 @@ LINEAR_SOLVERS = ("auto", "DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR", "DEN
 _SCHUR_SOLVERS = ("DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR")
 #: Names of a pose's tangent coordinates (rad, rad, rad, m, m, m).
 POSE_TANGENT_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
-_POSE_DOF = 6
-# Rotation matrices at the boundary must be orthonormal to this (max |R^T R - I|).
-_ROTATION_TOLERANCE = 1e-6
 
 
 # ----------------------------------------------------------------- types --
@@ -265,211 +265,6 @@ class BundleResult:
     target_warp_covariance: np.ndarray | None = None
 
 
-#: Names of the warp parameters of target_warp_basis.
-TARGET_WARP_NAMES = ("kx", "ky")
-
-
-def target_warp_document(warp: np.ndarray | None, std: np.ndarray | None) -> dict | None:
-    """The estimated deflection (2,) and its std (2,) (m) as written to rig and camera files
-    (NaN std -> null); None when the shape was not estimated."""
-    if warp is None:
-        return None
-    return {"names": list(TARGET_WARP_NAMES), "values": [float(v) for v in warp],
-            "std": [float(v) if np.isfinite(v) else None for v in std],
-            "units": "m: deflection at the target's centre along its normal "
-                     "(calib.bundle.target_warp_basis)"}
-
-
-def target_warp_summary(warp: np.ndarray, std: np.ndarray) -> str:
-    """One line for the command's summary, in mm: "kx 1.000 ± 0.040 mm, ky ..."."""
-    return ", ".join(f"{name} {1e3 * v:.3f} ± {1e3 * s:.3f} mm"
-                     for name, v, s in zip(TARGET_WARP_NAMES, warp, std))
-
-
-def target_warp_basis(points: np.ndarray) -> np.ndarray:
-    """(P, 3, 2) the basis of a planar target's two-parameter deflection (mrcal's
-    calobject_warp idea): point i moves along the plane's normal n by
-    kx (1 - u_i^2) + ky (1 - v_i^2), with (u, v) the in-plane coordinates scaled to
-    [-1, 1] over the target's extent, so k is the deflection at the centre (m) and the
-    edges stay put.  The plane axes are the target frame's x, y, n = +z when the points
-    have a constant z (every target spec here), else the principal axes of the points.
-
-    points (P, 3) coplanar, metres."""
-    points = _shaped(points, "points", (None, 3))
-    centred = points - points.mean(axis=0)
-    _, singular, axes = np.linalg.svd(centred, full_matrices=False)
-    if points.shape[0] < 4 or singular[2] > 1e-9 * singular[0] or singular[1] <= 0:
-        raise InputError("a target warp needs a planar target of 4+ points spanning a "
-                         "plane", source="target_points")
-    if np.ptp(points[:, 2]) <= 1e-12 * max(1.0, np.abs(points).max()):
-        axes = np.eye(3)
-    elif axes[2, 2] < 0:
-        axes = -axes
-    in_plane = centred @ axes[:2].T  # (P, 2)
-    low, high = in_plane.min(axis=0), in_plane.max(axis=0)
-    scaled = 2.0 * (in_plane - low) / (high - low) - 1.0
-    return axes[2][None, :, None] * (1.0 - scaled ** 2)[:, None, :]
-
-
-def warped_points(points: np.ndarray, basis: np.ndarray | None,
-                  warp: np.ndarray | None) -> np.ndarray:
-    """(P, 3) X_i + B_i k, or points when basis is None."""
-    if basis is None:
-        return points
-    return points + basis @ np.asarray(warp, float)
-
-
-# ------------------------------------------------------------ validation --
-
-class _Checked(NamedTuple):
-    """Validated inputs, in the native layout."""
-
-    models: list[str]
-    intrinsics: list[np.ndarray]
-    cam_from_rig: Pose
-    rig_from_target: Pose
-    points: np.ndarray
-    camera: np.ndarray
-    position: np.ndarray
-    point: np.ndarray
-    pixels: np.ndarray
-    weights: np.ndarray
-    fixed: list[np.ndarray]  # per camera (N_c,) bool
-    warp_basis: np.ndarray | None  # (P, 3, 2)
-    warp: np.ndarray               # (2,), zeros without a basis
-
-
-def _float_array(value, argument: str) -> np.ndarray:
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"must be an array of numbers ({exc})", source=argument) from None
-    if not np.all(np.isfinite(array)):
-        raise InputError("contains NaN or infinite values", source=argument)
-    return array
-
-
-def _shaped(value, argument: str, shape: tuple) -> np.ndarray:
-    """A finite float array whose shape matches `shape` (None = any length)."""
-    array = _float_array(value, argument)
-    if array.ndim != len(shape) or any(s is not None and s != a
-                                       for s, a in zip(shape, array.shape)):
-        wanted = ", ".join("n" if s is None else str(s) for s in shape)
-        raise InputError(f"must have shape ({wanted}), got {array.shape}", source=argument)
-    return array
-
-
-def _poses(value, argument: str) -> Pose:
-    """Pose / (R, t) / (n, 4, 4) -> Pose(R (n, 3, 3), t (n, 3)), R checked to be rotations."""
-    if isinstance(value, tuple) and len(value) == 2:
-        R = _shaped(value[0], f"{argument}.R", (None, 3, 3))
-        t = _shaped(value[1], f"{argument}.t", (R.shape[0], 3))
-    else:
-        T = _shaped(value, argument, (None, 4, 4))
-        if np.any(np.abs(T[:, 3] - [0, 0, 0, 1]) > 0):
-            raise InputError("4x4 matrices must have a last row (0, 0, 0, 1)", source=argument)
-        R, t = T[:, :3, :3], T[:, :3, 3]
-    if R.shape[0] == 0:
-        raise InputError("needs at least one pose", source=argument)
-    bad = np.flatnonzero(~is_rotation(R, tolerance=_ROTATION_TOLERANCE))
-    if bad.size:
-        raise InputError(f"R[{bad[0]}] is not a rotation (orthonormal within "
-                         f"{_ROTATION_TOLERANCE}, det +1)", source=f"{argument}.R")
-    return Pose(np.ascontiguousarray(R), np.ascontiguousarray(t))
-
-
-def _indices(value, argument: str, count: int, upper: int) -> np.ndarray:
-    array = np.asarray(value)
-    if array.shape != (count,):
-        raise InputError(f"must have shape ({count},), got {array.shape}", source=argument)
-    if not np.issubdtype(array.dtype, np.integer):
-        raise InputError(f"must be integers, got dtype {array.dtype}", source=argument)
-    bad = np.flatnonzero((array < 0) | (array >= upper))
-    if bad.size:
-        raise InputError(f"entry {bad[0]} = {array[bad[0]]} is out of range [0, {upper})",
-                         source=argument)
-    return array.astype(np.int64)
-
-
-def _fixed_masks(spec, models: list[str]) -> list[np.ndarray]:
-    """BundleOptions.fixed_intrinsics -> per camera (N_c,) bool."""
-    infos = [model_info(m) for m in models]
-    if spec is None:
-        return [np.zeros(info.num_params, bool) for info in infos]
-    spec = list(spec)
-    if all(isinstance(s, str) for s in spec):  # names for every camera
-        spec = [spec] * len(models)
-    if len(spec) != len(models):
-        raise InputError(f"needs one entry per camera ({len(models)}), got {len(spec)}",
-                         source="options.fixed_intrinsics")
-    return [_fixed_mask(s, info, f"options.fixed_intrinsics[{c}]")
-            for c, (s, info) in enumerate(zip(spec, infos))]
-
-
-def _fixed_mask(spec, info, argument: str) -> np.ndarray:
-    if spec is None:
-        return np.zeros(info.num_params, bool)
-    items = list(spec) if not isinstance(spec, np.ndarray) else spec
-    if isinstance(items, np.ndarray) or (items and not isinstance(items[0], str)):
-        mask = np.asarray(items)
-        if mask.dtype != bool or mask.shape != (info.num_params,):
-            raise InputError(f"must be parameter names or a ({info.num_params},) bool mask "
-                             f"for model {info.name!r}", source=argument)
-        return mask.copy()
-    unknown = [name for name in items if name not in info.param_names]
-    if unknown:
-        raise InputError(f"unknown parameter(s) {unknown} for model {info.name!r}; "
-                         f"known: {', '.join(info.param_names)}", source=argument)
-    return np.isin(np.array(info.param_names), items)
-
-
-def _check_problem(problem: BundleProblem, options: BundleOptions) -> _Checked:
-    models = list(problem.models)
-    if not models:
-        raise InputError("needs at least one camera", source="models")
-    infos = []
-    for c, name in enumerate(models):
-        try:
-            infos.append(model_info(name))
-        except InputError as exc:
-            raise InputError(exc.message, source=f"models[{c}]") from None
-    if len(problem.intrinsics) != len(models):
-        raise InputError(f"has {len(problem.intrinsics)} entries for {len(models)} cameras",
-                         source="intrinsics")
-    intrinsics = [_shaped(p, f"intrinsics[{c}]", (info.num_params,)).copy()
-                  for c, (p, info) in enumerate(zip(problem.intrinsics, infos))]
-    cam_from_rig = _poses(problem.cam_from_rig, "cam_from_rig")
-    if cam_from_rig.R.shape[0] != len(models):
-        raise InputError(f"has {cam_from_rig.R.shape[0]} poses for {len(models)} cameras",
-                         source="cam_from_rig")
-    rig_from_target = _poses(problem.rig_from_target, "rig_from_target")
-    points = _shaped(problem.target_points, "target_points", (None, 3))
-    obs = problem.observations
-    pixels = _shaped(obs.pixels, "observations.pixels", (None, 2))
-    count = pixels.shape[0]
-    if count == 0:
-        raise InputError("needs at least one observation", source="observations.pixels")
-    camera = _indices(obs.camera, "observations.camera", count, len(models))
-    position = _indices(obs.position, "observations.position", count, rig_from_target.R.shape[0])
-    point = _indices(obs.point, "observations.point", count, points.shape[0])
-    weights = (np.ones(count) if obs.weights is None
-               else _shaped(obs.weights, "observations.weights", (count,)))
-    if np.any(weights <= 0):
-        raise InputError("must be > 0", source="observations.weights")
-    fixed = _fixed_masks(options.fixed_intrinsics, models)
-    basis, warp = None, np.zeros(len(TARGET_WARP_NAMES))
-    if problem.target_warp_basis is not None:
-        basis = np.ascontiguousarray(_shaped(problem.target_warp_basis, "target_warp_basis",
-                                             (points.shape[0], 3, len(TARGET_WARP_NAMES))))
-        if problem.target_warp is not None:
-            warp = _shaped(problem.target_warp, "target_warp", (len(TARGET_WARP_NAMES),))
-    elif problem.target_warp is not None:
-        raise InputError("needs target_warp_basis (what the warp moves)", source="target_warp")
-    return _Checked(models, intrinsics, cam_from_rig, rig_from_target, points,
-                    camera, position, point, np.ascontiguousarray(pixels), weights, fixed,
-                    basis, warp)
-
-
 def _check_options(options: BundleOptions, num_cameras: int) -> None:
     if options.loss not in LOSSES:
         raise InputError(f"must be one of {LOSSES}, got {options.loss!r}", source="options.loss")
@@ -509,69 +304,6 @@ def _check_options(options: BundleOptions, num_cameras: int) -> None:
     if options.num_threads is not None and not (isinstance(options.num_threads, int)
                                                 and options.num_threads >= 1):
         raise InputError("must be None or an integer >= 1", source="options.num_threads")
-
-
-def _free_counts(checked: _Checked, options: BundleOptions):
-    """Free tangent parameters per camera (C,) and per position (M,)."""
-    per_camera = np.zeros(len(checked.models), int)
-    for c, mask in enumerate(checked.fixed):
-        if options.vary_intrinsics:
-            per_camera[c] += int(np.sum(~mask))
-        if options.vary_extrinsics and c != options.reference_camera:
-            per_camera[c] += _POSE_DOF
-    per_position = np.full(checked.rig_from_target.R.shape[0],
-                           _POSE_DOF if options.vary_motion else 0)
-    return per_camera, per_position
-
-
-def _check_observability(checked: _Checked, options: BundleOptions) -> None:
-    """Refuse a problem with fewer residuals than unknowns (per block and in total)."""
-    per_camera, per_position = _free_counts(checked, options)
-    camera_obs = np.bincount(checked.camera, minlength=per_camera.size)
-    position_obs = np.bincount(checked.position, minlength=per_position.size)
-    for c in np.flatnonzero(2 * camera_obs < per_camera):
-        raise InputError(f"camera {c} has {camera_obs[c]} observations (2 residuals each) "
-                         f"for {per_camera[c]} free parameters", source="observations.camera")
-    for j in np.flatnonzero((2 * position_obs < per_position)):
-        raise InputError(f"position {j} has {position_obs[j]} observations, needs >= 3 "
-                         f"for its 6 free pose parameters", source="observations.position")
-    observed = position_obs > 0
-    total = int(per_camera.sum() + per_position[observed].sum()) + _warp_count(checked)
-    if 2 * checked.pixels.shape[0] < total:
-        raise InputError(f"{checked.pixels.shape[0]} observations give "
-                         f"{2 * checked.pixels.shape[0]} residuals for {total} free parameters",
-                         source="observations")
-
-
-def _warp_count(checked: _Checked) -> int:
-    """Free warp parameters: 2 with a basis, else 0."""
-    return 0 if checked.warp_basis is None else len(TARGET_WARP_NAMES)
-
-
-def _predict(checked: _Checked) -> np.ndarray:
-    """Projected pixels (K, 2) at the given parameters (NaN where not imageable)."""
-    R_pos, t_pos = checked.rig_from_target
-    R_cam, t_cam = checked.cam_from_rig
-    points = warped_points(checked.points, checked.warp_basis, checked.warp)
-    in_rig = transform(R_pos[checked.position], t_pos[checked.position],
-                       points[checked.point])
-    in_cam = transform(R_cam[checked.camera], t_cam[checked.camera], in_rig)
-    pixels = np.full((checked.camera.size, 2), np.nan)
-    for c, name in enumerate(checked.models):
-        rows = checked.camera == c
-        pixels[rows] = project(in_cam[rows], name, checked.intrinsics[c])
-    return pixels
-
-
-def _check_start(checked: _Checked) -> None:
-    """Every observed point must be imageable at the start (Ceres cannot start otherwise)."""
-    bad = np.flatnonzero(~np.all(np.isfinite(_predict(checked)), axis=1))
-    if bad.size:
-        k = bad[0]
-        raise InputError(f"{bad.size} observed points cannot be projected at the start "
-                         f"(e.g. observation {k}: point {checked.point[k]} at position "
-                         f"{checked.position[k]} is behind camera {checked.camera[k]}); "
-                         f"check the initial poses", source="rig_from_target")
 
 
 # ---------------------------------------------------------------- solver --
@@ -615,9 +347,9 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions | None = None) 
     if not isinstance(options, BundleOptions):
         raise TypeError(f"options must be a BundleOptions, got {type(options).__name__}")
     _check_options(options, len(list(problem.models)))
-    checked = _check_problem(problem, options)
-    _check_observability(checked, options)
-    _check_start(checked)
+    checked = check_problem(problem, options)
+    check_observability(checked, options)
+    check_start(checked)
     raw = _bundle.solve(
         checked.models, checked.intrinsics, checked.cam_from_rig.R, checked.cam_from_rig.t,
         checked.rig_from_target.R, checked.rig_from_target.t, checked.points,
@@ -627,14 +359,14 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions | None = None) 
     return _result(raw, checked, options)
 
 
-def _result(raw: dict, checked: _Checked, options: BundleOptions) -> BundleResult:
+def _result(raw: dict, checked: CheckedProblem, options: BundleOptions) -> BundleResult:
     outlier_round = np.asarray(raw["outlier_round"], dtype=int)
     inlier = outlier_round < 0
     residuals = raw["residuals"]
     squared = np.sum(residuals ** 2, axis=1)
-    per_camera, per_position = _free_counts(checked, options)
+    per_camera, per_position = free_counts(checked, options)
     used_positions = np.bincount(checked.position[inlier], minlength=per_position.size) > 0
-    num_free = int(per_camera.sum() + per_position[used_positions].sum()) + _warp_count(checked)
+    num_free = int(per_camera.sum() + per_position[used_positions].sum()) + warp_count(checked)
     dof = 2 * int(inlier.sum()) - num_free
     variance = float(np.sum(checked.weights[inlier] * squared[inlier]) / dof) if dof > 0 \
         else float("nan")
@@ -676,14 +408,14 @@ def _rms_per_camera(squared: np.ndarray, camera: np.ndarray, inlier: np.ndarray,
         return np.sqrt(total / count)
 
 
-def _standard_deviations(raw: dict, checked: _Checked, variance: float) -> dict:
+def _standard_deviations(raw: dict, checked: CheckedProblem, variance: float) -> dict:
     """The std/covariance fields of BundleResult (NaN where fixed or not computed)."""
     intrinsics_std = [np.full(p.size, np.nan) for p in checked.intrinsics]
-    cam_std = np.full((len(checked.models), _POSE_DOF), np.nan)
+    cam_std = np.full((len(checked.models), POSE_DOF), np.nan)
     num_positions = checked.rig_from_target.R.shape[0]
     warped = checked.warp_basis is not None
     fields = dict(intrinsics_std=intrinsics_std, cam_from_rig_std=cam_std,
-                  rig_from_target_std=np.full((num_positions, _POSE_DOF), np.nan),
+                  rig_from_target_std=np.full((num_positions, POSE_DOF), np.nan),
                   rig_from_target_covariance=None, covariance=None,
                   target_warp_std=np.full(len(TARGET_WARP_NAMES), np.nan) if warped else None,
                   target_warp_covariance=None)
@@ -714,9 +446,9 @@ def _standard_deviations(raw: dict, checked: _Checked, variance: float) -> dict:
     return fields
 
 
-def _warnings(checked: _Checked, options: BundleOptions, inlier: np.ndarray) -> tuple[str, ...]:
+def _warnings(checked: CheckedProblem, options: BundleOptions, inlier: np.ndarray) -> tuple[str, ...]:
     """Blocks left under-determined once the outliers were removed."""
-    per_camera, per_position = _free_counts(checked, options)
+    per_camera, per_position = free_counts(checked, options)
     camera_obs = np.bincount(checked.camera[inlier], minlength=per_camera.size)
     position_obs = np.bincount(checked.position[inlier], minlength=per_position.size)
     notes = [f"camera {c}: {camera_obs[c]} inlier observations for {per_camera[c]} free "

@@ -34,17 +34,18 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
-from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, bundle_adjust,
-                                 target_warp_basis)
+from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
+# The single-camera parts live in calib (calib must not import rig); re-exported
+# here so that rig's public names keep working.
+from rigcal.calib.calibration_inputs import MIN_PLANAR_VIEWS, MIN_POINTS_3D_VIEW  # noqa: F401
+from rigcal.calib.calibration_inputs import spans_3d as _spans_3d
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
-# The single-camera parts live in calib.single (calib must not import rig); re-exported
-# here so that rig's public names keep working.
-from rigcal.calib.single import (MIN_PLANAR_VIEWS, MIN_POINTS_3D_VIEW,  # noqa: F401
-                                 calibrate_camera_planar, calibrate_view, params_from_linear)
-from rigcal.calib.single import spans_3d as _spans_3d
+from rigcal.calib.target_warp import target_warp_basis
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
+from rigcal.calib.view_calibration import (calibrate_camera_planar, calibrate_view,  # noqa: F401
+                                           params_from_linear)
 from rigcal.errors import InputError
 from rigcal.rig.mean_rotation import mean_rotation
 from rigcal.rig.observations import RigObservations

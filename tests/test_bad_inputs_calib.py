@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from rigcal.calib import linear, pnp, single
+from rigcal.calib import linear, planar_view, pnp, single, view_calibration
 from rigcal.app.commands.camcal import read_grey_image
 from rigcal.calib.camera import Camera, CameraRig, read_rig, write_rig
 from rigcal.calib.models import model_info, models, param_problems, project
@@ -196,16 +196,16 @@ BAD_SOLVER_INPUTS = [
     ("object-space-pixels-of-no-camera", lambda: single.calibrate_single(
         CUBE, RANDOM_PIXELS, model="opencv5", image_size=(640, 480),
         options=single.SingleOptions(error_space="object")), "pixels"),
-    ("view-collinear-target", lambda: single.calibrate_view(
+    ("view-collinear-target", lambda: view_calibration.calibrate_view(
         LINE, _pixels(CUBE), model="pinhole", image_size=(640, 480)),
      "the 20 target points are collinear: a planar target needs points spanning a plane"),
-    ("view-equal-pixels", lambda: single.calibrate_view(
+    ("view-equal-pixels", lambda: view_calibration.calibrate_view(
         CUBE, EQUAL, model="pinhole", image_size=(640, 480)), "pixels of view 0 all coincide"),
-    ("view-pixels-wrong-shape", lambda: single.calibrate_view(
+    ("view-pixels-wrong-shape", lambda: view_calibration.calibrate_view(
         CUBE, _pixels(CUBE)[:15], model="pinhole", image_size=(640, 480)), "shape"),
-    ("view-pixels-text", lambda: single.calibrate_view(
+    ("view-pixels-text", lambda: view_calibration.calibrate_view(
         CUBE, "abc", model="pinhole", image_size=(640, 480)), "array of numbers"),
-    ("view-zero-image", lambda: single.calibrate_view(
+    ("view-zero-image", lambda: view_calibration.calibrate_view(
         CUBE, _pixels(CUBE), model="pinhole", image_size=(0, 480)), "image_size"),
     ("single-one-planar-view", lambda: single.calibrate_single(
         BOARD, _pixels(BOARD), model="pinhole", image_size=(640, 480)),
@@ -222,7 +222,7 @@ BAD_SOLVER_INPUTS = [
     ("single-huge-pixels", lambda: single.calibrate_single(
         BOARD, _views(BOARD, 3) * 1e200, model="pinhole", image_size=(640, 480)),
      "not a real scene"),
-    ("planar-view-equal-pixels", lambda: single.calibrate_view_planar(
+    ("planar-view-equal-pixels", lambda: planar_view.calibrate_view_planar(
         BOARD, EQUAL, image_size=(640, 480)), "the 20 pixels all coincide"),
 ]
 

@@ -583,7 +583,7 @@ COMPRESSED_SOLUTION_ABS = 1e-9  # px for intrinsics, m for translations and the 
 
 @pytest.mark.parametrize("vary_motion", [True, False])
 def test_compressed_and_plain_view_blocks_reach_the_same_minimum(vary_motion):
-    from rigcal.calib.bundle import target_warp_basis
+    from rigcal.calib.target_warp import target_warp_basis
     rig = make_synthetic_rig(models=["opencv5", "opencv4"], num_positions=6, seed=66,
                              noise_px=0.3, perturb_motion=vary_motion)
     # the board is flat; the warp starts 2 mm off, so its Jacobian has work to do

@@ -10,10 +10,10 @@ import pytest
 
 from rigcal import calib
 from rigcal.app import cli
-from rigcal.calib.bundle import target_warp_basis, warped_points
 from rigcal.calib.corners import board_points
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.calib.single import SingleOptions, calibrate_single
+from rigcal.calib.target_warp import target_warp_basis, warped_points
 from rigcal.errors import InputError
 
 MODEL = "opencv5"

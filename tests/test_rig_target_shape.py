@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from bench import rig as bench_rig
-from rigcal.calib.bundle import (BundleProblem, bundle_adjust, target_warp_basis,
-                                 warped_points)
+from rigcal.calib.bundle import BundleProblem, bundle_adjust
+from rigcal.calib.target_warp import target_warp_basis, warped_points
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigOptions, calibrate_rig, rig_residuals
 from rigcal.app.commands.rig import calibration_document

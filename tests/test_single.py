@@ -7,8 +7,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from rigcal.calib import model_info, models, project
-from rigcal.calib.single import (CAMCAL_MODES, SingleOptions, calibrate_single,
-                                 calibrate_view_planar, image_centre)
+from rigcal.calib.calibration_inputs import image_centre
+from rigcal.calib.planar_view import calibrate_view_planar
+from rigcal.calib.single import CAMCAL_MODES, SingleOptions, calibrate_single
 from rigcal.errors import InputError
 from rigcal.targets.disk_bias import perspective_bias
 from rigcal.targets.specs.base import Circles

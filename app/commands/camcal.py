@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rigcal.calib.bundle import target_warp_document, target_warp_summary
 from rigcal.calib.camera import CameraRig, default_provenance, write_rig
 from rigcal.calib.models import models
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
                                  SingleOptions, calibrate_single)
+from rigcal.calib.target_warp import target_warp_document, target_warp_summary
 from rigcal.app.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text

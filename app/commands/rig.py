@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rigcal.calib.bundle import target_warp_document, target_warp_summary
 from rigcal.calib.camera import write_rig
 from rigcal.calib.models import model_info
+from rigcal.calib.target_warp import target_warp_document, target_warp_summary
 from rigcal.app.cli import Command, Output
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_json
