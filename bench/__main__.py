@@ -20,6 +20,7 @@ from typing import Callable
 BENCHMARKS: dict[str, str] = {
     "projection": "bench.projection:bench_projection",
     "cli": "bench.cli:bench_cli_startup",
+    "startup": "bench.startup:bench_startup",
     "single": "bench.single:bench_single",
     "disks": "bench.disks:bench_disks",
     "tags": "bench.tags:bench_tags",

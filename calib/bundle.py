@@ -150,7 +150,7 @@ class BundleOptions:
                          Jacobi-scaled units; > 0).  Large = start near Gauss-Newton steps,
                          which suits a start from INITIAL; LM shrinks it on a failed step.
                          Ceres' default 1e4 took 7 instead of 5 iterations on the benchmark rig
-                         (bench_bundle, C=4, M=200) to the same minimum.
+                         (bench/bundle.py, C=4, M=200) to the same minimum.
     """
 
     vary_intrinsics: bool = True

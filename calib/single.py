@@ -276,7 +276,7 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     circles: targets.specs.base.Circles of the P disks (needed for correspondence "ellipse").
     A 3-D target may be seen once; a planar one needs >= 2 views (3 with skew).
     options.estimate_target_shape: the target (planar) is X_i + B_i k with k its
-    deflection (calib.bundle.target_warp_basis), estimated with the camera.
+    deflection (calib.target_warp.target_warp_basis), estimated with the camera.
     Returns SingleCalibration; InputError for bad or insufficient input.
     """
     info = model_info(model)

@@ -45,7 +45,7 @@ class Solved(NamedTuple):
 
 
 class TargetShape(NamedTuple):
-    """The target's warp to estimate: basis (P, 3, 2) (calib.bundle.target_warp_basis)
+    """The target's warp to estimate: basis (P, 3, 2) (calib.target_warp.target_warp_basis)
     and the start warp (2,)."""
 
     basis: np.ndarray

@@ -19,6 +19,7 @@ APT_PACKAGES=(
   python3-distributed shellcheck  # rigcal session --scheduler; tests/test_scripts.py
   python3-hypothesis  # tests/test_fuzz_*.py: property tests over mutated input files
   chromium  # headless browser for tests/test_report_browser.py
+  mrcal  # mrcal-calibrate-cameras: the peer bench/startup.py times rigcal rig against
 )
 PY=/usr/bin/python3
 VENV=.venv

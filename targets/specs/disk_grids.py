@@ -40,6 +40,16 @@ def _check_disk_layout(spacing, radius, margin):
                          f"got {margin}", field="margin")
 
 
+def _layout_fields(spacing: float, radius: float, margin: float, name: str) -> tuple[Field, ...]:
+    """The YAML fields of a grid of disks (both kinds: the same fields, their own defaults)."""
+    return (Field("cols", parse_positive_int(2), 7), Field("rows", parse_positive_int(2), 6),
+            Field("spacing", parse_positive_float, spacing, is_length=True),
+            Field("radius", parse_positive_float, radius, is_length=True),
+            Field("margin", parse_non_negative_float, margin, is_length=True),
+            Field("orientationMarker", parse_boolean, True),
+            Field("name", parse_text, name))
+
+
 @dataclasses.dataclass(frozen=True)
 class DiskGridSpec(TargetSpec):
     """Planar grid of black disks with an orientation dot (module docstring)."""
@@ -54,13 +64,7 @@ class DiskGridSpec(TargetSpec):
 
     kind: ClassVar[str] = "diskgrid"
     feature_type: ClassVar[str] = "disk"
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("cols", parse_positive_int(2), 7), Field("rows", parse_positive_int(2), 6),
-        Field("spacing", parse_positive_float, 0.04, is_length=True),
-        Field("radius", parse_positive_float, 0.012, is_length=True),
-        Field("margin", parse_non_negative_float, 0.03, is_length=True),
-        Field("orientationMarker", parse_boolean, True),
-        Field("name", parse_text, "diskgrid"))
+    FIELDS: ClassVar[tuple[Field, ...]] = _layout_fields(spacing, radius, margin, name)  # ^ defaults
 
     def __post_init__(self):
         _check_disk_layout(self.spacing, self.radius, self.margin)
@@ -110,13 +114,7 @@ class CamcalPlanesSpec(TargetSpec):
 
     kind: ClassVar[str] = "camcal_planes"
     feature_type: ClassVar[str] = "disk"
-    FIELDS: ClassVar[tuple[Field, ...]] = (
-        Field("cols", parse_positive_int(2), 7), Field("rows", parse_positive_int(2), 6),
-        Field("spacing", parse_positive_float, 0.06, is_length=True),
-        Field("radius", parse_positive_float, 0.02, is_length=True),
-        Field("margin", parse_non_negative_float, 0.04, is_length=True),
-        Field("orientationMarker", parse_boolean, True),
-        Field("name", parse_text, "camcal_planes"))
+    FIELDS: ClassVar[tuple[Field, ...]] = _layout_fields(spacing, radius, margin, name)  # ^ defaults
 
     def __post_init__(self):
         _check_disk_layout(self.spacing, self.radius, self.margin)
