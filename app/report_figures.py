@@ -8,15 +8,11 @@ from __future__ import annotations
 import io
 from typing import Sequence
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (after selecting the Agg backend)
-import numpy as np  # noqa: E402
-
-from rigcal.calib import poses  # noqa: E402
-from rigcal.calib.camera import Camera, CameraRig  # noqa: E402
-from rigcal.rig.evaluate import Evaluation  # noqa: E402
+from rigcal.calib import poses
+from rigcal.calib.camera import Camera, CameraRig
+from rigcal.rig.evaluate import Evaluation
 
 DPI = 100
 METHOD_STYLE = {"ONE": dict(color="#7f7f7f", marker="s"),
@@ -26,7 +22,18 @@ METHOD_STYLE = {"ONE": dict(color="#7f7f7f", marker="s"),
 FLAG_COLOR, OK_COLOR = "#c8372d", "#4c78a8"
 
 
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend.  Imported here, on the first figure: it is
+    about a second of start-up, and only the report draws (the commands and the session
+    that can write one import this module)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
 def _png(fig) -> bytes:
+    plt = _pyplot()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)  # one draw: layout is constrained
     plt.close(fig)
@@ -46,6 +53,7 @@ def accuracy_vs_positions(evaluation: Evaluation, *, field: str, ylabel: str,
                           title: str) -> bytes:
     """Personnaz & Sturm's figures 3 and 4: δ or σ (mm) vs number of positions, one curve
     per method; ONE (one position always) as a dashed horizontal line."""
+    plt = _pyplot()
     fig, ax = plt.subplots(layout="constrained", figsize=(6.0, 3.8))
     for method in evaluation.methods:
         rows = [r for r in evaluation.rows if r.method == method and r.accuracy is not None]
@@ -72,6 +80,7 @@ def residual_map(camera: Camera, pixels: np.ndarray, residuals: np.ndarray, *,
     """Residual vectors (projection − observation) drawn at the observed pixels.
     pixels, residuals (..., 2) with NaN where unseen; arrows scaled so that the
     95th percentile residual is 4 % of the image width (the scale is printed)."""
+    plt = _pyplot()
     seen = np.all(np.isfinite(pixels), axis=-1) & np.all(np.isfinite(residuals), axis=-1)
     p, r = pixels[seen], residuals[seen]
     norms = np.linalg.norm(r, axis=-1)
@@ -88,6 +97,7 @@ def residual_map(camera: Camera, pixels: np.ndarray, residuals: np.ndarray, *,
 
 def residual_histogram(camera_names: Sequence[str], residuals: np.ndarray) -> bytes:
     """Histograms of the x and y residual components per camera (residuals (C, ..., 2))."""
+    plt = _pyplot()
     fig, axes = plt.subplots(1, len(camera_names), layout="constrained", squeeze=False,
                              figsize=(3.4 * len(camera_names), 2.8), sharey=True)
     for ax, name, r in zip(axes[0], camera_names, residuals):
@@ -107,6 +117,7 @@ def residual_histogram(camera_names: Sequence[str], residuals: np.ndarray) -> by
 def position_rms(camera_names: Sequence[str], position_names: Sequence[str],
                  rms: np.ndarray, flagged: np.ndarray) -> bytes:
     """Bars of the RMS (px) per calibration position (rms (C, M)); flagged (M,) in red."""
+    plt = _pyplot()
     cameras, positions = rms.shape
     fig, ax = plt.subplots(layout="constrained",
                            figsize=(max(5.0, 0.45 * positions * cameras + 2), 3.2))
@@ -126,6 +137,7 @@ def position_rms(camera_names: Sequence[str], position_names: Sequence[str],
 def coverage(camera: Camera, pixels: np.ndarray, occupied: np.ndarray) -> bytes:
     """Every observed point (pixels (..., 2), NaN unseen) over the imager, on the grid of
     cells used by the coverage check (occupied (rows, cols) bool; empty cells shaded)."""
+    plt = _pyplot()
     width, height = camera.image_size
     rows, cols = occupied.shape
     fig, ax = plt.subplots(layout="constrained", figsize=(5.2, 4.2))
@@ -164,6 +176,7 @@ def rig_geometry(rig: CameraRig, rig_from_target: poses.Pose, target_points: np.
                  *, held_out: Sequence[np.ndarray] = ()) -> bytes:
     """The rig in 3-D: camera frusta, and the target at every calibration position
     (held_out: extra (P, 3) point sets in the rig frame, drawn grey)."""
+    plt = _pyplot()
     fig = plt.figure(layout="constrained", figsize=(6.4, 5.0))
     ax = fig.add_subplot(projection="3d")
     targets = poses.transform(rig_from_target.R[:, None], rig_from_target.t[:, None],
@@ -199,6 +212,7 @@ def uncertainty_map(camera: Camera, grid_x: np.ndarray, grid_y: np.ndarray,
                     std_px: np.ndarray) -> bytes:
     """Contours of the projection std (px) over the imager (std_px (rows, cols) at the
     grid_x (cols,), grid_y (rows,) pixel centres)."""
+    plt = _pyplot()
     fig, ax = plt.subplots(layout="constrained", figsize=(5.2, 4.2))
     std_px = np.ma.masked_invalid(std_px)  # blank where the model cannot unproject
     filled = ax.contourf(grid_x, grid_y, std_px, levels=12, cmap="magma_r")

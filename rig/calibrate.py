@@ -3,12 +3,12 @@ number of cameras, with partial visibility.
 
 - ONE (§4.1): every camera calibrated from a single target position, the relative
   poses taken from that position alone.
-- INITIAL (§3.2): per-view calibration of every camera at every position (§3.2.1);
-  intrinsics and distortion = means of the per-view estimates; extrinsics = mean
-  translation and the Pennec mean rotation (eq. 9) of the per-position relative
-  poses; the motion by triangulating the points seen by several cameras
-  (Hartley–Sturm for a pair) and registering them to the target (3-D absolute
-  orientation, §3.2.2).
+- INITIAL (§3.2): per-view calibration of every camera at every position (§3.2.1,
+  rig.per_view); intrinsics and distortion = means of the per-view estimates;
+  extrinsics = mean translation and the Pennec mean rotation (eq. 9) of the
+  per-position relative poses; the motion by triangulating the points seen by
+  several cameras (Hartley–Sturm for a pair) and registering them to the target (3-D
+  absolute orientation, §3.2.2).
 - LM (§3.3, first minimization): chi of eq. (5) over the rig parameters, the motion
   fixed at INITIAL's.
 - SLM (§3.3): chi over the rig and the motion jointly; the block structure of
@@ -24,31 +24,24 @@ outlier rejection and covariances come from calib.bundle.
 """
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
 import dataclasses
-import os
-from typing import Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
-# The single-camera parts live in calib (calib must not import rig); re-exported
-# here so that rig's public names keep working.
-from rigcal.calib.calibration_inputs import MIN_PLANAR_VIEWS, MIN_POINTS_3D_VIEW  # noqa: F401
-from rigcal.calib.calibration_inputs import spans_3d as _spans_3d
+from rigcal.calib.calibration_inputs import MIN_POINTS_3D_VIEW
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
 from rigcal.calib.target_warp import target_warp_basis
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
-from rigcal.calib.view_calibration import (calibrate_camera_planar, calibrate_view,  # noqa: F401
-                                           params_from_linear)
 from rigcal.errors import InputError
 from rigcal.rig.mean_rotation import mean_rotation
 from rigcal.rig.observations import RigObservations
+from rigcal.rig.per_view import ViewCalibration, naming_the_view, per_view_calibrations
 
 METHODS = ("ONE", "INITIAL", "LM", "SLM")
 
@@ -91,21 +84,6 @@ class RigOptions:
 
 
 @dataclasses.dataclass(frozen=True)
-class ViewCalibration:
-    """Camera `camera` calibrated alone at position `position` (§3.2.1).
-
-    params (N,), R_cam_from_target (3, 3), t_cam_from_target (3,), rms_px (per point)
-    """
-
-    camera: int
-    position: int
-    params: np.ndarray
-    R_cam_from_target: np.ndarray
-    t_cam_from_target: np.ndarray
-    rms_px: float
-
-
-@dataclasses.dataclass(frozen=True)
 class RigCalibration:
     """A calibrated rig and how well it explains the observations.
 
@@ -143,101 +121,6 @@ class RigCalibration:
 
 
 # --------------------------------------------------------- initialisation --
-
-def views_calibrated_alone(data: RigObservations) -> tuple[list[tuple[int, int]], list[str]]:
-    """For a 3-D target: the (camera, position) of every view that per-view calibration
-    can use, and the names ("cam/pos") of the seen views it cannot (too few points, or
-    a single plane of the target)."""
-    usable, skipped = [], []
-    for c, j in zip(*np.nonzero(data.seen.any(axis=2))):
-        seen = data.seen[c, j]
-        if seen.sum() < MIN_POINTS_3D_VIEW or not _spans_3d(data.target_points[seen]):
-            skipped.append(f"{data.camera_names[c]}/{data.position_names[j]}")
-        else:
-            usable.append((int(c), int(j)))
-    return usable, skipped
-
-
-def skipped_views_warning(skipped: Sequence[str]) -> list[str]:
-    """The warning listing views that were not calibrated alone (empty when none)."""
-    if not skipped:
-        return []
-    return [f"{len(skipped)} view(s) see too few points or a single plane of the target "
-            f"and are not calibrated alone (they still count in LM/SLM): {', '.join(skipped)}"]
-
-
-def _per_view_calibrations(data: RigObservations, fixed) -> tuple[list[ViewCalibration],
-                                                                  list[str]]:
-    """Every usable view of a 3-D target calibrated alone, and the warnings."""
-    usable, skipped = views_calibrated_alone(data)
-    views = []
-    for c, j in usable:
-        with naming_the_view(data, c, j):
-            params, R, t, rms = calibrate_view(data.target_points, data.pixels[c, j],
-                                               model=data.models[c],
-                                               image_size=data.image_sizes[c], fixed=fixed)
-        views.append(ViewCalibration(c, j, params, R, t, rms))
-    return views, skipped_views_warning(skipped)
-
-
-@contextlib.contextmanager
-def naming_the_view(data: RigObservations, camera: int, position: int) -> Iterator[None]:
-    """Re-raises an InputError about one view's pixels with the view and its file named:
-    the user must learn which image or detection file is wrong."""
-    try:
-        yield
-    except InputError as exc:
-        raise InputError(f"{data.view_name(camera, position)}: {exc}") from None
-
-
-def initial_subset(usable_views: np.ndarray, max_views: int | None) -> np.ndarray:
-    """(M,) bool: the positions INITIAL calibrates each camera from (planar target).
-    Positions seen by more cameras come first (they also give the relative poses);
-    one is taken while a camera that sees it has fewer than max_views taken, so every
-    camera gets min(its views, max_views) or a few more.  usable_views (C, M) bool."""
-    cameras, positions = usable_views.shape
-    if max_views is None or usable_views.sum(axis=1).max() <= max_views:
-        return usable_views.any(axis=0)
-    taken, counts = np.zeros(positions, bool), np.zeros(cameras, int)
-    # stable: ties keep position order, so the choice is deterministic
-    for j in np.argsort(-usable_views.sum(axis=0), kind="stable"):
-        seen = usable_views[:, j]
-        if np.any(counts[seen] < max_views):
-            taken[j] = True
-            counts += seen
-    return taken
-
-
-def _planar_views(data: RigObservations, fixed,
-                  max_views: int | None = None) -> tuple[list[np.ndarray], list[ViewCalibration]]:
-    """Per camera: Zhang + single-camera bundle over its views (planar target) of the
-    initial_subset positions.  The cameras are independent: they run in threads (the
-    bundle and LAPACK release the GIL)."""
-    if max_views is not None and (not isinstance(max_views, (int, np.integer))
-                                  or max_views < MIN_PLANAR_VIEWS):
-        raise InputError(f"must be None or an integer >= {MIN_PLANAR_VIEWS}, got "
-                         f"{max_views!r}", source="initial_max_views")
-    subset = initial_subset(data.usable_views, max_views)
-    positions = [np.flatnonzero(data.usable_views[c] & subset) for c in range(data.num_cameras)]
-    for c, seen in enumerate(positions):
-        if len(seen) < MIN_PLANAR_VIEWS:
-            raise InputError(f"camera {data.camera_names[c]!r} sees the planar target at "
-                             f"{len(seen)} position(s); a planar target needs "
-                             f"{MIN_PLANAR_VIEWS} (intrinsics are ill-posed from fewer)",
-                             source="observations")
-
-    def one_camera(c: int):
-        return calibrate_camera_planar(data.target_points, data.pixels[c, positions[c]],
-                                       model=data.models[c], fixed=fixed)
-    with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        results = list(pool.map(one_camera, range(data.num_cameras)))
-    intrinsics, views = [], []
-    for c, (params, R, t, rms) in enumerate(results):
-        intrinsics.append(params)
-        views += [ViewCalibration(c, int(j), params, R[k], t[k], float(rms[k]))
-                  for k, j in enumerate(positions[c])]
-    return intrinsics, views
-
 
 def _mean_intrinsics(data: RigObservations, views: list[ViewCalibration]) -> list[np.ndarray]:
     """§3.2.1: K (and distortion) of each camera = means over its per-view estimates."""
@@ -458,12 +341,9 @@ def initial(data: RigObservations, options: RigOptions = RigOptions()) -> RigCal
     """INITIAL (§3.2): means of per-view calibrations, Pennec mean rotation, motion by
     triangulation + absolute orientation."""
     _check_reference(data, options)
-    warnings: list[str] = []
-    if data.planar:
-        _, views = _planar_views(data, options.fixed_intrinsics, options.initial_max_views)
-    else:
-        views, warnings = _per_view_calibrations(data, options.fixed_intrinsics)
-    return initial_from_views(data, views, options, warnings=warnings)
+    per_view = per_view_calibrations(data, fixed_intrinsics=options.fixed_intrinsics,
+                                     max_views=options.initial_max_views)
+    return initial_from_views(data, per_view.views, options, warnings=per_view.warnings)
 
 
 def initial_from_views(data: RigObservations, views: Sequence[ViewCalibration],
@@ -537,6 +417,16 @@ def calibrate_rig(data: RigObservations, options: RigOptions = RigOptions()) -> 
     start = initial(data, options)
     if options.method == "INITIAL":
         return start
+    return refine_rig(data, start, options)
+
+
+def refine_rig(data: RigObservations, start: RigCalibration,
+               options: RigOptions = RigOptions()) -> RigCalibration:
+    """The LM or SLM stage (options.method) from `start` (INITIAL): refine, then for a
+    disk target (data.circles) options.disk_bias_rounds re-solves on the pixels less each
+    disk's perspective/distortion bias predicted by the current solution (disk_bias)."""
+    if options.method not in ("LM", "SLM"):
+        raise InputError(f"must be LM or SLM, got {options.method!r}", source="method")
     vary_motion = options.method == "SLM"
     result = refine(data, start, vary_motion=vary_motion, options=options)
     if data.circles is None:

@@ -8,7 +8,6 @@ r"""Readers that turn inputs into RigObservations, converting at the boundary.
 """
 from __future__ import annotations
 
-import argparse
 import re
 from pathlib import Path
 from typing import Sequence
@@ -18,7 +17,6 @@ import numpy as np
 from rigcal.calib.corners import (board_points, check_board, check_imager_size,
                                   read_mrcal_corners)
 from rigcal.calib.detection_views import common_image_size, detection_pixels
-from rigcal.calib.models import model_info
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations
 from rigcal.targets.detections import Detections, read_detections
@@ -36,23 +34,6 @@ def camera_models(count: int, models: Sequence[str] | None, defaults: Sequence[s
         raise InputError(f"give one model for all cameras or one per camera ({count}), got "
                          f"{len(models)}", source="--models")
     return list(models)
-
-
-def parse_models(text: str | None) -> list[str] | None:
-    """--models "m" or "m0,m1,...": registered model names (InputError naming --models
-    otherwise), None when the option is not given."""
-    if text is None:
-        return None
-    names = [name.strip() for name in text.split(",")]
-    if not all(names):
-        raise InputError(f"must be model names separated by commas, got {text!r}",
-                         source="--models")
-    for name in names:
-        try:
-            model_info(name)
-        except InputError as exc:
-            raise InputError(exc.message, source="--models") from None
-    return names
 
 
 def _stem(image: str) -> str:
@@ -79,15 +60,6 @@ def position_key_function(position_key: str | None):
         return None if match is None else match.group(1)
 
     return key
-
-
-def add_position_key_argument(parser: argparse.ArgumentParser) -> None:
-    """Adds --position-key REGEX (for from_detections' position_key) to a command's parser."""
-    parser.add_argument(
-        "--position-key", metavar="REGEX", default=None,
-        help="(--detections) pair the cameras' images by the first group of REGEX searched "
-             "in each image's file name, e.g. '(\\d+)\\.png$' pairs left01.png with "
-             "right01.png (default: the file name's stem)")
 
 
 def _detections_by_position(folder: Path, key) -> dict[str, tuple[Path, Detections]]:

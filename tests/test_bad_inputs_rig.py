@@ -189,14 +189,14 @@ def test_every_session_command_refuses_an_unknown_version(rendered, tmp_path, ca
 
 
 def test_a_damaged_manifest_reruns_its_stage(rendered, tmp_path):
-    from rigcal.app import session
+    from rigcal.app.session.runner import session_status
     folder = copy_session(rendered, tmp_path)
     (folder / "manifests").mkdir()
     (folder / "manifests" / "perview.json").write_bytes(b'{"format": "rigcal-stage", "\xff')
     (folder / "manifests" / "INITIAL.json").write_text(json.dumps(
         {"format": "rigcal-stage", "version": 1, "rigcal_version": "x", "options": {},
          "inputs": [], "outputs": {}}))
-    states = {s.name: s for s in session.session_status(folder)}
+    states = {s.name: s for s in session_status(folder)}
     assert states["perview"].state == "to run"
     assert_names(states["perview"].why, "manifest is unreadable", "perview.json:1")
     assert states["INITIAL"].state == "to run"
@@ -217,7 +217,9 @@ BAD_VIEWS = [
 @pytest.mark.parametrize("change, field", [row[1:] for row in BAD_VIEWS],
                          ids=[row[0] for row in BAD_VIEWS])
 def test_bad_per_view_results(rendered, tmp_path, change, field):
-    from rigcal.app import session
+    from rigcal.app.session.config import read_session
+    from rigcal.app.session.stages import Context, RunOptions
+    from rigcal.app.session.views import read_views
     folder = copy_session(rendered, tmp_path)
     from rigcal.calib.models import model_info
     params = [1.0] * model_info("personnaz").num_params  # the rendered session's model
@@ -228,10 +230,10 @@ def test_bad_per_view_results(rendered, tmp_path, change, field):
     path = folder / "results" / "perview" / "views.json"
     path.parent.mkdir(parents=True)
     path.write_text(json.dumps({"format": "rigcal-views", "version": 1, "views": [view]}))
-    ctx = session.Context(session.read_session(folder), session.RunOptions(progress=False),
+    ctx = Context(read_session(folder), RunOptions(progress=False),
                           lambda message: None)
     with pytest.raises(FileFormatError) as raised:
-        session.read_views(ctx)
+        read_views(ctx.config, ctx.data())
     assert_names(str(raised.value), "views.json", field)
 
 

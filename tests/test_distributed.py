@@ -14,10 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rigcal.errors import InputError
-from rigcal.app import distributed, session
+from rigcal.app import distributed
 from rigcal.app.distributed import Execution, run_tasks
-from rigcal.app.session import from_session
+from rigcal.app.pipeline.detect import DetectTask, detect_task
+from rigcal.app.session.config import from_session
+from rigcal.app.session.runner import run_session
+from rigcal.app.session.stages import RunOptions
+from rigcal.errors import InputError
+from rigcal.rig.per_view import calibrate_view_task, view_tasks
 from rigcal.targets.specs.loader import load_spec
 
 RIGCAL = Path(sys.executable).with_name("rigcal")
@@ -55,7 +59,7 @@ def cluster():
 
 
 def _view_tasks(folder: Path):
-    tasks, _ = session.view_tasks(from_session(folder))
+    tasks, _ = view_tasks(from_session(folder))
     return tasks
 
 
@@ -91,27 +95,27 @@ def test_results_keep_the_items_order_with_every_local_backend():
 def test_per_view_calibration_is_identical_in_processes(rendered):
     tasks = _view_tasks(rendered)
     assert len(tasks) >= 3
-    inline = run_tasks(session.view_task, tasks)
-    _assert_same_views(inline, run_tasks(session.view_task, tasks,
+    inline = run_tasks(calibrate_view_task, tasks)
+    _assert_same_views(inline, run_tasks(calibrate_view_task, tasks,
                                          execution=Execution(jobs=2)))
 
 
 def test_dask_per_view_calibration_is_identical_to_the_local_run(rendered, cluster):
     tasks = _view_tasks(rendered)
     progress = []
-    dask = run_tasks(session.view_task, tasks, execution=Execution(scheduler=cluster),
+    dask = run_tasks(calibrate_view_task, tasks, execution=Execution(scheduler=cluster),
                      progress=lambda d, t: progress.append(d))
-    _assert_same_views(run_tasks(session.view_task, tasks), dask)
+    _assert_same_views(run_tasks(calibrate_view_task, tasks), dask)
     assert sorted(progress) == list(range(1, len(tasks) + 1))
 
 
 def test_dask_detection_is_identical_to_the_local_run(rendered, cluster):
     spec = load_spec(rendered / "target.yaml")
     images = sorted((rendered / "images").rglob("*.png"))
-    tasks = [session.DetectTask(image, spec) for image in images]
-    local = run_tasks(session.detect_task, tasks)
+    tasks = [DetectTask(image, spec) for image in images]
+    local = run_tasks(detect_task, tasks)
     assert all(len(o.points) > 0 for o in local)
-    _assert_same_detections(local, run_tasks(session.detect_task, tasks,
+    _assert_same_detections(local, run_tasks(detect_task, tasks,
                                              execution=Execution(scheduler=cluster)))
 
 
@@ -122,8 +126,8 @@ def test_a_whole_session_on_dask_equals_the_local_session(rendered, cluster, tmp
     for name, execution in (("local", Execution()), ("dask", Execution(scheduler=cluster))):
         folder = tmp_path / name
         shutil.copytree(rendered, folder)
-        session.run_session(folder, session.RunOptions(execution=execution, progress=False,
-                                                       stop_after="perview"),
+        run_session(folder, RunOptions(execution=execution, progress=False,
+                                       stop_after="perview"),
                             say=lambda message: None)
         runs[name] = folder
     views = [(f / "results" / "perview" / "views.json").read_bytes() for f in runs.values()]

@@ -204,8 +204,7 @@ def _reader_detections(path, corpus):
 
 
 def _reader_session(path, corpus):
-    from rigcal.app.session import read_session
-    from rigcal.app.session import from_session
+    from rigcal.app.session.config import from_session, read_session
     read_session(path.parent)
     return from_session(path.parent)
 

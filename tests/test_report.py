@@ -14,7 +14,8 @@ from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
 from rigcal.rig.observations import from_arrays
 from rigcal.app.report import (CameraFacts, _Facts, build_report, coverage_cells,
                                flag_worst_positions, intrinsics_covariance, position_rms,
-                               projection_uncertainty, verdict, write_report)
+                               projection_uncertainty, verdict)
+from rigcal.app.report_html import write_report
 
 SIGMA_PX = 0.25  # per coordinate, as the paper's 0.3 px reprojection error suggests
 PINHOLE = Camera("cam", "pinhole", [1000.0, 1000.0, 319.5, 239.5], (640, 480))

@@ -16,7 +16,8 @@ import pytest
 from rigcal.rig import synthetic
 from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
 from rigcal.rig.observations import from_arrays
-from rigcal.app.report import build_report, write_report
+from rigcal.app.report import build_report
+from rigcal.app.report_html import write_report
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -7,7 +7,8 @@ import pytest
 
 from bench import rig as bench_rig
 from rigcal.errors import InputError
-from rigcal.rig.calibrate import RigOptions, initial, initial_subset, refine
+from rigcal.rig.calibrate import RigOptions, initial, refine
+from rigcal.rig.per_view import initial_subset
 
 
 def test_subset_keeps_everything_below_the_cap():

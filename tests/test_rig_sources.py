@@ -10,7 +10,8 @@ import pytest
 from rigcal import calib
 from rigcal.calib import poses
 from rigcal.errors import FileFormatError, InputError
-from rigcal.app import session
+from rigcal.app.commands.inputs import add_position_key_argument
+from rigcal.app.session.config import from_session
 from rigcal.rig import sources
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, target_info,
@@ -98,7 +99,7 @@ def test_corners_vnl_bad_inputs(tmp_path, rng):
 
 def test_session_reader_rejects_a_folder_without_session(tmp_path):
     with pytest.raises(InputError, match="session.yaml"):
-        session.from_session(tmp_path)
+        from_session(tmp_path)
 
 
 def test_robust_rig_calibration_rejects_and_reports_outliers(tmp_path, rng):
@@ -181,7 +182,7 @@ def test_position_key_bad_inputs_name_the_file_or_option(tmp_path, names, key, m
 
 def test_position_key_option_reaches_the_parser():
     parser = argparse.ArgumentParser()
-    sources.add_position_key_argument(parser)
+    add_position_key_argument(parser)
     assert parser.parse_args(["--position-key", r"(\d+)"]).position_key == r"(\d+)"
     assert parser.parse_args([]).position_key is None
 

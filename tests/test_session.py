@@ -18,16 +18,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rigcal.app.session import runner, stages
+from rigcal.app.session.config import from_session, init_session, read_session
+from rigcal.app.session.views import read_views
 from rigcal.calib.camera import read_rig
 from rigcal.errors import FileFormatError, InputError
-from rigcal.app import session
-from rigcal.app.session import from_session
 from rigcal.rig import calibrate
 from rigcal.rig.calibrate import RigOptions
 
 RIGCAL = Path(sys.executable).with_name("rigcal")
-QUIET = session.RunOptions(progress=False, max_positions=2)
-TO_SLM = session.RunOptions(progress=False, max_positions=2, stop_after="SLM")
+QUIET = stages.RunOptions(progress=False, max_positions=2)
+TO_SLM = stages.RunOptions(progress=False, max_positions=2, stop_after="SLM")
 #: LM/SLM agree between runs to this relative tolerance, not bit for bit: Ceres
 #: evaluates the Jacobian on several threads, which changes the order of sums, and a
 #: 2-position problem's flattest direction amplifies that to ~3e-7 (seen under load).
@@ -55,7 +56,7 @@ def finished_session(observations_session, tmp_path_factory) -> Path:
     """observations_session after one complete, uninterrupted run (the reference)."""
     folder = tmp_path_factory.mktemp("ref") / "s"
     shutil.copytree(observations_session, folder)
-    session.run_session(folder, QUIET, say=lambda m: None)
+    runner.run_session(folder, QUIET, say=lambda m: None)
     return folder
 
 
@@ -63,7 +64,7 @@ def finished_session(observations_session, tmp_path_factory) -> Path:
 def image_session(tmp_path_factory) -> Path:
     """3 positions with images, detected once (later copies reuse the detection cache)."""
     folder = _render(tmp_path_factory.mktemp("img") / "s", positions=3, images=True)
-    session.run_session(folder, session.RunOptions(progress=False, stop_after="detect"),
+    runner.run_session(folder, stages.RunOptions(progress=False, stop_after="detect"),
                         say=lambda m: None)
     return folder
 
@@ -102,9 +103,9 @@ def test_initial_from_stored_views_equals_rig_calibrate_initial(finished_session
     must be exactly rig.calibrate.initial's."""
     data = from_session(finished_session)
     direct = calibrate.initial(data, RigOptions(method="INITIAL"))
-    ctx = session.Context(session.read_session(finished_session), QUIET, lambda m: None)
-    staged = session.initial_from_views(data, session.read_views(ctx),
-                                        RigOptions(method="INITIAL"))
+    stored = read_views(read_session(finished_session), data)
+    staged = calibrate.initial_from_views(data, stored.views, RigOptions(method="INITIAL"),
+                                          warnings=stored.warnings)
     for a, b in zip(direct.rig.cameras, staged.rig.cameras):
         np.testing.assert_array_equal(a.params, b.params)
         np.testing.assert_array_equal(a.cam_from_rig.t, b.cam_from_rig.t)
@@ -118,7 +119,7 @@ def test_a_complete_run_writes_every_stage_and_a_rerun_redoes_nothing(finished_s
         assert (finished_session / path).exists(), path
     manifest = json.loads((finished_session / "manifests/SLM.json").read_text())
     assert manifest["format"] == "rigcal-stage" and "observations.json" in manifest["inputs"]
-    again = session.run_session(finished_session, QUIET, say=lambda m: None)
+    again = runner.run_session(finished_session, QUIET, say=lambda m: None)
     assert set(_states(again).values()) <= {"up to date", "skipped"}
     assert _states(again)["detect"] == "skipped"  # no images: observations.json is used
 
@@ -126,31 +127,31 @@ def test_a_complete_run_writes_every_stage_and_a_rerun_redoes_nothing(finished_s
 def test_only_stages_whose_inputs_changed_rerun(finished_session, tmp_path):
     folder = _copy(finished_session, tmp_path)
     os.utime(folder / "observations.json")  # a newer time alone changes nothing
-    assert set(_states(session.run_session(folder, QUIET, say=lambda m: None)).values()) <= \
+    assert set(_states(runner.run_session(folder, QUIET, say=lambda m: None)).values()) <= \
         {"up to date", "skipped"}
     document = json.loads((folder / "observations.json").read_text())
     document["views"][0]["pixels"][0][0] += 0.05  # one observation moved by 0.05 px
     (folder / "observations.json").write_text(json.dumps(document))
-    status = {s.name: s for s in session.session_status(folder, QUIET)}
+    status = {s.name: s for s in runner.session_status(folder, QUIET)}
     assert status["perview"].state == "to run" and "observations.json" in status["perview"].why
     assert status["evaluate"].state == "to run" and status["export"].state == "done"
-    states = _states(session.run_session(folder, TO_SLM, say=lambda m: None))
+    states = _states(runner.run_session(folder, TO_SLM, say=lambda m: None))
     assert states["perview"] == states["SLM"] == "ran"
 
 
 def test_changed_options_rerun_only_the_stages_they_concern(finished_session, tmp_path):
     folder = _copy(finished_session, tmp_path)
-    options = session.RunOptions(progress=False, max_positions=2, held_out_fraction=0.5)
-    states = _states(session.run_session(folder, options, say=lambda m: None))
+    options = stages.RunOptions(progress=False, max_positions=2, held_out_fraction=0.5)
+    states = _states(runner.run_session(folder, options, say=lambda m: None))
     assert states["SLM"] == "up to date" and states["evaluate"] == "ran"
 
 
 def test_a_modified_output_is_detected_and_redone(finished_session, tmp_path):
     folder = _copy(finished_session, tmp_path)
     (folder / "results/LM/rig.json").write_text("{ half a file")
-    status = {s.name: s for s in session.session_status(folder, QUIET)}
+    status = {s.name: s for s in runner.session_status(folder, QUIET)}
     assert "results/LM/rig.json" in status["LM"].why
-    states = _states(session.run_session(folder, TO_SLM, say=lambda m: None))
+    states = _states(runner.run_session(folder, TO_SLM, say=lambda m: None))
     assert states["LM"] == "ran" and states["INITIAL"] == states["SLM"] == "up to date"
     read_rig(folder / "results/LM/rig.json")  # readable again
 
@@ -160,7 +161,7 @@ def test_a_modified_output_is_detected_and_redone(finished_session, tmp_path):
 def _run_and_kill(folder: Path, *, after_manifest: str, sig: int) -> int:
     """Starts `rigcal session run` and sends `sig` once manifests/<after>.json exists."""
     # The run pauses after `after_manifest` (a test hook), so the signal lands there.
-    environment = {**os.environ, session.PAUSE_AFTER_ENV: after_manifest}
+    environment = {**os.environ, runner.PAUSE_AFTER_ENV: after_manifest}
     # SIGINT as the default in the child: a shell without job control starts background
     # commands with SIGINT ignored, and Python keeps an ignored SIGINT ignored.
     process = subprocess.Popen([str(RIGCAL), "session", "run", str(folder), "--no-progress",
@@ -190,7 +191,7 @@ def test_killed_and_rerun_gives_the_uninterrupted_result(observations_session,
         assert not list(folder.rglob(".*.tmp")), "temporary files left behind"
     # What finished before the signal is kept and not redone.
     messages = []
-    states = _states(session.run_session(folder, TO_SLM, say=messages.append))
+    states = _states(runner.run_session(folder, TO_SLM, say=messages.append))
     assert states[after] == "up to date" and states["perview"] == "up to date"
     assert not list(folder.rglob(".*.tmp"))
     _assert_same_results(folder, finished_session)
@@ -204,16 +205,16 @@ def test_an_interruption_inside_a_stage_keeps_the_previous_outputs(finished_sess
 
     def interrupted(ctx):
         raise KeyboardInterrupt  # as SIGINT would, mid-stage
-    stages = tuple(s if s.name != "SLM" else session.Stage(s.name, s.summary, s.inputs,
-                                                           s.options, interrupted)
-                   for s in session.STAGES)
-    monkeypatch.setattr(session, "STAGES", stages)
+    replaced = tuple(s if s.name != "SLM" else stages.Stage(s.name, s.summary, s.inputs,
+                                                            s.options, interrupted)
+                     for s in stages.STAGES)
+    monkeypatch.setattr(stages, "STAGES", replaced)
     with pytest.raises(KeyboardInterrupt):
-        session.run_session(folder, TO_SLM, say=lambda m: None)
+        runner.run_session(folder, TO_SLM, say=lambda m: None)
     assert (folder / "results/SLM/rig.json").read_bytes() == before
     assert not (folder / "manifests/SLM.json").exists()
     monkeypatch.undo()
-    states = _states(session.run_session(folder, TO_SLM, say=lambda m: None))
+    states = _states(runner.run_session(folder, TO_SLM, say=lambda m: None))
     assert states["SLM"] == "ran" and states["LM"] == "up to date"
 
 
@@ -223,7 +224,7 @@ def test_a_second_concurrent_run_is_refused(finished_session, tmp_path):
     with open(folder / ".lock", "a") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         with pytest.raises(InputError, match="another `rigcal session run`"):
-            session.run_session(folder, QUIET, say=lambda m: None)
+            runner.run_session(folder, QUIET, say=lambda m: None)
 
 
 # ---------------------------------------------------- sessions with images --
@@ -233,8 +234,8 @@ def test_a_corrupt_image_is_reported_and_every_valid_view_is_used(image_session,
     folder = _copy(image_session, tmp_path)
     (folder / "images/cam1/pos001.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
     messages = []
-    states = _states(session.run_session(
-        folder, session.RunOptions(progress=False, stop_after="perview"), say=messages.append))
+    states = _states(runner.run_session(
+        folder, stages.RunOptions(progress=False, stop_after="perview"), say=messages.append))
     assert states["perview"] == "ran"
     warning = next(m for m in messages if m.startswith("warning") and "pos001.png" in m)
     assert "not an image OpenCV can read" in warning and "cam1" in warning
@@ -249,7 +250,7 @@ def test_a_missing_camera_folder_names_it_and_keeps_the_other_detections(image_s
     folder = _copy(image_session, tmp_path)
     shutil.rmtree(folder / "images/cam1")
     with pytest.raises(InputError, match=r"camera 'cam1': no image folder .*images/cam1"):
-        session.run_session(folder, QUIET, say=lambda m: None)
+        runner.run_session(folder, QUIET, say=lambda m: None)
     assert len(list((folder / "detections/cam0").glob("*.json"))) == 3
 
 
@@ -259,18 +260,18 @@ def test_a_wrong_target_spec_is_a_clear_error(image_session, tmp_path):
     # An AprilGrid spec for images of disks: nothing decodes.
     (folder / "target.yaml").write_text(format_spec(resolve_spec("aprilgrid_6x6")))
     with pytest.raises(InputError, match="wrong target spec"):
-        session.run_session(folder, QUIET, say=lambda m: None)
+        runner.run_session(folder, QUIET, say=lambda m: None)
 
 
 def test_an_unreadable_target_spec_names_the_file(image_session, tmp_path):
     folder = _copy(image_session, tmp_path)
     (folder / "target.yaml").write_text("kind: [unclosed\n")
     with pytest.raises(InputError, match="target.yaml"):
-        session.run_session(folder, QUIET, say=lambda m: None)
+        runner.run_session(folder, QUIET, say=lambda m: None)
 
 
 def test_init_from_a_folder_of_camera_folders(image_session, tmp_path):
-    config = session.init_session(tmp_path / "lab", images=image_session / "images",
+    config = init_session(tmp_path / "lab", images=image_session / "images",
                                   target=str(image_session / "target.yaml"),
                                   models=["personnaz"])
     assert [c.name for c in config.cameras] == ["cam0", "cam1"]
@@ -314,7 +315,7 @@ def test_bad_session_files_name_the_file_and_field(tmp_path, text, error, messag
     if text is not None:
         _session_yaml(folder, text)
     with pytest.raises(error, match=message) as raised:
-        session.read_session(folder)
+        read_session(folder)
     assert type(raised.value) is error
 
 
@@ -336,21 +337,21 @@ def test_bad_init_arguments(image_session, tmp_path, change, message):
     if isinstance(arguments["images"], str):
         arguments["images"] = tmp_path / arguments["images"]
     with pytest.raises((InputError, ValueError), match=message):
-        session.init_session(tmp_path / "lab", **arguments)
+        init_session(tmp_path / "lab", **arguments)
 
 
 @pytest.mark.parametrize("kwargs, argument", [({"source": "camera"}, "--source"),
                                               ({"stop_after": "BA"}, "--until")])
 def test_bad_run_options(kwargs, argument):
     with pytest.raises(InputError, match=argument):
-        session.RunOptions(**kwargs)
+        stages.RunOptions(**kwargs)
 
 
 def test_observations_source_without_observations_file(image_session, tmp_path):
     folder = _copy(image_session, tmp_path)
     (folder / "observations.json").unlink()
     with pytest.raises(InputError, match="no observations file"):
-        session.run_session(folder, session.RunOptions(progress=False, source="observations"),
+        runner.run_session(folder, stages.RunOptions(progress=False, source="observations"),
                             say=lambda m: None)
 
 

@@ -5,15 +5,13 @@ import argparse
 import sys
 
 from rigcal.app.cli import Command, Output, path_argument
+from rigcal.app.commands.inputs import add_position_key_argument, load_observations
+from rigcal.app.pipeline.evaluation import EvaluationRequest, evaluate, write_evaluation
+from rigcal.app.pipeline.report import report
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_json, atomic_write_text
-from rigcal.app import session
-from rigcal.rig import sources
-from rigcal.rig.calibrate import METHODS, RigOptions
-from rigcal.rig.evaluate import (DEFAULT_HELD_OUT_FRACTION, DEFAULT_MAX_POSITIONS,
-                                 EvaluationOptions, evaluate, evaluation_document,
-                                 markdown_tables, split_positions)
-from rigcal.rig.observations import RigObservations
+from rigcal.fileio import check_output_file
+from rigcal.rig.calibrate import METHODS
+from rigcal.rig.evaluate import DEFAULT_HELD_OUT_FRACTION, DEFAULT_MAX_POSITIONS, markdown_tables
 
 
 def _index_list(text: str, argument: str) -> list[int]:
@@ -33,21 +31,6 @@ def _method_list(text: str) -> tuple[str, ...]:
     return methods
 
 
-def load_observations(args: argparse.Namespace) -> RigObservations:
-    """A session folder, or one detections folder per camera (+ --target)."""
-    models = sources.parse_models(args.models)
-    if args.session and args.detections:
-        raise InputError("give a SESSION folder or --detections, not both", source="input")
-    if args.session:
-        return session.from_session(args.session, models=models)
-    if args.detections:
-        if not args.target:
-            raise InputError("--detections needs --target SPEC", source="--target")
-        return sources.from_detections(args.detections, target=args.target,
-                                       models=models or (), position_key=args.position_key)
-    raise InputError("give a SESSION folder or --detections DIR...", source="input")
-
-
 def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     """What to evaluate and how to split it (shared by evaluate and report)."""
     parser.add_argument("session", nargs="?", help="a session folder (rigcal render)")
@@ -55,7 +38,7 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
                         help="one folder of rigcal-detections files per camera; positions "
                         "are matched by image stem (or --position-key)")
     parser.add_argument("--target", help="target spec (name or YAML) for --detections")
-    sources.add_position_key_argument(parser)
+    add_position_key_argument(parser)
     parser.add_argument("--models", help="camera model for all cameras or one per camera, "
                         "comma-separated (default: the session's, else opencv5)")
     held = parser.add_mutually_exclusive_group()
@@ -72,8 +55,11 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check_split_options(args: argparse.Namespace) -> None:
-    """The split's options that need no observations, named as on the command line (the
-    held-out indices are checked against the positions by split_positions)."""
+    """One input, and the split's options that need no observations, named as on the
+    command line (the held-out indices are checked against the positions by
+    split_positions)."""
+    if args.session and args.detections:
+        raise InputError("give a SESSION folder or --detections, not both", source="input")
     if args.seed < 0:
         raise InputError(f"must be >= 0, got {args.seed}", source="--seed")
     if args.held_out is None and not 0 < args.held_out_fraction < 1:
@@ -88,16 +74,15 @@ def run_evaluation(args: argparse.Namespace):
     are checked before the observations are read."""
     _check_split_options(args)
     held_out = _index_list(args.held_out, "--held-out") if args.held_out else None
-    methods = _method_list(args.methods)
+    request = EvaluationRequest(held_out=held_out, held_out_fraction=args.held_out_fraction,
+                                seed=args.seed, max_positions=args.max_positions,
+                                methods=_method_list(args.methods))
     data = load_observations(args)
-    split = split_positions(data.num_positions, held_out=held_out,
-                            held_out_fraction=args.held_out_fraction, seed=args.seed)
-    options = EvaluationOptions(max_positions=args.max_positions, methods=methods,
-                                rig_options=RigOptions(compute_covariance=False))
+    split = request.split(data.num_positions)
     print(f"rigcal {args.command}: {data.num_cameras} cameras, {data.num_positions} positions "
           f"({len(split.calibration)} calibration, {len(split.held_out)} held out)",
           file=sys.stderr)
-    evaluation = evaluate(data, split, options,
+    evaluation = evaluate(data, split, request,
                           progress=lambda m: print(f"  calibrating, {m}", file=sys.stderr))
     return data, evaluation
 
@@ -115,18 +100,15 @@ def _evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     if args.output:  # its .md twin is an output too (rigcal.app.cli checks --output itself)
-        from rigcal.fileio import check_output_file
         if args.output.suffix == ".md":
             raise InputError("must not end in .md: the markdown tables go to OUTPUT.md",
                              source=f"-o/--output {args.output}")
         check_output_file(args.output.with_suffix(".md"), argument="-o/--output (.md)")
     _, evaluation = run_evaluation(args)
-    tables = markdown_tables(evaluation)
     if args.output:
-        atomic_write_json(args.output, evaluation_document(evaluation, source=_source(args)))
-        atomic_write_text(args.output.with_suffix(".md"), tables)
-        print(f"wrote {args.output} and {args.output.with_suffix('.md')}", file=sys.stderr)
-    print(tables)
+        files = write_evaluation(evaluation, args.output, source=_source(args))
+        print(f"wrote {files.evaluation} and {files.tables}", file=sys.stderr)
+    print(markdown_tables(evaluation))
     return 0
 
 
@@ -138,12 +120,10 @@ def _report_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from rigcal.app.report import build_report, write_report  # matplotlib only when needed
     data, evaluation = run_evaluation(args)
-    report = build_report(data, evaluation, source=_source(args))
-    write_report(report, args.output)
+    built = report(data, evaluation, args.output, source=_source(args))
     print(f"wrote {args.output / 'index.html'}")
-    for line in report.verdict:
+    for line in built.verdict:
         print(f"  - {line}")
     return 0
 

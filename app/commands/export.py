@@ -1,11 +1,12 @@
-"""`rigcal export`: a rig file to mrcal, OpenCV, CamCal and Kalibr files."""
+"""`rigcal export`: a rig file to mrcal, OpenCV, CamCal and Kalibr files (the export
+stage, rigcal.app.pipeline.evaluation.export)."""
 from __future__ import annotations
 
 import argparse
 
-from rigcal.calib.camera import read_rig
 from rigcal.app.cli import Command, Output
-from rigcal.rig.export import EXPORTERS, export_rig
+from rigcal.app.pipeline.export import export
+from rigcal.calib.export import EXPORTERS
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -16,9 +17,8 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    rig = read_rig(args.rig_file)
     tools = [t.strip() for t in args.tools.split(",") if t.strip()]
-    for report in export_rig(rig, args.output, tools=tools):
+    for report in export(args.rig_file, args.output, tools=tools):
         how = "exact" if report.exact else f"fitted, worst difference {report.worst_px:.3g} px"
         print(f"{report.tool:7s} {report.camera}: {report.model} ({how}) -> {report.path}")
     return 0

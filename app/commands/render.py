@@ -28,10 +28,10 @@ import numpy as np
 import yaml
 
 from rigcal.app.cli import Command, Output, path_argument
+from rigcal.app.session.config import MAX_POSITIONS, OBSERVATIONS_FORMAT, SESSION_FORMAT
+from rigcal.app.session.fields import FORMAT_VERSION
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
-from rigcal.app.session import (FORMAT_VERSION, MAX_POSITIONS, OBSERVATIONS_FORMAT,
-                               SESSION_FORMAT)
 from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
 from rigcal.targets.specs.camcal_setup import CamcalSetupSpec, format_camcal_setup
 from rigcal.targets.specs.loader import format_spec

@@ -1,4 +1,6 @@
-"""`rigcal rig`: calibrate a rig with ONE / INITIAL / LM / SLM and write its files."""
+"""`rigcal rig`: calibrate a rig with ONE / INITIAL / LM / SLM and write its files (the
+calibration stages at once, rig.calibrate.calibrate_rig; files: rig.json,
+calibration-<METHOD>.json, one mrcal .cameramodel per camera)."""
 from __future__ import annotations
 
 import argparse
@@ -6,62 +8,13 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from rigcal.calib.camera import write_rig
-from rigcal.calib.models import model_info
-from rigcal.calib.target_warp import target_warp_document, target_warp_summary
 from rigcal.app.cli import Command, Output
+from rigcal.app.commands.inputs import add_position_key_argument, load_observations
+from rigcal.app.pipeline.calibration import write_calibration
+from rigcal.calib.export import write_mrcal
+from rigcal.calib.target_warp import target_warp_summary
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_json
-from rigcal.app import session
-from rigcal.rig import sources
-from rigcal.rig.calibrate import METHODS, RigCalibration, RigOptions, calibrate_rig
-from rigcal.rig.export import write_mrcal
-
-CALIBRATION_FORMAT, CALIBRATION_VERSION = "rigcal-calibration", 1
-
-
-def calibration_document(result: RigCalibration) -> dict:
-    """The summary file: method, residuals, every parameter with its std, the motion."""
-    cameras = []
-    for camera, std, pose_std, rms in zip(result.rig.cameras, result.intrinsics_std,
-                                          result.cam_from_rig_std, result.camera_rms_px):
-        names = model_info(camera.model).param_names
-        cameras.append({
-            "name": camera.name, "model": camera.model, "rms_px": float(rms),
-            "params": {n: float(v) for n, v in zip(names, camera.params)},
-            "params_std": {n: (None if np.isnan(s) else float(s)) for n, s in zip(names, std)},
-            "cam_from_rig_std": [None if np.isnan(s) else float(s) for s in pose_std],
-        })
-    bundle = result.bundle
-    return {
-        "format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION, "method": result.method,
-        "rms_px": result.rms_px, "cameras": cameras,
-        "cam_from_rig_std_units": "rx ry rz (rad), tx ty tz (m)",
-        "rig_from_target": [{"R": R.tolist(), "t": t.tolist()}
-                            for R, t in zip(*result.rig_from_target)],
-        "solver": None if bundle is None else {
-            "iterations": bundle.iterations, "termination": bundle.termination,
-            "linear_solver": bundle.linear_solver, "outliers": int(bundle.outliers.sum()),
-            "covariance": bundle.covariance_status},
-        "covariance": covariance_document(result),
-        "target_warp": target_warp_document(result.target_warp, result.target_warp_std),
-        "warnings": list(result.warnings),
-    }
-
-
-def covariance_document(result: RigCalibration) -> dict | None:
-    """The joint covariance of the free rig parameters (intrinsics and cam_from_rig of
-    every camera; the motion marginalized out), None when not computed.  `parameters`
-    labels the rows (F,) in calib.bundle's order; `matrix` (F, F) is in the units of
-    cam_from_rig_std_units for pose rows and the model's units for intrinsics."""
-    covariance = None if result.bundle is None else result.bundle.covariance
-    if covariance is None:
-        return None
-    return {"parameters": [{"block": label.block, "camera": int(label.index),
-                            "name": label.name} for label in covariance.labels],
-            "matrix": covariance.matrix.tolist()}
+from rigcal.rig.calibrate import METHODS, RigOptions, calibrate_rig
 
 
 def _check_options(args: argparse.Namespace) -> None:
@@ -81,38 +34,12 @@ def _check_options(args: argparse.Namespace) -> None:
                          source="--outlier-threshold")
 
 
-def _load(args: argparse.Namespace):
-    models = sources.parse_models(args.models)
-    if args.session:
-        return session.from_session(args.session, models=models)
-    if args.detections:
-        if not args.target:
-            raise InputError("--detections needs --target SPEC", source="--target")
-        return sources.from_detections(args.detections, target=args.target,
-                                       models=models or (), position_key=args.position_key)
-    if args.corners:
-        needed = {"--glob": args.glob, "--object-spacing": args.object_spacing,
-                  "--object-width-n": args.object_width_n,
-                  "--object-height-n": args.object_height_n, "--imagersize": args.imagersize}
-        missing = [k for k, v in needed.items() if v is None]
-        if missing:
-            raise InputError(f"--corners needs {', '.join(missing)}", source=missing[0])
-        return sources.from_mrcal_corners(args.corners, globs=args.glob,
-                                          spacing=args.object_spacing,
-                                          width_n=args.object_width_n,
-                                          height_n=args.object_height_n,
-                                          image_size=tuple(args.imagersize),
-                                          models=models or ())
-    raise InputError("give a SESSION folder, --detections DIR... or --corners FILE",
-                     source="input")
-
-
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", nargs="?", help="a session folder written by rigcal render")
     parser.add_argument("--detections", nargs="+", metavar="DIR",
                         help="one folder of rigcal-detections files per camera")
     parser.add_argument("--target", help="target spec (name or YAML) for --detections")
-    sources.add_position_key_argument(parser)
+    add_position_key_argument(parser)
     parser.add_argument("--corners", help="mrcal corners.vnl")
     parser.add_argument("--glob", action="append", help="(--corners) one image glob per camera")
     parser.add_argument("--object-spacing", type=float, help="(--corners) board spacing, m")
@@ -138,7 +65,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     _check_options(args)
-    data = _load(args)
+    data = load_observations(args)
     print(f"rigcal rig: {data.num_cameras} cameras, {data.num_positions} positions, "
           f"{int(data.seen.sum())} observations; method {args.method}", file=sys.stderr)
     options = RigOptions(method=args.method, one_position=args.one_position, loss=args.loss,
@@ -147,8 +74,7 @@ def _run(args: argparse.Namespace) -> int:
                          estimate_target_shape=args.estimate_target_shape)
     result = calibrate_rig(data, options)
     out = Path(args.output)
-    write_rig(out / "rig.json", result.rig)
-    atomic_write_json(out / f"calibration-{result.method}.json", calibration_document(result))
+    files = write_calibration(result, out)
     exports = write_mrcal(result.rig, out)
     print(f"{result.method}: RMS {result.rms_px:.4f} px (per point) over "
           f"{result.num_observations} observations")
@@ -159,8 +85,7 @@ def _run(args: argparse.Namespace) -> int:
               + target_warp_summary(result.target_warp, result.target_warp_std))
     for warning in result.warnings:
         print(f"  warning: {warning}")
-    print(f"wrote {out / 'rig.json'}, {out / f'calibration-{result.method}.json'}, "
-          f"{len(exports)} .cameramodel files")
+    print(f"wrote {files.rig}, {files.summary}, {len(exports)} .cameramodel files")
     return 0
 
 

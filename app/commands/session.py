@@ -1,4 +1,4 @@
-"""`rigcal session init|status|run|capture`: a resumable lab session (app/session.py)."""
+"""`rigcal session init|status|run|capture`: a resumable lab session (rigcal.app.session)."""
 from __future__ import annotations
 
 import argparse
@@ -7,10 +7,12 @@ import time
 from pathlib import Path
 
 from rigcal.app.cli import Command, Output, path_argument
+from rigcal.app.distributed import Execution
+from rigcal.app.session.config import init_session
+from rigcal.app.session.runner import run_session, session_status
+from rigcal.app.session.stages import SOURCES, STAGE_NAMES, RunOptions
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
-from rigcal.app import session as ses
-from rigcal.app.distributed import Execution
 
 #: `rigcal session capture` found no camera: not an error of the input, a fact of the
 #: machine; scripts test for it and skip capture.
@@ -30,7 +32,7 @@ def _add_init(parser: argparse.ArgumentParser) -> None:
 
 def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", type=path_argument, help="session folder (session.yaml)")
-    parser.add_argument("--source", choices=ses.SOURCES, default="auto",
+    parser.add_argument("--source", choices=SOURCES, default="auto",
                         help="what the calibration uses: detections from the images, or a "
                         "synthetic session's observations.json (default auto: detections "
                         "when there are images)")
@@ -47,7 +49,7 @@ def _add_run(parser: argparse.ArgumentParser) -> None:
                         help="local processes for detection and per-view calibration")
     parser.add_argument("--scheduler", help="Dask scheduler address (tcp://host:port) for "
                         "detection and per-view calibration; workers must see the images")
-    parser.add_argument("--until", choices=ses.STAGE_NAMES,
+    parser.add_argument("--until", choices=STAGE_NAMES,
                         help="stop after this stage")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -81,19 +83,19 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
         add(sub.add_parser(name, help=summary, description=summary))
 
 
-def _run_options(args: argparse.Namespace) -> ses.RunOptions:
+def _run_options(args: argparse.Namespace) -> RunOptions:
     execution = Execution(jobs=getattr(args, "jobs", 1), scheduler=getattr(args, "scheduler",
                                                                            None))
-    return ses.RunOptions(source=args.source, execution=execution,
-                          held_out_fraction=args.held_out_fraction,
-                          max_positions=args.max_positions, split_seed=args.split_seed,
-                          progress=not getattr(args, "no_progress", False),
-                          stop_after=getattr(args, "until", None))
+    return RunOptions(source=args.source, execution=execution,
+                      held_out_fraction=args.held_out_fraction,
+                      max_positions=args.max_positions, split_seed=args.split_seed,
+                      progress=not getattr(args, "no_progress", False),
+                      stop_after=getattr(args, "until", None))
 
 
 def _init(args: argparse.Namespace) -> int:
     models = [m for m in args.models.split(",") if m]
-    config = ses.init_session(args.session, images=args.images, target=args.target,
+    config = init_session(args.session, images=args.images, target=args.target,
                               models=models)
     print(f"{config.folder / 'session.yaml'}: {len(config.cameras)} cameras "
           f"({', '.join(c.name for c in config.cameras)}), target {config.target_file}")
@@ -101,13 +103,13 @@ def _init(args: argparse.Namespace) -> int:
 
 
 def _status(args: argparse.Namespace) -> int:
-    for state in ses.session_status(args.session, _run_options(args)):
+    for state in session_status(args.session, _run_options(args)):
         print(f"{state.name:9s} {state.state:8s} {state.why}")
     return 0
 
 
 def _run(args: argparse.Namespace) -> int:
-    outcomes = ses.run_session(args.session, _run_options(args),
+    outcomes = run_session(args.session, _run_options(args),
                                say=lambda message: print(message, file=sys.stderr))
     ran = sum(o.state == "ran" for o in outcomes)
     print(f"rigcal session: {ran} stage(s) ran, "
@@ -120,9 +122,10 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_cameras(devices: list[int]):
-    import cv2
-    captures = [cv2.VideoCapture(d) for d in devices]
+def _open_cameras(devices: list[int], open_device):
+    """(captures, []) of every device opened with open_device (cv2.VideoCapture), or
+    (None, the devices that did not open), the others released."""
+    captures = [open_device(d) for d in devices]
     closed = [d for d, c in zip(devices, captures) if not c.isOpened()]
     if closed:
         for capture in captures:
@@ -132,7 +135,7 @@ def _open_cameras(devices: list[int]):
 
 
 def _capture(args: argparse.Namespace) -> int:
-    import cv2
+    import cv2  # 0.7 s of start-up that only capture needs (the other actions read no video)
     try:
         devices = [int(d) for d in args.devices.split(",") if d.strip()]
     except ValueError:
@@ -140,7 +143,7 @@ def _capture(args: argparse.Namespace) -> int:
                          source="--devices") from None
     if args.frames < 1:
         raise InputError(f"must be >= 1, got {args.frames}", source="--frames")
-    captures, closed = _open_cameras(devices)
+    captures, closed = _open_cameras(devices, cv2.VideoCapture)
     if captures is None:
         print(f"rigcal session capture: no camera at VideoCapture index(es) "
               f"{', '.join(map(str, closed))}; nothing captured", file=sys.stderr)

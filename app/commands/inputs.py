@@ -1,0 +1,71 @@
+"""The observation inputs shared by `rigcal rig`, `rigcal evaluate` and `rigcal report`: a
+session folder, one detections folder per camera (+ --target), or mrcal's corners.vnl
+(`rigcal rig` only); their options, and the RigObservations they give."""
+from __future__ import annotations
+
+import argparse
+
+from rigcal.app.session.config import from_session
+from rigcal.calib.models import model_info
+from rigcal.errors import InputError
+from rigcal.rig import sources
+from rigcal.rig.observations import RigObservations
+
+
+def parse_models(text: str | None) -> list[str] | None:
+    """--models "m" or "m0,m1,...": registered model names (InputError naming --models
+    otherwise), None when the option is not given."""
+    if text is None:
+        return None
+    names = [name.strip() for name in text.split(",")]
+    if not all(names):
+        raise InputError(f"must be model names separated by commas, got {text!r}",
+                         source="--models")
+    for name in names:
+        try:
+            model_info(name)
+        except InputError as exc:
+            raise InputError(exc.message, source="--models") from None
+    return names
+
+
+def add_position_key_argument(parser: argparse.ArgumentParser) -> None:
+    """Adds --position-key REGEX (for from_detections' position_key) to a command's parser."""
+    parser.add_argument(
+        "--position-key", metavar="REGEX", default=None,
+        help="(--detections) pair the cameras' images by the first group of REGEX searched "
+             "in each image's file name, e.g. '(\\d+)\\.png$' pairs left01.png with "
+             "right01.png (default: the file name's stem)")
+
+
+def _from_corners(args: argparse.Namespace, models: list[str] | None) -> RigObservations:
+    needed = {"--glob": args.glob, "--object-spacing": args.object_spacing,
+              "--object-width-n": args.object_width_n,
+              "--object-height-n": args.object_height_n, "--imagersize": args.imagersize}
+    missing = [k for k, v in needed.items() if v is None]
+    if missing:
+        raise InputError(f"--corners needs {', '.join(missing)}", source=missing[0])
+    return sources.from_mrcal_corners(args.corners, globs=args.glob,
+                                      spacing=args.object_spacing, width_n=args.object_width_n,
+                                      height_n=args.object_height_n,
+                                      image_size=tuple(args.imagersize), models=models or ())
+
+
+def load_observations(args: argparse.Namespace) -> RigObservations:
+    """The observations the arguments name: args.session, else args.detections (which
+    needs args.target), else args.corners where the command has it; InputError naming
+    what to give when none is."""
+    models = parse_models(args.models)
+    if args.session:
+        return from_session(args.session, models=models)
+    if args.detections:
+        if not args.target:
+            raise InputError("--detections needs --target SPEC", source="--target")
+        return sources.from_detections(args.detections, target=args.target,
+                                       models=models or (), position_key=args.position_key)
+    has_corners = hasattr(args, "corners")
+    if has_corners and args.corners:
+        return _from_corners(args, models)
+    inputs = "a SESSION folder, --detections DIR... or --corners FILE" if has_corners else \
+        "a SESSION folder or --detections DIR..."
+    raise InputError(f"give {inputs}", source="input")
