@@ -50,6 +50,8 @@ from rigcal.calib.single_solvers import Solved, TargetShape, solve_object, solve
 from rigcal.calib.target_warp import target_warp_basis, warped_points
 from rigcal.calib.view_calibration import params_from_linear, zhang_in_target_frame
 from rigcal.errors import InputError
+from rigcal.targets.disk_bias import perspective_bias
+from rigcal.targets.specs.base import Circles
 
 ERROR_SPACES = ("pixel", "object")
 CORRESPONDENCES = ("point", "ellipse")
@@ -255,8 +257,6 @@ def _fixed_mask(model: str, options: SingleOptions) -> np.ndarray:
 
 def _disk_bias(model, params, R, t, circles, view, point) -> np.ndarray:
     """(K, 2) ellipse centre − image of the disk centre for every observation."""
-    from rigcal.targets.disk_bias import perspective_bias
-    from rigcal.targets.specs.base import Circles
     bias = np.zeros((len(view), 2))
     for v in np.unique(view):
         rows = np.flatnonzero(view == v)

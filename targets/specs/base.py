@@ -133,7 +133,7 @@ def surfaces_of(spec: TargetSpec) -> tuple[Surface, ...]:
 
 def disk_albedo(centres_uv: np.ndarray, radii: np.ndarray) -> AlbedoFn:
     """Albedo of non-overlapping black disks on white, by nearest-centre look-up."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # here: only drawing a target pays for scipy.spatial
     tree = cKDTree(centres_uv)
     reach = float(np.max(radii)) * (1 + 1e-12)
     padded = np.append(radii, -1.0)                     # index len(radii) = no disk in reach
@@ -156,7 +156,7 @@ def board(origin, axis_u, axis_v, size, front, albedo, circles=(), rects=()) -> 
 
 def ellipse_albedo(centres: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray) -> AlbedoFn:
     """Black ellipses (centre + two 2-D semi-axis vectors each) on white."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # here: only drawing a target pays for scipy.spatial
     tree = cKDTree(centres)
     k = min(4, len(centres))
     inverse = np.linalg.inv(np.stack([axis_u, axis_v], axis=-1))   # (K, 2, 2): uv -> (a, b)
