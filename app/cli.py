@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Callable, Iterator, NamedTuple, Sequence
 
 import rigcal
+from rigcal import fileio
 from rigcal.errors import InputError
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
@@ -208,7 +209,6 @@ def _prepared_outputs(args: argparse.Namespace) -> Iterator[None]:
     """Checks every output path of the command before it runs (InputError naming the
     argument; an output file must not be one of its input files), then holds its output
     folders (rigcal.fileio.output_folder) while it runs."""
-    from rigcal import fileio
     outputs = getattr(args, "_outputs", ())
     given = _given_outputs(outputs, args)
     inputs = _path_values(args, {o.dest for o in outputs})

@@ -80,7 +80,7 @@ def _run_processes(function, items, execution: Execution, progress: Progress) ->
 
 
 def _dask_client(address: str):
-    try:
+    try:  # Dask: optional, and seconds of start-up that only a --scheduler run needs
         from distributed import Client
     except ImportError:
         raise InputError("needs Dask distributed (Debian package python3-distributed; "
@@ -92,7 +92,7 @@ def _dask_client(address: str):
 
 
 def _run_dask(function, items, execution: Execution, progress: Progress) -> list:
-    from distributed import as_completed
+    from distributed import as_completed  # imported by _dask_client first: see there
     client = _dask_client(execution.scheduler)
     try:
         # pure=False: every item is one task even when two items are equal.

@@ -42,6 +42,7 @@ from rigcal.errors import InputError
 from rigcal.rig.mean_rotation import mean_rotation
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.per_view import ViewCalibration, naming_the_view, per_view_calibrations
+from rigcal.targets.disk_bias import perspective_bias
 
 METHODS = ("ONE", "INITIAL", "LM", "SLM")
 
@@ -317,10 +318,8 @@ def _result(method, data, intrinsics, cam_from_rig, motion, options, views, bund
 def disk_bias(data: RigObservations, rig: CameraRig, rig_from_target: poses.Pose) -> np.ndarray:
     """(C, M, P, 2) ellipse centre − image of the disk centre, predicted by `rig` and the
     motion for every seen disk (exact projected-circle conic for undistorted models, the
-    ellipse fitted to the projected boundary otherwise; targets.disks.perspective_bias);
+    ellipse fitted to the projected boundary otherwise; targets.disk_bias.perspective_bias);
     NaN where unseen."""
-    from rigcal.targets.disk_bias import perspective_bias  # disks only
-
     bias = np.full(data.pixels.shape, np.nan)
     for c, j in zip(*np.nonzero(data.seen.any(axis=2))):
         camera = rig.cameras[c]

@@ -30,14 +30,26 @@ from pathlib import Path
 
 import numpy as np
 
+from rigcal.app.cli import Command, Output
+from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig, default_provenance, write_rig
-from rigcal.calib.models import models
+from rigcal.calib.corners import (board_points, check_board, check_imager_size,
+                                  read_mrcal_corners)
+from rigcal.calib.detection_views import common_image_size, detection_pixels
+from rigcal.calib.export import camcal_cam_text, write_mrcal
+from rigcal.calib.models import model_info, models
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
                                  SingleOptions, calibrate_single)
 from rigcal.calib.target_warp import target_warp_document, target_warp_summary
-from rigcal.app.cli import Command, Output
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from rigcal.fileio import (atomic_path, atomic_write_bytes, atomic_write_json,
+                           atomic_write_text, check_file_name, check_output_file)
+from rigcal.targets.camcal_pt import read_camcal_pt, write_camcal_pt
+from rigcal.targets.detections import read_detections
+from rigcal.targets.images import MIN_IMAGE_SIDE, check_image_size, read_image
+from rigcal.targets.specs.base import Circles
+from rigcal.targets.specs.camcal_setup import read_camcal_setup
+from rigcal.targets.specs.loader import builtin_specs, resolve_spec
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".pnm", ".tif", ".tiff", ".bmp")
 SIDECAR_SUFFIX = ".rigcal.json"
@@ -51,7 +63,6 @@ def read_grey_image(path: Path, *, width: int, height: int) -> np.ndarray:
     """(height, width) uint8: a raw 8-bit file of width*height bytes (CamCal §4.2), or any
     image format OpenCV reads (by suffix), converted to grey by targets.images.read_image.
     InputError naming the file (or -x/-y for a raw image's impossible size)."""
-    from rigcal.targets.images import MIN_IMAGE_SIDE, check_image_size, read_image
     if path.suffix.lower() in IMAGE_SUFFIXES:
         return read_image(path, grey=True)
     check_image_size(width, height, source="-x/-y", minimum=MIN_IMAGE_SIDE)
@@ -73,15 +84,12 @@ def _setup_target(path: str):
     """(points (P, 3), circles or None, spec for detection or None) from a CamCal set-up file
     or a rigcal target spec (YAML or built-in name).  A set-up file whose points are those of
     a built-in disk target is detected with that spec."""
-    from rigcal.targets.specs.camcal_setup import read_camcal_setup
-    from rigcal.targets.specs.loader import builtin_specs, resolve_spec
     if path in builtin_specs() or Path(path).suffix.lower() in (".yaml", ".yml"):
         spec = resolve_spec(path)
         return spec.points(), spec.circles(), spec
     if not Path(path).is_file():
         raise InputError("no such CamCal set-up file", source=path)
     setup = read_camcal_setup(path)
-    from rigcal.targets.specs.base import Circles
     circles = (None if setup.setup_type == 0 else
                Circles(setup.points, setup.axis_u, setup.axis_v))
     for name in builtin_specs():
@@ -114,7 +122,6 @@ def _detector_options(args) -> dict:
 def _points_file(args, image_path: Path, setup_sha: str, num_points: int, spec) -> np.ndarray:
     """The 2-D points (P, 2) in rigcal pixels: from -p when up to date or the user's own,
     else detected in the image and written to -p."""
-    from rigcal.targets.camcal_pt import read_camcal_pt, write_camcal_pt
     points_path = Path(args.p or f"{args.i}.pt")
     sidecar = Path(str(points_path) + SIDECAR_SUFFIX)
     if points_path.is_file() and not sidecar.is_file():
@@ -129,6 +136,8 @@ def _points_file(args, image_path: Path, setup_sha: str, num_points: int, spec) 
         raise InputError("detection needs a disk target the detector knows (a rigcal spec, "
                          "or a set-up file of a built-in disk target); give your own points "
                          "with -p", source=args.g)
+    # The disk detector loads cv2 and its native kernels (1.5 s of start-up): here, where an
+    # image without an up-to-date points file is detected, not for every camcal command.
     from rigcal.targets.disk_ellipses import DiskOptions
     from rigcal.targets.disks import detect_disks
     from rigcal.targets.edges import EdgeOptions
@@ -148,7 +157,7 @@ def _points_file(args, image_path: Path, setup_sha: str, num_points: int, spec) 
 
 def _write_edge_image(path: Path, image: np.ndarray, options) -> None:
     """CamCal's edge image (§4.2): raw 8-bit, the image's size, 255 on edge pixels."""
-    from rigcal.targets import edges
+    from rigcal.targets import edges  # with the detector only: see _points_file
     grads = edges.gradients(edges.as_grey_float(image), sigma=options.sigma)
     atomic_write_bytes(path, np.asarray(edges.edge_map(grads, options), np.uint8).tobytes())
 
@@ -170,7 +179,6 @@ def _summary(result: SingleCalibration) -> str:
     lines = [f"model {result.model}: RMS {result.rms_px:.4f} px"
              + (f", object-space RMS {1000 * result.rms_object_m:.4f} mm"
                 if np.isfinite(result.rms_object_m) else "")]
-    from rigcal.calib.models import model_info
     for name, value, std in zip(model_info(result.model).param_names, result.params,
                                 result.params_std):
         lines.append(f"  {name:8s} {value: .6g}  +- {std:.3g}")
@@ -212,7 +220,6 @@ def _check_camcal_outputs(args: argparse.Namespace) -> None:
     """The files `rigcal camcal` may write, checked before any work (rigcal.fileio): the
     camera file, its .tos and sidecar; the points file, its sidecar and the edge image
     unless the points file is the user's own (no sidecar: never rewritten)."""
-    from rigcal.fileio import check_output_file
     camera = str(args.r or f"{args.i}.cam")
     outputs = [("-r", camera), ("-r", camera + ".tos"), ("-r", camera + SIDECAR_SUFFIX)]
     points = str(args.p or f"{args.i}.pt")
@@ -248,7 +255,6 @@ def _run_camcal(args: argparse.Namespace) -> int:
     size = _image_size(image_path, args)
     result = calibrate_single(points, pixels, model=model, image_size=size, circles=circles,
                               options=options)
-    from rigcal.calib.export import camcal_cam_text
     atomic_write_text(camera_path, camcal_cam_text(result.camera(view=0), model=model,
                                                    params=result.params))
     atomic_write_text(tos_path, camcal_tos_text(result.linear.P))
@@ -270,9 +276,6 @@ def _image_size(image_path: Path, args) -> tuple[int, int]:
 def _views_from_detections(folder: Path, target: str):
     """(points (P, 3), pixels (V, P, 2), image_size, names, circles or None) from rigcal
     detection files, each detected with `target` (calib.detection_views)."""
-    from rigcal.calib.detection_views import common_image_size, detection_pixels
-    from rigcal.targets.detections import read_detections
-    from rigcal.targets.specs.loader import resolve_spec
     spec = resolve_spec(target)
     files = sorted(folder.glob("*.json"))
     if not files:
@@ -287,8 +290,6 @@ def _views_from_detections(folder: Path, target: str):
 def _views_from_corners(args):
     """(points, pixels (V, P, 2), image_size, names, None) of corners.vnl's images matching
     --glob; the --object-* and --imagersize options are checked before the file is read."""
-    from rigcal.calib.corners import (board_points, check_board, check_imager_size,
-                                      read_mrcal_corners)
     check_board(spacing=args.object_spacing, width_n=args.object_width_n,
                 height_n=args.object_height_n)
     size = check_imager_size(args.imagersize)
@@ -310,9 +311,7 @@ def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, sp
     regularization or outlier rejection).  With result.target_warp the board's warp is
     mrcal's calobject_warp (the same definition on mrcal's board: deflection at the
     centre along +z, edges fixed) and optimized; without, the board is flat."""
-    import mrcal
-    from rigcal.calib import poses
-    from rigcal.calib.models import model_info
+    import mrcal  # about a second of start-up, for this one output of `rigcal calibrate`
     views = len(result.R_cam_from_target)
     observed = pixels.reshape(views, height_n, width_n, 2)
     kept = np.isfinite(observed[..., :1]) & ~result.outliers.reshape(views, height_n, width_n, 1)
@@ -339,9 +338,7 @@ def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, sp
 def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, pixels, args, out: Path) -> Path:
     """The .cameramodel: with optimization_inputs for a corners.vnl board and a model mrcal
     has, else through calib.export.write_mrcal (which fits other models)."""
-    from rigcal.calib.models import model_info
     if args.corners and model_info(result.model).mrcal_lensmodel:
-        from rigcal.fileio import atomic_path
         path = out / f"{args.name}-0.cameramodel"
         model = mrcal_model_with_inputs(result, pixels, spacing=args.object_spacing,
                                         width_n=args.object_width_n,
@@ -350,7 +347,6 @@ def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, pixels, args, 
             model.write(str(tmp), note=f"rigcal calibrate: camera '{args.name}' "
                         f"({result.model}), RMS {result.rms_px:.4f} px per point")
         return path
-    from rigcal.calib.export import write_mrcal
     return write_mrcal(rig, out, prefix=f"{args.name}-")[0].path
 
 
@@ -389,7 +385,6 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
 def _check_calibrate_outputs(args: argparse.Namespace) -> None:
     """--name makes the output files' names: one file name, and both files writable in
     --out (rigcal.app.cli checks --out itself)."""
-    from rigcal.fileio import check_file_name, check_output_file
     check_file_name(args.name, argument="--name")
     for name in (f"{args.name}.json", f"{args.name}-0.cameramodel"):
         check_output_file(Path(args.out) / name, argument="--name")

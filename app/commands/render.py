@@ -30,9 +30,11 @@ import yaml
 from rigcal.app.cli import Command, Output, path_argument
 from rigcal.app.session.config import MAX_POSITIONS, OBSERVATIONS_FORMAT, SESSION_FORMAT
 from rigcal.app.session.fields import FORMAT_VERSION
+from rigcal.calib.models import project, unproject
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
+from rigcal.targets.render import RenderOptions, ray_grids, render
 from rigcal.targets.specs.camcal_setup import CamcalSetupSpec, format_camcal_setup
 from rigcal.targets.specs.loader import format_spec
 
@@ -118,9 +120,7 @@ def _render_task(scene: Scene, folder: Path, options, camera: int, positions: Se
                  seeds: Sequence[np.random.SeedSequence]) -> int:
     """Renders camera `camera` at `positions` (one noise seed each); returns the count.
     Module-level so that a process pool can run it."""
-    import cv2
-    from rigcal.calib import project, unproject
-    from rigcal.targets.render import ray_grids, render
+    import cv2  # 0.7 s of start-up, for PNG encoding: only when images are written
     cam = scene.cameras[camera]
 
     def cam_unproject(p):
@@ -228,7 +228,6 @@ def check_render_options(args: argparse.Namespace) -> None:
 
 
 def _run_render(args: argparse.Namespace) -> int:
-    from rigcal.targets.render import RenderOptions
     check_render_options(args)
     try:  # RenderOptions' own checks, in case they are stricter than RENDER_RANGES
         options = RenderOptions(supersample=args.supersample, blur_sigma_px=args.blur,

@@ -6,6 +6,7 @@ import argparse
 import numpy as np
 
 from rigcal.app.cli import Command, Output
+from rigcal.targets.printing import layout, write_printable
 from rigcal.targets.specs.loader import builtin_specs, resolve_spec, spec_source
 
 
@@ -21,7 +22,6 @@ def _add_target_arguments(parser: argparse.ArgumentParser) -> None:
 def _run_target(args: argparse.Namespace) -> int:
     spec = resolve_spec(args.spec)
     if args.action == "print":
-        from rigcal.targets.printing import layout, write_printable
         path = write_printable(spec, args.output)
         page = layout(spec)
         print(f"{path}: {spec.name} ({spec.kind}), {page.width_mm:.1f} x {page.height_mm:.1f} mm; "

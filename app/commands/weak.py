@@ -41,7 +41,7 @@ def _load_matches(path, *, min_positions: int = 1, image_size=None,
     min_positions positions, and images of `image_size` (W, H), from `size_source`,
     when given)."""
     if Path(path).is_dir():
-        from rigcal.recon.weak import images
+        from rigcal.recon.weak import images  # cv2's SIFT: 1.8 s of start-up, folders only
         pairs, names = images.read_image_pairs(path)
         height, width = pairs[0][0].shape[:2]
         if image_size is not None and tuple(image_size) != (width, height):
