@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import scipy.optimize
 
 from rigcal.calib.models import model_info, project, unproject
 from rigcal.errors import InputError
@@ -101,6 +100,7 @@ def fit_model(source_model: str, source_params, target_model: str,
         return project(rays, target_model, p, get_gradients=True).dpixels_dparams.reshape(
             -1, target.num_params)
 
+    import scipy.optimize  # 0.1-0.2 s of start-up, only when a model must be fitted
     solution = scipy.optimize.least_squares(residuals, start, jac=jacobian, method="lm",
                                             xtol=1e-15, ftol=1e-15, gtol=1e-15)
     difference = projection_difference(source_model, source_params, target_model,

@@ -8,9 +8,6 @@ Subpackages (dependencies point one way: targets -> calib -> rig -> recon -> app
     rigcal.app      the pipeline of stages, the `rigcal` commands, the lab session, the report
 rigcal.errors and rigcal.fileio are the base every layer may use.
 """
-from importlib.metadata import PackageNotFoundError, version as _version
-
-try:
-    __version__ = _version("rigcal")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0+unknown"
+# The one place the version is written (pyproject reads it from here): looking it up in the
+# installed metadata costs 50 ms of start-up.
+__version__ = "0.1.0"
