@@ -9,6 +9,7 @@ import pytest
 
 from rigcal.errors import InputError
 from rigcal.app.commands import weak as cli
+from rigcal.app.pipeline.weak import read_weak_rig
 from rigcal.recon.weak.synthetic import make_scene, matches_text
 
 #: 0.1 px noise, 3 positions: absolute points in camera 0's frame within 3 cm of
@@ -46,7 +47,7 @@ def test_bad_weak_file(tmp_path):
     path = tmp_path / "w.json"
     path.write_text('{"format": "something"}')
     with pytest.raises(InputError, match="w.json: field 'format'"):
-        cli.read_weak_rig(path)
+        read_weak_rig(path)
 
 
 def test_upgrade_in_disparity_space(tmp_path):

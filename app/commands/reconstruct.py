@@ -1,27 +1,26 @@
-"""`rigcal reconstruct`: sparse or dense reconstruction with a calibrated rig."""
+"""`rigcal reconstruct`: sparse or dense reconstruction with a calibrated rig (the stages
+of rigcal.app.pipeline.reconstruction)."""
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from rigcal.calib.camera import CameraRig
 from rigcal.app.cli import Command, Output
+from rigcal.app.pipeline.reconstruction import (DenseOptions, Matches, Pair, TriangulationOptions,
+                                                dense_pairs, match_detection_pairs,
+                                                match_image_pairs, triangulate_matches,
+                                                write_matches_table, write_points)
+from rigcal.calib.camera import CameraRig
 from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import atomic_write_bytes
 from rigcal.recon.arguments import renamed_sources
-from rigcal.recon.dense import SgbmParameters, reconstruct_dense
-from rigcal.recon.matching import MatchOptions, match_detections, match_features
-from rigcal.recon.ply import write_ply
-from rigcal.recon.rectify import RectifyOptions, check_image, rectify
-from rigcal.recon.rig_input import load_rig, rig_covariance_from_calibration
-from rigcal.recon.triangulate import PointEstimates, triangulate
-from rigcal.recon.vnl import MatchTable, read_matches, write_matches, write_points
-from rigcal.targets.detections import read_detections
-from rigcal.targets.images import read_image
+from rigcal.recon.dense import SgbmParameters
+from rigcal.recon.matching import MatchOptions
+from rigcal.recon.rig_input import load_rig
+from rigcal.recon.triangulate import PointEstimates
+from rigcal.recon.vnl import MatchTable, read_matches
 
 # Runs as is from the project root when ../shared/data is present.
 EXAMPLE = ("rigcal reconstruct ../shared/data/boofcv-stereo-calibration/Bumblebee2_Chess/"
@@ -119,17 +118,8 @@ def _table_cameras(rig: CameraRig, table: MatchTable) -> list[int]:
     return list(indices)
 
 
-def _read_image(path: str) -> np.ndarray:
-    """(H, W) or (H, W, 3) BGR uint8 pixels of an image file (targets.images.read_image:
-    a missing, damaged or oversized file names itself)."""
-    image = read_image(path, grey=False)
-    if image.dtype != np.uint8:
-        raise InputError(f"needs an 8-bit image, got {image.dtype}", source=path)
-    return image
-
-
-def _pairs(paths: list[str], option: str = "--pairs") -> list[tuple[str, str, str]]:
-    """(name, left, right) per pair; names are the left files' stems, made unique."""
+def _pairs(paths: list[str], option: str = "--pairs") -> list[Pair]:
+    """One Pair per LEFT RIGHT; names are the left files' stems, made unique."""
     if len(paths) % 2:
         raise InputError(f"needs LEFT RIGHT pairs, got {len(paths)} paths", source=option)
     pairs, seen = [], set()
@@ -138,108 +128,30 @@ def _pairs(paths: list[str], option: str = "--pairs") -> list[tuple[str, str, st
         if name in seen:
             name = f"{name}-{i // 2}"
         seen.add(name)
-        pairs.append((name, paths[i], paths[i + 1]))
+        pairs.append(Pair(name, paths[i], paths[i + 1]))
     return pairs
 
 
-def _write_sparse(output: Path, labels, estimates: PointEstimates, ascii_ply: bool) -> None:
-    write_points(output / "points.vnl", labels, estimates)
-    ok = estimates.ok
-    write_ply(output / "points.ply", estimates.points[ok], binary=not ascii_ply)
+def _sparse(rig: CameraRig, args, output: Path, matches: Matches) -> None:
+    """The triangulate stage on `matches`, its files, and a summary."""
+    options = TriangulationOptions(pixel_sigma_px=args.pixel_sigma,
+                                   max_reprojection_px=args.max_reprojection_px,
+                                   calibration=args.calibration)
+    estimates: PointEstimates = triangulate_matches(rig, matches, options)
+    points = write_points(output, matches.labels, estimates, ascii_ply=args.ascii)
     counts = np.bincount(estimates.status, minlength=6)
-    _progress(f"{ok.sum()} of {len(labels)} points ok "
-              f"(status counts {counts.tolist()}); wrote {output / 'points.vnl'}")
+    _progress(f"{estimates.ok.sum()} of {len(matches.labels)} points ok "
+              f"(status counts {counts.tolist()}); wrote {points}")
 
 
-def _triangulate(rig: CameraRig, args, pixels, indices) -> PointEstimates:
-    covariance = (rig_covariance_from_calibration(args.calibration, rig)
-                  if args.calibration else None)
-    return triangulate(rig, pixels, cameras=indices, pixel_sigma_px=args.pixel_sigma,
-                       max_reprojection_px=args.max_reprojection_px, rig_covariance=covariance)
+def _table_matches(rig: CameraRig, path: str) -> Matches:
+    table = read_matches(path)
+    return Matches(list(table.points), table.pixels, tuple(_table_cameras(rig, table)))
 
 
-def _sparse_from_table(rig: CameraRig, args, output: Path) -> None:
-    table = read_matches(args.points)
-    indices = _table_cameras(rig, table)
-    estimates = _triangulate(rig, args, table.pixels, indices)
-    _write_sparse(output, list(table.points), estimates, args.ascii)
-
-
-def _sparse_from_features(rig: CameraRig, args, output: Path, indices) -> None:
-    options = MatchOptions(detector=args.detector, ratio=args.ratio,
-                           max_epipolar_px=args.max_epipolar_px)
-    labels, pixels = [], []
-    for number, (name, left, right) in enumerate(_pairs(args.pairs), start=1):
-        images = [_read_image(left), _read_image(right)]
-        with renamed_sources({"image0": left, "image1": right}):
-            matches = match_features(rig, *images, cameras=tuple(indices), options=options)
-        _progress(f"pair {number} {name}: {len(matches.pixels0)} matches "
-                  f"({matches.num_candidates} before the epipolar check)")
-        labels += [f"{name}:{i}" for i in range(len(matches.pixels0))]
-        pixels.append(np.stack([matches.pixels0, matches.pixels1]))
-    if not labels:
-        raise InputError("no feature matches in any pair", source="--pairs")
-    pixels = np.concatenate(pixels, axis=1)
-    names = [rig.cameras[i].name for i in indices]
-    write_matches(output / "matches.vnl", names, labels, pixels)
-    estimates = _triangulate(rig, args, pixels, indices)
-    _write_sparse(output, labels, estimates, args.ascii)
-
-
-def _sparse_from_detections(rig: CameraRig, args, output: Path, indices) -> None:
-    labels, pixels = [], []
-    for name, left, right in _pairs(args.detections, "--detections"):
-        matches = match_detections(rig, read_detections(left), read_detections(right),
-                                   cameras=tuple(indices), sources=(left, right))
-        _progress(f"{name}: {len(matches.ids)} target points seen by both cameras")
-        labels += [f"{name}:{i}" for i in matches.ids]
-        pixels.append(np.stack([matches.pixels0, matches.pixels1]))
-    if not labels:  # nothing to triangulate: an empty points.vnl would look like a result
-        raise InputError("no target point is seen by both cameras in any pair",
-                         source="--detections")
-    pixels = np.concatenate(pixels, axis=1)
-    estimates = _triangulate(rig, args, pixels, indices)
-    _write_sparse(output, labels, estimates, args.ascii)
-
-
-def _write_image(path: Path, image: np.ndarray) -> None:
-    ok, encoded = cv2.imencode(".png", image)
-    if not ok:
-        raise InputError("OpenCV could not encode the image", source=str(path))
-    atomic_write_bytes(path, encoded.tobytes())
-
-
-def _dense(rig: CameraRig, args, output: Path, indices) -> None:
-    parameters = SgbmParameters(min_disparity=args.min_disparity,
-                                num_disparities=args.num_disparities,
-                                block_size=args.block_size)
-    rectification = rectify(rig, cameras=tuple(indices), options=RectifyOptions(fit=args.fit))
-    pairs = _pairs(args.pairs)
-    # Every image checked before the first pair's folder is written: a bad last image
-    # must not leave the earlier pairs' outputs behind as if the run had worked.
-    for _, *paths in pairs:
-        for path, index in zip(paths, indices):
-            check_image(_read_image(path), rig.cameras[index], path)
-    for number, (name, left, right) in enumerate(pairs, start=1):
-        _progress(f"pair {number} {name}: rectifying and matching (SGBM)")
-        images = [_read_image(left), _read_image(right)]
-        with renamed_sources({"image0": left, "image1": right}):
-            result = reconstruct_dense(rig, *images, rectification=rectification,
-                                       parameters=parameters)
-        folder = output / name
-        for k, image in enumerate(result.rectified):
-            _write_image(folder / f"rectified{k}.png", image)
-        # 16-bit PNG of 16 x disparity (SGBM's fixed point); 0 = no disparity.
-        fixed = np.where(np.isfinite(result.disparity), result.disparity * 16, 0)
-        _write_image(folder / "disparity.png", np.clip(fixed, 0, 65535).astype(np.uint16))
-        cloud = result.cloud
-        write_ply(folder / "cloud.ply", cloud.points, colours=cloud.colours,
-                  binary=not args.ascii)
-        _progress(f"pair {number} {name}: {len(cloud.points)} points -> {folder / 'cloud.ply'}")
-
-
-#: The options of the library arguments whose errors name them.
-_OPTIONS = {"pixel_sigma_px": "--pixel-sigma", "max_reprojection_px": "--max-reprojection-px",
+#: The options of the library and pipeline arguments whose errors name them.
+_OPTIONS = {"pairs": "--pairs", "detections": "--detections",
+            "pixel_sigma_px": "--pixel-sigma", "max_reprojection_px": "--max-reprojection-px",
             "detector": "--detector", "ratio": "--ratio", "max_epipolar_px": "--max-epipolar-px",
             "fit": "--fit", "num_disparities": "--num-disparities",
             "min_disparity": "--min-disparity", "block_size": "--block-size"}
@@ -270,13 +182,25 @@ def _run(args: argparse.Namespace) -> int:
     indices = _argument_cameras(rig, args.cameras)
     with renamed_sources(_OPTIONS):
         if args.points:
-            _sparse_from_table(rig, args, output)
+            _sparse(rig, args, output, _table_matches(rig, args.points))
         elif args.detections:
-            _sparse_from_detections(rig, args, output, indices)
+            matches = match_detection_pairs(rig, _pairs(args.detections, "--detections"),
+                                            indices, progress=_progress)
+            _sparse(rig, args, output, matches)
         elif args.mode == "sparse":
-            _sparse_from_features(rig, args, output, indices)
+            options = MatchOptions(detector=args.detector, ratio=args.ratio,
+                                   max_epipolar_px=args.max_epipolar_px)
+            matches = match_image_pairs(rig, _pairs(args.pairs), indices, options,
+                                        progress=_progress)
+            write_matches_table(output, rig, matches)
+            _sparse(rig, args, output, matches)
         else:
-            _dense(rig, args, output, indices)
+            sgbm = SgbmParameters(min_disparity=args.min_disparity,
+                                  num_disparities=args.num_disparities,
+                                  block_size=args.block_size)
+            dense_pairs(rig, _pairs(args.pairs), indices,
+                        DenseOptions(fit=args.fit, sgbm=sgbm, ascii_ply=args.ascii), output,
+                        progress=_progress)
     return 0
 
 

@@ -1,5 +1,7 @@
 """`rigcal stratify`: projective -> affine -> Euclidean reconstruction from point
-tracks and line segments (Faugeras et al. 1995), inputs as vnl tables (io.py)."""
+tracks and line segments (Faugeras et al. 1995), inputs as vnl tables
+(recon/stratified/io.py); recon.stratified.pipeline.stratify computes, the stage's files
+are rigcal.app.pipeline.stratification's."""
 from __future__ import annotations
 
 import argparse
@@ -10,15 +12,13 @@ from pathlib import Path
 import numpy as np
 
 from rigcal.app.cli import Command, Output
+from rigcal.app.pipeline.stratification import write_outputs, write_uncertainty
 from rigcal.errors import InputError
 from rigcal.recon.arguments import renamed_sources
-from rigcal.recon.ply import write_ply
 from rigcal.recon.stratified import io, upgrade
-from rigcal.fileio import atomic_write_json
 from rigcal.recon.stratified.pipeline import (INFINITY_METHODS, SceneConstraints,
                                               StratifiedReconstruction, euclidean_uncertainty,
                                               stratify)
-from rigcal.recon.stratified.uncertainty import Uncertainty
 from rigcal.recon.stratified.projective import ProjectiveOptions
 from rigcal.recon.stratified.refinement import REFINEMENTS
 
@@ -111,54 +111,6 @@ def _constraints(args, tracks: io.Tracks, line_input: io.LineInput) -> SceneCons
                             fifth=_track(tracks.labels, args.fifth, "--fifth"),
                             anchor_tracks=anchors[0], anchor_xyz=anchors[1], length=length,
                             infinity_method=args.infinity)
-
-
-def write_outputs(folder: Path, result: StratifiedReconstruction, labels: tuple,
-                  lines: upgrade.ImageLines, line_count: int) -> None:
-    """Every output file of `rigcal stratify` into `folder` (atomically, each)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    projective = upgrade.to_inhomogeneous(np.nan_to_num(result.projective.points))
-    projective[~result.projective.inliers] = np.nan
-    io.write_points(folder / "projective-points.vnl", labels, projective,
-                    comment="projective frame (homogeneous points divided by W); outliers omitted")
-    io.write_points(folder / "affine-points.vnl", labels, result.affine_points,
-                    comment="affine frame: origin C, axes VX VY VZ, S = (1, 1, 1)")
-    metric = result.scale != 1.0 or result.euclidean_method == "anchors"
-    unit = "metres" if metric else "unknown global scale"
-    io.write_points(folder / "euclidean-points.vnl", labels, result.euclidean_points,
-                    comment=f"Euclidean frame ({unit}), {result.euclidean_method}")
-    io.write_cameras(folder / "cameras.vnl", result.euclidean_cameras,
-                     comment=f"Euclidean 3x4 pixel cameras ({unit}), det M > 0")
-    io.write_cameras(folder / "projective-cameras.vnl", result.projective.P,
-                     comment="projective 3x4 pixel cameras")
-    io.write_cameras(folder / "affine-cameras.vnl", result.affine_cameras,
-                     comment="affine 3x4 pixel cameras")
-    finite = result.euclidean_points[np.all(np.isfinite(result.euclidean_points), axis=1)]
-    write_ply(folder / "euclidean-points.ply", finite,
-              comment=f"rigcal stratify, Euclidean frame ({unit})")
-    for stratum, cameras, points in (("affine", result.affine_cameras, result.affine_points),
-                                     ("euclidean", result.euclidean_cameras,
-                                      result.euclidean_points)):
-        spans = upgrade.space_lines(cameras, lines, line_count)
-        segments = upgrade.line_endpoints(cameras, lines, spans.spans)
-        if stratum == "euclidean":
-            io.write_obj(folder / "euclidean.obj", points, segments)
-        io.write_views(folder / f"{stratum}-views.png", points, segments,
-                       title=f"{stratum} reconstruction")
-
-
-def write_uncertainty(folder: Path, result: Uncertainty, labels: tuple) -> None:
-    """euclidean-covariance.vnl and uncertainty.json into `folder` (atomically)."""
-    io.write_covariances(folder / "euclidean-covariance.vnl", labels, result.points,
-                         comment=f"first-order covariance (m^2), image noise "
-                                 f"{result.sigma_px:.4g} px (seed 000 §2.3)")
-    atomic_write_json(folder / "uncertainty.json", {
-        "format": "rigcal-stratify-uncertainty", "version": 1,
-        "sigma_px": result.sigma_px,
-        "fundamental": [{"views": [v, v + 1], "F": F.tolist(), "covariance_F": C.tolist()}
-                        for v, (F, C) in enumerate(zip(result.fundamental,
-                                                       result.F_covariance))],
-        "centre_covariance": result.centres.tolist()})
 
 
 def _summary(result: StratifiedReconstruction) -> str:

@@ -18,6 +18,16 @@ the files it writes):
     report     the HTML report (pipeline.report.report; rigcal.app.report)
     export     a rig file -> mrcal, OpenCV, CamCal, Kalibr files (pipeline.export.export)
 
-Reconstruction (pipeline.reconstruction): match -> triangulate (calibrated rig), or
-weak-calibrate -> upgrade (Devernay & Faugeras), or stratify (Faugeras et al.).
+Reconstruction:
+
+    match      image pairs or detection pairs -> matched pixels
+               (pipeline.reconstruction.match_image_pairs, match_detection_pairs)
+    triangulate  matched pixels -> points with covariance (triangulate_matches,
+               write_points); dense clouds from rectified pairs (dense_pairs)
+    weak-calibrate  matches -> F and the projective camera pair, the weak rig file
+               (pipeline.weak.weak_calibrate, write_weak_rig, read_weak_rig)
+    upgrade    a weak rig moved rigidly -> Euclidean points and cameras (Devernay &
+               Faugeras; pipeline.weak.upgrade, write_upgrade)
+    stratify   tracks and lines -> projective, affine, Euclidean (Faugeras et al.;
+               recon.stratified.pipeline.stratify; files: pipeline.stratification)
 """
