@@ -1,11 +1,12 @@
 """The `rigcal` command: one program, one subcommand per job.
 
-Subcommands are registered by the modules: each module named in COMMAND_INDEX
-has a `cli.py` (or `*_cli.py`) defining `COMMANDS`, a sequence of `Command`.
-COMMAND_INDEX repeats each command's name and summary so that `rigcal --help`
-imports no command module and `rigcal NAME ...` imports only NAME's module (the
-modules pull in numpy, cv2, scipy: seconds of start-up); tests/test_cli.py
-checks the index against every module's COMMANDS, so the two cannot drift.
+Subcommands are registered by the command modules (rigcal.app.commands): each module
+named in COMMAND_INDEX defines `COMMANDS`, a sequence of `Command`, and runs the
+pipeline's stages (rigcal.app.pipeline).  COMMAND_INDEX repeats each command's name
+and summary so that `rigcal --help` imports no command module and `rigcal NAME ...`
+imports only NAME's module (the modules pull in numpy, cv2, scipy: seconds of
+start-up); tests/test_cli.py checks the index against every module's COMMANDS, so the
+two cannot drift.
 Exit codes: 0 ok, 2 bad input (the message names the argument or file),
 1 internal error (a bug: the traceback is printed for the report).
 A command's output paths (Command.outputs) are checked before it runs, and an output
@@ -95,7 +96,7 @@ class IndexEntry(NamedTuple):
         return next(c for c in commands if c.name == self.name)
 
 
-# Lowest module first, so `rigcal --help` lists commands in data-flow order.
+# In data-flow order (targets, calib, rig, recon), as `rigcal --help` lists them.
 COMMAND_INDEX: tuple[IndexEntry, ...] = tuple(IndexEntry(*row) for row in (
     ("target", "print a target 1:1 (SVG/PDF) or show a target spec", "rigcal.app.commands.target"),
     ("detect", "detect target points in images; one detection file per image (cached)",

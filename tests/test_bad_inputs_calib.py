@@ -9,12 +9,12 @@ import json
 import numpy as np
 import pytest
 
-from rigcal.calib import linear, planar_view, pnp, single, view_calibration
+from rigcal.app.cli import main
 from rigcal.app.commands.camcal import read_grey_image
+from rigcal.calib import linear, planar_view, pnp, single, view_calibration
 from rigcal.calib.camera import Camera, CameraRig, read_rig, write_rig
 from rigcal.calib.models import model_info, models, param_problems, project
 from rigcal.calib.poses import Pose
-from rigcal.app.cli import main
 from rigcal.errors import FileFormatError, InputError
 
 # ----------------------------------------------------------------------------- rig files

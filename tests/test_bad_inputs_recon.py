@@ -17,10 +17,10 @@ import pytest
 import yaml
 
 from bench import recon as bench_recon
+from rigcal.app.cli import EXIT_BAD_INPUT, main
 from rigcal.calib.camera import write_rig
 from rigcal.calib.export import write_mrcal
 from rigcal.calib.models import model_info
-from rigcal.app.cli import EXIT_BAD_INPUT, main
 from rigcal.errors import FileFormatError, InputError
 from rigcal.recon.ply import read_ply, write_ply
 from rigcal.recon.stratified import fountain, synthetic as stratified_synthetic

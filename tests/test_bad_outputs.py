@@ -14,9 +14,9 @@ import pytest
 
 from rigcal import fileio
 from rigcal.app import cli
+from rigcal.app.cli import EXIT_BAD_INPUT, main
 from rigcal.calib.camera import Camera, CameraRig, write_rig
 from rigcal.calib.poses import Pose
-from rigcal.app.cli import EXIT_BAD_INPUT, main
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 
+from rigcal.app.cli import main
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig
-from rigcal.app.cli import main
 from rigcal.errors import InputError
 from rigcal.rig import synthetic
 from rigcal.rig.evaluate import (EVALUATION_FORMAT, EvaluationOptions, delta_sigma, evaluate,

@@ -6,16 +6,16 @@ import re
 import numpy as np
 import pytest
 
-from rigcal.calib.camera import Camera
 from rigcal.app.cli import main
-from rigcal.errors import InputError
-from rigcal.rig import synthetic
-from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
-from rigcal.rig.observations import from_arrays
 from rigcal.app.report import (CameraFacts, _Facts, build_report, coverage_cells,
                                flag_worst_positions, intrinsics_covariance, position_rms,
                                projection_uncertainty, verdict)
 from rigcal.app.report_html import write_report
+from rigcal.calib.camera import Camera
+from rigcal.errors import InputError
+from rigcal.rig import synthetic
+from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
+from rigcal.rig.observations import from_arrays
 
 SIGMA_PX = 0.25  # per coordinate, as the paper's 0.3 px reprojection error suggests
 PINHOLE = Camera("cam", "pinhole", [1000.0, 1000.0, 319.5, 239.5], (640, 480))

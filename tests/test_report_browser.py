@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rigcal.app.report import build_report
+from rigcal.app.report_html import write_report
 from rigcal.rig import synthetic
 from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
 from rigcal.rig.observations import from_arrays
-from rigcal.app.report import build_report
-from rigcal.app.report_html import write_report
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from bench import rig as bench_rig
+from rigcal.app.pipeline.calibration import calibration_document
 from rigcal.errors import FileFormatError, InputError
 from rigcal.recon.rig_input import rig_covariance_from_calibration
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
-from rigcal.app.pipeline.calibration import calibration_document
 
 SEEDS = 30
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from rigcal import calib
-from rigcal.calib import poses
-from rigcal.errors import FileFormatError, InputError
 from rigcal.app.commands.inputs import add_position_key_argument
 from rigcal.app.session.config import from_session
+from rigcal.calib import poses
+from rigcal.errors import FileFormatError, InputError
 from rigcal.rig import sources
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, target_info,

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from bench import rig as bench_rig
+from rigcal.app.pipeline.calibration import calibration_document
 from rigcal.calib.bundle import BundleProblem, bundle_adjust
 from rigcal.calib.target_warp import target_warp_basis, warped_points
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigOptions, calibrate_rig, rig_residuals
-from rigcal.app.pipeline.calibration import calibration_document
 
 #: The true deflection at the board's centre (m): mrcal reports warps of a few mm on
 #: real boards (its Figueroa data set: ~1-2 mm).

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
-from rigcal.calib import project
 from rigcal.app.cli import main
+from rigcal.calib import project
 from rigcal.errors import InputError
 from rigcal.rig import synthetic as sy
 

@@ -7,9 +7,9 @@ import argparse
 import numpy as np
 import pytest
 
-from rigcal.errors import InputError
 from rigcal.app.commands import weak as cli
 from rigcal.app.pipeline.weak import read_weak_rig
+from rigcal.errors import InputError
 from rigcal.recon.weak.synthetic import make_scene, matches_text
 
 #: 0.1 px noise, 3 positions: absolute points in camera 0's frame within 3 cm of

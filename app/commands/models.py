@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 
+from rigcal.app.cli import Command
 from rigcal.calib import poses
 from rigcal.calib.camera import read_rig
 from rigcal.calib.models import model_info, models
-from rigcal.app.cli import Command
 
 
 def _add_models_arguments(parser: argparse.ArgumentParser) -> None:
