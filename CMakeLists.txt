@@ -14,3 +14,4 @@ find_package(Ceres 2.1 REQUIRED)
 # lower module's headers (targets -> calib -> rig -> recon), never the reverse.
 add_subdirectory(targets)
 add_subdirectory(calib)
+add_subdirectory(recon)

@@ -10,7 +10,8 @@ The model is an argument, as in COLMAP's one templated RANSAC
     squared_errors(model)          (N,) squared residual of every datum
 
 is searched by `search`, which draws `draws` bucketed subsamples and keeps the
-model of least score: the median of the squared errors (LMedS, eq. 5) or a
+model of least score (a BatchEstimator, which also fits and scores a stack of
+subsamples at once, is evaluated by chunks: the same draws, faster): the median of the squared errors (LMedS, eq. 5) or a
 RANSAC inlier count (`ransac_score`).  Then `lmeds_inlier_bound` gives Rousseeuw's
 robust bound on the residuals (LMedS), or the caller's threshold does (RANSAC).
 
@@ -43,6 +44,21 @@ class Estimator(Protocol):
 
     def squared_errors(self, model: object) -> np.ndarray:
         """(N,) squared residual of every datum under `model`."""
+
+
+class BatchEstimator(Estimator, Protocol):
+    """An Estimator that also fits and scores many subsamples at once (for speed:
+    the same models and errors as fit / squared_errors, row by row)."""
+
+    def fit_batch(self, samples: np.ndarray) -> tuple[np.ndarray, list]:
+        """valid (D,) bool for subsamples (D, p), and one model per valid row, in order."""
+
+    def squared_errors_batch(self, models: list) -> np.ndarray:
+        """(M, N) squared residuals of every datum under each of M models."""
+
+
+#: Subsamples a BatchEstimator fits and scores at once (bounds the (chunk, N) errors).
+_BATCH = 256
 
 
 class Hypothesis(NamedTuple):
@@ -110,14 +126,17 @@ def draw_bucketed(groups: list[np.ndarray], sample_size: int,
         return rng.choice(np.concatenate(groups), sample_size, replace=False)
     sizes = np.array([len(g) for g in groups], dtype=float)
     chosen = rng.choice(len(groups), sample_size, replace=False, p=sizes / sizes.sum())
-    return np.array([rng.choice(groups[c]) for c in chosen])
+    # groups[c][rng.integers(0, len)] is the draw of rng.choice(groups[c]) (numpy's
+    # Generator.choice of one element), at a quarter of its cost.
+    return np.array([groups[c][rng.integers(0, len(groups[c]))] for c in chosen])
 
 
 def search(estimator: Estimator, groups: list[np.ndarray], *, draws: int,
            rng: np.random.Generator,
            score: Callable[[np.ndarray], float] = lmeds_score) -> Search:
     """The model of least `score` over `draws` subsamples drawn from `groups` (lists
-    of data indices, e.g. bucket_indices) by draw_bucketed with `rng`.
+    of data indices, e.g. bucket_indices) by draw_bucketed with `rng`; a
+    BatchEstimator is fitted and scored by chunks of subsamples.
 
     A later model replaces the best only with a strictly lower score, so the same
     rng state gives the same result.  Returns Search.
@@ -125,18 +144,31 @@ def search(estimator: Estimator, groups: list[np.ndarray], *, draws: int,
     best: Hypothesis | None = None
     degenerate = 0
     start = time.perf_counter()
-    for _ in range(draws):
-        sample = draw_bucketed(groups, estimator.sample_size, rng)
-        models = estimator.fit(sample)
-        if not models:
+    samples = [draw_bucketed(groups, estimator.sample_size, rng) for _ in range(draws)]
+    for sample, fitted in _hypotheses(estimator, samples):
+        if not fitted:
             degenerate += 1
             continue
-        for model in models:
-            squared = estimator.squared_errors(model)
+        for model, squared in fitted:
             value = score(squared)
             if value < (math.inf if best is None else best.score):
                 best = Hypothesis(model, sample, squared, value)
     return Search(best, draws, degenerate, time.perf_counter() - start)
+
+
+def _hypotheses(estimator: Estimator, samples: list[np.ndarray]):
+    """(sample, [(model, squared errors (N,))]) of each subsample, in order."""
+    if not hasattr(estimator, "fit_batch"):
+        for sample in samples:
+            yield sample, [(model, estimator.squared_errors(model))
+                           for model in estimator.fit(sample)]
+        return
+    for first in range(0, len(samples), _BATCH):
+        chunk = np.array(samples[first:first + _BATCH])
+        valid, models = estimator.fit_batch(chunk)
+        rows = iter(zip(models, estimator.squared_errors_batch(models) if models else []))
+        for sample, fitted in zip(chunk, valid):
+            yield sample, [next(rows)] if fitted else []
 
 
 def lmeds_inlier_bound(median_squared: float, *, count: int, num_params: int,

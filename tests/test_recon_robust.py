@@ -93,6 +93,19 @@ def test_bucketed_draws_come_from_different_buckets():
         assert len(set(bucket_of[sample])) == 8
 
 
+def test_bucketed_draws_are_those_of_generator_choice():
+    """draw_bucketed's element draws equal rng.choice(group): the subsamples (so every
+    LMedS result) stay those of the seeds' earlier runs."""
+    points = np.random.default_rng(4).uniform(0, 1, (300, 2))
+    groups = robust.bucket_indices(points, buckets=4)
+    fast, reference = np.random.default_rng(9), np.random.default_rng(9)
+    sizes = np.array([len(g) for g in groups], dtype=float)
+    for _ in range(50):
+        chosen = reference.choice(len(groups), 5, replace=False, p=sizes / sizes.sum())
+        expected = np.array([reference.choice(groups[c]) for c in chosen])
+        assert np.array_equal(robust.draw_bucketed(groups, 5, fast), expected)
+
+
 def test_lmeds_inliers_use_rousseeuws_bound():
     squared = np.r_[np.full(50, 1.0), np.full(10, 100.0)]
     bound = robust.lmeds_inlier_bound(1.0, count=60, num_params=2)

@@ -10,7 +10,8 @@ import pytest
 from bench import weak as bench_weak
 from rigcal.recon.weak import rendered
 
-#: Focal error of the upgraded K: 5.3 % seen (SIFT noise ~0.6 px on the collineations of
+#: Focal error of the upgraded K: 3.8 % seen (5.3 % before the bundle ran to convergence in
+#: Ceres: scipy stopped at its evaluation cap; SIFT noise ~0.6 px on the collineations of
 #: ~60 tracks per position pair, 1 px renders); 8 % leaves room for that noise and is
 #: far below a wrong solution (> 17 %, bench_weak) or §5 without the bundle (16 % seen);
 #: `python -m bench.weak --images` prints it.

@@ -34,12 +34,7 @@ def glue_block(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray, views: 
     if H is None:
         raise InputError(f"the basis of block {views[0]}..{views[-1]} is degenerate in the "
                          f"overlap views {overlap.tolist()}", source="pixels")
-    inverse = np.linalg.inv(H)
-    for k, view in enumerate(views):
-        if not placed[view]:
-            camera = P_block[k] @ inverse
-            P_global[view] = camera / np.linalg.norm(camera)
-            placed[view] = True
+    _place(P_global, placed, views, P_block, np.linalg.inv(H))
 
 
 def glue_by_cameras(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
@@ -59,12 +54,7 @@ def glue_by_cameras(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
     if ratio > 0.5:
         raise InputError(f"the overlap views {views[overlap].tolist()} do not fix the "
                          f"collineation between the bases of two blocks", source="pixels")
-    G = G.reshape(4, 4)
-    for k, view in enumerate(views):
-        if not placed[view]:
-            camera = P_block[k] @ G
-            P_global[view] = camera / np.linalg.norm(camera)
-            placed[view] = True
+    _place(P_global, placed, views, P_block, G.reshape(4, 4))
 
 
 def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
@@ -83,9 +73,16 @@ def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
     if H is None:
         raise InputError(f"the tracks of block {views[0]}..{views[-1]} do not fix its "
                          f"collineation to the previous blocks", source="pixels")
+    _place(P_global, placed, views, P_block, np.linalg.inv(H))
+
+
+def _place(P_global: np.ndarray, placed: np.ndarray, views: np.ndarray, P_block: np.ndarray,
+           block_from_global: np.ndarray) -> None:
+    """The block's cameras not yet placed, P_block (B, 3, 4) G with G (4, 4) taking
+    the global basis to the block's (points: X_block = G X_global), unit norm, in place."""
     for k, view in enumerate(views):
         if not placed[view]:
-            camera = P_block[k] @ np.linalg.inv(H)
+            camera = P_block[k] @ block_from_global
             P_global[view] = camera / np.linalg.norm(camera)
             placed[view] = True
 

@@ -17,6 +17,7 @@ import scipy.optimize
 import scipy.sparse
 
 from rigcal.calib.triangulation import fundamental_from_projections
+from rigcal.recon import least_squares
 from rigcal.recon.stratified import geometry as geo
 from rigcal.recon.weak.fundamental import MIN_MATCHES, symmetric_epipolar_distance
 
@@ -74,98 +75,20 @@ def bundle_blocks(P: np.ndarray, X: np.ndarray, obs: Observations):
     return r, dP, dX
 
 
-def _shared_point_pairs(obs: Observations) -> tuple[np.ndarray, np.ndarray]:
-    """All ordered pairs (m1, m2) of observations of one point (for the Schur complement)."""
-    order = np.argsort(obs.track, kind="stable")
-    bounds = np.flatnonzero(np.diff(obs.track[order])) + 1
-    first, second = [], []
-    for group in np.split(order, bounds):
-        first.append(np.repeat(group, len(group)))
-        second.append(np.tile(group, len(group)))
-    return np.concatenate(first), np.concatenate(second)
-
-
-def _summing(index: np.ndarray, size: int) -> scipy.sparse.csr_matrix:
-    """S (size, len(index)) with (S @ values)[k] = sum of values[index == k] (much
-    faster than np.add.at)."""
-    return scipy.sparse.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))),
-                                   shape=(size, len(index)))
-
-
-class _Structure(NamedTuple):
-    """The fixed sparsity of a bundle problem: sums by view, by point, by view pair."""
-
-    by_view: scipy.sparse.csr_matrix
-    by_point: scipy.sparse.csr_matrix
-    by_pair: scipy.sparse.csr_matrix
-    pairs: tuple
-
-
-def _structure(obs: Observations, views: int, points: int) -> _Structure:
-    m1, m2 = _shared_point_pairs(obs)
-    return _Structure(_summing(obs.view, views), _summing(obs.track, points),
-                      _summing(obs.view[m1] * views + obs.view[m2], views * views), (m1, m2))
-
-
-def _schur_step(P, X, obs, structure: _Structure, damping):
-    """One damped Gauss-Newton step (LM, Levenberg damping: the gauge directions
-    have no curvature) by the Schur complement on the 4x4 point blocks (Triggs et
-    al. 2000 §6.1): (U - W V^-1 W^T) dc = -gc + W V^-1 gp, dp = V^-1 (-gp - W^T dc)."""
-    views, points = len(P), len(X)
-    r, Jc, Jp = bundle_blocks(P, X, obs)
-    U = (structure.by_view @ (Jc.transpose(0, 2, 1) @ Jc).reshape(-1, 144)).reshape(
-        views, 12, 12)
-    V = (structure.by_point @ (Jp.transpose(0, 2, 1) @ Jp).reshape(-1, 16)).reshape(
-        points, 4, 4)
-    gc = structure.by_view @ (Jc.transpose(0, 2, 1) @ r[..., None])[..., 0]
-    gp = structure.by_point @ (Jp.transpose(0, 2, 1) @ r[..., None])[..., 0]
-    W = Jc.transpose(0, 2, 1) @ Jp                                     # (M, 12, 4)
-    V_inverse = np.linalg.inv(V + damping * np.eye(4))
-    Y = W @ V_inverse[obs.track]                                       # W V^-1
-    m1, m2 = structure.pairs
-    S = -(structure.by_pair @ (Y[m1] @ W[m2].transpose(0, 2, 1)).reshape(-1, 144))
-    S = S.reshape(views, views, 12, 12)
-    S[np.arange(views), np.arange(views)] += U + damping * np.eye(12)
-    b = -gc + structure.by_view @ (Y @ gp[obs.track][..., None])[..., 0]
-    S = S.transpose(0, 2, 1, 3).reshape(12 * views, 12 * views)
-    dc = np.linalg.solve(S, b.ravel()).reshape(views, 12)
-    rhs = -gp - structure.by_point @ (dc[obs.view][:, None, :] @ W)[:, 0]
-    dp = (V_inverse @ rhs[..., None])[..., 0]
-    return dc.reshape(views, 3, 4), dp
-
-
 def bundle_adjust(P: np.ndarray, X: np.ndarray, obs: Observations, *,
                   max_iterations: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Projective bundle adjustment (§2.5.2): P (V, 3, 4), X (T, 4) -> refined
     (P, X, iterations), minimizing the pixel reprojection error of `obs` by
-    Levenberg-Marquardt with the Schur complement over the points.  Over-
-    parameterized as the paper's (12 + 4 per camera and point; "the minimization
-    converges because of the nice properties of LM"): the scale of every P and X
-    is reset to 1 after each step, which leaves the residuals unchanged."""
-    P, X = geo.unit_rows(P.reshape(len(P), 12)).reshape(P.shape), geo.unit_rows(X)
-    structure = _structure(obs, len(P), len(X))
-    r, Jc, Jp = bundle_blocks(P, X, obs)
-    # Start at 1e-4 of the mean curvature (the diagonal of J^T J).
-    damping = 1e-4 * (np.sum(Jc**2) + np.sum(Jp**2)) / (12 * len(P) + 4 * len(X))
-    cost = float(np.sum(r**2))
-    iterations = 0
-    while iterations < max_iterations:
-        iterations += 1
-        dc, dp = _schur_step(P, X, obs, structure, damping)
-        P_new = geo.unit_rows((P + dc).reshape(len(P), 12)).reshape(P.shape)
-        X_new = geo.unit_rows(X + dp)
-        new_cost = float(np.sum(reprojection(P_new, X_new, obs)[0]**2))
-        if new_cost < cost:
-            converged = cost - new_cost < _BUNDLE_RELATIVE_DECREASE * cost
-            P, X, cost = P_new, X_new, new_cost
-            damping /= 3.0
-            if converged:
-                break
-        else:
-            damping *= 4.0
-            if damping > 1e12:
-                break
-    return P, X, iterations
+    Levenberg-Marquardt with the Schur complement over the points (Ceres,
+    recon.least_squares.projective_bundle).  Over-parameterized as the paper's (12
+    + 4 per camera and point; "the minimization converges because of the nice
+    properties of LM"), each kept of unit norm (its scale leaves the residuals
+    unchanged).  Stops when a step lowers the cost by less than
+    _BUNDLE_RELATIVE_DECREASE of it."""
+    P, X, solved = least_squares.projective_bundle(
+        P, X, obs.view, obs.track, obs.xn, obs.scale, max_iterations=max_iterations,
+        function_tolerance=_BUNDLE_RELATIVE_DECREASE)
+    return P, X, solved.iterations
 
 
 def _pairs_with_tracks(seen: np.ndarray) -> list[tuple[int, int, np.ndarray]]:

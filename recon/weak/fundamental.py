@@ -28,13 +28,12 @@ import math
 from typing import Callable, NamedTuple
 
 import numpy as np
-import scipy.optimize
 
 from rigcal.calib import _validation as check
 from rigcal.calib.linear import normalizing_transform
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.errors import InputError
-from rigcal.recon import robust
+from rigcal.recon import least_squares, robust
 
 #: The linear estimate needs 8 matches (F has 8 homogeneous unknowns).
 MIN_MATCHES = 8
@@ -66,11 +65,15 @@ class FundamentalEstimate(NamedTuple):
 # ----------------------------------------------------------------- helpers --
 
 def _homogeneous(points: np.ndarray) -> np.ndarray:
-    return np.hstack([points, np.ones((len(points), 1))])
+    """(..., N, 3) of points (..., N, 2)."""
+    return np.concatenate([points, np.ones(points.shape[:-1] + (1,))], axis=-1)
 
 
 def _normalized_sign(F: np.ndarray) -> np.ndarray:
-    """F / |F| with the sign fixed by its largest entry (a unique representative)."""
+    """F / |F| with the sign fixed by its largest entry (a unique representative);
+    F (3, 3) or a stack (D, 3, 3)."""
+    if F.ndim == 3:
+        return np.array([_normalized_sign(one) for one in F]).reshape(F.shape)
     F = F / np.linalg.norm(F)
     return F * np.sign(F.flat[np.argmax(np.abs(F))])
 
@@ -105,12 +108,30 @@ def degeneracy(x0, x1, *, needed: int = MIN_MATCHES) -> str | None:
         if distinct < needed:
             return (f"only {distinct} distinct points in the {image} image "
                     f"(x{image == 'second':d}) of {len(x)} matches (need {needed})")
-        spread = np.linalg.svd(x - x.mean(axis=0), compute_uv=False) / math.sqrt(len(x))
+        spread = _spread(x)
         if spread[0] < _COINCIDENT_PX:
             return f"all points of the {image} image (x{image == 'second':d}) coincide"
         if spread[1] < _COLLINEAR_RATIO * spread[0]:
             return f"all points of the {image} image (x{image == 'second':d}) lie on one line"
     return None
+
+
+def _spread(x: np.ndarray) -> np.ndarray:
+    """RMS extent (..., 2) of points (..., n, 2) along their principal directions (px)."""
+    return np.linalg.svd(x - x.mean(axis=-2, keepdims=True),
+                         compute_uv=False) / math.sqrt(x.shape[-2])
+
+
+def _degenerate_samples(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """(D,) bool: degeneracy(...) is not None for each minimal sample x0, x1
+    (D, MIN_MATCHES, 2), without its messages (robust_fundamental's batch)."""
+    degenerate = np.zeros(len(x0), bool)
+    for x in (x0, x1):
+        repeated = np.all(x[:, :, None] == x[:, None, :], axis=-1).sum(axis=(1, 2)) > x.shape[1]
+        spread = _spread(x)
+        degenerate |= (repeated | (spread[:, 0] < _COINCIDENT_PX)
+                       | (spread[:, 1] < _COLLINEAR_RATIO * spread[:, 0]))
+    return degenerate
 
 
 def epipoles(F) -> tuple[np.ndarray, np.ndarray]:
@@ -123,13 +144,14 @@ def epipoles(F) -> tuple[np.ndarray, np.ndarray]:
 def sampson_distance(F, x0, x1) -> np.ndarray:
     """First-order geometric distance of each match to the epipolar variety (px).
 
-    F (3, 3), x0 (N, 2), x1 (N, 2) -> (N,) signed: x1^T F x0 / |J| with J the
-    gradient of the constraint w.r.t. the four coordinates (HZ eq. 11.9).
+    F (3, 3) or a stack (M, 3, 3), x0 (N, 2), x1 (N, 2) -> (N,) or (M, N) signed:
+    x1^T F x0 / |J| with J the gradient of the constraint w.r.t. the four
+    coordinates (HZ eq. 11.9).
     """
     h0, h1 = _homogeneous(x0), _homogeneous(x1)
-    F_x0, Ft_x1 = h0 @ F.T, h1 @ F
-    algebraic = np.sum(h1 * F_x0, axis=1)
-    gradient = np.sqrt(F_x0[:, 0]**2 + F_x0[:, 1]**2 + Ft_x1[:, 0]**2 + Ft_x1[:, 1]**2)
+    F_x0, Ft_x1 = h0 @ np.swapaxes(F, -1, -2), h1 @ F
+    algebraic = np.sum(h1 * F_x0, axis=-1)
+    gradient = np.sqrt(F_x0[..., 0]**2 + F_x0[..., 1]**2 + Ft_x1[..., 0]**2 + Ft_x1[..., 1]**2)
     return algebraic / gradient
 
 
@@ -155,14 +177,37 @@ DISTANCES: dict[str, Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]]
 
 # --------------------------------------------------------------- 8-point --
 
-def _eight_point_unchecked(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    T0, T1 = normalizing_transform(x0), normalizing_transform(x1)
-    n0, n1 = _homogeneous(x0) @ T0.T, _homogeneous(x1) @ T1.T
-    A = (n1[:, :, None] * n0[:, None, :]).reshape(-1, 9)   # rows of x1^T F x0 = 0
-    F = np.linalg.svd(A)[2][-1].reshape(3, 3)
+def _hartley_normalizations(points: np.ndarray) -> np.ndarray:
+    """calib.linear.normalizing_transform of each of a stack of point sets (D, n, 2)
+    -> T (D, 3, 3): centroid to the origin, mean distance sqrt(2)."""
+    centroid = points.mean(axis=1)
+    mean_distance = np.linalg.norm(points - centroid[:, None], axis=2).mean(axis=1)
+    if not np.all(np.isfinite(mean_distance) & (mean_distance > 0)):   # else T is singular
+        raise InputError(f"the {points.shape[1]} points all coincide: no normalizing "
+                         "transform", source="points")
+    scale = math.sqrt(2) / mean_distance
+    T = np.zeros((len(points), 3, 3))
+    T[:, 0, 0] = T[:, 1, 1] = scale
+    T[:, :2, 2] = -scale[:, None] * centroid
+    T[:, 2, 2] = 1.0
+    return T
+
+
+def _eight_point_batch(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """Hartley's normalized 8-point F (D, 3, 3) of each of D match sets x0, x1 (D, n, 2)."""
+    T0, T1 = _hartley_normalizations(x0), _hartley_normalizations(x1)
+    n0 = _homogeneous(x0) @ np.swapaxes(T0, 1, 2)
+    n1 = _homogeneous(x1) @ np.swapaxes(T1, 1, 2)
+    A = (n1[..., :, None] * n0[..., None, :]).reshape(len(x0), -1, 9)  # rows of x1^T F x0 = 0
+    F = np.linalg.svd(A)[2][:, -1].reshape(-1, 3, 3)
     U, s, Vt = np.linalg.svd(F)
-    F = (U * [s[0], s[1], 0.0]) @ Vt                        # nearest rank 2 (Frobenius)
-    return _normalized_sign(T1.T @ F @ T0)
+    s[:, 2] = 0.0                                           # nearest rank 2 (Frobenius)
+    F = (U * s[:, None, :]) @ Vt
+    return _normalized_sign(np.swapaxes(T1, 1, 2) @ F @ T0)
+
+
+def _eight_point_unchecked(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    return _eight_point_batch(x0[None], x1[None])[0]
 
 
 def eight_point(x0, x1) -> np.ndarray:
@@ -177,7 +222,7 @@ def eight_point(x0, x1) -> np.ndarray:
 # --------------------------------------------------------------- robust --
 
 class _FundamentalModel:
-    """F from 8 matches as a robust.Estimator: squared Sampson distances (px^2)."""
+    """F from 8 matches as a robust.BatchEstimator: squared Sampson distances (px^2)."""
 
     sample_size = MIN_MATCHES
 
@@ -185,12 +230,19 @@ class _FundamentalModel:
         self.x0, self.x1 = x0, x1
 
     def fit(self, sample: np.ndarray) -> list[np.ndarray]:
-        if degeneracy(self.x0[sample], self.x1[sample]) is not None:
-            return []  # repeated or collinear points: no F (and no normalization)
-        return [_eight_point_unchecked(self.x0[sample], self.x1[sample])]
+        return self.fit_batch(sample[None])[1]
 
     def squared_errors(self, F: np.ndarray) -> np.ndarray:
         return _sampson_squared(F, self.x0, self.x1)
+
+    def fit_batch(self, samples: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        x0, x1 = self.x0[samples], self.x1[samples]
+        # Repeated or collinear points: no F (and no normalization).
+        valid = ~_degenerate_samples(x0, x1)
+        return valid, (list(_eight_point_batch(x0[valid], x1[valid])) if valid.any() else [])
+
+    def squared_errors_batch(self, models: list[np.ndarray]) -> np.ndarray:
+        return _sampson_squared(np.array(models), self.x0, self.x1)
 
 
 def robust_fundamental(x0, x1, *, method: str = "lmeds", threshold_px: float = 1.0,
@@ -280,7 +332,8 @@ def _numeric_jacobian(function: Callable[[np.ndarray], np.ndarray], params: np.n
 
 
 def refine_fundamental(F, x0, x1, *, distance: str = "sampson") -> FundamentalEstimate:
-    """Levenberg-Marquardt over the 7 rank-2 parameters (module doc, step 3).
+    """Levenberg-Marquardt over the 7 rank-2 parameters (module doc, step 3; Ceres,
+    recon.least_squares.rank2_fundamental).
 
     F (3, 3) initial rank-2 estimate; x0, x1 (N, 2) inlier matches, N >= 8;
     distance "sampson" (one residual per match) or "symmetric" (two).
@@ -306,7 +359,6 @@ def refine_fundamental(F, x0, x1, *, distance: str = "sampson") -> FundamentalEs
     if distance not in DISTANCES:
         raise InputError(f"unknown distance {distance!r}; known: {', '.join(DISTANCES)}",
                          source="distance")
-    residuals_of = DISTANCES[distance]
     T0, T1 = normalizing_transform(x0), normalizing_transform(x1)
     F_n = np.linalg.solve(T1.T, F) @ np.linalg.inv(T0)
     parameterization, start = RankTwoParameterization.at(F_n / np.linalg.norm(F_n))
@@ -314,18 +366,14 @@ def refine_fundamental(F, x0, x1, *, distance: str = "sampson") -> FundamentalEs
     def pixel_matrix(params):
         return T1.T @ parameterization.matrix(params) @ T0
 
-    def residuals(params):
-        return residuals_of(pixel_matrix(params), x0, x1).ravel()
-
-    solution = scipy.optimize.least_squares(residuals, start, method="lm", x_scale="jac",
-                                            ftol=1e-12, xtol=1e-12, gtol=1e-12)
-    params = solution.x
+    params, solved = least_squares.rank2_fundamental(
+        start, parameterization.U0, parameterization.V0, T0, T1, x0, x1, distance=distance)
     F_opt = pixel_matrix(params)
-    final = residuals(params)
+    final = solved.residuals
     per_match = final.reshape(len(x0), -1)
     dof = max(final.size - NUM_PARAMS, 1)
     sigma = math.sqrt(np.sum(final**2) / dof / per_match.shape[1])
-    J = _numeric_jacobian(residuals, params)
+    J = solved.jacobian.toarray()
     params_covariance = sigma**2 * np.linalg.pinv(J.T @ J)
     F_out = _normalized_sign(F_opt)
     sign = np.sign(np.sum(F_out * F_opt))

@@ -15,6 +15,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 import scipy.sparse
+import scipy.sparse.linalg
 
 from rigcal.errors import InputError
 from rigcal.recon.weak.devernay.parameters import NUM_D_PARAMS, NUM_L_PARAMS
@@ -171,17 +172,20 @@ def unobserved(jacobian, *, constraint_rows: int = 0) -> float:
     singular value of the column-normalized image Jacobian, or, when the last
     `constraint_rows` rows (zero skew) fix its weakest direction, 1.
 
-    jacobian (rows, unknowns), dense or sparse.
+    jacobian (rows, unknowns), dense or sparse.  The singular values are those of
+    its normal matrix's eigenvalues (unknowns^2 work, not rows x unknowns^2): their
+    square roots are exact to ~1e-8 of the largest, far below UNOBSERVED.
     """
-    J = jacobian.toarray() if scipy.sparse.issparse(jacobian) else np.array(jacobian)
-    image, constraint = J[:len(J) - constraint_rows], J[len(J) - constraint_rows:]
-    norms = np.maximum(np.linalg.norm(image, axis=0), 1e-300)
-    _, s, Vt = np.linalg.svd(image / norms, full_matrices=False)
-    ratio = float(s[-1] / s[0])
+    J = scipy.sparse.csr_matrix(jacobian)
+    image, constraint = J[:J.shape[0] - constraint_rows], J[J.shape[0] - constraint_rows:]
+    norms = np.maximum(np.sqrt(np.asarray(image.multiply(image).sum(axis=0))).ravel(), 1e-300)
+    scaled = image @ scipy.sparse.diags(1.0 / norms)
+    eigenvalues, vectors = np.linalg.eigh((scaled.T @ scaled).toarray())
+    ratio = float(np.sqrt(max(eigenvalues[0], 0.0) / eigenvalues[-1]))
     if ratio < UNOBSERVED and constraint_rows:
-        weakest = Vt[-1] / norms                    # back to the unknowns' units
+        weakest = vectors[:, 0] / norms             # back to the unknowns' units
         fixed = np.linalg.norm(constraint @ weakest) / (
-            np.linalg.norm(constraint) * np.linalg.norm(weakest))
+            scipy.sparse.linalg.norm(constraint) * np.linalg.norm(weakest))
         return 1.0 if fixed > CONSTRAINT_FIXES else ratio
     return ratio
 

@@ -2,7 +2,8 @@
 
 `collineation_linear`: the 4x4 DLT; `collineation`: LMedS over 5-point subsamples
 (recon.robust, buckets in image 0) with the image residual of seed 000 eq. 4-5,
-then `refine_collineation`, the image distance at position 2 by least squares.
+then `refine_collineation`, the image distance at position 2 by least squares
+(recon.least_squares).
 """
 from __future__ import annotations
 
@@ -10,10 +11,10 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-import scipy.optimize
 
 from rigcal.calib import _validation as check
 from rigcal.errors import InputError
+from rigcal.recon import least_squares
 from rigcal.recon.robust import bucket_indices, lmeds_inliers, search, subsample_count
 from rigcal.recon.weak.projective import project_homogeneous
 
@@ -82,14 +83,18 @@ def _squared_image_error(H, X1, cameras, pixels2) -> np.ndarray:
 
 
 def refine_collineation(H, X1, cameras, pixels2) -> np.ndarray:
-    """Levenberg-Marquardt on the 16 entries of H (the scale gauge is left to LM's
-    damping) minimizing the image distance at position 2.  Returns H (4, 4) unit norm."""
-    def residuals(h):
-        return image_residuals(h.reshape(4, 4), X1, cameras, pixels2).ravel()
-    solution = scipy.optimize.least_squares(residuals, (H / np.linalg.norm(H)).ravel(),
-                                            method="lm")
-    H = solution.x.reshape(4, 4)
+    """Levenberg-Marquardt on the 16 entries of H, kept of unit norm (the scale is a
+    gauge), minimizing the image distance at position 2 (recon.least_squares).
+
+    H (4, 4), X1 (N, 4), cameras (2, 3, 4), pixels2 (2, N, 2).  Returns H (4, 4) unit norm.
+    """
+    H, _ = least_squares.collineation(H, X1, pixel_rows(pixels2), cameras=cameras)
     return H / np.linalg.norm(H)
+
+
+def pixel_rows(pixels: np.ndarray) -> np.ndarray:
+    """Both cameras' pixels (2, N, 2) as rows (N, 4): camera 0 x, y, camera 1 x, y."""
+    return np.ascontiguousarray(np.asarray(pixels).transpose(1, 0, 2).reshape(-1, 4))
 
 
 def collineation(X1, X2, pixels2, cameras, *, robust: bool = True,

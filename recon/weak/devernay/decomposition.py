@@ -6,6 +6,7 @@
   by either method of §3 (QL, eq. 2-4; constraints, eq. 5-8), `ql` itself;
 - `decompose_collineation`: Theorem 3 (eq. 11-17) with Lemma 2, H12 = L^-1 D12 L
   for a given value of the free parameter (the choice of the absolute conic);
+  `theorem3` its part independent of that parameter, to scan it cheaply;
 - `absolute_conic_lower`: L from the absolute conic shared by several rotations.
 """
 from __future__ import annotations
@@ -174,6 +175,49 @@ def decompose_collineation(H12, *, ratio: float = 1.0, plane=None) -> Collineati
     plane   optional (4,) plane at infinity (l, 1) to use instead of H12's own
     Returns CollineationDecomposition.
     """
+    return theorem3(H12, plane=plane).at_ratio(ratio)
+
+
+class Theorem3(NamedTuple):
+    """The part of Theorem 3 that does not depend on the free parameter (eq. 11-13):
+    with M = [I 0; pi^T 1], M H12 M^-1 = [A b; 0 1] and A's real eigenvector `axis`
+    (3,), its complex one `plane_vector` (3,) for the eigenvalue c + i s (|c + i s| = 1),
+    and pi (4,) the plane at infinity (l, 1)."""
+
+    pi: np.ndarray
+    b: np.ndarray
+    axis: np.ndarray
+    plane_vector: np.ndarray
+    c: float
+    s: float
+
+    def at_ratio(self, ratio: float) -> CollineationDecomposition:
+        """Lemma 2 and eq. 14-17 at the free parameter `ratio` (> 0)."""
+        Q_prime, L = self._lemma2(ratio)
+        D = np.array([[1.0, 0, 0], [0, self.c, self.s], [0, -self.s, self.c]])
+        R = Q_prime.T @ D @ Q_prime                           # eq. 14
+        t = L[:3, :3] @ self.b                                # eq. 15
+        return CollineationDecomposition(L, poses.nearest_rotation(R), t, self.pi)
+
+    def lower(self, ratio: float) -> np.ndarray:
+        """L (4, 4) of at_ratio(ratio), without the displacement."""
+        return self._lemma2(ratio)[1]
+
+    def _lemma2(self, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+        """(Q' (3, 3), L (4, 4)): A = P D P^-1 with D quasi-diagonal, P^-1 = Q' L3 (QL)."""
+        P = np.column_stack([self.axis / np.linalg.norm(self.axis),
+                             ratio * self.plane_vector.real, ratio * self.plane_vector.imag])
+        Q_prime, L3 = ql(np.linalg.inv(P))
+        if not abs(L3[0, 0]) > 1e-12 * np.abs(L3).max():
+            raise np.linalg.LinAlgError("Lemma 2's basis is singular at this ratio")
+        L = np.eye(4)
+        L[:3, :3], L[3, :3] = L3 / L3[0, 0], self.pi[:3]    # L3[0,0]: the scale of space
+        return Q_prime, L
+
+
+def theorem3(H12, *, plane=None) -> Theorem3:
+    """Theorem3 of a collineation H12 (4, 4) with its own plane at infinity or `plane`
+    (4,); DegenerateMotionError for a displacement without a rotation."""
     structure = eigen_structure(H12)
     if structure.angle_rad < 1e-6:
         raise DegenerateMotionError("the displacement is a pure translation: its rotation "
@@ -193,24 +237,10 @@ def decompose_collineation(H12, *, ratio: float = 1.0, plane=None) -> Collineati
         raise DegenerateMotionError("the affine part of the displacement has no complex "
                                     "eigenvalues: no rotation (or a wrong plane at infinity)",
                                     source="H12")
-    axis = np.real(vectors[:, axis_index])
     plane_vector = vectors[:, complex_index] / np.linalg.norm(vectors[:, complex_index])
     c, s = values[complex_index].real, values[complex_index].imag
     norm = math.hypot(c, s)
-    c, s = c / norm, s / norm
-    # Lemma 2: A = P D P^-1, D quasi-diagonal; then P^-1 = Q' L (QL).
-    P = np.column_stack([axis / np.linalg.norm(axis), ratio * plane_vector.real,
-                         ratio * plane_vector.imag])
-    D = np.array([[1.0, 0, 0], [0, c, s], [0, -s, c]])
-    Q_prime, L3 = ql(np.linalg.inv(P))
-    if not abs(L3[0, 0]) > 1e-12 * np.abs(L3).max():
-        raise np.linalg.LinAlgError("Lemma 2's basis is singular at this ratio")
-    R = Q_prime.T @ D @ Q_prime                           # eq. 14
-    L3 = L3 / L3[0, 0]                                    # the scale of Euclidean space
-    t = L3 @ b                                            # eq. 15
-    L = np.eye(4)
-    L[:3, :3], L[3, :3] = L3, pi[:3]
-    return CollineationDecomposition(L, poses.nearest_rotation(R), t, pi)
+    return Theorem3(pi, b, np.real(vectors[:, axis_index]), plane_vector, c / norm, s / norm)
 
 
 def absolute_conic_lower(normalized: Sequence[np.ndarray], plane) -> np.ndarray | None:

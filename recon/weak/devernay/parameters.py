@@ -51,6 +51,11 @@ def intrinsics(cameras: np.ndarray, L: np.ndarray) -> np.ndarray:
 
 
 def skews(cameras: np.ndarray, L: np.ndarray) -> np.ndarray:
-    """Skew of each Euclidean camera relative to its vertical focal length (2,)."""
-    K = intrinsics(cameras, L)
-    return K[:, 0, 1] / K[:, 1, 1]
+    """Skew of each Euclidean camera P_c L^-1 relative to its vertical focal length
+    (2,): K[0,1] / K[1,1] of `intrinsics`, from A = M M^T = lambda^2 K K^T
+    (M = (P_c L^-1)[:, :3]) without decomposing, as recon/native/residuals.h's
+    ZeroSkewError."""
+    M = (cameras @ np.linalg.inv(L))[:, :, :3]
+    A = M @ np.swapaxes(M, 1, 2)
+    return ((A[:, 0, 1] * A[:, 2, 2] - A[:, 0, 2] * A[:, 1, 2])
+            / (A[:, 1, 1] * A[:, 2, 2] - A[:, 1, 2]**2))

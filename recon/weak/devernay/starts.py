@@ -18,7 +18,7 @@ from rigcal.errors import InputError
 from rigcal.recon.weak.devernay.checks import DegenerateMotionError
 from rigcal.recon.weak.devernay.decomposition import (absolute_conic_lower,
                                                       decompose_collineation,
-                                                      plane_at_infinity)
+                                                      plane_at_infinity, theorem3)
 from rigcal.recon.weak.devernay.parameters import skews
 from rigcal.recon.weak.devernay.solve import transfer_cost
 
@@ -90,9 +90,11 @@ def candidate_starts(structures, cameras, pairs, min_rotation_deg) -> list[Start
 
 def _zero_skew_ratio(H: np.ndarray, cameras: np.ndarray, plane: np.ndarray) -> float:
     """The free parameter of Theorem 3 at which both cameras have zero skew (§4)."""
+    decomposition = theorem3(H, plane=plane)
+
     def cost(log_ratio):
         try:
-            L = decompose_collineation(H, ratio=math.exp(log_ratio), plane=plane).L
+            L = decomposition.lower(math.exp(log_ratio))
         except np.linalg.LinAlgError:
             return math.inf
         if not np.all(np.isfinite(L)):

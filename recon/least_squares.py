@@ -1,0 +1,228 @@
+"""The least-squares engine of recon: every non-linear least-squares problem of the
+weakly calibrated reconstructions, solved by Ceres (Levenberg-Marquardt,
+automatic derivatives of the functors in recon/native/residuals.h, bound as
+rigcal.recon._least_squares).
+
+    transfer            Devernay & Faugeras 1995 §5: L and the displacements
+    devernay_bundle     L, the displacements D_0k and the Euclidean points
+    projective_bundle   Faugeras et al. 1995 §2.5.2: projective cameras and points
+    rank2_fundamental   F over its 7 rank-2 parameters (Sampson or symmetric distance)
+    collineation        H12 between two projective reconstructions, image distance
+
+Parameter blocks (the native file's header says the same): L as its 8 entries
+below the diagonal and on it (L[0,0] = sign = +-1 and L[3,3] = 1 fixed, seed 001
+eq. 9), row by row: L10 L11 L20 L21 L22 L30 L31 L32; a displacement as angle-axis
+(rad) then translation, x' = R x + t; projective cameras (12, row major) and
+points (4) on unit spheres (their scales are gauges).
+
+Every input is checked here (shapes, finite values, index ranges, counts) before
+Ceres sees it, so that a bad input raises InputError instead of tripping a
+Ceres CHECK that would abort the interpreter.  Each problem returns its solution
+and a Solved: the residuals at the solution (rows in the order given, constraint
+rows last) and, where the caller needs it, the Jacobian there.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse
+
+from rigcal.errors import InputError
+from rigcal.recon import _least_squares as native
+
+#: Sizes of the parameter blocks.
+LOWER_SIZE, DISPLACEMENT_SIZE = 8, 6
+#: Transfer spaces: image (4 residuals per point: both cameras' pixels) or disparity (3).
+SPACES = ("image", "disparity")
+
+
+class Solved(NamedTuple):
+    """A solved problem.
+
+    residuals     (R,) at the solution (px, or disparity-space units)
+    jacobian      (R, P) scipy.sparse.csr_matrix at the solution (columns: the blocks
+                  in the order of the problem's documentation), or None
+    iterations    Levenberg-Marquardt iterations (successful or not)
+    initial_cost  1/2 sum r^2 at the start
+    final_cost    1/2 sum r^2 at the solution
+    termination   Ceres' termination type: "CONVERGENCE", "NO_CONVERGENCE" (the
+                  iteration cap), "FAILURE", or "NOT_RUN" (max_iterations = 0:
+                  evaluated at the start only)
+    """
+
+    residuals: np.ndarray
+    jacobian: scipy.sparse.csr_matrix | None
+    iterations: int
+    initial_cost: float
+    final_cost: float
+    termination: str
+
+
+def _solved(out: dict, *, evaluation_only: bool = False) -> Solved:
+    """Solved of the native result; InputError if a solution could not be evaluated
+    (when only evaluating, NaN residuals say so instead)."""
+    if not out["evaluated"] and not evaluation_only:
+        raise InputError("the residuals cannot be evaluated at the start (a point at "
+                         "infinity in a camera?)", source="start")
+    jacobian = None
+    if "jacobian" in out:
+        values, columns, rows, shape = out["jacobian"]
+        jacobian = scipy.sparse.csr_matrix((values, columns, rows), shape=tuple(shape))
+    return Solved(np.asarray(out["residuals"]), jacobian, int(out["iterations"]),
+                  float(out["initial_cost"]), float(out["cost"]), str(out["termination"]))
+
+
+def _finite(value, name: str, shape: tuple) -> np.ndarray:
+    """`value` as a finite float64 array of `shape` (-1: any length >= 1)."""
+    array = np.ascontiguousarray(value, dtype=np.float64)
+    if array.ndim != len(shape) or any(s != -1 and s != a for s, a in zip(shape, array.shape)):
+        raise InputError(f"must have shape {shape} (-1: any), got {array.shape}", source=name)
+    if array.size == 0 and -1 in shape:
+        raise InputError("is empty", source=name)
+    if not np.all(np.isfinite(array)):
+        raise InputError("contains NaN or infinite values", source=name)
+    return array
+
+
+def _indices(value, name: str, count: int, upper: int) -> np.ndarray:
+    """`value` as (count,) int64 indices in [0, upper)."""
+    array = np.ascontiguousarray(value)
+    if array.shape != (count,) or not np.issubdtype(array.dtype, np.integer):
+        raise InputError(f"must be {count} integer indices, got {array.dtype} {array.shape}",
+                         source=name)
+    if count and (array.min() < 0 or array.max() >= upper):
+        raise InputError(f"indices must be in [0, {upper})", source=name)
+    return array.astype(np.int64)
+
+
+def _sign(sign) -> float:
+    if sign not in (1.0, -1.0):
+        raise InputError(f"must be +1 or -1, got {sign}", source="sign")
+    return float(sign)
+
+
+def _iterations(max_iterations) -> int:
+    if int(max_iterations) != max_iterations or max_iterations < 0:
+        raise InputError(f"must be an integer >= 0, got {max_iterations}",
+                         source="max_iterations")
+    return int(max_iterations)
+
+
+def _unit_rows(array: np.ndarray, name: str) -> np.ndarray:
+    norms = np.linalg.norm(array, axis=1)
+    if np.any(norms < 1e-300):
+        raise InputError("has a zero row (a homogeneous vector must be non-zero)", source=name)
+    return np.ascontiguousarray(array / norms[:, None])
+
+
+def transfer(lower, sign, displacements, points, targets, pair, *, space: str, cameras,
+             skew_weight: float = 0.0, max_iterations: int = 100
+             ) -> tuple[np.ndarray, np.ndarray, Solved]:
+    """Seed 001 §5: least squares over L and the displacements D_{k,k+1}.
+
+    lower (8,), sign +-1; displacements (K, 6); points (R, 4) projective points at
+    position k = pair[r]; targets (R, 4): their pixels at k + 1 (camera 0 x, y,
+    camera 1 x, y) in "image" space, their projective point at k + 1 in
+    "disparity" space; pair (R,) in [0, K); cameras (2, 3, 4); skew_weight > 0
+    adds weight x (skew / fy) of both cameras as the last 2 rows.
+    Returns (lower (8,), displacements (K, 6), Solved; jacobian columns: L, D_0..).
+    """
+    if space not in SPACES:
+        raise InputError(f"unknown space {space!r}; known: {', '.join(SPACES)}", source="space")
+    displacements = _finite(displacements, "displacements", (-1, DISPLACEMENT_SIZE))
+    points = _finite(points, "points", (-1, 4))
+    out = native.solve_transfer(
+        _finite(lower, "lower", (LOWER_SIZE,)), _sign(sign), displacements, points,
+        _finite(targets, "targets", (len(points), 4)),
+        _indices(pair, "pair", len(points), len(displacements)), space,
+        _finite(cameras, "cameras", (2, 3, 4)), float(skew_weight), _iterations(max_iterations))
+    return (np.asarray(out["lower"]), np.asarray(out["displacements"]),
+            _solved(out, evaluation_only=max_iterations == 0))
+
+
+def devernay_bundle(lower, sign, motions, points, position, point, pixels, *, cameras,
+                    skew_weight: float = 0.0, max_iterations: int = 100
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Solved]:
+    """Maximum likelihood over L, the displacements D_0k (k >= 1) and the Euclidean
+    points at position 0, every observed pixel (the Devernay bundle).
+
+    lower (8,), sign +-1; motions (n-1, 6) D_0k; points (M, 3); observations:
+    position (m,) in [0, n), point (m,) in [0, M), pixels (m, 4) (camera 0 x, y,
+    camera 1 x, y); cameras (2, 3, 4); skew_weight as `transfer`.
+    Returns (lower, motions, points, Solved; residuals (4 m [+ 2],), jacobian
+    columns: L, D_01.., the points).
+    """
+    motions = _finite(motions, "motions", (-1, DISPLACEMENT_SIZE)).reshape(-1, DISPLACEMENT_SIZE)
+    points = _finite(points, "points", (-1, 3))
+    pixels = _finite(pixels, "pixels", (-1, 4))
+    out = native.solve_bundle(
+        _finite(lower, "lower", (LOWER_SIZE,)), _sign(sign), motions, points,
+        _indices(position, "position", len(pixels), len(motions) + 1),
+        _indices(point, "point", len(pixels), len(points)), pixels,
+        _finite(cameras, "cameras", (2, 3, 4)), float(skew_weight), _iterations(max_iterations))
+    return (np.asarray(out["lower"]), np.asarray(out["motions"]), np.asarray(out["points"]),
+            _solved(out))
+
+
+def projective_bundle(cameras, points, view, track, xn, scale, *, max_iterations: int,
+                      function_tolerance: float = 1e-7
+                      ) -> tuple[np.ndarray, np.ndarray, Solved]:
+    """Projective bundle adjustment (seed 000 §2.5.2): the reprojection error of
+    every observation over cameras and points, both over-parameterized as the
+    paper's but kept on unit spheres (the scale of each is a gauge).
+
+    cameras (V, 3, 4), points (T, 4); observations: view (m,) in [0, V), track (m,)
+    in [0, T), xn (m, 2) normalized image coordinates, scale (m,) > 0 their
+    normalization scale (residuals xn-error / scale: px).  Stops when a step lowers
+    the cost by less than function_tolerance (relative) or after max_iterations.
+    Returns (cameras (V, 3, 4), points (T, 4), Solved without Jacobian), unit norms.
+    """
+    cameras = _finite(cameras, "cameras", (-1, 3, 4))
+    points = _unit_rows(_finite(points, "points", (-1, 4)), "points")
+    xn = _finite(xn, "xn", (-1, 2))
+    scale = _finite(scale, "scale", (len(xn),))
+    if np.any(scale <= 0):
+        raise InputError("must be positive", source="scale")
+    out = native.projective_bundle(
+        _unit_rows(cameras.reshape(-1, 12), "cameras"), points,
+        _indices(view, "view", len(xn), len(cameras)),
+        _indices(track, "track", len(xn), len(points)), xn, scale,
+        _iterations(max_iterations), float(function_tolerance))
+    return (np.asarray(out["cameras"]).reshape(-1, 3, 4), np.asarray(out["points"]),
+            _solved(out))
+
+
+def rank2_fundamental(rank2, U0, V0, T0, T1, x0, x1, *, distance: str,
+                      max_iterations: int = 200) -> tuple[np.ndarray, Solved]:
+    """F over its rank-2 parameters: F = T1^T U0 R(du) diag(1, s, 0) R(dv)^T V0^T T0
+    (rank2 (7,) = du, dv, s; U0, V0 rotations and T0, T1 the Hartley normalizations
+    (3, 3)), minimizing the "sampson" or the "symmetric" epipolar distance (px) of
+    the matches x0, x1 (N, 2).
+    Returns (rank2 (7,), Solved; residuals (N,) or (2 N,) per match, Jacobian (., 7)).
+    """
+    if distance not in ("sampson", "symmetric"):
+        raise InputError(f"unknown distance {distance!r}", source="distance")
+    x0 = _finite(x0, "x0", (-1, 2))
+    out = native.refine_fundamental(
+        _finite(rank2, "rank2", (7,)), _finite(U0, "U0", (3, 3)), _finite(V0, "V0", (3, 3)),
+        _finite(T0, "T0", (3, 3)), _finite(T1, "T1", (3, 3)), x0,
+        _finite(x1, "x1", (len(x0), 2)), distance, _iterations(max_iterations))
+    return np.asarray(out["rank2"]), _solved(out)
+
+
+def collineation(H, points, pixels, *, cameras, max_iterations: int = 100
+                 ) -> tuple[np.ndarray, Solved]:
+    """H (4, 4), on the unit sphere of its 16 entries, minimizing the image distance
+    of H X (X: points (N, 4) at position 1) projected by both cameras (2, 3, 4) to
+    the pixels (N, 4) at position 2 (camera 0 x, y, camera 1 x, y).
+    Returns (H (4, 4) unit norm, Solved without Jacobian).
+    """
+    H = _finite(H, "H", (4, 4))
+    if not np.linalg.norm(H) > 0:
+        raise InputError("is zero", source="H")
+    points = _finite(points, "points", (-1, 4))
+    out = native.refine_collineation(
+        (H / np.linalg.norm(H)).ravel(), points, _finite(pixels, "pixels", (len(points), 4)),
+        _finite(cameras, "cameras", (2, 3, 4)), _iterations(max_iterations))
+    return np.asarray(out["H"]).reshape(4, 4), _solved(out)

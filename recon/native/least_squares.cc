@@ -1,0 +1,392 @@
+// The least-squares engine of recon (Ceres): rigcal.recon._least_squares.
+// Python (recon/least_squares.py) validates every input before it reaches this
+// file (shapes, finite values, index ranges, counts), and each function here
+// checks sizes and indices again and throws std::invalid_argument (ValueError)
+// rather than let a glog CHECK of Ceres abort the interpreter.
+//
+// Problems (residuals.h has the functors and the parameter blocks):
+//   solve_transfer       Devernay & Faugeras 1995 §5: L (8) and the displacements
+//                        D_{k,k+1} (6 each), transfer distance in image or disparity
+//                        space, optional zero-skew rows
+//   solve_bundle         the Devernay bundle: L, D_0k (k >= 1) and the Euclidean
+//                        points at position 0, every observed pixel
+//   projective_bundle    Faugeras et al. 1995 §2.5.2: cameras (12) and points (4),
+//                        each on a sphere (the scales are gauges)
+//   refine_fundamental   the rank-2 F (7 parameters), Sampson or symmetric distance
+//   refine_collineation  H (16, on a sphere) between two projective reconstructions
+// Each returns the solution, its residuals and (where asked) the Jacobian at it,
+// residuals in the order the rows were given, constraint rows last.
+//
+// Safety (Ceres CHECKs this usage can reach, and why they cannot fire):
+//   - parameter blocks live in vectors sized once before any is added (stable
+//     pointers), each added with its final size; no residual uses a block twice;
+//   - manifolds and orderings name only blocks of the problem;
+//   - every index into the blocks is range-checked before the problem is built;
+//   - Problem::Evaluate runs after Solve, on the same blocks.
+#include <ceres/ceres.h>
+#include <glog/logging.h>
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+
+#include <cmath>
+#include <limits>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "residuals.h"
+
+namespace py = pybind11;
+using Array = py::array_t<double, py::array::c_style | py::array::forcecast>;
+using IndexArray = py::array_t<int64_t, py::array::c_style | py::array::forcecast>;
+
+namespace rigcal {
+namespace recon {
+namespace {
+
+constexpr int kLowerSize = 8, kDisplacementSize = 6, kPointSize = 3;
+
+struct Tolerances {
+  int max_iterations = 100;
+  double function_tolerance = 1e-10;
+  double gradient_tolerance = 1e-12;
+  double parameter_tolerance = 1e-10;
+};
+
+void Require(bool condition, const std::string& message) {
+  if (!condition) throw std::invalid_argument(message);
+}
+
+void RequireSize(const Array& a, py::ssize_t size, const std::string& name) {
+  Require(a.size() == size, name + ": expected " + std::to_string(size) + " values, got " +
+                                std::to_string(a.size()));
+}
+
+std::vector<double> Copy(const Array& a) { return std::vector<double>(a.data(), a.data() + a.size()); }
+
+// The two rig cameras (2, 3, 4) as row-major 3x4 matrices.
+std::array<Mat34, 2> RigCameras(const Array& cameras) {
+  RequireSize(cameras, 24, "cameras");
+  std::array<Mat34, 2> out;
+  for (int c = 0; c < 2; ++c)
+    for (int i = 0; i < 12; ++i) out[c][i] = cameras.data()[12 * c + i];
+  return out;
+}
+
+Mat33 Matrix33(const Array& a, const std::string& name) {
+  RequireSize(a, 9, name);
+  Mat33 out;
+  for (int i = 0; i < 9; ++i) out[i] = a.data()[i];
+  return out;
+}
+
+ceres::Solver::Options SolverOptions(const Tolerances& tolerances,
+                                     ceres::LinearSolverType linear_solver) {
+  ceres::Solver::Options o;
+  o.minimizer_type = ceres::TRUST_REGION;
+  o.trust_region_strategy_type = ceres::LEVENBERG_MARQUARDT;
+  o.linear_solver_type = linear_solver;
+  o.max_num_iterations = tolerances.max_iterations;
+  o.function_tolerance = tolerances.function_tolerance;
+  o.gradient_tolerance = tolerances.gradient_tolerance;
+  o.parameter_tolerance = tolerances.parameter_tolerance;
+  o.num_threads = 1;
+  o.logging_type = ceres::SILENT;
+  o.minimizer_progress_to_stdout = false;
+  return o;
+}
+
+// Solve (without the GIL), then the residuals and, if asked, the Jacobian with
+// columns in the order of `blocks` (their tangent sizes): a dict for Python.
+py::dict SolveAndEvaluate(ceres::Problem& problem, ceres::Solver::Options options,
+                          const std::vector<double*>& blocks, bool with_jacobian) {
+  ceres::Solver::Summary summary;
+  if (options.max_num_iterations > 0) {
+    py::gil_scoped_release release;
+    ceres::Solve(options, &problem, &summary);
+  }
+  ceres::Problem::EvaluateOptions evaluate;
+  evaluate.parameter_blocks = blocks;
+  double cost = 0.0;
+  std::vector<double> residuals;
+  ceres::CRSMatrix jacobian;
+  const bool evaluated =
+      problem.Evaluate(evaluate, &cost, &residuals, nullptr, with_jacobian ? &jacobian : nullptr);
+  if (!evaluated) {  // a non-finite residual (a point at infinity): NaN rows, no Jacobian
+    residuals.assign(problem.NumResiduals(), std::numeric_limits<double>::quiet_NaN());
+    cost = std::numeric_limits<double>::quiet_NaN();
+    with_jacobian = false;
+  }
+  py::dict out;
+  out["evaluated"] = evaluated;
+  out["residuals"] = Array(static_cast<py::ssize_t>(residuals.size()), residuals.data());
+  out["cost"] = cost;
+  out["iterations"] = summary.iterations.empty() ? 0 : static_cast<int>(summary.iterations.size()) - 1;
+  out["initial_cost"] = options.max_num_iterations > 0 ? summary.initial_cost : cost;
+  out["termination"] = options.max_num_iterations > 0
+                           ? std::string(ceres::TerminationTypeToString(summary.termination_type))
+                           : std::string("NOT_RUN");
+  out["message"] = summary.message;
+  if (with_jacobian) {
+    out["jacobian"] = py::make_tuple(
+        Array(static_cast<py::ssize_t>(jacobian.values.size()), jacobian.values.data()),
+        py::array_t<int>(static_cast<py::ssize_t>(jacobian.cols.size()), jacobian.cols.data()),
+        py::array_t<int>(static_cast<py::ssize_t>(jacobian.rows.size()), jacobian.rows.data()),
+        py::make_tuple(jacobian.num_rows, jacobian.num_cols));
+  }
+  return out;
+}
+
+// ------------------------------------------------------------ Devernay §5 --
+
+// points (R, 4) projective points at position k of pair[r]; targets (R, 4): the
+// pixels at k+1 (camera 0 x, y, camera 1 x, y) for "image", the projective point
+// at k+1 for "disparity"; pair (R,) indices into displacements (K, 6).
+py::dict SolveTransfer(const Array& lower, double sign, const Array& displacements,
+                       const Array& points, const Array& targets, const IndexArray& pair,
+                       const std::string& space, const Array& cameras, double skew_weight,
+                       int max_iterations) {
+  RequireSize(lower, kLowerSize, "lower");
+  Require(displacements.ndim() == 2 && displacements.shape(1) == kDisplacementSize,
+          "displacements: expected shape (K, 6)");
+  const py::ssize_t rows = pair.size(), count = displacements.shape(0);
+  Require(rows > 0 && count > 0, "solve_transfer: needs rows and displacements");
+  RequireSize(points, 4 * rows, "points");
+  RequireSize(targets, 4 * rows, "targets");
+  Require(space == "image" || space == "disparity", "space: 'image' or 'disparity'");
+  Require(sign == 1.0 || sign == -1.0, "sign: +1 or -1");
+  const auto rig = RigCameras(cameras);
+  for (py::ssize_t r = 0; r < rows; ++r)
+    Require(pair.data()[r] >= 0 && pair.data()[r] < count, "pair: index out of range");
+
+  std::vector<double> L = Copy(lower), D = Copy(displacements);
+  ceres::Problem problem;
+  problem.AddParameterBlock(L.data(), kLowerSize);
+  std::vector<double*> blocks = {L.data()};
+  for (py::ssize_t k = 0; k < count; ++k) {
+    problem.AddParameterBlock(D.data() + kDisplacementSize * k, kDisplacementSize);
+    blocks.push_back(D.data() + kDisplacementSize * k);
+  }
+  for (py::ssize_t r = 0; r < rows; ++r) {
+    const double* point = points.data() + 4 * r;
+    const double* target = targets.data() + 4 * r;
+    ceres::CostFunction* cost =
+        space == "image" ? TransferImageError::Create(rig[0], rig[1], point, target, sign)
+                         : TransferDisparityError::Create(point, target, sign);
+    problem.AddResidualBlock(cost, nullptr, L.data(), D.data() + kDisplacementSize * pair.data()[r]);
+  }
+  if (skew_weight > 0)
+    problem.AddResidualBlock(ZeroSkewError::Create(rig[0], rig[1], sign, skew_weight), nullptr,
+                             L.data());
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR), blocks,
+                                  true);
+  out["lower"] = Array(kLowerSize, L.data());
+  out["displacements"] = Array({count, py::ssize_t{kDisplacementSize}}, D.data());
+  return out;
+}
+
+// ------------------------------------------------------- Devernay bundle --
+
+// motions (n-1, 6) D_0k for k = 1..n-1; points (M, 3) at position 0;
+// observations: position (m,) in 0..n-1, point (m,) in 0..M-1, pixels (m, 4).
+py::dict SolveBundle(const Array& lower, double sign, const Array& motions, const Array& points,
+                     const IndexArray& position, const IndexArray& point,
+                     const Array& pixels, const Array& cameras, double skew_weight,
+                     int max_iterations) {
+  RequireSize(lower, kLowerSize, "lower");
+  Require(motions.ndim() == 2 && motions.shape(1) == kDisplacementSize,
+          "motions: expected shape (n - 1, 6)");
+  Require(points.ndim() == 2 && points.shape(1) == kPointSize, "points: expected shape (M, 3)");
+  const py::ssize_t m = position.size(), moving = motions.shape(0), count = points.shape(0);
+  Require(m > 0 && count > 0, "solve_bundle: needs observations and points");
+  Require(point.size() == m, "point: one per observation");
+  RequireSize(pixels, 4 * m, "pixels");
+  Require(sign == 1.0 || sign == -1.0, "sign: +1 or -1");
+  const auto rig = RigCameras(cameras);
+  for (py::ssize_t k = 0; k < m; ++k) {
+    Require(position.data()[k] >= 0 && position.data()[k] <= moving,
+            "position: index out of range");
+    Require(point.data()[k] >= 0 && point.data()[k] < count, "point: index out of range");
+  }
+
+  std::vector<double> L = Copy(lower), D = Copy(motions), X = Copy(points);
+  ceres::Problem problem;
+  auto ordering = std::make_shared<ceres::ParameterBlockOrdering>();
+  problem.AddParameterBlock(L.data(), kLowerSize);
+  ordering->AddElementToGroup(L.data(), 1);
+  std::vector<double*> blocks = {L.data()};
+  for (py::ssize_t k = 0; k < moving; ++k) {
+    double* block = D.data() + kDisplacementSize * k;
+    problem.AddParameterBlock(block, kDisplacementSize);
+    ordering->AddElementToGroup(block, 1);
+    blocks.push_back(block);
+  }
+  for (py::ssize_t i = 0; i < count; ++i) {
+    double* block = X.data() + kPointSize * i;
+    problem.AddParameterBlock(block, kPointSize);
+    ordering->AddElementToGroup(block, 0);  // eliminated first (Schur complement)
+    blocks.push_back(block);
+  }
+  for (py::ssize_t k = 0; k < m; ++k) {
+    const int64_t at = position.data()[k];
+    double* x = X.data() + kPointSize * point.data()[k];
+    const double* observed = pixels.data() + 4 * k;
+    if (at == 0)
+      problem.AddResidualBlock(
+          FirstPositionReprojectionError::Create(rig[0], rig[1], observed, sign), nullptr,
+          L.data(), x);
+    else
+      problem.AddResidualBlock(
+          EuclideanReprojectionError::Create(rig[0], rig[1], observed, sign), nullptr, L.data(),
+          D.data() + kDisplacementSize * (at - 1), x);
+  }
+  if (skew_weight > 0)
+    problem.AddResidualBlock(ZeroSkewError::Create(rig[0], rig[1], sign, skew_weight), nullptr,
+                             L.data());
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  ceres::Solver::Options options = SolverOptions(tolerances, ceres::DENSE_SCHUR);
+  options.linear_solver_ordering = ordering;
+  py::dict out = SolveAndEvaluate(problem, options, blocks, true);
+  out["lower"] = Array(kLowerSize, L.data());
+  out["motions"] = Array({moving, py::ssize_t{kDisplacementSize}}, D.data());
+  out["points"] = Array({count, py::ssize_t{kPointSize}}, X.data());
+  return out;
+}
+
+// ----------------------------------------------- projective bundle (§2.5.2) --
+
+// cameras (V, 12), points (T, 4), both of unit norm; observations: view (m,),
+// track (m,) into points, xn (m, 2) normalized coordinates, scale (m,) > 0.
+py::dict ProjectiveBundle(const Array& cameras, const Array& points, const IndexArray& view,
+                          const IndexArray& track, const Array& xn, const Array& scale,
+                          int max_iterations, double function_tolerance) {
+  Require(cameras.ndim() == 2 && cameras.shape(1) == 12, "cameras: expected shape (V, 12)");
+  Require(points.ndim() == 2 && points.shape(1) == 4, "points: expected shape (T, 4)");
+  const py::ssize_t V = cameras.shape(0), T = points.shape(0), m = view.size();
+  Require(V > 0 && T > 0 && m > 0, "projective_bundle: needs cameras, points, observations");
+  Require(track.size() == m && scale.size() == m, "track, scale: one per observation");
+  RequireSize(xn, 2 * m, "xn");
+  for (py::ssize_t k = 0; k < m; ++k) {
+    Require(view.data()[k] >= 0 && view.data()[k] < V, "view: index out of range");
+    Require(track.data()[k] >= 0 && track.data()[k] < T, "track: index out of range");
+    Require(scale.data()[k] > 0, "scale: must be positive");
+  }
+  std::vector<double> P = Copy(cameras), X = Copy(points);
+  ceres::Problem problem;
+  auto ordering = std::make_shared<ceres::ParameterBlockOrdering>();
+  for (py::ssize_t v = 0; v < V; ++v) {
+    problem.AddParameterBlock(P.data() + 12 * v, 12, new ceres::SphereManifold<12>());
+    ordering->AddElementToGroup(P.data() + 12 * v, 1);
+  }
+  for (py::ssize_t i = 0; i < T; ++i) {
+    problem.AddParameterBlock(X.data() + 4 * i, 4, new ceres::SphereManifold<4>());
+    ordering->AddElementToGroup(X.data() + 4 * i, 0);
+  }
+  for (py::ssize_t k = 0; k < m; ++k)
+    problem.AddResidualBlock(ProjectiveReprojectionError::Create(xn.data() + 2 * k, scale.data()[k]),
+                             nullptr, P.data() + 12 * view.data()[k], X.data() + 4 * track.data()[k]);
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  tolerances.function_tolerance = function_tolerance;
+  tolerances.parameter_tolerance = 1e-8;
+  tolerances.gradient_tolerance = 1e-10;
+  const bool sparse = ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE) ||
+                      ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::EIGEN_SPARSE);
+  // Dense Schur complement up to a few hundred camera parameters, sparse beyond.
+  ceres::Solver::Options options = SolverOptions(
+      tolerances, 11 * V <= 500 || !sparse ? ceres::DENSE_SCHUR : ceres::SPARSE_SCHUR);
+  options.linear_solver_ordering = ordering;
+  py::dict out = SolveAndEvaluate(problem, options, {}, false);
+  out["cameras"] = Array({V, py::ssize_t{12}}, P.data());
+  out["points"] = Array({T, py::ssize_t{4}}, X.data());
+  return out;
+}
+
+// ---------------------------------------------------- F and collineation --
+
+// rank2 (7) start; U0, V0, T0, T1 (3, 3); x0, x1 (N, 2) pixels; distance
+// "sampson" (N residuals) or "symmetric" (2N: per match, to the line in image 1
+// then in image 0).  Jacobian (rows, 7) at the solution.
+py::dict RefineFundamental(const Array& rank2, const Array& U0, const Array& V0,
+                           const Array& T0, const Array& T1, const Array& x0, const Array& x1,
+                           const std::string& distance, int max_iterations) {
+  RequireSize(rank2, 7, "rank2");
+  Require(x0.ndim() == 2 && x0.shape(1) == 2, "x0: expected shape (N, 2)");
+  const py::ssize_t n = x0.shape(0);
+  Require(n > 0, "x0: needs matches");
+  RequireSize(x1, 2 * n, "x1");
+  Require(distance == "sampson" || distance == "symmetric", "distance: 'sampson' or 'symmetric'");
+  const Mat33 u0 = Matrix33(U0, "U0"), v0 = Matrix33(V0, "V0"), t0 = Matrix33(T0, "T0"),
+              t1 = Matrix33(T1, "T1");
+  std::vector<double> params = Copy(rank2);
+  ceres::Problem problem;
+  problem.AddParameterBlock(params.data(), 7);
+  std::vector<double> a(x0.data(), x0.data() + 2 * n), b(x1.data(), x1.data() + 2 * n);
+  problem.AddResidualBlock(distance == "sampson"
+                               ? EpipolarErrors<1>::Create(u0, v0, t0, t1, a, b)
+                               : EpipolarErrors<2>::Create(u0, v0, t0, t1, a, b),
+                           nullptr, params.data());
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  tolerances.function_tolerance = 1e-14;
+  tolerances.parameter_tolerance = 1e-14;
+  tolerances.gradient_tolerance = 1e-16;
+  py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR),
+                                  {params.data()}, true);
+  out["rank2"] = Array(7, params.data());
+  return out;
+}
+
+// H (16) start, unit norm; points (N, 4) at position 1; pixels (N, 4) at
+// position 2 (camera 0 x, y, camera 1 x, y); cameras (2, 3, 4).
+py::dict RefineCollineation(const Array& H, const Array& points, const Array& pixels,
+                            const Array& cameras, int max_iterations) {
+  RequireSize(H, 16, "H");
+  Require(points.ndim() == 2 && points.shape(1) == 4, "points: expected shape (N, 4)");
+  const py::ssize_t n = points.shape(0);
+  Require(n > 0, "points: needs points");
+  RequireSize(pixels, 4 * n, "pixels");
+  const auto rig = RigCameras(cameras);
+  std::vector<double> h = Copy(H);
+  ceres::Problem problem;
+  problem.AddParameterBlock(h.data(), 16, new ceres::SphereManifold<16>());
+  for (py::ssize_t k = 0; k < n; ++k)
+    problem.AddResidualBlock(
+        CollineationImageError::Create(rig[0], rig[1], points.data() + 4 * k, pixels.data() + 4 * k),
+        nullptr, h.data());
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR), {}, false);
+  out["H"] = Array(16, h.data());
+  return out;
+}
+
+}  // namespace
+}  // namespace recon
+}  // namespace rigcal
+
+PYBIND11_MODULE(_least_squares, m) {
+  // Ceres logs through glog; its warnings are facts the results report themselves.
+  FLAGS_minloglevel = google::GLOG_ERROR;
+  namespace r = rigcal::recon;
+  m.doc() = "recon's least-squares problems (Ceres); use rigcal.recon.least_squares instead";
+  m.def("solve_transfer", &r::SolveTransfer, py::arg("lower"), py::arg("sign"),
+        py::arg("displacements"), py::arg("points"), py::arg("targets"), py::arg("pair"),
+        py::arg("space"), py::arg("cameras"), py::arg("skew_weight"), py::arg("max_iterations"));
+  m.def("solve_bundle", &r::SolveBundle, py::arg("lower"), py::arg("sign"), py::arg("motions"),
+        py::arg("points"), py::arg("position"), py::arg("point"), py::arg("pixels"),
+        py::arg("cameras"), py::arg("skew_weight"), py::arg("max_iterations"));
+  m.def("projective_bundle", &r::ProjectiveBundle, py::arg("cameras"), py::arg("points"),
+        py::arg("view"), py::arg("track"), py::arg("xn"), py::arg("scale"),
+        py::arg("max_iterations"), py::arg("function_tolerance"));
+  m.def("refine_fundamental", &r::RefineFundamental, py::arg("rank2"), py::arg("U0"),
+        py::arg("V0"), py::arg("T0"), py::arg("T1"), py::arg("x0"), py::arg("x1"),
+        py::arg("distance"), py::arg("max_iterations"));
+  m.def("refine_collineation", &r::RefineCollineation, py::arg("H"), py::arg("points"),
+        py::arg("pixels"), py::arg("cameras"), py::arg("max_iterations"));
+}

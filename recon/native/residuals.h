@@ -1,0 +1,398 @@
+// Residuals of recon's least-squares problems, as small templated functors
+// (autodiff by ceres::AutoDiffCostFunction, in the style of Ceres'
+// examples/snavely_reprojection_error.h), named by the frames they map between.
+//
+// Frames and parameter blocks (Python's recon/least_squares.py documents the same):
+//   lower (8)        L of Devernay & Faugeras 1995 eq. 9, the Euclidean-from-projective
+//                    collineation: lower triangular, L[3][3] = 1, L[0][0] = sign (a
+//                    constant +-1), the rest row by row: L10 L11 L20 L21 L22 L30 L31 L32
+//   displacement (6) angle-axis (rad) then translation: x' = R x + t (Euclidean frame)
+//   point (3)        a Euclidean point at the first position (L's frame)
+//   camera (12)      a 3x4 projective camera, row major (on a sphere manifold)
+//   homogeneous (4)  a projective point (on a sphere manifold)
+//   rank2 (7)        F = U0 R(du) diag(1, s, 0) R(dv)^T V0^T: (du, dv, s)
+// Pixels: (0, 0) is the centre of the top-left pixel; residuals are in pixels
+// (or, in disparity space, in (x, y, d) units).
+#pragma once
+
+#include <ceres/ceres.h>
+#include <ceres/rotation.h>
+
+#include <array>
+#include <cmath>
+#include <utility>
+#include <vector>
+
+namespace rigcal {
+namespace recon {
+
+using Mat34 = std::array<double, 12>;  // row major
+using Mat33 = std::array<double, 9>;   // row major
+
+// L (4x4, row major) from its 8 parameters and L[0][0] = sign.
+template <typename T>
+void LowerFromParams(const T* p, double sign, T* L) {
+  for (int i = 0; i < 16; ++i) L[i] = T(0.0);
+  L[0] = T(sign);
+  L[4] = p[0], L[5] = p[1];
+  L[8] = p[2], L[9] = p[3], L[10] = p[4];
+  L[12] = p[5], L[13] = p[6], L[14] = p[7], L[15] = T(1.0);
+}
+
+// y = L x for a lower-triangular L (4x4 row major), x (4,).
+template <typename T>
+void MultiplyLower(const T* L, const T* x, T* y) {
+  for (int r = 0; r < 4; ++r) {
+    y[r] = T(0.0);
+    for (int c = 0; c <= r; ++c) y[r] += L[4 * r + c] * x[c];
+  }
+}
+
+// z = L^-1 y for a lower-triangular L, by forward substitution (no inverse formed).
+template <typename T>
+void SolveLower(const T* L, const T* y, T* z) {
+  for (int r = 0; r < 4; ++r) {
+    T sum = y[r];
+    for (int c = 0; c < r; ++c) sum -= L[4 * r + c] * z[c];
+    z[r] = sum / L[5 * r];
+  }
+}
+
+// A homogeneous point displaced: [R x + t w; w] for x = (x, w) (4,).
+template <typename T>
+void Displace(const T* displacement, const T* x, T* y) {
+  ceres::AngleAxisRotatePoint(displacement, x, y);
+  for (int i = 0; i < 3; ++i) y[i] += displacement[3 + i] * x[3];
+  y[3] = x[3];
+}
+
+// The pixel of a homogeneous point x (4,) by a 3x4 camera P (row major, doubles).
+template <typename T>
+void Project(const double* P, const T* x, T* pixel) {
+  T h[3];
+  for (int r = 0; r < 3; ++r)
+    h[r] = P[4 * r] * x[0] + P[4 * r + 1] * x[1] + P[4 * r + 2] * x[2] + P[4 * r + 3] * x[3];
+  pixel[0] = h[0] / h[2];
+  pixel[1] = h[1] / h[2];
+}
+
+// H X = L^-1 D L X (seed 001 eq. 1): a projective point of position k (doubles)
+// carried to position k+1.
+template <typename T>
+void CarryToNextPosition(const T* lower, const T* displacement, double sign,
+                         const double* point_k, T* point_k1) {
+  T L[16], x[4], euclidean_k[4], euclidean_k1[4];
+  LowerFromParams(lower, sign, L);
+  for (int i = 0; i < 4; ++i) x[i] = T(point_k[i]);
+  MultiplyLower(L, x, euclidean_k);
+  Displace(displacement, euclidean_k, euclidean_k1);
+  SolveLower(L, euclidean_k1, point_k1);
+}
+
+// Devernay §5 in image space: a projective point of position k carried to position
+// k+1 by H = L^-1 D L (seed 001 eq. 1) and projected by both rig cameras, against
+// its pixels there.  Residuals (4): camera 0 (x, y), camera 1 (x, y).
+struct TransferImageError {
+  TransferImageError(const Mat34& P0, const Mat34& P1, const double* point_k,
+                     const double* pixels_k1, double sign)
+      : P0_(P0), P1_(P1), sign_(sign) {
+    for (int i = 0; i < 4; ++i) point_k_[i] = point_k[i];
+    for (int i = 0; i < 4; ++i) pixels_[i] = pixels_k1[i];
+  }
+
+  template <typename T>
+  bool operator()(const T* lower, const T* displacement, T* residual) const {
+    T projective_k1[4];
+    CarryToNextPosition(lower, displacement, sign_, point_k_, projective_k1);
+    Project(P0_.data(), projective_k1, residual);
+    Project(P1_.data(), projective_k1, residual + 2);
+    for (int i = 0; i < 4; ++i) residual[i] -= pixels_[i];
+    return true;
+  }
+
+  static ceres::CostFunction* Create(const Mat34& P0, const Mat34& P1, const double* point_k,
+                                     const double* pixels_k1, double sign) {
+    return new ceres::AutoDiffCostFunction<TransferImageError, 4, 8, 6>(
+        new TransferImageError(P0, P1, point_k, pixels_k1, sign));
+  }
+
+ private:
+  Mat34 P0_, P1_;
+  double point_k_[4];
+  double pixels_[4];  // camera 0 (x, y), camera 1 (x, y) at position k+1
+  double sign_;
+};
+
+// Devernay §5 in disparity space: (x, y, d) of H X_k against those of X_{k+1}.
+struct TransferDisparityError {
+  TransferDisparityError(const double* point_k, const double* point_k1, double sign)
+      : sign_(sign) {
+    for (int i = 0; i < 4; ++i) point_k_[i] = point_k[i];
+    for (int i = 0; i < 3; ++i) target_[i] = point_k1[i] / point_k1[3];
+  }
+
+  template <typename T>
+  bool operator()(const T* lower, const T* displacement, T* residual) const {
+    T projective_k1[4];
+    CarryToNextPosition(lower, displacement, sign_, point_k_, projective_k1);
+    for (int i = 0; i < 3; ++i) residual[i] = projective_k1[i] / projective_k1[3] - target_[i];
+    return true;
+  }
+
+  static ceres::CostFunction* Create(const double* point_k, const double* point_k1,
+                                     double sign) {
+    return new ceres::AutoDiffCostFunction<TransferDisparityError, 3, 8, 6>(
+        new TransferDisparityError(point_k, point_k1, sign));
+  }
+
+ private:
+  double point_k_[4];
+  double target_[3];
+  double sign_;
+};
+
+// The zero-skew constraint (seed 001 §4, its ref. [8]): weight x skew / fy of each
+// Euclidean camera P_c L^-1.  With M = (P_c L^-1)[:, :3] = lambda K R, M M^T is
+// lambda^2 K K^T, whence skew / fy = (A01 A22 - A02 A12) / (A11 A22 - A12^2) for
+// A = M M^T: the same number as K[0][1] / K[1][1] of an RQ decomposition.
+struct ZeroSkewError {
+  ZeroSkewError(const Mat34& P0, const Mat34& P1, double sign, double weight)
+      : P0_(P0), P1_(P1), sign_(sign), weight_(weight) {}
+
+  template <typename T>
+  bool operator()(const T* lower, T* residual) const {
+    T L[16], columns[3][4];
+    LowerFromParams(lower, sign_, L);
+    for (int j = 0; j < 3; ++j) {  // columns 0..2 of L^-1
+      T unit[4] = {T(0.0), T(0.0), T(0.0), T(0.0)};
+      unit[j] = T(1.0);
+      SolveLower(L, unit, columns[j]);
+    }
+    const double* cameras[2] = {P0_.data(), P1_.data()};
+    for (int c = 0; c < 2; ++c) {
+      T M[3][3];
+      for (int r = 0; r < 3; ++r)
+        for (int j = 0; j < 3; ++j) {
+          M[r][j] = T(0.0);
+          for (int k = 0; k < 4; ++k) M[r][j] += cameras[c][4 * r + k] * columns[j][k];
+        }
+      T A[3][3];
+      for (int r = 0; r < 3; ++r)
+        for (int s = 0; s < 3; ++s)
+          A[r][s] = M[r][0] * M[s][0] + M[r][1] * M[s][1] + M[r][2] * M[s][2];
+      residual[c] = weight_ * (A[0][1] * A[2][2] - A[0][2] * A[1][2]) /
+                    (A[1][1] * A[2][2] - A[1][2] * A[1][2]);
+    }
+    return true;
+  }
+
+  static ceres::CostFunction* Create(const Mat34& P0, const Mat34& P1, double sign,
+                                     double weight) {
+    return new ceres::AutoDiffCostFunction<ZeroSkewError, 2, 8>(
+        new ZeroSkewError(P0, P1, sign, weight));
+  }
+
+ private:
+  Mat34 P0_, P1_;
+  double sign_, weight_;
+};
+
+// The Devernay bundle: a Euclidean point at the first position, displaced to
+// position k by D_0k, seen by the rig's projective cameras P_c L^-1 (seed 001
+// eq. 1 read from the Euclidean side), against its pixels.  Residuals (4):
+// camera 0 (x, y), camera 1 (x, y).  FirstPosition: D_00 = identity, no block.
+struct EuclideanReprojectionError {
+  EuclideanReprojectionError(const Mat34& P0, const Mat34& P1, const double* pixels,
+                             double sign)
+      : P0_(P0), P1_(P1), sign_(sign) {
+    for (int i = 0; i < 4; ++i) pixels_[i] = pixels[i];
+  }
+
+  template <typename T>
+  bool Residuals(const T* lower, const T* point_in_position, T* residual) const {
+    T L[16], euclidean[4] = {point_in_position[0], point_in_position[1], point_in_position[2],
+                             T(1.0)};
+    T projective[4];
+    LowerFromParams(lower, sign_, L);
+    SolveLower(L, euclidean, projective);
+    Project(P0_.data(), projective, residual);
+    Project(P1_.data(), projective, residual + 2);
+    for (int i = 0; i < 4; ++i) residual[i] -= pixels_[i];
+    return true;
+  }
+
+  template <typename T>
+  bool operator()(const T* lower, const T* displacement_0k, const T* point_at_0,
+                  T* residual) const {
+    T point_in_position[3];
+    ceres::AngleAxisRotatePoint(displacement_0k, point_at_0, point_in_position);
+    for (int i = 0; i < 3; ++i) point_in_position[i] += displacement_0k[3 + i];
+    return Residuals(lower, point_in_position, residual);
+  }
+
+  static ceres::CostFunction* Create(const Mat34& P0, const Mat34& P1, const double* pixels,
+                                     double sign) {
+    return new ceres::AutoDiffCostFunction<EuclideanReprojectionError, 4, 8, 6, 3>(
+        new EuclideanReprojectionError(P0, P1, pixels, sign));
+  }
+
+ protected:
+  Mat34 P0_, P1_;
+  double pixels_[4];
+  double sign_;
+};
+
+struct FirstPositionReprojectionError : EuclideanReprojectionError {
+  using EuclideanReprojectionError::EuclideanReprojectionError;
+
+  template <typename T>
+  bool operator()(const T* lower, const T* point_at_0, T* residual) const {
+    return Residuals(lower, point_at_0, residual);
+  }
+
+  static ceres::CostFunction* Create(const Mat34& P0, const Mat34& P1, const double* pixels,
+                                     double sign) {
+    return new ceres::AutoDiffCostFunction<FirstPositionReprojectionError, 4, 8, 3>(
+        new FirstPositionReprojectionError(P0, P1, pixels, sign));
+  }
+};
+
+// Projective bundle adjustment (Faugeras et al. 1995 §2.5.2): a homogeneous point
+// by a projective camera, in normalized image coordinates, divided by the view's
+// normalization scale (so in pixels).  Residuals (2).
+struct ProjectiveReprojectionError {
+  ProjectiveReprojectionError(const double* observed, double scale)
+      : observed_{observed[0], observed[1]}, scale_(scale) {}
+
+  template <typename T>
+  bool operator()(const T* camera, const T* point, T* residual) const {
+    T h[3];
+    for (int r = 0; r < 3; ++r)
+      h[r] = camera[4 * r] * point[0] + camera[4 * r + 1] * point[1] +
+             camera[4 * r + 2] * point[2] + camera[4 * r + 3] * point[3];
+    residual[0] = (h[0] / h[2] - observed_[0]) / scale_;
+    residual[1] = (h[1] / h[2] - observed_[1]) / scale_;
+    return true;
+  }
+
+  static ceres::CostFunction* Create(const double* observed, double scale) {
+    return new ceres::AutoDiffCostFunction<ProjectiveReprojectionError, 2, 12, 4>(
+        new ProjectiveReprojectionError(observed, scale));
+  }
+
+ private:
+  double observed_[2];
+  double scale_;
+};
+
+// Devernay's collineation refinement: H X1 projected by both rig cameras against
+// the pixels at position 2.  H (16, row major) on a sphere manifold.  Residuals (4).
+struct CollineationImageError {
+  CollineationImageError(const Mat34& P0, const Mat34& P1, const double* point_1,
+                         const double* pixels_2)
+      : P0_(P0), P1_(P1) {
+    for (int i = 0; i < 4; ++i) point_[i] = point_1[i];
+    for (int i = 0; i < 4; ++i) pixels_[i] = pixels_2[i];
+  }
+
+  template <typename T>
+  bool operator()(const T* H, T* residual) const {
+    T x[4];
+    for (int r = 0; r < 4; ++r)
+      x[r] = H[4 * r] * point_[0] + H[4 * r + 1] * point_[1] + H[4 * r + 2] * point_[2] +
+             H[4 * r + 3] * point_[3];
+    Project(P0_.data(), x, residual);
+    Project(P1_.data(), x, residual + 2);
+    for (int i = 0; i < 4; ++i) residual[i] -= pixels_[i];
+    return true;
+  }
+
+  static ceres::CostFunction* Create(const Mat34& P0, const Mat34& P1, const double* point_1,
+                                     const double* pixels_2) {
+    return new ceres::AutoDiffCostFunction<CollineationImageError, 4, 16>(
+        new CollineationImageError(P0, P1, point_1, pixels_2));
+  }
+
+ private:
+  Mat34 P0_, P1_;
+  double point_[4];
+  double pixels_[4];
+};
+
+// F in pixels of the rank-2 parameters: T1^T U0 R(du) diag(1, s, 0) R(dv)^T V0^T T0
+// (Hartley-normalized coordinates inside, recon/weak/fundamental.py says why).
+template <typename T>
+void PixelFundamental(const T* rank2, const Mat33& U0, const Mat33& V0, const Mat33& T0,
+                      const Mat33& T1, T* F) {
+  T Ru[9], Rv[9], U[9], V[9], Fn[9], left[9];
+  ceres::AngleAxisToRotationMatrix(rank2, ceres::RowMajorAdapter3x3(Ru));
+  ceres::AngleAxisToRotationMatrix(rank2 + 3, ceres::RowMajorAdapter3x3(Rv));
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) {
+      U[3 * r + c] = U0[3 * r] * Ru[c] + U0[3 * r + 1] * Ru[3 + c] + U0[3 * r + 2] * Ru[6 + c];
+      V[3 * r + c] = V0[3 * r] * Rv[c] + V0[3 * r + 1] * Rv[3 + c] + V0[3 * r + 2] * Rv[6 + c];
+    }
+  const T singular[3] = {T(1.0), rank2[6], T(0.0)};
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c)
+      Fn[3 * r + c] = U[3 * r] * singular[0] * V[3 * c] +
+                      U[3 * r + 1] * singular[1] * V[3 * c + 1] +
+                      U[3 * r + 2] * singular[2] * V[3 * c + 2];
+  for (int r = 0; r < 3; ++r)  // T1^T Fn
+    for (int c = 0; c < 3; ++c)
+      left[3 * r + c] = T1[r] * Fn[c] + T1[3 + r] * Fn[3 + c] + T1[6 + r] * Fn[6 + c];
+  for (int r = 0; r < 3; ++r)  // (T1^T Fn) T0
+    for (int c = 0; c < 3; ++c)
+      F[3 * r + c] = left[3 * r] * T0[c] + left[3 * r + 1] * T0[3 + c] + left[3 * r + 2] * T0[6 + c];
+}
+
+// Every match's epipolar distance(s) under the rank-2 F, in one block (F is formed
+// once per evaluation): "sampson" (kPerMatch 1, HZ eq. 11.9) or "symmetric" (2: x1
+// to the line F x0, then x0 to F^T x1), signed, px.  Residuals: kPerMatch x N.
+template <int kPerMatch>
+struct EpipolarErrors {
+  EpipolarErrors(const Mat33& U0, const Mat33& V0, const Mat33& T0, const Mat33& T1,
+                 std::vector<double> x0, std::vector<double> x1)
+      : U0_(U0), V0_(V0), T0_(T0), T1_(T1), x0_(std::move(x0)), x1_(std::move(x1)) {}
+
+  template <typename T>
+  bool operator()(const T* rank2, T* residual) const {
+    using std::sqrt;
+    T F[9];
+    PixelFundamental(rank2, U0_, V0_, T0_, T1_, F);
+    for (size_t k = 0; k < x0_.size() / 2; ++k) {
+      const double *a = &x0_[2 * k], *b = &x1_[2 * k];
+      T F_x0[3], Ft_x1[3];
+      for (int r = 0; r < 3; ++r) {
+        F_x0[r] = F[3 * r] * a[0] + F[3 * r + 1] * a[1] + F[3 * r + 2];
+        Ft_x1[r] = F[r] * b[0] + F[3 + r] * b[1] + F[6 + r];
+      }
+      const T algebraic = b[0] * F_x0[0] + b[1] * F_x0[1] + F_x0[2];
+      T* out = residual + kPerMatch * k;
+      if constexpr (kPerMatch == 1) {
+        out[0] = algebraic / sqrt(F_x0[0] * F_x0[0] + F_x0[1] * F_x0[1] +
+                                  Ft_x1[0] * Ft_x1[0] + Ft_x1[1] * Ft_x1[1]);
+      } else {
+        out[0] = algebraic / sqrt(F_x0[0] * F_x0[0] + F_x0[1] * F_x0[1]);
+        out[1] = algebraic / sqrt(Ft_x1[0] * Ft_x1[0] + Ft_x1[1] * Ft_x1[1]);
+      }
+    }
+    return true;
+  }
+
+  // x0, x1: the N matches' pixels, (x, y) each.
+  static ceres::CostFunction* Create(const Mat33& U0, const Mat33& V0, const Mat33& T0,
+                                     const Mat33& T1, std::vector<double> x0,
+                                     std::vector<double> x1) {
+    const int residuals = static_cast<int>(kPerMatch * (x0.size() / 2));
+    return new ceres::AutoDiffCostFunction<EpipolarErrors, ceres::DYNAMIC, 7>(
+        new EpipolarErrors(U0, V0, T0, T1, std::move(x0), std::move(x1)), residuals);
+  }
+
+ private:
+  Mat33 U0_, V0_, T0_, T1_;
+  std::vector<double> x0_, x1_;
+};
+
+}  // namespace recon
+}  // namespace rigcal

@@ -1,0 +1,201 @@
+"""recon.least_squares: the Ceres problems of recon.  Residuals against their
+formulas in numpy, Jacobians against central differences, and bad inputs refused
+with InputError (never a Ceres abort)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rigcal.calib import poses
+from rigcal.calib.linear import normalizing_transform
+from rigcal.errors import InputError
+from rigcal.recon import _least_squares as native
+from rigcal.recon import least_squares as ls
+from rigcal.recon.weak import fundamental
+from rigcal.recon.weak.devernay import parameters
+
+#: Residuals of the functors against numpy's formulas (round-off, px).
+SAME_PX = 1e-9
+#: Autodiff Jacobians against central differences (relative to the largest entry).
+DERIVATIVE_TOLERANCE = 1e-6
+#: Central-difference step on the parameters.
+STEP = 1e-6
+
+
+def _rig(rng):
+    """L's parameters and sign, two projective cameras (2, 3, 4), a displacement (6,)."""
+    lower = np.array([0.1, 1.2, -0.05, 0.2, 0.9, 0.01, -0.02, 0.03]) + rng.normal(
+        scale=0.01, size=8)
+    K = np.array([[800.0, 0, 320], [0, 780, 240], [0, 0, 1]])
+    cam0 = K @ np.eye(3, 4)
+    cam1 = K @ np.column_stack([poses.matrix_from_rotvec([0, 0.05, 0]), [-1.0, 0, 0]])
+    L = parameters.lower_from_params(lower, 1.0)
+    cameras = np.stack([cam0 @ L, cam1 @ L])       # projective cameras: P_c = K [R t] L
+    return lower, cameras, np.array([0.02, -0.1, 0.05, 0.1, 0.0, -0.2])
+
+
+def _projective_points(rng, L, count):
+    euclidean = np.column_stack([rng.uniform(-1, 1, (count, 2)), rng.uniform(4, 6, count),
+                                 np.ones(count)])
+    return euclidean @ np.linalg.inv(L).T
+
+
+def _project(P, X):
+    h = X @ P.T
+    return h[:, :2] / h[:, 2:]
+
+
+def test_transfer_residuals_are_section_5():
+    rng = np.random.default_rng(0)
+    lower, cameras, d = _rig(rng)
+    L = parameters.lower_from_params(lower, 1.0)
+    X = _projective_points(rng, L, 10)
+    H = np.linalg.inv(L) @ parameters.displacement_from_params(d) @ L
+    pixels = np.hstack([_project(P, X @ H.T) for P in cameras]) + 0.5
+    _, _, solved = ls.transfer(lower, 1.0, d[None], X, pixels, np.zeros(10, int),
+                               space="image", cameras=cameras, skew_weight=1e3,
+                               max_iterations=0)
+    assert np.allclose(solved.residuals[:40], -0.5, atol=SAME_PX)
+    assert np.allclose(solved.residuals[40:], 1e3 * parameters.skews(cameras, L), atol=1e-9)
+    X2 = X @ H.T * 2.0
+    _, _, solved = ls.transfer(lower, 1.0, d[None], X, X2, np.zeros(10, int),
+                               space="disparity", cameras=cameras, max_iterations=0)
+    assert np.allclose(solved.residuals, 0.0, atol=SAME_PX)
+
+
+def test_bundle_residuals_are_the_euclidean_reprojection():
+    rng = np.random.default_rng(1)
+    lower, cameras, d = _rig(rng)
+    L = parameters.lower_from_params(lower, 1.0)
+    points = np.column_stack([rng.uniform(-1, 1, (6, 2)), rng.uniform(4, 6, 6)])
+    D = parameters.displacement_from_params(d)
+    position, point = np.repeat([0, 1], 6), np.tile(np.arange(6), 2)
+    moved = np.vstack([points, points @ D[:3, :3].T + D[:3, 3]])
+    homogeneous = np.column_stack([moved, np.ones(12)]) @ np.linalg.inv(L).T
+    pixels = np.hstack([_project(P, homogeneous) for P in cameras]) + 0.25
+    *_, solved = ls.devernay_bundle(lower, 1.0, d[None], points, position, point, pixels,
+                                    cameras=cameras, max_iterations=0)
+    assert np.allclose(solved.residuals, -0.25, atol=SAME_PX)
+
+
+def _numeric_jacobian(evaluate, x):
+    return fundamental._numeric_jacobian(evaluate, x, step=STEP)
+
+
+def test_jacobians_match_central_differences():
+    rng = np.random.default_rng(2)
+    lower, cameras, d = _rig(rng)
+    L = parameters.lower_from_params(lower, 1.0)
+    X = _projective_points(rng, L, 8)
+    pixels = np.hstack([_project(P, X) for P in cameras])
+    pair = np.zeros(8, int)
+
+    def transfer(x):
+        return ls.transfer(x[:8], 1.0, x[None, 8:], X, pixels, pair, space="image",
+                           cameras=cameras, skew_weight=10.0, max_iterations=0)[2].residuals
+    x = np.concatenate([lower, d])
+    J = ls.transfer(lower, 1.0, d[None], X, pixels, pair, space="image", cameras=cameras,
+                    skew_weight=10.0, max_iterations=0)[2].jacobian.toarray()
+    numeric = _numeric_jacobian(transfer, x)
+    assert np.abs(J - numeric).max() < DERIVATIVE_TOLERANCE * np.abs(numeric).max()
+
+    x0 = rng.uniform(0, 640, (12, 2))
+    x1 = x0 + rng.normal(scale=3.0, size=(12, 2)) + [20, 0]
+    T0, T1 = (normalizing_transform(x) for x in (x0, x1))
+    U0, V0 = poses.matrix_from_rotvec([0.1, 0.2, 0.3]), poses.matrix_from_rotvec([0, -0.1, 0.2])
+    rank2 = np.array([0.01, -0.02, 0.0, 0.03, 0.0, 0.01, 0.4])
+    for distance in ("sampson", "symmetric"):
+        def epipolar(r):
+            return ls.rank2_fundamental(r, U0, V0, T0, T1, x0, x1, distance=distance,
+                                        max_iterations=0)[1].residuals
+        _, solved = ls.rank2_fundamental(rank2, U0, V0, T0, T1, x0, x1, distance=distance,
+                                         max_iterations=0)
+        numeric = _numeric_jacobian(epipolar, rank2)
+        assert np.abs(solved.jacobian.toarray() - numeric).max() < (
+            DERIVATIVE_TOLERANCE * np.abs(numeric).max())
+        F = fundamental.RankTwoParameterization(U0, V0).matrix(rank2)
+        expected = fundamental.DISTANCES[distance](T1.T @ F @ T0, x0, x1).ravel()
+        assert np.allclose(solved.residuals, expected, atol=SAME_PX)
+
+
+def test_projective_bundle_lowers_the_cost_and_keeps_unit_norms():
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(3, 3, 4))
+    X = np.column_stack([rng.normal(size=(20, 3)), np.full(20, 3.0)])
+    view, track = np.repeat(np.arange(3), 20), np.tile(np.arange(20), 3)
+    h = np.einsum("mij,mj->mi", P[view], X[track])
+    xn = h[:, :2] / h[:, 2:] + rng.normal(scale=1e-3, size=(60, 2))
+    start_P = P + rng.normal(scale=1e-3, size=P.shape)
+    P_out, X_out, solved = ls.projective_bundle(start_P, X, view, track, xn, np.ones(60),
+                                                max_iterations=50)
+    assert solved.final_cost < 0.1 * solved.initial_cost
+    assert np.allclose(np.linalg.norm(P_out.reshape(3, 12), axis=1), 1.0)
+    assert np.allclose(np.linalg.norm(X_out, axis=1), 1.0)
+
+
+def _transfer_args(**change):
+    rng = np.random.default_rng(4)
+    lower, cameras, d = _rig(rng)
+    args = dict(lower=lower, sign=1.0, displacements=d[None],
+                points=_projective_points(rng, parameters.lower_from_params(lower, 1.0), 6),
+                targets=np.zeros((6, 4)), pair=np.zeros(6, int), space="image",
+                cameras=cameras, max_iterations=5)
+    args.update(change)
+    return args
+
+
+BAD = [
+    (dict(lower=np.full(8, np.nan)), "lower: contains NaN"),
+    (dict(lower=np.zeros(7)), "lower: must have shape"),
+    (dict(sign=0.5), "sign: must be"),
+    (dict(pair=np.full(6, 3)), "pair: indices must be"),
+    (dict(pair=np.zeros(6)), "pair: must be 6 integer"),
+    (dict(targets=np.zeros((5, 4))), "targets: must have shape"),
+    (dict(space="voxel"), "space"),
+    (dict(max_iterations=-1), "max_iterations"),
+    (dict(cameras=np.zeros((1, 3, 4))), "cameras: must have shape"),
+]
+
+
+@pytest.mark.parametrize("change, message", BAD)
+def test_bad_transfer_inputs_are_refused(change, message):
+    args = _transfer_args(**change)
+    with pytest.raises(InputError, match=message):
+        ls.transfer(args.pop("lower"), args.pop("sign"), args.pop("displacements"),
+                    args.pop("points"), args.pop("targets"), args.pop("pair"), **args)
+
+
+def test_bad_bundle_inputs_are_refused():
+    with pytest.raises(InputError, match="points: has a zero row"):
+        ls.projective_bundle(np.ones((2, 3, 4)), np.zeros((3, 4)), [0, 1], [0, 1],
+                             np.zeros((2, 2)), np.ones(2), max_iterations=3)
+    with pytest.raises(InputError, match="scale: must be positive"):
+        ls.projective_bundle(np.ones((2, 3, 4)), np.ones((3, 4)), [0, 1], [0, 1],
+                             np.zeros((2, 2)), [1.0, -1.0], max_iterations=3)
+    with pytest.raises(InputError, match="position: indices must be"):
+        ls.devernay_bundle(np.ones(8), 1.0, np.zeros((1, 6)), np.ones((2, 3)), [0, 2],
+                           [0, 1], np.zeros((2, 4)), cameras=np.ones((2, 3, 4)))
+
+
+def test_native_checks_sizes_itself():
+    """Even called directly, inconsistent sizes raise ValueError (not a Ceres CHECK)."""
+    with pytest.raises(ValueError, match="pair: index out of range"):
+        native.solve_transfer(np.ones(8), 1.0, np.zeros((1, 6)), np.ones((2, 4)),
+                              np.zeros((2, 4)), np.array([0, 5]), "image",
+                              np.ones((2, 3, 4)), 0.0, 3)
+    with pytest.raises(ValueError, match="x1: expected 8 values"):
+        native.refine_fundamental(np.zeros(7), np.eye(3), np.eye(3), np.eye(3), np.eye(3),
+                                  np.zeros((4, 2)), np.zeros((3, 2)), "sampson", 3)
+
+
+def test_a_point_at_infinity_is_nan_when_evaluating_and_refused_when_solving():
+    rng = np.random.default_rng(5)
+    lower, cameras, d = _rig(rng)
+    X = _projective_points(rng, parameters.lower_from_params(lower, 1.0), 3)
+    targets = X.copy()
+    targets[0, 3] = 0.0                 # its disparity-space target is at infinity
+    args = (lower, 1.0, d[None], X, targets, np.zeros(3, int))
+    _, _, solved = ls.transfer(*args, space="disparity", cameras=cameras, max_iterations=0)
+    assert solved.termination == "NOT_RUN" and np.isnan(solved.residuals).all()
+    with pytest.raises(InputError, match="cannot be evaluated"):
+        ls.transfer(*args, space="disparity", cameras=cameras, max_iterations=5)
