@@ -1,6 +1,6 @@
 """Bundle adjustment: cameras of a rig observe a known target at several positions.
 
-One engine (Ceres, calib/native/bundle.cc) for every calibration in rigcal:
+One engine (Ceres, calib/native/bundle_problem.cc) for every calibration in rigcal:
 single camera (C = 1), and the rig refinements of Personnaz & Sturm 2002 §3.3 /
 §4.1: "LM" (intrinsics and cam_from_rig vary, the motion rig_from_target is
 fixed) and "SLM" (everything jointly, exploiting the block structure of eq. 13
@@ -10,7 +10,7 @@ Model (Personnaz eq. 5): minimise  chi = sum_l w_l ||x_l - x^_l||^2  over the
 free parameters, x^_l = project(intrinsics[c], cam_from_rig[c] * rig_from_target[j] * X_i)
 for observation l = (camera c, position j, target point i).
 
-Parameterization (documented at the solver, bundle.cc): rotations are unit
+Parameterization (documented at the solver, bundle_problem.h): rotations are unit
 quaternions on Ceres' QuaternionManifold (Personnaz §2.1-2.2), translations
 3-vectors; a pose is one 7-parameter block with a 6-dimensional tangent.  At
 this boundary poses are Pose(R (n, 3, 3), t (n, 3)) named a_from_b
@@ -60,7 +60,7 @@ from rigcal.errors import InputError
 
 #: Robust losses by name (Ceres HuberLoss / CauchyLoss on the squared pixel error).
 LOSSES = ("none", "huber", "cauchy")
-#: Linear solvers one may force; "auto" chooses by problem size (see bundle.cc).
+#: Linear solvers one may force; "auto" chooses by problem size (see bundle_problem.cc).
 LINEAR_SOLVERS = ("auto", "DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR", "DENSE_QR",
                   "DENSE_NORMAL_CHOLESKY", "SPARSE_NORMAL_CHOLESKY")
 _SCHUR_SOLVERS = ("DENSE_SCHUR", "SPARSE_SCHUR", "ITERATIVE_SCHUR")

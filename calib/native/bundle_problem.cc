@@ -1,0 +1,461 @@
+// The bundle adjuster's problem and solver (declared in bundle_problem.h):
+// residual blocks per view (or per observation with a robust loss), manifolds
+// and constness by the LM / SLM choices of Personnaz §4.1, the linear solver by
+// problem size (positions eliminated first), outlier rounds, and the
+// covariance of the free blocks.
+//
+// Safety (Ceres CHECKs this usage can reach, and why they cannot fire):
+//   - parameter blocks are preallocated and never reallocated (stable
+//     pointers), each added with its final size; no block appears twice in a
+//     residual (distinct buffers);
+//   - manifolds/constness are set only on blocks that are in the problem;
+//   - RemoveResidualBlock is called once per id (enable_fast_removal);
+//   - the elimination ordering holds exactly the problem's parameter blocks;
+//   - Covariance: only free blocks, no duplicate pairs, and blocks are read
+//     only after Compute() succeeded (a rank-deficient problem returns false,
+//     which is reported as a status).
+#include "bundle_problem.h"
+
+#include <ceres/ceres.h>
+#include <ceres/rotation.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include "bundle_costs.h"
+
+namespace rigcal::bundle {
+namespace {
+
+using PoseManifold = ceres::ProductManifold<ceres::QuaternionManifold, ceres::EuclideanManifold<3>>;
+
+// The observations (indices k) of one residual block and its Ceres id
+// (nullptr once every observation was rejected).
+struct ResidualGroup {
+  int64_t camera, position;
+  std::vector<size_t> observations;
+  ceres::ResidualBlockId id;
+};
+
+class BundleAdjuster {
+ public:
+  BundleAdjuster(Parameters params, Observations obs, SolveOptions options)
+      : p_(std::move(params)), obs_(std::move(obs)), options_(std::move(options)),
+        problem_(ProblemOptions()) {}
+
+  SolveOutput Run() {
+    SolveOutput out;
+    out.outlier_round.assign(obs_.size(), -1);
+    AddResiduals();
+    ConfigureBlocks();
+    ceres::Solver::Options solver_options = MakeSolverOptions();
+    for (int round = 0;; ++round) {
+      ceres::Solver::Summary summary;
+      ceres::Solve(solver_options, &problem_, &summary);
+      // summary.iterations holds iteration 0 (the start) too; empty when
+      // nothing is free.
+      out.iterations += std::max(0, static_cast<int>(summary.iterations.size()) - 1);
+      out.rounds = round + 1;
+      if (round == 0) out.initial_cost = summary.initial_cost;
+      out.final_cost = summary.final_cost;
+      out.termination = ceres::TerminationTypeToString(summary.termination_type);
+      out.message = summary.message;
+      out.linear_solver = ceres::LinearSolverTypeToString(summary.linear_solver_type_used);
+      out.report = summary.FullReport();
+      if (summary.termination_type == ceres::FAILURE || round >= options_.max_outlier_rounds ||
+          RejectOutliers(round, &out.outlier_round) == 0)
+        break;
+    }
+    if (options_.compute_covariance) ComputeCovariance(&out);
+    ComputeResiduals(&out.residuals);
+    out.intrinsics = p_.intrinsics;
+    out.cam_from_rig = p_.cam_from_rig;
+    out.rig_from_target = p_.rig_from_target;
+    out.warp = p_.warp;
+    return out;
+  }
+
+ private:
+  static ceres::Problem::Options ProblemOptions() {
+    ceres::Problem::Options o;
+    o.enable_fast_removal = true;  // outlier rounds remove residual blocks
+    return o;
+  }
+
+  ceres::LossFunction* MakeLoss() const {
+    // Ceres' losses act on s = ||r||^2; a = the scale in px.
+    if (options_.loss == "huber") return new ceres::HuberLoss(options_.loss_scale);
+    if (options_.loss == "cauchy") return new ceres::CauchyLoss(options_.loss_scale);
+    return nullptr;
+  }
+
+  // The observations of each residual block: per view (camera, position) in
+  // order of first appearance, or one per observation (with a robust loss,
+  // which must act per point, or when asked).
+  void GroupObservations() {
+    const bool per_view = options_.group_views && options_.loss == "none";
+    std::vector<std::vector<int64_t>> slot(p_.intrinsics.size(),
+                                           std::vector<int64_t>(p_.rig_from_target.size(), -1));
+    for (size_t k = 0; k < obs_.size(); ++k) {
+      int64_t& g = slot[obs_.camera[k]][obs_.position[k]];
+      if (!per_view || g < 0) {
+        g = static_cast<int64_t>(groups_.size());
+        groups_.push_back({obs_.camera[k], obs_.position[k], {}, nullptr});
+      }
+      groups_[g].observations.push_back(k);
+    }
+  }
+
+  void AddResiduals() {
+    // One loss shared by all residuals; the problem reference-counts and
+    // deletes it once its last block is gone.
+    loss_ = MakeLoss();
+    rejected_.assign(obs_.size(), false);
+    GroupObservations();
+    for (auto& group : groups_) group.id = AddGroup(group);
+  }
+
+  // Adds the group's not-rejected observations as one residual block;
+  // nullptr when none is left.
+  ceres::ResidualBlockId AddGroup(const ResidualGroup& group) {
+    BlockData data;
+    for (size_t k : group.observations) {
+      if (rejected_[k]) continue;
+      const double* X = &p_.points_in_target[3 * obs_.point[k]];
+      data.points_in_target.insert(data.points_in_target.end(), X, X + 3);
+      if (p_.warped()) {
+        const double* B = &p_.warp_basis[3 * kWarpSize * obs_.point[k]];
+        data.warp_basis.insert(data.warp_basis.end(), B, B + 3 * kWarpSize);
+      }
+      data.observed.insert(data.observed.end(), &obs_.pixels[2 * k], &obs_.pixels[2 * k + 2]);
+      data.sqrt_weights.push_back(std::sqrt(obs_.weights[k]));
+    }
+    if (data.sqrt_weights.empty()) return nullptr;
+    data.compress = options_.compress_views;
+    const auto c = group.camera;
+    std::vector<double*> blocks = {p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
+                                   p_.rig_from_target[group.position].data()};
+    if (p_.warped()) blocks.push_back(p_.warp.data());
+    return problem_.AddResidualBlock(p_.models[c]->make_view_cost(std::move(data)), loss_,
+                                     blocks);
+  }
+
+  bool IntrinsicsFree(size_t c) const {
+    return options_.vary_intrinsics &&
+           options_.fixed_intrinsics[c].size() < p_.intrinsics[c].size();
+  }
+  bool ExtrinsicsFree(size_t c) const {
+    return options_.vary_extrinsics && static_cast<int>(c) != options_.reference_camera;
+  }
+
+  // Manifolds and constness (the LM / SLM block choices of Personnaz §4.1).
+  void ConfigureBlocks() {
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      double* intrinsics = p_.intrinsics[c].data();
+      if (problem_.HasParameterBlock(intrinsics)) {
+        const auto& fixed = options_.fixed_intrinsics[c];
+        if (!IntrinsicsFree(c))
+          problem_.SetParameterBlockConstant(intrinsics);
+        else if (!fixed.empty())
+          problem_.SetManifold(intrinsics, new ceres::SubsetManifold(
+                                               static_cast<int>(p_.intrinsics[c].size()), fixed));
+      }
+      double* pose = p_.cam_from_rig[c].data();
+      if (problem_.HasParameterBlock(pose)) {
+        problem_.SetManifold(pose, new PoseManifold());
+        if (!ExtrinsicsFree(c)) problem_.SetParameterBlockConstant(pose);
+      }
+    }
+    for (auto& position : p_.rig_from_target) {
+      if (!problem_.HasParameterBlock(position.data())) continue;
+      problem_.SetManifold(position.data(), new PoseManifold());
+      if (!options_.vary_motion) problem_.SetParameterBlockConstant(position.data());
+    }
+  }
+
+  int FreeCameraTangentSize() const {
+    int size = 0;
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      if (IntrinsicsFree(c))
+        size += static_cast<int>(p_.intrinsics[c].size() - options_.fixed_intrinsics[c].size());
+      if (ExtrinsicsFree(c)) size += kPoseTangent;
+    }
+    return size + (p_.warped() ? kWarpSize : 0);
+  }
+
+  // Linear solver by problem size: with free motion, the positions are
+  // eliminated first (Personnaz eq. 13's block structure, Schur complement on
+  // the camera blocks); a dense Schur complement up to a few hundred camera
+  // parameters, sparse beyond, iterative for very large rigs.
+  ceres::LinearSolverType ChooseLinearSolver() const {
+    const int camera_size = FreeCameraTangentSize();
+    const bool sparse = ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE) ||
+                        ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::EIGEN_SPARSE);
+    if (options_.vary_motion && camera_size > 0) {
+      if (camera_size <= 500 || !sparse) return ceres::DENSE_SCHUR;
+      return camera_size <= 20000 ? ceres::SPARSE_SCHUR : ceres::ITERATIVE_SCHUR;
+    }
+    if (options_.vary_motion) return sparse ? ceres::SPARSE_NORMAL_CHOLESKY : ceres::DENSE_QR;
+    // Motion fixed ("LM"): few, dense camera columns over many rows.
+    return camera_size <= 500 || !sparse ? ceres::DENSE_NORMAL_CHOLESKY
+                                         : ceres::SPARSE_NORMAL_CHOLESKY;
+  }
+
+  ceres::Solver::Options MakeSolverOptions() {
+    ceres::Solver::Options o;
+    o.max_num_iterations = options_.max_iterations;
+    o.function_tolerance = options_.function_tolerance;
+    o.gradient_tolerance = options_.gradient_tolerance;
+    o.parameter_tolerance = options_.parameter_tolerance;
+    o.num_threads = options_.num_threads;
+    o.initial_trust_region_radius = options_.initial_trust_region_radius;
+    o.logging_type = ceres::SILENT;
+    o.minimizer_progress_to_stdout = false;
+    if (options_.linear_solver == "auto")
+      o.linear_solver_type = ChooseLinearSolver();
+    else  // the name was checked by Solve() before the GIL was released
+      ceres::StringToLinearSolverType(options_.linear_solver, &o.linear_solver_type);
+    if (o.linear_solver_type == ceres::ITERATIVE_SCHUR) o.preconditioner_type = ceres::SCHUR_JACOBI;
+    if (IsSchurType(o.linear_solver_type)) o.linear_solver_ordering = PositionsFirstOrdering();
+    return o;
+  }
+
+  // Group 0 (eliminated first): the positions; group 1: the cameras.  Every
+  // block of the problem, constant or not, must be in the ordering.
+  std::shared_ptr<ceres::ParameterBlockOrdering> PositionsFirstOrdering() {
+    auto ordering = std::make_shared<ceres::ParameterBlockOrdering>();
+    for (auto& position : p_.rig_from_target)
+      if (problem_.HasParameterBlock(position.data()))
+        ordering->AddElementToGroup(position.data(), 0);
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      if (problem_.HasParameterBlock(p_.intrinsics[c].data()))
+        ordering->AddElementToGroup(p_.intrinsics[c].data(), 1);
+      if (problem_.HasParameterBlock(p_.cam_from_rig[c].data()))
+        ordering->AddElementToGroup(p_.cam_from_rig[c].data(), 1);
+    }
+    if (p_.warped() && problem_.HasParameterBlock(p_.warp.data()))
+      ordering->AddElementToGroup(p_.warp.data(), 1);  // shared by every view, like a camera
+    return ordering;
+  }
+
+  double PixelError(size_t k, double* residual) const {
+    const auto c = obs_.camera[k], j = obs_.position[k], i = obs_.point[k];
+    double pixel[2], X[3];  // the target point as currently estimated (warped)
+    for (int r = 0; r < 3; ++r) {
+      X[r] = p_.points_in_target[3 * i + r];
+      for (int w = 0; p_.warped() && w < kWarpSize; ++w)
+        X[r] += p_.warp_basis[(3 * i + r) * kWarpSize + w] * p_.warp[w];
+    }
+    if (!p_.models[c]->project(p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
+                               p_.rig_from_target[j].data(), X, pixel))
+      pixel[0] = pixel[1] = std::numeric_limits<double>::quiet_NaN();
+    residual[0] = pixel[0] - obs_.pixels[2 * k];
+    residual[1] = pixel[1] - obs_.pixels[2 * k + 1];
+    return std::hypot(residual[0], residual[1]);
+  }
+
+  void ComputeResiduals(std::vector<double>* residuals) const {
+    residuals->resize(2 * obs_.size());
+    for (size_t k = 0; k < obs_.size(); ++k) PixelError(k, residuals->data() + 2 * k);
+  }
+
+  // Removes the observations whose pixel error exceeds the threshold (NaN,
+  // i.e. no longer imageable, counts as exceeding): a group that lost some is
+  // rebuilt from the rest (the new block is added before the old is removed,
+  // so that the shared loss's reference count never drops to zero while in
+  // use).  Returns how many were removed.
+  int RejectOutliers(int round, std::vector<int>* outlier_round) {
+    if (!std::isfinite(options_.outlier_threshold)) return 0;
+    int rejected = 0;
+    for (auto& group : groups_) {
+      bool changed = false;
+      for (size_t k : group.observations) {
+        if (rejected_[k]) continue;
+        double residual[2];
+        if (PixelError(k, residual) <= options_.outlier_threshold) continue;
+        rejected_[k] = true;
+        (*outlier_round)[k] = round;
+        changed = true;
+        ++rejected;
+      }
+      if (!changed) continue;
+      ceres::ResidualBlockId old_id = group.id;
+      group.id = AddGroup(group);
+      problem_.RemoveResidualBlock(old_id);
+    }
+    return rejected;
+  }
+
+  // A free block whose observations were all rejected has zero Jacobian
+  // columns; it is held constant for the covariance (its std stays NaN) so
+  // that the others can still be computed.
+  bool StillObserved(double* block) {
+    if (!problem_.HasParameterBlock(block)) return false;
+    std::vector<ceres::ResidualBlockId> residuals;
+    problem_.GetResidualBlocksForParameterBlock(block, &residuals);
+    if (!residuals.empty()) return true;
+    problem_.SetParameterBlockConstant(block);
+    return false;
+  }
+
+  // (J^T W J)^-1 of the free blocks in the tangent space (Ceres SPARSE_QR,
+  // which detects rank deficiency and then returns false instead of a matrix).
+  void ComputeCovariance(SolveOutput* out) {
+    std::vector<const double*> camera_blocks;
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      if (IntrinsicsFree(c) && StillObserved(p_.intrinsics[c].data())) {
+        camera_blocks.push_back(p_.intrinsics[c].data());
+        out->covariance_blocks.push_back({"intrinsics", static_cast<int>(c), FreeIndices(c)});
+      }
+      if (ExtrinsicsFree(c) && StillObserved(p_.cam_from_rig[c].data())) {
+        camera_blocks.push_back(p_.cam_from_rig[c].data());
+        out->covariance_blocks.push_back({"cam_from_rig", static_cast<int>(c), {0, 1, 2, 3, 4, 5}});
+      }
+    }
+    if (p_.warped() && StillObserved(p_.warp.data())) {
+      camera_blocks.push_back(p_.warp.data());
+      out->covariance_blocks.push_back({"target_warp", -1, {0, 1}});
+    }
+    std::vector<const double*> motion_blocks;
+    if (options_.vary_motion)
+      for (auto& position : p_.rig_from_target)
+        if (StillObserved(position.data())) motion_blocks.push_back(position.data());
+
+    std::vector<std::pair<const double*, const double*>> pairs;
+    for (size_t a = 0; a < camera_blocks.size(); ++a)
+      for (size_t b = a; b < camera_blocks.size(); ++b)
+        pairs.emplace_back(camera_blocks[a], camera_blocks[b]);
+    for (const double* block : motion_blocks) pairs.emplace_back(block, block);
+
+    ceres::Covariance::Options covariance_options;
+    covariance_options.num_threads = options_.num_threads;
+    ceres::Covariance covariance(covariance_options);
+    if (pairs.empty()) {
+      out->covariance_status = "no free parameter is observed";
+      return;
+    }
+    if (!covariance.Compute(pairs, &problem_)) {
+      out->covariance_status =
+          "failed: the Jacobian is rank deficient (some free parameters are not determined "
+          "by the observations)";
+      out->covariance_blocks.clear();
+      return;
+    }
+    out->covariance_status = "ok";
+    ExtractCameraCovariance(covariance, camera_blocks, out);
+    ExtractMotionCovariance(covariance, motion_blocks, out);
+  }
+
+  std::vector<int> FreeIndices(size_t c) const {
+    std::vector<int> free;
+    const auto& fixed = options_.fixed_intrinsics[c];
+    for (int i = 0; i < static_cast<int>(p_.intrinsics[c].size()); ++i)
+      if (std::find(fixed.begin(), fixed.end(), i) == fixed.end()) free.push_back(i);
+    return free;
+  }
+
+  // Pose tangent (d, dt) -> (w = 2 d, dt): the Jacobian diag(2,2,2,1,1,1).
+  static std::vector<double> TangentScale(const CovarianceBlock& block) {
+    std::vector<double> scale(block.parameters.size(), 1.0);
+    if (block.kind == "cam_from_rig") std::fill(scale.begin(), scale.begin() + 3, 2.0);
+    return scale;
+  }
+
+  void ExtractCameraCovariance(const ceres::Covariance& covariance,
+                               const std::vector<const double*>& blocks, SolveOutput* out) {
+    std::vector<int> offsets{0};
+    for (const auto& block : out->covariance_blocks)
+      offsets.push_back(offsets.back() + static_cast<int>(block.parameters.size()));
+    const int size = offsets.back();
+    out->camera_covariance.assign(static_cast<size_t>(size) * size, 0.0);
+    for (size_t a = 0; a < blocks.size(); ++a) {
+      const auto scale_a = TangentScale(out->covariance_blocks[a]);
+      for (size_t b = a; b < blocks.size(); ++b) {
+        const auto scale_b = TangentScale(out->covariance_blocks[b]);
+        const int rows = static_cast<int>(scale_a.size()), cols = static_cast<int>(scale_b.size());
+        std::vector<double> buffer(static_cast<size_t>(rows) * cols);
+        covariance.GetCovarianceBlockInTangentSpace(blocks[a], blocks[b], buffer.data());
+        for (int r = 0; r < rows; ++r)
+          for (int s = 0; s < cols; ++s) {
+            const double value = buffer[r * cols + s] * scale_a[r] * scale_b[s];
+            out->camera_covariance[(offsets[a] + r) * size + offsets[b] + s] = value;
+            out->camera_covariance[(offsets[b] + s) * size + offsets[a] + r] = value;
+          }
+      }
+    }
+  }
+
+  void ExtractMotionCovariance(const ceres::Covariance& covariance,
+                               const std::vector<const double*>& motion_blocks,
+                               SolveOutput* out) {
+    const size_t count = p_.rig_from_target.size();
+    constexpr int kBlock = kPoseTangent * kPoseTangent;
+    out->motion_covariance.assign(count * kBlock, std::numeric_limits<double>::quiet_NaN());
+    if (!options_.vary_motion) return;
+    const double scale[kPoseTangent] = {2, 2, 2, 1, 1, 1};
+    for (size_t j = 0; j < count; ++j) {
+      const double* block = p_.rig_from_target[j].data();
+      if (std::find(motion_blocks.begin(), motion_blocks.end(), block) == motion_blocks.end())
+        continue;
+      double buffer[kBlock];
+      covariance.GetCovarianceBlockInTangentSpace(block, block, buffer);
+      for (int r = 0; r < kPoseTangent; ++r)
+        for (int s = 0; s < kPoseTangent; ++s)
+          out->motion_covariance[j * kBlock + r * kPoseTangent + s] =
+              buffer[r * kPoseTangent + s] * scale[r] * scale[s];
+    }
+  }
+
+  Parameters p_;
+  Observations obs_;
+  SolveOptions options_;
+  ceres::Problem problem_;
+  std::vector<ResidualGroup> groups_;
+  std::vector<bool> rejected_;             // (K,) removed by the outlier loop
+  ceres::LossFunction* loss_ = nullptr;    // owned by problem_
+};
+
+// One row per registered model (models.h's list).
+const std::vector<ModelOps>& ModelTable() {
+  static const auto* table = [] {
+    auto* t = new std::vector<ModelOps>();
+    ForEachModel([t](auto model) {
+      using Model = decltype(model);
+      t->push_back({Model::kName, Model::kNumParams, &MakeViewCost<Model>,
+                    &MakeAutoDiffCost<Model>, &ProjectTargetPoint<Model, double>});
+    });
+    return t;
+  }();
+  return *table;
+}
+
+}  // namespace
+
+const ModelOps& FindModel(const std::string& name) {
+  for (const auto& ops : ModelTable())
+    if (ops.name == name) return ops;
+  throw std::invalid_argument("unknown camera model '" + name + "'");
+}
+
+PoseBlock PoseFromMatrix(const double* R, const double* t) {
+  PoseBlock pose;
+  ceres::RotationMatrixToQuaternion(ceres::RowMajorAdapter3x3(R), pose.data());
+  const double norm = std::sqrt(pose[0] * pose[0] + pose[1] * pose[1] + pose[2] * pose[2] +
+                                pose[3] * pose[3]);
+  for (int i = 0; i < 4; ++i) pose[i] /= norm;
+  for (int i = 0; i < 3; ++i) pose[4 + i] = t[i];
+  return pose;
+}
+
+SolveOutput AdjustBundle(Parameters params, Observations obs, const SolveOptions& options) {
+  BundleAdjuster adjuster(std::move(params), std::move(obs), options);
+  return adjuster.Run();
+}
+
+}  // namespace rigcal::bundle

@@ -1,0 +1,126 @@
+// Bundle adjustment of "cameras of a rig observe a known target at several
+// positions" (rigcal.calib._bundle): the problem's inputs and outputs, and
+// AdjustBundle, which builds the Ceres problem from bundle_costs.h's residuals
+// and solves it.  Python (calib/bundle.py) validates every input before it
+// reaches this code, so nothing here can trip a glog CHECK of Ceres (which
+// would abort the interpreter); see "Safety" in bundle_problem.cc.
+//
+// Parameterization (Personnaz & Sturm 2002 §2.1-2.2: rotations by unit
+// quaternions, translations by 3-vectors):
+//   intrinsics[c]        (N_c,) the camera model's parameters (models.h); a
+//                        per-camera mask of fixed entries uses SubsetManifold
+//   cam_from_rig[c]      (7,) = (qw, qx, qy, qz, tx, ty, tz), x_cam = R(q) x_rig + t
+//                        (Personnaz eq. 3, X' = R X + t)
+//   rig_from_target[j]   (7,) likewise, x_rig = R(q) x_target + t (position j; eq. 4)
+// Each pose is ONE parameter block on ProductManifold<QuaternionManifold,
+// EuclideanManifold<3>>, so a position is the single block b_j = (q_j, t_j) of
+// eq. 10 and one Schur e-block (tangent 6); the camera blocks form a.  Eq. 12
+// (position j's measurements do not depend on b_k, k != j) is what makes J
+// block-arrowhead (eq. 13) and the positions eliminable first.
+// Ceres' QuaternionManifold updates q <- [cos|d|, sin|d| d/|d|] * q: a left
+// perturbation by the rotation vector 2d.  Covariances are returned in the
+// tangent (w, t) with w = 2d (radians), i.e. R <- Exp(w) R, t <- t + dt.
+//
+// Residual blocks: one per VIEW (camera c, position j) holding all its
+// observations (bundle_costs.h); a robust loss acts on a block's whole squared
+// norm, so with a loss (and when asked, group_views = false) each observation
+// is its own block instead.
+#pragma once
+
+#include <cstdint>
+#include <limits>
+#include <string>
+#include <vector>
+
+#include "bundle_costs.h"
+
+namespace rigcal::bundle {
+
+// What the solver needs of a camera model, one row per registered model.
+struct ModelOps {
+  std::string name;
+  int num_params;
+  ceres::CostFunction* (*make_view_cost)(BlockData data);      // the solver's block
+  ceres::CostFunction* (*make_autodiff_cost)(BlockData data);  // the reference, one point
+  bool (*project)(const double* intrinsics, const double* cam_from_rig,
+                  const double* rig_from_target, const double* point_in_target, double* pixel);
+};
+
+// The model called `name`; std::invalid_argument if there is none.
+const ModelOps& FindModel(const std::string& name);
+
+// Options, already validated in Python (calib/bundle.py BundleOptions).
+struct SolveOptions {
+  bool vary_intrinsics = true;
+  bool vary_extrinsics = true;
+  bool vary_motion = true;
+  int reference_camera = 0;  // its cam_from_rig is held fixed; -1: none
+  std::vector<std::vector<int>> fixed_intrinsics;  // per camera: indices held fixed
+  std::string loss = "none";                       // none | huber | cauchy
+  double loss_scale = 1.0;                         // px (of the weighted residual)
+  int max_iterations = 100;
+  double function_tolerance = 1e-10;
+  double gradient_tolerance = 1e-12;
+  double parameter_tolerance = 1e-10;
+  double outlier_threshold = std::numeric_limits<double>::infinity();  // px
+  int max_outlier_rounds = 10;
+  std::string linear_solver = "auto";  // or a Ceres name, e.g. "DENSE_SCHUR" (checked)
+  bool compute_covariance = false;
+  int num_threads = 1;
+  bool group_views = true;  // one residual block per view (without a robust loss)
+  bool compress_views = true;  // a view block as the R of its QR (CompressedViewCost)
+  double initial_trust_region_radius = 1e6;
+};
+
+// K observations: observation k is target point point[k] seen by camera
+// camera[k] at position position[k].
+struct Observations {
+  std::vector<int64_t> camera, position, point;
+  std::vector<double> pixels;   // (K, 2)
+  std::vector<double> weights;  // (K,)
+  size_t size() const { return camera.size(); }
+};
+
+// All parameter blocks, preallocated: their addresses are Ceres' block ids.
+struct Parameters {
+  std::vector<const ModelOps*> models;
+  std::vector<std::vector<double>> intrinsics;
+  std::vector<PoseBlock> cam_from_rig;
+  std::vector<PoseBlock> rig_from_target;
+  std::vector<double> points_in_target;  // (P, 3)
+  // The target's warp (kWarpSize,) and its basis (P, 3, kWarpSize): point i is
+  // point_in_target_i + B_i warp.  warp_basis empty: the target is rigid as given.
+  std::vector<double> warp, warp_basis;
+  bool warped() const { return !warp_basis.empty(); }
+};
+
+// The pose block (unit quaternion, translation) of R (3x3, row major) and t (3,).
+PoseBlock PoseFromMatrix(const double* R, const double* t);
+
+struct CovarianceBlock {  // one free block's rows in the camera covariance matrix
+  std::string kind;       // "intrinsics" | "cam_from_rig" | "target_warp" (camera -1)
+  int camera;
+  std::vector<int> parameters;  // intrinsics: free parameter indices; pose: 0..5 tangent
+};
+
+struct SolveOutput {
+  std::vector<std::vector<double>> intrinsics;
+  std::vector<PoseBlock> cam_from_rig, rig_from_target;
+  std::vector<double> warp;        // (kWarpSize,) or empty
+  std::vector<double> residuals;   // (K, 2) unweighted pixel - observed, px
+  std::vector<int> outlier_round;  // (K,) -1 inlier, else the round that rejected it
+  int iterations = 0;
+  int rounds = 0;
+  std::string termination, message, linear_solver, report;
+  double initial_cost = 0.0, final_cost = 0.0;
+  std::string covariance_status = "not requested";
+  std::vector<CovarianceBlock> covariance_blocks;
+  std::vector<double> camera_covariance;  // (F, F) tangent, unscaled (J^T W J)^-1
+  std::vector<double> motion_covariance;  // (M, 6, 6), NaN where not free
+};
+
+// Solves the problem (outlier rounds, then the covariance when asked) and
+// returns the estimate.  Touches no Python object: callers release the GIL.
+SolveOutput AdjustBundle(Parameters params, Observations obs, const SolveOptions& options);
+
+}  // namespace rigcal::bundle
