@@ -170,7 +170,9 @@ def projective_bundle(cameras, points, view, track, xn, scale, *, max_iterations
                       ) -> tuple[np.ndarray, np.ndarray, Solved]:
     """Projective bundle adjustment (seed 000 §2.5.2): the reprojection error of
     every observation over cameras and points, both over-parameterized as the
-    paper's but kept on unit spheres (the scale of each is a gauge).
+    paper's but kept on unit spheres (the scale of each is a gauge), with
+    Levenberg's damping mu I, which keeps the projective frame from drifting along
+    the flat gauge (the native file says why).
 
     cameras (V, 3, 4), points (T, 4); observations: view (m,) in [0, V), track (m,)
     in [0, T), xn (m, 2) normalized image coordinates, scale (m,) > 0 their

@@ -10,9 +10,10 @@ The model is an argument, as in COLMAP's one templated RANSAC
     squared_errors(model)          (N,) squared residual of every datum
 
 is searched by `search`, which draws `draws` bucketed subsamples and keeps the
-model of least score (a BatchEstimator, which also fits and scores a stack of
-subsamples at once, is evaluated by chunks: the same draws, faster): the median of the squared errors (LMedS, eq. 5) or a
-RANSAC inlier count (`ransac_score`).  Then `lmeds_inlier_bound` gives Rousseeuw's
+model of least score: the median of the squared errors (LMedS, eq. 5) or a
+RANSAC inlier count (`ransac_score`).  A BatchEstimator, which also fits and
+scores a stack of subsamples at once, is evaluated by chunks: the same draws,
+faster.  Then `lmeds_inlier_bound` gives Rousseeuw's
 robust bound on the residuals (LMedS), or the caller's threshold does (RANSAC).
 
 Users: the fundamental matrix (recon.weak.fundamental, 8 matches), the collineation

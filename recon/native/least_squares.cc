@@ -29,6 +29,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <memory>
@@ -64,7 +65,9 @@ void RequireSize(const Array& a, py::ssize_t size, const std::string& name) {
                                 std::to_string(a.size()));
 }
 
-std::vector<double> Copy(const Array& a) { return std::vector<double>(a.data(), a.data() + a.size()); }
+std::vector<double> Copy(const Array& a) {
+  return std::vector<double>(a.data(), a.data() + a.size());
+}
 
 // The two rig cameras (2, 3, 4) as row-major 3x4 matrices.
 std::array<Mat34, 2> RigCameras(const Array& cameras) {
@@ -123,7 +126,8 @@ py::dict SolveAndEvaluate(ceres::Problem& problem, ceres::Solver::Options option
   out["evaluated"] = evaluated;
   out["residuals"] = Array(static_cast<py::ssize_t>(residuals.size()), residuals.data());
   out["cost"] = cost;
-  out["iterations"] = summary.iterations.empty() ? 0 : static_cast<int>(summary.iterations.size()) - 1;
+  const int steps = static_cast<int>(summary.iterations.size()) - 1;  // iteration 0: the start
+  out["iterations"] = steps > 0 ? steps : 0;
   out["initial_cost"] = options.max_num_iterations > 0 ? summary.initial_cost : cost;
   out["termination"] = options.max_num_iterations > 0
                            ? std::string(ceres::TerminationTypeToString(summary.termination_type))
@@ -175,7 +179,8 @@ py::dict SolveTransfer(const Array& lower, double sign, const Array& displacemen
     ceres::CostFunction* cost =
         space == "image" ? TransferImageError::Create(rig[0], rig[1], point, target, sign)
                          : TransferDisparityError::Create(point, target, sign);
-    problem.AddResidualBlock(cost, nullptr, L.data(), D.data() + kDisplacementSize * pair.data()[r]);
+    problem.AddResidualBlock(cost, nullptr, L.data(),
+                             D.data() + kDisplacementSize * pair.data()[r]);
   }
   if (skew_weight > 0)
     problem.AddResidualBlock(ZeroSkewError::Create(rig[0], rig[1], sign, skew_weight), nullptr,
@@ -288,8 +293,9 @@ py::dict ProjectiveBundle(const Array& cameras, const Array& points, const Index
     ordering->AddElementToGroup(X.data() + 4 * i, 0);
   }
   for (py::ssize_t k = 0; k < m; ++k)
-    problem.AddResidualBlock(ProjectiveReprojectionError::Create(xn.data() + 2 * k, scale.data()[k]),
-                             nullptr, P.data() + 12 * view.data()[k], X.data() + 4 * track.data()[k]);
+    problem.AddResidualBlock(
+        ProjectiveReprojectionError::Create(xn.data() + 2 * k, scale.data()[k]), nullptr,
+        P.data() + 12 * view.data()[k], X.data() + 4 * track.data()[k]);
   Tolerances tolerances;
   tolerances.max_iterations = max_iterations;
   tolerances.function_tolerance = function_tolerance;
@@ -301,6 +307,25 @@ py::dict ProjectiveBundle(const Array& cameras, const Array& points, const Index
   ceres::Solver::Options options = SolverOptions(
       tolerances, 11 * V <= 500 || !sparse ? ceres::DENSE_SCHUR : ceres::SPARSE_SCHUR);
   options.linear_solver_ordering = ordering;
+  // Levenberg's damping mu I (no Jacobi scaling), mu starting at 1e-4 of the mean
+  // curvature (the mean of diag J^T J), as the paper's LM.  The 15 directions of the
+  // projective gauge are flat: Ceres' default (Marquardt's diag(J^T J) on a
+  // Jacobi-scaled problem) let the frame drift to an ill-conditioned one (VGG house,
+  // block 5..8: points' singular-value ratio 0.25 -> 0.07), and the linear steps
+  // after it (intersections, gluing) lost accuracy (3-D error 1.0 % -> 4.2 %);
+  // mu I keeps each step shortest in the parameters themselves.
+  // (A start that cannot be evaluated fails in Solve, reported as `evaluated`.)
+  double start_cost = 0.0;
+  ceres::CRSMatrix start_jacobian;
+  problem.Evaluate(ceres::Problem::EvaluateOptions(), &start_cost, nullptr, nullptr,
+                   &start_jacobian);
+  double squares = 0.0;
+  for (double v : start_jacobian.values) squares += v * v;
+  const double mean_curvature = squares / std::max(start_jacobian.num_cols, 1);
+  options.jacobi_scaling = false;
+  options.min_lm_diagonal = options.max_lm_diagonal = 1.0;
+  if (std::isfinite(mean_curvature) && mean_curvature > 0)
+    options.initial_trust_region_radius = 1.0 / (1e-4 * mean_curvature);
   py::dict out = SolveAndEvaluate(problem, options, {}, false);
   out["cameras"] = Array({V, py::ssize_t{12}}, P.data());
   out["points"] = Array({T, py::ssize_t{4}}, X.data());
@@ -357,7 +382,8 @@ py::dict RefineCollineation(const Array& H, const Array& points, const Array& pi
   problem.AddParameterBlock(h.data(), 16, new ceres::SphereManifold<16>());
   for (py::ssize_t k = 0; k < n; ++k)
     problem.AddResidualBlock(
-        CollineationImageError::Create(rig[0], rig[1], points.data() + 4 * k, pixels.data() + 4 * k),
+        CollineationImageError::Create(rig[0], rig[1], points.data() + 4 * k,
+                                       pixels.data() + 4 * k),
         nullptr, h.data());
   Tolerances tolerances;
   tolerances.max_iterations = max_iterations;

@@ -343,7 +343,8 @@ void PixelFundamental(const T* rank2, const Mat33& U0, const Mat33& V0, const Ma
       left[3 * r + c] = T1[r] * Fn[c] + T1[3 + r] * Fn[3 + c] + T1[6 + r] * Fn[6 + c];
   for (int r = 0; r < 3; ++r)  // (T1^T Fn) T0
     for (int c = 0; c < 3; ++c)
-      F[3 * r + c] = left[3 * r] * T0[c] + left[3 * r + 1] * T0[3 + c] + left[3 * r + 2] * T0[6 + c];
+      F[3 * r + c] =
+          left[3 * r] * T0[c] + left[3 * r + 1] * T0[3 + c] + left[3 * r + 2] * T0[6 + c];
 }
 
 // Every match's epipolar distance(s) under the rank-2 F, in one block (F is formed
