@@ -114,7 +114,8 @@ def _as_u8(image: np.ndarray) -> np.ndarray:
 
 
 def _rigcal(scene: Scene, threads: int = 1) -> MethodResult:
-    from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
+    from rigcal.targets.apriltag import detect_aprilgrid
+    from rigcal.targets.apriltag_passes import APRILGRID_PASSES, AprilTagOptions
     options = AprilTagOptions(black_border_bits=scene.border_bits, passes=APRILGRID_PASSES,
                               nthreads=threads)
     tag_corners = scene.spec.corner_positions().reshape(-1, 4, 3)
@@ -281,7 +282,8 @@ def bench_tags_breakdown(*, seed: int = 4) -> str:
     on the Python share) over the renders of bench_tags."""
     import cProfile
     import pstats
-    from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
+    from rigcal.targets.apriltag import detect_aprilgrid
+    from rigcal.targets.apriltag_passes import APRILGRID_PASSES, AprilTagOptions
     rows = ["| border bits | images | total ms / image | template fits ms | libapriltag ms | "
             "Python ms | raw libapriltag ms |", "|---|---|---|---|---|---|---|"]
     for border in BORDERS:
@@ -349,7 +351,8 @@ def _rows_of(ids: np.ndarray, corners: np.ndarray, wanted: np.ndarray) -> np.nda
 
 
 def _real_methods() -> dict:
-    from rigcal.targets.apriltag import APRILGRID_PASSES, AprilTagOptions, detect_aprilgrid
+    from rigcal.targets.apriltag import detect_aprilgrid
+    from rigcal.targets.apriltag_passes import APRILGRID_PASSES, AprilTagOptions
 
     def rigcal(refine):
         options = AprilTagOptions(black_border_bits=2, passes=APRILGRID_PASSES, refine=refine)
