@@ -34,7 +34,7 @@ class GridCompletionOptions:
     neighbours            decoded tags whose corners fit the local homography
     reach_pitches         a tag is predicted only within this board distance (in pitches) of
                           a decoded or already completed tag.  Unbounded by default: on the
-                          renders of rigcal.bench tags the far tags' predictions converge as
+                          renders of python -m bench tags the far tags' predictions converge as
                           the neighbours' do (the same tags found, the same RMS) and one or two
                           rounds replace up to five with 1.6 pitches; the real aprilgrid-images
                           frames keep their counts
@@ -120,7 +120,7 @@ def _inside(corners: np.ndarray, shape, margin: float) -> np.ndarray:
 # from the image's blur as the fits of its decoded tags found it (their median, within
 # [PREDICTED_MIN_START_SIGMA_PX, PREDICTED_START_SIGMA_PX]), else from the widest.  Starting
 # from the image's blur rather than 1.5 px saves iterations where the blur is small and finds
-# the same tags with the same RMS on the renders of rigcal.bench tags and the real frames.
+# the same tags with the same RMS on the renders of python -m bench tags and the real frames.
 PREDICTED_START_SIGMA_PX = 1.5
 PREDICTED_MIN_START_SIGMA_PX = 0.5
 PREDICTED_START_ERROR_PX = 2.0
@@ -138,7 +138,7 @@ def _prediction_start_sigma(found: TagDetections) -> float:
 # MAX_PROFILE_REACH_PX beyond a side; the template fit uses whatever part of its surround is in
 # the image, so a tag in view (IN_VIEW_MARGIN_PX, as tags_missing_in_view counts it) is tried
 # (with the edge fits' margin, a tag a few px from the image's edge on a 30-degree render of
-# rig/bench_tags.py was left to a second libapriltag pass).
+# bench/tags.py was left to a second libapriltag pass).
 IN_VIEW_MARGIN_PX = 1.0
 
 
@@ -148,7 +148,9 @@ def _predictions_fit_templates(options: AprilTagOptions, layout: TagLayout | Non
 
 
 def _prediction_margin_px(options: AprilTagOptions, layout: TagLayout | None) -> float:
-    return IN_VIEW_MARGIN_PX if _predictions_fit_templates(options, layout) else MAX_PROFILE_REACH_PX
+    if _predictions_fit_templates(options, layout):
+        return IN_VIEW_MARGIN_PX
+    return MAX_PROFILE_REACH_PX
 
 
 def _refine_predicted(grey: np.ndarray, predicted: np.ndarray, ids: np.ndarray,

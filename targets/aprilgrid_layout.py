@@ -52,7 +52,8 @@ def _aprilgrid_layout(key: bytes, shape, family: str, black_border_bits: int,
     cell = np.linalg.norm(axes[:, :, 0], axis=1).mean()
     gap = _gap_cells(board, cells, cell)
     b = black_border_bits
-    bounds = (np.concatenate([[-gap - b, -gap], np.arange(cells + 1.0), [cells + gap, cells + gap + b]])
+    bounds = (np.concatenate([[-gap - b, -gap], np.arange(cells + 1.0),
+                              [cells + gap, cells + gap + b]])
               if np.isfinite(gap) else np.arange(cells + 1.0))
     mids = np.concatenate([[bounds[0] - 0.5], 0.5 * (bounds[1:] + bounds[:-1]), [bounds[-1] + 0.5]])
     u, v = np.meshgrid(mids, mids)                                    # [v][u]

@@ -98,7 +98,9 @@ def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
         if not len(tags_missing_in_view(result, tag_corners, grey.shape)):
             break
         raw = merge_by_id(run_pass(grey, p, options))
-        new = select_detections(raw, np.flatnonzero(~np.isin(raw.ids, result.ids)))   # found ones stay
+        # Only new ids: the tags found so far stay as they are.
+        new = select_detections(raw, np.flatnonzero(~np.isin(raw.ids, result.ids)))
         if len(new.ids):
-            result = completed(concatenate_detections([result, refine_detections(grey, new, options, layout)]))
+            refined = refine_detections(grey, new, options, layout)
+            result = completed(concatenate_detections([result, refined]))
     return select_detections(result, np.argsort(result.ids, kind="stable"))

@@ -42,16 +42,16 @@ class DetectionPass:
 
 
 PLAIN_TAG_PASSES = (DetectionPass(upsample=1, dilate_px=0, decimate=2.0),)
-# Chosen on ../shared/data/aprilgrid-images and the renders of rig/bench_tags.py: one
+# Chosen on ../shared/data/aprilgrid-images and the renders of bench/tags.py: one
 # decimated pass (libapriltag's cost) finds enough seeds for the grid completion in most
 # views (one decoded tag is enough to predict its neighbours).  Decimated by 3 it is cheaper
 # than decimated by 2 and finds fewer seeds, but the same tags in the end, on the renders
-# (rigcal.bench tags) and the real frames (tests/test_apriltag.py -k real).  The others run one
-# at a time, cheapest first, only while tags are still missing.  A 3 px dilation or none at all finds
-# seeds where the 2 px one erodes thin, steeply foreshortened 1-bit borders (with them every
-# tag of rig/bench_tags.py's 1-bit renders is found, 432 of 432; without, one 60-degree,
-# 1.5 px-blur render had no seed and 395 were found); the full-resolution and zoomed passes
-# help small tags (top.png, top_right.png).
+# (python -m bench tags) and the real frames (tests/test_apriltag.py -k real).  The others
+# run one at a time, cheapest first, only while tags are still missing.  A 3 px dilation or
+# none at all finds seeds where the 2 px one erodes thin, steeply foreshortened 1-bit
+# borders (with them every tag of bench/tags.py's 1-bit renders is found, 432 of 432;
+# without, one 60-degree, 1.5 px-blur render had no seed and 395 were found); the
+# full-resolution and zoomed passes help small tags (top.png, top_right.png).
 APRILGRID_PASSES = (DetectionPass(upsample=1, dilate_px=2, decimate=3.0),
                     DetectionPass(upsample=1, dilate_px=3, decimate=2.0, only_if_missing=True),
                     DetectionPass(upsample=1, dilate_px=0, decimate=2.0, only_if_missing=True),
@@ -196,8 +196,9 @@ def _undo_erosion(quads: np.ndarray, p: DetectionPass) -> np.ndarray:
     """(N, 4, 2) black quads found on a pass's dilated image, each side moved back out.
 
     The grey dilation by a centred k x k square moves each black edge inward by the window's
-    half-width, (k - 1) / 2 px: libapriltag's quads are that much too small on every side (median corner error 0.78 px with k = 2 and 1.6 px with k = 3 on the 30-degree render
-    of tests/test_apriltag.py -k seeds_undo -s; 0.10 and 0.23 px after this).  The template fit
+    half-width, (k - 1) / 2 px: libapriltag's quads are that much too small on every side
+    (median corner error 0.78 px with k = 2 and 1.6 px with k = 3 on the 30-degree render of
+    tests/test_apriltag.py -k seeds_undo -s; 0.10 and 0.23 px after this).  The template fit
     then starts close and needs fewer iterations.
     """
     reach = 0.5 * (p.dilate_px - 1)

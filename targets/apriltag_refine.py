@@ -210,7 +210,8 @@ def plain_tag_layout(family: str, black_border_bits: int) -> TagLayout:
 
 
 # The fitted tag's data cells correlate at least this much with its code (see
-# aprilgrid_completion.GridCompletionOptions.min_code_correlation for why 0.6 separates tag36h11's codes).
+# aprilgrid_completion.GridCompletionOptions.min_code_correlation for why 0.6 separates
+# tag36h11's codes).
 MIN_CODE_CORRELATION = 0.6
 
 
@@ -250,7 +251,7 @@ MIN_EXPLAINED_VARIANCE = 0.6
 # A decoded tag's corners may move max_shift_px or this fraction of the quad's shortest side,
 # whichever is larger: a libapriltag quad merged with one of Kalibr's corner squares (0.3 of a
 # tag's side across) starts that far off, and its fit converges (on one 60-degree, 1-bit
-# render of rig/bench_tags.py two such seeds were the only ones, and rejecting them cost two
+# render of bench/tags.py two such seeds were the only ones, and rejecting them cost two
 # more libapriltag passes).  The tag's id was decoded there, so the fit cannot slide onto
 # another tag's place and keep its code.  Predicted tags keep max_shift_px: a wrong layout
 # predicts a tag off its place, and a fit sliding there would hide the wrong layout
@@ -261,7 +262,7 @@ SEED_MAX_SHIFT_SIDES = 0.5
 # to the minimum the Gauss-Newton model is accurate, and the check costs a whole iteration (most
 # fits end one evaluation sooner).  Against checking every step the corners move by a small
 # fraction of their noise and the covariance hardly at all (tests/test_tag_template.py -k
-# unchecked -s: 0.006 px at most, noise 0.017 px), and the renders' RMS of rigcal.bench tags
+# unchecked -s: 0.006 px at most, noise 0.017 px), and the renders' RMS of python -m bench tags
 # is unchanged.
 UNCHECKED_STEP_PX = 0.05
 
@@ -293,14 +294,16 @@ def refine_tags_by_template(image: np.ndarray, corners: np.ndarray, ids: np.ndar
     if corners.ndim != 3 or corners.shape[1:] != (4, 2):
         raise ValueError(f"corners must have shape (N, 4, 2), got {corners.shape}")
     ids = np.asarray(ids, int)
-    if ids.shape != (len(corners),) or (len(ids) and (ids.min() < 0 or ids.max() >= len(layout.values))):
-        raise ValueError(f"ids must be (N,) = ({len(corners)},) tag ids below {len(layout.values)}")
+    count = len(layout.values)
+    if ids.shape != (len(corners),) or (len(ids) and (ids.min() < 0 or ids.max() >= count)):
+        raise ValueError(f"ids must be (N,) = ({len(corners)},) tag ids below {count}")
     n = len(corners)
     # Surround beyond the blurred edge's reach adds pixels, not information.
     side_px = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=-1).min(axis=1) \
         if n else np.zeros(0)
     cell_px = side_px / layout.cells
-    margin = np.clip((EDGE_REACH_SIGMAS * max(initial_sigma_px, 1.0) + 1.0) / np.maximum(cell_px, 1e-6),
+    margin = np.clip((EDGE_REACH_SIGMAS * max(initial_sigma_px, 1.0) + 1.0)
+                     / np.maximum(cell_px, 1e-6),
                      MIN_MARGIN_CELLS, layout.margin)
     region = np.stack([-margin, layout.cells + margin], axis=-1)
     fitted, ok, sigma, contrast, rms, explained, covariance, _ = _apriltag.fit_tag_templates(
