@@ -6,6 +6,7 @@ rigcal.recon._least_squares).
     transfer            Devernay & Faugeras 1995 §5: L and the displacements
     devernay_bundle     L, the displacements D_0k and the Euclidean points
     projective_bundle   Faugeras et al. 1995 §2.5.2: projective cameras and points
+    epipolar_adjust     §2.5.1: projective cameras, distances to epipolar lines
     rank2_fundamental   F over its 7 rank-2 parameters (Sampson or symmetric distance)
     collineation        H12 between two projective reconstructions, image distance
 
@@ -193,6 +194,37 @@ def projective_bundle(cameras, points, view, track, xn, scale, *, max_iterations
         _iterations(max_iterations), float(function_tolerance))
     return (np.asarray(out["cameras"]).reshape(-1, 3, 4), np.asarray(out["points"]),
             _solved(out))
+
+
+def epipolar_adjust(cameras, pairs, scales, *, max_iterations: int,
+                    function_tolerance: float = 1e-7) -> tuple[np.ndarray, Solved]:
+    """Epipolar line adjustment (seed 000 §2.5.1): the cameras only, minimizing every
+    point's distance to the epipolar line of its correspondent, over pairs of views;
+    cameras on unit spheres, Levenberg's damping as projective_bundle.
+
+    cameras (V, 3, 4); pairs: sequence of (a, b, xa (m, 2), xb (m, 2)), a != b views,
+    the normalized coordinates of their m common tracks; scales (V,) > 0 the views'
+    normalization scales (distances / scale: px).
+    Returns (cameras (V, 3, 4) unit norm, Solved without Jacobian; residuals per
+    pair, per track: the distance in view b, then in view a).
+    """
+    cameras = _finite(cameras, "cameras", (-1, 3, 4))
+    scales = _finite(scales, "scales", (len(cameras),))
+    if np.any(scales <= 0):
+        raise InputError("must be positive", source="scales")
+    if not pairs:
+        raise InputError("no pair of views to adjust", source="pairs")
+    views = np.array([(a, b) for a, b, _, _ in pairs])
+    if views.min() < 0 or views.max() >= len(cameras) or np.any(views[:, 0] == views[:, 1]):
+        raise InputError(f"views must be two different indices in [0, {len(cameras)})",
+                         source="pairs")
+    xa = [_finite(x, "pairs: xa", (-1, 2)) for _, _, x, _ in pairs]
+    xb = [_finite(x, "pairs: xb", (len(a), 2)) for (_, _, _, x), a in zip(pairs, xa)]
+    out = native.epipolar_adjust(
+        _unit_rows(cameras.reshape(-1, 12), "cameras"), views.astype(np.int64),
+        np.array([len(x) for x in xa], dtype=np.int64), np.vstack(xa), np.vstack(xb), scales,
+        _iterations(max_iterations), float(function_tolerance))
+    return np.asarray(out["cameras"]).reshape(-1, 3, 4), _solved(out)
 
 
 def rank2_fundamental(rank2, U0, V0, T0, T1, x0, x1, *, distance: str,

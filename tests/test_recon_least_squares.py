@@ -8,11 +8,13 @@ import pytest
 
 from rigcal.calib import poses
 from rigcal.calib.linear import normalizing_transform
+from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.errors import InputError
 from rigcal.recon import _least_squares as native
 from rigcal.recon import least_squares as ls
 from rigcal.recon.weak import fundamental
 from rigcal.recon.weak.devernay import parameters
+from rigcal.recon.weak.fundamental import symmetric_epipolar_distance
 
 #: Residuals of the functors against numpy's formulas (round-off, px).
 SAME_PX = 1e-9
@@ -131,6 +133,17 @@ def test_projective_bundle_lowers_the_cost_and_keeps_unit_norms():
     assert solved.final_cost < 0.1 * solved.initial_cost
     assert np.allclose(np.linalg.norm(P_out.reshape(3, 12), axis=1), 1.0)
     assert np.allclose(np.linalg.norm(X_out, axis=1), 1.0)
+
+
+def test_epipolar_adjust_residuals_are_distances_to_epipolar_lines():
+    rng = np.random.default_rng(6)
+    P = rng.normal(size=(3, 3, 4))
+    xa, xb = rng.uniform(-1, 1, (15, 2)), rng.uniform(-1, 1, (15, 2))
+    scales = np.array([2.0, 3.0, 5.0])
+    _, solved = ls.epipolar_adjust(P, [(0, 2, xa, xb)], scales, max_iterations=0)
+    F = fundamental_from_projections(P[0], P[2])
+    expected = symmetric_epipolar_distance(F, xa, xb) / scales[[2, 0]]
+    assert np.allclose(np.abs(solved.residuals), np.abs(expected.ravel()), atol=SAME_PX)
 
 
 def _transfer_args(**change):

@@ -12,6 +12,7 @@
 //                        points at position 0, every observed pixel
 //   projective_bundle    Faugeras et al. 1995 §2.5.2: cameras (12) and points (4),
 //                        each on a sphere (the scales are gauges)
+//   epipolar_adjust      §2.5.1: the cameras only, distances to epipolar lines
 //   refine_fundamental   the rank-2 F (7 parameters), Sampson or symmetric distance
 //   refine_collineation  H (16, on a sphere) between two projective reconstructions
 // Each returns the solution, its residuals and (where asked) the Jacobian at it,
@@ -263,6 +264,80 @@ py::dict SolveBundle(const Array& lower, double sign, const Array& motions, cons
   return out;
 }
 
+// ------------------------------------------------ projective problems (§2.5) --
+
+// Levenberg's damping mu I (no Jacobi scaling), mu starting at 1e-4 of the mean
+// curvature (the mean of diag J^T J), as the paper's LM.  The 15 directions of the
+// projective gauge are flat: Ceres' default (Marquardt's diag(J^T J) on a
+// Jacobi-scaled problem) let the frame drift to an ill-conditioned one (VGG house,
+// block 5..8: points' singular-value ratio 0.25 -> 0.07), and the linear steps
+// after it (intersections, gluing) lost accuracy (3-D error 1.0 % -> 4.2 %);
+// mu I keeps each step shortest in the parameters themselves.
+// (A start that cannot be evaluated fails in Solve, reported as `evaluated`.)
+void UseLevenbergDamping(ceres::Problem& problem, ceres::Solver::Options& options) {
+  double start_cost = 0.0;
+  ceres::CRSMatrix start_jacobian;
+  problem.Evaluate(ceres::Problem::EvaluateOptions(), &start_cost, nullptr, nullptr,
+                   &start_jacobian);
+  double squares = 0.0;
+  for (double v : start_jacobian.values) squares += v * v;
+  const double mean_curvature = squares / std::max(start_jacobian.num_cols, 1);
+  options.jacobi_scaling = false;
+  options.min_lm_diagonal = options.max_lm_diagonal = 1.0;
+  if (std::isfinite(mean_curvature) && mean_curvature > 0)
+    options.initial_trust_region_radius = 1.0 / (1e-4 * mean_curvature);
+}
+
+// cameras (V, 12), unit norm; pairs (K, 2) of views; per pair, its tracks' normalized
+// coordinates, consecutive in xa (M, 2) (in view a) and xb (M, 2) (in view b), counts
+// (K,) of them; scales (V,) > 0.  Residuals: per pair, per track, 2 (epipolar_line).
+py::dict EpipolarAdjust(const Array& cameras, const IndexArray& pairs, const IndexArray& counts,
+                        const Array& xa, const Array& xb, const Array& scales,
+                        int max_iterations, double function_tolerance) {
+  Require(cameras.ndim() == 2 && cameras.shape(1) == 12, "cameras: expected shape (V, 12)");
+  const py::ssize_t V = cameras.shape(0), K = counts.size();
+  Require(V > 1 && K > 0, "epipolar_adjust: needs 2 views and a pair");
+  RequireSize(pairs, 2 * K, "pairs");
+  RequireSize(scales, V, "scales");
+  py::ssize_t total = 0;
+  for (py::ssize_t k = 0; k < K; ++k) {
+    Require(counts.data()[k] > 0, "counts: must be positive");
+    total += counts.data()[k];
+    for (int e = 0; e < 2; ++e)
+      Require(pairs.data()[2 * k + e] >= 0 && pairs.data()[2 * k + e] < V,
+              "pairs: view index out of range");
+    Require(pairs.data()[2 * k] != pairs.data()[2 * k + 1], "pairs: two different views");
+  }
+  RequireSize(xa, 2 * total, "xa");
+  RequireSize(xb, 2 * total, "xb");
+  for (py::ssize_t v = 0; v < V; ++v) Require(scales.data()[v] > 0, "scales: must be positive");
+  std::vector<double> P = Copy(cameras);
+  ceres::Problem problem;
+  for (py::ssize_t v = 0; v < V; ++v)
+    problem.AddParameterBlock(P.data() + 12 * v, 12, new ceres::SphereManifold<12>());
+  py::ssize_t first = 0;
+  for (py::ssize_t k = 0; k < K; ++k) {
+    const int64_t a = pairs.data()[2 * k], b = pairs.data()[2 * k + 1];
+    const py::ssize_t m = counts.data()[k];
+    std::vector<double> in_a(xa.data() + 2 * first, xa.data() + 2 * (first + m)),
+        in_b(xb.data() + 2 * first, xb.data() + 2 * (first + m));
+    problem.AddResidualBlock(
+        EpipolarLineErrors::Create(in_a, in_b, scales.data()[a], scales.data()[b]), nullptr,
+        P.data() + 12 * a, P.data() + 12 * b);
+    first += m;
+  }
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  tolerances.function_tolerance = function_tolerance;
+  tolerances.parameter_tolerance = 1e-8;
+  tolerances.gradient_tolerance = 1e-10;
+  ceres::Solver::Options options = SolverOptions(tolerances, ceres::DENSE_QR);
+  UseLevenbergDamping(problem, options);
+  py::dict out = SolveAndEvaluate(problem, options, {}, false);
+  out["cameras"] = Array({V, py::ssize_t{12}}, P.data());
+  return out;
+}
+
 // ----------------------------------------------- projective bundle (§2.5.2) --
 
 // cameras (V, 12), points (T, 4), both of unit norm; observations: view (m,),
@@ -307,25 +382,7 @@ py::dict ProjectiveBundle(const Array& cameras, const Array& points, const Index
   ceres::Solver::Options options = SolverOptions(
       tolerances, 11 * V <= 500 || !sparse ? ceres::DENSE_SCHUR : ceres::SPARSE_SCHUR);
   options.linear_solver_ordering = ordering;
-  // Levenberg's damping mu I (no Jacobi scaling), mu starting at 1e-4 of the mean
-  // curvature (the mean of diag J^T J), as the paper's LM.  The 15 directions of the
-  // projective gauge are flat: Ceres' default (Marquardt's diag(J^T J) on a
-  // Jacobi-scaled problem) let the frame drift to an ill-conditioned one (VGG house,
-  // block 5..8: points' singular-value ratio 0.25 -> 0.07), and the linear steps
-  // after it (intersections, gluing) lost accuracy (3-D error 1.0 % -> 4.2 %);
-  // mu I keeps each step shortest in the parameters themselves.
-  // (A start that cannot be evaluated fails in Solve, reported as `evaluated`.)
-  double start_cost = 0.0;
-  ceres::CRSMatrix start_jacobian;
-  problem.Evaluate(ceres::Problem::EvaluateOptions(), &start_cost, nullptr, nullptr,
-                   &start_jacobian);
-  double squares = 0.0;
-  for (double v : start_jacobian.values) squares += v * v;
-  const double mean_curvature = squares / std::max(start_jacobian.num_cols, 1);
-  options.jacobi_scaling = false;
-  options.min_lm_diagonal = options.max_lm_diagonal = 1.0;
-  if (std::isfinite(mean_curvature) && mean_curvature > 0)
-    options.initial_trust_region_radius = 1.0 / (1e-4 * mean_curvature);
+  UseLevenbergDamping(problem, options);
   py::dict out = SolveAndEvaluate(problem, options, {}, false);
   out["cameras"] = Array({V, py::ssize_t{12}}, P.data());
   out["points"] = Array({T, py::ssize_t{4}}, X.data());
@@ -409,6 +466,9 @@ PYBIND11_MODULE(_least_squares, m) {
         py::arg("cameras"), py::arg("skew_weight"), py::arg("max_iterations"));
   m.def("projective_bundle", &r::ProjectiveBundle, py::arg("cameras"), py::arg("points"),
         py::arg("view"), py::arg("track"), py::arg("xn"), py::arg("scale"),
+        py::arg("max_iterations"), py::arg("function_tolerance"));
+  m.def("epipolar_adjust", &r::EpipolarAdjust, py::arg("cameras"), py::arg("pairs"),
+        py::arg("counts"), py::arg("xa"), py::arg("xb"), py::arg("scales"),
         py::arg("max_iterations"), py::arg("function_tolerance"));
   m.def("refine_fundamental", &r::RefineFundamental, py::arg("rank2"), py::arg("U0"),
         py::arg("V0"), py::arg("T0"), py::arg("T1"), py::arg("x0"), py::arg("x1"),

@@ -285,6 +285,81 @@ struct ProjectiveReprojectionError {
   double scale_;
 };
 
+// det of a 4x4 matrix given as 4 rows of 4 (cofactor expansion along the first row).
+template <typename T>
+T Determinant4(const T* const rows[4]) {
+  auto minor = [&](int skip) {  // 3x3 minor of rows 1..3 without column `skip`
+    int c[3], n = 0;
+    for (int j = 0; j < 4; ++j)
+      if (j != skip) c[n++] = j;
+    const T *a = rows[1], *b = rows[2], *d = rows[3];
+    return a[c[0]] * (b[c[1]] * d[c[2]] - b[c[2]] * d[c[1]]) -
+           a[c[1]] * (b[c[0]] * d[c[2]] - b[c[2]] * d[c[0]]) +
+           a[c[2]] * (b[c[0]] * d[c[1]] - b[c[1]] * d[c[0]]);
+  };
+  return rows[0][0] * minor(0) - rows[0][1] * minor(1) + rows[0][2] * minor(2) -
+         rows[0][3] * minor(3);
+}
+
+// F (3x3 row major) with x_b^T F x_a = 0 for cameras P_a, P_b (3x4 row major), up to
+// scale: F[j][i] = (-1)^(i+j) det[P_a without row i; P_b without row j] (Hartley &
+// Zisserman eq. 17.3), polynomial in the cameras (no pseudo-inverse to differentiate).
+template <typename T>
+void FundamentalOfCameras(const T* camera_a, const T* camera_b, T* F) {
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      const T* rows[4];
+      int n = 0;
+      for (int r = 0; r < 3; ++r)
+        if (r != i) rows[n++] = camera_a + 4 * r;
+      for (int r = 0; r < 3; ++r)
+        if (r != j) rows[n++] = camera_b + 4 * r;
+      const T det = Determinant4(rows);
+      F[3 * j + i] = (i + j) % 2 == 0 ? det : -det;
+    }
+}
+
+// Epipolar line adjustment (Faugeras et al. 1995 §2.5.1), one pair of views a, b and
+// all their common tracks: each point's signed distance to the epipolar line of its
+// correspondent, in normalized coordinates divided by that view's scale (px).
+// Residuals (2 per track): in view b, then in view a.
+struct EpipolarLineErrors {
+  EpipolarLineErrors(std::vector<double> xa, std::vector<double> xb, double scale_a,
+                     double scale_b)
+      : xa_(std::move(xa)), xb_(std::move(xb)), scale_a_(scale_a), scale_b_(scale_b) {}
+
+  template <typename T>
+  bool operator()(const T* camera_a, const T* camera_b, T* residual) const {
+    using std::sqrt;
+    T F[9];
+    FundamentalOfCameras(camera_a, camera_b, F);
+    for (size_t k = 0; k < xa_.size() / 2; ++k) {
+      const double *a = &xa_[2 * k], *b = &xb_[2 * k];
+      T F_xa[3], Ft_xb[3];
+      for (int r = 0; r < 3; ++r) {
+        F_xa[r] = F[3 * r] * a[0] + F[3 * r + 1] * a[1] + F[3 * r + 2];
+        Ft_xb[r] = F[r] * b[0] + F[3 + r] * b[1] + F[6 + r];
+      }
+      const T algebraic = b[0] * F_xa[0] + b[1] * F_xa[1] + F_xa[2];
+      residual[2 * k] = algebraic / sqrt(F_xa[0] * F_xa[0] + F_xa[1] * F_xa[1]) / scale_b_;
+      residual[2 * k + 1] =
+          algebraic / sqrt(Ft_xb[0] * Ft_xb[0] + Ft_xb[1] * Ft_xb[1]) / scale_a_;
+    }
+    return true;
+  }
+
+  static ceres::CostFunction* Create(std::vector<double> xa, std::vector<double> xb,
+                                     double scale_a, double scale_b) {
+    const int residuals = static_cast<int>(xa.size());  // 2 per track
+    return new ceres::AutoDiffCostFunction<EpipolarLineErrors, ceres::DYNAMIC, 12, 12>(
+        new EpipolarLineErrors(std::move(xa), std::move(xb), scale_a, scale_b), residuals);
+  }
+
+ private:
+  std::vector<double> xa_, xb_;
+  double scale_a_, scale_b_;
+};
+
 // Devernay's collineation refinement: H X1 projected by both rig cameras against
 // the pixels at position 2.  H (16, row major) on a sphere manifold.  Residuals (4).
 struct CollineationImageError {

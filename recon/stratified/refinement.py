@@ -13,20 +13,13 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import scipy.optimize
-import scipy.sparse
 
-from rigcal.calib.triangulation import fundamental_from_projections
 from rigcal.recon import least_squares
 from rigcal.recon.stratified import geometry as geo
-from rigcal.recon.weak.fundamental import MIN_MATCHES, symmetric_epipolar_distance
+from rigcal.recon.weak.fundamental import MIN_MATCHES
 
-#: The bundle adjustment stops when a step lowers the cost by less than this fraction.
+#: The adjustments stop when a step lowers the cost by less than this fraction.
 _BUNDLE_RELATIVE_DECREASE = 1e-7
-#: Weight of the unit-norm gauge residuals of the over-parameterized adjustments
-#: (camera and point scales are free; the residual is 0 at the solution, it only
-#: keeps the normal equations from drifting along the scale directions).
-_GAUGE_WEIGHT = 1.0
 
 
 class Refinement(NamedTuple):
@@ -106,28 +99,14 @@ def epipolar_adjust(P: np.ndarray, xn: np.ndarray, scales: np.ndarray, *,
                     max_iterations: int) -> tuple[np.ndarray, int]:
     """Epipolar line adjustment (§2.5.1): the cameras P (V, 3, 4) minimizing the
     distances (px) of every point to the epipolar line of its correspondent, over
-    all pairs of views sharing >= 8 tracks of xn (V, T, 2).  -> (P, evaluations)."""
-    views = len(P)
-    pairs = _pairs_with_tracks(np.all(np.isfinite(xn), axis=-1))
-
-    def residuals(params):
-        cameras = params.reshape(views, 3, 4)
-        parts = [_GAUGE_WEIGHT * (np.sum(params.reshape(views, 12)**2, axis=1) - 1)]
-        for a, b, common in pairs:
-            F = fundamental_from_projections(cameras[a], cameras[b])
-            d = symmetric_epipolar_distance(F, xn[a, common], xn[b, common])
-            parts.append((d / scales[[b, a]]).ravel())
-        return np.concatenate(parts)
-
-    sparsity = [np.kron(np.eye(views), np.ones((1, 12)))]
-    for a, b, common in pairs:
-        block = np.zeros((2 * len(common), views * 12))
-        block[:, a * 12:(a + 1) * 12] = block[:, b * 12:(b + 1) * 12] = 1
-        sparsity.append(block)
-    solution = scipy.optimize.least_squares(
-        residuals, geo.unit_rows(P.reshape(views, 12)).ravel(), method="trf", x_scale="jac",
-        jac_sparsity=scipy.sparse.csr_matrix(np.vstack(sparsity)), max_nfev=max_iterations)
-    return solution.x.reshape(views, 3, 4), int(solution.nfev)
+    all pairs of views sharing >= 8 tracks of xn (V, T, 2) (Ceres,
+    recon.least_squares.epipolar_adjust; each camera kept of unit norm, its scale
+    being a gauge).  -> (P, iterations)."""
+    pairs = [(a, b, xn[a, common], xn[b, common])
+             for a, b, common in _pairs_with_tracks(np.all(np.isfinite(xn), axis=-1))]
+    P, solved = least_squares.epipolar_adjust(P, pairs, scales, max_iterations=max_iterations,
+                                              function_tolerance=_BUNDLE_RELATIVE_DECREASE)
+    return P, solved.iterations
 
 
 def reprojection_rms(P: np.ndarray, X: np.ndarray, obs: Observations) -> float:
