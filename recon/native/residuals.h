@@ -285,6 +285,17 @@ struct ProjectiveReprojectionError {
   double scale_;
 };
 
+// The epipolar lines of a match (x_a, x_b) under F (x_b^T F x_a = 0, 3x3 row major):
+// F x_a (in image b) and F^T x_b (in image a), homogeneous; returns x_b^T F x_a.
+template <typename T>
+T EpipolarLines(const T* F, const double* x_a, const double* x_b, T* F_xa, T* Ft_xb) {
+  for (int r = 0; r < 3; ++r) {
+    F_xa[r] = F[3 * r] * x_a[0] + F[3 * r + 1] * x_a[1] + F[3 * r + 2];
+    Ft_xb[r] = F[r] * x_b[0] + F[3 + r] * x_b[1] + F[6 + r];
+  }
+  return x_b[0] * F_xa[0] + x_b[1] * F_xa[1] + F_xa[2];
+}
+
 // det of a 4x4 matrix given as 4 rows of 4 (cofactor expansion along the first row).
 template <typename T>
 T Determinant4(const T* const rows[4]) {
@@ -334,13 +345,8 @@ struct EpipolarLineErrors {
     T F[9];
     FundamentalOfCameras(camera_a, camera_b, F);
     for (size_t k = 0; k < xa_.size() / 2; ++k) {
-      const double *a = &xa_[2 * k], *b = &xb_[2 * k];
       T F_xa[3], Ft_xb[3];
-      for (int r = 0; r < 3; ++r) {
-        F_xa[r] = F[3 * r] * a[0] + F[3 * r + 1] * a[1] + F[3 * r + 2];
-        Ft_xb[r] = F[r] * b[0] + F[3 + r] * b[1] + F[6 + r];
-      }
-      const T algebraic = b[0] * F_xa[0] + b[1] * F_xa[1] + F_xa[2];
+      const T algebraic = EpipolarLines(F, &xa_[2 * k], &xb_[2 * k], F_xa, Ft_xb);
       residual[2 * k] = algebraic / sqrt(F_xa[0] * F_xa[0] + F_xa[1] * F_xa[1]) / scale_b_;
       residual[2 * k + 1] =
           algebraic / sqrt(Ft_xb[0] * Ft_xb[0] + Ft_xb[1] * Ft_xb[1]) / scale_a_;
@@ -437,13 +443,8 @@ struct EpipolarErrors {
     T F[9];
     PixelFundamental(rank2, U0_, V0_, T0_, T1_, F);
     for (size_t k = 0; k < x0_.size() / 2; ++k) {
-      const double *a = &x0_[2 * k], *b = &x1_[2 * k];
       T F_x0[3], Ft_x1[3];
-      for (int r = 0; r < 3; ++r) {
-        F_x0[r] = F[3 * r] * a[0] + F[3 * r + 1] * a[1] + F[3 * r + 2];
-        Ft_x1[r] = F[r] * b[0] + F[3 + r] * b[1] + F[6 + r];
-      }
-      const T algebraic = b[0] * F_x0[0] + b[1] * F_x0[1] + F_x0[2];
+      const T algebraic = EpipolarLines(F, &x0_[2 * k], &x1_[2 * k], F_x0, Ft_x1);
       T* out = residual + kPerMatch * k;
       if constexpr (kPerMatch == 1) {
         out[0] = algebraic / sqrt(F_x0[0] * F_x0[0] + F_x0[1] * F_x0[1] +
