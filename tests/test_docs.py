@@ -395,9 +395,10 @@ def _runnable(command: DocCommand) -> bool:
                              or command.words[:2] == (PYTHON, "-c"))
 
 
-#: Pages whose commands take more than a few seconds in all (most of them: they render,
-#: calibrate and reconstruct); `-m "not slow"` still checks their commands statically.
-QUICK_PAGES = {"command-line.md", "camera-models.md", "conventions.md", "file-formats.md"}
+#: Pages whose commands run in a second or two. The others render, calibrate and
+#: reconstruct (several seconds to half a minute each): their runs are marked slow, and
+#: `-m "not slow"` still checks their commands statically.
+QUICK_PAGES = {"command-line.md", "camera-models.md"}
 
 
 def _page_param(page: Path):
