@@ -118,8 +118,11 @@ def test_fixed_blocks_and_masks_are_held():
 @pytest.mark.parametrize("solver", ["SPARSE_SCHUR", "ITERATIVE_SCHUR"])
 def test_forced_linear_solvers_agree(solver):
     rig = make_synthetic_rig(models=["opencv5"] * 2, num_positions=8, seed=16)
+    # One thread: ITERATIVE_SCHUR's inexact steps follow the threads' summation order, and
+    # under a loaded full suite it stopped 4.4e-5 px from the truth instead of < 1e-5 (its
+    # stopping rule bounds the relative step, not the distance to an exact minimum).
     result = bundle_adjust(rig.problem, BundleOptions(linear_solver=solver,
-                                                      max_iterations=200))
+                                                      max_iterations=200, num_threads=1))
     assert result.linear_solver == solver
     assert_recovers_truth(result, rig)
 
