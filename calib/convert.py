@@ -85,13 +85,18 @@ def fit_model(source_model: str, source_params, target_model: str,
     target = model_info(target_model)
     pixels = imager_grid(image_size, step_px=step_px)
     rays = unproject(pixels, source_model, source_params)
-    usable = np.all(np.isfinite(rays), axis=1)
-    if usable.sum() < target.num_params:
-        raise InputError(f"model {source_model!r} is invertible at too few imager pixels to fit "
-                         f"{target_model!r}", source="source_params")
-    rays, pixels_used = rays[usable], pixels[usable]
     start = np.zeros(target.num_params)
     start[:4] = source_params[:4]
+    # Rays the target model can project from the start (in front of the camera, finite):
+    # a source whose distortion folds rays behind the camera cannot be fitted there.
+    with np.errstate(all="ignore"):
+        usable = np.all(np.isfinite(rays), axis=1) & np.all(
+            np.isfinite(project(np.nan_to_num(rays), target_model, start)), axis=1)
+    if usable.sum() < target.num_params:
+        raise InputError(f"model {source_model!r} is invertible at too few imager pixels to fit "
+                         f"{target_model!r}: its parameters describe no usable lens",
+                         source="source_params")
+    rays, pixels_used = rays[usable], pixels[usable]
 
     def residuals(p):
         return (project(rays, target_model, p) - pixels_used).ravel()

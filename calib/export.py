@@ -47,7 +47,11 @@ def _intrinsics_for(camera: Camera, accepted: Sequence[str], fallback: str):
     """(model, params, exact, worst_px): the camera's own model if `accepted`, else a fit."""
     if camera.model in accepted:
         return camera.model, camera.params, True, 0.0
-    fit = fit_model(camera.model, camera.params, fallback, camera.image_size)
+    try:
+        fit = fit_model(camera.model, camera.params, fallback, camera.image_size)
+    except InputError as exc:
+        raise InputError(f"camera {camera.name!r} ({camera.model}) cannot be exported as "
+                         f"{fallback}: {exc.message}", field=f"{camera.name}.params") from None
     return fit.model, fit.params, fit.exact, fit.difference.worst_px
 
 
