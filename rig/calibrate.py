@@ -41,7 +41,8 @@ from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
 from rigcal.rig.mean_rotation import mean_rotation
 from rigcal.rig.observations import RigObservations
-from rigcal.rig.per_view import ViewCalibration, naming_the_view, per_view_calibrations
+from rigcal.rig.per_view import (ViewCalibration, naming_the_view, naming_the_views,
+                                 per_view_calibrations)
 from rigcal.targets.disk_bias import perspective_bias
 
 METHODS = ("ONE", "INITIAL", "LM", "SLM")
@@ -250,8 +251,9 @@ def _initial_motion(data, intrinsics, cam_from_rig) -> poses.Pose:
         by_cameras.setdefault(cameras, []).append(j)
     motion: dict[int, poses.Pose] = {}
     for cameras, positions in by_cameras.items():
-        points = (_points_in_rig(data, positions, list(cameras), intrinsics, cam_from_rig)
-                  if len(cameras) >= 2 else [None] * len(positions))
+        with naming_the_views(data, cameras, positions):
+            points = (_points_in_rig(data, positions, list(cameras), intrinsics, cam_from_rig)
+                      if len(cameras) >= 2 else [None] * len(positions))
         for j, points_j in zip(positions, points):
             pose = None if points_j is None else _registered_pose(points_j, data.target_points)
             motion[j] = pose or _pnp_pose(data, j, cameras, intrinsics, cam_from_rig)

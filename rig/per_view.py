@@ -70,6 +70,16 @@ def naming_the_view(data: RigObservations, camera: int, position: int) -> Iterat
 
 
 @contextlib.contextmanager
+def naming_the_views(data: RigObservations, cameras: Sequence[int],
+                     positions: Sequence[int]) -> Iterator[None]:
+    """naming_the_view for a step over several views at once (e.g. the triangulation of a
+    group of positions): the error names every view and file it used."""
+    names = ", ".join(data.view_name(c, j) for j in positions for c in cameras)
+    with _named(f"in the views {names}"):
+        yield
+
+
+@contextlib.contextmanager
 def _named(view_name: str) -> Iterator[None]:
     try:
         yield
