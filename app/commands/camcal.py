@@ -418,8 +418,12 @@ def _run_calibrate(args: argparse.Namespace) -> int:
                             fixed_centre=args.fixed_centre,
                             outlier_threshold=args.outlier_threshold,
                             estimate_target_shape=args.estimate_target_shape)
-    result = calibrate_single(points, pixels[usable], model=args.model, image_size=size,
-                              circles=circles, options=options)
+    source = args.corners or args.folder
+    try:
+        result = calibrate_single(points, pixels[usable], model=args.model, image_size=size,
+                                  circles=circles, options=options)
+    except InputError as exc:   # about the views as a whole: name what they were read from
+        raise InputError(f"the {int(usable.sum())} views of {source}: {exc}") from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     provenance = default_provenance(options={
