@@ -69,13 +69,19 @@ def naming_the_view(data: RigObservations, camera: int, position: int) -> Iterat
         yield
 
 
+#: Views an error message lists before it says "and N more".
+MAX_VIEWS_NAMED = 6
+
+
 @contextlib.contextmanager
 def naming_the_views(data: RigObservations, cameras: Sequence[int],
                      positions: Sequence[int]) -> Iterator[None]:
     """naming_the_view for a step over several views at once (e.g. the triangulation of a
     group of positions): the error names every view and file it used."""
-    names = ", ".join(data.view_name(c, j) for j in positions for c in cameras)
-    with _named(f"in the views {names}"):
+    views = [data.view_name(c, j) for j in positions for c in cameras]
+    shown = ", ".join(views[:MAX_VIEWS_NAMED])
+    more = len(views) - MAX_VIEWS_NAMED
+    with _named(f"in the views {shown}" + (f" and {more} more" if more > 0 else "")):
         yield
 
 
