@@ -17,7 +17,8 @@ import pytest
 import yaml
 
 from bench import recon as bench_recon
-from rigcal.app.cli import EXIT_BAD_INPUT, main
+from bad_input_checks import assert_names, run
+from rigcal.app.cli import main
 from rigcal.calib.camera import write_rig
 from rigcal.calib.export import write_mrcal
 from rigcal.calib.models import model_info
@@ -30,20 +31,6 @@ from rigcal.recon.weak import fundamental
 from rigcal.recon.weak.synthetic import make_scene, matches_text
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, TargetInfo,
                                        write_detections)
-
-
-def run(capsys, *argv) -> str:
-    """Runs rigcal in-process; asserts exit 2 without a traceback; returns stderr."""
-    code = main([str(a) for a in argv])
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    assert code == EXIT_BAD_INPUT, err
-    return err
-
-
-def assert_names(message: str, *fragments: str) -> None:
-    for fragment in fragments:
-        assert fragment in message, f"{fragment!r} not in {message!r}"
 
 
 Edit = Callable[[bytes], bytes]

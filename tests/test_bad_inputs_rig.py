@@ -13,25 +13,12 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from rigcal.app.cli import EXIT_BAD_INPUT, main
+from bad_input_checks import assert_names, run
+from rigcal.app.cli import main
 from rigcal.errors import FileFormatError, InputError
 from rigcal.targets.detections import (Detections, DetectorInfo, PointSet, TargetInfo,
                                        target_info, write_detections)
 from rigcal.targets.specs.loader import resolve_spec
-
-
-def run(capsys, *argv) -> str:
-    """Runs rigcal in-process; asserts exit 2 without a traceback; returns stderr."""
-    code = main([str(a) for a in argv])
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    assert code == EXIT_BAD_INPUT, err
-    return err
-
-
-def assert_names(message: str, *fragments: str) -> None:
-    for fragment in fragments:
-        assert fragment in message, f"{fragment!r} not in {message!r}"
 
 
 # ------------------------------------------------------------------ sessions --
