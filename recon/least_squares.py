@@ -9,12 +9,17 @@ rigcal.recon._least_squares).
     epipolar_adjust     §2.5.1: projective cameras, distances to epipolar lines
     rank2_fundamental   F over its 7 rank-2 parameters (Sampson or symmetric distance)
     collineation        H12 between two projective reconstructions, image distance
+    orthogonality       Faugeras et al. 1995 §3.3: the affine change making pairs of
+                        directions orthogonal (the Euclidean upgrade)
+    scaled_rotations    the plane at infinity making normalized cameras scaled
+                        rotations (the known-K upgrade, recon/stratified/fountain.py)
 
 Parameter blocks (the native file's header says the same): L as its 8 entries
 below the diagonal and on it (L[0,0] = sign = +-1 and L[3,3] = 1 fixed, seed 001
 eq. 9), row by row: L10 L11 L20 L21 L22 L30 L31 L32; a displacement as angle-axis
 (rad) then translation, x' = R x + t; projective cameras (12, row major) and
-points (4) on unit spheres (their scales are gauges).
+points (4) on unit spheres (their scales are gauges); §3.3's affine change as
+(log beta, log gamma, lambda, mu, nu) with alpha = 1.
 
 Every input is checked here (shapes, finite values, index ranges, counts) before
 Ceres sees it, so that a bad input raises InputError instead of tripping a
@@ -34,6 +39,8 @@ from rigcal.recon import _least_squares as native
 
 #: Sizes of the parameter blocks.
 LOWER_SIZE, DISPLACEMENT_SIZE = 8, 6
+#: Unknowns of §3.3's affine change: log(beta), log(gamma), lambda, mu, nu (alpha = 1).
+AFFINE_SIZE = 5
 #: Transfer spaces: image (4 residuals per point: both cameras' pixels) or disparity (3).
 SPACES = ("image", "disparity")
 
@@ -260,3 +267,47 @@ def collineation(H, points, pixels, *, cameras, max_iterations: int = 100
         (H / np.linalg.norm(H)).ravel(), points, _finite(pixels, "pixels", (len(points), 4)),
         _finite(cameras, "cameras", (2, 3, 4)), _iterations(max_iterations))
     return np.asarray(out["H"]).reshape(4, 4), _solved(out)
+
+
+def orthogonality(affine, directions, pairs, *, max_iterations: int = 100
+                  ) -> tuple[np.ndarray, Solved]:
+    """Seed 000 §3.3: E = sum over orthogonal pairs of cos^2 of their directions after
+    the affine change U diag(d) of affine (5,) = (log beta, log gamma, lambda, mu, nu),
+    U the unit upper-triangular matrix of the skews, d = U^-1 (1, beta, gamma)
+    (recon/stratified/upgrade.py's affine_change with alpha = 1: the cosines do not
+    depend on alpha).  directions (D, 3) non-zero, in the base affine frame; pairs
+    (Q, 2) indices into them.
+    Returns (affine (5,), Solved; residuals (Q,) the cosines, Jacobian (Q, 5)).
+    """
+    directions = _unit_rows(_finite(directions, "directions", (-1, 3)), "directions")
+    pairs = np.asarray(pairs)
+    if pairs.ndim != 2 or pairs.shape[1:] != (2,) or len(pairs) == 0:
+        raise InputError(f"must have shape (Q, 2), Q >= 1, got {pairs.shape}", source="pairs")
+    out = native.fit_orthogonality(
+        _finite(affine, "affine", (AFFINE_SIZE,)), directions,
+        _indices(pairs.ravel(), "pairs", pairs.size, len(directions)),
+        _iterations(max_iterations))
+    return np.asarray(out["affine"]), _solved(out)
+
+
+def scaled_rotations(v, cameras, *, max_iterations: int = 100) -> tuple[np.ndarray, Solved]:
+    """The plane at infinity (v, 1) of normalized cameras (V, 3, 4) K^-1 P_j in the
+    frame where K^-1 P_0 = [I | 0]: N_j = M_j + m_j v^T must be scaled rotations,
+    min_v sum_j |N_j N_j^T / (tr(N_j N_j^T) / 3) - I|^2 over the upper triangles.
+    v (3,) the start.
+    Returns (v (3,), Solved; residuals (6 V,), per camera the upper triangle row by
+    row, Jacobian (6 V, 3)).
+    """
+    v = _finite(v, "v", (3,))
+    cameras = _finite(cameras, "cameras", (-1, 3, 4))
+    # Solved for u = v / |v_start| (m_j scaled by |v_start|, the same N_j): v of an
+    # arbitrary projective frame may be ~1e6 (fountain-P11), where x - gradient rounds
+    # to x and Ceres' gradient test stops at once (2e-6 above the minimum there).
+    scale = max(float(np.linalg.norm(v)), 1.0)
+    scaled = cameras.copy()
+    scaled[:, :, 3] *= scale
+    out = native.fit_scaled_rotations(v / scale, scaled, _iterations(max_iterations))
+    solved = _solved(out)
+    if solved.jacobian is not None:
+        solved = solved._replace(jacobian=solved.jacobian / scale)
+    return np.asarray(out["v"]) * scale, solved

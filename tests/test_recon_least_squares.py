@@ -212,3 +212,99 @@ def test_a_point_at_infinity_is_nan_when_evaluating_and_refused_when_solving():
     assert solved.termination == "NOT_RUN" and np.isnan(solved.residuals).all()
     with pytest.raises(InputError, match="cannot be evaluated"):
         ls.transfer(*args, space="disparity", cameras=cameras, max_iterations=5)
+
+
+def _affine_directions(affine, directions, alpha):
+    """Seed 000 §3.3's directions after upgrade.affine_change (alpha free), unit rows."""
+    from rigcal.recon.stratified import upgrade
+    A = upgrade.affine_change(upgrade.AffineParameters(
+        alpha, alpha * np.exp(affine[0]), alpha * np.exp(affine[1]), *affine[2:]))
+    moved = directions @ A[:3, :3].T
+    return moved / np.linalg.norm(moved, axis=1, keepdims=True)
+
+
+def test_orthogonality_residuals_are_cosines_after_the_affine_change():
+    rng = np.random.default_rng(7)
+    directions = rng.normal(size=(6, 3))
+    pairs = np.array([[0, 1], [0, 2], [1, 2], [3, 4], [4, 5], [2, 5]])
+    affine = np.array([0.1, -0.2, 0.05, -0.1, 0.2])
+    _, solved = ls.orthogonality(affine, directions, pairs, max_iterations=0)
+    # alpha = -1.7 gives the same cosines: the engine fixes alpha = 1.
+    moved = _affine_directions(affine, directions, alpha=-1.7)
+    expected = np.sum(moved[pairs[:, 0]] * moved[pairs[:, 1]], axis=1)
+    assert np.allclose(solved.residuals, expected, atol=1e-12)
+
+    def cosines(x):
+        return ls.orthogonality(x, directions, pairs, max_iterations=0)[1].residuals
+    numeric = _numeric_jacobian(cosines, affine)
+    assert np.abs(solved.jacobian.toarray() - numeric).max() < (
+        DERIVATIVE_TOLERANCE * np.abs(numeric).max())
+
+
+def test_orthogonality_recovers_an_affine_change():
+    """Base-frame directions that a known change makes orthogonal in pairs: the fit
+    from the identity finds that change, cosines 0."""
+    from rigcal.recon.stratified import upgrade
+    rng = np.random.default_rng(8)
+    truth = np.array([0.3, -0.4, 0.2, -0.1, 0.15])
+    first = rng.normal(size=(3, 3))
+    euclidean = np.vstack([np.eye(3), first, np.cross(first, rng.normal(size=(3, 3)))])
+    pairs = np.array([[0, 1], [0, 2], [1, 2], [3, 6], [4, 7], [5, 8]])
+    change = upgrade.affine_change(upgrade.AffineParameters(
+        1.0, np.exp(truth[0]), np.exp(truth[1]), *truth[2:]))[:3, :3]
+    base = np.linalg.solve(change, euclidean.T).T
+    found, solved = ls.orthogonality(np.zeros(5), base, pairs)
+    assert solved.termination == "CONVERGENCE"
+    assert np.max(np.abs(solved.residuals)) < 1e-8
+    assert np.allclose(found, truth, atol=1e-6)
+
+
+def _scaled_rotation_residuals(v, cameras):
+    """fountain.py's former numpy formula of the known-K residuals."""
+    N = cameras[:, :, :3] + cameras[:, :, 3:] * v[None, None, :]
+    NNt = N @ N.transpose(0, 2, 1)
+    NNt /= np.trace(NNt, axis1=1, axis2=2)[:, None, None] / 3
+    return (NNt - np.eye(3))[:, *np.triu_indices(3)].ravel()
+
+
+@pytest.mark.parametrize("size", [1.0, 1e3, 1e6])
+def test_scaled_rotations_residuals_jacobian_and_solution(size):
+    """Also for a plane at infinity far out (|v| ~ 1e6, as fountain-P11's frame)."""
+    rng = np.random.default_rng(9)
+    v_true = size * np.array([0.2, -0.1, 0.3])
+    R = [poses.matrix_from_rotvec(rng.normal(scale=0.3, size=3)) for _ in range(4)]
+    m = rng.normal(size=(4, 3)) / size     # M_j and m_j v^T of order 1, as fountain's
+    # N_j = M_j + m_j v^T = s_j R_j at the truth.
+    cameras = np.array([np.column_stack([s * Rj - np.outer(mj, v_true), mj])
+                        for s, Rj, mj in zip([1.0, 2.0, 0.5, 3.0], R, m)])
+    v0 = v_true + size * np.array([0.05, -0.03, 0.02])
+    _, solved = ls.scaled_rotations(v0, cameras, max_iterations=0)
+    assert np.allclose(solved.residuals, _scaled_rotation_residuals(v0, cameras), atol=1e-12)
+    numeric = fundamental._numeric_jacobian(
+        lambda x: ls.scaled_rotations(x, cameras, max_iterations=0)[1].residuals, v0,
+        step=STEP * size)
+    assert np.abs(solved.jacobian.toarray() - numeric).max() < (
+        DERIVATIVE_TOLERANCE * np.abs(numeric).max())
+    found, solved = ls.scaled_rotations(v0, cameras)
+    assert np.allclose(found, v_true, rtol=0, atol=1e-8 * size)
+    assert solved.final_cost < 1e-20
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda: ls.orthogonality(np.zeros(5), np.ones((3, 3)), [[0, 3]]), "pairs: indices must"),
+    (lambda: ls.orthogonality(np.zeros(5), np.ones((3, 3)), [[0, 1, 2]]), "pairs: must have"),
+    (lambda: ls.orthogonality(np.zeros(5), np.zeros((3, 3)), [[0, 1]]), "directions: has a zero"),
+    (lambda: ls.orthogonality(np.zeros(4), np.ones((3, 3)), [[0, 1]]), "affine: must have"),
+    (lambda: ls.scaled_rotations([np.nan, 0, 0], np.ones((3, 3, 4))), "v: contains NaN"),
+    (lambda: ls.scaled_rotations(np.zeros(3), np.ones((3, 4))), "cameras: must have shape"),
+])
+def test_bad_upgrade_inputs_are_refused(call, message):
+    with pytest.raises(InputError, match=message):
+        call()
+
+
+def test_native_upgrade_fits_check_sizes_themselves():
+    with pytest.raises(ValueError, match="pairs: index out of range"):
+        native.fit_orthogonality(np.zeros(5), np.ones((3, 3)), np.array([0, 7]), 3)
+    with pytest.raises(ValueError, match="cameras: expected shape"):
+        native.fit_scaled_rotations(np.zeros(3), np.ones((2, 3, 3)), 3)

@@ -15,6 +15,10 @@
 //   epipolar_adjust      §2.5.1: the cameras only, distances to epipolar lines
 //   refine_fundamental   the rank-2 F (7 parameters), Sampson or symmetric distance
 //   refine_collineation  H (16, on a sphere) between two projective reconstructions
+//   fit_orthogonality    Faugeras et al. 1995 §3.3: the affine change (5) making
+//                        pairs of directions orthogonal (the Euclidean upgrade)
+//   fit_scaled_rotations the plane at infinity (3) making normalized cameras scaled
+//                        rotations (the known-K upgrade of fountain.py)
 // Each returns the solution, its residuals and (where asked) the Jacobian at it,
 // residuals in the order the rows were given, constraint rows last.
 //
@@ -449,6 +453,58 @@ py::dict RefineCollineation(const Array& H, const Array& points, const Array& pi
   return out;
 }
 
+// ------------------------------------------------- Euclidean upgrades (§3) --
+
+// affine (5) start; directions (D, 3) in the base affine frame; pairs (Q, 2) of
+// orthogonal directions.  Residuals (Q,): the cosines; Jacobian (Q, 5).
+py::dict FitOrthogonality(const Array& affine, const Array& directions, const IndexArray& pairs,
+                          int max_iterations) {
+  RequireSize(affine, 5, "affine");
+  Require(directions.ndim() == 2 && directions.shape(1) == 3,
+          "directions: expected shape (D, 3)");
+  const py::ssize_t count = directions.shape(0), q = pairs.size() / 2;
+  Require(q > 0 && pairs.size() == 2 * q, "pairs: expected shape (Q, 2), Q >= 1");
+  for (py::ssize_t k = 0; k < 2 * q; ++k)
+    Require(pairs.data()[k] >= 0 && pairs.data()[k] < count, "pairs: index out of range");
+  std::vector<double> params = Copy(affine);
+  ceres::Problem problem;
+  problem.AddParameterBlock(params.data(), 5);
+  for (py::ssize_t k = 0; k < q; ++k)
+    problem.AddResidualBlock(
+        OrthogonalDirectionsError::Create(directions.data() + 3 * pairs.data()[2 * k],
+                                          directions.data() + 3 * pairs.data()[2 * k + 1]),
+        nullptr, params.data());
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR),
+                                  {params.data()}, true);
+  out["affine"] = Array(5, params.data());
+  return out;
+}
+
+// v (3) start; cameras (V, 3, 4) K^-1 P_j in the frame where K^-1 P_0 = [I | 0].
+// Residuals (6 V,): per camera, the upper triangle of N N^T / (tr / 3) - I;
+// Jacobian (6 V, 3).
+py::dict FitScaledRotations(const Array& v, const Array& cameras, int max_iterations) {
+  RequireSize(v, 3, "v");
+  Require(cameras.ndim() == 3 && cameras.shape(1) == 3 && cameras.shape(2) == 4,
+          "cameras: expected shape (V, 3, 4)");
+  const py::ssize_t count = cameras.shape(0);
+  Require(count > 0, "cameras: needs cameras");
+  std::vector<double> params = Copy(v);
+  ceres::Problem problem;
+  problem.AddParameterBlock(params.data(), 3);
+  for (py::ssize_t j = 0; j < count; ++j)
+    problem.AddResidualBlock(ScaledRotationError::Create(cameras.data() + 12 * j), nullptr,
+                             params.data());
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR),
+                                  {params.data()}, true);
+  out["v"] = Array(3, params.data());
+  return out;
+}
+
 }  // namespace
 }  // namespace recon
 }  // namespace rigcal
@@ -475,4 +531,8 @@ PYBIND11_MODULE(_least_squares, m) {
         py::arg("distance"), py::arg("max_iterations"));
   m.def("refine_collineation", &r::RefineCollineation, py::arg("H"), py::arg("points"),
         py::arg("pixels"), py::arg("cameras"), py::arg("max_iterations"));
+  m.def("fit_orthogonality", &r::FitOrthogonality, py::arg("affine"), py::arg("directions"),
+        py::arg("pairs"), py::arg("max_iterations"));
+  m.def("fit_scaled_rotations", &r::FitScaledRotations, py::arg("v"), py::arg("cameras"),
+        py::arg("max_iterations"));
 }

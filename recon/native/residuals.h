@@ -11,6 +11,9 @@
 //   camera (12)      a 3x4 projective camera, row major (on a sphere manifold)
 //   homogeneous (4)  a projective point (on a sphere manifold)
 //   rank2 (7)        F = U0 R(du) diag(1, s, 0) R(dv)^T V0^T: (du, dv, s)
+//   affine (5)       Faugeras et al. 1995 §3.3's (beta, gamma, lambda, mu, nu) with
+//                    alpha = 1: log(beta), log(gamma), lambda, mu, nu
+//   infinity (3)     v of the plane at infinity (v, 1) in camera 0's frame
 // Pixels: (0, 0) is the centre of the top-left pixel; residuals are in pixels
 // (or, in disparity space, in (x, y, d) units).
 #pragma once
@@ -469,6 +472,85 @@ struct EpipolarErrors {
  private:
   Mat33 U0_, V0_, T0_, T1_;
   std::vector<double> x0_, x1_;
+};
+
+// Faugeras et al. 1995 §3.3: the affine change A of upgrade.affine_change applied to
+// a direction w (3,) of the base affine frame: U diag(d) w, U = [[1, l, m], [0, 1, n],
+// [0, 0, 1]] (the skews), d = U^-1 (1, beta, gamma) (the fifth point's image).
+template <typename T>
+void AffineDirection(const T* affine, const T* d, const double* w, T* direction) {
+  const T y[3] = {d[0] * w[0], d[1] * w[1], d[2] * w[2]};
+  direction[0] = y[0] + affine[2] * y[1] + affine[3] * y[2];
+  direction[1] = y[1] + affine[4] * y[2];
+  direction[2] = y[2];
+}
+
+// §3.3's E: the cosine of two directions (the points at infinity of two orthogonal
+// space lines, in the base affine frame) after the affine change of the parameters;
+// alpha = 1, since the cosine does not change with the scale of d.  Residuals (1).
+struct OrthogonalDirectionsError {
+  OrthogonalDirectionsError(const double* w_a, const double* w_b)
+      : w_a_{w_a[0], w_a[1], w_a[2]}, w_b_{w_b[0], w_b[1], w_b[2]} {}
+
+  template <typename T>
+  bool operator()(const T* affine, T* residual) const {
+    using std::exp;
+    using std::sqrt;
+    T d[3];  // U^-1 (1, beta, gamma), by back substitution
+    d[2] = exp(affine[1]);
+    d[1] = exp(affine[0]) - affine[4] * d[2];
+    d[0] = T(1.0) - affine[2] * d[1] - affine[3] * d[2];
+    T a[3], b[3];
+    AffineDirection(affine, d, w_a_, a);
+    AffineDirection(affine, d, w_b_, b);
+    const T dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    residual[0] = dot / sqrt((a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) *
+                             (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]));
+    return true;
+  }
+
+  static ceres::CostFunction* Create(const double* w_a, const double* w_b) {
+    return new ceres::AutoDiffCostFunction<OrthogonalDirectionsError, 1, 5>(
+        new OrthogonalDirectionsError(w_a, w_b));
+  }
+
+ private:
+  double w_a_[3], w_b_[3];
+};
+
+// The known-K Euclidean upgrade (recon/stratified/fountain.py): a camera K^-1 P_j =
+// [M | m] of the frame where K^-1 P_0 = [I | 0], moved to the frame of the plane at
+// infinity (v, 1): N = M + m v^T must be a scaled rotation.  Residuals (6): the upper
+// triangle, row by row, of N N^T / (tr(N N^T) / 3) - I.
+struct ScaledRotationError {
+  explicit ScaledRotationError(const double* camera) {
+    for (int i = 0; i < 12; ++i) camera_[i] = camera[i];
+  }
+
+  template <typename T>
+  bool operator()(const T* v, T* residual) const {
+    T N[3][3];
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) N[r][c] = camera_[4 * r + c] + camera_[4 * r + 3] * v[c];
+    T A[3][3];
+    for (int r = 0; r < 3; ++r)
+      for (int s = r; s < 3; ++s)
+        A[r][s] = N[r][0] * N[s][0] + N[r][1] * N[s][1] + N[r][2] * N[s][2];
+    const T scale = (A[0][0] + A[1][1] + A[2][2]) / 3.0;
+    int k = 0;
+    for (int r = 0; r < 3; ++r)
+      for (int s = r; s < 3; ++s) residual[k++] = A[r][s] / scale - (r == s ? 1.0 : 0.0);
+    return true;
+  }
+
+  // camera (12): K^-1 P_j, row major.
+  static ceres::CostFunction* Create(const double* camera) {
+    return new ceres::AutoDiffCostFunction<ScaledRotationError, 6, 3>(
+        new ScaledRotationError(camera));
+  }
+
+ private:
+  double camera_[12];
 };
 
 }  // namespace recon

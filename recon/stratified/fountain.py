@@ -10,7 +10,8 @@ plane at infinity is the only unknown).  With the projective frame moved so that
 K^-1 P_0 = [I | 0] and K^-1 P_j = [M_j | m_j], every Euclidean frame with camera 0
 at the origin is X_e = G X, G^-1 = [[I, 0], [v^T, 1]] (the plane at infinity is
 (v, 1)), and K^-1 P_j G^-1 = [M_j + m_j v^T | m_j] must be a scaled rotation:
-    min_v  sum_j |N_j N_j^T / (tr(N_j N_j^T) / 3) - I|^2,  N_j = M_j + m_j v^T.
+    min_v  sum_j |N_j N_j^T / (tr(N_j N_j^T) / 3) - I|^2,  N_j = M_j + m_j v^T
+(over the upper triangles; recon.least_squares.scaled_rotations, Ceres).
 v starts from the linear estimate of the dual absolute quadric (HZ §19.3, K K^T ~
 P_j Q* P_j^T, 10 + V unknowns, SVD), whose last column is (v, v^T v) in this frame.
 
@@ -27,10 +28,10 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
-import scipy.optimize
 
 from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.errors import InputError
+from rigcal.recon import least_squares
 from rigcal.recon.table import read_numbers
 from rigcal.recon.weak.fundamental import robust_fundamental
 from rigcal.targets.images import read_image
@@ -192,13 +193,6 @@ def _linear_quadric(cameras: np.ndarray) -> np.ndarray:
     return Q + np.triu(Q, 1).T
 
 
-def _scaled_rotation_residuals(v: np.ndarray, cameras: np.ndarray) -> np.ndarray:
-    N = cameras[:, :, :3] + cameras[:, :, 3:] * v[None, None, :]
-    NNt = N @ N.transpose(0, 2, 1)
-    NNt /= np.trace(NNt, axis1=1, axis2=2)[:, None, None] / 3
-    return (NNt - np.eye(3))[:, *np.triu_indices(3)].ravel()
-
-
 class KnownKUpgrade(NamedTuple):
     """H (4, 4): X_euclidean = H X_projective; v (3,) the plane at infinity (v, 1) in
     the camera-0 frame; rms_linear / rms_refined: RMS of the scaled-rotation residuals."""
@@ -220,14 +214,12 @@ def upgrade_with_known_K(P: np.ndarray, K: np.ndarray) -> KnownKUpgrade:
     Q = _linear_quadric(cameras)
     Q = Q / (np.trace(Q[:3, :3]) / 3)
     v0 = Q[:3, 3]
-    rms_linear = float(np.sqrt(np.mean(_scaled_rotation_residuals(v0, cameras)**2)))
-    solution = scipy.optimize.least_squares(_scaled_rotation_residuals, v0, args=(cameras,),
-                                            method="lm")
-    v = solution.x
+    v, solved = least_squares.scaled_rotations(v0, cameras)
     G = np.eye(4)
     G[3, :3] = -v                       # G^-1 = [[I, 0], [v^T, 1]]
-    return KnownKUpgrade(G @ np.linalg.inv(H0), v, rms_linear,
-                         float(np.sqrt(np.mean(solution.fun**2))))
+    rows = len(solved.residuals)
+    return KnownKUpgrade(G @ np.linalg.inv(H0), v, float(np.sqrt(2 * solved.initial_cost / rows)),
+                         float(np.sqrt(2 * solved.final_cost / rows)))
 
 
 def _depth_positive_fraction(P_euclidean, points, seen) -> float:

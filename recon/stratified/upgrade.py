@@ -11,7 +11,8 @@
   [alpha, beta, gamma, 1]) (§3.1.3); with skews (λ, μ, ν) the axes go to
   [1,0,0,0], [λ,1,0,0], [μ,ν,1,0] (§3.3).
 - `euclidean_from_orthogonality`: minimizes E(1, β, γ, λ, μ, ν) = sum over
-  orthogonal pairs of (V_i^T V_j)^2 by Levenberg-Marquardt (§3.3), V_i taken as
+  orthogonal pairs of (V_i^T V_j)^2 by Levenberg-Marquardt (§3.3, recon's Ceres
+  engine: recon.least_squares.orthogonality), V_i taken as
   unit vectors (the homogeneous V_i have arbitrary scale, so the raw dot product
   would be minimized by shrinking them); β, γ are optimized as logarithms (the
   scales keep the sign of their start, a reflection at most).
@@ -27,9 +28,9 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-import scipy.optimize
 
 from rigcal.errors import InputError
+from rigcal.recon import least_squares
 from rigcal.recon.stratified import geometry as geo
 
 #: Null-vector ratio (smallest / second smallest singular value) above which a
@@ -232,7 +233,7 @@ class OrthogonalityFit(NamedTuple):
     H              (4, 4) projective -> Euclidean (up to scale) collineation
     angles_deg     (Q,) angle of each orthogonal pair after the fit (90 ideally)
     initial_deg    (Q,) the same in the starting affine frame
-    iterations     function evaluations of LM
+    iterations     Levenberg-Marquardt iterations (recon.least_squares.orthogonality)
     condition      condition number of the Jacobian at the solution
     """
 
@@ -277,20 +278,17 @@ def euclidean_from_orthogonality(axes, origin, fifth, infinity, pairs, *,
         return affine_change(AffineParameters(alpha, alpha * math.exp(q[0]),
                                               alpha * math.exp(q[1]), q[2], q[3], q[4])) @ base
 
-    def residuals(q):
-        return _pair_cosines(collineation(q), infinity, pairs)
-
     q0 = np.array([math.log(start.beta / alpha), math.log(start.gamma / alpha),
                    start.lam, start.mu, start.nu])
-    initial = _angles(residuals(q0))
-    solution = scipy.optimize.least_squares(residuals, q0, method="lm")
-    singular = np.linalg.svd(solution.jac, compute_uv=False)
+    initial = _angles(_pair_cosines(collineation(q0), infinity, pairs))
+    # The directions in the base frame; the engine applies affine_change to them.
+    q, solved = least_squares.orthogonality(q0, (base @ infinity.T).T[:, :3], pairs)
+    singular = np.linalg.svd(solved.jacobian.toarray(), compute_uv=False)
     condition = float(singular[0] / max(singular[-1], 1e-300))
     if not condition <= MAX_ORTHOGONALITY_CONDITION:
         raise InputError(f"the orthogonal pairs do not determine the Euclidean frame "
                          f"(Jacobian condition {condition:.1e}): give pairs involving more "
                          f"directions, or not all parallel to one plane", source="orthogonal")
-    q = solution.x
     if np.max(np.abs(q[:2])) > math.log(MAX_AXIS_SCALE_RATIO):
         raise InputError(f"the orthogonal pairs do not fix the relative axis scales (the fit "
                          f"runs off to beta/alpha = {math.exp(q[0]):.3g}, gamma/alpha = "
@@ -300,8 +298,9 @@ def euclidean_from_orthogonality(axes, origin, fifth, infinity, pairs, *,
                          source="orthogonal")
     parameters = AffineParameters(alpha, alpha * math.exp(q[0]), alpha * math.exp(q[1]),
                                   q[2], q[3], q[4])
-    return OrthogonalityFit(parameters, collineation(q), _angles(residuals(q)), initial,
-                            int(solution.nfev), condition)
+    H = collineation(q)
+    return OrthogonalityFit(parameters, H, _angles(_pair_cosines(H, infinity, pairs)), initial,
+                            solved.iterations, condition)
 
 
 def euclidean_from_anchors(points: np.ndarray, anchors: np.ndarray) -> np.ndarray:
