@@ -19,6 +19,7 @@ from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig
 from rigcal.calib.convert import fit_model
 from rigcal.calib.models import model_info, models
+from rigcal.calib.mrcal_model import load_mrcal
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_path, atomic_write_text
 
@@ -67,28 +68,38 @@ _MRCAL_EXACT = tuple(m.name for m in models()
                      if m.mrcal_lensmodel)
 
 
-def write_mrcal(rig: CameraRig, folder: str | os.PathLike, *,
-                prefix: str = "camera-") -> list[ExportReport]:
+def write_mrcal(rig: CameraRig, folder: str | os.PathLike, *, prefix: str = "camera-",
+                optimization_inputs: dict | None = None,
+                note: str = "") -> list[ExportReport]:
     """One mrcal .cameramodel per camera, FOLDER/<prefix><i>.cameramodel, extrinsics
-    included (mrcal's rt_cam_ref = our cam_from_rig).  Models without an mrcal
-    equivalent are fitted with LENSMODEL_OPENCV5 (opencv8's rational terms are
-    degenerate in such fits: numerator and denominator run away together)."""
-    import mrcal
-
+    included (mrcal's rt_cam_ref = our cam_from_rig).  With `optimization_inputs`
+    (calib.mrcal_model.optimization_inputs of the solve that made `rig`) every file carries
+    them, so that mrcal's tools can judge the calibration; the models are then exact.
+    Without, models that have no mrcal equivalent are fitted with LENSMODEL_OPENCV5
+    (opencv8's rational terms are degenerate in such fits: numerator and denominator run
+    away together).  `note` is added to each file's comment."""
+    mrcal = load_mrcal()
     reports = []
     for index, camera in enumerate(rig.cameras):
-        model, params, exact, worst = _intrinsics_for(camera, _MRCAL_EXACT, "opencv5")
-        lensmodel = model_info(model).mrcal_lensmodel
-        rt = np.concatenate([poses.rotvec_from_matrix(camera.cam_from_rig.R),
-                             camera.cam_from_rig.t])
-        cameramodel = mrcal.cameramodel(intrinsics=(lensmodel, np.asarray(params)),
-                                        imagersize=np.array(camera.image_size),
-                                        extrinsics_rt_fromref=rt)
+        if optimization_inputs is not None:
+            cameramodel = mrcal.cameramodel(optimization_inputs=optimization_inputs,
+                                            icam_intrinsics=index)
+            model, exact, worst = camera.model, True, 0.0
+            lensmodel = optimization_inputs["lensmodel"]
+        else:
+            model, params, exact, worst = _intrinsics_for(camera, _MRCAL_EXACT, "opencv5")
+            lensmodel = model_info(model).mrcal_lensmodel
+            rt = np.concatenate([poses.rotvec_from_matrix(camera.cam_from_rig.R),
+                                 camera.cam_from_rig.t])
+            cameramodel = mrcal.cameramodel(intrinsics=(lensmodel, np.asarray(params)),
+                                            imagersize=np.array(camera.image_size),
+                                            extrinsics_rt_fromref=rt)
         path = Path(folder) / f"{prefix}{index}.cameramodel"
-        note = (f"rigcal camera '{camera.name}' ({camera.model})"
-                + ("" if exact else f"; fitted as {lensmodel}, worst difference {worst:.3g} px"))
+        comment = (f"rigcal camera '{camera.name}' ({camera.model})"
+                   + ("" if exact else f"; fitted as {lensmodel}, worst difference "
+                      f"{worst:.3g} px") + (f"; {note}" if note else ""))
         with atomic_path(path) as tmp:
-            cameramodel.write(str(tmp), note=note)
+            cameramodel.write(str(tmp), note=comment)
         reports.append(ExportReport(camera.name, path, "mrcal", lensmodel, exact, worst))
     return reports
 

@@ -14,6 +14,7 @@ from rigcal.calib import poses
 from rigcal.calib.bundle import POSE_TANGENT_NAMES, ParameterCovariance, ParameterLabel
 from rigcal.calib.camera import Camera, CameraRig, default_provenance, read_rig
 from rigcal.calib.models import model_info, models
+from rigcal.calib.mrcal_model import load_mrcal
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import read_json, read_text
 from rigcal.recon.boofcv import read_boofcv_stereo
@@ -24,8 +25,7 @@ MODEL_BY_MRCAL_LENSMODEL = {m.mrcal_lensmodel: m.name for m in models() if m.mrc
 
 
 def _cameramodel_camera(path: str) -> tuple[Camera, poses.Pose]:
-    import mrcal
-
+    mrcal = load_mrcal()
     # Decoded here (fileio) so that a bad byte is named by its line, not mrcal's offset.
     text = read_text(path, what="mrcal .cameramodel")
     try:

@@ -36,6 +36,7 @@ from rigcal.calib.calibration_inputs import MIN_POINTS_3D_VIEW
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
+from rigcal.calib.outliers import OutlierThreshold, adjust_rejecting_outliers
 from rigcal.calib.target_warp import target_warp_basis
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
@@ -47,6 +48,11 @@ from rigcal.targets.disk_bias import perspective_bias
 
 METHODS = ("ONE", "INITIAL", "LM", "SLM")
 
+# A deflection whose std exceeds this fraction of the target's extent is not determined by
+# the views (e.g. a few fronto-parallel ones): estimating it would only add its uncertainty
+# to the rest, so RigOptions.estimate_target_shape = None then solves the target flat.
+WARP_DETERMINED_FRACTION = 0.01
+
 
 @dataclasses.dataclass(frozen=True)
 class RigOptions:
@@ -55,7 +61,9 @@ class RigOptions:
     method               "ONE" | "INITIAL" | "LM" | "SLM"
     one_position         the position ONE uses (index into the observations)
     reference_camera     its frame is the rig frame
-    loss, loss_scale_px, outlier_threshold_px   robust fitting (calib.bundle)
+    loss, loss_scale_px  robust loss (calib.bundle)
+    reject_outliers      LM/SLM reject observations beyond outlier_threshold_px, or, when it
+                         is None, beyond calib.outliers.automatic_threshold of a first solve
     fixed_intrinsics     parameter names held fixed for every camera, e.g. ("s",)
     compute_covariance   standard deviations of every rig parameter (LM, SLM)
     disk_bias_rounds     for disk targets (observations with circles): LM/SLM re-solve this
@@ -64,7 +72,10 @@ class RigOptions:
                          and motion; 0 = never
     estimate_target_shape  LM/SLM also estimate the planar target's deflection (two
                          parameters, calib.bundle.target_warp_basis: kx, ky in metres at
-                         its centre), reported with their std; for boards that are not flat
+                         its centre), reported with their std; for boards that are not flat.
+                         None: for every planar target, kept when the views determine it
+                         (its std below WARP_DETERMINED_FRACTION of the target's extent),
+                         else the target is solved flat and a warning says so
     initial_max_views    planar targets: INITIAL's per-camera Zhang + bundle uses at most
                          about this many views of each camera (initial_subset: the
                          positions seen by most cameras first), None = all.  INITIAL only
@@ -77,11 +88,12 @@ class RigOptions:
     reference_camera: int = 0
     loss: str = "none"
     loss_scale_px: float = 1.0
+    reject_outliers: bool = True
     outlier_threshold_px: float | None = None
     fixed_intrinsics: Sequence[str] | None = None
     compute_covariance: bool = True
     disk_bias_rounds: int = 2
-    estimate_target_shape: bool = False
+    estimate_target_shape: bool | None = None
     initial_max_views: int | None = 40
 
 
@@ -93,17 +105,21 @@ class RigCalibration:
     rig               CameraRig: intrinsics and cam_from_rig of every camera
     rig_from_target   Pose(R (M, 3, 3), t (M, 3)): the motion, one pose per position
     residuals         (C, M, P, 2) projection − observation, px; NaN where not seen
-    rms_px            RMS over seen points of |residual| (per point, like OpenCV)
+                      (outliers keep theirs)
+    rms_px            RMS over the inliers of |residual| (per point, like OpenCV)
     camera_rms_px     (C,) the same per camera
     intrinsics_std    C arrays (N_c,), NaN where not estimated (ONE, INITIAL, fixed)
     cam_from_rig_std  (C, 6) tangent std (rad, rad, rad, m, m, m), NaN where not estimated
-    num_observations  number of observed points the residuals are over
+    num_observations  number of inliers: the observed points the RMS is over
     views             per-view calibrations used by ONE / INITIAL
     bundle            the BundleResult of LM / SLM, else None
     warnings          tuple of messages for the user
     target_warp       (2,) the target's estimated deflection (kx, ky, m;
                       RigOptions.estimate_target_shape), None when not estimated
     target_warp_std   (2,) its std (NaN when not computed), or None
+    outlier_threshold calib.outliers.OutlierThreshold the solve rejected beyond, or None
+    outliers          (C, M, P) bool: observations the solve rejected (LM / SLM with an
+                      outlier threshold); seen = inliers + outliers
     """
 
     method: str
@@ -120,6 +136,12 @@ class RigCalibration:
     warnings: tuple[str, ...]
     target_warp: np.ndarray | None = None
     target_warp_std: np.ndarray | None = None
+    outliers: np.ndarray | None = None
+    outlier_threshold: OutlierThreshold | None = None
+
+    @property
+    def num_outliers(self) -> int:
+        return 0 if self.outliers is None else int(self.outliers.sum())
 
 
 # --------------------------------------------------------- initialisation --
@@ -303,16 +325,20 @@ def _result(method, data, intrinsics, cam_from_rig, motion, options, views, bund
     # the solve at C=4, M=200).
     residuals = rig_residuals(data, rig, motion) if bundle is None else \
         _scattered(data, bundle.residuals)
+    outliers = np.zeros(data.seen.shape, bool)
+    if bundle is not None:
+        outliers[np.nonzero(data.seen)] = bundle.outliers
+    inlier_residuals = np.where(outliers[..., None], np.nan, residuals)
     nan_std = [np.full(model_info(m).num_params, np.nan) for m in data.models]
     intrinsics_std = bundle.intrinsics_std if bundle is not None else nan_std
     extrinsics_std = bundle.cam_from_rig_std if bundle is not None else \
         np.full((data.num_cameras, 6), np.nan)
-    return RigCalibration(method, rig, motion, residuals, _rms(residuals),
-                          np.array([_rms(residuals[c]) for c in range(data.num_cameras)]),
-                          int(data.seen.sum()), list(intrinsics_std), np.asarray(extrinsics_std),
-                          tuple(views), bundle,
+    return RigCalibration(method, rig, motion, residuals, _rms(inlier_residuals),
+                          np.array([_rms(inlier_residuals[c]) for c in range(data.num_cameras)]),
+                          int(data.seen.sum() - outliers.sum()), list(intrinsics_std),
+                          np.asarray(extrinsics_std), tuple(views), bundle,
                           tuple(warnings) + (bundle.warnings if bundle else ()), warp,
-                          None if warp is None else bundle.target_warp_std)
+                          None if warp is None else bundle.target_warp_std, outliers)
 
 
 # ------------------------------------------------------------- disk bias --
@@ -378,8 +404,35 @@ def one(data: RigObservations, options: RigOptions = RigOptions()) -> RigCalibra
 
 def refine(data: RigObservations, start: RigCalibration, *, vary_motion: bool,
            options: RigOptions = RigOptions()) -> RigCalibration:
-    """LM (vary_motion=False) or SLM (True) from `start` (§3.3), minimizing eq. (5)."""
-    basis = target_warp_basis(data.target_points) if options.estimate_target_shape else None
+    """LM (vary_motion=False) or SLM (True) from `start` (§3.3), minimizing eq. (5); with
+    options.reject_outliers, observations beyond the outlier threshold are rejected and
+    the problem re-solved (calib.outliers); the target's deflection as
+    options.estimate_target_shape says.  `data` is relabelled as INITIAL relabelled it
+    (start.view_turns)."""
+    data = with_turns(data, start.view_turns)
+    wanted = data.planar if options.estimate_target_shape is None \
+        else options.estimate_target_shape
+    result = _refine(data, start, vary_motion, options, warp=wanted)
+    if options.estimate_target_shape is not None or result.target_warp is None or \
+            _warp_determined(data, result):
+        return result
+    flat = _refine(data, start, vary_motion, options, warp=False)
+    std = np.nanmax(result.target_warp_std) if result.target_warp_std is not None else np.nan
+    return dataclasses.replace(flat, warnings=flat.warnings + (
+        f"the target's deflection is not determined by these views (std {std:.3g} m); "
+        f"solved with a flat target",))
+
+
+def _warp_determined(data: RigObservations, result: RigCalibration) -> bool:
+    std = result.target_warp_std
+    extent = float(np.ptp(data.target_points, axis=0).max())
+    return std is not None and bool(np.all(np.isfinite(std))) and \
+        float(np.max(std)) <= WARP_DETERMINED_FRACTION * extent
+
+
+def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
+            options: RigOptions, *, warp: bool) -> RigCalibration:
+    basis = target_warp_basis(data.target_points) if warp else None
     problem = BundleProblem(
         list(data.models), [c.params for c in start.rig.cameras],
         poses.Pose(np.array([c.cam_from_rig.R for c in start.rig.cameras]),
@@ -387,16 +440,25 @@ def refine(data: RigObservations, start: RigCalibration, *, vary_motion: bool,
         start.rig_from_target, data.target_points, data.as_bundle_observations(),
         target_warp_basis=basis,
         target_warp=None if basis is None else start.target_warp)
-    bundle = bundle_adjust(problem, BundleOptions(
+    bundle_options = BundleOptions(
         vary_motion=vary_motion, reference_camera=options.reference_camera,
         fixed_intrinsics=options.fixed_intrinsics, loss=options.loss,
         loss_scale_px=options.loss_scale_px, outlier_threshold_px=options.outlier_threshold_px,
-        compute_covariance=options.compute_covariance))
+        # the automatic choice of the target's shape judges the deflection by its std
+        compute_covariance=options.compute_covariance
+        or (warp and options.estimate_target_shape is None))
+    threshold = None
+    if options.reject_outliers:
+        bundle, threshold = adjust_rejecting_outliers(problem, bundle_options)
+    else:
+        bundle = bundle_adjust(problem, dataclasses.replace(bundle_options,
+                                                            outlier_threshold_px=None))
     warnings = () if bundle.converged else (f"the solver stopped without converging "
                                             f"({bundle.termination}: {bundle.message})",)
     cam_from_rig = [poses.Pose(R, t) for R, t in zip(*bundle.cam_from_rig)]
-    return _result("SLM" if vary_motion else "LM", data, bundle.intrinsics, cam_from_rig,
-                   bundle.rig_from_target, options, start.views, bundle, warnings)
+    result = _result("SLM" if vary_motion else "LM", data, bundle.intrinsics, cam_from_rig,
+                     bundle.rig_from_target, options, start.views, bundle, warnings)
+    return dataclasses.replace(result, outlier_threshold=threshold)
 
 
 def _check_reference(data: RigObservations, options: RigOptions) -> None:
@@ -410,7 +472,7 @@ def calibrate_rig(data: RigObservations, options: RigOptions = RigOptions()) -> 
     if options.method not in METHODS:
         raise InputError(f"must be one of {', '.join(METHODS)}, got {options.method!r}",
                          source="method")
-    if options.estimate_target_shape and options.method not in ("LM", "SLM"):
+    if options.estimate_target_shape is True and options.method not in ("LM", "SLM"):
         raise InputError(f"the target's shape is estimated by LM or SLM, not {options.method}",
                          source="estimate_target_shape")
     if options.method == "ONE":

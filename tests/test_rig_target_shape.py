@@ -29,7 +29,7 @@ def warped_scene():
 @pytest.fixture(scope="module")
 def flat_and_shaped(warped_scene):
     data = warped_scene.calibration_data()
-    flat = calibrate_rig(data, RigOptions(method="SLM"))
+    flat = calibrate_rig(data, RigOptions(method="SLM", estimate_target_shape=False))
     shaped = calibrate_rig(data, RigOptions(method="SLM", estimate_target_shape=True))
     return flat, shaped
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from rigcal.app.cli import Command, Output
 from rigcal.app.commands.inputs import add_position_key_argument, load_observations
 from rigcal.app.pipeline.calibration import write_calibration
-from rigcal.calib.export import write_mrcal
+from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.calib.target_warp import target_warp_summary
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import METHODS, RigOptions, calibrate_rig
@@ -56,10 +56,16 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss", default="none", choices=("none", "huber", "cauchy"))
     parser.add_argument("--loss-scale", type=float, default=1.0, help="robust loss scale, px")
     parser.add_argument("--outlier-threshold", type=float, default=None,
-                        help="reject observations whose error exceeds this (px) and re-solve")
-    parser.add_argument("--estimate-target-shape", action="store_true",
-                        help="LM/SLM: also estimate the planar target's deflection (2 "
-                        "parameters, metres at its centre) for boards that are not flat")
+                        help="LM/SLM reject observations whose error exceeds this (px) and "
+                        "re-solve (default: 5 robust sigmas of the residuals, at least 0.1 px)")
+    parser.add_argument("--no-outlier-rejection", action="store_true",
+                        help="LM/SLM keep every observation")
+    shape = parser.add_mutually_exclusive_group()
+    shape.add_argument("--estimate-target-shape", action="store_true",
+                       help="LM/SLM: always estimate the planar target's deflection (default: "
+                       "estimated for planar targets when the views determine it)")
+    shape.add_argument("--flat-target", action="store_true",
+                       help="LM/SLM: hold the target flat")
     parser.add_argument("-o", "--output", required=True, help="folder for the results")
 
 
@@ -70,14 +76,19 @@ def _run(args: argparse.Namespace) -> int:
           f"{int(data.seen.sum())} observations; method {args.method}", file=sys.stderr)
     options = RigOptions(method=args.method, one_position=args.one_position, loss=args.loss,
                          loss_scale_px=args.loss_scale,
+                         reject_outliers=not args.no_outlier_rejection,
                          outlier_threshold_px=args.outlier_threshold,
-                         estimate_target_shape=args.estimate_target_shape)
+                         estimate_target_shape=(True if args.estimate_target_shape else
+                                                False if args.flat_target else None))
     result = calibrate_rig(data, options)
     out = Path(args.output)
     files = write_calibration(result, out)
-    exports = write_mrcal(result.rig, out)
+    exports = write_cameramodels(data, result, out)
     print(f"{result.method}: RMS {result.rms_px:.4f} px (per point) over "
-          f"{result.num_observations} observations")
+          f"{result.num_observations} inliers")
+    if result.outlier_threshold is not None:
+        print(f"  outliers: {result.num_outliers} of {int(data.seen.sum())} observations "
+              f"rejected, {result.outlier_threshold.describe()}")
     for camera, rms in zip(result.rig.cameras, result.camera_rms_px):
         print(f"  {camera.name}: {camera.model}, RMS {rms:.4f} px")
     if result.target_warp is not None:

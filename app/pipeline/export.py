@@ -5,9 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 from rigcal.calib.camera import read_rig
-from rigcal.calib.export import EXPORTERS, ExportReport, export_rig
+from rigcal.calib.export import EXPORTERS, ExportReport, export_rig, write_mrcal
+from rigcal.calib.mrcal_model import board_lattice, optimization_inputs
 from rigcal.errors import InputError
+from rigcal.rig.calibrate import RigCalibration
+from rigcal.rig.observations import RigObservations
 
 
 def export(rig_file: Path, folder: Path, tools: Sequence[str] = tuple(EXPORTERS)
@@ -21,3 +26,32 @@ def export(rig_file: Path, folder: Path, tools: Sequence[str] = tuple(EXPORTERS)
         if exc.source is not None:
             raise
         raise InputError(exc.message, source=str(rig_file), field=exc.field) from None
+
+
+def rig_optimization_inputs(data: RigObservations, result: RigCalibration) -> dict | None:
+    """mrcal's optimization_inputs of `result` solved from `data`, or None when mrcal cannot
+    state that problem (a non-planar or irregular target, cameras of different models or
+    models mrcal lacks)."""
+    lattice = board_lattice(data.target_points)
+    if lattice is None:
+        return None
+    outliers = result.outliers if result.outliers is not None else \
+        np.zeros(data.seen.shape, bool)
+    return optimization_inputs(
+        lattice=lattice, pixels=data.pixels, outliers=outliers, models=data.models,
+        intrinsics=[c.params for c in result.rig.cameras], image_sizes=data.image_sizes,
+        cam_from_rig=[c.cam_from_rig for c in result.rig.cameras],
+        rig_from_target=result.rig_from_target, target_warp=result.target_warp)
+
+
+def write_cameramodels(data: RigObservations, result: RigCalibration, folder: Path, *,
+                       prefix: str = "camera-") -> list[ExportReport]:
+    """FOLDER/<prefix><i>.cameramodel of every camera of `result`, carrying the problem
+    (optimization_inputs) where mrcal can state it, so that mrcal-show-residuals and
+    mrcal-show-projection-uncertainty work on them."""
+    inputs = rig_optimization_inputs(data, result)
+    note = f"{result.method}, RMS {result.rms_px:.4f} px per point over " \
+        f"{result.num_observations} inliers"
+    if inputs is None:
+        note += "; no optimization_inputs (mrcal cannot state this target or these models)"
+    return write_mrcal(result.rig, folder, prefix=prefix, optimization_inputs=inputs, note=note)

@@ -69,7 +69,7 @@ class BundleAdjuster {
       out.linear_solver = ceres::LinearSolverTypeToString(summary.linear_solver_type_used);
       out.report = summary.FullReport();
       if (summary.termination_type == ceres::FAILURE || round >= options_.max_outlier_rounds ||
-          RejectOutliers(round, &out.outlier_round) == 0)
+          UpdateOutliers(round, &out.outlier_round) == 0)
         break;
     }
     if (options_.compute_covariance) ComputeCovariance(&out);
@@ -265,31 +265,34 @@ class BundleAdjuster {
     for (size_t k = 0; k < obs_.size(); ++k) PixelError(k, residuals->data() + 2 * k);
   }
 
-  // Removes the observations whose pixel error exceeds the threshold (NaN,
-  // i.e. no longer imageable, counts as exceeding): a group that lost some is
-  // rebuilt from the rest (the new block is added before the old is removed,
-  // so that the shared loss's reference count never drops to zero while in
-  // use).  Returns how many were removed.
-  int RejectOutliers(int round, std::vector<int>* outlier_round) {
+  // Marks the observations whose pixel error exceeds the threshold (NaN, i.e.
+  // no longer imageable, counts as exceeding) as outliers and readmits earlier
+  // outliers that the current solution now explains: the first rounds solve
+  // with every gross error still in, and a good point rejected then must not
+  // stay out.  A group whose membership changed is rebuilt from its inliers
+  // (the new block is added before the old is removed, so that the shared
+  // loss's reference count never drops to zero while in use).  Returns how
+  // many observations changed side.
+  int UpdateOutliers(int round, std::vector<int>* outlier_round) {
     if (!std::isfinite(options_.outlier_threshold)) return 0;
-    int rejected = 0;
+    int changed_total = 0;
     for (auto& group : groups_) {
       bool changed = false;
       for (size_t k : group.observations) {
-        if (rejected_[k]) continue;
         double residual[2];
-        if (PixelError(k, residual) <= options_.outlier_threshold) continue;
-        rejected_[k] = true;
-        (*outlier_round)[k] = round;
+        const bool outlier = !(PixelError(k, residual) <= options_.outlier_threshold);
+        if (outlier == rejected_[k]) continue;
+        rejected_[k] = outlier;
+        (*outlier_round)[k] = outlier ? round : -1;
         changed = true;
-        ++rejected;
+        ++changed_total;
       }
       if (!changed) continue;
       ceres::ResidualBlockId old_id = group.id;
       group.id = AddGroup(group);
-      problem_.RemoveResidualBlock(old_id);
+      if (old_id != nullptr) problem_.RemoveResidualBlock(old_id);  // nullptr: was empty
     }
-    return rejected;
+    return changed_total;
   }
 
   // A free block whose observations were all rejected has zero Jacobian

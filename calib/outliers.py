@@ -1,0 +1,86 @@
+"""Outlier rejection with a threshold taken from the data.
+
+A fixed pixel threshold is wrong for most rigs: it depends on the detector's noise, the
+image size and how well the lens model fits.  Here the threshold is OUTLIER_SIGMAS times a
+robust estimate of the per-coordinate residual std of a first solve (1.4826 x the median
+absolute residual coordinate, unaffected by up to half the points being bad).  For an inlier
+with Gaussian noise of per-coordinate std sigma, |r|^2 / sigma^2 is chi^2 with 2 degrees of
+freedom, so P(|r| > k sigma) = exp(-k^2 / 2): 3.7e-6 for k = 5, so only gross errors go (on
+opencv-stereo-chessboard's first 10 pairs, the 26 points mrcal-calibrate-cameras rejects).
+Never below MIN_THRESHOLD_PX: on noise-free (synthetic) data the solver's stopping rule, not
+noise, sets the residuals, and they must not be called outliers.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
+
+OUTLIER_SIGMAS = 5.0
+MIN_THRESHOLD_PX = 0.1
+_MAD_TO_SIGMA = 1.4826   # std of a Gaussian = 1.4826 x its median absolute deviation
+
+
+@dataclasses.dataclass(frozen=True)
+class OutlierThreshold:
+    """threshold_px  observations with |residual| above it are rejected
+    sigma_px        the robust per-coordinate residual std it came from (NaN if given)
+    automatic       True when derived from the data, False when the user gave it"""
+
+    threshold_px: float
+    sigma_px: float
+    automatic: bool
+
+    def describe(self) -> str:
+        if not self.automatic:
+            return f"beyond {self.threshold_px:.3g} px (given)"
+        return (f"beyond {self.threshold_px:.3g} px ({OUTLIER_SIGMAS:g} sigma, robust "
+                f"sigma {self.sigma_px:.3g} px per coordinate)")
+
+
+def robust_sigma(residuals: np.ndarray) -> float:
+    """Per-coordinate std of residuals (K, 2), px, from their median absolute value."""
+    coordinates = np.abs(np.asarray(residuals, float).ravel())
+    coordinates = coordinates[np.isfinite(coordinates)]
+    return float(_MAD_TO_SIGMA * np.median(coordinates)) if coordinates.size else float("nan")
+
+
+def automatic_threshold(residuals: np.ndarray) -> OutlierThreshold:
+    """The threshold for residuals (K, 2) of a solve that kept every observation."""
+    sigma = robust_sigma(residuals)
+    threshold = max(OUTLIER_SIGMAS * sigma, MIN_THRESHOLD_PX) if np.isfinite(sigma) \
+        else MIN_THRESHOLD_PX
+    return OutlierThreshold(threshold, sigma, True)
+
+
+def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
+                              max_passes: int = 3) -> tuple[BundleResult, OutlierThreshold]:
+    """bundle_adjust with outlier rejection at options.outlier_threshold_px when given,
+    else at automatic_threshold of the residuals: of a first solve that keeps every
+    observation, then of the inliers of each solve, re-solved from it until the outliers
+    stop changing (at most max_passes; each pass starts near its optimum).  Within a solve,
+    calib.bundle rejects and readmits by the threshold until its inliers are stable."""
+    if options.outlier_threshold_px is not None:
+        given = OutlierThreshold(float(options.outlier_threshold_px), float("nan"), False)
+        return bundle_adjust(problem, options), given
+    quick = dataclasses.replace(options, compute_covariance=False)
+    result = bundle_adjust(problem, quick)
+    outliers = np.zeros(len(result.residuals), bool)
+    for final in [False] * (max_passes - 1) + [True]:
+        threshold = automatic_threshold(result.residuals[~outliers])
+        problem = dataclasses.replace(problem, intrinsics=result.intrinsics,
+                                      cam_from_rig=result.cam_from_rig,
+                                      rig_from_target=result.rig_from_target,
+                                      target_warp=result.target_warp)
+        result = bundle_adjust(problem, dataclasses.replace(
+            options if final else quick, outlier_threshold_px=threshold.threshold_px))
+        stable = np.array_equal(result.outliers, outliers)
+        outliers = result.outliers
+        if stable and not final:
+            if options.compute_covariance:
+                result = bundle_adjust(problem, dataclasses.replace(
+                    options, outlier_threshold_px=threshold.threshold_px))
+            break
+    return result, threshold
