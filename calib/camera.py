@@ -33,8 +33,8 @@ import numpy as np
 import rigcal
 from rigcal.calib import poses
 from rigcal.calib.models import model_info, param_problems, project
-from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import atomic_write_json, parse_json, read_text
+from rigcal.errors import InputError
+from rigcal.fileio import Fields, atomic_write_json, parse_json, read_text
 from rigcal.targets.images import check_image_size
 
 RIG_FORMAT = "rigcal-rig"
@@ -158,54 +158,7 @@ def write_rig(path: str | os.PathLike, rig: CameraRig) -> None:
 
 # ------------------------------------------------------------------ reading --
 
-class _Fields:
-    """Typed access to a parsed JSON document that names the file and field on error."""
-
-    def __init__(self, path: Path):
-        self.path = str(path)
-
-    def fail(self, field: str, message: str):
-        raise FileFormatError(message, source=self.path, field=field)
-
-    def get(self, mapping: Any, key: str, field: str, kind: type | tuple[type, ...]):
-        if not isinstance(mapping, dict):
-            self.fail(field.rsplit(".", 1)[0] or field, "must be an object")
-        if key not in mapping:
-            self.fail(field, "is missing")
-        value = mapping[key]
-        if isinstance(value, bool) and kind is not bool or not isinstance(value, kind):
-            self.fail(field, f"must be {_kind_name(kind)}, got {type(value).__name__}")
-        return value
-
-    def numbers(self, value: Any, field: str, shape: tuple[int, ...]) -> np.ndarray:
-        if not _only_numbers(value):      # numpy would read true as 1
-            self.fail(field, f"must be numbers of shape {shape}")
-        try:
-            array = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError, OverflowError):   # ragged lists, huge JSON integers
-            self.fail(field, f"must be numbers of shape {shape}")
-        if array.shape != shape:
-            self.fail(field, f"must have shape {shape}, got {array.shape}")
-        if not np.all(np.isfinite(array)):
-            self.fail(field, "must be finite numbers")
-        return array
-
-
-def _only_numbers(value: Any) -> bool:
-    """True when `value` is a JSON number or nested lists of them (no bools, strings...)."""
-    if isinstance(value, list):
-        return all(_only_numbers(v) for v in value)
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _kind_name(kind) -> str:
-    kinds = kind if isinstance(kind, tuple) else (kind,)
-    names = {str: "a string", int: "an integer", float: "a number", list: "a list",
-             dict: "an object", bool: "true/false"}
-    return " or ".join(names.get(k, k.__name__) for k in kinds)
-
-
-def _read_camera(fields: _Fields, document: Any, field: str) -> Camera:
+def _read_camera(fields: Fields, document: Any, field: str) -> Camera:
     name = fields.get(document, "name", f"{field}.name", str)
     model = fields.get(document, "model", f"{field}.model", str)
     try:
@@ -217,7 +170,7 @@ def _read_camera(fields: _Fields, document: Any, field: str) -> Camera:
     if np.any(size <= 0) or np.any(size != np.round(size)):
         fields.fail(f"{field}.image_size", f"must be two positive integers, got {size.tolist()}")
     try:
-        check_image_size(*(int(v) for v in size), source=fields.path)
+        check_image_size(*(int(v) for v in size), source=fields.source)
     except InputError as exc:
         fields.fail(f"{field}.image_size", exc.message)
     params = fields.get(document, "params", f"{field}.params", dict)
@@ -249,15 +202,8 @@ def read_rig(path: str | os.PathLike) -> CameraRig:
     (or line, for JSON syntax) on any problem, InputError if it cannot be opened."""
     path = Path(path)
     document = parse_json(read_text(path, what="rig file"), source=str(path))
-    fields = _Fields(path)
-    if not isinstance(document, dict):
-        fields.fail("format", "the file must hold a JSON object")
-    if document.get("format") != RIG_FORMAT:
-        fields.fail("format", f"must be {RIG_FORMAT!r}, got {document.get('format')!r}")
-    version = fields.get(document, "version", "version", int)
-    if version != RIG_VERSION:
-        fields.fail("version", f"version {version} is not supported (this rigcal reads "
-                    f"{RIG_VERSION})")
+    fields = Fields(path)
+    fields.header(document, RIG_FORMAT, RIG_VERSION)
     cameras_doc = fields.get(document, "cameras", "cameras", list)
     if not cameras_doc:
         fields.fail("cameras", "must list at least one camera")
@@ -266,8 +212,7 @@ def read_rig(path: str | os.PathLike) -> CameraRig:
     if len(set(names)) != len(names):
         fields.fail("cameras", f"camera names must be unique, got {names}")
     provenance = document.get("provenance", {})
-    if not isinstance(provenance, dict):
-        fields.fail("provenance", "must be an object")
+    fields.mapping(provenance, "provenance")
     return CameraRig(tuple(cameras), provenance)
 
 

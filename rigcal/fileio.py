@@ -7,17 +7,19 @@ InputError naming the file.  Output paths given on the command line are checked
 before any work (check_output_file, check_output_folder), and a new output folder
 is removed again when the command fails (output_folder).
 
-Input: UTF-8 text, JSON and YAML readers whose errors name the file and line.
+Input: UTF-8 text, JSON and YAML readers whose errors name the file and line, and
+Fields, the typed access to a parsed document whose errors name the file and field.
 """
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import IO, Iterator
+from typing import IO, Any, Iterator, Mapping, NoReturn
 
 from rigcal.errors import FileFormatError, InputError
 
@@ -405,3 +407,184 @@ def _yaml_error_line(exc, text: str) -> int | None:
 def read_yaml(path: str | os.PathLike, *, what: str = "YAML file") -> object:
     """The parsed YAML of `path` (see read_text and parse_yaml for the errors)."""
     return parse_yaml(read_text(path, what=what), source=str(path))
+
+
+def yaml_field_lines(text: str) -> dict[str, int]:
+    """Field path ("cameras[0].name") -> 1-based line of every mapping key and list item
+    of the YAML `text`: Fields' `lines`; {} for text that is no YAML (parse_yaml says
+    why).  Each node is walked once, so that aliases cannot make the walk explode."""
+    import yaml
+    try:
+        root = yaml.compose(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except (yaml.YAMLError, RecursionError):
+        return {}
+    lines: dict[str, int] = {}
+    walked: set[int] = set()
+    pending = [("", root)]
+    while pending:
+        path, node = pending.pop()
+        if node is None or id(node) in walked:
+            continue
+        walked.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                if isinstance(key, yaml.ScalarNode):
+                    child = f"{path}.{key.value}" if path else str(key.value)
+                    lines[child] = key.start_mark.line + 1  # a repeated key: the last, as load
+                    pending.append((child, value))
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                lines[f"{path}[{i}]"] = item.start_mark.line + 1
+                pending.append((f"{path}[{i}]", item))
+    return lines
+
+
+def read_yaml_fields(path: str | os.PathLike, *, what: str = "YAML file"
+                     ) -> tuple[object, "Fields"]:
+    """The parsed YAML of `path` (errors as read_yaml) and the Fields to read it with,
+    whose errors give the line of the field."""
+    text = read_text(path, what=what)
+    document = parse_yaml(text, source=str(path))
+    return document, Fields(path, lines=yaml_field_lines(text))
+
+
+# ------------------------------------------------------------ typed fields --
+
+#: Characters of a bad value a message shows (a damaged file may hold a huge one).
+SHOWN_CHARS = 160
+
+_KIND_NAMES = {str: "a string", int: "an integer", float: "a number", list: "a list",
+               dict: "an object (mapping)", bool: "true/false", type(None): "null"}
+
+
+def shown(value: Any, limit: int = SHOWN_CHARS) -> str:
+    """repr(value), cut to `limit` characters."""
+    try:
+        text = repr(value)
+    except RecursionError:      # lists nested thousands deep
+        return f"a {type(value).__name__} nested too deeply to show"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def finite_number(value: Any) -> float | None:
+    """`value` as a float if it is a finite number (int or float, not bool), else None."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:       # a JSON integer beyond the float range
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _only_numbers(value: Any) -> bool:
+    """True when `value` is a number (not bool) or nested lists of them; iterative, so
+    that a deeply nested damaged file cannot overflow the stack."""
+    pending = [value]
+    while pending:
+        item = pending.pop()
+        if isinstance(item, list):
+            pending.extend(item)
+        elif isinstance(item, bool) or not isinstance(item, (int, float)):
+            return False
+    return True
+
+
+def _parent(field: str) -> str | None:
+    """The field holding `field` ("a.b[2].c" -> "a.b[2]", "a[2]" -> "a"), None at the top."""
+    cut = max(field.rfind("."), field.rfind("["))
+    return field[:cut] if cut > 0 else None
+
+
+class Fields:
+    """Typed access to a parsed JSON or YAML document (dicts, lists, strings, numbers):
+    every error is a FileFormatError naming the file (`source`), the field (a path such
+    as "cameras[1].params.fx") and, when `lines` (field path -> 1-based line) knows the
+    field or one that holds it, the line.
+
+    Kinds (get): str, int (not bool), float (any finite number, not bool: returned as a
+    float), bool, list, dict, type(None), or a tuple of them (plain isinstance).
+    """
+
+    def __init__(self, source: str | os.PathLike, *, lines: Mapping[str, int] | None = None):
+        self.source = str(source)
+        self.lines = dict(lines or {})
+
+    def line(self, field: str | None) -> int | None:
+        """The line of `field`, or of the nearest field holding it, if known."""
+        while field is not None:
+            if field in self.lines:
+                return self.lines[field]
+            field = _parent(field)
+        return None
+
+    def fail(self, field: str | None, message: str) -> NoReturn:
+        raise FileFormatError(message, source=self.source, field=field, line=self.line(field))
+
+    def get(self, mapping: Any, key: str, field: str, kind: type | tuple[type, ...],
+            default: Any = ...) -> Any:
+        """mapping[key] (field: its path), of `kind`; `default` when it is absent and a
+        default is given.  A `mapping` that is not one fails as its own field."""
+        if not isinstance(mapping, dict):
+            parent = _parent(field)
+            self.fail(parent, f"must be {_KIND_NAMES[dict]}, got {shown(mapping)}")
+        if key not in mapping:
+            if default is not ...:
+                return default
+            self.fail(field, "is missing")
+        value = mapping[key]
+        if kind is float:
+            number = finite_number(value)
+            if number is None:
+                self.fail(field, f"must be a finite number, got {shown(value)}")
+            return number
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if (isinstance(value, bool) and bool not in kinds) or not isinstance(value, kinds):
+            names = " or ".join(_KIND_NAMES.get(k, k.__name__) for k in kinds)
+            self.fail(field, f"must be {names}, got {shown(value)}")
+        return value
+
+    def mapping(self, value: Any, field: str) -> dict:
+        """`value`, which must be a mapping (a JSON object)."""
+        if not isinstance(value, dict):
+            self.fail(field, f"must be {_KIND_NAMES[dict]}, got {shown(value)}")
+        return value
+
+    def header(self, document: Any, expected_format: str, version: int) -> dict:
+        """The top-level mapping of a file of `expected_format` and `version`: format
+        first, then version (a file of another version is refused, not half-understood)."""
+        if not isinstance(document, dict):
+            self.fail("format", f"the file must hold {_KIND_NAMES[dict]} with format "
+                      f"{expected_format!r}, got {shown(document)}")
+        if document.get("format") != expected_format:
+            self.fail("format", f"must be {expected_format!r}, got "
+                      f"{shown(document.get('format'))}")
+        found = self.get(document, "version", "version", int)
+        if found != version:
+            self.fail("version", f"unsupported version {found} (this rigcal reads version "
+                      f"{version})")
+        return document
+
+    def index(self, mapping: Any, key: str, field: str, count: int, what: str) -> int:
+        """An integer in [0, count): the index of one of `count` `what`s."""
+        value = self.get(mapping, key, field, int)
+        if not 0 <= value < count:
+            self.fail(field, f"{what} {value} does not exist (there are {count}: "
+                      f"0..{count - 1})")
+        return value
+
+    def numbers(self, value: Any, field: str, shape: tuple[int, ...]):
+        """`value`, nested lists of finite numbers (not bools or strings), as a float64
+        numpy array of exactly `shape`."""
+        import numpy as np  # here: the command line's start-up imports fileio, not numpy
+        if not _only_numbers(value):
+            self.fail(field, f"must be numbers of shape {shape}, got {shown(value)}")
+        try:
+            array = np.array(value, dtype=np.float64)
+        except (ValueError, OverflowError):   # ragged lists; an integer beyond float range
+            self.fail(field, f"must be finite numbers of shape {shape}, got {shown(value)}")
+        if array.shape != shape:
+            self.fail(field, f"must have shape {shape}, got {array.shape}")
+        if not np.all(np.isfinite(array)):
+            self.fail(field, f"must be finite numbers, got {shown(value)}")
+        return array

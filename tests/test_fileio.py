@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import stat
 
 import pytest
@@ -131,3 +132,85 @@ def test_good_output_paths_pass_the_checks(tmp_path):
     assert fileio.check_file_name("camera-0", argument="--name") == "camera-0"
     if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK):  # memory, not a device
         assert fileio.check_output_folder("/dev/shm/rigcal-out", argument="-o")
+
+
+# ------------------------------------------------------------ typed fields --
+
+def _fails(call, field, message, *, line=None):
+    """`call` raises a FileFormatError naming f.json, `field`, `line`, whose message (without
+    them) matches `message`."""
+    from rigcal.errors import FileFormatError
+
+    with pytest.raises(FileFormatError) as info:
+        call()
+    assert re.search(message, info.value.message), info.value.message
+    assert (info.value.source, info.value.field, info.value.line) == ("f.json", field, line)
+
+
+def test_fields_get_checks_kinds_and_names_the_value():
+    fields = fileio.Fields("f.json")
+    doc = {"a": {"b": 3, "t": True, "s": "x" * 1000, "inf": float("inf")}, "l": [1]}
+    assert fields.get(doc["a"], "b", "a.b", int) == 3
+    assert fields.get(doc["a"], "b", "a.b", float) == 3.0
+    assert type(fields.get(doc["a"], "b", "a.b", float)) is float
+    assert fields.get(doc, "absent", "absent", str, None) is None
+    _fails(lambda: fields.get(doc["a"], "c", "a.c", int), "a.c", "^is missing$")
+    _fails(lambda: fields.get(doc["a"], "b", "a.b", str), "a.b", "^must be a string, got 3$")
+    _fails(lambda: fields.get(doc["a"], "t", "a.t", int), "a.t", "must be an integer, got True")
+    _fails(lambda: fields.get(doc["a"], "inf", "a.inf", float), "a.inf",
+           "must be a finite number, got inf")
+    _fails(lambda: fields.get(doc["a"], "b", "a.b", (str, type(None))), "a.b",
+           "must be a string or null, got 3")
+    _fails(lambda: fields.get(doc["l"], "x", "l.x", int), "l",
+           r"must be an object \(mapping\), got \[1\]")
+    with pytest.raises(fileio.FileFormatError) as info:
+        fields.get(doc["a"], "s", "a.s", int)
+    assert len(info.value.message) < 200 and info.value.message.endswith("...")
+
+
+def test_fields_numbers_are_finite_lists_of_one_shape():
+    fields = fileio.Fields("f.json")
+    assert fields.numbers([[1, 2.5], [3, 4]], "p", (2, 2)).tolist() == [[1, 2.5], [3, 4]]
+    deep = [1.0]
+    for _ in range(5000):
+        deep = [deep]
+    for value, message in [([True, 1], "must be numbers of shape"),
+                           (["1", 2], "must be numbers of shape"),
+                           ([[1, 2], [3]], "must be finite numbers of shape"),
+                           ([10 ** 400, 1], "must be finite numbers of shape"),
+                           (deep, "must be finite numbers of shape"),
+                           ([1, 2, 3], r"must have shape \(2,\), got \(3,\)"),
+                           ([float("inf"), 1], "must be finite numbers, got")]:
+        _fails(lambda: fields.numbers(value, "p", (2,)), "p", message)
+
+
+def test_fields_header_index_and_mapping():
+    fields = fileio.Fields("f.json")
+    good = {"format": "x", "version": 1}
+    assert fields.header(good, "x", 1) is good
+    _fails(lambda: fields.header([1], "x", 1), "format", "must hold an object")
+    _fails(lambda: fields.header({"format": "y"}, "x", 1), "format", "must be 'x', got 'y'")
+    _fails(lambda: fields.header({"format": "x"}, "x", 1), "version", "is missing")
+    _fails(lambda: fields.header({"format": "x", "version": 2}, "x", 1), "version",
+           r"unsupported version 2 \(this rigcal reads version 1\)")
+    assert fields.index({"c": 2}, "c", "v.c", 3, "camera") == 2
+    _fails(lambda: fields.index({"c": 3}, "c", "v.c", 3, "camera"), "v.c",
+           r"camera 3 does not exist \(there are 3: 0..2\)")
+    _fails(lambda: fields.mapping(3, "v[0]"), "v[0]", "must be an object")
+
+
+def test_yaml_fields_give_the_line_of_the_field_or_its_holder(tmp_path):
+    path = tmp_path / "f.yaml"
+    path.write_text("a: 1\ncameras:\n  - name: c\n    size: [1, 2]\n  - {name: d}\n")
+    document, fields = fileio.read_yaml_fields(path)
+    assert document["cameras"][1] == {"name": "d"}
+    assert [fields.line(f) for f in ("a", "cameras[0].size", "cameras[0].size[1]",
+                                     "cameras[1].size", "absent", None)] == [1, 4, 4, 5, None,
+                                                                             None]
+    with pytest.raises(fileio.FileFormatError, match=r"f.yaml:5: field 'cameras\[1\].size'"):
+        fields.get(document["cameras"][1], "size", "cameras[1].size", list)
+    # Aliases are walked once: nine levels of ten-fold aliases stay a small walk.
+    bomb = "a0: &a0 [x]\n" + "".join(
+        f"a{k}: &a{k} [{', '.join([f'*a{k - 1}'] * 10)}]\n" for k in range(1, 10))
+    assert len(fileio.yaml_field_lines(bomb)) < 200
+    assert fileio.yaml_field_lines("a: [unclosed\n") == {}

@@ -297,15 +297,15 @@ BAD_SESSIONS = [
     ("format: rigcal-session\ntarget: t.yaml\n" + GOOD_CAMERA, FileFormatError,
      "field 'version'"),
     ("format: rigcal-session\nversion: 42\ntarget: t.yaml\n" + GOOD_CAMERA, FileFormatError,
-     "field 'version': unsupported version 42"),
+     "session.yaml:2: field 'version': unsupported version 42"),
     (HEADER + "target: t.yaml\ncameras: []\n", FileFormatError, "field 'cameras'"),
     (HEADER + "target: t.yaml\ncameras: [{name: c, model: pinhole}]\n",
-     FileFormatError, r"field 'cameras\[0\].image_size'"),
+     FileFormatError, r"session.yaml:4: field 'cameras\[0\].image_size'"),
     (HEADER + "target: t.yaml\ncameras: [{name: c, image_size: [640, 480]}]\n",
-     FileFormatError, r"field 'cameras\[0\].model'"),
+     FileFormatError, r"session.yaml:4: field 'cameras\[0\].model'"),
     (HEADER + GOOD_CAMERA, FileFormatError, "field 'target'"),
     (HEADER + "target: t.yaml\nimage_folders: [a, b]\n" + GOOD_CAMERA,
-     FileFormatError, "field 'image_folders'"),
+     FileFormatError, "session.yaml:4: field 'image_folders'"),
 ]
 
 

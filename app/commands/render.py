@@ -28,8 +28,8 @@ import numpy as np
 import yaml
 
 from rigcal.app.cli import Command, Output, path_argument
-from rigcal.app.session.config import MAX_POSITIONS, OBSERVATIONS_FORMAT, SESSION_FORMAT
-from rigcal.app.session.fields import FORMAT_VERSION
+from rigcal.app.session.config import (FORMAT_VERSION, MAX_POSITIONS, OBSERVATIONS_FORMAT,
+                                       SESSION_FORMAT)
 from rigcal.calib.models import project, unproject
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text

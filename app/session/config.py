@@ -12,16 +12,17 @@ import numpy as np
 import yaml
 
 from rigcal.app.pipeline.detect import images_in
-from rigcal.app.session.fields import FORMAT_VERSION, Fields
 from rigcal.calib.models import model_info
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_text, read_json, read_yaml
+from rigcal.fileio import Fields, atomic_write_text, read_json, read_yaml_fields, shown
 from rigcal.rig import sources
 from rigcal.rig.observations import RigObservations
 from rigcal.targets.images import read_image
 from rigcal.targets.specs.loader import format_spec, load_spec, resolve_spec
 
 SESSION_FORMAT, OBSERVATIONS_FORMAT = "rigcal-session", "rigcal-observations"
+#: The version of every session file format (session, observations, views, manifests).
+FORMAT_VERSION = 1
 
 #: Most target positions a session may have (num_positions; `rigcal render --positions`):
 #: the observations are a dense (C, M, P, 2) array, and more is a typo.
@@ -133,8 +134,8 @@ def read_session(folder: str | Path) -> SessionConfig:
     if not source.is_file():
         raise InputError("not a session folder (it has no session.yaml); create one with "
                          "`rigcal session init`", source=str(folder))
-    fields = Fields(source)
-    document = fields.header(read_yaml(source, what="session file"), SESSION_FORMAT)
+    document, fields = read_yaml_fields(source, what="session file")
+    document = fields.header(document, SESSION_FORMAT, FORMAT_VERSION)
     target = fields.get(document, "target", "target", str)
     cameras = _read_cameras(fields, document, folder)
     observations = fields.get(document, "observations", "observations", (str, type(None)),
@@ -163,7 +164,8 @@ def read_observations(config: SessionConfig, point_ids: np.ndarray) -> np.ndarra
         raise InputError("the session has no observations file (only rigcal render writes "
                          "one); use --source detections", source=str(config.folder))
     fields = Fields(path)
-    document = fields.header(read_json(path, what="observations file"), OBSERVATIONS_FORMAT)
+    document = fields.header(read_json(path, what="observations file"), OBSERVATIONS_FORMAT,
+                             FORMAT_VERSION)
     index_of = {int(i): k for k, i in enumerate(point_ids)}
     num_cameras, num_positions = len(config.cameras), config.num_positions
     pixels = np.full((num_cameras, num_positions, len(index_of), 2), np.nan)
@@ -193,7 +195,7 @@ def _view_rows(fields: Fields, view: dict, where: str, index_of: dict[int, int])
     for n, point_id in enumerate(ids):
         field = f"{where}.point_ids[{n}]"
         if isinstance(point_id, bool) or not isinstance(point_id, int):
-            fields.fail(field, f"must be an integer point id, got {point_id!r}"[:200])
+            fields.fail(field, f"must be an integer point id, got {shown(point_id)}")
         if point_id not in index_of:
             fields.fail(field, f"point id {point_id} is not a point of the session's target "
                         f"({len(index_of)} points)")

@@ -12,9 +12,8 @@ from pathlib import Path
 from typing import NamedTuple, Sequence
 
 import rigcal
-from rigcal.app.session.config import SessionConfig, relative_or_absolute
-from rigcal.app.session.fields import FORMAT_VERSION, Fields
-from rigcal.fileio import atomic_write_json, read_json
+from rigcal.app.session.config import FORMAT_VERSION, SessionConfig, relative_or_absolute
+from rigcal.fileio import Fields, atomic_write_json, read_json, shown
 from rigcal.targets.detections import sha256_of_file
 
 MANIFEST_FORMAT = "rigcal-stage"
@@ -45,13 +44,14 @@ def read_manifest(path: Path) -> dict | None:
     if not path.is_file():
         return None
     fields = Fields(path)
-    document = fields.header(read_json(path, what="stage manifest"), MANIFEST_FORMAT)
+    document = fields.header(read_json(path, what="stage manifest"), MANIFEST_FORMAT,
+                             FORMAT_VERSION)
     fields.get(document, "rigcal_version", "rigcal_version", str)
     fields.get(document, "options", "options", dict)
     for key in ("inputs", "outputs"):
         for name, digest in fields.get(document, key, key, dict).items():
             if not isinstance(digest, str):
-                fields.fail(f"{key}.{name}", f"must be a SHA-256 string, got {digest!r}"[:200])
+                fields.fail(f"{key}.{name}", f"must be a SHA-256 string, got {shown(digest)}")
     return document
 
 

@@ -3,16 +3,14 @@ keeps them, every view by camera and position name, floats written exactly (JSON
 repr), so that INITIAL from the file equals INITIAL from the calibrations themselves."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 
-from rigcal.app.session.config import SessionConfig
-from rigcal.app.session.fields import FORMAT_VERSION, Fields
+from rigcal.app.session.config import FORMAT_VERSION, SessionConfig
 from rigcal.calib.models import model_info
 from rigcal.calib.poses import is_rotation
-from rigcal.fileio import read_json
+from rigcal.fileio import Fields, read_json
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.per_view import PerViewCalibrations, ViewCalibration
 
@@ -41,7 +39,8 @@ def read_views(config: SessionConfig, data: RigObservations) -> PerViewCalibrati
     naming the file and field otherwise)."""
     path = views_path(config)
     fields = Fields(path)
-    document = fields.header(read_json(path, what="per-view results file"), VIEWS_FORMAT)
+    document = fields.header(read_json(path, what="per-view results file"), VIEWS_FORMAT,
+                             FORMAT_VERSION)
     cameras = {n: c for c, n in enumerate(data.camera_names)}
     positions = {n: j for j, n in enumerate(data.position_names)}
     views = [_read_view(fields, view, f"views[{k}]", data, cameras, positions)
@@ -73,7 +72,7 @@ def _read_view(fields: Fields, view, where: str, data: RigObservations,
         fields.fail(f"{where}.R_cam_from_target", "is not a rotation matrix")
     t = fields.numbers(fields.get(view, "t_cam_from_target", f"{where}.t_cam_from_target",
                                   list), f"{where}.t_cam_from_target", (3,))
-    rms = fields.get(view, "rms_px", f"{where}.rms_px", (int, float))
-    if not (math.isfinite(rms) and rms >= 0):
+    rms = fields.get(view, "rms_px", f"{where}.rms_px", float)
+    if not rms >= 0:
         fields.fail(f"{where}.rms_px", f"must be a finite number >= 0, got {rms!r}")
-    return ViewCalibration(camera, position, params, R, t, float(rms))
+    return ViewCalibration(camera, position, params, R, t, rms)
