@@ -112,6 +112,8 @@ COMMAND_INDEX: tuple[IndexEntry, ...] = tuple(IndexEntry(*row) for row in (
      "rigcal.app.commands.render"),
     ("rig", "calibrate a rig (ONE / INITIAL / LM / SLM of Personnaz & Sturm)",
      "rigcal.app.commands.rig"),
+    ("crossval", "odd/even cross-validation: calibrate two halves of the positions apart and "
+     "compare the rigs over the imager", "rigcal.app.commands.crossval"),
     ("export", "write a rig as mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr camchain",
      "rigcal.app.commands.export"),
     ("evaluate", "held-out reconstruction accuracy of ONE / INITIAL / LM / SLM "

@@ -222,3 +222,24 @@ def uncertainty_map(camera: Camera, grid_x: np.ndarray, grid_y: np.ndarray,
     _image_axes(ax, camera.image_size)
     ax.set_title(f"{camera.name}: projection uncertainty from the intrinsics", fontsize=10)
     return _png(fig)
+
+
+def crossval_maps(differences: Sequence, *, range_m: float, unit: str = "m") -> bytes:
+    """One panel per camera: the odd/even halves' reprojection difference (px) over the
+    imager (rig.crossval.CameraDifference), with its RMS and 95th percentile."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(differences), layout="constrained", squeeze=False,
+                             figsize=(4.4 * len(differences), 3.8))
+    # The scale stops at twice the worst camera's 95th percentile: the imager's corners,
+    # where no board was seen, extrapolate the lens model and would flatten the rest.
+    top = max([2 * d.p95_px for d in differences if np.isfinite(d.p95_px)] + [1e-3])
+    for ax, d in zip(axes[0], differences):
+        grid = d.grid_px
+        filled = ax.contourf(grid[0, :, 0], grid[:, 0, 1], np.ma.masked_invalid(d.difference_px),
+                             levels=np.linspace(0, top, 13), cmap="viridis", extend="max")
+        _image_axes(ax, (int(grid[0, -1, 0]) + 1, int(grid[-1, 0, 1]) + 1))
+        ax.set_title(f"{d.camera}: RMS {d.rms_px:.2f} px, 95% {d.p95_px:.2f} px", fontsize=10)
+    fig.colorbar(filled, ax=axes[0].tolist(), shrink=0.8, label="even vs odd half (px)")
+    fig.suptitle(f"cross-validation: the same point at {range_m:.3g} {unit}, projected by "
+                 f"each half's rig", fontsize=10)
+    return _png(fig)

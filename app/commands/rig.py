@@ -17,7 +17,7 @@ from rigcal.errors import InputError
 from rigcal.rig.calibrate import METHODS, RigOptions, calibrate_rig
 
 
-def _check_options(args: argparse.Namespace) -> None:
+def check_options(args: argparse.Namespace) -> None:
     """The options every method reads, checked before any input is: one input (a session,
     --detections or --corners) and finite positive robust-loss scales."""
     given = [name for name, value in (("SESSION", args.session),
@@ -34,7 +34,9 @@ def _check_options(args: argparse.Namespace) -> None:
                          source="--outlier-threshold")
 
 
-def _add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    """What to calibrate: a session, --detections (+ --target) or --corners (+ mrcal's
+    board options); shared with `rigcal crossval`."""
     parser.add_argument("session", nargs="?", help="a session folder written by rigcal render")
     parser.add_argument("--detections", nargs="+", metavar="DIR",
                         help="one folder of rigcal-detections files per camera")
@@ -47,6 +49,11 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--object-height-n", type=int, help="(--corners) points per column")
     parser.add_argument("--imagersize", type=int, nargs=2, metavar=("W", "H"),
                         help="(--corners) image size, px")
+
+
+def add_solve_arguments(parser: argparse.ArgumentParser) -> None:
+    """How to calibrate (models, method, robust fitting, target shape); rig_options reads
+    them.  Shared with `rigcal crossval`."""
     parser.add_argument("--models", help="camera model for all cameras, or one per camera, "
                         "comma-separated (default: the session's, else opencv5)")
     parser.add_argument("--method", default="SLM", choices=METHODS,
@@ -66,21 +73,30 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                        "estimated for planar targets when the views determine it)")
     shape.add_argument("--flat-target", action="store_true",
                        help="LM/SLM: hold the target flat")
+
+
+def rig_options(args: argparse.Namespace) -> RigOptions:
+    """The RigOptions of add_solve_arguments' options."""
+    return RigOptions(method=args.method, one_position=args.one_position, loss=args.loss,
+                      loss_scale_px=args.loss_scale,
+                      reject_outliers=not args.no_outlier_rejection,
+                      outlier_threshold_px=args.outlier_threshold,
+                      estimate_target_shape=(True if args.estimate_target_shape else
+                                             False if args.flat_target else None))
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_input_arguments(parser)
+    add_solve_arguments(parser)
     parser.add_argument("-o", "--output", required=True, help="folder for the results")
 
 
 def _run(args: argparse.Namespace) -> int:
-    _check_options(args)
+    check_options(args)
     data = load_observations(args)
     print(f"rigcal rig: {data.num_cameras} cameras, {data.num_positions} positions, "
           f"{int(data.seen.sum())} observations; method {args.method}", file=sys.stderr)
-    options = RigOptions(method=args.method, one_position=args.one_position, loss=args.loss,
-                         loss_scale_px=args.loss_scale,
-                         reject_outliers=not args.no_outlier_rejection,
-                         outlier_threshold_px=args.outlier_threshold,
-                         estimate_target_shape=(True if args.estimate_target_shape else
-                                                False if args.flat_target else None))
-    result = calibrate_rig(data, options)
+    result = calibrate_rig(data, rig_options(args))
     out = Path(args.output)
     files = write_calibration(result, out)
     exports = write_cameramodels(data, result, out)
