@@ -23,15 +23,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import re
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from rigcal.errors import FileFormatError, InputError
-from rigcal.fileio import atomic_write_json, parse_json, read_text
+from rigcal.errors import InputError
+from rigcal.fileio import Fields, atomic_write_json, parse_json, read_text, shown
 from rigcal.targets.images import check_image_size
 
 FORMAT_NAME = "rigcal-detections"
@@ -216,99 +215,43 @@ def write_detections(path: str | Path, d: Detections) -> None:
 
 # ----------------------------------------------------------------------------- reading
 
-class _Reader:
-    """Field checks that name the file and the field."""
-
-    def __init__(self, source: str):
-        self.source = source
-
-    def fail(self, message: str, field: str):
-        raise FileFormatError(message, source=self.source, field=field)
-
-    def get(self, obj: dict, key: str, kind, where: str = ""):
-        field = f"{where}.{key}" if where else key
-        if key not in obj:
-            self.fail("missing", field)
-        value = obj[key]
-        if kind is float:
-            number = _finite_number(value)
-            if number is None:
-                self.fail(f"must be a finite number, got {_shown(value)}", field)
-            return number
-        if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
-            self.fail(f"must be an integer, got {_shown(value)}", field)
-        if kind is not int and not isinstance(value, kind):
-            self.fail(f"must be {kind.__name__}, got {type(value).__name__}", field)
-        return value
-
-    def numbers(self, value: Any, shape: tuple[int, ...], field: str) -> np.ndarray:
-        """`value`, nested JSON lists of finite numbers of `shape`, as a float array
-        (checked element by element: numpy would take true as 1 and refuse ragged rows
-        with a ValueError)."""
-        def valid(v, dims) -> bool:
-            if not dims:
-                return _finite_number(v) is not None
-            return isinstance(v, list) and len(v) == dims[0] and all(valid(x, dims[1:])
-                                                                     for x in v)
-        if not valid(value, shape):
-            self.fail(f"must be finite numbers of shape {shape}, got {_shown(value)}", field)
-        return np.array(value, float)
-
-
-def _finite_number(value: Any) -> float | None:
-    """`value` as a float if it is a finite JSON number (not a bool), else None."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return None
-    try:
-        number = float(value)
-    except OverflowError:       # a JSON integer beyond the float range
-        return None
-    return number if math.isfinite(number) else None
-
-
-def _shown(value: Any, limit: int = 60) -> str:
-    """repr(value), cut to `limit` characters (a damaged file may hold a huge value)."""
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
-def _read_covariance(r: _Reader, value: Any, field: str) -> np.ndarray:
+def _read_covariance(r: Fields, value: Any, field: str) -> np.ndarray:
     """A 2x2 point covariance (px^2): symmetric positive semi-definite."""
-    c = r.numbers(value, (2, 2), field)
+    c = r.numbers(value, field, (2, 2))
     scale = max(abs(c).max(), 1e-300)
     if abs(c[0, 1] - c[1, 0]) > 1e-9 * scale:
-        r.fail(f"must be symmetric, got {c.tolist()}", field)
+        r.fail(field, f"must be symmetric, got {c.tolist()}")
     if c[0, 0] < 0 or c[1, 1] < 0 or c[0, 0] * c[1, 1] - c[0, 1] ** 2 < -1e-12 * scale ** 2:
-        r.fail(f"must be positive semi-definite, got {c.tolist()}", field)
+        r.fail(field, f"must be positive semi-definite, got {c.tolist()}")
     return c
 
 
-def _read_ellipse(r: _Reader, value: Any, field: str) -> np.ndarray:
+def _read_ellipse(r: Fields, value: Any, field: str) -> np.ndarray:
     """[cx, cy, a, b, angle_rad] with semi-axes a, b > 0."""
-    e = r.numbers(value, (5,), field)
+    e = r.numbers(value, field, (5,))
     if not (e[2] > 0 and e[3] > 0):
-        r.fail(f"semi-axes a, b must be > 0, got {e.tolist()}", field)
+        r.fail(field, f"semi-axes a, b must be > 0, got {e.tolist()}")
     return e
 
 
-def _read_point(r: _Reader, p: Any, where: str) -> tuple[int, list[float], dict[str, Any]]:
+def _read_point(r: Fields, p: Any, where: str) -> tuple[int, list[float], dict[str, Any]]:
     """(id, [x, y], the optional fields present) of points[i]."""
-    if not isinstance(p, dict):
-        r.fail("must be an object", where)
-    point_id = r.get(p, "id", int, where)
+    r.mapping(p, where)
+    point_id = r.get(p, "id", f"{where}.id", int)
     if not 0 <= point_id < MAX_POINT_ID:
-        r.fail(f"must be in 0..{MAX_POINT_ID - 1}, got {_shown(point_id)}", f"{where}.id")
+        r.fail(f"{where}.id", f"must be in 0..{MAX_POINT_ID - 1}, got {shown(point_id)}")
     optional: dict[str, Any] = {}
     if "refined" in p:
-        optional["refined"] = r.get(p, "refined", bool, where)
+        optional["refined"] = r.get(p, "refined", f"{where}.refined", bool)
     if "ellipse" in p:
         optional["ellipse"] = _read_ellipse(r, p["ellipse"], f"{where}.ellipse")
     if "covariance" in p:
         optional["covariance"] = _read_covariance(r, p["covariance"], f"{where}.covariance")
-    return point_id, [r.get(p, "x", float, where), r.get(p, "y", float, where)], optional
+    return point_id, [r.get(p, "x", f"{where}.x", float), r.get(p, "y", f"{where}.y", float)], \
+        optional
 
 
-def _read_points(r: _Reader, raw: list) -> PointSet:
+def _read_points(r: Fields, raw: list) -> PointSet:
     ids, pixels, optional = [], [], []
     for i, p in enumerate(raw):
         point_id, pixel, extra = _read_point(r, p, f"points[{i}]")
@@ -316,7 +259,7 @@ def _read_points(r: _Reader, raw: list) -> PointSet:
         pixels.append(pixel)
         optional.append(extra)
     if len(set(ids)) != len(ids):
-        r.fail("duplicate point ids", "points")
+        r.fail("points", "duplicate point ids")
 
     def column(name: str, empty_shape: tuple[int, ...], dtype):
         """The optional field `name` of every point (M, ...), None when no point has it."""
@@ -324,8 +267,8 @@ def _read_points(r: _Reader, raw: list) -> PointSet:
         if not any(given):
             return None
         if not all(given):
-            r.fail(f"'{name}' given for some points only (missing at points[{given.index(False)}])",
-                   "points")
+            r.fail("points", f"'{name}' given for some points only (missing at "
+                   f"points[{given.index(False)}])")
         return np.array([extra[name] for extra in optional], dtype).reshape((-1,) + empty_shape)
 
     return PointSet(np.asarray(ids, int).reshape(-1), np.asarray(pixels, float).reshape(-1, 2),
@@ -335,42 +278,36 @@ def _read_points(r: _Reader, raw: list) -> PointSet:
 
 def parse_detections(document: Any, *, source: str = "<detections>") -> Detections:
     """A Detections from the parsed JSON; FileFormatError naming source and field."""
-    r = _Reader(source)
-    if not isinstance(document, dict):
-        r.fail("must be a JSON object", "<top>")
-    if document.get("format") != FORMAT_NAME:
-        r.fail(f"must be {FORMAT_NAME!r}, got {document.get('format')!r}", "format")
-    version = r.get(document, "version", int)
-    if version != FORMAT_VERSION:
-        r.fail(f"unsupported version {version} (this rigcal reads {FORMAT_VERSION})", "version")
-    image = r.get(document, "image", str)
-    sha = r.get(document, "image_sha256", str)
+    r = Fields(source)
+    r.header(document, FORMAT_NAME, FORMAT_VERSION)
+    image = r.get(document, "image", "image", str)
+    sha = r.get(document, "image_sha256", "image_sha256", str)
     if not _SHA256.match(sha):
-        r.fail("must be 64 lower-case hex digits", "image_sha256")
-    size = r.get(document, "image_size", list)
+        r.fail("image_sha256", "must be 64 lower-case hex digits")
+    size = r.get(document, "image_size", "image_size", list)
     if len(size) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0
                              for v in size):
-        r.fail(f"must be [width, height], positive integers, got {_shown(size)}", "image_size")
+        r.fail("image_size", f"must be [width, height], positive integers, got {shown(size)}")
     try:
         check_image_size(*size, source=source)
     except InputError as exc:
-        r.fail(exc.message, "image_size")
-    target = r.get(document, "target", dict)
-    detector = r.get(document, "detector", dict)
-    points = _read_points(r, r.get(document, "points", list))
+        r.fail("image_size", exc.message)
+    target = r.get(document, "target", "target", dict)
+    detector = r.get(document, "detector", "detector", dict)
+    points = _read_points(r, r.get(document, "points", "points", list))
     w, h = size
     outside = ~np.all((points.pixels > -1) & (points.pixels < [w, h]), axis=1)
     if outside.any():
         i = int(np.argmax(outside))
-        r.fail(f"a point lies outside the {w}x{h} image (points[{i}] at "
-               f"{points.pixels[i].tolist()})", "points")
+        r.fail("points", f"a point lies outside the {w}x{h} image (points[{i}] at "
+               f"{points.pixels[i].tolist()})")
     return Detections(
         image, sha, (w, h),
-        TargetInfo(r.get(target, "name", str, "target"), r.get(target, "kind", str, "target"),
-                   r.get(target, "fields_sha256", str, "target")),
-        DetectorInfo(r.get(detector, "name", str, "detector"),
-                     r.get(detector, "version", str, "detector"),
-                     r.get(detector, "options", dict, "detector")),
+        TargetInfo(*(r.get(target, key, f"target.{key}", str)
+                     for key in ("name", "kind", "fields_sha256"))),
+        DetectorInfo(r.get(detector, "name", "detector.name", str),
+                     r.get(detector, "version", "detector.version", str),
+                     r.get(detector, "options", "detector.options", dict)),
         points)
 
 
