@@ -455,6 +455,18 @@ py::dict RefineCollineation(const Array& H, const Array& points, const Array& pi
 
 // ------------------------------------------------- Euclidean upgrades (§3) --
 
+// A problem of the one block `params` (dense QR, the default tolerances): the dict of
+// SolveAndEvaluate with the Jacobian, and the solution under `name`.
+py::dict SolveOneBlock(ceres::Problem& problem, std::vector<double>& params, const char* name,
+                       int max_iterations) {
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR),
+                                  {params.data()}, true);
+  out[name] = Array(static_cast<py::ssize_t>(params.size()), params.data());
+  return out;
+}
+
 // affine (5) start; directions (D, 3) in the base affine frame; pairs (Q, 2) of
 // orthogonal directions.  Residuals (Q,): the cosines; Jacobian (Q, 5).
 py::dict FitOrthogonality(const Array& affine, const Array& directions, const IndexArray& pairs,
@@ -474,12 +486,7 @@ py::dict FitOrthogonality(const Array& affine, const Array& directions, const In
         OrthogonalDirectionsError::Create(directions.data() + 3 * pairs.data()[2 * k],
                                           directions.data() + 3 * pairs.data()[2 * k + 1]),
         nullptr, params.data());
-  Tolerances tolerances;
-  tolerances.max_iterations = max_iterations;
-  py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR),
-                                  {params.data()}, true);
-  out["affine"] = Array(5, params.data());
-  return out;
+  return SolveOneBlock(problem, params, "affine", max_iterations);
 }
 
 // v (3) start; cameras (V, 3, 4) K^-1 P_j in the frame where K^-1 P_0 = [I | 0].
@@ -497,12 +504,7 @@ py::dict FitScaledRotations(const Array& v, const Array& cameras, int max_iterat
   for (py::ssize_t j = 0; j < count; ++j)
     problem.AddResidualBlock(ScaledRotationError::Create(cameras.data() + 12 * j), nullptr,
                              params.data());
-  Tolerances tolerances;
-  tolerances.max_iterations = max_iterations;
-  py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR),
-                                  {params.data()}, true);
-  out["v"] = Array(3, params.data());
-  return out;
+  return SolveOneBlock(problem, params, "v", max_iterations);
 }
 
 }  // namespace
