@@ -47,7 +47,9 @@ from rigcal.calib.linear import LinearCalibration, toscani
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
 from rigcal.calib.single_solvers import Solved, TargetShape, solve_object, solve_pixel
-from rigcal.calib.target_warp import target_warp_basis, warped_points
+from rigcal.calib.outliers import OutlierThreshold
+from rigcal.calib.target_warp import (target_warp_basis, undetermined_warp_warning,
+                                      warp_determined, warped_points)
 from rigcal.calib.view_calibration import params_from_linear, zhang_in_target_frame
 from rigcal.errors import InputError
 from rigcal.targets.disk_bias import perspective_bias
@@ -98,12 +100,18 @@ class SingleOptions:
     fixed                further parameter names held fixed, e.g. ("alpha",)
     loss, loss_scale     "none" | "huber" | "cauchy"; scale in px (pixel) or metres (object)
     outlier_threshold    drop observations whose error exceeds this (px or metres) and
-                         re-solve, until none does; None: never
+                         re-solve, until none does; None: never, unless reject_outliers
+    reject_outliers      pixel error space: reject beyond outlier_threshold, or when it is
+                         None beyond calib.outliers.automatic_threshold (`rigcal calibrate`'s
+                         default; the library's is the plain problem)
     compute_covariance   parameter covariance and standard deviations
     ellipse_rounds       bias-removal rounds for "ellipse" (each a full re-solve)
     estimate_target_shape  also estimate a planar target's deflection (calib.bundle.
                          target_warp_basis: kx, ky at the centre along the normal, m),
-                         as mrcal's calobject_warp; error space "pixel" only
+                         as mrcal's calobject_warp; error space "pixel" only.  None: for a
+                         planar target in the pixel error space, kept when the views
+                         determine it (rig.calibrate's rule, WARP_DETERMINED_FRACTION), else
+                         solved flat with a warning
     """
 
     error_space: str = "pixel"
@@ -113,9 +121,10 @@ class SingleOptions:
     loss: str = "none"
     loss_scale: float = 1.0
     outlier_threshold: float | None = None
+    reject_outliers: bool = False
     compute_covariance: bool = True
     ellipse_rounds: int = 3
-    estimate_target_shape: bool = False
+    estimate_target_shape: bool | None = False
 
     def __post_init__(self):
         if self.error_space not in ERROR_SPACES:
@@ -134,8 +143,14 @@ class SingleOptions:
                              source="options.outlier_threshold")
         if not (isinstance(self.ellipse_rounds, int) and self.ellipse_rounds >= 1):
             raise InputError("must be an integer >= 1", source="options.ellipse_rounds")
-        if not isinstance(self.estimate_target_shape, bool):
-            raise InputError("must be True or False", source="options.estimate_target_shape")
+        if self.estimate_target_shape not in (True, False, None):
+            raise InputError("must be True, False or None (automatic)",
+                             source="options.estimate_target_shape")
+        if self.reject_outliers and self.error_space != "pixel" and \
+                self.outlier_threshold is None:
+            raise InputError("the automatic outlier threshold is in pixels; give "
+                             "outlier_threshold (metres) for the object error space",
+                             source="options.reject_outliers")
         if self.estimate_target_shape and self.error_space != "pixel":
             raise InputError("the target's shape is estimated in the pixel error space only "
                              f"(got error_space {self.error_space!r})",
@@ -171,6 +186,7 @@ class SingleCalibration:
     target_warp_basis), None unless options.estimate_target_shape; target_warp_std (2,)
     its std (NaN when the covariance is not computed), None likewise.  residuals_px are
     those of the warped target.
+    outlier_threshold: calib.outliers.OutlierThreshold rejected beyond, None without
     """
 
     model: str
@@ -191,6 +207,7 @@ class SingleCalibration:
     warnings: tuple[str, ...]
     target_warp: np.ndarray | None = None
     target_warp_std: np.ndarray | None = None
+    outlier_threshold: OutlierThreshold | None = None
 
     def camera(self, *, name: str = "camera", view: int | None = None) -> Camera:
         """The calibrated camera; with `view`, cam_from_rig = that view's cam_from_target
@@ -296,9 +313,29 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     fixed = _fixed_mask(model, options)
     start_of = _start_3d if spans_3d(points[seen.any(axis=0)]) else _start_planar
     start = start_of(points, pixels, model, image_size, options.fixed_centre)
+    fixed_arg = ([n for n, f in zip(info.param_names, fixed) if f]
+                 if options.error_space == "pixel" else fixed)
+    automatic = options.estimate_target_shape is None
     shape = _target_shape(points, options)
+    solved_options = dataclasses.replace(options, compute_covariance=True) \
+        if automatic and shape is not None else options     # the warp is judged by its std
     view, point = np.nonzero(seen)
-    measured = pixels[view, point]
+    solved, observed = _solve(model, start, points, pixels[view, point], view, point,
+                              fixed_arg, solved_options, shape, circles)
+    if automatic and shape is not None and \
+            not warp_determined(points, solved.target_warp_std):
+        warning = undetermined_warp_warning(solved.target_warp_std)
+        solved, observed = _solve(model, start, points, pixels[view, point], view, point,
+                                  fixed_arg, options, None, circles)
+        solved, shape = solved._replace(warnings=solved.warnings + (warning,)), None
+    return _result(model, image_size, points, pixels, observed, view, point, solved,
+                   start.linear, options, None if shape is None else shape.basis)
+
+
+def _solve(model, start, points, measured, view, point, fixed, options, shape, circles
+           ) -> tuple[Solved, np.ndarray]:
+    """(Solved, the observations it fitted (K, 2): measured less each disk's bias for
+    correspondence "ellipse") of the refinement from `start`, in options' error space."""
     solve = solve_pixel if options.error_space == "pixel" else solve_object
     params, R, t = start.params, start.R, start.t
     bias = np.zeros_like(measured)
@@ -306,20 +343,21 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     for _ in range(rounds):
         if options.correspondence == "ellipse":
             bias = _disk_bias(model, params, R, t, circles, view, point)
-        fixed_arg = ([n for n, f in zip(info.param_names, fixed) if f]
-                     if solve is solve_pixel else fixed)
-        solved = solve(model, params, R, t, points, measured - bias, view, point, fixed_arg,
+        solved = solve(model, params, R, t, points, measured - bias, view, point, fixed,
                        options, shape)
         params, R, t = solved.params, solved.R, solved.t
         if shape is not None:  # the next ellipse round starts from this warp
             shape = shape._replace(warp=solved.target_warp)
-    return _result(model, image_size, points, pixels, measured - bias, view, point, solved,
-                   start.linear, options, None if shape is None else shape.basis)
+    return solved, measured - bias
 
 
 def _target_shape(points: np.ndarray, options: SingleOptions) -> TargetShape | None:
-    """The warp to estimate (options.estimate_target_shape), from a flat start; None without."""
-    if not options.estimate_target_shape:
+    """The warp to estimate (options.estimate_target_shape; None: a planar target's in the
+    pixel error space), from a flat start; None without."""
+    if options.estimate_target_shape is None:
+        if spans_3d(points) or options.error_space != "pixel":
+            return None
+    elif not options.estimate_target_shape:
         return None
     if spans_3d(points):
         raise InputError("the target's shape (a deflection of a plane) needs a planar "
@@ -341,4 +379,4 @@ def _result(model, image_size, points, pixels, observed, view, point, solved: So
         model, solved.params, image_size, solved.R, solved.t, solved.std, solved.covariance,
         float(np.sqrt(np.nanmean(squared))), np.sqrt(np.nanmean(squared, axis=1)), residuals,
         solved.rms_object_m, outliers, linear, options, False, solved.warnings,
-        solved.target_warp, solved.target_warp_std)
+        solved.target_warp, solved.target_warp_std, solved.outlier_threshold)

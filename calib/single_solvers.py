@@ -15,6 +15,7 @@ from rigcal.calib import poses
 from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, Observations,
                                  bundle_adjust)
 from rigcal.calib.models import model_info, unproject
+from rigcal.calib.outliers import OutlierThreshold, adjust_rejecting_outliers
 from rigcal.calib.view_calibration import cam_from_target_of
 from rigcal.errors import InputError
 
@@ -42,6 +43,7 @@ class Solved(NamedTuple):
     warnings: tuple[str, ...]
     target_warp: np.ndarray | None = None
     target_warp_std: np.ndarray | None = None
+    outlier_threshold: OutlierThreshold | None = None
 
 
 class TargetShape(NamedTuple):
@@ -70,10 +72,15 @@ def solve_pixel(model, start_params, R, t, points, observed, view, point, fixed,
                             Observations(np.zeros_like(view), view, point, observed),
                             target_warp_basis=None if shape is None else shape.basis,
                             target_warp=None if shape is None else shape.warp)
-    result = bundle_adjust(problem, BundleOptions(
+    bundle_options = BundleOptions(
         vary_extrinsics=False, fixed_intrinsics=list(fixed) or None, loss=options.loss,
         loss_scale_px=options.loss_scale, outlier_threshold_px=options.outlier_threshold,
-        compute_covariance=options.compute_covariance))
+        compute_covariance=options.compute_covariance)
+    threshold = None
+    if options.reject_outliers:
+        result, threshold = adjust_rejecting_outliers(problem, bundle_options)
+    else:
+        result = bundle_adjust(problem, bundle_options)
     covariance = _intrinsics_covariance(result, model_info(model).param_names)
     warnings = list(result.warnings)
     if options.compute_covariance and result.covariance_status != "ok":
@@ -83,7 +90,7 @@ def solve_pixel(model, start_params, R, t, points, observed, view, point, fixed,
     cam_from_target = cam_from_target_of(result)
     return Solved(result.intrinsics[0], cam_from_target.R, cam_from_target.t,
                   result.intrinsics_std[0], covariance, result.outliers, np.nan,
-                  tuple(warnings), result.target_warp, result.target_warp_std)
+                  tuple(warnings), result.target_warp, result.target_warp_std, threshold)
 
 
 # ----------------------------------------------------------------- object-space solve --

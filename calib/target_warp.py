@@ -30,6 +30,25 @@ def target_warp_summary(warp: np.ndarray, std: np.ndarray) -> str:
                      for name, v, s in zip(TARGET_WARP_NAMES, warp, std))
 
 
+# A deflection whose std exceeds this fraction of the target's extent is not determined by
+# the views (e.g. a few fronto-parallel ones): estimating it would only add its uncertainty
+# to the rest, so the automatic choice (estimate_target_shape None) then solves it flat.
+WARP_DETERMINED_FRACTION = 0.01
+
+
+def warp_determined(points: np.ndarray, std: np.ndarray | None) -> bool:
+    """True when a warp of std (2,) (m) is determined for the target points (P, 3)."""
+    extent = float(np.ptp(points, axis=0).max())
+    return std is not None and bool(np.all(np.isfinite(std))) and \
+        float(np.max(std)) <= WARP_DETERMINED_FRACTION * extent
+
+
+def undetermined_warp_warning(std: np.ndarray | None) -> str:
+    worst = float(np.nanmax(std)) if std is not None and np.isfinite(std).any() else np.nan
+    return (f"the target's deflection is not determined by these views (std {worst:.3g} m); "
+            f"solved with a flat target")
+
+
 def target_warp_basis(points: np.ndarray) -> np.ndarray:
     """(P, 3, 2) the basis of a planar target's two-parameter deflection (mrcal's
     calobject_warp idea): point i moves along the plane's normal n by
