@@ -1,35 +1,68 @@
 """mrcal's corners.vnl, as mrcal-calibrate-cameras reads it.
 
 `# filename x y level`: width_n*height_n rows per image, or one row with x = y = '-' for
-an image without the board; level '-' or < 0 marks a missing corner.  Anything else must be
-a finite number (nan, inf: an error naming the line).  The board frame is
-mrcal's: point (i, j) at (i * spacing, j * spacing, 0), i along the width, points in
-row-major order (index j * width_n + i).
+an image without the board; level '-' or < 0, or x or y < 0, marks a missing corner.
+Anything else must be a finite number (nan, inf: an error naming the line).  The board
+frame is mrcal's: point (i, j) at (i * spacing, j * spacing, 0), i along the width, points
+in row-major order (index j * width_n + i).
+
+Views are paired into positions as mrcal-calibrate-cameras pairs them
+(mrcal.compute_chessboard_corners and mrcal.mapping_file_framenocameraindex, read in
+Debian's mrcal 2.2): one glob per camera selects its images; within a camera's images that
+have a board, the common prefix and suffix of their names are removed and the rest is the
+frame number; the images of one frame number are one position.  Images without a board
+take no part in that (they are left out), nor do images no glob matches.
 """
 from __future__ import annotations
 
 import fnmatch
 import math
+import os
+import re
 from pathlib import Path
 from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from rigcal.errors import FileFormatError, InputError
+from rigcal.errors import FileFormatError, InputError, listed
 from rigcal.fileio import read_text
 
 
 class MrcalCorners(NamedTuple):
-    """Board observations per camera.
+    """Board observations per camera, paired into positions by frame number.
 
-    pixels       (C, M, P, 2), NaN = missing; M = the most images any camera has
-    image_names  C lists of file names, sorted: position j of camera c is image_names[c][j]
+    pixels         (C, M, P, 2), NaN = missing; M = the frame numbers any camera has
+    frame_keys     (M,) each position's frame key, as its first camera's image name writes
+                   it ('01' for left01.jpg), sorted by number
+    image_names    (C, M) the image of camera c at position j, as corners.vnl names it; ""
+                   where camera c has no board at that frame
+    without_board  images a glob matches that have no board ('- -' or fewer than
+                   MIN_BOARD_CORNERS corners): left out, as mrcal leaves them out
+    unmatched      images no glob matches: not used
     """
 
     pixels: np.ndarray
-    image_names: list[list[str]]
+    frame_keys: tuple[str, ...]
+    image_names: tuple[tuple[str, ...], ...]
+    without_board: tuple[str, ...] = ()
+    unmatched: tuple[str, ...] = ()
+
+    def notes(self, path) -> tuple[str, ...]:
+        """One line per kind of image left out, for the user (empty when none is)."""
+        lines = []
+        if self.without_board:
+            lines.append(f"left out {len(self.without_board)} image(s) of {path} without a "
+                         f"board ('- -' or fewer than {MIN_BOARD_CORNERS} corners): "
+                         + listed(self.without_board))
+        if self.unmatched:
+            lines.append(f"{len(self.unmatched)} image(s) of {path} match no glob and are "
+                         "not used: " + listed(self.unmatched))
+        return tuple(lines)
 
 
+#: A view with fewer corners is left out, as mrcal-calibrate-cameras leaves out a board
+#: with 3 valid corners or fewer (and rig.observations.MIN_POINTS_PER_VIEW agrees).
+MIN_BOARD_CORNERS = 4
 #: Largest --object-width-n / --object-height-n taken: mrcal boards have ~10-20 corners a
 #: side, and the observations are a dense (C, M, width_n * height_n, 2) array.
 MAX_BOARD_CORNERS = 1000
@@ -97,7 +130,8 @@ def _number(text: str, what: str, source: str, line: int) -> float:
 
 def _parse_row(fields: list[str], source: str, line: int) -> _Row:
     """`filename x y [level]`: x = y = '-' is an image without the board (or, among a
-    board's rows, a missing corner); level '-' or < 0 is a missing corner."""
+    board's rows, a missing corner); level '-' or < 0, x < 0 or y < 0 (mrcal's rule) is a
+    missing corner."""
     if "-" in fields[1:3]:
         if fields[1] != fields[2]:
             raise FileFormatError("x and y must both be numbers or both '-'", source=source,
@@ -105,7 +139,7 @@ def _parse_row(fields: list[str], source: str, line: int) -> _Row:
         return _Row(line, (np.nan, np.nan), False)
     xy = (_number(fields[1], "x", source, line), _number(fields[2], "y", source, line))
     level = fields[3] if len(fields) == 4 else "0"
-    if level == "-" or _number(level, "level", source, line) < 0:
+    if level == "-" or _number(level, "level", source, line) < 0 or min(xy) < 0:
         return _Row(line, (np.nan, np.nan), True)
     return _Row(line, xy, True)
 
@@ -135,36 +169,140 @@ def _board_pixels(name: str, rows: list[_Row], count: int, board: str,
     return np.array([r.xy for r in rows])
 
 
-def _images_per_camera(per_image: dict, globs: Sequence[str], path: Path) -> list[list[str]]:
-    """Sorted image names per camera glob; each glob matches some image, no image two globs."""
-    cameras = [sorted(name for name in per_image if fnmatch.fnmatch(name, g)) for g in globs]
-    owner: dict[str, str] = {}
-    for glob, names in zip(globs, cameras):
-        if not names:
-            raise InputError(f"matches no image of {path}", source=f"glob {glob!r}")
-        for name in names:
-            if name in owner:
-                raise InputError(f"image {name} of {path} is matched by globs {owner[name]!r} "
-                                 f"and {glob!r}: one camera per image", source=f"glob {glob!r}")
-            owner[name] = glob
-    return cameras
+# ------------------------------------------------------ mrcal's pairing of views --
+
+def _canonical_name(name: str, folder: str) -> str:
+    """The path mrcal-calibrate-cameras gives an image of corners.vnl: as written when it
+    is absolute or names a file from here, else relative to the corners file's folder."""
+    if not folder or os.path.isabs(name) or os.path.isfile(name):
+        return os.path.normpath(name)
+    return os.path.join(folder, name)
+
+
+def glob_matches(canonical: str, glob: str) -> bool:
+    """mrcal's test of an image against a camera's glob: fnmatch on the image's absolute
+    path, a relative glob prefixed by '*/' (so it matches the end of the path, and its
+    '*' may span folders)."""
+    glob = os.path.normpath(glob)
+    return fnmatch.fnmatch(os.path.abspath(canonical),
+                           glob if glob.startswith("/") else "*/" + glob)
+
+
+def _camera_of(canonical: dict[str, str], globs: Sequence[str], path: Path) -> dict[str, int]:
+    """Image name -> index of the one glob that matches its canonical path (images no glob
+    matches are not there); InputError naming both globs for an image two of them match
+    (mrcal would silently take the first)."""
+    camera: dict[str, int] = {}
+    for name, canonical in canonical.items():
+        owners = [c for c, glob in enumerate(globs) if glob_matches(canonical, glob)]
+        if len(owners) > 1:
+            raise InputError(
+                f"image {name} of {path} is matched by globs {globs[owners[0]]!r} and "
+                f"{globs[owners[1]]!r} (a relative glob is matched against the end of "
+                f"{os.path.abspath(canonical)}): one camera per image",
+                source=f"glob {globs[owners[1]]!r}")
+        if owners:
+            camera[name] = owners[0]
+    return camera
+
+
+def _common_ends(names: Sequence[str]) -> tuple[str, str]:
+    """The longest prefix and the longest suffix all names share (they may overlap)."""
+    prefix = os.path.commonprefix(list(names))
+    suffix = os.path.commonprefix([n[::-1] for n in names])[::-1]
+    return prefix, suffix
+
+
+def frame_keys(names: Sequence[str], *, glob: str) -> list[str]:
+    """The frame key of each of one camera's image names, as mrcal reads it: the names'
+    common prefix and suffix removed, the rest must be digits; the digits of the prefix's
+    end and the suffix's start complete it ('left01.jpg', 'left02.jpg' -> '01', '02').
+    Positions pair images whose keys have the same number.  One name: key '0'.
+    InputError naming the glob and the image whose rest is not a number."""
+    if len(names) == 1:
+        return ["0"]
+    prefix, suffix = _common_ends(names)
+    head = re.search(r"[0-9]*$", prefix).group()
+    tail = re.match(r"[0-9]*", suffix).group()
+    keys = []
+    for name in names:
+        middle = name[len(prefix):len(name) - len(suffix)]
+        if not re.fullmatch(r"[0-9]+", middle):
+            raise InputError(
+                f"image {name} has no frame number: the images of this glob share "
+                f"{prefix!r} and {suffix!r}, and the rest, {middle!r}, is not a number "
+                "(mrcal pairs the cameras' images by that number: give one glob per camera)",
+                source=f"glob {glob!r}")
+        keys.append(head + middle + tail)
+    return keys
+
+
+def _camera_frames(names: list[str], canonical: dict[str, str], glob: str, *, cameras: int,
+                   path: Path) -> dict[int, tuple[str, str]]:
+    """Frame number -> (image name, frame key) of one camera's images with a board, keys
+    read from their canonical paths (frame_keys).  With several cameras every glob needs
+    two such images (a frame number is what varies between them); one camera falls back
+    to the order of the file when the names have no frame number, as mrcal does.
+    InputError for two images of one frame."""
+    if not names:
+        raise InputError(f"matches no image with a board in {path}", source=f"glob {glob!r}")
+    if cameras > 1 and len(names) < 2:
+        raise InputError(f"matches 1 image with a board in {path}; with several cameras "
+                         "each glob needs 2 (the frame number is the part of their names "
+                         "that varies)", source=f"glob {glob!r}")
+    try:
+        keys = frame_keys([canonical[n] for n in names], glob=glob)
+    except InputError:
+        if cameras > 1:
+            raise
+        keys = [str(k) for k in range(len(names))]
+    frames: dict[int, tuple[str, str]] = {}
+    for name, key in zip(names, keys):
+        if int(key) in frames:
+            raise InputError(f"images {frames[int(key)][0]} and {name} of {path} have the "
+                             f"same frame number {int(key)}", source=f"glob {glob!r}")
+        frames[int(key)] = (name, key)
+    return frames
 
 
 def read_mrcal_corners(path: str | Path, *, globs: Sequence[str], width_n: int,
                        height_n: int) -> MrcalCorners:
-    """The boards of corners.vnl; one glob per camera selects its images (positions are
-    matched across cameras by the order of the sorted file names)."""
+    """The boards of corners.vnl, paired into positions as mrcal-calibrate-cameras pairs
+    them: each image goes to the camera whose glob matches it (glob_matches), images no
+    glob matches are not used, images without a board (a '- -' row, or fewer than
+    MIN_BOARD_CORNERS corners) are left out, and the images of one frame number
+    (frame_keys) are one position, positions sorted by that number."""
     check_board(width_n=width_n, height_n=height_n)
     path = Path(path)
     per_image = _rows_per_image(path)
     count = width_n * height_n
-    cameras = _images_per_camera(per_image, globs, path)
+    canonical = {name: _canonical_name(name, os.path.dirname(str(path))) for name in per_image}
+    camera = _camera_of(canonical, globs, path)
     # Every image's rows are checked before the (C, M, P, 2) array is made.
-    boards = [[_board_pixels(name, per_image[name], count, f"{width_n}x{height_n}", str(path))
-               for name in names] for names in cameras]
-    pixels = np.full((len(globs), max(len(n) for n in cameras), count, 2), np.nan)
-    for c, images in enumerate(boards):
-        for j, board in enumerate(images):
-            if board is not None:
-                pixels[c, j] = board
-    return MrcalCorners(pixels, cameras)
+    boards = {name: _board_pixels(name, per_image[name], count, f"{width_n}x{height_n}",
+                                  str(path)) for name in camera}
+    has_board = {name for name, b in boards.items()
+                 if b is not None and np.isfinite(b[:, 0]).sum() >= MIN_BOARD_CORNERS}
+    frames = []
+    for c, glob in enumerate(globs):
+        matched = [n for n in camera if camera[n] == c]
+        if not matched:
+            raise InputError(f"matches no image of {path}", source=f"glob {glob!r}")
+        frames.append(_camera_frames([n for n in matched if n in has_board], canonical, glob,
+                                     cameras=len(globs), path=path))
+    numbers = sorted(set().union(*frames))
+    keys: dict[int, str] = {}
+    for frames_c in frames:  # a position is named by its first camera's digits
+        for number, (_, key) in frames_c.items():
+            keys.setdefault(number, key)
+    pixels = np.full((len(globs), len(numbers), count, 2), np.nan)
+    names = [["" for _ in numbers] for _ in globs]
+    for c, frames_c in enumerate(frames):
+        for j, number in enumerate(numbers):
+            if number in frames_c:
+                names[c][j] = frames_c[number][0]
+                pixels[c, j] = boards[names[c][j]]
+    return MrcalCorners(pixels, tuple(keys[n] for n in numbers),
+                        tuple(tuple(row) for row in names),
+                        tuple(sorted(n for n in camera if n not in has_board)),
+                        tuple(sorted(n for n in per_image if n not in camera)))

@@ -8,12 +8,13 @@ of the spec's: both refusals name the detection file.
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from rigcal.errors import InputError
-from rigcal.targets.detections import Detections, target_info
+from rigcal.targets.detections import Detections, read_detections, target_info
 
 
 def check_target(detections: Detections, spec, *, source: str, given: str) -> None:
@@ -74,3 +75,12 @@ def common_image_size(detections: Sequence[Detections], *, source: str) -> tuple
         raise InputError("detections of one camera must share one image size, got "
                          f"{sizes or 'no detection file'}", source=source)
     return sizes[0]
+
+
+def read_detection_folder(folder: Path) -> list[tuple[Path, Detections]]:
+    """(file, Detections) of every detection file (*.json) in one camera's folder, sorted
+    by name; InputError naming the folder when it holds none."""
+    files = sorted(Path(folder).glob("*.json"))
+    if not files:
+        raise InputError("holds no detection files (*.json)", source=str(folder))
+    return [(path, read_detections(path)) for path in files]

@@ -38,6 +38,13 @@ class RigObservations:
                    LM/SLM can remove the bias (rig.calibrate); None for corner targets
     view_sources   (C, M) the file each view was read from ("" unknown), so an error in one
                    view names its file; () when no view's file is known
+    notes          what the reader left out (images without the target, positions no
+                   camera sees), one line each, for the front end to tell the user
+    orientation_known  (C, M) bool: the detector decided the board's orientation in the view
+                   (colour parity, tag ids, an orientation dot); False: its labels may be any
+                   of those a symmetric board admits (rig.orientation chooses); None = all True
+    view_turns     (C, M) int: the turns (rig.orientation.BoardSymmetry) each view's labels
+                   were corrected by, relative to the input's; None = all 0
     """
 
     target_points: np.ndarray
@@ -48,6 +55,9 @@ class RigObservations:
     position_names: tuple[str, ...]
     circles: Circles | None = None
     view_sources: tuple[tuple[str, ...], ...] = ()
+    notes: tuple[str, ...] = ()
+    orientation_known: np.ndarray | None = None
+    view_turns: np.ndarray | None = None
 
     def __post_init__(self):
         points = _float_array(self.target_points, "target_points")
@@ -72,6 +82,10 @@ class RigObservations:
         if self.circles is not None and len(self.circles.centres) != len(points):
             raise InputError(f"needs one disk per target point ({len(points)}), got "
                              f"{len(self.circles.centres)}", source="circles")
+        object.__setattr__(self, "orientation_known", _per_view(
+            self.orientation_known, (cameras, positions), bool, True, "orientation_known"))
+        object.__setattr__(self, "view_turns", _per_view(
+            self.view_turns, (cameras, positions), int, 0, "view_turns"))
         pixels = pixels.copy()
         pixels[~np.all(np.isfinite(pixels), axis=-1)] = np.nan  # one NaN -> both NaN
         object.__setattr__(self, "target_points", points)
@@ -81,6 +95,7 @@ class RigObservations:
                                                      for c, s in enumerate(self.image_sizes)))
         object.__setattr__(self, "camera_names", tuple(self.camera_names))
         object.__setattr__(self, "position_names", tuple(self.position_names))
+        object.__setattr__(self, "notes", tuple(self.notes))
 
     @property
     def num_cameras(self) -> int:
@@ -120,7 +135,9 @@ class RigObservations:
                                    position_names=tuple(self.position_names[j]
                                                         for j in positions),
                                    view_sources=tuple(tuple(row[j] for j in positions)
-                                                      for row in self.view_sources))
+                                                      for row in self.view_sources),
+                                   orientation_known=self.orientation_known[:, positions],
+                                   view_turns=self.view_turns[:, positions])
 
     def view_name(self, camera: int, position: int) -> str:
         """'camera 'cam0' at position 'pos001' (its file)', for messages about one view."""
@@ -153,6 +170,18 @@ def _image_size(size, camera: int) -> tuple[int, int]:
         raise InputError(f"must be (width, height), two whole numbers of pixels > 0, got "
                          f"{size!r}", source=f"image_sizes[{camera}]")
     return int(values[0]), int(values[1])
+
+
+def _per_view(value, shape: tuple[int, int], dtype, default, argument: str) -> np.ndarray:
+    """A read-only (C, M) array of `dtype` from `value` (None: filled with `default`)."""
+    if value is None:
+        return _read_only(np.full(shape, default, dtype))
+    array = np.asarray(value)
+    kind_ok = array.dtype == bool if dtype is bool else np.issubdtype(array.dtype, np.integer)
+    if array.shape != shape or not (kind_ok or array.size == 0):
+        raise InputError(f"must be a ({shape[0]}, {shape[1]}) array of {dtype.__name__}, got "
+                         f"{array.dtype} {array.shape}", source=argument)
+    return _read_only(array.astype(dtype, copy=True))
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:

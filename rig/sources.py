@@ -4,10 +4,16 @@ r"""Readers that turn inputs into RigObservations, converting at the boundary.
   matched across cameras by the image name's stem (e.g. pos003.png -> "pos003"),
   or by a position key: a regular expression whose first group names the position
   (e.g. `(\d+)\.png$` pairs left01.png with right01.png as "01"),
-- mrcal's corners.vnl with mrcal-calibrate-cameras' object options (rigcal.calib.corners).
+- mrcal's corners.vnl with mrcal-calibrate-cameras' object options (rigcal.calib.corners),
+  views paired by frame number exactly as mrcal-calibrate-cameras pairs them.
+
+Both leave out what a user's data holds as a matter of course, and say so in the
+observations' `notes` (one line per kind, naming the files): images without the target,
+positions no camera sees.  What leaves the rig undetermined is an InputError.
 """
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 from typing import Sequence
@@ -16,10 +22,11 @@ import numpy as np
 
 from rigcal.calib.corners import (board_points, check_board, check_imager_size,
                                   read_mrcal_corners)
-from rigcal.calib.detection_views import common_image_size, detection_pixels
-from rigcal.errors import InputError
-from rigcal.rig.observations import RigObservations
-from rigcal.targets.detections import Detections, read_detections
+from rigcal.calib.detection_views import (common_image_size, detection_pixels,
+                                          read_detection_folder)
+from rigcal.errors import InputError, listed
+from rigcal.rig.observations import MIN_POINTS_PER_VIEW, RigObservations
+from rigcal.targets.detections import Detections
 from rigcal.targets.specs.loader import resolve_spec
 
 
@@ -65,12 +72,8 @@ def position_key_function(position_key: str | None):
 def _detections_by_position(folder: Path, key) -> dict[str, tuple[Path, Detections]]:
     """Position name -> (file, Detections) of one camera's folder; every image must have a
     key, and a different one."""
-    files = sorted(folder.glob("*.json"))
-    if not files:
-        raise InputError("holds no detection files (*.json)", source=str(folder))
     by_position: dict = {}
-    for path in files:
-        detections = read_detections(path)
+    for path, detections in read_detection_folder(folder):
         position = key(detections.image)
         if position is None:
             raise InputError(f"image {Path(detections.image).name!r} does not match the "
@@ -84,40 +87,83 @@ def _detections_by_position(folder: Path, key) -> dict[str, tuple[Path, Detectio
     return by_position
 
 
+def _left_out_views(data: RigObservations, folders: Sequence[Path]) -> RigObservations:
+    """`data` without the views where the target was not found (fewer than
+    MIN_POINTS_PER_VIEW points: an image without the target, as `rigcal detect` writes it)
+    and without the positions no camera sees, each said in one line of `notes`.
+    InputError naming a camera's folder when none of its files has the target, or the
+    pairing when no position is seen by two cameras (the rig is then undetermined)."""
+    found = data.usable_views
+    for c, folder in enumerate(folders):
+        if not found[c].any():
+            raise InputError(f"none of its {sum(map(bool, data.view_sources[c]))} detection "
+                             f"file(s) has the target ({MIN_POINTS_PER_VIEW}+ points): camera "
+                             f"{data.camera_names[c]!r} cannot be calibrated", source=str(folder))
+    if data.num_cameras > 1 and not np.any(found.sum(axis=0) >= 2):
+        raise InputError("no position is seen by two cameras, so the rig is undetermined: "
+                         "positions pair the cameras' images by name (the stem, or "
+                         "--position-key REGEX whose first group names the position, e.g. "
+                         "'(\\d+)\\.png$' pairs left01.png with right01.png)",
+                         source="--position-key")
+    empty = [(c, j) for c, j in zip(*np.nonzero(~found)) if data.view_sources[c][j]]
+    unseen = np.flatnonzero(~found.any(axis=0))
+    notes = []
+    if len(unseen):
+        notes.append(f"left out {len(unseen)} position(s) where no camera found the target: "
+                     + listed(f"{data.position_names[j]} ("
+                              + ", ".join(row[j] for row in data.view_sources if row[j])
+                              + ")" for j in unseen))
+    alone = [data.view_sources[c][j] for c, j in empty if found[:, j].any()]
+    if alone:
+        notes.append(f"left out {len(alone)} detection file(s) without the target (fewer than "
+                     f"{MIN_POINTS_PER_VIEW} points), their positions seen by other cameras: "
+                     + listed(alone))
+    pixels = data.pixels.copy()
+    pixels[~found] = np.nan
+    kept = np.flatnonzero(found.any(axis=0))
+    return dataclasses.replace(data, pixels=pixels, notes=data.notes + tuple(notes)).subset(kept)
+
+
 def from_detections(folders: Sequence[str | Path], *, target: str | Path,
                     models: Sequence[str], position_key: str | None = None) -> RigObservations:
     """One folder of rigcal-detections files per camera; positions matched across cameras
     by image stem, or by position_key (see position_key_function).  Every file must have
-    been detected with `target` (calib.detection_views)."""
+    been detected with `target` (calib.detection_views).  Views without the target and
+    positions no camera sees are left out (_left_out_views, said in `notes`)."""
     spec = resolve_spec(target)
     key = position_key_function(position_key)
-    per_camera = [_detections_by_position(Path(folder), key) for folder in folders]
+    folders = [Path(folder) for folder in folders]
+    per_camera = [_detections_by_position(folder, key) for folder in folders]
     sizes = [common_image_size([d for _, d in found.values()], source=str(folder))
              for folder, found in zip(folders, per_camera)]
     positions = sorted(set().union(*per_camera))
     pixels = np.full((len(folders), len(positions), len(spec.point_ids()), 2), np.nan)
     sources = [["" for _ in positions] for _ in folders]
+    known = np.ones((len(folders), len(positions)), bool)   # the detector's orientation
     for c, found in enumerate(per_camera):
         seen = [j for j, position in enumerate(positions) if position in found]
         files = [found[positions[j]] for j in seen]
-        for j, (path, _) in zip(seen, files):
+        for j, (path, detections) in zip(seen, files):
             sources[c][j] = str(path)
+            known[c, j] = detections.points.orientation_known
         pixels[c, seen] = detection_pixels([d for _, d in files], spec,
                                            sources=[str(path) for path, _ in files],
                                            given=f"the target spec {str(target)!r}")
-    return RigObservations(spec.points(), pixels,
+    data = RigObservations(spec.points(), pixels,
                            tuple(camera_models(len(folders), models, ["opencv5"] * len(folders))),
-                           tuple(sizes), tuple(Path(f).name for f in folders),
-                           tuple(positions), spec.circles(),
-                           view_sources=tuple(tuple(row) for row in sources))
+                           tuple(sizes), tuple(f.name for f in folders), tuple(positions),
+                           spec.circles(), view_sources=tuple(tuple(row) for row in sources),
+                           orientation_known=known)
+    return _left_out_views(data, folders)
 
 
 def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float,
                        width_n: int, height_n: int, image_size: tuple[int, int],
                        models: Sequence[str]) -> RigObservations:
     """mrcal's corners.vnl (rigcal.calib.corners) with mrcal-calibrate-cameras' object
-    options (checked before the file is read); one glob per camera, positions matched by
-    the order of the sorted names."""
+    options (checked before the file is read); one glob per camera, views paired into
+    positions as mrcal pairs them (by frame number), each position named by its frame
+    key ('01' for left01.jpg), images without a board left out (said in `notes`)."""
     check_board(spacing=spacing, width_n=width_n, height_n=height_n)
     size = check_imager_size(image_size)
     corners = read_mrcal_corners(path, globs=globs, width_n=width_n, height_n=height_n)
@@ -125,9 +171,10 @@ def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float
     return RigObservations(points, corners.pixels,
                            tuple(camera_models(len(globs), models, ["opencv5"] * len(globs))),
                            tuple([size] * len(globs)),
-                           tuple(f"cam{c}" for c in range(len(globs))),
-                           tuple(f"pos{j:03d}" for j in range(corners.pixels.shape[1])),
-                           view_sources=tuple(
-                               tuple(f"{path}, image {names[j]}" if j < len(names) else ""
-                                     for j in range(corners.pixels.shape[1]))
-                               for names in corners.image_names))
+                           tuple(f"cam{c}" for c in range(len(globs))), corners.frame_keys,
+                           view_sources=tuple(tuple(f"{path}, image {name}" if name else ""
+                                                    for name in names)
+                                              for names in corners.image_names),
+                           notes=corners.notes(path),
+                           # mrcal records no colours: a turned board reads the same
+                           orientation_known=np.zeros(corners.pixels.shape[:2], bool))

@@ -32,3 +32,14 @@ class InputError(RigcalError, ValueError):
 
 class FileFormatError(InputError):
     """A file that cannot be read as the format it claims (or should) be."""
+
+
+#: Names a message lists before it says "and N more".
+MAX_NAMED = 6
+
+
+def listed(names, *, limit: int = MAX_NAMED) -> str:
+    """'a, b, c' for a message: at most `limit` names, then "and N more"."""
+    names = [str(n) for n in names]
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")

@@ -267,7 +267,20 @@ def mixed_sizes(tmp_path: Path) -> Path:
                         sizes=[SIZE, SIZE, (640, 480)])
 
 
+def no_target(tmp_path: Path) -> Path:
+    """Three images without the target, as `rigcal detect` writes them (no point)."""
+    spec = resolve_spec(CHESS)
+    folder = tmp_path / "cam0"
+    folder.mkdir()
+    for k in range(3):
+        write_detections(folder / f"pos{k:03d}.json", Detections(
+            f"pos{k:03d}.png", "0" * 64, SIZE, target_info(spec),
+            DetectorInfo("synthetic", "1", {}), PointSet(np.zeros(0, int), np.zeros((0, 2)))))
+    return folder
+
+
 BAD_DETECTIONS = [
+    ("no target in any image", no_target, ["cam0", "none of its 3"]),
     ("another target", disk_detections,
      ["pos000.json", "'diskgrid_7x6'", "'chessboard_9x6'"]),
     ("same name other fields", renamed_fields, ["pos000.json", "fields", "differ"]),

@@ -35,17 +35,18 @@ from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig, default_provenance, write_rig
 from rigcal.calib.corners import (board_points, check_board, check_imager_size,
                                   read_mrcal_corners)
-from rigcal.calib.detection_views import common_image_size, detection_pixels
+from rigcal.calib.detection_views import (common_image_size, detection_pixels,
+                                          read_detection_folder)
 from rigcal.calib.export import camcal_cam_text, write_mrcal
+from rigcal.calib.mrcal_model import board_lattice, optimization_inputs
 from rigcal.calib.models import model_info, models
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
                                  SingleOptions, calibrate_single)
 from rigcal.calib.target_warp import target_warp_document, target_warp_summary
-from rigcal.errors import InputError
-from rigcal.fileio import (atomic_path, atomic_write_bytes, atomic_write_json,
+from rigcal.errors import InputError, listed
+from rigcal.fileio import (atomic_write_bytes, atomic_write_json,
                            atomic_write_text, check_file_name, check_output_file)
 from rigcal.targets.camcal_pt import read_camcal_pt, write_camcal_pt
-from rigcal.targets.detections import read_detections
 from rigcal.targets.images import MIN_IMAGE_SIDE, check_image_size, read_image
 from rigcal.targets.specs.base import Circles
 from rigcal.targets.specs.camcal_setup import read_camcal_setup
@@ -176,9 +177,13 @@ def camcal_tos_text(P: np.ndarray) -> str:
 
 
 def _summary(result: SingleCalibration) -> str:
-    lines = [f"model {result.model}: RMS {result.rms_px:.4f} px"
+    inliers = int(np.isfinite(result.residuals_px[..., 0]).sum() - result.outliers.sum())
+    lines = [f"model {result.model}: RMS {result.rms_px:.4f} px over {inliers} inliers"
              + (f", object-space RMS {1000 * result.rms_object_m:.4f} mm"
                 if np.isfinite(result.rms_object_m) else "")]
+    if result.outlier_threshold is not None:
+        lines.append(f"  outliers: {int(result.outliers.sum())} rejected, "
+                     f"{result.outlier_threshold.describe()}")
     for name, value, std in zip(model_info(result.model).param_names, result.params,
                                 result.params_std):
         lines.append(f"  {name:8s} {value: .6g}  +- {std:.3g}")
@@ -273,81 +278,54 @@ def _image_size(image_path: Path, args) -> tuple[int, int]:
 
 # --------------------------------------------------------------- rigcal calibrate --
 
+#: `rigcal calibrate` skips a view with fewer points (a pose and the intrinsics it adds to
+#: need far more than the 3 of PnP).
+MIN_CALIBRATE_POINTS = 12
+
+
 def _views_from_detections(folder: Path, target: str):
     """(points (P, 3), pixels (V, P, 2), image_size, names, circles or None) from rigcal
-    detection files, each detected with `target` (calib.detection_views)."""
+    detection files, each detected with `target` (calib.detection_views); names are the
+    files' names."""
     spec = resolve_spec(target)
-    files = sorted(folder.glob("*.json"))
-    if not files:
-        raise InputError("holds no detection files (*.json)", source=str(folder))
-    detections = [read_detections(f) for f in files]
+    files, detections = zip(*read_detection_folder(folder))
     size = common_image_size(detections, source=str(folder))
     pixels = detection_pixels(detections, spec, sources=[str(f) for f in files],
                               given=f"--target {target!r}")
-    return spec.points(), pixels, size, [f.stem for f in files], spec.circles()
+    return spec.points(), pixels, size, [f.name for f in files], spec.circles()
 
 
 def _views_from_corners(args):
     """(points, pixels (V, P, 2), image_size, names, None) of corners.vnl's images matching
-    --glob; the --object-* and --imagersize options are checked before the file is read."""
+    --glob with a board (the others said on stdout, as mrcal leaves them out), named by
+    image; the --object-* and --imagersize options are checked before the file is read."""
     check_board(spacing=args.object_spacing, width_n=args.object_width_n,
                 height_n=args.object_height_n)
     size = check_imager_size(args.imagersize)
     corners = read_mrcal_corners(args.corners, globs=[args.glob], width_n=args.object_width_n,
                                  height_n=args.object_height_n)
+    for note in corners.notes(args.corners):
+        print(note)
     points = board_points(spacing=args.object_spacing, width_n=args.object_width_n,
                           height_n=args.object_height_n)
-    return (points, corners.pixels[0], size,
-            [f"pos{j:03d}" for j in range(corners.pixels.shape[1])], None)
+    return points, corners.pixels[0], size, list(corners.image_names[0]), None
 
 
-def mrcal_model_with_inputs(result: SingleCalibration, pixels: np.ndarray, *, spacing: float,
-                            width_n: int, height_n: int):
-    """A mrcal.cameramodel carrying `optimization_inputs` equivalent to rigcal's solve of a
-    mrcal board (pixels (V, height_n * width_n, 2), NaN missing), so that mrcal's
-    uncertainty tools (mrcal.projection_uncertainty, mrcal-show-projection-uncertainty)
-    accept it: the solution is rigcal's, the problem is stated in mrcal's terms (board
-    poses = frames_rt_toref, camera 0 at the reference, plain least squares: no
-    regularization or outlier rejection).  With result.target_warp the board's warp is
-    mrcal's calobject_warp (the same definition on mrcal's board: deflection at the
-    centre along +z, edges fixed) and optimized; without, the board is flat."""
-    import mrcal  # about a second of start-up, for this one output of `rigcal calibrate`
-    views = len(result.R_cam_from_target)
-    observed = pixels.reshape(views, height_n, width_n, 2)
-    kept = np.isfinite(observed[..., :1]) & ~result.outliers.reshape(views, height_n, width_n, 1)
-    weight = np.where(kept, 1.0, -1.0)  # mrcal: weight < 0 = missing or outlier
-    indices = np.c_[np.arange(views), np.zeros(views, int), -np.ones(views, int)]
-    inputs = dict(
-        intrinsics=np.array([result.params], float), extrinsics_rt_fromref=np.zeros((0, 6)),
-        frames_rt_toref=np.hstack([poses.rotvec_from_matrix(result.R_cam_from_target),
-                                   result.t_cam_from_target]),
-        points=None, observations_board=np.concatenate([np.nan_to_num(observed), weight], -1),
-        indices_frame_camintrinsics_camextrinsics=indices.astype(np.int32),
-        observations_point=None, indices_point_camintrinsics_camextrinsics=None,
-        lensmodel=model_info(result.model).mrcal_lensmodel,
-        imagersizes=np.array([result.image_size], np.int32),
-        calibration_object_spacing=spacing,
-        calobject_warp=None if result.target_warp is None else np.array(result.target_warp),
-        do_optimize_intrinsics_core=True, do_optimize_intrinsics_distortions=True,
-        do_optimize_extrinsics=True, do_optimize_frames=True,
-        do_optimize_calobject_warp=result.target_warp is not None,
-        do_apply_regularization=False, do_apply_outlier_rejection=False)
-    return mrcal.cameramodel(optimization_inputs=inputs, icam_intrinsics=0)
-
-
-def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, pixels, args, out: Path) -> Path:
-    """The .cameramodel: with optimization_inputs for a corners.vnl board and a model mrcal
-    has, else through calib.export.write_mrcal (which fits other models)."""
-    if args.corners and model_info(result.model).mrcal_lensmodel:
-        path = out / f"{args.name}-0.cameramodel"
-        model = mrcal_model_with_inputs(result, pixels, spacing=args.object_spacing,
-                                        width_n=args.object_width_n,
-                                        height_n=args.object_height_n)
-        with atomic_path(path) as tmp:
-            model.write(str(tmp), note=f"rigcal calibrate: camera '{args.name}' "
-                        f"({result.model}), RMS {result.rms_px:.4f} px per point")
-        return path
-    return write_mrcal(rig, out, prefix=f"{args.name}-")[0].path
+def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, points: np.ndarray,
+                       pixels: np.ndarray, args, out: Path) -> Path:
+    """<out>/<name>-0.cameramodel, carrying mrcal's optimization_inputs (the problem rigcal
+    solved, stated on mrcal's board: calib.mrcal_model) when the target is a planar lattice
+    and mrcal has the model, so that mrcal's uncertainty and residual tools accept it."""
+    lattice = board_lattice(points)
+    inputs = None if lattice is None else optimization_inputs(
+        lattice=lattice, pixels=pixels[None], outliers=result.outliers[None],
+        models=[result.model], intrinsics=[result.params], image_sizes=[result.image_size],
+        cam_from_rig=[poses.Pose(np.eye(3), np.zeros(3))],
+        rig_from_target=poses.Pose(result.R_cam_from_target, result.t_cam_from_target),
+        target_warp=result.target_warp)
+    note = f"rigcal calibrate, RMS {result.rms_px:.4f} px per point"
+    return write_mrcal(rig, out, prefix=f"{args.name}-", optimization_inputs=inputs,
+                       note=note)[0].path
 
 
 def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -374,10 +352,16 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "image centre")
     parser.add_argument("--outlier-threshold", type=float, default=None,
                         help="reject observations beyond this error (px, or m for --error "
-                        "object) and re-solve")
-    parser.add_argument("--estimate-target-shape", action="store_true",
-                        help="also estimate the planar target's deflection (kx, ky at its "
-                        "centre, m; mrcal's calobject_warp), reported with its std")
+                        "object) and re-solve (default, pixel error: 5 robust sigmas of the "
+                        "residuals, at least 0.1 px)")
+    parser.add_argument("--no-outlier-rejection", action="store_true",
+                        help="keep every observation")
+    shape = parser.add_mutually_exclusive_group()
+    shape.add_argument("--estimate-target-shape", action="store_true",
+                       help="always estimate the planar target's deflection (kx, ky at its "
+                       "centre, m; mrcal's calobject_warp; default: estimated for planar "
+                       "targets when the views determine it), reported with its std")
+    shape.add_argument("--flat-target", action="store_true", help="hold the target flat")
     parser.add_argument("--out", default=".", help="output folder (default .)")
     parser.add_argument("--name", default="camera", help="camera name (default camera)")
 
@@ -410,14 +394,21 @@ def _run_calibrate(args: argparse.Namespace) -> int:
         raise InputError("ellipse correspondences need a disk target (its circles)",
                          source="--correspondence")
     seen = np.isfinite(pixels[..., 0]).sum(axis=1)
-    usable = seen >= 12
+    usable = seen >= MIN_CALIBRATE_POINTS
+    if not usable.any():
+        raise InputError(f"none of its {len(names)} view(s) has {MIN_CALIBRATE_POINTS}+ "
+                         "points of the target: nothing to calibrate from",
+                         source=args.corners or args.folder)
     if not usable.all():
-        print(f"{int((~usable).sum())} view(s) with fewer than 12 points skipped: "
-              + ", ".join(n for n, u in zip(names, usable) if not u))
+        print(f"{int((~usable).sum())} view(s) with fewer than {MIN_CALIBRATE_POINTS} points "
+              "skipped: " + listed(n for n, u in zip(names, usable) if not u))
+    shape = True if args.estimate_target_shape else False if args.flat_target else None
     options = SingleOptions(error_space=args.error, correspondence=args.correspondence,
                             fixed_centre=args.fixed_centre,
                             outlier_threshold=args.outlier_threshold,
-                            estimate_target_shape=args.estimate_target_shape)
+                            reject_outliers=not args.no_outlier_rejection and (
+                                args.error == "pixel" or args.outlier_threshold is not None),
+                            estimate_target_shape=shape)
     source = args.corners or args.folder
     try:
         result = calibrate_single(points, pixels[usable], model=args.model, image_size=size,
@@ -429,13 +420,13 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     provenance = default_provenance(options={
         "model": args.model, "error": args.error, "fixed_centre": args.fixed_centre,
         "correspondence": args.correspondence, "views": int(usable.sum()),
-        "estimate_target_shape": args.estimate_target_shape})
+        "estimate_target_shape": shape})
     if result.target_warp is not None:
         provenance["target_warp"] = target_warp_document(result.target_warp,
                                                             result.target_warp_std)
     rig = CameraRig((result.camera(name=args.name),), provenance)
     write_rig(out / f"{args.name}.json", rig)
-    mrcal_path = _write_mrcal_model(result, rig, pixels[usable], args, out)
+    mrcal_path = _write_mrcal_model(result, rig, points, pixels[usable], args, out)
     print(_summary(result))
     print(f"wrote {out / (args.name + '.json')} and {mrcal_path}")
     return 0

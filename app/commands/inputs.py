@@ -4,6 +4,7 @@ session folder, one detections folder per camera (+ --target), or mrcal's corner
 from __future__ import annotations
 
 import argparse
+import sys
 
 from rigcal.app.session.config import from_session
 from rigcal.calib.models import model_info
@@ -54,7 +55,14 @@ def _from_corners(args: argparse.Namespace, models: list[str] | None) -> RigObse
 def load_observations(args: argparse.Namespace) -> RigObservations:
     """The observations the arguments name: args.session, else args.detections (which
     needs args.target), else args.corners where the command has it; InputError naming
-    what to give when none is."""
+    what to give when none is.  What the reader left out is said on stderr."""
+    data = _observations(args)
+    for note in data.notes:
+        print(f"rigcal {getattr(args, 'command', '')}: {note}", file=sys.stderr)
+    return data
+
+
+def _observations(args: argparse.Namespace) -> RigObservations:
     models = parse_models(args.models)
     if args.session:
         return from_session(args.session, models=models)

@@ -37,6 +37,7 @@ from typing import Callable
 
 from rigcal.app.distributed import Execution
 from rigcal.app.pipeline.calibration import per_view, write_calibration
+from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.app.pipeline.detect import detect
 from rigcal.app.pipeline.evaluation import EvaluationRequest, evaluate, write_evaluation
 from rigcal.app.pipeline.export import export
@@ -113,6 +114,8 @@ class Context:
         """The observations the calibration stages use."""
         if self._data is None:
             self._data = _load_observations(self)
+            for note in self._data.notes:
+                self.say(note)
         return self._data
 
     def initial(self) -> RigCalibration:
@@ -230,10 +233,18 @@ def method_folder(config: SessionConfig, method: str) -> Path:
 
 
 def _written(ctx: Context, result: RigCalibration) -> list[Path]:
-    files = write_calibration(result, method_folder(ctx.config, result.method))
+    """The method's files, as `rigcal rig` writes them: rig.json, calibration-<METHOD>.json
+    and .cameramodel files carrying mrcal's optimization_inputs."""
+    folder = method_folder(ctx.config, result.method)
+    files = list(write_calibration(result, folder))
+    files += [r.path for r in write_cameramodels(ctx.data(), result, folder)]
+    outliers = "" if result.outlier_threshold is None else \
+        f", {result.num_outliers} outliers rejected {result.outlier_threshold.describe()}"
     ctx.say(f"{result.method}: RMS {result.rms_px:.4f} px over {result.num_observations} "
-            f"observations")
-    return list(files)
+            f"inliers{outliers}")
+    for warning in result.warnings:
+        ctx.say(f"  warning: {warning}")
+    return files
 
 
 def _run_initial(ctx: Context) -> list[Path]:
