@@ -23,6 +23,8 @@
 #include <string>
 #include <vector>
 
+#include "levenberg_marquardt.h"
+
 namespace py = pybind11;
 
 namespace rigcal {
@@ -173,10 +175,11 @@ PixelStep PixelFraction(double d, double sigma, double nx, double ny) {
   return {value / area, d_dist / area, d_sigma / area};
 }
 
-// Gauss-Newton normal equations J^T J (lower triangle filled by Cost) and -J^T r.
+// Gauss-Newton normal equations J^T W J (lower triangle filled by Cost, JointCost) and J^T W r.
+template <int N>
 struct NormalEquations {
-  std::array<double, kParams * kParams> A{};
-  std::array<double, kParams> g{};
+  lm::Matrix<N> A = lm::Matrix<N>::Zero();
+  lm::Vector<N> g = lm::Vector<N>::Zero();
 };
 
 // One pixel's model value and its derivatives, for the fixed (sigma, normal) of one
@@ -204,13 +207,13 @@ struct StepModel {
 // Weighted cost sum w (model - value)^2 at p; with `normal`, also its normal equations;
 // with `residuals`, the unweighted residuals.
 double Cost(const std::vector<Sample>& s, const std::vector<double>& weight,
-            const double p[kParams], double cx, double cy, NormalEquations* normal,
+            const double p[kParams], double cx, double cy, NormalEquations<kParams>* normal,
             std::vector<double>* residuals = nullptr) {
   const double c = std::cos(p[0]), sn = std::sin(p[0]);
   const StepModel model(p[4], c, sn);
   const double contrast = p[3] - p[2];
   double cost = 0;
-  if (normal) *normal = NormalEquations{};
+  if (normal) *normal = NormalEquations<kParams>{};
   for (size_t i = 0; i < s.size(); ++i) {
     const double px = s[i].x - cx, py = s[i].y - cy;
     const double d = c * px + sn * py - p[1];
@@ -225,41 +228,14 @@ double Cost(const std::vector<Sample>& s, const std::vector<double>& weight,
                                  contrast * e.d_sigma};
       for (int j = 0; j < kParams; ++j) {
         const double wj = w * J[j];
-        normal->g[j] -= wj * res;
-        for (int k = 0; k <= j; ++k) normal->A[j * kParams + k] += wj * J[k];
+        normal->g[j] += wj * res;
+        for (int k = 0; k <= j; ++k) normal->A(j, k) += wj * J[k];
       }
     }
   }
   return cost;
 }
 
-// Solves the n x n system A x = g by Cholesky; false if A is not positive definite.
-template <int n>
-bool SolveSpd(std::array<double, n * n> A, std::array<double, n> g, std::array<double, n>* x) {
-  for (int j = 0; j < n; ++j) {
-    double diag = A[j * n + j];
-    for (int k = 0; k < j; ++k) diag -= A[j * n + k] * A[j * n + k];
-    if (!(diag > 0)) return false;
-    A[j * n + j] = std::sqrt(diag);
-    for (int i = j + 1; i < n; ++i) {
-      double v = A[i * n + j];
-      for (int k = 0; k < j; ++k) v -= A[i * n + k] * A[j * n + k];
-      A[i * n + j] = v / A[j * n + j];
-    }
-  }
-  for (int i = 0; i < n; ++i) {
-    for (int k = 0; k < i; ++k) g[i] -= A[i * n + k] * g[k];
-    g[i] /= A[i * n + i];
-  }
-  for (int i = n - 1; i >= 0; --i) {
-    for (int k = i + 1; k < n; ++k) g[i] -= A[k * n + i] * g[k];
-    g[i] /= A[i * n + i];
-  }
-  *x = g;
-  return true;
-}
-
-// Levenberg-Marquardt fit of the blurred step to the samples, from the line a->b.
 // Huber weights (k = kHuberSigmas robust sigmas) of the residuals at p.
 constexpr double kHuberSigmas = 2.0;
 std::vector<double> HuberWeights(const std::vector<Sample>& s, const double p[kParams],
@@ -309,45 +285,72 @@ EdgeFit FitEdge(const std::vector<Sample>& s, const double a[2], const double b[
   return fit;
 }
 
+// A step fit (one side, or a tag's four sides) as a problem of lm::Minimize: parameters p
+// (updated), the last one the blur, kept in [kMinSigmaPx, max_sigma].  cost(p, normal): the
+// weighted cost at p and, with normal, its normal equations in the same pass (so a trial's
+// are kept for the linearization if it is accepted); moved(step): how far the step moves
+// the fitted lines at the sides' ends (px), which below converged_px ends the fit unevaluated.
+template <int N, class CostFn, class MovedFn>
+class StepProblem {
+ public:
+  StepProblem(double* p, double max_sigma, double converged_px, CostFn cost, MovedFn moved)
+      : p_(p), max_sigma_(max_sigma), converged_px_(converged_px), cost_fn_(cost),
+        moved_(moved) {
+    cost_ = cost_fn_(p_, &normal_);
+  }
+  double Linearize(lm::Matrix<N>* A, lm::Vector<N>* g) const {
+    *A = normal_.A.template selfadjointView<Eigen::Lower>();
+    *g = normal_.g;
+    return cost_;
+  }
+  lm::Verdict Judge(const lm::Vector<N>& step, int) const {
+    return moved_(step) < converged_px_ ? lm::Verdict::kConverged : lm::Verdict::kEvaluate;
+  }
+  double Try(const lm::Vector<N>& step) {
+    for (int j = 0; j < N; ++j) trial_[j] = p_[j] + step[j];
+    trial_[N - 1] = std::clamp(trial_[N - 1], kMinSigmaPx, max_sigma_);
+    trial_cost_ = cost_fn_(trial_, &trial_normal_);
+    return trial_cost_;
+  }
+  bool Accept(int) {
+    std::copy(trial_, trial_ + N, p_);
+    normal_ = trial_normal_;
+    cost_ = trial_cost_;
+    return false;
+  }
+  void Take(const lm::Vector<N>&) {}  // never called: every step is evaluated
+
+ private:
+  double* p_;
+  double max_sigma_, converged_px_;
+  CostFn cost_fn_;
+  MovedFn moved_;
+  NormalEquations<N> normal_, trial_normal_;
+  double cost_, trial_cost_ = 0, trial_[N];
+};
+
+template <int N, class CostFn, class MovedFn>
+double MinimizeSteps(double* p, double max_sigma, double converged_px, CostFn cost,
+                     MovedFn moved) {
+  StepProblem<N, CostFn, MovedFn> problem(p, max_sigma, converged_px, cost, moved);
+  // lm's default schedule, Cholesky: the damped normal matrix of sides with contrast is
+  // positive definite (a failed solve raises the damping).
+  lm::Schedule schedule;
+  schedule.max_iterations = kMaxLmIterations;
+  return lm::Minimize<N>(problem, schedule).cost;
+}
+
 double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
                 double p[kParams], double cx, double cy, double length, double max_sigma,
                 double converged_px) {
-  NormalEquations normal, trial_normal;
-  double lambda = 1e-3;
-  double cost = Cost(s, weight, p, cx, cy, &normal);
-  for (int it = 0; it < kMaxLmIterations; ++it) {
-    auto& A = normal.A;
-    const auto& g = normal.g;
-    for (int j = 0; j < kParams; ++j)
-      for (int k = j + 1; k < kParams; ++k) A[j * kParams + k] = A[k * kParams + j];
-    bool improved = false;
-    for (int attempt = 0; attempt < 6 && !improved; ++attempt) {
-      auto damped = A;
-      for (int j = 0; j < kParams; ++j) damped[j * kParams + j] *= 1.0 + lambda;
-      std::array<double, kParams> step;
-      if (!SolveSpd<kParams>(damped, g, &step)) {
-        lambda *= 10;
-        continue;
-      }
-      // The line moves by < converged_px at the side's ends: converged, no more evaluations.
-      if (std::abs(step[1]) + 0.5 * std::abs(step[0]) * length < converged_px) return cost;
-      double trial[kParams];
-      for (int j = 0; j < kParams; ++j) trial[j] = p[j] + step[j];
-      trial[4] = std::clamp(trial[4], kMinSigmaPx, max_sigma);
-      const double trial_cost = Cost(s, weight, trial, cx, cy, &trial_normal);
-      if (trial_cost < cost) {
-        std::copy(trial, trial + kParams, p);
-        normal = trial_normal;
-        cost = trial_cost;
-        lambda = std::max(lambda * 0.3, 1e-7);
-        improved = true;
-      } else {
-        lambda *= 10;
-      }
-    }
-    if (!improved) break;
-  }
-  return cost;
+  return MinimizeSteps<kParams>(
+      p, max_sigma, converged_px,
+      [&](const double* q, NormalEquations<kParams>* normal) {
+        return Cost(s, weight, q, cx, cy, normal);
+      },
+      [&](const lm::Vector<kParams>& step) {  // phi turns the line about the side's midpoint
+        return std::abs(step[1]) + 0.5 * std::abs(step[0]) * length;
+      });
 }
 
 // ---- joint fit of a tag's four sides with a shared blur
@@ -362,6 +365,7 @@ double Minimize(const std::vector<Sample>& s, const std::vector<double>& weight,
 // side.)
 constexpr int kJointParams = 17;
 constexpr int kSigmaIndex = 16;
+static_assert(kSigmaIndex == kJointParams - 1, "StepProblem clamps the last parameter");
 int BlackIndex(int k) { return 4 * k + 2; }
 int WhiteIndex(int k) { return 4 * k + 3; }
 
@@ -371,16 +375,11 @@ struct SideData {
   double cx, cy, length;
 };
 
-struct JointNormalEquations {
-  std::array<double, kJointParams * kJointParams> A{};
-  std::array<double, kJointParams> g{};
-};
-
 double JointCost(const std::array<SideData, 4>& sides, const double p[kJointParams],
-                 JointNormalEquations* normal) {
+                 NormalEquations<kJointParams>* normal) {
   const double sigma = p[kSigmaIndex];
   double cost = 0;
-  if (normal) *normal = JointNormalEquations{};
+  if (normal) *normal = NormalEquations<kJointParams>{};
   for (int k = 0; k < 4; ++k) {
     const SideData& side = sides[k];
     const double c = std::cos(p[4 * k]), sn = std::sin(p[4 * k]);
@@ -400,8 +399,8 @@ double JointCost(const std::array<SideData, 4>& sides, const double p[kJointPara
                            contrast * e.d_sigma};
       for (int j = 0; j < 5; ++j) {
         const double wj = w * J[j];
-        normal->g[index[j]] -= wj * res;
-        for (int m = 0; m <= j; ++m) normal->A[index[j] * kJointParams + index[m]] += wj * J[m];
+        normal->g[index[j]] += wj * res;
+        for (int m = 0; m <= j; ++m) normal->A(index[j], index[m]) += wj * J[m];
       }
     }
   }
@@ -411,45 +410,18 @@ double JointCost(const std::array<SideData, 4>& sides, const double p[kJointPara
 // Levenberg-Marquardt on the joint parameters p (updated); returns the cost.
 double JointMinimize(const std::array<SideData, 4>& sides, double p[kJointParams],
                      double max_sigma) {
-  constexpr int n = kJointParams;
-  JointNormalEquations normal, trial_normal;
-  double lambda = 1e-3;
-  double cost = JointCost(sides, p, &normal);
-  for (int it = 0; it < kMaxLmIterations; ++it) {
-    auto& A = normal.A;
-    for (int j = 0; j < n; ++j)  // JointCost fills the lower triangle only
-      for (int m = j + 1; m < n; ++m) A[j * n + m] = A[m * n + j];
-    bool improved = false;
-    for (int attempt = 0; attempt < 6 && !improved; ++attempt) {
-      auto damped = A;
-      for (int j = 0; j < n; ++j) damped[j * n + j] *= 1.0 + lambda;
-      std::array<double, n> step;
-      if (!SolveSpd<n>(damped, normal.g, &step)) {
-        lambda *= 10;
-        continue;
-      }
-      double moved = 0;
-      for (int k = 0; k < 4; ++k)
-        moved = std::max(moved, std::abs(step[4 * k + 1]) +
-                                    0.5 * std::abs(step[4 * k]) * sides[k].length);
-      if (moved < kConvergedPx) return cost;
-      double trial[n];
-      for (int j = 0; j < n; ++j) trial[j] = p[j] + step[j];
-      trial[kSigmaIndex] = std::clamp(trial[kSigmaIndex], kMinSigmaPx, max_sigma);
-      const double trial_cost = JointCost(sides, trial, &trial_normal);
-      if (trial_cost < cost) {
-        std::copy(trial, trial + n, p);
-        normal = trial_normal;
-        cost = trial_cost;
-        lambda = std::max(lambda * 0.3, 1e-7);
-        improved = true;
-      } else {
-        lambda *= 10;
-      }
-    }
-    if (!improved) break;
-  }
-  return cost;
+  return MinimizeSteps<kJointParams>(
+      p, max_sigma, kConvergedPx,
+      [&](const double* q, NormalEquations<kJointParams>* normal) {
+        return JointCost(sides, q, normal);
+      },
+      [&](const lm::Vector<kJointParams>& step) {  // the largest move over the four sides
+        double moved = 0;
+        for (int k = 0; k < 4; ++k)
+          moved = std::max(moved, std::abs(step[4 * k + 1]) +
+                                      0.5 * std::abs(step[4 * k]) * sides[k].length);
+        return moved;
+      });
 }
 
 // The four sides' per-side fits `fits` (unweighted, converged) refitted jointly, with the

@@ -48,6 +48,8 @@
 #include <thread>
 #include <vector>
 
+#include "levenberg_marquardt.h"
+
 namespace py = pybind11;
 
 namespace rigcal {
@@ -800,6 +802,81 @@ Eigen::Matrix<double, 8, 8> CornerJacobian(const std::array<Eigen::Vector2d, 4>&
   return T;
 }
 
+// One tag's fit as a problem of lm::Minimize: the homography H (updated on the left in
+// normalized coordinates, GeometricUpdate) and the levels lv.  A step is judged by how far it
+// moves the corners; Huber weights replace unit weights once the first step is taken.
+class TemplateProblem {
+ public:
+  TemplateProblem(const Pattern& pat, const double (*tag)[2], const Pixels& px, const Frame& f,
+                  const FitOptions& opt, const Mat3& start_H, const Levels& start_lv,
+                  Workspace* ws, Primitives* start_prim)
+      : pat_(pat), tag_(tag), px_(px), f_(f), opt_(opt), N_(Normalizer(f)), Ninv_(N_.inverse()),
+        ws_(ws), H(start_H), lv(start_lv), weight(px.x.size()) {
+    std::swap(prim_, *start_prim);  // the primitives at start_H, start_lv.variance
+    cost_ = Residuals(prim_, px_, lv, weight.w, &residual_);
+  }
+  double Linearize(Mat* A, Vec* g) {
+    // The accepted point's linearization is the next iteration's (and the covariance's).
+    NormalEquations(prim_, px_, f_, lv, residual_, weight.root, ws_, A, g);
+    return cost_;
+  }
+  lm::Verdict Judge(const Vec& step, int iteration) {
+    trial_H_ = Ninv_ * GeometricUpdate(step.data()) * N_ * H;
+    const double shift = MaxShift(Corners(H, tag_), Corners(trial_H_, tag_));
+    // A step that moves no corner by converged_px is not worth an evaluation: done.
+    if (shift < opt_.converged_px) return lm::Verdict::kConverged;
+    trial_lv_ = Levels{lv.black + step(kBlack), lv.white + step(kWhite),
+                       std::clamp(lv.variance + step(kVariance), 0.0, kMaxVariance),
+                       lv.gx + step(kGradX), lv.gy + step(kGradY)};
+    // Close to the minimum of the robust cost the Gauss-Newton model is accurate: the step is
+    // taken without the evaluation that would check it (which costs as much as an
+    // iteration), and the fit ends there (its cost is the model's, lm::PredictedCost).
+    if (iteration >= kRobustAfter && shift < opt_.unchecked_px) return lm::Verdict::kTakeLast;
+    return lm::Verdict::kEvaluate;
+  }
+  void Take(const Vec&) { MoveToTrial(); }
+  double Try(const Vec&) {
+    if (!Evaluate(pat_, trial_H_, trial_lv_.variance, px_, ws_, &trial_prim_))
+      return std::numeric_limits<double>::infinity();
+    trial_cost_ = Residuals(trial_prim_, px_, trial_lv_, weight.w, &trial_residual_);
+    return trial_cost_;
+  }
+  bool Accept(int iteration) {
+    const auto before = Corners(H, tag_);
+    MoveToTrial();
+    cost_ = trial_cost_;
+    std::swap(prim_, trial_prim_), std::swap(residual_, trial_residual_);
+    const bool converged = MaxShift(before, Corners(H, tag_)) < opt_.converged_px;
+    if (!converged && iteration + 1 == kRobustAfter && iteration + 1 < opt_.max_iterations) {
+      // Iteration kRobustAfter starts Huber-weighted: switch now, before linearizing (saves
+      // forming the normal equations twice at this point).
+      cost_ = SetHuberWeights(residual_, &weight);
+    }
+    return converged;
+  }
+
+ private:
+  void MoveToTrial() { H = trial_H_ / trial_H_(2, 2), lv = trial_lv_; }
+
+  const Pattern& pat_;
+  const double (*tag_)[2];
+  const Pixels& px_;
+  const Frame f_;
+  const FitOptions& opt_;
+  const Mat3 N_, Ninv_;
+  Workspace* ws_;
+  Primitives prim_, trial_prim_;
+  std::vector<double> residual_, trial_residual_;
+  double cost_, trial_cost_ = 0;
+  Mat3 trial_H_;
+  Levels trial_lv_{};
+
+ public:  // the current point
+  Mat3 H;
+  Levels lv;
+  Weights weight;
+};
+
 FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
                  const double start[4][2], const FitOptions& opt, Workspace* ws) {
   FitResult res;
@@ -811,76 +888,23 @@ FitResult FitTag(const Grey& im, const Pattern& pat, const double tag[4][2],
   const Frame f{0.5 * (px.x0 + px.x1), 0.5 * (px.y0 + px.y1),
                 std::max(1.0, 0.5 * std::max(px.x1 - px.x0, px.y1 - px.y0))};
   Normalize(f, &px);
-  const Mat3 N = Normalizer(f), Ninv = N.inverse();
   Levels lv{0, 1, opt.initial_variance, 0, 0};
-  Primitives prim, trial_prim;
+  Primitives prim;
   if (!Evaluate(pat, H, lv.variance, px, ws, &prim)) return res;
   FitLevels(prim, px, &lv);
-  Weights weight(px.x.size());
-  std::vector<double> residual, trial_residual;
-  double lambda = 1e-3;
-  Mat A;
-  Vec g;
-  double cost = Residuals(prim, px, lv, weight.w, &residual);
-  NormalEquations(prim, px, f, lv, residual, weight.root, ws, &A, &g);
-  bool converged = false;
-  int it = 0;
-  for (; it < opt.max_iterations && !converged; ++it) {
-    bool improved = false;
-    for (int attempt = 0; attempt < 8 && !improved; ++attempt) {
-      Mat damped = A;
-      damped.diagonal() *= 1.0 + lambda;
-      const Vec step = -damped.ldlt().solve(g);
-      if (!step.allFinite()) {
-        lambda *= 10;
-        continue;
-      }
-      const Mat3 Ht = Ninv * GeometricUpdate(step.data()) * N * H;
-      const double shift = MaxShift(Corners(H, tag), Corners(Ht, tag));
-      // A step that moves no corner by converged_px is not worth an evaluation: done.
-      if (shift < opt.converged_px) {
-        converged = true;
-        break;
-      }
-      Levels lt{lv.black + step(kBlack), lv.white + step(kWhite),
-                std::clamp(lv.variance + step(kVariance), 0.0, kMaxVariance),
-                lv.gx + step(kGradX), lv.gy + step(kGradY)};
-      if (it >= kRobustAfter && shift < opt.unchecked_px) {
-        // Close to the minimum of the robust cost the Gauss-Newton model is accurate: the
-        // step is taken without the evaluation that would check it (which costs as much as
-        // an iteration), and the fit ends there.  Its cost is the model's; A, the last
-        // point's linearization, serves the covariance.
-        cost = std::max(0.0, cost + 2 * g.dot(step) + step.dot(A * step));
-        H = Ht / Ht(2, 2), lv = lt;
-        converged = improved = true;
-        break;
-      }
-      if (!Evaluate(pat, Ht, lt.variance, px, ws, &trial_prim)) {
-        lambda *= 10;
-        continue;
-      }
-      const double trial_cost = Residuals(trial_prim, px, lt, weight.w, &trial_residual);
-      if (trial_cost < cost) {
-        const auto before = Corners(H, tag);
-        H = Ht / Ht(2, 2), lv = lt, cost = trial_cost;
-        std::swap(prim, trial_prim), std::swap(residual, trial_residual);
-        lambda = std::max(lambda * 0.3, 1e-9);
-        improved = true;
-        converged = MaxShift(before, Corners(H, tag)) < opt.converged_px;
-        if (!converged && it + 1 == kRobustAfter && it + 1 < opt.max_iterations) {
-          // Iteration kRobustAfter starts Huber-weighted: switch now, before linearizing
-          // (saves forming the normal equations twice at this point).
-          cost = SetHuberWeights(residual, &weight);
-        }
-        // The accepted point's linearization is the next iteration's (and the covariance's).
-        NormalEquations(prim, px, f, lv, residual, weight.root, ws, &A, &g);
-      } else {
-        lambda *= 10;
-      }
-    }
-    if (!improved) break;  // converged, or no descent: at the minimum to numerical precision
-  }
-  res.iterations = it;
+  TemplateProblem problem(pat, tag, px, f, opt, H, lv, ws, &prim);
+  lm::Schedule schedule;
+  schedule.max_iterations = opt.max_iterations;
+  schedule.max_attempts = 8;
+  schedule.min_lambda = 1e-9;
+  schedule.solver = lm::Solver::kLdlt;
+  const lm::Result<kParams> fit = lm::Minimize<kParams>(problem, schedule);
+  const Mat& A = fit.normal;
+  const double cost =
+      fit.took_unevaluated_step ? std::max(0.0, lm::PredictedCost(fit)) : fit.cost;
+  H = problem.H, lv = problem.lv;
+  const Weights& weight = problem.weight;
+  res.iterations = fit.iterations;
   res.corners = Corners(H, tag);
   // Covariance of the corners: s^2 (J^T W J)^-1 restricted to the geometry, mapped to corners.
   const double dof = std::max(1.0, static_cast<double>(px.x.size()) - kParams);

@@ -6,12 +6,14 @@
 // Phi(s(p) / sigma)), s the signed Sampson distance to the ellipse (positive outside),
 // Phi the standard normal CDF, g a shading gain linear across the disk (c0, a0: the
 // starting centre and major axis). Unknowns per ellipse: (cx, cy, a, b, theta, sigma,
-// in, out, gx, gy); Gauss–Newton from the edge fit. Same formulas as targets/ellipse.py (_sampson, fit_intensity_batch): the
+// in, out, gx, gy); Gauss–Newton from the edge fit (lm::Minimize). Same formulas as targets/ellipse.py (_sampson, fit_intensity_batch): the
 // Python version is the reference the tests compare against.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
 #include <Eigen/Dense>
+
+#include "levenberg_marquardt.h"
 
 #include <cmath>
 #include <limits>
@@ -22,6 +24,7 @@
 #include <algorithm>
 
 namespace py = pybind11;
+namespace lm = rigcal::lm;
 
 namespace {
 
@@ -89,7 +92,79 @@ struct Fit {
   bool ok;
 };
 
-// One ellipse: pixels xy (n, 2) row-major, values (n,).
+// One ellipse's pixels as a problem of lm::Minimize: Gauss-Newton (every step taken
+// unevaluated, lm::Verdict::kTake) from the edge fit, which is within a few hundredths of a
+// pixel, so no damping is needed.  The unknowns are fit->params, sigma, in, out, gx, gy.
+class RingProblem {
+ public:
+  // pixels xy (n, 2) row-major, values (n,); initial: the edge fit (its centre and major
+  // axis are the shading's origin and scale).
+  RingProblem(const double* xy, const double* values, long n, const double* initial,
+              double sigma, Fit* fit)
+      : xy_(xy), values_(values), n_(n), start_sigma_(sigma), x0_(initial[0]), y0_(initial[1]),
+        inv_a0_(1 / initial[2]), fit_(fit) {}
+
+  double Linearize(Matrix* normal, Vector* gradient) const {
+    const Fit& fit = *fit_;
+    const Frame frame(fit.params);
+    const double contrast = fit.out - fit.in;
+    normal->setZero();
+    gradient->setZero();
+    double cost = 0;
+    const double inv_sigma = 1 / fit.sigma;
+    for (long p = 0; p < n_; ++p) {
+      const double x = xy_[2 * p], y = xy_[2 * p + 1];
+      const Sampson d = SampsonOf(x, y, frame, true);
+      const double z = d.r * inv_sigma;
+      const double phi = std::exp(-0.5 * z * z) * kInvSqrt2Pi;
+      const double cdf = NormalCdf(z, phi);
+      const double sx = (x - x0_) * inv_a0_, sy = (y - y0_) * inv_a0_;  // shading coordinates
+      const double gain = 1 + fit.gx * sx + fit.gy * sy;
+      const double radiance = fit.in + contrast * cdf;
+      const double residual = gain * radiance - values_[p];
+      cost += residual * residual;
+      const double slope = gain * contrast * phi * inv_sigma;
+      double D[kUnknowns];
+      for (int i = 0; i < 5; ++i) D[i] = slope * d.J[i];
+      D[5] = -slope * z;
+      D[6] = gain * (1 - cdf);
+      D[7] = gain * cdf;
+      D[8] = radiance * sx;
+      D[9] = radiance * sy;
+      for (int i = 0; i < kUnknowns; ++i) {   // lower triangle of the normal equations
+        for (int j = 0; j <= i; ++j) (*normal)(i, j) += D[i] * D[j];
+        (*gradient)[i] += D[i] * residual;
+      }
+    }
+    *normal = normal->selfadjointView<Eigen::Lower>();
+    return cost;
+  }
+  // A step that drove sigma to <= 0 failed the fit: it stops at the next point.
+  lm::Verdict Judge(const Vector&, int) const {
+    return fit_->ok ? lm::Verdict::kTake : lm::Verdict::kConverged;
+  }
+  void Take(const Vector& step) {
+    Fit& fit = *fit_;
+    for (int i = 0; i < 5; ++i) fit.params[i] += step[i];
+    fit.sigma += step[5];
+    fit.in += step[6];
+    fit.out += step[7];
+    fit.gx += step[8];
+    fit.gy += step[9];
+    if (!(fit.sigma > 0)) { fit.ok = false; fit.sigma = start_sigma_; }
+  }
+  // Never called: every step is taken (kTake).
+  double Try(const Vector&) const { return std::numeric_limits<double>::quiet_NaN(); }
+  bool Accept(int) const { return true; }
+
+ private:
+  const double *xy_, *values_;
+  long n_;
+  double start_sigma_, x0_, y0_, inv_a0_;
+  Fit* fit_;
+};
+
+// One ellipse: pixels xy (n, 2) row-major, values (n,); `iterations` Gauss-Newton steps.
 Fit FitOne(const double* xy, const double* values, long n, const double* initial,
            double sigma, int iterations) {
   Fit fit;
@@ -109,57 +184,32 @@ Fit FitOne(const double* xy, const double* values, long n, const double* initial
     fit.in = sum_in / std::max(n_in, 1L);
     fit.out = sum_out / std::max(n_out, 1L);
   }
-  const double x0 = initial[0], y0 = initial[1], inv_a0 = 1 / initial[2];
-  double cost = 0;
-  for (int iteration = 0; iteration < iterations; ++iteration) {
-    const Frame frame(fit.params);
-    const double contrast = fit.out - fit.in;
-    Matrix normal = Matrix::Zero();
-    Vector gradient = Vector::Zero();
-    cost = 0;
-    const double inv_sigma = 1 / fit.sigma;
-    for (long p = 0; p < n; ++p) {
-      const double x = xy[2 * p], y = xy[2 * p + 1];
-      const Sampson d = SampsonOf(x, y, frame, true);
-      const double z = d.r * inv_sigma;
-      const double phi = std::exp(-0.5 * z * z) * kInvSqrt2Pi;
-      const double cdf = NormalCdf(z, phi);
-      const double sx = (x - x0) * inv_a0, sy = (y - y0) * inv_a0;  // shading coordinates
-      const double gain = 1 + fit.gx * sx + fit.gy * sy;
-      const double radiance = fit.in + contrast * cdf;
-      const double residual = gain * radiance - values[p];
-      cost += residual * residual;
-      const double slope = gain * contrast * phi * inv_sigma;
-      double D[kUnknowns];
-      for (int i = 0; i < 5; ++i) D[i] = slope * d.J[i];
-      D[5] = -slope * z;
-      D[6] = gain * (1 - cdf);
-      D[7] = gain * cdf;
-      D[8] = radiance * sx;
-      D[9] = radiance * sy;
-      for (int i = 0; i < kUnknowns; ++i) {   // lower triangle of the normal equations
-        for (int j = 0; j <= i; ++j) normal(i, j) += D[i] * D[j];
-        gradient[i] += D[i] * residual;
-      }
-    }
-    if (!fit.ok) break;
-    normal = normal.selfadjointView<Eigen::Lower>();
-    Eigen::FullPivLU<Matrix> lu(normal);
-    if (!lu.isInvertible()) { fit.ok = false; break; }
-    // s^2 (D^T D)^-1 at the last step: independent pixel noise, so the ML covariance
-    const Matrix covariance = lu.inverse() * (cost / std::max(n - kUnknowns, 1L));
-    for (int i = 0; i < 4; ++i) fit.centre_covariance[i] = covariance(i / 2, i % 2);
-    const Vector step = -lu.solve(gradient);
-    if (!step.allFinite()) { fit.ok = false; break; }
-    for (int i = 0; i < 5; ++i) fit.params[i] += step[i];
-    fit.sigma += step[5];
-    fit.in += step[6];
-    fit.out += step[7];
-    fit.gx += step[8];
-    fit.gy += step[9];
-    if (!(fit.sigma > 0)) { fit.ok = false; fit.sigma = sigma; }
+  if (iterations < 1) {
+    fit.rms = 0;
+    return fit;
   }
-  fit.rms = std::sqrt(cost / std::max(n, 1L));
+  RingProblem problem(xy, values, n, initial, sigma, &fit);
+  if (!fit.ok) {  // too few pixels: the start's residuals only
+    Matrix normal;
+    Vector gradient;
+    fit.rms = std::sqrt(problem.Linearize(&normal, &gradient) / std::max(n, 1L));
+    return fit;
+  }
+  lm::Schedule gauss_newton;
+  gauss_newton.initial_lambda = 0;
+  gauss_newton.max_attempts = 1;
+  gauss_newton.max_iterations = iterations;
+  gauss_newton.solver = lm::Solver::kLu;
+  const lm::Result<kUnknowns> result = lm::Minimize<kUnknowns>(problem, gauss_newton);
+  // a singular system or a non-finite step stops the fit (lm::Status::kStalled)
+  if (result.status == lm::Status::kStalled) fit.ok = false;
+  // s^2 (D^T D)^-1 at the last linearization: independent pixel noise, so the ML covariance
+  const Eigen::FullPivLU<Matrix> lu(result.normal);
+  if (lu.isInvertible()) {
+    const Matrix covariance = lu.inverse() * (result.cost / std::max(n - kUnknowns, 1L));
+    for (int i = 0; i < 4; ++i) fit.centre_covariance[i] = covariance(i / 2, i % 2);
+  }
+  fit.rms = std::sqrt(result.cost / std::max(n, 1L));
   return fit;
 }
 
