@@ -21,6 +21,10 @@ def _run(args: argparse.Namespace) -> int:
     for report in export(args.rig_file, args.output, tools=tools):
         how = "exact" if report.exact else f"fitted, worst difference {report.worst_px:.3g} px"
         print(f"{report.tool:7s} {report.camera}: {report.model} ({how}) -> {report.path}")
+    if "mrcal" in tools:
+        print("note: a rig file holds no observations, so these .cameramodel files carry no "
+              "optimization_inputs; those `rigcal rig` wrote beside rig.json do (mrcal's "
+              "uncertainty and residual tools need them)")
     return 0
 
 
