@@ -37,21 +37,20 @@ from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
 from rigcal.calib.outliers import OutlierThreshold, adjust_rejecting_outliers
-from rigcal.calib.target_warp import target_warp_basis
+from rigcal.calib.target_warp import (target_warp_basis, undetermined_warp_warning,
+                                      warp_determined)
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
 from rigcal.rig.mean_rotation import mean_rotation
 from rigcal.rig.observations import RigObservations
-from rigcal.rig.per_view import (ViewCalibration, naming_the_view, naming_the_views,
-                                 per_view_calibrations)
+from rigcal.rig.orientation import orient_views, with_turns
+from rigcal.rig.per_view import (ViewCalibration, covisibility_tree, naming_the_view,
+                                 naming_the_views, per_view_calibrations)
+from rigcal.rig.plausibility import checked
 from rigcal.targets.disk_bias import perspective_bias
 
 METHODS = ("ONE", "INITIAL", "LM", "SLM")
 
-# A deflection whose std exceeds this fraction of the target's extent is not determined by
-# the views (e.g. a few fronto-parallel ones): estimating it would only add its uncertainty
-# to the rest, so RigOptions.estimate_target_shape = None then solves the target flat.
-WARP_DETERMINED_FRACTION = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +61,7 @@ class RigOptions:
     one_position         the position ONE uses (index into the observations)
     reference_camera     its frame is the rig frame
     loss, loss_scale_px  robust loss (calib.bundle)
-    reject_outliers      LM/SLM reject observations beyond outlier_threshold_px, or, when it
+    reject_outliers      LM/SLM reject observations beyond outlier_threshold_px; SLM, when it
                          is None, beyond calib.outliers.automatic_threshold of a first solve
     fixed_intrinsics     parameter names held fixed for every camera, e.g. ("s",)
     compute_covariance   standard deviations of every rig parameter (LM, SLM)
@@ -74,13 +73,16 @@ class RigOptions:
                          parameters, calib.bundle.target_warp_basis: kx, ky in metres at
                          its centre), reported with their std; for boards that are not flat.
                          None: for every planar target, kept when the views determine it
-                         (its std below WARP_DETERMINED_FRACTION of the target's extent),
+                         (calib.target_warp.warp_determined),
                          else the target is solved flat and a warning says so
     initial_max_views    planar targets: INITIAL's per-camera Zhang + bundle uses at most
                          about this many views of each camera (initial_subset: the
                          positions seen by most cameras first), None = all.  INITIAL only
                          seeds SLM, which uses every view: the same optimum, and INITIAL's
                          cost stops growing with M (C=4, M=200: 40 of 200 views)
+    accept_implausible   return a calibration rig.plausibility refuses (did not converge,
+                         residuals beyond detector noise), its reasons among the warnings,
+                         instead of raising ImplausibleCalibration
     """
 
     method: str = "SLM"
@@ -95,6 +97,7 @@ class RigOptions:
     disk_bias_rounds: int = 2
     estimate_target_shape: bool | None = None
     initial_max_views: int | None = 40
+    accept_implausible: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +123,9 @@ class RigCalibration:
     outlier_threshold calib.outliers.OutlierThreshold the solve rejected beyond, or None
     outliers          (C, M, P) bool: observations the solve rejected (LM / SLM with an
                       outlier threshold); seen = inliers + outliers
+    view_turns        (C, M) int: how INITIAL relabelled each view of a symmetric board
+                      (rig.orientation; RigObservations.view_turns): residuals and outliers
+                      are of the observations so relabelled, rig.orientation.with_turns
     """
 
     method: str
@@ -138,6 +144,7 @@ class RigCalibration:
     target_warp_std: np.ndarray | None = None
     outliers: np.ndarray | None = None
     outlier_threshold: OutlierThreshold | None = None
+    view_turns: np.ndarray | None = None
 
     @property
     def num_outliers(self) -> int:
@@ -159,30 +166,6 @@ def _mean_intrinsics(data: RigObservations, views: list[ViewCalibration]) -> lis
     return means
 
 
-def _covisibility_tree(data: RigObservations, views: list[ViewCalibration],
-                       reference: int) -> list[tuple[int, int]]:
-    """Maximum spanning tree of the co-visibility graph from `reference` (Prim):
-    edge weight = number of positions two cameras were both calibrated at.
-    Returns (parent, child) edges in an order where parents come first."""
-    calibrated = np.zeros((data.num_cameras, data.num_positions), bool)
-    for v in views:
-        calibrated[v.camera, v.position] = True
-    shared = calibrated.astype(int) @ calibrated.T.astype(int)
-    in_tree, edges = {reference}, []
-    while len(in_tree) < data.num_cameras:
-        candidates = [(shared[a, b], a, b) for a in in_tree for b in range(data.num_cameras)
-                      if b not in in_tree and shared[a, b] > 0]
-        if not candidates:
-            lonely = [data.camera_names[b] for b in range(data.num_cameras) if b not in in_tree]
-            raise InputError(f"camera(s) {', '.join(lonely)} share no target position with "
-                             f"the other cameras: their pose in the rig is undetermined",
-                             source="observations")
-        _, parent, child = max(candidates)
-        in_tree.add(child)
-        edges.append((parent, child))
-    return edges
-
-
 def _relative_pose(views: list[ViewCalibration], parent: int, child: int) -> poses.Pose:
     """child_from_parent from the positions both were calibrated at (§3.2.1):
     Q_j = R'_j R_j^T, s_j = t'_j − Q_j t_j; t = mean of s_j, R = Pennec mean (eq. 9)."""
@@ -202,7 +185,7 @@ def _initial_extrinsics(data, views, reference) -> list[poses.Pose]:
     """cam_from_rig of every camera, chained along the co-visibility tree."""
     cam_from_rig: list[poses.Pose | None] = [None] * data.num_cameras
     cam_from_rig[reference] = poses.Pose(np.eye(3), np.zeros(3))
-    for parent, child in _covisibility_tree(data, views, reference):
+    for parent, child in covisibility_tree(data, views, reference):
         child_from_parent = _relative_pose(views, parent, child)
         cam_from_rig[child] = poses.compose(*child_from_parent, *cam_from_rig[parent])
     return cam_from_rig
@@ -338,7 +321,8 @@ def _result(method, data, intrinsics, cam_from_rig, motion, options, views, bund
                           int(data.seen.sum() - outliers.sum()), list(intrinsics_std),
                           np.asarray(extrinsics_std), tuple(views), bundle,
                           tuple(warnings) + (bundle.warnings if bundle else ()), warp,
-                          None if warp is None else bundle.target_warp_std, outliers)
+                          None if warp is None else bundle.target_warp_std, outliers,
+                          view_turns=data.view_turns)
 
 
 # ------------------------------------------------------------- disk bias --
@@ -378,10 +362,15 @@ def initial_from_views(data: RigObservations, views: Sequence[ViewCalibration],
                        warnings: Sequence[str] = ()) -> RigCalibration:
     """INITIAL from per-view calibrations already made (e.g. in parallel by a lab
     session): intrinsics as means (§3.2.1; for a planar target every view of a camera
-    carries its one multi-view estimate), extrinsics over the co-visibility tree, motion."""
+    carries its one multi-view estimate), the labels of a symmetric board's views made
+    consistent (rig.orientation: the result's view_turns), extrinsics over the co-visibility
+    tree, motion."""
     _check_reference(data, options)
     views = list(views)
     intrinsics = _mean_intrinsics(data, views)
+    oriented = orient_views(data, views, intrinsics, reference=options.reference_camera)
+    data, views = oriented.data, list(oriented.views)
+    warnings = tuple(warnings) + oriented.warnings
     cam_from_rig = _initial_extrinsics(data, views, options.reference_camera)
     motion = _initial_motion(data, intrinsics, cam_from_rig)
     return _result("INITIAL", data, intrinsics, cam_from_rig, motion, options, views, None,
@@ -414,20 +403,11 @@ def refine(data: RigObservations, start: RigCalibration, *, vary_motion: bool,
         else options.estimate_target_shape
     result = _refine(data, start, vary_motion, options, warp=wanted)
     if options.estimate_target_shape is not None or result.target_warp is None or \
-            _warp_determined(data, result):
+            warp_determined(data.target_points, result.target_warp_std):
         return result
     flat = _refine(data, start, vary_motion, options, warp=False)
-    std = np.nanmax(result.target_warp_std) if result.target_warp_std is not None else np.nan
     return dataclasses.replace(flat, warnings=flat.warnings + (
-        f"the target's deflection is not determined by these views (std {std:.3g} m); "
-        f"solved with a flat target",))
-
-
-def _warp_determined(data: RigObservations, result: RigCalibration) -> bool:
-    std = result.target_warp_std
-    extent = float(np.ptp(data.target_points, axis=0).max())
-    return std is not None and bool(np.all(np.isfinite(std))) and \
-        float(np.max(std)) <= WARP_DETERMINED_FRACTION * extent
+        undetermined_warp_warning(result.target_warp_std),))
 
 
 def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
@@ -448,7 +428,10 @@ def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
         compute_covariance=options.compute_covariance
         or (warp and options.estimate_target_shape is None))
     threshold = None
-    if options.reject_outliers:
+    # LM holds INITIAL's motion fixed: its residuals carry that motion's error, systematic
+    # per view rather than noise, and a threshold from their spread would reject whole
+    # views.  So LM rejects only at a threshold the user gave.
+    if options.reject_outliers and (vary_motion or options.outlier_threshold_px is not None):
         bundle, threshold = adjust_rejecting_outliers(problem, bundle_options)
     else:
         bundle = bundle_adjust(problem, dataclasses.replace(bundle_options,
@@ -476,10 +459,11 @@ def calibrate_rig(data: RigObservations, options: RigOptions = RigOptions()) -> 
         raise InputError(f"the target's shape is estimated by LM or SLM, not {options.method}",
                          source="estimate_target_shape")
     if options.method == "ONE":
-        return one(data, options)
+        return checked(data, one(data, options), accept=options.accept_implausible)
     start = initial(data, options)
     if options.method == "INITIAL":
-        return start
+        return checked(with_turns(data, start.view_turns), start,
+                       accept=options.accept_implausible)
     return refine_rig(data, start, options)
 
 
@@ -487,14 +471,16 @@ def refine_rig(data: RigObservations, start: RigCalibration,
                options: RigOptions = RigOptions()) -> RigCalibration:
     """The LM or SLM stage (options.method) from `start` (INITIAL): refine, then for a
     disk target (data.circles) options.disk_bias_rounds re-solves on the pixels less each
-    disk's perspective/distortion bias predicted by the current solution (disk_bias)."""
+    disk's perspective/distortion bias predicted by the current solution (disk_bias).
+    ImplausibleCalibration (rig.plausibility) unless options.accept_implausible."""
     if options.method not in ("LM", "SLM"):
         raise InputError(f"must be LM or SLM, got {options.method!r}", source="method")
+    data = with_turns(data, start.view_turns)
     vary_motion = options.method == "SLM"
     result = refine(data, start, vary_motion=vary_motion, options=options)
-    if data.circles is None:
-        return result
-    for _ in range(options.disk_bias_rounds):
+    for _ in range(options.disk_bias_rounds if data.circles is not None else 0):
         corrected = _debiased(data, disk_bias(data, result.rig, result.rig_from_target))
         result = refine(corrected, result, vary_motion=vary_motion, options=options)
-    return result
+    # INITIAL's warnings (views relabelled or not calibrated alone) hold for the result too
+    result = dataclasses.replace(result, warnings=start.warnings + result.warnings)
+    return checked(data, result, accept=options.accept_implausible)

@@ -61,6 +61,31 @@ def skipped_views_warning(skipped: Sequence[str]) -> list[str]:
             f"and are not calibrated alone (they still count in LM/SLM): {', '.join(skipped)}"]
 
 
+def covisibility_tree(data: RigObservations, views: Sequence[ViewCalibration],
+                      reference: int) -> list[tuple[int, int]]:
+    """Maximum spanning tree of the co-visibility graph from `reference` (Prim): edge
+    weight = number of positions two cameras were both calibrated at (`views`).  Returns
+    (parent, child) edges in an order where parents come first; InputError naming the
+    cameras that share no position with the others."""
+    calibrated = np.zeros((data.num_cameras, data.num_positions), bool)
+    for v in views:
+        calibrated[v.camera, v.position] = True
+    shared = calibrated.astype(int) @ calibrated.T.astype(int)
+    in_tree, edges = {reference}, []
+    while len(in_tree) < data.num_cameras:
+        candidates = [(shared[a, b], a, b) for a in in_tree for b in range(data.num_cameras)
+                      if b not in in_tree and shared[a, b] > 0]
+        if not candidates:
+            lonely = [data.camera_names[b] for b in range(data.num_cameras) if b not in in_tree]
+            raise InputError(f"camera(s) {', '.join(lonely)} share no target position with "
+                             f"the other cameras: their pose in the rig is undetermined",
+                             source="observations")
+        _, parent, child = max(candidates)
+        in_tree.add(child)
+        edges.append((parent, child))
+    return edges
+
+
 @contextlib.contextmanager
 def naming_the_view(data: RigObservations, camera: int, position: int) -> Iterator[None]:
     """Re-raises an InputError about one view's pixels with the view and its file named:

@@ -8,12 +8,17 @@ Schema, format "rigcal-detections", version 1:
      "image_size": [w, h],                # pixels
      "target": {"name": ..., "kind": ..., "fields_sha256": "<64 hex>"},
      "detector": {"name": "apriltag", "version": "1", "options": {...}},
+     "orientation_known": true,           # optional (absent: false)
      "points": [{"id": 0, "x": 12.5, "y": 40.25, ...}, ...]}
 
 Point ids are the target spec's (rigcal.targets.spec: point_ids()).  x, y: pixels, (0, 0) =
 centre of the top-left pixel, x right, y down.  Optional per-point fields: "refined" (bool,
 sub-pixel refinement succeeded), "ellipse" ([cx, cy, a, b, angle_rad]) and "covariance"
-([[sxx, sxy], [sxy, syy]], px^2) for disk detectors.  Files are written atomically.
+([[sxx, sxy], [sxy, syy]], px^2) for disk detectors.  "orientation_known": the detector decided
+which way up the board is (tag ids, colour parity, an orientation dot); false when its ids may
+be those of the board turned (a chessboard of even cols + rows, a disk grid without a dot):
+rig.orientation then chooses.  Files written before it existed read as false, which costs
+nothing when their ids were right.  Files are written atomically.
 
 A detector is one `DetectorEntry` in DETECTORS, keyed by the spec kind it serves; a new kind
 (e.g. the disk detector for "diskgrid" and "camcal_planes") is one more `register_detector`.
@@ -50,6 +55,8 @@ class PointSet:
     ellipses     (M, 5) [cx, cy, a, b, angle] or None
     covariances  (M, 2, 2) px^2 or None
     problem      why a detector refused what it found ("" otherwise); not written to files
+    orientation_known  the ids are the board's as it lies, not possibly those of the board
+                 turned (module docstring)
     """
 
     ids: np.ndarray
@@ -58,6 +65,7 @@ class PointSet:
     ellipses: np.ndarray | None = None
     covariances: np.ndarray | None = None
     problem: str = ""
+    orientation_known: bool = True
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -155,7 +163,8 @@ def _detect_aprilgrid(image, spec) -> PointSet:
 def _detect_chessboard(image, spec) -> PointSet:
     from rigcal.targets.chessboard import detect_chessboard
     found = detect_chessboard(image, cols=spec.cols, rows=spec.rows)
-    return PointSet(found.ids, found.pixels, problem=found.problem)
+    return PointSet(found.ids, found.pixels, problem=found.problem,
+                    orientation_known=found.orientation_known)
 
 
 def _register_builtin_detectors() -> None:
@@ -205,6 +214,7 @@ def detections_json(d: Detections) -> dict[str, Any]:
     return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "image": d.image,
             "image_sha256": d.image_sha256, "image_size": [int(v) for v in d.image_size],
             "target": dataclasses.asdict(d.target), "detector": dataclasses.asdict(d.detector),
+            "orientation_known": bool(d.points.orientation_known),
             "points": [_point_json(d.points, i) for i in range(len(d.points))]}
 
 
@@ -295,6 +305,9 @@ def parse_detections(document: Any, *, source: str = "<detections>") -> Detectio
     target = r.get(document, "target", "target", dict)
     detector = r.get(document, "detector", "detector", dict)
     points = _read_points(r, r.get(document, "points", "points", list))
+    known = "orientation_known" in document and r.get(document, "orientation_known",
+                                                      "orientation_known", bool)
+    points = dataclasses.replace(points, orientation_known=known)
     w, h = size
     outside = ~np.all((points.pixels > -1) & (points.pixels < [w, h]), axis=1)
     if outside.any():

@@ -72,8 +72,11 @@ def detect_points(image: np.ndarray, spec: TargetSpec, *, options: DiskOptions =
     """The registry's form (targets.detections.PointSet) of detect_disks."""
     from rigcal.targets.detections import PointSet
     found = detect_disks(image, spec, options=options)
+    # Without the dot a disk grid's ids follow the image (module docstring): the board
+    # may be labelled turned.
     return PointSet(found.ids, found.centres, ellipses=found.ellipses,
-                    covariances=found.covariances)
+                    covariances=found.covariances,
+                    orientation_known=bool(getattr(spec, "orientationMarker", True)))
 
 
 def register(kinds: Sequence[str] = tuple(FACE_LAYOUTS)) -> None:

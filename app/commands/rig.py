@@ -64,7 +64,8 @@ def add_solve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss-scale", type=float, default=1.0, help="robust loss scale, px")
     parser.add_argument("--outlier-threshold", type=float, default=None,
                         help="LM/SLM reject observations whose error exceeds this (px) and "
-                        "re-solve (default: 5 robust sigmas of the residuals, at least 0.1 px)")
+                        "re-solve (default, SLM only: 5 robust sigmas of the residuals, at "
+                        "least 0.1 px)")
     parser.add_argument("--no-outlier-rejection", action="store_true",
                         help="LM/SLM keep every observation")
     shape = parser.add_mutually_exclusive_group()
@@ -73,6 +74,10 @@ def add_solve_arguments(parser: argparse.ArgumentParser) -> None:
                        "estimated for planar targets when the views determine it)")
     shape.add_argument("--flat-target", action="store_true",
                        help="LM/SLM: hold the target flat")
+    parser.add_argument("--accept-implausible", action="store_true",
+                        help="write the calibration even when it is implausible (the solver "
+                        "did not converge, or residuals beyond any detector's noise: "
+                        "rig.plausibility), its reasons printed as warnings")
 
 
 def rig_options(args: argparse.Namespace) -> RigOptions:
@@ -81,6 +86,7 @@ def rig_options(args: argparse.Namespace) -> RigOptions:
                       loss_scale_px=args.loss_scale,
                       reject_outliers=not args.no_outlier_rejection,
                       outlier_threshold_px=args.outlier_threshold,
+                      accept_implausible=args.accept_implausible,
                       estimate_target_shape=(True if args.estimate_target_shape else
                                              False if args.flat_target else None))
 
