@@ -154,17 +154,43 @@ def orient_views(data: RigObservations, views: Sequence[ViewCalibration],
     by_view = {(v.camera, v.position): v for v in views}
     scale = float(np.median([np.linalg.norm(v.t_cam_from_target) for v in views]))
     cam_from_rig, warnings = _extrinsics(data, by_view, symmetry, scale, reference)
-    view_poses = _view_poses(data, by_view, intrinsics)
-    turns = np.array(data.view_turns)
-    for j in range(data.num_positions):
-        seen = {c: pose for (c, k), pose in view_poses.items() if k == j}
-        for c, k in _position_turns(data, j, seen, cam_from_rig, symmetry, scale).items():
-            turns[c, j] = (turns[c, j] + k) % symmetry.order
-    relabelled = with_turns(data, turns)
+    relabelled = _agreeing(data, _view_poses(data, by_view, intrinsics), cam_from_rig,
+                           symmetry, scale)
     change = (relabelled.view_turns - data.view_turns) % symmetry.order
     turned_views = tuple(_turned_view(v, symmetry, change[v.camera, v.position]) for v in views)
     return Orientation(relabelled, turned_views,
                        tuple(_relabelled_warning(data, change, symmetry)) + tuple(warnings))
+
+
+def orient_to_rig(data: RigObservations, rig) -> Orientation:
+    """The labelling of every view of a symmetric board that a calibrated `rig`
+    (calib.camera.CameraRig of data's cameras) explains: step 2 of the module docstring
+    with its cam_from_rig, each view's pose by PnP with its intrinsics.  For views no
+    calibration relabelled, e.g. held-out positions (views is empty in the result)."""
+    symmetry = board_symmetry(data.target_points)
+    if symmetry.order == 1 or data.orientation_known[data.usable_views].all():
+        return Orientation(data, (), ())
+    view_poses = _view_poses(data, {}, [camera.params for camera in rig.cameras])
+    if not view_poses:
+        return Orientation(data, (), ())
+    scale = float(np.median([np.linalg.norm(pose.t) for pose in view_poses.values()]))
+    relabelled = _agreeing(data, view_poses, [c.cam_from_rig for c in rig.cameras], symmetry,
+                           scale)
+    change = (relabelled.view_turns - data.view_turns) % symmetry.order
+    return Orientation(relabelled, (), tuple(_relabelled_warning(data, change, symmetry)))
+
+
+def _agreeing(data, view_poses, cam_from_rig, symmetry, scale) -> RigObservations:
+    """`data` relabelled so that at every position its views' rig_from_target agree
+    (_position_turns), from view_poses {(c, j): cam_from_target as labelled}."""
+    by_position: dict[int, dict[int, poses.Pose]] = {}
+    for (c, j), pose in view_poses.items():
+        by_position.setdefault(j, {})[c] = pose
+    turns = np.array(data.view_turns)
+    for j, seen in by_position.items():
+        for c, k in _position_turns(data, j, seen, cam_from_rig, symmetry, scale).items():
+            turns[c, j] = (turns[c, j] + k) % symmetry.order
+    return with_turns(data, turns)
 
 
 def _turned_view(view: ViewCalibration, symmetry: BoardSymmetry, k: int) -> ViewCalibration:

@@ -13,7 +13,7 @@ from rigcal.calib import poses
 from rigcal.rig import synthetic
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.rig.observations import from_arrays
-from rigcal.rig.orientation import board_symmetry, with_turns
+from rigcal.rig.orientation import board_symmetry, orient_to_rig, with_turns
 from rigcal.rig.plausibility import DETECTOR_NOISE_PX, ImplausibleCalibration, rms_bound_px
 from rigcal.targets import detections as det
 from rigcal.targets.specs.chessboard import ChessboardSpec
@@ -161,6 +161,17 @@ def test_views_of_one_camera_only_and_oriented_views_keep_their_labels(chessboar
                                               for c, j in turned if c != 0}
     t_err, r_err = extrinsic_errors(result, chessboard_13x9)
     assert t_err < T_TOL_M and r_err < R_TOL_RAD
+
+
+def test_held_out_views_are_relabelled_to_agree_with_a_calibrated_rig(chessboard_13x9):
+    # The evaluation's held-out positions were never seen by INITIAL: the calibrated rig
+    # decides their labelling (orient_to_rig), here one camera turned at each of them.
+    rig = calibrate_rig(observations(chessboard_13x9).subset(range(10))).rig
+    turned = {(j % 3, j): 1 for j in range(10, 14)}
+    held_out = observations(chessboard_13x9, turned=turned).subset(range(10, 14))
+    oriented = orient_to_rig(held_out, rig)
+    assert {(c, j + 10) for c, j in zip(*np.nonzero(oriented.data.view_turns))} == set(turned)
+    assert oriented.warnings[0].startswith("relabelled 4 view(s)")
 
 
 def test_without_relabelling_the_flipped_rig_is_an_error_naming_the_views(chessboard_13x9):
