@@ -2,7 +2,7 @@
 
 Contents: a plain-words verdict; Personnaz & Sturm's figures 3–4 (δ and σ vs the
 number of positions, per method) and tables; for the final calibration (SLM from
-the K calibration positions, with covariance) per-camera residual maps and
+every position, as `rigcal rig` calibrates, with covariance) per-camera residual maps and
 histograms, per-position RMS with the worst flagged, coverage of each imager, the
 rig in 3-D, the parameters with standard deviations and a projection-uncertainty
 map per camera.  The folder holds index.html, figures/*.png, evaluation.json /
@@ -31,8 +31,10 @@ from rigcal.calib.camera import Camera
 from rigcal.calib.models import model_info, project, unproject
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigCalibration, RigOptions, calibrate_rig
-from rigcal.rig.evaluate import Evaluation, triangulate_in_rig
+from rigcal.rig.evaluate import Evaluation, failure_lines
+from rigcal.rig.evaluation_output import LengthUnits, evaluated_methods, length_units
 from rigcal.rig.observations import RigObservations
+from rigcal.rig.orientation import with_turns
 
 #: Coverage grid over each imager (rows, columns); the 4 corner cells are "the corners".
 COVERAGE_GRID = (5, 5)
@@ -109,6 +111,7 @@ class Report:
     verdict: tuple[str, ...]
     figures: tuple[Figure, ...]
     tables: tuple[Table, ...]
+    omitted: tuple[tuple[str, str], ...] = ()   # (section, why a figure is left out)
 
 
 # ----------------------------------------------------------------- analysis --
@@ -168,8 +171,12 @@ def position_rms(residuals: np.ndarray) -> np.ndarray:
 
 def flag_worst_positions(rms: np.ndarray, ratio: float = WORST_POSITION_RATIO) -> np.ndarray:
     """(M,) bool: positions whose worst-camera RMS exceeds `ratio` × the median of those."""
-    worst = np.nanmax(rms, axis=0)
-    return worst > ratio * np.nanmedian(worst)
+    finite = np.isfinite(rms)
+    seen = finite.any(axis=0)                   # a position no camera has residuals at: never
+    if not seen.any():
+        return seen
+    worst = np.max(np.where(finite, rms, -np.inf), axis=0)
+    return seen & (worst > ratio * np.median(worst[seen]))
 
 
 # ----------------------------------------------------------------- verdict --
@@ -180,6 +187,15 @@ class _Facts:
     final: RigCalibration | None
     cameras: tuple[CameraFacts, ...]
     flagged: tuple[str, ...]
+
+    @property
+    def units(self) -> LengthUnits:
+        return length_units(self.evaluation.length_unit)
+
+    def accuracy(self, value: float) -> str:
+        """A length of the evaluation (δ, σ) in the target's unit, e.g. '0.123 mm'."""
+        u = self.units
+        return f"{value * u.accuracy_scale:.{u.digits}f} {u.accuracy}"
 
 
 def _accuracy_series(evaluation: Evaluation, method: str, field: str) -> list[tuple[int, float]]:
@@ -195,7 +211,7 @@ def _summary(f: _Facts) -> list[str]:
         row = f.evaluation.row(method, k)
         if row is not None and row.accuracy is not None:
             where = "" if row.num_positions == k else f" ({row.num_positions} position)"
-            parts.append(f"{method}{where} δ = {row.accuracy.delta_m * 1e3:.3f} mm")
+            parts.append(f"{method}{where} δ = {f.accuracy(row.accuracy.delta_m)}")
     return [f"With {k} calibration position(s), the held-out target is reconstructed to "
             + "; ".join(parts) + "."] if parts else []
 
@@ -219,8 +235,8 @@ def _shrinks(field: str, words: str) -> Callable[[_Facts], list[str]]:
         for method in ("INITIAL", "LM", "SLM"):
             series = _accuracy_series(f.evaluation, method, field)
             if len(series) >= 3 and series[-1][1] > SHRINK_RATIO * series[0][1]:
-                stuck.append(f"{method} {series[0][1] * 1e3:.4f} mm at k = {series[0][0]}, "
-                             f"{series[-1][1] * 1e3:.4f} mm at k = {series[-1][0]}")
+                stuck.append(f"{method} {f.accuracy(series[0][1])} at k = {series[0][0]}, "
+                             f"{f.accuracy(series[-1][1])} at k = {series[-1][0]}")
         if not stuck:
             return []
         return [f"{words} did not shrink with more positions ({'; '.join(stuck)}): the "
@@ -291,14 +307,15 @@ def _held_out_reprojection(f: _Facts) -> list[str]:
     return []
 
 
+def _counts(f: _Facts) -> list[str]:
+    return [f"Numbers of calibration positions: {f.evaluation.counts}"] \
+        if f.evaluation.counts else []
+
+
 def _failures(f: _Facts) -> list[str]:
-    failed = {}
-    for r in f.evaluation.rows:
-        if not r.ok:
-            failed.setdefault(r.method, []).append(r.num_positions)
-    return [f"{m} could not calibrate from {', '.join(map(str, ks))} position(s): "
-            f"{next(r.error for r in f.evaluation.rows if r.method == m and not r.ok)}"
-            for m, ks in failed.items()]
+    """One line per k not evaluated, each with its own reason (rig.evaluate)."""
+    return [f"Not evaluated at {line}" if line.startswith("k =") else f"Not evaluated: {line}"
+            for line in failure_lines(f.evaluation)]
 
 
 def _solver(f: _Facts) -> list[str]:
@@ -309,16 +326,22 @@ def _solver(f: _Facts) -> list[str]:
 
 #: The checks, in the order their findings are listed.
 VERDICT_RULES: tuple[Callable[[_Facts], list[str]], ...] = (
-    _summary, _ranking, _shrinks("delta_m", "δ"), _shrinks("sigma_m", "σ"), _camera_rms,
+    _summary, _counts, _ranking, _shrinks("delta_m", "δ"), _shrinks("sigma_m", "σ"), _camera_rms,
     _coverage, _uncertainty, _worst_positions, _held_out_reprojection, _failures, _solver)
 
 
+#: The first VERDICT_RULES only tell (summary, counts, ranking); the others find problems.
+NUM_TELLING_RULES = 3
+
+
 def verdict(facts: _Facts) -> tuple[str, ...]:
-    findings = [message for rule in VERDICT_RULES for message in rule(facts)]
-    if len(findings) <= 2:
-        findings.append("No problem found by the checks (coverage, per-camera RMS, worst "
+    told = [message for rule in VERDICT_RULES[:NUM_TELLING_RULES] for message in rule(facts)]
+    problems = [message for rule in VERDICT_RULES[NUM_TELLING_RULES:]
+                for message in rule(facts)]
+    if not problems:
+        problems.append("No problem found by the checks (coverage, per-camera RMS, worst "
                         "positions, uncertainty, held-out error).")
-    return tuple(findings)
+    return tuple(told + problems)
 
 
 # ------------------------------------------------------------------ tables --
@@ -328,18 +351,21 @@ def _fmt(value, digits: int) -> str:
 
 
 def evaluation_tables(evaluation: Evaluation) -> tuple[Table, ...]:
-    """The paper's two tables (δ, σ in mm; reprojection ave., std. in px) vs k."""
+    """The paper's two tables (δ, σ in the target's unit, rig.evaluation_output;
+    reprojection ave., std. in px) vs k, a row per method that calibrated."""
     ks = evaluation.ks
-    specs = (("Reconstruction accuracy on held-out positions (mm)", ("δ", "σ"),
-              lambda r: (r.accuracy.delta_m * 1e3 if r.accuracy else None,
-                         r.accuracy.sigma_m * 1e3 if r.accuracy else None), (3, 4)),
+    u = length_units(evaluation.length_unit)
+    specs = ((f"Reconstruction accuracy on held-out positions ({u.accuracy})", ("δ", "σ"),
+              lambda r: (r.accuracy.delta_m * u.accuracy_scale if r.accuracy else None,
+                         r.accuracy.sigma_m * u.accuracy_scale if r.accuracy else None),
+              (u.digits, u.digits + 1)),
              ("Reprojection error on calibration positions (px)", ("ave.", "std."),
               lambda r: (r.reprojection_ave_px, r.reprojection_std_px), (3, 3)))
     tables = []
     for title, names, values, digits in specs:
         header = ("method",) + tuple(f"{k}: {n}" for k in ks for n in names)
         rows = []
-        for method in evaluation.methods:
+        for method in evaluated_methods(evaluation):
             cells = [method]
             for k in ks:
                 row = evaluation.row(method, k)
@@ -353,8 +379,9 @@ def evaluation_tables(evaluation: Evaluation) -> tuple[Table, ...]:
     return tuple(tables)
 
 
-def parameter_table(calibration: RigCalibration) -> Table:
-    """Every camera's intrinsics and pose in the rig, value ± std."""
+def parameter_table(calibration: RigCalibration, length: str = "m") -> Table:
+    """Every camera's intrinsics and pose in the rig, value ± std; translations in
+    `length` (the target's unit: "m" or "squares")."""
     rows = []
     for camera, std, pose_std in zip(calibration.rig.cameras, calibration.intrinsics_std,
                                      calibration.cam_from_rig_std):
@@ -366,9 +393,11 @@ def parameter_table(calibration: RigCalibration) -> Table:
             rows.append((camera.name, f"r{axis} (deg)", f"{np.degrees(rotvec[i]):.5f}",
                          _fmt(np.degrees(pose_std[i]), 5)))
         for i, axis in enumerate("xyz"):
-            rows.append((camera.name, f"t{axis} (m)", f"{camera.cam_from_rig.t[i]:.6f}",
+            rows.append((camera.name, f"t{axis} ({length})", f"{camera.cam_from_rig.t[i]:.6f}",
                          _fmt(pose_std[3 + i], 6)))
-    return Table("parameters", f"Parameters of the {calibration.method} calibration",
+    positions = calibration.rig_from_target.t.shape[0]
+    return Table("parameters", f"Parameters of the {calibration.method} calibration from "
+                 f"all {positions} positions",
                  ("camera", "parameter", "value", "std"), tuple(rows),
                  note="std from the bundle's covariance (residual variance × (JᵀJ)⁻¹, "
                       "marginal over the motion); – where not estimated. cam_from_rig "
@@ -380,7 +409,7 @@ def position_table(names: Sequence[str], camera_names: Sequence[str], rms: np.nd
     rows = tuple((name,) + tuple(_fmt(v, 3) for v in rms[:, j]) + ("worst" if flagged[j]
                                                                    else "",)
                  for j, name in enumerate(names))
-    return Table("positions", "RMS per calibration position (px)",
+    return Table("positions", "RMS per position of the final calibration (px)",
                  ("position",) + tuple(camera_names) + ("flag",), rows,
                  tuple(int(j) for j in np.flatnonzero(flagged)),
                  note=f"flagged: worst-camera RMS above {WORST_POSITION_RATIO}× the median.")
@@ -418,71 +447,81 @@ def _camera_facts(calibration: RigCalibration, subset: RigObservations) -> tuple
     return tuple(facts)
 
 
-def _figures(evaluation, calibration, subset, cameras, rms, flagged, held_out_points):
-    out = [Figure("accuracy", "evaluation", "Reconstruction accuracy δ (eq. 19) on the "
-                  "held-out positions vs the number of calibration positions (paper, fig. 3).",
-                  figures.accuracy_vs_positions(evaluation, field="delta_m", ylabel="δ (mm)",
-                                                title="accuracy δ")),
-           Figure("accuracy_std", "evaluation", "Its standard deviation σ (eq. 20, the std "
-                  "of the mean) vs the number of positions (paper, fig. 4).",
-                  figures.accuracy_vs_positions(evaluation, field="sigma_m", ylabel="σ (mm)",
-                                                title="standard deviation σ of δ"))]
+def _accuracy_figures(evaluation: Evaluation):
+    """(figures, omitted): δ and σ vs k (the paper's figures 3-4), each left out with the
+    reason when no calibration has a value to draw."""
+    u = length_units(evaluation.length_unit)
+    out, omitted = [], []
+    for name, field, symbol, caption, title in (
+            ("accuracy", "delta_m", "δ", "Reconstruction accuracy δ (eq. 19) on the held-out "
+             "positions vs the number of calibration positions (paper, fig. 3).", "accuracy δ"),
+            ("accuracy_std", "sigma_m", "σ", "Its standard deviation σ (eq. 20, the std of the "
+             "mean) vs the number of positions (paper, fig. 4).", "standard deviation σ of δ")):
+        if not any(r.accuracy is not None and np.isfinite(getattr(r.accuracy, field))
+                   for r in evaluation.rows):
+            omitted.append(("evaluation", f"The plot of {symbol} is left out: no calibration "
+                            f"has a {symbol} (see the reasons in the verdict)."))
+            continue
+        out.append(Figure(name, "evaluation", caption, figures.accuracy_vs_positions(
+            evaluation, field=field, ylabel=f"{symbol} ({u.accuracy})",
+            scale=u.accuracy_scale, title=title)))
+    return out, omitted
+
+
+def _figures(evaluation, calibration, data, cameras, rms, flagged):
+    out, omitted = _accuracy_figures(evaluation)
     if calibration is None:
-        return tuple(out)
+        return tuple(out), tuple(omitted)
     names = [c.name for c in calibration.rig.cameras]
     for c, facts in enumerate(cameras):
         camera = facts.camera
         out.append(Figure(f"residuals_{c}", "residuals", f"{camera.name}: residual vectors "
                           "(projection − observation) over the image, magnified.",
-                          figures.residual_map(camera, subset.pixels[c],
+                          figures.residual_map(camera, data.pixels[c],
                                                calibration.residuals[c])))
     out.append(Figure("histograms", "residuals", "Residual components per camera.",
                       figures.residual_histogram(names, calibration.residuals)))
-    out.append(Figure("positions", "positions", "RMS per calibration position; the worst "
-                      "are red.", figures.position_rms(names, subset.position_names, rms,
-                                                       flagged)))
+    out.append(Figure("positions", "positions", "RMS per position; the worst are red.",
+                      figures.position_rms(names, data.position_names, rms, flagged)))
     for c, facts in enumerate(cameras):
         out.append(Figure(f"coverage_{c}", "coverage", f"{facts.camera.name}: every "
-                          "observed point of the calibration positions; red cells saw none.",
-                          figures.coverage(facts.camera, subset.pixels[c], facts.coverage)))
-    out.append(Figure("rig", "rig", "The calibrated rig and the target at each calibration "
-                      "position (held-out positions grey, as reconstructed).",
+                          "observed point; red cells saw none.",
+                          figures.coverage(facts.camera, data.pixels[c], facts.coverage)))
+    out.append(Figure("rig", "rig", "The calibrated rig and the target at each position.",
                       figures.rig_geometry(calibration.rig, calibration.rig_from_target,
-                                           subset.target_points, held_out=held_out_points)))
+                                           data.target_points,
+                                           unit=length_units(evaluation.length_unit).length)))
     for c, facts in enumerate(cameras):
         if np.any(np.isfinite(facts.uncertainty_px)):  # NaN where a pixel cannot unproject
             out.append(Figure(f"uncertainty_{c}", "uncertainty", f"{facts.camera.name}: "
                               "projection std from the intrinsics' covariance (see the note).",
                               figures.uncertainty_map(facts.camera, facts.grid_x,
                                                       facts.grid_y, facts.uncertainty_px)))
-    return tuple(out)
-
-
-def _held_out_points(calibration: RigCalibration, data: RigObservations, held_out):
-    sets = [triangulate_in_rig(calibration.rig, data.pixels[:, j]) for j in held_out]
-    return [p[np.all(np.isfinite(p), axis=1)] for p in sets]
+    return tuple(out), tuple(omitted)
 
 
 def build_report(data: RigObservations, evaluation: Evaluation, *,
                  source: str = "") -> Report:
-    """Calibrates the final rig (covariance on), runs the checks and draws every figure."""
-    positions = evaluation.split.calibration[:max(evaluation.ks)]
+    """Calibrates the final rig from every position the evaluation used (calibration and
+    held out: the calibration `rigcal rig` gives, covariance on), runs the checks and
+    draws every figure; the evaluation's own calibrations only fill its tables."""
+    positions = tuple(sorted(evaluation.split.calibration + evaluation.split.held_out))
     calibration, notes = final_calibration(data, positions)
-    subset = data.subset(positions)
+    used = data.subset(positions)
     if calibration is not None:
-        cameras = _camera_facts(calibration, subset)
+        used = with_turns(used, calibration.view_turns)  # the labels it was solved with
+        cameras = _camera_facts(calibration, used)
         rms = position_rms(calibration.residuals)
         flagged = flag_worst_positions(rms)
-        held_out_points = _held_out_points(calibration, data, evaluation.split.held_out)
     else:
-        cameras, rms, flagged, held_out_points = (), np.zeros((0, len(positions))), \
-            np.zeros(len(positions), bool), []
-    flagged_names = tuple(subset.position_names[j] for j in np.flatnonzero(flagged))
+        cameras, rms, flagged = (), np.zeros((0, len(positions))), np.zeros(len(positions),
+                                                                             bool)
+    flagged_names = tuple(used.position_names[j] for j in np.flatnonzero(flagged))
     findings = verdict(_Facts(evaluation, calibration, cameras, flagged_names)) + tuple(notes)
     tables = evaluation_tables(evaluation)
     if calibration is not None:
-        tables += (position_table(subset.position_names, data.camera_names, rms, flagged),
-                   parameter_table(calibration))
-    figs = _figures(evaluation, calibration, subset, cameras, rms, flagged, held_out_points)
-    return Report("rigcal report", source, evaluation, calibration, tuple(positions),
-                  cameras, rms, flagged_names, findings, figs, tables)
+        tables += (position_table(used.position_names, data.camera_names, rms, flagged),
+                   parameter_table(calibration, length_units(evaluation.length_unit).length))
+    figs, omitted = _figures(evaluation, calibration, used, cameras, rms, flagged)
+    return Report("rigcal report", source, evaluation, calibration, positions,
+                  cameras, rms, flagged_names, findings, figs, tables, omitted)

@@ -50,14 +50,16 @@ def _image_axes(ax, image_size: tuple[int, int]) -> None:
 
 
 def accuracy_vs_positions(evaluation: Evaluation, *, field: str, ylabel: str,
-                          title: str) -> bytes:
-    """Personnaz & Sturm's figures 3 and 4: δ or σ (mm) vs number of positions, one curve
-    per method; ONE (one position always) as a dashed horizontal line."""
+                          title: str, scale: float = 1e3) -> bytes:
+    """Personnaz & Sturm's figures 3 and 4: δ or σ (× scale: mm for metres) vs number of
+    positions, one curve per method with a finite value; ONE (one position always) as a
+    dashed horizontal line.  The caller leaves the figure out when no method has one."""
     plt = _pyplot()
     fig, ax = plt.subplots(layout="constrained", figsize=(6.0, 3.8))
     for method in evaluation.methods:
-        rows = [r for r in evaluation.rows if r.method == method and r.accuracy is not None]
-        values = [getattr(r.accuracy, field) * 1e3 for r in rows]
+        rows = [r for r in evaluation.rows if r.method == method and r.accuracy is not None
+                and np.isfinite(getattr(r.accuracy, field))]
+        values = [getattr(r.accuracy, field) * scale for r in rows]
         if not rows:
             continue
         if method == "ONE":
@@ -173,9 +175,9 @@ def _frustum(camera: Camera, depth: float) -> np.ndarray:
 
 
 def rig_geometry(rig: CameraRig, rig_from_target: poses.Pose, target_points: np.ndarray,
-                 *, held_out: Sequence[np.ndarray] = ()) -> bytes:
-    """The rig in 3-D: camera frusta, and the target at every calibration position
-    (held_out: extra (P, 3) point sets in the rig frame, drawn grey)."""
+                 *, unit: str = "m") -> bytes:
+    """The rig in 3-D: camera frusta, and the target at every position of the motion;
+    axes in `unit`, the target's ("m", or "squares")."""
     plt = _pyplot()
     fig = plt.figure(layout="constrained", figsize=(6.4, 5.0))
     ax = fig.add_subplot(projection="3d")
@@ -186,8 +188,6 @@ def rig_geometry(rig: CameraRig, rig_from_target: poses.Pose, target_points: np.
     colors = plt.cm.viridis(np.linspace(0, 1, max(len(targets), 1)))
     for points, color in zip(targets, colors):
         ax.scatter(points[:, 0], points[:, 2], -points[:, 1], s=2, color=color)
-    for points in held_out:
-        ax.scatter(points[:, 0], points[:, 2], -points[:, 1], s=2, color="0.6")
     for camera in rig.cameras:
         f = _frustum(camera, 0.25 * distance)
         for a, b in [(0, 1), (0, 2), (0, 3), (0, 4), (1, 2), (2, 3), (3, 4), (4, 1)]:
@@ -200,9 +200,9 @@ def rig_geometry(rig: CameraRig, rig_from_target: poses.Pose, target_points: np.
     ax.set_xlim(centre[0] - half, centre[0] + half)
     ax.set_ylim(centre[2] - half, centre[2] + half)
     ax.set_zlim(-centre[1] - half, -centre[1] + half)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.set_zlabel("−y (m)")
+    ax.set_xlabel(f"x ({unit})")
+    ax.set_ylabel(f"z ({unit})")
+    ax.set_zlabel(f"−y ({unit})")
     ax.view_init(elev=20, azim=-60)
     ax.set_title("rig frame (camera 0); targets coloured by position", fontsize=10)
     return _png(fig)

@@ -11,7 +11,7 @@ from rigcal.app.pipeline.calibration import calibration_document
 from rigcal.app.report import Figure, Report, Table
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text, replaced_folder
-from rigcal.rig.evaluate import evaluation_document, markdown_tables
+from rigcal.rig.evaluation_output import evaluation_document, markdown_tables
 
 # -------------------------------------------------------------------- HTML --
 
@@ -94,9 +94,10 @@ def render_html(report: Report) -> str:
     for key, title in SECTIONS:
         tables = [t for t in report.tables if t.section == key]
         figs = [f for f in report.figures if f.section == key]
-        if not tables and not figs:
+        omitted = [why for section, why in report.omitted if section == key]
+        if not tables and not figs and not omitted:
             continue
-        body = ""
+        body = "".join(f'<p class="note">{html.escape(why)}</p>' for why in omitted)
         if figs:
             body += '<div class="figs">' + "".join(map(_figure_html, figs)) + "</div>"
         body += "".join(map(_table_html, tables))
@@ -108,7 +109,8 @@ def render_html(report: Report) -> str:
     subtitle = (f"{html.escape(report.source)} · cameras {', '.join(evaluation.camera_names)} · "
                 f"calibration positions {', '.join(names[j] for j in split.calibration)} · "
                 f"held out {', '.join(names[j] for j in split.held_out)} (seed {split.seed}) · "
-                f"final calibration: {method} from {len(report.final_positions)} positions")
+                f"final calibration: {method} from all {len(report.final_positions)} "
+                f"positions")
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{html.escape(report.title)}</title>"
             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"

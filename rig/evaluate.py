@@ -1,9 +1,11 @@
 """The evaluation protocol of Personnaz & Sturm 2002 §4.2, for any number of cameras.
 
 The target positions are split into a calibration subset and a held-out subset
-(seeded and reproducible, or given by the user).  For k = 1 … K the rig is
+(seeded and reproducible, or given by the user; with partial visibility,
+split_observations holds out only positions two cameras see).  For each k the rig is
 calibrated from the first k calibration positions with INITIAL, LM and SLM (ONE
-always uses one position: the first).  Each calibration then reconstructs the
+always uses one position: the first every camera sees); the ks start where the data
+supports them (rig.evaluation_counts).  Each calibration then reconstructs the
 held-out positions, which it never saw:
 
 1. triangulate the matched points of each held-out position in the rig frame
@@ -21,8 +23,10 @@ reprojection error |x^ − x| (px, per point) over the calibration data.  We als
 report the reprojection error on the held-out data (target at its registered
 pose, projected by the calibration), which the paper does not.
 
-A method that cannot calibrate a subset (e.g. ONE or k < 3 with a planar target)
-is recorded with its reason, not raised: an evaluation is a table of outcomes.
+A method that cannot calibrate a subset (e.g. ONE with a planar target) is recorded
+with its reason, not raised: an evaluation is a table of outcomes; only an
+evaluation with no outcome at all is an InputError.  Lengths are the target's: metres,
+or squares for a board of unknown size (Evaluation.length_unit).
 """
 from __future__ import annotations
 
@@ -33,16 +37,17 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
+from rigcal.calib.calibration_inputs import MIN_PLANAR_VIEWS
 from rigcal.calib.camera import CameraRig
 from rigcal.calib.models import unproject
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import METHODS, RigCalibration, RigOptions, initial, one, refine
+from rigcal.rig.evaluation_counts import counts_to_run
 from rigcal.rig.observations import RigObservations
+from rigcal.rig.orientation import board_symmetry, with_turns
 
 EVALUATION_FORMAT, EVALUATION_VERSION = "rigcal-evaluation", 1
-#: Personnaz & Sturm use 7 calibration positions at most (§4.3).
-DEFAULT_MAX_POSITIONS = 7
 DEFAULT_HELD_OUT_FRACTION = 0.4
 #: A held-out position needs this many triangulated points to be registered
 #: (absolute orientation needs 3 non-collinear; more keeps the fit meaningful).
@@ -93,6 +98,56 @@ def split_positions(num_positions: int, *, held_out: Sequence[int] | None = None
         held = sorted(order[:count])
     calibration = tuple(j for j in order if j not in held)
     return PositionSplit(calibration, tuple(held), seed)
+
+
+def registrable_positions(data: RigObservations) -> np.ndarray:
+    """(M,) bool: positions with MIN_REGISTERED_POINTS points seen by two or more
+    cameras, the only ones a held-out position can measure anything at."""
+    seen_by_two = data.seen.sum(axis=0) >= 2                    # (M, P)
+    return seen_by_two.sum(axis=1) >= MIN_REGISTERED_POINTS
+
+
+def _spared_positions(data: RigObservations, order: Sequence[int], count: int) -> tuple[int, ...]:
+    """Up to `count` positions to hold out, sorted: the first registrable ones in `order`
+    whose loss leaves every camera the views per-view calibration needs (MIN_PLANAR_VIEWS
+    of a plane, else one), so that holding out never makes a camera uncalibratable."""
+    need = MIN_PLANAR_VIEWS if data.planar else 1
+    views = data.usable_views.sum(axis=1)                                   # (C,)
+    registrable, held = registrable_positions(data), []
+    for j in order:
+        if len(held) == count:
+            break
+        left = views - data.usable_views[:, j]
+        if registrable[j] and np.all(left >= np.minimum(need, views)):
+            held.append(j)
+            views = left
+    return tuple(sorted(held))
+
+
+def split_observations(data: RigObservations, *, held_out: Sequence[int] | None = None,
+                       held_out_fraction: float = DEFAULT_HELD_OUT_FRACTION,
+                       seed: int = 0) -> PositionSplit:
+    """split_positions for partial visibility: the same seeded order, but a position no
+    camera sees is in neither set, and the held-out share (of the seen positions) is
+    taken in that order from the registrable ones (registrable_positions), which alone
+    can measure anything, that every camera can spare (_spared_positions).  When every
+    position is registrable and spared this is split_positions."""
+    split = split_positions(data.num_positions, held_out=held_out,
+                            held_out_fraction=held_out_fraction, seed=seed)
+    usable = data.usable_views.any(axis=0)
+    if held_out is None:
+        order = [int(j) for j in np.random.default_rng(seed).permutation(data.num_positions)
+                 if usable[j]]
+        count = min(len(order) - 1, max(1, round(held_out_fraction * len(order))))
+        held = _spared_positions(data, order, count)
+        split = PositionSplit(tuple(j for j in order if j not in held), held, seed)
+    calibration = tuple(j for j in split.calibration if usable[j])
+    if not calibration or not split.held_out:
+        raise InputError(f"{int(usable.sum())} position(s) are seen by a camera, "
+                         f"{int(registrable_positions(data).sum())} by two: an evaluation needs "
+                         f"calibration positions and held-out positions seen by two cameras",
+                         source="observations")
+    return PositionSplit(calibration, split.held_out, seed)
 
 
 # ----------------------------------------------------------------- accuracy --
@@ -221,13 +276,16 @@ def held_out_accuracy(rig: CameraRig, data: RigObservations,
 class EvaluationOptions:
     """How to evaluate.
 
-    max_positions  K: k runs over 1 … min(K, number of calibration positions)
+    max_positions  K: the largest k; None = DEFAULT_NUM_COUNTS counts from the first k
+                   the data supports (rig.evaluation_counts), at most every calibration
+                   position.  Smaller k the data does not support are not run (their
+                   reasons are kept).
     methods        subset of METHODS, in the order reported
     rig_options    options of every calibration (method and one_position are set
                    by the sweep; covariance off by default: the sweep needs none)
     """
 
-    max_positions: int = DEFAULT_MAX_POSITIONS
+    max_positions: int | None = None
     methods: tuple[str, ...] = METHODS
     rig_options: RigOptions = RigOptions(compute_covariance=False)
 
@@ -268,6 +326,10 @@ class Evaluation:
     rows         MethodEvaluation per (method, k); ONE has k = 1 only
     camera_names, position_names   from the observations
     num_held_out_points  points seen by >= 2 cameras at held-out positions
+    not_run      (k, reason) of the counts below the first supported k, which no
+                 method was run at (the reason is true of that k)
+    counts       why the ks are those they are (one sentence)
+    length_unit  the target's length unit: "m", or "square" (targets.specs.base)
     """
 
     split: PositionSplit
@@ -275,11 +337,14 @@ class Evaluation:
     camera_names: tuple[str, ...]
     position_names: tuple[str, ...]
     num_held_out_points: int
+    not_run: tuple[tuple[int, str], ...] = ()
+    counts: str = ""
+    length_unit: str = "m"
 
     @property
     def ks(self) -> tuple[int, ...]:
-        """Every k evaluated, ascending."""
-        return tuple(sorted({r.num_positions for r in self.rows}))
+        """Every k evaluated, ascending (ONE's 1 only when ONE calibrated)."""
+        return tuple(sorted({r.num_positions for r in self.rows if r.method != "ONE" or r.ok}))
 
     @property
     def methods(self) -> tuple[str, ...]:
@@ -334,10 +399,14 @@ def _evaluate_k(data: RigObservations, split: PositionSplit, k: int,
 
 def _evaluate_one(data: RigObservations, split: PositionSplit,
                   options: EvaluationOptions) -> MethodEvaluation:
-    """ONE (§4.1): the first calibration position alone."""
-    position = split.calibration[0]
+    """ONE (§4.1): one position alone, the first calibration position every camera sees."""
+    everywhere = [j for j in split.calibration if data.usable_views[:, j].all()]
+    position = everywhere[0] if everywhere else split.calibration[0]
     rig_options = dataclasses.replace(options.rig_options, method="ONE", one_position=position)
     try:
+        if not everywhere:
+            raise InputError("no calibration position is seen by every camera",
+                             source="observations")
         return _evaluated("ONE", (position,), data, split.held_out, one(data, rig_options))
     except InputError as exc:
         return _failed("ONE", (position,), exc)
@@ -348,124 +417,84 @@ def _check_options(options: EvaluationOptions) -> None:
     if unknown or not options.methods:
         raise InputError(f"must be a non-empty subset of {', '.join(METHODS)}, got "
                          f"{list(options.methods)}", source="methods")
-    if not isinstance(options.max_positions, (int, np.integer)) or options.max_positions < 1:
-        raise InputError(f"must be an integer >= 1, got {options.max_positions!r}",
+    if options.max_positions is not None and (
+            not isinstance(options.max_positions, (int, np.integer))
+            or options.max_positions < 1):
+        raise InputError(f"must be None or an integer >= 1, got {options.max_positions!r}",
                          source="max_positions")
 
 
 def evaluate(data: RigObservations, split: PositionSplit,
              options: EvaluationOptions = EvaluationOptions(), *,
-             progress=None) -> Evaluation:
-    """Runs the §4.2 protocol: every method for k = 1 … K on split.calibration[:k],
-    each evaluated on split.held_out.  `progress(message)` is called per k if given."""
+             length_unit: str = "m", progress=None) -> Evaluation:
+    """Runs the §4.2 protocol: every method for each k the data supports
+    (evaluation_counts.counts_to_run) on split.calibration[:k], each evaluated on
+    split.held_out.  `length_unit` is the target's ("m" or "square"); `progress(message)`
+    is called per k if given.  InputError when nothing can be evaluated (no method
+    calibrated at any k, or no held-out position was registered), naming why per k."""
     _check_options(options)
     if max(split.calibration + split.held_out) >= data.num_positions:
         raise InputError(f"refers to positions beyond the {data.num_positions} observed",
                          source="split")
+    data = labelled_consistently(data, options.rig_options)
+    counts = counts_to_run(data, split.calibration, max_positions=options.max_positions,
+                           reference_camera=options.rig_options.reference_camera,
+                           max_views=options.rig_options.initial_max_views)
+    sweep = [m for m in options.methods if m != "ONE"]
     rows: list[MethodEvaluation] = []
     if "ONE" in options.methods:
         rows.append(_evaluate_one(data, split, options))
-    for k in range(1, min(options.max_positions, len(split.calibration)) + 1):
+    for k in counts.ks if sweep else ():
         if progress:
             progress(f"k = {k}")
         rows += _evaluate_k(data, split, k, options)
     order = {m: i for i, m in enumerate(options.methods)}
     rows.sort(key=lambda r: (order[r.method], r.num_positions))
     seen_by_two = data.seen[:, list(split.held_out)].sum(axis=0) >= 2
-    return Evaluation(split, tuple(rows), data.camera_names, data.position_names,
-                      int(seen_by_two.sum()))
+    evaluation = Evaluation(split, tuple(rows), data.camera_names, data.position_names,
+                            int(seen_by_two.sum()), counts.not_run if sweep else (),
+                            counts.sentence if sweep else "", length_unit)
+    if not any(r.accuracy is not None and np.isfinite(r.accuracy.delta_m) for r in rows):
+        lines = failure_lines(evaluation) or [
+            "no held-out position could be registered (fewer than "
+            f"{MIN_REGISTERED_POINTS} points triangulated at each)"]
+        raise InputError("nothing could be evaluated: " + "; ".join(lines),
+                         source="observations")
+    return evaluation
 
 
-# ------------------------------------------------------------------ output --
-
-def _number(value) -> float | None:
-    """JSON has no NaN: non-finite numbers become null."""
-    return float(value) if value is not None and np.isfinite(value) else None
-
-
-def _row_document(row: MethodEvaluation, names: Sequence[str]) -> dict:
-    accuracy = row.accuracy
-    return {
-        "method": row.method, "num_positions": row.num_positions,
-        "positions": [names[j] for j in row.positions],
-        "status": "ok" if row.ok else "failed", "error": row.error,
-        "delta_m": _number(accuracy.delta_m) if accuracy else None,
-        "sigma_m": _number(accuracy.sigma_m) if accuracy else None,
-        "num_points": accuracy.num_points if accuracy else 0,
-        "num_unregistered_positions": accuracy.num_unregistered if accuracy else None,
-        "position_delta_m": [_number(v) for v in accuracy.position_delta_m] if accuracy else None,
-        "reprojection_ave_px": _number(row.reprojection_ave_px),
-        "reprojection_std_px": _number(row.reprojection_std_px),
-        "rms_px": _number(row.rms_px),
-        "held_out_reprojection_ave_px": _number(accuracy.reprojection_ave_px) if accuracy else None,
-        "held_out_reprojection_std_px": _number(accuracy.reprojection_std_px) if accuracy else None,
-    }
+def labelled_consistently(data: RigObservations, rig_options: RigOptions) -> RigObservations:
+    """`data` with a symmetric board's views labelled alike at every position, calibration
+    and held-out (INITIAL over all of them relabels them, rig.orientation).  A held-out
+    position must be labelled as the calibrations label theirs, or its triangulation pairs
+    different corners.  The labelling is a discrete property of the detections, decided
+    once from the views' own poses, not a fit: it carries no held-out measurement into a
+    calibration.  `data` unchanged when the board is not symmetric or INITIAL fails."""
+    if board_symmetry(data.target_points).order == 1 or np.all(data.orientation_known):
+        return data
+    try:
+        return with_turns(data, initial(data, rig_options).view_turns)
+    except InputError:   # the sweep's own calibrations will say why
+        return data
 
 
-def evaluation_document(evaluation: Evaluation, *, source: str | None = None) -> dict:
-    """The versioned JSON document (format rigcal-evaluation, version 1)."""
-    names = evaluation.position_names
-    return {
-        "format": EVALUATION_FORMAT, "version": EVALUATION_VERSION, "source": source,
-        "protocol": "Personnaz & Sturm 2002 §4.2: delta = eq. 19 (mean distance), sigma = "
-                    "eq. 20 (std of the mean); reprojection |x^ - x| per point on the "
-                    "calibration data",
-        "units": {"delta_m": "m", "sigma_m": "m", "reprojection": "px"},
-        "cameras": list(evaluation.camera_names),
-        "split": {"seed": evaluation.split.seed,
-                  "calibration": [names[j] for j in evaluation.split.calibration],
-                  "held_out": [names[j] for j in evaluation.split.held_out]},
-        "num_held_out_points": evaluation.num_held_out_points,
-        "rows": [_row_document(r, names) for r in evaluation.rows],
-    }
-
-
-def _cell(value: float | None, scale: float, digits: int) -> str:
-    return "–" if value is None or not np.isfinite(value) else f"{value * scale:.{digits}f}"
-
-
-def _table(evaluation: Evaluation, columns, title: str) -> str:
-    """A markdown table in the paper's layout: one row per method, per k two cells."""
-    ks = evaluation.ks
-    names = [name for name, _, _, _ in columns]
-    header = "| Number of positions | " + " | ".join(
-        " | ".join(f"{k}: {n}" for n in names) for k in ks) + " |"
-    rule = "|---|" + "---:|" * (len(ks) * len(columns))
-    lines = [f"**{title}**", "", header, rule]
-    for method in evaluation.methods:
-        cells = []
-        for k in ks:
-            row = evaluation.row(method, k)
-            show = row is not None and (row.num_positions == k)
-            cells += [_cell(get(row), scale, digits) if show else "–"
-                      for _, get, scale, digits in columns]
-        lines.append(f"| {method} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def _accuracy_field(name: str):
-    return lambda row: getattr(row.accuracy, name) if row.accuracy else None
-
-
-ACCURACY_COLUMNS = (("δ", _accuracy_field("delta_m"), 1e3, 3),
-                    ("σ", _accuracy_field("sigma_m"), 1e3, 4))
-REPROJECTION_COLUMNS = (("ave.", lambda r: r.reprojection_ave_px, 1.0, 3),
-                        ("std.", lambda r: r.reprojection_std_px, 1.0, 3))
-
-
-def markdown_tables(evaluation: Evaluation) -> str:
-    """The paper's tables: accuracy δ, σ (mm) and reprojection ave., std. (px) vs k."""
-    failures = [f"- {r.method} at {r.num_positions} position(s): {r.error}"
-                for r in evaluation.rows if not r.ok]
-    held = len(evaluation.split.held_out)
-    parts = [
-        f"Held out: {held} position(s), {evaluation.num_held_out_points} points seen by two "
-        f"or more cameras. ONE always calibrates from one position (shown under 1).",
-        _table(evaluation, ACCURACY_COLUMNS,
-               "Reconstruction accuracy on the held-out positions, mm (δ eq. 19, σ eq. 20)"),
-        _table(evaluation, REPROJECTION_COLUMNS,
-               "Reprojection error on the calibration positions, px (|x^ − x| per point)"),
-    ]
-    if failures:
-        parts.append("Not calibrated:\n" + "\n".join(failures))
-    return "\n\n".join(parts) + "\n"
+def failure_lines(evaluation: Evaluation) -> list[str]:
+    """Why each k (and ONE) was not evaluated, one line per k: the reason it was not
+    run, or the methods that failed at it with their error (methods failing alike are
+    named together); a calibration whose held-out positions none registered too."""
+    lines = [f"k = {k}: not run: {reason}" for k, reason in evaluation.not_run]
+    for method in ("ONE",):
+        row = evaluation.row(method, 1)
+        if row is not None and not row.ok:
+            lines.append(f"ONE: {row.error}")
+    sweep = [r for r in evaluation.rows if r.method != "ONE"]
+    for k in sorted({r.num_positions for r in sweep}):
+        errors: dict[str, list[str]] = {}
+        for r in sweep:
+            if r.num_positions == k:
+                error = r.error if not r.ok else (None if r.accuracy.num_points else
+                                                  "no held-out position was registered")
+                if error:
+                    errors.setdefault(error, []).append(r.method)
+        lines += [f"k = {k}: {', '.join(methods)}: {error}" for error, methods in errors.items()]
+    return lines

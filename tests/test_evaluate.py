@@ -9,14 +9,17 @@ import sys
 import numpy as np
 import pytest
 
+from partial_rigs import partial_trinocular
 from rigcal.app.cli import main
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig
 from rigcal.errors import InputError
 from rigcal.rig import synthetic
 from rigcal.rig.evaluate import (EVALUATION_FORMAT, EvaluationOptions, delta_sigma, evaluate,
-                                 evaluation_document, held_out_accuracy, markdown_tables,
-                                 split_positions, triangulate_in_rig)
+                                 held_out_accuracy, split_observations, split_positions,
+                                 triangulate_in_rig)
+from rigcal.rig.evaluation_output import evaluation_document, markdown_tables
+from rigcal.rig.calibrate import initial
 from rigcal.rig.observations import from_arrays
 from rigcal.targets.specs.loader import resolve_spec
 
@@ -186,27 +189,103 @@ def test_document_is_versioned_strict_json_with_mm_tables(calibration_limited):
     assert f"{slm4['reprojection_ave_px']:.3f}" in tables
 
 
-def test_a_method_that_cannot_calibrate_is_recorded_not_raised():
+def planar_pair(num_positions=5):
     scene = synthetic.make_scene(resolve_spec("chessboard_9x6"),
                                  synthetic.personnaz_cameras(np.random.default_rng(0))[0],
-                                 num_positions=5, min_visible_cameras=2,
+                                 num_positions=num_positions, min_visible_cameras=2,
                                  placement=synthetic.PlacementOptions(distance=(2.0, 2.5),
                                                                       lateral=0.1,
+                                                                      tilt_deg=(10, 35),
                                                                       aim=(0.2, 0, 1)))
-    data = observations(scene, sigma_px=0.1)
-    split = split_positions(5, held_out=[4], seed=0)
-    evaluation = evaluate(data, split, EvaluationOptions(max_positions=1,
+    return observations(scene, sigma_px=0.1)
+
+
+def test_a_method_that_cannot_calibrate_is_recorded_not_raised():
+    data = planar_pair(9)
+    split = split_positions(9, held_out=[8], seed=0)
+    evaluation = evaluate(data, split, EvaluationOptions(max_positions=6,
                                                          methods=("ONE", "INITIAL")))
     assert not evaluation.row("ONE", 1).ok and "planar" in evaluation.row("ONE", 1).error
-    assert not evaluation.row("INITIAL", 1).ok  # Zhang needs 3 views of a plane
+    # Zhang needs 3 views of a plane: k = 1, 2 are not run, each with its own reason
+    assert evaluation.ks == (3, 4, 5, 6)
+    assert any(evaluation.row("INITIAL", k).ok for k in evaluation.ks)
+    assert [k for k, _ in evaluation.not_run] == [1, 2]
+    assert all(f"at {k} position(s)" in reason for k, reason in evaluation.not_run)
     assert json.dumps(evaluation_document(evaluation), allow_nan=False)
-    assert "Not calibrated" in markdown_tables(evaluation)
+    tables = markdown_tables(evaluation)
+    assert "- k = 1: not run" in tables and "- k = 2: not run" in tables and "- ONE: " in tables
+    assert "| ONE |" not in tables  # a method that never calibrated has no row of dashes
+
+
+def test_nothing_to_evaluate_is_an_input_error_naming_each_k():
+    data = planar_pair(5)
+    with pytest.raises(InputError) as info:   # K = 2 < the 3 views a plane needs
+        evaluate(data, split_positions(5, held_out=[4], seed=0),
+                 EvaluationOptions(max_positions=2, methods=("ONE", "SLM")))
+    assert info.value.source == "observations"
+    assert "nothing could be evaluated" in info.value.message
+    for line in ("k = 1: not run", "k = 2: not run", "ONE: "):
+        assert line in info.value.message
+
+
+# ------------------------------------------------------- partial visibility --
+
+@pytest.fixture(scope="module")
+def partial():
+    data = partial_trinocular()
+    split = split_observations(data, seed=0)
+    return data, split, evaluate(data, split, EvaluationOptions(max_positions=8,
+                                                                methods=("INITIAL", "SLM")))
+
+
+def test_partial_visibility_held_out_positions_are_registrable_and_spared(partial):
+    data, split, _ = partial
+    assert data.usable_views[2].sum() < data.num_positions / 2      # the scene is partial
+    seen_by_two = (data.seen.sum(axis=0) >= 2).sum(axis=1)
+    assert all(seen_by_two[j] >= 6 for j in split.held_out)
+    # every camera keeps the 3 views of the plane it needs among the calibration positions
+    assert np.all(data.usable_views[:, list(split.calibration)].sum(axis=1) >= 3)
+
+
+def test_partial_visibility_ks_start_where_the_rig_can_be_calibrated(partial):
+    data, split, evaluation = partial
+    first = evaluation.ks[0]
+    assert first > 3 and evaluation.row("SLM", first).ok and evaluation.row("INITIAL", first).ok
+    assert [k for k, _ in evaluation.not_run] == list(range(1, first))
+    for k, reason in evaluation.not_run:   # each reason is INITIAL's own at that k
+        with pytest.raises(InputError) as info:
+            initial(data.subset(split.calibration[:k]))
+        assert info.value.message == reason
+    assert evaluation.counts.startswith(f"k = {first}..8: from k = {first}, the first count")
+
+
+def test_split_observations_leaves_out_positions_no_camera_sees(scene):
+    data = observations(scene, sigma_px=0.1)
+    assert split_observations(data, seed=3) == split_positions(7, seed=3)  # all seen
+    pixels = np.array(data.pixels)
+    pixels[:, 2] = np.nan
+    blind = dataclasses.replace(data, pixels=pixels)
+    split = split_observations(blind, seed=3)
+    assert 2 not in split.calibration + split.held_out
+    assert sorted(split.calibration + split.held_out) == [0, 1, 3, 4, 5, 6]
+
+
+def test_tables_are_in_squares_for_a_board_of_unknown_size(calibration_limited):
+    data, split, _ = calibration_limited
+    evaluation = evaluate(data, split, EvaluationOptions(max_positions=2, methods=("SLM",)),
+                          length_unit="square")
+    tables = markdown_tables(evaluation)
+    assert "held-out positions, squares" in tables and "mm" not in tables
+    slm = evaluation.row("SLM", 2)
+    assert f"{slm.accuracy.delta_m:.4f}" in tables    # a length of 1 shown as 1, not 1000
+    assert evaluation_document(evaluation)["units"]["delta_m"] == "square"
 
 
 @pytest.mark.parametrize("options, argument", [
     (EvaluationOptions(methods=("FOO",)), "methods"),
     (EvaluationOptions(methods=()), "methods"),
     (EvaluationOptions(max_positions=0), "max_positions"),
+    (EvaluationOptions(max_positions=2.5), "max_positions"),
 ])
 def test_bad_options(calibration_limited, options, argument):
     data, split, _ = calibration_limited

@@ -1,11 +1,15 @@
 """rigcal report: the checks behind the verdict, the figures and the folder it writes."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
+import warnings
+
 import numpy as np
 import pytest
 
+from partial_rigs import partial_trinocular
 from rigcal.app.cli import main
 from rigcal.app.report import (CameraFacts, _Facts, build_report, coverage_cells,
                                flag_worst_positions, intrinsics_covariance, position_rms,
@@ -14,7 +18,8 @@ from rigcal.app.report_html import write_report
 from rigcal.calib.camera import Camera
 from rigcal.errors import InputError
 from rigcal.rig import synthetic
-from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_positions
+from rigcal.rig.calibrate import RigOptions, calibrate_rig
+from rigcal.rig.evaluate import EvaluationOptions, evaluate, split_observations, split_positions
 from rigcal.rig.observations import from_arrays
 
 SIGMA_PX = 0.25  # per coordinate, as the paper's 0.3 px reprojection error suggests
@@ -148,8 +153,54 @@ def test_report_of_a_planar_target_still_renders(tmp_path):
     evaluation = evaluate(data, split_positions(6, held_out=[5], seed=0),
                           EvaluationOptions(max_positions=3))
     report = build_report(data, evaluation)
-    assert any("ONE could not calibrate" in v for v in report.verdict)
+    assert any(v.startswith("Not evaluated: ONE: ") for v in report.verdict)
+    # one line per k not run, each with its own reason, not one line for all
+    assert [v for v in report.verdict if v.startswith("Not evaluated at k =")] == [
+        f"Not evaluated at k = {k}: not run: {reason}" for k, reason in evaluation.not_run]
+    assert len(evaluation.not_run) == 2
     assert (write_report(report, tmp_path / "r")).exists()
+
+
+def test_the_report_shows_the_full_calibration_not_a_subsets(report):
+    data, evaluation = small_case()
+    everything = sorted(evaluation.split.calibration + evaluation.split.held_out)
+    assert report.final_positions == tuple(everything) == tuple(range(data.num_positions))
+    full = calibrate_rig(data, RigOptions(compute_covariance=True))
+    for ours, theirs in zip(report.final.rig.cameras, full.rig.cameras):
+        # the same solve (rounding only: the positions' copy sums in another order),
+        # while a subset's calibration differs in the 3rd-4th digit
+        np.testing.assert_allclose(ours.params, theirs.params, rtol=1e-9)
+    table = next(t for t in report.tables if t.section == "parameters")
+    assert f"from all {data.num_positions} positions" in table.title
+    assert table.rows[0][2] == f"{full.rig.cameras[0].params[0]:.6g}"
+    subset = calibrate_rig(data.subset(evaluation.split.calibration[:max(evaluation.ks)]))
+    assert abs(subset.rig.cameras[0].params[0] / full.rig.cameras[0].params[0] - 1) > 1e-6
+
+
+def test_partial_visibility_report_has_no_library_warnings_and_squares(tmp_path):
+    data = partial_trinocular()
+    evaluation = evaluate(data, split_observations(data, seed=0),
+                          EvaluationOptions(max_positions=8, methods=("SLM",)),
+                          length_unit="square")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")          # matplotlib's and numpy's warnings fail
+        report = build_report(data, evaluation, source="partial")
+        write_report(report, tmp_path / "r")
+    rows = next(t for t in report.tables if t.section == "parameters").rows
+    assert any(r[1] == "tx (squares)" for r in rows) and not any("(m)" in r[1] for r in rows)
+    assert "squares" in next(t for t in report.tables if t.section == "evaluation").title
+    assert {"accuracy", "accuracy_std", "rig"} <= {f.name for f in report.figures}
+
+
+def test_a_plot_without_values_is_left_out_with_a_sentence(tmp_path):
+    data, evaluation = small_case()
+    no_sigma = tuple(dataclasses.replace(r, accuracy=dataclasses.replace(
+        r.accuracy, sigma_m=float("nan"))) if r.accuracy else r for r in evaluation.rows)
+    report = build_report(data, dataclasses.replace(evaluation, rows=no_sigma))
+    assert "accuracy_std" not in {f.name for f in report.figures}
+    page = write_report(report, tmp_path / "r").read_text()
+    assert "The plot of σ is left out: no calibration has a σ" in page
+    assert not (tmp_path / "r" / "figures" / "accuracy_std.png").exists()
 
 
 def test_report_command(tmp_path):

@@ -11,7 +11,11 @@ from rigcal.app.pipeline.report import report
 from rigcal.errors import InputError
 from rigcal.fileio import check_output_file
 from rigcal.rig.calibrate import METHODS
-from rigcal.rig.evaluate import DEFAULT_HELD_OUT_FRACTION, DEFAULT_MAX_POSITIONS, markdown_tables
+from rigcal.app.session.config import read_session
+from rigcal.rig.evaluate import DEFAULT_HELD_OUT_FRACTION
+from rigcal.rig.evaluation_counts import DEFAULT_NUM_COUNTS
+from rigcal.rig.evaluation_output import markdown_tables
+from rigcal.targets.specs.loader import load_spec, resolve_spec
 
 
 def _index_list(text: str, argument: str) -> list[int]:
@@ -47,9 +51,10 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
                       help=f"share of positions held out (default {DEFAULT_HELD_OUT_FRACTION})")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the split and of the order positions are added in")
-    parser.add_argument("--max-positions", type=int, default=DEFAULT_MAX_POSITIONS,
-                        help=f"K: calibrate from k = 1..K positions (default "
-                        f"{DEFAULT_MAX_POSITIONS})")
+    parser.add_argument("--max-positions", type=int, default=None,
+                        help=f"K: calibrate from k = ..K positions (default: "
+                        f"{DEFAULT_NUM_COUNTS} counts from the first k at which every "
+                        f"camera can be calibrated; smaller k are not run, and said why)")
     parser.add_argument("--methods", default=",".join(METHODS),
                         help="comma-separated methods (default all four)")
 
@@ -65,8 +70,15 @@ def _check_split_options(args: argparse.Namespace) -> None:
     if args.held_out is None and not 0 < args.held_out_fraction < 1:
         raise InputError(f"must be in (0, 1), got {args.held_out_fraction}",
                          source="--held-out-fraction")
-    if args.max_positions < 1:
+    if args.max_positions is not None and args.max_positions < 1:
         raise InputError(f"must be >= 1, got {args.max_positions}", source="--max-positions")
+
+
+def _length_unit(args: argparse.Namespace) -> str:
+    """The target's length unit ("m", or "square" for `units: square`)."""
+    if args.session:
+        return load_spec(read_session(args.session).target_file).length_unit
+    return resolve_spec(args.target).length_unit
 
 
 def run_evaluation(args: argparse.Namespace):
@@ -74,16 +86,20 @@ def run_evaluation(args: argparse.Namespace):
     are checked before the observations are read."""
     _check_split_options(args)
     held_out = _index_list(args.held_out, "--held-out") if args.held_out else None
+    methods = _method_list(args.methods)
+    data = load_observations(args)
     request = EvaluationRequest(held_out=held_out, held_out_fraction=args.held_out_fraction,
                                 seed=args.seed, max_positions=args.max_positions,
-                                methods=_method_list(args.methods))
-    data = load_observations(args)
-    split = request.split(data.num_positions)
+                                methods=methods, length_unit=_length_unit(args))
+    split = request.split(data)
+    unused = data.num_positions - len(split.calibration) - len(split.held_out)
     print(f"rigcal {args.command}: {data.num_cameras} cameras, {data.num_positions} positions "
-          f"({len(split.calibration)} calibration, {len(split.held_out)} held out)",
-          file=sys.stderr)
+          f"({len(split.calibration)} calibration, {len(split.held_out)} held out"
+          + (f", {unused} seen by no camera" if unused else "") + ")", file=sys.stderr)
     evaluation = evaluate(data, split, request,
                           progress=lambda m: print(f"  calibrating, {m}", file=sys.stderr))
+    if evaluation.counts:
+        print(f"rigcal {args.command}: {evaluation.counts}", file=sys.stderr)
     return data, evaluation
 
 

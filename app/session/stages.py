@@ -130,10 +130,12 @@ class Context:
         """The held-out evaluation (the evaluate and report stages share it)."""
         if self._evaluation is None:
             o = self.options
+            unit = load_spec(self.config.target_file).length_unit   # m, or squares
             request = EvaluationRequest(held_out_fraction=o.held_out_fraction,
-                                        seed=o.split_seed, max_positions=o.max_positions)
+                                        seed=o.split_seed, max_positions=o.max_positions,
+                                        length_unit=unit)
             data = self.data()
-            self._evaluation = evaluate(data, request.split(data.num_positions), request,
+            self._evaluation = evaluate(data, request.split(data), request,
                                         progress=lambda m: self.say(f"evaluating, {m}"))
         return self._evaluation
 

@@ -13,4 +13,5 @@ Modules:
                 load_spec, resolve_spec (a file or a built-in name), format_spec
 
 Lengths are metres unless the YAML says `units: mm` (or cm); converted when read.
+`units: square` gives a board of unknown physical size in squares (TargetSpec.length_unit).
 """

@@ -20,7 +20,11 @@ from rigcal.targets.specs.fields import Field
 
 FORMAT_NAME = "rigcal-target"
 FORMAT_VERSION = 1
-UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
+UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "square": 1.0}
+#: `units: square`: the board's physical size is unknown and its lengths are given in
+#: squares (squareSize 1); kept as numbers, and every length derived from them (a
+#: baseline, δ) is in squares too, which TargetSpec.length_unit tells the reports.
+SQUARE_UNIT = "square"
 
 AlbedoFn = Callable[[np.ndarray], np.ndarray]
 
@@ -85,8 +89,15 @@ class Surface:
 
 # ----------------------------------------------------------------------------- base
 
+@dataclasses.dataclass(frozen=True)
 class TargetSpec(abc.ABC):
-    """Base of every spec kind; concrete kinds are frozen dataclasses with FIELDS."""
+    """Base of every spec kind; concrete kinds are frozen dataclasses with FIELDS.
+
+    length_unit  "m" (lengths in metres: the YAML's m, cm or mm converted) or "square"
+                 (SQUARE_UNIT: lengths in board squares, physical size unknown)
+    """
+
+    length_unit: str = dataclasses.field(default="m", kw_only=True)
 
     kind: ClassVar[str]
     feature_type: ClassVar[str]          # "corner" | "disk" | "point"
@@ -118,8 +129,9 @@ class TargetSpec(abc.ABC):
         return np.array([0.0, 1.0, 0.0])
 
     def fields(self) -> dict[str, Any]:
-        """The YAML fields (lengths in metres), as load_spec reads them back."""
-        return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "kind": self.kind,
+        """The YAML fields (lengths in metres, or squares), as load_spec reads them back."""
+        units = {"units": SQUARE_UNIT} if self.length_unit == SQUARE_UNIT else {}
+        return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "kind": self.kind, **units,
                 **{f.name: getattr(self, f.name) for f in self.FIELDS}}
 
 

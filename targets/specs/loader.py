@@ -16,7 +16,8 @@ import yaml
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import parse_yaml, read_text
 from rigcal.targets.specs.aprilgrid import AprilGridSpec
-from rigcal.targets.specs.base import FORMAT_NAME, FORMAT_VERSION, UNITS, TargetSpec
+from rigcal.targets.specs.base import (FORMAT_NAME, FORMAT_VERSION, SQUARE_UNIT, UNITS,
+                                       TargetSpec)
 from rigcal.targets.specs.camcal_setup import CamcalSetupSpec
 from rigcal.targets.specs.chessboard import ChessboardSpec
 from rigcal.targets.specs.disk_grids import CamcalPlanesSpec, DiskGridSpec
@@ -135,6 +136,8 @@ def spec_from_fields(document: dict, *, source: str = "<spec>", base_dir: str | 
              "rowSpacingMeters", "colSpacingMeters")
     if cls is CamcalSetupSpec:
         values.update(units=units, base_dir=str(base_dir))
+    if units == SQUARE_UNIT:
+        values.update(length_unit=SQUARE_UNIT)
     try:
         spec = cls(**values)
     except InputError as exc:
