@@ -34,10 +34,10 @@ from scipy.spatial import cKDTree
 
 from rigcal.calib import poses
 from rigcal.calib.pnp import solve_pnp
-from rigcal.errors import InputError
+from rigcal.errors import InputError, listed
 from rigcal.rig.mean_rotation import mean_rotation
 from rigcal.rig.observations import RigObservations
-from rigcal.rig.per_view import MAX_VIEWS_NAMED, ViewCalibration, covisibility_tree
+from rigcal.rig.per_view import ViewCalibration, covisibility_tree
 
 #: Points map onto each other under a turn when they are closer than this fraction of the
 #: target's extent (specs place them exactly; corners.vnl boards are built from the spacing).
@@ -335,8 +335,6 @@ def _relabelled_warning(data, change, symmetry) -> list[str]:
              for c, j in zip(*np.nonzero(change))]
     if not views:
         return []
-    shown = ", ".join(views[:MAX_VIEWS_NAMED])
-    more = len(views) - MAX_VIEWS_NAMED
     turn = "180°" if symmetry.order == 2 else "a multiple of 90°"
     return [f"relabelled {len(views)} view(s) of the symmetric board (turned {turn}) to agree "
-            f"with the rig: {shown}" + (f" and {more} more" if more > 0 else "")]
+            f"with the rig: {listed(views)}"]
