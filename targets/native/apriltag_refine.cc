@@ -175,7 +175,8 @@ PixelStep PixelFraction(double d, double sigma, double nx, double ny) {
   return {value / area, d_dist / area, d_sigma / area};
 }
 
-// Gauss-Newton normal equations J^T W J (lower triangle filled by Cost, JointCost) and J^T W r.
+// Gauss-Newton normal equations J^T W J (upper triangle filled by Cost, JointCost: contiguous
+// in Eigen's column-major order, so the accumulation vectorizes) and J^T W r.
 template <int N>
 struct NormalEquations {
   lm::Matrix<N> A = lm::Matrix<N>::Zero();
@@ -229,7 +230,7 @@ double Cost(const std::vector<Sample>& s, const std::vector<double>& weight,
       for (int j = 0; j < kParams; ++j) {
         const double wj = w * J[j];
         normal->g[j] += wj * res;
-        for (int k = 0; k <= j; ++k) normal->A(j, k) += wj * J[k];
+        for (int k = 0; k <= j; ++k) normal->A(k, j) += wj * J[k];
       }
     }
   }
@@ -299,7 +300,7 @@ class StepProblem {
     cost_ = cost_fn_(p_, &normal_);
   }
   double Linearize(lm::Matrix<N>* A, lm::Vector<N>* g) const {
-    *A = normal_.A.template selfadjointView<Eigen::Lower>();
+    *A = normal_.A.template selfadjointView<Eigen::Upper>();
     *g = normal_.g;
     return cost_;
   }
@@ -400,7 +401,7 @@ double JointCost(const std::array<SideData, 4>& sides, const double p[kJointPara
       for (int j = 0; j < 5; ++j) {
         const double wj = w * J[j];
         normal->g[index[j]] += wj * res;
-        for (int m = 0; m <= j; ++m) normal->A(index[j], index[m]) += wj * J[m];
+        for (int m = 0; m <= j; ++m) normal->A(index[m], index[j]) += wj * J[m];
       }
     }
   }
