@@ -29,6 +29,11 @@ MIN_POINTS_3D = 6
 MIN_POINTS_PLANE = 4
 
 
+class CriticalViews(InputError):
+    """The views leave Zhang's constraints rank-deficient (identical or parallel planes, a
+    critical configuration): no start, however chosen, makes them determine K."""
+
+
 class LinearCalibration(NamedTuple):
     """A closed-form calibration from one view of a known target.
 
@@ -392,10 +397,62 @@ def zhang(points_in_target: Sequence, pixels: Sequence, *,
     return ZhangCalibration(K, R, t, homographies, rms)
 
 
+def zhang_known_centre(points_in_target: Sequence, pixels: Sequence, *,
+                       centre: Sequence[float]) -> ZhangCalibration:
+    """Zhang's constraints (eq. 9) with the principal point known and zero skew: K =
+    [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], so that B = K^-T K^-1 has two unknowns,
+    1 / fx^2 and 1 / fy^2, found by linear least squares from the M >= 1 views' 2 M
+    equations (the pixels taken relative to the centre and scaled to about 1); when that
+    gives a non-positive one, square pixels (fx = fy: one unknown); when that too, the
+    focal length of a GUESSED_FIELD_OF_VIEW_DEG view.  The start
+    for views too close to one another for Zhang's five unknowns (B not positive definite:
+    e.g. a slow motion of a strongly distorted camera), as OpenCV's initial intrinsics
+    assume the image centre.  Same arguments and result as zhang."""
+    views = _check_views(points_in_target, pixels, 1)
+    cx, cy = (float(v) for v in centre)
+    scale = float(np.max(np.abs(np.vstack([image for _, image in views])
+                                - [cx, cy]))) or 1.0
+    T = np.array([[1 / scale, 0, -cx / scale], [0, 1 / scale, -cy / scale], [0, 0, 1]])
+    homographies = np.array([homography(plane, image) for plane, image in views])
+    rows, rhs = [], []
+    for H in T @ homographies:
+        h1, h2 = H[:, 0], H[:, 1]
+        rows += [[h1[0] * h2[0], h1[1] * h2[1]],
+                 [h1[0] ** 2 - h2[0] ** 2, h1[1] ** 2 - h2[1] ** 2]]
+        rhs += [-h1[2] * h2[2], -(h1[2] ** 2 - h2[2] ** 2)]
+    A, y = np.array(rows), np.array(rhs)
+    inverse_squares, *_ = np.linalg.lstsq(A, y, rcond=None)
+    if not np.all(inverse_squares > 0):     # then square pixels: one unknown, 1 / f^2
+        inverse_squares = np.full(2, np.linalg.lstsq(A.sum(axis=1, keepdims=True), y,
+                                                     rcond=None)[0][0])
+    if np.all(inverse_squares > 0):
+        fx, fy = scale / np.sqrt(inverse_squares)
+    else:   # (nearly) fronto-parallel views: no linear constraint on f is left
+        fx = fy = _guessed_focal((cx, cy))
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    poses = [_pose_from_homography(K, H) for H in homographies]
+    R = np.array([pose[0] for pose in poses])
+    t = np.array([pose[1] for pose in poses])
+    rms = np.array([reprojection_rms(K @ np.column_stack([R[j], t[j]]),
+                                     np.column_stack([plane, np.zeros(len(plane))]), image)
+                    for j, (plane, image) in enumerate(views)])
+    return ZhangCalibration(K, R, t, homographies, rms)
+
+
+#: The field of view assumed when the views determine no focal length: the middle of common
+#: lenses (a 60 degree horizontal view); the bundle that follows corrects it.
+GUESSED_FIELD_OF_VIEW_DEG = 60.0
+
+
+def _guessed_focal(centre: tuple[float, float]) -> float:
+    """f (px) of a GUESSED_FIELD_OF_VIEW_DEG view across an image whose centre is `centre`."""
+    return float(centre[0] / np.tan(np.radians(GUESSED_FIELD_OF_VIEW_DEG) / 2))
+
+
 def _check_rank(V: np.ndarray) -> None:
-    """InputError when V b = 0 has more than a one-dimensional solution space."""
+    """CriticalViews when V b = 0 has more than a one-dimensional solution space."""
     singular = np.linalg.svd(V, compute_uv=False)
     rank = int(np.sum(singular > 1e-9 * singular[0]))
     if rank < V.shape[1] - 1:
-        raise InputError("the views do not determine K (planes parallel or in a critical "
+        raise CriticalViews("the views do not determine K (planes parallel or in a critical "
                          "configuration)", source="views")

@@ -253,7 +253,8 @@ def _start_planar(points, pixels, model, image_size, fixed_centre) -> _Start:
         raise InputError(f"{len(pixels)} view(s) of a planar target cannot determine K "
                          f"(model {model!r} needs {min_views}); for one view use "
                          "calibrate_view_planar (a documented reduced model)", source="pixels")
-    linear, R, t = zhang_in_target_frame(points, pixels, zero_skew=not info.has_skew)
+    linear, R, t = zhang_in_target_frame(points, pixels, zero_skew=not info.has_skew,
+                                         image_size=image_size)
     params = params_from_linear(linear.K, model)
     if fixed_centre:
         params[2:4] = image_centre(image_size)

@@ -33,7 +33,7 @@ def target_warp_summary(warp: np.ndarray, std: np.ndarray) -> str:
 # A deflection whose std exceeds this fraction of the target's extent is not determined by
 # the views (e.g. a few fronto-parallel ones): estimating it would only add its uncertainty
 # to the rest, so the automatic choice (estimate_target_shape None) then solves it flat.
-WARP_DETERMINED_FRACTION = 0.01
+WARP_DETERMINED_FRACTION = 5e-4
 
 
 def warp_determined(points: np.ndarray, std: np.ndarray | None) -> bool:

@@ -19,7 +19,7 @@ from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, Obs
 from rigcal.calib.calibration_inputs import (MIN_POINTS_3D_VIEW, check_image_size,
                                              check_pixels, check_points, check_view_geometry,
                                              image_centre)
-from rigcal.calib.linear import dlt, zhang
+from rigcal.calib.linear import CriticalViews, dlt, zhang, zhang_known_centre
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
 from rigcal.errors import InputError
@@ -65,21 +65,42 @@ def plane_frame(points: np.ndarray) -> poses.Pose:
     return poses.Pose(R, centre)
 
 
-def zhang_in_target_frame(points: np.ndarray, pixels: np.ndarray, *, zero_skew: bool):
+def zhang_in_target_frame(points: np.ndarray, pixels: np.ndarray, *, zero_skew: bool,
+                          image_size: tuple[int, int] | None = None):
     """Zhang over all views of a planar target given in any frame: solved in the plane's
-    own frame (z = 0), the poses carried back to the target's.
+    own frame (z = 0), the poses carried back to the target's.  When the views cannot
+    determine all of K (Zhang fails or puts the principal point off the image) and
+    image_size is given, the start takes the principal point at the image centre
+    (calib.linear.zhang_known_centre): the bundle after it frees it again.
 
     points (P, 3) coplanar, pixels (V, P, 2) NaN unseen.
     Returns (ZhangCalibration, R_cam_from_target (V, 3, 3), t_cam_from_target (V, 3))."""
     plane = plane_frame(points)
     in_plane = poses.transform(*poses.invert(*plane), points)
     seen = np.isfinite(pixels[..., 0])
-    linear = zhang([in_plane[s] for s in seen], [p[s] for p, s in zip(pixels, seen)],
-                   zero_skew=zero_skew)
+    planes, images = [in_plane[s] for s in seen], [p[s] for p, s in zip(pixels, seen)]
+    try:
+        linear = zhang(planes, images, zero_skew=zero_skew)
+    except CriticalViews:
+        raise
+    except InputError:   # B not positive definite: full rank, but noise outweighs the views
+        if image_size is None:
+            raise
+        linear = None
+    if image_size is not None and (linear is None or not _inside(linear.K[:2, 2], image_size)):
+        # A principal point off the image is no camera's: Zhang's five unknowns were not
+        # determined by these views (real data: EuRoC's 30 near-equal poses of a strongly
+        # distorted lens put it at (-290, 1005) in a 752 x 480 image, and the bundle from
+        # there stays in a wrong minimum; from the image centre it reaches fx 478 px).
+        linear = zhang_known_centre(planes, images, centre=image_centre(image_size))
     # cam_from_target = cam_from_plane ∘ plane_from_target
     R, t = poses.compose(linear.R_cam_from_target, linear.t_cam_from_target,
                          *poses.invert(*plane))
     return linear, R, t
+
+
+def _inside(point: np.ndarray, image_size: tuple[int, int]) -> bool:
+    return bool(0 <= point[0] <= image_size[0] and 0 <= point[1] <= image_size[1])
 
 
 def cam_from_target_of(result: BundleResult) -> poses.Pose:
@@ -147,7 +168,8 @@ def single_camera_bundle(model: str, params: np.ndarray, R: np.ndarray, t: np.nd
 
 
 def calibrate_camera_planar(points: np.ndarray, pixels: np.ndarray, *, model: str,
-                            fixed: Sequence[str] | None = None) -> PlanarCameraEstimate:
+                            fixed: Sequence[str] | None = None,
+                            image_size: tuple[int, int] | None = None) -> PlanarCameraEstimate:
     """One camera from V >= 3 views of a planar target: Zhang over all views, then a
     single-camera bundle (the documented multi-view initialisation).
 
@@ -156,7 +178,8 @@ def calibrate_camera_planar(points: np.ndarray, pixels: np.ndarray, *, model: st
     view_rms_px).
     """
     info = model_info(model)
-    linear, R, t = zhang_in_target_frame(points, pixels, zero_skew=not info.has_skew)
+    linear, R, t = zhang_in_target_frame(points, pixels, zero_skew=not info.has_skew,
+                                         image_size=image_size)
     result = single_camera_bundle(model, params_from_linear(linear.K, model), R, t, points,
                                   pixels, fixed)
     cam_from_target = cam_from_target_of(result)

@@ -200,7 +200,7 @@ def calibrate_view_task(task: ViewTask) -> list[ViewCalibration]:
     multi-view estimate of the camera's intrinsics)."""
     if task.planar:
         camera = calibrate_camera_planar(task.points, task.pixels, model=task.model,
-                                         fixed=task.fixed)
+                                         fixed=task.fixed, image_size=task.image_size)
         return [ViewCalibration(task.camera, j, camera.params, camera.R_cam_from_target[k],
                                 camera.t_cam_from_target[k], float(camera.view_rms_px[k]))
                 for k, j in enumerate(task.positions)]

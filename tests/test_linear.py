@@ -269,3 +269,53 @@ def test_agrees_with_opencv(scene, rng):
         image = np.column_stack([planes[0], np.ones(len(planes[0]))]) @ homography.T
         return np.abs(image[:, :2] / image[:, 2:] - pixels[0]).max()
     assert worst_px(H) < 1e-9 and worst_px(H) <= worst_px(H_cv)
+
+
+# ---------------------------------------------------- the known-centre start --
+
+def test_known_centre_recovers_the_focal_lengths_exactly(rng):
+    planes, pixels = plane_views(rng, K_NO_SKEW, 4)
+    result = linear.zhang_known_centre(planes, pixels, centre=K_NO_SKEW[:2, 2])
+    assert relative_error(result.K, K_NO_SKEW) < EXACT_RELATIVE
+    assert np.all(result.rms_px < 1e-8)
+
+
+def test_known_centre_works_from_one_view(rng):
+    """Two unknowns, two equations per view: one tilted view is enough."""
+    planes, pixels = plane_views(rng, K_NO_SKEW, 1)
+    result = linear.zhang_known_centre(planes, pixels, centre=K_NO_SKEW[:2, 2])
+    assert relative_error(result.K, K_NO_SKEW) < EXACT_RELATIVE
+
+
+def test_known_centre_guesses_the_focal_of_fronto_parallel_views():
+    """Fronto-parallel views leave no linear constraint on f: the start is the guessed
+    field of view, never an error (the bundle after it finds f from the distortion and
+    the views' perspective)."""
+    grid = np.stack(np.meshgrid(np.arange(9), np.arange(7)), -1).reshape(-1, 2) * 0.03
+    planes, pixels = [], []
+    for shift in (0.0, 0.05, 0.1):
+        t = np.array([-0.12 + shift, -0.09, 0.7])
+        planes.append(grid)
+        pixels.append(project(K_NO_SKEW, np.eye(3), t,
+                              np.column_stack([grid, np.zeros(len(grid))])))
+    centre = (320.0, 240.0)
+    result = linear.zhang_known_centre(planes, pixels, centre=centre)
+    expected = centre[0] / np.tan(np.radians(linear.GUESSED_FIELD_OF_VIEW_DEG) / 2)
+    assert result.K[0, 0] == pytest.approx(expected) and result.K[1, 1] == pytest.approx(expected)
+    with pytest.raises(InputError):
+        linear.zhang(planes, pixels, zero_skew=True)
+
+
+def test_target_frame_start_falls_back_when_zhang_puts_the_centre_off_the_image(rng):
+    """Zhang's K whose principal point is off the image is replaced by the known-centre
+    start; with a sound Zhang K nothing changes."""
+    from rigcal.calib.view_calibration import zhang_in_target_frame
+    planes, pixels = plane_views(rng, K_NO_SKEW, 4)
+    points = np.column_stack([planes[0], np.zeros(len(planes[0]))])
+    views = np.array(pixels)
+    sound, _, _ = zhang_in_target_frame(points, views, zero_skew=True, image_size=(640, 480))
+    assert relative_error(sound.K, K_NO_SKEW) < EXACT_RELATIVE
+    # The same views described as from a far larger camera: Zhang's centre (331, 243) is
+    # then outside a 200 x 150 image, and the start takes that image's centre instead.
+    small, _, _ = zhang_in_target_frame(points, views, zero_skew=True, image_size=(200, 150))
+    np.testing.assert_allclose(small.K[:2, 2], [99.5, 74.5])
