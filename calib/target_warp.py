@@ -31,8 +31,8 @@ def target_warp_summary(warp: np.ndarray, std: np.ndarray) -> str:
 
 
 # A deflection whose std exceeds this fraction of the target's extent is not determined by
-# the views: real boards bend by 0.1-0.3 % of their extent (mrcal's Figueroa board: 1-2 mm
-# over 0.7 m), so a warp known only to half of that is noise, and estimating it adds
+# the views: real boards bend by about 0.1 % of their extent (mrcal's Figueroa board: 0.5-1
+# mm over 0.7 m), so a warp known only to half of that is noise, and estimating it adds
 # its uncertainty to the rest (EuRoC's near-equal poses: a 3-5 mm std moved fx by 20 %).
 # The automatic choice (estimate_target_shape None) then solves the target flat.
 WARP_DETERMINED_FRACTION = 5e-4
