@@ -6,18 +6,20 @@
 // builds a Problem per fit, stores the dense Jacobian and re-evaluates the model (and its
 // Jacobian) at every accepted point; the fits here accumulate J^T W J while evaluating the
 // model once per trial.  Measured on the per-side and per-tag step fits (same model, samples
-// and start; Ceres with one analytic residual block, DENSE_QR or DENSE_NORMAL_CHOLESKY):
-// Ceres took 2.3-5x as long per fit.  So the loop is hand-written, once, here.
+// and start; Ceres with one analytic residual block, DENSE_QR or DENSE_NORMAL_CHOLESKY, the
+// same accuracy): Ceres took 2.5-4x as long per fit (bench/lm_vs_ceres).  So the loop is
+// hand-written, once, here.
 //
 // The loop (Minimize) minimizes a sum of squared (weighted) residuals over N unknowns
 // (fixed N, or Eigen::Dynamic).  It only sees the normal equations: each fit computes
 // A = J^T W J and g = J^T W r in its own pass over the pixels, without storing J.  The step
 // solves (A + lambda diag(A)) s = -g (Marquardt's scaling of the diagonal: invariant to the
 // units of each unknown, which here mix radians, pixels and grey levels).  The schedule
-// (Schedule) is Nielsen-like but simpler: lambda shrinks by `shrink` after a step that lowers
-// the cost and grows by `grow` after one that does not (or cannot be solved); an iteration
-// tries at most max_attempts damped steps.  With initial_lambda = 0 and max_attempts = 1 it is
-// Gauss-Newton.  Each fit keeps its own stopping rule (Problem::Judge), usually "the step
+// (Schedule): lambda grows by `grow` after a step that does not lower the cost (or cannot be
+// solved) and shrinks by `shrink` after one that does; growing fast (10x) reaches a descent in
+// few wasted evaluations, shrinking slowly (0.3x) keeps the next step from overshooting, and
+// the floor keeps the damped matrix well conditioned.  An iteration tries at most max_attempts
+// damped steps.  With initial_lambda = 0 and max_attempts = 1 it is Gauss-Newton.  Each fit keeps its own stopping rule (Problem::Judge), usually "the step
 // moves the fitted geometry by less than a tolerance in pixels", and the normal matrix of the
 // last linearization is returned for the fit's covariance.
 //
