@@ -16,6 +16,7 @@ that same run, and mrcal / rigcal.
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import shutil
 import subprocess
@@ -115,12 +116,19 @@ def _commands(corners: Path, out: Path) -> dict[str, list[str]]:
     return commands
 
 
+def _users_environment() -> dict[str, str]:
+    """This environment as a user's: Python writes its bytecode caches.  A workplace that
+    sets PYTHONDONTWRITEBYTECODE makes every run compile each module of both tools again
+    (~0.05 s of rigcal's start-up here), which no user's second run pays."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def run_process(argv: list[str], cwd: Path) -> Seconds:
     """Seconds (wall, CPU of the child) of one run of argv; CalledProcessError if it fails."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     subprocess.run(argv, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                   check=True)
+                   check=True, env=_users_environment())
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return Seconds(wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))

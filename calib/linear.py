@@ -16,7 +16,6 @@ from __future__ import annotations
 from typing import NamedTuple, Sequence
 
 import numpy as np
-import scipy.linalg
 
 from rigcal.calib import _validation as check
 from rigcal.calib.poses import nearest_rotation
@@ -166,8 +165,16 @@ def decompose_projection(P, *, zero_skew: bool = False) -> Decomposition:
     return _decompose_rq(P)
 
 
+def _rq(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """M (3, 3) = upper @ Q, upper triangular, Q orthogonal: numpy's QR of the row-reversed
+    transpose, reversed back (numpy's, not scipy's: scipy.linalg is 45 ms of start-up)."""
+    reverse = np.eye(3)[::-1]
+    q, r = np.linalg.qr((reverse @ M).T)
+    return reverse @ r.T @ reverse, reverse @ q.T
+
+
 def _decompose_rq(P: np.ndarray) -> Decomposition:
-    upper, Q = scipy.linalg.rq(P[:, :3])
+    upper, Q = _rq(P[:, :3])
     signs = np.sign(np.diag(upper))
     K_scaled, R = upper * signs, signs[:, None] * Q  # (upper D)(D Q), D = D^-1
     t = np.linalg.solve(K_scaled, P[:, 3])

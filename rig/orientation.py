@@ -30,7 +30,6 @@ import dataclasses
 from typing import NamedTuple, Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from rigcal.calib import poses
 from rigcal.calib.pnp import solve_pnp
@@ -38,6 +37,19 @@ from rigcal.errors import InputError, listed
 from rigcal.rig.mean_rotation import mean_rotation
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.per_view import ViewCalibration, covisibility_tree
+
+def _nearest(points: np.ndarray, queries: np.ndarray, block: int = 512
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(distance (Q,), index (Q,)) of each query's nearest point (P, 3), by blocks of
+    queries (boards hold at most a few thousand points; no k-d tree to import)."""
+    distance, index = np.empty(len(queries)), np.empty(len(queries), int)
+    for start in range(0, len(queries), block):
+        d2 = np.sum((queries[start:start + block, None] - points[None]) ** 2, axis=-1)
+        index[start:start + block] = np.argmin(d2, axis=1)
+        distance[start:start + block] = np.sqrt(d2[np.arange(len(d2)),
+                                                    index[start:start + block]])
+    return distance, index
+
 
 #: Points map onto each other under a turn when they are closer than this fraction of the
 #: target's extent (specs place them exactly; corners.vnl boards are built from the spacing).
@@ -93,12 +105,11 @@ def board_symmetry(target_points: np.ndarray) -> BoardSymmetry:
     _, singular, axes = np.linalg.svd(points - centroid)
     if len(points) < 3 or singular[2] > 1e-9 * singular[0]:
         return identity
-    tree = cKDTree(points)
     tolerance = MATCH_TOLERANCE * float(np.ptp(points, axis=0).max())
     for order in (4, 2):
         R = poses.matrix_from_rotvec(axes[2] * (2 * np.pi / order))
         turned = (points - centroid) @ R.T + centroid
-        distance, step = tree.query(turned)
+        distance, step = _nearest(points, turned)
         if np.all(distance <= tolerance) and len(set(step.tolist())) == len(points):
             return BoardSymmetry(order, step, poses.Pose(R, centroid - R @ centroid),
                                  centroid)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.stats import chi2
 
 from rigcal.errors import InputError
 from rigcal.rig.observations import RigObservations
@@ -48,11 +47,25 @@ class ImplausibleCalibration(InputError):
     explains; the message names the worst views and the likely causes."""
 
 
+#: The standard normal quantile of 1 - FALSE_ALARM (scipy.stats.norm.isf(1e-6)): a
+#: constant, so that the rig command need not import scipy.stats (0.6 s of start-up).
+_Z_FALSE_ALARM = 4.753424308822899
+
+
+def chi2_quantile(dof: np.ndarray) -> np.ndarray:
+    """The chi-square quantile 1 - FALSE_ALARM for `dof` degrees of freedom, by Wilson and
+    Hilferty's cube-root approximation (chi2/k ~ normal of mean 1 - 2/(9k), variance
+    2/(9k)): within 1.2 % of the exact value from 20 degrees of freedom (a view of 10
+    points) and above it below (10 % at 2), so the bound errs on the tolerant side."""
+    k = np.asarray(dof, float)
+    return k * (1 - 2 / (9 * k) + _Z_FALSE_ALARM * np.sqrt(2 / (9 * k))) ** 3
+
+
 def rms_bound_px(num_points: np.ndarray | int, *, slack: float = 1.0) -> np.ndarray:
     """The largest plausible per-point RMS (px) over `num_points` points (module docstring):
-    DETECTOR_NOISE_PX * sqrt(chi2_{2n}.ppf(1 - FALSE_ALARM) / n) * slack."""
+    DETECTOR_NOISE_PX * sqrt(chi2_quantile(2 n) / n) * slack."""
     n = np.maximum(np.asarray(num_points, float), 1)
-    return DETECTOR_NOISE_PX * np.sqrt(chi2.ppf(1 - FALSE_ALARM, 2 * n) / n) * slack
+    return DETECTOR_NOISE_PX * np.sqrt(chi2_quantile(2 * n) / n) * slack
 
 
 def implausibility(data: RigObservations, result) -> str | None:

@@ -280,3 +280,13 @@ def test_rig_corners_relabels_and_refuses_through_the_command(tmp_path, capsys,
     assert main(argv + ["--accept-implausible", "-o", str(tmp_path / "kept")]) == 0
     assert "implausible" in capsys.readouterr().out
     assert (tmp_path / "kept" / "rig.json").exists()
+
+
+def test_the_chi_square_quantile_is_close_and_errs_tolerant():
+    """rig.plausibility's closed form against scipy's exact quantile (scipy.stats is kept
+    out of the rig command's imports)."""
+    from scipy.stats import chi2
+    from rigcal.rig.plausibility import FALSE_ALARM, chi2_quantile
+    dof = np.array([2, 4, 10, 20, 50, 200, 2000, 20000])
+    ratio = chi2_quantile(dof) / chi2.ppf(1 - FALSE_ALARM, dof)
+    assert np.all(ratio >= 1.0) and np.all(ratio[dof >= 20] < 1.012) and ratio[0] < 1.1
