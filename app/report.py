@@ -31,6 +31,7 @@ from rigcal.calib.camera import Camera
 from rigcal.calib.models import model_info, project, unproject
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigCalibration, RigOptions, calibrate_rig
+from rigcal.rig.crossval import cross_validate
 from rigcal.rig.evaluate import Evaluation, failure_lines
 from rigcal.rig.evaluation_output import LengthUnits, evaluated_methods, length_units
 from rigcal.rig.observations import RigObservations
@@ -500,6 +501,32 @@ def _figures(evaluation, calibration, data, cameras, rms, flagged):
     return tuple(out), tuple(omitted)
 
 
+def crossval_section(used: RigObservations, unit: str
+                     ) -> tuple[list[Figure], list[Table], list[str], list[tuple[str, str]]]:
+    """(figures, tables, verdict lines, omitted) of the odd/even cross-validation of the
+    final calibration's positions (rig.crossval, the defaults of `rigcal rig`)."""
+    try:
+        cv = cross_validate(used, RigOptions(compute_covariance=False))
+    except InputError as exc:
+        return [], [], [], [("crossval", f"No cross-validation: {exc.message}")]
+    worst = max(cv.cameras, key=lambda d: d.median_px)
+    line = (f"Odd/even cross-validation: two calibrations from alternate positions put the "
+            f"same point (at {cv.range_m:.3g} {unit}) within a median {worst.median_px:.2f} px "
+            f"of each other in the worst camera ({worst.camera}; 95 %: {worst.p95_px:.2f} px).")
+    rows = tuple((d.camera, _fmt(d.median_px, 3), _fmt(d.p95_px, 3), _fmt(d.max_px, 3),
+                  "reference" if np.isnan(d.baseline_change) else _fmt(d.baseline_change, 5),
+                  "" if np.isnan(d.rotation_change_deg) else _fmt(d.rotation_change_deg, 4))
+                 for d in cv.cameras)
+    table = Table("crossval", "Reprojection difference of the two halves over each imager",
+                  ("camera", "median px", "95 % px", "max px", f"baseline change ({unit})",
+                   "rotation change (deg)"), rows,
+                  note=f"Halves of {len(cv.halves[0])} and {len(cv.halves[1])} positions; one "
+                  "rigid transform of the whole rig fitted (rigcal crossval).")
+    figure = Figure("crossval", "crossval", "Where the two halves disagree, per camera.",
+                    figures.crossval_maps(cv.cameras, range_m=cv.range_m, unit=unit))
+    return [figure], [table], [line], []
+
+
 def build_report(data: RigObservations, evaluation: Evaluation, *,
                  source: str = "") -> Report:
     """Calibrates the final rig from every position the evaluation used (calibration and
@@ -523,5 +550,10 @@ def build_report(data: RigObservations, evaluation: Evaluation, *,
         tables += (position_table(used.position_names, data.camera_names, rms, flagged),
                    parameter_table(calibration, length_units(evaluation.length_unit).length))
     figs, omitted = _figures(evaluation, calibration, used, cameras, rms, flagged)
+    if calibration is not None:
+        cv_figures, cv_tables, cv_lines, cv_omitted = crossval_section(
+            used, length_units(evaluation.length_unit).length)
+        figs, tables = figs + tuple(cv_figures), tables + tuple(cv_tables)
+        findings, omitted = findings + tuple(cv_lines), omitted + tuple(cv_omitted)
     return Report("rigcal report", source, evaluation, calibration, positions,
                   cameras, rms, flagged_names, findings, figs, tables, omitted)

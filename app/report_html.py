@@ -44,6 +44,7 @@ SECTIONS = (("evaluation", "Held-out evaluation (Personnaz & Sturm §4.2)"),
             ("coverage", "Target coverage of each image"),
             ("rig", "Rig geometry"),
             ("parameters", "Parameters"),
+            ("crossval", "Odd/even cross-validation"),
             ("uncertainty", "Projection uncertainty"))
 
 UNCERTAINTY_NOTE = ("Pixel std of projecting a fixed direction in the camera frame, from the "

@@ -151,8 +151,10 @@ def cross_validate(data: RigObservations, options: RigOptions = RigOptions(), *,
     """Calibrates the even and the odd positions separately with `options` and compares
     the two rigs at range_m (None: the median target distance of the even half)."""
     halves = odd_even_halves(data)
-    if min(len(h) for h in halves) < 3:
-        raise InputError(f"cross-validation needs at least 3 positions in each half, got "
+    # Two positions a half at least: with one, a half's rig has nothing to be repeatable
+    # against; what else a half needs (3 views of a planar target) its calibration says.
+    if min(len(h) for h in halves) < 2:
+        raise InputError(f"cross-validation needs at least 2 positions in each half, got "
                          f"{len(halves[0])} and {len(halves[1])} of {data.num_positions}",
                          source="positions")
     results = []

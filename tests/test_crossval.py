@@ -81,9 +81,12 @@ def test_the_halves_of_a_synthetic_rig_agree_to_its_noise(scene):
 
 
 def test_too_few_positions_are_refused(scene):
-    data = scene.calibration_data().subset([0, 1, 2, 3])
-    with pytest.raises(InputError, match="at least 3 positions in each half"):
+    data = scene.calibration_data().subset([0, 1, 2])
+    with pytest.raises(InputError, match="at least 2 positions in each half"):
         cross_validate(data)
+    planar = scene.calibration_data().subset([0, 1, 2, 3])
+    with pytest.raises(InputError, match="the even positions alone cannot be calibrated"):
+        cross_validate(planar)
 
 
 def test_grid_reaches_the_imager_edges():

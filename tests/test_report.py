@@ -269,3 +269,11 @@ def test_report_runs_end_to_end_on_real_euroc_stereo(shared_data, tmp_path):
                        for line in reasons)
     index = write_report(build_report(data, evaluation, source=str(folder)), tmp_path / "r")
     assert index.exists() and len(list((index.parent / "figures").glob("*.png"))) >= 11
+
+
+def test_the_report_shows_the_odd_even_cross_validation(report):
+    """#20: the cross-validation is drawn in the report, and said in the verdict."""
+    assert any(f.name == "crossval" for f in report.figures)
+    table = next(t for t in report.tables if t.section == "crossval")
+    assert [row[0] for row in table.rows] == [c.camera.name for c in report.cameras]
+    assert any(line.startswith("Odd/even cross-validation") for line in report.verdict)
