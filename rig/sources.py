@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from rigcal.calib.corners import (board_points, check_board, check_imager_size,
+from rigcal.calib.corners import (board_points, check_board, check_imager_size, frame_keys,
                                   read_mrcal_corners)
 from rigcal.calib.detection_views import (common_image_size, detection_pixels,
                                           read_detection_folder)
@@ -69,11 +69,46 @@ def position_key_function(position_key: str | None):
     return key
 
 
-def _detections_by_position(folder: Path, key) -> dict[str, tuple[Path, Detections]]:
-    """Position name -> (file, Detections) of one camera's folder; every image must have a
+def _frame_number_keys(cameras: Sequence[list[tuple[Path, Detections]]],
+                       folders: Sequence[Path]) -> list:
+    """Per camera, the function image -> position of mrcal's pairing (calib.corners.
+    frame_keys: the camera's image names less their common prefix and suffix are frame
+    numbers, paired by value; 'left01.jpg' and 'right1.jpg' are position '01', named with
+    as many digits as the longest key)."""
+    per_camera = []
+    for files, folder in zip(cameras, folders):
+        names = [Path(d.image).name for _, d in files]
+        per_camera.append(dict(zip(names, frame_keys(names, glob=str(folder)))))
+    width = max(len(k) for keys in per_camera for k in keys.values())
+    return [lambda image, keys=keys: (None if Path(image).name not in keys else
+                                      f"{int(keys[Path(image).name]):0{width}d}")
+            for keys in per_camera]
+
+
+def _position_keys(cameras: Sequence[list[tuple[Path, Detections]]], folders: Sequence[Path],
+                   position_key: str | None) -> list:
+    """Per camera, the function image -> position name: position_key's
+    (position_key_function); without it the image stem when the cameras' folders share
+    stems, else the frame number as mrcal pairs images (_frame_number_keys)."""
+    if position_key is not None or len(cameras) < 2:
+        return [position_key_function(position_key)] * len(cameras)
+    stems = [{_stem(d.image) for _, d in files} for files in cameras]
+    shared = any(stems[a] & stems[b] for a in range(len(stems))
+                 for b in range(a + 1, len(stems)))
+    if shared:
+        return [_stem] * len(cameras)
+    try:
+        return _frame_number_keys(cameras, folders)
+    except InputError:   # no frame numbers either: the stems, and the error says what to do
+        return [_stem] * len(cameras)
+
+
+def _detections_by_position(files: list[tuple[Path, Detections]], key
+                            ) -> dict[str, tuple[Path, Detections]]:
+    """Position name -> (file, Detections) of one camera's files; every image must have a
     key, and a different one."""
     by_position: dict = {}
-    for path, detections in read_detection_folder(folder):
+    for path, detections in files:
         position = key(detections.image)
         if position is None:
             raise InputError(f"image {Path(detections.image).name!r} does not match the "
@@ -127,13 +162,15 @@ def _left_out_views(data: RigObservations, folders: Sequence[Path]) -> RigObserv
 def from_detections(folders: Sequence[str | Path], *, target: str | Path,
                     models: Sequence[str], position_key: str | None = None) -> RigObservations:
     """One folder of rigcal-detections files per camera; positions matched across cameras
-    by image stem, or by position_key (see position_key_function).  Every file must have
+    by image stem, or when the folders share no stem by frame number as mrcal pairs
+    (left01.png with right01.png), or by position_key (see position_key_function).  Every file must have
     been detected with `target` (calib.detection_views).  Views without the target and
     positions no camera sees are left out (_left_out_views, said in `notes`)."""
     spec = resolve_spec(target)
-    key = position_key_function(position_key)
     folders = [Path(folder) for folder in folders]
-    per_camera = [_detections_by_position(folder, key) for folder in folders]
+    cameras = [read_detection_folder(folder) for folder in folders]
+    keys = _position_keys(cameras, folders, position_key)
+    per_camera = [_detections_by_position(files, key) for files, key in zip(cameras, keys)]
     sizes = [common_image_size([d for _, d in found.values()], source=str(folder))
              for folder, found in zip(folders, per_camera)]
     positions = sorted(set().union(*per_camera))

@@ -154,17 +154,25 @@ def test_detection_folders_pair_by_stem_by_default(tmp_path):
 def test_position_key_pairs_left01_with_right01(tmp_path):
     folders, written = write_detection_folders(
         tmp_path, [["left01.png", "left02.png"], ["right02.png", "right01.png"]])
-    # By stem nothing pairs (four positions, each seen by one camera): an undetermined
-    # rig, and the error says how to pair them.
+    # No stem is shared, so the default pairs by frame number as mrcal does; the explicit
+    # key gives the same pairing.
+    for key in (None, r"(\d+)\.png$"):
+        data = sources.from_detections(folders, target="chessboard_9x6", models=["opencv5"],
+                                       position_key=key)
+        assert data.position_names == ("01", "02")
+        for c, side in enumerate(("left", "right")):
+            for j, position in enumerate(("01", "02")):
+                assert np.array_equal(data.pixels[c, j], written[c, f"{side}{position}.png"])
+
+
+def test_names_without_frame_numbers_pair_by_stem_and_say_how_to_pair(tmp_path):
+    """Stems shared by no camera and no frame numbers: an undetermined rig, and the
+    error says how to pair the images."""
+    folders, _ = write_detection_folders(tmp_path, [["left-a.png", "left-b.png"],
+                                                    ["right-c.png", "right-d.png"]])
     with pytest.raises(InputError, match="no position is seen by two cameras") as info:
         sources.from_detections(folders, target="chessboard_9x6", models=["opencv5"])
     assert info.value.source == "--position-key"
-    data = sources.from_detections(folders, target="chessboard_9x6", models=["opencv5"],
-                                   position_key=r"(\d+)\.png$")
-    assert data.position_names == ("01", "02")
-    for c, side in enumerate(("left", "right")):
-        for j, position in enumerate(("01", "02")):
-            assert np.array_equal(data.pixels[c, j], written[c, f"{side}{position}.png"])
 
 
 @pytest.mark.parametrize("names, key, message, source", [

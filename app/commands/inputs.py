@@ -36,7 +36,8 @@ def add_position_key_argument(parser: argparse.ArgumentParser) -> None:
         "--position-key", metavar="REGEX", default=None,
         help="(--detections) pair the cameras' images by the first group of REGEX searched "
              "in each image's file name, e.g. '(\\d+)\\.png$' pairs left01.png with "
-             "right01.png (default: the file name's stem)")
+             "right01.png (default: the file name's stem; when the cameras share no stem, "
+             "the frame number, as mrcal pairs images)")
 
 
 def _from_corners(args: argparse.Namespace, models: list[str] | None) -> RigObservations:
