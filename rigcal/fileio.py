@@ -583,6 +583,8 @@ class Fields:
             array = np.array(value, dtype=np.float64)
         except (ValueError, OverflowError):   # ragged lists; an integer beyond float range
             self.fail(field, f"must be finite numbers of shape {shape}, got {shown(value)}")
+        if array.size == 0 and 0 in shape:    # [] is every empty shape: (0,) as (0, 2)
+            array = array.reshape(shape)
         if array.shape != shape:
             self.fail(field, f"must have shape {shape}, got {array.shape}")
         if not np.all(np.isfinite(array)):

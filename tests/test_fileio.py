@@ -171,6 +171,8 @@ def test_fields_get_checks_kinds_and_names_the_value():
 def test_fields_numbers_are_finite_lists_of_one_shape():
     fields = fileio.Fields("f.json")
     assert fields.numbers([[1, 2.5], [3, 4]], "p", (2, 2)).tolist() == [[1, 2.5], [3, 4]]
+    # A view with no points writes [] (as json.dumps of a (0, 2) array does)
+    assert fields.numbers([], "p", (0, 2)).shape == (0, 2)
     deep = [1.0]
     for _ in range(5000):
         deep = [deep]
