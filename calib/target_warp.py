@@ -24,10 +24,12 @@ def target_warp_document(warp: np.ndarray | None, std: np.ndarray | None) -> dic
                      "(calib.bundle.target_warp_basis)"}
 
 
-def target_warp_summary(warp: np.ndarray, std: np.ndarray) -> str:
-    """One line for the command's summary, in mm: "kx 1.000 ± 0.040 mm, ky ..."."""
-    return ", ".join(f"{name} {1e3 * v:.3f} ± {1e3 * s:.3f} mm"
-                     for name, v, s in zip(TARGET_WARP_NAMES, warp, std))
+def target_warp_summary(warp: np.ndarray, std: np.ndarray, unit: str = "m") -> str:
+    """One line for the command's summary: "kx 1.000 ± 0.040 mm, ky ..." for a target in
+    metres, in squares for one of unknown size (unit "square")."""
+    scale, name, digits = (1e3, "mm", 3) if unit == "m" else (1.0, "squares", 4)
+    return ", ".join(f"{k} {scale * v:.{digits}f} ± {scale * s:.{digits}f} {name}"
+                     for k, v, s in zip(TARGET_WARP_NAMES, warp, std))
 
 
 # A deflection whose std exceeds this fraction of the target's extent is not determined by

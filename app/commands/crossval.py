@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from rigcal.app.cli import Command, Output
-from rigcal.app.commands.inputs import load_observations
+from rigcal.app.commands.inputs import load_observations, target_length_unit
 from rigcal.app.commands.rig import (add_input_arguments, add_solve_arguments, check_options,
                                      rig_options)
 from rigcal.app.report_figures import crossval_maps
@@ -51,14 +51,16 @@ def document(cv: CrossValidation) -> dict:
     }
 
 
-def table(cv: CrossValidation) -> str:
+def table(cv: CrossValidation, unit: str = "m") -> str:
+    """The per-camera differences as a text table; baselines in mm (unit "m") or squares."""
     lines = ["camera     median px   RMS px   95% px   max px   baseline change   "
              "rotation change",
              "---------- --------- -------- -------- -------- ----------------- "
              "-----------------"]
     for d in cv.cameras:
-        baseline = "reference" if math.isnan(d.baseline_change) \
-            else f"{d.baseline_change * 1e3:+.3f} mm"
+        baseline = "reference" if math.isnan(d.baseline_change) else \
+            f"{d.baseline_change * 1e3:+.3f} mm" if unit == "m" else \
+            f"{d.baseline_change:+.4f} squares"
         rotation = "" if math.isnan(d.rotation_change_deg) else f"{d.rotation_change_deg:.4f} deg"
         lines.append(f"{d.camera:<10} {d.median_px:9.3f} {d.rms_px:8.3f} {d.p95_px:8.3f} "
                      f"{d.max_px:8.3f} "
@@ -78,13 +80,14 @@ def _run(args: argparse.Namespace) -> int:
     for name, result in zip(("even", "odd"), cv.results):
         print(f"{name} half: RMS {result.rms_px:.4f} px over {result.num_observations} inliers, "
               f"{result.num_outliers} outliers")
-    print(f"reprojection difference of a point at {cv.range_m:.4g} (target units) over each "
-          f"imager:")
-    print(table(cv))
+    unit = target_length_unit(args)
+    words = "m" if unit == "m" else "squares"
+    print(f"reprojection difference of a point at {cv.range_m:.4g} {words} over each imager:")
+    print(table(cv, unit))
     out = Path(args.output)
     atomic_write_json(out / "crossval.json", document(cv))
     atomic_write_bytes(out / "crossval.png", crossval_maps(cv.cameras, range_m=cv.range_m,
-                                                           unit="target units"))
+                                                           unit=words))
     print(f"wrote {out / 'crossval.json'}, {out / 'crossval.png'}")
     return 0
 

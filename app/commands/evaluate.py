@@ -5,17 +5,16 @@ import argparse
 import sys
 
 from rigcal.app.cli import Command, Output, path_argument
-from rigcal.app.commands.inputs import add_position_key_argument, load_observations
+from rigcal.app.commands.inputs import (add_position_key_argument, load_observations,
+                                        target_length_unit)
 from rigcal.app.pipeline.evaluation import EvaluationRequest, evaluate, write_evaluation
 from rigcal.app.pipeline.report import report
 from rigcal.errors import InputError
 from rigcal.fileio import check_output_file
 from rigcal.rig.calibrate import METHODS
-from rigcal.app.session.config import read_session
 from rigcal.rig.evaluate import DEFAULT_HELD_OUT_FRACTION
 from rigcal.rig.evaluation_counts import DEFAULT_NUM_COUNTS
 from rigcal.rig.evaluation_output import markdown_tables
-from rigcal.targets.specs.loader import load_spec, resolve_spec
 
 
 def _index_list(text: str, argument: str) -> list[int]:
@@ -74,12 +73,6 @@ def _check_split_options(args: argparse.Namespace) -> None:
         raise InputError(f"must be >= 1, got {args.max_positions}", source="--max-positions")
 
 
-def _length_unit(args: argparse.Namespace) -> str:
-    """The target's length unit ("m", or "square" for `units: square`)."""
-    if args.session:
-        return load_spec(read_session(args.session).target_file).length_unit
-    return resolve_spec(args.target).length_unit
-
 
 def run_evaluation(args: argparse.Namespace):
     """(observations, evaluation) as the arguments say; progress on stderr.  The options
@@ -90,7 +83,7 @@ def run_evaluation(args: argparse.Namespace):
     data = load_observations(args)
     request = EvaluationRequest(held_out=held_out, held_out_fraction=args.held_out_fraction,
                                 seed=args.seed, max_positions=args.max_positions,
-                                methods=methods, length_unit=_length_unit(args))
+                                methods=methods, length_unit=target_length_unit(args))
     split = request.split(data)
     unused = data.num_positions - len(split.calibration) - len(split.held_out)
     print(f"rigcal {args.command}: {data.num_cameras} cameras, {data.num_positions} positions "

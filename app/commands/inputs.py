@@ -6,11 +6,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rigcal.app.session.config import from_session
+from rigcal.app.session.config import from_session, read_session
 from rigcal.calib.models import model_info
 from rigcal.errors import InputError
 from rigcal.rig import sources
 from rigcal.rig.observations import RigObservations
+from rigcal.targets.specs.loader import load_spec, resolve_spec
 
 
 def parse_models(text: str | None) -> list[str] | None:
@@ -78,3 +79,13 @@ def _observations(args: argparse.Namespace) -> RigObservations:
     inputs = "a SESSION folder, --detections DIR... or --corners FILE" if has_corners else \
         "a SESSION folder or --detections DIR..."
     raise InputError(f"give {inputs}", source="input")
+
+
+def target_length_unit(args: argparse.Namespace) -> str:
+    """The target's length unit ("m", or "square" for a spec with `units: square`) of the
+    observations the arguments name; "m" for corners.vnl (mrcal's --object-spacing)."""
+    if getattr(args, "session", None):
+        return load_spec(read_session(args.session).target_file).length_unit
+    if getattr(args, "target", None):
+        return resolve_spec(args.target).length_unit
+    return "m"

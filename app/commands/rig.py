@@ -9,7 +9,8 @@ import sys
 from pathlib import Path
 
 from rigcal.app.cli import Command, Output
-from rigcal.app.commands.inputs import add_position_key_argument, load_observations
+from rigcal.app.commands.inputs import (add_position_key_argument, load_observations,
+                                        target_length_unit)
 from rigcal.app.pipeline.calibration import write_calibration
 from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.calib.target_warp import target_warp_summary
@@ -114,8 +115,8 @@ def _run(args: argparse.Namespace) -> int:
     for camera, rms in zip(result.rig.cameras, result.camera_rms_px):
         print(f"  {camera.name}: {camera.model}, RMS {rms:.4f} px")
     if result.target_warp is not None:
-        print("  target deflection: "
-              + target_warp_summary(result.target_warp, result.target_warp_std))
+        print("  target deflection: " + target_warp_summary(
+            result.target_warp, result.target_warp_std, target_length_unit(args)))
     for warning in result.warnings:
         print(f"  warning: {warning}")
     print(f"wrote {files.rig}, {files.summary}, {len(exports)} .cameramodel files")
