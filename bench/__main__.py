@@ -31,6 +31,7 @@ BENCHMARKS: dict[str, str] = {
     "weak": "bench.weak:bench_weak",
     "weak-images": "bench.weak:bench_images",
     "stratified": "bench.stratified:bench_stratified",
+    "real_rigs": "bench.real_rigs:bench_real_rigs",
 }
 
 #: Runs with options of their own, outside `make bench`: command line -> what it does.
@@ -46,6 +47,8 @@ STANDALONE: dict[str, str] = {
         "the Devernay upgrade's wrong-solution rate, or the upgrade from rendered images",
     "python -m bench.stratified [synthetic|house|eq3|fountain]": "one stratified table",
     "python -m bench.tags": "the three AprilGrid tables in a row",
+    "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":
+        "the real-rig table, some rigs, files (and detections) kept in DIR",
 }
 
 
