@@ -348,6 +348,18 @@ def _pose_from_homography(K: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.
     return nearest_rotation(np.column_stack([r1, r2, np.cross(r1, r2)])), t
 
 
+def _with_poses(K: np.ndarray, homographies: np.ndarray, views) -> ZhangCalibration:
+    """The ZhangCalibration of K (3, 3): each view's pose from its homography (§3.1) and
+    the RMS of reprojecting its points with it."""
+    poses = [_pose_from_homography(K, H) for H in homographies]
+    R = np.array([pose[0] for pose in poses])
+    t = np.array([pose[1] for pose in poses])
+    rms = np.array([reprojection_rms(K @ np.column_stack([R[j], t[j]]),
+                                     np.column_stack([plane, np.zeros(len(plane))]), image)
+                    for j, (plane, image) in enumerate(views)])
+    return ZhangCalibration(K, R, t, homographies, rms)
+
+
 def _check_views(points_in_target, pixels, min_views: int):
     if len(points_in_target) != len(pixels):
         raise InputError(f"has {len(pixels)} views but points_in_target has "
@@ -395,13 +407,7 @@ def zhang(points_in_target: Sequence, pixels: Sequence, *,
     b[columns] = _null_vector(V[:, columns])
     K = np.linalg.solve(T, _intrinsics_from_b(b))
     K /= K[2, 2]
-    poses = [_pose_from_homography(K, H) for H in homographies]
-    R = np.array([pose[0] for pose in poses])
-    t = np.array([pose[1] for pose in poses])
-    rms = np.array([reprojection_rms(K @ np.column_stack([R[j], t[j]]),
-                                     np.column_stack([plane, np.zeros(len(plane))]), image)
-                    for j, (plane, image) in enumerate(views)])
-    return ZhangCalibration(K, R, t, homographies, rms)
+    return _with_poses(K, homographies, views)
 
 
 def zhang_known_centre(points_in_target: Sequence, pixels: Sequence, *,
@@ -437,13 +443,7 @@ def zhang_known_centre(points_in_target: Sequence, pixels: Sequence, *,
     else:   # (nearly) fronto-parallel views: no linear constraint on f is left
         fx = fy = _guessed_focal((cx, cy))
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    poses = [_pose_from_homography(K, H) for H in homographies]
-    R = np.array([pose[0] for pose in poses])
-    t = np.array([pose[1] for pose in poses])
-    rms = np.array([reprojection_rms(K @ np.column_stack([R[j], t[j]]),
-                                     np.column_stack([plane, np.zeros(len(plane))]), image)
-                    for j, (plane, image) in enumerate(views)])
-    return ZhangCalibration(K, R, t, homographies, rms)
+    return _with_poses(K, homographies, views)
 
 
 #: The field of view assumed when the views determine no focal length: the middle of common

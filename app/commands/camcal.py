@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from rigcal.app.cli import Command, Output
+from rigcal.app.commands.inputs import add_robust_fit_arguments, target_shape_choice
 from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig, default_provenance, write_rig
 from rigcal.calib.corners import (board_points, check_board, check_imager_size,
@@ -350,18 +351,8 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "perspective/distortion bias (disk targets; default point)")
     parser.add_argument("--fixed-centre", action="store_true", help="hold cx, cy at the "
                         "image centre")
-    parser.add_argument("--outlier-threshold", type=float, default=None,
-                        help="reject observations beyond this error (px, or m for --error "
-                        "object) and re-solve (default, pixel error: 5 robust sigmas of the "
-                        "residuals, at least 0.1 px)")
-    parser.add_argument("--no-outlier-rejection", action="store_true",
-                        help="keep every observation")
-    shape = parser.add_mutually_exclusive_group()
-    shape.add_argument("--estimate-target-shape", action="store_true",
-                       help="always estimate the planar target's deflection (kx, ky at its "
-                       "centre, m; mrcal's calobject_warp; default: estimated for planar "
-                       "targets when the views determine it), reported with its std")
-    shape.add_argument("--flat-target", action="store_true", help="hold the target flat")
+    add_robust_fit_arguments(parser, scope="", threshold_unit="px, or m for --error object",
+                             automatic=", pixel error")
     parser.add_argument("--out", default=".", help="output folder (default .)")
     parser.add_argument("--name", default="camera", help="camera name (default camera)")
 
@@ -402,7 +393,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     if not usable.all():
         print(f"{int((~usable).sum())} view(s) with fewer than {MIN_CALIBRATE_POINTS} points "
               "skipped: " + listed(n for n, u in zip(names, usable) if not u))
-    shape = True if args.estimate_target_shape else False if args.flat_target else None
+    shape = target_shape_choice(args)
     options = SingleOptions(error_space=args.error, correspondence=args.correspondence,
                             fixed_centre=args.fixed_centre,
                             outlier_threshold=args.outlier_threshold,

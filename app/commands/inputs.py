@@ -89,3 +89,28 @@ def target_length_unit(args: argparse.Namespace) -> str:
     if getattr(args, "target", None):
         return resolve_spec(args.target).length_unit
     return "m"
+
+
+def add_robust_fit_arguments(parser: argparse.ArgumentParser, *, scope: str,
+                             threshold_unit: str, automatic: str) -> None:
+    """--outlier-threshold, --no-outlier-rejection and the target's shape
+    (--estimate-target-shape | --flat-target) of a calibration command; `scope` says which
+    solves they act on (e.g. "LM/SLM: "), `automatic` when the threshold is automatic."""
+    parser.add_argument("--outlier-threshold", type=float, default=None,
+                        help=f"{scope}reject observations whose error exceeds this "
+                        f"({threshold_unit}) and re-solve (default{automatic}: 5 robust "
+                        "sigmas of the residuals, at least 0.1 px)")
+    parser.add_argument("--no-outlier-rejection", action="store_true",
+                        help=f"{scope}keep every observation")
+    shape = parser.add_mutually_exclusive_group()
+    shape.add_argument("--estimate-target-shape", action="store_true",
+                       help=f"{scope}always estimate the planar target's deflection (kx, ky "
+                       "at its centre; mrcal's calobject_warp), reported with its std "
+                       "(default: estimated when the views determine it)")
+    shape.add_argument("--flat-target", action="store_true", help=f"{scope}hold the target flat")
+
+
+def target_shape_choice(args: argparse.Namespace) -> bool | None:
+    """estimate_target_shape of add_robust_fit_arguments' options: True, False or None
+    (automatic)."""
+    return True if args.estimate_target_shape else False if args.flat_target else None

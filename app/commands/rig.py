@@ -9,8 +9,9 @@ import sys
 from pathlib import Path
 
 from rigcal.app.cli import Command, Output
-from rigcal.app.commands.inputs import (add_position_key_argument, load_observations,
-                                        target_length_unit)
+from rigcal.app.commands.inputs import (add_position_key_argument, add_robust_fit_arguments,
+                                        load_observations, target_length_unit,
+                                        target_shape_choice)
 from rigcal.app.pipeline.calibration import write_calibration
 from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.calib.target_warp import target_warp_summary
@@ -63,18 +64,8 @@ def add_solve_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the position ONE calibrates from (default 0)")
     parser.add_argument("--loss", default="none", choices=("none", "huber", "cauchy"))
     parser.add_argument("--loss-scale", type=float, default=1.0, help="robust loss scale, px")
-    parser.add_argument("--outlier-threshold", type=float, default=None,
-                        help="LM/SLM reject observations whose error exceeds this (px) and "
-                        "re-solve (default, SLM only: 5 robust sigmas of the residuals, at "
-                        "least 0.1 px)")
-    parser.add_argument("--no-outlier-rejection", action="store_true",
-                        help="LM/SLM keep every observation")
-    shape = parser.add_mutually_exclusive_group()
-    shape.add_argument("--estimate-target-shape", action="store_true",
-                       help="LM/SLM: always estimate the planar target's deflection (default: "
-                       "estimated for planar targets when the views determine it)")
-    shape.add_argument("--flat-target", action="store_true",
-                       help="LM/SLM: hold the target flat")
+    add_robust_fit_arguments(parser, scope="LM/SLM: ", threshold_unit="px",
+                             automatic=", SLM only")
     parser.add_argument("--accept-implausible", action="store_true",
                         help="write the calibration even when it is implausible (the solver "
                         "did not converge, or residuals beyond any detector's noise: "
@@ -88,8 +79,7 @@ def rig_options(args: argparse.Namespace) -> RigOptions:
                       reject_outliers=not args.no_outlier_rejection,
                       outlier_threshold_px=args.outlier_threshold,
                       accept_implausible=args.accept_implausible,
-                      estimate_target_shape=(True if args.estimate_target_shape else
-                                             False if args.flat_target else None))
+                      estimate_target_shape=target_shape_choice(args))
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
