@@ -170,13 +170,16 @@ def _detect_chessboard(image, spec) -> PointSet:
 def _register_builtin_detectors() -> None:
     if "aprilgrid" in DETECTORS:
         return
-    from rigcal.targets import apriltag, chessboard, disks
+    from rigcal.targets import apriltag, charuco, chessboard, disks
     register_detector(DetectorEntry("aprilgrid", "apriltag", apriltag.DETECTOR_VERSION,
                                     _detect_aprilgrid,
                                     lambda spec: _aprilgrid_options(spec).as_json()))
     register_detector(DetectorEntry("chessboard", "opencv-findChessboardCornersSB",
                                     chessboard.DETECTOR_VERSION, _detect_chessboard,
                                     lambda spec: chessboard.ChessboardOptions().as_json()))
+    register_detector(DetectorEntry("charuco", "charuco", charuco.DETECTOR_VERSION,
+                                    lambda image, spec: charuco.detect_charuco(image, spec),
+                                    lambda spec: charuco.CharucoOptions().as_json()))
     disks.register()
 
 

@@ -5,7 +5,7 @@ Modules:
   base          what every spec gives (TargetSpec: points, ids, circles, surfaces, front
                 normal), Circles, Surface and the drawing helpers of the kinds
   fields        the YAML fields of a kind: Field, parsers and the limits they enforce
-  aprilgrid, chessboard, disk_grids, camcal_setup
+  aprilgrid, chessboard, charuco, disk_grids, camcal_setup
                 the kinds, each in the frame of the peer whose files it reads (the
                 module's docstring gives frame and numbering); camcal_setup also reads
                 and writes CamCal's setup files

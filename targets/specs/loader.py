@@ -3,7 +3,7 @@ Kalibr's aprilgrid.yaml / checkerboard.yaml unchanged, resolve_spec also takes t
 of a built-in spec (this folder's *.yaml), format_spec writes one.
 
 Kinds (`SPEC_KINDS`; the YAML field `kind` — or Kalibr's `target_type` — selects one):
-aprilgrid, chessboard, diskgrid, camcal_planes, camcal_setup; each kind's module gives
+aprilgrid, chessboard, charuco, diskgrid, camcal_planes, camcal_setup; each kind's module gives
 its frame and numbering.
 """
 from __future__ import annotations
@@ -19,6 +19,7 @@ from rigcal.targets.specs.aprilgrid import AprilGridSpec
 from rigcal.targets.specs.base import (FORMAT_NAME, FORMAT_VERSION, SQUARE_UNIT, UNITS,
                                        TargetSpec)
 from rigcal.targets.specs.camcal_setup import CamcalSetupSpec
+from rigcal.targets.specs.charuco import CharucoSpec
 from rigcal.targets.specs.chessboard import ChessboardSpec
 from rigcal.targets.specs.disk_grids import CamcalPlanesSpec, DiskGridSpec
 from rigcal.targets.specs.fields import REQUIRED, check_length, shown
@@ -27,8 +28,8 @@ BUILTIN_DIR = Path(__file__).resolve().parent
 
 #: The kinds by name, in the order error messages list them.
 SPEC_KINDS: dict[str, type[TargetSpec]] = {
-    cls.kind: cls for cls in (AprilGridSpec, ChessboardSpec, DiskGridSpec, CamcalPlanesSpec,
-                              CamcalSetupSpec)}
+    cls.kind: cls for cls in (AprilGridSpec, ChessboardSpec, CharucoSpec, DiskGridSpec,
+                              CamcalPlanesSpec, CamcalSetupSpec)}
 
 
 def _key_lines(text: str) -> tuple[dict[str, int], list[tuple[str, int]]]:

@@ -1,0 +1,286 @@
+"""ChArUco corners: markers from cv2.aruco, each chessboard corner identified by the markers
+around it, then located by rigcal's own fit of the board's printed pattern around it.
+
+1. Markers: cv2.aruco.detectMarkers (OpenCV 4.6's API) with the spec's dictionary, without
+   OpenCV's corner refinement; ids not on the board, and ids seen twice in one image, are
+   dropped.
+2. Identification (partial views): a corner is used only when its id is certain: a marker
+   whose square touches it and at least one more marker on the 4 x 4 squares around it are
+   detected, and one homography (least squares over their corners) maps all their corners
+   within `agree_squares` of the local square's side (pixels) onto the image; a marker off
+   that homography is left out while two remain.  One marker alone (the others occluded or
+   cut off by the image's edge) identifies nothing: a misdecoded marker would put its
+   corners' ids in the wrong place, and independent markers agreeing exclude that.  (One
+   marker's own homography extrapolates OpenCV's unrefined marker corners badly: 0.3 of a
+   square two squares away at 60 degrees of tilt.)
+3. Sub-pixel: the board's exact pattern (squares, marker gaps and bits, from the spec) over a
+   patch of +-patch_half_squares around the corner is warped by a homography, integrated over
+   every pixel, blurred and fitted to the raw grey levels (the AprilGrid template fit,
+   targets/native/tag_template_fit.cc, whose model takes any cell pattern); the corner is the
+   homography's image of the vertex, with the covariance of the fit.  Not cv2.cornerSubPix,
+   whose saddle search is biased under tilt and blur (bench/charuco.py measures both).
+   A fit that fails, moves more than max_shift_squares from the prediction or explains too
+   little of the patch drops its corner, and so does a patch cut by the image's edge.
+
+A board without two agreeing markers anywhere is refused for the view (PointSet.problem says
+why).  The markers fix the board's orientation: orientation_known is always True.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import numpy as np
+
+from rigcal.targets.apriltag_passes import as_grey_u8
+from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE
+from rigcal.targets.detections import PointSet
+from rigcal.targets.specs.charuco import CharucoSpec
+
+DETECTOR_VERSION = "1"
+
+
+@dataclasses.dataclass(frozen=True)
+class CharucoOptions:
+    """How corners are identified and fitted (module docstring); lengths in board squares.
+
+    patch_half_squares  half side of the fitted patch around a corner: 0.5 reaches into the
+                        markers' bits (their edges inform the homography), and stays where
+                        one homography models the board under lens distortion
+    agree_squares       markers' predictions of a corner must agree this well (a wrong id is
+                        a whole square off; one marker's extrapolated prediction errs by
+                        ~0.1 square with OpenCV's unrefined marker corners)
+    max_shift_squares   the fitted corner stays this close to the predictions' mean
+    min_explained       the fit explains at least this fraction of the patch's variance
+    """
+
+    patch_half_squares: float = 0.5
+    agree_squares: float = 0.25
+    max_shift_squares: float = 0.25
+    min_explained: float = MIN_EXPLAINED_VARIANCE
+    initial_blur_px: float = 1.0
+    threads: int = 1
+
+    def as_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class Markers(NamedTuple):
+    """ArUco markers of the board found in one image (K markers): ids (K,) marker ids of the
+    spec, corners (K, 4, 2) pixels in OpenCV's order (top-left, top-right, bottom-right,
+    bottom-left of the printed marker)."""
+
+    ids: np.ndarray
+    corners: np.ndarray
+
+
+class Identified(NamedTuple):
+    """Corners whose ids the markers make certain (M corners).
+
+    ids         (M,) spec point ids
+    seeds       (M, 2) the agreeing predictions' mean, pixels
+    quads       (M, 4, 2) start of the patch fit: images of the patch's corners
+                (-h, -h), (h, -h), (h, h), (-h, h) (squares, about the corner)
+    square_px   (M,) the shorter side of the corner's local square in the image, pixels
+    """
+
+    ids: np.ndarray
+    seeds: np.ndarray
+    quads: np.ndarray
+    square_px: np.ndarray
+
+
+def find_markers(grey: np.ndarray, spec: CharucoSpec) -> Markers:
+    """The board's markers in grey (H, W) uint8; ids off the board or seen twice dropped."""
+    import cv2
+    dictionary = cv2.aruco.Dictionary_get(getattr(cv2.aruco, spec.dictionary))
+    parameters = cv2.aruco.DetectorParameters_create()
+    parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE   # ours refines corners
+    corners, ids, _ = cv2.aruco.detectMarkers(grey, dictionary, parameters=parameters)
+    if ids is None or len(ids) == 0:
+        return Markers(np.zeros(0, int), np.zeros((0, 4, 2)))
+    ids = np.asarray(ids, int).reshape(-1)
+    corners = np.asarray(corners, float).reshape(-1, 4, 2)
+    unique, counts = np.unique(ids, return_counts=True)
+    keep = (ids < spec.num_markers) & np.isin(ids, unique[counts == 1])
+    return Markers(ids[keep], corners[keep])
+
+
+def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(..., 2) pixels of points xy (..., 2) under homographies H (..., 3, 3)."""
+    p = np.einsum("...ij,...j->...i", H, np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], -1))
+    return p[..., :2] / p[..., 2:]
+
+
+def _local_homography(spec: CharucoSpec, markers: Markers, rows: np.ndarray):
+    """(H (3, 3) square units -> pixels, worst marker-corner residual per marker (R,) px) of
+    the markers `rows`, by least squares (DLT) over their corners."""
+    import cv2
+    board = spec.marker_corners()[markers.ids[rows]].reshape(-1, 2) / spec.square_size
+    pixels = markers.corners[rows].reshape(-1, 2)
+    H, _ = cv2.findHomography(board, pixels, 0)
+    if H is None or not np.all(np.isfinite(H)):
+        return None, np.full(len(rows), np.inf)
+    residual = np.linalg.norm(_apply(H, board) - pixels, axis=-1).reshape(len(rows), 4)
+    return H, residual.max(axis=1)
+
+
+def _neighbours(spec: CharucoSpec, markers: Markers):
+    """For every inner corner id: (rows of the detected markers whose square touches the
+    corner, rows of those on the 4 x 4 squares around it)."""
+    squares = spec.marker_squares()[markers.ids]                     # (K, 2) col, row
+    vertices = (spec.points()[:, :2] / spec.square_size).round().astype(int)
+    # Square (i, j) touches vertex (X, Y) when X - 1 <= i <= X and Y - 1 <= j <= Y.
+    lag = vertices[:, None, :] - squares[None]                       # (N, K, 2)
+    touching = np.all((lag >= 0) & (lag <= 1), axis=-1)
+    near = np.all((lag >= -1) & (lag <= 2), axis=-1)
+    return touching, near
+
+
+def identify_corners(spec: CharucoSpec, markers: Markers,
+                     options: CharucoOptions = CharucoOptions()) -> Identified:
+    """The corners whose ids the markers make certain: a touching marker and at least one
+    more on the 4 x 4 squares around the corner, all on one local homography within
+    options.agree_squares of the local square's side (the marker farthest off it is left out
+    while that leaves two)."""
+    h = options.patch_half_squares
+    empty = Identified(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 4, 2)), np.zeros(0))
+    if len(markers.ids) < 2:
+        return empty
+    touching, near = _neighbours(spec, markers)
+    vertices = spec.points()[:, :2] / spec.square_size
+    patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    out = ([], [], [], [])
+    for corner in np.flatnonzero(touching.any(axis=1) & (near.sum(axis=1) >= 2)):
+        rows = np.flatnonzero(near[corner])
+        vertex = vertices[corner]
+        while True:
+            H, residual = _local_homography(spec, markers, rows)
+            if H is None:
+                break
+            ends = _apply(H, vertex + np.array([[0.0, 0.0], [1, 0], [0, 1]]))
+            square_px = float(np.min(np.linalg.norm(ends[1:] - ends[0], axis=-1)))
+            worst = int(np.argmax(residual))
+            if residual[worst] <= options.agree_squares * square_px:
+                break
+            rows = np.delete(rows, worst)
+            if len(rows) < 2 or not touching[corner, rows].any():
+                H = None
+                break
+        if H is None:
+            continue
+        for bucket, value in zip(out, (corner, ends[0], _apply(H, vertex + patch), square_px)):
+            bucket.append(value)
+    if not out[0]:
+        return empty
+    return Identified(np.array(out[0], int), np.array(out[1]), np.array(out[2]),
+                      np.array(out[3]))
+
+
+@functools.lru_cache(maxsize=8)
+def _patch_bounds(spec: CharucoSpec) -> np.ndarray:
+    """(B,) where the printed pattern changes along either axis within one square of any
+    corner (square units about the corner): square sides, marker sides and bit edges."""
+    gap, bit = spec.marker_gap / spec.square_size, spec.marker_size / spec.square_size / \
+        spec.marker_bits
+    edges = [-1.0, 0.0, 1.0]
+    for start in (-1.0, 0.0):
+        edges.extend(start + gap + bit * np.arange(spec.marker_bits + 1))
+    return np.unique(np.round(np.clip(edges, -1.0, 1.0), 12))
+
+
+def _patch_values(spec: CharucoSpec, ids: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """(M, B + 1, B + 1) float32 albedo [v][u] of every interval pair around corners ids."""
+    middle = np.concatenate([[bounds[0] - 0.01], 0.5 * (bounds[1:] + bounds[:-1]),
+                             [bounds[-1] + 0.01]])
+    u, v = np.meshgrid(middle, middle)                      # [v][u]
+    vertices = spec.points()[ids, :2]
+    xy = vertices[:, None, None, :] + spec.square_size * np.stack([u, v], -1)[None]
+    return spec.board_albedo(xy).astype(np.float32)
+
+
+def _vertex_of_quad(quads: np.ndarray) -> np.ndarray:
+    """(..., 2) intersection of the diagonals of quads (..., 4, 2): the image of the patch's
+    centre (a homography keeps lines)."""
+    a, c, b, d = quads[..., 0, :], quads[..., 2, :], quads[..., 1, :], quads[..., 3, :]
+    r, s = c - a, d - b
+    cross = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]
+    w = b - a
+    t = (w[..., 0] * s[..., 1] - w[..., 1] * s[..., 0]) / cross
+    return a + t[..., None] * r
+
+
+def _vertex_covariance(quads: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """(M, 2, 2) covariance of _vertex_of_quad from the quads' (M, 8, 8), by central
+    differences of the (smooth, near-linear) intersection."""
+    m = len(quads)
+    step = 1e-4
+    J = np.empty((m, 2, 8))
+    flat = quads.reshape(m, 8)
+    for k in range(8):
+        delta = np.zeros(8)
+        delta[k] = step
+        J[:, :, k] = (_vertex_of_quad((flat + delta).reshape(m, 4, 2))
+                      - _vertex_of_quad((flat - delta).reshape(m, 4, 2))) / (2 * step)
+    return J @ covariance @ np.swapaxes(J, 1, 2)
+
+
+def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
+                   options: CharucoOptions = CharucoOptions()):
+    """(pixels (M, 2), covariance (M, 2, 2) px^2, ok (M,)) of the identified corners by the
+    patch fit (module docstring, step 3)."""
+    from rigcal.targets import _apriltag
+    m = len(found.ids)
+    if m == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool)
+    h = options.patch_half_squares
+    bounds = _patch_bounds(spec)
+    values = _patch_values(spec, found.ids, bounds)
+    patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    region = np.tile([-h, h], (m, 1))
+    fitted, ok, _, contrast, _, explained, covariance, _ = _apriltag.fit_tag_templates(
+        grey, found.quads, patch, bounds, values, region,
+        initial_sigma=float(options.initial_blur_px), threads=int(options.threads))
+    pixels = _vertex_of_quad(fitted)
+    shift = np.linalg.norm(pixels - found.seeds, axis=-1)
+    # A patch cut by the image's edge leaves a strip that holds the homography loosely and
+    # pulls the corner (0.12 px on a strip of a third of the patch): whole patches only.
+    height, width = grey.shape
+    whole = np.all((found.quads >= 0) & (found.quads <= [width - 1, height - 1]), axis=(1, 2))
+    ok = ok & whole & np.all(np.isfinite(pixels), axis=-1) & (contrast > 0) \
+        & (explained >= options.min_explained) \
+        & (shift <= options.max_shift_squares * found.square_px)
+    return pixels, _vertex_covariance(fitted, covariance), ok
+
+
+def detect_charuco(image: np.ndarray, spec: CharucoSpec,
+                   options: CharucoOptions = CharucoOptions()) -> PointSet:
+    """The board's corners whose ids are certain, sub-pixel (module docstring).
+
+    image (H, W) or (H, W, 3).  Returns PointSet: ids (M,) OpenCV's ChArUco corner ids,
+    pixels (M, 2) ((0, 0) = centre of the top-left pixel), covariances (M, 2, 2) px^2,
+    refined all True, orientation_known True; M = 0 with `problem` when the board cannot be
+    identified in the image.
+    """
+    grey = as_grey_u8(image)
+    markers = find_markers(grey, spec)
+    found = identify_corners(spec, markers, options)
+    pixels, covariance, ok = refine_corners(grey, spec, found, options)
+    if not ok.any():
+        return PointSet(np.zeros(0, int), np.zeros((0, 2)), problem=_refusal(markers, found))
+    order = np.argsort(found.ids[ok])
+    return PointSet(found.ids[ok][order], pixels[ok][order], refined=np.ones(ok.sum(), bool),
+                    covariances=covariance[ok][order], orientation_known=True)
+
+
+def _refusal(markers: Markers, found: Identified) -> str:
+    """Why no corner of the board was kept in a view."""
+    if len(markers.ids) == 0:
+        return "no marker of the ChArUco board was found"
+    shown = ", ".join(str(i) for i in markers.ids[:8]) + (", ..." if len(markers.ids) > 8 else "")
+    if len(found.ids) == 0:
+        return (f"{len(markers.ids)} marker(s) of the board found (ids {shown}), but no corner "
+                "is predicted alike by two of them: the board cannot be identified")
+    return (f"{len(found.ids)} corner(s) identified by the markers (ids {shown}), but no "
+            "sub-pixel fit of the pattern around them succeeded")
