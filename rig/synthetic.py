@@ -384,25 +384,46 @@ PRESETS = {
 }
 
 
-def preset_scene(name: str, *, seed: int = 0, num_positions: int | None = None) -> Scene:
-    """The scene of preset `name` ("personnaz" | "rig8"), deterministic for `seed`."""
+def _target_extent(spec: TargetSpec) -> float:
+    """The largest side of the box around a target's features, metres."""
+    points = spec.points()
+    return float(np.max(points.max(axis=0) - points.min(axis=0)))
+
+
+def _scaled(placement: PlacementOptions, scale: float) -> PlacementOptions:
+    """placement with its distances and lateral spread times `scale`."""
+    return dataclasses.replace(placement, distance=tuple(d * scale for d in placement.distance),
+                               lateral=placement.lateral * scale)
+
+
+def preset_scene(name: str, *, seed: int = 0, num_positions: int | None = None,
+                 target: TargetSpec | None = None) -> Scene:
+    """The scene of preset `name` ("personnaz" | "rig8"), deterministic for `seed`.
+
+    target: another target instead of the preset's; the target positions' distances and
+    spread scale with its size (the largest side of its features' box) against the preset
+    target's, so that it fills the images alike (the cameras stay the preset's).
+    """
     if name not in PRESETS:
         raise InputError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}", source="preset")
     _check_seed(seed, "seed")
     preset = PRESETS[name]
     positions = preset.num_positions if num_positions is None else num_positions
-    spec = resolve_spec(preset.target)
+    own = resolve_spec(preset.target)
+    spec = own if target is None else target
+    scale = _target_extent(spec) / _target_extent(own)
     rng = np.random.default_rng([seed, 1])              # cameras; positions use [seed, 2]
     if name == "personnaz":
         cameras, aim, _ = personnaz_cameras(rng)
         placement = PlacementOptions(distance=(2.0, 3.0), lateral=0.12, tilt_deg=(0, 15),
                                      roll_deg=(-10, 10), aim=tuple(aim))
-        return make_scene(spec, cameras, num_positions=positions, placement=placement,
+        return make_scene(spec, cameras, num_positions=positions,
+                          placement=_scaled(placement, scale),
                           seed=_position_seed(seed), min_visible_cameras=2)
     cameras, aim, distance = rig8_cameras(rng)
     placement = PlacementOptions(distance=(distance - 0.6, distance + 0.4), lateral=0.5,
                                  tilt_deg=(0, 45), roll_deg=(-180, 180), aim=tuple(aim))
-    return make_scene(spec, cameras, num_positions=positions, placement=placement,
+    return make_scene(spec, cameras, num_positions=positions, placement=_scaled(placement, scale),
                       seed=_position_seed(seed), min_visible_cameras=2)
 
 

@@ -253,3 +253,30 @@ def test_detect_dispatches_charuco_boards(board):
     entry = detector_for(board)
     found = entry.detect(image, board)
     assert len(found) == len(truth) and entry.options(board)["patch_half_squares"] == 0.5
+
+
+@pytest.mark.slow
+def test_rigcal_render_of_a_charuco_session_has_exact_corners(tmp_path):
+    """`rigcal render --target`: the preset's rig sees the ChArUco board (its distances
+    scaled to the board), and the detector finds the truth's corners in its images."""
+    import json
+
+    from rigcal.app.cli import main
+    from rigcal.targets.images import read_image
+    session = tmp_path / "session"
+    assert main(["render", "--preset", "rig8", "--target", "charuco_7x5", "--positions", "1",
+                 "--jobs", "1", "-o", str(session)]) == 0
+    spec = load_spec(session / "target.yaml")
+    assert spec == resolve_spec("charuco_7x5")
+    truth = json.loads((session / "truth.json").read_text())
+    seen = 0
+    for view in truth["views"]:
+        if sum(view["visible"]) < 8:
+            continue
+        image = read_image(session / f"images/cam{view['camera']}/pos{view['position']:03d}.png")
+        found = detect_charuco(image, spec)
+        pixels = np.array([[np.nan if v is None else v for v in p] for p in view["pixels"]])
+        assert np.all(np.asarray(view["visible"])[found.ids])
+        assert _errors(found, pixels).max() < WORST_PX
+        seen += len(found)
+    assert seen >= 20

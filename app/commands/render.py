@@ -36,7 +36,7 @@ from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_te
 from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
 from rigcal.targets.render import RenderOptions, ray_grids, render
 from rigcal.targets.specs.camcal_setup import CamcalSetupSpec, format_camcal_setup
-from rigcal.targets.specs.loader import format_spec
+from rigcal.targets.specs.loader import format_spec, resolve_spec
 
 TRUTH_FORMAT = "rigcal-truth"
 IMAGE_PATTERN = "images/cam{camera}/pos{position:03d}.png"
@@ -174,6 +174,9 @@ def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="; ".join(f"{p.name}: {p.description}" for p in PRESETS.values()))
     parser.add_argument("-o", "--output", required=True, type=path_argument,
                         help="session folder")
+    parser.add_argument("--target", default=None,
+                        help="a target spec (file or built-in name) instead of the preset's; "
+                             "the target's distances scale with its size")
     parser.add_argument("--seed", type=int, default=0, help="truth seed (cameras, positions)")
     parser.add_argument("--noise-seed", type=int, default=1, help="image / pixel noise seed")
     parser.add_argument("--positions", type=int, default=None,
@@ -236,7 +239,9 @@ def _run_render(args: argparse.Namespace) -> int:
                                 bit_depth=args.bit_depth)
     except ValueError as exc:
         raise InputError(str(exc), source="render options") from None
-    scene = preset_scene(args.preset, seed=args.seed, num_positions=args.positions)
+    target = None if args.target is None else resolve_spec(args.target)
+    scene = preset_scene(args.preset, seed=args.seed, num_positions=args.positions,
+                         target=target)
     # Every document is made before the first file is written, and session.yaml is written
     # last: a render that fails or is interrupted leaves no session a command would read.
     truth = truth_document(scene, preset=args.preset, seed=args.seed)
