@@ -30,10 +30,15 @@ class ModelInfo:
     param_names            tuple of N names; the first four are always fx, fy, cx, cy (px)
     has_skew               K has a skew term
     has_distortion_centre  distortion about its own centre (xc, yc), not (cx, cy)
-    distortion_space       "none" | "normalized" | "pixels"
+    distortion_space       "none" | "normalized" | "pixels" | "angular" (on the angle from
+                           the axis: Kannala-Brandt)
     mrcal_lensmodel        exact mrcal equivalent ("LENSMODEL_OPENCV8"), "" if none
-    opencv_num_distortion  length of the exact cv2 distortion vector, -1 if none
+    opencv_num_distortion  length of the exact cv2 (core) distortion vector, -1 if none
     camcal_model_id        CamCal's -m id (manual §4.5), -1 if none
+    wide_angle             images rays at and beyond 90 degrees from the axis (z <= 0);
+                           unproject gives unit rays for it
+    opencv_module          exact cv2 lens module, "fisheye" or "omnidir"; "" if none
+    kalibr_model           exact Kalibr "camera_model-distortion_model", "" if none
     """
 
     name: str
@@ -46,6 +51,9 @@ class ModelInfo:
     mrcal_lensmodel: str
     opencv_num_distortion: int
     camcal_model_id: int
+    wide_angle: bool
+    opencv_module: str
+    kalibr_model: str
 
     @property
     def num_params(self) -> int:
@@ -222,9 +230,11 @@ def unproject(pixels, model: str | Model, params) -> np.ndarray:
 
     pixels  (..., 2)  pixel coordinates, (0, 0) = centre of the top-left pixel
     params  (..., N)  model parameters
-    Returns (..., 3) rays (x, y, 1) with project(ray) == pixel, found by a
-    damped Newton iteration; NaN rows where the model cannot be inverted there
-    (outside its one-to-one region).  Leading dimensions broadcast.
+    Returns (..., 3) rays with project(ray) == pixel: (x, y, 1) found by a damped
+    Newton iteration for the perspective models, unit rays (any z, exact inverse)
+    for the wide-angle ones (model_info(model).wide_angle); NaN rows where the model
+    cannot be inverted there (outside its one-to-one region).  Leading dimensions
+    broadcast.
     """
     info = model_info(model)
     pixels = _as_float_array(pixels, "pixels")

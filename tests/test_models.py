@@ -8,6 +8,7 @@ import mrcal
 import numpy as np
 import pytest
 
+import model_fields
 from rigcal import calib
 from rigcal.errors import InputError
 
@@ -27,8 +28,11 @@ PEER_PX = 1e-9
 
 def typical_params(name: str, rng: np.random.Generator) -> np.ndarray:
     """A plausible parameter vector for `name`: fx, fy ~ 600 px, centre near the
-    imager's, distortion that stays one-to-one over the imager."""
+    imager's, distortion that stays one-to-one over the imager; a fisheye lens of
+    fx ~ 300 px for the wide-angle models (model_fields.WIDE_ANGLE_PARAMS)."""
     info = calib.model_info(name)
+    if info.wide_angle:
+        return model_fields.wide_angle_params(name, rng)
     base = {"fx": 600 + 20 * rng.random(), "fy": 590 + 20 * rng.random(),
             "cx": 320 + 5 * rng.random(), "cy": 240 + 5 * rng.random()}
     if info.distortion_space == "pixels":  # Personnaz eq. 2: coefficients in 1/px, 1/px^2
@@ -40,17 +44,31 @@ def typical_params(name: str, rng: np.random.Generator) -> np.ndarray:
                      for n in info.param_names])
 
 
-def points_in_view(rng: np.random.Generator, n: int) -> np.ndarray:
-    """(n, 3) points in front of the camera within a ~60 degree field of view."""
+def points_in_view(rng: np.random.Generator, n: int, model: str = "pinhole",
+                   params=None) -> np.ndarray:
+    """(n, 3) points the model images: within a ~60 degree field of view for the
+    perspective models, over the model's whole field of view (z <= 0 included)
+    for the wide-angle ones."""
+    if calib.model_info(model).wide_angle:
+        return model_fields.points_over_field(model, params, rng, n)
     xy = rng.uniform(-0.5, 0.5, size=(n, 2))
     z = rng.uniform(1.0, 4.0, size=(n, 1))
     return np.concatenate([xy * z, z], axis=1)
 
 
-def imager_grid(nx: int = 17, ny: int = 13) -> np.ndarray:
+def imager_grid(model: str = "pinhole", params=None, nx: int = 17,
+                ny: int = 13) -> np.ndarray:
+    """(K, 2) pixels: a grid over the 640x480 imager, or for a wide-angle model over
+    the image of its whole field of view (model_fields.pixels_over_field)."""
+    if calib.model_info(model).wide_angle:
+        return model_fields.pixels_over_field(model, params)
     w, h = IMAGE_SIZE
     u, v = np.meshgrid(np.linspace(0, w - 1, nx), np.linspace(0, h - 1, ny))
     return np.stack([u.ravel(), v.ravel()], axis=1)
+
+
+def unit_rays(points: np.ndarray) -> np.ndarray:
+    return points / np.linalg.norm(points, axis=-1, keepdims=True)
 
 
 # ----------------------------------------------------------------- registry --
@@ -71,7 +89,7 @@ def test_registry_lists_the_required_models():
 @pytest.mark.parametrize("model", MODELS)
 def test_gradients_match_central_differences(model, rng):
     params = typical_params(model, rng)
-    points = points_in_view(rng, 25)
+    points = points_in_view(rng, 25, model, params)
     result = calib.project(points, model, params, get_gradients=True)
     assert result.dpixels_dpoints.shape == (25, 2, 3)
     assert result.dpixels_dparams.shape == (25, 2, params.size)
@@ -99,27 +117,41 @@ def test_gradients_match_central_differences(model, rng):
 @pytest.mark.parametrize("model", MODELS)
 def test_unproject_then_project_closes_over_the_imager(model, rng):
     params = typical_params(model, rng)
-    pixels = imager_grid()
+    pixels = imager_grid(model, params)
     rays = calib.unproject(pixels, model, params)
     assert rays.shape == (pixels.shape[0], 3)
     assert np.all(np.isfinite(rays)), "unprojection failed inside the imager"
-    assert np.all(rays[:, 2] == 1.0)
+    if calib.model_info(model).wide_angle:  # unit rays, some at and beyond 90 degrees
+        assert np.allclose(np.linalg.norm(rays, axis=1), 1.0, rtol=0, atol=1e-15)
+        assert np.any(rays[:, 2] < 0) == (model_fields.max_angle(model, params) > np.pi / 2)
+    else:
+        assert np.all(rays[:, 2] == 1.0)
     assert np.max(np.abs(calib.project(rays, model, params) - pixels)) < ROUND_TRIP_PX
 
 
 @pytest.mark.parametrize("model", MODELS)
 def test_project_then_unproject_recovers_the_ray(model, rng):
     params = typical_params(model, rng)
-    points = points_in_view(rng, 200)
+    points = points_in_view(rng, 200, model, params)
     rays = calib.unproject(calib.project(points, model, params), model, params)
-    assert np.max(np.abs(rays - points / points[:, 2:])) < 1e-9
+    if calib.model_info(model).wide_angle:
+        assert np.max(np.abs(rays - unit_rays(points))) < 1e-9
+    else:
+        assert np.max(np.abs(rays - points / points[:, 2:])) < 1e-9
 
 
 @pytest.mark.parametrize("model", MODELS)
-def test_points_behind_the_camera_are_nan_not_garbage(model, rng):
+def test_points_outside_the_domain_are_nan_not_garbage(model, rng):
+    """Behind the camera for the perspective models; for the wide-angle ones the
+    origin, the negative axis and any direction past the domain's bound."""
     params = typical_params(model, rng)
-    result = calib.project([[0.1, 0.2, -1.0], [0.0, 0.0, 0.0]], model, params,
-                           get_gradients=True)
+    outside = [[0.0, 0.0, 0.0], [0.0, 0.0, -2.0]]
+    if not calib.model_info(model).wide_angle:
+        outside.append([0.1, 0.2, -1.0])
+    elif model_fields.max_angle(model, params) < np.pi:
+        angle = 1.01 * model_fields.max_angle(model, params)
+        outside.append([np.sin(angle), 0.0, np.cos(angle)])
+    result = calib.project(outside, model, params, get_gradients=True)
     assert np.all(np.isnan(result.pixels))
     assert np.all(np.isnan(result.dpixels_dparams))
     assert np.all(np.isnan(result.dpixels_dpoints))
@@ -240,7 +272,7 @@ def test_one_shared_parameter_vector_equals_one_per_row(model, rng):
     """A single (N,) vector is passed to the native code once, not copied per row:
     the results must be those of the same vector repeated (K, N)."""
     params = typical_params(model, rng)
-    points = points_in_view(rng, 40)
+    points = points_in_view(rng, 40, model, params)
     shared = calib.project(points, model, params, get_gradients=True)
     per_row = calib.project(points, model, np.tile(params, (40, 1)), get_gradients=True)
     for ours, theirs in zip(shared, per_row):

@@ -24,7 +24,7 @@ def _run_models(args: argparse.Namespace) -> int:
                          indent=2))
         return 0
     for info in chosen:
-        print(f"{info.name:13s} {info.num_params:2d} params  {info.description}")
+        print(f"{info.name:14s} {info.num_params:2d} params  {info.description}")
         if args.model:
             print(f"  params:  {' '.join(info.param_names)}")
             print(f"  formula: {info.formula}")
@@ -33,6 +33,8 @@ def _run_models(args: argparse.Namespace) -> int:
             print(f"  mrcal: {info.mrcal_lensmodel or '-'}; OpenCV distortion length: "
                   f"{info.opencv_num_distortion if info.opencv_num_distortion >= 0 else '-'}; "
                   f"CamCal -m: {info.camcal_model_id if info.camcal_model_id >= 0 else '-'}")
+            print(f"  wide angle (rays at and beyond 90 deg): {info.wide_angle}; "
+                  f"cv2 module: {info.opencv_module or '-'}; Kalibr: {info.kalibr_model or '-'}")
     return 0
 
 

@@ -27,6 +27,7 @@ const char* DistortionSpaceName(DistortionSpace space) {
     case DistortionSpace::kNone: return "none";
     case DistortionSpace::kNormalized: return "normalized";
     case DistortionSpace::kPixels: return "pixels";
+    case DistortionSpace::kAngular: return "angular";
   }
   return "unknown";
 }
@@ -110,6 +111,9 @@ py::dict ModelInfoDict() {
   info["mrcal_lensmodel"] = Model::kCaps.mrcal_lensmodel;
   info["opencv_num_distortion"] = Model::kCaps.opencv_num_distortion;
   info["camcal_model_id"] = Model::kCaps.camcal_model_id;
+  info["wide_angle"] = Model::kCaps.wide_angle;
+  info["opencv_module"] = Model::kCaps.opencv_module;
+  info["kalibr_model"] = Model::kCaps.kalibr_model;
   return info;
 }
 

@@ -18,27 +18,18 @@
 // the form "pinhole after a normalized-plane distortion" derive from
 // detail::NormalizedDistortionModel and provide Distort instead, and may add
 // DistortionJacobians (analytic derivatives of Distort; projection.h uses a
-// Jet over x, y and the coefficients when a model has none).
+// Jet over x, y and the coefficients when a model has none).  A model may add
+// its own exact inverse, static bool Unproject(params, pixel, ray) returning a
+// unit ray (fisheye_models.h); projection.h's Newton on the plane serves the rest.
 #pragma once
 
 #include <array>
 #include <cmath>
 #include <cstddef>
 
+#include "model_caps.h"
+
 namespace rigcal {
-
-// Where the distortion acts: nowhere, in the normalized image plane
-// (x/z, y/z; CamCal manual §2.4, OpenCV), or in pixels (Personnaz eq. 2).
-enum class DistortionSpace { kNone, kNormalized, kPixels };
-
-struct ModelCaps {
-  bool has_skew;
-  bool has_distortion_centre;
-  DistortionSpace distortion_space;
-  const char* mrcal_lensmodel;  // exact mrcal equivalent, "" when none
-  int opencv_num_distortion;    // exact cv2 distortion-vector length, -1 when none
-  int camcal_model_id;          // CamCal -m id (manual §4.5), -1 when none
-};
 
 namespace detail {
 
@@ -438,7 +429,7 @@ struct OpenCvDistortion {
     static constexpr std::array<const char*, kNumParams> kParamNames{"fx", "fy", "cx", "cy", \
                                                                      __VA_ARGS__};           \
     static constexpr ModelCaps kCaps{false, false, DistortionSpace::kNormalized, MRCAL, N,  \
-                                     -1};                                                   \
+                                     -1, false, "", N == 4 ? "pinhole-radtan" : ""};        \
     template <typename T>                                                                   \
     static void Distort(const T* d, const T& x, const T& y, T* xd, T* yd) {                 \
       OpenCvDistortion<N>{}(d, x, y, xd, yd);                                               \
@@ -458,6 +449,14 @@ RIGCAL_OPENCV_MODEL(OpenCv12, 12, "opencv12", "LENSMODEL_OPENCV12", "k1", "k2", 
                     "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 #undef RIGCAL_OPENCV_MODEL
 
+}  // namespace rigcal
+
+// The wide-angle and fisheye models (Kannala-Brandt, Mei, double sphere, EUCM,
+// stereographic) live in their own header; they are listed below like the others.
+#include "fisheye_models.h"
+
+namespace rigcal {
+
 // ------------------------------------------------------------ the one list --
 #define RIGCAL_CAMERA_MODELS(X)                                                              \
   X(Pinhole)                                                                                 \
@@ -476,7 +475,12 @@ RIGCAL_OPENCV_MODEL(OpenCv12, 12, "opencv12", "LENSMODEL_OPENCV12", "k1", "k2", 
   X(OpenCv4)                                                                                 \
   X(OpenCv5)                                                                                 \
   X(OpenCv8)                                                                                 \
-  X(OpenCv12)
+  X(OpenCv12)                                                                                \
+  X(KannalaBrandt)                                                                           \
+  X(Mei)                                                                                     \
+  X(DoubleSphere)                                                                            \
+  X(Eucm)                                                                                    \
+  X(Stereographic)
 
 // ForEachModel(f) calls f(Model{}) for every registered model, in list order.
 template <typename F>

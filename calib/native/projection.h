@@ -10,6 +10,7 @@
 #include <type_traits>
 
 #include "models.h"
+#include "newton.h"
 
 namespace rigcal {
 
@@ -22,6 +23,12 @@ struct HasDistortionJacobians : std::false_type {};
 template <class Model>
 struct HasDistortionJacobians<Model, std::void_t<decltype(&Model::DistortionJacobians)>>
     : std::true_type {};
+
+// A model with its own exact inverse (fisheye_models.h) gives unit rays with it.
+template <class Model, class = void>
+struct HasUnproject : std::false_type {};
+template <class Model>
+struct HasUnproject<Model, std::void_t<decltype(&Model::Unproject)>> : std::true_type {};
 
 // (xd, yd) = Model::Distort(d, x, y) with dxy = d(xd, yd)/d(x, y) (2x2) and
 // dcoeff = d(xd, yd)/d d (2xD), row major: the model's analytic
@@ -133,14 +140,21 @@ struct UnprojectOptions {
   double pixel_tolerance = 1e-11;  // |project(ray) - pixel|, px
 };
 
-// Finds the ray (x, y, 1) whose projection is `pixel`, by damped Newton on the
-// normalized plane seeded by the linear inverse of fx, fy, cx, cy (every
-// model's first four parameters).  A step that does not reduce the residual is
-// halved; a singular or orientation-reversing Jacobian (outside the model's
-// valid, one-to-one region) fails.  On failure point = NaN and returns false.
+// Finds the ray whose projection is `pixel`.  A model with its own inverse
+// (Model::Unproject: the wide-angle models) gives a unit ray, any z.  Otherwise
+// the ray is (x, y, 1), found by damped Newton on the normalized plane seeded by
+// the linear inverse of fx, fy, cx, cy (every model's first four parameters).
+// A step that does not reduce the residual is halved; a singular or
+// orientation-reversing Jacobian (outside the model's valid, one-to-one region)
+// fails.  On failure point = NaN and returns false.
 template <class Model>
 bool Unproject(const double* params, const double* pixel, double* point,
                const UnprojectOptions& options = {}) {
+  if constexpr (detail::HasUnproject<Model>::value) {
+    if (Model::Unproject(params, pixel, point)) return true;
+    point[0] = point[1] = point[2] = kNaN;
+    return false;
+  }
   using Jet = ceres::Jet<double, 2>;
   double x = (pixel[0] - params[2]) / params[0];
   double y = (pixel[1] - params[3]) / params[1];
@@ -163,36 +177,10 @@ bool Unproject(const double* params, const double* pixel, double* point,
     return false;
   };
 
-  double residual[2], jacobian[4];
-  if (!evaluate(x, y, residual, jacobian)) return fail();
-  double cost = std::hypot(residual[0], residual[1]);
-  for (int iteration = 0; iteration < options.max_iterations; ++iteration) {
-    if (cost <= options.pixel_tolerance) break;
-    const double det = jacobian[0] * jacobian[3] - jacobian[1] * jacobian[2];
-    if (!(det > 0.0)) return fail();
-    const double step_x = (jacobian[3] * residual[0] - jacobian[1] * residual[1]) / det;
-    const double step_y = (-jacobian[2] * residual[0] + jacobian[0] * residual[1]) / det;
-    double scale = 1.0, trial_residual[2], trial_jacobian[4];
-    bool improved = false;
-    for (int halving = 0; halving < 30 && !improved; ++halving, scale *= 0.5) {
-      const double tx = x - scale * step_x, ty = y - scale * step_y;
-      if (evaluate(tx, ty, trial_residual, trial_jacobian) &&
-          std::hypot(trial_residual[0], trial_residual[1]) < cost) {
-        x = tx;
-        y = ty;
-        improved = true;
-      }
-    }
-    if (!improved) break;  // stalled: judged by the final tolerance test below
-    std::copy(trial_residual, trial_residual + 2, residual);
-    std::copy(trial_jacobian, trial_jacobian + 4, jacobian);
-    cost = std::hypot(residual[0], residual[1]);
-  }
-  const double det = jacobian[0] * jacobian[3] - jacobian[1] * jacobian[2];
-  // A fixed-point tolerance relative to the pixel magnitude absorbs round-off.
-  const double tolerance =
-      std::max(options.pixel_tolerance, 1e-13 * (1.0 + std::abs(pixel[0]) + std::abs(pixel[1])));
-  if (!(cost <= 1e3 * tolerance) || !(det > 0.0)) return fail();
+  if (!detail::DampedNewton2D(evaluate, options.pixel_tolerance,
+                              std::abs(pixel[0]) + std::abs(pixel[1]), options.max_iterations,
+                              &x, &y))
+    return fail();
   point[0] = x;
   point[1] = y;
   point[2] = 1.0;
