@@ -85,6 +85,35 @@ def _initial_pose(points: np.ndarray, normalized: np.ndarray) -> tuple[np.ndarra
     return R, scale * t - R @ centre
 
 
+def _start_from_rays(points: np.ndarray, rays: np.ndarray, *,
+                     wide_angle: bool) -> tuple[np.ndarray, np.ndarray]:
+    """_initial_pose from rays (N, 3) -> R (3, 3), t (3,) (cam_from_target).
+
+    Perspective models give rays (x, y, 1): their normalized points as they are.  A
+    wide-angle model's unit rays may be at or beyond 90 degrees from the axis, where
+    x/z does not exist: the start is solved in the frame cam' whose axis is the rays'
+    mean direction (cam'_from_cam = R0), then cam_from_target = R0^T cam'_from_target."""
+    if not wide_angle:
+        return _initial_pose(points, rays[:, :2])
+    R0 = _rotation_to_axis(rays.mean(axis=0))
+    turned = rays @ R0.T
+    if not np.all(turned[:, 2] > 1e-6):
+        raise InputError("the target spans more than a hemisphere of rays: no pose start",
+                         source="pixels")
+    R, t = _initial_pose(points, turned[:, :2] / turned[:, 2:])
+    return R0.T @ R, R0.T @ t
+
+
+def _rotation_to_axis(direction: np.ndarray) -> np.ndarray:
+    """(3, 3) the smallest rotation taking `direction` (3,) to +z."""
+    d = direction / np.linalg.norm(direction)
+    axis = np.cross(d, [0.0, 0.0, 1.0])
+    sin, cos = np.linalg.norm(axis), d[2]
+    if sin < 1e-12:
+        return np.eye(3) if cos > 0 else np.diag([1.0, -1.0, -1.0])
+    return matrix_from_rotvec(axis / sin * np.arctan2(sin, cos))
+
+
 def _cross_matrix(v: np.ndarray) -> np.ndarray:
     """(N, 3) -> (N, 3, 3) with [v]x w = v x w."""
     zero = np.zeros(len(v))
@@ -128,7 +157,7 @@ def solve_pnp(points_in_target, pixels, *, model: str, params,
     if bad.any():
         raise InputError(f"model {info.name!r} cannot unproject pixel rows "
                          f"{np.flatnonzero(bad)[:10].tolist()}", source="pixels")
-    R, t = _initial_pose(points, rays[:, :2])
+    R, t = _start_from_rays(points, rays, wide_angle=info.wide_angle)
     unseen = ~np.all(np.isfinite(_residuals(R, t, points, pixels, info.name, params,
                                             gradients=False)[0]), axis=1)
     if unseen.any():   # Gauss–Newton needs every residual; no pose fits these pixels

@@ -445,8 +445,11 @@ def _pinhole_part(camera: _Camera) -> np.ndarray:
 
 
 def _undistorted(camera: _Camera, pixels: np.ndarray) -> np.ndarray:
-    """Pixels (n, 2) -> 'undistorted pixels' K_pinhole (x, y, 1) (n, 2); NaN stays NaN."""
+    """Pixels (n, 2) -> 'undistorted pixels' K_pinhole (x, y, 1) (n, 2); NaN stays NaN,
+    and so do rays at or beyond 90 degrees (a wide-angle model's), which have none."""
     rays = unproject(np.where(np.isfinite(pixels), pixels, 0.0), camera.model, camera.params)
+    with np.errstate(all="ignore"):  # unit rays of the wide-angle models: to (x, y, 1)
+        rays = np.where(rays[:, 2:] > 0, rays / rays[:, 2:], np.nan)
     rays = np.where(np.isfinite(pixels).all(axis=1)[:, None], rays, np.nan)
     return (rays @ _pinhole_part(camera).T)[:, :2]
 
