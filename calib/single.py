@@ -50,7 +50,8 @@ from rigcal.calib.single_solvers import Solved, TargetShape, solve_object, solve
 from rigcal.calib.outliers import OutlierThreshold
 from rigcal.calib.target_warp import (target_warp_basis, undetermined_warp_warning,
                                       warp_determined, warped_points)
-from rigcal.calib.view_calibration import params_from_linear, zhang_in_target_frame
+from rigcal.calib.view_calibration import (cam_from_target_of, params_from_linear,
+                                           wide_angle_start, zhang_in_target_frame)
 from rigcal.errors import InputError
 from rigcal.targets.disk_bias import perspective_bias
 from rigcal.targets.specs.base import Circles
@@ -261,6 +262,16 @@ def _start_planar(points, pixels, model, image_size, fixed_centre) -> _Start:
     return _Start(params, np.asarray(R), np.asarray(t), None)
 
 
+def _start_wide(points, pixels, model, image_size, fixed_centre) -> _Start:
+    """A wide-angle model, planar or 3-D target: no pinhole start (wide_angle_start)."""
+    result = wide_angle_start(points, pixels, model=model, image_size=image_size)
+    params = result.intrinsics[0].copy()
+    if fixed_centre:
+        params[2:4] = image_centre(image_size)
+    pose = cam_from_target_of(result)
+    return _Start(params, pose.R, pose.t, None)
+
+
 # ------------------------------------------------------------------------ calibration --
 
 def _fixed_mask(model: str, options: SingleOptions) -> np.ndarray:
@@ -312,7 +323,10 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
                          source="circles")
     check_view_geometry(points, pixels)
     fixed = _fixed_mask(model, options)
-    start_of = _start_3d if spans_3d(points[seen.any(axis=0)]) else _start_planar
+    if info.wide_angle:
+        start_of = _start_wide
+    else:
+        start_of = _start_3d if spans_3d(points[seen.any(axis=0)]) else _start_planar
     start = start_of(points, pixels, model, image_size, options.fixed_centre)
     fixed_arg = ([n for n, f in zip(info.param_names, fixed) if f]
                  if options.error_space == "pixel" else fixed)

@@ -22,6 +22,7 @@ from rigcal.calib.calibration_inputs import (MIN_POINTS_3D_VIEW, check_image_siz
 from rigcal.calib.linear import CriticalViews, dlt, zhang, zhang_known_centre
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
+from rigcal.calib.wide_start import wide_angle_starts
 from rigcal.errors import InputError
 
 
@@ -167,21 +168,45 @@ def single_camera_bundle(model: str, params: np.ndarray, R: np.ndarray, t: np.nd
                                                 fixed_intrinsics=fixed))
 
 
+def wide_angle_start(points: np.ndarray, pixels: np.ndarray, *, model: str,
+                     image_size: tuple[int, int] | None,
+                     fixed: Sequence[str] | None = None) -> BundleResult:
+    """A wide-angle camera from V views of a target without a pinhole assumption: every
+    field-of-view start of calib.wide_start refined by the single-camera bundle, the
+    lowest RMS kept.  points (P, 3), pixels (V, P, 2) NaN unseen.
+    Returns the BundleResult (read its poses with cam_from_target_of)."""
+    if image_size is None:
+        raise InputError(f"model {model!r} starts from the image size (its field of view "
+                         "is guessed from it); give image_size", source="image_size")
+    starts = wide_angle_starts(points, pixels, model=model, image_size=image_size)
+    if not starts:
+        raise InputError(f"no field of view makes a {model} camera see these views: no "
+                         "pose puts every view's points in front of the lens", source="pixels")
+    results = [single_camera_bundle(model, s.params, s.R_cam_from_target, s.t_cam_from_target,
+                                    points, pixels, fixed) for s in starts]
+    return min(results, key=lambda r: r.rms_px)
+
+
 def calibrate_camera_planar(points: np.ndarray, pixels: np.ndarray, *, model: str,
                             fixed: Sequence[str] | None = None,
                             image_size: tuple[int, int] | None = None) -> PlanarCameraEstimate:
     """One camera from V >= 3 views of a planar target: Zhang over all views, then a
-    single-camera bundle (the documented multi-view initialisation).
+    single-camera bundle (the documented multi-view initialisation); a wide-angle model
+    starts without Zhang's pinhole instead (wide_angle_start; image_size needed).
 
     points (P, 3) coplanar, pixels (V, P, 2) NaN unseen.
     Returns a PlanarCameraEstimate (params, R_cam_from_target, t_cam_from_target,
     view_rms_px).
     """
     info = model_info(model)
-    linear, R, t = zhang_in_target_frame(points, pixels, zero_skew=not info.has_skew,
-                                         image_size=image_size)
-    result = single_camera_bundle(model, params_from_linear(linear.K, model), R, t, points,
-                                  pixels, fixed)
+    if info.wide_angle:
+        result = wide_angle_start(points, pixels, model=model, image_size=image_size,
+                                  fixed=fixed)
+    else:
+        linear, R, t = zhang_in_target_frame(points, pixels, zero_skew=not info.has_skew,
+                                             image_size=image_size)
+        result = single_camera_bundle(model, params_from_linear(linear.K, model), R, t,
+                                      points, pixels, fixed)
     cam_from_target = cam_from_target_of(result)
     in_cam = poses.transform(cam_from_target.R[:, None], cam_from_target.t[:, None],
                              points[None])
