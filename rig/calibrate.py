@@ -225,11 +225,15 @@ def _points_in_rig(data, positions, cameras, intrinsics, cam_from_rig) -> np.nda
 
 def _registered_pose(points_in_rig: np.ndarray, target_points: np.ndarray) -> poses.Pose | None:
     """rig_from_target by absolute orientation of triangulated points (P, 3), NaN rows
-    ignored; None when fewer than 4 points were triangulated."""
+    ignored; None when fewer than 4 points were triangulated or they lie on one line (two
+    cameras' partial views may share one row of a board only): PnP decides then."""
     good = np.all(np.isfinite(points_in_rig), axis=1)
     if good.sum() < 4:
         return None
-    fit = absolute_orientation(points_in_rig[good], target_points[good])
+    try:
+        fit = absolute_orientation(points_in_rig[good], target_points[good])
+    except InputError:   # collinear: the rotation about their line is undetermined
+        return None
     return poses.Pose(fit.R_a_from_b, fit.t_a_from_b)
 
 

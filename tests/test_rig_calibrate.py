@@ -182,3 +182,12 @@ def test_slm_removes_the_disk_centre_bias(personnaz_scene):
     assert biased.rms_px > 1.5 * corrected.rms_px
     assert corrected.rms_px == pytest.approx(0.01 * np.sqrt(2), rel=0.15)
     assert extrinsic_errors(corrected, scene)[0] < 0.3 * extrinsic_errors(biased, scene)[0]
+
+
+def test_a_position_whose_shared_points_are_collinear_falls_back_to_pnp():
+    """Two cameras' partial views may share one row of the board: triangulated points on
+    a line do not fix the rotation about it, so INITIAL registers that position by PnP
+    instead of failing (seen on the trinocular rig's corners.vnl)."""
+    from rigcal.rig.calibrate import _registered_pose
+    row = np.column_stack([np.arange(6) * 0.04, np.zeros(6), np.zeros(6)])
+    assert _registered_pose(row + [0.1, 0.2, 1.0], row) is None
