@@ -2,8 +2,9 @@
 around it, then located by rigcal's own fit of the board's printed pattern around it.
 
 1. Markers: cv2.aruco.detectMarkers (OpenCV 4.6's API) with the spec's dictionary, without
-   OpenCV's corner refinement; ids not on the board, and ids seen twice in one image, are
-   dropped.
+   OpenCV's corner refinement, correcting all the bits the dictionary can, then
+   refineDetectedMarkers with the board's layout; ids not on the board, and ids seen twice in
+   one image, are dropped.
 2. Identification (partial views): a corner is used only when its id is certain: a marker
    whose square touches it and at least one more marker on the 4 x 4 squares around it are
    detected, and one homography (least squares over their corners) maps all their corners
@@ -20,7 +21,8 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
    homography's image of the vertex, with the covariance of the fit.  Not cv2.cornerSubPix,
    whose saddle search is biased under tilt and blur (bench/charuco.py measures both).
    A fit that fails, moves more than max_shift_squares from the prediction or explains too
-   little of the patch drops its corner, and so does a patch cut by the image's edge.
+   little of the patch drops its corner.  Near the image's edge the patch shrinks about the
+   corner until it lies inside the image (PATCH_FRACTIONS).
 
 A board without two agreeing markers anywhere is refused for the view (PointSet.problem says
 why).  The markers fix the board's orientation: orientation_known is always True.
@@ -53,6 +55,12 @@ class CharucoOptions:
                         ~0.1 square with OpenCV's unrefined marker corners)
     max_shift_squares   the fitted corner stays this close to the predictions' mean
     min_explained       the fit explains at least this fraction of the patch's variance
+    error_correction_rate  cv2.aruco's: the share of a dictionary's correctable bits it
+                        corrects; OpenCV's 0.6 (one bit of DICT_5X5_100's three) lost 5 of 17
+                        markers at 1.5 px blur and 3 % noise in bench/charuco.py, 1.0 none;
+                        a marker it misreads is left out by the agreement of step 2
+    refine_markers      cv2.aruco.refineDetectedMarkers: the board's layout, through the
+                        markers found, recovers the rejected candidates where markers belong
     """
 
     patch_half_squares: float = 0.5
@@ -61,6 +69,8 @@ class CharucoOptions:
     min_explained: float = MIN_EXPLAINED_VARIANCE
     initial_blur_px: float = 1.0
     threads: int = 1
+    error_correction_rate: float = 1.0
+    refine_markers: bool = True
 
     def as_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -91,13 +101,28 @@ class Identified(NamedTuple):
     square_px: np.ndarray
 
 
-def find_markers(grey: np.ndarray, spec: CharucoSpec) -> Markers:
+def _marker_board(spec: CharucoSpec):
+    """cv2.aruco.Board of the spec's markers (OpenCV's layout, or the legacy one)."""
+    import cv2
+    corners = spec.marker_corners()
+    points = np.concatenate([corners, np.zeros(corners.shape[:2] + (1,))], -1)
+    dictionary = cv2.aruco.Dictionary_get(getattr(cv2.aruco, spec.dictionary))
+    return cv2.aruco.Board_create(points.astype(np.float32), dictionary,
+                                  np.arange(len(corners), dtype=np.int32))
+
+
+def find_markers(grey: np.ndarray, spec: CharucoSpec,
+                 options: CharucoOptions = CharucoOptions()) -> Markers:
     """The board's markers in grey (H, W) uint8; ids off the board or seen twice dropped."""
     import cv2
     dictionary = cv2.aruco.Dictionary_get(getattr(cv2.aruco, spec.dictionary))
     parameters = cv2.aruco.DetectorParameters_create()
     parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE   # ours refines corners
-    corners, ids, _ = cv2.aruco.detectMarkers(grey, dictionary, parameters=parameters)
+    parameters.errorCorrectionRate = options.error_correction_rate
+    corners, ids, rejected = cv2.aruco.detectMarkers(grey, dictionary, parameters=parameters)
+    if options.refine_markers and ids is not None and len(ids):
+        corners, ids, _, _ = cv2.aruco.refineDetectedMarkers(
+            grey, _marker_board(spec), corners, ids, rejected, parameters=parameters)
     if ids is None or len(ids) == 0:
         return Markers(np.zeros(0, int), np.zeros((0, 4, 2)))
     ids = np.asarray(ids, int).reshape(-1)
@@ -226,6 +251,25 @@ def _vertex_covariance(quads: np.ndarray, covariance: np.ndarray) -> np.ndarray:
     return J @ covariance @ np.swapaxes(J, 1, 2)
 
 
+#: Fractions of the patch tried, largest first, for a corner near the image's edge: a patch
+#: cut by the edge leaves a strip that holds the homography loosely and pulls the corner
+#: (0.12 px on a strip of a third of the patch), so the patch shrinks about the corner until
+#: it lies inside the image; none does: the corner is dropped.
+PATCH_FRACTIONS = (1.0, 0.75, 0.5, 0.3)
+
+
+def _reach_inside(shape: tuple[int, int], found: Identified) -> np.ndarray:
+    """(M,) the largest PATCH_FRACTIONS whose patch (scaled about the corner) lies inside an
+    image of `shape` (H, W) with its pixel centres; 0 where none does."""
+    height, width = shape
+    reach = np.zeros(len(found.ids))
+    for fraction in PATCH_FRACTIONS[::-1]:
+        quads = found.seeds[:, None] + fraction * (found.quads - found.seeds[:, None])
+        inside = np.all((quads >= 0) & (quads <= [width - 1, height - 1]), axis=(1, 2))
+        reach = np.where(inside, fraction, reach)
+    return reach
+
+
 def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
                    options: CharucoOptions = CharucoOptions()):
     """(pixels (M, 2), covariance (M, 2, 2) px^2, ok (M,)) of the identified corners by the
@@ -238,17 +282,14 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
     bounds = _patch_bounds(spec)
     values = _patch_values(spec, found.ids, bounds)
     patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    region = np.tile([-h, h], (m, 1))
+    reach = _reach_inside(grey.shape, found)
+    region = h * np.column_stack([-reach, reach])
     fitted, ok, _, contrast, _, explained, covariance, _ = _apriltag.fit_tag_templates(
         grey, found.quads, patch, bounds, values, region,
         initial_sigma=float(options.initial_blur_px), threads=int(options.threads))
     pixels = _vertex_of_quad(fitted)
     shift = np.linalg.norm(pixels - found.seeds, axis=-1)
-    # A patch cut by the image's edge leaves a strip that holds the homography loosely and
-    # pulls the corner (0.12 px on a strip of a third of the patch): whole patches only.
-    height, width = grey.shape
-    whole = np.all((found.quads >= 0) & (found.quads <= [width - 1, height - 1]), axis=(1, 2))
-    ok = ok & whole & np.all(np.isfinite(pixels), axis=-1) & (contrast > 0) \
+    ok = ok & (reach > 0) & np.all(np.isfinite(pixels), axis=-1) & (contrast > 0) \
         & (explained >= options.min_explained) \
         & (shift <= options.max_shift_squares * found.square_px)
     return pixels, _vertex_covariance(fitted, covariance), ok
@@ -264,7 +305,7 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     identified in the image.
     """
     grey = as_grey_u8(image)
-    markers = find_markers(grey, spec)
+    markers = find_markers(grey, spec, options)
     found = identify_corners(spec, markers, options)
     pixels, covariance, ok = refine_corners(grey, spec, found, options)
     if not ok.any():
