@@ -1,14 +1,16 @@
 """Outlier rejection with a threshold taken from the data.
 
 A fixed pixel threshold is wrong for most rigs: it depends on the detector's noise, the
-image size and how well the lens model fits.  Here the threshold is OUTLIER_SIGMAS times a
-robust estimate of the per-coordinate residual std of a first solve (1.4826 x the median
-absolute residual coordinate, unaffected by up to half the points being bad).  For an inlier
-with Gaussian noise of per-coordinate std sigma, |r|^2 / sigma^2 is chi^2 with 2 degrees of
-freedom, so P(|r| > k sigma) = exp(-k^2 / 2): 3.7e-6 for k = 5, so only gross errors go (on
-opencv-stereo-chessboard's first 10 pairs, the 26 points mrcal-calibrate-cameras rejects).
-Never below MIN_THRESHOLD_PX: on noise-free (synthetic) data the solver's stopping rule, not
-noise, sets the residuals, and they must not be called outliers.
+image size and how well the lens model fits.  Here the threshold is OUTLIER_SIGMAS times the
+per-coordinate residual spread: for a first solve that keeps every point, a robust estimate
+of it (1.4826 x the median absolute residual coordinate, blind to up to half the points being
+bad); then the RMS of the inliers, so that the lens model's misfit at the imager's edges
+(real, and widest there) does not make the edge points outliers.  For an inlier with Gaussian
+noise of per-coordinate std sigma, |r|^2 / sigma^2 is chi^2 with 2 degrees of freedom, so
+P(|r| > k sigma) = exp(-k^2 / 2): 3.7e-6 for k = 5, so only gross errors go (on
+opencv-stereo-chessboard's first 10 pairs with OpenCV's corners, the 26 points
+mrcal-calibrate-cameras rejects).  Never below MIN_THRESHOLD_PX: on noise-free (synthetic)
+data the solver's stopping rule, not noise, sets the residuals.
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ _MAD_TO_SIGMA = 1.4826   # std of a Gaussian = 1.4826 x its median absolute devi
 @dataclasses.dataclass(frozen=True)
 class OutlierThreshold:
     """threshold_px  observations with |residual| above it are rejected
-    sigma_px        the robust per-coordinate residual std it came from (NaN if given)
+    sigma_px        the per-coordinate residual spread it came from (NaN if given)
     automatic       True when derived from the data, False when the user gave it"""
 
     threshold_px: float
@@ -36,51 +38,63 @@ class OutlierThreshold:
     def describe(self) -> str:
         if not self.automatic:
             return f"beyond {self.threshold_px:.3g} px (given)"
-        return (f"beyond {self.threshold_px:.3g} px ({OUTLIER_SIGMAS:g} sigma, robust "
-                f"sigma {self.sigma_px:.3g} px per coordinate)")
+        return (f"beyond {self.threshold_px:.3g} px ({OUTLIER_SIGMAS:g} sigma of the "
+                f"inliers, {self.sigma_px:.3g} px per coordinate)")
 
 
 def robust_sigma(residuals: np.ndarray) -> float:
-    """Per-coordinate std of residuals (K, 2), px, from their median absolute value."""
+    """Per-coordinate std of residuals (K, 2), px, from their median absolute value: blind
+    to up to half of them being gross errors."""
     coordinates = np.abs(np.asarray(residuals, float).ravel())
     coordinates = coordinates[np.isfinite(coordinates)]
     return float(_MAD_TO_SIGMA * np.median(coordinates)) if coordinates.size else float("nan")
 
 
-def automatic_threshold(residuals: np.ndarray) -> OutlierThreshold:
-    """The threshold for residuals (K, 2) of a solve that kept every observation."""
-    sigma = robust_sigma(residuals)
+def inlier_sigma(residuals: np.ndarray) -> float:
+    """Per-coordinate RMS of inlier residuals (K, 2), px: their real spread, tails included
+    (a lens model's misfit at the imager's edges widens them; the median would not see it
+    and would call the edge points outliers, leaving the model to extrapolate there)."""
+    coordinates = np.asarray(residuals, float).ravel()
+    coordinates = coordinates[np.isfinite(coordinates)]
+    return float(np.sqrt(np.mean(coordinates ** 2))) if coordinates.size else float("nan")
+
+
+def automatic_threshold(residuals: np.ndarray, *, inliers: bool = False) -> OutlierThreshold:
+    """The threshold for residuals (K, 2): of a solve that kept every observation
+    (robust_sigma), or of the inliers of one that rejected (inliers=True: inlier_sigma)."""
+    sigma = inlier_sigma(residuals) if inliers else robust_sigma(residuals)
     threshold = max(OUTLIER_SIGMAS * sigma, MIN_THRESHOLD_PX) if np.isfinite(sigma) \
         else MIN_THRESHOLD_PX
     return OutlierThreshold(threshold, sigma, True)
 
 
 def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
-                              max_passes: int = 3) -> tuple[BundleResult, OutlierThreshold]:
+                              max_passes: int = 4) -> tuple[BundleResult, OutlierThreshold]:
     """bundle_adjust with outlier rejection at options.outlier_threshold_px when given,
-    else at automatic_threshold of the residuals: of a first solve that keeps every
-    observation, then of the inliers of each solve, re-solved from it until the outliers
-    stop changing (at most max_passes; each pass starts near its optimum).  Within a solve,
-    calib.bundle rejects and readmits by the threshold until its inliers are stable."""
+    else at automatic_threshold: of a first solve that keeps every observation (the
+    median, blind to gross errors), then of the inliers of each solve (their RMS), re-solved
+    from it until the outliers stop changing (at most max_passes; each pass starts near
+    its optimum).  Within a solve, calib.bundle rejects and readmits by the threshold
+    until its inliers are stable."""
     if options.outlier_threshold_px is not None:
         given = OutlierThreshold(float(options.outlier_threshold_px), float("nan"), False)
         return bundle_adjust(problem, options), given
     quick = dataclasses.replace(options, compute_covariance=False)
     result = bundle_adjust(problem, quick)
-    outliers = np.zeros(len(result.residuals), bool)
-    for final in [False] * (max_passes - 1) + [True]:
-        threshold = automatic_threshold(result.residuals[~outliers])
+    threshold = automatic_threshold(result.residuals)
+    outliers = None
+    for _ in range(max_passes):
         problem = dataclasses.replace(problem, intrinsics=result.intrinsics,
                                       cam_from_rig=result.cam_from_rig,
                                       rig_from_target=result.rig_from_target,
                                       target_warp=result.target_warp)
         result = bundle_adjust(problem, dataclasses.replace(
-            options if final else quick, outlier_threshold_px=threshold.threshold_px))
-        stable = np.array_equal(result.outliers, outliers)
-        outliers = result.outliers
-        if stable and not final:
-            if options.compute_covariance:
-                result = bundle_adjust(problem, dataclasses.replace(
-                    options, outlier_threshold_px=threshold.threshold_px))
+            quick, outlier_threshold_px=threshold.threshold_px))
+        if outliers is not None and np.array_equal(result.outliers, outliers):
             break
+        outliers = result.outliers
+        threshold = automatic_threshold(result.residuals[~outliers], inliers=True)
+    if options.compute_covariance:
+        result = bundle_adjust(problem, dataclasses.replace(
+            options, outlier_threshold_px=threshold.threshold_px))
     return result, threshold

@@ -13,7 +13,7 @@ import pytest
 from bench import rig as bench_rig
 from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.calib.mrcal_model import board_lattice, load_mrcal
-from rigcal.calib.outliers import MIN_THRESHOLD_PX, OUTLIER_SIGMAS, robust_sigma
+from rigcal.calib.outliers import MIN_THRESHOLD_PX, OUTLIER_SIGMAS, inlier_sigma
 from rigcal.calib import target_warp
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.targets.specs.loader import resolve_spec
@@ -71,12 +71,12 @@ def test_the_threshold_comes_from_the_inliers_noise(corrupted):
     data, _ = corrupted
     result = calibrate_rig(data)
     inliers = data.seen & ~result.outliers
-    sigma = robust_sigma(result.residuals[inliers])
-    # The scene's noise is 0.3 px per coordinate; the robust estimate of it from ~2,000
-    # points is within a few per cent (its relative std is ~1.1 / sqrt(2 N)).
+    sigma = inlier_sigma(result.residuals[inliers])
+    # The scene's noise is 0.3 px per coordinate; the inliers' RMS over ~2,000 points is
+    # that within a few per cent (less the fit's degrees of freedom, ~5 % here).
     assert result.outlier_threshold.sigma_px == pytest.approx(0.3, rel=0.1)
     assert result.outlier_threshold.threshold_px == pytest.approx(
-        max(OUTLIER_SIGMAS * sigma, MIN_THRESHOLD_PX), rel=0.05)
+        max(OUTLIER_SIGMAS * sigma, MIN_THRESHOLD_PX), rel=0.02)
 
 
 def test_rejecting_gives_the_solution_of_the_clean_data(scene, corrupted):

@@ -98,7 +98,7 @@ def add_robust_fit_arguments(parser: argparse.ArgumentParser, *, scope: str,
     solves they act on (e.g. "LM/SLM: "), `automatic` when the threshold is automatic."""
     parser.add_argument("--outlier-threshold", type=float, default=None,
                         help=f"{scope}reject observations whose error exceeds this "
-                        f"({threshold_unit}) and re-solve (default{automatic}: 5 robust "
+                        f"({threshold_unit}) and re-solve (default{automatic}: 5 "
                         "sigmas of the residuals, at least 0.1 px)")
     parser.add_argument("--no-outlier-rejection", action="store_true",
                         help=f"{scope}keep every observation")
