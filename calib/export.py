@@ -68,6 +68,10 @@ _MRCAL_EXACT = tuple(m.name for m in models()
                      if m.mrcal_lensmodel)
 
 
+def _mrcal_fallback(model: str) -> str:
+    return "stereographic" if model_info(model).wide_angle else "opencv5"
+
+
 def write_mrcal(rig: CameraRig, folder: str | os.PathLike, *, prefix: str = "camera-",
                 optimization_inputs: dict | None = None,
                 note: str = "") -> list[ExportReport]:
@@ -77,7 +81,9 @@ def write_mrcal(rig: CameraRig, folder: str | os.PathLike, *, prefix: str = "cam
     them, so that mrcal's tools can judge the calibration; the models are then exact.
     Without, models that have no mrcal equivalent are fitted with LENSMODEL_OPENCV5
     (opencv8's rational terms are degenerate in such fits: numerator and denominator run
-    away together).  `note` is added to each file's comment."""
+    away together), wide-angle ones with LENSMODEL_STEREOGRAPHIC (the mrcal model that
+    images their whole field; the worst difference is reported).  `note` is added to
+    each file's comment."""
     mrcal = load_mrcal()
     reports = []
     for index, camera in enumerate(rig.cameras):
@@ -87,7 +93,8 @@ def write_mrcal(rig: CameraRig, folder: str | os.PathLike, *, prefix: str = "cam
             model, exact, worst = camera.model, True, 0.0
             lensmodel = optimization_inputs["lensmodel"]
         else:
-            model, params, exact, worst = _intrinsics_for(camera, _MRCAL_EXACT, "opencv5")
+            model, params, exact, worst = _intrinsics_for(camera, _MRCAL_EXACT,
+                                                          _mrcal_fallback(camera.model))
             lensmodel = model_info(model).mrcal_lensmodel
             rt = np.concatenate([poses.rotvec_from_matrix(camera.cam_from_rig.R),
                                  camera.cam_from_rig.t])
@@ -107,7 +114,16 @@ def write_mrcal(rig: CameraRig, folder: str | os.PathLike, *, prefix: str = "cam
 # ------------------------------------------------------------------- OpenCV --
 
 _OPENCV_EXACT = tuple(m.name for m in models()
-                      if m.opencv_num_distortion >= 0)
+                      if m.opencv_num_distortion >= 0 or m.opencv_module)
+#: Parameters of each cv2 lens module between fx fy cx cy and its distortion vector D:
+#: cv2.omnidir's xi.
+_OPENCV_MODULE_EXTRAS = {"": (), "fisheye": (), "omnidir": ("xi",)}
+
+
+def _wide_or(model: str, perspective: str) -> str:
+    """The fallback model of an export: kannala_brandt (cv2.fisheye, Kalibr pinhole-equi:
+    images the whole field) for a wide-angle camera, else `perspective`."""
+    return "kannala_brandt" if model_info(model).wide_angle else perspective
 
 
 def _camera_matrix(params: np.ndarray) -> np.ndarray:
@@ -116,10 +132,12 @@ def _camera_matrix(params: np.ndarray) -> np.ndarray:
 
 
 def write_opencv(rig: CameraRig, path: str | os.PathLike) -> list[ExportReport]:
-    """OpenCV FileStorage YAML: per camera i `K_i`, `D_i`, `R_i`, `T_i` (cam_i_from_rig),
-    `image_size_i`; and for every i > 0 the stereo pair (0, i) exactly as
-    cv2.stereoRectify takes it: `R_0_i`, `T_0_i` = cam_i_from_cam_0 (metres).
-    Models without an OpenCV equivalent are fitted with opencv5."""
+    """OpenCV FileStorage YAML: per camera i `model_i` (the cv2 module whose functions take
+    it: "pinhole" = cv2 core, "fisheye" = cv2.fisheye, "omnidir" = cv2.omnidir, which also
+    takes `xi_i`), `K_i`, `D_i`, `R_i`, `T_i` (cam_i_from_rig), `image_size_i`; and for
+    every i > 0 the stereo pair (0, i) exactly as cv2.stereoRectify takes it: `R_0_i`,
+    `T_0_i` = cam_i_from_cam_0 (metres).  Models without an OpenCV equivalent are fitted
+    with opencv5, wide-angle ones with kannala_brandt (cv2.fisheye)."""
     import cv2
 
     path = Path(path)
@@ -128,11 +146,18 @@ def write_opencv(rig: CameraRig, path: str | os.PathLike) -> list[ExportReport]:
         storage = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
         storage.write("camera_count", len(rig.cameras))
         for index, camera in enumerate(rig.cameras):
-            model, params, exact, worst = _intrinsics_for(camera, _OPENCV_EXACT, "opencv5")
+            model, params, exact, worst = _intrinsics_for(camera, _OPENCV_EXACT,
+                                                          _wide_or(camera.model, "opencv5"))
+            module = model_info(model).opencv_module
+            extras = _OPENCV_MODULE_EXTRAS[module]
             storage.write(f"name_{index}", camera.name)
+            storage.write(f"model_{index}", module or "pinhole")
             storage.write(f"image_size_{index}", np.array(camera.image_size, dtype=np.int32))
             storage.write(f"K_{index}", _camera_matrix(params))
-            storage.write(f"D_{index}", np.asarray(params[4:], dtype=np.float64).reshape(1, -1))
+            for offset, name in enumerate(extras):
+                storage.write(f"{name}_{index}", float(params[4 + offset]))
+            storage.write(f"D_{index}", np.asarray(params[4 + len(extras):],
+                                                   dtype=np.float64).reshape(1, -1))
             storage.write(f"R_{index}", camera.cam_from_rig.R)
             storage.write(f"T_{index}", camera.cam_from_rig.t.reshape(3, 1))
             if index > 0:
@@ -185,18 +210,35 @@ def write_camcal(rig: CameraRig, folder: str | os.PathLike, *,
 
 # ------------------------------------------------------------------- Kalibr --
 
-def kalibr_camchain_text(rig: CameraRig) -> tuple[str, list[tuple[str, bool, float]]]:
-    """Kalibr camchain YAML (pinhole-radtan) and, per camera, (name, exact, worst_px).
-    T_cn_cnm1 is cam_n_from_cam_{n-1} (Kalibr's convention), metres."""
+_KALIBR_EXACT = tuple(m.name for m in models() if m.kalibr_model)
+#: Kalibr's intrinsics vector per camera_model: these of rigcal's parameters after
+#: fx fy cx cy come first, then fu fv pu pv (Kalibr's order); the rest is the distortion.
+_KALIBR_PROJECTION_EXTRAS = {"pinhole": 0, "omni": 1, "ds": 2, "eucm": 2}
+
+
+def _kalibr_lines(camera: Camera, model: str, params: np.ndarray) -> list[str]:
+    """The camera_model ... distortion_coeffs lines of one camchain entry."""
+    camera_model, distortion_model = model_info(model).kalibr_model.split("-")
+    extras = _KALIBR_PROJECTION_EXTRAS[camera_model]
+    intrinsics = [*params[4:4 + extras], *params[:4]]
+    return [f"  camera_model: {camera_model}",
+            f"  intrinsics: [{', '.join(repr(float(v)) for v in intrinsics)}]",
+            f"  distortion_model: {distortion_model}",
+            f"  distortion_coeffs: [{', '.join(repr(float(v)) for v in params[4 + extras:])}]"]
+
+
+def kalibr_camchain_text(rig: CameraRig) -> tuple[str, list[tuple[str, str, bool, float]]]:
+    """Kalibr camchain YAML and, per camera, (name, Kalibr model, exact, worst_px).  A model
+    Kalibr has (pinhole-radtan = opencv4, pinhole-equi, omni-radtan, ds-none, eucm-none) is
+    written exactly; others are fitted with radtan (opencv4), wide-angle ones with
+    pinhole-equi.  T_cn_cnm1 is cam_n_from_cam_{n-1} (Kalibr's convention), metres."""
     lines, fits = [], []
     previous: poses.Pose | None = None
     for index, camera in enumerate(rig.cameras):
-        model, params, exact, worst = _intrinsics_for(camera, ("opencv4",), "opencv4")
-        fits.append((camera.name, exact, worst))
-        lines += [f"cam{index}:", "  camera_model: pinhole",
-                  f"  intrinsics: [{', '.join(repr(float(v)) for v in params[:4])}]",
-                  "  distortion_model: radtan",
-                  f"  distortion_coeffs: [{', '.join(repr(float(v)) for v in params[4:8])}]",
+        model, params, exact, worst = _intrinsics_for(camera, _KALIBR_EXACT,
+                                                      _wide_or(camera.model, "opencv4"))
+        fits.append((camera.name, model_info(model).kalibr_model, exact, worst))
+        lines += [f"cam{index}:", *_kalibr_lines(camera, model, np.asarray(params)),
                   f"  resolution: [{camera.image_size[0]}, {camera.image_size[1]}]",
                   f"  rostopic: /cam{index}/image_raw"]
         if previous is not None:
@@ -209,11 +251,11 @@ def kalibr_camchain_text(rig: CameraRig) -> tuple[str, list[tuple[str, bool, flo
 
 
 def write_kalibr(rig: CameraRig, path: str | os.PathLike) -> list[ExportReport]:
-    """Kalibr camchain YAML; non-opencv4 models are fitted with radtan (opencv4)."""
+    """Kalibr camchain YAML (kalibr_camchain_text)."""
     text, fits = kalibr_camchain_text(rig)
     atomic_write_text(path, text)
-    return [ExportReport(name, Path(path), "kalibr", "pinhole-radtan", exact, worst)
-            for name, exact, worst in fits]
+    return [ExportReport(name, Path(path), "kalibr", model, exact, worst)
+            for name, model, exact, worst in fits]
 
 
 EXPORTERS = {

@@ -128,7 +128,7 @@ def optimization_inputs(*, lattice: BoardLattice, pixels: np.ndarray, outliers: 
     is rigcal's solution (plain least squares: mrcal's regularization and outlier rejection
     off, rigcal's outliers given weight -1)."""
     lensmodels = {model_info(model).mrcal_lensmodel for model in models}
-    if len(lensmodels) != 1 or None in lensmodels:
+    if len(lensmodels) != 1 or "" in lensmodels:   # "": the registry's "no mrcal model"
         return None
     seen = np.isfinite(pixels[..., 0]) & ~outliers                  # (C, M, P)
     views = [(j, c) for j in range(pixels.shape[1]) for c in range(pixels.shape[0])
