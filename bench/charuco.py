@@ -19,10 +19,11 @@ Ground truth = the exact images of the inner corners.  Rows:
   cv2.aruco + cornerSubPix the same, then cv2.cornerSubPix again (window 5 x 5, to 0.001 px),
                            as OpenCV's calibration samples do
 
-visible = inner corners whose truth lies inside the image; detected = corners within 3 px of
+visible = inner corners whose truth lies inside the image, 4 px from its edges; detected = corners within 3 px of
 their id's truth / visible; wrong = corners farther than that (a wrong id, or a failed
 refinement).  Errors |measured - true| in pixels over the correct corners; bias = |mean error
-vector|; "common RMS" compares the methods on the corners both found.  Times per image: best
+vector|; "common RMS" compares each method with the reference (cv2.aruco + cornerSubPix) on
+the corners both found, "× reference" their times.  Times per image: best
 of REPEATS runs (wall, and CPU by time.process_time), methods interleaved on each image.
 """
 from __future__ import annotations
@@ -46,6 +47,8 @@ BLURS_PX = (0.5, 1.0, 1.5)
 NOISES = (0.01, 0.02, 0.03)
 SUPERSAMPLE = 16
 CORRECT_WITHIN_PX = 3.0
+# A corner closer than this to the image's edge has no pattern around it to be measured by.
+VISIBLE_MARGIN_PX = 4.0
 REPEATS = 3
 K = np.array([[FOCAL_PX, 0, (SIZE[0] - 1) / 2], [0, FOCAL_PX, (SIZE[1] - 1) / 2], [0, 0, 1]])
 # issue 21's targets (rigcal against cv2.aruco on the same renders)
@@ -111,7 +114,8 @@ def _scenes(seed: int, tilts) -> list[Scene]:
                                project=_project, rays=rays, options=options,
                                noise_rng=np.random.default_rng(rng.integers(1 << 30))).image
                 truth = _project(spec.points() @ R.T + t)
-                visible = np.all((truth >= 0) & (truth <= np.array(SIZE) - 1), axis=1)
+                visible = np.all((truth >= VISIBLE_MARGIN_PX)
+                                 & (truth <= np.array(SIZE) - 1 - VISIBLE_MARGIN_PX), axis=1)
                 scenes.append(Scene(tilt, partial, image, truth, visible))
     return scenes
 
@@ -148,6 +152,8 @@ def _opencv(spec, *, subpix: bool):
 
 
 METHODS = ("rigcal", "cv2.aruco", "cv2.aruco + cornerSubPix")
+#: What rigcal is compared with (issue 21): interpolateCornersCharuco + cornerSubPix.
+REFERENCE = "cv2.aruco + cornerSubPix"
 
 
 def _methods(spec):
@@ -198,7 +204,7 @@ def _common_rms(a: Tally, b: Tally) -> tuple[float, float]:
 
 
 def _rows(tilt, tallies: dict[str, Tally]):
-    base = tallies["cv2.aruco"]
+    base = tallies[REFERENCE]
     rows = []
     for name in METHODS:
         t = tallies[name]
@@ -215,13 +221,13 @@ def _rows(tilt, tallies: dict[str, Tally]):
 
 def bench_charuco(*, seed: int = 21, quick: bool = False) -> str:
     """Markdown table: per tilt and method, detection rate, wrong ids, RMS / p95 / bias, RMS on
-    the corners both rigcal and cv2.aruco found, times, and the time ratio to cv2.aruco."""
+    the corners both it and the reference found, times, and the time ratio to the reference."""
     spec = resolve_spec("charuco_7x5")
     scenes = _scenes(seed, (0, 55) if quick else TILTS_DEG)
     methods = _methods(spec)
     rows = ["| tilt (deg) | method | detected / visible | wrong | RMS (px) | p95 (px) | "
-            "|bias| (px) | common RMS (px): method / cv2.aruco | wall ms / image | "
-            "CPU ms / image | × cv2.aruco |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+            "|bias| (px) | common RMS (px): method / reference | wall ms / image | "
+            "CPU ms / image | × reference |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     totals = []
     for tilt in sorted({s.tilt_deg for s in scenes}):
         tallies = _measure([s for s in scenes if s.tilt_deg == tilt], methods)
@@ -235,10 +241,10 @@ def bench_charuco(*, seed: int = 21, quick: bool = False) -> str:
 
 def _verdicts(totals) -> str:
     lines = [f"issue 21's targets (rigcal): >= {100 * TARGET_FOUND:.0f} % of the visible corners "
-             f"with no wrong id, RMS <= {TARGET_RMS_RATIO}x cv2.aruco's, time <= "
-             f"{TARGET_TIME_RATIO}x cv2.aruco's", ""]
+             f"with no wrong id, RMS <= {TARGET_RMS_RATIO}x the reference's ({REFERENCE}), "
+             f"time <= {TARGET_TIME_RATIO}x its", ""]
     for tilt, tallies in totals:
-        ours, theirs = tallies["rigcal"], tallies["cv2.aruco"]
+        ours, theirs = tallies["rigcal"], tallies[REFERENCE]
         checks = {"found": ours.found >= TARGET_FOUND * ours.visible and ours.wrong == 0,
                   "RMS": _rms(ours.errors) <= TARGET_RMS_RATIO * _rms(theirs.errors),
                   "time": ours.wall <= TARGET_TIME_RATIO * theirs.wall}

@@ -8,8 +8,8 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
 2. Identification (partial views): a corner is used only when its id is certain: a marker
    whose square touches it and at least one more marker on the 4 x 4 squares around it are
    detected, and one homography (least squares over their corners) maps all their corners
-   within `agree_squares` of the local square's side (pixels) onto the image; a marker off
-   that homography is left out while two remain.  One marker alone (the others occluded or
+   within `agree_squares` of the local square's side (pixels) onto the image; of three or
+   more markers, one off that homography may be left out.  One marker alone (the others occluded or
    cut off by the image's edge) identifies nothing: a misdecoded marker would put its
    corners' ids in the wrong place, and independent markers agreeing exclude that.  (One
    marker's own homography extrapolates OpenCV's unrefined marker corners badly: 0.3 of a
@@ -36,7 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from rigcal.targets.apriltag_passes import as_grey_u8
-from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE
+from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE, UNCHECKED_STEP_PX
 from rigcal.targets.detections import PointSet
 from rigcal.targets.specs.charuco import CharucoSpec
 
@@ -53,7 +53,8 @@ class CharucoOptions:
     agree_squares       markers' predictions of a corner must agree this well (a wrong id is
                         a whole square off; one marker's extrapolated prediction errs by
                         ~0.1 square with OpenCV's unrefined marker corners)
-    max_shift_squares   the fitted corner stays this close to the predictions' mean
+    max_shift_squares   the fitted corner, and the fitted patch's corners, stay this close to
+                        their predictions
     min_explained       the fit explains at least this fraction of the patch's variance
     error_correction_rate  cv2.aruco's: the share of a dictionary's correctable bits it
                         corrects; OpenCV's 0.6 (one bit of DICT_5X5_100's three) lost 5 of 17
@@ -101,13 +102,19 @@ class Identified(NamedTuple):
     square_px: np.ndarray
 
 
+@functools.lru_cache(maxsize=16)
+def _dictionary(name: str):
+    import cv2
+    return cv2.aruco.Dictionary_get(getattr(cv2.aruco, name))
+
+
+@functools.lru_cache(maxsize=16)
 def _marker_board(spec: CharucoSpec):
     """cv2.aruco.Board of the spec's markers (OpenCV's layout, or the legacy one)."""
     import cv2
     corners = spec.marker_corners()
     points = np.concatenate([corners, np.zeros(corners.shape[:2] + (1,))], -1)
-    dictionary = cv2.aruco.Dictionary_get(getattr(cv2.aruco, spec.dictionary))
-    return cv2.aruco.Board_create(points.astype(np.float32), dictionary,
+    return cv2.aruco.Board_create(points.astype(np.float32), _dictionary(spec.dictionary),
                                   np.arange(len(corners), dtype=np.int32))
 
 
@@ -115,11 +122,11 @@ def find_markers(grey: np.ndarray, spec: CharucoSpec,
                  options: CharucoOptions = CharucoOptions()) -> Markers:
     """The board's markers in grey (H, W) uint8; ids off the board or seen twice dropped."""
     import cv2
-    dictionary = cv2.aruco.Dictionary_get(getattr(cv2.aruco, spec.dictionary))
     parameters = cv2.aruco.DetectorParameters_create()
     parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE   # ours refines corners
     parameters.errorCorrectionRate = options.error_correction_rate
-    corners, ids, rejected = cv2.aruco.detectMarkers(grey, dictionary, parameters=parameters)
+    corners, ids, rejected = cv2.aruco.detectMarkers(grey, _dictionary(spec.dictionary),
+                                                     parameters=parameters)
     if options.refine_markers and ids is not None and len(ids):
         corners, ids, _, _ = cv2.aruco.refineDetectedMarkers(
             grey, _marker_board(spec), corners, ids, rejected, parameters=parameters)
@@ -138,17 +145,27 @@ def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return p[..., :2] / p[..., 2:]
 
 
-def _local_homography(spec: CharucoSpec, markers: Markers, rows: np.ndarray):
-    """(H (3, 3) square units -> pixels, worst marker-corner residual per marker (R,) px) of
-    the markers `rows`, by least squares (DLT) over their corners."""
-    import cv2
-    board = spec.marker_corners()[markers.ids[rows]].reshape(-1, 2) / spec.square_size
-    pixels = markers.corners[rows].reshape(-1, 2)
-    H, _ = cv2.findHomography(board, pixels, 0)
-    if H is None or not np.all(np.isfinite(H)):
-        return None, np.full(len(rows), np.inf)
-    residual = np.linalg.norm(_apply(H, board) - pixels, axis=-1).reshape(len(rows), 4)
-    return H, residual.max(axis=1)
+def _homographies(board: np.ndarray, pixels: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) least-squares homographies (DLT, pixels normalized) mapping board (N, P, 2)
+    to pixels (N, P, 2), each over its points of weight (N, P) 1 (0: left out)."""
+    w = weight[..., None]
+    count = np.maximum(weight.sum(axis=1), 1)[:, None]
+    mean = (pixels * w).sum(axis=1) / count                           # (N, 2)
+    spread = np.sqrt((((pixels - mean[:, None]) ** 2).sum(-1) * weight).sum(1) / count[:, 0])
+    scale = np.sqrt(2) / np.maximum(spread, 1e-12)                    # Hartley's
+    q = (pixels - mean[:, None]) * scale[:, None, None]
+    x, y, u, v = board[..., 0], board[..., 1], q[..., 0], q[..., 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    rows = np.concatenate([np.stack([x, y, one, zero, zero, zero, -u * x, -u * y, -u], -1),
+                           np.stack([zero, zero, zero, x, y, one, -v * x, -v * y, -v], -1)],
+                          axis=1) * np.concatenate([w, w], axis=1)
+    _, vectors = np.linalg.eigh(np.einsum("npi,npj->nij", rows, rows))
+    normalized = vectors[:, :, 0].reshape(-1, 3, 3)                  # smallest eigenvalue
+    undo = np.zeros_like(normalized)
+    undo[:, 0, 0] = undo[:, 1, 1] = 1.0 / scale
+    undo[:, :2, 2] = mean
+    undo[:, 2, 2] = 1.0
+    return undo @ normalized
 
 
 def _neighbours(spec: CharucoSpec, markers: Markers):
@@ -167,40 +184,47 @@ def identify_corners(spec: CharucoSpec, markers: Markers,
                      options: CharucoOptions = CharucoOptions()) -> Identified:
     """The corners whose ids the markers make certain: a touching marker and at least one
     more on the 4 x 4 squares around the corner, all on one local homography within
-    options.agree_squares of the local square's side (the marker farthest off it is left out
-    while that leaves two)."""
+    options.agree_squares of the local square's side (of three or more, the one farthest off
+    it may be left out)."""
     h = options.patch_half_squares
     empty = Identified(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 4, 2)), np.zeros(0))
     if len(markers.ids) < 2:
         return empty
     touching, near = _neighbours(spec, markers)
-    vertices = spec.points()[:, :2] / spec.square_size
-    patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    out = ([], [], [], [])
-    for corner in np.flatnonzero(touching.any(axis=1) & (near.sum(axis=1) >= 2)):
-        rows = np.flatnonzero(near[corner])
-        vertex = vertices[corner]
-        while True:
-            H, residual = _local_homography(spec, markers, rows)
-            if H is None:
-                break
-            ends = _apply(H, vertex + np.array([[0.0, 0.0], [1, 0], [0, 1]]))
-            square_px = float(np.min(np.linalg.norm(ends[1:] - ends[0], axis=-1)))
-            worst = int(np.argmax(residual))
-            if residual[worst] <= options.agree_squares * square_px:
-                break
-            rows = np.delete(rows, worst)
-            if len(rows) < 2 or not touching[corner, rows].any():
-                H = None
-                break
-        if H is None:
-            continue
-        for bucket, value in zip(out, (corner, ends[0], _apply(H, vertex + patch), square_px)):
-            bucket.append(value)
-    if not out[0]:
+    corners = np.flatnonzero(touching.any(axis=1) & (near.sum(axis=1) >= 2))
+    if len(corners) == 0:
         return empty
-    return Identified(np.array(out[0], int), np.array(out[1]), np.array(out[2]),
-                      np.array(out[3]))
+    # Every corner's markers (at most 8 on the 4 x 4 squares), in board squares about it.
+    slots = min(8, near.shape[1])
+    rows = np.argsort(~near[corners], axis=1, kind="stable")[:, :slots]     # (N, S)
+    used = np.take_along_axis(near[corners], rows, axis=1)
+    touches = np.take_along_axis(touching[corners], rows, axis=1)
+    vertex = spec.points()[corners, :2] / spec.square_size                 # (N, 2)
+    board = spec.marker_corners()[markers.ids][rows] / spec.square_size - vertex[:, None, None]
+    pixels = markers.corners[rows]                                          # (N, S, 4, 2)
+    n = len(corners)
+    # One marker may be left out, and only from three or more: a board read with the wrong
+    # layout (a legacy board as a modern one) has markers a square off in alternate rows,
+    # and leaving out markers until two agree would find them.
+    for dropped in range(2):
+        H = _homographies(board.reshape(n, -1, 2), pixels.reshape(n, -1, 2),
+                          np.repeat(used, 4, axis=1).astype(float))
+        residual = np.linalg.norm(_apply(H[:, None, None], board) - pixels, axis=-1).max(-1)
+        residual = np.where(used, residual, 0.0)                           # (N, S)
+        ends = _apply(H[:, None], np.array([[0.0, 0.0], [1, 0], [0, 1]]))  # (N, 3, 2)
+        square_px = np.linalg.norm(ends[:, 1:] - ends[:, :1], axis=-1).min(axis=1)
+        off = residual.max(axis=1) > options.agree_squares * square_px
+        if not off.any() or dropped == 1:
+            break
+        # Leave out the marker farthest off the homography, where one is off.
+        worst = np.argmax(residual, axis=1)
+        drop = off & (used.sum(axis=1) >= 3)
+        used[np.flatnonzero(drop), worst[drop]] = False
+    certain = ~off & (used.sum(axis=1) >= 2) & (used & touches).any(axis=1) \
+        & np.all(np.isfinite(ends), axis=(1, 2))
+    patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    return Identified(corners[certain], ends[certain, 0], _apply(H[certain, None], patch),
+                      square_px[certain])
 
 
 @functools.lru_cache(maxsize=8)
@@ -286,9 +310,13 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
     region = h * np.column_stack([-reach, reach])
     fitted, ok, _, contrast, _, explained, covariance, _ = _apriltag.fit_tag_templates(
         grey, found.quads, patch, bounds, values, region,
-        initial_sigma=float(options.initial_blur_px), threads=int(options.threads))
+        initial_sigma=float(options.initial_blur_px), unchecked_step_px=UNCHECKED_STEP_PX,
+        threads=int(options.threads))
     pixels = _vertex_of_quad(fitted)
-    shift = np.linalg.norm(pixels - found.seeds, axis=-1)
+    # The vertex, and the patch's corners too: a patch turned by 90 degrees fits a chessboard
+    # corner whose colours are swapped (the corner beside it, on a board of the wrong layout).
+    shift = np.maximum(np.linalg.norm(pixels - found.seeds, axis=-1),
+                       np.linalg.norm(fitted - found.quads, axis=-1).max(axis=1))
     ok = ok & (reach > 0) & np.all(np.isfinite(pixels), axis=-1) & (contrast > 0) \
         & (explained >= options.min_explained) \
         & (shift <= options.max_shift_squares * found.square_px)

@@ -2,6 +2,7 @@
 exact corners (partial views: cropped by the image's edge, occluded), refusals, bad specs."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -280,3 +281,16 @@ def test_rigcal_render_of_a_charuco_session_has_exact_corners(tmp_path):
         assert _errors(found, pixels).max() < WORST_PX
         seen += len(found)
     assert seen >= 20
+
+
+def test_legacy_boards_are_read_with_their_flag_and_never_misread_without():
+    legacy = CharucoSpec(squares_x=6, squares_y=4, square_size=0.045, marker_size=0.033,
+                         dictionary="DICT_4X4_50", legacy_pattern=True)
+    image, truth = _view(legacy, tilt_deg=30)
+    found = detect_charuco(image, legacy)
+    assert len(found) == len(truth) and _errors(found, truth).max() < WORST_PX
+    # Read as a board of OpenCV >= 4.6, the markers sit one square off in alternate rows
+    # and the squares' colours are swapped: no corner may come out with a wrong id.
+    modern = dataclasses.replace(legacy, legacy_pattern=False)
+    misread = detect_charuco(image, modern)
+    assert len(misread) == 0 or _errors(misread, truth).max() < WORST_PX
