@@ -85,6 +85,23 @@ def _initial_pose(points: np.ndarray, normalized: np.ndarray) -> tuple[np.ndarra
     return R, scale * t - R @ centre
 
 
+def start_pose(points_in_target, pixels, *, model: str, params) -> tuple[np.ndarray, np.ndarray]:
+    """solve_pnp's linear start alone (no refinement in pixels): R (3, 3), t (3,)
+    cam_from_target, for a caller that refines the pose itself (calib.wide_start).
+    Inputs as solve_pnp; InputError for pixels the model cannot unproject."""
+    info, points, pixels, params = _check_inputs(points_in_target, pixels, model, params)
+    return _linear_start(points, pixels, info, params)
+
+
+def _linear_start(points, pixels, info, params) -> tuple[np.ndarray, np.ndarray]:
+    rays = unproject(pixels, info.name, params)
+    bad = ~np.all(np.isfinite(rays), axis=1)
+    if bad.any():
+        raise InputError(f"model {info.name!r} cannot unproject pixel rows "
+                         f"{np.flatnonzero(bad)[:10].tolist()}", source="pixels")
+    return _start_from_rays(points, rays, wide_angle=info.wide_angle)
+
+
 def _start_from_rays(points: np.ndarray, rays: np.ndarray, *,
                      wide_angle: bool) -> tuple[np.ndarray, np.ndarray]:
     """_initial_pose from rays (N, 3) -> R (3, 3), t (3,) (cam_from_target).
@@ -152,12 +169,7 @@ def solve_pnp(points_in_target, pixels, *, model: str, params,
     Returns PnPResult; InputError for bad inputs or pixels the model cannot unproject.
     """
     info, points, pixels, params = _check_inputs(points_in_target, pixels, model, params)
-    rays = unproject(pixels, info.name, params)
-    bad = ~np.all(np.isfinite(rays), axis=1)
-    if bad.any():
-        raise InputError(f"model {info.name!r} cannot unproject pixel rows "
-                         f"{np.flatnonzero(bad)[:10].tolist()}", source="pixels")
-    R, t = _start_from_rays(points, rays, wide_angle=info.wide_angle)
+    R, t = _linear_start(points, pixels, info, params)
     unseen = ~np.all(np.isfinite(_residuals(R, t, points, pixels, info.name, params,
                                             gradients=False)[0]), axis=1)
     if unseen.any():   # Gauss–Newton needs every residual; no pose fits these pixels

@@ -6,8 +6,9 @@ The start here is generic instead: the model at *neutral* parameters (NEUTRAL_PA
 an equidistant, stereographic or unit-sphere fisheye, no distortion), its focal length
 from a guess of the field of view (the image's shorter half-side spanning each of
 HALF_FOV_GUESSES_DEG), the principal point at the image centre, and every view's pose by
-PnP with that camera (calib.pnp works on unit rays, beyond 90 degrees included).  No
-focal length from the user; the caller refines each start and keeps the best
+PnP's linear start with that camera (calib.pnp.start_pose: unit rays, beyond 90 degrees
+included; not refined in pixels, which the bundle that follows does with the camera).
+No focal length from the user; the caller refines each start and keeps the best
 (calib.view_calibration.wide_angle_start).
 """
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 
 from rigcal.calib.calibration_inputs import image_centre
 from rigcal.calib.models import model_info, project
-from rigcal.calib.pnp import solve_pnp
+from rigcal.calib.pnp import start_pose
 from rigcal.errors import InputError
 
 #: Half fields of view (deg) across the image's shorter half-side tried as starts: lenses
@@ -99,5 +100,4 @@ def _neutral_cameras(model: str, image_size):
 
 def _pose(points, view, model, params) -> tuple[np.ndarray, np.ndarray]:
     seen = np.isfinite(view[:, 0])
-    pnp = solve_pnp(points[seen], view[seen], model=model, params=params)
-    return pnp.R_cam_from_target, pnp.t_cam_from_target
+    return start_pose(points[seen], view[seen], model=model, params=params)
