@@ -24,6 +24,13 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
    little of the patch drops its corner.  Near the image's edge the patch shrinks about the
    corner until it lies inside the image (PATCH_FRACTIONS).
 
+4. Growth: where markers are too small or blurred to be read (steep tilt), a corner next to
+   located ones is predicted by a homography through at least MIN_GROWTH_SUPPORT located
+   corners around it (sub-pixel, so a one-square slip is impossible) and fitted as in step
+   3.  The fit checks the id: one square off, the pattern's colours are swapped and its
+   marker bits differ, and the fit fails or leaves its prediction.  Repeated while corners
+   are added.
+
 A board without two agreeing markers anywhere is refused for the view (PointSet.problem says
 why).  The markers fix the board's orientation: orientation_known is always True.
 """
@@ -62,6 +69,7 @@ class CharucoOptions:
                         a marker it misreads is left out by the agreement of step 2
     refine_markers      cv2.aruco.refineDetectedMarkers: the board's layout, through the
                         markers found, recovers the rejected candidates where markers belong
+    grow                step 4: corners beside located ones, where no marker could be read
     """
 
     patch_half_squares: float = 0.5
@@ -72,6 +80,7 @@ class CharucoOptions:
     threads: int = 1
     error_correction_rate: float = 1.0
     refine_markers: bool = True
+    grow: bool = True
 
     def as_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -279,7 +288,7 @@ def _vertex_covariance(quads: np.ndarray, covariance: np.ndarray) -> np.ndarray:
 #: cut by the edge leaves a strip that holds the homography loosely and pulls the corner
 #: (0.12 px on a strip of a third of the patch), so the patch shrinks about the corner until
 #: it lies inside the image; none does: the corner is dropped.
-PATCH_FRACTIONS = (1.0, 0.75, 0.5, 0.3)
+PATCH_FRACTIONS = (1.0, 0.75, 0.5, 0.3, 0.15)
 
 
 def _reach_inside(shape: tuple[int, int], found: Identified) -> np.ndarray:
@@ -323,6 +332,68 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
     return pixels, _vertex_covariance(fitted, covariance), ok
 
 
+def grow_corners(spec: CharucoSpec, ids: np.ndarray, pixels: np.ndarray,
+                 options: CharucoOptions = CharucoOptions()) -> Identified:
+    """The corners next to located ones (ids (M,), pixels (M, 2)) that the lattice predicts:
+    an inner corner not located yet with at least MIN_GROWTH_SUPPORT located corners, in two
+    rows and two columns, on the 5 x 5 vertices around it, one of them its neighbour, all on
+    one local homography within options.agree_squares (module docstring, step 4)."""
+    h = options.patch_half_squares
+    empty = Identified(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 4, 2)), np.zeros(0))
+    vertices = (spec.points()[:, :2] / spec.square_size).round().astype(int)
+    located = np.zeros(len(vertices), bool)
+    located[ids] = True
+    where = np.full(len(vertices), -1)
+    where[ids] = np.arange(len(ids))
+    lag = vertices[None, :, :] - vertices[:, None, :]                 # (N, N, 2): j about i
+    distance = np.abs(lag).max(axis=-1)
+    support = located[None, :] & (distance <= 2) & (distance > 0)
+    candidates = np.flatnonzero(~located & (support & (distance == 1)).any(axis=1)
+                                & (support.sum(axis=1) >= MIN_GROWTH_SUPPORT))
+    if len(candidates) == 0:
+        return empty
+    slots = min(24, len(ids))
+    rows = np.argsort(~support[candidates], axis=1, kind="stable")[:, :slots]   # (C, S)
+    used = np.take_along_axis(support[candidates], rows, axis=1)
+    board = lag[candidates[:, None], rows].astype(float)                       # (C, S, 2)
+    seen = pixels[np.maximum(where[rows], 0)]
+    spread = [np.array([len(np.unique(b[u, k])) for b, u in zip(board, used)]) for k in (0, 1)]
+    H = _homographies(board, seen, used.astype(float))
+    residual = np.where(used, np.linalg.norm(_apply(H[:, None], board) - seen, axis=-1), 0.0)
+    ends = _apply(H[:, None], np.array([[0.0, 0.0], [1, 0], [0, 1]]))
+    square_px = np.linalg.norm(ends[:, 1:] - ends[:, :1], axis=-1).min(axis=1)
+    certain = (spread[0] >= 2) & (spread[1] >= 2) & np.all(np.isfinite(ends), axis=(1, 2)) \
+        & (residual.max(axis=1) <= options.agree_squares * square_px)
+    patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    return Identified(candidates[certain], ends[certain, 0], _apply(H[certain, None], patch),
+                      square_px[certain])
+
+
+#: Located corners a grown corner's local homography needs (8 unknowns: 4 would fit exactly).
+MIN_GROWTH_SUPPORT = 5
+
+
+def corners_from_markers(grey: np.ndarray, spec: CharucoSpec, markers: Markers,
+                         options: CharucoOptions = CharucoOptions()) -> PointSet:
+    """Steps 2-4 of the module docstring on markers found in grey (H, W) uint8."""
+    found = identify_corners(spec, markers, options)
+    pixels, covariance, ok = refine_corners(grey, spec, found, options)
+    if not ok.any():
+        return PointSet(np.zeros(0, int), np.zeros((0, 2)), problem=_refusal(markers, found))
+    ids, pixels, covariance = found.ids[ok], pixels[ok], covariance[ok]
+    while options.grow:
+        grown = grow_corners(spec, ids, pixels, options)
+        more, more_covariance, more_ok = refine_corners(grey, spec, grown, options)
+        if not more_ok.any():
+            break
+        ids = np.concatenate([ids, grown.ids[more_ok]])
+        pixels = np.concatenate([pixels, more[more_ok]])
+        covariance = np.concatenate([covariance, more_covariance[more_ok]])
+    order = np.argsort(ids)
+    return PointSet(ids[order], pixels[order], refined=np.ones(len(ids), bool),
+                    covariances=covariance[order], orientation_known=True)
+
+
 def detect_charuco(image: np.ndarray, spec: CharucoSpec,
                    options: CharucoOptions = CharucoOptions()) -> PointSet:
     """The board's corners whose ids are certain, sub-pixel (module docstring).
@@ -333,14 +404,7 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     identified in the image.
     """
     grey = as_grey_u8(image)
-    markers = find_markers(grey, spec, options)
-    found = identify_corners(spec, markers, options)
-    pixels, covariance, ok = refine_corners(grey, spec, found, options)
-    if not ok.any():
-        return PointSet(np.zeros(0, int), np.zeros((0, 2)), problem=_refusal(markers, found))
-    order = np.argsort(found.ids[ok])
-    return PointSet(found.ids[ok][order], pixels[ok][order], refined=np.ones(ok.sum(), bool),
-                    covariances=covariance[ok][order], orientation_known=True)
+    return corners_from_markers(grey, spec, find_markers(grey, spec, options), options)
 
 
 def _refusal(markers: Markers, found: Identified) -> str:

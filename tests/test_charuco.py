@@ -294,3 +294,19 @@ def test_legacy_boards_are_read_with_their_flag_and_never_misread_without():
     modern = dataclasses.replace(legacy, legacy_pattern=False)
     misread = detect_charuco(image, modern)
     assert len(misread) == 0 or _errors(misread, truth).max() < WORST_PX
+
+
+def test_corners_whose_markers_are_unread_grow_from_located_ones(board):
+    """Markers of the top two rows only (as when the far ones are too small to read): the
+    lattice carries the ids to every corner, each at its own truth."""
+    from rigcal.targets.charuco import CharucoOptions, Markers, corners_from_markers, find_markers
+    image, truth = _view(board, tilt_deg=40)
+    markers = find_markers(image, board)
+    top = board.marker_squares()[markers.ids][:, 1] <= 1
+    kept = Markers(markers.ids[top], markers.corners[top])
+    alone = corners_from_markers(image, board, kept, CharucoOptions(grow=False))
+    grown = corners_from_markers(image, board, kept)
+    assert 0 < len(alone) < len(truth) - 6
+    assert list(grown.ids) == list(range(len(truth)))
+    errors = _errors(grown, truth)
+    assert errors.max() < WORST_PX and np.sqrt(np.mean(errors ** 2)) < RENDER_RMS_PX
