@@ -51,6 +51,31 @@ T UnifiedBound(const T& xi) {
   return xi > T(1.0) ? T(1.0) / xi : xi;
 }
 
+// Usenko et al. 2018's w1 of the alpha-parametrized unified model (UCM, EUCM, and
+// double sphere's first term): alpha/(1 - alpha) for alpha <= 0.5, else (1 - alpha)/alpha.
+template <typename T>
+T AlphaBound(const T& alpha) {
+  return alpha > T(0.5) ? (T(1.0) - alpha) / alpha : alpha / (T(1.0) - alpha);
+}
+
+// pixel = (fx X, fy Y) / denominator + (cx, cy); false unless denominator > 0.
+template <typename T>
+bool SampleDivided(const T* p, const T* point, const T& denominator, T* pixel) {
+  if (!(denominator > T(0.0))) return false;
+  SamplePinhole(p, point[0] / denominator, point[1] / denominator, pixel);
+  return true;
+}
+
+// The alpha-unified model's inverse on the ellipsoid (Usenko et al. 2018 eq. (22)):
+// mz with alpha rho(mx, my, mz) + (1 - alpha) mz = 1, given beta_r2 = beta (mx^2 + my^2);
+// false beyond beta_r2 = 1/(2 alpha - 1) (alpha > 0.5), where no ray images.
+inline bool AlphaUnifiedZ(double alpha, double beta_r2, double* mz) {
+  const double inner = 1.0 - (2.0 * alpha - 1.0) * beta_r2;
+  if (!(inner >= 0.0)) return false;
+  *mz = (1.0 - alpha * alpha * beta_r2) / (alpha * std::sqrt(inner) + 1.0 - alpha);
+  return true;
+}
+
 }  // namespace detail
 
 // ---------------------------------------------------------- kannala_brandt --
@@ -232,7 +257,7 @@ struct DoubleSphere {
   template <typename T>
   static T DomainBound(const T& xi, const T& alpha) {  // w2
     using std::sqrt;
-    const T w1 = alpha > T(0.5) ? (T(1.0) - alpha) / alpha : alpha / (T(1.0) - alpha);
+    const T w1 = detail::AlphaBound(alpha);
     return (w1 + xi) / sqrt(T(2.0) * w1 * xi + xi * xi + T(1.0));
   }
 
@@ -244,10 +269,8 @@ struct DoubleSphere {
     const T d1 = sqrt(r2 + point[2] * point[2]);
     if (!(d1 > T(0.0)) || !(point[2] > -DomainBound(xi, alpha) * d1)) return false;
     const T zeta = xi * d1 + point[2];
-    const T denominator = alpha * sqrt(r2 + zeta * zeta) + (T(1.0) - alpha) * zeta;
-    if (!(denominator > T(0.0))) return false;
-    detail::SamplePinhole(p, point[0] / denominator, point[1] / denominator, pixel);
-    return true;
+    return detail::SampleDivided(p, point, alpha * sqrt(r2 + zeta * zeta) +
+                                               (T(1.0) - alpha) * zeta, pixel);
   }
 
   // The paper's closed form, eq. (49)-(51).
@@ -255,9 +278,8 @@ struct DoubleSphere {
     double mx, my;
     detail::NormalizedPixel(p, pixel, &mx, &my);
     const double xi = p[4], alpha = p[5], r2 = mx * mx + my * my;
-    const double inner = 1.0 - (2.0 * alpha - 1.0) * r2;
-    if (!(inner >= 0.0)) return false;  // alpha > 0.5: beyond r2 = 1/(2 alpha - 1)
-    const double mz = (1.0 - alpha * alpha * r2) / (alpha * std::sqrt(inner) + 1.0 - alpha);
+    double mz;
+    if (!detail::AlphaUnifiedZ(alpha, r2, &mz)) return false;
     const double discriminant = mz * mz + (1.0 - xi * xi) * r2;
     if (!(discriminant >= 0.0)) return false;
     const double s = (mz * xi + std::sqrt(discriminant)) / (mz * mz + r2);
@@ -287,22 +309,14 @@ struct Eucm {
       false, false, DistortionSpace::kNone, "", -1, -1, true, "", "eucm-none"};
 
   template <typename T>
-  static T DomainBound(const T& alpha) {
-    return alpha > T(0.5) ? (T(1.0) - alpha) / alpha : alpha / (T(1.0) - alpha);
-  }
-
-  template <typename T>
   static bool Project(const T* p, const T* point, T* pixel) {
     using std::sqrt;
     const T &alpha = p[4], &beta = p[5];
     const T rho2 = beta * (point[0] * point[0] + point[1] * point[1]) + point[2] * point[2];
     if (!(rho2 > T(0.0))) return false;
     const T rho = sqrt(rho2);
-    if (!(point[2] > -DomainBound(alpha) * rho)) return false;
-    const T denominator = alpha * rho + (T(1.0) - alpha) * point[2];
-    if (!(denominator > T(0.0))) return false;
-    detail::SamplePinhole(p, point[0] / denominator, point[1] / denominator, pixel);
-    return true;
+    if (!(point[2] > -detail::AlphaBound(alpha) * rho)) return false;
+    return detail::SampleDivided(p, point, alpha * rho + (T(1.0) - alpha) * point[2], pixel);
   }
 
   // Usenko et al. 2018 eq. (22)-(24): the ray (mx, my, mz), normalized.
@@ -310,11 +324,9 @@ struct Eucm {
     double mx, my;
     detail::NormalizedPixel(p, pixel, &mx, &my);
     const double alpha = p[4], beta = p[5], r2 = mx * mx + my * my;
-    const double inner = 1.0 - (2.0 * alpha - 1.0) * beta * r2;
-    if (!(inner >= 0.0)) return false;  // alpha > 0.5: beyond r2 = 1/(beta (2 alpha - 1))
-    const double mz =
-        (1.0 - beta * alpha * alpha * r2) / (alpha * std::sqrt(inner) + 1.0 - alpha);
-    if (!(mz >= -DomainBound(alpha) * std::sqrt(beta * r2 + mz * mz))) return false;
+    double mz;
+    if (!detail::AlphaUnifiedZ(alpha, beta * r2, &mz)) return false;
+    if (!(mz >= -detail::AlphaBound(alpha) * std::sqrt(beta * r2 + mz * mz))) return false;
     return detail::SetUnitRay(mx, my, mz, ray);
   }
 };
