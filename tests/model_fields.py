@@ -52,25 +52,35 @@ def _kannala_brandt_max_angle(k) -> float:
     return float(theta[folded[0] - 1]) if folded.size else np.pi
 
 
+def _double_sphere_max_angle(p) -> float:
+    """Usenko et al. 2018: z > -w2 |P|, w2 = (w1 + xi)/sqrt(2 w1 xi + xi^2 + 1)."""
+    w1, xi = _alpha_bound(p["alpha"]), p["xi"]
+    return float(np.arccos(-(w1 + xi) / np.sqrt(2 * w1 * xi + xi**2 + 1)))
+
+
+def _eucm_max_angle(p) -> float:
+    """z > -w rho, rho = sqrt(beta r^2 + z^2): |tan theta| > sqrt((1 - w^2)/(w^2 beta))."""
+    w = _alpha_bound(p["alpha"])
+    if w >= 1:
+        return np.pi
+    return float(np.pi - np.arctan(np.sqrt((1 - w**2) / (w**2 * p["beta"]))))
+
+
+#: Per wide-angle model: its parameters by name -> the largest angle (rad) it images
+#: one-to-one.
+_MAX_ANGLE = {
+    "kannala_brandt": lambda p: _kannala_brandt_max_angle([p["k1"], p["k2"], p["k3"], p["k4"]]),
+    "mei": lambda p: float(np.arccos(-_unified_bound(p["xi"]))),
+    "double_sphere": _double_sphere_max_angle,
+    "eucm": _eucm_max_angle,
+    "stereographic": lambda p: np.pi,
+}
+
+
 def max_angle(model: str, params) -> float:
     """The largest angle from the optical axis (rad) that `model` images one-to-one."""
     p = dict(zip(calib.model_info(model).param_names, np.asarray(params, dtype=float)))
-    if model == "kannala_brandt":
-        return _kannala_brandt_max_angle([p["k1"], p["k2"], p["k3"], p["k4"]])
-    if model == "mei":
-        return float(np.arccos(-_unified_bound(p["xi"])))
-    if model == "double_sphere":
-        w1, xi = _alpha_bound(p["alpha"]), p["xi"]
-        w2 = (w1 + xi) / np.sqrt(2 * w1 * xi + xi**2 + 1)
-        return float(np.arccos(-w2))
-    if model == "eucm":  # z > -w rho, rho = sqrt(beta r^2 + z^2)
-        w = _alpha_bound(p["alpha"])
-        if w >= 1:
-            return np.pi
-        return float(np.pi - np.arctan(np.sqrt((1 - w**2) / (w**2 * p["beta"]))))
-    if model == "stereographic":
-        return np.pi
-    raise KeyError(f"no field of view written for {model!r}")
+    return _MAX_ANGLE[model](p)
 
 
 def directions(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:

@@ -144,3 +144,11 @@ def test_pnp_finds_a_board_seen_beyond_90_degrees(model, rng):
     result = solve_pnp(board, pixels, model=model, params=params)
     assert np.abs(result.R_cam_from_target - R).max() < 1e-9
     assert np.abs(result.t_cam_from_target - t).max() < 1e-9
+
+
+def test_every_wide_angle_model_has_its_field_of_view_written_out():
+    """A new wide-angle model needs its parameters and domain in model_fields, or the
+    registry-wide tests would not know its field of view."""
+    wide = {info.name for info in calib.models() if info.wide_angle}
+    assert wide == set(model_fields.WIDE_ANGLE_PARAMS) == set(model_fields._MAX_ANGLE)
+    assert {"kannala_brandt", "mei", "double_sphere", "eucm", "stereographic"} <= wide
