@@ -73,20 +73,36 @@ class ModelFit:
         return self.difference.worst_px < 1e-6
 
 
+def _fit_start(source_model: str, source_params: np.ndarray, target_model: str) -> np.ndarray:
+    """The target's start: the source's fx, fy, cx, cy and no distortion; a wide-angle
+    target at neutral parameters (calib.wide_start) with the source's paraxial focal
+    lengths instead, which images the source's rays at and beyond 90 degrees (zeros make
+    Mei, EUCM and the double sphere pinholes)."""
+    from rigcal.calib.wide_start import NEUTRAL_PARAMS, neutral_params, paraxial_focal
+
+    target = model_info(target_model)
+    if target.wide_angle:
+        return neutral_params(target_model, paraxial_focal(source_model, source_params),
+                              source_params[2:4], NEUTRAL_PARAMS[0])
+    start = np.zeros(target.num_params)
+    start[:4] = source_params[:4]
+    return start
+
+
 def fit_model(source_model: str, source_params, target_model: str,
               image_size: tuple[int, int], *, step_px: float = 16.0) -> ModelFit:
     """Fits `target_model` to reproduce `source_model` over the imager.
 
     Rays are the source model's unprojections of an imager grid; the target's
     parameters minimize the squared pixel differences (Levenberg–Marquardt with
-    exact Jacobians), starting from the source's fx, fy, cx, cy and no distortion.
+    exact Jacobians), starting from the source's fx, fy, cx, cy and no distortion (a
+    wide-angle target: _fit_start).
     """
     source_params = np.asarray(source_params, dtype=np.float64)
     target = model_info(target_model)
     pixels = imager_grid(image_size, step_px=step_px)
     rays = unproject(pixels, source_model, source_params)
-    start = np.zeros(target.num_params)
-    start[:4] = source_params[:4]
+    start = _fit_start(source_model, source_params, target_model)
     # Rays the target model can project from the start (in front of the camera, finite):
     # a source whose distortion folds rays behind the camera cannot be fitted there.
     with np.errstate(all="ignore"):

@@ -48,15 +48,22 @@ class WideStart(NamedTuple):
     half_fov_deg: float
 
 
-def neutral_params(model: str, focal: float, centre, neutral: dict) -> np.ndarray:
+def paraxial_focal(model: str, params) -> np.ndarray:
+    """(2,) px: d(u, v)/d(x/z, y/z) of `model` with params (N,) at the optical axis."""
+    params = np.asarray(params, dtype=float)
+    e = _PARAXIAL_RAD
+    pixels = project([[np.sin(e), 0.0, np.cos(e)], [0.0, np.sin(e), np.cos(e)]], model, params)
+    return np.array([pixels[0, 0] - params[2], pixels[1, 1] - params[3]]) / np.tan(e)
+
+
+def neutral_params(model: str, focal, centre, neutral: dict) -> np.ndarray:
     """(N,) `model` at `neutral` (one of NEUTRAL_PARAMS) with focal lengths making its
-    paraxial focal length `focal` px (the models scale it differently: Mei's is
-    fx/(1 + xi))."""
+    paraxial focal lengths `focal` px (a number, or (fx, fy)); the models scale it
+    differently: Mei's is fx/(1 + xi)."""
     names = model_info(model).param_names
     unit = np.array([1.0, 1.0, 0.0, 0.0] + [neutral.get(n, 0.0) for n in names[4:]])
-    paraxial = project([np.sin(_PARAXIAL_RAD), 0.0, np.cos(_PARAXIAL_RAD)], model, unit)[0]
-    scale = focal * np.tan(_PARAXIAL_RAD) / paraxial
-    return np.concatenate([[scale, scale], np.asarray(centre, float), unit[4:]])
+    scale = np.broadcast_to(np.asarray(focal, float), (2,)) / paraxial_focal(model, unit)
+    return np.concatenate([scale, np.asarray(centre, float), unit[4:]])
 
 
 def focal_for_half_fov(model: str, half_fov_deg: float, image_size, neutral: dict) -> float:

@@ -164,3 +164,21 @@ def test_calibrate_command_runs_a_fisheye_and_writes_its_files(tmp_path, model, 
     camera = read_rig(tmp_path / "out" / "camera.json").cameras[0]
     assert camera.model == model
     assert np.allclose(camera.params, truth, rtol=1e-6, atol=1e-8)
+
+
+# Fitting one fisheye model to another over a 185-degree 640x480 imager (models differ,
+# so not exact): measured worst 1.7 (double sphere), 10.2 (EUCM), 5.8 px (Mei) from the
+# neutral start; from the zero start (Mei, EUCM, DS as pinholes) 52, 676 (over 58 % of
+# the imager), 25 px.
+FIT_WORST_PX = {"double_sphere": 3.0, "eucm": 20.0, "mei": 12.0}
+
+
+@pytest.mark.parametrize("target", list(FIT_WORST_PX))
+def test_fits_into_a_wide_angle_model_start_from_its_neutral_fisheye(target):
+    from test_fisheye_calibration import IMAGE_SIZE, truth_params
+
+    from rigcal.calib.convert import fit_model
+
+    fit = fit_model("kannala_brandt", truth_params("kannala_brandt"), target, IMAGE_SIZE)
+    assert fit.difference.valid_fraction == 1.0
+    assert fit.difference.worst_px < FIT_WORST_PX[target]
