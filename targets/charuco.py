@@ -25,9 +25,9 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
    corner until it lies inside the image (PATCH_FRACTIONS).
 
 4. Growth: where markers are too small or blurred to be read (steep tilt), a corner next to
-   located ones is predicted by a homography through at least MIN_GROWTH_SUPPORT located
-   corners around it (sub-pixel, so a one-square slip is impossible) and fitted as in step
-   3.  The fit checks the id: one square off, the pattern's colours are swapped and its
+   located ones is predicted by a homography through the located corners around it (an
+   affine map through 3 or 4; they are sub-pixel, so a one-square slip is impossible) and
+   fitted as in step 3.  The fit checks the id: one square off, the pattern's colours are swapped and its
    marker bits differ, and the fit fails or leaves its prediction.  Repeated while corners
    are added.
 
@@ -335,9 +335,10 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
 def grow_corners(spec: CharucoSpec, ids: np.ndarray, pixels: np.ndarray,
                  options: CharucoOptions = CharucoOptions()) -> Identified:
     """The corners next to located ones (ids (M,), pixels (M, 2)) that the lattice predicts:
-    an inner corner not located yet with at least MIN_GROWTH_SUPPORT located corners, in two
+    an inner corner not located yet with at least MIN_AFFINE_SUPPORT located corners, in two
     rows and two columns, on the 5 x 5 vertices around it, one of them its neighbour, all on
-    one local homography within options.agree_squares (module docstring, step 4)."""
+    one local homography (affine map below MIN_GROWTH_SUPPORT) within options.agree_squares
+    (module docstring, step 4)."""
     h = options.patch_half_squares
     empty = Identified(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 4, 2)), np.zeros(0))
     vertices = (spec.points()[:, :2] / spec.square_size).round().astype(int)
@@ -349,7 +350,7 @@ def grow_corners(spec: CharucoSpec, ids: np.ndarray, pixels: np.ndarray,
     distance = np.abs(lag).max(axis=-1)
     support = located[None, :] & (distance <= 2) & (distance > 0)
     candidates = np.flatnonzero(~located & (support & (distance == 1)).any(axis=1)
-                                & (support.sum(axis=1) >= MIN_GROWTH_SUPPORT))
+                                & (support.sum(axis=1) >= MIN_AFFINE_SUPPORT))
     if len(candidates) == 0:
         return empty
     slots = min(24, len(ids))
@@ -358,7 +359,11 @@ def grow_corners(spec: CharucoSpec, ids: np.ndarray, pixels: np.ndarray,
     board = lag[candidates[:, None], rows].astype(float)                       # (C, S, 2)
     seen = pixels[np.maximum(where[rows], 0)]
     spread = [np.array([len(np.unique(b[u, k])) for b, u in zip(board, used)]) for k in (0, 1)]
-    H = _homographies(board, seen, used.astype(float))
+    # Few located corners (a board whose markers are mostly unread) predict by an affine map:
+    # one square from its support the perspective it leaves out is below the fit's reach.
+    few = used.sum(axis=1) < MIN_GROWTH_SUPPORT
+    H = np.where(few[:, None, None], _affine_maps(board, seen, used.astype(float)),
+                 _homographies(board, seen, used.astype(float)))
     residual = np.where(used, np.linalg.norm(_apply(H[:, None], board) - seen, axis=-1), 0.0)
     ends = _apply(H[:, None], np.array([[0.0, 0.0], [1, 0], [0, 1]]))
     square_px = np.linalg.norm(ends[:, 1:] - ends[:, :1], axis=-1).min(axis=1)
@@ -369,8 +374,23 @@ def grow_corners(spec: CharucoSpec, ids: np.ndarray, pixels: np.ndarray,
                       square_px[certain])
 
 
-#: Located corners a grown corner's local homography needs (8 unknowns: 4 would fit exactly).
+#: Located corners a grown corner's local homography needs (8 unknowns: 4 would fit
+#: exactly); with 3 or 4 (in two rows and two columns) an affine map predicts it.
 MIN_GROWTH_SUPPORT = 5
+MIN_AFFINE_SUPPORT = 3
+
+
+def _affine_maps(board: np.ndarray, pixels: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) least-squares affine maps board (N, P, 2) -> pixels (N, P, 2) over the
+    points of weight (N, P) 1, as homographies."""
+    design = np.concatenate([board, np.ones(board.shape[:-1] + (1,))], -1) * weight[..., None]
+    normal = np.einsum("npi,npj->nij", design, design) + 1e-12 * np.eye(3)
+    rhs = np.einsum("npi,npj->nij", design, pixels * weight[..., None])
+    A = np.linalg.solve(normal, rhs)                                  # (N, 3, 2)
+    out = np.zeros((len(board), 3, 3))
+    out[:, :2] = np.swapaxes(A, 1, 2)
+    out[:, 2, 2] = 1.0
+    return out
 
 
 def corners_from_markers(grey: np.ndarray, spec: CharucoSpec, markers: Markers,
