@@ -310,3 +310,12 @@ def test_corners_whose_markers_are_unread_grow_from_located_ones(board):
     assert list(grown.ids) == list(range(len(truth)))
     errors = _errors(grown, truth)
     assert errors.max() < WORST_PX and np.sqrt(np.mean(errors ** 2)) < RENDER_RMS_PX
+
+
+def test_render_refuses_an_unknown_target_before_writing(tmp_path, capsys):
+    from rigcal.app.cli import main
+    session = tmp_path / "session"
+    assert main(["render", "--preset", "rig8", "--target", str(tmp_path / "missing.yaml"),
+                 "-o", str(session)]) == 2
+    assert "missing.yaml: no such target spec file" in capsys.readouterr().err
+    assert not session.exists()
