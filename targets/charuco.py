@@ -89,10 +89,12 @@ class CharucoOptions:
 class Markers(NamedTuple):
     """ArUco markers of the board found in one image (K markers): ids (K,) marker ids of the
     spec, corners (K, 4, 2) pixels in OpenCV's order (top-left, top-right, bottom-right,
-    bottom-left of the printed marker)."""
+    bottom-left of the printed marker); twice (D,) the board's ids found more than once,
+    left out (two boards of one dictionary in view)."""
 
     ids: np.ndarray
     corners: np.ndarray
+    twice: np.ndarray = np.zeros(0, int)
 
 
 class Identified(NamedTuple):
@@ -144,8 +146,9 @@ def find_markers(grey: np.ndarray, spec: CharucoSpec,
     ids = np.asarray(ids, int).reshape(-1)
     corners = np.asarray(corners, float).reshape(-1, 4, 2)
     unique, counts = np.unique(ids, return_counts=True)
-    keep = (ids < spec.num_markers) & np.isin(ids, unique[counts == 1])
-    return Markers(ids[keep], corners[keep])
+    twice = unique[(counts > 1) & (unique < spec.num_markers)]
+    keep = (ids < spec.num_markers) & ~np.isin(ids, twice)
+    return Markers(ids[keep], corners[keep], twice)
 
 
 def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -429,11 +432,18 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
 
 def _refusal(markers: Markers, found: Identified) -> str:
     """Why no corner of the board was kept in a view."""
+    if len(markers.ids) == 0 and len(markers.twice):
+        return (f"the board's markers {_listed(markers.twice)} were each found more than once "
+                "(two boards with the same markers in view?): none identifies the board")
     if len(markers.ids) == 0:
         return "no marker of the ChArUco board was found"
-    shown = ", ".join(str(i) for i in markers.ids[:8]) + (", ..." if len(markers.ids) > 8 else "")
+    shown = _listed(markers.ids)
     if len(found.ids) == 0:
         return (f"{len(markers.ids)} marker(s) of the board found (ids {shown}), but no corner "
                 "is predicted alike by two of them: the board cannot be identified")
     return (f"{len(found.ids)} corner(s) identified by the markers (ids {shown}), but no "
             "sub-pixel fit of the pattern around them succeeded")
+
+
+def _listed(ids: np.ndarray, most: int = 8) -> str:
+    return ", ".join(str(i) for i in ids[:most]) + (", ..." if len(ids) > most else "")

@@ -319,3 +319,18 @@ def test_render_refuses_an_unknown_target_before_writing(tmp_path, capsys):
                  "-o", str(session)]) == 2
     assert "missing.yaml: no such target spec file" in capsys.readouterr().err
     assert not session.exists()
+
+
+def test_two_boards_of_one_dictionary_give_no_wrong_corner(board):
+    """A 5 x 4 board beside the 7 x 5 one repeats its markers 0-9: those are left out, the
+    7 x 5 board's corners are all right, the 5 x 4 one (all its markers repeated) is refused."""
+    small = CharucoSpec(squares_x=5, squares_y=4, square_size=0.04, marker_size=0.03,
+                        dictionary="DICT_5X5_100")
+    image_a, truth_a = _view(board, tilt_deg=20, shift=(-0.17, 0.0), distance=0.7)
+    image_b, _ = _view(small, tilt_deg=20, shift=(0.2, 0.05), distance=0.7)
+    background = round(RenderOptions().background * 255)
+    image = np.where(np.abs(image_b.astype(int) - background) > 3, image_b, image_a)
+    found = detect_charuco(image.astype(np.uint8), board)
+    assert len(found) >= 20 and _errors(found, truth_a).max() < WORST_PX
+    other = detect_charuco(image.astype(np.uint8), small)
+    assert len(other) == 0 and "found more than once" in other.problem
