@@ -435,15 +435,22 @@ def zhang_known_centre(points_in_target: Sequence, pixels: Sequence, *,
         rhs += [-h1[2] * h2[2], -(h1[2] ** 2 - h2[2] ** 2)]
     A, y = np.array(rows), np.array(rhs)
     inverse_squares, *_ = np.linalg.lstsq(A, y, rcond=None)
-    if not np.all(inverse_squares > 0):     # then square pixels: one unknown, 1 / f^2
+    if not _plausible(inverse_squares):     # then square pixels: one unknown, 1 / f^2
         inverse_squares = np.full(2, np.linalg.lstsq(A.sum(axis=1, keepdims=True), y,
                                                      rcond=None)[0][0])
-    if np.all(inverse_squares > 0):
+    if _plausible(inverse_squares):
         fx, fy = scale / np.sqrt(inverse_squares)
     else:   # (nearly) fronto-parallel views: no linear constraint on f is left
         fx = fy = _guessed_focal((cx, cy))
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     return _with_poses(K, homographies, views)
+
+
+def _plausible(inverse_squares: np.ndarray) -> bool:
+    """True when 1 / f^2 (in units of the pixels' extent) gives a focal length between 1/100
+    and 100 times that extent: exactly fronto-parallel views leave rows and right side at
+    rounding level, and their ratio (any sign, any size) is no focal length."""
+    return bool(np.all((inverse_squares > 1e-4) & (inverse_squares < 1e4)))
 
 
 #: The field of view assumed when the views determine no focal length: the middle of common
