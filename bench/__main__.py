@@ -26,6 +26,7 @@ BENCHMARKS: dict[str, str] = {
     "tags": "bench.tags:bench_tags",
     "tags-real": "bench.tags:bench_tags_real",
     "tags-time": "bench.tags:bench_tags_breakdown",
+    "charuco": "bench.charuco:bench_charuco",
     "rig": "bench.rig:bench_rig",
     "recon": "bench.recon:bench_recon",
     "weak": "bench.weak:bench_weak",
@@ -47,6 +48,7 @@ STANDALONE: dict[str, str] = {
         "the Devernay upgrade's wrong-solution rate, or the upgrade from rendered images",
     "python -m bench.stratified [synthetic|house|eq3|fountain]": "one stratified table",
     "python -m bench.tags": "the three AprilGrid tables in a row",
+    "python -m bench.charuco [--quick]": "the ChArUco table (--quick: tilts 0 and 55 only)",
     "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":
         "the real-rig table, some rigs, files (and detections) kept in DIR",
 }
