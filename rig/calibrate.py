@@ -166,9 +166,17 @@ def _mean_intrinsics(data: RigObservations, views: list[ViewCalibration]) -> lis
     return means
 
 
+#: A position's relative pose agrees with the others when it is within this many times their
+#: median distance from the median (translation) or from the mean rotation (angle).
+AGREEMENT_SPREADS = 5.0
+
+
 def _relative_pose(views: list[ViewCalibration], parent: int, child: int) -> poses.Pose:
     """child_from_parent from the positions both were calibrated at (§3.2.1):
-    Q_j = R'_j R_j^T, s_j = t'_j − Q_j t_j; t = mean of s_j, R = Pennec mean (eq. 9)."""
+    Q_j = R'_j R_j^T, s_j = t'_j − Q_j t_j; t = mean of s_j, R = Pennec mean (eq. 9), over
+    the positions whose (Q_j, s_j) agree with the others (_agreeing): a partial view of a
+    few points can have a wild pose (t ~ 1e13 seen on a ChArUco session), and one such
+    position would carry the means anywhere."""
     by_position = {(v.camera, v.position): v for v in views}
     Q, s = [], []
     for (camera, position), pv in by_position.items():
@@ -178,7 +186,22 @@ def _relative_pose(views: list[ViewCalibration], parent: int, child: int) -> pos
         Qj = cv.R_cam_from_target @ pv.R_cam_from_target.T
         Q.append(Qj)
         s.append(cv.t_cam_from_target - Qj @ pv.t_cam_from_target)
-    return poses.Pose(mean_rotation(np.array(Q)).R, np.mean(s, axis=0))
+    keep = _agreeing(np.array(Q), np.array(s))
+    return poses.Pose(mean_rotation(np.array(Q)[keep]).R, np.mean(np.array(s)[keep], axis=0))
+
+
+def _agreeing(Q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(n,) bool: the relative poses (Q (n, 3, 3), s (n, 3)) within AGREEMENT_SPREADS times
+    the median distance of the translations from their median and of the rotations from
+    their mean (its angle); every pose when fewer than 3 (no majority to agree with)."""
+    if len(s) < 3:
+        return np.ones(len(s), bool)
+    distance = np.linalg.norm(s - np.median(s, axis=0), axis=1)
+    near = distance <= AGREEMENT_SPREADS * np.median(distance) + 1e-12 * (1 + distance.min())
+    mean = mean_rotation(Q[near]).R
+    cosine = (np.einsum("nij,ij->n", Q, mean) - 1) / 2     # trace(Q_j mean^T) = 1 + 2 cos
+    angle = np.arccos(np.clip(cosine, -1.0, 1.0))
+    return near & (angle <= AGREEMENT_SPREADS * np.median(angle[near]) + 1e-9)
 
 
 def _initial_extrinsics(data, views, reference) -> list[poses.Pose]:

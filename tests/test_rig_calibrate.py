@@ -191,3 +191,19 @@ def test_a_position_whose_shared_points_are_collinear_falls_back_to_pnp():
     from rigcal.rig.calibrate import _registered_pose
     row = np.column_stack([np.arange(6) * 0.04, np.zeros(6), np.zeros(6)])
     assert _registered_pose(row + [0.1, 0.2, 1.0], row) is None
+
+
+def test_one_wild_per_view_pose_does_not_carry_the_relative_pose():
+    """A partial view of a few corners can have an absurd pose (t ~ 1e13 on a ChArUco
+    session): INITIAL's means are taken over the positions that agree."""
+    from rigcal.calib.poses import matrix_from_rotvec
+    from rigcal.rig.calibrate import _agreeing
+    rng = np.random.default_rng(5)
+    Q = np.array([matrix_from_rotvec(np.array([0, 0.1, 0]) + rng.normal(0, 1e-3, 3))
+                  for _ in range(8)])
+    s = np.array([-0.1, 0, 0]) + rng.normal(0, 1e-3, (8, 3))
+    s[3] = [1e13, -4e12, 2e13]
+    Q[5] = matrix_from_rotvec(np.array([2.0, 0.0, 0.0]))
+    keep = _agreeing(Q, s)
+    assert keep.tolist() == [True, True, True, False, True, False, True, True]
+    assert _agreeing(Q[:2], s[:2]).all()     # no majority to agree with: every pose
