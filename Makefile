@@ -38,7 +38,7 @@ $(BUILD_STAMP): $(VENV_STAMP) $(NATIVE_SOURCES)
 	@touch $@
 
 test: setup
-	$(PYTHON) -m pytest -q --durations=10
+	$(PYTHON) -m pytest -q -n auto --durations=10
 
 demo: setup
 	scripts/demo.sh

@@ -18,6 +18,7 @@ APT_PACKAGES=(
   libceres-dev libeigen3-dev pybind11-dev python3-pybind11
   python3-distributed shellcheck  # rigcal session --scheduler; tests/test_scripts.py
   python3-hypothesis  # tests/test_fuzz_*.py: property tests over mutated input files
+  python3-pytest-xdist  # make test runs the suite on every CPU (pytest -n auto)
   chromium  # headless browser for tests/test_report_browser.py
   mrcal  # mrcal-calibrate-cameras: the peer bench/startup.py times rigcal rig against
 )
