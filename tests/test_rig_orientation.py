@@ -290,3 +290,23 @@ def test_the_chi_square_quantile_is_close_and_errs_tolerant():
     dof = np.array([2, 4, 10, 20, 50, 200, 2000, 20000])
     ratio = chi2_quantile(dof) / chi2.ppf(1 - FALSE_ALARM, dof)
     assert np.all(ratio >= 1.0) and np.all(ratio[dof >= 20] < 1.012) and ratio[0] < 1.1
+
+
+def test_the_written_problem_carries_the_relabelled_views(chessboard_13x9, tmp_path):
+    """The .cameramodel's optimization_inputs hold the views as the solve labelled them:
+    mrcal's residuals of the written problem are rigcal's (a turned view left as detected
+    would be tens of pixels off)."""
+    from rigcal.app.pipeline.export import write_cameramodels
+    from rigcal.calib.mrcal_model import load_mrcal
+    seen = chessboard_13x9.visible.sum(axis=2) >= 4
+    turned = {(int(j % 3), j): 1 for j in range(9) if seen[:, j].all()}
+    data = observations(chessboard_13x9, turned=turned)
+    result = calibrate_rig(data)
+    write_cameramodels(data, result, tmp_path)
+    mrcal = load_mrcal()
+    inputs = mrcal.cameramodel(str(tmp_path / "camera-0.cameramodel")).optimization_inputs()
+    _, x, _, _ = mrcal.optimizer_callback(**inputs, no_jacobian=True, no_factorization=True)
+    boards = x[:mrcal.num_measurements_boards(**inputs)].reshape(-1, 2)
+    weights = inputs["observations_board"][..., 2].ravel()
+    rms = np.sqrt(np.mean(np.sum(boards[weights > 0] ** 2, axis=1)))
+    assert rms == pytest.approx(result.rms_px, rel=1e-6)

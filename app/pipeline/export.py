@@ -13,6 +13,7 @@ from rigcal.calib.mrcal_model import board_lattice, optimization_inputs
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigCalibration
 from rigcal.rig.observations import RigObservations
+from rigcal.rig.orientation import with_turns
 
 
 def export(rig_file: Path, folder: Path, tools: Sequence[str] = tuple(EXPORTERS)
@@ -31,10 +32,12 @@ def export(rig_file: Path, folder: Path, tools: Sequence[str] = tuple(EXPORTERS)
 def rig_optimization_inputs(data: RigObservations, result: RigCalibration) -> dict | None:
     """mrcal's optimization_inputs of `result` solved from `data`, or None when mrcal cannot
     state that problem (a non-planar or irregular target, cameras of different models or
-    models mrcal lacks)."""
+    models mrcal lacks).  The views carry the labels the solve used (a symmetric board's
+    relabelled views, result.view_turns), so that mrcal's residuals are rigcal's."""
     lattice = board_lattice(data.target_points)
     if lattice is None:
         return None
+    data = with_turns(data, result.view_turns)
     outliers = result.outliers if result.outliers is not None else \
         np.zeros(data.seen.shape, bool)
     return optimization_inputs(
