@@ -68,6 +68,14 @@ def automatic_threshold(residuals: np.ndarray, *, inliers: bool = False) -> Outl
     return OutlierThreshold(threshold, sigma, True)
 
 
+def _restarted(problem: BundleProblem, result: BundleResult) -> BundleProblem:
+    """`problem` started from `result`'s solution."""
+    return dataclasses.replace(problem, intrinsics=result.intrinsics,
+                               cam_from_rig=result.cam_from_rig,
+                               rig_from_target=result.rig_from_target,
+                               target_warp=result.target_warp)
+
+
 def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
                               max_passes: int = 4) -> tuple[BundleResult, OutlierThreshold]:
     """bundle_adjust with outlier rejection at options.outlier_threshold_px when given,
@@ -84,17 +92,15 @@ def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
     threshold = automatic_threshold(result.residuals)
     outliers = None
     for _ in range(max_passes):
-        problem = dataclasses.replace(problem, intrinsics=result.intrinsics,
-                                      cam_from_rig=result.cam_from_rig,
-                                      rig_from_target=result.rig_from_target,
-                                      target_warp=result.target_warp)
+        problem = _restarted(problem, result)
         result = bundle_adjust(problem, dataclasses.replace(
             quick, outlier_threshold_px=threshold.threshold_px))
         if outliers is not None and np.array_equal(result.outliers, outliers):
             break
         outliers = result.outliers
         threshold = automatic_threshold(result.residuals[~outliers], inliers=True)
-    if options.compute_covariance:
+    if options.compute_covariance:   # once, from the final solution: a few iterations
+        problem = _restarted(problem, result)
         result = bundle_adjust(problem, dataclasses.replace(
             options, outlier_threshold_px=threshold.threshold_px))
     return result, threshold

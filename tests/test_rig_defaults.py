@@ -154,6 +154,8 @@ def test_cameramodels_carry_the_problem_mrcal_evaluates_to_the_same_residuals(
     weights = inputs["observations_board"][..., 2].ravel()
     assert int((weights > 0).sum()) == result.num_observations
     rms = np.sqrt(np.mean(np.sum(boards[weights > 0] ** 2, axis=1)))
+    # Same problem, same state: only the .cameramodel's ~10 written digits differ (1e-10
+    # relative in the parameters); 1e-6 of the RMS leaves margin for the residuals' gradient.
     assert rms == pytest.approx(result.rms_px, rel=1e-6)
     # the .cameramodel's text keeps about 10 significant digits
     np.testing.assert_allclose(model.intrinsics()[1], result.rig.cameras[1].params,
