@@ -1,10 +1,11 @@
-"""The target-spec registry and its YAML files: load_spec reads rigcal's specs and
-Kalibr's aprilgrid.yaml / checkerboard.yaml unchanged, resolve_spec also takes the name
-of a built-in spec (this folder's *.yaml), format_spec writes one.
+"""The target-spec registry and its YAML files: load_spec reads rigcal's specs, Kalibr's
+aprilgrid.yaml / checkerboard.yaml and BoofCV's calibration_target.yaml unchanged,
+resolve_spec also takes the name of a built-in spec (this folder's *.yaml), format_spec
+writes one.
 
 Kinds (`SPEC_KINDS`; the YAML field `kind` — or Kalibr's `target_type` — selects one):
-aprilgrid, chessboard, charuco, diskgrid, camcal_planes, camcal_setup; each kind's module gives
-its frame and numbering.
+aprilgrid, chessboard, charuco, diskgrid, camcal_planes, camcal_setup, square_grid, ecocheck;
+each kind's module gives its frame and numbering.
 """
 from __future__ import annotations
 
@@ -16,20 +17,24 @@ import yaml
 from rigcal.errors import FileFormatError, InputError
 from rigcal.fileio import parse_yaml, read_text
 from rigcal.targets.specs.aprilgrid import AprilGridSpec
+from rigcal.targets.specs.boofcv import is_boofcv, spec_from_boofcv
 from rigcal.targets.specs.base import (FORMAT_NAME, FORMAT_VERSION, SQUARE_UNIT, UNITS,
                                        TargetSpec)
 from rigcal.targets.specs.camcal_setup import CamcalSetupSpec
 from rigcal.targets.specs.charuco import CharucoSpec
 from rigcal.targets.specs.chessboard import ChessboardSpec
 from rigcal.targets.specs.disk_grids import CamcalPlanesSpec, DiskGridSpec
+from rigcal.targets.specs.ecocheck import ECoCheckSpec
 from rigcal.targets.specs.fields import REQUIRED, check_length, shown
+from rigcal.targets.specs.square_grid import SquareGridSpec
 
 BUILTIN_DIR = Path(__file__).resolve().parent
 
 #: The kinds by name, in the order error messages list them.
 SPEC_KINDS: dict[str, type[TargetSpec]] = {
     cls.kind: cls for cls in (AprilGridSpec, ChessboardSpec, CharucoSpec, DiskGridSpec,
-                              CamcalPlanesSpec, CamcalSetupSpec)}
+                              CamcalPlanesSpec, CamcalSetupSpec, SquareGridSpec,
+                              ECoCheckSpec)}
 
 
 def _key_lines(text: str) -> tuple[dict[str, int], list[tuple[str, int]]]:
@@ -154,7 +159,8 @@ def spec_from_fields(document: dict, *, source: str = "<spec>", base_dir: str | 
 
 
 def load_spec(path: str | Path) -> TargetSpec:
-    """Reads a target spec YAML (ours or Kalibr's aprilgrid/checkerboard yaml).
+    """Reads a target spec YAML (ours, Kalibr's aprilgrid/checkerboard yaml, or BoofCV's
+    calibration_target.yaml: targets.specs.boofcv).
     InputError naming the file, the line and the field (rigcal.fileio's readers for
     UTF-8 and YAML syntax; a key given twice is refused too)."""
     path = Path(path)
@@ -165,6 +171,9 @@ def load_spec(path: str | Path) -> TargetSpec:
         key, line = repeated[0]
         raise FileFormatError("given twice (YAML keeps only the last)", source=str(path),
                               line=line, field=key)
+    if is_boofcv(document):                       # BoofCV's calibration_target.yaml
+        return spec_from_boofcv(document, text=text, source=str(path), known=SPEC_KINDS,
+                                build=spec_from_fields)
     return spec_from_fields(document, source=str(path), base_dir=path.parent, lines=lines)
 
 
