@@ -104,6 +104,8 @@ class BundleProblem:
                      point i at X_i + B_i k with k = target_warp (2,) free (e.g.
                      target_warp_basis(points): a board deflection); None: rigid target
     target_warp      (2,) start of k (None: zeros)
+    intrinsics_priors  (C,) calib.regularization.IntrinsicsPrior (size 0: none) or None:
+                     residuals added per camera, e.g. regularization_priors(...)
     """
 
     models: Sequence[str]
@@ -114,6 +116,7 @@ class BundleProblem:
     observations: Observations
     target_warp_basis: np.ndarray | None = None
     target_warp: np.ndarray | None = None
+    intrinsics_priors: Sequence | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -308,7 +311,8 @@ def _check_options(options: BundleOptions, num_cameras: int) -> None:
 
 # ---------------------------------------------------------------- solver --
 
-def _native_options(options: BundleOptions, fixed: list[np.ndarray]) -> "_bundle.SolveOptions":
+def _native_options(options: BundleOptions, fixed: list[np.ndarray],
+                    priors: list | None = None) -> "_bundle.SolveOptions":
     native = _bundle.SolveOptions()
     native.vary_intrinsics = bool(options.vary_intrinsics)
     native.vary_extrinsics = bool(options.vary_extrinsics)
@@ -316,6 +320,10 @@ def _native_options(options: BundleOptions, fixed: list[np.ndarray]) -> "_bundle
     native.reference_camera = -1 if options.reference_camera is None else int(
         options.reference_camera)
     native.fixed_intrinsics = [np.flatnonzero(mask).tolist() for mask in fixed]
+    if priors is not None:
+        native.prior_index = [p.index.tolist() for p in priors]
+        native.prior_target = [p.target.tolist() for p in priors]
+        native.prior_scale = [p.scale.tolist() for p in priors]
     native.loss = options.loss
     native.loss_scale = float(options.loss_scale_px)
     native.max_iterations = int(options.max_iterations)
@@ -355,7 +363,7 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions | None = None) 
         checked.rig_from_target.R, checked.rig_from_target.t, checked.points,
         checked.camera, checked.position, checked.point, checked.pixels, checked.weights,
         checked.warp, np.zeros(0) if checked.warp_basis is None else checked.warp_basis,
-        _native_options(options, checked.fixed))
+        _native_options(options, checked.fixed, checked.priors))
     return _result(raw, checked, options)
 
 

@@ -37,6 +37,7 @@ class CheckedProblem(NamedTuple):
     fixed: list[np.ndarray]  # per camera (N_c,) bool
     warp_basis: np.ndarray | None  # (P, 3, 2)
     warp: np.ndarray               # (2,), zeros without a basis
+    priors: list | None = None     # (C,) IntrinsicsPrior, or None
 
 
 def _float_array(value, argument: str) -> np.ndarray:
@@ -167,7 +168,29 @@ def check_problem(problem: BundleProblem, options: BundleOptions) -> CheckedProb
         raise InputError("needs target_warp_basis (what the warp moves)", source="target_warp")
     return CheckedProblem(models, intrinsics, cam_from_rig, rig_from_target, points,
                     camera, position, point, np.ascontiguousarray(pixels), weights, fixed,
-                    basis, warp)
+                    basis, warp, _priors(problem.intrinsics_priors, intrinsics))
+
+
+def _priors(priors, intrinsics: list[np.ndarray]) -> list | None:
+    """The intrinsics priors checked against the cameras' parameter counts."""
+    if priors is None:
+        return None
+    priors = list(priors)
+    if len(priors) != len(intrinsics):
+        raise InputError(f"has {len(priors)} entries for {len(intrinsics)} cameras",
+                         source="intrinsics_priors")
+    for c, (prior, params) in enumerate(zip(priors, intrinsics)):
+        source = f"intrinsics_priors[{c}]"
+        index = np.asarray(prior.index)
+        if index.ndim != 1 or (index.size and (index.dtype.kind not in "iu" or index.min() < 0
+                                               or index.max() >= params.size)):
+            raise InputError(f"index must be parameter indices in [0, {params.size})",
+                             source=source)
+        _shaped(prior.target, f"{source}.target", (index.size,))
+        scale = _shaped(prior.scale, f"{source}.scale", (index.size,))
+        if np.any(scale <= 0):
+            raise InputError("scale must be > 0", source=f"{source}.scale")
+    return priors
 
 
 def free_counts(checked: CheckedProblem, options: BundleOptions):

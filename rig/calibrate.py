@@ -37,6 +37,7 @@ from rigcal.calib.camera import Camera, CameraRig, default_provenance
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
 from rigcal.calib.outliers import OutlierThreshold, adjust_rejecting_outliers
+from rigcal.calib.regularization import board_measurements, regularization_priors
 from rigcal.calib.target_warp import (target_warp_basis, undetermined_warp_warning,
                                       warp_determined)
 from rigcal.calib.triangulation import triangulate_pair, triangulate_views
@@ -80,6 +81,9 @@ class RigOptions:
                          positions seen by most cameras first), None = all.  INITIAL only
                          seeds SLM, which uses every view: the same optimum, and INITIAL's
                          cost stops growing with M (C=4, M=200: 40 of 200 views)
+    regularize           LM/SLM add mrcal's light priors (calib.regularization): distortion
+                         towards 0, the principal point towards the imager's centre; they
+                         keep the extrapolation tame where no board was seen
     accept_implausible   return a calibration rig.plausibility refuses (did not converge,
                          residuals beyond detector noise), its reasons among the warnings,
                          instead of raising ImplausibleCalibration
@@ -97,6 +101,7 @@ class RigOptions:
     disk_bias_rounds: int = 2
     estimate_target_shape: bool | None = None
     initial_max_views: int | None = 40
+    regularize: bool = True
     accept_implausible: bool = False
 
 
@@ -126,6 +131,7 @@ class RigCalibration:
     view_turns        (C, M) int: how INITIAL relabelled each view of a symmetric board
                       (rig.orientation; RigObservations.view_turns): residuals and outliers
                       are of the observations so relabelled, rig.orientation.with_turns
+    regularized       LM / SLM solved with calib.regularization's priors (RigOptions.regularize)
     """
 
     method: str
@@ -145,6 +151,7 @@ class RigCalibration:
     outliers: np.ndarray | None = None
     outlier_threshold: OutlierThreshold | None = None
     view_turns: np.ndarray | None = None
+    regularized: bool = False
 
     @property
     def num_outliers(self) -> int:
@@ -440,13 +447,17 @@ def refine(data: RigObservations, start: RigCalibration, *, vary_motion: bool,
 def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
             options: RigOptions, *, warp: bool) -> RigCalibration:
     basis = target_warp_basis(data.target_points) if warp else None
+    observations = data.as_bundle_observations()
+    priors = regularization_priors(data.models, data.image_sizes,
+                                   board_measurements(observations, len(data.target_points))) \
+        if options.regularize else None
     problem = BundleProblem(
         list(data.models), [c.params for c in start.rig.cameras],
         poses.Pose(np.array([c.cam_from_rig.R for c in start.rig.cameras]),
                    np.array([c.cam_from_rig.t for c in start.rig.cameras])),
-        start.rig_from_target, data.target_points, data.as_bundle_observations(),
+        start.rig_from_target, data.target_points, observations,
         target_warp_basis=basis,
-        target_warp=None if basis is None else start.target_warp)
+        target_warp=None if basis is None else start.target_warp, intrinsics_priors=priors)
     bundle_options = BundleOptions(
         vary_motion=vary_motion, reference_camera=options.reference_camera,
         fixed_intrinsics=options.fixed_intrinsics, loss=options.loss,
@@ -468,7 +479,8 @@ def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
     cam_from_rig = [poses.Pose(R, t) for R, t in zip(*bundle.cam_from_rig)]
     result = _result("SLM" if vary_motion else "LM", data, bundle.intrinsics, cam_from_rig,
                      bundle.rig_from_target, options, start.views, bundle, warnings)
-    return dataclasses.replace(result, outlier_threshold=threshold)
+    return dataclasses.replace(result, outlier_threshold=threshold,
+                               regularized=priors is not None)
 
 
 def _check_reference(data: RigObservations, options: RigOptions) -> None:

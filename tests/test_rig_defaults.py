@@ -12,6 +12,7 @@ import pytest
 
 from bench import rig as bench_rig
 from rigcal.app.pipeline.export import write_cameramodels
+from rigcal.calib.regularization import board_measurements, regularization_priors
 from rigcal.calib.mrcal_model import board_lattice, load_mrcal
 from rigcal.calib.outliers import MIN_THRESHOLD_PX, OUTLIER_SIGMAS, inlier_sigma
 from rigcal.calib import target_warp
@@ -160,6 +161,39 @@ def test_cameramodels_carry_the_problem_mrcal_evaluates_to_the_same_residuals(
     # the .cameramodel's text keeps about 10 significant digits
     np.testing.assert_allclose(model.intrinsics()[1], result.rig.cameras[1].params,
                                rtol=1e-8)
+
+
+def test_regularized_solve_is_mrcal_s_optimum(corrupted, tmp_path):
+    """With the priors (the default), the written problem says do_apply_regularization and
+    rigcal's solution is the optimum of mrcal's regularized problem: mrcal's own priors
+    residuals are rigcal's, and a Gauss-Newton step of mrcal's problem from there gains
+    nothing."""
+    data, _ = corrupted
+    result = calibrate_rig(data)
+    assert result.regularized
+    write_cameramodels(data, result, tmp_path)
+    mrcal = load_mrcal()
+    inputs = mrcal.cameramodel(str(tmp_path / "camera-0.cameramodel")).optimization_inputs()
+    assert inputs["do_apply_regularization"]
+    _, x, J, _ = mrcal.optimizer_callback(**inputs, no_factorization=True)
+    first = mrcal.measurement_index_regularization(**inputs)
+    mrcal_priors = x[first:first + mrcal.num_measurements_regularization(**inputs)]
+    observations = data.as_bundle_observations()
+    priors = regularization_priors(
+        data.models, data.image_sizes, board_measurements(observations, len(data.target_points)))
+    terms = [p.scale * (camera.params[p.index] - p.target)
+             for p, camera in zip(priors, result.rig.cameras)]
+    # mrcal lists every camera's distortion terms first, then every principal point
+    centre = [p.index < 4 for p in priors]
+    ours = np.concatenate([t[~c] for t, c in zip(terms, centre)] +
+                          [t[c] for t, c in zip(terms, centre)])
+    np.testing.assert_allclose(mrcal_priors, ours, rtol=1e-7, atol=1e-9)
+    J = J.toarray()
+    step = np.linalg.lstsq(J, -x, rcond=None)[0]
+    gain = (x @ x - np.sum((x + J @ step) ** 2)) / (x @ x)
+    # At the optimum only the .cameramodel's ~10 written digits are left to gain (4e-11
+    # measured); the unregularized optimum, in this regularized problem, gains 2e-9.
+    assert gain < 3e-10
 
 
 @pytest.mark.skipif(shutil.which("mrcal-show-residuals") is None,

@@ -102,6 +102,10 @@ def add_robust_fit_arguments(parser: argparse.ArgumentParser, *, scope: str,
                         "sigmas of the residuals, at least 0.1 px)")
     parser.add_argument("--no-outlier-rejection", action="store_true",
                         help=f"{scope}keep every observation")
+    parser.add_argument("--no-regularization", action="store_true",
+                        help=f"{scope}no priors on the intrinsics (default: mrcal's light "
+                        "priors pull distortion towards 0 and the principal point towards "
+                        "the imager's centre; calib.regularization)")
     shape = parser.add_mutually_exclusive_group()
     shape.add_argument("--estimate-target-shape", action="store_true",
                        help=f"{scope}always estimate the planar target's deflection (kx, ky "

@@ -77,6 +77,7 @@ def rig_options(args: argparse.Namespace) -> RigOptions:
     return RigOptions(method=args.method, one_position=args.one_position, loss=args.loss,
                       loss_scale_px=args.loss_scale,
                       reject_outliers=not args.no_outlier_rejection,
+                      regularize=not args.no_regularization,
                       outlier_threshold_px=args.outlier_threshold,
                       accept_implausible=args.accept_implausible,
                       estimate_target_shape=target_shape_choice(args))

@@ -117,6 +117,18 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
                    ToVector(pixels), ToVector(weights)};
   if (options.fixed_intrinsics.size() != models.size())
     throw std::invalid_argument("fixed_intrinsics needs one entry per camera");
+  if (!options.prior_index.empty() &&
+      (options.prior_index.size() != models.size() ||
+       options.prior_target.size() != models.size() || options.prior_scale.size() != models.size()))
+    throw std::invalid_argument("intrinsics priors need one entry per camera");
+  for (size_t c = 0; c < options.prior_index.size(); ++c) {
+    const auto n = options.prior_index[c].size();
+    if (options.prior_target[c].size() != n || options.prior_scale[c].size() != n)
+      throw std::invalid_argument("intrinsics prior " + std::to_string(c) + ": inconsistent sizes");
+    for (int i : options.prior_index[c])
+      if (i < 0 || i >= params.models[c]->num_params)
+        throw std::invalid_argument("intrinsics prior " + std::to_string(c) + ": index out of range");
+  }
   ceres::LinearSolverType solver_type;
   if (options.linear_solver != "auto" &&
       !ceres::StringToLinearSolverType(options.linear_solver, &solver_type))
@@ -207,7 +219,10 @@ PYBIND11_MODULE(_bundle, m) {
       .def_readwrite("num_threads", &SolveOptions::num_threads)
       .def_readwrite("group_views", &SolveOptions::group_views)
       .def_readwrite("compress_views", &SolveOptions::compress_views)
-      .def_readwrite("initial_trust_region_radius", &SolveOptions::initial_trust_region_radius);
+      .def_readwrite("initial_trust_region_radius", &SolveOptions::initial_trust_region_radius)
+      .def_readwrite("prior_index", &SolveOptions::prior_index)
+      .def_readwrite("prior_target", &SolveOptions::prior_target)
+      .def_readwrite("prior_scale", &SolveOptions::prior_scale);
   m.def("solve", &rigcal::bundle::Solve, py::arg("models"), py::arg("intrinsics"), py::arg("cam_R"),
         py::arg("cam_t"), py::arg("pos_R"), py::arg("pos_t"), py::arg("points"),
         py::arg("obs_camera"), py::arg("obs_position"), py::arg("obs_point"), py::arg("pixels"),

@@ -499,6 +499,38 @@ class CompressedViewCost final : public ceres::CostFunction {
   std::unique_ptr<ViewReprojectionCost<Model>> view_;
 };
 
+// ---------------------------------------------------------------- prior --
+
+// A Gaussian prior on some of one camera's intrinsics: r_i = scale_i (x[index_i] -
+// target_i), one residual each (calib/regularization.py chooses them: mrcal-style
+// regularization of distortion and principal point).  Linear, so its Jacobian is
+// the constant scale_i at (i, index_i).
+class IntrinsicsPriorCost final : public ceres::CostFunction {
+ public:
+  IntrinsicsPriorCost(int num_params, std::vector<int> index, std::vector<double> target,
+                      std::vector<double> scale)
+      : index_(std::move(index)), target_(std::move(target)), scale_(std::move(scale)) {
+    set_num_residuals(static_cast<int>(index_.size()));
+    mutable_parameter_block_sizes()->push_back(num_params);
+  }
+
+  bool Evaluate(double const* const* parameters, double* residuals,
+                double** jacobians) const override {
+    const int rows = num_residuals(), cols = parameter_block_sizes()[0];
+    for (int i = 0; i < rows; ++i)
+      residuals[i] = scale_[i] * (parameters[0][index_[i]] - target_[i]);
+    if (jacobians != nullptr && jacobians[0] != nullptr) {
+      std::fill(jacobians[0], jacobians[0] + rows * cols, 0.0);
+      for (int i = 0; i < rows; ++i) jacobians[0][i * cols + index_[i]] = scale_[i];
+    }
+    return true;
+  }
+
+ private:
+  std::vector<int> index_;
+  std::vector<double> target_, scale_;
+};
+
 // ----------------------------------------------------------- construction --
 
 // The observations of one residual block, in the view cost's layout

@@ -22,12 +22,14 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <map>
 #include <memory>
 #include <stdexcept>
 #include <string>
 #include <utility>
 #include <vector>
 
+#include "bundle_configured.h"
 #include "bundle_costs.h"
 
 namespace rigcal::bundle {
@@ -119,6 +121,21 @@ class BundleAdjuster {
     rejected_.assign(obs_.size(), false);
     GroupObservations();
     for (auto& group : groups_) group.id = AddGroup(group);
+    AddPriors();
+  }
+
+  // The intrinsics priors, on the cameras that are observed (a prior alone does
+  // not determine a camera).
+  void AddPriors() {
+    for (size_t c = 0; c < options_.prior_index.size() && c < p_.intrinsics.size(); ++c) {
+      double* intrinsics = p_.intrinsics[c].data();
+      if (options_.prior_index[c].empty() || !problem_.HasParameterBlock(intrinsics)) continue;
+      priors_.push_back(problem_.AddResidualBlock(
+          new IntrinsicsPriorCost(static_cast<int>(p_.intrinsics[c].size()),
+                                  options_.prior_index[c], options_.prior_target[c],
+                                  options_.prior_scale[c]),
+          nullptr, intrinsics));
+    }
   }
 
   // Adds the group's not-rejected observations as one residual block;
@@ -302,7 +319,8 @@ class BundleAdjuster {
     if (!problem_.HasParameterBlock(block)) return false;
     std::vector<ceres::ResidualBlockId> residuals;
     problem_.GetResidualBlocksForParameterBlock(block, &residuals);
-    if (!residuals.empty()) return true;
+    for (auto id : residuals)
+      if (std::find(priors_.begin(), priors_.end(), id) == priors_.end()) return true;
     problem_.SetParameterBlockConstant(block);
     return false;
   }
@@ -421,6 +439,7 @@ class BundleAdjuster {
   ceres::Problem problem_;
   std::vector<ResidualGroup> groups_;
   std::vector<bool> rejected_;             // (K,) removed by the outlier loop
+  std::vector<ceres::ResidualBlockId> priors_;  // AddPriors' blocks
   ceres::LossFunction* loss_ = nullptr;    // owned by problem_
 };
 
@@ -443,6 +462,15 @@ const std::vector<ModelOps>& ModelTable() {
 const ModelOps& FindModel(const std::string& name) {
   for (const auto& ops : ModelTable())
     if (ops.name == name) return ops;
+  // A configured model's operations, made once per name and kept (callers hold the GIL).
+  static auto& configured = *new std::map<std::string, std::unique_ptr<ModelOps>>();
+  if (auto found = configured.find(name); found != configured.end()) return *found->second;
+  std::unique_ptr<ModelOps> ops;
+#define RIGCAL_TRY(M) \
+  if (!ops) ops = ConfiguredOps<M>(name);
+  RIGCAL_CONFIGURED_MODELS(RIGCAL_TRY)
+#undef RIGCAL_TRY
+  if (ops) return *configured.emplace(name, std::move(ops)).first->second;
   throw std::invalid_argument("unknown camera model '" + name + "'");
 }
 

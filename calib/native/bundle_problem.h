@@ -28,6 +28,7 @@
 #pragma once
 
 #include <cstdint>
+#include <functional>
 #include <limits>
 #include <string>
 #include <vector>
@@ -37,16 +38,21 @@
 namespace rigcal::bundle {
 
 // What the solver needs of a camera model, one row per registered model.
+// (std::function: a configured model's operations carry its configuration,
+// bundle_configured.h.)
 struct ModelOps {
   std::string name;
   int num_params;
-  ceres::CostFunction* (*make_view_cost)(BlockData data);      // the solver's block
-  ceres::CostFunction* (*make_autodiff_cost)(BlockData data);  // the reference, one point
-  bool (*project)(const double* intrinsics, const double* cam_from_rig,
-                  const double* rig_from_target, const double* point_in_target, double* pixel);
+  std::function<ceres::CostFunction*(BlockData data)> make_view_cost;      // the solver's block
+  std::function<ceres::CostFunction*(BlockData data)> make_autodiff_cost;  // the reference
+  std::function<bool(const double* intrinsics, const double* cam_from_rig,
+                     const double* rig_from_target, const double* point_in_target,
+                     double* pixel)> project;
 };
 
-// The model called `name`; std::invalid_argument if there is none.
+// The model called `name` (a configured model's name with its configuration, e.g.
+// splined_stereographic_order=3_Nx=16_Ny=12_fov_x_deg=100, too); std::invalid_argument
+// if there is none.
 const ModelOps& FindModel(const std::string& name);
 
 // Options, already validated in Python (calib/bundle.py BundleOptions).
@@ -70,6 +76,10 @@ struct SolveOptions {
   bool group_views = true;  // one residual block per view (without a robust loss)
   bool compress_views = true;  // a view block as the R of its QR (CompressedViewCost)
   double initial_trust_region_radius = 1e6;
+  // Per camera (empty: none): a prior r_i = scale_i (x[index_i] - target_i) on its
+  // intrinsics (IntrinsicsPriorCost); indices checked in Python.
+  std::vector<std::vector<int>> prior_index;
+  std::vector<std::vector<double>> prior_target, prior_scale;
 };
 
 // K observations: observation k is target point point[k] seen by camera

@@ -1,0 +1,120 @@
+"""Light priors on the intrinsics the views determine least (mrcal's regularization).
+
+Where no board was seen (an imager's corners, with a few views) the distortion terms
+extrapolate freely, and the principal point trades against the camera's tilt.  A light
+Gaussian prior pulls each distortion term towards 0 (the model without distortion) and
+the principal point towards the imager's centre.  Its weight follows mrcal's rule: at
+typical values (TYPICAL_DISTORTION, TYPICAL_CENTRE_OFFSET_PX) each group of priors costs
+PRIOR_COST_FRACTION of what the observations cost at 1 px per measurement, so the priors
+decide only the directions the observations leave nearly free.  The rational terms of
+OpenCV's denominator (k4, k5, k6) are held 5x tighter: with all of them near 0 the
+denominator stays near 1, away from the 0/0 it can otherwise reach.
+
+The seeds' own models (personnaz, camcal*, pinhole_skew) get no prior: they are solved as
+their papers solve them.
+
+    >>> priors = regularization_priors(["opencv8"], [(1000, 800)], 640)
+    >>> priors[0].index.tolist(), priors[0].scale.round(4).tolist()[:2]
+    ([4, 5, 6, 7, 8, 9, 10, 11, 2, 3], [0.2236, 0.2236])
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+
+from rigcal.calib.models import model_info
+from rigcal.errors import InputError
+
+#: The priors' total cost per group at typical values, as a fraction of the observations'
+#: cost at 1 px per measurement (mrcal's 0.5 % / 2).
+PRIOR_COST_FRACTION = 0.0025
+#: A typical distortion parameter's magnitude and principal-point offset (px).
+TYPICAL_DISTORTION = 2.0
+TYPICAL_CENTRE_OFFSET_PX = 500.0
+#: How much tighter OpenCV's rational denominator terms are held.
+RATIONAL_TIGHTER = 5.0
+
+#: The distortion parameters pulled to 0, by model; models not listed have none.
+_DISTORTION = {
+    "opencv4": ("k1", "k2", "p1", "p2"),
+    "opencv5": ("k1", "k2", "p1", "p2", "k3"),
+    "opencv8": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
+    "opencv12": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4"),
+    "kannala_brandt": ("k1", "k2", "k3", "k4"),
+    "mei": ("k1", "k2", "p1", "p2"),
+}
+_RATIONAL = {"opencv8": ("k4", "k5", "k6"), "opencv12": ("k4", "k5", "k6")}
+#: The models whose principal point is pulled to the imager's centre.
+_CENTRED = frozenset(_DISTORTION) | {"pinhole", "stereographic", "double_sphere", "eucm"}
+
+
+@dataclasses.dataclass(frozen=True)
+class IntrinsicsPrior:
+    """One camera's prior: residuals scale_i (params[index_i] - target_i), in the units of
+    a pixel residual.
+
+    index   (n,) int   parameter indices in the model's order
+    target  (n,)       the values pulled towards
+    scale   (n,) > 0   1 / the prior's std in those parameters' units, times 1 px
+    """
+
+    index: np.ndarray
+    target: np.ndarray
+    scale: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.index.size)
+
+
+def _distortion_indices(model: str) -> tuple[list[int], list[float]]:
+    """The indices of `model`'s regularized distortion terms and their relative weights."""
+    names = model_info(model).param_names
+    chosen = _DISTORTION.get(model, ())
+    rational = _RATIONAL.get(model, ())
+    return ([names.index(n) for n in chosen],
+            [RATIONAL_TIGHTER if n in rational else 1.0 for n in chosen])
+
+
+def board_measurements(observations, num_target_points: int) -> int:
+    """mrcal's measurement count that scales the priors: 2 per target point in every view
+    (camera, position) of calib.bundle.Observations, seen or not, so that the priors of a
+    view do not depend on how much of the board it saw (and match mrcal's exactly)."""
+    views = np.unique(np.stack([observations.camera, observations.position]), axis=1)
+    return 2 * num_target_points * views.shape[1]
+
+
+def regularization_priors(models: Sequence[str], image_sizes: Sequence[tuple[int, int]],
+                          num_measurements: int) -> list[IntrinsicsPrior]:
+    """The mrcal-style priors of C cameras, one IntrinsicsPrior each (size 0: none).
+
+    models            (C,) registered model names
+    image_sizes       (C,) (width, height) px: the principal point is pulled to
+                      ((width - 1) / 2, (height - 1) / 2)
+    num_measurements  the observations' measurement count (board_measurements)
+    """
+    if len(image_sizes) != len(models):
+        raise InputError(f"has {len(image_sizes)} entries for {len(models)} cameras",
+                         source="image_sizes")
+    if num_measurements <= 0:
+        raise InputError(f"must be > 0, got {num_measurements}", source="num_measurements")
+    distortion = [_distortion_indices(m) for m in models]
+    num_distortion = sum(len(index) for index, _ in distortion)
+    num_centre = 2 * sum(m in _CENTRED for m in models)
+    budget = PRIOR_COST_FRACTION * num_measurements
+    distortion_scale = np.sqrt(budget / max(num_distortion, 1)) / TYPICAL_DISTORTION
+    centre_scale = np.sqrt(budget / max(num_centre, 1)) / TYPICAL_CENTRE_OFFSET_PX
+    priors = []
+    for model, (width, height), (index, weight) in zip(models, image_sizes, distortion):
+        target = [0.0] * len(index)
+        scale = [distortion_scale * w for w in weight]
+        if model in _CENTRED:
+            index = index + [2, 3]
+            target += [(width - 1) / 2.0, (height - 1) / 2.0]
+            scale += [centre_scale, centre_scale]
+        priors.append(IntrinsicsPrior(np.asarray(index, dtype=int),
+                                      np.asarray(target, dtype=float),
+                                      np.asarray(scale, dtype=float)))
+    return priors
