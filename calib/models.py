@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import re
 from typing import NamedTuple
 
 import numpy as np
@@ -39,6 +40,11 @@ class ModelInfo:
                            unproject gives unit rays for it
     opencv_module          exact cv2 lens module, "fisheye" or "omnidir"; "" if none
     kalibr_model           exact Kalibr "camera_model-distortion_model", "" if none
+    family                 the model's family: its name, or for a configured model (one
+                           whose parameters follow a configuration: splined_stereographic)
+                           the name without the configuration
+    configuration          "" or the configuration as named, e.g.
+                           "order=3_Nx=16_Ny=12_fov_x_deg=100" (name = family_configuration)
     """
 
     name: str
@@ -54,10 +60,18 @@ class ModelInfo:
     wide_angle: bool
     opencv_module: str
     kalibr_model: str
+    family: str
+    configuration: str
 
     @property
     def num_params(self) -> int:
         return len(self.param_names)
+
+    @property
+    def config(self) -> dict[str, int]:
+        """The configuration as numbers, e.g. {"order": 3, "Nx": 16, ...}; {} if none."""
+        return {key: int(value) for key, value in
+                (item.split("=") for item in _config_items(self.configuration))}
 
     @property
     def param_groups(self) -> tuple["ParamGroup", ...]:
@@ -138,24 +152,102 @@ def _load_registry() -> dict[str, ModelInfo]:
 
 
 _REGISTRY: dict[str, ModelInfo] = _load_registry()
+_CONFIGURED: dict[str, ModelInfo] = {}   # configured models met so far, by name
 
-#: Enum of the registered models, generated from the C++ list (values are names).
+#: Enum of the registered models, generated from the C++ list (values are names; a
+#: configured family's examples are keyed by name with the configuration, upper case).
 Model = enum.Enum("Model", {name.upper(): name for name in _REGISTRY}, type=str)
+
+#: The configured families (e.g. splined_stereographic) -> their configuration keys,
+#: in the order names give them, with the default of each (None: no default).
+CONFIGURATION_KEYS = {"splined_stereographic": {"order": 3, "Nx": 16, "Ny": 12,
+                                                "fov_x_deg": None}}
+#: mrcal's spelling of a configured family's name, e.g. LENSMODEL_SPLINED_STEREOGRAPHIC_...
+_MRCAL_PREFIX = "LENSMODEL_"
 
 
 def models() -> tuple[ModelInfo, ...]:
-    """Every registered model, in registry order."""
+    """Every registered model, in registry order (a configured family by its examples)."""
     return tuple(_REGISTRY.values())
 
 
+def _config_items(text: str) -> list[str]:
+    """"order=3_Nx=16_fov_x_deg=100" -> ["order=3", "Nx=16", "fov_x_deg=100"] (a key
+    may hold underscores, a value not); text between no key= is an item of its own."""
+    return re.findall(r"[A-Za-z][A-Za-z_]*=[^_]*|[^_]+", text)
+
+
+def parse_configured_name(name: str) -> tuple[str, dict[str, int | None]] | None:
+    """(family, configuration) of a configured model's name in any accepted spelling, or
+    None when `name` names no configured family.
+
+    Accepted: rigcal's "splined_stereographic_order=3_Nx=16_Ny=12_fov_x_deg=100", mrcal's
+    "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_...", and short ones: the family alone or
+    with some keys, in any order ("splined_stereographic_Nx=24_Ny=18"); absent keys take
+    CONFIGURATION_KEYS' defaults (fov_x_deg: None, to be chosen from the data).
+    InputError (source "model") for a bad key or value of a known family."""
+    if not isinstance(name, str):
+        return None
+    for family, keys in CONFIGURATION_KEYS.items():
+        for prefix in (family, _MRCAL_PREFIX + family.upper()):
+            if name != prefix and not name.startswith(prefix + "_"):
+                continue
+            config = dict(keys)
+            for item in _config_items(name[len(prefix) + 1:]):
+                key, _, value = item.partition("=")
+                if key not in keys or not value.isdigit():
+                    raise InputError(f"camera model {name!r}: {item!r} is not one of "
+                                     f"{', '.join(k + '=<integer>' for k in keys)}",
+                                     source="model")
+                config[key] = int(value)
+            return family, config
+    return None
+
+
+def configured_name(family: str, config: dict[str, int]) -> str:
+    """rigcal's name of a configured model, e.g. splined_stereographic_order=3_Nx=16_..."""
+    return family + "".join(f"_{key}={int(config[key])}" for key in CONFIGURATION_KEYS[family])
+
+
 def model_info(model: str | Model) -> ModelInfo:
-    """The ModelInfo of `model` (a name such as "opencv8", or a Model)."""
+    """The ModelInfo of `model`: a name such as "opencv8", a Model, or a configured
+    model's name in any spelling parse_configured_name accepts, configuration complete
+    (its info's name is then rigcal's spelling)."""
     name = model.value if isinstance(model, Model) else model
-    try:
+    if isinstance(name, str) and name in _REGISTRY:
         return _REGISTRY[name]
-    except (KeyError, TypeError):
-        raise InputError(f"unknown camera model {name!r}; known: {', '.join(_REGISTRY)}",
-                         source="model") from None
+    if isinstance(name, str) and name in _CONFIGURED:
+        return _CONFIGURED[name]
+    parsed = parse_configured_name(name)
+    if parsed is None:
+        raise InputError(f"unknown camera model {name!r}; known: {', '.join(_REGISTRY)} "
+                         f"(configured: {', '.join(CONFIGURATION_KEYS)}, e.g. "
+                         f"{configured_name('splined_stereographic', _EXAMPLE_CONFIG)})",
+                         source="model")
+    family, config = parsed
+    missing = [key for key, value in config.items() if value is None]
+    if missing:
+        raise InputError(f"camera model {name!r} needs its {', '.join(missing)} (e.g. "
+                         f"{configured_name(family, _with_example(config))}); "
+                         "`rigcal calibrate` chooses fov_x_deg from the data", source="model")
+    canonical = configured_name(family, config)
+    try:
+        raw = dict(_native.model_info(canonical))
+    except ValueError as exc:   # a configuration the model refuses (native's message)
+        raise InputError(str(exc), source="model") from None
+    info = ModelInfo(**{**raw, "param_names": tuple(raw["param_names"])})
+    _CONFIGURED[name] = _CONFIGURED[canonical] = info
+    return info
+
+
+#: The configuration of the error messages' example.
+_EXAMPLE_CONFIG = {"order": 3, "Nx": 16, "Ny": 12, "fov_x_deg": 100}
+
+
+def _with_example(config: dict) -> dict:
+    """`config` with its missing (None) values from _EXAMPLE_CONFIG."""
+    return {key: _EXAMPLE_CONFIG[key] if value is None else value
+            for key, value in config.items()}
 
 
 class Projection(NamedTuple):

@@ -18,6 +18,12 @@ WIDE_ANGLE_PARAMS = {
     "eucm": {"alpha": 0.6, "beta": 1.1},
     "stereographic": {},
 }
+#: The registry's examples of mrcal's splined stereographic model (calib.models()): their
+#: knots' values (dux, duy) are drawn in +-SPLINE_DELTA, a correction of a few percent of
+#: u whose slope (~ SPLINE_DELTA x knots per u) keeps the map one-to-one.
+SPLINED = [info.name for info in calib.models() if info.family == "splined_stereographic"]
+SPLINE_DELTA = 0.01
+WIDE_ANGLE_PARAMS.update({name: {} for name in SPLINED})
 # Points and pixels stay this fraction of the domain's bound inside it.
 FIELD_MARGIN = 0.97
 
@@ -30,7 +36,21 @@ def wide_angle_params(name: str, rng: np.random.Generator) -> np.ndarray:
               "cx": 320 + 5 * rng.random(), "cy": 240 + 5 * rng.random()}
     for key, value in WIDE_ANGLE_PARAMS[name].items():
         values[key] = value * (1 + 0.1 * rng.uniform(-1, 1))
-    return np.array([values[n] for n in info.param_names])
+    knots = rng.uniform(-SPLINE_DELTA, SPLINE_DELTA, info.num_params - 4)
+    return np.concatenate([[values[n] for n in info.param_names[:4]],
+                           [values[n] for n in info.param_names[4:]] if not info.configuration
+                           else knots])
+
+
+def splined_field_u(config: dict) -> tuple[float, float]:
+    """The half-widths (u_x, u_y) of the normalized stereographic image u that a splined
+    model's knots span (mrcal's layout, written out: knots 1/k apart, k = (Nx - 1 - m) /
+    (2 u_edge), u_edge = 2 tan(fov_x/4), m = 2 knots (cubic) or 1 (quadratic) past the
+    edges; the y half-width by the same spacing)."""
+    margin = 2 if config["order"] == 3 else 1
+    u_edge = 2 * np.tan(np.radians(config["fov_x_deg"]) / 4)
+    spacing = 2 * u_edge / (config["Nx"] - 1 - margin)
+    return u_edge, spacing * (config["Ny"] - 1 - margin) / 2
 
 
 def _unified_bound(xi: float) -> float:
@@ -75,6 +95,17 @@ _MAX_ANGLE = {
     "eucm": _eucm_max_angle,
     "stereographic": lambda p: np.pi,
 }
+# A splined model's field: the circle inside its knots' rectangle (it projects beyond,
+# extrapolating its outer patches as mrcal does, but is no lens there).
+_MAX_ANGLE.update({name: (lambda p, name=name: float(
+    2 * np.arctan(min(splined_field_u(calib.model_info(name).config)) / 2)))
+    for name in SPLINED})
+
+
+def domain_angle(model: str, params) -> float:
+    """The largest angle (rad) `model` projects at all: its one-to-one field, or the
+    whole sphere but the negative axis for the splined models (their extrapolation)."""
+    return np.pi if model in SPLINED else max_angle(model, params)
 
 
 def max_angle(model: str, params) -> float:

@@ -548,7 +548,9 @@ def _pose_plus_jacobian(pose: np.ndarray) -> np.ndarray:
     return P
 
 
-@pytest.mark.parametrize("model", [info.name for info in models()])
+# A configured model's view block (bundle_configured.h: hundreds of knots) is never
+# compressed: its N + 7 rows would outnumber a view's.
+@pytest.mark.parametrize("model", [info.name for info in models() if not info.configuration])
 def test_compressed_view_block_keeps_the_normal_equations(model):
     rng = np.random.default_rng(65)
     count = 40  # 80 rows > N + 9: compressed

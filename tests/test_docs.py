@@ -296,10 +296,11 @@ def model_table_rows() -> dict[str, str]:
 
 def test_every_model_has_a_row_with_its_parameters():
     rows = model_table_rows()
-    for info in calib.models():
-        assert info.name in rows, f"docs/camera-models.md's model table lacks {info.name}"
-        for name in info.param_names[4:]:
-            assert name in rows[info.name], f"docs/camera-models.md: {info.name} lacks {name}"
+    for info in calib.models():  # a configured family: one row, its configuration's keys
+        key = info.family
+        assert key in rows, f"docs/camera-models.md's model table lacks {key}"
+        for name in (info.config if info.configuration else info.param_names[4:]):
+            assert name in rows[key], f"docs/camera-models.md: {key} lacks {name}"
 
 
 def _resolves(dotted: str) -> bool:

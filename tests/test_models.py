@@ -20,6 +20,8 @@ IMAGE_SIZE = (640, 480)  # (w, h) px of the imager used for the round trips
 # column's magnitude; 1e-6 leaves margin and still catches any wrong term (those
 # are off by >= 1e-3 relative).
 GRADIENT_RTOL = 1e-6
+# A central difference's round-off is ~eps |pixel| / h: 50 eps of margin.
+ROUNDOFF_EPS = 1e-14
 # Unprojection stops at 1e-11 px; round trips must close to 1e-8 px.
 ROUND_TRIP_PX = 1e-8
 # Agreement with mrcal / cv2: same formula in double precision, 1e-9 px (issue 2).
@@ -108,10 +110,15 @@ def test_gradients_match_central_differences(model, rng):
                              np.ones(3))
     param_scale = np.where(np.abs(params) > 0, np.abs(params), 1e-3)
     numeric_params = central(lambda q: calib.project(points, model, q), params, param_scale)
-    for analytic, numeric in ((result.dpixels_dpoints, numeric_points),
-                              (result.dpixels_dparams, numeric_params)):
+    # A column much smaller than the pixels (a splined model's knot that a point barely
+    # touches) is judged against the difference's own round-off, ~eps |pixel| / h.
+    roundoff = ROUNDOFF_EPS * np.abs(result.pixels).max() / (1e-5 * np.r_[np.ones(3),
+                                                                         param_scale])
+    for analytic, numeric, floor in ((result.dpixels_dpoints, numeric_points, roundoff[:3]),
+                                     (result.dpixels_dparams, numeric_params, roundoff[3:])):
         column_scale = np.max(np.abs(analytic), axis=(0, 1), keepdims=True) + 1e-300
-        assert np.max(np.abs(analytic - numeric) / column_scale) < GRADIENT_RTOL
+        error = np.maximum(np.abs(analytic - numeric) - floor, 0.0)
+        assert np.max(error / column_scale) < GRADIENT_RTOL
 
 
 @pytest.mark.parametrize("model", MODELS)
@@ -148,8 +155,8 @@ def test_points_outside_the_domain_are_nan_not_garbage(model, rng):
     outside = [[0.0, 0.0, 0.0], [0.0, 0.0, -2.0]]
     if not calib.model_info(model).wide_angle:
         outside.append([0.1, 0.2, -1.0])
-    elif model_fields.max_angle(model, params) < np.pi:
-        angle = 1.01 * model_fields.max_angle(model, params)
+    elif model_fields.domain_angle(model, params) < np.pi:
+        angle = 1.01 * model_fields.domain_angle(model, params)
         outside.append([np.sin(angle), 0.0, np.cos(angle)])
     result = calib.project(outside, model, params, get_gradients=True)
     assert np.all(np.isnan(result.pixels))

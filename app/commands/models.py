@@ -17,16 +17,41 @@ def _add_models_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 
+def _chosen(name: str | None) -> list:
+    """The models to show: every registered one (a configured family once, by its first
+    example), the one named, or a configured family's examples when it is named bare."""
+    if name is None:
+        families = {}
+        for info in models():
+            families.setdefault(info.family, info)
+        return list(families.values())
+    examples = [info for info in models() if info.configuration and info.family == name]
+    return examples or [model_info(name)]
+
+
+def _params_text(info) -> str:
+    if not info.configuration:
+        return " ".join(info.param_names)
+    config = info.config
+    return (f"fx fy cx cy, then per knot (i, j), i < Nx = {config['Nx']}, j < Ny = "
+            f"{config['Ny']}, row by row: dux_i_j duy_i_j ({' '.join(info.param_names[4:8])} "
+            "...)")
+
+
 def _run_models(args: argparse.Namespace) -> int:
-    chosen = [model_info(args.model)] if args.model else list(models())
+    chosen = _chosen(args.model)
     if args.json:
         print(json.dumps([{**vars(m), "param_names": list(m.param_names)} for m in chosen],
                          indent=2))
         return 0
     for info in chosen:
+        if info.configuration and not args.model:
+            print(f"{info.family:14s} 4 + 2 Nx Ny params  {info.description}; configured by "
+                  f"{' '.join(info.config)}, e.g. {info.name}")
+            continue
         print(f"{info.name:14s} {info.num_params:2d} params  {info.description}")
         if args.model:
-            print(f"  params:  {' '.join(info.param_names)}")
+            print(f"  params:  {_params_text(info)}")
             print(f"  formula: {info.formula}")
             print(f"  distortion space: {info.distortion_space}; skew: {info.has_skew}; "
                   f"own distortion centre: {info.has_distortion_centre}")

@@ -454,6 +454,9 @@ RIGCAL_OPENCV_MODEL(OpenCv12, 12, "opencv12", "LENSMODEL_OPENCV12", "k1", "k2", 
 // The wide-angle and fisheye models (Kannala-Brandt, Mei, double sphere, EUCM,
 // stereographic) live in their own header; they are listed below like the others.
 #include "fisheye_models.h"
+// mrcal's splined stereographic model: its parameter count follows its
+// configuration, so it is listed apart (RIGCAL_CONFIGURED_MODELS below).
+#include "splined_models.h"
 
 namespace rigcal {
 
@@ -481,6 +484,13 @@ namespace rigcal {
   X(DoubleSphere)                                                                            \
   X(Eucm)                                                                                    \
   X(Stereographic)
+
+// The configured models: a struct with kName, kDescription, kFormula, kCaps, a
+// SplinedConfig-like configuration and kExamples (configurations the registry lists),
+// ParamName(config, i), Project(config, params, point, pixel, dpoint, dparams) with
+// analytic derivatives and Unproject(config, params, pixel, ray).  Their names carry
+// the configuration: "<kName>_<configuration text>".
+#define RIGCAL_CONFIGURED_MODELS(X) X(SplinedStereographic)
 
 // ForEachModel(f) calls f(Model{}) for every registered model, in list order.
 template <typename F>
