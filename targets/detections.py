@@ -170,7 +170,7 @@ def _detect_chessboard(image, spec) -> PointSet:
 def _register_builtin_detectors() -> None:
     if "aprilgrid" in DETECTORS:
         return
-    from rigcal.targets import apriltag, charuco, chessboard, disks
+    from rigcal.targets import apriltag, charuco, chessboard, disks, ecocheck, square_grid
     register_detector(DetectorEntry("aprilgrid", "apriltag", apriltag.DETECTOR_VERSION,
                                     _detect_aprilgrid,
                                     lambda spec: _aprilgrid_options(spec).as_json()))
@@ -180,6 +180,12 @@ def _register_builtin_detectors() -> None:
     register_detector(DetectorEntry("charuco", "charuco", charuco.DETECTOR_VERSION,
                                     lambda image, spec: charuco.detect_charuco(image, spec),
                                     lambda spec: charuco.CharucoOptions().as_json()))
+    register_detector(DetectorEntry("ecocheck", "ecocheck", ecocheck.DETECTOR_VERSION,
+                                    lambda image, spec: ecocheck.detect_ecocheck(image, spec),
+                                    lambda spec: ecocheck.ECoCheckOptions().as_json()))
+    register_detector(DetectorEntry("square_grid", "rigcal-square-grid",
+                                    square_grid.DETECTOR_VERSION, square_grid.detect_square_grid,
+                                    lambda spec: square_grid.SquareGridOptions().as_json()))
     disks.register()
 
 
