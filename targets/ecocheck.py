@@ -383,8 +383,13 @@ def detect_ecocheck(image: np.ndarray, spec: ECoCheckSpec,
         return _refused("no chessboard grid of at least 3x3 corners found")
     problems = []
     for grid in grids:
-        board_map, problem = identify(spec, read_squares(grey.astype(np.float32), grid, spec),
-                                      options)
+        readings = read_squares(grey.astype(np.float32), grid, spec)
+        if not readings:
+            rows, cols = grid.pixels.shape[:2]
+            problems.append(f"a {cols}x{rows} grid of X-corners found, but none of its squares "
+                            "is a light square with dots: not an ECoCheck board")
+            continue
+        board_map, problem = identify(spec, readings, options)
         if board_map is None:
             problems.append(problem)
             continue

@@ -234,3 +234,32 @@ def test_boofcvs_real_board(image, count):
         ("ecocheck", 10, 14, "square")
     found = detect_ecocheck(cv2.imread(str(DATA / image), cv2.IMREAD_GRAYSCALE), spec)
     assert found.problem == "" and len(found) == count
+
+
+@pytest.mark.slow
+def test_rigcal_render_of_an_ecocheck_session_has_exact_corners(tmp_path):
+    """`rigcal render --target ecocheck_9x7`: the detector finds the truth's corners, with
+    their ids, in the session's images, and refuses the others with the reason."""
+    import json
+
+    from rigcal.app.cli import main
+    from rigcal.targets.images import read_image
+    from rigcal.targets.specs.loader import resolve_spec
+    session = tmp_path / "session"
+    assert main(["render", "--preset", "rig8", "--target", "ecocheck_9x7", "--positions", "1",
+                 "--jobs", "1", "-o", str(session)]) == 0
+    spec = load_spec(session / "target.yaml")
+    assert spec == resolve_spec("ecocheck_9x7")
+    truth = json.loads((session / "truth.json").read_text())
+    seen = 0
+    for view in truth["views"]:
+        image = read_image(session / f"images/cam{view['camera']}/pos{view['position']:03d}.png")
+        found = detect_ecocheck(image, spec)
+        if len(found) == 0:                 # out of view, or squares of ~12 px: dots unread
+            assert found.problem
+            continue
+        pixels = np.array([[np.nan if v is None else v for v in p] for p in view["pixels"]])
+        assert np.all(np.asarray(view["visible"])[found.ids])
+        assert _errors(found, pixels).max() < WORST_PX
+        seen += len(found)
+    assert seen >= 48                        # a whole board at least
