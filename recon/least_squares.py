@@ -5,6 +5,8 @@ rigcal.recon._least_squares).
 
     transfer            Devernay & Faugeras 1995 §5: L and the displacements
     devernay_bundle     L, the displacements D_0k and the Euclidean points
+    rig_bundle          the same with F free: both cameras' intrinsics, camera 1's
+                        pose, the motions and the points
     projective_bundle   Faugeras et al. 1995 §2.5.2: projective cameras and points
     epipolar_adjust     §2.5.1: projective cameras, distances to epipolar lines
     rank2_fundamental   F over its 7 rank-2 parameters (Sampson or symmetric distance)
@@ -125,7 +127,7 @@ def _unit_rows(array: np.ndarray, name: str) -> np.ndarray:
 
 
 def transfer(lower, sign, displacements, points, targets, pair, *, space: str, cameras,
-             skew_weight: float = 0.0, max_iterations: int = 100
+             skew_weight: float = 0.0, aspect_weight: float = 0.0, max_iterations: int = 100
              ) -> tuple[np.ndarray, np.ndarray, Solved]:
     """Seed 001 §5: least squares over L and the displacements D_{k,k+1}.
 
@@ -133,7 +135,8 @@ def transfer(lower, sign, displacements, points, targets, pair, *, space: str, c
     position k = pair[r]; targets (R, 4): their pixels at k + 1 (camera 0 x, y,
     camera 1 x, y) in "image" space, their projective point at k + 1 in
     "disparity" space; pair (R,) in [0, K); cameras (2, 3, 4); skew_weight > 0
-    adds weight x (skew / fy) of both cameras as the last 2 rows.
+    adds weight x (skew / fy) of both cameras as 2 rows, then aspect_weight > 0
+    weight x (fx^2 / fy^2 - 1) (square pixels) as 2 more, last.
     Returns (lower (8,), displacements (K, 6), Solved; jacobian columns: L, D_0..).
     """
     if space not in SPACES:
@@ -144,21 +147,23 @@ def transfer(lower, sign, displacements, points, targets, pair, *, space: str, c
         _finite(lower, "lower", (LOWER_SIZE,)), _sign(sign), displacements, points,
         _finite(targets, "targets", (len(points), 4)),
         _indices(pair, "pair", len(points), len(displacements)), space,
-        _finite(cameras, "cameras", (2, 3, 4)), float(skew_weight), _iterations(max_iterations))
+        _finite(cameras, "cameras", (2, 3, 4)), float(skew_weight), float(aspect_weight),
+        _iterations(max_iterations))
     return (np.asarray(out["lower"]), np.asarray(out["displacements"]),
             _solved(out, evaluation_only=max_iterations == 0))
 
 
 def devernay_bundle(lower, sign, motions, points, position, point, pixels, *, cameras,
-                    skew_weight: float = 0.0, max_iterations: int = 100
+                    skew_weight: float = 0.0, aspect_weight: float = 0.0,
+                    max_iterations: int = 100
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Solved]:
     """Maximum likelihood over L, the displacements D_0k (k >= 1) and the Euclidean
     points at position 0, every observed pixel (the Devernay bundle).
 
     lower (8,), sign +-1; motions (n-1, 6) D_0k; points (M, 3); observations:
     position (m,) in [0, n), point (m,) in [0, M), pixels (m, 4) (camera 0 x, y,
-    camera 1 x, y); cameras (2, 3, 4); skew_weight as `transfer`.
-    Returns (lower, motions, points, Solved; residuals (4 m [+ 2],), jacobian
+    camera 1 x, y); cameras (2, 3, 4); skew_weight, aspect_weight as `transfer`.
+    Returns (lower, motions, points, Solved; residuals (4 m [+ 2 + 2],), jacobian
     columns: L, D_01.., the points).
     """
     motions = _finite(motions, "motions", (-1, DISPLACEMENT_SIZE)).reshape(-1, DISPLACEMENT_SIZE)
@@ -168,8 +173,52 @@ def devernay_bundle(lower, sign, motions, points, position, point, pixels, *, ca
         _finite(lower, "lower", (LOWER_SIZE,)), _sign(sign), motions, points,
         _indices(position, "position", len(pixels), len(motions) + 1),
         _indices(point, "point", len(pixels), len(points)), pixels,
-        _finite(cameras, "cameras", (2, 3, 4)), float(skew_weight), _iterations(max_iterations))
+        _finite(cameras, "cameras", (2, 3, 4)), float(skew_weight), float(aspect_weight),
+        _iterations(max_iterations))
     return (np.asarray(out["lower"]), np.asarray(out["motions"]), np.asarray(out["points"]),
+            _solved(out))
+
+
+#: The intrinsics block of rig_bundle: per camera fx, fy / fx, cx, cy, skew.
+RIG_INTRINSICS = ("fx", "aspect", "cx", "cy", "skew")
+
+
+def rig_bundle(intrinsics, rotation, baseline, motions, points, position, point, pixels, *,
+               fixed=(), max_iterations: int = 100
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, Solved]:
+    """The Devernay bundle with F free (beyond seed 001): maximum likelihood over both
+    cameras' intrinsics, camera 1's pose and the Euclidean motions and points.
+
+    intrinsics (10,): cameras 0 and 1, each RIG_INTRINSICS (fy = fx * aspect,
+    u = fx x/z + skew y/z + cx); rotation (3,) angle-axis of camera 1 from camera 0;
+    baseline (3,) its translation, kept on the unit sphere (the scene's scale);
+    motions (K, 6) of the positions labelled 1..K (angle-axis, translation: X_k =
+    R X_ref + t); points (M, 3) at their reference; observations: position (m,) in
+    [0, K] (0: a reference position, no motion), point (m,) in [0, M), pixels (m, 4)
+    (camera 0 x, y, camera 1 x, y); fixed: indices into intrinsics held (e.g. the
+    skews for zero skew, the aspects for square pixels).
+    Returns (intrinsics, rotation, baseline, motions, points, Solved; jacobian columns
+    in the tangent spaces: the free intrinsics, rotation (3), baseline (2), the
+    motions (6 each), the points (3 each)).
+    """
+    motions = _finite(motions, "motions", (-1, DISPLACEMENT_SIZE)).reshape(-1, DISPLACEMENT_SIZE)
+    points = _finite(points, "points", (-1, 3))
+    pixels = _finite(pixels, "pixels", (-1, 4))
+    baseline = _finite(baseline, "baseline", (3,))
+    if not np.linalg.norm(baseline) > 0:
+        raise InputError("must be a non-zero vector", source="baseline")
+    fixed = np.unique(np.asarray(fixed, dtype=np.int64).reshape(-1))
+    if len(fixed) and (fixed.min() < 0 or fixed.max() > 9 or len(fixed) > 9):
+        raise InputError("must be indices into the 10 intrinsics, at least one free",
+                         source="fixed")
+    out = native.solve_rig_bundle(
+        _finite(intrinsics, "intrinsics", (10,)), _finite(rotation, "rotation", (3,)),
+        baseline / np.linalg.norm(baseline), motions, points,
+        _indices(position, "position", len(pixels), len(motions) + 1),
+        _indices(point, "point", len(pixels), len(points)), pixels, fixed,
+        _iterations(max_iterations))
+    return (np.asarray(out["intrinsics"]), np.asarray(out["rotation"]),
+            np.asarray(out["baseline"]), np.asarray(out["motions"]), np.asarray(out["points"]),
             _solved(out))
 
 

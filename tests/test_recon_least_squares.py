@@ -59,6 +59,13 @@ def test_transfer_residuals_are_section_5():
                                max_iterations=0)
     assert np.allclose(solved.residuals[:40], -0.5, atol=SAME_PX)
     assert np.allclose(solved.residuals[40:], 1e3 * parameters.skews(cameras, L), atol=1e-9)
+    # The square-pixel rows come after the zero-skew rows: weight (fx^2 / fy^2 - 1).
+    _, _, solved = ls.transfer(lower, 1.0, d[None], X, pixels, np.zeros(10, int),
+                               space="image", cameras=cameras, skew_weight=1e3,
+                               aspect_weight=10.0, max_iterations=0)
+    K = parameters.intrinsics(cameras, L)
+    assert np.allclose(solved.residuals[42:], 10.0 * (K[:, 0, 0]**2 / K[:, 1, 1]**2 - 1),
+                       atol=1e-9)
     X2 = X @ H.T * 2.0
     _, _, solved = ls.transfer(lower, 1.0, d[None], X, X2, np.zeros(10, int),
                                space="disparity", cameras=cameras, max_iterations=0)
@@ -94,10 +101,12 @@ def test_jacobians_match_central_differences():
 
     def transfer(x):
         return ls.transfer(x[:8], 1.0, x[None, 8:], X, pixels, pair, space="image",
-                           cameras=cameras, skew_weight=10.0, max_iterations=0)[2].residuals
+                           cameras=cameras, skew_weight=10.0, aspect_weight=10.0,
+                           max_iterations=0)[2].residuals
     x = np.concatenate([lower, d])
     J = ls.transfer(lower, 1.0, d[None], X, pixels, pair, space="image", cameras=cameras,
-                    skew_weight=10.0, max_iterations=0)[2].jacobian.toarray()
+                    skew_weight=10.0, aspect_weight=10.0,
+                    max_iterations=0)[2].jacobian.toarray()
     numeric = _numeric_jacobian(transfer, x)
     assert np.abs(J - numeric).max() < DERIVATIVE_TOLERANCE * np.abs(numeric).max()
 
@@ -195,7 +204,7 @@ def test_native_checks_sizes_itself():
     with pytest.raises(ValueError, match="pair: index out of range"):
         native.solve_transfer(np.ones(8), 1.0, np.zeros((1, 6)), np.ones((2, 4)),
                               np.zeros((2, 4)), np.array([0, 5]), "image",
-                              np.ones((2, 3, 4)), 0.0, 3)
+                              np.ones((2, 3, 4)), 0.0, 0.0, 3)
     with pytest.raises(ValueError, match="x1: expected 8 values"):
         native.refine_fundamental(np.zeros(7), np.eye(3), np.eye(3), np.eye(3), np.eye(3),
                                   np.zeros((4, 2)), np.zeros((3, 2)), "sampson", 3)

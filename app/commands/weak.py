@@ -10,12 +10,31 @@ import numpy as np
 
 from rigcal.app.cli import Command, Output
 from rigcal.app.pipeline.weak import (BASES, UpgradeOptions, image_size_of, load_matches,
-                                      read_weak_rig, upgrade, weak_calibrate, write_upgrade,
-                                      write_weak_rig)
+                                      read_weak_rig, read_weak_undistortion, upgrade,
+                                      weak_calibrate, write_upgrade, write_weak_rig)
 from rigcal.errors import InputError
 from rigcal.recon import robust
 from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.weak.devernay import upgrade as devernay
+from rigcal.recon.weak.undistortion import undistortion_from
+
+_UNDISTORT_HELP = ("lens models of both cameras (a rigcal rig file, BoofCV stereo.yaml or "
+                   "one mrcal .cameramodel per camera): the points are undistorted with "
+                   "them into one pinhole before F and the upgrade (the one assumption "
+                   "about the lenses; their extrinsics are not used)")
+
+
+def _add_undistort(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--undistort", nargs="+", metavar="RIG", help=_UNDISTORT_HELP)
+
+
+def _undistortion(args: argparse.Namespace):
+    """The Undistortion of --undistort (printed as the assumption it is), or None."""
+    if not args.undistort:
+        return None
+    undistortion = undistortion_from(args.undistort)
+    print(f"assumed: {undistortion.describe()}")
+    return undistortion
 
 
 def _add_weak_calibrate(parser: argparse.ArgumentParser) -> None:
@@ -29,6 +48,7 @@ def _add_weak_calibrate(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threshold", type=float, default=1.0,
                         help="RANSAC inlier distance (px)")
     parser.add_argument("--basis", default="virtual", choices=list(BASES))
+    _add_undistort(parser)
 
 
 def _run_weak_calibrate(args: argparse.Namespace) -> int:
@@ -36,9 +56,13 @@ def _run_weak_calibrate(args: argparse.Namespace) -> int:
     if not 0 < args.threshold < math.inf:
         raise InputError(f"must be a positive number of pixels, got {args.threshold}",
                          source="--threshold")
-    matches = load_matches(args.matches, image_size=size, size_source="--image-size")
+    undistortion = _undistortion(args)
+    # F is the rig's: the left-right matches of every position, no tracks between them.
+    matches = load_matches(args.matches, image_size=size, size_source="--image-size",
+                           link=False, undistort=undistortion)
     weak = weak_calibrate(matches, size, method=args.method, threshold_px=args.threshold,
-                          basis=args.basis, source=str(args.matches))
+                          basis=args.basis, source=str(args.matches),
+                          undistorted=undistortion.record() if undistortion else None)
     write_weak_rig(args.output, weak)
     estimate, inliers = weak.estimate, int(np.sum(weak.estimate.inliers))
     print(f"F from {inliers}/{weak.num_matches} matches ({estimate.method}), "
@@ -65,6 +89,10 @@ def _add_upgrade(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zero-skew", action="store_true",
                         help="assume zero skew (needed with a single displacement or "
                              "parallel rotation axes)")
+    parser.add_argument("--square-pixels", action="store_true",
+                        help="assume fx = fy for both cameras (with --zero-skew, what "
+                             "nearly parallel rotation axes leave undetermined)")
+    _add_undistort(parser)
     parser.add_argument("--no-check", action="store_true",
                         help="write the result even when it fails the sanity checks "
                              "(residuals against the noise, points in front, plausible K)")
@@ -85,6 +113,25 @@ def _length(values) -> tuple[int, int, float] | None:
     return p, q, metres
 
 
+def _check_undistortion(args: argparse.Namespace, undistortion) -> None:
+    """The weak rig and the upgrade's matches must be undistorted alike."""
+    recorded = read_weak_undistortion(args.weak) if args.weak else None
+    if recorded is None and undistortion is None:
+        return
+    if undistortion is None:
+        raise InputError(f"the weak rig {args.weak} was calibrated on undistorted points "
+                         f"(pinhole f, cx, cy = {', '.join(f'{v:g}' for v in recorded)}): "
+                         "pass the same --undistort", source="--undistort")
+    if args.space == "disparity":
+        raise InputError("a rectified pair (--space disparity) is already undistorted",
+                         source="--undistort")
+    ours = np.array([undistortion.focal_px, *undistortion.centre])
+    if recorded is None or not np.allclose(recorded, ours, rtol=0, atol=1e-6):
+        raise InputError(f"differs from the weak rig {args.weak}'s undistortion (pinhole "
+                         f"{'none' if recorded is None else recorded.tolist()}): pass the "
+                         "--undistort weak-calibrate was given", source="--undistort")
+
+
 def _run_upgrade(args: argparse.Namespace) -> int:
     size = image_size_of(args.image_size, "--image-size") if args.image_size else None
     length = _length(args.length)
@@ -93,6 +140,8 @@ def _run_upgrade(args: argparse.Namespace) -> int:
                          source="--weak")
     if args.space == "disparity" and size is None:
         raise InputError("needs the image size with --space disparity", source="--image-size")
+    undistortion = _undistortion(args)
+    _check_undistortion(args, undistortion)
     cameras = None
     if args.space == "image":
         _, cameras, weak_size = read_weak_rig(args.weak)
@@ -100,22 +149,51 @@ def _run_upgrade(args: argparse.Namespace) -> int:
     # A point seen at one position constrains F only (weak-calibrate), not the upgrade.
     matches = load_matches(args.matches, min_positions=2, image_size=size,
                            size_source="--image-size" if args.image_size else
-                           f"{args.weak}: field 'image_size'")
+                           f"{args.weak}: field 'image_size'", undistort=undistortion)
     options = UpgradeOptions(space=args.space, zero_skew=True if args.zero_skew else None,
-                             length=length, check=not args.no_check)
+                             square_pixels=args.square_pixels, length=length,
+                             check=not args.no_check)
     with renamed_sources({"length": "--length"}):
         result = upgrade(matches, cameras, options, source=str(args.matches))
     for failure in result.checks.failures:
         print(f"warning: implausible result kept (--no-check): {failure}")
     folder = Path(args.output)
-    write_upgrade(folder, result, size)
-    units = "metres" if result.scale == "length" else "baselines"
-    print(f"Euclidean upgrade from {len(matches.positions)} positions, rotations "
-          f"{', '.join(f'{a:.1f}' for a in result.angles_deg)} deg, image RMS "
-          f"{result.rms_px:.3f} px; skew dropped in the pinhole files: "
-          f"{result.K[0, 0, 1]:.3g}, {result.K[1, 0, 1]:.3g} px; units: {units}; "
-          f"wrote {folder}/points.vnl, camera-0/1.cameramodel")
+    written = write_upgrade(folder, result, size)
+    _print_upgrade(result, matches.positions, written)
     return 0
+
+
+def _print_upgrade(result: devernay.EuclideanUpgrade, positions: np.ndarray, written) -> None:
+    """The summary: what was assumed, what the motions determine, what was written;
+    positions (n,): the matches' position numbers of the upgrade's positions."""
+    assumed = [name for name, used in (("zero skew", result.zero_skew),
+                                       ("square pixels", result.square_pixels)) if used]
+    print(f"assumed: {', '.join(assumed) if assumed else 'nothing about the intrinsics'}")
+    groups = len(result.groups.references)
+    print(f"pairs of positions: "
+          f"{', '.join(f'{positions[a]}-{positions[b]}' for a, b in result.pairs)} "
+          f"({groups} group{'s' if groups > 1 else ''} sharing the rig); rotations "
+          f"{', '.join(f'{a:.1f}' for a in result.angles_deg)} deg"
+          + (f", axes {result.axes_angle_deg:.1f} deg apart"
+             if np.isfinite(result.axes_angle_deg) else "")
+          + f"; {result.outliers} observations inconsistent between positions, left out "
+          "of the final bundle")
+    uncertainty = result.uncertainty
+    if uncertainty is not None:
+        print(f"predicted 1 sigma (noise {uncertainty.sigma_px:.3f} px): "
+              f"{uncertainty.describe()}")
+        for name in uncertainty.undetermined:
+            print(f"warning: not determined by the motions (--no-check): {name} "
+                  f"{uncertainty.std[name]:.3g}")
+    units = "metres" if result.scale == "length" else "baselines"
+    K = result.K
+    print(f"Euclidean upgrade from {len(positions)} positions, image RMS "
+          f"{result.rms_px:.3f} px; "
+          + "; ".join(f"camera {c}: fx {K[c, 0, 0]:.2f} fy {K[c, 1, 1]:.2f} c "
+                      f"({K[c, 0, 2]:.2f}, {K[c, 1, 2]:.2f}) px, skew {K[c, 0, 1]:.3g} px "
+                      "(dropped in the pinhole file)" for c in (0, 1))
+          + f"; units: {units}; wrote {', '.join(str(p) for p in written)}, "
+          f"camera-0/1.cameramodel")
 
 
 COMMANDS = (

@@ -40,11 +40,14 @@ BASES = {
 
 
 def load_matches(path, *, min_positions: int = 1, image_size=None,
-                 size_source: str = "image_size") -> projective.Matches:
+                 size_source: str = "image_size", link: bool = True,
+                 undistort=None) -> projective.Matches:
     """projective.Matches of a vnl table, or of an image folder (cam0/, cam1/ paired by
-    name: SIFT matches and tracks, recon.weak.images; only tracks seen at
-    min_positions positions, and images of `image_size` (W, H), from `size_source`,
-    when given)."""
+    name: SIFT matches, and with `link` tracks across the positions that overlap,
+    recon.weak.images; only tracks seen at min_positions positions, and images of
+    `image_size` (W, H), from `size_source`, when given).  With `undistort`
+    (recon.weak.undistortion.Undistortion) the pixels are undistorted; a table's rows
+    the lens model cannot invert are dropped."""
     if Path(path).is_dir():
         from rigcal.recon.weak import images  # cv2's SIFT: 1.8 s of start-up, folders only
         pairs, names = images.read_image_pairs(path)
@@ -52,8 +55,18 @@ def load_matches(path, *, min_positions: int = 1, image_size=None,
         if image_size is not None and tuple(image_size) != (width, height):
             raise InputError(f"is {image_size[0]}x{image_size[1]}, the images of {path} "
                              f"{width}x{height} (cam0/{names[0]})", source=size_source)
-        return images.match_positions(pairs, min_positions=min_positions)
-    return read_matches(path)
+        return images.match_positions(pairs, min_positions=min_positions, link=link,
+                                      undistort=undistort)
+    matches = read_matches(path)
+    if undistort is None:
+        return matches
+    xy = np.array(matches.xy)
+    for camera in (0, 1):
+        rows = matches.camera == camera
+        xy[rows] = undistort.pixels(camera, xy[rows])
+    valid = np.all(np.isfinite(xy), axis=1)
+    return projective.Matches(matches.position[valid], matches.camera[valid],
+                              matches.point[valid], xy[valid])
 
 
 def pooled_stereo(matches: projective.Matches) -> tuple[np.ndarray, np.ndarray]:
@@ -75,14 +88,17 @@ class WeakCalibration:
     image_size: tuple[int, int]
     num_matches: int
     options: dict
+    undistorted: dict | None = None
 
 
 def weak_calibrate(matches: projective.Matches, image_size: tuple[int, int], *,
                    method: str = "lmeds", threshold_px: float = 1.0, basis: str = "virtual",
-                   source: str = "matches") -> WeakCalibration:
+                   source: str = "matches", undistorted: dict | None = None
+                   ) -> WeakCalibration:
     """F from every position's stereo matches (the rig's F is fixed), robustly unless
     method is "linear", and the projective camera pair in `basis`; InputError naming
-    `source` (the matches) when they do not determine the epipolar geometry."""
+    `source` (the matches) when they do not determine the epipolar geometry.
+    undistorted: Undistortion.record() of the matches' undistortion, kept in the file."""
     x0, x1 = pooled_stereo(matches)
     reason = fundamental.degeneracy(x0, x1)
     if reason is not None:  # before the solver: it would fail on these, naming no file
@@ -95,13 +111,14 @@ def weak_calibrate(matches: projective.Matches, image_size: tuple[int, int], *,
     P0, P1 = fundamental.projective_cameras(estimate.F, chosen, image_size0=image_size,
                                             image_size1=image_size)
     return WeakCalibration(estimate, chosen, np.array([P0, P1]), tuple(image_size), len(x0),
-                           {"method": method, "basis": basis})
+                           {"method": method, "basis": basis}, undistorted)
 
 
 def write_weak_rig(path: Path, weak: WeakCalibration) -> None:
     """The weak rig file (see the module docstring), atomically."""
     estimate, basis, size = weak.estimate, weak.basis, list(weak.image_size)
-    atomic_write_json(path, {
+    extra = {} if weak.undistorted is None else {"undistorted": weak.undistorted}
+    atomic_write_json(path, {**extra,
         "format": WEAK_FORMAT, "version": WEAK_VERSION,
         "F": estimate.F.tolist(), "image_size": [size, size],
         "basis": {"kind": basis.kind, "points0": basis.points0.tolist(),
@@ -152,6 +169,22 @@ def read_weak_rig(path) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     return F, cameras, size[0]
 
 
+def read_weak_undistortion(path) -> np.ndarray | None:
+    """The pinhole (f, cx, cy) (3,) the weak rig's matches were undistorted into
+    (field "undistorted", written by weak-calibrate --undistort), or None."""
+    document = read_json(path, what="weak rig file (rigcal weak-calibrate)")
+    if not isinstance(document, dict) or "undistorted" not in document:
+        return None
+    record = document["undistorted"]
+    pinhole = record.get("pinhole") if isinstance(record, dict) else None
+    if not (isinstance(pinhole, list) and len(pinhole) == 3 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= MAX_MAGNITUDE
+            for v in pinhole)):
+        raise FileFormatError("must hold 'pinhole': [f, cx, cy], three finite numbers",
+                              source=str(path), field="undistorted")
+    return np.array(pinhole, dtype=float)
+
+
 #: A singular value below this fraction of the largest is zero (F's third, P's ...);
 #: the writer's F and P are exact to ~1e-15.
 _RANK_TOLERANCE = 1e-9
@@ -191,11 +224,13 @@ def image_size_of(value, source: str, field: str | None = None) -> tuple[int, in
 @dataclasses.dataclass(frozen=True)
 class UpgradeOptions:
     """space: "image" (any weak pair) or "disparity" (a rectified pair); zero_skew: assume
-    it (None: decide from the motion); length: (p, q, metres) a known distance that sets
-    the scale; check: refuse a result that fails the plausibility checks."""
+    it (None: decide from the motion); square_pixels: assume fx = fy; length: (p, q,
+    metres) a known distance that sets the scale; check: refuse a result that fails the
+    plausibility checks or that its motions do not determine."""
 
     space: str = "image"
     zero_skew: bool | None = None
+    square_pixels: bool = False
     length: tuple[int, int, float] | None = None
     check: bool = True
 
@@ -217,21 +252,30 @@ def upgrade(matches: projective.Matches, cameras: np.ndarray | None,
                              source=source)
     with renamed_sources({"length": "length"}, default=source):
         return devernay.upgrade(stereo, cameras, zero_skew=options.zero_skew,
-                                length=options.length, refuse_implausible=options.check,
+                                square_pixels=options.square_pixels, length=options.length, refuse_implausible=options.check,
                                 space=options.space)
 
 
 def write_upgrade(folder: Path, result: devernay.EuclideanUpgrade,
-                  image_size: tuple[int, int]) -> Path:
-    """folder/points.vnl ("# point X Y Z") and camera-0/1.cameramodel (pinhole: the skew is
-    dropped); returns points.vnl's path."""
+                  image_size: tuple[int, int]) -> list[Path]:
+    """folder/points.vnl ("# point X Y Z", camera 0's frame at the first position of the
+    first group of positions), points-position<K>.vnl for every other group (camera 0 at
+    its first position K, counted in the upgrade's positions: the groups share no
+    points, so no frame) and
+    camera-0/1.cameramodel (pinhole: the skew is dropped); returns the points files."""
     folder.mkdir(parents=True, exist_ok=True)
-    lines = ["# point X Y Z"] + [f"{i} {x:.9g} {y:.9g} {z:.9g}"
-                                 for i, (x, y, z) in zip(result.point_ids, result.points)]
-    atomic_write_text(folder / "points.vnl", "\n".join(lines) + "\n")
+    written = []
+    for g, reference in enumerate(result.groups.references):
+        mine = result.point_groups == g
+        lines = ["# point X Y Z"] + [
+            f"{i} {x:.9g} {y:.9g} {z:.9g}"
+            for i, (x, y, z) in zip(result.point_ids[mine], result.points[mine])]
+        name = "points.vnl" if g == 0 else f"points-position{reference}.vnl"
+        atomic_write_text(folder / name, "\n".join(lines) + "\n")
+        written.append(folder / name)
     rig = CameraRig(tuple(
         Camera(f"camera-{c}", "pinhole", result.K[c][[0, 1, 0, 1], [0, 1, 2, 2]], image_size,
                pose) for c, pose in enumerate([(np.eye(3), np.zeros(3)),
                                                result.cam1_from_cam0])))
     write_mrcal(rig, folder)
-    return folder / "points.vnl"
+    return written

@@ -7,9 +7,11 @@
 // Problems (residuals.h has the functors and the parameter blocks):
 //   solve_transfer       Devernay & Faugeras 1995 §5: L (8) and the displacements
 //                        D_{k,k+1} (6 each), transfer distance in image or disparity
-//                        space, optional zero-skew rows
+//                        space, optional zero-skew and square-pixel rows
 //   solve_bundle         the Devernay bundle: L, D_0k (k >= 1) and the Euclidean
 //                        points at position 0, every observed pixel
+//   solve_rig_bundle     the Devernay bundle with F free: both cameras' intrinsics,
+//                        camera 1's pose (baseline on a sphere), the motions and points
 //   projective_bundle    Faugeras et al. 1995 §2.5.2: cameras (12) and points (4),
 //                        each on a sphere (the scales are gauges)
 //   epipolar_adjust      §2.5.1: the cameras only, distances to epipolar lines
@@ -150,13 +152,25 @@ py::dict SolveAndEvaluate(ceres::Problem& problem, ceres::Solver::Options option
 
 // ------------------------------------------------------------ Devernay §5 --
 
+// The optional rows on L, last and in this order: zero skew (2), square pixels (2).
+template <typename Rig>
+void AddIntrinsicConstraints(ceres::Problem& problem, const Rig& rig, double sign,
+                             double skew_weight, double aspect_weight, double* lower) {
+  if (skew_weight > 0)
+    problem.AddResidualBlock(ZeroSkewError::Create(rig[0], rig[1], sign, skew_weight), nullptr,
+                             lower);
+  if (aspect_weight > 0)
+    problem.AddResidualBlock(SquarePixelsError::Create(rig[0], rig[1], sign, aspect_weight),
+                             nullptr, lower);
+}
+
 // points (R, 4) projective points at position k of pair[r]; targets (R, 4): the
 // pixels at k+1 (camera 0 x, y, camera 1 x, y) for "image", the projective point
 // at k+1 for "disparity"; pair (R,) indices into displacements (K, 6).
 py::dict SolveTransfer(const Array& lower, double sign, const Array& displacements,
                        const Array& points, const Array& targets, const IndexArray& pair,
                        const std::string& space, const Array& cameras, double skew_weight,
-                       int max_iterations) {
+                       double aspect_weight, int max_iterations) {
   RequireSize(lower, kLowerSize, "lower");
   Require(displacements.ndim() == 2 && displacements.shape(1) == kDisplacementSize,
           "displacements: expected shape (K, 6)");
@@ -187,9 +201,7 @@ py::dict SolveTransfer(const Array& lower, double sign, const Array& displacemen
     problem.AddResidualBlock(cost, nullptr, L.data(),
                              D.data() + kDisplacementSize * pair.data()[r]);
   }
-  if (skew_weight > 0)
-    problem.AddResidualBlock(ZeroSkewError::Create(rig[0], rig[1], sign, skew_weight), nullptr,
-                             L.data());
+  AddIntrinsicConstraints(problem, rig, sign, skew_weight, aspect_weight, L.data());
   Tolerances tolerances;
   tolerances.max_iterations = max_iterations;
   py::dict out = SolveAndEvaluate(problem, SolverOptions(tolerances, ceres::DENSE_QR), blocks,
@@ -206,7 +218,7 @@ py::dict SolveTransfer(const Array& lower, double sign, const Array& displacemen
 py::dict SolveBundle(const Array& lower, double sign, const Array& motions, const Array& points,
                      const IndexArray& position, const IndexArray& point,
                      const Array& pixels, const Array& cameras, double skew_weight,
-                     int max_iterations) {
+                     double aspect_weight, int max_iterations) {
   RequireSize(lower, kLowerSize, "lower");
   Require(motions.ndim() == 2 && motions.shape(1) == kDisplacementSize,
           "motions: expected shape (n - 1, 6)");
@@ -254,15 +266,93 @@ py::dict SolveBundle(const Array& lower, double sign, const Array& motions, cons
           EuclideanReprojectionError::Create(rig[0], rig[1], observed, sign), nullptr, L.data(),
           D.data() + kDisplacementSize * (at - 1), x);
   }
-  if (skew_weight > 0)
-    problem.AddResidualBlock(ZeroSkewError::Create(rig[0], rig[1], sign, skew_weight), nullptr,
-                             L.data());
+  AddIntrinsicConstraints(problem, rig, sign, skew_weight, aspect_weight, L.data());
   Tolerances tolerances;
   tolerances.max_iterations = max_iterations;
   ceres::Solver::Options options = SolverOptions(tolerances, ceres::DENSE_SCHUR);
   options.linear_solver_ordering = ordering;
   py::dict out = SolveAndEvaluate(problem, options, blocks, true);
   out["lower"] = Array(kLowerSize, L.data());
+  out["motions"] = Array({moving, py::ssize_t{kDisplacementSize}}, D.data());
+  out["points"] = Array({count, py::ssize_t{kPointSize}}, X.data());
+  return out;
+}
+
+// --------------------------------------------------- Euclidean rig bundle --
+
+// intrinsics (10), rotation (3), baseline (3, unit); motions (K, 6) of the positions
+// labelled 1..K; points (M, 3); observations: position (m,) in 0..K (0: a reference),
+// point (m,) in 0..M-1, pixels (m, 4); fixed: indices of intrinsics held constant.
+py::dict SolveRigBundle(const Array& intrinsics, const Array& rotation, const Array& baseline,
+                        const Array& motions, const Array& points, const IndexArray& position,
+                        const IndexArray& point, const Array& pixels, const IndexArray& fixed,
+                        int max_iterations) {
+  RequireSize(intrinsics, 10, "intrinsics");
+  RequireSize(rotation, 3, "rotation");
+  RequireSize(baseline, 3, "baseline");
+  Require(motions.ndim() == 2 && motions.shape(1) == kDisplacementSize,
+          "motions: expected shape (K, 6)");
+  Require(points.ndim() == 2 && points.shape(1) == kPointSize, "points: expected shape (M, 3)");
+  const py::ssize_t m = position.size(), moving = motions.shape(0), count = points.shape(0);
+  Require(m > 0 && count > 0, "solve_rig_bundle: needs observations and points");
+  Require(point.size() == m, "point: one per observation");
+  RequireSize(pixels, 4 * m, "pixels");
+  for (py::ssize_t k = 0; k < m; ++k) {
+    Require(position.data()[k] >= 0 && position.data()[k] <= moving,
+            "position: index out of range");
+    Require(point.data()[k] >= 0 && point.data()[k] < count, "point: index out of range");
+  }
+  std::vector<int> constant;
+  for (py::ssize_t i = 0; i < fixed.size(); ++i) {
+    Require(fixed.data()[i] >= 0 && fixed.data()[i] < 10, "fixed: index out of range");
+    if (std::find(constant.begin(), constant.end(), fixed.data()[i]) == constant.end())
+      constant.push_back(static_cast<int>(fixed.data()[i]));
+  }
+  Require(constant.size() < 10, "fixed: at least one intrinsic must be free");
+
+  std::vector<double> K = Copy(intrinsics), R = Copy(rotation), b = Copy(baseline),
+                      D = Copy(motions), X = Copy(points);
+  ceres::Problem problem;
+  auto ordering = std::make_shared<ceres::ParameterBlockOrdering>();
+  if (constant.empty())
+    problem.AddParameterBlock(K.data(), 10);
+  else
+    problem.AddParameterBlock(K.data(), 10, new ceres::SubsetManifold(10, constant));
+  problem.AddParameterBlock(R.data(), 3);
+  problem.AddParameterBlock(b.data(), 3, new ceres::SphereManifold<3>());
+  std::vector<double*> blocks = {K.data(), R.data(), b.data()};
+  for (double* block : blocks) ordering->AddElementToGroup(block, 1);
+  for (py::ssize_t k = 0; k < moving; ++k) {
+    double* block = D.data() + kDisplacementSize * k;
+    problem.AddParameterBlock(block, kDisplacementSize);
+    ordering->AddElementToGroup(block, 1);
+    blocks.push_back(block);
+  }
+  for (py::ssize_t i = 0; i < count; ++i) {
+    double* block = X.data() + kPointSize * i;
+    problem.AddParameterBlock(block, kPointSize);
+    ordering->AddElementToGroup(block, 0);  // eliminated first (Schur complement)
+    blocks.push_back(block);
+  }
+  for (py::ssize_t k = 0; k < m; ++k) {
+    const int64_t at = position.data()[k];
+    double* x = X.data() + kPointSize * point.data()[k];
+    const double* observed = pixels.data() + 4 * k;
+    if (at == 0)
+      problem.AddResidualBlock(RigReferenceReprojectionError::Create(observed), nullptr,
+                               K.data(), R.data(), b.data(), x);
+    else
+      problem.AddResidualBlock(RigReprojectionError::Create(observed), nullptr, K.data(),
+                               R.data(), b.data(), D.data() + kDisplacementSize * (at - 1), x);
+  }
+  Tolerances tolerances;
+  tolerances.max_iterations = max_iterations;
+  ceres::Solver::Options options = SolverOptions(tolerances, ceres::DENSE_SCHUR);
+  options.linear_solver_ordering = ordering;
+  py::dict out = SolveAndEvaluate(problem, options, blocks, true);
+  out["intrinsics"] = Array(10, K.data());
+  out["rotation"] = Array(3, R.data());
+  out["baseline"] = Array(3, b.data());
   out["motions"] = Array({moving, py::ssize_t{kDisplacementSize}}, D.data());
   out["points"] = Array({count, py::ssize_t{kPointSize}}, X.data());
   return out;
@@ -518,10 +608,15 @@ PYBIND11_MODULE(_least_squares, m) {
   m.doc() = "recon's least-squares problems (Ceres); use rigcal.recon.least_squares instead";
   m.def("solve_transfer", &r::SolveTransfer, py::arg("lower"), py::arg("sign"),
         py::arg("displacements"), py::arg("points"), py::arg("targets"), py::arg("pair"),
-        py::arg("space"), py::arg("cameras"), py::arg("skew_weight"), py::arg("max_iterations"));
+        py::arg("space"), py::arg("cameras"), py::arg("skew_weight"), py::arg("aspect_weight"),
+        py::arg("max_iterations"));
   m.def("solve_bundle", &r::SolveBundle, py::arg("lower"), py::arg("sign"), py::arg("motions"),
         py::arg("points"), py::arg("position"), py::arg("point"), py::arg("pixels"),
-        py::arg("cameras"), py::arg("skew_weight"), py::arg("max_iterations"));
+        py::arg("cameras"), py::arg("skew_weight"), py::arg("aspect_weight"),
+        py::arg("max_iterations"));
+  m.def("solve_rig_bundle", &r::SolveRigBundle, py::arg("intrinsics"), py::arg("rotation"),
+        py::arg("baseline"), py::arg("motions"), py::arg("points"), py::arg("position"),
+        py::arg("point"), py::arg("pixels"), py::arg("fixed"), py::arg("max_iterations"));
   m.def("projective_bundle", &r::ProjectiveBundle, py::arg("cameras"), py::arg("points"),
         py::arg("view"), py::arg("track"), py::arg("xn"), py::arg("scale"),
         py::arg("max_iterations"), py::arg("function_tolerance"));

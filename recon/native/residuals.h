@@ -154,38 +154,47 @@ struct TransferDisparityError {
   double sign_;
 };
 
+// A = M M^T (3x3) of each Euclidean camera P_c L^-1, M = (P_c L^-1)[:, :3] = lambda K R:
+// A is lambda^2 K K^T, which gives K's entries without a decomposition.
+template <typename T>
+void EuclideanCameraConics(const double* P0, const double* P1, double sign, const T* lower,
+                           T A[2][3][3]) {
+  T L[16], columns[3][4];
+  LowerFromParams(lower, sign, L);
+  for (int j = 0; j < 3; ++j) {  // columns 0..2 of L^-1
+    T unit[4] = {T(0.0), T(0.0), T(0.0), T(0.0)};
+    unit[j] = T(1.0);
+    SolveLower(L, unit, columns[j]);
+  }
+  const double* cameras[2] = {P0, P1};
+  for (int c = 0; c < 2; ++c) {
+    T M[3][3];
+    for (int r = 0; r < 3; ++r)
+      for (int j = 0; j < 3; ++j) {
+        M[r][j] = T(0.0);
+        for (int k = 0; k < 4; ++k) M[r][j] += cameras[c][4 * r + k] * columns[j][k];
+      }
+    for (int r = 0; r < 3; ++r)
+      for (int s = 0; s < 3; ++s)
+        A[c][r][s] = M[r][0] * M[s][0] + M[r][1] * M[s][1] + M[r][2] * M[s][2];
+  }
+}
+
 // The zero-skew constraint (seed 001 §4, its ref. [8]): weight x skew / fy of each
-// Euclidean camera P_c L^-1.  With M = (P_c L^-1)[:, :3] = lambda K R, M M^T is
-// lambda^2 K K^T, whence skew / fy = (A01 A22 - A02 A12) / (A11 A22 - A12^2) for
-// A = M M^T: the same number as K[0][1] / K[1][1] of an RQ decomposition.
+// Euclidean camera P_c L^-1.  With A = lambda^2 K K^T (EuclideanCameraConics),
+// skew / fy = (A01 A22 - A02 A12) / (A11 A22 - A12^2): the same number as
+// K[0][1] / K[1][1] of an RQ decomposition.
 struct ZeroSkewError {
   ZeroSkewError(const Mat34& P0, const Mat34& P1, double sign, double weight)
       : P0_(P0), P1_(P1), sign_(sign), weight_(weight) {}
 
   template <typename T>
   bool operator()(const T* lower, T* residual) const {
-    T L[16], columns[3][4];
-    LowerFromParams(lower, sign_, L);
-    for (int j = 0; j < 3; ++j) {  // columns 0..2 of L^-1
-      T unit[4] = {T(0.0), T(0.0), T(0.0), T(0.0)};
-      unit[j] = T(1.0);
-      SolveLower(L, unit, columns[j]);
-    }
-    const double* cameras[2] = {P0_.data(), P1_.data()};
-    for (int c = 0; c < 2; ++c) {
-      T M[3][3];
-      for (int r = 0; r < 3; ++r)
-        for (int j = 0; j < 3; ++j) {
-          M[r][j] = T(0.0);
-          for (int k = 0; k < 4; ++k) M[r][j] += cameras[c][4 * r + k] * columns[j][k];
-        }
-      T A[3][3];
-      for (int r = 0; r < 3; ++r)
-        for (int s = 0; s < 3; ++s)
-          A[r][s] = M[r][0] * M[s][0] + M[r][1] * M[s][1] + M[r][2] * M[s][2];
-      residual[c] = weight_ * (A[0][1] * A[2][2] - A[0][2] * A[1][2]) /
-                    (A[1][1] * A[2][2] - A[1][2] * A[1][2]);
-    }
+    T A[2][3][3];
+    EuclideanCameraConics(P0_.data(), P1_.data(), sign_, lower, A);
+    for (int c = 0; c < 2; ++c)
+      residual[c] = weight_ * (A[c][0][1] * A[c][2][2] - A[c][0][2] * A[c][1][2]) /
+                    (A[c][1][1] * A[c][2][2] - A[c][1][2] * A[c][1][2]);
     return true;
   }
 
@@ -193,6 +202,38 @@ struct ZeroSkewError {
                                      double weight) {
     return new ceres::AutoDiffCostFunction<ZeroSkewError, 2, 8>(
         new ZeroSkewError(P0, P1, sign, weight));
+  }
+
+ private:
+  Mat34 P0_, P1_;
+  double sign_, weight_;
+};
+
+// The square-pixel constraint: weight x (fx^2 / fy^2 - 1) of each Euclidean camera.
+// From A / A22 = K K^T: cx = A02, cy = A12, fy^2 = A11 - cy^2, skew = (A01 - cx cy) / fy,
+// fx^2 = A00 - cx^2 - skew^2 (A normalized by A22 = lambda^2).
+struct SquarePixelsError {
+  SquarePixelsError(const Mat34& P0, const Mat34& P1, double sign, double weight)
+      : P0_(P0), P1_(P1), sign_(sign), weight_(weight) {}
+
+  template <typename T>
+  bool operator()(const T* lower, T* residual) const {
+    T A[2][3][3];
+    EuclideanCameraConics(P0_.data(), P1_.data(), sign_, lower, A);
+    for (int c = 0; c < 2; ++c) {
+      const T cx = A[c][0][2] / A[c][2][2], cy = A[c][1][2] / A[c][2][2];
+      const T fy2 = A[c][1][1] / A[c][2][2] - cy * cy;
+      const T skew_fy = A[c][0][1] / A[c][2][2] - cx * cy;  // skew x fy
+      const T fx2 = A[c][0][0] / A[c][2][2] - cx * cx - skew_fy * skew_fy / fy2;
+      residual[c] = weight_ * (fx2 / fy2 - T(1.0));
+    }
+    return true;
+  }
+
+  static ceres::CostFunction* Create(const Mat34& P0, const Mat34& P1, double sign,
+                                     double weight) {
+    return new ceres::AutoDiffCostFunction<SquarePixelsError, 2, 8>(
+        new SquarePixelsError(P0, P1, sign, weight));
   }
 
  private:
@@ -257,6 +298,69 @@ struct FirstPositionReprojectionError : EuclideanReprojectionError {
                                      double sign) {
     return new ceres::AutoDiffCostFunction<FirstPositionReprojectionError, 4, 8, 3>(
         new FirstPositionReprojectionError(P0, P1, pixels, sign));
+  }
+};
+
+// The Euclidean rig bundle (the Devernay bundle with F free): a point at its group's
+// reference position, moved by the position's motion (none at a reference), seen by
+// camera 0 (K0 [I | 0]) and camera 1 (K1 [R | b]).  intrinsics (10): per camera fx,
+// fy / fx, cx, cy, skew; rotation (3) angle-axis of camera 1 from camera 0; baseline
+// (3) on the unit sphere (the scale of the scene).  Residuals (4): camera 0 (x, y),
+// camera 1 (x, y).
+template <typename T>
+void PinholePixel(const T* k, const T* x, T* pixel) {
+  const T u = x[0] / x[2], v = x[1] / x[2];
+  pixel[0] = k[0] * u + k[4] * v + k[2];
+  pixel[1] = k[0] * k[1] * v + k[3];
+}
+
+struct RigReprojectionError {
+  explicit RigReprojectionError(const double* pixels) {
+    for (int i = 0; i < 4; ++i) pixels_[i] = pixels[i];
+  }
+
+  template <typename T>
+  bool Residuals(const T* intrinsics, const T* rotation, const T* baseline, const T* x,
+                 T* residual) const {
+    T in1[3];
+    ceres::AngleAxisRotatePoint(rotation, x, in1);
+    for (int i = 0; i < 3; ++i) in1[i] += baseline[i];
+    PinholePixel(intrinsics, x, residual);
+    PinholePixel(intrinsics + 5, in1, residual + 2);
+    for (int i = 0; i < 4; ++i) residual[i] -= pixels_[i];
+    return true;
+  }
+
+  template <typename T>
+  bool operator()(const T* intrinsics, const T* rotation, const T* baseline, const T* motion,
+                  const T* point, T* residual) const {
+    T moved[3];
+    ceres::AngleAxisRotatePoint(motion, point, moved);
+    for (int i = 0; i < 3; ++i) moved[i] += motion[3 + i];
+    return Residuals(intrinsics, rotation, baseline, moved, residual);
+  }
+
+  static ceres::CostFunction* Create(const double* pixels) {
+    return new ceres::AutoDiffCostFunction<RigReprojectionError, 4, 10, 3, 3, 6, 3>(
+        new RigReprojectionError(pixels));
+  }
+
+ protected:
+  double pixels_[4];
+};
+
+struct RigReferenceReprojectionError : RigReprojectionError {
+  using RigReprojectionError::RigReprojectionError;
+
+  template <typename T>
+  bool operator()(const T* intrinsics, const T* rotation, const T* baseline, const T* point,
+                  T* residual) const {
+    return Residuals(intrinsics, rotation, baseline, point, residual);
+  }
+
+  static ceres::CostFunction* Create(const double* pixels) {
+    return new ceres::AutoDiffCostFunction<RigReferenceReprojectionError, 4, 10, 3, 3, 3>(
+        new RigReferenceReprojectionError(pixels));
   }
 };
 

@@ -6,10 +6,18 @@ matched by keypoint index (recon.matching.ratio_match_indices, Lowe's ratio test
 At every position the two images are matched and gated by the epipolar geometry of
 the rig, which is fixed: one robust F (fundamental.robust_fundamental, LMedS, seed
 000 §2.4.1) from the ratio-test matches of all positions pooled, and a Sampson
-distance gate.  Tracks across positions come from matching the left image of every
-position with the first position's and with the previous position's (the scene
-moves rigidly, so each of these is gated by its own robust F) and chaining the left
+distance gate.  Tracks across positions come from matching the left images of every
+two positions (the scene moves rigidly, so each of these is gated by its own robust
+F), linking those that overlap (at least _MIN_LINK_MATCHES gated matches: the
+overlapping EuRoC pairs give 500-670, the others at most 10) and chaining the left
 keypoints (union-find); a track seen twice at one position keeps neither there.
+Positions that overlap no other are fine: they serve F, not the upgrade.  The weak
+calibration needs no tracks at all (`link=False`): F is the rig's, from the
+left-right matches alone.
+
+With an `undistort` (undistortion.Undistortion), every keypoint is undistorted
+before any gate, so that the epipolar geometry is a pinhole's; keypoints the lens
+model cannot invert are dropped.
 
 Image folder: `cam0/` and `cam1/` with one image per position, paired by file
 name (as a lab session: `cam0/pos007.png` and `cam1/pos007.png`); positions are
@@ -24,7 +32,8 @@ from typing import Sequence
 import numpy as np
 
 from rigcal.errors import InputError
-from rigcal.recon.matching import MatchOptions, detect_features, ratio_match_indices
+from rigcal.recon.matching import (Features, MatchOptions, detect_features,
+                                   ratio_match_indices)
 from rigcal.recon.weak.fundamental import robust_fundamental, sampson_distance
 from rigcal.recon.weak.projective import Matches
 from rigcal.targets.images import read_image
@@ -33,6 +42,8 @@ from rigcal.targets.images import read_image
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".pgm", ".ppm", ".bmp")
 #: A robust F needs more than its 8-match minimum to be trusted for gating.
 _MIN_GATE_MATCHES = 15
+#: Gated left-left matches that make two positions overlap (module doc).
+_MIN_LINK_MATCHES = 30
 
 
 def _gated(pixels0: np.ndarray, pixels1: np.ndarray, max_epipolar_px: float, seed: int,
@@ -86,44 +97,66 @@ def _stereo_matches(left, right, options, seed) -> list[dict]:
     return right_of
 
 
-def _link_positions(left, right_of, tracks: _Tracks, a: int, b: int, options, seed) -> None:
-    """Chain the gated left-left matches of positions a and b that both have stereo."""
+def _link_positions(left, right_of, tracks: _Tracks, a: int, b: int, options,
+                    seed) -> int:
+    """Chains the gated left-left matches of positions a and b that both have stereo,
+    when the two overlap (_MIN_LINK_MATCHES); returns the number of gated matches."""
     ia, ib = ratio_match_indices(left[a], left[b], options)
     if len(ia) < _MIN_GATE_MATCHES:
-        raise InputError(f"only {len(ia)} matches between the left images of positions "
-                         f"{a} and {b} (need {_MIN_GATE_MATCHES}): the motion is too "
-                         "large for feature matching", source="images")
+        return 0
     keep = _gated(left[a].pixels[ia], left[b].pixels[ib], options.max_epipolar_px, seed,
                   f"between positions {a} and {b}") & _once(ib)
+    if np.sum(keep) < _MIN_LINK_MATCHES:
+        return int(np.sum(keep))
     for key_a, key_b in zip(ia[keep].tolist(), ib[keep].tolist()):
         if key_a in right_of[a] and key_b in right_of[b]:
             tracks.join((a, key_a), (b, key_b))
+    return int(np.sum(keep))
+
+
+def _undistorted(features: Features, undistort, camera: int) -> Features:
+    """features with undistorted pixels (undistortion.Undistortion), keypoints the lens
+    model cannot invert dropped."""
+    if undistort is None:
+        return features
+    pixels = undistort.pixels(camera, features.pixels)
+    valid = np.all(np.isfinite(pixels), axis=1)
+    descriptors = None if features.descriptors is None else features.descriptors[valid]
+    return Features(pixels[valid], descriptors)
 
 
 def match_positions(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *,
                     options: MatchOptions = MatchOptions(), min_positions: int = 1,
-                    seed: int = 0) -> Matches:
+                    link: bool = True, undistort=None, seed: int = 0) -> Matches:
     """Matches (projective.Matches) of a stereo rig's images at n >= 2 positions.
 
     pairs    n (left, right) images (H, W) or (H, W, 3) uint8, position order
     options  recon.matching.MatchOptions: detector, features, ratio and the
              epipolar gate max_epipolar_px (Sampson distance, px)
-    A point id is a track of left keypoints chained across positions (each position
-    matched with the first and the previous one); every row of the result is seen
-    by both cameras at its position.  min_positions: keep only the tracks seen at
-    that many positions (2 for the upgrade: a point seen once constrains F, not L).
-    Raises InputError when a pair or two linked positions match too little.
+    link     chain tracks across the positions that overlap (module doc); False:
+             every stereo match its own point (all the weak calibration needs)
+    undistort  undistortion.Undistortion or None: the pixels are then undistorted
+    A point id is a track of left keypoints chained across positions; every row of
+    the result is seen by both cameras at its position.  min_positions: keep only
+    the tracks seen at that many positions (2 for the upgrade: a point seen once
+    constrains F, not L).  Raises InputError when a pair matches too little, or
+    (min_positions >= 2) when no two positions overlap.
     """
     if len(pairs) < 2:
         raise InputError(f"got {len(pairs)} image pair(s); the upgrade needs >= 2 positions",
                          source="images")
-    left = [detect_features(l, options) for l, _ in pairs]
-    right = [detect_features(r, options) for _, r in pairs]
+    left = [_undistorted(detect_features(l, options), undistort, 0) for l, _ in pairs]
+    right = [_undistorted(detect_features(r, options), undistort, 1) for _, r in pairs]
     right_of = _stereo_matches(left, right, options, seed)
     tracks = _Tracks()
-    for b in range(1, len(pairs)):
-        for a in sorted({0, b - 1}):
-            _link_positions(left, right_of, tracks, a, b, options, seed)
+    if link:
+        linked = [_link_positions(left, right_of, tracks, a, b, options, seed)
+                  for a in range(len(pairs)) for b in range(a + 1, len(pairs))]
+        if min_positions >= 2 and max(linked) < _MIN_LINK_MATCHES:
+            raise InputError(f"no two positions overlap: at most {max(linked)} gated matches "
+                             f"between the left images of any two (need "
+                             f"{_MIN_LINK_MATCHES}); the motion is too large for feature "
+                             "matching", source="images")
     return _tracks_to_matches(left, right_of, tracks, min_positions)
 
 

@@ -82,14 +82,15 @@ class UpgradeChecks(NamedTuple):
     failures: tuple[str, ...]
 
 
-def upgrade_checks(K, euclidean, displacements, ids, points, stereo, residual_ratio,
+def upgrade_checks(K, euclidean, motions, tracks, points, extent, residual_ratio,
                    use_skew) -> UpgradeChecks:
-    """UpgradeChecks of a result (K (2, 3, 3), euclidean (2, 3, 4) cameras)."""
-    extent = pixel_extent([np.vstack([s.x0, s.x1]) for s in stereo])
+    """UpgradeChecks of a result: K (2, 3, 3), euclidean (2, 3, 4) cameras, motions
+    (n, 4, 4) of the positions, tracks (bundle.Tracks) and their points (M, 3), extent
+    (px) of the observed pixels."""
     skew = np.abs(K[:, 0, 1] / K[:, 1, 1])
     aspect = K[:, 1, 1] / K[:, 0, 0]
     focal = np.minimum(K[:, 0, 0], K[:, 1, 1]) / max(extent, 1e-9)
-    front = front_fraction(euclidean, displacements, ids, points, stereo)
+    front = front_fraction(euclidean, motions, tracks, points)
     failures = []
     if residual_ratio > MAX_RESIDUAL_RATIO:
         failures.append(f"image residuals {residual_ratio:.2f}x the noise of the projective "
@@ -117,18 +118,13 @@ def intrinsic_failures(K: np.ndarray, extent: float, use_skew: bool) -> list[str
     return failures
 
 
-def front_fraction(euclidean, displacements, ids, points, stereo) -> float:
-    """Fraction of the observed (position, point) pairs in front of both cameras."""
-    lookup = {int(i): k for k, i in enumerate(ids)}
-    motion, front, total = np.eye(4), 0, 0
-    for k, s in enumerate(stereo):
-        if k > 0:
-            motion = displacements[k - 1] @ motion
-        X = points[[lookup[int(i)] for i in s.point]] @ motion[:3, :3].T + motion[:3, 3]
-        depths = np.stack([X @ P[2, :3] + P[2, 3] for P in euclidean])
-        front += int(np.sum(np.all(depths > 0, axis=0)))
-        total += len(X)
-    return front / max(total, 1)
+def front_fraction(euclidean, motions, tracks, points) -> float:
+    """Fraction of the observations (bundle.Tracks) in front of both cameras;
+    points (M, 3) at their group's reference, motions (n, 4, 4) X_k = M_k X_ref."""
+    M = motions[tracks.position]
+    X = np.einsum("mij,mj->mi", M[:, :3, :3], points[tracks.track]) + M[:, :3, 3]
+    depths = np.stack([X @ P[2, :3] + P[2, 3] for P in euclidean])
+    return float(np.mean(np.all(depths > 0, axis=0))) if len(X) else 0.0
 
 
 def front_fraction_projective(cameras, L, pairs) -> float:
@@ -192,8 +188,8 @@ def unobserved(jacobian, *, constraint_rows: int = 0) -> float:
 
 def check_observed(ratio: float, use_skew: bool) -> None:
     """Refuses an image distance flat along a direction (the absolute conic: `ratio`
-    of `unobserved` below UNOBSERVED), unless the zero-skew constraint was asked
-    for to fix it."""
+    of `unobserved` below UNOBSERVED), unless a constraint (zero skew, square pixels)
+    was asked for to fix it."""
     if ratio >= UNOBSERVED or use_skew:
         return
     # The image distance is flat along one direction: the absolute conic is free.

@@ -21,6 +21,10 @@ from rigcal.recon.weak.projective import project_homogeneous
 
 #: A collineation is fixed by 5 points in general position (15 degrees of freedom, 3 each).
 MIN_POINTS = 5
+#: An image distance (both cameras) below this is no evidence of an outlier: exact
+#: data have round-off medians (~1e-10 px) that would reject round-off, and the
+#: tracks rejected are left out of the bundle.
+MIN_OUTLIER_PX = 0.25
 
 
 class Collineation(NamedTuple):
@@ -152,7 +156,8 @@ def _lmeds_inliers(X1, X2, pixels2, cameras, outlier_fraction, confidence, max_s
                    rng=np.random.default_rng(seed))
     inliers = np.zeros(len(X1), bool)
     if found.best is not None:
-        inliers = lmeds_inliers(found.best.squared, num_params=MIN_POINTS)
+        inliers = lmeds_inliers(found.best.squared, num_params=MIN_POINTS) | (
+            found.best.squared < MIN_OUTLIER_PX**2)
     if np.sum(inliers) < MIN_POINTS:
         raise InputError(f"only {int(np.sum(inliers))} of {len(X1)} matched points agree "
                          "with one collineation (need 5)", source="X1")

@@ -59,3 +59,7 @@ def skews(cameras: np.ndarray, L: np.ndarray) -> np.ndarray:
     A = M @ np.swapaxes(M, 1, 2)
     return ((A[:, 0, 1] * A[:, 2, 2] - A[:, 0, 2] * A[:, 1, 2])
             / (A[:, 1, 1] * A[:, 2, 2] - A[:, 1, 2]**2))
+
+
+#: Rows of each intrinsic constraint (zero skew, square pixels): one per camera.
+NUM_CONSTRAINT_ROWS = 2

@@ -1,7 +1,8 @@
 """Seed 001 §5: least squares over L (8 unknowns) and the n - 1 displacements (6
 each), the distance between the points of position k carried to k + 1 by
 L^-1 D L and their observation there, in image space or in disparity space
-(SPACES); with the zero-skew rows when asked (§4, ref. [8]).  Solved by Ceres
+(SPACES); with the zero-skew rows when asked (§4, ref. [8]), and the square-pixel
+rows.  Solved by Ceres
 (recon.least_squares.transfer, whose functors are the residuals).
 """
 from __future__ import annotations
@@ -15,8 +16,8 @@ from rigcal.calib import poses
 from rigcal.errors import InputError
 from rigcal.recon import least_squares
 from rigcal.recon.weak.devernay.collineation import pixel_rows
-from rigcal.recon.weak.devernay.parameters import (displacement_from_params, lower_from_params,
-                                                   params_from_lower)
+from rigcal.recon.weak.devernay.parameters import (NUM_CONSTRAINT_ROWS, displacement_from_params,
+                                                   lower_from_params, params_from_lower)
 from rigcal.recon.weak.projective import (disparity_origin, disparity_reconstruction,
                                           projective_reconstruction)
 
@@ -24,14 +25,17 @@ from rigcal.recon.weak.projective import (disparity_origin, disparity_reconstruc
 _INITIAL_ITERATIONS = 30
 #: Weight of the zero-skew rows (skew / fy is unitless): 1e-3 of skew costs ~1 px.
 SKEW_WEIGHT = 1e3
+#: Weight of the square-pixel rows (fx^2 / fy^2 - 1): 1e-3 of it (0.05 % of aspect)
+#: costs ~1 px.
+ASPECT_WEIGHT = 1e3
 
 
 class Pair(NamedTuple):
-    """Successive positions k -> k+1: their common points."""
+    """Two positions k -> l that overlap: their common points."""
 
     X: np.ndarray          # (m, 4) projective points at position k
-    pixels: np.ndarray     # (2, m, 2) their observed pixels at position k+1
-    X2: np.ndarray         # (m, 4) the same points reconstructed at position k+1
+    pixels: np.ndarray     # (2, m, 2) their observed pixels at position l
+    X2: np.ndarray         # (m, 4) the same points reconstructed at position l
     space: str = "image"   # key of SPACES: where §5 measures the transfer distance
 
 
@@ -102,23 +106,26 @@ class Solution(NamedTuple):
     """A solution of §5 (or of the bundle, which also sets points and residual_ratio)."""
 
     L: np.ndarray
-    displacements: list[np.ndarray]     # D_{k,k+1}, L's Euclidean frame
+    displacements: list[np.ndarray]     # D_kl of each Pair, L's Euclidean frame
     rms_px: float
     jacobian: object
     points: dict | None = None          # id -> (3,) at position 0, L's frame (bundle)
     residual_ratio: float = math.nan    # see UpgradeChecks (bundle only)
 
 
-def solve(L, displacements, pairs, cameras, use_skew) -> Solution:
+def solve(L, displacements, pairs, cameras, use_skew, square_pixels=False) -> Solution:
     """§5: least squares over L (8) and the displacements (6 each), image distance
-    (with the zero-skew rows when use_skew), from L (4, 4) and displacements."""
+    (with the zero-skew rows when use_skew, the square-pixel rows when square_pixels),
+    from L (4, 4) and displacements."""
     rows = _rows(pairs)
     lower, sign, start = _params(L, displacements)
     lower, solved_displacements, solved = least_squares.transfer(
         lower, sign, start, rows.points, rows.targets, rows.pair, space=rows.space,
         cameras=cameras, skew_weight=SKEW_WEIGHT if use_skew else 0.0,
+        aspect_weight=ASPECT_WEIGHT if square_pixels else 0.0,
         max_iterations=_INITIAL_ITERATIONS)
-    transfer = solved.residuals[:len(solved.residuals) - (2 if use_skew else 0)]
+    constraint_rows = NUM_CONSTRAINT_ROWS * (int(use_skew) + int(square_pixels))
+    transfer = solved.residuals[:len(solved.residuals) - constraint_rows]
     distances = sum(SPACES[p.space].distances_per_point * len(p.X) for p in pairs)
     rms = math.sqrt(np.sum(transfer**2) / distances)
     return Solution(lower_from_params(lower, sign),
