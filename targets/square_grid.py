@@ -28,7 +28,7 @@ corners from their fitted edges (targets.square_edges), numbered as the spec num
    a pixel (the camera's bloom and response curve, the print's ink), the same for every
    edge, which the ratio of the squares to the gaps between them shows (BoofCV's Sony
    board: 0.6 px smaller; Zhang's: 0.1 px; the calibration RMS drops from 0.40 to 0.27 and
-   from 0.41 to 0.26 px).  A corner whose sides do not fit, that moves more than
+   from 0.37 to 0.21 px).  A corner whose sides do not fit, that moves more than
    `max_shift_px` from the quad's vertex, or whose standard deviation exceeds `max_sd_px`
    is dropped (its id is certain, its position is not).
 """

@@ -3,6 +3,7 @@ with exact corners (tilts, noise, the symmetric labelling, partial views and lar
 refused), and BoofCV's real square-grid images."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import subprocess
@@ -12,15 +13,16 @@ import cv2
 import numpy as np
 import pytest
 
+from pinhole_views import RAYS, SIZE
+from pinhole_views import project as _project
+from pinhole_views import unproject as _unproject
 from rigcal.rig.orientation import board_symmetry
 from rigcal.targets.detections import detector_for
-from rigcal.targets.render import RenderOptions, ray_grids, render
+from rigcal.targets.render import RenderOptions, render
 from rigcal.targets.specs.loader import load_spec, resolve_spec
 from rigcal.targets.specs.square_grid import SquareGridSpec
 from rigcal.targets.square_grid import SquareGridOptions, detect_square_grid
 
-SIZE = (640, 480)
-K = np.array([[560.0, 0, 319.5], [0, 560.0, 239.5], [0, 0, 1]])
 # Noise-free renders, 1 px blur: the edge fits place corners to ~0.02 px (the renderer's 8 x 8
 # samples per pixel); a wrong id would be a whole square (>= 20 px) off.
 RENDER_RMS_PX = 0.05
@@ -30,16 +32,6 @@ WORST_PX = 0.15
 COVARIANCE_FACTOR = 1.5
 
 
-def _project(points):
-    q = points @ K.T
-    return q[..., :2] / q[..., 2:]
-
-
-def _unproject(pixels):
-    return np.concatenate([pixels, np.ones(pixels.shape[:-1] + (1,))], -1) @ np.linalg.inv(K).T
-
-
-RAYS = ray_grids(_unproject, SIZE)
 #: The board seen from its front, upright: its y (up the page) along the image's up, its z
 #: (out of the page) towards the camera.
 FACING = np.diag([1.0, -1.0, -1.0])
@@ -242,3 +234,45 @@ def test_boofcvs_sony_square_grid_calibrates_with_the_defaults(shared_data, tmp_
     fx = float(re.search(r"fx +([0-9.]+)", calibrate.stdout).group(1))
     assert rms < 0.35                                  # measured 0.27 (chessboard set: 0.24)
     assert fx == pytest.approx(703.1, rel=0.01)
+
+
+# ----------------------------------------------------------------------------- in a rig
+
+@pytest.mark.slow
+def test_a_rig_whose_second_camera_is_upside_down_calibrates_from_rendered_views(board):
+    """Camera 1 is mounted rolled by 180 degrees: the detector labels every view of it
+    upright, i.e. turned from camera 0's.  rig.orientation makes them agree, and the rig is
+    the truth (the turned labelling would put camera 1 a half turn about each position's
+    board normal away, which no two tilted positions agree on)."""
+    from rigcal.calib import poses
+    from rigcal.rig.calibrate import RigOptions, calibrate_rig
+    from rigcal.rig.observations import from_arrays
+
+    R1 = cv2.Rodrigues(np.array([0.0, 0.0, math.pi]))[0]
+    cam_from_rig = [(np.eye(3), np.zeros(3)), (R1, -R1 @ np.array([0.15, 0.0, 0.0]))]
+    rng = np.random.default_rng(5)
+    pixels = np.full((2, 8, len(board.points()), 2), np.nan)
+    for j in range(8):
+        tilt = rng.uniform(-35, 35, size=2)
+        R = cv2.Rodrigues(np.radians([tilt[0], tilt[1], rng.uniform(-20, 20)]))[0] @ FACING
+        t = np.array([0.075 + rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03),
+                      rng.uniform(0.55, 0.7)])
+        for c, (Rc, tc) in enumerate(cam_from_rig):
+            pose = (Rc @ R, Rc @ t + tc)
+            image = render(board, pose, unproject=_unproject, image_size=SIZE, project=_project,
+                           rays=RAYS, options=RenderOptions(supersample=4, blur_sigma_px=1.0,
+                                                            read_noise=0.005),
+                           noise_rng=np.random.default_rng([j, c])).image
+            found = detect_square_grid(image, board)
+            assert len(found) == len(board.points()), (c, j, found.problem)
+            pixels[c, j, found.ids] = found.pixels
+    data = from_arrays(board.points(), pixels, models=["opencv4"] * 2, image_sizes=[SIZE] * 2)
+    # as the detection files say (PointSet.orientation_known)
+    data = dataclasses.replace(data, orientation_known=np.zeros((2, 8), bool))
+    result = calibrate_rig(data, RigOptions())
+    assert np.all(result.view_turns[1] != result.view_turns[0])        # every view of cam1
+    truth = poses.Pose(*cam_from_rig[1])
+    found_pose = result.rig.cameras[1].cam_from_rig
+    assert np.linalg.norm(found_pose.t - truth.t) < 2e-3                # m
+    assert poses.rotation_angle(found_pose.R.T @ truth.R) < 2e-3        # rad
+    assert result.rms_px < 0.1

@@ -139,8 +139,9 @@ def _ecocheck_fields(block: dict, r: _Reader, known: Mapping[str, type]
     duplicated = block.get("firstTargetDuplicated", 1)
     if len(shapes) > 1 or duplicated != 1:
         r.fail("ecocheck.markerShapes", "several ECoCheck boards in one target "
-               f"({len(shapes)} shape(s), firstTargetDuplicated {shown(duplicated)}): rigcal's "
-               "ecocheck kind is one board; write one spec per board")
+               f"({len(shapes)} shape(s), firstTargetDuplicated {shown(duplicated)}): a rigcal "
+               "ecocheck spec is one board (of a set of num_markers boards of one shape, "
+               "marker_id which); write one rigcal spec per board")
     shape = r.mapping(shapes[0], "ecocheck.markerShapes[0]")
     path = "ecocheck.markerShapes[0]"
     rows, cols = r.integer(shape, "numRows", path), r.integer(shape, "numCols", path)
