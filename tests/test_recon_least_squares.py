@@ -317,3 +317,62 @@ def test_native_upgrade_fits_check_sizes_themselves():
         native.fit_orthogonality(np.zeros(5), np.ones((3, 3)), np.array([0, 7]), 3)
     with pytest.raises(ValueError, match="cameras: expected shape"):
         native.fit_scaled_rotations(np.zeros(3), np.ones((2, 3, 3)), 3)
+
+
+def _rig_problem(rng):
+    """The rig bundle's blocks and observations: 6 points seen at a reference and at
+    one moved position (the truth, pixels exact)."""
+    intrinsics = np.array([800.0, 0.98, 320, 240, 0.5, 780, 1.01, 330, 250, -0.3])
+    rotation, baseline = np.array([0.01, 0.05, -0.02]), np.array([-1.0, 0.02, 0.01])
+    baseline /= np.linalg.norm(baseline)
+    motion = np.array([0.02, -0.1, 0.05, 0.1, 0.0, -0.2])
+    points = np.column_stack([rng.uniform(-1, 1, (6, 2)), rng.uniform(4, 6, 6)])
+    R, D = poses.matrix_from_rotvec(rotation), parameters.displacement_from_params(motion)
+
+    def pixels_of(x):
+        K = [np.array([[k[0], k[4], k[2]], [0, k[0] * k[1], k[3]], [0, 0, 1]])
+             for k in intrinsics.reshape(2, 5)]
+        return np.hstack([_project(K[0] @ np.eye(3, 4), np.column_stack([x, np.ones(len(x))])),
+                          _project(K[1] @ np.column_stack([R, baseline]),
+                                   np.column_stack([x, np.ones(len(x))]))])
+    moved = points @ D[:3, :3].T + D[:3, 3]
+    pixels = np.vstack([pixels_of(points), pixels_of(moved)])
+    position, point = np.repeat([0, 1], 6), np.tile(np.arange(6), 2)
+    return intrinsics, rotation, baseline, motion[None], points, position, point, pixels
+
+
+def test_rig_bundle_residuals_jacobian_and_fixed_intrinsics():
+    rng = np.random.default_rng(3)
+    intrinsics, rotation, baseline, motions, points, position, point, pixels = _rig_problem(rng)
+    *_, solved = ls.rig_bundle(intrinsics, rotation, baseline, motions, points, position,
+                               point, pixels + 0.25, max_iterations=0)
+    assert np.allclose(solved.residuals, -0.25, atol=SAME_PX)
+    # Jacobian columns: intrinsics (10), rotation (3), then the baseline's tangent (2):
+    # check the blocks without a manifold against central differences.
+    def residuals(x):
+        return ls.rig_bundle(x[:10], x[10:13], baseline, x[13:19][None], x[19:].reshape(-1, 3),
+                             position, point, pixels, max_iterations=0)[-1].residuals
+    x = np.concatenate([intrinsics, rotation, motions[0], points.ravel()])
+    numeric = _numeric_jacobian(residuals, x)
+    J = solved.jacobian.toarray()
+    analytic = np.hstack([J[:, :13], J[:, 15:]])
+    assert np.abs(analytic - numeric).max() < DERIVATIVE_TOLERANCE * np.abs(numeric).max()
+    # Held intrinsics (the skews) stay and drop out of the Jacobian's columns.
+    start = intrinsics + [5, 0, 2, -2, 0, -5, 0, 1, 1, 0]
+    solution, *_, solved = ls.rig_bundle(start, rotation, baseline, motions, points,
+                                         position, point, pixels, fixed=[4, 9])
+    assert solution[4] == intrinsics[4] and solution[9] == intrinsics[9]
+    assert solved.jacobian.shape[1] == 8 + 3 + 2 + 6 + 3 * len(points)
+
+
+def test_bad_rig_bundle_inputs_are_refused():
+    rng = np.random.default_rng(4)
+    args = list(_rig_problem(rng))
+    with pytest.raises(InputError, match="baseline: must be a non-zero"):
+        ls.rig_bundle(args[0], args[1], np.zeros(3), *args[3:])
+    with pytest.raises(InputError, match="fixed: must be indices"):
+        ls.rig_bundle(*args, fixed=[10])
+    with pytest.raises(InputError, match="position: indices must be"):
+        ls.rig_bundle(*args[:5], args[5] + 1, *args[6:])
+    with pytest.raises(ValueError, match="fixed: at least one intrinsic must be free"):
+        native.solve_rig_bundle(*args, np.arange(10), 3)

@@ -124,3 +124,32 @@ def test_weak_calibrate_reads_an_image_folder(tmp_path, rendered):
     document = json.loads(out.read_text())
     # The keypoints' noise (~0.1 px seen), well below the 2 px gate.
     assert document["sigma_px"] < 0.5 and document["inliers"] >= 2 * MIN_STEREO
+
+
+@pytest.fixture(scope="module")
+def unrelated():
+    """A stereo pair of another textured scene (no overlap with `rendered`)."""
+    rng = np.random.default_rng(9)
+    texture = ss.random_texture(rng, size=256)
+    patches = ss.box_patches([0.1, -0.1, 1.7], 0.8, poses.matrix_from_rotvec([0.9, -0.3, 0.5]),
+                             texture, texel_m=0.004)
+    R1 = poses.matrix_from_rotvec(np.radians([0.5, -4.0, 1.0]))
+    rig = [poses.Pose(np.eye(3), np.zeros(3)), poses.Pose(R1, -R1 @ np.array([0.15, 0.005, 0.01]))]
+    return tuple(ss.render(Camera("c", "pinhole", INTRINSICS, SIZE, pose), patches,
+                           supersample=1).image for pose in rig)
+
+
+def test_positions_link_wherever_they_overlap(rendered, unrelated):
+    """Positions 0 and 2 overlap, 1 overlaps neither: tracks link 0 and 2 (not only
+    successive positions); without links (the weak calibration) every stereo match is
+    its own point, and an unrelated position is no error."""
+    pairs, _ = rendered
+    matches = images.match_positions([pairs[0], unrelated, pairs[1]], min_positions=2)
+    assert set(matches.positions) == {0, 2}
+    assert len(np.intersect1d(matches.stereo(0).point, matches.stereo(2).point)) >= MIN_TRACKS
+    alone = images.match_positions([pairs[0], unrelated, pairs[1]], link=False)
+    assert set(alone.positions) == {0, 1, 2}
+    seen = [set(alone.stereo(k).point) for k in range(3)]
+    assert not (seen[0] & seen[1] or seen[0] & seen[2] or seen[1] & seen[2])
+    with pytest.raises(InputError, match="no two positions overlap"):
+        images.match_positions([pairs[0], unrelated], min_positions=2)

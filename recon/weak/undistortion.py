@@ -64,9 +64,9 @@ class Undistortion:
         models = ", ".join(f"{c.model} {' '.join(f'{v:.6g}' for v in c.params)}"
                            for c in self.cameras)
         return (f"points undistorted with the lens models of {', '.join(self.sources)} "
-                f"({models}) into one pinhole f = {self.focal_px:.3f} px, c = "
-                f"({self.centre[0]:.2f}, {self.centre[1]:.2f}) px, zero skew, square pixels: "
-                "the lens distortion is assumed, not estimated")
+                f"({models}) into one pinhole of both cameras, f = {self.focal_px:.3f} px, "
+                f"c = ({self.centre[0]:.2f}, {self.centre[1]:.2f}) px: the lens distortion "
+                "is assumed, not estimated")
 
     def record(self) -> dict:
         """The assumption as written in the weak rig file (pinhole and sources)."""

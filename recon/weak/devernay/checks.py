@@ -176,14 +176,38 @@ def unobserved(jacobian, *, constraint_rows: int = 0) -> float:
     image, constraint = J[:J.shape[0] - constraint_rows], J[J.shape[0] - constraint_rows:]
     norms = np.maximum(np.sqrt(np.asarray(image.multiply(image).sum(axis=0))).ravel(), 1e-300)
     scaled = image @ scipy.sparse.diags(1.0 / norms)
-    eigenvalues, vectors = np.linalg.eigh((scaled.T @ scaled).toarray())
-    ratio = float(np.sqrt(max(eigenvalues[0], 0.0) / eigenvalues[-1]))
+    smallest, largest, weakest = _extreme_eigen((scaled.T @ scaled).tocsc())
+    ratio = float(np.sqrt(max(smallest, 0.0) / largest))
     if ratio < UNOBSERVED and constraint_rows:
-        weakest = vectors[:, 0] / norms             # back to the unknowns' units
+        weakest = weakest / norms                   # back to the unknowns' units
         fixed = np.linalg.norm(constraint @ weakest) / (
             scipy.sparse.linalg.norm(constraint) * np.linalg.norm(weakest))
         return 1.0 if fixed > CONSTRAINT_FIXES else ratio
     return ratio
+
+
+#: Unknowns above which `_extreme_eigen` leaves the dense eigh (O(n^3): 19 of the 24 s
+#: of EuRoC's upgrade, 2700 unknowns) for sparse shift-invert Lanczos.
+_DENSE_UNKNOWNS = 400
+
+
+def _extreme_eigen(N) -> tuple[float, float, np.ndarray]:
+    """(smallest eigenvalue, largest, the smallest's unit vector) of a symmetric
+    positive semi-definite sparse N (n, n).  The normal matrix of a bundle is a
+    block arrow (the points meet only the rig), so its sparse LU is cheap and
+    shift-invert about 0 finds the smallest eigenvalue in a few solves; a singular N
+    (an exact symmetry), where the LU fails, goes to the dense eigh."""
+    n = N.shape[0]
+    if n > _DENSE_UNKNOWNS:
+        try:
+            largest = scipy.sparse.linalg.eigsh(N, k=1, which="LA",
+                                                return_eigenvectors=False)[0]
+            values, vectors = scipy.sparse.linalg.eigsh(N, k=1, sigma=0.0, which="LM")
+            return float(values[0]), float(largest), vectors[:, 0]
+        except (RuntimeError, scipy.sparse.linalg.ArpackError):
+            pass
+    values, vectors = np.linalg.eigh(N.toarray())
+    return float(values[0]), float(values[-1]), vectors[:, 0]
 
 
 def check_observed(ratio: float, use_skew: bool) -> None:
