@@ -21,8 +21,12 @@ of the board's printed pattern (squares and dots) around it.
    orientation_known is always True.
 4. Sub-pixel: as for ChArUco (targets/charuco.py, step 3), the board's exact pattern over
    +-patch_half_squares around the corner — here squares and dots — warped by a homography
-   and fitted to the grey levels, with the covariance of the fit; not cv2.cornerSubPix.  A fit
-   that fails, moves more than max_shift_squares or explains too little drops its corner.
+   (through the corner's 3 x 3 neighbours) and fitted to the grey levels, with the
+   covariance of the fit; not cv2.cornerSubPix.  A fit that fails, moves more than
+   max_shift_squares or explains too little drops its corner.
+5. Growth: board corners beside located ones that the grid search left out (it often stops
+   short of a partial view's edge) are predicted through their located neighbours and
+   fitted as in step 4, while corners are added (`grow`).
 """
 from __future__ import annotations
 
@@ -40,7 +44,7 @@ from rigcal.targets.detections import PointSet
 from rigcal.targets.ecocheck_codec import decode
 from rigcal.targets.specs.ecocheck import DOT_FRACTION, QUIET_FRACTION, ECoCheckSpec
 
-DETECTOR_VERSION = "1"
+DETECTOR_VERSION = "2"
 #: The winning map needs this many times the votes of any other (a misread square).
 DISAGREEMENT_MARGIN = 4
 #: A square is read only when its quiet zone is this much lighter than the black squares
@@ -296,36 +300,73 @@ def corner_ids(spec: ECoCheckSpec, grid: Grid, board_map: BoardMap) -> np.ndarra
 
 # ----------------------------------------------------------------------------- 4. sub-pixel
 
-def _local_frames(spec: ECoCheckSpec, grid: Grid, ids: np.ndarray,
-                  options: ECoCheckOptions) -> Identified:
-    """The identified corners with their patch quads: a homography (board squares about the
-    corner -> pixels) through the grid corners of its 3 x 3 neighbourhood."""
+def _vertices(spec: ECoCheckSpec) -> np.ndarray:
+    """(N, 2) int board corner (col, row) of every point id."""
+    return np.column_stack(np.divmod(spec.point_ids(), spec.squares_x - 1)[::-1])
+
+
+def local_frames(spec: ECoCheckSpec, known_ids: np.ndarray, known_pixels: np.ndarray,
+                 targets: np.ndarray, options: ECoCheckOptions, *, reach: int = 1) -> Identified:
+    """The corners `targets` (T,) with their patch quads: a homography (board squares about
+    the corner -> pixels) through the known corners (ids (M,), pixels (M, 2)) of its
+    (2 reach + 1)^2 neighbourhood (itself included when known); corners whose known
+    neighbours do not span two rows and two columns, or are fewer than 4, are left out."""
     h = options.patch_half_squares
-    rows, cols = ids.shape
-    found = np.argwhere(ids >= 0)
-    vertices = np.column_stack(np.divmod(spec.point_ids(), spec.squares_x - 1)[::-1])
-    board = np.zeros((len(found), 9, 2))
-    pixels = np.zeros((len(found), 9, 2))
-    weight = np.zeros((len(found), 9))
-    for k, (dr, dc) in enumerate(np.ndindex(3, 3)):
-        r, c = found[:, 0] + dr - 1, found[:, 1] + dc - 1
-        ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-        rr, cc = np.where(ok, r, 0), np.where(ok, c, 0)
-        neighbour = np.where(ok, ids[rr, cc], -1)
-        ok &= neighbour >= 0
-        board[:, k] = vertices[np.maximum(neighbour, 0)] - vertices[ids[found[:, 0], found[:, 1]]]
-        pixels[:, k] = grid.pixels[rr, cc]
-        weight[:, k] = ok
+    vertices = _vertices(spec)
+    where = np.full(len(vertices), -1)
+    where[known_ids] = np.arange(len(known_ids))
+    pad = reach
+    lattice = np.full((spec.squares_y - 1 + 2 * pad, spec.squares_x - 1 + 2 * pad), -1)
+    lattice[vertices[:, 1] + pad, vertices[:, 0] + pad] = spec.point_ids()
+    steps = range(-reach, reach + 1)
+    offsets = np.array([[dc, dr] for dr in steps for dc in steps])
+    at = vertices[targets][:, None, :] + offsets[None] + pad               # (T, S, 2) padded
+    neighbour = lattice[at[..., 1], at[..., 0]]
+    row = np.where(neighbour >= 0, where[np.maximum(neighbour, 0)], -1)   # into known
+    weight = (row >= 0).astype(float)
+    board = np.broadcast_to(offsets.astype(float), weight.shape + (2,))
+    pixels = known_pixels[np.maximum(row, 0)] if len(known_ids) else np.zeros(board.shape)
     H = _homographies(board, pixels, weight)
     ends = _apply(H[:, None], np.array([[0.0, 0.0], [1, 0], [0, 1]]))
     square_px = np.linalg.norm(ends[:, 1:] - ends[:, :1], axis=-1).min(axis=1)
     patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    spread = np.array([len(np.unique(b[w > 0, 0])) >= 2 and len(np.unique(b[w > 0, 1])) >= 2
-                       for b, w in zip(board, weight)], bool)
-    ok = spread & np.all(np.isfinite(ends), axis=(1, 2))
-    seeds = grid.pixels[found[:, 0], found[:, 1]]
-    return Identified(ids[found[ok, 0], found[ok, 1]], seeds[ok],
-                      _apply(H[ok, None], patch), square_px[ok])
+    spans = np.array([len(np.unique(b[w > 0, 0])) >= 2 and len(np.unique(b[w > 0, 1])) >= 2
+                      for b, w in zip(board, weight)], bool).reshape(len(targets))
+    ok = spans & (weight.sum(axis=1) >= 4) & np.all(np.isfinite(ends), axis=(1, 2))
+    return Identified(targets[ok], ends[ok, 0], _apply(H[ok, None], patch), square_px[ok])
+
+
+#: Growth predicts a corner through the located ones up to this many corners away: a corner
+#: beside a straight edge of located ones has them in two rows only within 2.
+GROWTH_REACH = 2
+
+
+def grow(grey: np.ndarray, spec: ECoCheckSpec, ids: np.ndarray, pixels: np.ndarray,
+         covariance: np.ndarray, options: ECoCheckOptions):
+    """(ids, pixels, covariance) with the board corners beside located ones that the grid
+    search left out (an edge of a partial view, a corner it skipped), predicted through
+    their located neighbours and fitted; repeated while corners are added.  The fit checks
+    the id: one square off, the squares' colours and the dots differ."""
+    while True:
+        located = np.zeros(len(spec.points()), bool)
+        located[ids] = True
+        near = np.zeros_like(located)
+        vertices = _vertices(spec)
+        for dc, dr in np.ndindex(3, 3):
+            shifted = vertices[ids] + [dc - 1, dr - 1]
+            inside = np.all((shifted >= 0) & (shifted <= [spec.squares_x - 2,
+                                                          spec.squares_y - 2]), axis=1)
+            near[shifted[inside, 1] * (spec.squares_x - 1) + shifted[inside, 0]] = True
+        candidates = np.flatnonzero(near & ~located)
+        if len(candidates) == 0:
+            return ids, pixels, covariance
+        found = local_frames(spec, ids, pixels, candidates, options, reach=GROWTH_REACH)
+        more, more_covariance, ok = refine_corners(grey, spec, found, options)
+        if not ok.any():
+            return ids, pixels, covariance
+        ids = np.concatenate([ids, found.ids[ok]])
+        pixels = np.concatenate([pixels, more[ok]])
+        covariance = np.concatenate([covariance, more_covariance[ok]])
 
 
 @functools.lru_cache(maxsize=8)
@@ -393,16 +434,19 @@ def detect_ecocheck(image: np.ndarray, spec: ECoCheckSpec,
         if board_map is None:
             problems.append(problem)
             continue
-        found = _local_frames(spec, grid, corner_ids(spec, grid, board_map), options)
+        on_board = corner_ids(spec, grid, board_map)
+        grid_ids = on_board[on_board >= 0]
+        found = local_frames(spec, grid_ids, grid.pixels[on_board >= 0], grid_ids, options)
         pixels, covariance, ok = refine_corners(grey, spec, found, options)
         if not ok.any():
             problems.append(f"{len(found.ids)} corner(s) identified, but no sub-pixel fit of "
                             "the pattern around them succeeded")
             continue
-        order = np.argsort(found.ids[ok])
-        return PointSet(found.ids[ok][order], pixels[ok][order],
-                        refined=np.ones(int(ok.sum()), bool),
-                        covariances=covariance[ok][order], orientation_known=True)
+        ids, pixels, covariance = grow(grey, spec, found.ids[ok], pixels[ok], covariance[ok],
+                                       options)
+        order = np.argsort(ids)
+        return PointSet(ids[order], pixels[order], refined=np.ones(len(ids), bool),
+                        covariances=covariance[order], orientation_known=True)
     return _refused("; ".join(problems))
 
 

@@ -193,6 +193,20 @@ def test_a_board_cut_by_the_image_edge_gives_its_visible_corners(board, shift, t
     assert _errors(found, truth).max() < WORST_PX
 
 
+def test_corners_the_grid_search_left_out_grow_back_with_their_ids(board):
+    # As when findChessboardCornersSB stops two rows short of a partial view's edge.
+    from rigcal.targets.ecocheck import ECoCheckOptions, grow
+    from rigcal.targets.apriltag_passes import as_grey_u8
+    image, truth = _view(board, tilt_deg=30, turn_deg=180)
+    found = detect_ecocheck(image, board)
+    keep = found.ids // (board.squares_x - 1) >= 2                 # rows 0 and 1 left out
+    ids, pixels, covariance = grow(as_grey_u8(image), board, found.ids[keep],
+                                   found.pixels[keep], found.covariances[keep],
+                                   ECoCheckOptions())
+    assert sorted(ids) == sorted(found.ids) and len(covariance) == len(ids)
+    assert np.linalg.norm(pixels - truth[ids], axis=-1).max() < WORST_PX
+
+
 def test_another_board_of_the_same_shape_is_refused(board):
     image, _ = _view(board)
     other = ECoCheckSpec(squares_x=9, squares_y=7, square_size=0.04, num_markers=2,
