@@ -79,28 +79,26 @@ def side_frames(quads: np.ndarray) -> tuple[np.ndarray, ...]:
 
 def _band_pixels(shape, m, u, n, h, half_width, end_gap):
     """Integer pixels (N, 2) of every side's band |s| <= half_width, |t| <= h - end_gap, in
-    the image, with each side's counts (K,)."""
+    the image, side after side (each row-major), with each side's counts (K,): every side's
+    bounding box scanned at once, padded to the largest."""
     height, width = shape
-    pixels, counts = [], []
     reach_t = np.maximum(h - end_gap, 0.0)
-    for k in range(len(m)):
-        corners = (m[k] + np.array([[-1, -1], [-1, 1], [1, -1], [1, 1]])
-                   @ np.stack([reach_t[k] * u[k], half_width[k] * n[k]]))
-        x0, y0 = np.maximum(np.floor(corners.min(axis=0)).astype(int), 0)
-        x1 = min(int(np.ceil(corners[:, 0].max())), width - 1)
-        y1 = min(int(np.ceil(corners[:, 1].max())), height - 1)
-        if reach_t[k] <= 0 or x1 < x0 or y1 < y0:
-            counts.append(0)
-            continue
-        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-        xy = np.column_stack([xs.ravel(), ys.ravel()])
-        rel = xy - m[k]
-        inside = (np.abs(rel @ u[k]) <= reach_t[k]) & (np.abs(rel @ n[k]) <= half_width[k])
-        pixels.append(xy[inside])
-        counts.append(int(inside.sum()))
-    if not pixels:
-        return np.zeros((0, 2), int), np.asarray(counts, int)
-    return np.concatenate(pixels), np.asarray(counts, int)
+    extent = np.abs(reach_t[:, None] * u) + np.abs(half_width[:, None] * n)     # (K, 2)
+    low = np.maximum(np.floor(m - extent).astype(int), 0)
+    high = np.minimum(np.ceil(m + extent).astype(int), [width - 1, height - 1])
+    span = np.maximum(high - low + 1, 0)                                        # (K, 2)
+    if len(m) == 0 or span.max(initial=0) == 0:
+        return np.zeros((0, 2), int), np.zeros(len(m), int)
+    ys, xs = np.mgrid[0:span[:, 1].max(), 0:span[:, 0].max()]
+    x = low[:, 0, None, None] + xs                                              # (K, H, W)
+    y = low[:, 1, None, None] + ys
+    inside = (xs < span[:, 0, None, None]) & (ys < span[:, 1, None, None])
+    dx, dy = x - m[:, 0, None, None], y - m[:, 1, None, None]
+    along = dx * u[:, 0, None, None] + dy * u[:, 1, None, None]
+    across = dx * n[:, 0, None, None] + dy * n[:, 1, None, None]
+    inside &= (np.abs(along) <= reach_t[:, None, None]) \
+        & (np.abs(across) <= half_width[:, None, None]) & (reach_t[:, None, None] > 0)
+    return np.column_stack([x[inside], y[inside]]), inside.sum(axis=(1, 2))
 
 
 def fit_sides(grey: np.ndarray, m: np.ndarray, u: np.ndarray, n: np.ndarray, h: np.ndarray, *,
@@ -181,9 +179,13 @@ def _intersections(first, second, curve_1, curve_2) -> np.ndarray:
     for _ in range(6):
         p1, d1 = _curve_points(*first, curve_1, tau[:, 0])
         p2, d2 = _curve_points(*second, curve_2, tau[:, 1])
-        A = np.stack([d1, -d2], axis=-1)                       # (N, 2, 2)
-        step, good = batched_solve(A, p2 - p1)
-        tau = np.where(good[:, None], tau + np.nan_to_num(step), np.nan)
+        # [d1, -d2] step = p2 - p1, by Cramer's rule (one 2 x 2 system per corner)
+        rhs = p2 - p1
+        det = d2[:, 0] * d1[:, 1] - d1[:, 0] * d2[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.column_stack([(d2[:, 0] * rhs[:, 1] - d2[:, 1] * rhs[:, 0]) / det,
+                                    (d1[:, 0] * rhs[:, 1] - d1[:, 1] * rhs[:, 0]) / det])
+        tau = tau + step                                        # NaN where det = 0
     return _curve_points(*first, curve_1, tau[:, 0])[0]
 
 

@@ -4,6 +4,7 @@ refused), and BoofCV's real square-grid images."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 import subprocess
@@ -276,3 +277,27 @@ def test_a_rig_whose_second_camera_is_upside_down_calibrates_from_rendered_views
     assert np.linalg.norm(found_pose.t - truth.t) < 2e-3                # m
     assert poses.rotation_angle(found_pose.R.T @ truth.R) < 2e-3        # rad
     assert result.rms_px < 0.1
+
+
+@pytest.mark.slow
+def test_rigcal_render_sessions_of_the_spec_detect_at_their_truth(tmp_path):
+    """`rigcal render` with the built-in spec (the personnaz preset's distorted cameras, its
+    noise), `rigcal detect`, and truth.json's exact corners: every view camera 0 sees whole
+    is found, its corners within 0.25 px, labelled as seen upright (here: as the truth)."""
+    from rigcal.app.cli import main
+    from rigcal.targets.detections import read_detections
+
+    session = tmp_path / "s"
+    assert main(["render", "--preset", "personnaz", "--target", "square_grid_4x3",
+                 "--positions", "3", "-o", str(session), "--jobs", "1"]) == 0
+    assert main(["detect", str(session / "images" / "cam0"), "--target",
+                 str(session / "target.yaml"), "-o", str(tmp_path / "det")]) == 0
+    truth = json.loads((session / "truth.json").read_text())
+    views = [v for v in truth["views"] if int(v["camera"]) == 0]
+    assert len(views) == 3
+    for view in views:
+        found = read_detections(next((tmp_path / "det").glob(
+            f"pos{int(view['position']):03d}.*.json"))).points
+        pixels = np.array(view["pixels"])
+        assert len(found) == len(pixels) == 48
+        assert np.linalg.norm(found.pixels - pixels[found.ids], axis=1).max() < 0.25
