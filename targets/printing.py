@@ -15,7 +15,7 @@ import numpy as np
 
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes
-from rigcal.targets.specs.base import Surface, TargetSpec, surfaces_of
+from rigcal.targets.specs.base import SQUARE_UNIT, Surface, TargetSpec, surfaces_of
 
 MM_PER_M = 1000.0
 GAP_MM = 10.0          # between surfaces on one page
@@ -36,7 +36,12 @@ def _flips_v(spec: TargetSpec, surface: Surface) -> bool:
 
 
 def layout(spec: TargetSpec) -> PageLayout:
-    """Surfaces side by side, left to right, top-aligned."""
+    """Surfaces side by side, left to right, top-aligned.  InputError for a spec whose
+    lengths are in squares (its physical size is unknown: nothing to print 1:1)."""
+    if spec.length_unit == SQUARE_UNIT:
+        raise InputError(f"{spec.name}'s lengths are in squares (its file gives no unit, e.g. "
+                         "BoofCV's calibration_target.yaml): a 1:1 print needs them in m or mm; "
+                         "write a rigcal spec with `units: mm`", source="spec")
     surfaces = surfaces_of(spec)
     offsets, x = [], 0.0
     for s in surfaces:

@@ -130,3 +130,18 @@ def test_the_real_hexagonal_file_is_refused_with_the_reason(shared_data):
         pytest.skip(f"{path} absent")
     with pytest.raises(InputError, match="hexagonal circle grid .* not a rectangular diskgrid"):
         load_spec(path)
+
+
+def test_a_board_in_squares_is_shown_in_squares_and_not_printed(tmp_path, capsys):
+    """Its physical size is unknown: `target show` says squares, `target print` refuses (exit
+    2, nothing written) rather than print 1 m squares."""
+    from rigcal.app.cli import main
+    from rigcal.targets.printing import svg_text
+    path = _write(tmp_path, "  grid:\n    numRows: 4\n    shapeDistance: 30.0\n"
+                            "    shapeSize: 30.0\n    numCols: 3\n  type: SQUARE_GRID\n")
+    with pytest.raises(InputError, match="lengths are in squares"):
+        svg_text(load_spec(path))
+    assert main(["target", "print", str(path), "-o", str(tmp_path / "board.svg")]) == 2
+    assert not (tmp_path / "board.svg").exists()
+    assert main(["target", "show", str(path)]) == 0
+    assert "surface 0: 7.0 x 9.0 squares" in capsys.readouterr().out

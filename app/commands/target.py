@@ -7,6 +7,7 @@ import numpy as np
 
 from rigcal.app.cli import Command, Output
 from rigcal.targets.printing import layout, write_printable
+from rigcal.targets.specs.base import SQUARE_UNIT
 from rigcal.targets.specs.loader import builtin_specs, resolve_spec, spec_source
 
 
@@ -33,11 +34,13 @@ def _run_target(args: argparse.Namespace) -> int:
     for field, value in spec.fields().items():
         print(f"  {field}: {value}")
     lo, hi = points.min(axis=0), points.max(axis=0)
+    squares = spec.length_unit == SQUARE_UNIT          # lengths in squares, size unknown
+    unit, scale = ("squares", 1.0) if squares else ("mm", 1000.0)
     print(f"  features span x {lo[0]:.4f}..{hi[0]:.4f}, y {lo[1]:.4f}..{hi[1]:.4f}, "
-          f"z {lo[2]:.4f}..{hi[2]:.4f} m")
+          f"z {lo[2]:.4f}..{hi[2]:.4f} {'squares' if squares else 'm'}")
     for i, s in enumerate(spec.surfaces()):
-        print(f"  surface {i}: {s.size[0] * 1000:.1f} x {s.size[1] * 1000:.1f} mm, front normal "
-              f"{np.round(s.front_normal, 3).tolist()}")
+        print(f"  surface {i}: {s.size[0] * scale:.1f} x {s.size[1] * scale:.1f} {unit}, "
+              f"front normal {np.round(s.front_normal, 3).tolist()}")
     return 0
 
 
