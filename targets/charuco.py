@@ -307,15 +307,18 @@ def _reach_inside(shape: tuple[int, int], found: Identified) -> np.ndarray:
 
 
 def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
-                   options: CharucoOptions = CharucoOptions()):
+                   options: CharucoOptions = CharucoOptions(), *,
+                   bounds: np.ndarray | None = None):
     """(pixels (M, 2), covariance (M, 2, 2) px^2, ok (M,)) of the identified corners by the
-    patch fit (module docstring, step 3)."""
+    patch fit (module docstring, step 3).  Serves any board with square_size, points() and
+    board_albedo() (targets/ecocheck.py too) given the bounds (B,) of its pattern around a
+    corner, in squares (default: the ChArUco board's, _patch_bounds)."""
     from rigcal.targets import _apriltag
     m = len(found.ids)
     if m == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool)
     h = options.patch_half_squares
-    bounds = _patch_bounds(spec)
+    bounds = _patch_bounds(spec) if bounds is None else bounds
     values = _patch_values(spec, found.ids, bounds)
     patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
     reach = _reach_inside(grey.shape, found)

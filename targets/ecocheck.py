@@ -11,8 +11,9 @@ of the board's printed pattern (squares and dots) around it.
 2. Decoding: every square of the grid with its 4 corners, whose quiet zone is light, is
    read through the homography of its corners: the dot grid's cells sampled at 5 points
    each and thresholded by Otsu's split of the square's samples (dots a few pixels wide blur
-   to a light grey), a cell black when 3 of its samples are; targets/ecocheck_codec.decode names its (marker, cell) and how it is turned.  A
-   decoded cell fixes the map from the grid's (row, col) to the board's corners.
+   to a light grey), a cell black when 3 of its samples are; targets/ecocheck_codec.decode
+   names its (marker, cell) and how it is turned.  A decoded cell fixes the map from the
+   grid's (row, col) to the board's corners.
 3. Identification: the map that most decoded squares of the spec's marker give is the
    board's, when at least min_agreeing squares give it and it has at least
    DISAGREEMENT_MARGIN times the votes of any other map (misread squares).  Then every
@@ -36,10 +37,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from rigcal.targets import charuco
 from rigcal.targets.apriltag_passes import as_grey_u8
-from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE, UNCHECKED_STEP_PX
-from rigcal.targets.charuco import (Identified, _apply, _homographies, _patch_values,
-                                    _reach_inside, _vertex_covariance, _vertex_of_quad)
+from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE
+from rigcal.targets.charuco import Identified, _apply, _homographies
 from rigcal.targets.detections import PointSet
 from rigcal.targets.ecocheck_codec import decode
 from rigcal.targets.specs.ecocheck import DOT_FRACTION, QUIET_FRACTION, ECoCheckSpec
@@ -383,29 +384,9 @@ def _patch_bounds(spec: ECoCheckSpec) -> np.ndarray:
 
 def refine_corners(grey: np.ndarray, spec: ECoCheckSpec, found: Identified,
                    options: ECoCheckOptions):
-    """(pixels (M, 2), covariance (M, 2, 2) px^2, ok (M,)) of the identified corners by the
-    pattern fit (module docstring, step 4)."""
-    from rigcal.targets import _apriltag
-    m = len(found.ids)
-    if m == 0:
-        return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool)
-    h = options.patch_half_squares
-    bounds = _patch_bounds(spec)
-    values = _patch_values(spec, found.ids, bounds)
-    patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    reach = _reach_inside(grey.shape, found)
-    region = h * np.column_stack([-reach, reach])
-    fitted, ok, _, contrast, _, explained, covariance, _ = _apriltag.fit_tag_templates(
-        grey, found.quads, patch, bounds, values, region,
-        initial_sigma=float(options.initial_blur_px), unchecked_step_px=UNCHECKED_STEP_PX,
-        threads=int(options.threads))
-    pixels = _vertex_of_quad(fitted)
-    shift = np.maximum(np.linalg.norm(pixels - found.seeds, axis=-1),
-                       np.linalg.norm(fitted - found.quads, axis=-1).max(axis=1))
-    ok = ok & (reach > 0) & np.all(np.isfinite(pixels), axis=-1) & (contrast > 0) \
-        & (explained >= options.min_explained) \
-        & (shift <= options.max_shift_squares * found.square_px)
-    return pixels, _vertex_covariance(fitted, covariance), ok
+    """(pixels (M, 2), covariance (M, 2, 2) px^2, ok (M,)) of the identified corners by
+    ChArUco's pattern fit with this board's squares and dots (module docstring, step 4)."""
+    return charuco.refine_corners(grey, spec, found, options, bounds=_patch_bounds(spec))
 
 
 # ----------------------------------------------------------------------------- entry point
