@@ -277,3 +277,25 @@ def test_rigcal_render_of_an_ecocheck_session_has_exact_corners(tmp_path):
         assert _errors(found, pixels).max() < WORST_PX
         seen += len(found)
     assert seen >= 48                        # a whole board at least
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DATA.exists(), reason="boofcv-trinocular-ecocheck not present")
+def test_boofcvs_trinocular_rig_calibrates_from_its_corners(tmp_path, capsys):
+    """8 positions of the real rig: `rigcal detect` per camera, then `rigcal rig` with the
+    defaults.  A view whose ids were wrong (a 180-degree turn, a square off) would leave
+    residuals of many pixels; the three cameras' corners agree to a tenth of a pixel."""
+    from rigcal.app.cli import main
+    target = str(_boofcv_yaml())
+    folders = []
+    for camera in ("left", "middle", "right"):
+        images = [str(DATA / camera / f"{camera}{k}.jpg") for k in (1, 4, 8, 12, 16, 20, 24, 28)]
+        assert main(["detect", *images, "--target", target, "-o",
+                     str(tmp_path / camera)]) == 0
+        folders.append(str(tmp_path / camera))
+    capsys.readouterr()
+    assert main(["rig", "--detections", *folders, "--target", target, "-o",
+                 str(tmp_path / "rig")]) == 0
+    report = capsys.readouterr().out
+    rms = float(report.split("SLM: RMS ")[1].split(" px")[0])
+    assert rms < 0.15 and "0 of" in report.split("outliers:")[1]
