@@ -246,8 +246,15 @@ def test_boofcvs_real_board(image, count):
     spec = load_spec(_boofcv_yaml())
     assert (spec.kind, spec.squares_x, spec.squares_y, spec.length_unit) == \
         ("ecocheck", 10, 14, "square")
-    found = detect_ecocheck(cv2.imread(str(DATA / image), cv2.IMREAD_GRAYSCALE), spec)
+    grey = cv2.imread(str(DATA / image), cv2.IMREAD_GRAYSCALE)
+    found = detect_ecocheck(grey, spec)
     assert found.problem == "" and len(found) == count
+    # The image turned by 180 degrees: the same corners, the same ids (the dots decide; as a
+    # chessboard the 14 x 10 board is symmetric), at the turned pixels.
+    turned = detect_ecocheck(np.ascontiguousarray(grey[::-1, ::-1]), spec)
+    assert np.array_equal(turned.ids, found.ids)
+    size = np.array(grey.shape[::-1]) - 1
+    assert np.abs(size - turned.pixels - found.pixels).max() < 0.05
 
 
 @pytest.mark.slow
