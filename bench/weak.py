@@ -41,7 +41,7 @@ def _one(noise_px: float, positions: int, seed: int, **options):
     centre = np.abs(result.K[:, :2, 2] - scene.K[:, :2, 2]).max()
     rotation = np.degrees(poses.rotation_angle(result.cam1_from_cam0.R.T
                                                @ scene.cam1_from_cam0.R))
-    return (_relative_shape_error(scene.points, result.points),
+    return (_relative_shape_error(scene.points[result.point_ids], result.points),
             _relative_shape_error(scene.points, calibrated), focal, centre, rotation,
             result.rms_px)
 

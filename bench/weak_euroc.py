@@ -94,11 +94,18 @@ def rig_errors(result, K_true: np.ndarray, reference: Reference) -> dict:
             "baseline direction deg": _direction_deg(t, reference.t)}
 
 
-def motion_errors(result, positions, reference: Reference
-                  ) -> list[tuple[str, float, float, float]]:
-    """Per moving position: (label, rotation error deg, translation direction error
-    deg, translation length error %) of X_k = M_k X_ref against the ground truth (the
-    unit, EuRoC's baseline); positions (n,): the file index of each upgrade position."""
+def _motion_error(M: np.ndarray, truth: np.ndarray) -> tuple[float, float, float]:
+    """(rotation deg, translation direction deg, length %) of M against truth (4, 4)."""
+    return (_angle_deg(M[:3, :3].T @ truth[:3, :3]), _direction_deg(M[:3, 3], truth[:3, 3]),
+            100 * (np.linalg.norm(M[:3, 3]) / np.linalg.norm(truth[:3, 3]) - 1))
+
+
+def motion_errors(result, positions, reference: Reference, calibrated=None
+                  ) -> list[tuple[str, tuple, tuple | None]]:
+    """Per moving position: (label, errors of the upgrade's X_k = M_k X_ref against the
+    ground truth, those of the `calibrated` motion (calibrated_motions) or None);
+    errors as _motion_error, the upgrade's unit EuRoC's baseline; positions (n,): the
+    file index of each upgrade position."""
     baseline_m = float(np.linalg.norm(reference.t))
     rows = []
     for k, g in enumerate(result.groups.of):
@@ -107,12 +114,44 @@ def motion_errors(result, positions, reference: Reference
         ref = result.groups.references[g]
         world_from = reference.world_from_cam0
         truth = np.linalg.inv(world_from[positions[k]]) @ world_from[positions[ref]]
-        M = result.motions[k]
-        t = M[:3, 3] * (baseline_m if result.scale == "baseline" else 1.0)
-        rows.append((f"{LABELS[positions[ref]]}->{LABELS[positions[k]]}", _angle_deg(M[:3, :3].T @ truth[:3, :3]),
-                     _direction_deg(t, truth[:3, 3]),
-                     100 * (np.linalg.norm(t) / np.linalg.norm(truth[:3, 3]) - 1)))
+        M = np.array(result.motions[k])
+        M[:3, 3] *= baseline_m if result.scale == "baseline" else 1.0
+        other = None if calibrated is None else _motion_error(calibrated[k], truth)
+        rows.append((f"{LABELS[positions[ref]]}->{LABELS[positions[k]]}",
+                     _motion_error(M, truth), other))
     return rows
+
+
+def calibrated_motions(result, matches, K: np.ndarray, reference: Reference
+                       ) -> dict[int, np.ndarray]:
+    """{moving position index: X_k = M X_ref (4, 4), metres}: the same tracks (those the
+    upgrade kept) triangulated at both positions with EuRoC's calibrated rig (pinhole K
+    of the undistorted points, its extrinsics) and aligned (absolute orientation) - the
+    motion the images give with EuRoC's rig, to tell the upgrade's errors from the
+    ground truth's."""
+    from rigcal.calib.absolute_orientation import absolute_orientation
+    from rigcal.calib.triangulation import triangulate_two_view
+    P0 = K @ np.eye(3, 4)
+    P1 = K @ np.column_stack([reference.R, reference.t])
+    kept = set(result.point_ids.tolist())
+    motions = {}
+    for k, g in enumerate(result.groups.of):
+        if g < 0 or k in result.groups.references:
+            continue
+        a, b = (matches.stereo(matches.positions[i]) for i in (result.groups.references[g], k))
+        common, i, j = np.intersect1d(a.point, b.point, return_indices=True)
+        use = np.array([c in kept for c in common.tolist()])
+        X_ref = triangulate_two_view(a.x0[i[use]], a.x1[i[use]], P0, P1).points
+        X_k = triangulate_two_view(b.x0[j[use]], b.x1[j[use]], P0, P1).points
+        # A triangulated point's error grows as depth^2 (0.11 m baseline): weights, and
+        # no point nearer than 0.5 m (a wrong match) or beyond 10 m (no parallax).
+        depth = np.minimum(X_ref[:, 2], X_k[:, 2])
+        valid = (depth > 0.5) & (np.maximum(X_ref[:, 2], X_k[:, 2]) < 10)
+        fit = absolute_orientation(X_k[valid], X_ref[valid], weights=depth[valid]**-2.0)
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = fit.R_a_from_b, fit.t_a_from_b
+        motions[k] = M
+    return motions
 
 
 def _run(name: str, argv: list) -> str:
@@ -200,13 +239,21 @@ def bench_weak_euroc() -> str:
     lines += ["", f"Pairs {', '.join(f'{labels[a]}-{labels[b]}' for a, b in free.pairs)}, "
               f"rotation axes {free.axes_angle_deg:.1f} deg apart; not determined without "
               f"an assumption: {', '.join(free.uncertainty.undetermined) or 'nothing'}.", "",
-              "| motion | assumption | rotation err deg | translation direction err deg | "
-              "length err % (EuRoC baseline as unit) |", "|---|---|---|---|---|"]
+              "| motion | motion from | rotation err deg | translation direction err deg | "
+              "length err % |", "|---|---|---|---|---|"]
+    calibrated = calibrated_motions(runs["zero skew, square pixels"].result, matches,
+                                    undistortion.K, reference)
     for name, run in runs.items():
-        for label, rotation, direction, length in motion_errors(run.result, matches.positions,
-                                                                reference):
-            lines.append(f"| {label} | {name} | {rotation:.3f} | {direction:.2f} | "
-                         f"{length:+.1f} |")
+        for label, ours, theirs in motion_errors(run.result, matches.positions, reference,
+                                                 calibrated):
+            lines.append(f"| {label} | upgrade, {name} | {ours[0]:.3f} | {ours[1]:.2f} | "
+                         f"{ours[2]:+.1f} |")
+    for label, _, theirs in motion_errors(runs["no assumption"].result, matches.positions,
+                                          reference, calibrated):
+        lines.append(f"| {label} | EuRoC's calibrated rig, same tracks | {theirs[0]:.3f} | "
+                     f"{theirs[1]:.2f} | {theirs[2]:+.1f} |")
+    lines += ["", "Motion errors are against the ground truth (gt/poses_world_T_cam0.csv); "
+              "the upgrade's unit is EuRoC's baseline (0.110 m)."]
     lines += ["", "The command's summary:", "", "```text", printed.strip(), "```"]
     return "\n".join(lines) + "\n"
 

@@ -30,8 +30,9 @@ def _assert_close_to_truth(scene, result) -> None:
 
 
 def _shape_error(scene, result) -> float:
-    fit = absolute_orientation(scene.points, result.points, with_scale=True)
-    spread = np.sqrt(np.mean(np.sum((scene.points - scene.points.mean(0))**2, axis=1)))
+    truth = scene.points[result.point_ids]
+    fit = absolute_orientation(truth, result.points, with_scale=True)
+    spread = np.sqrt(np.mean(np.sum((truth - truth.mean(0))**2, axis=1)))
     return fit.rms / spread
 
 

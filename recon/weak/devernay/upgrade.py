@@ -66,7 +66,7 @@ class EuclideanUpgrade:
                     its group's reference (identity there; NaN for a position in no pair)
     groups          positions.Groups: the groups of overlapping positions
     pairs           ((a, b), ...) the pairs of positions used (a collineation each)
-    point_ids       (M,) ids of the points in `points`
+    point_ids       (M,) ids of the points in `points`, increasing
     point_groups    (M,) the group of each point
     points          (M, 3) points in camera 0's frame at their group's reference
     scale           "baseline" (|t| of cam1_from_cam0 = 1) or "length" (the known length)
@@ -316,8 +316,10 @@ def _result(rig: RigSolution, L: np.ndarray, tracks: Tracks, groups: Groups, len
     extent = pixel_extent([tracks.pixels.reshape(-1, 2)])
     checks = upgrade_checks(K, euclidean, motions, tracks, points, extent,
                             rig.residual_ratio, summary.zero_skew)
+    order = np.argsort(tracks.ids, kind="stable")            # the points by id
     return EuclideanUpgrade(L, K, poses.Pose(R1, t1), motions, groups, summary.pairs,
-                            tracks.ids, tracks.group, points, scale_kind, rig.rms_px,
+                            tracks.ids[order], tracks.group[order], points[order],
+                            scale_kind, rig.rms_px,
                             summary.angles_deg, summary.axes_angle_deg, summary.zero_skew,
                             summary.square_pixels, summary.outliers, euclidean, checks,
                             summary.uncertainty)
