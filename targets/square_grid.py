@@ -26,11 +26,15 @@ corners from their fitted edges (targets.square_edges), numbered as the spec num
    two sides meet (targets.square_edges).  Then every edge is moved by the image's
    edge_growth: a dark square on white looks smaller or larger than it is by a fraction of
    a pixel (the camera's bloom and response curve, the print's ink), the same for every
-   edge, which the ratio of the squares to the gaps between them shows (BoofCV's Sony
-   board: 0.6 px smaller; Zhang's: 0.1 px; the calibration RMS drops from 0.40 to 0.27 and
-   from 0.37 to 0.21 px).  A corner whose sides do not fit, that moves more than
-   `max_shift_px` from the quad's vertex, or whose standard deviation exceeds `max_sd_px`
-   is dropped (its id is certain, its position is not).
+   edge, which the ratio of the squares to the gaps between them shows (BoofCV's Sony and
+   Zhang's boards: 0.1-0.4 px smaller, its fisheye set 0.4-0.7 px; the calibration RMS drops
+   from 0.40 to 0.27 and from 0.37 to 0.21 px).  A corner whose sides do not fit, that moves
+   more than `max_shift_px` from the quad's vertex, or whose standard deviation exceeds
+   `max_sd_px` is dropped (its id is certain, its position is not).
+5. Wrong targets: a chessboard's dark squares are an exact square grid (spacing =
+   square_size, every other row shifted), so the gaps beyond the inner corners must look
+   white (_diagonals_light); and an edge growth beyond MAX_GROWTH of a square's side means
+   the spec's spacing / square_size is not the board's.  Both refuse the view.
 """
 from __future__ import annotations
 
@@ -55,6 +59,11 @@ MAX_LINK_ANGLE = np.radians(20.0)
 #: Neighbouring squares' sizes (across and along their link) within this factor (a fisheye's
 #: rim squeezes a square to ~0.6 of its neighbour's height).
 MAX_SIZE_RATIO = 2.0
+#: The edge growth a view may show, as a fraction of its squares' side (real views: 0.002 -
+#: 0.022, the fisheye's rim the most; a spec whose gaps are 20 % off: ~0.03-0.05).
+MAX_GROWTH = 0.03
+#: Of the gaps beyond the inner corners, at least this fraction must look white.
+MIN_LIGHT_DIAGONALS = 0.8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,6 +299,9 @@ def assemble_grid(quads: np.ndarray, spec: SquareGridSpec,
         if blocks:
             labelled = [_ordered(quads, members, turned) for members, turned in windows]
             return Grid(max(labelled, key=_uprightness))
+    if largest > spec.rows * spec.cols:
+        return Grid(None, f"found {largest} squares in one grid, but no complete block of the "
+                    f"spec's {spec.cols}x{spec.rows}: wrong target, or squares not found")
     return Grid(None, f"found {largest} of the {spec.rows * spec.cols} squares in one grid: a "
                 "square grid is identified only when every square is seen (partial view, "
                 "or squares not found)")
@@ -318,10 +330,22 @@ def edge_growth(corners: np.ndarray, spec: SquareGridSpec) -> float:
     return float(np.median(values)) if len(values) else 0.0
 
 
+class Refined(NamedTuple):
+    """refine_quads' result: corners (Q, 4, 2), covariances (Q, 4, 2, 2) px^2, ok (Q, 4),
+    growth_px the edge growth corrected (edge_growth; 0 when not corrected), side_px the
+    squares' median side."""
+
+    corners: np.ndarray
+    covariances: np.ndarray
+    ok: np.ndarray
+    growth_px: float
+    side_px: float
+
+
 def refine_quads(grey: np.ndarray, quads: np.ndarray, spec: SquareGridSpec,
-                 options: SquareGridOptions = SquareGridOptions()):
-    """(corners (Q, 4, 2), covariances (Q, 4, 2, 2) px^2, ok (Q, 4)) of quads (Q, 4, 2)
-    (clockwise) from their sides' edge fits (targets.square_edges), twice."""
+                 options: SquareGridOptions = SquareGridOptions()) -> Refined:
+    """The corners of quads (Q, 4, 2) (spec order, clockwise) from their sides' edge fits
+    (targets.square_edges), twice, then moved by the edge growth (module docstring)."""
     grey = np.asarray(grey, float)
     gap = spec.spacing / spec.square_size
     corners, sigma = quads, 1.0
@@ -333,12 +357,35 @@ def refine_quads(grey: np.ndarray, quads: np.ndarray, spec: SquareGridSpec,
         found, covariance, ok = corners_of_quads(fits)
         sigma = float(np.median(fits.sigma[fits.ok])) if fits.ok.any() else sigma
         corners = np.where(ok[..., None], found, corners)
-    if options.correct_growth:
-        corners, covariance, ok = corners_of_quads(fits, grow=-edge_growth(corners, spec))
+    growth = edge_growth(corners, spec) if options.correct_growth else 0.0
+    if growth:
+        corners, covariance, ok = corners_of_quads(fits, grow=-growth)
     ok &= np.linalg.norm(corners - quads, axis=-1) <= options.max_shift_px
     ok &= np.linalg.eigvalsh(np.nan_to_num(covariance, nan=np.inf)).max(axis=-1) \
         <= options.max_sd_px ** 2
-    return corners, covariance, ok
+    side = float(np.median(2 * h))
+    return Refined(corners, covariance, ok, growth, side)
+
+
+def _diagonals_light(grey: np.ndarray, quads: np.ndarray, spec: SquareGridSpec) -> bool:
+    """Do the gaps beyond the squares' inner corners look white?  Sampled half way along
+    the diagonal to the next square's corner, against the squares' own centres and the
+    gaps between row neighbours: a chessboard's dark squares (an exact square grid with
+    spacing = square_size, every other row shifted) touch there."""
+    if spec.rows < 2 or spec.cols < 2:
+        return True
+    grid = quads.reshape(spec.rows, spec.cols, 4, 2)
+    centres = grid.mean(axis=2)
+    # bottom-right corner of square (r, c) towards the top-left corner of (r + 1, c + 1)
+    diagonal = 0.5 * (grid[:-1, :-1, 2] + grid[1:, 1:, 0])
+    between_rows = 0.5 * (grid[:, :-1, 1] + grid[:, 1:, 0])     # mid-gap of row neighbours
+    dark, light, probe = (cv2.remap(grey.astype(np.float32),
+                                    xy.reshape(-1, 1, 2)[..., 0].astype(np.float32),
+                                    xy.reshape(-1, 1, 2)[..., 1].astype(np.float32),
+                                    cv2.INTER_LINEAR).ravel()
+                          for xy in (centres, between_rows, diagonal))
+    threshold = 0.5 * (np.median(dark) + np.median(light))
+    return bool(np.mean(probe > threshold) >= MIN_LIGHT_DIAGONALS)
 
 
 def detect_square_grid(image: np.ndarray, spec: SquareGridSpec,
@@ -354,13 +401,26 @@ def detect_square_grid(image: np.ndarray, spec: SquareGridSpec,
             break
         problems.append(grid.problem)
     if grid.quads is None:
-        return PointSet(np.zeros(0, int), np.zeros((0, 2)), problem=max(problems, key=_found),
-                        orientation_known=False)
-    corners, covariance, ok = refine_quads(grey, grid.quads, spec, options)
+        return _refused(max(problems, key=_found))
+    if not _diagonals_light(grey, grid.quads, spec):
+        return _refused(f"found {spec.cols}x{spec.rows} dark squares whose corners touch their "
+                        "diagonal neighbours: a chessboard, not a square grid (wrong target)")
+    found = refine_quads(grey, grid.quads, spec, options)
+    if abs(found.growth_px) > MAX_GROWTH * found.side_px:
+        return _refused(f"found {spec.cols}x{spec.rows} squares, but their gaps are not "
+                        f"{spec.spacing / spec.square_size:.3g} of a square as the spec says "
+                        f"(every edge {found.growth_px:+.2f} px off on {found.side_px:.0f} px "
+                        "squares): wrong spacing or square_size, or the wrong target")
     ids = spec.square_corner_ids()
+    ok = found.ok
     order = np.argsort(ids[ok])
-    return PointSet(ids[ok][order], corners[ok][order], refined=np.ones(int(ok.sum()), bool),
-                    covariances=covariance[ok][order], orientation_known=False)
+    return PointSet(ids[ok][order], found.corners[ok][order],
+                    refined=np.ones(int(ok.sum()), bool),
+                    covariances=found.covariances[ok][order], orientation_known=False)
+
+
+def _refused(problem: str) -> PointSet:
+    return PointSet(np.zeros(0, int), np.zeros((0, 2)), problem=problem, orientation_known=False)
 
 
 def _found(problem: str) -> int:

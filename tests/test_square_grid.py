@@ -301,3 +301,26 @@ def test_rigcal_render_sessions_of_the_spec_detect_at_their_truth(tmp_path):
         pixels = np.array(view["pixels"])
         assert len(found) == len(pixels) == 48
         assert np.linalg.norm(found.pixels - pixels[found.ids], axis=1).max() < 0.25
+
+
+def test_a_chessboard_is_not_a_square_grid():
+    """A chessboard's dark squares of every other row are an exact square grid (spacing =
+    square_size): refused because their corners touch, not read as a square grid."""
+    from rigcal.targets.specs.chessboard import ChessboardSpec
+    chessboard = ChessboardSpec(cols=6, rows=6, squareSize=0.025, margin=0.02)   # 7 x 7 squares
+    # seen from its front (its z into the board), blurred so that the touching corners part
+    # in the threshold (as in real images; sharp, they join the squares into one blob)
+    image = render(chessboard, (np.eye(3), np.array([-0.0875, -0.0875, 0.5])),
+                   unproject=_unproject, image_size=SIZE, project=_project, rays=RAYS,
+                   options=RenderOptions(supersample=4, blur_sigma_px=2.0)).image
+    grid = SquareGridSpec(rows=4, cols=4, square_size=0.025, spacing=0.025)
+    found = detect_square_grid(image, grid)
+    assert len(found) == 0 and "a chessboard, not a square grid" in found.problem
+
+
+def test_a_spec_whose_spacing_is_not_the_boards_is_refused(board):
+    image, _ = _view(board, tilt_deg=20)
+    # gaps 0.75 of a square where the board's are 0.5: edges 0.07 of a square off
+    wrong = SquareGridSpec(rows=4, cols=5, square_size=0.03, spacing=0.0225, margin=0.02)
+    found = detect_square_grid(image, wrong)
+    assert len(found) == 0 and "gaps are not 0.75 of a square" in found.problem
