@@ -79,10 +79,18 @@ py::dict SolveTransfer(const Array& lower, double sign, const Array& displacemen
   return out;
 }
 
-// Observations (position in 0..moving, 0: identity; point in 0..count-1) in range.
-void CheckObservations(const IndexArray& position, const IndexArray& point, py::ssize_t moving,
-                       py::ssize_t count) {
-  for (py::ssize_t k = 0; k < position.size(); ++k) {
+// The bundles' motions (K, 6), points (M, 3) and observations (position in 0..K, 0:
+// identity; point in 0..M-1; pixels (m, 4)): shapes and index ranges.
+void CheckObservations(const Array& motions, const Array& points, const IndexArray& position,
+                       const IndexArray& point, const Array& pixels, const std::string& name) {
+  Require(motions.ndim() == 2 && motions.shape(1) == kDisplacementSize,
+          "motions: expected shape (K, 6)");
+  Require(points.ndim() == 2 && points.shape(1) == kPointSize, "points: expected shape (M, 3)");
+  const py::ssize_t m = position.size(), moving = motions.shape(0), count = points.shape(0);
+  Require(m > 0 && count > 0, name + ": needs observations and points");
+  Require(point.size() == m, "point: one per observation");
+  RequireSize(pixels, 4 * m, "pixels");
+  for (py::ssize_t k = 0; k < m; ++k) {
     Require(position.data()[k] >= 0 && position.data()[k] <= moving,
             "position: index out of range");
     Require(point.data()[k] >= 0 && point.data()[k] < count, "point: index out of range");
@@ -114,16 +122,10 @@ py::dict SolveBundle(const Array& lower, double sign, const Array& motions, cons
                      const Array& pixels, const Array& cameras, double skew_weight,
                      double aspect_weight, int max_iterations) {
   RequireSize(lower, kLowerSize, "lower");
-  Require(motions.ndim() == 2 && motions.shape(1) == kDisplacementSize,
-          "motions: expected shape (n - 1, 6)");
-  Require(points.ndim() == 2 && points.shape(1) == kPointSize, "points: expected shape (M, 3)");
-  const py::ssize_t m = position.size(), moving = motions.shape(0), count = points.shape(0);
-  Require(m > 0 && count > 0, "solve_bundle: needs observations and points");
-  Require(point.size() == m, "point: one per observation");
-  RequireSize(pixels, 4 * m, "pixels");
+  CheckObservations(motions, points, position, point, pixels, "solve_bundle");
   Require(sign == 1.0 || sign == -1.0, "sign: +1 or -1");
   const auto rig = RigCameras(cameras);
-  CheckObservations(position, point, moving, count);
+  const py::ssize_t m = position.size(), moving = motions.shape(0), count = points.shape(0);
 
   std::vector<double> L = Copy(lower), D = Copy(motions), X = Copy(points);
   ceres::Problem problem;
@@ -169,14 +171,8 @@ py::dict SolveRigBundle(const Array& intrinsics, const Array& rotation, const Ar
   RequireSize(intrinsics, 10, "intrinsics");
   RequireSize(rotation, 3, "rotation");
   RequireSize(baseline, 3, "baseline");
-  Require(motions.ndim() == 2 && motions.shape(1) == kDisplacementSize,
-          "motions: expected shape (K, 6)");
-  Require(points.ndim() == 2 && points.shape(1) == kPointSize, "points: expected shape (M, 3)");
+  CheckObservations(motions, points, position, point, pixels, "solve_rig_bundle");
   const py::ssize_t m = position.size(), moving = motions.shape(0), count = points.shape(0);
-  Require(m > 0 && count > 0, "solve_rig_bundle: needs observations and points");
-  Require(point.size() == m, "point: one per observation");
-  RequireSize(pixels, 4 * m, "pixels");
-  CheckObservations(position, point, moving, count);
   std::vector<int> constant;
   for (py::ssize_t i = 0; i < fixed.size(); ++i) {
     Require(fixed.data()[i] >= 0 && fixed.data()[i] < 10, "fixed: index out of range");
