@@ -6,6 +6,7 @@ session for the detection paths (corrupt image, missing camera, wrong target).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -144,6 +145,17 @@ def test_changed_options_rerun_only_the_stages_they_concern(finished_session, tm
     options = stages.RunOptions(progress=False, max_positions=2, held_out_fraction=0.5)
     states = _states(runner.run_session(folder, options, say=lambda m: None))
     assert states["SLM"] == "up to date" and states["evaluate"] == "ran"
+
+
+def test_changed_calibration_options_rerun_the_solves(finished_session, tmp_path):
+    """`session run --no-regularization` (RunOptions.calibration) is an option of the
+    solves: SLM reruns with it, unlike with the evaluation's options alone."""
+    folder = _copy(finished_session, tmp_path)
+    options = dataclasses.replace(TO_SLM, calibration=RigOptions(regularize=False))
+    states = _states(runner.run_session(folder, options, say=lambda m: None))
+    assert states["LM"] == states["SLM"] == "ran"
+    states = _states(runner.run_session(folder, options, say=lambda m: None))
+    assert states["SLM"] == "up to date"
 
 
 def test_a_modified_output_is_detected_and_redone(finished_session, tmp_path):

@@ -114,6 +114,23 @@ def add_robust_fit_arguments(parser: argparse.ArgumentParser, *, scope: str,
     shape.add_argument("--flat-target", action="store_true", help=f"{scope}hold the target flat")
 
 
+def add_accept_implausible_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--accept-implausible", action="store_true",
+                        help="write the calibration even when it is implausible (the solver "
+                        "did not converge, or residuals beyond any detector's noise: "
+                        "rig.plausibility), its reasons printed as warnings")
+
+
+def robust_fit_options(args: argparse.Namespace) -> dict:
+    """RigOptions fields of add_robust_fit_arguments' and add_accept_implausible_argument's
+    options."""
+    return dict(reject_outliers=not args.no_outlier_rejection,
+                outlier_threshold_px=args.outlier_threshold,
+                regularize=not args.no_regularization,
+                estimate_target_shape=target_shape_choice(args),
+                accept_implausible=args.accept_implausible)
+
+
 def target_shape_choice(args: argparse.Namespace) -> bool | None:
     """estimate_target_shape of add_robust_fit_arguments' options: True, False or None
     (automatic)."""

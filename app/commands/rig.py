@@ -9,9 +9,10 @@ import sys
 from pathlib import Path
 
 from rigcal.app.cli import Command, Output
-from rigcal.app.commands.inputs import (add_position_key_argument, add_robust_fit_arguments,
-                                        load_observations, target_length_unit,
-                                        target_shape_choice)
+from rigcal.app.commands.inputs import (add_accept_implausible_argument,
+                                        add_position_key_argument, add_robust_fit_arguments,
+                                        load_observations, robust_fit_options,
+                                        target_length_unit)
 from rigcal.app.pipeline.calibration import write_calibration
 from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.calib.target_warp import target_warp_summary
@@ -66,21 +67,13 @@ def add_solve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss-scale", type=float, default=1.0, help="robust loss scale, px")
     add_robust_fit_arguments(parser, scope="LM/SLM: ", threshold_unit="px",
                              automatic=", SLM only")
-    parser.add_argument("--accept-implausible", action="store_true",
-                        help="write the calibration even when it is implausible (the solver "
-                        "did not converge, or residuals beyond any detector's noise: "
-                        "rig.plausibility), its reasons printed as warnings")
+    add_accept_implausible_argument(parser)
 
 
 def rig_options(args: argparse.Namespace) -> RigOptions:
     """The RigOptions of add_solve_arguments' options."""
     return RigOptions(method=args.method, one_position=args.one_position, loss=args.loss,
-                      loss_scale_px=args.loss_scale,
-                      reject_outliers=not args.no_outlier_rejection,
-                      regularize=not args.no_regularization,
-                      outlier_threshold_px=args.outlier_threshold,
-                      accept_implausible=args.accept_implausible,
-                      estimate_target_shape=target_shape_choice(args))
+                      loss_scale_px=args.loss_scale, **robust_fit_options(args))
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -7,11 +7,14 @@ import time
 from pathlib import Path
 
 from rigcal.app.cli import Command, Output, path_argument
+from rigcal.app.commands.inputs import (add_accept_implausible_argument,
+                                        add_robust_fit_arguments, robust_fit_options)
 from rigcal.app.distributed import Execution
 from rigcal.app.session.config import init_session
 from rigcal.app.session.runner import run_session, session_status
 from rigcal.app.session.stages import SOURCES, STAGE_NAMES, RunOptions
 from rigcal.errors import InputError
+from rigcal.rig.calibrate import RigOptions
 from rigcal.fileio import atomic_write_bytes
 
 #: `rigcal session capture` found no camera: not an error of the input, a fact of the
@@ -41,6 +44,9 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-positions", type=int, default=3,
                         help="the evaluation calibrates from k = 1..K positions (default 3)")
     parser.add_argument("--split-seed", type=int, default=0, help="seed of the evaluation split")
+    add_robust_fit_arguments(parser, scope="LM/SLM: ", threshold_unit="px",
+                             automatic=", SLM only")
+    add_accept_implausible_argument(parser)
 
 
 def _add_run(parser: argparse.ArgumentParser) -> None:
@@ -90,7 +96,8 @@ def _run_options(args: argparse.Namespace) -> RunOptions:
                       held_out_fraction=args.held_out_fraction,
                       max_positions=args.max_positions, split_seed=args.split_seed,
                       progress=not getattr(args, "no_progress", False),
-                      stop_after=getattr(args, "until", None))
+                      stop_after=getattr(args, "until", None),
+                      calibration=RigOptions(**robust_fit_options(args)))
 
 
 def _init(args: argparse.Namespace) -> int:

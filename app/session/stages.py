@@ -67,6 +67,7 @@ class RunOptions:
     held_out_fraction, max_positions, split_seed   the evaluation (rig.evaluate)
     progress           progress bars on stderr
     stop_after         run up to this stage only (None: all)
+    calibration        how INITIAL / LM / SLM solve (its method is each stage's)
     """
 
     source: str = "auto"
@@ -76,6 +77,7 @@ class RunOptions:
     split_seed: int = 0
     progress: bool = True
     stop_after: str | None = None
+    calibration: RigOptions = RigOptions()
 
     def __post_init__(self):
         if self.source not in SOURCES:
@@ -122,7 +124,8 @@ class Context:
         """INITIAL from the stored per-view results (the perview stage's views.json)."""
         if self._initial is None:
             stored = read_views(self.config, self.data())
-            self._initial = initial_from_views(self.data(), stored.views, _options("INITIAL"),
+            self._initial = initial_from_views(self.data(), stored.views,
+                                               _options(self, "INITIAL"),
                                                warnings=stored.warnings)
         return self._initial
 
@@ -140,9 +143,9 @@ class Context:
         return self._evaluation
 
 
-def _options(method: str) -> RigOptions:
-    """The session's calibration options: the library's defaults, as `rigcal rig`'s."""
-    return RigOptions(method=method)
+def _options(ctx: "Context", method: str) -> RigOptions:
+    """The session's calibration options for `method` (RunOptions.calibration)."""
+    return dataclasses.replace(ctx.options.calibration, method=method)
 
 
 def _detection_files(config: SessionConfig) -> list[Path]:
@@ -221,7 +224,7 @@ def _run_perview(ctx: Context) -> list[Path]:
     data = ctx.data()
     ctx.say(f"calibrating from {ctx.source}: {data.num_cameras} cameras, "
             f"{data.num_positions} positions, {int(data.seen.sum())} observations")
-    results = per_view(data, _options("INITIAL"), execution=ctx.options.execution,
+    results = per_view(data, _options(ctx, "INITIAL"), execution=ctx.options.execution,
                        progress=ctx.progress("per-view calibration"))
     for warning in results.warnings:
         ctx.say(f"warning: {warning}")
@@ -255,7 +258,7 @@ def _run_initial(ctx: Context) -> list[Path]:
 
 def _refiner(method: str) -> Callable[[Context], list[Path]]:
     def run(ctx: Context) -> list[Path]:
-        return _written(ctx, refine_rig(ctx.data(), ctx.initial(), _options(method)))
+        return _written(ctx, refine_rig(ctx.data(), ctx.initial(), _options(ctx, method)))
     return run
 
 
@@ -264,7 +267,11 @@ def _calibration_inputs(ctx: Context) -> list[Path]:
 
 
 def _calibration_options(ctx: Context) -> dict:
-    return {"source": ctx.source, "models": list(ctx.models)}
+    o = ctx.options.calibration
+    return {"source": ctx.source, "models": list(ctx.models),
+            "reject_outliers": o.reject_outliers, "outlier_threshold_px": o.outlier_threshold_px,
+            "regularize": o.regularize, "estimate_target_shape": o.estimate_target_shape,
+            "accept_implausible": o.accept_implausible}
 
 
 # ---- evaluate, report, export
