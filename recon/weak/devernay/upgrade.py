@@ -225,7 +225,8 @@ def _check_determined(observed: float, uncertainty: RigUncertainty, axes: float,
     flat = observed < UNOBSERVED and not (use_skew or square_pixels)
     if not flat and not uncertainty.undetermined:
         return
-    apart = f" ({axes:.1f} deg apart)" if np.isfinite(axes) else ""
+    motion = (f"the rotations of the rig are about (nearly) parallel axes ({axes:.1f} deg "
+              "apart)" if np.isfinite(axes) else "one rotation of the rig (one axis)")
     missing = [flag for flag, used in (("--zero-skew", use_skew),
                                        ("--square-pixels", square_pixels)) if not used]
     hint = (f", or assume {' and '.join(missing)} (zero_skew=True, square_pixels=True)"
@@ -233,8 +234,8 @@ def _check_determined(observed: float, uncertainty: RigUncertainty, axes: float,
     named = ", ".join(f"{name} {uncertainty.std[name]:.3g}"
                       for name in uncertainty.undetermined) or "none beyond the bounds"
     raise DegenerateMotionError(
-        f"the rotations of the rig are about (nearly) parallel axes{apart}: the data do "
-        f"not determine the absolute conic (smallest relative singular value "
+        f"{motion}: the data do not determine the absolute conic (smallest relative "
+        f"singular value "
         f"{observed:.2g}); predicted 1 sigma of what is not determined: {named}; of "
         f"everything: {uncertainty.describe()}; add a position rotated about a "
         f"non-parallel axis{hint}", source="stereo")
