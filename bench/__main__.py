@@ -27,10 +27,12 @@ BENCHMARKS: dict[str, str] = {
     "tags-real": "bench.tags:bench_tags_real",
     "tags-time": "bench.tags:bench_tags_breakdown",
     "charuco": "bench.charuco:bench_charuco",
+    "fisheye": "bench.fisheye:bench_fisheye",
     "rig": "bench.rig:bench_rig",
     "recon": "bench.recon:bench_recon",
     "weak": "bench.weak:bench_weak",
     "weak-images": "bench.weak:bench_images",
+    "weak-euroc": "bench.weak_euroc:bench_weak_euroc",
     "stratified": "bench.stratified:bench_stratified",
     "real_rigs": "bench.real_rigs:bench_real_rigs",
 }

@@ -190,5 +190,16 @@ def main(argv=()) -> int:
     return 0
 
 
+def bench_fisheye() -> str:
+    """`make bench`'s section: main's tables as a markdown block."""
+    import contextlib
+    import io
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        main()
+    return "### Fisheye lenses on real corners (rigcal, cv2.omnidir, cv2.fisheye)\n\n```\n" + \
+        text.getvalue() + "```\n"
+
+
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))

@@ -61,14 +61,15 @@ class RealRig:
 
     name      its folder (under SHARED_DATA)
     cameras   (camera name, image folder relative to the rig's, glob) per camera
-    spec      the target spec, rigcal-target YAML fields
+    spec      the target spec: rigcal-target YAML fields, or the name of the rig's own
+              spec file (read unchanged, as a user would give it)
     position_key  --position-key (None: image stems pair the views)
     about     the board, for the table's notes
     """
 
     name: str
     cameras: tuple[tuple[str, str, str], ...]
-    spec: dict
+    spec: dict | str
     position_key: str | None
     about: str
 
@@ -94,9 +95,9 @@ RIGS = (
     RealRig("boofcv-trinocular-ecocheck",
             (("left", "left", "*.jpg"), ("middle", "middle", "*.jpg"),
              ("right", "right", "*.jpg")),
-            _chessboard("ecocheck_13x9", 9, 13, 1.0), NUMBERED,
-            "ECoCheck 14x10 squares read as a 13x9 chessboard (180°-symmetric), unit: "
-            "one square"),
+            "left/calibration_target.yaml", NUMBERED,
+            "ECoCheck 14x10 squares (13x9 inner corners), BoofCV's calibration_target.yaml "
+            "read unchanged, unit: one square"),
     RealRig("euroc-cam-april-aprilgrid",
             (("cam0", "cam_april/cam0", "*.csv"), ("cam1", "cam_april/cam1", "*.csv")),
             {"target_type": "aprilgrid", "tagCols": 6, "tagRows": 6, "tagSize": 0.088,
@@ -110,7 +111,10 @@ RIGS = (
 def write_spec(rig: RealRig, folder: Path) -> Path:
     """The rig's target spec as a YAML file in `folder`."""
     path = folder / "target.yaml"
-    path.write_text("".join(f"{key}: {value}\n" for key, value in rig.spec.items()))
+    if isinstance(rig.spec, str):
+        path.write_bytes((rig.folder / rig.spec).read_bytes())
+    else:
+        path.write_text("".join(f"{key}: {value}\n" for key, value in rig.spec.items()))
     return path
 
 
@@ -317,6 +321,7 @@ def run_rig(rig: RealRig, work: Path, *, repeats: int) -> RigRun:
     from rigcal.rig.calibrate import RigOptions, calibrate_rig
     from rigcal.rig.orientation import with_turns
     from rigcal.rig.sources import from_detections
+    from rigcal.targets.specs.loader import resolve_spec
 
     work.mkdir(parents=True, exist_ok=True)
     spec = write_spec(rig, work)
@@ -341,7 +346,8 @@ def run_rig(rig: RealRig, work: Path, *, repeats: int) -> RigRun:
     notes.append(_crossval(rows, rig, inputs, data, grid, work))
     if not rows["rigcal"].error:
         notes.append("rigcal chain with defaults: " + _chain(inputs, work))
-    unit = "mm" if rig.spec.get("squareSize", 1.0) != 1.0 or "tagSize" in rig.spec else "sq"
+    unit = "sq" if resolve_spec(spec).length_unit == "square" or \
+        (isinstance(rig.spec, dict) and rig.spec.get("squareSize") == 1.0) else "mm"
     return RigRun(rig, rows, notes, unit)
 
 
