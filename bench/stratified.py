@@ -2,6 +2,7 @@
 
     .venv/bin/python -m bench.stratified          # all
     .venv/bin/python -m bench.stratified synthetic
+    .venv/bin/python -m bench.stratified outliers
 
 Synthetic: urban scenes (recon/stratified/synthetic.py) with truth; for each infinity method,
 angles between reconstructed lines of orthogonal directions (|angle - 90|) and
@@ -16,12 +17,15 @@ reference lines' angles for comparison.
 from __future__ import annotations
 
 import sys
+from typing import NamedTuple
 
 import numpy as np
 
 from bench import SHARED_DATA
 from bench.timing import clock, since
-from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade, vgg_house
+from rigcal.calib.absolute_orientation import absolute_orientation
+from rigcal.recon.stratified import evaluate, observations, pipeline, synthetic, upgrade, vgg_house
+from rigcal.recon.stratified import geometry as geo
 from rigcal.recon.stratified import projective as pj
 from rigcal.recon.table import read_array
 
@@ -69,39 +73,134 @@ def bench_synthetic(*, seeds: int = 3, views: int = 8, max_draws: int = 500) -> 
             f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n")
 
 
-def bench_house(*, max_draws: int = 2000) -> str:
-    """VGG Model House, all 10 views, Euclidean frame from 13 anchors.
+class OutlierCase(NamedTuple):
+    """One seed of bench_outliers: wrong (injected wrong observations), flagged (of
+    them, left out), clean_flagged (clean observations left out), reconstructed
+    (points), points, median_error / clean_median_error (3-D, relative to the scene
+    radius, with wrong observations and on the outlier-free twin), orthogonal_deg
+    (median), seconds (both runs)."""
 
-    max_draws caps eq. 6's draw count; the default leaves it uncapped (602 draws for the
-    first block).  A cap of 500 is a different, unlucky run: 1.39 % 3-D error and 4.4 deg
-    median orthogonality error instead of ~1.0 % and ~1.9 deg."""
+    wrong: int
+    flagged: int
+    clean_flagged: int
+    reconstructed: int
+    points: int
+    median_error: float
+    clean_median_error: float
+    orthogonal_deg: float
+    seconds: float
+
+
+def outlier_case(seed: int, *, views: int = 6, wrong: float = 0.1,
+                 max_draws: int = 500) -> OutlierCase:
+    """The urban scene as a new user renders it (two gabled box buildings, `views`
+    views, 0.5 px noise, `wrong` of the observations displaced by 8-40 px), and its
+    outlier-free twin (synthetic.SceneOptions), through the same pipeline."""
+    start = clock()
+    results = []
+    for fraction in (wrong, 0.0):
+        scene = synthetic.urban_scene(synthetic.SceneOptions(
+            views=views, seed=seed, outlier_fraction=0.0, wrong_observations=fraction))
+        lines = upgrade.ImageLines(*scene.lines)
+        result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
+            lines, scene.line_direction, scene.orthogonal),
+            options=pj.ProjectiveOptions(max_draws=max_draws))
+        results.append((scene, result, evaluate.accuracy(
+            result, lines, scene.line_direction, scene.orthogonal, scene.points)))
+    (scene, result, a), (_, _, clean) = results
+    used = result.projective.used(scene.pixels)
+    seen = np.isfinite(scene.pixels[..., 0])
+    w = scene.outlier_observations
+    return OutlierCase(int(w.sum()), int(np.sum(w & ~used)), int(np.sum(seen & ~w & ~used)),
+                       int(result.projective.inliers.sum()), len(scene.points),
+                       a.point_median_relative, clean.point_median_relative,
+                       float(np.median(a.orthogonal_error_deg)), since(start).wall)
+
+
+def bench_outliers(*, seeds: int = 3, views: int = 6, max_draws: int = 500) -> str:
+    """Wrong observations, not wrong tracks (outlier_case): each is left out and its
+    track kept from its other views (targets: >= 95 % of the points, every wrong
+    observation flagged, median 3-D error within 1.5x of the outlier-free twin's)."""
+    rows = ["| seed | wrong observations flagged | clean observations flagged | points "
+            "reconstructed | median 3-D error % radius (10 % wrong / outlier-free) | ratio | "
+            "orthogonal deg (median) | s (both runs) |", "|---|---|---|---|---|---|---|---|"]
+    for seed in range(seeds):
+        c = outlier_case(seed, views=views, max_draws=max_draws)
+        rows.append(f"| {seed} | {c.flagged} / {c.wrong} | {c.clean_flagged} | "
+                    f"{c.reconstructed} / {c.points} ({100 * c.reconstructed / c.points:.1f} %)"
+                    f" | {100 * c.median_error:.2f} / {100 * c.clean_median_error:.2f} | "
+                    f"{c.median_error / c.clean_median_error:.2f} | {c.orthogonal_deg:.2f} | "
+                    f"{c.seconds:.1f} |")
+    return (f"### Stratified reconstruction, 10 % wrong observations ({views} views, 0.5 px, "
+            f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n")
+
+
+def _reference_outliers(house, pixels: np.ndarray) -> np.ndarray:
+    """(V, N) the observations VGG's own reconstruction cannot fit: the per-observation
+    test of the pipeline (observations.judge) with VGG's reference cameras instead of
+    ours.  The 'truly inconsistent' observations the pipeline's should be near."""
+    norm = geo.normalization(pixels)
+    seen = np.isfinite(pixels[..., 0])
+    verdict = observations.judge(norm.to_normalized(house.reference_P), norm.apply(pixels),
+                                 norm.scales, seen)
+    return seen & ~verdict.inliers
+
+
+def _house_errors(result, reference, house, pixels) -> str:
+    """3-D error (% of the radius, after similarity alignment) over every
+    reconstructed track, and over those whose VGG point reprojects within 2 px of
+    every observation the pipeline kept (VGG's point of a mismatched track is a
+    compromise of its wrong corners: track 140's reprojects 8-12 px off)."""
+    used = result.projective.used(pixels)
+    vgg = geo.distances(house.reference_P, geo.homogeneous(reference), pixels)
+    agrees = np.all(~used | (vgg <= 2.0), axis=0)
+    radius = np.sqrt(np.mean(np.sum((reference - reference.mean(0))**2, axis=1)))
+    texts = []
+    for chosen in (result.projective.inliers, result.projective.inliers & agrees):
+        fit = absolute_orientation(reference[chosen], result.euclidean_points[chosen],
+                                   with_scale=True)
+        texts.append(f"{100 * fit.rms / radius:.2f} ({int(chosen.sum())} tracks)")
+    return " / ".join(texts)
+
+
+def bench_house(*, max_draws: int = 2000) -> str:
+    """VGG Model House, all 10 views, Euclidean frame from 13 anchors; outliers per
+    observation against those of VGG's own cameras (_reference_outliers)."""
     if not (SHARED_DATA / "vgg-model-house-geometry").is_dir():
         return "### VGG Model House\n\n(skipped: ../shared/data absent)\n"
     house = vgg_house.load_house(SHARED_DATA)
     keep = np.sum(np.isfinite(house.pixels[..., 0]), axis=0) >= 2
-    reference = house.reference_points[keep]
+    pixels, reference = house.pixels[:, keep], house.reference_points[keep]
     anchors = np.arange(0, len(reference), len(reference) // 12)
     start = clock()
-    result = pipeline.stratify(house.pixels[:, keep], pipeline.SceneConstraints(
+    result = pipeline.stratify(pixels, pipeline.SceneConstraints(
         house.lines, house.line_direction, house.orthogonal, anchor_tracks=anchors,
         anchor_xyz=reference[anchors]),
         options=pj.ProjectiveOptions(max_draws=max_draws, min_block_tracks=30))
     seconds = since(start).wall
     accuracy = evaluate.accuracy(result, house.lines, house.line_direction, house.orthogonal,
-                                 reference)
+                                 reference, pixels=pixels)
     segments = read_array(SHARED_DATA / "vgg-model-house-geometry/3D/house.l3d",
                           ["X0", "Y0", "Z0", "X1", "Y1", "Z1"], header=False, what="3-D lines")
     directions = segments[:, 3:] - segments[:, :3]
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     ortho, parallel = evaluate.line_angles(directions, house.line_direction,
                                            np.ones(len(directions), bool), house.orthogonal)
-    outliers = f"{int((~result.projective.inliers).sum())} of {int(keep.sum())} tracks"
+    flagged = np.isfinite(pixels[..., 0]) & ~result.projective.used(pixels)
+    truth = _reference_outliers(house, pixels)
+    outliers = (f"{int((~result.projective.inliers).sum())} of {int(keep.sum())} tracks "
+                f"dropped; {int(flagged.sum())} of {int(np.isfinite(pixels[..., 0]).sum())} "
+                f"observations ({int(np.sum(flagged & truth))} of VGG's cameras' "
+                f"{int(truth.sum())})")
     rows = [_HEADER, _row("VGG house, anchors", accuracy, result, seconds, outliers),
             f"| VGG's reference lines | {np.median(ortho):.2f} / {np.max(ortho):.2f} | "
             f"{np.median(parallel):.2f} / {np.max(parallel):.2f} | 0 | - | - | - | - | - |"]
     blocks = ", ".join(f"{b.views[0]}..{b.views[-1]}" for b in result.projective.blocks)
     return (f"### Stratified reconstruction, VGG Model House (10 views, blocks {blocks}, "
-            f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n")
+            f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n\n"
+            f"3-D RMS % radius, all reconstructed tracks / those whose VGG point agrees "
+            f"with their kept observations (2 px): {_house_errors(result, reference, house, pixels)}; "
+            f"median {100 * accuracy.point_median_relative:.2f}.\n")
 
 
 def _route_run(scene, lines, route: str, max_draws: int):
@@ -162,7 +261,7 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300) -> str:
         max_draws=max_draws, min_block_tracks=30, max_iterations=100, refine_blocks=True,
         glue="whitened-points"))
     known_K = fountain.upgrade_with_known_K(structure.P, truth.K)
-    seen = np.isfinite(pixels[..., 0]) & structure.inliers[None]
+    seen = structure.used(pixels)
     H = fountain.oriented(known_K.H, structure.P, np.nan_to_num(structure.points), seen)
     errors = fountain.camera_errors(
         fountain.poses(structure.P @ np.linalg.inv(H), truth.K), truth)
@@ -184,8 +283,8 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300) -> str:
             f"{cpu:.1f} |\n")
 
 
-BENCHMARKS = {"synthetic": bench_synthetic, "house": bench_house, "eq3": bench_eq3,
-              "fountain": bench_fountain}
+BENCHMARKS = {"synthetic": bench_synthetic, "outliers": bench_outliers, "house": bench_house,
+              "eq3": bench_eq3, "fountain": bench_fountain}
 
 
 def bench_stratified() -> str:

@@ -75,12 +75,14 @@ class Hypothesis(NamedTuple):
 class Search(NamedTuple):
     """Result of `search`: best Hypothesis (None if every subsample was degenerate),
     draws (subsamples drawn), degenerate (of them, with no model), seconds (wall
-    clock of the loop, for throughput benchmarks)."""
+    clock of the loop, for throughput benchmarks), ranked (the `keep` best
+    Hypotheses, best first; ranked[0] is best)."""
 
     best: Hypothesis | None
     draws: int
     degenerate: int
     seconds: float
+    ranked: tuple = ()
 
 
 def lmeds_score(squared: np.ndarray) -> float:
@@ -134,15 +136,18 @@ def draw_bucketed(groups: list[np.ndarray], sample_size: int,
 
 def search(estimator: Estimator, groups: list[np.ndarray], *, draws: int,
            rng: np.random.Generator,
-           score: Callable[[np.ndarray], float] = lmeds_score) -> Search:
+           score: Callable[[np.ndarray], float] = lmeds_score, keep: int = 1) -> Search:
     """The model of least `score` over `draws` subsamples drawn from `groups` (lists
     of data indices, e.g. bucket_indices) by draw_bucketed with `rng`; a
-    BatchEstimator is fitted and scored by chunks of subsamples.
+    BatchEstimator is fitted and scored by chunks of subsamples.  keep: how many of
+    the best models Search.ranked holds (for a caller that refines a few before
+    choosing, as a locally optimized LMedS does: the best minimal-sample score is
+    not always the best refined model).
 
-    A later model replaces the best only with a strictly lower score, so the same
+    A later model displaces a kept one only with a strictly lower score, so the same
     rng state gives the same result.  Returns Search.
     """
-    best: Hypothesis | None = None
+    ranked: list[Hypothesis] = []
     degenerate = 0
     start = time.perf_counter()
     samples = [draw_bucketed(groups, estimator.sample_size, rng) for _ in range(draws)]
@@ -152,9 +157,13 @@ def search(estimator: Estimator, groups: list[np.ndarray], *, draws: int,
             continue
         for model, squared in fitted:
             value = score(squared)
-            if value < (math.inf if best is None else best.score):
-                best = Hypothesis(model, sample, squared, value)
-    return Search(best, draws, degenerate, time.perf_counter() - start)
+            if len(ranked) < keep or value < ranked[-1].score:
+                # Insert after every equal score: earlier models win ties.
+                at = sum(1 for h in ranked if h.score <= value)
+                ranked.insert(at, Hypothesis(model, sample, squared, value))
+                del ranked[keep:]
+    return Search(ranked[0] if ranked else None, draws, degenerate,
+                  time.perf_counter() - start, tuple(ranked))
 
 
 def _hypotheses(estimator: Estimator, samples: list[np.ndarray]):

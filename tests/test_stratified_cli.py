@@ -49,6 +49,13 @@ def test_stratify_writes_every_stratum(inputs, capsys):
     assert obj.count("\nl ") > 20
     for name in ("affine-views.png", "euclidean-views.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Each wrong observation (one per outlier track) is listed, its track kept.
+    left_out = io.read_table(out / "outliers.vnl", io.OUTLIER_COLUMNS)
+    listed = {(int(row[0]), row[1]) for _, row in left_out}
+    wrong = {(int(v), f"p{i}") for v, i in zip(*np.nonzero(scene.outlier_observations))}
+    assert wrong <= listed and len(listed) <= len(wrong) + 2
+    assert {row[5] for _, row in left_out} == {"kept"}
+    assert f"outlier observations {len(listed)} of" in report
 
 
 def _write(folder, name, text):

@@ -97,7 +97,7 @@ def test_projective_reconstruction_upgraded_with_known_K(subset):
     structure = pj.projective_structure(pixels, options=pj.ProjectiveOptions(
         max_draws=100, min_block_tracks=30, max_iterations=60))
     known_K = fo.upgrade_with_known_K(structure.P, truth.K)
-    seen = np.isfinite(pixels[..., 0]) & structure.inliers[None]
+    seen = structure.used(pixels)
     H = fo.oriented(known_K.H, structure.P, np.nan_to_num(structure.points), seen)
     errors = fo.camera_errors(fo.poses(structure.P @ np.linalg.inv(H), truth.K), truth)
     assert np.max(errors.centre_error_m) < MAX_SUBSET_CENTRE_M

@@ -131,11 +131,17 @@ def test_unknown_basis_cameras_is_refused():
 
 
 def test_outliers_are_marked_and_the_rest_refined(scene, structure):
+    used = structure.used(scene.pixels)
+    seen = np.isfinite(scene.pixels[..., 0])
+    # Every gross error (8-40 px in one view) is left out, its track kept from its
+    # other views (4 of 5); at most 2 clean observations lost (1e-3 false alarms).
+    assert np.all(~used[scene.outlier_observations])
+    assert np.sum(seen & ~used & ~scene.outlier_observations) <= 2
+    assert np.all(structure.inliers[scene.outlier_tracks])
     flagged = ~structure.inliers
-    # Every gross error (8-40 px in one view) is found; at most 2 clean tracks lost.
-    assert np.all(flagged[scene.outlier_tracks])
-    assert np.sum(flagged & ~scene.outlier_tracks) <= 2
     assert np.all(np.isnan(structure.points[flagged]))
+    assert np.isnan(structure.observation_error_px[~seen]).all()
+    assert np.all(structure.observation_error_px[scene.outlier_observations] > 8 * NOISE_PX)
     r = structure.refinement
     assert r.method == "bundle" and r.rms_after_px < min(r.rms_before_px, MAX_REFINED_RMS_PX)
     (block,) = structure.blocks
@@ -158,8 +164,10 @@ def test_blocks_are_glued(glue):
 
 
 def test_epipolar_line_adjustment_reduces_the_error(scene):
+    # From the LMedS cameras (refine_block would start it at the bundle's optimum,
+    # which the epipolar distances do not share).
     options = pj.ProjectiveOptions(max_draws=80, max_iterations=30, rejection_rounds=0,
-                                   refinement="epipolar")
+                                   refinement="epipolar", refine_blocks=False)
     result = pj.projective_structure(scene.pixels, options=options)
     assert result.refinement.method == "epipolar"
     assert result.refinement.rms_after_px < result.refinement.rms_before_px

@@ -142,7 +142,7 @@ def test_stratify_end_to_end_with_scale():
     # Cameras are oriented: every inlier in front of every camera that sees it.
     X = homogeneous(np.nan_to_num(result.euclidean_points))
     depth = np.einsum("vj,nj->vn", result.euclidean_cameras[:, 2], X)
-    seen = np.isfinite(scene.pixels[..., 0]) & result.projective.inliers[None]
+    seen = result.projective.used(scene.pixels)
     assert np.all(depth[seen] > 0)
 
 

@@ -113,10 +113,16 @@ def _constraints(args, tracks: io.Tracks, line_input: io.LineInput) -> SceneCons
                             infinity_method=args.infinity)
 
 
-def _summary(result: StratifiedReconstruction) -> str:
+def _summary(result: StratifiedReconstruction, pixels: np.ndarray) -> str:
     p = result.projective
-    lines = [f"views {p.P.shape[0]}, tracks {len(p.inliers)}, inliers {int(p.inliers.sum())}, "
-             f"outliers {int((~p.inliers).sum())}"]
+    seen = np.all(np.isfinite(pixels), axis=-1)
+    left_out = seen & ~p.used(pixels)
+    partly = int(np.sum(left_out.any(axis=0) & p.inliers))
+    lines = [f"views {p.P.shape[0]}, tracks {len(p.inliers)}, reconstructed "
+             f"{int(p.inliers.sum())}, dropped {int((~p.inliers).sum())}",
+             f"outlier observations {int(left_out.sum())} of {int(seen.sum())} (image noise "
+             f"{p.sigma_px:.3g} px): {partly} tracks kept from their other observations "
+             f"(outliers.vnl)"]
     for block in p.blocks:
         lines.append(f"block views {block.views[0]}..{block.views[-1]}: eq. 6 draws "
                      f"{block.draws_eq6}, drawn {block.draws} ({block.degenerate} degenerate), "
@@ -177,10 +183,10 @@ def _run(args: argparse.Namespace) -> int:
         covariance = euclidean_uncertainty(tracks.pixels, result, constraints,
                                            sigma_px=args.sigma_px) if args.covariance else None
     write_outputs(Path(args.output), result, tracks.labels, line_input.lines,
-                  len(line_input.line_labels))
+                  len(line_input.line_labels), tracks.pixels)
     if covariance is not None:
         write_uncertainty(Path(args.output), covariance, tracks.labels)
-    print(_summary(result))
+    print(_summary(result, tracks.pixels))
     print(f"rigcal stratify: wrote {args.output}", file=sys.stderr)
     return 0
 

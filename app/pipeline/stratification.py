@@ -2,9 +2,9 @@
 affine and Euclidean points and cameras of recon.stratified.pipeline.stratify, the line
 drawings, and the first-order uncertainty of the anchors route.
 
-    write_outputs(folder, result, labels, lines, line_count)
+    write_outputs(folder, result, labels, lines, line_count, pixels)
         projective-/affine-/euclidean-points.vnl, *-cameras.vnl, euclidean-points.ply,
-        euclidean.obj, affine-/euclidean-views.png
+        euclidean.obj, affine-/euclidean-views.png, outliers.vnl (per observation)
     write_uncertainty(folder, uncertainty, labels)
         euclidean-covariance.vnl, uncertainty.json
 """
@@ -22,8 +22,9 @@ from rigcal.recon.stratified.uncertainty import Uncertainty
 
 
 def write_outputs(folder: Path, result: StratifiedReconstruction, labels: tuple,
-                  lines: upgrade.ImageLines, line_count: int) -> None:
-    """Every output file of `rigcal stratify` into `folder` (atomically, each)."""
+                  lines: upgrade.ImageLines, line_count: int, pixels: np.ndarray) -> None:
+    """Every output file of `rigcal stratify` into `folder` (atomically, each);
+    pixels (V, N, 2) the tracks given to stratify (for outliers.vnl)."""
     folder.mkdir(parents=True, exist_ok=True)
     projective = upgrade.to_inhomogeneous(np.nan_to_num(result.projective.points))
     projective[~result.projective.inliers] = np.nan
@@ -35,6 +36,14 @@ def write_outputs(folder: Path, result: StratifiedReconstruction, labels: tuple,
     unit = "metres" if metric else "unknown global scale"
     io.write_points(folder / "euclidean-points.vnl", labels, result.euclidean_points,
                     comment=f"Euclidean frame ({unit}), {result.euclidean_method}")
+    structure = result.projective
+    io.write_outliers(folder / "outliers.vnl", labels, pixels, structure.used(pixels),
+                      structure.observation_error_px
+                      if structure.observation_error_px is not None else
+                      np.full(pixels.shape[:2], np.nan),
+                      comment=f"observations left out (px from their track's point; image "
+                              f"noise {structure.sigma_px:.3g} px); track: kept from its "
+                              f"other observations, or dropped")
     io.write_cameras(folder / "cameras.vnl", result.euclidean_cameras,
                      comment=f"Euclidean 3x4 pixel cameras ({unit}), det M > 0")
     io.write_cameras(folder / "projective-cameras.vnl", result.projective.P,

@@ -16,7 +16,9 @@ class Accuracy(NamedTuple):
     """orthogonal_error_deg (P,) |angle - 90| over line pairs of orthogonal directions;
     parallel_error_deg (P,) angles between lines of one direction; point_rms (m, in
     the reference's units, after similarity alignment) and point_rms_relative (divided
-    by the reference's RMS radius); reprojection_rms_px after refinement; outliers."""
+    by the reference's RMS radius); reprojection_rms_px after refinement; outliers
+    (tracks dropped); point_median_relative the median point error over the radius;
+    outlier_observations (observations left out, of tracks kept or dropped)."""
 
     orthogonal_error_deg: np.ndarray
     parallel_error_deg: np.ndarray
@@ -24,6 +26,8 @@ class Accuracy(NamedTuple):
     point_rms_relative: float
     reprojection_rms_px: float
     outliers: int
+    point_median_relative: float = float("nan")
+    outlier_observations: int = 0
 
 
 def line_angles(directions, line_direction, observed, orthogonal
@@ -49,9 +53,10 @@ def line_angles(directions, line_direction, observed, orthogonal
 
 def accuracy(result: StratifiedReconstruction, lines: upgrade.ImageLines,
              line_direction: np.ndarray, orthogonal: np.ndarray,
-             true_points: np.ndarray) -> Accuracy:
+             true_points: np.ndarray, *, pixels: np.ndarray | None = None) -> Accuracy:
     """Accuracy of `result` (lines and directions as given to stratify; true_points
-    (N, 3) reference coordinates, NaN rows where unknown)."""
+    (N, 3) reference coordinates, NaN rows where unknown; pixels (V, N, 2) the
+    tracks, to count the observations left out)."""
     spans = upgrade.space_lines(result.euclidean_cameras, lines, len(line_direction))
     directions = upgrade.line_directions(np.nan_to_num(spans.spans))
     ortho, parallel = line_angles(directions, line_direction, spans.observed,
@@ -62,6 +67,10 @@ def accuracy(result: StratifiedReconstruction, lines: upgrade.ImageLines,
                                with_scale=True)
     radius = np.sqrt(np.mean(np.sum((true_points[usable] - true_points[usable].mean(0))**2,
                                     axis=1)))
+    errors = np.linalg.norm(fit.residuals, axis=1)
+    used = result.projective.used(pixels) if pixels is not None else None
+    left_out = 0 if used is None else int(np.sum(np.isfinite(pixels[..., 0]) & ~used))
     return Accuracy(ortho, parallel, fit.rms, fit.rms / radius,
                     result.projective.refinement.rms_after_px,
-                    int(np.sum(~result.projective.inliers)))
+                    int(np.sum(~result.projective.inliers)),
+                    float(np.median(errors) / radius), left_out)

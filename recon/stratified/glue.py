@@ -13,7 +13,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from rigcal.errors import InputError
+from rigcal.recon import least_squares
 from rigcal.recon.stratified import geometry as geo
+
+#: Points of a projective basis: the least number of tracks that fix a collineation.
+BASIS_POINTS = 5
 
 if TYPE_CHECKING:
     from rigcal.recon.stratified.projective import BlockEstimate
@@ -24,13 +28,15 @@ def glue_block(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray, views: 
     """Carries a block's cameras into the global basis (§2.4.2), in place.
 
     P_global (V, 3, 4), placed (V,) bool (cameras already in the global basis),
-    xn (V, N, 2), views (B,) and P_block (B, 3, 4) the block, block its LMedS result.
+    xn (V, N, 2) (NaN: unobserved or an outlier observation), views (B,) and P_block (B, 3, 4) the block, block its LMedS result.
     The block's basis points intersected with the placed overlap cameras are
-    H E_i, so P_global = P_block H^-1.
+    H E_i, so P_global = P_block H^-1.  The block's own images of them replace the
+    E_i: a refined block's cameras (refine_block) have left the basis's frame (the
+    bundle adjustment's gauge is free).
     """
     overlap = views[placed[views]]
     points = geo.intersect_rays(P_global[overlap], xn[overlap][:, block.basis])
-    H = geo.basis_collineation(points)
+    H = geo.collineation(geo.intersect_rays(P_block, xn[views][:, block.basis]), points)
     if H is None:
         raise InputError(f"the basis of block {views[0]}..{views[-1]} is degenerate in the "
                          f"overlap views {overlap.tolist()}", source="pixels")
@@ -65,15 +71,36 @@ def glue_by_points(P_global: np.ndarray, placed: np.ndarray, xn: np.ndarray,
     the global frame (all placed views that see it), and H follows from the point
     pairs by a linear 4x4 DLT.  Many points average the noise of a short overlap
     baseline that makes the 5-point (basis) and the 2-camera (cameras) glues fragile."""
-    tracks = np.flatnonzero(block.evaluated & block.inliers)
-    block_points = geo.intersect_rays(P_block, xn[views][:, tracks])
     placed_views = np.flatnonzero(placed)
+    seen = np.all(np.isfinite(xn), axis=-1)          # the observations kept so far
+    tracks = np.flatnonzero(block.evaluated & block.inliers &
+                            (seen[views].sum(axis=0) >= 2) &
+                            (seen[placed_views].sum(axis=0) >= 2))
+    block_points = geo.intersect_rays(P_block, xn[views][:, tracks])
     global_points = geo.intersect_rays(P_global[placed_views], xn[placed_views][:, tracks])
     H = geo.collineation_dlt(block_points, global_points, max_ratio=0.9, whiten=whiten)
     if H is None:
         raise InputError(f"the tracks of block {views[0]}..{views[-1]} do not fix its "
                          f"collineation to the previous blocks", source="pixels")
-    _place(P_global, placed, views, P_block, np.linalg.inv(H))
+    _place(P_global, placed, views, P_block, np.linalg.inv(_reprojection_refined(
+        H, P_global, xn, views, placed, block_points, tracks)))
+
+
+def _reprojection_refined(H, P_global, xn, views, placed, block_points, tracks):
+    """H (4, 4) (block -> global) refined to minimize the image distances of the
+    block's points block_points (T, 4) of `tracks`, carried by H, in the last two
+    overlap views (recon.least_squares.collineation).  The DLT's algebraic 3-D error
+    is dominated by the depth error of the global points, intersected from a few
+    views (a 2-view overlap for a block's own tracks): on the VGG house it placed view
+    9 ~100 px off.  The unrefined H when too few tracks are seen in both views."""
+    overlap = views[placed[views]][-2:]
+    seen = np.all(np.isfinite(xn[overlap][:, tracks]), axis=(0, 2))
+    if len(overlap) < 2 or seen.sum() < 2 * BASIS_POINTS:
+        return H
+    pixels = xn[overlap][:, tracks[seen]].transpose(1, 0, 2).reshape(-1, 4)
+    refined, _ = least_squares.collineation(H, block_points[seen], pixels,
+                                            cameras=P_global[overlap])
+    return refined
 
 
 def _place(P_global: np.ndarray, placed: np.ndarray, views: np.ndarray, P_block: np.ndarray,

@@ -11,7 +11,8 @@ re-exported here):
     anchors     # point X Y Z               known coordinates (m), optional
 
 Outputs: `# point X Y Z` points, `# view p11 p12 ... p34` cameras, PLY points,
-OBJ points and line segments, PNG top and side views.
+OBJ points and line segments, PNG top and side views, `# view point x y error_px
+track` the observations judged outliers.
 """
 from __future__ import annotations
 
@@ -163,6 +164,28 @@ def write_points(path, labels: Sequence[str], points: np.ndarray, *, comment: st
         for label, xyz in zip(labels, points):
             if np.all(np.isfinite(xyz)):
                 handle.write(f"{label} {xyz[0]:.9g} {xyz[1]:.9g} {xyz[2]:.9g}\n")
+
+
+OUTLIER_COLUMNS = ("view", "point", "x", "y", "error_px", "track")
+
+
+def write_outliers(path, labels: Sequence[str], pixels: np.ndarray, used: np.ndarray,
+                   error_px: np.ndarray, *, comment: str) -> None:
+    """`# view point x y error_px track`: one row per observation left out (pixels
+    (V, N, 2) observed but not used (V, N)), its distance to its track's point
+    (error_px (V, N); "-" when the track is dropped) and whether the track is
+    "kept" (from its other observations) or "dropped", atomically."""
+    seen = np.all(np.isfinite(pixels), axis=-1)
+    kept_tracks = used.sum(axis=0) >= 2
+    with atomic_writer(path) as handle:
+        handle.write("# " + " ".join(OUTLIER_COLUMNS) + "\n")
+        handle.write(f"## {comment}\n")
+        for view, track in zip(*np.nonzero(seen & ~used)):
+            error = error_px[view, track]
+            x, y = pixels[view, track]
+            handle.write(f"{view} {labels[track]} {x:.4f} {y:.4f} "
+                         f"{f'{error:.4g}' if np.isfinite(error) else '-'} "
+                         f"{'kept' if kept_tracks[track] else 'dropped'}\n")
 
 
 COVARIANCE_COLUMNS = ("point", "cXX", "cXY", "cXZ", "cYY", "cYZ", "cZZ")

@@ -178,7 +178,7 @@ def stratify(pixels, constraints: SceneConstraints, *,
         if c.infinity_method == "joint" else (free, _)
     axes = c.axes if c.axes is not None else default_axes(c.orthogonal, len(infinity))
     axes_V = infinity[list(axes)]
-    upgrade.check_axes(plane, axes_V)
+    upgrade.check_axes(plane, axes_V, projective.points[projective.inliers])
     origin, fifth = upgrade.choose_origin_and_fifth(projective.points, plane, axes_V)
     origin = c.origin if c.origin is not None else origin
     fifth = c.fifth if c.fifth is not None else fifth
@@ -189,8 +189,7 @@ def stratify(pixels, constraints: SceneConstraints, *,
     H_affine = upgrade.affine_collineation(axes_V, origin_X, fifth_X)
     H_e, fit, method = _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity,
                                   np.asarray(c.orthogonal, dtype=int).reshape(-1, 2))
-    seen = np.all(np.isfinite(np.asarray(pixels, dtype=float)), axis=-1) & \
-        projective.inliers[None]
+    seen = projective.used(pixels)
     cameras_e, H_e = upgrade.oriented(projective.P, H_e, np.nan_to_num(projective.points), seen)
     scale = 1.0
     euclidean = _homogeneous_points(projective, H_e)

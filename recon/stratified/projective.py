@@ -24,7 +24,9 @@ Steps, each a function below:
    kept").  Each track is intersected linearly and scored by
    r_i = sum_j d(m_ij, P_j M_i) (eq. 4).
 4. Gluing (glue.py, GLUES): each block is first bundle-adjusted on its own
-   tracks (`refine_block`, ProjectiveOptions.refine_blocks); then its tracks
+   tracks (block_refinement.py, ProjectiveOptions.refine_blocks), from each of
+   the few best LMedS bases (a locally optimized LMedS: the best refined block
+   wins); then its tracks
    intersected with the cameras already placed give the collineation between the
    two bases (§2.4.2; by default all its inlier tracks and a whitened 4x4 DLT, or
    its 5 basis points, or the overlap cameras); the block's cameras are carried
@@ -32,6 +34,12 @@ Steps, each a function below:
 5. Refinement of the inliers only (refinement.py, REFINEMENTS; §2.5: outliers are
    marked, never used): the projective bundle adjustment (§2.5.2) or the epipolar
    line adjustment (§2.5.1), then outlier rejection and refinement again.
+
+Outliers are judged per observation (observations.py) at every stage after the
+pairs' F: a wrong image point is removed and its track kept when its other
+observations agree; a track is dropped only when fewer than two of them remain.
+The pairs' F rejects matches, not observations (which of the two points is wrong
+it cannot tell): those tracks are only kept out of the bases.
 
 All of it runs in per-view Hartley-normalized image coordinates (conditioning);
 distances are converted back to pixels, and results are in pixels.
@@ -48,9 +56,10 @@ from rigcal.errors import InputError
 from rigcal.recon import robust
 from rigcal.recon.stratified import eq3
 from rigcal.recon.stratified import geometry as geo
+from rigcal.recon.stratified import observations as ob
+from rigcal.recon.stratified.block_refinement import best_refined_block, masked, usable_tracks
 from rigcal.recon.stratified.glue import GLUES
-from rigcal.recon.stratified.refinement import (REFINEMENTS, Refinement, bundle_adjust,
-                                                observations)
+from rigcal.recon.stratified.refinement import REFINEMENTS, Refinement
 from rigcal.recon.weak.fundamental import canonical_cameras, degeneracy, robust_fundamental
 
 #: Points of a projective basis (seed 000 eq. 3).
@@ -83,9 +92,16 @@ class ProjectiveOptions:
     pair_outlier_fraction  eps for the pairwise robust F (recon.weak.fundamental)
     basis_cameras      "pair-cameras" (default: the pairs' F-cameras mapped onto the five
                        points) or "eq3" (eq. 3 as written, eq3.py), see BASIS_CAMERAS
-    refine_blocks      bundle-adjust each block before gluing it (when there are >= 2
-                       blocks; `refine_block`): fountain-P11 and the VGG house bench
-                       (500 draws) need it
+    refine_blocks      bundle-adjust each block before gluing it (`refine_block`), from
+                       each of its `refined_bases` best LMedS bases, keeping the best:
+                       fountain-P11 and the VGG house need it
+    refined_bases      how many of the best LMedS bases of a block are refined (the
+                       VGG house's block 5..8: the best LMedS score refined into a
+                       wrong minimum, 3-5 px, for 2 of 3 seeds; the best of 5 never)
+    false_alarm        probability that a clean observation is judged an outlier
+                       (observations.py)
+    min_view_fraction  a view keeping fewer of its observations than this fraction
+                       is refused: its camera, not its points, is wrong
     seed               the sampler's seed (reproducible results)
     """
 
@@ -102,6 +118,9 @@ class ProjectiveOptions:
     pair_outlier_fraction: float = 0.3
     basis_cameras: str = "pair-cameras"
     refine_blocks: bool = True
+    refined_bases: int = 5
+    false_alarm: float = ob.FALSE_ALARM
+    min_view_fraction: float = 0.5
     seed: int = 0
 
 
@@ -114,9 +133,12 @@ class BlockEstimate(NamedTuple):
     draws        subsamples evaluated (min(m, max_draws))
     degenerate   subsamples skipped (four of the five points coplanar)
     median_r2    the winning median of r_i^2 (eq. 5), px^2
-    inliers      (N,) bool, tracks this block judged inliers
+    inliers      (N,) bool, tracks this block judged inliers (>= 2 observations kept
+                 once refined, else eq. 4's LMedS verdict on the evaluated tracks)
     evaluated    (N,) bool, tracks seen in all its views (scored by eq. 4)
     seconds      wall-clock time of the LMedS loop (for the throughput benchmark)
+    observation_inliers  (B, N) bool, the observations the refined block kept (None
+                 when it was not refined)
     """
 
     views: np.ndarray
@@ -128,6 +150,7 @@ class BlockEstimate(NamedTuple):
     inliers: np.ndarray
     evaluated: np.ndarray
     seconds: float
+    observation_inliers: np.ndarray | None = None
 
 
 class ProjectiveStructure(NamedTuple):
@@ -136,11 +159,17 @@ class ProjectiveStructure(NamedTuple):
     P              (V, 3, 4) pixel cameras, unit Frobenius norm
     points         (N, 4) homogeneous points, unit norm; NaN rows for outliers and
                    tracks seen fewer than twice
-    inliers        (N,) bool, tracks used by the refinement
-    track_rms_px   (N,) RMS reprojection error per track over its views (px; also
-                   for outliers, intersected with the final cameras, for inspection)
+    inliers        (N,) bool, tracks reconstructed (>= 2 observations kept)
+    track_rms_px   (N,) RMS reprojection error per track over its kept observations
+                   (px; for a dropped track over all of them, intersected with the
+                   final cameras, for inspection)
     blocks         tuple of BlockEstimate
     refinement     Refinement
+    observation_inliers  (V, N) bool, the observations used (None: every observation
+                   of an inlier track, `used`)
+    observation_error_px (V, N) distance of each observation to its track's point
+                   (px; NaN where unobserved or the track is dropped)
+    sigma_px       the robust image noise of the final outlier test (px)
     """
 
     P: np.ndarray
@@ -149,6 +178,16 @@ class ProjectiveStructure(NamedTuple):
     track_rms_px: np.ndarray
     blocks: tuple
     refinement: Refinement
+    observation_inliers: np.ndarray | None = None
+    observation_error_px: np.ndarray | None = None
+    sigma_px: float = float("nan")
+
+    def used(self, pixels) -> np.ndarray:
+        """(V, N) bool: the observations of pixels (V, N, 2) the structure rests on."""
+        seen = np.all(np.isfinite(np.asarray(pixels, dtype=float)), axis=-1)
+        kept = self.inliers[None] if self.observation_inliers is None else \
+            self.observation_inliers
+        return seen & kept
 
 
 def draw_count(*, views: int, outlier_fraction: float, confidence: float,
@@ -197,6 +236,15 @@ def _checked_options(options: ProjectiveOptions) -> ProjectiveOptions:
     if options.refinement not in REFINEMENTS:
         raise InputError(f"unknown refinement {options.refinement!r}; known: "
                          f"{', '.join(REFINEMENTS)}", source="refinement")
+    if options.refined_bases < 1:
+        raise InputError(f"must be >= 1, got {options.refined_bases}",
+                         source="refined_bases")
+    if not 0.0 < options.false_alarm < 1.0:
+        raise InputError(f"must be in (0, 1), got {options.false_alarm}",
+                         source="false_alarm")
+    if not 0.0 <= options.min_view_fraction <= 1.0:
+        raise InputError(f"must be in [0, 1], got {options.min_view_fraction}",
+                         source="min_view_fraction")
     return options
 
 
@@ -337,13 +385,14 @@ class _BasisModel:
 
 def lmeds_block(pair: PairCameras, xn: np.ndarray, scales: np.ndarray, pixels_first: np.ndarray,
                 candidates: np.ndarray, options: ProjectiveOptions,
-                rng: np.random.Generator) -> tuple[BlockEstimate, np.ndarray]:
+                rng: np.random.Generator) -> tuple[BlockEstimate, list[np.ndarray]]:
     """LMedS over 5-track subsamples for one block (§2.4.1, recon.robust.search).
 
     pair PairCameras of its B-1 consecutive pairs, xn (B, N, 2) normalized points of the block's views,
     scales (B,), pixels_first (N, 2) pixels in its first view (for bucketing),
     candidates (C,) tracks complete in the block and epipolar inliers.
-    Returns (BlockEstimate with views unset, P (B, 3, 4) normalized coordinates).
+    Returns (BlockEstimate of the best basis, views unset; the cameras (B, 3, 4),
+    normalized coordinates, of the options.refined_bases best bases, best first).
     """
     # Eq. 4 sums over the N views: only tracks seen in all the block's views are
     # comparable (shorter tracks are judged after gluing, in _classify).
@@ -354,7 +403,8 @@ def lmeds_block(pair: PairCameras, xn: np.ndarray, scales: np.ndarray, pixels_fi
     eq6 = draw_count(views=len(xn), outlier_fraction=options.outlier_fraction,
                      confidence=options.confidence)
     model = _BasisModel(pair, xn, scales, tracks, BASIS_CAMERAS[options.basis_cameras])
-    found = robust.search(model, groups, draws=min(eq6, options.max_draws), rng=rng)
+    found = robust.search(model, groups, draws=min(eq6, options.max_draws), rng=rng,
+                          keep=options.refined_bases)
     if found.best is None:
         raise InputError("every drawn basis was degenerate (the tracks lie on a plane?)",
                          source="pixels")
@@ -363,34 +413,15 @@ def lmeds_block(pair: PairCameras, xn: np.ndarray, scales: np.ndarray, pixels_fi
     inliers = np.zeros(xn.shape[1], bool)
     inliers[tracks] = _robust_inliers(r, found.best.score, options.inlier_sigmas)
     return BlockEstimate(np.zeros(0, int), basis, eq6, found.draws, found.degenerate,
-                         found.best.score, inliers, evaluated, found.seconds), P
+                         found.best.score, inliers, evaluated, found.seconds), \
+        [h.model[1] for h in found.ranked]
 
 
 # ------------------------------------------------------------------ driver
 
-def refine_block(P: np.ndarray, xn: np.ndarray, scales: np.ndarray, rejected: np.ndarray,
-                 options: ProjectiveOptions) -> np.ndarray:
-    """Bundle adjustment of one block before it is glued: P (B, 3, 4) its LMedS
-    cameras, xn (B, N, 2), scales (B,), rejected (N,) its LMedS outliers.  Every track
-    seen >= 2 times in the block is judged by _classify's rule (mean distance per view
-    against the robust threshold); the inliers refine the cameras.  The LMedS cameras
-    rest on the few tracks seen in all the block's views and on five noisy basis
-    points; gluing them unrefined left fountain-P11's bundle adjustment in a wrong
-    minimum (bench_stratified fountain)."""
-    views_seen = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0)
-    tracks = np.flatnonzero((views_seen >= 2) & ~rejected)
-    r, _ = track_residuals(P, xn, scales, tracks)
-    r = r / views_seen[tracks]
-    tracks = tracks[_robust_inliers(r, float(np.median(r**2)), options.inlier_sigmas)]
-    if len(tracks) < options.min_block_tracks:
-        return P
-    obs = observations(xn, scales, tracks)
-    refined, _, _ = bundle_adjust(P, geo.intersect_rays(P, xn[:, tracks]), obs,
-                                  max_iterations=options.max_iterations)
-    return refined / np.linalg.norm(refined, axis=(1, 2), keepdims=True)
-
-
 def _glued_cameras(pixels, xn, norm, options, rng):
+    """Every block's cameras in one projective frame (steps 1-4) -> (P (V, 3, 4),
+    [BlockEstimate], rejected (V, N) bool: observations some block left out)."""
     pair = pair_cameras(pixels, norm, outlier_fraction=options.pair_outlier_fraction,
                         confidence=options.confidence, seed=options.seed)
     seen = np.all(np.isfinite(pixels), axis=-1)
@@ -398,75 +429,110 @@ def _glued_cameras(pixels, xn, norm, options, rng):
     blocks = plan_blocks(usable, min_tracks=options.min_block_tracks)
     P = np.full((len(pixels), 3, 4), np.nan)
     placed = np.zeros(len(pixels), bool)
+    rejected = np.zeros(seen.shape, bool)
     estimates = []
     for views in blocks:
         candidates = np.flatnonzero(np.all(usable[views], axis=0))
         block_pairs = PairCameras(pair.F[views[:-1]], pair.cameras[views[:-1]],
                                   pair.epipolar_inliers)
-        estimate, P_block = lmeds_block(block_pairs, xn[views], norm.scales[views],
-                                        pixels[views[0]], candidates, options, rng)
-        if options.refine_blocks and len(blocks) > 1:
-            P_block = refine_block(P_block, xn[views], norm.scales[views],
-                                   estimate.evaluated & ~estimate.inliers, options)
-        estimates.append(estimate._replace(views=views))
+        estimate, ranked = lmeds_block(block_pairs, xn[views], norm.scales[views],
+                                       pixels[views[0]], candidates, options, rng)
+        P_block = ranked[0]
+        if options.refine_blocks:
+            P_block, verdict = best_refined_block(ranked, xn[views], norm.scales[views],
+                                                  options)
+            judged = seen[views] & (seen[views].sum(axis=0) >= 2)[None]
+            rejected[views] |= judged & ~verdict.inliers
+            estimate = estimate._replace(inliers=usable_tracks(verdict),
+                                         observation_inliers=verdict.inliers)
+        estimate = estimate._replace(views=views)
+        estimates.append(estimate)
         if not placed.any():
             P[views], placed[views] = P_block, True
         else:
-            GLUES[options.glue](P, placed, xn, views, estimate, P_block)
-    return P, estimates
+            GLUES[options.glue](P, placed, masked(xn, ~rejected), views, estimate, P_block)
+    return P, estimates, rejected
 
 
-def _classify(P, xn, scales, estimates, options) -> np.ndarray:
-    """Tracks judged outliers by a block stay outliers; all tracks with >= 2 views
-    are judged again with the glued cameras by the same LMedS rule, on the mean
-    distance per view r_i / n_i (tracks of different lengths are then comparable)."""
-    views_seen = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0)
-    rejected = np.zeros(xn.shape[1], bool)
-    for estimate in estimates:
-        rejected |= estimate.evaluated & ~estimate.inliers
-    tracks = np.flatnonzero(views_seen >= 2)
-    r, _ = track_residuals(P, xn, scales, tracks)
-    r = r / views_seen[tracks]
-    inliers = np.zeros(xn.shape[1], bool)
-    inliers[tracks] = _robust_inliers(r, float(np.median(r**2)), options.inlier_sigmas)
-    return inliers & ~rejected
+def _block_rejected(xn, estimates) -> np.ndarray:
+    """(V, N) observations the blocks' LMedS verdicts left out, for blocks that were
+    not refined (those give whole tracks: each of their observations in the block)."""
+    rejected = np.zeros(xn.shape[:2], bool)
+    for e in estimates:
+        if e.observation_inliers is None:
+            rejected[e.views] |= (e.evaluated & ~e.inliers)[None]
+    return rejected & np.all(np.isfinite(xn), axis=-1)
 
 
-def _track_rms(P, xn, scales) -> tuple[np.ndarray, np.ndarray]:
-    points = geo.intersect_rays(P, xn)
-    d = geo.distances(P, points, xn) / scales[:, None]
+def _track_rms(P, xn, scales, kept) -> np.ndarray:
+    """(N,) RMS distance (px) of the kept (V, N) observations to their track's point
+    (all the observations of a track with < 2 kept, for inspection)."""
+    seen = np.all(np.isfinite(xn), axis=-1)
+    kept = np.where((kept.sum(axis=0) >= 2)[None], kept, seen)
+    points = geo.intersect_rays(P, masked(xn, kept))
+    d = np.where(kept, geo.distances(P, points, xn) / scales[:, None], np.nan)
     with np.errstate(invalid="ignore"):
-        return np.sqrt(np.nanmean(d**2, axis=0)), points
+        return np.sqrt(np.nanmean(d**2, axis=0))
 
 
-def _refine_with_rejection(P, xn, scales, inliers, options):
-    """Refinement, then re-judging every track by its RMS against the robust
-    threshold (ProjectiveOptions.rejection_rounds) and refining again with the new
-    inliers, until the set is stable."""
-    inliers = inliers.copy()
-    seen_twice = np.sum(np.all(np.isfinite(xn), axis=-1), axis=0) >= 2
+def _checked_views(kept: np.ndarray, seen: np.ndarray, options: ProjectiveOptions) -> None:
+    """Refuses a view that keeps fewer than options.min_view_fraction of its
+    observations: its camera is wrong (a failed block or glue), not its points."""
+    fraction = kept.sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
+    bad = np.flatnonzero(fraction < options.min_view_fraction)
+    if len(bad):
+        shares = ", ".join(f"view {v}: {fraction[v]:.0%}" for v in bad)
+        raise InputError(f"the reconstruction leaves out most observations of some views "
+                         f"({shares} kept; at least {options.min_view_fraction:.0%} "
+                         f"needed): their cameras are wrong (a block or its glue failed; "
+                         f"try another --min-block-tracks or --seed)", source="pixels")
+
+
+def _refine(P, xn, scales, kept, options):
     refine = REFINEMENTS[options.refinement]
+    tracks = np.flatnonzero(kept.sum(axis=0) >= 2)
+    if len(tracks) < options.min_block_tracks:
+        raise InputError(f"only {len(tracks)} tracks survive outlier rejection",
+                         source="pixels")
+    P, X, refinement = refine(P, masked(xn, kept), scales, tracks, options.max_iterations)
+    return P / np.linalg.norm(P, axis=(1, 2), keepdims=True), X, refinement
+
+
+def _refine_with_rejection(P, xn, scales, verdict, options):
+    """Refinement of the kept observations, then every observation judged again
+    (observations.judge: rejects, and re-admits those the glued cameras misjudged)
+    and the refinement rerun, until the set is stable (at most
+    ProjectiveOptions.rejection_rounds times).  -> (P, X (T, 4) points of the tracks
+    with >= 2 kept observations, kept (V, N) the observations P and X rest on,
+    Refinement)."""
+    seen = np.all(np.isfinite(xn), axis=-1)
     first_rms = None
     for _ in range(options.rejection_rounds + 1):
-        P, X, refinement = refine(P, xn, scales, np.flatnonzero(inliers),
-                                  options.max_iterations)
-        P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
+        P, X, refinement = _refine(P, xn, scales, verdict.inliers, options)
         first_rms = refinement.rms_before_px if first_rms is None else first_rms
-        track_rms, _ = _track_rms(P, xn, scales)
-        threshold = options.inlier_sigmas * robust.MAD_TO_SIGMA * np.median(track_rms[inliers])
-        # Rejects, and re-admits tracks the noisy LMedS cameras misjudged.
-        judged = seen_twice & (track_rms <= threshold)
-        if np.array_equal(judged, inliers):
+        judged = ob.judge(P, xn, scales, seen, false_alarm=options.false_alarm)
+        if np.array_equal(judged.inliers, verdict.inliers):
             break
-        inliers = judged
-        if inliers.sum() < options.min_block_tracks:
-            raise InputError(f"only {inliers.sum()} tracks survive outlier rejection",
-                             source="pixels")
+        verdict = judged
     else:
-        P, X, refinement = refine(P, xn, scales, np.flatnonzero(inliers),
-                                  options.max_iterations)
-        P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
-    return P, X, inliers, refinement._replace(rms_before_px=first_rms)
+        P, X, refinement = _refine(P, xn, scales, verdict.inliers, options)
+    return P, X, verdict.inliers, refinement._replace(rms_before_px=first_rms)
+
+
+def _basis_frame(P, points, basis):
+    """Cameras (V, 3, 4) and points (N, 4) moved to the frame where the first block's
+    basis tracks (5,) are E1..E5 (eq. 3's frame, the LMedS cameras'): the bundle
+    adjustments leave the projective gauge free, and the upgrade's algebraic
+    estimates and conditioning tests (points and plane at infinity, axes) read the
+    frame (the VGG house's were refused in frames the repeated adjustments had
+    skewed).  Unchanged if a basis track was dropped."""
+    if not np.all(np.isfinite(points[basis])):
+        return P, points
+    H = geo.collineation(points[basis], geo.CANONICAL_BASIS)
+    if H is None:
+        return P, points
+    P = P @ np.linalg.inv(H)
+    return P / np.linalg.norm(P, axis=(1, 2), keepdims=True), geo.unit_rows(points @ H.T)
 
 
 def projective_structure(pixels, *, options: ProjectiveOptions = ProjectiveOptions()
@@ -475,21 +541,28 @@ def projective_structure(pixels, *, options: ProjectiveOptions = ProjectiveOptio
 
     pixels  (V, N, 2) track i's pixel in view v, NaN where not observed; V >= 2,
             consecutive views sharing >= 8 tracks, blocks >= options.min_block_tracks
-    Returns ProjectiveStructure (outliers marked, not used by the refinement).
+    Returns ProjectiveStructure (outliers marked per observation, not used by the
+    refinement).
     """
     pixels = _checked_pixels(pixels)
     options = _checked_options(options)
     norm = geo.normalization(pixels)
     xn = norm.apply(pixels)
     rng = np.random.default_rng(options.seed)
-    P, estimates = _glued_cameras(pixels, xn, norm, options, rng)
-    inliers = _classify(P, xn, norm.scales, estimates, options)
-    P, X, inliers, refinement = _refine_with_rejection(P, xn, norm.scales, inliers, options)
-    track_rms, _ = _track_rms(P, xn, norm.scales)
-    tracks = np.flatnonzero(inliers)
+    P, estimates, rejected = _glued_cameras(pixels, xn, norm, options, rng)
+    seen = np.all(np.isfinite(xn), axis=-1)
+    candidates = seen & ~rejected & ~_block_rejected(xn, estimates)
+    verdict = ob.judge(P, xn, norm.scales, candidates, false_alarm=options.false_alarm)
+    P, X, kept, refinement = _refine_with_rejection(P, xn, norm.scales, verdict, options)
+    _checked_views(kept, seen, options)
+    inliers = kept.sum(axis=0) >= 2
     points = np.full((pixels.shape[1], 4), np.nan)
-    points[tracks] = geo.unit_rows(X)
+    points[inliers] = geo.unit_rows(X)
+    P, points = _basis_frame(P, points, estimates[0].basis)
     P_pixels = norm.to_pixels(P)
     # Homogeneous points are unchanged by the per-view image normalization.
     return ProjectiveStructure(P_pixels / np.linalg.norm(P_pixels, axis=(1, 2), keepdims=True),
-                               points, inliers, track_rms, tuple(estimates), refinement)
+                               points, inliers, _track_rms(P, xn, norm.scales, kept),
+                               tuple(estimates), refinement, kept,
+                               ob.errors(P, xn, norm.scales, kept),
+                               ob.robust_sigma(P, xn, norm.scales, kept))

@@ -30,9 +30,15 @@ _EDGES = {0: [(0, 1), (2, 3), (4, 5), (6, 7)], 1: [(0, 2), (1, 3), (4, 6), (5, 7
 
 @dataclasses.dataclass(frozen=True)
 class SceneOptions:
-    """views, facade points per building, pixel noise (px), outlier track fraction,
+    """views, facade points per building, pixel noise (px), outlier track fraction
+    (one wrong observation in each such track), wrong_observations (the fraction of
+    all observations displaced, each independently: a track may have several),
     line endpoint noise (px), visibility "all" or "two-groups" (building A in the
-    first views, B in the last, overlapping by `overlap` views), seed."""
+    first views, B in the last, overlapping by `overlap` views), seed.
+
+    The wrong observations are drawn from their own generator, after everything
+    else: a scene with wrong_observations > 0 is its outlier-free twin (same seed,
+    wrong_observations 0) but for those displacements."""
 
     views: int = 6
     facade_points: int = 60
@@ -42,6 +48,7 @@ class SceneOptions:
     visibility: str = "all"
     overlap: int = 3
     seed: int = 0
+    wrong_observations: float = 0.0
 
 
 class LineSet(NamedTuple):
@@ -58,6 +65,7 @@ class UrbanScene(NamedTuple):
     points           (N, 3) true points (m)
     pixels           (V, N, 2) observed tracks, NaN = not seen
     outlier_tracks   (N,) bool, tracks with a gross error
+    outlier_observations (V, N) bool, the observations with a gross error
     P                (V, 3, 4) true pixel cameras K [R | t]
     lines            LineSet of the observed segments
     line_points      (K, 2, 3) true endpoints of each 3-D line
@@ -69,6 +77,7 @@ class UrbanScene(NamedTuple):
     points: np.ndarray
     pixels: np.ndarray
     outlier_tracks: np.ndarray
+    outlier_observations: np.ndarray
     P: np.ndarray
     lines: LineSet
     line_points: np.ndarray
@@ -187,11 +196,13 @@ def urban_scene(options: SceneOptions = SceneOptions()) -> UrbanScene:
     pixels = clean + rng.normal(0, options.pixel_sigma, clean.shape)
     pixels[~_visibility(options, building)] = np.nan
     outliers = rng.random(len(points)) < options.outlier_fraction
+    wrong = np.zeros(pixels.shape[:2], bool)
     for i in np.flatnonzero(outliers):
         seen = np.flatnonzero(np.isfinite(pixels[:, i, 0]))
         view = rng.choice(seen)
         pixels[view, i] += rng.uniform(8, 40) * np.array([np.cos(a := rng.uniform(0, 6.3)),
                                                           np.sin(a)])
+        wrong[view, i] = True
     line_points, line_direction, line_building = [], [], []
     for b, (corners, first_direction) in enumerate([(corners_a, 0), (corners_b, 3)]):
         for axis, edges in _EDGES.items():
@@ -210,9 +221,24 @@ def urban_scene(options: SceneOptions = SceneOptions()) -> UrbanScene:
                             slopes @ axes_a])
     orthogonal = np.array([[0, 1], [0, 2], [1, 2], [3, 4], [3, 2], [4, 2], [5, 6], [5, 0],
                            [6, 0]])
-    return UrbanScene(points, pixels, outliers, P,
-                      _segments(P, line_points, visible_lines, options, rng), line_points,
+    segments = _segments(P, line_points, visible_lines, options, rng)
+    wrong |= _wrong_observations(pixels, options)
+    return UrbanScene(points, pixels, np.any(wrong, axis=0), wrong, P, segments, line_points,
                       np.array(line_direction), directions, orthogonal)
+
+
+def _wrong_observations(pixels: np.ndarray, options: SceneOptions) -> np.ndarray:
+    """Displaces options.wrong_observations of the observed pixels (V, N, 2) in place,
+    each by 8-40 px in a random direction (a gross error), from a generator of its own
+    (SceneOptions doc).  Returns the (V, N) bool of the displaced ones."""
+    rng = np.random.default_rng([options.seed, 1])
+    seen = np.isfinite(pixels[..., 0])
+    wrong = seen & (rng.random(seen.shape) < options.wrong_observations)
+    count = int(wrong.sum())
+    angle = rng.uniform(0, 2 * np.pi, count)
+    pixels[wrong] += rng.uniform(8, 40, count)[:, None] * np.stack([np.cos(angle),
+                                                                  np.sin(angle)], axis=1)
+    return wrong
 
 
 #: Labels of the synthetic directions (A: first building, B: second, roof slopes).

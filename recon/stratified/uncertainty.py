@@ -270,7 +270,8 @@ def propagate(pixels, structure: pj.ProjectiveStructure, frame: FrameFunction,
     if not np.all(structure.inliers[selected]):
         raise InputError("every selected track must be an inlier", source="selected")
     norm = geo.normalization(pixels)
-    xn = norm.apply(pixels)
+    # Only the observations the structure rests on (outliers per observation left out).
+    xn = np.where(structure.used(pixels)[..., None], norm.apply(pixels), np.nan)
     tracks = np.flatnonzero(structure.inliers)
     position = np.full(len(structure.inliers), -1)
     position[tracks] = np.arange(len(tracks))

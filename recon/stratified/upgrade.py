@@ -154,15 +154,36 @@ def to_inhomogeneous(points: np.ndarray) -> np.ndarray:
                     result, np.nan)
 
 
-def check_axes(plane: np.ndarray, axes: np.ndarray) -> None:
+def check_axes(plane: np.ndarray, axes: np.ndarray, points: np.ndarray | None = None
+               ) -> None:
     """Refuses reference axes (3, 4) that are (nearly) coplanar on the plane at
-    infinity: their unit directions in affine_frame(plane) must span 3-D."""
-    directions = geo.unit_rows((affine_frame(plane) @ axes.T).T[:, :3])
-    smallest = np.linalg.svd(directions, compute_uv=False)[-1]
+    infinity: their unit directions in affine_frame(plane) must span 3-D.  That frame
+    is arbitrary, and a skewed one makes orthogonal axes look coplanar (the VGG
+    house's, 2.6e-3, in some projective frames): with the scene's finite points
+    (N, 4) the frame whitened by their spread is tried too, and either passing is
+    enough."""
+    frame = affine_frame(plane)
+    smallest = _axes_singular(frame, axes)
+    if points is not None and not smallest >= MIN_AXES_SINGULAR:
+        inside = to_inhomogeneous(geo.unit_rows(points) @ frame.T)
+        inside = inside[np.all(np.isfinite(inside), axis=1)]
+        if len(inside) >= 4:
+            _, singular, Vt = np.linalg.svd(inside - inside.mean(axis=0), full_matrices=False)
+            if singular[-1] > 0:
+                whitened = np.block([[np.diag(1.0 / singular) @ Vt, np.zeros((3, 1))],
+                                     [np.zeros((1, 3)), np.ones((1, 1))]]) @ frame
+                smallest = max(smallest, _axes_singular(whitened, axes))
     if not smallest >= MIN_AXES_SINGULAR:
         raise InputError(f"the three reference axes are (nearly) parallel or coplanar "
                          f"(smallest singular value {smallest:.1e} < {MIN_AXES_SINGULAR})",
                          source="axes")
+
+
+def _axes_singular(frame: np.ndarray, axes: np.ndarray) -> float:
+    """Smallest singular value of the unit directions of axes (3, 4) in an affine
+    frame (4, 4)."""
+    directions = geo.unit_rows((frame @ axes.T).T[:, :3])
+    return float(np.linalg.svd(directions, compute_uv=False)[-1])
 
 
 def choose_origin_and_fifth(points: np.ndarray, plane: np.ndarray,
