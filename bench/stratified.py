@@ -49,6 +49,16 @@ _HEADER = ("| case | orthogonal err deg (median / max) | parallel deg (median / 
            "|---|---|---|---|---|---|---|---|---|")
 
 
+def _outliers_found(scene, result) -> str:
+    """The wrong observations left out, the clean ones lost, the tracks dropped."""
+    used = result.projective.used(scene.pixels)
+    wrong = scene.outlier_observations
+    clean = np.isfinite(scene.pixels[..., 0]) & ~wrong
+    return (f"{int(np.sum(wrong & ~used))}/{int(wrong.sum())} observations found, "
+            f"{int(np.sum(clean & ~used))} clean lost, "
+            f"{int(np.sum(~result.projective.inliers))} tracks dropped")
+
+
 def bench_synthetic(*, seeds: int = 3, views: int = 8, max_draws: int = 500) -> str:
     """Urban scenes, 0.5 px point noise, 0.3 px segment noise, 10 % outlier tracks."""
     rows = [_HEADER]
@@ -64,10 +74,7 @@ def bench_synthetic(*, seeds: int = 3, views: int = 8, max_draws: int = 500) -> 
             seconds = since(start).wall
             accuracy = evaluate.accuracy(result, lines, scene.line_direction, scene.orthogonal,
                                          scene.points)
-            found = ~result.projective.inliers
-            extra = (f"{int(np.sum(found & scene.outlier_tracks))}/"
-                     f"{int(scene.outlier_tracks.sum())} found, "
-                     f"{int(np.sum(found & ~scene.outlier_tracks))} clean lost")
+            extra = _outliers_found(scene, result)
             rows.append(_row(f"seed {seed}, {method}", accuracy, result, seconds, extra))
     return (f"### Stratified reconstruction, synthetic urban scenes ({views} views, "
             f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n")
@@ -217,7 +224,7 @@ def bench_eq3(*, seeds: int = 3, views: int = 8, max_draws: int = 500,
     (interleaved): LMedS median r^2, reprojection after BA, 3-D error, throughput."""
     rows = ["| noise px | seed | route | LMedS median r^2 px^2 (per block) | "
             "reprojection px (before -> after BA) | 3-D RMS % radius | orthogonal deg "
-            "(median) | outliers lost/found | LMedS bases/s | wall s | CPU s |",
+            "(median) | outliers | LMedS bases/s | wall s | CPU s |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for noise in noises:
         for seed in range(seeds):
@@ -230,7 +237,6 @@ def bench_eq3(*, seeds: int = 3, views: int = 8, max_draws: int = 500,
                                       scene.points)
                 blocks = result.projective.blocks
                 r = result.projective.refinement
-                found = ~result.projective.inliers
                 rate = sum(b.draws for b in blocks) / max(sum(b.seconds for b in blocks), 1e-9)
                 rows.append(
                     f"| {noise} | {seed} | {route} | "
@@ -238,18 +244,46 @@ def bench_eq3(*, seeds: int = 3, views: int = 8, max_draws: int = 500,
                     f"{r.rms_before_px:.2f} -> {r.rms_after_px:.3f} | "
                     f"{100 * a.point_rms_relative:.2f} | "
                     f"{np.median(a.orthogonal_error_deg):.2f} | "
-                    f"{int(np.sum(found & ~scene.outlier_tracks))}/"
-                    f"{int(np.sum(found & scene.outlier_tracks))} of "
-                    f"{int(scene.outlier_tracks.sum())} | {rate:.0f} | {seconds:.1f} | "
+                    f"{_outliers_found(scene, result)} | {rate:.0f} | {seconds:.1f} | "
                     f"{cpu:.1f} |")
     return (f"### Eq. 3 as written vs the pair-cameras route ({views} views, {max_draws} "
             f"LMedS draws, 10 % outlier tracks)\n\n" + "\n".join(rows) + "\n")
 
 
-def bench_fountain(*, scale: float = 0.25, max_draws: int = 300) -> str:
+def _fountain_row(pixels, truth, min_block_tracks: int, max_draws: int) -> str:
+    """One block size of bench_fountain: a markdown row, or the refusal's message."""
+    from rigcal.errors import InputError
+    from rigcal.recon.stratified import fountain
+    start = clock()
+    try:
+        structure = pj.projective_structure(pixels, options=pj.ProjectiveOptions(
+            max_draws=max_draws, min_block_tracks=min_block_tracks, max_iterations=100,
+            refine_blocks=True, glue="whitened-points"))
+    except InputError as error:
+        return f"| {min_block_tracks} | refused: {error} | - | - | - | - | - | - | - |"
+    known_K = fountain.upgrade_with_known_K(structure.P, truth.K)
+    H = fountain.oriented(known_K.H, structure.P, np.nan_to_num(structure.points),
+                          structure.used(pixels))
+    errors = fountain.camera_errors(
+        fountain.poses(structure.P @ np.linalg.inv(H), truth.K), truth)
+    seconds, cpu = since(start)
+    rms = float(np.sqrt(np.mean(errors.centre_error_m**2)))
+    blocks = ", ".join(f"{b.views[0]}..{b.views[-1]}" for b in structure.blocks)
+    r = structure.refinement
+    left_out = int(np.sum(np.isfinite(pixels[..., 0]) & ~structure.used(pixels)))
+    return (f"| {min_block_tracks} | {blocks} | {int(structure.inliers.sum())} / {left_out} | "
+            f"{r.rms_before_px:.2f} -> {r.rms_after_px:.3f} | {known_K.rms_linear:.3f} -> "
+            f"{known_K.rms_refined:.3f} | {rms:.4f} / {np.max(errors.centre_error_m):.3f} | "
+            f"{np.median(errors.rotation_error_deg):.2f} / "
+            f"{np.max(errors.rotation_error_deg):.2f} | {seconds:.1f} | {cpu:.1f} |")
+
+
+def bench_fountain(*, scale: float = 0.25, max_draws: int = 300,
+                   block_sizes: tuple = (30, 100, 300)) -> str:
     """Strecha fountain-P11: SIFT tracks at `scale`, projective structure + bundle
-    adjustment, Euclidean upgrade from the known K, camera centres and rotations
-    against the ground truth after a similarity alignment."""
+    adjustment for each min_block_tracks of block_sizes (more tracks per block, more
+    blocks to glue; or refused), Euclidean upgrade from the known K, camera centres
+    and rotations against the ground truth after a similarity alignment."""
     from rigcal.recon.stratified import fountain
     if not (SHARED_DATA / fountain.FOLDER).is_dir():
         return "### Strecha fountain-P11\n\n(skipped: ../shared/data absent)\n"
@@ -257,30 +291,13 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300) -> str:
     start = clock()
     pixels = fountain.fountain_tracks(SHARED_DATA, fountain.TrackOptions(scale=scale))
     tracks_s = since(start).wall
-    structure = pj.projective_structure(pixels, options=pj.ProjectiveOptions(
-        max_draws=max_draws, min_block_tracks=30, max_iterations=100, refine_blocks=True,
-        glue="whitened-points"))
-    known_K = fountain.upgrade_with_known_K(structure.P, truth.K)
-    seen = structure.used(pixels)
-    H = fountain.oriented(known_K.H, structure.P, np.nan_to_num(structure.points), seen)
-    errors = fountain.camera_errors(
-        fountain.poses(structure.P @ np.linalg.inv(H), truth.K), truth)
-    seconds, cpu = since(start)
-    rms = float(np.sqrt(np.mean(errors.centre_error_m**2)))
-    blocks = ", ".join(f"{b.views[0]}..{b.views[-1]}" for b in structure.blocks)
-    r = structure.refinement
-    return (f"### Strecha fountain-P11 (11 views, SIFT at {scale}x, blocks {blocks})\n\n"
-            "| tracks (>= 2 views) | inliers | reprojection px (before -> after BA) | "
-            "known-K residual (linear -> refined) | centre RMS / max m | % of extent | "
-            "rotation error deg (median / max) | tracks s | total wall s | CPU s |\n"
-            "|---|---|---|---|---|---|---|---|---|---|\n"
-            f"| {pixels.shape[1]} | {int(structure.inliers.sum())} | "
-            f"{r.rms_before_px:.2f} -> {r.rms_after_px:.3f} | {known_K.rms_linear:.3f} -> "
-            f"{known_K.rms_refined:.3f} | {rms:.3f} / {np.max(errors.centre_error_m):.3f} | "
-            f"{100 * rms / errors.extent_m:.1f} (extent {errors.extent_m:.2f} m) | "
-            f"{np.median(errors.rotation_error_deg):.2f} / "
-            f"{np.max(errors.rotation_error_deg):.2f} | {tracks_s:.1f} | {seconds:.1f} | "
-            f"{cpu:.1f} |\n")
+    rows = [_fountain_row(pixels, truth, size, max_draws) for size in block_sizes]
+    return (f"### Strecha fountain-P11 (11 views, SIFT at {scale}x: {pixels.shape[1]} tracks "
+            f"seen >= 2 times, {tracks_s:.1f} s)\n\n"
+            "| min block tracks | blocks | tracks kept / observations left out | "
+            "reprojection px (before -> after BA) | known-K residual (linear -> refined) | "
+            "centre RMS / max m | rotation error deg (median / max) | wall s | CPU s |\n"
+            "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
 BENCHMARKS = {"synthetic": bench_synthetic, "outliers": bench_outliers, "house": bench_house,
