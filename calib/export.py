@@ -64,8 +64,10 @@ def _cam_from_cam0(rig: CameraRig, index: int) -> poses.Pose:
 
 # -------------------------------------------------------------------- mrcal --
 
-_MRCAL_EXACT = tuple(m.name for m in models()
-                     if m.mrcal_lensmodel)
+def _mrcal_exact(model: str) -> tuple[str, ...]:
+    """(model,) when mrcal has `model` exactly (configured models too: their lens model
+    names carry the configuration), else ()."""
+    return (model,) if model_info(model).mrcal_lensmodel else ()
 
 
 def _mrcal_fallback(model: str) -> str:
@@ -93,7 +95,7 @@ def write_mrcal(rig: CameraRig, folder: str | os.PathLike, *, prefix: str = "cam
             model, exact, worst = camera.model, True, 0.0
             lensmodel = optimization_inputs["lensmodel"]
         else:
-            model, params, exact, worst = _intrinsics_for(camera, _MRCAL_EXACT,
+            model, params, exact, worst = _intrinsics_for(camera, _mrcal_exact(camera.model),
                                                           _mrcal_fallback(camera.model))
             lensmodel = model_info(model).mrcal_lensmodel
             rt = np.concatenate([poses.rotvec_from_matrix(camera.cam_from_rig.R),

@@ -118,15 +118,16 @@ def optimization_inputs(*, lattice: BoardLattice, pixels: np.ndarray, outliers: 
                         models: Sequence[str], intrinsics: Sequence[np.ndarray],
                         image_sizes: Sequence[tuple[int, int]],
                         cam_from_rig: Sequence[poses.Pose], rig_from_target: poses.Pose,
-                        target_warp: np.ndarray | None, regularized: bool = False
-                        ) -> dict | None:
+                        target_warp: np.ndarray | None, regularized: bool = False,
+                        fixed_core: bool = False) -> dict | None:
     """mrcal's optimization_inputs of a solved rig, or None when mrcal cannot state it (the
     cameras' models differ or one has no mrcal lens model).
 
     pixels (C, M, P, 2) observed, NaN unseen; outliers (C, M, P) rejected by the solve;
     intrinsics C arrays (N,); cam_from_rig C Poses; rig_from_target Pose(R (M, 3, 3),
     t (M, 3)); target_warp (2,) or None; regularized: the solve had calib.regularization's
-    priors, which are mrcal's.  Positions no camera saw are left out; the state is rigcal's
+    priors, which are mrcal's; fixed_core: the solve held fx fy cx cy (a splined model's
+    core, as mrcal-calibrate-cameras does).  Positions no camera saw are left out; the state is rigcal's
     solution (mrcal's outlier rejection off: rigcal's outliers are given weight -1)."""
     lensmodels = {model_info(model).mrcal_lensmodel for model in models}
     if len(lensmodels) != 1 or "" in lensmodels:   # "": the registry's "no mrcal model"
@@ -167,7 +168,7 @@ def optimization_inputs(*, lattice: BoardLattice, pixels: np.ndarray, outliers: 
         imagersizes=np.array(image_sizes, np.int32).reshape(-1, 2),
         calibration_object_spacing=lattice.spacing,
         calobject_warp=None if target_warp is None else np.array(target_warp, float),
-        do_optimize_intrinsics_core=True, do_optimize_intrinsics_distortions=True,
+        do_optimize_intrinsics_core=not fixed_core, do_optimize_intrinsics_distortions=True,
         do_optimize_extrinsics=True, do_optimize_frames=True,
         do_optimize_calobject_warp=target_warp is not None,
         do_apply_regularization=bool(regularized), do_apply_outlier_rejection=False)

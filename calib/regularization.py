@@ -35,6 +35,11 @@ TYPICAL_DISTORTION = 2.0
 TYPICAL_CENTRE_OFFSET_PX = 500.0
 #: How much tighter OpenCV's rational denominator terms are held.
 RATIONAL_TIGHTER = 5.0
+#: How much tighter a splined model's knot values (dux, duy) are held: mrcal's typical
+#: knot value is 0.2, not 2.0.  mrcal pulls each knot's tangential component 10x harder
+#: still (against a curl that trades with the camera's roll); these priors, one per
+#: parameter, pull both components alike, at mrcal's radial weight.
+SPLINED_TIGHTER = 10.0
 
 #: The distortion parameters pulled to 0, by model; models not listed have none.
 _DISTORTION = {
@@ -47,7 +52,8 @@ _DISTORTION = {
 }
 _RATIONAL = {"opencv8": ("k4", "k5", "k6"), "opencv12": ("k4", "k5", "k6")}
 #: The models whose principal point is pulled to the imager's centre.
-_CENTRED = frozenset(_DISTORTION) | {"pinhole", "stereographic", "double_sphere", "eucm"}
+_CENTRED = frozenset(_DISTORTION) | {"pinhole", "stereographic", "double_sphere", "eucm",
+                                     "splined_stereographic"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,11 +77,19 @@ class IntrinsicsPrior:
 
 def _distortion_indices(model: str) -> tuple[list[int], list[float]]:
     """The indices of `model`'s regularized distortion terms and their relative weights."""
-    names = model_info(model).param_names
+    info = model_info(model)
+    if info.family == "splined_stereographic":   # every knot value
+        return list(range(4, info.num_params)), [SPLINED_TIGHTER] * (info.num_params - 4)
+    names = info.param_names
     chosen = _DISTORTION.get(model, ())
     rational = _RATIONAL.get(model, ())
     return ([names.index(n) for n in chosen],
             [RATIONAL_TIGHTER if n in rational else 1.0 for n in chosen])
+
+
+def _centred(model: str) -> bool:
+    """Whether `model`'s principal point is pulled to the imager's centre (by family)."""
+    return model_info(model).family in _CENTRED
 
 
 def board_measurements(observations, num_target_points: int) -> int:
@@ -102,7 +116,7 @@ def regularization_priors(models: Sequence[str], image_sizes: Sequence[tuple[int
         raise InputError(f"must be > 0, got {num_measurements}", source="num_measurements")
     distortion = [_distortion_indices(m) for m in models]
     num_distortion = sum(len(index) for index, _ in distortion)
-    num_centre = 2 * sum(m in _CENTRED for m in models)
+    num_centre = 2 * sum(_centred(m) for m in models)
     budget = PRIOR_COST_FRACTION * num_measurements
     distortion_scale = np.sqrt(budget / max(num_distortion, 1)) / TYPICAL_DISTORTION
     centre_scale = np.sqrt(budget / max(num_centre, 1)) / TYPICAL_CENTRE_OFFSET_PX
@@ -110,7 +124,7 @@ def regularization_priors(models: Sequence[str], image_sizes: Sequence[tuple[int
     for model, (width, height), (index, weight) in zip(models, image_sizes, distortion):
         target = [0.0] * len(index)
         scale = [distortion_scale * w for w in weight]
-        if model in _CENTRED:
+        if _centred(model):
             index = index + [2, 3]
             target += [(width - 1) / 2.0, (height - 1) / 2.0]
             scale += [centre_scale, centre_scale]

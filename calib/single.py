@@ -33,6 +33,7 @@ the linear starts and per-view calibration (Personnaz §3.2.1) calib.view_calibr
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -46,6 +47,12 @@ from rigcal.calib.camera import Camera
 from rigcal.calib.linear import LinearCalibration, toscani
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
+from rigcal.calib.splined import CORE as SPLINED_CORE
+from rigcal.calib.splined import FUNCTION_TOLERANCE as SPLINED_FUNCTION_TOLERANCE
+from rigcal.calib.splined import is_splined
+from rigcal.calib.splined import priors as splined_priors
+from rigcal.calib.splined import resolve_name as resolve_splined_name
+from rigcal.calib.splined import start_params as splined_start_params
 from rigcal.calib.single_solvers import Solved, TargetShape, solve_object, solve_pixel
 from rigcal.calib.outliers import OutlierThreshold
 from rigcal.calib.target_warp import (target_warp_basis, undetermined_warp_warning,
@@ -272,6 +279,18 @@ def _start_wide(points, pixels, model, image_size, fixed_centre) -> _Start:
     return _Start(params, pose.R, pose.t, None)
 
 
+def _start_splined(points, pixels, model, image_size, circles, options
+                   ) -> tuple[str, _Start]:
+    """(full name, start) of mrcal's splined model: a stereographic calibration (calib.
+    splined), its core and poses, every knot 0; the configuration completed from it."""
+    stereographic = calibrate_single(
+        points, pixels, model="stereographic", image_size=image_size, circles=circles,
+        options=dataclasses.replace(options, fixed=(), compute_covariance=False))
+    name = resolve_splined_name(model, stereographic.params, image_size)
+    return name, _Start(splined_start_params(name, stereographic.params),
+                        stereographic.R_cam_from_target, stereographic.t_cam_from_target, None)
+
+
 # ------------------------------------------------------------------------ calibration --
 
 def _fixed_mask(model: str, options: SingleOptions) -> np.ndarray:
@@ -306,9 +325,13 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     A 3-D target may be seen once; a planar one needs >= 2 views (3 with skew).
     options.estimate_target_shape: the target (planar) is X_i + B_i k with k its
     deflection (calib.target_warp.target_warp_basis), estimated with the camera.
+    mrcal's splined stereographic model (calib.splined) starts from a stereographic fit,
+    whose core (fx fy cx cy) it then holds fixed; a name without its configuration gets
+    one from that fit, and the result's model is the full name.
     Returns SingleCalibration; InputError for bad or insufficient input.
     """
-    info = model_info(model)
+    splined = is_splined(model)
+    info = None if splined else model_info(model)
     points = check_points(points)
     pixels = check_pixels(pixels, len(points))
     image_size = check_image_size(image_size)
@@ -322,12 +345,19 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
         raise InputError("correspondence 'ellipse' needs the target's circles",
                          source="circles")
     check_view_geometry(points, pixels)
-    fixed = _fixed_mask(model, options)
-    if info.wide_angle:
-        start_of = _start_wide
+    if splined:  # the start names the model: it is configured from the start's fit
+        model, start = _start_splined(points, pixels, model, image_size, circles, options)
+        info = model_info(model)
+        if options.error_space != "pixel":   # the object-space solver holds a mask exactly
+            options = dataclasses.replace(options, fixed=tuple(options.fixed) + SPLINED_CORE)
+        fixed = _fixed_mask(model, options)
     else:
-        start_of = _start_3d if spans_3d(points[seen.any(axis=0)]) else _start_planar
-    start = start_of(points, pixels, model, image_size, options.fixed_centre)
+        fixed = _fixed_mask(model, options)
+        if info.wide_angle:
+            start_of = _start_wide
+        else:
+            start_of = _start_3d if spans_3d(points[seen.any(axis=0)]) else _start_planar
+        start = start_of(points, pixels, model, image_size, options.fixed_centre)
     fixed_arg = ([n for n, f in zip(info.param_names, fixed) if f]
                  if options.error_space == "pixel" else fixed)
     automatic = options.estimate_target_shape is None
@@ -335,23 +365,37 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     solved_options = dataclasses.replace(options, compute_covariance=True) \
         if automatic and shape is not None else options     # the warp is judged by its std
     view, point = np.nonzero(seen)
+    # a splined model: mrcal's light priors (calib.regularization) on its knots, which
+    # views may leave unseen, and its core held (calib.splined.priors); pixel error space
+    priors = splined_priors(model, image_size, 2 * points.shape[0] * len(pixels),
+                            start.params[:4]) \
+        if splined and options.error_space == "pixel" else None
     solved, observed = _solve(model, start, points, pixels[view, point], view, point,
-                              fixed_arg, solved_options, shape, circles)
+                              fixed_arg, solved_options, shape, circles, priors)
     if automatic and shape is not None and \
             not warp_determined(points, solved.target_warp_std):
         warning = undetermined_warp_warning(solved.target_warp_std)
         solved, observed = _solve(model, start, points, pixels[view, point], view, point,
-                                  fixed_arg, options, None, circles)
+                                  fixed_arg, options, None, circles, priors)
         solved, shape = solved._replace(warnings=solved.warnings + (warning,)), None
-    return _result(model, image_size, points, pixels, observed, view, point, solved,
-                   start.linear, options, None if shape is None else shape.basis)
+    result = _result(model, image_size, points, pixels, observed, view, point, solved,
+                     start.linear, options, None if shape is None else shape.basis)
+    if priors is None:
+        return result
+    held = result.params_std.copy()   # the core, held by its prior: no std of its own
+    held[:len(SPLINED_CORE)] = np.nan
+    return dataclasses.replace(result, params_std=held)
 
 
-def _solve(model, start, points, measured, view, point, fixed, options, shape, circles
-           ) -> tuple[Solved, np.ndarray]:
+def _solve(model, start, points, measured, view, point, fixed, options, shape, circles,
+           priors=None) -> tuple[Solved, np.ndarray]:
     """(Solved, the observations it fitted (K, 2): measured less each disk's bias for
-    correspondence "ellipse") of the refinement from `start`, in options' error space."""
+    correspondence "ellipse") of the refinement from `start`, in options' error space;
+    priors: calib.regularization's for the pixel error space's bundle, or None."""
     solve = solve_pixel if options.error_space == "pixel" else solve_object
+    if priors is not None:
+        solve = functools.partial(solve_pixel, priors=priors,
+                                  function_tolerance=SPLINED_FUNCTION_TOLERANCE)
     params, R, t = start.params, start.R, start.t
     bias = np.zeros_like(measured)
     rounds = options.ellipse_rounds if options.correspondence == "ellipse" else 1

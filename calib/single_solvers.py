@@ -66,16 +66,21 @@ def _intrinsics_covariance(result: BundleResult, names: Sequence[str]) -> np.nda
 
 
 def solve_pixel(model, start_params, R, t, points, observed, view, point, fixed, options,
-                shape: TargetShape | None = None) -> Solved:
+                shape: TargetShape | None = None, priors=None,
+                function_tolerance: float | None = None) -> Solved:
+    """priors: (1,) calib.regularization.IntrinsicsPrior for the camera, or None;
+    function_tolerance: the bundle's (None: BundleOptions' default)."""
     problem = BundleProblem([model], [start_params], poses.Pose(np.eye(3)[None], np.zeros((1, 3))),
                             poses.Pose(R, t), points,
                             Observations(np.zeros_like(view), view, point, observed),
                             target_warp_basis=None if shape is None else shape.basis,
-                            target_warp=None if shape is None else shape.warp)
+                            target_warp=None if shape is None else shape.warp,
+                            intrinsics_priors=priors)
     bundle_options = BundleOptions(
         vary_extrinsics=False, fixed_intrinsics=list(fixed) or None, loss=options.loss,
         loss_scale_px=options.loss_scale, outlier_threshold_px=options.outlier_threshold,
-        compute_covariance=options.compute_covariance)
+        compute_covariance=options.compute_covariance,
+        **({} if function_tolerance is None else {"function_tolerance": function_tolerance}))
     threshold = None
     if options.reject_outliers:
         result, threshold = adjust_rejecting_outliers(problem, bundle_options)

@@ -119,13 +119,15 @@ def test_kalibr_camchain_writes_each_fisheye_model_exactly(tmp_path, rng):
     chain = yaml.safe_load((tmp_path / "camchain.yaml").read_text())
     expected = {"kannala_brandt": "pinhole-equi", "mei": "omni-radtan",
                 "double_sphere": "ds-none", "eucm": "eucm-none",
-                "stereographic": "pinhole-equi"}   # no Kalibr stereographic: fitted
+                "stereographic": "pinhole-equi",   # no Kalibr stereographic: fitted
+                "splined_stereographic": "pinhole-equi"}
     points = points_in_front(rng)
     for index, (camera, report) in enumerate(zip(rig.cameras, reports)):
-        assert report.model == expected[camera.model]
+        family = calib.model_info(camera.model).family
+        assert report.model == expected[family]
         entry = chain[f"cam{index}"]
         assert f"{entry['camera_model']}-{entry['distortion_model']}" == report.model
-        if camera.model == "stereographic":
+        if family in ("stereographic", "splined_stereographic"):
             assert not report.exact and np.isfinite(report.worst_px)
             continue
         assert report.exact

@@ -113,3 +113,50 @@ def test_bad_configurations_are_input_errors_naming_the_model(name, words):
     with pytest.raises(InputError) as info:
         calib.model_info(name)
     assert info.value.source == "model" and words in str(info.value)
+
+
+# ------------------------------------------------------------ calibration, export --
+
+# Exact views of a 185-degree Kannala-Brandt lens: a cubic 10 x 8 knot grid over the
+# imager fits it to ~0.03 px (the light priors' bias on exact data; measured 0.006 px
+# without them, 0.026 with, on a 12 x 9 grid).
+SPLINED_FIT_PX = 0.1
+# mrcal's .cameramodel text keeps 10 significant digits (test_fisheye_export.MRCAL_FILE_PX).
+MRCAL_FILE_PX = 1e-6
+
+
+@pytest.mark.slow
+def test_calibrate_single_starts_from_a_stereographic_fit_and_holds_its_core(rng):
+    from test_fisheye_calibration import IMAGE_SIZE, fisheye_views, truth_params
+    from rigcal.calib.single import SingleOptions, calibrate_single
+
+    points, pixels = fisheye_views("kannala_brandt", truth_params("kannala_brandt"), rng, 24)
+    options = SingleOptions(compute_covariance=False)
+    result = calibrate_single(points, pixels, model="splined_stereographic_Nx=10_Ny=8",
+                              image_size=IMAGE_SIZE, options=options)
+    stereographic = calibrate_single(points, pixels, model="stereographic",
+                                     image_size=IMAGE_SIZE, options=options)
+    info = calib.model_info(result.model)
+    assert info.config["Nx"] == 10 and info.config["order"] == 3
+    ux, uy = model_fields.splined_field_u(info.config)   # the knots cover the imager's u
+    half = np.array(IMAGE_SIZE) / 2 / stereographic.params[:2]
+    assert ux >= half[0] and uy >= half[1]
+    assert np.allclose(result.params[:4], stereographic.params[:4], rtol=1e-6)
+    assert np.all(np.isnan(result.params_std[:4]))
+    assert result.rms_px < SPLINED_FIT_PX < stereographic.rms_px
+
+
+def test_mrcal_cameramodel_is_exact(tmp_path, rng):
+    from rigcal.calib.camera import Camera, CameraRig
+    from rigcal.calib.export import write_mrcal
+
+    info = calib.model_info(_name(CONFIGS[1]))
+    params = _params(info, rng)
+    rig = CameraRig((Camera("c", info.name, params, (640, 480)),))
+    report = write_mrcal(rig, tmp_path)[0]
+    assert report.exact and report.model == info.mrcal_lensmodel
+    written = mrcal.cameramodel(str(report.path)).intrinsics()
+    assert written[0] == info.mrcal_lensmodel
+    points = _points(CONFIGS[1], rng, 200)
+    assert np.max(np.abs(mrcal.project(points, *written)
+                         - calib.project(points, info.name, params))) < MRCAL_FILE_PX

@@ -40,7 +40,8 @@ from rigcal.calib.detection_views import (common_image_size, detection_pixels,
                                           read_detection_folder)
 from rigcal.calib.export import camcal_cam_text, write_mrcal
 from rigcal.calib.mrcal_model import board_lattice, optimization_inputs
-from rigcal.calib.models import model_info, models
+from rigcal.calib.models import model_info, parse_configured_name
+from rigcal.calib.splined import is_splined
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
                                  SingleOptions, calibrate_single)
 from rigcal.calib.target_warp import target_warp_document, target_warp_summary
@@ -185,9 +186,15 @@ def _summary(result: SingleCalibration) -> str:
     if result.outlier_threshold is not None:
         lines.append(f"  outliers: {int(result.outliers.sum())} rejected, "
                      f"{result.outlier_threshold.describe()}")
-    for name, value, std in zip(model_info(result.model).param_names, result.params,
-                                result.params_std):
+    info = model_info(result.model)
+    shown = 4 if info.configuration else info.num_params   # a splined model: its core
+    for name, value, std in zip(info.param_names[:shown], result.params, result.params_std):
         lines.append(f"  {name:8s} {value: .6g}  +- {std:.3g}")
+    if shown < info.num_params:
+        knots = result.params[shown:]
+        lines.append(f"  (core held from the stereographic fit) {info.num_params - shown} "
+                     f"knot values, |max| {np.abs(knots).max():.3g}, RMS "
+                     f"{np.sqrt(np.mean(knots**2)):.3g}: in the rig file")
     if result.target_warp is not None:
         lines.append("  target deflection: "
                      + target_warp_summary(result.target_warp, result.target_warp_std))
@@ -323,10 +330,23 @@ def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, points: np.nda
         models=[result.model], intrinsics=[result.params], image_sizes=[result.image_size],
         cam_from_rig=[poses.Pose(np.eye(3), np.zeros(3))],
         rig_from_target=poses.Pose(result.R_cam_from_target, result.t_cam_from_target),
-        target_warp=result.target_warp)
+        target_warp=result.target_warp, regularized=is_splined(result.model),
+        fixed_core=is_splined(result.model))   # calibrate_single's splined solve
     note = f"rigcal calibrate, RMS {result.rms_px:.4f} px per point"
     return write_mrcal(rig, out, prefix=f"{args.name}-", optimization_inputs=inputs,
                        note=note)[0].path
+
+
+def _model_name(name: str) -> str:
+    """--model's value: a model calib.model_info knows, or the splined family with its
+    configuration in part (calibrate_single completes it)."""
+    if is_splined(name):
+        parse_configured_name(name)     # a bad key or value: InputError, exit 2
+        return name
+    try:
+        return model_info(name).name
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(exc.message) from None
 
 
 def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -342,8 +362,12 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "height (default: the width)")
     parser.add_argument("--imagersize", type=int, nargs=2, metavar=("W", "H"),
                         help="image size for corners.vnl")
-    parser.add_argument("--model", default="opencv5", choices=[m.name for m in models()],
-                        help="camera model (default opencv5)")
+    parser.add_argument("--model", default="opencv5", type=_model_name,
+                        help="camera model (default opencv5; `rigcal models` lists them): a "
+                        "registered name, or mrcal's splined model as "
+                        "splined_stereographic_order=3_Nx=16_Ny=12_fov_x_deg=100 (or mrcal's "
+                        "LENSMODEL_SPLINED_STEREOGRAPHIC_... name), keys left out taking "
+                        "order=3 Nx=16 Ny=12 and a fov_x_deg that covers the imager")
     parser.add_argument("--error", choices=("pixel", "object"), default="pixel",
                         help="error space (default pixel)")
     parser.add_argument("--correspondence", choices=("point", "ellipse"), default="point",
@@ -409,7 +433,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     provenance = default_provenance(options={
-        "model": args.model, "error": args.error, "fixed_centre": args.fixed_centre,
+        "model": result.model, "error": args.error, "fixed_centre": args.fixed_centre,
         "correspondence": args.correspondence, "views": int(usable.sum()),
         "estimate_target_shape": shape})
     if result.target_warp is not None:
