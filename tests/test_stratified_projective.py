@@ -197,6 +197,9 @@ _GOOD = np.zeros((2, 20, 2))
     (_GOOD, pj.ProjectiveOptions(min_block_tracks=4), "min_block_tracks"),
     (_GOOD, pj.ProjectiveOptions(refinement="newton"), "refinement"),
     (_GOOD, pj.ProjectiveOptions(glue="tape"), "glue"),
+    (_GOOD, pj.ProjectiveOptions(refined_bases=0), "refined_bases"),
+    (_GOOD, pj.ProjectiveOptions(false_alarm=0.0), "false_alarm"),
+    (_GOOD, pj.ProjectiveOptions(min_view_fraction=1.5), "min_view_fraction"),
 ])
 def test_bad_inputs(pixels, options, message):
     with pytest.raises(InputError, match=message):
