@@ -49,6 +49,7 @@ from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
 from rigcal.calib.splined import CORE as SPLINED_CORE
 from rigcal.calib.splined import FUNCTION_TOLERANCE as SPLINED_FUNCTION_TOLERANCE
+from rigcal.calib.splined import check_name as check_splined_name
 from rigcal.calib.splined import is_splined
 from rigcal.calib.splined import priors as splined_priors
 from rigcal.calib.splined import resolve_name as resolve_splined_name
@@ -331,6 +332,8 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     Returns SingleCalibration; InputError for bad or insufficient input.
     """
     splined = is_splined(model)
+    if splined:
+        check_splined_name(model)   # before the stereographic fit it starts from
     info = None if splined else model_info(model)
     points = check_points(points)
     pixels = check_pixels(pixels, len(points))

@@ -48,6 +48,15 @@ def is_splined(model: str) -> bool:
     return parsed is not None and parsed[0] == FAMILY
 
 
+def check_name(model: str) -> None:
+    """InputError (source "model") unless `model` names a usable splined configuration,
+    fov_x_deg possibly left out (checked before any solve, with the rest as given)."""
+    family, config = parse_configured_name(model)
+    if config["fov_x_deg"] is None:
+        config["fov_x_deg"] = 100   # any valid field: the others are what is checked
+    model_info(configured_name(family, config))
+
+
 def knots_margin(order: int) -> int:
     """Knots past the field's edge (mrcal's layout): 2 cubic, 1 quadratic."""
     return 2 if order == 3 else 1

@@ -160,3 +160,19 @@ def test_mrcal_cameramodel_is_exact(tmp_path, rng):
     points = _points(CONFIGS[1], rng, 200)
     assert np.max(np.abs(mrcal.project(points, *written)
                          - calib.project(points, info.name, params))) < MRCAL_FILE_PX
+
+
+@pytest.mark.parametrize("model, words", [
+    ("splined_stereographic_order=5", "order must be 2 or 3"),
+    ("splined_stereographic_Nx=2_Ny=9", "at least order + 1"),
+    ("splined_stereographic_knots=9", "'knots=9'"),
+])
+def test_calibrate_refuses_a_bad_configuration_before_reading(tmp_path, model, words):
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-m", "rigcal", "calibrate", "--corners",
+                             str(tmp_path / "absent.vnl"), "--model", model, "--out",
+                             str(tmp_path / "out")], capture_output=True, text=True)
+    assert result.returncode == 2 and words in result.stderr
+    assert not (tmp_path / "out").exists()

@@ -40,7 +40,8 @@ from rigcal.calib.detection_views import (common_image_size, detection_pixels,
                                           read_detection_folder)
 from rigcal.calib.export import camcal_cam_text, write_mrcal
 from rigcal.calib.mrcal_model import board_lattice, optimization_inputs
-from rigcal.calib.models import model_info, parse_configured_name
+from rigcal.calib.models import model_info
+from rigcal.calib.splined import check_name as check_splined_name
 from rigcal.calib.splined import is_splined
 from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibration,
                                  SingleOptions, calibrate_single)
@@ -340,10 +341,10 @@ def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, points: np.nda
 def _model_name(name: str) -> str:
     """--model's value: a model calib.model_info knows, or the splined family with its
     configuration in part (calibrate_single completes it)."""
-    if is_splined(name):
-        parse_configured_name(name)     # a bad key or value: InputError, exit 2
-        return name
     try:
+        if is_splined(name):
+            check_splined_name(name)
+            return name
         return model_info(name).name
     except InputError as exc:
         raise argparse.ArgumentTypeError(exc.message) from None
