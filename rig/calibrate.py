@@ -34,7 +34,7 @@ from rigcal.calib.absolute_orientation import absolute_orientation
 from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
 from rigcal.calib.calibration_inputs import MIN_POINTS_3D_VIEW
 from rigcal.calib.camera import Camera, CameraRig, default_provenance
-from rigcal.calib.models import model_info, project
+from rigcal.calib.models import model_info, project, unproject
 from rigcal.calib.pnp import solve_pnp
 from rigcal.calib.outliers import OutlierThreshold, adjust_rejecting_outliers
 from rigcal.calib.regularization import board_measurements, regularization_priors
@@ -221,6 +221,23 @@ def _initial_extrinsics(data, views, reference) -> list[poses.Pose]:
     return cam_from_rig
 
 
+#: A ray this close to 90 degrees from the axis (cos) is too far out for the pinhole plane.
+MIN_RAY_COS = 0.05
+
+
+def _on_pinhole_plane(pixels: np.ndarray, model: str, params) -> np.ndarray:
+    """(P,) bool: pixels (P, 2) observed (finite) whose rays lie in front of the camera,
+    within acos(MIN_RAY_COS) of its axis."""
+    observed = np.all(np.isfinite(pixels), axis=-1)
+    if not model_info(model).wide_angle:
+        return observed
+    rays = np.full((len(pixels), 3), np.nan)
+    rays[observed] = unproject(pixels[observed], model, params)
+    with np.errstate(invalid="ignore"):
+        cos = rays[:, 2] / np.linalg.norm(rays, axis=-1)
+        return observed & (cos > MIN_RAY_COS)
+
+
 def _points_in_rig(data, positions, cameras, intrinsics, cam_from_rig) -> np.ndarray:
     """(n, P, 3) points of the n `positions` triangulated by `cameras` (the cameras that
     see each of those positions); NaN where fewer than two of them see a point.
@@ -234,7 +251,10 @@ def _points_in_rig(data, positions, cameras, intrinsics, cam_from_rig) -> np.nda
     points = np.full((flat.shape[1], 3), np.nan)
     if len(cameras) == 2:
         a, b = cameras
-        both = np.all(np.isfinite(flat[..., 0]), axis=0)
+        # Hartley-Sturm works on the pinhole plane: a fisheye's rays at and beyond 90 degrees
+        # from the axis have no point there and are left to SLM.
+        both = (_on_pinhole_plane(flat[0], data.models[a], intrinsics[a])
+                & _on_pinhole_plane(flat[1], data.models[b], intrinsics[b]))
         b_from_a = poses.compose(*cam_from_rig[b], *poses.invert(*cam_from_rig[a]))
         if both.sum() >= 3:
             result = triangulate_pair(flat[0, both], flat[1, both], model0=data.models[a],

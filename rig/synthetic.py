@@ -26,7 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
-from rigcal.calib import model_info, project
+from rigcal.calib import model_info, project, unproject
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.errors import InputError
 from rigcal.targets.specs.base import Circles, TargetSpec, surfaces_of
@@ -37,7 +37,9 @@ BOUNDARY_SAMPLES = 256
 
 @dataclasses.dataclass(frozen=True)
 class CameraTruth:
-    """One camera: model name, params (N,), image_size (width, height), cam_from_rig."""
+    """One camera: model name, params (N,), image_size (width, height), cam_from_rig, and
+    fov_deg: the lens's full field of view (a fisheye's image circle: rays farther than
+    fov_deg / 2 from the axis are not imaged), None for the model's whole domain."""
 
     name: str
     model: str
@@ -45,6 +47,28 @@ class CameraTruth:
     image_size: tuple[int, int]
     R_cam_from_rig: np.ndarray
     t_cam_from_rig: np.ndarray
+    fov_deg: float | None = None
+
+    def in_field_of_view(self, rays: np.ndarray) -> np.ndarray:
+        """(...) bool: rays (..., 3) in the camera frame within fov_deg / 2 of the axis
+        (every finite ray when fov_deg is None)."""
+        finite = np.all(np.isfinite(rays), axis=-1)
+        if self.fov_deg is None:
+            return finite
+        with np.errstate(invalid="ignore"):
+            angle = np.arctan2(np.linalg.norm(rays[..., :2], axis=-1), rays[..., 2])
+            return finite & (angle <= math.radians(self.fov_deg) / 2)
+
+    def unproject(self, pixels: np.ndarray) -> np.ndarray:
+        """Rays (..., 3) of pixels (..., 2); NaN outside the field of view (no light)."""
+        rays = unproject(pixels, self.model, self.params)
+        rays[~self.in_field_of_view(rays)] = np.nan
+        return rays
+
+    def project(self, points_in_cam: np.ndarray) -> np.ndarray:
+        """Pixels (..., 2) of points (..., 3) in the camera frame (the model's, whatever
+        the field of view)."""
+        return project(points_in_cam, self.model, self.params)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,13 +76,16 @@ class PlacementOptions:
     """Where the target goes: distance (m) from the rig origin along the aim, a lateral
     spread (m, uniform in a square at that distance), tilt (deg) away from facing the
     aim point and in-plane roll (deg), each uniform in [min, max]; `aim` (3,) the unit
-    direction in the rig frame the target positions are spread around."""
+    direction in the rig frame the target positions are spread around; spread_deg: the
+    direction to the target is `aim` turned by an angle uniform in [0, spread_deg] about a
+    random axis across it (0: along `aim`; a fisheye's boards reach its image edges)."""
 
     distance: tuple[float, float] = (2.0, 3.0)
     lateral: float = 0.3
     tilt_deg: tuple[float, float] = (0.0, 35.0)
     roll_deg: tuple[float, float] = (-20.0, 20.0)
     aim: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    spread_deg: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,7 +227,13 @@ def target_poses(spec: TargetSpec, num_positions: int, placement: PlacementOptio
     for _ in range(num_positions):
         distance = rng.uniform(*placement.distance)
         lateral = np.append(rng.uniform(-placement.lateral, placement.lateral, 2), 0.0)
-        to_target = _rotation_taking_z_to(aim) @ (np.array([0, 0, distance]) + lateral)
+        ahead = np.array([0, 0, distance])
+        if placement.spread_deg > 0:        # drawn only then: the other presets' draws stay
+            off = math.radians(rng.uniform(0, placement.spread_deg))
+            azimuth = rng.uniform(0, 2 * np.pi)
+            ahead = distance * np.array([math.sin(off) * math.cos(azimuth),
+                                         math.sin(off) * math.sin(azimuth), math.cos(off)])
+        to_target = _rotation_taking_z_to(aim) @ (ahead + lateral)
         tilt_axis_angle = rng.uniform(0, 2 * np.pi)
         tilt = math.radians(rng.uniform(*placement.tilt_deg))
         roll = math.radians(rng.uniform(*placement.roll_deg))
@@ -228,8 +261,9 @@ def _feature_normals(spec: TargetSpec) -> np.ndarray:
 def visibility(spec: TargetSpec, camera: CameraTruth, R: np.ndarray, t: np.ndarray,
                pixels: np.ndarray, *, border_px: float = 2.0,
                max_view_angle_deg: float = 80.0) -> np.ndarray:
-    """(N,) bool: feature in front, its surface facing the camera within the angle, and
-    its image at least `border_px` inside the image."""
+    """(N,) bool: feature in the camera's field of view (in front, z > 0, for a model that
+    is not wide-angle), its surface facing the camera within the angle, and its image at
+    least `border_px` inside the image."""
     points_cam = spec.points() @ R.T + t
     normals_cam = _feature_normals(spec) @ R.T
     to_camera = -points_cam / np.linalg.norm(points_cam, axis=-1, keepdims=True)
@@ -238,7 +272,10 @@ def visibility(spec: TargetSpec, camera: CameraTruth, R: np.ndarray, t: np.ndarr
     with np.errstate(invalid="ignore"):
         inside = ((pixels[:, 0] >= border_px - 0.5) & (pixels[:, 0] <= width - 0.5 - border_px)
                   & (pixels[:, 1] >= border_px - 0.5) & (pixels[:, 1] <= height - 0.5 - border_px))
-    return facing & inside & (points_cam[:, 2] > 0) & np.all(np.isfinite(pixels), axis=-1)
+    in_front = camera.in_field_of_view(points_cam)
+    if not model_info(camera.model).wide_angle:
+        in_front &= points_cam[:, 2] > 0
+    return facing & inside & in_front & np.all(np.isfinite(pixels), axis=-1)
 
 
 def make_scene(spec: TargetSpec, cameras: Sequence[CameraTruth], *, num_positions: int,
@@ -365,6 +402,37 @@ def rig8_cameras(rng: np.random.Generator, num_cameras: int = 8):
                           positions, np.array([0.0, 0.0, radius]))
 
 
+#: fisheye_stereo: the lenses' full field of view (deg) and the image circle's radius as a
+#: fraction of the image side (the circle lies inside the frame, black around it).
+FISHEYE_FOV_DEG = 190.0
+FISHEYE_CIRCLE_RADIUS = 0.46
+
+
+def fisheye_stereo_cameras(rng: np.random.Generator, image_side: int = 1024):
+    """A stereo head (robot, drone, headset): two kannala_brandt cameras 0.12 +- 0.01 m
+    apart, side by side, looking ahead; 190-degree lenses whose image circle (radius
+    FISHEYE_CIRCLE_RADIUS of the side) lies inside the image_side x image_side frame;
+    distortion a few percent of theta_d over the field. Returns as cameras_in_rig."""
+    baseline = rng.uniform(0.11, 0.13)
+    positions = [np.zeros(3), np.array([baseline, rng.uniform(-2e-3, 2e-3),
+                                        rng.uniform(-2e-3, 2e-3)])]
+    edge = math.radians(FISHEYE_FOV_DEG) / 2
+
+    def params():
+        k = [rng.uniform(0.01, 0.03), rng.uniform(-6e-3, -2e-3), rng.uniform(0, 1e-3),
+             rng.uniform(-1e-4, 1e-4)]
+        theta_d = edge * (1 + sum(ki * edge ** (2 * i + 2) for i, ki in enumerate(k)))
+        f = FISHEYE_CIRCLE_RADIUS * image_side / theta_d * rng.uniform(0.98, 1.0)
+        centre = (image_side - 1) / 2
+        return [f, f * rng.uniform(0.998, 1.002), centre + rng.uniform(-6, 6),
+                centre + rng.uniform(-6, 6), *k]
+    cameras, aim, distance = cameras_in_rig(
+        ["cam0", "cam1"], ["kannala_brandt"] * 2, [params(), params()],
+        [(image_side, image_side)] * 2, positions, np.array([baseline / 2, 0.0, 30.0]))
+    cameras = tuple(dataclasses.replace(c, fov_deg=FISHEYE_FOV_DEG) for c in cameras)
+    return cameras, aim, distance
+
+
 @dataclasses.dataclass(frozen=True)
 class Preset:
     """A named scene recipe: target, cameras and placement, all from one truth seed."""
@@ -381,6 +449,9 @@ PRESETS = {
                         "target at 2.5±0.5 m"),
     "rig8": Preset("rig8", "aprilgrid_6x6", 200,
                    "8 opencv8 cameras on a 100° arc, AprilGrid 6x6, partial visibility"),
+    "fisheye_stereo": Preset("fisheye_stereo", "aprilgrid_6x6", 24,
+                             "stereo head of 2 kannala_brandt 190° lenses 0.12 m apart, "
+                             "1024x1024, AprilGrid 6x6 out to the image circle's edge"),
 }
 
 
@@ -398,7 +469,7 @@ def _scaled(placement: PlacementOptions, scale: float) -> PlacementOptions:
 
 def preset_scene(name: str, *, seed: int = 0, num_positions: int | None = None,
                  target: TargetSpec | None = None) -> Scene:
-    """The scene of preset `name` ("personnaz" | "rig8"), deterministic for `seed`.
+    """The scene of preset `name` (a key of PRESETS), deterministic for `seed`.
 
     target: another target instead of the preset's; the target positions' distances and
     spread scale with its size (the largest side of its features' box) against the preset
@@ -417,6 +488,15 @@ def preset_scene(name: str, *, seed: int = 0, num_positions: int | None = None,
         cameras, aim, _ = personnaz_cameras(rng)
         placement = PlacementOptions(distance=(2.0, 3.0), lateral=0.12, tilt_deg=(0, 15),
                                      roll_deg=(-10, 10), aim=tuple(aim))
+        return make_scene(spec, cameras, num_positions=positions,
+                          placement=_scaled(placement, scale),
+                          seed=_position_seed(seed), min_visible_cameras=2)
+    if name == "fisheye_stereo":
+        cameras, aim, _ = fisheye_stereo_cameras(rng)
+        # Boards 0.45-0.9 m away (about 35-70 deg across) anywhere up to 85 deg off the
+        # axis: the outer ones reach past the image circle, where they are cut off.
+        placement = PlacementOptions(distance=(0.45, 0.9), lateral=0.05, tilt_deg=(0, 40),
+                                     roll_deg=(-45, 45), aim=tuple(aim), spread_deg=85.0)
         return make_scene(spec, cameras, num_positions=positions,
                           placement=_scaled(placement, scale),
                           seed=_position_seed(seed), min_visible_cameras=2)

@@ -15,7 +15,8 @@ Image formation, per pixel (pixel (0, 0) = centre of the top-left pixel):
   4. optional sensor noise: Gaussian with variance read^2 + shot * value (full-scale
      units), from the caller's generator (noise is seeded apart from the geometry);
   5. optional gamma: value^(1/gamma); then quantised to 8 or 16 bits.
-Radiance: white paper `white`, black ink `black`, no target `background`.
+Radiance: white paper `white`, black ink `black`, no target `background`, no ray at all
+(`unproject` gives NaN: outside a fisheye's image circle) `outside`.
 """
 from __future__ import annotations
 
@@ -38,6 +39,7 @@ class RenderOptions:
     white: float = 0.85
     black: float = 0.08
     background: float = 0.3
+    outside: float = 0.0
     blur_sigma_px: float = 0.0
     vignetting: float = 0.0
     read_noise: float = 0.0
@@ -50,7 +52,7 @@ class RenderOptions:
             raise ValueError(f"supersample must be an int in [1, 64], got {self.supersample!r}")
         if self.bit_depth not in (8, 16):
             raise ValueError(f"bit_depth must be 8 or 16, got {self.bit_depth!r}")
-        for name in ("white", "black", "background"):
+        for name in ("white", "black", "background", "outside"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
         for name in ("blur_sigma_px", "vignetting", "read_noise", "shot_noise"):
@@ -85,13 +87,13 @@ def scene_radiance(surfaces: Sequence[Surface], rays_in_cam: np.ndarray, R: np.n
                    t: np.ndarray, options: RenderOptions) -> np.ndarray:
     """Radiance (...) seen along rays (..., 3) from the camera centre; nearest surface wins.
 
-    R, t: cam_from_target. Rays with NaN (outside a model's valid field) see background.
+    R, t: cam_from_target. Rays with NaN (outside a model's valid field) see `outside`.
     """
     shape = rays_in_cam.shape[:-1]
     d = rays_in_cam.reshape(-1, 3) @ R                    # R^T d: directions in the target frame
     o = -R.T @ t                                          # camera centre in the target frame
     best = np.full(len(d), np.inf)
-    value = np.full(len(d), options.background)
+    value = np.where(np.all(np.isfinite(d), axis=1), options.background, options.outside)
     for surface in surfaces:
         normal = np.cross(surface.axis_u, surface.axis_v)
         denom = d @ normal
@@ -236,12 +238,14 @@ def render(target: TargetSpec | Sequence[Surface], cam_from_target: tuple, *,
     if not (isinstance(width, (int, np.integer)) and isinstance(height, (int, np.integer))
             and width > 0 and height > 0):
         raise ValueError(f"image_size must be two positive ints (width, height), got {image_size!r}")
-    irradiance = np.full((height, width), options.background)
-    supersampled = np.zeros((height, width), bool)
     if rays is None:
         rays = ray_grids(unproject, (width, height))
     elif rays.centres.shape != (height, width, 3):
         raise ValueError(f"rays were computed for another image size: {rays.centres.shape[:2]}")
+    # Outside the work window: background, or `outside` where the pixel has no ray.
+    irradiance = np.where(np.all(np.isfinite(rays.centres), axis=-1), options.background,
+                          options.outside)
+    supersampled = np.zeros((height, width), bool)
     x0, y0, x1, y1 = _work_window(surfaces, R, t, project, width, height)
     if x1 > x0 and y1 > y0:
         window_irr, window_mixed = _footprint_irradiance(surfaces, unproject, rays, R, t,

@@ -6,7 +6,8 @@ Layout of SESSION/ (every file written atomically):
   target.yaml               the target spec (+ setup.ex for CamCal setup targets)
   images/cam<i>/pos<jjj>.png  grey 8- or 16-bit renders (unless --no-images)
   truth.json                format rigcal-truth v1: seeds, cameras (model, params,
-                            image_size, cam_from_rig R/t), rig_from_target R/t per
+                            image_size, cam_from_rig R/t, fov_deg for a lens
+                            with an image circle), rig_from_target R/t per
                             position, per camera and position: point_ids, visible,
                             pixels (exact image of each feature), and for disks
                             ellipse_centres (projected-circle conic centre) and
@@ -30,7 +31,6 @@ import yaml
 from rigcal.app.cli import Command, Output, path_argument
 from rigcal.app.session.config import (FORMAT_VERSION, MAX_POSITIONS, OBSERVATIONS_FORMAT,
                                        SESSION_FORMAT)
-from rigcal.calib.models import project, unproject
 from rigcal.errors import InputError
 from rigcal.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 from rigcal.rig.synthetic import PRESETS, Scene, noisy_pixels, preset_scene
@@ -71,7 +71,8 @@ def truth_document(scene: Scene, *, preset: str, seed: int) -> dict:
                    "points": scene.spec.points().tolist()},
         "cameras": [{"name": cam.name, "model": cam.model, "params": cam.params.tolist(),
                      "image_size": list(cam.image_size),
-                     "cam_from_rig": _pose(cam.R_cam_from_rig, cam.t_cam_from_rig)}
+                     "cam_from_rig": _pose(cam.R_cam_from_rig, cam.t_cam_from_rig),
+                     **({} if cam.fov_deg is None else {"fov_deg": cam.fov_deg})}
                     for cam in scene.cameras],
         "rig_from_target": [_pose(R, t) for R, t in zip(scene.R_rig_from_target,
                                                         scene.t_rig_from_target)],
@@ -122,16 +123,11 @@ def _render_task(scene: Scene, folder: Path, options, camera: int, positions: Se
     Module-level so that a process pool can run it."""
     import cv2  # 0.7 s of start-up, for PNG encoding: only when images are written
     cam = scene.cameras[camera]
-
-    def cam_unproject(p):
-        return unproject(p, cam.model, cam.params)
-
-    def cam_project(x):
-        return project(x, cam.model, cam.params)
-    rays = ray_grids(cam_unproject, cam.image_size)
+    # The camera's own unprojection: no ray (black) beyond a fisheye's field of view.
+    rays = ray_grids(cam.unproject, cam.image_size)
     for j, seed in zip(positions, seeds):
-        result = render(scene.spec, scene.cam_from_target(camera, j), unproject=cam_unproject,
-                        project=cam_project, rays=rays, image_size=cam.image_size,
+        result = render(scene.spec, scene.cam_from_target(camera, j), unproject=cam.unproject,
+                        project=cam.project, rays=rays, image_size=cam.image_size,
                         options=options, noise_rng=np.random.default_rng(seed))
         ok, png = cv2.imencode(".png", result.image)
         if not ok:
