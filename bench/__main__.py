@@ -27,6 +27,7 @@ BENCHMARKS: dict[str, str] = {
     "tags-real": "bench.tags:bench_tags_real",
     "tags-time": "bench.tags:bench_tags_breakdown",
     "charuco": "bench.charuco:bench_charuco",
+    "boards": "bench.boards:bench_boards",
     "fisheye": "bench.fisheye:bench_fisheye",
     "rig": "bench.rig:bench_rig",
     "recon": "bench.recon:bench_recon",
@@ -51,6 +52,8 @@ STANDALONE: dict[str, str] = {
     "python -m bench.stratified [synthetic|house|eq3|fountain]": "one stratified table",
     "python -m bench.tags": "the three AprilGrid tables in a row",
     "python -m bench.charuco [--quick]": "the ChArUco table (--quick: tilts 0 and 55 only)",
+    "python -m bench.boards [--quick --boards NAME,...]":
+        "the ECoCheck, chessboard and square-grid tables, or some (--quick: tilts 0 and 55)",
     "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":
         "the real-rig table, some rigs, files (and detections) kept in DIR",
 }
