@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import cv2
 import numpy as np
 
 from rigcal.targets import _apriltag
@@ -238,26 +237,53 @@ def complete_aprilgrid(image: np.ndarray, found: TagDetections, tag_corners: np.
 
 
 MIN_IN_VIEW_SIDE_PX = 6.0   # a predicted tag smaller than this is not counted as missing
+# A tag's corner is lit when the image within LIT_WINDOW_SIDES of a side around it reaches
+# LIT_LEVEL of the way from the found tags' black to their white: a printed corner has the
+# white gap beside it, a fisheye's dark surround of its image circle has nothing.
+LIT_WINDOW_SIDES = 0.25
+LIT_LEVEL = 0.5
 
 
-def tags_missing_in_view(found: TagDetections, tag_corners: np.ndarray, shape
-                         ) -> np.ndarray:
-    """Grid tags (ids (M,)) not in `found` whose image, predicted by one homography fitted
-    to the found tags' corners, lies fully inside an image of `shape` (H, W).
+def tags_missing_in_view(found: TagDetections, tag_corners: np.ndarray, shape, *,
+                         image: np.ndarray | None = None) -> np.ndarray:
+    """Grid tags (ids (M,)) not in `found` whose image, predicted by homographies fitted to
+    the nearest found tags' corners (local, so that they hold under a fisheye's distortion),
+    lies fully inside an image of `shape` (H, W) and, given the grey `image`, where it has
+    light at every corner (not beyond a fisheye's image circle).
 
-    Used to decide whether further detection passes are worth their cost; lens distortion
-    only makes the prediction coarse.  A non-planar grid or fewer than two found tags give
-    every missing id (nothing can be predicted).
+    Used to decide whether further detection passes are worth their cost.  A non-planar grid
+    or fewer than two found tags give every missing id (nothing can be predicted).
     """
     board = board_plane(np.asarray(tag_corners, float))
     on_grid = select_detections(found, np.flatnonzero(found.ids < len(tag_corners)))
     missing = _ids_not_in(len(tag_corners), on_grid.ids)
     if board is None or len(on_grid.ids) < 2 or len(missing) == 0:
         return missing
-    H, _ = cv2.findHomography(board[on_grid.ids].reshape(-1, 2),
-                              on_grid.corners.reshape(-1, 2), cv2.RANSAC, 3.0)
-    if H is None:
-        return missing
-    predicted = cv2.perspectiveTransform(board[missing].reshape(1, -1, 2), H).reshape(-1, 4, 2)
+    predicted = _predict_corners(board, on_grid.ids, on_grid.corners, missing,
+                                 GridCompletionOptions.neighbours)
     side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).min(axis=1)
-    return missing[_inside(predicted, shape, IN_VIEW_MARGIN_PX) & (side >= MIN_IN_VIEW_SIDE_PX)]
+    in_view = _inside(predicted, shape, IN_VIEW_MARGIN_PX) & (side >= MIN_IN_VIEW_SIDE_PX)
+    if image is not None and in_view.any():
+        in_view[in_view] = _lit(as_grey_u8(image), predicted[in_view], side[in_view], on_grid)
+    return missing[in_view]
+
+
+def _lit(grey: np.ndarray, corners: np.ndarray, side: np.ndarray, found: TagDetections
+         ) -> np.ndarray:
+    """(N,) bool: every corner (N, 4, 2) of a tag of shortest side `side` (N,) px has a pixel
+    brighter than LIT_LEVEL between the found tags' black and white within its window."""
+    boxes = np.concatenate([found.corners.min(axis=1), found.corners.max(axis=1)], axis=1)
+    values = np.concatenate([grey[int(y0):int(y1) + 1, int(x0):int(x1) + 1].ravel()
+                             for x0, y0, x1, y1 in boxes])
+    black, white = np.percentile(values, [5, 95])
+    level = black + LIT_LEVEL * (white - black)
+    h, w = grey.shape
+    lit = np.ones(len(corners), bool)
+    for n, (tag, s) in enumerate(zip(corners, side)):
+        r = max(2, int(np.ceil(LIT_WINDOW_SIDES * s)))
+        for x, y in np.rint(tag).astype(int):
+            window = grey[max(y - r, 0):min(y + r + 1, h), max(x - r, 0):min(x + r + 1, w)]
+            if window.size == 0 or window.max() < level:
+                lit[n] = False
+                break
+    return lit

@@ -12,8 +12,8 @@ Pipeline of `detect_tags` (and `detect_aprilgrid`, which adds step 4), one modul
      corners; also the grid's pattern around each tag, the template fit's model.
   4. aprilgrid_completion: `complete_aprilgrid`, grid tags libapriltag missed, predicted from
      decoded neighbours, fitted the same way and kept only if they show their code; further
-     libapriltag passes run one at a time while tags that should be in view are still missing
-     (`tags_missing_in_view`).
+     libapriltag passes run one at a time while tags that should be in view (predicted by the
+     nearest found tags, where the image has light) are still missing (`tags_missing_in_view`).
 
 Pixels: (0, 0) is the centre of the top-left pixel (libapriltag's half-pixel offset is removed
 in the native module).  Corner order k = 0..3 is libapriltag's: bottom-left, bottom-right,
@@ -39,8 +39,9 @@ from rigcal.targets.apriltag_refine import TagLayout, refine_detections
 # corner covariances (cached detections are redone); 6: seeds undo the pass's dilation, Huber
 # weights from the second iteration, 3e-3 px stop; 7: first pass decimated by 3, the completion
 # predicts every missing tag at once from the image's blur, decoded tags' fits may move half a
-# side, a small final step is taken unchecked
-DETECTOR_VERSION = "7"
+# side, a small final step is taken unchecked; 8: the tags still missing in view are predicted
+# by local homographies and only where the image has light (a fisheye's image circle)
+DETECTOR_VERSION = "8"
 
 
 def detect_tags(image: np.ndarray, *, options: AprilTagOptions = AprilTagOptions()
@@ -95,7 +96,7 @@ def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
 
     result = completed(_detect_with_passes(grey, first, options, layout=layout))
     for p in later:
-        if not len(tags_missing_in_view(result, tag_corners, grey.shape)):
+        if not len(tags_missing_in_view(result, tag_corners, grey.shape, image=grey)):
             break
         raw = merge_by_id(run_pass(grey, p, options))
         # Only new ids: the tags found so far stay as they are.

@@ -114,3 +114,30 @@ def test_rendered_fisheye_corners_are_exact_and_calibrate_back_to_the_truth(tmp_
         for error in camera_errors(session, session / rig / "rig.json"):
             assert np.sqrt(np.mean(error.difference ** 2)) < tolerance_px, rig
             assert abs(error.baseline_error) < 2e-3, rig     # metres, of 0.12 m
+
+
+def test_tags_beyond_the_image_circle_are_not_missing_in_view(scene):
+    """A board cut by the image circle (camera 0, position 3), every fully visible tag
+    found: the homographies put tags wholly beyond the circle inside the frame (in the
+    black around it); with the image, only those straddling the circle's edge are left."""
+    from rigcal.targets.aprilgrid_completion import tags_missing_in_view
+    from rigcal.targets.apriltag_passes import TagDetections
+    cam, position = scene.cameras[0], 3
+    result = render(scene.spec, scene.cam_from_target(0, position), unproject=cam.unproject,
+                    project=cam.project, image_size=cam.image_size,
+                    options=RenderOptions(supersample=2, blur_sigma_px=0.6))
+    corners = scene.pixels[0, position].reshape(-1, 4, 2)
+    whole = np.flatnonzero(scene.visible[0, position].reshape(-1, 4).all(axis=1))
+    assert 10 <= len(whole) < len(corners)               # the board is cut
+    n = len(whole)
+    found = TagDetections(whole, corners[whole], np.zeros(n, int), np.full(n, 50.0),
+                          np.ones(n, bool), np.full((n, 4, 2, 2), np.nan), np.full(n, np.nan))
+    tag_corners = scene.spec.corner_positions().reshape(-1, 4, 3)
+    shape = result.image.shape
+    R, t = scene.cam_from_target(0, position)
+    corners_in_fov = cam.in_field_of_view(tag_corners @ R.T + t).sum(axis=1)   # (T,)
+    in_frame = tags_missing_in_view(found, tag_corners, shape)
+    assert np.any(corners_in_fov[in_frame] == 0)         # tags wholly beyond the circle
+    lit = tags_missing_in_view(found, tag_corners, shape, image=result.image)
+    # Left: tags that straddle the circle's edge (one corner a degree or two beyond it).
+    assert len(lit) < len(in_frame) and np.all(corners_in_fov[lit] >= 3)
