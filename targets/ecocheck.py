@@ -204,6 +204,15 @@ def _dot_samples(n: int) -> np.ndarray:
     return np.stack([u, v], -1)[:, :, None, :] + offsets
 
 
+def _dot_width_px(grid: Grid, spec: ECoCheckSpec) -> float:
+    """A dot's width in pixels in the grid's squares (median side, the shorter way), to tell
+    dots too small to read from a board without dots."""
+    along = np.linalg.norm(np.diff(grid.pixels, axis=1), axis=-1)
+    down = np.linalg.norm(np.diff(grid.pixels, axis=0), axis=-1)
+    cell = (1.0 - 2 * QUIET_FRACTION) / spec.codec.grid_side
+    return float(min(np.median(along), np.median(down)) * DOT_FRACTION * cell)
+
+
 def _otsu(values: np.ndarray) -> float | None:
     """The split of values (K,) that maximises the between-class variance (Otsu), midway
     between the two values it falls between; None when all are equal."""
@@ -408,8 +417,9 @@ def detect_ecocheck(image: np.ndarray, spec: ECoCheckSpec,
         readings = read_squares(grey.astype(np.float32), grid, spec)
         if not readings:
             rows, cols = grid.pixels.shape[:2]
-            problems.append(f"a {cols}x{rows} grid of X-corners found, but none of its squares "
-                            "is a light square with dots: not an ECoCheck board")
+            problems.append(f"a {cols}x{rows} grid of X-corners found, but none of its light "
+                            f"squares shows dots: dots of {_dot_width_px(grid, spec):.1f} px, "
+                            "too small or blurred to read, or not an ECoCheck board")
             continue
         board_map, problem = identify(spec, readings, options)
         if board_map is None:

@@ -220,6 +220,13 @@ def test_no_board_is_refused_with_the_reason(board):
     assert len(found) == 0 and "no chessboard grid" in found.problem
 
 
+def test_dots_blurred_away_are_refused_as_too_small_not_as_another_target(board):
+    # 14 px squares, 2 px blur: the grid is found, its 1.1 px dots are not readable.
+    image, _ = _view(board, distance=1.6, blur=2.0)
+    found = detect_ecocheck(image, board)
+    assert len(found) == 0 and "dots of 1.1 px, too small or blurred" in found.problem
+
+
 def test_two_boards_in_one_image_each_found_by_its_spec():
     # Two 6 x 5 boards of one set side by side in one plane, seen together.
     specs = [ECoCheckSpec(squares_x=6, squares_y=5, square_size=0.03, num_markers=2,
