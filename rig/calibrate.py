@@ -464,8 +464,11 @@ def refine(data: RigObservations, start: RigCalibration, *, vary_motion: bool,
         undetermined_warp_warning(result.target_warp_std),))
 
 
-def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
-            options: RigOptions, *, warp: bool) -> RigCalibration:
+def bundle_problem(data: RigObservations, start: RigCalibration, options: RigOptions, *,
+                   vary_motion: bool, warp: bool) -> tuple[BundleProblem, BundleOptions]:
+    """The LM / SLM least-squares problem (calib.bundle) of `data` (labelled as solved),
+    starting at `start`, with a target warp when `warp`, and its options; what _refine
+    solves and calib.uncertainty linearizes."""
     basis = target_warp_basis(data.target_points) if warp else None
     observations = data.as_bundle_observations()
     priors = regularization_priors(data.models, data.image_sizes,
@@ -485,6 +488,14 @@ def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
         # the automatic choice of the target's shape judges the deflection by its std
         compute_covariance=options.compute_covariance
         or (warp and options.estimate_target_shape is None))
+    return problem, bundle_options
+
+
+def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
+            options: RigOptions, *, warp: bool) -> RigCalibration:
+    problem, bundle_options = bundle_problem(data, start, options, vary_motion=vary_motion,
+                                             warp=warp)
+    priors = problem.intrinsics_priors
     threshold = None
     # LM holds INITIAL's motion fixed: its residuals carry that motion's error, systematic
     # per view rather than noise, and a threshold from their spread would reject whole
