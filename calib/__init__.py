@@ -21,6 +21,8 @@ _EXPORTS = {
                                    "triangulate_pair", "triangulate_two_view",
                                    "triangulate_views"),
     "rigcal.calib.absolute_orientation": ("AbsoluteOrientation",),
+    "rigcal.calib.uncertainty": ("StateCovariance", "projection_uncertainty",
+                                 "state_covariance"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = ["Model", "ModelInfo", "Projection", "model_info", "models", "project",
