@@ -36,6 +36,7 @@ BENCHMARKS: dict[str, str] = {
     "weak-euroc": "bench.weak_euroc:bench_weak_euroc",
     "stratified": "bench.stratified:bench_stratified",
     "real_rigs": "bench.real_rigs:bench_real_rigs",
+    "uncertainty": "bench.uncertainty:bench_uncertainty",
 }
 
 #: Runs with options of their own, outside `make bench`: command line -> what it does.
@@ -54,6 +55,8 @@ STANDALONE: dict[str, str] = {
     "python -m bench.charuco [--quick]": "the ChArUco table (--quick: tilts 0 and 55 only)",
     "python -m bench.boards [--quick --boards NAME,...]":
         "the ECoCheck, chessboard and square-grid tables, or some (--quick: tilts 0 and 55)",
+    "python -m bench.uncertainty [--draws N]":
+        "projection uncertainty vs Monte Carlo with N re-solves (default 400) and vs mrcal",
     "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":
         "the real-rig table, some rigs, files (and detections) kept in DIR",
 }
