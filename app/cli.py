@@ -114,6 +114,8 @@ COMMAND_INDEX: tuple[IndexEntry, ...] = tuple(IndexEntry(*row) for row in (
      "rigcal.app.commands.rig"),
     ("crossval", "odd/even cross-validation: calibrate two halves of the positions apart and "
      "compare the rigs over the imager", "rigcal.app.commands.crossval"),
+    ("uncertainty", "projection uncertainty of a calibration over each imager at chosen "
+     "ranges (mrcal's definition)", "rigcal.app.commands.uncertainty"),
     ("export", "write a rig as mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr camchain",
      "rigcal.app.commands.export"),
     ("evaluate", "held-out reconstruction accuracy of ONE / INITIAL / LM / SLM "

@@ -243,3 +243,32 @@ def crossval_maps(differences: Sequence, *, range_m: float, unit: str = "m") -> 
     fig.suptitle(f"cross-validation: the same point at {range_m:.3g} {unit}, projected by "
                  f"each half's rig", fontsize=10)
     return _png(fig)
+
+
+def projection_uncertainty_maps(maps: Sequence, image_sizes: Sequence[tuple[int, int]], *,
+                                unit: str = "m") -> bytes:
+    """Rows of cameras, columns of ranges: the worst-direction projection std (px) over the
+    imager (rig.uncertainty.UncertaintyMap, mrcal's definition), median and worst in each
+    title.  image_sizes: (width, height) per map."""
+    plt = _pyplot()
+    cameras = list(dict.fromkeys(m.camera_index for m in maps))
+    ranges = list(dict.fromkeys(m.range_m for m in maps))
+    fig, axes = plt.subplots(len(cameras), len(ranges), layout="constrained", squeeze=False,
+                             figsize=(4.2 * len(ranges), 3.6 * len(cameras)))
+    for m, size in zip(maps, image_sizes):
+        ax = axes[cameras.index(m.camera_index), ranges.index(m.range_m)]
+        std = np.ma.masked_invalid(m.std_px)
+        # The scale stops at 3x the panel's median at most: the imager's corners, where no
+        # board was seen, extrapolate the lens model and would flatten the rest.
+        top = max(min(m.worst_px, 3 * m.median_px), 1e-6) if np.isfinite(m.median_px) \
+            else 1.0
+        filled = ax.contourf(m.grid_px[0, :, 0], m.grid_px[:, 0, 1], std,
+                             levels=np.linspace(0, top, 13), cmap="magma_r", extend="max")
+        fig.colorbar(filled, ax=ax, shrink=0.8, label="1σ, worst direction (px)")
+        _image_axes(ax, size)
+        where = "infinity" if np.isinf(m.range_m) else f"{m.range_m:g} {unit}"
+        ax.set_title(f"{m.camera}, {where}: median {m.median_px:.3f}, "
+                     f"worst {m.worst_px:.3f} px", fontsize=8)
+    fig.suptitle("projection uncertainty (calibration noise through the rig frame, "
+                 "mrcal's definition)", fontsize=10)
+    return _png(fig)
