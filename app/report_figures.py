@@ -226,7 +226,7 @@ def uncertainty_map(camera: Camera, grid_x: np.ndarray, grid_y: np.ndarray,
 
 def crossval_maps(differences: Sequence, *, range_m: float, unit: str = "m") -> bytes:
     """One panel per camera: the odd/even halves' reprojection difference (px) over the
-    imager (rig.crossval.CameraDifference), with its RMS and 95th percentile."""
+    imager (calib.projection_diff.CameraDifference), with its RMS and 95th percentile."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(differences), layout="constrained", squeeze=False,
                              figsize=(4.4 * len(differences), 3.8))

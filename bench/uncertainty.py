@@ -37,7 +37,7 @@ from rigcal.calib.models import unproject
 from rigcal.calib.uncertainty import (Solution, StateCovariance, projection_uncertainty,
                                       reproject_through, state_covariance)
 from rigcal.rig.calibrate import RigCalibration, RigOptions, calibrate_rig
-from rigcal.rig.crossval import imager_grid
+from rigcal.calib.projection_diff import imager_grid
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.uncertainty import rig_problem
 

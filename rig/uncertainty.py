@@ -22,7 +22,7 @@ from rigcal.calib.models import unproject
 from rigcal.calib.uncertainty import StateCovariance, projection_uncertainty, state_covariance
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigCalibration, RigOptions, bundle_problem
-from rigcal.rig.crossval import imager_grid
+from rigcal.calib.projection_diff import imager_grid
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.orientation import with_turns
 
