@@ -32,6 +32,7 @@ import numpy as np
 
 from rigcal.app.cli import Command, Output
 from rigcal.app.commands.inputs import add_robust_fit_arguments, target_shape_choice
+from rigcal.app.pipeline.model_comparison import compare_and_choose
 from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig, default_provenance, write_rig
 from rigcal.calib.corners import (board_points, check_board, check_imager_size,
@@ -350,6 +351,15 @@ def _model_name(name: str) -> str:
         raise argparse.ArgumentTypeError(exc.message) from None
 
 
+def _model_names(value: str) -> tuple[str, ...]:
+    """--model's value: one model (_model_name), or several, comma-separated and distinct,
+    to compare (app.pipeline.model_comparison)."""
+    names = tuple(_model_name(n.strip()) for n in value.split(","))
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"a model is named twice in {value!r}")
+    return names
+
+
 def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("folder", nargs="?", help="folder of rigcal detection files (*.json) "
                         "of one camera")
@@ -363,12 +373,16 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "height (default: the width)")
     parser.add_argument("--imagersize", type=int, nargs=2, metavar=("W", "H"),
                         help="image size for corners.vnl")
-    parser.add_argument("--model", default="opencv5", type=_model_name,
+    parser.add_argument("--model", default=("opencv5",), type=_model_names,
                         help="camera model (default opencv5; `rigcal models` lists them): a "
                         "registered name, or mrcal's splined model as "
                         "splined_stereographic_order=3_Nx=16_Ny=12_fov_x_deg=100 (or mrcal's "
                         "LENSMODEL_SPLINED_STEREOGRAPHIC_... name), keys left out taking "
-                        "order=3 Nx=16 Ny=12 and a fov_x_deg that covers the imager")
+                        "order=3 Nx=16 Ny=12 and a fov_x_deg that covers the imager; "
+                        "several, comma-separated (e.g. mei,kannala_brandt,double_sphere): "
+                        "each fitted and compared (RMS, held-out, odd/even, against the "
+                        "richest that fits) in <out>/model-comparison.json, the recommended "
+                        "one written")
     parser.add_argument("--error", choices=("pixel", "object"), default="pixel",
                         help="error space (default pixel)")
     parser.add_argument("--correspondence", choices=("point", "ellipse"), default="point",
@@ -426,11 +440,16 @@ def _run_calibrate(args: argparse.Namespace) -> int:
                                 args.error == "pixel" or args.outlier_threshold is not None),
                             estimate_target_shape=shape)
     source = args.corners or args.folder
-    try:
-        result = calibrate_single(points, pixels[usable], model=args.model, image_size=size,
-                                  circles=circles, options=options)
-    except InputError as exc:   # about the views as a whole: name what they were read from
-        raise InputError(f"the {int(usable.sum())} views of {source}: {exc}") from None
+    if len(args.model) > 1:
+        result = compare_and_choose(points, pixels[usable], args.model, image_size=size,
+                                    circles=circles, options=options, out=Path(args.out),
+                                    source=source)
+    else:
+        try:
+            result = calibrate_single(points, pixels[usable], model=args.model[0],
+                                      image_size=size, circles=circles, options=options)
+        except InputError as exc:   # about the views as a whole: name what they were read from
+            raise InputError(f"the {int(usable.sum())} views of {source}: {exc}") from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     provenance = default_provenance(options={

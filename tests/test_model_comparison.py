@@ -1,0 +1,137 @@
+"""Model comparison (calib.model_comparison, `rigcal calibrate --model A,B,C`): on
+synthetic fisheye views whose true model is known, the comparison must tell a biased
+model from the true one, score the true one at the noise, and recommend it."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rigcal.calib.model_comparison import (ModelScore, Spread, compare_models,
+                                           observed_region, projection_spread, recommend)
+from rigcal.calib.single import SingleOptions
+from rigcal.errors import InputError
+from test_fisheye_calibration import IMAGE_SIZE, fisheye_views, truth_params
+
+NOISE_PX = 0.2   # per coordinate
+TRUE_MODEL = "kannala_brandt"
+# stereographic (4 parameters) cannot bend like the truth's k1 = 0.02 (its own series is
+# theta (1 + theta^2 / 12 + ...)): tens of px at 80 degrees, far above the noise;
+# mei (9) can imitate it.
+MODELS = ["stereographic", TRUE_MODEL, "mei"]
+OPTIONS = SingleOptions(compute_covariance=False, estimate_target_shape=False)
+
+
+@pytest.fixture(scope="module")
+def views():
+    rng = np.random.default_rng(7)
+    points, pixels = fisheye_views(TRUE_MODEL, truth_params(TRUE_MODEL), rng, count=16)
+    return points, pixels + rng.normal(0, NOISE_PX, pixels.shape)
+
+
+@pytest.fixture(scope="module")
+def comparison(views):
+    points, pixels = views
+    return compare_models(points, pixels, MODELS, image_size=IMAGE_SIZE, options=OPTIONS)
+
+
+def test_the_true_model_is_recommended_and_the_biased_one_is_told_apart(comparison):
+    assert comparison.recommended == TRUE_MODEL, comparison.reason
+    reference = comparison.score(comparison.reference)
+    assert reference.vs_reference.median_px == pytest.approx(0, abs=1e-9)
+    biased = comparison.score("stereographic")
+    # The bias is the biased model's own: it must exceed the noise floor many times.
+    assert biased.vs_reference.median_px > 5 * reference.crossval.median_px
+    assert biased.held_out_px > 3 * comparison.score(TRUE_MODEL).held_out_px
+
+
+def test_held_out_error_of_the_true_model_is_the_noise(comparison, views):
+    """Per point, the noise is sqrt(2) NOISE_PX; a held-out view's 6 pose parameters take
+    6 of its 2 x 54 degrees of freedom (-3 %) and the half's intrinsics' error adds a few
+    %: within 15 % either way."""
+    score = comparison.score(TRUE_MODEL)
+    assert score.held_out_points == np.isfinite(views[1][..., 0]).sum()
+    assert score.held_out_px == pytest.approx(np.sqrt(2) * NOISE_PX, rel=0.15)
+    assert score.rms_px == pytest.approx(np.sqrt(2) * NOISE_PX, rel=0.15)
+
+
+def test_projection_spread_fits_the_implied_rotation(views):
+    """A principal point moved by 3 px moves every pixel by 3 px; a rotation of the camera
+    takes that out exactly on the axis and, off it, all but the stereographic scale's
+    growth (1/cos^2(theta/2) - 1: 13 % at 40 degrees, 84 % at 85): the median over these
+    views (out to 85 degrees) must fall below half the shift.  Identical cameras: 0."""
+    truth = truth_params("stereographic")
+    moved = truth.copy()
+    moved[2] += 3.0
+    region = observed_region(views[1], IMAGE_SIZE)
+    shifted = projection_spread("stereographic", truth, "stereographic", moved, region)
+    assert shifted.median_px < 1.5
+    assert shifted.worst_px < 3.0
+    assert projection_spread("stereographic", truth, "stereographic", truth,
+                             region).worst_px < 1e-9
+
+
+def test_recommendation_needs_the_noise_of_the_reference():
+    def score(name, params, held_out, crossval, vs):
+        return ModelScore(name, name, params, None, rms_px=held_out, held_out_px=held_out,
+                          held_out_points=1000, crossval=Spread(crossval, crossval, 1.0),
+                          vs_reference=Spread(vs, vs, 1.0))
+    rich = score("rich", 12, 0.30, 0.5, 0.0)
+    # Within the noise (0.5 px) on every count: the simple model wins.
+    assert recommend([score("simple", 4, 0.30, 0.4, 0.4), rich])[1] == "simple"
+    # 0.6 px from the rich model, more than its odd/even 0.5 px: told apart.
+    assert recommend([score("simple", 4, 0.30, 0.4, 0.6), rich])[1] == "rich"
+    # A model richer than the rest that does not fit (held-out far off) is no reference.
+    misfit = score("misfit", 20, 1.0, 2.0, 3.0)
+    assert recommend([score("simple", 4, 0.30, 0.4, 0.4), rich, misfit])[:2] == \
+        ("rich", "simple")
+
+
+def test_compare_models_refuses_too_few_views_and_repeated_models(views):
+    points, pixels = views
+    with pytest.raises(InputError, match="6\\+ views"):
+        compare_models(points, pixels[:5], MODELS, image_size=IMAGE_SIZE, options=OPTIONS)
+    with pytest.raises(InputError, match="distinct"):
+        compare_models(points, pixels, ["mei", "mei"], image_size=IMAGE_SIZE)
+
+
+def _corners_file(path, pixels):
+    lines = ["# filename x y level"]
+    for view, image in enumerate(pixels):
+        lines += [f"v{view:02d}.png {u} {v} 0" if np.isfinite(u) else f"v{view:02d}.png - - -"
+                  for u, v in image]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _calibrate(tmp_path, models: str, out: str = "out"):
+    return subprocess.run(
+        [sys.executable, "-m", "rigcal", "calibrate", "--corners", str(tmp_path / "c.vnl"),
+         "--object-spacing", "0.04", "--object-width-n", "9", "--object-height-n", "6",
+         "--imagersize", *map(str, IMAGE_SIZE), "--model", models, "--flat-target",
+         "--out", str(tmp_path / out)], capture_output=True, text=True)
+
+
+def test_calibrate_command_compares_writes_the_table_and_the_recommended(tmp_path, views):
+    _corners_file(tmp_path / "c.vnl", views[1])
+    run = _calibrate(tmp_path, "stereographic,kannala_brandt")
+    assert run.returncode == 0, run.stderr
+    assert "recommended" in run.stdout
+    table = json.loads((tmp_path / "out" / "model-comparison.json").read_text())
+    assert table["format"] == "rigcal-model-comparison"
+    assert [m["model"] for m in table["models"]] == ["stereographic", "kannala_brandt"]
+    assert table["recommended"] == "kannala_brandt"
+    from rigcal.calib.camera import read_rig
+    assert read_rig(tmp_path / "out" / "camera.json").cameras[0].model == "kannala_brandt"
+
+
+@pytest.mark.parametrize("models, fragment", [("mei,mei", "named twice"),
+                                              ("mei,no_such_model", "no_such_model")])
+def test_calibrate_command_refuses_bad_model_lists(tmp_path, views, models, fragment):
+    _corners_file(tmp_path / "c.vnl", views[1])
+    run = _calibrate(tmp_path, models)
+    assert run.returncode == 2
+    assert "--model" in run.stderr and fragment in run.stderr
+    assert not (tmp_path / "out").exists()
