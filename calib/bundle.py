@@ -51,8 +51,9 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from rigcal.calib import _bundle
-from rigcal.calib.bundle_checks import (POSE_DOF, CheckedProblem, check_observability,
-                                        check_problem, check_start, free_counts, warp_count)
+from rigcal.calib.bundle_checks import (POSE_DOF, CheckedProblem, board_count,
+                                        check_observability, check_problem, check_start,
+                                        free_counts, warp_count)
 from rigcal.calib.models import model_info
 from rigcal.calib.poses import Pose
 from rigcal.calib.target_warp import TARGET_WARP_NAMES
@@ -106,6 +107,12 @@ class BundleProblem:
     target_warp      (2,) start of k (None: zeros)
     intrinsics_priors  (C,) calib.regularization.IntrinsicsPrior (size 0: none) or None:
                      residuals added per camera, e.g. regularization_priors(...)
+    object_from_board  Pose(R (B, 3, 3), t (B, 3)) or None: a target of B boards whose
+                     relative poses are estimated too (MC-Calib's calibration object;
+                     bundle_boards.h): point i is given in board point_board[i]'s frame,
+                     at object_from_board[b] in the target frame; board 0's pose must be
+                     the identity (it is the target frame, held fixed).  Not with a warp.
+    point_board      (P,) int in [0, B): the board of every target point
     """
 
     models: Sequence[str]
@@ -117,6 +124,8 @@ class BundleProblem:
     target_warp_basis: np.ndarray | None = None
     target_warp: np.ndarray | None = None
     intrinsics_priors: Sequence | None = None
+    object_from_board: Pose | tuple | None = None
+    point_board: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,6 +244,8 @@ class BundleResult:
     target_warp         (2,) the estimated warp k (BundleProblem.target_warp_basis), or None
     target_warp_std     (2,) its std, NaN when not computed; None without a warp
     target_warp_covariance  (2, 2) or None
+    object_from_board   Pose(R (B, 3, 3), t (B, 3)) of a target of several boards, or None
+    object_from_board_std  (B, 6) tangent std (rad, m); NaN for board 0 and when not computed
     """
 
     intrinsics: list[np.ndarray]
@@ -266,6 +277,8 @@ class BundleResult:
     target_warp: np.ndarray | None = None
     target_warp_std: np.ndarray | None = None
     target_warp_covariance: np.ndarray | None = None
+    object_from_board: Pose | None = None
+    object_from_board_std: np.ndarray | None = None
 
 
 def _check_options(options: BundleOptions, num_cameras: int) -> None:
@@ -363,7 +376,10 @@ def bundle_adjust(problem: BundleProblem, options: BundleOptions | None = None) 
         checked.rig_from_target.R, checked.rig_from_target.t, checked.points,
         checked.camera, checked.position, checked.point, checked.pixels, checked.weights,
         checked.warp, np.zeros(0) if checked.warp_basis is None else checked.warp_basis,
-        _native_options(options, checked.fixed, checked.priors))
+        _native_options(options, checked.fixed, checked.priors),
+        **({} if checked.object_from_board is None else dict(
+            board_R=checked.object_from_board.R, board_t=checked.object_from_board.t,
+            point_board=checked.point_board)))
     return _result(raw, checked, options)
 
 
@@ -374,12 +390,15 @@ def _result(raw: dict, checked: CheckedProblem, options: BundleOptions) -> Bundl
     squared = np.sum(residuals ** 2, axis=1)
     per_camera, per_position = free_counts(checked, options)
     used_positions = np.bincount(checked.position[inlier], minlength=per_position.size) > 0
-    num_free = int(per_camera.sum() + per_position[used_positions].sum()) + warp_count(checked)
+    num_free = int(per_camera.sum() + per_position[used_positions].sum()) + warp_count(checked) \
+        + board_count(checked)
     dof = 2 * int(inlier.sum()) - num_free
     variance = float(np.sum(checked.weights[inlier] * squared[inlier]) / dof) if dof > 0 \
         else float("nan")
     stds = _standard_deviations(raw, checked, variance)
     warp = None if checked.warp_basis is None else np.asarray(raw["target_warp"])
+    boards = None if checked.object_from_board is None else Pose(
+        np.asarray(raw["object_from_board_R"]), np.asarray(raw["object_from_board_t"]))
     return BundleResult(
         intrinsics=list(raw["intrinsics"]),
         cam_from_rig=Pose(raw["cam_from_rig_R"], raw["cam_from_rig_t"]),
@@ -404,6 +423,7 @@ def _result(raw: dict, checked: CheckedProblem, options: BundleOptions) -> Bundl
         **stds,
         warnings=_warnings(checked, options, inlier),
         target_warp=warp,
+        object_from_board=boards,
     )
 
 
@@ -426,14 +446,21 @@ def _standard_deviations(raw: dict, checked: CheckedProblem, variance: float) ->
                   rig_from_target_std=np.full((num_positions, POSE_DOF), np.nan),
                   rig_from_target_covariance=None, covariance=None,
                   target_warp_std=np.full(len(TARGET_WARP_NAMES), np.nan) if warped else None,
-                  target_warp_covariance=None)
+                  target_warp_covariance=None,
+                  object_from_board_std=None if checked.object_from_board is None else
+                  np.full((checked.object_from_board.R.shape[0], POSE_DOF), np.nan))
     if raw["covariance_status"] != "ok":
         return fields
     matrix = raw["camera_covariance"] * variance
     labels, warp_rows, row = [], [], 0
+    board_rows = []
     for kind, camera, parameters in raw["covariance_blocks"]:
         if kind == "target_warp":
             warp_rows = list(range(row, row + len(parameters)))
+        elif kind == "object_from_board":   # reported apart, like the warp
+            board_rows += list(range(row, row + len(parameters)))
+            fields["object_from_board_std"][camera] = np.sqrt(np.diag(matrix))[
+                row:row + len(parameters)]
         else:
             names = (model_info(checked.models[camera]).param_names if kind == "intrinsics"
                      else POSE_TANGENT_NAMES)
@@ -441,7 +468,7 @@ def _standard_deviations(raw: dict, checked: CheckedProblem, variance: float) ->
             target = intrinsics_std[camera] if kind == "intrinsics" else cam_std[camera]
             target[list(parameters)] = np.sqrt(np.diag(matrix))[row:row + len(parameters)]
         row += len(parameters)
-    camera_rows = [r for r in range(matrix.shape[0]) if r not in warp_rows]
+    camera_rows = [r for r in range(matrix.shape[0]) if r not in warp_rows + board_rows]
     if warp_rows:  # the marginals of the joint covariance: sub-matrices
         fields["target_warp_covariance"] = matrix[np.ix_(warp_rows, warp_rows)]
         fields["target_warp_std"] = np.sqrt(np.diag(fields["target_warp_covariance"]))

@@ -38,6 +38,8 @@ class CheckedProblem(NamedTuple):
     warp_basis: np.ndarray | None  # (P, 3, 2)
     warp: np.ndarray               # (2,), zeros without a basis
     priors: list | None = None     # (C,) IntrinsicsPrior, or None
+    object_from_board: Pose | None = None  # (B,) boards' poses in the target frame
+    point_board: np.ndarray | None = None  # (P,) int64
 
 
 def _float_array(value, argument: str) -> np.ndarray:
@@ -166,9 +168,32 @@ def check_problem(problem: BundleProblem, options: BundleOptions) -> CheckedProb
             warp = _shaped(problem.target_warp, "target_warp", (len(TARGET_WARP_NAMES),))
     elif problem.target_warp is not None:
         raise InputError("needs target_warp_basis (what the warp moves)", source="target_warp")
+    boards, point_board = _boards(problem, points.shape[0])
     return CheckedProblem(models, intrinsics, cam_from_rig, rig_from_target, points,
                     camera, position, point, np.ascontiguousarray(pixels), weights, fixed,
-                    basis, warp, _priors(problem.intrinsics_priors, intrinsics))
+                    basis, warp, _priors(problem.intrinsics_priors, intrinsics),
+                    boards, point_board)
+
+
+def _boards(problem: BundleProblem, num_points: int):
+    """(object_from_board Pose (B,), point_board (P,) int64), or (None, None)."""
+    if problem.object_from_board is None:
+        if problem.point_board is not None:
+            raise InputError("needs object_from_board (the boards' poses)",
+                             source="point_board")
+        return None, None
+    if problem.target_warp_basis is not None:
+        raise InputError("a target of several boards cannot also be warped",
+                         source="target_warp_basis")
+    boards = _poses(problem.object_from_board, "object_from_board")
+    if not (np.allclose(boards.R[0], np.eye(3), atol=1e-12) and np.allclose(boards.t[0], 0)):
+        raise InputError("board 0's pose must be the identity (its frame is the target's)",
+                         source="object_from_board")
+    if problem.point_board is None:
+        raise InputError("needs point_board (the board of every target point)",
+                         source="point_board")
+    point_board = _indices(problem.point_board, "point_board", num_points, boards.R.shape[0])
+    return boards, np.ascontiguousarray(point_board)
 
 
 def _priors(priors, intrinsics: list[np.ndarray]) -> list | None:
@@ -206,6 +231,14 @@ def free_counts(checked: CheckedProblem, options: BundleOptions):
     return per_camera, per_position
 
 
+def board_count(checked: CheckedProblem) -> int:
+    """Free board-pose parameters: 6 per board observed beyond board 0."""
+    if checked.object_from_board is None:
+        return 0
+    observed = np.unique(checked.point_board[checked.point])
+    return POSE_DOF * int(np.sum(observed > 0))
+
+
 def check_observability(checked: CheckedProblem, options: BundleOptions) -> None:
     """Refuse a problem with fewer residuals than unknowns (per block and in total)."""
     per_camera, per_position = free_counts(checked, options)
@@ -218,7 +251,8 @@ def check_observability(checked: CheckedProblem, options: BundleOptions) -> None
         raise InputError(f"position {j} has {position_obs[j]} observations, needs >= 3 "
                          f"for its 6 free pose parameters", source="observations.position")
     observed = position_obs > 0
-    total = int(per_camera.sum() + per_position[observed].sum()) + warp_count(checked)
+    total = int(per_camera.sum() + per_position[observed].sum()) + warp_count(checked) \
+        + board_count(checked)
     if 2 * checked.pixels.shape[0] < total:
         raise InputError(f"{checked.pixels.shape[0]} observations give "
                          f"{2 * checked.pixels.shape[0]} residuals for {total} free parameters",
@@ -234,9 +268,12 @@ def predict_pixels(checked: CheckedProblem) -> np.ndarray:
     """Projected pixels (K, 2) at the given parameters (NaN where not imageable)."""
     R_pos, t_pos = checked.rig_from_target
     R_cam, t_cam = checked.cam_from_rig
-    points = warped_points(checked.points, checked.warp_basis, checked.warp)
-    in_rig = transform(R_pos[checked.position], t_pos[checked.position],
-                       points[checked.point])
+    points = warped_points(checked.points, checked.warp_basis, checked.warp)[checked.point]
+    if checked.object_from_board is not None:   # board frames -> the target frame
+        board = checked.point_board[checked.point]
+        points = transform(checked.object_from_board.R[board], checked.object_from_board.t[board],
+                           points)
+    in_rig = transform(R_pos[checked.position], t_pos[checked.position], points)
     in_cam = transform(R_cam[checked.camera], t_cam[checked.camera], in_rig)
     pixels = np.full((checked.camera.size, 2), np.nan)
     for c, name in enumerate(checked.models):

@@ -73,7 +73,9 @@ def _restarted(problem: BundleProblem, result: BundleResult) -> BundleProblem:
     return dataclasses.replace(problem, intrinsics=result.intrinsics,
                                cam_from_rig=result.cam_from_rig,
                                rig_from_target=result.rig_from_target,
-                               target_warp=result.target_warp)
+                               target_warp=result.target_warp,
+                               **({} if result.object_from_board is None else
+                                  {"object_from_board": result.object_from_board}))
 
 
 def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,

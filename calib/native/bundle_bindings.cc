@@ -67,6 +67,8 @@ py::dict OutputToPython(const SolveOutput& out, py::ssize_t num_obs, py::ssize_t
   d["cam_from_rig_t"] = PosesTranslations(out.cam_from_rig);
   d["rig_from_target_R"] = PosesRotations(out.rig_from_target);
   d["rig_from_target_t"] = PosesTranslations(out.rig_from_target);
+  d["object_from_board_R"] = PosesRotations(out.object_from_board);
+  d["object_from_board_t"] = PosesTranslations(out.object_from_board);
   d["target_warp"] = ToArray(out.warp, {static_cast<py::ssize_t>(out.warp.size())});
   d["residuals"] = ToArray(out.residuals, {num_obs, 2});
   d["outlier_round"] = py::array_t<int>(static_cast<py::ssize_t>(out.outlier_round.size()),
@@ -96,7 +98,8 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
                const Array& cam_R, const Array& cam_t, const Array& pos_R, const Array& pos_t,
                const Array& points, const IndexArray& obs_camera, const IndexArray& obs_position,
                const IndexArray& obs_point, const Array& pixels, const Array& weights,
-               const Array& warp, const Array& warp_basis, const SolveOptions& options) {
+               const Array& warp, const Array& warp_basis, const SolveOptions& options,
+               const Array& board_R, const Array& board_t, const IndexArray& point_board) {
   Parameters params;
   for (size_t c = 0; c < models.size(); ++c) {
     params.models.push_back(&FindModel(models[c]));
@@ -112,6 +115,16 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
       throw std::invalid_argument("target warp: inconsistent sizes");
     params.warp = ToVector(warp);
     params.warp_basis = ToVector(warp_basis);
+  }
+  if (board_t.size() > 0) {  // checked in Python: (B, 3, 3), (B, 3), (P,) in [0, B), no warp
+    if (board_R.size() != 3 * board_t.size() || point_board.size() != points.size() / 3 ||
+        warp_basis.size() > 0)
+      throw std::invalid_argument("boards: inconsistent sizes, or a warped target");
+    params.object_from_board = PosesFromArrays(board_R, board_t);
+    params.point_board = ToVector(point_board);
+    for (int64_t b : params.point_board)
+      if (b < 0 || b >= static_cast<int64_t>(params.object_from_board.size()))
+        throw std::invalid_argument("point_board: board index out of range");
   }
   Observations obs{ToVector(obs_camera), ToVector(obs_position), ToVector(obs_point),
                    ToVector(pixels), ToVector(weights)};
@@ -226,7 +239,10 @@ PYBIND11_MODULE(_bundle, m) {
   m.def("solve", &rigcal::bundle::Solve, py::arg("models"), py::arg("intrinsics"), py::arg("cam_R"),
         py::arg("cam_t"), py::arg("pos_R"), py::arg("pos_t"), py::arg("points"),
         py::arg("obs_camera"), py::arg("obs_position"), py::arg("obs_point"), py::arg("pixels"),
-        py::arg("weights"), py::arg("warp"), py::arg("warp_basis"), py::arg("options"));
+        py::arg("weights"), py::arg("warp"), py::arg("warp_basis"), py::arg("options"),
+        py::arg("board_R") = rigcal::bundle::Array(std::vector<py::ssize_t>{0, 3, 3}),
+        py::arg("board_t") = rigcal::bundle::Array(std::vector<py::ssize_t>{0, 3}),
+        py::arg("point_board") = rigcal::bundle::IndexArray(std::vector<py::ssize_t>{0}));
   m.def("evaluate_view", &rigcal::bundle::EvaluateView, py::arg("model"), py::arg("intrinsics"),
         py::arg("cam_pose"), py::arg("pos_pose"), py::arg("points"), py::arg("pixels"),
         py::arg("sqrt_weights"), py::arg("autodiff"));

@@ -29,6 +29,7 @@
 #include <utility>
 #include <vector>
 
+#include "bundle_boards.h"
 #include "bundle_configured.h"
 #include "bundle_costs.h"
 
@@ -40,7 +41,7 @@ using PoseManifold = ceres::ProductManifold<ceres::QuaternionManifold, ceres::Eu
 // The observations (indices k) of one residual block and its Ceres id
 // (nullptr once every observation was rejected).
 struct ResidualGroup {
-  int64_t camera, position;
+  int64_t camera, position, board;  // board: 0 for a one-board target
   std::vector<size_t> observations;
   ceres::ResidualBlockId id;
 };
@@ -79,6 +80,7 @@ class BundleAdjuster {
     out.intrinsics = p_.intrinsics;
     out.cam_from_rig = p_.cam_from_rig;
     out.rig_from_target = p_.rig_from_target;
+    out.object_from_board = p_.object_from_board;
     out.warp = p_.warp;
     return out;
   }
@@ -97,18 +99,22 @@ class BundleAdjuster {
     return nullptr;
   }
 
-  // The observations of each residual block: per view (camera, position) in
-  // order of first appearance, or one per observation (with a robust loss,
-  // which must act per point, or when asked).
+  int64_t BoardOf(size_t k) const { return p_.boarded() ? p_.point_board[obs_.point[k]] : 0; }
+
+  // The observations of each residual block: per view (camera, position; and board,
+  // for a target of several boards) in order of first appearance, or one per
+  // observation (with a robust loss, which must act per point, or when asked).
   void GroupObservations() {
     const bool per_view = options_.group_views && options_.loss == "none";
-    std::vector<std::vector<int64_t>> slot(p_.intrinsics.size(),
-                                           std::vector<int64_t>(p_.rig_from_target.size(), -1));
+    const size_t boards = std::max<size_t>(1, p_.object_from_board.size());
+    std::vector<std::vector<int64_t>> slot(
+        p_.intrinsics.size(), std::vector<int64_t>(p_.rig_from_target.size() * boards, -1));
     for (size_t k = 0; k < obs_.size(); ++k) {
-      int64_t& g = slot[obs_.camera[k]][obs_.position[k]];
+      const int64_t board = BoardOf(k);
+      int64_t& g = slot[obs_.camera[k]][obs_.position[k] * boards + board];
       if (!per_view || g < 0) {
         g = static_cast<int64_t>(groups_.size());
-        groups_.push_back({obs_.camera[k], obs_.position[k], {}, nullptr});
+        groups_.push_back({obs_.camera[k], obs_.position[k], board, {}, nullptr});
       }
       groups_[g].observations.push_back(k);
     }
@@ -159,8 +165,12 @@ class BundleAdjuster {
     std::vector<double*> blocks = {p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
                                    p_.rig_from_target[group.position].data()};
     if (p_.warped()) blocks.push_back(p_.warp.data());
-    return problem_.AddResidualBlock(p_.models[c]->make_view_cost(std::move(data)), loss_,
-                                     blocks);
+    ceres::CostFunction* cost = p_.models[c]->make_view_cost(std::move(data));
+    if (group.board > 0) {  // board 0's frame is the object's: no transform
+      cost = new BoardViewCost(cost);
+      blocks.push_back(p_.object_from_board[group.board].data());
+    }
+    return problem_.AddResidualBlock(cost, loss_, blocks);
   }
 
   bool IntrinsicsFree(size_t c) const {
@@ -194,23 +204,33 @@ class BundleAdjuster {
       problem_.SetManifold(position.data(), new PoseManifold());
       if (!options_.vary_motion) problem_.SetParameterBlockConstant(position.data());
     }
+    for (auto& board : p_.object_from_board)
+      if (problem_.HasParameterBlock(board.data()))
+        problem_.SetManifold(board.data(), new PoseManifold());
   }
 
-  int FreeCameraTangentSize() const {
+  int FreeBoardTangentSize() {
+    int size = 0;
+    for (auto& board : p_.object_from_board)
+      if (problem_.HasParameterBlock(board.data())) size += kPoseTangent;
+    return size;
+  }
+
+  int FreeCameraTangentSize() {
     int size = 0;
     for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
       if (IntrinsicsFree(c))
         size += static_cast<int>(p_.intrinsics[c].size() - options_.fixed_intrinsics[c].size());
       if (ExtrinsicsFree(c)) size += kPoseTangent;
     }
-    return size + (p_.warped() ? kWarpSize : 0);
+    return size + (p_.warped() ? kWarpSize : 0) + FreeBoardTangentSize();
   }
 
   // Linear solver by problem size: with free motion, the positions are
   // eliminated first (Personnaz eq. 13's block structure, Schur complement on
   // the camera blocks); a dense Schur complement up to a few hundred camera
   // parameters, sparse beyond, iterative for very large rigs.
-  ceres::LinearSolverType ChooseLinearSolver() const {
+  ceres::LinearSolverType ChooseLinearSolver() {
     const int camera_size = FreeCameraTangentSize();
     const bool sparse = ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE) ||
                         ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::EIGEN_SPARSE);
@@ -258,6 +278,8 @@ class BundleAdjuster {
     }
     if (p_.warped() && problem_.HasParameterBlock(p_.warp.data()))
       ordering->AddElementToGroup(p_.warp.data(), 1);  // shared by every view, like a camera
+    for (auto& board : p_.object_from_board)  // shared by the positions, like a camera
+      if (problem_.HasParameterBlock(board.data())) ordering->AddElementToGroup(board.data(), 1);
     return ordering;
   }
 
@@ -268,6 +290,10 @@ class BundleAdjuster {
       X[r] = p_.points_in_target[3 * i + r];
       for (int w = 0; p_.warped() && w < kWarpSize; ++w)
         X[r] += p_.warp_basis[(3 * i + r) * kWarpSize + w] * p_.warp[w];
+    }
+    if (p_.boarded() && p_.point_board[i] > 0) {  // board frame -> object frame
+      const double in_board[3] = {X[0], X[1], X[2]};
+      TransformPoint(p_.object_from_board[p_.point_board[i]].data(), in_board, X);
     }
     if (!p_.models[c]->project(p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
                                p_.rig_from_target[j].data(), X, pixel))
@@ -343,6 +369,12 @@ class BundleAdjuster {
       camera_blocks.push_back(p_.warp.data());
       out->covariance_blocks.push_back({"target_warp", -1, {0, 1}});
     }
+    for (size_t b = 1; b < p_.object_from_board.size(); ++b)
+      if (StillObserved(p_.object_from_board[b].data())) {
+        camera_blocks.push_back(p_.object_from_board[b].data());
+        out->covariance_blocks.push_back(
+            {"object_from_board", static_cast<int>(b), {0, 1, 2, 3, 4, 5}});
+      }
     std::vector<const double*> motion_blocks;
     if (options_.vary_motion)
       for (auto& position : p_.rig_from_target)
@@ -384,7 +416,8 @@ class BundleAdjuster {
   // Pose tangent (d, dt) -> (w = 2 d, dt): the Jacobian diag(2,2,2,1,1,1).
   static std::vector<double> TangentScale(const CovarianceBlock& block) {
     std::vector<double> scale(block.parameters.size(), 1.0);
-    if (block.kind == "cam_from_rig") std::fill(scale.begin(), scale.begin() + 3, 2.0);
+    if (block.kind == "cam_from_rig" || block.kind == "object_from_board")
+      std::fill(scale.begin(), scale.begin() + 3, 2.0);
     return scale;
   }
 

@@ -102,6 +102,13 @@ struct Parameters {
   // point_in_target_i + B_i warp.  warp_basis empty: the target is rigid as given.
   std::vector<double> warp, warp_basis;
   bool warped() const { return !warp_basis.empty(); }
+  // A target of several boards (MC-Calib's calibration object): point i lies on board
+  // point_board[i] and is given in that board's frame; object_from_board[b] (B,) places
+  // board b in the target ("object") frame, board 0's (its block stays the identity and
+  // out of the problem: the gauge).  Empty: one rigid target.
+  std::vector<PoseBlock> object_from_board;
+  std::vector<int64_t> point_board;  // (P,) in [0, B)
+  bool boarded() const { return !object_from_board.empty(); }
 };
 
 // The pose block (unit quaternion, translation) of R (3x3, row major) and t (3,).
@@ -109,6 +116,7 @@ PoseBlock PoseFromMatrix(const double* R, const double* t);
 
 struct CovarianceBlock {  // one free block's rows in the camera covariance matrix
   std::string kind;       // "intrinsics" | "cam_from_rig" | "target_warp" (camera -1)
+                          // | "object_from_board" (camera = the board)
   int camera;
   std::vector<int> parameters;  // intrinsics: free parameter indices; pose: 0..5 tangent
 };
@@ -116,6 +124,7 @@ struct CovarianceBlock {  // one free block's rows in the camera covariance matr
 struct SolveOutput {
   std::vector<std::vector<double>> intrinsics;
   std::vector<PoseBlock> cam_from_rig, rig_from_target;
+  std::vector<PoseBlock> object_from_board;  // (B,) or empty
   std::vector<double> warp;        // (kWarpSize,) or empty
   std::vector<double> residuals;   // (K, 2) unweighted pixel - observed, px
   std::vector<int> outlier_round;  // (K,) -1 inlier, else the round that rejected it

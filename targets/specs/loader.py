@@ -4,7 +4,8 @@ resolve_spec also takes the name of a built-in spec (this folder's *.yaml), form
 writes one.
 
 Kinds (`SPEC_KINDS`; the YAML field `kind` — or Kalibr's `target_type` — selects one):
-aprilgrid, chessboard, charuco, diskgrid, camcal_planes, camcal_setup, square_grid, ecocheck;
+aprilgrid, chessboard, charuco, diskgrid, camcal_planes, camcal_setup, square_grid, ecocheck,
+multi (several boards, targets.specs.multi);
 each kind's module gives its frame and numbering.
 """
 from __future__ import annotations
@@ -26,6 +27,7 @@ from rigcal.targets.specs.chessboard import ChessboardSpec
 from rigcal.targets.specs.disk_grids import CamcalPlanesSpec, DiskGridSpec
 from rigcal.targets.specs.ecocheck import ECoCheckSpec
 from rigcal.targets.specs.fields import REQUIRED, check_length, shown
+from rigcal.targets.specs.multi import MultiBoardSpec, boards_from_document
 from rigcal.targets.specs.square_grid import SquareGridSpec
 
 BUILTIN_DIR = Path(__file__).resolve().parent
@@ -34,7 +36,7 @@ BUILTIN_DIR = Path(__file__).resolve().parent
 SPEC_KINDS: dict[str, type[TargetSpec]] = {
     cls.kind: cls for cls in (AprilGridSpec, ChessboardSpec, CharucoSpec, DiskGridSpec,
                               CamcalPlanesSpec, CamcalSetupSpec, SquareGridSpec,
-                              ECoCheckSpec)}
+                              ECoCheckSpec, MultiBoardSpec)}
 
 
 def _key_lines(text: str) -> tuple[dict[str, int], list[tuple[str, int]]]:
@@ -144,6 +146,14 @@ def spec_from_fields(document: dict, *, source: str = "<spec>", base_dir: str | 
         values.update(units=units, base_dir=str(base_dir))
     if units == SQUARE_UNIT:
         values.update(length_unit=SQUARE_UNIT)
+    if cls is MultiBoardSpec and "boards" in values:   # each board is a spec of its own
+        try:
+            values["boards"] = boards_from_document(
+                values["boards"], base_dir=Path(base_dir), source=source,
+                build=spec_from_fields, resolve=resolve_spec)
+        except InputError as exc:
+            where = exc.field if exc.field and exc.field != "boards" else ""
+            fail(f"{where}: {exc.message}" if where else exc.message, "boards")
     try:
         spec = cls(**values)
     except InputError as exc:
