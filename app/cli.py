@@ -116,6 +116,8 @@ COMMAND_INDEX: tuple[IndexEntry, ...] = tuple(IndexEntry(*row) for row in (
      "compare the rigs over the imager", "rigcal.app.commands.crossval"),
     ("uncertainty", "projection uncertainty of a calibration over each imager at chosen "
      "ranges (mrcal's definition)", "rigcal.app.commands.uncertainty"),
+    ("diff", "projection difference of two calibrations over each imager, the implied "
+     "rotation fitted (as mrcal-show-projection-diff)", "rigcal.app.commands.diff"),
     ("export", "write a rig as mrcal .cameramodel, OpenCV YAML, CamCal .cam, Kalibr camchain",
      "rigcal.app.commands.export"),
     ("evaluate", "held-out reconstruction accuracy of ONE / INITIAL / LM / SLM "

@@ -224,9 +224,11 @@ def uncertainty_map(camera: Camera, grid_x: np.ndarray, grid_y: np.ndarray,
     return _png(fig)
 
 
-def crossval_maps(differences: Sequence, *, range_m: float, unit: str = "m") -> bytes:
+def crossval_maps(differences: Sequence, *, range_m: float, unit: str = "m",
+                  title: str | None = None, label: str = "even vs odd half (px)") -> bytes:
     """One panel per camera: the odd/even halves' reprojection difference (px) over the
-    imager (calib.projection_diff.CameraDifference), with its RMS and 95th percentile."""
+    imager (calib.projection_diff.CameraDifference), with its RMS and 95th percentile;
+    `title` and the colour bar's `label` for other pairs of calibrations (rigcal diff)."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(differences), layout="constrained", squeeze=False,
                              figsize=(4.4 * len(differences), 3.8))
@@ -239,9 +241,9 @@ def crossval_maps(differences: Sequence, *, range_m: float, unit: str = "m") -> 
                              levels=np.linspace(0, top, 13), cmap="viridis", extend="max")
         _image_axes(ax, (int(grid[0, -1, 0]) + 1, int(grid[-1, 0, 1]) + 1))
         ax.set_title(f"{d.camera}: RMS {d.rms_px:.2f} px, 95% {d.p95_px:.2f} px", fontsize=10)
-    fig.colorbar(filled, ax=axes[0].tolist(), shrink=0.8, label="even vs odd half (px)")
-    fig.suptitle(f"cross-validation: the same point at {range_m:.3g} {unit}, projected by "
-                 f"each half's rig", fontsize=10)
+    fig.colorbar(filled, ax=axes[0].tolist(), shrink=0.8, label=label)
+    fig.suptitle(title or f"cross-validation: the same point at {range_m:.3g} {unit}, "
+                 f"projected by each half's rig", fontsize=10)
     return _png(fig)
 
 

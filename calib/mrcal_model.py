@@ -16,6 +16,7 @@ import dataclasses
 import importlib.machinery
 import sys
 import warnings
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -176,3 +177,37 @@ def optimization_inputs(*, lattice: BoardLattice, pixels: np.ndarray, outliers: 
 
 def _rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.concatenate([poses.rotvec_from_matrix(R), t])
+
+
+def _registry_model(lensmodel: str) -> str | None:
+    """The registry's name of mrcal lens model `lensmodel`, or None when rigcal has none."""
+    if lensmodel.startswith("LENSMODEL_SPLINED_STEREOGRAPHIC_"):
+        return "splined_stereographic_" + lensmodel[len("LENSMODEL_SPLINED_STEREOGRAPHIC_"):]
+    from rigcal.calib.models import models
+    return next((m.name for m in models() if m.mrcal_lensmodel == lensmodel), None)
+
+
+def read_cameramodel(path) -> "Camera":
+    """A calib.camera.Camera from a mrcal .cameramodel file (its lens model, intrinsics,
+    imager size, and rt_cam_ref as cam_from_rig); FileFormatError naming the file when
+    mrcal cannot read it or rigcal has no such lens model."""
+    from rigcal.calib.camera import Camera
+    from rigcal.errors import FileFormatError, InputError
+    mrcal = load_mrcal()
+    try:
+        model = mrcal.cameramodel(str(path))
+    except Exception as exc:   # mrcal raises plain Exceptions for unreadable files
+        raise FileFormatError(f"not a readable mrcal .cameramodel ({exc})",
+                              source=str(path)) from None
+    lensmodel, intrinsics = model.intrinsics()
+    name = _registry_model(lensmodel)
+    if name is None:
+        raise FileFormatError(f"rigcal has no camera model for mrcal's {lensmodel}",
+                              source=str(path))
+    rt = np.asarray(model.extrinsics_rt_fromref(), float)
+    try:
+        return Camera(Path(path).stem, name, np.asarray(intrinsics, float),
+                      tuple(int(v) for v in model.imagersize()),
+                      poses.Pose(poses.matrix_from_rotvec(rt[:3]), rt[3:]))
+    except InputError as exc:
+        raise FileFormatError(exc.message, source=str(path), field=exc.field) from None

@@ -60,8 +60,9 @@ def median_range(data: RigObservations, result: RigCalibration) -> float:
 def compare(result_a: RigCalibration, result_b: RigCalibration, range_m: float
             ) -> tuple[CameraDifference, ...]:
     """The per-camera differences of two calibrations of the same rig (one rigid motion of
-    the whole rig fitted; calib.projection_diff.compare_rigs)."""
-    return compare_rigs(result_a.rig, result_b.rig, range_m)
+    the whole rig fitted in closed form, calib.projection_diff's "points" fit, as the
+    published cross-validation tables were measured)."""
+    return compare_rigs(result_a.rig, result_b.rig, range_m, fit="points")
 
 
 def cross_validate(data: RigObservations, options: RigOptions = RigOptions(), *,
