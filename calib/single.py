@@ -47,6 +47,7 @@ from rigcal.calib.camera import Camera
 from rigcal.calib.linear import LinearCalibration, toscani
 from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
+from rigcal.calib.regularization import regularization_priors
 from rigcal.calib.splined import CORE as SPLINED_CORE
 from rigcal.calib.splined import FUNCTION_TOLERANCE as SPLINED_FUNCTION_TOLERANCE
 from rigcal.calib.splined import check_name as check_splined_name
@@ -121,6 +122,10 @@ class SingleOptions:
                          planar target in the pixel error space, kept when the views
                          determine it (rig.calibrate's rule, WARP_DETERMINED_FRACTION), else
                          solved flat with a warning
+    regularize           mrcal's light priors on the distortion and the principal point
+                         (calib.regularization), pixel error space only; `rigcal
+                         calibrate`'s default (the library's is the plain problem).  A
+                         splined model always has its own (calib.splined.priors)
     """
 
     error_space: str = "pixel"
@@ -134,6 +139,7 @@ class SingleOptions:
     compute_covariance: bool = True
     ellipse_rounds: int = 3
     estimate_target_shape: bool | None = False
+    regularize: bool = False
 
     def __post_init__(self):
         if self.error_space not in ERROR_SPACES:
@@ -164,6 +170,10 @@ class SingleOptions:
             raise InputError("the target's shape is estimated in the pixel error space only "
                              f"(got error_space {self.error_space!r})",
                              source="options.estimate_target_shape")
+        if self.regularize and self.error_space != "pixel":
+            raise InputError("the priors are in pixels: regularize in the pixel error space "
+                             f"only (got error_space {self.error_space!r})",
+                             source="options.regularize")
 
     @classmethod
     def from_camcal(cls, mode: int, **overrides) -> tuple[str, "SingleOptions"]:
@@ -368,11 +378,7 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     solved_options = dataclasses.replace(options, compute_covariance=True) \
         if automatic and shape is not None else options     # the warp is judged by its std
     view, point = np.nonzero(seen)
-    # a splined model: mrcal's light priors (calib.regularization) on its knots, which
-    # views may leave unseen, and its core held (calib.splined.priors); pixel error space
-    priors = splined_priors(model, image_size, 2 * points.shape[0] * len(pixels),
-                            start.params[:4]) \
-        if splined and options.error_space == "pixel" else None
+    priors = _priors(model, image_size, 2 * points.shape[0] * len(pixels), start, options)
     solved, observed = _solve(model, start, points, pixels[view, point], view, point,
                               fixed_arg, solved_options, shape, circles, priors)
     if automatic and shape is not None and \
@@ -383,11 +389,26 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
         solved, shape = solved._replace(warnings=solved.warnings + (warning,)), None
     result = _result(model, image_size, points, pixels, observed, view, point, solved,
                      start.linear, options, None if shape is None else shape.basis)
-    if priors is None:
+    if not splined or priors is None:
         return result
     held = result.params_std.copy()   # the core, held by its prior: no std of its own
     held[:len(SPLINED_CORE)] = np.nan
     return dataclasses.replace(result, params_std=held)
+
+
+def _priors(model, image_size, num_measurements, start, options) -> list | None:
+    """The pixel error space's priors (1,) of calib.regularization, None without: a splined
+    model's own (light on its knots, which views may leave unseen; its core held:
+    calib.splined.priors), other models' with options.regularize.  num_measurements:
+    2 per target point in every view, seen or not (calib.regularization's count)."""
+    if options.error_space != "pixel":
+        return None
+    if is_splined(model):
+        return splined_priors(model, image_size, num_measurements, start.params[:4])
+    if not options.regularize:
+        return None
+    prior = regularization_priors([model], [image_size], num_measurements)[0]
+    return [prior] if prior.size else None
 
 
 def _solve(model, start, points, measured, view, point, fixed, options, shape, circles,
@@ -397,8 +418,8 @@ def _solve(model, start, points, measured, view, point, fixed, options, shape, c
     priors: calib.regularization's for the pixel error space's bundle, or None."""
     solve = solve_pixel if options.error_space == "pixel" else solve_object
     if priors is not None:
-        solve = functools.partial(solve_pixel, priors=priors,
-                                  function_tolerance=SPLINED_FUNCTION_TOLERANCE)
+        tolerance = SPLINED_FUNCTION_TOLERANCE if is_splined(model) else None
+        solve = functools.partial(solve_pixel, priors=priors, function_tolerance=tolerance)
     params, R, t = start.params, start.R, start.t
     bias = np.zeros_like(measured)
     rounds = options.ellipse_rounds if options.correspondence == "ellipse" else 1

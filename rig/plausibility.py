@@ -143,3 +143,30 @@ def checked(data: RigObservations, result, *, accept: bool):
         raise ImplausibleCalibration(problem + " (to keep the result anyway: "
                                      "--accept-implausible)", source="calibration")
     return dataclasses.replace(result, warnings=result.warnings + (problem,))
+
+
+def camera_implausibility(residuals_px: np.ndarray, outliers: np.ndarray,
+                          names) -> str | None:
+    """Why one camera's calibration (calib.single) is implausible, None when it is not: its
+    RMS over the inliers, or a view's, beyond rms_bound_px (implausibility's rule).
+
+    residuals_px (V, P, 2), NaN where unseen; outliers (V, P) bool; names (V,) the views'."""
+    seen = np.isfinite(residuals_px[..., 0])
+    inliers = seen & ~outliers
+    squared = np.where(inliers, np.sum(np.nan_to_num(residuals_px) ** 2, axis=-1), 0.0)
+    count = inliers.sum(axis=1)
+    view_rms = np.sqrt(squared.sum(axis=1) / np.maximum(count, 1))
+    bad = view_rms > rms_bound_px(count)
+    total = int(count.sum())
+    rms = float(np.sqrt(squared.sum() / max(total, 1)))
+    bound = float(rms_bound_px(total))
+    if rms <= bound and not bad.any():
+        return None
+    worst = np.argsort(-view_rms)[:MAX_VIEWS_NAMED]
+    return (f"the calibration is implausible: its RMS is {rms:.3g} px over {total} inliers "
+            f"(bound {bound:.3g} px for detector noise of {DETECTOR_NOISE_PX:g} px per "
+            f"coordinate), {int(bad.sum())} of {len(bad)} views beyond their bound. Worst "
+            "views: " + "; ".join(f"{names[v]} RMS {view_rms[v]:.3g} px" for v in worst)
+            + ". Likely cause: a camera model that does not fit the lens (--model; a fisheye "
+            "needs kannala_brandt, mei, double_sphere or eucm), a wrong target spec (size, "
+            "spacing, corner counts) or misdetected points in those views")

@@ -282,3 +282,66 @@ def test_calibrate_ellipse_needs_a_disk_target(tmp_path, rng, capsys):
     assert run("calibrate", str(tmp_path), "--target", "chessboard_9x6",
                "--correspondence", "ellipse") == cli.EXIT_BAD_INPUT
     assert "disk target" in capsys.readouterr().err
+
+
+def _write_views(folder: Path, views) -> None:
+    """Detection files of (V, P, 2) views, the points outside the 640 x 480 image left out."""
+    for k, pixels in enumerate(views):
+        inside = np.all((pixels >= 0) & (pixels <= [639, 479]), axis=1)
+        write_detections(folder / f"view{k}.json", Detections(
+            f"view{k}.png", "0" * 64, (640, 480), target_info(CHESS),
+            DetectorInfo("synthetic", "1", {}),
+            PointSet(np.asarray(CHESS.point_ids())[inside], pixels[inside])))
+
+
+def test_calibrate_regularizes_by_default_at_mrcal_s_optimum(tmp_path, rng):
+    """The default solve carries mrcal's light priors and says so in the .cameramodel, and
+    is the optimum of mrcal's regularized problem (test_rig_defaults' rule: a Gauss-Newton
+    step of mrcal's problem gains nothing beyond the written digits);
+    --no-regularization solves the plain problem."""
+    import mrcal
+    _, views = chessboard_views(8, rng)
+    _write_views(tmp_path / "det", views)
+    for flags, regularized in (((), True), (("--no-regularization",), False)):
+        out = tmp_path / ("out" + "".join(flags))
+        assert run("calibrate", str(tmp_path / "det"), "--target", "chessboard_9x6",
+                   "--out", str(out), *flags) == 0
+        inputs = mrcal.cameramodel(str(out / "camera-0.cameramodel")).optimization_inputs()
+        assert bool(inputs["do_apply_regularization"]) is regularized
+        _, x, J, _ = mrcal.optimizer_callback(**inputs, no_factorization=True)
+        J = J.toarray()
+        step = np.linalg.lstsq(J, -x, rcond=None)[0]
+        gain = (x @ x - np.sum((x + J @ step) ** 2)) / (x @ x)
+        # written to ~10 digits: 1e-9 is far below what the other problem's optimum gains
+        assert gain < 1e-9, (flags, gain)
+
+
+def test_calibrate_refuses_a_model_that_does_not_fit_the_lens(tmp_path, rng, capsys):
+    """A 180-degree fisheye (kannala_brandt) calibrated as opencv5 (the default model):
+    exit 2 naming the model as a likely cause, nothing written; --accept-implausible keeps
+    it with the same message as a warning.  Boards 0.16 m away out to 85 degrees: opencv5's
+    RMS is ~4 px, twice rig.plausibility's bound of ~2.2 px for 500 points."""
+    fisheye = np.array([170.0, 170.0, 321.0, 239.0, 0.02, -0.01, 0.003, -0.001])
+    points = CHESS.points()
+    views = []
+    for k in range(10):
+        theta = np.radians(85.0) * (k + 0.5) / 10
+        direction = np.array([np.sin(theta) * np.cos(k), np.sin(theta) * np.sin(k),
+                              np.cos(theta)])
+        R = matrix_from_rotvec(np.cross([0.0, 0.0, 1.0], direction) + 0.1 * rng.normal(size=3))
+        pixels = calib.project(points @ R.T + 0.16 * direction, "kannala_brandt", fisheye)
+        views.append(pixels + rng.normal(0, 0.2, pixels.shape))
+    _write_views(tmp_path / "det", views)
+    out = tmp_path / "out"
+    assert run("calibrate", str(tmp_path / "det"), "--target", "chessboard_9x6",
+               "--out", str(out)) == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "implausible" in err and "--model" in err
+    assert not (out / "camera.json").exists()
+    assert run("calibrate", str(tmp_path / "det"), "--target", "chessboard_9x6",
+               "--out", str(out), "--accept-implausible") == 0
+    assert "implausible" in capsys.readouterr().out
+    assert (out / "camera.json").is_file()
+    # the right model fits: no refusal
+    assert run("calibrate", str(tmp_path / "det"), "--target", "chessboard_9x6",
+               "--model", "kannala_brandt", "--out", str(tmp_path / "kb")) == 0

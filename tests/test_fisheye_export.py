@@ -158,6 +158,7 @@ def test_calibrate_command_runs_a_fisheye_and_writes_its_files(tmp_path, model, 
          str(tmp_path / "corners.vnl"), "--object-spacing", str(spacing), "--object-width-n",
          "9", "--object-height-n", "6", "--imagersize", *map(str, IMAGE_SIZE),
          "--model", model, "--no-outlier-rejection", "--flat-target",
+         "--no-regularization",   # noise-free corners: the plain problem's optimum is the truth
          "--out", str(tmp_path / "out")], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert f"model {model}: RMS" in result.stdout

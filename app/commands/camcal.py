@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from rigcal.app.cli import Command, Output
-from rigcal.app.commands.inputs import add_robust_fit_arguments, target_shape_choice
+from rigcal.app.commands.inputs import (add_accept_implausible_argument,
+                                        add_robust_fit_arguments, target_shape_choice)
 from rigcal.app.pipeline.model_comparison import compare_and_choose
 from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig, default_provenance, write_rig
@@ -48,6 +49,7 @@ from rigcal.calib.single import (CAMCAL_MODES, DEFAULT_CAMCAL_MODE, SingleCalibr
                                  SingleOptions, calibrate_single)
 from rigcal.calib.target_warp import target_warp_document, target_warp_summary
 from rigcal.errors import InputError, listed
+from rigcal.rig.plausibility import ImplausibleCalibration, camera_implausibility
 from rigcal.fileio import (atomic_write_bytes, atomic_write_json,
                            atomic_write_text, check_file_name, check_output_file)
 from rigcal.targets.camcal_pt import read_camcal_pt, write_camcal_pt
@@ -321,6 +323,18 @@ def _views_from_corners(args):
     return points, corners.pixels[0], size, list(corners.image_names[0]), None
 
 
+def _check_plausible(result: SingleCalibration, names, accept: bool) -> None:
+    """ImplausibleCalibration (exit 2, nothing written) when no detector's noise explains
+    the residuals (rig.plausibility.camera_implausibility); with `accept`, a warning."""
+    problem = camera_implausibility(result.residuals_px, result.outliers, names)
+    if problem is None:
+        return
+    if not accept:
+        raise ImplausibleCalibration(problem + " (to keep the result anyway: "
+                                     "--accept-implausible)", source="calibration")
+    print(f"warning: {problem}")
+
+
 def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, points: np.ndarray,
                        pixels: np.ndarray, args, out: Path) -> Path:
     """<out>/<name>-0.cameramodel, carrying mrcal's optimization_inputs (the problem rigcal
@@ -332,7 +346,8 @@ def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, points: np.nda
         models=[result.model], intrinsics=[result.params], image_sizes=[result.image_size],
         cam_from_rig=[poses.Pose(np.eye(3), np.zeros(3))],
         rig_from_target=poses.Pose(result.R_cam_from_target, result.t_cam_from_target),
-        target_warp=result.target_warp, regularized=is_splined(result.model),
+        target_warp=result.target_warp,
+        regularized=is_splined(result.model) or result.options.regularize,
         fixed_core=is_splined(result.model))   # calibrate_single's splined solve
     note = f"rigcal calibrate, RMS {result.rms_px:.4f} px per point"
     return write_mrcal(rig, out, prefix=f"{args.name}-", optimization_inputs=inputs,
@@ -392,6 +407,7 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "image centre")
     add_robust_fit_arguments(parser, scope="", threshold_unit="px, or m for --error object",
                              automatic=", pixel error")
+    add_accept_implausible_argument(parser)
     parser.add_argument("--out", default=".", help="output folder (default .)")
     parser.add_argument("--name", default="camera", help="camera name (default camera)")
 
@@ -438,7 +454,8 @@ def _run_calibrate(args: argparse.Namespace) -> int:
                             outlier_threshold=args.outlier_threshold,
                             reject_outliers=not args.no_outlier_rejection and (
                                 args.error == "pixel" or args.outlier_threshold is not None),
-                            estimate_target_shape=shape)
+                            estimate_target_shape=shape,
+                            regularize=not args.no_regularization and args.error == "pixel")
     source = args.corners or args.folder
     if len(args.model) > 1:
         result = compare_and_choose(points, pixels[usable], args.model, image_size=size,
@@ -450,6 +467,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
                                       image_size=size, circles=circles, options=options)
         except InputError as exc:   # about the views as a whole: name what they were read from
             raise InputError(f"the {int(usable.sum())} views of {source}: {exc}") from None
+    _check_plausible(result, [n for n, u in zip(names, usable) if u], args.accept_implausible)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     provenance = default_provenance(options={
