@@ -31,6 +31,7 @@ BENCHMARKS: dict[str, str] = {
     "fisheye": "bench.fisheye:bench_fisheye",
     "rig": "bench.rig:bench_rig",
     "recon": "bench.recon:bench_recon",
+    "recon-fisheye": "bench.recon_fisheye:bench_recon_fisheye",
     "weak": "bench.weak:bench_weak",
     "weak-images": "bench.weak:bench_images",
     "weak-euroc": "bench.weak_euroc:bench_weak_euroc",
@@ -48,6 +49,8 @@ STANDALONE: dict[str, str] = {
     "python -m bench.rig [--quick | --scaling | --consistency SEEDS]":
         "the rig table's subsets, and SLM's covariance against its errors",
     "python -m bench.recon [sparse|dense|box|boofcv]": "one recon table",
+    "python -m bench.recon_fisheye [--side PX | --write DIR]":
+        "dense latlon stereo through 190-degree lenses, or the pair as files",
     "python -m bench.weak [--failures | --images]":
         "the Devernay upgrade's wrong-solution rate, or the upgrade from rendered images",
     "python -m bench.stratified [synthetic|house|eq3|fountain]": "one stratified table",

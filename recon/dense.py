@@ -86,7 +86,8 @@ class DenseResult:
     rectification    StereoRectification
     rectified        (image0, image1) rectified images (H, W[, C])
     disparity        (H, W) float32 px, NaN where SGBM found none
-    depth            (H, W) float64 metres (rect0 z), NaN where no disparity
+    depth            (H, W) float64 metres, NaN where no disparity: rect0 z (pinhole),
+                     the range from camera 0 (latlon)
     cloud            PointCloud of the valid pixels
     """
 
@@ -113,20 +114,23 @@ def disparity(rectified0, rectified1, *,
                          source="rectified1")
     if images[0].dtype != np.uint8:
         raise InputError(f"SGBM needs 8-bit images, got {images[0].dtype}", source="rectified0")
-    grey = [_grey(image) for image in images]
-    raw = parameters.matcher(1).compute(grey[0], grey[1]).astype(np.float32)
+    # SGBM leaves its first min_disparity + num_disparities columns without a disparity
+    # (their search would start left of image 1): black columns on the left keep the
+    # image's own, whose matches in image 1 may then fall off its edge, as they should.
+    pad = max(0, parameters.min_disparity + parameters.num_disparities)
+    grey = [cv2.copyMakeBorder(_grey(image), 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+            for image in images]
+    raw = parameters.matcher(1).compute(grey[0], grey[1])[:, pad:].astype(np.float32)
     result = raw / _SGBM_DISPARITY_SCALE
     result[raw < (parameters.min_disparity - 1) * _SGBM_DISPARITY_SCALE + 1] = np.nan
     result[result <= 0] = np.nan
     return result
 
 
-def depth_from_disparity(disparity_px: np.ndarray,
-                         rectification: StereoRectification) -> np.ndarray:
-    """Depth Z = f B / d (H, W) in metres along rect0's z; NaN where d <= 0 or NaN."""
-    d = np.asarray(disparity_px, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(d > 0, rectification.focal_px * rectification.baseline_m / d, np.nan)
+def depth_from_disparity(disparity_px: np.ndarray, rectification) -> np.ndarray:
+    """(H, W) metres from a disparity image (H, W) px; NaN where d <= 0 or NaN: depth
+    Z = f B / d along rect0's z (pinhole), or the range from camera 0 (recon.latlon)."""
+    return rectification.distance_from_disparity(disparity_px)
 
 
 def depth_sigma(depth_m, rectification: StereoRectification, *,
@@ -136,15 +140,14 @@ def depth_sigma(depth_m, rectification: StereoRectification, *,
             / (rectification.focal_px * rectification.baseline_m))
 
 
-def points_from_depth(depth_m: np.ndarray, rectification: StereoRectification) -> np.ndarray:
-    """(H, W) depth -> (H, W, 3) points in the rig frame (NaN where depth is NaN)."""
-    height, width = depth_m.shape
-    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
-    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(rectification.K).T
+def points_from_depth(depth_m: np.ndarray, rectification) -> np.ndarray:
+    """(H, W) depth (or latlon range) -> (H, W, 3) points in the rig frame (NaN where
+    depth is NaN)."""
+    rays = rectification.pixel_rays()
     return poses.transform(*rectification.rig_from_rect0, rays * depth_m[..., None])
 
 
-def point_cloud(depth_m: np.ndarray, rectification: StereoRectification,
+def point_cloud(depth_m: np.ndarray, rectification,
                 image0: np.ndarray | None = None) -> PointCloud:
     """Valid pixels of a depth map as a PointCloud; colours from a colour (BGR)
     rectified image0 (H, W, 3), none for grey."""
@@ -157,7 +160,7 @@ def point_cloud(depth_m: np.ndarray, rectification: StereoRectification,
     return PointCloud(points[valid], colours, np.column_stack([columns, rows]).astype(float))
 
 
-def source_inside(rectification: StereoRectification, rig: CameraRig, which: int) -> np.ndarray:
+def source_inside(rectification, rig: CameraRig, which: int) -> np.ndarray:
     """(H, W) bool: rectified pixels of pair camera `which` that come from its imager."""
     width, height = rig.cameras[rectification.cameras[which]].image_size
     map_x, map_y = rectification.maps[which]
@@ -168,8 +171,9 @@ def reconstruct_dense(rig: CameraRig, image0, image1, *,
                       cameras: tuple[int | str, int | str] = (0, 1),
                       rectify_options: RectifyOptions = RectifyOptions(),
                       parameters: SgbmParameters = SgbmParameters(),
-                      rectification: StereoRectification | None = None) -> DenseResult:
-    """Rectify (or reuse `rectification`), SGBM, depth, and a cloud in the rig frame.
+                      rectification=None) -> DenseResult:
+    """Rectify (or reuse `rectification`: a StereoRectification, or recon.latlon's
+    LatlonRectification for wide pairs), SGBM, depth, and a cloud in the rig frame.
     image0/1 are the original images (H, W[, 3]) of the two cameras (BGR if colour)."""
     if rectification is None:
         rectification = rectify(rig, cameras=cameras, options=rectify_options)

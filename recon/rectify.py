@@ -21,6 +21,7 @@ depth Z = f B / d.  Give the left camera first, or the images come out turned.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -88,9 +89,33 @@ class StereoRectification:
     rig_from_rect0: poses.Pose
     maps: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
+    #: The rectified cameras' projection (recon.latlon has the other one).
+    projection: ClassVar[str] = "pinhole"
+
     @property
     def focal_px(self) -> float:
         return float(self.K[0, 0])
+
+    def pixels_from_rays(self, rays) -> np.ndarray:
+        """Rays (..., 3) in a rectified camera's frame -> its pixels (..., 2); NaN for
+        rays at z <= 0 (a pinhole images none of them)."""
+        rays = np.asarray(rays, dtype=float) @ self.K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(rays[..., 2:] > 0, rays[..., :2] / rays[..., 2:], np.nan)
+
+    def pixel_rays(self) -> np.ndarray:
+        """(H, W, 3) ray of every rectified camera-0 pixel, scaled to z = 1, so that a
+        pixel's point is distance_from_disparity × its ray."""
+        width, height = self.image_size
+        u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+        return np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(self.K).T
+
+    def distance_from_disparity(self, disparity_px) -> np.ndarray:
+        """Depth Z = f B / d (H, W) metres along rect0's z from a disparity image
+        (H, W) px; NaN where d <= 0 or NaN."""
+        d = np.asarray(disparity_px, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(d > 0, self.focal_px * self.baseline_m / d, np.nan)
 
 
 # ------------------------------------------------------------------ geometry
@@ -223,9 +248,10 @@ def check_image(image, camera: Camera, argument: str) -> np.ndarray:
     return array
 
 
-def remap_pair(rectification: StereoRectification, rig: CameraRig, image0, image1, *,
+def remap_pair(rectification, rig: CameraRig, image0, image1, *,
                interpolation: int = cv2.INTER_LINEAR) -> tuple[np.ndarray, np.ndarray]:
-    """Rectified images of cameras (i0, i1), each (height, width[, C]); black outside."""
+    """Rectified images of cameras (i0, i1), each (height, width[, C]); black outside
+    (any rectification with maps: pinhole here, or recon.latlon's)."""
     images = [check_image(image, rig.cameras[i], name) for image, i, name in
               zip((image0, image1), rectification.cameras, ("image0", "image1"))]
     return tuple(cv2.remap(image, map_x, map_y, interpolation, borderMode=cv2.BORDER_CONSTANT,
@@ -233,13 +259,11 @@ def remap_pair(rectification: StereoRectification, rig: CameraRig, image0, image
                  for image, (map_x, map_y) in zip(images, rectification.maps))
 
 
-def rectify_pixels(rectification: StereoRectification, rig: CameraRig, which: int,
-                   pixels) -> np.ndarray:
-    """Original pixels (N, 2) of pair camera `which` (0 or 1) -> rectified pixels (N, 2)."""
+def rectify_pixels(rectification, rig: CameraRig, which: int, pixels) -> np.ndarray:
+    """Original pixels (N, 2) of pair camera `which` (0 or 1) -> rectified pixels (N, 2)
+    (any rectification: pinhole here, or recon.latlon's)."""
     if which not in (0, 1):
         raise InputError(f"must be 0 or 1, got {which!r}", source="which")
     camera = rig.cameras[rectification.cameras[which]]
     rays = unproject(np.asarray(pixels, dtype=float), camera.model, camera.params)
-    rotated = rays @ rectification.rect_from_cam[which].T @ rectification.K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(rotated[:, 2:] > 0, rotated[:, :2] / rotated[:, 2:], np.nan)
+    return rectification.pixels_from_rays(rays @ rectification.rect_from_cam[which].T)

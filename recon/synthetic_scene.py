@@ -94,6 +94,16 @@ def _hits(patch: TexturedPatch, centre: np.ndarray, directions: np.ndarray):
     return np.where(inside, s, np.inf), np.column_stack([u, v]) / patch.texel_m
 
 
+def ray_distances(patches: Sequence[TexturedPatch], centre, directions) -> np.ndarray:
+    """Ray parameter s (n,) of the nearest patch hit by each ray centre + s d (inf: no hit):
+    the range in metres for unit directions (n, 3); centre (3,) in the rig frame."""
+    directions = np.asarray(directions, dtype=float).reshape(-1, 3)
+    best = np.full(len(directions), np.inf)
+    for patch in patches:
+        best = np.minimum(best, _hits(patch, np.asarray(centre, dtype=float), directions)[0])
+    return best
+
+
 def _sample(texture: np.ndarray, texels: np.ndarray) -> np.ndarray:
     """Bilinear, tiled texture values (n,) at texel coordinates (n, 2)."""
     count = len(texels)
