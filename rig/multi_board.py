@@ -70,14 +70,18 @@ def _check_layout(data: RigObservations, point_board, board_names) -> np.ndarray
     return point_board.astype(np.int64)
 
 
-#: A view's board points span a plane (a homography, Zhang) when the second singular value
-#: of their spread is at least this fraction of the first: two rows of a board, not one.
-MIN_PLANE_SPREAD = 0.1
+#: A view initialises (Zhang, the chained poses) when it sees this many points of a board
+#: spread over a patch whose second singular value is at least MIN_PLANE_SPREAD of the
+#: first: a sliver of a board (one or two rows at an image edge) gives a homography whose
+#: pose can put the board behind the camera (seen on the ring scene); it still counts in
+#: the bundle.
+MIN_INITIAL_POINTS = 12
+MIN_PLANE_SPREAD = 0.25
 
 
 def _spans_plane(points: np.ndarray) -> bool:
-    """points (n, 3): MIN_POINTS_PER_VIEW+ of them, not (nearly) on one line."""
-    if len(points) < MIN_POINTS_PER_VIEW:
+    """points (n, 3): MIN_INITIAL_POINTS+ of them, spread in two directions."""
+    if len(points) < max(MIN_INITIAL_POINTS, MIN_POINTS_PER_VIEW):
         return False
     singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
     return bool(singular[1] >= MIN_PLANE_SPREAD * singular[0])

@@ -4,8 +4,9 @@ truth (tests, bench/multi_board.py).
 The "ring" scene: C cameras at the rig's centre pointing outward, 360 / C degrees apart
 in yaw (about the rig's vertical, camera 0's -y), each with a horizontal field of view
 fov_deg; the object is B boards on an arc around the rig, facing its centre, board k at
-azimuth (k - (B - 1) / 2) * board_spacing_deg and radius `radius`; the rig turns (yaw at
-random) and sways (pitch/roll, a few centimetres) in the middle.  With boards spaced
+azimuth (k - (B - 1) / 2) * board_spacing_deg and radius `radius`, pitched by
++-board_pitch_deg in turn; the rig turns (yaw at random) and sways (pitch/roll within 15
+degrees, a few centimetres) in the middle.  With boards spaced
 closer than the cameras, a camera between two boards sees both (that links the boards),
 while no two cameras see one board at the same time when fov + a board's width < the
 cameras' spacing (checked by the tests on the scene itself).  Truth and noise come from
@@ -69,7 +70,8 @@ def _yaw(degrees: float) -> np.ndarray:
 
 def board_ring(board: TargetSpec, *, num_cameras: int = 4, num_boards: int = 3,
                num_positions: int = 40, radius: float = 1.5, board_spacing_deg: float = 50.0,
-               fov_deg: float = 50.0, image_size: tuple[int, int] = (640, 480),
+               fov_deg: float = 50.0, board_pitch_deg: float = 20.0,
+               image_size: tuple[int, int] = (640, 480),
                min_points: int = 6, seed: int = 0) -> BoardRing:
     """The ring scene (module docstring) with `board`'s points on every board (z = 0 in its
     frame, seen from -z); views of fewer than min_points points of a board are dropped."""
@@ -81,8 +83,12 @@ def board_ring(board: TargetSpec, *, num_cameras: int = 4, num_boards: int = 3,
     # board k, in the ring's frame (centre of the rig's travel, y down): its z axis outward
     ring_from_board = []
     for k in range(num_boards):
-        R = _yaw((k - (num_boards - 1) / 2) * board_spacing_deg)   # columns: x, y, z of the board
-        ring_from_board.append((R, R @ np.array([0.0, 0.0, radius]) - R @ points.mean(axis=0)))
+        # columns: x, y, z of the board; pitched +-board_pitch_deg in turn (Zhang needs
+        # views of the boards at different tilts, not only about the vertical)
+        pitch = math.radians(board_pitch_deg * (1 if k % 2 == 0 else -1))
+        yaw = _yaw((k - (num_boards - 1) / 2) * board_spacing_deg)
+        R = yaw @ poses.matrix_from_rotvec([pitch, 0.0, 0.0])
+        ring_from_board.append((R, yaw @ np.array([0.0, 0.0, radius]) - R @ points.mean(axis=0)))
     board0_from_ring = poses.invert(*ring_from_board[0])   # the object frame is board 0's
     object_from_board = [poses.compose(*board0_from_ring, *p) for p in ring_from_board]
     # the cameras on the rig's body, 5 cm out from its centre; the rig frame is camera 0's
@@ -92,7 +98,7 @@ def board_ring(board: TargetSpec, *, num_cameras: int = 4, num_boards: int = 3,
     cam_from_rig = [poses.compose(*poses.invert(*p), *body_from_cam[0]) for p in body_from_cam]
     rig_from_object = []
     for _ in range(num_positions):
-        tilt = np.radians(rng.uniform(-10, 10, 2))
+        tilt = np.radians(rng.uniform(-15, 15, 2))
         R = poses.matrix_from_rotvec([tilt[0], 0.0, tilt[1]]) @ _yaw(rng.uniform(0, 360)).T
         body_from_ring = (R, rng.uniform(-0.15, 0.15, 3) * [1, 0.3, 1])
         rig_from_object.append(poses.compose(

@@ -1,0 +1,189 @@
+"""Targets of several boards (rig.multi_board, targets.specs.multi, calib bundle's board
+blocks): a rig of 4 outward cameras without overlapping views, calibrated through a
+3-board object; the same rig without its middle board refused by name."""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from rigcal.calib import poses
+from rigcal.calib.bundle import BundleProblem, bundle_adjust
+from rigcal.calib.bundle_checks import check_problem, predict_pixels
+from rigcal.errors import InputError
+from rigcal.rig.calibrate import RigOptions
+from rigcal.rig.multi_board import calibrate_multi_board
+from rigcal.rig.synthetic_boards import board_ring
+from rigcal.targets.specs.loader import load_spec, spec_from_fields
+
+SIGMA_PX = 0.3            # pixel noise per coordinate
+BOARD_NAMES = ("left", "middle", "right")
+
+
+@functools.lru_cache(maxsize=1)
+def scene():
+    board = spec_from_fields({"kind": "charuco", "squares_x": 10, "squares_y": 7,
+                              "square_size": 0.05, "marker_size": 0.035,
+                              "dictionary": "DICT_5X5_100"})
+    return board_ring(board, num_positions=30, seed=3)
+
+
+@functools.lru_cache(maxsize=1)
+def solved():
+    truth = scene()
+    data = truth.observations(sigma_px=SIGMA_PX, seed=11)
+    return data, calibrate_multi_board(data, truth.point_board, BOARD_NAMES)
+
+
+def tangent_error(R, t, R_true, t_true) -> np.ndarray:
+    """(6,) (rotation vector of R R_true^T, t - t_true): the tangent of calib.bundle's stds."""
+    return np.concatenate([poses.rotvec_from_matrix(R @ R_true.T), t - t_true])
+
+
+def test_the_scene_has_no_overlapping_views_and_views_that_see_two_boards():
+    views = scene().board_views() > 0                          # (C, M, B)
+    assert views.sum(axis=0).max() == 1, "two cameras see one board at one position"
+    assert (views.sum(axis=2) >= 2).sum() >= 3, "no view sees two boards: nothing links them"
+    assert np.all(views.any(axis=(1, 2))), "a camera sees no board"
+
+
+def test_rig_and_boards_are_calibrated_to_the_noise_floor():
+    truth = scene()
+    data, result = solved()
+    cal = result.calibration
+    # RMS per point of a least-squares fit at the noise floor: E[rms^2] = 2 sigma^2 (1 - F/2K);
+    # its relative spread is ~1/sqrt(2K) (chi-square), 5 of them allowed.
+    K, F = cal.num_observations, cal.bundle.num_free_parameters
+    expected = SIGMA_PX * math.sqrt(2 * (1 - F / (2 * K)))
+    assert abs(cal.rms_px - expected) < 5 * expected / math.sqrt(2 * K)
+    # every estimate within 5 of its own standard deviations of the truth (36 components:
+    # a 5-sigma miss by chance is ~2e-5): wrong derivatives would break the optimum or the
+    # covariance
+    for c, camera in enumerate(cal.rig.cameras[1:], start=1):
+        error = tangent_error(*camera.cam_from_rig, truth.cam_from_rig.R[c],
+                              truth.cam_from_rig.t[c])
+        assert np.all(np.abs(error) < 5 * cal.cam_from_rig_std[c]), (c, error)
+    for b in (1, 2):
+        error = tangent_error(result.object_from_board.R[b], result.object_from_board.t[b],
+                              truth.object_from_board.R[b], truth.object_from_board.t[b])
+        assert np.all(np.abs(error) < 5 * result.object_from_board_std[b]), (b, error)
+    assert np.all(np.isnan(result.object_from_board_std[0]))      # board 0: the object frame
+
+
+def test_the_solution_is_a_minimum_of_the_true_cost_over_the_boards_poses():
+    """A Gauss-Newton step on the boards' poses from central differences of the residuals
+    computed in Python (bundle_checks.predict_pixels) must be a tiny fraction of their std
+    at the solver's optimum: the native Jacobians (bundle_boards.h) led to the true one."""
+    truth = scene()
+    data, result = solved()
+    cal = result.calibration
+    obs = data.as_bundle_observations()
+    inlier = ~cal.bundle.outliers
+    base = BundleProblem(list(data.models), cal.bundle.intrinsics, cal.bundle.cam_from_rig,
+                         cal.bundle.rig_from_target, data.target_points, obs,
+                         object_from_board=result.object_from_board, point_board=truth.point_board)
+
+    def residuals(delta):            # delta (12,): tangents of boards 1 and 2
+        R, t = result.object_from_board.R.copy(), result.object_from_board.t.copy()
+        for k, b in enumerate((1, 2)):
+            R[b] = poses.matrix_from_rotvec(delta[6 * k:6 * k + 3]) @ R[b]
+            t[b] = t[b] + delta[6 * k + 3:6 * k + 6]
+        checked = check_problem(dataclasses.replace(base, object_from_board=(R, t)),
+                                cal.bundle and _options())
+        return (predict_pixels(checked) - obs.pixels)[inlier].ravel()
+
+    step = 1e-6
+    J = np.column_stack([(residuals(step * e) - residuals(-step * e)) / (2 * step)
+                         for e in np.eye(12)])
+    gauss_newton = np.linalg.lstsq(J, -residuals(np.zeros(12)), rcond=None)[0]
+    std = np.concatenate([result.object_from_board_std[1], result.object_from_board_std[2]])
+    assert np.all(np.abs(gauss_newton) < 0.01 * std), gauss_newton / std
+
+
+def _options():
+    from rigcal.calib.bundle import BundleOptions
+    return BundleOptions()
+
+
+def test_without_the_middle_board_the_cameras_that_cannot_be_linked_are_named():
+    truth = scene()
+    data = truth.observations(sigma_px=SIGMA_PX, seed=11)
+    pixels = data.pixels.copy()
+    pixels[:, :, truth.point_board == 1] = np.nan
+    with pytest.raises(InputError, match="disconnected") as info:
+        calibrate_multi_board(dataclasses.replace(data, pixels=pixels), truth.point_board,
+                              BOARD_NAMES)
+    message = str(info.value)
+    assert "'cam1', 'cam2', 'cam3' cannot be linked" in message
+    assert "'right' cannot be linked" in message and "'middle' are seen in no" in message
+
+
+def test_bad_options_and_layouts_are_refused():
+    truth = scene()
+    data = truth.observations(sigma_px=SIGMA_PX, seed=11)
+    with pytest.raises(InputError, match="ONE"):
+        calibrate_multi_board(data, truth.point_board, BOARD_NAMES, RigOptions(method="ONE"))
+    with pytest.raises(InputError, match="point_board"):
+        calibrate_multi_board(data, truth.point_board[:-1], BOARD_NAMES)
+    with pytest.raises(InputError, match=r"in \[0, 2\)"):
+        calibrate_multi_board(data, truth.point_board, BOARD_NAMES[:2])
+
+
+def test_the_bundle_refuses_bad_boards():
+    truth = scene()
+    data = truth.observations(sigma_px=SIGMA_PX, seed=11)
+    obs = data.as_bundle_observations()
+    problem = BundleProblem(["pinhole"] * 4, [truth.params] * 4, truth.cam_from_rig,
+                            truth.rig_from_object, truth.board_points, obs,
+                            object_from_board=truth.object_from_board,
+                            point_board=truth.point_board)
+    turned = (truth.object_from_board.R[[1, 1, 2]], truth.object_from_board.t[[1, 1, 2]])
+    for bad, match in ((dict(object_from_board=turned), "board 0's pose must be the identity"),
+                       (dict(point_board=truth.point_board[:5]), "point_board"),
+                       (dict(point_board=None), "needs point_board"),
+                       (dict(object_from_board=None), "needs object_from_board"),
+                       (dict(target_warp_basis=np.zeros((len(truth.board_points), 3, 2))),
+                        "cannot also be warped")):
+        with pytest.raises(InputError, match=match):
+            bundle_adjust(dataclasses.replace(problem, **bad))
+
+
+SPEC = """kind: multi
+boards:
+  - spec: {kind: ecocheck, squares_x: 9, squares_y: 7, square_size: 0.03, marker_id: 0, num_markers: 2}
+    name: front
+  - spec: back.yaml
+"""
+
+
+def test_a_multi_board_spec_numbers_every_board_apart(tmp_path):
+    (tmp_path / "back.yaml").write_text("kind: ecocheck\nsquares_x: 9\nsquares_y: 7\n"
+                                        "square_size: 0.03\nmarker_id: 1\nnum_markers: 2\n")
+    (tmp_path / "multi.yaml").write_text(SPEC)
+    spec = load_spec(tmp_path / "multi.yaml")
+    assert spec.board_names == ("front", "board1")
+    n = len(spec.boards[0].spec.point_ids())
+    assert spec.point_ids().tolist() == list(range(2 * n))
+    assert spec.board_of_points().tolist() == [0] * n + [1] * n
+    with pytest.raises(InputError, match="no fixed layout"):
+        spec.surfaces()
+
+
+@pytest.mark.parametrize("entries, match", [
+    ("  - spec: charuco_7x5\n  - spec: charuco_7x5\n    first_id: 3\n", "overlap: give first_id"),
+    ("  - spec: charuco_7x5\n", "at least 2 boards"),
+    ("  - spec: charuco_7x5\n  - spec: charuco_7x5\n    colour: red\n", "unknown field"),
+    ("  - spec: charuco_7x5\n  - spec: nothing_like_it\n", r"boards\[1\]\.spec"),
+    ("  - spec: charuco_7x5\n  - spec: charuco_7x5\n    first_id: -1\n", "first_id"),
+    ("  - spec: charuco_7x5\n  - spec: {kind: diskgrid, rows: 3, cols: 3, spacing: 0.02,"
+     " radius: 0.005}\n", "corner targets"),
+])
+def test_bad_multi_board_specs_name_the_file_and_the_board(tmp_path, entries, match):
+    path = tmp_path / "multi.yaml"
+    path.write_text("kind: multi\nboards:\n" + entries)
+    with pytest.raises(InputError, match=match) as info:
+        load_spec(path)
+    assert str(path) in str(info.value)
