@@ -58,6 +58,16 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="epipolar (Sampson) gate for matches, px (2)")
     parser.add_argument("--fit", choices=("all", "valid"), default="all",
                         help="rectified size: keep all source pixels, or only valid ones")
+    parser.add_argument("--rectification", choices=("auto", "pinhole", "latlon"),
+                        default="auto",
+                        help="dense: rectified views, pinhole or latitude-longitude "
+                             "(mrcal's LENSMODEL_LATLON: wide and fisheye lenses, rays "
+                             "beyond 90 degrees); auto: latlon when a camera sees more than "
+                             "120 degrees (default)")
+    parser.add_argument("--fov-deg", type=float, default=None, metavar="DEG",
+                        help="dense latlon: the lenses' full field of view (a fisheye's "
+                             "image circle), when it is narrower than the model's over the "
+                             "imager")
     parser.add_argument("--num-disparities", type=int, default=128, help="SGBM, multiple of 16")
     parser.add_argument("--min-disparity", type=int, default=0)
     parser.add_argument("--block-size", type=int, default=5, help="SGBM block size, odd")
@@ -153,7 +163,8 @@ def _table_matches(rig: CameraRig, path: str) -> Matches:
 _OPTIONS = {"pairs": "--pairs", "detections": "--detections",
             "pixel_sigma_px": "--pixel-sigma", "max_reprojection_px": "--max-reprojection-px",
             "detector": "--detector", "ratio": "--ratio", "max_epipolar_px": "--max-epipolar-px",
-            "fit": "--fit", "num_disparities": "--num-disparities",
+            "fit": "--fit", "fov_deg": "--fov-deg", "rectification": "--rectification",
+            "num_disparities": "--num-disparities",
             "min_disparity": "--min-disparity", "block_size": "--block-size"}
 
 
@@ -199,7 +210,9 @@ def _run(args: argparse.Namespace) -> int:
                                   num_disparities=args.num_disparities,
                                   block_size=args.block_size)
             dense_pairs(rig, _pairs(args.pairs), indices,
-                        DenseOptions(fit=args.fit, sgbm=sgbm, ascii_ply=args.ascii), output,
+                        DenseOptions(fit=args.fit, sgbm=sgbm, ascii_ply=args.ascii,
+                                     rectification=args.rectification, fov_deg=args.fov_deg),
+                        output,
                         progress=_progress)
     return 0
 

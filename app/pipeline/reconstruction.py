@@ -7,6 +7,7 @@ and rectify -> match -> cloud, dense.  The computations are recon's; a stage add
     write_points(folder, labels, estimates)           -> points.vnl, points.ply
     dense_pairs(rig, pairs, cameras, options, folder) -> per pair: rectified*.png,
                                                          disparity.png, cloud.ply
+                                                         (pinhole or latlon rectified)
 
 Errors name the inputs as the stages call them ("pairs", "detections", an image's path);
 `rigcal reconstruct` renames them after its options (recon.arguments.renamed_sources).
@@ -27,7 +28,8 @@ from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
 from rigcal.recon.matching import MatchOptions, match_detections, match_features
 from rigcal.recon.ply import write_ply
-from rigcal.recon.rectify import RectifyOptions, check_image, rectify
+from rigcal.recon.latlon import choose_projection, rectify_pair
+from rigcal.recon.rectify import check_image
 from rigcal.recon.rig_input import rig_covariance_from_calibration
 from rigcal.recon.triangulate import PointEstimates, triangulate
 from rigcal.recon.vnl import write_matches
@@ -158,22 +160,42 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class DenseOptions:
-    """The rectification (fit: "all" source pixels kept, or "valid" ones only) and SGBM's
-    parameters; ascii_ply writes the clouds as ASCII PLY."""
+    """The rectification (rectification: "auto", "pinhole" or "latlon", auto = latlon when
+    a camera sees more than recon.latlon.PINHOLE_MAX_FOV_DEG; fit: "all" source pixels
+    kept, or "valid" ones only; fov_deg: the lenses' field of view for latlon, None = the
+    models' over the imager) and SGBM's parameters; ascii_ply writes ASCII PLY clouds."""
 
     fit: str = "all"
     sgbm: SgbmParameters = SgbmParameters()
     ascii_ply: bool = False
+    rectification: str = "auto"
+    fov_deg: float | None = None
+
+
+def dense_rectification(rig: CameraRig, cameras: Sequence[int], options: DenseOptions, *,
+                        progress: Progress | None = None):
+    """The rectification of the pair `cameras` that options ask for (auto: chosen by the
+    cameras' fields of view), said in progress."""
+    projection, why = options.rectification, "as asked"
+    if projection == "auto":
+        projection, why = choose_projection(rig, tuple(cameras), fov_deg=options.fov_deg)
+    rectification = rectify_pair(rig, projection, cameras=tuple(cameras), fit=options.fit,
+                                 fov_deg=options.fov_deg)
+    if progress:
+        width, height = rectification.image_size
+        progress(f"rectification: {projection} ({why}), {width} x {height} px")
+    return rectification
 
 
 def dense_pairs(rig: CameraRig, pairs: Sequence[Pair], cameras: Sequence[int],
                 options: DenseOptions, folder: Path, *,
                 progress: Progress | None = None) -> list[Path]:
-    """The dense stage: each image pair rectified, matched (SGBM) and turned into a cloud,
+    """The dense stage: each image pair rectified (dense_rectification: pinhole, or
+    latitude–longitude for wide lenses), matched (SGBM) and turned into a cloud,
     written to folder/<pair>/ (rectified0/1.png, disparity.png: 16 x disparity as 16-bit,
     0 where none; cloud.ply).  Every image is checked before the first pair is written.
     Returns the cloud files."""
-    rectification = rectify(rig, cameras=tuple(cameras), options=RectifyOptions(fit=options.fit))
+    rectification = dense_rectification(rig, cameras, options, progress=progress)
     # Every image checked before the first pair's folder is written: a bad last image
     # must not leave the earlier pairs' outputs behind as if the run had worked.
     for pair in pairs:
