@@ -9,14 +9,12 @@ map per camera.  The folder holds index.html, figures/*.png, evaluation.json /
 .md and calibration.json; it references nothing outside itself (no scripts, no
 fonts, no network) and is written to a temporary sibling, then swapped in.
 
-Projection uncertainty: for a fixed direction in the camera frame (the ray the
-final calibration unprojects each pixel to), the pixel's covariance J Σ Jᵀ, where
-Σ is the SLM covariance of the camera's intrinsics (scaled by the residual
-variance, marginal over the target motion) and J = ∂pixel/∂intrinsics from
-rigcal.calib.project(get_gradients=True).  The map shows √λmax of that 2×2
-matrix (px).  It leaves out the uncertainty of the camera's pose in the rig and of
-the observation itself, and assumes the noise model of the bundle (independent,
-isotropic pixels): it is the lens's contribution only.
+Projection uncertainty: mrcal's definition (rig.uncertainty, calib.uncertainty): the
+final calibration's input noise propagated through its solve to the projection of a
+point at a given range, the rig frame itself averaged over the target positions (a
+camera's pose is not held fixed).  The maps show the worst-direction 1σ (px) at the
+median target distance and at infinity, per camera.  It assumes the bundle's noise model
+(independent, isotropic pixels, std estimated from the residuals).
 """
 from __future__ import annotations
 
@@ -26,16 +24,18 @@ from typing import Callable, Sequence
 import numpy as np
 
 from rigcal.app import report_figures as figures
+from rigcal.app.report_lens import lens_figure, lens_samples
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera
 from rigcal.calib.models import model_info, project, unproject
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigCalibration, RigOptions, calibrate_rig
-from rigcal.rig.crossval import cross_validate
+from rigcal.rig.crossval import cross_validate, median_range
 from rigcal.rig.evaluate import Evaluation, failure_lines
 from rigcal.rig.evaluation_output import LengthUnits, evaluated_methods, length_units
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.orientation import with_turns
+from rigcal.rig.uncertainty import UncertaintyMap, camera_uncertainty, rig_state_covariance
 
 #: Coverage grid over each imager (rows, columns); the 4 corner cells are "the corners".
 COVERAGE_GRID = (5, 5)
@@ -80,8 +80,10 @@ class CameraFacts:
     """What the checks know about one camera of the final calibration.
 
     coverage (rows, cols) bool occupied cells; corner_cells_seen of 4
-    uncertainty_px (rows, cols) projection std over the imager, NaN without covariance
+    uncertainty_px (rows, cols) projection std over the imager at the median target
+                   distance (mrcal's definition), NaN without covariance
     grid_x (cols,), grid_y (rows,) where it was sampled
+    uncertainty_maps  rig.uncertainty.UncertaintyMap at each of the report's ranges
     """
 
     camera: Camera
@@ -90,6 +92,7 @@ class CameraFacts:
     uncertainty_px: np.ndarray
     grid_x: np.ndarray
     grid_y: np.ndarray
+    uncertainty_maps: tuple[UncertaintyMap, ...] = ()
 
     @property
     def corner_cells_seen(self) -> int:
@@ -159,6 +162,22 @@ def projection_uncertainty(camera: Camera, covariance: np.ndarray,
     pixel_covariance = J @ covariance @ np.swapaxes(J, -1, -2)
     std = np.sqrt(np.clip(np.linalg.eigvalsh(pixel_covariance)[..., -1], 0, None))
     return grid_x, grid_y, std
+
+
+def uncertainty_at_ranges(data: RigObservations, calibration: RigCalibration
+                          ) -> tuple[tuple[UncertaintyMap, ...], ...]:
+    """Per camera, its projection uncertainty maps (rig.uncertainty, mrcal's definition) at
+    the median target distance and at infinity, on grids of about UNCERTAINTY_GRID samples;
+    () per camera when the calibration has none to propagate (not LM / SLM)."""
+    cameras = calibration.rig.cameras
+    if calibration.method not in ("LM", "SLM") or calibration.bundle is None:
+        return ((),) * len(cameras)
+    covariance = rig_state_covariance(data, calibration, RigOptions(method=calibration.method))
+    ranges = (median_range(data, calibration), np.inf)
+    return tuple(tuple(camera_uncertainty(
+        covariance, calibration.rig, c, r,
+        step_px=max(4, round((camera.image_size[0] - 1) / (UNCERTAINTY_GRID[1] - 1))))
+        for r in ranges) for c, camera in enumerate(cameras))
 
 
 def position_rms(residuals: np.ndarray) -> np.ndarray:
@@ -434,17 +453,18 @@ def final_calibration(data: RigObservations, positions: Sequence[int]):
 
 def _camera_facts(calibration: RigCalibration, subset: RigObservations) -> tuple[CameraFacts, ...]:
     facts = []
-    for c, camera in enumerate(calibration.rig.cameras):
-        covariance = intrinsics_covariance(calibration, c)
-        if covariance is not None:
-            grid_x, grid_y, std = projection_uncertainty(camera, covariance)
+    for c, (camera, maps) in enumerate(zip(calibration.rig.cameras,
+                                           uncertainty_at_ranges(subset, calibration))):
+        if maps:
+            grid_x, grid_y, std = maps[0].grid_px[0, :, 0], maps[0].grid_px[:, 0, 1], \
+                maps[0].std_px
         else:
             grid_x, grid_y = (np.linspace(0, s - 1, n) for s, n in
                               zip(camera.image_size, UNCERTAINTY_GRID[::-1]))
             std = np.full(UNCERTAINTY_GRID, np.nan)
         facts.append(CameraFacts(camera, float(calibration.camera_rms_px[c]),
                                  coverage_cells(subset.pixels[c], camera.image_size),
-                                 std, grid_x, grid_y))
+                                 std, grid_x, grid_y, maps))
     return tuple(facts)
 
 
@@ -493,11 +513,22 @@ def _figures(evaluation, calibration, data, cameras, rms, flagged):
                                            data.target_points,
                                            unit=length_units(evaluation.length_unit).length)))
     for c, facts in enumerate(cameras):
+        out.append(Figure(f"lens_{c}", "lens", f"{facts.camera.name}: each pixel's ray angle "
+                          "from the optical axis over the whole imager (rays beyond 90° "
+                          "included, the model's domain's outside hatched; dots: observed "
+                          "points) and the lens mapping beside the pinhole, equidistant and "
+                          "stereographic ones.",
+                          lens_figure(facts.camera, lens_samples(facts.camera),
+                                      data.pixels[c])))
+    for c, facts in enumerate(cameras):
         if np.any(np.isfinite(facts.uncertainty_px)):  # NaN where a pixel cannot unproject
+            maps = facts.uncertainty_maps
             out.append(Figure(f"uncertainty_{c}", "uncertainty", f"{facts.camera.name}: "
-                              "projection std from the intrinsics' covariance (see the note).",
-                              figures.uncertainty_map(facts.camera, facts.grid_x,
-                                                      facts.grid_y, facts.uncertainty_px)))
+                              "projection uncertainty at the median target distance and at "
+                              "infinity (see the note).",
+                              figures.projection_uncertainty_maps(
+                                  maps, [facts.camera.image_size] * len(maps),
+                                  unit=length_units(evaluation.length_unit).length)))
     return tuple(out), tuple(omitted)
 
 

@@ -45,13 +45,14 @@ SECTIONS = (("evaluation", "Held-out evaluation (Personnaz & Sturm §4.2)"),
             ("rig", "Rig geometry"),
             ("parameters", "Parameters"),
             ("crossval", "Odd/even cross-validation"),
+            ("lens", "Lens model over the whole image"),
             ("uncertainty", "Projection uncertainty"))
 
-UNCERTAINTY_NOTE = ("Pixel std of projecting a fixed direction in the camera frame, from the "
-                    "covariance of the camera's intrinsics only (SLM, marginal over the "
-                    "target motion, scaled by the residual variance): √λmax of J Σ Jᵀ with "
-                    "J = ∂pixel/∂intrinsics. It leaves out the camera's pose in the rig and "
-                    "the observation's own noise.")
+UNCERTAINTY_NOTE = ("Worst-direction 1σ of projecting a point at the given range, as mrcal "
+                    "defines it: the pixel noise (estimated from the residuals) propagated "
+                    "through the calibration's solve, the rig frame averaged over the target "
+                    "positions, so the camera's pose in the rig counts too (rigcal "
+                    "uncertainty prints and maps it at any range; docs/uncertainty.md).")
 
 # A tiny inline check (no network): marks each image loaded / broken in the DOM, so a
 # headless browser's --dump-dom shows whether every figure decoded.

@@ -277,3 +277,80 @@ def test_the_report_shows_the_odd_even_cross_validation(report):
     table = next(t for t in report.tables if t.section == "crossval")
     assert [row[0] for row in table.rows] == [c.camera.name for c in report.cameras]
     assert any(line.startswith("Odd/even cross-validation") for line in report.verdict)
+
+
+# ------------------------------------------- the lens over the whole image (#22) --
+
+# A 190-degree equidistant-like fisheye on a 1024 px square imager (the fisheye_stereo
+# preset's lens, fx = fy so that it is radially symmetric): its corners see ~140 degrees.
+FISHEYE = Camera("fisheye", "kannala_brandt",
+                 [266.5, 266.5, 512.9, 505.5, 0.0291, -0.00577, 2.4e-4, 5.8e-5], (1024, 1024))
+# EUCM with alpha = 0.7 > 1/2: its domain is Z > -w rho, w = (1 - alpha) / alpha, rays up
+# to acos(-w) = 115.4 degrees, whose image is a disc of radius ~395 px: the imager's
+# corners are outside the model's domain.
+LIMITED = Camera("eucm", "eucm", [250.0, 250.0, 511.5, 511.5, 0.7, 1.0], (1024, 1024))
+LIMITED_MAX_DEG = np.degrees(np.arccos(-(1 - 0.7) / 0.7))
+
+
+def _radius(camera, theta_deg):
+    theta = np.radians(theta_deg)
+    ray = np.array([[np.sin(theta), 0.0, np.cos(theta)]])
+    from rigcal.calib.models import project
+    return float(np.linalg.norm(project(ray, camera.model, camera.params)[0]
+                                - camera.params[2:4]))
+
+
+def test_lens_samples_cover_the_image_circle_beyond_90_degrees():
+    from rigcal.app.report_lens import lens_samples
+    samples = lens_samples(FISHEYE)
+    pixels = np.stack(np.meshgrid(samples.grid_x, samples.grid_y), axis=-1)
+    assert samples.grid_x[[0, -1]].tolist() == [0, 1023] and samples.outside_fraction == 0
+    # A radially symmetric lens: a pixel's ray is beyond 90 degrees exactly when the
+    # pixel is farther from (cx, cy) than the 90-degree ray's image (sampled pixels 3 px
+    # or more from that circle: the unprojection is exact to ~1e-8 px).
+    distance = np.linalg.norm(pixels - FISHEYE.params[2:4], axis=-1)
+    r90 = _radius(FISHEYE, 90.0)
+    clear = np.abs(distance - r90) > 3.0
+    np.testing.assert_array_equal((samples.theta_deg > 90)[clear], (distance > r90)[clear])
+    assert samples.beyond_90_fraction > 0.4   # the imager's corners (4 quarter-discs)
+    # The lens mapping runs to the largest angle on the imager (the corner farthest from
+    # the centre) and follows the model's own projection there.
+    corner = np.max(np.linalg.norm(np.array([[0, 0], [1023, 0], [0, 1023], [1023, 1023]])
+                                   - FISHEYE.params[2:4], axis=1))
+    assert samples.curve_theta_deg[-1] == pytest.approx(samples.max_theta_deg)
+    assert samples.curve_radius_px[0, -1] == pytest.approx(corner, rel=0.01)  # grid step
+
+
+def test_lens_samples_mask_outside_the_model_domain():
+    from rigcal.app.report_lens import lens_samples
+    samples = lens_samples(LIMITED)
+    pixels = np.stack(np.meshgrid(samples.grid_x, samples.grid_y), axis=-1)
+    distance = np.linalg.norm(pixels - LIMITED.params[2:4], axis=-1)
+    edge = _radius(LIMITED, LIMITED_MAX_DEG - 0.01)   # the domain's cone, just inside
+    outside = ~np.isfinite(samples.theta_deg)
+    assert outside.any() and np.all(distance[outside] > edge)
+    assert np.all(np.isfinite(samples.theta_deg[distance < edge - 1.0]))
+    # Inside, the rays reach the bound (within the grid step: ~1 degree near it).
+    assert LIMITED_MAX_DEG - 2.0 < samples.max_theta_deg < LIMITED_MAX_DEG
+
+
+def test_projection_uncertainty_covers_the_fisheye_image_beyond_90_degrees():
+    """The report's uncertainty map samples every pixel of the imager, the rays beyond 90
+    degrees included: Var(cx) = 4 px^2 gives 2 px wherever the model projects (du/dcx = 1
+    for every model), NaN only outside the model's domain."""
+    covariance = np.zeros((9, 9))
+    covariance[2, 2] = 4.0
+    grid_x, grid_y, std = projection_uncertainty(FISHEYE, covariance[:8, :8])
+    np.testing.assert_allclose(std, 2.0, atol=1e-9)
+    from rigcal.calib.models import unproject
+    rays = unproject(np.stack(np.meshgrid(grid_x, grid_y), axis=-1), FISHEYE.model,
+                     FISHEYE.params)
+    assert np.any(rays[..., 2] < 0)   # the grid reaches rays beyond 90 degrees
+    _, _, std = projection_uncertainty(LIMITED, covariance[:6, :6])
+    assert np.isnan(std).any() and np.allclose(std[np.isfinite(std)], 2.0, atol=1e-9)
+
+
+def test_the_report_has_a_lens_figure_per_camera(report):
+    lens = [f for f in report.figures if f.section == "lens"]
+    assert [f.name for f in lens] == [f"lens_{c}" for c in range(len(report.cameras))]
+    assert all(f.png[:8] == b"\x89PNG\r\n\x1a\n" for f in lens)
