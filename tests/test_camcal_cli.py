@@ -345,3 +345,27 @@ def test_calibrate_refuses_a_model_that_does_not_fit_the_lens(tmp_path, rng, cap
     # the right model fits: no refusal
     assert run("calibrate", str(tmp_path / "det"), "--target", "chessboard_9x6",
                "--model", "kannala_brandt", "--out", str(tmp_path / "kb")) == 0
+
+
+def test_calibrate_reports_the_deflection_of_a_board_in_squares(tmp_path, rng, capsys):
+    """A BoofCV board file without a unit: lengths in squares, and the deflection too."""
+    from rigcal.targets.specs.loader import load_spec
+    (tmp_path / "calibration_target.yaml").write_text(
+        "boofcv.alg.fiducial.calib.ConfigCalibrationTarget:\n  grid:\n    numRows: 7\n"
+        "    shapeSize: 30.0\n    numCols: 10\n  type: CHESSBOARD\n")
+    spec = load_spec(tmp_path / "calibration_target.yaml")
+    points = spec.points()
+    for k in range(8):
+        R = matrix_from_rotvec([0.4 * np.cos(k), 0.4 * np.sin(k), 0.1 * k])
+        t = np.array([0.8 * k - 2.0, 0.4 * k - 1.2, 20.0]) - R @ points.mean(axis=0)
+        pixels = calib.project(points @ R.T + t, "opencv5", OPENCV5)
+        write_detections(tmp_path / "det" / f"view{k}.json", Detections(
+            f"view{k}.png", "0" * 64, (640, 480), target_info(spec),
+            DetectorInfo("synthetic", "1", {}),
+            PointSet(spec.point_ids(), pixels + rng.normal(0, 0.2, pixels.shape))))
+    assert run("calibrate", str(tmp_path / "det"), "--target",
+               str(tmp_path / "calibration_target.yaml"), "--estimate-target-shape",
+               "--out", str(tmp_path / "out")) == 0
+    deflection = [line for line in capsys.readouterr().out.splitlines()
+                  if "target deflection" in line]
+    assert deflection and "squares" in deflection[0] and "mm" not in deflection[0]

@@ -182,7 +182,8 @@ def camcal_tos_text(P: np.ndarray) -> str:
             + "\n".join(rows) + "\n")
 
 
-def _summary(result: SingleCalibration) -> str:
+def _summary(result: SingleCalibration, length_unit: str = "m") -> str:
+    """The command's printed summary; length_unit: the target's ("m" or "square")."""
     inliers = int(np.isfinite(result.residuals_px[..., 0]).sum() - result.outliers.sum())
     lines = [f"model {result.model}: RMS {result.rms_px:.4f} px over {inliers} inliers"
              + (f", object-space RMS {1000 * result.rms_object_m:.4f} mm"
@@ -201,7 +202,8 @@ def _summary(result: SingleCalibration) -> str:
                      f"{np.sqrt(np.mean(knots**2)):.3g}: in the rig file")
     if result.target_warp is not None:
         lines.append("  target deflection: "
-                     + target_warp_summary(result.target_warp, result.target_warp_std))
+                     + target_warp_summary(result.target_warp, result.target_warp_std,
+                                           length_unit))
     lines += [f"warning: {w}" for w in result.warnings]
     return "\n".join(lines)
 
@@ -480,7 +482,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     rig = CameraRig((result.camera(name=args.name),), provenance)
     write_rig(out / f"{args.name}.json", rig)
     mrcal_path = _write_mrcal_model(result, rig, points, pixels[usable], args, out)
-    print(_summary(result))
+    print(_summary(result, "m" if args.corners else resolve_spec(args.target).length_unit))
     print(f"wrote {out / (args.name + '.json')} and {mrcal_path}")
     return 0
 
