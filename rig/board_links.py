@@ -141,11 +141,11 @@ def _refuse_unlinked(cams, boards, seen_cams, seen_boards, camera_names, board_n
         if unlinked:
             parts.append(f"{kind}(s) {quoted(names, unlinked)} cannot be linked")
         if unseen:
-            parts.append(f"{kind}(s) {quoted(names, unseen)} are seen in no usable view "
-                         f"(4+ points spanning the board)")
+            parts.append(f"{kind}(s) {quoted(names, unseen)} seen in no view that could "
+                         f"start the chain (enough points spread over a board)")
     raise InputError(
-        f"the co-visibility graph is disconnected: {'; '.join(parts)} (linked: camera "
-        f"{camera_names[reference]!r}, board {board_names[0]!r} and what chains to them), so "
-        f"their poses are undetermined.  Boards are linked by a view that sees two of them "
+        f"the co-visibility graph is disconnected: {'; '.join(parts)} to camera "
+        f"{camera_names[reference]!r} and board {board_names[0]!r}, so their poses are "
+        f"undetermined.  Boards are linked by a view that sees two of them "
         f"at once, cameras by a position at which each sees a linked board; add such views "
         f"(or a board that bridges the others)", source="observations")

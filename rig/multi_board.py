@@ -47,12 +47,14 @@ class MultiBoardCalibration:
                        frame
     object_from_board_std  (B, 6) tangent std (rad, m); NaN for board 0 or not computed
     board_names        (B,)
+    point_board        (P,) the board of every target point
     """
 
     calibration: RigCalibration
     object_from_board: poses.Pose
     object_from_board_std: np.ndarray
     board_names: tuple[str, ...]
+    point_board: np.ndarray
 
 
 def _check_layout(data: RigObservations, point_board, board_names) -> np.ndarray:
@@ -176,7 +178,7 @@ def calibrate_multi_board(data: RigObservations, point_board, board_names: Seque
     boards = poses.Pose(np.where(unknown[:, None, None], np.nan, bundle.object_from_board.R),
                         np.where(unknown[:, None], np.nan, bundle.object_from_board.t))
     return MultiBoardCalibration(result, boards, bundle.object_from_board_std,
-                                 tuple(board_names))
+                                 tuple(board_names), point_board)
 
 
 def _linked_positions(data: RigObservations, linked: LinkedPoses):

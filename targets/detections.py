@@ -187,6 +187,10 @@ def _register_builtin_detectors() -> None:
                                     square_grid.DETECTOR_VERSION, square_grid.detect_square_grid,
                                     lambda spec: square_grid.SquareGridOptions().as_json()))
     disks.register()
+    from rigcal.targets import multi_detect
+    register_detector(DetectorEntry("multi", "multi-board", multi_detect.DETECTOR_VERSION,
+                                    multi_detect.detect_multi_board,
+                                    multi_detect.multi_board_options))
 
 
 # ----------------------------------------------------------------------------- hashing

@@ -118,7 +118,7 @@ def test_without_the_middle_board_the_cameras_that_cannot_be_linked_are_named():
                               BOARD_NAMES)
     message = str(info.value)
     assert "'cam1', 'cam2', 'cam3' cannot be linked" in message
-    assert "'right' cannot be linked" in message and "'middle' are seen in no" in message
+    assert "'right' cannot be linked" in message and "'middle' seen in no view" in message
 
 
 def test_bad_options_and_layouts_are_refused():

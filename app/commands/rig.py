@@ -1,6 +1,7 @@
 """`rigcal rig`: calibrate a rig with ONE / INITIAL / LM / SLM and write its files (the
 calibration stages at once, rig.calibrate.calibrate_rig; files: rig.json,
-calibration-<METHOD>.json, one mrcal .cameramodel per camera)."""
+calibration-<METHOD>.json, one mrcal .cameramodel per camera).  A --target of kind multi
+(several boards) is solved with the boards' poses (app.pipeline.multi_board; boards.json)."""
 from __future__ import annotations
 
 import argparse
@@ -14,10 +15,11 @@ from rigcal.app.commands.inputs import (add_accept_implausible_argument,
                                         load_observations, robust_fit_options,
                                         target_length_unit)
 from rigcal.app.pipeline.calibration import write_calibration
+from rigcal.app.pipeline.multi_board import calibrate_target, in_object_frame, print_boards
 from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.calib.target_warp import target_warp_summary
 from rigcal.errors import InputError
-from rigcal.rig.calibrate import METHODS, RigOptions, calibrate_rig
+from rigcal.rig.calibrate import METHODS, RigOptions
 
 
 def check_options(args: argparse.Namespace) -> None:
@@ -87,9 +89,11 @@ def _run(args: argparse.Namespace) -> int:
     data = load_observations(args)
     print(f"rigcal rig: {data.num_cameras} cameras, {data.num_positions} positions, "
           f"{int(data.seen.sum())} observations; method {args.method}", file=sys.stderr)
-    result = calibrate_rig(data, rig_options(args))
+    result, boards = calibrate_target(data, getattr(args, "target", None), rig_options(args))
     out = Path(args.output)
     files = write_calibration(result, out)
+    if boards is not None:   # the exports see the object, not boards stacked in their frames
+        data = in_object_frame(data, boards.point_board, boards)
     exports = write_cameramodels(data, result, out)
     print(f"{result.method}: RMS {result.rms_px:.4f} px (per point) over "
           f"{result.num_observations} inliers")
@@ -101,6 +105,8 @@ def _run(args: argparse.Namespace) -> int:
     if result.target_warp is not None:
         print("  target deflection: " + target_warp_summary(
             result.target_warp, result.target_warp_std, target_length_unit(args)))
+    if boards is not None:
+        print(f"  wrote {print_boards(boards, out)}")
     for warning in result.warnings:
         print(f"  warning: {warning}")
     print(f"wrote {files.rig}, {files.summary}, {len(exports)} .cameramodel files")

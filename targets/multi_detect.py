@@ -1,0 +1,51 @@
+"""Detection of a target of several boards (targets.specs.multi): every board's own
+detector on the image, its ids moved into the board's range (Board.first_id), the points
+of all boards in one PointSet.  Boards that a detector could not tell apart (the same
+kind and fields: a ChArUco of the same dictionary, an ECoCheck of the same marker id) are
+refused before any image is read.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from rigcal.errors import InputError
+from rigcal.targets.detections import PointSet, detector_for
+
+DETECTOR_VERSION = "1"
+
+
+def _check_distinct(spec) -> None:
+    seen: dict[str, str] = {}
+    for board in spec.boards:
+        fields = {k: v for k, v in board.spec.fields().items() if k not in ("name", "margin")}
+        key = repr(sorted(fields.items()))
+        if key in seen:
+            raise InputError(f"boards {seen[key]!r} and {board.name!r} are the same board (kind "
+                             f"{board.spec.kind}, same codes): a detector cannot tell them "
+                             f"apart; give each its own codes (ECoCheck marker_id, another "
+                             f"ArUco dictionary or tag family)", source="--target",
+                             field="boards")
+        seen[key] = board.name
+
+
+def detect_multi_board(image: np.ndarray, spec) -> PointSet:
+    """The points of every board of `spec` (MultiBoardSpec) found in `image` (H, W[, 3]),
+    ids in the multi target's numbering; problem: why boards were refused, joined."""
+    _check_distinct(spec)
+    ids, pixels, problems, oriented = [], [], [], True
+    for board in spec.boards:
+        found = detector_for(board.spec).detect(image, board.spec)
+        oriented = oriented and (found.orientation_known or len(found) == 0)
+        if found.problem:
+            problems.append(f"{board.name}: {found.problem}")
+        ids.append(np.asarray(found.ids, int) + board.first_id)
+        pixels.append(np.asarray(found.pixels, float).reshape(-1, 2))
+    return PointSet(np.concatenate(ids), np.concatenate(pixels), problem="; ".join(problems),
+                    orientation_known=oriented)
+
+
+def multi_board_options(spec) -> dict:
+    """Every board's detector name and options (recorded; part of the cache key)."""
+    return {"boards": [{"name": board.name, "detector": detector_for(board.spec).name,
+                        "options": detector_for(board.spec).options(board.spec)}
+                       for board in spec.boards]}
