@@ -12,7 +12,8 @@ Two families of entry points:
   triangulate_midpoint (a baseline);
 - on pixels of any registered camera model with cam_from_world poses:
   triangulate_pair (Hartley–Sturm) and triangulate_views (N-view), both
-  refined by Gauss–Newton on the pixel reprojection error.
+  refined by Gauss–Newton on the pixel reprojection error, and
+  triangulate_rays (N-view on unit rays: rays at and beyond 90 degrees).
 """
 from __future__ import annotations
 
@@ -545,6 +546,69 @@ def triangulate_views(pixels, *, models: Sequence[str], params: Sequence,
     P = np.stack([_pinhole_projection(c) for c in cameras])
     linear = _finish(P, undistorted, _linear_homogeneous(P, undistorted), min_parallax_rad)
     return _models_result(linear, flat, cameras, refine_iterations, shape)
+
+
+def _unit_rays_in_world(camera: _Camera, pixels: np.ndarray) -> np.ndarray:
+    """Pixels (n, 2) -> unit rays (n, 3) in the world frame; NaN rows where a pixel is
+    NaN or the model cannot invert it.  Any direction, z <= 0 included."""
+    rays = unproject(np.where(np.isfinite(pixels), pixels, 0.0), camera.model, camera.params)
+    rays = np.where(np.isfinite(pixels).all(axis=1)[:, None], rays, np.nan)
+    return (rays / np.linalg.norm(rays, axis=1, keepdims=True)) @ camera.R
+
+
+def _nearest_to_rays(centres: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """The point (n, 3) nearest, in the least-squares sense, to the rays of centres
+    (V, 3) and unit directions (V, n, 3) (NaN = unobserved): sum_v (I - d d^T)(X - c_v) = 0
+    (the N-view midpoint); NaN where the system is singular (parallel rays)."""
+    observed = np.all(np.isfinite(directions), axis=-1)
+    d = np.where(observed[..., None], directions, 0.0)
+    projector = observed[..., None, None] * np.eye(3) - np.einsum("vni,vnj->vnij", d, d)
+    A = projector.sum(axis=0)                                   # (n, 3, 3)
+    b = np.einsum("vnij,vj->ni", projector, centres)
+    solvable = np.linalg.cond(A) < 1e12
+    safe = np.where(solvable[:, None, None], A, np.eye(3))
+    return np.where(solvable[:, None], np.linalg.solve(safe, b[..., None])[..., 0], np.nan)
+
+
+def triangulate_rays(pixels, *, models: Sequence[str], params: Sequence, R_cam_from_world,
+                     t_cam_from_world, refine_iterations: int = 10,
+                     min_parallax_rad: float = DEFAULT_MIN_PARALLAX_RAD) -> Triangulation:
+    """N-view triangulation on the cameras' unit rays, for rays at and beyond 90 degrees
+    from an axis (wide-angle models), which have no pinhole coordinates.
+
+    pixels            (V, ..., 2)  observations; NaN = not observed in that view
+    models, params    V model names and V parameter vectors
+    R_cam_from_world  (V, 3, 3), t_cam_from_world (V, 3)
+    The point nearest to the rays (least squares over their perpendicular distances),
+    then Gauss–Newton on the true pixel error (as triangulate_views).  BEHIND_CAMERA
+    means the point lies on the far side of an observing camera's ray (not z <= 0).
+    Returns Triangulation over (...), points in the world frame, error in px.
+    """
+    x = _observations(pixels, "pixels", allow_nan=True)
+    if x.ndim < 2 or x.shape[0] != len(models):
+        raise InputError(f"must have shape ({len(models)}, ..., 2), got {x.shape}",
+                         source="pixels")
+    cameras = _cameras(models, params, R_cam_from_world, t_cam_from_world)
+    shape = x.shape[1:-1]
+    flat = x.reshape(len(cameras), -1, 2)
+    directions = np.stack([_unit_rays_in_world(c, flat[v]) for v, c in enumerate(cameras)])
+    centres = np.stack([-c.R.T @ c.t for c in cameras])
+    observed = np.all(np.isfinite(directions), axis=-1)
+    status = np.full(flat.shape[1], TriangulationStatus.OK, dtype=np.int8)
+    status[~(_max_parallax(directions) >= min_parallax_rad)] = TriangulationStatus.PARALLEL_RAYS
+    status[observed.sum(axis=0) < 2] = TriangulationStatus.TOO_FEW_VIEWS
+    points = _nearest_to_rays(centres, directions)
+    points[status != TriangulationStatus.OK] = np.nan
+    if refine_iterations > 0:
+        points = _refine(points, flat, cameras, refine_iterations)
+    along = np.einsum("vni,vni->vn", directions, points[None] - centres[:, None])
+    behind = np.any(observed & ~(np.where(observed, along, 1.0) > 0), axis=0)
+    status[(status == TriangulationStatus.OK) & behind] = TriangulationStatus.BEHIND_CAMERA
+    residuals = np.stack([np.where(observed[v][:, None],
+                                   project(points @ c.R.T + c.t, c.model, c.params) - flat[v],
+                                   np.nan) for v, c in enumerate(cameras)])
+    return Triangulation(points.reshape(shape + (3,)), status.reshape(shape),
+                         _rms_over_views(residuals).reshape(shape))
 
 
 def _models_result(linear: Triangulation, flat_pixels, cameras, refine_iterations, shape):

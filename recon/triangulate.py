@@ -259,6 +259,30 @@ def _pair(rig: CameraRig, indices: list[int], x: np.ndarray, *, refine_iteration
     return in_rig, result.status
 
 
+def _rays(rig: CameraRig, indices: list[int], x: np.ndarray, *, refine_iterations: int,
+          min_parallax_rad: float):
+    cameras = [rig.cameras[i] for i in indices]
+    result = calib_triangulation.triangulate_rays(
+        x, models=[c.model for c in cameras], params=[c.params for c in cameras],
+        R_cam_from_world=np.stack([c.cam_from_rig.R for c in cameras]),
+        t_cam_from_world=np.stack([c.cam_from_rig.t for c in cameras]),
+        refine_iterations=refine_iterations, min_parallax_rad=min_parallax_rad)
+    return result.points, result.status
+
+
+def _in_front(rig: CameraRig, indices: list[int], x: np.ndarray) -> np.ndarray:
+    """(N,) bool: every observation of a point (x (V, N, 2), NaN = none) unprojects to a
+    ray in front of its camera (z > 0)."""
+    front = np.ones(x.shape[1], dtype=bool)
+    for v, i in enumerate(indices):
+        camera = rig.cameras[i]
+        seen = np.all(np.isfinite(x[v]), axis=1)
+        rays = unproject(np.where(seen[:, None], x[v], 0.0), camera.model, camera.params)
+        with np.errstate(invalid="ignore"):
+            front &= ~seen | (rays[:, 2] > 0)
+    return front
+
+
 def _views(rig: CameraRig, indices: list[int], x: np.ndarray, *, refine_iterations: int,
            min_parallax_rad: float):
     cameras = [rig.cameras[i] for i in indices]
@@ -297,7 +321,9 @@ def triangulate(rig: CameraRig, pixels, *, cameras: Sequence[int | str] | None =
                          cam_from_rig per camera, tangent as calib.bundle) — its
                          uncertainty is added to the covariance
     max_reprojection_px  optional gate: RMS error above it -> LARGE_RESIDUAL
-    Two used views: Hartley–Sturm; more: linear + Gauss–Newton (calib.triangulation).
+    Two used views: Hartley–Sturm; more: linear + Gauss–Newton; a point seen at or
+    beyond 90 degrees from an axis (wide-angle models): nearest to the unit rays +
+    Gauss–Newton (calib.triangulation).
     Returns PointEstimates over N, in the rig frame (metres).
     """
     indices = select_cameras(rig, cameras)
@@ -319,13 +345,13 @@ def triangulate(rig: CameraRig, pixels, *, cameras: Sequence[int | str] | None =
     status[(given.sum(axis=0) >= 2) & (used.sum(axis=0) < 2)] = PointStatus.OUTSIDE_IMAGE
     solvable = used.sum(axis=0) >= 2
     options = dict(refine_iterations=refine_iterations, min_parallax_rad=min_parallax_rad)
-    if np.any(solvable):
-        if len(indices) == 2:
-            points[solvable], status[solvable] = _pair(rig, indices, x_used[:, solvable],
-                                                       **options)
-        else:
-            points[solvable], status[solvable] = _views(rig, indices, x_used[:, solvable],
-                                                        **options)
+    # Hartley–Sturm and the DLT work in pinhole coordinates: points seen at or beyond
+    # 90 degrees from an axis (wide-angle models) have none, and go through unit rays.
+    front = solvable & _in_front(rig, indices, x_used)
+    for rows, solve in ((front, _pair if len(indices) == 2 else _views),
+                        (solvable & ~front, _rays)):
+        if np.any(rows):
+            points[rows], status[rows] = solve(rig, indices, x_used[:, rows], **options)
     error = _reprojection_rms(rig, indices, points, x_used, used)
     if gate is not None:
         status[(status == PointStatus.OK) & (error > gate)] = PointStatus.LARGE_RESIDUAL
