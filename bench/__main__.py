@@ -37,6 +37,7 @@ BENCHMARKS: dict[str, str] = {
     "weak-euroc": "bench.weak_euroc:bench_weak_euroc",
     "stratified": "bench.stratified:bench_stratified",
     "real_rigs": "bench.real_rigs:bench_real_rigs",
+    "multi_board": "bench.multi_board:bench_multi_board",
     "uncertainty": "bench.uncertainty:bench_uncertainty",
 }
 
@@ -58,6 +59,8 @@ STANDALONE: dict[str, str] = {
     "python -m bench.charuco [--quick]": "the ChArUco table (--quick: tilts 0 and 55 only)",
     "python -m bench.boards [--quick --boards NAME,...]":
         "the ECoCheck, chessboard and square-grid tables, or some (--quick: tilts 0 and 55)",
+    "python -m bench.multi_board [--write-detections DIR]":
+        "the outward rig calibrated through 3 boards, or one scene as detection files",
     "python -m bench.uncertainty [--draws N]":
         "projection uncertainty vs Monte Carlo with N re-solves (default 400) and vs mrcal",
     "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":

@@ -30,28 +30,14 @@ import numpy as np
 from rigcal.calib import poses
 from rigcal.errors import InputError
 from rigcal.rig.multi_board import calibrate_multi_board
-from rigcal.rig.synthetic_boards import BoardRing, board_ring
-from rigcal.targets.detections import (DetectorInfo, Detections, PointSet, target_info,
-                                       write_detections)
-from rigcal.targets.specs.loader import format_spec, spec_from_fields
+from rigcal.rig.synthetic_boards import (BOARD_NAMES, SIGMA_PX, BoardRing, ring_scene,
+                                         write_ring_detections)
 
-SIGMA_PX = 0.3
 SEEDS = range(5)
-DICTIONARIES = ("DICT_4X4_100", "DICT_5X5_100", "DICT_6X6_100")
-BOARD_NAMES = ("left", "middle", "right")
-
-
-def multi_spec():
-    """The scene's target: three ChArUco boards told apart by their dictionaries."""
-    board = {"kind": "charuco", "squares_x": 10, "squares_y": 7, "square_size": 0.05,
-             "marker_size": 0.035}
-    return spec_from_fields({"kind": "multi", "name": "three_charuco", "boards": [
-        {"name": name, "spec": {**board, "dictionary": d}}
-        for name, d in zip(BOARD_NAMES, DICTIONARIES)]})
 
 
 def scene(seed: int) -> BoardRing:
-    return board_ring(multi_spec().boards[0].spec, num_positions=40, seed=seed)
+    return ring_scene(seed)
 
 
 def _pose_errors(R, t, R_true, t_true, std) -> tuple[float, float, float]:
@@ -65,7 +51,7 @@ def run_seed(seed: int) -> dict:
     truth = scene(seed)
     views = truth.board_views() > 0
     assert views.sum(axis=0).max() == 1, "two cameras share a view of one board"
-    data = truth.observations(sigma_px=SIGMA_PX, seed=1000 + seed)
+    data = truth.observations(sigma_px=SIGMA_PX, seed=1000 + seed)   # as ring_observations
     result = calibrate_multi_board(data, truth.point_board, BOARD_NAMES)
     cal = result.calibration
     K, F = cal.num_observations, cal.bundle.num_free_parameters
@@ -111,35 +97,13 @@ def bench_multi_board() -> str:
     return "\n".join(lines)
 
 
-def write_scene(folder: Path, seed: int = 0) -> None:
-    """The scene of `seed` as files: folder/three_charuco.yaml and one rigcal-detections
-    file per seen view in folder/cam<c>/ (ids of the multi spec; no image behind them)."""
-    spec = multi_spec()
-    truth = scene(seed)
-    data = truth.observations(sigma_px=SIGMA_PX, seed=1000 + seed)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "three_charuco.yaml").write_text(format_spec(spec))
-    ids = spec.point_ids()
-    for c in range(data.num_cameras):
-        (folder / f"cam{c}").mkdir(exist_ok=True)
-        for j in range(data.num_positions):
-            seen = data.seen[c, j]
-            if not seen.any():
-                continue
-            image = f"cam{c}/{data.position_names[j]}.png"
-            write_detections(folder / f"cam{c}" / f"{data.position_names[j]}.json", Detections(
-                image, "0" * 64, truth.image_size, target_info(spec),
-                DetectorInfo("synthetic", "1", {"sigma_px": SIGMA_PX}),
-                PointSet(ids[seen], data.pixels[c, j, seen])))
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--write-detections", metavar="DIR", type=Path,
                         help="write one scene (seed 0) as a target spec and detection files")
     args = parser.parse_args(argv)
     if args.write_detections:
-        write_scene(args.write_detections)
+        write_ring_detections(args.write_detections)
         print(f"wrote {args.write_detections}/three_charuco.yaml and cam0..cam3/")
         return
     print(bench_multi_board())

@@ -16,12 +16,22 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 
 from rigcal.calib import poses, project
 from rigcal.rig.observations import RigObservations
+from rigcal.targets.detections import (DetectorInfo, Detections, PointSet, target_info,
+                                       write_detections)
 from rigcal.targets.specs.base import TargetSpec
+from rigcal.targets.specs.loader import format_spec, spec_from_fields
+from rigcal.targets.specs.multi import MultiBoardSpec
+
+#: ring_scene's noise, px per coordinate; its boards' names and ArUco dictionaries.
+SIGMA_PX = 0.3
+BOARD_NAMES = ("left", "middle", "right")
+DICTIONARIES = ("DICT_4X4_100", "DICT_5X5_100", "DICT_6X6_100")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,3 +131,41 @@ def board_ring(board: TargetSpec, *, num_cameras: int = 4, num_boards: int = 3,
     stack = lambda ps: poses.Pose(np.array([p[0] for p in ps]), np.array([p[1] for p in ps]))
     return BoardRing(stacked, board_of, stack(object_from_board), stack(cam_from_rig),
                      stack(rig_from_object), pixels, "pinhole", params, image_size)
+
+
+def three_charuco() -> MultiBoardSpec:
+    """ring_scene's target: three ChArUco boards (10 x 7 squares of 50 mm, 35 mm markers)
+    told apart by their dictionaries."""
+    board = {"kind": "charuco", "squares_x": 10, "squares_y": 7, "square_size": 0.05,
+             "marker_size": 0.035}
+    return spec_from_fields({"kind": "multi", "name": "three_charuco", "boards": [
+        {"name": name, "spec": {**board, "dictionary": d}}
+        for name, d in zip(BOARD_NAMES, DICTIONARIES)]})
+
+
+def ring_scene(seed: int = 0) -> BoardRing:
+    """The benchmark's scene: board_ring's defaults with three_charuco, 40 positions."""
+    return board_ring(three_charuco().boards[0].spec, num_positions=40, seed=seed)
+
+
+def write_ring_detections(folder: str | Path, seed: int = 0) -> None:
+    """ring_scene(seed) with SIGMA_PX noise (seeded 1000 + seed) as files:
+    folder/three_charuco.yaml and one rigcal-detections file per seen view in
+    folder/cam<c>/pos<jjj>.json (ids of the multi spec; no image behind them), for
+    `rigcal rig --detections folder/cam0 ... --target folder/three_charuco.yaml`."""
+    folder = Path(folder)
+    spec = three_charuco()
+    truth = ring_scene(seed)
+    data = truth.observations(sigma_px=SIGMA_PX, seed=1000 + seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "three_charuco.yaml").write_text(format_spec(spec))
+    ids = spec.point_ids()
+    for c in range(data.num_cameras):
+        (folder / f"cam{c}").mkdir(exist_ok=True)
+        for j in np.flatnonzero(data.seen[c].any(axis=1)):
+            seen = data.seen[c, j]
+            name = data.position_names[j]
+            write_detections(folder / f"cam{c}" / f"{name}.json", Detections(
+                f"cam{c}/{name}.png", "0" * 64, truth.image_size, target_info(spec),
+                DetectorInfo("synthetic", "1", {"sigma_px": SIGMA_PX}),
+                PointSet(ids[seen], data.pixels[c, j, seen])))

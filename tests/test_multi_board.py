@@ -187,3 +187,27 @@ def test_bad_multi_board_specs_name_the_file_and_the_board(tmp_path, entries, ma
     with pytest.raises(InputError, match=match) as info:
         load_spec(path)
     assert str(path) in str(info.value)
+
+
+def test_rigcal_rig_with_a_multi_target_writes_the_boards_poses(tmp_path, capsys):
+    import json
+
+    from rigcal.app import cli
+    from rigcal.rig.synthetic_boards import ring_scene, write_ring_detections
+    write_ring_detections(tmp_path / "scene")
+    cameras = [str(tmp_path / "scene" / f"cam{c}") for c in range(4)]
+    code = cli.main(["rig", "--detections", *cameras, "--target",
+                     str(tmp_path / "scene" / "three_charuco.yaml"), "--models", "pinhole",
+                     "-o", str(tmp_path / "out")])
+    assert code == 0, capsys.readouterr().err
+    boards = json.loads((tmp_path / "out" / "boards.json").read_text())
+    truth = ring_scene(0)
+    for b, entry in enumerate(boards["object_from_board"]):
+        assert entry["name"] == ("left", "middle", "right")[b]
+        if b == 0:
+            assert entry["std"] is None
+            continue
+        # 5 of its std from the truth (one seed; the table in bench.multi_board has 5)
+        error = tangent_error(np.array(entry["R"]), np.array(entry["t"]),
+                              truth.object_from_board.R[b], truth.object_from_board.t[b])
+        assert np.all(np.abs(error) < 5 * np.array(entry["std"])), (b, error)
