@@ -334,20 +334,29 @@ def test_lens_samples_mask_outside_the_model_domain():
     assert LIMITED_MAX_DEG - 2.0 < samples.max_theta_deg < LIMITED_MAX_DEG
 
 
-def test_projection_uncertainty_covers_the_fisheye_image_beyond_90_degrees():
-    """The report's uncertainty map samples every pixel of the imager, the rays beyond 90
-    degrees included: Var(cx) = 4 px^2 gives 2 px wherever the model projects (du/dcx = 1
-    for every model), NaN only outside the model's domain."""
-    covariance = np.zeros((9, 9))
-    covariance[2, 2] = 4.0
-    grid_x, grid_y, std = projection_uncertainty(FISHEYE, covariance[:8, :8])
-    np.testing.assert_allclose(std, 2.0, atol=1e-9)
+def test_uncertainty_maps_cover_the_fisheye_image_beyond_90_degrees():
+    """The report's uncertainty maps (app.report.uncertainty_at_ranges) of a 190-degree
+    stereo head sample its imagers edge to edge, rays beyond 90 degrees included, and
+    are blank exactly where the calibrated model cannot unproject."""
+    from rigcal.app.report import uncertainty_at_ranges
     from rigcal.calib.models import unproject
-    rays = unproject(np.stack(np.meshgrid(grid_x, grid_y), axis=-1), FISHEYE.model,
-                     FISHEYE.params)
-    assert np.any(rays[..., 2] < 0)   # the grid reaches rays beyond 90 degrees
-    _, _, std = projection_uncertainty(LIMITED, covariance[:6, :6])
-    assert np.isnan(std).any() and np.allclose(std[np.isfinite(std)], 2.0, atol=1e-9)
+    scene = synthetic.preset_scene("fisheye_stereo", seed=1, num_positions=8)
+    pixels = synthetic.noisy_pixels(scene, sigma_px=SIGMA_PX, seed=2)
+    data = from_arrays(scene.spec.points(),
+                       np.where(scene.visible[..., None], pixels, np.nan),
+                       models=[c.model for c in scene.cameras],
+                       image_sizes=[c.image_size for c in scene.cameras])
+    calibration = calibrate_rig(data, RigOptions(method="SLM", compute_covariance=True))
+    for camera, maps in zip(calibration.rig.cameras, uncertainty_at_ranges(data, calibration)):
+        assert maps
+        for m in maps:
+            width, height = camera.image_size
+            assert m.grid_px[0, [0, -1], 0].tolist() == [0, width - 1]
+            assert m.grid_px[[0, -1], 0, 1].tolist() == [0, height - 1]
+            rays = unproject(m.grid_px, camera.model, camera.params)
+            mapped = np.all(np.isfinite(rays), axis=-1)
+            np.testing.assert_array_equal(np.isfinite(m.std_px), mapped)
+            assert np.any(mapped & (rays[..., 2] < 0))   # beyond 90 degrees, drawn
 
 
 def test_the_report_has_a_lens_figure_per_camera(report):
