@@ -5,7 +5,8 @@ Lowe's ratio test (Lowe 2004, §7.1: keep a match whose best distance is below
 `ratio` × the second best) -> epipolar check with the rig's known geometry:
 both pixels are unprojected by their own models to undistorted pinhole
 coordinates, where the pair's fundamental matrix F = K1^-T [t]x R K0^-1 holds
-exactly, and the Sampson distance (HZ eq. 11.9, px) must stay below a threshold.
+exactly, and the Sampson distance (HZ eq. 11.9, px) must stay below a threshold
+(wide-angle pairs: each ray's angle off the epipolar plane, times the focal length).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig
-from rigcal.calib.models import unproject
+from rigcal.calib.models import model_info, unproject
 from rigcal.errors import InputError
 from rigcal.recon.rectify import check_image
 from rigcal.recon.triangulate import select_cameras
@@ -128,11 +129,34 @@ def undistorted_pixels(camera: Camera, pixels: np.ndarray) -> np.ndarray:
     return unproject(pixels, camera.model, camera.params) @ _pinhole(camera).T
 
 
+def _angular_distance(first: Camera, second: Camera, R: np.ndarray, t: np.ndarray,
+                      pixels0: np.ndarray, pixels1: np.ndarray) -> np.ndarray:
+    """(N,) px: the mean over both cameras of each ray's angle off the epipolar plane of
+    the other's (rad) times its camera's focal length (px per radian at the centre).
+    Valid for rays at and beyond 90 degrees, which have no pinhole pixels."""
+    d0 = unproject(pixels0, first.model, first.params)
+    d1 = unproject(pixels1, second.model, second.params)
+    d0, d1 = (d / np.linalg.norm(d, axis=1, keepdims=True) for d in (d0, d1))
+    # In camera 1's frame the baseline runs from its centre to camera 0's, t.
+    normal1 = np.cross(t, d0 @ R.T)
+    normal0 = np.cross(R.T @ t, d1 @ R)             # the same plane seen from camera 1's ray
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off1 = np.abs(np.sum(d1 * normal1, axis=1)) / np.linalg.norm(normal1, axis=1)
+        off0 = np.abs(np.sum(d0 * normal0, axis=1)) / np.linalg.norm(normal0, axis=1)
+    return 0.5 * (np.mean(second.params[:2]) * np.arcsin(np.clip(off1, 0, 1))
+                  + np.mean(first.params[:2]) * np.arcsin(np.clip(off0, 0, 1)))
+
+
 def sampson_distance(rig: CameraRig, cameras: tuple[int, int], pixels0, pixels1) -> np.ndarray:
-    """(N,) Sampson distance (HZ eq. 11.9) in undistorted px of matches (N, 2), (N, 2)
-    under the rig's geometry; NaN where a pixel cannot be unprojected."""
+    """(N,) epipolar distance (px) of matches (N, 2), (N, 2) under the rig's geometry: the
+    Sampson distance (HZ eq. 11.9) in undistorted px; for a pair with a wide-angle camera
+    (rays at and beyond 90 degrees) the angle off the epipolar plane times the focal
+    length (_angular_distance).  NaN where a pixel cannot be unprojected."""
     first, second = (rig.cameras[i] for i in cameras)
     R, t = poses.compose(*second.cam_from_rig, *poses.invert(*first.cam_from_rig))
+    if model_info(first.model).wide_angle or model_info(second.model).wide_angle:
+        return _angular_distance(first, second, R, t, np.asarray(pixels0, float),
+                                 np.asarray(pixels1, float))
     skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
     F = np.linalg.inv(_pinhole(second)).T @ skew @ R @ np.linalg.inv(_pinhole(first))
     x0 = undistorted_pixels(first, np.asarray(pixels0, float))

@@ -9,6 +9,7 @@ import pytest
 from bench import recon_fisheye
 from rigcal.calib import triangulation as calib_triangulation
 from rigcal.calib.triangulation import TriangulationStatus
+from rigcal.recon.matching import MatchOptions, sampson_distance
 from rigcal.recon.triangulate import PointStatus, triangulate
 
 #: Exact projections: the models' unprojection (~1e-12) over ranges of a few metres.
@@ -90,3 +91,13 @@ def test_ray_statuses(fisheye):
     result = calib_triangulation.triangulate_rays(wrong[:, None], **_ray_arguments(rig),
                                                   refine_iterations=0)
     assert result.status[0] == TriangulationStatus.BEHIND_CAMERA
+
+
+def test_epipolar_gate_holds_beyond_90_degrees(fisheye):
+    """recon.matching's gate on a fisheye pair: exact matches (behind the cameras too)
+    are ~0 px off their epipolar planes; mismatched pairs are far."""
+    rig, points, pixels = fisheye
+    distance = sampson_distance(rig, (0, 1), pixels[0], pixels[1])
+    assert np.all(np.isfinite(distance)) and np.max(distance) < 1e-6
+    shuffled = sampson_distance(rig, (0, 1), pixels[0], pixels[1][::-1])
+    assert np.median(shuffled) > 10 * MatchOptions().max_epipolar_px
