@@ -30,7 +30,8 @@ def _check_distinct(spec) -> None:
 
 def detect_multi_board(image: np.ndarray, spec) -> PointSet:
     """The points of every board of `spec` (MultiBoardSpec) found in `image` (H, W[, 3]),
-    ids in the multi target's numbering; problem: why boards were refused, joined."""
+    ids in the multi target's numbering; problem: why each board was refused, joined, when
+    none was found."""
     _check_distinct(spec)
     ids, pixels, problems, oriented = [], [], [], True
     for board in spec.boards:
@@ -40,7 +41,10 @@ def detect_multi_board(image: np.ndarray, spec) -> PointSet:
             problems.append(f"{board.name}: {found.problem}")
         ids.append(np.asarray(found.ids, int) + board.first_id)
         pixels.append(np.asarray(found.pixels, float).reshape(-1, 2))
-    return PointSet(np.concatenate(ids), np.concatenate(pixels), problem="; ".join(problems),
+    ids = np.concatenate(ids)
+    # a board out of view is no problem of the view: the reasons are told only when no
+    # board was found
+    return PointSet(ids, np.concatenate(pixels), problem="" if len(ids) else "; ".join(problems),
                     orientation_known=oriented)
 
 

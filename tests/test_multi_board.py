@@ -211,3 +211,44 @@ def test_rigcal_rig_with_a_multi_target_writes_the_boards_poses(tmp_path, capsys
         error = tangent_error(np.array(entry["R"]), np.array(entry["t"]),
                               truth.object_from_board.R[b], truth.object_from_board.t[b])
         assert np.all(np.abs(error) < 5 * np.array(entry["std"])), (b, error)
+
+
+def _two_boards_image(spec, boards=(0, 2)):
+    """(400, 1100) uint8: boards of `spec` drawn side by side, fronto-parallel, 1 px per mm
+    (their own albedo: exact squares and markers)."""
+    ys, xs = np.mgrid[0:400, 0:1100].astype(float)
+    image = np.ones(xs.shape)
+    for b, x0 in zip(boards, (20, 560)):
+        board = spec.boards[b].spec
+        inside = (xs >= x0) & (xs < x0 + 500) & (ys >= 20) & (ys < 370)
+        xy = np.stack([(xs - x0) * 1e-3, (ys - 20) * 1e-3], axis=-1)
+        image = np.where(inside, board.board_albedo(xy), image)
+    return (255 * image).astype(np.uint8)
+
+
+def test_the_multi_board_detector_finds_each_board_in_its_id_range():
+    from rigcal.rig.synthetic_boards import three_charuco
+    from rigcal.targets.multi_detect import detect_multi_board
+    spec = three_charuco()
+    found = detect_multi_board(_two_boards_image(spec), spec)
+    board = spec.board_of_points()[np.searchsorted(spec.point_ids(), found.ids)]
+    # each board's 9 x 6 inner corners, those on the image of the other board's absent
+    assert set(board) == {0, 2} and np.sum(board == 0) >= 50 and np.sum(board == 2) >= 50
+    assert found.problem == ""                  # the middle board out of view is no problem
+    # the corners where they are: board k's corner (c, r) at x0 + 50 (c + 1) mm, 20 + 50 (r + 1)
+    local = spec.points()[np.searchsorted(spec.point_ids(), found.ids)][:, :2] * 1e3
+    expected = local + np.where(board[:, None] == 0, [20, 20], [560, 20])
+    # pixel (0, 0) is the centre of the top-left pixel: a corner at x mm lies at x - 0.5 px.
+    # The drawing is point-sampled (edges quantized to 1 px), so a corner is within ~1 px;
+    # a corner given another's id would be 50 px (a square) away.
+    assert np.max(np.abs(found.pixels - (expected - 0.5))) < 2.0
+
+
+def test_boards_a_detector_cannot_tell_apart_are_refused(tmp_path):
+    from rigcal.targets.multi_detect import detect_multi_board
+    path = tmp_path / "same.yaml"
+    path.write_text("kind: multi\nboards:\n  - spec: charuco_7x5\n  - spec: charuco_7x5\n"
+                    "    name: twin\n")
+    spec = load_spec(path)
+    with pytest.raises(InputError, match="'board0' and 'twin' are the same board"):
+        detect_multi_board(np.zeros((10, 10), np.uint8), spec)
