@@ -19,10 +19,10 @@ For each model, with the options of the single-camera calibration (calib.single)
 
 A projection difference is taken over the imager grid points inside the convex hull of
 every observed pixel (where the data are: outside it a model only extrapolates), after
-the rotation of the camera frame that best maps one model's rays onto the other's
-(mrcal's "implied rotation" at infinite range: a small rotation trades against the
-principal point, and no view fixes the camera frame), and summarized by its median and
-worst value.  DESIGN "Camera models": models are compared by their projections, never by
+the rotation of the camera frame that best maps one model's rays onto the other's over
+that region (calib.projection_diff at infinite range, mrcal's "implied rotation": a small
+rotation trades against the principal point, and no view fixes the camera frame), and
+summarized by its median and worst value.  DESIGN "Camera models": models are compared by their projections, never by
 their parameters.
 
 Recommendation: the simplest model (fewest parameters) that the data cannot tell apart
@@ -40,13 +40,16 @@ With none, the reference.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import numpy as np
 
+from rigcal.calib.camera import Camera
 from rigcal.calib.convert import imager_grid
 from rigcal.calib.models import model_info, project, unproject
 from rigcal.calib.pnp import solve_pnp
+from rigcal.calib.projection_diff import implied_transform, reprojection_difference
 from rigcal.calib.single import SingleCalibration, SingleOptions, calibrate_single
 from rigcal.calib.target_warp import target_warp_basis, warped_points
 from rigcal.errors import InputError
@@ -128,27 +131,18 @@ def observed_region(pixels: np.ndarray, image_size: tuple[int, int],
     return grid[Delaunay(seen).find_simplex(grid) >= 0]
 
 
-def _implied_rotation(rays_a: np.ndarray, rays_b: np.ndarray) -> np.ndarray:
-    """(3, 3) R minimizing sum |R a - b|^2 over unit rays (K, 3) (Wahba's problem, SVD)."""
-    u, _, vt = np.linalg.svd(rays_b.T @ rays_a)
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
-
-
 def projection_spread(model_a: str, params_a, model_b: str, params_b,
-                      region: np.ndarray) -> Spread:
-    """|project_B(R unproject_A(q)) - q| over the region's pixels q (K, 2), R the implied
-    rotation (module docstring); median and worst over the pixels both models map."""
-    rays_a = unproject(region, model_a, params_a)
-    rays_b = unproject(region, model_b, params_b)
-    rays_a = rays_a / np.linalg.norm(rays_a, axis=-1, keepdims=True)
-    rays_b = rays_b / np.linalg.norm(rays_b, axis=-1, keepdims=True)
-    both = np.isfinite(rays_a).all(axis=1) & np.isfinite(rays_b).all(axis=1)
-    if both.sum() < 3:
-        return Spread(float("nan"), float("nan"), float(both.mean()))
-    R = _implied_rotation(rays_a[both], rays_b[both])
-    distance = np.linalg.norm(project(rays_a[both] @ R.T, model_b, params_b)
-                              - region[both], axis=1)
+                      region: np.ndarray, image_size: tuple[int, int]) -> Spread:
+    """|project_B(R unproject_A(q)) - q| over the region's pixels q (K, 2) of an imager
+    (w, h), R the implied rotation at infinity (calib.projection_diff, fitted over the
+    region); median and worst over the pixels both models map."""
+    a = Camera("a", model_a, params_a, image_size)
+    b = Camera("b", model_b, params_b, image_size)
+    try:
+        b_from_a = implied_transform([a], [b], math.inf, [region])
+    except InputError:   # fewer than 3 pixels both map
+        return Spread(float("nan"), float("nan"), 0.0)
+    distance = reprojection_difference(a, b, math.inf, region, b_from_a)
     finite = distance[np.isfinite(distance)]
     if not finite.size:
         return Spread(float("nan"), float("nan"), 0.0)
@@ -216,7 +210,7 @@ def _half_scores(score: ModelScore, points, pixels, halves, image_size, circles,
     held_out = float(np.sqrt(np.mean(finite ** 2))) if finite.size == errors.size \
         else float("inf")   # some held-out view no pose fits: the model does not hold there
     crossval = projection_spread(score.model, fits[0].params, score.model, fits[1].params,
-                                 region)
+                                 region, image_size)
     return dataclasses.replace(score, held_out_px=held_out, held_out_points=int(errors.size),
                                crossval=crossval)
 
@@ -308,7 +302,8 @@ def compare_models(points: np.ndarray, pixels: np.ndarray, models: Sequence[str]
     if reference is not None:
         scores = [s if s.error is not None else dataclasses.replace(
             s, vs_reference=projection_spread(s.model, s.calibration.params, reference.model,
-                                              reference.calibration.params, region))
+                                              reference.calibration.params, region,
+                                              image_size))
             for s in scores]
     reference, recommended, reason = recommend(scores)
     return ModelComparison(tuple(scores), reference, recommended, reason, len(region))

@@ -67,11 +67,12 @@ def test_projection_spread_fits_the_implied_rotation(views):
     moved = truth.copy()
     moved[2] += 3.0
     region = observed_region(views[1], IMAGE_SIZE)
-    shifted = projection_spread("stereographic", truth, "stereographic", moved, region)
+    shifted = projection_spread("stereographic", truth, "stereographic", moved, region,
+                                IMAGE_SIZE)
     assert shifted.median_px < 1.5
     assert shifted.worst_px < 3.0
-    assert projection_spread("stereographic", truth, "stereographic", truth,
-                             region).worst_px < 1e-9
+    assert projection_spread("stereographic", truth, "stereographic", truth, region,
+                             IMAGE_SIZE).worst_px < 1e-9
 
 
 def test_recommendation_needs_the_noise_of_the_reference():
