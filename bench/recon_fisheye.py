@@ -3,6 +3,7 @@
 
     .venv/bin/python -m bench.recon_fisheye            # the table (1024 px lenses)
     .venv/bin/python -m bench.recon_fisheye --side 512
+    .venv/bin/python -m bench.recon_fisheye --sparse      # SIFT matches triangulated
     .venv/bin/python -m bench.recon_fisheye --write DIR   # DIR/rig.json, cam0.png, cam1.png
 
 The stereo head is `rigcal render --preset fisheye_stereo`'s (rig.synthetic.
@@ -12,7 +13,9 @@ away, the floor and ceiling reached beyond 90° from the axes) and a 0.4 m cube
 0.9 m ahead, rendered through each lens (recon.synthetic_scene, exact through
 the model).  Dense SGBM (recon.dense defaults) on the latlon rectified pair;
 each rectified camera-0 pixel's range is compared with the true range along its
-ray, by the ray's angle from camera 0's axis.
+ray, by the ray's angle from camera 0's axis.  Sparse (--sparse): SIFT matches
+gated by the rig's epipolar geometry and triangulated, against the true range
+along each point's direction.
 """
 from __future__ import annotations
 
@@ -30,6 +33,8 @@ from rigcal.fileio import atomic_write_bytes
 from rigcal.recon import synthetic_scene
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense, source_inside
 from rigcal.recon.latlon import LatlonOptions, LatlonRectification, rectify_latlon
+from rigcal.recon.matching import match_features
+from rigcal.recon.triangulate import triangulate
 from rigcal.rig.synthetic import FISHEYE_FOV_DEG, fisheye_stereo_cameras
 
 #: Off-axis bands (deg from camera 0's axis) the table reports.
@@ -159,6 +164,58 @@ def _camera0_off_axis_deg(rectification: LatlonRectification) -> np.ndarray:
                                  rays_in_cam0[..., 2]))
 
 
+@dataclasses.dataclass(frozen=True)
+class SparseRow:
+    """SIFT matches triangulated (recon.matching + recon.triangulate, the path of
+    `rigcal reconstruct --pairs` in sparse mode), in a band of angle from camera 0's
+    axis: points, share OK, median relative range error, share within 1 %."""
+
+    band_deg: tuple[float, float]
+    points: int
+    ok_fraction: float
+    median_relative: float
+    within_1pct: float
+
+
+def fisheye_sparse(*, image_side: int = 1024, seed: int = 0) -> list[SparseRow]:
+    """Sparse range error on the rendered room: matched features, triangulated, against
+    the true range along each point's direction from camera 0."""
+    rig = fisheye_rig(seed=seed, image_side=image_side)
+    texel = 0.7 * 1.5 / rig.cameras[0].params[0]
+    patches = room_scene(np.random.default_rng([seed, 7]), texel_m=texel)
+    images = room_images(rig, patches)
+    matches = match_features(rig, *images)
+    estimate = triangulate(rig, np.stack([matches.pixels0, matches.pixels1]))
+    centre = poses.invert(*rig.cameras[0].cam_from_rig).t
+    offsets = estimate.points - centre
+    ranges = np.linalg.norm(offsets, axis=1)
+    truth = synthetic_scene.ray_distances(patches, centre, offsets / ranges[:, None])
+    relative = ranges / truth - 1
+    in_cam0 = poses.transform(*rig.cameras[0].cam_from_rig, estimate.points)
+    angle = np.degrees(np.arctan2(np.linalg.norm(in_cam0[:, :2], axis=1), in_cam0[:, 2]))
+    rows = []
+    for low, high in ANGLE_BANDS_DEG + ((0, FISHEYE_FOV_DEG / 2),):
+        band = (angle >= low) & (angle < high)
+        ok = band & estimate.ok & np.isfinite(relative)
+        rows.append(SparseRow((low, high), int(band.sum()), ok.sum() / max(int(band.sum()), 1),
+                              float(np.median(relative[ok])) if ok.any() else np.nan,
+                              float(np.mean(np.abs(relative[ok]) < 0.01)) if ok.any() else 0.0))
+    return rows
+
+
+def sparse_table(*, image_side: int = 1024, seed: int = 0) -> str:
+    """The markdown table of fisheye_sparse."""
+    rows = fisheye_sparse(image_side=image_side, seed=seed)
+    lines = ["| off-axis deg | SIFT points | ok % | median error % | within 1 % |",
+             "|---|---|---|---|---|"]
+    for row in rows:
+        low, high = row.band_deg
+        name = f"{low:g}–{high:g}" if row is not rows[-1] else f"all (0–{high:g})"
+        lines.append(f"| {name} | {row.points} | {100 * row.ok_fraction:.1f} | "
+                     f"{100 * row.median_relative:+.3f} | {100 * row.within_1pct:.1f} % |")
+    return "\n".join(lines)
+
+
 def table(*, image_side: int = 1024, seed: int = 0) -> str:
     """The markdown table of fisheye_dense."""
     run = fisheye_dense(image_side=image_side, seed=seed)
@@ -179,19 +236,25 @@ def table(*, image_side: int = 1024, seed: int = 0) -> str:
 
 def bench_recon_fisheye() -> str:
     """The table as markdown (the function `make bench` registers)."""
-    return "### recon fisheye (latlon)\n\n" + table()
+    return ("### recon fisheye (latlon)\n\n" + table() +
+            "\n\n### recon fisheye (sparse)\n\n" + sparse_table())
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--side", type=int, default=1024, help="lens image side, px (1024)")
     parser.add_argument("--seed", type=int, default=0, help="the preset's seed (0)")
+    parser.add_argument("--sparse", action="store_true",
+                        help="the sparse table (SIFT matches triangulated) instead")
     parser.add_argument("--write", metavar="DIR", type=Path,
                         help="write DIR/rig.json, cam0.png, cam1.png (the pair) instead")
     args = parser.parse_args(argv)
     if args.write:
         write_example(args.write, image_side=args.side, seed=args.seed)
         print(f"wrote {args.write}/rig.json, cam0.png, cam1.png")
+        return 0
+    if args.sparse:
+        print(sparse_table(image_side=args.side, seed=args.seed))
         return 0
     print(table(image_side=args.side, seed=args.seed))
     return 0
