@@ -78,15 +78,18 @@ class RealRig:
         return SHARED_DATA / self.name
 
 
-def _chessboard(name: str, cols: int, rows: int, square: float) -> dict:
+def _chessboard(name: str, cols: int, rows: int, square: float | None) -> dict:
+    """A chessboard spec; square None: its size unknown, lengths in squares."""
+    units = {"units": "square"} if square is None else {}
+    square = 1.0 if square is None else square
     return {"format": "rigcal-target", "version": 1, "kind": "chessboard", "name": name,
-            "cols": cols, "rows": rows, "squareSize": square, "margin": square / 2}
+            "cols": cols, "rows": rows, "squareSize": square, "margin": square / 2, **units}
 
 
 RIGS = (
     RealRig("opencv-stereo-chessboard",
             (("left", ".", "left*.jpg"), ("right", ".", "right*.jpg")),
-            _chessboard("opencv_9x6", 9, 6, 1.0), NUMBERED,
+            _chessboard("opencv_9x6", 9, 6, None), NUMBERED,
             "9x6 inner corners, square size unknown (unit: one square)"),
     RealRig("boofcv-stereo-calibration/Bumblebee2_Chess",
             (("left", ".", "left*.jpg"), ("right", ".", "right*.jpg")),
@@ -346,8 +349,7 @@ def run_rig(rig: RealRig, work: Path, *, repeats: int) -> RigRun:
     notes.append(_crossval(rows, rig, inputs, data, grid, work))
     if not rows["rigcal"].error:
         notes.append("rigcal chain with defaults: " + _chain(inputs, work))
-    unit = "sq" if resolve_spec(spec).length_unit == "square" or \
-        (isinstance(rig.spec, dict) and rig.spec.get("squareSize") == 1.0) else "mm"
+    unit = "sq" if resolve_spec(spec).length_unit == "square" else "mm"
     return RigRun(rig, rows, notes, unit)
 
 
