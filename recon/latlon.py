@@ -152,6 +152,11 @@ class LatlonRectification:
 
     projection: ClassVar[str] = "latlon"
 
+    def projection_parameters(self) -> dict:
+        """The rectified cameras' projection, for files: u = cu + f az, v = cv + f el."""
+        return {"focal_px_per_rad": self.focal_px, "centre_px": list(self.centre_px),
+                "azimuth": "asin(x / |p|)", "elevation": "atan2(y, z)"}
+
     def azel_from_pixels(self, pixels) -> np.ndarray:
         """Rectified pixels (..., 2) -> (az, el) (..., 2) radians."""
         return (np.asarray(pixels, dtype=float) - self.centre_px) / self.focal_px

@@ -96,6 +96,10 @@ class StereoRectification:
     def focal_px(self) -> float:
         return float(self.K[0, 0])
 
+    def projection_parameters(self) -> dict:
+        """The rectified cameras' projection, for files: u = K (x/z, y/z, 1)."""
+        return {"K": self.K.tolist()}
+
     def pixels_from_rays(self, rays) -> np.ndarray:
         """Rays (..., 3) in a rectified camera's frame -> its pixels (..., 2); NaN for
         rays at z <= 0 (a pinhole images none of them)."""

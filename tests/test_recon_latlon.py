@@ -7,6 +7,8 @@ rendered room seen through the fisheye_stereo preset's lenses, the automatic
 choice, `rigcal reconstruct --mode dense` on a fisheye pair, bad options."""
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -245,6 +247,8 @@ def test_reconstruct_dense_picks_latlon_for_fisheyes(tmp_path, capsys):
     assert "rectification: latlon" in err and "190°" in err
     for name in ("rectified0.png", "rectified1.png", "disparity.png", "cloud.ply"):
         assert (tmp_path / "out" / "cam0" / name).is_file()
+    described = json.loads((tmp_path / "out" / "rectification.json").read_text())
+    assert described["projection"] == "latlon" and described["focal_px_per_rad"] > 0
     assert main(["reconstruct", str(tmp_path / "rig.json"), "--pairs", *map(str, paths),
                  "--mode", "dense", "--rectification", "pinhole",
                  "-o", str(tmp_path / "pinhole")]) == 2

@@ -5,9 +5,9 @@ and rectify -> match -> cloud, dense.  The computations are recon's; a stage add
     match_detection_pairs(rig, pairs, cameras)        -> Matches   (target point ids)
     triangulate_matches(rig, matches, options)        -> PointEstimates
     write_points(folder, labels, estimates)           -> points.vnl, points.ply
-    dense_pairs(rig, pairs, cameras, options, folder) -> per pair: rectified*.png,
-                                                         disparity.png, cloud.ply
-                                                         (pinhole or latlon rectified)
+    dense_pairs(rig, pairs, cameras, options, folder) -> rectification.json, per pair:
+                                                         rectified*.png, disparity.png,
+                                                         cloud.ply (pinhole or latlon)
 
 Errors name the inputs as the stages call them ("pairs", "detections", an image's path);
 `rigcal reconstruct` renames them after its options (recon.arguments.renamed_sources).
@@ -23,7 +23,7 @@ import numpy as np
 
 from rigcal.calib.camera import CameraRig
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_bytes
+from rigcal.fileio import atomic_write_bytes, atomic_write_json
 from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
 from rigcal.recon.matching import MatchOptions, match_detections, match_features
@@ -187,13 +187,30 @@ def dense_rectification(rig: CameraRig, cameras: Sequence[int], options: DenseOp
     return rectification
 
 
+RECTIFICATION_FORMAT = "rigcal-rectification"
+
+
+def write_rectification(path: Path, rig: CameraRig, rectification) -> None:
+    """path (JSON, format rigcal-rectification v1): how to read the dense outputs — the
+    projection ("pinhole" or "latlon") and its parameters, the rectified image size, the
+    baseline, the cameras and rig_from_rect0 (R, t)."""
+    R, t = rectification.rig_from_rect0
+    atomic_write_json(path, {
+        "format": RECTIFICATION_FORMAT, "version": 1, "projection": rectification.projection,
+        **rectification.projection_parameters(),
+        "image_size": list(rectification.image_size), "baseline_m": rectification.baseline_m,
+        "cameras": [rig.cameras[i].name for i in rectification.cameras],
+        "rig_from_rect0": {"R": np.asarray(R).tolist(), "t": np.asarray(t).tolist()},
+        "depth": "rect0 z (pinhole) or the range from camera 0 (latlon), metres"})
+
+
 def dense_pairs(rig: CameraRig, pairs: Sequence[Pair], cameras: Sequence[int],
                 options: DenseOptions, folder: Path, *,
                 progress: Progress | None = None) -> list[Path]:
     """The dense stage: each image pair rectified (dense_rectification: pinhole, or
     latitude–longitude for wide lenses), matched (SGBM) and turned into a cloud,
     written to folder/<pair>/ (rectified0/1.png, disparity.png: 16 x disparity as 16-bit,
-    0 where none; cloud.ply).  Every image is checked before the first pair is written.
+    0 where none; cloud.ply), with folder/rectification.json (write_rectification).  Every image is checked before the first pair is written.
     Returns the cloud files."""
     rectification = dense_rectification(rig, cameras, options, progress=progress)
     # Every image checked before the first pair's folder is written: a bad last image
@@ -201,6 +218,7 @@ def dense_pairs(rig: CameraRig, pairs: Sequence[Pair], cameras: Sequence[int],
     for pair in pairs:
         for path, index in zip((pair.first, pair.second), cameras):
             check_image(read_image_8bit(path), rig.cameras[index], path)
+    write_rectification(folder / "rectification.json", rig, rectification)
     clouds = []
     for number, pair in enumerate(pairs, start=1):
         if progress:
