@@ -160,13 +160,19 @@ def _left_out_views(data: RigObservations, folders: Sequence[Path]) -> RigObserv
 
 
 def from_detections(folders: Sequence[str | Path], *, target: str | Path,
-                    models: Sequence[str], position_key: str | None = None) -> RigObservations:
+                    models: Sequence[str], position_key: str | None = None,
+                    several_boards: bool = False) -> RigObservations:
     """One folder of rigcal-detections files per camera; positions matched across cameras
     by image stem, or when the folders share no stem by frame number as mrcal pairs
     (left01.png with right01.png), or by position_key (see position_key_function).  Every file must have
     been detected with `target` (calib.detection_views).  Views without the target and
-    positions no camera sees are left out (_left_out_views, said in `notes`)."""
+    positions no camera sees are left out (_left_out_views, said in `notes`).
+    A target of several boards (kind multi: its points in their boards' frames, not one
+    rigid layout) only with several_boards, for rig.multi_board's solve."""
     spec = resolve_spec(target)
+    if spec.kind == "multi" and not several_boards:
+        raise InputError("a target of several boards is calibrated by `rigcal rig` (which "
+                         "estimates the boards' poses), not here", source=str(target))
     folders = [Path(folder) for folder in folders]
     cameras = [read_detection_folder(folder) for folder in folders]
     keys = _position_keys(cameras, folders, position_key)

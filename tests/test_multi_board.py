@@ -252,3 +252,18 @@ def test_boards_a_detector_cannot_tell_apart_are_refused(tmp_path):
     spec = load_spec(path)
     with pytest.raises(InputError, match="'board0' and 'twin' are the same board"):
         detect_multi_board(np.zeros((10, 10), np.uint8), spec)
+
+
+@pytest.mark.parametrize("command", ["crossval", "calibrate"])
+def test_commands_that_cannot_estimate_the_boards_poses_refuse_a_multi_target(
+        tmp_path, capsys, command):
+    from rigcal.app import cli
+    from rigcal.rig.synthetic_boards import write_ring_detections
+    write_ring_detections(tmp_path / "scene")
+    target = str(tmp_path / "scene" / "three_charuco.yaml")
+    cameras = [str(tmp_path / "scene" / f"cam{c}") for c in range(4)]
+    args = (["crossval", "--detections", *cameras, "-o"] if command == "crossval"
+            else ["calibrate", cameras[0], "--out"]) + [str(tmp_path / "out"), "--target", target]
+    assert cli.main(args) == 2
+    assert "several boards is calibrated by `rigcal rig`" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

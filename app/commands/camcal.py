@@ -87,12 +87,20 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def _one_board(spec, source: str):
+    """`spec`, unless it is a target of several boards (their poses unknown: `rigcal rig`)."""
+    if spec.kind == "multi":
+        raise InputError("a target of several boards is calibrated by `rigcal rig` (which "
+                         "estimates the boards' poses), not one camera at a time", source=source)
+    return spec
+
+
 def _setup_target(path: str):
     """(points (P, 3), circles or None, spec for detection or None) from a CamCal set-up file
     or a rigcal target spec (YAML or built-in name).  A set-up file whose points are those of
     a built-in disk target is detected with that spec."""
     if path in builtin_specs() or Path(path).suffix.lower() in (".yaml", ".yml"):
-        spec = resolve_spec(path)
+        spec = _one_board(resolve_spec(path), path)
         return spec.points(), spec.circles(), spec
     if not Path(path).is_file():
         raise InputError("no such CamCal set-up file", source=path)
@@ -301,7 +309,7 @@ def _views_from_detections(folder: Path, target: str):
     """(points (P, 3), pixels (V, P, 2), image_size, names, circles or None) from rigcal
     detection files, each detected with `target` (calib.detection_views); names are the
     files' names."""
-    spec = resolve_spec(target)
+    spec = _one_board(resolve_spec(target), target)
     files, detections = zip(*read_detection_folder(folder))
     size = common_image_size(detections, source=str(folder))
     pixels = detection_pixels(detections, spec, sources=[str(f) for f in files],

@@ -54,17 +54,19 @@ def _from_corners(args: argparse.Namespace, models: list[str] | None) -> RigObse
                                       image_size=tuple(args.imagersize), models=models or ())
 
 
-def load_observations(args: argparse.Namespace) -> RigObservations:
+def load_observations(args: argparse.Namespace, *, several_boards: bool = False
+                      ) -> RigObservations:
     """The observations the arguments name: args.session, else args.detections (which
     needs args.target), else args.corners where the command has it; InputError naming
-    what to give when none is.  What the reader left out is said on stderr."""
-    data = _observations(args)
+    what to give when none is.  What the reader left out is said on stderr.
+    several_boards: a --target of kind multi is accepted (`rigcal rig` only)."""
+    data = _observations(args, several_boards)
     for note in data.notes:
         print(f"rigcal {getattr(args, 'command', '')}: {note}", file=sys.stderr)
     return data
 
 
-def _observations(args: argparse.Namespace) -> RigObservations:
+def _observations(args: argparse.Namespace, several_boards: bool = False) -> RigObservations:
     models = parse_models(args.models)
     if args.session:
         return from_session(args.session, models=models)
@@ -72,7 +74,8 @@ def _observations(args: argparse.Namespace) -> RigObservations:
         if not args.target:
             raise InputError("--detections needs --target SPEC", source="--target")
         return sources.from_detections(args.detections, target=args.target,
-                                       models=models or (), position_key=args.position_key)
+                                       models=models or (), position_key=args.position_key,
+                                       several_boards=several_boards)
     has_corners = hasattr(args, "corners")
     if has_corners and args.corners:
         return _from_corners(args, models)

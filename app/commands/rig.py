@@ -45,7 +45,8 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", nargs="?", help="a session folder written by rigcal render")
     parser.add_argument("--detections", nargs="+", metavar="DIR",
                         help="one folder of rigcal-detections files per camera")
-    parser.add_argument("--target", help="target spec (name or YAML) for --detections")
+    parser.add_argument("--target", help="target spec (name or YAML) for --detections; "
+                        "kind multi (several boards): rigcal rig estimates their poses")
     add_position_key_argument(parser)
     parser.add_argument("--corners", help="mrcal corners.vnl")
     parser.add_argument("--glob", action="append", help="(--corners) one image glob per camera")
@@ -86,7 +87,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     check_options(args)
-    data = load_observations(args)
+    data = load_observations(args, several_boards=True)
     print(f"rigcal rig: {data.num_cameras} cameras, {data.num_positions} positions, "
           f"{int(data.seen.sum())} observations; method {args.method}", file=sys.stderr)
     result, boards = calibrate_target(data, getattr(args, "target", None), rig_options(args))
