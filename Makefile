@@ -37,8 +37,11 @@ $(BUILD_STAMP): $(VENV_STAMP) $(NATIVE_SOURCES)
 	@rm -f $(VENV)/.stamp-build*
 	@touch $@
 
+# pytest's exit code 5 (no tests collected) is a failure: a suite that ran nothing passed nothing.
 test: setup
-	$(PYTHON) -m pytest -q -n auto --durations=10
+	@$(PYTHON) -m pytest -q -n auto --durations=10; status=$$?; \
+	if [ $$status -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; \
+	exit $$status
 
 demo: setup
 	scripts/demo.sh
