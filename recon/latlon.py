@@ -66,6 +66,13 @@ _FIT_CHOICES = ("all", "valid")
 PROJECTIONS = ("pinhole", "latlon")
 
 
+def check_fov_deg(fov_deg) -> None:
+    """InputError (source "fov_deg") unless fov_deg is None or in (0, 360] degrees."""
+    if fov_deg is not None and not (isinstance(fov_deg, (int, float)) and np.isfinite(fov_deg)
+                                    and 0 < fov_deg <= 360):
+        raise InputError(f"must be in (0, 360] degrees, got {fov_deg!r}", source="fov_deg")
+
+
 @dataclasses.dataclass(frozen=True)
 class LatlonOptions:
     """How to choose the latitude–longitude rectified cameras.
@@ -96,10 +103,7 @@ class LatlonOptions:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
                 raise InputError(f"must be a positive number, got {value!r}", source=name)
-        if self.fov_deg is not None and not (np.isfinite(self.fov_deg)
-                                             and 0 < self.fov_deg <= 360):
-            raise InputError(f"must be in (0, 360] degrees, got {self.fov_deg!r}",
-                             source="fov_deg")
+        check_fov_deg(self.fov_deg)
         if not (np.isfinite(self.max_azimuth_deg) and 0 < self.max_azimuth_deg < 90):
             raise InputError(f"must be in (0, 90) degrees, got {self.max_azimuth_deg!r}",
                              source="max_azimuth_deg")
@@ -228,6 +232,7 @@ def choose_projection(rig: CameraRig, cameras=(0, 1), *,
                       fov_deg: float | None = None) -> tuple[str, str]:
     """("pinhole" | "latlon", why): latlon when either camera's field of view (fov_deg
     if given, else field_of_view_deg) exceeds PINHOLE_MAX_FOV_DEG."""
+    check_fov_deg(fov_deg)
     indices = select_cameras(rig, cameras)
     fields = {rig.cameras[i].name: (fov_deg if fov_deg is not None
                                     else field_of_view_deg(rig.cameras[i]))

@@ -222,6 +222,13 @@ def test_bad_options(options, argument):
     assert error.value.source == argument
 
 
+@pytest.mark.parametrize("fov_deg", [-3.0, float("nan"), 400.0, 0.0])
+def test_a_bad_field_of_view_is_refused_before_choosing(fov_deg):
+    with pytest.raises(InputError) as error:
+        choose_projection(recon_fisheye.fisheye_rig(image_side=128), fov_deg=fov_deg)
+    assert error.value.source == "fov_deg"
+
+
 def test_bad_projection_is_refused():
     with pytest.raises(InputError) as error:
         rectify_pair(bench_recon.synthetic_rig(), "cylindrical")
