@@ -135,7 +135,11 @@ def depth_from_disparity(disparity_px: np.ndarray, rectification) -> np.ndarray:
 
 def depth_sigma(depth_m, rectification: StereoRectification, *,
                 disparity_sigma_px: float) -> np.ndarray:
-    """First-order depth standard deviation (metres): Z^2 sigma_d / (f B)."""
+    """First-order depth standard deviation (metres): Z^2 sigma_d / (f B), for a pinhole
+    rectification (a latlon one has LatlonRectification.range_sigma)."""
+    if rectification.projection != "pinhole":
+        raise InputError(f"is a {rectification.projection} rectification: its ranges' "
+                         "sigma is rectification.range_sigma", source="rectification")
     return (np.asarray(depth_m, dtype=float)**2 * disparity_sigma_px
             / (rectification.focal_px * rectification.baseline_m))
 

@@ -21,7 +21,7 @@ from rigcal.calib.camera import Camera, CameraRig, write_rig
 from rigcal.calib.models import model_info, models
 from rigcal.errors import InputError
 from rigcal.recon import synthetic_scene
-from rigcal.recon.dense import source_inside
+from rigcal.recon.dense import depth_sigma, source_inside
 from rigcal.recon.latlon import (LatlonOptions, azel_from_rays, choose_projection,
                                  field_of_view_deg, rays_from_azel, rectify_latlon,
                                  rectify_pair)
@@ -154,6 +154,8 @@ def test_range_formula_and_refusals(preset_rectification):
     assert np.all(np.isnan(rect.range_from_disparity(u0, np.array([0.0, -1.0, np.nan]))))
     sigma = rect.range_sigma(u0, 2.0, disparity_sigma_px=0.25)
     assert sigma == pytest.approx(4.0 * 0.25 / (rect.focal_px * rect.baseline_m * np.cos(0.3)))
+    with pytest.raises(InputError, match="range_sigma"):    # the pinhole formula is not it
+        depth_sigma(2.0, rect, disparity_sigma_px=0.25)
 
 
 # ------------------------------------------------------------------ dense
