@@ -154,3 +154,29 @@ def test_refuses_what_it_cannot_propagate(solved):
         rig_state_covariance(data, dataclasses.replace(result, method="INITIAL"), options)
     with pytest.raises(InputError, match="observed_pixel_uncertainty"):
         rig_state_covariance(data, result, options, observed_pixel_uncertainty=0.0)
+
+
+def test_a_fisheye_rig_beyond_90_degrees():
+    # kannala_brandt lenses of 190 degrees (the fisheye_stereo preset): the same exact
+    # agreement with Ceres' covariance (its Jacobians are the registry's, as ours), and the
+    # map reaches rays beyond 90 degrees from the axis, finite there.
+    from rigcal.rig import synthetic
+    from rigcal.rig.observations import from_arrays
+    from rigcal.calib.models import unproject
+    scene = synthetic.preset_scene("fisheye_stereo", seed=1, num_positions=12)
+    pixels = synthetic.noisy_pixels(scene, sigma_px=0.2, seed=2)
+    data = from_arrays(scene.spec.points(), np.where(scene.visible[..., None], pixels, np.nan),
+                       models=[c.model for c in scene.cameras],
+                       image_sizes=[c.image_size for c in scene.cameras])
+    options = RigOptions(regularize=False)
+    result = calibrate_rig(data, options)
+    covariance = rig_state_covariance(data, result, options)
+    exported = result.bundle.covariance
+    rows = _camera_rows(covariance, exported.labels, result.rig)
+    scale = np.sqrt(np.outer(np.diag(exported.matrix), np.diag(exported.matrix)))
+    assert np.max(np.abs(covariance.matrix[np.ix_(rows, rows)] - exported.matrix) / scale) < 1e-8
+    (m,) = uncertainty_maps(covariance, result.rig, (math.inf,), cameras=[0], step_px=64)
+    camera = result.rig.cameras[0]
+    rays = unproject(m.grid_px, camera.model, camera.params)
+    behind = rays[..., 2] < 0
+    assert behind.any() and np.all(np.isfinite(m.std_px[behind]))
