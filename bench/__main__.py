@@ -50,7 +50,7 @@ STANDALONE: dict[str, str] = {
     "python -m bench.rig [--quick | --scaling | --consistency SEEDS]":
         "the rig table's subsets, and SLM's covariance against its errors",
     "python -m bench.recon [sparse|dense|box|boofcv]": "one recon table",
-    "python -m bench.recon_fisheye [--side PX | --sparse | --write DIR]":
+    "python -m bench.recon_fisheye [--side PX --rig RIG | --sparse | --write DIR]":
         "dense latlon stereo (or sparse SIFT) through 190-degree lenses, or the pair",
     "python -m bench.weak [--failures | --images]":
         "the Devernay upgrade's wrong-solution rate, or the upgrade from rendered images",

@@ -4,6 +4,7 @@
     .venv/bin/python -m bench.recon_fisheye            # the table (1024 px lenses)
     .venv/bin/python -m bench.recon_fisheye --side 512
     .venv/bin/python -m bench.recon_fisheye --sparse      # SIFT matches triangulated
+    .venv/bin/python -m bench.recon_fisheye --rig fe/rig/rig.json   # a calibrated rig
     .venv/bin/python -m bench.recon_fisheye --write DIR   # DIR/rig.json, cam0.png, cam1.png
 
 The stereo head is `rigcal render --preset fisheye_stereo`'s (rig.synthetic.
@@ -27,7 +28,7 @@ import cv2
 import numpy as np
 
 from rigcal.calib import poses
-from rigcal.calib.camera import Camera, CameraRig, write_rig
+from rigcal.calib.camera import Camera, CameraRig, read_rig, write_rig
 from rigcal.calib.models import unproject
 from rigcal.fileio import atomic_write_bytes
 from rigcal.recon import synthetic_scene
@@ -121,15 +122,20 @@ def write_example(folder: Path, *, image_side: int = 1024, seed: int = 0) -> Non
         atomic_write_bytes(folder / f"cam{k}.png", encoded.tobytes())
 
 
-def fisheye_dense(*, image_side: int = 1024, seed: int = 0, fov_deg: float | None = FISHEYE_FOV_DEG,
-                  parameters: SgbmParameters = SgbmParameters()) -> FisheyeDense:
+def fisheye_dense(*, image_side: int = 1024, seed: int = 0,
+                  fov_deg: float | None = FISHEYE_FOV_DEG,
+                  parameters: SgbmParameters = SgbmParameters(),
+                  calibrated: CameraRig | None = None) -> FisheyeDense:
     """Dense range error on the rendered room, by band of angle from camera 0's axis;
-    fov_deg: the lenses' field of view given to the rectification (None: not given)."""
-    rig = fisheye_rig(seed=seed, image_side=image_side)
+    fov_deg: the lenses' field of view given to the rectification (None: not given);
+    calibrated: a rig to rectify and reconstruct with instead of the truth (e.g. `rigcal
+    rig`'s of the preset's render; its frame is camera 0's, as the truth's)."""
+    truth_rig = fisheye_rig(seed=seed, image_side=image_side)
+    rig = truth_rig if calibrated is None else calibrated
     # Texels ~0.7 px at 1.5 m (f px per radian at the centre): the same look as bench.recon.
-    texel = 0.7 * 1.5 / rig.cameras[0].params[0]
+    texel = 0.7 * 1.5 / truth_rig.cameras[0].params[0]
     patches = room_scene(np.random.default_rng([seed, 7]), texel_m=texel)
-    images = room_images(rig, patches)
+    images = room_images(truth_rig, patches)
     rectification = rectify_latlon(rig, options=LatlonOptions(fov_deg=fov_deg))
     result = reconstruct_dense(rig, *images, rectification=rectification,
                                parameters=parameters)
@@ -216,13 +222,14 @@ def sparse_table(*, image_side: int = 1024, seed: int = 0) -> str:
     return "\n".join(lines)
 
 
-def table(*, image_side: int = 1024, seed: int = 0) -> str:
-    """The markdown table of fisheye_dense."""
-    run = fisheye_dense(image_side=image_side, seed=seed)
+def table(*, image_side: int = 1024, seed: int = 0, rig_path: Path | None = None) -> str:
+    """The markdown table of fisheye_dense (with the rig of rig_path if given)."""
+    calibrated = None if rig_path is None else read_rig(rig_path)
+    run = fisheye_dense(image_side=image_side, seed=seed, calibrated=calibrated)
     rect = run.rectification
     lines = [f"latlon rectified {rect.image_size[0]} x {rect.image_size[1]} px, "
              f"f = {rect.focal_px:.1f} px/rad, B = {rect.baseline_m:.4f} m, "
-             f"lenses {image_side} px",
+             f"lenses {image_side} px, rig: {rig_path or 'the truth'}",
              "", "| off-axis deg | pixels | with range % | median error % | "
              "robust sigma % | within 1 % |", "|---|---|---|---|---|---|"]
     for row in run.rows:
@@ -246,6 +253,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="the preset's seed (0)")
     parser.add_argument("--sparse", action="store_true",
                         help="the sparse table (SIFT matches triangulated) instead")
+    parser.add_argument("--rig", type=Path, metavar="RIG.json",
+                        help="rectify with this rig (e.g. calibrated from `rigcal render "
+                             "--preset fisheye_stereo`) instead of the truth")
     parser.add_argument("--write", metavar="DIR", type=Path,
                         help="write DIR/rig.json, cam0.png, cam1.png (the pair) instead")
     args = parser.parse_args(argv)
@@ -256,7 +266,7 @@ def main(argv=None) -> int:
     if args.sparse:
         print(sparse_table(image_side=args.side, seed=args.seed))
         return 0
-    print(table(image_side=args.side, seed=args.seed))
+    print(table(image_side=args.side, seed=args.seed, rig_path=args.rig))
     return 0
 
 
