@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rigcal.calib import poses
-from rigcal.calib.bundle import BundleProblem, bundle_adjust
+from rigcal.calib.bundle import BundleOptions, BundleProblem, bundle_adjust
 from rigcal.calib.bundle_checks import check_problem, predict_pixels
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigOptions
@@ -73,39 +73,43 @@ def test_rig_and_boards_are_calibrated_to_the_noise_floor():
     assert np.all(np.isnan(result.object_from_board_std[0]))      # board 0: the object frame
 
 
-def test_the_solution_is_a_minimum_of_the_true_cost_over_the_boards_poses():
-    """A Gauss-Newton step on the boards' poses from central differences of the residuals
-    computed in Python (bundle_checks.predict_pixels) must be a tiny fraction of their std
-    at the solver's optimum: the native Jacobians (bundle_boards.h) led to the true one."""
+def test_the_solution_is_a_minimum_of_the_true_cost_over_the_boards_and_motion():
+    """A Gauss-Newton step on the boards' poses and on three positions' (those whose views
+    see boards 1 or 2: the composed pose of bundle_boards.h), from central differences of
+    the residuals computed in Python (bundle_checks.predict_pixels), must be a tiny fraction
+    of their std at the solver's optimum (its stopping rule: relative cost change 1e-10):
+    the native Jacobians led Ceres to the true minimum."""
     truth = scene()
     data, result = solved()
     cal = result.calibration
     obs = data.as_bundle_observations()
     inlier = ~cal.bundle.outliers
+    motion = cal.bundle.rig_from_target
     base = BundleProblem(list(data.models), cal.bundle.intrinsics, cal.bundle.cam_from_rig,
-                         cal.bundle.rig_from_target, data.target_points, obs,
+                         motion, data.target_points, obs,
                          object_from_board=result.object_from_board, point_board=truth.point_board)
+    on_boards = np.unique(obs.position[truth.point_board[obs.point] > 0])[:3]
+    blocks = [("board", 1), ("board", 2)] + [("position", j) for j in on_boards]
 
-    def residuals(delta):            # delta (12,): tangents of boards 1 and 2
-        R, t = result.object_from_board.R.copy(), result.object_from_board.t.copy()
-        for k, b in enumerate((1, 2)):
-            R[b] = poses.matrix_from_rotvec(delta[6 * k:6 * k + 3]) @ R[b]
-            t[b] = t[b] + delta[6 * k + 3:6 * k + 6]
-        checked = check_problem(dataclasses.replace(base, object_from_board=(R, t)),
-                                cal.bundle and _options())
+    def residuals(delta):            # delta (6 per block): left rotation vector, translation
+        boards = [a.copy() for a in result.object_from_board]
+        positions = [a.copy() for a in motion]
+        for k, (kind, i) in enumerate(blocks):
+            R, t = boards if kind == "board" else positions
+            R[i] = poses.matrix_from_rotvec(delta[6 * k:6 * k + 3]) @ R[i]
+            t[i] = t[i] + delta[6 * k + 3:6 * k + 6]
+        checked = check_problem(dataclasses.replace(base, object_from_board=tuple(boards),
+                                                    rig_from_target=tuple(positions)),
+                                BundleOptions())
         return (predict_pixels(checked) - obs.pixels)[inlier].ravel()
 
-    step = 1e-6
+    step, n = 1e-6, 6 * len(blocks)
     J = np.column_stack([(residuals(step * e) - residuals(-step * e)) / (2 * step)
-                         for e in np.eye(12)])
-    gauss_newton = np.linalg.lstsq(J, -residuals(np.zeros(12)), rcond=None)[0]
-    std = np.concatenate([result.object_from_board_std[1], result.object_from_board_std[2]])
+                         for e in np.eye(n)])
+    gauss_newton = np.linalg.lstsq(J, -residuals(np.zeros(n)), rcond=None)[0]
+    std = np.concatenate([result.object_from_board_std[i] if kind == "board"
+                          else cal.bundle.rig_from_target_std[i] for kind, i in blocks])
     assert np.all(np.abs(gauss_newton) < 0.01 * std), gauss_newton / std
-
-
-def _options():
-    from rigcal.calib.bundle import BundleOptions
-    return BundleOptions()
 
 
 def test_without_the_middle_board_the_cameras_that_cannot_be_linked_are_named():
