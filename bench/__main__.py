@@ -38,7 +38,7 @@ BENCHMARKS: dict[str, str] = {
     "stratified": "bench.stratified:bench_stratified",
     "real_rigs": "bench.real_rigs:bench_real_rigs",
     "multi_board": "bench.multi_board:bench_multi_board",
-    "uncertainty": "bench.uncertainty:bench_uncertainty",
+    "uncertainty": "bench.uncertainty:bench_all",
 }
 
 #: Runs with options of their own, outside `make bench`: command line -> what it does.

@@ -6,12 +6,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from rigcal.app.cli import main
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig, write_rig
 from rigcal.calib.projection_diff import compare_rigs, diff_rigs
@@ -79,29 +78,23 @@ def test_different_cameras_are_refused(change, match):
         diff_rigs(_rig(), change(_rig()))
 
 
-def _rigcal(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "rigcal", *args], capture_output=True,
-                          text=True, cwd=cwd)
-
-
-def test_the_command_reads_rig_files_and_cameramodels(tmp_path):
+def test_the_command_reads_rig_files_and_cameramodels(tmp_path, capsys, monkeypatch):
     pytest.importorskip("mrcal")
     from rigcal.calib.export import write_mrcal
     write_rig(tmp_path / "a.json", _rig())
     write_rig(tmp_path / "b.json", _rig(focal=500.5))
     write_mrcal(_rig(), tmp_path)                     # camera-0/1.cameramodel of rig A
-    run = _rigcal("diff", "a.json", "b.json", "--step", "32", "-o", "d", cwd=tmp_path)
-    assert run.returncode == 0, run.stderr
+    monkeypatch.chdir(tmp_path)
+    assert main(["diff", "a.json", "b.json", "--step", "32", "-o", "d"]) == 0
     document = json.loads((tmp_path / "d" / "diff.json").read_text())
     assert [c["camera"] for c in document["cameras"]] == ["left", "right"]
     assert document["range"] == "inf"
     assert 0.1 < document["cameras"][0]["max_px"] < 0.5    # 1e-3 x the corner's 400 px
     assert (tmp_path / "d" / "diff.png").stat().st_size > 10_000
-    assert "median px" in run.stdout
+    assert "median px" in capsys.readouterr().out
     # a .cameramodel of the same camera: the same camera, to the file's precision
-    run = _rigcal("diff", "camera-1.cameramodel", "camera-1.cameramodel", "--range", "2",
-                  "-o", "same", cwd=tmp_path)
-    assert run.returncode == 0, run.stderr
+    assert main(["diff", "camera-1.cameramodel", "camera-1.cameramodel", "--range", "2",
+                 "-o", "same"]) == 0
     document = json.loads((tmp_path / "same" / "diff.json").read_text())
     assert document["cameras"][0]["max_px"] < 1e-6
 
@@ -112,11 +105,11 @@ def test_the_command_reads_rig_files_and_cameramodels(tmp_path):
     (("a.json", "one.json"), "cameras"),
     (("a.json", "a.json", "--range", "0"), "--range"),
     (("a.json", "a.json", "--step", "0"), "--step")])
-def test_bad_inputs_exit_2_and_write_nothing(tmp_path, args, named):
+def test_bad_inputs_exit_2_and_write_nothing(tmp_path, args, named, capsys, monkeypatch):
     write_rig(tmp_path / "a.json", _rig())
     write_rig(tmp_path / "one.json", CameraRig(_rig().cameras[:1]))
     (tmp_path / "junk.cameramodel").write_text("not a model\n")
-    run = _rigcal("diff", *args, "-o", "out", cwd=tmp_path)
-    assert run.returncode == 2, run.stderr
-    assert named in run.stderr
+    monkeypatch.chdir(tmp_path)
+    assert main(["diff", *args, "-o", "out"]) == 2
+    assert named in capsys.readouterr().err
     assert not (tmp_path / "out").exists()

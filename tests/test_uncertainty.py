@@ -70,14 +70,19 @@ def test_projection_uncertainty_is_mrcals(solved, covariance):
                                              ranges=(1.0, 20.0, math.inf)) < 1e-6
 
 
-def test_prediction_matches_monte_carlo(solved):
+@pytest.fixture(scope="module")
+def draws(solved):
+    data, result, options = solved
+    return bench_uncertainty.draw_solutions(data, result, options, draws=DRAWS, seed=5)
+
+
+def test_prediction_matches_monte_carlo(solved, draws):
     # A variance estimated from N draws has a relative std <= sqrt(2 / (N - 1)) (one
     # dominant direction), so the pooled std ratio has std <= 1 / sqrt(2 (N - 1)) = 0.065
     # for N = 120: a band of 3.5 of those, [0.77, 1.23], fails falsely < 1e-3 of the time
     # and rejects a covariance 2x off in variance (ratio 0.71, checked below).
-    data, result, options = solved
-    covariance, solutions = bench_uncertainty.draw_solutions(data, result, options,
-                                                             draws=DRAWS, seed=5)
+    _, result, _ = solved
+    covariance, solutions = draws
     band = 3.5 / math.sqrt(2 * (DRAWS - 1))
     comparisons = bench_uncertainty.compare_spreads(covariance, solutions, result,
                                                     ranges=(1.0, 20.0))
@@ -86,6 +91,24 @@ def test_prediction_matches_monte_carlo(solved):
     doubled = dataclasses.replace(covariance, matrix=2 * covariance.matrix)
     wrong = bench_uncertainty.compare_spreads(doubled, solutions, result, ranges=(20.0,))
     assert all(abs(c.ratio - 1) > band for c in wrong)
+
+
+def test_triangulation_uncertainty_matches_monte_carlo(solved, draws):
+    # Issue #24 item 2: recon.triangulate's covariance (pixel noise + the exported rig
+    # covariance) against 40 re-solved rigs triangulating the same pixels plus fresh noise.
+    # At 0.05 px of pixel noise the calibration is most of the variance (its share is
+    # checked), so leaving it out is a ratio ~2; the band, 3.5 / sqrt(2 (40 - 1)) = 0.40 as
+    # in the projection test, keeps the right covariance and rejects the pixel-only one.
+    _, result, _ = solved
+    _, solutions = draws
+    (spread,) = bench_uncertainty.triangulation_spreads(result, solutions[:40],
+                                                        pixel_sigma_px=0.05, seed=7,
+                                                        ranges=(5.0,))
+    band = 3.5 / math.sqrt(2 * (40 - 1))
+    assert spread.calibration_share > 0.5
+    assert abs(spread.ratio - 1) < band, spread.ratio
+    pixel_only = spread.ratio / math.sqrt(1 - spread.calibration_share)
+    assert abs(pixel_only - 1) > band
 
 
 def test_infinity_is_the_limit_of_far_points(solved, covariance):

@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from rigcal.app.cli import main
+
 
 def _rigcal(*args, cwd):
     return subprocess.run([sys.executable, "-m", "rigcal", *args], capture_output=True,
@@ -43,8 +45,8 @@ def test_chosen_camera_and_ranges(session):
     (("--range", "1,0"), "--range"), (("--range", "near"), "--range"),
     (("--camera", "2"), "--camera"), (("--method", "INITIAL"), "--method"),
     (("--step", "0"), "--step")])
-def test_bad_options_exit_2_and_write_nothing(session, args, named):
-    run = _rigcal("uncertainty", "s", *args, "-o", "bad", cwd=session)
-    assert run.returncode == 2
-    assert named in run.stderr
-    assert not (session / "bad").exists()
+def test_bad_options_exit_2_and_write_nothing(session, args, named, capsys):
+    out = session / "bad"
+    assert main(["uncertainty", str(session / "s"), *args, "-o", str(out)]) == 2
+    assert named in capsys.readouterr().err
+    assert not out.exists()
