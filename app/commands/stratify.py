@@ -1,7 +1,8 @@
 """`rigcal stratify`: projective -> affine -> Euclidean reconstruction from point
 tracks and line segments (Faugeras et al. 1995), inputs as vnl tables
-(recon/stratified/io.py); recon.stratified.pipeline.stratify computes, the stage's files
-are rigcal.app.pipeline.stratification's."""
+(recon/stratified/io.py) or an image sequence (a folder: the tables are measured,
+used and written out, rigcal.app.pipeline.stratify_images); recon.stratified.pipeline.
+stratify computes, the stage's files are rigcal.app.pipeline.stratification's."""
 from __future__ import annotations
 
 import argparse
@@ -16,22 +17,33 @@ from rigcal.app.pipeline.stratification import write_outputs, write_uncertainty
 from rigcal.errors import InputError
 from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.stratified import io, upgrade
-from rigcal.recon.stratified.pipeline import (INFINITY_METHODS, SceneConstraints,
+from rigcal.recon.stratified.pipeline import (CAMERA_ASSUMPTIONS, INFINITY_METHODS,
+                                              SceneConstraints,
                                               StratifiedReconstruction, euclidean_uncertainty,
                                               stratify)
 from rigcal.recon.stratified.projective import ProjectiveOptions
 from rigcal.recon.stratified.refinement import REFINEMENTS
 
-EXAMPLE = ("rigcal stratify tracks.vnl --segments segments.vnl --directions directions.vnl "
-           "--orthogonal orthogonal.vnl --length p3 p7 4.5 -o out/")
+EXAMPLE = ("rigcal stratify images/ -o out/   (an image sequence: tables measured and "
+           "written to out/)\n  rigcal stratify tracks.vnl --segments segments.vnl "
+           "--directions directions.vnl --orthogonal orthogonal.vnl --length p3 p7 4.5 -o out/")
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("tracks", metavar="TRACKS.vnl", help="point tracks '# view point x y'")
-    parser.add_argument("--segments", required=True, metavar="VNL",
-                        help="line segments '# view line x0 y0 x1 y1'")
-    parser.add_argument("--directions", required=True, metavar="VNL",
-                        help="'# line direction': lines of one direction are parallel")
+    parser.add_argument("tracks", metavar="TRACKS.vnl|FOLDER",
+                        help="point tracks '# view point x y', or a folder of images of "
+                             "one camera in sequence (sorted names): SIFT tracks, LSD "
+                             "segments and their directions found, and written to -o")
+    parser.add_argument("--segments", metavar="VNL",
+                        help="line segments '# view line x0 y0 x1 y1' (with TRACKS.vnl)")
+    parser.add_argument("--directions", metavar="VNL",
+                        help="'# line direction': lines of one direction are parallel "
+                             "(with TRACKS.vnl)")
+    parser.add_argument("--cameras", choices=CAMERA_ASSUMPTIONS,
+                        help="assume of the cameras: square-pixels (zero skew, square "
+                             "pixels; the axes taken as orthogonal, the axis scales from the "
+                             "cameras; default for a FOLDER) or none (the orthogonal pairs "
+                             "alone, >= 5 with non-axis ones; default for tables)")
     parser.add_argument("--orthogonal", metavar="VNL",
                         help="'# direction_a direction_b' pairs of orthogonal directions "
                              "(>= 5 pairs; or give --anchors)")
@@ -110,7 +122,7 @@ def _constraints(args, tracks: io.Tracks, line_input: io.LineInput) -> SceneCons
                             origin=_track(tracks.labels, args.origin, "--origin"),
                             fifth=_track(tracks.labels, args.fifth, "--fifth"),
                             anchor_tracks=anchors[0], anchor_xyz=anchors[1], length=length,
-                            infinity_method=args.infinity)
+                            infinity_method=args.infinity, cameras=args.cameras or "none")
 
 
 def _summary(result: StratifiedReconstruction, pixels: np.ndarray) -> str:
@@ -130,7 +142,15 @@ def _summary(result: StratifiedReconstruction, pixels: np.ndarray) -> str:
     r = p.refinement
     lines.append(f"{r.method} refinement: RMS reprojection {r.rms_before_px:.3f} -> "
                  f"{r.rms_after_px:.3f} px")
-    if result.orthogonality is not None:
+    if result.euclidean_method == "square-pixels":
+        fit = result.orthogonality
+        lines.append(f"square pixels: fy/fx {np.min(fit.aspect):.4f}..{np.max(fit.aspect):.4f}, "
+                     f"skew {np.max(np.abs(fit.skew_deg)):.3f} deg at most; axis scales^2 "
+                     f"{fit.w[1]:.4g}, {fit.w[2]:.4g} (null-vector ratio {fit.condition:.3g})")
+        if len(fit.angles_deg):
+            lines.append(f"orthogonality beyond the axes: worst pair "
+                         f"{np.max(np.abs(90 - fit.angles_deg)):.3f} deg off 90")
+    elif result.orthogonality is not None:
         fit = result.orthogonality
         lines.append(f"orthogonality: worst pair {np.max(np.abs(90 - fit.initial_deg)):.2f} deg "
                      f"-> {np.max(np.abs(90 - fit.angles_deg)):.3f} deg off 90 "
@@ -170,6 +190,12 @@ def _argument_names(args: argparse.Namespace) -> dict[str, str]:
 
 def _run(args: argparse.Namespace) -> int:
     _check_options(args)
+    if Path(args.tracks).is_dir():
+        return _run_images(args)
+    for option in ("segments", "directions"):
+        if getattr(args, option) is None:
+            raise InputError(f"is needed with a tracks table (or give a folder of images)",
+                             source=f"--{option}")
     tracks = io.read_tracks(args.tracks)
     line_input = io.read_lines(args.segments, args.directions, args.orthogonal,
                                views=tracks.pixels.shape[0])
@@ -188,6 +214,48 @@ def _run(args: argparse.Namespace) -> int:
         write_uncertainty(Path(args.output), covariance, tracks.labels)
     print(_summary(result, tracks.pixels))
     print(f"rigcal stratify: wrote {args.output}", file=sys.stderr)
+    return 0
+
+
+def _run_images(args: argparse.Namespace) -> int:
+    """`rigcal stratify FOLDER`: tables measured, used, and written to the output."""
+    from rigcal.app.pipeline import stratify_images
+    for option in ("segments", "directions", "orthogonal", "axes", "covariance"):
+        if getattr(args, option):
+            raise InputError(f"is for tables; with a folder the directions are found (and "
+                             f"written to {args.output}/): correct those tables and rerun "
+                             f"from them", source=f"--{option}")
+    options = stratify_images.ImageRunOptions(projective=ProjectiveOptions(
+        max_draws=args.max_draws, outlier_fraction=args.outlier_fraction,
+        min_block_tracks=args.min_block_tracks, refinement=args.refinement, seed=args.seed))
+    with renamed_sources(_argument_names(args)):
+        measured = stratify_images.measure(args.tracks, options)
+    tracks = io.Tracks(measured.pixels, measured.labels)
+    args.cameras = args.cameras or "square-pixels"
+    line_input = io.LineInput(measured.lines, tuple(f"l{k}" for k in range(len(
+        measured.line_direction))), measured.line_direction, measured.direction_labels,
+        np.zeros((0, 2), int))
+    constraints = _constraints(args, tracks, line_input)
+    with renamed_sources(_argument_names(args)):
+        result, measured, orthogonal = stratify_images.reconstruct(measured, constraints)
+    line_input = line_input._replace(lines=measured.lines, line_labels=tuple(
+                                         f"l{k}" for k in range(len(measured.line_direction))),
+                                     line_direction=measured.line_direction,
+                                     direction_labels=measured.direction_labels)
+    out = Path(args.output)
+    paths = stratify_images.write_tables(out, measured, orthogonal)
+    write_outputs(out, result, tracks.labels, line_input.lines, len(line_input.line_labels),
+                  tracks.pixels)
+    print(_summary(result, tracks.pixels))
+    print(f"directions: {len(measured.direction_labels)} ("
+          + ", ".join(f"{d} {int(np.sum(measured.line_direction == k))} segments"
+                      for k, d in enumerate(measured.direction_labels)) + "); orthogonal: "
+          + " ".join(f"{measured.direction_labels[a]}-{measured.direction_labels[b]}"
+                     for a, b in orthogonal))
+    print(f"rigcal stratify: wrote {out}; to correct the tables and rerun: rigcal stratify "
+          f"{paths['tracks']} --segments {paths['segments']} --directions "
+          f"{paths['directions']} --orthogonal {paths['orthogonal']} --cameras "
+          f"{args.cameras} -o {out}", file=sys.stderr)
     return 0
 
 

@@ -12,7 +12,8 @@ from typing import NamedTuple
 import numpy as np
 
 from rigcal.errors import InputError
-from rigcal.recon.stratified import uncertainty, upgrade
+from rigcal.recon.stratified import geometry as geo
+from rigcal.recon.stratified import manhattan, uncertainty, upgrade
 from rigcal.recon.stratified.projective import (ProjectiveOptions, ProjectiveStructure,
                                                 projective_structure)
 from rigcal.recon.stratified.upgrade import ImageLines, OrthogonalityFit
@@ -20,6 +21,9 @@ from rigcal.recon.stratified.upgrade import ImageLines, OrthogonalityFit
 #: How the points at infinity are found: §3.1.1's joint method or the Remark's.
 INFINITY_METHODS = {"joint": upgrade.point_at_infinity,
                     "vanishing-points": upgrade.point_at_infinity_by_vanishing_points}
+#: What the Euclidean stage may assume of the cameras: nothing (§3.3's orthogonal
+#: pairs alone) or zero skew and square pixels (recon/stratified/manhattan.py).
+CAMERA_ASSUMPTIONS = ("none", "square-pixels")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +41,9 @@ class SceneConstraints:
                     instead (anchors marked outliers are dropped)
     length          (track, track, metres) fixing the global scale, or None
     infinity_method "joint" (§3.1.1) or "vanishing-points" (the Remark)
+    cameras         "none" or "square-pixels" (CAMERA_ASSUMPTIONS): with square pixels
+                    the axes are taken as orthogonal (Manhattan) and the axis scales
+                    come from the cameras (manhattan.py), the other pairs added
     """
 
     lines: ImageLines
@@ -49,6 +56,7 @@ class SceneConstraints:
     anchor_xyz: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     length: tuple | None = None
     infinity_method: str = "joint"
+    cameras: str = "none"
 
 
 class StratifiedReconstruction(NamedTuple):
@@ -64,8 +72,8 @@ class StratifiedReconstruction(NamedTuple):
     affine_points       (N, 3), NaN for outliers
     euclidean_points    (N, 3) (m if a length was given), NaN for outliers
     affine_cameras      (V, 3, 4); euclidean_cameras (V, 3, 4), det M > 0
-    orthogonality       OrthogonalityFit, or None (anchors used)
-    euclidean_method    "orthogonality" | "anchors"
+    orthogonality       OrthogonalityFit, manhattan.SquarePixelsFit, or None (anchors)
+    euclidean_method    "orthogonality" | "square-pixels" | "anchors"
     scale               the factor applied for `length` (1.0 without one)
     """
 
@@ -81,7 +89,7 @@ class StratifiedReconstruction(NamedTuple):
     euclidean_points: np.ndarray
     affine_cameras: np.ndarray
     euclidean_cameras: np.ndarray
-    orthogonality: OrthogonalityFit | None
+    orthogonality: OrthogonalityFit | manhattan.SquarePixelsFit | None
     euclidean_method: str
     scale: float
 
@@ -104,6 +112,9 @@ def _checked_constraints(c: SceneConstraints, views: int, tracks: int) -> None:
         value = getattr(c, name)
         if value is not None and not 0 <= value < tracks:
             raise InputError(f"must be a track index in 0..{tracks - 1}", source=name)
+    if c.cameras not in CAMERA_ASSUMPTIONS:
+        raise InputError(f"unknown assumption {c.cameras!r}; known: "
+                         f"{', '.join(CAMERA_ASSUMPTIONS)}", source="cameras")
     if c.infinity_method not in INFINITY_METHODS:
         raise InputError(f"unknown method {c.infinity_method!r}; known: "
                          f"{', '.join(INFINITY_METHODS)}", source="infinity_method")
@@ -146,6 +157,20 @@ def _homogeneous_points(projective: ProjectiveStructure, H: np.ndarray) -> np.nd
         np.where(projective.inliers[:, None], 0.0, np.nan)
 
 
+def _square_pixels(projective, pixels, H_affine, axes, infinity, pairs):
+    """manhattan.euclidean_from_square_pixels with the pairs beyond the axes'."""
+    axes = list(axes)
+    order = axes + [k for k in range(len(infinity)) if k not in axes]
+    position = {direction: k for k, direction in enumerate(order)}
+    directions = (H_affine @ infinity[order].T).T[:, :3]
+    extra = [(position[a], position[b]) for a, b in pairs
+             if not (a in axes and b in axes)]
+    fit = manhattan.euclidean_from_square_pixels(
+        projective.P @ np.linalg.inv(H_affine), geo.normalization(pixels).matrices,
+        H_affine, directions, np.array(extra, int).reshape(-1, 2))
+    return fit.H, fit, "square-pixels"
+
+
 def _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity, pairs):
     if len(c.anchor_tracks) >= upgrade.MIN_ANCHORS:
         # Outlier anchors are dropped (never used); enough must remain.
@@ -162,14 +187,18 @@ def _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity, pairs):
 
 
 def stratify(pixels, constraints: SceneConstraints, *,
-             options: ProjectiveOptions = ProjectiveOptions()) -> StratifiedReconstruction:
+             options: ProjectiveOptions = ProjectiveOptions(),
+             structure: ProjectiveStructure | None = None) -> StratifiedReconstruction:
     """Seed 000 end to end.
 
     pixels       (V, N, 2) point tracks, NaN = not observed (projective_structure)
     constraints  SceneConstraints (lines, directions, orthogonal pairs, anchors, length)
+    structure    projective_structure(pixels, options) when already computed (the
+                 directions of an image sequence are found with its cameras)
     Returns StratifiedReconstruction.
     """
-    projective = projective_structure(pixels, options=options)
+    projective = structure if structure is not None else \
+        projective_structure(pixels, options=options)
     c = constraints
     _checked_constraints(c, projective.P.shape[0], projective.points.shape[0])
     free, _ = points_at_infinity(projective.P, c)
@@ -187,8 +216,13 @@ def stratify(pixels, constraints: SceneConstraints, *,
             raise InputError(f"track {track} is an outlier", source=name)
     origin_X, fifth_X = projective.points[origin], projective.points[fifth]
     H_affine = upgrade.affine_collineation(axes_V, origin_X, fifth_X)
-    H_e, fit, method = _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity,
-                                  np.asarray(c.orthogonal, dtype=int).reshape(-1, 2))
+    pairs = np.asarray(c.orthogonal, dtype=int).reshape(-1, 2)
+    if c.cameras == "square-pixels" and len(c.anchor_tracks) < upgrade.MIN_ANCHORS:
+        H_e, fit, method = _square_pixels(projective, pixels, H_affine, axes, infinity,
+                                          pairs)
+    else:
+        H_e, fit, method = _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity,
+                                      pairs)
     seen = projective.used(pixels)
     cameras_e, H_e = upgrade.oriented(projective.P, H_e, np.nan_to_num(projective.points), seen)
     scale = 1.0

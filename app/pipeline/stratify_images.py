@@ -1,0 +1,215 @@
+"""The stratify stage from an image sequence (`rigcal stratify FOLDER`): the tables
+of `rigcal stratify TRACKS.vnl` measured instead of written by hand, the
+reconstruction, and the tables written out so that a user can correct them and
+rerun from them.
+
+    measured = measure(folder, options)        # tracks, segments, directions, structure
+    result, orthogonal = reconstruct(measured, constraints)
+    write_tables(out, measured, orthogonal)    # tracks/segments/directions/orthogonal.vnl
+
+Steps (recon.stratified): SIFT tracks of consecutive views and LSD segments
+(images.py) -> the projective structure of the tracks (§2) -> segments grouped into
+directions with its cameras (vanishing.py) -> unless an orthogonality table is
+given, the three strongest directions taken as the orthogonal axes (a stated
+Manhattan assumption) with zero skew and square pixels (manhattan.py), then the
+other pairs of directions that this Euclidean frame finds within 2 degrees of
+orthogonal added and the frame refitted with them -> affine and Euclidean strata.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from rigcal.errors import InputError
+from rigcal.fileio import atomic_write_text
+from rigcal.recon.stratified import images, manhattan, upgrade, vanishing
+from rigcal.recon.stratified.pipeline import SceneConstraints, stratify
+from rigcal.recon.stratified.projective import (ProjectiveOptions, ProjectiveStructure,
+                                                projective_structure)
+
+
+#: A pair of directions this close to orthogonal (deg) in the Manhattan frame is
+#: added as an orthogonal pair (the segments' directions scatter by ~0.2-1 deg).
+VERIFY_DEG = 2.0
+#: A direction beyond the axes is kept when this fraction of its segments stays
+#: within the tolerance of its point at infinity on the axes' plane at infinity.
+KEEP_FRACTION = 0.7
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageRunOptions:
+    """images: ImageOptions (SIFT, LSD); directions: DirectionOptions; projective:
+    ProjectiveOptions."""
+
+    images: images.ImageOptions = images.ImageOptions()
+    directions: vanishing.DirectionOptions = vanishing.DirectionOptions()
+    projective: ProjectiveOptions = ProjectiveOptions()
+
+
+class Measured(NamedTuple):
+    """pixels (V, N, 2) tracks; labels (N,) p0..; lines ImageLines (one space line per
+    segment with a direction); line_direction (K,); direction_labels (D,) d0..,
+    strongest first; structure ProjectiveStructure; paths (V,) the images."""
+
+    pixels: np.ndarray
+    labels: tuple
+    lines: upgrade.ImageLines
+    line_direction: np.ndarray
+    direction_labels: tuple
+    structure: ProjectiveStructure
+    paths: tuple
+
+
+def _say(message: str) -> None:
+    print(f"rigcal stratify: {message}", file=sys.stderr, flush=True)
+
+
+def measure(folder, options: ImageRunOptions = ImageRunOptions()) -> Measured:
+    """Tracks, segments, the projective structure and the directions of `folder`."""
+    sequence = images.read_sequence(folder)
+    names = [p.name for p in sequence.paths]
+    _say(f"{len(names)} images; SIFT tracks of consecutive views")
+    pixels = images.sequence_tracks(sequence.images, options.images, names=names)
+    _say(f"{pixels.shape[1]} tracks; projective structure (seed 000 §2, LMedS + bundle "
+         f"adjustment)")
+    structure = projective_structure(pixels, options=options.projective)
+    view, segments = images.sequence_segments(sequence.images, options.images)
+    _say(f"{len(segments)} LSD segments; grouping them by point at infinity")
+    found = vanishing.group_directions(structure.P, view, segments, options.directions)
+    if len(found.V) < 3:
+        raise InputError(f"found {len(found.V)} directions of parallel lines in "
+                         f"{len(sequence.paths)} images (the plane at infinity needs 3): "
+                         f"too few straight edges, or write the tables by hand",
+                         source=str(folder))
+    keep = found.direction >= 0
+    lines = upgrade.ImageLines(view[keep], np.arange(int(keep.sum())), segments[keep])
+    labels = tuple(f"p{i}" for i in range(pixels.shape[1]))
+    return Measured(pixels, labels, lines, found.direction[keep],
+                    tuple(f"d{k}" for k in range(len(found.V))), structure, sequence.paths)
+
+
+def _axis_pairs() -> np.ndarray:
+    return np.array([(0, 1), (0, 2), (1, 2)])
+
+
+def _subset(measured: Measured, directions) -> Measured:
+    """measured with the lines of `directions` only, renumbered in that order."""
+    order = {d: k for k, d in enumerate(directions)}
+    keep = np.isin(measured.line_direction, list(directions))
+    lines = upgrade.ImageLines(measured.lines.view[keep], np.arange(int(keep.sum())),
+                               measured.lines.segments[keep])
+    return measured._replace(
+        lines=lines, line_direction=np.array([order[d] for d in measured.line_direction[keep]]),
+        direction_labels=tuple(measured.direction_labels[d] for d in directions))
+
+
+def _try(measured: Measured, constraints: SceneConstraints):
+    """stratify on measured's lines with the Manhattan axes 0, 1, 2, or None (refused)."""
+    c = dataclasses.replace(constraints, lines=measured.lines,
+                            line_direction=measured.line_direction,
+                            orthogonal=_axis_pairs(), axes=(0, 1, 2))
+    try:
+        return stratify(measured.pixels, c, structure=measured.structure), c
+    except InputError:
+        return None, c
+
+
+def _aspect_error(result) -> float:
+    fit = result.orthogonality
+    return float(np.max(np.abs(fit.aspect - 1)) + np.max(np.abs(np.radians(fit.skew_deg))))
+
+
+def manhattan_triple(measured: Measured, constraints: SceneConstraints, *,
+                     candidates: int = 6):
+    """(directions (3,), result, constraints) of the triple among the `candidates`
+    strongest directions whose Manhattan frame has the squarest pixels (a spurious
+    direction, off the plane at infinity, makes the cameras' pixels skewed or
+    oblong), or InputError when none is consistent."""
+    best = None
+    count = min(candidates, len(measured.direction_labels))
+    for triple in itertools.combinations(range(count), 3):
+        result, c = _try(_subset(measured, triple), constraints)
+        if result is None:
+            continue
+        error = _aspect_error(result)
+        if best is None or error < best[0]:
+            best = (error, triple, result, c)
+    if best is None or best[0] > manhattan.MAX_ASPECT_ERROR:
+        found = "none" if best is None else f"the best, {[measured.direction_labels[d] for d in best[1]]}, has fy/fx or skew {best[0]:.3g} off"
+        raise InputError(f"no three of the {count} strongest directions are orthogonal axes "
+                         f"of cameras with square pixels ({found}): write the tables "
+                         f"(directions, orthogonal pairs) or give anchors",
+                         source="images")
+    return best[1], best[2], best[3]
+
+
+def reconstruct(measured: Measured, constraints: SceneConstraints) -> tuple:
+    """(StratifiedReconstruction, Measured used (its directions), orthogonal pairs
+    (Q, 2) used).  constraints: with cameras "square-pixels", no anchors and no
+    orthogonal pairs, the Manhattan route of the module doc (manhattan_triple, then
+    the pairs it verifies); otherwise as given, on measured's lines."""
+    c = dataclasses.replace(constraints, lines=measured.lines,
+                            line_direction=measured.line_direction)
+    if c.cameras != "square-pixels" or len(c.anchor_tracks) or len(c.orthogonal):
+        result = stratify(measured.pixels, c, structure=measured.structure)
+        return result, measured, np.asarray(c.orthogonal, int).reshape(-1, 2)
+    triple, result, c = manhattan_triple(measured, c)
+    others = [d for d in range(len(measured.direction_labels)) if d not in triple]
+    used = _subset(measured, list(triple) + others)
+    # Another direction is kept when its point at infinity on this plane at infinity
+    # still gathers most of its segments (a spurious one, off the plane, does not).
+    P = result.projective.P
+    kept = list(range(3))
+    for k in range(3, len(used.direction_labels)):
+        members = np.flatnonzero(used.line_direction == k)
+        V = upgrade.point_at_infinity(P, used.lines, members, plane=result.plane).V
+        near = vanishing.vanishing_distances(P, used.lines.view[members],
+                                             used.lines.segments[members], V)
+        if np.mean(near <= vanishing.DirectionOptions().tolerance_px) >= KEEP_FRACTION:
+            kept.append(k)
+    used = _subset(used, kept)
+    pairs = _axis_pairs()
+    if len(kept) > 3:
+        result, c = _try(used, constraints)
+        directions = (result.H_euclidean @ result.infinity.T).T[:, :3]
+        euclidean = result.orthogonality._replace(w=np.ones(3))
+        pairs = manhattan.verified_pairs(euclidean, directions, tolerance_deg=VERIFY_DEG)
+        if len(pairs) > 3:
+            result = stratify(used.pixels, dataclasses.replace(c, orthogonal=pairs),
+                              structure=used.structure)
+    return result, used, pairs
+
+
+def write_tables(folder: Path, measured: Measured, orthogonal: np.ndarray) -> dict:
+    """tracks.vnl, segments.vnl, directions.vnl, orthogonal.vnl (the formats `rigcal
+    stratify TRACKS.vnl` reads) into `folder`, atomically.  Returns {name: path}."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    pixels, lines = measured.pixels, measured.lines
+    names = ", ".join(p.name for p in measured.paths[:3]) + \
+        (", ..." if len(measured.paths) > 3 else "")
+    tables = {
+        "tracks": ["# view point x y", f"## SIFT tracks of {names} (views in name order)"] + [
+            f"{v} {measured.labels[i]} {pixels[v, i, 0]:.3f} {pixels[v, i, 1]:.3f}"
+            for v in range(len(pixels)) for i in range(pixels.shape[1])
+            if np.isfinite(pixels[v, i, 0])],
+        "segments": ["# view line x0 y0 x1 y1", "## LSD segments, one space line each"] + [
+            f"{v} l{k} " + " ".join(f"{c:.3f}" for c in s)
+            for v, k, s in zip(lines.view, lines.line, lines.segments)],
+        "directions": ["# line direction", "## parallel-line sets, strongest first"] + [
+            f"l{k} {measured.direction_labels[d]}"
+            for k, d in sorted(zip(lines.line, measured.line_direction), key=lambda x: x[1])],
+        "orthogonal": ["# direction_a direction_b",
+                       "## the first three directions: the Manhattan axes (assumed); others verified"] + [
+            f"{measured.direction_labels[a]} {measured.direction_labels[b]}"
+            for a, b in orthogonal]}
+    paths = {}
+    for name, rows in tables.items():
+        paths[name] = folder / f"{name}.vnl"
+        atomic_write_text(paths[name], "\n".join(rows) + "\n")
+    return paths
