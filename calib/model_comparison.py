@@ -60,6 +60,8 @@ GRID_STEP_PX = 8.0
 HELD_OUT_STANDARD_ERRORS = 2.0
 #: A model's odd/even median may exceed the reference's by this factor (module docstring).
 CROSSVAL_RATIO = 2.0
+#: Kept points a held-out view needs to be posed (PnP's 4, and some to spare).
+MIN_HELD_OUT_POINTS = 6
 #: Views a half needs (a planar target's Zhang start needs 2, pose and intrinsics more).
 MIN_HALF_VIEWS = 3
 
@@ -151,22 +153,36 @@ def projection_spread(model_a: str, params_a, model_b: str, params_b,
 
 # ----------------------------------------------------------------------- held out --
 
-def held_out_residuals(fit: SingleCalibration, points: np.ndarray, pixels: np.ndarray,
-                       keep: np.ndarray) -> np.ndarray:
+def held_out_residuals(model: str, params, target_warp, points: np.ndarray,
+                       pixels: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """(K,) |reprojection error| px of the held-out views pixels (V, P, 2) at the kept
-    observations keep (V, P), each view posed by calib.pnp with fit's intrinsics held
-    (and its target deflection); a view no pose fits counts its points as NaN."""
-    basis = None if fit.target_warp is None else target_warp_basis(points)
-    target = warped_points(points, basis, fit.target_warp)
+    observations keep (V, P), each view posed by calib.pnp with the intrinsics (model,
+    params (N,)) held, on the target deflected by target_warp ((2,) or None); a view no
+    pose fits counts its points as NaN, one with fewer than MIN_HELD_OUT_POINTS kept is
+    left out."""
+    basis = None if target_warp is None else target_warp_basis(points)
+    target = warped_points(points, basis, target_warp)
     errors = []
     for view, kept in zip(pixels, keep):
+        if kept.sum() < MIN_HELD_OUT_POINTS:
+            continue
         try:
-            pose = solve_pnp(target[kept], view[kept], model=fit.model, params=fit.params)
+            pose = solve_pnp(target[kept], view[kept], model=model, params=params)
         except InputError:   # e.g. a view beyond the model's field of view
             errors.append(np.full(int(kept.sum()), np.nan))
             continue
         errors.append(np.linalg.norm(pose.residuals_px, axis=1))
     return np.concatenate(errors) if errors else np.zeros(0)
+
+
+def held_out_rms(errors: np.ndarray) -> float:
+    """RMS of held-out errors (K,) px; inf when some view could not be posed (the model
+    does not hold there), NaN with none."""
+    if not errors.size:
+        return float("nan")
+    if not np.all(np.isfinite(errors)):
+        return float("inf")
+    return float(np.sqrt(np.mean(errors ** 2)))
 
 
 # ---------------------------------------------------------------------- comparison --
@@ -204,11 +220,10 @@ def _half_scores(score: ModelScore, points, pixels, halves, image_size, circles,
                 for h in halves]
     except InputError as exc:
         return dataclasses.replace(score, error=f"a half of the views: {exc.message}")
-    errors = np.concatenate([held_out_residuals(fit, points, pixels[other], keep[other])
+    errors = np.concatenate([held_out_residuals(fit.model, fit.params, fit.target_warp,
+                                                points, pixels[other], keep[other])
                              for fit, other in zip(fits, halves[::-1])])
-    finite = errors[np.isfinite(errors)]
-    held_out = float(np.sqrt(np.mean(finite ** 2))) if finite.size == errors.size \
-        else float("inf")   # some held-out view no pose fits: the model does not hold there
+    held_out = held_out_rms(errors)
     crossval = projection_spread(score.model, fits[0].params, score.model, fits[1].params,
                                  region, image_size)
     return dataclasses.replace(score, held_out_px=held_out, held_out_points=int(errors.size),

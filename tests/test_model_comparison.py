@@ -136,3 +136,44 @@ def test_calibrate_command_refuses_bad_model_lists(tmp_path, views, models, frag
     assert run.returncode == 2
     assert "--model" in run.stderr and fragment in run.stderr
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------ a rig (rigcal rig) --
+
+@pytest.fixture(scope="module")
+def fisheye_rig():
+    from rigcal.rig import synthetic
+    from rigcal.rig.observations import from_arrays
+    scene = synthetic.preset_scene("fisheye_stereo", seed=1, num_positions=8)
+    pixels = synthetic.noisy_pixels(scene, sigma_px=NOISE_PX, seed=2)
+    return from_arrays(scene.spec.points(), np.where(scene.visible[..., None], pixels, np.nan),
+                       models=[c.model for c in scene.cameras],
+                       image_sizes=[c.image_size for c in scene.cameras])
+
+
+def test_rig_comparison_recommends_the_true_model(fisheye_rig):
+    """The fisheye_stereo preset's lenses are kannala_brandt; mei (one parameter more per
+    camera) fits as well, so the truth is within its noise and is recommended."""
+    from rigcal.rig.model_comparison import compare_rig_models
+    comparison = compare_rig_models(fisheye_rig, ["kannala_brandt", "mei"])
+    assert comparison.reference == "mei" and comparison.recommended == "kannala_brandt", \
+        comparison.reason
+    truth = comparison.score("kannala_brandt")
+    assert truth.num_params == 2 * 8
+    # Per point, sqrt(2) NOISE_PX; held-out poses take 6 of each view's 2P dofs (P ~ 100+).
+    assert truth.held_out_px == pytest.approx(np.sqrt(2) * NOISE_PX, rel=0.15)
+
+
+def test_rig_command_refuses_a_bad_compare_models(tmp_path, capsys):
+    from rigcal.app.cli import main
+    session = tmp_path / "s"
+    assert main(["render", "--preset", "fisheye_stereo", "-o", str(session), "--no-images",
+                 "--positions", "4"]) == 0
+    for argv, fragment in ((["--compare-models", "mei"], "two or more"),
+                           (["--compare-models", "mei,nope"], "nope"),
+                           (["--models", "mei", "--compare-models", "mei,eucm"], "not both")):
+        capsys.readouterr()
+        assert main(["rig", str(session), *argv, "-o", str(tmp_path / "out")]) == 2, argv
+        error = capsys.readouterr().err
+        assert "--compare-models" in error and fragment in error, error
+        assert not (tmp_path / "out").exists()

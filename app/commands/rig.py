@@ -12,9 +12,11 @@ from pathlib import Path
 from rigcal.app.cli import Command, Output
 from rigcal.app.commands.inputs import (add_accept_implausible_argument,
                                         add_position_key_argument, add_robust_fit_arguments,
-                                        load_observations, robust_fit_options,
+                                        load_observations, parse_models,
+                                        robust_fit_options,
                                         target_length_unit)
 from rigcal.app.pipeline.calibration import write_calibration
+from rigcal.app.pipeline.model_comparison import compare_rig_and_choose
 from rigcal.app.pipeline.multi_board import calibrate_target, in_object_frame, print_boards
 from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.calib.target_warp import target_warp_summary
@@ -82,15 +84,44 @@ def rig_options(args: argparse.Namespace) -> RigOptions:
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     add_input_arguments(parser)
     add_solve_arguments(parser)
+    parser.add_argument("--compare-models", metavar="A,B,...",
+                        help="calibrate the rig with each model for every camera and compare "
+                        "them (RMS, held-out, odd/even, against the richest that fits) in "
+                        "<output>/model-comparison.json; the recommended one is written "
+                        "(e.g. mei,kannala_brandt,double_sphere)")
     parser.add_argument("-o", "--output", required=True, help="folder for the results")
+
+
+def _compared_models(args: argparse.Namespace) -> list[str] | None:
+    """--compare-models' names (registered, distinct, >= 2), None without the option;
+    InputError naming it, or --models given beside it."""
+    if args.compare_models is None:
+        return None
+    if args.models:
+        raise InputError("give --models (one calibration) or --compare-models, not both",
+                         source="--compare-models")
+    try:
+        names = parse_models(args.compare_models)
+    except InputError as exc:
+        raise InputError(exc.message, source="--compare-models") from None
+    if len(names) < 2 or len(set(names)) != len(names):
+        raise InputError(f"must be two or more distinct models, got {args.compare_models!r}",
+                         source="--compare-models")
+    return names
 
 
 def _run(args: argparse.Namespace) -> int:
     check_options(args)
+    compared = _compared_models(args)
     data = load_observations(args, several_boards=True)
     print(f"rigcal rig: {data.num_cameras} cameras, {data.num_positions} positions, "
           f"{int(data.seen.sum())} observations; method {args.method}", file=sys.stderr)
-    result, boards = calibrate_target(data, getattr(args, "target", None), rig_options(args))
+    if compared:
+        data, result = compare_rig_and_choose(data, compared, rig_options(args),
+                                              out=Path(args.output))
+        boards = None
+    else:
+        result, boards = calibrate_target(data, getattr(args, "target", None), rig_options(args))
     out = Path(args.output)
     files = write_calibration(result, out)
     if boards is not None:   # the exports see the object, not boards stacked in their frames

@@ -1,0 +1,107 @@
+"""Which lens model do real views support?  `rigcal calibrate --model A,B,C` on the real
+single cameras of ../shared/data (issue #22 item 3), as a user runs it: `rigcal detect`
+with the data's own target, then `rigcal calibrate` with its defaults (outlier
+rejection, target deflection when determined, priors) and the models compared; the table
+is the command's model-comparison.json.
+
+Cases:
+- BoofCV's fisheye camera, its chessboard (26 images, 6x4 corners) and its square grid
+  (22 images, 4x3 squares), 640x720, each with BoofCV's own calibration_target.yaml;
+  kannala_brandt, mei, double_sphere, eucm, opencv8;
+- OpenCV's stereo sample, each camera alone (13 images, chessboard 9x6, 640x480);
+  pinhole, opencv5, opencv8 and mrcal's splined stereographic (order 3, 16 x 12 knots).
+
+    .venv/bin/python -m bench.model_comparison [--work DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from bench import SHARED_DATA
+from bench.real_rigs import rigcal_launcher
+
+FISHEYE = SHARED_DATA / "boofcv-fisheye-calibration"
+STEREO = SHARED_DATA / "opencv-stereo-chessboard"
+FISHEYE_MODELS = "kannala_brandt,mei,double_sphere,eucm,opencv8"
+PINHOLE_MODELS = "pinhole,opencv5,opencv8,splined_stereographic"
+#: (name, images, target spec, models)
+CASES = (
+    ("BoofCV fisheye, chessboard", [FISHEYE / "chessboard"],
+     FISHEYE / "chessboard" / "calibration_target.yaml", FISHEYE_MODELS),
+    ("BoofCV fisheye, square grid", [FISHEYE / "square_grid"],
+     FISHEYE / "square_grid" / "calibration_target.yaml", FISHEYE_MODELS),
+    ("OpenCV stereo sample, left", sorted(STEREO.glob("left*.jpg")), "chessboard_9x6",
+     PINHOLE_MODELS),
+    ("OpenCV stereo sample, right", sorted(STEREO.glob("right*.jpg")), "chessboard_9x6",
+     PINHOLE_MODELS),
+)
+
+
+def _run(argv: list, log: Path) -> None:
+    run = subprocess.run([*rigcal_launcher(), *map(str, argv)], capture_output=True,
+                         text=True)
+    log.write_text(run.stdout + run.stderr)
+    if run.returncode != 0:
+        raise RuntimeError(f"rigcal {argv[0]} failed ({run.returncode}): "
+                           f"{run.stderr.strip()[-400:]}")
+
+
+def compare(name: str, images: list, target, models: str, work: Path) -> dict:
+    """The model-comparison.json of one case, with the command's wall time."""
+    _run(["detect", *images, "--target", target, "-o", work / "detections"],
+         work / "detect.log")
+    start = time.perf_counter()
+    _run(["calibrate", work / "detections", "--target", target, "--model", models,
+          "--out", work / "out"], work / "calibrate.log")
+    table = json.loads((work / "out" / "model-comparison.json").read_text())
+    table.update(name=name, seconds=time.perf_counter() - start)
+    return table
+
+
+def _pair(spread) -> str:
+    return "—" if spread is None else f"{spread['median_px']:.3f} / {spread['worst_px']:.2f}"
+
+
+def markdown(table: dict) -> str:
+    lines = [f"{table['name']}: {table['views']} views, `rigcal calibrate` "
+             f"{table['seconds']:.0f} s; reference (R) {table['reference']}, recommended (*) "
+             f"{table['recommended']}", "",
+             "| model | params | RMS px | held-out px | odd/even median / worst px | "
+             "vs reference median / worst px |", "|---|---|---|---|---|---|"]
+    for m in table["models"]:
+        mark = ("*" if m["model"] == table["recommended"] else "") + \
+            ("R" if m["model"] == table["reference"] else "")
+        name = f"`{m['model']}` {mark}".strip()
+        if m["crossval"] is None:
+            lines.append(f"| {name} | | failed: {m['error']} | | | |")
+            continue
+        lines.append(f"| {name} | {m['num_params']} | {m['rms_px']:.4f} | "
+                     f"{m['held_out_px']:.4f} | {_pair(m['crossval'])} | "
+                     f"{_pair(m['vs_reference'])} |")
+    return "\n".join(lines + ["", f"Why: {table['reason']}.", ""])
+
+
+def main(argv=()) -> int:
+    parser = argparse.ArgumentParser(prog="bench.model_comparison")
+    parser.add_argument("--work", type=Path, help="keep the detections and outputs here")
+    args = parser.parse_args(list(argv))
+    if not (FISHEYE.exists() and STEREO.exists()):
+        print(f"skipped: {FISHEYE} or {STEREO} is absent")
+        return 0
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.work or Path(tmp)
+        for c, (name, images, target, models) in enumerate(CASES):
+            work = root / f"case{c}"
+            work.mkdir(parents=True, exist_ok=True)
+            print(markdown(compare(name, images, target, models, work)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
