@@ -44,7 +44,7 @@ def test_chosen_camera_and_ranges(session):
 @pytest.mark.parametrize("args, named", [
     (("--range", "1,0"), "--range"), (("--range", "near"), "--range"),
     (("--camera", "2"), "--camera"), (("--method", "INITIAL"), "--method"),
-    (("--step", "0"), "--step")])
+    (("--step", "0"), "--step"), (("--loss", "huber"), "--loss")])
 def test_bad_options_exit_2_and_write_nothing(session, args, named, capsys):
     out = session / "bad"
     assert main(["uncertainty", str(session / "s"), *args, "-o", str(out)]) == 2

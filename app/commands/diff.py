@@ -31,8 +31,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                         "files' length unit; a rigid transform is fitted (default: "
                         "infinity, a rotation is fitted)")
     parser.add_argument("--per-camera", action="store_true",
-                        help="fit each camera's own transform (each lens alone) instead of "
-                        "one for the whole rig (the cameras' relative poses compared too)")
+                        help="fit each camera's own transform (each lens compared alone); "
+                        "default: one for the whole rig, so that the cameras' relative poses "
+                        "are compared too")
     parser.add_argument("--step", type=int, default=GRID_STEP_PX, metavar="PX",
                         help=f"grid spacing over the imager, px (default {GRID_STEP_PX})")
     parser.add_argument("-o", "--output", required=True,

@@ -78,6 +78,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.method not in ("LM", "SLM"):
         raise InputError(f"the uncertainty is of an LM or SLM solve, not {args.method}",
                          source="--method")
+    if args.loss != "none":
+        raise InputError("the uncertainty propagates Gaussian pixel noise through a "
+                         "least-squares solve; a robust loss reweights it", source="--loss")
     ranges = parse_ranges(args.range) if args.range is not None else None
     if args.step < 1:
         raise InputError(f"must be >= 1 px, got {args.step}", source="--step")
