@@ -298,7 +298,8 @@ def triangulation_table(draws: int = TRIANGULATION_DRAWS) -> str:
              f"covariance) vs {draws} re-solved rigs triangulating noisy pixels (sampling "
              f"error ~{1 / math.sqrt(2 * (draws - 1)):.3f})", "",
              "| C | pixel σ (px) | range (m) | points | calibration's share of the variance | "
-             "observed / predicted | per point 5-95 % | observed / pixel-only prediction |",
+             "observed / predicted (pooled) | per point: median, 5-95 % | "
+             "observed / pixel-only prediction |",
              "|---|---|---|---|---|---|---|---|"]
     for cameras in (2, 4):
         data, result, options = scene_solution(cameras)
@@ -308,6 +309,7 @@ def triangulation_table(draws: int = TRIANGULATION_DRAWS) -> str:
                 pixel_only = t.ratio / math.sqrt(1 - t.calibration_share)
                 lines.append(f"| {cameras} | {sigma:g} | {t.range_m:g} | {t.point_ratios.size} "
                              f"| {t.calibration_share:.2f} | {t.ratio:.3f} | "
+                             f"{np.median(t.point_ratios):.2f}, "
                              f"{np.percentile(t.point_ratios, 5):.2f}-"
                              f"{np.percentile(t.point_ratios, 95):.2f} | {pixel_only:.2f} |")
     return "\n".join(lines)
