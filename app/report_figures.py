@@ -208,22 +208,6 @@ def rig_geometry(rig: CameraRig, rig_from_target: poses.Pose, target_points: np.
     return _png(fig)
 
 
-def uncertainty_map(camera: Camera, grid_x: np.ndarray, grid_y: np.ndarray,
-                    std_px: np.ndarray) -> bytes:
-    """Contours of the projection std (px) over the imager (std_px (rows, cols) at the
-    grid_x (cols,), grid_y (rows,) pixel centres)."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(layout="constrained", figsize=(5.2, 4.2))
-    std_px = np.ma.masked_invalid(std_px)  # blank where the model cannot unproject
-    filled = ax.contourf(grid_x, grid_y, std_px, levels=12, cmap="magma_r")
-    lines = ax.contour(grid_x, grid_y, std_px, levels=6, colors="k", linewidths=0.5)
-    ax.clabel(lines, fontsize=7, fmt="%.3f")
-    fig.colorbar(filled, ax=ax, shrink=0.8, label="projection std (px)")
-    _image_axes(ax, camera.image_size)
-    ax.set_title(f"{camera.name}: projection uncertainty from the intrinsics", fontsize=10)
-    return _png(fig)
-
-
 def crossval_maps(differences: Sequence, *, range_m: float, unit: str = "m",
                   title: str | None = None, label: str = "even vs odd half (px)") -> bytes:
     """One panel per camera: the odd/even halves' reprojection difference (px) over the
