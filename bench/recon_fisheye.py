@@ -100,10 +100,11 @@ def _band_row(band, relative: np.ndarray, has_truth: np.ndarray) -> BandRow:
                    median, sigma, float(np.mean(np.abs(valid) < 0.01)) if len(valid) else 0.0)
 
 
-def room_images(rig: CameraRig, patches) -> list[np.ndarray]:
-    """(H, W) uint8 renders of `patches` through each camera, black outside the lens's
-    image circle (FISHEYE_FOV_DEG)."""
-    images = [synthetic_scene.render(c, patches).image for c in rig.cameras]
+def room_images(rig: CameraRig, patches, *, supersample: int = 2) -> list[np.ndarray]:
+    """(H, W) uint8 renders of `patches` through each camera (supersample² rays a pixel),
+    black outside the lens's image circle (FISHEYE_FOV_DEG)."""
+    images = [synthetic_scene.render(c, patches, supersample=supersample).image
+              for c in rig.cameras]
     for image, camera in zip(images, rig.cameras):
         image[~_in_circle(camera)] = 0
     return images
@@ -125,17 +126,19 @@ def write_example(folder: Path, *, image_side: int = 1024, seed: int = 0) -> Non
 def fisheye_dense(*, image_side: int = 1024, seed: int = 0,
                   fov_deg: float | None = FISHEYE_FOV_DEG,
                   parameters: SgbmParameters = SgbmParameters(),
-                  calibrated: CameraRig | None = None) -> FisheyeDense:
+                  calibrated: CameraRig | None = None,
+                  supersample: int = 2) -> FisheyeDense:
     """Dense range error on the rendered room, by band of angle from camera 0's axis;
     fov_deg: the lenses' field of view given to the rectification (None: not given);
     calibrated: a rig to rectify and reconstruct with instead of the truth (e.g. `rigcal
-    rig`'s of the preset's render; its frame is camera 0's, as the truth's)."""
+    rig`'s of the preset's render; its frame is camera 0's, as the truth's); supersample:
+    the renders' rays per pixel side."""
     truth_rig = fisheye_rig(seed=seed, image_side=image_side)
     rig = truth_rig if calibrated is None else calibrated
     # Texels ~0.7 px at 1.5 m (f px per radian at the centre): the same look as bench.recon.
     texel = 0.7 * 1.5 / truth_rig.cameras[0].params[0]
     patches = room_scene(np.random.default_rng([seed, 7]), texel_m=texel)
-    images = room_images(truth_rig, patches)
+    images = room_images(truth_rig, patches, supersample=supersample)
     rectification = rectify_latlon(rig, options=LatlonOptions(fov_deg=fov_deg))
     result = reconstruct_dense(rig, *images, rectification=rectification,
                                parameters=parameters)
