@@ -117,11 +117,10 @@ class LatlonOptions:
 def azel_from_rays(rays) -> np.ndarray:
     """Rays (..., 3) in a rectified frame -> (az, el) (..., 2) radians (NaN for 0)."""
     rays = np.asarray(rays, dtype=float)
-    norm = np.linalg.norm(rays, axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        az = np.arcsin(np.clip(rays[..., 0] / norm, -1.0, 1.0))
+    # asin(x / |p|) as atan2: well conditioned up to the poles.
+    az = np.arctan2(rays[..., 0], np.hypot(rays[..., 1], rays[..., 2]))
     el = np.arctan2(rays[..., 1], rays[..., 2])
-    return np.stack([np.where(norm > 0, az, np.nan), el], axis=-1)
+    return np.stack([np.where(np.any(rays != 0, axis=-1), az, np.nan), el], axis=-1)
 
 
 def rays_from_azel(azel) -> np.ndarray:
