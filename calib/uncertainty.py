@@ -46,6 +46,8 @@ from rigcal.calib.models import project
 from rigcal.calib.poses import Pose
 from rigcal.errors import InputError
 
+#: Observations whose Jacobian rows are built at once (J^T J is summed over such chunks).
+_CHUNK_OBSERVATIONS = 50_000
 #: What projection_uncertainty returns, as mrcal.projection_uncertainty's `what`.
 WHAT = ("covariance", "worstdirection-stdev", "rms-stdev")
 
@@ -244,9 +246,14 @@ def state_covariance(problem: BundleProblem, result: BundleResult,
                                         minlength=checked.rig_from_target.R.shape[0]))
     solution = Solution.of(checked.models, result, frames)
     layout = _columns(checked, options, frames)
-    J_o = _observation_jacobian(checked, inlier, solution, layout)
+    observed = np.zeros((layout[-1], layout[-1]))
+    rows = np.flatnonzero(inlier)
+    for start in range(0, rows.size, _CHUNK_OBSERVATIONS):   # bounded memory for big rigs
+        chunk = np.zeros_like(inlier)
+        chunk[rows[start:start + _CHUNK_OBSERVATIONS]] = True
+        J_o = _observation_jacobian(checked, chunk, solution, layout)
+        observed += (J_o.T @ J_o).toarray()
     J_p = _prior_jacobian(checked, layout)
-    observed = (J_o.T @ J_o).toarray()
     information = observed + (J_p.T @ J_p).toarray()
     try:
         factor = scipy.linalg.cho_factor(information)

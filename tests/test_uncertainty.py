@@ -203,3 +203,13 @@ def test_a_fisheye_rig_beyond_90_degrees():
     rays = unproject(m.grid_px, camera.model, camera.params)
     behind = rays[..., 2] < 0
     assert behind.any() and np.all(np.isfinite(m.std_px[behind]))
+
+
+def test_chunked_information_is_the_same(solved, covariance, monkeypatch):
+    # J^T J summed over chunks of observations is the same sum: equal to round-off.
+    from rigcal.calib import uncertainty
+    data, result, options = solved
+    monkeypatch.setattr(uncertainty, "_CHUNK_OBSERVATIONS", 97)
+    chunked = rig_state_covariance(data, result, options)
+    np.testing.assert_allclose(chunked.matrix, covariance.matrix, rtol=1e-9,
+                               atol=1e-12 * np.abs(covariance.matrix).max())
