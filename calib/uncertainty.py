@@ -208,17 +208,18 @@ def _observation_jacobian(checked, inlier: np.ndarray, solution: Solution, layou
 def _prior_jacobian(checked, layout) -> scipy.sparse.csr_matrix:
     """(R, F) Jacobian of the priors' residuals scale (params[index] - target)."""
     intrinsics_cols, num_columns = layout[0], layout[-1]
-    rows, cols, values = [], [], []
+    rows, cols, values, offset = [], [], [], 0
     for c, prior in enumerate(checked.priors or ()):
         columns = intrinsics_cols[c][prior.index]
-        kept = columns >= 0
-        rows.append(np.arange(prior.size)[kept] + sum(len(r) for r in rows))
+        kept = columns >= 0                        # a fixed parameter's prior is constant
+        rows.append(offset + np.arange(prior.size)[kept])
         cols.append(columns[kept]), values.append(np.asarray(prior.scale, float)[kept])
+        offset += prior.size
     if not rows:
         return scipy.sparse.csr_matrix((0, num_columns))
-    row = np.concatenate(rows)
-    return scipy.sparse.coo_matrix((np.concatenate(values), (row, np.concatenate(cols))),
-                                   shape=(int(row.max(initial=-1)) + 1, num_columns)).tocsr()
+    return scipy.sparse.coo_matrix(
+        (np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(offset, num_columns)).tocsr()
 
 
 def state_covariance(problem: BundleProblem, result: BundleResult,

@@ -213,3 +213,22 @@ def test_chunked_information_is_the_same(solved, covariance, monkeypatch):
     chunked = rig_state_covariance(data, result, options)
     np.testing.assert_allclose(chunked.matrix, covariance.matrix, rtol=1e-9,
                                atol=1e-12 * np.abs(covariance.matrix).max())
+
+
+def test_priors_of_fixed_parameters_leave_no_row_shared(solved):
+    # One prior residual per regularized parameter, each its own row: a fixed parameter's
+    # prior drops out (constant), and the next camera's rows must not land on its row.
+    from rigcal.calib import uncertainty
+    from rigcal.calib.bundle_checks import check_problem
+    from rigcal.rig.uncertainty import rig_problem
+    data, result, options = solved
+    problem, bundle_options = rig_problem(data, result, options)
+    checked = check_problem(problem, bundle_options)
+    fixed = [mask.copy() for mask in checked.fixed]
+    fixed[0][checked.priors[0].index[0]] = True
+    checked = checked._replace(fixed=fixed)
+    layout = uncertainty._columns(checked, bundle_options, np.arange(data.num_positions))
+    J_p = uncertainty._prior_jacobian(checked, layout).toarray()
+    assert J_p.shape[0] == sum(p.size for p in checked.priors)
+    assert np.all(np.count_nonzero(J_p, axis=1) <= 1)
+    assert np.count_nonzero(J_p) == J_p.shape[0] - 1
