@@ -160,6 +160,11 @@ class LatlonRectification:
         return {"focal_px_per_rad": self.focal_px, "centre_px": list(self.centre_px),
                 "azimuth": "asin(x / |p|)", "elevation": "atan2(y, z)"}
 
+    def mrcal_intrinsics(self) -> tuple[str, np.ndarray]:
+        """(mrcal lens model, its parameters (4,)) of both rectified cameras: this
+        projection is mrcal's LENSMODEL_LATLON (fx = fy = f, cx, cy = centre_px)."""
+        return "LENSMODEL_LATLON", np.array([self.focal_px, self.focal_px, *self.centre_px])
+
     def azel_from_pixels(self, pixels) -> np.ndarray:
         """Rectified pixels (..., 2) -> (az, el) (..., 2) radians."""
         return (np.asarray(pixels, dtype=float) - self.centre_px) / self.focal_px

@@ -100,6 +100,10 @@ class StereoRectification:
         """The rectified cameras' projection, for files: u = K (x/z, y/z, 1)."""
         return {"K": self.K.tolist()}
 
+    def mrcal_intrinsics(self) -> tuple[str, np.ndarray]:
+        """(mrcal lens model, its parameters (4,)) of both rectified cameras."""
+        return "LENSMODEL_PINHOLE", self.K[[0, 1, 0, 1], [0, 1, 2, 2]].copy()
+
     def pixels_from_rays(self, rays) -> np.ndarray:
         """Rays (..., 3) in a rectified camera's frame -> its pixels (..., 2); NaN for
         rays at z <= 0 (a pinhole images none of them)."""

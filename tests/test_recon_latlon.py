@@ -16,6 +16,7 @@ import pytest
 from bench import recon as bench_recon
 from bench import recon_fisheye
 from rigcal.app.cli import main
+from rigcal.app.pipeline.reconstruction import write_rectified_cameramodels
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig, write_rig
 from rigcal.calib.models import model_info, models
@@ -256,6 +257,7 @@ def test_reconstruct_dense_picks_latlon_for_fisheyes(tmp_path, capsys):
     assert "rectification: latlon" in err and "190°" in err
     for name in ("rectified0.png", "rectified1.png", "disparity.png", "cloud.ply"):
         assert (tmp_path / "out" / "cam0" / name).is_file()
+    assert (tmp_path / "out" / "rectified1.cameramodel").is_file()
     described = json.loads((tmp_path / "out" / "rectification.json").read_text())
     assert described["projection"] == "latlon" and described["focal_px_per_rad"] > 0
     assert main(["reconstruct", str(tmp_path / "rig.json"), "--pairs", *map(str, paths),
@@ -263,3 +265,34 @@ def test_reconstruct_dense_picks_latlon_for_fisheyes(tmp_path, capsys):
                  "-o", str(tmp_path / "pinhole")]) == 2
     assert "latlon" in capsys.readouterr().err
     assert not (tmp_path / "pinhole").exists()
+
+
+# ------------------------------------------------------------------ mrcal, the peer
+
+#: Same formulas on both sides; the .cameramodel text keeps ~10 significant digits of
+#: the parameters and extrinsics (measured 3e-8 px here): agreement to 1e-6 px.  Ranges:
+#: mrcal.stereo_range computes the parallax and its sine in float32 (eps 6e-8, measured
+#: 7e-8 relative): 1e-6.
+MRCAL_PX = 1e-6
+MRCAL_RANGE_RELATIVE = 1e-6
+
+
+def test_rectified_cameramodels_are_mrcals_latlon(preset_rectification, tmp_path, rng):
+    """The written rectified models, read by mrcal: mrcal.project of rig points equals
+    rectify_pixels of their pixels, and mrcal.stereo_range of the disparities equals
+    range_from_disparity."""
+    mrcal = pytest.importorskip("mrcal")
+    rig, rect = preset_rectification
+    paths = write_rectified_cameramodels(tmp_path, rect)
+    models_rectified = [mrcal.cameramodel(str(path)) for path in paths]
+    assert models_rectified[0].intrinsics()[0] == "LENSMODEL_LATLON"
+    pixels, points = _seen_by_both(rig, _points_all_around(rng))
+    ours = [rectify_pixels(rect, rig, k, pixels[k]) for k in (0, 1)]
+    for k, model in enumerate(models_rectified):
+        in_rect = mrcal.transform_point_rt(model.extrinsics_rt_fromref(), points)
+        theirs = mrcal.project(in_rect, *model.intrinsics())
+        assert np.max(np.abs(theirs - ours[k])) < MRCAL_PX
+    disparity = ours[0][:, 0] - ours[1][:, 0]
+    theirs = mrcal.stereo_range(disparity, models_rectified, qrect0=ours[0])
+    assert np.allclose(rect.range_from_disparity(ours[0][:, 0], disparity), theirs,
+                       rtol=MRCAL_RANGE_RELATIVE)

@@ -5,7 +5,8 @@ and rectify -> match -> cloud, dense.  The computations are recon's; a stage add
     match_detection_pairs(rig, pairs, cameras)        -> Matches   (target point ids)
     triangulate_matches(rig, matches, options)        -> PointEstimates
     write_points(folder, labels, estimates)           -> points.vnl, points.ply
-    dense_pairs(rig, pairs, cameras, options, folder) -> rectification.json, per pair:
+    dense_pairs(rig, pairs, cameras, options, folder) -> rectification.json,
+                                                         rectified{0,1}.cameramodel, per pair:
                                                          rectified*.png, disparity.png,
                                                          cloud.ply (pinhole or latlon)
 
@@ -21,14 +22,16 @@ from typing import Callable, NamedTuple, Sequence
 import cv2
 import numpy as np
 
+from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig
+from rigcal.calib.mrcal_model import load_mrcal
 from rigcal.errors import InputError
-from rigcal.fileio import atomic_write_bytes, atomic_write_json
+from rigcal.fileio import atomic_path, atomic_write_bytes, atomic_write_json
 from rigcal.recon.arguments import renamed_sources
 from rigcal.recon.dense import SgbmParameters, reconstruct_dense
+from rigcal.recon.latlon import choose_projection, rectify_pair
 from rigcal.recon.matching import MatchOptions, match_detections, match_features
 from rigcal.recon.ply import write_ply
-from rigcal.recon.latlon import choose_projection, rectify_pair
 from rigcal.recon.rectify import check_image
 from rigcal.recon.rig_input import rig_covariance_from_calibration
 from rigcal.recon.triangulate import PointEstimates, triangulate
@@ -204,13 +207,36 @@ def write_rectification(path: Path, rig: CameraRig, rectification) -> None:
         "depth": "rect0 z (pinhole) or the range from camera 0 (latlon), metres"})
 
 
+def write_rectified_cameramodels(folder: Path, rectification) -> list[Path]:
+    """folder/rectified0.cameramodel and rectified1.cameramodel: the rectified cameras as
+    mrcal models (LENSMODEL_PINHOLE or LENSMODEL_LATLON), the rig frame as reference, so
+    that mrcal's stereo tools (mrcal.stereo_range, mrcal.stereo_unproject) read the
+    disparities."""
+    mrcal = load_mrcal()
+    lensmodel, params = rectification.mrcal_intrinsics()
+    rect0_from_rig = poses.invert(*rectification.rig_from_rect0)
+    paths = []
+    for k in (0, 1):
+        # rect1 is rect0 shifted by the baseline along x: x_rect1 = x_rect0 - (B, 0, 0).
+        t = rect0_from_rig.t - np.array([k * rectification.baseline_m, 0.0, 0.0])
+        rt = np.concatenate([poses.rotvec_from_matrix(rect0_from_rig.R), t])
+        model = mrcal.cameramodel(intrinsics=(lensmodel, params),
+                                  imagersize=np.array(rectification.image_size),
+                                  extrinsics_rt_fromref=rt)
+        paths.append(folder / f"rectified{k}.cameramodel")
+        with atomic_path(paths[-1]) as tmp:
+            model.write(str(tmp), note=f"rigcal {rectification.projection} rectified camera {k}")
+    return paths
+
+
 def dense_pairs(rig: CameraRig, pairs: Sequence[Pair], cameras: Sequence[int],
                 options: DenseOptions, folder: Path, *,
                 progress: Progress | None = None) -> list[Path]:
     """The dense stage: each image pair rectified (dense_rectification: pinhole, or
     latitude–longitude for wide lenses), matched (SGBM) and turned into a cloud,
     written to folder/<pair>/ (rectified0/1.png, disparity.png: 16 x disparity as 16-bit,
-    0 where none; cloud.ply), with folder/rectification.json (write_rectification).  Every image is checked before the first pair is written.
+    0 where none; cloud.ply), with folder/rectification.json (write_rectification) and
+    the rectified cameras as mrcal models (write_rectified_cameramodels).  Every image is checked before the first pair is written.
     Returns the cloud files."""
     rectification = dense_rectification(rig, cameras, options, progress=progress)
     # Every image checked before the first pair's folder is written: a bad last image
@@ -219,6 +245,7 @@ def dense_pairs(rig: CameraRig, pairs: Sequence[Pair], cameras: Sequence[int],
         for path, index in zip((pair.first, pair.second), cameras):
             check_image(read_image_8bit(path), rig.cameras[index], path)
     write_rectification(folder / "rectification.json", rig, rectification)
+    write_rectified_cameramodels(folder, rectification)
     clouds = []
     for number, pair in enumerate(pairs, start=1):
         if progress:
