@@ -81,9 +81,9 @@ def markdown(table: dict) -> str:
         if m["crossval"] is None:
             lines.append(f"| {name} | | failed: {m['error']} | | | |")
             continue
-        lines.append(f"| {name} | {m['num_params']} | {m['rms_px']:.4f} | "
-                     f"{m['held_out_px']:.4f} | {_pair(m['crossval'])} | "
-                     f"{_pair(m['vs_reference'])} |")
+        held_out = "unposed view" if m["held_out_px"] is None else f"{m['held_out_px']:.4f}"
+        lines.append(f"| {name} | {m['num_params']} | {m['rms_px']:.4f} | {held_out} | "
+                     f"{_pair(m['crossval'])} | {_pair(m['vs_reference'])} |")
     return "\n".join(lines + ["", f"Why: {table['reason']}.", ""])
 
 

@@ -6,7 +6,8 @@ calibration handed back for the command to write as its usual files.
 
 model-comparison.json: format, version, views, region_points (grid points inside the
 observed hull the differences are taken over), reference, recommended, reason, and per
-model (in the order asked): requested, model, num_params, rms_px, held_out_px,
+model (in the order asked): requested, model, num_params, rms_px, held_out_px (null
+when some held-out view could not be posed with the model: it does not hold there),
 held_out_points, crossval {median_px, worst_px, valid_fraction} (odd vs even halves),
 vs_reference {...} (full fit vs the reference's), error (null when fitted), params (a
 rig's: one list per camera).
