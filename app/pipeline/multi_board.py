@@ -71,15 +71,18 @@ def write_boards(boards: MultiBoardCalibration, folder: Path) -> Path:
 
 def print_boards(boards: MultiBoardCalibration, folder: Path) -> Path:
     """write_boards, and one line per board on stdout: its pose and std."""
-    for name, R, t, std in zip(boards.board_names, *boards.object_from_board,
-                               boards.object_from_board_std):
-        if np.all(np.isnan(std)) and np.all(np.isfinite(t)):
+    for b, (name, R, t, std) in enumerate(zip(boards.board_names, *boards.object_from_board,
+                                              boards.object_from_board_std)):
+        if b == 0:
             print(f"  board {name}: the object frame")
         elif not np.all(np.isfinite(t)):
             print(f"  board {name}: not seen, pose unknown")
         else:
             angle = np.degrees(poses.rotation_angle(R))
-            print(f"  board {name}: t = [{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m "
-                  f"(std {1e3 * np.linalg.norm(std[3:]):.2g} mm), rotated {angle:.2f} deg "
-                  f"(std {np.degrees(np.linalg.norm(std[:3])):.2g} deg)")
+            known = np.all(np.isfinite(std))
+            print(f"  board {name}: t = [{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m"
+                  + (f" (std {1e3 * np.linalg.norm(std[3:]):.2g} mm)" if known else "")
+                  + f", rotated {angle:.2f} deg"
+                  + (f" (std {np.degrees(np.linalg.norm(std[:3])):.2g} deg)" if known
+                     else " (std not computed)"))
     return write_boards(boards, folder)
