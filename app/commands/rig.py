@@ -22,6 +22,7 @@ from rigcal.app.pipeline.export import write_cameramodels
 from rigcal.calib.target_warp import target_warp_summary
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import METHODS, RigOptions
+from rigcal.targets.specs.loader import resolve_spec
 
 
 def check_options(args: argparse.Namespace) -> None:
@@ -100,6 +101,9 @@ def _compared_models(args: argparse.Namespace) -> list[str] | None:
     if args.models:
         raise InputError("give --models (one calibration) or --compare-models, not both",
                          source="--compare-models")
+    if getattr(args, "target", None) and resolve_spec(args.target).kind == "multi":
+        raise InputError("compares models on one board; a target of several boards "
+                         "(kind multi) is calibrated with --models", source="--compare-models")
     try:
         names = parse_models(args.compare_models)
     except InputError as exc:
