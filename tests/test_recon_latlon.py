@@ -296,3 +296,15 @@ def test_rectified_cameramodels_are_mrcals_latlon(preset_rectification, tmp_path
     theirs = mrcal.stereo_range(disparity, models_rectified, qrect0=ours[0])
     assert np.allclose(rect.range_from_disparity(ours[0][:, 0], disparity), theirs,
                        rtol=MRCAL_RANGE_RELATIVE)
+
+
+def test_valid_fit_keeps_what_both_cameras_image(preset_rectification):
+    """fit="valid" sizes the view to the angles both cameras image: no larger than "all",
+    and a larger share of it imaged by both."""
+    rig, every = preset_rectification
+    both = rectify_latlon(rig, options=LatlonOptions(fit="valid", fov_deg=190.0))
+    assert both.image_size[0] <= every.image_size[0]
+    assert both.image_size[1] <= every.image_size[1]
+    imaged = source_inside(both, rig, 0) & source_inside(both, rig, 1)
+    share = [imaged.mean(), (source_inside(every, rig, 0) & source_inside(every, rig, 1)).mean()]
+    assert share[0] >= share[1]
