@@ -13,8 +13,11 @@ For each model, with the options of the single-camera calibration (calib.single)
 - vs reference  the projection difference between the model's full fit and the reference's:
               the richest model (the most parameters) among those the data fit, i.e. whose
               held-out RMS is within 2 standard errors of the lowest (an RMS of n residuals
-              has a relative std of about 1/sqrt(2n)); a model with more parameters that
-              cannot represent the lens (opencv8 on a 180-degree fisheye) is no reference.
+              has a relative std of about 1/sqrt(2n)), and whose full-fit RMS is not 2
+              standard errors above that of another such model with fewer parameters (a
+              richer model fitting its own views worse did not reach its optimum, or
+              represents the lens worse); a model with more parameters that cannot
+              represent the lens (opencv8 on a 180-degree fisheye) is no reference.
               What is left is the bias a simpler model leaves
 
 A projection difference is taken over the imager grid points inside the convex hull of
@@ -243,7 +246,10 @@ def reference_model(scores: Sequence[ModelScore]) -> ModelScore | None:
         return None
     best = min(scored, key=lambda s: s.held_out_px)
     fitting = [s for s in scored if s.held_out_px <= best.held_out_px * (1 + _slack(best))]
-    return max(fitting, key=lambda s: s.num_params)   # first of equals: as asked
+    converged = [s for s in fitting if not any(
+        o.num_params < s.num_params and s.rms_px > o.rms_px * (1 + _slack(o))
+        for o in fitting)]
+    return max(converged or fitting, key=lambda s: s.num_params)   # first of equals: as asked
 
 
 def _supported(score: ModelScore, reference: ModelScore) -> bool:

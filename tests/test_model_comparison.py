@@ -177,3 +177,17 @@ def test_rig_command_refuses_a_bad_compare_models(tmp_path, capsys):
         error = capsys.readouterr().err
         assert "--compare-models" in error and fragment in error, error
         assert not (tmp_path / "out").exists()
+
+
+def test_a_richer_model_that_fits_its_views_worse_is_no_reference():
+    """opencv8 solved to a worse optimum than opencv5 (measured on OpenCV's stereo sample
+    as a rig: RMS 0.240 against 0.214 px, held-out equal): opencv5 is the reference."""
+    def score(name, params, rms, held_out):
+        return ModelScore(name, name, params, None, rms_px=rms, held_out_px=held_out,
+                          held_out_points=1300, crossval=Spread(0.25, 1.0, 1.0),
+                          vs_reference=Spread(0.0, 0.0, 1.0))
+    scores = [score("opencv5", 18, 0.214, 0.201), score("opencv8", 24, 0.240, 0.203)]
+    assert recommend(scores)[0] == "opencv5"
+    # Within 2 standard errors (1/sqrt(2n) = 2 %): the richer one is the reference.
+    scores[1] = score("opencv8", 24, 0.216, 0.203)
+    assert recommend(scores)[0] == "opencv8"
