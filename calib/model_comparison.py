@@ -6,8 +6,10 @@ For each model, with the options of the single-camera calibration (calib.single)
 - held-out    each half of the views (odd and even, alternating, as rig.crossval) gives
               intrinsics; the other half's views are posed with them (calib.pnp, intrinsics
               held) and their reprojection RMS taken, px per point, pooled over both
-              directions, over the observations that every model's full fit keeps (the same
-              points for every model)
+              directions, over the observations that the best-fitting model (the lowest
+              full-fit RMS) keeps: the same points for every model, and the outliers the
+              tightest threshold found (a model that fits badly rejects many points, or
+              none, and would choose the others' held-out points)
 - odd/even    the projection difference between the odd and the even halves' intrinsics
               (a cross-validation difference: how much the data determine the model)
 - vs reference  the projection difference between the model's full fit and the reference's:
@@ -312,8 +314,8 @@ def compare_models(points: np.ndarray, pixels: np.ndarray, models: Sequence[str]
     scores = _full_fits(points, pixels, models, image_size, circles, options)
     fitted = [s for s in scores if s.error is None]
     keep = np.isfinite(pixels[..., 0])
-    for s in fitted:   # the same held-out points for every model: kept by every full fit
-        keep &= ~s.calibration.outliers
+    if fitted:   # the same held-out points for every model: the best fit's inliers
+        keep &= ~min(fitted, key=lambda s: s.rms_px).calibration.outliers
     for i, s in enumerate(scores):
         if s.error is None:
             say(f"{s.model}: fitting the odd and the even views apart")

@@ -7,7 +7,7 @@ cross-validation (rig.crossval):
 - held-out    each odd/even half's calibration (the cross-validation's) poses the other
               half's views of each camera with that camera's intrinsics held (calib.pnp),
               RMS px per point pooled over cameras and both directions, over the
-              observations every model's full calibration keeps
+              observations the best-fitting model's (lowest RMS) full calibration keeps
 - odd/even    the projection difference of the two halves' rigs (rig.crossval's halves)
 - vs reference  the projection difference of the model's full calibration and the
               reference's
@@ -107,9 +107,9 @@ def compare_rig_models(data: RigObservations, models: Sequence[str],
         return ModelComparison(tuple(scores), None, None,
                                "no model could be calibrated", 0)
     keep = data.seen.copy()
-    for s in fitted:   # the same held-out points for every model
-        if s.calibration.outliers is not None:
-            keep &= ~s.calibration.outliers
+    best = min(fitted, key=lambda s: s.rms_px).calibration
+    if best.outliers is not None:   # the same held-out points for every model
+        keep &= ~best.outliers
     range_m = median_range(data, fitted[0].calibration)
     regions = [observed_region(data.pixels[c], data.image_sizes[c])
                for c in range(data.num_cameras)]
