@@ -39,6 +39,7 @@ BENCHMARKS: dict[str, str] = {
     "real_rigs": "bench.real_rigs:bench_real_rigs",
     "multi_board": "bench.multi_board:bench_multi_board",
     "uncertainty": "bench.uncertainty:bench_all",
+    "capture_guidance": "bench.capture_guidance:bench_capture_guidance",
 }
 
 #: Runs with options of their own, outside `make bench`: command line -> what it does.
@@ -63,6 +64,8 @@ STANDALONE: dict[str, str] = {
         "the outward rig calibrated through 3 boards, or one scene as detection files",
     "python -m bench.uncertainty [--draws N]":
         "projection uncertainty vs Monte Carlo with N re-solves (default 400) and vs mrcal",
+    "python -m bench.capture_guidance [--seeds N]":
+        "guided vs random board poses, views to the same worst-case uncertainty",
     "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":
         "the real-rig table, some rigs, files (and detections) kept in DIR",
 }

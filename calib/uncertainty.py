@@ -35,6 +35,7 @@ and a translation change; the result does not depend on that choice.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -222,16 +223,40 @@ def _prior_jacobian(checked, layout) -> scipy.sparse.csr_matrix:
         shape=(offset, num_columns)).tocsr()
 
 
-def state_covariance(problem: BundleProblem, result: BundleResult,
-                     options: BundleOptions | None = None, *,
-                     observed_pixel_uncertainty: float | None = None) -> StateCovariance:
-    """Var(b) of the solution `result` of `problem` solved with `options` (the module
-    docstring's formula, at the solution, over its inliers: result.outliers left out).
+@dataclasses.dataclass(frozen=True)
+class StateInformation:
+    """The normal equations of a solve at its solution, before they are inverted: what a
+    view added to the problem adds to, to first order (with_added_view).
 
-    observed_pixel_uncertainty: the pixel noise std (px, per coordinate); None: the solve's
-    sqrt(result.residual_variance).  InputError when the state is not determined by the
-    observations (a singular A) or sigma is not a finite number > 0.
+    solution        Solution at which the Jacobians are taken
+    observed        (F, F) J_o^T W J_o of the inlier observations (J_o in px per unit)
+    prior           (F, F) J_p^T J_p of the regularization priors (zeros without)
+    intrinsics_columns, cam_from_rig_columns (C, 6), rig_from_target_columns (M, 6)
+                    as StateCovariance's; warp_columns (2,) or None
+    points          (P, 3) the target's points, object frame
+    warp_basis      (P, 3, 2) or None;  warp (2,) the solved deflection (zeros without)
+    sigma_px        the input noise std (per coordinate, px)
     """
+
+    solution: Solution
+    observed: np.ndarray
+    prior: np.ndarray
+    intrinsics_columns: tuple[np.ndarray, ...]
+    cam_from_rig_columns: np.ndarray
+    rig_from_target_columns: np.ndarray
+    warp_columns: np.ndarray | None
+    points: np.ndarray
+    warp_basis: np.ndarray | None
+    warp: np.ndarray
+    sigma_px: float
+
+
+def state_information(problem: BundleProblem, result: BundleResult,
+                      options: BundleOptions | None = None, *,
+                      observed_pixel_uncertainty: float | None = None) -> StateInformation:
+    """The StateInformation of the solution `result` of `problem` solved with `options`,
+    over its inliers (result.outliers left out).  observed_pixel_uncertainty: the pixel
+    noise std (px, per coordinate); None: the solve's sqrt(result.residual_variance)."""
     options = BundleOptions() if options is None else options
     checked = check_problem(problem, options)
     inlier = ~np.asarray(result.outliers, bool)
@@ -255,17 +280,103 @@ def state_covariance(problem: BundleProblem, result: BundleResult,
         J_o = _observation_jacobian(checked, chunk, solution, layout)
         observed += (J_o.T @ J_o).toarray()
     J_p = _prior_jacobian(checked, layout)
-    information = observed + (J_p.T @ J_p).toarray()
+    return StateInformation(solution, observed, (J_p.T @ J_p).toarray(), tuple(layout[0]),
+                            layout[1], layout[2], layout[3], checked.points,
+                            checked.warp_basis, checked.warp, float(sigma))
+
+
+def covariance_from_information(information: StateInformation) -> StateCovariance:
+    """Var(b) = sigma^2 A^-1 J_o^T W J_o A^-1, A = observed + prior (module docstring;
+    sigma^2 A^-1 without priors).  InputError when the observations do not determine the
+    state (a singular A)."""
+    observed = information.observed
+    combined = observed + information.prior
     try:
-        factor = scipy.linalg.cho_factor(information)
+        factor = scipy.linalg.cho_factor(combined)
     except np.linalg.LinAlgError:
         raise InputError("the observations do not determine every free parameter (the "
                          "normal equations are singular): no uncertainty",
                          source="problem") from None
-    inverse = scipy.linalg.cho_solve(factor, np.eye(information.shape[0]))
-    matrix = sigma ** 2 * (inverse if J_p.shape[0] == 0 else inverse @ observed @ inverse)
-    return StateCovariance(solution, 0.5 * (matrix + matrix.T), tuple(layout[0]), layout[1],
-                           layout[2], float(sigma))
+    inverse = scipy.linalg.cho_solve(factor, np.eye(combined.shape[0]))
+    has_priors = bool(np.any(information.prior != 0))
+    matrix = information.sigma_px ** 2 * (inverse @ observed @ inverse if has_priors
+                                          else inverse)
+    return StateCovariance(information.solution, 0.5 * (matrix + matrix.T),
+                           information.intrinsics_columns, information.cam_from_rig_columns,
+                           information.rig_from_target_columns, information.sigma_px)
+
+
+def state_covariance(problem: BundleProblem, result: BundleResult,
+                     options: BundleOptions | None = None, *,
+                     observed_pixel_uncertainty: float | None = None) -> StateCovariance:
+    """Var(b) of the solution `result` of `problem` solved with `options` (the module
+    docstring's formula, at the solution, over its inliers: result.outliers left out).
+
+    observed_pixel_uncertainty: the pixel noise std (px, per coordinate); None: the solve's
+    sqrt(result.residual_variance).  InputError when the state is not determined by the
+    observations (a singular A) or sigma is not a finite number > 0.
+    """
+    return covariance_from_information(state_information(
+        problem, result, options, observed_pixel_uncertainty=observed_pixel_uncertainty))
+
+
+class _AddedView(NamedTuple):
+    """The fields of a CheckedProblem that _observation_jacobian reads, for one view."""
+
+    points: np.ndarray
+    camera: np.ndarray
+    position: np.ndarray
+    point: np.ndarray
+    weights: np.ndarray
+    warp_basis: np.ndarray | None
+    warp: np.ndarray
+
+
+def with_added_view(information: StateInformation, rig_from_target: Pose, camera, point
+                    ) -> StateInformation:
+    """`information` with one more target position observed, to first order: the view's
+    rows J_v join the Jacobian at the current solution (no re-solve), J^T J grows by
+    J_v^T J_v.  The position's pose is a new free state block when the solve varied the
+    motion (SLM; held fixed under LM), and it joins the frames the rig frame is averaged
+    over (as it would in the solve that includes it).
+
+    rig_from_target  Pose(R (3, 3), t (3,)) of the added position
+    camera, point    (K,) int: camera index and target point index of each observation
+                     (the pixels themselves do not enter the first order; unit weights)
+    """
+    camera, point = np.asarray(camera, int).ravel(), np.asarray(point, int).ravel()
+    if camera.shape != point.shape:
+        raise InputError(f"camera {camera.shape} and point {point.shape} must have one "
+                         "entry per observation", source="camera")
+    R, t = np.asarray(rig_from_target.R, float), np.asarray(rig_from_target.t, float)
+    if R.shape != (3, 3) or t.shape != (3,):
+        raise InputError(f"must be one pose, R (3, 3) and t (3,), got {R.shape}, {t.shape}",
+                         source="rig_from_target")
+    s = information.solution
+    position = s.rig_from_target.R.shape[0]
+    varies_motion = bool(np.any(information.rig_from_target_columns >= 0))
+    size = information.observed.shape[0]
+    grown = size + (POSE_DOF if varies_motion else 0)
+    new_columns = np.arange(size, grown) if varies_motion else np.full(POSE_DOF, -1)
+    motion_columns = np.vstack([information.rig_from_target_columns, new_columns])
+    solution = dataclasses.replace(
+        s, rig_from_target=Pose(np.concatenate([s.rig_from_target.R, R[None]]),
+                                np.concatenate([s.rig_from_target.t, t[None]])),
+        frames=np.append(s.frames, position))
+    observed = np.zeros((grown, grown))
+    observed[:size, :size] = information.observed
+    prior = np.zeros((grown, grown))
+    prior[:size, :size] = information.prior
+    layout = (list(information.intrinsics_columns), information.cam_from_rig_columns,
+              motion_columns, information.warp_columns, grown)
+    if camera.size:
+        view = _AddedView(information.points, camera, np.full(camera.size, position), point,
+                          np.ones(camera.size), information.warp_basis, information.warp)
+        J_v = _observation_jacobian(view, np.ones(camera.size, bool), solution,
+                                    layout).toarray()          # one view: small and dense
+        observed += J_v.T @ J_v
+    return dataclasses.replace(information, solution=solution, observed=observed,
+                               prior=prior, rig_from_target_columns=motion_columns)
 
 
 # --------------------------------------------------------- through the projection --
