@@ -271,3 +271,19 @@ def test_commands_that_cannot_estimate_the_boards_poses_refuse_a_multi_target(
     assert cli.main(args) == 2
     assert "several boards is calibrated by `rigcal rig`" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_board_that_claims_another_boards_corners_is_dropped():
+    """A marker of one dictionary misread as another's (seen on renders) makes a board claim
+    the corners of the board that is there: the board with fewer points loses its claim."""
+    from rigcal.rig.synthetic_boards import three_charuco
+    from rigcal.targets.multi_detect import _drop_claims_on_other_boards
+    spec = three_charuco()
+    corners = np.column_stack([np.arange(20.0) * 25, np.full(20, 100.0)])
+    ids = [np.arange(20), np.arange(5) + 54, np.arange(3) + 108]
+    pixels = [corners, corners[:5] + 0.3, np.array([[900.0, 50], [925, 50], [950, 50]])]
+    notes: list[str] = []
+    _drop_claims_on_other_boards(spec, ids, pixels, notes)
+    assert [len(i) for i in ids] == [20, 0, 3]          # the right board elsewhere is kept
+    assert notes == ["middle: 5 of its 5 points are corners of board 'left' (its markers "
+                     "misread): dropped"]
