@@ -18,6 +18,11 @@ Stages (the defaults of RigOptions):
      refuses by name the cameras and boards nothing links;
   3. SLM (or LM: the motion fixed, the boards free) with outlier rejection and mrcal's
      regularization, as rig.calibrate.refine; ImplausibleCalibration as rig.plausibility.
+     Observations GROSS_FACTOR times beyond the automatic outlier threshold of INITIAL's
+     residuals and MIN_GROSS_PX (a corner given another board's id: thousands of px) are
+     left out first,
+     with a warning: SLM's first solve keeps every observation, and one such point carries
+     it away (seen on renders before the detector dropped misread boards).
 """
 from __future__ import annotations
 
@@ -28,7 +33,8 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.bundle import BundleOptions, BundleProblem, bundle_adjust
-from rigcal.calib.outliers import adjust_rejecting_outliers
+from rigcal.calib.bundle_checks import check_problem, predict_pixels
+from rigcal.calib.outliers import adjust_rejecting_outliers, automatic_threshold
 from rigcal.calib.regularization import board_measurements, regularization_priors
 from rigcal.errors import InputError
 from rigcal.rig.board_links import LinkedPoses, link_poses
@@ -157,6 +163,8 @@ def calibrate_multi_board(data: RigObservations, point_board, board_names: Seque
     point_board = _check_layout(data, point_board, board_names)
     intrinsics, linked, warnings = initial_multi_board(data, point_board, board_names, options)
     data, linked, dropped = _linked_positions(data, linked)
+    data, gross = _without_gross_errors(data, point_board, intrinsics, linked)
+    dropped = dropped + gross
     unseen = [board_names[b] for b, p in enumerate(linked.object_from_board) if p is None]
     warnings = warnings + dropped + ((f"board(s) {', '.join(map(repr, unseen))} seen in no "
                                       f"usable view: left out, pose unknown (NaN)",)
@@ -194,19 +202,57 @@ def _linked_positions(data: RigObservations, linked: LinkedPoses):
                                                          for j in keep]), note)
 
 
+#: An observation this many times beyond the automatic threshold of INITIAL's residuals,
+#: and at least MIN_GROSS_PX away, is no measurement error (module docstring): at 5 sigma
+#: per threshold, 20 sigma; the floor keeps INITIAL's own error (a view's pose chained from
+#: others: pixels, tens on a poor chain) from counting as gross.
+GROSS_FACTOR = 4.0
+MIN_GROSS_PX = 100.0
+
+
+def _stacked(ps) -> poses.Pose:
+    identity = poses.Pose(np.eye(3), np.zeros(3))   # a board no view sees: not in the solve
+    return poses.Pose(np.array([(p or identity).R for p in ps]),
+                      np.array([(p or identity).t for p in ps]))
+
+
+def _without_gross_errors(data: RigObservations, point_board, intrinsics,
+                          linked: LinkedPoses) -> tuple[RigObservations, tuple[str, ...]]:
+    """`data` less the observations GROSS_FACTOR x the automatic threshold from INITIAL's
+    prediction (or not imageable by it), and the warning saying so."""
+    observations = data.as_bundle_observations()
+    problem = BundleProblem(list(data.models), intrinsics, _stacked(linked.cam_from_rig),
+                            _stacked(linked.rig_from_object), data.target_points,
+                            observations, object_from_board=_stacked(linked.object_from_board),
+                            point_board=point_board)
+    residuals = predict_pixels(check_problem(problem, BundleOptions())) - observations.pixels
+    error = np.linalg.norm(residuals, axis=1)                  # NaN: not imageable
+    limit = max(MIN_GROSS_PX, GROSS_FACTOR * automatic_threshold(
+        residuals[np.isfinite(error)]).threshold_px)
+    gross = ~(error <= limit)
+    if not gross.any():
+        return data, ()
+    pixels = data.pixels.copy()
+    views = sorted({data.view_name(c, j) for c, j in zip(observations.camera[gross],
+                                                         observations.position[gross])})
+    pixels[observations.camera[gross], observations.position[gross],
+           observations.point[gross]] = np.nan
+    return dataclasses.replace(data, pixels=pixels), (
+        f"{int(gross.sum())} observation(s) left out before the solve: more than "
+        f"{limit:.3g} px from INITIAL's prediction (wrong ids?), in {', '.join(views[:6])}"
+        f"{' ...' if len(views) > 6 else ''}",)
+
+
 def _solve(data, point_board, intrinsics, linked: LinkedPoses, options: RigOptions):
     """Stage 3: the bundle with the boards' poses free, as rig.calibrate._refine."""
     observations = data.as_bundle_observations()
     priors = regularization_priors(data.models, data.image_sizes,
                                    board_measurements(observations, len(data.target_points))) \
         if options.regularize else None
-    stack = lambda ps: poses.Pose(np.array([p.R for p in ps]), np.array([p.t for p in ps]))
-    identity = poses.Pose(np.eye(3), np.zeros(3))   # a board no view sees: not in the solve
-    problem = BundleProblem(list(data.models), intrinsics, stack(linked.cam_from_rig),
-                            stack(linked.rig_from_object), data.target_points, observations,
+    problem = BundleProblem(list(data.models), intrinsics, _stacked(linked.cam_from_rig),
+                            _stacked(linked.rig_from_object), data.target_points, observations,
                             intrinsics_priors=priors,
-                            object_from_board=stack([p or identity
-                                                     for p in linked.object_from_board]),
+                            object_from_board=_stacked(linked.object_from_board),
                             point_board=point_board)
     vary_motion = options.method == "SLM"
     bundle_options = BundleOptions(

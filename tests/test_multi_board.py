@@ -287,3 +287,26 @@ def test_a_board_that_claims_another_boards_corners_is_dropped():
     assert [len(i) for i in ids] == [20, 0, 3]          # the right board elsewhere is kept
     assert notes == ["middle: 5 of its 5 points are corners of board 'left' (its markers "
                      "misread): dropped"]
+
+
+def test_corners_given_another_boards_ids_are_left_out_before_the_solve(monkeypatch):
+    """A view's corners of board 0 also reported under board 1's ids (markers misread: the
+    true board 1 is thousands of px away) are left out by INITIAL's prediction, with a
+    warning; kept, they carry SLM's first solve away."""
+    import rigcal.rig.multi_board as multi_board
+    truth = scene()
+    data = truth.observations(sigma_px=SIGMA_PX, seed=11)
+    views = truth.board_views()
+    c, j = next(zip(*np.nonzero((views[..., 0] >= 14) & (views[..., 1] == 0))))
+    on_0 = np.flatnonzero((truth.point_board == 0) & data.seen[c, j])[:14]
+    on_1 = np.flatnonzero(truth.point_board == 1)[:14]
+    pixels = data.pixels.copy()
+    pixels[c, j, on_1] = pixels[c, j, on_0]
+    wrong = dataclasses.replace(data, pixels=pixels)
+    result = calibrate_multi_board(wrong, truth.point_board, BOARD_NAMES)
+    assert any("14 observation(s) left out before the solve" in w
+               for w in result.calibration.warnings)
+    assert result.calibration.rms_px < 1.1 * solved()[1].calibration.rms_px
+    monkeypatch.setattr(multi_board, "MIN_GROSS_PX", np.inf)     # the filter off
+    with pytest.raises(InputError):
+        calibrate_multi_board(wrong, truth.point_board, BOARD_NAMES)
