@@ -9,7 +9,13 @@ Cases:
   (22 images, 4x3 squares), 640x720, each with BoofCV's own calibration_target.yaml;
   kannala_brandt, mei, double_sphere, eucm, opencv8;
 - OpenCV's stereo sample, each camera alone (13 images, chessboard 9x6, 640x480);
-  pinhole, opencv5, opencv8 and mrcal's splined stereographic (order 3, 16 x 12 knots).
+  pinhole, opencv5, opencv8 and mrcal's splined stereographic (order 3, 16 x 12 knots);
+and as rigs (`rigcal rig --compare-models`, its defaults: SLM, outlier rejection):
+- OpenCV's stereo sample, both cameras (pairs by the number in the names); pinhole,
+  opencv5, opencv8;
+- the cv::omnidir stereo pair (opencv-omnidir-corners/omni_stereocalib_data.xml, 39
+  views of an 8 x 6, 80 mm board, 704x576, written as a corners.vnl); kannala_brandt,
+  mei, double_sphere, eucm.
 
     .venv/bin/python -m bench.model_comparison [--work DIR]
 """
@@ -43,6 +49,49 @@ CASES = (
 )
 
 
+OMNIDIR = SHARED_DATA / "opencv-omnidir-corners" / "omni_stereocalib_data.xml"
+RIG_FISHEYE_MODELS = "kannala_brandt,mei,double_sphere,eucm"
+RIG_PINHOLE_MODELS = "pinhole,opencv5,opencv8"
+
+
+def _omnidir_corners(path: Path) -> list:
+    """`rigcal rig` arguments of the cv::omnidir stereo pair, its corners written to path
+    as a corners.vnl (left00.png ..., right00.png ...)."""
+    import cv2
+
+    storage = cv2.FileStorage(str(OMNIDIR), cv2.FILE_STORAGE_READ)
+    lines = ["# filename x y level"]
+    for camera, key in (("left", "imagePoints1"), ("right", "imagePoints2")):
+        node = storage.getNode(key)
+        for view in range(node.size()):
+            lines += [f"{camera}{view:02d}.png {u!r} {v!r} 0"
+                      for u, v in node.at(view).mat().reshape(-1, 2)]
+    storage.release()
+    path.write_text("\n".join(lines) + "\n")
+    return ["--corners", path, "--glob", "left*", "--glob", "right*", "--object-spacing",
+            "0.08", "--object-width-n", "6", "--object-height-n", "8", "--imagersize",
+            "704", "576"]
+
+
+def _stereo_detections(work: Path) -> list:
+    """`rigcal rig` arguments of OpenCV's stereo sample, both cameras detected in work."""
+    for camera in ("left", "right"):
+        _run(["detect", *sorted(STEREO.glob(f"{camera}*.jpg")), "--target", "chessboard_9x6",
+              "-o", work / camera], work / f"detect-{camera}.log")
+    return ["--detections", work / "left", work / "right", "--target", "chessboard_9x6",
+            "--position-key", r"(\d+)\.jpg$"]
+
+
+def compare_rig(name: str, arguments: list, models: str, work: Path) -> dict:
+    """The model-comparison.json of `rigcal rig --compare-models` on one rig."""
+    start = time.perf_counter()
+    _run(["rig", *arguments, "--compare-models", models, "-o", work / "out"],
+         work / "rig.log")
+    table = json.loads((work / "out" / "model-comparison.json").read_text())
+    table.update(name=name, seconds=time.perf_counter() - start)
+    return table
+
+
 def _run(argv: list, log: Path) -> None:
     run = subprocess.run([*rigcal_launcher(), *map(str, argv)], capture_output=True,
                          text=True)
@@ -69,8 +118,8 @@ def _pair(spread) -> str:
 
 
 def markdown(table: dict) -> str:
-    lines = [f"{table['name']}: {table['views']} views, `rigcal calibrate` "
-             f"{table['seconds']:.0f} s; reference (R) {table['reference']}, recommended (*) "
+    lines = [f"{table['name']}: {table['views']} views, {table['seconds']:.0f} s; "
+             f"reference (R) {table['reference']}, recommended (*) "
              f"{table['recommended']}", "",
              "| model | params | RMS px | held-out px | odd/even median / worst px | "
              "vs reference median / worst px |", "|---|---|---|---|---|---|"]
@@ -100,6 +149,16 @@ def main(argv=()) -> int:
             work = root / f"case{c}"
             work.mkdir(parents=True, exist_ok=True)
             print(markdown(compare(name, images, target, models, work)), flush=True)
+        work = root / "rig-stereo"
+        work.mkdir(parents=True, exist_ok=True)
+        print(markdown(compare_rig("OpenCV stereo sample, rig", _stereo_detections(work),
+                                   RIG_PINHOLE_MODELS, work)), flush=True)
+        if OMNIDIR.exists():
+            work = root / "rig-omnidir"
+            work.mkdir(parents=True, exist_ok=True)
+            print(markdown(compare_rig("cv::omnidir stereo pair, rig",
+                                       _omnidir_corners(work / "corners.vnl"),
+                                       RIG_FISHEYE_MODELS, work)), flush=True)
     return 0
 
 
