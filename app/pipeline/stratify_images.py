@@ -125,7 +125,7 @@ def _aspect_error(result) -> float:
 
 
 def manhattan_triple(measured: Measured, constraints: SceneConstraints, *,
-                     candidates: int = 6):
+                     candidates: int = 8):
     """(directions (3,), result, constraints) of the triple among the `candidates`
     strongest directions whose Manhattan frame has the squarest pixels (a spurious
     direction, off the plane at infinity, makes the cameras' pixels skewed or

@@ -124,6 +124,13 @@ def euclidean_from_square_pixels(P_affine: np.ndarray, normalization: np.ndarray
     H[:3, :3] = A
     H = H @ H_affine
     aspect, skew = intrinsics_shape(P_affine @ np.linalg.inv(H @ np.linalg.inv(H_affine)))
+    worst = int(np.argmax(np.abs(aspect - 1)))
+    if abs(aspect[worst] - 1) > MAX_ASPECT_ERROR:
+        raise InputError(f"the Manhattan and square-pixel assumptions contradict the affine "
+                         f"reconstruction: view {worst}'s camera comes out with fy/fx "
+                         f"{aspect[worst]:.3f}: the axes are not orthogonal, or the plane at "
+                         f"infinity is wrong; give the orthogonal pairs or anchors",
+                         source="orthogonal")
     return SquarePixelsFit(H, w, _angles(A, directions, pairs),
                            _angles(np.eye(3), directions, pairs), aspect, skew, ratio)
 

@@ -8,19 +8,19 @@ is therefore one 3-D point V consistent with segments of *all* views at once, an
 is found by sequential RANSAC in space (not per image, so that the vanishing points
 of one direction in different views need no matching):
 
-- hypothesis: two segments of one view and one of another view give three planes
-  d^T P_j, whose common point is V (segments drawn with probability ~ length: long
+- hypothesis: two segments of one view and two of another view give four planes
+  d^T P_j, whose least-squares common point is V (segments drawn with probability ~ length: long
   segments have accurate directions);
 - consensus: the segments within `tolerance_px` of V, the distance being that of a
   segment's endpoints from the line through its midpoint and its vanishing point
   P_j V (a total-least-squares line constrained to pass through the vanishing
-  point; both endpoints are equally far from it);
+  point; both endpoints are equally far from it), in the views where >= 2 agree;
 - the best hypothesis (summed length of its segments) is refitted on its segments
-  (upgrade.point_at_infinity, SVD of the unit planes), its consensus recomputed
-  (twice), its segments removed, and the next direction sought, until one has
+  by their endpoint distances (geometric_fit), its consensus recomputed (thrice), its segments removed, and the next direction sought, until one has
   fewer than `min_segments` segments or is seen in fewer than `min_views` views.
 
-Directions come out strongest first.  Each segment is its own space line (a
+Directions come out strongest first; a segment within the tolerance of two
+directions is left out (ambiguous).  Each segment is its own space line (a
 direction needs no line matched across views: §3.1.1's rows are per image line).
 
     found = group_directions(P, view, segments)
@@ -40,9 +40,9 @@ from rigcal.recon.stratified import upgrade
 
 #: Hypotheses scored per batch (memory: batch x segments x 3 floats).
 _BATCH = 256
-#: Consensus refits of each direction, at these multiples of the tolerance (wide
-#: first: a hypothesis from four segments can sit off the best V, LO-RANSAC style).
-_WIDENINGS = (1.0, 1.0, 1.0)
+#: Consensus refits of each direction (widening the tolerance first, LO-RANSAC
+#: style, merged distinct directions on fountain-P11 and the synthetic corner).
+_REFITS = 3
 #: Reweighting iterations of geometric_fit.
 _IRLS = 5
 
@@ -56,8 +56,8 @@ class DirectionOptions:
 
     tolerance_px: float = 2.0
     min_segments: int = 20
-    min_views: int = 2
-    max_directions: int = 6
+    min_views: int = 3
+    max_directions: int = 10
     draws: int = 2000
     seed: int = 0
 
@@ -124,12 +124,21 @@ def _hypotheses(planes: np.ndarray, view: np.ndarray, weight: np.ndarray, pool: 
     return np.array(out).reshape(-1, 4)
 
 
+def _consensus(P, view, segments, V, tolerance, views: int) -> np.ndarray:
+    """(B, S) bool: segments within tolerance of V (B, 4), counted only in the views
+    where >= 2 of them agree (one segment agrees with any vanishing point on its line:
+    a point off the plane at infinity can gather one segment of each view)."""
+    inside = np.atleast_2d(vanishing_distances(P, view, segments, V) <= tolerance)
+    one_hot = np.eye(views, dtype=int)[view]                        # (S, V)
+    agreeing = (inside.astype(int) @ one_hot) >= 2                  # (B, V)
+    return inside & agreeing[:, view]
+
+
 def _best(P, view, segments, length, pool, hypotheses, tolerance) -> np.ndarray:
     best, score = None, -1.0
     for start in range(0, len(hypotheses), _BATCH):
         batch = hypotheses[start:start + _BATCH]
-        inside = vanishing_distances(P, view[pool], segments[pool], batch).reshape(
-            len(batch), -1) <= tolerance
+        inside = _consensus(P, view[pool], segments[pool], batch, tolerance, len(P))
         scores = inside @ length[pool]
         k = int(np.argmax(scores))
         if scores[k] > score:
@@ -168,13 +177,12 @@ def geometric_fit(P, view, segments, V, *, iterations: int = _IRLS) -> np.ndarra
 def _refit(P, view, segments, planes, pool, V, tolerance) -> tuple[np.ndarray, np.ndarray]:
     """V refitted (geometric_fit) on its consensus in `pool`, and that consensus."""
     members = pool
-    for widening in _WIDENINGS:
-        members = pool[vanishing_distances(P, view[pool], segments[pool], V) <=
-                       widening * tolerance]
+    for _ in range(_REFITS):
+        members = pool[_consensus(P, view[pool], segments[pool], V, tolerance, len(P))[0]]
         if len(members) < 3:
             break
         V = geometric_fit(P, view[members], segments[members], V)
-    members = pool[vanishing_distances(P, view[pool], segments[pool], V) <= tolerance]
+    members = pool[_consensus(P, view[pool], segments[pool], V, tolerance, len(P))[0]]
     return V, members
 
 
@@ -207,5 +215,11 @@ def group_directions(P, view, segments, options: DirectionOptions = DirectionOpt
         support.append(float(length[members].sum()))
         seen.append(views)
         pool = np.setdiff1d(pool, members)
-    return Directions(direction, np.array(found).reshape(-1, 4), np.array(support),
-                      np.array(seen, int))
+    V = np.array(found).reshape(-1, 4)
+    if len(V) > 1:
+        # A segment agreeing with two directions' vanishing points (in a view where
+        # they are close) says nothing about either: left out.
+        near = vanishing_distances(P, view, segments, V).reshape(len(V), -1) <= \
+            options.tolerance_px
+        direction[near.sum(axis=0) >= 2] = -1
+    return Directions(direction, V, np.array(support), np.array(seen, int))

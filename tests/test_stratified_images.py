@@ -1,0 +1,85 @@
+"""Stratified reconstruction without hand-written tables: directions of parallel
+segments found in space (vanishing.py), the Manhattan frame with square pixels
+(manhattan.py), and `rigcal stratify FOLDER`'s refusals."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rigcal.app.cli import main
+from rigcal.errors import InputError
+from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade, vanishing
+from rigcal.recon.stratified import projective as pj
+
+#: The outlier-free 6-view urban scene: seed 000's orthogonality route gives a median
+#: 3-D error of 0.28 % of the radius; the square-pixel route 0.42 % (its cameras' fy/fx
+#: are drawn within +-2 %, which the assumption ignores).  1 % is ~2x that.
+MAX_MEDIAN_ERROR = 0.01
+#: fy/fx of the synthetic cameras: 1 +- 0.02 (synthetic._cameras), +0.01 for noise.
+MAX_ASPECT_ERROR = 0.03
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return synthetic.urban_scene(synthetic.SceneOptions(views=6, seed=0,
+                                                        outlier_fraction=0.0))
+
+
+def _constraints(scene, axes=(0, 1, 2)):
+    lines = upgrade.ImageLines(*scene.lines)
+    return lines, pipeline.SceneConstraints(lines, scene.line_direction,
+                                            np.zeros((0, 2), int), axes=axes,
+                                            cameras="square-pixels")
+
+
+def test_square_pixels_route_needs_only_the_manhattan_triple(scene):
+    lines, constraints = _constraints(scene)
+    result = pipeline.stratify(scene.pixels, constraints,
+                               options=pj.ProjectiveOptions(max_draws=300))
+    accuracy = evaluate.accuracy(result, lines, scene.line_direction, scene.orthogonal,
+                                 scene.points)
+    assert result.euclidean_method == "square-pixels"
+    assert accuracy.point_median_relative < MAX_MEDIAN_ERROR
+    assert np.max(np.abs(result.orthogonality.aspect - 1)) < MAX_ASPECT_ERROR
+
+
+def test_square_pixels_route_refuses_non_orthogonal_axes(scene):
+    # Direction 3 is the second (yawed) building's horizontal, oblique to direction 0
+    # (synthetic.py): with 0 and the vertical 2 taken as orthogonal axes, the
+    # cameras' pixels come out oblong or w negative.
+    _, constraints = _constraints(scene, axes=(0, 2, 3))
+    with pytest.raises(InputError, match="contradict"):
+        pipeline.stratify(scene.pixels, constraints,
+                          options=pj.ProjectiveOptions(max_draws=300))
+
+
+def test_geometric_fit_recovers_a_point_at_infinity(scene, rng):
+    # Exact cameras, the true vertical's segments (0.3 px noise), a start 5 % off:
+    # the fit must return to the truth within the segments' noise (a segment's
+    # direction scatters by ~0.4 deg at 0.3 px endpoint noise over ~60-200 px; the 48
+    # together ~0.06 deg; 0.2 deg is ~3 sigma; the start is several degrees off).
+    view, line, segments = scene.lines
+    members = scene.line_direction[line] == 2
+    truth = np.array([0.0, 0.0, 1.0, 0.0])
+    start = truth + np.append(rng.normal(0, 0.05, 3), 0.0)
+    V = vanishing.geometric_fit(scene.P, view[members], segments[members], start)
+    V = V / np.linalg.norm(V[:3]) * np.sign(V[2])
+    assert np.degrees(np.arccos(min(1.0, V[2]))) < 0.2
+    assert abs(V[3]) < 1e-3
+    distances = vanishing.vanishing_distances(scene.P, view[members], segments[members], V)
+    assert np.median(distances) < 1.0
+
+
+def test_folder_with_too_few_images_is_refused(tmp_path, capsys):
+    import cv2
+    for k in range(2):
+        cv2.imwrite(str(tmp_path / f"v{k}.png"), np.zeros((40, 40), np.uint8))
+    assert main(["stratify", str(tmp_path), "-o", str(tmp_path / "out")]) == 2
+    assert "needs >= 3 views" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_folder_refuses_table_options(tmp_path, capsys):
+    assert main(["stratify", str(tmp_path), "--segments", "s.vnl", "-o",
+                 str(tmp_path / "out")]) == 2
+    assert "--segments" in capsys.readouterr().err
