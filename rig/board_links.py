@@ -133,19 +133,24 @@ def _refuse_unlinked(cams, boards, seen_cams, seen_boards, camera_names, board_n
     lost_boards = [b for b in range(len(board_names)) if b not in boards]
     if not lost_cams and all(b not in seen_boards for b in lost_boards):
         return          # a board seen nowhere is only left out (multi_board warns)
-    parts = []
+    unlinked, unseen = [], []
     for kind, names, lost, seen in (("camera", camera_names, lost_cams, seen_cams),
                                     ("board", board_names, lost_boards, seen_boards)):
-        unlinked = [i for i in lost if i in seen]
-        unseen = [i for i in lost if i not in seen]
-        if unlinked:
-            parts.append(f"{kind}(s) {quoted(names, unlinked)} cannot be linked")
-        if unseen:
-            parts.append(f"{kind}(s) {quoted(names, unseen)} seen in no view that could "
-                         f"start the chain (enough points spread over a board)")
+        linkable = [i for i in lost if i in seen]
+        never = [i for i in lost if i not in seen]
+        if linkable:
+            unlinked.append(f"{kind}(s) {quoted(names, linkable)}")
+        if never:
+            unseen.append(f"{kind}(s) {quoted(names, never)}")
+    message = "the co-visibility graph is disconnected: "
+    if unlinked:
+        message += (f"{' and '.join(unlinked)} cannot be linked to camera "
+                    f"{camera_names[reference]!r} and board {board_names[0]!r}")
+    if unseen:
+        message += ("; " if unlinked else "") + (
+            f"{' and '.join(unseen)} are seen in no view that could start a chain (enough "
+            f"points spread over a board)")
     raise InputError(
-        f"the co-visibility graph is disconnected: {'; '.join(parts)} to camera "
-        f"{camera_names[reference]!r} and board {board_names[0]!r}, so their poses are "
-        f"undetermined.  Boards are linked by a view that sees two of them "
-        f"at once, cameras by a position at which each sees a linked board; add such views "
-        f"(or a board that bridges the others)", source="observations")
+        message + ", so their poses are undetermined.  Boards are linked by a view that sees "
+        "two of them at once, cameras by a position at which each sees a linked board; add "
+        "such views (or a board that bridges the others)", source="observations")

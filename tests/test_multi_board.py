@@ -121,8 +121,8 @@ def test_without_the_middle_board_the_cameras_that_cannot_be_linked_are_named():
         calibrate_multi_board(dataclasses.replace(data, pixels=pixels), truth.point_board,
                               BOARD_NAMES)
     message = str(info.value)
-    assert "'cam1', 'cam2', 'cam3' cannot be linked" in message
-    assert "'right' cannot be linked" in message and "'middle' seen in no view" in message
+    assert "camera(s) 'cam1', 'cam2', 'cam3' and board(s) 'right' cannot be linked" in message
+    assert "board(s) 'middle' are seen in no view" in message
 
 
 def test_bad_options_and_layouts_are_refused():
