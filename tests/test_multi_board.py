@@ -310,3 +310,13 @@ def test_corners_given_another_boards_ids_are_left_out_before_the_solve(monkeypa
     monkeypatch.setattr(multi_board, "MIN_GROSS_PX", np.inf)     # the filter off
     with pytest.raises(InputError):
         calibrate_multi_board(wrong, truth.point_board, BOARD_NAMES)
+
+
+def test_rigcal_target_show_lists_the_boards_and_their_id_ranges(tmp_path, capsys):
+    from rigcal.app import cli
+    (tmp_path / "multi.yaml").write_text("kind: multi\nboards:\n  - spec: charuco_7x5\n"
+                                         "  - spec: ecocheck_9x7\n    first_id: 1000\n")
+    assert cli.main(["target", "show", str(tmp_path / "multi.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert "board board0: charuco, point ids 0..23" in out
+    assert "board board1: ecocheck, point ids 1000..1047" in out

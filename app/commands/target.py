@@ -38,6 +38,11 @@ def _run_target(args: argparse.Namespace) -> int:
     unit, scale = ("squares", 1.0) if squares else ("mm", 1000.0)
     print(f"  features span x {lo[0]:.4f}..{hi[0]:.4f}, y {lo[1]:.4f}..{hi[1]:.4f}, "
           f"z {lo[2]:.4f}..{hi[2]:.4f} {'squares' if squares else 'm'}")
+    if spec.kind == "multi":   # several boards, poses unknown: each board's own frame
+        for board in spec.boards:
+            ids = board.point_ids()
+            print(f"  board {board.name}: {board.spec.kind}, point ids {ids.min()}..{ids.max()}")
+        return 0
     for i, s in enumerate(spec.surfaces()):
         print(f"  surface {i}: {s.size[0] * scale:.1f} x {s.size[1] * scale:.1f} {unit}, "
               f"front normal {np.round(s.front_normal, 3).tolist()}")

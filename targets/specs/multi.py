@@ -162,13 +162,16 @@ def boards_from_document(entries: tuple, *, base_dir: Path, source: str,
 
 def _board_spec(value, where: str, *, base_dir: Path, source: str, build: SpecBuilder,
                 resolve) -> TargetSpec:
-    try:
-        if isinstance(value, dict):
-            return build(value, source=f"{source}: {where}.spec", base_dir=base_dir)
-        if isinstance(value, str):
-            path = base_dir / value
+    if isinstance(value, dict):       # its errors name boards[k].spec and the field
+        try:
+            return build(value, source=f"{where}.spec", base_dir=base_dir)
+        except InputError as exc:
+            raise InputError(str(exc), field="boards") from None
+    if isinstance(value, str):        # its errors name the board's own file
+        path = base_dir / value
+        try:
             return resolve(path if path.exists() else value)
-    except InputError as exc:
-        raise InputError(f"{where}.spec: {exc}", field="boards") from None
+        except InputError as exc:
+            raise InputError(f"{where}.spec: {exc}", field="boards") from None
     raise InputError(f"must be a spec name, a spec file or the spec's fields, got "
                      f"{shown(value)}", field=f"{where}.spec")
