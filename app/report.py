@@ -24,6 +24,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from rigcal.app import report_figures as figures
+from rigcal.app.pipeline.guidance import calibration_guidance, next_view_rows, worst_rows
 from rigcal.app.report_lens import lens_figure, lens_samples
 from rigcal.calib import poses
 from rigcal.calib.camera import Camera
@@ -36,6 +37,7 @@ from rigcal.rig.evaluation_output import LengthUnits, evaluated_methods, length_
 from rigcal.rig.observations import RigObservations
 from rigcal.rig.orientation import with_turns
 from rigcal.rig.uncertainty import UncertaintyMap, camera_uncertainty, rig_state_covariance
+from rigcal.targets.specs.base import TargetSpec
 
 #: Coverage grid over each imager (rows, columns); the 4 corner cells are "the corners".
 COVERAGE_GRID = (5, 5)
@@ -558,11 +560,40 @@ def crossval_section(used: RigObservations, unit: str
     return [figure], [table], [line], []
 
 
+def guidance_section(used: RigObservations, calibration: RigCalibration,
+                     spec: TargetSpec | None, unit: str
+                     ) -> tuple[list[Table], list[tuple[str, str]]]:
+    """(tables, omitted) of the capture guidance (app.pipeline.guidance) of the final
+    calibration: where the uncertainty is worst, and the best next board poses."""
+    if spec is None:
+        return [], [("uncertainty", "No capture guidance: the report was not given the "
+                     "target's spec.")]
+    if calibration.method not in ("LM", "SLM"):
+        return [], [("uncertainty", f"No capture guidance: the final calibration is "
+                     f"{calibration.method}, not a least-squares solve.")]
+    try:
+        guidance = calibration_guidance(used, calibration, spec,
+                                        RigOptions(method=calibration.method))
+    except InputError as exc:
+        return [], [("uncertainty", f"No capture guidance: {exc.message}")]
+    rig = calibration.rig
+    return [Table("uncertainty", "Capture guidance: where the uncertainty is worst",
+                  ("camera", "range", "worst region", "std (px)"),
+                  tuple(worst_rows(guidance, rig, unit))),
+            Table("uncertainty", "Capture guidance: the next view, best first",
+                  ("rank", "board pose", "predicted worst (px)", "change"),
+                  tuple(next_view_rows(guidance, rig, unit)),
+                  note=f"Now {guidance.current_px:.3f} px, the worst over the imagers at the "
+                  "median target distance and at infinity; each pose scored by that worst "
+                  "once its observations are added (first order, rig.capture_guidance).")], []
+
+
 def build_report(data: RigObservations, evaluation: Evaluation, *,
-                 source: str = "") -> Report:
+                 source: str = "", spec: TargetSpec | None = None) -> Report:
     """Calibrates the final rig from every position the evaluation used (calibration and
     held out: the calibration `rigcal rig` gives, covariance on), runs the checks and
-    draws every figure; the evaluation's own calibrations only fill its tables."""
+    draws every figure; the evaluation's own calibrations only fill its tables.  With the
+    target's `spec`, the capture guidance too."""
     positions = tuple(sorted(evaluation.split.calibration + evaluation.split.held_out))
     calibration, notes = final_calibration(data, positions)
     used = data.subset(positions)
@@ -586,5 +617,8 @@ def build_report(data: RigObservations, evaluation: Evaluation, *,
             used, length_units(evaluation.length_unit).length)
         figs, tables = figs + tuple(cv_figures), tables + tuple(cv_tables)
         findings, omitted = findings + tuple(cv_lines), omitted + tuple(cv_omitted)
+        guide_tables, guide_omitted = guidance_section(
+            used, calibration, spec, length_units(evaluation.length_unit).length)
+        tables, omitted = tables + tuple(guide_tables), omitted + tuple(guide_omitted)
     return Report("rigcal report", source, evaluation, calibration, positions,
                   cameras, rms, flagged_names, findings, figs, tables, omitted)

@@ -99,7 +99,7 @@ class CandidateView:
     camera          index of the camera the pose is placed for (its region and distance)
     region          (row, col) of the cell of that camera's imager the board is centred on
     distance_m      the board centre's distance from that camera (target units)
-    tilt            a TILTS name
+    tilt            a TILTS name;  tilt_deg its angle (0 facing)
     rig_from_target Pose(R (3, 3), t (3,))
     observed_camera, observed_point  (K,) int: what every camera would see of it
     """
@@ -108,6 +108,7 @@ class CandidateView:
     region: tuple[int, int]
     distance_m: float
     tilt: str
+    tilt_deg: float
     rig_from_target: poses.Pose
     observed_camera: np.ndarray
     observed_point: np.ndarray
@@ -117,10 +118,15 @@ class CandidateView:
         return tuple(int(c) for c in np.unique(self.observed_camera))
 
     def region_name(self, regions: int) -> str:
-        if regions == 3:
-            row, col = REGION_ROWS[self.region[0]], REGION_COLUMNS[self.region[1]]
-            return "centre" if (row, col) == ("middle", "centre") else f"{row}-{col}"
-        return f"cell ({self.region[0]}, {self.region[1]}) of {regions}x{regions}"
+        return region_name(self.region, regions)
+
+
+def region_name(region: tuple[int, int], regions: int) -> str:
+    """'top-left' ... 'bottom-right' of a (row, col) cell of 3 x 3; 'cell (r, c) of nxn'."""
+    if regions == 3:
+        row, col = REGION_ROWS[region[0]], REGION_COLUMNS[region[1]]
+        return "centre" if (row, col) == ("middle", "centre") else f"{row}-{col}"
+    return f"cell ({region[0]}, {region[1]}) of {regions}x{regions}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,8 +232,9 @@ def candidate_views(rig: CameraRig, spec: TargetSpec, median_distance_m: float,
                         seen_camera, seen_point = observed_by(rig, spec, pose,
                                                               min_points=options.min_points)
                         if seen_camera.size:
-                            out.append(CandidateView(c, (row, col), distance, name, pose,
-                                                     seen_camera, seen_point))
+                            angle = 0.0 if name == "facing" else options.tilt_deg
+                            out.append(CandidateView(c, (row, col), distance, name, angle,
+                                                     pose, seen_camera, seen_point))
     return tuple(out)
 
 
@@ -327,6 +334,8 @@ def describe(view: CandidateView, rig: CameraRig, *, regions: int = 3,
              unit: str = "m") -> str:
     """One line a person at the board can follow."""
     names = [rig.cameras[c].name for c in view.seen_by]
-    tilt = view.tilt if view.tilt == "facing" else f"tilted, {view.tilt}"
-    return (f"{rig.cameras[view.camera].name}: board at {view.distance_m:.3g} {unit}, "
-            f"{view.region_name(regions)} of the image, {tilt} (seen by {', '.join(names)})")
+    name = rig.cameras[view.camera].name
+    tilt = "facing it" if view.tilt == "facing" else \
+        f"tilted {view.tilt_deg:.0f} deg ({view.tilt.replace(' nearer', ' edge nearer')})"
+    return (f"board {view.distance_m:.3g} {unit} from {name}, centred in the "
+            f"{view.region_name(regions)} of its image, {tilt}; seen by {', '.join(names)}")

@@ -6,7 +6,7 @@ import sys
 
 from rigcal.app.cli import Command, Output, path_argument
 from rigcal.app.commands.inputs import (add_position_key_argument, load_observations,
-                                        target_length_unit)
+                                        target_length_unit, target_spec)
 from rigcal.app.pipeline.evaluation import EvaluationRequest, evaluate, write_evaluation
 from rigcal.app.pipeline.report import report
 from rigcal.errors import InputError
@@ -130,7 +130,8 @@ def _report_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _run_report(args: argparse.Namespace) -> int:
     data, evaluation = run_evaluation(args)
-    built = report(data, evaluation, args.output, source=_source(args))
+    built = report(data, evaluation, args.output, source=_source(args),
+                   spec=target_spec(args))
     print(f"wrote {args.output / 'index.html'}")
     for line in built.verdict:
         print(f"  - {line}")

@@ -94,6 +94,16 @@ def target_length_unit(args: argparse.Namespace) -> str:
     return "m"
 
 
+def target_spec(args: argparse.Namespace):
+    """The TargetSpec of the observations the arguments name (a session's or --target's),
+    None for corners.vnl (no spec)."""
+    if getattr(args, "session", None):
+        return load_spec(read_session(args.session).target_file)
+    if getattr(args, "target", None):
+        return resolve_spec(args.target)
+    return None
+
+
 def add_robust_fit_arguments(parser: argparse.ArgumentParser, *, scope: str,
                              threshold_unit: str, automatic: str) -> None:
     """--outlier-threshold, --no-outlier-rejection and the target's shape

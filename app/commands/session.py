@@ -11,6 +11,7 @@ from rigcal.app.commands.inputs import (add_accept_implausible_argument,
                                         add_robust_fit_arguments, robust_fit_options)
 from rigcal.app.distributed import Execution
 from rigcal.app.session.config import init_session
+from rigcal.app.session.guidance import session_guidance
 from rigcal.app.session.runner import run_session, session_status
 from rigcal.app.session.stages import SOURCES, STAGE_NAMES, RunOptions
 from rigcal.errors import InputError
@@ -60,6 +61,13 @@ def _add_run(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _add_status(parser: argparse.ArgumentParser) -> None:
+    _add_run_options(parser)
+    parser.add_argument("--no-guidance", action="store_true",
+                        help="leave out the capture guidance (it re-solves SLM and ranks "
+                        "candidate board poses by the uncertainty they would leave: seconds)")
+
+
 def _add_capture(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", type=path_argument,
                         help="session folder; frames go to images/cam<i>")
@@ -74,7 +82,9 @@ def _add_capture(parser: argparse.ArgumentParser) -> None:
 ACTIONS = {
     "init": ("write session.yaml and target.yaml for a folder of camera image folders",
              _add_init),
-    "status": ("show which stages are done and which would run, and why", _add_run_options),
+    "status": ("show which stages are done and which would run, and why; then where the "
+               "projection uncertainty is worst and which board pose to take next "
+               "(e.g. rigcal session status /tmp/session)", _add_status),
     "run": ("run every stage that is not up to date: detect, perview, INITIAL, LM, SLM, "
             "evaluate, report, export", _add_run),
     "capture": ("save N synchronized frames from cameras via OpenCV VideoCapture",
@@ -112,6 +122,10 @@ def _init(args: argparse.Namespace) -> int:
 def _status(args: argparse.Namespace) -> int:
     for state in session_status(args.session, _run_options(args)):
         print(f"{state.name:9s} {state.state:8s} {state.why}")
+    if not args.no_guidance:
+        for line in session_guidance(args.session, _run_options(args),
+                                     say=lambda message: print(message, file=sys.stderr)):
+            print(line)
     return 0
 
 

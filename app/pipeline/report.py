@@ -8,12 +8,14 @@ from rigcal.app.report import Report, build_report
 from rigcal.app.report_html import write_report
 from rigcal.rig.evaluate import Evaluation
 from rigcal.rig.observations import RigObservations
+from rigcal.targets.specs.base import TargetSpec
 
 
 def report(data: RigObservations, evaluation: Evaluation, folder: Path, *,
-           source: str) -> Report:
+           source: str, spec: TargetSpec | None = None) -> Report:
     """Calibrates the final rig (with covariance), draws every figure and writes the
-    report folder (replaced whole, atomically); `source` names what was evaluated."""
-    built = build_report(data, evaluation, source=source)
+    report folder (replaced whole, atomically); `source` names what was evaluated;
+    the target's `spec` adds the capture guidance."""
+    built = build_report(data, evaluation, source=source, spec=spec)
     write_report(built, folder)
     return built

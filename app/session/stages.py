@@ -294,7 +294,8 @@ def _files_in(folder: Path) -> list[Path]:
 
 def _run_report(ctx: Context) -> list[Path]:
     folder = ctx.config.folder / "report"
-    report(ctx.data(), ctx.evaluation(), folder, source=str(ctx.config.folder))
+    report(ctx.data(), ctx.evaluation(), folder, source=str(ctx.config.folder),
+           spec=load_spec(ctx.config.target_file))
     ctx.say(f"report: {folder / 'index.html'}")
     return _files_in(folder)
 

@@ -1,0 +1,183 @@
+"""Capture guidance (rig.capture_guidance, calib.uncertainty.with_added_view): a view added
+to first order is exactly the augmented problem's information; the candidates are where
+they say; following the guidance reaches a target uncertainty with fewer views than the
+preset's random poses, and the re-solved calibration does reach it."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from bench import capture_guidance as bench_guidance
+from rigcal.calib import poses
+from rigcal.calib.bundle import Observations
+from rigcal.calib.models import project
+from rigcal.calib.uncertainty import state_information, with_added_view
+from rigcal.errors import InputError
+from rigcal.rig import synthetic
+from rigcal.rig.calibrate import RigOptions, calibrate_rig
+from rigcal.rig.capture_guidance import (GuidanceOptions, add_view, candidate_views,
+                                         capture_guidance, observed_by, rank_views,
+                                         rig_state_information, score, score_grid)
+from rigcal.rig.crossval import median_range
+from rigcal.rig.uncertainty import rig_problem
+
+SEED = 0
+#: A smaller grid than the default (2 distances, 3 x 3 regions, 5 tilts), a coarser score
+#: grid: the same algorithm, fast enough for the suite.
+QUICK = GuidanceOptions(distances=(0.6, 1.0), step_px=192)
+
+
+@pytest.fixture(scope="module")
+def session():
+    """The personnaz preset's first START views (bench.capture_guidance), SLM-calibrated."""
+    scene = synthetic.preset_scene(bench_guidance.PRESET, seed=SEED,
+                                   num_positions=bench_guidance.START + 30)
+    R, t = scene.R_rig_from_target, scene.t_rig_from_target
+    data = bench_guidance.observations(scene, R[:bench_guidance.START],
+                                       t[:bench_guidance.START], seed=SEED)
+    result = calibrate_rig(data, RigOptions())
+    return scene, data, result, rig_state_information(data, result)
+
+
+def test_added_view_is_the_augmented_problems_information(session):
+    # The first order adds J_v^T J_v and a pose block: the same matrix state_information
+    # builds for the problem with that view's observations appended at the same state
+    # (both sum the same products: round-off, 1e-9 relative).
+    scene, data, result, information = session
+    problem, options = rig_problem(data, result, RigOptions())
+    view = candidate_views(result.rig, scene.spec, median_range(data, result), QUICK)[0]
+    added = with_added_view(information, view.rig_from_target, view.observed_camera,
+                            view.observed_point)
+    o, k = problem.observations, view.observed_camera.size
+    position = result.rig_from_target.R.shape[0]
+    augmented = dataclasses.replace(
+        problem, rig_from_target=poses.Pose(
+            np.concatenate([problem.rig_from_target.R, view.rig_from_target.R[None]]),
+            np.concatenate([problem.rig_from_target.t, view.rig_from_target.t[None]])),
+        observations=Observations(
+            np.concatenate([o.camera, view.observed_camera]),
+            np.concatenate([o.position, np.full(k, position)]),
+            np.concatenate([o.point, view.observed_point]),
+            np.concatenate([o.pixels, np.zeros((k, 2))]),
+            None if o.weights is None else np.concatenate([o.weights, np.ones(k)])))
+    bundle = result.bundle
+    solved = dataclasses.replace(
+        bundle, rig_from_target=augmented.rig_from_target,
+        outliers=np.concatenate([bundle.outliers, np.zeros(k, bool)]))
+    expected = state_information(augmented, solved, options,
+                                 observed_pixel_uncertainty=information.sigma_px)
+    scale = np.abs(expected.observed).max()
+    np.testing.assert_allclose(added.observed, expected.observed, atol=1e-9 * scale)
+    np.testing.assert_array_equal(added.rig_from_target_columns,
+                                  expected.rig_from_target_columns)
+    assert added.solution.frames.tolist() == expected.solution.frames.tolist()
+
+
+def test_candidates_are_where_they_say(session):
+    # Each candidate's board centre projects into its region of its camera, at its
+    # distance; "left nearer" puts the board's left half nearer than its right.
+    scene, data, result, _ = session
+    views = candidate_views(result.rig, scene.spec, median_range(data, result), QUICK)
+    assert {v.camera for v in views} == {0, 1}
+    centroid = scene.spec.points().mean(axis=0)
+    points = scene.spec.points()
+    for v in views:
+        camera = result.rig.cameras[v.camera]
+        R = camera.cam_from_rig.R @ v.rig_from_target.R
+        t = camera.cam_from_rig.R @ v.rig_from_target.t + camera.cam_from_rig.t
+        centre = R @ centroid + t
+        assert np.linalg.norm(centre) == pytest.approx(v.distance_m, rel=1e-9)
+        q = project(centre, camera.model, camera.params)
+        cell = (np.array(camera.image_size) / QUICK.regions)
+        assert (int((q[1] + 0.5) // cell[1]), int((q[0] + 0.5) // cell[0])) == v.region
+        if v.tilt == "left nearer":
+            in_cam = points @ R.T + t
+            left = in_cam[:, 0] < centre[0]
+            assert in_cam[left, 2].mean() < in_cam[~left, 2].mean()
+
+
+def test_following_the_guidance_takes_fewer_views_than_random_poses(session):
+    # The claim of item 4, on the synthetic session: views added until the predicted
+    # worst-case uncertainty is a quarter of today's.  bench.capture_guidance measures
+    # guided / random 0.15-0.19 over 5 seeds (this seed: 3 guided views, 16 random);
+    # the bound is the issue's target, 30 % fewer.  Taking the worst-ranked pose each
+    # time instead must not reach the target in as many views (the ranking matters).
+    scene, data, result, information = session
+    distance = median_range(data, result)
+    grid = score_grid(result.rig, (distance, math.inf), QUICK.step_px)
+    target = bench_guidance.TARGET_FRACTION * score(information, grid)
+    views = candidate_views(result.rig, scene.spec, distance, QUICK)
+    guided, chosen = bench_guidance.guided_views(information, views, grid, target)
+    assert guided[-1] <= target
+
+    R, t = scene.R_rig_from_target, scene.t_rig_from_target
+    random_views = []
+    for j in range(bench_guidance.START, R.shape[0]):
+        camera, point = observed_by(result.rig, scene.spec, poses.Pose(R[j], t[j]))
+        random_views.append(dataclasses.replace(views[0], rig_from_target=poses.Pose(R[j], t[j]),
+                                                observed_camera=camera, observed_point=point))
+    random = bench_guidance.sequence_scores(information, random_views, grid, target)
+    needed_random = bench_guidance.views_to_reach(random, target)
+    assert len(guided) <= 0.7 * needed_random, (len(guided), needed_random)
+
+    worst_first = information
+    for _ in guided:
+        worst_first = add_view(worst_first, rank_views(worst_first, views, grid)[-1].view)
+    assert score(worst_first, grid) > target
+
+    # Re-solved: the guided views rendered by the truth plus fresh noise, calibrated again
+    # from scratch.  Its own uncertainty differs from the first-order prediction by the
+    # new sigma estimate (~2500 residuals: ~1.5 % std) and the moved linearization point
+    # (the bench measures the re-solved U at 0.87-0.99 of U*): 10 % above U* fails.
+    R_all = np.concatenate([R[:bench_guidance.START], [v.rig_from_target.R for v in chosen]])
+    t_all = np.concatenate([t[:bench_guidance.START], [v.rig_from_target.t for v in chosen]])
+    data_all = bench_guidance.observations(scene, R_all, t_all, seed=SEED + 1000)
+    result_all = calibrate_rig(data_all, RigOptions())
+    grid_all = score_grid(result_all.rig, (median_range(data_all, result_all), math.inf),
+                          QUICK.step_px)
+    resolved = score(rig_state_information(data_all, result_all), grid_all)
+    assert resolved <= 1.1 * target, (resolved, target)
+
+
+def test_guidance_reports_where_it_is_worst(session):
+    scene, data, result, information = session
+    distance = median_range(data, result)
+    guidance = capture_guidance(information, result.rig, scene.spec,
+                                ranges=(distance, math.inf), median_distance_m=distance,
+                                options=QUICK)
+    assert len(guidance.worst_regions) == 2 * 2            # cameras x ranges
+    assert max(w.std_px for w in guidance.worst_regions) == pytest.approx(guidance.current_px)
+    scores = [r.score_px for r in guidance.ranked]
+    assert scores == sorted(scores) and scores[0] < guidance.current_px
+
+
+@pytest.mark.parametrize("make, source", [
+    (lambda: GuidanceOptions(metric="median"), "metric"),
+    (lambda: GuidanceOptions(regions=0), "regions"),
+    (lambda: GuidanceOptions(distances=(1.0, -2.0)), "distances"),
+    (lambda: GuidanceOptions(tilt_deg=85.0), "tilt_deg"),
+])
+def test_bad_options_are_named(make, source):
+    with pytest.raises(InputError) as info:
+        make()
+    assert info.value.source == source
+
+
+def test_bad_inputs_are_named(session):
+    scene, data, result, information = session
+    view = candidate_views(result.rig, scene.spec, median_range(data, result), QUICK)[0]
+    with pytest.raises(InputError) as info:
+        with_added_view(information, view.rig_from_target, [0, 1], [0])
+    assert info.value.source == "camera"
+    with pytest.raises(InputError) as info:
+        with_added_view(information, poses.Pose(np.eye(3)[None], np.zeros((1, 3))), [0], [0])
+    assert info.value.source == "rig_from_target"
+    with pytest.raises(InputError) as info:
+        score_grid(result.rig, (), 64)
+    assert info.value.source == "ranges"
+    with pytest.raises(InputError) as info:
+        candidate_views(result.rig, scene.spec, math.nan)
+    assert info.value.source == "median_distance_m"
