@@ -282,9 +282,16 @@ def recommend(scores: Sequence[ModelScore]) -> tuple[str | None, str | None, str
                 f"from it, within its odd/even median {reference.crossval.median_px:.3g} px; "
                 f"odd/even {score.crossval.median_px:.3g} px; held-out "
                 f"{score.held_out_px:.4g} px against {reference.held_out_px:.4g} px")
+    simpler = [s for s in scored if s.num_params < reference.num_params]
+    richer = [s.model for s in scored if s.num_params > reference.num_params]
+    why = (f"no simpler model is within the noise of {reference.model}" if simpler else
+           f"{reference.model} is the simplest model scored")
+    if richer:
+        why += (f"; richer ({', '.join(richer)}) predict the held-out views worse or fit "
+                "their own views worse")
     return reference.model, reference.model, (
-        f"no simpler model is within the noise of {reference.model} (odd/even median "
-        f"{reference.crossval.median_px:.3g} px, held-out {reference.held_out_px:.4g} px)")
+        f"{why} (its odd/even median {reference.crossval.median_px:.3g} px, held-out "
+        f"{reference.held_out_px:.4g} px)")
 
 
 def compare_models(points: np.ndarray, pixels: np.ndarray, models: Sequence[str], *,
