@@ -37,6 +37,7 @@ BENCHMARKS: dict[str, str] = {
     "weak-euroc": "bench.weak_euroc:bench_weak_euroc",
     "stratified": "bench.stratified:bench_stratified",
     "real_rigs": "bench.real_rigs:bench_real_rigs",
+    "model_comparison": "bench.model_comparison:bench_model_comparison",
     "multi_board": "bench.multi_board:bench_multi_board",
     "uncertainty": "bench.uncertainty:bench_all",
     "capture_guidance": "bench.capture_guidance:bench_capture_guidance",
@@ -68,6 +69,8 @@ STANDALONE: dict[str, str] = {
         "guided vs random board poses, views to the same worst-case uncertainty",
     "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":
         "the real-rig table, some rigs, files (and detections) kept in DIR",
+    "python -m bench.model_comparison [--work DIR]":
+        "several lens models on the real cameras and rigs, files kept in DIR",
 }
 
 

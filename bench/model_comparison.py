@@ -162,5 +162,16 @@ def main(argv=()) -> int:
     return 0
 
 
+def bench_model_comparison() -> str:
+    """`make bench`'s section: main's tables."""
+    import contextlib
+    import io
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        main()
+    return "### Which lens model the views support (rigcal calibrate / rig, several models)\n\n" \
+        + text.getvalue()
+
+
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))
