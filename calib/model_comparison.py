@@ -130,12 +130,16 @@ class ModelComparison:
 
 def observed_region(pixels: np.ndarray, image_size: tuple[int, int],
                     step_px: float = GRID_STEP_PX) -> np.ndarray:
-    """(K, 2) imager grid points inside the convex hull of the observed pixels (V, P, 2)."""
-    from scipy.spatial import Delaunay
+    """(K, 2) imager grid points inside the convex hull of the observed pixels (V, P, 2);
+    none when the pixels span no area (fewer than 3, or on one line)."""
+    from scipy.spatial import Delaunay, QhullError
 
     seen = pixels[np.isfinite(pixels[..., 0])]
     grid = imager_grid(image_size, step_px=step_px)
-    return grid[Delaunay(seen).find_simplex(grid) >= 0]
+    try:
+        return grid[Delaunay(seen).find_simplex(grid) >= 0]
+    except (QhullError, ValueError):   # no 2-D hull: no region to compare models over
+        return grid[:0]
 
 
 def projection_spread(model_a: str, params_a, model_b: str, params_b,

@@ -191,3 +191,13 @@ def test_a_richer_model_that_fits_its_views_worse_is_no_reference():
     # Within 2 standard errors (1/sqrt(2n) = 2 %): the richer one is the reference.
     scores[1] = score("opencv8", 24, 0.216, 0.203)
     assert recommend(scores)[0] == "opencv8"
+
+
+def test_pixels_on_one_line_leave_no_region_and_no_difference():
+    on_a_line = np.array([[[10.0, 10.0], [20.0, 20.0], [30.0, 30.0]]])
+    region = observed_region(on_a_line, IMAGE_SIZE)
+    assert region.shape == (0, 2)
+    truth = truth_params("stereographic")
+    spread = projection_spread("stereographic", truth, "stereographic", truth, region,
+                               IMAGE_SIZE)
+    assert np.isnan(spread.median_px) and spread.valid_fraction == 0
