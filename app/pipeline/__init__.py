@@ -14,6 +14,8 @@ the files it writes):
     LM / SLM   INITIAL -> refined rig (rig.calibrate.refine_rig, disk bias included);
                ONE | per-view -> INITIAL -> LM/SLM at once: rig.calibrate.calibrate_rig;
                files: pipeline.calibration.write_calibration
+    compare    several lens models on the same views, one recommended and calibrated
+               (pipeline.model_comparison; calib.model_comparison, rig.model_comparison)
     evaluate   held-out accuracy (pipeline.evaluation.evaluate, write_evaluation)
     report     the HTML report (pipeline.report.report; rigcal.app.report)
     export     a rig file -> mrcal, OpenCV, CamCal, Kalibr files (pipeline.export.export)
