@@ -117,7 +117,7 @@ def run_seed(seed: int, *, options: GuidanceOptions = GuidanceOptions()) -> Seed
     result = calibrate_rig(data, rig_options)
     information = rig_state_information(data, result, rig_options)
     distance = median_range(data, result)
-    grid = score_grid(result.rig, (distance, math.inf), options.step_px)
+    grid = score_grid(information, result.rig, (distance, math.inf), options.step_px)
     start = score(information, grid)
     target = TARGET_FRACTION * start
     candidates = candidate_views(result.rig, scene.spec, distance, options)
@@ -141,9 +141,10 @@ def run_seed(seed: int, *, options: GuidanceOptions = GuidanceOptions()) -> Seed
     t_all = np.concatenate([t[:START], [v.rig_from_target.t for v in chosen]])
     data_all = observations(scene, R_all, t_all, seed=seed + 1000)
     result_all = calibrate_rig(data_all, rig_options)
-    grid_all = score_grid(result_all.rig, (median_range(data_all, result_all), math.inf),
-                          options.step_px)
-    resolved = score(rig_state_information(data_all, result_all, rig_options), grid_all)
+    information_all = rig_state_information(data_all, result_all, rig_options)
+    grid_all = score_grid(information_all, result_all.rig,
+                          (median_range(data_all, result_all), math.inf), options.step_px)
+    resolved = score(information_all, grid_all)
     return SeedOutcome(seed, start, target, views_to_reach(guided, target),
                        views_to_reach(preset, target), views_to_reach(from_grid, target),
                        resolved)

@@ -35,9 +35,10 @@ from rigcal.calib.camera import CameraRig
 from rigcal.calib.models import project, unproject
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.calib.projection_diff import imager_grid
-from rigcal.calib.uncertainty import (StateInformation, covariance_from_information,
-                                      projection_uncertainty, state_information,
-                                      with_added_view)
+from rigcal.calib.reduced_uncertainty import (ReducedInformation, reduce_information,
+                                              reduced_covariance, reduced_gradient,
+                                              reduced_stdev, reduced_with_view)
+from rigcal.calib.uncertainty import StateInformation, state_information
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigCalibration, RigOptions
 from rigcal.rig.observations import RigObservations
@@ -238,51 +239,65 @@ def candidate_views(rig: CameraRig, spec: TargetSpec, median_distance_m: float,
     return tuple(out)
 
 
-def add_view(information: StateInformation, view: CandidateView) -> StateInformation:
-    """`information` with `view`'s observations added (first order, with_added_view)."""
-    return with_added_view(information, view.rig_from_target, view.observed_camera,
-                           view.observed_point)
+def reduced(information: StateInformation | ReducedInformation) -> ReducedInformation:
+    """The motion-eliminated form the scores use (calib.reduced_uncertainty: exact, and
+    O(F_c^3) per candidate whatever the number of positions)."""
+    return information if isinstance(information, ReducedInformation) \
+        else reduce_information(information)
+
+
+def add_view(information: StateInformation | ReducedInformation, view: CandidateView
+             ) -> ReducedInformation:
+    """`information` with `view`'s observations added (first order: J^T J grows by the
+    view's J_v^T J_v and its pose block, no re-solve; calib.uncertainty.with_added_view)."""
+    return reduced_with_view(reduced(information), view.rig_from_target,
+                             view.observed_camera, view.observed_point)
 
 
 # ------------------------------------------------------------------- the score --
 
 @dataclasses.dataclass(frozen=True)
 class ScoreGrid:
-    """The query points the score is evaluated at: per camera, per range, points (G, 3)
-    in the camera frame (unit directions at infinity) and their pixels (G, 2)."""
+    """Where the score is evaluated: per camera, the grid's pixels (G, 2) and, per range,
+    dq'/dz (G, 2, F_c + 6) of the points seen there (calib.reduced_uncertainty: the same
+    for every view added, the cameras' state does not change to first order)."""
 
-    points: tuple[tuple[np.ndarray, ...], ...]
+    gradients: tuple[tuple[np.ndarray, ...], ...]
     pixels: tuple[np.ndarray, ...]
     ranges: tuple[float, ...]
 
 
-def score_grid(rig: CameraRig, ranges: Sequence[float], step_px: int) -> ScoreGrid:
-    """The ScoreGrid of `rig`'s cameras over their imagers (imager_grid, edges in)."""
+def score_grid(information: StateInformation | ReducedInformation, rig: CameraRig,
+               ranges: Sequence[float], step_px: int) -> ScoreGrid:
+    """The ScoreGrid of `rig`'s cameras (the solution's) over their imagers (imager_grid,
+    edges in) at `ranges` (target units; math.inf: at infinity)."""
     if not ranges or not all(r > 0 for r in ranges):
         raise InputError(f"must be distances > 0 (or inf), got {tuple(ranges)!r}",
                          source="ranges")
-    points, pixels = [], []
-    for camera in rig.cameras:
+    state = reduced(information)
+    gradients, pixels = [], []
+    for c, camera in enumerate(rig.cameras):
         grid = imager_grid(camera.image_size, step_px).reshape(-1, 2)
         rays = unproject(grid, camera.model, camera.params)
         finite = np.all(np.isfinite(rays), axis=1)
         unit = rays[finite] / np.linalg.norm(rays[finite], axis=1, keepdims=True)
-        points.append(tuple(unit if math.isinf(r) else r * unit for r in ranges))
+        gradients.append(tuple(reduced_gradient(unit if math.isinf(r) else r * unit, state,
+                                                c, at_infinity=math.isinf(r))
+                               for r in ranges))
         pixels.append(grid[finite])
-    return ScoreGrid(tuple(points), tuple(pixels), tuple(float(r) for r in ranges))
+    return ScoreGrid(tuple(gradients), tuple(pixels), tuple(float(r) for r in ranges))
 
 
-def uncertainty_over(information: StateInformation, grid: ScoreGrid
+def uncertainty_over(information: StateInformation | ReducedInformation, grid: ScoreGrid
                      ) -> tuple[tuple[np.ndarray, ...], ...]:
-    """Per camera, per range, the worst-direction 1-sigma (G,) px at the grid's points."""
-    covariance = covariance_from_information(information)
-    return tuple(tuple(projection_uncertainty(p, covariance, c, at_infinity=math.isinf(r),
-                                              what="worstdirection-stdev")
-                       for p, r in zip(points, grid.ranges))
-                 for c, points in enumerate(grid.points))
+    """Per camera, per range, the worst-direction 1-sigma (G,) px at the grid's points
+    (calib.uncertainty.projection_uncertainty's, through the reduced state)."""
+    covariance = reduced_covariance(reduced(information))
+    return tuple(tuple(reduced_stdev(g, covariance) for g in per_camera)
+                 for per_camera in grid.gradients)
 
 
-def score(information: StateInformation, grid: ScoreGrid, metric: str = "worst") -> float:
+def score(information: StateInformation | ReducedInformation, grid: ScoreGrid, metric: str = "worst") -> float:
     """The metric (px) of the uncertainty over every camera's grid at every range."""
     values = np.concatenate([s for per_camera in uncertainty_over(information, grid)
                              for s in per_camera])
@@ -290,7 +305,7 @@ def score(information: StateInformation, grid: ScoreGrid, metric: str = "worst")
     return float(values.max() if metric == "worst" else values.mean())
 
 
-def worst_regions(information: StateInformation, grid: ScoreGrid, rig: CameraRig,
+def worst_regions(information: StateInformation | ReducedInformation, grid: ScoreGrid, rig: CameraRig,
                   regions: int = 3) -> tuple[WorstRegion, ...]:
     """Per camera and range, the cell of regions x regions with the largest std."""
     out = []
@@ -305,9 +320,11 @@ def worst_regions(information: StateInformation, grid: ScoreGrid, rig: CameraRig
     return tuple(out)
 
 
-def rank_views(information: StateInformation, views: Sequence[CandidateView],
-               grid: ScoreGrid, metric: str = "worst") -> tuple[RankedView, ...]:
+def rank_views(information: StateInformation | ReducedInformation,
+               views: Sequence[CandidateView], grid: ScoreGrid, metric: str = "worst"
+               ) -> tuple[RankedView, ...]:
     """Every view scored by the metric once added (first order), best (lowest) first."""
+    information = reduced(information)
     scored = [RankedView(v, score(add_view(information, v), grid, metric)) for v in views]
     return tuple(sorted(scored, key=lambda r: r.score_px))
 
@@ -318,7 +335,8 @@ def capture_guidance(information: StateInformation, rig: CameraRig, spec: Target
     """The Guidance of a calibration: its information (rig_state_information), its rig
     (result.rig), the target's spec, the ranges scored (target units; math.inf: at
     infinity) and the median target distance the candidates' distances scale."""
-    grid = score_grid(rig, ranges, options.step_px)
+    information = reduced(information)
+    grid = score_grid(information, rig, ranges, options.step_px)
     views = candidate_views(rig, spec, median_distance_m, options)
     if not views:
         raise InputError("no candidate board pose is seen by any camera: the target is "

@@ -14,13 +14,16 @@ from bench import capture_guidance as bench_guidance
 from rigcal.calib import poses
 from rigcal.calib.bundle import Observations
 from rigcal.calib.models import project
-from rigcal.calib.uncertainty import state_information, with_added_view
+from rigcal.calib.models import unproject
+from rigcal.calib.uncertainty import (covariance_from_information, projection_uncertainty,
+                                      state_information, with_added_view)
 from rigcal.errors import InputError
 from rigcal.rig import synthetic
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.rig.capture_guidance import (GuidanceOptions, add_view, candidate_views,
                                          capture_guidance, observed_by, rank_views,
-                                         rig_state_information, score, score_grid)
+                                         reduced, rig_state_information, score, score_grid,
+                                         uncertainty_over)
 from rigcal.rig.crossval import median_range
 from rigcal.rig.uncertainty import rig_problem
 
@@ -76,6 +79,36 @@ def test_added_view_is_the_augmented_problems_information(session):
     assert added.solution.frames.tolist() == expected.solution.frames.tolist()
 
 
+@pytest.mark.parametrize("method", ["SLM", "LM"])
+def test_reduced_state_gives_the_full_projection_uncertainty(session, method):
+    # calib.reduced_uncertainty eliminates the motion exactly (Schur complement, the
+    # frames' mean as one 6-vector): the worst-direction std it gives, before and after a
+    # view is added, is projection_uncertainty's through the full covariance to round-off
+    # (1e-7 relative: two inversions of a matrix of condition ~1e8).
+    scene, data, result, information = session
+    if method == "LM":
+        result = calibrate_rig(data, RigOptions(method="LM"))
+        information = rig_state_information(data, result, RigOptions(method="LM"))
+    distance = median_range(data, result)
+    views = candidate_views(result.rig, scene.spec, distance, QUICK)
+    full = with_added_view(information, views[7].rig_from_target, views[7].observed_camera,
+                           views[7].observed_point)
+    small = add_view(information, views[7])
+    grid = score_grid(information, result.rig, (distance, math.inf), QUICK.step_px)
+    for state, reduced_state in ((information, reduced(information)), (full, small)):
+        covariance = covariance_from_information(state)
+        ours = uncertainty_over(reduced_state, grid)
+        for c in range(2):
+            rays = unproject(grid.pixels[c], result.rig.cameras[c].model,
+                             result.rig.cameras[c].params)
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            for k, r in enumerate(grid.ranges):
+                expected = projection_uncertainty(rays if math.isinf(r) else r * rays,
+                                                  covariance, c, at_infinity=math.isinf(r),
+                                                  what="worstdirection-stdev")
+                np.testing.assert_allclose(ours[c][k], expected, rtol=1e-7)
+
+
 def test_candidates_are_where_they_say(session):
     # Each candidate's board centre projects into its region of its camera, at its
     # distance; "left nearer" puts the board's left half nearer than its right.
@@ -107,7 +140,7 @@ def test_following_the_guidance_takes_fewer_views_than_random_poses(session):
     # time instead must not reach the target in as many views (the ranking matters).
     scene, data, result, information = session
     distance = median_range(data, result)
-    grid = score_grid(result.rig, (distance, math.inf), QUICK.step_px)
+    grid = score_grid(information, result.rig, (distance, math.inf), QUICK.step_px)
     target = bench_guidance.TARGET_FRACTION * score(information, grid)
     views = candidate_views(result.rig, scene.spec, distance, QUICK)
     guided, chosen = bench_guidance.guided_views(information, views, grid, target)
@@ -136,9 +169,10 @@ def test_following_the_guidance_takes_fewer_views_than_random_poses(session):
     t_all = np.concatenate([t[:bench_guidance.START], [v.rig_from_target.t for v in chosen]])
     data_all = bench_guidance.observations(scene, R_all, t_all, seed=SEED + 1000)
     result_all = calibrate_rig(data_all, RigOptions())
-    grid_all = score_grid(result_all.rig, (median_range(data_all, result_all), math.inf),
-                          QUICK.step_px)
-    resolved = score(rig_state_information(data_all, result_all), grid_all)
+    information_all = rig_state_information(data_all, result_all)
+    grid_all = score_grid(information_all, result_all.rig,
+                          (median_range(data_all, result_all), math.inf), QUICK.step_px)
+    resolved = score(information_all, grid_all)
     assert resolved <= 1.1 * target, (resolved, target)
 
 
@@ -176,7 +210,7 @@ def test_bad_inputs_are_named(session):
         with_added_view(information, poses.Pose(np.eye(3)[None], np.zeros((1, 3))), [0], [0])
     assert info.value.source == "rig_from_target"
     with pytest.raises(InputError) as info:
-        score_grid(result.rig, (), 64)
+        score_grid(information, result.rig, (), 64)
     assert info.value.source == "ranges"
     with pytest.raises(InputError) as info:
         candidate_views(result.rig, scene.spec, math.nan)
