@@ -215,3 +215,38 @@ def test_bad_inputs_are_named(session):
     with pytest.raises(InputError) as info:
         candidate_views(result.rig, scene.spec, math.nan)
     assert info.value.source == "median_distance_m"
+
+
+def test_report_section_tables_the_guidance(session):
+    from rigcal.app.report import guidance_section
+    scene, data, result, _ = session
+    tables, omitted = guidance_section(data, result, scene.spec, "m")
+    assert not omitted and [t.title for t in tables] == [
+        "Capture guidance: where the uncertainty is worst",
+        "Capture guidance: the next view, best first"]
+    assert len(tables[0].rows) == 2 * 2 and len(tables[1].rows) == 5
+    tables, omitted = guidance_section(data, result, None, "m")
+    assert not tables and "spec" in omitted[0][1]
+
+
+def test_session_status_prints_the_guidance(tmp_path, capsys):
+    # A 4-position synthetic session: status before SLM says to run it; after, the worst
+    # regions and 5 ranked poses, best first.
+    from rigcal.app import cli
+    folder = tmp_path / "g"
+    assert cli.main(["render", "--preset", "personnaz", "--positions", "4", "--no-images",
+                     "-o", str(folder)]) == 0
+    assert cli.main(["session", "status", str(folder)]) == 0
+    assert "capture guidance: after the SLM stage" in capsys.readouterr().out
+    assert cli.main(["session", "run", str(folder), "--until", "SLM", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert cli.main(["session", "status", str(folder)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    start = out.index("  next view, best first (predicted worst once added, first order):")
+    ranked = out[start + 1:start + 6]
+    scores = [float(line.split(": ")[-1].split(" px")[0]) for line in ranked]
+    now = float(next(line for line in out if line.startswith("capture guidance"))
+                .split("now ")[1].split(" px")[0])
+    assert scores == sorted(scores) and scores[0] < now
+    assert cli.main(["session", "status", str(folder), "--no-guidance"]) == 0
+    assert "capture guidance" not in capsys.readouterr().out
