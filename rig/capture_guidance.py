@@ -323,9 +323,16 @@ def worst_regions(information: StateInformation | ReducedInformation, grid: Scor
 def rank_views(information: StateInformation | ReducedInformation,
                views: Sequence[CandidateView], grid: ScoreGrid, metric: str = "worst"
                ) -> tuple[RankedView, ...]:
-    """Every view scored by the metric once added (first order), best (lowest) first."""
+    """Every view scored by the metric once added (first order), best (lowest) first; a
+    view whose points do not determine its own pose (a single row of a grid) is left out."""
     information = reduced(information)
-    scored = [RankedView(v, score(add_view(information, v), grid, metric)) for v in views]
+    scored = []
+    for view in views:
+        try:
+            scored.append(RankedView(view, score(add_view(information, view), grid, metric)))
+        except InputError as exc:
+            if exc.source != "point":              # only the undetermined pose is expected
+                raise
     return tuple(sorted(scored, key=lambda r: r.score_px))
 
 
@@ -342,8 +349,11 @@ def capture_guidance(information: StateInformation, rig: CameraRig, spec: Target
         raise InputError("no candidate board pose is seen by any camera: the target is "
                          "too large or too small for the imagers at these distances",
                          source="distances")
-    return Guidance(score(information, grid, options.metric),
-                    rank_views(information, views, grid, options.metric),
+    ranked = rank_views(information, views, grid, options.metric)
+    if not ranked:
+        raise InputError("no candidate board pose would determine its own pose (each "
+                         "camera would see too few points)", source="distances")
+    return Guidance(score(information, grid, options.metric), ranked,
                     worst_regions(information, grid, rig, options.regions), grid.ranges,
                     options)
 

@@ -188,6 +188,22 @@ def test_guidance_reports_where_it_is_worst(session):
     assert scores == sorted(scores) and scores[0] < guidance.current_px
 
 
+def test_a_view_of_one_row_is_left_out_of_the_ranking(session):
+    # Seven points on one row of the board (collinear) leave the view's roll about that
+    # row undetermined under SLM: such a candidate cannot be scored and is dropped.
+    scene, data, result, information = session
+    distance = median_range(data, result)
+    views = candidate_views(result.rig, scene.spec, distance, QUICK)[:2]
+    row = np.flatnonzero(np.isclose(scene.spec.points()[:, 1], 0.04)
+                         & np.isclose(scene.spec.points()[:, 2], 0.0))
+    assert row.size == 7
+    one_row = dataclasses.replace(views[0], observed_camera=np.zeros(row.size, int),
+                                  observed_point=row)
+    grid = score_grid(information, result.rig, (distance,), QUICK.step_px)
+    ranked = rank_views(information, [one_row, views[1]], grid)
+    assert [r.view for r in ranked] == [views[1]]
+
+
 @pytest.mark.parametrize("make, source", [
     (lambda: GuidanceOptions(metric="median"), "metric"),
     (lambda: GuidanceOptions(regions=0), "regions"),
