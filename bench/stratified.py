@@ -17,6 +17,7 @@ reference lines' angles for comparison.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -300,8 +301,130 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300,
             "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
+def _images_row(name: str, folder, truth_centres=None) -> str:
+    """`rigcal stratify FOLDER`'s route (app.pipeline.stratify_images) on one folder:
+    the directions found, the triple, and the camera centres after similarity
+    alignment, or the refusal."""
+    from rigcal.app.pipeline import stratify_images as si
+    from rigcal.errors import InputError
+    from rigcal.recon.stratified import fountain
+    start = clock()
+    try:
+        measured = si.measure(folder)
+    except InputError as error:
+        return f"| {name} | - | - | refused: {error} | - | {since(start).wall:.0f} |"
+    counts = ", ".join(str(int(np.sum(measured.line_direction == k)))
+                       for k in range(len(measured.direction_labels)))
+    constraints = pipeline.SceneConstraints(measured.lines, measured.line_direction,
+                                            cameras="square-pixels")
+    try:
+        result, used, pairs = si.reconstruct(measured, constraints)
+    except InputError as error:
+        return (f"| {name} | {measured.pixels.shape[1]} | {counts} | refused: {error} | - | "
+                f"{since(start).wall:.0f} |")
+    centres = []
+    for camera in result.euclidean_cameras:
+        centres.append(-np.linalg.solve(camera[:, :3], camera[:, 3]))
+    text = "-"
+    if truth_centres is not None:
+        fit = absolute_orientation(truth_centres, np.array(centres), with_scale=True)
+        errors = np.linalg.norm(fit.residuals, axis=1)
+        text = f"{np.sqrt(np.mean(errors**2)):.4f} / {np.max(errors):.4f}"
+    fit = result.orthogonality
+    return (f"| {name} | {measured.pixels.shape[1]} | {counts} | triple "
+            f"{', '.join(used.direction_labels[:3])}, {len(pairs)} pairs, fy/fx "
+            f"{np.min(fit.aspect):.3f}..{np.max(fit.aspect):.3f} | {text} | "
+            f"{since(start).wall:.0f} |")
+
+
+def _house_row(max_draws: int = 2000) -> str:
+    """VGG house (no images: its corners and segments) through the folder route's
+    later steps: its segments' directions found with our cameras (not VGG's labels),
+    the Manhattan triple with square pixels, 3-D error against VGG's points."""
+    from rigcal.app.pipeline import stratify_images as si
+    from rigcal.errors import InputError
+    from rigcal.recon.stratified import vanishing
+    house = vgg_house.load_house(SHARED_DATA)
+    keep = np.sum(np.isfinite(house.pixels[..., 0]), axis=0) >= 2
+    pixels, reference = house.pixels[:, keep], house.reference_points[keep]
+    start = clock()
+    structure = pj.projective_structure(pixels, options=pj.ProjectiveOptions(
+        max_draws=max_draws, min_block_tracks=30))
+    # 223 hand-picked segments: a direction may have fewer than the default 20.
+    found = vanishing.group_directions(structure.P, house.lines.view, house.lines.segments,
+                                       vanishing.DirectionOptions(min_segments=8))
+    assigned = found.direction >= 0
+    lines = upgrade.ImageLines(house.lines.view[assigned], np.arange(int(assigned.sum())),
+                               house.lines.segments[assigned])
+    measured = si.Measured(pixels, tuple(f"p{i}" for i in range(pixels.shape[1])), lines,
+                           found.direction[assigned],
+                           tuple(f"d{k}" for k in range(len(found.V))), structure, ())
+    counts = ", ".join(str(int(np.sum(measured.line_direction == k)))
+                       for k in range(len(found.V)))
+    try:
+        result, used, pairs = si.reconstruct(measured, pipeline.SceneConstraints(
+            lines, measured.line_direction, cameras="square-pixels"))
+    except InputError as error:
+        return (f"| VGG house (its corners and {len(house.lines.segments)} segments) | "
+                f"{pixels.shape[1]} | {counts} | refused: {error} | - | "
+                f"{since(start).wall:.0f} |")
+    chosen = result.projective.inliers
+    fit = absolute_orientation(reference[chosen], result.euclidean_points[chosen],
+                               with_scale=True)
+    radius = np.sqrt(np.mean(np.sum((reference - reference.mean(0))**2, axis=1)))
+    errors = np.linalg.norm(fit.residuals, axis=1) / radius
+    o = result.orthogonality
+    return (f"| VGG house (its corners and {len(house.lines.segments)} segments) | "
+            f"{pixels.shape[1]} | {counts} | triple {', '.join(used.direction_labels[:3])}, "
+            f"{len(pairs)} pairs, fy/fx {np.min(o.aspect):.3f}..{np.max(o.aspect):.3f} | "
+            f"3-D median / RMS {100 * np.median(errors):.2f} / "
+            f"{100 * np.sqrt(np.mean(errors**2)):.2f} % radius | {since(start).wall:.0f} |")
+
+
+def bench_images(*, seeds: int = 3) -> str:
+    """Without hand-written tables.  The Euclidean stage alone (synthetic urban
+    scenes, outlier-free, 6 views, their line tables): seed 000's orthogonal pairs vs
+    the Manhattan triple with square pixels; then the whole `rigcal stratify FOLDER`
+    route on the rendered corner (synthetic_images.py) and on fountain-P11."""
+    from rigcal.recon.stratified import fountain, synthetic_images
+    rows = ["| seed | 3-D median % radius: orthogonal pairs / triple + square pixels | "
+            "fy/fx range (drawn within 0.98-1.02) |", "|---|---|---|"]
+    for seed in range(seeds):
+        scene = synthetic.urban_scene(synthetic.SceneOptions(views=6, seed=seed,
+                                                             outlier_fraction=0.0))
+        lines = upgrade.ImageLines(*scene.lines)
+        errors, aspect = [], ""
+        for cameras, pairs in (("none", scene.orthogonal), ("square-pixels",
+                                                            np.zeros((0, 2), int))):
+            result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
+                lines, scene.line_direction, pairs, axes=(0, 1, 2), cameras=cameras),
+                options=pj.ProjectiveOptions(max_draws=300))
+            errors.append(evaluate.accuracy(result, lines, scene.line_direction,
+                                            scene.orthogonal, scene.points
+                                            ).point_median_relative)
+            if cameras == "square-pixels":
+                fit = result.orthogonality
+                aspect = f"{np.min(fit.aspect):.3f}..{np.max(fit.aspect):.3f}"
+        rows.append(f"| {seed} | {100 * errors[0]:.2f} / {100 * errors[1]:.2f} | {aspect} |")
+    import tempfile
+    folder = Path(tempfile.mkdtemp(prefix="rigcal-corner-"))
+    truth = synthetic_images.write_sequence(folder)
+    image_rows = ["| images | tracks | segments per direction | Euclidean stage | centre RMS / "
+                  "max after similarity | s |", "|---|---|---|---|---|---|",
+                  _images_row("synthetic corner (5 views, 640x480)", folder, truth.centres)]
+    if (SHARED_DATA / "vgg-model-house-geometry").is_dir():
+        image_rows.append(_house_row())
+    if (SHARED_DATA / fountain.FOLDER).is_dir():
+        image_rows.append(_images_row("fountain-P11 (11 views)",
+                                      SHARED_DATA / fountain.FOLDER / "images",
+                                      fountain.load_ground_truth(SHARED_DATA).centres))
+    return ("### Stratified reconstruction without tables: the Manhattan frame\n\n"
+            + "\n".join(rows) + "\n\n### `rigcal stratify FOLDER`\n\n"
+            + "\n".join(image_rows) + "\n")
+
+
 BENCHMARKS = {"synthetic": bench_synthetic, "outliers": bench_outliers, "house": bench_house,
-              "eq3": bench_eq3, "fountain": bench_fountain}
+              "eq3": bench_eq3, "fountain": bench_fountain, "images": bench_images}
 
 
 def bench_stratified() -> str:

@@ -11,9 +11,10 @@ from rigcal.errors import InputError
 from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade, vanishing
 from rigcal.recon.stratified import projective as pj
 
-#: The outlier-free 6-view urban scene: seed 000's orthogonality route gives a median
-#: 3-D error of 0.28 % of the radius; the square-pixel route 0.42 % (its cameras' fy/fx
-#: are drawn within +-2 %, which the assumption ignores).  1 % is ~2x that.
+#: Outlier-free 6-view urban scenes, seeds 0-2 (bench.stratified images): median 3-D
+#: error 0.45-0.60 % of the radius with seed 000's orthogonal pairs, 0.55-0.75 % with
+#: the Manhattan triple and square pixels (the cameras' fy/fx are drawn within +-2 %,
+#: which the assumption ignores).  1 % is ~1.3-2x those.
 MAX_MEDIAN_ERROR = 0.01
 #: fy/fx of the synthetic cameras: 1 +- 0.02 (synthetic._cameras), +0.01 for noise.
 MAX_ASPECT_ERROR = 0.03

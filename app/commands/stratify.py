@@ -190,6 +190,8 @@ def _argument_names(args: argparse.Namespace) -> dict[str, str]:
 
 def _run(args: argparse.Namespace) -> int:
     _check_options(args)
+    if not Path(args.tracks).exists():
+        raise InputError("no such file or folder", source=str(args.tracks))
     if Path(args.tracks).is_dir():
         return _run_images(args)
     for option in ("segments", "directions"):
