@@ -45,7 +45,6 @@ Example (problem: a BundleProblem; see bench/bundle.py make_synthetic_rig):
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -149,7 +148,11 @@ class BundleOptions:
                          Ceres' stopping rules (per solve)
     linear_solver        "auto" (by size; reported in the result) or one of LINEAR_SOLVERS
     compute_covariance   compute parameter standard deviations and the covariance
-    num_threads          Ceres threads; None: every CPU
+    num_threads          Ceres threads; None: 1.  Ceres' threads add into the Schur
+                         complement in an order that varies run to run, and a nearly
+                         flat problem (opencv8's rational terms on OpenCV's stereo sample)
+                         then ends at another point each run (fx 532-534 px); one thread
+                         gives the same rig every run, as mrcal does
     group_views          one Ceres residual block per view (camera, position) holding all
                          its observations (fast); False: one block per observation.  With a
                          robust loss every observation is its own block regardless (the loss
@@ -348,7 +351,7 @@ def _native_options(options: BundleOptions, fixed: list[np.ndarray],
     native.max_outlier_rounds = int(options.max_outlier_rounds)
     native.linear_solver = options.linear_solver
     native.compute_covariance = bool(options.compute_covariance)
-    native.num_threads = int(options.num_threads or os.cpu_count() or 1)
+    native.num_threads = int(options.num_threads or 1)
     native.group_views = bool(options.group_views)
     native.compress_views = bool(options.compress_views)
     native.initial_trust_region_radius = float(options.initial_trust_region)

@@ -609,3 +609,18 @@ def test_compressed_and_plain_view_blocks_reach_the_same_minimum(vary_motion):
                                atol=COMPRESSED_SOLUTION_ABS)
     np.testing.assert_allclose(compressed.target_warp, plain.target_warp, rtol=0,
                                atol=COMPRESSED_SOLUTION_ABS)
+
+
+def test_the_same_problem_gives_the_same_bits_every_run():
+    """Ceres orders a group's blocks by address; rigcal gives each camera-side block its
+    own group and Ceres one thread, so heap layout and scheduling change nothing: the
+    same problem solved again (other allocations in between) gives identical numbers."""
+    rig = make_synthetic_rig(models=["opencv5", "personnaz", "opencv4"], num_positions=60,
+                             seed=5, noise_px=0.3)
+    results, ballast = [], []
+    for run in range(4):
+        ballast.append([np.empty(int(n)) for n in 1 + np.arange(run * 7) * 13])
+        result = bundle_adjust(rig.problem, SLM)
+        results.append(np.concatenate([*result.intrinsics, result.cam_from_rig.t.ravel()]))
+    for other in results[1:]:
+        np.testing.assert_array_equal(other, results[0])

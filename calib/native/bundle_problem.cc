@@ -263,23 +263,28 @@ class BundleAdjuster {
     return o;
   }
 
-  // Group 0 (eliminated first): the positions; group 1: the cameras.  Every
-  // block of the problem, constant or not, must be in the ordering.
+  // Group 0 (eliminated first): the positions; then every camera-side block in
+  // a group of its own, in the problem's order.  Ceres orders the blocks of one
+  // group by their addresses, which vary run to run (the intrinsics are separate
+  // allocations); the reduced camera system's order then varies, and with it its
+  // rounding, which a nearly flat problem (opencv8's rational terms) amplifies
+  // into another solution each run.  The positions are one array: in order.
+  // Every block of the problem, constant or not, must be in the ordering.
   std::shared_ptr<ceres::ParameterBlockOrdering> PositionsFirstOrdering() {
     auto ordering = std::make_shared<ceres::ParameterBlockOrdering>();
     for (auto& position : p_.rig_from_target)
       if (problem_.HasParameterBlock(position.data()))
         ordering->AddElementToGroup(position.data(), 0);
+    int group = 1;
+    auto add = [&](double* block) {
+      if (problem_.HasParameterBlock(block)) ordering->AddElementToGroup(block, group++);
+    };
     for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
-      if (problem_.HasParameterBlock(p_.intrinsics[c].data()))
-        ordering->AddElementToGroup(p_.intrinsics[c].data(), 1);
-      if (problem_.HasParameterBlock(p_.cam_from_rig[c].data()))
-        ordering->AddElementToGroup(p_.cam_from_rig[c].data(), 1);
+      add(p_.intrinsics[c].data());
+      add(p_.cam_from_rig[c].data());
     }
-    if (p_.warped() && problem_.HasParameterBlock(p_.warp.data()))
-      ordering->AddElementToGroup(p_.warp.data(), 1);  // shared by every view, like a camera
-    for (auto& board : p_.object_from_board)  // shared by the positions, like a camera
-      if (problem_.HasParameterBlock(board.data())) ordering->AddElementToGroup(board.data(), 1);
+    if (p_.warped()) add(p_.warp.data());  // shared by every view, like a camera
+    for (auto& board : p_.object_from_board) add(board.data());  // shared like a camera
     return ordering;
   }
 
