@@ -84,3 +84,19 @@ def test_folder_refuses_table_options(tmp_path, capsys):
     assert main(["stratify", str(tmp_path), "--segments", "s.vnl", "-o",
                  str(tmp_path / "out")]) == 2
     assert "--segments" in capsys.readouterr().err
+
+
+def test_tables_only_writes_tables_that_rerun(tmp_path):
+    # The rendered corner: its measured tables are complete vnl files the tables route
+    # reads back (whatever the Euclidean stage would decide), with d0 d1 d2 as the
+    # orthogonal guess.
+    from rigcal.recon.stratified import io, synthetic_images
+    synthetic_images.write_sequence(tmp_path / "images", views=3, arc=0.25)
+    out = tmp_path / "out"
+    assert main(["stratify", str(tmp_path / "images"), "--tables-only", "-o", str(out)]) == 0
+    tracks = io.read_tracks(out / "tracks.vnl")
+    lines = io.read_lines(out / "segments.vnl", out / "directions.vnl", out / "orthogonal.vnl",
+                          views=tracks.pixels.shape[0])
+    assert tracks.pixels.shape[0] == 3 and tracks.pixels.shape[1] > 100
+    assert lines.direction_labels[:3] == ("d0", "d1", "d2")
+    assert sorted(map(tuple, lines.orthogonal.tolist())) == [(0, 1), (0, 2), (1, 2)]

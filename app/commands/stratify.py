@@ -44,6 +44,10 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                              "pixels; the axes taken as orthogonal, the axis scales from the "
                              "cameras; default for a FOLDER) or none (the orthogonal pairs "
                              "alone, >= 5 with non-axis ones; default for tables)")
+    parser.add_argument("--tables-only", action="store_true",
+                        help="with a FOLDER: measure and write the tables (tracks, segments, "
+                             "directions, orthogonal: d0 d1 d2 as a first guess) and stop, to "
+                             "correct them by hand and rerun from them")
     parser.add_argument("--orthogonal", metavar="VNL",
                         help="'# direction_a direction_b' pairs of orthogonal directions "
                              "(>= 5 pairs; or give --anchors)")
@@ -232,6 +236,13 @@ def _run_images(args: argparse.Namespace) -> int:
         min_block_tracks=args.min_block_tracks, refinement=args.refinement, seed=args.seed))
     with renamed_sources(_argument_names(args)):
         measured = stratify_images.measure(args.tracks, options)
+    out = Path(args.output)
+    if args.tables_only:
+        paths = stratify_images.write_tables(out, measured, np.array([(0, 1), (0, 2), (1, 2)]))
+        print(_directions_line(measured, np.array([(0, 1), (0, 2), (1, 2)])))
+        print(f"rigcal stratify: wrote the tables to {out}; after correcting them: "
+              f"{_rerun(paths, 'square-pixels', out)}", file=sys.stderr)
+        return 0
     tracks = io.Tracks(measured.pixels, measured.labels)
     args.cameras = args.cameras or "square-pixels"
     line_input = io.LineInput(measured.lines, tuple(f"l{k}" for k in range(len(
@@ -239,26 +250,38 @@ def _run_images(args: argparse.Namespace) -> int:
         np.zeros((0, 2), int))
     constraints = _constraints(args, tracks, line_input)
     with renamed_sources(_argument_names(args)):
-        result, measured, orthogonal = stratify_images.reconstruct(measured, constraints)
+        try:
+            result, measured, orthogonal = stratify_images.reconstruct(measured, constraints)
+        except InputError as error:
+            raise InputError(f"{error.message} (to write the measured tables and correct "
+                             f"them by hand: --tables-only)", source=error.source,
+                             line=error.line, field=error.field) from error
     line_input = line_input._replace(lines=measured.lines, line_labels=tuple(
                                          f"l{k}" for k in range(len(measured.line_direction))),
                                      line_direction=measured.line_direction,
                                      direction_labels=measured.direction_labels)
-    out = Path(args.output)
     paths = stratify_images.write_tables(out, measured, orthogonal)
     write_outputs(out, result, tracks.labels, line_input.lines, len(line_input.line_labels),
                   tracks.pixels)
     print(_summary(result, tracks.pixels))
-    print(f"directions: {len(measured.direction_labels)} ("
-          + ", ".join(f"{d} {int(np.sum(measured.line_direction == k))} segments"
-                      for k, d in enumerate(measured.direction_labels)) + "); orthogonal: "
-          + " ".join(f"{measured.direction_labels[a]}-{measured.direction_labels[b]}"
-                     for a, b in orthogonal))
-    print(f"rigcal stratify: wrote {out}; to correct the tables and rerun: rigcal stratify "
-          f"{paths['tracks']} --segments {paths['segments']} --directions "
-          f"{paths['directions']} --orthogonal {paths['orthogonal']} --cameras "
-          f"{args.cameras} -o {out}", file=sys.stderr)
+    print(_directions_line(measured, orthogonal))
+    print(f"rigcal stratify: wrote {out}; to correct the tables and rerun: "
+          f"{_rerun(paths, args.cameras, out)}", file=sys.stderr)
     return 0
+
+
+def _directions_line(measured, orthogonal: np.ndarray) -> str:
+    labels = measured.direction_labels
+    return (f"directions: {len(labels)} ("
+            + ", ".join(f"{d} {int(np.sum(measured.line_direction == k))} segments"
+                        for k, d in enumerate(labels)) + "); orthogonal: "
+            + " ".join(f"{labels[a]}-{labels[b]}" for a, b in orthogonal))
+
+
+def _rerun(paths: dict, cameras: str, out: Path) -> str:
+    return (f"rigcal stratify {paths['tracks']} --segments {paths['segments']} --directions "
+            f"{paths['directions']} --orthogonal {paths['orthogonal']} --cameras {cameras} "
+            f"-o {out}")
 
 
 COMMANDS = (Command("stratify", "projective -> affine -> Euclidean reconstruction from tracks "

@@ -87,14 +87,16 @@ def render(P: np.ndarray, faces: list) -> np.ndarray:
     return canvas
 
 
-def write_sequence(folder, *, views: int = 5, seed: int = 0) -> SequenceTruth:
-    """PNG views of the corner into `folder` (view00.png ...), and the truth."""
+def write_sequence(folder, *, views: int = 5, arc: float = 0.7, seed: int = 0
+                   ) -> SequenceTruth:
+    """PNG views of the corner into `folder` (view00.png ...), from `views` cameras
+    spread over `arc` radians around it, and the truth."""
     rng = np.random.default_rng(seed)
     faces = _faces(rng)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     Ps, Ks, centres, paths = [], [], [], []
-    for k, angle in enumerate(np.linspace(-0.35, 0.35, views) - 0.785):
+    for k, angle in enumerate(np.linspace(-arc / 2, arc / 2, views) - 0.785):
         K, R, centre = _camera(angle, rng)
         P = K @ np.hstack([R, (-R @ centre)[:, None]])
         path = folder / f"view{k:02d}.png"
