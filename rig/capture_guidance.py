@@ -32,7 +32,7 @@ import numpy as np
 
 from rigcal.calib import poses
 from rigcal.calib.camera import CameraRig
-from rigcal.calib.models import project, unproject
+from rigcal.calib.models import model_info, project, unproject
 from rigcal.calib.poses import matrix_from_rotvec
 from rigcal.calib.projection_diff import imager_grid
 from rigcal.calib.reduced_uncertainty import (ReducedInformation, reduce_information,
@@ -152,13 +152,15 @@ class WorstRegion:
 @dataclasses.dataclass(frozen=True)
 class Guidance:
     """current_px: the metric now; ranked: every candidate seen by a camera, best first;
-    worst_regions: per camera and range, the worst cell; ranges: those scored (m, inf)."""
+    worst_regions: per camera and range, the worst cell; ranges: those scored (m, inf);
+    fields_deg: per camera the field it was limited to (observed_fields_deg), or None."""
 
     current_px: float
     ranked: tuple[RankedView, ...]
     worst_regions: tuple[WorstRegion, ...]
     ranges: tuple[float, ...]
     options: GuidanceOptions
+    fields_deg: tuple[float | None, ...] | None = None
 
 
 def rig_state_information(data: RigObservations, result: RigCalibration,
@@ -173,17 +175,38 @@ def rig_state_information(data: RigObservations, result: RigCalibration,
 
 # ---------------------------------------------------------------- the candidates --
 
-def _as_truth(rig: CameraRig, camera: int) -> CameraTruth:
+def _as_truth(rig: CameraRig, camera: int, fields_deg=None) -> CameraTruth:
+    """The calibrated camera as the renderer's camera, its field of view fields_deg[camera]
+    (None: the model's whole domain)."""
     c = rig.cameras[camera]
     return CameraTruth(c.name, c.model, c.params, c.image_size, c.cam_from_rig.R,
-                       c.cam_from_rig.t)
+                       c.cam_from_rig.t, None if fields_deg is None else fields_deg[camera])
+
+
+def observed_fields_deg(data: RigObservations, rig: CameraRig) -> tuple[float | None, ...]:
+    """Per camera, the field the guidance may use: for a wide-angle model, the full angle
+    (deg) of the cone its observations span (twice their largest angle from the axis): a
+    fisheye's image circle is not known from a calibration, and beyond what was seen nothing
+    says the lens images anything (the frame's corners are often black); None (the whole
+    imager) for the others."""
+    out = []
+    for c, camera in enumerate(rig.cameras):
+        pixels = data.pixels[c].reshape(-1, 2)
+        pixels = pixels[np.all(np.isfinite(pixels), axis=1)]
+        if not model_info(camera.model).wide_angle or not pixels.size:
+            out.append(None)
+            continue
+        rays = unproject(pixels, camera.model, camera.params)
+        angles = np.arctan2(np.linalg.norm(rays[:, :2], axis=1), rays[:, 2])
+        out.append(float(np.degrees(2 * np.nanmax(angles))))
+    return tuple(out)
 
 
 def observed_by(rig: CameraRig, spec: TargetSpec, rig_from_target: poses.Pose, *,
-                min_points: int = 6) -> tuple[np.ndarray, np.ndarray]:
+                min_points: int = 6, fields_deg=None) -> tuple[np.ndarray, np.ndarray]:
     """(camera (K,), point (K,)) int: the target points each camera of `rig` would see
-    with the target at rig_from_target (rig.synthetic.visibility), cameras seeing fewer
-    than min_points left out."""
+    with the target at rig_from_target (rig.synthetic.visibility; within fields_deg[c],
+    observed_fields_deg, when given), cameras seeing fewer than min_points left out."""
     points = spec.points()
     cameras, indices = [], []
     for c, camera in enumerate(rig.cameras):
@@ -191,7 +214,7 @@ def observed_by(rig: CameraRig, spec: TargetSpec, rig_from_target: poses.Pose, *
         t = camera.cam_from_rig.R @ rig_from_target.t + camera.cam_from_rig.t
         with np.errstate(all="ignore"):
             pixels = project(points @ R.T + t, camera.model, camera.params)
-        seen = np.flatnonzero(visibility(spec, _as_truth(rig, c), R, t, pixels))
+        seen = np.flatnonzero(visibility(spec, _as_truth(rig, c, fields_deg), R, t, pixels))
         if seen.size >= min_points:
             cameras.append(np.full(seen.size, c)), indices.append(seen)
     if not cameras:
@@ -200,9 +223,11 @@ def observed_by(rig: CameraRig, spec: TargetSpec, rig_from_target: poses.Pose, *
 
 
 def candidate_views(rig: CameraRig, spec: TargetSpec, median_distance_m: float,
-                    options: GuidanceOptions = GuidanceOptions()) -> tuple[CandidateView, ...]:
+                    options: GuidanceOptions = GuidanceOptions(), *, fields_deg=None
+                    ) -> tuple[CandidateView, ...]:
     """The grid of board poses (module docstring) for every camera, those some camera
-    sees (options.min_points) only: regions^2 x distances x len(TILTS) per camera."""
+    sees (options.min_points) only: regions^2 x distances x len(TILTS) per camera, the
+    regions whose centre lies outside fields_deg[c] (observed_fields_deg) left out."""
     if not (math.isfinite(median_distance_m) and median_distance_m > 0):
         raise InputError(f"must be a finite distance > 0, got {median_distance_m!r}",
                          source="median_distance_m")
@@ -216,7 +241,7 @@ def candidate_views(rig: CameraRig, spec: TargetSpec, median_distance_m: float,
             for col in range(n):
                 pixel = np.array([(col + 0.5) * width / n - 0.5, (row + 0.5) * height / n - 0.5])
                 ray = unproject(pixel, camera.model, camera.params)
-                if not np.all(np.isfinite(ray)):
+                if not _as_truth(rig, c, fields_deg).in_field_of_view(ray):
                     continue
                 ray = ray / np.linalg.norm(ray)
                 along_ray = look_at_rotation(np.zeros(3), ray).T    # its z axis: the ray
@@ -230,8 +255,9 @@ def candidate_views(rig: CameraRig, spec: TargetSpec, median_distance_m: float,
                         t_cam = distance * ray - R_cam @ centroid
                         pose = poses.Pose(rig_from_cam.R @ R_cam,
                                           rig_from_cam.R @ t_cam + rig_from_cam.t)
-                        seen_camera, seen_point = observed_by(rig, spec, pose,
-                                                              min_points=options.min_points)
+                        seen_camera, seen_point = observed_by(
+                            rig, spec, pose, min_points=options.min_points,
+                            fields_deg=fields_deg)
                         if seen_camera.size:
                             angle = 0.0 if name == "facing" else options.tilt_deg
                             out.append(CandidateView(c, (row, col), distance, name, angle,
@@ -268,9 +294,10 @@ class ScoreGrid:
 
 
 def score_grid(information: StateInformation | ReducedInformation, rig: CameraRig,
-               ranges: Sequence[float], step_px: int) -> ScoreGrid:
+               ranges: Sequence[float], step_px: int, *, fields_deg=None) -> ScoreGrid:
     """The ScoreGrid of `rig`'s cameras (the solution's) over their imagers (imager_grid,
-    edges in) at `ranges` (target units; math.inf: at infinity)."""
+    edges in; within fields_deg[c], observed_fields_deg, when given) at `ranges` (target
+    units; math.inf: at infinity)."""
     if not ranges or not all(r > 0 for r in ranges):
         raise InputError(f"must be distances > 0 (or inf), got {tuple(ranges)!r}",
                          source="ranges")
@@ -279,7 +306,7 @@ def score_grid(information: StateInformation | ReducedInformation, rig: CameraRi
     for c, camera in enumerate(rig.cameras):
         grid = imager_grid(camera.image_size, step_px).reshape(-1, 2)
         rays = unproject(grid, camera.model, camera.params)
-        finite = np.all(np.isfinite(rays), axis=1)
+        finite = _as_truth(rig, c, fields_deg).in_field_of_view(rays)
         unit = rays[finite] / np.linalg.norm(rays[finite], axis=1, keepdims=True)
         gradients.append(tuple(reduced_gradient(unit if math.isinf(r) else r * unit, state,
                                                 c, at_infinity=math.isinf(r))
@@ -338,13 +365,15 @@ def rank_views(information: StateInformation | ReducedInformation,
 
 def capture_guidance(information: StateInformation, rig: CameraRig, spec: TargetSpec, *,
                      ranges: Sequence[float], median_distance_m: float,
-                     options: GuidanceOptions = GuidanceOptions()) -> Guidance:
+                     options: GuidanceOptions = GuidanceOptions(),
+                     fields_deg: Sequence[float | None] | None = None) -> Guidance:
     """The Guidance of a calibration: its information (rig_state_information), its rig
     (result.rig), the target's spec, the ranges scored (target units; math.inf: at
-    infinity) and the median target distance the candidates' distances scale."""
+    infinity), the median target distance the candidates' distances scale, and each
+    camera's usable field (observed_fields_deg; None: every imager whole)."""
     information = reduced(information)
-    grid = score_grid(information, rig, ranges, options.step_px)
-    views = candidate_views(rig, spec, median_distance_m, options)
+    grid = score_grid(information, rig, ranges, options.step_px, fields_deg=fields_deg)
+    views = candidate_views(rig, spec, median_distance_m, options, fields_deg=fields_deg)
     if not views:
         raise InputError("no candidate board pose is seen by any camera: the target is "
                          "too large or too small for the imagers at these distances",
@@ -355,7 +384,7 @@ def capture_guidance(information: StateInformation, rig: CameraRig, spec: Target
                          "camera would see too few points)", source="distances")
     return Guidance(score(information, grid, options.metric), ranked,
                     worst_regions(information, grid, rig, options.regions), grid.ranges,
-                    options)
+                    options, None if fields_deg is None else tuple(fields_deg))
 
 
 def describe(view: CandidateView, rig: CameraRig, *, regions: int = 3,

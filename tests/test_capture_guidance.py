@@ -21,9 +21,9 @@ from rigcal.errors import InputError
 from rigcal.rig import synthetic
 from rigcal.rig.calibrate import RigOptions, calibrate_rig
 from rigcal.rig.capture_guidance import (GuidanceOptions, add_view, candidate_views,
-                                         capture_guidance, observed_by, rank_views,
-                                         reduced, rig_state_information, score, score_grid,
-                                         uncertainty_over)
+                                         capture_guidance, observed_by, observed_fields_deg,
+                                         rank_views, reduced, rig_state_information, score,
+                                         score_grid, uncertainty_over)
 from rigcal.rig.crossval import median_range
 from rigcal.rig.uncertainty import rig_problem
 
@@ -266,3 +266,32 @@ def test_session_status_prints_the_guidance(tmp_path, capsys):
     assert scores == sorted(scores) and scores[0] < now
     assert cli.main(["session", "status", str(folder), "--no-guidance"]) == 0
     assert "capture guidance" not in capsys.readouterr().out
+
+
+def test_a_fisheye_is_guided_within_the_field_its_views_covered():
+    # fisheye_stereo: 190-degree lenses whose image circle lies inside the frame.  The
+    # frame's corners see nothing; the guidance keeps to the cone of rays the views
+    # covered (at most the lens's 190 degrees, +1 for the calibration's error of an angle).
+    scene = synthetic.preset_scene("fisheye_stereo", seed=0, num_positions=6)
+    data = bench_guidance.observations(scene, scene.R_rig_from_target,
+                                       scene.t_rig_from_target, seed=0)
+    result = calibrate_rig(data, RigOptions())
+    fields = observed_fields_deg(data, result.rig)
+    assert all(f is not None and 150 < f <= 191 for f in fields), fields
+    information = rig_state_information(data, result)
+    distance = median_range(data, result)
+    whole = score_grid(information, result.rig, (distance,), QUICK.step_px)
+    within = score_grid(information, result.rig, (distance,), QUICK.step_px, fields_deg=fields)
+    views = candidate_views(result.rig, scene.spec, distance, QUICK, fields_deg=fields)
+    assert views
+    for c, camera in enumerate(result.rig.cameras):
+        assert within.pixels[c].shape[0] < whole.pixels[c].shape[0]   # the corners go
+        rays = unproject(within.pixels[c], camera.model, camera.params)
+        angles = np.degrees(np.arctan2(np.linalg.norm(rays[:, :2], axis=1), rays[:, 2]))
+        assert angles.max() <= fields[c] / 2 + 1e-9
+    for v in views:
+        camera = result.rig.cameras[v.camera]
+        centre = camera.cam_from_rig.R @ (v.rig_from_target.R @ scene.spec.points().mean(axis=0)
+                                          + v.rig_from_target.t) + camera.cam_from_rig.t
+        angle = np.degrees(np.arctan2(np.linalg.norm(centre[:2]), centre[2]))
+        assert angle <= fields[v.camera] / 2 + 1e-6

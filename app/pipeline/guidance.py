@@ -8,7 +8,8 @@ from typing import Callable
 from rigcal.calib.camera import CameraRig
 from rigcal.rig.calibrate import RigCalibration, RigOptions
 from rigcal.rig.capture_guidance import (Guidance, GuidanceOptions, capture_guidance,
-                                         describe, region_name, rig_state_information)
+                                         describe, observed_fields_deg, region_name,
+                                         rig_state_information)
 from rigcal.rig.crossval import median_range
 from rigcal.rig.observations import RigObservations
 from rigcal.targets.specs.base import TargetSpec
@@ -29,7 +30,8 @@ def calibration_guidance(data: RigObservations, calibration: RigCalibration,
         f"regions x {len(guidance.distances)} distances x 5 tilts per camera)...")
     return capture_guidance(information, calibration.rig, spec,
                             ranges=(distance, math.inf), median_distance_m=distance,
-                            options=guidance)
+                            options=guidance,
+                            fields_deg=observed_fields_deg(data, calibration.rig))
 
 
 def _where(range_m: float, unit: str) -> str:
@@ -62,6 +64,11 @@ def guidance_lines(guidance: Guidance, rig: CameraRig, unit: str, top: int = TOP
     lines = [f"capture guidance (projection uncertainty, worst-direction 1 sigma, px; "
              f"{metric} over the imagers at {ranges}): now {guidance.current_px:.3f} px",
              "  worst region per camera and range:"]
+    limited = [(rig.cameras[c].name, f) for c, f in enumerate(guidance.fields_deg or ())
+               if f is not None]
+    if limited:
+        lines.insert(1, "  wide-angle lenses: only the field their views covered, "
+                     + ", ".join(f"{name} {field:.0f} deg" for name, field in limited))
     lines += [f"    {c} at {r}: {region} {std} px" for c, r, region, std in
               worst_rows(guidance, rig, unit)]
     lines.append(f"  next view, best first (predicted {metric} once added, first order):")
