@@ -545,7 +545,36 @@ def triangulate_views(pixels, *, models: Sequence[str], params: Sequence,
     undistorted = np.stack([_undistorted(c, flat[v]) for v, c in enumerate(cameras)])
     P = np.stack([_pinhole_projection(c) for c in cameras])
     linear = _finish(P, undistorted, _linear_homogeneous(P, undistorted), min_parallax_rad)
-    return _models_result(linear, flat, cameras, refine_iterations, shape)
+    result = _models_result(linear, flat, cameras, refine_iterations, (flat.shape[1],))
+    wide = _without_pinhole_coordinates(flat, undistorted)
+    if wide.any():
+        result = _merged(result, wide, triangulate_rays(
+            flat[:, wide], models=models, params=params, R_cam_from_world=R_cam_from_world,
+            t_cam_from_world=t_cam_from_world, refine_iterations=refine_iterations,
+            min_parallax_rad=min_parallax_rad))
+    return _reshaped(result, shape)
+
+
+def _without_pinhole_coordinates(flat: np.ndarray, undistorted: np.ndarray) -> np.ndarray:
+    """(n,) bool: points observed in some view (flat (V, n, 2) finite) whose pixel has no
+    pinhole coordinates there (undistorted (V, n, 2) NaN: a ray at or beyond 90 degrees
+    from the axis, which only a wide-angle model images)."""
+    return np.any(np.isfinite(flat).all(axis=-1) & ~np.isfinite(undistorted).all(axis=-1),
+                  axis=0)
+
+
+def _merged(result: Triangulation, where: np.ndarray, rays: Triangulation) -> Triangulation:
+    """result (n,) with its points `where` (n,) replaced by triangulate_rays' (where.sum(),)."""
+    points, status = result.points.copy(), result.status.copy()
+    error = result.reprojection_error.copy()
+    points[where], status[where], error[where] = rays.points, rays.status, \
+        rays.reprojection_error
+    return Triangulation(points, status, error)
+
+
+def _reshaped(result: Triangulation, shape: tuple) -> Triangulation:
+    return Triangulation(result.points.reshape(shape + (3,)), result.status.reshape(shape),
+                         result.reprojection_error.reshape(shape))
 
 
 def _unit_rays_in_world(camera: _Camera, pixels: np.ndarray) -> np.ndarray:
@@ -647,10 +676,23 @@ def triangulate_pair(pixels0, pixels1, *, model0: str, params0, model1: str, par
         raise InputError("baseline is zero: a pair with one centre cannot triangulate",
                          source="t_cam1_from_cam0")
     flat = np.stack([x0.reshape(-1, 2), x1.reshape(-1, 2)])
+    for v, c in enumerate(cameras):   # any direction, beyond 90 degrees included
+        if not np.all(np.isfinite(_unit_rays_in_world(c, flat[v]))):
+            raise InputError("some pixels cannot be unprojected by their model",
+                             source=f"pixels{v}")
     undistorted = np.stack([_undistorted(c, flat[v]) for v, c in enumerate(cameras)])
-    if not np.all(np.isfinite(undistorted)):
-        raise InputError("some pixels cannot be unprojected by their model", source="pixels0")
+    wide = _without_pinhole_coordinates(flat, undistorted)
     P = np.stack([_pinhole_projection(c) for c in cameras])
-    optimal = triangulate_two_view(undistorted[0], undistorted[1], P[0], P[1],
+    optimal = triangulate_two_view(undistorted[0, ~wide], undistorted[1, ~wide], P[0], P[1],
                                    min_parallax_rad=min_parallax_rad)
-    return _models_result(optimal, flat, cameras, refine_iterations, x0.shape[:-1])
+    result = _models_result(optimal, flat[:, ~wide], cameras, refine_iterations,
+                            (int((~wide).sum()),))
+    if wide.any():   # Hartley-Sturm needs pinhole coordinates: these go by their rays
+        n = flat.shape[1]
+        full = Triangulation(np.full((n, 3), np.nan), np.zeros(n, np.int8), np.full(n, np.nan))
+        result = _merged(_merged(full, ~wide, result), wide, triangulate_rays(
+            flat[:, wide], models=[model0, model1], params=[params0, params1],
+            R_cam_from_world=np.stack([c.R for c in cameras]),
+            t_cam_from_world=np.stack([c.t for c in cameras]),
+            refine_iterations=refine_iterations, min_parallax_rad=min_parallax_rad))
+    return _reshaped(result, x0.shape[:-1])

@@ -259,3 +259,27 @@ def test_point_on_the_baseline_is_parallel():
     result = tri.triangulate_two_view(pinhole(P0, X), pinhole(P1, X), P0, P1)
     assert result.status.tolist() == [Status.PARALLEL_RAYS, Status.OK]
     assert np.isnan(result.points[0]).all()
+
+
+def test_pair_and_views_triangulate_rays_beyond_90_degrees():
+    """A 190-degree stereo head (kannala_brandt): points beside and behind the cameras have
+    no pinhole coordinates; triangulate_pair and triangulate_views take them by their rays
+    (exact data: the points come back to 1e-9 m) and the rest by Hartley-Sturm / DLT."""
+    from rigcal import calib
+    params = np.array([320.0, 320.0, 511.5, 511.5, 0.01, -0.002, 0.0005, -0.0001])
+    R1, t1 = np.eye(3), np.array([-0.12, 0.0, 0.0])       # cam1_from_cam0
+    angle = np.radians(np.array([0.0, 40.0, 80.0, 92.0, 94.0]))
+    points = np.stack([np.sin(angle), 0.3 * np.ones_like(angle), np.cos(angle)], axis=1) * 2.0
+    pixels0 = calib.project(points, "kannala_brandt", params)
+    pixels1 = calib.project(points @ R1.T + t1, "kannala_brandt", params)
+    pair = calib.triangulate_pair(pixels0, pixels1, model0="kannala_brandt", params0=params,
+                                  model1="kannala_brandt", params1=params,
+                                  R_cam1_from_cam0=R1, t_cam1_from_cam0=t1)
+    assert np.all(pair.status == 0)
+    np.testing.assert_allclose(pair.points, points, atol=1e-9)
+    views = calib.triangulate_views(np.stack([pixels0, pixels1]),
+                                    models=["kannala_brandt"] * 2, params=[params, params],
+                                    R_cam_from_world=np.stack([np.eye(3), R1]),
+                                    t_cam_from_world=np.stack([np.zeros(3), t1]))
+    assert np.all(views.status == 0)
+    np.testing.assert_allclose(views.points, points, atol=1e-9)
