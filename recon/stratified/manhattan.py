@@ -33,8 +33,11 @@ from rigcal.recon.stratified import geometry as geo
 #: Null-vector ratio above which the axis scales are taken as undetermined.
 _UNDETERMINED_RATIO = 0.2
 #: A view whose Euclidean camera departs from square pixels by more than this
-#: (|fy/fx - 1|) contradicts the assumption: the affine stratum is wrong.
-MAX_ASPECT_ERROR = 0.05
+#: (|fy/fx - 1|) contradicts the assumption: the affine stratum is wrong.  (Digital
+#: cameras are within a fraction of a percent, fountain-P11's 0.17 %; the synthetic
+#: urban scenes draw fy/fx within 2 %.  On fountain-P11 a wrong triple of directions
+#: came out at 4.9 % with camera centres 0.16 m RMS off, 16x the known-K result.)
+MAX_ASPECT_ERROR = 0.03
 
 
 class SquarePixelsFit(NamedTuple):

@@ -8,9 +8,11 @@ is therefore one 3-D point V consistent with segments of *all* views at once, an
 is found by sequential RANSAC in space (not per image, so that the vanishing points
 of one direction in different views need no matching):
 
-- hypothesis: two segments of one view and two of another view give four planes
-  d^T P_j, whose least-squares common point is V (segments drawn with probability ~ length: long
-  segments have accurate directions);
+- hypothesis: in one view, the segments agreeing with the vanishing point of two of
+  them (drawn with probability ~ length: long segments have accurate directions); the
+  same in a view of the farther half of the sequence (the widest baselines fix V
+  best: a direction parallel to the camera path is otherwise poorly fixed); V from
+  both sets' planes d^T P_j, refitted by their endpoint distances;
 - consensus: the segments within `tolerance_px` of V, the distance being that of a
   segment's endpoints from the line through its midpoint and its vanishing point
   P_j V (a total-least-squares line constrained to pass through the vanishing
@@ -58,7 +60,7 @@ class DirectionOptions:
     min_segments: int = 20
     min_views: int = 3
     max_directions: int = 10
-    draws: int = 2000
+    draws: int = 500
     seed: int = 0
 
     def __post_init__(self):
@@ -105,22 +107,53 @@ def vanishing_distances(P: np.ndarray, view: np.ndarray, segments: np.ndarray,
     return distance[0] if distance.shape[0] == 1 else distance
 
 
-def _hypotheses(planes: np.ndarray, view: np.ndarray, weight: np.ndarray, pool: np.ndarray,
-                count: int, rng) -> np.ndarray:
-    """(B, 4) points common to two planes of one view and one of another (module doc)."""
+def image_distances(segments: np.ndarray, vanishing: np.ndarray) -> np.ndarray:
+    """(S,) endpoint distance (px) of segments (S, 4) of one image from the lines
+    through their midpoints and the image point `vanishing` (3,) (homogeneous)."""
+    ends = segments.reshape(-1, 2, 2)
+    line = np.cross(geo.homogeneous(ends.mean(axis=1)), vanishing[None])
+    norm = np.linalg.norm(line[:, :2], axis=1)
+    half = 0.5 * (ends[:, 1] - ends[:, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(norm > 0, np.abs(np.sum(line[:, :2] * half, axis=1)) / norm, np.inf)
+
+
+def _view_consensus(segments, lines, candidates, weight, rng, tolerance) -> np.ndarray:
+    """Segments (indices into candidates, one view) agreeing with the vanishing point of
+    two of them drawn ~ weight."""
+    pair = rng.choice(candidates, size=2, replace=False,
+                      p=weight[candidates] / weight[candidates].sum())
+    v = np.cross(lines[pair[0]], lines[pair[1]])
+    return candidates[image_distances(segments[candidates], v) <= tolerance]
+
+
+def _hypotheses(P, view, segments, planes, weight, pool, count, rng, tolerance
+                ) -> np.ndarray:
+    """(B, 4) hypotheses: in a view drawn ~ segment length, the segments agreeing with
+    the vanishing point of two of them; the same in a view of the farther half of the
+    sequence (the widest baselines fix V best); V from both sets' planes, refitted by
+    their endpoint distances (geometric_fit)."""
+    lines = upgrade.homogeneous_lines(segments)
+    views = np.unique(view[pool])
+    if len(views) < 2:
+        return np.zeros((0, 4))
+    by_view = {v: pool[view[pool] == v] for v in views}
     p = weight[pool] / weight[pool].sum()
-    first = rng.choice(pool, size=count, p=p)
     out = []
-    for s1 in first:
-        same = pool[(view[pool] == view[s1]) & (pool != s1)]
-        other = pool[view[pool] != view[s1]]
-        if len(same) == 0 or len(other) == 0:
+    for s1 in rng.choice(pool, size=count, p=p):
+        first = view[s1]
+        distance = np.abs(views - first)
+        far = views[distance >= max(1, distance.max() / 2)]
+        second = rng.choice(far)
+        if len(by_view[first]) < 2 or len(by_view[second]) < 2:
             continue
-        s2 = rng.choice(same, p=weight[same] / weight[same].sum())
-        s3 = rng.choice(other, p=weight[other] / weight[other].sum())
-        kin = other[view[other] == view[s3]]
-        s4 = rng.choice(kin, p=weight[kin] / weight[kin].sum())
-        out.append(np.linalg.svd(planes[[s1, s2, s3, s4]])[2][-1])
+        members = np.concatenate([
+            _view_consensus(segments, lines, by_view[first], weight, rng, tolerance),
+            _view_consensus(segments, lines, by_view[second], weight, rng, tolerance)])
+        if len(members) < 4:
+            continue
+        V, _ = geo.null_vector(planes[members])
+        out.append(geometric_fit(P, view[members], segments[members], V, iterations=2))
     return np.array(out).reshape(-1, 4)
 
 
@@ -202,7 +235,8 @@ def group_directions(P, view, segments, options: DirectionOptions = DirectionOpt
     pool = np.flatnonzero(length > 0)
     found, support, seen = [], [], []
     while len(found) < options.max_directions and len(pool) >= options.min_segments:
-        hypotheses = _hypotheses(planes, view, length, pool, options.draws, rng)
+        hypotheses = _hypotheses(P, view, segments, planes, length, pool, options.draws, rng,
+                                 options.tolerance_px)
         if len(hypotheses) == 0:
             break
         V = _best(P, view, segments, length, pool, hypotheses, options.tolerance_px)
