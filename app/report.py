@@ -31,6 +31,7 @@ from rigcal.calib.camera import Camera
 from rigcal.calib.models import model_info, project, unproject
 from rigcal.errors import InputError
 from rigcal.rig.calibrate import RigCalibration, RigOptions, calibrate_rig
+from rigcal.rig.capture_guidance import describe
 from rigcal.rig.crossval import cross_validate, median_range
 from rigcal.rig.evaluate import Evaluation, failure_lines
 from rigcal.rig.evaluation_output import LengthUnits, evaluated_methods, length_units
@@ -562,21 +563,26 @@ def crossval_section(used: RigObservations, unit: str
 
 def guidance_section(used: RigObservations, calibration: RigCalibration,
                      spec: TargetSpec | None, unit: str
-                     ) -> tuple[list[Table], list[tuple[str, str]]]:
-    """(tables, omitted) of the capture guidance (app.pipeline.guidance) of the final
-    calibration: where the uncertainty is worst, and the best next board poses."""
+                     ) -> tuple[list[Table], list[str], list[tuple[str, str]]]:
+    """(tables, verdict lines, omitted) of the capture guidance (app.pipeline.guidance) of
+    the final calibration: where the uncertainty is worst, and the best next board poses."""
     if spec is None:
-        return [], [("uncertainty", "No capture guidance: the report was not given the "
-                     "target's spec.")]
+        return [], [], [("uncertainty", "No capture guidance: the report was not given the "
+                         "target's spec.")]
     if calibration.method not in ("LM", "SLM"):
-        return [], [("uncertainty", f"No capture guidance: the final calibration is "
-                     f"{calibration.method}, not a least-squares solve.")]
+        return [], [], [("uncertainty", f"No capture guidance: the final calibration is "
+                         f"{calibration.method}, not a least-squares solve.")]
     try:
         guidance = calibration_guidance(used, calibration, spec,
                                         RigOptions(method=calibration.method))
     except InputError as exc:
-        return [], [("uncertainty", f"No capture guidance: {exc.message}")]
+        return [], [], [("uncertainty", f"No capture guidance: {exc.message}")]
     rig = calibration.rig
+    best = guidance.ranked[0]
+    pose = describe(best.view, rig, regions=guidance.options.regions, unit=unit)
+    line = (f"Capture guidance: the view that would reduce the worst-case projection "
+            f"uncertainty most ({guidance.current_px:.3f} px now, {best.score_px:.3f} px "
+            f"predicted): {pose}.")
     return [Table("uncertainty", "Capture guidance: where the uncertainty is worst",
                   ("camera", "range", "worst region", "std (px)"),
                   tuple(worst_rows(guidance, rig, unit))),
@@ -585,7 +591,8 @@ def guidance_section(used: RigObservations, calibration: RigCalibration,
                   tuple(next_view_rows(guidance, rig, unit)),
                   note=f"Now {guidance.current_px:.3f} px, the worst over the imagers at the "
                   "median target distance and at infinity; each pose scored by that worst "
-                  "once its observations are added (first order, rig.capture_guidance).")], []
+                  "once its observations are added (first order, rig.capture_guidance).")], \
+        [line], []
 
 
 def build_report(data: RigObservations, evaluation: Evaluation, *,
@@ -617,8 +624,9 @@ def build_report(data: RigObservations, evaluation: Evaluation, *,
             used, length_units(evaluation.length_unit).length)
         figs, tables = figs + tuple(cv_figures), tables + tuple(cv_tables)
         findings, omitted = findings + tuple(cv_lines), omitted + tuple(cv_omitted)
-        guide_tables, guide_omitted = guidance_section(
+        guide_tables, guide_lines, guide_omitted = guidance_section(
             used, calibration, spec, length_units(evaluation.length_unit).length)
         tables, omitted = tables + tuple(guide_tables), omitted + tuple(guide_omitted)
+        findings += tuple(guide_lines)
     return Report("rigcal report", source, evaluation, calibration, positions,
                   cameras, rms, flagged_names, findings, figs, tables, omitted)

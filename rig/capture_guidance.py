@@ -324,7 +324,8 @@ def uncertainty_over(information: StateInformation | ReducedInformation, grid: S
                  for per_camera in grid.gradients)
 
 
-def score(information: StateInformation | ReducedInformation, grid: ScoreGrid, metric: str = "worst") -> float:
+def score(information: StateInformation | ReducedInformation, grid: ScoreGrid,
+          metric: str = "worst") -> float:
     """The metric (px) of the uncertainty over every camera's grid at every range."""
     values = np.concatenate([s for per_camera in uncertainty_over(information, grid)
                              for s in per_camera])
@@ -332,8 +333,8 @@ def score(information: StateInformation | ReducedInformation, grid: ScoreGrid, m
     return float(values.max() if metric == "worst" else values.mean())
 
 
-def worst_regions(information: StateInformation | ReducedInformation, grid: ScoreGrid, rig: CameraRig,
-                  regions: int = 3) -> tuple[WorstRegion, ...]:
+def worst_regions(information: StateInformation | ReducedInformation, grid: ScoreGrid,
+                  rig: CameraRig, regions: int = 3) -> tuple[WorstRegion, ...]:
     """Per camera and range, the cell of regions x regions with the largest std."""
     out = []
     for c, per_range in enumerate(uncertainty_over(information, grid)):

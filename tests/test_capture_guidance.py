@@ -236,13 +236,14 @@ def test_bad_inputs_are_named(session):
 def test_report_section_tables_the_guidance(session):
     from rigcal.app.report import guidance_section
     scene, data, result, _ = session
-    tables, omitted = guidance_section(data, result, scene.spec, "m")
+    tables, lines, omitted = guidance_section(data, result, scene.spec, "m")
+    assert lines[0].startswith("Capture guidance: the view that would reduce")
     assert not omitted and [t.title for t in tables] == [
         "Capture guidance: where the uncertainty is worst",
         "Capture guidance: the next view, best first"]
     assert len(tables[0].rows) == 2 * 2 and len(tables[1].rows) == 5
-    tables, omitted = guidance_section(data, result, None, "m")
-    assert not tables and "spec" in omitted[0][1]
+    tables, lines, omitted = guidance_section(data, result, None, "m")
+    assert not tables and not lines and "spec" in omitted[0][1]
 
 
 def test_session_status_prints_the_guidance(tmp_path, capsys):
