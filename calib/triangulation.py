@@ -522,6 +522,17 @@ def _finish_models(points, pixels, cameras, rays_status) -> Triangulation:
     return Triangulation(points, status, error)
 
 
+def _views_input(pixels, models, params, R_cam_from_world, t_cam_from_world):
+    """(cameras, pixels (V, n, 2), the points' shape (...)) of an N-view triangulation's
+    arguments (triangulate_views'), checked."""
+    x = _observations(pixels, "pixels", allow_nan=True)
+    if x.ndim < 2 or x.shape[0] != len(models):
+        raise InputError(f"must have shape ({len(models)}, ..., 2), got {x.shape}",
+                         source="pixels")
+    cameras = _cameras(models, params, R_cam_from_world, t_cam_from_world)
+    return cameras, x.reshape(len(cameras), -1, 2), x.shape[1:-1]
+
+
 def triangulate_views(pixels, *, models: Sequence[str], params: Sequence,
                       R_cam_from_world, t_cam_from_world, refine_iterations: int = 10,
                       min_parallax_rad: float = DEFAULT_MIN_PARALLAX_RAD) -> Triangulation:
@@ -535,13 +546,8 @@ def triangulate_views(pixels, *, models: Sequence[str], params: Sequence,
     pixel reprojection error (refine_iterations steps; 0 = linear only).
     Returns Triangulation over (...), points in the world frame, error in px.
     """
-    x = _observations(pixels, "pixels", allow_nan=True)
-    if x.ndim < 2 or x.shape[0] != len(models):
-        raise InputError(f"must have shape ({len(models)}, ..., 2), got {x.shape}",
-                         source="pixels")
-    cameras = _cameras(models, params, R_cam_from_world, t_cam_from_world)
-    shape = x.shape[1:-1]
-    flat = x.reshape(len(cameras), -1, 2)
+    cameras, flat, shape = _views_input(pixels, models, params, R_cam_from_world,
+                                        t_cam_from_world)
     undistorted = np.stack([_undistorted(c, flat[v]) for v, c in enumerate(cameras)])
     P = np.stack([_pinhole_projection(c) for c in cameras])
     linear = _finish(P, undistorted, _linear_homogeneous(P, undistorted), min_parallax_rad)
@@ -613,13 +619,8 @@ def triangulate_rays(pixels, *, models: Sequence[str], params: Sequence, R_cam_f
     means the point lies on the far side of an observing camera's ray (not z <= 0).
     Returns Triangulation over (...), points in the world frame, error in px.
     """
-    x = _observations(pixels, "pixels", allow_nan=True)
-    if x.ndim < 2 or x.shape[0] != len(models):
-        raise InputError(f"must have shape ({len(models)}, ..., 2), got {x.shape}",
-                         source="pixels")
-    cameras = _cameras(models, params, R_cam_from_world, t_cam_from_world)
-    shape = x.shape[1:-1]
-    flat = x.reshape(len(cameras), -1, 2)
+    cameras, flat, shape = _views_input(pixels, models, params, R_cam_from_world,
+                                        t_cam_from_world)
     directions = np.stack([_unit_rays_in_world(c, flat[v]) for v, c in enumerate(cameras)])
     centres = np.stack([-c.R.T @ c.t for c in cameras])
     observed = np.all(np.isfinite(directions), axis=-1)
