@@ -491,20 +491,25 @@ def bundle_problem(data: RigObservations, start: RigCalibration, options: RigOpt
     return problem, bundle_options
 
 
+def solve_rejecting_outliers(problem, bundle_options: BundleOptions, options: RigOptions, *,
+                             vary_motion: bool):
+    """(BundleResult, OutlierThreshold or None) of the bundle `problem`, with options'
+    outlier rejection.  LM holds INITIAL's motion fixed: its residuals carry that motion's
+    error, systematic per view rather than noise, and a threshold from their spread would
+    reject whole views.  So LM rejects only at a threshold the user gave."""
+    if options.reject_outliers and (vary_motion or options.outlier_threshold_px is not None):
+        return adjust_rejecting_outliers(problem, bundle_options)
+    return bundle_adjust(problem, dataclasses.replace(bundle_options,
+                                                      outlier_threshold_px=None)), None
+
+
 def _refine(data: RigObservations, start: RigCalibration, vary_motion: bool,
             options: RigOptions, *, warp: bool) -> RigCalibration:
     problem, bundle_options = bundle_problem(data, start, options, vary_motion=vary_motion,
                                              warp=warp)
     priors = problem.intrinsics_priors
-    threshold = None
-    # LM holds INITIAL's motion fixed: its residuals carry that motion's error, systematic
-    # per view rather than noise, and a threshold from their spread would reject whole
-    # views.  So LM rejects only at a threshold the user gave.
-    if options.reject_outliers and (vary_motion or options.outlier_threshold_px is not None):
-        bundle, threshold = adjust_rejecting_outliers(problem, bundle_options)
-    else:
-        bundle = bundle_adjust(problem, dataclasses.replace(bundle_options,
-                                                            outlier_threshold_px=None))
+    bundle, threshold = solve_rejecting_outliers(problem, bundle_options, options,
+                                                 vary_motion=vary_motion)
     warnings = () if bundle.converged else (f"the solver stopped without converging "
                                             f"({bundle.termination}: {bundle.message})",)
     cam_from_rig = [poses.Pose(R, t) for R, t in zip(*bundle.cam_from_rig)]

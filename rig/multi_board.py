@@ -32,13 +32,14 @@ from typing import Sequence
 import numpy as np
 
 from rigcal.calib import poses
-from rigcal.calib.bundle import BundleOptions, BundleProblem, bundle_adjust
+from rigcal.calib.bundle import BundleOptions, BundleProblem
 from rigcal.calib.bundle_checks import check_problem, predict_pixels
-from rigcal.calib.outliers import adjust_rejecting_outliers, automatic_threshold
+from rigcal.calib.outliers import automatic_threshold
 from rigcal.calib.regularization import board_measurements, regularization_priors
 from rigcal.errors import InputError
 from rigcal.rig.board_links import LinkedPoses, link_poses
-from rigcal.rig.calibrate import RigCalibration, RigOptions, _mean_intrinsics, _result
+from rigcal.rig.calibrate import (RigCalibration, RigOptions, _mean_intrinsics, _result,
+                                  solve_rejecting_outliers)
 from rigcal.rig.observations import MIN_POINTS_PER_VIEW, RigObservations
 from rigcal.rig.per_view import per_view_calibrations
 from rigcal.rig.plausibility import checked
@@ -260,10 +261,6 @@ def _solve(data, point_board, intrinsics, linked: LinkedPoses, options: RigOptio
         fixed_intrinsics=options.fixed_intrinsics, loss=options.loss,
         loss_scale_px=options.loss_scale_px, outlier_threshold_px=options.outlier_threshold_px,
         compute_covariance=options.compute_covariance)
-    threshold = None
-    if options.reject_outliers and (vary_motion or options.outlier_threshold_px is not None):
-        bundle, threshold = adjust_rejecting_outliers(problem, bundle_options)
-    else:
-        bundle = bundle_adjust(problem, dataclasses.replace(bundle_options,
-                                                            outlier_threshold_px=None))
+    bundle, threshold = solve_rejecting_outliers(problem, bundle_options, options,
+                                                 vary_motion=vary_motion)
     return bundle, threshold, priors
