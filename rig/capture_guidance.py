@@ -11,16 +11,23 @@ join the Jacobian at the current solution, so the normal equations grow by J_v^T
 under SLM, by the view's own pose block; calib.uncertainty.with_added_view), and
 
     score(pose) = max over cameras, grid pixels q, ranges r of the worst-direction 1-sigma
-                  of Var(q) = (dq'/db) sigma^2 A'^-1 (dq'/db)^T      (metric "worst")
+                  of Var(q) = (dq'/db) Var'(b) (dq'/db)^T             (metric "worst")
 
-(or its mean over the grids: metric "mean").  The candidates are ranked by it.  Which
-points a camera would see at a pose is what the synthetic renderer decides
-(rig.synthetic.visibility: in front, facing within 80 degrees, inside the imager), with
-the calibrated cameras.
+Var'(b) = sigma^2 A'^-1 (the sandwich A'^-1 J^T J A'^-1 with priors), the rig frame
+averaged over the positions, the added one included (or the mean over the grids: metric
+"mean").  The candidates are ranked by it.  It is evaluated through the reduced state of
+calib.reduced_uncertainty (the motion eliminated exactly), so a candidate costs the same
+whatever the number of positions.  Which points a camera would see at a pose is what the
+synthetic renderer decides (rig.synthetic.visibility: in front, facing within 80 degrees,
+inside the imager), with the calibrated cameras; a wide-angle lens within the cone of rays
+its views covered (observed_fields_deg).
 
     information = rig_state_information(data, result, options)
-    guidance = capture_guidance(information, result.rig, spec, ranges=(2.5, math.inf))
-    guidance.ranked[0].describe(), guidance.ranked[0].score_px, guidance.worst_regions
+    guidance = capture_guidance(information, result.rig, spec, ranges=(2.5, math.inf),
+                                median_distance_m=2.5,
+                                fields_deg=observed_fields_deg(data, result.rig))
+    describe(guidance.ranked[0].view, result.rig), guidance.ranked[0].score_px
+    guidance.worst_regions          # per camera and range, the worst of 3 x 3 regions
 """
 from __future__ import annotations
 
