@@ -49,12 +49,15 @@ START = 3                 # views so far
 TARGET_FRACTION = 0.25    # U* = TARGET_FRACTION x U0
 MAX_VIEWS = 40            # views added at most
 SEEDS = (0, 1, 2, 3, 4)
+#: An easier target read off the same sequences (greedy choices do not depend on the target).
+HALF_FRACTION = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
 class SeedOutcome:
     """One seed: U0, U* (px), the views each strategy needed (MAX_VIEWS + 1: not reached)
-    and the uncertainty the re-solved guided calibration has (px)."""
+    and the uncertainty the re-solved guided calibration has (px); half: (guided, random
+    preset) views to reach HALF_FRACTION x U0 on the same sequences."""
 
     seed: int
     start_px: float
@@ -63,6 +66,7 @@ class SeedOutcome:
     random_preset: int
     random_grid: int
     resolved_px: float
+    half: tuple[int, int] = (0, 0)
 
 
 def observations(scene: synthetic.Scene, R: np.ndarray, t: np.ndarray, *, seed: int):
@@ -147,7 +151,8 @@ def run_seed(seed: int, *, options: GuidanceOptions = GuidanceOptions()) -> Seed
     resolved = score(information_all, grid_all)
     return SeedOutcome(seed, start, target, views_to_reach(guided, target),
                        views_to_reach(preset, target), views_to_reach(from_grid, target),
-                       resolved)
+                       resolved, (views_to_reach(guided, HALF_FRACTION * start),
+                                  views_to_reach(preset, HALF_FRACTION * start)))
 
 
 def table(outcomes: Sequence[SeedOutcome]) -> str:
@@ -170,7 +175,9 @@ def table(outcomes: Sequence[SeedOutcome]) -> str:
                  f"(counts beyond {MAX_VIEWS} taken as {MAX_VIEWS + 1}: a lower bound). "
                  f"Re-solved: the guided calibration's own U over U* is "
                  f"{min(o.resolved_px / o.target_px for o in outcomes):.2f}–"
-                 f"{max(o.resolved_px / o.target_px for o in outcomes):.2f}.")
+                 f"{max(o.resolved_px / o.target_px for o in outcomes):.2f}. To "
+                 f"{HALF_FRACTION} x U0 instead: guided {sum(o.half[0] for o in outcomes)} "
+                 f"views, random (preset) {sum(o.half[1] for o in outcomes)}.")
     return "\n".join(lines)
 
 
