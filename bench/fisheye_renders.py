@@ -49,14 +49,29 @@ class DetectionTally:
     wrong: int = 0
     errors: list = dataclasses.field(default_factory=list)
     seconds: list = dataclasses.field(default_factory=list)
+    raw_seconds: list = dataclasses.field(default_factory=list)   # AprilGrid only
 
     def row(self, name: str) -> str:
         e = np.concatenate(self.errors) if self.errors else np.zeros(0)
         rate = self.found_expected / max(self.expected, 1)
+        ratio = (f"{np.sum(self.seconds) / np.sum(self.raw_seconds):.2f}"
+                 if self.raw_seconds else "–")
         return (f"| {name} | {len(self.seconds)} | {self.found_expected}/{self.expected} "
                 f"({100 * rate:.1f} %) | {self.wrong} | {np.sqrt(np.mean(e ** 2)):.3f} | "
                 f"{np.max(e):.3f} | {1e3 * np.median(self.seconds):.0f} | "
-                f"{1e3 * np.max(self.seconds):.0f} |")
+                f"{1e3 * np.max(self.seconds):.0f} | {ratio} |")
+
+
+def _raw_libapriltag_seconds(image: np.ndarray, spec) -> float:
+    """Raw libapriltag's time (s) on `image`: one pass at its defaults, one thread, the
+    spec's family and border (what "x raw" divides by; its tags are not used)."""
+    from rigcal.targets import _apriltag
+    options = _apriltag.DetectorOptions()
+    options.nthreads = 1
+    detector = _apriltag.Detector("tag36h11", spec.borderBits, options)   # the one family
+    start = time.perf_counter()
+    detector.detect(image)
+    return time.perf_counter() - start
 
 
 def expected_points(spec, visible: np.ndarray) -> np.ndarray:
@@ -77,6 +92,8 @@ def tally_session(session: Path) -> DetectionTally:
         start = time.perf_counter()
         found = entry.detect(image, spec)
         tally.seconds.append(time.perf_counter() - start)
+        if spec.kind == "aprilgrid":
+            tally.raw_seconds.append(_raw_libapriltag_seconds(image, spec))
         pixels = np.array([[np.nan if v is None else v for v in p] for p in view["pixels"]])
         visible = np.asarray(view["visible"])
         index = {int(i): k for k, i in enumerate(view["point_ids"])}
@@ -152,7 +169,7 @@ def rig_against_truth(session: Path, rig_path: Path) -> str:
 
 
 HEADER = ("| session | images | expected points found | wrong | RMS px | worst px | "
-          "median ms | worst ms |\n|---|---|---|---|---|---|---|---|")
+          "median ms | worst ms | time × raw libapriltag |\n|---|---|---|---|---|---|---|---|---|")
 
 
 def main(argv=None) -> None:

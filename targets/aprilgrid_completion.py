@@ -254,18 +254,26 @@ def tags_missing_in_view(found: TagDetections, tag_corners: np.ndarray, shape, *
     Used to decide whether further detection passes are worth their cost.  A non-planar grid
     or fewer than two found tags give every missing id (nothing can be predicted).
     """
+    return missing_tags_predicted(found, tag_corners, shape, image=image)[0]
+
+
+def missing_tags_predicted(found: TagDetections, tag_corners: np.ndarray, shape, *,
+                           image: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray | None]:
+    """(ids (M,), their predicted corners (M, 4, 2) px) of tags_missing_in_view; corners
+    None when nothing could be predicted (every missing id is given)."""
     board = board_plane(np.asarray(tag_corners, float))
     on_grid = select_detections(found, np.flatnonzero(found.ids < len(tag_corners)))
     missing = _ids_not_in(len(tag_corners), on_grid.ids)
     if board is None or len(on_grid.ids) < 2 or len(missing) == 0:
-        return missing
+        return missing, None
     predicted = _predict_corners(board, on_grid.ids, on_grid.corners, missing,
                                  GridCompletionOptions.neighbours)
     side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).min(axis=1)
     in_view = _inside(predicted, shape, IN_VIEW_MARGIN_PX) & (side >= MIN_IN_VIEW_SIDE_PX)
     if image is not None and in_view.any():
         in_view[in_view] = _lit(as_grey_u8(image), predicted[in_view], side[in_view], on_grid)
-    return missing[in_view]
+    return missing[in_view], predicted[in_view]
 
 
 def _lit(grey: np.ndarray, corners: np.ndarray, side: np.ndarray, found: TagDetections

@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from rigcal.targets.aprilgrid_completion import (GridCompletionOptions, complete_aprilgrid,
-                                                 tags_missing_in_view)
+                                                 missing_tags_predicted)
 from rigcal.targets.aprilgrid_layout import aprilgrid_layout
 from rigcal.targets.apriltag_passes import (APRILGRID_PASSES, AprilTagOptions, DetectionPass,
                                             TagDetections, as_grey_u8, concatenate_detections,
@@ -40,8 +40,9 @@ from rigcal.targets.apriltag_refine import TagLayout, refine_detections
 # weights from the second iteration, 3e-3 px stop; 7: first pass decimated by 3, the completion
 # predicts every missing tag at once from the image's blur, decoded tags' fits may move half a
 # side, a small final step is taken unchecked; 8: the tags still missing in view are predicted
-# by local homographies and only where the image has light (a fisheye's image circle)
-DETECTOR_VERSION = "8"
+# by local homographies and only where the image has light (a fisheye's image circle); 9: the
+# later passes search only around the tags still missing
+DETECTOR_VERSION = "9"
 
 
 def detect_tags(image: np.ndarray, *, options: AprilTagOptions = AprilTagOptions()
@@ -53,6 +54,34 @@ def detect_tags(image: np.ndarray, *, options: AprilTagOptions = AprilTagOptions
     validate_options(options)
     grey = as_grey_u8(image)
     return _detect_with_passes(grey, options.passes, options)
+
+
+#: A later pass searches only the box around the tags still missing, grown by this many of
+#: their longest sides (room for the quad's black border and the dilation), unless the box
+#: covers more than REGION_MAX_FRACTION of the image (then the whole image: no gain).
+REGION_MARGIN_SIDES = 1.0
+REGION_MAX_FRACTION = 0.5
+
+
+def _run_pass_around(grey: np.ndarray, p: DetectionPass, options: AprilTagOptions,
+                     predicted: np.ndarray | None) -> TagDetections:
+    """run_pass on the part of `grey` (H, W) around the predicted corners (M, 4, 2) px of
+    the tags still missing (None: nothing predicted, the whole image), in grey's pixels.
+    A fisheye's board cut by its image circle leaves a few tags missing in one corner of
+    the image; searching all of it again costs 4-8x libapriltag's own time."""
+    if predicted is None or not len(predicted):
+        return run_pass(grey, p, options)
+    side = np.linalg.norm(np.roll(predicted, -1, axis=1) - predicted, axis=-1).max()
+    margin = REGION_MARGIN_SIDES * side
+    (x0, y0), (x1, y1) = predicted.reshape(-1, 2).min(0) - margin, \
+        predicted.reshape(-1, 2).max(0) + margin
+    h, w = grey.shape
+    x0, y0 = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
+    x1, y1 = min(int(np.ceil(x1)) + 1, w), min(int(np.ceil(y1)) + 1, h)
+    if (x1 - x0) * (y1 - y0) > REGION_MAX_FRACTION * h * w:
+        return run_pass(grey, p, options)
+    found = run_pass(np.ascontiguousarray(grey[y0:y1, x0:x1]), p, options)
+    return found._replace(corners=found.corners + np.array([x0, y0], float))
 
 
 def _detect_with_passes(grey: np.ndarray, passes: Sequence[DetectionPass],
@@ -96,9 +125,11 @@ def detect_aprilgrid(image: np.ndarray, tag_corners: np.ndarray, *,
 
     result = completed(_detect_with_passes(grey, first, options, layout=layout))
     for p in later:
-        if not len(tags_missing_in_view(result, tag_corners, grey.shape, image=grey)):
+        missing, predicted = missing_tags_predicted(result, tag_corners, grey.shape,
+                                                    image=grey)
+        if not len(missing):
             break
-        raw = merge_by_id(run_pass(grey, p, options))
+        raw = merge_by_id(_run_pass_around(grey, p, options, predicted))
         # Only new ids: the tags found so far stay as they are.
         new = select_detections(raw, np.flatnonzero(~np.isin(raw.ids, result.ids)))
         if len(new.ids):
