@@ -360,3 +360,24 @@ def test_bad_inputs(kwargs, error, message):
 def test_tag_image_rejects_bad_id():
     with pytest.raises(ValueError, match="tag_id must be 0..586"):
         _apriltag.tag_image("tag36h11", 1, 587)
+
+
+@pytest.mark.parametrize("upsample", [1, 2])
+def test_a_later_pass_around_missing_tags_finds_them_where_the_whole_image_does(rng,
+                                                                                upsample):
+    """_run_pass_around searches the box around the tags still missing: it finds those
+    tags at the corners the whole-image pass gives (the crop's offset undone, zoom
+    included), and nothing else."""
+    from rigcal.targets.apriltag import _run_pass_around
+    image, truth = grid_render(rng, tilt_deg=20, yaw_deg=10, blur_px=0.8, noise=0.01)
+    p = DetectionPass(upsample=upsample, dilate_px=2, decimate=2.0, only_if_missing=True)
+    whole = merge_by_id(run_pass(image, p, APRILGRID))
+    wanted = whole.ids[:2]                    # two tags "still missing"
+    around = merge_by_id(_run_pass_around(image, p, APRILGRID, truth[wanted]))
+    assert set(wanted) <= set(around.ids) and len(around.ids) < len(whole.ids)
+    # seeds, refined later: libapriltag's decimation by 2 samples the crop on the other pixel
+    # parity when its offset is odd, so the quads move by a fraction of their own ~0.1-0.25 px
+    # error (test_seeds_undo_the_dilation); a crop offset left undone would be >= 1 px
+    for tag in wanted:
+        np.testing.assert_allclose(around.corners[list(around.ids).index(tag)],
+                                   whole.corners[list(whole.ids).index(tag)], atol=0.25)
