@@ -286,11 +286,13 @@ def test_command_line_page_lists_every_subcommand():
 
 
 def model_table_rows() -> dict[str, str]:
+    """The model table's row of each model: its first row on the page (later tables, such
+    as the model comparisons', name models too)."""
     rows = {}
     for line in (DOCS / "camera-models.md").read_text().splitlines():
         match = re.match(r"\| `([a-z0-9_]+)` \| (.*)", line)
         if match:
-            rows[match.group(1)] = match.group(2)
+            rows.setdefault(match.group(1), match.group(2))
     return rows
 
 
