@@ -301,7 +301,39 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300,
             "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
-def _images_row(name: str, folder, truth_centres=None) -> str:
+def _known_K_directions(measured, K: np.ndarray) -> str:
+    """The directions found, seen in the known-K Euclidean frame of the same projective
+    structure (fountain.upgrade_with_known_K): each one's distance from the plane at
+    infinity (|W| / |XYZ| x the median point distance from the median point: how far
+    off a finite point it is, in scene sizes), and the angles between the three nearest
+    the plane."""
+    from rigcal.recon.stratified import fountain, vanishing
+    structure = measured.structure
+    points = np.nan_to_num(structure.points)
+    known = fountain.upgrade_with_known_K(structure.P, K)
+    H = fountain.oriented(known.H, structure.P, points, structure.used(measured.pixels))
+    V = []
+    for k in range(len(measured.direction_labels)):
+        members = measured.line_direction == k
+        start, _ = geo.null_vector(np.einsum("si,sij->sj", upgrade.homogeneous_lines(
+            measured.lines.segments[members]), structure.P[measured.lines.view[members]]))
+        V.append(vanishing.geometric_fit(structure.P, measured.lines.view[members],
+                                         measured.lines.segments[members], start))
+    E = (H @ np.array(V).T).T
+    xyz = upgrade.to_inhomogeneous((H @ points[structure.inliers].T).T)
+    size = np.median(np.linalg.norm(xyz - np.median(xyz, axis=0), axis=1))
+    off = np.abs(E[:, 3]) / np.linalg.norm(E[:, :3], axis=1) * size
+    nearest = np.argsort(off)[:3]
+    unit = geo.unit_rows(E[nearest, :3])
+    angles = np.degrees(np.arccos(np.clip(np.abs(unit @ unit.T), 0, 1)))
+    labels = [measured.direction_labels[k] for k in nearest]
+    return ("off the known-K plane at infinity (scene sizes): "
+            + ", ".join(f"{d} {o:.3f}" for d, o in zip(measured.direction_labels, off))
+            + f"; nearest three {', '.join(labels)}: angles {angles[0, 1]:.1f}, "
+            f"{angles[0, 2]:.1f}, {angles[1, 2]:.1f} deg")
+
+
+def _images_row(name: str, folder, truth_centres=None, K=None) -> str:
     """`rigcal stratify FOLDER`'s route (app.pipeline.stratify_images) on one folder:
     the directions found, the triple, and the camera centres after similarity
     alignment, or the refusal."""
@@ -315,6 +347,8 @@ def _images_row(name: str, folder, truth_centres=None) -> str:
         return f"| {name} | - | - | refused: {error} | - | {since(start).wall:.0f} |"
     counts = ", ".join(str(int(np.sum(measured.line_direction == k)))
                        for k in range(len(measured.direction_labels)))
+    if K is not None:
+        counts += f" ({_known_K_directions(measured, K)})"
     constraints = pipeline.SceneConstraints(measured.lines, measured.line_direction,
                                             cameras="square-pixels")
     try:
@@ -415,9 +449,10 @@ def bench_images(*, seeds: int = 3) -> str:
     if (SHARED_DATA / "vgg-model-house-geometry").is_dir():
         image_rows.append(_house_row())
     if (SHARED_DATA / fountain.FOLDER).is_dir():
+        truth = fountain.load_ground_truth(SHARED_DATA)
         image_rows.append(_images_row("fountain-P11 (11 views)",
                                       SHARED_DATA / fountain.FOLDER / "images",
-                                      fountain.load_ground_truth(SHARED_DATA).centres))
+                                      truth.centres, truth.K))
     return ("### Stratified reconstruction without tables: the Manhattan frame\n\n"
             + "\n".join(rows) + "\n\n### `rigcal stratify FOLDER`\n\n"
             + "\n".join(image_rows) + "\n")

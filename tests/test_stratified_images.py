@@ -12,9 +12,9 @@ from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade, vani
 from rigcal.recon.stratified import projective as pj
 
 #: Outlier-free 6-view urban scenes, seeds 0-2 (bench.stratified images): median 3-D
-#: error 0.45-0.60 % of the radius with seed 000's orthogonal pairs, 0.55-0.75 % with
-#: the Manhattan triple and square pixels (the cameras' fy/fx are drawn within +-2 %,
-#: which the assumption ignores).  1 % is ~1.3-2x those.
+#: error 0.45-0.60 % of the radius with seed 000's 9 orthogonal pairs, about as much
+#: with the Manhattan triple's 3 pairs and square pixels (the cameras' fy/fx are drawn
+#: within +-2 %, which the assumption ignores).  1 % is ~1.3-2x those.
 MAX_MEDIAN_ERROR = 0.01
 #: fy/fx of the synthetic cameras: 1 +- 0.02 (synthetic._cameras), +0.01 for noise.
 MAX_ASPECT_ERROR = 0.03
@@ -27,13 +27,17 @@ def scene():
 
 
 def _constraints(scene, axes=(0, 1, 2)):
+    # The triple's three pairs taken as orthogonal (a Manhattan triple, or not).
     lines = upgrade.ImageLines(*scene.lines)
+    a, b, c = axes
     return lines, pipeline.SceneConstraints(lines, scene.line_direction,
-                                            np.zeros((0, 2), int), axes=axes,
+                                            np.array([(a, b), (a, c), (b, c)]), axes=axes,
                                             cameras="square-pixels")
 
 
 def test_square_pixels_route_needs_only_the_manhattan_triple(scene):
+    # seed 000's route needs >= 5 pairs, some of non-axis directions; with square
+    # pixels the triple's 3 pairs are enough.
     lines, constraints = _constraints(scene)
     result = pipeline.stratify(scene.pixels, constraints,
                                options=pj.ProjectiveOptions(max_draws=300))
@@ -46,10 +50,10 @@ def test_square_pixels_route_needs_only_the_manhattan_triple(scene):
 
 def test_square_pixels_route_refuses_non_orthogonal_axes(scene):
     # Direction 3 is the second (yawed) building's horizontal, oblique to direction 0
-    # (synthetic.py): with 0 and the vertical 2 taken as orthogonal axes, the
-    # cameras' pixels come out oblong or w negative.
+    # (synthetic.py): given as orthogonal to it, the square-pixel frame finds the pair
+    # far from 90 degrees, or the constraints contradict each other.
     _, constraints = _constraints(scene, axes=(0, 2, 3))
-    with pytest.raises(InputError, match="contradict"):
+    with pytest.raises(InputError, match="not orthogonal|contradict"):
         pipeline.stratify(scene.pixels, constraints,
                           options=pj.ProjectiveOptions(max_draws=300))
 

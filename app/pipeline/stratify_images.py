@@ -4,16 +4,18 @@ reconstruction, and the tables written out so that a user can correct them and
 rerun from them.
 
     measured = measure(folder, options)        # tracks, segments, directions, structure
-    result, orthogonal = reconstruct(measured, constraints)
-    write_tables(out, measured, orthogonal)    # tracks/segments/directions/orthogonal.vnl
+    result, used, orthogonal = reconstruct(measured, constraints)
+    write_tables(out, used, orthogonal)        # tracks/segments/directions/orthogonal.vnl
 
 Steps (recon.stratified): SIFT tracks of consecutive views and LSD segments
 (images.py) -> the projective structure of the tracks (§2) -> segments grouped into
 directions with its cameras (vanishing.py) -> unless an orthogonality table is
-given, the three strongest directions taken as the orthogonal axes (a stated
-Manhattan assumption) with zero skew and square pixels (manhattan.py), then the
-other pairs of directions that this Euclidean frame finds within 2 degrees of
-orthogonal added and the frame refitted with them -> affine and Euclidean strata.
+given: the plane at infinity from the triple of directions (among the 8 strongest)
+whose Euclidean frame from zero skew and square pixels (manhattan.py, a stated
+assumption) has the squarest cameras; only if no triple is consistent so, the
+triple is also taken as orthogonal (a stated Manhattan assumption) -> the other
+directions on that plane at infinity kept, the pairs of directions this frame finds
+within 2 degrees of orthogonal added and the frame refitted with them.
 """
 from __future__ import annotations
 
@@ -33,9 +35,15 @@ from rigcal.recon.stratified.projective import (ProjectiveOptions, ProjectiveStr
                                                 projective_structure)
 
 
-#: A pair of directions this close to orthogonal (deg) in the Manhattan frame is
+#: A pair of directions this close to orthogonal (deg) in the square-pixel frame is
 #: added as an orthogonal pair (the segments' directions scatter by ~0.2-1 deg).
 VERIFY_DEG = 2.0
+#: The folder route accepts a triple only when every camera comes out this close to
+#: square pixels (|fy/fx - 1| + |skew| in rad): digital cameras are within a fraction
+#: of a percent (fountain-P11's fy/fx 1.0017), while on fountain-P11 a triple with a
+#: direction 0.06 scene sizes off the plane at infinity passed manhattan.py's 3 % at
+#: 1.2 % with camera centres 0.17 m RMS off (17x the known-K result).
+MAX_ASPECT_ERROR = 0.01
 #: A direction beyond the axes is kept when this fraction of its segments stays
 #: within the tolerance of its point at infinity on the axes' plane at infinity.
 KEEP_FRACTION = 0.7
@@ -108,11 +116,12 @@ def _subset(measured: Measured, directions) -> Measured:
         direction_labels=tuple(measured.direction_labels[d] for d in directions))
 
 
-def _try(measured: Measured, constraints: SceneConstraints):
-    """stratify on measured's lines with the Manhattan axes 0, 1, 2, or None (refused)."""
+def _try(measured: Measured, constraints: SceneConstraints, pairs):
+    """(result or None when refused, constraints): stratify on measured's lines, the
+    directions 0, 1, 2 as the affine frame's axes, square pixels and `pairs`."""
     c = dataclasses.replace(constraints, lines=measured.lines,
                             line_direction=measured.line_direction,
-                            orthogonal=_axis_pairs(), axes=(0, 1, 2))
+                            orthogonal=np.asarray(pairs, int).reshape(-1, 2), axes=(0, 1, 2))
     try:
         return stratify(measured.pixels, c, structure=measured.structure), c
     except InputError:
@@ -124,41 +133,40 @@ def _aspect_error(result) -> float:
     return float(np.max(np.abs(fit.aspect - 1)) + np.max(np.abs(np.radians(fit.skew_deg))))
 
 
-def manhattan_triple(measured: Measured, constraints: SceneConstraints, *,
-                     candidates: int = 8):
-    """(directions (3,), result, constraints) of the triple among the `candidates`
-    strongest directions whose Manhattan frame has the squarest pixels (a spurious
-    direction, off the plane at infinity, makes the cameras' pixels skewed or
-    oblong), or InputError when none is consistent."""
-    best = None
+def best_triple(measured: Measured, constraints: SceneConstraints, *, candidates: int = 8):
+    """(directions (3,), result, constraints, manhattan) of the triple among the
+    `candidates` strongest directions whose plane at infinity gives the squarest
+    pixels: first with the square pixels alone (no orthogonality assumed), then, if
+    none is consistent, with the triple taken as orthogonal (Manhattan).  A spurious
+    direction (off the plane at infinity) makes the pixels skewed or oblong."""
     count = min(candidates, len(measured.direction_labels))
-    for triple in itertools.combinations(range(count), 3):
-        result, c = _try(_subset(measured, triple), constraints)
-        if result is None:
-            continue
-        error = _aspect_error(result)
-        if best is None or error < best[0]:
-            best = (error, triple, result, c)
-    if best is None or best[0] > manhattan.MAX_ASPECT_ERROR:
-        found = "none" if best is None else f"the best, {[measured.direction_labels[d] for d in best[1]]}, has fy/fx or skew {best[0]:.3g} off"
-        raise InputError(f"no three of the {count} strongest directions are orthogonal axes "
-                         f"of cameras with square pixels ({found}): write the tables "
-                         f"(directions, orthogonal pairs) or give anchors",
-                         source="images")
-    return best[1], best[2], best[3]
+    for manhattan_axes in (False, True):
+        best = None
+        for triple in itertools.combinations(range(count), 3):
+            result, c = _try(_subset(measured, triple), constraints,
+                             _axis_pairs() if manhattan_axes else [])
+            if result is not None and (best is None or _aspect_error(result) < best[0]):
+                best = (_aspect_error(result), triple, result, c)
+        if best is not None and best[0] <= MAX_ASPECT_ERROR:
+            return best[1], best[2], best[3], manhattan_axes
+    raise InputError(f"no three of the {count} strongest directions give a plane at infinity "
+                     f"with square-pixel cameras (within {100 * MAX_ASPECT_ERROR:g} %), with "
+                     f"or without taking them as orthogonal: "
+                     f"correct the tables (--tables-only), or give anchors", source="images")
 
 
 def reconstruct(measured: Measured, constraints: SceneConstraints) -> tuple:
-    """(StratifiedReconstruction, Measured used (its directions), orthogonal pairs
-    (Q, 2) used).  constraints: with cameras "square-pixels", no anchors and no
-    orthogonal pairs, the Manhattan route of the module doc (manhattan_triple, then
-    the pairs it verifies); otherwise as given, on measured's lines."""
+    """(StratifiedReconstruction, Measured used (its directions, the triple first),
+    orthogonal pairs (Q, 2) used).  constraints: with cameras "square-pixels", no
+    anchors and no orthogonal pairs, the route of the module doc (best_triple, then
+    the directions on its plane at infinity and the pairs it verifies); otherwise as
+    given, on measured's lines."""
     c = dataclasses.replace(constraints, lines=measured.lines,
                             line_direction=measured.line_direction)
     if c.cameras != "square-pixels" or len(c.anchor_tracks) or len(c.orthogonal):
         result = stratify(measured.pixels, c, structure=measured.structure)
         return result, measured, np.asarray(c.orthogonal, int).reshape(-1, 2)
-    triple, result, c = manhattan_triple(measured, c)
+    triple, result, c, assumed = best_triple(measured, c)
     others = [d for d in range(len(measured.direction_labels)) if d not in triple]
     used = _subset(measured, list(triple) + others)
     # Another direction is kept when its point at infinity on this plane at infinity
@@ -173,15 +181,18 @@ def reconstruct(measured: Measured, constraints: SceneConstraints) -> tuple:
         if np.mean(near <= vanishing.DirectionOptions().tolerance_px) >= KEEP_FRACTION:
             kept.append(k)
     used = _subset(used, kept)
-    pairs = _axis_pairs()
-    if len(kept) > 3:
-        result, c = _try(used, constraints)
-        directions = (result.H_euclidean @ result.infinity.T).T[:, :3]
-        euclidean = result.orthogonality._replace(w=np.ones(3))
-        pairs = manhattan.verified_pairs(euclidean, directions, tolerance_deg=VERIFY_DEG)
-        if len(pairs) > 3:
-            result = stratify(used.pixels, dataclasses.replace(c, orthogonal=pairs),
-                              structure=used.structure)
+    pairs = _axis_pairs() if assumed else np.zeros((0, 2), int)
+    refit, c = _try(used, constraints, pairs)
+    if refit is not None:
+        result = refit
+    directions = (result.H_euclidean @ result.infinity.T).T[:, :3]
+    verified = manhattan.verified_pairs(directions, tolerance_deg=VERIFY_DEG)
+    if assumed:
+        verified = np.unique(np.vstack([pairs, verified]), axis=0)
+    if len(verified):
+        refit, _ = _try(used, constraints, verified)
+        if refit is not None:
+            result, pairs = refit, verified
     return result, used, pairs
 
 
@@ -205,7 +216,8 @@ def write_tables(folder: Path, measured: Measured, orthogonal: np.ndarray) -> di
             f"l{k} {measured.direction_labels[d]}"
             for k, d in sorted(zip(lines.line, measured.line_direction), key=lambda x: x[1])],
         "orthogonal": ["# direction_a direction_b",
-                       "## the first three directions: the Manhattan axes (assumed); others verified"] + [
+                       "## pairs found within 2 deg of orthogonal (the first three "
+                       "directions' only if taken as orthogonal)"] + [
             f"{measured.direction_labels[a]} {measured.direction_labels[b]}"
             for a, b in orthogonal]}
     paths = {}

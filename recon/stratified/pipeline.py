@@ -42,8 +42,9 @@ class SceneConstraints:
     length          (track, track, metres) fixing the global scale, or None
     infinity_method "joint" (§3.1.1) or "vanishing-points" (the Remark)
     cameras         "none" or "square-pixels" (CAMERA_ASSUMPTIONS): with square pixels
-                    the axes are taken as orthogonal (Manhattan) and the axis scales
-                    come from the cameras (manhattan.py), the other pairs added
+                    the absolute conic comes from the cameras' zero skew and square
+                    pixels and the orthogonal pairs together (manhattan.py; no pair
+                    needed)
     """
 
     lines: ImageLines
@@ -157,17 +158,11 @@ def _homogeneous_points(projective: ProjectiveStructure, H: np.ndarray) -> np.nd
         np.where(projective.inliers[:, None], 0.0, np.nan)
 
 
-def _square_pixels(projective, pixels, H_affine, axes, infinity, pairs):
-    """manhattan.euclidean_from_square_pixels with the pairs beyond the axes'."""
-    axes = list(axes)
-    order = axes + [k for k in range(len(infinity)) if k not in axes]
-    position = {direction: k for k, direction in enumerate(order)}
-    directions = (H_affine @ infinity[order].T).T[:, :3]
-    extra = [(position[a], position[b]) for a, b in pairs
-             if not (a in axes and b in axes)]
+def _square_pixels(projective, pixels, H_affine, infinity, pairs):
+    """manhattan.euclidean_from_square_pixels with the given orthogonal pairs."""
     fit = manhattan.euclidean_from_square_pixels(
         projective.P @ np.linalg.inv(H_affine), geo.normalization(pixels).matrices,
-        H_affine, directions, np.array(extra, int).reshape(-1, 2))
+        H_affine, (H_affine @ infinity.T).T[:, :3], pairs)
     return fit.H, fit, "square-pixels"
 
 
@@ -218,8 +213,7 @@ def stratify(pixels, constraints: SceneConstraints, *,
     H_affine = upgrade.affine_collineation(axes_V, origin_X, fifth_X)
     pairs = np.asarray(c.orthogonal, dtype=int).reshape(-1, 2)
     if c.cameras == "square-pixels" and len(c.anchor_tracks) < upgrade.MIN_ANCHORS:
-        H_e, fit, method = _square_pixels(projective, pixels, H_affine, axes, infinity,
-                                          pairs)
+        H_e, fit, method = _square_pixels(projective, pixels, H_affine, infinity, pairs)
     else:
         H_e, fit, method = _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity,
                                       pairs)
