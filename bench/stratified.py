@@ -416,30 +416,35 @@ def _house_row(max_draws: int = 2000) -> str:
 
 
 def bench_images(*, seeds: int = 3) -> str:
-    """Without hand-written tables.  The Euclidean stage alone (synthetic urban
+    """Without hand-written tables (InputError: a refusal is a result here).  The Euclidean stage alone (synthetic urban
     scenes, outlier-free, 6 views, their line tables): seed 000's orthogonal pairs vs
     the Manhattan triple with square pixels; then the whole `rigcal stratify FOLDER`
     route on the rendered corner (synthetic_images.py) and on fountain-P11."""
+    from rigcal.errors import InputError
     from rigcal.recon.stratified import fountain, synthetic_images
-    rows = ["| seed | 3-D median % radius: orthogonal pairs / triple + square pixels | "
-            "fy/fx range (drawn within 0.98-1.02) |", "|---|---|---|"]
+    rows = ["| seed | 3-D median % radius: 9 orthogonal pairs / square pixels + the triple's 3 "
+            "pairs / square pixels alone | fy/fx range, square pixels alone (drawn within "
+            "0.98-1.02) |", "|---|---|---|"]
     for seed in range(seeds):
         scene = synthetic.urban_scene(synthetic.SceneOptions(views=6, seed=seed,
                                                              outlier_fraction=0.0))
         lines = upgrade.ImageLines(*scene.lines)
         errors, aspect = [], ""
-        for cameras, pairs in (("none", scene.orthogonal), ("square-pixels",
-                                                            np.zeros((0, 2), int))):
-            result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
-                lines, scene.line_direction, pairs, axes=(0, 1, 2), cameras=cameras),
-                options=pj.ProjectiveOptions(max_draws=300))
-            errors.append(evaluate.accuracy(result, lines, scene.line_direction,
-                                            scene.orthogonal, scene.points
-                                            ).point_median_relative)
+        for cameras, pairs in (("none", scene.orthogonal),
+                               ("square-pixels", np.array([(0, 1), (0, 2), (1, 2)])),
+                               ("square-pixels", np.zeros((0, 2), int))):
+            try:
+                result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
+                    lines, scene.line_direction, pairs, axes=(0, 1, 2), cameras=cameras),
+                    options=pj.ProjectiveOptions(max_draws=300))
+            except InputError as error:
+                errors.append(f"refused ({error})")
+                continue
+            errors.append(f"{100 * evaluate.accuracy(result, lines, scene.line_direction, scene.orthogonal, scene.points).point_median_relative:.2f}")
             if cameras == "square-pixels":
                 fit = result.orthogonality
                 aspect = f"{np.min(fit.aspect):.3f}..{np.max(fit.aspect):.3f}"
-        rows.append(f"| {seed} | {100 * errors[0]:.2f} / {100 * errors[1]:.2f} | {aspect} |")
+        rows.append(f"| {seed} | {' / '.join(errors)} | {aspect} |")
     import tempfile
     folder = Path(tempfile.mkdtemp(prefix="rigcal-corner-"))
     truth = synthetic_images.write_sequence(folder)

@@ -13,9 +13,9 @@ directions with its cameras (vanishing.py) -> unless an orthogonality table is
 given: the plane at infinity from the triple of directions (among the 8 strongest)
 whose Euclidean frame from zero skew and square pixels (manhattan.py, a stated
 assumption) has the squarest cameras; only if no triple is consistent so, the
-triple is also taken as orthogonal (a stated Manhattan assumption) -> the other
-directions on that plane at infinity kept, the pairs of directions this frame finds
-within 2 degrees of orthogonal added and the frame refitted with them.
+triple is also taken as orthogonal (a stated Manhattan assumption) -> the pairs of
+the triple this frame finds within 2 degrees of orthogonal added, and the frame
+refitted with them when its cameras stay as square.
 """
 from __future__ import annotations
 
@@ -44,9 +44,6 @@ VERIFY_DEG = 2.0
 #: direction 0.06 scene sizes off the plane at infinity passed manhattan.py's 3 % at
 #: 1.2 % with camera centres 0.17 m RMS off (17x the known-K result).
 MAX_ASPECT_ERROR = 0.01
-#: A direction beyond the axes is kept when this fraction of its segments stays
-#: within the tolerance of its point at infinity on the axes' plane at infinity.
-KEEP_FRACTION = 0.7
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,31 +164,16 @@ def reconstruct(measured: Measured, constraints: SceneConstraints) -> tuple:
         result = stratify(measured.pixels, c, structure=measured.structure)
         return result, measured, np.asarray(c.orthogonal, int).reshape(-1, 2)
     triple, result, c, assumed = best_triple(measured, c)
-    others = [d for d in range(len(measured.direction_labels)) if d not in triple]
-    used = _subset(measured, list(triple) + others)
-    # Another direction is kept when its point at infinity on this plane at infinity
-    # still gathers most of its segments (a spurious one, off the plane, does not).
-    P = result.projective.P
-    kept = list(range(3))
-    for k in range(3, len(used.direction_labels)):
-        members = np.flatnonzero(used.line_direction == k)
-        V = upgrade.point_at_infinity(P, used.lines, members, plane=result.plane).V
-        near = vanishing.vanishing_distances(P, used.lines.view[members],
-                                             used.lines.segments[members], V)
-        if np.mean(near <= vanishing.DirectionOptions().tolerance_px) >= KEEP_FRACTION:
-            kept.append(k)
-    used = _subset(used, kept)
+    # The plane at infinity stays the triple's: another direction added to it moved
+    # it on fountain-P11 (fy/fx 0.98-1.01 after the refit, centres 0.9 m off).
+    used = _subset(measured, list(triple))
     pairs = _axis_pairs() if assumed else np.zeros((0, 2), int)
-    refit, c = _try(used, constraints, pairs)
-    if refit is not None:
-        result = refit
     directions = (result.H_euclidean @ result.infinity.T).T[:, :3]
     verified = manhattan.verified_pairs(directions, tolerance_deg=VERIFY_DEG)
-    if assumed:
-        verified = np.unique(np.vstack([pairs, verified]), axis=0)
-    if len(verified):
+    if len(verified) and not assumed:
         refit, _ = _try(used, constraints, verified)
-        if refit is not None:
+        # Kept only when its cameras are at least as square (and so within the limit).
+        if refit is not None and _aspect_error(refit) <= _aspect_error(result):
             result, pairs = refit, verified
     return result, used, pairs
 
