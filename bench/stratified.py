@@ -333,6 +333,27 @@ def _known_K_directions(measured, K: np.ndarray) -> str:
             f"{angles[0, 2]:.1f}, {angles[1, 2]:.1f} deg")
 
 
+def _known_plane_centres(measured, K: np.ndarray, truth_centres: np.ndarray) -> str:
+    """Camera centre RMS / max (m, after similarity) with the known-K frame's plane at
+    infinity and the square-pixel absolute conic (manhattan.py): what the folder route
+    would reach with an exact plane at infinity."""
+    from rigcal.recon.stratified import fountain, manhattan
+    structure = measured.structure
+    known = fountain.upgrade_with_known_K(structure.P, K)
+    H = fountain.oriented(known.H, structure.P, np.nan_to_num(structure.points),
+                          structure.used(measured.pixels))
+    plane = geo.unit_rows(H.T @ np.array([0.0, 0.0, 0.0, 1.0]))
+    H_affine = np.vstack([np.linalg.svd(plane[None])[2][1:], plane])  # plane -> W = 0
+    fit = manhattan.euclidean_from_square_pixels(
+        structure.P @ np.linalg.inv(H_affine), geo.normalization(measured.pixels).matrices,
+        H_affine, np.eye(3), np.zeros((0, 2), int))
+    cameras = structure.P @ np.linalg.inv(fit.H)
+    centres = np.array([-np.linalg.solve(c[:, :3], c[:, 3]) for c in cameras])
+    errors = np.linalg.norm(absolute_orientation(truth_centres, centres,
+                                                 with_scale=True).residuals, axis=1)
+    return f"{np.sqrt(np.mean(errors**2)):.4f} / {np.max(errors):.4f}"
+
+
 def _images_row(name: str, folder, truth_centres=None, K=None) -> str:
     """`rigcal stratify FOLDER`'s route (app.pipeline.stratify_images) on one folder:
     the directions found, the triple, and the camera centres after similarity
@@ -364,6 +385,9 @@ def _images_row(name: str, folder, truth_centres=None, K=None) -> str:
         fit = absolute_orientation(truth_centres, np.array(centres), with_scale=True)
         errors = np.linalg.norm(fit.residuals, axis=1)
         text = f"{np.sqrt(np.mean(errors**2)):.4f} / {np.max(errors):.4f}"
+        if K is not None:
+            text += (f" (with the known-K plane at infinity instead: "
+                     f"{_known_plane_centres(measured, K, truth_centres)})")
     fit = result.orthogonality
     return (f"| {name} | {measured.pixels.shape[1]} | {counts} | triple "
             f"{', '.join(used.direction_labels[:3])}, {len(pairs)} pairs, fy/fx "
