@@ -374,3 +374,30 @@ def test_cli_status_and_run_exit_codes(finished_session, tmp_path):
     bad = subprocess.run([str(RIGCAL), "session", "run", str(tmp_path / "none")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "not a session folder" in bad.stderr
+
+
+@pytest.mark.parametrize("stage, goes_on", [("LM", True), ("SLM", False)])
+def test_a_refused_comparison_method_does_not_stop_the_session(finished_session, tmp_path,
+                                                               monkeypatch, stage, goes_on):
+    """LM is a comparison only: refused as implausible, it is said and the run goes on to
+    SLM (its manifest removed: status says to run it); SLM, which later stages read, is
+    not: its refusal stops the run."""
+    from rigcal.rig.plausibility import ImplausibleCalibration
+    folder = _copy(finished_session, tmp_path)
+    for name in ("LM", "SLM"):
+        (folder / f"manifests/{name}.json").unlink()
+
+    def refused(ctx):
+        raise ImplausibleCalibration("LM calibration is implausible: test", source="calibration")
+    replaced = tuple(dataclasses.replace(s, run=refused) if s.name == stage else s
+                     for s in stages.STAGES)
+    monkeypatch.setattr(stages, "STAGES", replaced)
+    said = []
+    if not goes_on:
+        with pytest.raises(ImplausibleCalibration):
+            runner.run_session(folder, TO_SLM, say=said.append)
+        return
+    states = _states(runner.run_session(folder, TO_SLM, say=said.append))
+    assert states["LM"] == "refused" and states["SLM"] == "ran"
+    assert any("LM: refused" in line for line in said)
+    assert not (folder / "manifests/LM.json").exists()

@@ -42,8 +42,10 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
                         "when there are images)")
     parser.add_argument("--held-out-fraction", type=float, default=0.4,
                         help="share of positions the evaluation holds out (default 0.4)")
-    parser.add_argument("--max-positions", type=int, default=3,
-                        help="the evaluation calibrates from k = 1..K positions (default 3)")
+    parser.add_argument("--max-positions", type=int, default=None,
+                        help="K: the evaluation calibrates from k = ..K positions (default, as "
+                        "`rigcal evaluate`: 7 counts from the first k at which every camera "
+                        "can be calibrated)")
     parser.add_argument("--split-seed", type=int, default=0, help="seed of the evaluation split")
     add_robust_fit_arguments(parser, scope="LM/SLM: ", threshold_unit="px",
                              automatic=", SLM only")
@@ -135,11 +137,15 @@ def _run(args: argparse.Namespace) -> int:
     ran = sum(o.state == "ran" for o in outcomes)
     print(f"rigcal session: {ran} stage(s) ran, "
           f"{sum(o.state == 'up to date' for o in outcomes)} up to date, "
-          f"{sum(o.state == 'skipped' for o in outcomes)} skipped; results in "
-          f"{args.session / 'results'}")
+          f"{sum(o.state == 'skipped' for o in outcomes)} skipped"
+          + "".join(f", {o.name} refused" for o in outcomes if o.state == "refused")
+          + f"; results in {args.session / 'results'}")
     report = args.session / "report" / "index.html"
     if report.is_file():
         print(f"report: {report}")
+    for outcome in outcomes:
+        if outcome.state == "refused":
+            print(f"warning: {outcome.name} was refused and has no results: {outcome.detail}")
     return 0
 
 

@@ -24,10 +24,11 @@ from rigcal.app.session.manifests import (StageState, hashes, manifest_path, rea
                                           staleness, write_manifest)
 from rigcal.app.session.stages import Context, RunOptions, Stage
 from rigcal.errors import InputError
+from rigcal.rig.plausibility import ImplausibleCalibration
 
 
 class StageOutcome(NamedTuple):
-    """name; state "ran" | "up to date" | "skipped"; detail."""
+    """name; state "ran" | "up to date" | "skipped" | "refused" (Stage.refusable); detail."""
 
     name: str
     state: str
@@ -63,7 +64,15 @@ def _run_stage(ctx: Context, stage: Stage) -> StageOutcome:
         ctx.say(f"== {stage.name}: skipped: {state.why}")
         return StageOutcome(stage.name, "skipped", state.why)
     ctx.say(f"== {stage.name}: {stage.summary} ({state.why})")
-    outputs = stage.run(ctx)
+    try:
+        outputs = stage.run(ctx)
+    except ImplausibleCalibration as exc:
+        if not stage.refusable:
+            raise
+        ctx.say(f"== {stage.name}: refused, the run goes on without it: {exc}")
+        # an earlier run's manifest no longer vouches for anything: status says "to run"
+        manifest_path(ctx.config, stage.name).unlink(missing_ok=True)
+        return StageOutcome(stage.name, "refused", str(exc))
     # Inputs hashed again after the run: detection writes the inputs of later stages,
     # and what the manifest vouches for must be what the stage actually read.
     write_manifest(manifest_path(ctx.config, stage.name), stage.name,

@@ -64,7 +64,8 @@ class RunOptions:
     source             "auto" (detections when the session has images, else
                        observations.json) | "detections" | "observations"
     execution          where detection and per-view tasks run (jobs / Dask)
-    held_out_fraction, max_positions, split_seed   the evaluation (rig.evaluate)
+    held_out_fraction, max_positions, split_seed   the evaluation (rig.evaluate; max_positions
+                       None: EvaluationRequest's default, chosen from the data)
     progress           progress bars on stderr
     stop_after         run up to this stage only (None: all)
     calibration        how INITIAL / LM / SLM solve (its method is each stage's)
@@ -73,7 +74,7 @@ class RunOptions:
     source: str = "auto"
     execution: Execution = Execution()
     held_out_fraction: float = 0.4
-    max_positions: int = 3
+    max_positions: int | None = None
     split_seed: int = 0
     progress: bool = True
     stop_after: str | None = None
@@ -332,6 +333,9 @@ class Stage:
     options: Callable[[Context], dict]
     run: Callable[[Context], list[Path]]
     skip: Callable[[Context], str | None] = _never
+    #: a comparison only (no later stage reads it): a calibration rig.plausibility refuses
+    #: is reported and the run goes on, without its files (rerunning retries it)
+    refusable: bool = False
 
 
 STAGES: tuple[Stage, ...] = (
@@ -342,7 +346,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("INITIAL", "means, Pennec mean rotation, motion by triangulation (§3.2)",
           _calibration_inputs, _calibration_options, _run_initial),
     Stage("LM", "rig refined, motion fixed (§3.3)", _calibration_inputs,
-          _calibration_options, _refiner("LM")),
+          _calibration_options, _refiner("LM"), refusable=True),
     Stage("SLM", "rig and motion refined jointly, sparse (§3.3)", _calibration_inputs,
           _calibration_options, _refiner("SLM")),
     Stage("evaluate", "held-out reconstruction accuracy of ONE/INITIAL/LM/SLM (§4.2)",
