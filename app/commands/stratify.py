@@ -41,9 +41,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(with TRACKS.vnl)")
     parser.add_argument("--cameras", choices=CAMERA_ASSUMPTIONS,
                         help="assume of the cameras: square-pixels (zero skew, square "
-                             "pixels; the axes taken as orthogonal, the axis scales from the "
-                             "cameras; default for a FOLDER) or none (the orthogonal pairs "
-                             "alone, >= 5 with non-axis ones; default for tables)")
+                             "pixels: the Euclidean frame from them and any orthogonal pairs; "
+                             "default for a FOLDER) or none (the orthogonal pairs alone, >= 5 "
+                             "with non-axis ones; default for tables)")
     parser.add_argument("--tables-only", action="store_true",
                         help="with a FOLDER: measure and write the tables (tracks, segments, "
                              "directions, orthogonal: d0 d1 d2 as a first guess) and stop, to "
@@ -149,10 +149,10 @@ def _summary(result: StratifiedReconstruction, pixels: np.ndarray) -> str:
     if result.euclidean_method == "square-pixels":
         fit = result.orthogonality
         lines.append(f"square pixels: fy/fx {np.min(fit.aspect):.4f}..{np.max(fit.aspect):.4f}, "
-                     f"skew {np.max(np.abs(fit.skew_deg)):.3f} deg at most; axis scales^2 "
-                     f"{fit.w[1]:.4g}, {fit.w[2]:.4g} (null-vector ratio {fit.condition:.3g})")
+                     f"skew {np.max(np.abs(fit.skew_deg)):.3f} deg at most (null-vector ratio "
+                     f"{fit.condition:.3g}; the assumption of the Euclidean frame)")
         if len(fit.angles_deg):
-            lines.append(f"orthogonality beyond the axes: worst pair "
+            lines.append(f"orthogonal pairs: worst "
                          f"{np.max(np.abs(90 - fit.angles_deg)):.3f} deg off 90")
     elif result.orthogonality is not None:
         fit = result.orthogonality
@@ -279,9 +279,9 @@ def _directions_line(measured, orthogonal: np.ndarray) -> str:
 
 
 def _rerun(paths: dict, cameras: str, out: Path) -> str:
+    orthogonal = f" --orthogonal {paths['orthogonal']}" if "orthogonal" in paths else ""
     return (f"rigcal stratify {paths['tracks']} --segments {paths['segments']} --directions "
-            f"{paths['directions']} --orthogonal {paths['orthogonal']} --cameras {cameras} "
-            f"-o {out}")
+            f"{paths['directions']}{orthogonal} --cameras {cameras} -o {out}")
 
 
 COMMANDS = (Command("stratify", "projective -> affine -> Euclidean reconstruction from tracks "

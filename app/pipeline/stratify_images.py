@@ -180,7 +180,8 @@ def reconstruct(measured: Measured, constraints: SceneConstraints) -> tuple:
 
 def write_tables(folder: Path, measured: Measured, orthogonal: np.ndarray) -> dict:
     """tracks.vnl, segments.vnl, directions.vnl, orthogonal.vnl (the formats `rigcal
-    stratify TRACKS.vnl` reads) into `folder`, atomically.  Returns {name: path}."""
+    stratify TRACKS.vnl` reads; orthogonal.vnl only with pairs) into `folder`,
+    atomically.  Returns {name: path}."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     pixels, lines = measured.pixels, measured.lines
@@ -202,6 +203,8 @@ def write_tables(folder: Path, measured: Measured, orthogonal: np.ndarray) -> di
                        "directions' only if taken as orthogonal)"] + [
             f"{measured.direction_labels[a]} {measured.direction_labels[b]}"
             for a, b in orthogonal]}
+    if not len(orthogonal):
+        del tables["orthogonal"]        # an empty table is refused when read back
     paths = {}
     for name, rows in tables.items():
         paths[name] = folder / f"{name}.vnl"
