@@ -100,10 +100,18 @@ def _run(args: argparse.Namespace) -> int:
     atomic_write_json(out / "diff.json", document(diff, args.a, args.b))
     atomic_write_bytes(out / "diff.png", crossval_maps(
         diff.cameras, range_m=diff.range_m, label="A vs B (px)",
-        title=f"projection difference of {Path(args.a).name} and {Path(args.b).name} at "
-              f"{where}, implied motion fitted"))
+        title=f"projection difference of {_shown(args.a, args.b)} and "
+              f"{_shown(args.b, args.a)} at {where}, implied motion fitted"))
     print(f"wrote {out / 'diff.json'}, {out / 'diff.png'}")
     return 0
+
+
+def _shown(path: str, other: str) -> str:
+    """`path`'s name, with its folder when `other` has the same name (a/rig.json, b/rig.json)."""
+    path_, other_ = Path(path), Path(other)
+    if path_.name != other_.name:
+        return path_.name
+    return f"{path_.parent.name}/{path_.name}" if path_.parent.name else path_.name
 
 
 COMMANDS = (
