@@ -2,6 +2,7 @@
 
     .venv/bin/python -m bench.bundle            # C=4, M=200, 140 points, opencv5
     .venv/bin/python -m bench.bundle --cameras 2 --positions 50 --covariance
+    .venv/bin/python -m bench.bundle --model splined --cameras 2 --positions 60 --mrcal
     .venv/bin/python -m bench.bundle --mrcal --timings \
         --baseline-native /tmp/old/_bundle.cpython-311-x86_64-linux-gnu.so   # A/B in one run
 
@@ -35,6 +36,7 @@ from bench.timing import clock, since
 from rigcal.calib.bundle import BundleOptions, BundleProblem, Observations, bundle_adjust
 from rigcal.calib.models import model_info, project
 from rigcal.calib.poses import Pose, compose, matrix_from_rotvec, transform
+from rigcal.calib.splined import CORE
 
 IMAGE_SIZE = (1280, 960)  # width, height (px)
 
@@ -46,6 +48,22 @@ TRUE_INTRINSICS = {
     # K with skew, then k1 (1/px), k2 (1/px^2) about its own centre (xc, yc) in px.
     "personnaz": [900.0, 905.0, 640.0, 480.0, 0.5, -4e-5, -5e-8, 650.0, 470.0],
 }
+
+
+def _splined_truth(nx: int, ny: int) -> list[float]:
+    """A stereographic core (f = 600 px) and a smooth correction on the knots (u units, up
+    to 0.01): mrcal's splined model of a lens seen over ~50 degrees by the synthetic rig's
+    targets (the knot grid inside the observed field, so that every knot is well observed)."""
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny))
+    knots = np.stack([0.01 * np.cos(i / 3.0) * np.sin(j / 4.0),
+                      0.01 * np.sin(i / 4.0) * np.cos(j / 3.0)], -1)  # (Ny, Nx, 2): j major
+    return [600.0, 602.0, 640.0, 480.0, *knots.ravel()]
+
+
+#: mrcal's LENSMODEL_SPLINED_STEREOGRAPHIC configuration the benchmark uses (issue #22:
+#: the 16 x 12 grid of mrcal's own examples).
+SPLINED = "splined_stereographic_order=3_Nx=16_Ny=12_fov_x_deg=50"
+TRUE_INTRINSICS[SPLINED] = _splined_truth(16, 12)
 
 # Start = truth + perturbation: (relative, absolute) std per parameter name;
 # names not listed (distortion) get 30 % relative.
@@ -194,11 +212,13 @@ class PeerSolution:
 
 
 def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
-                     spacing_m: float = 0.04) -> PeerSolution:
+                     spacing_m: float = 0.04, hold_core: bool = False) -> PeerSolution:
     """mrcal.optimize on the same observations and start (plain least squares:
     no regularization, no outlier rejection).  Every camera must have an exact
     mrcal lens model; camera 0 must be the reference (identity), as in rigcal's
     synthetic rigs.  rows/cols/spacing_m: those given to make_synthetic_rig.
+    hold_core: fx fy cx cy held (do_optimize_intrinsics_core=False; rigcal:
+    fixed_intrinsics=CORE), as both tools solve a splined model's knots.
     """
     import mrcal  # Debian's python3-mrcal; only the benchmark and its test need it
 
@@ -228,7 +248,8 @@ def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
                    lensmodels.pop(), imagersizes=np.array([IMAGE_SIZE] * len(problem.models), np.int32),
                    calibration_object_spacing=spacing_m, do_optimize_calobject_warp=False,
                    do_apply_regularization=False,
-                   do_apply_outlier_rejection=False)
+                   do_apply_outlier_rejection=False,
+                   do_optimize_intrinsics_core=not hold_core)
     seconds, cpu_seconds = since(start)
     R_frames = matrix_from_rotvec(frames[:, :3])
     cam_R = np.concatenate([np.eye(3)[None], matrix_from_rotvec(extrinsics[:, :3])])
@@ -325,7 +346,8 @@ def _timed_solve(rig: SyntheticRig, options: BundleOptions, build: str | None):
 
 
 def time_interleaved(rig: SyntheticRig, options: BundleOptions, repeat: int, *,
-                     baseline: str | None = None, with_mrcal: bool = False) -> dict[str, Timing]:
+                     baseline: str | None = None, with_mrcal: bool = False,
+                     hold_core: bool = False) -> dict[str, Timing]:
     """Best wall/CPU seconds of rigcal ("rigcal"), the baseline build ("baseline", when
     given) and mrcal.optimize ("mrcal", when asked), run in turn within each of `repeat`
     rounds so that all three see the same machine load."""
@@ -334,7 +356,7 @@ def time_interleaved(rig: SyntheticRig, options: BundleOptions, repeat: int, *,
         runs["baseline"] = lambda: _timed_solve(rig, options, baseline)
     if with_mrcal:
         def run_mrcal():
-            peer = solve_with_mrcal(rig)
+            peer = solve_with_mrcal(rig, hold_core=hold_core)
             return peer.seconds, peer.cpu_seconds, peer
         runs["mrcal"] = run_mrcal
     samples: dict[str, list] = {name: [] for name in runs}
@@ -366,7 +388,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cameras", type=int, default=4)
     parser.add_argument("--positions", type=int, default=200)
-    parser.add_argument("--model", default="opencv5", choices=sorted(TRUE_INTRINSICS))
+    parser.add_argument("--model", default="opencv5", choices=[*sorted(TRUE_INTRINSICS), "splined"],
+                        help=f"'splined': {SPLINED}")
     parser.add_argument("--noise-px", type=float, default=0.3)
     parser.add_argument("--covariance", action="store_true")
     parser.add_argument("--threads", type=int, default=None)
@@ -381,6 +404,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--monte-carlo", type=int, default=0, metavar="DRAWS",
                         help="only check the predicted intrinsics std against DRAWS noise draws")
     args = parser.parse_args(argv)
+    args.model = SPLINED if args.model == "splined" else args.model
     rig = make_synthetic_rig(models=[args.model] * args.cameras, num_positions=args.positions,
                              seed=1, noise_px=args.noise_px)
     if args.monte_carlo:
@@ -390,10 +414,14 @@ def main(argv: Sequence[str] | None = None) -> None:
               f"{args.monte_carlo} draws:")
         print("  " + "  ".join(f"{n}={r:.2f}" for n, r in zip(names, ratio)))
         return
+    # A splined model's core and knots are nearly redundant (calib/splined.py): both tools
+    # hold the core and solve the knots, as rigcal calibrate and mrcal-calibrate-cameras do.
+    hold_core = args.model == SPLINED
     options = BundleOptions(compute_covariance=args.covariance, num_threads=args.threads,
-                            group_views=not args.per_observation)
+                            group_views=not args.per_observation,
+                            fixed_intrinsics=CORE if hold_core else None)
     timings = time_interleaved(rig, options, args.repeat, baseline=args.baseline_native,
-                               with_mrcal=args.mrcal)
+                               with_mrcal=args.mrcal, hold_core=hold_core)
     ours = timings["rigcal"]
     result = ours.result
     print(f"C={args.cameras} M={args.positions} points/position={rig.problem.target_points.shape[0]} "

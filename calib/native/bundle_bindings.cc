@@ -9,6 +9,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <map>
 #include <memory>
 #include <stdexcept>
 #include <string>
@@ -162,6 +163,67 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
 // view block the solver uses (R = 2P, or N + 7 rows when compressed: tangent-space
 // rows, equal to the reference only after the PlusJacobian), or from
 // the per-observation autodiff reference (R = 2P).
+// A split model's view (bundle_patches.h): one block per patch of the points, each
+// evaluated alone and scattered back to EvaluateView's dense layout (rows in the points'
+// order, a block's intrinsics columns at its offset, zero elsewhere).
+py::tuple EvaluateSplitView(const ModelOps& ops, const Array& intrinsics, const Array& cam_pose,
+                            const Array& pos_pose, const Array& points, const Array& pixels,
+                            const Array& sqrt_weights) {
+  const auto count = static_cast<size_t>(sqrt_weights.size());
+  const int n = ops.num_params;
+  const auto rows = static_cast<py::ssize_t>(2 * count);
+  std::map<int, std::vector<size_t>> by_patch;  // patch -> its points, in order
+  for (size_t k = 0; k < count; ++k) {
+    double in_rig[3], in_cam[3];
+    TransformPoint(pos_pose.data(), points.data() + 3 * k, in_rig);
+    TransformPoint(cam_pose.data(), in_rig, in_cam);
+    by_patch[ops.split.patch_of(in_cam)].push_back(k);
+  }
+  Array residuals(rows), J0({rows, py::ssize_t{n}}), J1({rows, py::ssize_t{kPoseSize}}),
+      J2({rows, py::ssize_t{kPoseSize}});
+  std::fill(J0.mutable_data(), J0.mutable_data() + J0.size(), 0.0);
+  bool ok = true;
+  for (const auto& [patch, members] : by_patch) {
+    BlockData data;
+    for (size_t k : members) {
+      data.points_in_target.insert(data.points_in_target.end(), points.data() + 3 * k,
+                                   points.data() + 3 * k + 3);
+      data.observed.insert(data.observed.end(), pixels.data() + 2 * k, pixels.data() + 2 * k + 2);
+      data.sqrt_weights.push_back(sqrt_weights.data()[k]);
+    }
+    std::unique_ptr<ceres::CostFunction> cost(ops.split.make_patch_cost(patch, std::move(data)));
+    const std::vector<int> blocks = ops.split.patch_blocks(patch);
+    std::vector<const double*> parameters;
+    for (int b : blocks) parameters.push_back(intrinsics.data() + ops.split.offsets[b]);
+    parameters.push_back(cam_pose.data());
+    parameters.push_back(pos_pose.data());
+    const auto& sizes = cost->parameter_block_sizes();
+    const size_t m = members.size();
+    std::vector<std::vector<double>> buffers;
+    std::vector<double*> jacobians;
+    for (int size : sizes) {
+      buffers.emplace_back(2 * m * size);
+      jacobians.push_back(buffers.back().data());
+    }
+    std::vector<double> r(2 * m);
+    ok = cost->Evaluate(parameters.data(), r.data(), jacobians.data()) && ok;
+    for (size_t row = 0; row < 2 * m; ++row) {
+      const size_t out = 2 * members[row / 2] + row % 2;
+      residuals.mutable_data()[out] = r[row];
+      for (size_t b = 0; b < blocks.size(); ++b)
+        for (int col = 0; col < sizes[b]; ++col)
+          J0.mutable_data()[out * n + ops.split.offsets[blocks[b]] + col] =
+              buffers[b][row * sizes[b] + col];
+      for (int col = 0; col < kPoseSize; ++col) {
+        J1.mutable_data()[out * kPoseSize + col] = buffers[blocks.size()][row * kPoseSize + col];
+        J2.mutable_data()[out * kPoseSize + col] =
+            buffers[blocks.size() + 1][row * kPoseSize + col];
+      }
+    }
+  }
+  return py::make_tuple(ok, residuals, py::make_tuple(J0, J1, J2));
+}
+
 py::tuple EvaluateView(const std::string& model, const Array& intrinsics, const Array& cam_pose,
                        const Array& pos_pose, const Array& points, const Array& pixels,
                        const Array& sqrt_weights, bool autodiff) {
@@ -171,6 +233,8 @@ py::tuple EvaluateView(const std::string& model, const Array& intrinsics, const 
       pos_pose.size() != kPoseSize || static_cast<size_t>(points.size()) != 3 * count ||
       static_cast<size_t>(pixels.size()) != 2 * count || count == 0)
     throw std::invalid_argument("evaluate_view: inconsistent sizes");
+  if (!autodiff && !ops.split.empty())  // the solver's blocks for this model
+    return EvaluateSplitView(ops, intrinsics, cam_pose, pos_pose, points, pixels, sqrt_weights);
   auto block = [&](size_t k, size_t size) {
     return BlockData{std::vector<double>(points.data() + 3 * k, points.data() + 3 * (k + size)),
                      std::vector<double>(pixels.data() + 2 * k, pixels.data() + 2 * (k + size)),

@@ -11,7 +11,9 @@
 //                                    ceres::DynamicAutoDiffCostFunction: the
 //                                    specification tests/test_bundle.py checks against.
 // A view block is never compressed (CompressedViewCost): with hundreds of
-// parameters its N + 7 rows would outnumber a view's 2P.
+// parameters its N + 7 rows would outnumber a view's 2P.  The solver uses
+// ConfiguredViewCost only for targets of several boards (BoardViewCost wraps one
+// intrinsics block); otherwise the split of bundle_patches.h (ModelOps::split).
 #pragma once
 
 #include <ceres/dynamic_autodiff_cost_function.h>
@@ -22,6 +24,7 @@
 #include <vector>
 
 #include "bundle_costs.h"
+#include "bundle_patches.h"
 #include "bundle_problem.h"
 #include "models.h"
 
@@ -135,6 +138,15 @@ std::unique_ptr<ModelOps> ConfiguredOps(const std::string& name) {
     cost->AddParameterBlock(kPoseSize);
     cost->SetNumResiduals(2);
     return cost;
+  };
+  ops->split.offsets = SplitOffsets(config);
+  ops->split.patch_of = [config](const double* point_in_cam) {
+    int patch = 0;
+    return Model::PatchOf(config, point_in_cam, &patch) ? patch : 0;
+  };
+  ops->split.patch_blocks = [config](int patch) { return PatchBlocks(config, patch); };
+  ops->split.make_patch_cost = [config](int patch, BlockData data) -> ceres::CostFunction* {
+    return new PatchViewCost<Model>(config, patch, std::move(data));
   };
   ops->project = [config](const double* intrinsics, const double* cam_from_rig,
                           const double* rig_from_target, const double* point_in_target,

@@ -44,7 +44,13 @@ struct ResidualGroup {
   int64_t camera, position, board;  // board: 0 for a one-board target
   std::vector<size_t> observations;
   ceres::ResidualBlockId id;
+  int patch = -1;  // a split camera's (ModelOps::split): the patch of its residual block
 };
+
+// Solves after which points changed patch that are followed by another solve, per
+// outlier round (Repatch).  Points cross cells only while the poses still move by a
+// cell; in the tests and benches one regrouping suffices.
+constexpr int kMaxRepatches = 4;
 
 class BundleAdjuster {
  public:
@@ -57,23 +63,31 @@ class BundleAdjuster {
     out.outlier_round.assign(obs_.size(), -1);
     AddResiduals();
     ConfigureBlocks();
-    ceres::Solver::Options solver_options = MakeSolverOptions();
-    for (int round = 0;; ++round) {
+    for (int round = 0, repatches = 0;;) {
+      // Options anew for every solve: Ceres removes the blocks no residual uses (a split
+      // camera's unobserved knots) from the ordering it was given.
+      ceres::Solver::Options solver_options = MakeSolverOptions();
       ceres::Solver::Summary summary;
       ceres::Solve(solver_options, &problem_, &summary);
       // summary.iterations holds iteration 0 (the start) too; empty when
       // nothing is free.
       out.iterations += std::max(0, static_cast<int>(summary.iterations.size()) - 1);
+      if (out.rounds == 0) out.initial_cost = summary.initial_cost;
       out.rounds = round + 1;
-      if (round == 0) out.initial_cost = summary.initial_cost;
       out.final_cost = summary.final_cost;
       out.termination = ceres::TerminationTypeToString(summary.termination_type);
       out.message = summary.message;
       out.linear_solver = ceres::LinearSolverTypeToString(summary.linear_solver_type_used);
       out.report = summary.FullReport();
-      if (summary.termination_type == ceres::FAILURE || round >= options_.max_outlier_rounds ||
-          UpdateOutliers(round, &out.outlier_round) == 0)
+      if (summary.termination_type == ceres::FAILURE) break;
+      // Points that left their block's patch: regroup and solve again (bundle_patches.h).
+      if (repatches < kMaxRepatches && Repatch() > 0) {
+        ++repatches;
+        continue;
+      }
+      if (round >= options_.max_outlier_rounds || UpdateOutliers(round, &out.outlier_round) == 0)
         break;
+      ++round, repatches = 0;
     }
     if (options_.compute_covariance) ComputeCovariance(&out);
     ComputeResiduals(&out.residuals);
@@ -118,6 +132,93 @@ class BundleAdjuster {
       }
       groups_[g].observations.push_back(k);
     }
+    groups_ = SplitByPatch(std::move(groups_));
+  }
+
+  // A split camera's intrinsics block b (its first parameter); block 0 is the vector's start.
+  bool Split(size_t c) const { return !p_.models[c]->split.empty() && !p_.boarded(); }
+  int NumBlocks(size_t c) const {
+    return Split(c) ? static_cast<int>(p_.models[c]->split.offsets.size()) - 1 : 1;
+  }
+  int BlockOffset(size_t c, int b) const { return Split(c) ? p_.models[c]->split.offsets[b] : 0; }
+  int BlockSize(size_t c, int b) const {
+    return Split(c) ? p_.models[c]->split.offsets[b + 1] - p_.models[c]->split.offsets[b]
+                    : static_cast<int>(p_.intrinsics[c].size());
+  }
+  double* Block(size_t c, int b) { return p_.intrinsics[c].data() + BlockOffset(c, b); }
+
+  // The target point i (3,) in the target's frame as currently estimated (warped, and
+  // in the object frame for a target of several boards).
+  void PointInTarget(int64_t i, double* X) const {
+    for (int r = 0; r < 3; ++r) {
+      X[r] = p_.points_in_target[3 * i + r];
+      for (int w = 0; p_.warped() && w < kWarpSize; ++w)
+        X[r] += p_.warp_basis[(3 * i + r) * kWarpSize + w] * p_.warp[w];
+    }
+    if (p_.boarded() && p_.point_board[i] > 0) {  // board frame -> object frame
+      const double in_board[3] = {X[0], X[1], X[2]};
+      TransformPoint(p_.object_from_board[p_.point_board[i]].data(), in_board, X);
+    }
+  }
+
+  // The patch observation k projects through at the current estimate (split cameras).
+  int CurrentPatch(size_t k) const {
+    double X[3], in_rig[3], in_cam[3];
+    PointInTarget(obs_.point[k], X);
+    TransformPoint(p_.rig_from_target[obs_.position[k]].data(), X, in_rig);
+    TransformPoint(p_.cam_from_rig[obs_.camera[k]].data(), in_rig, in_cam);
+    return p_.models[obs_.camera[k]]->split.patch_of(in_cam);
+  }
+
+  // Each group of a split camera becomes one group per patch its observations project
+  // through at the current estimate (patches in order of first appearance, so the
+  // problem is built the same way every run); the others stay as they are.
+  std::vector<ResidualGroup> SplitByPatch(std::vector<ResidualGroup> groups) const {
+    std::vector<ResidualGroup> out;
+    for (auto& group : groups) {
+      if (!Split(group.camera)) {
+        out.push_back(std::move(group));
+        continue;
+      }
+      std::map<int, size_t> slot;  // patch -> index in out
+      for (size_t k : group.observations) {
+        const int patch = CurrentPatch(k);
+        auto [it, added] = slot.emplace(patch, out.size());
+        if (added) out.push_back({group.camera, group.position, group.board, {}, nullptr, patch});
+        out[it->second].observations.push_back(k);
+      }
+    }
+    return out;
+  }
+
+  // After a solve: each group of a split camera in which some observation (inlier or
+  // not) now projects through another patch than its block's is split by patch anew, its
+  // new blocks added before the old one is removed (the shared loss's reference count).
+  // (A view may then hold two blocks of one patch: the same sum of squares.)  Returns how
+  // many observations changed patch.
+  int Repatch() {
+    int moved = 0;
+    std::vector<ResidualGroup> out;
+    for (auto& group : groups_) {
+      int changed = 0;
+      for (size_t k : group.observations)
+        changed += group.patch >= 0 && CurrentPatch(k) != group.patch;
+      if (changed == 0) {
+        out.push_back(std::move(group));
+        continue;
+      }
+      moved += changed;
+      const ceres::ResidualBlockId old_id = group.id;
+      std::vector<ResidualGroup> one;
+      one.push_back(std::move(group));
+      for (auto& part : SplitByPatch(std::move(one))) {
+        part.id = AddGroup(part);
+        out.push_back(std::move(part));
+      }
+      if (old_id != nullptr) problem_.RemoveResidualBlock(old_id);
+    }
+    groups_ = std::move(out);
+    return moved;
   }
 
   void AddResiduals() {
@@ -127,20 +228,39 @@ class BundleAdjuster {
     rejected_.assign(obs_.size(), false);
     GroupObservations();
     for (auto& group : groups_) group.id = AddGroup(group);
+    // Every block of an observed split camera, touched by a patch or not, is in the
+    // problem from the start: regrouping may reach any knot, and the ordering and the
+    // covariance see the same blocks as one dense block would hold.
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c)
+      if (Split(c) && problem_.HasParameterBlock(p_.intrinsics[c].data()))
+        for (int b = 1; b < NumBlocks(c); ++b) problem_.AddParameterBlock(Block(c, b), BlockSize(c, b));
     AddPriors();
   }
 
   // The intrinsics priors, on the cameras that are observed (a prior alone does
   // not determine a camera).
+  // A split camera's prior entries go to the blocks holding them, one prior block each
+  // (the prior is diagonal: the same sum of squares).
   void AddPriors() {
     for (size_t c = 0; c < options_.prior_index.size() && c < p_.intrinsics.size(); ++c) {
-      double* intrinsics = p_.intrinsics[c].data();
-      if (options_.prior_index[c].empty() || !problem_.HasParameterBlock(intrinsics)) continue;
-      priors_.push_back(problem_.AddResidualBlock(
-          new IntrinsicsPriorCost(static_cast<int>(p_.intrinsics[c].size()),
-                                  options_.prior_index[c], options_.prior_target[c],
-                                  options_.prior_scale[c]),
-          nullptr, intrinsics));
+      if (options_.prior_index[c].empty() || !problem_.HasParameterBlock(p_.intrinsics[c].data()))
+        continue;
+      for (int b = 0; b < NumBlocks(c); ++b) {
+        const int first = BlockOffset(c, b), size = BlockSize(c, b);
+        std::vector<int> index;
+        std::vector<double> target, scale;
+        for (size_t e = 0; e < options_.prior_index[c].size(); ++e) {
+          const int i = options_.prior_index[c][e];
+          if (i < first || i >= first + size) continue;
+          index.push_back(i - first);
+          target.push_back(options_.prior_target[c][e]);
+          scale.push_back(options_.prior_scale[c][e]);
+        }
+        if (index.empty()) continue;
+        priors_.push_back(problem_.AddResidualBlock(
+            new IntrinsicsPriorCost(size, std::move(index), std::move(target), std::move(scale)),
+            nullptr, Block(c, b)));
+      }
     }
   }
 
@@ -162,10 +282,17 @@ class BundleAdjuster {
     if (data.sqrt_weights.empty()) return nullptr;
     data.compress = options_.compress_views;
     const auto c = group.camera;
-    std::vector<double*> blocks = {p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
-                                   p_.rig_from_target[group.position].data()};
+    std::vector<double*> blocks;
+    if (group.patch >= 0)
+      for (int b : p_.models[c]->split.patch_blocks(group.patch)) blocks.push_back(Block(c, b));
+    else
+      blocks.push_back(p_.intrinsics[c].data());
+    blocks.push_back(p_.cam_from_rig[c].data());
+    blocks.push_back(p_.rig_from_target[group.position].data());
     if (p_.warped()) blocks.push_back(p_.warp.data());
-    ceres::CostFunction* cost = p_.models[c]->make_view_cost(std::move(data));
+    ceres::CostFunction* cost = group.patch >= 0
+                                    ? p_.models[c]->split.make_patch_cost(group.patch, std::move(data))
+                                    : p_.models[c]->make_view_cost(std::move(data));
     if (group.board > 0) {  // board 0's frame is the object's: no transform
       cost = new BoardViewCost(cost);
       blocks.push_back(p_.object_from_board[group.board].data());
@@ -184,15 +311,8 @@ class BundleAdjuster {
   // Manifolds and constness (the LM / SLM block choices of Personnaz §4.1).
   void ConfigureBlocks() {
     for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
-      double* intrinsics = p_.intrinsics[c].data();
-      if (problem_.HasParameterBlock(intrinsics)) {
-        const auto& fixed = options_.fixed_intrinsics[c];
-        if (!IntrinsicsFree(c))
-          problem_.SetParameterBlockConstant(intrinsics);
-        else if (!fixed.empty())
-          problem_.SetManifold(intrinsics, new ceres::SubsetManifold(
-                                               static_cast<int>(p_.intrinsics[c].size()), fixed));
-      }
+      if (problem_.HasParameterBlock(p_.intrinsics[c].data()))
+        for (int b = 0; b < NumBlocks(c); ++b) ConfigureIntrinsicsBlock(c, b);
       double* pose = p_.cam_from_rig[c].data();
       if (problem_.HasParameterBlock(pose)) {
         problem_.SetManifold(pose, new PoseManifold());
@@ -207,6 +327,19 @@ class BundleAdjuster {
     for (auto& board : p_.object_from_board)
       if (problem_.HasParameterBlock(board.data()))
         problem_.SetManifold(board.data(), new PoseManifold());
+  }
+
+  // Block b of camera c's intrinsics: constant when the intrinsics are held or all its
+  // entries are fixed, else a SubsetManifold over its fixed entries.
+  void ConfigureIntrinsicsBlock(size_t c, int b) {
+    const int first = BlockOffset(c, b), size = BlockSize(c, b);
+    std::vector<int> fixed;
+    for (int i : options_.fixed_intrinsics[c])
+      if (i >= first && i < first + size) fixed.push_back(i - first);
+    if (!IntrinsicsFree(c) || static_cast<int>(fixed.size()) == size)
+      problem_.SetParameterBlockConstant(Block(c, b));
+    else if (!fixed.empty())
+      problem_.SetManifold(Block(c, b), new ceres::SubsetManifold(size, fixed));
   }
 
   int FreeBoardTangentSize() {
@@ -230,10 +363,19 @@ class BundleAdjuster {
   // eliminated first (Personnaz eq. 13's block structure, Schur complement on
   // the camera blocks); a dense Schur complement up to a few hundred camera
   // parameters, sparse beyond, iterative for very large rigs.
+  //
+  // Split cameras (bundle_patches.h) with free intrinsics, beyond a few hundred camera
+  // parameters: each position sees most knots, so eliminating the positions first leaves
+  // a dense reduced system of every knot; a sparse Cholesky factorization of the whole
+  // normal equations, knots first (SplitOrdering), keeps the knots' band (measured with
+  // bench/bundle.py --model splined, 2 cameras of 16 x 12 knots: 1.6-2.3x faster than
+  // DENSE_SCHUR at 20-60 positions; the same speed on 2 x 8 x 6 knots).
   ceres::LinearSolverType ChooseLinearSolver() {
     const int camera_size = FreeCameraTangentSize();
     const bool sparse = ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE) ||
                         ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::EIGEN_SPARSE);
+    if (sparse && camera_size > 500 && AnySplitIntrinsicsFree())
+      return ceres::SPARSE_NORMAL_CHOLESKY;
     if (options_.vary_motion && camera_size > 0) {
       if (camera_size <= 500 || !sparse) return ceres::DENSE_SCHUR;
       return camera_size <= 20000 ? ceres::SPARSE_SCHUR : ceres::ITERATIVE_SCHUR;
@@ -260,7 +402,39 @@ class BundleAdjuster {
       ceres::StringToLinearSolverType(options_.linear_solver, &o.linear_solver_type);
     if (o.linear_solver_type == ceres::ITERATIVE_SCHUR) o.preconditioner_type = ceres::SCHUR_JACOBI;
     if (IsSchurType(o.linear_solver_type)) o.linear_solver_ordering = PositionsFirstOrdering();
+    if (o.linear_solver_type == ceres::SPARSE_NORMAL_CHOLESKY && AnySplitIntrinsicsFree())
+      o.linear_solver_ordering = SplitOrdering();
     return o;
+  }
+
+  bool AnySplitIntrinsicsFree() const {
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c)
+      if (Split(c) && IntrinsicsFree(c)) return true;
+    return false;
+  }
+
+  // The elimination order of a sparse Cholesky factorization with split cameras, every
+  // block its own group (so that it is followed exactly, the same every run: Ceres
+  // would order one group's blocks by address): each split camera's knots in the grid's
+  // order (a point couples only knots of one patch: a band of Width() rows of the grid),
+  // then the cameras' other blocks, the shared ones, and the positions last (each is
+  // coupled to most knots: eliminated early, it would fill the knots' band).
+  std::shared_ptr<ceres::ParameterBlockOrdering> SplitOrdering() {
+    auto ordering = std::make_shared<ceres::ParameterBlockOrdering>();
+    int group = 0;
+    auto add = [&](double* block) {
+      if (problem_.HasParameterBlock(block)) ordering->AddElementToGroup(block, group++);
+    };
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c)
+      for (int b = 1; Split(c) && b < NumBlocks(c); ++b) add(Block(c, b));
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
+      add(Block(c, 0));
+      add(p_.cam_from_rig[c].data());
+    }
+    if (p_.warped()) add(p_.warp.data());
+    for (auto& board : p_.object_from_board) add(board.data());
+    for (auto& position : p_.rig_from_target) add(position.data());
+    return ordering;
   }
 
   // Group 0 (eliminated first): the positions; then every camera-side block in
@@ -280,7 +454,7 @@ class BundleAdjuster {
       if (problem_.HasParameterBlock(block)) ordering->AddElementToGroup(block, group++);
     };
     for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
-      add(p_.intrinsics[c].data());
+      for (int b = 0; b < NumBlocks(c); ++b) add(Block(c, b));  // a split camera's in order
       add(p_.cam_from_rig[c].data());
     }
     if (p_.warped()) add(p_.warp.data());  // shared by every view, like a camera
@@ -290,16 +464,8 @@ class BundleAdjuster {
 
   double PixelError(size_t k, double* residual) const {
     const auto c = obs_.camera[k], j = obs_.position[k], i = obs_.point[k];
-    double pixel[2], X[3];  // the target point as currently estimated (warped)
-    for (int r = 0; r < 3; ++r) {
-      X[r] = p_.points_in_target[3 * i + r];
-      for (int w = 0; p_.warped() && w < kWarpSize; ++w)
-        X[r] += p_.warp_basis[(3 * i + r) * kWarpSize + w] * p_.warp[w];
-    }
-    if (p_.boarded() && p_.point_board[i] > 0) {  // board frame -> object frame
-      const double in_board[3] = {X[0], X[1], X[2]};
-      TransformPoint(p_.object_from_board[p_.point_board[i]].data(), in_board, X);
-    }
+    double pixel[2], X[3];  // the target point as currently estimated
+    PointInTarget(i, X);
     if (!p_.models[c]->project(p_.intrinsics[c].data(), p_.cam_from_rig[c].data(),
                                p_.rig_from_target[j].data(), X, pixel))
       pixel[0] = pixel[1] = std::numeric_limits<double>::quiet_NaN();
@@ -358,37 +524,67 @@ class BundleAdjuster {
 
   // (J^T W J)^-1 of the free blocks in the tangent space (Ceres SPARSE_QR,
   // which detects rank deficiency and then returns false instead of a matrix).
+  // One Ceres block's rows in the camera covariance matrix (a split camera's intrinsics
+  // entry is several blocks, each its tangent's rows of the entry's free parameters).
+  struct CovarianceSource {
+    const double* block;
+    int first_row, size;
+    bool pose;  // tangent (d, dt): rows scaled by diag(2, 2, 2, 1, 1, 1)
+  };
+
+  // The sources of camera c's free intrinsics (`first_row` their first row); a split
+  // camera whose core is no longer observed is held whole, as one dense block would be.
+  void IntrinsicsSources(size_t c, int first_row, std::vector<CovarianceSource>* sources) {
+    for (int b = 0; b < NumBlocks(c); ++b) {
+      double* block = Block(c, b);
+      if (problem_.IsParameterBlockConstant(block)) continue;
+      const int tangent = problem_.ParameterBlockTangentSize(block);
+      sources->push_back({block, first_row, tangent, false});
+      first_row += tangent;
+    }
+  }
+
+  void HoldIntrinsics(size_t c) {
+    for (int b = 0; b < NumBlocks(c); ++b)
+      if (problem_.HasParameterBlock(Block(c, b))) problem_.SetParameterBlockConstant(Block(c, b));
+  }
+
   void ComputeCovariance(SolveOutput* out) {
-    std::vector<const double*> camera_blocks;
+    std::vector<CovarianceSource> sources;
+    int rows = 0;
+    auto add_pose = [&](const double* block, const char* kind, int index) {
+      sources.push_back({block, rows, kPoseTangent, true});
+      out->covariance_blocks.push_back({kind, index, {0, 1, 2, 3, 4, 5}});
+      rows += kPoseTangent;
+    };
     for (size_t c = 0; c < p_.intrinsics.size(); ++c) {
       if (IntrinsicsFree(c) && StillObserved(p_.intrinsics[c].data())) {
-        camera_blocks.push_back(p_.intrinsics[c].data());
+        IntrinsicsSources(c, rows, &sources);
         out->covariance_blocks.push_back({"intrinsics", static_cast<int>(c), FreeIndices(c)});
+        rows += static_cast<int>(out->covariance_blocks.back().parameters.size());
+      } else if (IntrinsicsFree(c)) {
+        HoldIntrinsics(c);
       }
-      if (ExtrinsicsFree(c) && StillObserved(p_.cam_from_rig[c].data())) {
-        camera_blocks.push_back(p_.cam_from_rig[c].data());
-        out->covariance_blocks.push_back({"cam_from_rig", static_cast<int>(c), {0, 1, 2, 3, 4, 5}});
-      }
+      if (ExtrinsicsFree(c) && StillObserved(p_.cam_from_rig[c].data()))
+        add_pose(p_.cam_from_rig[c].data(), "cam_from_rig", static_cast<int>(c));
     }
     if (p_.warped() && StillObserved(p_.warp.data())) {
-      camera_blocks.push_back(p_.warp.data());
+      sources.push_back({p_.warp.data(), rows, kWarpSize, false});
       out->covariance_blocks.push_back({"target_warp", -1, {0, 1}});
+      rows += kWarpSize;
     }
     for (size_t b = 1; b < p_.object_from_board.size(); ++b)
-      if (StillObserved(p_.object_from_board[b].data())) {
-        camera_blocks.push_back(p_.object_from_board[b].data());
-        out->covariance_blocks.push_back(
-            {"object_from_board", static_cast<int>(b), {0, 1, 2, 3, 4, 5}});
-      }
+      if (StillObserved(p_.object_from_board[b].data()))
+        add_pose(p_.object_from_board[b].data(), "object_from_board", static_cast<int>(b));
     std::vector<const double*> motion_blocks;
     if (options_.vary_motion)
       for (auto& position : p_.rig_from_target)
         if (StillObserved(position.data())) motion_blocks.push_back(position.data());
 
     std::vector<std::pair<const double*, const double*>> pairs;
-    for (size_t a = 0; a < camera_blocks.size(); ++a)
-      for (size_t b = a; b < camera_blocks.size(); ++b)
-        pairs.emplace_back(camera_blocks[a], camera_blocks[b]);
+    for (size_t a = 0; a < sources.size(); ++a)
+      for (size_t b = a; b < sources.size(); ++b)
+        pairs.emplace_back(sources[a].block, sources[b].block);
     for (const double* block : motion_blocks) pairs.emplace_back(block, block);
 
     ceres::Covariance::Options covariance_options;
@@ -406,7 +602,7 @@ class BundleAdjuster {
       return;
     }
     out->covariance_status = "ok";
-    ExtractCameraCovariance(covariance, camera_blocks, out);
+    ExtractCameraCovariance(covariance, sources, rows, out);
     ExtractMotionCovariance(covariance, motion_blocks, out);
   }
 
@@ -418,33 +614,27 @@ class BundleAdjuster {
     return free;
   }
 
-  // Pose tangent (d, dt) -> (w = 2 d, dt): the Jacobian diag(2,2,2,1,1,1).
-  static std::vector<double> TangentScale(const CovarianceBlock& block) {
-    std::vector<double> scale(block.parameters.size(), 1.0);
-    if (block.kind == "cam_from_rig" || block.kind == "object_from_board")
-      std::fill(scale.begin(), scale.begin() + 3, 2.0);
-    return scale;
-  }
-
+  // The (F, F) camera covariance from its sources' blocks; a pose's tangent (d, dt) ->
+  // (w = 2 d, dt): the Jacobian diag(2, 2, 2, 1, 1, 1).
   void ExtractCameraCovariance(const ceres::Covariance& covariance,
-                               const std::vector<const double*>& blocks, SolveOutput* out) {
-    std::vector<int> offsets{0};
-    for (const auto& block : out->covariance_blocks)
-      offsets.push_back(offsets.back() + static_cast<int>(block.parameters.size()));
-    const int size = offsets.back();
+                               const std::vector<CovarianceSource>& sources, int size,
+                               SolveOutput* out) {
     out->camera_covariance.assign(static_cast<size_t>(size) * size, 0.0);
-    for (size_t a = 0; a < blocks.size(); ++a) {
-      const auto scale_a = TangentScale(out->covariance_blocks[a]);
-      for (size_t b = a; b < blocks.size(); ++b) {
-        const auto scale_b = TangentScale(out->covariance_blocks[b]);
-        const int rows = static_cast<int>(scale_a.size()), cols = static_cast<int>(scale_b.size());
-        std::vector<double> buffer(static_cast<size_t>(rows) * cols);
-        covariance.GetCovarianceBlockInTangentSpace(blocks[a], blocks[b], buffer.data());
-        for (int r = 0; r < rows; ++r)
-          for (int s = 0; s < cols; ++s) {
-            const double value = buffer[r * cols + s] * scale_a[r] * scale_b[s];
-            out->camera_covariance[(offsets[a] + r) * size + offsets[b] + s] = value;
-            out->camera_covariance[(offsets[b] + s) * size + offsets[a] + r] = value;
+    auto scale = [](const CovarianceSource& source, int r) {
+      return source.pose && r < 3 ? 2.0 : 1.0;
+    };
+    std::vector<double> buffer;
+    for (size_t a = 0; a < sources.size(); ++a) {
+      const auto& A = sources[a];
+      for (size_t b = a; b < sources.size(); ++b) {
+        const auto& B = sources[b];
+        buffer.resize(static_cast<size_t>(A.size) * B.size);
+        covariance.GetCovarianceBlockInTangentSpace(A.block, B.block, buffer.data());
+        for (int r = 0; r < A.size; ++r)
+          for (int s = 0; s < B.size; ++s) {
+            const double value = buffer[r * B.size + s] * scale(A, r) * scale(B, s);
+            out->camera_covariance[(A.first_row + r) * size + B.first_row + s] = value;
+            out->camera_covariance[(B.first_row + s) * size + A.first_row + r] = value;
           }
       }
     }

@@ -40,6 +40,20 @@ namespace rigcal::bundle {
 // What the solver needs of a camera model, one row per registered model.
 // (std::function: a configured model's operations carry its configuration,
 // bundle_configured.h.)
+// A model whose observations each touch few of its parameters (the splined models: the
+// core and one patch of knots, bundle_patches.h): its intrinsics as several Ceres
+// blocks, contiguous views into the one vector, and one residual block per (view,
+// patch).  offsets empty (every registered model): one block, one residual per view.
+struct IntrinsicsSplit {
+  std::vector<int> offsets;  // (B + 1,) block b holds parameters [offsets[b], offsets[b+1])
+  // The patch a point in the camera frame (3,) projects through (0 where not imageable).
+  std::function<int(const double* point_in_cam)> patch_of;
+  std::function<std::vector<int>(int patch)> patch_blocks;  // the blocks its residuals use
+  std::function<ceres::CostFunction*(int patch, BlockData data)> make_patch_cost;  // over
+  // patch_blocks(patch), cam_from_rig, rig_from_target [, warp]
+  bool empty() const { return offsets.empty(); }
+};
+
 struct ModelOps {
   std::string name;
   int num_params;
@@ -48,6 +62,7 @@ struct ModelOps {
   std::function<bool(const double* intrinsics, const double* cam_from_rig,
                      const double* rig_from_target, const double* point_in_target,
                      double* pixel)> project;
+  IntrinsicsSplit split;
 };
 
 // The model called `name` (a configured model's name with its configuration, e.g.

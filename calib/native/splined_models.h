@@ -150,21 +150,26 @@ struct SplineSample {
   double wx[4], wy[4];
 };
 
-inline SplineSample SampleSpline(const SplinedConfig& c, const double* p, double ux, double uy) {
+// The spline sampled through the patch whose first knot is (ix, iy), at local coordinates
+// (tx, ty) (detail::PatchOf's); knot(i, j) -> the (2,) values of knot (ix + i, iy + j).
+// Outside its own cell a patch's polynomials are extrapolated.
+template <class Knot>
+SplineSample SampleSplineIn(const SplinedConfig& c, int ix, int iy, double tx, double ty,
+                            Knot knot) {
   const double k = c.KnotsPerU();
   SplineSample s;
-  double tx, ty, dwx[4], dwy[4];
-  detail::PatchOf(c.order, c.nx, ux * k + 0.5 * (c.nx - 1), &s.ix, &tx);
-  detail::PatchOf(c.order, c.ny, uy * k + 0.5 * (c.ny - 1), &s.iy, &ty);
+  double dwx[4], dwy[4];
+  s.ix = ix, s.iy = iy;
   detail::BsplineWeights(c.order, tx, s.wx, dwx);
   detail::BsplineWeights(c.order, ty, s.wy, dwy);
   const int w = c.Width();
   double value[2] = {0, 0}, along_x[2] = {0, 0}, along_y[2] = {0, 0};
   for (int j = 0; j < w; ++j) {
-    const double* row = p + 4 + 2 * ((s.iy + j) * c.nx + s.ix);
     double r[2] = {0, 0}, dr[2] = {0, 0};  // this row sampled along x, and its slope
-    for (int i = 0; i < w; ++i)
-      for (int a = 0; a < 2; ++a) r[a] += s.wx[i] * row[2 * i + a], dr[a] += dwx[i] * row[2 * i + a];
+    for (int i = 0; i < w; ++i) {
+      const double* values = knot(i, j);
+      for (int a = 0; a < 2; ++a) r[a] += s.wx[i] * values[a], dr[a] += dwx[i] * values[a];
+    }
     for (int a = 0; a < 2; ++a) {
       value[a] += s.wy[j] * r[a];
       along_x[a] += s.wy[j] * dr[a];
@@ -177,6 +182,24 @@ inline SplineSample SampleSpline(const SplinedConfig& c, const double* p, double
     s.ddelta_du[2 * a + 1] = along_y[a] * k;
   }
   return s;
+}
+
+// Grid coordinates (gx, gy) of u (the knots' index units).
+inline void GridOf(const SplinedConfig& c, double ux, double uy, double* gx, double* gy) {
+  const double k = c.KnotsPerU();
+  *gx = ux * k + 0.5 * (c.nx - 1);
+  *gy = uy * k + 0.5 * (c.ny - 1);
+}
+
+inline SplineSample SampleSpline(const SplinedConfig& c, const double* p, double ux, double uy) {
+  double gx, gy, tx, ty;
+  int ix, iy;
+  GridOf(c, ux, uy, &gx, &gy);
+  detail::PatchOf(c.order, c.nx, gx, &ix, &tx);
+  detail::PatchOf(c.order, c.ny, gy, &iy, &ty);
+  return SampleSplineIn(c, ix, iy, tx, ty, [&](int i, int j) {
+    return p + 4 + 2 * ((iy + j) * c.nx + ix + i);
+  });
 }
 
 // --------------------------------------------------- splined_stereographic --
@@ -203,24 +226,55 @@ struct SplinedStereographic {
            std::to_string(knot / c.nx);
   }
 
-  // pixel (2,); optional dpixel_dpoint (2x3) and dpixel_dparams (2 x NumParams, dense,
-  // row major: zero but for the core and the patch's knots).  False (nothing
-  // written) for the origin and the negative axis.
-  static bool Project(const SplinedConfig& c, const double* p, const double* point,
-                      double* pixel, double* dpixel_dpoint = nullptr,
-                      double* dpixel_dparams = nullptr) {
+  // u = 2 (X, Y) / (|P| + Z) of point (3,), and scale = 2 / (|P| + Z), |P|; false for
+  // the origin and the negative axis.
+  static bool StereographicU(const double* point, double* u, double* scale, double* norm) {
     const double x = point[0], y = point[1], z = point[2];
-    const double r2 = x * x + y * y, norm = std::sqrt(r2 + z * z);
+    const double r2 = x * x + y * y;
+    *norm = std::sqrt(r2 + z * z);
     // |P| + Z without cancellation behind the camera (as Stereographic)
-    const double denominator = z >= 0.0 ? norm + z : r2 / (norm - z);
+    const double denominator = z >= 0.0 ? *norm + z : r2 / (*norm - z);
     if (!(denominator > 0.0) || !std::isfinite(denominator)) return false;
-    const double scale = 2.0 / denominator, ux = scale * x, uy = scale * y;
-    const SplineSample s = SampleSpline(c, p, ux, uy);
+    *scale = 2.0 / denominator;
+    u[0] = *scale * x, u[1] = *scale * y;
+    return true;
+  }
+
+  // The patch a point (3,) projects through: the index iy Nx + ix of its first knot
+  // (ix, iy); false (nothing written) where Project is.
+  static bool PatchOf(const SplinedConfig& c, const double* point, int* patch) {
+    double u[2], scale, norm, gx, gy, t;
+    if (!StereographicU(point, u, &scale, &norm)) return false;
+    int ix, iy;
+    GridOf(c, u[0], u[1], &gx, &gy);
+    detail::PatchOf(c.order, c.nx, gx, &ix, &t);
+    detail::PatchOf(c.order, c.ny, gy, &iy, &t);
+    *patch = iy * c.nx + ix;
+    return true;
+  }
+
+  // Project through the patch whose first knot is (ix, iy), the core p (4,) and that
+  // patch's knots, knot(i, j) -> (2,) values of knot (ix + i, iy + j): Project itself for
+  // the point's own patch (bundle_patches.h's blocks hold one patch's knots), that
+  // patch's polynomials extrapolated for another.  Optional dpixel_dpoint (2x3),
+  // dpixel_dcore (2x4, row major) and knot_weight (Width()^2, j major): d pixel_a /
+  // d knot(i, j)_a = f_a knot_weight[j Width() + i], zero across axes.
+  template <class Knot>
+  static bool ProjectPatch(const SplinedConfig& c, const double* p, int ix, int iy, Knot knot,
+                           const double* point, double* pixel, double* dpixel_dpoint = nullptr,
+                           double* dpixel_dcore = nullptr, double* knot_weight = nullptr) {
+    double u[2], scale, norm, gx, gy;
+    if (!StereographicU(point, u, &scale, &norm)) return false;
+    const double ux = u[0], uy = u[1];
+    GridOf(c, ux, uy, &gx, &gy);
+    // detail::PatchOf's local coordinates: t = g - i0, i0 = first + 1
+    const SplineSample s = SampleSplineIn(c, ix, iy, gx - (ix + 1.0), gy - (iy + 1.0), knot);
     const double fx = p[0], fy = p[1];
     const double mx = ux + s.delta[0], my = uy + s.delta[1];
     pixel[0] = fx * mx + p[2];
     pixel[1] = fy * my + p[3];
     if (dpixel_dpoint) {
+      const double x = point[0], y = point[1], z = point[2];
       // d scale / d P = -(scale^2 / 2) (P/|P| + e_z);  d u_a / d P_b = scale I + P_a dscale_b
       const double g = -0.5 * scale * scale;
       const double dscale[3] = {g * x / norm, g * y / norm, g * (z / norm + 1.0)};
@@ -235,20 +289,45 @@ struct SplinedStereographic {
           dpixel_dpoint[3 * a + b] =
               f[a] * (du[a][b] + s.ddelta_du[2 * a] * du[0][b] + s.ddelta_du[2 * a + 1] * du[1][b]);
     }
+    if (dpixel_dcore) {
+      const double rows[8] = {mx, 0.0, 1.0, 0.0, 0.0, my, 0.0, 1.0};
+      std::copy(rows, rows + 8, dpixel_dcore);
+    }
+    if (knot_weight) {
+      const int w = c.Width();
+      for (int j = 0; j < w; ++j)
+        for (int i = 0; i < w; ++i) knot_weight[j * w + i] = s.wy[j] * s.wx[i];
+    }
+    return true;
+  }
+
+  // pixel (2,); optional dpixel_dpoint (2x3) and dpixel_dparams (2 x NumParams, dense,
+  // row major: zero but for the core and the patch's knots).  False (nothing
+  // written) for the origin and the negative axis.
+  static bool Project(const SplinedConfig& c, const double* p, const double* point,
+                      double* pixel, double* dpixel_dpoint = nullptr,
+                      double* dpixel_dparams = nullptr) {
+    int patch;
+    if (!PatchOf(c, point, &patch)) return false;
+    const int ix = patch % c.nx, iy = patch / c.nx;
+    double dcore[8], weight[16];
+    auto knot = [&](int i, int j) { return p + 4 + 2 * ((iy + j) * c.nx + ix + i); };
+    if (!ProjectPatch(c, p, ix, iy, knot, point, pixel, dpixel_dpoint,
+                      dpixel_dparams ? dcore : nullptr, dpixel_dparams ? weight : nullptr))
+      return false;
     if (dpixel_dparams) {
       const int n = c.NumParams();
       std::fill(dpixel_dparams, dpixel_dparams + 2 * n, 0.0);
       double* row_u = dpixel_dparams;
       double* row_v = dpixel_dparams + n;
-      row_u[0] = mx, row_u[2] = 1.0;
-      row_v[1] = my, row_v[3] = 1.0;
+      std::copy(dcore, dcore + 4, row_u);
+      std::copy(dcore + 4, dcore + 8, row_v);
       const int w = c.Width();
       for (int j = 0; j < w; ++j)
         for (int i = 0; i < w; ++i) {
-          const int index = 4 + 2 * ((s.iy + j) * c.nx + s.ix + i);
-          const double weight = s.wy[j] * s.wx[i];
-          row_u[index] = fx * weight;
-          row_v[index + 1] = fy * weight;
+          const int index = 4 + 2 * ((iy + j) * c.nx + ix + i);
+          row_u[index] = p[0] * weight[j * w + i];
+          row_v[index + 1] = p[1] * weight[j * w + i];
         }
     }
     return true;

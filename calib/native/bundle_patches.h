@@ -1,0 +1,131 @@
+// The bundle adjuster's sparse residual for the splined models (issue #22): a camera's
+// N = 4 + 2 Nx Ny intrinsics are Ceres blocks of their own, the core (fx fy cx cy) and
+// one 2-vector (dux, duy) per knot, and a view's observations are grouped by the knot
+// patch they project through (SplinedStereographic::PatchOf), one residual block per
+// (view, patch) over
+//   core (4), the patch's Width()^2 knots (2 each, j major), cam_from_rig, rig_from_target
+//   [, the target's warp]
+// so that a point's Jacobian row touches 4 + 2 Width()^2 of the N columns (mrcal's
+// sparsity) and the Schur complement is block sparse, instead of ConfiguredViewCost's
+// dense 2P x N rows.  The least-squares problem is the same: a point inside its block's
+// patch is projected exactly as Project does (the same operations, the same bits).  A
+// point that a step moves out of its patch is projected through its block's patch
+// extrapolated (the B-spline pieces agree to C2 across the cell boundary) until the
+// adjuster regroups the views after the solve and solves again (bundle_problem.cc
+// Repatch), so that at the end every point is in its own patch.
+#pragma once
+
+#include <ceres/ceres.h>
+
+#include <algorithm>
+#include <utility>
+#include <vector>
+
+#include "bundle_costs.h"
+#include "splined_models.h"
+
+namespace rigcal::bundle {
+
+// Block layout of a split camera's intrinsics: block 0 the core [0, 4), block 1 + q the
+// knot q = j Nx + i, parameters [4 + 2 q, 6 + 2 q): the full vector's own order, so the
+// blocks are views into the one intrinsics vector.
+inline std::vector<int> SplitOffsets(const SplinedConfig& config) {
+  std::vector<int> offsets{0};
+  for (int q = 0; q <= config.nx * config.ny; ++q) offsets.push_back(4 + 2 * q);
+  return offsets;
+}
+
+// The intrinsics blocks of patch `patch` (its first knot's index iy Nx + ix): the core,
+// then its knots, j major.  (Width()^2 + 1,)
+inline std::vector<int> PatchBlocks(const SplinedConfig& config, int patch) {
+  const int ix = patch % config.nx, iy = patch / config.nx, w = config.Width();
+  std::vector<int> blocks{0};
+  for (int j = 0; j < w; ++j)
+    for (int i = 0; i < w; ++i) blocks.push_back(1 + (iy + j) * config.nx + ix + i);
+  return blocks;
+}
+
+template <class Model>
+class PatchViewCost final : public ceres::CostFunction {
+ public:
+  PatchViewCost(SplinedConfig config, int patch, BlockData data)
+      : config_(config), ix_(patch % config.nx), iy_(patch / config.nx),
+        knots_(config.Width() * config.Width()), data_(std::move(data)) {
+    set_num_residuals(2 * static_cast<int>(data_.sqrt_weights.size()));
+    auto* sizes = mutable_parameter_block_sizes();
+    sizes->assign(1, 4);
+    sizes->insert(sizes->end(), knots_, 2);
+    sizes->push_back(kPoseSize);
+    sizes->push_back(kPoseSize);
+    if (warped()) sizes->push_back(kWarpSize);
+  }
+
+  bool Evaluate(double const* const* parameters, double* residuals,
+                double** jacobians) const override {
+    const int w = config_.Width(), cam = 1 + knots_, pos = cam + 1, warp_block = pos + 1;
+    const RigidTransform cam_from_rig(parameters[cam]), rig_from_target(parameters[pos]);
+    const double* warp = warped() ? parameters[warp_block] : nullptr;
+    auto knot = [&](int i, int j) { return parameters[1 + j * w + i]; };
+    const bool intrinsics_jacobians =
+        jacobians && std::any_of(jacobians, jacobians + cam, [](double* J) { return J; });
+    const bool pose_jacobians =
+        jacobians && (jacobians[cam] || jacobians[pos] || (warp && jacobians[warp_block]));
+    for (size_t k = 0; k < data_.sqrt_weights.size(); ++k) {
+      Vector3 point_in_target = Eigen::Map<const Vector3>(&data_.points_in_target[3 * k]);
+      const Eigen::Map<const WarpBasis> basis(warp ? &data_.warp_basis[3 * kWarpSize * k]
+                                                   : nullptr);
+      if (warp)
+        for (int v = 0; v < kWarpSize; ++v) point_in_target += basis.col(v) * warp[v];
+      const Vector3 point_in_rig = rig_from_target * point_in_target;
+      const Vector3 point_in_cam = cam_from_rig * point_in_rig;
+      double pixel[2], dcore[8], weight[16];
+      RowMajorMatrix<2, 3> dpixel_dpoint;
+      if (!Model::ProjectPatch(config_, parameters[0], ix_, iy_, knot, point_in_cam.data(), pixel,
+                               pose_jacobians ? dpixel_dpoint.data() : nullptr,
+                               intrinsics_jacobians ? dcore : nullptr,
+                               intrinsics_jacobians ? weight : nullptr))
+        return false;  // not imageable: Ceres rejects the step
+      const double s = data_.sqrt_weights[k];
+      residuals[2 * k] = s * (pixel[0] - data_.observed[2 * k]);
+      residuals[2 * k + 1] = s * (pixel[1] - data_.observed[2 * k + 1]);
+      if (intrinsics_jacobians) WriteIntrinsics(k, s, parameters[0], dcore, weight, jacobians);
+      if (!pose_jacobians) continue;
+      const RowMajorMatrix<2, 3> dresidual_dpoint_in_cam = s * dpixel_dpoint;
+      if (jacobians[cam])
+        PoseJacobian(dresidual_dpoint_in_cam, parameters[cam], point_in_rig,
+                     Eigen::Map<RowMajorMatrix<2, kPoseSize>>(jacobians[cam] + 2 * k * kPoseSize));
+      const RowMajorMatrix<2, 3> dresidual_dpoint_in_rig =
+          dresidual_dpoint_in_cam * cam_from_rig.rotation;
+      if (jacobians[pos])
+        PoseJacobian(dresidual_dpoint_in_rig, parameters[pos], point_in_target,
+                     Eigen::Map<RowMajorMatrix<2, kPoseSize>>(jacobians[pos] + 2 * k * kPoseSize));
+      if (warp && jacobians[warp_block])
+        Eigen::Map<RowMajorMatrix<2, kWarpSize>>(jacobians[warp_block] + 2 * k * kWarpSize) =
+            dresidual_dpoint_in_rig * rig_from_target.rotation * basis;
+    }
+    return true;
+  }
+
+ private:
+  bool warped() const { return !data_.warp_basis.empty(); }
+
+  // Rows 2k, 2k+1 of the core's (2P x 4) and each knot's (2P x 2) Jacobian, weighted by s.
+  void WriteIntrinsics(size_t k, double s, const double* core, const double* dcore,
+                       const double* weight, double** jacobians) const {
+    if (jacobians[0])
+      for (int i = 0; i < 8; ++i) jacobians[0][8 * k + i] = s * dcore[i];
+    for (int q = 0; q < knots_; ++q) {
+      double* J = jacobians[1 + q];
+      if (!J) continue;
+      J += 4 * k;  // rows (u, v) x (dux, duy)
+      J[0] = s * (core[0] * weight[q]), J[1] = 0.0;
+      J[2] = 0.0, J[3] = s * (core[1] * weight[q]);
+    }
+  }
+
+  SplinedConfig config_;
+  int ix_, iy_, knots_;
+  BlockData data_;
+};
+
+}  // namespace rigcal::bundle
