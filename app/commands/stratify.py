@@ -275,7 +275,7 @@ def _directions_line(measured, orthogonal: np.ndarray) -> str:
     return (f"directions: {len(labels)} ("
             + ", ".join(f"{d} {int(np.sum(measured.line_direction == k))} segments"
                         for k, d in enumerate(labels)) + "); orthogonal: "
-            + " ".join(f"{labels[a]}-{labels[b]}" for a, b in orthogonal))
+            + (" ".join(f"{labels[a]}-{labels[b]}" for a, b in orthogonal) or "none"))
 
 
 def _rerun(paths: dict, cameras: str, out: Path) -> str:
