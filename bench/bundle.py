@@ -377,6 +377,20 @@ def max_solution_difference(a, b) -> float:
     return float(max(parts))
 
 
+def rms_px(problem: BundleProblem, solution) -> float:
+    """RMS pixel error (px per point) of a solution (BundleResult or PeerSolution) over
+    the problem's observations, rigcal's projection: two tools' optima on one scale."""
+    obs = problem.observations
+    R, t = compose(solution.cam_from_rig.R[obs.camera], solution.cam_from_rig.t[obs.camera],
+                   solution.rig_from_target.R[obs.position], solution.rig_from_target.t[obs.position])
+    in_cam = transform(R, t, problem.target_points[obs.point])
+    pixels = np.empty_like(obs.pixels)
+    for c, model in enumerate(problem.models):
+        seen = obs.camera == c
+        pixels[seen] = project(in_cam[seen], model, np.asarray(solution.intrinsics[c], float))
+    return float(np.sqrt(np.mean(np.sum((pixels - obs.pixels) ** 2, axis=-1))))
+
+
 def _print_timing(label: str, timing: Timing, reference: Timing | None) -> None:
     ratio = "" if reference is None else (
         f"; {label}/rigcal time: wall {timing.wall / reference.wall:.2f}x, "
@@ -445,7 +459,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         peer = timings["mrcal"]
         _print_timing("mrcal", peer, ours)
         difference = max(np.abs(a - b).max() for a, b in zip(peer.result.intrinsics, result.intrinsics))
-        print(f"  max |intrinsics difference| rigcal vs mrcal {difference:.2e}")
+        print(f"  max |intrinsics difference| rigcal vs mrcal {difference:.2e}; RMS px "
+              f"rigcal {rms_px(rig.problem, result):.6f}, mrcal {rms_px(rig.problem, peer.result):.6f}")
         if "baseline" in timings:
             base = timings["baseline"]
             print(f"  mrcal/baseline time: wall {peer.wall / base.wall:.2f}x, "

@@ -11,8 +11,9 @@
 // patch is projected exactly as Project does (the same operations, the same bits).  A
 // point that a step moves out of its patch is projected through its block's patch
 // extrapolated (the B-spline pieces agree to C2 across the cell boundary) until the
-// adjuster regroups the views after the solve and solves again (bundle_problem.cc
-// Repatch), so that at the end every point is in its own patch.
+// adjuster regroups it: the solve is cut when 1 % of the points moved, and resumed
+// regrouped; when it ends, the rest are regrouped and it goes on (bundle_problem.cc
+// Run, Repatch), so that at the end every point is in its own patch.
 #pragma once
 
 #include <ceres/ceres.h>

@@ -21,6 +21,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <functional>
 #include <limits>
 #include <map>
 #include <memory>
@@ -47,10 +48,32 @@ struct ResidualGroup {
   int patch = -1;  // a split camera's (ModelOps::split): the patch of its residual block
 };
 
-// Solves after which points changed patch that are followed by another solve, per
-// outlier round (Repatch).  Points cross cells only while the poses still move by a
-// cell; in the tests and benches one regrouping suffices.
-constexpr int kMaxRepatches = 4;
+// Regroupings of split cameras' points per outlier round (Repatch), each a cut of the
+// round's solve: a bound against points circling a cell boundary.
+constexpr int kMaxRepatches = 100;
+// The share of points out of their patch that cuts a solve: while the start is far, many
+// cross at once, and a solve that went on with them would follow another function (on
+// BoofCV's fisheye chessboard, into another minimum: 0.68 px instead of 0.646 px RMS);
+// a few stragglers are regrouped when the solve ends.  Each cut costs a solve's setup
+// (Ceres' preprocessing, a symbolic factorization).
+constexpr double kCutFraction = 0.01;
+
+// Stops a solve at the first successful step after which `moved` (enough points of split
+// cameras project through another patch than their block's).
+class PatchWatch final : public ceres::IterationCallback {
+ public:
+  explicit PatchWatch(std::function<bool()> moved) : moved_(std::move(moved)) {}
+  ceres::CallbackReturnType operator()(const ceres::IterationSummary& summary) override {
+    if (summary.iteration == 0 || !summary.step_is_successful || !moved_())
+      return ceres::SOLVER_CONTINUE;
+    fired = true;
+    return ceres::SOLVER_TERMINATE_SUCCESSFULLY;
+  }
+  bool fired = false;
+
+ private:
+  std::function<bool()> moved_;
+};
 
 class BundleAdjuster {
  public:
@@ -63,15 +86,30 @@ class BundleAdjuster {
     out.outlier_round.assign(obs_.size(), -1);
     AddResiduals();
     ConfigureBlocks();
-    for (int round = 0, repatches = 0;;) {
+    // A round's solve is cut into several when many of a split camera's points change
+    // patch (PatchWatch, kCutFraction): regrouped, it resumes with the trust region it
+    // had, within the round's iteration budget; when it ends, the points that moved since
+    // are regrouped and it goes on, so that at the end every point is in its own patch
+    // (bundle_patches.h).
+    const bool split = AnySplitCamera();  // held intrinsics too: the poses move the points
+    for (int round = 0, repatches = 0, used = 0;;) {
       // Options anew for every solve: Ceres removes the blocks no residual uses (a split
       // camera's unobserved knots) from the ordering it was given.
       ceres::Solver::Options solver_options = MakeSolverOptions();
+      solver_options.max_num_iterations = std::max(0, options_.max_iterations - used);
+      if (repatches > 0) solver_options.initial_trust_region_radius = resume_radius_;
+      PatchWatch watch([this] { return ManyPointsLeftTheirPatch(); });
+      if (split && repatches < kMaxRepatches) {
+        solver_options.callbacks.push_back(&watch);
+        solver_options.update_state_every_iteration = true;  // the watch reads the poses
+      }
       ceres::Solver::Summary summary;
       ceres::Solve(solver_options, &problem_, &summary);
       // summary.iterations holds iteration 0 (the start) too; empty when
       // nothing is free.
-      out.iterations += std::max(0, static_cast<int>(summary.iterations.size()) - 1);
+      const int iterations = std::max(0, static_cast<int>(summary.iterations.size()) - 1);
+      out.iterations += iterations;
+      used += iterations;
       if (out.rounds == 0) out.initial_cost = summary.initial_cost;
       out.rounds = round + 1;
       out.final_cost = summary.final_cost;
@@ -80,14 +118,17 @@ class BundleAdjuster {
       out.linear_solver = ceres::LinearSolverTypeToString(summary.linear_solver_type_used);
       out.report = summary.FullReport();
       if (summary.termination_type == ceres::FAILURE) break;
-      // Points that left their block's patch: regroup and solve again (bundle_patches.h).
-      if (repatches < kMaxRepatches && Repatch() > 0) {
+      // Points that left their block's patch: regroup and go on (bundle_patches.h).
+      if (split && repatches < kMaxRepatches && (watch.fired || Repatch() > 0)) {
+        if (watch.fired) Repatch();
+        if (!summary.iterations.empty())
+          resume_radius_ = summary.iterations.back().trust_region_radius;
         ++repatches;
         continue;
       }
       if (round >= options_.max_outlier_rounds || UpdateOutliers(round, &out.outlier_round) == 0)
         break;
-      ++round, repatches = 0;
+      ++round, repatches = 0, used = 0;
     }
     if (options_.compute_covariance) ComputeCovariance(&out);
     ComputeResiduals(&out.residuals);
@@ -189,6 +230,16 @@ class BundleAdjuster {
       }
     }
     return out;
+  }
+
+  // Whether a solve is worth cutting: at least kCutFraction of a split camera's inliers
+  // project through another patch than their block's.
+  bool ManyPointsLeftTheirPatch() const {
+    size_t inliers = 0, moved = 0;
+    for (const auto& group : groups_)
+      for (size_t k : group.observations)
+        if (group.patch >= 0 && !rejected_[k]) ++inliers, moved += CurrentPatch(k) != group.patch;
+    return moved > 0 && moved >= kCutFraction * inliers;
   }
 
   // After a solve: each group of a split camera in which some observation (inlier or
@@ -405,6 +456,12 @@ class BundleAdjuster {
     if (o.linear_solver_type == ceres::SPARSE_NORMAL_CHOLESKY && AnySplitIntrinsicsFree())
       o.linear_solver_ordering = SplitOrdering();
     return o;
+  }
+
+  bool AnySplitCamera() const {
+    for (size_t c = 0; c < p_.intrinsics.size(); ++c)
+      if (Split(c)) return true;
+    return false;
   }
 
   bool AnySplitIntrinsicsFree() const {
@@ -669,6 +726,7 @@ class BundleAdjuster {
   std::vector<bool> rejected_;             // (K,) removed by the outlier loop
   std::vector<ceres::ResidualBlockId> priors_;  // AddPriors' blocks
   ceres::LossFunction* loss_ = nullptr;    // owned by problem_
+  double resume_radius_ = 0.0;  // the trust region a cut solve ended with (Run)
 };
 
 // One row per registered model (models.h's list).

@@ -24,7 +24,8 @@
 // Residual blocks: one per VIEW (camera c, position j) holding all its
 // observations (bundle_costs.h); a robust loss acts on a block's whole squared
 // norm, so with a loss (and when asked, group_views = false) each observation
-// is its own block instead.
+// is its own block instead.  A splined camera's view is one block per knot patch
+// of its points instead (bundle_patches.h, ModelOps::split).
 #pragma once
 
 #include <cstdint>
