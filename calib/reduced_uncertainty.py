@@ -35,7 +35,7 @@ from rigcal.calib.bundle_checks import POSE_DOF
 from rigcal.calib.models import project
 from rigcal.calib.poses import Pose
 from rigcal.calib.uncertainty import (Solution, StateInformation, _AddedView, _check_camera,
-                                      _observation_jacobian, _pose_derivative,
+                                      checked_added_view, _observation_jacobian, _pose_derivative,
                                       _query_points, _skew, worst_direction_stdev)
 from rigcal.errors import InputError
 
@@ -130,14 +130,7 @@ def reduced_with_view(reduced: ReducedInformation, rig_from_target: Pose, camera
     """`reduced` with one more position observed (first order; calib.uncertainty.
     with_added_view's meaning): rig_from_target Pose(R (3, 3), t (3,)), camera and
     point (K,) int the view's observations."""
-    camera, point = np.asarray(camera, int).ravel(), np.asarray(point, int).ravel()
-    if camera.shape != point.shape:
-        raise InputError(f"camera {camera.shape} and point {point.shape} must have one "
-                         "entry per observation", source="camera")
-    R, t = np.asarray(rig_from_target.R, float), np.asarray(rig_from_target.t, float)
-    if R.shape != (3, 3) or t.shape != (3,):
-        raise InputError(f"must be one pose, R (3, 3) and t (3,), got {R.shape}, {t.shape}",
-                         source="rig_from_target")
+    camera, point, R, t = checked_added_view(rig_from_target, camera, point)
     s = reduced.solution
     position = s.rig_from_target.R.shape[0]
     solution = dataclasses.replace(

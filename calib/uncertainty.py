@@ -332,6 +332,20 @@ class _AddedView(NamedTuple):
     warp: np.ndarray
 
 
+def checked_added_view(rig_from_target: Pose, camera, point):
+    """(camera (K,) int, point (K,) int, R (3, 3), t (3,)) of an added view's arguments
+    (with_added_view's), checked."""
+    camera, point = np.asarray(camera, int).ravel(), np.asarray(point, int).ravel()
+    if camera.shape != point.shape:
+        raise InputError(f"camera {camera.shape} and point {point.shape} must have one "
+                         "entry per observation", source="camera")
+    R, t = np.asarray(rig_from_target.R, float), np.asarray(rig_from_target.t, float)
+    if R.shape != (3, 3) or t.shape != (3,):
+        raise InputError(f"must be one pose, R (3, 3) and t (3,), got {R.shape}, {t.shape}",
+                         source="rig_from_target")
+    return camera, point, R, t
+
+
 def with_added_view(information: StateInformation, rig_from_target: Pose, camera, point
                     ) -> StateInformation:
     """`information` with one more target position observed, to first order: the view's
@@ -344,14 +358,7 @@ def with_added_view(information: StateInformation, rig_from_target: Pose, camera
     camera, point    (K,) int: camera index and target point index of each observation
                      (the pixels themselves do not enter the first order; unit weights)
     """
-    camera, point = np.asarray(camera, int).ravel(), np.asarray(point, int).ravel()
-    if camera.shape != point.shape:
-        raise InputError(f"camera {camera.shape} and point {point.shape} must have one "
-                         "entry per observation", source="camera")
-    R, t = np.asarray(rig_from_target.R, float), np.asarray(rig_from_target.t, float)
-    if R.shape != (3, 3) or t.shape != (3,):
-        raise InputError(f"must be one pose, R (3, 3) and t (3,), got {R.shape}, {t.shape}",
-                         source="rig_from_target")
+    camera, point, R, t = checked_added_view(rig_from_target, camera, point)
     s = information.solution
     position = s.rig_from_target.R.shape[0]
     varies_motion = bool(np.any(information.rig_from_target_columns >= 0))

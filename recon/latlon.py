@@ -43,7 +43,7 @@ from rigcal.calib import poses
 from rigcal.calib.camera import Camera, CameraRig
 from rigcal.calib.models import project, unproject
 from rigcal.errors import InputError
-from rigcal.recon.rectify import RectifyOptions, common_rotation, rectify
+from rigcal.recon.rectify import RectifyOptions, rectify, stereo_pair
 from rigcal.recon.triangulate import select_cameras
 
 #: A pinhole rectified image holds a field of view well below 180°; beyond this full
@@ -318,14 +318,7 @@ def remap_tables(camera: Camera, R_rect_from_cam: np.ndarray, rectification_grid
 def rectify_latlon(rig: CameraRig, *, cameras: tuple[int | str, int | str] = (0, 1),
                    options: LatlonOptions = LatlonOptions()) -> LatlonRectification:
     """Latitude–longitude rectification of rig cameras `cameras` (left first)."""
-    if isinstance(rig, CameraRig) and len(rig.cameras) < 2:
-        raise InputError("the rig has one camera: stereo needs two", source="rig")
-    indices = select_cameras(rig, cameras)
-    if len(indices) != 2:
-        raise InputError(f"needs exactly two cameras, got {len(indices)}", source="cameras")
-    pair = [rig.cameras[i] for i in indices]
-    cam1_from_cam0 = poses.compose(*pair[1].cam_from_rig, *poses.invert(*pair[0].cam_from_rig))
-    rotations = common_rotation(cam1_from_cam0)
+    indices, pair, baseline, rotations = stereo_pair(rig, cameras)
     extent = _combined_extent([_extent(c, R, options) for c, R in zip(pair, rotations)],
                               options)
     span = np.array([extent[1] - extent[0], extent[3] - extent[2]])
@@ -338,7 +331,7 @@ def rectify_latlon(rig: CameraRig, *, cameras: tuple[int | str, int | str] = (0,
     rig_from_cam0 = poses.invert(*pair[0].cam_from_rig)
     rig_from_rect0 = poses.compose(*rig_from_cam0, rotations[0].T, np.zeros(3))
     shell = LatlonRectification((indices[0], indices[1]), rotations, focal, centre,
-                                (width, height), float(np.linalg.norm(cam1_from_cam0.t)),
+                                (width, height), baseline,
                                 rig_from_rect0, ((None, None), (None, None)))
     grid = shell.pixel_rays()
     maps = tuple(remap_tables(c, R, grid, options.fov_deg) for c, R in zip(pair, rotations))

@@ -221,9 +221,11 @@ def remap_tables(camera: Camera, R_rect_from_cam: np.ndarray, K: np.ndarray,
     return source[..., 0], source[..., 1]
 
 
-def rectify(rig: CameraRig, *, cameras: tuple[int | str, int | str] = (0, 1),
-            options: RectifyOptions = RectifyOptions()) -> StereoRectification:
-    """Rectification of rig cameras `cameras` (left first), with its remap tables."""
+def stereo_pair(rig: CameraRig, cameras: tuple[int | str, int | str]
+                ) -> tuple[list[int], list[Camera], float, tuple[np.ndarray, np.ndarray]]:
+    """(the two rig cameras' indices and cameras, left first; the baseline, the rig's
+    length unit; each camera's R_rect_from_cam (3, 3) of common_rotation) of a
+    rectification of `cameras`, the arguments checked."""
     if isinstance(rig, CameraRig) and len(rig.cameras) < 2:
         raise InputError("the rig has one camera: stereo needs two", source="rig")
     indices = select_cameras(rig, cameras)
@@ -232,12 +234,19 @@ def rectify(rig: CameraRig, *, cameras: tuple[int | str, int | str] = (0, 1),
     pair = [rig.cameras[i] for i in indices]
     cam1_from_cam0 = poses.compose(*pair[1].cam_from_rig, *poses.invert(*pair[0].cam_from_rig))
     rotations = common_rotation(cam1_from_cam0)
+    return indices, pair, float(np.linalg.norm(cam1_from_cam0.t)), rotations
+
+
+def rectify(rig: CameraRig, *, cameras: tuple[int | str, int | str] = (0, 1),
+            options: RectifyOptions = RectifyOptions()) -> StereoRectification:
+    """Rectification of rig cameras `cameras` (left first), with its remap tables."""
+    indices, pair, baseline, rotations = stereo_pair(rig, cameras)
     K, size = _rectified_camera(pair, rotations, options)
     maps = tuple(remap_tables(c, R, K, size) for c, R in zip(pair, rotations))
     rig_from_cam0 = poses.invert(*pair[0].cam_from_rig)
     rig_from_rect0 = poses.compose(*rig_from_cam0, rotations[0].T, np.zeros(3))
     return StereoRectification((indices[0], indices[1]), rotations, K, size,
-                               float(np.linalg.norm(cam1_from_cam0.t)), rig_from_rect0, maps)
+                               baseline, rig_from_rect0, maps)
 
 
 # ------------------------------------------------------------------ using it

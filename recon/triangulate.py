@@ -259,15 +259,21 @@ def _pair(rig: CameraRig, indices: list[int], x: np.ndarray, *, refine_iteration
     return in_rig, result.status
 
 
-def _rays(rig: CameraRig, indices: list[int], x: np.ndarray, *, refine_iterations: int,
-          min_parallax_rad: float):
+def _in_rig_frame(triangulate, rig: CameraRig, indices: list[int], x: np.ndarray, *,
+                  refine_iterations: int, min_parallax_rad: float):
+    """(points (N, 3) in the rig frame, status (N,)) of calib.triangulation's N-view
+    `triangulate` (triangulate_views or triangulate_rays) over rig cameras `indices`."""
     cameras = [rig.cameras[i] for i in indices]
-    result = calib_triangulation.triangulate_rays(
+    result = triangulate(
         x, models=[c.model for c in cameras], params=[c.params for c in cameras],
         R_cam_from_world=np.stack([c.cam_from_rig.R for c in cameras]),
         t_cam_from_world=np.stack([c.cam_from_rig.t for c in cameras]),
         refine_iterations=refine_iterations, min_parallax_rad=min_parallax_rad)
     return result.points, result.status
+
+
+def _rays(rig: CameraRig, indices: list[int], x: np.ndarray, **kwargs):
+    return _in_rig_frame(calib_triangulation.triangulate_rays, rig, indices, x, **kwargs)
 
 
 def _in_front(rig: CameraRig, indices: list[int], x: np.ndarray) -> np.ndarray:
@@ -283,15 +289,8 @@ def _in_front(rig: CameraRig, indices: list[int], x: np.ndarray) -> np.ndarray:
     return front
 
 
-def _views(rig: CameraRig, indices: list[int], x: np.ndarray, *, refine_iterations: int,
-           min_parallax_rad: float):
-    cameras = [rig.cameras[i] for i in indices]
-    result = calib_triangulation.triangulate_views(
-        x, models=[c.model for c in cameras], params=[c.params for c in cameras],
-        R_cam_from_world=np.stack([c.cam_from_rig.R for c in cameras]),
-        t_cam_from_world=np.stack([c.cam_from_rig.t for c in cameras]),
-        refine_iterations=refine_iterations, min_parallax_rad=min_parallax_rad)
-    return result.points, result.status
+def _views(rig: CameraRig, indices: list[int], x: np.ndarray, **kwargs):
+    return _in_rig_frame(calib_triangulation.triangulate_views, rig, indices, x, **kwargs)
 
 
 def _reprojection_rms(rig: CameraRig, indices: list[int], points: np.ndarray,
