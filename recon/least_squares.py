@@ -15,6 +15,8 @@ rigcal.recon._least_squares).
                         directions orthogonal (the Euclidean upgrade)
     scaled_rotations    the plane at infinity making normalized cameras scaled
                         rotations (the known-K upgrade, recon/stratified/fountain.py)
+    square_pixels       the plane at infinity and absolute conic making cameras'
+                        pixels square and unskewed (recon/stratified/self_calibration.py)
 
 Parameter blocks (the native file's header says the same): L as its 8 entries
 below the diagonal and on it (L[0,0] = sign = +-1 and L[3,3] = 1 fixed, seed 001
@@ -360,3 +362,24 @@ def scaled_rotations(v, cameras, *, max_iterations: int = 100) -> tuple[np.ndarr
     if solved.jacobian is not None:
         solved = solved._replace(jacobian=solved.jacobian / scale)
     return np.asarray(out["v"]) * scale, solved
+
+
+#: Unknowns of square_pixels: A's a01 a02 a11 a12 a22 (A_00 = 1), then q (3).
+SQUARE_PIXELS_SIZE = 8
+
+
+def square_pixels(x, cameras, *, max_iterations: int = 100) -> tuple[np.ndarray, Solved]:
+    """Self-calibration with zero skew and square pixels: the correction
+    X_start = [[A, 0], [q^T, 1]] X_new of a start Euclidean frame, x (8,) = (a01, a02,
+    a11, a12, a22, q0, q1, q2) with A upper triangular, A_00 = 1, making every camera
+    E_j (V, 3, 4) of the start frame, M' = M_j A + m_j q^T ~ K_j R_j, have zero skew
+    and fy = fx (K_j read off the DIAC M' M'^T, HZ §19.3).
+    Returns (x (8,), Solved; residuals (2 V,), per camera skew / fy and fy / fx - 1,
+    Jacobian (2 V, 8)).
+    """
+    cameras = _finite(cameras, "cameras", (-1, 3, 4))
+    if len(cameras) == 0:
+        raise InputError("needs cameras", source="cameras")
+    out = native.fit_square_pixels(_finite(x, "x", (SQUARE_PIXELS_SIZE,)), cameras,
+                                   _iterations(max_iterations))
+    return np.asarray(out["x"]), _solved(out)

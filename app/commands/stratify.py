@@ -154,11 +154,21 @@ def _summary(result: StratifiedReconstruction, pixels: np.ndarray) -> str:
         if len(fit.angles_deg):
             lines.append(f"orthogonal pairs: worst "
                          f"{np.max(np.abs(90 - fit.angles_deg)):.3f} deg off 90")
+    elif result.euclidean_method == "self-calibration":
+        fit = result.orthogonality
+        lines.append(f"self-calibration (zero skew, square pixels: the assumption of the "
+                     f"Euclidean frame): fy/fx {np.min(fit.start_aspect):.4f}.."
+                     f"{np.max(fit.start_aspect):.4f} on the directions' plane at infinity -> "
+                     f"{np.min(fit.aspect):.4f}..{np.max(fit.aspect):.4f} refined, skew "
+                     f"{np.max(np.abs(fit.skew_deg)):.3f} deg at most (Jacobian condition "
+                     f"{fit.condition:.3g}); the directions {np.max(fit.direction_offset):.3f} "
+                     f"scene radii off the plane at infinity at most")
     elif result.orthogonality is not None:
         fit = result.orthogonality
         lines.append(f"orthogonality: worst pair {np.max(np.abs(90 - fit.initial_deg)):.2f} deg "
                      f"-> {np.max(np.abs(90 - fit.angles_deg)):.3f} deg off 90 "
                      f"(condition {fit.condition:.3g})")
+    lines.extend(f"note: {note}" for note in result.notes)
     lines.append(f"scale factor {result.scale:.6g}")
     return "\n".join(lines)
 

@@ -15,7 +15,8 @@ whose Euclidean frame from zero skew and square pixels (manhattan.py, a stated
 assumption) has the squarest cameras; only if no triple is consistent so, the
 triple is also taken as orthogonal (a stated Manhattan assumption) -> the pairs of
 the triple this frame finds within 2 degrees of orthogonal added, and the frame
-refitted with them when its cameras stay as square.
+refitted with them when its cameras stay as square -> the plane at infinity and the
+absolute conic refined together from the square pixels (self_calibration.py).
 """
 from __future__ import annotations
 
@@ -113,12 +114,15 @@ def _subset(measured: Measured, directions) -> Measured:
         direction_labels=tuple(measured.direction_labels[d] for d in directions))
 
 
-def _try(measured: Measured, constraints: SceneConstraints, pairs):
+def _try(measured: Measured, constraints: SceneConstraints, pairs, *,
+         self_calibrate: bool = False):
     """(result or None when refused, constraints): stratify on measured's lines, the
-    directions 0, 1, 2 as the affine frame's axes, square pixels and `pairs`."""
+    directions 0, 1, 2 as the affine frame's axes, square pixels and `pairs`; the
+    triples are compared by their linear frames (self_calibrate False)."""
     c = dataclasses.replace(constraints, lines=measured.lines,
                             line_direction=measured.line_direction,
-                            orthogonal=np.asarray(pairs, int).reshape(-1, 2), axes=(0, 1, 2))
+                            orthogonal=np.asarray(pairs, int).reshape(-1, 2), axes=(0, 1, 2),
+                            self_calibrate=self_calibrate)
     try:
         return stratify(measured.pixels, c, structure=measured.structure), c
     except InputError:
@@ -175,7 +179,10 @@ def reconstruct(measured: Measured, constraints: SceneConstraints) -> tuple:
         # Kept only when its cameras are at least as square (and so within the limit).
         if refit is not None and _aspect_error(refit) <= _aspect_error(result):
             result, pairs = refit, verified
-    return result, used, pairs
+    # Then both strata refined together from the square pixels (self_calibration.py;
+    # the linear frame kept, and said in result.notes, if that is undetermined).
+    refined, _ = _try(used, constraints, pairs, self_calibrate=True)
+    return (refined if refined is not None else result), used, pairs
 
 
 def write_tables(folder: Path, measured: Measured, orthogonal: np.ndarray) -> dict:

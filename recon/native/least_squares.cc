@@ -23,6 +23,8 @@
 //                        pairs of directions orthogonal (the Euclidean upgrade)
 //   fit_scaled_rotations the plane at infinity (3) making normalized cameras scaled
 //                        rotations (the known-K upgrade of fountain.py)
+//   fit_square_pixels    the correction (8) of a Euclidean frame making cameras'
+//                        pixels square and unskewed (self_calibration.py)
 // Each returns the solution, its residuals and (where asked) the Jacobian at it,
 // residuals in the order the rows were given, constraint rows last.
 //
@@ -292,6 +294,23 @@ py::dict FitScaledRotations(const Array& v, const Array& cameras, int max_iterat
   return SolveOneBlock(problem, params, "v", max_iterations);
 }
 
+// x (8) start: a01 a02 a11 a12 a22 q0 q1 q2; cameras (V, 3, 4) E_j of the start frame.
+// Residuals (2 V,): per camera skew and fy / fx - 1; Jacobian (2 V, 8).
+py::dict FitSquarePixels(const Array& x, const Array& cameras, int max_iterations) {
+  RequireSize(x, 8, "x");
+  Require(cameras.ndim() == 3 && cameras.shape(1) == 3 && cameras.shape(2) == 4,
+          "cameras: expected shape (V, 3, 4)");
+  const py::ssize_t count = cameras.shape(0);
+  Require(count > 0, "cameras: needs cameras");
+  std::vector<double> params = Copy(x);
+  ceres::Problem problem;
+  problem.AddParameterBlock(params.data(), 8);
+  for (py::ssize_t j = 0; j < count; ++j)
+    problem.AddResidualBlock(SelfCalibrationError::Create(cameras.data() + 12 * j), nullptr,
+                             params.data());
+  return SolveOneBlock(problem, params, "x", max_iterations);
+}
+
 }  // namespace
 }  // namespace recon
 }  // namespace rigcal
@@ -316,5 +335,7 @@ PYBIND11_MODULE(_least_squares, m) {
   m.def("fit_orthogonality", &r::FitOrthogonality, py::arg("affine"), py::arg("directions"),
         py::arg("pairs"), py::arg("max_iterations"));
   m.def("fit_scaled_rotations", &r::FitScaledRotations, py::arg("v"), py::arg("cameras"),
+        py::arg("max_iterations"));
+  m.def("fit_square_pixels", &r::FitSquarePixels, py::arg("x"), py::arg("cameras"),
         py::arg("max_iterations"));
 }

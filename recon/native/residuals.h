@@ -447,5 +447,51 @@ struct ScaledRotationError {
   double camera_[12];
 };
 
+// Self-calibration with zero skew and square pixels (recon/stratified/self_calibration.py):
+// a camera E_j = [M | m] of a start Euclidean frame, moved by the correction
+// X_start = [[A, 0], [q^T, 1]] X_new (A upper triangular, A_00 = 1; q the plane at
+// infinity's change): M' = M A + m q^T ~ K R.  From the DIAC w = M' M'^T ~ K K^T
+// (HZ §19.3, K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]): cx = w02 / w22, cy = w12 / w22,
+// fy^2 = w11 / w22 - cy^2, s fy = w01 / w22 - cx cy, fx^2 = w00 / w22 - cx^2 - s^2.
+// Residuals (2): s / fy (the skew angle, rad, to first order) and fy / fx - 1.
+struct SelfCalibrationError {
+  explicit SelfCalibrationError(const double* camera) {
+    for (int i = 0; i < 12; ++i) camera_[i] = camera[i];
+  }
+
+  template <typename T>
+  bool operator()(const T* x, T* residual) const {
+    // x: a01 a02 a11 a12 a22 q0 q1 q2.
+    const T A[3][3] = {{T(1.0), x[0], x[1]}, {T(0.0), x[2], x[3]}, {T(0.0), T(0.0), x[4]}};
+    T N[3][3];
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) {
+        N[r][c] = camera_[4 * r + 3] * x[5 + c];
+        for (int k = 0; k <= c; ++k) N[r][c] += camera_[4 * r + k] * A[k][c];
+      }
+    T w[3][3];
+    for (int r = 0; r < 3; ++r)
+      for (int s = r; s < 3; ++s)
+        w[r][s] = N[r][0] * N[s][0] + N[r][1] * N[s][1] + N[r][2] * N[s][2];
+    const T cx = w[0][2] / w[2][2], cy = w[1][2] / w[2][2];
+    const T fy2 = w[1][1] / w[2][2] - cy * cy;
+    const T skew_fy = w[0][1] / w[2][2] - cx * cy;
+    const T skew = skew_fy / sqrt(fy2);
+    const T fx2 = w[0][0] / w[2][2] - cx * cx - skew * skew;
+    residual[0] = skew_fy / fy2;
+    residual[1] = sqrt(fy2 / fx2) - 1.0;
+    return true;
+  }
+
+  // camera (12): E_j, row major.
+  static ceres::CostFunction* Create(const double* camera) {
+    return new ceres::AutoDiffCostFunction<SelfCalibrationError, 2, 8>(
+        new SelfCalibrationError(camera));
+  }
+
+ private:
+  double camera_[12];
+};
+
 }  // namespace recon
 }  // namespace rigcal

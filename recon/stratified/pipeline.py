@@ -13,7 +13,7 @@ import numpy as np
 
 from rigcal.errors import InputError
 from rigcal.recon.stratified import geometry as geo
-from rigcal.recon.stratified import manhattan, uncertainty, upgrade
+from rigcal.recon.stratified import manhattan, self_calibration, uncertainty, upgrade
 from rigcal.recon.stratified.projective import (ProjectiveOptions, ProjectiveStructure,
                                                 projective_structure)
 from rigcal.recon.stratified.upgrade import ImageLines, OrthogonalityFit
@@ -45,6 +45,10 @@ class SceneConstraints:
                     the absolute conic comes from the cameras' zero skew and square
                     pixels and the orthogonal pairs together (manhattan.py; no pair
                     needed)
+    self_calibrate  with square pixels: the plane at infinity and the absolute conic
+                    then refined together from the cameras (self_calibration.py), kept
+                    unless undetermined or contradicted (said in the result's notes);
+                    False: the linear frame on the directions' plane at infinity
     """
 
     lines: ImageLines
@@ -58,6 +62,7 @@ class SceneConstraints:
     length: tuple | None = None
     infinity_method: str = "joint"
     cameras: str = "none"
+    self_calibrate: bool = True
 
 
 class StratifiedReconstruction(NamedTuple):
@@ -73,9 +78,11 @@ class StratifiedReconstruction(NamedTuple):
     affine_points       (N, 3), NaN for outliers
     euclidean_points    (N, 3) (m if a length was given), NaN for outliers
     affine_cameras      (V, 3, 4); euclidean_cameras (V, 3, 4), det M > 0
-    orthogonality       OrthogonalityFit, manhattan.SquarePixelsFit, or None (anchors)
-    euclidean_method    "orthogonality" | "square-pixels" | "anchors"
+    orthogonality       OrthogonalityFit, manhattan.SquarePixelsFit,
+                        self_calibration.SelfCalibrationFit, or None (anchors)
+    euclidean_method    "orthogonality" | "square-pixels" | "self-calibration" | "anchors"
     scale               the factor applied for `length` (1.0 without one)
+    notes               (n,) str: what the run chose not to use, and why
     """
 
     projective: ProjectiveStructure
@@ -93,6 +100,7 @@ class StratifiedReconstruction(NamedTuple):
     orthogonality: OrthogonalityFit | manhattan.SquarePixelsFit | None
     euclidean_method: str
     scale: float
+    notes: tuple = ()
 
 
 def _checked_constraints(c: SceneConstraints, views: int, tracks: int) -> None:
@@ -158,12 +166,25 @@ def _homogeneous_points(projective: ProjectiveStructure, H: np.ndarray) -> np.nd
         np.where(projective.inliers[:, None], 0.0, np.nan)
 
 
-def _square_pixels(projective, pixels, H_affine, infinity, pairs):
-    """manhattan.euclidean_from_square_pixels with the given orthogonal pairs."""
+def _square_pixels(projective, pixels, H_affine, infinity, free, pairs, refine: bool):
+    """manhattan.euclidean_from_square_pixels with the given orthogonal pairs, then
+    (refine) self_calibration.self_calibrate from it, checked against the directions'
+    points at infinity free (D, 4) (not constrained to the plane); (H, fit, method,
+    notes)."""
+    normalization = geo.normalization(pixels).matrices
     fit = manhattan.euclidean_from_square_pixels(
-        projective.P @ np.linalg.inv(H_affine), geo.normalization(pixels).matrices,
+        projective.P @ np.linalg.inv(H_affine), normalization,
         H_affine, (H_affine @ infinity.T).T[:, :3], pairs)
-    return fit.H, fit, "square-pixels"
+    if not refine:
+        return fit.H, fit, "square-pixels", ()
+    try:
+        refined = self_calibration.self_calibrate(
+            projective.P, normalization, fit.H, projective.points, free, pairs)
+    except InputError as error:
+        return fit.H, fit, "square-pixels", (
+            f"self-calibration not used, the plane at infinity is the directions' "
+            f"({error})",)
+    return refined.H, refined, "self-calibration", ()
 
 
 def _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity, pairs):
@@ -213,10 +234,12 @@ def stratify(pixels, constraints: SceneConstraints, *,
     H_affine = upgrade.affine_collineation(axes_V, origin_X, fifth_X)
     pairs = np.asarray(c.orthogonal, dtype=int).reshape(-1, 2)
     if c.cameras == "square-pixels" and len(c.anchor_tracks) < upgrade.MIN_ANCHORS:
-        H_e, fit, method = _square_pixels(projective, pixels, H_affine, infinity, pairs)
+        H_e, fit, method, notes = _square_pixels(projective, pixels, H_affine, infinity,
+                                                 free, pairs, c.self_calibrate)
     else:
         H_e, fit, method = _euclidean(projective, c, axes_V, origin_X, fifth_X, infinity,
                                       pairs)
+        notes = ()
     seen = projective.used(pixels)
     cameras_e, H_e = upgrade.oriented(projective.P, H_e, np.nan_to_num(projective.points), seen)
     scale = 1.0
@@ -235,7 +258,7 @@ def stratify(pixels, constraints: SceneConstraints, *,
     return StratifiedReconstruction(
         projective, infinity, ratio, plane, origin, fifth, H_affine, H_e,
         _homogeneous_points(projective, H_affine), euclidean, cameras_a, cameras_e, fit,
-        method, scale)
+        method, scale, notes)
 
 
 def euclidean_uncertainty(pixels, result: StratifiedReconstruction,
