@@ -16,6 +16,8 @@ reference lines' angles for comparison.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import sys
 from pathlib import Path
 from typing import NamedTuple
@@ -374,25 +376,33 @@ def _images_row(name: str, folder, truth_centres=None, K=None) -> str:
                                             cameras="square-pixels")
     try:
         result, used, pairs = si.reconstruct(measured, constraints)
+        linear, _, _ = si.reconstruct(measured, dataclasses.replace(constraints,
+                                                                    self_calibrate=False))
     except InputError as error:
         return (f"| {name} | {measured.pixels.shape[1]} | {counts} | refused: {error} | - | "
                 f"{since(start).wall:.0f} |")
-    centres = []
-    for camera in result.euclidean_cameras:
-        centres.append(-np.linalg.solve(camera[:, :3], camera[:, 3]))
     text = "-"
     if truth_centres is not None:
-        fit = absolute_orientation(truth_centres, np.array(centres), with_scale=True)
-        errors = np.linalg.norm(fit.residuals, axis=1)
-        text = f"{np.sqrt(np.mean(errors**2)):.4f} / {np.max(errors):.4f}"
+        text = (f"{_centre_errors(result, truth_centres)} (the directions' plane at infinity "
+                f"alone: {_centre_errors(linear, truth_centres)}")
         if K is not None:
-            text += (f" (with the known-K plane at infinity instead: "
-                     f"{_known_plane_centres(measured, K, truth_centres)})")
+            text += (f"; the known-K plane at infinity: "
+                     f"{_known_plane_centres(measured, K, truth_centres)}")
+        text += ")"
     fit = result.orthogonality
+    method = result.euclidean_method + "".join(f" ({note})" for note in result.notes)
     return (f"| {name} | {measured.pixels.shape[1]} | {counts} | triple "
-            f"{', '.join(used.direction_labels[:3])}, {len(pairs)} pairs, fy/fx "
-            f"{np.min(fit.aspect):.3f}..{np.max(fit.aspect):.3f} | {text} | "
+            f"{', '.join(used.direction_labels[:3])}, {len(pairs)} pairs, {method}, fy/fx "
+            f"{np.min(fit.aspect):.4f}..{np.max(fit.aspect):.4f} | {text} | "
             f"{since(start).wall:.0f} |")
+
+
+def _centre_errors(result, truth_centres: np.ndarray) -> str:
+    """Camera centre RMS / max (m) of result's Euclidean cameras after a similarity."""
+    centres = [-np.linalg.solve(c[:, :3], c[:, 3]) for c in result.euclidean_cameras]
+    fit = absolute_orientation(truth_centres, np.array(centres), with_scale=True)
+    errors = np.linalg.norm(fit.residuals, axis=1)
+    return f"{np.sqrt(np.mean(errors**2)):.4f} / {np.max(errors):.4f}"
 
 
 def _house_row(max_draws: int = 2000) -> str:

@@ -41,8 +41,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(with TRACKS.vnl)")
     parser.add_argument("--cameras", choices=CAMERA_ASSUMPTIONS,
                         help="assume of the cameras: square-pixels (zero skew, square "
-                             "pixels: the Euclidean frame from them and any orthogonal pairs; "
-                             "default for a FOLDER) or none (the orthogonal pairs alone, >= 5 "
+                             "pixels: the Euclidean frame from them and any orthogonal pairs, "
+                             "then the plane at infinity self-calibrated from them; default "
+                             "for a FOLDER) or none (the orthogonal pairs alone, >= 5 "
                              "with non-axis ones; default for tables)")
     parser.add_argument("--tables-only", action="store_true",
                         help="with a FOLDER: measure and write the tables (tracks, segments, "

@@ -181,7 +181,7 @@ def reconstruct(measured: Measured, constraints: SceneConstraints) -> tuple:
             result, pairs = refit, verified
     # Then both strata refined together from the square pixels (self_calibration.py;
     # the linear frame kept, and said in result.notes, if that is undetermined).
-    refined, _ = _try(used, constraints, pairs, self_calibrate=True)
+    refined, _ = _try(used, constraints, pairs, self_calibrate=constraints.self_calibrate)
     return (refined if refined is not None else result), used, pairs
 
 
