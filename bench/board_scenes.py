@@ -81,14 +81,16 @@ def pose(rng, tilt_deg: float, partial: bool, *, width: float, centre: np.ndarra
 
 
 def render_scenes(spec, *, seed: int, tilts, supersample: int, width: float, centre,
-                  base: np.ndarray = np.eye(3)) -> list[Scene]:
-    """For every tilt, one whole and one partial view at each (blur, noise) of BLURS_PX,
-    NOISES: 6 scenes a tilt, drawn from one generator seeded `seed` (pose's other args)."""
+                  base: np.ndarray = np.eye(3),
+                  conditions=tuple(zip(BLURS_PX, NOISES))) -> list[Scene]:
+    """For every tilt, one whole and one partial view at each (blur px, noise) of
+    `conditions` (by default BLURS_PX with NOISES: 6 scenes a tilt), drawn from one
+    generator seeded `seed` (pose's other args)."""
     rays = ray_grids(unproject, SIZE)
     rng = np.random.default_rng(seed)
     scenes = []
     for tilt in tilts:
-        for blur, noise in zip(BLURS_PX, NOISES):
+        for blur, noise in conditions:
             for partial in (False, True):
                 R, t = pose(rng, tilt, partial, width=width, centre=centre, base=base)
                 options = RenderOptions(supersample=supersample, blur_sigma_px=blur,
@@ -165,8 +167,8 @@ class Tally(NamedTuple):
 
 def measure(scenes: list[Scene], methods: dict[str, Method], *, repeats: int,
             labels: dict[str, Labels] | None = None) -> dict[str, Tally]:
-    """Per method: corners within CORRECT_WITHIN_PX of their id's truth (found), the others
-    (wrong), their errors, and the best-of-`repeats` times per image (mean over scenes);
+    """Per method: visible corners within CORRECT_WITHIN_PX of their id's truth (found), the
+    corners beyond it (wrong), their errors, and the best-of-`repeats` times per image (mean over scenes);
     methods interleaved on each image.  labels: per method, how its ids are scored
     (default AS_GIVEN)."""
     labels = labels or {}
@@ -177,6 +179,10 @@ def measure(scenes: list[Scene], methods: dict[str, Method], *, repeats: int,
             (ids, pixels), seconds = best_of(lambda: run(scene.image), repeats=repeats)
             ids, error = _labelled(ids, pixels, scene.truth, labels.get(name, AS_GIVEN))
             correct = np.linalg.norm(error, axis=-1) <= CORRECT_WITHIN_PX
+            # A right corner beyond the visible margin is neither found nor wrong: it is
+            # outside the denominator (counting it would put the rate above 100 %).
+            counted = ~correct | scene.visible[ids]
+            ids, error, correct = ids[counted], error[counted], correct[counted]
             p = parts[name]
             p["found"] += int(correct.sum())
             p["found_partial"] += int(correct.sum()) if scene.partial else 0

@@ -2,7 +2,7 @@
 the same boards, on renders with exact corners (the ChArUco table is bench/charuco.py's).
 
     .venv/bin/python -m bench.boards            # the three tables (~2 min)
-    .venv/bin/python -m bench.boards --quick    # tilts 0 and 55 only
+    .venv/bin/python -m bench.boards --quick    # tilts 0 and 55, blur 0.5 px and 1 % noise only
 
 Renders as bench/charuco.py's (bench/board_scenes.py: 752 x 480 pinhole camera, f = 600 px,
 board at 0.55-0.8 m, tilts 0/20/40/55/70 degrees about a random axis, blur sigma
@@ -61,6 +61,8 @@ from rigcal.targets.square_grid import detect_square_grid
 
 TILTS_DEG = (0, 20, 40, 55, 70)
 QUICK_TILTS_DEG = (0, 55)
+#: --quick renders only the sharpest (blur px, noise) at each tilt: a check of the tables, not a benchmark
+QUICK_CONDITIONS = ((BLURS_PX[0], NOISES[0]),)
 # One run per method and image: SB's 0.2-0.5 s calls vary less than the load does, and 3
 # would triple the run.
 REPEATS = 1
@@ -170,12 +172,12 @@ BOARDS = (
 
 # ---------------------------------------------------------------- the tables
 
-def _scenes(board: Board, spec, seed: int, tilts):
+def _scenes(board: Board, spec, seed: int, tilts, conditions):
     points = spec.points()
     low, high = points.min(axis=0), points.max(axis=0)
     return render_scenes(spec, seed=seed, tilts=tilts, supersample=board.supersample,
                          width=float(high[0] - low[0]), centre=(low + high) / 2,
-                         base=canonical_rotation(spec))
+                         base=canonical_rotation(spec), conditions=conditions)
 
 
 def _percent(found: int, visible: int) -> str:
@@ -207,7 +209,8 @@ def bench_board(board: Board, *, seed: int = 21, quick: bool = False) -> str:
     views, wrong ids, RMS / p95 / bias, RMS on the corners both it and the reference found,
     times, and the time ratio to the reference (the first OpenCV method)."""
     spec = resolve_spec(board.name)
-    scenes = _scenes(board, spec, seed, QUICK_TILTS_DEG if quick else TILTS_DEG)
+    conditions = QUICK_CONDITIONS if quick else tuple(zip(BLURS_PX, NOISES))
+    scenes = _scenes(board, spec, seed, QUICK_TILTS_DEG if quick else TILTS_DEG, conditions)
     methods = board.methods(spec)
     reference = next(iter(methods))
     rows = list(HEADER)
@@ -217,8 +220,9 @@ def bench_board(board: Board, *, seed: int = 21, quick: bool = False) -> str:
                           labels={name: labels for name, (_, labels) in methods.items()})
         rows += _rows(tilt, tallies, reference)
     return (f"### {board.title}, {SIZE[0]}x{SIZE[1]} renders of {board.name}, blur "
-            f"{'/'.join(map(str, BLURS_PX))} px, noise {'/'.join(f'{100 * n:.0f}' for n in NOISES)}"
-            f" %, whole and partial views (6 images per tilt, seed {seed}; load average "
+            f"{'/'.join(str(b) for b, _ in conditions)} px, noise "
+            f"{'/'.join(f'{100 * n:.0f}' for _, n in conditions)} %, whole and partial views "
+            f"({2 * len(conditions)} images per tilt, seed {seed}; load average "
             f"{load_average()})\n\n" + "\n".join(rows) + f"\n\nReference: {reference}. "
             f"{board.note}.\n")
 
@@ -230,7 +234,8 @@ def bench_boards(*, seed: int = 21, quick: bool = False) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="tilts 0 and 55 only")
+    parser.add_argument("--quick", action="store_true",
+                        help="tilts 0 and 55, blur 0.5 px and 1 %% noise only")
     parser.add_argument("--seed", type=int, default=21)
     parser.add_argument("--boards", default=",".join(b.name for b in BOARDS),
                         help="comma-separated built-in specs, of " + ", ".join(b.name for b in BOARDS))
