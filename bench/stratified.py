@@ -173,6 +173,47 @@ def _house_errors(result, reference, house, pixels) -> str:
     return " / ".join(texts)
 
 
+def _triangulated(P: np.ndarray, x: np.ndarray, *, iterations: int = 10) -> np.ndarray:
+    """(N, 3) points of the observations x (V, N, 2) (NaN: not used) with the pixel
+    cameras P (V, 3, 4): linear intersection, then Gauss-Newton on the reprojection
+    error (the points are independent given the cameras)."""
+    seen = np.isfinite(x[..., 0])
+    X = upgrade.to_inhomogeneous(geo.intersect_rays(P, x))
+    for _ in range(iterations):
+        h = np.einsum("vij,nj->vni", P, geo.homogeneous(X))
+        projected = h[..., :2] / h[..., 2:]
+        r = np.where(seen[..., None], projected - x, 0.0)
+        J = (P[:, None, :2, :3] - projected[..., None] * P[:, None, 2:3, :3]) / h[..., 2:, None]
+        J = np.where(seen[..., None, None], J, 0.0)                       # (V, N, 2, 3)
+        X = X - np.linalg.solve(np.einsum("vnai,vnaj->nij", J, J),
+                                np.einsum("vnai,vna->ni", J, r)[..., None])[..., 0]
+    return X
+
+
+def _vgg_cameras_errors(result, reference, house, pixels) -> str:
+    """What the observations determine: the same tracks triangulated with VGG's own
+    cameras, from all their observations and from those the pipeline kept, 3-D RMS
+    against VGG's points (% radius); then ours and VGG's on the tracks that kept every
+    observation (ours aligned by a similarity on those)."""
+    chosen = result.projective.inliers
+    seen = np.isfinite(pixels[..., 0])
+    used = result.projective.used(pixels)
+    radius = np.sqrt(np.mean(np.sum((reference - reference.mean(0))**2, axis=1)))
+
+    def rms(points, tracks):
+        return 100 * np.sqrt(np.mean(np.sum((points[tracks] - reference[tracks])**2, 1))) / radius
+
+    every = _triangulated(house.reference_P, pixels)
+    kept = _triangulated(house.reference_P, np.where(used[..., None], pixels, np.nan))
+    whole = chosen & ~np.any(seen & ~used, axis=0)
+    ours = absolute_orientation(reference[whole], result.euclidean_points[whole],
+                                with_scale=True)
+    return (f"with VGG's cameras from all observations {rms(every, chosen):.2f}, from the "
+            f"kept ones {rms(kept, chosen):.2f} % radius; on the {int(whole.sum())} tracks "
+            f"that kept every observation, VGG's cameras {rms(kept, whole):.2f}, ours "
+            f"{100 * ours.rms / radius:.2f}")
+
+
 def bench_house(*, max_draws: int = 2000) -> str:
     """VGG Model House, all 10 views, Euclidean frame from 13 anchors; outliers per
     observation against those of VGG's own cameras (_reference_outliers)."""
@@ -210,7 +251,9 @@ def bench_house(*, max_draws: int = 2000) -> str:
             f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n\n"
             f"3-D RMS % radius, all reconstructed tracks / those whose VGG point agrees "
             f"with their kept observations (2 px): {_house_errors(result, reference, house, pixels)}; "
-            f"median {100 * accuracy.point_median_relative:.2f}.\n")
+            f"median {100 * accuracy.point_median_relative:.2f}. The same tracks "
+            f"triangulated {_vgg_cameras_errors(result, reference, house, pixels)} % "
+            f"radius.\n")
 
 
 def _route_run(scene, lines, route: str, max_draws: int):
@@ -306,10 +349,10 @@ def bench_fountain(*, scale: float = 0.25, max_draws: int = 300,
 def _known_K_directions(measured, K: np.ndarray) -> str:
     """The directions found, seen in the known-K Euclidean frame of the same projective
     structure (fountain.upgrade_with_known_K): each one's distance from the plane at
-    infinity (|W| / |XYZ| x the median point distance from the median point: how far
-    off a finite point it is, in scene sizes), and the angles between the three nearest
-    the plane."""
-    from rigcal.recon.stratified import fountain, vanishing
+    infinity (self_calibration.direction_offsets: |W| / |XYZ| in the frame of unit RMS
+    scene radius, the inverse distance of the finite point it stands for), and the
+    angles between the three nearest the plane."""
+    from rigcal.recon.stratified import fountain, self_calibration, vanishing
     structure = measured.structure
     points = np.nan_to_num(structure.points)
     known = fountain.upgrade_with_known_K(structure.P, K)
@@ -321,15 +364,14 @@ def _known_K_directions(measured, K: np.ndarray) -> str:
             measured.lines.segments[members]), structure.P[measured.lines.view[members]]))
         V.append(vanishing.geometric_fit(structure.P, measured.lines.view[members],
                                          measured.lines.segments[members], start))
+    H = self_calibration.unit_scene(H, points[structure.inliers]) @ H
     E = (H @ np.array(V).T).T
-    xyz = upgrade.to_inhomogeneous((H @ points[structure.inliers].T).T)
-    size = np.median(np.linalg.norm(xyz - np.median(xyz, axis=0), axis=1))
-    off = np.abs(E[:, 3]) / np.linalg.norm(E[:, :3], axis=1) * size
+    off = self_calibration.direction_offsets(H, np.array(V))
     nearest = np.argsort(off)[:3]
     unit = geo.unit_rows(E[nearest, :3])
     angles = np.degrees(np.arccos(np.clip(np.abs(unit @ unit.T), 0, 1)))
     labels = [measured.direction_labels[k] for k in nearest]
-    return ("off the known-K plane at infinity (scene sizes): "
+    return ("off the known-K plane at infinity (scene radii): "
             + ", ".join(f"{d} {o:.3f}" for d, o in zip(measured.direction_labels, off))
             + f"; nearest three {', '.join(labels)}: angles {angles[0, 1]:.1f}, "
             f"{angles[0, 2]:.1f}, {angles[1, 2]:.1f} deg")
@@ -391,6 +433,10 @@ def _images_row(name: str, folder, truth_centres=None, K=None) -> str:
         text += ")"
     fit = result.orthogonality
     method = result.euclidean_method + "".join(f" ({note})" for note in result.notes)
+    if result.euclidean_method == "self-calibration":
+        method += (f" (Jacobian condition {fit.condition:.0f}, standard deviations <= "
+                   f"{np.max(fit.std):.4f}; fy/fx {np.min(fit.start_aspect):.4f}.."
+                   f"{np.max(fit.start_aspect):.4f} before)")
     return (f"| {name} | {measured.pixels.shape[1]} | {counts} | triple "
             f"{', '.join(used.direction_labels[:3])}, {len(pairs)} pairs, {method}, fy/fx "
             f"{np.min(fit.aspect):.4f}..{np.max(fit.aspect):.4f} | {text} | "
