@@ -162,7 +162,8 @@ def _summary(result: StratifiedReconstruction, pixels: np.ndarray) -> str:
                      f"{np.max(fit.start_aspect):.4f} on the directions' plane at infinity -> "
                      f"{np.min(fit.aspect):.4f}..{np.max(fit.aspect):.4f} refined, skew "
                      f"{np.max(np.abs(fit.skew_deg)):.3f} deg at most (Jacobian condition "
-                     f"{fit.condition:.3g}); the directions {np.max(fit.direction_offset):.3f} "
+                     f"{fit.condition:.3g}, standard deviations <= {np.max(fit.std):.2g}); "
+                     f"the directions {np.max(fit.direction_offset):.3f} "
                      f"scene radii off the plane at infinity at most")
     elif result.orthogonality is not None:
         fit = result.orthogonality

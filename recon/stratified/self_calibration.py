@@ -98,9 +98,9 @@ class SelfCalibrationFit(NamedTuple):
     angles_deg: np.ndarray
 
 
-def _unit_scene(H_start: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """The similarity S (4, 4) taking the start frame's finite points (N, 4)
-    projective, NaN rows skipped) to centroid 0 and RMS radius 1."""
+def unit_scene(H_start: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The similarity S (4, 4) taking the finite points (N, 4) (projective, NaN rows
+    skipped) of the frame H_start (4, 4) to centroid 0 and RMS radius 1."""
     xyz = upgrade.to_inhomogeneous((H_start @ points[np.all(np.isfinite(points), 1)].T).T)
     xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
     if len(xyz) < 4:
@@ -121,7 +121,7 @@ def correction(x: np.ndarray) -> np.ndarray:
     return np.linalg.inv(G_inverse)
 
 
-def _direction_offsets(H: np.ndarray, infinity: np.ndarray) -> np.ndarray:
+def direction_offsets(H: np.ndarray, infinity: np.ndarray) -> np.ndarray:
     """|W| / |XYZ| (D,) of the points at infinity (D, 4) in the frame H (unit radius)."""
     E = (H @ np.asarray(infinity, float).reshape(-1, 4).T).T
     return np.abs(E[:, 3]) / np.linalg.norm(E[:, :3], axis=1)
@@ -159,7 +159,7 @@ def self_calibrate(P: np.ndarray, normalization: np.ndarray, H_start: np.ndarray
         raise InputError(f"self-calibration from zero skew and square pixels needs >= "
                          f"{MIN_VIEWS} views (8 unknowns, 2 per view), got {len(P)}",
                          source="views")
-    H1 = _unit_scene(H_start, points) @ H_start
+    H1 = unit_scene(H_start, points) @ H_start
     cameras = normalization @ P @ np.linalg.inv(H1)
     cameras /= np.linalg.norm(cameras[:, :, :3], axis=(1, 2), keepdims=True)
     start_aspect, start_skew = manhattan.intrinsics_shape(cameras)
@@ -187,7 +187,7 @@ def self_calibrate(P: np.ndarray, normalization: np.ndarray, H_start: np.ndarray
                          source="views")
     infinity = np.zeros((0, 4)) if infinity is None else np.asarray(infinity, float)
     pairs = np.zeros((0, 2), int) if pairs is None else np.asarray(pairs, int).reshape(-1, 2)
-    offsets = _direction_offsets(G @ H1, infinity)
+    offsets = direction_offsets(G @ H1, infinity)
     if len(offsets) and np.max(offsets) > MAX_DIRECTION_OFFSET:
         k = int(np.argmax(offsets))
         raise InputError(f"the self-calibrated plane at infinity leaves direction {k} "
