@@ -98,3 +98,26 @@ def test_a_direction_off_the_refined_plane_is_refused(rng):
     assert np.max(fit.direction_offset) < 1e-6
     with pytest.raises(InputError, match="direction 3"):
         sc.self_calibrate(P, T, H_true, X, infinity)
+
+
+@pytest.mark.parametrize("views, why", [(3, ">= 4 views"), (6, "do not fix")])
+def test_stratify_keeps_the_linear_frame_and_says_why(views, why):
+    # The urban scene's cameras lie on a level arc, turned about the vertical (their
+    # rotation axes nearly parallel: near-critical for this self-calibration) and drawn
+    # with fy/fx within 1 +- 0.02 (synthetic.py), which the assumption ignores; the
+    # residuals then leave the unknowns' standard deviations at 0.2-50 (seeds 0-2), far
+    # above MAX_STD.  The linear frame is kept, with a note, and is as accurate as
+    # test_stratified_images requires of it (median 3-D error < 1 % of the radius).
+    from rigcal.recon.stratified import evaluate, pipeline, synthetic, upgrade
+    from rigcal.recon.stratified import projective as pj
+    scene = synthetic.urban_scene(synthetic.SceneOptions(views=views, seed=0,
+                                                        outlier_fraction=0.0))
+    lines = upgrade.ImageLines(*scene.lines)
+    result = pipeline.stratify(scene.pixels, pipeline.SceneConstraints(
+        lines, scene.line_direction, np.array([(0, 1), (0, 2), (1, 2)]), axes=(0, 1, 2),
+        cameras="square-pixels"), options=pj.ProjectiveOptions(max_draws=300))
+    assert result.euclidean_method == "square-pixels"
+    assert len(result.notes) == 1 and why in result.notes[0]
+    accuracy = evaluate.accuracy(result, lines, scene.line_direction, scene.orthogonal,
+                                 scene.points)
+    assert accuracy.point_median_relative < 0.01
