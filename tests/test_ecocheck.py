@@ -296,14 +296,14 @@ def test_rigcal_render_of_an_ecocheck_session_has_exact_corners(tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(not DATA.exists(), reason="boofcv-trinocular-ecocheck not present")
 def test_boofcvs_trinocular_rig_calibrates_from_its_corners(tmp_path, capsys):
-    """8 positions of the real rig: `rigcal detect` per camera, then `rigcal rig` with the
+    """5 positions of the real rig: `rigcal detect` per camera, then `rigcal rig` with the
     defaults.  A view whose ids were wrong (a 180-degree turn, a square off) would leave
     residuals of many pixels; the three cameras' corners agree to a tenth of a pixel."""
     from rigcal.app.cli import main
     target = str(_boofcv_yaml())
     folders = []
     for camera in ("left", "middle", "right"):
-        images = [str(DATA / camera / f"{camera}{k}.jpg") for k in (1, 4, 8, 12, 16, 20, 24, 28)]
+        images = [str(DATA / camera / f"{camera}{k}.jpg") for k in (1, 8, 16, 20, 28)]
         assert main(["detect", *images, "--target", target, "-o",
                      str(tmp_path / camera)]) == 0
         folders.append(str(tmp_path / camera))

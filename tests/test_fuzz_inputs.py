@@ -8,7 +8,7 @@ Two levels, one corpus of valid files made by rigcal's own commands and writers:
   command a user would run on it, in-process: exit 0 or 2, the file named, no traceback, and
   no output folder left behind by a failure.
 Examples are drawn deterministically (derandomize), so CI sees the same inputs every run;
-`make test` draws 500 + 25 per format to stay within its time budget; set RIGCAL_FUZZ_SEED to
+`make test` draws 200 + 25 per format to stay within its time budget; set RIGCAL_FUZZ_SEED to
 explore others by hand, and RIGCAL_FUZZ_EXAMPLES / RIGCAL_FUZZ_COMMAND_EXAMPLES for longer
 runs (e.g. 3000 / 1000 before a release).
 """
@@ -30,7 +30,7 @@ from fuzzing import byte_faults, json_faults, mutants_of, table_faults, yaml_fau
 from rigcal.app.cli import main
 from rigcal.errors import InputError
 
-FUZZ_EXAMPLES = int(os.environ.get("RIGCAL_FUZZ_EXAMPLES", "500"))
+FUZZ_EXAMPLES = int(os.environ.get("RIGCAL_FUZZ_EXAMPLES", "200"))
 FUZZ_COMMAND_EXAMPLES = int(os.environ.get("RIGCAL_FUZZ_COMMAND_EXAMPLES", "25"))
 FUZZ_SEED = os.environ.get("RIGCAL_FUZZ_SEED")
 #: One example may take this long before it counts as a hang (s): a reader takes

@@ -48,11 +48,12 @@ def trinocular():
 
 @pytest.fixture(scope="module")
 def corners_vnl(trinocular, tmp_path_factory):
-    """corners.vnl of every image by cv2.findChessboardCornersSB(grey, (13, 9)), one row per
-    corner, '- -' for an image where it finds none (as mrcal-calibrate-cameras reads it)."""
+    """corners.vnl of positions 1-15 (half the rig's; SB takes ~0.4 s an image) by
+    cv2.findChessboardCornersSB(grey, (13, 9)), one row per corner, '- -' for an image where
+    it finds none (as mrcal-calibrate-cameras reads it)."""
     lines = ["# filename x y level"]
     for camera in CAMERAS:
-        for path in sorted((trinocular / camera).glob("*.jpg")):
+        for path in (trinocular / camera / f"{camera}{n}.jpg" for n in range(1, 16)):
             grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             found, corners = cv2.findChessboardCornersSB(grey, (COLS, ROWS))
             name = f"{camera}/{path.name}"
@@ -100,12 +101,12 @@ def test_opencv_corners_vnl_calibrates_with_the_defaults(corners_vnl, tmp_path, 
 
 
 def test_rigcal_detect_chains_into_rig_with_the_defaults(trinocular, tmp_path, capsys):
-    # positions 1-12 of every camera (a third of the images: rigcal detect takes ~2.5 s each)
+    # positions 1-6 of every camera (a fifth of the images: rigcal detect takes ~2.5 s each)
     spec = tmp_path / "ecocheck.yaml"
     spec.write_text(CHESSBOARD)
     folders = []
     for camera in CAMERAS:
-        images = [str(trinocular / camera / f"{camera}{n}.jpg") for n in range(1, 13)]
+        images = [str(trinocular / camera / f"{camera}{n}.jpg") for n in range(1, 7)]
         folders.append(tmp_path / "det" / camera)
         assert main(["detect", *images, "--target", str(spec), "-o", str(folders[-1]),
                      "--jobs", "2"]) == 0

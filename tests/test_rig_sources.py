@@ -312,9 +312,10 @@ def test_detect_output_chains_into_every_command(tmp_path, rng, capsys, command)
     folders = write_rig_detections(tmp_path, rng, **GAPS)
     out = tmp_path / "out"
     inputs = ["--detections", *map(str, folders), "--target", CHESS, "--position-key", KEY]
+    sweep = ["--methods", "SLM"]                       # the chain, not the comparison
     argv = {"rig": ["rig", *inputs, "-o", out],
-            "evaluate": ["evaluate", *inputs, "-o", out / "evaluation.json"],
-            "report": ["report", *inputs, "-o", out],
+            "evaluate": ["evaluate", *inputs, *sweep, "-o", out / "evaluation.json"],
+            "report": ["report", *inputs, *sweep, "-o", out],
             "calibrate": ["calibrate", folders[1], "--target", CHESS, "--out", out]}[command]
     assert main([str(a) for a in argv]) == 0
     captured = capsys.readouterr()
