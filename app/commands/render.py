@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import os
-import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -29,6 +28,7 @@ import numpy as np
 import yaml
 
 from rigcal.app.cli import Command, Output, path_argument
+from rigcal.app.progress import Progress, ProgressBar, no_progress
 from rigcal.app.session.config import (FORMAT_VERSION, MAX_POSITIONS, OBSERVATIONS_FORMAT,
                                        SESSION_FORMAT)
 from rigcal.errors import InputError
@@ -137,7 +137,7 @@ def _render_task(scene: Scene, folder: Path, options, camera: int, positions: Se
 
 
 def write_images(scene: Scene, folder: Path, *, options, noise_seed: int, jobs: int = 1,
-                 progress=None) -> int:
+                 progress: Progress = no_progress) -> int:
     """Renders every (camera, position) image with `jobs` processes; returns how many
     were written.  Noise seeds depend only on (noise_seed, camera, position), so the
     images are the same whatever `jobs` is."""
@@ -147,21 +147,20 @@ def write_images(scene: Scene, folder: Path, *, options, noise_seed: int, jobs: 
     tasks = [(c, list(range(j, min(j + _POSITIONS_PER_TASK, num_positions))))
              for c in range(len(scene.cameras))
              for j in range(0, num_positions, _POSITIONS_PER_TASK)]
+    total = len(scene.cameras) * num_positions
     count = 0
     if jobs <= 1:
         for c, positions in tasks:
             count += _render_task(scene, folder, options, c, positions,
                                   [seeds[c][j] for j in positions])
-            if progress:
-                progress(count)
+            progress(count, total)
         return count
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
         futures = [pool.submit(_render_task, scene, folder, options, c, positions,
                                [seeds[c][j] for j in positions]) for c, positions in tasks]
         for future in concurrent.futures.as_completed(futures):
             count += future.result()
-            if progress:
-                progress(count)
+            progress(count, total)
     return count
 
 
@@ -253,13 +252,8 @@ def _run_render(args: argparse.Namespace) -> int:
     atomic_write_json(folder / "observations.json", observations)
     count = 0
     if not args.no_images:
-        total = len(scene.cameras) * len(scene.R_rig_from_target)
-
-        def progress(n):
-            print(f"\rrendered {n}/{total} images", end="", file=sys.stderr, flush=True)
         count = write_images(scene, folder, options=options, noise_seed=args.noise_seed,
-                             jobs=args.jobs, progress=progress)
-        print(file=sys.stderr)
+                             jobs=args.jobs, progress=ProgressBar("render"))
     atomic_write_text(folder / "session.yaml", session)
     seen = int(scene.visible.sum())
     print(f"{folder}: {len(scene.cameras)} cameras x {len(scene.R_rig_from_target)} positions, "
