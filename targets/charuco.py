@@ -47,7 +47,7 @@ from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE, UNCHECKED_STE
 from rigcal.targets.detections import PointSet
 from rigcal.targets.specs.charuco import CharucoSpec
 
-DETECTOR_VERSION = "1"
+DETECTOR_VERSION = "2"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +70,8 @@ class CharucoOptions:
     refine_markers      cv2.aruco.refineDetectedMarkers: the board's layout, through the
                         markers found, recovers the rejected candidates where markers belong
     grow                step 4: corners beside located ones, where no marker could be read
+    pattern             step 5: a view where the markers identify nothing placed by the whole
+                        pattern (targets/charuco_pattern.py)
     """
 
     patch_half_squares: float = 0.5
@@ -81,6 +83,7 @@ class CharucoOptions:
     error_correction_rate: float = 1.0
     refine_markers: bool = True
     grow: bool = True
+    pattern: bool = True
 
     def as_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -90,11 +93,13 @@ class Markers(NamedTuple):
     """ArUco markers of the board found in one image (K markers): ids (K,) marker ids of the
     spec, corners (K, 4, 2) pixels in OpenCV's order (top-left, top-right, bottom-right,
     bottom-left of the printed marker); twice (D,) the board's ids found more than once,
-    left out (two boards of one dictionary in view)."""
+    left out (two boards of one dictionary in view); candidates (C, 4, 2) the quads
+    cv2.aruco found but did not decode (black squares, unread markers)."""
 
     ids: np.ndarray
     corners: np.ndarray
     twice: np.ndarray = np.zeros(0, int)
+    candidates: np.ndarray = np.zeros((0, 4, 2))
 
 
 class Identified(NamedTuple):
@@ -141,14 +146,15 @@ def find_markers(grey: np.ndarray, spec: CharucoSpec,
     if options.refine_markers and ids is not None and len(ids):
         corners, ids, _, _ = cv2.aruco.refineDetectedMarkers(
             grey, _marker_board(spec), corners, ids, rejected, parameters=parameters)
+    candidates = np.asarray(rejected, float).reshape(-1, 4, 2)
     if ids is None or len(ids) == 0:
-        return Markers(np.zeros(0, int), np.zeros((0, 4, 2)))
+        return Markers(np.zeros(0, int), np.zeros((0, 4, 2)), candidates=candidates)
     ids = np.asarray(ids, int).reshape(-1)
     corners = np.asarray(corners, float).reshape(-1, 4, 2)
     unique, counts = np.unique(ids, return_counts=True)
     twice = unique[(counts > 1) & (unique < spec.num_markers)]
     keep = (ids < spec.num_markers) & ~np.isin(ids, twice)
-    return Markers(ids[keep], corners[keep], twice)
+    return Markers(ids[keep], corners[keep], twice, candidates)
 
 
 def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -290,20 +296,60 @@ def _vertex_covariance(quads: np.ndarray, covariance: np.ndarray) -> np.ndarray:
 #: Fractions of the patch tried, largest first, for a corner near the image's edge: a patch
 #: cut by the edge leaves a strip that holds the homography loosely and pulls the corner
 #: (0.12 px on a strip of a third of the patch), so the patch shrinks about the corner until
-#: it lies inside the image; none does: the corner is dropped.
-PATCH_FRACTIONS = (1.0, 0.75, 0.5, 0.3, 0.15)
+#: it lies inside the image.  The smallest is fitted cut by the edge (its pixels inside the
+#: image only) when half of it lies inside (CUT_FRACTION): smaller patches (0.15 of the
+#: patch, ~3 px about the corner) leave the fit too few pixels and fail; none: the corner is
+#: dropped.  bench/charuco.py: 0.01-0.07 px off the truth for cut corners 5-10 px inside.
+PATCH_FRACTIONS = (1.0, 0.75, 0.5, 0.3)
+CUT_FRACTION = 0.5
 
 
-def _reach_inside(shape: tuple[int, int], found: Identified) -> np.ndarray:
-    """(M,) the largest PATCH_FRACTIONS whose patch (scaled about the corner) lies inside an
-    image of `shape` (H, W) with its pixel centres; 0 where none does."""
+def _reach_inside(shape: tuple[int, int], found: Identified) -> tuple[np.ndarray, np.ndarray]:
+    """(reach (M,), cut (M,) bool): the largest PATCH_FRACTIONS whose patch (scaled about
+    the corner) lies inside an image of `shape` (H, W) with its pixel centres, or the
+    smallest cut by the image's edge (CUT_FRACTION of it inside; cut True); 0 where none is."""
     height, width = shape
-    reach = np.zeros(len(found.ids))
-    for fraction in PATCH_FRACTIONS[::-1]:
-        quads = found.seeds[:, None] + fraction * (found.quads - found.seeds[:, None])
+    reach, cut = np.zeros(len(found.ids)), np.zeros(len(found.ids), bool)
+    for fraction, scale in [(PATCH_FRACTIONS[-1], CUT_FRACTION)] + \
+            [(f, 1.0) for f in PATCH_FRACTIONS[::-1]]:
+        quads = found.seeds[:, None] + scale * fraction * (found.quads - found.seeds[:, None])
         inside = np.all((quads >= 0) & (quads <= [width - 1, height - 1]), axis=(1, 2))
         reach = np.where(inside, fraction, reach)
-    return reach
+        cut = np.where(inside, scale < 1.0, cut)
+    return reach, cut
+
+
+#: |J_predicted^-1 J_fitted - I| (spectral norm) of the patch's maps at the vertex, at most:
+#: a quarter turn makes it sqrt(2), a half turn 2; a prediction from the markers or the
+#: located corners is a few per cent off (bench/charuco.py: <= 0.05).
+MAX_TURN = 0.5
+
+
+def _region_corners(quads: np.ndarray, patch: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """(M, 4, 2) images of the patch's corners (4, 2) scaled by reach (M,) about its centre
+    under the homographies taking the patch to quads (M, 4, 2)."""
+    H = _homographies(np.broadcast_to(patch, quads.shape), quads, np.ones(quads.shape[:2]))
+    return _apply(H[:, None], reach[:, None, None] * patch)
+
+
+def _turn_at_vertex(fitted: np.ndarray, predicted: np.ndarray, patch: np.ndarray) -> np.ndarray:
+    """(M,) |J_p^-1 J_f - I|_2 of the Jacobians at the patch's centre of the homographies
+    taking patch (4, 2) to the fitted and predicted quads (M, 4, 2)."""
+    step = 1e-3 * np.abs(patch).max()
+    probe = np.array([[step, 0.0], [-step, 0.0], [0.0, step], [0.0, -step]])
+    jacobians = []
+    for quads in (fitted, predicted):
+        H = _homographies(np.broadcast_to(patch, quads.shape), quads, np.ones(quads.shape[:2]))
+        p = _apply(H[:, None], probe)                                   # (M, 4, 2)
+        jacobians.append(np.stack([p[:, 0] - p[:, 1], p[:, 2] - p[:, 3]], -1) / (2 * step))
+    fitted_j, (a, b, c, d) = jacobians[0], np.moveaxis(jacobians[1].reshape(-1, 4), 1, 0)
+    det = a * d - b * c                                                  # 2 x 2 inverse
+    with np.errstate(all="ignore"):
+        inverse = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], 1) / det[:, None, None]
+        relative = inverse @ fitted_j - np.eye(2)
+    bad = ~np.all(np.isfinite(relative), axis=(1, 2))
+    relative[bad] = 0.0
+    return np.where(bad, np.inf, np.linalg.norm(relative, ord=2, axis=(1, 2)))
 
 
 def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
@@ -321,20 +367,28 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
     bounds = _patch_bounds(spec) if bounds is None else bounds
     values = _patch_values(spec, found.ids, bounds)
     patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    reach = _reach_inside(grey.shape, found)
+    reach, cut = _reach_inside(grey.shape, found)
     region = h * np.column_stack([-reach, reach])
     fitted, ok, _, contrast, _, explained, covariance, _ = _apriltag.fit_tag_templates(
         grey, found.quads, patch, bounds, values, region,
         initial_sigma=float(options.initial_blur_px), unchecked_step_px=UNCHECKED_STEP_PX,
         threads=int(options.threads))
     pixels = _vertex_of_quad(fitted)
-    # The vertex, and the patch's corners too: a patch turned by 90 degrees fits a chessboard
-    # corner whose colours are swapped (the corner beside it, on a board of the wrong layout).
+    # The vertex, the fitted region's corners and the fitted map's turn at the vertex stay
+    # near their predictions: a patch turned by 90 degrees fits a chessboard corner whose
+    # colours are swapped (the corner beside it, on a board of the wrong layout), and a
+    # patch over an occluder slides.  Of a region cut by the image's edge, the corners of
+    # its inner half (inside the image): beyond, the homography is loose.  The turn: a small
+    # region's corners move little when turned.
+    limit = options.max_shift_squares * found.square_px
+    inner = np.where(cut, CUT_FRACTION, 1.0) * reach
     shift = np.maximum(np.linalg.norm(pixels - found.seeds, axis=-1),
-                       np.linalg.norm(fitted - found.quads, axis=-1).max(axis=1))
+                       np.linalg.norm(_region_corners(fitted, patch, inner)
+                                      - _region_corners(found.quads, patch, inner),
+                                      axis=-1).max(axis=1))
+    turn = _turn_at_vertex(fitted, found.quads, patch)
     ok = ok & (reach > 0) & np.all(np.isfinite(pixels), axis=-1) & (contrast > 0) \
-        & (explained >= options.min_explained) \
-        & (shift <= options.max_shift_squares * found.square_px)
+        & (explained >= options.min_explained) & (shift <= limit) & (turn <= MAX_TURN)
     return pixels, _vertex_covariance(fitted, covariance), ok
 
 
@@ -430,7 +484,20 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     identified in the image.
     """
     grey = as_grey_u8(image)
-    return corners_from_markers(grey, spec, find_markers(grey, spec, options), options)
+    markers = find_markers(grey, spec, options)
+    found = corners_from_markers(grey, spec, markers, options)
+    # Step 5: no marker read, or one: the whole pattern may still place the board.  Not
+    # with markers seen twice: another board of the dictionary is in view.
+    from rigcal.targets.charuco_pattern import MIN_SQUARES, board_from_pattern
+    if len(found.ids) or not options.pattern or len(markers.twice) \
+            or len(markers.candidates) < MIN_SQUARES:
+        return found
+    ids, corners = board_from_pattern(grey, spec, markers.candidates)
+    if ids is None:
+        return dataclasses.replace(found, problem=f"{found.problem}; by its whole pattern: "
+                                   f"{corners}")
+    placed = corners_from_markers(grey, spec, Markers(ids, corners), options)
+    return placed if len(placed.ids) else found
 
 
 def _refusal(markers: Markers, found: Identified) -> str:

@@ -45,7 +45,7 @@ from rigcal.targets.detections import PointSet
 from rigcal.targets.ecocheck_codec import decode
 from rigcal.targets.specs.ecocheck import DOT_FRACTION, QUIET_FRACTION, ECoCheckSpec
 
-DETECTOR_VERSION = "2"
+DETECTOR_VERSION = "3"   # 3: charuco.refine_corners fits corners at the image edge
 #: The winning map needs this many times the votes of any other (a misread square).
 DISAGREEMENT_MARGIN = 4
 #: A square is read only when its quiet zone is this much lighter than the black squares

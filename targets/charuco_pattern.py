@@ -1,0 +1,338 @@
+"""A ChArUco board identified by its whole pattern where cv2.aruco reads no marker (or one).
+
+At steep tilt with blur (70 degrees, 1.5 px: a marker's bit ~1.3 px across the tilt) no
+single marker decodes, but the black squares are still found, as cv2.aruco's rejected
+candidates, and the markers' bits, blurred, still differ from one another along the tilt's
+long axis.  The board's place in the view is then decided by all its markers at once:
+
+1. Lattice: the candidates (clockwise quads) that are black squares of one board touch
+   diagonally: a square's homography (unit square -> its quad) predicts its diagonal
+   neighbours' centres; connected squares get integer cells (a, b) about the first, every
+   quad reordered to the first's orientation.  Where two touch, their shared corner (averaged,
+   then cv2.cornerSubPix) is an inner corner of the board at vertex (a + 1, b + 1) or
+   (a + 1, b); one least-squares homography `pixel_from_cell` maps lattice cells to pixels.
+2. Placements: every way of laying the lattice on the board, a turn r (x 90 degrees; a view
+   is never mirrored) and an integer shift, that puts every found square on a black square.
+3. Evidence: for every white cell beside the lattice, the pattern of each of the board's
+   markers, in each of 4 turns, is integrated over every pixel (4 x 4 samples), blurred
+   (Gaussian, the sigma of SIGMAS_PX that fits best) and compared with the grey levels by
+   Pearson's correlation over the marker (unknown gain and offset: the maximum-likelihood
+   match under Gaussian noise).  A placement's score is the sum, over the cells it puts on
+   the board, of the correlation of the marker it puts there in the turn it implies.
+4. Decision: the best placement is taken only when it beats every other by MIN_MARGIN (in
+   summed correlation) and MIN_MARGIN_PER_CELL on average over its cells, and MIN_AGREEING
+   of its markers are each their own cell's best match: a blur too strong for the bits to
+   tell markers apart, or markers of another board, leave the view refused, never misread.  Its markers'
+   corners (pixel_from_cell of their printed corners) then go through charuco.py's steps
+   2-4 (the pattern fit, growth) as markers read by cv2.aruco would.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from rigcal.targets.specs.charuco import CharucoSpec, marker_cells
+
+#: Blurs tried for the marker patterns (px): the renders' and real lenses' range.
+SIGMAS_PX = (0.7, 1.2, 1.8)
+#: The best placement beats the next by this much summed correlation (a marker that matches
+#: correlates ~0.5-0.9, a wrong one ~0 +- 0.2: two markers' worth), and by this much a cell.
+MIN_MARGIN = 1.0
+MIN_MARGIN_PER_CELL = 0.1
+#: Of the best placement's markers, this share at least are their cell's best match of all
+#: the board's markers in all turns (bench/charuco.py's views: 0.77-1 where it is right; a
+#: board of another dictionary, or the squares of another board: 0-0.06; the markers'
+#: borders and gaps, common to all, correlate alike, so the sum alone can mislead).
+MIN_AGREEING = 0.6
+#: Black squares of a lattice needed: fewer leave too few markers to decide between placements.
+MIN_SQUARES = 3
+#: A diagonal neighbour's centre is this close (in the square's shorter side) to its
+#: prediction by one square's (unrefined) quad: its errs ~0.3 side at 70 degrees of tilt, and
+#: the next black square's centre is a whole side or more away.
+NEIGHBOUR_SIDES = 0.45
+SUPERSAMPLE = 2
+#: Cells whose correlations, over every blur of SIGMAS_PX, choose the blur for the rest.
+SIGMA_CELLS = 4
+UNIT = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+
+
+class Lattice(NamedTuple):
+    """Black squares of one board: cells (L, 2) int (a, b) about the first square, quads
+    (L, 4, 2) pixels reordered alike, pixel_from_cell (3, 3) homography (cells -> pixels)."""
+
+    cells: np.ndarray
+    quads: np.ndarray
+    pixel_from_cell: np.ndarray
+
+
+class Placement(NamedTuple):
+    """The lattice laid on the board: board square = floor(turn (cell + 0.5)) + shift;
+    score: summed correlation over its `cells` markers in view, `agreeing` of which are
+    their cell's best match of all the board's markers in all turns."""
+
+    turn: int
+    shift: np.ndarray
+    score: float
+    cells: int
+    agreeing: int
+
+
+def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(..., 2) pixels of xy (..., 2) under the homography H (3, 3)."""
+    p = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], -1) @ H.T
+    return p[..., :2] / p[..., 2:]
+
+
+def _clockwise(quads: np.ndarray) -> np.ndarray:
+    """(K, 4, 2) quads with corners clockwise on the image (y down: positive shoelace area),
+    the orientation of OpenCV's marker corners on the page."""
+    x, y = quads[..., 0], quads[..., 1]
+    area = (x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1)
+    return np.where((area < 0)[:, None, None], quads[:, ::-1], quads)
+
+
+def _unit_homography(quad: np.ndarray) -> np.ndarray:
+    import cv2
+    return cv2.getPerspectiveTransform(UNIT.astype(np.float32), quad.astype(np.float32))
+
+
+def square_lattice(candidates: np.ndarray) -> Lattice | None:
+    """The largest set of candidate quads (K, 4, 2) that touch diagonally as black squares
+    (module docstring, step 1); None below MIN_SQUARES."""
+    if len(candidates) < MIN_SQUARES:
+        return None
+    quads = _clockwise(np.asarray(candidates, float))
+    centres = quads.mean(axis=1)
+    sides = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=-1).min(axis=1)
+    best = None
+    unvisited = set(range(len(quads)))
+    while unvisited:
+        start = min(unvisited)
+        cells, order = {start: (0, 0)}, {start: quads[start]}
+        queue = [start]
+        while queue:
+            k = queue.pop()
+            H = _unit_homography(order[k])
+            for da in (-1, 1):
+                for db in (-1, 1):
+                    centre = _apply(H, np.array([0.5 + da, 0.5 + db]))
+                    distance = np.linalg.norm(centres - centre, axis=1)
+                    j = int(np.argmin(distance))
+                    if j in cells or distance[j] > NEIGHBOUR_SIDES * min(sides[k], sides[j]):
+                        continue
+                    # The neighbour's corners turned to start where this frame predicts.
+                    first = _apply(H, np.array([da, db], float))
+                    shift = int(np.argmin(np.linalg.norm(quads[j] - first, axis=1)))
+                    order[j] = np.roll(quads[j], -shift, axis=0)
+                    cells[j] = (cells[k][0] + da, cells[k][1] + db)
+                    queue.append(j)
+        unvisited -= set(cells)
+        if best is None or len(cells) > len(best[0]):
+            best = (cells, order)
+    cells, order = best
+    if len(cells) < MIN_SQUARES:
+        return None
+    keys = sorted(cells)
+    return Lattice(np.array([cells[k] for k in keys]), np.array([order[k] for k in keys]),
+                   np.eye(3))
+
+
+def _shared_corners(grey: np.ndarray, lattice: Lattice):
+    """(vertices (V, 2) cell coordinates, pixels (V, 2)) of the inner corners where two
+    squares of the lattice touch: their corners averaged, then cv2.cornerSubPix."""
+    import cv2
+    index = {tuple(c): k for k, c in enumerate(lattice.cells)}
+    vertices, pixels = [], []
+    for k, (a, b) in enumerate(lattice.cells):
+        # (a+1, b+1): this one's bottom-right and the next's top-left; (a+1, b): top-right
+        # and bottom-left of the square up and right.
+        for other, mine, theirs, vertex in (((a + 1, b + 1), 2, 0, (a + 1, b + 1)),
+                                            ((a + 1, b - 1), 1, 3, (a + 1, b))):
+            j = index.get(other)
+            if j is not None:
+                vertices.append(vertex)
+                pixels.append(0.5 * (lattice.quads[k, mine] + lattice.quads[j, theirs]))
+    if not pixels:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pixels = np.array(pixels, np.float32)
+    side = np.linalg.norm(lattice.quads - np.roll(lattice.quads, -1, axis=1), axis=-1).min()
+    half = int(np.clip(round(0.2 * side), 2, 5))   # inside the squares around the corner
+    inside = np.all((pixels >= half + 1) & (pixels < np.array(grey.shape[::-1]) - half - 1), 1)
+    if inside.any():
+        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.01)
+        pixels[inside] = cv2.cornerSubPix(grey, pixels[inside].reshape(-1, 1, 2), (half, half),
+                                          (-1, -1), criteria).reshape(-1, 2)
+    return np.array(vertices, float), pixels.astype(float)
+
+
+def fit_lattice(grey: np.ndarray, lattice: Lattice) -> Lattice:
+    """The lattice with pixel_from_cell fitted (least squares) to its shared corners, and
+    to the quads' corners where fewer than 6 corners are shared."""
+    import cv2
+    vertices, pixels = _shared_corners(grey, lattice)
+    if len(vertices) < 6:
+        vertices = np.concatenate([vertices, (lattice.cells[:, None] + UNIT).reshape(-1, 2)])
+        pixels = np.concatenate([pixels, lattice.quads.reshape(-1, 2)])
+    H, _ = cv2.findHomography(vertices.astype(np.float32), pixels.astype(np.float32), 0)
+    return lattice._replace(pixel_from_cell=H if H is not None else np.eye(3))
+
+
+def _white_cells(lattice: Lattice) -> np.ndarray:
+    """(C, 2) cells of opposite colour to the lattice's, one beyond its bounding box."""
+    low, high = lattice.cells.min(axis=0) - 1, lattice.cells.max(axis=0) + 1
+    a, b = np.meshgrid(np.arange(low[0], high[0] + 1), np.arange(low[1], high[1] + 1))
+    cells = np.column_stack([a.ravel(), b.ravel()])
+    return cells[(cells.sum(axis=1) - lattice.cells[0].sum()) % 2 == 1]
+
+
+def _turned(cells: np.ndarray, turn: int) -> np.ndarray:
+    """(..., n, n) marker cells (row 0 at the top) as seen in a frame turned `turn` x 90
+    degrees from the board's: the pattern a cell of the lattice shows."""
+    return np.rot90(cells, k=turn, axes=(-2, -1))
+
+
+def marker_correlations(grey: np.ndarray, spec: CharucoSpec, lattice: Lattice,
+                        cells: np.ndarray) -> np.ndarray:
+    """(C, M, 4) Pearson correlation, over the marker's pixels, of the grey levels in each
+    lattice cell (C, 2) with marker m of the board printed turned by 0-3 quarter turns in the
+    lattice's frame, integrated over the pixels and blurred (module docstring, step 3); nan
+    where the cell's marker is not wholly inside the image."""
+    import cv2
+    bits = spec.marker_bits
+    patterns = marker_cells(spec.dictionary, spec.num_markers)          # (M, n, n)
+    # Model values: the n x n bits, then the white gap (n*n), then the square beyond (black).
+    values = np.stack([np.concatenate([_turned(patterns, t).reshape(len(patterns), -1),
+                                       np.ones((len(patterns), 1)),
+                                       np.zeros((len(patterns), 1))], axis=1)
+                       for t in range(4)], axis=1)                      # (M, 4, n*n + 2)
+    gap, size = spec.marker_gap / spec.square_size, spec.marker_size / spec.square_size
+    cell_from_pixel = np.linalg.inv(lattice.pixel_from_cell)
+    height, width = grey.shape
+    out = np.full((len(cells), len(patterns), 4), np.nan)
+    offsets = (np.arange(SUPERSAMPLE) + 0.5) / SUPERSAMPLE - 0.5
+    margin = int(np.ceil(3 * max(SIGMAS_PX)))
+    sigma_fit, votes, scored = None, {}, 0
+    for c, cell in enumerate(cells):
+        corners = _apply(lattice.pixel_from_cell, cell + gap + size * UNIT)
+        if not np.all(np.isfinite(corners)):
+            continue
+        low = np.floor(corners.min(axis=0)).astype(int) - margin
+        high = np.ceil(corners.max(axis=0)).astype(int) + margin
+        if np.any(corners < 0) or np.any(corners > [width - 1, height - 1]):
+            continue
+        low, high = np.maximum(low, 0), np.minimum(high, [width - 1, height - 1])
+        xs, ys = np.arange(low[0], high[0] + 1), np.arange(low[1], high[1] + 1)
+        sx = (xs[:, None] + offsets).ravel()
+        sy = (ys[:, None] + offsets).ravel()
+        px, py = np.meshgrid(sx, sy)                                    # [y][x] samples
+        uv = _apply(cell_from_pixel, np.stack([px, py], -1)) - cell     # in the cell
+        inner = (uv - gap) / size * bits                                # bits of the marker
+        bx, by = np.floor(inner[..., 0]).astype(int), np.floor(inner[..., 1]).astype(int)
+        in_marker = (bx >= 0) & (bx < bits) & (by >= 0) & (by < bits)
+        in_square = np.all((uv >= 0) & (uv < 1), axis=-1)
+        index = np.where(in_marker, by * bits + bx, np.where(in_square, bits * bits,
+                                                            bits * bits + 1))
+        h, w = len(ys), len(xs)
+        index = index.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE).transpose(0, 2, 1, 3)
+        index = index.reshape(h, w, -1)
+        # Share of every pixel's samples in each model value: (h, w, n*n + 2).
+        values_n = bits * bits + 2
+        flat = (np.arange(h * w)[:, None] * values_n + index.reshape(h * w, -1)).ravel()
+        share = np.bincount(flat, minlength=h * w * values_n).astype(np.float32)
+        share = share.reshape(h, w, values_n) / SUPERSAMPLE ** 2
+        # Pixels whose centre is on the marker (border included): where the markers differ.
+        centre = _apply(cell_from_pixel, np.stack(np.meshgrid(xs, ys), -1).astype(float)) - cell
+        mask = np.all((centre >= gap) & (centre <= gap + size), axis=-1).ravel()
+        if mask.sum() < 8:
+            continue
+        seen = grey[low[1]:high[1] + 1, low[0]:high[0] + 1].astype(float).ravel()[mask]
+        seen = seen - seen.mean()
+        tried = SIGMAS_PX if sigma_fit is None else [sigma_fit]
+        rhos = []
+        for sigma in tried:
+            blurred = cv2.GaussianBlur(share, (0, 0), sigma).reshape(h * w, -1)[mask]
+            model = values @ blurred.T.astype(float)                    # (M, 4, P)
+            model = model - model.mean(axis=-1, keepdims=True)
+            rhos.append((model @ seen) / np.maximum(
+                np.linalg.norm(model, axis=-1) * np.linalg.norm(seen), 1e-12))
+        if sigma_fit is None:
+            # The blur that matches the best markers of the first cells serves the rest.
+            for sigma, rho in zip(tried, rhos):
+                votes[sigma] = votes.get(sigma, 0.0) + float(rho.max())
+            scored += 1
+            if scored >= SIGMA_CELLS:
+                sigma_fit = max(votes, key=votes.get)
+        out[c] = max(rhos, key=lambda r: r.max())
+    return out
+
+
+def _turn_matrix(turn: int) -> np.ndarray:
+    """Board from lattice, `turn` quarter turns (y down: (x, y) -> (-y, x) each)."""
+    return np.linalg.matrix_power(np.array([[0, -1], [1, 0]]), turn)
+
+
+def placements(spec: CharucoSpec, lattice: Lattice, cells: np.ndarray,
+               correlations: np.ndarray) -> list[Placement]:
+    """Every placement of the lattice on the board (module docstring, step 2) with its score
+    over the white cells (C, 2) of correlations (C, M, 4), best first."""
+    black = spec._black_squares()                                       # (rows, cols)
+    index = np.full(black.shape, -1)
+    squares = spec.marker_squares()
+    index[squares[:, 1], squares[:, 0]] = np.arange(len(squares))
+    flat = np.where(np.isfinite(correlations), correlations, -np.inf).reshape(len(cells), -1)
+    best = np.argmax(flat, axis=1)                                      # marker * 4 + turn
+    found = []
+    for turn in range(4):
+        R = _turn_matrix(turn)
+        turned = np.floor((lattice.cells + 0.5) @ R.T).astype(int)      # shift 0
+        for j, i in zip(*np.nonzero(black)):
+            shift = np.array([i, j]) - turned[0]
+            on_board = turned + shift
+            cols, rows = on_board[:, 0], on_board[:, 1]
+            if np.any((cols < 0) | (cols >= black.shape[1]) | (rows < 0) | (rows >= black.shape[0])):
+                continue
+            if not black[rows, cols].all():
+                continue
+            white = np.floor((cells + 0.5) @ R.T).astype(int) + shift
+            inside = (white[:, 0] >= 0) & (white[:, 0] < black.shape[1]) \
+                & (white[:, 1] >= 0) & (white[:, 1] < black.shape[0])
+            marker = np.where(inside, index[np.clip(white[:, 1], 0, black.shape[0] - 1),
+                                            np.clip(white[:, 0], 0, black.shape[1] - 1)], -1)
+            # The lattice sees the board's upright markers turned by `turn` (_turned's sense).
+            rho = correlations[np.arange(len(cells)), np.maximum(marker, 0), turn]
+            use = (marker >= 0) & np.isfinite(rho)
+            agreeing = use & (best == marker * 4 + turn)
+            found.append(Placement(turn, shift, float(rho[use].sum()), int(use.sum()),
+                                   int(agreeing.sum())))
+    return sorted(found, key=lambda p: -p.score)
+
+
+def board_from_pattern(grey: np.ndarray, spec: CharucoSpec, candidates: np.ndarray):
+    """(ids (K,), corners (K, 4, 2) OpenCV's order) of the board's markers in view placed by
+    the whole pattern (module docstring), or (None, reason) when it cannot be decided."""
+    lattice = square_lattice(candidates)
+    if lattice is None:
+        return None, f"fewer than {MIN_SQUARES} of the board's squares found together"
+    lattice = fit_lattice(grey, lattice)
+    cells = _white_cells(lattice)
+    correlations = marker_correlations(grey, spec, lattice, cells)
+    ranked = placements(spec, lattice, cells, correlations)
+    if not ranked or ranked[0].cells < 2:
+        return None, "the squares found fit no place on the board"
+    best = ranked[0]
+    margin = best.score - (ranked[1].score if len(ranked) > 1 else 0.0)
+    if margin < MIN_MARGIN or margin < MIN_MARGIN_PER_CELL * best.cells \
+            or best.agreeing < MIN_AGREEING * best.cells:
+        return None, (f"the markers' bits do not decide where the board is (best placement "
+                      f"{margin:.2f} above the next over {best.cells} markers, "
+                      f"{best.agreeing} of them their cell's best match)")
+    # Board squares -> lattice cells: cell = turn^-1 (square + 0.5 - shift) - 0.5.
+    R_inv = _turn_matrix(-best.turn % 4)
+    board = spec.marker_corners() / spec.square_size                    # (M, 4, 2) squares
+    in_cells = (board - best.shift) @ R_inv.T
+    corners = _apply(lattice.pixel_from_cell, in_cells)
+    height, width = grey.shape
+    inside = np.all((corners >= 0) & (corners <= [width - 1, height - 1]), axis=(1, 2))
+    ids = np.flatnonzero(inside)
+    return ids, corners[ids]
