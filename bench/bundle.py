@@ -3,6 +3,7 @@
     .venv/bin/python -m bench.bundle            # C=4, M=200, 140 points, opencv5
     .venv/bin/python -m bench.bundle --cameras 2 --positions 50 --covariance
     .venv/bin/python -m bench.bundle --model splined --cameras 2 --positions 60 --mrcal
+    .venv/bin/python -m bench.bundle --model splined --cameras 2 --positions 60 --mrcal --timings
     .venv/bin/python -m bench.bundle --mrcal --timings \
         --baseline-native /tmp/old/_bundle.cpython-311-x86_64-linux-gnu.so   # A/B in one run
 
@@ -10,6 +11,13 @@
 commit's calib/native/bundle.cc, compiled as in build/…/build.ninja) on the same
 problem in the same process, so that before/after ratios share the machine load;
 options the old build does not know are left at its defaults.
+
+--timings prints Ceres' time split summed over every solve of a run (the outlier rounds
+and a splined solve's cuts: BundleResult.profile) and, with --mrcal, mrcal's iteration
+count (from one more, verbose, untimed run) and the iterations and time rigcal takes to
+reach mrcal's final RMS (the smallest max_iterations whose exact RMS is at most mrcal's):
+on an unregularized splined problem both solvers stop at their iteration caps (rigcal
+100, mrcal 300), so the full-run ratio compares caps as much as solvers.
 
 make_synthetic_rig() builds a seeded scene with known truth: a planar grid target
 seen by C cameras (camera 0 = rig frame, the others along a baseline, slightly
@@ -391,6 +399,59 @@ def rms_px(problem: BundleProblem, solution) -> float:
     return float(np.sqrt(np.mean(np.sum((pixels - obs.pixels) ** 2, axis=-1))))
 
 
+def mrcal_iterations(rig: SyntheticRig, *, hold_core: bool) -> tuple[int, float]:
+    """(iterations, final RMS px) of mrcal.optimize on the problem, read from its verbose
+    log (libdogleg's per-iteration vnlog rows on stdout/stderr, captured at the fds)."""
+    import re
+    import sys
+    import tempfile
+
+    import mrcal
+    optimize = mrcal.optimize
+    with tempfile.TemporaryFile() as log, mock.patch.object(
+            mrcal, "optimize", functools.partial(optimize, verbose=True)):
+        sys.stdout.flush(), sys.stderr.flush()
+        saved = [os.dup(1), os.dup(2)]
+        try:
+            os.dup2(log.fileno(), 1), os.dup2(log.fileno(), 2)
+            peer = solve_with_mrcal(rig, hold_core=hold_core)
+        finally:
+            sys.stdout.flush(), sys.stderr.flush()
+            os.dup2(saved[0], 1), os.dup2(saved[1], 2)
+            os.close(saved[0]), os.close(saved[1])
+        log.seek(0)
+        rows = re.findall(rb"^\d+ [01] ", log.read(), re.M)  # iteration step_accepted ...
+    return len(rows), rms_px(rig.problem, peer)
+
+
+def iterations_to_reach(rig: SyntheticRig, options: BundleOptions, rms: float,
+                        repeat: int) -> tuple[int, Timing] | None:
+    """The fewest Ceres iterations (max_iterations, bisected) after which rigcal's exact RMS
+    is <= rms, and the best time of that solve over `repeat` runs; None if 100 do not."""
+    def reaches(n: int) -> bool:
+        return bundle_adjust(rig.problem, dataclasses.replace(options, max_iterations=n)).rms_px <= rms
+    low, high = 0, options.max_iterations  # reaches(high) checked first; low never reaches
+    if not reaches(high):
+        return None
+    while high - low > 1:
+        middle = (low + high) // 2
+        low, high = (low, middle) if reaches(middle) else (middle, high)
+    short = dataclasses.replace(options, max_iterations=high)
+    return high, time_interleaved(rig, short, repeat)["rigcal"]
+
+
+def print_profile(result) -> None:
+    """BundleResult.profile, summed over the run's solves: one line."""
+    p = result.profile
+    steps = p["successful_steps"] + p["unsuccessful_steps"] - p["solves"]  # less iterations 0
+    print(f"  Ceres over {p['solves']} solves: {steps} steps ({steps - p['unsuccessful_steps']} "
+          f"successful), {p['residual_blocks']} residual blocks, {p['parameter_blocks']} "
+          f"parameter blocks; seconds: preprocessor {p['preprocessor']:.3f}, residual "
+          f"evaluation {p['residual_evaluation']:.3f}, Jacobian evaluation "
+          f"{p['jacobian_evaluation']:.3f}, linear solver {p['linear_solver']:.3f}, total "
+          f"{p['total']:.3f} ({1e3 * p['total'] / max(steps, 1):.1f} ms per step)")
+
+
 def _print_timing(label: str, timing: Timing, reference: Timing | None) -> None:
     ratio = "" if reference is None else (
         f"; {label}/rigcal time: wall {timing.wall / reference.wall:.2f}x, "
@@ -447,7 +508,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"interleaved over {args.repeat} rounds; load average {os.getloadavg()[0]:.2f}")
     _print_timing("rigcal", ours, None)
     if args.timings:
-        print(f"  Ceres: {ceres_timings(result)}")
+        print_profile(result)
     if "baseline" in timings:
         base = timings["baseline"]
         _print_timing("baseline", base, ours)
@@ -465,6 +526,23 @@ def main(argv: Sequence[str] | None = None) -> None:
             base = timings["baseline"]
             print(f"  mrcal/baseline time: wall {peer.wall / base.wall:.2f}x, "
                   f"CPU {peer.cpu / base.cpu:.2f}x")
+        if args.timings:
+            _print_time_to_mrcal(rig, options, peer, args.repeat, hold_core)
+
+
+def _print_time_to_mrcal(rig, options, peer: Timing, repeat: int, hold_core: bool) -> None:
+    iterations, rms = mrcal_iterations(rig, hold_core=hold_core)
+    print(f"  mrcal: {iterations} iterations, {1e3 * peer.cpu / max(iterations, 1):.1f} ms CPU "
+          f"per iteration, final RMS {rms:.6f} px")
+    reached = iterations_to_reach(rig, options, rms, repeat)
+    if reached is None:
+        print(f"  rigcal does not reach mrcal's RMS within {options.max_iterations} iterations")
+        return
+    n, timing = reached
+    print(f"  rigcal reaches mrcal's final RMS after {n} iterations (RMS "
+          f"{timing.result.rms_px:.6f} px): best wall {timing.wall:.3f}, best CPU "
+          f"{timing.cpu:.3f}; mrcal/rigcal time to that RMS: wall {peer.wall / timing.wall:.2f}x, "
+          f"CPU {peer.cpu / timing.cpu:.2f}x")
 
 
 if __name__ == "__main__":

@@ -232,6 +232,13 @@ class BundleResult:
     termination         Ceres' termination type, e.g. "CONVERGENCE", "NO_CONVERGENCE"
     converged           termination == "CONVERGENCE"
     message, report     Ceres' message and full report (timings, solver) of the last solve
+    profile             Ceres' time split (s) and step counts summed over every solve
+                        (its iteration 0 counts as a successful step)
+                        (keys: solves, successful_steps, unsuccessful_steps, residual_blocks,
+                        parameter_blocks, preprocessor, residual_evaluation,
+                        jacobian_evaluation, linear_solver, minimizer, postprocessor, total;
+                        seconds, cost: (I,) after each iteration of each solve, the seconds
+                        since the run began and Ceres' cost)
     linear_solver       the linear solver Ceres used, e.g. "DENSE_SCHUR"
     initial_cost, final_cost   Ceres' 1/2 sum rho(w ||r||^2) of the first / last solve
     num_free_parameters tangent dimension F_total of all free blocks
@@ -282,6 +289,7 @@ class BundleResult:
     target_warp_covariance: np.ndarray | None = None
     object_from_board: Pose | None = None
     object_from_board_std: np.ndarray | None = None
+    profile: dict = dataclasses.field(default_factory=dict)
 
 
 def _check_options(options: BundleOptions, num_cameras: int) -> None:
@@ -427,6 +435,7 @@ def _result(raw: dict, checked: CheckedProblem, options: BundleOptions) -> Bundl
         warnings=_warnings(checked, options, inlier),
         target_warp=warp,
         object_from_board=boards,
+        profile=dict(raw.get("profile", {})),  # {} from an older build (bench A/B)
     )
 
 

@@ -19,6 +19,7 @@
 #include "bundle_problem.h"
 
 namespace py = pybind11;
+using namespace pybind11::literals;  // "name"_a
 
 namespace rigcal::bundle {
 namespace {
@@ -80,6 +81,16 @@ py::dict OutputToPython(const SolveOutput& out, py::ssize_t num_obs, py::ssize_t
   d["message"] = out.message;
   d["linear_solver"] = out.linear_solver;
   d["report"] = out.report;
+  const SolveProfile& p = out.profile;
+  d["profile"] = py::dict(
+      "solves"_a = p.solves, "successful_steps"_a = p.successful_steps,
+      "unsuccessful_steps"_a = p.unsuccessful_steps, "residual_blocks"_a = p.residual_blocks,
+      "parameter_blocks"_a = p.parameter_blocks, "preprocessor"_a = p.preprocessor,
+      "residual_evaluation"_a = p.residual_evaluation,
+      "jacobian_evaluation"_a = p.jacobian_evaluation, "linear_solver"_a = p.linear_solver,
+      "minimizer"_a = p.minimizer, "postprocessor"_a = p.postprocessor, "total"_a = p.total,
+      "seconds"_a = ToArray(p.seconds, {static_cast<py::ssize_t>(p.seconds.size())}),
+      "cost"_a = ToArray(p.cost, {static_cast<py::ssize_t>(p.cost.size())}));
   d["initial_cost"] = out.initial_cost;
   d["final_cost"] = out.final_cost;
   d["covariance_status"] = out.covariance_status;

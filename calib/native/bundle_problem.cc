@@ -20,6 +20,7 @@
 #include <ceres/rotation.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <functional>
 #include <limits>
@@ -75,6 +76,24 @@ class PatchWatch final : public ceres::IterationCallback {
   std::function<bool()> moved_;
 };
 
+// Records (seconds since `start`, cost) after every iteration of every solve of a run:
+// the time a run takes to reach a given cost (bench/bundle.py --timings).
+class CostTrajectory final : public ceres::IterationCallback {
+ public:
+  CostTrajectory(std::chrono::steady_clock::time_point start, SolveProfile* profile)
+      : start_(start), profile_(profile) {}
+  ceres::CallbackReturnType operator()(const ceres::IterationSummary& summary) override {
+    const std::chrono::duration<double> elapsed = std::chrono::steady_clock::now() - start_;
+    profile_->seconds.push_back(elapsed.count());
+    profile_->cost.push_back(summary.cost);
+    return ceres::SOLVER_CONTINUE;
+  }
+
+ private:
+  std::chrono::steady_clock::time_point start_;
+  SolveProfile* profile_;
+};
+
 class BundleAdjuster {
  public:
   BundleAdjuster(Parameters params, Observations obs, SolveOptions options)
@@ -83,6 +102,7 @@ class BundleAdjuster {
 
   SolveOutput Run() {
     SolveOutput out;
+    const auto start = std::chrono::steady_clock::now();
     out.outlier_round.assign(obs_.size(), -1);
     AddResiduals();
     ConfigureBlocks();
@@ -99,6 +119,8 @@ class BundleAdjuster {
       solver_options.max_num_iterations = std::max(0, options_.max_iterations - used);
       if (repatches > 0) solver_options.initial_trust_region_radius = resume_radius_;
       PatchWatch watch([this] { return ManyPointsLeftTheirPatch(); });
+      CostTrajectory trajectory(start, &out.profile);
+      solver_options.callbacks.push_back(&trajectory);
       if (split && repatches < kMaxRepatches) {
         solver_options.callbacks.push_back(&watch);
         solver_options.update_state_every_iteration = true;  // the watch reads the poses
@@ -117,6 +139,7 @@ class BundleAdjuster {
       out.message = summary.message;
       out.linear_solver = ceres::LinearSolverTypeToString(summary.linear_solver_type_used);
       out.report = summary.FullReport();
+      AddToProfile(summary, &out.profile);
       if (summary.termination_type == ceres::FAILURE) break;
       // Points that left their block's patch: regroup and go on (bundle_patches.h).
       if (split && repatches < kMaxRepatches && (watch.fired || Repatch() > 0)) {
@@ -141,6 +164,21 @@ class BundleAdjuster {
   }
 
  private:
+  static void AddToProfile(const ceres::Solver::Summary& s, SolveProfile* p) {
+    ++p->solves;
+    p->successful_steps += s.num_successful_steps;
+    p->unsuccessful_steps += s.num_unsuccessful_steps;
+    p->residual_blocks = s.num_residual_blocks;
+    p->parameter_blocks = s.num_parameter_blocks;
+    p->preprocessor += s.preprocessor_time_in_seconds;
+    p->residual_evaluation += s.residual_evaluation_time_in_seconds;
+    p->jacobian_evaluation += s.jacobian_evaluation_time_in_seconds;
+    p->linear_solver += s.linear_solver_time_in_seconds;
+    p->minimizer += s.minimizer_time_in_seconds;
+    p->postprocessor += s.postprocessor_time_in_seconds;
+    p->total += s.total_time_in_seconds;
+  }
+
   static ceres::Problem::Options ProblemOptions() {
     ceres::Problem::Options o;
     o.enable_fast_removal = true;  // outlier rounds remove residual blocks

@@ -137,6 +137,19 @@ struct CovarianceBlock {  // one free block's rows in the camera covariance matr
   std::vector<int> parameters;  // intrinsics: free parameter indices; pose: 0..5 tangent
 };
 
+// Ceres' time split summed over every solve of a run (outlier rounds and the cuts of a
+// split camera's solve, Run): where a solve's time goes (bench/bundle.py --timings).
+struct SolveProfile {
+  int solves = 0;
+  int successful_steps = 0, unsuccessful_steps = 0;
+  int residual_blocks = 0, parameter_blocks = 0;  // of the last solve
+  double preprocessor = 0.0, residual_evaluation = 0.0, jacobian_evaluation = 0.0,
+         linear_solver = 0.0, minimizer = 0.0, postprocessor = 0.0, total = 0.0;  // s
+  // After each iteration of each solve (iteration 0, the start, of every solve too): the
+  // seconds since the run began and Ceres' cost then.  (I,) each
+  std::vector<double> seconds, cost;
+};
+
 struct SolveOutput {
   std::vector<std::vector<double>> intrinsics;
   std::vector<PoseBlock> cam_from_rig, rig_from_target;
@@ -147,6 +160,7 @@ struct SolveOutput {
   int iterations = 0;
   int rounds = 0;
   std::string termination, message, linear_solver, report;
+  SolveProfile profile;
   double initial_cost = 0.0, final_cost = 0.0;
   std::string covariance_status = "not requested";
   std::vector<CovarianceBlock> covariance_blocks;
