@@ -106,6 +106,7 @@ def _constraints(args, tracks: io.Tracks, line_input: io.LineInput) -> SceneCons
             raise InputError(f"has {len(anchors[0])} anchors; the anchors route needs >= "
                              f"{upgrade.MIN_ANCHORS} (or leave out --anchors)",
                              source=args.anchors)
+        upgrade.check_anchor_geometry(anchors[1], source=args.anchors)
     length = None
     if args.length:
         p, q, metres = args.length

@@ -324,6 +324,21 @@ def euclidean_from_orthogonality(axes, origin, fifth, infinity, pairs, *,
                             solved.iterations, condition)
 
 
+def check_anchor_geometry(anchors: np.ndarray, source="anchors") -> None:
+    """Refuses anchors (K, 3) that cannot fix a 3-D frame, before any reconstruction:
+    coincident points, or points on one plane (or line)."""
+    centre = anchors.mean(axis=0)
+    if not np.mean(np.linalg.norm(anchors - centre, axis=1)) > 0:
+        raise InputError("the anchor points coincide", source=source)
+    extent = np.linalg.svd(anchors - centre, compute_uv=False)
+    if extent[2] < _COPLANAR_RATIO * extent[0]:
+        # Points of one plane fix a collineation on that plane only: the DLT's null
+        # space is then several-dimensional and its "solution" arbitrary.
+        raise InputError("the anchor points are not in general position: they lie on one "
+                         "plane (or line), and a 3-D frame needs anchors off every single "
+                         "plane", source=source)
+
+
 def euclidean_from_anchors(points: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """§3 first bullet: H (4, 4) with anchors_i ~ H points_i (a 4x4 DLT).
 
@@ -333,17 +348,9 @@ def euclidean_from_anchors(points: np.ndarray, anchors: np.ndarray) -> np.ndarra
     if len(points) < MIN_ANCHORS:
         raise InputError(f"needs >= {MIN_ANCHORS} anchor points with known coordinates, "
                          f"got {len(points)}", source="anchors")
+    check_anchor_geometry(anchors)
     centre = anchors.mean(axis=0)
     spread = np.mean(np.linalg.norm(anchors - centre, axis=1))
-    if not spread > 0:
-        raise InputError("the anchor points coincide", source="anchors")
-    extent = np.linalg.svd(anchors - centre, compute_uv=False)
-    if extent[2] < _COPLANAR_RATIO * extent[0]:
-        # Points of one plane fix a collineation on that plane only: the DLT's null
-        # space is then several-dimensional and its "solution" arbitrary.
-        raise InputError("the anchor points are not in general position: they lie on one "
-                         "plane (or line), and a 3-D frame needs anchors off every single "
-                         "plane", source="anchors")
     T = np.diag([math.sqrt(3) / spread] * 3 + [1.0])
     T[:3, 3] = -centre * math.sqrt(3) / spread
     Y = geo.homogeneous(anchors) @ T.T
