@@ -12,6 +12,10 @@ zero skew).  Reported per solver:
 - odd/even  the worst projection difference over the imager between the models fitted
             to the odd and to the even views (a cross-validation difference: what the
             data determine), px, over the pixels both unproject
+- held-out  RMS |reprojection error| of each half's views, posed (calib.pnp) with the
+            intrinsics the solver fitted to the other half, px: the same posing for
+            every solver, so the column compares the intrinsics alone (inf: a view could
+            not be posed)
 - vs omnidir  rigcal mei against cv2.omnidir's solution: worst projection difference, px
 - time      the calibration call, min of 3 runs, ms
 rigcal starts without any focal length (calib.wide_start); the peers get theirs from
@@ -28,6 +32,7 @@ import numpy as np
 
 from bench.timing import best_time
 from rigcal.calib.convert import projection_difference
+from rigcal.calib.model_comparison import held_out_residuals, held_out_rms
 from rigcal.calib.models import project
 from rigcal.calib.single import SingleOptions, calibrate_single
 
@@ -137,10 +142,24 @@ def odd_even(solve, model, points, pixels, size) -> float:
     return projection_difference(model, odd, model, even, size).worst_px
 
 
+def held_out(solve, model, points, pixels, size) -> float:
+    """RMS over both halves of the views posed with the other half's intrinsics, px."""
+    halves = (np.arange(0, len(pixels), 2), np.arange(1, len(pixels), 2))
+    errors = []
+    for fit, test in (halves, halves[::-1]):
+        params = solve(points, pixels[fit], size)[0]
+        if params is None:
+            return float("nan")
+        keep = np.all(np.isfinite(pixels[test]), axis=-1)
+        errors.append(held_out_residuals(model, params, None, points, pixels[test], keep))
+    return held_out_rms(np.concatenate(errors))
+
+
 def compare(name: str, points, pixels, size) -> dict:
     """Prints the table of one data set; returns rigcal's params by model."""
     print(f"{name}: {len(pixels)} views x {points.shape[0]} corners, {size[0]}x{size[1]}")
-    print(f"{'solver':28s} {'RMS px':>8s} {'odd/even px':>12s} {'time ms':>9s}")
+    print(f"{'solver':28s} {'RMS px':>8s} {'odd/even px':>12s} {'held-out px':>12s} "
+          f"{'time ms':>9s}")
     solutions = {}
     for model in MODELS:
         def solve(p, q, s, model=model):
@@ -149,12 +168,13 @@ def compare(name: str, points, pixels, size) -> dict:
         solutions[model] = params
         seconds = best_time(lambda: solve(points, pixels, size), repeats=3)
         print(f"{'rigcal ' + model:28s} {rms:8.4f} "
-              f"{odd_even(solve, model, points, pixels, size):12.3f} {1e3 * seconds:9.1f}")
+              f"{odd_even(solve, model, points, pixels, size):12.3f} "
+              f"{held_out(solve, model, points, pixels, size):12.4f} {1e3 * seconds:9.1f}")
     params, rms, kept = omnidir_solve(points, pixels, size)
     seconds = best_time(lambda: omnidir_solve(points, pixels, size), repeats=3)
     print(f"{f'cv2.omnidir ({kept} views kept)':28s} {rms:8.4f} "
-          f"{odd_even(lambda p, q, s: omnidir_solve(p, q, s), 'mei', points, pixels, size):12.3f}"
-          f" {1e3 * seconds:9.1f}")
+          f"{odd_even(omnidir_solve, 'mei', points, pixels, size):12.3f} "
+          f"{held_out(omnidir_solve, 'mei', points, pixels, size):12.4f} {1e3 * seconds:9.1f}")
     difference = projection_difference("mei", solutions["mei"], "mei", params, size)
     print(f"rigcal mei vs cv2.omnidir: worst projection difference {difference.worst_px:.3f} px "
           f"over {100 * difference.valid_fraction:.0f} % of the imager")
@@ -165,6 +185,7 @@ def compare(name: str, points, pixels, size) -> dict:
         seconds = best_time(lambda: fisheye_solve(points, pixels, size), repeats=3)
         print(f"{'cv2.fisheye':28s} {rms:8.4f} "
               f"{odd_even(fisheye_solve, 'kannala_brandt', points, pixels, size):12.3f} "
+              f"{held_out(fisheye_solve, 'kannala_brandt', points, pixels, size):12.4f} "
               f"{1e3 * seconds:9.1f}")
         difference = projection_difference("kannala_brandt", solutions["kannala_brandt"],
                                            "kannala_brandt", fisheye, size)

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from bench.fisheye import DATA, load_omnidir, omnidir_solve, rigcal_solve
+from bench.fisheye import DATA, held_out, load_omnidir, omnidir_solve, rigcal_solve
 from rigcal.calib.camera import read_rig
 from rigcal.calib.convert import projection_difference
 
@@ -30,6 +30,16 @@ def test_mei_on_the_omnidir_tutorial_corners_is_cv2_omnidir_solution():
     difference = projection_difference("mei", ours, "mei", theirs, size)
     assert difference.valid_fraction == 1.0
     assert difference.worst_px < SAME_MINIMUM_PX
+
+
+def test_held_out_error_of_mei_is_cv2_omnidirs():
+    """Each half's views posed with the other half's intrinsics (issue #22's held-out
+    target, <= 1.0x the peer): the same minimum gives the same held-out error, to the
+    solvers' stopping tolerance (measured 0.8720 px both)."""
+    points, pixels, size = load_omnidir()
+    ours = held_out(lambda p, q, s: rigcal_solve("mei", p, q, s), "mei", points, pixels, size)
+    theirs = held_out(omnidir_solve, "mei", points, pixels, size)
+    assert np.isfinite(ours) and ours <= theirs * (1 + 1e-3)
 
 
 def test_omnidir_stereo_pair_through_rigcal_rig(tmp_path):
