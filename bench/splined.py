@@ -22,6 +22,9 @@ gets the same full configuration and a --focal guess (CASES).  Reported:
              median and worst px over the points of a 60-wide grid inside the hull of the
              observed corners (outside it both extrapolate, by their priors)
 - time       the whole command, s (2 shared cores: ratios only)
+and, in a second table, each tool's held-out error: both run flat with every corner on the
+even views and on the odd ones, and each half's views are posed (calib.pnp, the same for
+both) with the intrinsics the tool fitted to the other half; RMS over both halves, px.
 
     .venv/bin/python -m bench.splined
 """
@@ -38,7 +41,8 @@ import numpy as np
 from bench.fisheye import load_boofcv_chessboard, load_omnidir
 from bench.rig import _mrcal_rms_per_point
 from bench.rig_peers import board_grid, camera_globs, corners_vnl
-from rigcal.calib.mrcal_model import load_mrcal
+from rigcal.calib.model_comparison import held_out_residuals, held_out_rms
+from rigcal.calib.mrcal_model import load_mrcal, read_cameramodel
 
 RIGCAL = str(Path(sys.executable).with_name("rigcal"))
 #: (data set, loader, knots Nx, Ny: the grid's aspect near the imager's, mrcal's --focal:
@@ -98,9 +102,10 @@ VARIANTS = {"defaults": ([], []),
                                    ["--skip-calobject-warp-solve", "--skip-outlier-rejection"])}
 
 
-def compare(name: str, loader, nx: int, ny: int, focal: float, folder: Path,
-            variant: str) -> list[dict]:
-    points, pixels, size = loader()
+def _solve_both(folder: Path, points, pixels, size, nx: int, ny: int, focal: float,
+                variant: str) -> tuple[float, float]:
+    """Runs rigcal calibrate, then mrcal-calibrate-cameras with rigcal's full lens model,
+    on pixels (V, P, 2) in `folder`; (rigcal's, mrcal's) whole-command seconds."""
     board = _write_corners(folder, points, pixels)
     rigcal_options, mrcal_options = VARIANTS[variant]
     common = ["--corners", "corners.vnl", *board, "--imagersize", *map(str, size)]
@@ -115,6 +120,16 @@ def compare(name: str, loader, nx: int, ny: int, focal: float, folder: Path,
                        "--lensmodel", lensmodel, "--focal", f"{focal:g}",
                        *board, "--imagersize", *map(str, size), *mrcal_options,
                        "--outdir", "mrcal", *camera_globs(["cam"])], folder)
+    return rigcal_time, mrcal_time
+
+
+def compare(name: str, loader, nx: int, ny: int, focal: float, folder: Path,
+            variant: str) -> list[dict]:
+    points, pixels, size = loader()
+    rigcal_time, mrcal_time = _solve_both(folder, points, pixels, size, nx, ny, focal, variant)
+    mrcal = load_mrcal()
+    rigcal_model = folder / "rigcal" / "camera-0.cameramodel"
+    lensmodel = mrcal.cameramodel(str(rigcal_model)).intrinsics()[0]
     mrcal_model = folder / "mrcal" / "camera-0.cameramodel"
     models = [mrcal.cameramodel(str(p)) for p in (rigcal_model, mrcal_model)]
     difference = _difference_where_seen(models, pixels)
@@ -126,6 +141,23 @@ def compare(name: str, loader, nx: int, ny: int, focal: float, folder: Path,
                          rms=rms, outliers=outliers, seconds=seconds))
     rows[0].update(median_diff=float(np.median(difference)), worst_diff=float(difference.max()))
     return rows
+
+
+def held_out(loader, nx: int, ny: int, focal: float, folder: Path) -> dict[str, float]:
+    """Per tool, the RMS error of each half's views posed with its fit to the other half."""
+    points, pixels, size = loader()
+    halves = (np.arange(0, len(pixels), 2), np.arange(1, len(pixels), 2))
+    errors = {"rigcal": [], "mrcal": []}
+    for k, (fit, test) in enumerate((halves, halves[::-1])):
+        half = folder / f"half{k}"
+        half.mkdir()
+        _solve_both(half, points, pixels[fit], size, nx, ny, focal, "flat, every corner")
+        keep = np.isfinite(pixels[test][..., 0])
+        for tool in errors:
+            camera = read_cameramodel(half / tool / "camera-0.cameramodel")
+            errors[tool].append(held_out_residuals(camera.model, camera.params, None, points,
+                                                   pixels[test], keep))
+    return {tool: held_out_rms(np.concatenate(e)) for tool, e in errors.items()}
 
 
 def main(argv=()) -> int:
@@ -141,6 +173,12 @@ def main(argv=()) -> int:
                     print(f"| {row['data']} | {row['variant']} | {row['tool']} | "
                           f"`{row['lensmodel']}` | {row['rms']:.4f} | {row['outliers']} | "
                           f"{row['seconds']:.1f} | {diff} |", flush=True)
+    print("\n| data | rigcal held-out px | mrcal held-out px | ratio |\n|---|---|---|---|")
+    for name, loader, nx, ny, focal in CASES:
+        with tempfile.TemporaryDirectory() as tmp:
+            errors = held_out(loader, nx, ny, focal, Path(tmp))
+        print(f"| {name} | {errors['rigcal']:.4f} | {errors['mrcal']:.4f} | "
+              f"{errors['rigcal'] / errors['mrcal']:.3f} |", flush=True)
     return 0
 
 
