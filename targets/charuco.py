@@ -72,6 +72,13 @@ class CharucoOptions:
     grow                step 4: corners beside located ones, where no marker could be read
     pattern             step 5: a view where the markers identify nothing placed by the whole
                         pattern (targets/charuco_pattern.py)
+    first_window        cv2.aruco's adaptive threshold window (px) of the first search; where
+                        neither it nor the pattern identifies the board, OpenCV's three
+                        (3, 13, 23) are tried (None: only those).  Two agreeing markers and
+                        growth need fewer markers than OpenCV finds: on bench/charuco.py's
+                        renders 13 alone finds 302 of the 321 markers the three find, in a
+                        third of the time (the 3 px window thresholds sensor noise into
+                        many contours), and loses no corner
     """
 
     patch_half_squares: float = 0.5
@@ -84,6 +91,7 @@ class CharucoOptions:
     refine_markers: bool = True
     grow: bool = True
     pattern: bool = True
+    first_window: int | None = 13
 
     def as_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -135,12 +143,17 @@ def _marker_board(spec: CharucoSpec):
 
 
 def find_markers(grey: np.ndarray, spec: CharucoSpec,
-                 options: CharucoOptions = CharucoOptions()) -> Markers:
-    """The board's markers in grey (H, W) uint8; ids off the board or seen twice dropped."""
+                 options: CharucoOptions = CharucoOptions(), *,
+                 window: int | None = None) -> Markers:
+    """The board's markers in grey (H, W) uint8; ids off the board or seen twice dropped.
+    window: cv2.aruco's adaptive threshold with this one window (px), not its default
+    three (3, 13, 23)."""
     import cv2
     parameters = cv2.aruco.DetectorParameters_create()
     parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE   # ours refines corners
     parameters.errorCorrectionRate = options.error_correction_rate
+    if window is not None:
+        parameters.adaptiveThreshWinSizeMin = parameters.adaptiveThreshWinSizeMax = int(window)
     corners, ids, rejected = cv2.aruco.detectMarkers(grey, _dictionary(spec.dictionary),
                                                      parameters=parameters)
     if options.refine_markers and ids is not None and len(ids):
@@ -325,21 +338,44 @@ def _reach_inside(shape: tuple[int, int], found: Identified) -> tuple[np.ndarray
 MAX_TURN = 0.5
 
 
-def _region_corners(quads: np.ndarray, patch: np.ndarray, reach: np.ndarray) -> np.ndarray:
-    """(M, 4, 2) images of the patch's corners (4, 2) scaled by reach (M,) about its centre
-    under the homographies taking the patch to quads (M, 4, 2)."""
-    H = _homographies(np.broadcast_to(patch, quads.shape), quads, np.ones(quads.shape[:2]))
-    return _apply(H[:, None], reach[:, None, None] * patch)
+def _square_to_quads(quads: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) homographies taking the unit square (0, 0), (1, 0), (1, 1), (0, 1) to quads
+    (M, 4, 2), in closed form (Heckbert 1989, "Fundamentals of texture mapping", 2.2.3)."""
+    x, y = quads[..., 0], quads[..., 1]
+    dx1, dx2, dx3 = x[:, 1] - x[:, 2], x[:, 3] - x[:, 2], x[:, 0] - x[:, 1] + x[:, 2] - x[:, 3]
+    dy1, dy2, dy3 = y[:, 1] - y[:, 2], y[:, 3] - y[:, 2], y[:, 0] - y[:, 1] + y[:, 2] - y[:, 3]
+    with np.errstate(all="ignore"):
+        det = dx1 * dy2 - dx2 * dy1
+        g = (dx3 * dy2 - dx2 * dy3) / det
+        h = (dx1 * dy3 - dx3 * dy1) / det
+    H = np.empty((len(quads), 3, 3))
+    H[:, 0] = np.stack([x[:, 1] - x[:, 0] + g * x[:, 1], x[:, 3] - x[:, 0] + h * x[:, 3], x[:, 0]], -1)
+    H[:, 1] = np.stack([y[:, 1] - y[:, 0] + g * y[:, 1], y[:, 3] - y[:, 0] + h * y[:, 3], y[:, 0]], -1)
+    H[:, 2] = np.stack([g, h, np.ones_like(g)], -1)
+    return H
 
 
-def _turn_at_vertex(fitted: np.ndarray, predicted: np.ndarray, patch: np.ndarray) -> np.ndarray:
-    """(M,) |J_p^-1 J_f - I|_2 of the Jacobians at the patch's centre of the homographies
-    taking patch (4, 2) to the fitted and predicted quads (M, 4, 2)."""
-    step = 1e-3 * np.abs(patch).max()
-    probe = np.array([[step, 0.0], [-step, 0.0], [0.0, step], [0.0, -step]])
+def _region_corners(H: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """(M, 4, 2) images of the patch's corners scaled by reach (M,) about its centre under
+    the patch's maps H (M, 3, 3) (_square_to_quads: the patch's corners are the unit
+    square's)."""
+    corners = 0.5 + 0.5 * reach[:, None, None] * np.array([[-1.0, -1], [1, -1], [1, 1], [-1, 1]])
+    return _apply(H[:, None], corners)
+
+
+#: |J_predicted^-1 J_fitted - I| (spectral norm) of the patch's maps at the vertex, at most:
+#: a quarter turn makes it sqrt(2), a half turn 2; a prediction from the markers or the
+#: located corners is a few per cent off (bench/charuco.py: <= 0.05).
+MAX_TURN = 0.5
+
+
+def _turn_at_vertex(fitted: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """(M,) |J_p^-1 J_f - I|_2 of the Jacobians at the patch's centre of the patch's maps
+    fitted and predicted (M, 3, 3) (_square_to_quads)."""
+    step = 1e-3
+    probe = 0.5 + np.array([[step, 0.0], [-step, 0.0], [0.0, step], [0.0, -step]])
     jacobians = []
-    for quads in (fitted, predicted):
-        H = _homographies(np.broadcast_to(patch, quads.shape), quads, np.ones(quads.shape[:2]))
+    for H in (fitted, predicted):
         p = _apply(H[:, None], probe)                                   # (M, 4, 2)
         jacobians.append(np.stack([p[:, 0] - p[:, 1], p[:, 2] - p[:, 3]], -1) / (2 * step))
     fitted_j, (a, b, c, d) = jacobians[0], np.moveaxis(jacobians[1].reshape(-1, 4), 1, 0)
@@ -382,11 +418,12 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
     # region's corners move little when turned.
     limit = options.max_shift_squares * found.square_px
     inner = np.where(cut, CUT_FRACTION, 1.0) * reach
+    fitted_map, predicted_map = _square_to_quads(fitted), _square_to_quads(found.quads)
     shift = np.maximum(np.linalg.norm(pixels - found.seeds, axis=-1),
-                       np.linalg.norm(_region_corners(fitted, patch, inner)
-                                      - _region_corners(found.quads, patch, inner),
+                       np.linalg.norm(_region_corners(fitted_map, inner)
+                                      - _region_corners(predicted_map, inner),
                                       axis=-1).max(axis=1))
-    turn = _turn_at_vertex(fitted, found.quads, patch)
+    turn = _turn_at_vertex(fitted_map, predicted_map)
     ok = ok & (reach > 0) & np.all(np.isfinite(pixels), axis=-1) & (contrast > 0) \
         & (explained >= options.min_explained) & (shift <= limit) & (turn <= MAX_TURN)
     return pixels, _vertex_covariance(fitted, covariance), ok
@@ -484,20 +521,32 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     identified in the image.
     """
     grey = as_grey_u8(image)
-    markers = find_markers(grey, spec, options)
+    markers = find_markers(grey, spec, options, window=options.first_window)
     found = corners_from_markers(grey, spec, markers, options)
-    # Step 5: no marker read, or one: the whole pattern may still place the board.  Not
-    # with markers seen twice: another board of the dictionary is in view.
-    from rigcal.targets.charuco_pattern import MIN_SQUARES, board_from_pattern
-    if len(found.ids) or not options.pattern or len(markers.twice) \
-            or len(markers.candidates) < MIN_SQUARES:
+    if len(found.ids):
         return found
+    placed, why = _placed_by_pattern(grey, spec, markers, options)
+    if len(placed.ids):
+        return placed
+    if options.first_window is not None:        # the last resort: OpenCV's three windows
+        markers = find_markers(grey, spec, options)
+        found = corners_from_markers(grey, spec, markers, options)
+    return dataclasses.replace(found, problem=found.problem + why) if why else found
+
+
+def _placed_by_pattern(grey: np.ndarray, spec: CharucoSpec, markers: Markers,
+                       options: CharucoOptions) -> tuple[PointSet, str]:
+    """(corners, "" or "; why not"): step 5, where the markers (K) identify nothing: the
+    whole pattern may still place the board (targets/charuco_pattern.py).  Not with markers
+    seen twice: another board of the dictionary is in view."""
+    from rigcal.targets.charuco_pattern import MIN_SQUARES, board_from_pattern
+    nothing = PointSet(np.zeros(0, int), np.zeros((0, 2)))
+    if not options.pattern or len(markers.twice) or len(markers.candidates) < MIN_SQUARES:
+        return nothing, ""
     ids, corners = board_from_pattern(grey, spec, markers.candidates)
     if ids is None:
-        return dataclasses.replace(found, problem=f"{found.problem}; by its whole pattern: "
-                                   f"{corners}")
-    placed = corners_from_markers(grey, spec, Markers(ids, corners), options)
-    return placed if len(placed.ids) else found
+        return nothing, f"; by its whole pattern: {corners}"
+    return corners_from_markers(grey, spec, Markers(ids, corners), options), ""
 
 
 def _refusal(markers: Markers, found: Identified) -> str:
