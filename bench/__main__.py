@@ -29,6 +29,7 @@ BENCHMARKS: dict[str, str] = {
     "charuco": "bench.charuco:bench_charuco",
     "boards": "bench.boards:bench_boards",
     "fisheye": "bench.fisheye:bench_fisheye",
+    "splined": "bench.splined:bench_splined",
     "rig": "bench.rig:bench_rig",
     "recon": "bench.recon:bench_recon",
     "recon-fisheye": "bench.recon_fisheye:bench_recon_fisheye",
@@ -69,6 +70,8 @@ STANDALONE: dict[str, str] = {
         "guided vs random board poses, views to the same worst-case uncertainty",
     "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":
         "the real-rig table, some rigs, files (and detections) kept in DIR",
+    "python -m bench.fisheye_renders SESSION... [--rig RIG]":
+        "detection (and the rig) on `rigcal render --preset fisheye_stereo` sessions",
     "python -m bench.model_comparison [--work DIR]":
         "several lens models on the real cameras and rigs, files kept in DIR",
 }

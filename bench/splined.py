@@ -182,5 +182,16 @@ def main(argv=()) -> int:
     return 0
 
 
+def bench_splined() -> str:
+    """`make bench`'s section: main's two tables under one heading."""
+    import contextlib
+    import io
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        main()
+    return "### mrcal's splined stereographic model: rigcal calibrate vs mrcal-calibrate-" \
+        "cameras\n\n" + text.getvalue()
+
+
 if __name__ == "__main__":
     raise SystemExit(main(sys.argv[1:]))
