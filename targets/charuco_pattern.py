@@ -201,11 +201,13 @@ def marker_correlations(grey: np.ndarray, spec: CharucoSpec, lattice: Lattice,
     import cv2
     bits = spec.marker_bits
     patterns = marker_cells(spec.dictionary, spec.num_markers)          # (M, n, n)
-    # Model values: the n x n bits, then the white gap (n*n), then the square beyond (black).
-    values = np.stack([np.concatenate([_turned(patterns, t).reshape(len(patterns), -1),
-                                       np.ones((len(patterns), 1)),
-                                       np.zeros((len(patterns), 1))], axis=1)
-                       for t in range(4)], axis=1)                      # (M, 4, n*n + 2)
+    # Model values: the d x d data bits, then the white gap; the black border and squares
+    # add nothing to the model (albedo 0), their samples go to a channel left out.
+    data = bits - 2
+    values = np.stack([np.concatenate([_turned(patterns[:, 1:-1, 1:-1], t).reshape(
+        len(patterns), -1), np.ones((len(patterns), 1))], axis=1)
+        for t in range(4)], axis=1)                                     # (M, 4, d*d + 1)
+    channels = data * data + 2
     gap, size = spec.marker_gap / spec.square_size, spec.marker_size / spec.square_size
     cell_from_pixel = np.linalg.inv(lattice.pixel_from_cell)
     height, width = grey.shape
@@ -213,8 +215,9 @@ def marker_correlations(grey: np.ndarray, spec: CharucoSpec, lattice: Lattice,
     offsets = (np.arange(SUPERSAMPLE) + 0.5) / SUPERSAMPLE - 0.5
     margin = int(np.ceil(3 * max(SIGMAS_PX)))
     sigma_fit, votes, scored = None, {}, 0
+    every = _apply(lattice.pixel_from_cell, cells[:, None] + gap + size * UNIT)  # (C, 4, 2)
     for c, cell in enumerate(cells):
-        corners = _apply(lattice.pixel_from_cell, cell + gap + size * UNIT)
+        corners = every[c]
         if not np.all(np.isfinite(corners)):
             continue
         low = np.floor(corners.min(axis=0)).astype(int) - margin
@@ -229,18 +232,18 @@ def marker_correlations(grey: np.ndarray, spec: CharucoSpec, lattice: Lattice,
         uv = _apply(cell_from_pixel, np.stack([px, py], -1)) - cell     # in the cell
         inner = (uv - gap) / size * bits                                # bits of the marker
         bx, by = np.floor(inner[..., 0]).astype(int), np.floor(inner[..., 1]).astype(int)
+        in_data = (bx >= 1) & (bx <= data) & (by >= 1) & (by <= data)
         in_marker = (bx >= 0) & (bx < bits) & (by >= 0) & (by < bits)
         in_square = np.all((uv >= 0) & (uv < 1), axis=-1)
-        index = np.where(in_marker, by * bits + bx, np.where(in_square, bits * bits,
-                                                            bits * bits + 1))
+        index = np.where(in_data, (by - 1) * data + bx - 1,
+                         np.where(in_square & ~in_marker, data * data, data * data + 1))
         h, w = len(ys), len(xs)
         index = index.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE).transpose(0, 2, 1, 3)
         index = index.reshape(h, w, -1)
-        # Share of every pixel's samples in each model value: (h, w, n*n + 2).
-        values_n = bits * bits + 2
-        flat = (np.arange(h * w)[:, None] * values_n + index.reshape(h * w, -1)).ravel()
-        share = np.bincount(flat, minlength=h * w * values_n).astype(np.float32)
-        share = share.reshape(h, w, values_n) / SUPERSAMPLE ** 2
+        # Share of every pixel's samples in each model value: (h, w, d*d + 1).
+        flat = (np.arange(h * w)[:, None] * channels + index.reshape(h * w, -1)).ravel()
+        share = np.bincount(flat, minlength=h * w * channels).astype(np.float32)
+        share = np.ascontiguousarray(share.reshape(h, w, channels)[..., :-1]) / SUPERSAMPLE ** 2
         # Pixels whose centre is on the marker (border included): where the markers differ.
         centre = _apply(cell_from_pixel, np.stack(np.meshgrid(xs, ys), -1).astype(float)) - cell
         mask = np.all((centre >= gap) & (centre <= gap + size), axis=-1).ravel()
