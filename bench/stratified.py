@@ -208,8 +208,10 @@ def _vgg_cameras_errors(result, reference, house, pixels) -> str:
     whole = chosen & ~np.any(seen & ~used, axis=0)
     ours = absolute_orientation(reference[whole], result.euclidean_points[whole],
                                 with_scale=True)
+    moved = np.linalg.norm(kept[chosen] - every[chosen], axis=1) / radius
     return (f"with VGG's cameras from all observations {rms(every, chosen):.2f}, from the "
-            f"kept ones {rms(kept, chosen):.2f} % radius; on the {int(whole.sum())} tracks "
+            f"kept ones {rms(kept, chosen):.2f} % radius (a point moved by "
+            f"{100 * np.max(moved):.1f} % at most); on the {int(whole.sum())} tracks "
             f"that kept every observation, VGG's cameras {rms(kept, whole):.2f}, ours "
             f"{100 * ours.rms / radius:.2f}")
 

@@ -8,8 +8,10 @@ given).  The plane is then as good as three vanishing points: on fountain-P11 it
 error set the camera centres to 5x the known-K result, while the same later steps on
 the known-K frame's plane met 2x.  Both strata are instead refined together here
 under the stated assumption of manhattan.py (every camera has zero skew and square
-pixels; focal length and principal point free per view), the Euclidean frame being
-the one where every camera's DIAC K_j K_j^T ~ M_j M_j^T (HZ §19.3, eq. 19.6-19.7;
+pixels; focal length and principal point free per view) -- §3's introduction names
+this other source of Euclidean information, "on the viewing system" (self-calibration,
+its refs. [12, 28, 33]) -- the Euclidean frame being
+the one where every camera's DIAC K_j K_j^T ~ M_j M_j^T (HZ §19.3;
 Pollefeys et al. 1999's varying-intrinsics self-calibration, here with known skew
 and aspect) has K_j[0, 1] = 0 and K_j[1, 1] = K_j[0, 0].
 
