@@ -143,3 +143,14 @@ def test_covariance_without_anchors_is_refused(inputs, tmp_path, capsys):
     assert main(_args(paths, tmp_path / "out", "--covariance")) == EXIT_BAD_INPUT
     assert "--covariance: needs --anchors" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_square_pixels_summary_says_why_self_calibration_was_not_used(inputs, capsys):
+    # The synthetic cameras are on a level arc (near-critical for self-calibration,
+    # test_stratified_self_calibration): the summary says the linear frame was kept.
+    _, paths, folder = inputs
+    code = main(_args(paths, folder / "square", "--cameras", "square-pixels"))
+    report = capsys.readouterr().out
+    assert code == 0
+    assert "square pixels: fy/fx" in report
+    assert "note: self-calibration not used" in report and "do not fix" in report
