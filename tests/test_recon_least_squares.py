@@ -376,3 +376,32 @@ def test_bad_rig_bundle_inputs_are_refused():
         ls.rig_bundle(*args[:5], args[5] + 1, *args[6:])
     with pytest.raises(ValueError, match="fixed: at least one intrinsic must be free"):
         native.solve_rig_bundle(*args, np.arange(10), 3)
+
+
+def test_square_pixels_residuals_are_the_cameras_skew_and_aspect():
+    """square_pixels' residuals are K's skew / fy and fy / fx - 1 (the RQ of the
+    corrected camera, manhattan.intrinsics_shape), its Jacobian central differences."""
+    from rigcal.recon.stratified import manhattan, self_calibration
+    rng = np.random.default_rng(12)
+    cameras = []
+    for _ in range(5):
+        K = np.array([[900.0, 9.0, 20.0], [0.0, 900 * rng.uniform(0.97, 1.03), -10.0],
+                      [0.0, 0.0, 1.0]]) / 900
+        R = poses.matrix_from_rotvec(rng.normal(scale=0.4, size=3))
+        cameras.append(K @ np.column_stack([R, rng.normal(size=3)]))
+    cameras = np.array(cameras)
+    x = np.array([0.01, -0.02, 0.98, 0.03, 1.02, 0.05, -0.04, 0.02])
+    _, solved = ls.square_pixels(x, cameras, max_iterations=0)
+    aspect, skew_deg = manhattan.intrinsics_shape(
+        cameras @ np.linalg.inv(self_calibration.correction(x)))
+    # skew / fy = tan(skew angle); the RQ and the DIAC agree to rounding.
+    assert np.allclose(solved.residuals[0::2], np.tan(np.radians(skew_deg)), atol=1e-12)
+    assert np.allclose(solved.residuals[1::2], aspect - 1, atol=1e-12)
+    numeric = fundamental._numeric_jacobian(
+        lambda y: ls.square_pixels(y, cameras, max_iterations=0)[1].residuals, x, step=STEP)
+    assert np.abs(solved.jacobian.toarray() - numeric).max() < (
+        DERIVATIVE_TOLERANCE * np.abs(numeric).max())
+    with pytest.raises(InputError, match="x: must have"):
+        ls.square_pixels(np.zeros(7), cameras)
+    with pytest.raises(ValueError, match="cameras: expected shape"):
+        native.fit_square_pixels(np.zeros(8), np.ones((2, 3, 3)), 3)
