@@ -395,15 +395,36 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
     patch fit (module docstring, step 3).  Serves any board with square_size, points() and
     board_albedo() (targets/ecocheck.py too) given the bounds (B,) of its pattern around a
     corner, in squares (default: the ChArUco board's, _patch_bounds)."""
-    from rigcal.targets import _apriltag
-    m = len(found.ids)
-    if m == 0:
+    if len(found.ids) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool)
-    h = options.patch_half_squares
     bounds = _patch_bounds(spec) if bounds is None else bounds
+    reach, cut = _reach_inside(grey.shape, found)
+    pixels, covariance, ok = _fit_patches(grey, spec, found, options, bounds, reach)
+    # A cut patch whose fit failed, once more with a larger region (cut further): the
+    # smallest may hold too few pixels of the pattern across a foreshortened square.
+    again = np.flatnonzero(~ok & cut)
+    if len(again):
+        subset = Identified(*(field[again] for field in found))
+        more = _fit_patches(grey, spec, subset, options, bounds,
+                            np.full(len(again), CUT_RETRY_FRACTION))
+        for whole, part in zip((pixels, covariance, ok), more):
+            whole[again] = np.where(more[2].reshape((-1,) + (1,) * (part.ndim - 1)),
+                                    part, whole[again])
+    return pixels, covariance, ok
+
+
+#: The region tried again, cut by the image's edge, where the smallest cut one fails.
+CUT_RETRY_FRACTION = 0.5
+
+
+def _fit_patches(grey: np.ndarray, spec, found: Identified, options: CharucoOptions,
+                 bounds: np.ndarray, reach: np.ndarray):
+    """refine_corners' (pixels, covariance, ok) of fits over regions reach (M,) of the
+    patch (fractions about the corner)."""
+    from rigcal.targets import _apriltag
+    h = options.patch_half_squares
     values = _patch_values(spec, found.ids, bounds)
     patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    reach, cut = _reach_inside(grey.shape, found)
     region = h * np.column_stack([-reach, reach])
     fitted, ok, _, contrast, _, explained, covariance, _ = _apriltag.fit_tag_templates(
         grey, found.quads, patch, bounds, values, region,
@@ -413,11 +434,12 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
     # The vertex, the fitted region's corners and the fitted map's turn at the vertex stay
     # near their predictions: a patch turned by 90 degrees fits a chessboard corner whose
     # colours are swapped (the corner beside it, on a board of the wrong layout), and a
-    # patch over an occluder slides.  Of a region cut by the image's edge, the corners of
-    # its inner half (inside the image): beyond, the homography is loose.  The turn: a small
-    # region's corners move little when turned.
+    # patch over an occluder slides.  Of a region shrunk or cut by the image's edge, the
+    # corners of its inner half (inside the image): a small region holds the homography's
+    # perspective loosely at its corners.  The turn: a small region's corners move little
+    # when turned.
     limit = options.max_shift_squares * found.square_px
-    inner = np.where(cut, CUT_FRACTION, 1.0) * reach
+    inner = np.where(reach < 1.0, CUT_FRACTION, 1.0) * reach
     fitted_map, predicted_map = _square_to_quads(fitted), _square_to_quads(found.quads)
     shift = np.maximum(np.linalg.norm(pixels - found.seeds, axis=-1),
                        np.linalg.norm(_region_corners(fitted_map, inner)
