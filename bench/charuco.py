@@ -1,6 +1,6 @@
 """Benchmark of the ChArUco detector against cv2.aruco's on renders with exact corners.
 
-    .venv/bin/python -m bench.charuco            # the table below (~2 min)
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python -m bench.charuco   # the table below (~1 min)
     .venv/bin/python -m bench.charuco --quick    # tilts 0 and 55 only
 
 Renders (targets.render, 16 x 16 samples per pixel at edges) of the built-in `charuco_7x5`
@@ -23,8 +23,9 @@ visible = inner corners whose truth lies inside the image, 4 px from its edges; 
 their id's truth / visible; wrong = corners farther than that (a wrong id, or a failed
 refinement).  Errors |measured - true| in pixels over the correct corners; bias = |mean error
 vector|; "common RMS" compares each method with the reference (cv2.aruco + cornerSubPix) on
-the corners both found, "× reference" their times.  Times per image: best
-of REPEATS runs (wall, and CPU by time.process_time), methods interleaved on each image.
+the corners both found, "CPU × reference" their CPU times (the target's: other work shares
+the machine's cores and stretches wall time).  Times per image: best of REPEATS runs (wall,
+and CPU by time.process_time), methods interleaved on each image.
 """
 from __future__ import annotations
 
@@ -105,7 +106,7 @@ def _rows(tilt, tallies: dict[str, Tally]):
         rows.append(f"| {tilt} | {name} | {t.found}/{t.visible} ({100 * t.found / t.visible:.1f} %) "
                     f"| {t.wrong} | {rms(t.errors):.3f} | {p95(t.errors):.3f} | {bias(t.errors):.3f} | "
                     f"{mine:.3f} / {theirs:.3f} | {1000 * t.wall:.1f} | {1000 * t.cpu:.1f} | "
-                    f"{t.wall / base.wall:.2f} |")
+                    f"{t.cpu / base.cpu:.2f} |")
     return rows
 
 
@@ -117,7 +118,7 @@ def bench_charuco(*, seed: int = 21, quick: bool = False) -> str:
     methods = _methods(spec)
     rows = ["| tilt (deg) | method | detected / visible | wrong | RMS (px) | p95 (px) | "
             "|bias| (px) | common RMS (px): method / reference | wall ms / image | "
-            "CPU ms / image | × reference |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+            "CPU ms / image | CPU × reference |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     totals = []
     for tilt in sorted({s.tilt_deg for s in scenes}):
         tallies = measure([s for s in scenes if s.tilt_deg == tilt], methods,
@@ -133,12 +134,12 @@ def bench_charuco(*, seed: int = 21, quick: bool = False) -> str:
 def _verdicts(totals) -> str:
     lines = [f"issue 21's targets (rigcal): >= {100 * TARGET_FOUND:.0f} % of the visible corners "
              f"with no wrong id, RMS <= {TARGET_RMS_RATIO}x the reference's ({REFERENCE}), "
-             f"time <= {TARGET_TIME_RATIO}x its", ""]
+             f"CPU time <= {TARGET_TIME_RATIO}x its", ""]
     for tilt, tallies in totals:
         ours, theirs = tallies["rigcal"], tallies[REFERENCE]
         checks = {"found": ours.found >= TARGET_FOUND * ours.visible and ours.wrong == 0,
                   "RMS": rms(ours.errors) <= TARGET_RMS_RATIO * rms(theirs.errors),
-                  "time": ours.wall <= TARGET_TIME_RATIO * theirs.wall}
+                  "time": ours.cpu <= TARGET_TIME_RATIO * theirs.cpu}
         lines.append(f"- tilt {tilt}: " + ", ".join(f"{k} {'met' if v else 'NOT met'}"
                                                      for k, v in checks.items()))
     return "\n".join(lines)
