@@ -194,7 +194,8 @@ def _vgg_cameras_errors(result, reference, house, pixels) -> str:
     """What the observations determine: the same tracks triangulated with VGG's own
     cameras, from all their observations and from those the pipeline kept, 3-D RMS
     against VGG's points (% radius); then ours and VGG's on the tracks that kept every
-    observation (ours aligned by a similarity on those)."""
+    observation (ours aligned by a similarity on those, and in the best 4x4 frame), and
+    how well each camera set fits the kept observations."""
     chosen = result.projective.inliers
     seen = np.isfinite(pixels[..., 0])
     used = result.projective.used(pixels)
@@ -209,11 +210,23 @@ def _vgg_cameras_errors(result, reference, house, pixels) -> str:
     ours = absolute_orientation(reference[whole], result.euclidean_points[whole],
                                 with_scale=True)
     moved = np.linalg.norm(kept[chosen] - every[chosen], axis=1) / radius
+    # Our projective structure in the best 4x4 frame of those tracks (a DLT on all of
+    # them, not 13 anchors), and both camera sets' fit to the kept observations.
+    H = upgrade.euclidean_from_anchors(result.projective.points[whole], reference[whole])
+    best = upgrade.to_inhomogeneous((H @ result.projective.points.T).T)
+    x = np.where(used[..., None], pixels, np.nan)
+    fitted = used & chosen[None]
+    vgg_px = geo.distances(house.reference_P, geo.homogeneous(kept), x)[fitted]
+    ours_px = geo.distances(result.projective.P, np.nan_to_num(result.projective.points),
+                            x)[fitted]
     return (f"with VGG's cameras from all observations {rms(every, chosen):.2f}, from the "
             f"kept ones {rms(kept, chosen):.2f} % radius (a point moved by "
             f"{100 * np.max(moved):.1f} % at most); on the {int(whole.sum())} tracks "
             f"that kept every observation, VGG's cameras {rms(kept, whole):.2f}, ours "
-            f"{100 * ours.rms / radius:.2f}")
+            f"{100 * ours.rms / radius:.2f} (in the best 4x4 frame of those tracks "
+            f"{rms(best, whole):.2f} % radius), while ours fit the kept observations at "
+            f"{np.sqrt(np.mean(ours_px**2)):.3f} px RMS and VGG's cameras at "
+            f"{np.sqrt(np.mean(vgg_px**2)):.3f} px")
 
 
 def bench_house(*, max_draws: int = 2000) -> str:
@@ -254,8 +267,7 @@ def bench_house(*, max_draws: int = 2000) -> str:
             f"3-D RMS % radius, all reconstructed tracks / those whose VGG point agrees "
             f"with their kept observations (2 px): {_house_errors(result, reference, house, pixels)}; "
             f"median {100 * accuracy.point_median_relative:.2f}. The same tracks "
-            f"triangulated {_vgg_cameras_errors(result, reference, house, pixels)} % "
-            f"radius.\n")
+            f"triangulated {_vgg_cameras_errors(result, reference, house, pixels)}.\n")
 
 
 def _route_run(scene, lines, route: str, max_draws: int):
