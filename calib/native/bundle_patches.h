@@ -1,13 +1,13 @@
 // The bundle adjuster's sparse residual for the splined models (issue #22): a camera's
 // N = 4 + 2 Nx Ny intrinsics are Ceres blocks of their own, the core (fx fy cx cy) and
-// one 2-vector (dux, duy) per knot, and a view's observations are grouped by the knot
-// patch they project through (SplinedStereographic::PatchOf), one residual block per
-// (view, patch) over
-//   core (4), the patch's Width()^2 knots (2 each, j major), cam_from_rig, rig_from_target
-//   [, the target's warp]
-// so that a point's Jacobian row touches 4 + 2 Width()^2 of the N columns (mrcal's
-// sparsity) and the Schur complement is block sparse, instead of ConfiguredViewCost's
-// dense 2P x N rows.  The least-squares problem is the same: a point inside its block's
+// runs of kKnotsPerBlock knots along a knot row (dux, duy each), and a view's observations
+// are grouped by the knot patch they project through (SplinedStereographic::PatchOf), one
+// residual block per (view, patch) over
+//   core (4), the knot blocks holding the patch's Width()^2 knots (row major),
+//   cam_from_rig, rig_from_target [, the target's warp]
+// so that a point's Jacobian row touches the core and a few knot runs of the N columns
+// (mrcal's sparsity, up to the runs' zero columns) and the normal equations are block
+// sparse, instead of ConfiguredViewCost's dense 2P x N rows.  The least-squares problem is the same: a point inside its block's
 // patch is projected exactly as Project does (the same operations, the same bits).  A
 // point that a step moves out of its patch is projected through its block's patch
 // extrapolated (the B-spline pieces agree to C2 across the cell boundary) until the
@@ -27,22 +27,36 @@
 
 namespace rigcal::bundle {
 
-// Block layout of a split camera's intrinsics: block 0 the core [0, 4), block 1 + q the
-// knot q = j Nx + i, parameters [4 + 2 q, 6 + 2 q): the full vector's own order, so the
-// blocks are views into the one intrinsics vector.
+// Block layout of a split camera's intrinsics: block 0 the core [0, 4), then each knot row
+// j in runs of kKnotsPerBlock knots along x (the last run of a row shorter): block
+// 1 + j B + b (B = KnotBlocksPerRow) holds knots i in [b K, min(Nx, (b + 1) K)) of row j,
+// parameters [4 + 2 (j Nx + b K), 4 + 2 (j Nx + min(Nx, (b + 1) K))): the full vector's own
+// order, so the blocks are views into the one intrinsics vector.  Runs, not single knots:
+// a patch's Width()^2 knots then sit in ~Width() (1.75 per row, order 3) blocks instead of
+// 16, and Ceres' per-block-pair work (J^T J's product terms, sorted anew for every solve)
+// drops ~4x for the price of a few zero Jacobian columns.
+constexpr int kKnotsPerBlock = 4;
+
+inline int KnotBlocksPerRow(const SplinedConfig& config) {
+  return (config.nx + kKnotsPerBlock - 1) / kKnotsPerBlock;
+}
+
 inline std::vector<int> SplitOffsets(const SplinedConfig& config) {
-  std::vector<int> offsets{0};
-  for (int q = 0; q <= config.nx * config.ny; ++q) offsets.push_back(4 + 2 * q);
+  std::vector<int> offsets{0, 4};
+  for (int j = 0; j < config.ny; ++j)
+    for (int b = 0; b < KnotBlocksPerRow(config); ++b)
+      offsets.push_back(4 + 2 * (j * config.nx + std::min(config.nx, (b + 1) * kKnotsPerBlock)));
   return offsets;
 }
 
 // The intrinsics blocks of patch `patch` (its first knot's index iy Nx + ix): the core,
-// then its knots, j major.  (Width()^2 + 1,)
+// then the knot blocks holding its Width() x Width() knots, row (j) major.
 inline std::vector<int> PatchBlocks(const SplinedConfig& config, int patch) {
   const int ix = patch % config.nx, iy = patch / config.nx, w = config.Width();
   std::vector<int> blocks{0};
   for (int j = 0; j < w; ++j)
-    for (int i = 0; i < w; ++i) blocks.push_back(1 + (iy + j) * config.nx + ix + i);
+    for (int b = ix / kKnotsPerBlock; b <= (ix + w - 1) / kKnotsPerBlock; ++b)
+      blocks.push_back(1 + (iy + j) * KnotBlocksPerRow(config) + b);
   return blocks;
 }
 
@@ -51,11 +65,23 @@ class PatchViewCost final : public ceres::CostFunction {
  public:
   PatchViewCost(SplinedConfig config, int patch, BlockData data)
       : config_(config), ix_(patch % config.nx), iy_(patch / config.nx),
-        knots_(config.Width() * config.Width()), data_(std::move(data)) {
+        data_(std::move(data)) {
     set_num_residuals(2 * static_cast<int>(data_.sqrt_weights.size()));
     auto* sizes = mutable_parameter_block_sizes();
     sizes->assign(1, 4);
-    sizes->insert(sizes->end(), knots_, 2);
+    // PatchBlocks' knot blocks in order, and where each of the patch's knots sits in them.
+    const int w = config.Width(), first_block = ix_ / kKnotsPerBlock;
+    const int last_block = (ix_ + w - 1) / kKnotsPerBlock;
+    for (int j = 0; j < w; ++j)
+      for (int b = first_block; b <= last_block; ++b)
+        sizes->push_back(2 * (std::min(config.nx, (b + 1) * kKnotsPerBlock) - b * kKnotsPerBlock));
+    knot_blocks_ = static_cast<int>(sizes->size()) - 1;
+    for (int j = 0; j < w; ++j)
+      for (int i = 0; i < w; ++i) {
+        const int b = (ix_ + i) / kKnotsPerBlock;
+        slots_.push_back({1 + j * (last_block - first_block + 1) + b - first_block,
+                          2 * ((ix_ + i) - b * kKnotsPerBlock)});
+      }
     sizes->push_back(kPoseSize);
     sizes->push_back(kPoseSize);
     if (warped()) sizes->push_back(kWarpSize);
@@ -63,10 +89,13 @@ class PatchViewCost final : public ceres::CostFunction {
 
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
-    const int w = config_.Width(), cam = 1 + knots_, pos = cam + 1, warp_block = pos + 1;
+    const int w = config_.Width(), cam = 1 + knot_blocks_, pos = cam + 1, warp_block = pos + 1;
     const RigidTransform cam_from_rig(parameters[cam]), rig_from_target(parameters[pos]);
     const double* warp = warped() ? parameters[warp_block] : nullptr;
-    auto knot = [&](int i, int j) { return parameters[1 + j * w + i]; };
+    auto knot = [&](int i, int j) {
+      const Slot& slot = slots_[j * w + i];
+      return parameters[slot.block] + slot.column;
+    };
     const bool intrinsics_jacobians =
         jacobians && std::any_of(jacobians, jacobians + cam, [](double* J) { return J; });
     const bool pose_jacobians =
@@ -110,22 +139,34 @@ class PatchViewCost final : public ceres::CostFunction {
  private:
   bool warped() const { return !data_.warp_basis.empty(); }
 
-  // Rows 2k, 2k+1 of the core's (2P x 4) and each knot's (2P x 2) Jacobian, weighted by s.
+  // Rows 2k, 2k+1 of the core's (2P x 4) and each knot block's (2P x its size) Jacobian,
+  // weighted by s: a knot's (dux, duy) columns hold (fx, fy) times its B-spline weight,
+  // the block's other knots (outside the patch) zero.
   void WriteIntrinsics(size_t k, double s, const double* core, const double* dcore,
                        const double* weight, double** jacobians) const {
     if (jacobians[0])
       for (int i = 0; i < 8; ++i) jacobians[0][8 * k + i] = s * dcore[i];
-    for (int q = 0; q < knots_; ++q) {
-      double* J = jacobians[1 + q];
+    for (int b = 1; b <= knot_blocks_; ++b)
+      if (jacobians[b])
+        std::fill(jacobians[b] + 2 * k * parameter_block_sizes()[b],
+                  jacobians[b] + 2 * (k + 1) * parameter_block_sizes()[b], 0.0);
+    for (size_t q = 0; q < slots_.size(); ++q) {
+      double* J = jacobians[slots_[q].block];
       if (!J) continue;
-      J += 4 * k;  // rows (u, v) x (dux, duy)
-      J[0] = s * (core[0] * weight[q]), J[1] = 0.0;
-      J[2] = 0.0, J[3] = s * (core[1] * weight[q]);
+      const int size = parameter_block_sizes()[slots_[q].block], col = slots_[q].column;
+      J[2 * k * size + col] = s * (core[0] * weight[q]);             // row u, dux
+      J[(2 * k + 1) * size + col + 1] = s * (core[1] * weight[q]);   // row v, duy
     }
   }
 
+  struct Slot {
+    int block;   // the parameter index (1 + the knot block's rank in PatchBlocks)
+    int column;  // the knot's dux column in that block
+  };
+
   SplinedConfig config_;
-  int ix_, iy_, knots_;
+  int ix_, iy_, knot_blocks_ = 0;
+  std::vector<Slot> slots_;  // (Width()^2,) j major: where knot (ix + i, iy + j) sits
   BlockData data_;
 };
 
