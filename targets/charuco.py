@@ -545,14 +545,34 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     grey = as_grey_u8(image)
     markers = find_markers(grey, spec, options, window=options.first_window)
     found = corners_from_markers(grey, spec, markers, options)
+    if options.first_window is None or (len(found.ids) and len(markers.ids) >= FEW_MARKERS):
+        return _or_pattern(grey, spec, markers, found, options)
+    if not len(found.ids):
+        placed, _ = _placed_by_pattern(grey, spec, markers, options)
+        if len(placed.ids):
+            return placed
+    # Few markers or none read with one window: OpenCV's three may read more.
+    more_markers = find_markers(grey, spec, options)
+    more = corners_from_markers(grey, spec, more_markers, options)
+    if len(more.ids) > len(found.ids):
+        return more
+    return found if len(found.ids) else _or_pattern(grey, spec, more_markers, more, options)
+
+
+#: Markers read in the first search below which OpenCV's three windows are tried too:
+#: fewer may place too few corners for growth (3 in two rows and two columns) to spread.
+FEW_MARKERS = 4
+
+
+def _or_pattern(grey: np.ndarray, spec: CharucoSpec, markers: Markers, found: PointSet,
+                options: CharucoOptions) -> PointSet:
+    """found, or where it is empty the board placed by its whole pattern, or the refusal
+    with both reasons."""
     if len(found.ids):
         return found
     placed, why = _placed_by_pattern(grey, spec, markers, options)
     if len(placed.ids):
         return placed
-    if options.first_window is not None:        # the last resort: OpenCV's three windows
-        markers = find_markers(grey, spec, options)
-        found = corners_from_markers(grey, spec, markers, options)
     return dataclasses.replace(found, problem=found.problem + why) if why else found
 
 

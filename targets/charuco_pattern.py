@@ -10,7 +10,7 @@ long axis.  The board's place in the view is then decided by all its markers at 
    neighbours' centres; connected squares get integer cells (a, b) about the first, every
    quad reordered to the first's orientation.  Where two touch, their shared corner (averaged,
    then cv2.cornerSubPix) is an inner corner of the board at vertex (a + 1, b + 1) or
-   (a + 1, b); one least-squares homography `pixel_from_cell` maps lattice cells to pixels.
+   (a + 1, b); one homography `pixel_from_cell` (RANSAC over them) maps cells to pixels.
 2. Placements: every way of laying the lattice on the board, a turn r (x 90 degrees; a view
    is never mirrored) and an integer shift, that puts every found square on a black square.
 3. Evidence: for every white cell beside the lattice, the pattern of each of the board's
@@ -167,15 +167,24 @@ def _shared_corners(grey: np.ndarray, lattice: Lattice):
 
 
 def fit_lattice(grey: np.ndarray, lattice: Lattice) -> Lattice:
-    """The lattice with pixel_from_cell fitted (least squares) to its shared corners, and
-    to the quads' corners where fewer than 6 corners are shared."""
+    """The lattice with pixel_from_cell fitted to its shared corners, RANSAC within
+    RANSAC_PX (a square taken for its neighbour's, or a corner pulled by an unread
+    marker's blob, is left out); least squares with the quads' corners too where fewer than
+    6 corners are shared."""
     import cv2
     vertices, pixels = _shared_corners(grey, lattice)
+    method = (cv2.RANSAC, RANSAC_PX)
     if len(vertices) < 6:
         vertices = np.concatenate([vertices, (lattice.cells[:, None] + UNIT).reshape(-1, 2)])
         pixels = np.concatenate([pixels, lattice.quads.reshape(-1, 2)])
-    H, _ = cv2.findHomography(vertices.astype(np.float32), pixels.astype(np.float32), 0)
+        method = (0,)
+    H, _ = cv2.findHomography(vertices.astype(np.float32), pixels.astype(np.float32), *method)
     return lattice._replace(pixel_from_cell=H if H is not None else np.eye(3))
+
+
+#: Shared corners (cv2.cornerSubPix) farther than this from the lattice's homography are
+#: left out of it.
+RANSAC_PX = 2.0
 
 
 def _white_cells(lattice: Lattice) -> np.ndarray:
