@@ -73,8 +73,9 @@ class CharucoOptions:
     pattern             step 5: a view where the markers identify nothing placed by the whole
                         pattern (targets/charuco_pattern.py)
     first_window        cv2.aruco's adaptive threshold window (px) of the first search; where
-                        neither it nor the pattern identifies the board, OpenCV's three
-                        (3, 13, 23) are tried (None: only those).  Two agreeing markers and
+                        it reads fewer than FEW_MARKERS and the pattern does not place the
+                        board, OpenCV's three (3, 13, 23) are tried (None: only those).  Two
+                        agreeing markers and
                         growth need fewer markers than OpenCV finds: on bench/charuco.py's
                         renders 13 alone finds 302 of the 321 markers the three find, in a
                         third of the time (the 3 px window thresholds sensor noise into
@@ -144,16 +145,19 @@ def _marker_board(spec: CharucoSpec):
 
 def find_markers(grey: np.ndarray, spec: CharucoSpec,
                  options: CharucoOptions = CharucoOptions(), *,
-                 window: int | None = None) -> Markers:
+                 window: int | tuple[int, ...] | None = None) -> Markers:
     """The board's markers in grey (H, W) uint8; ids off the board or seen twice dropped.
-    window: cv2.aruco's adaptive threshold with this one window (px), not its default
-    three (3, 13, 23)."""
+    window: cv2.aruco's adaptive threshold with this window (px), or these (evenly
+    spaced), not its default three (3, 13, 23)."""
     import cv2
     parameters = cv2.aruco.DetectorParameters_create()
     parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE   # ours refines corners
     parameters.errorCorrectionRate = options.error_correction_rate
     if window is not None:
-        parameters.adaptiveThreshWinSizeMin = parameters.adaptiveThreshWinSizeMax = int(window)
+        sizes = np.atleast_1d(window).astype(int)
+        parameters.adaptiveThreshWinSizeMin = int(sizes[0])
+        parameters.adaptiveThreshWinSizeMax = int(sizes[-1])
+        parameters.adaptiveThreshWinSizeStep = int(sizes[1] - sizes[0]) if len(sizes) > 1 else 10
     corners, ids, rejected = cv2.aruco.detectMarkers(grey, _dictionary(spec.dictionary),
                                                      parameters=parameters)
     if options.refine_markers and ids is not None and len(ids):
@@ -561,6 +565,9 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
 
 #: Markers read in the first search below which OpenCV's three windows are tried too:
 #: fewer may place too few corners for growth (3 in two rows and two columns) to spread.
+#: (The 3 px window reads foreshortened markers a few pixels across the tilt; 3 and 8 px
+#: alone instead of the three lost 10-15 % of the corners at 70 degrees in bench/charuco.py
+#: seeds 22-23.)
 FEW_MARKERS = 4
 
 

@@ -63,3 +63,16 @@ def test_corners_a_few_pixels_inside_the_image_edge_are_fitted(board):
     found = detect_charuco(cropped, board)
     assert set(near) <= set(found.ids)
     assert _errors(found, shifted).max() < 0.2
+
+
+def test_few_markers_read_with_one_window_send_the_search_to_smaller_ones(board):
+    """70 degrees at 0.5 m: the 13 px threshold window reads 2 markers, too few corners for
+    growth to spread from; the smaller windows read more and every corner is found."""
+    from rigcal.targets.charuco import FEW_MARKERS, corners_from_markers
+    image, truth = _view(board, tilt_deg=70, distance=0.5, blur=1.0, noise=0.02, seed=2)
+    first = find_markers(image, board, window=13)
+    assert len(first.ids) < FEW_MARKERS
+    assert len(corners_from_markers(image, board, first)) < 6
+    found = detect_charuco(image, board)
+    assert list(found.ids) == list(range(len(truth)))
+    assert _errors(found, truth).max() < STEEP_WORST_PX
