@@ -142,7 +142,7 @@ std::unique_ptr<ModelOps> ConfiguredOps(const std::string& name) {
   ops->split.offsets = SplitOffsets(config);
   ops->split.patch_of = [config](const double* point_in_cam) {
     int patch = 0;
-    return Model::PatchOf(config, point_in_cam, &patch) ? patch : 0;
+    return Model::PatchOf(config, point_in_cam, &patch) ? GroupOfPatch(config, patch) : 0;
   };
   ops->split.patch_blocks = [config](int patch) { return PatchBlocks(config, patch); };
   ops->split.make_patch_cost = [config](int patch, BlockData data) -> ceres::CostFunction* {

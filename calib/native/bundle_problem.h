@@ -47,7 +47,8 @@ namespace rigcal::bundle {
 // patch).  offsets empty (every registered model): one block, one residual per view.
 struct IntrinsicsSplit {
   std::vector<int> offsets;  // (B + 1,) block b holds parameters [offsets[b], offsets[b+1])
-  // The patch a point in the camera frame (3,) projects through (0 where not imageable).
+  // The patch group (bundle_patches.h) of the patch a point in the camera frame (3,)
+  // projects through (0 where not imageable); "patch" below is such a group's id.
   std::function<int(const double* point_in_cam)> patch_of;
   std::function<std::vector<int>(int patch)> patch_blocks;  // the blocks its residuals use
   std::function<ceres::CostFunction*(int patch, BlockData data)> make_patch_cost;  // over
