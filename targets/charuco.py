@@ -549,7 +549,8 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     grey = as_grey_u8(image)
     markers = find_markers(grey, spec, options, window=options.first_window)
     found = corners_from_markers(grey, spec, markers, options)
-    if options.first_window is None or (len(found.ids) and len(markers.ids) >= FEW_MARKERS):
+    enough = len(markers.ids) >= FEW_MARKERS or len(found.ids) >= ENOUGH * len(spec.points())
+    if options.first_window is None or (len(found.ids) and enough):
         return _or_pattern(grey, spec, markers, found, options)
     if not len(found.ids):
         placed, _ = _placed_by_pattern(grey, spec, markers, options)
@@ -563,12 +564,14 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     return found if len(found.ids) else _or_pattern(grey, spec, more_markers, more, options)
 
 
-#: Markers read in the first search below which OpenCV's three windows are tried too:
-#: fewer may place too few corners for growth (3 in two rows and two columns) to spread.
-#: (The 3 px window reads foreshortened markers a few pixels across the tilt; 3 and 8 px
-#: alone instead of the three lost 10-15 % of the corners at 70 degrees in bench/charuco.py
-#: seeds 22-23.)
+#: Markers read in the first search below which OpenCV's three windows are tried too
+#: (unless growth reached ENOUGH of the board's corners from them): fewer may place too few
+#: corners for growth (3 in two rows and two columns) to spread.
+#: (The 3 px window reads foreshortened markers a few pixels across the tilt, and the
+#: three's candidates feed the pattern: 3 px alone lost 18 % of the corners at 70 degrees
+#: in bench/charuco.py --seed 22.)
 FEW_MARKERS = 4
+ENOUGH = 0.5
 
 
 def _or_pattern(grey: np.ndarray, spec: CharucoSpec, markers: Markers, found: PointSet,
