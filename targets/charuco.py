@@ -4,7 +4,9 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
 1. Markers: cv2.aruco.detectMarkers (OpenCV 4.6's API) with the spec's dictionary, without
    OpenCV's corner refinement, correcting all the bits the dictionary can, then
    refineDetectedMarkers with the board's layout; ids not on the board, and ids seen twice in
-   one image, are dropped.
+   one image, are dropped.  First with one adaptive-threshold window (options.first_window);
+   where that reads fewer than FEW_MARKERS and steps 2-5 place little of the board, again
+   with OpenCV's three.
 2. Identification (partial views): a corner is used only when its id is certain: a marker
    whose square touches it and at least one more marker on the 4 x 4 squares around it are
    detected, and one homography (least squares over their corners) maps all their corners
@@ -22,7 +24,7 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
    whose saddle search is biased under tilt and blur (bench/charuco.py measures both).
    A fit that fails, moves more than max_shift_squares from the prediction or explains too
    little of the patch drops its corner.  Near the image's edge the patch shrinks about the
-   corner until it lies inside the image (PATCH_FRACTIONS).
+   corner until it lies inside the image (PATCH_FRACTIONS), the smallest cut by the edge.
 
 4. Growth: where markers are too small or blurred to be read (steep tilt), a corner next to
    located ones is predicted by a homography through the located corners around it (an
@@ -31,8 +33,12 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
    marker bits differ, and the fit fails or leaves its prediction.  Repeated while corners
    are added.
 
-A board without two agreeing markers anywhere is refused for the view (PointSet.problem says
-why).  The markers fix the board's orientation: orientation_known is always True.
+5. Pattern: a view whose markers identify no corner (none read, or one) is placed by the
+   board's whole pattern, the black squares' lattice and every marker's bits at once
+   (targets/charuco_pattern.py), refused unless that is decisive.
+
+A board identified neither way is refused for the view (PointSet.problem says why).  The
+markers fix the board's orientation: orientation_known is always True.
 """
 from __future__ import annotations
 
