@@ -401,7 +401,9 @@ def rms_px(problem: BundleProblem, solution) -> float:
 
 def mrcal_iterations(rig: SyntheticRig, *, hold_core: bool) -> tuple[int, float]:
     """(iterations, final RMS px) of mrcal.optimize on the problem, read from its verbose
-    log (libdogleg's per-iteration vnlog rows on stdout/stderr, captured at the fds)."""
+    log (libdogleg's per-iteration vnlog rows on stdout/stderr, captured at the fds).
+    Its stopping rule (mrcal 2.2's mrcal.c): a step under update_threshold 1e-6 in its
+    scaled state, or max_iterations 300; Jt_x_threshold and trustregion_threshold 0."""
     import re
     import sys
     import tempfile
@@ -420,16 +422,25 @@ def mrcal_iterations(rig: SyntheticRig, *, hold_core: bool) -> tuple[int, float]
             os.dup2(saved[0], 1), os.dup2(saved[1], 2)
             os.close(saved[0]), os.close(saved[1])
         log.seek(0)
-        rows = re.findall(rb"^\d+ [01] ", log.read(), re.M)  # iteration step_accepted ...
-    return len(rows), rms_px(rig.problem, peer)
+        # vnlog rows "iteration step_accepted ...": a rejected step is retried under the
+        # same iteration number (libdogleg reuses that iteration's factorization)
+        rows = re.findall(rb"^(\d+) [01] ", log.read(), re.M)
+    return len(set(rows)), rms_px(rig.problem, peer)
+
+
+#: Relative RMS within which a solve has reached another's: 5e-7 in RMS is 1e-6 in the cost
+#: C = N sigma^2 / 2 of N residuals at the noise, a chi^2 change 2 dC / sigma^2 = 1e-6 N
+#: (0.03 on the 60-position splined problem's 33 600), far below what the data tell apart.
+RMS_MATCH = 5e-7
 
 
 def iterations_to_reach(rig: SyntheticRig, options: BundleOptions, rms: float,
                         repeat: int) -> tuple[int, Timing] | None:
     """The fewest Ceres iterations (max_iterations, bisected) after which rigcal's exact RMS
-    is <= rms, and the best time of that solve over `repeat` runs; None if 100 do not."""
+    is <= rms (to RMS_MATCH), and the best time of that solve over `repeat` runs; None if 100 do not."""
     def reaches(n: int) -> bool:
-        return bundle_adjust(rig.problem, dataclasses.replace(options, max_iterations=n)).rms_px <= rms
+        result = bundle_adjust(rig.problem, dataclasses.replace(options, max_iterations=n))
+        return result.rms_px <= rms * (1.0 + RMS_MATCH)
     low, high = 0, options.max_iterations  # reaches(high) checked first; low never reaches
     if not reaches(high):
         return None
@@ -444,7 +455,7 @@ def print_profile(result) -> None:
     """BundleResult.profile, summed over the run's solves: one line."""
     p = result.profile
     steps = p["successful_steps"] + p["unsuccessful_steps"] - p["solves"]  # less iterations 0
-    print(f"  Ceres over {p['solves']} solves: {steps} steps ({steps - p['unsuccessful_steps']} "
+    print(f"  Ceres over {p['solves']} solve(s): {steps} steps ({steps - p['unsuccessful_steps']} "
           f"successful), {p['residual_blocks']} residual blocks, {p['parameter_blocks']} "
           f"parameter blocks; seconds: preprocessor {p['preprocessor']:.3f}, residual "
           f"evaluation {p['residual_evaluation']:.3f}, Jacobian evaluation "
@@ -474,6 +485,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--per-observation", action="store_true",
                         help="one residual block per observation (BundleOptions.group_views=False)")
     parser.add_argument("--timings", action="store_true", help="print Ceres' time split")
+    parser.add_argument("--linear-solver", default="auto", help="BundleOptions.linear_solver")
     parser.add_argument("--baseline-native", metavar="SO", default=None,
                         help="also time this other build of rigcal.calib._bundle (A/B)")
     parser.add_argument("--monte-carlo", type=int, default=0, metavar="DRAWS",
@@ -494,7 +506,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     hold_core = args.model == SPLINED
     options = BundleOptions(compute_covariance=args.covariance, num_threads=args.threads,
                             group_views=not args.per_observation,
-                            fixed_intrinsics=CORE if hold_core else None)
+                            fixed_intrinsics=CORE if hold_core else None,
+                            linear_solver=args.linear_solver)
     timings = time_interleaved(rig, options, args.repeat, baseline=args.baseline_native,
                                with_mrcal=args.mrcal, hold_core=hold_core)
     ours = timings["rigcal"]
