@@ -529,10 +529,12 @@ def corners_from_markers(grey: np.ndarray, spec: CharucoSpec, markers: Markers,
     pixels, covariance, ok = refine_corners(grey, spec, found, options)
     if not ok.any():
         return PointSet(np.zeros(0, int), np.zeros((0, 2)), problem=_refusal(markers, found))
+    failed = dict(zip(found.ids[~ok], found.seeds[~ok]))
     ids, pixels, covariance = found.ids[ok], pixels[ok], covariance[ok]
     while options.grow:
-        grown = grow_corners(spec, ids, pixels, options)
+        grown = _untried(grow_corners(spec, ids, pixels, options), failed)
         more, more_covariance, more_ok = refine_corners(grey, spec, grown, options)
+        failed.update(zip(grown.ids[~more_ok], grown.seeds[~more_ok]))
         if not more_ok.any():
             break
         ids = np.concatenate([ids, grown.ids[more_ok]])
@@ -541,6 +543,21 @@ def corners_from_markers(grey: np.ndarray, spec: CharucoSpec, markers: Markers,
     order = np.argsort(ids)
     return PointSet(ids[order], pixels[order], refined=np.ones(len(ids), bool),
                     covariances=covariance[order], orientation_known=True)
+
+
+#: A corner whose fit failed is fitted again only from a prediction this much (of its
+#: square) away from the failed one: the same start fails alike (and a large patch, near a
+#: fisheye's image circle, costs ~15 ms a fit).
+RETRY_MOVE_SQUARES = 0.02
+
+
+def _untried(grown: Identified, failed: dict) -> Identified:
+    """grown (M corners) without those predicted where their fit already failed (failed:
+    id -> seed (2,) pixels)."""
+    keep = np.array([i not in failed
+                     or np.linalg.norm(seed - failed[i]) > RETRY_MOVE_SQUARES * side
+                     for i, seed, side in zip(grown.ids, grown.seeds, grown.square_px)], bool)
+    return Identified(*(field[keep] for field in grown)) if len(grown.ids) else grown
 
 
 def detect_charuco(image: np.ndarray, spec: CharucoSpec,
