@@ -344,7 +344,7 @@ def _reach_inside(shape: tuple[int, int], found: Identified) -> tuple[np.ndarray
 
 #: |J_predicted^-1 J_fitted - I| (spectral norm) of the patch's maps at the vertex, at most:
 #: a quarter turn makes it sqrt(2), a half turn 2; a prediction from the markers or the
-#: located corners is a few per cent off (bench/charuco.py: <= 0.05).
+#: located corners is a few per cent off (<= 0.05 on tests/test_charuco.py's partial view).
 MAX_TURN = 0.5
 
 
@@ -375,7 +375,7 @@ def _region_corners(H: np.ndarray, reach: np.ndarray) -> np.ndarray:
 
 #: |J_predicted^-1 J_fitted - I| (spectral norm) of the patch's maps at the vertex, at most:
 #: a quarter turn makes it sqrt(2), a half turn 2; a prediction from the markers or the
-#: located corners is a few per cent off (bench/charuco.py: <= 0.05).
+#: located corners is a few per cent off (<= 0.05 on tests/test_charuco.py's partial view).
 MAX_TURN = 0.5
 
 
