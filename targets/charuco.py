@@ -29,9 +29,10 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
 4. Growth: where markers are too small or blurred to be read (steep tilt), a corner next to
    located ones is predicted by a homography through the located corners around it (an
    affine map through 3 or 4; they are sub-pixel, so a one-square slip is impossible) and
-   fitted as in step 3.  The fit checks the id: one square off, the pattern's colours are swapped and its
-   marker bits differ, and the fit fails or leaves its prediction.  Repeated while corners
-   are added.
+   fitted as in step 3.  The fit checks the id: one square off, the pattern's colours are
+   swapped and its marker bits differ, and the fit fails or leaves its prediction.
+   Repeated while corners are added; a corner whose fit failed is not fitted again from
+   the same prediction.
 
 5. Pattern: a view whose markers identify no corner (none read, or one) is placed by the
    board's whole pattern, the black squares' lattice and every marker's bits at once
@@ -342,12 +343,6 @@ def _reach_inside(shape: tuple[int, int], found: Identified) -> tuple[np.ndarray
     return reach, cut
 
 
-#: |J_predicted^-1 J_fitted - I| (spectral norm) of the patch's maps at the vertex, at most:
-#: a quarter turn makes it sqrt(2), a half turn 2; a prediction from the markers or the
-#: located corners is a few per cent off (<= 0.05 on tests/test_charuco.py's partial view).
-MAX_TURN = 0.5
-
-
 def _square_to_quads(quads: np.ndarray) -> np.ndarray:
     """(M, 3, 3) homographies taking the unit square (0, 0), (1, 0), (1, 1), (0, 1) to quads
     (M, 4, 2), in closed form (Heckbert 1989, "Fundamentals of texture mapping", 2.2.3)."""
@@ -359,8 +354,9 @@ def _square_to_quads(quads: np.ndarray) -> np.ndarray:
         g = (dx3 * dy2 - dx2 * dy3) / det
         h = (dx1 * dy3 - dx3 * dy1) / det
     H = np.empty((len(quads), 3, 3))
-    H[:, 0] = np.stack([x[:, 1] - x[:, 0] + g * x[:, 1], x[:, 3] - x[:, 0] + h * x[:, 3], x[:, 0]], -1)
-    H[:, 1] = np.stack([y[:, 1] - y[:, 0] + g * y[:, 1], y[:, 3] - y[:, 0] + h * y[:, 3], y[:, 0]], -1)
+    for row, c in ((0, x), (1, y)):
+        H[:, row] = np.stack([c[:, 1] - c[:, 0] + g * c[:, 1], c[:, 3] - c[:, 0] + h * c[:, 3],
+                              c[:, 0]], -1)
     H[:, 2] = np.stack([g, h, np.ones_like(g)], -1)
     return H
 

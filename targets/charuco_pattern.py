@@ -22,9 +22,9 @@ long axis.  The board's place in the view is then decided by all its markers at 
 4. Decision: the best placement is taken only when it beats every other by MIN_MARGIN (in
    summed correlation) and MIN_MARGIN_PER_CELL on average over its cells, and MIN_AGREEING
    of its markers are each their own cell's best match: a blur too strong for the bits to
-   tell markers apart, or markers of another board, leave the view refused, never misread.  Its markers'
-   corners (pixel_from_cell of their printed corners) then go through charuco.py's steps
-   2-4 (the pattern fit, growth) as markers read by cv2.aruco would.
+   tell markers apart, or markers of another board, leave the view refused, never misread.
+   Its markers' corners (pixel_from_cell of their printed corners) then go through
+   charuco.py's steps 2-4 (the pattern fit, growth) as markers read by cv2.aruco would.
 """
 from __future__ import annotations
 
@@ -302,7 +302,8 @@ def placements(spec: CharucoSpec, lattice: Lattice, cells: np.ndarray,
             shift = np.array([i, j]) - turned[0]
             on_board = turned + shift
             cols, rows = on_board[:, 0], on_board[:, 1]
-            if np.any((cols < 0) | (cols >= black.shape[1]) | (rows < 0) | (rows >= black.shape[0])):
+            if np.any((cols < 0) | (cols >= black.shape[1])
+                      | (rows < 0) | (rows >= black.shape[0])):
                 continue
             if not black[rows, cols].all():
                 continue
