@@ -348,6 +348,11 @@ def _native_options(options: BundleOptions, fixed: list[np.ndarray],
         native.prior_index = [p.index.tolist() for p in priors]
         native.prior_target = [p.target.tolist() for p in priors]
         native.prior_scale = [p.scale.tolist() for p in priors]
+        if any(p.partner is not None for p in priors):
+            rows = [p.partners() for p in priors]
+            native.prior_partner = [partner.tolist() for partner, _, _ in rows]
+            native.prior_partner_target = [target.tolist() for _, target, _ in rows]
+            native.prior_cross = [cross.tolist() for _, _, cross in rows]
     native.loss = options.loss
     native.loss_scale = float(options.loss_scale_px)
     native.max_iterations = int(options.max_iterations)

@@ -215,6 +215,14 @@ def _priors(priors, intrinsics: list[np.ndarray]) -> list | None:
         scale = _shaped(prior.scale, f"{source}.scale", (index.size,))
         if np.any(scale <= 0):
             raise InputError("scale must be > 0", source=f"{source}.scale")
+        if prior.partner is not None:
+            partner = np.asarray(_shaped(prior.partner, f"{source}.partner", (index.size,)))
+            _shaped(prior.cross, f"{source}.cross", (index.size,))
+            paired = partner >= 0
+            if np.any(partner[paired] == index[paired]) or not np.all(
+                    (partner == -1) | np.isin(partner, index)):
+                raise InputError("partner must be -1 or another of the prior's parameters",
+                                 source=f"{source}.partner")
     return priors
 
 

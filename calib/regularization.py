@@ -24,7 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
-from rigcal.calib.models import model_info
+from rigcal.calib.models import model_info, parse_configured_name
 from rigcal.errors import InputError
 
 #: The priors' total cost per group at typical values, as a fraction of the observations'
@@ -40,6 +40,11 @@ RATIONAL_TIGHTER = 5.0
 #: still (against a curl that trades with the camera's roll); these priors, one per
 #: parameter, pull both components alike, at mrcal's radial weight.
 SPLINED_TIGHTER = 10.0
+
+#: How much harder a splined knot's tangential component is pulled than its radial one
+#: (mrcal's directional regularization: noise would otherwise curl the knots' field,
+#: trading with the camera's roll; the centre knot of an odd grid is pulled alike).
+SPLINED_TANGENTIAL = 10.0
 
 #: The distortion parameters pulled to 0, by model; models not listed have none.
 _DISTORTION = {
@@ -58,21 +63,44 @@ _CENTRED = frozenset(_DISTORTION) | {"pinhole", "stereographic", "double_sphere"
 
 @dataclasses.dataclass(frozen=True)
 class IntrinsicsPrior:
-    """One camera's prior: residuals scale_i (params[index_i] - target_i), in the units of
-    a pixel residual.
+    """One camera's prior: residuals scale_i (params[index_i] - target_i)
+    + cross_i (params[partner_i] - target of partner_i), in the units of a pixel residual.
 
-    index   (n,) int   parameter indices in the model's order
-    target  (n,)       the values pulled towards
-    scale   (n,) > 0   1 / the prior's std in those parameters' units, times 1 px
+    index    (n,) int   parameter indices in the model's order
+    target   (n,)       the values pulled towards
+    scale    (n,) > 0   1 / the prior's std in those parameters' units, times 1 px
+    partner  (n,) int   or None: a second parameter the row weights (one of `index`), -1
+                        for none; rows with partners are a square root (upper
+                        triangular, positive diagonal) of a non-diagonal prior
+    cross    (n,)       or None: the partner's weight (0 where partner is -1)
     """
 
     index: np.ndarray
     target: np.ndarray
     scale: np.ndarray
+    partner: np.ndarray | None = None
+    cross: np.ndarray | None = None
 
     @property
     def size(self) -> int:
         return int(self.index.size)
+
+    def partners(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(partner (n,) int, -1 none; its target (n,); cross (n,)), zeros without."""
+        if self.partner is None:
+            return np.full(self.size, -1), np.zeros(self.size), np.zeros(self.size)
+        partner = np.asarray(self.partner, int)
+        target_of = dict(zip(np.asarray(self.index).tolist(), np.asarray(self.target).tolist()))
+        partner_target = np.array([target_of.get(int(j), 0.0) for j in partner])
+        return partner, partner_target, np.asarray(self.cross, float)
+
+    def residuals(self, params: np.ndarray) -> np.ndarray:
+        """(n,) the rows at params (N,)."""
+        r = self.scale * (params[self.index] - self.target)
+        partner, partner_target, cross = self.partners()
+        paired = partner >= 0
+        r[paired] += cross[paired] * (params[partner[paired]] - partner_target[paired])
+        return r
 
 
 def _distortion_indices(model: str) -> tuple[list[int], list[float]]:
@@ -128,7 +156,38 @@ def regularization_priors(models: Sequence[str], image_sizes: Sequence[tuple[int
             index = index + [2, 3]
             target += [(width - 1) / 2.0, (height - 1) / 2.0]
             scale += [centre_scale, centre_scale]
+        partner, cross = None, None
+        if model_info(model).family == "splined_stereographic":
+            scale, partner, cross = _knot_rows(model, scale, len(index))
         priors.append(IntrinsicsPrior(np.asarray(index, dtype=int),
                                       np.asarray(target, dtype=float),
-                                      np.asarray(scale, dtype=float)))
+                                      np.asarray(scale, dtype=float), partner, cross))
     return priors
+
+
+def _knot_rows(model: str, scale: list[float], num_rows: int):
+    """A splined model's knot rows (its first 2 Nx Ny rows, (dux, duy) of each knot in
+    order, the principal point's after them): each knot's radial pull at its scale and
+    its tangential pull SPLINED_TANGENTIAL times harder, as the upper-triangular square
+    root [[a, b], [0, c]] of the 2 x 2 form s^2 (u u^T + k^2 u' u'^T) (u the knot's
+    direction from the grid's centre, u' its normal).  -> (scale, partner, cross) (n,)."""
+    config = parse_configured_name(model)[1]
+    nx, ny = int(config["Nx"]), int(config["Ny"])
+    scale = np.asarray(scale, float)
+    partner, cross = np.full(num_rows, -1), np.zeros(num_rows)
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny))               # row-major knots
+    u = np.stack([2.0 * ix - nx + 1, 2.0 * iy - ny + 1], -1).reshape(-1, 2)
+    norm = np.linalg.norm(u, axis=1)
+    centre = norm == 0
+    u = np.where(centre[:, None], [1.0, 0.0], u / np.where(centre, 1.0, norm)[:, None])
+    k = np.where(centre, 1.0, SPLINED_TANGENTIAL)
+    s = scale[0:2 * nx * ny:2]
+    q11 = s**2 * (u[:, 0]**2 + k**2 * u[:, 1]**2)
+    q12 = s**2 * u[:, 0] * u[:, 1] * (1.0 - k**2)
+    a = np.sqrt(q11)
+    b = q12 / a
+    c = s**2 * k / a                                  # det = s^4 k^2 = (a c)^2
+    dux = 4 + 2 * np.arange(nx * ny)
+    scale[0:2 * nx * ny:2], scale[1:2 * nx * ny:2] = a, c
+    partner[0:2 * nx * ny:2], cross[0:2 * nx * ny:2] = dux + 1, b
+    return scale, partner, cross

@@ -107,7 +107,11 @@ def priors(model: str, image_size, num_measurements: int, core) -> list:
 
     light = regularization_priors([model], [image_size], num_measurements)[0]
     knots = light.index >= len(CORE)
+    partner, _, cross = light.partners()
+    none = np.full(len(CORE), -1)
     return [IntrinsicsPrior(np.concatenate([np.arange(len(CORE)), light.index[knots]]),
                             np.concatenate([np.asarray(core, float)[:4], light.target[knots]]),
                             np.concatenate([np.full(len(CORE), CORE_STIFFNESS),
-                                            light.scale[knots]]))]
+                                            light.scale[knots]]),
+                            np.concatenate([none, partner[knots]]),
+                            np.concatenate([np.zeros(len(CORE)), cross[knots]]))]

@@ -207,14 +207,18 @@ def _observation_jacobian(checked, inlier: np.ndarray, solution: Solution, layou
 
 
 def _prior_jacobian(checked, layout) -> scipy.sparse.csr_matrix:
-    """(R, F) Jacobian of the priors' residuals scale (params[index] - target)."""
+    """(R, F) Jacobian of the priors' rows scale (params[index] - target) + cross
+    (params[partner] - its target)."""
     intrinsics_cols, num_columns = layout[0], layout[-1]
     rows, cols, values, offset = [], [], [], 0
     for c, prior in enumerate(checked.priors or ()):
-        columns = intrinsics_cols[c][prior.index]
-        kept = columns >= 0                        # a fixed parameter's prior is constant
-        rows.append(offset + np.arange(prior.size)[kept])
-        cols.append(columns[kept]), values.append(np.asarray(prior.scale, float)[kept])
+        partner, _, cross = prior.partners()
+        for index, weight in ((np.asarray(prior.index), np.asarray(prior.scale, float)),
+                              (partner, cross)):
+            columns = np.where(index >= 0, intrinsics_cols[c][np.maximum(index, 0)], -1)
+            kept = columns >= 0                    # a fixed parameter's prior is constant
+            rows.append(offset + np.arange(prior.size)[kept])
+            cols.append(columns[kept]), values.append(weight[kept])
         offset += prior.size
     if not rows:
         return scipy.sparse.csr_matrix((0, num_columns))

@@ -118,9 +118,10 @@ def test_bad_configurations_are_input_errors_naming_the_model(name, words):
 # ------------------------------------------------------------ calibration, export --
 
 # Exact views of a 185-degree Kannala-Brandt lens: a cubic 10 x 8 knot grid over the
-# imager fits it to ~0.03 px (the light priors' bias on exact data; measured 0.006 px
-# without them, 0.026 with, on a 12 x 9 grid).
-SPLINED_FIT_PX = 0.1
+# imager fits it to ~0.23 px, the bias of mrcal's directional knot priors on exact data
+# (mrcal.optimize on the same problem, started there, stays at the same RMS; 0.006 px
+# without priors).
+SPLINED_FIT_PX = 0.3
 # mrcal's .cameramodel text keeps 10 significant digits (test_fisheye_export.MRCAL_FILE_PX).
 MRCAL_FILE_PX = 1e-6
 
@@ -176,3 +177,32 @@ def test_calibrate_refuses_a_bad_configuration_before_reading(tmp_path, model, w
                              str(tmp_path / "out")], capture_output=True, text=True)
     assert result.returncode == 2 and words in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+# rigcal's solution is mrcal's optimum when both solve one problem: mrcal.optimize started
+# there lowers its own cost (reprojection + regularization) by only its stopping slack
+# (measured 1.4e-7 relative); without the knots' 10x tangential pull it lowered it 48 %.
+SAME_OPTIMUM_RELATIVE_COST = 1e-5
+
+
+def test_rigcal_solves_mrcals_regularized_splined_problem(rng, tmp_path, monkeypatch):
+    from test_fisheye_calibration import IMAGE_SIZE, fisheye_views, truth_params
+
+    from bench.splined import _write_corners
+    from rigcal.app.cli import main
+    points, pixels = fisheye_views("kannala_brandt", truth_params("kannala_brandt"), rng, 12)
+    pixels = pixels + rng.normal(scale=0.3, size=pixels.shape)
+    board = _write_corners(tmp_path, points, pixels)
+    monkeypatch.chdir(tmp_path)
+    assert main(["calibrate", "--corners", "corners.vnl", *board, "--imagersize",
+                 *map(str, IMAGE_SIZE), "--model", "splined_stereographic_Nx=10_Ny=8",
+                 "--flat-target", "--no-outlier-rejection", "--out", "r"]) == 0
+    inputs = mrcal.cameramodel("r/camera-0.cameramodel").optimization_inputs()
+
+    def cost():
+        x = mrcal.optimizer_callback(**inputs, no_jacobian=True, no_factorization=True)[1]
+        return float(x @ x)
+    ours = cost()
+    inputs["do_optimize_intrinsics_core"] = False    # rigcal calibrate holds it, as mrcal
+    mrcal.optimize(**inputs)
+    assert (ours - cost()) / cost() < SAME_OPTIMUM_RELATIVE_COST

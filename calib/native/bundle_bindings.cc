@@ -153,6 +153,17 @@ py::dict Solve(const std::vector<std::string>& models, const std::vector<Array>&
     for (int i : options.prior_index[c])
       if (i < 0 || i >= params.models[c]->num_params)
         throw std::invalid_argument("intrinsics prior " + std::to_string(c) + ": index out of range");
+    if (options.prior_partner.empty()) continue;
+    if (options.prior_partner.size() != models.size() ||
+        options.prior_partner_target.size() != models.size() ||
+        options.prior_cross.size() != models.size() || options.prior_partner[c].size() != n ||
+        options.prior_partner_target[c].size() != n || options.prior_cross[c].size() != n)
+      throw std::invalid_argument("intrinsics prior " + std::to_string(c) +
+                                  ": inconsistent partner sizes");
+    for (int i : options.prior_partner[c])
+      if (i < -1 || i >= params.models[c]->num_params)
+        throw std::invalid_argument("intrinsics prior " + std::to_string(c) +
+                                    ": partner out of range");
   }
   ceres::LinearSolverType solver_type;
   if (options.linear_solver != "auto" &&
@@ -310,7 +321,10 @@ PYBIND11_MODULE(_bundle, m) {
       .def_readwrite("initial_trust_region_radius", &SolveOptions::initial_trust_region_radius)
       .def_readwrite("prior_index", &SolveOptions::prior_index)
       .def_readwrite("prior_target", &SolveOptions::prior_target)
-      .def_readwrite("prior_scale", &SolveOptions::prior_scale);
+      .def_readwrite("prior_scale", &SolveOptions::prior_scale)
+      .def_readwrite("prior_partner", &SolveOptions::prior_partner)
+      .def_readwrite("prior_partner_target", &SolveOptions::prior_partner_target)
+      .def_readwrite("prior_cross", &SolveOptions::prior_cross);
   m.def("solve", &rigcal::bundle::Solve, py::arg("models"), py::arg("intrinsics"), py::arg("cam_R"),
         py::arg("cam_t"), py::arg("pos_R"), py::arg("pos_t"), py::arg("points"),
         py::arg("obs_camera"), py::arg("obs_position"), py::arg("obs_point"), py::arg("pixels"),

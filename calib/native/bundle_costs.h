@@ -501,34 +501,46 @@ class CompressedViewCost final : public ceres::CostFunction {
 
 // ---------------------------------------------------------------- prior --
 
-// A Gaussian prior on some of one camera's intrinsics: r_i = scale_i (x[index_i] -
-// target_i), one residual each (calib/regularization.py chooses them: mrcal-style
-// regularization of distortion and principal point).  Linear, so its Jacobian is
-// the constant scale_i at (i, index_i).
+// The rows of a prior on one parameter block: r_i = scale_i (x[index_i] - target_i)
+// + cross_i (x[partner_i] - partner_target_i), partner_i -1 (and cross_i 0) where the
+// row weights one parameter.
+struct PriorRows {
+  std::vector<int> index, partner;
+  std::vector<double> target, scale, partner_target, cross;
+};
+
+// A Gaussian prior on some of one camera's intrinsics (calib/regularization.py chooses
+// the rows: mrcal-style regularization of distortion and principal point; a row with a
+// partner is one row of a 2 x 2 square root, e.g. a spline knot's radial and 10x
+// tangential pull).  Linear, so its Jacobian is constant.
 class IntrinsicsPriorCost final : public ceres::CostFunction {
  public:
-  IntrinsicsPriorCost(int num_params, std::vector<int> index, std::vector<double> target,
-                      std::vector<double> scale)
-      : index_(std::move(index)), target_(std::move(target)), scale_(std::move(scale)) {
-    set_num_residuals(static_cast<int>(index_.size()));
+  IntrinsicsPriorCost(int num_params, PriorRows rows) : rows_(std::move(rows)) {
+    set_num_residuals(static_cast<int>(rows_.index.size()));
     mutable_parameter_block_sizes()->push_back(num_params);
   }
 
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
-    const int rows = num_residuals(), cols = parameter_block_sizes()[0];
-    for (int i = 0; i < rows; ++i)
-      residuals[i] = scale_[i] * (parameters[0][index_[i]] - target_[i]);
+    const int count = num_residuals(), cols = parameter_block_sizes()[0];
+    const double* x = parameters[0];
+    for (int i = 0; i < count; ++i) {
+      residuals[i] = rows_.scale[i] * (x[rows_.index[i]] - rows_.target[i]);
+      if (rows_.partner[i] >= 0)
+        residuals[i] += rows_.cross[i] * (x[rows_.partner[i]] - rows_.partner_target[i]);
+    }
     if (jacobians != nullptr && jacobians[0] != nullptr) {
-      std::fill(jacobians[0], jacobians[0] + rows * cols, 0.0);
-      for (int i = 0; i < rows; ++i) jacobians[0][i * cols + index_[i]] = scale_[i];
+      std::fill(jacobians[0], jacobians[0] + count * cols, 0.0);
+      for (int i = 0; i < count; ++i) {
+        jacobians[0][i * cols + rows_.index[i]] = rows_.scale[i];
+        if (rows_.partner[i] >= 0) jacobians[0][i * cols + rows_.partner[i]] += rows_.cross[i];
+      }
     }
     return true;
   }
 
  private:
-  std::vector<int> index_;
-  std::vector<double> target_, scale_;
+  PriorRows rows_;
 };
 
 // ----------------------------------------------------------- construction --

@@ -328,27 +328,33 @@ class BundleAdjuster {
 
   // The intrinsics priors, on the cameras that are observed (a prior alone does
   // not determine a camera).
-  // A split camera's prior entries go to the blocks holding them, one prior block each
-  // (the prior is diagonal: the same sum of squares).
+  // A split camera's prior rows go to the blocks holding them, one prior block each
+  // (the same sum of squares: a row's partner is in its block, as a knot's two values).
   void AddPriors() {
     for (size_t c = 0; c < options_.prior_index.size() && c < p_.intrinsics.size(); ++c) {
       if (options_.prior_index[c].empty() || !problem_.HasParameterBlock(p_.intrinsics[c].data()))
         continue;
+      const bool coupled = !options_.prior_partner.empty();
       for (int b = 0; b < NumBlocks(c); ++b) {
         const int first = BlockOffset(c, b), size = BlockSize(c, b);
-        std::vector<int> index;
-        std::vector<double> target, scale;
+        PriorRows rows;
         for (size_t e = 0; e < options_.prior_index[c].size(); ++e) {
           const int i = options_.prior_index[c][e];
           if (i < first || i >= first + size) continue;
-          index.push_back(i - first);
-          target.push_back(options_.prior_target[c][e]);
-          scale.push_back(options_.prior_scale[c][e]);
+          const int partner = coupled ? options_.prior_partner[c][e] : -1;
+          if (partner >= 0 && (partner < first || partner >= first + size))
+            throw std::invalid_argument("intrinsics prior " + std::to_string(c) + ": row of " +
+                                        std::to_string(i) + " couples another parameter block");
+          rows.index.push_back(i - first);
+          rows.target.push_back(options_.prior_target[c][e]);
+          rows.scale.push_back(options_.prior_scale[c][e]);
+          rows.partner.push_back(partner < 0 ? -1 : partner - first);
+          rows.partner_target.push_back(coupled ? options_.prior_partner_target[c][e] : 0.0);
+          rows.cross.push_back(coupled ? options_.prior_cross[c][e] : 0.0);
         }
-        if (index.empty()) continue;
-        priors_.push_back(problem_.AddResidualBlock(
-            new IntrinsicsPriorCost(size, std::move(index), std::move(target), std::move(scale)),
-            nullptr, Block(c, b)));
+        if (rows.index.empty()) continue;
+        priors_.push_back(problem_.AddResidualBlock(new IntrinsicsPriorCost(size, std::move(rows)),
+                                                    nullptr, Block(c, b)));
       }
     }
   }

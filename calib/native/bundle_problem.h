@@ -93,10 +93,12 @@ struct SolveOptions {
   bool group_views = true;  // one residual block per view (without a robust loss)
   bool compress_views = true;  // a view block as the R of its QR (CompressedViewCost)
   double initial_trust_region_radius = 1e6;
-  // Per camera (empty: none): a prior r_i = scale_i (x[index_i] - target_i) on its
-  // intrinsics (IntrinsicsPriorCost); indices checked in Python.
-  std::vector<std::vector<int>> prior_index;
-  std::vector<std::vector<double>> prior_target, prior_scale;
+  // Per camera (empty: none): a prior r_i = scale_i (x[index_i] - target_i)
+  // + cross_i (x[partner_i] - partner_target_i) on its intrinsics (IntrinsicsPriorCost;
+  // partner_i -1 and cross_i 0 where a row weights one parameter; prior_partner and
+  // the two others may be empty for none); indices checked in Python.
+  std::vector<std::vector<int>> prior_index, prior_partner;
+  std::vector<std::vector<double>> prior_target, prior_scale, prior_partner_target, prior_cross;
 };
 
 // K observations: observation k is target point point[k] seen by camera
