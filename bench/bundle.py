@@ -4,6 +4,7 @@
     .venv/bin/python -m bench.bundle --cameras 2 --positions 50 --covariance
     .venv/bin/python -m bench.bundle --model splined --cameras 2 --positions 60 --mrcal
     .venv/bin/python -m bench.bundle --model splined --cameras 2 --positions 60 --mrcal --timings
+    .venv/bin/python -m bench.bundle --model splined --cameras 2 --positions 60 --mrcal --regularized
     .venv/bin/python -m bench.bundle --mrcal --timings \
         --baseline-native /tmp/old/_bundle.cpython-311-x86_64-linux-gnu.so   # A/B in one run
 
@@ -18,6 +19,10 @@ count (from one more, verbose, untimed run) and the iterations and time rigcal t
 reach mrcal's final RMS (the smallest max_iterations whose exact RMS is at most mrcal's):
 on an unregularized splined problem both solvers stop at their iteration caps (rigcal
 100, mrcal 300), so the full-run ratio compares caps as much as solvers.
+
+--regularized adds mrcal's regularization to both (rigcal: calib.regularization's priors at
+board_measurements' count, the splined knots' directional; mrcal: do_apply_regularization),
+the problem `rigcal calibrate` and mrcal-calibrate-cameras solve by default.
 
 make_synthetic_rig() builds a seeded scene with known truth: a planar grid target
 seen by C cameras (camera 0 = rig frame, the others along a baseline, slightly
@@ -219,10 +224,20 @@ class PeerSolution:
     cpu_seconds: float = float("nan")
 
 
+def regularized(rig: SyntheticRig) -> SyntheticRig:
+    """The rig's problem with mrcal's regularization as rigcal states it."""
+    from rigcal.calib.regularization import board_measurements, regularization_priors
+    problem = rig.problem
+    count = board_measurements(problem.observations, problem.target_points.shape[0])
+    priors = regularization_priors(problem.models, [IMAGE_SIZE] * len(problem.models), count)
+    return dataclasses.replace(rig, problem=dataclasses.replace(problem,
+                                                                intrinsics_priors=priors))
+
+
 def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
                      spacing_m: float = 0.04, hold_core: bool = False) -> PeerSolution:
-    """mrcal.optimize on the same observations and start (plain least squares:
-    no regularization, no outlier rejection).  Every camera must have an exact
+    """mrcal.optimize on the same observations and start (least squares, no outlier
+    rejection; regularized when the problem has intrinsics_priors, unregularized else).  Every camera must have an exact
     mrcal lens model; camera 0 must be the reference (identity), as in rigcal's
     synthetic rigs.  rows/cols/spacing_m: those given to make_synthetic_rig.
     hold_core: fx fy cx cy held (do_optimize_intrinsics_core=False; rigcal:
@@ -255,7 +270,7 @@ def solve_with_mrcal(rig: SyntheticRig, *, rows: int = 14, cols: int = 10,
     mrcal.optimize(intrinsics, extrinsics, frames, None, board, indices, None, None,
                    lensmodels.pop(), imagersizes=np.array([IMAGE_SIZE] * len(problem.models), np.int32),
                    calibration_object_spacing=spacing_m, do_optimize_calobject_warp=False,
-                   do_apply_regularization=False,
+                   do_apply_regularization=problem.intrinsics_priors is not None,
                    do_apply_outlier_rejection=False,
                    do_optimize_intrinsics_core=not hold_core)
     seconds, cpu_seconds = since(start)
@@ -486,6 +501,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help="one residual block per observation (BundleOptions.group_views=False)")
     parser.add_argument("--timings", action="store_true", help="print Ceres' time split")
     parser.add_argument("--linear-solver", default="auto", help="BundleOptions.linear_solver")
+    parser.add_argument("--regularized", action="store_true",
+                        help="mrcal's regularization in both solvers (their default problem)")
     parser.add_argument("--baseline-native", metavar="SO", default=None,
                         help="also time this other build of rigcal.calib._bundle (A/B)")
     parser.add_argument("--monte-carlo", type=int, default=0, metavar="DRAWS",
@@ -494,6 +511,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     args.model = SPLINED if args.model == "splined" else args.model
     rig = make_synthetic_rig(models=[args.model] * args.cameras, num_positions=args.positions,
                              seed=1, noise_px=args.noise_px)
+    if args.regularized:
+        rig = regularized(rig)
     if args.monte_carlo:
         ratio = covariance_monte_carlo(rig, draws=args.monte_carlo, noise_px=args.noise_px)
         names = model_info(args.model).param_names
