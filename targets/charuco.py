@@ -326,6 +326,7 @@ def _vertex_covariance(quads: np.ndarray, covariance: np.ndarray) -> np.ndarray:
 #: dropped.  bench/charuco.py: 0.01-0.07 px off the truth for cut corners 5-10 px inside.
 PATCH_FRACTIONS = (1.0, 0.75, 0.5, 0.3)
 CUT_FRACTION = 0.5
+CUT_MIN_PX = 4.0
 
 
 def _reach_inside(shape: tuple[int, int], found: Identified) -> tuple[np.ndarray, np.ndarray]:
@@ -334,10 +335,15 @@ def _reach_inside(shape: tuple[int, int], found: Identified) -> tuple[np.ndarray
     smallest cut by the image's edge (CUT_FRACTION of it inside; cut True); 0 where none is."""
     height, width = shape
     reach, cut = np.zeros(len(found.ids)), np.zeros(len(found.ids), bool)
+    # A cut patch only about a corner CUT_MIN_PX inside: closer, too little of the pattern
+    # is left to hold the fit (an ECoCheck corner 3.8 px inside went 5 px astray).
+    away = np.all((found.seeds >= CUT_MIN_PX)
+                  & (found.seeds <= [width - 1 - CUT_MIN_PX, height - 1 - CUT_MIN_PX]), axis=1)
     for fraction, scale in [(PATCH_FRACTIONS[-1], CUT_FRACTION)] + \
             [(f, 1.0) for f in PATCH_FRACTIONS[::-1]]:
         quads = found.seeds[:, None] + scale * fraction * (found.quads - found.seeds[:, None])
         inside = np.all((quads >= 0) & (quads <= [width - 1, height - 1]), axis=(1, 2))
+        inside &= away | (scale == 1.0)
         reach = np.where(inside, fraction, reach)
         cut = np.where(inside, scale < 1.0, cut)
     return reach, cut
@@ -405,14 +411,14 @@ def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool)
     bounds = _patch_bounds(spec) if bounds is None else bounds
     reach, cut = _reach_inside(grey.shape, found)
-    pixels, covariance, ok = _fit_patches(grey, spec, found, options, bounds, reach)
+    pixels, covariance, ok = _fit_patches(grey, spec, found, options, bounds, reach, cut)
     # A cut patch whose fit failed, once more with a larger region (cut further): the
     # smallest may hold too few pixels of the pattern across a foreshortened square.
     again = np.flatnonzero(~ok & cut)
     if len(again):
         subset = Identified(*(field[again] for field in found))
         more = _fit_patches(grey, spec, subset, options, bounds,
-                            np.full(len(again), CUT_RETRY_FRACTION))
+                            np.full(len(again), CUT_RETRY_FRACTION), np.ones(len(again), bool))
         for whole, part in zip((pixels, covariance, ok), more):
             whole[again] = np.where(more[2].reshape((-1,) + (1,) * (part.ndim - 1)),
                                     part, whole[again])
@@ -424,9 +430,9 @@ CUT_RETRY_FRACTION = 0.5
 
 
 def _fit_patches(grey: np.ndarray, spec, found: Identified, options: CharucoOptions,
-                 bounds: np.ndarray, reach: np.ndarray):
+                 bounds: np.ndarray, reach: np.ndarray, cut: np.ndarray):
     """refine_corners' (pixels, covariance, ok) of fits over regions reach (M,) of the
-    patch (fractions about the corner)."""
+    patch (fractions about the corner), cut (M,) by the image's edge."""
     from rigcal.targets import _apriltag
     h = options.patch_half_squares
     values = _patch_values(spec, found.ids, bounds)
@@ -440,12 +446,12 @@ def _fit_patches(grey: np.ndarray, spec, found: Identified, options: CharucoOpti
     # The vertex, the fitted region's corners and the fitted map's turn at the vertex stay
     # near their predictions: a patch turned by 90 degrees fits a chessboard corner whose
     # colours are swapped (the corner beside it, on a board of the wrong layout), and a
-    # patch over an occluder slides.  Of a region shrunk or cut by the image's edge, the
-    # corners of its inner half (inside the image): a small region holds the homography's
-    # perspective loosely at its corners.  The turn: a small region's corners move little
-    # when turned.
+    # patch over an occluder slides.  Of a region cut by the image's edge, the corners of
+    # its inner half (inside the image): beyond, the homography is loose.  (The whole
+    # region's otherwise: its inner half let an ECoCheck corner 5 px astray through.)  The
+    # turn: a small region's corners move little when turned.
     limit = options.max_shift_squares * found.square_px
-    inner = np.where(reach < 1.0, CUT_FRACTION, 1.0) * reach
+    inner = np.where(cut, CUT_FRACTION, 1.0) * reach
     fitted_map, predicted_map = _square_to_quads(fitted), _square_to_quads(found.quads)
     shift = np.maximum(np.linalg.norm(pixels - found.seeds, axis=-1),
                        np.linalg.norm(_region_corners(fitted_map, inner)
