@@ -57,7 +57,7 @@ def subset():
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data not present at {SHARED_DATA}")
     truth = fo.load_ground_truth(SHARED_DATA)
-    options = fo.TrackOptions(scale=0.25, max_features=2000)
+    options = fo.TrackOptions(scale=0.25, max_features=1000)
     features = [fo.detect(path, options) for path in fo.image_paths(SHARED_DATA)[SUBSET]]
     matches = [fo.pair_matches(features[j], features[j + 1], options) for j in range(3)]
     return fo.GroundTruth(truth.K, truth.R_world_from_cam[SUBSET], truth.centres[SUBSET]), \

@@ -97,7 +97,9 @@ def test_tables_only_writes_tables_that_rerun(tmp_path):
     from rigcal.recon.stratified import io, synthetic_images
     synthetic_images.write_sequence(tmp_path / "images", views=3, arc=0.25)
     out = tmp_path / "out"
-    assert main(["stratify", str(tmp_path / "images"), "--tables-only", "-o", str(out)]) == 0
+    # --max-draws: the tables, not the projective structure, are the point (default 2000)
+    assert main(["stratify", str(tmp_path / "images"), "--tables-only", "--max-draws", "300",
+                 "-o", str(out)]) == 0
     tracks = io.read_tracks(out / "tracks.vnl")
     lines = io.read_lines(out / "segments.vnl", out / "directions.vnl", out / "orthogonal.vnl",
                           views=tracks.pixels.shape[0])
