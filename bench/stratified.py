@@ -27,7 +27,8 @@ import numpy as np
 from bench import SHARED_DATA
 from bench.timing import clock, since
 from rigcal.calib.absolute_orientation import absolute_orientation
-from rigcal.recon.stratified import evaluate, observations, pipeline, synthetic, upgrade, vgg_house
+from rigcal.recon.stratified import (evaluate, observations, pipeline, synthetic, uncertainty,
+                                     upgrade, vgg_house)
 from rigcal.recon.stratified import geometry as geo
 from rigcal.recon.stratified import projective as pj
 from rigcal.recon.table import read_array
@@ -173,6 +174,24 @@ def _house_errors(result, reference, house, pixels) -> str:
     return " / ".join(texts)
 
 
+def _predicted_errors(result, reference, anchors, pixels) -> str:
+    """The first-order 3-D error the observations allow (uncertainty.propagate: image
+    noise from the bundle's residuals, the anchors' frame included), RMS % of the radius
+    over the reconstructed tracks, and the median NEES of the measured errors against it."""
+    inliers = result.projective.inliers
+    chosen = anchors[inliers[anchors]]
+    spread = uncertainty.propagate(pixels, result.projective,
+                                   uncertainty.anchor_frame(reference[chosen]), chosen)
+    radius = np.sqrt(np.mean(np.sum((reference - reference.mean(0))**2, axis=1)))
+    covariance = spread.points[inliers]
+    predicted = np.sqrt(np.nanmean(np.trace(covariance, axis1=1, axis2=2)))
+    fit = absolute_orientation(reference[inliers], result.euclidean_points[inliers],
+                               with_scale=True)
+    nees = [e @ np.linalg.pinv(c) @ e for e, c in zip(fit.residuals, covariance)]
+    return (f"{100 * predicted / radius:.2f} % predicted ({spread.sigma_px:.3f} px noise), "
+            f"median NEES {np.nanmedian(nees):.2f} (chi2(3) median 2.37)")
+
+
 def _triangulated(P: np.ndarray, x: np.ndarray, *, iterations: int = 10) -> np.ndarray:
     """(N, 3) points of the observations x (V, N, 2) (NaN: not used) with the pixel
     cameras P (V, 3, 4): linear intersection, then Gauss-Newton on the reprojection
@@ -266,7 +285,8 @@ def bench_house(*, max_draws: int = 2000) -> str:
             f"max {max_draws} LMedS draws)\n\n" + "\n".join(rows) + "\n\n"
             f"3-D RMS % radius, all reconstructed tracks / those whose VGG point agrees "
             f"with their kept observations (2 px): {_house_errors(result, reference, house, pixels)}; "
-            f"median {100 * accuracy.point_median_relative:.2f}. The same tracks "
+            f"median {100 * accuracy.point_median_relative:.2f}; against "
+            f"{_predicted_errors(result, reference, anchors, pixels)}. The same tracks "
             f"triangulated {_vgg_cameras_errors(result, reference, house, pixels)}.\n")
 
 
