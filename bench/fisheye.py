@@ -2,10 +2,11 @@
 cv2.fisheye on the same corners (issue #22).
 
 Data: ../shared/data/opencv-omnidir-corners/omni_calib_data.xml (the cv::omnidir
-tutorial's 15 views x 54 corners of one omnidirectional camera, 1280x960), and
+tutorial's 15 views x 54 corners of one omnidirectional camera, 1280x960),
 ../shared/data/boofcv-fisheye-calibration/chessboard (26 images of a 6x4-corner
 chessboard, 640x720; rigcal's chessboard detector, full boards only; BoofCV's own Mei
-solution beside).  Every solver gets every corner (no outlier rejection, flat board,
+solution beside), and a synthetic Kannala-Brandt lens whose truth is known
+(synthetic_kannala_brandt: 20 whole 9x6 boards out to 80 degrees off axis, 0.3 px noise).  Every solver gets every corner (no outlier rejection, flat board,
 zero skew).  Reported per solver:
 - RMS       of |reprojection error| over all corners, px, computed here from each
             solution with rigcal's projection (the same formula as the peer's)
@@ -55,6 +56,37 @@ def load_omnidir(path: Path = DATA / "omni_calib_data.xml"):
     width, height = int(size.at(0).real()), int(size.at(1).real())
     storage.release()
     return points, pixels, (width, height)
+
+
+#: The synthetic lens: kannala_brandt fx fy cx cy k1..k4 (a 190-degree lens on 1024x1024).
+SYNTHETIC_KB = np.array([330.0, 331.0, 515.0, 509.0, 0.02, -0.01, 0.004, -0.001])
+SYNTHETIC_SIZE = (1024, 1024)
+
+
+def synthetic_kannala_brandt(*, views: int = 20, noise_px: float = 0.3, seed: int = 0):
+    """points (54, 3), pixels (V, 54, 2), image_size of whole 9x6 boards (40 mm) 0.3-0.6 m
+    away seen by SYNTHETIC_KB, their centres out to 80 degrees off axis, tilted ~20
+    degrees, with Gaussian noise of noise_px per coordinate; views cut by the image's
+    edge are drawn again (cv2.fisheye takes whole boards only)."""
+    from rigcal.calib.poses import matrix_from_rotvec
+    rng = np.random.default_rng(seed)
+    gx, gy = np.meshgrid(np.arange(9) * 0.04, np.arange(6) * 0.04)
+    points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    points -= points.mean(axis=0)
+    out = []
+    while len(out) < views:
+        theta = np.radians(80.0) * np.sqrt(rng.uniform())
+        phi = rng.uniform(0, 2 * np.pi)
+        direction = np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),
+                              np.cos(theta)])
+        axis = np.cross([0.0, 0.0, 1.0], direction)
+        face = matrix_from_rotvec(axis / max(np.linalg.norm(axis), 1e-12) * theta)
+        R = face @ matrix_from_rotvec(rng.normal(0, 0.35, 3))
+        pixels = project(points @ R.T + rng.uniform(0.3, 0.6) * direction, "kannala_brandt",
+                         SYNTHETIC_KB)
+        if np.all((pixels >= 0) & (pixels <= np.array(SYNTHETIC_SIZE) - 1)):
+            out.append(pixels + rng.normal(0, noise_px, pixels.shape))
+    return points, np.array(out), SYNTHETIC_SIZE
 
 
 def load_boofcv_chessboard(folder: Path = BOOFCV):
@@ -201,6 +233,15 @@ def main(argv=()) -> int:
             print(f"skipped: {folder} is absent")
             return 0
     compare("cv::omnidir tutorial corners", *load_omnidir())
+    print()
+    points, pixels, size = synthetic_kannala_brandt()
+    solutions = compare("synthetic kannala_brandt lens (truth known), 0.3 px noise", points,
+                        pixels, size)
+    difference = projection_difference("kannala_brandt", solutions["kannala_brandt"],
+                                       "kannala_brandt", SYNTHETIC_KB, size)
+    print(f"rigcal kannala_brandt vs the truth: worst projection difference "
+          f"{difference.worst_px:.3f} px over {100 * difference.valid_fraction:.0f} % of the "
+          "imager")
     print()
     solutions = compare("BoofCV fisheye chessboard", *load_boofcv_chessboard())
     size = load_boofcv_chessboard()[2]
