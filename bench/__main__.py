@@ -70,6 +70,8 @@ STANDALONE: dict[str, str] = {
         "guided vs random board poses, views to the same worst-case uncertainty",
     "python -m bench.real_rigs [--repeats N --work DIR --rigs NAME,...]":
         "the real-rig table, some rigs, files (and detections) kept in DIR",
+    "python -m bench.figueroa_splined":
+        "mrcal's splined Figueroa solution against rigcal's, and both tools' odd/even",
     "python -m bench.fisheye_renders SESSION... [--rig RIG]":
         "detection (and the rig) on `rigcal render --preset fisheye_stereo` sessions",
     "python -m bench.model_comparison [--work DIR]":

@@ -1,0 +1,108 @@
+"""mrcal's splined solution of its Figueroa corners against rigcal's (issue #22).
+
+Data: ../shared/data/mrcal-figueroa-overpass/figueroa-overpass-looking-S/splined-0.cameramodel,
+whose optimization_inputs hold mrcal's 186 views of a 10x10 board (0.077 m) and its solve:
+LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=30_Ny=20_fov_x_deg=170 on a 6016x4016 imager,
+core held, regularized, board deflection estimated, every corner an inlier.
+
+- rigcal: `rigcal calibrate` on those corners (a corners.vnl), the same lens model, its
+  defaults but outlier rejection (mrcal kept every corner); its core is its own
+  stereographic fit's, held, as mrcal-calibrate-cameras holds its seed's.
+- cross-validation: each tool's fits to the even and to the odd views (mrcal.optimize on
+  each half of mrcal's inputs, started from its solution; `rigcal calibrate` on each half).
+- differences: mrcal.projection_diff (an implied rotation fitted, mrcal's default focus),
+  median and 95th percentile over a 60-wide grid of the imager, px.
+
+    .venv/bin/python -m bench.figueroa_splined
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from bench import SHARED_DATA
+from rigcal.calib.mrcal_model import load_mrcal
+
+MODEL = (SHARED_DATA / "mrcal-figueroa-overpass" / "figueroa-overpass-looking-S"
+         / "splined-0.cameramodel")
+RIGCAL = str(Path(sys.executable).with_name("rigcal"))
+
+
+def _corners_vnl(observations: np.ndarray, views: np.ndarray, path: Path) -> None:
+    """mrcal's corners.vnl of observations (V, 10, 10, 3) at `views`, row-major corners."""
+    lines = ["# filename x y level"]
+    for v in views:
+        lines += [f"view{v:03d}.png {x!r} {y!r} 0" for x, y in observations[v, ..., :2].reshape(-1, 2)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def rigcal_fit(inputs: dict, views: np.ndarray, folder: Path):
+    """`rigcal calibrate` on the views' corners -> its .cameramodel (mrcal's class)."""
+    folder.mkdir(parents=True)
+    _corners_vnl(inputs["observations_board"], views, folder / "corners.vnl")
+    width, height = inputs["imagersizes"][0]
+    model = inputs["lensmodel"].replace("LENSMODEL_SPLINED_STEREOGRAPHIC_", "splined_stereographic_")
+    run = subprocess.run([RIGCAL, "calibrate", "--corners", "corners.vnl", "--object-spacing",
+                          str(inputs["calibration_object_spacing"]), "--object-width-n",
+                          str(inputs["observations_board"].shape[2]), "--imagersize", str(width),
+                          str(height), "--model", model, "--no-outlier-rejection", "--out", "out"],
+                         cwd=folder, capture_output=True, text=True)
+    if run.returncode != 0:
+        raise RuntimeError(f"rigcal calibrate failed: {run.stderr.strip()[-400:]}")
+    return load_mrcal().cameramodel(str(folder / "out" / "camera-0.cameramodel"))
+
+
+def mrcal_fit(inputs: dict, views: np.ndarray):
+    """mrcal.optimize on the views of mrcal's own inputs, from its solution -> cameramodel."""
+    mrcal = load_mrcal()
+    half = dict(inputs)
+    half["observations_board"] = inputs["observations_board"][views].copy()
+    half["frames_rt_toref"] = inputs["frames_rt_toref"][views].copy()
+    indices = inputs["indices_frame_camintrinsics_camextrinsics"][views].copy()
+    indices[:, 0] = np.arange(len(views))
+    half["indices_frame_camintrinsics_camextrinsics"] = indices
+    half["intrinsics"] = inputs["intrinsics"].copy()
+    half["calobject_warp"] = inputs["calobject_warp"].copy()
+    half["do_apply_outlier_rejection"] = False
+    mrcal.optimize(**half)
+    return mrcal.cameramodel(imagersize=inputs["imagersizes"][0],
+                             intrinsics=(inputs["lensmodel"], half["intrinsics"][0]))
+
+
+def difference(a, b) -> tuple[float, float]:
+    """(median, 95th percentile) |projection difference| px of two cameramodels."""
+    values, *_ = load_mrcal().projection_diff([a, b], gridn_width=60, use_uncertainties=False)
+    values = values[np.isfinite(values)]
+    return float(np.median(values)), float(np.percentile(values, 95))
+
+
+def main(argv=()) -> int:
+    if not MODEL.exists():
+        print(f"skipped: {MODEL} is absent")
+        return 0
+    mrcal = load_mrcal()
+    reference = mrcal.cameramodel(str(MODEL))
+    inputs = reference.optimization_inputs()
+    views = np.arange(len(inputs["observations_board"]))
+    with tempfile.TemporaryDirectory() as tmp:
+        ours = rigcal_fit(inputs, views, Path(tmp) / "all")
+        rigcal_halves = [rigcal_fit(inputs, views[k::2], Path(tmp) / f"half{k}") for k in (0, 1)]
+    mrcal_halves = [mrcal_fit(inputs, views[k::2]) for k in (0, 1)]
+    rows = [("rigcal vs mrcal, all views", difference(ours, reference)),
+            ("mrcal's odd/even", difference(*mrcal_halves)),
+            ("rigcal's odd/even", difference(*rigcal_halves))]
+    print("| projection difference | median px | p95 px |\n|---|---|---|")
+    for name, (median, p95) in rows:
+        print(f"| {name} | {median:.3f} | {p95:.2f} |")
+    core = lambda model: np.asarray(model.intrinsics()[1][:4])  # noqa: E731
+    print(f"\ncores (fx fy cx cy): rigcal {np.round(core(ours), 2).tolist()}, "
+          f"mrcal {np.round(core(reference), 2).tolist()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
