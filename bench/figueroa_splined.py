@@ -12,6 +12,12 @@ core held, regularized, board deflection estimated, every corner an inlier.
   each half of mrcal's inputs, started from its solution; `rigcal calibrate` on each half).
 - differences: mrcal.projection_diff (an implied rotation fitted, mrcal's default focus),
   median and 95th percentile over a 60-wide grid of the imager, px.
+- the same problem: what separates the two solves, taken away one at a time. mrcal's file
+  is not at an optimum of mrcal 2.2's own problem (an older mrcal wrote it): mrcal.optimize
+  from it lowers its cost 13001 -> 6983. mrcal weights each corner by its detection level
+  (0.5^level: 15 % of these at 0.5 or less), which rigcal's corners.vnl reader does not;
+  and each tool holds its own seed's core.  So mrcal 2.2 is re-solved with unit weights,
+  and rigcal's splined solve (calibrate_single, in-process) started from mrcal's core.
 
     .venv/bin/python -m bench.figueroa_splined
 """
@@ -73,6 +79,51 @@ def mrcal_fit(inputs: dict, views: np.ndarray):
                              intrinsics=(inputs["lensmodel"], half["intrinsics"][0]))
 
 
+def same_problem(inputs: dict):
+    """(rigcal's solve from mrcal's core, mrcal 2.2's re-solve with unit weights), both
+    cameramodels: the one problem both tools then solve."""
+    import dataclasses
+
+    from rigcal.calib import single
+    mrcal = load_mrcal()
+    unit = dict(inputs)
+    unit["observations_board"] = inputs["observations_board"].copy()
+    unit["observations_board"][..., 2] = 1.0
+    for key in ("intrinsics", "frames_rt_toref", "calobject_warp"):
+        unit[key] = inputs[key].copy()
+    unit["do_apply_outlier_rejection"] = False
+    mrcal.optimize(**unit)
+    size = inputs["imagersizes"][0]
+    theirs = mrcal.cameramodel(imagersize=size, intrinsics=(inputs["lensmodel"],
+                                                           unit["intrinsics"][0]))
+    core = np.asarray(inputs["intrinsics"][0][:4])
+    seed = single._start_splined
+
+    def from_mrcals_core(*args, **kwargs):      # in place of rigcal's stereographic seed
+        name, start = seed(*args, **kwargs)
+        params = start.params.copy()
+        params[:4] = core
+        return name, dataclasses.replace(start, params=params) \
+            if dataclasses.is_dataclass(start) else start._replace(params=params)
+    observations = inputs["observations_board"]
+    n = observations.shape[1]
+    i, j = np.mgrid[0:n, 0:n].astype(float)
+    points = np.stack([j.ravel(), i.ravel(), np.zeros(n * n)], -1) * \
+        inputs["calibration_object_spacing"]
+    model = inputs["lensmodel"].replace("LENSMODEL_SPLINED_STEREOGRAPHIC_",
+                                        "splined_stereographic_")
+    single._start_splined = from_mrcals_core
+    try:
+        ours = single.calibrate_single(
+            points, observations[..., :2].reshape(len(observations), -1, 2), model=model,
+            image_size=tuple(size), options=single.SingleOptions(compute_covariance=False,
+                                                                 estimate_target_shape=True))
+    finally:
+        single._start_splined = seed
+    return mrcal.cameramodel(imagersize=size, intrinsics=(inputs["lensmodel"], ours.params)), \
+        theirs
+
+
 def difference(a, b) -> tuple[float, float]:
     """(median, 95th percentile) |projection difference| px of two cameramodels."""
     values, *_ = load_mrcal().projection_diff([a, b], gridn_width=60, use_uncertainties=False)
@@ -92,7 +143,10 @@ def main(argv=()) -> int:
         ours = rigcal_fit(inputs, views, Path(tmp) / "all")
         rigcal_halves = [rigcal_fit(inputs, views[k::2], Path(tmp) / f"half{k}") for k in (0, 1)]
     mrcal_halves = [mrcal_fit(inputs, views[k::2]) for k in (0, 1)]
-    rows = [("rigcal vs mrcal, all views", difference(ours, reference)),
+    ours_same, theirs_same = same_problem(inputs)
+    rows = [("rigcal vs mrcal's file, all views", difference(ours, reference)),
+            ("the same problem: rigcal from mrcal's core vs mrcal 2.2, unit weights",
+             difference(ours_same, theirs_same)),
             ("mrcal's odd/even", difference(*mrcal_halves)),
             ("rigcal's odd/even", difference(*rigcal_halves))]
     print("| projection difference | median px | p95 px |\n|---|---|---|")
