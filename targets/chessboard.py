@@ -24,7 +24,13 @@ import numpy as np
 
 from rigcal.targets.apriltag_passes import as_grey_u8
 
-DETECTOR_VERSION = "1"
+DETECTOR_VERSION = "2"
+
+
+#: cv2's RNG seed set before every findChessboardCornersSB search: its result varies with
+#: the RNG's state otherwise (on BoofCV's circle grid it "finds" a chessboard, or not,
+#: depending on what ran before in the process).
+SB_SEED = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,6 +197,7 @@ def detect_chessboard(image: np.ndarray, *, cols: int, rows: int,
         raise ValueError(f"cols and rows must be integers >= 3 (findChessboardCornersSB's "
                          f"minimum), got {cols!r}, {rows!r}")
     grey = as_grey_u8(image)
+    cv2.setRNGSeed(SB_SEED)          # SB's search draws from cv2's RNG: one image, one answer
     found, corners = cv2.findChessboardCornersSB(grey, (cols, rows), flags=options.flags())
     if not found or corners is None or len(corners) != cols * rows:
         return ChessboardCorners(np.zeros(0, int), np.zeros((0, 2)), False)

@@ -41,6 +41,7 @@ from rigcal.targets import charuco
 from rigcal.targets.apriltag_passes import as_grey_u8
 from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE
 from rigcal.targets.charuco import Identified, _apply, _homographies
+from rigcal.targets.chessboard import SB_SEED
 from rigcal.targets.detections import PointSet
 from rigcal.targets.ecocheck_codec import decode
 from rigcal.targets.specs.ecocheck import DOT_FRACTION, QUIET_FRACTION, ECoCheckSpec
@@ -102,9 +103,6 @@ SB_SEARCHES = ((5, "LARGER EXHAUSTIVE NORMALIZE_IMAGE"),
                (5, "LARGER EXHAUSTIVE NORMALIZE_IMAGE ACCURACY"),
                (3, "LARGER EXHAUSTIVE NORMALIZE_IMAGE ACCURACY"),
                (3, "LARGER EXHAUSTIVE NORMALIZE_IMAGE"))
-#: cv2's RNG seed set before every search: findChessboardCornersSB's result on a partial
-#: board varies from call to call otherwise (3 x 3 to 6 x 6 corners on one render).
-SB_SEED = 0
 
 
 def _largest_grid(grey: np.ndarray, spec_corners: int):
@@ -116,7 +114,7 @@ def _largest_grid(grey: np.ndarray, spec_corners: int):
         flags = 0
         for name in names.split():
             flags |= getattr(cv2, f"CALIB_CB_{name}")
-        cv2.setRNGSeed(SB_SEED)                      # SB's search draws from cv2's RNG
+        cv2.setRNGSeed(SB_SEED)    # SB's search draws from cv2's RNG (3x3 to 6x6 else)
         found, corners, meta = cv2.findChessboardCornersSBWithMeta(
             grey, (smallest, smallest), flags)
         if found and corners is not None and meta is not None and len(corners) == meta.size \

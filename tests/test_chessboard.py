@@ -80,6 +80,7 @@ def sb_finds(image, cols, rows) -> bool:
     """Does cv2.findChessboardCornersSB alone report cols x rows corners?  (The
     precondition that makes a refusal test meaningful.)"""
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    cv2.setRNGSeed(chessboard.SB_SEED)                  # as detect_chessboard's search
     found, _ = cv2.findChessboardCornersSB(grey, (cols, rows),
                                            flags=chessboard.ChessboardOptions().flags())
     return bool(found)
