@@ -91,3 +91,24 @@ def test_every_block_size_glues_or_is_refused(min_block_tracks):
     X = upgrade.to_inhomogeneous((H @ result.points[inliers].T).T)
     radius = np.sqrt(np.mean(np.sum((scene.points - scene.points.mean(0))**2, axis=1)))
     assert np.sqrt(np.mean(np.sum((X - scene.points[inliers])**2, axis=1))) < 0.01 * radius
+
+
+def test_studentized_residuals_are_the_pseudo_inverse_form():
+    """observations._studentized's closed form against a batched eigh: full-rank,
+    rank-1 (a kept observation its own track fixes) and zero covariances."""
+    from rigcal.recon.stratified.observations import _RANK_TOLERANCE, _studentized
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(400, 2, 2))
+    M = A @ A.transpose(0, 2, 1)
+    v = rng.normal(size=(100, 2))
+    M[:100] = v[:, :, None] * v[:, None, :]
+    M[100:120], M[120:140] = 0.0, np.diag([2.0, 0.0])
+    r = rng.normal(size=(400, 2))
+    values, vectors = np.linalg.eigh(M)
+    rank = values > _RANK_TOLERANCE
+    along = np.matmul(vectors.transpose(0, 2, 1), r[..., None])[..., 0]
+    expected = np.sum(np.where(rank, along**2 / np.where(rank, values, 1.0), 0.0), axis=1)
+    q, dof = _studentized(M, r)
+    np.testing.assert_array_equal(dof, rank.sum(axis=1))
+    # rounding of the two eigen-solutions, relative to q's scale
+    np.testing.assert_allclose(q, expected, rtol=1e-8, atol=1e-8)

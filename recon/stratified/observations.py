@@ -129,12 +129,31 @@ def fit(P, xn, scales, kept, *, steps: int = _POINT_STEPS) -> Fit:
     leverage = np.matmul(np.matmul(J, np.linalg.inv(A)[:, None]), J.transpose(0, 1, 3, 2))
     # Kept: the fitted residual's covariance I - H; left out: the prediction's I + H.
     sign = np.where(used, -1.0, 1.0)[..., None, None]
-    values, vectors = np.linalg.eigh(np.eye(2) + sign * leverage)     # (T, V, 2)
-    rank = values > _RANK_TOLERANCE
-    along = np.matmul(vectors.transpose(0, 1, 3, 2), r[..., None])[..., 0]
-    q = np.sum(np.where(rank, along**2 / np.where(rank, values, 1.0), 0.0), axis=2)
+    q, dof = _studentized(np.eye(2) + sign * leverage, r)
     seen = np.all(np.isfinite(xn), axis=-1).T
-    return Fit(X, np.where(seen, q, np.nan).T, (rank.sum(axis=2) * seen).T)
+    return Fit(X, np.where(seen, q, np.nan).T, (dof * seen).T)
+
+
+def _studentized(M: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(q, dof) of residuals r (..., 2) against their covariances M (..., 2, 2) (symmetric,
+    PSD): q = r^T M^+ r over the eigen-directions above _RANK_TOLERANCE, dof their count.
+    Closed form for 2 x 2 (eigenvalues m +- d), ~10x faster than a batched eigh."""
+    a, b, c = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
+    m, d = 0.5 * (a + c), np.hypot(0.5 * (a - c), b)
+    large, small = m + d, m - d
+    both = small > _RANK_TOLERANCE
+    one = (large > _RANK_TOLERANCE) & ~both
+    with np.errstate(divide="ignore", invalid="ignore"):
+        full = (c * r[..., 0]**2 - 2 * b * r[..., 0] * r[..., 1] + a * r[..., 1]**2) / \
+            (large * small)
+        # The large eigenvalue's direction: (b, large - a) or (large - c, b), the longer.
+        u = np.stack([b, large - a], -1)
+        w = np.stack([large - c, b], -1)
+        v = np.where((np.sum(u**2, -1) >= np.sum(w**2, -1))[..., None], u, w)
+        v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+        single = np.sum(v * r, -1)**2 / large
+    q = np.where(both, full, np.where(one, single, 0.0))
+    return q, both * 2 + one * 1
 
 
 def _bounds(dof: np.ndarray, false_alarm: float) -> np.ndarray:
