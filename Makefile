@@ -38,8 +38,10 @@ $(BUILD_STAMP): $(VENV_STAMP) $(NATIVE_SOURCES)
 	@touch $@
 
 # pytest's exit code 5 (no tests collected) is a failure: a suite that ran nothing passed nothing.
+# One OpenBLAS thread per test worker: -n auto already runs a worker per core, and idle BLAS
+# threads spinning beside them cost a fifth of the suite's time (its thread count only).
 test: setup
-	@$(PYTHON) -m pytest -q -n auto --durations=10; status=$$?; \
+	@OPENBLAS_NUM_THREADS=1 $(PYTHON) -m pytest -q -n auto --durations=10; status=$$?; \
 	if [ $$status -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$status
 
