@@ -69,7 +69,10 @@ def test_rendered_fisheye_corners_are_exact_and_calibrate_back_to_the_truth(tmp_
     --models kannala_brandt against the truth, and rig from the noisy truth alone."""
     from rigcal.app.cli import main
     session = tmp_path / "fisheye"
-    assert main(["render", "--preset", "fisheye_stereo",
+    # 3 x 3 samples a pixel (the default's 4 x 4 is for users' images): the saddles' and
+    # the calibration's bounds below hold with it (saddles: median 0.048, p75 0.080 px;
+    # 0.045 and 0.068 with 4 x 4)
+    assert main(["render", "--preset", "fisheye_stereo", "--supersample", "3",
                  "--positions", "6", "--jobs", "1", "-o", str(session)]) == 0
     truth = json.loads((session / "truth.json").read_text())
     errors = []
