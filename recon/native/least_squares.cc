@@ -276,39 +276,35 @@ py::dict FitOrthogonality(const Array& affine, const Array& directions, const In
   return SolveOneBlock(problem, params, "affine", max_iterations);
 }
 
-// v (3) start; cameras (V, 3, 4) K^-1 P_j in the frame where K^-1 P_0 = [I | 0].
-// Residuals (6 V,): per camera, the upper triangle of N N^T / (tr / 3) - I;
-// Jacobian (6 V, 3).
-py::dict FitScaledRotations(const Array& v, const Array& cameras, int max_iterations) {
-  RequireSize(v, 3, "v");
-  Require(cameras.ndim() == 3 && cameras.shape(1) == 3 && cameras.shape(2) == 4,
-          "cameras: expected shape (V, 3, 4)");
-  const py::ssize_t count = cameras.shape(0);
-  Require(count > 0, "cameras: needs cameras");
-  std::vector<double> params = Copy(v);
-  ceres::Problem problem;
-  problem.AddParameterBlock(params.data(), 3);
-  for (py::ssize_t j = 0; j < count; ++j)
-    problem.AddResidualBlock(ScaledRotationError::Create(cameras.data() + 12 * j), nullptr,
-                             params.data());
-  return SolveOneBlock(problem, params, "v", max_iterations);
-}
-
-// x (8) start: a01 a02 a11 a12 a22 q0 q1 q2; cameras (V, 3, 4) E_j of the start frame.
-// Residuals (2 V,): per camera skew and fy / fx - 1; Jacobian (2 V, 8).
-py::dict FitSquarePixels(const Array& x, const Array& cameras, int max_iterations) {
-  RequireSize(x, 8, "x");
+// One parameter block of N, x its start, and one residual block per camera of
+// cameras (V, 3, 4) (Cost::Create(camera)): the fits below.
+template <int N, class Cost>
+py::dict FitPerCamera(const Array& x, const Array& cameras, const char* name,
+                      int max_iterations) {
+  RequireSize(x, N, name);
   Require(cameras.ndim() == 3 && cameras.shape(1) == 3 && cameras.shape(2) == 4,
           "cameras: expected shape (V, 3, 4)");
   const py::ssize_t count = cameras.shape(0);
   Require(count > 0, "cameras: needs cameras");
   std::vector<double> params = Copy(x);
   ceres::Problem problem;
-  problem.AddParameterBlock(params.data(), 8);
+  problem.AddParameterBlock(params.data(), N);
   for (py::ssize_t j = 0; j < count; ++j)
-    problem.AddResidualBlock(SelfCalibrationError::Create(cameras.data() + 12 * j), nullptr,
-                             params.data());
-  return SolveOneBlock(problem, params, "x", max_iterations);
+    problem.AddResidualBlock(Cost::Create(cameras.data() + 12 * j), nullptr, params.data());
+  return SolveOneBlock(problem, params, name, max_iterations);
+}
+
+// v (3) start; cameras (V, 3, 4) K^-1 P_j in the frame where K^-1 P_0 = [I | 0].
+// Residuals (6 V,): per camera, the upper triangle of N N^T / (tr / 3) - I;
+// Jacobian (6 V, 3).
+py::dict FitScaledRotations(const Array& v, const Array& cameras, int max_iterations) {
+  return FitPerCamera<3, ScaledRotationError>(v, cameras, "v", max_iterations);
+}
+
+// x (8) start: a01 a02 a11 a12 a22 q0 q1 q2; cameras (V, 3, 4) E_j of the start frame.
+// Residuals (2 V,): per camera skew and fy / fx - 1; Jacobian (2 V, 8).
+py::dict FitSquarePixels(const Array& x, const Array& cameras, int max_iterations) {
+  return FitPerCamera<8, SelfCalibrationError>(x, cameras, "x", max_iterations);
 }
 
 }  // namespace
