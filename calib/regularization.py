@@ -36,9 +36,8 @@ TYPICAL_CENTRE_OFFSET_PX = 500.0
 #: How much tighter OpenCV's rational denominator terms are held.
 RATIONAL_TIGHTER = 5.0
 #: How much tighter a splined model's knot values (dux, duy) are held: mrcal's typical
-#: knot value is 0.2, not 2.0.  mrcal pulls each knot's tangential component 10x harder
-#: still (against a curl that trades with the camera's roll); these priors, one per
-#: parameter, pull both components alike, at mrcal's radial weight.
+#: knot value is 0.2, not 2.0 (its radial weight; the tangential one is SPLINED_TANGENTIAL
+#: times that).
 SPLINED_TIGHTER = 10.0
 
 #: How much harder a splined knot's tangential component is pulled than its radial one
