@@ -54,7 +54,7 @@ RIG_FISHEYE_MODELS = "kannala_brandt,mei,double_sphere,eucm"
 RIG_PINHOLE_MODELS = "pinhole,opencv5,opencv8"
 
 
-def _omnidir_corners(path: Path) -> list:
+def omnidir_corners(path: Path) -> list:
     """`rigcal rig` arguments of the cv::omnidir stereo pair, its corners written to path
     as a corners.vnl (left00.png ..., right00.png ...)."""
     import cv2
@@ -157,7 +157,7 @@ def main(argv=()) -> int:
             work = root / "rig-omnidir"
             work.mkdir(parents=True, exist_ok=True)
             print(markdown(compare_rig("cv::omnidir stereo pair, rig",
-                                       _omnidir_corners(work / "corners.vnl"),
+                                       omnidir_corners(work / "corners.vnl"),
                                        RIG_FISHEYE_MODELS, work)), flush=True)
     return 0
 

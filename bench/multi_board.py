@@ -58,6 +58,18 @@ def _pose_errors(R, t, R_true, t_true, std) -> tuple[float, float, float]:
             float(np.max(np.abs(error) / std)))
 
 
+def _solution_errors(result, truth) -> tuple[list, list]:
+    """_pose_errors of cameras 1.. and of boards 1, 2 against the truth."""
+    cal = result.calibration
+    cams = [_pose_errors(*camera.cam_from_rig, truth.cam_from_rig.R[c], truth.cam_from_rig.t[c],
+                         cal.cam_from_rig_std[c]) for c, camera in enumerate(cal.rig.cameras)
+            if c > 0]
+    boards = [_pose_errors(result.object_from_board.R[b], result.object_from_board.t[b],
+                           truth.object_from_board.R[b], truth.object_from_board.t[b],
+                           result.object_from_board_std[b]) for b in (1, 2)]
+    return cams, boards
+
+
 def run_seed(seed: int) -> dict:
     truth = scene(seed)
     views = truth.board_views() > 0
@@ -66,12 +78,7 @@ def run_seed(seed: int) -> dict:
     result = calibrate_multi_board(data, truth.point_board, BOARD_NAMES)
     cal = result.calibration
     K, F = cal.num_observations, cal.bundle.num_free_parameters
-    cams = [_pose_errors(*camera.cam_from_rig, truth.cam_from_rig.R[c], truth.cam_from_rig.t[c],
-                         cal.cam_from_rig_std[c]) for c, camera in enumerate(cal.rig.cameras)
-            if c > 0]
-    boards = [_pose_errors(result.object_from_board.R[b], result.object_from_board.t[b],
-                           truth.object_from_board.R[b], truth.object_from_board.t[b],
-                           result.object_from_board_std[b]) for b in (1, 2)]
+    cams, boards = _solution_errors(result, truth)
     return {"seed": seed, "two_boards": int((views.sum(axis=2) >= 2).sum()),
             "rms_ratio": cal.rms_px / (SIGMA_PX * math.sqrt(2 * (1 - F / (2 * K)))),
             "cam_rot": max(e[0] for e in cams), "cam_t": max(e[1] for e in cams),
@@ -167,12 +174,7 @@ def render_check(seed: int = 0) -> str:
                                models=("opencv5",) * C)
     result = calibrate_multi_board(data, truth.point_board, BOARD_NAMES)
     cal = result.calibration
-    cams = [_pose_errors(*camera.cam_from_rig, truth.cam_from_rig.R[c], truth.cam_from_rig.t[c],
-                         cal.cam_from_rig_std[c]) for c, camera in enumerate(cal.rig.cameras)
-            if c > 0]
-    boards = [_pose_errors(result.object_from_board.R[b], result.object_from_board.t[b],
-                           truth.object_from_board.R[b], truth.object_from_board.t[b],
-                           result.object_from_board_std[b]) for b in (1, 2)]
+    cams, boards = _solution_errors(result, truth)
     good = error[error <= 3.0]
     return "\n".join([
         "### Several boards, rendered: detection and calibration (seed 0)", "",

@@ -29,12 +29,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import scipy.linalg
 
 from rigcal.calib.bundle_checks import POSE_DOF
 from rigcal.calib.models import project
 from rigcal.calib.poses import Pose
 from rigcal.calib.uncertainty import (Solution, StateInformation, _AddedView, _check_camera,
+                                     normal_inverse,
                                       checked_added_view, _observation_jacobian, _pose_derivative,
                                       _query_points, _skew, worst_direction_stdev)
 from rigcal.errors import InputError
@@ -166,18 +166,11 @@ def reduced_with_view(reduced: ReducedInformation, rig_from_target: Pose, camera
 def reduced_covariance(reduced: ReducedInformation) -> np.ndarray:
     """(F_c + 6, F_c + 6) Var(z), z = (b_c, u), px-scaled by sigma^2 (module docstring).
     InputError when the camera block is not determined (S singular)."""
-    S = reduced.A_cc - reduced.schur_sum
-    try:
-        factor = scipy.linalg.cho_factor(S)
-    except np.linalg.LinAlgError:
-        raise InputError("the observations do not determine every free parameter (the "
-                         "normal equations are singular): no uncertainty",
-                         source="problem") from None
-    S_inv = scipy.linalg.cho_solve(factor, np.eye(S.shape[0]))
+    S_inv = normal_inverse(reduced.A_cc - reduced.schur_sum)
     n = reduced.solution.frames.size
     K = reduced.mean_sum / n
     X = np.vstack([S_inv, -K @ S_inv])                                 # (F_c + 6, F_c)
-    cov = X @ np.hstack([np.eye(S.shape[0]), -K.T])                    # rows of T A^-1 T^T
+    cov = X @ np.hstack([np.eye(len(S_inv)), -K.T])                  # rows of T A^-1 T^T
     cov[-POSE_DOF:, -POSE_DOF:] += reduced.mean_var_sum / n ** 2
     if np.any(reduced.prior_cc != 0):
         cov -= X @ reduced.prior_cc @ X.T

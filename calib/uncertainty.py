@@ -289,19 +289,24 @@ def state_information(problem: BundleProblem, result: BundleResult,
                             checked.warp_basis, checked.warp, float(sigma))
 
 
+
+def normal_inverse(A: np.ndarray) -> np.ndarray:
+    """A^-1 of a normal matrix A (F, F) (Cholesky); InputError when the observations do
+    not determine every free parameter (A singular)."""
+    try:
+        factor = scipy.linalg.cho_factor(A)
+    except np.linalg.LinAlgError:
+        raise InputError("the observations do not determine every free parameter (the "
+                         "normal equations are singular): no uncertainty",
+                         source="problem") from None
+    return scipy.linalg.cho_solve(factor, np.eye(A.shape[0]))
+
 def covariance_from_information(information: StateInformation) -> StateCovariance:
     """Var(b) = sigma^2 A^-1 J_o^T W J_o A^-1, A = observed + prior (module docstring;
     sigma^2 A^-1 without priors).  InputError when the observations do not determine the
     state (a singular A)."""
     observed = information.observed
-    combined = observed + information.prior
-    try:
-        factor = scipy.linalg.cho_factor(combined)
-    except np.linalg.LinAlgError:
-        raise InputError("the observations do not determine every free parameter (the "
-                         "normal equations are singular): no uncertainty",
-                         source="problem") from None
-    inverse = scipy.linalg.cho_solve(factor, np.eye(combined.shape[0]))
+    inverse = normal_inverse(observed + information.prior)
     has_priors = bool(np.any(information.prior != 0))
     matrix = information.sigma_px ** 2 * (inverse @ observed @ inverse if has_priors
                                           else inverse)

@@ -43,24 +43,13 @@ def test_held_out_error_of_mei_is_cv2_omnidirs():
 
 
 def test_omnidir_stereo_pair_through_rigcal_rig(tmp_path):
-    import cv2
-
-    storage = cv2.FileStorage(str(DATA / "omni_stereocalib_data.xml"), cv2.FILE_STORAGE_READ)
-    lines = ["# filename x y level"]
-    for camera, key in (("left", "imagePoints1"), ("right", "imagePoints2")):
-        node = storage.getNode(key)
-        for view in range(node.size()):
-            lines += [f"{camera}{view:02d}.png {u!r} {v!r} 0"
-                      for u, v in node.at(view).mat().reshape(-1, 2)]
-    storage.release()
-    (tmp_path / "corners.vnl").write_text("\n".join(lines) + "\n")
+    from bench.model_comparison import omnidir_corners
+    board = omnidir_corners(tmp_path / "corners.vnl")          # its corners, as a corners.vnl
     # the board: 8 x 6 corners, 80 mm, y fastest (a 6-wide board in mrcal's order)
     result = subprocess.run(
-        [sys.executable, "-m", "rigcal", "rig", "--corners", str(tmp_path / "corners.vnl"),
-         "--glob", "left*", "--glob", "right*", "--object-spacing", "0.08",
-         "--object-width-n", "6", "--object-height-n", "8", "--imagersize", "704", "576",
-         "--models", "mei", "--no-outlier-rejection", "--flat-target",
-         "-o", str(tmp_path / "rig")], capture_output=True, text=True)
+        [sys.executable, "-m", "rigcal", "rig", *map(str, board), "--models", "mei",
+         "--no-outlier-rejection", "--flat-target", "-o", str(tmp_path / "rig")],
+        capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     rig = read_rig(tmp_path / "rig" / "rig.json")
     assert [c.model for c in rig.cameras] == ["mei", "mei"]
