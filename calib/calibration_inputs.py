@@ -40,6 +40,27 @@ def check_pixels(pixels, num_points: int) -> np.ndarray:
     return pixels
 
 
+def check_weights(weights, pixels: np.ndarray) -> np.ndarray | None:
+    """weights (V, P) or (P,) for pixels (V, P, 2): each observation's weight on its squared
+    pixel error (1/sigma^2 up to a common factor) -> (V, P), NaN where unseen; None stays
+    None (all 1).  InputError unless finite and > 0 wherever a point is seen."""
+    if weights is None:
+        return None
+    weights = check.float_array(weights, "weights")
+    if weights.ndim == 1:
+        weights = weights[None]
+    if weights.shape != pixels.shape[:2]:
+        raise InputError(f"must have shape {pixels.shape[:2]} (V, P), like the pixels, got "
+                         f"{weights.shape}", source="weights")
+    seen = np.isfinite(pixels[..., 0])
+    bad = seen & ~(np.isfinite(weights) & (weights > 0))
+    if bad.any():
+        v, i = (int(k[0]) for k in np.nonzero(bad))
+        raise InputError(f"must be finite and > 0 where a point is seen; view {v}, point {i} "
+                         f"has {weights[v, i]!r}", source="weights")
+    return np.where(seen, weights, np.nan)
+
+
 def check_image_size(image_size) -> tuple[int, int]:
     try:
         width, height = (int(v) for v in image_size)

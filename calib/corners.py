@@ -2,7 +2,16 @@
 
 `# filename x y level`: width_n*height_n rows per image, or one row with x = y = '-' for
 an image without the board; level '-' or < 0, or x or y < 0, marks a missing corner.
-Anything else must be a finite number (nan, inf: an error naming the line).  The board
+Anything else must be a finite number (nan, inf: an error naming the line).
+
+The level is the decimation level the corner was found at (mrgingham's; no column = 0).
+mrcal.compute_chessboard_corners (weight_column_kind='level', its default) gives the
+corner the weight 1/2^int(level), and mrcal multiplies the corner's *residual* by it
+(checked with mrcal.optimizer_callback: a weight of 0.5 halves that corner's x entries),
+so its squared error is weighted by 1/4^int(level): a level-1 corner is taken to have twice
+the pixel noise.  rigcal's weights multiply the squared error (calib.bundle.Observations:
+1/sigma^2 up to a common factor), so the reader returns 1/4^int(level) — the same problem
+as mrcal's.  The board
 frame is mrcal's: point (i, j) at (i * spacing, j * spacing, 0), i along the width, points
 in row-major order (index j * width_n + i).
 
@@ -32,6 +41,9 @@ class MrcalCorners(NamedTuple):
     """Board observations per camera, paired into positions by frame number.
 
     pixels         (C, M, P, 2), NaN = missing; M = the frame numbers any camera has
+    weights        (C, M, P) each corner's weight on its squared pixel error, 1/4^int(level)
+                   (mrcal's 1/2^level on the residual, squared: see the module docstring);
+                   NaN where the pixel is missing
     frame_keys     (M,) each position's frame key, as its first camera's image name writes
                    it ('01' for left01.jpg), sorted by number
     image_names    (C, M) the image of camera c at position j, as corners.vnl names it; ""
@@ -44,6 +56,7 @@ class MrcalCorners(NamedTuple):
     pixels: np.ndarray
     frame_keys: tuple[str, ...]
     image_names: tuple[tuple[str, ...], ...]
+    weights: np.ndarray
     without_board: tuple[str, ...] = ()
     unmatched: tuple[str, ...] = ()
 
@@ -68,6 +81,9 @@ MIN_BOARD_CORNERS = 4
 MAX_BOARD_CORNERS = 1000
 #: Largest --object-spacing taken (m): a larger one is a unit mistake (mm for m).
 MAX_SPACING_M = 100.0
+#: Largest decimation level taken: mrgingham's are 0..3 or so, and 0.25^MAX_LEVEL is still
+#: a normal float (a level of 600 would make a weight of 0).
+MAX_LEVEL = 64
 #: Largest --imagersize side taken (px).
 MAX_IMAGER_SIDE_PX = 1 << 16
 
@@ -107,11 +123,19 @@ def board_points(*, spacing: float, width_n: int, height_n: int) -> np.ndarray:
 
 class _Row(NamedTuple):
     """One row of corners.vnl: its line number, x, y (NaN for a missing corner), and
-    board=False for a row 'filename - -' (the one row of an image without the board)."""
+    board=False for a row 'filename - -' (the one row of an image without the board);
+    weight: level_weight of its level (NaN for a missing corner)."""
 
     line: int
     xy: tuple[float, float]
     board: bool
+    weight: float = np.nan
+
+
+def level_weight(level: float) -> float:
+    """The weight on the squared pixel error of a corner found at decimation `level`
+    (>= 0): mrcal's 1/2^int(level) on the residual, squared (module docstring)."""
+    return 0.25 ** int(level)
 
 
 def _number(text: str, what: str, source: str, line: int) -> float:
@@ -139,9 +163,15 @@ def _parse_row(fields: list[str], source: str, line: int) -> _Row:
         return _Row(line, (np.nan, np.nan), False)
     xy = (_number(fields[1], "x", source, line), _number(fields[2], "y", source, line))
     level = fields[3] if len(fields) == 4 else "0"
-    if level == "-" or _number(level, "level", source, line) < 0 or min(xy) < 0:
+    if level == "-" or min(xy) < 0:
         return _Row(line, (np.nan, np.nan), True)
-    return _Row(line, xy, True)
+    level = _number(level, "level", source, line)
+    if level < 0:
+        return _Row(line, (np.nan, np.nan), True)
+    if level > MAX_LEVEL:
+        raise FileFormatError(f"level {fields[3]} is not a decimation level (0..{MAX_LEVEL}; "
+                              "'-' or < 0 for a missing corner)", source=source, line=line)
+    return _Row(line, xy, True, level_weight(level))
 
 
 def _rows_per_image(path: Path) -> dict[str, list[_Row]]:
@@ -159,14 +189,14 @@ def _rows_per_image(path: Path) -> dict[str, list[_Row]]:
 
 def _board_pixels(name: str, rows: list[_Row], count: int, board: str,
                   source: str) -> np.ndarray | None:
-    """(count, 2) pixels of one image's rows (a '- -' row among them a missing corner),
-    None for an image without the board (its one row '- -')."""
+    """(count, 3) pixels and weight of one image's rows (a '- -' row among them a missing
+    corner), None for an image without the board (its one row '- -')."""
     if len(rows) == 1 and not rows[0].board:
         return None
     if len(rows) != count:
         raise FileFormatError(f"image {name} has {len(rows)} rows; the board has {count} "
                               f"({board})", source=source, line=rows[0].line)
-    return np.array([r.xy for r in rows])
+    return np.array([(*r.xy, r.weight) for r in rows])
 
 
 # ------------------------------------------------------ mrcal's pairing of views --
@@ -295,14 +325,14 @@ def read_mrcal_corners(path: str | Path, *, globs: Sequence[str], width_n: int,
     for frames_c in frames:  # a position is named by its first camera's digits
         for number, (_, key) in frames_c.items():
             keys.setdefault(number, key)
-    pixels = np.full((len(globs), len(numbers), count, 2), np.nan)
+    pixels = np.full((len(globs), len(numbers), count, 3), np.nan)   # x, y, weight
     names = [["" for _ in numbers] for _ in globs]
     for c, frames_c in enumerate(frames):
         for j, number in enumerate(numbers):
             if number in frames_c:
                 names[c][j] = frames_c[number][0]
                 pixels[c, j] = boards[names[c][j]]
-    return MrcalCorners(pixels, tuple(keys[n] for n in numbers),
-                        tuple(tuple(row) for row in names),
+    return MrcalCorners(pixels[..., :2], tuple(keys[n] for n in numbers),
+                        tuple(tuple(row) for row in names), pixels[..., 2],
                         tuple(sorted(n for n in camera if n not in has_board)),
                         tuple(sorted(n for n in per_image if n not in camera)))

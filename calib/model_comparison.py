@@ -202,16 +202,18 @@ def odd_even_views(num_views: int) -> tuple[np.ndarray, np.ndarray]:
     return views[0::2], views[1::2]
 
 
-def _fit(points, pixels, model, image_size, circles, options) -> SingleCalibration:
+def _fit(points, pixels, model, image_size, circles, options, weights=None
+         ) -> SingleCalibration:
     return calibrate_single(points, pixels, model=model, image_size=image_size,
-                            circles=circles, options=options)
+                            circles=circles, options=options, weights=weights)
 
 
-def _full_fits(points, pixels, models, image_size, circles, options) -> list[ModelScore]:
+def _full_fits(points, pixels, models, image_size, circles, options, weights=None
+               ) -> list[ModelScore]:
     scores = []
     for requested in models:
         try:
-            fit = _fit(points, pixels, requested, image_size, circles, options)
+            fit = _fit(points, pixels, requested, image_size, circles, options, weights)
         except InputError as exc:
             scores.append(ModelScore(requested, requested, 0, None, error=exc.message))
             continue
@@ -221,12 +223,13 @@ def _full_fits(points, pixels, models, image_size, circles, options) -> list[Mod
 
 
 def _half_scores(score: ModelScore, points, pixels, halves, image_size, circles, options,
-                 keep, region) -> ModelScore:
-    """The score with its odd/even difference and held-out RMS (the halves' fits)."""
+                 keep, region, weights=None) -> ModelScore:
+    """The score with its odd/even difference and held-out RMS (the halves' fits, each
+    with its views' weights; the held-out RMS is unweighted)."""
     half_options = dataclasses.replace(options, compute_covariance=False)
     try:
-        fits = [_fit(points, pixels[h], score.model, image_size, circles, half_options)
-                for h in halves]
+        fits = [_fit(points, pixels[h], score.model, image_size, circles, half_options,
+                     None if weights is None else weights[h]) for h in halves]
     except InputError as exc:
         return dataclasses.replace(score, error=f"a half of the views: {exc.message}")
     errors = np.concatenate([held_out_residuals(fit.model, fit.params, fit.target_warp,
@@ -301,11 +304,12 @@ def recommend(scores: Sequence[ModelScore]) -> tuple[str | None, str | None, str
 def compare_models(points: np.ndarray, pixels: np.ndarray, models: Sequence[str], *,
                    image_size: tuple[int, int], circles=None,
                    options: SingleOptions = SingleOptions(),
-                   progress=None) -> ModelComparison:
+                   progress=None, weights=None) -> ModelComparison:
     """Fits every model of `models` (names, >= 2, distinct) to the views and scores them.
 
     points (P, 3) target frame; pixels (V, P, 2) NaN where unseen, V >= 2 MIN_HALF_VIEWS;
-    image_size (w, h); circles, options as calib.single.calibrate_single.  A model that
+    image_size (w, h); circles, options, weights (V, P) or None as
+    calib.single.calibrate_single.  A model that
     cannot be fitted gets a score with its error, and the others are still compared.
     progress: called with one line of text per stage, or None.
     Returns ModelComparison; InputError when the views cannot be split in two halves.
@@ -322,7 +326,7 @@ def compare_models(points: np.ndarray, pixels: np.ndarray, models: Sequence[str]
     say = progress or (lambda line: None)
     region = observed_region(pixels, image_size)
     say(f"fitting {len(models)} models to all {len(pixels)} views")
-    scores = _full_fits(points, pixels, models, image_size, circles, options)
+    scores = _full_fits(points, pixels, models, image_size, circles, options, weights)
     fitted = [s for s in scores if s.error is None]
     keep = np.isfinite(pixels[..., 0])
     if fitted:   # the same held-out points for every model: the best fit's inliers
@@ -331,7 +335,7 @@ def compare_models(points: np.ndarray, pixels: np.ndarray, models: Sequence[str]
         if s.error is None:
             say(f"{s.model}: fitting the odd and the even views apart")
             scores[i] = _half_scores(s, points, pixels, halves, image_size, circles, options,
-                                     keep, region)
+                                     keep, region, weights)
     reference = reference_model(scores)
     if reference is not None:
         scores = [s if s.error is not None else dataclasses.replace(

@@ -120,7 +120,8 @@ def optimization_inputs(*, lattice: BoardLattice, pixels: np.ndarray, outliers: 
                         image_sizes: Sequence[tuple[int, int]],
                         cam_from_rig: Sequence[poses.Pose], rig_from_target: poses.Pose,
                         target_warp: np.ndarray | None, regularized: bool = False,
-                        fixed_core: bool = False) -> dict | None:
+                        fixed_core: bool = False, weights: np.ndarray | None = None
+                        ) -> dict | None:
     """mrcal's optimization_inputs of a solved rig, or None when mrcal cannot state it (the
     cameras' models differ or one has no mrcal lens model).
 
@@ -128,7 +129,9 @@ def optimization_inputs(*, lattice: BoardLattice, pixels: np.ndarray, outliers: 
     intrinsics C arrays (N,); cam_from_rig C Poses; rig_from_target Pose(R (M, 3, 3),
     t (M, 3)); target_warp (2,) or None; regularized: the solve had calib.regularization's
     priors, which are mrcal's; fixed_core: the solve held fx fy cx cy (a splined model's
-    core, as mrcal-calibrate-cameras does).  Positions no camera saw are left out; the state is rigcal's
+    core, as mrcal-calibrate-cameras does); weights (C, M, P) the observations' weights on
+    their squared error, or None (all 1): mrcal weights the residual, so it is given their
+    square roots (calib.corners).  Positions no camera saw are left out; the state is rigcal's
     solution (mrcal's outlier rejection off: rigcal's outliers are given weight -1)."""
     lensmodels = {model_info(model).mrcal_lensmodel for model in models}
     if len(lensmodels) != 1 or "" in lensmodels:   # "": the registry's "no mrcal model"
@@ -150,7 +153,8 @@ def optimization_inputs(*, lattice: BoardLattice, pixels: np.ndarray, outliers: 
     for k, (j, c) in enumerate(views):
         kept = seen[c, j]
         board[k, lattice.node[kept], :2] = pixels[c, j, kept]
-        board[k, lattice.node[kept], 2] = 1.0
+        board[k, lattice.node[kept], 2] = 1.0 if weights is None else np.sqrt(
+            weights[c, j, kept])
     # mrcal's board frame has its origin at node (0, 0): rig_from_board = rig_from_target
     # composed with the translation to that node.
     t_board = rig_from_target.t + np.einsum("mij,j->mi", rig_from_target.R, lattice.origin)

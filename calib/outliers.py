@@ -11,6 +11,12 @@ P(|r| > k sigma) = exp(-k^2 / 2): 3.7e-6 for k = 5, so only gross errors go (on
 opencv-stereo-chessboard's first 10 pairs with OpenCV's corners, the 26 points
 mrcal-calibrate-cameras rejects).  Never below MIN_THRESHOLD_PX: on noise-free (synthetic)
 data the solver's stopping rule, not noise, sets the residuals.
+
+Weighted observations (calib.bundle.Observations.weights, e.g. mrcal's corner levels): the
+threshold and the test are on the unweighted pixel error, as calib.bundle's native loop
+tests it, so a down-weighted corner is held to the same pixel bound as the others (mrcal's
+own rejection, by contrast, tests the weighted error).  That only ever keeps fewer of the
+low-weight corners, which weigh little in the solve.
 """
 from __future__ import annotations
 

@@ -42,7 +42,8 @@ from rigcal.calib import poses
 from rigcal.calib.bundle import LOSSES
 from rigcal.calib.calibration_inputs import (MIN_PLANAR_VIEWS, MIN_POINTS_3D_VIEW,
                                              check_image_size, check_pixels, check_points,
-                                             check_view_geometry, image_centre, spans_3d)
+                                             check_view_geometry, check_weights, image_centre,
+                                             spans_3d)
 from rigcal.calib.camera import Camera
 from rigcal.calib.linear import LinearCalibration, toscani
 from rigcal.calib.models import model_info, project
@@ -193,9 +194,13 @@ class SingleCalibration:
     R_cam_from_target (V, 3, 3), t_cam_from_target (V, 3): every view's pose, metres
     params_std (N,): standard deviations (NaN where fixed or not computed)
     covariance (N, N) of the intrinsics (marginal over the poses; zero rows where fixed), or None
-    rms_px: RMS over inlier points of |reprojection error| (per point, like OpenCV)
-    view_rms_px (V,); residuals_px (V, P, 2) projection − observation (bias-corrected for
-    "ellipse"), NaN where unseen
+    rms_px: RMS over inlier points of |reprojection error| (per point, like OpenCV),
+    unweighted: every point counts once whatever its weight
+    view_rms_px (V,) likewise; residuals_px (V, P, 2) projection − observation
+    (bias-corrected for "ellipse"), NaN where unseen, unweighted
+    weights (V, P) the observations' weights on the squared error (NaN where unseen), None
+    when unweighted; weighted_rms_px sqrt(sum w |r|^2 / sum w) over the inliers (= rms_px
+    unweighted): the RMS of the problem that was solved
     rms_object_m: RMS object-space distance (error_space "object"), else NaN
     outliers (V, P) bool: observations the outlier loop rejected
     linear: the linear start (Toscani for 3-D targets), None otherwise
@@ -227,6 +232,8 @@ class SingleCalibration:
     target_warp: np.ndarray | None = None
     target_warp_std: np.ndarray | None = None
     outlier_threshold: OutlierThreshold | None = None
+    weights: np.ndarray | None = None
+    weighted_rms_px: float = float("nan")
 
     def camera(self, *, name: str = "camera", view: int | None = None) -> Camera:
         """The calibrated camera; with `view`, cam_from_rig = that view's cam_from_target
@@ -290,13 +297,15 @@ def _start_wide(points, pixels, model, image_size, fixed_centre) -> _Start:
     return _Start(params, pose.R, pose.t, None)
 
 
-def _start_splined(points, pixels, model, image_size, circles, options
+def _start_splined(points, pixels, model, image_size, circles, options, weights=None
                    ) -> tuple[str, _Start]:
     """(full name, start) of mrcal's splined model: a stereographic calibration (calib.
-    splined), its core and poses, every knot 0; the configuration completed from it."""
+    splined) with the same weights, its core and poses, every knot 0; the configuration
+    completed from it."""
     stereographic = calibrate_single(
         points, pixels, model="stereographic", image_size=image_size, circles=circles,
-        options=dataclasses.replace(options, fixed=(), compute_covariance=False))
+        options=dataclasses.replace(options, fixed=(), compute_covariance=False),
+        weights=weights)
     name = resolve_splined_name(model, stereographic.params, image_size)
     return name, _Start(splined_start_params(name, stereographic.params),
                         stereographic.R_cam_from_target, stereographic.t_cam_from_target, None)
@@ -327,12 +336,19 @@ def _disk_bias(model, params, R, t, circles, view, point) -> np.ndarray:
 
 
 def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
-                     options: SingleOptions = SingleOptions()) -> SingleCalibration:
+                     options: SingleOptions = SingleOptions(),
+                     weights=None) -> SingleCalibration:
     """One camera from V views of a known target.
 
     points (P, 3) target frame, metres; pixels (V, P, 2) or (P, 2), NaN where unseen;
     model: a registered model; image_size (width, height);
-    circles: targets.specs.base.Circles of the P disks (needed for correspondence "ellipse").
+    circles: targets.specs.base.Circles of the P disks (needed for correspondence "ellipse");
+    weights (V, P) or (P,) > 0 where seen, or None (all 1): each observation's weight on its
+    squared error (1/sigma^2 up to a common factor; e.g. mrcal's corner levels,
+    calib.corners), in the refinement (pixel or object space), never in the linear start
+    (Zhang, Toscani, PnP: a start, refined from).  The residual variance behind params_std
+    is the unit-weight one, sum w |r|^2 / dof (calib.bundle).  Outliers are tested on the
+    unweighted pixel error (calib.outliers).
     A 3-D target may be seen once; a planar one needs >= 2 views (3 with skew).
     options.estimate_target_shape: the target (planar) is X_i + B_i k with k its
     deflection (calib.target_warp.target_warp_basis), estimated with the camera.
@@ -347,6 +363,7 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     info = None if splined else model_info(model)
     points = check_points(points)
     pixels = check_pixels(pixels, len(points))
+    weights = check_weights(weights, pixels)
     image_size = check_image_size(image_size)
     seen = np.isfinite(pixels[..., 0])
     per_view = seen.sum(axis=1)
@@ -359,7 +376,8 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
                          source="circles")
     check_view_geometry(points, pixels)
     if splined:  # the start names the model: it is configured from the start's fit
-        model, start = _start_splined(points, pixels, model, image_size, circles, options)
+        model, start = _start_splined(points, pixels, model, image_size, circles, options,
+                                      weights)
         info = model_info(model)
         if options.error_space != "pixel":   # the object-space solver holds a mask exactly
             options = dataclasses.replace(options, fixed=tuple(options.fixed) + SPLINED_CORE)
@@ -379,16 +397,17 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
         if automatic and shape is not None else options     # the warp is judged by its std
     view, point = np.nonzero(seen)
     priors = _priors(model, image_size, 2 * points.shape[0] * len(pixels), start, options)
+    weight = None if weights is None else weights[view, point]
     solved, observed = _solve(model, start, points, pixels[view, point], view, point,
-                              fixed_arg, solved_options, shape, circles, priors)
+                              fixed_arg, solved_options, shape, circles, priors, weight)
     if automatic and shape is not None and \
             not warp_determined(points, solved.target_warp_std):
         warning = undetermined_warp_warning(solved.target_warp_std)
         solved, observed = _solve(model, start, points, pixels[view, point], view, point,
-                                  fixed_arg, options, None, circles, priors)
+                                  fixed_arg, options, None, circles, priors, weight)
         solved, shape = solved._replace(warnings=solved.warnings + (warning,)), None
     result = _result(model, image_size, points, pixels, observed, view, point, solved,
-                     start.linear, options, None if shape is None else shape.basis)
+                     start.linear, options, None if shape is None else shape.basis, weights)
     if not splined or priors is None:
         return result
     held = result.params_std.copy()   # the core, held by its prior: no std of its own
@@ -412,10 +431,11 @@ def _priors(model, image_size, num_measurements, start, options) -> list | None:
 
 
 def _solve(model, start, points, measured, view, point, fixed, options, shape, circles,
-           priors=None) -> tuple[Solved, np.ndarray]:
+           priors=None, weights=None) -> tuple[Solved, np.ndarray]:
     """(Solved, the observations it fitted (K, 2): measured less each disk's bias for
     correspondence "ellipse") of the refinement from `start`, in options' error space;
-    priors: calib.regularization's for the pixel error space's bundle, or None."""
+    priors: calib.regularization's for the pixel error space's bundle, or None;
+    weights (K,) on the squared errors, or None."""
     solve = solve_pixel if options.error_space == "pixel" else solve_object
     if priors is not None:
         tolerance = SPLINED_FUNCTION_TOLERANCE if is_splined(model) else None
@@ -427,7 +447,7 @@ def _solve(model, start, points, measured, view, point, fixed, options, shape, c
         if options.correspondence == "ellipse":
             bias = _disk_bias(model, params, R, t, circles, view, point)
         solved = solve(model, params, R, t, points, measured - bias, view, point, fixed,
-                       options, shape)
+                       options, shape, weights=weights)
         params, R, t = solved.params, solved.R, solved.t
         if shape is not None:  # the next ellipse round starts from this warp
             shape = shape._replace(warp=solved.target_warp)
@@ -450,7 +470,8 @@ def _target_shape(points: np.ndarray, options: SingleOptions) -> TargetShape | N
 
 
 def _result(model, image_size, points, pixels, observed, view, point, solved: Solved, linear,
-            options, warp_basis: np.ndarray | None = None) -> SingleCalibration:
+            options, warp_basis: np.ndarray | None = None,
+            weights: np.ndarray | None = None) -> SingleCalibration:
     residuals = np.full(pixels.shape, np.nan)
     points = warped_points(points, warp_basis, solved.target_warp)
     in_cam = np.einsum("kij,kj->ki", solved.R[view], points[point]) + solved.t[view]
@@ -458,8 +479,10 @@ def _result(model, image_size, points, pixels, observed, view, point, solved: So
     outliers = np.zeros(pixels.shape[:2], bool)
     outliers[view[solved.outliers], point[solved.outliers]] = True
     squared = np.where(outliers, np.nan, np.sum(residuals ** 2, axis=-1))
+    weight = np.where(np.isnan(squared), np.nan, 1.0 if weights is None else weights)
     return SingleCalibration(
         model, solved.params, image_size, solved.R, solved.t, solved.std, solved.covariance,
         float(np.sqrt(np.nanmean(squared))), np.sqrt(np.nanmean(squared, axis=1)), residuals,
         solved.rms_object_m, outliers, linear, options, False, solved.warnings,
-        solved.target_warp, solved.target_warp_std, solved.outlier_threshold)
+        solved.target_warp, solved.target_warp_std, solved.outlier_threshold, weights,
+        float(np.sqrt(np.nansum(weight * squared) / np.nansum(weight))))

@@ -67,12 +67,13 @@ def _intrinsics_covariance(result: BundleResult, names: Sequence[str]) -> np.nda
 
 def solve_pixel(model, start_params, R, t, points, observed, view, point, fixed, options,
                 shape: TargetShape | None = None, priors=None,
-                function_tolerance: float | None = None) -> Solved:
+                function_tolerance: float | None = None, weights=None) -> Solved:
     """priors: (1,) calib.regularization.IntrinsicsPrior for the camera, or None;
-    function_tolerance: the bundle's (None: BundleOptions' default)."""
+    function_tolerance: the bundle's (None: BundleOptions' default); weights (K,) on the
+    observations' squared errors (calib.bundle.Observations), or None."""
     problem = BundleProblem([model], [start_params], poses.Pose(np.eye(3)[None], np.zeros((1, 3))),
                             poses.Pose(R, t), points,
-                            Observations(np.zeros_like(view), view, point, observed),
+                            Observations(np.zeros_like(view), view, point, observed, weights),
                             target_warp_basis=None if shape is None else shape.basis,
                             target_warp=None if shape is None else shape.warp,
                             intrinsics_priors=priors)
@@ -173,8 +174,11 @@ def _covariance_from_jacobian(jacobian, residuals, packing: _Packing, num_inlier
 
 
 def solve_object(model, start_params, R, t, points, observed, view, point, fixed_mask,
-                 options: SingleOptions, shape: None = None) -> Solved:
-    # shape: always None (SingleOptions refuses estimate_target_shape in object space)
+                 options: SingleOptions, shape: None = None, weights=None) -> Solved:
+    # shape: always None (SingleOptions refuses estimate_target_shape in object space).
+    # weights (K,) on the squared errors: each point's two components scaled by sqrt(w),
+    # as the pixel solve's; rms_object_m and the outlier test stay unweighted.
+    sqrt_w = np.ones(len(view)) if weights is None else np.sqrt(np.asarray(weights, float))
     packing = _Packing(start_params, ~fixed_mask, len(R))
     inlier = np.ones(len(view), bool)
     warnings: list[str] = []
@@ -184,11 +188,12 @@ def solve_object(model, start_params, R, t, points, observed, view, point, fixed
         raise InputError("the linear start leaves some rays or poses undefined: the pixels "
                          "do not fit a camera (wrong ids or detections?)", source="pixels")
     for _round in range(1 + MAX_OUTLIER_ROUNDS):
-        v, p, o = view[inlier], point[inlier], observed[inlier]
+        v, p, o, s = view[inlier], point[inlier], observed[inlier], sqrt_w[inlier]
 
-        def residuals(x_, v=v, p=p, o=o):
+        def residuals(x_, v=v, p=p, o=o, s=s):
             params, R_, t_ = packing.unpack(x_)
-            return object_space_residuals(params, R_, t_, points, o, v, p, model).ravel()
+            return (s[:, None] * object_space_residuals(params, R_, t_, points, o, v, p,
+                                                        model)).ravel()
 
         solution = scipy.optimize.least_squares(
             residuals, x, jac_sparsity=_object_sparsity(packing, v), method="trf",
@@ -209,11 +214,12 @@ def solve_object(model, start_params, R, t, points, observed, view, point, fixed
         inlier &= ~new
     params, R_, t_ = packing.unpack(x)
     final = object_space_residuals(params, R_, t_, points, observed[inlier], view[inlier],
-                                   point[inlier], model).ravel()
-    rms = float(np.sqrt(np.mean(final.reshape(-1, 2) ** 2) * 2))
+                                   point[inlier], model)
+    rms = float(np.sqrt(np.mean(final ** 2) * 2))
     covariance = None
-    if options.compute_covariance:
-        covariance, status = _covariance_from_jacobian(solution.jac, final, packing,
+    if options.compute_covariance:   # the unit-weight variance: weighted residuals
+        weighted = (sqrt_w[inlier, None] * final).ravel()
+        covariance, status = _covariance_from_jacobian(solution.jac, weighted, packing,
                                                        int(inlier.sum()))
         if status != "ok":
             warnings.append(f"covariance not available: {status}")

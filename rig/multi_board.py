@@ -120,7 +120,8 @@ def split_by_board(data: RigObservations, point_board: np.ndarray,
         position_names=tuple(f"{data.position_names[j]}/{board_names[b]}" for j, b in pairs),
         view_sources=tuple(tuple(row[j] for j, _ in pairs) for row in data.view_sources),
         orientation_known=data.orientation_known[:, [j for j, _ in pairs]],
-        view_turns=data.view_turns[:, [j for j, _ in pairs]], notes=())
+        view_turns=data.view_turns[:, [j for j, _ in pairs]], notes=(),
+        weights=None if data.weights is None else data.weights[:, [j for j, _ in pairs]])
     return split, pairs
 
 

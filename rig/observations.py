@@ -45,6 +45,11 @@ class RigObservations:
                    of those a symmetric board admits (rig.orientation chooses); None = all True
     view_turns     (C, M) int: the turns (rig.orientation.BoardSymmetry) each view's labels
                    were corrected by, relative to the input's; None = all 0
+    weights        (C, M, P) > 0 where seen: each observation's weight on its squared pixel
+                   error (1/sigma^2 up to a common factor, as calib.bundle.Observations; e.g.
+                   mrcal's corner levels, calib.corners); entries where unseen are ignored
+                   (stored NaN); None = all 1.  It follows the pixels through every subset
+                   and relabelling
     """
 
     target_points: np.ndarray
@@ -58,6 +63,7 @@ class RigObservations:
     notes: tuple[str, ...] = ()
     orientation_known: np.ndarray | None = None
     view_turns: np.ndarray | None = None
+    weights: np.ndarray | None = None
 
     def __post_init__(self):
         points = _float_array(self.target_points, "target_points")
@@ -88,6 +94,7 @@ class RigObservations:
             self.view_turns, (cameras, positions), int, 0, "view_turns"))
         pixels = pixels.copy()
         pixels[~np.all(np.isfinite(pixels), axis=-1)] = np.nan  # one NaN -> both NaN
+        object.__setattr__(self, "weights", _weights(self.weights, pixels))
         object.__setattr__(self, "target_points", points)
         object.__setattr__(self, "pixels", _read_only(pixels))  # seen is cached from it
         object.__setattr__(self, "models", tuple(self.models))
@@ -137,7 +144,9 @@ class RigObservations:
                                    view_sources=tuple(tuple(row[j] for j in positions)
                                                       for row in self.view_sources),
                                    orientation_known=self.orientation_known[:, positions],
-                                   view_turns=self.view_turns[:, positions])
+                                   view_turns=self.view_turns[:, positions],
+                                   weights=None if self.weights is None
+                                   else self.weights[:, positions])
 
     def view_name(self, camera: int, position: int) -> str:
         """'camera 'cam0' at position 'pos001' (its file)', for messages about one view."""
@@ -146,9 +155,19 @@ class RigObservations:
         source = self.view_sources[camera][position] if self.view_sources else ""
         return f"{name} ({source})" if source else name
 
-    def as_bundle_observations(self, *, weights=None) -> Observations:
-        """Flattened for calib.bundle: every seen (camera, position, point)."""
+    @property
+    def weighted(self) -> bool:
+        """True when some seen observation's weight differs from the others'."""
+        if self.weights is None:
+            return False
+        seen = self.weights[self.seen]
+        return bool(seen.size and np.ptp(seen) > 0)
+
+    def as_bundle_observations(self) -> Observations:
+        """Flattened for calib.bundle: every seen (camera, position, point), with its
+        weight (None when all are 1)."""
         camera, position, point = np.nonzero(self.seen)
+        weights = None if self.weights is None else self.weights[camera, position, point]
         return Observations(camera, position, point, self.pixels[camera, position, point],
                             weights)
 
@@ -182,6 +201,24 @@ def _per_view(value, shape: tuple[int, int], dtype, default, argument: str) -> n
         raise InputError(f"must be a ({shape[0]}, {shape[1]}) array of {dtype.__name__}, got "
                          f"{array.dtype} {array.shape}", source=argument)
     return _read_only(array.astype(dtype, copy=True))
+
+
+def _weights(value, pixels: np.ndarray) -> np.ndarray | None:
+    """A read-only (C, M, P) copy of `value`, NaN where `pixels` (C, M, P, 2) is unseen;
+    InputError unless every seen entry is finite and > 0.  None stays None."""
+    if value is None:
+        return None
+    weights = _float_array(value, "weights")
+    if weights.shape != pixels.shape[:3]:
+        raise InputError(f"must have shape {pixels.shape[:3]} (C, M, P), got {weights.shape}",
+                         source="weights")
+    seen = np.isfinite(pixels[..., 0])
+    bad = seen & ~(np.isfinite(weights) & (weights > 0))
+    if bad.any():
+        c, j, i = (int(k[0]) for k in np.nonzero(bad))
+        raise InputError(f"must be finite and > 0 where a point is seen; camera {c}, "
+                         f"position {j}, point {i} has {weights[c, j, i]!r}", source="weights")
+    return _read_only(np.where(seen, weights, np.nan))
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:

@@ -130,13 +130,17 @@ def with_turns(data: RigObservations, turns: np.ndarray | None) -> RigObservatio
     if not change.any():
         return data
     pixels = np.array(data.pixels)
+    weights = None if data.weights is None else np.array(data.weights)
     for k in range(1, symmetry.order):
         views = change == k
         if views.any():
-            turned = np.empty_like(pixels[views])
-            turned[:, symmetry.permutation(k)] = pixels[views]
-            pixels[views] = turned
-    return dataclasses.replace(data, pixels=pixels, view_turns=turns % symmetry.order)
+            for values in (pixels, weights):   # a point's weight goes with its pixel
+                if values is not None:
+                    turned = np.empty_like(values[views])
+                    turned[:, symmetry.permutation(k)] = values[views]
+                    values[views] = turned
+    return dataclasses.replace(data, pixels=pixels, weights=weights,
+                               view_turns=turns % symmetry.order)
 
 
 class Orientation(NamedTuple):

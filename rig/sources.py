@@ -220,4 +220,5 @@ def from_mrcal_corners(path: str | Path, *, globs: Sequence[str], spacing: float
                                               for names in corners.image_names),
                            notes=corners.notes(path),
                            # mrcal records no colours: a turned board reads the same
-                           orientation_known=np.zeros(corners.pixels.shape[:2], bool))
+                           orientation_known=np.zeros(corners.pixels.shape[:2], bool),
+                           weights=corners.weights)   # mrcal's, from the corners' levels

@@ -196,6 +196,9 @@ def _summary(result: SingleCalibration, length_unit: str = "m") -> str:
     lines = [f"model {result.model}: RMS {result.rms_px:.4f} px over {inliers} inliers"
              + (f", object-space RMS {1000 * result.rms_object_m:.4f} mm"
                 if np.isfinite(result.rms_object_m) else "")]
+    if result.weights is not None and np.ptp(result.weights[np.isfinite(result.weights)]) > 0:
+        lines[0] += (f" (unweighted; weighted by the corners' levels, as mrcal: "
+                     f"{result.weighted_rms_px:.4f} px)")
     if result.outlier_threshold is not None:
         lines.append(f"  outliers: {int(result.outliers.sum())} rejected, "
                      f"{result.outlier_threshold.describe()}")
@@ -306,21 +309,23 @@ MIN_CALIBRATE_POINTS = 12
 
 
 def _views_from_detections(folder: Path, target: str):
-    """(points (P, 3), pixels (V, P, 2), image_size, names, circles or None) from rigcal
-    detection files, each detected with `target` (calib.detection_views); names are the
-    files' names."""
+    """(points (P, 3), pixels (V, P, 2), image_size, names, circles or None, weights None)
+    from rigcal detection files, each detected with `target` (calib.detection_views); names
+    are the files' names."""
     spec = _one_board(resolve_spec(target), target)
     files, detections = zip(*read_detection_folder(folder))
     size = common_image_size(detections, source=str(folder))
     pixels = detection_pixels(detections, spec, sources=[str(f) for f in files],
                               given=f"--target {target!r}")
-    return spec.points(), pixels, size, [f.name for f in files], spec.circles()
+    return spec.points(), pixels, size, [f.name for f in files], spec.circles(), None
 
 
 def _views_from_corners(args):
-    """(points, pixels (V, P, 2), image_size, names, None) of corners.vnl's images matching
-    --glob with a board (the others said on stdout, as mrcal leaves them out), named by
-    image; the --object-* and --imagersize options are checked before the file is read."""
+    """(points, pixels (V, P, 2), image_size, names, None, weights (V, P)) of corners.vnl's
+    images matching --glob with a board (the others said on stdout, as mrcal leaves them
+    out), named by image, weighted by their corners' levels as mrcal weights them
+    (calib.corners); the --object-* and --imagersize options are checked before the file
+    is read."""
     check_board(spacing=args.object_spacing, width_n=args.object_width_n,
                 height_n=args.object_height_n)
     size = check_imager_size(args.imagersize)
@@ -330,7 +335,8 @@ def _views_from_corners(args):
         print(note)
     points = board_points(spacing=args.object_spacing, width_n=args.object_width_n,
                           height_n=args.object_height_n)
-    return points, corners.pixels[0], size, list(corners.image_names[0]), None
+    return (points, corners.pixels[0], size, list(corners.image_names[0]), None,
+            corners.weights[0])
 
 
 def _check_plausible(result: SingleCalibration, names, accept: bool) -> None:
@@ -353,6 +359,7 @@ def _write_mrcal_model(result: SingleCalibration, rig: CameraRig, points: np.nda
     lattice = board_lattice(points)
     inputs = None if lattice is None else optimization_inputs(
         lattice=lattice, pixels=pixels[None], outliers=result.outliers[None],
+        weights=None if result.weights is None else result.weights[None],
         models=[result.model], intrinsics=[result.params], image_sizes=[result.image_size],
         cam_from_rig=[poses.Pose(np.eye(3), np.zeros(3))],
         rig_from_target=poses.Pose(result.R_cam_from_target, result.t_cam_from_target),
@@ -439,13 +446,13 @@ def _run_calibrate(args: argparse.Namespace) -> int:
             raise InputError(f"corners.vnl needs {' and '.join(missing)}", source="--corners")
         if args.object_height_n is None:
             args.object_height_n = args.object_width_n
-        points, pixels, size, names, circles = _views_from_corners(args)
+        points, pixels, size, names, circles, weights = _views_from_corners(args)
     else:
         if not args.folder or not args.target:
             raise InputError("give a folder of detection files and --target, or --corners",
                              source="arguments")
-        points, pixels, size, names, circles = _views_from_detections(Path(args.folder),
-                                                                      args.target)
+        points, pixels, size, names, circles, weights = _views_from_detections(
+            Path(args.folder), args.target)
     if args.correspondence == "ellipse" and circles is None:
         raise InputError("ellipse correspondences need a disk target (its circles)",
                          source="--correspondence")
@@ -470,11 +477,13 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     if len(args.model) > 1:
         result = compare_and_choose(points, pixels[usable], args.model, image_size=size,
                                     circles=circles, options=options, out=Path(args.out),
-                                    source=source)
+                                    source=source,
+                                    weights=None if weights is None else weights[usable])
     else:
         try:
             result = calibrate_single(points, pixels[usable], model=args.model[0],
-                                      image_size=size, circles=circles, options=options)
+                                      image_size=size, circles=circles, options=options,
+                                      weights=None if weights is None else weights[usable])
         except InputError as exc:   # about the views as a whole: name what they were read from
             raise InputError(f"the {int(usable.sum())} views of {source}: {exc}") from None
     _check_plausible(result, [n for n, u in zip(names, usable) if u], args.accept_implausible)

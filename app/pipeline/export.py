@@ -45,7 +45,7 @@ def rig_optimization_inputs(data: RigObservations, result: RigCalibration) -> di
         intrinsics=[c.params for c in result.rig.cameras], image_sizes=data.image_sizes,
         cam_from_rig=[c.cam_from_rig for c in result.rig.cameras],
         rig_from_target=result.rig_from_target, target_warp=result.target_warp,
-        regularized=result.regularized)
+        regularized=result.regularized, weights=data.weights)
 
 
 def write_cameramodels(data: RigObservations, result: RigCalibration, folder: Path, *,

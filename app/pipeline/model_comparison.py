@@ -117,15 +117,16 @@ def _failed(comparison: ModelComparison, source: str) -> InputError:
 
 def compare_and_choose(points: np.ndarray, pixels: np.ndarray, models: Sequence[str], *,
                        image_size: tuple[int, int], circles, options: SingleOptions,
-                       out: Path, source: str) -> SingleCalibration:
+                       out: Path, source: str, weights=None) -> SingleCalibration:
     """Compares the models on the views pixels (V, P, 2) of points (P, 3), prints the
     table and the recommendation, writes <out>/model-comparison.json and returns the
     recommended model's full calibration.  InputError (naming `source`) when no model
-    can be fitted or the views cannot be split in halves; nothing is written then."""
+    can be fitted or the views cannot be split in halves; nothing is written then.
+    weights (V, P) or None: the observations' weights (calib.single.calibrate_single)."""
     path = check_output_file(out / FILE_NAME, argument="--out")
     try:
         comparison = compare_models(points, pixels, models, image_size=image_size,
-                                    circles=circles, options=options,
+                                    circles=circles, options=options, weights=weights,
                                     progress=lambda line: print(line, file=sys.stderr))
     except InputError as exc:
         raise InputError(f"the {len(pixels)} views of {source}: {exc.message}",
