@@ -12,12 +12,16 @@ core held, regularized, board deflection estimated, every corner an inlier.
   each half of mrcal's inputs, started from its solution; `rigcal calibrate` on each half).
 - differences: mrcal.projection_diff (an implied rotation fitted, mrcal's default focus),
   median and 95th percentile over a 60-wide grid of the imager, px.
-- the same problem: what separates the two solves, taken away one at a time. mrcal's file
-  is not at an optimum of mrcal 2.2's own problem (an older mrcal wrote it): mrcal.optimize
-  from it lowers its cost 13001 -> 6983. mrcal weights each corner by its detection level
-  (0.5^level: 15 % of these at 0.5 or less), which rigcal's corners.vnl reader does not;
-  and each tool holds its own seed's core.  So mrcal 2.2 is re-solved with unit weights,
-  and rigcal's splined solve (calibrate_single, in-process) started from mrcal's core.
+- the corners' levels: mrcal weights each corner's residual by 1/2^level (15 % of these
+  at 0.5 or less); the corners.vnl written here carries each corner's level
+  (-log2 of mrcal's weight), and rigcal's reader weights its squared error by 1/4^level,
+  the same problem (calib.corners).
+- mrcal's file is not at an optimum of mrcal 2.2's own problem (an older mrcal wrote it):
+  mrcal.optimize from it lowers its cost 13001 -> 6983.  So rigcal is compared with the
+  file and with mrcal 2.2's re-solve from it (same weights, same options).
+- the same problem: each tool holds its own seed's core; rigcal's splined solve
+  (calibrate_single, in-process, the same weights) started from mrcal's core, against
+  mrcal 2.2's re-solve: what is left when nothing separates the two.
 
     .venv/bin/python -m bench.figueroa_splined
 """
@@ -38,11 +42,19 @@ MODEL = (SHARED_DATA / "mrcal-figueroa-overpass" / "figueroa-overpass-looking-S"
 RIGCAL = str(Path(sys.executable).with_name("rigcal"))
 
 
+def levels(weights: np.ndarray) -> np.ndarray:
+    """mrgingham's decimation levels (int) of mrcal's corner weights 1/2^level (> 0)."""
+    return np.rint(-np.log2(weights)).astype(int)
+
+
 def _corners_vnl(observations: np.ndarray, views: np.ndarray, path: Path) -> None:
-    """mrcal's corners.vnl of observations (V, 10, 10, 3) at `views`, row-major corners."""
+    """mrcal's corners.vnl of observations (V, 10, 10, 3) at `views`, row-major corners,
+    each with its level (mrcal's weight 1/2^level; a weight <= 0, none here: '-')."""
     lines = ["# filename x y level"]
     for v in views:
-        lines += [f"view{v:03d}.png {x!r} {y!r} 0" for x, y in observations[v, ..., :2].reshape(-1, 2)]
+        for x, y, w in observations[v].reshape(-1, 3):
+            level = levels(np.array([w]))[0] if w > 0 else "-"
+            lines.append(f"view{v:03d}.png {x!r} {y!r} {level}")
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -79,23 +91,27 @@ def mrcal_fit(inputs: dict, views: np.ndarray):
                              intrinsics=(inputs["lensmodel"], half["intrinsics"][0]))
 
 
+def mrcal_resolved(inputs: dict):
+    """mrcal 2.2's re-solve of its file's problem from its solution (its weights, options,
+    outlier rejection off as the file's every corner is an inlier) -> cameramodel."""
+    mrcal = load_mrcal()
+    again = dict(inputs)
+    for key in ("intrinsics", "frames_rt_toref", "calobject_warp"):
+        again[key] = inputs[key].copy()
+    again["do_apply_outlier_rejection"] = False
+    mrcal.optimize(**again)
+    return mrcal.cameramodel(imagersize=inputs["imagersizes"][0],
+                             intrinsics=(inputs["lensmodel"], again["intrinsics"][0]))
+
+
 def same_problem(inputs: dict):
-    """(rigcal's solve from mrcal's core, mrcal 2.2's re-solve with unit weights), both
-    cameramodels: the one problem both tools then solve."""
+    """rigcal's solve from mrcal's core, with mrcal's weights (squared: calib.corners), as
+    a cameramodel: the problem mrcal_resolved solves, in rigcal."""
     import dataclasses
 
     from rigcal.calib import single
     mrcal = load_mrcal()
-    unit = dict(inputs)
-    unit["observations_board"] = inputs["observations_board"].copy()
-    unit["observations_board"][..., 2] = 1.0
-    for key in ("intrinsics", "frames_rt_toref", "calobject_warp"):
-        unit[key] = inputs[key].copy()
-    unit["do_apply_outlier_rejection"] = False
-    mrcal.optimize(**unit)
     size = inputs["imagersizes"][0]
-    theirs = mrcal.cameramodel(imagersize=size, intrinsics=(inputs["lensmodel"],
-                                                           unit["intrinsics"][0]))
     core = np.asarray(inputs["intrinsics"][0][:4])
     seed = single._start_splined
 
@@ -117,11 +133,11 @@ def same_problem(inputs: dict):
         ours = single.calibrate_single(
             points, observations[..., :2].reshape(len(observations), -1, 2), model=model,
             image_size=tuple(size), options=single.SingleOptions(compute_covariance=False,
-                                                                 estimate_target_shape=True))
+                                                                 estimate_target_shape=True),
+            weights=observations[..., 2].reshape(len(observations), -1) ** 2)
     finally:
         single._start_splined = seed
-    return mrcal.cameramodel(imagersize=size, intrinsics=(inputs["lensmodel"], ours.params)), \
-        theirs
+    return mrcal.cameramodel(imagersize=size, intrinsics=(inputs["lensmodel"], ours.params))
 
 
 def difference(a, b) -> tuple[float, float]:
@@ -143,18 +159,24 @@ def main(argv=()) -> int:
         ours = rigcal_fit(inputs, views, Path(tmp) / "all")
         rigcal_halves = [rigcal_fit(inputs, views[k::2], Path(tmp) / f"half{k}") for k in (0, 1)]
     mrcal_halves = [mrcal_fit(inputs, views[k::2]) for k in (0, 1)]
-    ours_same, theirs_same = same_problem(inputs)
-    rows = [("rigcal vs mrcal's file, all views", difference(ours, reference)),
-            ("the same problem: rigcal from mrcal's core vs mrcal 2.2, unit weights",
-             difference(ours_same, theirs_same)),
+    resolved = mrcal_resolved(inputs)
+    ours_same = same_problem(inputs)
+    rows = [("rigcal (corner levels as weights) vs mrcal's file", difference(ours, reference)),
+            ("rigcal vs mrcal 2.2's re-solve of the file", difference(ours, resolved)),
+            ("the same problem: rigcal from mrcal's core vs mrcal 2.2's re-solve",
+             difference(ours_same, resolved)),
+            ("mrcal's file vs mrcal 2.2's re-solve of it", difference(reference, resolved)),
             ("mrcal's odd/even", difference(*mrcal_halves)),
             ("rigcal's odd/even", difference(*rigcal_halves))]
+    weights = inputs["observations_board"][..., 2]
+    print(f"{int((weights > 0).sum())} corners, "
+          f"{100 * float(np.mean(weights[weights > 0] <= 0.5)):.1f} % at level >= 1")
     print("| projection difference | median px | p95 px |\n|---|---|---|")
     for name, (median, p95) in rows:
         print(f"| {name} | {median:.3f} | {p95:.2f} |")
-    core = lambda model: np.asarray(model.intrinsics()[1][:4])  # noqa: E731
-    print(f"\ncores (fx fy cx cy): rigcal {np.round(core(ours), 2).tolist()}, "
-          f"mrcal {np.round(core(reference), 2).tolist()}")
+    core = lambda model: np.round(np.asarray(model.intrinsics()[1][:4]), 2).tolist()  # noqa: E731
+    print(f"\ncores (fx fy cx cy, each held from its seed): rigcal {core(ours)}, mrcal's "
+          f"file {core(reference)}, mrcal 2.2's re-solve {core(resolved)}")
     return 0
 
 

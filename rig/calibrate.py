@@ -114,7 +114,10 @@ class RigCalibration:
     rig_from_target   Pose(R (M, 3, 3), t (M, 3)): the motion, one pose per position
     residuals         (C, M, P, 2) projection − observation, px; NaN where not seen
                       (outliers keep theirs)
-    rms_px            RMS over the inliers of |residual| (per point, like OpenCV)
+    rms_px            RMS over the inliers of |residual| (per point, like OpenCV),
+                      unweighted (data.weights, when given, weigh the LM / SLM solve and
+                      its unit-weight variance, bundle.residual_variance; ONE and
+                      INITIAL, linear starts, are unweighted)
     camera_rms_px     (C,) the same per camera
     intrinsics_std    C arrays (N_c,), NaN where not estimated (ONE, INITIAL, fixed)
     cam_from_rig_std  (C, 6) tangent std (rad, rad, rad, m, m, m), NaN where not estimated

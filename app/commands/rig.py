@@ -132,7 +132,9 @@ def _run(args: argparse.Namespace) -> int:
         data = in_object_frame(data, boards.point_board, boards)
     exports = write_cameramodels(data, result, out)
     print(f"{result.method}: RMS {result.rms_px:.4f} px (per point) over "
-          f"{result.num_observations} inliers")
+          f"{result.num_observations} inliers"
+          + (" (unweighted; the solve weighted the observations: the corners' levels)"
+             if data.weighted and result.bundle is not None else ""))
     if result.outlier_threshold is not None:
         print(f"  outliers: {result.num_outliers} of {int(data.seen.sum())} observations "
               f"rejected, {result.outlier_threshold.describe()}")
