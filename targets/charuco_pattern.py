@@ -28,6 +28,7 @@ long axis.  The board's place in the view is then decided by all its markers at 
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -205,78 +206,28 @@ def marker_correlations(grey: np.ndarray, spec: CharucoSpec, lattice: Lattice,
                         cells: np.ndarray) -> np.ndarray:
     """(C, M, 4) Pearson correlation, over the marker's pixels, of the grey levels in each
     lattice cell (C, 2) with marker m of the board printed turned by 0-3 quarter turns in the
-    lattice's frame, integrated over the pixels and blurred (module docstring, step 3); nan
-    where the cell's marker is not wholly inside the image."""
-    import cv2
-    bits = spec.marker_bits
+    lattice's frame, integrated over the pixels (SUPERSAMPLE^2 samples) and blurred (module
+    docstring, step 3; targets/native/marker_correlation.cc); nan where the cell's marker is
+    not wholly inside the image."""
+    from rigcal.targets import _apriltag
+    return _apriltag.marker_correlations(
+        grey, lattice.pixel_from_cell, np.asarray(cells, float), _marker_values(spec),
+        gap=spec.marker_gap / spec.square_size, size=spec.marker_size / spec.square_size,
+        bits=spec.marker_bits, sigmas=list(SIGMAS_PX), supersample=SUPERSAMPLE,
+        sigma_cells=SIGMA_CELLS)
+
+
+@functools.lru_cache(maxsize=8)
+def _marker_values(spec: CharucoSpec) -> np.ndarray:
+    """(M, 4, d*d + 1) the board's markers' model values in each turn (_turned): their d x d
+    data bits (row-major), then the white gap; the black border and squares add nothing
+    (albedo 0)."""
     patterns = marker_cells(spec.dictionary, spec.num_markers)          # (M, n, n)
-    # Model values: the d x d data bits, then the white gap; the black border and squares
-    # add nothing to the model (albedo 0), their samples go to a channel left out.
-    data = bits - 2
     values = np.stack([np.concatenate([_turned(patterns[:, 1:-1, 1:-1], t).reshape(
         len(patterns), -1), np.ones((len(patterns), 1))], axis=1)
-        for t in range(4)], axis=1)                                     # (M, 4, d*d + 1)
-    channels = data * data + 2
-    gap, size = spec.marker_gap / spec.square_size, spec.marker_size / spec.square_size
-    cell_from_pixel = np.linalg.inv(lattice.pixel_from_cell)
-    height, width = grey.shape
-    out = np.full((len(cells), len(patterns), 4), np.nan)
-    offsets = (np.arange(SUPERSAMPLE) + 0.5) / SUPERSAMPLE - 0.5
-    margin = int(np.ceil(3 * max(SIGMAS_PX)))
-    sigma_fit, votes, scored = None, {}, 0
-    every = _apply(lattice.pixel_from_cell, cells[:, None] + gap + size * UNIT)  # (C, 4, 2)
-    for c, cell in enumerate(cells):
-        corners = every[c]
-        if not np.all(np.isfinite(corners)):
-            continue
-        low = np.floor(corners.min(axis=0)).astype(int) - margin
-        high = np.ceil(corners.max(axis=0)).astype(int) + margin
-        if np.any(corners < 0) or np.any(corners > [width - 1, height - 1]):
-            continue
-        low, high = np.maximum(low, 0), np.minimum(high, [width - 1, height - 1])
-        xs, ys = np.arange(low[0], high[0] + 1), np.arange(low[1], high[1] + 1)
-        sx = (xs[:, None] + offsets).ravel()
-        sy = (ys[:, None] + offsets).ravel()
-        px, py = np.meshgrid(sx, sy)                                    # [y][x] samples
-        uv = _apply(cell_from_pixel, np.stack([px, py], -1)) - cell     # in the cell
-        inner = (uv - gap) / size * bits                                # bits of the marker
-        bx, by = np.floor(inner[..., 0]).astype(int), np.floor(inner[..., 1]).astype(int)
-        in_data = (bx >= 1) & (bx <= data) & (by >= 1) & (by <= data)
-        in_marker = (bx >= 0) & (bx < bits) & (by >= 0) & (by < bits)
-        in_square = np.all((uv >= 0) & (uv < 1), axis=-1)
-        index = np.where(in_data, (by - 1) * data + bx - 1,
-                         np.where(in_square & ~in_marker, data * data, data * data + 1))
-        h, w = len(ys), len(xs)
-        index = index.reshape(h, SUPERSAMPLE, w, SUPERSAMPLE).transpose(0, 2, 1, 3)
-        index = index.reshape(h, w, -1)
-        # Share of every pixel's samples in each model value: (h, w, d*d + 1).
-        flat = (np.arange(h * w)[:, None] * channels + index.reshape(h * w, -1)).ravel()
-        share = np.bincount(flat, minlength=h * w * channels).astype(np.float32)
-        share = np.ascontiguousarray(share.reshape(h, w, channels)[..., :-1]) / SUPERSAMPLE ** 2
-        # Pixels whose centre is on the marker (border included): where the markers differ.
-        centre = _apply(cell_from_pixel, np.stack(np.meshgrid(xs, ys), -1).astype(float)) - cell
-        mask = np.all((centre >= gap) & (centre <= gap + size), axis=-1).ravel()
-        if mask.sum() < 8:
-            continue
-        seen = grey[low[1]:high[1] + 1, low[0]:high[0] + 1].astype(float).ravel()[mask]
-        seen = seen - seen.mean()
-        tried = SIGMAS_PX if sigma_fit is None else [sigma_fit]
-        rhos = []
-        for sigma in tried:
-            blurred = cv2.GaussianBlur(share, (0, 0), sigma).reshape(h * w, -1)[mask]
-            model = values @ blurred.T.astype(float)                    # (M, 4, P)
-            model = model - model.mean(axis=-1, keepdims=True)
-            rhos.append((model @ seen) / np.maximum(
-                np.linalg.norm(model, axis=-1) * np.linalg.norm(seen), 1e-12))
-        if sigma_fit is None:
-            # The blur that matches the best markers of the first cells serves the rest.
-            for sigma, rho in zip(tried, rhos):
-                votes[sigma] = votes.get(sigma, 0.0) + float(rho.max())
-            scored += 1
-            if scored >= SIGMA_CELLS:
-                sigma_fit = max(votes, key=votes.get)
-        out[c] = max(rhos, key=lambda r: r.max())
-    return out
+        for t in range(4)], axis=1)
+    values.setflags(write=False)          # shared by the cache
+    return values
 
 
 def _turn_matrix(turn: int) -> np.ndarray:

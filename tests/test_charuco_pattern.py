@@ -76,3 +76,92 @@ def test_few_markers_read_with_one_window_send_the_search_to_smaller_ones(board)
     found = detect_charuco(image, board)
     assert list(found.ids) == list(range(len(truth)))
     assert _errors(found, truth).max() < STEEP_WORST_PX
+
+
+def _reference_correlations(grey, spec, lattice, cells):
+    """marker_correlations in numpy, cell by cell (the native kernel's first version): each
+    pixel's SUPERSAMPLE^2 samples binned into the marker's bits, blurred by cv2.GaussianBlur
+    at every sigma on the first SIGMA_CELLS cells, Pearson's correlation per marker and turn."""
+    import cv2
+    from rigcal.targets import charuco_pattern as cp
+    bits, data = spec.marker_bits, spec.marker_bits - 2
+    values = cp._marker_values(spec)                                    # (M, 4, d*d + 1)
+    channels = data * data + 2
+    gap, size = spec.marker_gap / spec.square_size, spec.marker_size / spec.square_size
+    cell_from_pixel = np.linalg.inv(lattice.pixel_from_cell)
+    height, width = grey.shape
+    out = np.full((len(cells), len(values), 4), np.nan)
+    offsets = (np.arange(cp.SUPERSAMPLE) + 0.5) / cp.SUPERSAMPLE - 0.5
+    margin = int(np.ceil(3 * max(cp.SIGMAS_PX)))
+    sigma_fit, votes, scored = None, {}, 0
+    for c, cell in enumerate(cells):
+        corners = cp._apply(lattice.pixel_from_cell, cell + gap + size * cp.UNIT)
+        if np.any(corners < 0) or np.any(corners > [width - 1, height - 1]):
+            continue
+        low = np.maximum(np.floor(corners.min(axis=0)).astype(int) - margin, 0)
+        high = np.minimum(np.ceil(corners.max(axis=0)).astype(int) + margin,
+                          [width - 1, height - 1])
+        xs, ys = np.arange(low[0], high[0] + 1), np.arange(low[1], high[1] + 1)
+        px, py = np.meshgrid((xs[:, None] + offsets).ravel(), (ys[:, None] + offsets).ravel())
+        uv = cp._apply(cell_from_pixel, np.stack([px, py], -1)) - cell
+        b = np.floor((uv - gap) / size * bits).astype(int)
+        in_data = np.all((b >= 1) & (b <= data), axis=-1)
+        in_marker = np.all((b >= 0) & (b < bits), axis=-1)
+        in_square = np.all((uv >= 0) & (uv < 1), axis=-1)
+        index = np.where(in_data, (b[..., 1] - 1) * data + b[..., 0] - 1,
+                         np.where(in_square & ~in_marker, data * data, data * data + 1))
+        h, w, s = len(ys), len(xs), cp.SUPERSAMPLE
+        index = index.reshape(h, s, w, s).transpose(0, 2, 1, 3).reshape(h * w, -1)
+        flat = (np.arange(h * w)[:, None] * channels + index).ravel()
+        share = np.bincount(flat, minlength=h * w * channels).astype(np.float32)
+        share = np.ascontiguousarray(share.reshape(h, w, channels)[..., :-1]) / s ** 2
+        centre = cp._apply(cell_from_pixel, np.stack(np.meshgrid(xs, ys), -1).astype(float)) - cell
+        mask = np.all((centre >= gap) & (centre <= gap + size), axis=-1).ravel()
+        if mask.sum() < 8:
+            continue
+        seen = grey[low[1]:high[1] + 1, low[0]:high[0] + 1].astype(float).ravel()[mask]
+        seen = seen - seen.mean()
+        tried = cp.SIGMAS_PX if sigma_fit is None else [sigma_fit]
+        rhos = []
+        for sigma in tried:
+            blurred = cv2.GaussianBlur(share, (0, 0), sigma).reshape(h * w, -1)[mask]
+            model = values @ blurred.T.astype(float)
+            model = model - model.mean(axis=-1, keepdims=True)
+            rhos.append((model @ seen) / np.maximum(
+                np.linalg.norm(model, axis=-1) * np.linalg.norm(seen), 1e-12))
+        if sigma_fit is None:
+            for sigma, rho in zip(tried, rhos):
+                votes[sigma] = votes.get(sigma, 0.0) + float(rho.max())
+            scored += 1
+            if scored >= cp.SIGMA_CELLS:
+                sigma_fit = max(votes, key=votes.get)
+        out[c] = max(rhos, key=lambda r: r.max())
+    return out
+
+
+def test_native_marker_correlations_are_the_numpy_reference(board, steep):
+    """The native kernel (targets/native/marker_correlation.cc) computes what the numpy loop
+    does: the same bins, blur (cv2.GaussianBlur's kernel and border) and correlation; they
+    differ only by the reference's float32 shares (~1e-7 relative, so 1e-5 is far below the
+    0.2 that separates a matching marker from a wrong one)."""
+    from rigcal.targets import charuco_pattern as cp
+    image = steep[0]
+    lattice = cp.fit_lattice(image, cp.square_lattice(find_markers(image, board).candidates))
+    cells = cp._white_cells(lattice)
+    native = cp.marker_correlations(image, board, lattice, cells)
+    reference = _reference_correlations(image, board, lattice, cells)
+    assert np.array_equal(np.isnan(native), np.isnan(reference))
+    assert np.isfinite(native).sum() >= 4 * 17 * 4                   # cells inside the image
+    np.testing.assert_allclose(native, reference, atol=1e-5, equal_nan=True)
+
+
+def test_native_marker_correlations_name_a_bad_argument(board, steep):
+    from rigcal.targets import _apriltag
+    from rigcal.targets import charuco_pattern as cp
+    values = cp._marker_values(board)
+    with pytest.raises(ValueError, match="values must have shape"):
+        _apriltag.marker_correlations(steep[0], np.eye(3), np.zeros((1, 2)), values[:, :, 1:],
+                                      gap=0.125, size=0.75, bits=7, sigmas=[1.0])
+    with pytest.raises(ValueError, match="sigmas"):
+        _apriltag.marker_correlations(steep[0], np.eye(3), np.zeros((1, 2)), values,
+                                      gap=0.125, size=0.75, bits=7, sigmas=[])

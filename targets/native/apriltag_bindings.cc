@@ -138,6 +138,7 @@ py::array_t<T> ToArray(const std::vector<T>& values, std::vector<py::ssize_t> sh
 
 void BindRefinement(py::module_& m);   // apriltag_refine.cc
 void BindTemplateFit(py::module_& m);  // tag_template_fit.cc
+void BindMarkerCorrelation(py::module_& m);  // marker_correlation.cc
 
 }  // namespace rigcal
 
@@ -147,6 +148,7 @@ PYBIND11_MODULE(_apriltag, m) {
   m.attr("LIBAPRILTAG_VERSION") = "3.3";
   BindRefinement(m);
   BindTemplateFit(m);
+  BindMarkerCorrelation(m);
   m.def("stock_families", &TagFamily::StockNames, "names of libapriltag's stock families");
   m.def(
       "tag_image",
