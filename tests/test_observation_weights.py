@@ -228,3 +228,42 @@ def test_mrcals_optimization_inputs_carry_mrcals_weights():
         target_warp=None, weights=weights)
     board = inputs["observations_board"][0].reshape(-1, 3)
     assert sorted(board[:, 2]) == [0.25] + [1.0] * 11
+
+
+def _mrcal_cost(mrcal, inputs: dict) -> float:
+    x = mrcal.optimizer_callback(**inputs, no_jacobian=True)[1]
+    return float(x @ x)
+
+
+def test_rigcal_calibrate_solves_mrcals_weighted_problem(tmp_path, capsys):
+    # `rigcal calibrate` on a corners.vnl with levels: its .cameramodel states the problem
+    # with mrcal's weights (1/2^level on the residual), and mrcal.optimize from rigcal's
+    # solution finds nothing to gain (the same weighted optimum, to the solvers' stopping
+    # rules: function tolerances ~1e-10 of the cost); with every weight set to 1 it does
+    # (the unweighted optimum is elsewhere), so the test sees the weights.
+    mrcal = pytest.importorskip("mrcal")
+    points, exact = _scene(np.random.default_rng(1))
+    noise_rng = np.random.default_rng(5)
+    level = np.where(noise_rng.random(exact.shape[:2]) < NOISY_FRACTION, NOISY_LEVEL, 0)
+    sigma = SIGMA_PX / np.sqrt(np.where(level > 0, level_weight(NOISY_LEVEL), 1.0))
+    pixels = exact + noise_rng.normal(size=exact.shape) * sigma[..., None]
+    (tmp_path / "corners.vnl").write_text("\n".join(
+        ["# filename x y level"] + [f"view{v:02d}.png {x!r} {y!r} {level[v, i]}"
+                                    for v in range(len(pixels))
+                                    for i, (x, y) in enumerate(pixels[v])]) + "\n")
+    from rigcal.app.cli import main
+    assert main(["calibrate", "--corners", str(tmp_path / "corners.vnl"), "--object-spacing",
+                 "0.03", "--object-width-n", "9", "--object-height-n", "6", "--imagersize",
+                 "640", "480", "--model", MODEL, "--no-outlier-rejection",
+                 "--out", str(tmp_path)]) == 0
+    assert "(unweighted; weighted by the corners' levels" in capsys.readouterr().out
+    inputs = mrcal.cameramodel(str(tmp_path / "camera-0.cameramodel")).optimization_inputs()
+    board = inputs["observations_board"][..., 2]
+    assert set(np.unique(board[board > 0])) == {0.25, 1.0}   # 1/2^2 and 1/2^0
+    start = _mrcal_cost(mrcal, inputs)
+    mrcal.optimize(**inputs)
+    assert _mrcal_cost(mrcal, inputs) > start * (1 - 1e-8)
+    board[board > 0] = 1.0
+    start = _mrcal_cost(mrcal, inputs)
+    mrcal.optimize(**inputs)
+    assert _mrcal_cost(mrcal, inputs) < start * (1 - 1e-3)    # 5.5 % lower here
