@@ -54,7 +54,7 @@ from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE, UNCHECKED_STE
 from rigcal.targets.detections import PointSet
 from rigcal.targets.specs.charuco import CharucoSpec
 
-DETECTOR_VERSION = "2"
+DETECTOR_VERSION = "3"   # 3: the fitted region held to its prediction in board squares
 
 
 @dataclasses.dataclass(frozen=True)
@@ -402,23 +402,30 @@ def _turn_at_vertex(fitted: np.ndarray, predicted: np.ndarray) -> np.ndarray:
 
 def refine_corners(grey: np.ndarray, spec: CharucoSpec, found: Identified,
                    options: CharucoOptions = CharucoOptions(), *,
-                   bounds: np.ndarray | None = None):
+                   bounds: np.ndarray | None = None, region_in_squares: bool = False):
     """(pixels (M, 2), covariance (M, 2, 2) px^2, ok (M,)) of the identified corners by the
     patch fit (module docstring, step 3).  Serves any board with square_size, points() and
     board_albedo() (targets/ecocheck.py too) given the bounds (B,) of its pattern around a
-    corner, in squares (default: the ChArUco board's, _patch_bounds)."""
+    corner, in squares (default: the ChArUco board's, _patch_bounds).  region_in_squares:
+    the fitted region's corners stay options.max_shift_squares from their predictions in
+    the predicted map's board squares, not in pixels of the local square's shorter side
+    (detect_charuco's; at 70 degrees of tilt a square is 3-4 times longer than it is wide
+    in the image, and a prediction's perspective error along its length dropped corners
+    fitted within 0.1 px of the truth)."""
     if len(found.ids) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool)
     bounds = _patch_bounds(spec) if bounds is None else bounds
     reach, cut = _reach_inside(grey.shape, found)
-    pixels, covariance, ok = _fit_patches(grey, spec, found, options, bounds, reach, cut)
+    pixels, covariance, ok = _fit_patches(grey, spec, found, options, bounds, reach, cut,
+                                          region_in_squares)
     # A cut patch whose fit failed, once more with a larger region (cut further): the
     # smallest may hold too few pixels of the pattern across a foreshortened square.
     again = np.flatnonzero(~ok & cut)
     if len(again):
         subset = Identified(*(field[again] for field in found))
         more = _fit_patches(grey, spec, subset, options, bounds,
-                            np.full(len(again), CUT_RETRY_FRACTION), np.ones(len(again), bool))
+                            np.full(len(again), CUT_RETRY_FRACTION), np.ones(len(again), bool),
+                            region_in_squares)
         for whole, part in zip((pixels, covariance, ok), more):
             whole[again] = np.where(more[2].reshape((-1,) + (1,) * (part.ndim - 1)),
                                     part, whole[again])
@@ -430,7 +437,8 @@ CUT_RETRY_FRACTION = 0.5
 
 
 def _fit_patches(grey: np.ndarray, spec, found: Identified, options: CharucoOptions,
-                 bounds: np.ndarray, reach: np.ndarray, cut: np.ndarray):
+                 bounds: np.ndarray, reach: np.ndarray, cut: np.ndarray,
+                 region_in_squares: bool):
     """refine_corners' (pixels, covariance, ok) of fits over regions reach (M,) of the
     patch (fractions about the corner), cut (M,) by the image's edge."""
     from rigcal.targets import _apriltag
@@ -453,14 +461,28 @@ def _fit_patches(grey: np.ndarray, spec, found: Identified, options: CharucoOpti
     limit = options.max_shift_squares * found.square_px
     inner = np.where(cut, CUT_FRACTION, 1.0) * reach
     fitted_map, predicted_map = _square_to_quads(fitted), _square_to_quads(found.quads)
-    shift = np.maximum(np.linalg.norm(pixels - found.seeds, axis=-1),
-                       np.linalg.norm(_region_corners(fitted_map, inner)
-                                      - _region_corners(predicted_map, inner),
-                                      axis=-1).max(axis=1))
+    moved = np.linalg.norm(pixels - found.seeds, axis=-1) <= limit
+    if region_in_squares:
+        moved &= _region_shift_squares(fitted_map, predicted_map, inner, h) \
+            <= options.max_shift_squares
+    else:
+        moved &= np.linalg.norm(_region_corners(fitted_map, inner)
+                                - _region_corners(predicted_map, inner),
+                                axis=-1).max(axis=1) <= limit
     turn = _turn_at_vertex(fitted_map, predicted_map)
     ok = ok & (reach > 0) & np.all(np.isfinite(pixels), axis=-1) & (contrast > 0) \
-        & (explained >= options.min_explained) & (shift <= limit) & (turn <= MAX_TURN)
+        & (explained >= options.min_explained) & moved & (turn <= MAX_TURN)
     return pixels, _vertex_covariance(fitted, covariance), ok
+
+
+def _region_shift_squares(fitted: np.ndarray, predicted: np.ndarray, reach: np.ndarray,
+                          half: float) -> np.ndarray:
+    """(M,) how far the fitted region's corners (maps fitted (M, 3, 3), region reach (M,))
+    lie from the predicted region's, in the predicted map's board squares (half: the patch's
+    half side, squares)."""
+    seen = _apply(np.linalg.inv(predicted)[:, None], _region_corners(fitted, reach))
+    where = 0.5 + 0.5 * reach[:, None, None] * np.array([[-1.0, -1], [1, -1], [1, 1], [-1, 1]])
+    return 2 * half * np.linalg.norm(seen - where, axis=-1).max(axis=1)
 
 
 def grow_corners(spec: CharucoSpec, ids: np.ndarray, pixels: np.ndarray,
@@ -528,14 +550,15 @@ def corners_from_markers(grey: np.ndarray, spec: CharucoSpec, markers: Markers,
                          options: CharucoOptions = CharucoOptions()) -> PointSet:
     """Steps 2-4 of the module docstring on markers found in grey (H, W) uint8."""
     found = identify_corners(spec, markers, options)
-    pixels, covariance, ok = refine_corners(grey, spec, found, options)
+    pixels, covariance, ok = refine_corners(grey, spec, found, options, region_in_squares=True)
     if not ok.any():
         return PointSet(np.zeros(0, int), np.zeros((0, 2)), problem=_refusal(markers, found))
     failed = dict(zip(found.ids[~ok], found.seeds[~ok]))
     ids, pixels, covariance = found.ids[ok], pixels[ok], covariance[ok]
     while options.grow:
         grown = _untried(grow_corners(spec, ids, pixels, options), failed)
-        more, more_covariance, more_ok = refine_corners(grey, spec, grown, options)
+        more, more_covariance, more_ok = refine_corners(grey, spec, grown, options,
+                                                        region_in_squares=True)
         failed.update(zip(grown.ids[~more_ok], grown.seeds[~more_ok]))
         if not more_ok.any():
             break

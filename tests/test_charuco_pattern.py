@@ -165,3 +165,19 @@ def test_native_marker_correlations_name_a_bad_argument(board, steep):
     with pytest.raises(ValueError, match="sigmas"):
         _apriltag.marker_correlations(steep[0], np.eye(3), np.zeros((1, 2)), values,
                                       gap=0.125, size=0.75, bits=7, sigmas=[])
+
+
+def test_the_fitted_region_is_held_to_its_prediction_in_board_squares():
+    """At steep tilt a square is long and narrow in the image (here 32 x 8 px): a fit 3 px
+    along its length is 0.09 of a square off its prediction and kept, though 3 px is more
+    than a quarter of the narrow side; a neighbour's corner, one square (8 px) across, is
+    refused (charuco.refine_corners' region_in_squares)."""
+    from rigcal.targets.charuco import _region_shift_squares, _square_to_quads
+    quad = np.array([[[100.0, 50.0], [132.0, 50.0], [132.0, 58.0], [100.0, 58.0]]])
+    predicted = _square_to_quads(quad)
+    reach, half = np.ones(1), 0.5
+    along = _region_shift_squares(_square_to_quads(quad + [3.0, 0.0]), predicted, reach, half)
+    across = _region_shift_squares(_square_to_quads(quad + [0.0, 8.0]), predicted, reach, half)
+    np.testing.assert_allclose(along, 3.0 / 32.0, rtol=1e-9)       # exact for a translation
+    np.testing.assert_allclose(across, 1.0, rtol=1e-9)
+    assert along[0] <= CharucoOptions().max_shift_squares < across[0]
