@@ -396,7 +396,9 @@ def _add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("folder", nargs="?", help="folder of rigcal detection files (*.json) "
                         "of one camera")
     parser.add_argument("--target", help="target spec of the detections (file or built-in)")
-    parser.add_argument("--corners", help="mrcal corners.vnl instead of detection files")
+    parser.add_argument("--corners", help="mrcal corners.vnl instead of detection files (its "
+                        "level column weighs each corner as mrcal does: 1/2^level on the "
+                        "residual)")
     parser.add_argument("--glob", default="*", help="images of corners.vnl to use (default *)")
     parser.add_argument("--object-spacing", type=float, help="board spacing, m (mrcal option)")
     parser.add_argument("--object-width-n", type=int, default=10, help="corners along the "

@@ -51,7 +51,8 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target", help="target spec (name or YAML) for --detections; "
                         "kind multi (several boards): rigcal rig estimates their poses")
     add_position_key_argument(parser)
-    parser.add_argument("--corners", help="mrcal corners.vnl")
+    parser.add_argument("--corners", help="mrcal corners.vnl (its level column weighs each "
+                        "corner as mrcal does: 1/2^level on the residual)")
     parser.add_argument("--glob", action="append", help="(--corners) one image glob per camera")
     parser.add_argument("--object-spacing", type=float, help="(--corners) board spacing, m")
     parser.add_argument("--object-width-n", type=int, help="(--corners) points per row")
