@@ -36,7 +36,9 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
 
 5. Pattern: a view whose markers identify no corner (none read, or one) is placed by the
    board's whole pattern, the black squares' lattice and every marker's bits at once
-   (targets/charuco_pattern.py), refused unless that is decisive.
+   (targets/charuco_pattern.py), refused unless that is decisive.  The squares are
+   cv2.aruco's undecoded candidates, else rigcal's own search (charuco_pattern.black_squares:
+   at steep tilt blur joins the squares at their corners and cv2.aruco finds too few).
 
 A board identified neither way is refused for the view (PointSet.problem says why).  The
 markers fix the board's orientation: orientation_known is always True.
@@ -54,7 +56,7 @@ from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE, UNCHECKED_STE
 from rigcal.targets.detections import PointSet
 from rigcal.targets.specs.charuco import CharucoSpec
 
-DETECTOR_VERSION = "3"   # 3: the fitted region held to its prediction in board squares
+DETECTOR_VERSION = "4"   # 3: region shift in board squares; 4: own black-square search
 
 
 @dataclasses.dataclass(frozen=True)
@@ -609,7 +611,10 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     more = corners_from_markers(grey, spec, more_markers, options)
     if len(more.ids) > len(found.ids):
         return more
-    return found if len(found.ids) else _or_pattern(grey, spec, more_markers, more, options)
+    if len(found.ids):
+        return found
+    # The own square search found the same squares before the second: not again.
+    return _or_pattern(grey, spec, more_markers, more, options, own_squares=False)
 
 
 #: Markers read in the first search below which OpenCV's three windows are tried too
@@ -623,30 +628,42 @@ ENOUGH = 0.5
 
 
 def _or_pattern(grey: np.ndarray, spec: CharucoSpec, markers: Markers, found: PointSet,
-                options: CharucoOptions) -> PointSet:
+                options: CharucoOptions, *, own_squares: bool = True) -> PointSet:
     """found, or where it is empty the board placed by its whole pattern, or the refusal
     with both reasons."""
     if len(found.ids):
         return found
-    placed, why = _placed_by_pattern(grey, spec, markers, options)
+    placed, why = _placed_by_pattern(grey, spec, markers, options, own_squares=own_squares)
     if len(placed.ids):
         return placed
     return dataclasses.replace(found, problem=found.problem + why) if why else found
 
 
 def _placed_by_pattern(grey: np.ndarray, spec: CharucoSpec, markers: Markers,
-                       options: CharucoOptions) -> tuple[PointSet, str]:
+                       options: CharucoOptions, *,
+                       own_squares: bool = True) -> tuple[PointSet, str]:
     """(corners, "" or "; why not"): step 5, where the markers (K) identify nothing: the
-    whole pattern may still place the board (targets/charuco_pattern.py).  Not with markers
-    seen twice: another board of the dictionary is in view."""
-    from rigcal.targets.charuco_pattern import MIN_SQUARES, board_from_pattern
+    whole pattern may still place the board (targets/charuco_pattern.py), its black squares
+    taken from cv2.aruco's candidates, else (own_squares) from charuco_pattern.black_squares.
+    Not with markers seen twice: another board of the dictionary is in view."""
+    from rigcal.targets.charuco_pattern import MIN_SQUARES, black_squares, board_from_pattern
     nothing = PointSet(np.zeros(0, int), np.zeros((0, 2)))
-    if not options.pattern or len(markers.twice) or len(markers.candidates) < MIN_SQUARES:
+    if not options.pattern or len(markers.twice):
         return nothing, ""
-    ids, corners = board_from_pattern(grey, spec, markers.candidates)
-    if ids is None:
-        return nothing, f"; by its whole pattern: {corners}"
-    return corners_from_markers(grey, spec, Markers(ids, corners), options), ""
+    why = ""
+    for squares in [markers.candidates] + ([None] if own_squares else []):
+        squares = black_squares(grey) if squares is None else squares
+        if len(squares) < MIN_SQUARES:
+            continue
+        ids, corners = board_from_pattern(grey, spec, squares)
+        if ids is None:
+            why = why or f"; by its whole pattern: {corners}"
+            continue
+        placed = corners_from_markers(grey, spec, Markers(ids, corners), options)
+        if len(placed.ids):
+            return placed, ""
+        why = why or f"; by its whole pattern: {placed.problem}"
+    return nothing, why
 
 
 def _refusal(markers: Markers, found: Identified) -> str:

@@ -5,10 +5,11 @@ single marker decodes, but the black squares are still found, as cv2.aruco's rej
 candidates, and the markers' bits, blurred, still differ from one another along the tilt's
 long axis.  The board's place in the view is then decided by all its markers at once:
 
-1. Lattice: the candidates (clockwise quads) that are black squares of one board touch
-   diagonally: a square's homography (unit square -> its quad) predicts its diagonal
-   neighbours' centres; connected squares get integer cells (a, b) about the first, every
-   quad reordered to the first's orientation.  Where two touch, their shared corner (averaged,
+1. Lattice: the candidates (clockwise quads: cv2.aruco's undecoded ones, else those of
+   black_squares, which separates the squares blur joins at their corners) that are black
+   squares of one board touch diagonally: a square's homography (unit square -> its quad)
+   predicts its diagonal neighbours' centres; connected squares get integer cells (a, b)
+   about the first, every quad reordered to the first's orientation.  Where two touch, their shared corner (averaged,
    then cv2.cornerSubPix) is an inner corner of the board at vertex (a + 1, b + 1) or
    (a + 1, b); one homography `pixel_from_cell` (RANSAC over them) maps cells to pixels.
 2. Placements: every way of laying the lattice on the board, a turn r (x 90 degrees; a view
@@ -91,6 +92,56 @@ def _clockwise(quads: np.ndarray) -> np.ndarray:
     x, y = quads[..., 0], quads[..., 1]
     area = (x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1)
     return np.where((area < 0)[:, None, None], quads[:, ::-1], quads)
+
+
+#: The own search for black squares (black_squares): cv2.adaptiveThreshold's window (px)
+#: and offset (cv2.aruco's default constant), the share of a contour's perimeter that
+#: approxPolyDP may cut, and the shortest contour (points) taken for a square.
+SQUARES_WINDOW_PX = 23
+SQUARES_OFFSET = 7
+SQUARES_APPROX = 0.05
+SQUARES_MIN_POINTS = 12
+
+
+def black_squares(grey: np.ndarray) -> np.ndarray:
+    """(K, 4, 2) clockwise quads of the dark convex quadrilaterals in grey (H, W) uint8: the
+    black squares where cv2.aruco's candidates miss them.  Its contours join the black
+    squares that touch at a corner (blur fills the corner's white), so that none is a quad at
+    steep tilt (bench/charuco.py's 70 degree partial view of seed 23: 4 candidates, no
+    lattice); here the dark regions are eroded by one pixel first, which cuts those joins,
+    and each side of the quad found is moved back out by the erosion and the contour's half
+    pixel (its points are the region's boundary pixel centres)."""
+    import cv2
+    dark = cv2.adaptiveThreshold(grey, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY_INV,
+                                 SQUARES_WINDOW_PX, SQUARES_OFFSET)
+    dark = cv2.erode(dark, np.ones((3, 3), np.uint8))
+    contours, _ = cv2.findContours(dark, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    quads = []
+    for contour in contours:
+        if len(contour) < SQUARES_MIN_POINTS:
+            continue
+        approx = cv2.approxPolyDP(contour, SQUARES_APPROX * cv2.arcLength(contour, True), True)
+        if len(approx) == 4 and cv2.isContourConvex(approx):
+            quads.append(approx.reshape(4, 2))
+    if not quads:
+        return np.zeros((0, 4, 2))
+    return _moved_out(_clockwise(np.array(quads, float)), 1.5)
+
+
+def _moved_out(quads: np.ndarray, distance: float) -> np.ndarray:
+    """(K, 4, 2) clockwise quads (K, 4, 2) with every side moved outward by distance (px):
+    each corner the intersection of its two sides' moved lines."""
+    side = np.roll(quads, -1, axis=1) - quads                          # side k: corner k -> k+1
+    normal = np.stack([side[..., 1], -side[..., 0]], -1)               # outward (y down)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    offset = (normal * quads).sum(-1) + distance                       # n . x = offset
+    before, before_offset = np.roll(normal, 1, axis=1), np.roll(offset, 1, axis=1)
+    det = before[..., 0] * normal[..., 1] - before[..., 1] * normal[..., 0]
+    with np.errstate(all="ignore"):
+        x = (before_offset * normal[..., 1] - offset * before[..., 1]) / det
+        y = (before[..., 0] * offset - normal[..., 0] * before_offset) / det
+    moved = np.stack([x, y], -1)
+    return moved[np.all(np.isfinite(moved), axis=(1, 2))]
 
 
 def _unit_homography(quad: np.ndarray) -> np.ndarray:

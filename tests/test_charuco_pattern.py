@@ -181,3 +181,25 @@ def test_the_fitted_region_is_held_to_its_prediction_in_board_squares():
     np.testing.assert_allclose(along, 3.0 / 32.0, rtol=1e-9)       # exact for a translation
     np.testing.assert_allclose(across, 1.0, rtol=1e-9)
     assert along[0] <= CharucoOptions().max_shift_squares < across[0]
+
+
+def test_black_squares_place_a_view_where_cv2_finds_too_few(board):
+    """70 degrees at 0.85 m, 1.5 px blur: cv2.aruco's contours join the black squares at
+    their corners, so its candidates hold no diagonal pair (no lattice); black_squares' own
+    search (one pixel eroded) finds enough for the whole pattern to place the board."""
+    from rigcal.targets import charuco_pattern as cp
+    image, truth = _view(board, tilt_deg=70, distance=0.85, blur=1.5, noise=0.03, seed=1)
+    markers = find_markers(image, board)
+    assert len(markers.ids) == 0 and cp.square_lattice(markers.candidates) is None
+    assert len(cp.square_lattice(cp.black_squares(image)).cells) >= cp.MIN_SQUARES
+    found = detect_charuco(image, board)
+    inside = np.all((truth > 4) & (truth < np.array(SIZE) - 5), axis=1)
+    assert len(found) >= inside.sum() - 1 and set(found.ids) <= set(np.flatnonzero(inside))
+    assert _errors(found, truth).max() < STEEP_WORST_PX
+
+
+def test_moved_out_quads_grow_by_the_distance_on_every_side():
+    from rigcal.targets.charuco_pattern import _moved_out
+    square = np.array([[[10.0, 10.0], [20.0, 10.0], [20.0, 14.0], [10.0, 14.0]]])
+    np.testing.assert_allclose(_moved_out(square, 1.5),
+                               [[[8.5, 8.5], [21.5, 8.5], [21.5, 15.5], [8.5, 15.5]]])
