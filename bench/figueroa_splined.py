@@ -91,17 +91,26 @@ def mrcal_fit(inputs: dict, views: np.ndarray):
                              intrinsics=(inputs["lensmodel"], half["intrinsics"][0]))
 
 
+def _cost(inputs: dict) -> float:
+    """mrcal's cost (sum of squared weighted residuals and priors) at `inputs`' state."""
+    x = load_mrcal().optimizer_callback(**inputs, no_jacobian=True)[1]
+    return float(x @ x)
+
+
 def mrcal_resolved(inputs: dict):
-    """mrcal 2.2's re-solve of its file's problem from its solution (its weights, options,
-    outlier rejection off as the file's every corner is an inlier) -> cameramodel."""
+    """(cameramodel, cost before, cost after) of mrcal 2.2's re-solve of its file's problem
+    from its solution (its weights, options, outlier rejection off as the file's every
+    corner is an inlier)."""
     mrcal = load_mrcal()
     again = dict(inputs)
     for key in ("intrinsics", "frames_rt_toref", "calobject_warp"):
         again[key] = inputs[key].copy()
     again["do_apply_outlier_rejection"] = False
+    before = _cost(again)
     mrcal.optimize(**again)
     return mrcal.cameramodel(imagersize=inputs["imagersizes"][0],
-                             intrinsics=(inputs["lensmodel"], again["intrinsics"][0]))
+                             intrinsics=(inputs["lensmodel"], again["intrinsics"][0])), \
+        before, _cost(again)
 
 
 def same_problem(inputs: dict):
@@ -159,7 +168,7 @@ def main(argv=()) -> int:
         ours = rigcal_fit(inputs, views, Path(tmp) / "all")
         rigcal_halves = [rigcal_fit(inputs, views[k::2], Path(tmp) / f"half{k}") for k in (0, 1)]
     mrcal_halves = [mrcal_fit(inputs, views[k::2]) for k in (0, 1)]
-    resolved = mrcal_resolved(inputs)
+    resolved, before, after = mrcal_resolved(inputs)
     ours_same = same_problem(inputs)
     rows = [("rigcal (corner levels as weights) vs mrcal's file", difference(ours, reference)),
             ("rigcal vs mrcal 2.2's re-solve of the file", difference(ours, resolved)),
@@ -170,7 +179,8 @@ def main(argv=()) -> int:
             ("rigcal's odd/even", difference(*rigcal_halves))]
     weights = inputs["observations_board"][..., 2]
     print(f"{int((weights > 0).sum())} corners, "
-          f"{100 * float(np.mean(weights[weights > 0] <= 0.5)):.1f} % at level >= 1")
+          f"{100 * float(np.mean(weights[weights > 0] <= 0.5)):.1f} % at level >= 1; "
+          f"mrcal 2.2 from the file's solution: cost {before:.0f} -> {after:.0f}")
     print("| projection difference | median px | p95 px |\n|---|---|---|")
     for name, (median, p95) in rows:
         print(f"| {name} | {median:.3f} | {p95:.2f} |")
