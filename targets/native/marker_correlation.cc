@@ -70,29 +70,44 @@ struct Cell {
 };
 
 // Blurred shares at the marker's pixels: (P, channels), separable: along rows from the
-// samples' channels (a pixel has a few of the channels), then along columns.
+// samples' channels (a pixel has a few of the channels), then along columns; the row pass
+// only where the column pass reads it (the marker's columns, the rows its kernel reaches).
 Eigen::MatrixXd Blurred(const Cell& cell, int channels, const std::vector<double>& kernel) {
   const int r = static_cast<int>(kernel.size()) / 2;
   const int w = cell.w, h = cell.h, n = cell.samples;
+  int x_lo = w, x_hi = -1;
+  std::vector<char> row_needed(h, 0);
+  for (int index : cell.on_marker) {
+    const int y = index / w, x = index % w;
+    x_lo = std::min(x_lo, x), x_hi = std::max(x_hi, x);
+    for (int k = -r; k <= r; ++k) row_needed[Reflect101(y + k, h)] = 1;
+  }
+  std::vector<int> column(static_cast<size_t>(std::max(x_hi - x_lo + 1, 0)) * (2 * r + 1));
+  for (int x = x_lo; x <= x_hi; ++x)
+    for (int k = -r; k <= r; ++k) column[(x - x_lo) * (2 * r + 1) + k + r] = Reflect101(x + k, w);
   std::vector<double> rows(static_cast<size_t>(w) * h * channels, 0.0);
-  for (int y = 0; y < h; ++y)
-    for (int x = 0; x < w; ++x) {
+  for (int y = 0; y < h; ++y) {
+    if (!row_needed[y]) continue;
+    for (int x = x_lo; x <= x_hi; ++x) {
       double* out = &rows[(static_cast<size_t>(y) * w + x) * channels];
-      for (int k = -r; k <= r; ++k) {
-        const int* in = &cell.channel[(static_cast<size_t>(y) * w + Reflect101(x + k, w)) * n];
-        const double g = kernel[k + r] * cell.weight;
+      const int* from = &column[(x - x_lo) * (2 * r + 1)];
+      for (int k = 0; k <= 2 * r; ++k) {
+        const int* in = &cell.channel[(static_cast<size_t>(y) * w + from[k]) * n];
+        const double g = kernel[k] * cell.weight;
         for (int s = 0; s < n; ++s)
           if (in[s] >= 0) out[in[s]] += g;
       }
     }
+  }
   Eigen::MatrixXd out = Eigen::MatrixXd::Zero(static_cast<Eigen::Index>(cell.on_marker.size()),
                                               channels);
   for (size_t p = 0; p < cell.on_marker.size(); ++p) {
     const int y = cell.on_marker[p] / w, x = cell.on_marker[p] % w;
+    double* target = &out(static_cast<Eigen::Index>(p), 0);
     for (int k = -r; k <= r; ++k) {
       const double* in = &rows[(static_cast<size_t>(Reflect101(y + k, h)) * w + x) * channels];
       const double g = kernel[k + r];
-      for (int c = 0; c < channels; ++c) out(static_cast<Eigen::Index>(p), c) += g * in[c];
+      for (int c = 0; c < channels; ++c) target[c * out.rows()] += g * in[c];
     }
   }
   return out;
