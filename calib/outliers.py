@@ -13,10 +13,10 @@ mrcal-calibrate-cameras rejects).  Never below MIN_THRESHOLD_PX: on noise-free (
 data the solver's stopping rule, not noise, sets the residuals.
 
 Weighted observations (calib.bundle.Observations.weights, e.g. mrcal's corner levels): the
-threshold and the test are on the unweighted pixel error, as calib.bundle's native loop
-tests it, so a down-weighted corner is held to the same pixel bound as the others (mrcal's
-own rejection, by contrast, tests the weighted error).  That only ever keeps fewer of the
-low-weight corners, which weigh little in the solve.
+spread and the test are on the weighted error sqrt(w / max w) |r|, in pixels of the
+best-weighted observations (calib.weighted_outliers), as mrcal tests its weighted
+residuals: a corner of twice the noise (mrcal's level 1) is rejected beyond twice the
+threshold.  Uniform weights are the plain pixel error.
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ import dataclasses
 import numpy as np
 
 from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
+from rigcal.calib.weighted_outliers import bundle_adjust_weighted, error_scale, restarted
 
 OUTLIER_SIGMAS = 5.0
 MIN_THRESHOLD_PX = 0.1
@@ -40,12 +41,15 @@ class OutlierThreshold:
     threshold_px: float
     sigma_px: float
     automatic: bool
+    weighted: bool = False
 
     def describe(self) -> str:
+        weighted = (" on the weighted error (px at the largest weight)" if self.weighted
+                    else "")
         if not self.automatic:
-            return f"beyond {self.threshold_px:.3g} px (given)"
-        return (f"beyond {self.threshold_px:.3g} px ({OUTLIER_SIGMAS:g} sigma of the "
-                f"inliers, {self.sigma_px:.3g} px per coordinate)")
+            return f"beyond {self.threshold_px:.3g} px{weighted} (given)"
+        return (f"beyond {self.threshold_px:.3g} px{weighted} ({OUTLIER_SIGMAS:g} sigma of "
+                f"the inliers, {self.sigma_px:.3g} px per coordinate)")
 
 
 def robust_sigma(residuals: np.ndarray) -> float:
@@ -65,23 +69,18 @@ def inlier_sigma(residuals: np.ndarray) -> float:
     return float(np.sqrt(np.mean(coordinates ** 2))) if coordinates.size else float("nan")
 
 
-def automatic_threshold(residuals: np.ndarray, *, inliers: bool = False) -> OutlierThreshold:
+def automatic_threshold(residuals: np.ndarray, *, inliers: bool = False,
+                        scale: np.ndarray | None = None) -> OutlierThreshold:
     """The threshold for residuals (K, 2): of a solve that kept every observation
-    (robust_sigma), or of the inliers of one that rejected (inliers=True: inlier_sigma)."""
+    (robust_sigma), or of the inliers of one that rejected (inliers=True: inlier_sigma);
+    scale (K,) or None: each residual's weight on the error (weighted_outliers.error_scale),
+    the spread then that of the weighted errors."""
+    if scale is not None:
+        residuals = np.asarray(residuals, float) * scale[:, None]
     sigma = inlier_sigma(residuals) if inliers else robust_sigma(residuals)
     threshold = max(OUTLIER_SIGMAS * sigma, MIN_THRESHOLD_PX) if np.isfinite(sigma) \
         else MIN_THRESHOLD_PX
-    return OutlierThreshold(threshold, sigma, True)
-
-
-def _restarted(problem: BundleProblem, result: BundleResult) -> BundleProblem:
-    """`problem` started from `result`'s solution."""
-    return dataclasses.replace(problem, intrinsics=result.intrinsics,
-                               cam_from_rig=result.cam_from_rig,
-                               rig_from_target=result.rig_from_target,
-                               target_warp=result.target_warp,
-                               **({} if result.object_from_board is None else
-                                  {"object_from_board": result.object_from_board}))
+    return OutlierThreshold(threshold, sigma, True, scale is not None)
 
 
 def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
@@ -91,24 +90,28 @@ def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
     median, blind to gross errors), then of the inliers of each solve (their RMS), re-solved
     from it until the outliers stop changing (at most max_passes; each pass starts near
     its optimum).  Within a solve, calib.bundle rejects and readmits by the threshold
-    until its inliers are stable."""
+    until its inliers are stable.  Weighted observations are tested on their weighted
+    error (calib.weighted_outliers)."""
+    scale = error_scale(problem.observations)
     if options.outlier_threshold_px is not None:
-        given = OutlierThreshold(float(options.outlier_threshold_px), float("nan"), False)
-        return bundle_adjust(problem, options), given
+        given = OutlierThreshold(float(options.outlier_threshold_px), float("nan"), False,
+                                 scale is not None)
+        return bundle_adjust_weighted(problem, options), given
     quick = dataclasses.replace(options, compute_covariance=False)
     result = bundle_adjust(problem, quick)
-    threshold = automatic_threshold(result.residuals)
+    threshold = automatic_threshold(result.residuals, scale=scale)
     outliers = None
     for _ in range(max_passes):
-        problem = _restarted(problem, result)
-        result = bundle_adjust(problem, dataclasses.replace(
+        problem = restarted(problem, result)
+        result = bundle_adjust_weighted(problem, dataclasses.replace(
             quick, outlier_threshold_px=threshold.threshold_px))
         if outliers is not None and np.array_equal(result.outliers, outliers):
             break
         outliers = result.outliers
-        threshold = automatic_threshold(result.residuals[~outliers], inliers=True)
+        threshold = automatic_threshold(result.residuals[~outliers], inliers=True,
+                                        scale=None if scale is None else scale[~outliers])
     if options.compute_covariance:   # once, from the final solution: a few iterations
-        problem = _restarted(problem, result)
-        result = bundle_adjust(problem, dataclasses.replace(
+        problem = restarted(problem, result)
+        result = bundle_adjust_weighted(problem, dataclasses.replace(
             options, outlier_threshold_px=threshold.threshold_px))
     return result, threshold

@@ -12,10 +12,10 @@ import scipy.optimize
 import scipy.sparse
 
 from rigcal.calib import poses
-from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, Observations,
-                                 bundle_adjust)
+from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, Observations
 from rigcal.calib.models import model_info, unproject
 from rigcal.calib.outliers import OutlierThreshold, adjust_rejecting_outliers
+from rigcal.calib.weighted_outliers import bundle_adjust_weighted
 from rigcal.calib.view_calibration import cam_from_target_of
 from rigcal.errors import InputError
 
@@ -85,8 +85,8 @@ def solve_pixel(model, start_params, R, t, points, observed, view, point, fixed,
     threshold = None
     if options.reject_outliers:
         result, threshold = adjust_rejecting_outliers(problem, bundle_options)
-    else:
-        result = bundle_adjust(problem, bundle_options)
+    else:   # a given threshold, or none
+        result = bundle_adjust_weighted(problem, bundle_options)
     covariance = _intrinsics_covariance(result, model_info(model).param_names)
     warnings = list(result.warnings)
     if options.compute_covariance and result.covariance_status != "ok":
@@ -177,8 +177,10 @@ def solve_object(model, start_params, R, t, points, observed, view, point, fixed
                  options: SingleOptions, shape: None = None, weights=None) -> Solved:
     # shape: always None (SingleOptions refuses estimate_target_shape in object space).
     # weights (K,) on the squared errors: each point's two components scaled by sqrt(w),
-    # as the pixel solve's; rms_object_m and the outlier test stay unweighted.
+    # as the pixel solve's; rms_object_m stays unweighted, the outlier test is on the
+    # weighted distance in metres at the largest weight (as calib.weighted_outliers').
     sqrt_w = np.ones(len(view)) if weights is None else np.sqrt(np.asarray(weights, float))
+    relative = sqrt_w / sqrt_w.max() if len(view) else sqrt_w
     packing = _Packing(start_params, ~fixed_mask, len(R))
     inlier = np.ones(len(view), bool)
     warnings: list[str] = []
@@ -207,7 +209,7 @@ def solve_object(model, start_params, R, t, points, observed, view, point, fixed
             break
         params, R_, t_ = packing.unpack(x)
         errors = np.linalg.norm(object_space_residuals(params, R_, t_, points, observed, view,
-                                                       point, model), axis=1)
+                                                       point, model), axis=1) * relative
         new = inlier & (errors > options.outlier_threshold)
         if not new.any():
             break

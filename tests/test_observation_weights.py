@@ -267,3 +267,47 @@ def test_rigcal_calibrate_solves_mrcals_weighted_problem(tmp_path, capsys):
     start = _mrcal_cost(mrcal, inputs)
     mrcal.optimize(**inputs)
     assert _mrcal_cost(mrcal, inputs) < start * (1 - 1e-3)    # 5.5 % lower here
+
+
+def test_outliers_are_judged_on_the_weighted_error():
+    # 30 % of the corners at level 2 (4x the noise) and 6 gross errors of 25 px, half of
+    # them on level-2 corners.  On the weighted error sqrt(w / max w) |r| every good corner
+    # has spread SIGMA_PX, and the automatic threshold (5 sigma) rejects a good one with
+    # probability exp(-25 / 2) = 4e-6 (chi^2, 2 dof): none of these 648; a gross error of
+    # 25 px is >= 25 / 4 / (5 * SIGMA_PX) = 6x beyond it even at level 2.  On the
+    # unweighted error the threshold is 5x the mixture's spread (sqrt(0.7 + 0.3 * 16) =
+    # 2.3 SIGMA_PX), 2.9 sigma of a level-2 corner: exp(-2.9^2 / 2) = 1.4 % of the ~190
+    # rejected, ~3 good corners (3 with this seed), which the last assertion catches.
+    points, exact = _scene(np.random.default_rng(1))
+    noise_rng = np.random.default_rng(7)
+    noisy = noise_rng.random(exact.shape[:2]) < NOISY_FRACTION
+    weights = np.where(noisy, level_weight(NOISY_LEVEL), 1.0)
+    pixels = exact + noise_rng.normal(size=exact.shape) * (SIGMA_PX / np.sqrt(weights))[..., None]
+    gross = np.zeros(exact.shape[:2], bool)
+    for view, level in zip(range(6), (0, 2) * 3):   # one gross error in each of 6 views
+        point = int(np.flatnonzero(noisy[view] == (level > 0))[0])
+        gross[view, point] = True
+        pixels[view, point] += 25.0
+    fit = calibrate_single(points, pixels, model=MODEL, image_size=IMAGE, weights=weights,
+                           options=SingleOptions(compute_covariance=False,
+                                                 reject_outliers=True))
+    assert fit.outlier_threshold.weighted
+    seen = np.isfinite(pixels[..., 0])
+    assert np.all(fit.outliers[gross])
+    assert not np.any(fit.outliers[seen & ~gross]), np.argwhere(fit.outliers & ~gross)
+
+
+def test_uniform_weights_reject_as_no_weights():
+    # A common factor on every weight changes neither the solution nor the test (the
+    # weighted error is relative to the largest weight): the same outliers, the same fit.
+    points, exact = _scene(np.random.default_rng(1))
+    pixels = exact + np.random.default_rng(8).normal(0, SIGMA_PX, exact.shape)
+    pixels[2, 10] += 25.0
+    options = SingleOptions(compute_covariance=False, reject_outliers=True)
+    plain = calibrate_single(points, pixels, model=MODEL, image_size=IMAGE, options=options)
+    uniform = calibrate_single(points, pixels, model=MODEL, image_size=IMAGE, options=options,
+                               weights=np.full(exact.shape[:2], 4.0))
+    assert plain.outliers[2, 10] and not uniform.outlier_threshold.weighted
+    np.testing.assert_array_equal(uniform.outliers, plain.outliers)
+    # the same problem scaled by 4: the same minimum to the solver's relative tolerances
+    np.testing.assert_allclose(uniform.params, plain.params, rtol=1e-6)
