@@ -56,7 +56,7 @@ from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE, UNCHECKED_STE
 from rigcal.targets.detections import PointSet
 from rigcal.targets.specs.charuco import CharucoSpec
 
-DETECTOR_VERSION = "4"   # 3: region shift in board squares; 4: own black-square search
+DETECTOR_VERSION = "5"   # 3: region shift in squares; 4: own squares; 5: lattice turns
 
 
 @dataclasses.dataclass(frozen=True)

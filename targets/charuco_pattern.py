@@ -173,9 +173,13 @@ def square_lattice(candidates: np.ndarray) -> Lattice | None:
                     j = int(np.argmin(distance))
                     if j in cells or distance[j] > NEIGHBOUR_SIDES * min(sides[k], sides[j]):
                         continue
-                    # The neighbour's corners turned to start where this frame predicts.
-                    first = _apply(H, np.array([da, db], float))
-                    shift = int(np.argmin(np.linalg.norm(quads[j] - first, axis=1)))
+                    # The neighbour's corners turned to lie where this frame predicts them,
+                    # all four: its first corner alone, extrapolated from a small quad at
+                    # steep tilt, is nearer the opposite corner of a long thin square.
+                    predicted = _apply(H, UNIT + [da, db])
+                    shift = int(np.argmin([np.linalg.norm(np.roll(quads[j], -r, axis=0)
+                                                          - predicted, axis=1).sum()
+                                           for r in range(4)]))
                     order[j] = np.roll(quads[j], -shift, axis=0)
                     cells[j] = (cells[k][0] + da, cells[k][1] + db)
                     queue.append(j)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -203,3 +204,35 @@ def test_moved_out_quads_grow_by_the_distance_on_every_side():
     square = np.array([[[10.0, 10.0], [20.0, 10.0], [20.0, 14.0], [10.0, 14.0]]])
     np.testing.assert_allclose(_moved_out(square, 1.5),
                                [[[8.5, 8.5], [21.5, 8.5], [21.5, 15.5], [8.5, 15.5]]])
+
+
+def _black_square_quads(tilt_deg: float, roll: float, shrink_px: float):
+    """(cells (L, 2), quads (L, 4, 2)) of charuco_7x5's black squares seen at tilt_deg
+    (f = 600 px, 0.7 m), each quad's corners moved shrink_px towards its centre (the rounded
+    tips of an eroded or blurred square's contour)."""
+    from rigcal.targets.charuco_pattern import UNIT
+    K = np.array([[600.0, 0, 376], [0, 600, 240], [0, 0, 1]])
+    R = cv2.Rodrigues(np.array([np.radians(tilt_deg), 0, roll]))[0]
+    cells = np.array([(a, b) for b in range(5) for a in range(7) if (a + b) % 2 == 0])
+    corners = (cells[:, None] + UNIT) * 0.04
+    xyz = np.concatenate([corners, np.zeros(corners.shape[:2] + (1,))], -1) @ R.T \
+        + [-0.14, -0.1, 0.7]
+    quads = xyz @ K.T
+    quads = quads[..., :2] / quads[..., 2:]
+    inward = quads.mean(axis=1, keepdims=True) - quads
+    return cells, quads + shrink_px * inward / np.linalg.norm(inward, axis=-1, keepdims=True)
+
+
+def test_the_lattice_orients_long_thin_squares_by_all_their_corners():
+    """75 degrees: squares 5 x 30 px whose tips fall 2 px short.  Extrapolated from one small
+    quad, a neighbour's first corner alone lay nearer its opposite corner, and the lattice
+    turned half way round there (cells inconsistent); by all four corners every square gets
+    its cell: the true cells up to one turn and shift."""
+    from rigcal.targets.charuco_pattern import _turn_matrix, square_lattice
+    cells, quads = _black_square_quads(75, 1.5, 2.0)
+    lattice = square_lattice(quads)
+    assert len(lattice.cells) == len(cells)
+    which = [int(np.argmin(np.linalg.norm(quads.mean(axis=1) - q.mean(axis=0), axis=1)))
+             for q in lattice.quads]
+    offsets = [lattice.cells @ _turn_matrix(t).T - cells[which] for t in range(4)]
+    assert any(np.all(d == d[0]) for d in offsets)
