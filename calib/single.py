@@ -348,7 +348,7 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     calib.corners), in the refinement (pixel or object space), never in the linear start
     (Zhang, Toscani, PnP: a start, refined from).  The residual variance behind params_std
     is the unit-weight one, sum w |r|^2 / dof (calib.bundle).  Outliers are tested on the
-    unweighted pixel error (calib.outliers).
+    weighted error sqrt(w / max w) |r| (calib.weighted_outliers).
     A 3-D target may be seen once; a planar one needs >= 2 views (3 with skew).
     options.estimate_target_shape: the target (planar) is X_i + B_i k with k its
     deflection (calib.target_warp.target_warp_basis), estimated with the camera.
