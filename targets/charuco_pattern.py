@@ -57,6 +57,8 @@ SUPERSAMPLE = 2
 #: Cells whose correlations, over every blur of SIGMAS_PX, choose the blur for the rest.
 SIGMA_CELLS = 4
 UNIT = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+#: ROLLS[r]: a quad's corners rolled to start at its corner r (np.roll by -r).
+ROLLS = (np.arange(4)[None] + np.arange(4)[:, None]) % 4
 
 
 class Lattice(NamedTuple):
@@ -177,9 +179,8 @@ def square_lattice(candidates: np.ndarray) -> Lattice | None:
                     # all four: its first corner alone, extrapolated from a small quad at
                     # steep tilt, is nearer the opposite corner of a long thin square.
                     predicted = _apply(H, UNIT + [da, db])
-                    shift = int(np.argmin([np.linalg.norm(np.roll(quads[j], -r, axis=0)
-                                                          - predicted, axis=1).sum()
-                                           for r in range(4)]))
+                    shift = int(np.argmin(np.linalg.norm(quads[j][ROLLS] - predicted,
+                                                         axis=-1).sum(axis=1)))
                     order[j] = np.roll(quads[j], -shift, axis=0)
                     cells[j] = (cells[k][0] + da, cells[k][1] + db)
                     queue.append(j)

@@ -143,8 +143,9 @@ def _reference_correlations(grey, spec, lattice, cells):
 def test_native_marker_correlations_are_the_numpy_reference(board, steep):
     """The native kernel (targets/native/marker_correlation.cc) computes what the numpy loop
     does: the same bins, blur (cv2.GaussianBlur's kernel and border) and correlation; they
-    differ only by the reference's float32 shares (~1e-7 relative, so 1e-5 is far below the
-    0.2 that separates a matching marker from a wrong one)."""
+    differ only by float32 rounding (the reference's shares, the kernel's Gram matrix: a few
+    1e-6 on bench/charuco.py's views, so 1e-5; the 0.2 that separates a matching marker from
+    a wrong one is far above it)."""
     from rigcal.targets import charuco_pattern as cp
     image = steep[0]
     lattice = cp.fit_lattice(image, cp.square_lattice(find_markers(image, board).candidates))

@@ -72,7 +72,7 @@ struct Cell {
 // Blurred shares at the marker's pixels: (P, channels), separable: along rows from the
 // samples' channels (a pixel has a few of the channels), then along columns; the row pass
 // only where the column pass reads it (the marker's columns, the rows its kernel reaches).
-Eigen::MatrixXd Blurred(const Cell& cell, int channels, const std::vector<double>& kernel) {
+Eigen::MatrixXf Blurred(const Cell& cell, int channels, const std::vector<double>& kernel) {
   const int r = static_cast<int>(kernel.size()) / 2;
   const int w = cell.w, h = cell.h, n = cell.samples;
   int x_lo = w, x_hi = -1;
@@ -99,28 +99,34 @@ Eigen::MatrixXd Blurred(const Cell& cell, int channels, const std::vector<double
       }
     }
   }
-  Eigen::MatrixXd out = Eigen::MatrixXd::Zero(static_cast<Eigen::Index>(cell.on_marker.size()),
-                                              channels);
+  // Accumulated in double, stored as float: the Gram matrix below runs twice as wide.
+  Eigen::MatrixXf out(static_cast<Eigen::Index>(cell.on_marker.size()), channels);
+  std::vector<double> sum(channels);
   for (size_t p = 0; p < cell.on_marker.size(); ++p) {
     const int y = cell.on_marker[p] / w, x = cell.on_marker[p] % w;
-    double* target = &out(static_cast<Eigen::Index>(p), 0);
+    std::fill(sum.begin(), sum.end(), 0.0);
     for (int k = -r; k <= r; ++k) {
       const double* in = &rows[(static_cast<size_t>(Reflect101(y + k, h)) * w + x) * channels];
       const double g = kernel[k + r];
-      for (int c = 0; c < channels; ++c) target[c * out.rows()] += g * in[c];
+      for (int c = 0; c < channels; ++c) sum[c] += g * in[c];
     }
+    for (int c = 0; c < channels; ++c)
+      out(static_cast<Eigen::Index>(p), c) = static_cast<float>(sum[c]);
   }
   return out;
 }
 
 // (M * 4,) Pearson correlations of the models (rows v of values, (M * 4, channels)) with
 // seen: through the centred shares' Gram matrix G and B^T seen, v . B^T seen / |v|_G |seen|.
-Eigen::VectorXd Correlations(const Eigen::MatrixXd& blurred, const Eigen::MatrixXd& values,
+Eigen::VectorXd Correlations(const Eigen::MatrixXf& blurred, const Eigen::MatrixXd& values,
                              const Eigen::VectorXd& seen_centred) {
-  const Eigen::RowVectorXd mean = blurred.colwise().mean();
-  const Eigen::MatrixXd centred = blurred.rowwise() - mean;             // (P, channels)
-  const Eigen::MatrixXd gram = centred.transpose() * centred;
-  const Eigen::VectorXd along = values * (centred.transpose() * seen_centred);
+  const Eigen::RowVectorXf mean = blurred.colwise().mean();
+  const Eigen::MatrixXf centred = blurred.rowwise() - mean;             // (P, channels)
+  Eigen::MatrixXf gram_f = Eigen::MatrixXf::Zero(centred.cols(), centred.cols());
+  gram_f.selfadjointView<Eigen::Lower>().rankUpdate(centred.transpose());
+  const Eigen::MatrixXd gram = gram_f.selfadjointView<Eigen::Lower>().toDenseMatrix().cast<double>();
+  const Eigen::VectorXd along =
+      values * (centred.transpose() * seen_centred.cast<float>()).cast<double>();
   const Eigen::VectorXd norms =
       ((values * gram).cwiseProduct(values)).rowwise().sum().cwiseMax(0.0).cwiseSqrt();
   const double seen_norm = seen_centred.norm();
