@@ -6,7 +6,7 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
    refineDetectedMarkers with the board's layout; ids not on the board, and ids seen twice in
    one image, are dropped.  First with one adaptive-threshold window (options.first_window);
    where that reads fewer than FEW_MARKERS and steps 2-5 place little of the board, again
-   with OpenCV's three.
+   with OpenCV's other windows (3 and 23 px), merged with the first search's markers.
 2. Identification (partial views): a corner is used only when its id is certain: a marker
    whose square touches it and at least one more marker on the 4 x 4 squares around it are
    detected, and one homography (least squares over their corners) maps all their corners
@@ -83,8 +83,8 @@ class CharucoOptions:
                         pattern (targets/charuco_pattern.py)
     first_window        cv2.aruco's adaptive threshold window (px) of the first search; where
                         it reads fewer than FEW_MARKERS and the pattern does not place the
-                        board, OpenCV's three (3, 13, 23) are tried (None: only those).  Two
-                        agreeing markers and
+                        board, OpenCV's others of (3, 13, 23) are tried, merged with it
+                        (None: only OpenCV's three).  Two agreeing markers and
                         growth need fewer markers than OpenCV finds: on bench/charuco.py's
                         renders 13 alone finds 302 of the 321 markers the three find, in a
                         third of the time (the 3 px window thresholds sensor noise into
@@ -309,13 +309,10 @@ def _vertex_covariance(quads: np.ndarray, covariance: np.ndarray) -> np.ndarray:
     differences of the (smooth, near-linear) intersection."""
     m = len(quads)
     step = 1e-4
-    J = np.empty((m, 2, 8))
-    flat = quads.reshape(m, 8)
-    for k in range(8):
-        delta = np.zeros(8)
-        delta[k] = step
-        J[:, :, k] = (_vertex_of_quad((flat + delta).reshape(m, 4, 2))
-                      - _vertex_of_quad((flat - delta).reshape(m, 4, 2))) / (2 * step)
+    delta = step * np.eye(8)                                          # (8, 8): coordinate k
+    moved = quads.reshape(m, 1, 8) + np.concatenate([delta, -delta])[None]   # (M, 16, 8)
+    vertex = _vertex_of_quad(moved.reshape(m, 16, 4, 2))              # (M, 16, 2)
+    J = np.swapaxes(vertex[:, :8] - vertex[:, 8:], 1, 2) / (2 * step)   # (M, 2, 8)
     return J @ covariance @ np.swapaxes(J, 1, 2)
 
 
@@ -607,7 +604,7 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
         if len(placed.ids):
             return placed
     # Few markers or none read with one window: OpenCV's three may read more.
-    more_markers = find_markers(grey, spec, options)
+    more_markers = _search_again(grey, spec, options, markers)
     more = corners_from_markers(grey, spec, more_markers, options)
     if len(more.ids) > len(found.ids):
         return more
@@ -615,6 +612,38 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
         return found
     # The own square search found the same squares before the second: not again.
     return _or_pattern(grey, spec, more_markers, more, options, own_squares=False)
+
+
+#: cv2.aruco.detectMarkers' adaptive threshold windows (px) by default: 3 to 23 in steps of 10.
+OPENCV_WINDOWS = (3, 13, 23)
+
+
+def _search_again(grey: np.ndarray, spec: CharucoSpec, options: CharucoOptions,
+                  first: Markers) -> Markers:
+    """The markers of OpenCV's windows: those of the first search (options.first_window)
+    merged with a search of the others (not the same window twice)."""
+    rest = tuple(w for w in OPENCV_WINDOWS if w != options.first_window)
+    if len(rest) == len(OPENCV_WINDOWS):
+        return find_markers(grey, spec, options)
+    return _merged(find_markers(grey, spec, options, window=rest), first)
+
+
+def _merged(second: Markers, first: Markers) -> Markers:
+    """second's markers and candidates, with first's (K1) where second has none alike: its
+    ids second did not read, its candidates whose centre is over a pixel from all of
+    second's; ids seen twice in either are left out."""
+    twice = np.union1d(first.twice, second.twice).astype(int)
+    extra = ~np.isin(first.ids, second.ids)
+    ids = np.concatenate([second.ids, first.ids[extra]])
+    corners = np.concatenate([second.corners, first.corners[extra]])
+    keep = ~np.isin(ids, twice)
+    candidates = second.candidates
+    if len(first.candidates):
+        distance = np.linalg.norm(first.candidates.mean(axis=1)[:, None]
+                                  - candidates.mean(axis=1)[None], axis=-1)
+        new = distance.min(axis=1, initial=np.inf) > 1.0
+        candidates = np.concatenate([candidates, first.candidates[new]])
+    return Markers(ids[keep], corners[keep], twice, candidates)
 
 
 #: Markers read in the first search below which OpenCV's three windows are tried too

@@ -237,3 +237,19 @@ def test_the_lattice_orients_long_thin_squares_by_all_their_corners():
              for q in lattice.quads]
     offsets = [lattice.cells @ _turn_matrix(t).T - cells[which] for t in range(4)]
     assert any(np.all(d == d[0]) for d in offsets)
+
+
+def test_the_second_search_keeps_the_first_searchs_markers_and_squares():
+    """The second search skips the first's window (13 px) and is merged with its result:
+    markers it did not read again are kept, a candidate it found again is not doubled, and
+    an id either search saw twice is left out (two boards of one dictionary)."""
+    from rigcal.targets.charuco import Markers, _merged
+    quad = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]])
+    first = Markers(np.array([1, 2]), np.stack([quad, quad + 10]), np.array([7]),
+                    np.stack([quad + 100, quad + 200]))
+    second = Markers(np.array([2, 3, 7]), np.stack([quad + 10.2, quad + 20, quad + 30]),
+                     np.zeros(0, int), np.stack([quad + 100.5]))
+    merged = _merged(second, first)
+    assert list(merged.ids) == [2, 3, 1] and list(merged.twice) == [7]
+    np.testing.assert_allclose(merged.corners[0], quad + 10.2)       # the second's reading
+    np.testing.assert_allclose(merged.candidates, np.stack([quad + 100.5, quad + 200]))
