@@ -296,35 +296,34 @@ def placements(spec: CharucoSpec, lattice: Lattice, cells: np.ndarray,
     """Every placement of the lattice on the board (module docstring, step 2) with its score
     over the white cells (C, 2) of correlations (C, M, 4), best first."""
     black = spec._black_squares()                                       # (rows, cols)
+    rows, cols = black.shape
     index = np.full(black.shape, -1)
     squares = spec.marker_squares()
     index[squares[:, 1], squares[:, 0]] = np.arange(len(squares))
     flat = np.where(np.isfinite(correlations), correlations, -np.inf).reshape(len(cells), -1)
     best = np.argmax(flat, axis=1)                                      # marker * 4 + turn
+    targets = np.column_stack(np.nonzero(black)[::-1])                  # (T, 2) col, row
     found = []
     for turn in range(4):
         R = _turn_matrix(turn)
         turned = np.floor((lattice.cells + 0.5) @ R.T).astype(int)      # shift 0
-        for j, i in zip(*np.nonzero(black)):
-            shift = np.array([i, j]) - turned[0]
-            on_board = turned + shift
-            cols, rows = on_board[:, 0], on_board[:, 1]
-            if np.any((cols < 0) | (cols >= black.shape[1])
-                      | (rows < 0) | (rows >= black.shape[0])):
-                continue
-            if not black[rows, cols].all():
-                continue
-            white = np.floor((cells + 0.5) @ R.T).astype(int) + shift
-            inside = (white[:, 0] >= 0) & (white[:, 0] < black.shape[1]) \
-                & (white[:, 1] >= 0) & (white[:, 1] < black.shape[0])
-            marker = np.where(inside, index[np.clip(white[:, 1], 0, black.shape[0] - 1),
-                                            np.clip(white[:, 0], 0, black.shape[1] - 1)], -1)
-            # The lattice sees the board's upright markers turned by `turn` (_turned's sense).
-            rho = correlations[np.arange(len(cells)), np.maximum(marker, 0), turn]
-            use = (marker >= 0) & np.isfinite(rho)
-            agreeing = use & (best == marker * 4 + turn)
-            found.append(Placement(turn, shift, float(rho[use].sum()), int(use.sum()),
-                                   int(agreeing.sum())))
+        shifts = targets - turned[0]                                    # (T, 2): first on each
+        on_board = turned[None] + shifts[:, None]                       # (T, L, 2)
+        inside = np.all((on_board >= 0) & (on_board < [cols, rows]), axis=-1).all(axis=1)
+        clipped = np.clip(on_board, 0, [cols - 1, rows - 1])
+        fits = inside & black[clipped[..., 1], clipped[..., 0]].all(axis=1)
+        white = np.floor((cells + 0.5) @ R.T).astype(int)[None] + shifts[fits, None]  # (F, C, 2)
+        in_board = np.all((white >= 0) & (white < [cols, rows]), axis=-1)
+        white = np.clip(white, 0, [cols - 1, rows - 1])
+        marker = np.where(in_board, index[white[..., 1], white[..., 0]], -1)          # (F, C)
+        # The lattice sees the board's upright markers turned by `turn` (_turned's sense).
+        rho = correlations[np.arange(len(cells))[None], np.maximum(marker, 0), turn]
+        use = (marker >= 0) & np.isfinite(rho)
+        agreeing = use & (best[None] == marker * 4 + turn)
+        scores = np.where(use, rho, 0.0).sum(axis=1)
+        for shift, score, used, agree in zip(shifts[fits], scores, use.sum(axis=1),
+                                             agreeing.sum(axis=1)):
+            found.append(Placement(turn, shift, float(score), int(used), int(agree)))
     return sorted(found, key=lambda p: -p.score)
 
 

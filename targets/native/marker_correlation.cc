@@ -33,9 +33,9 @@ namespace {
 struct Homography {
   double h[9];
   void Apply(double x, double y, double* u, double* v) const {
-    const double w = h[6] * x + h[7] * y + h[8];
-    *u = (h[0] * x + h[1] * y + h[2]) / w;
-    *v = (h[3] * x + h[4] * y + h[5]) / w;
+    const double w = 1.0 / (h[6] * x + h[7] * y + h[8]);
+    *u = (h[0] * x + h[1] * y + h[2]) * w;
+    *v = (h[3] * x + h[4] * y + h[5]) * w;
   }
 };
 
@@ -61,11 +61,11 @@ int Reflect101(int i, int n) {
 }
 
 struct Cell {
-  // The cell's box of pixels; per pixel its samples' channels [y][x][sample] (-1: none of
-  // the model's) of weight 1 / samples each; the pixels on the marker.
+  // The cell's box of pixels; per pixel the channels its samples fall in [y][x][entry]
+  // (-1: none of the model's), each with its share of the pixel; the pixels on the marker.
   int x0, y0, w, h, samples;
-  double weight;
   std::vector<int> channel;
+  std::vector<double> share;
   std::vector<int> on_marker;  // y * w + x
 };
 
@@ -92,10 +92,10 @@ Eigen::MatrixXf Blurred(const Cell& cell, int channels, const std::vector<double
       double* out = &rows[(static_cast<size_t>(y) * w + x) * channels];
       const int* from = &column[(x - x_lo) * (2 * r + 1)];
       for (int k = 0; k <= 2 * r; ++k) {
-        const int* in = &cell.channel[(static_cast<size_t>(y) * w + from[k]) * n];
-        const double g = kernel[k] * cell.weight;
-        for (int s = 0; s < n; ++s)
-          if (in[s] >= 0) out[in[s]] += g;
+        const size_t at = (static_cast<size_t>(y) * w + from[k]) * n;
+        const int* in = &cell.channel[at];
+        const double* share = &cell.share[at];
+        for (int s = 0; s < n && in[s] >= 0; ++s) out[in[s]] += kernel[k] * share[s];
       }
     }
   }
@@ -181,6 +181,7 @@ void BindMarkerCorrelation(py::module_& m) {
         double widest = 0;
         for (double s : sigmas) kernels.push_back(GaussianKernel(s)), widest = std::max(widest, s);
         const int margin = static_cast<int>(std::ceil(3 * widest));
+        const double bits_per_cell = bits / size;   // marker bits per cell unit
 
         py::array_t<double> out({nc, nm, py::ssize_t{4}});
         double* o = out.mutable_data();
@@ -214,26 +215,35 @@ void BindMarkerCorrelation(py::module_& m) {
             const int x1 = std::min(static_cast<int>(std::ceil(hi[0])) + margin, width - 1);
             const int y1 = std::min(static_cast<int>(std::ceil(hi[1])) + margin, height - 1);
             cell.w = x1 - cell.x0 + 1, cell.h = y1 - cell.y0 + 1;
-            cell.samples = supersample * supersample, cell.weight = weight;
+            cell.samples = supersample * supersample;
             cell.channel.assign(static_cast<size_t>(cell.w) * cell.h * cell.samples, -1);
+            cell.share.assign(cell.channel.size(), 0.0);
             for (int y = 0; y < cell.h; ++y)
               for (int x = 0; x < cell.w; ++x) {
-                int* channel = &cell.channel[(static_cast<size_t>(y) * cell.w + x) * cell.samples];
+                // The pixel's samples merged by channel: entries 0.. until the first -1.
+                const size_t at = (static_cast<size_t>(y) * cell.w + x) * cell.samples;
+                int* channel = &cell.channel[at];
+                double* share = &cell.share[at];
                 for (int sy = 0; sy < supersample; ++sy)
-                  for (int sx = 0; sx < supersample; ++sx, ++channel) {
+                  for (int sx = 0; sx < supersample; ++sx) {
                     double u, v;
                     inverse.Apply(cell.x0 + x + (sx + 0.5) * step - 0.5,
                                   cell.y0 + y + (sy + 0.5) * step - 0.5, &u, &v);
                     u -= ca, v -= cb;
-                    const double bu = std::floor((u - gap) / size * bits);
-                    const double bv = std::floor((v - gap) / size * bits);
+                    const double bu = std::floor((u - gap) * bits_per_cell);
+                    const double bv = std::floor((v - gap) * bits_per_cell);
+                    int c = -1;
                     if (bu >= 1 && bu <= data && bv >= 1 && bv <= data) {
-                      *channel = (static_cast<int>(bv) - 1) * data + static_cast<int>(bu) - 1;
+                      c = (static_cast<int>(bv) - 1) * data + static_cast<int>(bu) - 1;
                     } else {
                       const bool in_marker = bu >= 0 && bu < bits && bv >= 0 && bv < bits;
                       const bool in_square = u >= 0 && u < 1 && v >= 0 && v < 1;
-                      if (in_square && !in_marker) *channel = channels - 1;   // the gap
+                      if (in_square && !in_marker) c = channels - 1;   // the gap
                     }
+                    if (c < 0) continue;
+                    int e = 0;
+                    while (channel[e] >= 0 && channel[e] != c) ++e;
+                    channel[e] = c, share[e] += weight;
                   }
                 double u, v;
                 inverse.Apply(cell.x0 + x, cell.y0 + y, &u, &v);
