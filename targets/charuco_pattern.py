@@ -146,53 +146,74 @@ def _moved_out(quads: np.ndarray, distance: float) -> np.ndarray:
     return moved[np.all(np.isfinite(moved), axis=(1, 2))]
 
 
-def _unit_homography(quad: np.ndarray) -> np.ndarray:
-    import cv2
-    return cv2.getPerspectiveTransform(UNIT.astype(np.float32), quad.astype(np.float32))
-
-
 def square_lattice(candidates: np.ndarray) -> Lattice | None:
     """The largest set of candidate quads (K, 4, 2) that touch diagonally as black squares
     (module docstring, step 1); None below MIN_SQUARES."""
     if len(candidates) < MIN_SQUARES:
         return None
     quads = _clockwise(np.asarray(candidates, float))
-    centres = quads.mean(axis=1)
-    sides = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=-1).min(axis=1)
+    links = _diagonal_links(quads)
     best = None
     unvisited = set(range(len(quads)))
     while unvisited:
         start = min(unvisited)
-        cells, order = {start: (0, 0)}, {start: quads[start]}
+        cells, turn = {start: (0, 0)}, {start: 0}
         queue = [start]
         while queue:
             k = queue.pop()
-            H = _unit_homography(order[k])
-            for da in (-1, 1):
-                for db in (-1, 1):
-                    centre = _apply(H, np.array([0.5 + da, 0.5 + db]))
-                    distance = np.linalg.norm(centres - centre, axis=1)
-                    j = int(np.argmin(distance))
-                    if j in cells or distance[j] > NEIGHBOUR_SIDES * min(sides[k], sides[j]):
-                        continue
-                    # The neighbour's corners turned to lie where this frame predicts them,
-                    # all four: its first corner alone, extrapolated from a small quad at
-                    # steep tilt, is nearer the opposite corner of a long thin square.
-                    predicted = _apply(H, UNIT + [da, db])
-                    shift = int(np.argmin(np.linalg.norm(quads[j][ROLLS] - predicted,
-                                                         axis=-1).sum(axis=1)))
-                    order[j] = np.roll(quads[j], -shift, axis=0)
+            for (da, db), j, roll in links[k][turn[k]]:
+                if j not in cells:
+                    turn[j] = roll
                     cells[j] = (cells[k][0] + da, cells[k][1] + db)
                     queue.append(j)
         unvisited -= set(cells)
         if best is None or len(cells) > len(best[0]):
-            best = (cells, order)
-    cells, order = best
+            best = (cells, turn)
+    cells, turn = best
     if len(cells) < MIN_SQUARES:
         return None
     keys = sorted(cells)
-    return Lattice(np.array([cells[k] for k in keys]), np.array([order[k] for k in keys]),
-                   np.eye(3))
+    return Lattice(np.array([cells[k] for k in keys]),
+                   np.array([quads[k][ROLLS[turn[k]]] for k in keys]), np.eye(3))
+
+
+#: The diagonal neighbours' directions (da, db), in the order they are followed.
+DIAGONALS = np.array([(-1, -1), (-1, 1), (1, -1), (1, 1)])
+
+
+def _diagonal_links(quads: np.ndarray) -> list:
+    """links[k][r]: for quad k (of quads (K, 4, 2), clockwise) with its corners rolled by r
+    (ROLLS), the list of ((da, db), j, roll j) of the quads j that are its diagonal
+    neighbours: centre within NEIGHBOUR_SIDES of where k's homography (unit square -> k)
+    predicts it, and corners turned to lie where that frame predicts them, all four (its
+    first corner alone, extrapolated from a small quad at steep tilt, is nearer the opposite
+    corner of a long thin square)."""
+    from rigcal.targets.charuco import _square_to_quads
+    count = len(quads)
+    centres = quads.mean(axis=1)
+    sides = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=-1).min(axis=1)
+    rolled = quads[:, ROLLS]                                            # (K, 4, 4, 2)
+    H = _square_to_quads(rolled.reshape(-1, 4, 2)).reshape(count, 4, 1, 3, 3)
+    predicted_centre = _apply_each(H, 0.5 + DIAGONALS[:, None])[..., 0, :]       # (K, 4, 4, 2)
+    nearest = np.empty((count, 4, 4), int)
+    missed = np.empty((count, 4, 4))
+    for r in range(4):                    # (K, K) at a time: a cluttered view has many quads
+        for d in range(4):
+            distance = np.linalg.norm(predicted_centre[:, r, d, None] - centres, axis=-1)
+            nearest[:, r, d] = np.argmin(distance, axis=1)
+            missed[:, r, d] = distance[np.arange(count), nearest[:, r, d]]
+    near = missed <= NEIGHBOUR_SIDES * np.minimum(sides[:, None, None], sides[nearest])
+    predicted = _apply_each(H, UNIT + DIAGONALS[:, None])                         # (K, 4, 4, 4, 2)
+    mismatch = np.linalg.norm(rolled[nearest] - predicted[..., None, :, :], axis=-1).sum(-1)
+    roll = np.argmin(mismatch, axis=-1)                                           # (K, 4, 4)
+    return [[[(tuple(DIAGONALS[d]), int(nearest[k, r, d]), int(roll[k, r, d]))
+              for d in range(4) if near[k, r, d]] for r in range(4)] for k in range(count)]
+
+
+def _apply_each(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(..., P, 2) points xy (D, P, 2) under homographies H (..., 1, 3, 3), broadcast."""
+    p = np.einsum("...ij,...pj->...pi", H, np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], -1))
+    return p[..., :2] / p[..., 2:]
 
 
 def _shared_corners(grey: np.ndarray, lattice: Lattice):
