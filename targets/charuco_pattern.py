@@ -9,9 +9,10 @@ long axis.  The board's place in the view is then decided by all its markers at 
    black_squares, which separates the squares blur joins at their corners) that are black
    squares of one board touch diagonally: a square's homography (unit square -> its quad)
    predicts its diagonal neighbours' centres; connected squares get integer cells (a, b)
-   about the first, every quad reordered to the first's orientation.  Where two touch, their shared corner (averaged,
-   then cv2.cornerSubPix) is an inner corner of the board at vertex (a + 1, b + 1) or
-   (a + 1, b); one homography `pixel_from_cell` (RANSAC over them) maps cells to pixels.
+   about the first, every quad reordered to the first's orientation (by all four corners).
+   Where two touch, their shared corner (averaged, then cv2.cornerSubPix) is an inner corner
+   of the board at vertex (a + 1, b + 1) or (a + 1, b); one homography `pixel_from_cell`
+   (RANSAC over them) maps cells to pixels.
 2. Placements: every way of laying the lattice on the board, a turn r (x 90 degrees; a view
    is never mirrored) and an integer shift, that puts every found square on a black square.
 3. Evidence: for every white cell beside the lattice, the pattern of each of the board's
