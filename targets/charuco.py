@@ -285,12 +285,22 @@ def _patch_bounds(spec: CharucoSpec) -> np.ndarray:
 
 def _patch_values(spec: CharucoSpec, ids: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     """(M, B + 1, B + 1) float32 albedo [v][u] of every interval pair around corners ids."""
+    return _patch_table(spec, np.asarray(bounds, float).tobytes())[ids]
+
+
+@functools.lru_cache(maxsize=8)
+def _patch_table(spec, bounds: bytes) -> np.ndarray:
+    """_patch_values of every corner of the board (bounds: the (B,) float64 array's bytes),
+    once per board: the growth loop asks for a few corners at a time."""
+    bounds = np.frombuffer(bounds)
     middle = np.concatenate([[bounds[0] - 0.01], 0.5 * (bounds[1:] + bounds[:-1]),
                              [bounds[-1] + 0.01]])
     u, v = np.meshgrid(middle, middle)                      # [v][u]
-    vertices = spec.points()[ids, :2]
+    vertices = spec.points()[:, :2]
     xy = vertices[:, None, None, :] + spec.square_size * np.stack([u, v], -1)[None]
-    return spec.board_albedo(xy).astype(np.float32)
+    table = spec.board_albedo(xy).astype(np.float32)
+    table.setflags(write=False)          # shared by the cache
+    return table
 
 
 def _vertex_of_quad(quads: np.ndarray) -> np.ndarray:
