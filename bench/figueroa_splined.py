@@ -22,6 +22,8 @@ core held, regularized, board deflection estimated, every corner an inlier.
 - the same problem: each tool holds its own seed's core; rigcal's splined solve
   (calibrate_single, in-process, the same weights) started from mrcal's core, against
   mrcal 2.2's re-solve: what is left when nothing separates the two.
+- as each tool runs by default: `rigcal calibrate` with its outlier rejection (on the
+  weighted error, calib.weighted_outliers) against mrcal 2.2's re-solve with its own.
 
     .venv/bin/python -m bench.figueroa_splined
 """
@@ -58,8 +60,9 @@ def _corners_vnl(observations: np.ndarray, views: np.ndarray, path: Path) -> Non
     path.write_text("\n".join(lines) + "\n")
 
 
-def rigcal_fit(inputs: dict, views: np.ndarray, folder: Path):
-    """`rigcal calibrate` on the views' corners -> its .cameramodel (mrcal's class)."""
+def rigcal_fit(inputs: dict, views: np.ndarray, folder: Path, *, reject: bool = False):
+    """`rigcal calibrate` on the views' corners -> its .cameramodel (mrcal's class); with
+    `reject`, its default outlier rejection, else none (mrcal's file kept every corner)."""
     folder.mkdir(parents=True)
     _corners_vnl(inputs["observations_board"], views, folder / "corners.vnl")
     width, height = inputs["imagersizes"][0]
@@ -67,7 +70,8 @@ def rigcal_fit(inputs: dict, views: np.ndarray, folder: Path):
     run = subprocess.run([RIGCAL, "calibrate", "--corners", "corners.vnl", "--object-spacing",
                           str(inputs["calibration_object_spacing"]), "--object-width-n",
                           str(inputs["observations_board"].shape[2]), "--imagersize", str(width),
-                          str(height), "--model", model, "--no-outlier-rejection", "--out", "out"],
+                          str(height), "--model", model, "--out", "out"]
+                         + ([] if reject else ["--no-outlier-rejection"]),
                          cwd=folder, capture_output=True, text=True)
     if run.returncode != 0:
         raise RuntimeError(f"rigcal calibrate failed: {run.stderr.strip()[-400:]}")
@@ -97,20 +101,26 @@ def _cost(inputs: dict) -> float:
     return float(x @ x)
 
 
-def mrcal_resolved(inputs: dict):
-    """(cameramodel, cost before, cost after) of mrcal 2.2's re-solve of its file's problem
-    from its solution (its weights, options, outlier rejection off as the file's every
-    corner is an inlier)."""
+def _rejected(inputs: dict, solved: dict) -> int:
+    """Corners an inlier in `inputs` and rejected (weight <= 0) in `solved`."""
+    return int(np.sum((inputs["observations_board"][..., 2] > 0)
+                      & (solved["observations_board"][..., 2] <= 0)))
+
+
+def mrcal_resolved(inputs: dict, *, reject: bool = False):
+    """(cameramodel, cost before, cost after, corners rejected) of mrcal 2.2's re-solve of its file's problem
+    from its solution (its weights, options; outlier rejection off as the file's every
+    corner is an inlier, or on with `reject`, as mrcal-calibrate-cameras runs by default)."""
     mrcal = load_mrcal()
     again = dict(inputs)
-    for key in ("intrinsics", "frames_rt_toref", "calobject_warp"):
+    for key in ("intrinsics", "frames_rt_toref", "calobject_warp", "observations_board"):
         again[key] = inputs[key].copy()
-    again["do_apply_outlier_rejection"] = False
+    again["do_apply_outlier_rejection"] = reject
     before = _cost(again)
     mrcal.optimize(**again)
     return mrcal.cameramodel(imagersize=inputs["imagersizes"][0],
                              intrinsics=(inputs["lensmodel"], again["intrinsics"][0])), \
-        before, _cost(again)
+        before, _cost(again), _rejected(inputs, again)
 
 
 def same_problem(inputs: dict):
@@ -167,14 +177,20 @@ def main(argv=()) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ours = rigcal_fit(inputs, views, Path(tmp) / "all")
         rigcal_halves = [rigcal_fit(inputs, views[k::2], Path(tmp) / f"half{k}") for k in (0, 1)]
+        ours_rejecting = rigcal_fit(inputs, views, Path(tmp) / "rejecting", reject=True)
     mrcal_halves = [mrcal_fit(inputs, views[k::2]) for k in (0, 1)]
-    resolved, before, after = mrcal_resolved(inputs)
+    resolved, before, after, _ = mrcal_resolved(inputs)
+    resolved_rejecting, *_, mrcal_rejected = mrcal_resolved(inputs, reject=True)
+    rigcal_rejected = _rejected(inputs, ours_rejecting.optimization_inputs())
     ours_same = same_problem(inputs)
     rows = [("rigcal (corner levels as weights) vs mrcal's file", difference(ours, reference)),
             ("rigcal vs mrcal 2.2's re-solve of the file", difference(ours, resolved)),
             ("the same problem: rigcal from mrcal's core vs mrcal 2.2's re-solve",
              difference(ours_same, resolved)),
             ("mrcal's file vs mrcal 2.2's re-solve of it", difference(reference, resolved)),
+            ("both rejecting outliers (their defaults): rigcal vs mrcal 2.2",
+             difference(ours_rejecting, resolved_rejecting)),
+            ("mrcal 2.2 rejecting vs not", difference(resolved_rejecting, resolved)),
             ("mrcal's odd/even", difference(*mrcal_halves)),
             ("rigcal's odd/even", difference(*rigcal_halves))]
     weights = inputs["observations_board"][..., 2]
@@ -185,7 +201,8 @@ def main(argv=()) -> int:
     for name, (median, p95) in rows:
         print(f"| {name} | {median:.3f} | {p95:.2f} |")
     core = lambda model: np.round(np.asarray(model.intrinsics()[1][:4]), 2).tolist()  # noqa: E731
-    print(f"\ncores (fx fy cx cy, each held from its seed): rigcal {core(ours)}, mrcal's "
+    print(f"\nrejecting outliers: rigcal {rigcal_rejected}, mrcal 2.2 {mrcal_rejected} corners")
+    print(f"cores (fx fy cx cy, each held from its seed): rigcal {core(ours)}, mrcal's "
           f"file {core(reference)}, mrcal 2.2's re-solve {core(resolved)}")
     return 0
 
