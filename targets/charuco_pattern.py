@@ -214,7 +214,8 @@ def _diagonal_links(quads: np.ndarray) -> list:
 def _apply_each(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """(..., P, 2) points xy (D, P, 2) under homographies H (..., 1, 3, 3), broadcast."""
     p = np.einsum("...ij,...pj->...pi", H, np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], -1))
-    return p[..., :2] / p[..., 2:]
+    with np.errstate(all="ignore"):        # a degenerate quad's map: inf, never near
+        return p[..., :2] / p[..., 2:]
 
 
 def _shared_corners(grey: np.ndarray, lattice: Lattice):
