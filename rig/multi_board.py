@@ -35,6 +35,7 @@ from rigcal.calib import poses
 from rigcal.calib.bundle import BundleOptions, BundleProblem
 from rigcal.calib.bundle_checks import check_problem, predict_pixels
 from rigcal.calib.outliers import automatic_threshold
+from rigcal.calib.weighted_outliers import error_scale
 from rigcal.calib.regularization import board_measurements, regularization_priors
 from rigcal.errors import InputError
 from rigcal.rig.board_links import LinkedPoses, link_poses
@@ -228,9 +229,13 @@ def _without_gross_errors(data: RigObservations, point_board, intrinsics,
                             observations, object_from_board=_stacked(linked.object_from_board),
                             point_board=point_board)
     residuals = predict_pixels(check_problem(problem, BundleOptions())) - observations.pixels
-    error = np.linalg.norm(residuals, axis=1)                  # NaN: not imageable
+    scale = error_scale(observations)          # weighted observations: the weighted error
+    error = np.linalg.norm(residuals, axis=1)  # NaN: not imageable
+    if scale is not None:
+        error = error * scale
+    finite = np.isfinite(error)
     limit = max(MIN_GROSS_PX, GROSS_FACTOR * automatic_threshold(
-        residuals[np.isfinite(error)]).threshold_px)
+        residuals[finite], scale=None if scale is None else scale[finite]).threshold_px)
     gross = ~(error <= limit)
     if not gross.any():
         return data, ()
