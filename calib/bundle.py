@@ -145,7 +145,9 @@ class BundleOptions:
                          removed and the problem re-solved, until none is; None: never
     max_outlier_rounds   at most this many re-solves
     max_iterations, function_tolerance, gradient_tolerance, parameter_tolerance
-                         Ceres' stopping rules (per solve)
+                         Ceres' stopping rules (per solve); the function tolerance applies to
+                         accepted steps only (a rejected step's small cost change is no sign
+                         of convergence)
     linear_solver        "auto" (by size; reported in the result) or one of LINEAR_SOLVERS
     compute_covariance   compute parameter standard deviations and the covariance
     num_threads          Ceres threads; None: 1.  Ceres' threads add into the Schur

@@ -59,6 +59,29 @@ constexpr int kMaxRepatches = 100;
 // (Ceres' preprocessing, a symbolic factorization).
 constexpr double kCutFraction = 0.01;
 
+// The function tolerance, on accepted steps only: a solve ends when a step it takes lowers
+// the cost by less than tolerance x cost.  Ceres' own test ends a solve on any candidate
+// whose cost change is that small, a rejected one too: a step a little uphill in a flat
+// valley (a splined camera's knots) or a first step from a restored trust region, where
+// the cost was still falling by more per step (on the cv::omnidir tutorial's odd views
+// it stopped 2.7e-5 of the cost above the optimum, which then fell by ~4e-6 a step).
+class FunctionTolerance final : public ceres::IterationCallback {
+ public:
+  explicit FunctionTolerance(double tolerance) : tolerance_(tolerance) {}
+  ceres::CallbackReturnType operator()(const ceres::IterationSummary& summary) override {
+    const double before = summary.cost + summary.cost_change;
+    if (summary.iteration == 0 || !summary.step_is_successful ||
+        std::abs(summary.cost_change) > tolerance_ * before)
+      return ceres::SOLVER_CONTINUE;
+    fired = true;
+    return ceres::SOLVER_TERMINATE_SUCCESSFULLY;
+  }
+  bool fired = false;
+
+ private:
+  double tolerance_;
+};
+
 // Stops a solve at the first successful step after which `moved` (enough points of split
 // cameras project through another patch than their block's).
 class PatchWatch final : public ceres::IterationCallback {
@@ -121,6 +144,8 @@ class BundleAdjuster {
       PatchWatch watch([this] { return ManyPointsLeftTheirPatch(); });
       CostTrajectory trajectory(start, &out.profile);
       solver_options.callbacks.push_back(&trajectory);
+      FunctionTolerance tolerance(options_.function_tolerance);
+      solver_options.callbacks.push_back(&tolerance);
       if (split && repatches < kMaxRepatches) {
         solver_options.callbacks.push_back(&watch);
         solver_options.update_state_every_iteration = true;  // the watch reads the poses
@@ -135,8 +160,10 @@ class BundleAdjuster {
       if (out.rounds == 0) out.initial_cost = summary.initial_cost;
       out.rounds = round + 1;
       out.final_cost = summary.final_cost;
-      out.termination = ceres::TerminationTypeToString(summary.termination_type);
-      out.message = summary.message;
+      out.termination = tolerance.fired ? "CONVERGENCE"
+                                        : ceres::TerminationTypeToString(summary.termination_type);
+      out.message = tolerance.fired ? "Function tolerance reached on an accepted step"
+                                    : summary.message;
       out.linear_solver = ceres::LinearSolverTypeToString(summary.linear_solver_type_used);
       out.report = summary.FullReport();
       AddToProfile(summary, &out.profile);
@@ -484,7 +511,7 @@ class BundleAdjuster {
   ceres::Solver::Options MakeSolverOptions() {
     ceres::Solver::Options o;
     o.max_num_iterations = options_.max_iterations;
-    o.function_tolerance = options_.function_tolerance;
+    o.function_tolerance = 0.0;  // FunctionTolerance applies options_.function_tolerance
     o.gradient_tolerance = options_.gradient_tolerance;
     o.parameter_tolerance = options_.parameter_tolerance;
     o.num_threads = options_.num_threads;
