@@ -141,8 +141,10 @@ class BundleOptions:
                          (N_c,) bool mask
     loss                 "none" | "huber" | "cauchy" (on the weighted pixel error)
     loss_scale_px        the robust loss's scale, px (> 0)
-    outlier_threshold_px observations whose pixel error exceeds this after a solve are
-                         removed and the problem re-solved, until none is; None: never
+    outlier_threshold_px observations whose weighted pixel error sqrt(w / max w) |r| (a
+                         threshold in pixels of the best-weighted ones) exceeds this after a
+                         solve are removed and the problem re-solved, until none is; None:
+                         never
     max_outlier_rounds   at most this many re-solves
     max_iterations, function_tolerance, gradient_tolerance, parameter_tolerance
                          Ceres' stopping rules (per solve); the function tolerance applies to

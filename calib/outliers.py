@@ -25,7 +25,7 @@ import dataclasses
 import numpy as np
 
 from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
-from rigcal.calib.weighted_outliers import bundle_adjust_weighted, error_scale, restarted
+from rigcal.calib.weighted_outliers import error_scale, restarted
 
 OUTLIER_SIGMAS = 5.0
 MIN_THRESHOLD_PX = 0.1
@@ -96,14 +96,14 @@ def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
     if options.outlier_threshold_px is not None:
         given = OutlierThreshold(float(options.outlier_threshold_px), float("nan"), False,
                                  scale is not None)
-        return bundle_adjust_weighted(problem, options), given
+        return bundle_adjust(problem, options), given
     quick = dataclasses.replace(options, compute_covariance=False)
     result = bundle_adjust(problem, quick)
     threshold = automatic_threshold(result.residuals, scale=scale)
     outliers = None
     for _ in range(max_passes):
         problem = restarted(problem, result)
-        result = bundle_adjust_weighted(problem, dataclasses.replace(
+        result = bundle_adjust(problem, dataclasses.replace(
             quick, outlier_threshold_px=threshold.threshold_px))
         if outliers is not None and np.array_equal(result.outliers, outliers):
             break
@@ -112,6 +112,6 @@ def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
                                         scale=None if scale is None else scale[~outliers])
     if options.compute_covariance:   # once, from the final solution: a few iterations
         problem = restarted(problem, result)
-        result = bundle_adjust_weighted(problem, dataclasses.replace(
+        result = bundle_adjust(problem, dataclasses.replace(
             options, outlier_threshold_px=threshold.threshold_px))
     return result, threshold

@@ -12,10 +12,10 @@ import scipy.optimize
 import scipy.sparse
 
 from rigcal.calib import poses
-from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, Observations
+from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, Observations,
+                                 bundle_adjust)
 from rigcal.calib.models import model_info, unproject
 from rigcal.calib.outliers import OutlierThreshold, adjust_rejecting_outliers
-from rigcal.calib.weighted_outliers import bundle_adjust_weighted
 from rigcal.calib.view_calibration import cam_from_target_of
 from rigcal.errors import InputError
 
@@ -86,7 +86,7 @@ def solve_pixel(model, start_params, R, t, points, observed, view, point, fixed,
     if options.reject_outliers:
         result, threshold = adjust_rejecting_outliers(problem, bundle_options)
     else:   # a given threshold, or none
-        result = bundle_adjust_weighted(problem, bundle_options)
+        result = bundle_adjust(problem, bundle_options)
     covariance = _intrinsics_covariance(result, model_info(model).param_names)
     warnings = list(result.warnings)
     if options.compute_covariance and result.covariance_status != "ok":

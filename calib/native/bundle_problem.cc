@@ -342,6 +342,7 @@ class BundleAdjuster {
     // deletes it once its last block is gone.
     loss_ = MakeLoss();
     rejected_.assign(obs_.size(), false);
+    SetErrorScales();
     GroupObservations();
     for (auto& group : groups_) group.id = AddGroup(group);
     // Every block of an observed split camera, touched by a patch or not, is in the
@@ -607,7 +608,19 @@ class BundleAdjuster {
     for (size_t k = 0; k < obs_.size(); ++k) PixelError(k, residuals->data() + 2 * k);
   }
 
-  // Marks the observations whose pixel error exceeds the threshold (NaN, i.e.
+  // An observation of weight w has pixel noise sigma_0 / sqrt(w / w_max): the outlier
+  // test treats every observation alike on its weighted error sqrt(w / w_max) |r|, a
+  // threshold in pixels of the best-weighted observations (mrcal's corners of level 0),
+  // as mrcal tests its weighted residuals.  Uniform weights: the pixel error itself.
+  void SetErrorScales() {
+    double largest = 0.0;
+    for (double w : obs_.weights) largest = std::max(largest, w);
+    error_scale_.assign(obs_.size(), 1.0);
+    for (size_t k = 0; k < obs_.size() && largest > 0.0; ++k)
+      error_scale_[k] = std::sqrt(obs_.weights[k] / largest);
+  }
+
+  // Marks the observations whose weighted pixel error exceeds the threshold (NaN, i.e.
   // no longer imageable, counts as exceeding) as outliers and readmits earlier
   // outliers that the current solution now explains: the first rounds solve
   // with every gross error still in, and a good point rejected then must not
@@ -622,7 +635,8 @@ class BundleAdjuster {
       bool changed = false;
       for (size_t k : group.observations) {
         double residual[2];
-        const bool outlier = !(PixelError(k, residual) <= options_.outlier_threshold);
+        const bool outlier =
+            !(error_scale_[k] * PixelError(k, residual) <= options_.outlier_threshold);
         if (outlier == rejected_[k]) continue;
         rejected_[k] = outlier;
         (*outlier_round)[k] = outlier ? round : -1;
@@ -795,6 +809,7 @@ class BundleAdjuster {
   ceres::Problem problem_;
   std::vector<ResidualGroup> groups_;
   std::vector<bool> rejected_;             // (K,) removed by the outlier loop
+  std::vector<double> error_scale_;        // (K,) sqrt(w / w_max) (SetErrorScales)
   std::vector<ceres::ResidualBlockId> priors_;  // AddPriors' blocks
   ceres::LossFunction* loss_ = nullptr;    // owned by problem_
   double resume_radius_ = 0.0;  // the trust region a cut solve ended with (Run)
