@@ -29,6 +29,12 @@ from rigcal.calib.weighted_outliers import error_scale, restarted
 
 OUTLIER_SIGMAS = 5.0
 MIN_THRESHOLD_PX = 0.1
+#: The passes that decide the outliers stop at this function tolerance (or the options'
+#: when looser), the final solve at the options' own: a pass only needs its residuals, and
+#: in a splined camera's flat knot valleys every decade of tolerance costs a few
+#: iterations (on the cv::omnidir tutorial, `rigcal calibrate` with the defaults took 3.0 s
+#: with every pass at 1e-10 and 1.9 s this way, to the same cost to 1e-9).
+PASS_FUNCTION_TOLERANCE = 1e-6
 _MAD_TO_SIGMA = 1.4826   # std of a Gaussian = 1.4826 x its median absolute deviation
 
 
@@ -89,15 +95,17 @@ def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
     else at automatic_threshold: of a first solve that keeps every observation (the
     median, blind to gross errors), then of the inliers of each solve (their RMS), re-solved
     from it until the outliers stop changing (at most max_passes; each pass starts near
-    its optimum).  Within a solve, calib.bundle rejects and readmits by the threshold
-    until its inliers are stable.  Weighted observations are tested on their weighted
-    error (calib.weighted_outliers)."""
+    its optimum), then solved once more to options.function_tolerance from the last pass
+    (PASS_FUNCTION_TOLERANCE).  Within a solve, calib.bundle rejects and readmits by the
+    threshold until its inliers are stable.  Weighted observations are tested on their
+    weighted error (calib.weighted_outliers)."""
     scale = error_scale(problem.observations)
     if options.outlier_threshold_px is not None:
         given = OutlierThreshold(float(options.outlier_threshold_px), float("nan"), False,
                                  scale is not None)
         return bundle_adjust(problem, options), given
-    quick = dataclasses.replace(options, compute_covariance=False)
+    quick = dataclasses.replace(options, compute_covariance=False, function_tolerance=max(
+        options.function_tolerance, PASS_FUNCTION_TOLERANCE))
     result = bundle_adjust(problem, quick)
     threshold = automatic_threshold(result.residuals, scale=scale)
     outliers = None
@@ -110,8 +118,8 @@ def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
         outliers = result.outliers
         threshold = automatic_threshold(result.residuals[~outliers], inliers=True,
                                         scale=None if scale is None else scale[~outliers])
-    if options.compute_covariance:   # once, from the final solution: a few iterations
-        problem = restarted(problem, result)
+    if options.compute_covariance or quick.function_tolerance > options.function_tolerance:
+        problem = restarted(problem, result)   # once, from the last pass: a few iterations
         result = bundle_adjust(problem, dataclasses.replace(
             options, outlier_threshold_px=threshold.threshold_px))
     return result, threshold
