@@ -5,8 +5,9 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
    OpenCV's corner refinement, correcting all the bits the dictionary can, then
    refineDetectedMarkers with the board's layout; ids not on the board, and ids seen twice in
    one image, are dropped.  First with one adaptive-threshold window (options.first_window);
-   where that reads fewer than FEW_MARKERS and steps 2-5 place little of the board, again
-   with OpenCV's other windows (3 and 23 px), merged with the first search's markers.
+   where that reads fewer than FEW_MARKERS, or markers whose corners cannot grow (one row),
+   and steps 2-5 place little of the board, again with OpenCV's other windows (3 and 23 px),
+   merged with the first search's markers.
 2. Identification (partial views): a corner is used only when its id is certain: a marker
    whose square touches it and at least one more marker on the 4 x 4 squares around it are
    detected, and one homography (least squares over their corners) maps all their corners
@@ -38,7 +39,9 @@ around it, then located by rigcal's own fit of the board's printed pattern aroun
    board's whole pattern, the black squares' lattice and every marker's bits at once
    (targets/charuco_pattern.py), refused unless that is decisive.  The squares are
    cv2.aruco's undecoded candidates, else rigcal's own search (charuco_pattern.black_squares:
-   at steep tilt blur joins the squares at their corners and cv2.aruco finds too few).
+   at steep tilt blur joins the squares at their corners and cv2.aruco finds too few).  Where
+   the markers' corners cannot grow (one row of them: markers read along one edge), the
+   pattern's corners are added when it puts the markers' corners where they were found.
 
 A board identified neither way is refused for the view (PointSet.problem says why).  The
 markers fix the board's orientation: orientation_known is always True.
@@ -56,7 +59,7 @@ from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE, UNCHECKED_STE
 from rigcal.targets.detections import PointSet
 from rigcal.targets.specs.charuco import CharucoSpec
 
-DETECTOR_VERSION = "5"   # 3: region shift in squares; 4: own squares; 5: lattice turns
+DETECTOR_VERSION = "6"   # 3: region in squares; 4: own squares; 5: lattice; 6: one row
 
 
 @dataclasses.dataclass(frozen=True)
@@ -606,7 +609,8 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     grey = as_grey_u8(image)
     markers = find_markers(grey, spec, options, window=options.first_window)
     found = corners_from_markers(grey, spec, markers, options)
-    enough = len(markers.ids) >= FEW_MARKERS or len(found.ids) >= ENOUGH * len(spec.points())
+    enough = (len(markers.ids) >= FEW_MARKERS and _can_grow(spec, found.ids)) \
+        or len(found.ids) >= ENOUGH * len(spec.points())
     if options.first_window is None or (len(found.ids) and enough):
         return _or_pattern(grey, spec, markers, found, options)
     if not len(found.ids):
@@ -617,11 +621,52 @@ def detect_charuco(image: np.ndarray, spec: CharucoSpec,
     more_markers = _search_again(grey, spec, options, markers)
     more = corners_from_markers(grey, spec, more_markers, options)
     if len(more.ids) > len(found.ids):
-        return more
+        found, markers = more, more_markers
+    if len(found.ids) and not _can_grow(spec, found.ids):
+        # Corners in one row, or too few to grow from (three markers along an edge): the
+        # whole pattern may place the rest, kept only where it puts the markers' corners
+        # where they were found.
+        placed, _ = _placed_by_pattern(grey, spec, markers, options)
+        return _agreeing_union(found, placed)
     if len(found.ids):
         return found
     # The own square search found the same squares before the second: not again.
     return _or_pattern(grey, spec, more_markers, more, options, own_squares=False)
+
+
+def _can_grow(spec: CharucoSpec, ids: np.ndarray) -> bool:
+    """Whether growth (step 4) can spread from the corners ids: MIN_AFFINE_SUPPORT of them,
+    in two rows and two columns at least."""
+    vertices = (spec.points()[ids, :2] / spec.square_size).round().astype(int)
+    return len(ids) >= MIN_AFFINE_SUPPORT and len(np.unique(vertices[:, 0])) >= 2 \
+        and len(np.unique(vertices[:, 1])) >= 2
+
+
+#: A corner found by both the markers and the pattern lies this close in both (px): the
+#: same fit of the same corner from two predictions; a placement a square off is 10+ px off.
+AGREE_PX = 1.0
+
+
+def _agreeing_union(found: PointSet, placed: PointSet) -> PointSet:
+    """found (its ids certain by the markers) with the corners of placed (by the whole
+    pattern) added, where placed puts the found corners it has within AGREE_PX of where they
+    were found, at least one, and no other of its corners there; found alone otherwise."""
+    if not len(placed.ids) or not np.isin(found.ids, placed.ids).any():
+        return found
+    position = dict(zip(placed.ids.tolist(), placed.pixels))
+    for i, pixel in zip(found.ids.tolist(), found.pixels):
+        near = np.linalg.norm(placed.pixels - pixel, axis=-1) <= AGREE_PX
+        if (i in position and np.linalg.norm(position[i] - pixel) > AGREE_PX) \
+                or np.any(near & (placed.ids != i)):
+            return found
+    extra = ~np.isin(placed.ids, found.ids)
+    ids = np.concatenate([found.ids, placed.ids[extra]])
+    order = np.argsort(ids)
+    return PointSet(ids[order], np.concatenate([found.pixels, placed.pixels[extra]])[order],
+                    refined=np.ones(len(ids), bool),
+                    covariances=np.concatenate([found.covariances,
+                                                placed.covariances[extra]])[order],
+                    orientation_known=True)
 
 
 #: cv2.aruco.detectMarkers' adaptive threshold windows (px) by default: 3 to 23 in steps of 10.

@@ -253,3 +253,33 @@ def test_the_second_search_keeps_the_first_searchs_markers_and_squares():
     assert list(merged.ids) == [2, 3, 1] and list(merged.twice) == [7]
     np.testing.assert_allclose(merged.corners[0], quad + 10.2)       # the second's reading
     np.testing.assert_allclose(merged.candidates, np.stack([quad + 100.5, quad + 200]))
+
+
+def test_corners_in_one_row_cannot_grow(board):
+    """Three markers read along the board's top edge identify corners of one row only: growth
+    needs corners in two rows and two columns (step 4), so the pattern is tried for the rest."""
+    from rigcal.targets.charuco import _can_grow
+    row = board.squares_x - 1                                   # inner corners a row
+    assert not _can_grow(board, np.array([1, 2, 3, 4]))         # one row
+    assert not _can_grow(board, np.array([2, row + 1]))         # two corners
+    assert _can_grow(board, np.array([1, 2, row + 1]))
+
+
+def test_the_pattern_adds_corners_only_where_it_agrees_with_the_markers(board):
+    """The markers' corners (certain) and the pattern's: united where the pattern puts the
+    markers' corners where they were found; a placement a square off, which puts another id
+    on a found corner, adds nothing."""
+    from rigcal.targets.charuco import _agreeing_union
+    from rigcal.targets.detections import PointSet
+    pixels = 40.0 * np.arange(12).reshape(6, 2)
+    def points(ids, where):
+        return PointSet(np.array(ids), where, refined=np.ones(len(ids), bool),
+                        covariances=np.tile(np.eye(2), (len(ids), 1, 1)),
+                        orientation_known=True)
+    found = points([1, 2], pixels[[1, 2]])
+    agreeing = points([0, 1, 2, 3], pixels[[0, 1, 2, 3]] + 0.05)
+    united = _agreeing_union(found, agreeing)
+    assert list(united.ids) == [0, 1, 2, 3]
+    np.testing.assert_array_equal(united.pixels[1:3], found.pixels)   # the markers' fits kept
+    shifted = points([2, 3, 4, 5], pixels[[1, 2, 3, 4]])              # one square off
+    assert list(_agreeing_union(found, shifted).ids) == [1, 2]
