@@ -59,7 +59,7 @@ from rigcal.targets.apriltag_refine import MIN_EXPLAINED_VARIANCE, UNCHECKED_STE
 from rigcal.targets.detections import PointSet
 from rigcal.targets.specs.charuco import CharucoSpec
 
-DETECTOR_VERSION = "6"   # 3: region in squares; 4: own squares; 5: lattice; 6: one row
+DETECTOR_VERSION = "7"   # 3: region in squares; 4: own squares; 5: lattice; 6: one row; 7: blobs
 
 
 @dataclasses.dataclass(frozen=True)

@@ -118,17 +118,34 @@ def black_squares(grey: np.ndarray) -> np.ndarray:
     dark = cv2.adaptiveThreshold(grey, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY_INV,
                                  SQUARES_WINDOW_PX, SQUARES_OFFSET)
     dark = cv2.erode(dark, np.ones((3, 3), np.uint8))
-    contours, _ = cv2.findContours(dark, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    # Outer boundaries only: a large square's uniform inside falls below the adaptive
+    # threshold, and its hole's boundary is the same square again.
+    contours, hierarchy = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     quads = []
-    for contour in contours:
-        if len(contour) < SQUARES_MIN_POINTS:
+    for contour, (_, _, _, parent) in zip(contours, hierarchy[0] if len(contours) else []):
+        if parent >= 0 or len(contour) < SQUARES_MIN_POINTS:
             continue
         approx = cv2.approxPolyDP(contour, SQUARES_APPROX * cv2.arcLength(contour, True), True)
         if len(approx) == 4 and cv2.isContourConvex(approx):
             quads.append(approx.reshape(4, 2))
     if not quads:
         return np.zeros((0, 4, 2))
-    return _moved_out(_clockwise(np.array(quads, float)), 1.5)
+    quads = _moved_out(_clockwise(np.array(quads, float)), 1.5)
+    # Blobs far smaller than the squares (noise, a marker's bits) are no squares: one in the
+    # lattice shifted its cells (a lattice a row too tall for the board).
+    area = _area(quads)
+    return quads[area >= SQUARES_MIN_AREA * np.median(area)]
+
+
+#: black_squares' quads have at least this share of their median area (perspective changes
+#: a square's area across the board by well under 4x in bench/charuco.py's views).
+SQUARES_MIN_AREA = 0.25
+
+
+def _area(quads: np.ndarray) -> np.ndarray:
+    """(K,) areas of quads (K, 4, 2) (shoelace)."""
+    x, y = quads[..., 0], quads[..., 1]
+    return 0.5 * np.abs((x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1))
 
 
 def _moved_out(quads: np.ndarray, distance: float) -> np.ndarray:

@@ -283,3 +283,16 @@ def test_the_pattern_adds_corners_only_where_it_agrees_with_the_markers(board):
     np.testing.assert_array_equal(united.pixels[1:3], found.pixels)   # the markers' fits kept
     shifted = points([2, 3, 4, 5], pixels[[1, 2, 3, 4]])              # one square off
     assert list(_agreeing_union(found, shifted).ids) == [1, 2]
+
+
+def test_black_squares_leaves_out_blobs_far_smaller_than_the_squares():
+    """Three 30 px squares and a 9 px blob (noise, or a marker's bits): the blob is a
+    quadrilateral too, a ninth of their area, and is left out (SQUARES_MIN_AREA)."""
+    from rigcal.targets.charuco_pattern import black_squares
+    image = np.full((120, 200), 230, np.uint8)
+    for x in (20, 80, 140):
+        image[40:70, x:x + 30] = 20
+    image[100:109, 100:109] = 20
+    quads = black_squares(image)
+    assert len(quads) == 3
+    np.testing.assert_allclose(np.sort(quads.mean(axis=1)[:, 0]), [34.5, 94.5, 154.5], atol=0.5)
