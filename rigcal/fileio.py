@@ -146,7 +146,30 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 def atomic_write_json(path: str | os.PathLike, document: object) -> None:
     """Writes `document` as indented JSON (trailing newline) atomically."""
-    atomic_write_text(path, json.dumps(document, indent=2) + "\n")
+    atomic_write_text(path, json_text(document) + "\n")
+
+
+def json_text(document: object, indent: str = "") -> str:
+    """`document` as JSON, objects and lists of objects indented by 2 per level, and every
+    list of numbers (or of such lists) on one line: a point list reads as one line, and
+    the C encoder writes it (json.dumps with indent= runs the pure-Python one: 7.8 s of a
+    39 MB observations.json, one number a line)."""
+    inner = indent + "  "
+    if isinstance(document, Mapping) and document:
+        items = (f"{inner}{json.dumps(str(k))}: {json_text(v, inner)}" for k, v in document.items())
+        return "{\n" + ",\n".join(items) + "\n" + indent + "}"
+    if isinstance(document, (list, tuple)) and document and not _flat(document):
+        return "[\n" + ",\n".join(inner + json_text(v, inner) for v in document) + \
+            "\n" + indent + "]"
+    return json.dumps(document, separators=(", ", ": "))
+
+
+def _flat(values: list | tuple) -> bool:
+    """True for a list of numbers, strings, booleans or None, or of such lists."""
+    return all(v is None or isinstance(v, (int, float, str, bool)) or
+               (isinstance(v, (list, tuple)) and all(
+                   u is None or isinstance(u, (int, float, str, bool)) for u in v))
+               for v in values)
 
 
 @contextlib.contextmanager

@@ -48,7 +48,9 @@ def _pose(R, t) -> dict:
 
 def _nan_to_none(array: np.ndarray) -> list:
     """JSON has no NaN: non-finite values become null."""
-    return [[None if not np.isfinite(v) else float(v) for v in row] for row in array]
+    values = np.asarray(array, dtype=object)   # Python floats, from one conversion
+    values[~np.isfinite(np.asarray(array, float))] = None
+    return values.tolist()
 
 
 def truth_document(scene: Scene, *, preset: str, seed: int) -> dict:
