@@ -4,7 +4,6 @@ constraints on K: enough for the focal length alone)."""
 from __future__ import annotations
 
 import numpy as np
-import scipy.optimize
 
 from rigcal.calib import poses
 from rigcal.calib.calibration_inputs import (MIN_POINTS_3D_VIEW, check_image_size,
@@ -75,6 +74,7 @@ def calibrate_view_planar(points, pixels, *, image_size) -> SingleCalibration:
         return (project(in_cam, "pinhole", np.r_[x[0], x[0], centre]) - pixels[seen]).ravel()
 
     x0 = np.r_[f, poses.rotvec_from_matrix(pose.R_cam_from_target), pose.t_cam_from_target]
+    import scipy.optimize   # here: 0.16 s of every command's start-up
     solution = scipy.optimize.least_squares(residuals, x0, x_scale="jac", method="lm",
                                             xtol=1e-14, ftol=1e-14)
     x = solution.x

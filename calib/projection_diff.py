@@ -29,7 +29,6 @@ import math
 from typing import Sequence
 
 import numpy as np
-import scipy.optimize
 
 from rigcal.calib import poses
 from rigcal.calib.absolute_orientation import absolute_orientation
@@ -131,6 +130,7 @@ def _pixel_fit(cameras_a, cameras_b, range_m: float, grids, start: poses.Pose) -
         return np.concatenate(out)
 
     x0 = np.zeros(3 if at_infinity else 6)
+    import scipy.optimize   # here: 0.16 s of every command's start-up otherwise
     solution = scipy.optimize.least_squares(residuals, x0, method="lm", xtol=1e-12,
                                             ftol=1e-12)
     return transform(solution.x)

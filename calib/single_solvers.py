@@ -8,7 +8,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import numpy as np
-import scipy.optimize
 import scipy.sparse
 
 from rigcal.calib import poses
@@ -197,6 +196,7 @@ def solve_object(model, start_params, R, t, points, observed, view, point, fixed
             return (s[:, None] * object_space_residuals(params, R_, t_, points, o, v, p,
                                                         model)).ravel()
 
+        import scipy.optimize   # here: 0.16 s of every command's start-up
         solution = scipy.optimize.least_squares(
             residuals, x, jac_sparsity=_object_sparsity(packing, v), method="trf",
             x_scale="jac", loss="linear" if options.loss == "none" else options.loss,
