@@ -14,10 +14,11 @@ VENV_STAMP := $(VENV)/.stamp-venv
 export RIGCAL_NATIVE_ARCH ?= OFF
 BUILD_STAMP := $(VENV)/.stamp-build-$(RIGCAL_NATIVE_ARCH)
 
-.PHONY: setup test demo bench clean help
+.PHONY: setup test test-slow demo bench clean help
 help:
 	@echo "make demo   - set up, then run a complete lab session on a synthetic rig"
-	@echo "make test   - set up, then run the test suite"
+	@echo "make test   - set up, then run the test suite (all but the slow tests)"
+	@echo "make test-slow - set up, then run the slow tests (end to end, real data, docs pages)"
 	@echo "make bench  - set up, then time rigcal against mrcal and OpenCV"
 	@echo "make setup  - only install/build (Debian packages, .venv, native core)"
 
@@ -40,10 +41,21 @@ $(BUILD_STAMP): $(VENV_STAMP) $(NATIVE_SOURCES)
 # pytest's exit code 5 (no tests collected) is a failure: a suite that ran nothing passed nothing.
 # One OpenBLAS thread per test worker: -n auto already runs a worker per core, and idle BLAS
 # threads spinning beside them cost a fifth of the suite's time (its thread count only).
-test: setup
-	@OPENBLAS_NUM_THREADS=1 $(PYTHON) -m pytest -q -n auto --durations=10; status=$$?; \
-	if [ $$status -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; \
+# $(1): the tests' marker expression.
+define run_tests
+	@OPENBLAS_NUM_THREADS=1 $(PYTHON) -m pytest -q -n auto -m "$(1)" --durations=10; status=$$?; \
+	if [ $$status -eq 5 ]; then echo "make $@: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$status
+endef
+
+# `make test`: every test but those marked slow (the end-to-end runs on real data, the docs
+# pages, the renders; 45 % of the suite's time on 4 % of its tests), in about 3 minutes on 2
+# cores; `make test-slow` runs those; CI (.ci/run) runs both.
+test: setup
+	$(call run_tests,not slow)
+
+test-slow: setup
+	$(call run_tests,slow)
 
 demo: setup
 	scripts/demo.sh
