@@ -33,7 +33,7 @@ MIN_THRESHOLD_PX = 0.1
 #: when looser), the final solve at the options' own: a pass only needs its residuals, and
 #: in a splined camera's flat knot valleys every decade of tolerance costs a few
 #: iterations (on the cv::omnidir tutorial, `rigcal calibrate` with the defaults took 3.0 s
-#: with every pass at 1e-10 and 1.9 s this way, to the same cost to 1e-9).
+#: with every pass at 1e-10 and 2.0 s this way, to the same cost to 1e-9).
 PASS_FUNCTION_TOLERANCE = 1e-6
 _MAD_TO_SIGMA = 1.4826   # std of a Gaussian = 1.4826 x its median absolute deviation
 
