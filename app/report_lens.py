@@ -134,7 +134,10 @@ def lens_figure(camera: Camera, samples: LensSamples, pixels: np.ndarray | None 
     filled = left.contourf(samples.grid_x, samples.grid_y, theta,
                            levels=np.arange(0.0, top + 10.0, 10.0), cmap="viridis")
     fig.colorbar(filled, ax=left, shrink=0.8, label="ray angle from the optical axis (deg)")
-    levels = [a for a in range(30, int(top) + 1, 30) if a != 90]
+    # Only the levels the map reaches: matplotlib warns of a contour with none.
+    low = float(theta.min()) if theta.count() else np.inf
+    levels = [a for a in range(30, int(top) + 1, 30)
+              if a != 90 and low < a < samples.max_theta_deg]
     if levels:
         lines = left.contour(samples.grid_x, samples.grid_y, theta, levels=levels,
                              colors="white", linewidths=0.6)
