@@ -153,7 +153,9 @@ def test_report_of_a_planar_target_still_renders(tmp_path):
                        models=["pinhole"] * 2, image_sizes=[c.image_size for c in scene.cameras])
     evaluation = evaluate(data, split_positions(6, held_out=[5], seed=0),
                           EvaluationOptions(max_positions=3))
-    report = build_report(data, evaluation)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)   # matplotlib's (a contour without levels)
+        report = build_report(data, evaluation)
     assert any(v.startswith("Not evaluated: ONE: ") for v in report.verdict)
     # one line per k not run, each with its own reason, not one line for all
     assert [v for v in report.verdict if v.startswith("Not evaluated at k =")] == [
