@@ -23,7 +23,7 @@ core held, regularized, board deflection estimated, every corner an inlier.
   (calibrate_single, in-process, the same weights) started from mrcal's core, against
   mrcal 2.2's re-solve: what is left when nothing separates the two.
 - as each tool runs by default: `rigcal calibrate` with its outlier rejection (on the
-  weighted error, calib.weighted_outliers) against mrcal 2.2's re-solve with its own.
+  weighted error, calib.outliers) against mrcal 2.2's re-solve with its own.
 
     .venv/bin/python -m bench.figueroa_splined
 """

@@ -14,9 +14,10 @@ data the solver's stopping rule, not noise, sets the residuals.
 
 Weighted observations (calib.bundle.Observations.weights, e.g. mrcal's corner levels): the
 spread and the test are on the weighted error sqrt(w / max w) |r|, in pixels of the
-best-weighted observations (calib.weighted_outliers), as mrcal tests its weighted
-residuals: a corner of twice the noise (mrcal's level 1) is rejected beyond twice the
-threshold.  Uniform weights are the plain pixel error.
+best-weighted observations (error_scale), as mrcal tests its weighted residuals: a corner
+of twice the noise (mrcal's level 1) is rejected beyond twice the threshold; calib.bundle's
+outlier loop applies the same test (bundle_problem.cc SetErrorScales).  Uniform weights
+are the plain pixel error.
 """
 from __future__ import annotations
 
@@ -24,8 +25,8 @@ import dataclasses
 
 import numpy as np
 
-from rigcal.calib.bundle import BundleOptions, BundleProblem, BundleResult, bundle_adjust
-from rigcal.calib.weighted_outliers import error_scale, restarted
+from rigcal.calib.bundle import (BundleOptions, BundleProblem, BundleResult, Observations,
+                                 bundle_adjust)
 
 OUTLIER_SIGMAS = 5.0
 MIN_THRESHOLD_PX = 0.1
@@ -58,6 +59,29 @@ class OutlierThreshold:
                 f"the inliers, {self.sigma_px:.3g} px per coordinate)")
 
 
+def error_scale(observations: Observations) -> np.ndarray | None:
+    """(K,) sqrt(w / max w): each observation's weighted pixel error per pixel of error (an
+    observation of weight w has pixel noise sigma_0 / sqrt(w / w_max)); None when the
+    weights are uniform (or absent): then the plain pixel error is the test."""
+    weights = observations.weights
+    if weights is None:
+        return None
+    weights = np.asarray(weights, float)
+    if weights.size == 0 or np.ptp(weights) == 0:
+        return None
+    return np.sqrt(weights / weights.max())
+
+
+def restarted(problem: BundleProblem, result: BundleResult) -> BundleProblem:
+    """`problem` started from `result`'s solution."""
+    return dataclasses.replace(problem, intrinsics=result.intrinsics,
+                               cam_from_rig=result.cam_from_rig,
+                               rig_from_target=result.rig_from_target,
+                               target_warp=result.target_warp,
+                               **({} if result.object_from_board is None else
+                                  {"object_from_board": result.object_from_board}))
+
+
 def robust_sigma(residuals: np.ndarray) -> float:
     """Per-coordinate std of residuals (K, 2), px, from their median absolute value: blind
     to up to half of them being gross errors."""
@@ -79,7 +103,7 @@ def automatic_threshold(residuals: np.ndarray, *, inliers: bool = False,
                         scale: np.ndarray | None = None) -> OutlierThreshold:
     """The threshold for residuals (K, 2): of a solve that kept every observation
     (robust_sigma), or of the inliers of one that rejected (inliers=True: inlier_sigma);
-    scale (K,) or None: each residual's weight on the error (weighted_outliers.error_scale),
+    scale (K,) or None: each residual's weight on the error (error_scale),
     the spread then that of the weighted errors."""
     if scale is not None:
         residuals = np.asarray(residuals, float) * scale[:, None]
@@ -98,7 +122,7 @@ def adjust_rejecting_outliers(problem: BundleProblem, options: BundleOptions, *,
     its optimum), then solved once more to options.function_tolerance from the last pass
     (PASS_FUNCTION_TOLERANCE).  Within a solve, calib.bundle rejects and readmits by the
     threshold until its inliers are stable.  Weighted observations are tested on their
-    weighted error (calib.weighted_outliers)."""
+    weighted error (error_scale)."""
     scale = error_scale(problem.observations)
     if options.outlier_threshold_px is not None:
         given = OutlierThreshold(float(options.outlier_threshold_px), float("nan"), False,

@@ -50,7 +50,6 @@ from rigcal.calib.models import model_info, project
 from rigcal.calib.pnp import solve_pnp
 from rigcal.calib.regularization import regularization_priors
 from rigcal.calib.splined import CORE as SPLINED_CORE
-from rigcal.calib.splined import FUNCTION_TOLERANCE as SPLINED_FUNCTION_TOLERANCE
 from rigcal.calib.splined import check_name as check_splined_name
 from rigcal.calib.splined import is_splined
 from rigcal.calib.splined import priors as splined_priors
@@ -348,7 +347,7 @@ def calibrate_single(points, pixels, *, model: str, image_size, circles=None,
     calib.corners), in the refinement (pixel or object space), never in the linear start
     (Zhang, Toscani, PnP: a start, refined from).  The residual variance behind params_std
     is the unit-weight one, sum w |r|^2 / dof (calib.bundle).  Outliers are tested on the
-    weighted error sqrt(w / max w) |r| (calib.weighted_outliers).
+    weighted error sqrt(w / max w) |r| (calib.outliers).
     A 3-D target may be seen once; a planar one needs >= 2 views (3 with skew).
     options.estimate_target_shape: the target (planar) is X_i + B_i k with k its
     deflection (calib.target_warp.target_warp_basis), estimated with the camera.
@@ -438,8 +437,7 @@ def _solve(model, start, points, measured, view, point, fixed, options, shape, c
     weights (K,) on the squared errors, or None."""
     solve = solve_pixel if options.error_space == "pixel" else solve_object
     if priors is not None:
-        tolerance = SPLINED_FUNCTION_TOLERANCE if is_splined(model) else None
-        solve = functools.partial(solve_pixel, priors=priors, function_tolerance=tolerance)
+        solve = functools.partial(solve_pixel, priors=priors)
     params, R, t = start.params, start.R, start.t
     bias = np.zeros_like(measured)
     rounds = options.ellipse_rounds if options.correspondence == "ellipse" else 1

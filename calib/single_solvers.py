@@ -65,11 +65,9 @@ def _intrinsics_covariance(result: BundleResult, names: Sequence[str]) -> np.nda
 
 
 def solve_pixel(model, start_params, R, t, points, observed, view, point, fixed, options,
-                shape: TargetShape | None = None, priors=None,
-                function_tolerance: float | None = None, weights=None) -> Solved:
+                shape: TargetShape | None = None, priors=None, weights=None) -> Solved:
     """priors: (1,) calib.regularization.IntrinsicsPrior for the camera, or None;
-    function_tolerance: the bundle's (None: BundleOptions' default); weights (K,) on the
-    observations' squared errors (calib.bundle.Observations), or None."""
+    weights (K,) on the observations' squared errors (calib.bundle.Observations), or None."""
     problem = BundleProblem([model], [start_params], poses.Pose(np.eye(3)[None], np.zeros((1, 3))),
                             poses.Pose(R, t), points,
                             Observations(np.zeros_like(view), view, point, observed, weights),
@@ -79,8 +77,7 @@ def solve_pixel(model, start_params, R, t, points, observed, view, point, fixed,
     bundle_options = BundleOptions(
         vary_extrinsics=False, fixed_intrinsics=list(fixed) or None, loss=options.loss,
         loss_scale_px=options.loss_scale, outlier_threshold_px=options.outlier_threshold,
-        compute_covariance=options.compute_covariance,
-        **({} if function_tolerance is None else {"function_tolerance": function_tolerance}))
+        compute_covariance=options.compute_covariance)
     threshold = None
     if options.reject_outliers:
         result, threshold = adjust_rejecting_outliers(problem, bundle_options)
@@ -177,7 +174,7 @@ def solve_object(model, start_params, R, t, points, observed, view, point, fixed
     # shape: always None (SingleOptions refuses estimate_target_shape in object space).
     # weights (K,) on the squared errors: each point's two components scaled by sqrt(w),
     # as the pixel solve's; rms_object_m stays unweighted, the outlier test is on the
-    # weighted distance in metres at the largest weight (as calib.weighted_outliers').
+    # weighted distance in metres at the largest weight (as calib.outliers').
     sqrt_w = np.ones(len(view)) if weights is None else np.sqrt(np.asarray(weights, float))
     relative = sqrt_w / sqrt_w.max() if len(view) else sqrt_w
     packing = _Packing(start_params, ~fixed_mask, len(R))

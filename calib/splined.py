@@ -36,13 +36,6 @@ MAX_FOV_X_DEG = 340
 #: every evaluation, which on a 388-parameter block cost 80 times the model itself
 #: (measured: 12 s of a 29 s solve on the cv::omnidir corners).
 CORE_STIFFNESS = 1e4
-#: The splined solve stops when an accepted step lowers the cost by less than this fraction
-#: (the bundle's rule, bundle_problem.cc FunctionTolerance), as every bundle does.  A looser
-#: 1e-6 stopped in the knots' flat valleys short of the optimum, where the held-out error
-#: still changes: on the cv::omnidir tutorial's halves (bench/splined.py) 1e-6 gave a
-#: held-out error 1.0015x mrcal's, 1e-10 1.00002x, in 23 -> 40 iterations; on Figueroa's
-#: 186 views 8.2 s instead of 7.2 s.
-FUNCTION_TOLERANCE = 1e-10
 
 
 def is_splined(model: str) -> bool:

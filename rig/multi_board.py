@@ -34,8 +34,7 @@ import numpy as np
 from rigcal.calib import poses
 from rigcal.calib.bundle import BundleOptions, BundleProblem
 from rigcal.calib.bundle_checks import check_problem, predict_pixels
-from rigcal.calib.outliers import automatic_threshold
-from rigcal.calib.weighted_outliers import error_scale
+from rigcal.calib.outliers import automatic_threshold, error_scale
 from rigcal.calib.regularization import board_measurements, regularization_priors
 from rigcal.errors import InputError
 from rigcal.rig.board_links import LinkedPoses, link_poses
